@@ -1,0 +1,1 @@
+"""The ``mifly`` command line: one click group per subsystem."""
