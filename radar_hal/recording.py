@@ -1,0 +1,435 @@
+"""The toolkit's radar recording format: an append-only MCAP file of raw frame payloads.
+
+Specified in hw_docs/recording-format.md. In short: JSON-schema channels (readable by Foxglove and the ``mcap`` CLI),
+one uncompressed chunk per message with a CRC, flushed to the OS after every message, so that a file cut at any
+byte still yields every frame whose chunk is complete. ``close()`` adds an end message and the MCAP summary.
+
+The payload stored per frame is the frame message payload exactly as the device sent it (byte 0 = 0x00, the 18-byte
+header, the packed samples; protocol fact sheet §4.1); decoding it again gives the frame the driver delivered live.
+"""
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import os
+import re
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Callable, Iterator
+
+from mcap.records import Channel, Chunk, Footer, Message, Schema
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, IndexType, Writer
+
+from radar_hal.frame import RadarFrame
+
+FORMAT_NAME = "mifly-radar-recording"
+FORMAT_VERSION = 1
+PROFILE = "mifly-radar"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+INFO_TOPIC = "/recording/info"
+END_TOPIC = "/recording/end"
+_NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+
+
+def frame_topic(radar: str) -> str:
+    return f"/radar/{radar}/frame"
+
+
+def config_topic(radar: str) -> str:
+    return f"/radar/{radar}/config"
+
+
+# --- JSON schemas (draft 2020-12, as Foxglove expects for "jsonschema" channels) ------------------------------------
+FRAME_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "mifly.radar.Frame",
+    "description": "One Position2Go frame message payload exactly as received, with its host arrival time.",
+    "type": "object",
+    "properties": {
+        "radar": {"type": "string", "description": "radar name, e.g. H or V"},
+        "frame_number": {"type": "integer", "description": "frame counter as the driver delivered it"},
+        "arrival_s": {"type": "number", "description": "host monotonic clock when the message finished arriving, s"},
+        "payload": {"type": "string", "contentEncoding": "base64",
+                    "description": "frame message payload (code 0x00, 18-byte header, packed 12-bit samples)"},
+    },
+    "required": ["radar", "frame_number", "arrival_s", "payload"],
+}
+CONFIG_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "mifly.radar.Config",
+    "description": "A radar's configuration as read from the device before capturing.",
+    "type": "object",
+    "properties": {
+        "radar": {"type": "string"},
+        "config": {"type": "object", "description": "firmware info, device info, frame format, FMCW, ADC, timing"},
+    },
+    "required": ["radar", "config"],
+}
+INFO_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "mifly.recording.Info",
+    "type": "object",
+    "properties": {
+        "format": {"const": FORMAT_NAME},
+        "version": {"type": "integer"},
+        "radars": {"type": "array", "items": {"type": "string"}},
+        "wall_time_ns_at_start": {"type": "integer", "description": "host UTC clock at open, ns since Unix epoch"},
+        "monotonic_s_at_start": {"type": "number", "description": "host monotonic clock at open, s"},
+        "metadata": {"type": "object"},
+    },
+    "required": ["format", "version", "radars", "wall_time_ns_at_start", "monotonic_s_at_start"],
+}
+END_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "mifly.recording.End",
+    "type": "object",
+    "properties": {
+        "frames": {"type": "object", "additionalProperties": {"type": "integer"},
+                   "description": "frames written per radar"},
+        "stats": {"type": "object", "description": "capture statistics per radar (frames, dropped, ...)"},
+        "wall_time_ns_at_end": {"type": "integer"},
+    },
+    "required": ["frames", "wall_time_ns_at_end"],
+}
+
+
+class RecordingError(ValueError):
+    """The file is not a MiFly radar recording (or is unusable); the message says why."""
+
+
+def _json_bytes(obj: Any, what: str) -> bytes:
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be plain JSON (dict/list/str/number/bool/None, finite): {exc}") from None
+
+
+# --- writer ---------------------------------------------------------------------------------------------------------
+class RecordingWriter:
+    """Append-only recording of one or more radars' raw frames.
+
+    Args:
+        path: file to create (an existing file is replaced).
+        radars: radar name (``[A-Za-z0-9_-]``, e.g. ``"H"``) → its configuration as read from the device (plain JSON:
+            firmware info, device info, frame format, FMCW, ADC, chirp duration, min frame interval, …).
+        metadata: free-form JSON stored in the info message (e.g. host, command line).
+        fsync_interval_s: fsync the file at most this often (0 = after every frame, ``None`` = never); the data is
+            handed to the OS after every message regardless, so a killed process loses nothing.
+        wall_clock_ns, monotonic_s: clocks used to map arrival times to MCAP log times (UTC ns).
+
+    Thread-safe: ``write_frame`` may be called from several streaming threads.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, radars: dict[str, dict], metadata: dict | None = None,
+                 fsync_interval_s: float | None = 1.0, wall_clock_ns: Callable[[], int] = time.time_ns,
+                 monotonic_s: Callable[[], float] = time.monotonic):
+        if not isinstance(radars, dict) or not radars:
+            raise ValueError("radars must be a non-empty dict of radar name → configuration")
+        for name, cfg in radars.items():
+            if not isinstance(name, str) or not _NAME_RE.match(name):
+                raise ValueError(f"radars: name {name!r} must be 1–32 characters of A–Z, a–z, 0–9, _ or -")
+            if not isinstance(cfg, dict):
+                raise ValueError(f"radars[{name!r}] must be a dict, got {type(cfg).__name__}")
+        if fsync_interval_s is not None and not (isinstance(fsync_interval_s, (int, float))
+                                                 and math.isfinite(fsync_interval_s) and fsync_interval_s >= 0):
+            raise ValueError(f"fsync_interval_s must be >= 0 or None, got {fsync_interval_s!r}")
+        config_blobs = {name: _json_bytes({"radar": name, "config": cfg}, f"radars[{name!r}]")
+                        for name, cfg in radars.items()}
+        self._monotonic_s = monotonic_s
+        self._wall0_ns = int(wall_clock_ns())
+        self._mono0_s = float(monotonic_s())
+        self._wall_clock_ns = wall_clock_ns
+        info = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "radars": list(radars),
+                "wall_time_ns_at_start": self._wall0_ns, "monotonic_s_at_start": self._mono0_s,
+                "metadata": metadata or {}}
+        info_blob = _json_bytes(info, "metadata")
+
+        self.path = os.fspath(path)
+        self._file = open(self.path, "wb")
+        self._lock = threading.Lock()
+        self._fsync_interval_s = fsync_interval_s
+        self._last_fsync_s = self._mono0_s
+        self._closed = False
+        self.frames_written: dict[str, int] = {name: 0 for name in radars}
+        # chunk_size 0: every message closes its own chunk, so the file never holds a half-written open chunk.
+        self._mcap = Writer(self._file, chunk_size=0, compression=CompressionType.NONE, index_types=IndexType.ALL,
+                            use_chunking=True, enable_crcs=True)
+        self._mcap.start(profile=PROFILE, library=f"{FORMAT_NAME}/{FORMAT_VERSION}")
+        ids = {key: self._mcap.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+               for key, schema in (("info", INFO_SCHEMA), ("config", CONFIG_SCHEMA), ("frame", FRAME_SCHEMA),
+                                   ("end", END_SCHEMA))}
+        self._info_channel = self._mcap.register_channel(INFO_TOPIC, "json", ids["info"])
+        self._end_channel = self._mcap.register_channel(END_TOPIC, "json", ids["end"])
+        self._config_channels = {name: self._mcap.register_channel(config_topic(name), "json", ids["config"],
+                                                                   {"radar": name}) for name in radars}
+        self._frame_channels = {name: self._mcap.register_channel(frame_topic(name), "json", ids["frame"],
+                                                                  {"radar": name}) for name in radars}
+        self._append(self._info_channel, self._wall0_ns, info_blob, 0)
+        for name, blob in config_blobs.items():
+            self._append(self._config_channels[name], self._wall0_ns, blob, 0)
+        self._sync(force=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def log_time_ns(self, arrival_s: float) -> int:
+        """MCAP log time of a frame: the UTC time corresponding to its monotonic arrival time, ns (≥ 0)."""
+        return max(0, self._wall0_ns + round((arrival_s - self._mono0_s) * 1e9))
+
+    def _append(self, channel_id: int, log_time_ns: int, data: bytes, sequence: int) -> None:
+        self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns, sequence & 0xFFFFFFFF)
+        self._file.flush()
+
+    def _sync(self, *, force: bool = False) -> None:
+        if self._fsync_interval_s is None and not force:
+            return
+        now = self._monotonic_s()
+        if force or now - self._last_fsync_s >= self._fsync_interval_s:
+            os.fsync(self._file.fileno())
+            self._last_fsync_s = now
+
+    def write_frame(self, radar: str, payload: bytes, arrival_s: float, frame_number: int) -> None:
+        """Append one frame: ``payload`` = the frame message payload as received, ``arrival_s`` = host monotonic s."""
+        if radar not in self._frame_channels:
+            raise ValueError(f"radar must be one of {sorted(self._frame_channels)}, got {radar!r}")
+        if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) == 0:
+            raise ValueError("payload must be non-empty bytes")
+        if not isinstance(arrival_s, (int, float)) or not math.isfinite(arrival_s):
+            raise ValueError(f"arrival_s must be a finite number, got {arrival_s!r}")
+        if isinstance(frame_number, bool) or not isinstance(frame_number, int):
+            raise ValueError(f"frame_number must be an integer, got {frame_number!r}")
+        blob = _json_bytes({"radar": radar, "frame_number": frame_number, "arrival_s": float(arrival_s),
+                            "payload": base64.b64encode(bytes(payload)).decode("ascii")}, "frame")
+        with self._lock:
+            if self._closed:
+                raise ValueError("recording is closed")
+            self._append(self._frame_channels[radar], self.log_time_ns(arrival_s), blob, self.frames_written[radar])
+            self.frames_written[radar] += 1
+            self._sync()
+
+    def close(self, *, stats: dict[str, dict] | None = None) -> None:
+        """Write the end message (frames per radar, optional capture ``stats``) and the MCAP summary; idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                end = {"frames": dict(self.frames_written), "stats": stats or {},
+                       "wall_time_ns_at_end": int(self._wall_clock_ns())}
+                try:
+                    blob = _json_bytes(end, "stats")
+                except ValueError:
+                    end["stats"] = {}
+                    blob = _json_bytes(end, "stats")
+                self._append(self._end_channel, end["wall_time_ns_at_end"], blob, 0)
+                self._mcap.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+
+
+# --- reader ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class RecordedFrame:
+    """One recorded frame; ``payload``/``arrival_s``/``frame`` as the driver's ``StreamedFrame`` had them.
+
+    Attributes:
+        radar: radar name. frame_number: the driver's frame counter. arrival_s: host monotonic s.
+        payload: frame message payload bytes exactly as received. index: 0-based position in this radar's stream.
+    """
+
+    radar: str
+    frame_number: int
+    arrival_s: float
+    payload: bytes
+    index: int
+
+    @cached_property
+    def frame(self) -> RadarFrame:
+        """The payload decoded by the protocol codec, stamped with ``arrival_s`` (decoded on first access)."""
+        from radar_hal.protocol import decode_frame_message
+
+        header, codes = decode_frame_message(self.payload)
+        return RadarFrame(frame_number=self.frame_number, timestamp_s=self.arrival_s, codes=codes,
+                          rx_mask=int(header.rx_mask))
+
+
+@dataclass
+class RecordingSummary:
+    """What a full pass over a recording found."""
+
+    frames: dict[str, int] = field(default_factory=dict)
+    first_arrival_s: dict[str, float] = field(default_factory=dict)
+    last_arrival_s: dict[str, float] = field(default_factory=dict)
+    payload_bytes: int = 0
+    end: dict | None = None  # the end message (None if the recording was cut before close)
+    complete: bool = False   # the MCAP footer and closing magic are present
+    truncated: bool = False  # the file ends in a partial or corrupt record
+
+    def to_json(self) -> dict:
+        return {"frames": self.frames, "first_arrival_s": self.first_arrival_s,
+                "last_arrival_s": self.last_arrival_s, "payload_bytes": self.payload_bytes, "end": self.end,
+                "complete": self.complete, "truncated": self.truncated}
+
+
+class _Scan:
+    """Sequential, truncation-tolerant walk over an MCAP file's records (only complete, CRC-valid ones)."""
+
+    def __init__(self, fh):
+        self.fh = fh
+        self.truncated = False
+        self.complete = False
+
+    def messages(self) -> Iterator[tuple[Message, dict[int, Channel]]]:
+        channels: dict[int, Channel] = {}
+        magic = self.fh.read(len(MCAP_MAGIC))
+        if magic != MCAP_MAGIC:
+            if MCAP_MAGIC.startswith(magic):
+                self.truncated = True
+                return
+            raise RecordingError("not an MCAP file (bad magic bytes)")
+        while True:
+            head = self.fh.read(9)
+            if len(head) < 9:
+                self.truncated = len(head) > 0 or not self.complete
+                return
+            opcode, length = struct.unpack("<BQ", head)
+            if opcode == 0 or length > (1 << 32):
+                self.truncated = True  # zero-filled or corrupt tail (e.g. after a power loss)
+                return
+            body = self.fh.read(length)
+            if len(body) < length:
+                self.truncated = True
+                return
+            if opcode == 0x06:  # chunk
+                chunk = Chunk.read(_stream(body))
+                try:
+                    records = breakup_chunk(chunk, validate_crc=True)
+                except Exception:  # CRC mismatch or garbage inside: stop at the last good record
+                    self.truncated = True
+                    return
+                for rec in records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = rec
+                    elif isinstance(rec, Message):
+                        yield rec, channels
+            elif opcode == 0x04:  # channel outside a chunk
+                rec = Channel.read(_stream(body))
+                channels[rec.id] = rec
+            elif opcode == 0x05:  # message outside a chunk
+                yield Message.read(_stream(body), length), channels
+            elif opcode == 0x02:  # footer
+                Footer.read(_stream(body))
+                tail = self.fh.read(len(MCAP_MAGIC))
+                self.complete = tail == MCAP_MAGIC
+                self.truncated = not self.complete
+                return
+
+
+def _stream(body: bytes):
+    from mcap.data_stream import ReadDataStream
+
+    return ReadDataStream(io.BytesIO(body))
+
+
+class RecordingReader:
+    """Read a recording written by :class:`RecordingWriter` (also one cut short by a crash or power loss).
+
+    Attributes (read on open, from the start of the file):
+        info: the info message (format, version, radar names, clock origins, metadata), or ``None`` if the file
+            was cut before it.
+        radars: radar name → configuration as recorded.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = os.fspath(path)
+        if not os.path.isfile(self.path):
+            raise RecordingError(f"no such recording: {self.path}")
+        self.info: dict | None = None
+        self.radars: dict[str, dict] = {}
+        foreign = None
+        with open(self.path, "rb") as fh:
+            for topic, obj, _msg in self._objects(_Scan(fh)):
+                if self.info is None and topic != INFO_TOPIC:
+                    foreign = topic
+                    break
+                if topic == INFO_TOPIC:
+                    if obj.get("format") != FORMAT_NAME:
+                        raise RecordingError(f"{self.path} is an MCAP file but not a {FORMAT_NAME}")
+                    if obj.get("version") != FORMAT_VERSION:
+                        raise RecordingError(f"{self.path} has recording format version {obj.get('version')!r}; "
+                                             f"this reader understands version {FORMAT_VERSION}")
+                    self.info = obj
+                elif topic.startswith("/radar/") and topic.endswith("/config"):
+                    self.radars[obj["radar"]] = obj["config"]
+                else:
+                    break
+        if foreign is not None:
+            raise RecordingError(f"{self.path} does not start with a {INFO_TOPIC} message (found {foreign}): "
+                                 f"not a {FORMAT_NAME}")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def _objects(self, scan: _Scan):
+        for msg, channels in scan.messages():
+            channel = channels.get(msg.channel_id)
+            if channel is None:
+                raise RecordingError(f"message on unknown channel {msg.channel_id} in {self.path}")
+            try:
+                obj = json.loads(msg.data)
+            except ValueError:
+                raise RecordingError(f"undecodable message on {channel.topic} in {self.path}") from None
+            yield channel.topic, obj, msg
+
+    def _walk(self, radar: str | None, summary: RecordingSummary | None) -> Iterator[RecordedFrame]:
+        if radar is not None and radar not in self.radars:
+            raise ValueError(f"radar must be one of {sorted(self.radars)}, got {radar!r}")
+        counts: dict[str, int] = {}
+        with open(self.path, "rb") as fh:
+            scan = _Scan(fh)
+            for topic, obj, _msg in self._objects(scan):
+                if topic == END_TOPIC:
+                    if summary is not None:
+                        summary.end = obj
+                    continue
+                if not (topic.startswith("/radar/") and topic.endswith("/frame")):
+                    continue
+                name = obj["radar"]
+                if radar is not None and name != radar:
+                    continue
+                index = counts.get(name, 0)
+                counts[name] = index + 1
+                yield RecordedFrame(radar=name, frame_number=int(obj["frame_number"]),
+                                    arrival_s=float(obj["arrival_s"]),
+                                    payload=base64.b64decode(obj["payload"], validate=True), index=index)
+            if summary is not None:
+                summary.complete, summary.truncated = scan.complete, scan.truncated
+
+    def frames(self, radar: str | None = None) -> Iterator[RecordedFrame]:
+        """Recorded frames in file (arrival) order, all radars interleaved, or only ``radar``'s."""
+        return self._walk(radar, None)
+
+    def summary(self) -> RecordingSummary:
+        """One pass over the file: frames per radar, time span, whether it was closed or cut."""
+        s = RecordingSummary(frames={name: 0 for name in self.radars})
+        for f in self._walk(None, s):
+            s.frames[f.radar] = s.frames.get(f.radar, 0) + 1
+            s.first_arrival_s.setdefault(f.radar, f.arrival_s)
+            s.last_arrival_s[f.radar] = f.arrival_s
+            s.payload_bytes += len(f.payload)
+        return s

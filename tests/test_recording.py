@@ -1,0 +1,214 @@
+"""Recording format: bit-exact round trip, crash safety under truncation at any byte, standard-MCAP readability."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+from mcap.reader import make_reader
+
+from radar_hal import recording as rec
+
+CONFIG = {"firmware_info": {"major": 1, "minor": 1, "build": 0, "description": "Position2Go BGT24MTR12 Demo Radar"},
+          "frame_format": {"samples_per_chirp": 64, "chirps_per_frame": 16, "rx_mask": 3, "signal_part": 2},
+          "min_frame_interval_s": 0.011}
+
+
+class Clock:
+    def __init__(self, t=100.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def write(path, frames, radars=("H", "V"), close=True, **kw):
+    """frames: list of (radar, payload, arrival_s, frame_number). Returns file size after each frame."""
+    sizes = []
+    w = rec.RecordingWriter(path, radars={r: dict(CONFIG, name=r) for r in radars},
+                            wall_clock_ns=lambda: 1_700_000_000_000_000_000, monotonic_s=Clock(), **kw)
+    for f in frames:
+        w.write_frame(*f)
+        sizes.append(os.path.getsize(path))
+    if close:
+        w.close(stats={"H": {"dropped": 1}})
+    return sizes
+
+
+def make_frames(n, seed=0, size=300):
+    rng = np.random.default_rng(seed)
+    return [("HV"[i % 2], rng.integers(0, 256, size + i % 7, dtype=np.uint8).tobytes(),
+             100.0 + i * 0.0111 + float(rng.random()) * 1e-9, i // 2) for i in range(n)]
+
+
+def as_tuples(reader, radar=None):
+    return [(f.radar, f.payload, f.arrival_s, f.frame_number) for f in reader.frames(radar)]
+
+
+def test_round_trip_is_bit_exact_and_ordered(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(20)
+    write(path, frames)
+    r = rec.RecordingReader(path)
+    assert r.radars == {"H": dict(CONFIG, name="H"), "V": dict(CONFIG, name="V")}
+    assert r.info["format"] == rec.FORMAT_NAME and r.info["radars"] == ["H", "V"]
+    assert as_tuples(r) == frames
+    assert as_tuples(r, "V") == [f for f in frames if f[0] == "V"]
+    assert [f.index for f in r.frames("H")] == list(range(10))
+    s = r.summary()
+    assert s.frames == {"H": 10, "V": 10} and s.complete and not s.truncated
+    assert s.end["frames"] == {"H": 10, "V": 10} and s.end["stats"] == {"H": {"dropped": 1}}
+    assert s.first_arrival_s["H"] == frames[0][2] and s.last_arrival_s["V"] == frames[-1][2]
+    with pytest.raises(ValueError, match="radar must be one of"):
+        list(r.frames("X"))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=st.binary(min_size=1, max_size=2000), arrival=st.floats(-1e6, 1e9, allow_nan=False),
+       number=st.integers(-2**40, 2**40))
+def test_any_payload_time_and_number_round_trip(tmp_path, payload, arrival, number):
+    path = tmp_path / "one.mcap"
+    write(path, [("H", payload, arrival, number)], radars=("H",))
+    (f,) = rec.RecordingReader(path).frames()
+    assert (f.payload, f.arrival_s, f.frame_number) == (payload, arrival, number)
+
+
+def test_cut_at_every_byte_keeps_every_complete_frame(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(6, size=40)
+    sizes = write(path, frames)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    previous = 0
+    for offset in range(0, len(data) + 1):
+        cut.write_bytes(data[:offset])
+        r = rec.RecordingReader(cut)
+        got = as_tuples(r)
+        # a frame is usable once its chunk is complete, which is a little before its message index is written
+        flushed = sum(1 for s in sizes if s <= offset)
+        assert got == frames[:len(got)], offset
+        assert flushed <= len(got) <= flushed + 1 and len(got) >= previous, offset
+        previous = len(got)
+        if offset >= sizes[0]:
+            assert set(r.radars) == {"H", "V"}
+        s = r.summary()
+        assert s.complete == (offset == len(data))
+        assert s.truncated == (offset != len(data))
+    assert previous == len(frames)
+
+
+def test_unclosed_recording_keeps_all_frames(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(9)
+    write(path, frames, close=False)  # process killed: no close(), no summary
+    r = rec.RecordingReader(path)
+    assert as_tuples(r) == frames
+    s = r.summary()
+    assert s.end is None and not s.complete and s.truncated
+
+
+@pytest.mark.parametrize("filler", [b"\x00" * 4096, bytes(range(256)) * 8])
+def test_garbage_tail_after_power_loss_is_ignored(tmp_path, filler):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(5)
+    sizes = write(path, frames, close=False)
+    data = path.read_bytes()
+    # the last frame's record half-written, then junk (unwritten blocks read back as zeros or stale data)
+    cut = data[:sizes[3] + (sizes[4] - sizes[3]) // 2] + filler
+    path.write_bytes(cut)
+    assert as_tuples(rec.RecordingReader(path)) == frames[:4]
+
+
+def test_corrupted_chunk_stops_at_last_good_frame(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(5)
+    sizes = write(path, frames)
+    data = bytearray(path.read_bytes())
+    data[sizes[2] + 60] ^= 0xFF  # inside frame 3's chunk
+    path.write_bytes(bytes(data))
+    r = rec.RecordingReader(path)
+    assert as_tuples(r) == frames[:3] and r.summary().truncated
+
+
+def test_standard_mcap_reader_sees_json_schema_channels(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(4)
+    write(path, frames)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {"/recording/info", "/recording/end", "/radar/H/config", "/radar/V/config",
+                               "/radar/H/frame", "/radar/V/frame"}
+        for ch in topics.values():
+            schema = summary.schemas[ch.schema_id]
+            assert ch.message_encoding == "json" and schema.encoding == "jsonschema"
+            json.loads(schema.data)
+        assert summary.statistics.message_count == 4 + 1 + 2 + 1
+        msgs = list(reader.iter_messages(topics=["/radar/H/frame"]))
+    assert [json.loads(m.data)["frame_number"] for _, _, m in msgs] == [0, 1]
+    # log time = wall clock at open + (arrival - monotonic at open)
+    assert msgs[0][2].log_time == 1_700_000_000_000_000_000 + round((frames[0][2] - 100.0) * 1e9)
+
+
+def test_writer_validates_input(tmp_path):
+    path = tmp_path / "x.mcap"
+    with pytest.raises(ValueError, match="radars"):
+        rec.RecordingWriter(path, radars={})
+    with pytest.raises(ValueError, match="name"):
+        rec.RecordingWriter(path, radars={"a/b": {}})
+    with pytest.raises(ValueError, match="plain JSON"):
+        rec.RecordingWriter(path, radars={"H": {"x": object()}})
+    with pytest.raises(ValueError, match="fsync_interval_s"):
+        rec.RecordingWriter(path, radars={"H": {}}, fsync_interval_s=-1)
+    with rec.RecordingWriter(path, radars={"H": {}}, fsync_interval_s=0) as w:
+        for args, pattern in [(("V", b"x", 1.0, 0), "radar must be"), (("H", b"", 1.0, 0), "payload"),
+                              (("H", b"x", float("nan"), 0), "arrival_s"), (("H", b"x", 1.0, 1.5), "frame_number")]:
+            with pytest.raises(ValueError, match=pattern):
+                w.write_frame(*args)
+        w.write_frame("H", b"ok", 1.0, 0)
+    with pytest.raises(ValueError, match="closed"):
+        w.write_frame("H", b"x", 1.0, 0)
+    w.close()  # idempotent
+    assert [f.payload for f in rec.RecordingReader(path).frames()] == [b"ok"]
+
+
+def test_reader_rejects_what_is_not_a_recording(tmp_path):
+    with pytest.raises(rec.RecordingError, match="no such recording"):
+        rec.RecordingReader(tmp_path / "missing.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"hello world, not mcap")
+    with pytest.raises(rec.RecordingError, match="not an MCAP"):
+        rec.RecordingReader(bad)
+    from mcap.writer import Writer
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/foo", "json", sid)
+        w.add_message(cid, 1, b"{}", 1)
+        w.finish()
+    with pytest.raises(rec.RecordingError, match="not a mifly-radar-recording"):
+        rec.RecordingReader(other)
+
+
+def test_concurrent_writers_threads_lose_nothing(tmp_path):
+    import threading
+    path = tmp_path / "cap.mcap"
+    w = rec.RecordingWriter(path, radars={"H": {}, "V": {}}, fsync_interval_s=None)
+
+    def pump(name):
+        for i in range(200):
+            w.write_frame(name, bytes([i % 256]) * 50, float(i), i)
+    threads = [threading.Thread(target=pump, args=(n,)) for n in "HV"]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    w.close()
+    r = rec.RecordingReader(path)
+    for name in "HV":
+        assert [f.frame_number for f in r.frames(name)] == list(range(200))
