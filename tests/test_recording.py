@@ -212,3 +212,18 @@ def test_concurrent_writers_threads_lose_nothing(tmp_path):
     r = rec.RecordingReader(path)
     for name in "HV":
         assert [f.frame_number for f in r.frames(name)] == list(range(200))
+
+
+def test_recorded_frame_decodes_with_the_codec(tmp_path):
+    from radar_hal.protocol import encode_frame_message
+
+    rng = np.random.default_rng(3)
+    codes = rng.integers(0, 4096, (16, 2, 2, 64), dtype=np.uint16)
+    payload = encode_frame_message(65535, codes)
+    path = tmp_path / "cap.mcap"
+    write(path, [("V", payload, 123.25, 65536 + 65535)])
+    (f,) = rec.RecordingReader(path).frames()
+    assert f.payload == payload
+    frame = f.frame
+    assert frame.frame_number == 65536 + 65535 and frame.timestamp_s == 123.25 and frame.rx_mask == 3
+    assert frame.codes.dtype == np.uint16 and np.array_equal(frame.codes, codes)

@@ -1,0 +1,451 @@
+"""``mifly radar``: find, inspect, record, emulate and replay Position2Go radars.
+
+Exit codes: 0 ok · 2 bad arguments · 3 no such port / no board · 4 port busy or no permission · 5 not a Position2Go
+(no or odd reply) · 6 unexpected firmware answer · 7 board lost during the run · 8 USB reset impossible ·
+9 unreadable recording.
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import errno
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import click
+
+from mifly.cli.errors import CliError
+
+EXIT_NO_PORT = 3
+EXIT_BUSY = 4
+EXIT_NOT_P2G = 5
+EXIT_FIRMWARE = 6
+EXIT_LOST = 7
+EXIT_USB = 8
+EXIT_RECORDING = 9
+
+
+# --- helpers --------------------------------------------------------------------------------------------------------
+def jsonable(obj):
+    """Driver reply objects (dataclasses, named tuples, enums, bytes, numpy scalars) → plain JSON values."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, enum.Enum):
+        return obj.name
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return bytes(obj).hex()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if hasattr(obj, "_asdict"):
+        return {k: jsonable(v) for k, v in obj._asdict().items()}
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist"):  # numpy array or scalar
+        return jsonable(obj.tolist())
+    return str(obj)
+
+
+def _hex_id(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        v = int(str(value), 0)
+    except ValueError:
+        raise click.BadParameter(f"must be a USB id such as 0x058B, got {value!r}") from None
+    if not 0 <= v <= 0xFFFF:
+        raise click.BadParameter(f"must be within 0x0000…0xFFFF, got {value!r}")
+    return v
+
+
+def _emit_json(obj) -> None:
+    click.echo(json.dumps(obj, indent=None, separators=(", ", ": ")))
+
+
+def _err(text: str) -> None:
+    click.echo(text, err=True)
+
+
+@contextmanager
+def device_errors(port: str):
+    """Turn what opening/talking to a board can raise into one actionable :class:`CliError`."""
+    import serial
+
+    from radar_hal import errors as hal
+
+    try:
+        yield
+    except CliError:
+        raise
+    except hal.NotAPosition2Go as exc:
+        raise CliError(f"{port} is not a Position2Go ({_first_line(exc)}): check the port with "
+                       "`mifly radar list`", EXIT_NOT_P2G) from None
+    except hal.ReadTimeout as exc:
+        raise CliError(f"{port} did not answer in time ({_first_line(exc)}): is it a Position2Go? "
+                       "Re-plug it (a confused board ignores input for 10 s)", EXIT_NOT_P2G) from None
+    except hal.DeviceGone as exc:
+        raise CliError(f"lost {port} ({_first_line(exc)}): check the cable and `mifly radar list`",
+                       EXIT_LOST) from None
+    except (hal.DeviceStatusError, hal.ProtocolError, hal.VerificationError) as exc:
+        raise CliError(f"unexpected firmware answer from {port}: {_first_line(exc)} "
+                       "(expected Position2Go firmware 1.x; see hw_docs/radar-setup.md)", EXIT_FIRMWARE) from None
+    except (serial.SerialException, OSError) as exc:
+        raise _port_error(port, exc) from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _port_error(port: str, exc: BaseException) -> CliError:
+    code = getattr(exc, "errno", None)
+    text = _first_line(exc)
+    low = text.lower()
+    if code == errno.ENOENT or "no such file" in low or "could not open port" in low and "errno 2]" in low:
+        return CliError(f"no such port: {port} (connected boards: `mifly radar list`)", EXIT_NO_PORT)
+    if code in (errno.EBUSY, errno.EAGAIN, errno.EWOULDBLOCK) or "exclusively lock" in low or "busy" in low:
+        return CliError(f"port {port} is busy: another program has it open (close it, e.g. another mifly or a "
+                        "serial terminal; `fuser` shows who)", EXIT_BUSY)
+    if code in (errno.EACCES, errno.EPERM) or "permission denied" in low:
+        return CliError(f"no permission to open {port}: install hw_docs/udev/90-position2go.rules or join the "
+                        "dialout group (hw_docs/radar-setup.md)", EXIT_BUSY)
+    if code in (errno.ENXIO, errno.ENODEV, errno.EIO):
+        return CliError(f"{port} is gone or not working ({text}): re-plug the board", EXIT_LOST)
+    return CliError(f"cannot use {port}: {text}", EXIT_NO_PORT)
+
+
+def _open_radar(port: str, timeout_s: float, deaf_timeout_s: float | None = None):
+    from radar_hal.driver import Position2Go
+
+    kwargs = {"timeout_s": timeout_s}
+    if deaf_timeout_s is not None:
+        kwargs["deaf_timeout_s"] = deaf_timeout_s
+    p = Position2Go(port, **kwargs)
+    p.open()
+    return p
+
+
+def read_device_config(p) -> dict:
+    """Everything ``info`` shows and a recording stores, as plain JSON (stops the automatic trigger first)."""
+    p.stop_trigger()
+    cfg = {
+        "endpoints": jsonable(p.endpoints),
+        "firmware_info": jsonable(p.firmware_info()),
+        "device_info": jsonable(p.device_info()),
+        "frame_format": jsonable(p.frame_format()),
+        "fmcw_config": jsonable(p.fmcw_config()),
+        "adc_config": jsonable(p.adc_config()),
+        "pga_level": jsonable(p.pga_level()),
+        "chirp_duration_s": float(p.chirp_duration_s()),
+        "min_frame_interval_s": float(p.min_frame_interval_s()),
+        "chirp_config": jsonable(p.chirp_config()),
+    }
+    return cfg
+
+
+def _format_value(v) -> str:
+    if isinstance(v, dict):
+        return ", ".join(f"{k}={_format_value(x)}" for k, x in v.items())
+    if isinstance(v, list):
+        return "[" + ", ".join(_format_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _validate_port(port: str) -> str:
+    if not port or not port.strip():
+        raise click.BadParameter("PORT must not be empty")
+    return port
+
+
+# --- the group ------------------------------------------------------------------------------------------------------
+@click.group()
+def radar():
+    """Position2Go radars: list, info, capture, emulate, replay, usb-reset.
+
+    Exit codes: 3 no such port/board, 4 busy or no permission, 5 not a Position2Go, 6 unexpected firmware answer,
+    7 board lost, 8 USB reset impossible, 9 unreadable recording.
+    """
+
+
+@radar.command("list")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON array of boards on stdout.")
+@click.option("--vid", default="0x058B", callback=_hex_id, show_default=True, help="USB vendor id to match.")
+@click.option("--pid", default="0x0058", callback=_hex_id, show_default=True, help="USB product id to match.")
+def list_cmd(as_json, vid, pid):
+    """Show connected boards (port, serial number, USB location and descriptors)."""
+    from radar_hal.discovery import list_boards
+
+    boards = list_boards(vid=vid, pid=pid)
+    if as_json:
+        _emit_json([b.to_json() for b in boards])
+        return
+    if not boards:
+        _err(f"no Position2Go boards found (USB {vid:04x}:{pid:04x}); plug one in or see hw_docs/radar-setup.md")
+        return
+    for b in boards:
+        click.echo(f"{b.port}  serial={b.serial_number or '?'}  usb={b.vid:04x}:{b.pid:04x}  "
+                   f"location={b.location or '?'}  {b.description or ''}".rstrip())
+        if b.usb is not None:
+            u = b.usb
+            click.echo(f"    bus {u.bus} address {u.address} ports {'.'.join(map(str, u.port_numbers or ()))}  "
+                       f"USB {u.usb_version} {u.speed or ''}  device {u.device_version}  "
+                       f"{u.manufacturer or ''} {u.product or ''}".rstrip())
+        if b.usb_note:
+            click.echo(f"    note: {b.usb_note}")
+
+
+@radar.command("info")
+@click.argument("port", callback=lambda c, p, v: _validate_port(v))
+@click.option("--json", "as_json", is_flag=True, help="Print the configuration as one JSON object on stdout.")
+@click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
+              help="Read timeout per request.")
+def info_cmd(port, as_json, timeout_s):
+    """Firmware, device info, frame format, FMCW, ADC and timing of the board on PORT."""
+    with device_errors(port):
+        p = _open_radar(port, timeout_s)
+        try:
+            cfg = read_device_config(p)
+        finally:
+            p.close()
+    cfg = {"port": port, **cfg}
+    if as_json:
+        _emit_json(cfg)
+        return
+    labels = [("firmware_info", "firmware"), ("device_info", "device"), ("frame_format", "frame format"),
+              ("fmcw_config", "FMCW"), ("adc_config", "ADC"), ("pga_level", "PGA level"),
+              ("chirp_duration_s", "chirp duration s"), ("min_frame_interval_s", "min frame interval s"),
+              ("endpoints", "endpoints"), ("chirp_config", "chirp config")]
+    click.echo(f"port: {port}")
+    for key, label in labels:
+        click.echo(f"{label}: {_format_value(cfg[key])}")
+
+
+class _Progress:
+    """A live progress line on stderr: rewritten in place on a terminal, one line per second otherwise."""
+
+    def __init__(self, seconds: float, *, stream=None, clock=time.monotonic):
+        self.stream = stream or click.get_text_stream("stderr")
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.seconds, self.clock = seconds, clock
+        self.t0 = clock()
+        self.last = -math.inf
+        self.period = 0.2 if self.tty else 1.0
+
+    def update(self, frames: int, dropped: int, *, force: bool = False) -> None:
+        now = self.clock()
+        if not force and now - self.last < self.period:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        rate = frames / elapsed if elapsed > 0 else 0.0
+        text = (f"capturing: {frames} frames  {rate:6.1f} frames/s  {dropped} dropped  "
+                f"{elapsed:5.1f}/{self.seconds:g} s")
+        if self.tty:
+            self.stream.write("\r" + text + "\x1b[K")
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+@radar.command("capture")
+@click.argument("port", callback=lambda c, p, v: _validate_port(v))
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False, writable=True),
+              help="Recording file to write (.mcap, hw_docs/recording-format.md).")
+@click.option("--seconds", required=True, type=click.FloatRange(0, 86400, min_open=True), help="How long to capture.")
+@click.option("--json", "as_json", is_flag=True,
+              help='Print only {"frames", "dropped", "seconds", "file"} as JSON on stdout.')
+@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+              help="Automatic-trigger interval (default: the board's minimum frame interval).")
+@click.option("--name", default="H", show_default=True, help="Radar name in the recording (H or V on the drone).")
+@click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
+              help="Read timeout per request.")
+def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s):
+    """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr."""
+    from radar_hal.recording import RecordingWriter
+
+    if os.path.isdir(output):
+        raise click.BadParameter(f"{output} is a directory", param_hint="-o")
+    interrupted = threading.Event()
+    with device_errors(port):
+        p = _open_radar(port, timeout_s)
+        try:
+            cfg = read_device_config(p)
+            interval_s = frame_interval_ms / 1000.0 if frame_interval_ms else cfg["min_frame_interval_s"]
+            if interval_s < cfg["min_frame_interval_s"]:
+                raise CliError(f"--frame-interval-ms {frame_interval_ms:g} is below the board's minimum "
+                               f"{cfg['min_frame_interval_s'] * 1000:g} ms", 2)
+            cfg = {"port": port, **cfg, "frame_interval_s": interval_s}
+            metadata = {"command": " ".join(["mifly", "radar", "capture", port, "-o", output,
+                                              "--seconds", f"{seconds:g}"]), "host": os.uname().nodename}
+            try:
+                writer = RecordingWriter(output, radars={name: cfg}, metadata=metadata)
+            except OSError as exc:
+                raise CliError(f"cannot write {output}: {exc.strerror or exc}", 1) from None
+            progress = _Progress(seconds)
+            frames = 0
+            t0 = time.monotonic()
+            stop = t0 + seconds
+            old_handler = signal.getsignal(signal.SIGINT) if _main_thread() else None
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, lambda *a: interrupted.set())
+            stream = p.stream(frame_interval_s=interval_s)
+            try:
+                for sf in stream:
+                    writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+                    frames += 1
+                    progress.update(frames, p.stats.dropped)
+                    if interrupted.is_set() or time.monotonic() >= stop:
+                        break
+            finally:
+                if old_handler is not None:
+                    signal.signal(signal.SIGINT, old_handler)
+                stream.close()
+                elapsed = time.monotonic() - t0
+                stats = p.stats
+                writer.close(stats={name: jsonable(stats)})
+                progress.update(frames, stats.dropped, force=True)
+                progress.finish()
+        finally:
+            p.close()
+    summary = {"frames": frames, "dropped": int(stats.dropped), "seconds": round(elapsed, 3),
+               "file": os.path.abspath(output)}
+    if as_json:
+        _emit_json(summary)
+    else:
+        note = " (interrupted)" if interrupted.is_set() else ""
+        click.echo(f"captured {frames} frames in {summary['seconds']:.3f} s ({frames / max(elapsed, 1e-9):.1f} "
+                   f"frames/s), {summary['dropped']} dropped{note} → {summary['file']}")
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+@radar.command("replay")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
+@click.option("--decode/--no-decode", default=False, help="Also decode every frame with the codec (checks payloads).")
+def replay_cmd(file, as_json, decode):
+    """Summarise a recording: radars, frames, time span, rate, and whether it was closed or cut."""
+    from radar_hal.recording import RecordingError, RecordingReader
+
+    try:
+        reader = RecordingReader(file)
+        summary = reader.summary()
+        decoded = 0
+        if decode:
+            for f in reader.frames():
+                f.frame  # noqa: B018 - decoding is the check
+                decoded += 1
+    except RecordingError as exc:
+        raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+    except Exception as exc:  # a payload the codec rejects
+        raise CliError(f"{file}: frame does not decode: {_first_line(exc)}", EXIT_RECORDING) from None
+    out = {"file": os.path.abspath(file), "radars": {}, "complete": summary.complete, "truncated": summary.truncated}
+    for name in reader.radars:
+        n = summary.frames.get(name, 0)
+        span = (summary.last_arrival_s[name] - summary.first_arrival_s[name]) if n else 0.0
+        out["radars"][name] = {"frames": n, "span_s": round(span, 6),
+                               "rate_hz": round((n - 1) / span, 3) if n > 1 and span > 0 else None,
+                               "dropped": (summary.end or {}).get("stats", {}).get(name, {}).get("dropped")}
+    if decode:
+        out["decoded"] = decoded
+    if as_json:
+        _emit_json(out)
+        return
+    state = "closed" if summary.complete else "cut short (every complete frame recovered)"
+    click.echo(f"{out['file']}: {state}")
+    for name, r in out["radars"].items():
+        rate = f"{r['rate_hz']:.1f} frames/s" if r["rate_hz"] else "-"
+        dropped = "" if r["dropped"] is None else f", {r['dropped']} dropped"
+        click.echo(f"  {name}: {r['frames']} frames over {r['span_s']:.3f} s ({rate}{dropped})")
+
+
+@radar.command("usb-reset")
+@click.argument("serial_number")
+@click.option("--vid", default="0x058B", callback=_hex_id, show_default=True)
+@click.option("--pid", default="0x0058", callback=_hex_id, show_default=True)
+def usb_reset_cmd(serial_number, vid, pid):
+    """USB-reset the board with SERIAL_NUMBER (recovers a board that stopped answering)."""
+    from radar_hal.discovery import DiscoveryError, usb_reset
+
+    try:
+        details = usb_reset(serial_number, vid=vid, pid=pid)
+    except DiscoveryError as exc:
+        raise CliError(str(exc), EXIT_USB) from None
+    click.echo(f"reset {serial_number} (bus {details.bus} address {details.address}); "
+               "it re-enumerates in about a second — check `mifly radar list` for its port")
+
+
+# --- emulate --------------------------------------------------------------------------------------------------------
+def _frame_sources(count: int, seed: int):
+    """One frame source per board: the simulator's H and V radars of one simulated flight."""
+    import mifly.sim as sim
+
+    scenario = sim.demo_scenarios(seed)[0]
+    trajectory = getattr(scenario, "trajectory", None)
+    if trajectory is None:
+        trajectory = sim.trajectory_3d(seed=seed, duration_s=3600.0)
+    radars = ["H", "V"][:count]
+    return [(name, sim.FrameSynthesizer(scenario, trajectory, radar=name)) for name in radars]
+
+
+@radar.command("emulate")
+@click.option("--count", type=click.IntRange(1, 2), default=1, show_default=True,
+              help="Boards to emulate (2 = the H and V radars of one simulated flight).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--deaf-timeout-s", type=click.FloatRange(0, 60), default=10.0, show_default=True,
+              help="How long an emulated board ignores input after a framing error (10 s on the real board).")
+@click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
+              help="Frame content: the physics simulator, or the emulator's own noise frames (fast).")
+def emulate_cmd(count, seed, deaf_timeout_s, frame_kind):
+    """Emulated Position2Go boards on pseudo-terminals; prints each device path on its own line when ready.
+
+    Serves until SIGINT or SIGTERM.
+    """
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+
+    sources = _frame_sources(count, seed) if frame_kind == "sim" else [(n, None) for n in ["H", "V"][:count]]
+    done = threading.Event()
+    previous = {}
+    if _main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *a: done.set())
+    servers = []
+    try:
+        for i, (name, source) in enumerate(sources):
+            emulator = Position2GoEmulator(source, clock=time.monotonic, deaf_timeout_s=deaf_timeout_s,
+                                           seed=seed * 2 + i)
+            server = PtyServer(emulator)
+            server.start()
+            servers.append(server)
+            click.echo(server.device_path)
+            sys.stdout.flush()
+            _err(f"emulated Position2Go {name} on {server.device_path}")
+        while not done.wait(0.5):
+            pass
+    finally:
+        for server in servers:
+            server.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
