@@ -1,0 +1,235 @@
+"""IF synthesis from first principles: per-sample geometric delays → complex de-chirped signal → 12-bit ADC codes.
+
+Convention (hw_docs/frames.md §6): the chirp is ``exp(j2π(f0 t + k t²/2))`` with ``f0`` = ``f_lower_hz`` at the
+first sample, and the complex IF for ``iq_sign = +1`` is ``TX·conj(RX)``, which for an echo delayed by τ is
+
+    exp(j2π(f0 τ + k t τ − k τ²/2))        (t = fast time since the chirp started)
+
+τ is evaluated at every sample from the actual positions of the TX antenna, the scatterer and each RX antenna at
+that sample's absolute time, so Doppler, range migration and attitude change during the frame come out of the
+geometry (stop-and-hop per sample: the ns-scale motion during one echo's flight is neglected).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mifly.frames import RADAR_NAMES
+from mifly.sim.anchor import CHANNELS, AnchorModulation, modulation_waveform
+from mifly.sim.link import (ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling,
+                            sideband_amplitude_codes)
+from mifly.sim.scenario import Scenario
+from mifly.sim.trajectory import Trajectory
+from mifly.validate import check_range
+from radar_hal.config import SPEED_OF_LIGHT_M_S as C_M_S, ChirpConfig
+
+__all__ = ["Scatterer", "fmcw_if", "two_way_delay_s", "synthesize_if", "adc_quantize", "sample_times_s",
+           "FrameSynthesizer"]
+
+
+@dataclass(frozen=True, eq=False)
+class Scatterer:
+    """One point echo source for :func:`synthesize_if`.
+
+    Attributes:
+        position_m: (3,) position in the anchor frame, m.
+        gain: complex amplitude in ADC codes, broadcastable to (rx, chirps, samples); for the anchor it carries the
+            link budget times the switching waveform m(t).
+        extra_delay_s: delay added to the geometric two-way delay (anchor internal delay), s.
+    """
+
+    position_m: np.ndarray
+    gain: np.ndarray | complex
+    extra_delay_s: float = 0.0
+
+
+def sample_times_s(config: ChirpConfig, t_start_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_fast (N,), t_abs (C, N))``: fast time since each chirp started and absolute time of every sample, s."""
+    t_fast = np.arange(config.samples_per_chirp) / config.fs_hz
+    t_chirp = t_start_s + np.arange(config.chirps_per_frame) * config.chirp_period_s
+    return t_fast, t_chirp[:, None] + t_fast
+
+
+def fmcw_if(config: ChirpConfig, t_fast_s: np.ndarray, tau_s: np.ndarray) -> np.ndarray:
+    """Unit de-chirped tone ``exp(j2π(f0 τ + k t τ − kτ²/2))`` for delays ``tau_s`` (..., N) at fast times (N,)."""
+    k = config.slope_hz_per_s
+    cycles = tau_s * (config.f_lower_hz + k * t_fast_s - 0.5 * k * tau_s)
+    return np.exp(2j * np.pi * np.mod(cycles, 1.0))
+
+
+def two_way_delay_s(tx_pos_m: np.ndarray, point_m: np.ndarray, rx_pos_m: np.ndarray) -> np.ndarray:
+    """``(|tx − p| + |p − rx|) / c``; tx (C, N, 3), point (3,), rx (R, C, N, 3) → (R, C, N), s."""
+    d_tx = np.linalg.norm(tx_pos_m - point_m, axis=-1)
+    d_rx = np.linalg.norm(rx_pos_m - point_m, axis=-1)
+    return (d_tx[None] + d_rx) / C_M_S
+
+
+def synthesize_if(config: ChirpConfig, t_fast_s: np.ndarray, tx_pos_m: np.ndarray, rx_pos_m: np.ndarray,
+                  scatterers, *, rx_phase_offset_rad: float = 0.0, iq_sign: int = 1) -> np.ndarray:
+    """Noise-free complex IF cube of one frame, ADC codes, shape (R, C, N) — the ``RadarFrame.iq()`` layout.
+
+    Args:
+        config: chirp configuration (f0, slope).
+        t_fast_s: (N,) fast time of each sample since its chirp started, s.
+        tx_pos_m: (C, N, 3) TX antenna position at every sample (anchor frame), m.
+        rx_pos_m: (R, C, N, 3) RX antenna positions (RX1 first), m.
+        scatterers: iterable of :class:`Scatterer`.
+        rx_phase_offset_rad: δ added to RX1's phase, so ``arg(X1·conj(X2))`` = geometric + δ (frames.md §5.2, §7).
+        iq_sign: +1 → TX·conj(RX); −1 → the conjugate (δ is defined in the +1 domain).
+    """
+    if iq_sign not in (1, -1):
+        raise ValueError(f"iq_sign must be +1 or -1, got {iq_sign!r}")
+    out = np.zeros(rx_pos_m.shape[:-1], dtype=complex)
+    for s in scatterers:
+        tau = two_way_delay_s(tx_pos_m, np.asarray(s.position_m, dtype=float), rx_pos_m) + s.extra_delay_s
+        out += s.gain * fmcw_if(config, t_fast_s, tau)
+    if out.shape[0] >= 2 and rx_phase_offset_rad:
+        out[0] *= np.exp(1j * rx_phase_offset_rad)
+    return out if iq_sign == 1 else np.conj(out)
+
+
+def adc_quantize(iq: np.ndarray, dc_offset_codes=0.0, *, gain_imbalance: float = 0.0,
+                 phase_imbalance_rad: float = 0.0, bits: int = 12) -> np.ndarray:
+    """Complex IF (R, C, N) in codes → wire-order ADC codes uint16 (C, R, 2, N).
+
+    ``I = round(mid + dc_I + Re x)``, ``Q = round(mid + dc_Q + (1+g)(Im x · cos ψ + Re x · sin ψ))``, clipped to
+    ``0 … 2^bits − 1``; ``mid = 2^(bits−1)``; ``dc_offset_codes`` broadcastable to (R, 2) as [I, Q] per RX.
+    """
+    x = np.asarray(iq)
+    dc = np.broadcast_to(np.asarray(dc_offset_codes, dtype=float), (x.shape[0], 2))
+    i = x.real
+    q = (1.0 + gain_imbalance) * (x.imag * np.cos(phase_imbalance_rad) + x.real * np.sin(phase_imbalance_rad))
+    mid = float(2 ** (bits - 1))
+    iq_codes = np.stack([i + dc[:, 0, None, None], q + dc[:, 1, None, None]], axis=2) + mid  # (R, C, 2, N)
+    codes = np.clip(np.rint(iq_codes), 0, 2 ** bits - 1).astype(np.uint16)
+    return np.ascontiguousarray(np.transpose(codes, (1, 0, 2, 3)))
+
+
+class FrameSynthesizer:
+    """Raw frames of one radar flying ``trajectory`` in ``scenario`` — the frame source of a device emulator.
+
+    ``synth(config, frame_number, t_s)`` returns uint16 codes (chirps, rx, 2, samples) for whatever ChirpConfig the
+    device currently has; ``t_s`` is the acquisition start on the simulation (host) clock. Deterministic for
+    (scenario.seed, radar, frame_number). ``set_anchor`` changes the anchor modulation at run time (the square waves
+    keep their clock phase).
+    """
+
+    def __init__(self, scenario: Scenario, trajectory: Trajectory, radar: str = "H"):
+        if not isinstance(scenario, Scenario):
+            raise ValueError("scenario must be a mifly.sim.Scenario")
+        if not isinstance(trajectory, Trajectory):
+            raise ValueError("trajectory must be a mifly.sim.Trajectory")
+        if radar not in RADAR_NAMES:
+            raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
+        self.scenario = scenario
+        self.trajectory = trajectory
+        self.radar = radar
+        self._radar_index = RADAR_NAMES.index(radar)
+        self._cal = scenario.true_calibration.radars[radar]
+        seed = int(scenario.seed)
+        # Fixed properties of this world: the anchor's square-wave phases and the leakage phases per RX.
+        self._anchor_phase_cycles = np.random.default_rng([seed, 0xA1]).uniform(0.0, 1.0, len(CHANNELS))
+        self._leak_phase_rad = np.random.default_rng([seed, 0x1EA, self._radar_index]).uniform(0, 2 * np.pi, 2)
+        self._reference_n = scenario.radar.samples_per_chirp
+        self.anchor = scenario.anchor
+
+    def set_anchor(self, anchor: AnchorModulation) -> None:
+        """Use a new anchor modulation from now on (e.g. the frequencies the anchor emulator reports)."""
+        if not isinstance(anchor, AnchorModulation):
+            raise ValueError("anchor must be an AnchorModulation")
+        self.anchor = anchor
+
+    def anchor_t0_s(self, channel: str) -> float:
+        """Absolute time at which ``channel``'s square wave switches on, s."""
+        return float(self._anchor_phase_cycles[CHANNELS.index(channel)] / self.anchor.actual_hz(channel))
+
+    def __call__(self, config: ChirpConfig, frame_number: int, t_s: float) -> np.ndarray:
+        if not isinstance(frame_number, (int, np.integer)) or frame_number < 0:
+            raise ValueError(f"frame_number must be a non-negative integer, got {frame_number!r}")
+        return self.codes(config, float(check_range(t_s, "t_s")), int(frame_number))
+
+    def codes(self, config: ChirpConfig, t_s: float, noise_key: int) -> np.ndarray:
+        """As ``__call__`` but with an explicit noise key (simulate_flight passes the unwrapped frame index)."""
+        x, dc, imb = self._analog(config, t_s, noise_key)
+        return adc_quantize(x, dc, bits=self.scenario.adc_bits, **imb)
+
+    def complex_if(self, config: ChirpConfig, frame_number: int, t_s: float) -> np.ndarray:
+        """The analog complex IF (R, C, N) in codes, before I/Q imbalance, DC offset and quantization."""
+        return self._analog(config, float(check_range(t_s, "t_s")), int(frame_number))[0]
+
+    # --- internals ------------------------------------------------------------------------------------------
+    def _analog(self, config: ChirpConfig, t_s: float, noise_key: int):
+        if not isinstance(config, ChirpConfig):
+            raise ValueError("config must be a ChirpConfig")
+        sc, cal = self.scenario, self._cal
+        t_fast, t_abs = sample_times_s(config, t_s)
+        pos, R_df_a = self.trajectory.pose(t_abs)  # (C, N, 3), (C, N, 3, 3)
+        R_a_r = R_df_a @ cal.R_body_from_radar
+        origin = pos + R_df_a @ cal.lever_arm_m
+        x_r = R_a_r[..., :, 0]
+        d = config.rx_spacing_m
+        rx_x = np.array([-d / 2, d / 2])[: config.num_rx]
+        rx_pos = origin[None] + rx_x[:, None, None, None] * x_r[None]
+
+        scatterers = [self._anchor_scatterer(config, t_abs, origin, R_a_r)]
+        if not sc.noise_free:
+            scatterers += self._clutter_scatterers(origin, R_a_r)
+        x = synthesize_if(config, t_fast, origin, rx_pos, scatterers,
+                          rx_phase_offset_rad=cal.rx_phase_offset_rad, iq_sign=sc.iq_sign)
+        if not sc.noise_free:
+            a_leak = sideband_amplitude_codes(sc.leakage_db, sc.noise_rms_codes, self._reference_n)
+            tau_leak = np.full(config.samples_per_chirp, 2.0 * sc.leakage_range_m / C_M_S)
+            leak = a_leak * np.exp(1j * self._leak_phase_rad[: config.num_rx])[:, None, None] \
+                * fmcw_if(config, t_fast, tau_leak)
+            x += leak if sc.iq_sign == 1 else np.conj(leak)
+            rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key])
+            w = rng.standard_normal((2,) + x.shape)
+            x += (sc.noise_rms_codes / np.sqrt(2.0)) * (w[0] + 1j * w[1])
+            dc = sc.dc_offset_codes[self.radar][: config.num_rx]
+            imb = dict(gain_imbalance=sc.iq_gain_imbalance, phase_imbalance_rad=sc.iq_phase_imbalance_rad)
+        else:
+            dc, imb = 0.0, {}
+        return x, dc, imb
+
+    def _anchor_scatterer(self, config: ChirpConfig, t_abs: np.ndarray, origin: np.ndarray,
+                          R_a_r: np.ndarray) -> Scatterer:
+        """The anchor at the origin of frame a: link budget per chirp × both channels' m(t) per sample."""
+        sc, cal, anchor = self.scenario, self._cal, self.anchor
+        mid = config.samples_per_chirp // 2
+        o = origin[:, mid]  # (C, 3) radar position at each chirp's middle sample
+        r = np.linalg.norm(o, axis=-1)
+        u = -o / r[:, None]  # line of sight radar → anchor
+        g_radar = pattern_power_gain(np.sum(u * R_a_r[:, mid, :, 1], axis=-1), sc.radar_beamwidth_deg)
+        g_anchor = pattern_power_gain(u[:, 1], sc.anchor_beamwidth_deg)  # cos to the anchor boresight −y_a
+        # Unmodulated echo amplitude: the sideband reference a divided by |c_1| = 1/π of a 50 % square wave.
+        a_ref = np.pi * sideband_amplitude_codes(sc.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
+        # Two-way: 1/r² amplitude (40 log r in power), radar and anchor patterns each TX+RX, occlusion twice.
+        common = a_ref * g_radar * g_anchor / (r * r) * 10.0 ** (-2.0 * sc.occlusion_db / 20.0)
+        # The switch acts on the echo at the anchor, i.e. half-way through the geometric + internal delay.
+        t_at_anchor = t_abs - (np.linalg.norm(origin, axis=-1) + cal.range_bias_m) / C_M_S
+        gain = np.zeros(t_abs.shape, dtype=complex)
+        for ch in CHANNELS:
+            if not anchor.enabled(ch):
+                continue
+            pol = polarization_coupling(u, R_a_r[:, mid, :, 0], ANCHOR_POLARIZATION[ch], sc.cross_pol_isolation_db)
+            m = modulation_waveform(t_at_anchor, anchor.actual_hz(ch), anchor.duty(ch), self.anchor_t0_s(ch),
+                                    anchor.max_harmonic)
+            gain += (common * pol)[:, None] * m
+        # Range bias = anchor internal delay: measured range = true + bias (frames.md §7).
+        return Scatterer(np.zeros(3), gain, extra_delay_s=2.0 * cal.range_bias_m / C_M_S)
+
+    def _clutter_scatterers(self, origin: np.ndarray, R_a_r: np.ndarray) -> list[Scatterer]:
+        sc = self.scenario
+        mid = origin.shape[1] // 2
+        o = origin[:, mid]
+        y_r = R_a_r[:, mid, :, 1]
+        out = []
+        for refl in sc.clutter:
+            q = np.asarray(refl.position_m)
+            v = q - o
+            r = np.linalg.norm(v, axis=-1)
+            g = pattern_power_gain(np.sum(v * y_r, axis=-1) / r, sc.radar_beamwidth_deg)
+            a = sideband_amplitude_codes(refl.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
+            out.append(Scatterer(q, (a * g / (r * r))[:, None]))
+        return out
