@@ -1,0 +1,209 @@
+"""Serve a Position2GoEmulator on a pseudo-terminal, so any host program opens it as a serial port.
+
+``PtyServer(emulator).start()`` creates a pty (raw mode), a stable symlink ``device_path`` to its slave (like
+/dev/serial/by-id/…), and a thread that moves bytes between the pty master and the emulator. ``unplug()``
+closes the pty and removes the symlink (the host's open port fails, as with a pulled USB cable);
+``replug()`` power-cycles the emulator and serves it on a fresh pty behind the same symlink.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import select
+import tempfile
+import threading
+import tty
+
+from .emulator import Position2GoEmulator
+
+_MAX_WAIT_S = 0.05
+
+
+class PtyServer:
+    """A pseudo-terminal serving ``emulator``; context manager (start/close).
+
+    Args:
+        emulator: the device logic.
+        link_path: where to put the stable symlink; default a fresh temporary directory.
+    """
+
+    def __init__(self, emulator: Position2GoEmulator, *, link_path: str | None = None):
+        self.emulator = emulator
+        self._own_dir = None
+        if link_path is None:
+            self._own_dir = tempfile.mkdtemp(prefix="p2g-emu-")
+            link_path = os.path.join(self._own_dir, "usb-Infineon_IFX_CDC-if00")
+        self.device_path = link_path
+        self._lock = threading.Lock()
+        self._master = self._slave = -1
+        self._wake_r, self._wake_w = os.pipe()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._plugged = False
+        self._to_host_extra = bytearray()
+        self._to_device_extra = bytearray()
+        self.bytes_to_host = 0
+        self.bytes_from_host = 0
+        self.error: BaseException | None = None
+
+    # --- lifecycle ----------------------------------------------------------------------------------------
+    def start(self) -> "PtyServer":
+        if self._thread is not None:
+            raise RuntimeError("PtyServer already started")
+        self._plug()
+        self._thread = threading.Thread(target=self._run, name="p2g-pty", daemon=True)
+        self._thread.start()
+        return self
+
+    def __enter__(self) -> "PtyServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        with self._lock:
+            self._unplug_locked()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._wake_r = self._wake_w = -1
+        if self._own_dir:
+            try:
+                os.rmdir(self._own_dir)
+            except OSError:
+                pass
+
+    @property
+    def slave_name(self) -> str:
+        return os.readlink(self.device_path)
+
+    @property
+    def plugged(self) -> bool:
+        return self._plugged
+
+    def unplug(self) -> None:
+        """Pull the cable: the pty disappears, the host's port fails, the symlink is removed."""
+        with self._lock:
+            self._unplug_locked()
+        self._wake()
+
+    def replug(self) -> None:
+        """Plug back in: the emulator powers up (boot state) on a new pty behind the same symlink."""
+        with self._lock:
+            if self._plugged:
+                return
+            self.emulator.power_cycle()
+            self._plug()
+        self._wake()
+
+    def inject_to_host(self, data: bytes) -> None:
+        """Send raw bytes to the host as if produced by the device (line noise, stale data)."""
+        with self._lock:
+            self._to_host_extra += data
+        self._wake()
+
+    def inject_to_device(self, data: bytes) -> None:
+        """Feed raw bytes to the emulator as if the host had written them."""
+        with self._lock:
+            self._to_device_extra += data
+        self._wake()
+
+    # --- internals ----------------------------------------------------------------------------------------
+    def _plug(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        tmp = self.device_path + ".new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.device_path)
+        self._out = bytearray()
+        self._plugged = True
+
+    def _unplug_locked(self) -> None:
+        if not self._plugged:
+            return
+        self._plugged = False
+        try:
+            os.unlink(self.device_path)
+        except FileNotFoundError:
+            pass
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._master = self._slave = -1
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # noqa: BLE001 — reported through .error for the test to see
+            self.error = exc
+            raise
+
+    def _loop(self) -> None:
+        emu = self.emulator
+        while not self._stop.is_set():
+            with self._lock:
+                master = self._master if self._plugged else -1
+                if master >= 0:
+                    if self._to_device_extra:
+                        emu.receive(bytes(self._to_device_extra))
+                        self._to_device_extra.clear()
+                    emu.poll()
+                    if self._to_host_extra:
+                        self._out += self._to_host_extra
+                        self._to_host_extra.clear()
+                    self._out += emu.read_output()
+                deadline = emu.next_deadline() if master >= 0 else None
+                want_write = master >= 0 and bool(self._out)
+            wait = _MAX_WAIT_S
+            if deadline is not None:
+                wait = min(wait, max(0.0, deadline - emu.clock()))
+            rlist = [self._wake_r] + ([master] if master >= 0 else [])
+            wlist = [master] if want_write else []
+            try:
+                r, w, _ = select.select(rlist, wlist, [], wait)
+            except (OSError, ValueError):
+                continue  # the pty was closed by unplug() meanwhile
+            if self._wake_r in r:
+                os.read(self._wake_r, 4096)
+            with self._lock:
+                if not self._plugged or self._master != master:
+                    continue
+                if master in r:
+                    try:
+                        data = os.read(master, 65536)
+                    except OSError as exc:
+                        if exc.errno not in (errno.EAGAIN, errno.EIO):
+                            raise
+                        data = b""
+                    if data:
+                        self.bytes_from_host += len(data)
+                        emu.receive(data)
+                        self._out += emu.read_output()
+                if self._out and (master in w or not wlist):
+                    try:
+                        n = os.write(master, self._out)
+                    except OSError as exc:
+                        if exc.errno not in (errno.EAGAIN, errno.EIO):
+                            raise
+                        n = 0
+                    self.bytes_to_host += n
+                    del self._out[:n]
