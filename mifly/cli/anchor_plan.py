@@ -1,0 +1,184 @@
+"""``mifly anchor plan``: choose the anchors' H/V modulation frequencies for a radar configuration.
+
+Prints the plan and a text chart of the complex IF band (``--plot`` adds a PNG); ``--json`` prints only
+``{"anchors": [{"id", "f_h_hz", "f_v_hz"}], "radar": {...}, "guard_bins": g}`` or ``{"error": "..."}``.
+Exit codes: 0 plan found, 2 bad input, 3 no plan exists (the message says what would work), 4 radar unreadable.
+"""
+from __future__ import annotations
+
+import json
+
+import click
+
+from anchor_fw.planner import SIDEBAND_MODES, PlanError, plan as make_plan, plot_plan, spectrum_chart
+from mifly.cli.errors import CliError
+from radar_hal.config import ALLOWED_SAMPLES, ChirpConfig
+
+EXIT_BAD_INPUT = 2
+EXIT_NO_PLAN = 3
+EXIT_RADAR = 4
+
+_RADAR_OPTIONS = ("samples", "chirps", "bandwidth_hz", "f_lower_hz", "f_upper_hz", "ramp_time_s", "sample_rate_hz",
+                  "chirp_overhead_s")
+
+
+def radar_from_options(samples=None, chirps=None, bandwidth_hz=None, f_lower_hz=None, f_upper_hz=None,
+                       ramp_time_s=None, sample_rate_hz=None, chirp_overhead_s=None) -> ChirpConfig:
+    """A ChirpConfig from the CLI's radar options; unset ones keep the Position2Go power-on values.
+
+    A bandwidth alone is centred on the default band centre; with one edge it extends from that edge.
+    Raises ValueError naming the option.
+    """
+    base = ChirpConfig()
+    lower, upper = f_lower_hz, f_upper_hz
+    if bandwidth_hz is not None:
+        if not bandwidth_hz > 0:
+            raise ValueError(f"--bandwidth-hz must be > 0, got {bandwidth_hz:g}")
+        if lower is not None and upper is not None:
+            if abs((upper - lower) - bandwidth_hz) > 1.0:
+                raise ValueError(f"--bandwidth-hz {bandwidth_hz:g} disagrees with --f-upper-hz − --f-lower-hz = "
+                                 f"{upper - lower:g}")
+        elif lower is not None:
+            upper = lower + bandwidth_hz
+        elif upper is not None:
+            lower = upper - bandwidth_hz
+        else:
+            lower, upper = base.center_hz - bandwidth_hz / 2, base.center_hz + bandwidth_hz / 2
+    changes = {"f_lower_hz": lower, "f_upper_hz": upper, "samples_per_chirp": samples, "chirps_per_frame": chirps,
+               "ramp_time_s": ramp_time_s, "sample_rate_hz": sample_rate_hz, "chirp_overhead_s": chirp_overhead_s}
+    try:
+        return base.with_(**{k: v for k, v in changes.items() if v is not None})
+    except ValueError as exc:
+        raise ValueError(f"invalid radar options: {exc}") from None
+
+
+def radar_from_device(port: str) -> ChirpConfig:
+    """Read the chirp configuration from a Position2Go (real or emulated) at ``port``."""
+    try:
+        from radar_hal.driver import Position2Go
+    except ImportError as exc:
+        raise CliError(f"cannot read the radar at {port}: the radar driver is unavailable ({exc})", EXIT_RADAR)
+    dev = None
+    try:
+        dev = Position2Go(port)
+        cfg = dev.chirp_config()
+    except Exception as exc:  # any device/link failure becomes one line for the user
+        raise CliError(f"cannot read the chirp configuration from {port}: {CliError.describe(exc)}; "
+                       f"check the port or give the radar options instead", EXIT_RADAR) from None
+    finally:
+        close = getattr(dev, "close", None)
+        if callable(close):
+            try:
+                close()
+            except Exception:  # closing a dead link must not hide the real outcome
+                pass
+    if not isinstance(cfg, ChirpConfig):
+        raise CliError(f"the radar at {port} returned no chirp configuration", EXIT_RADAR)
+    return cfg
+
+
+def _plan_text(p) -> str:
+    lines = [f"frequency plan: {len(p.anchors)} anchor(s), {p.min_range_m:g}–{p.max_range_m:g} m, "
+             f"clutter to {p.clutter_range_m:g} m, sidebands used: {p.sidebands}, smallest clearance "
+             f"{p.margin_bins:.2f} bins (guard {p.guard_bins:g})"]
+    for a in p.anchors:
+        status = "exact" if a.exact else (f"nominal {a.f_h_nominal_hz / 1e3:.3f} / {a.f_v_nominal_hz / 1e3:.3f} kHz, "
+                                          f"not exact")
+        lines.append(f"anchor {a.id}: f_H = {a.f_h_hz / 1e3:.3f} kHz, f_V = {a.f_v_hz / 1e3:.3f} kHz "
+                     f"(RP2040 sysclk {a.sysclk_hz / 1e6:.3f} MHz, {status})")
+    lines.append("")
+    lines.append(spectrum_chart(p))
+    return "\n".join(lines)
+
+
+@click.command("plan")
+@click.option("--anchors", "n_anchors", type=int, default=1, show_default=True, help="Anchors to plan.")
+@click.option("--max-range", "max_range_m", type=float, default=5.0, show_default=True,
+              help="Farthest anchor range, m.")
+@click.option("--min-range", "min_range_m", type=float, default=0.3, show_default=True,
+              help="Nearest anchor range, m.")
+@click.option("--clutter-range", "clutter_range_m", type=float, default=None,
+              help="Static clutter extends to this range, m [default: the max range].")
+@click.option("--guard-bins", type=float, default=1.0, show_default=True,
+              help="Minimum gap between a used sideband and anything else, FFT bins.")
+@click.option("--max-harmonic", type=int, default=5, show_default=True, help="Highest harmonic order considered.")
+@click.option("--grid-hz", type=float, default=None,
+              help="Plan on multiples of this step, Hz [default: chirp-rate / bin-width multiples].")
+@click.option("--duty", type=float, default=0.5, show_default=True, help="Square-wave duty (0.5: odd harmonics).")
+@click.option("--sidebands", type=click.Choice(SIDEBAND_MODES), default="both", show_default=True,
+              help="Keep both first-order sidebands clean, or only the clean-half one.")
+@click.option("--if-lowpass-hz", type=float, default=None,
+              help="IF anti-alias corner, Hz: harmonics wholly above it are ignored [default: all alias].")
+@click.option("--antialias", is_flag=True, help="Same as --if-lowpass-hz fs/2 (an ideal anti-alias filter).")
+@click.option("--iq-sign", type=click.Choice(["1", "-1", "+1"]), default="1", show_default=True,
+              help="I/Q sign convention (hw_docs/frames.md §6); -1 puts the clutter on the negative half.")
+@click.option("--samples", type=click.Choice([str(n) for n in ALLOWED_SAMPLES]), default=None,
+              help="Samples per chirp [64].")
+@click.option("--chirps", type=int, default=None, help="Chirps per frame [16].")
+@click.option("--bandwidth-hz", type=float, default=None, help="Swept bandwidth, Hz [200e6].")
+@click.option("--f-lower-hz", type=float, default=None, help="Chirp start frequency, Hz.")
+@click.option("--f-upper-hz", type=float, default=None, help="Chirp stop frequency, Hz.")
+@click.option("--ramp-time-s", type=float, default=None, help="Ramp time, s [300e-6].")
+@click.option("--sample-rate-hz", type=float, default=None, help="ADC sample rate, Hz [samples / ramp time].")
+@click.option("--chirp-overhead-s", type=float, default=None, help="Ramp-down + settle time per chirp, s [200e-6].")
+@click.option("--from-radar", "port", default=None, metavar="PORT",
+              help="Read the radar configuration from a Position2Go at PORT instead.")
+@click.option("--json", "as_json", is_flag=True, help="Print only JSON.")
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False, writable=True), default=None,
+              help="Also write the spectrum allocation as a PNG.")
+def plan(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty, sidebands,
+         if_lowpass_hz, antialias, iq_sign, samples, chirps, bandwidth_hz, f_lower_hz, f_upper_hz, ramp_time_s,
+         sample_rate_hz, chirp_overhead_s, port, as_json, plot_path):
+    """Assign (f_H, f_V) per anchor so every used sideband stays clear of the rest, DC/clutter and Nyquist."""
+    radar_opts = dict(samples=None if samples is None else int(samples), chirps=chirps, bandwidth_hz=bandwidth_hz,
+                      f_lower_hz=f_lower_hz, f_upper_hz=f_upper_hz, ramp_time_s=ramp_time_s,
+                      sample_rate_hz=sample_rate_hz, chirp_overhead_s=chirp_overhead_s)
+    try:
+        p = _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty,
+                 sidebands, if_lowpass_hz, antialias, int(iq_sign), radar_opts, port)
+        if plot_path:
+            try:
+                plot_plan(p, plot_path)
+            except OSError as exc:
+                raise CliError(f"cannot write the plot to {plot_path}: {exc.strerror or exc}", 1) from None
+    except (CliError, ValueError) as exc:
+        message = _option_names(CliError.describe(exc)) if type(exc) is ValueError else CliError.describe(exc)
+        if as_json:
+            click.echo(json.dumps({"error": message}))
+        code = exc.exit_code if isinstance(exc, CliError) else \
+            EXIT_NO_PLAN if isinstance(exc, PlanError) else EXIT_BAD_INPUT
+        raise CliError(message, code) from None
+    if as_json:
+        click.echo(json.dumps(p.to_json()))
+    else:
+        click.echo(_plan_text(p))
+        if plot_path:
+            click.echo(f"plot written to {plot_path}")
+
+
+#: planner parameter → the CLI option that sets it (so input errors name what the user typed).
+_OPTION_OF = {"n_anchors": "--anchors", "max_range_m": "--max-range", "min_range_m": "--min-range",
+              "clutter_range_m": "--clutter-range", "guard_bins": "--guard-bins", "max_harmonic": "--max-harmonic",
+              "grid_hz": "--grid-hz", "duty": "--duty", "if_lowpass_hz": "--if-lowpass-hz"}
+
+
+def _option_names(message: str) -> str:
+    for param, option in _OPTION_OF.items():
+        message = message.replace(param, option)
+    return message
+
+
+def _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty, sidebands,
+         if_lowpass_hz, antialias, iq_sign, radar_opts, port):
+    given = [name for name in _RADAR_OPTIONS if radar_opts[name] is not None]
+    if port is not None and given:
+        raise CliError("--from-radar cannot be combined with radar options (--"
+                       + ", --".join(n.replace("_", "-") for n in given) + ")", EXIT_BAD_INPUT)
+    if antialias and if_lowpass_hz is not None:
+        raise CliError("give either --antialias or --if-lowpass-hz, not both", EXIT_BAD_INPUT)
+    radar = radar_from_device(port) if port is not None else radar_from_options(**radar_opts)
+    if antialias:
+        if_lowpass_hz = radar.fs_hz / 2
+    return make_plan(n_anchors, max_range_m, min_range_m=min_range_m, clutter_range_m=clutter_range_m, radar=radar,
+                     guard_bins=guard_bins, max_harmonic=max_harmonic, grid_hz=grid_hz, duty=duty,
+                     sidebands=sidebands, if_lowpass_hz=if_lowpass_hz, iq_sign=iq_sign)
