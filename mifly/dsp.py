@@ -1,0 +1,442 @@
+"""Pure DSP for the localizer: spectra, sub-bin frequency estimation, anchor sideband search, SNR, phase, Doppler.
+
+Conventions (hw_docs/frames.md §6): a frame is a complex cube ``(rx, chirps, samples)``; batches add a leading
+axis ``B``. Frequencies are expressed in FFT **bins** ``kappa = f / (fs / N)`` (float, may be fractional or negative;
+everything wraps modulo ``N``). Complex amplitudes and DTFT values use the **centred** time index
+``n_c = n − (N − 1)/2``, which decouples phase from frequency errors. A unit-amplitude tone at ``kappa`` is
+``exp(+j 2π kappa n_c / N)``; its DTFT at ``kappa`` is ``N``.
+
+"Blocks" ``Q = rx · chirps`` are the independent rows of one frame, ordered ``q = rx_index · chirps + chirp``.
+Nothing here knows about radars, anchors or calibration; see :mod:`mifly.localizer` for that.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
+    "gamma_median_factor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
+    "frequency_crb_bins2", "SidebandPair", "find_sideband_pair", "BaselinePeak", "baseline_peak",
+]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Basic building blocks
+# --------------------------------------------------------------------------------------------------------------
+def prepare_cube(iq: np.ndarray, iq_sign: int = 1) -> np.ndarray:
+    """Remove each chirp's DC (mean over samples) and apply the I/Q sign (−1 → conjugate).
+
+    ``iq``: complex ``(..., samples)``; returns a new complex128 array of the same shape.
+    """
+    x = np.asarray(iq, dtype=np.complex128)
+    x = x - x.mean(axis=-1, keepdims=True)
+    return np.conj(x) if iq_sign == -1 else x
+
+
+def centred_index(n_samples: int) -> np.ndarray:
+    """``n − (N − 1)/2`` for ``n = 0 … N−1`` (float)."""
+    return np.arange(n_samples) - 0.5 * (n_samples - 1)
+
+
+def _steering(kappa: np.ndarray, n_samples: int) -> np.ndarray:
+    """``exp(−j 2π kappa n_c / N)``, shape ``kappa.shape + (N,)``."""
+    nc = centred_index(n_samples)
+    return np.exp(-2j * np.pi / n_samples * np.asarray(kappa)[..., None] * nc)
+
+
+def dtft(x: np.ndarray, kappa) -> np.ndarray:
+    """DTFT (centred time reference) of rows ``x (..., Q, N)`` at one frequency per leading index.
+
+    ``kappa`` has shape ``x.shape[:-2]``; returns ``(..., Q)``.
+    """
+    E = _steering(kappa, x.shape[-1])
+    return np.einsum("...qn,...n->...q", x, E)
+
+
+def _weights(kappa: np.ndarray, n_samples: int) -> np.ndarray:
+    """``[E, gE, g²E]`` with ``E = exp(−j 2π kappa n_c / N)``, ``g = −j 2π n_c / N``: shape ``kappa.shape + (N, 3)``.
+
+    ``x @ W`` gives the DTFT and its first two derivatives with respect to kappa.
+    """
+    N = n_samples
+    nc = centred_index(N)
+    g = -2j * np.pi / N * nc
+    E = _steering(kappa, N)
+    return np.stack([E, E * g, E * (g * g)], axis=-1)
+
+
+def _newton_step(D: np.ndarray, max_step_bins: float) -> np.ndarray:
+    """One Newton step on ``P = Σ_q |X_q|²`` from derivatives ``D (..., Q, 3)``; returns ``(...)`` bins."""
+    X0, X1, X2 = D[..., 0], D[..., 1], D[..., 2]
+    d1 = 2.0 * np.real(X1 * np.conj(X0)).sum(-1)
+    d2 = 2.0 * np.real(X2 * np.conj(X0) + X1 * np.conj(X1)).sum(-1)
+    concave = d2 < 0
+    step = np.where(concave, -d1 / np.where(concave, d2, -1.0), np.sign(d1) * 0.05)
+    return np.clip(step, -max_step_bins, max_step_bins)
+
+
+def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0.3,
+                  groups: int | None = None) -> np.ndarray:
+    """Maximise ``P(kappa) = Σ_q |X_q(kappa)|²`` by Newton steps on the exact DTFT.
+
+    This is the maximum-likelihood frequency for a tone with an unknown complex amplitude in every block (the
+    chirps' modulation phases are unknown), so it reaches the Cramér–Rao bound once started inside the main lobe.
+
+    Args:
+        x: complex ``(..., Q, N)``.
+        kappa: start frequencies ``x.shape[:-2]``, bins.
+        steps: Newton iterations.
+        max_step_bins: clip of each step (keeps a poor start from jumping to another lobe).
+        groups: if given, split the Q blocks into this many equal consecutive groups (e.g. the RX antennas) and
+            refine one frequency per group; the result then has shape ``x.shape[:-2] + (groups,)``.
+    """
+    k = np.asarray(kappa, dtype=float)
+    if groups is not None:
+        k = np.repeat(k[..., None], groups, axis=-1)
+    if groups is not None:
+        Q = x.shape[-2]
+        if Q % groups:
+            raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
+        x = x.reshape(x.shape[:-2] + (groups, Q // groups, x.shape[-1]))
+    for _ in range(steps):
+        k = k + _newton_step(x @ _weights(k, x.shape[-1]), max_step_bins)
+    return k
+
+
+def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
+                  max_step_bins: float = 0.3, groups: int | None = None) -> np.ndarray:
+    """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
+
+    ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' columns at their fitted frequencies, ``amp (B, C, Q)``,
+    ``kappa (B, C)``. Returns ``(B, C)`` (or ``(B, C, groups)``).
+    """
+    N = resid.shape[-1]
+    k = np.asarray(kappa, dtype=float)
+    if groups is not None:
+        k = np.repeat(k[..., None], groups, axis=-1)
+    colsT = np.swapaxes(cols, 1, 2)[:, :, None, :]  # (B, C, 1, N)
+    r = resid[:, None, :, :]  # (B, 1, Q, N)
+    a = amp[..., None]  # (B, C, Q, 1)
+    if groups is not None:
+        B, Q = resid.shape[0], resid.shape[1]
+        if Q % groups:
+            raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
+        r = resid.reshape(B, 1, groups, Q // groups, N)
+        a = amp.reshape(amp.shape[0], amp.shape[1], groups, Q // groups, 1)
+        colsT = colsT[:, :, None]  # (B, C, 1, 1, N)
+    for _ in range(steps):
+        W = _weights(k, N)  # (B, C[, G], N, 3)
+        k = k + _newton_step(r @ W + a * (colsT @ W), max_step_bins)
+    return k
+
+
+def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
+    """Orthonormal basis ``(N, order + 1)`` of polynomials of degree ≤ ``order`` in the sample index."""
+    if order < 0:
+        return np.zeros((n_samples, 0))
+    nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
+    V = np.vander(nc, order + 1, increasing=True)
+    q, _ = np.linalg.qr(V)
+    return q
+
+
+def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
+    """Hann-windowed, ``pad``-times zero-padded power spectrum summed over blocks.
+
+    ``x (..., Q, N)`` → ``(..., N·pad)`` in FFT order; index ``i`` is ``kappa = i / pad`` (wrapped). The Hann
+    window's fast sidelobe decay keeps strong near-DC clutter from masking or pulling the detection.
+    """
+    N = x.shape[-1]
+    F = np.fft.fft(x * np.hanning(N), n=N * pad, axis=-1)
+    return (F.real ** 2 + F.imag ** 2).sum(axis=-2)
+
+
+def gaussian_peak_offset(left, centre, right) -> np.ndarray:
+    """Sub-sample offset (−0.5…0.5 samples) of a peak from three log-power samples (Gaussian interpolation)."""
+    la, lb, lc = (np.log(np.maximum(v, 1e-300)) for v in (left, centre, right))
+    den = la - 2.0 * lb + lc
+    off = np.where(den < 0, 0.5 * (la - lc) / np.where(den < 0, den, -1.0), 0.0)
+    return np.clip(off, -0.5, 0.5)
+
+
+def gamma_median_factor(shape_k: float) -> float:
+    """Median / mean of a Gamma(k) variable (a sum of k exponential powers), ≈ (k − 1/3 + 0.0198/k) / k."""
+    return (shape_k - 1.0 / 3.0 + 0.0198 / shape_k) / shape_k
+
+
+def noise_per_bin(x: np.ndarray) -> np.ndarray:
+    """Noise power per FFT bin and block, from the median over the N bins of ``Σ_q |FFT_N(x_q)|²``.
+
+    ``x (..., Q, N)`` → ``(...)``. The median ignores the few bins holding tones; the Gamma(Q) median factor
+    turns it into a mean.
+    """
+    F = np.fft.fft(x, axis=-1)
+    P = (F.real ** 2 + F.imag ** 2).sum(axis=-2)
+    Q = x.shape[-2]
+    return np.median(P, axis=-1) / (gamma_median_factor(Q) * Q)
+
+
+def frequency_crb_bins2(eta, n_samples: int) -> np.ndarray:
+    """Cramér–Rao bound on a tone frequency, bins², at post-FFT SNR ``eta`` (linear; integrated over blocks).
+
+    ``var(kappa) ≥ 6 N² / (4π² η (N² − 1))`` ≈ 0.152/η (accuracy-limits.md §1.2).
+    """
+    N = n_samples
+    return 6.0 * N * N / (4.0 * np.pi ** 2 * np.asarray(eta, dtype=float) * (N * N - 1.0))
+
+
+def paper_snr_db(power_bins: np.ndarray, peak_power, band_lo, band_hi, peak_kappa, gap_bins: float) -> np.ndarray:
+    """The paper's Eq. 7 SNR in dB: ``|FFT(f_peak)|² / Σ_{f ∈ [f_L, f_H], |f − f_peak| > gap} |FFT(f)|²``.
+
+    Args:
+        power_bins: ``(..., N)`` power at the N FFT bins (FFT order), summed over whatever blocks the method uses.
+        peak_power: ``(...)`` power at the (sub-bin) peak, same block sum.
+        band_lo, band_hi: search band in bins (unwrapped; may be negative), scalars.
+        peak_kappa: ``(...)`` the peak's frequency, bins.
+        gap_bins: half-width of the gap removed around the peak ("due to peak width").
+    The denominator sums the integer bins inside the band outside the gap. Returns ``(...)`` dB.
+    """
+    N = power_bins.shape[-1]
+    k = np.arange(int(np.ceil(band_lo)), int(np.floor(band_hi)) + 1)
+    vals = np.take(power_bins, np.mod(k, N), axis=-1)
+    keep = np.abs(k - np.asarray(peak_kappa)[..., None]) > gap_bins
+    den = np.where(keep, vals, 0.0).sum(-1)
+    return 10.0 * np.log10(np.maximum(np.asarray(peak_power), 1e-300) / np.maximum(den, 1e-300))
+
+
+def phase_difference(a_rx1: np.ndarray, a_rx2: np.ndarray, axis=None) -> np.ndarray:
+    """``arg Σ a_rx1 · conj(a_rx2)`` over ``axis`` (frames.md §5.2), wrapped to (−π, π]."""
+    return np.angle(np.sum(a_rx1 * np.conj(a_rx2), axis=axis))
+
+
+def doppler_hz_from_sidebands(a_lower: np.ndarray, a_upper: np.ndarray, chirp_period_s: float) -> np.ndarray:
+    """Doppler frequency from the progression across chirps of the product of the two sidebands.
+
+    ``a_lower, a_upper``: complex amplitudes ``(..., rx, chirps)``. The product cancels the anchor's (unknown,
+    chirp-to-chirp varying) modulation phase and keeps twice the carrier phase ``2·2π f0 τ``, which advances by
+    ``4π f_D T_chirp`` per chirp. Unambiguous for ``|f_D| < 1 / (4 T_chirp)``. Returns ``(...)`` Hz; NaN when
+    there is a single chirp.
+    """
+    z = a_lower * a_upper
+    if z.shape[-1] < 2:
+        return np.full(z.shape[:-2], np.nan)
+    rho = np.sum(z[..., 1:] * np.conj(z[..., :-1]), axis=(-2, -1))
+    return np.angle(rho) / (4.0 * np.pi * chirp_period_s)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The estimator: a sideband pair with interferer subtraction (RELAX-style)
+# --------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SidebandPair:
+    """Result of :func:`find_sideband_pair` for a batch of B frames. Index 0 = lower sideband, 1 = upper.
+
+    Attributes:
+        kappa: (B, 2) refined sideband frequencies, bins.
+        kappa_rx: (B, 2, R) the same refined on each RX alone (one Newton step from ``kappa``), bins.
+        amplitude: (B, 2, R, M) complex amplitudes per sideband, RX and chirp (joint least squares), ADC codes.
+        eta: (B, 2) post-FFT SNR per chirp and RX of each sideband (linear, estimated).
+        noise_bin: (B,) noise power per FFT bin and block.
+        raw_power_bins: (B, N) ``Σ_q |FFT_N|²`` of the detrended input (for the paper's SNR).
+        raw_peak_power: (B, 2) ``Σ_q |DTFT|²`` of the detrended input at each refined sideband.
+        n_interferers: (B,) number of other tones that were modelled and subtracted.
+    """
+
+    kappa: np.ndarray
+    kappa_rx: np.ndarray
+    amplitude: np.ndarray
+    eta: np.ndarray
+    noise_bin: np.ndarray
+    raw_power_bins: np.ndarray
+    raw_peak_power: np.ndarray
+    n_interferers: np.ndarray
+
+
+def _circ_dist(a, b, N):
+    d = np.mod(a - b + 0.5 * N, N) - 0.5 * N
+    return np.abs(d)
+
+
+def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
+    """Gaussian-interpolated kappa of grid peaks ``idx (B, K)`` of ``S (B, L)``, wrapped to [−N/2, N/2)."""
+    L = S.shape[-1]
+    take = lambda i: np.take_along_axis(S, np.mod(i, L), axis=-1)
+    off = gaussian_peak_offset(take(idx - 1), take(idx), take(idx + 1))
+    k = (idx + off) / pad
+    N = L // pad
+    return np.mod(k + 0.5 * N, N) - 0.5 * N
+
+
+def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
+                       n_rx: int, tol_bins: float, pad: int = 4, max_interferers: int = 9,
+                       interferer_min_db: float = 10.0, exclusion_bins: float = 2.0, relax_iters: int = 3,
+                       newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
+                       interferer_rounds: int = 3) -> SidebandPair:
+    """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
+
+    Steps: (1) detection on the Hann spectrum summed over all blocks, jointly over both sidebands with the
+    nominal modulation frequency (``J(kb) = S(kb − km) + S(kb + km)``, kb in the beat window); (2) each sideband's
+    own peak within ``tol_bins`` of its predicted place, Gaussian-interpolated; (3) the strongest other peaks
+    (clutter, leakage, harmonics, cross-pol tones) more than ``interferer_min_db`` above the noise floor and more
+    than ``exclusion_bins`` from both sidebands are modelled; (4) RELAX: joint least-squares amplitudes of all
+    tones per block, then each sideband's frequency is re-estimated by Newton ML on the unwindowed data with all
+    other tones subtracted (so clutter sidelobes do not bias it); repeated ``relax_iters`` times.
+    TX→RX leakage and the nearest clutter sit within a fraction of a bin of DC, where a tone cannot be told from a
+    slow trend: they are modelled by polynomial columns ``1, n, …, n^trend_order`` in the same least squares (and
+    removed before detection), which needs no frequency estimate and leaves tones a few bins away untouched.
+
+    Args:
+        x: complex ``(B, R·M, N)``, DC removed, blocks ordered RX-major (``q = rx · M + chirp``).
+        kappa_mod: nominal modulation frequency, bins (positive).
+        kappa_beat_lo, kappa_beat_hi: beat-frequency window (anchor range window, Doppler margin included), bins.
+        n_rx: R, number of RX antennas in the blocks.
+        tol_bins: allowed deviation of each sideband from its nominal place (modulation-frequency tolerance).
+    """
+    B, Q, N = x.shape
+    L = N * pad
+    nc = centred_index(N)
+    trend = polynomial_basis(N, trend_order)  # (N, T) orthonormal
+    x_detr = x - (x @ trend) @ trend.T
+    S = hann_power_spectrum(x_detr, pad)  # (B, L)
+
+    # (1) joint detection over the beat window
+    kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
+    i_lo = np.mod(np.rint((kb_grid - kappa_mod) * pad).astype(int), L)
+    i_up = np.mod(np.rint((kb_grid + kappa_mod) * pad).astype(int), L)
+    J = S[:, i_lo] + S[:, i_up]
+    kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
+
+    # (2) each sideband's own peak near its predicted place
+    half = int(np.ceil(tol_bins * pad)) + 1
+    offs = np.arange(-half, half + 1)
+    kappa0 = np.empty((B, 2))
+    for s, sign in enumerate((-1.0, 1.0)):
+        centre = np.rint((kb0 + sign * kappa_mod) * pad).astype(int)
+        cand = np.mod(centre[:, None] + offs, L)
+        best = cand[np.arange(B), np.argmax(np.take_along_axis(S, cand, axis=-1), axis=-1)]
+        kappa0[:, s] = _interp_peak(S, best[:, None], pad)[:, 0]
+
+    # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
+    # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker
+    # neighbour shows in the residual of the next round.
+    floor = np.median(S, axis=-1, keepdims=True) / gamma_median_factor(Q)
+    threshold = floor * 10.0 ** (interferer_min_db / 10.0)
+    grid_k = np.arange(L) / pad
+    far_sb = np.ones((B, L), dtype=bool)
+    for s in range(2):
+        far_sb &= _circ_dist(grid_k[None, :], kappa0[:, s:s + 1], N) > exclusion_bins
+    K = max(0, int(max_interferers))
+    rounds = max(1, int(interferer_rounds)) if K else 0
+    per_round = -(-K // rounds) if K else 0
+    K = per_round * rounds
+    valid = np.zeros((B, K), dtype=bool)
+    kappa_int = np.zeros((B, K))
+
+    T = trend.shape[1]
+    C = 2 + K + T
+    eye = np.eye(C) * (1e-9 * N)
+    trend_cols = np.broadcast_to(trend.astype(complex), (B, N, T))
+
+    def fit(kappa_all):
+        col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
+        A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,.)
+        A = np.concatenate([A, trend_cols], axis=2)
+        AH = np.conj(np.swapaxes(A, 1, 2))
+        G = AH @ A + eye
+        amp = np.linalg.solve(G, AH @ np.swapaxes(x, 1, 2))  # (B, C, Q)
+        model = A @ amp  # (B, N, Q)
+        return A, amp, x - np.swapaxes(model, 1, 2)
+
+    def relax_pass(kappa, kappa_int):
+        A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+        kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps)
+        if K:
+            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
+            # leaves a residual whose rectangular sidelobes would bias the sidebands
+            ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps)
+            kappa_int = np.where(valid, ki, kappa_int)
+        return kappa, kappa_int
+
+    kappa = kappa0.copy()
+    resid = x_detr
+    for r in range(rounds):
+        Sr = S if r == 0 else hann_power_spectrum(resid, pad)
+        is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
+        ok = is_max & far_sb & (Sr > threshold)
+        for j in range(r * per_round):
+            ok &= ~valid[:, j:j + 1] | (_circ_dist(grid_k[None, :], kappa_int[:, j:j + 1], N) > 0.75)
+        score = np.where(ok, Sr, -1.0)
+        top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
+        sl = slice(r * per_round, (r + 1) * per_round)
+        valid[:, sl] = np.take_along_axis(score, top, axis=-1) > 0
+        kappa_int[:, sl] = _interp_peak(Sr, top, pad)
+        kappa, kappa_int = relax_pass(kappa, kappa_int)
+        if not valid[:, sl].any():
+            break  # nothing left above the threshold anywhere in the batch
+        if r < rounds - 1:
+            resid = fit(np.concatenate([kappa, kappa_int], axis=1))[2]
+            resid = resid - (resid @ trend) @ trend.T
+    for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
+        kappa, kappa_int = relax_pass(kappa, kappa_int)
+    A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+    kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx)
+
+    noise = noise_per_bin(resid)  # per bin, per block
+    a_sb = amp[:, :2, :]  # (B, 2, Q)
+    eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
+
+    F = np.fft.fft(x_detr, axis=-1)
+    raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)
+    raw_peak = np.stack([np.sum(np.abs(dtft(x_detr, kappa[:, s])) ** 2, axis=-1) for s in range(2)], axis=1)
+    return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
+                        noise_bin=noise, raw_power_bins=raw_bins, raw_peak_power=raw_peak,
+                        n_interferers=valid.sum(axis=1))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The paper's plain method (baseline)
+# --------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BaselinePeak:
+    """Result of :func:`baseline_peak` for B frames (first chirp only).
+
+    Attributes:
+        kappa_rx: (B, 2) zero-padded FFT peak of RX1 and of RX2 in the band, bins (grid values, no interpolation).
+        delta_phi_rad: (B,) ``arg(X_RX1 · conj X_RX2)`` at RX1's peak.
+        eta: (B,) post-FFT SNR of RX1 at its peak (linear, estimated).
+        snr_paper_db: (B,) Eq. 7 on RX1's unpadded spectrum.
+    """
+
+    kappa_rx: np.ndarray
+    delta_phi_rad: np.ndarray
+    eta: np.ndarray
+    snr_paper_db: np.ndarray
+
+
+def baseline_peak(x: np.ndarray, band_lo: float, band_hi: float, *, pad: int = 16,
+                  gap_bins: float = 1.5) -> BaselinePeak:
+    """Paper method: zero-padded (×``pad``) FFT peak pick in ``[band_lo, band_hi]`` bins on the first chirp.
+
+    ``x``: complex ``(B, R ≥ 2, M, N)`` DC-removed cube; only chirp 0 of RX1 and RX2 is used.
+    """
+    x0 = x[:, :2, 0, :]  # (B, 2, N)
+    B, _, N = x0.shape
+    L = N * pad
+    F = np.fft.fft(x0, n=L, axis=-1)
+    P = F.real ** 2 + F.imag ** 2
+    grid = np.arange(int(np.ceil(band_lo * pad)), int(np.floor(band_hi * pad)) + 1)
+    idx = np.mod(grid, L)
+    best = np.argmax(P[:, :, idx], axis=-1)  # (B, 2)
+    kappa_rx = grid[best] / pad
+    i1 = idx[best[:, 0]]
+    X1 = F[np.arange(B), 0, i1]
+    X2 = F[np.arange(B), 1, i1]
+    dphi = np.angle(X1 * np.conj(X2))
+    Pbins = P[:, :, ::pad]  # unpadded FFT bins
+    noise = np.median(Pbins.sum(axis=1), axis=-1) / (gamma_median_factor(2) * 2)
+    peak = P[np.arange(B), 0, i1]
+    eta = np.maximum(peak / noise - 1.0, 1e-3)
+    snr = paper_snr_db(Pbins[:, 0, :], peak, band_lo, band_hi, kappa_rx[:, 0], gap_bins)
+    return BaselinePeak(kappa_rx=kappa_rx, delta_phi_rad=dphi, eta=eta, snr_paper_db=snr)
