@@ -128,7 +128,11 @@ class Position2Go:
         """Open the port and discover the endpoints; NotAPosition2Go if the device does not answer like one."""
         with self._lock:
             if self._ser is None:
-                self._open_port()
+                try:
+                    self._open_port()
+                except DeviceGone as exc:
+                    # the port's own error (no such file, busy, permission) tells the user more
+                    raise (exc.__cause__ or exc) from None
                 try:
                     self._handshake()
                 except BaseException:
