@@ -1,0 +1,43 @@
+"""Simulator throughput: frames/s of FrameSynthesizer at the default chirp config (one core), and the demo's
+wall time. Run: .venv/bin/python benchmarks/bench_sim.py
+"""
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import time  # noqa: E402
+
+from mifly.sim import FrameSynthesizer, Scenario, demo_scenarios, simulate_flight, trajectory_3d  # noqa: E402
+
+
+def frames_per_s(scenario: Scenario, n: int = 400) -> float:
+    synth = FrameSynthesizer(scenario, trajectory_3d(0, duration_s=20.0), "H")
+    cfg = scenario.radar
+    synth(cfg, 0, 0.0)  # warm-up
+    t0 = time.perf_counter()
+    for k in range(n):
+        synth(cfg, k, 0.02 * k)
+    return n / (time.perf_counter() - t0)
+
+
+def main():
+    full = frames_per_s(Scenario())
+    ideal = frames_per_s(Scenario(noise_free=True))
+    print(f"FrameSynthesizer, default config (16 chirps x 64 samples x 2 RX), 1 thread:")
+    print(f"  full model     : {full:7.1f} frames/s  ({1e3 / full:.2f} ms/frame)")
+    print(f"  noise-free path: {ideal:7.1f} frames/s  (full model costs {ideal / full:.2f}x the noise-free path)")
+    real_time = 1 / 0.020 + 1 / 0.021
+    print(f"  real-time factor vs two radars at 50 + 47.6 Hz: {full / real_time:.1f}x")
+    t0 = time.perf_counter()
+    frames = fixes = 0
+    for _name, sc, tr in demo_scenarios(0):
+        fl = simulate_flight(sc, tr)
+        frames += sum(fl.num_frames.values())
+        fixes += min(fl.num_frames.values())
+    dt = time.perf_counter() - t0
+    print(f"demo_scenarios(0): {frames} frames, ~{fixes} fixes, simulated in {dt:.2f} s ({frames / dt:.0f} frames/s)")
+
+
+if __name__ == "__main__":
+    main()
