@@ -1,0 +1,68 @@
+"""``mifly demo``: simulated flights, baseline vs MiFly vs the paper's Table I."""
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+
+from mifly.evaluation import AXES, POSITION_AXES, paper_table
+
+
+def _fmt(axis: str, value: float) -> str:
+    return f"{value * 100:.1f} cm" if axis in POSITION_AXES else f"{value:.1f}°"
+
+
+def _print_table(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(file=sys.stdout)
+    paper = paper_table()
+    table = Table(title="Localization & rotation error (10th / 50th / 90th percentile)")
+    table.add_column("Axis", style="bold")
+    for group in ("baseline (paper's method)", "MiFly (ours)", "paper Table I"):
+        for q in ("p10", "median", "p90"):
+            table.add_column(f"{group}\n{q}" if q == "p10" else q, justify="right")
+    for axis in AXES:
+        row = [axis.upper() if axis != "3d" else "3D"]
+        for t in (result.tables["baseline"], result.tables["mifly"], paper):
+            row += [_fmt(axis, t[axis][k]) for k in ("p10", "p50", "p90")]
+        table.add_row(*row, end_section=(axis == "yaw"))
+    console.print(table)
+    b, m = result.tables["baseline"]["3d"]["p50"], result.tables["mifly"]["3d"]["p50"]
+    console.print(f"{result.fixes} fixes evaluated (frame pairs where both methods produced a pose) out of "
+                  f"{result.pairs} pairs; accepted: baseline {result.accepted['baseline']}, "
+                  f"MiFly {result.accepted['mifly']}.")
+    console.print(f"MiFly median 3D error is {m / b:.2f}× the baseline's on the same data.")
+    console.print("Calibration: both localizers were given the simulator's true calibration "
+                  "(calibration estimation is not part of the demo yet). Scenarios: hw_docs/simulator.md.")
+
+
+@click.command("demo")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
+def demo(seed: int, as_json: bool):
+    """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly and the paper."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mifly.demo import run_demo
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), transient=True, console=_stderr_console()) as bar:
+        task = bar.add_task("starting", total=None)
+
+        def progress(stage, done, total):
+            bar.update(task, description=stage, completed=done, total=total)
+
+        result = run_demo(seed=seed, progress=progress)
+    if as_json:
+        click.echo(json.dumps(result.to_json()))
+    else:
+        _print_table(result)
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(file=sys.stderr)
