@@ -187,6 +187,10 @@ class PtyServer:
             with self._lock:
                 if not self._plugged or self._master != master:
                     continue
+                if self._to_device_extra:
+                    emu.receive(bytes(self._to_device_extra))
+                    self._to_device_extra.clear()
+                    self._out += emu.read_output()
                 if master in r:
                     try:
                         data = os.read(master, 65536)
