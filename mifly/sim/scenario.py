@@ -63,7 +63,7 @@ class ClutterReflector:
         check_range(self.snr_db_at_1m, "snr_db_at_1m", -50.0, 150.0)
 
 
-#: A room around the anchor: walls and furniture 0.3–3 m behind/beside it, weaker than the co-pol anchor
+#: A room around the anchor: walls, furniture and floor 1.4–2.7 m from it, weaker than the co-pol anchor
 #: sideband at similar range (the anchor's own body echo is its modulation's DC term).
 DEFAULT_CLUTTER = (
     ClutterReflector((-1.3, 0.4, 0.5), 29.0),
