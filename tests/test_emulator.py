@@ -1,0 +1,359 @@
+"""Emulator tests (no I/O, fake clock): documented behaviour and every quirk of fact sheet §12 on the device side."""
+import numpy as np
+import pytest
+
+from radar_hal.emulator import Position2GoEmulator
+from radar_hal.protocol import (AdcConfig, AlgoCalibration, BandwidthPerSecond, ChirpDuration, DspSettings,
+                                EndpointList, FmcwConfig, FrameFormat, MinFrameInterval, PayloadMessage, PgaLevel,
+                                Rbas, Rcal, Rfmc, Rind, Rp2g, Rtdc, StatusMessage, StreamDecoder, Temperature,
+                                decode_frame_message, encode_payload_message)
+
+H = bytes.fromhex
+
+
+class Clock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def make(**kw):
+    clock = Clock()
+    kw.setdefault("deaf_timeout_s", 0.5)
+    return Position2GoEmulator(clock=clock, **kw), clock
+
+
+def send(emu, ep, payload):
+    return decode(emu.process(encode_payload_message(ep, payload)))
+
+
+def decode(raw):
+    dec = StreamDecoder()
+    dec.feed(raw)
+    return dec.messages()
+
+
+def stopped(**kw):
+    emu, clock = make(**kw)
+    assert send(emu, 1, Rbas.set_automatic_trigger(0)) == [StatusMessage(1, 0)]
+    return emu, clock
+
+
+def test_endpoint_layouts_of_both_generations():
+    emu, _ = make()
+    out = send(emu, 0, b"\x00")
+    assert [e.tag for e in EndpointList.decode(out[0].payload).endpoints] == \
+        ["RBAS", "RADX", "RFMC", "RDPL", "RIND", "RP2G", "RCAL", "RTDC"]
+    assert out[1] == StatusMessage(0, 0)
+    old, _ = make(firmware="1.0.3")
+    tags = [e.tag for e in EndpointList.decode(send(old, 0, b"\x00")[0].payload).endpoints]
+    assert tags == ["RBAS", "RADX", "RFMC", "RIND", "RP2G", "RCAL"] and old.generation == "older"
+
+
+def test_quirk6_power_on_trigger_makes_configuration_busy():
+    emu, clock = make()
+    out = send(emu, 1, FrameFormat(32, 8, 3).encode())
+    assert out[-1] == StatusMessage(1, 0x0002)
+    assert send(emu, 3, FmcwConfig(24025000, 24125000).encode())[-1] == StatusMessage(3, 0x0002)
+    assert send(emu, 2, AdcConfig(200000).encode())[-1] == StatusMessage(2, 0x0002)
+    # get-frame wait=0 right after power-on: nothing ready yet (150 ms period)
+    assert send(emu, 1, Rbas.get_frame_data(False)) == [StatusMessage(1, 0x0004)]
+    clock.t += 0.151
+    out = send(emu, 1, Rbas.get_frame_data(False))
+    assert out[0].code == 0x00 and out[-1] == StatusMessage(1, 0)
+    assert send(emu, 1, Rbas.set_automatic_trigger(0)) == [StatusMessage(1, 0)]
+    assert send(emu, 1, FrameFormat(32, 8, 3).encode())[-1] == StatusMessage(1, 0)
+
+
+def test_quirk1_and_11_notifications_before_status_even_on_failure():
+    emu, _ = make()
+    for fmt, code in ((FrameFormat(64, 16, 3), 0x0002), (FrameFormat(128, 8, 3), 0)):
+        if code == 0:
+            send(emu, 1, Rbas.set_automatic_trigger(0))
+        out = send(emu, 1, fmt.encode())
+        assert [(m.endpoint, m.payload[0]) for m in out[:-1]] == \
+            [(1, 0x41), (1, 0x35), (1, 0x37), (2, 0x01), (3, 0x02), (8, 0x02)]
+        assert out[-1] == StatusMessage(1, code)
+    assert FrameFormat.decode(out[0].payload) == FrameFormat(128, 8, 3)
+    assert ChirpDuration.decode(out[1].payload).chirp_duration_ns == 300_000
+    assert MinFrameInterval.decode(out[2].payload).min_interval_us == 8 * 500 + 3000
+    assert AdcConfig.decode(out[3].payload).sample_rate_hz == 426_666
+
+
+def test_older_firmware_sends_no_adc_notification():
+    emu, _ = stopped(firmware="1.0.3")
+    out = send(emu, 1, FrameFormat(64, 16, 3).encode())
+    assert [(m.endpoint, m.payload[0]) for m in out[:-1]] == [(1, 0x41), (1, 0x35), (1, 0x37), (3, 0x02)]
+
+
+def test_quirk2_reply_codes():
+    emu, _ = stopped()
+    assert send(emu, 3, Rfmc.get_bandwidth_per_second())[0].payload[0] == 0x02
+    assert PgaLevel.decode(send(emu, 6, Rp2g.get_pga_level())[0].payload).level == 4
+    assert send(emu, 8, Rtdc.get_dsp_settings())[0].payload[0] == 0x00
+    assert send(emu, 8, Rtdc.get_targets())[0].payload == b"\x02\x00"
+
+
+@pytest.mark.parametrize("ep,payload", [
+    (0, b"\x00"), (0, b"\x01"), (1, Rbas.get_frame_format()), (1, Rbas.get_device_info()),
+    (1, Rbas.get_temperature(0)), (1, Rbas.set_automatic_trigger(0)), (1, FrameFormat(64, 16, 3).encode()),
+    (2, AdcConfig(213333).encode()), (3, FmcwConfig(24025000, 24225000).encode()), (6, Rp2g.set_pga_level(3)),
+    (5, Rind.query_duty_cycle()), (7, Rcal.store_algo(1, 2)), (8, Rtdc.get_targets()),
+])
+def test_quirk3_exact_payload_length(ep, payload):
+    emu, _ = stopped()
+    assert send(emu, ep, payload + b"\x00")[-1] == StatusMessage(ep, 0xFFFF)
+    if len(payload) > 1:
+        assert send(emu, ep, payload[:-1])[-1] == StatusMessage(ep, 0xFFFF)
+
+
+def test_dsp_settings_accept_18_bytes_or_more():
+    emu, _ = stopped()
+    s = DspSettings(min_range_cm=50, max_range_cm=800)
+    assert send(emu, 8, Rtdc.set_dsp_settings(s)[:18]) == [StatusMessage(8, 0)]
+    assert DspSettings.decode(send(emu, 8, Rtdc.get_dsp_settings())[0].payload).max_range_cm == 800
+    assert send(emu, 8, Rtdc.set_dsp_settings(s)[:17])[-1] == StatusMessage(8, 0xFFFF)
+    assert send(emu, 8, Rtdc.set_dsp_settings(DspSettings(num_of_tracks=6))) == [StatusMessage(8, 0x000C)]
+
+
+def test_quirk4_deaf_after_framing_error_until_silence():
+    emu, clock = stopped()
+    assert decode(emu.process(H("5A 01 01 00 40 DB E1"))) == [StatusMessage(0, 0x0007)]
+    assert emu.state == "CONFUSED"
+    clock.t += 0.4
+    assert emu.process(encode_payload_message(0, b"\x00")) == b""  # ignored; also restarts the silence
+    clock.t += 0.4
+    assert emu.process(encode_payload_message(0, b"\x00")) == b""
+    clock.t += 0.51
+    emu.poll()
+    assert emu.read_output() == b"" and emu.state == "IDLE"  # no status on leaving CONFUSED
+    assert send(emu, 0, b"\x00")[-1] == StatusMessage(0, 0)
+
+
+@pytest.mark.parametrize("wire,code", [
+    (H("00 01 01 00 40 DB E0"), 0x0002), (H("5A 09 01 00 40 DB E0"), 0x0003), (H("5A 01 00 00"), 0x0005),
+    (H("5A 01 01 02") + bytes(513) + H("DB E0"), 0x0006), (H("5A 01 01 00 40 00 00"), 0x0007)])
+def test_framing_status_codes(wire, code):
+    emu, _ = stopped()
+    assert decode(emu.process(wire))[0] == StatusMessage(0, code)
+    assert emu.state == "CONFUSED"
+
+
+def test_partial_message_times_out_with_status_0x0001():
+    emu, clock = stopped()
+    assert emu.process(H("5A 01")) == b""
+    assert emu.next_deadline() == pytest.approx(clock.t + 0.5)
+    clock.t += 0.6
+    assert decode(emu.process()) == [StatusMessage(0, 0x0001)]
+    assert send(emu, 1, Rbas.get_frame_format())[-1] == StatusMessage(1, 0)
+
+
+def test_quirk5_reset_sends_two_statuses():
+    emu, _ = stopped()
+    assert send(emu, 0, b"\x02") == [StatusMessage(0, 0), StatusMessage(0, 0)]
+    reboot, _ = stopped(reset_hook="reboot")
+    assert send(reboot, 0, b"\x02") == [StatusMessage(0, 0)]
+    assert reboot.triggered  # back to the power-on state
+    nohook, _ = stopped(reset_hook=None)
+    assert send(nohook, 0, b"\x02") == [StatusMessage(0, 0xFFFF)]
+
+
+def test_quirk8_receive_buffer_option():
+    emu, _ = stopped(rx_buffer_bytes=1024)
+    assert send(emu, 1, b"\x40" + bytes(600))[-1] == StatusMessage(1, 0xFFFF)
+
+
+def test_quirk9_frames_are_12bit_packed_unsigned_codes():
+    def source(config, n, t):
+        return np.full((config.chirps_per_frame, 2, 2, config.samples_per_chirp), 4095, np.uint16)
+    emu, clock = stopped(frame_source=source)
+    send(emu, 1, FrameFormat(32, 2, 3).encode())
+    out = send(emu, 1, Rbas.get_frame_data(True))
+    assert out == [] and emu.state == "BUSY_WAIT"  # manual acquisition takes 2 × 500 µs
+    clock.t += 0.0011
+    out = decode(emu.process())
+    hdr, codes = decode_frame_message(out[0].payload)
+    assert len(out[0].payload) == 18 + 2 * 2 * 2 * 32 * 3 // 2 and codes.max() == 4095 == codes.min()
+    assert hdr.adc_resolution == 12 and hdr.data_format == 1 and hdr.interleaved_rx == 0
+
+
+@pytest.mark.parametrize("mask,n_rx", [(1, 1), (2, 1), (3, 2), (0, 2)])
+def test_quirk10_rx_mask_selection(mask, n_rx):
+    def source(config, n, t):
+        c = np.zeros((config.chirps_per_frame, 2, 2, config.samples_per_chirp), np.uint16)
+        c[:, 1] = 7  # antenna 2 marked
+        return c
+    emu, clock = stopped(frame_source=source)
+    assert send(emu, 1, FrameFormat(32, 1, mask).encode())[-1] == StatusMessage(1, 0)
+    send(emu, 1, Rbas.get_frame_data(True))
+    clock.t += 0.01
+    hdr, codes = decode_frame_message(decode(emu.process())[0].payload)
+    assert hdr.num_rx == n_rx and hdr.rx_mask == mask
+    if mask == 2:
+        assert codes.min() == 7
+
+
+def test_rx_mask_zero_reject_option():
+    emu, _ = stopped(rx_mask_zero="reject")
+    assert send(emu, 1, FrameFormat(32, 1, 0).encode())[-1] == StatusMessage(1, 0x0006)
+
+
+def test_older_firmware_always_sends_both_antennas_and_temperature_every_frame():
+    emu, clock = stopped(firmware="1.0.3")
+    send(emu, 1, FrameFormat(32, 1, 1).encode())
+    for _ in range(3):
+        send(emu, 1, Rbas.get_frame_data(True))
+        clock.t += 0.01
+        out = decode(emu.process())
+        assert decode_frame_message(out[0].payload)[0].num_rx == 2
+        assert out[1].payload[0] == 0x31 and out[2] == StatusMessage(1, 0)
+
+
+def test_set_frame_format_validation_order():
+    emu, _ = stopped()
+    cases = [(FrameFormat(64, 16, 3, 1), 0x000B), (FrameFormat(64, 16, 4), 0x0006), (FrameFormat(64, 0, 3), 0x0008),
+             (FrameFormat(64, 65, 3), 0x0008), (FrameFormat(512, 16, 3), 0x0008), (FrameFormat(100, 16, 3), 0x0050),
+             (FrameFormat(256, 32, 3), 0x0008), (FrameFormat(256, 16, 3), 0), (FrameFormat(64, 64, 3), 0)]
+    for fmt, code in cases:
+        assert send(emu, 1, fmt.encode())[-1] == StatusMessage(1, code), fmt
+
+
+def test_fmcw_adc_pga_validation():
+    emu, _ = stopped()
+    for cfg, code in ((FmcwConfig(24_000_000, 24_225_000), 0x0009), (FmcwConfig(24_125_000, 24_100_000), 0x0009),
+                      (FmcwConfig(24_100_000, 24_100_500), 0x0009), (FmcwConfig(24_025_000, 24_225_000, 0, 8), 0x000A),
+                      (FmcwConfig(24_025_000, 24_225_000, 2, 7), 0x0020)):
+        assert send(emu, 3, cfg.encode())[-1] == StatusMessage(3, code)
+    out = send(emu, 3, FmcwConfig(24_050_000, 24_150_000, 0, 5).encode())
+    assert [(m.endpoint, m.payload[0]) for m in out[:-1]] == [(1, 0x33), (3, 0x01), (3, 0x02)]
+    assert out[-1] == StatusMessage(3, 0)
+    for cfg, code in ((AdcConfig(0), 0x0050), (AdcConfig(1_600_000), 0x0050), (AdcConfig(200_000, 10), 0x0051),
+                      (AdcConfig(20_000), 0x0050)):  # 64 / 20 kHz = 3.2 ms > 3000 µs
+        assert send(emu, 2, cfg.encode())[-1] == StatusMessage(2, code)
+    out = send(emu, 2, AdcConfig(320_000).encode())
+    assert [(m.endpoint, m.payload[0]) for m in out[:-1]] == [(1, 0x35), (1, 0x37), (3, 0x02), (2, 0x01)]
+    assert ChirpDuration.decode(out[0].payload).chirp_duration_ns == 200_000
+    assert BandwidthPerSecond.decode(out[2].payload).mhz_per_s == 500_000
+    assert send(emu, 6, Rp2g.set_pga_level(8)) == [StatusMessage(6, 0x0052)]
+    assert send(emu, 6, Rp2g.set_pga_level(7)) == [StatusMessage(6, 0)]
+
+
+def test_rbas_status_codes():
+    emu, _ = stopped()
+    assert send(emu, 1, Rbas.get_temperature(1)) == [StatusMessage(1, 0x0007)]
+    assert send(emu, 1, Rbas.get_tx_power(1)) == [StatusMessage(1, 0x0006)]
+    assert send(emu, 1, Rbas.enable_test_mode(1, 3, 24_125_000, 7)) == [StatusMessage(1, 0x8000)]
+    assert send(emu, 1, Rbas.set_automatic_trigger(10_999)) == [StatusMessage(1, 0x0005)]
+    assert send(emu, 1, b"\x77") == [StatusMessage(1, 0xFFFF)]
+    assert send(emu, 0, b"\x05") == [StatusMessage(0, 0xFFFF)]
+    assert send(emu, 1, Rbas.get_fft_info())[0].payload[0] == 0x43
+    old, _ = stopped(firmware="1.0.3")
+    assert send(old, 1, Rbas.get_fft_info()) == [StatusMessage(1, 0xFFFF)]
+
+
+def test_min_frame_interval_options():
+    emu, _ = stopped()
+    assert MinFrameInterval.decode(send(emu, 1, Rbas.get_min_frame_interval())[0].payload).min_interval_us == 11_000
+    send(emu, 5, Rind.set_duty_cycle(False))
+    assert MinFrameInterval.decode(send(emu, 1, Rbas.get_min_frame_interval())[0].payload).min_interval_us == 9_000
+    algo, _ = stopped(algorithm_time_us=12_000)
+    assert MinFrameInterval.decode(send(algo, 1, Rbas.get_min_frame_interval())[0].payload).min_interval_us == 23_000
+
+
+def test_frame_timing_newest_frame_and_overwrite():
+    emu, clock = stopped()
+    send(emu, 1, FrameFormat(32, 1, 3).encode())
+    assert send(emu, 1, Rbas.set_automatic_trigger(10_000)) == [StatusMessage(1, 0)]
+    t0 = clock.t
+    assert send(emu, 1, Rbas.get_frame_data(False)) == [StatusMessage(1, 0x0004)]
+    assert send(emu, 1, Rbas.get_frame_data(True)) == []  # blocks until frame 0 at t0 + 10 ms
+    assert emu.next_deadline() == pytest.approx(t0 + 0.010)
+    clock.t = t0 + 0.010
+    out = decode(emu.process())
+    assert decode_frame_message(out[0].payload)[0].frame_number == 0
+    clock.t = t0 + 0.0455  # frames 1, 2, 3 ready: only the newest is sent
+    out = send(emu, 1, Rbas.get_frame_data(False))
+    assert decode_frame_message(out[0].payload)[0].frame_number == 3
+    # host bytes during a blocking wait are queued and answered after the frame
+    assert decode(emu.process(encode_payload_message(1, Rbas.get_frame_data(True))
+                              + encode_payload_message(1, Rbas.get_frame_format()))) == []
+    clock.t = t0 + 0.050
+    out = decode(emu.process())
+    assert decode_frame_message(out[0].payload)[0].frame_number == 4
+    assert [m for m in out if isinstance(m, StatusMessage)] == [StatusMessage(1, 0), StatusMessage(1, 0)]
+    assert isinstance(out[-2], PayloadMessage) and out[-2].payload[0] == 0x41
+    # restarting the trigger resets the frame counter
+    send(emu, 1, Rbas.set_automatic_trigger(10_000))
+    clock.t += 0.0101
+    assert decode_frame_message(send(emu, 1, Rbas.get_frame_data(True))[0].payload)[0].frame_number == 0
+
+
+def test_frame_numbers_wrap_at_16_bits():
+    emu, clock = stopped()
+    send(emu, 1, FrameFormat(32, 1, 3).encode())
+    send(emu, 1, Rbas.set_automatic_trigger(5000))
+    clock.t += 0.005 * 65537 + 0.001
+    assert decode_frame_message(send(emu, 1, Rbas.get_frame_data(False))[0].payload)[0].frame_number == 0
+
+
+def test_temperature_message_only_on_change_in_newer_firmware():
+    emu, clock = stopped(seed=4)
+    send(emu, 1, FrameFormat(32, 1, 3).encode())
+    send(emu, 1, Rbas.set_automatic_trigger(5000))
+    temps = 0
+    for _ in range(60):
+        clock.t += 0.005
+        out = send(emu, 1, Rbas.get_frame_data(False))
+        temps += sum(1 for m in out if isinstance(m, PayloadMessage) and m.payload[0] == 0x31)
+    assert 1 <= temps < 30
+    t = Temperature.decode(send(emu, 1, Rbas.get_temperature(0))[0].payload)
+    assert 20 < t.temp_c < 45
+
+
+def test_frame_source_receives_config_and_shape_is_checked():
+    seen = []
+
+    def source(config, n, t):
+        seen.append((config.samples_per_chirp, config.chirps_per_frame, config.num_rx, n, t))
+        return np.zeros((config.chirps_per_frame, 2, 2, config.samples_per_chirp), np.uint16)
+    emu, clock = stopped(frame_source=source)
+    send(emu, 1, FrameFormat(128, 4, 3).encode())
+    send(emu, 1, Rbas.set_automatic_trigger(20_000))
+    clock.t += 0.021
+    send(emu, 1, Rbas.get_frame_data(False))
+    assert seen[0][:4] == (128, 4, 2, 0) and seen[0][4] == pytest.approx(clock.t - 0.001)
+
+    bad, clock = stopped(frame_source=lambda c, n, t: np.zeros((1, 1, 2, 3), np.uint16))
+    send(bad, 1, Rbas.get_frame_data(True))
+    clock.t += 0.1
+    with pytest.raises(ValueError, match="frame_source"):
+        bad.poll()
+
+
+def test_calibration_endpoint_store_read_clear():
+    emu, _ = stopped()
+    assert send(emu, 7, Rcal.store_algo(12, -7)) == [StatusMessage(7, 0)]
+    assert AlgoCalibration.decode(send(emu, 7, Rcal.command(0x08))[0].payload, 8) == AlgoCalibration(8, 12, -7)
+    assert send(emu, 7, Rcal.store_algo(12, -31)) == [StatusMessage(7, 0x000C)]
+    send(emu, 7, Rcal.command(0x09))
+    assert AlgoCalibration.decode(send(emu, 7, Rcal.command(0x08))[0].payload, 8).distance_offset_cm == 0
+    assert send(emu, 7, Rcal.command(0x02))[0].payload == H("02 00 00")
+
+
+def test_power_cycle_returns_to_boot_state():
+    emu, clock = stopped()
+    send(emu, 6, Rp2g.set_pga_level(1))
+    emu.power_cycle()
+    assert emu.triggered and emu.power_cycles == 1
+    assert PgaLevel.decode(send(emu, 6, Rp2g.get_pga_level())[0].payload).level == 4
+    assert AdcConfig.decode(send(emu, 2, b"\x00")[0].payload).sample_rate_hz == 213_675
+
+
+def test_constructor_validates_options():
+    for kw, word in (({"firmware": "1.1"}, "firmware"), ({"endpoints": 7}, "endpoints"),
+                     ({"temperature_mode": "x"}, "temperature_mode"), ({"rx_mask_zero": "x"}, "rx_mask_zero"),
+                     ({"reset_hook": "x"}, "reset_hook"), ({"deaf_timeout_s": 0}, "deaf_timeout_s")):
+        with pytest.raises(ValueError, match=word):
+            Position2GoEmulator(**kw)
