@@ -17,7 +17,7 @@ import numpy as np
 
 __all__ = [
     "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
-    "gamma_median_factor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
+    "gamma_median_factor", "noise_floor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
     "frequency_crb_bins2", "SidebandPair", "find_sideband_pair", "BaselinePeak", "baseline_peak",
 ]
 
@@ -166,6 +166,18 @@ def gamma_median_factor(shape_k: float) -> float:
     return (shape_k - 1.0 / 3.0 + 0.0198 / shape_k) / shape_k
 
 
+def noise_floor(power: np.ndarray, n_blocks: int, quantile: float = 0.1) -> np.ndarray:
+    """Mean noise level of a power spectrum ``(..., L)`` summed over ``n_blocks`` blocks, from a low quantile.
+
+    A square-wave anchor puts tones every few bins, so the median is not noise; the ``quantile`` point of a
+    Gamma(Q) variable, divided out, turns the low quantile into the mean noise power. Returns ``(...)``.
+    """
+    from scipy.stats import gamma
+
+    factor = gamma.ppf(quantile, n_blocks) / n_blocks
+    return np.quantile(power, quantile, axis=-1) / factor
+
+
 def noise_per_bin(x: np.ndarray) -> np.ndarray:
     """Noise power per FFT bin and block, from the median over the N bins of ``Σ_q |FFT_N(x_q)|²``.
 
@@ -239,8 +251,9 @@ class SidebandPair:
         amplitude: (B, 2, R, M) complex amplitudes per sideband, RX and chirp (joint least squares), ADC codes.
         eta: (B, 2) post-FFT SNR per chirp and RX of each sideband (linear, estimated).
         noise_bin: (B,) noise power per FFT bin and block.
-        raw_power_bins: (B, N) ``Σ_q |FFT_N|²`` of the detrended input (for the paper's SNR).
-        raw_peak_power: (B, 2) ``Σ_q |DTFT|²`` of the detrended input at each refined sideband.
+        own_power_bins: (B, 2, N) ``Σ_q |FFT_N|²`` of each sideband's own signal (residual of the full model plus
+            that sideband), for the paper's SNR.
+        own_peak_power: (B, 2) ``Σ_q |DTFT|²`` of the same at the refined sideband.
         n_interferers: (B,) number of other tones that were modelled and subtracted.
     """
 
@@ -249,8 +262,8 @@ class SidebandPair:
     amplitude: np.ndarray
     eta: np.ndarray
     noise_bin: np.ndarray
-    raw_power_bins: np.ndarray
-    raw_peak_power: np.ndarray
+    own_power_bins: np.ndarray
+    own_peak_power: np.ndarray
     n_interferers: np.ndarray
 
 
@@ -270,8 +283,8 @@ def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
 
 
 def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
-                       n_rx: int, tol_bins: float, pad: int = 4, max_interferers: int = 9,
-                       interferer_min_db: float = 10.0, exclusion_bins: float = 2.0, relax_iters: int = 3,
+                       n_rx: int, tol_bins: float, pad: int = 4, max_interferers: int = 12,
+                       interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 3,
                        newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
                        interferer_rounds: int = 3) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
@@ -279,8 +292,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     Steps: (1) detection on the Hann spectrum summed over all blocks, jointly over both sidebands with the
     nominal modulation frequency (``J(kb) = S(kb − km) + S(kb + km)``, kb in the beat window); (2) each sideband's
     own peak within ``tol_bins`` of its predicted place, Gaussian-interpolated; (3) the strongest other peaks
-    (clutter, leakage, harmonics, cross-pol tones) more than ``interferer_min_db`` above the noise floor and more
-    than ``exclusion_bins`` from both sidebands are modelled; (4) RELAX: joint least-squares amplitudes of all
+    (clutter, leakage, harmonics, cross-pol tones) more than ``interferer_min_db`` above the noise floor (per
+    block, and significant at the 10⁻³ level for the Q-block average) and more than ``exclusion_bins`` from both
+    sidebands are modelled; (4) RELAX: joint least-squares amplitudes of all
     tones per block, then each sideband's frequency is re-estimated by Newton ML on the unwindowed data with all
     other tones subtracted (so clutter sidelobes do not bias it); repeated ``relax_iters`` times.
     TX→RX leakage and the nearest clutter sit within a fraction of a bin of DC, where a tone cannot be told from a
@@ -321,8 +335,12 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
     # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker
     # neighbour shows in the residual of the next round.
-    floor = np.median(S, axis=-1, keepdims=True) / gamma_median_factor(Q)
-    threshold = floor * 10.0 ** (interferer_min_db / 10.0)
+    from scipy.stats import gamma
+
+    floor = noise_floor(S, Q)[:, None]
+    # a tone is modelled if it is both interferer_min_db above the floor and significant for Q-block averaging
+    significant = gamma.ppf(1.0 - 1e-3, Q) / Q
+    threshold = floor * max(10.0 ** (interferer_min_db / 10.0), significant)
     grid_k = np.arange(L) / pad
     far_sb = np.ones((B, L), dtype=bool)
     for s in range(2):
@@ -387,11 +405,14 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     a_sb = amp[:, :2, :]  # (B, 2, Q)
     eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
 
-    F = np.fft.fft(x_detr, axis=-1)
-    raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)
-    raw_peak = np.stack([np.sum(np.abs(dtft(x_detr, kappa[:, s])) ** 2, axis=-1) for s in range(2)], axis=1)
+    # the spectrum the estimator sees for each sideband: residual + that sideband (clutter, leakage and other
+    # modelled tones removed); the paper's SNR is evaluated on it
+    own = resid[:, None, :, :] + np.einsum("bnc,bcq->bcqn", A[:, :, :2], amp[:, :2, :])  # (B, 2, Q, N)
+    F = np.fft.fft(own, axis=-1)
+    raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)  # (B, 2, N)
+    raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
-                        noise_bin=noise, raw_power_bins=raw_bins, raw_peak_power=raw_peak,
+                        noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
                         n_interferers=valid.sum(axis=1))
 
 

@@ -1,0 +1,165 @@
+"""Geometry of a fix: anchor direction from two radars' direction cosines, the paper's Eq. 3–5, the pose (Eq. 13–15).
+
+Frames and signs are those of hw_docs/frames.md: body ``df`` is right–forward–up; a radar measures its range ``r``
+and the direction cosine ``s = sin φ`` along its RX baseline ``b = R_body_from_radar[:, 0]`` from its own origin
+(the lever arm). All functions take batches along the leading axis ``B``; lengths in metres.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "mounting_axes", "direction_from_cosines", "solve_anchor_position", "paper_position", "paper_position_in_body",
+    "paper_x_shrink_m", "pose_from_anchor",
+]
+
+
+def mounting_axes(R_body_from_radar: np.ndarray):
+    """Baseline axes ``b (2, 3)`` and boresight axes ``f (2, 3)`` in the body frame from mountings ``(2, 3, 3)``."""
+    R = np.asarray(R_body_from_radar, dtype=float)
+    return R[:, :, 0], R[:, :, 1]
+
+
+def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: np.ndarray):
+    """The unit vector ``u`` with ``b_h·u = s_h``, ``b_v·u = s_v`` on the ``forward`` side (frames.md §5.1).
+
+    ``u = α b_h + β b_v + γ (b_h × b_v)``; α, β from the two constraints, γ from ``|u| = 1`` with its sign chosen so
+    that ``u·forward ≥ 0``. With the default mounting this is ``(s_h, √(1 − s_h² − s_v²), s_v)``.
+
+    Args:
+        b_h, b_v: (3,) unit baseline axes in the body frame (not parallel).
+        s_h, s_v: (B,) direction cosines.
+        forward: (3,) the side the anchor is on (the mean boresight).
+    Returns:
+        ``u (B, 3)`` and ``excess (B,)`` = ``|α b_h + β b_v|² − 1``; positive means no real direction fits (γ is then
+        clamped to 0, the closest direction).
+    """
+    s_h = np.asarray(s_h, dtype=float)
+    s_v = np.asarray(s_v, dtype=float)
+    c = float(np.dot(b_h, b_v))
+    det = 1.0 - c * c
+    alpha = (s_h - c * s_v) / det
+    beta = (s_v - c * s_h) / det
+    in_plane = alpha[..., None] * b_h + beta[..., None] * b_v
+    q = np.sum(in_plane ** 2, axis=-1)
+    n = np.cross(b_h, b_v)
+    n2 = float(np.dot(n, n))
+    gamma = np.sqrt(np.maximum(1.0 - q, 0.0) / n2)
+    sign = 1.0 if np.dot(n, forward) >= 0 else -1.0
+    u = in_plane + sign * gamma[..., None] * n
+    return u, q - 1.0
+
+
+def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
+                          var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray,
+                          iterations: int = 3):
+    """Anchor position in the body frame from both radars, exact 2-element-array geometry with lever arms.
+
+    Each radar i measures ``r_i = |p − l_i|`` and ``s_i = b_i·(p − l_i)/|p − l_i|``. The four measurements are
+    solved for ``p`` by Gauss–Newton weighted with their variances, started from :func:`direction_from_cosines`
+    at the mean lever arm. The covariance is ``(Jᵀ W J)⁻¹`` at the solution: the CRB-style measurement variances
+    propagated through the geometry Jacobian.
+
+    Args:
+        range_m, sin_angle, var_range_m2, var_sin: (B, 2), columns H then V.
+        R_body_from_radar: (2, 3, 3); lever_arm_m: (2, 3).
+    Returns:
+        ``p (B, 3)`` anchor in body, m; ``cov (B, 3, 3)`` m²; ``excess (B,)`` of the start direction;
+        ``sigma_excess (B,)`` its 1-σ noise scale (``2 √(Σ s_i² var_i)``).
+    """
+    r = np.asarray(range_m, dtype=float)
+    s = np.asarray(sin_angle, dtype=float)
+    b, f = mounting_axes(R_body_from_radar)
+    arms = np.asarray(lever_arm_m, dtype=float)
+    forward = f.sum(axis=0)
+    u0, excess = direction_from_cosines(b[0], b[1], s[:, 0], s[:, 1], forward)
+    p = arms.mean(axis=0) + r.mean(axis=1)[:, None] * u0
+    w = np.concatenate([1.0 / np.asarray(var_range_m2, float), 1.0 / np.asarray(var_sin, float)], axis=1)  # (B, 4)
+    for _ in range(max(1, iterations)):
+        J, res = _residuals(p, r, s, b, arms)
+        JW = J * w[:, :, None]
+        H = np.swapaxes(J, 1, 2) @ JW
+        g = np.einsum("bki,bk->bi", JW, res)
+        p = p - np.linalg.solve(H, g[..., None])[..., 0]
+    J, _ = _residuals(p, r, s, b, arms)
+    H = np.swapaxes(J, 1, 2) @ (J * w[:, :, None])
+    cov = np.linalg.inv(H)
+    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * np.asarray(var_sin, float), axis=1))
+    return p, cov, excess, sigma_excess
+
+
+def _residuals(p, r, s, b, arms):
+    """Residuals (B, 4) = [|p−l_H| − r_H, |p−l_V| − r_V, b_H·u_H − s_H, b_V·u_V − s_V] and their Jacobian (B, 4, 3)."""
+    B = p.shape[0]
+    J = np.empty((B, 4, 3))
+    res = np.empty((B, 4))
+    for i in range(2):
+        d = p - arms[i]
+        rho = np.linalg.norm(d, axis=1)
+        u = d / rho[:, None]
+        bu = u @ b[i]
+        res[:, i] = rho - r[:, i]
+        J[:, i, :] = u
+        res[:, 2 + i] = bu - s[:, i]
+        J[:, 2 + i, :] = (b[i][None, :] - bu[:, None] * u) / rho[:, None]
+    return J, res
+
+
+def paper_position(range_m, sin_phi, sin_theta) -> np.ndarray:
+    """The paper's Eq. 3–5: ``(r sinφ cosθ, r cosφ cosθ, r sinθ)`` with φ, θ from their sines; ``(B, 3)``.
+
+    This treats φ as the azimuth of a spherical coordinate; a 2-element array measures a direction cosine, so the
+    form shrinks x by cos θ (see :func:`paper_x_shrink_m`). Kept for the named baseline only.
+    """
+    r = np.asarray(range_m, dtype=float)
+    sp = np.asarray(sin_phi, dtype=float)
+    st = np.asarray(sin_theta, dtype=float)
+    cp = np.sqrt(np.maximum(1.0 - sp ** 2, 0.0))
+    ct = np.sqrt(np.maximum(1.0 - st ** 2, 0.0))
+    return np.stack([r * sp * ct, r * cp * ct, r * st], axis=-1)
+
+
+def paper_x_shrink_m(range_m, phi_rad, theta_rad):
+    """Exact minus paper x: ``r sin φ (1 − cos θ)`` (0 in the horizontal plane)."""
+    return np.asarray(range_m) * np.sin(phi_rad) * (1.0 - np.cos(theta_rad))
+
+
+def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
+                           var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray):
+    """Baseline geometry: Eq. 3–5 with the two radars' ranges averaged (paper footnote), φ from H, θ from V.
+
+    The point is formed in the H radar's frame (its x_r is the azimuth baseline) and rotated into the body frame
+    by the H mounting; the range is taken from the mean lever arm. Returns ``p (B, 3)`` and the covariance
+    ``(B, 3, 3)`` propagated through the Jacobian of Eq. 3–5.
+    """
+    r = np.asarray(range_m, dtype=float).mean(axis=1)
+    var_r = np.asarray(var_range_m2, dtype=float).sum(axis=1) / 4.0
+    sh = np.clip(np.asarray(sin_angle, dtype=float)[:, 0], -1.0, 1.0)
+    sv = np.clip(np.asarray(sin_angle, dtype=float)[:, 1], -1.0, 1.0)
+    vs = np.asarray(var_sin, dtype=float)
+    cp = np.sqrt(np.maximum(1.0 - sh ** 2, 1e-12))
+    ct = np.sqrt(np.maximum(1.0 - sv ** 2, 1e-12))
+    p_r = paper_position(r, sh, sv)
+    J = np.zeros((r.shape[0], 3, 3))  # d(x, y, z) / d(r, s_h, s_v)
+    J[:, 0] = np.stack([sh * ct, r * ct, -r * sh * sv / ct], axis=-1)
+    J[:, 1] = np.stack([cp * ct, -r * sh * ct / cp, -r * cp * sv / ct], axis=-1)
+    J[:, 2] = np.stack([sv, np.zeros_like(r), r], axis=-1)
+    D = np.stack([var_r, vs[:, 0], vs[:, 1]], axis=-1)
+    cov_r = (J * D[:, None, :]) @ np.swapaxes(J, 1, 2)
+    R_h = np.asarray(R_body_from_radar, dtype=float)[0]
+    p = p_r @ R_h.T + np.asarray(lever_arm_m, dtype=float).mean(axis=0)
+    return p, R_h @ cov_r @ R_h.T
+
+
+def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_m2: np.ndarray | None = None):
+    """Eq. 13–15: ``p_drone^a = −R_df^a p_anch^df`` (anchor at the origin of ``a``, ``R_dw^a = I``).
+
+    ``anchor_in_body_m (B, 3)``, ``R_df_a (B, 3, 3)``. Returns ``position (B, 3)`` and, if given a body-frame
+    covariance ``(B, 3, 3)``, the anchor-frame covariance ``R Σ Rᵀ`` (attitude error not included).
+    """
+    p = np.asarray(anchor_in_body_m, dtype=float)
+    R = np.asarray(R_df_a, dtype=float)
+    position = -np.einsum("bij,bj->bi", R, p)
+    if cov_body_m2 is None:
+        return position, None
+    return position, R @ cov_body_m2 @ np.swapaxes(R, 1, 2)

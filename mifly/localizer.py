@@ -1,0 +1,437 @@
+"""The single-shot 6DoF localizer: two radars' frames + the anchor's modulation frequencies + IMU → pose fixes.
+
+Two methods share one pipeline (hw_docs/localizer.md):
+
+* ``"mifly"`` — all chirps and both RX combined, both sidebands (range independent of the exact modulation
+  frequency, which is measured), ML sub-bin frequency with clutter/leakage subtraction, Doppler-corrected range,
+  exact direction-cosine geometry with lever arms.
+* ``"baseline"`` — the paper's plain method: first chirp, RX1 range, ×16 zero-padded FFT peak pick of the lower
+  sideband with the nominal f_mod (Eq. 1), phase difference at that peak (Eq. 2), Eq. 3–5 with the two ranges
+  averaged.
+
+Both apply the same calibration, the paper's SNR threshold (Eq. 7), the RX-range consistency check and the IMU
+fusion (Eq. 13–15).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibration.model import Calibration
+from mifly import dsp, geometry
+from mifly.fix import NoFix, PoseFix, RadarObservation
+from mifly.frames import RADAR_NAMES, matrix_to_euler, matrix_to_quat, wrap_angle
+from mifly.imu import ImuLog
+from radar_hal.config import SPEED_OF_LIGHT_M_S, ChirpConfig
+from radar_hal.frame import RadarFrame
+
+__all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation", "METHODS"]
+
+METHODS = ("mifly", "baseline")
+ADC_MAX_CODE = 4095
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Localizer settings (validated; units in the names).
+
+    Attributes:
+        method: "mifly" (ours) or "baseline" (the paper's plain method).
+        snr_threshold_db: reject observations whose paper SNR (Eq. 7) is below this, dB.
+        max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m.
+        iq_sign: +1 if the board's I + jQ is TX·conj(RX) (frames.md §6), −1 for the conjugate.
+        max_pair_dt_s: an H frame without a V frame this close in time gives no fix, s.
+        min_range_m, max_range_m: the anchor search window, m (sets the sideband search bands).
+        f_mod_tolerance_hz: allowed deviation of a sideband (and of the measured f_mod) from nominal, Hz.
+        snr_gap_bins: half-width of the gap around the peak removed from Eq. 7's denominator, FFT bins.
+        baseline_zero_pad: zero-padding factor of the baseline's FFT peak pick.
+        detection_zero_pad: zero-padding factor of ours' (Hann) detection spectrum.
+        max_interferers: most other tones (clutter, leakage, harmonics, cross-pol) ours models and subtracts.
+        interferer_min_db: only tones this far above the noise floor are modelled, dB.
+        trend_order: polynomial order modelling TX leakage / clutter within a fraction of a bin of DC (ours).
+        doppler_correction: remove the range–Doppler coupling (ours, frames with ≥ 2 chirps).
+        max_speed_m_s: widens the search band by this radial speed's Doppler shift, m/s.
+        direction_excess_sigma: reject fixes with ``s_H² + s_V² − 1`` above this many σ (ours).
+        batch_size: frames processed together by :meth:`Localizer.run`.
+    """
+
+    method: str = "mifly"
+    snr_threshold_db: float = 3.0
+    max_rx_range_diff_m: float = 0.15
+    iq_sign: int = 1
+    max_pair_dt_s: float = 0.05
+    min_range_m: float = 0.2
+    max_range_m: float = 6.0
+    f_mod_tolerance_hz: float = 1500.0
+    snr_gap_bins: float = 1.5
+    baseline_zero_pad: int = 16
+    detection_zero_pad: int = 4
+    max_interferers: int = 12
+    interferer_min_db: float = 3.0
+    trend_order: int = 2
+    doppler_correction: bool = True
+    max_speed_m_s: float = 3.0
+    direction_excess_sigma: float = 4.0
+    batch_size: int = 64
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.iq_sign not in (1, -1):
+            raise ValueError(f"iq_sign must be +1 or -1, got {self.iq_sign!r}")
+        if not isinstance(self.doppler_correction, bool):
+            raise ValueError(f"doppler_correction must be a bool, got {self.doppler_correction!r}")
+        limits = {
+            "snr_threshold_db": (-30.0, 60.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
+            "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
+            "snr_gap_bins": (0.5, 8.0), "interferer_min_db": (0.0, 60.0), "max_speed_m_s": (0.0, 50.0),
+            "direction_excess_sigma": (0.0, 100.0),
+        }
+        for name, (lo, hi) in limits.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"{name} must be a finite number within [{lo}, {hi}], got {v!r}")
+        ints = {"baseline_zero_pad": (1, 256), "detection_zero_pad": (1, 64), "max_interferers": (0, 64),
+                "trend_order": (-1, 6), "batch_size": (1, 100_000)}
+        for name, (lo, hi) in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"{name} must be an integer within [{lo}, {hi}], got {v!r}")
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m must be < max_range_m, got {self.min_range_m!r} >= {self.max_range_m!r}")
+
+
+@dataclass(frozen=True)
+class _RadarSetup:
+    """Per-radar constants derived once from config, f_mod and calibration."""
+
+    name: str
+    cfg: ChirpConfig
+    f_mod_hz: float
+    kappa_mod: float
+    kappa_beat_lo: float
+    kappa_beat_hi: float
+    tol_bins: float
+    range_per_bin_m: float
+    wavelength_m: float
+    sin_per_rad: float
+    rx_phase_offset_rad: float
+    range_bias_m: float
+
+
+class Localizer:
+    """Single-shot 6DoF localizer (see module docstring).
+
+    Args:
+        radar_configs: {"H": ChirpConfig, "V": ChirpConfig}, each with 2 RX.
+        f_mod_hz: {"H": nominal modulation frequency of the anchor's H pair, "V": of the V pair}, Hz.
+        calibration: phase offsets, range biases, mountings, IMU time offset (identity by default).
+        config: :class:`LocalizerConfig`.
+    """
+
+    def __init__(self, radar_configs: dict, f_mod_hz: dict, calibration: Calibration | None = None,
+                 config: LocalizerConfig | None = None):
+        self.config = LocalizerConfig() if config is None else config
+        if not isinstance(self.config, LocalizerConfig):
+            raise ValueError(f"config must be a LocalizerConfig, got {type(self.config).__name__}")
+        self.calibration = Calibration.identity() if calibration is None else calibration
+        if not isinstance(self.calibration, Calibration):
+            raise ValueError(f"calibration must be a Calibration, got {type(self.calibration).__name__}")
+        for name, d in (("radar_configs", radar_configs), ("f_mod_hz", f_mod_hz)):
+            if not isinstance(d, dict) or set(d) != set(RADAR_NAMES):
+                raise ValueError(f"{name} must be a dict with keys {RADAR_NAMES}, got {d!r}")
+        self._setup = {n: self._make_setup(n, radar_configs[n], f_mod_hz[n]) for n in RADAR_NAMES}
+        cal = self.calibration.radars
+        self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
+        self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
+        b, _ = geometry.mounting_axes(self._R_mount)
+        if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
+            raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
+
+    # ------------------------------------------------------------------------------------------------------
+    def _make_setup(self, name: str, cfg, f_mod) -> _RadarSetup:
+        c = self.config
+        if not isinstance(cfg, ChirpConfig):
+            raise ValueError(f"radar_configs[{name!r}] must be a ChirpConfig, got {type(cfg).__name__}")
+        if cfg.num_rx != 2:
+            raise ValueError(f"radar_configs[{name!r}].num_rx must be 2 (angle needs both RX), got {cfg.num_rx}")
+        if isinstance(f_mod, bool) or not isinstance(f_mod, (int, float)) or not math.isfinite(f_mod):
+            raise ValueError(f"f_mod_hz[{name!r}] must be a finite number, got {f_mod!r}")
+        bin_hz = cfg.bin_hz
+        range_per_bin = cfg.range_resolution_m
+        doppler_bins = 2.0 * c.max_speed_m_s * cfg.center_hz / SPEED_OF_LIGHT_M_S / bin_hz
+        kb_lo = c.min_range_m / range_per_bin - doppler_bins
+        kb_hi = c.max_range_m / range_per_bin + doppler_bins
+        km = float(f_mod) / bin_hz
+        tol = c.f_mod_tolerance_hz / bin_hz
+        if not 0.0 < f_mod < 0.5 * cfg.fs_hz:
+            raise ValueError(f"f_mod_hz[{name!r}] must be within (0, fs/2 = {0.5 * cfg.fs_hz:.0f}) Hz, got {f_mod!r}")
+        if km - kb_hi - tol <= 0.5:
+            raise ValueError(
+                f"f_mod_hz[{name!r}] = {f_mod!r} Hz puts the lower sideband on DC for max_range_m = {c.max_range_m}:"
+                f" it must exceed the beat frequency at max range by half a bin"
+                f" ({(kb_hi + tol + 0.5) * bin_hz:.0f} Hz)")
+        if (kb_hi - kb_lo) < 2.0 * c.snr_gap_bins + 1.0:
+            raise ValueError(f"max_range_m - min_range_m must span more than 2·snr_gap_bins + 1 FFT bins "
+                             f"({(2 * c.snr_gap_bins + 1) * range_per_bin:.2f} m) for the paper's SNR")
+        cal = self.calibration.radars[name]
+        lam = cfg.wavelength_m
+        return _RadarSetup(name=name, cfg=cfg, f_mod_hz=float(f_mod), kappa_mod=km, kappa_beat_lo=kb_lo,
+                           kappa_beat_hi=kb_hi, tol_bins=tol, range_per_bin_m=range_per_bin, wavelength_m=lam,
+                           sin_per_rad=lam / (2.0 * np.pi * cfg.rx_spacing_m),
+                           rx_phase_offset_rad=float(cal.rx_phase_offset_rad), range_bias_m=float(cal.range_bias_m))
+
+    def _check_frame(self, name: str, frame, where: str) -> None:
+        if not isinstance(frame, RadarFrame):
+            raise ValueError(f"{where} must be a RadarFrame, got {type(frame).__name__}")
+        cfg = self._setup[name].cfg
+        if frame.num_rx != 2:
+            raise ValueError(f"{where}.codes must hold 2 RX antennas, got {frame.num_rx} (rx_mask={frame.rx_mask})")
+        if frame.num_samples != cfg.samples_per_chirp:
+            raise ValueError(f"{where}.codes must have {cfg.samples_per_chirp} samples per chirp as configured, "
+                             f"got {frame.num_samples}")
+        if frame.num_chirps < 1:
+            raise ValueError(f"{where}.codes must hold at least one chirp")
+        t = frame.timestamp_s
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not math.isfinite(t):
+            raise ValueError(f"{where}.timestamp_s must be a finite number, got {t!r}")
+        codes = frame.codes
+        if codes.size and (codes.min() < 0 or codes.max() > ADC_MAX_CODE):
+            raise ValueError(f"{where}.codes must be 12-bit ADC codes 0…{ADC_MAX_CODE}")
+
+    # ------------------------------------------------------------------------------------------------------
+    def observe(self, radar: str, frame: RadarFrame) -> RadarObservation | NoFix:
+        """Range, direction cosine and quality of the anchor in one radar frame, or NoFix with the reason."""
+        if radar not in RADAR_NAMES:
+            raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
+        self._check_frame(radar, frame, "frame")
+        return self._observe_batch(radar, [frame])[0]
+
+    def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog) -> PoseFix | NoFix:
+        """One pose from an H and a V frame and the IMU log."""
+        self._check_frame("H", frame_h, "frame_h")
+        self._check_frame("V", frame_v, "frame_v")
+        if not isinstance(imu, ImuLog):
+            raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
+        oh = self._observe_batch("H", [frame_h])[0]
+        ov = self._observe_batch("V", [frame_v])[0]
+        return self._fix_pairs([(oh, ov, frame_h.timestamp_s, frame_v.timestamp_s)], imu)[0]
+
+    def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:
+        """Fixes for a whole recording: each H frame paired with the closest-in-time unused V frame.
+
+        Returns one ``PoseFix | NoFix`` per H frame, in time order.
+        """
+        if not isinstance(imu, ImuLog):
+            raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
+        for name, frames, label in (("H", frames_h, "frames_h"), ("V", frames_v, "frames_v")):
+            if not isinstance(frames, (list, tuple)):
+                raise ValueError(f"{label} must be a list of RadarFrame, got {type(frames).__name__}")
+            for i, f in enumerate(frames):
+                self._check_frame(name, f, f"{label}[{i}]")
+        th = np.array([f.timestamp_s for f in frames_h], dtype=float)
+        tv = np.array([f.timestamp_s for f in frames_v], dtype=float)
+        order_h = np.argsort(th, kind="stable")
+        order_v = np.argsort(tv, kind="stable")
+        fh = [frames_h[i] for i in order_h]
+        fv = [frames_v[i] for i in order_v]
+        th, tv = th[order_h], tv[order_v]
+        pairs = _pair_closest(th, tv, self.config.max_pair_dt_s)
+        used_v = sorted({j for j in pairs if j >= 0})
+        obs_h = self._observe_batch("H", fh)
+        obs_v_list = self._observe_batch("V", [fv[j] for j in used_v])
+        obs_v = dict(zip(used_v, obs_v_list))
+        out = [None] * len(fh)
+        todo = []
+        for i, j in enumerate(pairs):
+            if j < 0 or abs(tv[j] - th[i]) > self.config.max_pair_dt_s:
+                nearest = "none" if j < 0 else f"{abs(tv[j] - th[i]):.4f} s away"
+                out[i] = NoFix(float(th[i]), f"V: no V frame within {self.config.max_pair_dt_s:g} s of the H frame "
+                                             f"at {th[i]:.4f} s (closest unused: {nearest})", "V")
+            else:
+                todo.append((i, (obs_h[i], obs_v[j], th[i], tv[j])))
+        for (i, _), res in zip(todo, self._fix_pairs([p for _, p in todo], imu)):
+            out[i] = res
+        return out
+
+    # ------------------------------------------------------------------------------------------------------
+    def _observe_batch(self, name: str, frames: list) -> list:
+        out = [None] * len(frames)
+        by_chirps: dict[int, list[int]] = {}
+        for i, f in enumerate(frames):
+            by_chirps.setdefault(f.num_chirps, []).append(i)
+        bs = self.config.batch_size
+        for idx in by_chirps.values():
+            for k in range(0, len(idx), bs):
+                chunk = idx[k:k + bs]
+                cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
+                x = dsp.prepare_cube(cube, self.config.iq_sign)
+                t = np.array([frames[i].timestamp_s for i in chunk], dtype=float)
+                if self.config.method == "mifly":
+                    res = self._observe_ours(name, x, t)
+                else:
+                    res = self._observe_baseline(name, x, t)
+                for i, r in zip(chunk, res):
+                    out[i] = r
+        return out
+
+    def _observe_ours(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
+        st, c = self._setup[name], self.config
+        B, R, M, N = x.shape
+        sp = dsp.find_sideband_pair(
+            x.reshape(B, R * M, N), st.kappa_mod, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=R, tol_bins=st.tol_bins,
+            pad=c.detection_zero_pad, max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,
+            trend_order=c.trend_order)
+        bin_hz = st.cfg.bin_hz
+        f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * bin_hz
+        f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], st.cfg.chirp_period_s)
+        velocity = f_d * SPEED_OF_LIGHT_M_S / (2.0 * st.cfg.center_hz)
+        corr = np.where(np.isfinite(f_d) & c.doppler_correction, f_d, 0.0) / st.cfg.beat_hz_per_m
+        rng = sp.kappa.mean(axis=1) * st.range_per_bin_m - corr - st.range_bias_m
+        rng_rx = sp.kappa_rx.mean(axis=1) * st.range_per_bin_m - corr[:, None] - st.range_bias_m
+        dphi = dsp.phase_difference(sp.amplitude[:, :, 0, :], sp.amplitude[:, :, 1, :], axis=(1, 2))
+        s = st.sin_per_rad * wrap_angle(dphi - st.rx_phase_offset_rad)
+        bands = [(st.kappa_beat_lo + sg * st.kappa_mod - st.tol_bins, st.kappa_beat_hi + sg * st.kappa_mod + st.tol_bins)
+                 for sg in (-1.0, 1.0)]
+        snr_sb = np.stack([dsp.paper_snr_db(sp.own_power_bins[:, i], sp.own_peak_power[:, i], bands[i][0], bands[i][1],
+                                            sp.kappa[:, i], c.snr_gap_bins) for i in range(2)], axis=1)
+        snr = snr_sb.min(axis=1)
+        eta_total = sp.eta * (R * M)  # per sideband, integrated over blocks
+        var_range = st.range_per_bin_m ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
+        var_sin = st.sin_per_rad ** 2 / (M * sp.eta.sum(axis=1))
+        snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
+        checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz,
+                   lambda b: f"measured modulation frequency {f_mod_meas[b]:.0f} Hz is "
+                             f"{abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from nominal {st.f_mod_hz:.0f} Hz "
+                             f"(tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
+        return self._records(name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
+                             extra_checks=checks)
+
+    def _observe_baseline(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
+        st, c = self._setup[name], self.config
+        lo = st.kappa_beat_lo - st.kappa_mod
+        hi = st.kappa_beat_hi - st.kappa_mod
+        bp = dsp.baseline_peak(x, lo, hi, pad=c.baseline_zero_pad, gap_bins=c.snr_gap_bins)
+        rng_rx = (bp.kappa_rx + st.kappa_mod) * st.range_per_bin_m - st.range_bias_m  # Eq. 1, lower sideband
+        s = st.sin_per_rad * wrap_angle(bp.delta_phi_rad - st.rx_phase_offset_rad)  # Eq. 2
+        N = x.shape[-1]
+        quant = (1.0 / c.baseline_zero_pad) ** 2 / 12.0
+        var_range = st.range_per_bin_m ** 2 * (dsp.frequency_crb_bins2(bp.eta, N) + quant)
+        var_sin = st.sin_per_rad ** 2 / bp.eta
+        nan = np.full(t.shape, np.nan)
+        return self._records(name, t, rng_rx[:, 0], s, bp.snr_paper_db, 10.0 * np.log10(bp.eta), nan, rng_rx, nan,
+                             var_range, var_sin, extra_checks=[])
+
+    def _records(self, name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
+                 extra_checks) -> list:
+        c = self.config
+        out = []
+        for b in range(t.shape[0]):
+            reason = None
+            if not snr[b] >= c.snr_threshold_db:
+                reason = f"anchor sideband SNR {snr[b]:.1f} dB below threshold {c.snr_threshold_db:.1f} dB"
+            elif abs(rng_rx[b, 0] - rng_rx[b, 1]) > c.max_rx_range_diff_m:
+                reason = (f"RX ranges disagree: RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "
+                          f"(limit {c.max_rx_range_diff_m:.3f} m)")
+            elif abs(s[b]) > 1.0:
+                reason = f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1 (no physical angle)"
+            else:
+                for bad, msg in extra_checks:
+                    if bad[b]:
+                        reason = msg(b)
+                        break
+            if reason is not None:
+                out.append(NoFix(float(t[b]), f"{name}: {reason}", name))
+                continue
+            out.append(RadarObservation(
+                radar=name, t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
+                angle_rad=float(np.arcsin(s[b])), snr_db=float(snr[b]), snr_post_fft_db=float(snr_post[b]),
+                f_mod_measured_hz=float(f_mod_meas[b]), range_rx_m=np.array(rng_rx[b], dtype=float),
+                radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]), var_sin=float(var_sin[b])))
+        return out
+
+    # ------------------------------------------------------------------------------------------------------
+    def _fix_pairs(self, pairs: list, imu: ImuLog) -> list:
+        """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]``."""
+        c = self.config
+        out = [None] * len(pairs)
+        good = []
+        for k, (oh, ov, t_h, t_v) in enumerate(pairs):
+            t_fix = 0.5 * (float(t_h) + float(t_v))
+            if abs(float(t_h) - float(t_v)) > c.max_pair_dt_s:
+                out[k] = NoFix(t_fix, f"V: no V frame within {c.max_pair_dt_s:g} s of the H frame "
+                                      f"(pair is {abs(float(t_h) - float(t_v)):.4f} s apart)", "V")
+            elif isinstance(oh, NoFix):
+                out[k] = NoFix(t_fix, oh.reason, oh.radar)
+            elif isinstance(ov, NoFix):
+                out[k] = NoFix(t_fix, ov.reason, ov.radar)
+            else:
+                good.append(k)
+        if not good:
+            return out
+        obs = [(pairs[k][0], pairs[k][1]) for k in good]
+        t_fix = np.array([0.5 * (float(pairs[k][2]) + float(pairs[k][3])) for k in good])
+        r = np.array([[o.range_m for o in p] for p in obs])
+        s = np.array([[o.sin_angle for o in p] for p in obs])
+        vr = np.array([[o.var_range_m2 for o in p] for p in obs])
+        vs = np.array([[o.var_sin for o in p] for p in obs])
+        if c.method == "mifly":
+            p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, self._R_mount, self._arms)
+            inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
+        else:
+            p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)
+            excess = np.zeros(len(good))
+            inconsistent = np.zeros(len(good), dtype=bool)
+        t_imu = t_fix + self.calibration.imu_time_offset_s
+        covered = imu.covers(t_imu) & ~inconsistent
+        R = np.zeros((len(good), 3, 3))
+        if covered.any():
+            R[covered] = imu.rotation_at(t_imu[covered])
+        pos, cov_a = geometry.pose_from_anchor(p_df, np.where(covered[:, None, None], R, np.eye(3)), cov_df)
+        if covered.any():
+            roll, pitch, yaw = matrix_to_euler(R[covered])
+            rpy = np.zeros((len(good), 3))
+            rpy[covered] = np.stack([roll, pitch, yaw], axis=-1)
+            quat = np.zeros((len(good), 4))
+            quat[covered] = matrix_to_quat(R[covered])
+        for n, k in enumerate(good):
+            if inconsistent[n]:
+                out[k] = NoFix(float(t_fix[n]), f"anchor direction inconsistent: s_H² + s_V² exceeds 1 by "
+                                                f"{excess[n]:.3f} (noise σ {sig[n]:.3f})", None)
+            elif not covered[n]:
+                out[k] = NoFix(float(t_fix[n]), f"IMU log [{imu.t_s[0]:.4f}, {imu.t_s[-1]:.4f}] s does not cover "
+                                                f"the fix time {t_imu[n]:.4f} s (stamp + imu_time_offset_s)", None)
+            else:
+                oh, ov = obs[n]
+                out[k] = PoseFix(t_s=float(t_fix[n]), position_m=pos[n].copy(), R_df_a=R[n].copy(),
+                                 rpy_rad=rpy[n].copy(), quat_wxyz=quat[n].copy(), anchor_in_body_m=p_df[n].copy(),
+                                 covariance_m2=cov_a[n].copy(), snr_db={"H": oh.snr_db, "V": ov.snr_db},
+                                 observations={"H": oh, "V": ov}, method=c.method)
+        return out
+
+
+def _pair_closest(th: np.ndarray, tv: np.ndarray, max_dt_s: float) -> list:
+    """For sorted H times, the index of the closest not-yet-used sorted V time (−1 if none left), greedily in
+    H time order. A V frame is used up only by a pair within ``max_dt_s``."""
+    used = np.zeros(tv.shape[0], dtype=bool)
+    out = []
+    for t in th:
+        j = int(np.searchsorted(tv, t))
+        left = j - 1
+        while left >= 0 and used[left]:
+            left -= 1
+        right = j
+        while right < tv.shape[0] and used[right]:
+            right += 1
+        cands = [k for k in (left, right) if 0 <= k < tv.shape[0]]
+        if not cands:
+            out.append(-1)
+            continue
+        best = min(cands, key=lambda k: abs(tv[k] - t))
+        if abs(tv[best] - t) <= max_dt_s:
+            used[best] = True
+        out.append(best)
+    return out
+
