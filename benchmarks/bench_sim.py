@@ -24,7 +24,7 @@ def frames_per_s(scenario: Scenario, n: int = 400) -> float:
 def main():
     full = frames_per_s(Scenario())
     ideal = frames_per_s(Scenario(noise_free=True))
-    print(f"FrameSynthesizer, default config (16 chirps x 64 samples x 2 RX), 1 thread:")
+    print("FrameSynthesizer, default config (16 chirps x 64 samples x 2 RX), 1 thread:")
     print(f"  full model     : {full:7.1f} frames/s  ({1e3 / full:.2f} ms/frame)")
     print(f"  noise-free path: {ideal:7.1f} frames/s  (full model costs {ideal / full:.2f}x the noise-free path)")
     real_time = 1 / 0.020 + 1 / 0.021

@@ -217,3 +217,18 @@ def test_misalignment_lever_arm_and_range_bias_are_applied():
     s = np.angle(np.mean(amp[0, :, 2] * np.conj(amp[1, :, 2]))) * CFG.wavelength_m / (2 * np.pi * CFG.rx_spacing_m)
     # Anchor straight ahead in the body; the radar is turned 4° left, so the anchor sits 4° towards its +x_r.
     assert s == pytest.approx(np.sin(np.deg2rad(4.0)), abs=0.003)
+
+
+@pytest.mark.parametrize("duty", [0.5, 0.2, 0.7])
+def test_fourier_series_converges_to_the_switch_state(duty):
+    from mifly.sim.anchor import modulation_waveform, square_wave
+
+    t = np.linspace(0, 3e-4, 4001)
+    f, t0 = 40e3, 3.1e-6
+    m = modulation_waveform(t, f, duty, t0, 99)
+    ideal = square_wave(t, f, duty, t0)
+    frac = np.mod((t - t0) * f, 1.0)
+    away = (np.minimum(np.abs(frac - duty), np.minimum(frac, 1 - frac)) > 0.03)
+    assert np.max(np.abs(m.imag)) < 1e-9
+    assert np.max(np.abs(m.real[away] - ideal[away])) < 0.06
+    assert ideal.mean() == pytest.approx(duty, abs=0.01)

@@ -10,8 +10,9 @@ __all__ = ["demo_scenarios", "DEMO_FLIGHT_S"]
 #: Length of each demo flight, s (six flights → about 2000 fixes at the slower radar's ~48 Hz).
 DEMO_FLIGHT_S = 7.0
 
-#: One-way occlusion of the NLOS flights: cardboard / fabric in front of the anchor (two-way loss is twice this).
-_NLOS_ONE_WAY_DB = {"1d": 2.0, "2d": 2.5, "3d": 3.0}
+#: One-way occlusion of the NLOS flights: cardboard / fabric in front of the anchor; the echo loses twice this
+#: (2–4 dB two-way).
+_NLOS_ONE_WAY_DB = {"1d": 1.0, "2d": 1.5, "3d": 2.0}
 
 
 def demo_scenarios(seed: int = 0) -> list:

@@ -164,7 +164,7 @@ def _generate(seed: int, axes: str, duration_s: float, name: str) -> Trajectory:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng([int(seed), {"y": 1, "xy": 2, "xyz": 3}[axes]])
     for _ in range(200):
-        center = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-3.0, -2.2), rng.uniform(-0.25, 0.25)])
+        center = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-2.7, -1.9), rng.uniform(-0.25, 0.25)])
         amp_rows, freqs, phases = [], [], []
         # The flight itself: one slow sweep per moving axis (a Lissajous figure for 2D/3D).
         span = {"x": (0.35, 0.7), "y": (0.5, 0.9), "z": (0.15, 0.35)}
@@ -214,7 +214,7 @@ def _generate(seed: int, axes: str, duration_s: float, name: str) -> Trajectory:
 
 
 def trajectory_1d(seed: int = 0, duration_s: float = 10.0) -> Trajectory:
-    """A back-and-forth flight along the anchor's normal (range axis ``y_a``), 2.2–3 m mean distance."""
+    """A back-and-forth flight along the anchor's normal (range axis ``y_a``), 1.9–2.7 m mean distance."""
     return _generate(seed, "y", duration_s, f"1d-seed{seed}")
 
 
