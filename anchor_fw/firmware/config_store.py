@@ -46,7 +46,7 @@ def default_config():
         "anchor_id": 0,
         "sysclk_hz": 0,
         "h": {"f_mhz": 40000000, "duty_ppm": 500000, "enabled": 0},
-        "v": {"f_mhz": 80000000, "duty_ppm": 500000, "enabled": 0},
+        "v": {"f_mhz": 66000000, "duty_ppm": 500000, "enabled": 0},
     }
 
 
