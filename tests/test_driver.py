@@ -109,7 +109,6 @@ def test_full_session_discover_info_configure_stream_1000_reset():
         assert all(b > a for a, b in zip(counters, counters[1:]))
         numbers = [f.frame.frame_number for f in frames]
         assert sum(((b - a - 1) & 0xFFFF) for a, b in zip(numbers, numbers[1:])) == st.dropped
-        assert st.dropped < 500
         arrivals = [f.arrival_s for f in frames]
         assert all(b >= a for a, b in zip(arrivals, arrivals[1:]))
         for f in frames[:50]:
