@@ -280,7 +280,7 @@ class _Progress:
               help="Read timeout per request.")
 def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s):
     """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr."""
-    from radar_hal.recording import RecordingWriter
+    from radar_hal.recording import RecordingWriter, record
 
     if os.path.isdir(output):
         raise click.BadParameter(f"{output} is a directory", param_hint="-o")
@@ -301,31 +301,23 @@ def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout
             except OSError as exc:
                 raise CliError(f"cannot write {output}: {exc.strerror or exc}", 1) from None
             progress = _Progress(seconds)
-            frames = 0
-            t0 = time.monotonic()
-            stop = t0 + seconds
             old_handler = signal.getsignal(signal.SIGINT) if _main_thread() else None
             if old_handler is not None:
                 signal.signal(signal.SIGINT, lambda *a: interrupted.set())
-            stream = p.stream(frame_interval_s=interval_s)
+            result = None
             try:
-                for sf in stream:
-                    writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
-                    frames += 1
-                    progress.update(frames, p.stats.dropped)
-                    if interrupted.is_set() or time.monotonic() >= stop:
-                        break
+                result = record(writer, {name: p}, seconds=seconds, frame_interval_s=interval_s, stop=interrupted,
+                                on_progress=lambda fr, st: progress.update(fr[name], st[name].dropped))
             finally:
                 if old_handler is not None:
                     signal.signal(signal.SIGINT, old_handler)
-                stream.close()
-                elapsed = time.monotonic() - t0
                 stats = p.stats
                 writer.close(stats={name: jsonable(stats)})
-                progress.update(frames, stats.dropped, force=True)
+                progress.update(writer.frames_written[name], stats.dropped, force=True)
                 progress.finish()
         finally:
             p.close()
+    frames, elapsed = result.frames[name], result.seconds
     summary = {"frames": frames, "dropped": int(stats.dropped), "seconds": round(elapsed, 3),
                "file": os.path.abspath(output)}
     if as_json:
@@ -397,23 +389,35 @@ def usb_reset_cmd(serial_number, vid, pid):
 
 
 # --- emulate --------------------------------------------------------------------------------------------------------
-def _frame_sources(count: int, seed: int):
-    """One frame source per board: the simulator's H and V radars of one simulated flight."""
+class _FlightClock:
+    """Maps the emulators' monotonic clock onto simulated flight time (0 when the first board starts)."""
+
+    def __init__(self, t0_s: float):
+        self.t0_s = t0_s
+
+    def source(self, synthesizer):
+        def frame(config, frame_number, t_s):
+            return synthesizer(config, frame_number, max(0.0, t_s - self.t0_s))
+        return frame
+
+
+def _frame_sources(count: int, seed: int, t0_s: float):
+    """One frame source per board: the simulator's H and V radars flying the first demo flight."""
     import mifly.sim as sim
 
-    scenario = sim.demo_scenarios(seed)[0]
-    trajectory = getattr(scenario, "trajectory", None)
-    if trajectory is None:
-        trajectory = sim.trajectory_3d(seed=seed, duration_s=3600.0)
-    radars = ["H", "V"][:count]
-    return [(name, sim.FrameSynthesizer(scenario, trajectory, radar=name)) for name in radars]
+    if seed < 0:
+        raise click.BadParameter("must be >= 0 for the simulator", param_hint="--seed")
+    _name, scenario, trajectory = sim.demo_scenarios(seed)[0]
+    clock = _FlightClock(t0_s)
+    return [(radar, clock.source(sim.FrameSynthesizer(scenario, trajectory, radar=radar)))
+            for radar in ("H", "V")[:count]]
 
 
 @radar.command("emulate")
 @click.option("--count", type=click.IntRange(1, 2), default=1, show_default=True,
               help="Boards to emulate (2 = the H and V radars of one simulated flight).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-@click.option("--deaf-timeout-s", type=click.FloatRange(0, 60), default=10.0, show_default=True,
+@click.option("--deaf-timeout-s", type=click.FloatRange(0, 60, min_open=True), default=10.0, show_default=True,
               help="How long an emulated board ignores input after a framing error (10 s on the real board).")
 @click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
               help="Frame content: the physics simulator, or the emulator's own noise frames (fast).")
@@ -425,7 +429,10 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind):
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
-    sources = _frame_sources(count, seed) if frame_kind == "sim" else [(n, None) for n in ["H", "V"][:count]]
+    if frame_kind == "sim":
+        sources = _frame_sources(count, seed, time.monotonic())
+    else:
+        sources = [(name, None) for name in ("H", "V")[:count]]
     done = threading.Event()
     previous = {}
     if _main_thread():

@@ -1,0 +1,128 @@
+"""Two emulated Position2Go radars streaming at their minimum frame interval into one recording: frames, drops, rates.
+
+Acceptance (issue 3): 60 s at the minimum frame interval loses 0 frames.
+
+    .venv/bin/python benchmarks/bench_two_radars.py [--seconds 60] [--frames sim|noise] [--keep FILE]
+
+The boards are served by ``mifly radar emulate --count 2`` in a separate process (as real boards are separate
+devices); this process runs the two drivers and the recording writer exactly as ``mifly radar capture`` does
+(``radar_hal.recording.record``). Drops are counted twice: by the drivers (frame-number gaps) and independently
+from the frame numbers in the recording read back; the read-back also checks the payloads decode.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from radar_hal.driver import Position2Go
+from radar_hal.recording import RecordingReader, RecordingWriter, record
+
+
+def start_emulators(count: int, frames: str, seed: int) -> tuple[subprocess.Popen, list[str]]:
+    cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", str(count), "--seed", str(seed),
+           "--frames", frames]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    paths: list[str] = []
+    got_all = threading.Event()
+
+    def read_paths():
+        for line in proc.stdout:
+            paths.append(line.strip())
+            if len(paths) == count:
+                got_all.set()
+                return
+        got_all.set()
+
+    threading.Thread(target=read_paths, daemon=True).start()
+    if not got_all.wait(timeout=60) or len(paths) != count:
+        proc.kill()
+        err = proc.stderr.read() if proc.poll() is not None else "no device paths within 60 s"
+        raise SystemExit(f"emulator did not start: {err.strip() or f'exit code {proc.returncode}'}")
+    return proc, paths
+
+
+def gaps_in(frame_numbers: list[int]) -> int:
+    return sum(((b - a - 1) & 0xFFFF) for a, b in zip(frame_numbers, frame_numbers[1:]))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--frames", choices=["sim", "noise"], default="sim", help="emulated frame content")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fsync-interval-s", type=float, default=1.0, help="recording fsync period (<0: never)")
+    ap.add_argument("--keep", help="keep the recording at this path (default: a temporary file, deleted)")
+    args = ap.parse_args(argv)
+
+    proc, paths = start_emulators(2, args.frames, args.seed)
+    tmpdir = tempfile.mkdtemp(prefix="bench-two-radars-")
+    out = args.keep or os.path.join(tmpdir, "two.mcap")
+    drivers = {}
+    try:
+        for name, path in zip("HV", paths):
+            drivers[name] = Position2Go(path).open()
+        configs = {}
+        for name, p in drivers.items():
+            p.stop_trigger()
+            configs[name] = {"port": paths["HV".index(name)], "min_frame_interval_s": p.min_frame_interval_s(),
+                             "chirp_config": {"chirps": p.chirp_config().chirps_per_frame,
+                                              "samples": p.chirp_config().samples_per_chirp}}
+        interval = {n: c["min_frame_interval_s"] for n, c in configs.items()}
+        print(f"boards: {paths}; min frame interval: " + ", ".join(f"{n} {v * 1e3:.3f} ms" for n, v in interval.items()))
+        print(f"streaming both at the minimum interval for {args.seconds:g} s into {out} ...", flush=True)
+        writer = RecordingWriter(out, radars=configs,
+                                 fsync_interval_s=None if args.fsync_interval_s < 0 else args.fsync_interval_s)
+        t_cpu = time.process_time()
+        result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval)
+        cpu_s = time.process_time() - t_cpu
+        writer.close(stats={n: s.__dict__ for n, s in result.stats.items()})
+    finally:
+        for p in drivers.values():
+            p.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+    t_read = time.perf_counter()
+    reader = RecordingReader(out)
+    numbers = {n: [] for n in drivers}
+    decoded = 0
+    for f in reader.frames():
+        numbers[f.radar].append(f.frame_number)
+        f.frame  # noqa: B018 - decodes the payload
+        decoded += 1
+    read_s = time.perf_counter() - t_read
+    size = os.path.getsize(out)
+
+    report = {"seconds": round(result.seconds, 3), "cpu_s_host": round(cpu_s, 3), "file_bytes": size,
+              "write_MB_per_s": round(size / result.seconds / 1e6, 3), "readback_s": round(read_s, 3),
+              "decoded": decoded, "radars": {}}
+    ok = True
+    for n in drivers:
+        expected = result.seconds / interval[n]
+        s = result.stats[n]
+        own_gaps = gaps_in(numbers[n])
+        report["radars"][n] = {"frames": result.frames[n], "expected_frames": round(expected, 1),
+                               "rate_hz": round(result.frames[n] / result.seconds, 2),
+                               "nominal_rate_hz": round(1 / interval[n], 2), "dropped_driver": s.dropped,
+                               "dropped_readback": own_gaps, "resyncs": s.resyncs, "bad_messages": s.bad_messages}
+        ok &= s.dropped == 0 and own_gaps == 0 and len(numbers[n]) == result.frames[n]
+    print(json.dumps(report, indent=2))
+    print("PASS: 0 frames lost" if ok else "FAIL: frames lost")
+    if not args.keep:
+        os.remove(out)
+        os.rmdir(tmpdir)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
