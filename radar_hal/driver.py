@@ -108,6 +108,7 @@ class Position2Go:
         self._applied: tuple[ChirpConfig | None, int | None, int | None] | None = None
         self._duty_cycle: bool | None = None
         self._trigger_request_s: float | None = None  # requested stream interval (None = min interval)
+        self._streaming = False
         self._trigger_us = 0
         self._last_fn: int | None = None
         self._thread: threading.Thread | None = None
@@ -384,7 +385,7 @@ class Position2Go:
             self._exchange("RIND", Rind.set_duty_cycle(self._duty_cycle), what="set duty cycle")
         if self._applied is not None:
             self._configure_locked(*self._applied)
-        if self._trigger_request_s is not None or self._trigger_us:
+        if self._streaming:
             self._start_trigger_locked(self._trigger_request_s)
 
     # --- notifications --------------------------------------------------------------------------------------
@@ -532,13 +533,12 @@ class Position2Go:
         if tx_power is not None and not (isinstance(tx_power, int) and 0 <= tx_power <= 7):
             raise ValueError(f"tx_power must be an integer within 0…7, got {tx_power!r}")
         with self._lock:
-            streaming = self._trigger_us != 0 and self._trigger_request_s is not None
             self._set_trigger_us(0)
             self._configure_locked(config, pga_level, tx_power)
             prev = self._applied or (None, None, None)
             self._applied = (config or prev[0], prev[1] if pga_level is None else pga_level,
                              prev[2] if tx_power is None else tx_power)
-            if streaming:
+            if self._streaming:
                 self._start_trigger_locked(self._trigger_request_s)
 
     def _configure_locked(self, config: ChirpConfig | None, pga_level: int | None, tx_power: int | None) -> None:
@@ -612,12 +612,13 @@ class Position2Go:
             self._ensure_open()
             self._trigger_request_s = frame_interval_s
             self._start_trigger_locked(frame_interval_s)
+            self._streaming = True
         try:
             while True:
                 yield self.get_frame(wait=True)
         finally:
             with self._lock:
-                self._trigger_request_s = None
+                self._trigger_request_s, self._streaming = None, False
                 if self._ser is not None:
                     try:
                         self._set_trigger_us(0)

@@ -240,6 +240,7 @@ def test_unplug_mid_stream_reconnects_without_losing_or_duplicating_delivered_fr
         assert events.event.wait(10), events.lines
         srv.replug()
         assert after.wait(20), (p.stream_error, events.lines[-5:])
+        assert srv.emulator.triggered  # streaming resumed with the automatic trigger, not manual fetches
         p.stop()
         assert p.stream_error is None
         assert p.stats.reconnects == 1 and srv.emulator.power_cycles == 1
@@ -325,3 +326,15 @@ def test_constructor_validates():
 
 def test_status_message_type_is_exported():
     assert StatusMessage(1, 0).ok
+
+
+def test_configure_during_a_stream_restarts_the_trigger():
+    with rig() as (srv, p, src, _):
+        p.configure(FAST)
+        it = p.stream()
+        next(it)
+        p.configure(FAST, pga_level=2)
+        assert srv.emulator.triggered and srv.emulator.s.pga_level == 2
+        assert next(it).frame.num_samples == 32
+        it.close()
+        assert not srv.emulator.triggered
