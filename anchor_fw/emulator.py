@@ -159,12 +159,16 @@ class AnchorEmulator:
         atomic_rename: see :class:`FakeFlash`.
         clock_error_ppm: crystal error of the emulated board, reported by :meth:`modulation`.
         uid: the board's unique id (8 bytes).
+        on_output: called (no arguments) whenever the firmware writes to its serial port, *before* the bytes reach
+            the pty; a reply is written after its command took effect, so a host that has the reply can rely on
+            whatever ``on_output`` published (e.g. :meth:`modulation`).
 
     ``start()`` returns the pty path; ``stop()`` ends the firmware and closes the pty. Also a context manager.
     """
 
     def __init__(self, flash_dir, *, atomic_rename: bool = True, clock_error_ppm: float = 0.0,
-                 uid: bytes = bytes.fromhex("e6614103e7452d2f")):
+                 uid: bytes = bytes.fromhex("e6614103e7452d2f"), on_output: Callable[[], None] | None = None):
+        self._on_output = on_output
         self.flash = FakeFlash(flash_dir, atomic_rename=atomic_rename)
         self.clock_error_ppm = clock_error_ppm
         self.uid = uid
@@ -219,6 +223,8 @@ class AnchorEmulator:
 
     # --- threads -------------------------------------------------------------------------------------------
     def _write_out(self, data: bytes) -> None:
+        if self._on_output is not None:
+            self._on_output()
         with self._write_lock:
             if self._master is not None and not self._stop.is_set():
                 try:

@@ -54,7 +54,20 @@ class _Options:
         self.serial_factory, self.sleep_fn, self.monotonic_fn = serial_factory, sleep_fn, monotonic_fn
 
 
-@click.group("anchor")
+class _OneLineErrors(click.Group):
+    """Turns a subcommand's usage errors into one-line CliErrors (exit 2) instead of click's usage block."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except click.UsageError as exc:
+            sub = f" {ctx.invoked_subcommand}" if ctx.invoked_subcommand else ""
+            raise CliError(f"{exc.format_message()} (see `mifly anchor{sub} --help`)", EXIT_BAD_INPUT) from None
+        except click.ClickException as exc:
+            raise CliError(exc.format_message(), exc.exit_code) from None
+
+
+@click.group("anchor", cls=_OneLineErrors)
 @click.option("--timeout", "timeout_s", type=float, default=1.0, show_default=True,
               help="Seconds to wait for each reply.")
 @click.option("--retries", type=int, default=2, show_default=True, help="Resends after a timeout.")
@@ -452,21 +465,25 @@ def emulate(flash_dir, modulation_file, clock_error_ppm):
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     tmp = tempfile.TemporaryDirectory(prefix="mifly-anchor-flash-") if flash_dir is None else None
-    emu = AnchorEmulator(flash_dir or tmp.name, clock_error_ppm=clock_error_ppm)
+    published = {"text": None}
+    emu = None
+
+    def publish():
+        if modulation_file and emu is not None:
+            text = emu.modulation_json()
+            if text != published["text"]:
+                _write_atomic(modulation_file, text)
+                published["text"] = text
+
+    emu = AnchorEmulator(flash_dir or tmp.name, clock_error_ppm=clock_error_ppm, on_output=publish)
     try:
         device = emu.start()
         click.echo(device)
         sys.stdout.flush()
         click.echo(f"anchor emulator on {device}, flash in {flash_dir or tmp.name}; Ctrl-C to stop", err=True)
-        last = None
-        while not stop.wait(0.1):
+        while not stop.wait(0.5):
             if emu.crash is not None:
                 raise CliError("the emulated firmware crashed (traceback above)", 1)
-            if modulation_file:
-                text = emu.modulation_json()
-                if text != last:
-                    _write_atomic(modulation_file, text)
-                    last = text
     finally:
         emu.stop()
         for sig, handler in previous.items():
