@@ -20,26 +20,25 @@ ZERO_PAD = 8
 
 
 def square_wave(t_s, f_hz, duty, phase_cycles):
+    """The ideal {0, 1} switch state, sampled: every harmonic aliases as the ADC makes it."""
     return (np.mod(f_hz * t_s + phase_cycles, 1.0) < duty).astype(float)
 
 
-def synthesize(cfg, channels, clutter, noise):
-    """Complex IF of one chirp (N,) as seen by one radar.
+def tone_model_sources(cfg, chans, clutter, rng):
+    """Per-source complex IF of one chirp, (N,) each: sampled square waves times the echo tone.
 
-    channels: (f_mod_hz, duty, range_m, amplitude, modulation phase in cycles, carrier phase in cycles);
-    clutter: (range_m, amplitude, phase in cycles); noise: complex (N,) added as is.
+    chans: (f_mod_hz, duty, range_m, amplitude); clutter: (range_m, amplitude). Phases are random.
     """
-    n = cfg.samples_per_chirp
-    t = np.arange(n) / cfg.fs_hz
+    t = np.arange(cfg.samples_per_chirp) / cfg.fs_hz
     k = cfg.slope_hz_per_s
-    x = np.array(noise, dtype=complex)
-    for f_mod, duty, r, amp, mod_phase, phase in channels:
+    out = []
+    for f_mod, duty, r, amp in chans:
         fb = 2 * k * r / SPEED_OF_LIGHT_M_S
-        x += amp * square_wave(t, f_mod, duty, mod_phase) * np.exp(2j * np.pi * (fb * t + phase))
-    for r, amp, phase in clutter:
+        out.append(amp * square_wave(t, f_mod, duty, rng.uniform()) * np.exp(2j * np.pi * (fb * t + rng.uniform())))
+    for r, amp in clutter:
         fb = 2 * k * r / SPEED_OF_LIGHT_M_S
-        x += amp * np.exp(2j * np.pi * (fb * t + phase))
-    return x
+        out.append(amp * np.exp(2j * np.pi * (fb * t + rng.uniform())))
+    return out
 
 
 def spectrum(cfg, x):
@@ -58,36 +57,40 @@ def window_mask(freqs, lo, width, fs):
     return wrap(freqs - lo, fs) % fs <= width
 
 
-def run_scene(p, rng):
+def run_scene(p, rng, sources=tone_model_sources, cross_pol=None):
+    """Simulate all of plan ``p``'s anchors together for both radars and check every co-polarized used sideband.
+
+    ``sources(cfg, chans, clutter, rng)`` returns one complex IF array per channel then per clutter point;
+    ``cross_pol(rng)`` draws (co, cross) amplitude factors per anchor (default: co 1, cross 0.2…1).
+    """
     cfg = p.radar
     fs = cfg.fs_hz
     beta = cfg.beat_hz_per_m
     bin_hz = cfg.bin_hz
+    s = p.iq_sign
     ranges = rng.uniform(p.min_range_m, p.max_range_m, size=len(p.anchors))
-    cross_pol = rng.uniform(0.2, 1.0, size=len(p.anchors))
-    clutter = [(0.0, 0.3, rng.uniform())] + [(rng.uniform(0.0, p.clutter_range_m), rng.uniform(0.05, 0.3),
-                                               rng.uniform()) for _ in range(3)]
+    pol_amp = [(1.0, rng.uniform(0.2, 1.0)) if cross_pol is None else cross_pol(rng) for _ in p.anchors]
+    clutter = [(0.0, 0.3)] + [(rng.uniform(0.0, p.clutter_range_m), rng.uniform(0.05, 0.3)) for _ in range(3)]
     used = (1, -1) if p.sidebands == "both" else (-1,)
-    n_samples = cfg.samples_per_chirp
     for radar_pol in "HV":
-        chans = []     # (anchor, pol, (f_mod, duty, range, amplitude, modulation phase, carrier phase))
-        for a, r, xp in zip(p.anchors, ranges, cross_pol):
+        chans, meta = [], []
+        for a, r, (co, cross) in zip(p.anchors, ranges, pol_amp):
             for pol, f in (("H", a.f_h_hz), ("V", a.f_v_hz)):
-                chans.append((a.id, pol, (f, p.duty, r, 1.0 if pol == radar_pol else xp, rng.uniform(),
-                                          rng.uniform())))
-        noise = 0.01 * (rng.standard_normal(n_samples) + 1j * rng.standard_normal(n_samples)) / np.sqrt(2)
-        freqs, s_full = spectrum(cfg, synthesize(cfg, [c[2] for c in chans], clutter, noise))
-        for i, (aid, pol, (f, _, r, amp, _, _)) in enumerate(chans):
+                chans.append((f, p.duty, r, co if pol == radar_pol else cross))
+                meta.append((a.id, pol))
+        src = sources(cfg, chans, clutter, rng)
+        noise = 0.01 * (rng.standard_normal(src[0].shape) + 1j * rng.standard_normal(src[0].shape)) / np.sqrt(2)
+        full = np.sum(src, axis=0) + noise
+        freqs, s_full = spectrum(cfg, full)
+        for i, ((aid, pol), (f, _, r, amp)) in enumerate(zip(meta, chans)):
             if pol != radar_pol:       # a radar measures its own polarization; the cross-polarized copy interferes
                 continue
-            rest = [c[2] for j, c in enumerate(chans) if j != i]
-            _, s_rest = spectrum(cfg, synthesize(cfg, rest, clutter, noise))
+            _, s_rest = spectrum(cfg, full - src[i])
             for n in used:
-                lo = n * f + beta * p.min_range_m
-                width = beta * (p.max_range_m - p.min_range_m)
-                win = window_mask(freqs, lo, width, fs)
+                ends = (s * (n * f + beta * p.min_range_m), s * (n * f + beta * p.max_range_m))
+                win = window_mask(freqs, min(ends), abs(ends[1] - ends[0]), fs)
                 k = np.flatnonzero(win)[np.argmax(s_full[win])]
-                expected = wrap(n * f + beta * r, fs)
+                expected = wrap(s * (n * f + beta * r), fs)
                 err_bins = abs(wrap(freqs[k] - expected, fs)) / bin_hz
                 assert err_bins <= 0.5, (aid, pol, radar_pol, n, freqs[k], expected)
                 own_peak = s_full[k]
@@ -128,3 +131,78 @@ def test_a_bad_plan_is_caught_by_the_scene_check():
         except AssertionError:
             failures += 1
     assert failures >= 6
+
+
+# --- the same property with the project's simulator (mifly.sim) -------------------------------------------------
+
+SIM_HARMONICS = 15     # the simulated square wave keeps harmonics far beyond the planner's max_harmonic
+
+
+def sim_sources(iq_sign):
+    """Per-source IF from mifly.sim's geometric synthesis: RX1, one chirp, each anchor in its own direction."""
+    from mifly.sim import Scatterer, modulation_waveform, sample_times_s, synthesize_if
+
+    def sources(cfg, chans, clutter, rng):
+        one = cfg.with_(chirps_per_frame=1)
+        t_fast, t_abs = sample_times_s(one, float(rng.uniform(0.0, 1e-3)))
+        n = one.samples_per_chirp
+        tx = np.zeros((1, n, 3))
+        rx = np.zeros((2, 1, n, 3))
+        rx[0, ..., 0], rx[1, ..., 0] = -one.rx_spacing_m / 2, one.rx_spacing_m / 2
+
+        def at_range(r):
+            az, el = rng.uniform(-0.35, 0.35, size=2)
+            return max(r, 1e-3) * np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+
+        out = []
+        for f_mod, duty, r, amp in chans:
+            m = modulation_waveform(t_abs - r / SPEED_OF_LIGHT_M_S, f_mod, duty, rng.uniform() / f_mod,
+                                    SIM_HARMONICS)
+            gain = amp * np.exp(2j * np.pi * rng.uniform()) * m
+            out.append(synthesize_if(one, t_fast, tx, rx, [Scatterer(at_range(r), gain)], iq_sign=iq_sign)[0, 0])
+        for r, amp in clutter:
+            gain = amp * np.exp(2j * np.pi * rng.uniform())
+            out.append(synthesize_if(one, t_fast, tx, rx, [Scatterer(at_range(r), gain)], iq_sign=iq_sign)[0, 0])
+        return out
+
+    return sources
+
+
+def roll_coupling(rng):
+    """(co, cross) two-way amplitudes for a radar rolled by up to ±40° about the line of sight, 20 dB isolation."""
+    from mifly.sim.link import polarization_coupling
+
+    psi = rng.uniform(-np.radians(40), np.radians(40))
+    los = np.array([0.0, 1.0, 0.0])
+    e_radar = np.array([np.cos(psi), 0.0, np.sin(psi)])
+    co = float(polarization_coupling(los, e_radar, np.array([1.0, 0.0, 0.0]), 20.0))
+    cross = float(polarization_coupling(los, e_radar, np.array([0.0, 0.0, 1.0]), 20.0))
+    return co, cross
+
+
+@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.filter_too_much])
+@given(n_anchors=st.integers(1, 3),
+       max_range_m=st.floats(1.0, 10.0),
+       samples=st.sampled_from([64, 128, 256]),
+       grid_hz=st.sampled_from([None, 1000.0, 2000.0]),
+       iq_sign=st.sampled_from([1, -1]),
+       seed=st.integers(0, 2**31 - 1))
+def test_every_plan_works_in_the_mifly_simulator(n_anchors, max_range_m, samples, grid_hz, iq_sign, seed):
+    cfg = ChirpConfig(samples_per_chirp=samples)
+    try:
+        p = plan(n_anchors, max_range_m, radar=cfg, grid_hz=grid_hz, iq_sign=iq_sign, suggest=False)
+    except PlanError:
+        assume(False)
+    run_scene(p, np.random.default_rng(seed), sources=sim_sources(iq_sign), cross_pol=roll_coupling)
+
+
+def test_simulator_scene_check_can_fail():
+    # a plan made for iq_sign = +1 meets a radar that delivers the conjugate: every tone leaves its window
+    p = plan(1, 5.0)
+    failures = 0
+    for seed in range(4):
+        try:
+            run_scene(p, np.random.default_rng(seed), sources=sim_sources(-1), cross_pol=roll_coupling)
+        except AssertionError:
+            failures += 1
+    assert failures == 4
