@@ -10,6 +10,7 @@ import dataclasses
 import enum
 import errno
 import json
+import logging
 import math
 import os
 import signal
@@ -89,24 +90,28 @@ def device_errors(port: str):
     except CliError:
         raise
     except hal.NotAPosition2Go as exc:
-        raise CliError(f"{port} is not a Position2Go ({_first_line(exc)}): check the port with "
+        raise CliError(f"{port} is not a Position2Go ({_first_line(exc, port)}): check the port with "
                        "`mifly radar list`", EXIT_NOT_P2G) from None
     except hal.ReadTimeout as exc:
-        raise CliError(f"{port} did not answer in time ({_first_line(exc)}): is it a Position2Go? "
+        raise CliError(f"{port} did not answer in time ({_first_line(exc, port)}): is it a Position2Go? "
                        "Re-plug it (a confused board ignores input for 10 s)", EXIT_NOT_P2G) from None
     except hal.DeviceGone as exc:
-        raise CliError(f"lost {port} ({_first_line(exc)}): check the cable and `mifly radar list`",
+        raise CliError(f"lost {port} ({_first_line(exc, port)}): check the cable and `mifly radar list`",
                        EXIT_LOST) from None
     except (hal.DeviceStatusError, hal.ProtocolError, hal.VerificationError) as exc:
-        raise CliError(f"unexpected firmware answer from {port}: {_first_line(exc)} "
+        raise CliError(f"unexpected firmware answer from {port}: {_first_line(exc, port)} "
                        "(expected Position2Go firmware 1.x; see hw_docs/radar-setup.md)", EXIT_FIRMWARE) from None
     except (serial.SerialException, OSError) as exc:
         raise _port_error(port, exc) from None
 
 
-def _first_line(exc: BaseException) -> str:
+def _first_line(exc: BaseException, port: str | None = None) -> str:
     text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+    text = text.splitlines()[0] if text else type(exc).__name__
+    if port:  # the driver prefixes its messages with the port, which the CLI line already names
+        for prefix in (f"{port} does not answer like a Position2Go: ", f"{port}: "):
+            text = text.replace(prefix, "")
+    return text
 
 
 def _port_error(port: str, exc: BaseException) -> CliError:
@@ -172,13 +177,29 @@ def _validate_port(port: str) -> str:
 
 
 # --- the group ------------------------------------------------------------------------------------------------------
+def configure_logging(verbose: int) -> None:
+    """Driver events (resyncs, reconnects) go to stderr only when asked: errors already end as one line."""
+    logger = logging.getLogger("radar_hal")
+    for h in list(logger.handlers):
+        if getattr(h, "_mifly_cli", False):
+            logger.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr) if verbose else logging.NullHandler()
+    handler._mifly_cli = True
+    handler.setFormatter(logging.Formatter("mifly: %(levelname)s %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING)
+    logger.propagate = False
+
+
 @click.group()
-def radar():
+@click.option("-v", "--verbose", count=True, help="Log driver events (resyncs, reconnects) on stderr; -vv: debug.")
+def radar(verbose):
     """Position2Go radars: list, info, capture, emulate, replay, usb-reset.
 
     Exit codes: 3 no such port/board, 4 busy or no permission, 5 not a Position2Go, 6 unexpected firmware answer,
     7 board lost, 8 USB reset impossible, 9 unreadable recording.
     """
+    configure_logging(verbose)
 
 
 @radar.command("list")
@@ -213,10 +234,12 @@ def list_cmd(as_json, vid, pid):
 @click.option("--json", "as_json", is_flag=True, help="Print the configuration as one JSON object on stdout.")
 @click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
               help="Read timeout per request.")
-def info_cmd(port, as_json, timeout_s):
+@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
+              help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
+def info_cmd(port, as_json, timeout_s, deaf_timeout_s):
     """Firmware, device info, frame format, FMCW, ADC and timing of the board on PORT."""
     with device_errors(port):
-        p = _open_radar(port, timeout_s)
+        p = _open_radar(port, timeout_s, deaf_timeout_s)
         try:
             cfg = read_device_config(p)
         finally:
@@ -238,7 +261,7 @@ class _Progress:
     """A live progress line on stderr: rewritten in place on a terminal, one line per second otherwise."""
 
     def __init__(self, seconds: float, *, stream=None, clock=time.monotonic):
-        self.stream = stream or click.get_text_stream("stderr")
+        self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.seconds, self.clock = seconds, clock
         self.t0 = clock()
@@ -278,7 +301,9 @@ class _Progress:
 @click.option("--name", default="H", show_default=True, help="Radar name in the recording (H or V on the drone).")
 @click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
               help="Read timeout per request.")
-def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s):
+@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
+              help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
+def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s, deaf_timeout_s):
     """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr."""
     from radar_hal.recording import RecordingWriter, record
 
@@ -286,7 +311,7 @@ def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout
         raise click.BadParameter(f"{output} is a directory", param_hint="-o")
     interrupted = threading.Event()
     with device_errors(port):
-        p = _open_radar(port, timeout_s)
+        p = _open_radar(port, timeout_s, deaf_timeout_s)
         try:
             cfg = read_device_config(p)
             interval_s = frame_interval_ms / 1000.0 if frame_interval_ms else cfg["min_frame_interval_s"]

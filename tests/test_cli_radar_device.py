@@ -1,0 +1,218 @@
+"""`mifly radar info/capture/emulate` against emulated boards on pseudo-terminals, and their failure modes."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import serial
+
+from mifly.cli import radar as cli_radar
+from radar_hal.driver import Position2Go
+from radar_hal.emulator import Position2GoEmulator
+from radar_hal.pty_server import PtyServer
+from radar_hal.recording import RecordingReader, RecordingWriter, record
+
+from test_cli_radar import assert_one_line_error, run
+
+FAST = ["--timeout-s", "0.3", "--deaf-timeout-s", "0.2"]
+
+
+@pytest.fixture
+def board():
+    with PtyServer(Position2GoEmulator(seed=1)) as server:
+        yield server
+
+
+def test_info_json_and_text(board, capsys):
+    code, out, err = run(["radar", "info", board.device_path, "--json"], capsys)
+    assert code == 0, err
+    cfg = json.loads(out)
+    assert cfg["port"] == board.device_path
+    assert cfg["firmware_info"]["description"].startswith("Position2Go")
+    assert cfg["frame_format"]["chirps_per_frame"] == 16 and cfg["endpoints"]["RBAS"] == 1
+    assert cfg["min_frame_interval_s"] == pytest.approx(0.011) and cfg["chirp_duration_s"] == pytest.approx(300e-6)
+    code, out, err = run(["radar", "info", board.device_path], capsys)
+    assert code == 0 and "firmware: major=1, minor=1" in out and "min frame interval s: 0.011" in out
+
+
+def test_capture_json_summary_and_recording(board, tmp_path, capsys):
+    path = tmp_path / "cap.mcap"
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(path), "--seconds", "0.4", "--json",
+                          "--frame-interval-ms", "20", "--name", "V"], capsys)
+    assert code == 0, err
+    summary = json.loads(out)  # stdout holds exactly this object
+    assert set(summary) == {"frames", "dropped", "seconds", "file"}
+    assert summary["file"] == str(path) and 0.4 <= summary["seconds"] < 2.0
+    assert 5 <= summary["frames"] <= 40
+    assert "capturing:" in err  # the progress line went to stderr
+    r = RecordingReader(path)
+    assert set(r.radars) == {"V"} and r.radars["V"]["frame_interval_s"] == pytest.approx(0.02)
+    assert r.radars["V"]["firmware_info"]["major"] == 1
+    frames = list(r.frames())
+    assert len(frames) == summary["frames"]
+    assert all(f.frame.codes.shape == (16, 2, 2, 64) for f in frames)
+    s = r.summary()
+    assert s.complete and s.end["frames"]["V"] == summary["frames"]
+    assert s.end["stats"]["V"]["dropped"] == summary["dropped"]
+
+
+def test_capture_text_summary(board, tmp_path, capsys):
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(tmp_path / "c.mcap"), "--seconds",
+                          "0.2"], capsys)
+    assert code == 0 and out.startswith("captured ") and "dropped" in out
+
+
+def test_capture_interval_below_minimum_is_refused(board, tmp_path, capsys):
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(tmp_path / "c.mcap"), "--seconds", "1",
+                          "--frame-interval-ms", "5"], capsys)
+    assert_one_line_error(code, out, err, "below the board's minimum 11 ms", 2)
+
+
+def test_recording_replays_exactly_what_the_driver_delivered(board, tmp_path):
+    live = []
+
+    class Tap:
+        """Wraps the driver so the test sees every StreamedFrame handed to the writer."""
+
+        def __init__(self, drv):
+            self.drv = drv
+
+        def start(self, callback, frame_interval_s=None):
+            self.drv.start(lambda sf: (live.append(sf), callback(sf)), frame_interval_s=frame_interval_s)
+
+        def __getattr__(self, name):
+            return getattr(self.drv, name)
+
+    path = tmp_path / "live.mcap"
+    with Position2Go(board.device_path) as p:
+        with RecordingWriter(path, radars={"H": {}}) as w:
+            result = record(w, {"H": Tap(p)}, seconds=0.3, frame_interval_s=0.015)
+    assert result.frames["H"] == len(live) > 5
+    replay = list(RecordingReader(path).frames())
+    assert len(replay) == len(live)
+    for sf, rf in zip(live, replay):
+        assert rf.payload == sf.payload and rf.arrival_s == sf.arrival_s
+        assert rf.frame.frame_number == sf.frame.frame_number and rf.frame.timestamp_s == sf.frame.timestamp_s
+        assert rf.frame.rx_mask == sf.frame.rx_mask
+        assert rf.frame.codes.dtype == sf.frame.codes.dtype and np.array_equal(rf.frame.codes, sf.frame.codes)
+
+
+# --- failures: one line, nonzero, no traceback ------------------------------------------------------------------------
+@pytest.mark.parametrize("cmd", [["info"], ["capture", "-o", "OUT", "--seconds", "1"]])
+def test_no_such_port(tmp_path, capsys, cmd):
+    argv = ["radar", cmd[0], str(tmp_path / "ttyNOPE"), *[str(tmp_path / "o.mcap") if c == "OUT" else c
+                                                          for c in cmd[1:]]]
+    assert_one_line_error(*run(argv, capsys), "no such port", cli_radar.EXIT_NO_PORT)
+
+
+def test_port_busy(board, capsys):
+    holder = serial.Serial(board.device_path, exclusive=True)
+    try:
+        assert_one_line_error(*run(["radar", "info", board.device_path], capsys), "busy", cli_radar.EXIT_BUSY)
+    finally:
+        holder.close()
+
+
+class PtyPeer:
+    """A pseudo-terminal whose far end is a tiny fake device: ``respond(bytes) -> bytes`` (None = silent)."""
+
+    def __init__(self, tmp_path, respond):
+        self.master, self.slave = os.openpty()
+        import tty
+        tty.setraw(self.slave)
+        self.path = str(tmp_path / "ttyFAKE")
+        os.symlink(os.ttyname(self.slave), self.path)
+        self.respond = respond
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.loop, daemon=True)
+        self.thread.start()
+
+    def loop(self):
+        import select
+        while not self.stop.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.05)
+            if r:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    return
+                reply = self.respond(data) if self.respond else None
+                if reply:
+                    os.write(self.master, reply)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(timeout=5)
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.mark.parametrize("respond, name", [
+    (None, "silent"),
+    (lambda data: data, "echo"),                                  # answers every request with the request itself
+    (lambda data: b"OK\r\nAT+CGMI\r\n" * 3, "modem"),              # a serial device speaking another protocol
+])
+def test_not_a_position2go(tmp_path, capsys, respond, name):
+    peer = PtyPeer(tmp_path, respond)
+    try:
+        code, out, err = run(["radar", "info", peer.path, *FAST], capsys)
+    finally:
+        peer.close()
+    assert_one_line_error(code, out, err, "not a Position2Go", cli_radar.EXIT_NOT_P2G)
+
+
+def test_unexpected_firmware_answer(tmp_path, capsys):
+    emu = Position2GoEmulator(seed=2)
+    rbas = emu.handlers["RBAS"]
+    emu.handlers["RBAS"] = lambda ep, p: 0xFFFF if p[:1] == b"\x22" else rbas(ep, p)  # rejects get-device-info
+    with PtyServer(emu) as server:
+        code, out, err = run(["radar", "info", server.device_path, *FAST], capsys)
+    assert_one_line_error(code, out, err, "unexpected firmware answer", cli_radar.EXIT_FIRMWARE)
+    assert "0xFFFF" in err
+
+
+def test_unwritable_output_is_one_line(board, tmp_path, capsys):
+    argv = ["radar", "capture", board.device_path, "-o", str(tmp_path / "no" / "dir" / "c.mcap"), "--seconds", "1"]
+    assert_one_line_error(*run(argv, capsys), "cannot write", 1)
+
+
+# --- emulate (a real subprocess: signals, stdout lines) ---------------------------------------------------------------
+def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
+    cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", "2",
+           "--seed", "3"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        paths = []
+        got = threading.Event()
+
+        def read():
+            for line in proc.stdout:
+                paths.append(line.strip())
+                if len(paths) == 2:
+                    break
+            got.set()
+        threading.Thread(target=read, daemon=True).start()
+        assert got.wait(timeout=30) and len(paths) == 2, proc.stderr.read() if proc.poll() is not None else paths
+        frames = {}
+        for name, path in zip("HV", paths):
+            with Position2Go(path, timeout_s=2.0) as p:
+                it = p.stream()
+                frames[name] = [next(it) for _ in range(3)]
+                it.close()
+        # H and V come from the simulator's two radars: same shape, different content
+        assert frames["H"][0].frame.codes.shape == frames["V"][0].frame.codes.shape == (16, 2, 2, 64)
+        assert not np.array_equal(frames["H"][0].frame.codes, frames["V"][0].frame.codes)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert not any(os.path.exists(p) for p in paths)
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
