@@ -172,6 +172,8 @@ def test_device_status_errors_carry_code_and_meaning():
         with pytest.raises(E.UnsupportedFrameIntervalError):
             p.set_automatic_trigger(0.001)
         assert p.get_frame(wait=False) is not None  # manual mode: one acquisition
+        with pytest.raises(E.InvalidPayloadError):  # quirk 3: exact lengths
+            p.request("RBAS", b"\x40\x00")
 
 
 def test_configure_verification_error_on_readback_mismatch():
@@ -338,3 +340,22 @@ def test_configure_during_a_stream_restarts_the_trigger():
         assert next(it).frame.num_samples == 32
         it.close()
         assert not srv.emulator.triggered
+
+
+def test_quirk7_frame_with_wrong_length_is_counted_and_skipped():
+    class ShortFrames(Position2GoEmulator):
+        def _emit(self, tag_or_ep, payload):
+            if payload[0] == 0x00 and len(payload) > 18 and self.frames_sent % 3 == 1:
+                payload = payload[:-1]  # length no longer matches the header
+            super()._emit(tag_or_ep, payload)
+
+    from radar_hal.pty_server import PtyServer
+    with PtyServer(ShortFrames(deaf_timeout_s=0.2)) as srv, Position2Go(srv.device_path, timeout_s=0.5) as p:
+        p.configure(FAST)
+        frames = []
+        for f in p.stream():
+            frames.append(f)
+            if len(frames) == 20:
+                break
+        assert p.stats.bad_messages >= 9 and p.stats.resyncs == 0
+        assert all(len(f.payload) == 18 + 2 * 2 * 32 * 3 // 2 for f in frames)

@@ -11,7 +11,7 @@ from radar_hal.protocol import (AdcCalibration, AdcConfig, AlgoCalibration, Band
                                 DeviceInfo, DopplerConfig, DriverVersion, DspSettings, EndpointInfo, EndpointList,
                                 FftInfo, FirmwareInfo, FlagState, FmcwConfig, FrameFormat, MinFrameInterval,
                                 PayloadMessage, PgaLevel, RangeThreshold, Rbas, Rcal, Rind, Rp2g, StatusMessage,
-                                StreamDecoder, Target, TargetList, Temperature, TxPower, decode_frame_message,
+                                StreamDecoder, Target, TargetList, Temperature, TxPower, decode_frame_iq, decode_frame_message,
                                 decode_message, encode_frame_message, encode_payload_message, encode_status_message,
                                 pack_12bit, unpack_12bit)
 from radar_hal.protocol.packing import pack_bits, unpack_bits
@@ -338,3 +338,12 @@ def test_same_code_means_different_things_at_protocol_and_radar_level():
     assert E.status_error(1, 2).meaning.startswith("busy")
     with pytest.raises(ValueError):
         E.status_error(1, 0)
+
+
+def test_frame_iq_cube():
+    codes = np.random.default_rng(5).integers(0, 4096, (3, 2, 2, 32), dtype=np.uint16)
+    hdr, cube = decode_frame_iq(encode_frame_message(9, codes))
+    assert cube.shape == (2, 3, 32) and cube.dtype == np.complex128
+    assert cube[1, 2, 5] == complex(codes[2, 1, 0, 5], codes[2, 1, 1, 5])
+    with pytest.raises(E.MalformedReply):
+        decode_frame_iq(encode_frame_message(9, codes[:, :, :1], data_format=0))

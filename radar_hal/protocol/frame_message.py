@@ -89,6 +89,16 @@ def decode_frame_message(payload: bytes) -> tuple[FrameHeader, np.ndarray]:
     return hdr, codes
 
 
+def decode_frame_iq(payload: bytes) -> tuple[FrameHeader, np.ndarray]:
+    """Decode a complex-data frame payload → (header, complex128 cube ``(rx, chirps, samples)`` = I + jQ in ADC
+    codes, DC not removed). MalformedReply for real-only data (data_format 0)."""
+    hdr, codes = decode_frame_message(payload)
+    if hdr.signal_parts != 2:
+        raise MalformedReply("frame message: real-only data has no I/Q cube")
+    c = codes.astype(np.float64)
+    return hdr, np.ascontiguousarray((c[:, :, 0, :] + 1j * c[:, :, 1, :]).transpose(1, 0, 2))
+
+
 def encode_frame_message(frame_number: int, codes, *, rx_mask: int = 3, adc_resolution: int = 12,
                          data_format: int = DATA_FORMAT_IQ_BLOCKS) -> bytes:
     """Frame payload for ``codes`` uint ``(chirps, rx, parts, samples)`` (parts 2, or 1 for real data)."""
