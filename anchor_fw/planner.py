@@ -697,7 +697,8 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
             clean-half sideband n = −1, away from the clutter).
         if_lowpass_hz: None = every harmonic aliases into the band (default; the IF anti-alias corner is not
             known); a value = harmonics whose band lies wholly above it are treated as filtered out.
-        iq_sign: +1 or −1, the I/Q sign convention (hw_docs/frames.md §6).
+        iq_sign: +1 or −1, the I/Q sign convention (hw_docs/frames.md §6). It mirrors every position (clutter
+            included), so it changes where components are drawn, never which frequencies are valid.
         suggest: compute what would work when refusing (slower).
 
     Among all valid channel sets on the first grid that has one, the plan maximizes the smallest clearance and
