@@ -58,20 +58,12 @@ def radar_from_device(port: str) -> ChirpConfig:
         from radar_hal.driver import Position2Go
     except ImportError as exc:
         raise CliError(f"cannot read the radar at {port}: the radar driver is unavailable ({exc})", EXIT_RADAR)
-    dev = None
     try:
-        dev = Position2Go(port)
-        cfg = dev.chirp_config()
+        with Position2Go(port) as dev:
+            cfg = dev.chirp_config()
     except Exception as exc:  # any device/link failure becomes one line for the user
         raise CliError(f"cannot read the chirp configuration from {port}: {CliError.describe(exc)}; "
                        f"check the port or give the radar options instead", EXIT_RADAR) from None
-    finally:
-        close = getattr(dev, "close", None)
-        if callable(close):
-            try:
-                close()
-            except Exception:  # closing a dead link must not hide the real outcome
-                pass
     if not isinstance(cfg, ChirpConfig):
         raise CliError(f"the radar at {port} returned no chirp configuration", EXIT_RADAR)
     return cfg
