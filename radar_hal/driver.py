@@ -278,23 +278,24 @@ class Position2Go:
         with self._lock:
             attempt = 0
             while True:
-                try:
-                    self._ensure_open()
-                    ep = self._ep(tag)
-                    return self._transact_once(ep, payload, silence_s=silence_s or self.timeout_s,
-                                               expect_code=expect_code, what=what)
-                except ProtocolStatusError as exc:
-                    if exc.code not in DEAFENING_PROTOCOL_CODES and exc.code != 0x0001:
-                        raise
-                    if attempt >= self.retries:
-                        raise
-                    attempt += 1
-                    self._recover(exc, deaf=exc.code in DEAFENING_PROTOCOL_CODES)
-                except (ProtocolError, ReadTimeout) as exc:
-                    if attempt >= self.retries:
-                        raise
-                    attempt += 1
-                    self._recover(exc)
+                try:  # DeviceGone may come from the exchange or from the recovery after it
+                    try:
+                        self._ensure_open()
+                        ep = self._ep(tag)
+                        return self._transact_once(ep, payload, silence_s=silence_s or self.timeout_s,
+                                                   expect_code=expect_code, what=what)
+                    except ProtocolStatusError as exc:
+                        if exc.code not in DEAFENING_PROTOCOL_CODES and exc.code != 0x0001:
+                            raise
+                        if attempt >= self.retries:
+                            raise
+                        attempt += 1
+                        self._recover(exc, deaf=exc.code in DEAFENING_PROTOCOL_CODES)
+                    except (ProtocolError, ReadTimeout) as exc:
+                        if attempt >= self.retries:
+                            raise
+                        attempt += 1
+                        self._recover(exc)
                 except DeviceGone as exc:
                     if not self.reconnect_enabled or self._ser is None and not self._endpoints:
                         self._close_port()
@@ -347,6 +348,7 @@ class Position2Go:
                 lst = self._query_endpoints_once()
             fw_replies = self._transact_once(0, Ep0.query_firmware_info(), silence_s=self.timeout_s,
                                              expect_code=1, what="query firmware info")
+            firmware = FirmwareInfo.decode(next(m.payload for m, _ in fw_replies if m.code == 1))
         except (ProtocolError, ReadTimeout, DeviceStatusError) as exc:
             raise NotAPosition2Go(f"{self.port} does not answer like a Position2Go: {exc}") from exc
         numbers = lst.numbers()
@@ -357,7 +359,7 @@ class Position2Go:
             raise NotAPosition2Go(f"{self.port}: no radar base endpoint among {[e.tag for e in lst.endpoints]}")
         self._endpoint_list, self._endpoints = lst, numbers
         self._dec.max_endpoint = len(lst.endpoints)
-        self._firmware = FirmwareInfo.decode(next(m.payload for m, _ in fw_replies if m.code == 1))
+        self._firmware = firmware
         self.log.info("%s: Position2Go firmware %s, endpoints %s", self.port, self._firmware.version, numbers)
 
     def _reconnect(self, reason: BaseException) -> None:
@@ -589,6 +591,8 @@ class Position2Go:
             msg, arrival = next((m, t) for m, t in replies if m.endpoint == ep and m.code == 0x00)
             try:
                 hdr, codes = decode_frame_message(msg.payload)
+                if hdr.signal_parts != 2:
+                    raise MalformedReply(f"frame message: data_format {hdr.data_format} has no I/Q pairs")
             except MalformedReply as exc:
                 self._bad(exc)
                 return self.get_frame(wait=wait) if wait else None
@@ -648,6 +652,8 @@ class Position2Go:
                 self.log.error("%s: streaming stopped: %s", self.port, exc)
             finally:
                 it.close()
+                if self._thread is threading.current_thread():
+                    self._thread = None
 
         self._thread = threading.Thread(target=run, name=f"p2g-stream-{self.port}", daemon=True)
         self._thread.start()
@@ -658,6 +664,8 @@ class Position2Go:
         if t is None:
             return
         self._stop_evt.set()
+        if t is threading.current_thread():  # called from the callback: the loop ends after it returns
+            return
         t.join()
         self._thread = None
 

@@ -359,3 +359,24 @@ def test_quirk7_frame_with_wrong_length_is_counted_and_skipped():
                 break
         assert p.stats.bad_messages >= 9 and p.stats.resyncs == 0
         assert all(len(f.payload) == 18 + 2 * 2 * 32 * 3 // 2 for f in frames)
+
+
+def test_stop_from_the_callback_and_restart():
+    with rig() as (srv, p, src, _):
+        p.configure(FAST)
+        seen, ended = [], threading.Event()
+
+        def cb(f):
+            seen.append(f)
+            if len(seen) == 5:
+                p.stop()
+                ended.set()
+
+        p.start(cb)
+        assert ended.wait(10)
+        p.stop()  # joins if still running; no deadlock from the callback's own stop()
+        assert len(seen) == 5 and p.stream_error is None
+        again = threading.Event()
+        p.start(lambda f: again.set())
+        assert again.wait(10)
+        p.stop()
