@@ -58,6 +58,4 @@ def test_provisioned_frequencies_are_what_the_localizer_finds(tmp_path, capsys):
     stale = Localizer({"H": scenario.radar, "V": scenario.radar}, f_mod_hz={"H": 50e3, "V": 80e3},
                       calibration=scenario.true_calibration)
     for radar in ("H", "V"):
-        obs = stale.observe(radar, frames[radar])
-        assert isinstance(obs, NoFix) or abs(obs.f_mod_measured_hz - {"H": 50e3, "V": 80e3}[radar]) > 1e3 \
-            or abs(obs.range_m - truth_m) > 0.3
+        assert isinstance(stale.observe(radar, frames[radar]), NoFix)

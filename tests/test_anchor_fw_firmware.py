@@ -92,6 +92,12 @@ def board(tmp_path):
     return Board(tmp_path / "flash")
 
 
+def test_emulator_pin_map_matches_the_firmware(board):
+    from anchor_fw.emulator import AMP_EN_GPIO, CHANNEL_GPIOS
+    assert board.fw["port"].CHANNEL_PINS == {ch.lower(): pins for ch, pins in CHANNEL_GPIOS.items()}
+    assert board.fw["port"].AMP_EN_PIN == AMP_EN_GPIO
+
+
 def test_first_boot_is_safe_default_outputs_off(board):
     assert board.boot_lines[0].startswith("READY proto=1 ")
     assert "source=default" in board.boot_lines[0] and "outputs=off" in board.boot_lines[0]
