@@ -67,13 +67,32 @@ def _weights(kappa: np.ndarray, n_samples: int) -> np.ndarray:
     return np.stack([E, E * g, E * (g * g)], axis=-1)
 
 
-def _newton_step(D: np.ndarray, max_step_bins: float) -> np.ndarray:
-    """One Newton step on ``P = Σ_q |X_q|²`` from derivatives ``D (..., Q, 3)``; returns ``(...)`` bins."""
+def _newton_step(D: np.ndarray, max_step_bins: float, C: np.ndarray | None = None,
+                 n_samples: int | None = None) -> np.ndarray:
+    """One Newton step maximising ``J = Σ_q |X_q|² / ‖P⊥ e‖²`` from DTFT derivatives ``D (..., Q, 3)``.
+
+    Without ``C`` the denominator is the constant N (plain periodogram ML). With the trend projection ``P⊥``
+    (data and tone both orthogonal to slow trends), ``C (..., T, 3)`` holds ``Tᵀe`` and its derivatives and the
+    denominator is ``N − ‖Tᵀ e‖²``; the step is Newton on ``log J``. Returns ``(...)`` bins.
+    """
     X0, X1, X2 = D[..., 0], D[..., 1], D[..., 2]
-    d1 = 2.0 * np.real(X1 * np.conj(X0)).sum(-1)
-    d2 = 2.0 * np.real(X2 * np.conj(X0) + X1 * np.conj(X1)).sum(-1)
-    concave = d2 < 0
-    step = np.where(concave, -d1 / np.where(concave, d2, -1.0), np.sign(d1) * 0.05)
+    P0 = np.real(X0 * np.conj(X0)).sum(-1)
+    P1 = 2.0 * np.real(X1 * np.conj(X0)).sum(-1)
+    P2 = 2.0 * np.real(X2 * np.conj(X0) + X1 * np.conj(X1)).sum(-1)
+    P0 = np.maximum(P0, 1e-300)
+    g1 = P1 / P0
+    g2 = P2 / P0 - g1 * g1
+    if C is not None and C.shape[-2]:
+        c0, c1, c2 = C[..., 0], C[..., 1], C[..., 2]
+        D0 = n_samples - np.real(c0 * np.conj(c0)).sum(-1)
+        D1 = -2.0 * np.real(c1 * np.conj(c0)).sum(-1)
+        D2 = -2.0 * np.real(c2 * np.conj(c0) + c1 * np.conj(c1)).sum(-1)
+        D0 = np.maximum(D0, 1e-9 * n_samples)
+        h1 = D1 / D0
+        g1 = g1 - h1
+        g2 = g2 - (D2 / D0 - h1 * h1)
+    concave = g2 < 0
+    step = np.where(concave, -g1 / np.where(concave, g2, -1.0), np.sign(g1) * 0.05)
     return np.clip(step, -max_step_bins, max_step_bins)
 
 
@@ -106,29 +125,39 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
 
 
 def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
-                  max_step_bins: float = 0.3, groups: int | None = None) -> np.ndarray:
+                  max_step_bins: float = 0.3, groups: int | None = None,
+                  trend: np.ndarray | None = None) -> np.ndarray:
     """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
 
-    ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' columns at their fitted frequencies, ``amp (B, C, Q)``,
-    ``kappa (B, C)``. Returns ``(B, C)`` (or ``(B, C, groups)``).
+    ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' (trend-projected) columns at their fitted frequencies,
+    ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
+    (None: no projection). Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
+    Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
     N = resid.shape[-1]
     k = np.asarray(kappa, dtype=float)
     if groups is not None:
         k = np.repeat(k[..., None], groups, axis=-1)
     colsT = np.swapaxes(cols, 1, 2)[:, :, None, :]  # (B, C, 1, N)
-    r = resid[:, None, :, :]  # (B, 1, Q, N)
+    B, Q = resid.shape[0], resid.shape[1]
+    Cn = cols.shape[2]
     a = amp[..., None]  # (B, C, Q, 1)
     if groups is not None:
-        B, Q = resid.shape[0], resid.shape[1]
         if Q % groups:
             raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
-        r = resid.reshape(B, 1, groups, Q // groups, N)
-        a = amp.reshape(amp.shape[0], amp.shape[1], groups, Q // groups, 1)
+        a = amp.reshape(B, Cn, groups, Q // groups, 1)
         colsT = colsT[:, :, None]  # (B, C, 1, 1, N)
+        r = resid.reshape(B, 1, groups, Q // groups, N)
     for _ in range(steps):
         W = _weights(k, N)  # (B, C[, G], N, 3)
-        k = k + _newton_step(r @ W + a * (colsT @ W), max_step_bins)
+        if groups is None:
+            # one batched GEMM (B, Q, N) @ (B, N, 3C) instead of a broadcast over the tones
+            Wm = np.moveaxis(W, 2, 1).reshape(B, N, Cn * 3)
+            Dr = np.moveaxis((resid @ Wm).reshape(B, Q, Cn, 3), 2, 1)
+        else:
+            Dr = r @ W
+        Cw = None if Tt is None else Tt @ W
+        k = k + _newton_step(Dr + a * (colsT @ W), max_step_bins, Cw, N)
     return k
 
 
@@ -146,11 +175,16 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     """Hann-windowed, ``pad``-times zero-padded power spectrum summed over blocks.
 
     ``x (..., Q, N)`` → ``(..., N·pad)`` in FFT order; index ``i`` is ``kappa = i / pad`` (wrapped). The Hann
-    window's fast sidelobe decay keeps strong near-DC clutter from masking or pulling the detection.
+    window's fast sidelobe decay keeps strong near-DC clutter from masking or pulling the detection. Computed in
+    single precision: it only locates peaks, every estimate is refined on the exact double-precision data.
     """
+    import scipy.fft
+
     N = x.shape[-1]
-    F = np.fft.fft(x * np.hanning(N), n=N * pad, axis=-1)
-    return (F.real ** 2 + F.imag ** 2).sum(axis=-2)
+    F = scipy.fft.fft((x * np.hanning(N)).astype(np.complex64), n=N * pad, axis=-1)
+    P = F.real * F.real
+    P += F.imag * F.imag
+    return P.sum(axis=-2, dtype=np.float64)
 
 
 def gaussian_peak_offset(left, centre, right) -> np.ndarray:
@@ -283,14 +317,14 @@ def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
 
 
 def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
-                       n_rx: int, tol_bins: float, pad: int = 4, max_interferers: int = 12,
-                       interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 3,
+                       n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
+                       interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 6,
                        newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
-                       interferer_rounds: int = 3) -> SidebandPair:
+                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
 
     Steps: (1) detection on the Hann spectrum summed over all blocks, jointly over both sidebands with the
-    nominal modulation frequency (``J(kb) = S(kb − km) + S(kb + km)``, kb in the beat window); (2) each sideband's
+    nominal modulation frequency (``J(kb) = min(S(kb − km), S(kb + km))``, kb in the beat window); (2) each sideband's
     own peak within ``tol_bins`` of its predicted place, Gaussian-interpolated; (3) the strongest other peaks
     (clutter, leakage, harmonics, cross-pol tones) more than ``interferer_min_db`` above the noise floor (per
     block, and significant at the 10⁻³ level for the Q-block average) and more than ``exclusion_bins`` from both
@@ -319,7 +353,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
     i_lo = np.mod(np.rint((kb_grid - kappa_mod) * pad).astype(int), L)
     i_up = np.mod(np.rint((kb_grid + kappa_mod) * pad).astype(int), L)
-    J = S[:, i_lo] + S[:, i_up]
+    # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
+    J = np.minimum(S[:, i_lo], S[:, i_up])
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
 
     # (2) each sideband's own peak near its predicted place
@@ -353,36 +388,52 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_int = np.zeros((B, K))
 
     T = trend.shape[1]
-    C = 2 + K + T
+    C = 2 + K
     eye = np.eye(C) * (1e-9 * N)
-    trend_cols = np.broadcast_to(trend.astype(complex), (B, N, T))
+    trend_c = trend.astype(complex)
 
     def fit(kappa_all):
+        # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
+        # Frisch–Waugh theorem the same as fitting the trend columns alongside)
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
-        A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,.)
-        A = np.concatenate([A, trend_cols], axis=2)
+        A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
+        if T:
+            A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = AH @ A + eye
-        amp = np.linalg.solve(G, AH @ np.swapaxes(x, 1, 2))  # (B, C, Q)
+        amp = np.linalg.solve(G, AH @ np.swapaxes(x_detr, 1, 2))  # (B, C, Q)
         model = A @ amp  # (B, N, Q)
-        return A, amp, x - np.swapaxes(model, 1, 2)
+        return A, amp, x_detr - np.swapaxes(model, 1, 2)
 
     def relax_pass(kappa, kappa_int):
+        nonlocal resid
         A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
-        kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps)
+        kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+        # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
+        kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
         if K:
             # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
             # leaves a residual whose rectangular sidelobes would bias the sidebands
-            ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps)
+            ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps, trend=trend)
+            # an interferer that wanders off its detection or into the trend zone is collinear with other
+            # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
+            drift = np.abs(ki - kappa_detected) > 0.75
+            into_trend = (T > 0) & (_circ_dist(ki, 0.0, N) < 0.5)
+            valid[:] = valid & ~(drift | into_trend)
             kappa_int = np.where(valid, ki, kappa_int)
         return kappa, kappa_int
 
     kappa = kappa0.copy()
     resid = x_detr
+    kappa_detected = np.zeros((B, K))
     for r in range(rounds):
         Sr = S if r == 0 else hann_power_spectrum(resid, pad)
         is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
         ok = is_max & far_sb & (Sr > threshold)
+        if T:
+            # detrending leaves ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the
+            # residual of the joint model (trend columns included), where they are gone
+            ok &= _circ_dist(grid_k, 0.0, N)[None, :] > (trend_zone_bins if r == 0 else 0.75)
         for j in range(r * per_round):
             ok &= ~valid[:, j:j + 1] | (_circ_dist(grid_k[None, :], kappa_int[:, j:j + 1], N) > 0.75)
         score = np.where(ok, Sr, -1.0)
@@ -390,16 +441,15 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         sl = slice(r * per_round, (r + 1) * per_round)
         valid[:, sl] = np.take_along_axis(score, top, axis=-1) > 0
         kappa_int[:, sl] = _interp_peak(Sr, top, pad)
+        kappa_detected[:, sl] = kappa_int[:, sl]
         kappa, kappa_int = relax_pass(kappa, kappa_int)
         if not valid[:, sl].any():
             break  # nothing left above the threshold anywhere in the batch
-        if r < rounds - 1:
-            resid = fit(np.concatenate([kappa, kappa_int], axis=1))[2]
-            resid = resid - (resid @ trend) @ trend.T
+        # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
     for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
         kappa, kappa_int = relax_pass(kappa, kappa_int)
     A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
-    kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx)
+    kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     noise = noise_per_bin(resid)  # per bin, per block
     a_sb = amp[:, :2, :]  # (B, 2, Q)

@@ -1,0 +1,148 @@
+"""DSP estimators against the Cramér–Rao bound, clutter, cross-pol tones, and the paper's SNR (own tone generator)."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mifly import dsp
+
+N = 64
+NC = dsp.centred_index(N)
+
+
+def sideband_blocks(rng, trials, eta_db, chirps, kappa_mod=12.0, dphi=0.6, clutter=(), cross=None):
+    """Two first-order sidebands at kb ∓ km with a random per-chirp modulation phase, 2 RX, unit noise.
+
+    Returns x (B, 2·M, N), true kb (B,), dphi. ``clutter``: [(kappa, eta_db)], static, random phase per RX.
+    ``cross``: (kappa_mod_other, rel_db) — the other channel's sidebands.
+    """
+    eta = 10 ** (eta_db / 10)
+    kb = rng.uniform(0.5, 6.5, trials) + rng.uniform(0, 1, trials) * 0.37  # fractional bins
+    psi = rng.uniform(0, 2 * np.pi, (trials, 1, chirps, 1))
+    rx_phase = np.array([0.0, -dphi])[None, :, None, None]
+    a = np.sqrt(eta / N)
+    x = np.zeros((trials, 2, chirps, N), complex)
+    for km, rel in [(kappa_mod, 0.0)] + ([cross] if cross else []):
+        for sign in (-1.0, 1.0):
+            k = (kb + sign * km)[:, None, None, None]
+            x += a * 10 ** (rel / 20) * np.exp(1j * (2 * np.pi * k * NC / N + sign * psi + rx_phase))
+    for kc, db in clutter:
+        ph = rng.uniform(0, 2 * np.pi, (trials, 2, 1, 1))
+        x += np.sqrt(10 ** (db / 10) / N) * np.exp(1j * (2 * np.pi * kc * NC / N + ph))
+    x += (rng.standard_normal(x.shape) + 1j * rng.standard_normal(x.shape)) / np.sqrt(2)
+    return dsp.prepare_cube(x).reshape(trials, 2 * chirps, N), kb
+
+
+def estimate(x, **kw):
+    return dsp.find_sideband_pair(x, 12.0, 0.2, 8.0, n_rx=2, tol_bins=0.3, **kw)
+
+
+@pytest.mark.parametrize("eta_db", [15.0, 20.0, 30.0])
+def test_range_and_angle_rmse_within_1_25_crb(eta_db):
+    rng = np.random.default_rng(int(eta_db))
+    chirps, trials = 2, 300
+    x, kb = sideband_blocks(rng, trials, eta_db, chirps)
+    sp = estimate(x)
+    eta = 10 ** (eta_db / 10)
+    # range ∝ mean of the two sidebands; each has the frequency CRB at η·(2 RX)·M
+    crb_kb = dsp.frequency_crb_bins2(eta * 2 * chirps, N) / 2
+    rmse_kb = np.sqrt(np.mean((sp.kappa.mean(axis=1) - kb) ** 2))
+    assert rmse_kb <= 1.25 * np.sqrt(crb_kb)
+    # phase difference: var ≥ 1/η per (sideband, chirp) pair
+    dphi = dsp.phase_difference(sp.amplitude[:, :, 0, :], sp.amplitude[:, :, 1, :], axis=(1, 2))
+    rmse_dphi = np.sqrt(np.mean((dphi - 0.6) ** 2))
+    assert rmse_dphi <= 1.25 * np.sqrt(1.0 / (eta * 2 * chirps))
+    # and the estimator is not trivially "too good" (the bound is a bound)
+    assert rmse_kb >= 0.8 * np.sqrt(crb_kb)
+
+
+def test_combining_chirps_gains_sqrt_m_over_one_chirp():
+    rng = np.random.default_rng(7)
+    err = {}
+    for chirps in (1, 16):
+        x, kb = sideband_blocks(rng, 200, 15.0, chirps)
+        err[chirps] = np.sqrt(np.mean((estimate(x).kappa.mean(axis=1) - kb) ** 2))
+    assert 3.0 <= err[1] / err[16] <= 5.5  # √16 = 4
+
+
+def test_clutter_and_leakage_do_not_bias_the_sidebands():
+    rng = np.random.default_rng(11)
+    # TX leakage 60 dB, three room reflectors 35–45 dB above the noise (per chirp and RX)
+    clutter = [(0.04, 60.0), (1.37, 45.0), (3.71, 40.0), (5.23, 35.0)]
+    x, kb = sideband_blocks(rng, 150, 20.0, 8, clutter=clutter)
+    crb = np.sqrt(dsp.frequency_crb_bins2(100 * 16, N) / 2)
+    robust = np.sqrt(np.mean((estimate(x).kappa.mean(axis=1) - kb) ** 2))
+    naive = np.sqrt(np.mean((estimate(x, max_interferers=0, trend_order=-1).kappa.mean(axis=1) - kb) ** 2))
+    assert robust <= 1.5 * crb
+    assert naive >= 5 * robust  # the subtraction is what makes the difference
+
+
+def test_cross_pol_sidebands_at_the_other_frequency_are_not_picked():
+    rng = np.random.default_rng(12)
+    km_other = 19.8  # 66 kHz next to 40 kHz at the default bin width
+    for rel_db in (-20.0, 0.0, 6.0):  # even a cross-pol tone stronger than the anchor
+        x, kb = sideband_blocks(rng, 60, 20.0, 4, cross=(km_other, rel_db))
+        sp = estimate(x)
+        assert np.all(np.abs(sp.kappa[:, 0] - (kb - 12.0)) < 0.1)  # σ ≈ 0.014 bins; a wrong pick is ≥ 7 bins off
+        assert np.all(np.abs(sp.kappa[:, 1] - (kb + 12.0)) < 0.1)
+
+
+def test_modulation_frequency_offset_is_measured_and_range_unaffected():
+    rng = np.random.default_rng(13)
+    x, kb = sideband_blocks(rng, 50, 30.0, 4, kappa_mod=12.09)  # anchor clock 0.75 % fast
+    sp = estimate(x)
+    sigma = np.sqrt(dsp.frequency_crb_bins2(1000 * 8, N) / 2)  # of the half-difference, as of the mean
+    assert np.all(np.abs(0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) - 12.09) < 5 * sigma)
+    assert np.sqrt(np.mean((sp.kappa.mean(axis=1) - kb) ** 2)) < 1.25 * sigma
+
+
+def test_post_fft_snr_estimate_is_unbiased_in_db():
+    rng = np.random.default_rng(14)
+    for eta_db in (12.0, 25.0):
+        x, _ = sideband_blocks(rng, 80, eta_db, 4)
+        assert abs(10 * np.log10(np.median(estimate(x).eta)) - eta_db) < 0.5
+
+
+def test_doppler_from_the_sideband_product():
+    rng = np.random.default_rng(15)
+    M, T = 16, 500e-6
+    f_d = 161.0  # 1 m/s at 24.1 GHz
+    carrier = 2 * np.pi * f_d * T * np.arange(M)
+    psi = rng.uniform(0, 2 * np.pi, M)  # modulation phase, different every chirp
+    lower = np.exp(1j * (carrier - psi))[None, :] * np.ones((2, 1))
+    upper = np.exp(1j * (carrier + psi))[None, :] * np.ones((2, 1))
+    assert dsp.doppler_hz_from_sidebands(lower, upper, T) == pytest.approx(f_d, rel=1e-9)
+    assert np.isnan(dsp.doppler_hz_from_sidebands(lower[:, :1], upper[:, :1], T))
+
+
+def test_paper_snr_matches_hand_computation():
+    power = np.ones(64)
+    power[10] = 50.0
+    power[11] = 30.0  # inside the gap
+    # band [5, 15] → bins 5…15; gap 1.5 around 10.2 removes 9, 10, 11; denominator 8 bins of 1
+    snr = dsp.paper_snr_db(power, 100.0, 5.0, 15.0, 10.2, 1.5)
+    assert snr == pytest.approx(10 * np.log10(100.0 / 8.0))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-25.0, 25.0))
+def test_newton_reaches_the_exact_frequency_of_a_clean_tone(kappa):
+    x = np.exp(2j * np.pi * kappa * NC / N)[None, :]
+    start = kappa + 0.2
+    assert dsp.newton_refine(x, start, steps=5) == pytest.approx(kappa, abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-0.49, 0.49), st.floats(0.5, 3.0))
+def test_gaussian_interpolation_is_exact_on_a_gaussian(offset, width):
+    g = lambda i: np.exp(-((i - offset) ** 2) / (2 * width ** 2))
+    assert dsp.gaussian_peak_offset(g(-1), g(0), g(1)) == pytest.approx(offset, abs=1e-9)
+
+
+def test_baseline_peak_pick_on_the_grid():
+    rng = np.random.default_rng(16)
+    x, kb = sideband_blocks(rng, 100, 30.0, 1)
+    cube = x.reshape(100, 2, 1, N)
+    bp = dsp.baseline_peak(cube, 0.2 - 12.0, 8.0 - 12.0, pad=16)
+    assert np.all(np.abs(bp.kappa_rx[:, 0] - (kb - 12.0)) <= 1 / 32 + 0.05)
+    assert np.allclose(bp.kappa_rx * 16, np.rint(bp.kappa_rx * 16))  # grid values, no interpolation
+    assert np.all(np.abs(bp.delta_phi_rad - 0.6) < 0.2)
