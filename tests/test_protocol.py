@@ -172,9 +172,10 @@ def test_truncated_and_corrupted_messages(msg, data):
         dec.feed(broken + follow)
         out = _all(dec)
         assert all(isinstance(x, (PayloadMessage, StatusMessage, E.ProtocolError)) for x in out)
+    # the cut message itself is never delivered (bytes inside its payload may still form other messages)
     dec = StreamDecoder(max_payload=300)
     dec.feed(bytes(wire[:cut]))
-    assert [x for x in _all(dec) if not isinstance(x, E.ProtocolError)] == []
+    assert msg not in _all(dec)
 
 
 # --- packing ---------------------------------------------------------------------------------------------------
