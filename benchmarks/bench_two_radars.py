@@ -25,8 +25,11 @@ from radar_hal.driver import Position2Go
 from radar_hal.recording import RecordingReader, RecordingWriter, record
 
 
+PREFIX = []
+
+
 def start_emulators(count: int, frames: str, seed: int) -> tuple[subprocess.Popen, list[str]]:
-    cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", str(count), "--seed", str(seed),
+    cmd = PREFIX + [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", str(count), "--seed", str(seed),
            "--frames", frames]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     paths: list[str] = []
@@ -50,6 +53,37 @@ def start_emulators(count: int, frames: str, seed: int) -> tuple[subprocess.Pope
 
 def gaps_in(frame_numbers: list[int]) -> int:
     return sum(((b - a - 1) & 0xFFFF) for a, b in zip(frame_numbers, frame_numbers[1:]))
+
+
+PROBE = r"""
+import sys, time
+limit, end = float(sys.argv[1]), time.monotonic() + float(sys.argv[2])
+last = time.monotonic()
+while last < end:
+    time.sleep(0.001)
+    now = time.monotonic()
+    if now - last > limit:
+        print(f"{last!r} {now!r}", flush=True)
+    last = now
+"""
+
+
+def start_stall_probe(limit_s: float, seconds: float) -> subprocess.Popen:
+    """A separate process that only sleeps 1 ms at a time and reports every wake-up later than ``limit_s``:
+    the machine's own scheduling stalls (CPU steal, other load), which no host design can ride through when the
+    board keeps only its newest frame."""
+    return subprocess.Popen([sys.executable, "-c", PROBE, str(limit_s), str(seconds)], stdout=subprocess.PIPE,
+                            text=True)
+
+
+def gap_windows(frames) -> list[tuple[float, float, int]]:
+    """(arrival before, arrival after, frames lost) for every frame-number gap."""
+    out = []
+    for a, b in zip(frames, frames[1:]):
+        lost = (b[0] - a[0] - 1) & 0xFFFF
+        if lost:
+            out.append((a[1], b[1], lost))
+    return out
 
 
 def main(argv=None) -> int:
@@ -77,12 +111,17 @@ def main(argv=None) -> int:
         interval = {n: c["min_frame_interval_s"] for n, c in configs.items()}
         print(f"boards: {paths}; min frame interval: " + ", ".join(f"{n} {v * 1e3:.3f} ms" for n, v in interval.items()))
         print(f"streaming both at the minimum interval for {args.seconds:g} s into {out} ...", flush=True)
+        probe = start_stall_probe(min(interval.values()), args.seconds + 5)
+        load_before = os.getloadavg()
         writer = RecordingWriter(out, radars=configs,
                                  fsync_interval_s=None if args.fsync_interval_s < 0 else args.fsync_interval_s)
         t_cpu = time.process_time()
         result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval)
         cpu_s = time.process_time() - t_cpu
         writer.close(stats={n: s.__dict__ for n, s in result.stats.items()})
+        load_after = os.getloadavg()
+        probe.terminate()
+        stalls = [tuple(map(float, line.split())) for line in probe.communicate(timeout=10)[0].splitlines()]
     finally:
         for p in drivers.values():
             p.close()
@@ -95,15 +134,21 @@ def main(argv=None) -> int:
     t_read = time.perf_counter()
     reader = RecordingReader(out)
     numbers = {n: [] for n in drivers}
+    timeline = {n: [] for n in drivers}
     decoded = 0
     for f in reader.frames():
         numbers[f.radar].append(f.frame_number)
+        timeline[f.radar].append((f.frame_number, f.arrival_s))
         f.frame  # noqa: B018 - decodes the payload
         decoded += 1
     read_s = time.perf_counter() - t_read
     size = os.path.getsize(out)
 
-    report = {"seconds": round(result.seconds, 3), "cpu_s_host": round(cpu_s, 3), "file_bytes": size,
+    report = {"seconds": round(result.seconds, 3), "cpu_s_host": round(cpu_s, 3),
+              "load_avg_1min_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
+              "machine_stalls_over_interval": len(stalls),
+              "longest_machine_stall_ms": round(max((e - b for b, e in stalls), default=0.0) * 1e3, 1),
+              "file_bytes": size,
               "write_MB_per_s": round(size / result.seconds / 1e6, 3), "readback_s": round(read_s, 3),
               "decoded": decoded, "radars": {}}
     ok = True
@@ -111,13 +156,22 @@ def main(argv=None) -> int:
         expected = result.seconds / interval[n]
         s = result.stats[n]
         own_gaps = gaps_in(numbers[n])
+        windows = gap_windows(timeline[n])
+        explained = sum(lost for a, b, lost in windows if any(sb < b and se > a for sb, se in stalls))
         report["radars"][n] = {"frames": result.frames[n], "expected_frames": round(expected, 1),
                                "rate_hz": round(result.frames[n] / result.seconds, 2),
                                "nominal_rate_hz": round(1 / interval[n], 2), "dropped_driver": s.dropped,
-                               "dropped_readback": own_gaps, "resyncs": s.resyncs, "bad_messages": s.bad_messages}
+                               "dropped_readback": own_gaps,
+                               "dropped_during_machine_stalls": explained,
+                               "dropped_unexplained": own_gaps - explained,
+                               "resyncs": s.resyncs, "bad_messages": s.bad_messages}
         ok &= s.dropped == 0 and own_gaps == 0 and len(numbers[n]) == result.frames[n]
     print(json.dumps(report, indent=2))
-    print("PASS: 0 frames lost" if ok else "FAIL: frames lost")
+    if ok:
+        print("PASS: 0 frames lost")
+    else:
+        unexplained = sum(r["dropped_unexplained"] for r in report["radars"].values())
+        print(f"FAIL: frames lost ({unexplained} not during a machine stall longer than the frame interval)")
     if not args.keep:
         os.remove(out)
         os.rmdir(tmpdir)
