@@ -190,3 +190,11 @@ def test_jsonable_converts_reply_objects():
     assert out == {"inner": {"a": 1, "b": "01ff"}, "nt": {"x": 0.5, "y": [3]}, "e": "RED", "nan": None,
                    "arr": [0, 1, 2], "7": [True, None]}
     json.dumps(out, allow_nan=False)
+
+
+@pytest.mark.parametrize("exc", [serial.SerialException("Could not configure port: (25, 'Inappropriate ioctl for "
+                                                        "device')"),
+                                 serial.SerialException(errno.EISDIR, "could not open port /tmp: Is a directory")])
+def test_not_a_serial_port(exc):
+    err = raised(exc)
+    assert err.exit_code == cli_radar.EXIT_NOT_P2G and "not a serial port" in str(err)

@@ -126,6 +126,8 @@ def _port_error(port: str, exc: BaseException) -> CliError:
     if code in (errno.EACCES, errno.EPERM) or "permission denied" in low:
         return CliError(f"no permission to open {port}: install hw_docs/udev/90-position2go.rules or join the "
                         "dialout group (hw_docs/radar-setup.md)", EXIT_BUSY)
+    if code in (errno.ENOTTY, errno.EISDIR) or "inappropriate ioctl" in low or "is a directory" in low:
+        return CliError(f"{port} is not a serial port: pass a board's port (`mifly radar list`)", EXIT_NOT_P2G)
     if code in (errno.ENXIO, errno.ENODEV, errno.EIO):
         return CliError(f"{port} is gone or not working ({text}): re-plug the board", EXIT_LOST)
     return CliError(f"cannot use {port}: {text}", EXIT_NO_PORT)
