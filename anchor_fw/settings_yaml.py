@@ -38,6 +38,14 @@ def _flag(text: str | None) -> bool:
     return text == "1"
 
 
+def _number(text, kind=float):
+    """A STATUS field as a number, or None when the anchor sent something else (device text never raises)."""
+    try:
+        return kind(text)
+    except (TypeError, ValueError):
+        return None
+
+
 def dump_document(settings: AnchorSettings, status: dict[str, str], identity: dict[str, str], *, port: str,
                   tool: str, now: _dt.datetime | None = None) -> dict:
     """The YAML document (as plain data) for an anchor read through GET, STATUS and ID."""
@@ -46,18 +54,18 @@ def dump_document(settings: AnchorSettings, status: dict[str, str], identity: di
     for ch in CHANNELS:
         n = ch.lower()
         chans_status[ch] = {"running": _flag(status.get(f"{n}_running")),
-                            "achieved_hz": float(status.get(f"{n}_achieved_hz", 0) or 0),
-                            "achieved_duty": float(status.get(f"{n}_achieved_duty", 0) or 0),
+                            "achieved_hz": _number(status.get(f"{n}_achieved_hz")),
+                            "achieved_duty": _number(status.get(f"{n}_achieved_duty")),
                             "exact": _flag(status.get(f"{n}_exact"))}
     return {
-        "anchor_protocol_version": int(identity.get("proto", PROTO_VERSION)),
+        "anchor_protocol_version": _number(identity.get("proto", PROTO_VERSION), int),
         "source": {"port": port, "uid": identity.get("uid"),
                    "dumped_at": now.astimezone(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), "tool": tool},
         "settings": settings_to_data(settings),
         "status": {"firmware": identity.get("fw"), "config_source": status.get("source"),
-                   "outputs": status.get("outputs"), "sysclk_hz": int(status.get("sysclk_hz", 0) or 0),
+                   "outputs": status.get("outputs"), "sysclk_hz": _number(status.get("sysclk_hz"), int),
                    "saved": _flag(status.get("saved")), "active": _flag(status.get("active")),
-                   "uptime_ms": int(status.get("uptime_ms", 0) or 0), "channels": chans_status},
+                   "uptime_ms": _number(status.get("uptime_ms"), int), "channels": chans_status},
     }
 
 

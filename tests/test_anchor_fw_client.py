@@ -241,3 +241,11 @@ def test_yaml_syntax_error_is_one_line():
     with pytest.raises(ValueError, match="not valid YAML") as e:
         loads("settings: [unclosed")
     assert "\n" not in str(e.value)
+
+
+def test_garbled_status_text_never_raises_in_the_dump():
+    doc = dump_document(WANT, {"h_achieved_hz": "zz", "uptime_ms": "1e", "sysclk_hz": None}, {"proto": "?"},
+                        port="p", tool="t")
+    assert doc["status"]["channels"]["H"]["achieved_hz"] is None and doc["status"]["uptime_ms"] is None
+    assert doc["anchor_protocol_version"] is None
+    assert loads(dumps({**doc, "anchor_protocol_version": 1})) == WANT

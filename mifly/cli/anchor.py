@@ -49,9 +49,8 @@ def _usb_id(text: str) -> int:
 
 
 class _Options:
-    def __init__(self, timeout_s, retries, vid, pid, serial_factory=None, sleep_fn=None, monotonic_fn=None):
+    def __init__(self, timeout_s, retries, vid, pid):
         self.timeout_s, self.retries, self.vid, self.pid = timeout_s, retries, vid, pid
-        self.serial_factory, self.sleep_fn, self.monotonic_fn = serial_factory, sleep_fn, monotonic_fn
 
 
 class _OneLineErrors(click.Group):
@@ -80,10 +79,7 @@ def anchor(ctx, timeout_s, retries, vid, pid):
         raise click.BadParameter("must be > 0", param_hint="--timeout")
     if retries < 0:
         raise click.BadParameter("must be >= 0", param_hint="--retries")
-    existing = ctx.obj if isinstance(ctx.obj, _Options) else None
-    ctx.obj = _Options(timeout_s, retries, _usb_id(vid), _usb_id(pid),
-                       *(() if existing is None else (existing.serial_factory, existing.sleep_fn,
-                                                      existing.monotonic_fn)))
+    ctx.obj = _Options(timeout_s, retries, _usb_id(vid), _usb_id(pid))
 
 
 @contextmanager
@@ -93,9 +89,7 @@ def _connect(opts: _Options, port: str):
         device = resolve_port(port, vid=opts.vid, pid=opts.pid)
     except DiscoveryError as exc:
         raise CliError(str(exc), EXIT_PORT) from None
-    kwargs = {k: v for k, v in (("serial_factory", opts.serial_factory), ("sleep_fn", opts.sleep_fn),
-                                ("monotonic_fn", opts.monotonic_fn)) if v is not None}
-    client = AnchorClient(device, timeout_s=opts.timeout_s, retries=opts.retries, **kwargs)
+    client = AnchorClient(device, timeout_s=opts.timeout_s, retries=opts.retries)
     try:
         try:
             client.open()
@@ -138,6 +132,14 @@ def list_cmd(opts: _Options, as_json):
         click.echo(f"{a.device}\tserial={a.serial_number or '?'}\t{a.description or ''}")
 
 
+def _number(text) -> float:
+    """A reply field as a number; NaN when the anchor sent something else (device text never raises here)."""
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
 def _describe_channels(status: dict) -> list[str]:
     lines = []
     for ch in CHANNELS:
@@ -166,7 +168,7 @@ def info(opts: _Options, port, as_json):
     click.echo(f"anchor {ident.get('anchor_id')} uid={ident.get('uid')} firmware {ident.get('fw')} "
                f"protocol {ident.get('proto')} on {c.port}")
     click.echo(f"config source {status.get('source')}, outputs {status.get('outputs')}, sysclk "
-               f"{status.get('sysclk_hz')} Hz, uptime {int(status.get('uptime_ms', 0)) / 1000:.1f} s, "
+               f"{status.get('sysclk_hz')} Hz, uptime {_number(status.get('uptime_ms')) / 1000:.1f} s, "
                f"{'saved' if status.get('saved') == '1' else 'NOT saved'}, "
                f"{'active' if status.get('active') == '1' else 'NOT active'}")
     for line in _describe_channels(status):
