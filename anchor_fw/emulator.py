@@ -33,8 +33,6 @@ MICROPYTHON_MODULES = frozenset({
     "machine", "time", "os", "sys", "json", "gc", "micropython", "binascii", "struct", "select", "rp2", "math",
     "io", "errno", "array", "collections", "random", "re", "hashlib", "uctypes", "asyncio", "network",
 })
-#: The subset the emulator provides (the firmware currently needs no more).
-EMULATED_MODULES = ("machine", "time", "os", "sys", "json")
 #: GPIO pairs (HMC547 A, B) of each channel, as wired in hw_docs/anchor.md (must match firmware/port.py).
 CHANNEL_GPIOS = {"H": (2, 3), "V": (4, 5)}
 AMP_EN_GPIO = 6
@@ -175,6 +173,7 @@ class AnchorEmulator:
         self.boots = 0
         self.crash: str | None = None
         self.machine: FakeMachine | None = None
+        self._listening_machine: FakeMachine | None = None
         self._stdin = _ByteQueue()
         self._master: int | None = None
         self._slave: int | None = None
@@ -269,7 +268,7 @@ class AnchorEmulator:
     def _read_boot_aware(self, n: int) -> bytes:
         # The first read of a boot means the firmware finished booting and is listening.
         with self._booted:
-            if getattr(self, "_listening_machine", None) is not self.machine:
+            if self._listening_machine is not self.machine:
                 self._listening_machine = self.machine
                 self.boots += 1
                 self._booted.notify_all()

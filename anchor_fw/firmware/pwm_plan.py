@@ -38,12 +38,6 @@ def hz_to_mhz(f_hz):
     return int(f_hz * 1000 + (0.5 if f_hz >= 0 else -0.5))
 
 
-def _period_err(f_mhz, sysclk_hz, d16):
-    # |16*sysclk*1000 - f_mhz*d16| is the numerator of the frequency error
-    # (for fixed n) up to a common positive factor; used to rank candidates.
-    return abs(16000 * sysclk_hz - f_mhz * d16)
-
-
 def _best(f_mhz, sysclk_hz, allow_fractional):
     # Returns (div16, n) with n = top + 1 minimising |achieved - f|; ties go to the
     # smallest divider, which leaves the largest top and so the finest duty steps.
