@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
+    "bmm", "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
     "gamma_median_factor", "noise_floor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
     "frequency_crb_bins2", "SidebandPair", "find_sideband_pair", "BaselinePeak", "baseline_peak",
 ]
@@ -53,6 +53,15 @@ def dtft(x: np.ndarray, kappa) -> np.ndarray:
     """
     E = _steering(kappa, x.shape[-1])
     return np.einsum("...qn,...n->...q", x, E)
+
+
+def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched matrix product ``a @ b`` over leading axes (broadcasting), via ``einsum(optimize=True)``.
+
+    numpy's stacked ``matmul`` calls BLAS once per small matrix; with a threaded BLAS on a busy machine that is
+    100× slower than the arithmetic. The optimized einsum path batches the work instead.
+    """
+    return np.einsum("...ij,...jk->...ik", a, b, optimize=True)
 
 
 def _weights(kappa: np.ndarray, n_samples: int) -> np.ndarray:
@@ -120,7 +129,7 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
             raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
         x = x.reshape(x.shape[:-2] + (groups, Q // groups, x.shape[-1]))
     for _ in range(steps):
-        k = k + _newton_step(x @ _weights(k, x.shape[-1]), max_step_bins)
+        k = k + _newton_step(bmm(x, _weights(k, x.shape[-1])), max_step_bins)
     return k
 
 
@@ -133,31 +142,34 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
     ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
     (None: no projection). Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
+    # Small products go through einsum, not matmul: a batch of tiny GEMMs is dispatched to (threaded) BLAS one
+    # matrix at a time, which costs far more than the arithmetic on a loaded machine.
     Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
     N = resid.shape[-1]
-    k = np.asarray(kappa, dtype=float)
-    if groups is not None:
-        k = np.repeat(k[..., None], groups, axis=-1)
-    colsT = np.swapaxes(cols, 1, 2)[:, :, None, :]  # (B, C, 1, N)
     B, Q = resid.shape[0], resid.shape[1]
     Cn = cols.shape[2]
-    a = amp[..., None]  # (B, C, Q, 1)
-    if groups is not None:
+    k = np.asarray(kappa, dtype=float)
+    if groups is None:
+        a = amp[..., None]  # (B, C, Q, 1)
+    else:
         if Q % groups:
             raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
+        k = np.repeat(k[..., None], groups, axis=-1)
         a = amp.reshape(B, Cn, groups, Q // groups, 1)
-        colsT = colsT[:, :, None]  # (B, C, 1, 1, N)
-        r = resid.reshape(B, 1, groups, Q // groups, N)
+        r = resid.reshape(B, groups, Q // groups, N)
     for _ in range(steps):
         W = _weights(k, N)  # (B, C[, G], N, 3)
         if groups is None:
-            # one batched GEMM (B, Q, N) @ (B, N, 3C) instead of a broadcast over the tones
+            # one batched product (B, Q, N) @ (B, N, 3C) instead of a broadcast over the tones
             Wm = np.moveaxis(W, 2, 1).reshape(B, N, Cn * 3)
-            Dr = np.moveaxis((resid @ Wm).reshape(B, Q, Cn, 3), 2, 1)
+            Dr = np.moveaxis(bmm(resid, Wm).reshape(B, Q, Cn, 3), 2, 1)
+            own = np.einsum("bnc,bcnk->bck", cols, W)[:, :, None, :]
+            Cw = None if Tt is None else np.einsum("tn,bcnk->bctk", Tt, W)
         else:
-            Dr = r @ W
-        Cw = None if Tt is None else Tt @ W
-        k = k + _newton_step(Dr + a * (colsT @ W), max_step_bins, Cw, N)
+            Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
+            own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
+            Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
+        k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
     return k
 
 
@@ -346,7 +358,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     L = N * pad
     nc = centred_index(N)
     trend = polynomial_basis(N, trend_order)  # (N, T) orthonormal
-    x_detr = x - (x @ trend) @ trend.T
+    x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
     S = hann_power_spectrum(x_detr, pad)  # (B, L)
 
     # (1) joint detection over the beat window
@@ -398,11 +410,11 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
         A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
         if T:
-            A = A - trend_c @ (trend_c.T @ A)
+            A = A - np.einsum("nt,btc->bnc", trend_c, np.einsum("nt,bnc->btc", trend_c, A, optimize=True), optimize=True)
         AH = np.conj(np.swapaxes(A, 1, 2))
-        G = AH @ A + eye
-        amp = np.linalg.solve(G, AH @ np.swapaxes(x_detr, 1, 2))  # (B, C, Q)
-        model = A @ amp  # (B, N, Q)
+        G = bmm(AH, A) + eye
+        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
+        model = bmm(A, amp)  # (B, N, Q)
         return A, amp, x_detr - np.swapaxes(model, 1, 2)
 
     def relax_pass(kappa, kappa_int):

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mifly.dsp import bmm
+
 __all__ = [
     "mounting_axes", "direction_from_cosines", "solve_anchor_position", "paper_position", "paper_position_in_body",
     "paper_x_shrink_m", "pose_from_anchor",
@@ -78,11 +80,11 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)
         JW = J * w[:, :, None]
-        H = np.swapaxes(J, 1, 2) @ JW
+        H = bmm(np.swapaxes(J, 1, 2), JW)
         g = np.einsum("bki,bk->bi", JW, res)
         p = p - np.linalg.solve(H, g[..., None])[..., 0]
     J, _ = _residuals(p, r, s, b, arms)
-    H = np.swapaxes(J, 1, 2) @ (J * w[:, :, None])
+    H = bmm(np.swapaxes(J, 1, 2), J * w[:, :, None])
     cov = np.linalg.inv(H)
     sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * np.asarray(var_sin, float), axis=1))
     return p, cov, excess, sigma_excess
@@ -145,10 +147,10 @@ def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range
     J[:, 1] = np.stack([cp * ct, -r * sh * ct / cp, -r * cp * sv / ct], axis=-1)
     J[:, 2] = np.stack([sv, np.zeros_like(r), r], axis=-1)
     D = np.stack([var_r, vs[:, 0], vs[:, 1]], axis=-1)
-    cov_r = (J * D[:, None, :]) @ np.swapaxes(J, 1, 2)
+    cov_r = bmm(J * D[:, None, :], np.swapaxes(J, 1, 2))
     R_h = np.asarray(R_body_from_radar, dtype=float)[0]
     p = p_r @ R_h.T + np.asarray(lever_arm_m, dtype=float).mean(axis=0)
-    return p, R_h @ cov_r @ R_h.T
+    return p, bmm(bmm(R_h[None], cov_r), R_h.T[None])
 
 
 def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_m2: np.ndarray | None = None):
@@ -162,4 +164,4 @@ def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_
     position = -np.einsum("bij,bj->bi", R, p)
     if cov_body_m2 is None:
         return position, None
-    return position, R @ cov_body_m2 @ np.swapaxes(R, 1, 2)
+    return position, bmm(bmm(R, cov_body_m2), np.swapaxes(R, 1, 2))
