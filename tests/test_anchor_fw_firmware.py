@@ -109,21 +109,24 @@ def test_first_boot_is_safe_default_outputs_off(board):
     assert board.machine.pin_wave(6).level == 0          # amplifier supply off
 
 
-def test_set_applies_complementary_exact_pwm(board):
-    r = board.ask("req=7 SET h_f_hz=60000 v_f_hz=100000 h_enabled=1 v_enabled=1")
+@pytest.mark.parametrize("f_h, f_v", [(60000, 100000), (40000, 80000), (50000, 60000), (100000, 40000),
+                                      (80000, 50000)])
+def test_set_applies_complementary_exact_pwm(board, f_h, f_v):
+    r = board.ask(f"req=7 SET h_f_hz={f_h} v_f_hz={f_v} h_enabled=1 v_enabled=1")
     assert r["_kind"] == "OK" and r["req"] == "7" and r["active"] == "1" and r["saved"] == "0"
     assert r["h_exact"] == "1" and r["v_exact"] == "1" and r["outputs"] == "off"
     assert board.ask("ENABLE")["modulating"] == "h,v"
     sysclk = board.machine.freq()
     assert sysclk == int(r["sysclk_hz"])
-    for (a, b), f in (((2, 3), 60e3), ((4, 5), 100e3)):
+    for (a, b), f in (((2, 3), f_h), ((4, 5), f_v)):
         wave = board.machine.channel_wave(a, b)
-        assert wave["modulating"] and wave["complementary"] and wave["f_hz"] == f and wave["duty"] == 0.5
         s = board.machine.slices[a // 2]
+        assert wave["modulating"] and wave["complementary"] and wave["f_hz"] == f
+        assert abs(wave["duty"] - 0.5) <= 0.5 / (s.top + 1)      # an odd period cannot split exactly in half
         assert s.invert_b and not s.invert_a and s.div_frac == 0
     assert board.machine.pin_wave(6).level == 1
     st_ = board.ask("STATUS")
-    assert st_["h_running"] == "1" and st_["h_achieved_hz"] == "60000" and st_["v_achieved_hz"] == "100000"
+    assert st_["h_running"] == "1" and st_["h_achieved_hz"] == str(f_h) and st_["v_achieved_hz"] == str(f_v)
     assert st_["h_exact"] == "1" and st_["source"] == "default"
 
 
