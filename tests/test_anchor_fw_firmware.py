@@ -122,7 +122,7 @@ def test_set_applies_complementary_exact_pwm(board, f_h, f_v):
         wave = board.machine.channel_wave(a, b)
         s = board.machine.slices[a // 2]
         assert wave["modulating"] and wave["complementary"] and wave["f_hz"] == f
-        assert abs(wave["duty"] - 0.5) <= 0.5 / (s.top + 1)      # an odd period cannot split exactly in half
+        assert abs(wave["duty"] - 0.5) <= 0.5 / (s.top + 1) + 1e-12   # an odd period cannot split in half
         assert s.invert_b and not s.invert_a and s.div_frac == 0
     assert board.machine.pin_wave(6).level == 1
     st_ = board.ask("STATUS")
