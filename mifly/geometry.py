@@ -82,12 +82,19 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
         JW = J * w[:, :, None]
         H = bmm(np.swapaxes(J, 1, 2), JW)
         g = np.einsum("bki,bk->bi", JW, res)
-        p = p - np.linalg.solve(H, g[..., None])[..., 0]
+        p = p - np.linalg.solve(_damped(H), g[..., None])[..., 0]
     J, _ = _residuals(p, r, s, b, arms)
     H = bmm(np.swapaxes(J, 1, 2), J * w[:, :, None])
-    cov = np.linalg.inv(H)
+    cov = np.linalg.inv(_damped(H))
     sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * np.asarray(var_sin, float), axis=1))
     return p, cov, excess, sigma_excess
+
+
+def _damped(H: np.ndarray) -> np.ndarray:
+    """``H + 1e-12 · trace(H) · I``: keeps degenerate (grazing, inconsistent) geometries solvable; they are
+    rejected by the caller from ``excess``."""
+    tr = np.trace(H, axis1=-2, axis2=-1)
+    return H + (1e-12 * tr + 1e-300)[:, None, None] * np.eye(3)
 
 
 def _residuals(p, r, s, b, arms):

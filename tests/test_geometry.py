@@ -1,0 +1,125 @@
+"""Direction-cosine geometry, the paper's Eq. 3–5 and its difference, pose (Eq. 13–15), covariance."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mifly import geometry
+from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_x, rot_y, rot_z
+
+DEG = np.pi / 180
+R_DEF = np.stack([DEFAULT_MOUNTING[n][0] for n in ("H", "V")])
+ARMS0 = np.zeros((2, 3))
+
+
+def measure(p, R_mount, arms):
+    """Exact (r, s) of anchor positions p (B, 3) seen by both radars."""
+    r = np.empty((p.shape[0], 2))
+    s = np.empty((p.shape[0], 2))
+    for i in range(2):
+        d = p - arms[i]
+        r[:, i] = np.linalg.norm(d, axis=1)
+        s[:, i] = (d @ R_mount[i][:, 0]) / r[:, i]
+    return r, s
+
+
+angles = st.floats(-50 * DEG, 50 * DEG)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.3, 8.0), angles, angles)
+def test_eq3_5_versus_exact_direction_cosines(r, phi, theta):
+    sh, sv = np.sin(phi), np.sin(theta)
+    paper = geometry.paper_position(r, sh, sv)
+    u, excess = geometry.direction_from_cosines(R_DEF[0][:, 0], R_DEF[1][:, 0], np.array([sh]), np.array([sv]),
+                                                np.array([0.0, 1.0, 0.0]))
+    if sh ** 2 + sv ** 2 > 1:
+        assert excess[0] > 0
+        return
+    exact = r * u[0]
+    assert np.linalg.norm(paper) == pytest.approx(r, rel=1e-9)  # both forms keep the range
+    assert np.linalg.norm(exact) == pytest.approx(r, rel=1e-9)
+    assert paper[2] == pytest.approx(exact[2], abs=1e-12)  # z = r sin θ in both
+    assert exact[0] - paper[0] == pytest.approx(geometry.paper_x_shrink_m(r, phi, theta), abs=1e-9)
+    assert exact[0] == pytest.approx(r * sh, abs=1e-12)  # the array measures the direction cosine
+
+
+def test_eq3_5_difference_worked_numbers():
+    # r sin φ (1 − cos θ); hw_docs/localizer.md §5 (frames.md §5.1 quotes 1.3 mm / 3.2 cm for these cases)
+    assert geometry.paper_x_shrink_m(2.0, 20 * DEG, 5 * DEG) == pytest.approx(2.60e-3, abs=0.01e-3)
+    assert geometry.paper_x_shrink_m(2.0, 30 * DEG, 15 * DEG) == pytest.approx(3.41e-2, abs=0.01e-2)
+    assert geometry.paper_x_shrink_m(2.0, 30 * DEG, 0.0) == 0.0
+
+
+@st.composite
+def mountings(draw):
+    """Default mountings, each misaligned by up to 15° about random axes, lever arms up to 10 cm."""
+    Rs = []
+    for i in range(2):
+        a = [draw(st.floats(-15 * DEG, 15 * DEG)) for _ in range(3)]
+        Rs.append(rot_z(a[0]) @ rot_x(a[1]) @ rot_y(a[2]) @ R_DEF[i])
+    arms = np.array([[draw(st.floats(-0.1, 0.1)) for _ in range(3)] for _ in range(2)])
+    return np.stack(Rs), arms
+
+
+@settings(max_examples=60, deadline=None)
+@given(mountings(), st.floats(-0.7, 0.7), st.floats(0.8, 5.0), st.floats(-0.7, 0.7))
+def test_round_trip_with_random_mountings_and_lever_arms(mount, x, y, z):
+    R_mount, arms = mount
+    p = np.array([[x, y, z]])
+    r, s = measure(p, R_mount, arms)
+    var = np.full((1, 2), 1e-6)
+    p_hat, cov, excess, _ = geometry.solve_anchor_position(r, s, var, var, R_mount, arms)
+    assert np.allclose(p_hat, p, atol=1e-7)
+    assert np.all(np.linalg.eigvalsh(cov[0]) > 0)
+
+
+def test_default_mounting_gives_the_documented_unit_vector():
+    sh, sv = np.array([0.3]), np.array([-0.2])
+    u, excess = geometry.direction_from_cosines(R_DEF[0][:, 0], R_DEF[1][:, 0], sh, sv, np.array([0, 1.0, 0]))
+    assert np.allclose(u[0], [0.3, np.sqrt(1 - 0.09 - 0.04), -0.2])
+    assert excess[0] == pytest.approx(0.09 + 0.04 - 1)
+
+
+def test_inconsistent_cosines_are_flagged():
+    r = np.array([[2.0, 2.0]])
+    s = np.array([[0.8, 0.8]])  # 0.64 + 0.64 > 1: no real direction
+    _, _, excess, sigma = geometry.solve_anchor_position(r, s, np.full((1, 2), 1e-4), np.full((1, 2), 1e-4),
+                                                         R_DEF, ARMS0)
+    assert excess[0] == pytest.approx(0.28)
+    assert excess[0] > 10 * sigma[0]
+
+
+def test_pose_worked_example_and_yaw():
+    # frames.md §2: level, facing the anchor 2 m ahead → p_drone^a = (0, −2, 0)
+    pos, _ = geometry.pose_from_anchor(np.array([[0.0, 2.0, 0.0]]), np.eye(3)[None])
+    assert np.allclose(pos[0], [0, -2, 0])
+    # yawed +90° (nose left) the anchor dead ahead means the drone is at +x of the anchor
+    R = euler_to_matrix(0.0, 0.0, np.pi / 2)[None]
+    pos, _ = geometry.pose_from_anchor(np.array([[0.0, 2.0, 0.0]]), R)
+    assert np.allclose(pos[0], [2, 0, 0])
+
+
+def test_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(3)
+    p = np.array([0.4, 2.0, -0.3])
+    r0, s0 = measure(p[None], R_DEF, ARMS0)
+    var_r, var_s = np.array([[4e-4, 9e-4]]), np.array([[2e-4, 5e-4]])
+    n = 2000
+    r = r0 + rng.standard_normal((n, 2)) * np.sqrt(var_r)
+    s = s0 + rng.standard_normal((n, 2)) * np.sqrt(var_s)
+    p_hat, cov, _, _ = geometry.solve_anchor_position(r, s, np.repeat(var_r, n, 0), np.repeat(var_s, n, 0),
+                                                      R_DEF, ARMS0)
+    emp = np.cov(p_hat.T)
+    pred = cov.mean(axis=0)
+    assert np.allclose(np.diag(emp), np.diag(pred), rtol=0.15)
+
+
+def test_baseline_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    n = 2000
+    r = 2.0 + rng.standard_normal((n, 2)) * 0.02
+    s = np.array([0.3, -0.2]) + rng.standard_normal((n, 2)) * np.array([0.01, 0.02])
+    vr = np.full((n, 2), 4e-4)
+    vs = np.tile([1e-4, 4e-4], (n, 1))
+    p, cov = geometry.paper_position_in_body(r, s, vr, vs, R_DEF, ARMS0)
+    assert np.allclose(np.diag(np.cov(p.T)), np.diag(cov.mean(axis=0)), rtol=0.15)
