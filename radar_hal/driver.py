@@ -317,7 +317,26 @@ class Position2Go:
     def _query_endpoints_once(self) -> EndpointList:
         replies = self._transact_once(0, Ep0.query_endpoints(), silence_s=self.timeout_s, expect_code=0,
                                       what="query endpoints")
-        return EndpointList.decode(next(m.payload for m, _ in replies if m.endpoint == 0 and m.code == 0))
+        lst = EndpointList.decode(next(m.payload for m, _ in replies if m.endpoint == 0 and m.code == 0))
+        if self._endpoint_list is not None and lst != self._endpoint_list:
+            raise MalformedReply(f"endpoint list {[e.tag for e in lst.endpoints]} differs from the one discovered")
+        return lst
+
+    def _agreed(self, fetch, what: str, attempts: int = 4):
+        """Ask until two consecutive answers agree: there is no CRC, and what is learnt here is kept."""
+        prev = fetch()
+        for _ in range(attempts - 1):
+            cur = fetch()
+            if cur == prev:
+                return cur
+            self.log.warning("%s: %s answers disagree (corrupted bytes?); asking again", self.port, what)
+            prev = cur
+        raise MalformedReply(f"{what}: {attempts} answers without two consecutive equal ones")
+
+    def _firmware_info_once(self) -> FirmwareInfo:
+        replies = self._transact_once(0, Ep0.query_firmware_info(), silence_s=self.timeout_s, expect_code=1,
+                                      what="query firmware info")
+        return FirmwareInfo.decode(next(m.payload for m, _ in replies if m.endpoint == 0 and m.code == 1))
 
     def _recover(self, reason: BaseException, *, deaf: bool = False) -> None:
         self._stats["resyncs"] += 1
@@ -340,15 +359,14 @@ class Position2Go:
         self.log.info("%s: back in sync after the deaf period", self.port)
 
     def _handshake(self) -> None:
+        self._endpoint_list = None  # (re)learn it
         try:
             try:
-                lst = self._query_endpoints_once()
+                lst = self._agreed(self._query_endpoints_once, "endpoint list")
             except (ProtocolError, ReadTimeout, DeviceStatusError) as exc:
                 self._recover(exc)
-                lst = self._query_endpoints_once()
-            fw_replies = self._transact_once(0, Ep0.query_firmware_info(), silence_s=self.timeout_s,
-                                             expect_code=1, what="query firmware info")
-            firmware = FirmwareInfo.decode(next(m.payload for m, _ in fw_replies if m.code == 1))
+                lst = self._agreed(self._query_endpoints_once, "endpoint list")
+            firmware = self._agreed(self._firmware_info_once, "firmware info")
         except (ProtocolError, ReadTimeout, DeviceStatusError) as exc:
             raise NotAPosition2Go(f"{self.port} does not answer like a Position2Go: {exc}") from exc
         numbers = lst.numbers()
