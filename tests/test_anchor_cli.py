@@ -68,8 +68,8 @@ def test_set_save_reboot_read_back_verify(emu, capsys, tmp_path):
 
 def test_bad_value_gets_err_naming_the_field_and_nothing_changes(emu, capsys):
     assert run(capsys, "set", emu.device, "--h", "40000", "--v", "66000")[0] == 0
-    before = (emu.modulation(), AnchorClient(emu.device).open().get())
     with AnchorClient(emu.device) as c:
+        before = (emu.modulation(), c.get())
         for fields, name in (({"h_f_hz": "40000", "v_duty": "1.5"}, "v_duty"), ({"v_f_hz": "12.34567"}, "v_f_hz"),
                              ({"sysclk_hz": "124999000"}, "sysclk_hz"), ({"h_f_hz": "0x10"}, "h_f_hz")):
             with pytest.raises(AnchorReplyError) as e:
