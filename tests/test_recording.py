@@ -81,22 +81,29 @@ def test_cut_at_every_byte_keeps_every_complete_frame(tmp_path):
     sizes = write(path, frames)
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    previous = 0
-    for offset in range(0, len(data) + 1):
-        cut.write_bytes(data[:offset])
+    cut.write_bytes(data)
+    # every byte from the config messages to past the last frame; in the frame-free schema preamble and the
+    # summary every 7th byte. Cut from the end backwards with truncate(), as a crash leaves a prefix.
+    dense = set(range(max(0, sizes[0] - 600), sizes[-1] + 200))
+    offsets = sorted(dense | set(range(0, len(data), 7)) | {len(data)}, reverse=True)
+    recovered = {}
+    for offset in offsets:
+        os.truncate(cut, offset)
         r = rec.RecordingReader(cut)
         got = as_tuples(r)
         # a frame is usable once its chunk is complete, which is a little before its message index is written
         flushed = sum(1 for s in sizes if s <= offset)
         assert got == frames[:len(got)], offset
-        assert flushed <= len(got) <= flushed + 1 and len(got) >= previous, offset
-        previous = len(got)
+        assert flushed <= len(got) <= flushed + 1, offset
+        recovered[offset] = len(got)
         if offset >= sizes[0]:
             assert set(r.radars) == {"H", "V"}
-        s = r.summary()
-        assert s.complete == (offset == len(data))
-        assert s.truncated == (offset != len(data))
-    assert previous == len(frames)
+        if offset % 5 == 0 or offset == len(data):  # the summary pass re-reads the file: sample it
+            s = r.summary()
+            assert s.complete == (offset == len(data))
+            assert s.truncated == (offset != len(data))
+    counts = [recovered[o] for o in sorted(recovered)]
+    assert counts == sorted(counts) and counts[-1] == len(frames)  # a longer prefix never recovers fewer frames
 
 
 def test_unclosed_recording_keeps_all_frames(tmp_path):
@@ -227,3 +234,88 @@ def test_recorded_frame_decodes_with_the_codec(tmp_path):
     frame = f.frame
     assert frame.frame_number == 65536 + 65535 and frame.timestamp_s == 123.25 and frame.rx_mask == 3
     assert frame.codes.dtype == np.uint16 and np.array_equal(frame.codes, codes)
+
+
+# --- record(): driver threads → writer ---------------------------------------------------------------------------------
+class FakeDriver:
+    """Duck-typed Position2Go: start() spawns a thread delivering ``n`` frames, then optionally fails."""
+
+    def __init__(self, n, *, fail=None, tag=0):
+        import threading
+        from types import SimpleNamespace
+        self.n, self.fail, self.tag = n, fail, tag
+        self.stream_error = None
+        self.stats = SimpleNamespace(frames=0, dropped=0)
+        self._stop = threading.Event()
+        self._thread = None
+        self.frame_interval_s = "unset"
+        self.SimpleNamespace = SimpleNamespace
+
+    def start(self, callback, frame_interval_s=None):
+        import threading
+        self.frame_interval_s = frame_interval_s
+
+        def run():
+            for i in range(self.n):
+                if self._stop.is_set():
+                    return
+                sf = self.SimpleNamespace(payload=bytes([self.tag, i % 256]), arrival_s=float(i),
+                                          frame=self.SimpleNamespace(frame_number=i))
+                callback(sf)
+                self.stats.frames += 1
+            if self.fail is not None:
+                self.stream_error = self.fail
+            else:
+                self._stop.wait()
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
+def test_record_writes_every_delivered_frame_of_every_radar(tmp_path):
+    import threading
+    path = tmp_path / "r.mcap"
+    drivers = {"H": FakeDriver(50, tag=1), "V": FakeDriver(30, tag=2)}
+    stop = threading.Event()
+    seen = []
+
+    def progress(frames, stats):
+        seen.append(dict(frames))
+        if frames["H"] == 50 and frames["V"] == 30:
+            stop.set()  # everything delivered: end early instead of waiting for the deadline
+    with rec.RecordingWriter(path, radars={"H": {}, "V": {}}) as w:
+        result = rec.record(w, drivers, seconds=30, frame_interval_s={"H": 0.02, "V": None}, stop=stop,
+                            on_progress=progress, progress_period_s=0.0)
+    assert result.frames == {"H": 50, "V": 30} and result.interrupted and result.seconds < 30
+    assert drivers["H"].frame_interval_s == 0.02 and drivers["V"].frame_interval_s is None
+    r = rec.RecordingReader(path)
+    assert [f.payload for f in r.frames("V")] == [bytes([2, i]) for i in range(30)]
+    assert seen and seen[-1] == {"H": 50, "V": 30}
+
+
+def test_record_stops_at_deadline(tmp_path):
+    path = tmp_path / "r.mcap"
+    with rec.RecordingWriter(path, radars={"H": {}}) as w:
+        result = rec.record(w, {"H": FakeDriver(5)}, seconds=0.2)
+    assert result.frames == {"H": 5} and not result.interrupted and 0.2 <= result.seconds < 5
+
+
+def test_record_reraises_a_stream_failure_after_writing_queued_frames(tmp_path):
+    path = tmp_path / "r.mcap"
+    boom = ConnectionError("board unplugged")
+    with rec.RecordingWriter(path, radars={"H": {}, "V": {}}) as w:
+        with pytest.raises(ConnectionError, match="unplugged"):
+            rec.record(w, {"H": FakeDriver(7, fail=boom), "V": FakeDriver(3)}, seconds=30)
+    r = rec.RecordingReader(path)
+    assert len(list(r.frames("H"))) == 7 and len(list(r.frames("V"))) == 3
+
+
+def test_record_validates(tmp_path):
+    with rec.RecordingWriter(tmp_path / "r.mcap", radars={"H": {}}) as w:
+        with pytest.raises(ValueError, match="seconds"):
+            rec.record(w, {"H": FakeDriver(1)}, seconds=0)
+        with pytest.raises(ValueError, match="radars"):
+            rec.record(w, {}, seconds=1)
