@@ -123,14 +123,12 @@ def test_corrupted_emulator_replies_raise_only_radar_hal_errors_and_recover(seed
     emu = Position2GoEmulator(clock=clock, deaf_timeout_s=0.2, seed=seed % 1000)
     link = CorruptingLink(emu, clock, np.random.default_rng(seed), rate)
     p = driver(link, clock)
-    delivered = 0
     for _ in range(6):
         try:
             if not p.is_open:
                 p.open()
             p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
-            if p.get_frame(wait=True) is not None:
-                delivered += 1
+            p.get_frame(wait=True)
         except RadarHalError:
             pass
     # a clean line afterwards: the driver gets back in sync (it may first need to wait out the deaf state)
