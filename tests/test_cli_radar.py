@@ -198,3 +198,15 @@ def test_jsonable_converts_reply_objects():
 def test_not_a_serial_port(exc):
     err = raised(exc)
     assert err.exit_code == cli_radar.EXIT_NOT_P2G and "not a serial port" in str(err)
+
+
+def test_port_auto_and_serial_number_resolution(monkeypatch, capsys):
+    two = [BOARD, dataclasses.replace(BOARD, port="/dev/ttyACM1", serial_number="SN43")]
+    monkeypatch.setattr(discovery, "list_boards", lambda **kw: two)
+    assert cli_radar._validate_port("sn:SN43") == "/dev/ttyACM1"
+    assert cli_radar._validate_port("/dev/x") == "/dev/x"
+    assert_one_line_error(*run(["radar", "info", "auto"], capsys), "2 Position2Go boards", cli_radar.EXIT_NO_PORT)
+    assert_one_line_error(*run(["radar", "info", "sn:NOPE"], capsys), "serial number 'NOPE'", cli_radar.EXIT_NO_PORT)
+    monkeypatch.setattr(discovery, "list_boards", lambda **kw: [])
+    assert_one_line_error(*run(["radar", "capture", "auto", "-o", "x.mcap", "--seconds", "1"], capsys),
+                          "no Position2Go board found", cli_radar.EXIT_NO_PORT)

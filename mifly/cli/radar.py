@@ -173,9 +173,19 @@ def _format_value(v) -> str:
 
 
 def _validate_port(port: str) -> str:
+    """PORT as given, or resolved: ``auto`` = the only connected board, ``sn:<serial>`` = the board with it."""
     if not port or not port.strip():
         raise click.BadParameter("PORT must not be empty")
-    return port
+    if port != "auto" and not port.startswith("sn:"):
+        return port
+    from radar_hal import discovery
+
+    try:
+        if port == "auto":
+            return discovery.select_port(discovery.list_boards())
+        return discovery.select_port(discovery.list_boards(), serial_number=port[3:])
+    except discovery.DiscoveryError as exc:
+        raise CliError(str(exc), EXIT_NO_PORT) from None
 
 
 # --- the group ------------------------------------------------------------------------------------------------------
@@ -239,7 +249,10 @@ def list_cmd(as_json, vid, pid):
 @click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
 def info_cmd(port, as_json, timeout_s, deaf_timeout_s):
-    """Firmware, device info, frame format, FMCW, ADC and timing of the board on PORT."""
+    """Firmware, device info, frame format, FMCW, ADC and timing of the board on PORT.
+
+    PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
+    """
     with device_errors(port):
         p = _open_radar(port, timeout_s, deaf_timeout_s)
         try:
@@ -306,7 +319,10 @@ class _Progress:
 @click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
 def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s, deaf_timeout_s):
-    """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr."""
+    """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr.
+
+    PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
+    """
     from radar_hal.recording import RecordingWriter, record
 
     if os.path.isdir(output):
