@@ -199,8 +199,8 @@ def configure_logging(verbose: int) -> None:
     handler._mifly_cli = True
     handler.setFormatter(logging.Formatter("mifly: %(levelname)s %(name)s: %(message)s"))
     logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING)
-    logger.propagate = False
+    # quiet: NOTSET (inherit) plus a NullHandler, which keeps logging's last-resort stderr printer away
+    logger.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.NOTSET)
 
 
 @click.group()
