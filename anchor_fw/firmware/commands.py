@@ -22,7 +22,7 @@ class ProtoError(Exception):
     """A request the anchor refuses: code (protocol error code), field at fault, message."""
 
     def __init__(self, code, field=None, msg=""):
-        Exception.__init__(self, msg)
+        super().__init__(msg)
         self.code = code
         self.field = field
         self.msg = msg
