@@ -33,6 +33,8 @@ class Scene:
     cross_rel_db: float = -20.0
     clutter: list = field(default_factory=list)  # [(range_m, eta_db), ...]
     rx_range_offset_m: tuple = (0.0, 0.0)  # corrupt one RX (for the disagreement check)
+    rx_phase_extra: float = 0.0  # the board's RX phase offset δ: added to Δφ = arg(X1·conj X2)
+    range_extra_m: float = 0.0  # anchor internal delay / cables: added to the measured range
     iq_sign: int = 1
 
 
@@ -49,14 +51,15 @@ def anchor_if(cfg: ChirpConfig, sc: Scene, t0_s: float, rng: np.random.Generator
     out = np.zeros((2, M, N), complex)
     sig = NOISE_SIGMA
 
-    def echo(r_of_t, s, rx_extra=(0.0, 0.0)):
+    def echo(r_of_t, s, rx_extra=(0.0, 0.0), delta=0.0):
         e = np.empty((2, M, N), complex)
         for i in range(2):
             tau = (2.0 * (r_of_t + rx_extra[i]) - x_rx[i] * s) / C
-            e[i] = np.exp(2j * np.pi * (k * tau * t_fast[None, :] + f0 * tau - 0.5 * k * tau ** 2))
+            e[i] = np.exp(2j * np.pi * (k * tau * t_fast[None, :] + f0 * tau - 0.5 * k * tau ** 2)
+                          + 1j * delta * (0.5 if i == 0 else -0.5))
         return e
 
-    r_t = sc.range_m + sc.velocity_m_s * (T - t_mid)
+    r_t = sc.range_m + sc.range_extra_m + sc.velocity_m_s * (T - t_mid)
     if sc.anchor:
         a1 = sig * np.sqrt(10 ** (sc.eta_db / 10) / N)  # first-order sideband amplitude
         for f_m, rel_db in [(sc.f_mod_hz, 0.0)] + ([(sc.cross_f_mod_hz, sc.cross_rel_db)] if sc.cross_f_mod_hz else []):
@@ -67,7 +70,7 @@ def anchor_if(cfg: ChirpConfig, sc: Scene, t0_s: float, rng: np.random.Generator
             else:
                 m = 2.0 * np.cos(ph)  # exactly the two first-order sidebands
                 amp = a1
-            out += amp * 10 ** (rel_db / 20) * m * echo(r_t, sc.sin_angle, sc.rx_range_offset_m)
+            out += amp * 10 ** (rel_db / 20) * m * echo(r_t, sc.sin_angle, sc.rx_range_offset_m, sc.rx_phase_extra)
     for r_c, eta_c in sc.clutter:
         out += sig * np.sqrt(10 ** (eta_c / 10) / N) * echo(np.full_like(T, r_c), 0.1)
     out += sig / np.sqrt(2) * (rng.standard_normal(out.shape) + 1j * rng.standard_normal(out.shape))
