@@ -202,10 +202,14 @@ class Position2Go:
         self._stats["bad_messages"] += 1
         self.log.warning("%s: bad bytes from device: %s", self.port, exc)
 
-    def _next_message(self, silence_s: float) -> tuple[PayloadMessage | StatusMessage, float]:
-        """Next message and its arrival time; ReadTimeout after ``silence_s`` without a complete message."""
+    def _next_message(self, silence_s: float, deadline: float = math.inf) -> tuple[PayloadMessage | StatusMessage,
+                                                                                   float]:
+        """Next message and its arrival time; ReadTimeout after ``silence_s`` without a complete message, or at
+        ``deadline`` (clock time) even if bytes keep coming."""
         last = self._clock()
         while True:
+            if self._clock() > deadline:
+                raise ReadTimeout(f"{self.port}: reply still incomplete at its deadline", self._dec.pending())
             try:
                 msg = self._dec.pop()
             except ProtocolError as exc:
@@ -246,9 +250,11 @@ class Position2Go:
                        what: str = "") -> list[tuple[PayloadMessage, float]]:
         """Send one request; collect payload messages (from any endpoint) until its status. No recovery."""
         self._write(encode_payload_message(ep, payload))
+        # bytes arriving without end (a babbling line) must not keep a request alive forever
+        deadline = self._clock() + 2 * silence_s + self.timeout_s
         replies: list[tuple[PayloadMessage, float]] = []
         while True:
-            msg, t = self._next_message(silence_s)
+            msg, t = self._next_message(silence_s, deadline)
             if isinstance(msg, PayloadMessage):
                 self._on_payload(msg)
                 replies.append((msg, t))

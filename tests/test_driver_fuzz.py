@@ -138,3 +138,31 @@ def test_corrupted_emulator_replies_raise_only_radar_hal_errors_and_recover(seed
     p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
     f = p.get_frame(wait=True)
     assert f is not None and f.frame.codes.shape == (1, 2, 2, 32)
+
+
+class BabblingDevice(RandomDevice):
+    """Sends an endless stream: valid payload messages that are never followed by a status, or plain noise."""
+
+    def __init__(self, clock, unit: bytes):
+        super().__init__(b"", clock, 4096)
+        self.unit = unit
+
+    @property
+    def in_waiting(self):
+        return len(self.unit)
+
+    def read(self, n):
+        self.clock.t += 1e-3
+        return self.unit
+
+
+def test_babbling_device_cannot_keep_a_request_alive():
+    from radar_hal.protocol import encode_payload_message
+    for unit in (encode_payload_message(1, b"\x31\x00\x10\x00\x00\x00"), b"\x00\x11\x22\x33" * 8):
+        clock = FakeClock()
+        p = driver(BabblingDevice(clock, unit), clock)
+        try:
+            p.open()
+        except RadarHalError:
+            pass
+        assert clock.t - 1000.0 < 60
