@@ -198,7 +198,8 @@ SET_FIELDS = ("anchor_id", "sysclk_hz", "h_f_hz", "h_duty", "h_enabled",
 
 
 def _no_args(args):
-    for key in args:
+    # sorted: dict order differs between MicroPython and CPython, the reply must not
+    for key in sorted(args):
         raise ProtoError("unknown_field", key, "this command takes no arguments")
 
 
@@ -227,7 +228,7 @@ def cmd_get(app, args):
 def cmd_set(app, args):
     if not args or (len(args) == 1 and "apply" in args):
         raise ProtoError("bad_syntax", None, "SET needs at least one of " + ",".join(SET_FIELDS[:-1]))
-    for key in args:
+    for key in sorted(args):
         if key not in SET_FIELDS:
             raise ProtoError("unknown_field", key, "SET takes " + ",".join(SET_FIELDS))
     cand = config_store.copy_config(app.pending)
