@@ -253,6 +253,8 @@ class AnchorClient:
     """
 
     POLL_S = 0.01
+    #: minimum deadline of SET/APPLY/SAVE: the board may recompute its clock plan and write flash (≈ 1 s worst case)
+    SLOW_TIMEOUT_S = 5.0
 
     def __init__(self, port: str, *, baudrate: int = 115200, timeout_s: float = 1.0, retries: int = 2,
                  serial_factory: Callable | None = None, sleep_fn: Callable[[float], None] = time.sleep,
@@ -312,7 +314,7 @@ class AnchorClient:
         except (serial.SerialException, OSError) as exc:
             raise AnchorError(f"write to {self.port} failed: {exc}") from None
 
-    def _read_line(self, deadline: float) -> str:
+    def _read_line(self, deadline: float, wait_s: float) -> str:
         while True:
             nl = self._buf.find(b"\n")
             if nl >= 0:
@@ -320,7 +322,7 @@ class AnchorClient:
                 del self._buf[: nl + 1]
                 return raw.decode("ascii", "replace").strip("\r")
             if self._now() >= deadline:
-                raise AnchorTimeout(f"no reply from {self.port} within {self.timeout_s:g} s",
+                raise AnchorTimeout(f"no reply from {self.port} within {wait_s:g} s",
                                     bytes(self._buf).decode("ascii", "replace"))
             try:
                 waiting = getattr(self._ser, "in_waiting", 0) or 1
@@ -347,10 +349,11 @@ class AnchorClient:
             req = f"h{self._req}"
             line = " ".join([f"req={req}", verb] + [f"{k}={v}" for k, v in (fields or {}).items()])
             self._write_line(line)
-            deadline = self._now() + (timeout_s or self.timeout_s)
+            wait_s = timeout_s or self.timeout_s
+            deadline = self._now() + wait_s
             try:
                 while True:
-                    text = self._read_line(deadline)
+                    text = self._read_line(deadline, wait_s)
                     reply = parse_reply(text)
                     if reply is None:
                         if text:
@@ -386,13 +389,16 @@ class AnchorClient:
     def set(self, fields: dict[str, str], *, apply: bool = True) -> dict[str, str]:
         if not fields:
             raise ValueError("set needs at least one field")
-        return self.request("SET", {**fields, "apply": "1" if apply else "0"})
+        return self.request("SET", {**fields, "apply": "1" if apply else "0"}, timeout_s=self._slow_timeout())
 
     def apply(self) -> dict[str, str]:
-        return self.request("APPLY")
+        return self.request("APPLY", timeout_s=self._slow_timeout())
 
     def save(self) -> dict[str, str]:
-        return self.request("SAVE")
+        return self.request("SAVE", timeout_s=self._slow_timeout())
+
+    def _slow_timeout(self) -> float:
+        return max(self.timeout_s, self.SLOW_TIMEOUT_S)
 
     def enable_outputs(self) -> dict[str, str]:
         return self.request("ENABLE")

@@ -126,21 +126,28 @@ def achieved_hz(f_hz, sysclk_hz):
     return solve_pwm(f_hz, 0.5, sysclk_hz)["achieved_hz"]
 
 
+_CANDIDATES = {}
+
+
 def sysclk_candidates(min_hz=SYSCLK_MIN_HZ, max_hz=SYSCLK_MAX_HZ):
     """Sorted system clocks [Hz] PLL_SYS can produce (whole kHz) within min_hz..max_hz."""
-    out = {}
-    for fbdiv in range(16, 321):
-        vco = XOSC_HZ * fbdiv
-        if vco < VCO_MIN_HZ or vco > VCO_MAX_HZ:
-            continue
-        for pd1 in range(1, 8):
-            for pd2 in range(1, pd1 + 1):
-                if vco % (pd1 * pd2):
-                    continue
-                f = vco // (pd1 * pd2)
-                if f % 1000 == 0 and min_hz <= f <= max_hz:
-                    out[f] = True
-    return sorted(out)
+    key = (min_hz, max_hz)
+    if key not in _CANDIDATES:
+        # in kHz, so that every intermediate stays a MicroPython small int
+        xosc_khz = XOSC_HZ // 1000
+        out = {}
+        for fbdiv in range(16, 321):
+            vco_khz = xosc_khz * fbdiv
+            if vco_khz * 1000 < VCO_MIN_HZ or vco_khz * 1000 > VCO_MAX_HZ:
+                continue
+            for pd1 in range(1, 8):
+                for pd2 in range(1, pd1 + 1):
+                    if vco_khz % (pd1 * pd2) == 0:
+                        f = vco_khz // (pd1 * pd2) * 1000
+                        if min_hz <= f <= max_hz:
+                            out[f] = True
+        _CANDIDATES[key] = sorted(out)
+    return list(_CANDIDATES[key])
 
 
 def pll_settings(sysclk_hz):
@@ -161,10 +168,18 @@ def choose_sysclk_mhz(freqs_mhz, min_hz=SYSCLK_MIN_HZ, max_hz=SYSCLK_MAX_HZ):
     freqs = [f for f in freqs_mhz]
     if not freqs:
         return DEFAULT_SYSCLK_HZ
-    cands = sysclk_candidates(min_hz, max_hz)
+    key = ("by_distance", min_hz, max_hz)
+    if key not in _CANDIDATES:
+        by_distance = sysclk_candidates(min_hz, max_hz)
+        by_distance.sort(key=lambda s: (abs(s - DEFAULT_SYSCLK_HZ), s))
+        _CANDIDATES[key] = by_distance
+    cands = _CANDIDATES[key]
     if not cands:
         raise ValueError("no reachable sysclk within min_hz..max_hz")
-    cands.sort(key=lambda s: (abs(s - DEFAULT_SYSCLK_HZ), s))
+    for s in cands:
+        # cheap test first: with div = 1 a frequency is exact iff it divides the clock into <= 65536 cycles
+        if all((1000 * s) % f == 0 and (1000 * s) // f <= TOP_MAX + 1 for f in freqs):
+            return s
     best = None   # (worst error [mHz] as (num, den), sysclk)
     for s in cands:
         worst = (0, 1)
