@@ -101,7 +101,7 @@ class AnchorApp:
             code = {"default": "config_missing", "flash_recovered": "config_recovered"}.get(
                 self.source, "config_corrupt")
             write("WARN code=%s msg=%s\n" % (
-                code, commands._clean(self.detail + ("; outputs off" if not self.outputs else ""))))
+                code, commands.clean_text(self.detail + ("; outputs off" if not self.outputs else ""))))
 
     def serve(self, read, write):
         """Answer request lines from read(1) until it returns nothing (end of stream)."""

@@ -179,11 +179,11 @@ def format_err(req, code, field, msg):
         out += " req=" + req
     out += " code=" + code
     if field:
-        out += " field=" + _clean(field)
-    return out + " msg=" + _clean(msg) + "\n"
+        out += " field=" + clean_text(field)
+    return out + " msg=" + clean_text(msg) + "\n"
 
 
-def _clean(text):
+def clean_text(text):
     # Replies stay one printable ASCII line whatever text ends up in them.
     out = []
     for c in str(text)[:120]:
