@@ -19,7 +19,7 @@ from importlib.metadata import PackageNotFoundError, version
 import click
 
 from anchor_fw.client import (CHANNELS, AnchorClient, AnchorError, AnchorProtocolError, AnchorReplyError,
-                              AnchorSettings, AnchorTimeout, settings_with)
+                              AnchorSettings, AnchorTimeout, settings_with, validate_channel)
 from anchor_fw.discovery import ANCHOR_PID, ANCHOR_VID, DiscoveryError, list_anchors, resolve_port
 from mifly.cli.errors import CliError
 
@@ -240,7 +240,7 @@ def _report_written(c: AnchorClient, status: dict, saved: bool, warnings: list[s
         click.echo(line)
 
 
-def _radar_options(f):
+def _write_options(f):
     for opt in reversed([
         click.option("--max-range", "max_range_m", type=float, default=5.0, show_default=True,
                      help="Farthest drone-anchor range the planner must keep clean, m."),
@@ -274,7 +274,7 @@ def _radar(samples, bandwidth_hz, ramp_time_s):
               help="Which channels modulate [unchanged; a channel given a frequency is enabled].")
 @click.option("--anchor-id", type=int, default=None, help="Anchor id 0..255.")
 @click.option("--sysclk-hz", default=None, help="RP2040 clock: 'auto' or Hz the PLL can make.")
-@_radar_options
+@_write_options
 @click.pass_obj
 def set_cmd(opts: _Options, port, f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, anchor_id, sysclk_hz, max_range_m,
             samples, bandwidth_hz, ramp_time_s, force, no_save, verify_timeout_s):
@@ -305,7 +305,6 @@ def set_cmd(opts: _Options, port, f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, 
                 raise ValueError(f"--sysclk-hz must be 'auto' or an integer Hz, got {sysclk_hz!r}") from None
     radar = _radar(samples, bandwidth_hz, ramp_time_s)
     for ch in CHANNELS:   # local validation before touching the wire
-        from anchor_fw.client import validate_channel
         validate_channel(ch, changes[ch].get("f_hz"), changes[ch].get("duty"))
     with _connect(opts, port) as c:
         current = c.get_settings()
@@ -319,7 +318,7 @@ def set_cmd(opts: _Options, port, f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, 
 @anchor.command("apply")
 @click.argument("port")
 @click.argument("file", type=click.File("r"))
-@_radar_options
+@_write_options
 @click.pass_obj
 def apply_cmd(opts: _Options, port, file, max_range_m, samples, bandwidth_hz, ramp_time_s, force, no_save,
               verify_timeout_s):
