@@ -29,26 +29,28 @@ def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: 
     that ``u·forward ≥ 0``. With the default mounting this is ``(s_h, √(1 − s_h² − s_v²), s_v)``.
 
     Args:
-        b_h, b_v: (3,) unit baseline axes in the body frame (not parallel).
+        b_h, b_v: (3,) or (B, 3) unit baseline axes in the body frame (not parallel).
         s_h, s_v: (B,) direction cosines.
-        forward: (3,) the side the anchor is on (the mean boresight).
+        forward: (3,) or (B, 3), the side the anchor is on (the mean boresight).
     Returns:
         ``u (B, 3)`` and ``excess (B,)`` = ``|α b_h + β b_v|² − 1``; positive means no real direction fits (γ is then
         clamped to 0, the closest direction).
     """
     s_h = np.asarray(s_h, dtype=float)
     s_v = np.asarray(s_v, dtype=float)
-    c = float(np.dot(b_h, b_v))
+    b_h = np.asarray(b_h, dtype=float)
+    b_v = np.asarray(b_v, dtype=float)
+    c = np.sum(b_h * b_v, axis=-1)
     det = 1.0 - c * c
     alpha = (s_h - c * s_v) / det
     beta = (s_v - c * s_h) / det
     in_plane = alpha[..., None] * b_h + beta[..., None] * b_v
     q = np.sum(in_plane ** 2, axis=-1)
     n = np.cross(b_h, b_v)
-    n2 = float(np.dot(n, n))
+    n2 = np.sum(n * n, axis=-1)
     gamma = np.sqrt(np.maximum(1.0 - q, 0.0) / n2)
-    sign = 1.0 if np.dot(n, forward) >= 0 else -1.0
-    u = in_plane + sign * gamma[..., None] * n
+    sign = np.where(np.sum(n * forward, axis=-1) >= 0, 1.0, -1.0)
+    u = in_plane + (sign * gamma)[..., None] * n
     return u, q - 1.0
 
 
@@ -64,18 +66,19 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
 
     Args:
         range_m, sin_angle, var_range_m2, var_sin: (B, 2), columns H then V.
-        R_body_from_radar: (2, 3, 3); lever_arm_m: (2, 3).
+        R_body_from_radar: (2, 3, 3) or per fix (B, 2, 3, 3); lever_arm_m: (2, 3) or (B, 2, 3).
     Returns:
         ``p (B, 3)`` anchor in body, m; ``cov (B, 3, 3)`` m²; ``excess (B,)`` of the start direction;
         ``sigma_excess (B,)`` its 1-σ noise scale (``2 √(Σ s_i² var_i)``).
     """
     r = np.asarray(range_m, dtype=float)
     s = np.asarray(sin_angle, dtype=float)
-    b, f = mounting_axes(R_body_from_radar)
-    arms = np.asarray(lever_arm_m, dtype=float)
-    forward = f.sum(axis=0)
-    u0, excess = direction_from_cosines(b[0], b[1], s[:, 0], s[:, 1], forward)
-    p = arms.mean(axis=0) + r.mean(axis=1)[:, None] * u0
+    B = r.shape[0]
+    R = np.broadcast_to(np.asarray(R_body_from_radar, dtype=float), (B, 2, 3, 3))
+    b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
+    arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
+    u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
+    p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0
     w = np.concatenate([1.0 / np.asarray(var_range_m2, float), 1.0 / np.asarray(var_sin, float)], axis=1)  # (B, 4)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)
@@ -98,19 +101,21 @@ def _damped(H: np.ndarray) -> np.ndarray:
 
 
 def _residuals(p, r, s, b, arms):
-    """Residuals (B, 4) = [|p−l_H| − r_H, |p−l_V| − r_V, b_H·u_H − s_H, b_V·u_V − s_V] and their Jacobian (B, 4, 3)."""
+    """Residuals (B, 4) = [|p−l_H| − r_H, |p−l_V| − r_V, b_H·u_H − s_H, b_V·u_V − s_V] and their Jacobian (B, 4, 3).
+
+    ``b``: (B, 2, 3) baseline axes, ``arms``: (B, 2, 3)."""
     B = p.shape[0]
     J = np.empty((B, 4, 3))
     res = np.empty((B, 4))
     for i in range(2):
-        d = p - arms[i]
+        d = p - arms[:, i]
         rho = np.linalg.norm(d, axis=1)
         u = d / rho[:, None]
-        bu = u @ b[i]
+        bu = np.sum(u * b[:, i], axis=1)
         res[:, i] = rho - r[:, i]
         J[:, i, :] = u
         res[:, 2 + i] = bu - s[:, i]
-        J[:, 2 + i, :] = (b[i][None, :] - bu[:, None] * u) / rho[:, None]
+        J[:, 2 + i, :] = (b[:, i] - bu[:, None] * u) / rho[:, None]
     return J, res
 
 

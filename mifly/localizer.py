@@ -54,6 +54,8 @@ class LocalizerConfig:
         doppler_correction: remove the range–Doppler coupling (ours, frames with ≥ 2 chirps).
         max_speed_m_s: widens the search band by this radial speed's Doppler shift, m/s.
         direction_excess_sigma: reject fixes with ``s_H² + s_V² − 1`` above this many σ (ours).
+        motion_compensation: refer both radars' frames to the fix time (IMU attitude change, radial velocity)
+            before the geometry (ours).
         batch_size: frames processed together by :meth:`Localizer.run`.
     """
 
@@ -67,13 +69,14 @@ class LocalizerConfig:
     f_mod_tolerance_hz: float = 1500.0
     snr_gap_bins: float = 1.5
     baseline_zero_pad: int = 16
-    detection_zero_pad: int = 4
+    detection_zero_pad: int = 2
     max_interferers: int = 12
     interferer_min_db: float = 3.0
     trend_order: int = 2
     doppler_correction: bool = True
     max_speed_m_s: float = 3.0
     direction_excess_sigma: float = 4.0
+    motion_compensation: bool = True
     batch_size: int = 64
 
     def __post_init__(self):
@@ -81,8 +84,9 @@ class LocalizerConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.iq_sign not in (1, -1):
             raise ValueError(f"iq_sign must be +1 or -1, got {self.iq_sign!r}")
-        if not isinstance(self.doppler_correction, bool):
-            raise ValueError(f"doppler_correction must be a bool, got {self.doppler_correction!r}")
+        for name in ("doppler_correction", "motion_compensation"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         limits = {
             "snr_threshold_db": (-30.0, 60.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
             "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
@@ -377,19 +381,38 @@ class Localizer:
         s = np.array([[o.sin_angle for o in p] for p in obs])
         vr = np.array([[o.var_range_m2 for o in p] for p in obs])
         vs = np.array([[o.var_sin for o in p] for p in obs])
+        off = self.calibration.imu_time_offset_s
+        t_imu = t_fix + off
+        covered = imu.covers(t_imu)
+        n_good = len(good)
+        R = np.tile(np.eye(3), (n_good, 1, 1))
+        if covered.any():
+            R[covered] = imu.rotation_at(t_imu[covered])
         if c.method == "mifly":
-            p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, self._R_mount, self._arms)
+            R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
+            arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
+            if c.motion_compensation:
+                # The two radars free-run: each frame saw the anchor at its own time. Refer both to the fix time:
+                # rotate each radar's mounting by the IMU attitude change since its frame, and move its range
+                # by its measured radial velocity.
+                t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
+                t_clamped = np.clip(t_frames + off, imu.t_s[0], imu.t_s[-1])
+                for i in range(2):
+                    if covered.any():
+                        R_i = imu.rotation_at(t_clamped[covered, i])
+                        R_rel = np.swapaxes(R[covered], 1, 2) @ R_i
+                        R_mount[covered, i] = R_rel @ self._R_mount[i]
+                        arms[covered, i] = R_rel @ self._arms[i]
+                vel = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
+                r = r + np.where(np.isfinite(vel), vel, 0.0) * (t_fix[:, None] - t_frames)
+            p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
             inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
         else:
             p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)
-            excess = np.zeros(len(good))
-            inconsistent = np.zeros(len(good), dtype=bool)
-        t_imu = t_fix + self.calibration.imu_time_offset_s
-        covered = imu.covers(t_imu) & ~inconsistent
-        R = np.zeros((len(good), 3, 3))
-        if covered.any():
-            R[covered] = imu.rotation_at(t_imu[covered])
-        pos, cov_a = geometry.pose_from_anchor(p_df, np.where(covered[:, None, None], R, np.eye(3)), cov_df)
+            excess = np.zeros(n_good)
+            inconsistent = np.zeros(n_good, dtype=bool)
+        covered &= ~inconsistent
+        pos, cov_a = geometry.pose_from_anchor(p_df, R, cov_df)
         if covered.any():
             roll, pitch, yaw = matrix_to_euler(R[covered])
             rpy = np.zeros((len(good), 3))
