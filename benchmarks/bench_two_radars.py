@@ -8,6 +8,11 @@ The boards are served by ``mifly radar emulate --count 2`` in a separate process
 devices); this process runs the two drivers and the recording writer exactly as ``mifly radar capture`` does
 (``radar_hal.recording.record``). Drops are counted twice: by the drivers (frame-number gaps) and independently
 from the frame numbers in the recording read back; the read-back also checks the payloads decode.
+
+The board (and the emulator) keeps only its newest frame, so any stall of the host *or* of the emulator process
+longer than the frame interval (11 ms) loses frames. One probe process per CPU records the machine's own scheduling
+stalls (sleep 1 ms, report late wake-ups); every drop is attributed to a stall if one overlaps its gap. On a loaded
+shared VM the drops are those stalls; ``dropped_unexplained`` is what the pipeline itself would have to answer for.
 """
 from __future__ import annotations
 
@@ -56,7 +61,9 @@ def gaps_in(frame_numbers: list[int]) -> int:
 
 
 PROBE = r"""
-import sys, time
+import os, sys, time
+if len(sys.argv) > 3:
+    os.sched_setaffinity(0, {int(sys.argv[3])})
 limit, end = float(sys.argv[1]), time.monotonic() + float(sys.argv[2])
 last = time.monotonic()
 while last < end:
@@ -68,12 +75,22 @@ while last < end:
 """
 
 
-def start_stall_probe(limit_s: float, seconds: float) -> subprocess.Popen:
-    """A separate process that only sleeps 1 ms at a time and reports every wake-up later than ``limit_s``:
+def start_stall_probes(limit_s: float, seconds: float) -> list[subprocess.Popen]:
+    """One process per CPU that only sleeps 1 ms at a time and reports every wake-up later than ``limit_s``:
     the machine's own scheduling stalls (CPU steal, other load), which no host design can ride through when the
     board keeps only its newest frame."""
-    return subprocess.Popen([sys.executable, "-c", PROBE, str(limit_s), str(seconds)], stdout=subprocess.PIPE,
-                            text=True)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+    return [subprocess.Popen([sys.executable, "-c", PROBE, str(limit_s), str(seconds)]
+                             + ([] if cpu is None else [str(cpu)]), stdout=subprocess.PIPE, text=True)
+            for cpu in cpus]
+
+
+def collect_stalls(probes: list[subprocess.Popen]) -> list[tuple[float, float]]:
+    stalls = []
+    for probe in probes:
+        probe.terminate()
+        stalls += [tuple(map(float, line.split())) for line in probe.communicate(timeout=10)[0].splitlines()]
+    return sorted(stalls)
 
 
 def gap_windows(frames) -> list[tuple[float, float, int]]:
@@ -111,7 +128,7 @@ def main(argv=None) -> int:
         interval = {n: c["min_frame_interval_s"] for n, c in configs.items()}
         print(f"boards: {paths}; min frame interval: " + ", ".join(f"{n} {v * 1e3:.3f} ms" for n, v in interval.items()))
         print(f"streaming both at the minimum interval for {args.seconds:g} s into {out} ...", flush=True)
-        probe = start_stall_probe(min(interval.values()), args.seconds + 5)
+        probes = start_stall_probes(min(interval.values()), args.seconds + 5)
         load_before = os.getloadavg()
         writer = RecordingWriter(out, radars=configs,
                                  fsync_interval_s=None if args.fsync_interval_s < 0 else args.fsync_interval_s)
@@ -120,8 +137,7 @@ def main(argv=None) -> int:
         cpu_s = time.process_time() - t_cpu
         writer.close(stats={n: s.__dict__ for n, s in result.stats.items()})
         load_after = os.getloadavg()
-        probe.terminate()
-        stalls = [tuple(map(float, line.split())) for line in probe.communicate(timeout=10)[0].splitlines()]
+        stalls = collect_stalls(probes)
     finally:
         for p in drivers.values():
             p.close()
