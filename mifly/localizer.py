@@ -56,6 +56,7 @@ class LocalizerConfig:
         direction_excess_sigma: reject fixes with ``s_H² + s_V² − 1`` above this many σ (ours).
         motion_compensation: refer both radars' frames to the fix time (IMU attitude change, radial velocity)
             before the geometry (ours).
+        rate_window_s: half-window over which the IMU attitude is differenced for that angular rate, s.
         batch_size: frames processed together by :meth:`Localizer.run`.
     """
 
@@ -77,6 +78,7 @@ class LocalizerConfig:
     max_speed_m_s: float = 3.0
     direction_excess_sigma: float = 4.0
     motion_compensation: bool = True
+    rate_window_s: float = 0.05
     batch_size: int = 64
 
     def __post_init__(self):
@@ -91,7 +93,7 @@ class LocalizerConfig:
             "snr_threshold_db": (-30.0, 60.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
             "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
             "snr_gap_bins": (0.5, 8.0), "interferer_min_db": (0.0, 60.0), "max_speed_m_s": (0.0, 50.0),
-            "direction_excess_sigma": (0.0, 100.0),
+            "direction_excess_sigma": (0.0, 100.0), "rate_window_s": (1e-3, 1.0),
         }
         for name, (lo, hi) in limits.items():
             v = getattr(self, name)
@@ -391,16 +393,25 @@ class Localizer:
         if c.method == "mifly":
             R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
             arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
+            t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
             if c.motion_compensation:
                 # The two radars free-run: each frame saw the anchor at its own time. Refer both to the fix time:
-                # rotate each radar's mounting by the IMU attitude change since its frame, and move its range
-                # by its measured radial velocity.
-                t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
-                t_clamped = np.clip(t_frames + off, imu.t_s[0], imu.t_s[-1])
-                for i in range(2):
-                    if covered.any():
-                        R_i = imu.rotation_at(t_clamped[covered, i])
-                        R_rel = np.swapaxes(R[covered], 1, 2) @ R_i
+                # rotate each radar's mounting by the attitude change since its frame, and move its range by its
+                # measured radial velocity. The attitude change comes from the angular rate over ±rate_window_s
+                # (differencing two noisy IMU samples a few ms apart would add more error than it removes).
+                if covered.any():
+                    h = c.rate_window_s
+                    t0 = np.clip(t_imu[covered] - h, imu.t_s[0], imu.t_s[-1])
+                    t1 = np.clip(t_imu[covered] + h, imu.t_s[0], imu.t_s[-1])
+                    span = np.maximum(t1 - t0, 1e-9)
+                    R0, R1 = imu.rotation_at(t0), imu.rotation_at(t1)
+                    from scipy.spatial.transform import Rotation
+
+                    w_anchor = Rotation.from_matrix(R1 @ np.swapaxes(R0, 1, 2)).as_rotvec() / span[:, None]
+                    w_body = np.einsum("bji,bj->bi", R[covered], w_anchor)  # rate in the body frame at t_fix
+                    for i in range(2):
+                        dt = t_frames[covered, i] - t_fix[covered]
+                        R_rel = Rotation.from_rotvec(w_body * dt[:, None]).as_matrix()  # body(t_i) → body(t_fix)
                         R_mount[covered, i] = R_rel @ self._R_mount[i]
                         arms[covered, i] = R_rel @ self._arms[i]
                 vel = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
