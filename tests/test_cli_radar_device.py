@@ -216,3 +216,13 @@ def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_capture_refuses_to_overwrite_unless_asked(board, tmp_path, capsys):
+    path = tmp_path / "c.mcap"
+    path.write_bytes(b"precious")
+    argv = ["radar", "capture", board.device_path, "-o", str(path), "--seconds", "0.1"]
+    assert_one_line_error(*run(argv, capsys), "exists", 2)
+    assert path.read_bytes() == b"precious"
+    code, out, err = run(argv + ["--overwrite", "--json"], capsys)
+    assert code == 0 and json.loads(out)["frames"] >= 1

@@ -314,11 +314,12 @@ class _Progress:
 @click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
               help="Automatic-trigger interval (default: the board's minimum frame interval).")
 @click.option("--name", default="H", show_default=True, help="Radar name in the recording (H or V on the drone).")
+@click.option("--overwrite", is_flag=True, help="Replace FILE if it exists.")
 @click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
               help="Read timeout per request.")
 @click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
-def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout_s, deaf_timeout_s):
+def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, overwrite, timeout_s, deaf_timeout_s):
     """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr.
 
     PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
@@ -327,6 +328,8 @@ def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, timeout
 
     if os.path.isdir(output):
         raise click.BadParameter(f"{output} is a directory", param_hint="-o")
+    if os.path.exists(output) and not overwrite:
+        raise CliError(f"{output} exists: choose another file or pass --overwrite", 2)
     interrupted = threading.Event()
     with device_errors(port):
         p = _open_radar(port, timeout_s, deaf_timeout_s)
