@@ -226,3 +226,34 @@ def test_capture_refuses_to_overwrite_unless_asked(board, tmp_path, capsys):
     assert path.read_bytes() == b"precious"
     code, out, err = run(argv + ["--overwrite", "--json"], capsys)
     assert code == 0 and json.loads(out)["frames"] >= 1
+
+
+def test_capture_ctrl_c_stops_early_and_closes_the_recording(board, tmp_path):
+    path = tmp_path / "c.mcap"
+    cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "capture", board.device_path,
+           "-o", str(path), "--seconds", "60", "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        started = threading.Event()
+        err_lines = []
+
+        def watch():
+            for line in proc.stderr:
+                err_lines.append(line)
+                if line.startswith("capturing:"):
+                    started.set()
+            started.set()
+        threading.Thread(target=watch, daemon=True).start()
+        assert started.wait(timeout=30) and proc.poll() is None, err_lines
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err_lines
+    summary = json.loads(out)
+    assert summary["frames"] >= 1 and summary["seconds"] < 30
+    s = RecordingReader(path).summary()
+    assert s.complete and s.frames["H"] == summary["frames"]
+    assert not any("Traceback" in line for line in err_lines)
