@@ -409,14 +409,18 @@ class RecordingReader:
                     continue
                 if not (topic.startswith("/radar/") and topic.endswith("/frame")):
                     continue
-                name = obj["radar"]
-                if radar is not None and name != radar:
-                    continue
+                try:
+                    name = obj["radar"]
+                    if radar is not None and name != radar:
+                        continue
+                    frame_number, arrival_s = int(obj["frame_number"]), float(obj["arrival_s"])
+                    payload = base64.b64decode(obj["payload"], validate=True)
+                except (KeyError, TypeError, ValueError) as exc:
+                    raise RecordingError(f"malformed frame message on {topic} in {self.path}: {exc!r}") from None
                 index = counts.get(name, 0)
                 counts[name] = index + 1
-                yield RecordedFrame(radar=name, frame_number=int(obj["frame_number"]),
-                                    arrival_s=float(obj["arrival_s"]),
-                                    payload=base64.b64decode(obj["payload"], validate=True), index=index)
+                yield RecordedFrame(radar=name, frame_number=frame_number, arrival_s=arrival_s, payload=payload,
+                                    index=index)
             if summary is not None:
                 summary.complete, summary.truncated = scan.complete, scan.truncated
 
