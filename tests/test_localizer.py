@@ -255,3 +255,45 @@ def test_bad_frames_name_the_parameter():
         loc.fix(good, good, None)
     with pytest.raises(ValueError, match="frames_h"):
         loc.run(good, [good], IMU_STILL)
+
+
+def test_free_running_frames_are_referred_to_the_fix_time():
+    """A yawing drone (1 rad/s) whose V frame comes 8 ms after its H frame: the IMU rate removes the skew."""
+    rng = np.random.default_rng(35)
+    yaw_rate, dt_v = 1.0, 0.008
+    t_imu = np.linspace(-1.0, 3.0, 4001)
+    imu = ImuLog(t_imu, np.stack([np.zeros_like(t_imu), np.zeros_like(t_imu), yaw_rate * t_imu], axis=1))
+    p_drone = np.array([0.0, -2.0, 0.0])
+    fh, fv = [], []
+    for k in range(8):
+        t = 0.1 * k
+        for name, tt, sink in (("H", t, fh), ("V", t + dt_v, fv)):
+            p_anch, _ = pose_truth(p_drone, (0.0, 0.0, yaw_rate * tt))
+            r, s = radar_view(p_anch, name)
+            sc = Scene(range_m=r, sin_angle=s, f_mod_hz=F_MOD[name], eta_db=35.0)
+            sink.append(to_frame(anchor_if(CFG, sc, tt, rng), tt))
+    err = {}
+    for comp in (True, False):
+        out = localizer(motion_compensation=comp).run(fh, fv, imu)
+        err[comp] = np.median([np.linalg.norm(o.position_m - p_drone) for o in out])
+    assert err[True] < 0.004
+    assert err[False] > 0.006
+
+
+def test_against_the_project_simulator():
+    """Integration with mifly.sim (an independent implementation of the same physics), demo conditions."""
+    from mifly.sim import Scenario as SimScenario, simulate_flight, trajectory_3d
+
+    sc = SimScenario(seed=5)
+    flight = simulate_flight(sc, trajectory_3d(seed=5, duration_s=3.0))
+    cfgs = sc.radar_configs or {"H": sc.radar, "V": sc.radar}
+    err = {}
+    for method in ("mifly", "baseline"):
+        loc = Localizer(cfgs, {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, sc.true_calibration,
+                        LocalizerConfig(method=method, iq_sign=sc.iq_sign))
+        fixes = [o for o in loc.run(flight.frames["H"], flight.frames["V"], flight.imu) if isinstance(o, PoseFix)]
+        truth, _ = flight.truth_at(np.array([o.t_s for o in fixes]))
+        err[method] = np.linalg.norm(np.array([o.position_m for o in fixes]) - truth, axis=1)
+    assert len(err["mifly"]) >= len(err["baseline"])
+    assert np.median(err["mifly"]) <= 0.035
+    assert np.median(err["mifly"]) <= 0.5 * np.median(err["baseline"])

@@ -1,0 +1,83 @@
+"""Localizer throughput and latency on one core: ours ("mifly") and the paper's baseline side by side.
+
+Frames come from the project simulator (demo conditions: η ≈ 20 dB per chirp and RX at 2 m, clutter, leakage,
+harmonics, cross-pol, free-running radars). Measures
+
+* batch: ``Localizer.run`` over a whole flight → fixes per second;
+* one fix at a time: ``Localizer.fix`` per pair → fixes per second and latency percentiles;
+
+and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
+
+    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mifly.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
+from mifly.sim import Scenario, simulate_flight, trajectory_3d  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=6.0, help="simulated flight duration")
+    ap.add_argument("--seed", type=int, default=3)
+    args = ap.parse_args()
+
+    sc = Scenario(seed=args.seed)
+    flight = simulate_flight(sc, trajectory_3d(seed=args.seed, duration_s=args.seconds))
+    fh, fv = flight.frames["H"], flight.frames["V"]
+    cfgs = sc.radar_configs or {"H": sc.radar, "V": sc.radar}
+    f_mod = {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}
+    print(f"flight: {args.seconds:g} s, {len(fh)} H + {len(fv)} V frames, "
+          f"{fh[0].num_chirps} chirps x {fh[0].num_samples} samples x 2 RX; BLAS threads "
+          f"{os.environ['OPENBLAS_NUM_THREADS']}")
+
+    # pairs for the one-at-a-time loop: the same pairing run() does
+    tv = np.array([f.timestamp_s for f in fv])
+    pairs = [(h, fv[int(np.argmin(np.abs(tv - h.timestamp_s)))]) for h in fh]
+
+    rows = {}
+    for method in ("mifly", "baseline"):
+        loc = Localizer(cfgs, f_mod, sc.true_calibration, LocalizerConfig(method=method, iq_sign=sc.iq_sign))
+        loc.run(fh[:8], fv[:8], flight.imu)  # warm-up (imports, caches)
+
+        t0 = time.perf_counter()
+        out = loc.run(fh, fv, flight.imu)
+        batch_s = time.perf_counter() - t0
+
+        lat = []
+        for h, v in pairs:
+            t1 = time.perf_counter()
+            loc.fix(h, v, flight.imu)
+            lat.append(time.perf_counter() - t1)
+        lat = np.array(lat)
+
+        fixes = [o for o in out if isinstance(o, PoseFix)]
+        truth, _ = flight.truth_at(np.array([o.t_s for o in fixes]))
+        err = np.linalg.norm(np.array([o.position_m for o in fixes]) - truth, axis=1)
+        rows[method] = dict(batch_fps=len(out) / batch_s, single_fps=len(lat) / lat.sum(),
+                            p50=np.percentile(lat, 50) * 1e3, p90=np.percentile(lat, 90) * 1e3,
+                            p99=np.percentile(lat, 99) * 1e3, rate=len(fixes) / len(out),
+                            med=np.median(err) * 100, e90=np.percentile(err, 90) * 100)
+
+    print(f"{'method':9s} {'batch fix/s':>11s} {'single fix/s':>12s} {'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s}"
+          f" {'fix rate':>8s} {'median cm':>9s} {'p90 cm':>7s}")
+    for m, r in rows.items():
+        print(f"{m:9s} {r['batch_fps']:11.0f} {r['single_fps']:12.0f} {r['p50']:7.2f} {r['p90']:7.2f} {r['p99']:7.2f}"
+              f" {r['rate']:8.2f} {r['med']:9.2f} {r['e90']:7.2f}")
+    a, b = rows["mifly"], rows["baseline"]
+    print(f"ours / baseline: batch throughput x{a['batch_fps'] / b['batch_fps']:.3f}, "
+          f"single-fix latency p50 x{a['p50'] / b['p50']:.1f}, median error x{a['med'] / b['med']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
