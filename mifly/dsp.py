@@ -61,7 +61,13 @@ def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     numpy's stacked ``matmul`` calls BLAS once per small matrix; with a threaded BLAS on a busy machine that is
     100× slower than the arithmetic. The optimized einsum path batches the work instead.
     """
-    return np.einsum("...ij,...jk->...ik", a, b, optimize=True)
+    batch = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    if int(np.prod(batch)) <= 1:
+        return np.matmul(a, b)
+    return np.einsum("...ij,...jk->...ik", a, b, optimize=_PAIR_PATH)
+
+
+_PAIR_PATH = ["einsum_path", (0, 1)]  # two operands: skip einsum's path search
 
 
 def _weights(kappa: np.ndarray, n_samples: int) -> np.ndarray:
@@ -410,7 +416,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
         A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
         if T:
-            A = A - np.einsum("nt,btc->bnc", trend_c, np.einsum("nt,bnc->btc", trend_c, A, optimize=True), optimize=True)
+            A = A - np.einsum("nt,btc->bnc", trend_c, np.einsum("nt,bnc->btc", trend_c, A, optimize=_PAIR_PATH),
+                              optimize=_PAIR_PATH)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = bmm(AH, A) + eye
         amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)

@@ -22,7 +22,7 @@ import numpy as np
 from calibration.model import Calibration
 from mifly import dsp, geometry
 from mifly.fix import NoFix, PoseFix, RadarObservation
-from mifly.frames import RADAR_NAMES, matrix_to_euler, matrix_to_quat, wrap_angle
+from mifly.frames import RADAR_NAMES, euler_to_matrix, matrix_to_euler, matrix_to_quat, wrap_angle
 from mifly.imu import ImuLog
 from radar_hal.config import SPEED_OF_LIGHT_M_S, ChirpConfig
 from radar_hal.frame import RadarFrame
@@ -152,6 +152,7 @@ class Localizer:
         cal = self.calibration.radars
         self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
         self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
+        self._imu_cache = None
         b, _ = geometry.mounting_axes(self._R_mount)
         if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
             raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
@@ -359,6 +360,18 @@ class Localizer:
         return out
 
     # ------------------------------------------------------------------------------------------------------
+    def _attitude(self, imu: ImuLog, t_imu_s: np.ndarray) -> np.ndarray:
+        """``imu.rotation_at`` with the interpolator kept for the last log seen (building it is O(log length),
+        which would dominate one-fix-at-a-time use). Same slerp of the same ``R_df^a`` samples."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        cached = self._imu_cache
+        if cached is None or cached[0] is not imu:
+            mats = euler_to_matrix(imu.rpy_rad[:, 0], imu.rpy_rad[:, 1], imu.rpy_rad[:, 2])
+            cached = self._imu_cache = (imu, Slerp(imu.t_s, Rotation.from_matrix(mats)))
+        t = np.asarray(t_imu_s, dtype=float).reshape(-1)
+        return cached[1](t).as_matrix()
+
     def _fix_pairs(self, pairs: list, imu: ImuLog) -> list:
         """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]``."""
         c = self.config
@@ -389,7 +402,7 @@ class Localizer:
         n_good = len(good)
         R = np.tile(np.eye(3), (n_good, 1, 1))
         if covered.any():
-            R[covered] = imu.rotation_at(t_imu[covered])
+            R[covered] = self._attitude(imu, t_imu[covered])
         if c.method == "mifly":
             R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
             arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
@@ -404,7 +417,8 @@ class Localizer:
                     t0 = np.clip(t_imu[covered] - h, imu.t_s[0], imu.t_s[-1])
                     t1 = np.clip(t_imu[covered] + h, imu.t_s[0], imu.t_s[-1])
                     span = np.maximum(t1 - t0, 1e-9)
-                    R0, R1 = imu.rotation_at(t0), imu.rotation_at(t1)
+                    R01 = self._attitude(imu, np.concatenate([t0, t1]))
+                    R0, R1 = R01[:len(t0)], R01[len(t0):]
                     from scipy.spatial.transform import Rotation
 
                     w_anchor = Rotation.from_matrix(R1 @ np.swapaxes(R0, 1, 2)).as_rotvec() / span[:, None]
