@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mifly.validate import check_range
+
 __all__ = [
     "bmm", "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
     "gamma_median_factor", "noise_floor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
@@ -25,6 +27,19 @@ __all__ = [
 # --------------------------------------------------------------------------------------------------------------
 # Basic building blocks
 # --------------------------------------------------------------------------------------------------------------
+def _complex_blocks(x, name: str, ndim: int) -> np.ndarray:
+    """``x`` as a finite complex array with ``ndim`` dimensions, else ValueError naming ``name``."""
+    try:
+        arr = np.asarray(x, dtype=np.complex128)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric: {exc}") from None
+    if arr.ndim != ndim or min(arr.shape, default=0) < 1:
+        raise ValueError(f"{name} must be a non-empty {ndim}-D array, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return arr
+
+
 def prepare_cube(iq: np.ndarray, iq_sign: int = 1) -> np.ndarray:
     """Remove each chirp's DC (mean over samples) and apply the I/Q sign (−1 → conjugate).
 
@@ -262,6 +277,11 @@ def paper_snr_db(power_bins: np.ndarray, peak_power, band_lo, band_hi, peak_kapp
         gap_bins: half-width of the gap removed around the peak ("due to peak width").
     The denominator sums the integer bins inside the band outside the gap. Returns ``(...)`` dB.
     """
+    power_bins = np.asarray(power_bins, dtype=float)
+    if power_bins.ndim < 1 or not np.all(np.isfinite(power_bins)):
+        raise ValueError("power_bins must be a finite array (..., N)")
+    check_range(band_hi, "band_hi", band_lo)
+    check_range(gap_bins, "gap_bins", 0.0)
     N = power_bins.shape[-1]
     k = np.arange(int(np.ceil(band_lo)), int(np.floor(band_hi)) + 1)
     vals = np.take(power_bins, np.mod(k, N), axis=-1)
@@ -360,7 +380,19 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         n_rx: R, number of RX antennas in the blocks.
         tol_bins: allowed deviation of each sideband from its nominal place (modulation-frequency tolerance).
     """
+    x = _complex_blocks(x, "x", 3)
     B, Q, N = x.shape
+    if not isinstance(n_rx, (int, np.integer)) or n_rx < 1 or Q % n_rx:
+        raise ValueError(f"n_rx must be a positive integer dividing the {Q} blocks of x, got {n_rx!r}")
+    check_range(kappa_mod, "kappa_mod", 0.0, N / 2, lo_open=True)
+    check_range(kappa_beat_lo, "kappa_beat_lo", -N / 2, N / 2)
+    check_range(kappa_beat_hi, "kappa_beat_hi", kappa_beat_lo, N / 2)
+    check_range(tol_bins, "tol_bins", 0.0, N / 4)
+    for name, v, lo in (("pad", pad, 1), ("max_interferers", max_interferers, 0), ("relax_iters", relax_iters, 1),
+                        ("newton_steps", newton_steps, 1), ("trend_order", trend_order, -1),
+                        ("interferer_steps", interferer_steps, 0), ("interferer_rounds", interferer_rounds, 1)):
+        if not isinstance(v, (int, np.integer)) or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
     nc = centred_index(N)
     trend = polynomial_basis(N, trend_order)  # (N, T) orthonormal
@@ -511,6 +543,10 @@ def baseline_peak(x: np.ndarray, band_lo: float, band_hi: float, *, pad: int = 1
 
     ``x``: complex ``(B, R ≥ 2, M, N)`` DC-removed cube; only chirp 0 of RX1 and RX2 is used.
     """
+    x = _complex_blocks(x, "x", 4)
+    if x.shape[1] < 2:
+        raise ValueError(f"x must hold 2 RX antennas on axis 1, got shape {x.shape}")
+    check_range(band_hi, "band_hi", band_lo, band_lo + x.shape[-1])
     x0 = x[:, :2, 0, :]  # (B, 2, N)
     B, _, N = x0.shape
     L = N * pad

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from mifly.dsp import bmm
+from mifly.validate import as_finite_array
 
 __all__ = [
     "mounting_axes", "direction_from_cosines", "solve_anchor_position", "paper_position", "paper_position_in_body",
@@ -71,10 +72,16 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
         ``p (B, 3)`` anchor in body, m; ``cov (B, 3, 3)`` m²; ``excess (B,)`` of the start direction;
         ``sigma_excess (B,)`` its 1-σ noise scale (``2 √(Σ s_i² var_i)``).
     """
-    r = np.asarray(range_m, dtype=float)
-    s = np.asarray(sin_angle, dtype=float)
+    r = as_finite_array(range_m, "range_m", shape=(None, 2))
     B = r.shape[0]
-    R = np.broadcast_to(np.asarray(R_body_from_radar, dtype=float), (B, 2, 3, 3))
+    s = as_finite_array(sin_angle, "sin_angle", shape=(B, 2))
+    var_range_m2 = as_finite_array(var_range_m2, "var_range_m2", shape=(B, 2))
+    var_sin = as_finite_array(var_sin, "var_sin", shape=(B, 2))
+    if np.any(r <= 0) or np.any(var_range_m2 <= 0) or np.any(var_sin <= 0):
+        raise ValueError("range_m, var_range_m2 and var_sin must be positive")
+    R_body_from_radar = as_finite_array(R_body_from_radar, "R_body_from_radar", shape=(..., 2, 3, 3))
+    lever_arm_m = as_finite_array(lever_arm_m, "lever_arm_m", shape=(..., 2, 3))
+    R = np.broadcast_to(R_body_from_radar, (B, 2, 3, 3))
     b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
     arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
     u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
@@ -125,9 +132,9 @@ def paper_position(range_m, sin_phi, sin_theta) -> np.ndarray:
     This treats φ as the azimuth of a spherical coordinate; a 2-element array measures a direction cosine, so the
     form shrinks x by cos θ (see :func:`paper_x_shrink_m`). Kept for the named baseline only.
     """
-    r = np.asarray(range_m, dtype=float)
-    sp = np.asarray(sin_phi, dtype=float)
-    st = np.asarray(sin_theta, dtype=float)
+    r = as_finite_array(range_m, "range_m")
+    sp = as_finite_array(sin_phi, "sin_phi")
+    st = as_finite_array(sin_theta, "sin_theta")
     cp = np.sqrt(np.maximum(1.0 - sp ** 2, 0.0))
     ct = np.sqrt(np.maximum(1.0 - st ** 2, 0.0))
     return np.stack([r * sp * ct, r * cp * ct, r * st], axis=-1)
@@ -146,8 +153,12 @@ def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range
     by the H mounting; the range is taken from the mean lever arm. Returns ``p (B, 3)`` and the covariance
     ``(B, 3, 3)`` propagated through the Jacobian of Eq. 3–5.
     """
-    r = np.asarray(range_m, dtype=float).mean(axis=1)
-    var_r = np.asarray(var_range_m2, dtype=float).sum(axis=1) / 4.0
+    range_m = as_finite_array(range_m, "range_m", shape=(None, 2))
+    sin_angle = as_finite_array(sin_angle, "sin_angle", shape=range_m.shape)
+    var_range_m2 = as_finite_array(var_range_m2, "var_range_m2", shape=range_m.shape)
+    var_sin = as_finite_array(var_sin, "var_sin", shape=range_m.shape)
+    r = range_m.mean(axis=1)
+    var_r = var_range_m2.sum(axis=1) / 4.0
     sh = np.clip(np.asarray(sin_angle, dtype=float)[:, 0], -1.0, 1.0)
     sv = np.clip(np.asarray(sin_angle, dtype=float)[:, 1], -1.0, 1.0)
     vs = np.asarray(var_sin, dtype=float)
@@ -171,8 +182,8 @@ def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_
     ``anchor_in_body_m (B, 3)``, ``R_df_a (B, 3, 3)``. Returns ``position (B, 3)`` and, if given a body-frame
     covariance ``(B, 3, 3)``, the anchor-frame covariance ``R Σ Rᵀ`` (attitude error not included).
     """
-    p = np.asarray(anchor_in_body_m, dtype=float)
-    R = np.asarray(R_df_a, dtype=float)
+    p = as_finite_array(anchor_in_body_m, "anchor_in_body_m", shape=(None, 3))
+    R = as_finite_array(R_df_a, "R_df_a", shape=(p.shape[0], 3, 3))
     position = -np.einsum("bij,bj->bi", R, p)
     if cov_body_m2 is None:
         return position, None

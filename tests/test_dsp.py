@@ -146,3 +146,23 @@ def test_baseline_peak_pick_on_the_grid():
     assert np.all(np.abs(bp.kappa_rx[:, 0] - (kb - 12.0)) <= 1 / 32 + 0.05)
     assert np.allclose(bp.kappa_rx * 16, np.rint(bp.kappa_rx * 16))  # grid values, no interpolation
     assert np.all(np.abs(bp.delta_phi_rad - 0.6) < 0.2)
+
+
+def test_bad_inputs_name_the_parameter():
+    x = np.zeros((1, 4, N), complex)
+    with pytest.raises(ValueError, match="x must be a non-empty 3-D"):
+        dsp.find_sideband_pair(x[0], 12.0, 0.2, 8.0, n_rx=2, tol_bins=0.3)
+    bad = x.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="x contains NaN"):
+        dsp.find_sideband_pair(bad, 12.0, 0.2, 8.0, n_rx=2, tol_bins=0.3)
+    with pytest.raises(ValueError, match="n_rx"):
+        dsp.find_sideband_pair(x, 12.0, 0.2, 8.0, n_rx=3, tol_bins=0.3)
+    with pytest.raises(ValueError, match="kappa_mod"):
+        dsp.find_sideband_pair(x, -1.0, 0.2, 8.0, n_rx=2, tol_bins=0.3)
+    with pytest.raises(ValueError, match="kappa_beat_hi"):
+        dsp.find_sideband_pair(x, 12.0, 8.0, 0.2, n_rx=2, tol_bins=0.3)
+    with pytest.raises(ValueError, match="x must hold 2 RX"):
+        dsp.baseline_peak(np.zeros((1, 1, 1, N), complex), -12.0, -4.0)
+    with pytest.raises(ValueError, match="gap_bins"):
+        dsp.paper_snr_db(np.ones(N), 1.0, 0.0, 5.0, 2.0, -1.0)

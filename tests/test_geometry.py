@@ -123,3 +123,15 @@ def test_baseline_covariance_matches_monte_carlo():
     vs = np.tile([1e-4, 4e-4], (n, 1))
     p, cov = geometry.paper_position_in_body(r, s, vr, vs, R_DEF, ARMS0)
     assert np.allclose(np.diag(np.cov(p.T)), np.diag(cov.mean(axis=0)), rtol=0.15)
+
+
+def test_bad_inputs_name_the_parameter():
+    ok = np.ones((1, 2))
+    with pytest.raises(ValueError, match="range_m"):
+        geometry.solve_anchor_position(np.ones(2), ok * 0.1, ok, ok, R_DEF, ARMS0)
+    with pytest.raises(ValueError, match="sin_angle contains NaN"):
+        geometry.solve_anchor_position(ok, np.array([[np.nan, 0.0]]), ok, ok, R_DEF, ARMS0)
+    with pytest.raises(ValueError, match="R_body_from_radar"):
+        geometry.solve_anchor_position(ok, ok * 0.1, ok, ok, np.eye(3), ARMS0)
+    with pytest.raises(ValueError, match="R_df_a"):
+        geometry.pose_from_anchor(np.zeros((2, 3)), np.eye(3)[None])
