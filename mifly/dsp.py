@@ -415,7 +415,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         centre = np.rint((kb0 + sign * kappa_mod) * pad).astype(int)
         cand = np.mod(centre[:, None] + offs, L)
         best = cand[np.arange(B), np.argmax(np.take_along_axis(S, cand, axis=-1), axis=-1)]
-        kappa0[:, s] = _interp_peak(S, best[:, None], pad)[:, 0]
+        predicted = kb0 + sign * kappa_mod
+        k0 = _interp_peak(S, best[:, None], pad)[:, 0]
+        kappa0[:, s] = predicted + (np.mod(k0 - predicted + 0.5 * N, N) - 0.5 * N)  # unwrapped (may exceed N/2)
 
     # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
     # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker

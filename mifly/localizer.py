@@ -175,11 +175,11 @@ class Localizer:
         tol = c.f_mod_tolerance_hz / bin_hz
         if not 0.0 < f_mod < 0.5 * cfg.fs_hz:
             raise ValueError(f"f_mod_hz[{name!r}] must be within (0, fs/2 = {0.5 * cfg.fs_hz:.0f}) Hz, got {f_mod!r}")
-        if km - kb_hi - tol <= 0.5:
+        kb_max = c.max_range_m / range_per_bin
+        if km - kb_max <= 0.5:
             raise ValueError(
                 f"f_mod_hz[{name!r}] = {f_mod!r} Hz puts the lower sideband on DC for max_range_m = {c.max_range_m}:"
-                f" it must exceed the beat frequency at max range by half a bin"
-                f" ({(kb_hi + tol + 0.5) * bin_hz:.0f} Hz)")
+                f" it must exceed the beat frequency at max range by half a bin ({(kb_max + 0.5) * bin_hz:.0f} Hz)")
         if (kb_hi - kb_lo) < 2.0 * c.snr_gap_bins + 1.0:
             raise ValueError(f"max_range_m - min_range_m must span more than 2·snr_gap_bins + 1 FFT bins "
                              f"({(2 * c.snr_gap_bins + 1) * range_per_bin:.2f} m) for the paper's SNR")
