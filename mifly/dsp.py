@@ -11,6 +11,8 @@ Nothing here knows about radars, anchors or calibration; see :mod:`mifly.localiz
 """
 from __future__ import annotations
 
+import contextlib
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +20,7 @@ import numpy as np
 from mifly.validate import check_range
 
 __all__ = [
-    "bmm", "prepare_cube", "centred_index", "polynomial_basis", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
+    "bmm", "prepare_cube", "centred_index", "polynomial_basis", "single_thread_blas", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
     "gamma_median_factor", "noise_floor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
     "frequency_crb_bins2", "SidebandPair", "find_sideband_pair", "BaselinePeak", "baseline_peak",
 ]
@@ -68,6 +70,58 @@ def dtft(x: np.ndarray, kappa) -> np.ndarray:
     """
     E = _steering(kappa, x.shape[-1])
     return np.einsum("...qn,...n->...q", x, E)
+
+
+_BLAS_THREADS = None  # (get, set) of the loaded OpenBLAS, False if not found
+
+
+def _openblas_thread_control():
+    global _BLAS_THREADS
+    if _BLAS_THREADS is None:
+        _BLAS_THREADS = False
+        try:
+            import ctypes
+
+            with open("/proc/self/maps") as fh:  # the BLAS numpy actually loaded (Linux)
+                libs = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
+            for path in libs:
+                lib = ctypes.CDLL(path)
+                for prefix, suffix in (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"),
+                                       ("openblas", "")):
+                    get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                    put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                    if get is not None and put is not None:
+                        get.restype = ctypes.c_int
+                        put.argtypes = [ctypes.c_int]
+                        _BLAS_THREADS = (get, put)
+                        return _BLAS_THREADS
+        except (OSError, AttributeError, ValueError):
+            _BLAS_THREADS = False
+    return _BLAS_THREADS
+
+
+@contextlib.contextmanager
+def single_thread_blas():
+    """Run the block with OpenBLAS limited to one thread (restored afterwards); a no-op if it is not found.
+
+    The estimator makes many small batched products; a threaded BLAS on a busy machine makes them 10–100×
+    slower than single-threaded (measured), which is also what "one core" throughput means. Process-global while
+    active.
+    """
+    ctl = _openblas_thread_control()
+    if not ctl:
+        yield
+        return
+    get, put = ctl
+    n = get()
+    if n <= 1:
+        yield
+        return
+    put(1)
+    try:
+        yield
+    finally:
+        put(n)
 
 
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -354,6 +408,16 @@ def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
     return np.mod(k + 0.5 * N, N) - 0.5 * N
 
 
+def _with_single_thread_blas(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with single_thread_blas():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@_with_single_thread_blas
 def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
                        n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
                        interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 6,

@@ -214,7 +214,8 @@ class Localizer:
         if radar not in RADAR_NAMES:
             raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
         self._check_frame(radar, frame, "frame")
-        return self._observe_batch(radar, [frame])[0]
+        with dsp.single_thread_blas():
+            return self._observe_batch(radar, [frame])[0]
 
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog) -> PoseFix | NoFix:
         """One pose from an H and a V frame and the IMU log."""
@@ -222,9 +223,10 @@ class Localizer:
         self._check_frame("V", frame_v, "frame_v")
         if not isinstance(imu, ImuLog):
             raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
-        oh = self._observe_batch("H", [frame_h])[0]
-        ov = self._observe_batch("V", [frame_v])[0]
-        return self._fix_pairs([(oh, ov, frame_h.timestamp_s, frame_v.timestamp_s)], imu)[0]
+        with dsp.single_thread_blas():
+            oh = self._observe_batch("H", [frame_h])[0]
+            ov = self._observe_batch("V", [frame_v])[0]
+            return self._fix_pairs([(oh, ov, frame_h.timestamp_s, frame_v.timestamp_s)], imu)[0]
 
     def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:
         """Fixes for a whole recording: each H frame paired with the closest-in-time unused V frame.
@@ -245,6 +247,10 @@ class Localizer:
         fh = [frames_h[i] for i in order_h]
         fv = [frames_v[i] for i in order_v]
         th, tv = th[order_h], tv[order_v]
+        with dsp.single_thread_blas():
+            return self._run_sorted(fh, fv, th, tv, imu)
+
+    def _run_sorted(self, fh: list, fv: list, th: np.ndarray, tv: np.ndarray, imu: ImuLog) -> list:
         pairs = _pair_closest(th, tv, self.config.max_pair_dt_s)
         used_v = sorted({j for j in pairs if j >= 0})
         obs_h = self._observe_batch("H", fh)

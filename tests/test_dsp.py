@@ -166,3 +166,20 @@ def test_bad_inputs_name_the_parameter():
         dsp.baseline_peak(np.zeros((1, 1, 1, N), complex), -12.0, -4.0)
     with pytest.raises(ValueError, match="gap_bins"):
         dsp.paper_snr_db(np.ones(N), 1.0, 0.0, 5.0, 2.0, -1.0)
+
+
+def test_single_thread_blas_restores_the_thread_count():
+    ctl = dsp._openblas_thread_control()
+    if not ctl:  # no OpenBLAS in this process: the guard must be a no-op
+        with dsp.single_thread_blas():
+            pass
+        return
+    get, put = ctl
+    before = get()
+    put(2)
+    try:
+        with dsp.single_thread_blas():
+            assert get() == 1
+        assert get() == 2
+    finally:
+        put(before)
