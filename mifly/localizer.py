@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from calibration.model import Calibration
 from mifly import dsp, geometry
@@ -369,14 +370,35 @@ class Localizer:
     def _attitude(self, imu: ImuLog, t_imu_s: np.ndarray) -> np.ndarray:
         """``imu.rotation_at`` with the interpolator kept for the last log seen (building it is O(log length),
         which would dominate one-fix-at-a-time use). Same slerp of the same ``R_df^a`` samples."""
-        from scipy.spatial.transform import Rotation, Slerp
-
         cached = self._imu_cache
         if cached is None or cached[0] is not imu:
             mats = euler_to_matrix(imu.rpy_rad[:, 0], imu.rpy_rad[:, 1], imu.rpy_rad[:, 2])
             cached = self._imu_cache = (imu, Slerp(imu.t_s, Rotation.from_matrix(mats)))
         t = np.asarray(t_imu_s, dtype=float).reshape(-1)
         return cached[1](t).as_matrix()
+
+    def _mountings_at_fix_time(self, imu: ImuLog, t_imu: np.ndarray, R_fix: np.ndarray, dt_frames: np.ndarray):
+        """Both radars' mountings and lever arms as seen from the body at the fix time.
+
+        The two radars free-run, so each frame saw the anchor at its own time ``t_fix + dt``. Rotating each
+        mounting by the body's attitude change over ``dt`` refers both measurements to the fix time. The change
+        comes from the angular rate over ±``rate_window_s`` of the IMU log — differencing two noisy samples a few
+        ms apart would add more error than it removes. Returns ``(B, 2, 3, 3)`` and ``(B, 2, 3)``.
+        """
+        h = self.config.rate_window_s
+        t0 = np.clip(t_imu - h, imu.t_s[0], imu.t_s[-1])
+        t1 = np.clip(t_imu + h, imu.t_s[0], imu.t_s[-1])
+        R01 = self._attitude(imu, np.concatenate([t0, t1]))
+        R0, R1 = R01[:len(t0)], R01[len(t0):]
+        w_anchor = Rotation.from_matrix(R1 @ np.swapaxes(R0, 1, 2)).as_rotvec() / np.maximum(t1 - t0, 1e-9)[:, None]
+        w_body = np.einsum("bji,bj->bi", R_fix, w_anchor)
+        mounts = np.empty((len(t_imu), 2, 3, 3))
+        arms = np.empty((len(t_imu), 2, 3))
+        for i in range(2):
+            R_rel = Rotation.from_rotvec(w_body * dt_frames[:, i:i + 1]).as_matrix()  # body(t_i) → body(t_fix)
+            mounts[:, i] = R_rel @ self._R_mount[i]
+            arms[:, i] = R_rel @ self._arms[i]
+        return mounts, arms
 
     def _fix_pairs(self, pairs: list, imu: ImuLog) -> list:
         """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]``."""
@@ -412,44 +434,23 @@ class Localizer:
         if c.method == "mifly":
             R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
             arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
-            t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
             if c.motion_compensation:
-                # The two radars free-run: each frame saw the anchor at its own time. Refer both to the fix time:
-                # rotate each radar's mounting by the attitude change since its frame, and move its range by its
-                # measured radial velocity. The attitude change comes from the angular rate over ±rate_window_s
-                # (differencing two noisy IMU samples a few ms apart would add more error than it removes).
-                if covered.any():
-                    h = c.rate_window_s
-                    t0 = np.clip(t_imu[covered] - h, imu.t_s[0], imu.t_s[-1])
-                    t1 = np.clip(t_imu[covered] + h, imu.t_s[0], imu.t_s[-1])
-                    span = np.maximum(t1 - t0, 1e-9)
-                    R01 = self._attitude(imu, np.concatenate([t0, t1]))
-                    R0, R1 = R01[:len(t0)], R01[len(t0):]
-                    from scipy.spatial.transform import Rotation
-
-                    w_anchor = Rotation.from_matrix(R1 @ np.swapaxes(R0, 1, 2)).as_rotvec() / span[:, None]
-                    w_body = np.einsum("bji,bj->bi", R[covered], w_anchor)  # rate in the body frame at t_fix
-                    for i in range(2):
-                        dt = t_frames[covered, i] - t_fix[covered]
-                        R_rel = Rotation.from_rotvec(w_body * dt[:, None]).as_matrix()  # body(t_i) → body(t_fix)
-                        R_mount[covered, i] = R_rel @ self._R_mount[i]
-                        arms[covered, i] = R_rel @ self._arms[i]
+                t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
                 vel = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
                 r = r + np.where(np.isfinite(vel), vel, 0.0) * (t_fix[:, None] - t_frames)
+                if covered.any():
+                    R_mount[covered], arms[covered] = self._mountings_at_fix_time(
+                        imu, t_imu[covered], R[covered], t_frames[covered] - t_fix[covered, None])
             p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
             inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
         else:
             p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)
-            excess = np.zeros(n_good)
+            excess = sig = np.zeros(n_good)
             inconsistent = np.zeros(n_good, dtype=bool)
         covered &= ~inconsistent
         pos, cov_a = geometry.pose_from_anchor(p_df, R, cov_df)
-        if covered.any():
-            roll, pitch, yaw = matrix_to_euler(R[covered])
-            rpy = np.zeros((len(good), 3))
-            rpy[covered] = np.stack([roll, pitch, yaw], axis=-1)
-            quat = np.zeros((len(good), 4))
-            quat[covered] = matrix_to_quat(R[covered])
+        rpy = np.stack(matrix_to_euler(R), axis=-1)
+        quat = matrix_to_quat(R)
         for n, k in enumerate(good):
             if inconsistent[n]:
                 out[k] = NoFix(float(t_fix[n]), f"anchor direction inconsistent: s_H² + s_V² exceeds 1 by "
