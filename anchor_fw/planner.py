@@ -31,8 +31,15 @@ SIDEBAND_MODES = ("both", "clean")
 COINCIDENT_TOL_BINS = 0.02
 #: at most this many anchors are planned (2 channels each).
 MAX_ANCHORS = 16
-#: node budget of one clique search; a search that exhausts it counts as "not found".
-SEARCH_BUDGET_NODES = 200_000
+#: node budget of the clique search that decides whether a plan exists; exhausting it counts as "not found"
+#: (and the refusal says so).
+SEARCH_BUDGET_NODES = 50_000
+#: node budget of each search that tries to raise the smallest clearance of a plan already found.
+IMPROVE_BUDGET_NODES = 10_000
+#: node budget shared by all the re-plans a refusal runs to find working alternatives.
+SUGGESTION_BUDGET_NODES = 200_000
+#: the smallest clearance is maximized to this resolution, bins.
+MARGIN_RESOLUTION_BINS = 0.05
 #: fallback grids tried in a refusal's suggestions when the preferred grids gave nothing.
 FINER_GRIDS_HZ = (1000.0, 500.0)
 
@@ -560,6 +567,20 @@ class _Budget(Exception):
     pass
 
 
+def _color_bound(cand: int, adj: list[int]) -> int:
+    """Colours of a greedy colouring of the candidate set: no clique in it is larger (the branch-and-bound cut)."""
+    colors = 0
+    uncolored = cand
+    while uncolored:
+        colors += 1
+        q = uncolored
+        while q:
+            low = q & -q
+            q &= ~low & ~adj[low.bit_length() - 1]
+            uncolored &= ~low
+    return colors
+
+
 def _find_clique(adj: list[int], nodes: int, size: int, budget: list[int]) -> list[int] | None:
     """A clique of ``size`` among node bitmask ``nodes`` (lowest indices first), or None."""
     # k-core pruning: a member needs size-1 neighbours within the candidate set.
@@ -583,6 +604,8 @@ def _find_clique(adj: list[int], nodes: int, size: int, budget: list[int]) -> li
             raise _Budget
         if len(chosen) == size:
             return chosen
+        if len(chosen) + _color_bound(cand, adj) < size:
+            return None
         while cand:
             if len(chosen) + cand.bit_count() < size:
                 return None
@@ -597,8 +620,32 @@ def _find_clique(adj: list[int], nodes: int, size: int, budget: list[int]) -> li
     return dfs([], nodes)
 
 
-def _search(model: _Model, f: np.ndarray, size: int) -> tuple[list[float], float] | None:
-    """The channel set of ``size`` frequencies from ``f`` with the largest smallest clearance, or None."""
+@dataclass
+class _SearchLog:
+    """What the searches of one planning attempt ran into (internal)."""
+
+    truncated: bool = False      # a feasibility search hit its node budget (a plan may exist)
+    nodes_left: int | None = None  # a budget shared by all searches of this log (None: per-search budgets only)
+
+    def budget(self, per_search: int) -> int:
+        return per_search if self.nodes_left is None else max(0, min(per_search, self.nodes_left))
+
+    def spend(self, nodes: int) -> None:
+        if self.nodes_left is not None:
+            self.nodes_left -= nodes
+
+    @property
+    def exhausted(self) -> bool:
+        return self.nodes_left is not None and self.nodes_left <= 0
+
+
+def _search(model: _Model, f: np.ndarray, size: int, log: _SearchLog, *,
+            optimize: bool = True) -> tuple[list[float], float] | None:
+    """The channel set of ``size`` frequencies from ``f`` with the largest smallest clearance, or None.
+
+    ``optimize=False`` returns the first valid set found (feasibility only). The clearance is maximized to
+    ``MARGIN_RESOLUTION_BINS``; an improvement search that exhausts its budget just ends the improvement.
+    """
     if len(f) < size:
         return None
     unary, cross = _margins(model, f)
@@ -611,24 +658,32 @@ def _search(model: _Model, f: np.ndarray, size: int) -> tuple[list[float], float
     if len(values) == 0:
         return None
 
-    def clique_at(t):
+    def clique_at(t, per_search):
         nodes_ok = unary >= t
         ok = (cross >= t) & nodes_ok[:, None] & nodes_ok[None, :]
         np.fill_diagonal(ok, False)
-        adj = [_bits(row) for row in ok]
-        nodes = _bits(nodes_ok)
+        budget = [log.budget(per_search)]
+        start = budget[0]
         try:
-            return _find_clique(adj, nodes, size, [SEARCH_BUDGET_NODES])
-        except _Budget:
-            return None
+            return _find_clique([_bits(row) for row in ok], _bits(nodes_ok), size, budget)
+        finally:
+            log.spend(start - max(budget[0], 0))
 
-    found = clique_at(values[0])
+    try:
+        found = clique_at(values[0], SEARCH_BUDGET_NODES)
+    except _Budget:
+        log.truncated = True
+        return None
     if found is None:
         return None
+    resolution = MARGIN_RESOLUTION_BINS * model.radar.bin_hz
     lo, hi = 0, len(values) - 1          # invariant: a clique exists at values[lo]
-    while lo < hi:
+    while optimize and lo < hi and values[hi] - values[lo] > resolution:
         mid = (lo + hi + 1) // 2
-        c = clique_at(values[mid])
+        try:
+            c = clique_at(values[mid], IMPROVE_BUDGET_NODES)
+        except _Budget:
+            c = None
         if c is not None:
             lo, found = mid, c
         else:
@@ -651,13 +706,14 @@ def _assign(freqs: list[float], duty: float) -> list[AnchorFrequencies]:
     return out
 
 
-def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz) -> Plan | None:
+def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz, log: _SearchLog, *,
+              optimize: bool = True) -> Plan | None:
     grids = model.radar.preferred_grids() if grid_hz is None else [("a fixed grid", float(grid_hz))]
     for name, step in grids:
         f = _candidates(model, step)
         excluded = np.zeros(len(f), dtype=bool)
         while True:
-            got = _search(model, f[~excluded], 2 * n_anchors)
+            got = _search(model, f[~excluded], 2 * n_anchors, log, optimize=optimize)
             if got is None:
                 break
             freqs, _ = got
@@ -674,7 +730,10 @@ def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz) -> Plan | N
             # the firmware's achieved frequencies broke the guard: drop the worst offender and search again
             worst = min(clear, key=lambda c: c.gap_bins).sideband.f_mod_hz
             nominal = {a.f_h_hz: a.f_h_nominal_hz for a in anchors} | {a.f_v_hz: a.f_v_nominal_hz for a in anchors}
-            excluded |= np.isclose(f, nominal[worst])
+            drop = np.isclose(f, nominal[worst]) & ~excluded
+            if not drop.any():
+                break
+            excluded |= drop
     return None
 
 
@@ -717,7 +776,8 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
         if isinstance(grid_hz, bool) or not isinstance(grid_hz, (int, float)) or not math.isfinite(grid_hz) \
                 or not 0 < grid_hz < model.radar.nyquist_hz:
             raise ValueError(f"grid_hz must be within (0, fs/2 = {model.radar.nyquist_hz:.0f} Hz), got {grid_hz!r}")
-    got = _try_plan(n_anchors, model, radar, grid_hz)
+    log = _SearchLog()
+    got = _try_plan(n_anchors, model, radar, grid_hz, log)
     if got is not None:
         return got
     p = model.radar
@@ -728,20 +788,35 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
     grid_text = "the preferred grids" if grid_hz is None else f"a {grid_hz:g} Hz grid"
     suggestions = _suggestions(n_anchors, radar, max_range_m, grid_hz, kw) if suggest else []
     reason = f"no plan: {what} on {grid_text}"
+    if log.truncated:
+        reason += (f" (the search stopped at its limit of {SEARCH_BUDGET_NODES} nodes, so a plan may still exist; "
+                   f"a coarser grid searches faster)")
     if suggestions:
         reason += "; it would work with " + ", or ".join(suggestions)
     raise PlanError(reason, tuple(suggestions))
 
 
-def _feasible(n_anchors, radar, max_range_m, grid_hz, kw) -> bool:
+def _feasible(n_anchors, radar, max_range_m, grid_hz, kw, log: _SearchLog) -> bool:
+    if log.exhausted:
+        return False
     try:
         model = _make_model(radar, max_range_m=max_range_m, **kw)
     except ValueError:
         return False
-    return _try_plan(n_anchors, model, radar, grid_hz) is not None
+    return _try_plan(n_anchors, model, radar, grid_hz, log, optimize=False) is not None
 
 
 def _suggestions(n_anchors, radar: ChirpConfig, max_range_m, grid_hz, kw) -> list[str]:
+    """Alternatives that do plan (each one verified), within a shared search budget."""
+    log = _SearchLog(nodes_left=SUGGESTION_BUDGET_NODES)
+
+    def _feasible_(n, r, m, g, k):
+        return _feasible(n, r, m, g, k, log)
+
+    return _suggest(n_anchors, radar, max_range_m, grid_hz, kw, _feasible_)
+
+
+def _suggest(n_anchors, radar, max_range_m, grid_hz, kw, _feasible) -> list[str]:
     out = []
     n_now = radar.samples_per_chirp
     for n in ALLOWED_SAMPLES:
@@ -767,10 +842,15 @@ def _suggestions(n_anchors, radar: ChirpConfig, max_range_m, grid_hz, kw) -> lis
                 bad = mid
         note = "" if tied else f" (clutter to {kw['clutter_range_m']:g} m)"
         out.append(f"a max range of {math.floor(good * 10) / 10:.1f} m{note}")
-    for n in range(n_anchors - 1, 0, -1):
-        if _feasible(n, radar, max_range_m, grid_hz, kw):
-            out.append(f"{n} anchor{'s' if n > 1 else ''}")
-            break
+    if n_anchors > 1 and _feasible(1, radar, max_range_m, grid_hz, kw):
+        good, bad = 1, n_anchors          # fewer anchors never make it harder: bisect
+        while bad - good > 1:
+            mid = (good + bad) // 2
+            if _feasible(mid, radar, max_range_m, grid_hz, kw):
+                good = mid
+            else:
+                bad = mid
+        out.append(f"{good} anchor{'s' if good > 1 else ''}")
     b_now = radar.bandwidth_hz
     center = radar.center_hz
 

@@ -278,3 +278,12 @@ def test_plan_is_fast_for_many_channels():
     assert time.perf_counter() - t0 < 5.0
     assert len(p.anchors) == 3 and len({f for a in p.anchors for f in (a.f_h_hz, a.f_v_hz)}) == 6
     assert np.isfinite(p.margin_bins) and p.margin_bins >= 1.0
+
+
+def test_refusal_says_when_the_search_hit_its_limit(monkeypatch):
+    import anchor_fw.planner as planner
+    cfg = DEFAULT.with_(samples_per_chirp=256)
+    plan(3, 3.0, radar=cfg, suggest=False)                       # feasible with the normal budget
+    monkeypatch.setattr(planner, "SEARCH_BUDGET_NODES", 1)
+    with pytest.raises(PlanError, match="search stopped at its limit of 1 nodes"):
+        plan(3, 3.0, radar=cfg, suggest=False)
