@@ -176,15 +176,23 @@ def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range
     return p, bmm(bmm(R_h[None], cov_r), R_h.T[None])
 
 
-def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_m2: np.ndarray | None = None):
+def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_m2: np.ndarray | None = None,
+                     attitude_sigma_rad: float = 0.0):
     """Eq. 13–15: ``p_drone^a = −R_df^a p_anch^df`` (anchor at the origin of ``a``, ``R_dw^a = I``).
 
     ``anchor_in_body_m (B, 3)``, ``R_df_a (B, 3, 3)``. Returns ``position (B, 3)`` and, if given a body-frame
-    covariance ``(B, 3, 3)``, the anchor-frame covariance ``R Σ Rᵀ`` (attitude error not included).
+    covariance ``(B, 3, 3)``, the anchor-frame covariance ``R (Σ + σ_att² [p]× [p]×ᵀ) Rᵀ``: an attitude error δθ
+    (body frame, isotropic σ_att per axis) moves the position by ``R [p]× δθ``.
     """
     p = as_finite_array(anchor_in_body_m, "anchor_in_body_m", shape=(None, 3))
     R = as_finite_array(R_df_a, "R_df_a", shape=(p.shape[0], 3, 3))
     position = -np.einsum("bij,bj->bi", R, p)
     if cov_body_m2 is None:
         return position, None
-    return position, bmm(bmm(R, cov_body_m2), np.swapaxes(R, 1, 2))
+    cov = np.array(cov_body_m2, dtype=float)
+    if attitude_sigma_rad > 0:
+        px = np.zeros((p.shape[0], 3, 3))
+        px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+        px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+        cov = cov + attitude_sigma_rad ** 2 * bmm(px, np.swapaxes(px, 1, 2))
+    return position, bmm(bmm(R, cov), np.swapaxes(R, 1, 2))

@@ -58,6 +58,7 @@ class LocalizerConfig:
         motion_compensation: refer both radars' frames to the fix time (IMU attitude change, radial velocity)
             before the geometry (ours).
         rate_window_s: half-window over which the IMU attitude is differenced for that angular rate, s.
+        attitude_sigma_rad: 1-σ IMU attitude error per axis added to the fix covariance (0: radar noise only).
         batch_size: frames processed together by :meth:`Localizer.run`.
     """
 
@@ -80,6 +81,7 @@ class LocalizerConfig:
     direction_excess_sigma: float = 4.0
     motion_compensation: bool = True
     rate_window_s: float = 0.05
+    attitude_sigma_rad: float = 0.0
     batch_size: int = 64
 
     def __post_init__(self):
@@ -95,6 +97,7 @@ class LocalizerConfig:
             "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
             "snr_gap_bins": (0.5, 8.0), "interferer_min_db": (0.0, 60.0), "max_speed_m_s": (0.0, 50.0),
             "direction_excess_sigma": (0.0, 100.0), "rate_window_s": (1e-3, 1.0),
+            "attitude_sigma_rad": (0.0, 0.5),
         }
         for name, (lo, hi) in limits.items():
             v = getattr(self, name)
@@ -448,7 +451,7 @@ class Localizer:
             excess = sig = np.zeros(n_good)
             inconsistent = np.zeros(n_good, dtype=bool)
         covered &= ~inconsistent
-        pos, cov_a = geometry.pose_from_anchor(p_df, R, cov_df)
+        pos, cov_a = geometry.pose_from_anchor(p_df, R, cov_df, c.attitude_sigma_rad)
         rpy = np.stack(matrix_to_euler(R), axis=-1)
         quat = matrix_to_quat(R)
         for n, k in enumerate(good):

@@ -135,3 +135,15 @@ def test_bad_inputs_name_the_parameter():
         geometry.solve_anchor_position(ok, ok * 0.1, ok, ok, np.eye(3), ARMS0)
     with pytest.raises(ValueError, match="R_df_a"):
         geometry.pose_from_anchor(np.zeros((2, 3)), np.eye(3)[None])
+
+
+def test_attitude_error_enters_the_covariance_across_the_line_of_sight():
+    p = np.array([[0.0, 2.0, 0.0]])
+    zero = np.zeros((1, 3, 3))
+    _, cov = geometry.pose_from_anchor(p, np.eye(3)[None], zero, attitude_sigma_rad=0.01)
+    # a 0.01 rad attitude error at 2 m: 2 cm across the line of sight (x, z), nothing along it (y)
+    assert np.allclose(np.diag(cov[0]), [0.02 ** 2, 0.0, 0.02 ** 2])
+    rng = np.random.default_rng(5)
+    d = rng.standard_normal((4000, 3)) * 0.01
+    moved = np.array([-(euler_to_matrix(*a) @ p[0]) for a in d[:, [1, 0, 2]]])  # roll=y, pitch=x, yaw=z axes
+    assert np.allclose(np.cov(moved.T), cov[0], atol=2e-5)
