@@ -287,6 +287,8 @@ class Component:
             the band wraps around ±fs/2.
         level_db: amplitude relative to a first-order sideband, dB.
         used: whether the localizer uses this band (it must stay clean).
+        nominal_hz: ``iq_sign · n · f_mod``, the component's frequency at zero range before wrapping.
+        fs_hz: the complex sample rate the positions wrap at.
     """
 
     channel: str
@@ -297,21 +299,20 @@ class Component:
     high_hz: float
     level_db: float
     used: bool
+    nominal_hz: float
+    fs_hz: float
 
     def describe(self) -> str:
-        nominal = self.iq_nominal_hz
+        """E.g. "V 3rd harmonic +198.0 kHz (aliased to -15.3 kHz)"."""
+        nominal = self.nominal_hz
         if self.n == 0:
             return f"{self.channel} unmodulated copy (at the beat)"
         name = "sideband" if abs(self.n) == 1 else f"{_ordinal(self.n)} harmonic"
         text = f"{self.channel} {name} {_khz(nominal)}"
-        aliased = float((nominal + self._fs / 2) % self._fs - self._fs / 2)
+        aliased = float((nominal + self.fs_hz / 2) % self.fs_hz - self.fs_hz / 2)
         if abs(aliased - nominal) > 1e-6:
             text += f" (aliased to {_khz(aliased)})"
         return text
-
-    # set by _components (kept out of the constructor signature users see)
-    iq_nominal_hz: float = field(default=0.0, repr=False, compare=False)
-    _fs: float = field(default=1.0, repr=False, compare=False)
 
 
 def _components(channels, model: _Model) -> list[Component]:
@@ -325,7 +326,7 @@ def _components(channels, model: _Model) -> list[Component]:
                 channel=label, f_mod_hz=float(f), n=n, center_hz=c,
                 low_hz=float(model.wrap(c - model.half_width_hz)), high_hz=float(model.wrap(c + model.half_width_hz)),
                 level_db=20.0 * math.log10(harmonic_level(n, model.duty)), used=n in model.used,
-                iq_nominal_hz=float(model.iq_sign * n * f), _fs=model.radar.fs_hz))
+                nominal_hz=float(model.iq_sign * n * f), fs_hz=model.radar.fs_hz))
     return out
 
 
