@@ -396,15 +396,19 @@ def check_frequencies(f_h_hz: float, f_v_hz: float, radar: ChirpConfig | None = 
                         guard_bins=guard_bins, max_harmonic=max_harmonic, duty=duty, sidebands=sidebands,
                         if_lowpass_hz=if_lowpass_hz, iq_sign=iq_sign)
     ours = [("H", f_h_hz), ("V", f_v_hz)]
+    names = {"H": "f_h_hz", "V": "f_v_hz"}
     try:
-        others = [(f"anchor {i + 1} {pol}", f) for i, pair in enumerate(other_anchors)
-                  for pol, f in zip("HV", _pair(pair, f"other_anchors[{i}]"))]
+        others = []
+        for i, pair in enumerate(other_anchors):
+            for pol, f in zip("HV", _pair(pair, f"other_anchors[{i}]")):
+                others.append((f"anchor {i + 1} {pol}", f))
+                names[f"anchor {i + 1} {pol}"] = f"other_anchors[{i}]"
     except TypeError:
         raise ValueError("other_anchors must be an iterable of (f_h_hz, f_v_hz) pairs") from None
     problems = []
     for label, f in ours + others:
         if isinstance(f, bool) or not isinstance(f, (int, float, np.floating, np.integer)) or not math.isfinite(f):
-            raise ValueError(f"f_{label.split()[-1].lower()}_hz must be a finite number, got {f!r}")
+            raise ValueError(f"{names[label]} must be a finite number, got {f!r}")
         if not 0 < f < model.radar.nyquist_hz:
             problems.append(f"{label} modulation {_khz(f, False)} must be within 0…fs/2 = "
                             f"{_khz(model.radar.nyquist_hz, False)}")
