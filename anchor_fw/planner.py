@@ -18,7 +18,7 @@ arithmetic (``anchor_fw.firmware.pwm_plan``) so that only frequencies the anchor
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -699,16 +699,52 @@ def _search(model: _Model, f: np.ndarray, size: int, log: _SearchLog, *,
     return chosen, margin
 
 
+#: channel sets up to this size try every pairing into anchors (945 for 10); larger ones pair neighbours.
+MAX_PAIRING_SEARCH_CHANNELS = 10
+
+
+@lru_cache(maxsize=4096)
+def _anchor_pwm(fh: float, fv: float, duty: float) -> AnchorFrequencies:
+    """One anchor's PWM solution (id 0) for nominal (fh, fv) on the system clock that suits both."""
+    sysclk = choose_sysclk([fh, fv])
+    sh, sv = solve_pwm(fh, duty, sysclk), solve_pwm(fv, duty, sysclk)
+    return AnchorFrequencies(id=0, f_h_hz=float(sh["achieved_hz"]), f_v_hz=float(sv["achieved_hz"]),
+                             f_h_nominal_hz=fh, f_v_nominal_hz=fv, sysclk_hz=int(sysclk),
+                             exact=bool(sh["exact"] and sv["exact"]))
+
+
+def _pairings(items: list[float]):
+    """Every way to split ``items`` (even length, sorted) into ordered pairs; neighbours-first comes first."""
+    if not items:
+        yield []
+        return
+    first, rest = items[0], items[1:]
+    for j in range(len(rest)):
+        for tail in _pairings(rest[:j] + rest[j + 1:]):
+            yield [(first, rest[j])] + tail
+
+
 def _assign(freqs: list[float], duty: float) -> list[AnchorFrequencies]:
-    out = []
-    for i in range(len(freqs) // 2):
-        fh, fv = freqs[2 * i], freqs[2 * i + 1]
-        sysclk = choose_sysclk([fh, fv])
-        sh, sv = solve_pwm(fh, duty, sysclk), solve_pwm(fv, duty, sysclk)
-        out.append(AnchorFrequencies(id=i, f_h_hz=float(sh["achieved_hz"]), f_v_hz=float(sv["achieved_hz"]),
-                                     f_h_nominal_hz=fh, f_v_nominal_hz=fv, sysclk_hz=int(sysclk),
-                                     exact=bool(sh["exact"] and sv["exact"])))
-    return out
+    """Pair the planned channels into anchors so that as many anchors as possible are made exactly.
+
+    Every channel is interchangeable in the spectrum model, so the pairing only matters to the firmware: both
+    channels of one anchor share its system clock. Ties keep the lowest frequencies together.
+    """
+    freqs = sorted(freqs)
+    if len(freqs) <= MAX_PAIRING_SEARCH_CHANNELS:
+        candidates = _pairings(freqs)
+    else:
+        candidates = [[(freqs[2 * i], freqs[2 * i + 1]) for i in range(len(freqs) // 2)]]
+    best, best_key = None, None
+    for pairing in candidates:
+        anchors = [_anchor_pwm(fh, fv, duty) for fh, fv in pairing]
+        worst_err = max(max(abs(a.f_h_hz - a.f_h_nominal_hz), abs(a.f_v_hz - a.f_v_nominal_hz)) for a in anchors)
+        key = (-sum(a.exact for a in anchors), worst_err)
+        if best_key is None or key < best_key:
+            best, best_key = anchors, key
+        if best_key[0] == -len(anchors):
+            break
+    return [replace(a, id=i) for i, a in enumerate(best)]
 
 
 def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz, log: _SearchLog, *,

@@ -287,3 +287,13 @@ def test_refusal_says_when_the_search_hit_its_limit(monkeypatch):
     monkeypatch.setattr(planner, "SEARCH_BUDGET_NODES", 1)
     with pytest.raises(PlanError, match="search stopped at its limit of 1 nodes"):
         plan(3, 3.0, radar=cfg, suggest=False)
+
+
+def test_channels_are_paired_so_each_anchor_is_exact():
+    # every channel is interchangeable in the spectrum; the pairing decides whether one system clock per anchor
+    # makes both of its frequencies exactly (neighbour pairing would leave (340, 370) kHz inexact)
+    p = plan(3, 5.0, radar=DEFAULT.with_(samples_per_chirp=256))
+    assert all(a.exact for a in p.anchors)
+    assert sorted(f for a in p.anchors for f in (a.f_h_nominal_hz, a.f_v_nominal_hz)) == \
+        [50e3, 80e3, 200e3, 290e3, 340e3, 370e3]
+    assert [a.id for a in p.anchors] == [0, 1, 2]
