@@ -802,7 +802,8 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
         suggest: compute what would work when refusing (slower).
 
     Among all valid channel sets on the first grid that has one, the plan maximizes the smallest clearance and
-    then prefers the lowest frequencies; anchor i gets the (2i, 2i+1)-th lowest as (f_H, f_V).
+    then prefers the lowest frequencies. The channels are paired into anchors so that as many anchors as possible
+    get both frequencies exactly from one system clock (the lower of each pair is f_H).
     Raises PlanError(reason) when no plan exists, ValueError for bad arguments.
     """
     if isinstance(n_anchors, bool) or not isinstance(n_anchors, (int, np.integer)) \
