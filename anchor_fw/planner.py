@@ -455,7 +455,7 @@ class AnchorFrequencies:
         f_h_hz, f_v_hz: the frequencies the firmware really makes (achieved), Hz.
         f_h_nominal_hz, f_v_nominal_hz: the planned grid frequencies, Hz.
         sysclk_hz: the RP2040 system clock that makes them (``choose_sysclk``).
-        exact: True when both achieved frequencies equal the nominal ones.
+        exact: True when both achieved frequencies equal the nominal ones (within EXACT_TOL_HZ).
     """
 
     id: int
@@ -699,6 +699,9 @@ def _search(model: _Model, f: np.ndarray, size: int, log: _SearchLog, *,
     return chosen, margin
 
 
+#: an achieved frequency this close to the nominal one counts as exact (the firmware works in mHz; a grid value
+#: such as 146 666.667 Hz is then exact although it is not a whole number of mHz).
+EXACT_TOL_HZ = 1e-3
 #: channel sets up to this size try every pairing into anchors (945 for 10); larger ones pair neighbours.
 MAX_PAIRING_SEARCH_CHANNELS = 10
 
@@ -710,7 +713,7 @@ def _anchor_pwm(fh: float, fv: float, duty: float) -> AnchorFrequencies:
     sh, sv = solve_pwm(fh, duty, sysclk), solve_pwm(fv, duty, sysclk)
     return AnchorFrequencies(id=0, f_h_hz=float(sh["achieved_hz"]), f_v_hz=float(sv["achieved_hz"]),
                              f_h_nominal_hz=fh, f_v_nominal_hz=fv, sysclk_hz=int(sysclk),
-                             exact=bool(sh["exact"] and sv["exact"]))
+                             exact=max(abs(sh["achieved_hz"] - fh), abs(sv["achieved_hz"] - fv)) < EXACT_TOL_HZ)
 
 
 def _pairings(items: list[float]):
