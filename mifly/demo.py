@@ -54,12 +54,16 @@ def _reason_key(reason: str) -> str:
     return " ".join(w for w in text.split() if not any(c.isdigit() for c in w))[:60]
 
 
-def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = None) -> DemoResult:
+def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = None, *,
+             flights: list | None = None) -> DemoResult:
     """Simulate every demo flight, localize with both methods, and tabulate errors on the common fixes.
 
-    ``progress(stage, done, total)`` is called after each flight stage (for a progress display).
+    ``progress(stage, done, total)`` is called after each flight stage (for a progress display). ``flights``
+    replaces :func:`mifly.sim.demo_scenarios` (a list of ``(name, Scenario, Trajectory)``).
     """
-    flights = demo_scenarios(seed)
+    flights = demo_scenarios(seed) if flights is None else list(flights)
+    if not flights:
+        raise ValueError("flights must hold at least one (name, Scenario, Trajectory)")
     total = len(flights) * (1 + len(METHODS))
     done = 0
     errors = {m: [] for m in METHODS}

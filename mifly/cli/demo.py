@@ -10,7 +10,12 @@ from mifly.evaluation import AXES, POSITION_AXES, paper_table
 
 
 def _fmt(axis: str, value: float) -> str:
-    return f"{value * 100:.1f} cm" if axis in POSITION_AXES else f"{value:.1f}°"
+    return f"{value * 100:.1f}" if axis in POSITION_AXES else f"{value:.1f}"
+
+
+def _label(axis: str) -> str:
+    name = "3D" if axis == "3d" else axis.upper() if len(axis) == 1 else axis.capitalize()
+    return f"{name} ({'cm' if axis in POSITION_AXES else 'deg'})"
 
 
 def _print_table(result) -> None:
@@ -19,13 +24,14 @@ def _print_table(result) -> None:
 
     console = Console(file=sys.stdout)
     paper = paper_table()
-    table = Table(title="Localization & rotation error (10th / 50th / 90th percentile)")
+    table = Table(title="Localization & rotation error: 10th / 50th / 90th percentile\n"
+                        "baseline = the paper's plain method on our data; paper = its published Table I")
     table.add_column("Axis", style="bold")
-    for group in ("baseline (paper's method)", "MiFly (ours)", "paper Table I"):
-        for q in ("p10", "median", "p90"):
-            table.add_column(f"{group}\n{q}" if q == "p10" else q, justify="right")
+    for group in ("baseline", "MiFly", "paper"):
+        for q in ("p10", "p50", "p90"):
+            table.add_column(f"{group}\n{q}", justify="right")
     for axis in AXES:
-        row = [axis.upper() if axis != "3d" else "3D"]
+        row = [_label(axis)]
         for t in (result.tables["baseline"], result.tables["mifly"], paper):
             row += [_fmt(axis, t[axis][k]) for k in ("p10", "p50", "p90")]
         table.add_row(*row, end_section=(axis == "yaw"))

@@ -48,8 +48,12 @@ def main(argv=None) -> int:
         code = rv if isinstance(rv, int) else 0
     except click.exceptions.Exit as exc:
         code = exc.exit_code
+    except click.UsageError as exc:  # one line, not click's three-line Usage/Try/Error block
+        where = exc.ctx.command_path if exc.ctx is not None else "mifly"
+        click.echo(f"mifly: usage error: {exc.format_message()} (see '{where} --help')", err=True)
+        code = exc.exit_code
     except click.ClickException as exc:
-        exc.show()
+        click.echo(f"mifly: error: {exc.format_message()}", err=True)
         code = exc.exit_code
     except click.exceptions.Abort:
         click.echo("mifly: aborted", err=True)
