@@ -146,34 +146,52 @@ def paper_x_shrink_m(range_m, phi_rad, theta_rad):
 
 
 def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
-                           var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray):
+                           var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray,
+                           iterations: int = 3):
     """Baseline geometry: Eq. 3–5 with the two radars' ranges averaged (paper footnote), φ from H, θ from V.
 
-    The point is formed in the H radar's frame (its x_r is the azimuth baseline) and rotated into the body frame
-    by the H mounting; the range is taken from the mean lever arm. Returns ``p (B, 3)`` and the covariance
-    ``(B, 3, 3)`` propagated through the Jacobian of Eq. 3–5.
+    Eq. 3–5 assume co-located, nominally mounted radars (H baseline = body x, V baseline = body z). The calibration
+    is applied by converting the measurements to what such radars at the mean lever arm would have seen, at the
+    current estimate (a fixed point, ``iterations`` passes): ``s_i' = s_i + b_i,nom·u_m − b_i·u_i`` and
+    ``r_i' = r_i + |P − l_m| − |P − l_i|``. With the nominal calibration the corrections are zero and this is the
+    paper's formula exactly. Returns ``p (B, 3)`` and the covariance ``(B, 3, 3)`` propagated through the Jacobian
+    of Eq. 3–5.
     """
     range_m = as_finite_array(range_m, "range_m", shape=(None, 2))
     sin_angle = as_finite_array(sin_angle, "sin_angle", shape=range_m.shape)
     var_range_m2 = as_finite_array(var_range_m2, "var_range_m2", shape=range_m.shape)
     var_sin = as_finite_array(var_sin, "var_sin", shape=range_m.shape)
-    r = range_m.mean(axis=1)
+    R_mount = as_finite_array(R_body_from_radar, "R_body_from_radar", shape=(2, 3, 3))
+    arms = as_finite_array(lever_arm_m, "lever_arm_m", shape=(2, 3))
+    b = R_mount[:, :, 0]
+    b_nom = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    l_m = arms.mean(axis=0)
+    s_eff = sin_angle.copy()
+    r_eff = range_m.copy()
+    calibrated = not (np.allclose(b, b_nom) and np.allclose(arms, 0.0))
+    for _ in range(max(1, iterations) if calibrated else 0):
+        P = l_m + paper_position(r_eff.mean(axis=1), np.clip(s_eff[:, 0], -1, 1), np.clip(s_eff[:, 1], -1, 1))
+        d_m = P - l_m
+        rho_m = np.linalg.norm(d_m, axis=1)
+        u_m = d_m / rho_m[:, None]
+        for i in range(2):
+            d_i = P - arms[i]
+            rho_i = np.linalg.norm(d_i, axis=1)
+            s_eff[:, i] = sin_angle[:, i] + u_m @ b_nom[i] - (d_i @ b[i]) / rho_i
+            r_eff[:, i] = range_m[:, i] + rho_m - rho_i
+    r = r_eff.mean(axis=1)
     var_r = var_range_m2.sum(axis=1) / 4.0
-    sh = np.clip(np.asarray(sin_angle, dtype=float)[:, 0], -1.0, 1.0)
-    sv = np.clip(np.asarray(sin_angle, dtype=float)[:, 1], -1.0, 1.0)
-    vs = np.asarray(var_sin, dtype=float)
+    sh = np.clip(s_eff[:, 0], -1.0, 1.0)
+    sv = np.clip(s_eff[:, 1], -1.0, 1.0)
     cp = np.sqrt(np.maximum(1.0 - sh ** 2, 1e-12))
     ct = np.sqrt(np.maximum(1.0 - sv ** 2, 1e-12))
-    p_r = paper_position(r, sh, sv)
+    p = l_m + paper_position(r, sh, sv)
     J = np.zeros((r.shape[0], 3, 3))  # d(x, y, z) / d(r, s_h, s_v)
     J[:, 0] = np.stack([sh * ct, r * ct, -r * sh * sv / ct], axis=-1)
     J[:, 1] = np.stack([cp * ct, -r * sh * ct / cp, -r * cp * sv / ct], axis=-1)
     J[:, 2] = np.stack([sv, np.zeros_like(r), r], axis=-1)
-    D = np.stack([var_r, vs[:, 0], vs[:, 1]], axis=-1)
-    cov_r = bmm(J * D[:, None, :], np.swapaxes(J, 1, 2))
-    R_h = np.asarray(R_body_from_radar, dtype=float)[0]
-    p = p_r @ R_h.T + np.asarray(lever_arm_m, dtype=float).mean(axis=0)
-    return p, bmm(bmm(R_h[None], cov_r), R_h.T[None])
+    D = np.stack([var_r, var_sin[:, 0], var_sin[:, 1]], axis=-1)
+    return p, bmm(J * D[:, None, :], np.swapaxes(J, 1, 2))
 
 
 def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_m2: np.ndarray | None = None,

@@ -51,11 +51,11 @@ def test_eq3_5_difference_worked_numbers():
 
 
 @st.composite
-def mountings(draw):
-    """Default mountings, each misaligned by up to 15° about random axes, lever arms up to 10 cm."""
+def mountings(draw, max_deg=15.0):
+    """Default mountings, each misaligned by up to ``max_deg`` about random axes, lever arms up to 10 cm."""
     Rs = []
     for i in range(2):
-        a = [draw(st.floats(-15 * DEG, 15 * DEG)) for _ in range(3)]
+        a = [draw(st.floats(-max_deg * DEG, max_deg * DEG)) for _ in range(3)]
         Rs.append(rot_z(a[0]) @ rot_x(a[1]) @ rot_y(a[2]) @ R_DEF[i])
     arms = np.array([[draw(st.floats(-0.1, 0.1)) for _ in range(3)] for _ in range(2)])
     return np.stack(Rs), arms
@@ -147,3 +147,19 @@ def test_attitude_error_enters_the_covariance_across_the_line_of_sight():
     d = rng.standard_normal((4000, 3)) * 0.01
     moved = np.array([-(euler_to_matrix(*a) @ p[0]) for a in d[:, [1, 0, 2]]])  # roll=y, pitch=x, yaw=z axes
     assert np.allclose(np.cov(moved.T), cov[0], atol=2e-5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(mountings(max_deg=5.0), st.floats(-0.5, 0.5), st.floats(1.2, 4.0), st.floats(-0.5, 0.5))
+def test_baseline_applies_the_calibration_and_keeps_eq3_5(mount, x, y, z):
+    """Calibrated radars' measurements (misaligned ≤ 5°, lever arms ≤ 10 cm) give the same Eq. 3–5 point as
+    ideal co-located radars would."""
+    R_mount, arms = mount
+    p = np.array([[x, y, z]])
+    r, s = measure(p, R_mount, arms)
+    var = np.full((1, 2), 1e-6)
+    got, _ = geometry.paper_position_in_body(r, s, var, var, R_mount, arms)
+    l_m = arms.mean(axis=0)
+    r0, s0 = measure(p - l_m, R_DEF, ARMS0)
+    ideal, _ = geometry.paper_position_in_body(r0, s0, var, var, R_DEF, ARMS0)
+    assert np.allclose(got, ideal + l_m, atol=1e-3)
