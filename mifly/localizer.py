@@ -28,9 +28,11 @@ from mifly.imu import ImuLog
 from radar_hal.config import SPEED_OF_LIGHT_M_S, ChirpConfig
 from radar_hal.frame import RadarFrame
 
-__all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation", "METHODS"]
+__all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation", "METHODS", "DEFAULT_SNR_THRESHOLD_DB"]
 
 METHODS = ("mifly", "baseline")
+#: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5).
+DEFAULT_SNR_THRESHOLD_DB = {"mifly": 3.0, "baseline": 5.0}
 ADC_MAX_CODE = 4095
 
 
@@ -40,7 +42,9 @@ class LocalizerConfig:
 
     Attributes:
         method: "mifly" (ours) or "baseline" (the paper's plain method).
-        snr_threshold_db: reject observations whose paper SNR (Eq. 7) is below this, dB.
+        snr_threshold_db: reject observations whose paper SNR (Eq. 7) is below this, dB. None: the method's
+            default (:data:`DEFAULT_SNR_THRESHOLD_DB`: ours 3 dB, baseline 5 dB — the baseline's single-block
+            Eq. 7 scatters more, noise-only frames reach 2–3 dB; ours' 2M-block value sits at −7 ± 0.6 dB).
         max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m.
         iq_sign: +1 if the board's I + jQ is TX·conj(RX) (frames.md §6), −1 for the conjugate.
         max_pair_dt_s: an H frame without a V frame this close in time gives no fix, s.
@@ -63,7 +67,7 @@ class LocalizerConfig:
     """
 
     method: str = "mifly"
-    snr_threshold_db: float = 3.0
+    snr_threshold_db: float | None = None
     max_rx_range_diff_m: float = 0.15
     iq_sign: int = 1
     max_pair_dt_s: float = 0.05
@@ -87,6 +91,8 @@ class LocalizerConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.snr_threshold_db is None:
+            object.__setattr__(self, "snr_threshold_db", DEFAULT_SNR_THRESHOLD_DB[self.method])
         if self.iq_sign not in (1, -1):
             raise ValueError(f"iq_sign must be +1 or -1, got {self.iq_sign!r}")
         for name in ("doppler_correction", "motion_compensation"):

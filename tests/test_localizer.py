@@ -297,3 +297,13 @@ def test_against_the_project_simulator():
     assert len(err["mifly"]) >= len(err["baseline"])
     assert np.median(err["mifly"]) <= 0.035
     assert np.median(err["mifly"]) <= 0.5 * np.median(err["baseline"])
+
+
+def test_snr_threshold_defaults_per_method_and_override():
+    assert LocalizerConfig().snr_threshold_db == 3.0
+    assert LocalizerConfig(method="baseline").snr_threshold_db == 5.0
+    assert LocalizerConfig(method="baseline", snr_threshold_db=2.0).snr_threshold_db == 2.0
+    rng = np.random.default_rng(36)
+    frame = to_frame(anchor_if(CFG, Scene(range_m=2.0, eta_db=11.0), 0.0, rng), 0.0)
+    strict = localizer("baseline", snr_threshold_db=20.0).observe("H", frame)
+    assert isinstance(strict, NoFix) and "below threshold 20.0 dB" in strict.reason
