@@ -32,7 +32,7 @@ __all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation
 
 METHODS = ("mifly", "baseline")
 #: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5).
-DEFAULT_SNR_THRESHOLD_DB = {"mifly": 3.0, "baseline": 5.0}
+DEFAULT_SNR_THRESHOLD_DB = {"mifly": 3.0, "baseline": 8.0}
 ADC_MAX_CODE = 4095
 
 
@@ -43,7 +43,7 @@ class LocalizerConfig:
     Attributes:
         method: "mifly" (ours) or "baseline" (the paper's plain method).
         snr_threshold_db: reject observations whose paper SNR (Eq. 7) is below this, dB. None: the method's
-            default (:data:`DEFAULT_SNR_THRESHOLD_DB`: ours 3 dB, baseline 5 dB — the baseline's single-block
+            default (:data:`DEFAULT_SNR_THRESHOLD_DB`: ours 3 dB, baseline 8 dB — the baseline's single-block
             Eq. 7 scatters more, noise-only frames reach 2–3 dB; ours' 2M-block value sits at −7 ± 0.6 dB).
         max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m.
         iq_sign: +1 if the board's I + jQ is TX·conj(RX) (frames.md §6), −1 for the conjugate.

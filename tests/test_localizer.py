@@ -52,7 +52,7 @@ def test_ours_beats_the_baseline_on_the_same_frames():
     pairs = [frames_for(p[i], rpy[i], t[i], rng, clutter=MILD_CLUTTER) for i in range(n)]
     imu = ImuLog(t, rpy)
     err = {}
-    for method, min_rate in (("mifly", 0.95), ("baseline", 0.6)):
+    for method, min_rate in (("mifly", 0.95), ("baseline", 0.3)):
         out = localizer(method).run([a for a, _ in pairs], [b for _, b in pairs], imu)
         ok = [(o, p[i]) for i, o in enumerate(out) if isinstance(o, PoseFix)]
         assert len(ok) >= min_rate * n
@@ -301,7 +301,7 @@ def test_against_the_project_simulator():
 
 def test_snr_threshold_defaults_per_method_and_override():
     assert LocalizerConfig().snr_threshold_db == 3.0
-    assert LocalizerConfig(method="baseline").snr_threshold_db == 5.0
+    assert LocalizerConfig(method="baseline").snr_threshold_db == 8.0
     assert LocalizerConfig(method="baseline", snr_threshold_db=2.0).snr_threshold_db == 2.0
     rng = np.random.default_rng(36)
     frame = to_frame(anchor_if(CFG, Scene(range_m=2.0, eta_db=11.0), 0.0, rng), 0.0)

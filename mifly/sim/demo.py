@@ -10,6 +10,10 @@ __all__ = ["demo_scenarios", "DEMO_FLIGHT_S"]
 #: Length of each demo flight, s (six flights → about 2000 fixes at the slower radar's ~48 Hz).
 DEMO_FLIGHT_S = 7.0
 
+#: Post-FFT SNR of the co-pol sideband at 1 m (hw_docs/simulator.md §3): η ≈ 23 dB at 2 m, ≈ 18 dB at 2.7 m,
+#: chosen so that the paper's plain method (the baseline) lands near the paper's 7 cm / 14.5 cm.
+DEMO_SNR_DB_AT_1M = 35.0
+
 #: One-way occlusion of the NLOS flights: cardboard / fabric in front of the anchor; the echo loses twice this
 #: (2–4 dB two-way).
 _NLOS_ONE_WAY_DB = {"1d": 1.0, "2d": 1.5, "3d": 2.0}
@@ -28,7 +32,7 @@ def demo_scenarios(seed: int = 0) -> list:
     for dim, gen in gens.items():
         for los in (True, False):
             name = f"{dim}-{'los' if los else 'nlos'}"
-            scenario = Scenario(anchor=anchor, true_calibration=calibration, snr_db_at_1m=32.0,
+            scenario = Scenario(anchor=anchor, true_calibration=calibration, snr_db_at_1m=DEMO_SNR_DB_AT_1M,
                                 occlusion_db=0.0 if los else _NLOS_ONE_WAY_DB[dim], seed=seed * 100 + i)
             out.append((name, scenario, gen(seed * 100 + i, duration_s=DEMO_FLIGHT_S)))
             i += 1
