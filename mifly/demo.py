@@ -28,6 +28,7 @@ class DemoResult:
         pairs: number of H/V frame pairs offered to each method.
         flights: per flight: name and number of common fixes.
         no_fix_reasons: method → {reason prefix: count}.
+        own_3d: method → {"p50", "p90"} of the 3D error over all of that method's own fixes, m.
     """
 
     fixes: int
@@ -36,6 +37,7 @@ class DemoResult:
     pairs: int
     flights: list = field(default_factory=list)
     no_fix_reasons: dict = field(default_factory=dict)
+    own_3d: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"units": {"position": "m", "rotation": "deg"}, "fixes": int(self.fixes),
@@ -67,6 +69,7 @@ def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = N
     total = len(flights) * (1 + len(METHODS))
     done = 0
     errors = {m: [] for m in METHODS}
+    own = {m: [] for m in METHODS}
     accepted = {m: 0 for m in METHODS}
     reasons: dict = {m: {} for m in METHODS}
     pairs = 0
@@ -99,13 +102,17 @@ def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = N
                 if not isinstance(r, PoseFix):
                     key = _reason_key(r.reason)
                     reasons[method][key] = reasons[method].get(key, 0) + 1
-            if not common:
+            mine = [i for i, r in enumerate(res) if isinstance(r, PoseFix)]
+            if not mine:
                 continue
-            fixes = [res[i] for i in common]
-            t = np.array([f.t_s for f in fixes])
+            t = np.array([res[i].t_s for i in mine])
             p_true, R_true = flight.truth_at(t)
-            errors[method].append(pose_errors(np.array([f.position_m for f in fixes]),
-                                              np.array([f.R_df_a for f in fixes]), p_true, R_true))
+            e = pose_errors(np.array([res[i].position_m for i in mine]), np.array([res[i].R_df_a for i in mine]),
+                            p_true, R_true)
+            own[method].append(e["3d"])
+            keep = np.isin(mine, common)
+            if keep.any():
+                errors[method].append({k: v[keep] for k, v in e.items()})
     n_common = sum(f["fixes"] for f in per_flight)
     if n_common == 0:
         raise RuntimeError("no frame pair produced a fix with both methods; the demo scenario is broken")
@@ -113,5 +120,6 @@ def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = N
     for method in METHODS:
         merged = {k: np.concatenate([e[k] for e in errors[method]]) for k in errors[method][0]}
         tables[method] = percentile_table(merged)
+    own_3d = {m: {f"p{q}": float(np.percentile(np.concatenate(own[m]), q)) for q in (50, 90)} for m in METHODS}
     return DemoResult(fixes=n_common, tables=tables, accepted=accepted, pairs=pairs, flights=per_flight,
-                      no_fix_reasons=reasons)
+                      no_fix_reasons=reasons, own_3d=own_3d)

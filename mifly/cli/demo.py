@@ -24,16 +24,14 @@ def _print_table(result) -> None:
 
     console = Console(file=sys.stdout)
     paper = paper_table()
-    table = Table(title="Localization & rotation error: 10th / 50th / 90th percentile\n"
-                        "baseline = the paper's plain method on our data; paper = its published Table I")
-    table.add_column("Axis", style="bold")
-    for group in ("baseline", "MiFly", "paper"):
-        for q in ("p10", "p50", "p90"):
-            table.add_column(f"{group}\n{q}", justify="right")
+    table = Table(title="Localization & rotation error (10th / 50th / 90th percentile)")
+    table.add_column("Axis", style="bold", no_wrap=True)
+    for group in ("baseline (paper's method)", "MiFly (ours)", "paper, Table I"):
+        table.add_column(group, justify="right", no_wrap=True)
     for axis in AXES:
         row = [_label(axis)]
         for t in (result.tables["baseline"], result.tables["mifly"], paper):
-            row += [_fmt(axis, t[axis][k]) for k in ("p10", "p50", "p90")]
+            row.append(" / ".join(_fmt(axis, t[axis][k]) for k in ("p10", "p50", "p90")))
         table.add_row(*row, end_section=(axis == "yaw"))
     console.print(table)
     b, m = result.tables["baseline"]["3d"]["p50"], result.tables["mifly"]["3d"]["p50"]
@@ -41,6 +39,11 @@ def _print_table(result) -> None:
                   f"{result.pairs} pairs; accepted: baseline {result.accepted['baseline']}, "
                   f"MiFly {result.accepted['mifly']}.")
     console.print(f"MiFly median 3D error is {m / b:.2f}× the baseline's on the same data.")
+    own = result.own_3d
+    console.print("Over each method's own fixes, 3D median / p90: "
+                  + "; ".join(f"{name} {own[k]['p50'] * 100:.1f} / {own[k]['p90'] * 100:.1f} cm "
+                              f"({result.accepted[k]} fixes)" for k, name in (("baseline", "baseline"),
+                                                                              ("mifly", "MiFly"))) + ".")
     console.print("Calibration: both localizers were given the simulator's true calibration "
                   "(calibration estimation is not part of the demo yet). Scenarios: hw_docs/simulator.md.")
 
