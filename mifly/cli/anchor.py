@@ -213,9 +213,9 @@ def _planner_check(want: AnchorSettings, radar, max_range_m: float, force: bool)
     duty = h.duty if abs(h.duty - v.duty) < 1e-12 else max((h.duty, v.duty), key=lambda d: abs(d - 0.5))
     problems = check_frequencies(h.f_hz, v.f_hz, radar, max_range_m=max_range_m, duty=duty)
     if problems and not force:
-        raise CliError(f"the frequency planner rejects H {h.f_hz:g} Hz / V {v.f_hz:g} Hz: "
-                       + "; ".join(problems) + " (choose others, see `mifly anchor plan`, or pass --force)",
-                       EXIT_PLANNER)
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        raise CliError(f"the frequency planner rejects H {h.f_hz:g} Hz / V {v.f_hz:g} Hz: {problems[0]}{more};"
+                       " choose others (`mifly anchor plan` finds a clean pair) or pass --force", EXIT_PLANNER)
     return problems
 
 
