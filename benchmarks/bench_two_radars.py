@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -34,7 +35,7 @@ PREFIX = []
 
 
 def start_emulators(count: int, frames: str, seed: int) -> tuple[subprocess.Popen, list[str]]:
-    cmd = PREFIX + [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", str(count), "--seed", str(seed),
+    cmd = PREFIX + [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "-v", "emulate", "--count", str(count), "--seed", str(seed),
            "--frames", frames]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     paths: list[str] = []
@@ -103,6 +104,25 @@ def gap_windows(frames) -> list[tuple[float, float, int]]:
     return out
 
 
+OVERWRITE_RE = re.compile(r"(\w+): frames (\d+)…(\d+) overwritten unfetched; the host's request came at ([0-9.]+) s")
+
+
+def overwrite_timeline(emulator_log: str, timeline: dict, stalls: list[tuple[float, float]]) -> list[str]:
+    """Each frame overwrite the emulators logged: how long after the host received the frames before it the
+    late request came (same monotonic clock), and whether a machine stall overlaps that time."""
+    out = []
+    for m in OVERWRITE_RE.finditer(emulator_log):
+        name, first, last, t_req = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
+        arrivals = dict(timeline.get(name, []))
+        before = [arrivals.get((first - k) & 0xFFFF) for k in (1, 2)]
+        since = ", ".join("-" if a is None else f"{(t_req - a) * 1e3:.1f}" for a in before)
+        start = min((a for a in before if a is not None), default=t_req)
+        stalled = [f"{(e - b) * 1e3:.0f}" for b, e in stalls if b < t_req and e > start]
+        out.append(f"{name} frames {first}-{last}: request {since} ms after frames {first - 1}, {first - 2} "
+                   f"arrived; machine stalls there: {', '.join(stalled) or 'none'} ms")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -143,9 +163,10 @@ def main(argv=None) -> int:
             p.close()
         proc.send_signal(signal.SIGTERM)
         try:
-            proc.wait(timeout=10)
+            emulator_log = proc.communicate(timeout=10)[1]
         except subprocess.TimeoutExpired:
             proc.kill()
+            emulator_log = proc.communicate()[1]
 
     t_read = time.perf_counter()
     reader = RecordingReader(out)
@@ -182,6 +203,9 @@ def main(argv=None) -> int:
                                "dropped_unexplained": own_gaps - explained,
                                "resyncs": s.resyncs, "bad_messages": s.bad_messages}
         ok &= s.dropped == 0 and own_gaps == 0 and len(numbers[n]) == result.frames[n]
+    # the emulators' own account: frames overwritten because a get-frame request came too late for them
+    report["emulators"] = [line.split(": ", 1)[-1] for line in emulator_log.splitlines() if "frames sent" in line]
+    report["overwrites"] = overwrite_timeline(emulator_log, timeline, stalls)
     print(json.dumps(report, indent=2))
     if ok:
         print("PASS: 0 frames lost")

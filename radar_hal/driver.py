@@ -8,6 +8,7 @@ the behaviour; position2go-protocol.md the wire protocol.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import threading
@@ -73,18 +74,24 @@ class Position2Go:
         retries: attempts after a framing error or timeout before the error propagates.
         poll_s: read granularity of the port, s.
         max_payload: longest payload accepted from the device.
+        pipeline_depth: get-frame requests ``stream`` keeps queued at the board ahead of the one being answered
+            (0 = strictly one request at a time). The board answers them in order at each frame's ready time, so a
+            host stall shorter than the frame interval costs no frame.
     """
 
     def __init__(self, port: str, *, timeout_s: float = 2.0, serial_factory: Callable = serial.serial_for_url,
                  clock: Callable[[], float] = time.monotonic, deaf_timeout_s: float = 10.5, reconnect: bool = True,
                  logger: logging.Logger | None = None, reconnect_timeout_s: float = 30.0, retries: int = 2,
-                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD):
+                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD, pipeline_depth: int = 1):
         for name, v in (("timeout_s", timeout_s), ("deaf_timeout_s", deaf_timeout_s),
                         ("reconnect_timeout_s", reconnect_timeout_s), ("poll_s", poll_s)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not isinstance(retries, int) or retries < 0:
             raise ValueError(f"retries must be a non-negative integer, got {retries!r}")
+        if not isinstance(pipeline_depth, int) or not 0 <= pipeline_depth <= 4:
+            raise ValueError(f"pipeline_depth must be an integer within 0…4, got {pipeline_depth!r}")
+        self.pipeline_depth = pipeline_depth
         self.port = port
         self.timeout_s = float(timeout_s)
         self.deaf_timeout_s = float(deaf_timeout_s)
@@ -111,6 +118,8 @@ class Position2Go:
         self._streaming = False
         self._trigger_us = 0
         self._last_fn: int | None = None
+        self._inflight = 0  # get-frame requests written by stream whose status has not been read yet
+        self._prefetched: collections.deque[StreamedFrame] = collections.deque()  # fetched, not yet yielded
         self._thread: threading.Thread | None = None
         self._stop_evt = threading.Event()
         self.stream_error: BaseException | None = None
@@ -174,8 +183,10 @@ class Position2Go:
             self._ser = None
             raise DeviceGone(f"cannot open {self.port}: {exc}") from exc
         self._dec.reset()
+        self._inflight = 0
 
     def _close_port(self) -> None:
+        self._inflight = 0
         if self._ser is not None:
             try:
                 self._ser.close()
@@ -250,6 +261,11 @@ class Position2Go:
                        what: str = "") -> list[tuple[PayloadMessage, float]]:
         """Send one request; collect payload messages (from any endpoint) until its status. No recovery."""
         self._write(encode_payload_message(ep, payload))
+        return self._await_status(ep, silence_s=silence_s, expect_code=expect_code, what=what)
+
+    def _await_status(self, ep: int, *, silence_s: float, expect_code: int | None = None,
+                      what: str = "") -> list[tuple[PayloadMessage, float]]:
+        """Collect payload messages (from any endpoint) until the status of the request written to ``ep``."""
         # bytes arriving without end (a babbling line) must not keep a request alive forever
         deadline = self._clock() + 2 * silence_s + self.timeout_s
         replies: list[tuple[PayloadMessage, float]] = []
@@ -282,6 +298,8 @@ class Position2Go:
                   silence_s: float | None = None, what: str = "") -> list[tuple[PayloadMessage, float]]:
         """A request with recovery: resync and retry after framing errors/timeouts, reconnect after unplug."""
         with self._lock:
+            if self._inflight:  # the stream's queued get-frame requests are answered first, in order
+                self._settle_inflight(keep=True)
             attempt = 0
             while True:
                 try:  # DeviceGone may come from the exchange or from the recovery after it
@@ -603,52 +621,145 @@ class Position2Go:
     def get_frame(self, *, wait: bool = True) -> StreamedFrame | None:
         """Fetch one frame (automatic-trigger or manual mode); None if ``wait`` is False and none is ready."""
         with self._lock:
-            silence = self.timeout_s + self._trigger_us * 1e-6
+            frame = self._fetch_frame(wait)
+            if frame is not None:
+                self._stats["frames"] += 1
+            return frame
+
+    def _fetch_frame(self, wait: bool) -> StreamedFrame | None:
+        """One get-frame exchange with recovery (repeated while a fetched frame is unusable and ``wait``)."""
+        with self._lock:
+            while True:
+                try:
+                    replies = self._exchange("RBAS", Rbas.get_frame_data(wait), expect_code=0x00,
+                                             silence_s=self._frame_silence_s(), what="get frame data")
+                except DeviceStatusError as exc:
+                    if exc.code == 0x0004 and not wait:
+                        return None
+                    raise
+                frame = self._frame_from(replies)
+                if frame is not None or not wait:
+                    return frame
+
+    def _frame_silence_s(self) -> float:
+        return self.timeout_s + self._trigger_us * 1e-6
+
+    def _frame_from(self, replies: list[tuple[PayloadMessage, float]]) -> StreamedFrame | None:
+        """The frame in a get-frame reply, with the drop count updated; None (counted as bad) if it does not
+        decode or repeats the previous frame. ``stats.frames`` is counted by whoever hands the frame out."""
+        ep = self._ep("RBAS")
+        msg, arrival = next((m, t) for m, t in replies if m.endpoint == ep and m.code == 0x00)
+        try:
+            hdr, codes = decode_frame_message(msg.payload)
+            if hdr.signal_parts != 2:
+                raise MalformedReply(f"frame message: data_format {hdr.data_format} has no I/Q pairs")
+        except MalformedReply as exc:
+            self._bad(exc)
+            return None
+        fn = hdr.frame_number & 0xFFFF
+        if self._last_fn is not None and self._trigger_us:
+            gap = (fn - self._last_fn - 1) & 0xFFFF
+            if gap == 0xFFFF:
+                self.log.warning("%s: frame %d received twice; dropping the copy", self.port, fn)
+                return None
+            if gap:
+                self._stats["dropped"] += gap
+        self._last_fn = fn
+        frame = RadarFrame(frame_number=fn, timestamp_s=arrival, codes=codes, rx_mask=hdr.rx_mask)
+        return StreamedFrame(frame, msg.payload, arrival, self._session)
+
+    # --- pipelined streaming -------------------------------------------------------------------------------------
+    def _next_stream_frame(self) -> StreamedFrame:
+        """The next frame of a stream: keeps ``pipeline_depth`` get-frame (wait=1) requests queued at the board
+        ahead of the one being answered. The board answers requests in order, one status each (notifications
+        may come in between); any error falls back to the one-request path with its recovery."""
+        with self._lock:
+            while True:
+                if self._prefetched:
+                    return self._prefetched.popleft()
+                if not self.pipeline_depth or not self._trigger_us:
+                    return self._fetch_frame(True)
+                try:
+                    self._ensure_open()
+                    ep = self._ep("RBAS")
+                    while self._inflight < 1 + self.pipeline_depth:
+                        self._write(encode_payload_message(ep, Rbas.get_frame_data(True)))
+                        self._inflight += 1
+                    replies = self._await_status(ep, silence_s=self._frame_silence_s(), expect_code=0x00,
+                                                 what="get frame data")
+                    self._inflight -= 1
+                except (ProtocolError, ReadTimeout, DeviceStatusError, DeviceGone) as exc:
+                    self._recover_pipeline(exc)
+                    return self._fetch_frame(True)  # with its bounded retries; pipelining resumes after it
+                frame = self._frame_from(replies)
+                if frame is not None:
+                    return frame
+
+    def _settle_inflight(self, *, keep: bool) -> None:
+        """Read the replies to the stream's queued get-frame requests (before another request, or when the stream
+        ends). ``keep``: their frames are yielded next by the stream; otherwise discarded (never delivered, so not
+        counted in ``stats.frames``)."""
+        ep = self._ep("RBAS")
+        while self._inflight:
             try:
-                replies = self._exchange("RBAS", Rbas.get_frame_data(wait), expect_code=0x00, silence_s=silence,
-                                         what="get frame data")
-            except DeviceStatusError as exc:
-                if exc.code == 0x0004 and not wait:
-                    return None
+                replies = self._await_status(ep, silence_s=self._frame_silence_s(), expect_code=0x00,
+                                             what="get frame data")
+            except (ProtocolError, ReadTimeout, DeviceStatusError, DeviceGone) as exc:
+                self._recover_pipeline(exc)
+                return
+            self._inflight -= 1
+            if keep:
+                frame = self._frame_from(replies)
+                if frame is not None:
+                    self._prefetched.append(frame)
+
+    def _recover_pipeline(self, exc: BaseException) -> None:
+        """After an error with requests queued: reconnect (unplug) or let the queued replies arrive, then resync
+        as ``_exchange`` does; errors that are the board's answer (not the line's) are raised."""
+        self._inflight = 0
+        if isinstance(exc, DeviceGone):
+            if not self.reconnect_enabled:
+                self._close_port()
+                raise exc
+            self._reconnect(exc)
+            return
+        deaf = isinstance(exc, ProtocolStatusError) and exc.code in DEAFENING_PROTOCOL_CODES
+        # the requests still queued at the board are answered within one frame interval each
+        self._drain(quiet_s=(1 + self.pipeline_depth) * self._trigger_us * 1e-6 + 2 * self.poll_s)
+        if isinstance(exc, DeviceStatusError) and not deaf and exc.code != 0x0001:
+            raise exc
+        try:
+            self._recover(exc, deaf=deaf)
+        except DeviceGone as gone:
+            if not self.reconnect_enabled:
+                self._close_port()
                 raise
-            ep = self._ep("RBAS")
-            msg, arrival = next((m, t) for m, t in replies if m.endpoint == ep and m.code == 0x00)
-            try:
-                hdr, codes = decode_frame_message(msg.payload)
-                if hdr.signal_parts != 2:
-                    raise MalformedReply(f"frame message: data_format {hdr.data_format} has no I/Q pairs")
-            except MalformedReply as exc:
-                self._bad(exc)
-                return self.get_frame(wait=wait) if wait else None
-            fn = hdr.frame_number & 0xFFFF
-            if self._last_fn is not None and self._trigger_us:
-                gap = (fn - self._last_fn - 1) & 0xFFFF
-                if gap == 0xFFFF:
-                    self.log.warning("%s: frame %d received twice; dropping the copy", self.port, fn)
-                    return self.get_frame(wait=wait)
-                if gap:
-                    self._stats["dropped"] += gap
-            self._last_fn = fn
-            self._stats["frames"] += 1
-            frame = RadarFrame(frame_number=fn, timestamp_s=arrival, codes=codes, rx_mask=hdr.rx_mask)
-            return StreamedFrame(frame, msg.payload, arrival, self._session)
+            self._reconnect(gone)
 
     def stream(self, frame_interval_s: float | None = None) -> Iterator[StreamedFrame]:
         """Start the automatic trigger (interval ≥ the device's minimum; None = the minimum) and yield every
-        frame fetched with blocking get-frame-data. Closing the iterator stops the trigger."""
+        frame fetched with blocking get-frame-data, ``pipeline_depth`` requests ahead. Closing the iterator
+        reads out the requests still queued (their frames are discarded) and stops the trigger."""
         with self._lock:
             self._ensure_open()
             self._trigger_request_s = frame_interval_s
+            self._prefetched.clear()
             self._start_trigger_locked(frame_interval_s)
             self._streaming = True
         try:
             while True:
-                yield self.get_frame(wait=True)
+                frame = self._next_stream_frame()
+                with self._lock:
+                    self._stats["frames"] += 1
+                yield frame
         finally:
             with self._lock:
                 self._trigger_request_s, self._streaming = None, False
+                self._prefetched.clear()
                 if self._ser is not None:
                     try:
+                        if self._inflight:
+                            self._settle_inflight(keep=False)
                         self._set_trigger_us(0)
                     except (DeviceGone, ProtocolError, ReadTimeout, DeviceStatusError) as exc:
                         self.log.warning("%s: could not stop the trigger: %s", self.port, exc)
@@ -667,6 +778,8 @@ class Position2Go:
             try:
                 for f in it:
                     if self._stop_evt.is_set():
+                        with self._lock:
+                            self._stats["frames"] -= 1  # fetched after stop(): discarded, not delivered
                         break
                     callback(f)
                     if self._stop_evt.is_set():

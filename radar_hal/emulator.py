@@ -9,10 +9,15 @@ lists them. ``radar_hal.pty_server.PtyServer`` serves an emulator on a pseudo-te
 Frame timing: with the automatic trigger started at t0 with interval T, frame k (k = 0, 1, …; frame number
 k mod 2^16) is ready at t0 + (k+1)·T. "Get frame data" sends the newest ready frame not sent yet; frames not
 fetched before the next one is ready are overwritten. With wait=1 and nothing new, the reply waits for the
-next frame; meanwhile host bytes are queued (the firmware busy-waits).
+next frame and sends exactly that one (last sent + 1) even if this emulator wakes up late for it; meanwhile host
+bytes are queued (the firmware busy-waits). The emulator's own lateness in sending a frame also delays the host's
+next request; that request is judged at the time it would have come from a board without that delay (``_lag_s``),
+so the emulator's scheduling never overwrites a frame a real board would have delivered. ``prepare_next_frame()`` synthesizes the next frame ahead of its ready
+time, so that synthesis time does not delay it.
 """
 from __future__ import annotations
 
+import collections
 import math
 import struct
 import time
@@ -106,6 +111,7 @@ class _DeviceState:
     algo_cal: dict = field(default_factory=dict)
     dsp: DspSettings = field(default_factory=DspSettings)
     last_codes: np.ndarray | None = None
+    prepared: tuple | None = None  # (key, codes, frame payload) synthesized ahead by prepare_next_frame
 
 
 class Position2GoEmulator:
@@ -113,7 +119,9 @@ class Position2GoEmulator:
 
     Use: ``receive(bytes)`` with what the host wrote, ``poll()`` to let time pass, ``read_output()`` for the
     bytes the device sends; ``next_deadline()`` is the clock time at which ``poll()`` will have work.
-    ``process(bytes)`` does all three. ``power_cycle()`` models unplug/replug.
+    ``process(bytes)`` does all three. ``power_cycle()`` models unplug/replug. ``prepare_next_frame()`` (call
+    when idle) synthesizes the next frame ahead. ``frames_sent``, ``frames_overwritten`` (never fetched: the host
+    was late) and ``host_late_max_s`` count what the host saw.
 
     Args:
         frame_source: ``(config, frame_number, t_s) -> uint16 (chirps, 2, 2, samples)`` with both antennas
@@ -192,6 +200,10 @@ class Position2GoEmulator:
         self._temp_rng = np.random.default_rng(seed + 1)
         self.power_cycles = 0
         self.frames_sent = 0
+        self.frames_overwritten = 0  # automatic-trigger frames never sent because the host fetched a newer one
+        self.host_late_max_s = 0.0  # longest a get-frame request came after the first frame it let be overwritten
+        # (request time on the board's time line, first overwritten frame index, frames overwritten), the latest
+        self.overwrites: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=1000)
         self.handlers = {"RBAS": self._rbas, "RADX": self._radx, "RFMC": self._rfmc, "RDPL": self._rdpl,
                          "RIND": self._rind, "RP2G": self._rp2g, "RCAL": self._rcal, "RTDC": self._rtdc}
         self._out = bytearray()
@@ -206,7 +218,8 @@ class Position2GoEmulator:
         self._rx = bytearray()
         self._rx_need = 4
         self._last_rx_t = now
-        self._pending: tuple[float, int, str] | None = None  # (ready time, endpoint, kind)
+        self._pending: tuple[float, int, str, float] | None = None  # (ready time, endpoint, kind, request time)
+        self._lag_s = 0.0
         self._inbox = bytearray()
         self._out.clear()
         if count:
@@ -244,8 +257,10 @@ class Position2GoEmulator:
     def poll(self) -> None:
         now = self.clock()
         if self._pending and now >= self._pending[0]:
-            _, ep, kind = self._pending
+            ready, ep, kind, requested = self._pending
             self._pending = None
+            if kind == "auto":
+                self._lag_s = now - max(ready, requested)
             self._complete_frame(ep, kind, now)
             self._status(ep, OK)
             if self._inbox:
@@ -406,6 +421,7 @@ class Position2GoEmulator:
             if interval < self.min_frame_interval_us():
                 return BAD_INTERVAL
             s.trigger_us, s.trigger_t0, s.last_sent = interval, self.clock(), -1
+            self._lag_s = 0.0
             return OK
         if cmd == 0x03 and n == 8:
             return UNAVAILABLE
@@ -481,41 +497,82 @@ class Position2GoEmulator:
         s, now = self.s, self.clock()
         if not self.triggered:
             acq = s.chirps * (s.chirp_time_us + CHIRP_OVERHEAD_US) * 1e-6
-            self._pending = (now + acq, ep, "manual")
+            self._pending = (now + acq, ep, "manual", now)
             return _PENDING
+        # The host answers a frame when it gets it, so this request comes as late as this emulator sent the last
+        # frame (``_lag_s``, its own scheduling delay, which the board does not have): on the board's time line
+        # the request arrived that much earlier.
+        now -= self._lag_s
         interval = s.trigger_us * 1e-6
         newest = math.floor((now - s.trigger_t0) / interval) - 1
         if newest > s.last_sent:
+            # frames between the last one sent and the newest were overwritten: the host came late for them
+            self.frames_overwritten += newest - s.last_sent - 1
+            if newest > s.last_sent + 1:
+                late = now - self._ready_time(s.last_sent + 2)
+                self.host_late_max_s = max(self.host_late_max_s, late)
+                self.overwrites.append((now, s.last_sent + 1, newest - s.last_sent - 1))
             s.last_sent = newest
-            self._send_frame(ep, newest, s.trigger_t0 + (newest + 1) * interval)
+            self._send_frame(ep, newest, self._ready_time(newest))
             return OK
         if not wait:
             return FRAME_TIMEOUT
-        self._pending = (s.trigger_t0 + (s.last_sent + 2) * interval, ep, "auto")
+        self._pending = (self._ready_time(s.last_sent + 1), ep, "auto", now)
         return _PENDING
+
+    def _ready_time(self, index: int) -> float:
+        """Emulator-clock time at which automatic-trigger frame ``index`` is ready, s."""
+        s = self.s
+        return s.trigger_t0 + (index + 1) * (s.trigger_us * 1e-6)
 
     def _complete_frame(self, ep: int, kind: str, now: float) -> None:
         s = self.s
         if kind == "manual":
             self._send_frame(ep, None, now)
             return
-        interval = s.trigger_us * 1e-6
-        newest = max(math.floor((now - s.trigger_t0) / interval + 1e-9) - 1, s.last_sent + 1)
-        s.last_sent = newest
-        self._send_frame(ep, newest, s.trigger_t0 + (newest + 1) * interval)
+        # The host's request was pending before this frame became ready, so the board sends exactly the next
+        # frame at its ready time; however late this emulator wakes up, no frame was overwritten meanwhile.
+        s.last_sent += 1
+        self._send_frame(ep, s.last_sent, self._ready_time(s.last_sent))
+
+    def prepare_next_frame(self) -> bool:
+        """Synthesize the next automatic-trigger frame (the one after the last sent) ahead of its ready time, so
+        that it goes out the moment it is ready. Call when idle; the frame source gets exactly the arguments it
+        would get at send time, and a configuration change, restart or power cycle discards the prepared frame.
+        Returns whether a frame was synthesized."""
+        s = self.s
+        if not self.triggered:
+            return False
+        index = s.last_sent + 1
+        key = self._frame_key(index & 0xFFFF, self._ready_time(index))
+        if s.prepared is not None and s.prepared[0] == key:
+            return False
+        s.prepared = (key, *self._synthesize(key))
+        return True
+
+    def _frame_key(self, number: int, t_ready: float) -> tuple:
+        s = self.s
+        return (self.chirp_config(), s.chirps, s.samples, s.rx_mask, number, t_ready)
+
+    def _synthesize(self, key: tuple) -> tuple[np.ndarray, bytes]:
+        config, chirps, samples, rx_mask, number, t_ready = key
+        codes = np.asarray(self.frame_source(config, number, t_ready))
+        want = (chirps, 2, 2, samples)
+        if codes.shape != want:
+            raise ValueError(f"frame_source returned shape {codes.shape}, expected {want}")
+        if self.rx_mask_selection and rx_mask in (1, 2):
+            codes = codes[:, rx_mask - 1:rx_mask]
+        return codes, encode_frame_message(number, codes, rx_mask=rx_mask)
 
     def _send_frame(self, ep: int, index: int | None, t_ready: float) -> None:
         s = self.s
         number = s.frame_counter if index is None else index & 0xFFFF
         s.frame_counter = number
-        codes = np.asarray(self.frame_source(self.chirp_config(), number, t_ready))
-        want = (s.chirps, 2, 2, s.samples)
-        if codes.shape != want:
-            raise ValueError(f"frame_source returned shape {codes.shape}, expected {want}")
-        if self.rx_mask_selection and s.rx_mask in (1, 2):
-            codes = codes[:, s.rx_mask - 1:s.rx_mask]
+        key = self._frame_key(number, t_ready)
+        prepared, s.prepared = s.prepared, None
+        codes, payload = prepared[1:] if prepared is not None and prepared[0] == key else self._synthesize(key)
         s.last_codes = codes
-        self._emit(ep, encode_frame_message(number, codes, rx_mask=s.rx_mask))
+        self._emit(ep, payload)
         self.frames_sent += 1
         if self._temp_rng.random() < 0.05:
             s.temp_milli_c += int(self._temp_rng.choice((-250, 250)))

@@ -211,3 +211,5 @@ class PtyServer:
                         n = 0
                     self.bytes_to_host += n
                     del self._out[:n]
+                if not self._out:
+                    emu.prepare_next_frame()  # while idle, so that the next ready frame goes out at once

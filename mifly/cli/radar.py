@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import errno
+import gc
 import json
 import logging
 import math
@@ -447,58 +448,123 @@ class _FlightClock:
         return frame
 
 
-def _frame_sources(count: int, seed: int, t0_s: float):
-    """One frame source per board: the simulator's H and V radars flying the first demo flight."""
+def _frame_source(index: int, seed: int, t0_s: float):
+    """Board ``index``'s frame source: the simulator's H (0) or V (1) radar flying the first demo flight."""
     import mifly.sim as sim
 
-    if seed < 0:
-        raise click.BadParameter("must be >= 0 for the simulator", param_hint="--seed")
     _name, scenario, trajectory = sim.demo_scenarios(seed)[0]
-    clock = _FlightClock(t0_s)
-    return [(radar, clock.source(sim.FrameSynthesizer(scenario, trajectory, radar=radar)))
-            for radar in ("H", "V")[:count]]
+    return _FlightClock(t0_s).source(sim.FrameSynthesizer(scenario, trajectory, radar=BOARD_NAMES[index]))
+
+
+BOARD_NAMES = ("H", "V")
 
 
 @radar.command("emulate")
 @click.option("--count", type=click.IntRange(1, 2), default=1, show_default=True,
-              help="Boards to emulate (2 = the H and V radars of one simulated flight).")
+              help="Boards to emulate (2 = the H and V radars of one simulated flight, one process each).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
 @click.option("--deaf-timeout-s", type=click.FloatRange(0, 60, min_open=True), default=10.0, show_default=True,
               help="How long an emulated board ignores input after a framing error (10 s on the real board).")
 @click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
               help="Frame content: the physics simulator, or the emulator's own noise frames (fast).")
-def emulate_cmd(count, seed, deaf_timeout_s, frame_kind):
+@click.option("--board-index", type=click.IntRange(0, 1), default=None, hidden=True,
+              help="Serve only this board of --count (used for the per-board processes).")
+@click.option("--flight-t0-s", type=float, default=None, hidden=True,
+              help="Monotonic clock time at which the simulated flight starts (shared by the board processes).")
+def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_s):
     """Emulated Position2Go boards on pseudo-terminals; prints each device path on its own line when ready.
 
-    Serves until SIGINT or SIGTERM.
+    Serves until SIGINT or SIGTERM. With --count 2 each board is served by its own process (as real boards are
+    separate devices), so neither waits for the other's frame synthesis or interpreter lock.
     """
-    from radar_hal.emulator import Position2GoEmulator
-    from radar_hal.pty_server import PtyServer
-
-    if frame_kind == "sim":
-        sources = _frame_sources(count, seed, time.monotonic())
-    else:
-        sources = [(name, None) for name in ("H", "V")[:count]]
+    if flight_t0_s is None:
+        flight_t0_s = time.monotonic()
+    if frame_kind == "sim" and seed < 0:
+        raise click.BadParameter("must be >= 0 for the simulator", param_hint="--seed")
     done = threading.Event()
     previous = {}
     if _main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *a: done.set())
+    try:
+        if board_index is None and count > 1:
+            parent = click.get_current_context().parent
+            verbose = (parent.params.get("verbose") or 0) if parent is not None else 0
+            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose)
+        else:
+            indices = range(count) if board_index is None else [board_index]
+            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
+                done: threading.Event) -> None:
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+
     servers = []
     try:
-        for i, (name, source) in enumerate(sources):
+        for i in indices:
+            source = _frame_source(i, seed, flight_t0_s) if frame_kind == "sim" else None
             emulator = Position2GoEmulator(source, clock=time.monotonic, deaf_timeout_s=deaf_timeout_s,
                                            seed=seed * 2 + i)
             server = PtyServer(emulator)
             server.start()
-            servers.append(server)
+            servers.append((BOARD_NAMES[i], server))
             click.echo(server.device_path)
             sys.stdout.flush()
-            _err(f"emulated Position2Go {name} on {server.device_path}")
+            _err(f"emulated Position2Go {BOARD_NAMES[i]} on {server.device_path}")
+        gc.freeze()  # the set-up objects never become garbage: spare every full collection from walking them
         while not done.wait(0.5):
-            pass
+            failed = next(((n, s) for n, s in servers if s.error is not None), None)
+            if failed is not None:
+                raise CliError(f"emulated Position2Go {failed[0]} failed: {_first_line(failed[1].error)}", 1)
     finally:
-        for server in servers:
+        for name, server in servers:
             server.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+            emu = server.emulator
+            _err(f"emulated Position2Go {name}: {emu.frames_sent} frames sent, {emu.frames_overwritten} overwritten "
+                 f"before the host fetched them (host up to {emu.host_late_max_s * 1e3:.1f} ms late)")
+            for t_s, first, n in emu.overwrites:
+                logging.getLogger("radar_hal.emulator").info(
+                    "%s: frames %d…%d overwritten unfetched; the host's request came at %.6f s (monotonic)",
+                    name, first, first + n - 1, t_s)
+
+
+def _serve_in_processes(count: int, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
+                        done: threading.Event, verbose: int) -> None:
+    """One child process per board; their device paths are printed in board order as each becomes ready."""
+    import subprocess
+
+    base = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar"] + ["-v"] * verbose + [
+        "emulate", "--count", str(count), "--seed", str(seed), "--deaf-timeout-s", repr(deaf_timeout_s),
+        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)]
+    children = []
+    try:
+        for i in range(count):
+            children.append(subprocess.Popen(base + ["--board-index", str(i)], stdout=subprocess.PIPE, text=True,
+                                             stdin=subprocess.DEVNULL))
+        for i, child in enumerate(children):
+            line = child.stdout.readline()  # the child prints its path when ready, or exits with its error
+            if not line:
+                raise CliError(f"emulated Position2Go {BOARD_NAMES[i]} did not start (exit code {child.wait()})", 1)
+            click.echo(line.strip())
+            sys.stdout.flush()
+        while not done.wait(0.5):
+            for i, child in enumerate(children):
+                if child.poll() is not None:
+                    raise CliError(f"emulated Position2Go {BOARD_NAMES[i]} stopped (exit code {child.returncode})",
+                                   1)
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.terminate()
+        for child in children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+            child.stdout.close()
