@@ -256,7 +256,7 @@ class Position2GoEmulator:
 
     def poll(self) -> None:
         now = self.clock()
-        if self._pending and now >= self._pending[0]:
+        while self._pending and now >= self._pending[0]:  # queued requests may be due at once
             ready, ep, kind, requested = self._pending
             self._pending = None
             if kind == "auto":

@@ -380,3 +380,55 @@ def test_stop_from_the_callback_and_restart():
         p.start(lambda f: again.set())
         assert again.wait(10)
         p.stop()
+
+
+@pytest.mark.parametrize("depth", [0, 1])
+def test_pipelined_request_rides_through_a_host_stall_of_two_frame_intervals(depth):
+    """At a 100 ms interval one consumer stall of 250 ms after a frame: with a request queued ahead the board
+    still holds the next request when the frames become ready, so nothing is lost; one request at a time loses
+    a frame (the stall outlasts the two intervals until the next-but-one frame overwrites it)."""
+    with rig(drv_kw={"pipeline_depth": depth}) as (srv, p, src, _):
+        p.configure(FAST)
+        it = p.stream(frame_interval_s=0.1)
+        numbers = []
+        for k in range(6):
+            numbers.append(next(it).frame.frame_number)
+            if k == 2:
+                time.sleep(0.25)
+        it.close()
+        lost = sum((b - a - 1) & 0xFFFF for a, b in zip(numbers, numbers[1:]))
+        assert p.stats.dropped == lost and p.stats.frames == 6
+        assert (lost == 0) if depth else (lost >= 1), numbers
+        assert srv.emulator.frames_overwritten == lost
+        # the queued request was read out when the stream closed: the next exchange gets its own reply
+        assert not srv.emulator.triggered and p.frame_format() == FrameFormat(32, 1, 3)
+
+
+def test_stats_count_only_delivered_frames_when_stop_discards_one():
+    with rig() as (srv, p, src, _):
+        p.configure(FAST)
+        seen, enough = [], threading.Event()
+
+        def cb(f):
+            seen.append(f)
+            if len(seen) >= 10:
+                enough.set()
+
+        p.start(cb)
+        assert enough.wait(10)
+        p.stop()  # the stream thread is usually waiting for a frame here: that one is fetched and discarded
+        assert p.stream_error is None and p.stats.frames == len(seen)
+
+
+def test_queries_while_streaming_keep_frames_in_order():
+    with rig() as (srv, p, src, _):
+        p.configure(FAST)
+        it = p.stream()
+        frames = [next(it)]
+        for _ in range(20):
+            assert p.pga_level() == 4  # answered after the stream's queued get-frame requests
+            frames.append(next(it))
+        it.close()
+        counters = [CountingSource.counter(f) for f in frames]
+        assert all(b > a for a, b in zip(counters, counters[1:]))
+        assert p.stats.frames == len(frames) and p.stats.bad_messages == 0

@@ -357,3 +357,70 @@ def test_constructor_validates_options():
                      ({"reset_hook": "x"}, "reset_hook"), ({"deaf_timeout_s": 0}, "deaf_timeout_s")):
         with pytest.raises(ValueError, match=word):
             Position2GoEmulator(**kw)
+
+
+def frame_numbers(out):
+    return [decode_frame_message(m.payload)[0].frame_number for m in out
+            if isinstance(m, PayloadMessage) and m.payload[0] == 0x00 and len(m.payload) > 18]
+
+
+def triggered_10ms(**kw):
+    emu, clock = stopped(**kw)
+    send(emu, 1, FrameFormat(32, 1, 3).encode())
+    assert send(emu, 1, Rbas.set_automatic_trigger(10_000)) == [StatusMessage(1, 0)]
+    return emu, clock, clock.t
+
+
+def test_pending_request_gets_the_next_frame_even_when_the_emulator_wakes_late():
+    emu, clock, t0 = triggered_10ms()
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == []  # pending: frame 0 at t0 + 10 ms
+    clock.t = t0 + 0.0455  # the emulator's thread wakes 35 ms late: frames 1…3 are ready by its clock
+    assert frame_numbers(decode(emu.process())) == [0]  # the board sent frame 0 at its ready time
+    # the host answered at once on the board's time line (10 ms + its 0.5 ms): frame 1 is still the one due
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == [1]
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == [2]
+    assert emu.frames_overwritten == 0
+    # a host really late on the board's time line still loses what the board overwrote
+    clock.t += 0.040
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == [6]
+    assert emu.frames_overwritten == 3 and emu.host_late_max_s > 0.02
+    assert [(first, n) for _, first, n in emu.overwrites] == [(3, 3)]
+
+
+def test_queued_requests_are_answered_in_order_one_frame_each():
+    emu, clock, t0 = triggered_10ms()
+    request = encode_payload_message(1, Rbas.get_frame_data(True))
+    assert decode(emu.process(request * 3)) == []
+    clock.t = t0 + 0.0301  # the frames 0, 1, 2 have been ready: one reply per queued request
+    out = decode(emu.process())
+    assert frame_numbers(out) == [0, 1, 2]
+    assert [m for m in out if isinstance(m, StatusMessage)] == [StatusMessage(1, 0)] * 3
+
+
+def test_prepared_frames_are_the_frames_sent_without_preparation():
+    def run(prepare):
+        emu, clock, t0 = triggered_10ms(frame_source=lambda c, n, t: np.full(
+            (c.chirps_per_frame, 2, 2, c.samples_per_chirp), (n * 7 + int(t * 1e4)) % 4096, np.uint16))
+        payloads, calls = [], []
+        source = emu.frame_source
+        emu.frame_source = lambda c, n, t: calls.append((n, t)) or source(c, n, t)
+        for k in range(4):
+            if prepare:
+                assert emu.prepare_next_frame() and not emu.prepare_next_frame()  # once per frame
+            clock.t = t0 + 0.010 * (k + 1)
+            out = send(emu, 1, Rbas.get_frame_data(True))
+            payloads.append(next(m.payload for m in out if m.payload[0] == 0x00 and len(m.payload) > 18))
+        if prepare:  # a configuration change discards the prepared frame
+            emu.prepare_next_frame()
+            send(emu, 1, Rbas.set_automatic_trigger(0))
+            send(emu, 1, FrameFormat(64, 2, 3).encode())
+            send(emu, 1, Rbas.set_automatic_trigger(10_000))
+            clock.t += 0.0101
+            hdr, codes = decode_frame_message(next(m.payload for m in send(emu, 1, Rbas.get_frame_data(True))
+                                                   if m.payload[0] == 0x00 and len(m.payload) > 18))
+            assert codes.shape == (2, 2, 2, 64) and hdr.frame_number == 0
+        return payloads, calls[:4]
+
+    plain, plain_calls = run(False)
+    prepared, prepared_calls = run(True)
+    assert prepared == plain and prepared_calls == plain_calls
