@@ -381,6 +381,9 @@ class SidebandPair:
             that sideband), for the paper's SNR.
         own_peak_power: (B, 2) ``Σ_q |DTFT|²`` of the same at the refined sideband.
         n_interferers: (B,) number of other tones that were modelled and subtracted.
+        mirror_ratio_db: (B,) best detection statistic of the mirrored hypothesis (sidebands at −κ_b ∓ κ_m, i.e. a
+            conjugated spectrum) over the best one of the expected hypothesis, dB. Well above 0 means the I/Q sign
+            is the other way round (near 0 only when the beat is within about a bin of DC).
     """
 
     kappa: np.ndarray
@@ -391,6 +394,7 @@ class SidebandPair:
     own_power_bins: np.ndarray
     own_peak_power: np.ndarray
     n_interferers: np.ndarray
+    mirror_ratio_db: np.ndarray
 
 
 def _circ_dist(a, b, N):
@@ -470,6 +474,12 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
     J = np.minimum(S[:, i_lo], S[:, i_up])
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
+    # the same statistic if the spectrum were conjugated (wrong iq_sign): tones at −κ_b − κ_m and −κ_b + κ_m
+    i_lo_m = np.mod(np.rint((-kb_grid - kappa_mod) * pad).astype(int), L)
+    i_up_m = np.mod(np.rint((-kb_grid + kappa_mod) * pad).astype(int), L)
+    J_mirror = np.minimum(S[:, i_lo_m], S[:, i_up_m])
+    tiny = np.finfo(float).tiny
+    mirror_ratio_db = 10.0 * np.log10((J_mirror.max(axis=-1) + tiny) / (J.max(axis=-1) + tiny))
 
     # (2) each sideband's own peak near its predicted place
     half = int(np.ceil(tol_bins * pad)) + 1
@@ -580,7 +590,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
-                        n_interferers=valid.sum(axis=1))
+                        n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -34,6 +34,8 @@ METHODS = ("mifly", "baseline")
 #: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5).
 DEFAULT_SNR_THRESHOLD_DB = {"mifly": 3.0, "baseline": 8.0}
 ADC_MAX_CODE = 4095
+#: A frame whose sideband pair is this much stronger mirrored through DC is refused as "wrong iq_sign", dB.
+MIRROR_REJECT_DB = 6.0
 
 
 @dataclass(frozen=True)
@@ -291,12 +293,19 @@ class Localizer:
                 chunk = idx[k:k + bs]
                 cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
                 x = dsp.prepare_cube(cube, self.config.iq_sign)
-                t = np.array([frames[i].timestamp_s for i in chunk], dtype=float)
+                dead = np.all(x == 0.0, axis=(1, 2, 3))  # constant codes: stuck ADC or RX disconnected
+                for i in np.asarray(chunk)[dead]:
+                    out[i] = NoFix(float(frames[i].timestamp_s), f"{name}: frame carries no signal (every sample "
+                                   "of every chirp equal: ADC stuck or RX disconnected)", name)
+                live = [i for i, d in zip(chunk, dead) if not d]
+                if not live:
+                    continue
+                t = np.array([frames[i].timestamp_s for i in live], dtype=float)
                 if self.config.method == "mifly":
-                    res = self._observe_ours(name, x, t)
+                    res = self._observe_ours(name, x[~dead], t)
                 else:
-                    res = self._observe_baseline(name, x, t)
-                for i, r in zip(chunk, res):
+                    res = self._observe_baseline(name, x[~dead], t)
+                for i, r in zip(live, res):
                     out[i] = r
         return out
 
@@ -325,12 +334,16 @@ class Localizer:
         var_range = st.range_per_bin_m ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
         var_sin = st.sin_per_rad ** 2 / (M * sp.eta.sum(axis=1))
         snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
+        mirrored = [(sp.mirror_ratio_db > MIRROR_REJECT_DB,
+                     lambda b: f"spectrum looks conjugated: the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} "
+                               f"dB stronger mirrored through DC; check iq_sign (now {c.iq_sign:+d}, "
+                               "hw_docs/frames.md §6)")]
         checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz,
                    lambda b: f"measured modulation frequency {f_mod_meas[b]:.0f} Hz is "
                              f"{abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from nominal {st.f_mod_hz:.0f} Hz "
                              f"(tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
         return self._records(name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                             extra_checks=checks)
+                             extra_checks=checks, first_checks=mirrored)
 
     def _observe_baseline(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
         st, c = self._setup[name], self.config
@@ -348,12 +361,14 @@ class Localizer:
                              var_range, var_sin, extra_checks=[])
 
     def _records(self, name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                 extra_checks) -> list:
+                 extra_checks, first_checks=()) -> list:
         c = self.config
         out = []
         for b in range(t.shape[0]):
-            reason = None
-            if not snr[b] >= c.snr_threshold_db:
+            reason = next((msg(b) for bad, msg in first_checks if bad[b]), None)
+            if reason is not None:
+                pass
+            elif not snr[b] >= c.snr_threshold_db:
                 reason = f"anchor sideband SNR {snr[b]:.1f} dB below threshold {c.snr_threshold_db:.1f} dB"
             elif abs(rng_rx[b, 0] - rng_rx[b, 1]) > c.max_rx_range_diff_m:
                 reason = (f"RX ranges disagree: RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "

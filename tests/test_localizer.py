@@ -307,3 +307,28 @@ def test_snr_threshold_defaults_per_method_and_override():
     frame = to_frame(anchor_if(CFG, Scene(range_m=2.0, eta_db=11.0), 0.0, rng), 0.0)
     strict = localizer("baseline", snr_threshold_db=20.0).observe("H", frame)
     assert isinstance(strict, NoFix) and "below threshold 20.0 dB" in strict.reason
+
+
+def test_wrong_iq_sign_gives_no_fix_with_the_reason_not_a_mirrored_pose():
+    """Frames from a board whose I/Q convention is the conjugate one: refused (and found with the right sign)."""
+    from mifly.sim import FrameSynthesizer, Scenario, trajectory_static
+
+    rpy = np.array([0.02, -0.01, 0.1])
+    imu = ImuLog(np.array([0.0, 1.0]), np.tile(rpy, (2, 1)))
+    for p in ([0.5, -2.0, 0.3], [0.2, -3.0, -0.2], [-0.4, -1.6, 0.1]):
+        sc = Scenario(iq_sign=-1, snr_db_at_1m=40.0, seed=4)
+        tr = trajectory_static(np.array(p), rpy)
+        frames = [RadarFrame(0, 0.1 + sc.radar.frame_duration_s / 2, FrameSynthesizer(sc, tr, n)(sc.radar, 0, 0.1))
+                  for n in ("H", "V")]
+        f_mod = {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}
+        wrong = Localizer({"H": sc.radar, "V": sc.radar}, f_mod, None, LocalizerConfig(iq_sign=1)).fix(*frames, imu)
+        assert isinstance(wrong, NoFix) and "iq_sign" in wrong.reason
+        right = Localizer({"H": sc.radar, "V": sc.radar}, f_mod, None, LocalizerConfig(iq_sign=-1)).fix(*frames, imu)
+        assert isinstance(right, PoseFix) and np.linalg.norm(right.position_m - p) < 0.05
+
+
+@pytest.mark.parametrize("method", ["mifly", "baseline"])
+def test_constant_frame_is_no_fix_saying_why(method):
+    codes = np.full((16, 2, 2, 64), 2048, dtype=np.uint16)
+    out = localizer(method).observe("H", RadarFrame(3, 1.0, codes))
+    assert isinstance(out, NoFix) and "no signal" in out.reason and out.radar == "H"

@@ -116,12 +116,6 @@ def trajectory_static(position_m, rpy_rad=(0.0, 0.0, 0.0), duration_s: float = 1
     return Trajectory(duration_s=duration_s, center_m=position_m, rpy_center_rad=rpy_rad, name=name)
 
 
-def trajectory_static(position_m, rpy_rad=(0.0, 0.0, 0.0), duration_s: float = 1.0,
-                      name: str = "static") -> Trajectory:
-    """A drone hovering perfectly still at ``position_m`` (anchor frame) with Euler angles ``rpy_rad``."""
-    return Trajectory(duration_s=duration_s, center_m=position_m, rpy_center_rad=rpy_rad, name=name)
-
-
 def trajectory_linear(start_m, velocity_m_s, rpy_rad=(0.0, 0.0, 0.0), duration_s: float = 1.0,
                       name: str = "linear") -> Trajectory:
     """Constant velocity ``velocity_m_s`` (anchor frame) through ``start_m`` at t = 0, fixed attitude."""
