@@ -104,7 +104,9 @@ def gap_windows(frames) -> list[tuple[float, float, int]]:
     return out
 
 
-OVERWRITE_RE = re.compile(r"(\w+): frames (\d+)…(\d+) overwritten unfetched; the host's request came at ([0-9.]+) s")
+OVERWRITE_RE = re.compile(r"(\w+): frames (\d+)…(\d+) overwritten unfetched; the host's request came at ([0-9.]+) s"
+                          r" \(monotonic\), ([0-9.]+) ms after the frame before was sent \(emulator lag credited "
+                          r"([0-9.]+) ms\)")
 
 
 def overwrite_timeline(emulator_log: str, timeline: dict, stalls: list[tuple[float, float]]) -> list[str]:
@@ -113,13 +115,14 @@ def overwrite_timeline(emulator_log: str, timeline: dict, stalls: list[tuple[flo
     out = []
     for m in OVERWRITE_RE.finditer(emulator_log):
         name, first, last, t_req = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
-        arrivals = dict(timeline.get(name, []))
-        before = [arrivals.get((first - k) & 0xFFFF) for k in (1, 2)]
-        since = ", ".join("-" if a is None else f"{(t_req - a) * 1e3:.1f}" for a in before)
-        start = min((a for a in before if a is not None), default=t_req)
+        after_sent_ms, lag_ms = float(m.group(5)), float(m.group(6))
+        arrival = dict(timeline.get(name, [])).get((first - 1) & 0xFFFF)
+        since = "-" if arrival is None else f"{(t_req - arrival) * 1e3:.1f}"
+        start = t_req - after_sent_ms / 1e3
         stalled = [f"{(e - b) * 1e3:.0f}" for b, e in stalls if b < t_req and e > start]
-        out.append(f"{name} frames {first}-{last}: request {since} ms after frames {first - 1}, {first - 2} "
-                   f"arrived; machine stalls there: {', '.join(stalled) or 'none'} ms")
+        out.append(f"{name} frames {first}-{last}: request {after_sent_ms:.1f} ms after frame {first - 1} was sent, "
+                   f"{since} ms after it arrived (emulator lag {lag_ms:.1f} ms); machine stalls meanwhile: "
+                   f"{', '.join(stalled) or 'none'} ms")
     return out
 
 

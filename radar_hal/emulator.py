@@ -22,7 +22,7 @@ import math
 import struct
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -49,6 +49,16 @@ OK, BUSY, FRAME_TIMEOUT, BAD_INTERVAL, NO_ANTENNA, NO_SENSOR, BAD_FORMAT = 0, 2,
 FREQ_RANGE, TX_RANGE, SIGNAL_PART, PARAM_RANGE, BAD_DIRECTION = 9, 0x0A, 0x0B, 0x0C, 0x20
 RATE_RANGE, BAD_RESOLUTION, BAD_PGA, UNAVAILABLE, INVALID = 0x50, 0x51, 0x52, 0x8000, 0xFFFF
 _PENDING = object()
+
+
+class Overwrite(NamedTuple):
+    """Automatic-trigger frames overwritten before the host fetched them, as the emulator saw it (its clock, s)."""
+
+    first: int  # index of the first overwritten frame (frame number = index mod 2^16)
+    count: int
+    request_s: float  # when the get-frame request that came too late was handled
+    lag_s: float  # this emulator's own delay credited to the host (request judged at request_s - lag_s)
+    previous_sent_s: float  # when the frame before was sent
 
 
 class TestPattern:
@@ -202,8 +212,7 @@ class Position2GoEmulator:
         self.frames_sent = 0
         self.frames_overwritten = 0  # automatic-trigger frames never sent because the host fetched a newer one
         self.host_late_max_s = 0.0  # longest a get-frame request came after the first frame it let be overwritten
-        # (request time on the board's time line, first overwritten frame index, frames overwritten), the latest
-        self.overwrites: collections.deque[tuple[float, int, int]] = collections.deque(maxlen=1000)
+        self.overwrites: collections.deque[Overwrite] = collections.deque(maxlen=1000)  # the latest ones
         self.handlers = {"RBAS": self._rbas, "RADX": self._radx, "RFMC": self._rfmc, "RDPL": self._rdpl,
                          "RIND": self._rind, "RP2G": self._rp2g, "RCAL": self._rcal, "RTDC": self._rtdc}
         self._out = bytearray()
@@ -220,6 +229,7 @@ class Position2GoEmulator:
         self._last_rx_t = now
         self._pending: tuple[float, int, str, float] | None = None  # (ready time, endpoint, kind, request time)
         self._lag_s = 0.0
+        self._last_sent_s = -math.inf
         self._inbox = bytearray()
         self._out.clear()
         if count:
@@ -259,9 +269,9 @@ class Position2GoEmulator:
         while self._pending and now >= self._pending[0]:  # queued requests may be due at once
             ready, ep, kind, requested = self._pending
             self._pending = None
-            if kind == "auto":
-                self._lag_s = now - max(ready, requested)
             self._complete_frame(ep, kind, now)
+            if kind == "auto":  # sent when it did, not when the board would have (the frame ready, the host asking)
+                self._lag_s = self._last_sent_s - max(ready, requested)
             self._status(ep, OK)
             if self._inbox:
                 data = bytes(self._inbox)
@@ -511,9 +521,11 @@ class Position2GoEmulator:
             if newest > s.last_sent + 1:
                 late = now - self._ready_time(s.last_sent + 2)
                 self.host_late_max_s = max(self.host_late_max_s, late)
-                self.overwrites.append((now, s.last_sent + 1, newest - s.last_sent - 1))
+                self.overwrites.append(Overwrite(s.last_sent + 1, newest - s.last_sent - 1, now + self._lag_s,
+                                                 self._lag_s, self._last_sent_s))
             s.last_sent = newest
             self._send_frame(ep, newest, self._ready_time(newest))
+            self._lag_s = self._last_sent_s - now  # the board would have sent it at once
             return OK
         if not wait:
             return FRAME_TIMEOUT
@@ -572,6 +584,7 @@ class Position2GoEmulator:
         prepared, s.prepared = s.prepared, None
         codes, payload = prepared[1:] if prepared is not None and prepared[0] == key else self._synthesize(key)
         s.last_codes = codes
+        self._last_sent_s = self.clock()
         self._emit(ep, payload)
         self.frames_sent += 1
         if self._temp_rng.random() < 0.05:

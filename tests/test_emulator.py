@@ -384,7 +384,8 @@ def test_pending_request_gets_the_next_frame_even_when_the_emulator_wakes_late()
     clock.t += 0.040
     assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == [6]
     assert emu.frames_overwritten == 3 and emu.host_late_max_s > 0.02
-    assert [(first, n) for _, first, n in emu.overwrites] == [(3, 3)]
+    assert [(o.first, o.count) for o in emu.overwrites] == [(3, 3)]
+    assert emu.overwrites[0].request_s == clock.t and emu.overwrites[0].previous_sent_s == pytest.approx(clock.t - 0.04)
 
 
 def test_queued_requests_are_answered_in_order_one_frame_each():
