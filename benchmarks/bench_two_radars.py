@@ -2,21 +2,28 @@
 
 Acceptance (issue 3): 60 s at the minimum frame interval loses 0 frames.
 
-    .venv/bin/python benchmarks/bench_two_radars.py [--seconds 60] [--frames sim|noise] [--keep FILE]
+    .venv/bin/python benchmarks/bench_two_radars.py [--seconds 60] [--frames sim|noise] [--pipeline-depth N]
+                                                    [--keep FILE]
 
-The boards are served by ``mifly radar emulate --count 2`` in a separate process (as real boards are separate
+The boards are served by ``mifly radar emulate --count 2`` (one process per board, as real boards are separate
 devices); this process runs the two drivers and the recording writer exactly as ``mifly radar capture`` does
 (``radar_hal.recording.record``). Drops are counted twice: by the drivers (frame-number gaps) and independently
 from the frame numbers in the recording read back; the read-back also checks the payloads decode.
 
-The board (and the emulator) keeps only its newest frame, so any stall of the host *or* of the emulator process
-longer than the frame interval (11 ms) loses frames. One probe process per CPU records the machine's own scheduling
-stalls (sleep 1 ms, report late wake-ups); every drop is attributed to a stall if one overlaps its gap. On a loaded
-shared VM the drops are those stalls; ``dropped_unexplained`` is what the pipeline itself would have to answer for.
+The board (and the emulator) keeps only its newest frame, so a host that does not ask in time loses frames; the
+emulator credits its own lateness to the host, so what it overwrites a real board would have overwritten too.
+One probe process per CPU records the machine's own scheduling stalls (sleep 1 ms, report wake-ups later than the
+frame interval); a probe thread in this process records the stalls the drivers' threads see; every drop is
+attributed to a machine stall if one overlaps its window (from the arrival of the frame whose receipt let the late
+request be written to the arrival after the gap). ``dropped_unexplained`` is what the pipeline itself would have
+to answer for. ``overwrites`` is the emulators' own account of every overwrite (when the late request came, how
+long after the frame before it was sent and arrived, which machine stalls lie in between); ``host_gc_pauses``
+times this process's garbage collections.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import re
@@ -94,13 +101,15 @@ def collect_stalls(probes: list[subprocess.Popen]) -> list[tuple[float, float]]:
     return sorted(stalls)
 
 
-def gap_windows(frames) -> list[tuple[float, float, int]]:
-    """(arrival before, arrival after, frames lost) for every frame-number gap."""
+def gap_windows(frames, pipeline_depth: int = 0) -> list[tuple[float, float, int]]:
+    """(window start, arrival after, frames lost) for every frame-number gap. The window starts when the request
+    that came too late could first be written: at the arrival of the frame before the gap, or with
+    ``pipeline_depth`` requests queued ahead, that many frames earlier."""
     out = []
-    for a, b in zip(frames, frames[1:]):
+    for i, (a, b) in enumerate(zip(frames, frames[1:])):
         lost = (b[0] - a[0] - 1) & 0xFFFF
         if lost:
-            out.append((a[1], b[1], lost))
+            out.append((frames[max(0, i - pipeline_depth)][1], b[1], lost))
     return out
 
 
@@ -126,12 +135,54 @@ def overwrite_timeline(emulator_log: str, timeline: dict, stalls: list[tuple[flo
     return out
 
 
+class ThreadProbe(threading.Thread):
+    """A thread of this process that sleeps 1 ms at a time and keeps its late wake-ups: the stalls the drivers'
+    threads see (the process descheduled, or the interpreter lock held elsewhere), next to the machine's."""
+
+    def __init__(self, limit_s: float):
+        super().__init__(daemon=True)
+        self.limit_s, self.stalls, self.stop = limit_s, [], threading.Event()
+
+    def run(self):
+        last = time.monotonic()
+        while not self.stop.is_set():
+            time.sleep(0.001)
+            now = time.monotonic()
+            if now - last > self.limit_s:
+                self.stalls.append((last, now))
+            last = now
+
+
+class GcPauses:
+    """Times this process's garbage collections (they stop every thread: drivers and writer alike)."""
+
+    def __init__(self):
+        self.pauses: list[tuple[int, float]] = []
+        self._t0 = 0.0
+
+    def __call__(self, phase, info):
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append((info["generation"], time.perf_counter() - self._t0))
+
+    def summary(self) -> dict:
+        out = {}
+        for gen in (0, 1, 2):
+            d = [p for g, p in self.pauses if g == gen]
+            out[f"gen{gen}"] = {"count": len(d), "max_ms": round(max(d, default=0.0) * 1e3, 2),
+                                "total_ms": round(sum(d) * 1e3, 1)}
+        return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--frames", choices=["sim", "noise"], default="sim", help="emulated frame content")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fsync-interval-s", type=float, default=1.0, help="recording fsync period (<0: never)")
+    ap.add_argument("--pipeline-depth", type=int, default=None,
+                    help="get-frame requests the drivers keep queued ahead (default: the driver's default)")
     ap.add_argument("--keep", help="keep the recording at this path (default: a temporary file, deleted)")
     args = ap.parse_args(argv)
 
@@ -141,7 +192,8 @@ def main(argv=None) -> int:
     drivers = {}
     try:
         for name, path in zip("HV", paths):
-            drivers[name] = Position2Go(path).open()
+            drivers[name] = Position2Go(path, **({} if args.pipeline_depth is None else
+                                                 {"pipeline_depth": args.pipeline_depth})).open()
         configs = {}
         for name, p in drivers.items():
             p.stop_trigger()
@@ -156,7 +208,15 @@ def main(argv=None) -> int:
         writer = RecordingWriter(out, radars=configs,
                                  fsync_interval_s=None if args.fsync_interval_s < 0 else args.fsync_interval_s)
         t_cpu = time.process_time()
-        result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval)
+        gc_pauses = GcPauses()
+        gc.callbacks.append(gc_pauses)
+        thread_probe = ThreadProbe(min(interval.values()))
+        thread_probe.start()
+        try:
+            result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval)
+        finally:
+            gc.callbacks.remove(gc_pauses)
+            thread_probe.stop.set()
         cpu_s = time.process_time() - t_cpu
         writer.close(stats={n: s.__dict__ for n, s in result.stats.items()})
         load_after = os.getloadavg()
@@ -185,9 +245,15 @@ def main(argv=None) -> int:
     size = os.path.getsize(out)
 
     report = {"seconds": round(result.seconds, 3), "cpu_s_host": round(cpu_s, 3),
+              "pipeline_depth": next(iter(drivers.values())).pipeline_depth, "host_gc_pauses": gc_pauses.summary(),
               "load_avg_1min_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
               "machine_stalls_over_interval": len(stalls),
               "longest_machine_stall_ms": round(max((e - b for b, e in stalls), default=0.0) * 1e3, 1),
+              "host_thread_stalls_over_interval": len(thread_probe.stalls),
+              "longest_host_thread_stall_ms": round(max((e - b for b, e in thread_probe.stalls), default=0.0) * 1e3,
+                                                    1),
+              "host_thread_stalls_outside_machine_stalls": sum(
+                  1 for b, e in thread_probe.stalls if not any(sb < e and se > b for sb, se in stalls)),
               "file_bytes": size,
               "write_MB_per_s": round(size / result.seconds / 1e6, 3), "readback_s": round(read_s, 3),
               "decoded": decoded, "radars": {}}
@@ -196,7 +262,7 @@ def main(argv=None) -> int:
         expected = result.seconds / interval[n]
         s = result.stats[n]
         own_gaps = gaps_in(numbers[n])
-        windows = gap_windows(timeline[n])
+        windows = gap_windows(timeline[n], drivers[n].pipeline_depth)
         explained = sum(lost for a, b, lost in windows if any(sb < b and se > a for sb, se in stalls))
         report["radars"][n] = {"frames": result.frames[n], "expected_frames": round(expected, 1),
                                "rate_hz": round(result.frames[n] / result.seconds, 2),
