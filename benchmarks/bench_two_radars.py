@@ -118,20 +118,22 @@ OVERWRITE_RE = re.compile(r"(\w+): frames (\d+)…(\d+) overwritten unfetched; t
                           r"([0-9.]+) ms\)")
 
 
-def overwrite_timeline(emulator_log: str, timeline: dict, stalls: list[tuple[float, float]]) -> list[str]:
-    """Each frame overwrite the emulators logged: how long after the host received the frames before it the
-    late request came (same monotonic clock), and whether a machine stall overlaps that time."""
+def overwrite_events(emulator_log: str, timeline: dict, stalls: list[tuple[float, float]],
+                     lead_s: dict[str, float]) -> list[dict]:
+    """Each frame overwrite the emulators logged (same monotonic clock as this process): how long after the frame
+    before was sent and arrived the late request came, and the machine stalls from ``lead_s[name]`` before that
+    send (the queued requests ahead) to the request."""
     out = []
     for m in OVERWRITE_RE.finditer(emulator_log):
         name, first, last, t_req = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
         after_sent_ms, lag_ms = float(m.group(5)), float(m.group(6))
         arrival = dict(timeline.get(name, [])).get((first - 1) & 0xFFFF)
-        since = "-" if arrival is None else f"{(t_req - arrival) * 1e3:.1f}"
-        start = t_req - after_sent_ms / 1e3
-        stalled = [f"{(e - b) * 1e3:.0f}" for b, e in stalls if b < t_req and e > start]
-        out.append(f"{name} frames {first}-{last}: request {after_sent_ms:.1f} ms after frame {first - 1} was sent, "
-                   f"{since} ms after it arrived (emulator lag {lag_ms:.1f} ms); machine stalls meanwhile: "
-                   f"{', '.join(stalled) or 'none'} ms")
+        start = t_req - after_sent_ms / 1e3 - lead_s.get(name, 0.0)
+        stalled = [(e - b) * 1e3 for b, e in stalls if b < t_req and e > start]
+        out.append({"radar": name, "lost": last - first + 1, "stalled": bool(stalled), "text": (
+            f"{name} frames {first}-{last}: request {after_sent_ms:.1f} ms after frame {first - 1} was sent, "
+            f"{'-' if arrival is None else f'{(t_req - arrival) * 1e3:.1f}'} ms after it arrived (emulator lag "
+            f"{lag_ms:.1f} ms); machine stalls meanwhile: {', '.join(f'{d:.0f}' for d in stalled) or 'none'} ms")})
     return out
 
 
@@ -208,12 +210,15 @@ def main(argv=None) -> int:
         writer = RecordingWriter(out, radars=configs,
                                  fsync_interval_s=None if args.fsync_interval_s < 0 else args.fsync_interval_s)
         t_cpu = time.process_time()
+        depth = {}
         gc_pauses = GcPauses()
         gc.callbacks.append(gc_pauses)
         thread_probe = ThreadProbe(min(interval.values()))
         thread_probe.start()
         try:
-            result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval)
+            result = record(writer, drivers, seconds=args.seconds, frame_interval_s=interval,
+                            on_progress=lambda fr, st: depth.update((n, d.effective_pipeline_depth())
+                                                                    for n, d in drivers.items()))
         finally:
             gc.callbacks.remove(gc_pauses)
             thread_probe.stop.set()
@@ -245,7 +250,7 @@ def main(argv=None) -> int:
     size = os.path.getsize(out)
 
     report = {"seconds": round(result.seconds, 3), "cpu_s_host": round(cpu_s, 3),
-              "pipeline_depth": next(iter(drivers.values())).pipeline_depth, "host_gc_pauses": gc_pauses.summary(),
+              "pipeline_depth": depth, "host_gc_pauses": gc_pauses.summary(),
               "load_avg_1min_before_after": [round(load_before[0], 2), round(load_after[0], 2)],
               "machine_stalls_over_interval": len(stalls),
               "longest_machine_stall_ms": round(max((e - b for b, e in stalls), default=0.0) * 1e3, 1),
@@ -257,24 +262,32 @@ def main(argv=None) -> int:
               "file_bytes": size,
               "write_MB_per_s": round(size / result.seconds / 1e6, 3), "readback_s": round(read_s, 3),
               "decoded": decoded, "radars": {}}
+    events = overwrite_events(emulator_log, timeline, stalls,
+                              {n: depth.get(n, 0) * interval[n] for n in drivers})
     ok = True
     for n in drivers:
         expected = result.seconds / interval[n]
         s = result.stats[n]
         own_gaps = gaps_in(numbers[n])
-        windows = gap_windows(timeline[n], drivers[n].pipeline_depth)
-        explained = sum(lost for a, b, lost in windows if any(sb < b and se > a for sb, se in stalls))
+        windows = gap_windows(timeline[n], depth.get(n, 0))
+        by_arrival = sum(lost for a, b, lost in windows if any(sb < b and se > a for sb, se in stalls))
+        mine = [e for e in events if e["radar"] == n]
+        # the emulator's timeline is the precise one when it accounts for every lost frame
+        by_emulator = sum(e["lost"] for e in mine if e["stalled"])
+        explained = by_emulator if sum(e["lost"] for e in mine) == own_gaps else by_arrival
         report["radars"][n] = {"frames": result.frames[n], "expected_frames": round(expected, 1),
                                "rate_hz": round(result.frames[n] / result.seconds, 2),
                                "nominal_rate_hz": round(1 / interval[n], 2), "dropped_driver": s.dropped,
                                "dropped_readback": own_gaps,
                                "dropped_during_machine_stalls": explained,
+                               "dropped_during_machine_stalls_by_arrival_windows": by_arrival,
                                "dropped_unexplained": own_gaps - explained,
                                "resyncs": s.resyncs, "bad_messages": s.bad_messages}
         ok &= s.dropped == 0 and own_gaps == 0 and len(numbers[n]) == result.frames[n]
     # the emulators' own account: frames overwritten because a get-frame request came too late for them
-    report["emulators"] = [line.split(": ", 1)[-1] for line in emulator_log.splitlines() if "frames sent" in line]
-    report["overwrites"] = overwrite_timeline(emulator_log, timeline, stalls)
+    report["emulators"] = [line.replace("emulated Position2Go ", "") for line in emulator_log.splitlines()
+                           if "frames sent" in line]
+    report["overwrites"] = [e["text"] for e in events]
     print(json.dumps(report, indent=2))
     if ok:
         print("PASS: 0 frames lost")

@@ -30,6 +30,9 @@ from .protocol.messages import (SUPPORTED_VERSIONS, AdcConfig, BandwidthPerSecon
                                 Rtdc, TargetList, Temperature, TxPower)
 
 BAUDRATE = 115200
+PIPELINE_STALL_S = 0.1  # host stall the automatic pipeline depth rides through
+PIPELINE_MAX_BYTES = 48 * 1024  # queued frames kept below Linux's 64 KiB tty receive buffer (no USB throttling)
+PIPELINE_MAX_DEPTH = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,23 +78,30 @@ class Position2Go:
         poll_s: read granularity of the port, s.
         max_payload: longest payload accepted from the device.
         pipeline_depth: get-frame requests ``stream`` keeps queued at the board ahead of the one being answered
-            (0 = strictly one request at a time). The board answers them in order at each frame's ready time, so a
-            host stall shorter than the frame interval costs no frame.
+            (0 = strictly one request at a time). The board answers them in order, each at its frame's ready time,
+            into the host's receive buffer, so a host stall of up to about ``pipeline_depth + 1`` frame intervals
+            costs no frame. None: enough for a host stall of ``PIPELINE_STALL_S`` at the stream's interval, while
+            the frames queued stay within ``PIPELINE_MAX_BYTES`` (the host's serial receive buffer) and at most
+            ``PIPELINE_MAX_DEPTH``. Costs: a query during a stream waits for the queued frames (they are kept and
+            yielded next), and closing a stream waits for them (discarded).
     """
 
     def __init__(self, port: str, *, timeout_s: float = 2.0, serial_factory: Callable = serial.serial_for_url,
                  clock: Callable[[], float] = time.monotonic, deaf_timeout_s: float = 10.5, reconnect: bool = True,
                  logger: logging.Logger | None = None, reconnect_timeout_s: float = 30.0, retries: int = 2,
-                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD, pipeline_depth: int = 1):
+                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD, pipeline_depth: int | None = None):
         for name, v in (("timeout_s", timeout_s), ("deaf_timeout_s", deaf_timeout_s),
                         ("reconnect_timeout_s", reconnect_timeout_s), ("poll_s", poll_s)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if not isinstance(retries, int) or retries < 0:
             raise ValueError(f"retries must be a non-negative integer, got {retries!r}")
-        if not isinstance(pipeline_depth, int) or not 0 <= pipeline_depth <= 4:
-            raise ValueError(f"pipeline_depth must be an integer within 0…4, got {pipeline_depth!r}")
+        if pipeline_depth is not None and (not isinstance(pipeline_depth, int)
+                                           or not 0 <= pipeline_depth <= PIPELINE_MAX_DEPTH):
+            raise ValueError(f"pipeline_depth must be None or an integer within 0…{PIPELINE_MAX_DEPTH}, "
+                             f"got {pipeline_depth!r}")
         self.pipeline_depth = pipeline_depth
+        self._frame_bytes: int | None = None  # size of the last frame message, for the automatic depth
         self.port = port
         self.timeout_s = float(timeout_s)
         self.deaf_timeout_s = float(deaf_timeout_s)
@@ -649,6 +659,7 @@ class Position2Go:
         decode or repeats the previous frame. ``stats.frames`` is counted by whoever hands the frame out."""
         ep = self._ep("RBAS")
         msg, arrival = next((m, t) for m, t in replies if m.endpoint == ep and m.code == 0x00)
+        self._frame_bytes = len(msg.payload) + 6
         try:
             hdr, codes = decode_frame_message(msg.payload)
             if hdr.signal_parts != 2:
@@ -677,12 +688,13 @@ class Position2Go:
             while True:
                 if self._prefetched:
                     return self._prefetched.popleft()
-                if not self.pipeline_depth or not self._trigger_us:
+                depth = self.effective_pipeline_depth()
+                if not depth or not self._trigger_us:
                     return self._fetch_frame(True)
                 try:
                     self._ensure_open()
                     ep = self._ep("RBAS")
-                    while self._inflight < 1 + self.pipeline_depth:
+                    while self._inflight < 1 + depth:
                         self._write(encode_payload_message(ep, Rbas.get_frame_data(True)))
                         self._inflight += 1
                     replies = self._await_status(ep, silence_s=self._frame_silence_s(), expect_code=0x00,
@@ -694,6 +706,18 @@ class Position2Go:
                 frame = self._frame_from(replies)
                 if frame is not None:
                     return frame
+
+    def effective_pipeline_depth(self) -> int:
+        """Get-frame requests a stream keeps queued ahead now (``pipeline_depth``, or the automatic choice for the
+        current trigger interval and frame size)."""
+        if self.pipeline_depth is not None:
+            return self.pipeline_depth
+        if not self._trigger_us:
+            return 0
+        depth = math.ceil(PIPELINE_STALL_S / (self._trigger_us * 1e-6)) - 1
+        if self._frame_bytes:
+            depth = min(depth, PIPELINE_MAX_BYTES // self._frame_bytes - 1)
+        return max(1, min(depth, PIPELINE_MAX_DEPTH))
 
     def _settle_inflight(self, *, keep: bool) -> None:
         """Read the replies to the stream's queued get-frame requests (before another request, or when the stream
@@ -725,7 +749,7 @@ class Position2Go:
             return
         deaf = isinstance(exc, ProtocolStatusError) and exc.code in DEAFENING_PROTOCOL_CODES
         # the requests still queued at the board are answered within one frame interval each
-        self._drain(quiet_s=(1 + self.pipeline_depth) * self._trigger_us * 1e-6 + 2 * self.poll_s)
+        self._drain(quiet_s=(1 + self.effective_pipeline_depth()) * self._trigger_us * 1e-6 + 2 * self.poll_s)
         if isinstance(exc, DeviceStatusError) and not deaf and exc.code != 0x0001:
             raise exc
         try:
@@ -738,7 +762,7 @@ class Position2Go:
 
     def stream(self, frame_interval_s: float | None = None) -> Iterator[StreamedFrame]:
         """Start the automatic trigger (interval ≥ the device's minimum; None = the minimum) and yield every
-        frame fetched with blocking get-frame-data, ``pipeline_depth`` requests ahead. Closing the iterator
+        frame fetched with blocking get-frame-data, ``effective_pipeline_depth()`` requests ahead. Closing the iterator
         reads out the requests still queued (their frames are discarded) and stops the trigger."""
         with self._lock:
             self._ensure_open()

@@ -432,3 +432,19 @@ def test_queries_while_streaming_keep_frames_in_order():
         counters = [CountingSource.counter(f) for f in frames]
         assert all(b > a for a, b in zip(counters, counters[1:]))
         assert p.stats.frames == len(frames) and p.stats.bad_messages == 0
+
+
+def test_automatic_pipeline_depth_covers_a_100ms_stall_within_the_receive_buffer():
+    from radar_hal.driver import PIPELINE_MAX_BYTES
+
+    p = Position2Go("/nonexistent")  # never opened
+    assert p.effective_pipeline_depth() == 0  # no trigger running
+    p._trigger_us = 11_000
+    assert p.effective_pipeline_depth() == 9  # (9 + 1) × 11 ms ≥ 100 ms
+    p._frame_bytes = 6168  # 16 chirps × 64 samples × 2 RX: the queued frames stay within the buffer
+    assert p.effective_pipeline_depth() == 6 and 7 * 6168 <= PIPELINE_MAX_BYTES
+    p._trigger_us = 1_000_000
+    assert p.effective_pipeline_depth() == 1
+    assert Position2Go("/nonexistent", pipeline_depth=0).effective_pipeline_depth() == 0
+    with pytest.raises(ValueError, match="pipeline_depth"):
+        Position2Go("/nonexistent", pipeline_depth=-1)
