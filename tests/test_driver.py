@@ -383,18 +383,18 @@ def test_stop_from_the_callback_and_restart():
 
 
 @pytest.mark.parametrize("depth", [0, 1])
-def test_pipelined_request_rides_through_a_host_stall_of_two_frame_intervals(depth):
-    """At a 100 ms interval one consumer stall of 250 ms after a frame: with a request queued ahead the board
+def test_pipelined_request_rides_through_a_host_stall_of_2_5_frame_intervals(depth):
+    """At a 200 ms interval one consumer stall of 500 ms after a frame: with a request queued ahead the board
     still holds the next request when the frames become ready, so nothing is lost; one request at a time loses
     a frame (the stall outlasts the two intervals until the next-but-one frame overwrites it)."""
     with rig(drv_kw={"pipeline_depth": depth}) as (srv, p, src, _):
         p.configure(FAST)
-        it = p.stream(frame_interval_s=0.1)
+        it = p.stream(frame_interval_s=0.2)
         numbers = []
         for k in range(6):
             numbers.append(next(it).frame.frame_number)
             if k == 2:
-                time.sleep(0.25)
+                time.sleep(0.5)
         it.close()
         lost = sum((b - a - 1) & 0xFFFF for a, b in zip(numbers, numbers[1:]))
         assert p.stats.dropped == lost and p.stats.frames == 6
