@@ -42,8 +42,9 @@ PREFIX = []
 
 
 def start_emulators(count: int, frames: str, seed: int) -> tuple[subprocess.Popen, list[str]]:
-    cmd = PREFIX + [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "-v", "emulate", "--count", str(count), "--seed", str(seed),
-           "--frames", frames]
+    # -v: the emulators log every frame overwrite on stderr (read after they stop)
+    cmd = PREFIX + [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "-v", "emulate",
+                    "--count", str(count), "--seed", str(seed), "--frames", frames]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     paths: list[str] = []
     got_all = threading.Event()

@@ -12,8 +12,8 @@ fetched before the next one is ready are overwritten. With wait=1 and nothing ne
 next frame and sends exactly that one (last sent + 1) even if this emulator wakes up late for it; meanwhile host
 bytes are queued (the firmware busy-waits). The emulator's own lateness in sending a frame also delays the host's
 next request; that request is judged at the time it would have come from a board without that delay (``_lag_s``),
-so the emulator's scheduling never overwrites a frame a real board would have delivered. ``prepare_next_frame()`` synthesizes the next frame ahead of its ready
-time, so that synthesis time does not delay it.
+so the emulator's scheduling never overwrites a frame a real board would have delivered. ``prepare_next_frame()``
+synthesizes the next frame ahead of its ready time, so that synthesis time does not delay it.
 """
 from __future__ import annotations
 
