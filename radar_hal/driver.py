@@ -30,8 +30,10 @@ from .protocol.messages import (SUPPORTED_VERSIONS, AdcConfig, BandwidthPerSecon
                                 Rtdc, TargetList, Temperature, TxPower)
 
 BAUDRATE = 115200
-PIPELINE_STALL_S = 0.1  # host stall the automatic pipeline depth rides through
-PIPELINE_MAX_BYTES = 48 * 1024  # queued frames kept below Linux's 64 KiB tty receive buffer (no USB throttling)
+PIPELINE_STALL_S = 0.2  # host stall the automatic pipeline depth rides through
+# Frames queued for the host at most: well within Linux's tty flip-buffer limit (640 KiB; 64 KiB on old kernels, where
+# the board would merely be throttled, never confused), so a stalled host does not hold the board up.
+PIPELINE_MAX_BYTES = 192 * 1024
 PIPELINE_MAX_DEPTH = 16
 
 
@@ -714,7 +716,7 @@ class Position2Go:
             return self.pipeline_depth
         if not self._trigger_us:
             return 0
-        depth = math.ceil(PIPELINE_STALL_S / (self._trigger_us * 1e-6)) - 1
+        depth = -(-round(PIPELINE_STALL_S * 1e6) // self._trigger_us) - 1  # integer µs: no float ceil surprise
         if self._frame_bytes:
             depth = min(depth, PIPELINE_MAX_BYTES // self._frame_bytes - 1)
         return max(1, min(depth, PIPELINE_MAX_DEPTH))

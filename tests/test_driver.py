@@ -434,15 +434,17 @@ def test_queries_while_streaming_keep_frames_in_order():
         assert p.stats.frames == len(frames) and p.stats.bad_messages == 0
 
 
-def test_automatic_pipeline_depth_covers_a_100ms_stall_within_the_receive_buffer():
-    from radar_hal.driver import PIPELINE_MAX_BYTES
+def test_automatic_pipeline_depth_covers_a_200ms_stall_within_the_byte_budget():
+    from radar_hal.driver import PIPELINE_MAX_BYTES, PIPELINE_MAX_DEPTH
 
     p = Position2Go("/nonexistent")  # never opened
     assert p.effective_pipeline_depth() == 0  # no trigger running
+    p._trigger_us = 25_000
+    assert p.effective_pipeline_depth() == 7  # (7 + 1) × 25 ms ≥ 200 ms
     p._trigger_us = 11_000
-    assert p.effective_pipeline_depth() == 9  # (9 + 1) × 11 ms ≥ 100 ms
-    p._frame_bytes = 6168  # 16 chirps × 64 samples × 2 RX: the queued frames stay within the buffer
-    assert p.effective_pipeline_depth() == 6 and 7 * 6168 <= PIPELINE_MAX_BYTES
+    assert p.effective_pipeline_depth() == PIPELINE_MAX_DEPTH == 16
+    p._frame_bytes = 24_600  # the largest frame: the queued frames stay within the byte budget
+    assert p.effective_pipeline_depth() == PIPELINE_MAX_BYTES // 24_600 - 1 == 6
     p._trigger_us = 1_000_000
     assert p.effective_pipeline_depth() == 1
     assert Position2Go("/nonexistent", pipeline_depth=0).effective_pipeline_depth() == 0

@@ -166,3 +166,38 @@ def test_babbling_device_cannot_keep_a_request_alive():
         except RadarHalError:
             pass
         assert clock.t - 1000.0 < 60
+
+
+@FUZZ
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0.0005, 0.002, 0.01]), st.sampled_from([1, 4, None]))
+def test_corrupted_replies_to_a_pipelined_stream_raise_only_radar_hal_errors_and_recover(seed, rate, depth):
+    """Requests queued ahead while replies are corrupted: only radar_hal errors, bounded time, frame numbers never
+    repeat within a stream, and a clean line afterwards streams again."""
+    clock = FakeClock()
+    emu = Position2GoEmulator(clock=clock, deaf_timeout_s=0.2, seed=seed % 1000)
+    link = CorruptingLink(emu, clock, np.random.default_rng(seed), rate)
+    p = Position2Go("fake", serial_factory=lambda port, **kw: link, clock=clock, timeout_s=0.1,
+                    deaf_timeout_s=0.25, reconnect=False, retries=2, pipeline_depth=depth)
+    for _ in range(3):
+        try:
+            if not p.is_open:
+                p.open()
+            p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
+            it = p.stream()
+            try:
+                numbers = [next(it).frame.frame_number for _ in range(15)]
+                assert len(set(numbers)) == len(numbers)
+            finally:
+                it.close()
+        except RadarHalError:
+            pass
+    assert clock.t - 1000.0 < 600
+    link.rate = 0.0
+    if not p.is_open:
+        p.open()
+    p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
+    it = p.stream()
+    frames = [next(it) for _ in range(5)]
+    it.close()
+    numbers = [f.frame.frame_number for f in frames]
+    assert numbers == sorted(numbers) and len(set(numbers)) == 5 and not emu.triggered
