@@ -3,7 +3,8 @@
 ``PtyServer(emulator).start()`` creates a pty (raw mode), a stable symlink ``device_path`` to its slave (like
 /dev/serial/by-id/…), and a thread that moves bytes between the pty master and the emulator. ``unplug()``
 closes the pty and removes the symlink (the host's open port fails, as with a pulled USB cable);
-``replug()`` power-cycles the emulator and serves it on a fresh pty behind the same symlink.
+``replug()`` power-cycles the emulator and serves it on a fresh pty behind the same symlink. Whenever everything
+has been written out, the thread lets the emulator synthesize its next frame ahead (``prepare_next_frame``).
 """
 from __future__ import annotations
 
