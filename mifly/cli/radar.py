@@ -481,6 +481,8 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_
         flight_t0_s = time.monotonic()
     if frame_kind == "sim" and seed < 0:
         raise click.BadParameter("must be >= 0 for the simulator", param_hint="--seed")
+    if board_index is not None and board_index >= count:
+        raise click.BadParameter(f"must be below --count ({count})", param_hint="--board-index")
     done = threading.Event()
     previous = {}
     if _main_thread():
@@ -493,14 +495,16 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_
             _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose)
         else:
             indices = range(count) if board_index is None else [board_index]
-            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done)
+            # a per-board process also ends when the process that started it is gone (killed without a signal)
+            parent = os.getppid() if board_index is not None else None
+            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
 def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                done: threading.Event) -> None:
+                done: threading.Event, parent_pid: int | None = None) -> None:
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
@@ -518,6 +522,8 @@ def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flig
             _err(f"emulated Position2Go {BOARD_NAMES[i]} on {server.device_path}")
         gc.freeze()  # the set-up objects never become garbage: spare every full collection from walking them
         while not done.wait(0.5):
+            if parent_pid is not None and os.getppid() != parent_pid:
+                break
             failed = next(((n, s) for n, s in servers if s.error is not None), None)
             if failed is not None:
                 raise CliError(f"emulated Position2Go {failed[0]} failed: {_first_line(failed[1].error)}", 1)
