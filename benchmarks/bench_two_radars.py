@@ -269,7 +269,8 @@ def main(argv=None) -> int:
     for n in drivers:
         expected = result.seconds / interval[n]
         s = result.stats[n]
-        own_gaps = gaps_in(numbers[n])
+        # the trigger starts at frame 0, so a first frame k means k frames lost before it
+        own_gaps = gaps_in(numbers[n]) + (numbers[n][0] if numbers[n] else 0)
         windows = gap_windows(timeline[n], depth.get(n, 0))
         by_arrival = sum(lost for a, b, lost in windows if any(sb < b and se > a for sb, se in stalls))
         mine = [e for e in events if e["radar"] == n]

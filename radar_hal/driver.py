@@ -30,11 +30,11 @@ from .protocol.messages import (SUPPORTED_VERSIONS, AdcConfig, BandwidthPerSecon
                                 Rtdc, TargetList, Temperature, TxPower)
 
 BAUDRATE = 115200
-PIPELINE_STALL_S = 0.2  # host stall the automatic pipeline depth rides through
+PIPELINE_STALL_S = 0.3  # host stall the automatic pipeline depth rides through
 # Frames queued for the host at most: well within Linux's tty flip-buffer limit (640 KiB; 64 KiB on old kernels, where
 # the board would merely be throttled, never confused), so a stalled host does not hold the board up.
-PIPELINE_MAX_BYTES = 192 * 1024
-PIPELINE_MAX_DEPTH = 16
+PIPELINE_MAX_BYTES = 256 * 1024
+PIPELINE_MAX_DEPTH = 32
 
 
 @dataclass(frozen=True, eq=False)
@@ -578,7 +578,8 @@ class Position2Go:
     def _set_trigger_us(self, us: int) -> None:
         self._exchange("RBAS", Rbas.set_automatic_trigger(us), what="set automatic trigger")
         self._trigger_us = us
-        self._last_fn = None
+        # starting the trigger resets the frame counter: a first frame k means frames 0…k-1 were overwritten
+        self._last_fn = 0xFFFF if us else None
 
     def configure(self, config: ChirpConfig | None = None, *, pga_level: int | None = None,
                   tx_power: int | None = None) -> None:
@@ -624,7 +625,8 @@ class Position2Go:
 
     # --- frames ---------------------------------------------------------------------------------------------------
     def _start_trigger_locked(self, frame_interval_s: float | None) -> None:
-        min_us = int(round(self.min_frame_interval_s() * 1e6))
+        # no CRC: a corrupted answer would set a wrong trigger interval for the whole stream
+        min_us = int(round(self._agreed(self.min_frame_interval_s, "min frame interval") * 1e6))
         us = min_us if frame_interval_s is None else max(min_us, int(round(frame_interval_s * 1e6)))
         if frame_interval_s is not None and us > int(round(frame_interval_s * 1e6)):
             self.log.info("%s: frame interval raised to the device minimum %d µs", self.port, us)

@@ -434,19 +434,30 @@ def test_queries_while_streaming_keep_frames_in_order():
         assert p.stats.frames == len(frames) and p.stats.bad_messages == 0
 
 
-def test_automatic_pipeline_depth_covers_a_200ms_stall_within_the_byte_budget():
+def test_automatic_pipeline_depth_covers_a_300ms_stall_within_the_byte_budget():
     from radar_hal.driver import PIPELINE_MAX_BYTES, PIPELINE_MAX_DEPTH
 
     p = Position2Go("/nonexistent")  # never opened
     assert p.effective_pipeline_depth() == 0  # no trigger running
     p._trigger_us = 25_000
-    assert p.effective_pipeline_depth() == 7  # (7 + 1) × 25 ms ≥ 200 ms
+    assert p.effective_pipeline_depth() == 11  # (11 + 1) × 25 ms ≥ 300 ms
     p._trigger_us = 11_000
-    assert p.effective_pipeline_depth() == PIPELINE_MAX_DEPTH == 16
-    p._frame_bytes = 24_600  # the largest frame: the queued frames stay within the byte budget
-    assert p.effective_pipeline_depth() == PIPELINE_MAX_BYTES // 24_600 - 1 == 6
+    assert p.effective_pipeline_depth() == 27
+    p._trigger_us = 1_000
+    assert p.effective_pipeline_depth() == PIPELINE_MAX_DEPTH == 32
+    p._trigger_us, p._frame_bytes = 11_000, 24_600  # the largest frame: within the byte budget
+    assert p.effective_pipeline_depth() == PIPELINE_MAX_BYTES // 24_600 - 1 == 9
     p._trigger_us = 1_000_000
     assert p.effective_pipeline_depth() == 1
     assert Position2Go("/nonexistent", pipeline_depth=0).effective_pipeline_depth() == 0
     with pytest.raises(ValueError, match="pipeline_depth"):
         Position2Go("/nonexistent", pipeline_depth=-1)
+
+
+def test_frames_overwritten_before_the_first_fetch_count_as_dropped():
+    with rig(drv_kw={"pipeline_depth": 0}) as (srv, p, src, _):
+        p.configure(FAST)
+        p.set_automatic_trigger(0.05)
+        srv.emulator.clock = lambda: time.monotonic() + 0.12  # the host asks 120 ms after the start: frame 1 due
+        f = p.get_frame(wait=True)
+        assert f.frame.frame_number >= 1 and p.stats.dropped == f.frame.frame_number

@@ -5,7 +5,7 @@ raises only radar_hal errors, never hangs (the fake clock advances on every empt
 after corruption is served again.
 """
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from radar_hal.config import ChirpConfig
@@ -170,6 +170,7 @@ def test_babbling_device_cannot_keep_a_request_alive():
 
 @FUZZ
 @given(st.integers(0, 2**32 - 1), st.sampled_from([0.0005, 0.002, 0.01]), st.sampled_from([1, 4, None]))
+@example(1149, 0.002, 1)  # a corrupted min-frame-interval reply once set a 51-minute trigger interval
 def test_corrupted_replies_to_a_pipelined_stream_raise_only_radar_hal_errors_and_recover(seed, rate, depth):
     """Requests queued ahead while replies are corrupted: only radar_hal errors, bounded time, frame numbers never
     repeat within a stream, and a clean line afterwards streams again."""
