@@ -115,24 +115,30 @@ def gap_windows(frames, pipeline_depth: int = 0) -> list[tuple[float, float, int
 
 
 OVERWRITE_RE = re.compile(r"(\w+): frames (\d+)…(\d+) overwritten unfetched; the host's request came at ([0-9.]+) s"
-                          r" \(monotonic\), ([0-9.]+) ms after the frame before was sent \(emulator lag credited "
-                          r"([0-9.]+) ms\)")
+                          r" \(monotonic\), (?:([0-9.]+) ms after the frame before was sent|before any frame was "
+                          r"sent) \(emulator lag credited ([0-9.]+) ms\)")
 
 
 def overwrite_events(emulator_log: str, timeline: dict, stalls: list[tuple[float, float]],
-                     lead_s: dict[str, float]) -> list[dict]:
+                     lead_s: dict[str, float], interval_s: dict[str, float]) -> list[dict]:
     """Each frame overwrite the emulators logged (same monotonic clock as this process): how long after the frame
     before was sent and arrived the late request came, and the machine stalls from ``lead_s[name]`` before that
     send (the queued requests ahead) to the request."""
     out = []
     for m in OVERWRITE_RE.finditer(emulator_log):
         name, first, last, t_req = m.group(1), int(m.group(2)), int(m.group(3)), float(m.group(4))
-        after_sent_ms, lag_ms = float(m.group(5)), float(m.group(6))
+        lag_ms = float(m.group(6))
+        if m.group(5):
+            after_ms = float(m.group(5))
+            what = f"{after_ms:.1f} ms after frame {first - 1} was sent"
+        else:  # the first request after the trigger started: frame `last` + 1 was ready, so it came that late
+            after_ms = (last + 2) * interval_s.get(name, 0.0) * 1e3
+            what = f"≥ {after_ms:.1f} ms after the trigger started"
         arrival = dict(timeline.get(name, [])).get((first - 1) & 0xFFFF)
-        start = t_req - after_sent_ms / 1e3 - lead_s.get(name, 0.0)
+        start = t_req - after_ms / 1e3 - lead_s.get(name, 0.0)
         stalled = [(e - b) * 1e3 for b, e in stalls if b < t_req and e > start]
         out.append({"radar": name, "lost": last - first + 1, "stalled": bool(stalled), "text": (
-            f"{name} frames {first}-{last}: request {after_sent_ms:.1f} ms after frame {first - 1} was sent, "
+            f"{name} frames {first}-{last}: request {what}, "
             f"{'-' if arrival is None else f'{(t_req - arrival) * 1e3:.1f}'} ms after it arrived (emulator lag "
             f"{lag_ms:.1f} ms); machine stalls meanwhile: {', '.join(f'{d:.0f}' for d in stalled) or 'none'} ms")})
     return out
@@ -264,7 +270,7 @@ def main(argv=None) -> int:
               "write_MB_per_s": round(size / result.seconds / 1e6, 3), "readback_s": round(read_s, 3),
               "decoded": decoded, "radars": {}}
     events = overwrite_events(emulator_log, timeline, stalls,
-                              {n: depth.get(n, 0) * interval[n] for n in drivers})
+                              {n: depth.get(n, 0) * interval[n] for n in drivers}, interval)
     ok = True
     for n in drivers:
         expected = result.seconds / interval[n]

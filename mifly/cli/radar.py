@@ -534,10 +534,12 @@ def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flig
             _err(f"emulated Position2Go {name}: {emu.frames_sent} frames sent, {emu.frames_overwritten} overwritten "
                  f"before the host fetched them (host up to {emu.host_late_max_s * 1e3:.1f} ms late)")
             for o in emu.overwrites:
+                since = (f"{(o.request_s - o.previous_sent_s) * 1e3:.1f} ms after the frame before was sent"
+                         if math.isfinite(o.previous_sent_s) else "before any frame was sent")
                 logging.getLogger("radar_hal.emulator").info(
                     "%s: frames %d…%d overwritten unfetched; the host's request came at %.6f s (monotonic), "
-                    "%.1f ms after the frame before was sent (emulator lag credited %.1f ms)", name, o.first,
-                    o.first + o.count - 1, o.request_s, (o.request_s - o.previous_sent_s) * 1e3, o.lag_s * 1e3)
+                    "%s (emulator lag credited %.1f ms)", name, o.first, o.first + o.count - 1, o.request_s, since,
+                    o.lag_s * 1e3)
 
 
 def _serve_in_processes(count: int, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
