@@ -443,8 +443,10 @@ class _FlightClock:
         self.t0_s = t0_s
 
     def source(self, synthesizer):
-        def frame(config, frame_number, t_s):
-            return synthesizer(config, frame_number, max(0.0, t_s - self.t0_s))
+        # The emulator passes the time the frame became ready (its chirps just ended); the simulator wants the
+        # acquisition start (hw_docs/frames.md §8).
+        def frame(config, frame_number, t_ready_s):
+            return synthesizer(config, frame_number, max(0.0, t_ready_s - config.frame_duration_s - self.t0_s))
         return frame
 
 
