@@ -68,6 +68,15 @@ def test_capture_text_summary(board, tmp_path, capsys):
     assert code == 0 and out.startswith("captured ") and "dropped" in out
 
 
+def test_capture_strictly_one_request_at_a_time(board, tmp_path, capsys):
+    path = tmp_path / "c0.mcap"
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(path), "--seconds", "0.3", "--json",
+                          "--frame-interval-ms", "20", "--pipeline-depth", "0"], capsys)
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["frames"] >= 3 and len(list(RecordingReader(path).frames())) == summary["frames"]
+
+
 def test_capture_interval_below_minimum_is_refused(board, tmp_path, capsys):
     code, out, err = run(["radar", "capture", board.device_path, "-o", str(tmp_path / "c.mcap"), "--seconds", "1",
                           "--frame-interval-ms", "5"], capsys)

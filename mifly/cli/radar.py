@@ -134,10 +134,10 @@ def _port_error(port: str, exc: BaseException) -> CliError:
     return CliError(f"cannot use {port}: {text}", EXIT_NO_PORT)
 
 
-def _open_radar(port: str, timeout_s: float, deaf_timeout_s: float | None = None):
+def _open_radar(port: str, timeout_s: float, deaf_timeout_s: float | None = None, pipeline_depth: int | None = None):
     from radar_hal.driver import Position2Go
 
-    kwargs = {"timeout_s": timeout_s}
+    kwargs = {"timeout_s": timeout_s, "pipeline_depth": pipeline_depth}
     if deaf_timeout_s is not None:
         kwargs["deaf_timeout_s"] = deaf_timeout_s
     p = Position2Go(port, **kwargs)
@@ -320,7 +320,11 @@ class _Progress:
               help="Read timeout per request.")
 @click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
-def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, overwrite, timeout_s, deaf_timeout_s):
+@click.option("--pipeline-depth", type=click.IntRange(0, 32), default=None,
+              help="Get-frame requests kept queued at the board (default: automatic; 0 = strictly one at a time, "
+                   "the fallback if a board misbehaves with queued requests — hw_docs/position2go.md §2).")
+def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, overwrite, timeout_s, deaf_timeout_s,
+                pipeline_depth):
     """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr.
 
     PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
@@ -333,7 +337,7 @@ def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, overwri
         raise CliError(f"{output} exists: choose another file or pass --overwrite", 2)
     interrupted = threading.Event()
     with device_errors(port):
-        p = _open_radar(port, timeout_s, deaf_timeout_s)
+        p = _open_radar(port, timeout_s, deaf_timeout_s, pipeline_depth)
         try:
             cfg = read_device_config(p)
             interval_s = frame_interval_ms / 1000.0 if frame_interval_ms else cfg["min_frame_interval_s"]
