@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from radar_hal.config import ChirpConfig
 from radar_hal.driver import Position2Go
-from radar_hal.emulator import Position2GoEmulator
+from radar_hal.emulator import Position2GoEmulator, TestPattern
 from radar_hal.errors import RadarHalError
 
 FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -171,11 +171,25 @@ def test_babbling_device_cannot_keep_a_request_alive():
 @FUZZ
 @given(st.integers(0, 2**32 - 1), st.sampled_from([0.0005, 0.002, 0.01]), st.sampled_from([1, 4, None]))
 @example(1149, 0.002, 1)  # a corrupted min-frame-interval reply once set a 51-minute trigger interval
+@example(27848506, 0.01, 4)  # a corrupted frame-number field (4 → 128): undetectable, not a duplicate
 def test_corrupted_replies_to_a_pipelined_stream_raise_only_radar_hal_errors_and_recover(seed, rate, depth):
-    """Requests queued ahead while replies are corrupted: only radar_hal errors, bounded time, frame numbers never
-    repeat within a stream, and a clean line afterwards streams again."""
+    """Requests queued ahead while replies are corrupted: only radar_hal errors, bounded time, no authentic frame is
+    delivered twice within a stream, and a clean line afterwards streams again.
+
+    Without a CRC a corrupted frame-number field cannot be detected, so uniqueness is asserted over the frames whose
+    number and samples are exactly what the board sent (the authentic ones)."""
     clock = FakeClock()
-    emu = Position2GoEmulator(clock=clock, deaf_timeout_s=0.2, seed=seed % 1000)
+    pattern, sent = TestPattern(seed % 1000), {}
+
+    def source(config, number, t_s):
+        codes = pattern(config, number, t_s)
+        sent.setdefault(number, []).append(np.array(codes, copy=True))
+        return codes
+
+    def authentic(frame):
+        return any(np.array_equal(frame.codes, c) for c in sent.get(frame.frame_number, ()))
+
+    emu = Position2GoEmulator(source, clock=clock, deaf_timeout_s=0.2, seed=seed % 1000)
     link = CorruptingLink(emu, clock, np.random.default_rng(seed), rate)
     p = Position2Go("fake", serial_factory=lambda port, **kw: link, clock=clock, timeout_s=0.1,
                     deaf_timeout_s=0.25, reconnect=False, retries=2, pipeline_depth=depth)
@@ -184,9 +198,11 @@ def test_corrupted_replies_to_a_pipelined_stream_raise_only_radar_hal_errors_and
             if not p.is_open:
                 p.open()
             p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
+            sent.clear()
             it = p.stream()
             try:
-                numbers = [next(it).frame.frame_number for _ in range(15)]
+                frames = [next(it).frame for _ in range(15)]
+                numbers = [f.frame_number for f in frames if authentic(f)]
                 assert len(set(numbers)) == len(numbers)
             finally:
                 it.close()
