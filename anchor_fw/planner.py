@@ -474,37 +474,38 @@ class Plan:
     Attributes:
         anchors: one :class:`AnchorFrequencies` per anchor.
         radar: the chirp configuration planned for; ``params`` its derived quantities.
-        min_range_m, max_range_m, clutter_range_m, guard_bins, max_harmonic, duty, sidebands, if_lowpass_hz,
-            iq_sign: the planning model (see :func:`plan`).
+        planning_model: the model the plan was searched with; ``params``, ``min_range_m``, ``max_range_m``,
+            ``clutter_range_m``, ``guard_bins``, ``max_harmonic``, ``duty``, ``sidebands``, ``if_lowpass_hz`` and
+            ``iq_sign`` read through to it (see :func:`plan`).
         grid_hz, grid_name: the grid the frequencies were chosen on.
         margin_bins: the smallest clearance of any used sideband from anything, bins (≥ guard_bins).
     """
 
     anchors: tuple[AnchorFrequencies, ...]
     radar: ChirpConfig
-    params: RadarParams
-    min_range_m: float
-    max_range_m: float
-    clutter_range_m: float
-    guard_bins: float
-    max_harmonic: int
-    duty: float
-    sidebands: str
-    if_lowpass_hz: float | None
-    iq_sign: int
+    planning_model: _Model
     grid_hz: float
     grid_name: str
     margin_bins: float
+
+    # the planning model's terms, read through (one source of truth: the model the plan was searched with)
+    params = property(lambda self: self.planning_model.radar)
+    min_range_m = property(lambda self: self.planning_model.min_range_m)
+    max_range_m = property(lambda self: self.planning_model.max_range_m)
+    clutter_range_m = property(lambda self: self.planning_model.clutter_range_m)
+    guard_bins = property(lambda self: self.planning_model.guard_bins)
+    max_harmonic = property(lambda self: self.planning_model.max_harmonic)
+    duty = property(lambda self: self.planning_model.duty)
+    sidebands = property(lambda self: self.planning_model.sidebands)
+    if_lowpass_hz = property(lambda self: self.planning_model.if_lowpass_hz)
+    iq_sign = property(lambda self: self.planning_model.iq_sign)
 
     def channels(self) -> list[tuple[str, float]]:
         """(label, achieved f_mod Hz) of every channel: "A0.H", "A0.V", "A1.H", …"""
         return [(f"A{a.id}.{pol}", f) for a in self.anchors for pol, f in (("H", a.f_h_hz), ("V", a.f_v_hz))]
 
     def model(self) -> _Model:
-        return _make_model(self.radar, max_range_m=self.max_range_m, min_range_m=self.min_range_m,
-                           clutter_range_m=self.clutter_range_m, guard_bins=self.guard_bins,
-                           max_harmonic=self.max_harmonic, duty=self.duty, sidebands=self.sidebands,
-                           if_lowpass_hz=self.if_lowpass_hz, iq_sign=self.iq_sign)
+        return self.planning_model
 
     def components(self) -> list[Component]:
         """Every band of every channel in the complex IF spectrum."""
@@ -766,11 +767,8 @@ def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz, log: _Searc
             clear = _clearances(channels, model)
             margin = min(c.gap_bins for c in clear)
             if margin >= model.guard_bins - 1e-9:
-                return Plan(anchors=tuple(anchors), radar=radar, params=model.radar, min_range_m=model.min_range_m,
-                            max_range_m=model.max_range_m, clutter_range_m=model.clutter_range_m,
-                            guard_bins=model.guard_bins, max_harmonic=model.max_harmonic, duty=model.duty,
-                            sidebands=model.sidebands, if_lowpass_hz=model.if_lowpass_hz, iq_sign=model.iq_sign,
-                            grid_hz=step, grid_name=name, margin_bins=margin)
+                return Plan(anchors=tuple(anchors), radar=radar, planning_model=model, grid_hz=step, grid_name=name,
+                            margin_bins=margin)
             # the firmware's achieved frequencies broke the guard: drop the worst offender and search again
             worst = min(clear, key=lambda c: c.gap_bins).sideband.f_mod_hz
             nominal = {a.f_h_hz: a.f_h_nominal_hz for a in anchors} | {a.f_v_hz: a.f_v_nominal_hz for a in anchors}
