@@ -91,12 +91,21 @@ def fourier_coefficients(duty: float, max_harmonic: int) -> tuple[np.ndarray, np
     return n, c
 
 
-def modulation_waveform(t_s: np.ndarray, f_hz: float, duty: float, t0_s: float, max_harmonic: int) -> np.ndarray:
+def modulation_waveform(t_s: np.ndarray, f_hz: float, duty: float, t0_s: float, max_harmonic: int,
+                        coefficient_gain: np.ndarray | None = None) -> np.ndarray:
     """Band-limited ``m(t)`` (complex, same shape as ``t_s``) on the absolute time axis ``t_s`` (s).
 
     The modulation runs continuously in absolute time, so its phase carries over from chirp to chirp.
+    ``coefficient_gain`` (optional, ``(..., 2M+1)`` for ``n = −M…M``, leading axes broadcastable against
+    ``t_s``) scales each harmonic's coefficient, e.g. by the IF filter's response at that harmonic's frequency.
     """
     n, c = fourier_coefficients(duty, max_harmonic)
+    if coefficient_gain is not None:
+        g = np.asarray(coefficient_gain)
+        if g.shape[-1] != n.size:
+            raise ValueError(f"coefficient_gain must have {n.size} entries on its last axis, got shape {g.shape}")
+        c = c * g  # (..., 2M+1)
+        c = np.moveaxis(c, -1, 0)  # (2M+1, ...): c[i] broadcasts against t_s
     # Reduce the phase argument to one period first: keeps precision for long flights.
     frac = np.mod((np.asarray(t_s, dtype=float) - t0_s) * f_hz, 1.0)
     e1 = np.exp(2j * np.pi * frac)

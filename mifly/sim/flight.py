@@ -68,16 +68,17 @@ def simulate_flight(scenario: Scenario, trajectory: Trajectory) -> Flight:
         raise ValueError("scenario must be a mifly.sim.Scenario")
     if not isinstance(trajectory, Trajectory):
         raise ValueError("trajectory must be a mifly.sim.Trajectory")
-    frames, starts = {}, {}
+    frames = {}
+    starts = {name: frame_start_times_s(scenario, name, trajectory.duration_s) for name in RADAR_NAMES}
     for name in RADAR_NAMES:
         cfg = scenario.config_for(name)
         synth = FrameSynthesizer(scenario, trajectory, name)
-        t0 = frame_start_times_s(scenario, name, trajectory.duration_s)
+        synth.set_other_radar(starts[RADAR_NAMES[1 - RADAR_NAMES.index(name)]])
+        t0 = starts[name]
         first = scenario.first_frame_number[name]
         stamp_offset = cfg.frame_duration_s / 2.0 + scenario.frame_latency_s
         frames[name] = [RadarFrame(frame_number=(first + k) % 0x10000, timestamp_s=float(t + stamp_offset),
                                    codes=synth.codes(cfg, float(t), k), rx_mask=3 if cfg.num_rx == 2 else 1)
                         for k, t in enumerate(t0)]
-        starts[name] = t0
     imu = simulate_imu(scenario, trajectory, -0.05, trajectory.duration_s + 0.05)
     return Flight(frames=frames, imu=imu, scenario=scenario, trajectory=trajectory, acquisition_start_s=starts)

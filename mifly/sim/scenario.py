@@ -11,10 +11,14 @@ import numpy as np
 from calibration.model import Calibration, RadarCalibration
 from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix
 from mifly.sim.anchor import AnchorModulation
+from mifly.sim.ifchain import IfChain
+from mifly.sim.interference import RadarInterference
+from mifly.sim.multipath import MultipathPlane
 from mifly.validate import as_finite_array, check_range
 from radar_hal.config import ChirpConfig
 
-__all__ = ["Scenario", "ImuModel", "ClutterReflector", "DEFAULT_CLUTTER", "realistic_calibration"]
+__all__ = ["Scenario", "ImuModel", "ClutterReflector", "DEFAULT_CLUTTER", "realistic_calibration",
+           "REALISTIC_IF_CHAIN", "realistic_fidelity"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +93,29 @@ def realistic_calibration(seed: int = 0) -> Calibration:
     return Calibration(radars=radars, imu_time_offset_s=float(rng.uniform(-0.03, 0.03)))
 
 
+#: Assumed Position2Go IF chain (the corners are not published; hw_docs/simulator.md §10): a first-order high-pass
+#: at 2 kHz (blocks DC and the TX leakage), a fourth-order Butterworth anti-alias low-pass at 90 kHz (below the
+#: 106.7 kHz complex Nyquist of the default 64 samples / 300 µs), and a 1 kHz VCO linewidth.
+REALISTIC_IF_CHAIN = IfChain(highpass_hz=2e3, highpass_order=1, lowpass_hz=90e3, lowpass_order=4,
+                             phase_noise_linewidth_hz=1e3)
+
+
+def realistic_fidelity(scenario: "Scenario", *, if_chain: bool = True, interference: bool = True,
+                       multipath: bool = True, floor_m: float = -1.2) -> "Scenario":
+    """``scenario`` with the receiver and channel effects a real board and room add: the assumed IF chain, the
+    other radar's chirps (via the anchor, 30 dB direct coupling) and a floor ``floor_m`` below the anchor
+    (6 dB per reflection)."""
+    changes = {}
+    if if_chain or interference:
+        changes["if_chain"] = REALISTIC_IF_CHAIN
+    if interference:
+        changes["interference"] = RadarInterference()
+    if multipath:
+        changes["multipath"] = (MultipathPlane(point_m=(0.0, 0.0, float(floor_m)), normal=(0.0, 0.0, 1.0),
+                                               reflection_loss_db=6.0),)
+    return scenario.with_(**changes)
+
+
 def _per_radar(value, name: str, lo: float, hi: float, **kw) -> dict:
     if not isinstance(value, dict) or set(value) != set(RADAR_NAMES):
         raise ValueError(f"{name} must be a dict with keys {RADAR_NAMES}, got {value!r}")
@@ -118,6 +145,10 @@ class Scenario:
             iq_phase_imbalance_rad (Q phase error); adc_bits: 12.
         leakage_db: post-FFT SNR of the TX→RX leakage tone; leakage_range_m: its equivalent one-way range.
         clutter: static point reflectors.
+        if_chain: IF high-pass / anti-alias filters and VCO phase noise (mifly.sim.ifchain; default: none).
+        interference: the other radar's chirps via the anchor and the direct coupling
+            (mifly.sim.interference; None: none). Needs ``if_chain.lowpass_hz``.
+        multipath: specular reflectors (mifly.sim.multipath.MultipathPlane) that add image paths of the anchor.
     Errors applied:
         true_calibration: RX phase offsets, range biases (anchor internal delay), mounting (misalignment) and lever
             arms, imu_time_offset_s — hw_docs/frames.md §7 meanings exactly.
@@ -151,6 +182,9 @@ class Scenario:
     iq_gain_imbalance: float = 0.01
     iq_phase_imbalance_rad: float = float(np.deg2rad(1.0))
     adc_bits: int = 12
+    if_chain: IfChain = field(default_factory=IfChain)
+    interference: RadarInterference | None = None
+    multipath: tuple = ()
     noise_free: bool = False
     seed: int = 0
 
@@ -201,6 +235,16 @@ class Scenario:
                                  for k in RADAR_NAMES})
         check_range(self.iq_gain_imbalance, "iq_gain_imbalance", -0.5, 0.5)
         check_range(self.iq_phase_imbalance_rad, "iq_phase_imbalance_rad", -0.5, 0.5)
+        if not isinstance(self.if_chain, IfChain):
+            raise ValueError("if_chain must be a mifly.sim.ifchain.IfChain")
+        if self.interference is not None:
+            if not isinstance(self.interference, RadarInterference):
+                raise ValueError("interference must be a mifly.sim.interference.RadarInterference or None")
+            if not self.if_chain.lowpass_hz:
+                raise ValueError("interference needs if_chain.lowpass_hz (the anti-alias filter shapes every burst)")
+        if not all(isinstance(m, MultipathPlane) for m in self.multipath):
+            raise ValueError("multipath must be a sequence of mifly.sim.multipath.MultipathPlane")
+        set_("multipath", tuple(self.multipath))
         if self.adc_bits not in (8, 10, 12, 14, 16):
             raise ValueError(f"adc_bits must be one of 8, 10, 12, 14, 16, got {self.adc_bits!r}")
         if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:

@@ -17,11 +17,13 @@ import numpy as np
 
 from mifly.frames import RADAR_NAMES
 from mifly.sim.anchor import CHANNELS, AnchorModulation, modulation_waveform
+from mifly.sim.ifchain import residual_phase_noise_std_rad
+from mifly.sim.interference import burst_samples, crossing_bursts
 from mifly.sim.link import (ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling,
                             sideband_amplitude_codes)
 from mifly.sim.scenario import Scenario
 from mifly.sim.trajectory import Trajectory
-from mifly.validate import check_range
+from mifly.validate import as_finite_array, check_range
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C_M_S, ChirpConfig
 
 __all__ = ["Scatterer", "fmcw_if", "two_way_delay_s", "synthesize_if", "adc_quantize", "sample_times_s",
@@ -37,11 +39,14 @@ class Scatterer:
         gain: complex amplitude in ADC codes, broadcastable to (rx, chirps, samples); for the anchor it carries the
             link budget times the switching waveform m(t).
         extra_delay_s: delay added to the geometric two-way delay (anchor internal delay), s.
+        rx_position_m: (3,) where the return leg starts when it differs from ``position_m`` (a mirror image for
+            multipath: the delay is ``|TX − position| + |rx_position − RX|``); None: ``position_m``.
     """
 
     position_m: np.ndarray
     gain: np.ndarray | complex
     extra_delay_s: float = 0.0
+    rx_position_m: np.ndarray | None = None
 
 
 def sample_times_s(config: ChirpConfig, t_start_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -58,15 +63,18 @@ def fmcw_if(config: ChirpConfig, t_fast_s: np.ndarray, tau_s: np.ndarray) -> np.
     return np.exp(2j * np.pi * np.mod(cycles, 1.0))
 
 
-def two_way_delay_s(tx_pos_m: np.ndarray, point_m: np.ndarray, rx_pos_m: np.ndarray) -> np.ndarray:
-    """``(|tx − p| + |p − rx|) / c``; tx (C, N, 3), point (3,), rx (R, C, N, 3) → (R, C, N), s."""
+def two_way_delay_s(tx_pos_m: np.ndarray, point_m: np.ndarray, rx_pos_m: np.ndarray,
+                    rx_point_m: np.ndarray | None = None) -> np.ndarray:
+    """``(|tx − p| + |q − rx|) / c`` with ``q = rx_point_m`` (default p); tx (C, N, 3), p and q (3,),
+    rx (R, C, N, 3) → (R, C, N), s."""
     d_tx = np.linalg.norm(tx_pos_m - point_m, axis=-1)
-    d_rx = np.linalg.norm(rx_pos_m - point_m, axis=-1)
+    d_rx = np.linalg.norm(rx_pos_m - (point_m if rx_point_m is None else rx_point_m), axis=-1)
     return (d_tx[None] + d_rx) / C_M_S
 
 
 def synthesize_if(config: ChirpConfig, t_fast_s: np.ndarray, tx_pos_m: np.ndarray, rx_pos_m: np.ndarray,
-                  scatterers, *, rx_phase_offset_rad: float = 0.0, iq_sign: int = 1) -> np.ndarray:
+                  scatterers, *, rx_phase_offset_rad: float = 0.0, iq_sign: int = 1,
+                  phase_noise_linewidth_hz: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """Noise-free complex IF cube of one frame, ADC codes, shape (R, C, N) — the ``RadarFrame.iq()`` layout.
 
     Args:
@@ -77,13 +85,22 @@ def synthesize_if(config: ChirpConfig, t_fast_s: np.ndarray, tx_pos_m: np.ndarra
         scatterers: iterable of :class:`Scatterer`.
         rx_phase_offset_rad: δ added to RX1's phase, so ``arg(X1·conj(X2))`` = geometric + δ (frames.md §5.2, §7).
         iq_sign: +1 → TX·conj(RX); −1 → the conjugate (δ is defined in the +1 domain).
+        phase_noise_linewidth_hz: VCO linewidth Δν; each echo gets the residual ``φ(t) − φ(t − τ)``, Gaussian
+            with variance 2πΔντ per sample (mifly.sim.ifchain). Needs ``rng`` when > 0.
     """
     if iq_sign not in (1, -1):
         raise ValueError(f"iq_sign must be +1 or -1, got {iq_sign!r}")
+    if phase_noise_linewidth_hz and rng is None:
+        raise ValueError("rng must be given when phase_noise_linewidth_hz > 0")
     out = np.zeros(rx_pos_m.shape[:-1], dtype=complex)
     for s in scatterers:
-        tau = two_way_delay_s(tx_pos_m, np.asarray(s.position_m, dtype=float), rx_pos_m) + s.extra_delay_s
-        out += s.gain * fmcw_if(config, t_fast_s, tau)
+        rx_point = None if s.rx_position_m is None else np.asarray(s.rx_position_m, dtype=float)
+        tau = two_way_delay_s(tx_pos_m, np.asarray(s.position_m, dtype=float), rx_pos_m, rx_point) + s.extra_delay_s
+        tone = fmcw_if(config, t_fast_s, tau)
+        if phase_noise_linewidth_hz:
+            tone = tone * np.exp(1j * residual_phase_noise_std_rad(phase_noise_linewidth_hz, tau)
+                                 * rng.standard_normal(tau.shape))
+        out += s.gain * tone
     if out.shape[0] >= 2 and rx_phase_offset_rad:
         out[0] *= np.exp(1j * rx_phase_offset_rad)
     return out if iq_sign == 1 else np.conj(out)
@@ -133,6 +150,7 @@ class FrameSynthesizer:
         self._leak_phase_rad = np.random.default_rng([seed, 0x1EA, self._radar_index]).uniform(0, 2 * np.pi, 2)
         self._reference_n = scenario.radar.samples_per_chirp
         self.anchor = scenario.anchor
+        self._other_starts = None
 
     def set_anchor(self, anchor: AnchorModulation) -> None:
         """Use a new anchor modulation from now on (e.g. the frequencies the anchor emulator reports)."""
@@ -158,6 +176,12 @@ class FrameSynthesizer:
         """The analog complex IF (R, C, N) in codes, before I/Q imbalance, DC offset and quantization."""
         return self._analog(config, float(check_range(t_s, "t_s")), int(frame_number))[0]
 
+    def set_other_radar(self, frame_start_s) -> None:
+        """The other radar's acquisition starts (host clock, s), for ``scenario.interference``: its chirps reach
+        this radar via the anchor and the direct coupling (mifly.sim.interference). None or empty: no other radar."""
+        self._other_starts = None if frame_start_s is None else as_finite_array(frame_start_s, "frame_start_s",
+                                                                                 shape=(None,))
+
     # --- internals ------------------------------------------------------------------------------------------
     def _analog(self, config: ChirpConfig, t_s: float, noise_key: int):
         if not isinstance(config, ChirpConfig):
@@ -172,17 +196,27 @@ class FrameSynthesizer:
         rx_x = np.array([-d / 2, d / 2])[: config.num_rx]
         rx_pos = origin[None] + rx_x[:, None, None, None] * x_r[None]
 
-        scatterers = [self._anchor_scatterer(config, t_abs, origin, R_a_r)]
+        scatterers = self._anchor_scatterers(config, t_abs, origin, R_a_r)
         if not sc.noise_free:
-            scatterers += self._clutter_scatterers(origin, R_a_r)
+            scatterers += self._clutter_scatterers(config, origin, R_a_r)
+        chain = sc.if_chain
+        pn_rng = None
+        if chain.phase_noise_linewidth_hz and not sc.noise_free:
+            pn_rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key, 0x9A5E])
         x = synthesize_if(config, t_fast, origin, rx_pos, scatterers,
-                          rx_phase_offset_rad=cal.rx_phase_offset_rad, iq_sign=sc.iq_sign)
+                          rx_phase_offset_rad=cal.rx_phase_offset_rad, iq_sign=sc.iq_sign,
+                          phase_noise_linewidth_hz=chain.phase_noise_linewidth_hz if pn_rng else 0.0, rng=pn_rng)
         if not sc.noise_free:
             a_leak = sideband_amplitude_codes(sc.leakage_db, sc.noise_rms_codes, self._reference_n)
             tau_leak = np.full(config.samples_per_chirp, 2.0 * sc.leakage_range_m / C_M_S)
+            if chain.filters:
+                a_leak = a_leak * chain.response(config.slope_hz_per_s * tau_leak[0])
             leak = a_leak * np.exp(1j * self._leak_phase_rad[: config.num_rx])[:, None, None] \
                 * fmcw_if(config, t_fast, tau_leak)
             x += leak if sc.iq_sign == 1 else np.conj(leak)
+            if sc.interference is not None and self._other_starts is not None and self._other_starts.size:
+                y = self._interference(config, t_abs, origin, R_a_r, rx_pos, noise_key)
+                x += y if sc.iq_sign == 1 else np.conj(y)
             rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key])
             w = rng.standard_normal((2,) + x.shape)
             x += (sc.noise_rms_codes / np.sqrt(2.0)) * (w[0] + 1j * w[1])
@@ -192,34 +226,72 @@ class FrameSynthesizer:
             dc, imb = 0.0, {}
         return x, dc, imb
 
-    def _anchor_scatterer(self, config: ChirpConfig, t_abs: np.ndarray, origin: np.ndarray,
-                          R_a_r: np.ndarray) -> Scatterer:
-        """The anchor at the origin of frame a: link budget per chirp × both channels' m(t) per sample."""
+    def _unmodulated_amplitude(self) -> float:
+        """Echo amplitude of the anchor before switching, codes at 1 m on both boresights (the sideband
+        reference a divided by |c_1| = 1/π of a 50 % square wave)."""
+        sc = self.scenario
+        return np.pi * sideband_amplitude_codes(sc.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
+
+    def _harmonic_gains(self, config: ChirpConfig, tau_s: np.ndarray, channel: str):
+        """IF filter response at each harmonic's analog frequency ``k τ + n f`` per chirp: (C, 1, 2M+1), or None."""
+        chain = self.scenario.if_chain
+        if not chain.filters:
+            return None
+        M = self.anchor.max_harmonic
+        f = config.slope_hz_per_s * tau_s[:, None] + np.arange(-M, M + 1) * self.anchor.actual_hz(channel)
+        return chain.response(f)[:, None, :]
+
+    def _anchor_scatterers(self, config: ChirpConfig, t_abs: np.ndarray, origin: np.ndarray,
+                           R_a_r: np.ndarray) -> list[Scatterer]:
+        """The anchor at the origin of frame a (link budget per chirp × both channels' m(t) per sample), plus its
+        multipath images (mifly.sim.multipath)."""
         sc, cal, anchor = self.scenario, self._cal, self.anchor
         mid = config.samples_per_chirp // 2
         o = origin[:, mid]  # (C, 3) radar position at each chirp's middle sample
         r = np.linalg.norm(o, axis=-1)
         u = -o / r[:, None]  # line of sight radar → anchor
-        g_radar = pattern_power_gain(np.sum(u * R_a_r[:, mid, :, 1], axis=-1), sc.radar_beamwidth_deg)
+        y_r = R_a_r[:, mid, :, 1]
+        g_radar = pattern_power_gain(np.sum(u * y_r, axis=-1), sc.radar_beamwidth_deg)
         g_anchor = pattern_power_gain(u[:, 1], sc.anchor_beamwidth_deg)  # cos to the anchor boresight −y_a
-        # Unmodulated echo amplitude: the sideband reference a divided by |c_1| = 1/π of a 50 % square wave.
-        a_ref = np.pi * sideband_amplitude_codes(sc.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
-        # Two-way: 1/r² amplitude (40 log r in power), radar and anchor patterns each TX+RX, occlusion twice.
-        common = a_ref * g_radar * g_anchor / (r * r) * 10.0 ** (-2.0 * sc.occlusion_db / 20.0)
+        a_ref = self._unmodulated_amplitude()
+        occ = 10.0 ** (-2.0 * sc.occlusion_db / 20.0)
         # The switch acts on the echo at the anchor, i.e. half-way through the geometric + internal delay.
         t_at_anchor = t_abs - (np.linalg.norm(origin, axis=-1) + cal.range_bias_m) / C_M_S
-        gain = np.zeros(t_abs.shape, dtype=complex)
-        for ch in CHANNELS:
-            if not anchor.enabled(ch):
-                continue
-            pol = polarization_coupling(u, R_a_r[:, mid, :, 0], ANCHOR_POLARIZATION[ch], sc.cross_pol_isolation_db)
-            m = modulation_waveform(t_at_anchor, anchor.actual_hz(ch), anchor.duty(ch), self.anchor_t0_s(ch),
-                                    anchor.max_harmonic)
-            gain += (common * pol)[:, None] * m
-        # Range bias = anchor internal delay: measured range = true + bias (frames.md §7).
-        return Scatterer(np.zeros(3), gain, extra_delay_s=2.0 * cal.range_bias_m / C_M_S)
+        pol = {ch: polarization_coupling(u, R_a_r[:, mid, :, 0], ANCHOR_POLARIZATION[ch], sc.cross_pol_isolation_db)
+               for ch in CHANNELS if anchor.enabled(ch)}
+        bias_delay = 2.0 * cal.range_bias_m / C_M_S
+        anchor_pos = np.zeros(3)
+        # Paths: (TX leg to, RX leg from, amplitude factor per chirp (C,), two-way delay per chirp (C,)).
+        paths = [(anchor_pos, None, a_ref * g_radar * g_anchor / (r * r) * occ, 2.0 * r / C_M_S + bias_delay)]
+        for plane in sc.multipath:
+            img = plane.mirror(anchor_pos)
+            v = img - o
+            r_img = np.linalg.norm(v, axis=-1)
+            u_img = v / r_img[:, None]
+            # The anchor sees a reflected leg arriving from the radar's image: direction image-radar → anchor.
+            o_img = plane.mirror(o)
+            w = anchor_pos - o_img
+            u_anchor_img = w / np.linalg.norm(w, axis=-1)[:, None]
+            gr_img = pattern_power_gain(np.sum(u_img * y_r, axis=-1), sc.radar_beamwidth_deg)
+            ga_img = pattern_power_gain(u_anchor_img[:, 1], sc.anchor_beamwidth_deg)
+            one = np.sqrt(g_radar * g_anchor) / r  # amplitude of a direct one-way leg
+            one_img = np.sqrt(gr_img * ga_img) / r_img  # … of a reflected one
+            gamma = plane.amplitude
+            paths += [(anchor_pos, img, a_ref * occ * gamma * one * one_img, (r + r_img) / C_M_S + bias_delay),
+                      (img, anchor_pos, a_ref * occ * gamma * one_img * one, (r_img + r) / C_M_S + bias_delay),
+                      (img, None, a_ref * occ * gamma ** 2 * one_img * one_img, 2.0 * r_img / C_M_S + bias_delay)]
+        out = []
+        for tx_point, rx_point, amp, tau in paths:
+            gain = np.zeros(t_abs.shape, dtype=complex)
+            for ch, p in pol.items():
+                m = modulation_waveform(t_at_anchor, anchor.actual_hz(ch), anchor.duty(ch), self.anchor_t0_s(ch),
+                                        anchor.max_harmonic, self._harmonic_gains(config, tau, ch))
+                gain += (amp * p)[:, None] * m
+            # Range bias = anchor internal delay: measured range = true + bias (frames.md §7).
+            out.append(Scatterer(tx_point, gain, extra_delay_s=bias_delay, rx_position_m=rx_point))
+        return out
 
-    def _clutter_scatterers(self, origin: np.ndarray, R_a_r: np.ndarray) -> list[Scatterer]:
+    def _clutter_scatterers(self, config: ChirpConfig, origin: np.ndarray, R_a_r: np.ndarray) -> list[Scatterer]:
         sc = self.scenario
         mid = origin.shape[1] // 2
         o = origin[:, mid]
@@ -230,6 +302,84 @@ class FrameSynthesizer:
             v = q - o
             r = np.linalg.norm(v, axis=-1)
             g = pattern_power_gain(np.sum(v * y_r, axis=-1) / r, sc.radar_beamwidth_deg)
-            a = sideband_amplitude_codes(refl.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
-            out.append(Scatterer(q, (a * g / (r * r))[:, None]))
+            a = sideband_amplitude_codes(refl.snr_db_at_1m, sc.noise_rms_codes, self._reference_n) * g / (r * r)
+            if sc.if_chain.filters:
+                a = a * sc.if_chain.response(config.slope_hz_per_s * 2.0 * r / C_M_S)
+            out.append(Scatterer(q, a[:, None]))
         return out
+
+    def _interference(self, config: ChirpConfig, t_abs: np.ndarray, origin: np.ndarray, R_a_r: np.ndarray,
+                      rx_pos: np.ndarray, noise_key: int) -> np.ndarray:
+        """The other radar's chirps in this radar's IF (mifly.sim.interference), (R, C, N) codes, +1 domain."""
+        sc, model, chain = self.scenario, self.scenario.interference, self.scenario.if_chain
+        other = RADAR_NAMES[1 - self._radar_index]
+        ocfg = sc.config_for(other)
+        ocal = sc.true_calibration.radars[other]
+        mid = config.samples_per_chirp // 2
+        _, R_df_a = self.trajectory.pose(t_abs[:, mid])  # (C, 3, 3)
+        pos = self.trajectory.position(t_abs[:, mid])
+        o_self, o_other = origin[:, mid], pos + R_df_a @ ocal.lever_arm_m
+        R_other = R_df_a @ ocal.R_body_from_radar
+        rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key, 0x1F7])
+        y = np.zeros(rx_pos.shape[:-1], dtype=complex)
+        sources = []  # (amplitude per chirp (C,), modulated?, delay s, per-RX phase (R, C))
+        if model.via_anchor:
+            r1 = np.linalg.norm(o_other, axis=-1)
+            r2 = np.linalg.norm(o_self, axis=-1)
+            u1, u2 = -o_other / r1[:, None], -o_self / r2[:, None]
+            g1 = pattern_power_gain(np.sum(u1 * R_other[:, :, 1], axis=-1), sc.radar_beamwidth_deg)
+            g2 = pattern_power_gain(np.sum(u2 * R_a_r[:, mid, :, 1], axis=-1), sc.radar_beamwidth_deg)
+            ga = pattern_power_gain(np.sqrt(np.clip(u1[:, 1] * u2[:, 1], 0.0, None)), sc.anchor_beamwidth_deg)
+            occ = 10.0 ** (-2.0 * sc.occlusion_db / 20.0)
+            amp = self._unmodulated_amplitude() * occ * np.sqrt(g1 * g2) * ga / (r1 * r2)
+            # Carrier phase per RX from the return leg (anchor → each RX), as for the anchor's own echo.
+            phase = 2 * np.pi * config.f_lower_hz * np.linalg.norm(rx_pos[:, :, mid], axis=-1) / C_M_S
+            tau = float(np.mean(r1 + r2) / C_M_S + 2.0 * self._cal.range_bias_m / C_M_S)
+            sources.append((amp, True, tau, phase, (u1, u2, R_other[:, :, 0], R_a_r[:, mid, :, 0])))
+        if model.direct_coupling_db is not None:
+            amp = np.full(t_abs.shape[0], sideband_amplitude_codes(model.direct_coupling_db, sc.noise_rms_codes,
+                                                                    self._reference_n))
+            phase = np.broadcast_to(self._leak_phase_rad[: config.num_rx, None], rx_pos.shape[:2])
+            tau = float(np.mean(np.linalg.norm(o_self - o_other, axis=-1)) / C_M_S)
+            sources.append((amp, False, tau, phase, None))
+        band = 3.0 * chain.lowpass_hz
+        for amp, modulated, tau, phase, geo in sources:
+            crossings, tones = crossing_bursts(config, t_abs[:, 0], ocfg, self._other_starts, tau, model, band)
+            events = [(c, t, a, None) for c, t, a in crossings] + [(c, t0, t1, f) for c, t0, t1, f in tones]
+            for c, ta, tb, f in events:
+                if f is None:  # a crossing at ta with rate tb
+                    unit = burst_samples(chain, t_abs[c], ta, tb)
+                    t_ev = ta
+                else:  # parallel sweeps: a steady filtered tone over [ta, tb)
+                    inside = (t_abs[c] >= ta) & (t_abs[c] < tb)
+                    unit = np.where(inside, chain.response(f) * np.exp(2j * np.pi * f * (t_abs[c] - ta)), 0.0)
+                    t_ev = 0.5 * (ta + tb)
+                a = amp[c] * np.exp(1j * rng.uniform(0.0, 2 * np.pi))
+                if modulated:
+                    u1, u2, e_other, e_self = geo
+                    m_sum = 0.0
+                    t_anchor = np.array([t_ev - np.linalg.norm(o_self[c]) / C_M_S])
+                    for ch in CHANNELS:
+                        if not self.anchor.enabled(ch):
+                            continue
+                        p = _cross_polarization(u1[c], e_other[c], u2[c], e_self[c], ANCHOR_POLARIZATION[ch],
+                                                sc.cross_pol_isolation_db)
+                        m_sum = m_sum + p * modulation_waveform(t_anchor, self.anchor.actual_hz(ch),
+                                                                self.anchor.duty(ch), self.anchor_t0_s(ch),
+                                                                self.anchor.max_harmonic)[0]
+                    a = a * m_sum
+                y[:, c, :] += a * np.exp(-1j * (phase[:, c] - phase[0, c]))[:, None] * unit[None, :]
+        return y
+
+
+def _cross_polarization(u_in, e_tx, u_out, e_rx, p_antenna, isolation_db: float) -> float:
+    """Amplitude coupling TX (polarized e_tx, line of sight u_in) → anchor antenna p → RX (e_rx, u_out), with the
+    same isolation floor as :func:`mifly.sim.link.polarization_coupling`."""
+    def perp(v, u):
+        w = np.asarray(v, float) - np.dot(v, u) * u
+        n = np.linalg.norm(w)
+        return w / n if n > 1e-12 else w
+
+    c = float(np.dot(perp(e_tx, u_in), perp(p_antenna, u_in)) * np.dot(perp(e_rx, u_out), perp(p_antenna, u_out)))
+    f = 10.0 ** (-isolation_db / 20.0)
+    return float(np.sqrt(c * c + f * f) / np.sqrt(1.0 + f * f))
