@@ -425,8 +425,10 @@ class Position2GoEmulator:
             return self._get_frame(ep, wait=p[1] != 0)
         if cmd == 0x02 and n == 5:
             interval = struct.unpack_from("<I", p, 1)[0]
+            # The firmware stops the timer (manual mode) first and only then checks the new interval, so a
+            # rejected interval leaves the board stopped.
+            s.trigger_us = 0
             if interval == 0:
-                s.trigger_us = 0
                 return OK
             if interval < self.min_frame_interval_us():
                 return BAD_INTERVAL

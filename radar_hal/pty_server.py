@@ -5,6 +5,11 @@
 closes the pty and removes the symlink (the host's open port fails, as with a pulled USB cable);
 ``replug()`` power-cycles the emulator and serves it on a fresh pty behind the same symlink. Whenever everything
 has been written out, the thread lets the emulator synthesize its next frame ahead (``prepare_next_frame``).
+
+Like a real ``/dev/ttyACM*``, which flushes on the last close, bytes still queued towards the host when it closes
+the port never reach the next open: the server holds no descriptor of the slave side, sees the host's close as
+EIO on the master, then flushes the slave's queues and drops what the device had not yet sent. While no host has
+the port open the device keeps running and its output is discarded.
 """
 from __future__ import annotations
 
@@ -12,12 +17,15 @@ import errno
 import os
 import select
 import tempfile
+import termios
 import threading
 import tty
 
 from .emulator import Position2GoEmulator
 
 _MAX_WAIT_S = 0.05
+#: How often the server looks whether a host has opened the port while none has it open, s.
+_CLOSED_POLL_S = 0.005
 
 
 class PtyServer:
@@ -36,7 +44,10 @@ class PtyServer:
             link_path = os.path.join(self._own_dir, "usb-Infineon_IFX_CDC-if00")
         self.device_path = link_path
         self._lock = threading.Lock()
-        self._master = self._slave = -1
+        self._master = -1
+        self._slave_path = ""
+        self._host_open = False
+        self.host_closes = 0
         self._wake_r, self._wake_w = os.pipe()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -120,15 +131,43 @@ class PtyServer:
     def _plug(self) -> None:
         master, slave = os.openpty()
         tty.setraw(slave)
+        self._slave_path = os.ttyname(slave)
+        os.close(slave)  # holding it open would keep the host's queued bytes alive across its close (see above)
         os.set_blocking(master, False)
-        self._master, self._slave = master, slave
+        self._master = master
+        self._host_open = False
         tmp = self.device_path + ".new"
         if os.path.lexists(tmp):
             os.unlink(tmp)
-        os.symlink(os.ttyname(slave), tmp)
+        os.symlink(self._slave_path, tmp)
         os.replace(tmp, self.device_path)
         self._out = bytearray()
         self._plugged = True
+
+    def _read_host_locked(self, master: int) -> bytes | None:
+        """Bytes the host wrote (b"" if none), or None when no host has the port open (EIO on the master)."""
+        try:
+            return os.read(master, 65536)
+        except OSError as exc:
+            if exc.errno == errno.EAGAIN:
+                return b""
+            if exc.errno == errno.EIO:
+                return None
+            raise
+
+    def _host_closed_locked(self) -> None:
+        """The host's last close: flush both queues of the slave and drop what the device had not yet sent."""
+        self._host_open = False
+        self.host_closes += 1
+        self._out.clear()
+        try:
+            fd = os.open(self._slave_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError:
+            return
+        try:
+            termios.tcflush(fd, termios.TCIOFLUSH)
+        finally:
+            os.close(fd)
 
     def _unplug_locked(self) -> None:
         if not self._plugged:
@@ -138,12 +177,12 @@ class PtyServer:
             os.unlink(self.device_path)
         except FileNotFoundError:
             pass
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self._master = self._slave = -1
+        try:
+            os.close(self._master)
+        except OSError:
+            pass
+        self._master = -1
+        self._host_open = False
 
     def _wake(self) -> None:
         try:
@@ -172,12 +211,23 @@ class PtyServer:
                         self._out += self._to_host_extra
                         self._to_host_extra.clear()
                     self._out += emu.read_output()
+                    if not self._host_open:
+                        data = self._read_host_locked(master)
+                        if data is not None:  # a host has opened the port
+                            self._host_open = True
+                            if data:
+                                self.bytes_from_host += len(data)
+                                emu.receive(data)
+                                self._out += emu.read_output()
+                        else:
+                            self._out.clear()  # nobody listening: a closed port drops the device's output
+                host_open = master >= 0 and self._host_open
                 deadline = emu.next_deadline() if master >= 0 else None
-                want_write = master >= 0 and bool(self._out)
-            wait = _MAX_WAIT_S
+                want_write = host_open and bool(self._out)
+            wait = _MAX_WAIT_S if host_open or master < 0 else _CLOSED_POLL_S
             if deadline is not None:
                 wait = min(wait, max(0.0, deadline - emu.clock()))
-            rlist = [self._wake_r] + ([master] if master >= 0 else [])
+            rlist = [self._wake_r] + ([master] if host_open else [])
             wlist = [master] if want_write else []
             try:
                 r, w, _ = select.select(rlist, wlist, [], wait)
@@ -192,13 +242,13 @@ class PtyServer:
                     emu.receive(bytes(self._to_device_extra))
                     self._to_device_extra.clear()
                     self._out += emu.read_output()
+                if not self._host_open:
+                    continue
                 if master in r:
-                    try:
-                        data = os.read(master, 65536)
-                    except OSError as exc:
-                        if exc.errno not in (errno.EAGAIN, errno.EIO):
-                            raise
-                        data = b""
+                    data = self._read_host_locked(master)
+                    if data is None:
+                        self._host_closed_locked()
+                        continue
                     if data:
                         self.bytes_from_host += len(data)
                         emu.receive(data)
@@ -207,7 +257,10 @@ class PtyServer:
                     try:
                         n = os.write(master, self._out)
                     except OSError as exc:
-                        if exc.errno not in (errno.EAGAIN, errno.EIO):
+                        if exc.errno == errno.EIO:
+                            self._host_closed_locked()
+                            continue
+                        if exc.errno != errno.EAGAIN:
                             raise
                         n = 0
                     self.bytes_to_host += n

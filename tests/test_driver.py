@@ -108,7 +108,9 @@ def test_full_session_discover_info_configure_stream_1000_reset():
         counters = [CountingSource.counter(f) for f in frames]
         assert all(b > a for a, b in zip(counters, counters[1:]))
         numbers = [f.frame.frame_number for f in frames]
-        assert sum(((b - a - 1) & 0xFFFF) for a, b in zip(numbers, numbers[1:])) == st.dropped
+        # Frames overwritten before the first fetch count as dropped too (the counter restarts at 0 with the
+        # trigger); on a loaded machine the first 1.5 ms frame can be gone before the first request arrives.
+        assert numbers[0] + sum(((b - a - 1) & 0xFFFF) for a, b in zip(numbers, numbers[1:])) == st.dropped
         arrivals = [f.arrival_s for f in frames]
         assert all(b >= a for a, b in zip(arrivals, arrivals[1:]))
         for f in frames[:50]:
@@ -461,3 +463,29 @@ def test_frames_overwritten_before_the_first_fetch_count_as_dropped():
         srv.emulator.clock = lambda: time.monotonic() + 0.12  # the host asks 120 ms after the start: frame 1 due
         f = p.get_frame(wait=True)
         assert f.frame.frame_number >= 1 and p.stats.dropped == f.frame.frame_number
+
+
+def test_bytes_queued_before_the_host_closed_do_not_reach_the_next_open():
+    """A real /dev/ttyACM* flushes on last close: a reply the host never read must not greet the next open."""
+    import serial
+    from radar_hal.pty_server import PtyServer
+    from radar_hal.protocol import Rbas, encode_payload_message
+    emu = Position2GoEmulator(deaf_timeout_s=0.2)
+    with PtyServer(emu) as srv:
+        with serial.Serial(srv.device_path, timeout=2.0) as port:
+            sent = srv.bytes_to_host
+            port.write(encode_payload_message(0, b"\x00"))  # query endpoints; never read the reply
+            deadline = time.monotonic() + 2.0
+            while srv.bytes_to_host == sent and time.monotonic() < deadline:  # until it sits in the pty
+                threading.Event().wait(0.001)
+            assert srv.bytes_to_host > sent
+            closes = srv.host_closes
+        deadline = time.monotonic() + 2.0
+        while srv.host_closes == closes and time.monotonic() < deadline:  # the server saw the close
+            threading.Event().wait(0.001)
+        assert srv.host_closes == closes + 1
+        with serial.Serial(srv.device_path, timeout=0.3) as port:
+            assert port.read(64) == b""  # nothing stale
+            port.write(encode_payload_message(1, Rbas.set_automatic_trigger(0)))
+            reply = port.read(4)
+            assert reply == bytes([0x5B, 0x01, 0x00, 0x00])  # the reply to *this* request, in step

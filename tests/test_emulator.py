@@ -425,3 +425,14 @@ def test_prepared_frames_are_the_frames_sent_without_preparation():
     plain, plain_calls = run(False)
     prepared, prepared_calls = run(True)
     assert prepared == plain and prepared_calls == plain_calls
+
+
+def test_rejected_trigger_interval_stops_a_running_trigger():
+    """The vendor firmware stops the timer (manual mode) before it checks the interval: a rejected interval leaves
+    the board stopped, so the next configuration is not BUSY."""
+    emu, _ = make()
+    assert emu.triggered  # power-on trigger running
+    too_short = emu.min_frame_interval_us() - 1
+    assert send(emu, 1, Rbas.set_automatic_trigger(too_short)) == [StatusMessage(1, 0x0005)]
+    assert not emu.triggered
+    assert send(emu, 1, FrameFormat(32, 8, 3).encode())[-1] == StatusMessage(1, 0)
