@@ -266,3 +266,56 @@ def test_capture_ctrl_c_stops_early_and_closes_the_recording(board, tmp_path):
     s = RecordingReader(path).summary()
     assert s.complete and s.frames["H"] == summary["frames"]
     assert not any("Traceback" in line for line in err_lines)
+
+
+def _emulate(args):
+    """Start `mifly radar emulate ARGS`; return (process, device paths) once it printed one path per board."""
+    count = int(args[args.index("--count") + 1]) if "--count" in args else 1
+    cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate"] + args
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    paths, got = [], threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            paths.append(line.strip())
+            if len(paths) == count:
+                break
+        got.set()
+    threading.Thread(target=read, daemon=True).start()
+    got.wait(timeout=30)
+    return proc, paths
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def test_emulate_exposes_the_firmware_generation_and_uncertain_points():
+    proc, paths = _emulate(["--count", "2", "--frames", "noise", "--firmware", "1.0.3", "--reset-hook", "reboot",
+                            "--no-fft-info"])
+    try:
+        assert len(paths) == 2, proc.stderr.read() if proc.poll() is not None else paths
+        for path in paths:  # both per-board processes got the options
+            with Position2Go(path, timeout_s=2.0) as p:
+                assert (p.firmware_info().major, p.firmware_info().minor, p.firmware_info().build) == (1, 0, 3)
+                assert sorted(p.endpoints) == ["RADX", "RBAS", "RCAL", "RFMC", "RIND", "RP2G"]
+    finally:
+        _stop(proc)
+
+
+@pytest.mark.parametrize("args, text", [(["--firmware", "one"], "firmware must be"),
+                                        (["--endpoints", "6", "--doppler-build", "--firmware", "bad"], "firmware")])
+def test_emulate_refuses_bad_device_options_in_one_line(args, text):
+    proc, _ = _emulate(args)
+    try:
+        assert proc.wait(timeout=20) == 2
+        err = proc.stderr.read().strip().splitlines()
+        assert len(err) == 1 and text in err[0] and "Traceback" not in err[0]
+    finally:
+        _stop(proc)

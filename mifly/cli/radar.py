@@ -473,16 +473,51 @@ BOARD_NAMES = ("H", "V")
               help="How long an emulated board ignores input after a framing error (10 s on the real board).")
 @click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
               help="Frame content: the physics simulator, or the emulator's own noise frames (fast).")
+@click.option("--firmware", default="1.1.0", show_default=True,
+              help="Firmware version the board reports; below 1.1.0 it behaves as the older generation.")
+@click.option("--endpoints", type=click.Choice(["6", "8"]), default=None,
+              help="Endpoint layout (default: 8 for firmware ≥ 1.1.0, else 6).")
+@click.option("--temperature-mode", type=click.Choice(["on_change", "every_frame"]), default=None,
+              help="When the board sends a temperature message (default by generation).")
+@click.option("--adc-notify/--no-adc-notify", default=None,
+              help="ADC-configuration notification after set-frame-format (default by generation).")
+@click.option("--fft-info/--no-fft-info", default=None, help="Whether the FFT-info query exists (default by generation).")
+@click.option("--rx-mask-selection/--no-rx-mask-selection", default=None,
+              help="Whether frames honour rx_mask (default by generation; older boards always send both RX).")
+@click.option("--rx-mask-zero", type=click.Choice(["accept", "reject"]), default="accept", show_default=True,
+              help="What set-frame-format does with rx_mask 0 (uncertain on the real board).")
+@click.option("--rx-buffer-bytes", type=click.IntRange(1, 0xFFFF), default=512, show_default=True,
+              help="Device receive buffer; longer host payloads get status 0x0006.")
+@click.option("--algorithm-time-us", type=click.IntRange(0, 1_000_000), default=0, show_default=True,
+              help="Added to the minimum frame interval (12000 when the FMCW-algorithm build flag is set).")
+@click.option("--reset-hook", type=click.Choice(["empty", "reboot", "none"]), default="empty", show_default=True,
+              help="Firmware-reset behaviour: two OK statuses (P2G), one OK then a reboot, or status 0xFFFF.")
+@click.option("--boot-trigger-us", type=click.IntRange(0, 0xFFFFFFFF), default=150_000, show_default=True,
+              help="Automatic-trigger interval at power-on (0 = not running).")
+@click.option("--doppler-build", is_flag=True, help="Emulate a Doppler firmware build (one chirp per frame).")
 @click.option("--board-index", type=click.IntRange(0, 1), default=None, hidden=True,
               help="Serve only this board of --count (used for the per-board processes).")
 @click.option("--flight-t0-s", type=float, default=None, hidden=True,
               help="Monotonic clock time at which the simulated flight starts (shared by the board processes).")
-def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_s):
+def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, firmware, endpoints, temperature_mode, adc_notify,
+                fft_info, rx_mask_selection, rx_mask_zero, rx_buffer_bytes, algorithm_time_us, reset_hook,
+                boot_trigger_us, doppler_build, board_index, flight_t0_s):
     """Emulated Position2Go boards on pseudo-terminals; prints each device path on its own line when ready.
 
     Serves until SIGINT or SIGTERM. With --count 2 each board is served by its own process (as real boards are
-    separate devices), so neither waits for the other's frame synthesis or interpreter lock.
+    separate devices), so neither waits for the other's frame synthesis or interpreter lock. The firmware
+    generation and the points the fact sheet leaves uncertain are options (hw_docs/position2go.md).
     """
+    device = dict(firmware=firmware, endpoints=None if endpoints is None else int(endpoints),
+                  temperature_mode=temperature_mode, adc_notify_on_frame_format=adc_notify, fft_info=fft_info,
+                  rx_mask_selection=rx_mask_selection, rx_mask_zero=rx_mask_zero, rx_buffer_bytes=rx_buffer_bytes,
+                  algorithm_time_us=algorithm_time_us, reset_hook=None if reset_hook == "none" else reset_hook,
+                  boot_trigger_us=boot_trigger_us, doppler_build=doppler_build)
+    from radar_hal.emulator import Position2GoEmulator
+    try:  # refuse a bad combination before anything is served
+        Position2GoEmulator(**device)
+    except ValueError as exc:
+        raise CliError(f"emulate: {exc}", 2) from None
     if flight_t0_s is None:
         flight_t0_s = time.monotonic()
     if frame_kind == "sim" and seed < 0:
@@ -498,19 +533,20 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_
         if board_index is None and count > 1:
             parent = click.get_current_context().parent
             verbose = (parent.params.get("verbose") or 0) if parent is not None else 0
-            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose)
+            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose,
+                                click.get_current_context())
         else:
             indices = range(count) if board_index is None else [board_index]
             # a per-board process also ends when the process that started it is gone (killed without a signal)
             parent = os.getppid() if board_index is not None else None
-            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent)
+            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent, device)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
 def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                done: threading.Event, parent_pid: int | None = None) -> None:
+                done: threading.Event, parent_pid: int | None = None, device: dict | None = None) -> None:
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
@@ -519,7 +555,7 @@ def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flig
         for i in indices:
             source = _frame_source(i, seed, flight_t0_s) if frame_kind == "sim" else None
             emulator = Position2GoEmulator(source, clock=time.monotonic, deaf_timeout_s=deaf_timeout_s,
-                                           seed=seed * 2 + i)
+                                           seed=seed * 2 + i, **(device or {}))
             server = PtyServer(emulator)
             server.start()
             servers.append((BOARD_NAMES[i], server))
@@ -548,14 +584,32 @@ def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flig
                     o.lag_s * 1e3)
 
 
+def _device_args(ctx: click.Context) -> list[str]:
+    """The device options of ``ctx`` (the emulate command) as command-line words, for a per-board process."""
+    words = []
+    for param in ctx.command.params:
+        if param.name in ("count", "seed", "deaf_timeout_s", "frame_kind", "board_index", "flight_t0_s") \
+                or ctx.get_parameter_source(param.name) != click.core.ParameterSource.COMMANDLINE:
+            continue
+        value = ctx.params[param.name]
+        if param.is_flag and param.secondary_opts:
+            words.append(param.opts[0] if value else param.secondary_opts[0])
+        elif param.is_flag:
+            if value:
+                words.append(param.opts[0])
+        else:
+            words += [param.opts[0], str(value)]
+    return words
+
+
 def _serve_in_processes(count: int, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                        done: threading.Event, verbose: int) -> None:
+                        done: threading.Event, verbose: int, ctx: click.Context) -> None:
     """One child process per board; their device paths are printed in board order as each becomes ready."""
     import subprocess
 
     base = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar"] + ["-v"] * verbose + [
         "emulate", "--count", str(count), "--seed", str(seed), "--deaf-timeout-s", repr(deaf_timeout_s),
-        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)]
+        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)] + _device_args(ctx)
     children = []
     try:
         for i in range(count):
