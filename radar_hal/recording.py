@@ -276,65 +276,181 @@ class RecordingSummary:
     end: dict | None = None  # the end message (None if the recording was cut before close)
     complete: bool = False   # the MCAP footer and closing magic are present
     truncated: bool = False  # the file ends in a partial or corrupt record
+    damaged: list = field(default_factory=list)  # Damage regions skipped in the middle of the file
+    frames_lost: dict[str, int] = field(default_factory=dict)  # frames written but unreadable, per radar
+
+    @property
+    def corrupt(self) -> bool:
+        """True if bytes in the middle of the file were unreadable (frames lost there)."""
+        return bool(self.damaged)
 
     def to_json(self) -> dict:
         return {"frames": self.frames, "first_arrival_s": self.first_arrival_s,
                 "last_arrival_s": self.last_arrival_s, "payload_bytes": self.payload_bytes, "end": self.end,
-                "complete": self.complete, "truncated": self.truncated}
+                "complete": self.complete, "truncated": self.truncated,
+                "damaged": [d.to_json() for d in self.damaged], "frames_lost": self.frames_lost}
+
+
+@dataclass(frozen=True)
+class Damage:
+    """Bytes ``[offset, offset + length)`` of a recording that could not be read (a CRC failure, a corrupt record
+    header), skipped up to the next intact record."""
+
+    offset: int
+    length: int
+    reason: str
+
+    def to_json(self) -> dict:
+        return {"offset": self.offset, "length": self.length, "reason": self.reason}
+
+
+def _valid_chunk_at(data: bytes, pos: int) -> int:
+    """Length of a whole, CRC-valid chunk record starting at ``data[pos]`` (0 if there is none)."""
+    if data[pos] != 0x06 or pos + 9 > len(data):
+        return 0
+    length = struct.unpack_from("<Q", data, pos + 1)[0]
+    if length < 32 or pos + 9 + length > len(data):
+        return 0
+    try:
+        chunk = Chunk.read(_stream(data[pos + 9:pos + 9 + length]))
+        if chunk.uncompressed_crc == 0:
+            return 0
+        breakup_chunk(chunk, validate_crc=True)
+    except Exception:  # noqa: BLE001 — anything that does not parse is not a chunk
+        return 0
+    return 9 + length
 
 
 class _Scan:
-    """Sequential, truncation-tolerant walk over an MCAP file's records (only complete, CRC-valid ones)."""
+    """Sequential walk over an MCAP file's records (only complete, CRC-valid ones) that survives damage.
+
+    A record that fails its CRC or has an impossible header is skipped up to the next intact chunk (found by
+    searching forward for a chunk whose CRC validates), and the skipped bytes are listed in ``damaged``. Damage
+    with no intact chunk after it is a cut (``truncated``), as after a crash or power loss.
+    """
 
     def __init__(self, fh):
         self.fh = fh
         self.truncated = False
         self.complete = False
+        self.damaged: list[Damage] = []
+        self.orphans = 0  # messages whose channel definition was lost in a damaged chunk
+
+    def _resync(self, start: int, reason: str) -> bool:
+        """Find the next intact chunk after a bad record at ``start``; seek there. False if there is none."""
+        self.fh.seek(start + 1)
+        rest = self.fh.read()
+        pos = 0
+        while True:
+            pos = rest.find(b"\x06", pos)
+            if pos < 0:
+                return False
+            if _valid_chunk_at(rest, pos):
+                break
+            pos += 1
+        resume = start + 1 + pos
+        self.damaged.append(Damage(start, resume - start, reason))
+        self.fh.seek(resume)
+        return True
+
+    def _summary_channels(self) -> dict[int, Channel]:
+        """Channels repeated in the summary section of a closed file (they let messages after a damaged chunk
+        that held their channel's definition still be read). Empty if the footer is missing or damaged."""
+        here = self.fh.tell()
+        try:
+            self.fh.seek(0, os.SEEK_END)
+            size = self.fh.tell()
+            tail = 9 + 20 + len(MCAP_MAGIC)
+            if size < tail + len(MCAP_MAGIC):
+                return {}
+            self.fh.seek(size - tail)
+            raw = self.fh.read(tail)
+            if raw[-len(MCAP_MAGIC):] != MCAP_MAGIC or raw[0] != 0x02:
+                return {}
+            summary_start = struct.unpack_from("<Q", raw, 9)[0]
+            if not 0 < summary_start < size - tail:
+                return {}
+            self.fh.seek(summary_start)
+            data = self.fh.read(size - tail - summary_start)
+            out, pos = {}, 0
+            while pos + 9 <= len(data):
+                opcode, length = struct.unpack_from("<BQ", data, pos)
+                if pos + 9 + length > len(data):
+                    break
+                if opcode == 0x04:
+                    rec = Channel.read(_stream(data[pos + 9:pos + 9 + length]))
+                    out[rec.id] = rec
+                pos += 9 + length
+            return out
+        except Exception:  # noqa: BLE001 — a damaged summary only means no help from it
+            return {}
+        finally:
+            self.fh.seek(here)
 
     def messages(self) -> Iterator[tuple[Message, dict[int, Channel]]]:
-        channels: dict[int, Channel] = {}
+        """Every readable message in file order, with the channels known so far.
+
+        The data section of a recording holds only chunks (opcode 0x06), each followed by message-index records
+        (0x07), then a data-end record (0x0F) and the summary. Anything else there is damage.
+        """
         magic = self.fh.read(len(MCAP_MAGIC))
         if magic != MCAP_MAGIC:
             if MCAP_MAGIC.startswith(magic):
                 self.truncated = True
                 return
             raise RecordingError("not an MCAP file (bad magic bytes)")
+        channels: dict[int, Channel] = self._summary_channels()
+        in_summary = False
         while True:
+            start = self.fh.tell()
             head = self.fh.read(9)
             if len(head) < 9:
                 self.truncated = len(head) > 0 or not self.complete
                 return
             opcode, length = struct.unpack("<BQ", head)
-            if opcode == 0 or length > (1 << 32):
-                self.truncated = True  # zero-filled or corrupt tail (e.g. after a power loss)
-                return
-            body = self.fh.read(length)
-            if len(body) < length:
-                self.truncated = True
-                return
-            if opcode == 0x06:  # chunk
-                chunk = Chunk.read(_stream(body))
-                try:
-                    records = breakup_chunk(chunk, validate_crc=True)
-                except Exception:  # CRC mismatch or garbage inside: stop at the last good record
+            body = self.fh.read(length) if 0 < opcode <= 0x0F and length <= (1 << 32) else b""
+            if opcode == 0x02:  # footer, then the closing magic
+                tail = self.fh.read(len(MCAP_MAGIC))
+                if length == 20 and len(body) == 20 and tail == MCAP_MAGIC:
+                    self.complete, self.truncated = True, False
+                    return
+                bad = "corrupt footer"
+            elif in_summary:
+                if len(body) < length:  # cut inside the summary: every message was already read
                     self.truncated = True
                     return
-                for rec in records:
-                    if isinstance(rec, Channel):
-                        channels[rec.id] = rec
-                    elif isinstance(rec, Message):
-                        yield rec, channels
-            elif opcode == 0x04:  # channel outside a chunk
-                rec = Channel.read(_stream(body))
-                channels[rec.id] = rec
-            elif opcode == 0x05:  # message outside a chunk
-                yield Message.read(_stream(body), length), channels
-            elif opcode == 0x02:  # footer
-                Footer.read(_stream(body))
-                tail = self.fh.read(len(MCAP_MAGIC))
-                self.complete = tail == MCAP_MAGIC
-                self.truncated = not self.complete
-                return
+                continue
+            elif opcode == 0 or opcode > 0x0F or length > (1 << 32) or len(body) < length:
+                bad = "corrupt record header"
+            elif opcode == 0x06:  # chunk
+                try:
+                    records = breakup_chunk(Chunk.read(_stream(body)), validate_crc=True)
+                except Exception:  # CRC mismatch or garbage inside
+                    bad = "chunk CRC mismatch"
+                else:
+                    for rec in records:
+                        if isinstance(rec, Channel):
+                            channels[rec.id] = rec
+                        elif isinstance(rec, Message):
+                            yield rec, channels
+                    continue
+            elif opcode == 0x07:  # message index: u16 channel, u32 byte length, (u64 time, u64 offset) pairs
+                n = struct.unpack_from("<I", body, 2)[0] if length >= 6 else -1
+                if n >= 0 and length == 6 + n and n % 16 == 0:
+                    continue
+                bad = "corrupt message index"
+            elif opcode == 0x0F and length == 4:  # data end: the summary section follows
+                in_summary = True
+                continue
+            elif opcode == 0x01 and start == len(MCAP_MAGIC):  # the header record
+                continue
+            else:
+                bad = f"unexpected record 0x{opcode:02X} in the data section"
+            # damage if an intact chunk follows, else the file was cut here (e.g. a crash or power loss)
+            if self._resync(start, bad):
+                continue
+            self.truncated = True
+            return
 
 
 def _stream(body: bytes):
@@ -378,6 +494,10 @@ class RecordingReader:
         if foreign is not None:
             raise RecordingError(f"{self.path} does not start with a {INFO_TOPIC} message (found {foreign}): "
                                  f"not a {FORMAT_NAME}")
+        if self.info is None:
+            size = os.path.getsize(self.path)
+            raise RecordingError(f"{self.path} holds no recording ({size} bytes: empty, or cut before its first "
+                                 f"message)")
 
     def __enter__(self):
         return self
@@ -389,6 +509,9 @@ class RecordingReader:
         for msg, channels in scan.messages():
             channel = channels.get(msg.channel_id)
             if channel is None:
+                if scan.damaged:  # its channel was defined in a damaged chunk of a file without a summary
+                    scan.orphans += 1
+                    continue
                 raise RecordingError(f"message on unknown channel {msg.channel_id} in {self.path}")
             try:
                 obj = json.loads(msg.data)
@@ -400,9 +523,10 @@ class RecordingReader:
         if radar is not None and radar not in self.radars:
             raise ValueError(f"radar must be one of {sorted(self.radars)}, got {radar!r}")
         counts: dict[str, int] = {}
+        next_seq: dict[str, int] = {}
         with open(self.path, "rb") as fh:
             scan = _Scan(fh)
-            for topic, obj, _msg in self._objects(scan):
+            for topic, obj, msg in self._objects(scan):
                 if topic == END_TOPIC:
                     if summary is not None:
                         summary.end = obj
@@ -419,10 +543,23 @@ class RecordingReader:
                     raise RecordingError(f"malformed frame message on {topic} in {self.path}: {exc!r}") from None
                 index = counts.get(name, 0)
                 counts[name] = index + 1
+                if summary is not None:  # the writer numbers each radar's frames 0, 1, 2, …: a gap is a loss
+                    gap = (msg.sequence - next_seq.get(name, 0)) & 0xFFFFFFFF
+                    if gap and scan.damaged:
+                        summary.frames_lost[name] = summary.frames_lost.get(name, 0) + gap
+                    next_seq[name] = (msg.sequence + 1) & 0xFFFFFFFF
                 yield RecordedFrame(radar=name, frame_number=frame_number, arrival_s=arrival_s, payload=payload,
                                     index=index)
             if summary is not None:
                 summary.complete, summary.truncated = scan.complete, scan.truncated
+                summary.damaged = list(scan.damaged)
+                if scan.orphans:
+                    summary.frames_lost["?"] = summary.frames_lost.get("?", 0) + scan.orphans
+                written = (summary.end or {}).get("frames") or {}
+                for name, n in written.items():  # frames after the last readable one, known from the end message
+                    tail = int(n) - next_seq.get(name, 0) if isinstance(n, int) else 0
+                    if tail > 0 and scan.damaged:
+                        summary.frames_lost[name] = summary.frames_lost.get(name, 0) + tail
 
     def frames(self, radar: str | None = None) -> Iterator[RecordedFrame]:
         """Recorded frames in file (arrival) order, all radars interleaved, or only ``radar``'s."""

@@ -117,7 +117,28 @@ def test_replay_cut_recording(tmp_path, capsys):
     assert code == 0 and s["truncated"] and not s["complete"] and s["radars"]["V"]["frames"] == 4
 
 
-@pytest.mark.parametrize("content, pattern", [(None, "no such recording"), (b"garbage!", "not an MCAP")])
+def test_replay_of_a_damaged_recording_reports_corruption_and_exits_nonzero(tmp_path, capsys):
+    path = tmp_path / "r.mcap"
+    write_recording(path, n=30)
+    data = bytearray(path.read_bytes())
+    third = len(data) // 3
+    pos = data.find(b'"payload"', third) + 40  # inside a frame's payload a third of the way in
+    data[pos] ^= 0x01
+    path.write_bytes(bytes(data))
+    code, out, err = run(["radar", "replay", str(path), "--json"], capsys)
+    assert code == cli_radar.EXIT_RECORDING
+    s = json.loads(out)
+    assert s["corrupt"] and s["complete"] and sum(s["frames_lost"].values()) == 1 and len(s["damaged"]) == 1
+    assert s["radars"]["H"]["frames"] + s["radars"]["V"]["frames"] == 29  # every intact frame, after it too
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "corrupt recording: 1 frame(s) lost" in lines[0] and "bytes" in lines[0]
+    code, out, err = run(["radar", "replay", str(path)], capsys)
+    assert code == cli_radar.EXIT_RECORDING and "damaged" in out
+
+
+@pytest.mark.parametrize("content, pattern", [(None, "no such recording"), (b"garbage!", "not an MCAP"),
+                                              (b"", "holds no recording"),
+                                              (b"\x89MCAP0\r\n", "holds no recording")])
 def test_replay_bad_file_is_one_line(tmp_path, capsys, content, pattern):
     path = tmp_path / "bad.mcap"
     if content is not None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -89,7 +90,12 @@ def test_cut_at_every_byte_keeps_every_complete_frame(tmp_path):
     recovered = {}
     for offset in offsets:
         os.truncate(cut, offset)
-        r = rec.RecordingReader(cut)
+        try:
+            r = rec.RecordingReader(cut)
+        except rec.RecordingError as exc:  # cut before the info message: not a recording at all
+            assert offset < sizes[0] and "holds no recording" in str(exc), offset
+            recovered[offset] = 0
+            continue
         got = as_tuples(r)
         # a frame is usable once its chunk is complete, which is a little before its message index is written
         flushed = sum(1 for s in sizes if s <= offset)
@@ -128,7 +134,7 @@ def test_garbage_tail_after_power_loss_is_ignored(tmp_path, filler):
     assert as_tuples(rec.RecordingReader(path)) == frames[:4]
 
 
-def test_corrupted_chunk_stops_at_last_good_frame(tmp_path):
+def test_corrupted_chunk_is_skipped_and_the_frames_after_it_recovered(tmp_path):
     path = tmp_path / "cap.mcap"
     frames = make_frames(5)
     sizes = write(path, frames)
@@ -136,7 +142,8 @@ def test_corrupted_chunk_stops_at_last_good_frame(tmp_path):
     data[sizes[2] + 60] ^= 0xFF  # inside frame 3's chunk
     path.write_bytes(bytes(data))
     r = rec.RecordingReader(path)
-    assert as_tuples(r) == frames[:3] and r.summary().truncated
+    s = r.summary()
+    assert as_tuples(r) == frames[:3] + frames[4:] and s.corrupt and not s.truncated
 
 
 def test_standard_mcap_reader_sees_json_schema_channels(tmp_path):
@@ -328,3 +335,79 @@ def test_malformed_frame_message_is_a_recording_error(tmp_path):
     w.close()
     with pytest.raises(rec.RecordingError, match="malformed frame message"):
         list(rec.RecordingReader(path).frames())
+
+
+def _frame_chunk_offsets(data: bytes) -> list[int]:
+    """Start offsets of the chunks holding frame messages (each frame is one chunk)."""
+    out, pos = [], 8
+    import struct
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06 and re.search(rb'"payload": ?"', data[pos:pos + 9 + length]):
+            out.append(pos)
+        if opcode == 0x02:
+            break
+        pos += 9 + length
+    return out
+
+
+def test_a_flipped_bit_mid_file_loses_one_frame_and_keeps_every_other(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(30, size=200)
+    write(path, frames)
+    data = bytearray(path.read_bytes())
+    chunks = _frame_chunk_offsets(bytes(data))
+    victim = chunks[len(chunks) // 3]
+    data[victim + 120] ^= 0x10  # inside the payload of frame 10: its CRC no longer matches
+    path.write_bytes(bytes(data))
+    r = rec.RecordingReader(path)
+    got = as_tuples(r)
+    assert got == frames[:10] + frames[11:]  # everything after the damage too
+    s = r.summary()
+    assert s.corrupt and s.complete and not s.truncated
+    assert len(s.damaged) == 1 and s.damaged[0].offset == victim and s.damaged[0].reason == "chunk CRC mismatch"
+    assert s.frames_lost == {"H": 1}  # frame 10 is an H frame (even index)
+
+
+def test_a_smashed_record_header_is_skipped_to_the_next_intact_chunk(tmp_path):
+    path = tmp_path / "cap.mcap"
+    frames = make_frames(20, size=100)
+    write(path, frames)
+    data = bytearray(path.read_bytes())
+    chunks = _frame_chunk_offsets(bytes(data))
+    data[chunks[5]:chunks[5] + 9] = b"\xff" * 9  # opcode and length destroyed
+    path.write_bytes(bytes(data))
+    r = rec.RecordingReader(path)
+    assert as_tuples(r) == frames[:5] + frames[6:]
+    s = r.summary()
+    assert s.corrupt and s.damaged[0].reason == "corrupt record header" and s.frames_lost == {"V": 1}
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(where=st.floats(0.0, 1.0, exclude_max=True), bit=st.integers(0, 7))
+def test_any_single_flipped_bit_never_crashes_and_loses_at_most_one_frame(tmp_path, where, bit):
+    path = tmp_path / "flip.mcap"
+    frames = make_frames(8, size=60)
+    write(path, frames)
+    data = bytearray(path.read_bytes())
+    first = _frame_chunk_offsets(bytes(data))[0]
+    pos = first + int(where * (len(data) - first))
+    data[pos] ^= 1 << bit
+    path.write_bytes(bytes(data))
+    r = rec.RecordingReader(path)
+    got = as_tuples(r)
+    missing = [f for f in frames if f not in got]
+    assert len(missing) <= 1 and [f for f in frames if f in got] == got
+    s = r.summary()
+    if missing:
+        assert s.corrupt or s.truncated
+        if s.corrupt:
+            assert sum(s.frames_lost.values()) == 1
+
+
+@pytest.mark.parametrize("content", [b"", rec.MCAP_MAGIC if hasattr(rec, "MCAP_MAGIC") else b"\x89MCAP0\r\n"])
+def test_empty_and_magic_only_files_are_not_recordings(tmp_path, content):
+    path = tmp_path / "empty.mcap"
+    path.write_bytes(content)
+    with pytest.raises(rec.RecordingError, match="holds no recording"):
+        rec.RecordingReader(path)

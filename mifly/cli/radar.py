@@ -388,7 +388,11 @@ def _main_thread() -> bool:
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.option("--decode/--no-decode", default=False, help="Also decode every frame with the codec (checks payloads).")
 def replay_cmd(file, as_json, decode):
-    """Summarise a recording: radars, frames, time span, rate, and whether it was closed or cut."""
+    """Summarise a recording: radars, frames, time span, rate, and whether it was closed, cut or damaged.
+
+    A recording damaged in the middle (a CRC failure, an unreadable record) is summarised with every intact frame
+    before and after the damage, then reported as corrupt on stderr with a nonzero exit.
+    """
     from radar_hal.recording import RecordingError, RecordingReader
 
     try:
@@ -403,7 +407,9 @@ def replay_cmd(file, as_json, decode):
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
     except Exception as exc:  # a payload the codec rejects
         raise CliError(f"{file}: frame does not decode: {_first_line(exc)}", EXIT_RECORDING) from None
-    out = {"file": os.path.abspath(file), "radars": {}, "complete": summary.complete, "truncated": summary.truncated}
+    out = {"file": os.path.abspath(file), "radars": {}, "complete": summary.complete, "truncated": summary.truncated,
+           "corrupt": summary.corrupt, "damaged": [d.to_json() for d in summary.damaged],
+           "frames_lost": dict(summary.frames_lost)}
     for name in reader.radars:
         n = summary.frames.get(name, 0)
         span = (summary.last_arrival_s[name] - summary.first_arrival_s[name]) if n else 0.0
@@ -414,13 +420,24 @@ def replay_cmd(file, as_json, decode):
         out["decoded"] = decoded
     if as_json:
         _emit_json(out)
-        return
-    state = "closed" if summary.complete else "cut short (every complete frame recovered)"
-    click.echo(f"{out['file']}: {state}")
-    for name, r in out["radars"].items():
-        rate = f"{r['rate_hz']:.1f} frames/s" if r["rate_hz"] else "-"
-        dropped = "" if r["dropped"] is None else f", {r['dropped']} dropped"
-        click.echo(f"  {name}: {r['frames']} frames over {r['span_s']:.3f} s ({rate}{dropped})")
+    else:
+        state = "closed" if summary.complete else "cut short (every complete frame recovered)"
+        if summary.corrupt:
+            state = ("damaged (every intact frame before and after the damage recovered)" if summary.complete
+                     else "damaged and cut short (every intact frame recovered)")
+        click.echo(f"{out['file']}: {state}")
+        for name, r in out["radars"].items():
+            rate = f"{r['rate_hz']:.1f} frames/s" if r["rate_hz"] else "-"
+            dropped = "" if r["dropped"] is None else f", {r['dropped']} dropped"
+            lost = summary.frames_lost.get(name)
+            lost = f", {lost} unreadable" if lost else ""
+            click.echo(f"  {name}: {r['frames']} frames over {r['span_s']:.3f} s ({rate}{dropped}{lost})")
+    if summary.corrupt:
+        lost = sum(summary.frames_lost.values())
+        where = ", ".join(f"bytes {d.offset}–{d.offset + d.length - 1} ({d.reason})" for d in summary.damaged[:3])
+        more = f" and {len(summary.damaged) - 3} more" if len(summary.damaged) > 3 else ""
+        raise CliError(f"{file}: corrupt recording: {lost} frame(s) lost in {len(summary.damaged)} damaged "
+                       f"region(s): {where}{more}", EXIT_RECORDING)
 
 
 @radar.command("usb-reset")
