@@ -124,6 +124,7 @@ class Position2Go:
         self._firmware: FirmwareInfo | None = None
         self._stats = dict(frames=0, dropped=0, resyncs=0, reconnects=0, bad_messages=0)
         self._session = 0
+        self._lost_since: float | None = None  # clock time the port failed, while reconnecting
         self._applied: tuple[ChirpConfig | None, int | None, int | None] | None = None
         self._duty_cycle: bool | None = None
         self._trigger_request_s: float | None = None  # requested stream interval (None = min interval)
@@ -180,7 +181,23 @@ class Position2Go:
 
     @property
     def stats(self) -> StreamStats:
-        return StreamStats(**self._stats)
+        """Counters so far. While the board is lost during a stream, the frames it would have delivered in the
+        outage (at the trigger interval) already count as dropped."""
+        st = dict(self._stats)
+        st["dropped"] += self._outage_frames(self._clock())
+        return StreamStats(**st)
+
+    @property
+    def lost_for_s(self) -> float | None:
+        """Seconds since the board was lost (its port failed) while the driver reconnects; None when it is not."""
+        since = self._lost_since
+        return None if since is None else max(0.0, self._clock() - since)
+
+    def _outage_frames(self, now: float) -> int:
+        since = self._lost_since
+        if since is None or not self._streaming or not self._trigger_us:
+            return 0
+        return int((now - since) / (self._trigger_us * 1e-6))
 
     def _ensure_open(self) -> None:
         if self._ser is None:
@@ -385,8 +402,8 @@ class Position2Go:
                 return
             except (ProtocolError, ReadTimeout, DeviceStatusError) as exc:
                 self.log.warning("%s: no valid answer (%s)", self.port, exc)
-        self.log.warning("%s: device ignores input after a framing error; keeping %.2f s of silence",
-                         self.port, self.deaf_timeout_s)
+        self.log.warning("%s: not answering; a board that received foreign bytes ignores input until it has had "
+                         "10 s of silence: waiting %.1f s", self.port, self.deaf_timeout_s, extra={"notice": True})
         until = self._last_write_t + self.deaf_timeout_s
         while self._clock() < until:
             self._read_chunk()
@@ -396,6 +413,7 @@ class Position2Go:
 
     def _handshake(self) -> None:
         self._endpoint_list = None  # (re)learn it
+        t0 = self._clock()
         try:
             try:
                 lst = self._agreed(self._query_endpoints_once, "endpoint list")
@@ -404,7 +422,8 @@ class Position2Go:
                 lst = self._agreed(self._query_endpoints_once, "endpoint list")
             firmware = self._agreed(self._firmware_info_once, "firmware info")
         except (ProtocolError, ReadTimeout, DeviceStatusError) as exc:
-            raise NotAPosition2Go(f"{self.port} does not answer like a Position2Go: {exc}") from exc
+            raise NotAPosition2Go(f"{self.port} does not answer like a Position2Go: no valid reply in "
+                                  f"{self._clock() - t0:.1f} s; last: {exc}") from exc
         numbers = lst.numbers()
         for k, e in enumerate(lst.endpoints, start=1):
             if e.tag in SUPPORTED_VERSIONS and e.version not in SUPPORTED_VERSIONS[e.tag]:
@@ -418,9 +437,11 @@ class Position2Go:
 
     def _reconnect(self, reason: BaseException) -> None:
         self._stats["reconnects"] += 1
-        self.log.warning("%s: device gone (%s); reconnecting", self.port, reason)
+        self.log.warning("%s: board lost (%s); reconnecting for up to %g s", self.port, reason,
+                         self.reconnect_timeout_s, extra={"notice": True})
         self._close_port()
-        deadline = self._clock() + self.reconnect_timeout_s
+        self._lost_since = self._clock()
+        deadline = self._lost_since + self.reconnect_timeout_s
         while True:
             try:
                 self._open_port()
@@ -429,8 +450,13 @@ class Position2Go:
             except (DeviceGone, NotAPosition2Go, ReadTimeout, ProtocolError) as exc:
                 self._close_port()
                 if self._clock() > deadline:
+                    self._stats["dropped"] += self._outage_frames(self._clock())
+                    self._lost_since = None
                     raise DeviceGone(f"{self.port} did not come back within {self.reconnect_timeout_s} s: {exc}")
                 time.sleep(min(0.05, self.reconnect_timeout_s))
+        # frames the board would have delivered during the outage are lost (its counter restarts with the trigger)
+        self._stats["dropped"] += self._outage_frames(self._clock())
+        self._lost_since = None
         self._session += 1
         self.log.warning("%s: reconnected (session %d); restoring configuration", self.port, self._session)
         self._restore_session()

@@ -100,6 +100,15 @@ END_SCHEMA = {
 }
 
 
+class RecordingWriteError(Exception):
+    """Writing a recording failed (disk full, file removed…): not a device problem. ``frames`` were written."""
+
+    def __init__(self, path: str, exc: OSError, frames: int):
+        self.path, self.frames = path, frames
+        self.reason = exc.strerror or str(exc)
+        super().__init__(f"cannot write {path}: {self.reason}")
+
+
 class RecordingError(ValueError):
     """The file is not a MiFly radar recording (or is unusable); the message says why."""
 
@@ -157,6 +166,7 @@ class RecordingWriter:
         self._fsync_interval_s = fsync_interval_s
         self._last_fsync_s = self._mono0_s
         self._closed = False
+        self.failed = False  # a write raised OSError (disk full…): the file holds what was written before
         self.frames_written: dict[str, int] = {name: 0 for name in radars}
         # chunk_size 0: every message closes its own chunk, so the file never holds a half-written open chunk.
         self._mcap = Writer(self._file, chunk_size=0, compression=CompressionType.NONE, index_types=IndexType.ALL,
@@ -587,6 +597,14 @@ class CaptureResult:
     interrupted: bool = False
 
 
+def _write(writer: RecordingWriter, name: str, sf) -> None:
+    try:
+        writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+    except OSError as exc:
+        writer.failed = True
+        raise RecordingWriteError(writer.path, exc, sum(writer.frames_written.values())) from None
+
+
 def record(writer: RecordingWriter, radars: dict[str, Any], *, seconds: float,
            frame_interval_s: float | dict[str, float | None] | None = None,
            stop: threading.Event | None = None, on_progress: Callable[[dict[str, int], dict[str, Any]], None] | None
@@ -630,7 +648,7 @@ def record(writer: RecordingWriter, radars: dict[str, Any], *, seconds: float,
             except queue.Empty:
                 pass
             else:
-                writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+                _write(writer, name, sf)
                 frames[name] += 1
             if on_progress is not None and clock() - last_progress >= progress_period_s:
                 last_progress = clock()
@@ -639,12 +657,12 @@ def record(writer: RecordingWriter, radars: dict[str, Any], *, seconds: float,
         for drv in started:
             drv.stop()
         elapsed = clock() - t0
-        while True:  # frames that arrived before the drivers stopped
+        while not writer.failed:  # frames that arrived before the drivers stopped
             try:
                 name, sf = q.get_nowait()
             except queue.Empty:
                 break
-            writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+            _write(writer, name, sf)
             frames[name] += 1
     if error is None:
         error = next((d.stream_error for d in started if d.stream_error is not None), None)

@@ -16,6 +16,7 @@ from mifly.cli import radar as cli_radar
 from radar_hal.driver import Position2Go
 from radar_hal.emulator import Position2GoEmulator
 from radar_hal.pty_server import PtyServer
+from radar_hal import recording
 from radar_hal.recording import RecordingReader, RecordingWriter, record
 
 from test_cli_radar import assert_one_line_error, run
@@ -47,7 +48,7 @@ def test_capture_json_summary_and_recording(board, tmp_path, capsys):
                           "--frame-interval-ms", "20", "--name", "V"], capsys)
     assert code == 0, err
     summary = json.loads(out)  # stdout holds exactly this object
-    assert set(summary) == {"frames", "dropped", "seconds", "file"}
+    assert set(summary) == {"frames", "dropped", "seconds", "file", "interrupted"} and not summary["interrupted"]
     assert summary["file"] == str(path) and 0.4 <= summary["seconds"] < 2.0
     assert 5 <= summary["frames"] <= 40
     assert "capturing:" in err  # the progress line went to stderr
@@ -188,7 +189,7 @@ def test_unexpected_firmware_answer(tmp_path, capsys):
 
 def test_unwritable_output_is_one_line(board, tmp_path, capsys):
     argv = ["radar", "capture", board.device_path, "-o", str(tmp_path / "no" / "dir" / "c.mcap"), "--seconds", "1"]
-    assert_one_line_error(*run(argv, capsys), "cannot write", 1)
+    assert_one_line_error(*run(argv, capsys), "cannot be written: No such file or directory", 2)
 
 
 # --- emulate (a real subprocess: signals, stdout lines) ---------------------------------------------------------------
@@ -319,3 +320,130 @@ def test_emulate_refuses_bad_device_options_in_one_line(args, text):
         assert len(err) == 1 and text in err[0] and "Traceback" not in err[0]
     finally:
         _stop(proc)
+
+
+@pytest.mark.parametrize("args, text", [(["--seconds", "nan"], "--seconds"), (["--seconds", "inf"], "--seconds"),
+                                        (["--seconds", "1", "--frame-interval-ms", "nan"], "--frame-interval-ms"),
+                                        (["--seconds", "1", "--timeout-s", "nan"], "--timeout-s")])
+def test_capture_refuses_nan_and_infinity_before_touching_the_board(board, tmp_path, capsys, args, text):
+    path = tmp_path / "c.mcap"
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(path)] + args, capsys)
+    assert_one_line_error(code, out, err, text, 2)
+    assert "finite number" in err and not path.exists()
+
+
+def test_capture_into_proc_is_refused_as_bad_output_before_the_board_is_opened(tmp_path, capsys):
+    code, out, err = run(["radar", "capture", "/dev/nonexistent-radar", "-o", "/proc/x", "--seconds", "1"], capsys)
+    assert_one_line_error(code, out, err, "-o /proc/x cannot be written", 2)
+
+
+def test_capture_on_a_full_disk_blames_the_file_not_the_radar(board, tmp_path, capsys, monkeypatch):
+    import errno as errno_
+
+    real = recording.RecordingWriter.write_frame
+    calls = {"n": 0}
+
+    def full(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise OSError(errno_.ENOSPC, "No space left on device")
+        return real(self, *a, **kw)
+    monkeypatch.setattr(recording.RecordingWriter, "write_frame", full)
+    path = tmp_path / "c.mcap"
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(path), "--seconds", "5"], capsys)
+    last = err.strip().splitlines()[-1]  # after the progress lines
+    assert code == 1 and out == "" and last.startswith("mifly: error: cannot write") and "Traceback" not in err
+    assert "No space left on device" in last and "3 frame(s) recorded before it failed" in last
+    assert RecordingReader(path).summary().frames["H"] == 3
+
+
+def test_two_radars_into_one_recording(tmp_path, capsys):
+    from radar_hal.pty_server import PtyServer
+
+    with PtyServer(Position2GoEmulator(deaf_timeout_s=0.2, seed=1)) as a, \
+            PtyServer(Position2GoEmulator(deaf_timeout_s=0.2, seed=2)) as b:
+        path = tmp_path / "two.mcap"
+        code, out, err = run(["radar", "capture", "--radar", f"H={a.device_path}", "--radar", f"V={b.device_path}",
+                              "-o", str(path), "--seconds", "0.5", "--json"], capsys)
+        assert code == 0, err
+        s = json.loads(out)
+        assert set(s["frames"]) == {"H", "V"} and min(s["frames"].values()) >= 3 and set(s["dropped"]) == {"H", "V"}
+        r = RecordingReader(path)
+        assert set(r.radars) == {"H", "V"}
+        assert r.summary().frames == s["frames"]
+        code, out, err = run(["radar", "capture", "--radar", f"H={a.device_path}", "--radar", f"V={a.device_path}",
+                              "-o", str(tmp_path / "x.mcap"), "--seconds", "0.5"], capsys)
+        assert_one_line_error(code, out, err, "given for two radars", 2)
+        code, out, err = run(["radar", "capture", a.device_path, "--radar", f"V={b.device_path}",
+                              "-o", str(tmp_path / "x.mcap"), "--seconds", "0.5"], capsys)
+        assert_one_line_error(code, out, err, "not both", 2)
+
+
+def test_configure_sets_verifies_saves_and_capture_applies_it(board, tmp_path, capsys):
+    saved = tmp_path / "chirp.yaml"
+    code, out, err = run(["radar", "configure", board.device_path, "--samples", "32", "--chirps", "8",
+                          "--rx-spacing-mm", "5.0", "--pga-level", "3", "--save", str(saved), "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    c = doc["chirp_config"]
+    assert (c["samples_per_chirp"], c["chirps_per_frame"], c["rx_spacing_m"]) == (32, 8, 0.005)
+    assert doc["pga_level"] == 3 and saved.exists()
+    code, out, err = run(["radar", "configure", board.device_path, "--save", str(saved)], capsys)
+    assert_one_line_error(code, out, err, "exists", 2)
+    path = tmp_path / "c.mcap"
+    code, out, err = run(["radar", "capture", board.device_path, "-o", str(path), "--seconds", "0.3",
+                          "--chirp-config", str(saved), "--json"], capsys)
+    assert code == 0, err
+    cfg = RecordingReader(path).radars["H"]
+    assert cfg["chirp_config"]["rx_spacing_m"] == 0.005 and cfg["frame_format"]["samples_per_chirp"] == 32
+    frames = list(RecordingReader(path).frames())
+    assert frames and frames[0].frame.codes.shape == (8, 2, 2, 32)
+    code, out, err = run(["radar", "configure", board.device_path, "--chirps", "0"], capsys)
+    assert code == 2 and "--chirps" in err
+
+
+def test_capture_json_ctrl_c_says_interrupted_and_sigterm_closes_the_file(board, tmp_path):
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        path = tmp_path / f"c{int(sig)}.mcap"
+        cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "capture",
+               board.device_path, "-o", str(path), "--seconds", "60", "--json"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            started = threading.Event()
+
+            def watch():
+                for line in proc.stderr:
+                    if line.startswith("capturing:"):
+                        started.set()
+                started.set()
+            threading.Thread(target=watch, daemon=True).start()
+            assert started.wait(timeout=30) and proc.poll() is None
+            proc.send_signal(sig)
+            out, _ = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert proc.returncode == 0
+        summary = json.loads(out)
+        assert summary["interrupted"] is True and summary["seconds"] < 30
+        s = RecordingReader(path).summary()
+        assert s.complete and s.frames["H"] == summary["frames"]
+
+
+def test_a_silent_port_says_it_waits_and_how_long_it_really_took(capsys):
+    import re
+    import tty
+    master, slave = os.openpty()  # a serial port on which nothing ever answers
+    tty.setraw(slave)
+    try:
+        code, out, err = run(["radar", "info", os.ttyname(slave), "--timeout-s", "0.2", "--deaf-timeout-s", "0.3"],
+                             capsys)
+    finally:
+        os.close(master)
+        os.close(slave)
+    lines = err.strip().splitlines()
+    assert code == cli_radar.EXIT_NOT_P2G and out == ""
+    assert lines[0].startswith("mifly: note:") and "ignores input" in lines[0] and "waiting 0.3 s" in lines[0]
+    took = float(re.search(r"no valid reply in ([0-9.]+) s", lines[-1]).group(1))
+    assert took >= 0.3 and lines[-1].startswith("mifly: error:") and len(lines) == 2

@@ -489,3 +489,49 @@ def test_bytes_queued_before_the_host_closed_do_not_reach_the_next_open():
             port.write(encode_payload_message(1, Rbas.set_automatic_trigger(0)))
             reply = port.read(4)
             assert reply == bytes([0x5B, 0x01, 0x00, 0x00])  # the reply to *this* request, in step
+
+
+def test_frames_missed_while_a_board_is_lost_count_as_dropped_and_the_loss_is_visible():
+    with rig(watch="board lost") as (srv, p, src, events):
+        p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
+        interval = 0.02
+        got, resumed = threading.Event(), threading.Event()
+        frames = []
+
+        def on_frame(f):
+            frames.append(f)
+            if len(frames) == 10:
+                got.set()
+            if f.session == 1:
+                resumed.set()
+        p.start(on_frame, frame_interval_s=interval)
+        assert got.wait(10)
+        assert p.lost_for_s is None
+        dropped_before = p.stats.dropped
+        srv.unplug()
+        assert events.event.wait(10), events.lines
+        # while the board is away its frames are being missed: the count grows and the loss is visible
+        deadline = time.monotonic() + 5
+        while (p.stats.dropped - dropped_before) < 5 and time.monotonic() < deadline:
+            threading.Event().wait(0.01)
+        lost = p.lost_for_s
+        assert lost is not None and lost > 0
+        assert p.stats.dropped - dropped_before >= 5
+        missed_while_lost = p.stats.dropped - dropped_before
+        srv.replug()
+        assert resumed.wait(20), events.lines[-5:]
+        p.stop()
+        assert p.lost_for_s is None
+        # the outage stays counted after the reconnect (about outage / interval frames), and never shrinks
+        assert p.stats.dropped - dropped_before >= missed_while_lost
+
+
+def test_progress_line_says_which_board_is_lost():
+    import io
+    from mifly.cli.radar import _Progress
+    out = io.StringIO()
+    prog = _Progress(10.0, stream=out, clock=iter([0.0, 2.0, 3.0]).__next__)
+    prog.update({"H": 100, "V": 90}, {"H": 0, "V": 12}, lost={"H": None, "V": 1.5})
+    line = out.getvalue()
+    assert "V: 90 frames" in line and "12 dropped  BOARD LOST 1.5 s, reconnecting" in line
+    assert "H: 100 frames" in line and line.count("BOARD LOST") == 1

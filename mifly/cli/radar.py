@@ -23,6 +23,7 @@ from contextlib import contextmanager
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.params import FiniteFloat
 
 EXIT_NO_PORT = 3
 EXIT_BUSY = 4
@@ -245,16 +246,16 @@ def list_cmd(as_json, vid, pid):
 @radar.command("info")
 @click.argument("port", callback=lambda c, p, v: _validate_port(v))
 @click.option("--json", "as_json", is_flag=True, help="Print the configuration as one JSON object on stdout.")
-@click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
+@click.option("--timeout-s", default=2.0, show_default=True, type=FiniteFloat(0.05, 60, unit="s"),
               help="Read timeout per request.")
-@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
+@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=FiniteFloat(0, 60, lo_open=True, unit="s"),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
 def info_cmd(port, as_json, timeout_s, deaf_timeout_s):
     """Firmware, device info, frame format, FMCW, ADC and timing of the board on PORT.
 
     PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
     """
-    with device_errors(port):
+    with _notices(), device_errors(port):
         p = _open_radar(port, timeout_s, deaf_timeout_s)
         try:
             cfg = read_device_config(p)
@@ -284,15 +285,21 @@ class _Progress:
         self.last = -math.inf
         self.period = 0.2 if self.tty else 1.0
 
-    def update(self, frames: int, dropped: int, *, force: bool = False) -> None:
+    def update(self, frames: dict, dropped: dict, *, lost: dict | None = None, force: bool = False) -> None:
+        """``frames``/``dropped``: radar → count; ``lost``: radar → seconds it has been lost (None = connected)."""
         now = self.clock()
         if not force and now - self.last < self.period:
             return
         self.last = now
         elapsed = now - self.t0
-        rate = frames / elapsed if elapsed > 0 else 0.0
-        text = (f"capturing: {frames} frames  {rate:6.1f} frames/s  {dropped} dropped  "
-                f"{elapsed:5.1f}/{self.seconds:g} s")
+        parts = []
+        for name in frames:
+            rate = frames[name] / elapsed if elapsed > 0 else 0.0
+            gone = (lost or {}).get(name)
+            state = f"  BOARD LOST {gone:.1f} s, reconnecting" if gone is not None else ""
+            label = f"{name}: " if len(frames) > 1 else ""
+            parts.append(f"{label}{frames[name]} frames {rate:6.1f} frames/s {dropped[name]} dropped{state}")
+        text = f"capturing: {'  |  '.join(parts)}  {elapsed:5.1f}/{self.seconds:g} s"
         if self.tty:
             self.stream.write("\r" + text + "\x1b[K")
         else:
@@ -305,78 +312,289 @@ class _Progress:
             self.stream.flush()
 
 
+class _Notices(logging.Handler):
+    """Driver events a person must see even without -v (a long wait, a lost board): one stderr line each."""
+
+    def __init__(self, before=None):
+        super().__init__(logging.WARNING)
+        self.before = before  # called first (e.g. to end a progress line)
+
+    def emit(self, record):
+        if getattr(record, "notice", False):
+            if self.before:
+                self.before()
+            sys.stderr.write(f"mifly: note: {record.getMessage()}\n")
+            sys.stderr.flush()
+
+
+@contextmanager
+def _notices(before=None):
+    logger = logging.getLogger("radar_hal")
+    if any(getattr(h, "_mifly_cli", False) and isinstance(h, logging.StreamHandler) for h in logger.handlers):
+        yield  # -v already prints every driver event
+        return
+    handler = _Notices(before)
+    logger.addHandler(handler)
+    old = logger.level
+    if logger.level == logging.NOTSET or logger.level > logging.WARNING:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old)
+
+
+def _probe_output(path: str, option: str = "-o") -> None:
+    """Refuse an output file that cannot be created before any board is touched (exit 2)."""
+    existed = os.path.exists(path)
+    try:
+        if existed:
+            with open(path, "r+b"):
+                pass
+        else:
+            with open(path, "xb"):
+                pass
+            os.unlink(path)
+    except OSError as exc:
+        raise CliError(f"{option} {path} cannot be written: {exc.strerror or exc}", 2) from None
+
+
+def _parse_radars(port, radars, name) -> dict[str, str]:
+    if port and radars:
+        raise click.UsageError("give either PORT or --radar NAME=PORT, not both")
+    if not port and not radars:
+        raise click.UsageError("give PORT (one board) or --radar NAME=PORT (one per board, e.g. H=… V=…)")
+    if port:
+        return {name: _validate_port(port)}
+    out = {}
+    for item in radars:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not value.strip():
+            raise click.BadParameter(f"must be NAME=PORT, got {item!r}", param_hint="--radar")
+        if key in out:
+            raise click.BadParameter(f"radar {key!r} given twice", param_hint="--radar")
+        out[key] = _validate_port(value.strip())
+    ports = list(out.values())
+    dup = next((p for p in ports if ports.count(p) > 1), None)
+    if dup:
+        raise click.BadParameter(f"port {dup} given for two radars", param_hint="--radar")
+    return out
+
+
+def _load_chirp_file(path: str) -> dict:
+    import yaml
+
+    from radar_hal.config import ChirpConfig
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = yaml.safe_load(fh)
+    except OSError as exc:
+        raise CliError(f"--chirp-config {path}: {exc.strerror or exc}", 2) from None
+    except yaml.YAMLError as exc:
+        raise CliError(f"--chirp-config {path} is not YAML: {_first_line(exc)}", 2) from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("chirp_config"), dict):
+        raise CliError(f"--chirp-config {path} has no chirp_config mapping (write one with "
+                       "`mifly radar configure PORT --save FILE`)", 2)
+    try:
+        cfg = ChirpConfig(**doc["chirp_config"])
+    except (TypeError, ValueError) as exc:
+        raise CliError(f"--chirp-config {path}: {_first_line(exc)}", 2) from None
+    extra = {k: doc[k] for k in ("pga_level", "tx_power") if doc.get(k) is not None}
+    return {"config": cfg, **extra}
+
+
 @radar.command("capture")
-@click.argument("port", callback=lambda c, p, v: _validate_port(v))
-@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False, writable=True),
+@click.argument("port", required=False)
+@click.option("--radar", "radars", multiple=True, metavar="NAME=PORT",
+              help="A board to record under NAME (repeat for both: --radar H=PORT --radar V=PORT), instead of PORT.")
+@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="Recording file to write (.mcap, hw_docs/recording-format.md).")
-@click.option("--seconds", required=True, type=click.FloatRange(0, 86400, min_open=True), help="How long to capture.")
+@click.option("--seconds", required=True, type=FiniteFloat(0, 86400, lo_open=True, unit="s"),
+              help="How long to capture.")
 @click.option("--json", "as_json", is_flag=True,
-              help='Print only {"frames", "dropped", "seconds", "file"} as JSON on stdout.')
-@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+              help='Print only {"frames", "dropped", "seconds", "file", "interrupted"} as JSON on stdout '
+                   "(frames and dropped per radar name with --radar).")
+@click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True, unit="ms"), default=None,
               help="Automatic-trigger interval (default: the board's minimum frame interval).")
-@click.option("--name", default="H", show_default=True, help="Radar name in the recording (H or V on the drone).")
+@click.option("--name", default="H", show_default=True, help="Radar name in the recording (with PORT).")
+@click.option("--chirp-config", "chirp_file", type=click.Path(dir_okay=False), default=None,
+              help="Configure every board from this file (`mifly radar configure --save`) before recording.")
 @click.option("--overwrite", is_flag=True, help="Replace FILE if it exists.")
-@click.option("--timeout-s", default=2.0, show_default=True, type=click.FloatRange(0.05, 60),
+@click.option("--timeout-s", default=2.0, show_default=True, type=FiniteFloat(0.05, 60, unit="s"),
               help="Read timeout per request.")
-@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=click.FloatRange(0, 60, min_open=True),
+@click.option("--deaf-timeout-s", default=10.5, show_default=True, type=FiniteFloat(0, 60, lo_open=True, unit="s"),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
 @click.option("--pipeline-depth", type=click.IntRange(0, 32), default=None,
               help="Get-frame requests kept queued at the board (default: automatic; 0 = strictly one at a time, "
                    "the fallback if a board misbehaves with queued requests — hw_docs/position2go.md §2).")
-def capture_cmd(port, output, seconds, as_json, frame_interval_ms, name, overwrite, timeout_s, deaf_timeout_s,
-                pipeline_depth):
-    """Record raw frames from PORT for N seconds into FILE, with a live progress line on stderr.
+def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name, chirp_file, overwrite, timeout_s,
+                deaf_timeout_s, pipeline_depth):
+    """Record raw frames from PORT (or every --radar NAME=PORT) for N seconds into FILE, with a live progress
+    line on stderr. Ctrl-C or SIGTERM stops early and closes the file.
 
     PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
     """
-    from radar_hal.recording import RecordingWriter, record
+    from radar_hal.recording import RecordingWriteError, RecordingWriter, record
 
+    ports = _parse_radars(port, radars, name)
     if os.path.isdir(output):
         raise click.BadParameter(f"{output} is a directory", param_hint="-o")
     if os.path.exists(output) and not overwrite:
         raise CliError(f"{output} exists: choose another file or pass --overwrite", 2)
+    chirp = _load_chirp_file(chirp_file) if chirp_file else None
+    _probe_output(output)
     interrupted = threading.Event()
-    with device_errors(port):
-        p = _open_radar(port, timeout_s, deaf_timeout_s, pipeline_depth)
-        try:
-            cfg = read_device_config(p)
-            interval_s = frame_interval_ms / 1000.0 if frame_interval_ms else cfg["min_frame_interval_s"]
-            if interval_s < cfg["min_frame_interval_s"]:
-                raise CliError(f"--frame-interval-ms {frame_interval_ms:g} is below the board's minimum "
-                               f"{cfg['min_frame_interval_s'] * 1000:g} ms", 2)
-            cfg = {"port": port, **cfg, "frame_interval_s": interval_s}
-            metadata = {"command": " ".join(["mifly", "radar", "capture", port, "-o", output,
-                                              "--seconds", f"{seconds:g}"]), "host": os.uname().nodename}
+    boards: dict = {}
+    progress = _Progress(seconds)
+    writer = result = None
+    previous = {}
+    if _main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *a: interrupted.set())
+    try:
+        with _notices(progress.finish):
+            configs = {}
+            for rname, rport in ports.items():
+                with device_errors(rport):
+                    p = boards[rname] = _open_radar(rport, timeout_s, deaf_timeout_s, pipeline_depth)
+                    if chirp is not None:
+                        p.stop_trigger()
+                        p.configure(chirp["config"], pga_level=chirp.get("pga_level"),
+                                    tx_power=chirp.get("tx_power"))
+                    cfg = read_device_config(p)
+                    if chirp is not None:  # what the board cannot report (RX spacing) comes from the file
+                        cfg["chirp_config"]["rx_spacing_m"] = chirp["config"].rx_spacing_m
+                    interval_s = frame_interval_ms / 1000.0 if frame_interval_ms else cfg["min_frame_interval_s"]
+                    if interval_s < cfg["min_frame_interval_s"]:
+                        who = "the board" if len(ports) == 1 else rname
+                        raise CliError(f"--frame-interval-ms {frame_interval_ms:g} is below {who}'s minimum "
+                                       f"{cfg['min_frame_interval_s'] * 1000:g} ms", 2)
+                    configs[rname] = {"port": rport, **cfg, "frame_interval_s": interval_s}
+            metadata = {"command": " ".join(["mifly", "radar", "capture"] + sys.argv[3:]) if sys.argv[1:3] ==
+                        ["radar", "capture"] else f"mifly radar capture -o {output}", "host": os.uname().nodename}
             try:
-                writer = RecordingWriter(output, radars={name: cfg}, metadata=metadata)
+                writer = RecordingWriter(output, radars=configs, metadata=metadata)
             except OSError as exc:
-                raise CliError(f"cannot write {output}: {exc.strerror or exc}", 1) from None
-            progress = _Progress(seconds)
-            old_handler = signal.getsignal(signal.SIGINT) if _main_thread() else None
-            if old_handler is not None:
-                signal.signal(signal.SIGINT, lambda *a: interrupted.set())
-            result = None
+                raise CliError(f"-o {output} cannot be written: {exc.strerror or exc}", 2) from None
+            intervals = {n: c["frame_interval_s"] for n, c in configs.items()}
+
+            def show(fr, st, force=False):
+                progress.update(fr, {n: s.dropped for n, s in st.items()},
+                                lost={n: b.lost_for_s for n, b in boards.items()}, force=force)
             try:
-                result = record(writer, {name: p}, seconds=seconds, frame_interval_s=interval_s, stop=interrupted,
-                                on_progress=lambda fr, st: progress.update(fr[name], st[name].dropped))
+                key = next(iter(ports))
+                with device_errors(ports[key] if len(ports) == 1 else ", ".join(ports.values())):
+                    result = record(writer, boards, seconds=seconds, frame_interval_s=intervals, stop=interrupted,
+                                    on_progress=show)
             finally:
-                if old_handler is not None:
-                    signal.signal(signal.SIGINT, old_handler)
-                stats = p.stats
-                writer.close(stats={name: jsonable(stats)})
-                progress.update(writer.frames_written[name], stats.dropped, force=True)
-                progress.finish()
-        finally:
-            p.close()
-    frames, elapsed = result.frames[name], result.seconds
-    summary = {"frames": frames, "dropped": int(stats.dropped), "seconds": round(elapsed, 3),
-               "file": os.path.abspath(output)}
+                stats = {n: b.stats for n, b in boards.items()}
+                try:
+                    writer.close(stats={n: jsonable(st) for n, st in stats.items()})
+                except OSError as exc:
+                    raise RecordingWriteError(output, exc, sum(writer.frames_written.values())) from None
+                finally:
+                    show(dict(writer.frames_written), stats, force=True)
+                    progress.finish()
+    except RecordingWriteError as exc:
+        raise CliError(f"cannot write {output}: {exc.reason}; {exc.frames} frame(s) recorded before it failed "
+                       "are in the file (`mifly radar replay` reads them)", 1) from None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for b in boards.values():
+            b.close()
+    elapsed = result.seconds
+    if len(ports) == 1:
+        frames, dropped = result.frames[key], int(stats[key].dropped)
+    else:
+        frames = dict(result.frames)
+        dropped = {n: int(st.dropped) for n, st in stats.items()}
+    summary = {"frames": frames, "dropped": dropped, "seconds": round(elapsed, 3), "file": os.path.abspath(output),
+               "interrupted": interrupted.is_set()}
     if as_json:
         _emit_json(summary)
     else:
         note = " (interrupted)" if interrupted.is_set() else ""
-        click.echo(f"captured {frames} frames in {summary['seconds']:.3f} s ({frames / max(elapsed, 1e-9):.1f} "
-                   f"frames/s), {summary['dropped']} dropped{note} → {summary['file']}")
+        total = sum(result.frames.values())
+        per = "" if len(ports) == 1 else " (" + ", ".join(f"{n} {c}" for n, c in result.frames.items()) + ")"
+        drop = dropped if len(ports) == 1 else sum(dropped.values())
+        click.echo(f"captured {total} frames{per} in {summary['seconds']:.3f} s "
+                   f"({total / max(elapsed, 1e-9):.1f} frames/s), {drop} dropped{note} → {summary['file']}")
+
+
+@radar.command("configure")
+@click.argument("port", callback=lambda c, p, v: _validate_port(v))
+@click.option("--samples", "samples_per_chirp", type=click.Choice(["32", "64", "128", "256"]), default=None,
+              help="Samples per chirp and RX.")
+@click.option("--chirps", "chirps_per_frame", type=click.IntRange(1, 64), default=None, help="Chirps per frame.")
+@click.option("--f-lower-hz", type=FiniteFloat(24.0e9, 24.25e9, unit="Hz"), default=None, help="Chirp start.")
+@click.option("--f-upper-hz", type=FiniteFloat(24.0e9, 24.25e9, unit="Hz"), default=None, help="Chirp stop.")
+@click.option("--num-rx", type=click.IntRange(1, 2), default=None, help="Receive antennas in each frame.")
+@click.option("--rx-spacing-mm", type=FiniteFloat(0.1, 100, unit="mm"), default=None,
+              help="RX1–RX2 spacing of this hardware revision (6.22 mm on HW 1.2; the board cannot report it).")
+@click.option("--pga-level", type=click.IntRange(0, 7), default=None, help="IF gain (PGA112 level).")
+@click.option("--tx-power", type=click.IntRange(0, 7), default=None, help="TX power setting.")
+@click.option("--save", "save", type=click.Path(dir_okay=False), default=None,
+              help="Also write the configuration applied to this YAML file (for `capture --chirp-config`).")
+@click.option("--overwrite", is_flag=True, help="Replace the --save file if it exists.")
+@click.option("--json", "as_json", is_flag=True, help="Print the configuration read back as JSON on stdout.")
+@click.option("--timeout-s", default=2.0, show_default=True, type=FiniteFloat(0.05, 60, unit="s"),
+              help="Read timeout per request.")
+def configure_cmd(port, samples_per_chirp, chirps_per_frame, f_lower_hz, f_upper_hz, num_rx, rx_spacing_mm,
+                  pga_level, tx_power, save, overwrite, as_json, timeout_s):
+    """Set the chirp configuration of the board on PORT, read it back and verify it.
+
+    Options not given keep the board's current value. The board forgets its configuration at power-up: record
+    with `capture --chirp-config FILE` (FILE from --save) so every capture applies it again.
+    """
+    from radar_hal.config import ChirpConfig
+
+    if save and os.path.exists(save) and not overwrite:
+        raise CliError(f"--save {save} exists: choose another file or pass --overwrite", 2)
+    changes = {k: v for k, v in (("samples_per_chirp", None if samples_per_chirp is None else int(samples_per_chirp)),
+                                 ("chirps_per_frame", chirps_per_frame), ("f_lower_hz", f_lower_hz),
+                                 ("f_upper_hz", f_upper_hz), ("num_rx", num_rx),
+                                 ("rx_spacing_m", None if rx_spacing_mm is None else rx_spacing_mm / 1000.0))
+               if v is not None}
+    with _notices(), device_errors(port):
+        p = _open_radar(port, timeout_s)
+        try:
+            p.stop_trigger()
+            current = p.chirp_config()
+            try:
+                wanted = current.with_(sample_rate_hz=None, **changes)
+            except ValueError as exc:
+                raise CliError(f"configure: {_first_line(exc)}", 2) from None
+            p.configure(wanted, pga_level=pga_level, tx_power=tx_power)
+            cfg = read_device_config(p)
+        finally:
+            p.close()
+    cfg["chirp_config"]["rx_spacing_m"] = wanted.rx_spacing_m
+    doc = {"port": port, "chirp_config": cfg["chirp_config"], "pga_level": cfg["pga_level"],
+           "tx_power": jsonable(cfg["fmcw_config"]).get("tx_power"), "min_frame_interval_s": cfg["min_frame_interval_s"]}
+    if save:
+        import yaml
+
+        keep = {k: v for k, v in cfg["chirp_config"].items() if k in ChirpConfig.__dataclass_fields__
+                and k != "adc_bits"}
+        try:
+            with open(save, "w", encoding="utf-8") as fh:
+                yaml.safe_dump({"chirp_config": keep, "pga_level": doc["pga_level"], "tx_power": doc["tx_power"]},
+                               fh, sort_keys=False)
+        except OSError as exc:
+            raise CliError(f"--save {save} cannot be written: {exc.strerror or exc}", 2) from None
+    if as_json:
+        _emit_json(doc)
+        return
+    c = cfg["chirp_config"]
+    click.echo(f"{port}: {c['samples_per_chirp']} samples × {c['chirps_per_frame']} chirps, "
+               f"{c['f_lower_hz'] / 1e9:.4f}–{c['f_upper_hz'] / 1e9:.4f} GHz, {c['num_rx']} RX "
+               f"({c['rx_spacing_m'] * 1000:g} mm apart), PGA {doc['pga_level']}, TX power {doc['tx_power']}, "
+               f"min frame interval {doc['min_frame_interval_s'] * 1000:g} ms (verified)"
+               + (f"; saved to {save}" if save else ""))
 
 
 def _main_thread() -> bool:
@@ -486,7 +704,7 @@ BOARD_NAMES = ("H", "V")
 @click.option("--count", type=click.IntRange(1, 2), default=1, show_default=True,
               help="Boards to emulate (2 = the H and V radars of one simulated flight, one process each).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-@click.option("--deaf-timeout-s", type=click.FloatRange(0, 60, min_open=True), default=10.0, show_default=True,
+@click.option("--deaf-timeout-s", type=FiniteFloat(0, 60, lo_open=True, unit="s"), default=10.0, show_default=True,
               help="How long an emulated board ignores input after a framing error (10 s on the real board).")
 @click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
               help="Frame content: the physics simulator, or the emulator's own noise frames (fast).")
