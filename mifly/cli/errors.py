@@ -1,5 +1,10 @@
-"""User-facing CLI errors: one line on stderr, a distinct exit code per kind."""
+"""User-facing CLI errors: one short line on stderr, a distinct exit code per kind (hw_docs/cli.md)."""
 from __future__ import annotations
+
+#: an error line's message is at most this long; longer ones (a 100 kB argument echoed back) are shortened.
+MAX_ERROR_CHARS = 300
+#: a single word (argument, path, value) longer than this is cut in its middle.
+MAX_WORD_CHARS = 80
 
 
 class CliError(Exception):
@@ -13,8 +18,26 @@ class CliError(Exception):
     def describe(exc: BaseException) -> str:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if isinstance(exc, (CliError, ValueError)):
-            return text
-        return f"{type(exc).__name__}: {text}"
+            return shorten(text)
+        return shorten(f"{type(exc).__name__}: {text}")
+
+
+def _cut(word: str, keep: int) -> str:
+    head = keep * 2 // 3
+    tail = keep - head
+    return f"{word[:head]}…[{len(word) - head - tail} chars]…{word[len(word) - tail:]}"
+
+
+def shorten(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """``text`` on one line of at most ``limit`` characters; what is cut out is replaced by ``…[N chars]…``."""
+    text = " ".join(str(text).split())
+    if len(text) <= limit:
+        return text
+    words = [_cut(w, MAX_WORD_CHARS) if len(w) > MAX_WORD_CHARS else w for w in text.split(" ")]
+    text = " ".join(words)
+    if len(text) <= limit:
+        return text
+    return _cut(text, limit - 20)
 
 
 def exit_code_for(exc: BaseException) -> int:

@@ -10,7 +10,7 @@ import sys
 
 import click
 
-from mifly.cli.errors import CliError, exit_code_for
+from mifly.cli.errors import CliError, exit_code_for, shorten
 
 #: subcommand name → "module:attribute" of a click command or group.
 SUBCOMMANDS = {
@@ -50,10 +50,10 @@ def main(argv=None) -> int:
         code = exc.exit_code
     except click.UsageError as exc:  # one line, not click's three-line Usage/Try/Error block
         where = exc.ctx.command_path if exc.ctx is not None else "mifly"
-        click.echo(f"mifly: usage error: {exc.format_message()} (see '{where} --help')", err=True)
+        click.echo(f"mifly: usage error: {shorten(exc.format_message())} (see '{where} --help')", err=True)
         code = exc.exit_code
     except click.ClickException as exc:
-        click.echo(f"mifly: error: {exc.format_message()}", err=True)
+        click.echo(f"mifly: error: {shorten(exc.format_message())}", err=True)
         code = exc.exit_code
     except click.exceptions.Abort:
         click.echo("mifly: aborted", err=True)
