@@ -16,6 +16,7 @@ import os
 import queue
 import select
 import sys
+import termios
 import threading
 import traceback
 import tty
@@ -131,6 +132,18 @@ class _ByteQueue:
     def put(self, data: bytes) -> None:
         self._q.put(data)
 
+    def clear(self) -> None:
+        """Drop every byte not yet read (what a reset does to the board's USB receive buffer)."""
+        self._pending = b""
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                return
+            if item is None:          # keep the end-of-stream marker
+                self._q.put(None)
+                return
+
     def close(self) -> None:
         self._closed = True
         self._q.put(None)
@@ -182,6 +195,7 @@ class AnchorEmulator:
         self._booted = threading.Condition()
         self._threads: list[threading.Thread] = []
         self._write_lock = threading.Lock()
+        self._input_lock = threading.Lock()
 
     # --- lifecycle ---------------------------------------------------------------------------------------
     def start(self) -> str:
@@ -239,12 +253,24 @@ class AnchorEmulator:
                 return
             if not ready:
                 continue
-            try:
-                data = os.read(self._master, 4096)
-            except OSError:
-                continue
-            if data:
-                self._stdin.put(data)
+            with self._input_lock:
+                try:
+                    data = os.read(self._master, 4096)
+                except OSError:
+                    continue
+                if data:
+                    self._stdin.put(data)
+
+    def _drop_input(self) -> None:
+        # A reset loses what the host sent but the firmware had not read: the RP2040's USB buffers and the
+        # CDC connection go away with it (the host's port re-enumerates).
+        with self._input_lock:
+            if self._master is not None:
+                try:
+                    termios.tcflush(self._master, termios.TCIFLUSH)
+                except (OSError, termios.error):
+                    pass
+            self._stdin.clear()
 
     def _run_firmware(self) -> None:
         while not self._stop.is_set():
@@ -254,9 +280,8 @@ class AnchorEmulator:
                 load_firmware(self.machine, FakeTime(), self.flash, read=self._read_boot_aware,
                               write_bytes=self._write_out, modules=FIRMWARE_MODULES)
                 return   # stdin closed: the emulator is stopping
-            except MachineReset:
-                continue
-            except PowerLoss:
+            except (MachineReset, PowerLoss):
+                self._drop_input()
                 continue
             except Exception:
                 self.crash = traceback.format_exc()

@@ -353,6 +353,27 @@ class FakeTime:
         return int(self._now_s())
 
 
+def _board_error(exc: OSError) -> OSError:
+    """The error MicroPython's VFS raises for a failed host operation: its errno only, no host path in the text."""
+    code = exc.errno if isinstance(exc.errno, int) else errno.EIO
+    return OSError(code, errno.errorcode.get(code, "EIO"))
+
+
+class _NoHostPaths:
+    """Context manager turning host OSErrors (which name host paths) into board-like ``OSError(errno)``."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if exc is not None and isinstance(exc, OSError) and (exc.filename is not None or exc.strerror):
+            raise _board_error(exc) from None
+        return False
+
+
+_no_host_paths = _NoHostPaths()
+
+
 @dataclass
 class FlashStep:
     number: int
@@ -368,28 +389,32 @@ class _FlashOs:
 
     def stat(self, name):
         self._f._alive()
-        st = os.stat(self._f.path(name))
+        with _no_host_paths:
+            st = os.stat(self._f.path(name))
         return (0x8000, 0, 0, 0, 0, 0, st.st_size, 0, 0, 0)
 
     def listdir(self, name=""):
         self._f._alive()
-        return sorted(os.listdir(self._f.root))
+        with _no_host_paths:
+            return sorted(os.listdir(self._f.root))
 
     def remove(self, name):
         path = self._f.path(name)
         if not path.exists():
-            raise OSError(errno.ENOENT, name)
+            raise OSError(errno.ENOENT, "ENOENT")
         self._f._step("remove", name)
-        path.unlink()
+        with _no_host_paths:
+            path.unlink()
 
     def rename(self, old, new):
         src, dst = self._f.path(old), self._f.path(new)
         if not src.exists():
-            raise OSError(errno.ENOENT, old)
+            raise OSError(errno.ENOENT, "ENOENT")
         if dst.exists() and not self._f.atomic_rename:
-            raise OSError(errno.EEXIST, new)
+            raise OSError(errno.EEXIST, "EEXIST")
         self._f._step("rename", f"{old}->{new}")
-        os.replace(src, dst)
+        with _no_host_paths:
+            os.replace(src, dst)
 
     def sync(self):
         self._f._step("sync", "")
@@ -408,14 +433,16 @@ class _FlashFile:
         path = flash.path(name)
         if self._writing:
             if "a" not in mode:
-                flash._step("truncate", name, lambda: path.write_bytes(b""))
-                path.write_bytes(b"")
+                with _no_host_paths:
+                    flash._step("truncate", name, lambda: path.write_bytes(b""))
+                    path.write_bytes(b"")
             self._path = path
         else:
             flash._alive()
             if not path.exists():
-                raise OSError(errno.ENOENT, name)
-            self._data = path.read_bytes()
+                raise OSError(errno.ENOENT, "ENOENT")
+            with _no_host_paths:
+                self._data = path.read_bytes()
             self._pos = 0
 
     def read(self, n=-1):
@@ -437,7 +464,7 @@ class _FlashFile:
                 fh.write(raw[: len(raw) // 2])
 
         self._f._step("write", self._name, torn)
-        with open(self._path, "ab") as fh:
+        with _no_host_paths, open(self._path, "ab") as fh:
             fh.write(raw)
         return len(raw)
 
@@ -482,7 +509,7 @@ class FakeFlash:
     def path(self, name: str) -> Path:
         name = str(name).lstrip("/")
         if not name or "/" in name or name in (".", ".."):
-            raise OSError(errno.ENOENT, f"fake flash holds only top-level files, not {name!r}")
+            raise OSError(errno.ENOENT, "ENOENT")   # littlefs here holds only top-level files
         return self.root / name
 
     def open(self, name, mode="r", *args, **kwargs):

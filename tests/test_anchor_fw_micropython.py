@@ -162,3 +162,56 @@ def test_micropython_and_emulator_give_the_same_replies(tmp_path, seed):
         assert a == b, line
         assert "code=internal" not in a, line
     assert mp["boot2"] == cp["boot2"]
+
+
+# Config records under MicroPython: its json would take these bodies, the firmware's own parser must not; and the
+# canonical record bytes must be the emulator's, whatever order MicroPython's dicts keep.
+MP_RECORDS = r'''
+import sys, json
+sys.path.insert(0, "/fw")
+import config_store
+cases = json.loads(open("lines.json").read())
+out = {"decode": [], "encode": []}
+for body in cases["bodies"]:
+    rec = b"MIFLYCFG 1 1 %d %08x " % (len(body), config_store.crc32(body.encode())) + body.encode() + b"\n"
+    try:
+        cfg, seq = config_store.decode(rec)
+        out["decode"].append("ok " + config_store.canonical_body(cfg))
+    except ValueError as exc:
+        out["decode"].append("err")
+for cfg in cases["configs"]:
+    scrambled = {}
+    for key in ("v", "sysclk_hz", "h", "anchor_id"):
+        v = cfg[key]
+        scrambled[key] = dict((k, v[k]) for k in ("enabled", "duty_ppm", "f_mhz")) if isinstance(v, dict) else v
+    out["encode"].append(config_store.encode(scrambled, 7).decode())
+print("RESULT" + json.dumps(out))
+'''
+
+
+def test_micropython_reads_and_writes_records_like_the_emulator(tmp_path):
+    good = ('{"anchor_id": 1, "sysclk_hz": 0, "h": {"f_mhz": 40000000, "duty_ppm": 500000, "enabled": 1}, '
+            '"v": {"f_mhz": 66000000, "duty_ppm": 500000, "enabled": 1}}')
+    bad = [good[:-1] + ", }", good.replace('"anchor_id": 1', '"anchor_id": 01'),
+           good.replace('"anchor_id": 1, ', '"anchor_id": 1 '), good.replace('"anchor_id": 1', '"anchor_id" 1'),
+           good.replace('"sysclk_hz": 0', '"sysclk_hz": 200000000'),
+           good.replace('"sysclk_hz": 0', '"sysclk_hz": 125000500'),
+           good.replace('"f_mhz": 40000000, ', '"f_mhz": 40000000 ')]
+    shuffled = good.replace('"anchor_id": 1, "sysclk_hz": 0', '"sysclk_hz": 120000000, "anchor_id": 1')
+    configs = [{"anchor_id": 3, "sysclk_hz": 120000000, "h": {"f_mhz": 40000000, "duty_ppm": 300000, "enabled": 1},
+                "v": {"f_mhz": 66000500, "duty_ppm": 500000, "enabled": 0}}]
+    (tmp_path / "lines.json").write_text(json.dumps({"bodies": [good, shuffled] + bad, "configs": configs}))
+    (tmp_path / "harness.py").write_text(MP_RECORDS)
+    (tmp_path / "run.mjs").write_text(NODE_RUNNER)
+    files = [str(FIRMWARE_DIR / f"{n}.py") for n in ("pwm_plan", "config_store")]
+    module_url = (Path(WASM_DIR) / "micropython.mjs").resolve().as_uri()
+    proc = subprocess.run([NODE, str(tmp_path / "run.mjs"), module_url, json.dumps(files),
+                           str(tmp_path / "lines.json"), str(tmp_path / "harness.py")],
+                          capture_output=True, text=True, timeout=120)
+    assert "RESULT" in proc.stdout, proc.stdout + proc.stderr
+    mp = json.loads(proc.stdout[proc.stdout.index("RESULT") + 6:].splitlines()[0])
+    store = load_firmware(FakeMachine(), FakeTime(monotonic_fn=lambda: 0.0), FakeFlash(tmp_path / "f"))["config_store"]
+    assert mp["decode"][0] == "ok " + good
+    assert mp["decode"][1].startswith("ok ") and '"sysclk_hz": 120000000' in mp["decode"][1]
+    assert mp["decode"][2:] == ["err"] * len(bad)
+    assert mp["encode"] == [store.encode(configs[0], 7).decode()]

@@ -63,7 +63,7 @@ class AnchorApp:
     outputs; saved: what flash holds (None when running on the default).
     """
 
-    FW_VERSION = "1.0.0"
+    FW_VERSION = "1.1.0"
 
     def __init__(self, port, store):
         self.port = port

@@ -98,7 +98,7 @@ def parse_sysclk(field, text):
     if text.lower() == "auto":
         return 0
     hz = parse_int(field, text, SYSCLK_MIN_HZ, SYSCLK_MAX_HZ)
-    if hz % 1000 or pwm_plan.pll_settings(hz) is None:
+    if not config_store.sysclk_ok(hz):
         raise ProtoError("bad_value", field, "the RP2040 PLL cannot make %d Hz" % hz)
     return hz
 

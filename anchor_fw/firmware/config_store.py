@@ -7,8 +7,15 @@
 # littlefs).  Loading takes the live file, else a complete temporary file (a save
 # cut between removing and renaming on a filesystem whose rename does not
 # replace), else the safe default with every output off.
+#
+# The json body is written canonically (fixed key order, ", " and ": "
+# separators) by hand, so a board and the emulator write identical bytes
+# whatever order their dicts keep.  It is read back by a strict parser of its
+# own (objects, lower-case keys, integers) rather than json.loads, because
+# MicroPython's json accepts trailing commas, leading zeros and missing commas
+# or colons; a record is valid only if it holds exactly the known keys with
+# values SET would accept (the system clock included).
 
-import json
 import os
 
 CFG_NAME = "anchor.cfg"
@@ -58,6 +65,20 @@ def copy_config(cfg):
     return out
 
 
+KEYS = ("anchor_id", "sysclk_hz", "h", "v")
+CHANNEL_KEYS = ("f_mhz", "duty_ppm", "enabled")
+
+
+def sysclk_ok(hz):
+    """True for 0 (auto) or a whole-kHz clock within the limits that PLL_SYS makes."""
+    # imported here, not at the top: the host tool imports this module for its limits alone
+    import pwm_plan
+    if hz == 0:
+        return True
+    return (pwm_plan.SYSCLK_MIN_HZ <= hz <= pwm_plan.SYSCLK_MAX_HZ and hz % 1000 == 0
+            and pwm_plan.pll_settings(hz) is not None)
+
+
 def _int_in(value, lo, hi):
     return isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi
 
@@ -66,14 +87,20 @@ def check_config(cfg):
     """Return None if cfg is a valid configuration, else the protocol name of the bad field."""
     if not isinstance(cfg, dict):
         return "config"
+    for key in sorted(cfg):
+        if key not in KEYS:
+            return key
     if not _int_in(cfg.get("anchor_id"), 0, ANCHOR_ID_MAX):
         return "anchor_id"
-    if not _int_in(cfg.get("sysclk_hz"), 0, 200000000):
+    if not _int_in(cfg.get("sysclk_hz"), 0, 1000000000) or not sysclk_ok(cfg["sysclk_hz"]):
         return "sysclk_hz"
     for ch in CHANNELS:
         c = cfg.get(ch)
         if not isinstance(c, dict):
             return ch + "_f_hz"
+        for key in sorted(c):
+            if key not in CHANNEL_KEYS:
+                return ch + "_" + key
         if not _int_in(c.get("f_mhz"), F_MIN_MHZ, F_MAX_MHZ):
             return ch + "_f_hz"
         if not _int_in(c.get("duty_ppm"), DUTY_MIN_PPM, DUTY_MAX_PPM):
@@ -83,9 +110,91 @@ def check_config(cfg):
     return None
 
 
+def canonical_body(cfg):
+    """The json text of cfg in the fixed key order (cfg must pass check_config)."""
+    parts = []
+    for ch in CHANNELS:
+        c = cfg[ch]
+        parts.append('"%s": {"f_mhz": %d, "duty_ppm": %d, "enabled": %d}' % (
+            ch, c["f_mhz"], c["duty_ppm"], c["enabled"]))
+    return '{"anchor_id": %d, "sysclk_hz": %d, %s}' % (cfg["anchor_id"], cfg["sysclk_hz"], ", ".join(parts))
+
+
+def _ws(text, i):
+    while i < len(text) and text[i] == " ":
+        i += 1
+    return i
+
+
+def _parse_value(text, i, depth):
+    # returns (value, next index); raises ValueError on anything but the record's grammar
+    i = _ws(text, i)
+    if i >= len(text):
+        raise ValueError("record body bad")
+    c = text[i]
+    if c == "{":
+        if depth >= 2:
+            raise ValueError("record body bad")
+        return _parse_object(text, i + 1, depth + 1)
+    j = i + 1 if c == "-" else i
+    k = j
+    while k < len(text) and "0" <= text[k] <= "9":
+        k += 1
+    digits = text[j:k]
+    if not digits or (len(digits) > 1 and digits[0] == "0") or len(digits) > 12:
+        raise ValueError("record body bad")
+    value = int(digits)
+    return (-value if c == "-" else value), k
+
+
+def _parse_object(text, i, depth):
+    out = {}
+    i = _ws(text, i)
+    if i < len(text) and text[i] == "}":
+        return out, i + 1
+    while True:
+        i = _ws(text, i)
+        if i >= len(text) or text[i] != '"':
+            raise ValueError("record body bad")
+        end = text.find('"', i + 1)
+        key = text[i + 1:end] if end > i else ""
+        if not key or len(key) > 16:
+            raise ValueError("record body bad")
+        for ch in key:
+            if not ("a" <= ch <= "z" or ch == "_"):
+                raise ValueError("record body bad")
+        if key in out:
+            raise ValueError("record key %s twice" % key)
+        i = _ws(text, end + 1)
+        if i >= len(text) or text[i] != ":":
+            raise ValueError("record body bad")
+        out[key], i = _parse_value(text, i + 1, depth)
+        i = _ws(text, i)
+        if i < len(text) and text[i] == ",":
+            i += 1
+            continue
+        if i < len(text) and text[i] == "}":
+            return out, i + 1
+        raise ValueError("record body bad")
+
+
+def parse_body(text):
+    """The configuration dict of a record body; ValueError unless it is exactly one object of the grammar."""
+    i = _ws(text, 0)
+    if i >= len(text) or text[i] != "{":
+        raise ValueError("record body bad")
+    cfg, i = _parse_value(text, i, 0)
+    if _ws(text, i) != len(text):
+        raise ValueError("record body bad")
+    return cfg
+
+
 def encode(cfg, seq):
-    """Record bytes for cfg with sequence number seq."""
-    body = json.dumps(cfg).encode()
+    """Record bytes for cfg (canonical body) with sequence number seq."""
+    bad = check_config(cfg)
+    if bad is not None:
+        raise ValueError(bad)
+    body = canonical_body(cfg).encode()
     head = "%s %d %d %d %08x " % (MAGIC, VERSION, seq, len(body), crc32(body))
     return head.encode() + body + b"\n"
 
@@ -115,10 +224,7 @@ def decode(data):
     body = parts[5].encode()
     if len(body) != length or crc32(body) != crc:
         raise ValueError("record checksum bad")
-    try:
-        cfg = json.loads(parts[5])
-    except ValueError:
-        raise ValueError("record body bad")
+    cfg = parse_body(parts[5])
     bad = check_config(cfg)
     if bad is not None:
         raise ValueError("record field %s bad" % bad)
