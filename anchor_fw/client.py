@@ -14,7 +14,7 @@ from typing import Callable
 import serial
 
 from anchor_fw.firmware import config_store as _limits
-from anchor_fw.firmware.pwm_plan import hz_to_mhz, plan_mhz
+from anchor_fw.firmware.pwm_plan import choose_sysclk_mhz, hz_to_mhz, plan_mhz
 
 PROTO_VERSION = 1
 CHANNELS = ("H", "V")
@@ -172,6 +172,32 @@ def channel_fields(ch: str, *, f_hz=None, duty=None, enabled=None) -> dict[str, 
         out[f"{name}_duty"] = _fmt_fixed(float(duty), 6)
     if enabled is not None:
         out[f"{name}_enabled"] = "1" if enabled else "0"
+    return out
+
+
+def stored_f_hz(f_hz: float) -> float:
+    """The frequency an anchor stores for a request of f_hz: the protocol carries it to 1 mHz."""
+    return float(_fmt_fixed(float(f_hz), 3))
+
+
+def stored_duty(duty: float) -> float:
+    """The duty an anchor stores for a request of duty: the protocol carries it to 1 ppm."""
+    return float(_fmt_fixed(float(duty), 6))
+
+
+def firmware_plan(settings: "AnchorSettings") -> dict:
+    """What the firmware will program for ``settings`` (both channels present): {"sysclk_hz", "H": plan, "V": plan}.
+
+    The same integer arithmetic as the firmware (``pwm_plan``): frequencies to 1 mHz, duty to 1 ppm, an ``auto``
+    clock chosen from both channels. Each plan has ``achieved_hz``, ``achieved_duty``, ``exact`` (the firmware's own
+    verdict). Raises ValueError when the firmware would refuse.
+    """
+    f_mhz = {ch: hz_to_mhz(stored_f_hz(settings.channels[ch].f_hz)) for ch in CHANNELS}
+    sysclk = settings.sysclk_hz or choose_sysclk_mhz([f_mhz[ch] for ch in CHANNELS])
+    out: dict = {"sysclk_hz": int(sysclk)}
+    for ch in CHANNELS:
+        ppm = int(round(stored_duty(settings.channels[ch].duty) * 1e6))
+        out[ch] = plan_mhz(f_mhz[ch], ppm, int(sysclk))
     return out
 
 

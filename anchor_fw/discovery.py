@@ -68,20 +68,22 @@ def select_anchor(*, vid: int = ANCHOR_VID, pid: int = ANCHOR_PID, serial_number
     if len(found) > 1:
         listing = ", ".join(f"{a.device} (serial {a.serial_number or '?'})" for a in found)
         raise DiscoveryError(f"{len(found)} anchors with {ids} found: {listing}; pass the port or "
-                             f"serial:<number> to choose one")
+                             f"sn:SERIAL to choose one")
     return found[0]
 
 
 def resolve_port(port: str, *, vid: int = ANCHOR_VID, pid: int = ANCHOR_PID,
                  comports_fn: Callable[[], Iterable] = serial.tools.list_ports.comports) -> str:
-    """A port string from the CLI's PORT: ``auto`` (the single anchor), ``serial:<number>``, or a port as is."""
+    """A port string from the CLI's PORT: ``auto`` (the single anchor), ``sn:SERIAL`` (the anchor with that USB serial
+    number, the same syntax as ``mifly radar``; ``serial:SERIAL`` is its older spelling), or a port as is."""
     if not isinstance(port, str) or not port.strip():
-        raise ValueError("PORT must be a device path, a pyserial URL, 'auto' or 'serial:<number>'")
+        raise ValueError("PORT must be a device path, a pyserial URL, 'auto' or 'sn:SERIAL'")
     if port == "auto":
         return select_anchor(vid=vid, pid=pid, comports_fn=comports_fn).device
-    if port.startswith("serial:"):
-        number = port[len("serial:"):]
-        if not number:
-            raise ValueError("PORT serial:<number> needs the USB serial number")
-        return select_anchor(vid=vid, pid=pid, serial_number=number, comports_fn=comports_fn).device
+    for prefix in ("sn:", "serial:"):
+        if port.startswith(prefix):
+            number = port[len(prefix):]
+            if not number:
+                raise ValueError("PORT sn:SERIAL needs the USB serial number")
+            return select_anchor(vid=vid, pid=pid, serial_number=number, comports_fn=comports_fn).device
     return port

@@ -18,8 +18,10 @@ arithmetic (``anchor_fw.firmware.pwm_plan``) so that only frequencies the anchor
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
+from typing import Callable
 
 import numpy as np
 
@@ -42,6 +44,15 @@ SUGGESTION_BUDGET_NODES = 200_000
 MARGIN_RESOLUTION_BINS = 0.05
 #: fallback grids tried in a refusal's suggestions when the preferred grids gave nothing.
 FINER_GRIDS_HZ = (1000.0, 500.0)
+#: at most this many candidate frequencies (multiples of the grid below fs/2) are searched: the pairwise clearance
+#: matrices grow with their square (about 1 s and 100 MB at this bound on a 2-core machine; a 1 Hz grid would need
+#: terabytes). A finer grid is refused with the smallest grid that fits.
+MAX_CANDIDATES = 1200
+#: harmonics weaker than this amplitude relative to the first order (−40 dB) are left out of the spectrum model:
+#: an even harmonic of a duty that misses 50 % by one PWM count (0.500276 → −61 dB) is below any IF noise floor.
+HARMONIC_FLOOR = 0.01
+#: a search still running after this many seconds reports its progress (the CLI prints it on stderr).
+PROGRESS_AFTER_S = 2.0
 
 
 class PlanError(ValueError):
@@ -171,7 +182,7 @@ class _Model:
 
     def __post_init__(self):
         hs = [n for n in range(-self.max_harmonic, self.max_harmonic + 1)
-              if n == 0 or harmonic_level(n, self.duty) > 1e-9]
+              if n == 0 or abs(n) == 1 or harmonic_level(n, self.duty) >= HARMONIC_FLOOR]
         object.__setattr__(self, "harmonics", tuple(hs))
         object.__setattr__(self, "used", (1, -1) if self.sidebands == "both" else (-1,))
 
@@ -455,7 +466,8 @@ class AnchorFrequencies:
         f_h_hz, f_v_hz: the frequencies the firmware really makes (achieved), Hz.
         f_h_nominal_hz, f_v_nominal_hz: the planned grid frequencies, Hz.
         sysclk_hz: the RP2040 system clock that makes them (``choose_sysclk``).
-        exact: True when both achieved frequencies equal the nominal ones (within EXACT_TOL_HZ).
+        exact: True when the firmware makes both nominal frequencies (taken to 1 mHz) with no error at sysclk_hz,
+            i.e. when `mifly anchor set` reports both as exact.
     """
 
     id: int
@@ -527,7 +539,18 @@ class Plan:
                 "radar": self.radar_json(), "guard_bins": self.guard_bins}
 
 
+class _TooManyCandidates(Exception):
+    pass
+
+
+def min_grid_hz(radar: RadarParams) -> float:
+    """The finest grid [Hz] whose candidates (multiples below fs/2) stay within MAX_CANDIDATES."""
+    return float(math.ceil(radar.nyquist_hz / MAX_CANDIDATES))
+
+
 def _candidates(model: _Model, grid_hz: float) -> np.ndarray:
+    if math.floor(model.radar.nyquist_hz / grid_hz) > MAX_CANDIDATES:
+        raise _TooManyCandidates
     k = np.arange(1, int(math.floor(model.radar.nyquist_hz / grid_hz)) + 1)
     f = k * grid_hz
     f = f[f < model.radar.nyquist_hz]
@@ -626,12 +649,38 @@ def _find_clique(adj: list[int], nodes: int, size: int, budget: list[int]) -> li
     return dfs([], nodes)
 
 
+class _Progress:
+    """Passes messages on to ``callback`` once ``after_s`` seconds have passed since it was made."""
+
+    #: at most one message per this many seconds (a refusal's suggestions run many small searches).
+    MIN_INTERVAL_S = 1.0
+
+    def __init__(self, callback: Callable[[str], None] | None, after_s: float):
+        self.callback, self.after_s, self.t0 = callback, after_s, time.monotonic()
+        self.last: float | None = None
+
+    def __call__(self, message: str) -> None:
+        now = time.monotonic()
+        elapsed = now - self.t0
+        if self.callback is None or elapsed < self.after_s:
+            return
+        if self.last is not None and now - self.last < min(self.MIN_INTERVAL_S, max(self.after_s, 0.0)):
+            return
+        self.last = now
+        self.callback(f"{message} ({elapsed:.1f} s)")
+
+
 @dataclass
 class _SearchLog:
     """What the searches of one planning attempt ran into (internal)."""
 
     truncated: bool = False      # a feasibility search hit its node budget (a plan may exist)
     nodes_left: int | None = None  # a budget shared by all searches of this log (None: per-search budgets only)
+    progress: "_Progress | None" = None
+
+    def report(self, message: str) -> None:
+        if self.progress is not None:
+            self.progress(message)
 
     def budget(self, per_search: int) -> int:
         return per_search if self.nodes_left is None else max(0, min(per_search, self.nodes_left))
@@ -685,6 +734,8 @@ def _search(model: _Model, f: np.ndarray, size: int, log: _SearchLog, *,
     resolution = MARGIN_RESOLUTION_BINS * model.radar.bin_hz
     lo, hi = 0, len(values) - 1          # invariant: a clique exists at values[lo]
     while optimize and lo < hi and values[hi] - values[lo] > resolution:
+        log.report(f"{size} channels found; raising the smallest clearance, now "
+                   f"{values[lo] / model.radar.bin_hz:.2f} bins")
         mid = (lo + hi + 1) // 2
         try:
             c = clique_at(values[mid], IMPROVE_BUDGET_NODES)
@@ -700,9 +751,6 @@ def _search(model: _Model, f: np.ndarray, size: int, log: _SearchLog, *,
     return chosen, margin
 
 
-#: an achieved frequency this close to the nominal one counts as exact (the firmware works in mHz; a grid value
-#: such as 146 666.667 Hz is then exact although it is not a whole number of mHz).
-EXACT_TOL_HZ = 1e-3
 #: channel sets up to this size try every pairing into anchors (945 for 10); larger ones pair neighbours.
 MAX_PAIRING_SEARCH_CHANNELS = 10
 
@@ -712,9 +760,11 @@ def _anchor_pwm(fh: float, fv: float, duty: float) -> AnchorFrequencies:
     """One anchor's PWM solution (id 0) for nominal (fh, fv) on the system clock that suits both."""
     sysclk = choose_sysclk([fh, fv])
     sh, sv = solve_pwm(fh, duty, sysclk), solve_pwm(fv, duty, sysclk)
+    # exact is the firmware's own verdict (the request taken to 1 mHz is made with no error), so the plan calls a
+    # frequency exact only when `mifly anchor set` will: 73 333.333 Hz is never exact, whatever the clock
     return AnchorFrequencies(id=0, f_h_hz=float(sh["achieved_hz"]), f_v_hz=float(sv["achieved_hz"]),
                              f_h_nominal_hz=fh, f_v_nominal_hz=fv, sysclk_hz=int(sysclk),
-                             exact=max(abs(sh["achieved_hz"] - fh), abs(sv["achieved_hz"] - fv)) < EXACT_TOL_HZ)
+                             exact=bool(sh["exact"] and sv["exact"]))
 
 
 def _pairings(items: list[float]):
@@ -756,6 +806,7 @@ def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz, log: _Searc
     grids = model.radar.preferred_grids() if grid_hz is None else [("a fixed grid", float(grid_hz))]
     for name, step in grids:
         f = _candidates(model, step)
+        log.report(f"grid {step:g} Hz ({name}): {len(f)} candidate frequencies for {2 * n_anchors} channels")
         excluded = np.zeros(len(f), dtype=bool)
         while True:
             got = _search(model, f[~excluded], 2 * n_anchors, log, optimize=optimize)
@@ -782,7 +833,8 @@ def _try_plan(n_anchors, model: _Model, radar: ChirpConfig, grid_hz, log: _Searc
 def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutter_range_m: float | None = None,
          radar: ChirpConfig | None = None, guard_bins: float = 1.0, max_harmonic: int = 5,
          grid_hz: float | None = None, duty: float = 0.5, sidebands: str = "both",
-         if_lowpass_hz: float | None = None, iq_sign: int = 1, suggest: bool = True) -> Plan:
+         if_lowpass_hz: float | None = None, iq_sign: int = 1, suggest: bool = True,
+         progress: Callable[[str], None] | None = None, progress_after_s: float = PROGRESS_AFTER_S) -> Plan:
     """Assign (f_H, f_V) to ``n_anchors`` anchors so every used sideband stays clean at ranges up to ``max_range_m``.
 
     Args:
@@ -801,6 +853,8 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
         iq_sign: +1 or −1, the I/Q sign convention (hw_docs/frames.md §6). It mirrors every position (clutter
             included), so it changes where components are drawn, never which frequencies are valid.
         suggest: compute what would work when refusing (slower).
+        progress: called with a one-line message at each stage of a search still running after
+            ``progress_after_s`` seconds (None: silent).
 
     Among all valid channel sets on the first grid that has one, the plan maximizes the smallest clearance and
     then prefers the lowest frequencies. The channels are paired into anchors so that as many anchors as possible
@@ -819,7 +873,13 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
         if isinstance(grid_hz, bool) or not isinstance(grid_hz, (int, float)) or not math.isfinite(grid_hz) \
                 or not 0 < grid_hz < model.radar.nyquist_hz:
             raise ValueError(f"grid_hz must be within (0, fs/2 = {model.radar.nyquist_hz:.0f} Hz), got {grid_hz!r}")
-    log = _SearchLog()
+        count = math.floor(model.radar.nyquist_hz / grid_hz)
+        if count > MAX_CANDIDATES:
+            raise ValueError(f"grid_hz {grid_hz:g} Hz gives {count} candidate frequencies below fs/2; the planner "
+                             f"searches at most {MAX_CANDIDATES} (its memory grows with their square): use a grid "
+                             f"of at least {min_grid_hz(model.radar):g} Hz")
+    report = _Progress(progress, progress_after_s)
+    log = _SearchLog(progress=report)
     got = _try_plan(n_anchors, model, radar, grid_hz, log)
     if got is not None:
         return got
@@ -829,7 +889,9 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
             f"{max_harmonic}{' aliasing' if if_lowpass_hz is None else ''}, {guard_bins:g}-bin guard) do not fit in "
             f"{p.samples_per_chirp} bins of {p.range_per_bin_m:.2f} m")
     grid_text = "the preferred grids" if grid_hz is None else f"a {grid_hz:g} Hz grid"
-    suggestions = _suggestions(n_anchors, radar, max_range_m, grid_hz, kw) if suggest else []
+    if suggest:
+        report("no plan; checking what would work instead")
+    suggestions = _suggestions(n_anchors, radar, max_range_m, grid_hz, kw, report) if suggest else []
     reason = f"no plan: {what} on {grid_text}"
     if log.truncated:
         reason += (f" (the search stopped at its limit of {SEARCH_BUDGET_NODES} nodes, so a plan may still exist; "
@@ -846,12 +908,15 @@ def _feasible(n_anchors, radar, max_range_m, grid_hz, kw, log: _SearchLog) -> bo
         model = _make_model(radar, max_range_m=max_range_m, **kw)
     except ValueError:
         return False
-    return _try_plan(n_anchors, model, radar, grid_hz, log, optimize=False) is not None
+    try:
+        return _try_plan(n_anchors, model, radar, grid_hz, log, optimize=False) is not None
+    except _TooManyCandidates:
+        return False
 
 
-def _suggestions(n_anchors, radar: ChirpConfig, max_range_m, grid_hz, kw) -> list[str]:
+def _suggestions(n_anchors, radar: ChirpConfig, max_range_m, grid_hz, kw, progress=None) -> list[str]:
     """Alternatives that do plan (each one verified), within a shared search budget."""
-    log = _SearchLog(nodes_left=SUGGESTION_BUDGET_NODES)
+    log = _SearchLog(nodes_left=SUGGESTION_BUDGET_NODES, progress=progress)
 
     def _feasible_(n, r, m, g, k):
         return _feasible(n, r, m, g, k, log)
@@ -1016,9 +1081,13 @@ def spectrum_chart(plan_: Plan, width: int | None = None) -> str:
 
 def plot_plan(plan_: Plan, path) -> None:
     """Write the spectrum allocation as a PNG (matplotlib, Agg backend): one row per channel plus clutter."""
-    import matplotlib
-    matplotlib.use("Agg", force=False)
+    plan_figure(plan_).savefig(path, format="png")
+
+
+def plan_figure(plan_: Plan):
+    """The spectrum allocation as a matplotlib Figure (no pyplot state): one row per channel plus clutter, legend."""
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
 
     p = plan_.params
     fs = p.fs_hz
@@ -1050,5 +1119,12 @@ def plot_plan(plan_: Plan, path) -> None:
                  f"{plan_.min_range_m:g}–{plan_.max_range_m:g} m, guard {plan_.guard_bins:g} bin, "
                  f"min clearance {plan_.margin_bins:.2f} bins", fontsize=9)
     ax.grid(axis="x", alpha=0.3)
+    legend = [Patch(color="tab:green", alpha=0.9, label="used sideband (must stay clean)"),
+              Patch(color="tab:olive", alpha=0.55, label="first-order sideband, not used"),
+              Patch(color="tab:orange", alpha=0.55, label="harmonic (label: order n), aliased mod fs"),
+              Patch(color="tab:gray", alpha=0.55, label="unmodulated copy (n = 0)"),
+              Patch(color="tab:red", alpha=0.5, label=f"DC and static clutter to {plan_.clutter_range_m:g} m")]
+    ax.legend(handles=legend, loc="upper center", bbox_to_anchor=(0.5, -0.28), ncol=3, fontsize=7, frameon=False)
+    fig.set_size_inches(11, 2.2 + 0.6 * (len(chans) + 1))
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    return fig

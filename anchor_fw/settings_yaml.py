@@ -50,13 +50,7 @@ def dump_document(settings: AnchorSettings, status: dict[str, str], identity: di
                   tool: str, now: _dt.datetime | None = None) -> dict:
     """The YAML document (as plain data) for an anchor read through GET, STATUS and ID."""
     now = now or _dt.datetime.now(_dt.timezone.utc)
-    chans_status = {}
-    for ch in CHANNELS:
-        n = ch.lower()
-        chans_status[ch] = {"running": _flag(status.get(f"{n}_running")),
-                            "achieved_hz": _number(status.get(f"{n}_achieved_hz")),
-                            "achieved_duty": _number(status.get(f"{n}_achieved_duty")),
-                            "exact": _flag(status.get(f"{n}_exact"))}
+    chans_status = status_channels(status)
     return {
         "anchor_protocol_version": _number(identity.get("proto", PROTO_VERSION), int),
         "source": {"port": port, "uid": identity.get("uid"),
@@ -67,6 +61,18 @@ def dump_document(settings: AnchorSettings, status: dict[str, str], identity: di
                    "saved": _flag(status.get("saved")), "active": _flag(status.get("active")),
                    "uptime_ms": _number(status.get("uptime_ms"), int), "channels": chans_status},
     }
+
+
+def status_channels(status: dict[str, str]) -> dict:
+    """{"H"|"V": {running, achieved_hz, achieved_duty, exact}} from a STATUS reply (typed; None if garbled)."""
+    out = {}
+    for ch in CHANNELS:
+        n = ch.lower()
+        out[ch] = {"running": _flag(status.get(f"{n}_running")),
+                   "achieved_hz": _number(status.get(f"{n}_achieved_hz")),
+                   "achieved_duty": _number(status.get(f"{n}_achieved_duty")),
+                   "exact": _flag(status.get(f"{n}_exact"))}
+    return out
 
 
 def settings_to_data(settings: AnchorSettings) -> dict:

@@ -51,7 +51,7 @@ def test_set_save_reboot_read_back_verify(emu, capsys, tmp_path):
 
     rc, out, err = run(capsys, "verify", emu.device, "--h", "40000", "--v", "66000")
     assert rc == 0 and "confirmed" in out, err
-    rc, _, err = run(capsys, "verify", emu.device, "--h", "40000", "--v", "67000", "--timeout-s", "0.3")
+    rc, _, err = run(capsys, "verify", emu.device, "--h", "40000", "--v", "67000", "--wait-s", "0.3")
     assert rc == 40 and err.count("\n") == 1 and "v_f_hz is 66000, want 67000" in err
 
     dump = tmp_path / "anchor.yaml"

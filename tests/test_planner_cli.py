@@ -59,7 +59,7 @@ def test_bandwidth_option_changes_the_slope(capsys):
 
 def test_refusal_json_and_stderr(capsys):
     code, out, err = run(["anchor", "plan", "--anchors", "3", "--max-range", "8", "--json"], capsys)
-    assert code == 3
+    assert code == 6                            # no plan (3 is the missing-port code)
     d = json.loads(out)
     assert set(d) == {"error"} and d["error"].startswith("no plan: 3 anchors at 0.3–8 m")
     assert "it would work with" in d["error"]
@@ -68,7 +68,7 @@ def test_refusal_json_and_stderr(capsys):
 
 def test_refusal_text(capsys):
     code, out, err = run(["anchor", "plan", "--anchors", "2"], capsys)
-    assert code == 3 and out == ""
+    assert code == 6 and out == ""
     assert_one_line_error(err)
     assert "128 samples per chirp" in err
 
@@ -134,7 +134,7 @@ def test_from_radar_reads_the_emulated_board(capsys):
 
 def test_from_radar_unreachable_port(tmp_path, capsys):
     code, out, err = run(["anchor", "plan", "--from-radar", str(tmp_path / "ttyNOPE"), "--json"], capsys)
-    assert code == 4
+    assert code == 3                            # the missing-port code of every command
     assert "error" in json.loads(out)
     assert_one_line_error(err)
     assert "cannot read the chirp configuration" in err

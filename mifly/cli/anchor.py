@@ -1,27 +1,34 @@
 """``mifly anchor``: find, read, provision and verify MiFly anchors, and serve the firmware emulator.
 
 PORT is a device path or pyserial URL, ``auto`` (the single anchor found by USB VID/PID; refuses to guess between
-several) or ``serial:<number>`` (the anchor with that USB serial number). Exit codes: 0 done, 2 bad input,
-3 no or ambiguous port / port unusable, 4 the anchor refused (ERR), 5 no or malformed reply, 6 the frequency planner
-rejects the frequencies (``--force`` overrides), 40 the anchor did not confirm the settings in time (verify).
+several) or ``sn:SERIAL`` (the anchor with that USB serial number). Exit codes (hw_docs/cli.md): 0 done, 2 bad
+input, 3 no or ambiguous port / port unusable, 4 the anchor refused (ERR), 5 no or malformed reply, 6 the frequency
+planner rejects the frequencies (``--force`` overrides) or finds no plan, 40 the anchor did not confirm in time.
+Durations: ``--timeout-s`` is the deadline of each reply, ``--wait-s`` how long a command keeps trying for its
+outcome (confirmation, reconnection). Every command that reports takes ``--json``.
 """
 from __future__ import annotations
 
+import functools
 import json
+import math
 import os
+import re
 import signal
 import sys
 import tempfile
 import threading
 from contextlib import contextmanager
+from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 
 import click
 
 from anchor_fw.client import (CHANNELS, AnchorClient, AnchorError, AnchorProtocolError, AnchorReplyError,
-                              AnchorSettings, AnchorTimeout, settings_with, validate_channel)
+                              AnchorSettings, AnchorTimeout, firmware_plan, settings_with, stored_duty, stored_f_hz,
+                              validate_channel)
 from anchor_fw.discovery import ANCHOR_PID, ANCHOR_VID, DiscoveryError, list_anchors, resolve_port
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_existing
 
 EXIT_BAD_INPUT = 2
 EXIT_PORT = 3
@@ -48,9 +55,60 @@ def _usb_id(text: str) -> int:
     return value
 
 
+class _Seconds(click.ParamType):
+    """A duration option: a finite number of seconds > 0 (negative, zero, NaN and infinity are refused)."""
+
+    name = "seconds"
+
+    def convert(self, value, param, ctx):
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"must be a number of seconds > 0, got {value!r}", param, ctx)
+        if not (math.isfinite(x) and x > 0):
+            self.fail(f"must be a finite number of seconds > 0, got {value!r}", param, ctx)
+        return x
+
+
+SECONDS = _Seconds()
+DEFAULT_TIMEOUT_S = 1.0
+
+
 class _Options:
     def __init__(self, timeout_s, retries, vid, pid):
         self.timeout_s, self.retries, self.vid, self.pid = timeout_s, retries, vid, pid
+
+
+def _set_timeout(ctx, param, value):
+    if value is not None:
+        ctx.find_object(_Options).timeout_s = value
+    return value
+
+
+def _reply_timeout(f):
+    """``--timeout-s`` on a command: the deadline of each reply (overrides the group's)."""
+    return click.option("--timeout-s", type=SECONDS, default=None, expose_value=False, callback=_set_timeout,
+                        help=f"Seconds to wait for each reply [{DEFAULT_TIMEOUT_S:g}].")(f)
+
+
+def _wait_option(default_s: float, help_text: str, *old_names: str):
+    """``--wait-s`` (how long to keep trying for the outcome), with older spellings accepted but hidden."""
+    def deco(f):
+        @functools.wraps(f)
+        def wrapper(*args, wait_s=None, old_wait_s=None, **kwargs):
+            if wait_s is None:
+                wait_s = default_s if old_wait_s is None else old_wait_s
+            return f(*args, wait_s=wait_s, **kwargs)
+        wrapper = click.option("--wait-s", "wait_s", type=SECONDS, default=None,
+                               help=f"{help_text} [{default_s:g}]")(wrapper)
+        if old_names:
+            wrapper = click.option(*old_names, "old_wait_s", type=SECONDS, default=None, hidden=True)(wrapper)
+        return wrapper
+    return deco
+
+
+def _json_flag(f):
+    return click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout.")(f)
 
 
 class _OneLineErrors(click.Group):
@@ -67,18 +125,21 @@ class _OneLineErrors(click.Group):
 
 
 @click.group("anchor", cls=_OneLineErrors)
-@click.option("--timeout", "timeout_s", type=float, default=1.0, show_default=True,
-              help="Seconds to wait for each reply.")
+@click.option("--timeout-s", "timeout_s", type=SECONDS, default=None,
+              help=f"Seconds to wait for each reply [{DEFAULT_TIMEOUT_S:g}] (also accepted after the command).")
+@click.option("--timeout", "old_timeout_s", type=SECONDS, default=None, hidden=True)
 @click.option("--retries", type=int, default=2, show_default=True, help="Resends after a timeout.")
 @click.option("--vid", default=f"{ANCHOR_VID:04x}", show_default=True, help="USB vendor id of anchors (hex).")
 @click.option("--pid", default=f"{ANCHOR_PID:04x}", show_default=True, help="USB product id of anchors (hex).")
 @click.pass_context
-def anchor(ctx, timeout_s, retries, vid, pid):
-    """Provision MiFly anchors (H/V modulation frequency, duty, enable) over USB serial."""
-    if not timeout_s > 0:
-        raise click.BadParameter("must be > 0", param_hint="--timeout")
+def anchor(ctx, timeout_s, old_timeout_s, retries, vid, pid):
+    """Provision MiFly anchors (H/V modulation frequency, duty, enable) over USB serial.
+
+    PORT is a device path or pyserial URL, `auto` (the only anchor plugged in) or `sn:SERIAL`.
+    """
     if retries < 0:
         raise click.BadParameter("must be >= 0", param_hint="--retries")
+    timeout_s = timeout_s or old_timeout_s or DEFAULT_TIMEOUT_S
     ctx.obj = _Options(timeout_s, retries, _usb_id(vid), _usb_id(pid))
 
 
@@ -114,6 +175,31 @@ def _echo_json(data) -> None:
     click.echo(json.dumps(data, indent=2, sort_keys=True))
 
 
+_FLAG_KEYS = {"active", "saved", "unsaved", "rebooting"}
+_TEXT_KEYS = {"uid", "fw", "board", "channels", "cmds", "set_fields", "source", "outputs", "modulating"}
+_INT_RE = re.compile(r"-?[0-9]+")
+_FLOAT_RE = re.compile(r"-?[0-9]+\.[0-9]+")
+
+
+def typed_fields(fields: dict[str, str]) -> dict:
+    """A reply's fields with typed values: flags as booleans, numbers as numbers, the rest as text."""
+    out = {}
+    for key, text in fields.items():
+        if key in _FLAG_KEYS or key.endswith(("_running", "_exact", "_enabled")):
+            out[key] = text == "1"
+        elif key not in _TEXT_KEYS and _INT_RE.fullmatch(text or ""):
+            out[key] = int(text)
+        elif key not in _TEXT_KEYS and _FLOAT_RE.fullmatch(text or ""):
+            out[key] = float(text)
+        else:
+            out[key] = text
+    return out
+
+
+def _modulating(text: str | None) -> list[str]:
+    return [] if not text or text == "none" else [ch.upper() for ch in text.split(",")]
+
+
 # --- list / info / get ----------------------------------------------------------------------------------------
 
 @anchor.command("list")
@@ -140,12 +226,17 @@ def _number(text) -> float:
         return float("nan")
 
 
-def _describe_channels(status: dict) -> list[str]:
+def _describe_channels(status: dict, want: AnchorSettings | None = None) -> list[str]:
     lines = []
     for ch in CHANNELS:
         n = ch.lower()
         if status.get(f"{n}_running") == "1":
             exact = "exact" if status.get(f"{n}_exact") == "1" else "NOT exact"
+            if exact != "exact" and want is not None and ch in want.channels:
+                req = stored_f_hz(want.channels[ch].f_hz)
+                err = _number(status.get(f"{n}_achieved_hz")) - req
+                exact = (f"NOT exact: {req:.3f} Hz requested, off by {err:+.3f} Hz at sysclk "
+                         f"{status.get('sysclk_hz')} Hz")
             lines.append(f"  {ch}: {status.get(f'{n}_achieved_hz')} Hz ({exact}), duty "
                          f"{status.get(f'{n}_achieved_duty')}")
         else:
@@ -155,7 +246,8 @@ def _describe_channels(status: dict) -> list[str]:
 
 @anchor.command("info")
 @click.argument("port")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON {id, status}.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON {id, status} (typed values).")
+@_reply_timeout
 @click.pass_obj
 def info(opts: _Options, port, as_json):
     """Identify the anchor on PORT and show what it outputs now."""
@@ -163,7 +255,7 @@ def info(opts: _Options, port, as_json):
         ident = c.identify()
         status = c.status()
     if as_json:
-        _echo_json({"id": ident, "status": status})
+        _echo_json({"id": typed_fields(ident), "status": typed_fields(status)})
         return
     click.echo(f"anchor {ident.get('anchor_id')} uid={ident.get('uid')} firmware {ident.get('fw')} "
                f"protocol {ident.get('proto')} on {c.port}")
@@ -186,6 +278,7 @@ def _settings_text(s: AnchorSettings) -> list[str]:
 @anchor.command("get")
 @click.argument("port")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+@_reply_timeout
 @click.pass_obj
 def get(opts: _Options, port, as_json):
     """Show the anchor's settings (and whether they are active and saved)."""
@@ -205,38 +298,83 @@ def get(opts: _Options, port, as_json):
 
 # --- writing ---------------------------------------------------------------------------------------------------
 
+def _stored(want: AnchorSettings, given: dict[str, tuple[str, float]]) -> tuple[AnchorSettings, list[str]]:
+    """``want`` with every value as the anchor will store it, and one note per value that the protocol rounds.
+
+    ``given`` maps "<ch>.f_hz"/"<ch>.duty" to (the option the user typed, its value).
+    """
+    notes = []
+    chans = {}
+    for ch, c in want.channels.items():
+        f, d = stored_f_hz(c.f_hz), stored_duty(c.duty)
+        for key, old, new, unit, decimals, step in (("f_hz", c.f_hz, f, " Hz", 3, "frequencies to 1 mHz"),
+                                                   ("duty", c.duty, d, "", 6, "duty to 1 ppm")):
+            if old != new and f"{ch}.{key}" in given:
+                option, value = given[f"{ch}.{key}"]
+                shown = f"{new:.{decimals}f}".rstrip("0").rstrip(".")
+                notes.append(f"{option} {value!r}{unit} is stored as {shown}{unit} (the anchor keeps {step})")
+        chans[ch] = replace(c, f_hz=f, duty=d)
+    return replace(want, channels=chans), list(dict.fromkeys(notes))
+
+
 def _planner_check(want: AnchorSettings, radar, max_range_m: float, force: bool) -> list[str]:
-    """Problems the frequency planner finds for want's H/V pair; CliError unless ``force``."""
+    """Problems the frequency planner finds for what the anchor will really output; CliError unless ``force``.
+
+    The planner judges the achieved frequencies and duty of the firmware's own PWM plan (a duty request of
+    0.5000001 is a 0.5 square wave; a 0.5 request on an odd PWM period is (n+1)/2n), not the typed values.
+    """
     from anchor_fw.planner import check_frequencies
 
-    h, v = want.channels["H"], want.channels["V"]
-    duty = h.duty if abs(h.duty - v.duty) < 1e-12 else max((h.duty, v.duty), key=lambda d: abs(d - 0.5))
-    problems = check_frequencies(h.f_hz, v.f_hz, radar, max_range_m=max_range_m, duty=duty)
+    try:
+        fw = firmware_plan(want)
+    except ValueError as exc:
+        raise CliError(f"the anchor cannot make these settings: {exc}", EXIT_BAD_INPUT) from None
+    h, v = fw["H"], fw["V"]
+    duty = max((h["achieved_duty"], v["achieved_duty"]), key=lambda d: abs(d - 0.5))
+    problems = check_frequencies(h["achieved_hz"], v["achieved_hz"], radar, max_range_m=max_range_m, duty=duty)
     if problems and not force:
         more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
-        raise CliError(f"the frequency planner rejects H {h.f_hz:g} Hz / V {v.f_hz:g} Hz: {problems[0]}{more};"
-                       " choose others (`mifly anchor plan` finds a clean pair) or pass --force", EXIT_PLANNER)
+        raise CliError(f"the frequency planner rejects H {h['achieved_hz']:g} Hz / V {v['achieved_hz']:g} Hz "
+                       f"(duty {duty:g}): {problems[0]}{more}; choose others (`mifly anchor plan` finds a clean "
+                       "pair) or pass --force", EXIT_PLANNER)
     return problems
 
 
-def _write_and_verify(c: AnchorClient, want: AnchorSettings, *, save: bool, verify_timeout_s: float) -> dict:
-    reply = c.set(want.to_fields(), apply=True)
+def _write_and_verify(c: AnchorClient, want: AnchorSettings, *, save: bool, wait_s: float):
+    c.set(want.to_fields(), apply=True)
     if save:
         c.save()
     c.enable_outputs()   # outputs start off after a boot without a saved configuration
-    result = c.verify(want, timeout_s=verify_timeout_s, require_saved=save)
-    if not result.confirmed:
-        raise CliError(f"{c.port}: the anchor did not confirm the settings within {verify_timeout_s:g} s: "
-                       + "; ".join(result.mismatches), EXIT_NOT_CONFIRMED)
-    return {"set": reply, "status": result.status}
+    return c.verify(want, timeout_s=wait_s, require_saved=save)
 
 
-def _report_written(c: AnchorClient, status: dict, saved: bool, warnings: list[str]) -> None:
+def _written_json(c: AnchorClient, want: AnchorSettings, result, saved: bool, warnings, notes) -> dict:
+    from anchor_fw.settings_yaml import settings_to_data, status_channels
+
+    st = result.status
+    return {"port": c.port, "confirmed": result.confirmed, "saved": saved, "settings": settings_to_data(want),
+            "outputs": st.get("outputs"), "sysclk_hz": typed_fields({"sysclk_hz": st.get("sysclk_hz", "")})[
+                "sysclk_hz"], "channels": status_channels(st), "mismatches": list(result.mismatches),
+            "warnings": list(warnings), "notes": list(notes)}
+
+
+def _finish_write(c: AnchorClient, want: AnchorSettings, result, *, saved: bool, wait_s: float, warnings, notes,
+                  as_json: bool) -> None:
+    for n in notes:
+        click.echo(f"note: {n}", err=True)
     for w in warnings:
         click.echo(f"warning (--force): {w}", err=True)
+    if as_json:
+        _echo_json(_written_json(c, want, result, saved, warnings, notes))
+    if not result.confirmed:
+        raise CliError(f"{c.port}: the anchor did not confirm the settings within {wait_s:g} s: "
+                       + "; ".join(result.mismatches), EXIT_NOT_CONFIRMED)
+    if as_json:
+        return
+    status = result.status
     click.echo(f"{c.port}: confirmed, {'saved to flash' if saved else 'active but NOT saved'}; outputs "
                f"{status.get('outputs')}, sysclk {status.get('sysclk_hz')} Hz")
-    for line in _describe_channels(status):
+    for line in _describe_channels(status, want):
         click.echo(line)
 
 
@@ -249,8 +387,9 @@ def _write_options(f):
         click.option("--ramp-time-s", type=float, default=None, help="Radar ramp time, s [300e-6]."),
         click.option("--force", is_flag=True, help="Write even if the frequency planner rejects the pair."),
         click.option("--no-save", is_flag=True, help="Apply now but do not save to flash."),
-        click.option("--verify-timeout", "verify_timeout_s", type=float, default=5.0, show_default=True,
-                     help="Seconds to wait for the anchor to confirm."),
+        _wait_option(5.0, "Seconds to wait for the anchor to confirm.", "--verify-timeout"),
+        _reply_timeout,
+        _json_flag,
     ]):
         f = opt(f)
     return f
@@ -261,6 +400,18 @@ def _radar(samples, bandwidth_hz, ramp_time_s):
         return None
     from mifly.cli.anchor_plan import radar_from_options
     return radar_from_options(samples=samples, bandwidth_hz=bandwidth_hz, ramp_time_s=ramp_time_s)
+
+
+def _write(opts, port, build, *, radar, max_range_m, force, no_save, wait_s, as_json, given=None):
+    """Connect, build the wanted settings from the current ones, check, write, save, verify and report."""
+    with _connect(opts, port) as c:
+        want = build(c.get_settings())
+        want.validate()
+        want, notes = _stored(want, given or {})
+        warnings = _planner_check(want, radar, max_range_m, force)
+        result = _write_and_verify(c, want, save=not no_save, wait_s=wait_s)
+        _finish_write(c, want, result, saved=not no_save, wait_s=wait_s, warnings=warnings, notes=notes,
+                      as_json=as_json)
 
 
 @anchor.command("set")
@@ -277,20 +428,25 @@ def _radar(samples, bandwidth_hz, ramp_time_s):
 @_write_options
 @click.pass_obj
 def set_cmd(opts: _Options, port, f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, anchor_id, sysclk_hz, max_range_m,
-            samples, bandwidth_hz, ramp_time_s, force, no_save, verify_timeout_s):
+            samples, bandwidth_hz, ramp_time_s, force, no_save, wait_s, as_json):
     """Set H/V frequencies (and duty, enable, id), save, and verify by reading back."""
     if all(x is None for x in (f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, anchor_id, sysclk_hz)):
         raise click.UsageError("nothing to set: give --h and/or --v (or --duty, --enable, --anchor-id)")
     if duty is not None and (h_duty is not None or v_duty is not None):
         raise click.UsageError("--duty sets both channels; do not combine it with --h-duty/--v-duty")
     changes: dict[str, dict] = {"H": {}, "V": {}}
-    for ch, f, d in (("H", f_h_hz, h_duty if h_duty is not None else duty),
-                     ("V", f_v_hz, v_duty if v_duty is not None else duty)):
+    given: dict[str, tuple[str, float]] = {}
+    for ch, f, d, d_opt in (("H", f_h_hz, h_duty if h_duty is not None else duty,
+                             "--h-duty" if h_duty is not None else "--duty"),
+                            ("V", f_v_hz, v_duty if v_duty is not None else duty,
+                             "--v-duty" if v_duty is not None else "--duty")):
         if f is not None:
             changes[ch]["f_hz"] = f
             changes[ch]["enabled"] = True
+            given[f"{ch}.f_hz"] = (f"--{ch.lower()}", f)
         if d is not None:
             changes[ch]["duty"] = d
+            given[f"{ch}.duty"] = (d_opt, d)
     if enable is not None:
         changes["H"]["enabled"] = enable in ("h", "both")
         changes["V"]["enabled"] = enable in ("v", "both")
@@ -306,74 +462,181 @@ def set_cmd(opts: _Options, port, f_h_hz, f_v_hz, duty, h_duty, v_duty, enable, 
     radar = _radar(samples, bandwidth_hz, ramp_time_s)
     for ch in CHANNELS:   # local validation before touching the wire
         validate_channel(ch, changes[ch].get("f_hz"), changes[ch].get("duty"))
-    with _connect(opts, port) as c:
-        current = c.get_settings()
-        want = settings_with(current, anchor_id=anchor_id, sysclk_hz=clock, channels=changes)
-        want.validate()
-        warnings = _planner_check(want, radar, max_range_m, force)
-        result = _write_and_verify(c, want, save=not no_save, verify_timeout_s=verify_timeout_s)
-        _report_written(c, result["status"], not no_save, warnings)
+    _write(opts, port, lambda current: settings_with(current, anchor_id=anchor_id, sysclk_hz=clock, channels=changes),
+           radar=radar, max_range_m=max_range_m, force=force, no_save=no_save, wait_s=wait_s, as_json=as_json,
+           given=given)
+
+
+def _load_plan(path: str, anchor_id: int | None):
+    """(anchor id, f_h_hz, f_v_hz, radar ChirpConfig or None) of one anchor of a `mifly anchor plan --json` file."""
+    try:
+        with open(path) as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise CliError(f"cannot read --plan {path}: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise CliError(f"--plan {path} is not JSON ({exc}); give the output of `mifly anchor plan --json`",
+                       EXIT_BAD_INPUT) from None
+    if isinstance(doc, dict) and "error" in doc and "anchors" not in doc:
+        raise CliError(f"--plan {path} holds the planner's refusal, not a plan: {doc['error']}", EXIT_BAD_INPUT)
+    anchors = doc.get("anchors") if isinstance(doc, dict) else None
+    if not isinstance(anchors, list) or not anchors:
+        raise CliError(f"--plan {path} has no anchors (expected {{\"anchors\": [{{\"id\", \"f_h_hz\", \"f_v_hz\"}}]}})",
+                       EXIT_BAD_INPUT)
+    entries = {}
+    for i, a in enumerate(anchors):
+        if not isinstance(a, dict):
+            raise CliError(f"--plan {path}: anchors[{i}] is not an object", EXIT_BAD_INPUT)
+        aid = a.get("id", i)
+        if isinstance(aid, bool) or not isinstance(aid, int):
+            raise CliError(f"--plan {path}: anchors[{i}].id must be an integer, got {aid!r}", EXIT_BAD_INPUT)
+        for key in ("f_h_hz", "f_v_hz"):
+            x = a.get(key)
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+                raise CliError(f"--plan {path}: anchors[{i}].{key} must be a number of Hz, got {x!r}",
+                               EXIT_BAD_INPUT)
+        entries[aid] = (float(a["f_h_hz"]), float(a["f_v_hz"]))
+    ids = ", ".join(str(k) for k in sorted(entries))
+    if anchor_id is None:
+        if len(entries) > 1:
+            raise CliError(f"the plan has {len(entries)} anchors ({ids}): choose one with --anchor-id",
+                           EXIT_BAD_INPUT)
+        anchor_id = next(iter(entries))
+    if anchor_id not in entries:
+        raise CliError(f"anchor {anchor_id} is not in the plan (its anchors: {ids})", EXIT_BAD_INPUT)
+    radar = None
+    r = doc.get("radar")
+    if isinstance(r, dict):
+        from mifly.cli.anchor_plan import radar_from_options
+        try:
+            radar = radar_from_options(samples=r.get("samples_per_chirp"), chirps=r.get("chirps_per_frame"),
+                                       f_lower_hz=r.get("f_lower_hz"), f_upper_hz=r.get("f_upper_hz"),
+                                       ramp_time_s=r.get("ramp_time_s"), sample_rate_hz=r.get("sample_rate_hz"),
+                                       chirp_overhead_s=(r["chirp_period_s"] - r["ramp_time_s"])
+                                       if "chirp_period_s" in r and "ramp_time_s" in r else None)
+        except (ValueError, TypeError) as exc:
+            raise CliError(f"--plan {path}: its radar is not valid ({exc})", EXIT_BAD_INPUT) from None
+    return anchor_id, entries[anchor_id][0], entries[anchor_id][1], radar
 
 
 @anchor.command("apply")
 @click.argument("port")
-@click.argument("file", type=click.File("r"))
+@click.argument("file", type=click.Path(dir_okay=False, allow_dash=True), required=False)
+@click.option("--plan", "plan_path", type=click.Path(dir_okay=False), default=None,
+              help="Write one anchor of a `mifly anchor plan --json` file (its H/V frequencies and its id).")
+@click.option("--anchor-id", type=int, default=None, help="Which anchor of --plan (needed when it has several).")
 @_write_options
 @click.pass_obj
-def apply_cmd(opts: _Options, port, file, max_range_m, samples, bandwidth_hz, ramp_time_s, force, no_save,
-              verify_timeout_s):
-    """Write the settings of a YAML FILE (from `dump`; '-' reads stdin), save, and verify."""
-    from anchor_fw.settings_yaml import loads
+def apply_cmd(opts: _Options, port, file, plan_path, anchor_id, max_range_m, samples, bandwidth_hz, ramp_time_s,
+              force, no_save, wait_s, as_json):
+    """Write a YAML FILE (from `dump`; '-' reads stdin) or one anchor of a --plan, save, and verify.
 
-    partial = loads(file.read())
+    With --plan the planner re-checks the pair against the plan's radar (radar options override it).
+    """
+    if (file is None) == (plan_path is None):
+        raise click.UsageError("give either FILE (YAML from `dump`) or --plan PLAN.json, one of them")
+    if anchor_id is not None and plan_path is None:
+        raise click.UsageError("--anchor-id selects an anchor of --plan; a YAML FILE carries its own anchor_id")
     radar = _radar(samples, bandwidth_hz, ramp_time_s)
-    with _connect(opts, port) as c:
-        current = c.get_settings()
-        want = settings_with(current, anchor_id=partial.anchor_id, sysclk_hz=partial.sysclk_hz,
-                             channels={ch: {"f_hz": s.f_hz, "duty": s.duty, "enabled": s.enabled}
-                                       for ch, s in partial.channels.items()})
-        warnings = _planner_check(want, radar, max_range_m, force)
-        result = _write_and_verify(c, want, save=not no_save, verify_timeout_s=verify_timeout_s)
-        _report_written(c, result["status"], not no_save, warnings)
+    if plan_path is not None:
+        aid, f_h, f_v, plan_radar = _load_plan(plan_path, anchor_id)
+        radar = radar if radar is not None else plan_radar
+
+        def build(current):
+            return settings_with(current, anchor_id=aid, channels={"H": {"f_hz": f_h, "enabled": True},
+                                                                  "V": {"f_hz": f_v, "enabled": True}})
+    else:
+        from anchor_fw.settings_yaml import loads
+
+        partial = loads(_read_text(file))
+
+        def build(current):
+            return settings_with(current, anchor_id=partial.anchor_id, sysclk_hz=partial.sysclk_hz,
+                                 channels={ch: {"f_hz": s.f_hz, "duty": s.duty, "enabled": s.enabled}
+                                           for ch, s in partial.channels.items()})
+    _write(opts, port, build, radar=radar, max_range_m=max_range_m, force=force, no_save=no_save, wait_s=wait_s,
+           as_json=as_json)
+
+
+def _read_text(path: str) -> str:
+    if path == "-":
+        return sys.stdin.read()
+    try:
+        with open(path) as fh:
+            return fh.read()
+    except OSError as exc:
+        raise CliError(f"cannot read {path}: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
+
+
+def write_file_atomic(path: str, text: str, option: str) -> None:
+    """Write text to path through a temporary file in the same directory: a failed write leaves no half file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = None, None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".mifly-", dir=folder)
+        with os.fdopen(fd, "w") as fh:
+            fd = None
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as exc:
+        raise CliError(f"cannot write {option} {path}: {exc.strerror or exc}", EXIT_BAD_INPUT if exc.errno in (
+            2, 13, 20, 21, 30) else 1) from None
+    finally:
+        if fd is not None:
+            os.close(fd)
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 @anchor.command("dump")
 @click.argument("port")
-@click.option("-o", "--output", type=click.File("w"), default="-", show_default=True,
-              help="YAML file to write ('-' is stdout).")
+@click.option("-o", "--output", default="-", show_default=True, help="YAML file to write ('-' is stdout).")
+@click.option("--overwrite", is_flag=True, help="Replace --output if it exists.")
+@_reply_timeout
 @click.pass_obj
-def dump(opts: _Options, port, output):
+def dump(opts: _Options, port, output, overwrite):
     """Write the anchor's settings and status (with provenance) as YAML."""
     from anchor_fw.settings_yaml import dump_document, dumps
 
+    refuse_existing(output, overwrite, "--output")
     with _connect(opts, port) as c:
         ident = c.identify()
         settings = c.get_settings()
         status = c.status()
-    output.write(dumps(dump_document(settings, status, ident, port=c.port, tool=_tool_name())))
+    text = dumps(dump_document(settings, status, ident, port=c.port, tool=_tool_name()))
+    if output == "-":
+        click.echo(text, nl=False)
+    else:
+        write_file_atomic(output, text, "--output")
 
 
 @anchor.command("verify")
 @click.argument("port")
-@click.argument("file", type=click.File("r"), required=False)
+@click.argument("file", type=click.Path(dir_okay=False, allow_dash=True), required=False)
 @click.option("--h", "f_h_hz", type=float, default=None, help="Expected H frequency, Hz.")
 @click.option("--v", "f_v_hz", type=float, default=None, help="Expected V frequency, Hz.")
 @click.option("--duty", type=float, default=None, help="Expected duty of both channels.")
-@click.option("--timeout-s", "verify_timeout_s", type=float, default=10.0, show_default=True,
-              help="Seconds to keep reading back before giving up (exit 40).")
+@_wait_option(10.0, "Seconds to keep reading back before giving up (exit 40).")
 @click.option("--allow-unsaved", is_flag=True, help="Do not require the settings to be saved in flash.")
+@_reply_timeout
+@_json_flag
 @click.pass_obj
-def verify(opts: _Options, port, file, f_h_hz, f_v_hz, duty, verify_timeout_s, allow_unsaved):
+def verify(opts: _Options, port, file, f_h_hz, f_v_hz, duty, wait_s, allow_unsaved, as_json):
     """Read back until the anchor confirms the expected settings (FILE or --h/--v, else its own saved ones).
 
     Confirmed means: settings equal, active and saved, and every enabled channel's PWM really outputs the
-    frequency the firmware's plan gives. Exit 40 if not confirmed within --timeout-s.
+    frequency the firmware's plan gives. Exit 40 if not confirmed within --wait-s.
     """
-    from anchor_fw.settings_yaml import loads
+    from anchor_fw.settings_yaml import loads, status_channels
 
     if file is not None and any(x is not None for x in (f_h_hz, f_v_hz, duty)):
         raise click.UsageError("give either FILE or --h/--v/--duty, not both")
-    partial = loads(file.read()) if file is not None else None
+    partial = loads(_read_text(file)) if file is not None else None
     with _connect(opts, port) as c:
         current = c.get_settings()
         if partial is not None:
@@ -389,36 +652,51 @@ def verify(opts: _Options, port, file, f_h_hz, f_v_hz, duty, verify_timeout_s, a
                     changes[ch]["duty"] = duty
             want = settings_with(current, channels=changes)
         want.validate()
-        result = c.verify(want, timeout_s=verify_timeout_s, require_saved=not allow_unsaved)
+        result = c.verify(want, timeout_s=wait_s, require_saved=not allow_unsaved)
+    if as_json:
+        _echo_json({"port": c.port, "confirmed": result.confirmed, "attempts": result.attempts,
+                    "mismatches": list(result.mismatches), "channels": status_channels(result.status)})
     if not result.confirmed:
-        raise CliError(f"{c.port}: not confirmed after {result.attempts} read-backs in {verify_timeout_s:g} s: "
+        raise CliError(f"{c.port}: not confirmed after {result.attempts} read-backs in {wait_s:g} s: "
                        + "; ".join(result.mismatches), EXIT_NOT_CONFIRMED)
+    if as_json:
+        return
     click.echo(f"{c.port}: confirmed ({result.attempts} read-back{'s' if result.attempts != 1 else ''})")
-    for line in _describe_channels(result.status):
+    for line in _describe_channels(result.status, want):
         click.echo(line)
 
 
 @anchor.command("outputs")
 @click.argument("port")
 @click.argument("state", type=click.Choice(["on", "off"]))
+@_reply_timeout
+@_json_flag
 @click.pass_obj
-def outputs(opts: _Options, port, state):
+def outputs(opts: _Options, port, state, as_json):
     """Switch the modulation outputs on or off now (not saved; at boot they follow the saved configuration)."""
     with _connect(opts, port) as c:
         reply = c.enable_outputs() if state == "on" else c.disable_outputs()
+    if as_json:
+        _echo_json({"port": c.port, "outputs": reply.get("outputs"), "modulating": _modulating(reply.get("modulating"))})
+        return
     click.echo(f"outputs {reply.get('outputs')}, modulating {reply.get('modulating')}")
 
 
 @anchor.command("reboot")
 @click.argument("port")
-@click.option("--reconnect-timeout", "reconnect_timeout_s", type=float, default=10.0, show_default=True,
-              help="Seconds to wait for the anchor to come back.")
+@_wait_option(10.0, "Seconds to wait for the anchor to come back.", "--reconnect-timeout")
+@_reply_timeout
+@_json_flag
 @click.pass_obj
-def reboot(opts: _Options, port, reconnect_timeout_s):
+def reboot(opts: _Options, port, wait_s, as_json):
     """Reboot the anchor and wait until it answers again."""
     with _connect(opts, port) as c:
-        ident = c.reboot(wait=True, reconnect_timeout_s=reconnect_timeout_s)
+        ident = c.reboot(wait=True, reconnect_timeout_s=wait_s)
         status = c.status()
+    if as_json:
+        _echo_json({"port": c.port, "id": typed_fields(ident), "source": status.get("source"),
+                    "outputs": status.get("outputs")})
+        return
     click.echo(f"anchor {ident.get('anchor_id')} back, config source {status.get('source')}, outputs "
                f"{status.get('outputs')}")
 
@@ -452,28 +730,57 @@ def _write_atomic(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _check_writable_dir(path: str, option: str) -> None:
+    """CliError (exit 2) unless path is, or can be made, a directory this process can create files in."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".mifly-probe-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise CliError(f"{option} {path} is not a usable directory: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
+
+
 @anchor.command("emulate")
 @click.option("--flash-dir", type=click.Path(file_okay=False), default=None,
               help="Directory of the emulated flash (kept between runs) [a temporary one].")
 @click.option("--modulation-file", type=click.Path(dir_okay=False), default=None,
               help="Keep this JSON file updated with what the emulated switches do (for a radar simulator).")
+@click.option("--overwrite", is_flag=True, help="Replace --modulation-file if it exists.")
 @click.option("--clock-error-ppm", type=float, default=0.0, show_default=True,
               help="Crystal error of the emulated board, reported with the modulation.")
-def emulate(flash_dir, modulation_file, clock_error_ppm):
-    """Serve the anchor firmware on a pseudo-terminal; prints its path first, runs until SIGINT/SIGTERM."""
+def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
+    """Serve the anchor firmware on a pseudo-terminal; prints its path first, runs until SIGINT/SIGTERM.
+
+    Unusable --flash-dir or --modulation-file paths are refused (exit 2) before anything is served.
+    """
     from anchor_fw.emulator import AnchorEmulator
 
+    if flash_dir is not None:
+        _check_writable_dir(flash_dir, "--flash-dir")
+    if modulation_file:
+        refuse_existing(modulation_file, overwrite, "--modulation-file")
+        folder = os.path.dirname(os.path.abspath(modulation_file))
+        try:   # the file is written through a sibling temporary file: both must be creatable now
+            _write_atomic(modulation_file, json.dumps({"H": None, "V": None, "starting": True}))
+        except OSError as exc:
+            raise CliError(f"--modulation-file {modulation_file} cannot be written: {exc.strerror or exc}"
+                           f"{'' if os.path.isdir(folder) else ' (no such directory)'}", EXIT_BAD_INPUT) from None
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     tmp = tempfile.TemporaryDirectory(prefix="mifly-anchor-flash-") if flash_dir is None else None
-    published = {"text": None}
+    published = {"text": None, "error": None}
     emu = None
 
     def publish():
-        if modulation_file and emu is not None:
+        if modulation_file and emu is not None and published["error"] is None:
             text = emu.modulation_json()
             if text != published["text"]:
-                _write_atomic(modulation_file, text)
+                try:
+                    _write_atomic(modulation_file, text)
+                except OSError as exc:      # reported by the main loop; the firmware thread keeps serving
+                    published["error"] = exc.strerror or str(exc)
+                    return
                 published["text"] = text
 
     emu = AnchorEmulator(flash_dir or tmp.name, clock_error_ppm=clock_error_ppm, on_output=publish)
@@ -485,6 +792,9 @@ def emulate(flash_dir, modulation_file, clock_error_ppm):
         while not stop.wait(0.5):
             if emu.crash is not None:
                 raise CliError("the emulated firmware crashed (traceback above)", 1)
+            if published["error"] is not None:
+                raise CliError(f"--modulation-file {modulation_file} can no longer be written: "
+                               f"{published['error']}", 1)
     finally:
         emu.stop()
         for sig, handler in previous.items():

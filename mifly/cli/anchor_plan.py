@@ -2,7 +2,9 @@
 
 Prints the plan and a text chart of the complex IF band (``--plot`` adds a PNG); ``--json`` prints only
 ``{"anchors": [{"id", "f_h_hz", "f_v_hz"}], "radar": {...}, "guard_bins": g}`` or ``{"error": "..."}``.
-Exit codes: 0 plan found, 2 bad input, 3 no plan exists (the message says what would work), 4 radar unreadable.
+Exit codes (those of ``mifly anchor``, hw_docs/cli.md): 0 plan found, 2 bad input (a grid too fine to search
+included), 3 the --from-radar port is missing or unusable, 5 the radar there gave no or a malformed reply,
+6 no plan exists (the message says what would work). A long search reports its progress on stderr.
 """
 from __future__ import annotations
 
@@ -10,13 +12,17 @@ import json
 
 import click
 
+from anchor_fw import planner
 from anchor_fw.planner import SIDEBAND_MODES, PlanError, plan as make_plan, plot_plan, spectrum_chart
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_existing
 from radar_hal.config import ALLOWED_SAMPLES, ChirpConfig
 
 EXIT_BAD_INPUT = 2
-EXIT_NO_PLAN = 3
-EXIT_RADAR = 4
+EXIT_PORT = 3
+EXIT_NO_REPLY = 5
+EXIT_NO_PLAN = 6
+#: `mifly radar` exit code → the anchor group's (3: the port, 5: what came, or did not come, back from it).
+_RADAR_CODES = {3: EXIT_PORT, 4: EXIT_PORT}
 
 _RADAR_OPTIONS = ("samples", "chirps", "bandwidth_hz", "f_lower_hz", "f_upper_hz", "ramp_time_s", "sample_rate_hz",
                   "chirp_overhead_s")
@@ -54,18 +60,21 @@ def radar_from_options(samples=None, chirps=None, bandwidth_hz=None, f_lower_hz=
 
 def radar_from_device(port: str) -> ChirpConfig:
     """Read the chirp configuration from a Position2Go (real or emulated) at ``port``."""
+    from mifly.cli.radar import device_errors
+    from radar_hal.driver import Position2Go
+
     try:
-        from radar_hal.driver import Position2Go
-    except ImportError as exc:
-        raise CliError(f"cannot read the radar at {port}: the radar driver is unavailable ({exc})", EXIT_RADAR)
-    try:
-        with Position2Go(port) as dev:
-            cfg = dev.chirp_config()
-    except Exception as exc:  # any device/link failure becomes one line for the user
+        with device_errors(port):
+            with Position2Go(port) as dev:
+                cfg = dev.chirp_config()
+    except CliError as exc:    # the radar commands' diagnosis, with this group's codes
+        raise CliError(f"cannot read the chirp configuration: {exc}; or give the radar options instead",
+                       _RADAR_CODES.get(exc.exit_code, EXIT_NO_REPLY)) from None
+    except Exception as exc:  # any other device/link failure becomes one line for the user
         raise CliError(f"cannot read the chirp configuration from {port}: {CliError.describe(exc)}; "
-                       f"check the port or give the radar options instead", EXIT_RADAR) from None
+                       f"check the port or give the radar options instead", EXIT_NO_REPLY) from None
     if not isinstance(cfg, ChirpConfig):
-        raise CliError(f"the radar at {port} returned no chirp configuration", EXIT_RADAR)
+        raise CliError(f"the radar at {port} returned no chirp configuration", EXIT_NO_REPLY)
     return cfg
 
 
@@ -116,16 +125,22 @@ def _plan_text(p) -> str:
 @click.option("--from-radar", "port", default=None, metavar="PORT",
               help="Read the radar configuration from a Position2Go at PORT instead.")
 @click.option("--json", "as_json", is_flag=True, help="Print only JSON.")
-@click.option("--plot", "plot_path", type=click.Path(dir_okay=False, writable=True), default=None,
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the spectrum allocation as a PNG.")
+@click.option("--overwrite", is_flag=True, help="Replace the --plot file if it exists.")
 def plan(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty, sidebands,
          if_lowpass_hz, antialias, iq_sign, samples, chirps, bandwidth_hz, f_lower_hz, f_upper_hz, ramp_time_s,
-         sample_rate_hz, chirp_overhead_s, port, as_json, plot_path):
-    """Assign (f_H, f_V) per anchor so every used sideband stays clear of the rest, DC/clutter and Nyquist."""
+         sample_rate_hz, chirp_overhead_s, port, as_json, plot_path, overwrite):
+    """Assign (f_H, f_V) per anchor so every used sideband stays clear of the rest, DC/clutter and Nyquist.
+
+    `mifly anchor apply PORT --plan FILE [--anchor-id N]` writes one anchor of the --json output.
+    """
     radar_opts = dict(samples=None if samples is None else int(samples), chirps=chirps, bandwidth_hz=bandwidth_hz,
                       f_lower_hz=f_lower_hz, f_upper_hz=f_upper_hz, ramp_time_s=ramp_time_s,
                       sample_rate_hz=sample_rate_hz, chirp_overhead_s=chirp_overhead_s)
     try:
+        if plot_path:
+            refuse_existing(plot_path, overwrite, "--plot")
         p = _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty,
                  sidebands, if_lowpass_hz, antialias, int(iq_sign), radar_opts, port)
         if plot_path:
@@ -173,4 +188,9 @@ def _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_h
         if_lowpass_hz = radar.fs_hz / 2
     return make_plan(n_anchors, max_range_m, min_range_m=min_range_m, clutter_range_m=clutter_range_m, radar=radar,
                      guard_bins=guard_bins, max_harmonic=max_harmonic, grid_hz=grid_hz, duty=duty,
-                     sidebands=sidebands, if_lowpass_hz=if_lowpass_hz, iq_sign=iq_sign)
+                     sidebands=sidebands, if_lowpass_hz=if_lowpass_hz, iq_sign=iq_sign,
+                     progress=_progress, progress_after_s=planner.PROGRESS_AFTER_S)
+
+
+def _progress(message: str) -> None:
+    click.echo(f"planning: {message}", err=True)

@@ -40,6 +40,14 @@ def shorten(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     return _cut(text, limit - 20)
 
 
+def refuse_existing(path: str, overwrite: bool, option: str) -> None:
+    """The one rule for files a command writes: an existing file is replaced only with ``--overwrite`` (exit 2)."""
+    import os
+
+    if path != "-" and os.path.lexists(path) and not overwrite:
+        raise CliError(f"{option} {path} exists: choose another file or pass --overwrite", 2)
+
+
 def exit_code_for(exc: BaseException) -> int:
     if isinstance(exc, CliError):
         return exc.exit_code
