@@ -3,6 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-python3}"
-[ -x .venv/bin/python ] || "$PY" -m venv .venv
+source scripts/venv.sh
+ensure_venv
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e .
 exec .venv/bin/mifly demo "$@"

@@ -4,7 +4,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-python3}"
-[ -x .venv/bin/python ] || "$PY" -m venv .venv
+source scripts/venv.sh
+ensure_venv
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
 # MicroPython's WebAssembly port (npm) lets tests run the anchor firmware under real MicroPython. Best effort: where
 # node/npm or the registry are missing, that one test module skips and says why.
