@@ -1,0 +1,59 @@
+"""hw_docs/cli.md §5 is the documented answer to hostile input: run every row of its anchor table."""
+import json
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from anchor_fw.emulator import AnchorEmulator
+from mifly.cli.main import main
+
+DOC = Path(__file__).resolve().parents[1] / "hw_docs" / "cli.md"
+ROW = re.compile(r"^\| `(?P<cmd>[^`]+)` \| (?P<input>[^|]+) \| (?P<code>\d+) \| `` (?P<err>.*?) ?`` \|$")
+
+
+def _rows(section: str):
+    text = DOC.read_text()
+    body = text.split(f"<!-- hostile-table: {section} -->")[1].split(f"<!-- end hostile-table: {section} -->")[0]
+    rows = [ROW.match(line) for line in body.splitlines() if line.startswith("| `")]
+    assert rows and all(rows), "malformed row in hw_docs/cli.md"
+    return [(m["cmd"], int(m["code"]), m["err"]) for m in rows]
+
+
+ROWS = _rows("anchor")
+
+
+@pytest.fixture(scope="module")
+def places(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hostile")
+    emu = AnchorEmulator(tmp / "flash")
+    emu.start()
+    assert emu.wait_booted(1, timeout_s=10)
+    (tmp / "existing").write_text("keep")
+    (tmp / "plan2.json").write_text(json.dumps({"anchors": [{"id": 0, "f_h_hz": 40000.0, "f_v_hz": 146666.7},
+                                                            {"id": 1, "f_h_hz": 66666.7, "f_v_hz": 173333.3}]}))
+    (tmp / "refusal.json").write_text(json.dumps({"error": "no plan: 2 anchors at 0.3–5 m ..."}))
+    yield {"APORT": emu.device, "NOFILE": str(tmp / "nope"), "EXISTING": str(tmp / "existing"),
+           "HUGE": "x" * 100_000, "PLAN2": str(tmp / "plan2.json"), "REFUSAL": str(tmp / "refusal.json")}
+    emu.stop()
+
+
+@pytest.mark.parametrize("cmd, code, err", ROWS, ids=[r[0][:60] for r in ROWS])
+def test_documented_row(places, capsys, cmd, code, err):
+    argv = [places.get(a, a) for a in shlex.split(cmd)]
+    assert argv[0] == "mifly"
+    with pytest.raises(SystemExit) as exc:
+        main(argv[1:])
+    _, got = capsys.readouterr()
+    first = got.strip().splitlines()[0] if got.strip() else ""
+    for name, value in places.items():
+        if name != "HUGE":
+            first = first.replace(value, name)
+    assert exc.value.code == code, got
+    if err.endswith("…"):
+        assert first.startswith(err[:-1]), first
+    else:
+        assert first == err
+    if code != 0:
+        assert got.count("\n") == 1 and "Traceback" not in got
