@@ -249,3 +249,16 @@ def test_plan_calls_exact_only_what_the_firmware_calls_exact(emu, capsys):
         assert not (a.exact and not fw_exact), (f, a)
     from anchor_fw.planner import _anchor_pwm
     assert not _anchor_pwm(40000.0, 220000 / 3, 0.5).exact      # 73.333 kHz: the firmware never calls it exact
+
+
+def test_dump_on_a_full_disk_leaves_no_file(emu, capsys, tmp_path, monkeypatch):
+    import errno
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    path = tmp_path / "a.yaml"
+    rc, out, err = run(capsys, "dump", emu.device, "-o", str(path))
+    assert rc == 1 and "No space left" in one_line(err)
+    assert not path.exists() and os.listdir(tmp_path) == ["flash"]      # no empty file, no temporary left
