@@ -1,10 +1,14 @@
 """Firmware and emulator fidelity: the config record is checked like SET, written canonically, replies carry no host
 paths, and bytes sent after REBOOT are lost as on a real reset."""
+import functools
+import json
 import os
 import select
+import tempfile
 import zlib
 
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from anchor_fw.emulator import AnchorEmulator, load_firmware
 from anchor_fw.fake_machine import FakeFlash, FakeMachine, FakeTime
@@ -132,3 +136,61 @@ def test_bytes_sent_after_reboot_are_dropped_like_a_real_reset(tmp_path):
             os.close(fd)
     assert b"req=2" not in text and b"req=3" not in text, text
     assert b"READY" in text
+
+
+ACCEPTED: list = []
+
+
+@functools.lru_cache(maxsize=1)
+def _store_module():
+    # the pure functions only (parse_body, canonical_body): one load serves every example
+    return _firmware(FakeFlash(tempfile.mkdtemp(prefix="mifly-store-")))["config_store"]
+
+
+_KEYS = st.sampled_from(["h", "v", "anchor_id", "f_mhz", "a_b"])
+_OBJECTS = st.dictionaries(_KEYS, st.recursive(st.integers(-10**6, 10**12),
+                                               lambda kids: st.dictionaries(_KEYS, kids, max_size=3), max_leaves=6),
+                           max_size=4)
+
+
+@st.composite
+def _near_json(draw):
+    """A JSON object (random spacing), then maybe one character deleted or inserted."""
+    sep = draw(st.sampled_from([(",", ":"), (", ", ": "), (" , ", " : ")]))
+    text = json.dumps(draw(_OBJECTS), separators=sep)
+    op = draw(st.sampled_from(["keep", "keep", "delete", "insert"]))
+    i = draw(st.integers(0, len(text)))
+    if op == "delete" and i < len(text):
+        text = text[:i] + text[i + 1:]
+    elif op == "insert":
+        text = text[:i] + draw(st.sampled_from(list('{}":,0 -x'))) + text[i:]
+    return text
+
+
+@settings(max_examples=300, deadline=None)
+@given(text=st.one_of(st.text(alphabet='{}":, 0123456789-abhv_', max_size=60), _near_json()))
+def test_strict_parser_accepts_only_what_json_reads_the_same_way(text):
+    mod = _store_module()
+    try:
+        got = mod.parse_body(text)
+    except ValueError:
+        return
+    ACCEPTED.append(text)
+    assert got == json.loads(text)           # never a reading plain JSON would disagree with
+    assert isinstance(got, dict)
+
+
+@settings(max_examples=100, deadline=None)
+@given(anchor_id=st.integers(0, 255), f=st.integers(100_000, 1_000_000_000), duty=st.integers(50_000, 950_000),
+       enabled=st.integers(0, 1), clock=st.sampled_from([0, 48_000_000, 120_000_000, 125_000_000, 133_000_000]))
+def test_canonical_body_round_trips(anchor_id, f, duty, enabled, clock):
+    mod = _store_module()
+    cfg = {"anchor_id": anchor_id, "sysclk_hz": clock, "h": {"f_mhz": f, "duty_ppm": duty, "enabled": enabled},
+           "v": {"f_mhz": f, "duty_ppm": duty, "enabled": 1 - enabled}}
+    body = mod.canonical_body(cfg)
+    assert mod.parse_body(body) == cfg and json.loads(body) == cfg
+
+
+def test_the_parser_property_saw_accepted_bodies():
+    # runs after the property (file order): it must have exercised acceptance, not only refusals
+    assert any(t.strip() not in ("{}",) for t in ACCEPTED), ACCEPTED[:5]
