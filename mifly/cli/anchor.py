@@ -9,6 +9,7 @@ outcome (confirmation, reconnection). Every command that reports takes ``--json`
 """
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import math
@@ -351,11 +352,10 @@ def _write_and_verify(c: AnchorClient, want: AnchorSettings, *, save: bool, wait
 def _written_json(c: AnchorClient, want: AnchorSettings, result, saved: bool, warnings, notes) -> dict:
     from anchor_fw.settings_yaml import settings_to_data, status_channels
 
-    st = result.status
+    st = typed_fields(result.status)
     return {"port": c.port, "confirmed": result.confirmed, "saved": saved, "settings": settings_to_data(want),
-            "outputs": st.get("outputs"), "sysclk_hz": typed_fields({"sysclk_hz": st.get("sysclk_hz", "")})[
-                "sysclk_hz"], "channels": status_channels(st), "mismatches": list(result.mismatches),
-            "warnings": list(warnings), "notes": list(notes)}
+            "outputs": st.get("outputs"), "sysclk_hz": st.get("sysclk_hz"), "channels": status_channels(result.status),
+            "mismatches": list(result.mismatches), "warnings": list(warnings), "notes": list(notes)}
 
 
 def _finish_write(c: AnchorClient, want: AnchorSettings, result, *, saved: bool, wait_s: float, warnings, notes,
@@ -574,8 +574,11 @@ def write_file_atomic(path: str, text: str, option: str) -> None:
     """Write text to path through a temporary file in the same directory: a failed write leaves no half file."""
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = None, None
+    umask = os.umask(0)
+    os.umask(umask)
     try:
         fd, tmp = tempfile.mkstemp(prefix=".mifly-", dir=folder)
+        os.fchmod(fd, 0o666 & ~umask)          # the permissions a plain open() would have given
         with os.fdopen(fd, "w") as fh:
             fd = None
             fh.write(text)
@@ -584,8 +587,9 @@ def write_file_atomic(path: str, text: str, option: str) -> None:
         os.replace(tmp, path)
         tmp = None
     except OSError as exc:
-        raise CliError(f"cannot write {option} {path}: {exc.strerror or exc}", EXIT_BAD_INPUT if exc.errno in (
-            2, 13, 20, 21, 30) else 1) from None
+        bad_path = exc.errno in (errno.ENOENT, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR, errno.EROFS)
+        raise CliError(f"cannot write {option} {path}: {exc.strerror or exc}",
+                       EXIT_BAD_INPUT if bad_path else 1) from None
     finally:
         if fd is not None:
             os.close(fd)
@@ -760,14 +764,6 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
         _check_writable_dir(flash_dir, "--flash-dir")
     if modulation_file:
         refuse_existing(modulation_file, overwrite, "--modulation-file")
-        folder = os.path.dirname(os.path.abspath(modulation_file))
-        try:   # the file is written through a sibling temporary file: both must be creatable now
-            _write_atomic(modulation_file, json.dumps({"H": None, "V": None, "starting": True}))
-        except OSError as exc:
-            raise CliError(f"--modulation-file {modulation_file} cannot be written: {exc.strerror or exc}"
-                           f"{'' if os.path.isdir(folder) else ' (no such directory)'}", EXIT_BAD_INPUT) from None
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     tmp = tempfile.TemporaryDirectory(prefix="mifly-anchor-flash-") if flash_dir is None else None
     published = {"text": None, "error": None}
     emu = None
@@ -784,6 +780,16 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
                 published["text"] = text
 
     emu = AnchorEmulator(flash_dir or tmp.name, clock_error_ppm=clock_error_ppm, on_output=publish)
+    if modulation_file:
+        try:   # written now (switches still idle), through a sibling temporary file: both must be creatable
+            _write_atomic(modulation_file, emu.modulation_json())
+        except OSError as exc:
+            if tmp is not None:
+                tmp.cleanup()
+            raise CliError(f"--modulation-file {modulation_file} cannot be written: {exc.strerror or exc}",
+                           EXIT_BAD_INPUT) from None
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         device = emu.start()
         click.echo(device)
