@@ -62,3 +62,14 @@ def test_plot_has_a_legend():
     labels = [t.get_text() for t in legend.get_texts()]
     assert any("used" in s for s in labels) and any("clutter" in s for s in labels) \
         and any("harmonic" in s for s in labels)
+
+
+def test_harmonics_below_the_floor_do_not_reject_a_pair():
+    from anchor_fw.planner import check_frequencies, harmonic_level
+
+    # the firmware's 0.5 on an odd PWM period: even harmonics at -61 dB, below any IF noise floor
+    assert harmonic_level(2, 0.500276) < planner.HARMONIC_FLOOR
+    assert check_frequencies(40000, 66000, duty=0.500276) == []
+    # a duty really off 50 % still brings in even harmonics that count
+    assert harmonic_level(2, 0.45) > planner.HARMONIC_FLOOR
+    assert check_frequencies(40000, 66000, duty=0.45) != []
