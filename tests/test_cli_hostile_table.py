@@ -1,4 +1,4 @@
-"""hw_docs/cli.md §5 is the documented answer to hostile input: run every row of its anchor table."""
+"""hw_docs/cli.md §5 is the documented answer to hostile input: run every row of its anchor and radar tables."""
 import json
 import re
 import shlex
@@ -22,6 +22,7 @@ def _rows(section: str):
 
 
 ROWS = _rows("anchor")
+RADAR_ROWS = _rows("radar")
 
 
 @pytest.fixture(scope="module")
@@ -57,3 +58,48 @@ def test_documented_row(places, capsys, cmd, code, err):
         assert first == err
     if code != 0:
         assert got.count("\n") == 1 and "Traceback" not in got
+
+
+@pytest.fixture(scope="module")
+def radar_places(tmp_path_factory):
+    from radar_hal import recording
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+    from radar_hal.protocol import encode_frame_message
+
+    tmp = tmp_path_factory.mktemp("hostile-radar")
+    damaged = tmp / "damaged.mcap"
+    rng = __import__("numpy").random.default_rng(1)
+    with recording.RecordingWriter(damaged, radars={"H": {}, "V": {}}) as w:
+        for i in range(30):
+            w.write_frame("HV"[i % 2], encode_frame_message(i, rng.integers(0, 4096, (2, 2, 2, 32), dtype="uint16")),
+                          10.0 + 0.01 * i, i // 2)
+    data = bytearray(damaged.read_bytes())
+    data[data.find(b'"payload"', len(data) // 3) + 40] ^= 1
+    damaged.write_bytes(bytes(data))
+    (tmp / "empty.mcap").write_bytes(b"")
+    (tmp / "magic.mcap").write_bytes(recording.MCAP_MAGIC)
+    (tmp / "existing").write_text("keep")
+    with PtyServer(Position2GoEmulator(deaf_timeout_s=0.2)) as srv:
+        yield {"PORT": srv.device_path, "OUT": str(tmp / "out.mcap"), "DAMAGED": str(damaged),
+               "EMPTY": str(tmp / "empty.mcap"), "MAGICONLY": str(tmp / "magic.mcap"),
+               "EXISTING": str(tmp / "existing"), "NOFILE": str(tmp / "nope"), "HUGE": "x" * 100_000}
+
+
+@pytest.mark.parametrize("cmd, code, err", RADAR_ROWS, ids=[r[0][:60] for r in RADAR_ROWS])
+def test_documented_radar_row(radar_places, capsys, cmd, code, err):
+    argv = [radar_places.get(a, a) for a in shlex.split(cmd)]
+    with pytest.raises(SystemExit) as exc:
+        main(argv[1:])
+    _, got = capsys.readouterr()
+    lines = [line for line in got.strip().splitlines() if not line.startswith("capturing:")]
+    first = lines[0] if lines else ""
+    for name, value in radar_places.items():
+        if name != "HUGE":
+            first = first.replace(value, name)
+    assert exc.value.code == code, got
+    if err.endswith("…"):
+        assert first.startswith(err[:-1]), first
+    else:
+        assert first == err
+    assert len(lines) == 1 and "Traceback" not in got

@@ -25,8 +25,8 @@ class FiniteFloat(click.ParamType):
             parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
         if self.hi is not None:
             parts.append(f"<= {self.hi:g}")
-        unit = f" {self.unit}" if self.unit else ""
-        return f"a finite number{unit}" + (f" {' and '.join(parts)}" if parts else "")
+        unit = f" ({self.unit})" if self.unit else ""
+        return "a finite number" + (f" {' and '.join(parts)}" if parts else "") + unit
 
     def convert(self, value, param, ctx):
         if isinstance(value, float) and math.isfinite(value):

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 
 import click
 
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_existing
 from mifly.cli.params import FiniteFloat
 
 EXIT_NO_PORT = 3
@@ -442,8 +442,7 @@ def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name,
     ports = _parse_radars(port, radars, name)
     if os.path.isdir(output):
         raise click.BadParameter(f"{output} is a directory", param_hint="-o")
-    if os.path.exists(output) and not overwrite:
-        raise CliError(f"{output} exists: choose another file or pass --overwrite", 2)
+    refuse_existing(output, overwrite, "-o")
     chirp = _load_chirp_file(chirp_file) if chirp_file else None
     _probe_output(output)
     interrupted = threading.Event()
@@ -552,8 +551,8 @@ def configure_cmd(port, samples_per_chirp, chirps_per_frame, f_lower_hz, f_upper
     """
     from radar_hal.config import ChirpConfig
 
-    if save and os.path.exists(save) and not overwrite:
-        raise CliError(f"--save {save} exists: choose another file or pass --overwrite", 2)
+    if save:
+        refuse_existing(save, overwrite, "--save")
     changes = {k: v for k, v in (("samples_per_chirp", None if samples_per_chirp is None else int(samples_per_chirp)),
                                  ("chirps_per_frame", chirps_per_frame), ("f_lower_hz", f_lower_hz),
                                  ("f_upper_hz", f_upper_hz), ("num_rx", num_rx),
