@@ -437,7 +437,7 @@ class Position2Go:
 
     def _reconnect(self, reason: BaseException) -> None:
         self._stats["reconnects"] += 1
-        self.log.warning("%s: board lost (%s); reconnecting for up to %g s", self.port, reason,
+        self.log.warning("%s: device gone (%s): board lost; reconnecting for up to %g s", self.port, reason,
                          self.reconnect_timeout_s, extra={"notice": True})
         self._close_port()
         self._lost_since = self._clock()

@@ -174,6 +174,10 @@ def test_not_a_position2go(tmp_path, capsys, respond, name):
         code, out, err = run(["radar", "info", peer.path, *FAST], capsys)
     finally:
         peer.close()
+    # a note announces the silent wait a confused board needs; the error itself is one line
+    notes = [line for line in err.strip().splitlines() if line.startswith("mifly: note:")]
+    assert len(notes) <= 1
+    err = "\n".join(line for line in err.strip().splitlines() if not line.startswith("mifly: note:")) + "\n"
     assert_one_line_error(code, out, err, "not a Position2Go", cli_radar.EXIT_NOT_P2G)
 
 
