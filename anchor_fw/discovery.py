@@ -72,6 +72,27 @@ def select_anchor(*, vid: int = ANCHOR_VID, pid: int = ANCHOR_PID, serial_number
     return found[0]
 
 
+#: USB devices that are certainly not anchors, and what they are: anchor commands sent to a Position2Go radar are
+#: a framing error to it, after which it ignores its host for 10 s.
+NOT_ANCHORS = {(0x058B, 0x0058): "an Infineon Position2Go radar"}
+
+
+def _known_other_device(port: str, comports_fn) -> str | None:
+    """What ``port`` is, if its USB ids say it is a known device that is not an anchor; else None."""
+    import os
+
+    try:
+        real = os.path.realpath(port)
+        ports = list(comports_fn())
+    except Exception:  # noqa: BLE001 — listing is best effort; a URL or an odd path is simply not looked up
+        return None
+    for p in ports:
+        device = getattr(p, "device", None)
+        if device and os.path.realpath(device) == real:
+            return NOT_ANCHORS.get((getattr(p, "vid", None), getattr(p, "pid", None)))
+    return None
+
+
 def resolve_port(port: str, *, vid: int = ANCHOR_VID, pid: int = ANCHOR_PID,
                  comports_fn: Callable[[], Iterable] = serial.tools.list_ports.comports) -> str:
     """A port string from the CLI's PORT: ``auto`` (the single anchor), ``sn:SERIAL`` (the anchor with that USB serial
@@ -86,4 +107,8 @@ def resolve_port(port: str, *, vid: int = ANCHOR_VID, pid: int = ANCHOR_PID,
             if not number:
                 raise ValueError("PORT sn:SERIAL needs the USB serial number")
             return select_anchor(vid=vid, pid=pid, serial_number=number, comports_fn=comports_fn).device
+    other = _known_other_device(port, comports_fn)
+    if other is not None:
+        raise DiscoveryError(f"{port} is {other}, not an anchor (anchor commands would leave it ignoring input for "
+                             f"10 s); the anchors are in `mifly anchor list`")
     return port

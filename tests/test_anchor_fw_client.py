@@ -249,3 +249,21 @@ def test_garbled_status_text_never_raises_in_the_dump():
     assert doc["status"]["channels"]["H"]["achieved_hz"] is None and doc["status"]["uptime_ms"] is None
     assert doc["anchor_protocol_version"] is None
     assert loads(dumps({**doc, "anchor_protocol_version": 1})) == WANT
+
+
+def test_a_radar_port_is_refused_before_any_anchor_command_is_sent(tmp_path):
+    """Anchor commands on a Position2Go's port would leave the radar deaf for 10 s: refuse the port instead."""
+    from types import SimpleNamespace
+
+    from anchor_fw.discovery import DiscoveryError, resolve_port
+    radar = tmp_path / "ttyACM0"
+    radar.write_text("")
+    link = tmp_path / "by-id-radar"
+    link.symlink_to(radar)
+    ports = [SimpleNamespace(device=str(radar), vid=0x058B, pid=0x0058, serial_number="R1"),
+             SimpleNamespace(device=str(tmp_path / "ttyACM1"), vid=0x2E8A, pid=0x0005, serial_number="A1")]
+    for given in (str(radar), str(link)):
+        with pytest.raises(DiscoveryError, match="is an Infineon Position2Go radar, not an anchor"):
+            resolve_port(given, comports_fn=lambda: ports)
+    assert resolve_port(str(tmp_path / "ttyACM1"), comports_fn=lambda: ports) == str(tmp_path / "ttyACM1")
+    assert resolve_port("loop://", comports_fn=lambda: ports) == "loop://"
