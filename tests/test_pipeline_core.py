@@ -1,0 +1,195 @@
+"""The live pipeline's functional core without devices: pairing, attitude windows, the send gate, reason keys,
+records and the poses CSV."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mifly.fix import NoFix
+from mifly.pipeline import (AttitudeHistory, AttitudeWindow, Pair, PairingCore, PipelineConfig, SendGate,
+                            StaleCheck, Unpaired, fix_record, percentile_ms, reason_key)
+from mifly.poses_csv import POSE_COLUMNS, read_poses_csv, write_poses_csv
+
+
+# --- pairing ---------------------------------------------------------------------------------------------------
+def test_pairs_alternating_streams():
+    p = PairingCore(0.05)
+    out = []
+    for k in range(5):
+        out += p.push("H", f"h{k}", 0.02 * k, 0.02 * k + 0.001)
+        out += p.push("V", f"v{k}", 0.02 * k + 0.007, 0.02 * k + 0.008)
+    assert [(e.h, e.v) for e in out] == [(f"h{k}", f"v{k}") for k in range(5)]
+    assert [e.seq for e in out] == list(range(5))
+    assert out[0].t_ready_s == 0.008 and out[0].index_h == 0 and out[0].index_v == 0
+
+
+def test_silent_radar_gives_unpaired_naming_it():
+    p = PairingCore(0.05)
+    out = []
+    for k in range(4):
+        out += p.push("V", k, 0.02 * k, 0.02 * k)
+    assert all(isinstance(e, Unpaired) and e.radar_missing == "H" for e in out) and len(out) == 3
+    assert out[0].reason.startswith("H:")
+
+
+def test_far_apart_frames_are_not_paired_and_the_older_is_dropped():
+    p = PairingCore(0.05)
+    assert p.push("H", "h0", 0.0, 0.0) == []
+    (e,) = p.push("V", "v0", 0.2, 0.2)
+    assert isinstance(e, Unpaired) and e.item == "h0" and e.radar_missing == "V"
+    (e,) = p.push("H", "h1", 0.21, 0.21)
+    assert isinstance(e, Pair) and (e.h, e.v) == ("h1", "v0")
+
+
+def test_reconnect_drops_the_pending_frame():
+    p = PairingCore(0.05)
+    p.push("H", "h0", 0.0, 0.0, session=0)
+    out = p.push("H", "h1", 0.5, 0.5, session=1)
+    assert len(out) == 1 and "reconnected" in out[0].reason
+    (e,) = p.push("V", "v", 0.51, 0.51)
+    assert e.h == "h1"
+
+
+@settings(max_examples=60)
+@given(st.lists(st.tuples(st.sampled_from("HV"), st.floats(0, 0.03)), min_size=1, max_size=60))
+def test_every_frame_is_used_at_most_once_and_pairs_are_close(events):
+    p = PairingCore(0.02)
+    t = 0.0
+    used = []
+    for i, (radar, dt) in enumerate(events):
+        t += dt
+        for e in p.push(radar, (radar, i), t, t):
+            if isinstance(e, Pair):
+                assert abs(e.t_h_s - e.t_v_s) <= 0.02
+                used += [e.h, e.v]
+            else:
+                used.append(e.item)
+    assert len(used) == len(set(used))
+
+
+# --- attitude --------------------------------------------------------------------------------------------------
+def _history(times, **kw):
+    h = AttitudeHistory(**kw)
+    for i, t in enumerate(times):
+        assert h.add(t, [0.0, 0.0, 0.01 * i], i)
+    return h
+
+
+def test_window_brackets_the_query_and_keeps_history():
+    h = _history(np.arange(0, 1.0, 0.01), history_s=0.1)
+    w = h.window(0.505)
+    assert isinstance(w, AttitudeWindow)
+    assert w.imu.t_s[0] <= 0.405 + 1e-9 and w.imu.t_s[-1] >= 0.505 and w.imu.covers([0.505]).all()
+    assert w.last - w.first + 1 == len(w.imu.t_s)
+
+
+def test_window_reasons():
+    assert "no attitude" in AttitudeHistory().window(1.0).reason
+    h = _history([0.0, 0.01, 0.02])
+    assert "none yet" in h.window(0.5).reason
+    g = _history([0.0, 0.01, 0.5, 0.51], max_gap_s=0.06)
+    assert "gap" in g.window(0.2).reason
+    assert isinstance(g.window(0.505), AttitudeWindow)
+    w = g.window(0.505)
+    assert w.imu.t_s[0] == 0.5  # never across the gap
+
+
+def test_out_of_order_samples_refused():
+    h = _history([0.0, 0.01])
+    assert not h.add(0.005, [0, 0, 0], 9) and h.refused == 1
+
+
+# --- send gate -------------------------------------------------------------------------------------------------
+def test_gate_first_fix_is_reset_and_counter_increments_on_discontinuity():
+    g = SendGate(reacquire_gap_s=0.25, max_fix_age_s=0.1)
+    d = g.decide(0, 1.0, 1.01, 1.012, True)
+    assert d.send and d.reset and d.reset_counter == 1
+    g.commit(d, 0, 1.0)
+    d = g.decide(1, 1.02, 1.03, 1.032, True)
+    assert d.send and not d.reset and d.reset_counter == 1
+    g.commit(d, 1, 1.02)
+    g.discontinuity("radar H reconnected")
+    d = g.decide(2, 1.04, 1.05, 1.052, True)
+    assert d.reset and d.reset_counter == 2 and d.reason == "radar H reconnected"
+    g.commit(d, 2, 1.04)
+    d = g.decide(3, 1.5, 1.51, 1.52, True)  # 0.46 s without a pose
+    assert d.reset and "re-acquired" in d.reason
+    g.commit(d, 3, 1.5)
+    assert g.resets == 3
+
+
+def test_gate_never_sends_stale_old_or_repeated_fixes():
+    g = SendGate(max_fix_age_s=0.1)
+    d = g.decide(5, 2.0, 2.0, 2.001, True)
+    g.commit(d, 5, 2.0)
+    assert not g.decide(5, 2.1, 2.1, 2.1, True).send  # same pair
+    assert not g.decide(6, 1.9, 2.1, 2.1, True).send  # older fix
+    assert not g.decide(7, 2.2, 2.2, 2.35, True).send  # 150 ms old
+    assert g.stale_refused == 3
+
+
+def test_gate_link_down_sends_nothing_and_resumes_with_reset():
+    g = SendGate()
+    d = g.decide(0, 1.0, 1.0, 1.0, True)
+    g.commit(d, 0, 1.0)
+    assert not g.decide(1, 1.02, 1.02, 1.02, False).send
+    d = g.decide(2, 1.04, 1.04, 1.04, True)
+    assert d.send and d.reset and d.reset_counter == 2
+
+
+def test_stale_check_counts_what_was_written():
+    s = StaleCheck(0.1)
+    assert not s.written(0, 1.0, 1.0, 1.001)
+    assert s.written(0, 1.1, 1.1, 1.101)  # same pair again
+    assert s.written(1, 0.9, 1.2, 1.201)  # older fix
+    assert s.written(2, 1.3, 1.3, 1.5)  # too late
+    assert s.stale_sent == 3
+
+
+# --- reasons, records, CSV -------------------------------------------------------------------------------------
+def test_reason_key_strips_numbers():
+    assert reason_key("H: anchor sideband SNR 1.2 dB below threshold 3.0 dB") == "H: anchor sideband SNR"
+    assert reason_key(NoFix(0.0, "IMU log [1.0, 2.0] s does not cover", None)) == "IMU log"
+    assert reason_key("attitude gap: 0.300 s without a sample") == "attitude gap"
+    assert reason_key("no digits here") == "no digits here"
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="max_fix_age_s"):
+        PipelineConfig(max_fix_age_s=0)
+
+
+def test_percentile():
+    assert percentile_ms([], 50) is None
+    assert percentile_ms([0.001, 0.002, 0.003], 50) == 2.0
+
+
+def test_poses_csv_round_trip(tmp_path):
+    from mifly.fix import PoseFix
+
+    fix = PoseFix(t_s=1.0 + 1 / 3, position_m=np.array([0.1, -2.0, 1 / 7]), R_df_a=np.eye(3),
+                  rpy_rad=np.zeros(3), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), anchor_in_body_m=np.zeros(3),
+                  covariance_m2=np.diag([1e-4, 2e-4, 3e-4]), snr_db={"H": 20.0, "V": 18.5})
+    recs = [fix_record(fix, sent=True, reset_counter=1),
+            fix_record(NoFix(1.5, "H: anchor sideband SNR 1.0 dB, below threshold", "H"))]
+    path = tmp_path / "p.csv"
+    assert write_poses_csv(path, recs) == 2
+    header = path.read_text().splitlines()[0].split(",")
+    assert tuple(header[:9]) == POSE_COLUMNS
+    rows = read_poses_csv(path)
+    assert rows[0]["t_s"] == 1.0 + 1 / 3 and rows[0]["z_m"] == 1 / 7 and rows[0]["ok"]
+    assert rows[0]["cov_yy_m2"] == 2e-4 and rows[0]["snr_v_db"] == 18.5 and rows[0]["sent"] == 1
+    assert rows[1]["status"] == "nofix:H: anchor sideband SNR 1.0 dB, below threshold"
+    assert rows[1]["reason"].startswith("H:") and math.isnan(rows[1]["x_m"])
+
+
+def test_poses_csv_rejects_bad_header(tmp_path):
+    p = tmp_path / "x.csv"
+    p.write_text("t,x\n1,2\n")
+    with pytest.raises(ValueError, match="header"):
+        read_poses_csv(p)
+    with pytest.raises(ValueError, match="status"):
+        write_poses_csv(tmp_path / "y.csv", [{"t_s": 1.0, "status": "maybe"}])
