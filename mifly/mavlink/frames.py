@@ -1,0 +1,189 @@
+"""Anchor/body frames ↔ the MAVLink frames a flight controller speaks (hw_docs/frames.md §10). Pure functions.
+
+* ``MAV_FRAME_LOCAL_FRD`` ("local"), origin at the anchor: ``x`` = anchor ``+y`` (horizontal, toward the anchor),
+  ``y`` = anchor ``+x``, ``z`` = anchor ``−z`` (down).
+* ``MAV_FRAME_BODY_FRD``: ``x`` = body ``+y`` (forward), ``y`` = body ``+x`` (right), ``z`` = body ``−z`` (down).
+
+Both are the same fixed axis permutation ``FRD_FROM_RFU`` (a proper rotation: 180° about ``(1, 1, 0)/√2``), so
+``v_local = FRD_FROM_RFU @ v_anchor`` and ``v_body_frd = FRD_FROM_RFU @ v_body``; it is its own inverse.
+
+The flight controller's attitude (ATTITUDE_QUATERNION, body FRD → NED) is referred to the anchor frame by the
+anchor heading ``heading_deg`` — the compass heading (clockwise from north) of the anchor frame's ``+y`` axis,
+i.e. of LOCAL_FRD's ``x`` axis: ``R_ned_local = Rz_down(heading)``, ``R_df^a = F · R_ned_local^T · R_ned_frd · F``.
+
+Quaternions are Hamilton, scalar first ``(w, x, y, z)``, as MAVLink sends them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mifly.frames import matrix_to_quat, quat_to_matrix
+from mifly.validate import as_finite_array, check_range
+
+__all__ = [
+    "FRD_FROM_RFU", "anchor_to_local_frd", "local_frd_to_anchor", "body_to_body_frd", "body_frd_to_body",
+    "ned_from_local_frd", "quat_local_frd_from_body_frd", "attitude_from_fc", "fc_attitude_from_anchor",
+    "pose_covariance_21", "covariance_6x6_from_21", "quality_from_covariance", "COVARIANCE_21_INDEX",
+    "QUALITY_BEST_SIGMA_M",
+]
+
+#: Right–forward–up (anchor frame, body frame ``df``) → forward–right–down (LOCAL_FRD, BODY_FRD).
+FRD_FROM_RFU = np.array([[0.0, 1.0, 0.0],
+                         [1.0, 0.0, 0.0],
+                         [0.0, 0.0, -1.0]])
+FRD_FROM_RFU.setflags(write=False)
+
+#: ``COVARIANCE_21_INDEX[i, j]`` is the position of the 6×6 element (i, j) (either triangle) in MAVLink's
+#: 21-element row-major upper triangle over ``(x, y, z, roll, pitch, yaw)``.
+COVARIANCE_21_INDEX = np.zeros((6, 6), dtype=int)
+_k = 0
+for _i in range(6):
+    for _j in range(_i, 6):
+        COVARIANCE_21_INDEX[_i, _j] = COVARIANCE_21_INDEX[_j, _i] = _k
+        _k += 1
+COVARIANCE_21_INDEX.setflags(write=False)
+del _i, _j, _k
+
+#: Worst-axis position standard deviation that maps to quality 100, m.
+QUALITY_BEST_SIGMA_M = 0.01
+
+
+def _vectors(v, name: str) -> np.ndarray:
+    return as_finite_array(v, name, shape=(..., 3))
+
+
+def anchor_to_local_frd(p_anchor) -> np.ndarray:
+    """Anchor-frame position or vector ``(..., 3)`` → MAV_FRAME_LOCAL_FRD coordinates ``(..., 3)``."""
+    return _vectors(p_anchor, "p_anchor") @ FRD_FROM_RFU.T
+
+
+def local_frd_to_anchor(p_local) -> np.ndarray:
+    """MAV_FRAME_LOCAL_FRD ``(..., 3)`` → anchor frame ``(..., 3)``."""
+    return _vectors(p_local, "p_local") @ FRD_FROM_RFU
+
+
+def body_to_body_frd(v_body) -> np.ndarray:
+    """Body-frame (``df``, right–forward–up) vector ``(..., 3)`` → MAV_FRAME_BODY_FRD ``(..., 3)``."""
+    return _vectors(v_body, "v_body") @ FRD_FROM_RFU.T
+
+
+def body_frd_to_body(v_body_frd) -> np.ndarray:
+    """MAV_FRAME_BODY_FRD ``(..., 3)`` → body frame ``df`` ``(..., 3)``."""
+    return _vectors(v_body_frd, "v_body_frd") @ FRD_FROM_RFU
+
+
+def _heading_rad(heading_deg) -> float:
+    check_range(heading_deg, "heading_deg", -720.0, 720.0)
+    return math.radians(float(heading_deg))
+
+
+def ned_from_local_frd(heading_deg) -> np.ndarray:
+    """``R_ned_local`` (3, 3): LOCAL_FRD coordinates → NED, a rotation by the heading about the down axis."""
+    h = _heading_rad(heading_deg)
+    c, s = math.cos(h), math.sin(h)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotations(R, name: str) -> np.ndarray:
+    R = as_finite_array(R, name, shape=(..., 3, 3))
+    RtR = np.swapaxes(R, -1, -2) @ R
+    if not np.allclose(RtR, np.eye(3), atol=1e-6) or not np.all(np.linalg.det(R) > 0):
+        raise ValueError(f"{name} must be a rotation matrix (orthonormal, det +1)")
+    return R
+
+
+def quat_local_frd_from_body_frd(R_df_a) -> np.ndarray:
+    """ODOMETRY ``q`` ``(..., 4)`` (w, x, y, z): body FRD → LOCAL_FRD, for the attitude ``R_df_a`` (body → anchor)."""
+    R = _rotations(R_df_a, "R_df_a")
+    return matrix_to_quat(FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+
+
+def _unit_quat(q, name: str) -> np.ndarray:
+    q = as_finite_array(q, name, shape=(..., 4))
+    n = np.linalg.norm(q, axis=-1)
+    if np.any(np.abs(n - 1.0) > 1e-3):
+        raise ValueError(f"{name} must be a unit quaternion (|q| = 1 ± 1e-3), got |q| = {n}")
+    return q / n[..., None]
+
+
+def attitude_from_fc(q_ned_frd, heading_deg) -> np.ndarray:
+    """``R_df_a`` ``(..., 3, 3)`` (body → anchor) from the FC attitude quaternion ``(..., 4)`` (body FRD → NED)."""
+    R_ned_frd = quat_to_matrix(_unit_quat(q_ned_frd, "q_ned_frd"))
+    R_local_frd = ned_from_local_frd(heading_deg).T @ R_ned_frd
+    return FRD_FROM_RFU @ R_local_frd @ FRD_FROM_RFU
+
+
+def fc_attitude_from_anchor(R_df_a, heading_deg) -> np.ndarray:
+    """Inverse of :func:`attitude_from_fc`: the FC quaternion ``(..., 4)`` (body FRD → NED) for ``R_df_a``."""
+    R = _rotations(R_df_a, "R_df_a")
+    return matrix_to_quat(ned_from_local_frd(heading_deg) @ FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+
+
+def _cov(c, name: str, shape=(3, 3)) -> np.ndarray:
+    c = as_finite_array(c, name, shape=shape)
+    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-15):
+        raise ValueError(f"{name} must be symmetric")
+    if np.any(np.diag(c) < 0):
+        raise ValueError(f"{name} must have a non-negative diagonal")
+    return 0.5 * (c + c.T)
+
+
+def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None) -> np.ndarray:
+    """MAVLink's 21-element pose covariance (LOCAL_FRD, states x, y, z, roll, pitch, yaw) from anchor-frame parts.
+
+    Args:
+        position_cov_m2: (3, 3) covariance of the position in the anchor frame, m², or None (unknown).
+        rotation_cov_rad2: (3, 3) covariance of the small rotation error about the anchor-frame axes, rad², or
+            None (unknown: the rotation rows and columns are NaN).
+        cross_cov: (3, 3) position–rotation cross-covariance ``E[δp δθᵀ]`` (anchor frame), m·rad, or None (0 when
+            both blocks are known, else NaN).
+
+    Returns:
+        (21,) float64, row-major upper triangle of the 6×6 matrix (``COVARIANCE_21_INDEX``); all NaN when the
+        position covariance is unknown (MAVLink: "NaN in the first element if unknown").
+    """
+    if position_cov_m2 is None:
+        return np.full(21, np.nan)
+    full = np.full((6, 6), np.nan)
+    F = FRD_FROM_RFU
+    full[:3, :3] = F @ _cov(position_cov_m2, "position_cov_m2") @ F.T
+    if rotation_cov_rad2 is not None:
+        full[3:, 3:] = F @ _cov(rotation_cov_rad2, "rotation_cov_rad2") @ F.T
+        if cross_cov is None:
+            full[:3, 3:] = 0.0
+        else:
+            full[:3, 3:] = F @ as_finite_array(cross_cov, "cross_cov", shape=(3, 3)) @ F.T
+        full[3:, :3] = full[:3, 3:].T
+    elif cross_cov is not None:
+        raise ValueError("cross_cov needs rotation_cov_rad2")
+    iu = np.triu_indices(6)
+    return full[iu]
+
+
+def covariance_6x6_from_21(c21) -> np.ndarray:
+    """The symmetric 6×6 matrix (MAVLink order x, y, z, roll, pitch, yaw) from its 21-element upper triangle."""
+    c = np.asarray(c21, dtype=float)
+    if c.shape != (21,):
+        raise ValueError(f"c21 must have shape (21,), got {c.shape}")
+    return c[COVARIANCE_21_INDEX]
+
+
+def quality_from_covariance(position_cov_m2) -> int:
+    """ODOMETRY ``quality`` (%) from the position covariance (any frame: it uses the worst-axis σ).
+
+    ``σ = sqrt(largest eigenvalue)``; quality = ``round(100 − 50·log10(σ / 1 cm))`` clipped to [1, 100]: 1 cm or
+    better → 100, 10 cm → 50, 1 m or worse → 1. Unknown covariance (None or NaN) → 0 ("unknown" in MAVLink).
+    """
+    if position_cov_m2 is None:
+        return 0
+    c = np.asarray(position_cov_m2, dtype=float)
+    if c.shape != (3, 3):
+        raise ValueError(f"position_cov_m2 must have shape (3, 3), got {c.shape}")
+    if not np.all(np.isfinite(c)):
+        return 0
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0))
+    if sigma <= QUALITY_BEST_SIGMA_M:
+        return 100
+    return int(np.clip(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1, 100))
