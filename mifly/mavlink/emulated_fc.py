@@ -111,13 +111,14 @@ class EmulatedFlightController:
         default_attitude_rate_hz: ATTITUDE_QUATERNION rate before any SET_MESSAGE_INTERVAL.
         offer_highres_imu: accept SET_MESSAGE_INTERVAL for HIGHRES_IMU (else answer UNSUPPORTED).
         timesync_request_hz: rate of the FC's own TIMESYNC requests (0 = none).
+        answer_timesync: answer the companion's TIMESYNC requests (False: a stack that does not).
         clock: the host monotonic clock (s).
     """
 
     def __init__(self, truth, *, heading_deg: float = 35.0, seed: int = 0, flight_t0_host_s: float | None = None,
                  fc_clock_at_start_s: float = 73.125, drift_ppm: float = 40.0, attitude_noise_rad: float = 0.002,
                  default_attitude_rate_hz: float = 50.0, offer_highres_imu: bool = True,
-                 timesync_request_hz: float = 2.0, clock=time.monotonic):
+                 timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic):
         if not hasattr(truth, "pose"):
             raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
         self.truth = truth
@@ -132,6 +133,7 @@ class EmulatedFlightController:
                                                            0.0, 1000.0, lo_open=True))}
         self.offer_highres_imu = bool(offer_highres_imu)
         self._ts_period = 1.0 / timesync_request_hz if timesync_request_hz > 0 else math.inf
+        self.answer_timesync = bool(answer_timesync)
         self._clock = clock
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1", 0))
@@ -254,7 +256,8 @@ class EmulatedFlightController:
         return {**self._counts, "attitude_rate_hz": 1.0 / self._intervals[_ATT] if _ATT in self._intervals else 0,
                 "highres_imu_rate_hz": 1.0 / self._intervals[_IMU] if _IMU in self._intervals else 0,
                 "received": len(self._received), "companion": self.companion,
-                "companion_clock_offset_s": float(np.median(sync)) if sync else math.nan}
+                "companion_clock_offset_s": float(np.median(sync)) if sync else math.nan,
+                "companion_sync_samples": len(self._companion_sync)}
 
     # ------------------------------------------------------------------ loop
     def _send(self, msg) -> None:
@@ -361,7 +364,7 @@ class EmulatedFlightController:
             self.companion_type = (int(m.type), int(m.autopilot))
         elif mtype == "TIMESYNC":
             t_fc = self.fc_time_s(t_rx)
-            if m.tc1 == 0:
+            if m.tc1 == 0 and self.answer_timesync:
                 self._send(mavlink2.MAVLink_timesync_message(tc1=int(round(t_fc * 1e9)), ts1=m.ts1))
                 self._counts["timesync_answered"] += 1
             elif m.ts1 in self._pending_ts:

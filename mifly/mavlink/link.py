@@ -225,6 +225,18 @@ class FlightControllerLink:
                 self._attitude_cv.wait(min(left, 0.05))
         return True
 
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        """Wait until ``predicate(self.stats())`` holds (re-checked at every message received, and at least
+        every 50 ms so that a timeout-driven change such as a lost link is seen). False after ``timeout_s``."""
+        deadline = time.monotonic() + float(timeout_s)
+        with self._lock:
+            while not predicate(self.stats()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._attitude_cv.wait(min(left, 0.05))
+        return True
+
     # ------------------------------------------------------------------ queries
     @property
     def state(self) -> LinkState:
@@ -275,7 +287,7 @@ class FlightControllerLink:
                     "link_reason": self._state.reason, "fc": self._state.fc, "autopilot": self._autopilot,
                     "timesync": self.timesync.summary(),
                     "message_interval_result": {int(k): v for k, v in self._interval_result.items()},
-                    "attitude_restarts": self._attitude.restarts}
+                    "attitude_restarts": self._attitude.restarts, "attitude_newest_fc_s": self._attitude.newest_s}
 
     # ------------------------------------------------------------------ sending poses
     def send_odometry(self, t_host_s: float, position_m, R_df_a, position_cov_m2=None, *, reset_counter: int,
@@ -441,6 +453,7 @@ class FlightControllerLink:
                 self._fc_seen.set()
             if fc is None or src != fc:
                 return
+            self._attitude_cv.notify_all()
             self._last_fc_rx_s = t
             self._update_state(t)
             if mtype == "ATTITUDE_QUATERNION":
