@@ -236,3 +236,51 @@ def test_bad_arguments():
         FlightControllerLink("/dev/mifly-no-such-port", heading_deg=0.0)
     with pytest.raises(ValueError, match="heading_deg"):
         FlightControllerLink("udpout:127.0.0.1:9", heading_deg=float("nan"))
+
+
+def _fc_heartbeat(seq=0):
+    from mifly.mavlink.odometry import encode, mavlink2
+    return encode(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), system_id=1, component_id=1, seq=seq)
+
+
+def test_serial_connection_over_a_pty(capfd):
+    import os
+    import select
+    master, slave = os.openpty()
+    link = FlightControllerLink(f"{os.ttyname(slave)},921600", heading_deg=0.0).start()
+    try:
+        os.write(master, b"\x00\x01junk" + _fc_heartbeat())
+        assert link.wait_heartbeat(TIMEOUT)
+        assert link.state.fc == (1, 1)
+        got = b""
+        deadline = time.monotonic() + TIMEOUT
+        while b"\xfd" not in got and time.monotonic() < deadline:     # our heartbeat comes out of the port
+            if select.select([master], [], [], 0.1)[0]:
+                got += os.read(master, 4096)
+        msgs = [m for m in decode(got[got.index(b"\xfd"):]) if m.get_type() == "HEARTBEAT"]
+        assert msgs and msgs[0].type == 18
+    finally:
+        link.stop()
+        os.close(master)
+        os.close(slave)
+    assert capfd.readouterr().out == ""
+
+
+def test_tcp_connection_and_its_loss_are_reported_not_printed(capfd):
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    srv.settimeout(TIMEOUT)
+    link = FlightControllerLink(f"tcp:127.0.0.1:{srv.getsockname()[1]}", heading_deg=0.0).start()
+    try:
+        conn, _ = srv.accept()
+        conn.sendall(_fc_heartbeat())
+        assert link.wait_heartbeat(TIMEOUT)
+        assert link.wait_for(lambda s: s["link_up"], TIMEOUT)
+        conn.close()
+        assert link.wait_for(lambda s: "connection error" in s["link_reason"], TIMEOUT)
+        assert link.state.reason.startswith("connection error: ") and not link.state.up
+    finally:
+        link.stop()
+        srv.close()
+    assert capfd.readouterr().out == ""

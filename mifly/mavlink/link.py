@@ -100,6 +100,48 @@ class SendResult:
     fields: dict = field(default_factory=dict)
 
 
+class _Transport:
+    """Reads and writes bytes through a pymavlink connection object without its console prints.
+
+    pymavlink's serial and TCP classes print to stdout on a dead port or a closed socket; stdout belongs to the
+    CLI's machine-readable output, so those two are driven through their underlying port here and errors raise.
+    """
+
+    def __init__(self, conn):
+        self.conn = conn
+        name = type(conn).__name__
+        self._kind = "serial" if name == "mavserial" else "tcp" if name in ("mavtcp", "mavuds") else "other"
+
+    def select(self, timeout_s: float) -> bool:
+        return bool(self.conn.select(timeout_s))
+
+    def recv(self, n: int = 4096) -> bytes:
+        if self._kind == "serial":
+            return bytes(self.conn.port.read(n))
+        if self._kind == "tcp":
+            if self.conn.port is None:
+                raise ConnectionError("TCP connection closed")
+            try:
+                data = self.conn.port.recv(n)
+            except BlockingIOError:
+                return b""
+            if not data:
+                raise ConnectionError("TCP connection closed by the flight controller")
+            return data
+        return bytes(self.conn.recv(n) or b"")
+
+    def write(self, data: bytes) -> None:
+        if self._kind == "serial":
+            self.conn.port.write(data)
+        elif self._kind == "tcp":
+            self.conn.port.sendall(data)
+        else:
+            self.conn.write(data)
+
+    def close(self) -> None:
+        self.conn.close()
+
+
 def open_connection(url: str, baud: int = 921600):
     """A pymavlink transport for ``url`` (serial device or ``DEVICE,BAUD``, ``udpin:HOST:PORT``,
     ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:…``). Raises LinkError with one line."""
@@ -108,10 +150,11 @@ def open_connection(url: str, baud: int = 921600):
     if not isinstance(url, str) or not url.strip():
         raise LinkError(f"MAVLink URL must be a non-empty string, got {url!r}")
     try:
-        return mavutil.mavlink_connection(url, baud=int(baud), source_system=255, source_component=0,
+        conn = mavutil.mavlink_connection(url, baud=int(baud), source_system=255, source_component=0,
                                           autoreconnect=False, retries=0)
     except Exception as exc:  # serial.SerialException, OSError, ValueError from pymavlink
         raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+    return _Transport(conn)
 
 
 class FlightControllerLink:
