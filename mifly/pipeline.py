@@ -55,16 +55,17 @@ class PipelineConfig:
         attitude_max_gap_s: attitude samples further apart than this are a gap (no fix across it).
         attitude_history_s: attitude kept before the fix time for the localizer's rate window.
         reacquire_gap_s: a fix after this long without a sent fix is a re-acquisition (reset_counter + 1).
-        max_fix_age_s: a fix whose later frame arrived longer ago than this is stale: never sent.
+        max_fix_age_s: a fix whose later frame arrived, or whose fix instant lies, longer ago than this is stale:
+            never sent (and a pair already this old when its turn comes is not localized).
         radar_silence_s: a radar without a frame for this long is reported silent (event, discontinuity).
     """
 
     max_pair_dt_s: float = 0.05
     attitude_wait_s: float = 0.02
-    attitude_max_gap_s: float = 0.06
+    attitude_max_gap_s: float = 0.1
     attitude_history_s: float = 0.15
     reacquire_gap_s: float = 0.25
-    max_fix_age_s: float = 0.1
+    max_fix_age_s: float = 0.2
     radar_silence_s: float = 0.25
 
     def __post_init__(self):
@@ -120,21 +121,28 @@ class Unpaired:
 
 
 class PairingCore:
-    """Pairs the H and V streams online, in arrival order, each frame at most once.
+    """Pairs the H and V streams online: each frame with the other radar's frame closest in time (mutual nearest
+    neighbours by stamp), each frame at most once, decided as soon as later frames cannot change the choice.
 
-    ``push(radar, item, t_s, arrival_s, session)`` with frames in the order they arrive returns what became
-    decided: a :class:`Pair` when the other radar has a pending frame within ``max_pair_dt_s`` (by stamp), else
-    the older frame is :class:`Unpaired`. A newer frame of the same radar replaces a pending one (the older is
-    unpaired: its partner never came). A new ``session`` (driver reconnect) drops that radar's pending frame.
-    Deterministic in its inputs, so replaying a recording in file order pairs exactly as live.
+    ``push(radar, item, t_s, arrival_s, session)`` with each radar's frames in arrival order (the two streams may
+    interleave arbitrarily, e.g. bunched after a host stall) returns what became decided: :class:`Pair` objects and
+    :class:`Unpaired` frames (no partner within ``max_pair_dt_s``, or the partner went to a closer frame). A pair
+    whose next same-radar frame could still be closer waits for it, unless that frame — predicted from the radar's
+    last frame interval — would be farther. A new ``session`` (driver reconnect) drops that radar's pending frames.
+    A frame waits for the other radar while its own radar's newest frame is at most ``hold_s`` later (one stream
+    may stall while the other flows, as when a host stall bunches one board's frames). Deterministic in its inputs:
+    replaying a recording in file order pairs exactly as live.
     """
 
-    def __init__(self, max_pair_dt_s: float = 0.05):
+    def __init__(self, max_pair_dt_s: float = 0.05, hold_s: float = 0.35):
         if not (isinstance(max_pair_dt_s, (int, float)) and math.isfinite(max_pair_dt_s) and max_pair_dt_s > 0):
             raise ValueError(f"max_pair_dt_s must be a positive number, got {max_pair_dt_s!r}")
         self.max_pair_dt_s = float(max_pair_dt_s)
-        self._pending: dict[str, tuple | None] = {n: None for n in RADAR_NAMES}
+        self.hold_s = max(float(hold_s), self.max_pair_dt_s)
+        self._pending: dict[str, collections.deque] = {n: collections.deque() for n in RADAR_NAMES}
         self._session: dict[str, int | None] = {n: None for n in RADAR_NAMES}
+        self._last_t: dict[str, float | None] = {n: None for n in RADAR_NAMES}
+        self._period: dict[str, float | None] = {n: None for n in RADAR_NAMES}
         self._index = {n: 0 for n in RADAR_NAMES}
         self.pairs = 0
 
@@ -144,42 +152,65 @@ class PairingCore:
         if not (isinstance(t_s, (int, float, np.floating)) and math.isfinite(t_s)):
             raise ValueError(f"t_s must be a finite number, got {t_s!r}")
         other = "V" if radar == "H" else "H"
+        t_s = float(t_s)
         out = []
         index = self._index[radar]
         self._index[radar] += 1
         if self._session[radar] is not None and session != self._session[radar]:
-            old = self._pending[radar]
-            if old is not None:
+            while self._pending[radar]:
+                old = self._pending[radar].popleft()
                 out.append(Unpaired(old[0], other, old[1], old[3], f"{radar}: radar reconnected before a {other} "
-                                                                     f"frame came"))
-                self._pending[radar] = None
+                                                                     "frame was paired with this one"))
+            self._last_t[radar] = self._period[radar] = None
         self._session[radar] = session
-        old = self._pending[radar]
-        if old is not None:
-            out.append(Unpaired(old[0], other, old[1], old[3],
-                                f"{other}: no {other} frame came before the next {radar} frame"))
-        mine = (item, float(t_s), float(arrival_s), index)
-        theirs = self._pending[other]
-        if theirs is None:
-            self._pending[radar] = mine
+        last = self._last_t[radar]
+        if last is not None and not t_s > last:
+            out.append(Unpaired(item, other, t_s, index, f"{radar}: frame stamp not after the previous one"))
             return out
-        if abs(mine[1] - theirs[1]) <= self.max_pair_dt_s:
-            h, v = (mine, theirs) if radar == "H" else (theirs, mine)
+        if last is not None and t_s - last < 1.0:
+            self._period[radar] = t_s - last
+        self._last_t[radar] = t_s
+        self._pending[radar].append((item, t_s, float(arrival_s), index))
+        self._decide(out)
+        return out
+
+    def _decide(self, out: list) -> None:
+        dt_max = self.max_pair_dt_s
+        P = self._pending
+        while P["H"] or P["V"]:
+            heads = [n for n in RADAR_NAMES if P[n]]
+            a = min(heads, key=lambda n: P[n][0][1])
+            b = "V" if a == "H" else "H"
+            A = P[a][0]
+            if not P[b]:
+                if self._last_t[a] - A[1] > self.hold_s:  # the other radar is silent (or stalled too long)
+                    P[a].popleft()
+                    out.append(Unpaired(A[0], b, A[1], A[3], f"{b}: no {b} frame within {dt_max:g} s of the "
+                                                             f"{a} frame"))
+                    continue
+                return
+            B = P[b][0]
+            gap = B[1] - A[1]
+            if gap > dt_max:
+                P[a].popleft()
+                out.append(Unpaired(A[0], b, A[1], A[3], f"{b}: no {b} frame within {dt_max:g} s of the {a} frame"))
+                continue
+            if len(P[a]) > 1:
+                closer = abs(P[a][1][1] - B[1]) < gap
+            elif self._period[a] is not None and A[1] + self._period[a] - B[1] >= gap:
+                closer = False  # the next frame of radar a will come too late to be closer
+            else:
+                return  # the next frame of radar a may still be closer to B: wait for it
+            if closer:
+                P[a].popleft()
+                out.append(Unpaired(A[0], b, A[1], A[3], f"{b}: the nearest {b} frame paired with a closer "
+                                                         f"{a} frame"))
+                continue
+            P[a].popleft()
+            P[b].popleft()
+            h, v = (A, B) if a == "H" else (B, A)
             out.append(Pair(self.pairs, h[0], v[0], h[1], v[1], h[3], v[3], max(h[2], v[2])))
             self.pairs += 1
-            self._pending[other] = None
-            self._pending[radar] = None
-            return out
-        # too far apart: the older one will never pair
-        if theirs[1] < mine[1]:
-            out.append(Unpaired(theirs[0], radar, theirs[1], theirs[3],
-                                f"{radar}: no {radar} frame within {self.max_pair_dt_s:g} s of the {other} frame"))
-            self._pending[other] = None
-            self._pending[radar] = mine
-        else:
-            out.append(Unpaired(item, other, mine[1], index,
-                                f"{other}: no {other} frame within {self.max_pair_dt_s:g} s of the {radar} frame"))
-        return out
 
 
 # --- attitude -----------------------------------------------------------------------------------------------------
@@ -208,7 +239,7 @@ class AttitudeHistory:
         history_s: how far before the fix time a window reaches.
     """
 
-    def __init__(self, *, keep_s: float = 2.0, max_gap_s: float = 0.06, history_s: float = 0.15):
+    def __init__(self, *, keep_s: float = 2.0, max_gap_s: float = 0.1, history_s: float = 0.15):
         self.keep_s, self.max_gap_s, self.history_s = float(keep_s), float(max_gap_s), float(history_s)
         self._t: collections.deque = collections.deque()
         self._rpy: collections.deque = collections.deque()
@@ -303,7 +334,7 @@ class SendGate:
     ``reset_counter`` starts at 0; the first fix sent carries 1.
     """
 
-    def __init__(self, *, reacquire_gap_s: float = 0.25, max_fix_age_s: float = 0.1):
+    def __init__(self, *, reacquire_gap_s: float = 0.25, max_fix_age_s: float = 0.2):
         self.reacquire_gap_s, self.max_fix_age_s = float(reacquire_gap_s), float(max_fix_age_s)
         self.reset_counter = 0
         self.resets = 0
@@ -329,7 +360,7 @@ class SendGate:
         if self.last_t_fix_s is not None and not t_fix_s > self.last_t_fix_s:
             self.stale_refused += 1
             return Decision(False, "not newer than the last pose sent", self.reset_counter)
-        age = now_s - t_ready_s
+        age = now_s - min(t_ready_s, t_fix_s)
         if age > self.max_fix_age_s:
             self.stale_refused += 1
             return Decision(False, f"stale: {age * 1e3:.0f} ms old", self.reset_counter)
@@ -538,7 +569,7 @@ class LivePipeline:
         self.pairing = PairingCore(c.max_pair_dt_s)
         self.attitude = AttitudeHistory(max_gap_s=c.attitude_max_gap_s, history_s=c.attitude_history_s)
         self.gate = SendGate(reacquire_gap_s=c.reacquire_gap_s, max_fix_age_s=c.max_fix_age_s)
-        self.stale = StaleCheck(c.max_fix_age_s)
+        self.stale = StaleCheck(2 * c.max_fix_age_s)
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
         self.nofix: collections.Counter = collections.Counter()
         self.fixes = self.sent = self.pairs = 0
@@ -683,6 +714,10 @@ class LivePipeline:
             self._nofix(win, frames=refs)
             return
         t0 = self.clock()
+        if t0 - pair.t_ready_s > self.config.max_fix_age_s:  # fell behind: a fix from these frames would be stale
+            self._nofix(NoFix(0.5 * (pair.t_h_s + pair.t_v_s), f"skipped: frames {(t0 - pair.t_ready_s) * 1e3:.0f} ms "
+                                                                "old (pipeline behind)", None), frames=refs)
+            return
         try:
             outcome = self.localizer.fix(pair.h.frame, pair.v.frame, win.imu)
         except ValueError as exc:
@@ -725,6 +760,23 @@ class LivePipeline:
                                       reset_counter=reset_counter)
         return link.send_vision_position_estimate(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
                                                   reset_counter=reset_counter)
+
+    def warm_up(self) -> None:
+        """One localization of noise frames before streaming, so that the first real pair does not pay for lazy
+        imports and first-call set-up (seconds on a loaded machine, which would make every early pose stale)."""
+        from radar_hal.frame import RadarFrame
+
+        rng = np.random.default_rng(0)
+        frames = []
+        for n in RADAR_NAMES:
+            cfg = self.localizer._setup[n].cfg
+            codes = rng.integers(2000, 2100, (cfg.chirps_per_frame, 2, 2, cfg.samples_per_chirp), dtype=np.uint16)
+            frames.append(RadarFrame(frame_number=0, timestamp_s=1.0, codes=codes))
+        imu = ImuLog(np.array([0.9, 1.1]), np.zeros((2, 3)))
+        try:
+            self.localizer.fix(frames[0], frames[1], imu)
+        except ValueError:
+            pass
 
     # --- run ---
     def stop(self) -> None:

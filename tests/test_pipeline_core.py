@@ -29,45 +29,82 @@ def test_pairs_alternating_streams():
 def test_silent_radar_gives_unpaired_naming_it():
     p = PairingCore(0.05)
     out = []
-    for k in range(4):
+    for k in range(30):
         out += p.push("V", k, 0.02 * k, 0.02 * k)
-    assert all(isinstance(e, Unpaired) and e.radar_missing == "H" for e in out) and len(out) == 3
-    assert out[0].reason.startswith("H:")
+    assert [e.item for e in out] == list(range(12))  # dropped once newer V frames are > hold_s = 0.35 s later
+    assert all(isinstance(e, Unpaired) and e.radar_missing == "H" and e.reason.startswith("H:") for e in out)
 
 
-def test_far_apart_frames_are_not_paired_and_the_older_is_dropped():
+def test_far_apart_frames_are_not_paired():
     p = PairingCore(0.05)
     assert p.push("H", "h0", 0.0, 0.0) == []
     (e,) = p.push("V", "v0", 0.2, 0.2)
     assert isinstance(e, Unpaired) and e.item == "h0" and e.radar_missing == "V"
-    (e,) = p.push("H", "h1", 0.21, 0.21)
-    assert isinstance(e, Pair) and (e.h, e.v) == ("h1", "v0")
+    assert p.push("H", "h1", 0.21, 0.21) == []  # a later V frame could still be closer to h1 (no V interval yet)
+    out = p.push("V", "v1", 0.225, 0.225)
+    assert isinstance(out[0], Pair) and (out[0].h, out[0].v) == ("h1", "v0")
+
+
+def test_bunched_arrivals_pair_by_stamp():
+    p = PairingCore(0.05)
+    out = []
+    for k in range(6):  # H's thread delivered six frames at once, then V's
+        out += p.push("H", f"h{k}", 0.02 * k, 0.2)
+    for k in range(6):
+        out += p.push("V", f"v{k}", 0.02 * k + 0.003, 0.2)
+    pairs = [(e.h, e.v) for e in out if isinstance(e, Pair)]
+    assert pairs == [(f"h{k}", f"v{k}") for k in range(6)]
+
+
+def test_the_closer_frame_wins():
+    p = PairingCore(0.05)
+    out = p.push("H", "h0", 0.000, 0.0) + p.push("H", "h1", 0.020, 0.02) + p.push("V", "v0", 0.018, 0.02)
+    out += p.push("V", "v1", 0.040, 0.04)  # v0's successor is farther from h1: h1–v0 is final
+    assert isinstance(out[0], Unpaired) and out[0].item == "h0"
+    assert isinstance(out[1], Pair) and (out[1].h, out[1].v) == ("h1", "v0")
+
+
+def test_pairs_without_waiting_when_the_next_frame_cannot_be_closer():
+    p = PairingCore(0.05)
+    p.push("H", "h0", 0.00, 0.0)
+    p.push("V", "v0", 0.003, 0.003)  # no H interval yet: waits
+    out = p.push("H", "h1", 0.02, 0.02)
+    assert isinstance(out[0], Pair) and out[0].h == "h0"
+    out = p.push("V", "v1", 0.023, 0.023)  # next H ≈ 0.04, farther from v1 than h1: pair now
+    assert isinstance(out[0], Pair) and (out[0].h, out[0].v) == ("h1", "v1")
 
 
 def test_reconnect_drops_the_pending_frame():
     p = PairingCore(0.05)
     p.push("H", "h0", 0.0, 0.0, session=0)
     out = p.push("H", "h1", 0.5, 0.5, session=1)
-    assert len(out) == 1 and "reconnected" in out[0].reason
-    (e,) = p.push("V", "v", 0.51, 0.51)
+    assert len(out) == 1 and "reconnected" in out[0].reason and out[0].item == "h0"
+    p.push("V", "v", 0.51, 0.51)
+    (e,) = p.push("H", "h2", 0.53, 0.53, session=1)
     assert e.h == "h1"
 
 
-@settings(max_examples=60)
-@given(st.lists(st.tuples(st.sampled_from("HV"), st.floats(0, 0.03)), min_size=1, max_size=60))
-def test_every_frame_is_used_at_most_once_and_pairs_are_close(events):
+@settings(max_examples=80)
+@given(st.lists(st.tuples(st.sampled_from("HV"), st.floats(0.0, 0.03)), min_size=1, max_size=60))
+def test_frames_used_once_pairs_close_and_mutually_nearest(events):
     p = PairingCore(0.02)
-    t = 0.0
-    used = []
+    t = {"H": 0.0, "V": 0.005}
+    used, pairs, stamps = [], [], {"H": [], "V": []}
     for i, (radar, dt) in enumerate(events):
-        t += dt
-        for e in p.push(radar, (radar, i), t, t):
+        t[radar] += dt + 1e-3
+        stamps[radar].append(t[radar])
+        for e in p.push(radar, (radar, t[radar]), t[radar], t[radar]):
             if isinstance(e, Pair):
                 assert abs(e.t_h_s - e.t_v_s) <= 0.02
                 used += [e.h, e.v]
+                pairs.append(e)
             else:
                 used.append(e.item)
     assert len(used) == len(set(used))
+    for e in pairs:  # no frame of the other radar was strictly closer to both and also left unpaired
+        for r, mine, theirs in (("H", e.t_h_s, e.t_v_s), ("V", e.t_v_s, e.t_h_s)):
+            nearest = min(stamps[r], key=lambda x: abs(x - theirs))
+            assert abs(nearest - theirs) >= abs(mine - theirs) - 1e-12 or (r, nearest) in used
 
 
 # --- attitude --------------------------------------------------------------------------------------------------

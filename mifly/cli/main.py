@@ -17,6 +17,9 @@ SUBCOMMANDS = {
     "demo": "mifly.cli.demo:demo",
     "radar": "mifly.cli.radar:radar",
     "anchor": "mifly.cli.anchor:anchor",
+    "run": "mifly.cli.run:run",
+    "localize": "mifly.cli.localize:localize",
+    "rehearse": "mifly.cli.rehearse:rehearse",
 }
 
 

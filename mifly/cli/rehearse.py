@@ -1,0 +1,72 @@
+"""``mifly rehearse``: a simulated flight through ``mifly run``'s own code path (radar emulators on ptys, an
+emulated flight controller on loopback UDP); the flight controller scores what it received against the truth.
+
+Exit codes: 0 ok · 2 bad arguments · 1 the rehearsal itself failed (an emulator did not start, ...).
+"""
+from __future__ import annotations
+
+import json
+import signal
+import threading
+
+import click
+
+from mifly.cli.errors import CliError
+
+
+@click.command("rehearse")
+@click.option("--seconds", type=click.FloatRange(1, 3600), default=20.0, show_default=True, help="Flight length.")
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Simulation seed.")
+@click.option("--unplug-at", type=click.FloatRange(0), default=None,
+              help="Pull the H radar's cable at this flight time (s) for --outage-s.")
+@click.option("--attitude-gap-at", type=click.FloatRange(0), default=None,
+              help="The flight controller stops sending its attitude at this flight time (s) for --outage-s.")
+@click.option("--link-drop-at", type=click.FloatRange(0), default=None,
+              help="The MAVLink link goes silent both ways at this flight time (s) for --outage-s.")
+@click.option("--outage-s", type=click.FloatRange(0.05, 60), default=1.0, show_default=True,
+              help="Length of each fault.")
+@click.option("--frame-interval-ms", type=click.FloatRange(11, 1000), default=25.0, show_default=True,
+              help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
+@click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
+@click.option("--json", "as_json", is_flag=True,
+              help='Print {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors": {"3d": {"p10", '
+                   '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record"} (errors in m).')
+@click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
+def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, record, as_json,
+             verbose):
+    """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
+    from mifly import rehearsal
+    from mifly.cli.run import StatusDisplay, configure_logging
+
+    configure_logging(verbose)
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *a: stop.set())
+    display = StatusDisplay(title="mifly rehearse")
+    try:
+        result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
+                                    link_drop_at=link_drop_at, outage_s=outage_s, record=record,
+                                    frame_interval_s=frame_interval_ms / 1e3, on_status=display.update, stop=stop)
+    except RuntimeError as exc:
+        raise CliError(f"rehearsal failed: {exc}", 1) from None
+    finally:
+        display.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    out = result.to_json()
+    if as_json:
+        click.echo(json.dumps(out))
+        return
+    e = out["errors"]["3d"]
+    lat = out["latency_ms"]
+    fmt = lambda v, k=100: "-" if v is None else f"{v * k:.1f}"  # noqa: E731
+    click.echo(f"{out['sent']} poses sent of {out['fixes']} fixes ({out['pairs']} pairs) in {out['seconds']:.1f} s; "
+               f"stale sent {out['stale_sent']}, resets {out['resets']}; 3D error at the flight controller p10 "
+               f"{fmt(e['p10'])} / p50 {fmt(e['p50'])} / p90 {fmt(e['p90'])} cm; latency p50 "
+               f"{fmt(lat['p50'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms" + (f" → {out['record']}" if out["record"] else ""))
+    for kind, o in result.outages.items():
+        resume = "never" if o["resume_s"] is None else f"{o['resume_s']:.2f} s after"
+        click.echo(f"  {kind}: {o['during']} poses during the outage, resumed {resume}, reset_counter "
+                   f"{o['reset_before']} → {o['reset_after']}")

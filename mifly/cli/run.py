@@ -1,0 +1,350 @@
+"""``mifly run``: the live pipeline on the companion computer — two radars and a flight controller.
+
+Exit codes: 0 ok · 2 bad arguments / unusable calibration or anchor file · 3 no such port / no board · 4 port busy or
+no permission · 5 not a Position2Go · 6 unexpected firmware answer · 7 board lost for good · 10 MAVLink connection
+cannot be opened · 11 cannot write the recording.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+
+import click
+
+from mifly.cli.errors import CliError
+
+EXIT_MAVLINK = 10
+EXIT_RECORD = 11
+
+
+# --- settings helpers (shared with localize and rehearse) ---------------------------------------------------------
+def load_calibration_file(path: str):
+    """A Calibration from a calibration file (YAML/JSON: ``radars``, ``imu_time_offset_s``, ``heading_deg``)."""
+    try:
+        from calibration.file import load_calibration  # the versioned calibration file, where present
+    except ImportError:
+        load_calibration = None
+    if load_calibration is not None:
+        return load_calibration(path)
+    import yaml
+
+    from calibration.model import Calibration
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = yaml.safe_load(fh)
+    except OSError as exc:
+        raise CliError(f"cannot read calibration file {path}: {exc.strerror or exc}", 2) from None
+    except yaml.YAMLError:
+        raise CliError(f"{path}: not valid YAML", 2) from None
+    if not isinstance(doc, dict) or "radars" not in doc:
+        raise CliError(f"{path}: not a calibration file (no 'radars' mapping)", 2)
+    try:
+        return Calibration.from_dict(doc)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CliError(f"{path}: {exc}", 2) from None
+
+
+def anchor_f_mod(h_hz: float | None, v_hz: float | None, anchor_file: str | None) -> tuple[dict, dict | None, str]:
+    """``({"H": Hz, "V": Hz}, anchor settings as data or None, source)`` from the options."""
+    if anchor_file is not None:
+        if h_hz is not None or v_hz is not None:
+            raise click.UsageError("give either --anchor FILE or --anchor-h-hz/--anchor-v-hz, not both")
+        from anchor_fw import settings_yaml
+
+        try:
+            with open(anchor_file, encoding="utf-8") as fh:
+                text = fh.read()
+        except OSError as exc:
+            raise CliError(f"cannot read anchor file {anchor_file}: {exc.strerror or exc}", 2) from None
+        try:
+            settings = settings_yaml.loads(text)
+        except ValueError as exc:
+            raise CliError(f"{anchor_file}: {exc}", 2) from None
+        missing = [ch for ch in ("H", "V") if ch not in settings.channels or not settings.channels[ch].enabled]
+        if missing:
+            raise CliError(f"{anchor_file}: channel(s) {', '.join(missing)} missing or disabled: the localizer needs "
+                           "both the H and V modulation", 2)
+        return ({ch: float(settings.channels[ch].f_hz) for ch in ("H", "V")},
+                settings_yaml.settings_to_data(settings), f"--anchor {anchor_file}")
+    if h_hz is None or v_hz is None:
+        raise click.UsageError("the anchor's modulation: give --anchor-h-hz and --anchor-v-hz, or --anchor FILE "
+                               "(the YAML of `mifly anchor dump`)")
+    return {"H": float(h_hz), "V": float(v_hz)}, None, "--anchor-h-hz/--anchor-v-hz"
+
+
+def resolve_heading(heading_deg: float | None, calibration) -> tuple[float, str]:
+    """The anchor heading and where it came from (the option wins over the calibration file)."""
+    if heading_deg is not None:
+        return float(heading_deg), "--anchor-heading-deg"
+    if calibration is not None and calibration.heading_deg is not None:
+        return float(calibration.heading_deg), "calibration heading_deg"
+    raise click.UsageError("the anchor heading is unknown: give --anchor-heading-deg DEG (compass heading of the "
+                           "anchor frame's +y axis) or a --calibration file with heading_deg")
+
+
+def command_line() -> list[str]:
+    return ["mifly"] + [str(a) for a in sys.argv[1:]]
+
+
+# --- status display -------------------------------------------------------------------------------------------------
+def _fmt(v, spec=".1f", none="-"):
+    return none if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def status_lines(s: dict) -> list[str]:
+    """The status as plain text lines (log lines off a terminal, the panel's rows on one)."""
+    lines = []
+    for n, r in s["radars"].items():
+        lines.append(f"radar {n}: {r['rate_hz']:.0f} frames/s, {r['frames']} frames, {r['dropped']} dropped, "
+                     f"{r['reconnects']} reconnects, SNR {_fmt(r['snr_db'])} dB" + ("  SILENT" if r["silent"] else ""))
+    p = s.get("last_pose")
+    pose = ("-" if p is None else "x {:+.3f} y {:+.3f} z {:+.3f} m  roll {:+.1f} pitch {:+.1f} yaw {:+.1f}°".format(
+        *p["position_m"], *p["rpy_deg"]))
+    lines.append(f"fixes {s['fixes']}/{s['pairs']} pairs, sent {s['sent']}, resets {s['resets']} "
+                 f"(reset_counter {s['reset_counter']}); last pose: {pose}")
+    lat = s["latency_ms"]
+    lines.append(f"MAVLink {'up' if s['link']['up'] else 'DOWN'} ({s['link']['reason']}); latency p50 "
+                 f"{_fmt(lat['p50'], '.2f')} ms, p99 {_fmt(lat['p99'], '.2f')} ms")
+    if s["nofix"]:
+        lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
+    return lines
+
+
+class StatusDisplay:
+    """A rich live panel on a terminal; one plain log line group per second otherwise. Writes to ``stream``."""
+
+    def __init__(self, stream=None, *, title: str = "mifly run", clock=time.monotonic):
+        self.stream = stream or sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.clock, self.title = clock, title
+        self._last = -math.inf
+        self._live = None
+        if self.tty:
+            from rich.console import Console
+            from rich.live import Live
+
+            self._live = Live(console=Console(file=self.stream), refresh_per_second=4, transient=False)
+            self._live.start()
+
+    def _panel(self, s: dict):
+        from rich.panel import Panel
+        from rich.table import Table
+
+        t = Table.grid(padding=(0, 2))
+        t.add_column(style="bold")
+        t.add_column()
+        for n, r in s["radars"].items():
+            state = "[red]silent[/red]" if r["silent"] else f"{r['rate_hz']:.0f} frames/s"
+            t.add_row(f"radar {n}", f"{state}  {r['frames']} frames  {r['dropped']} dropped  {r['reconnects']} "
+                                    f"reconnects  SNR {_fmt(r['snr_db'])} dB")
+        t.add_row("fixes", f"{s['fixes']} of {s['pairs']} pairs  sent {s['sent']}  resets {s['resets']} "
+                           f"(reset_counter {s['reset_counter']})")
+        p = s.get("last_pose")
+        t.add_row("last pose", "-" if p is None else "x {:+.3f}  y {:+.3f}  z {:+.3f} m   roll {:+.1f}  pitch "
+                                                     "{:+.1f}  yaw {:+.1f}°".format(*p["position_m"], *p["rpy_deg"]))
+        link = "[green]up[/green]" if s["link"]["up"] else f"[red]down[/red] ({s['link']['reason']})"
+        t.add_row("MAVLink", link)
+        t.add_row("latency", f"p50 {_fmt(s['latency_ms']['p50'], '.2f')} ms  p99 {_fmt(s['latency_ms']['p99'], '.2f')}"
+                             " ms")
+        t.add_row("no fix", "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()) or "-")
+        return Panel(t, title=self.title)
+
+    def update(self, s: dict) -> None:
+        if self._live is not None:
+            self._live.update(self._panel(s))
+            return
+        now = self.clock()
+        if now - self._last < 1.0:
+            return
+        self._last = now
+        for line in status_lines(s):
+            self.stream.write(f"mifly: {line}\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+
+
+# --- the run --------------------------------------------------------------------------------------------------------
+def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
+              record: str | None, seconds: float | None, message: str = "odometry", anchor_settings=None,
+              anchor_source: str | None = None, calibration_source: str | None = None,
+              frame_interval_s: dict | None = None, command: list | None = None, stop: threading.Event | None = None,
+              on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
+              localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
+              wait_link_s: float = 5.0):
+    """Open both radars and the flight-controller link, run :class:`mifly.pipeline.LivePipeline`, close
+    everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
+    uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
+    (then runs anyway: poses are sent once the link is up). Device and link errors propagate (the CLI turns them
+    into one line)."""
+    from mifly.cli.radar import device_errors, jsonable, read_device_config
+    from mifly.flight_recording import FlightRecordingWriter
+    from mifly.localizer import Localizer, LocalizerConfig
+    from mifly.mavlink.link import FlightControllerLink, LinkError
+    from mifly.pipeline import LivePipeline
+    from radar_hal.driver import Position2Go
+
+    lcfg = localizer_config or LocalizerConfig()
+    radars, configs = {}, {}
+    writer = link = None
+    try:
+        for name in ("H", "V"):
+            port = ports[name]
+            with device_errors(port):
+                p = Position2Go(port, **(radar_kwargs or {}))
+                p.open()
+                radars[name] = p
+                cfg = read_device_config(p)
+            interval = (frame_interval_s or {}).get(name) or cfg["min_frame_interval_s"]
+            configs[name] = {"port": port, **cfg, "frame_interval_s": interval}
+        chirp = {n: radars[n].chirp_config() for n in radars}
+        try:
+            localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
+        except ValueError as exc:
+            raise CliError(f"cannot localize with these settings: {exc}", 2) from None
+        if record is not None:
+            settings = {"calibration": None if calibration is None else calibration.to_dict(),
+                        "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
+                        "anchor_source": anchor_source, "heading_deg": heading_deg, "heading_source": heading_source,
+                        "command": command or command_line(), "message": message, "mavlink": mavlink_url,
+                        "localizer": jsonable(lcfg)}
+            try:
+                writer = FlightRecordingWriter(record, radars=configs, settings=settings,
+                                               metadata={"host": os.uname().nodename})
+            except OSError as exc:
+                raise CliError(f"cannot write {record}: {exc.strerror or exc}", EXIT_RECORD) from None
+        pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
+                                recorder=writer, message=message, config=pipeline_config,
+                                frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger)
+        pipeline.warm_up()
+        try:
+            link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
+                                        **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
+        except LinkError as exc:
+            raise CliError(str(exc), EXIT_MAVLINK) from None
+        pipeline.link = link
+        link.start()
+        t_wait = time.monotonic()
+        if not (link.wait_heartbeat(wait_link_s)
+                and link.wait_synced(max(0.0, wait_link_s - (time.monotonic() - t_wait)))):
+            (logger or logging.getLogger("mifly.run")).warning(
+                "no flight controller clock mapping after %.1f s (%s): localizing and recording; poses are sent "
+                "once the link is up", wait_link_s, link.state.reason)
+        if on_ready is not None:
+            on_ready(pipeline)
+        with device_errors(f"{ports['H']} / {ports['V']}"):
+            summary = pipeline.run(seconds, stop=stop, on_status=on_status)
+        if writer is not None:
+            writer.write_event(time.monotonic(), "end", json.dumps(summary.to_json()))
+        return summary
+    finally:
+        if link is not None:
+            link.stop()
+        for p in radars.values():
+            p.close()
+        if writer is not None:
+            writer.close(stats={n: jsonable(p.stats) for n, p in radars.items()})
+
+
+def _port(ctx, param, value):
+    from mifly.cli.radar import _validate_port
+
+    return _validate_port(value)
+
+
+@click.command("run")
+@click.option("--radar-h", "radar_h", required=True, callback=_port, metavar="PORT",
+              help="The H radar: device path, pyserial URL, `auto` or `sn:SERIAL`.")
+@click.option("--radar-v", "radar_v", required=True, callback=_port, metavar="PORT", help="The V radar (as --radar-h).")
+@click.option("--mavlink", "mavlink_url", required=True, metavar="URL",
+              help="pymavlink connection string: /dev/ttyACM0,921600 | udpin:0.0.0.0:14540 | udpout:HOST:PORT | "
+                   "tcp:HOST:PORT.")
+@click.option("--anchor-h-hz", type=click.FloatRange(0, min_open=True), default=None,
+              help="The anchor's H modulation frequency.")
+@click.option("--anchor-v-hz", type=click.FloatRange(0, min_open=True), default=None,
+              help="The anchor's V modulation frequency.")
+@click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
+              help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), default=None,
+              help="Calibration file (default: identity calibration).")
+@click.option("--anchor-heading-deg", type=click.FloatRange(-360, 360), default=None,
+              help="Compass heading (clockwise from north) of the anchor frame's +y axis; overrides the "
+                   "calibration's heading_deg.")
+@click.option("--record", type=click.Path(dir_okay=False), default=None,
+              help="Write a flight recording (.mcap, hw_docs/recording-format.md).")
+@click.option("--seconds", type=click.FloatRange(0, min_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout at the end.")
+@click.option("--message", type=click.Choice(["odometry", "vision-position-estimate"]), default="odometry",
+              show_default=True, help="What to send to the flight controller.")
+@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+              help="Both radars' automatic-trigger interval (default: each board's minimum).")
+@click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
+@click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
+def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, calibration_file, anchor_heading_deg,
+        record, seconds, as_json, message, frame_interval_ms, overwrite, verbose):
+    """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
+
+    The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
+    last pose, the MAVLink link and the latency (later frame of a pair arrived → its ODOMETRY bytes written).
+    """
+    f_mod, anchor_settings, anchor_source = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
+    calibration = load_calibration_file(calibration_file) if calibration_file else None
+    heading, heading_source = resolve_heading(anchor_heading_deg, calibration)
+    if record is not None:
+        if os.path.isdir(record):
+            raise click.BadParameter(f"{record} is a directory", param_hint="--record")
+        if os.path.exists(record) and not overwrite:
+            raise CliError(f"{record} exists: choose another file or pass --overwrite", 2)
+    configure_logging(verbose)
+    click.echo(f"mifly: anchor heading {heading:g}° (from {heading_source})", err=True)
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *a: stop.set())
+    display = StatusDisplay()
+    interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
+    try:
+        summary = run_field(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
+                            calibration=calibration, heading_deg=heading, heading_source=heading_source,
+                            record=record, seconds=seconds, message=message, anchor_settings=anchor_settings,
+                            anchor_source=anchor_source, calibration_source=calibration_file,
+                            frame_interval_s=interval, stop=stop, on_status=display.update)
+    finally:
+        display.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+    out = summary.to_json()
+    if as_json:
+        click.echo(json.dumps(out))
+    else:
+        lat = out["latency_ms"]
+        click.echo(f"{out['fixes']} fixes from {out['pairs']} pairs in {out['seconds']:.1f} s, {out['sent']} sent, "
+                   f"{out['resets']} resets, stale sent {out['stale_sent']}; latency p50 {_fmt(lat['p50'], '.2f')} ms, "
+                   f"p99 {_fmt(lat['p99'], '.2f')} ms" + (f" → {out['record']}" if out["record"] else ""))
+
+
+def configure_logging(verbose: int) -> None:
+    """Pipeline / driver / link events on stderr only when asked (-v)."""
+    from mifly.cli.radar import configure_logging as radar_logging
+
+    radar_logging(verbose)
+    logger = logging.getLogger("mifly")
+    for h in list(logger.handlers):
+        if getattr(h, "_mifly_cli", False):
+            logger.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr) if verbose else logging.NullHandler()
+    handler._mifly_cli = True
+    handler.setFormatter(logging.Formatter("mifly: %(levelname)s %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.NOTSET)
