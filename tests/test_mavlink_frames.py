@@ -127,6 +127,7 @@ def test_covariance_worked_example():
     assert (c[15], c[18], c[20]) == pytest.approx((4e-4, 1e-4, 9e-4))
     assert np.all(c[[3, 4, 5, 8, 9, 10, 12, 13, 14]] == 0.0)
     assert np.all(np.isnan(pose_covariance_21(None)))
+    assert quality_from_covariance(C) == 76      # σ_max = 3.0 cm
 
 
 @settings(max_examples=100)

@@ -46,8 +46,45 @@ for _i in range(6):
 COVARIANCE_21_INDEX.setflags(write=False)
 del _i, _j, _k
 
+_TRIU = np.triu_indices(6)
+
 #: Worst-axis position standard deviation that maps to quality 100, m.
 QUALITY_BEST_SIGMA_M = 0.01
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z), w ≥ 0, of one rotation matrix (Shepperd's method; ~µs, no scipy), or batches via scipy."""
+    if R.ndim != 2:
+        return matrix_to_quat(R)
+    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    out = np.array(q)
+    out /= math.sqrt(float(out @ out))
+    return -out if out[0] < 0 else out
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of one unit quaternion (w, x, y, z), or batches via scipy."""
+    if q.ndim != 1:
+        return quat_to_matrix(q)
+    w, x, y, z = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _vectors(v, name: str) -> np.ndarray:
@@ -89,7 +126,7 @@ def ned_from_local_frd(heading_deg) -> np.ndarray:
 def _rotations(R, name: str) -> np.ndarray:
     R = as_finite_array(R, name, shape=(..., 3, 3))
     RtR = np.swapaxes(R, -1, -2) @ R
-    if not np.allclose(RtR, np.eye(3), atol=1e-6) or not np.all(np.linalg.det(R) > 0):
+    if float(np.abs(RtR - np.eye(3)).max()) > 1e-6 or not np.all(np.linalg.det(R) > 0):
         raise ValueError(f"{name} must be a rotation matrix (orthonormal, det +1)")
     return R
 
@@ -97,7 +134,7 @@ def _rotations(R, name: str) -> np.ndarray:
 def quat_local_frd_from_body_frd(R_df_a) -> np.ndarray:
     """ODOMETRY ``q`` ``(..., 4)`` (w, x, y, z): body FRD → LOCAL_FRD, for the attitude ``R_df_a`` (body → anchor)."""
     R = _rotations(R_df_a, "R_df_a")
-    return matrix_to_quat(FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+    return _quat_from_matrix(FRD_FROM_RFU @ R @ FRD_FROM_RFU)
 
 
 def _unit_quat(q, name: str) -> np.ndarray:
@@ -110,7 +147,7 @@ def _unit_quat(q, name: str) -> np.ndarray:
 
 def attitude_from_fc(q_ned_frd, heading_deg) -> np.ndarray:
     """``R_df_a`` ``(..., 3, 3)`` (body → anchor) from the FC attitude quaternion ``(..., 4)`` (body FRD → NED)."""
-    R_ned_frd = quat_to_matrix(_unit_quat(q_ned_frd, "q_ned_frd"))
+    R_ned_frd = _matrix_from_quat(_unit_quat(q_ned_frd, "q_ned_frd"))
     R_local_frd = ned_from_local_frd(heading_deg).T @ R_ned_frd
     return FRD_FROM_RFU @ R_local_frd @ FRD_FROM_RFU
 
@@ -118,12 +155,12 @@ def attitude_from_fc(q_ned_frd, heading_deg) -> np.ndarray:
 def fc_attitude_from_anchor(R_df_a, heading_deg) -> np.ndarray:
     """Inverse of :func:`attitude_from_fc`: the FC quaternion ``(..., 4)`` (body FRD → NED) for ``R_df_a``."""
     R = _rotations(R_df_a, "R_df_a")
-    return matrix_to_quat(ned_from_local_frd(heading_deg) @ FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+    return _quat_from_matrix(ned_from_local_frd(heading_deg) @ FRD_FROM_RFU @ R @ FRD_FROM_RFU)
 
 
 def _cov(c, name: str, shape=(3, 3)) -> np.ndarray:
     c = as_finite_array(c, name, shape=shape)
-    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-15):
+    if float(np.abs(c - c.T).max()) > 1e-9 * max(float(np.abs(c).max()), 1e-12):
         raise ValueError(f"{name} must be symmetric")
     if np.any(np.diag(c) < 0):
         raise ValueError(f"{name} must have a non-negative diagonal")
@@ -158,8 +195,7 @@ def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None) 
         full[3:, :3] = full[:3, 3:].T
     elif cross_cov is not None:
         raise ValueError("cross_cov needs rotation_cov_rad2")
-    iu = np.triu_indices(6)
-    return full[iu]
+    return full[_TRIU]
 
 
 def covariance_6x6_from_21(c21) -> np.ndarray:

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mifly.mavlink.frames import (FRD_FROM_RFU, anchor_to_local_frd, pose_covariance_21, quality_from_covariance,
+from mifly.mavlink.frames import (_TRIU, FRD_FROM_RFU, anchor_to_local_frd, pose_covariance_21, quality_from_covariance,
                                   quat_local_frd_from_body_frd)
 from mifly.validate import as_finite_array
 
@@ -96,7 +96,7 @@ def odometry_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *
             cb = F_body @ c @ F_body.T
             full = np.full((6, 6), np.nan)
             full[:3, :3] = cb
-            vel_cov = full[np.triu_indices(6)]
+            vel_cov = full[_TRIU]
     if angular_velocity_rad_s is None:
         w = [math.nan] * 3
     else:
