@@ -798,7 +798,8 @@ class LivePipeline:
                 "nofix": dict(self.nofix.most_common(5)), "last_pose": self.last_pose,
                 "link": {"up": bool(getattr(state, "up", False)), "reason": str(getattr(state, "reason", ""))},
                 "latency_ms": {"p50": percentile_ms(recent, 50), "p99": percentile_ms(recent, 99)},
-                "resets": self.gate.resets, "reset_counter": self.gate.reset_counter}
+                "resets": self.gate.resets, "reset_counter": self.gate.reset_counter,
+                "heading_deg": self.heading_deg, "heading_source": self.heading_source}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
             on_status: Callable[[dict], None] | None = None, status_period_s: float = 0.25) -> RunSummary:

@@ -8,7 +8,7 @@ SNR, the drone's calibration errors of ``mifly.sim.realistic_calibration`` (give
 does), an anchor heading of 35° and the emulated FC's attitude noise. Each board synthesizes every frame for the
 instant its chirps start (emulator clock = host monotonic clock, flight time 0 at ``t0``).
 
-Faults (flight times, s): ``unplug_at`` pulls the H radar's cable for ``outage_s`` (the pty disappears and comes
+Faults (s after streaming starts): ``unplug_at`` pulls the H radar's cable for ``outage_s`` (the pty disappears and comes
 back, the board powers up again — as tests/test_driver.py does), ``attitude_gap_at`` stops ATTITUDE_QUATERNION for
 ``outage_s``, ``link_drop_at`` silences the MAVLink link both ways for ``outage_s``.
 """
@@ -207,18 +207,22 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             b.wait_ready(timeout_s=60.0)
         fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0)
         fc.start()
-        if attitude_gap_at is not None:
-            fc.attitude_gap(attitude_gap_at, outage_s)
-        if link_drop_at is not None:
-            fc.link_drop(link_drop_at, outage_s)
+        started = {}
 
         def on_ready(pipeline):
+            # Fault times count from the moment the pipeline starts streaming (start-up time varies with the load).
+            base = time.monotonic() - t0
+            started["base"] = base
+            if attitude_gap_at is not None:
+                fc.attitude_gap(base + attitude_gap_at, outage_s)
+            if link_drop_at is not None:
+                fc.link_drop(base + link_drop_at, outage_s)
             if unplug_at is None:
                 return
             board = boards["H"]
 
-            def at(t_flight, fn):
-                tm = threading.Timer(max(0.0, t0 + t_flight - time.monotonic()), fn)
+            def at(t_run, fn):
+                tm = threading.Timer(max(0.0, t0 + base + t_run - time.monotonic()), fn)
                 tm.daemon = True
                 tm.start()
                 timers.append(tm)
@@ -231,7 +235,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                                                                        "V": scenario.anchor.f_v_hz},
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
-                            seconds=seconds + (t0 - time.monotonic()), frame_interval_s=interval,
+                            seconds=seconds, frame_interval_s=interval,
                             command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)],
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
@@ -240,7 +244,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         received = fc.received()
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
                                  seconds=seconds, record=record)
-        result.outages = {k: outage_report(received, t0, v, outage_s) for k, v in faults.items()}
+        base = started.get("base", 0.0)
+        result.outages = {k: outage_report(received, t0, base + v, outage_s) for k, v in faults.items()}
         return result
     finally:
         for tm in timers:

@@ -90,7 +90,25 @@ def resolve_heading(heading_deg: float | None, calibration) -> tuple[float, str]
 
 
 def command_line() -> list[str]:
-    return ["mifly"] + [str(a) for a in sys.argv[1:]]
+    """The invoking command as argv words, rebuilt from the current click context's parameters (what was given,
+    not defaults) — ``sys.argv`` is not the command when the CLI runs in-process."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return ["mifly"] + [str(a) for a in sys.argv[1:]]
+    words = ctx.command_path.split()
+    words[0] = "mifly"
+    for p in ctx.command.params:
+        v = ctx.params.get(p.name)
+        source = ctx.get_parameter_source(p.name)
+        if source is not None and source.name == "DEFAULT":
+            continue
+        flag = max(p.opts, key=len)
+        if getattr(p, "is_flag", False) or getattr(p, "count", False):
+            if v:
+                words += [flag] * (int(v) if getattr(p, "count", False) else 1)
+        elif v is not None:
+            words += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
+    return words
 
 
 # --- status display -------------------------------------------------------------------------------------------------
@@ -100,7 +118,7 @@ def _fmt(v, spec=".1f", none="-"):
 
 def status_lines(s: dict) -> list[str]:
     """The status as plain text lines (log lines off a terminal, the panel's rows on one)."""
-    lines = []
+    lines = [f"anchor heading {s['heading_deg']:g}° (from {s['heading_source']})"] if "heading_deg" in s else []
     for n, r in s["radars"].items():
         lines.append(f"radar {n}: {r['rate_hz']:.0f} frames/s, {r['frames']} frames, {r['dropped']} dropped, "
                      f"{r['reconnects']} reconnects, SNR {_fmt(r['snr_db'])} dB" + ("  SILENT" if r["silent"] else ""))
@@ -154,6 +172,8 @@ class StatusDisplay:
         t.add_row("latency", f"p50 {_fmt(s['latency_ms']['p50'], '.2f')} ms  p99 {_fmt(s['latency_ms']['p99'], '.2f')}"
                              " ms")
         t.add_row("no fix", "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()) or "-")
+        if "heading_deg" in s:
+            t.add_row("heading", f"{s['heading_deg']:g}° (from {s['heading_source']})")
         return Panel(t, title=self.title)
 
     def update(self, s: dict) -> None:
@@ -306,7 +326,6 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
         if os.path.exists(record) and not overwrite:
             raise CliError(f"{record} exists: choose another file or pass --overwrite", 2)
     configure_logging(verbose)
-    click.echo(f"mifly: anchor heading {heading:g}° (from {heading_source})", err=True)
     stop = threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
