@@ -128,14 +128,16 @@ class BoardProcess:
     """An emulated Position2Go served by its own process (its frame synthesis then never competes with the
     pipeline for this interpreter), with the cable pulled and plugged back on command."""
 
-    def __init__(self, name: str, seed: int, seconds: float, t0: float):
+    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None):
+        import os
         import subprocess
         import sys
 
         self.name = name
         self._proc = subprocess.Popen(
             [sys.executable, "-c", "from mifly.rehearsal import board_main; board_main()", name, str(seed),
-             repr(float(seconds)), repr(float(t0))], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             repr(float(seconds)), repr(float(t0))], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
         self.device_path: str | None = None
         self._lock = threading.Lock()
 
@@ -177,7 +179,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              attitude_gap_at: float | None = None, link_drop_at: float | None = None, outage_s: float = 1.0,
              record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
              stop: threading.Event | None = None, heading_deg: float = REHEARSAL_HEADING_DEG,
-             attitude_rate_hz: float = 100.0) -> RehearsalResult:
+             attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
+             board_cpus: set | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring)."""
     from calibration.model import Calibration
     from mifly.cli.run import run_field
@@ -202,7 +205,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     done = stop or threading.Event()
     try:
         for i, name in enumerate(("H", "V")):
-            boards[name] = BoardProcess(name, seed, seconds, t0)
+            boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
         for b in boards.values():
             b.wait_ready(timeout_s=60.0)
         fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0)
@@ -230,7 +233,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             at(unplug_at + outage_s, lambda: board.command("replug"))
 
         ports = {n: b.device_path for n, b in boards.items()}
-        interval = None if frame_interval_s is None else {"H": frame_interval_s, "V": frame_interval_s * 1.04}
+        interval = None if frame_interval_s is None else {
+            "H": frame_interval_s, "V": frame_interval_v_s if frame_interval_v_s is not None else frame_interval_s * 1.04}
         summary = run_field(ports=ports, mavlink_url=fc.url_for_companion, f_mod_hz={"H": scenario.anchor.f_h_hz,
                                                                                        "V": scenario.anchor.f_v_hz},
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
