@@ -76,7 +76,9 @@ def outage_report(received: list, t0_s: float, start_s: float, duration_s: float
 
 
 def flight_for(seed: int, seconds: float):
-    """``(scenario, trajectory, true calibration)`` of the rehearsal flight for ``seed`` (deterministic)."""
+    """``(scenario, trajectory, true calibration)`` of the rehearsal flight for ``seed`` (deterministic). A
+    rehearsal recording's info metadata holds ``rehearsal: {seed, seconds, flight_t0_s}``: the truth of a fix at host
+    time t is ``trajectory.pose(t − flight_t0_s)``."""
     from mifly.sim import Scenario, realistic_calibration, trajectory_3d
     from mifly.sim.anchor import AnchorModulation
     from mifly.sim.demo import DEMO_SNR_DB_AT_1M
@@ -244,7 +246,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
-                            wait_link_s=10.0)
+                            wait_link_s=10.0,
+                            metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
+                                                    "heading_deg": heading_deg}})
         received = fc.received()
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
                                  seconds=seconds, record=record)

@@ -45,7 +45,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     s = json.loads(out)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
-    assert s["stale_sent"] == 0 and s["fixes"] >= 10 and s["sent"] == s["fixes"], s
+    assert s["stale_sent"] == 0 and s["fixes"] >= 10 and s["sent"] >= 1, s
     assert s["errors"]["3d"]["p50"] < 0.1 and s["resets"] >= 1 and s["record"] == str(rec)
 
     code, out, err = run(["localize", str(rec), "-o", str(csv_path), "--json"], capsys)
@@ -64,6 +64,12 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
                if r["frames"].get("H") and r["frames"].get("V")}
     made = [k for k, f in live.items() if f["status"] == "fix"]
     assert len(made) == s["fixes"]
+    # sent = fixes made, except a fix that became too old while it was localized on a loaded machine (the gate
+    # refuses it: never a stale pose)
+    unsent = [live[k] for k in made if not live[k]["sent"]]
+    assert s["sent"] == s["fixes"] - len(unsent) and len(unsent) <= s["fixes"] // 4, unsent
+    for f in unsent:
+        assert f["not_sent_reason"].startswith("stale: ") and int(f["not_sent_reason"].split()[1]) > 200, f
     for k in made:
         a, b = live[k], offline[k]
         assert (a["t_s"], a["position_m"], a["quat_wxyz"], a["covariance_m2"]) == \
@@ -90,6 +96,17 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
             elif schema.name == "foxglove.FrameTransform":
                 check_frame_transform(json.loads(message.data))
     assert n == s["fixes"]
+    # the live path loses no accuracy: the flight controller's p50 is within 1.2× of the offline fixes' p50
+    import numpy as np
+
+    from mifly.rehearsal import flight_for
+
+    info = reader.metadata()["info"]["rehearsal"]
+    _, trajectory, _ = flight_for(info["seed"], info["seconds"])
+    fixes = [offline[k] for k in made]
+    truth, _ = trajectory.pose(np.array([f["t_s"] for f in fixes]) - info["flight_t0_s"])
+    offline_p50 = float(np.median(np.linalg.norm(np.array([f["position_m"] for f in fixes]) - truth, axis=1)))
+    assert s["errors"]["3d"]["p50"] <= 1.2 * offline_p50 + 1e-3, (s["errors"], offline_p50)
 
 
 def test_rehearse_faults_stop_and_resume_with_reset():

@@ -201,7 +201,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               frame_interval_s: dict | None = None, command: list | None = None, stop: threading.Event | None = None,
               on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
-              wait_link_s: float = 5.0):
+              wait_link_s: float = 5.0, metadata: dict | None = None):
     """Open both radars and the flight-controller link, run :class:`mifly.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -240,7 +240,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                         "localizer": jsonable(lcfg)}
             try:
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
-                                               metadata={"host": os.uname().nodename})
+                                               metadata={"host": os.uname().nodename, **(metadata or {})})
             except OSError as exc:
                 raise CliError(f"cannot write {record}: {exc.strerror or exc}", EXIT_RECORD) from None
         pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
