@@ -761,7 +761,7 @@ class LivePipeline:
         return link.send_vision_position_estimate(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
                                                   reset_counter=reset_counter)
 
-    def warm_up(self) -> None:
+    def warm_up(self, radar_configs: dict) -> None:
         """One localization of noise frames before streaming, so that the first real pair does not pay for lazy
         imports and first-call set-up (seconds on a loaded machine, which would make every early pose stale)."""
         from radar_hal.frame import RadarFrame
@@ -769,7 +769,7 @@ class LivePipeline:
         rng = np.random.default_rng(0)
         frames = []
         for n in RADAR_NAMES:
-            cfg = self.localizer._setup[n].cfg
+            cfg = radar_configs[n]
             codes = rng.integers(2000, 2100, (cfg.chirps_per_frame, 2, 2, cfg.samples_per_chirp), dtype=np.uint16)
             frames.append(RadarFrame(frame_number=0, timestamp_s=1.0, codes=codes))
         imu = ImuLog(np.array([0.9, 1.1]), np.zeros((2, 3)))

@@ -230,3 +230,74 @@ def test_poses_csv_rejects_bad_header(tmp_path):
         read_poses_csv(p)
     with pytest.raises(ValueError, match="status"):
         write_poses_csv(tmp_path / "y.csv", [{"t_s": 1.0, "status": "maybe"}])
+
+
+# --- the shell's pure parts: attitude ingestion, status text ----------------------------------------------------
+class _Event:
+    def __init__(self, t, fields, msg_type="ATTITUDE_QUATERNION", direction="rx"):
+        self.direction, self.t_host_s, self.fields, self.msg_type, self.data = direction, t, fields, msg_type, b"\xfd"
+
+
+class _TimeSync:
+    synced = True
+
+    @staticmethod
+    def fc_to_host_s(t_fc):
+        return t_fc + 100.0
+
+
+class _Link:
+    timesync = _TimeSync()
+
+
+def _pipeline(heading_deg):
+    from mifly.localizer import Localizer
+    from mifly.pipeline import LivePipeline
+    from radar_hal.config import ChirpConfig
+
+    loc = Localizer({"H": ChirpConfig(), "V": ChirpConfig()}, {"H": 40e3, "V": 66e3})
+    p = LivePipeline({"H": object(), "V": object()}, loc, heading_deg=heading_deg, heading_source="test")
+    p.link = _Link()
+    return p
+
+
+def test_attitude_from_the_fc_is_referred_to_the_anchor_frame():
+    from mifly.frames import euler_to_matrix
+    from mifly.mavlink.frames import fc_attitude_from_anchor
+
+    p = _pipeline(35.0)
+    R = euler_to_matrix(0.1, -0.05, 0.3)
+    q = fc_attitude_from_anchor(R, 35.0)
+    for k in range(5):
+        p.on_mavlink(_Event(100.0 + k * 0.01, {"time_boot_ms": 10 * k, "q1": q[0], "q2": q[1], "q3": q[2],
+                                                "q4": q[3]}))
+    p.on_mavlink(_Event(100.05, {"time_boot_ms": 30, "q1": 1.0, "q2": 0.0, "q3": 0.0, "q4": 0.0}))  # not newer
+    p.on_mavlink(_Event(100.06, {"time_boot_ms": 60, "q1": 2.0, "q2": 0.0, "q3": 0.0, "q4": 0.0}))  # not unit
+    w = p.attitude.window(100.02)
+    assert isinstance(w, AttitudeWindow) and p.attitude_samples == 5
+    assert np.allclose(w.imu.rpy_rad, [0.1, -0.05, 0.3], atol=1e-9)
+    assert np.allclose(w.imu.t_s, 100.0 + np.arange(5) * 0.01)
+
+
+def test_status_lines_and_panel_render():
+    import io
+
+    from rich.console import Console
+
+    from mifly.cli.run import StatusDisplay, status_lines
+
+    p = _pipeline(10.0)
+
+    class _Drv:
+        stats = None
+
+    p.radars = {"H": _Drv(), "V": _Drv()}
+    p.link.state = type("S", (), {"up": False, "reason": "no heartbeat"})()
+    p.nofix["H: anchor sideband SNR"] += 3
+    s = p.status()
+    text = "\n".join(status_lines(s))
+    assert "anchor heading 10° (from test)" in text and "MAVLink DOWN (no heartbeat)" in text
+    assert "H: anchor sideband SNR ×3" in text
+    buf = io.StringIO()
+    Console(file=buf, width=120).print(StatusDisplay(io.StringIO())._panel(s))
+    assert "radar H" in buf.getvalue() and "MAVLink" in buf.getvalue()

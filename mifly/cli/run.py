@@ -221,7 +221,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         for name in ("H", "V"):
             port = ports[name]
             with device_errors(port):
-                p = Position2Go(port, **(radar_kwargs or {}))
+                # a pulled cable is waited for (10 min) rather than ending the flight's localization
+                p = Position2Go(port, **({"reconnect_timeout_s": 600.0} if radar_kwargs is None else radar_kwargs))
                 p.open()
                 radars[name] = p
                 cfg = read_device_config(p)
@@ -246,7 +247,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
                                 recorder=writer, message=message, config=pipeline_config,
                                 frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger)
-        pipeline.warm_up()
+        pipeline.warm_up(chirp)
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
                                         **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
