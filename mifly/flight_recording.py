@@ -256,7 +256,8 @@ def _plain(obj):
 # --- writer ---------------------------------------------------------------------------------------------------------
 class FlightRecordingWriter:
     """Append-only flight recording (format version 2). Thread-safe; every ``write_*`` is durable when it returns
-    (handed to the OS; ``fsync`` at most every ``fsync_interval_s``).
+    (handed to the OS; ``fsync`` at most every ``fsync_interval_s``, by a background thread when the interval is
+    positive, so that a slow disk never delays a writer — the pipeline's latency stays off the disk).
 
     Args:
         path: file to create (replaced if it exists).
@@ -298,7 +299,6 @@ class FlightRecordingWriter:
         self._file = open(self.path, "wb")
         self._lock = threading.Lock()
         self._fsync_interval_s = fsync_interval_s
-        self._last_fsync_s = self._mono0_s
         self._closed = False
         self.frames_written: dict[str, int] = {n: 0 for n in radars}
         self._seq: dict[int, int] = {}
@@ -328,7 +328,19 @@ class FlightRecordingWriter:
         self._append(self._ch["settings"], self._wall0_ns, _json_bytes(settings, "settings"))
         self._attitude_seq = 0
         self._fix_seq = 0
-        self._sync(force=True)
+        os.fsync(self._file.fileno())
+        self._fsync_stop = threading.Event()
+        self._fsync_thread = None
+        if fsync_interval_s:
+            self._fsync_thread = threading.Thread(target=self._fsync_loop, name="mifly-recording-fsync", daemon=True)
+            self._fsync_thread.start()
+
+    def _fsync_loop(self) -> None:
+        while not self._fsync_stop.wait(self._fsync_interval_s):
+            try:
+                os.fsync(self._file.fileno())
+            except (OSError, ValueError):  # closed meanwhile
+                return
 
     @staticmethod
     def _settings_doc(settings: dict) -> dict:
@@ -351,13 +363,9 @@ class FlightRecordingWriter:
         self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns, seq & 0xFFFFFFFF)
         self._file.flush()
 
-    def _sync(self, *, force: bool = False) -> None:
-        if self._fsync_interval_s is None and not force:
-            return
-        now = self._monotonic_s()
-        if force or now - self._last_fsync_s >= self._fsync_interval_s:
+    def _sync(self) -> None:
+        if self._fsync_interval_s == 0:  # durable after every message, in the writer's thread
             os.fsync(self._file.fileno())
-            self._last_fsync_s = now
 
     def _put(self, key: str, channel_id: int, t_s: float, obj: dict, what: str) -> None:
         blob = _json_bytes(obj, what)
@@ -461,6 +469,9 @@ class FlightRecordingWriter:
 
     def close(self, *, stats: dict | None = None) -> None:
         """End message (frames per radar, ``stats``) and the MCAP summary; idempotent."""
+        self._fsync_stop.set()
+        if self._fsync_thread is not None:
+            self._fsync_thread.join()
         with self._lock:
             if self._closed:
                 return
