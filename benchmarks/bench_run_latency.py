@@ -6,6 +6,11 @@ frame synthesis — standing in for the real boards — on the other core when t
 p50/p99, the localizer's share of it, and what was sent.
 
     .venv/bin/python benchmarks/bench_run_latency.py [--seconds 20] [--interval-ms 11] [--record]
+
+``--cpu`` measures instead the pipeline's own work per pair, in CPU time of the one thread doing it (so a loaded
+machine's waiting for a core does not count): pairing, the attitude window, ``Localizer.fix``, encoding ODOMETRY
+and the fix record — over a simulated flight's frames, replayed as fast as possible. On an idle core the live
+latency is this plus the transfer from the boards.
 """
 from __future__ import annotations
 
@@ -17,12 +22,72 @@ import tempfile
 import numpy as np
 
 
+def cpu_per_pair(seconds: float, seed: int) -> dict:
+    """CPU time of the per-pair work (see module docstring), ms."""
+    import time
+
+    from calibration.model import Calibration
+    from mifly.localizer import Localizer
+    from mifly.mavlink.odometry import encode, odometry_message
+    from mifly.pipeline import AttitudeHistory, PairingCore, Pair, fix_record
+    from mifly.rehearsal import flight_for
+    from mifly.sim import simulate_flight
+
+    scenario, trajectory, cal = flight_for(seed, seconds)
+    import dataclasses
+
+    trajectory = dataclasses.replace(trajectory, duration_s=seconds)
+    scenario = scenario.with_(frame_period_s={"H": 0.011, "V": 0.011})
+    flight = simulate_flight(scenario, trajectory)
+    loc = Localizer({n: scenario.config_for(n) for n in "HV"}, {"H": scenario.anchor.f_h_hz,
+                                                                "V": scenario.anchor.f_v_hz},
+                    Calibration(radars=cal.radars, imu_time_offset_s=cal.imu_time_offset_s))
+    hist = AttitudeHistory(keep_s=1e9)
+    for i, (t, rpy) in enumerate(zip(flight.imu.t_s, flight.imu.rpy_rad)):
+        hist.add(t - scenario.imu_clock_offset_s + cal.imu_time_offset_s, rpy, i)
+    events = sorted([(f.timestamp_s, n, f) for n in "HV" for f in flight.frames[n]], key=lambda e: e[0])
+    pairing = PairingCore(loc.config.max_pair_dt_s)
+    per_pair, localizer, fixes = [], [], 0
+    loc.fix(flight.frames["H"][0], flight.frames["V"][0], flight.imu)  # warm-up
+    clk = time.thread_time
+    for t, n, f in events:
+        c0 = clk()
+        out = pairing.push(n, f, f.timestamp_s, f.timestamp_s)
+        spent = clk() - c0
+        for ev in out:
+            if not isinstance(ev, Pair):
+                continue
+            c1 = clk()
+            win = hist.window(0.5 * (ev.t_h_s + ev.t_v_s) + cal.imu_time_offset_s)
+            c2 = clk()
+            fix = loc.fix(ev.h, ev.v, win.imu)
+            c3 = clk()
+            if fix.ok:
+                fixes += 1
+                msg = odometry_message(int(fix.t_s * 1e6), fix.position_m, fix.R_df_a, fix.covariance_m2,
+                                       reset_counter=1)
+                encode(msg)
+            fix_record(fix, imu=win)
+            c4 = clk()
+            per_pair.append(spent + (c4 - c1))
+            localizer.append(c3 - c2)
+            spent = 0.0
+    per_pair, localizer = np.asarray(per_pair) * 1e3, np.asarray(localizer) * 1e3
+    return {"mode": "cpu", "pairs": len(per_pair), "fixes": fixes,
+            "per_pair_cpu_ms": {q: round(float(np.percentile(per_pair, int(q[1:]))), 3) for q in ("p50", "p90", "p99")},
+            "localizer_cpu_ms": {q: round(float(np.percentile(localizer, int(q[1:]))), 3)
+                                 for q in ("p50", "p90", "p99")},
+            "localizer_share_p50": round(float(np.median(localizer) / np.median(per_pair)), 3),
+            "load_avg_1min": os.getloadavg()[0]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--interval-ms", type=float, default=11.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--record", action="store_true", help="also write the flight recording (costs CPU)")
+    ap.add_argument("--cpu", action="store_true", help="CPU time of the per-pair work only (see docstring)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -30,6 +95,9 @@ def main() -> None:
     os.sched_setaffinity(0, {cpus[0]})
     board_cpus = {cpus[1]} if len(cpus) > 1 else None
 
+    if args.cpu:
+        print(json.dumps(cpu_per_pair(min(args.seconds, 3.0), args.seed), indent=1))
+        return
     from mifly.rehearsal import rehearse
 
     rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if args.record else None
