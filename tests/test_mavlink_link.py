@@ -284,3 +284,23 @@ def test_tcp_connection_and_its_loss_are_reported_not_printed(capfd):
         link.stop()
         srv.close()
     assert capfd.readouterr().out == ""
+
+
+def test_attitude_time_alignment_on_a_fast_yaw():
+    from mifly.sim import Trajectory
+    # yaw swinging ±1 rad at 0.25 Hz: up to 90°/s, so 1 ms of misalignment is 0.09°
+    fast = Trajectory(duration_s=60.0, center_m=[0.0, -2.0, 0.0], rpy_amp_rad=[[0.0, 0.0, 1.0]],
+                      rpy_freq_hz=[0.25], rpy_phase_rad=[[0.0, 0.0, 0.0]])
+    fc, link, _ = _pair(fast, fc_kwargs={"attitude_noise_rad": 0.0})
+    try:
+        assert link.wait_for(lambda s: s["attitude"] >= 100 and s["timesync_answers"] >= 10, TIMEOUT)
+        errs = []
+        for k in range(20):
+            t = time.monotonic() - 0.02 - 0.013 * k
+            res = link.attitude_at(t)
+            assert res.ok, res.reason
+            errs.append(_angle(res.R_df_a, fast.pose(t - fc.flight_t0_host_s)[1]))
+        assert max(errs) < 0.15      # 0.03–0.07° measured; a 5 ms shift gives ~0.3°
+    finally:
+        link.stop()
+        fc.stop()
