@@ -496,6 +496,21 @@ def localize_recording(reader, localizer, *, max_pair_dt_s: float | None = None)
 
 
 # --- the device shell -----------------------------------------------------------------------------------------------
+def call_with_timeout(calls, timeout_s: float, logger: logging.Logger, what: str) -> None:
+    """Run each of ``calls`` in its own daemon thread and wait at most ``timeout_s`` for all of them: a driver
+    still waiting for a pulled cable to come back must not hold up the end of a run."""
+    threads = [threading.Thread(target=c, daemon=True, name=f"mifly-{what.replace(' ', '-')}") for c in calls]
+    for t in threads:
+        t.start()
+    deadline = time.monotonic() + timeout_s
+    for t in threads:
+        t.join(max(0.0, deadline - time.monotonic()))
+        if t.is_alive():
+            logger.warning("could not %s within %.1f s (a board still being reconnected?); leaving it", what,
+                           timeout_s)
+
+
+
 @dataclass
 class RadarStatus:
     frames: int = 0
@@ -858,8 +873,7 @@ class LivePipeline:
                     last_status = now
                     on_status(self.status())
         finally:
-            for drv in started:
-                drv.stop()
+            call_with_timeout([d.stop for d in started], 3.0, self.log, "stop a radar stream")
         if error is not None:
             raise error
         return RunSummary(seconds=self.clock() - t0, pairs=self.pairs, fixes=self.fixes, sent=self.sent,

@@ -271,8 +271,10 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     finally:
         if link is not None:
             link.stop()
-        for p in radars.values():
-            p.close()
+        from mifly.pipeline import call_with_timeout
+
+        call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),
+                          "close a radar")
         if writer is not None:
             writer.close(stats={n: jsonable(p.stats) for n, p in radars.items()})
 
