@@ -595,6 +595,7 @@ class LivePipeline:
         self.last_pose: dict | None = None
         self.link_up: bool | None = None
         self.attitude_samples = 0
+        self.recording_error: OSError | None = None
         self._att_seq = 0
         self._att_lock = threading.Lock()
         self._q: queue.SimpleQueue = queue.SimpleQueue()
@@ -610,10 +611,7 @@ class LivePipeline:
         name = getattr(event, "msg_type", None)
         if self.recorder is not None:
             decoded = None if fields is None else {"mavpackettype": name, **fields}
-            try:
-                self.recorder.write_mavlink(direction, t, bytes(getattr(event, "data", b"")), decoded)
-            except ValueError:
-                pass  # recording closed at shutdown
+            self._rec("write_mavlink", direction, t, bytes(getattr(event, "data", b"")), decoded)
         if direction == "rx" and name == "ATTITUDE_QUATERNION" and fields is not None:
             self._on_attitude(t, fields)
 
@@ -641,15 +639,31 @@ class LivePipeline:
                 return
             seq = self._att_seq
             if self.recorder is not None:
-                try:
-                    seq = self.recorder.write_attitude({"t_s": t_host, "t_fc_s": t_fc, "arrival_s": arrival_s,
-                                                        "q_frd_ned_wxyz": [float(v) for v in q],
-                                                        "rpy_rad": [float(v) for v in rpy]})
-                except ValueError:
-                    return
+                got = self._rec("write_attitude", {"t_s": t_host, "t_fc_s": t_fc, "arrival_s": arrival_s,
+                                                               "q_frd_ned_wxyz": [float(v) for v in q],
+                                                               "rpy_rad": [float(v) for v in rpy]})
+                if got is not None:
+                    seq = got
             self._att_seq = seq + 1
             self.attitude.add(t_host, rpy, seq)
             self.attitude_samples += 1
+
+    def _rec(self, method: str, *args, **kwargs):
+        """A recording write (``method`` of the writer); a failing disk (full, removed) ends the recording, never
+        the localization."""
+        recorder = self.recorder
+        if recorder is None:
+            return None
+        try:
+            return getattr(recorder, method)(*args, **kwargs)
+        except ValueError:
+            return None  # closed at shutdown
+        except OSError as exc:
+            if self.recorder is not None:
+                self.recording_error = exc
+                self.recorder = None
+                self.log.error("recording stopped: %s (localizing and sending go on)", exc)
+            return None
 
     # --- events ---
     def _event(self, kind: str, detail: str) -> None:
@@ -658,7 +672,7 @@ class LivePipeline:
         self.events.append(ev)
         self.log.info("%s: %s", kind, detail)
         if self.recorder is not None:
-            self.recorder.write_event(t, kind, detail, self.gate.reset_counter)
+            self._rec("write_event", t, kind, detail, self.gate.reset_counter)
 
     # --- radar side ---
     def _on_frame(self, name: str, sf) -> None:
@@ -666,7 +680,7 @@ class LivePipeline:
 
     def _record_outcome(self, rec: dict) -> None:
         if self.recorder is not None:
-            self.recorder.write_fix(rec)
+            self._rec("write_fix", rec)
 
     def _nofix(self, outcome: NoFix, **kw) -> None:
         self.nofix[reason_key(outcome)] += 1
@@ -688,8 +702,8 @@ class LivePipeline:
         st.recent.append(arrival)
         if self.recorder is not None:
             ts = float(frame.timestamp_s)
-            self.recorder.write_frame(name, sf.payload, arrival, frame.frame_number,
-                                      timestamp_s=None if ts == arrival else ts, session=session)
+            self._rec("write_frame", name, sf.payload, arrival, frame.frame_number,
+                      timestamp_s=None if ts == arrival else ts, session=session)
         return self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
 
     def _check_silence(self, now: float) -> None:

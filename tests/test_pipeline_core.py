@@ -301,3 +301,19 @@ def test_status_lines_and_panel_render():
     buf = io.StringIO()
     Console(file=buf, width=120).print(StatusDisplay(io.StringIO())._panel(s))
     assert "radar H" in buf.getvalue() and "MAVLink" in buf.getvalue()
+
+
+def test_a_failing_disk_ends_the_recording_not_the_pipeline():
+    class _Full:
+        path = "x.mcap"
+
+        def __getattr__(self, name):
+            def fail(*a, **k):
+                raise OSError(28, "No space left on device")
+            return fail
+
+    p = _pipeline(0.0)
+    p.recorder = _Full()
+    for k in range(3):
+        p.on_mavlink(_Event(100.0 + k * 0.01, {"time_boot_ms": 10 * k, "q1": 1.0, "q2": 0.0, "q3": 0.0, "q4": 0.0}))
+    assert p.recorder is None and p.recording_error.errno == 28 and p.attitude_samples == 3
