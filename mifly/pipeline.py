@@ -401,6 +401,38 @@ class StaleCheck:
         return stale
 
 
+class DeliveryLag:
+    """How late a radar's frames arrive against the board's own schedule: frame k of a stream triggered every
+    ``interval_s`` cannot arrive before ``a0 + k·interval_s``; the lag of a frame is its arrival minus that, with
+    ``a0`` the earliest offset seen over the last ``window_s`` (so the board's crystal drift does not accumulate).
+    A host stall, or a board that fell behind, shows as lag; a frame lagging more than a fix may be old is stale
+    however fresh its arrival. Frame numbers are uint16 and wrap; ``reset()`` at a reconnect (numbers restart)."""
+
+    def __init__(self, interval_s: float, window_s: float = 30.0):
+        self.interval_s = float(interval_s)
+        self.window_s = float(window_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._last_fn: int | None = None
+        self._k = 0
+        self._mins: collections.deque = collections.deque()  # (arrival, offset), offsets increasing
+
+    def update(self, frame_number: int, arrival_s: float) -> float:
+        """The lag of this frame, s (≥ 0)."""
+        fn = int(frame_number) & 0xFFFF
+        if self._last_fn is not None:
+            self._k += (fn - self._last_fn) & 0xFFFF
+        self._last_fn = fn
+        off = arrival_s - self._k * self.interval_s
+        while self._mins and self._mins[-1][1] >= off:
+            self._mins.pop()
+        self._mins.append((arrival_s, off))
+        while self._mins[0][0] < arrival_s - self.window_s:
+            self._mins.popleft()
+        return max(0.0, off - self._mins[0][1])
+
+
 # --- records ------------------------------------------------------------------------------------------------------
 def _frame_ref(index, frame_number, timestamp_s, arrival_s) -> dict:
     return {"index": int(index), "frame_number": int(frame_number), "timestamp_s": float(timestamp_s),
@@ -520,6 +552,7 @@ class RadarStatus:
     last_arrival_s: float | None = None
     snr_db: float | None = None
     silent: bool = False
+    lag_s: float = 0.0
     recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
 
     def rate_hz(self, now_s: float) -> float:
@@ -586,6 +619,8 @@ class LivePipeline:
         self.gate = SendGate(reacquire_gap_s=c.reacquire_gap_s, max_fix_age_s=c.max_fix_age_s)
         self.stale = StaleCheck(2 * c.max_fix_age_s)
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
+        self._lag = {n: DeliveryLag(self.frame_interval_s.get(n) or 0.011) for n in RADAR_NAMES}
+        self._frame_lag: dict[tuple, float] = {}
         self.nofix: collections.Counter = collections.Counter()
         self.fixes = self.sent = self.pairs = 0
         self.latency_s: list[float] = []
@@ -692,6 +727,7 @@ class LivePipeline:
         arrival = float(sf.arrival_s)
         session = int(getattr(sf, "session", 0))
         if st.frames and session != st.session:
+            self._lag[name].reset()
             st.reconnects += 1
             self.gate.discontinuity(f"radar {name} reconnected")
             self._event("radar-reconnected", f"{name} radar reconnected (session {session})")
@@ -699,6 +735,9 @@ class LivePipeline:
             st.silent = False
             self._event("radar-resumed", f"{name} radar frames resumed")
         st.session, st.frames, st.last_arrival_s = session, st.frames + 1, arrival
+        st.lag_s = self._lag[name].update(frame.frame_number, arrival)
+        self._frame_lag[(name, st.frames - 1)] = st.lag_s  # the frame's index in the pairing
+        self._frame_lag.pop((name, st.frames - 1001), None)  # a frame never paired is forgotten in time
         st.recent.append(arrival)
         if self.recorder is not None:
             ts = float(frame.timestamp_s)
@@ -741,6 +780,12 @@ class LivePipeline:
             if "gap" in win.reason or "none" in win.reason:
                 self.gate.discontinuity("attitude gap")
             self._nofix(win, frames=refs)
+            return
+        lag = max(self._frame_lag.pop(("H", pair.index_h), 0.0), self._frame_lag.pop(("V", pair.index_v), 0.0))
+        if lag > self.config.max_fix_age_s:  # delivered late against the board's schedule: old however it looks
+            self.gate.discontinuity("frames delivered late")
+            self._nofix(NoFix(0.5 * (pair.t_h_s + pair.t_v_s), f"stale: frames delivered {lag * 1e3:.0f} ms after "
+                                                                "their board's schedule", None), frames=refs)
             return
         t0 = self.clock()
         if t0 - pair.t_ready_s > self.config.max_fix_age_s:  # fell behind: a fix from these frames would be stale
@@ -820,7 +865,8 @@ class LivePipeline:
             stats = getattr(drv, "stats", None)
             radars[n] = {"frames": st.frames, "rate_hz": st.rate_hz(now),
                          "dropped": int(getattr(stats, "dropped", 0)) if stats is not None else 0,
-                         "reconnects": st.reconnects, "snr_db": st.snr_db, "silent": st.silent}
+                         "reconnects": st.reconnects, "snr_db": st.snr_db, "silent": st.silent,
+                         "lag_ms": round(st.lag_s * 1e3, 1)}
         recent = self.latency_s[-200:]
         state = getattr(self.link, "state", None)
         return {"radars": radars, "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,

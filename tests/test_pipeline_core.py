@@ -317,3 +317,16 @@ def test_a_failing_disk_ends_the_recording_not_the_pipeline():
     for k in range(3):
         p.on_mavlink(_Event(100.0 + k * 0.01, {"time_boot_ms": 10 * k, "q1": 1.0, "q2": 0.0, "q3": 0.0, "q4": 0.0}))
     assert p.recorder is None and p.recording_error.errno == 28 and p.attitude_samples == 3
+
+
+def test_delivery_lag_against_the_board_schedule():
+    from mifly.pipeline import DeliveryLag
+
+    d = DeliveryLag(0.01)
+    assert d.update(65534, 1.000) == 0.0
+    assert d.update(65535, 1.0105) == pytest.approx(0.0005)
+    assert d.update(0, 1.020) == pytest.approx(0.0)  # the counter wrapped
+    assert d.update(3, 1.300) == pytest.approx(0.25)  # frame 3 was due at 1.05
+    assert d.update(10, 1.301) == pytest.approx(0.181)  # frames 4–9 dropped; still late
+    d.reset()
+    assert d.update(0, 5.0) == 0.0

@@ -121,7 +121,8 @@ def status_lines(s: dict) -> list[str]:
     lines = [f"anchor heading {s['heading_deg']:g}° (from {s['heading_source']})"] if "heading_deg" in s else []
     for n, r in s["radars"].items():
         lines.append(f"radar {n}: {r['rate_hz']:.0f} frames/s, {r['frames']} frames, {r['dropped']} dropped, "
-                     f"{r['reconnects']} reconnects, SNR {_fmt(r['snr_db'])} dB" + ("  SILENT" if r["silent"] else ""))
+                     f"{r['reconnects']} reconnects, SNR {_fmt(r['snr_db'])} dB, {r.get('lag_ms', 0):.0f} ms behind its "
+                     "schedule" + ("  SILENT" if r["silent"] else ""))
     p = s.get("last_pose")
     pose = ("-" if p is None else "x {:+.3f} y {:+.3f} z {:+.3f} m  roll {:+.1f} pitch {:+.1f} yaw {:+.1f}°".format(
         *p["position_m"], *p["rpy_deg"]))
@@ -161,7 +162,7 @@ class StatusDisplay:
         for n, r in s["radars"].items():
             state = "[red]silent[/red]" if r["silent"] else f"{r['rate_hz']:.0f} frames/s"
             t.add_row(f"radar {n}", f"{state}  {r['frames']} frames  {r['dropped']} dropped  {r['reconnects']} "
-                                    f"reconnects  SNR {_fmt(r['snr_db'])} dB")
+                                    f"reconnects  SNR {_fmt(r['snr_db'])} dB  {r.get('lag_ms', 0):.0f} ms late")
         t.add_row("fixes", f"{s['fixes']} of {s['pairs']} pairs  sent {s['sent']}  resets {s['resets']} "
                            f"(reset_counter {s['reset_counter']})")
         p = s.get("last_pose")
