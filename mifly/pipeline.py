@@ -10,6 +10,8 @@ Functional core (pure, injected clocks, unit-tested without devices):
   than the last sent, never one older than ``max_fix_age_s`` (a stale pose), never while the link is down;
   ``reset_counter`` + 1 at every discontinuity (first fix, re-acquisition after a gap, radar reconnect, attitude
   gap, link loss, calibration change).
+* :class:`DeliveryLag` — how late a radar's frames arrive against the board's own schedule (frame counter ×
+  trigger interval): a frame delivered late is stale however fresh its arrival.
 * :func:`reason_key` — a NoFix reason without its numbers, for counting.
 * :func:`fix_record` — the recorded form of a fix / NoFix (also the poses CSV's source).
 * :func:`localize_recording` — offline localization of a flight recording through the same pairing and the same
