@@ -621,7 +621,9 @@ class LivePipeline:
         self.gate = SendGate(reacquire_gap_s=c.reacquire_gap_s, max_fix_age_s=c.max_fix_age_s)
         self.stale = StaleCheck(2 * c.max_fix_age_s)
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
-        self._lag = {n: DeliveryLag(self.frame_interval_s.get(n) or 0.011) for n in RADAR_NAMES}
+        # the board's schedule is known only when the trigger interval is (else no lag check)
+        self._lag = {n: DeliveryLag(self.frame_interval_s[n]) if self.frame_interval_s.get(n) else None
+                     for n in RADAR_NAMES}
         self._frame_lag: dict[tuple, float] = {}
         self.nofix: collections.Counter = collections.Counter()
         self.fixes = self.sent = self.pairs = 0
@@ -728,7 +730,7 @@ class LivePipeline:
         frame = sf.frame
         arrival = float(sf.arrival_s)
         session = int(getattr(sf, "session", 0))
-        if st.frames and session != st.session:
+        if st.frames and session != st.session and self._lag[name] is not None:
             self._lag[name].reset()
             st.reconnects += 1
             self.gate.discontinuity(f"radar {name} reconnected")
@@ -737,7 +739,7 @@ class LivePipeline:
             st.silent = False
             self._event("radar-resumed", f"{name} radar frames resumed")
         st.session, st.frames, st.last_arrival_s = session, st.frames + 1, arrival
-        st.lag_s = self._lag[name].update(frame.frame_number, arrival)
+        st.lag_s = 0.0 if self._lag[name] is None else self._lag[name].update(frame.frame_number, arrival)
         self._frame_lag[(name, st.frames - 1)] = st.lag_s  # the frame's index in the pairing
         self._frame_lag.pop((name, st.frames - 1001), None)  # a frame never paired is forgotten in time
         st.recent.append(arrival)
