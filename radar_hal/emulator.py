@@ -6,8 +6,11 @@ the deaf (CONFUSED) state after a framing error, 12-bit packing, frame timing fr
 the min frame interval. Points the fact sheet leaves open (§13) are constructor options; hw_docs/position2go.md
 lists them. ``radar_hal.pty_server.PtyServer`` serves an emulator on a pseudo-terminal.
 
-Frame timing: with the automatic trigger started at t0 with interval T, frame k (k = 0, 1, …; frame number
-k mod 2^16) is ready at t0 + (k+1)·T. "Get frame data" sends the newest ready frame not sent yet; frames not
+Frame timing: with the automatic trigger started at t0 with interval T (T·(1 + clock_drift_ppm·1e-6) on this
+board's crystal), frame k (k = 0, 1, …; frame number k mod 2^16) is acquired from t0 + (k+1)·T − A to
+t0 + (k+1)·T (A = chirps × chirp period) and is ready ``readout_s`` later; ``acquisitions`` logs each sent frame's
+true instants. A USB-like link (``link_bytes_per_s``, ``link_latency_s``, ``link_jitter_s``) holds each message
+back until it would have finished arriving at the host; by default the link is instantaneous. "Get frame data" sends the newest ready frame not sent yet; frames not
 fetched before the next one is ready are overwritten. With wait=1 and nothing new, the reply waits for the
 next frame and sends exactly that one (last sent + 1) even if this emulator wakes up late for it; meanwhile host
 bytes are queued (the firmware busy-waits). The emulator's own lateness in sending a frame also delays the host's
@@ -49,6 +52,19 @@ OK, BUSY, FRAME_TIMEOUT, BAD_INTERVAL, NO_ANTENNA, NO_SENSOR, BAD_FORMAT = 0, 2,
 FREQ_RANGE, TX_RANGE, SIGNAL_PART, PARAM_RANGE, BAD_DIRECTION = 9, 0x0A, 0x0B, 0x0C, 0x20
 RATE_RANGE, BAD_RESOLUTION, BAD_PGA, UNAVAILABLE, INVALID = 0x50, 0x51, 0x52, 0x8000, 0xFFFF
 _PENDING = object()
+
+
+class Acquisition(NamedTuple):
+    """When a frame that was sent was really acquired (this emulator's clock, s): the truth the host estimates."""
+
+    run: int  # trigger run (counts trigger starts and power-ups; -1 for a manual acquisition)
+    index: int  # frame index in its run (frame number = index mod 2^16); -1 for a manual acquisition
+    frame_number: int
+    start_s: float  # first chirp starts
+    mid_s: float  # acquisition mid-point: start + chirps × chirp period / 2
+    ready_s: float  # last chirp ended + readout: the frame can go out
+    sent_s: float  # this emulator put the message out (≥ ready_s: its own scheduling)
+    arrival_s: float  # the link delivered the message's last byte (= sent_s on an instantaneous link)
 
 
 class Overwrite(NamedTuple):
@@ -155,7 +171,12 @@ class Position2GoEmulator:
         boot_adc_rate_hz: ADC rate reported before the first set-frame-format (213 675 Hz).
         targets: target records the RTDC endpoint reports.
         doppler_build: a Doppler firmware build (set-frame-format requires 1 chirp).
-        seed: seeds the built-in frame source and the temperature drift.
+        readout_s: end of a frame's last chirp → the frame is ready to go out, s (not known for the board).
+        clock_drift_ppm: this board's crystal error: its trigger interval is T·(1 + ppm·1e-6) on ``clock``.
+        link_bytes_per_s: USB-like link throughput: a message takes len/rate to go through (None = no time).
+        link_latency_s: fixed delay of every message through the link, s.
+        link_jitter_s: extra delay of each message, uniform in [0, link_jitter_s), s (seeded).
+        seed: seeds the built-in frame source, the temperature drift and the link jitter.
     """
 
     def __init__(self, frame_source: FrameSource | None = None, *, clock: Callable[[], float] = time.monotonic,
@@ -165,7 +186,9 @@ class Position2GoEmulator:
                  rx_mask_zero: str = "accept", rx_buffer_bytes: int = 512, algorithm_time_us: int = 0,
                  reset_hook: str | None = "empty", boot_trigger_us: int = 150_000,
                  boot_adc_rate_hz: int = 213_675, targets: tuple[Target, ...] = (), doppler_build: bool = False,
-                 description: str = DESCRIPTION, seed: int = 0):
+                 description: str = DESCRIPTION, seed: int = 0, readout_s: float = 0.0,
+                 clock_drift_ppm: float = 0.0, link_bytes_per_s: float | None = None, link_latency_s: float = 0.0,
+                 link_jitter_s: float = 0.0):
         try:
             self.version = tuple(int(x) for x in firmware.split("."))
             if len(self.version) != 3:
@@ -200,6 +223,23 @@ class Position2GoEmulator:
             raise ValueError(f"rx_buffer_bytes must be within 1…65535, got {rx_buffer_bytes!r}")
         self.rx_buffer_bytes = rx_buffer_bytes
         self.algorithm_time_us = int(algorithm_time_us)
+        for name, v, lo, hi in (("readout_s", readout_s, 0.0, 1.0), ("clock_drift_ppm", clock_drift_ppm, -1e4, 1e4),
+                                ("link_latency_s", link_latency_s, 0.0, 1.0), ("link_jitter_s", link_jitter_s, 0.0, 1.0)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name} must be a number within {lo}…{hi}, got {v!r}")
+        if link_bytes_per_s is not None and (isinstance(link_bytes_per_s, bool)
+                                             or not isinstance(link_bytes_per_s, (int, float))
+                                             or not (math.isfinite(link_bytes_per_s) and link_bytes_per_s > 0)):
+            raise ValueError(f"link_bytes_per_s must be a positive number or None, got {link_bytes_per_s!r}")
+        self.readout_s, self.clock_drift_ppm = float(readout_s), float(clock_drift_ppm)
+        self.link_bytes_per_s, self.link_latency_s = link_bytes_per_s, float(link_latency_s)
+        self.link_jitter_s = float(link_jitter_s)
+        self._link_on = link_bytes_per_s is not None or link_latency_s > 0 or link_jitter_s > 0
+        self._link_rng = np.random.default_rng([seed, 0x11E])
+        self._link: collections.deque[tuple[float, bytes]] = collections.deque()  # (arrival time, message)
+        self._link_free_s = -math.inf  # when the link has finished sending what it was given
+        self.acquisitions: collections.deque[Acquisition] = collections.deque(maxlen=1 << 17)
+        self.trigger_runs = 0
         self.boot_trigger_us = int(boot_trigger_us)
         self.boot_adc_rate_hz = int(boot_adc_rate_hz)
         self.targets = tuple(targets)
@@ -230,8 +270,13 @@ class Position2GoEmulator:
         self._pending: tuple[float, int, str, float] | None = None  # (ready time, endpoint, kind, request time)
         self._lag_s = 0.0
         self._last_sent_s = -math.inf
+        self._manual_start_s = now
         self._inbox = bytearray()
         self._out.clear()
+        self._link.clear()
+        self._link_free_s = -math.inf
+        if self.triggered:
+            self.trigger_runs += 1
         if count:
             self.power_cycles += 1
 
@@ -252,17 +297,26 @@ class Position2GoEmulator:
         return self.read_output()
 
     def read_output(self) -> bytes:
+        """The bytes that have reached the host by now (all of them, on an instantaneous link)."""
+        if self._link:
+            now = self.clock()
+            while self._link and self._link[0][0] <= now:
+                self._out += self._link.popleft()[1]
         out = bytes(self._out)
         self._out.clear()
         return out
 
     def next_deadline(self) -> float | None:
-        """Clock time at which ``poll()`` has something to do (frame ready, inter-byte timeout), or None."""
+        """Clock time at which ``poll()`` has something to do (frame ready, inter-byte timeout) or ``read_output()``
+        has more bytes (the link delivers a message), or None."""
+        due = self._link[0][0] if self._link else None
         if self._pending:
-            return self._pending[0]
-        if self._rx_state in ("HEADER", "PAYLOAD", "TAIL", "CONFUSED"):
-            return self._last_rx_t + self.deaf_timeout_s
-        return None
+            t = self._pending[0]
+        elif self._rx_state in ("HEADER", "PAYLOAD", "TAIL", "CONFUSED"):
+            t = self._last_rx_t + self.deaf_timeout_s
+        else:
+            return due
+        return t if due is None else min(t, due)
 
     def poll(self) -> None:
         now = self.clock()
@@ -344,12 +398,26 @@ class Position2GoEmulator:
         self._dispatch(ep, payload)
 
     # --- output ---------------------------------------------------------------------------------------------
-    def _emit(self, tag_or_ep, payload: bytes) -> None:
+    def _emit(self, tag_or_ep, payload: bytes) -> float:
         ep = tag_or_ep if isinstance(tag_or_ep, int) else self.endpoint_numbers[tag_or_ep]
-        self._out += encode_payload_message(ep, payload)
+        return self._put(encode_payload_message(ep, payload))
 
     def _status(self, ep: int, code: int) -> None:
-        self._out += encode_status_message(ep, code)
+        self._put(encode_status_message(ep, code))
+
+    def _put(self, message: bytes) -> float:
+        """Queue a message for the host; returns when its last byte reaches the host (this emulator's clock)."""
+        now = self.clock()
+        if not self._link_on:
+            self._out += message
+            return now
+        start = max(self._link_free_s, now)
+        self._link_free_s = start + (len(message) / self.link_bytes_per_s if self.link_bytes_per_s else 0.0)
+        arrival = self._link_free_s + self.link_latency_s + self.link_jitter_s * float(self._link_rng.random())
+        if self._link:
+            arrival = max(arrival, self._link[-1][0])  # one pipe: messages arrive in order
+        self._link.append((arrival, message))
+        return arrival
 
     def _dispatch(self, ep: int, payload: bytes) -> None:
         if ep == 0:
@@ -414,9 +482,11 @@ class Position2GoEmulator:
         if self.reset_hook == "empty":
             self._status(0, OK)
         else:
-            out = bytes(self._out)
+            out, link, free = bytes(self._out), list(self._link), self._link_free_s
             self.power_cycle()
             self._out += out
+            self._link.extend(link)  # what was on its way still arrives
+            self._link_free_s = free
 
     # --- RBAS ------------------------------------------------------------------------------------------------
     def _rbas(self, ep: int, p: bytes):
@@ -432,6 +502,7 @@ class Position2GoEmulator:
                 return BAD_INTERVAL
             s.trigger_us, s.trigger_t0, s.last_sent = interval, self.clock(), -1
             self._lag_s = 0.0
+            self.trigger_runs += 1
             return OK
         if cmd == 0x03 and n == 8:
             return UNAVAILABLE
@@ -506,15 +577,14 @@ class Position2GoEmulator:
     def _get_frame(self, ep: int, *, wait: bool):
         s, now = self.s, self.clock()
         if not self.triggered:
-            acq = s.chirps * (s.chirp_time_us + CHIRP_OVERHEAD_US) * 1e-6
-            self._pending = (now + acq, ep, "manual", now)
+            self._manual_start_s = now
+            self._pending = (now + self.acquisition_s() + self.readout_s, ep, "manual", now)
             return _PENDING
         # The host answers a frame when it gets it, so this request comes as late as this emulator sent the last
         # frame (``_lag_s``, its own scheduling delay, which the board does not have): on the board's time line
         # the request arrived that much earlier.
         now -= self._lag_s
-        interval = s.trigger_us * 1e-6
-        newest = math.floor((now - s.trigger_t0) / interval) - 1
+        newest = math.floor((now - self.readout_s - s.trigger_t0) / self.trigger_period_s()) - 1
         if newest > s.last_sent:
             # frames between the last one sent and the newest were overwritten: the host came late for them
             self.frames_overwritten += newest - s.last_sent - 1
@@ -534,8 +604,20 @@ class Position2GoEmulator:
 
     def _ready_time(self, index: int) -> float:
         """Emulator-clock time at which automatic-trigger frame ``index`` is ready, s."""
+        return self._acquired_time(index) + self.readout_s
+
+    def _acquired_time(self, index: int) -> float:
+        """Emulator-clock time at which automatic-trigger frame ``index``'s last chirp ends, s."""
+        return self.s.trigger_t0 + (index + 1) * self.trigger_period_s()
+
+    def trigger_period_s(self) -> float:
+        """The automatic trigger's interval as this board's crystal makes it, on the emulator clock, s."""
+        return self.s.trigger_us * 1e-6 * (1.0 + self.clock_drift_ppm * 1e-6)
+
+    def acquisition_s(self) -> float:
+        """First chirp start → last chirp end of a frame with the current configuration, s."""
         s = self.s
-        return s.trigger_t0 + (index + 1) * (s.trigger_us * 1e-6)
+        return s.chirps * (s.chirp_time_us + CHIRP_OVERHEAD_US) * 1e-6
 
     def _complete_frame(self, ep: int, kind: str, now: float) -> None:
         s = self.s
@@ -553,7 +635,7 @@ class Position2GoEmulator:
         would get at send time, and a configuration change, restart or power cycle discards the prepared frame.
         Returns whether a frame was synthesized."""
         s = self.s
-        if not self.triggered:
+        if not self.triggered or self._link:  # not while the link is delivering: that would delay it
             return False
         index = s.last_sent + 1
         key = self._frame_key(index & 0xFFFF, self._ready_time(index))
@@ -585,8 +667,17 @@ class Position2GoEmulator:
         codes, payload = prepared[1:] if prepared is not None and prepared[0] == key else self._synthesize(key)
         s.last_codes = codes
         self._last_sent_s = self.clock()
-        self._emit(ep, payload)
+        arrival = self._emit(ep, payload)
         self.frames_sent += 1
+        acq = self.acquisition_s()
+        if index is None:
+            end = self._manual_start_s + acq
+            run, idx = -1, -1
+        else:
+            end = self._acquired_time(index)
+            run, idx = self.trigger_runs, index
+        self.acquisitions.append(Acquisition(run, idx, number, end - acq, end - acq / 2, end + self.readout_s,
+                                             self._last_sent_s, arrival))
         if self._temp_rng.random() < 0.05:
             s.temp_milli_c += int(self._temp_rng.choice((-250, 250)))
         if self.temperature_mode == "every_frame" or s.temp_milli_c != s.last_reported_temp:

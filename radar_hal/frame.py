@@ -12,16 +12,21 @@ class RadarFrame:
 
     Attributes:
         frame_number: the device's frame counter (uint16 on the board; wraps).
-        timestamp_s: host monotonic time when the frame finished arriving (see hw_docs/frames.md §8), s.
+        timestamp_s: the frame's acquisition mid-point (halfway between its first chirp's start and its last
+            chirp's end) on the host monotonic clock, as estimated by ``radar_hal.timebase``, s
+            (hw_docs/frames.md §8).
         codes: uint16 array ``(chirps, rx, 2, samples)`` in wire order — per chirp, per contained RX antenna,
             the N I codes then the N Q codes; values 0…4095.
         rx_mask: the frame's rx_mask header byte (3 = both antennas).
+        arrival_s: host monotonic time the frame message finished arriving, s (None where there was no arrival,
+            e.g. a frame built by hand).
     """
 
     frame_number: int
     timestamp_s: float
     codes: np.ndarray
     rx_mask: int = 3
+    arrival_s: float | None = None
 
     def __post_init__(self):
         c = np.asarray(self.codes)

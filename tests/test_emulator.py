@@ -425,3 +425,97 @@ def test_prepared_frames_are_the_frames_sent_without_preparation():
     plain, plain_calls = run(False)
     prepared, prepared_calls = run(True)
     assert prepared == plain and prepared_calls == plain_calls
+
+
+# --- timing: true acquisition instants, readout, crystal drift, USB-like link --------------------------------------
+def test_acquisition_log_has_the_true_instants_with_readout_and_drift():
+    emu, clock, t0 = triggered_10ms(readout_s=0.002, clock_drift_ppm=50.0)
+    period = 0.010 * (1 + 50e-6)
+    acq = 1 * 500e-6  # one chirp of 300 µs + 200 µs
+    assert emu.trigger_period_s() == pytest.approx(period) and emu.acquisition_s() == pytest.approx(acq)
+    send(emu, 1, Rbas.get_frame_data(True))
+    assert emu.next_deadline() == pytest.approx(t0 + period + 0.002)  # chirps end at t0 + T, then readout
+    clock.t = t0 + period + 0.0019
+    assert frame_numbers(decode(emu.process())) == []
+    clock.t = t0 + period + 0.002
+    assert frame_numbers(decode(emu.process())) == [0]
+    clock.t = t0 + 3 * period + 0.0021  # frames 1 and 2 ready: a non-blocking request gets frame 2
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(False))) == [2]
+    a0, a2 = emu.acquisitions[-2], emu.acquisitions[-1]
+    assert (a0.index, a2.index, a2.frame_number, a0.run) == (0, 2, 2, a2.run)
+    assert a2.start_s == pytest.approx(t0 + 3 * period - acq, abs=1e-12)
+    assert a2.mid_s == pytest.approx(a2.start_s + acq / 2, abs=1e-12)
+    assert a2.ready_s == pytest.approx(t0 + 3 * period + 0.002, abs=1e-12)
+    assert a2.sent_s == a2.arrival_s == clock.t  # instantaneous link
+    runs = emu.trigger_runs
+    send(emu, 1, Rbas.set_automatic_trigger(10_000))
+    assert emu.trigger_runs == runs + 1
+
+
+def test_manual_acquisition_is_logged_from_the_request():
+    emu, clock = stopped()
+    send(emu, 1, FrameFormat(32, 2, 3).encode())
+    t = clock.t
+    assert send(emu, 1, Rbas.get_frame_data(True)) == []
+    clock.t = t + 0.001
+    assert len(frame_numbers(decode(emu.process()))) == 1
+    a = emu.acquisitions[-1]
+    assert (a.run, a.index, a.start_s, a.mid_s) == (-1, -1, t, pytest.approx(t + 0.0005))
+
+
+def send_late(emu, clock, payload):
+    """Send to RBAS and read the reply 5 ms later (it comes through the emulated link)."""
+    emu.receive(encode_payload_message(1, payload))
+    clock.t += 0.005
+    return decode(emu.read_output())
+
+
+def test_link_delivers_each_message_after_its_transfer_time_in_order():
+    emu, clock = make(link_bytes_per_s=100_000.0, link_latency_s=0.001)
+    assert send_late(emu, clock, Rbas.set_automatic_trigger(0)) == [StatusMessage(1, 0)]
+    assert send_late(emu, clock, FrameFormat(32, 1, 3).encode())[-1] == StatusMessage(1, 0)
+    emu.receive(encode_payload_message(1, Rbas.set_automatic_trigger(10_000)))
+    t0 = clock.t
+    assert decode(emu.read_output()) == []  # even a status takes the link's latency
+    clock.t += 0.0011
+    assert decode(emu.read_output()) == [StatusMessage(1, 0)]
+    assert frame_numbers(send(emu, 1, Rbas.get_frame_data(True))) == []
+    clock.t = t0 + 0.010
+    assert emu.process() == b""  # sent, still on its way
+    frame_len = 4 + 18 + 32 * 2 * 2 * 3 // 2 + 2  # 1 chirp × 32 samples × 2 RX × I/Q at 12 bit
+    arrive = t0 + 0.010 + frame_len / 100_000.0 + 0.001
+    assert emu.acquisitions[-1].arrival_s == pytest.approx(arrive)
+    assert emu.next_deadline() == pytest.approx(arrive)
+    assert emu.prepare_next_frame() is False  # nothing synthesized while the link delivers
+    clock.t = arrive - 1e-6
+    assert emu.read_output() == b""
+    clock.t = arrive + 0.0005  # the frame, then the temperature and the status behind it (160 µs more)
+    out = decode(emu.read_output())
+    assert frame_numbers(out) == [0] and out[-1] == StatusMessage(1, 0)
+
+
+def test_link_jitter_is_seeded_and_bounded():
+    def arrivals(seed):
+        emu, clock = make(link_jitter_s=0.002, seed=seed)
+        send_late(emu, clock, Rbas.set_automatic_trigger(0))
+        send_late(emu, clock, FrameFormat(32, 1, 3).encode())
+        emu.receive(encode_payload_message(1, Rbas.set_automatic_trigger(10_000)))
+        t0 = clock.t
+        for k in range(20):
+            clock.t = t0 + 0.010 * (k + 1) + 1e-4
+            send(emu, 1, Rbas.get_frame_data(False))
+            clock.t += 0.005
+            emu.read_output()
+        return [a.arrival_s - a.sent_s for a in emu.acquisitions]
+
+    a = arrivals(1)
+    assert a == arrivals(1) and a != arrivals(2)
+    assert min(a) >= 0 and max(a) < 0.002 and np.std(a) > 2e-4
+
+
+def test_timing_options_are_validated():
+    for kw, word in (({"readout_s": -1e-3}, "readout_s"), ({"clock_drift_ppm": float("nan")}, "clock_drift_ppm"),
+                     ({"link_bytes_per_s": 0}, "link_bytes_per_s"), ({"link_latency_s": 2.0}, "link_latency_s"),
+                     ({"link_jitter_s": -1.0}, "link_jitter_s")):
+        with pytest.raises(ValueError, match=word):
+            Position2GoEmulator(**kw)
