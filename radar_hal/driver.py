@@ -24,6 +24,7 @@ from .errors import (DEAFENING_PROTOCOL_CODES, DeviceGone, DeviceStatusError, Ma
 from .frame import RadarFrame
 from .protocol.frame_message import decode_frame_message
 from .protocol.framing import MAX_PAYLOAD, PayloadMessage, StatusMessage, StreamDecoder, encode_payload_message
+from .timebase import CHIRP_OVERHEAD_S, FRAME_MESSAGE_OVERHEAD, FrameTimebase, FrameTiming, LinkModel
 from .protocol.messages import (SUPPORTED_VERSIONS, AdcConfig, BandwidthPerSecond, ChirpDuration, DeviceInfo,
                                 DriverVersion, DspSettings, EndpointList, Ep0, FftInfo, FirmwareInfo, FlagState,
                                 FmcwConfig, FrameFormat, MinFrameInterval, PgaLevel, Radx, Rbas, Rfmc, Rind, Rp2g,
@@ -41,15 +42,18 @@ PIPELINE_MAX_DEPTH = 32
 class StreamedFrame:
     """A frame as delivered by ``stream``.
 
-    ``frame``: decoded RadarFrame (timestamp = ``arrival_s``); ``payload``: the raw frame-message payload exactly
-    as received; ``arrival_s``: host clock when the message finished arriving, s; ``session``: reconnect count
-    at reception (frame numbers restart after a reconnect because the board powered up again).
+    ``frame``: decoded RadarFrame (``timestamp_s`` = estimated acquisition mid-point, ``arrival_s`` as here);
+    ``payload``: the raw frame-message payload exactly as received; ``arrival_s``: host clock when the message
+    finished arriving, s; ``session``: reconnect count at reception (frame numbers restart after a reconnect because
+    the board powered up again); ``timing``: the stamp's other inputs (trigger run, interval, acquisition time,
+    link model), which a recording keeps so that replay recomputes the same stamp (``radar_hal.timebase``).
     """
 
     frame: RadarFrame
     payload: bytes
     arrival_s: float
     session: int = 0
+    timing: FrameTiming | None = None
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,8 @@ class Position2Go:
         retries: attempts after a framing error or timeout before the error propagates.
         poll_s: read granularity of the port, s.
         max_payload: longest payload accepted from the device.
+        link: the board's readout and USB transfer delays the stamps remove (``radar_hal.timebase.LinkModel``; the
+            default assumes none — hw_docs/position2go.md §Timing).
         pipeline_depth: get-frame requests ``stream`` keeps queued at the board ahead of the one being answered
             (0 = strictly one request at a time). The board answers them in order, each at its frame's ready time,
             into the host's receive buffer, so a host stall of up to about ``pipeline_depth + 1`` frame intervals
@@ -91,7 +97,8 @@ class Position2Go:
     def __init__(self, port: str, *, timeout_s: float = 2.0, serial_factory: Callable = serial.serial_for_url,
                  clock: Callable[[], float] = time.monotonic, deaf_timeout_s: float = 10.5, reconnect: bool = True,
                  logger: logging.Logger | None = None, reconnect_timeout_s: float = 30.0, retries: int = 2,
-                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD, pipeline_depth: int | None = None):
+                 poll_s: float = 0.02, max_payload: int = MAX_PAYLOAD, pipeline_depth: int | None = None,
+                 link: LinkModel | None = None):
         for name, v in (("timeout_s", timeout_s), ("deaf_timeout_s", deaf_timeout_s),
                         ("reconnect_timeout_s", reconnect_timeout_s), ("poll_s", poll_s)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -103,6 +110,12 @@ class Position2Go:
             raise ValueError(f"pipeline_depth must be None or an integer within 0…{PIPELINE_MAX_DEPTH}, "
                              f"got {pipeline_depth!r}")
         self.pipeline_depth = pipeline_depth
+        if link is not None and not isinstance(link, LinkModel):
+            raise ValueError(f"link must be a radar_hal.timebase.LinkModel or None, got {link!r}")
+        self.link = link or LinkModel()
+        self.timebase = FrameTimebase()  # stamps every frame delivered, in delivery order
+        self._trigger_epoch = 0  # counts trigger starts: each resets the board's frame counter
+        self._chirp_s: float | None = None  # the board's chirp (ramp) duration, read when the trigger starts
         self._frame_bytes: int | None = None  # size of the last frame message, for the automatic depth
         self.port = port
         self.timeout_s = float(timeout_s)
@@ -580,6 +593,8 @@ class Position2Go:
         self._trigger_us = us
         # starting the trigger resets the frame counter: a first frame k means frames 0…k-1 were overwritten
         self._last_fn = 0xFFFF if us else None
+        if us:
+            self._trigger_epoch += 1
 
     def configure(self, config: ChirpConfig | None = None, *, pga_level: int | None = None,
                   tx_power: int | None = None) -> None:
@@ -627,6 +642,7 @@ class Position2Go:
     def _start_trigger_locked(self, frame_interval_s: float | None) -> None:
         # no CRC: a corrupted answer would set a wrong trigger interval for the whole stream
         min_us = int(round(self._agreed(self.min_frame_interval_s, "min frame interval") * 1e6))
+        self._chirp_s = self._agreed(self.chirp_duration_s, "chirp duration")
         us = min_us if frame_interval_s is None else max(min_us, int(round(frame_interval_s * 1e6)))
         if frame_interval_s is not None and us > int(round(frame_interval_s * 1e6)):
             self.log.info("%s: frame interval raised to the device minimum %d µs", self.port, us)
@@ -680,8 +696,21 @@ class Position2Go:
             if gap:
                 self._stats["dropped"] += gap
         self._last_fn = fn
-        frame = RadarFrame(frame_number=fn, timestamp_s=arrival, codes=codes, rx_mask=hdr.rx_mask)
-        return StreamedFrame(frame, msg.payload, arrival, self._session)
+        timing = self._frame_timing(hdr.num_chirps)
+        stamp = self.timebase.stamp(fn, arrival, len(msg.payload) + FRAME_MESSAGE_OVERHEAD, timing)
+        frame = RadarFrame(frame_number=fn, timestamp_s=stamp, codes=codes, rx_mask=hdr.rx_mask, arrival_s=arrival)
+        return StreamedFrame(frame, msg.payload, arrival, self._session, timing)
+
+    def _frame_timing(self, chirps: int) -> FrameTiming:
+        """The stamp inputs of a frame received now (hw_docs/frames.md §8)."""
+        chirp_s = self._chirp_s
+        if chirp_s is None:  # never streamed: the last reported chirp duration, else the board's default
+            d = self.notifications.get(("RBAS", 0x35))
+            chirp_s = d.chirp_duration_ns * 1e-9 if d is not None else ChirpConfig().ramp_time_s
+        triggered = bool(self._trigger_us)
+        return FrameTiming(epoch=self._trigger_epoch if triggered else None,
+                           frame_interval_s=self._trigger_us * 1e-6 if triggered else None,
+                           acquisition_s=chirps * (chirp_s + CHIRP_OVERHEAD_S), link=self.link)
 
     # --- pipelined streaming -------------------------------------------------------------------------------------
     def _next_stream_frame(self) -> StreamedFrame:

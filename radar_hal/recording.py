@@ -6,6 +6,8 @@ byte still yields every frame whose chunk is complete. ``close()`` adds an end m
 
 The payload stored per frame is the frame message payload exactly as the device sent it (byte 0 = 0x00, the 18-byte
 header, the packed samples; protocol fact sheet §4.1); decoding it again gives the frame the driver delivered live.
+Each frame also keeps its raw arrival time and the other inputs of its stamp (``timing``); the reader recomputes the
+stamps with the driver's own ``radar_hal.timebase.FrameTimebase``, so replay gives the live stamps bit for bit.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
 from radar_hal.frame import RadarFrame
+from radar_hal.timebase import CHIRP_OVERHEAD_S, FRAME_MESSAGE_OVERHEAD, FrameTimebase, FrameTiming
 
 FORMAT_NAME = "mifly-radar-recording"
 FORMAT_VERSION = 1
@@ -58,6 +61,10 @@ FRAME_SCHEMA = {
         "arrival_s": {"type": "number", "description": "host monotonic clock when the message finished arriving, s"},
         "payload": {"type": "string", "contentEncoding": "base64",
                     "description": "frame message payload (code 0x00, 18-byte header, packed 12-bit samples)"},
+        "timing": {"type": "object",
+                   "description": "the stamp's other inputs (radar_hal.timebase.FrameTiming.to_dict): trigger run "
+                                  "epoch (null = manual), frame_interval_s, acquisition_s, readout_s, "
+                                  "link_latency_s, link_bytes_per_s (null = instantaneous)"},
     },
     "required": ["radar", "frame_number", "arrival_s", "payload"],
 }
@@ -198,8 +205,10 @@ class RecordingWriter:
             os.fsync(self._file.fileno())
             self._last_fsync_s = now
 
-    def write_frame(self, radar: str, payload: bytes, arrival_s: float, frame_number: int) -> None:
-        """Append one frame: ``payload`` = the frame message payload as received, ``arrival_s`` = host monotonic s."""
+    def write_frame(self, radar: str, payload: bytes, arrival_s: float, frame_number: int,
+                    timing: FrameTiming | None = None) -> None:
+        """Append one frame: ``payload`` = the frame message payload as received, ``arrival_s`` = host monotonic s,
+        ``timing`` = the driver's ``StreamedFrame.timing`` (None: replay assumes one trigger run, hw_docs §8)."""
         if radar not in self._frame_channels:
             raise ValueError(f"radar must be one of {sorted(self._frame_channels)}, got {radar!r}")
         if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) == 0:
@@ -208,8 +217,13 @@ class RecordingWriter:
             raise ValueError(f"arrival_s must be a finite number, got {arrival_s!r}")
         if isinstance(frame_number, bool) or not isinstance(frame_number, int):
             raise ValueError(f"frame_number must be an integer, got {frame_number!r}")
-        blob = _json_bytes({"radar": radar, "frame_number": frame_number, "arrival_s": float(arrival_s),
-                            "payload": base64.b64encode(bytes(payload)).decode("ascii")}, "frame")
+        if timing is not None and not isinstance(timing, FrameTiming):
+            raise ValueError(f"timing must be a radar_hal.timebase.FrameTiming or None, got {timing!r}")
+        obj = {"radar": radar, "frame_number": frame_number, "arrival_s": float(arrival_s),
+               "payload": base64.b64encode(bytes(payload)).decode("ascii")}
+        if timing is not None:
+            obj["timing"] = timing.to_dict()
+        blob = _json_bytes(obj, "frame")
         with self._lock:
             if self._closed:
                 raise ValueError("recording is closed")
@@ -242,11 +256,13 @@ class RecordingWriter:
 # --- reader ---------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
 class RecordedFrame:
-    """One recorded frame; ``payload``/``arrival_s``/``frame`` as the driver's ``StreamedFrame`` had them.
+    """One recorded frame; ``payload``/``arrival_s``/``timing``/``frame`` as the driver's ``StreamedFrame`` had them.
 
     Attributes:
         radar: radar name. frame_number: the driver's frame counter. arrival_s: host monotonic s.
         payload: frame message payload bytes exactly as received. index: 0-based position in this radar's stream.
+        timing: the stamp inputs recorded with the frame (None in recordings made before they were kept).
+        timestamp_s: the acquisition mid-point recomputed from the recorded arrivals (hw_docs/frames.md §8), s.
     """
 
     radar: str
@@ -254,15 +270,18 @@ class RecordedFrame:
     arrival_s: float
     payload: bytes
     index: int
+    timing: FrameTiming | None = None
+    timestamp_s: float | None = None
 
     @cached_property
     def frame(self) -> RadarFrame:
-        """The payload decoded by the protocol codec, stamped with ``arrival_s`` (decoded on first access)."""
+        """The payload decoded by the protocol codec, stamped with ``timestamp_s`` (decoded on first access)."""
         from radar_hal.protocol import decode_frame_message
 
         header, codes = decode_frame_message(self.payload)
-        return RadarFrame(frame_number=self.frame_number, timestamp_s=self.arrival_s, codes=codes,
-                          rx_mask=int(header.rx_mask))
+        stamp = self.arrival_s if self.timestamp_s is None else self.timestamp_s
+        return RadarFrame(frame_number=self.frame_number, timestamp_s=stamp, codes=codes,
+                          rx_mask=int(header.rx_mask), arrival_s=self.arrival_s)
 
 
 @dataclass
@@ -400,6 +419,7 @@ class RecordingReader:
         if radar is not None and radar not in self.radars:
             raise ValueError(f"radar must be one of {sorted(self.radars)}, got {radar!r}")
         counts: dict[str, int] = {}
+        timebases: dict[str, FrameTimebase] = {}
         with open(self.path, "rb") as fh:
             scan = _Scan(fh)
             for topic, obj, _msg in self._objects(scan):
@@ -415,14 +435,32 @@ class RecordingReader:
                         continue
                     frame_number, arrival_s = int(obj["frame_number"]), float(obj["arrival_s"])
                     payload = base64.b64decode(obj["payload"], validate=True)
+                    timing = FrameTiming.from_dict(obj["timing"]) if "timing" in obj else None
+                    tb = timebases.setdefault(name, FrameTimebase())
+                    stamp = tb.stamp(frame_number, arrival_s, len(payload) + FRAME_MESSAGE_OVERHEAD,
+                                     timing or self._legacy_timing(name, payload))
                 except (KeyError, TypeError, ValueError) as exc:
                     raise RecordingError(f"malformed frame message on {topic} in {self.path}: {exc!r}") from None
                 index = counts.get(name, 0)
                 counts[name] = index + 1
                 yield RecordedFrame(radar=name, frame_number=frame_number, arrival_s=arrival_s, payload=payload,
-                                    index=index)
+                                    index=index, timing=timing, timestamp_s=stamp)
             if summary is not None:
                 summary.complete, summary.truncated = scan.complete, scan.truncated
+
+    def _legacy_timing(self, radar: str, payload: bytes) -> FrameTiming:
+        """Stamp inputs for a frame recorded without them: one trigger run of unknown interval (a restart shows
+        as a counter discontinuity), the chirp duration from the recorded configuration, an instantaneous link."""
+        from radar_hal.errors import RadarHalError
+        from radar_hal.protocol import decode_frame_header
+
+        chirp_s = (self.radars.get(radar) or {}).get("chirp_duration_s", 300e-6)
+        try:
+            chirps = decode_frame_header(payload).num_chirps
+        except RadarHalError:  # MalformedReply: the stamp of an undecodable frame does not matter
+            chirps = 0
+        chirp_s = chirp_s if isinstance(chirp_s, (int, float)) and math.isfinite(chirp_s) else 300e-6
+        return FrameTiming(epoch=0, frame_interval_s=None, acquisition_s=chirps * (chirp_s + CHIRP_OVERHEAD_S))
 
     def frames(self, radar: str | None = None) -> Iterator[RecordedFrame]:
         """Recorded frames in file (arrival) order, all radars interleaved, or only ``radar``'s."""
@@ -493,7 +531,7 @@ def record(writer: RecordingWriter, radars: dict[str, Any], *, seconds: float,
             except queue.Empty:
                 pass
             else:
-                writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+                writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number, getattr(sf, "timing", None))
                 frames[name] += 1
             if on_progress is not None and clock() - last_progress >= progress_period_s:
                 last_progress = clock()
@@ -507,7 +545,7 @@ def record(writer: RecordingWriter, radars: dict[str, Any], *, seconds: float,
                 name, sf = q.get_nowait()
             except queue.Empty:
                 break
-            writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number)
+            writer.write_frame(name, sf.payload, sf.arrival_s, sf.frame.frame_number, getattr(sf, "timing", None))
             frames[name] += 1
     if error is None:
         error = next((d.stream_error for d in started if d.stream_error is not None), None)

@@ -28,10 +28,12 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
-__all__ = ["LinkModel", "FrameTiming", "FrameTimebase", "COUNTER_MODULUS", "FRAME_MESSAGE_OVERHEAD"]
+__all__ = ["LinkModel", "FrameTiming", "FrameTimebase", "COUNTER_MODULUS", "FRAME_MESSAGE_OVERHEAD",
+           "CHIRP_OVERHEAD_S"]
 
 COUNTER_MODULUS = 1 << 16  # the board keeps its frame counter as a uint16
 FRAME_MESSAGE_OVERHEAD = 6  # payload-message header (4) and tail (2) around a frame payload, bytes
+CHIRP_OVERHEAD_S = 200e-6  # PLL ramp-down + steady state after each ramp (the board does not report it), s
 
 
 def _finite(value, name: str, lo: float = 0.0) -> float:

@@ -113,7 +113,8 @@ def test_full_session_discover_info_configure_stream_1000_reset():
         assert all(b >= a for a, b in zip(arrivals, arrivals[1:]))
         for f in frames[:50]:
             hdr, codes = decode_frame_message(f.payload)
-            assert np.array_equal(codes, f.frame.codes) and f.frame.timestamp_s == f.arrival_s
+            assert np.array_equal(codes, f.frame.codes) and f.frame.arrival_s == f.arrival_s
+            assert f.frame.timestamp_s <= f.arrival_s - f.timing.acquisition_s / 2
             assert int(codes[0, 1, 1, -1]) == f.frame.frame_number & 0xFFF
         assert frames[0].frame.iq().shape == (2, 1, 32)
 
@@ -255,6 +256,9 @@ def test_unplug_mid_stream_reconnects_without_losing_or_duplicating_delivered_fr
             assert np.array_equal(codes, f.frame.codes)
         # the configuration was re-applied to the freshly powered board
         assert p.frame_format() == FrameFormat(32, 2, 3) and p.pga_level() == 3
+        # the board's counter restarted with the new trigger run: the stamps follow (a new epoch of the time base)
+        err = stamp_errors_s(srv.emulator, frames)
+        assert np.median(np.abs(err)) < 0.5e-3 and len({f.timing.epoch for f in frames}) >= 2
 
 
 def test_two_radars_stream_at_once():
@@ -461,3 +465,45 @@ def test_frames_overwritten_before_the_first_fetch_count_as_dropped():
         srv.emulator.clock = lambda: time.monotonic() + 0.12  # the host asks 120 ms after the start: frame 1 due
         f = p.get_frame(wait=True)
         assert f.frame.frame_number >= 1 and p.stats.dropped == f.frame.frame_number
+
+
+# --- time base: stamps against the emulator's true acquisition instants -------------------------------------------
+def stamp_errors_s(emu, frames):
+    """timestamp_s − true acquisition mid-point of each delivered frame: its acquisition is the latest one sent
+    with its frame number before the frame arrived."""
+    sent = {}
+    for a in emu.acquisitions:
+        sent.setdefault(a.frame_number, []).append(a)
+    out = []
+    for f in frames:
+        acq = [a for a in sent[f.frame.frame_number] if a.sent_s <= f.arrival_s][-1]
+        out.append(f.frame.timestamp_s - acq.mid_s)
+    return np.array(out)
+
+
+def test_stamps_are_the_acquisition_mid_points_through_a_jittery_link_and_a_stall():
+    from radar_hal.timebase import LinkModel
+
+    link = dict(link_bytes_per_s=600_000.0, link_latency_s=0.5e-3)
+    emu_kw = dict(readout_s=0.3e-3, clock_drift_ppm=40.0, link_jitter_s=1e-3, seed=3, **link)
+    model = LinkModel(readout_s=0.3e-3, latency_s=0.5e-3, bytes_per_s=600_000.0)
+    with rig(emu_kw=emu_kw, drv_kw={"link": model}) as (srv, p, src, _):
+        p.configure(ChirpConfig(chirps_per_frame=4, samples_per_chirp=64))
+        frames = []
+        for f in p.stream():
+            frames.append(f)
+            if len(frames) == 150:
+                time.sleep(0.1)  # the host stalls: frames queue up in the pty and arrive late, in a burst
+            if len(frames) == 400:
+                break
+    # This test's emulator shares the interpreter (and 2 busy cores) with the driver, so the quickest path from
+    # board to stamp has a floor of a few tenths of a ms that no link model knows (hw_docs/frames.md §8: what
+    # RadarCalibration.latency_s calibrates); benchmarks/bench_timebase.py measures with the boards in their own
+    # processes. Here: the stall and the link's jitter are gone, apart from the first frames of the stream.
+    err = stamp_errors_s(srv.emulator, frames)
+    naive = np.array([f.arrival_s - f.timing.offset_s(len(f.payload) + 6) for f in frames]) - (
+        np.array([f.frame.timestamp_s for f in frames]) - err)
+    assert np.percentile(naive, 99) > 0.05  # the stall was there
+    assert 0 <= np.median(err) < 1e-3 and np.percentile(np.abs(err[20:]), 95) < 1.5e-3, np.percentile(err, [50, 95])
+    assert np.percentile(np.abs(err[20:] - np.median(err)), 90) < 0.5e-3 < np.percentile(naive - np.median(err), 90)
+    assert {f.timing.epoch for f in frames} == {frames[0].timing.epoch} and frames[0].timing.link == model

@@ -232,7 +232,9 @@ def test_recorded_frame_decodes_with_the_codec(tmp_path):
     (f,) = rec.RecordingReader(path).frames()
     assert f.payload == payload
     frame = f.frame
-    assert frame.frame_number == 65536 + 65535 and frame.timestamp_s == 123.25 and frame.rx_mask == 3
+    assert frame.frame_number == 65536 + 65535 and frame.rx_mask == 3 and frame.arrival_s == 123.25
+    # recorded without timing (an older recording): the stamp is the arrival less half of 16 chirps of 500 µs
+    assert f.timing is None and frame.timestamp_s == pytest.approx(123.25 - 16 * 500e-6 / 2, abs=1e-12)
     assert frame.codes.dtype == np.uint16 and np.array_equal(frame.codes, codes)
 
 
@@ -328,3 +330,38 @@ def test_malformed_frame_message_is_a_recording_error(tmp_path):
     w.close()
     with pytest.raises(rec.RecordingError, match="malformed frame message"):
         list(rec.RecordingReader(path).frames())
+
+
+# --- stamps: replay recomputes what the driver computed live ------------------------------------------------------
+def test_replay_recomputes_the_live_stamps_bit_for_bit_per_radar(tmp_path):
+    from radar_hal.protocol import encode_frame_message
+    from radar_hal.timebase import FrameTimebase, FrameTiming, LinkModel
+
+    rng = np.random.default_rng(5)
+    payload = encode_frame_message(0, np.full((2, 2, 2, 32), 2048, np.uint16))
+    link = LinkModel(readout_s=1e-4, latency_s=5e-4, bytes_per_s=1e6)
+    live = {"H": FrameTimebase(), "V": FrameTimebase()}
+    frames, stamps = [], []
+    t = {"H": 10.0, "V": 10.004}
+    for i in range(600):
+        name = "HV"[i % 2]
+        k = i // 2
+        epoch = 1 if k < 200 else 2  # a trigger restart: the counter starts again
+        number = (k if k < 200 else k - 200 + 3) % 65536
+        timing = FrameTiming(epoch=epoch, frame_interval_s=0.011, acquisition_s=1e-3, link=link)
+        arrival = t[name] + k * 0.011 + float(rng.exponential(4e-4)) + (0.2 if k == 100 else 0.0)
+        frames.append((name, payload, arrival, number, timing))
+        stamps.append(live[name].stamp(number, arrival, len(payload) + 6, timing))
+    path = tmp_path / "t.mcap"
+    with rec.RecordingWriter(path, radars={"H": {}, "V": {}}) as w:
+        for name, p, arrival, number, timing in frames:
+            w.write_frame(name, p, arrival, number, timing)
+    replay = list(rec.RecordingReader(path).frames())
+    assert [f.timestamp_s for f in replay] == stamps and [f.timing for f in replay] == [f[4] for f in frames]
+    assert [f.frame.timestamp_s for f in replay] == stamps and [f.frame.arrival_s for f in replay] == \
+        [f[2] for f in frames]
+    only_v = list(rec.RecordingReader(path).frames("V"))  # one radar alone gets the same stamps
+    assert [f.timestamp_s for f in only_v] == stamps[1::2]
+    with pytest.raises(ValueError, match="timing"):
+        with rec.RecordingWriter(tmp_path / "u.mcap", radars={"H": {}}) as w:
+            w.write_frame("H", payload, 1.0, 0, {"epoch": 1})
