@@ -449,18 +449,22 @@ class RecordingReader:
                 summary.complete, summary.truncated = scan.complete, scan.truncated
 
     def _legacy_timing(self, radar: str, payload: bytes) -> FrameTiming:
-        """Stamp inputs for a frame recorded without them: one trigger run of unknown interval (a restart shows
-        as a counter discontinuity), the chirp duration from the recorded configuration, an instantaneous link."""
+        """Stamp inputs for a frame recorded without them: one trigger run (a restart shows as a counter
+        discontinuity) at the recorded ``frame_interval_s`` if any, the recorded chirp duration, an instantaneous
+        link."""
         from radar_hal.errors import RadarHalError
         from radar_hal.protocol import decode_frame_header
 
-        chirp_s = (self.radars.get(radar) or {}).get("chirp_duration_s", 300e-6)
+        config = self.radars.get(radar) or {}
+        chirp_s, interval_s = config.get("chirp_duration_s", 300e-6), config.get("frame_interval_s")
         try:
             chirps = decode_frame_header(payload).num_chirps
         except RadarHalError:  # MalformedReply: the stamp of an undecodable frame does not matter
             chirps = 0
         chirp_s = chirp_s if isinstance(chirp_s, (int, float)) and math.isfinite(chirp_s) else 300e-6
-        return FrameTiming(epoch=0, frame_interval_s=None, acquisition_s=chirps * (chirp_s + CHIRP_OVERHEAD_S))
+        if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s) and interval_s > 0):
+            interval_s = None
+        return FrameTiming(epoch=0, frame_interval_s=interval_s, acquisition_s=chirps * (chirp_s + CHIRP_OVERHEAD_S))
 
     def frames(self, radar: str | None = None) -> Iterator[RecordedFrame]:
         """Recorded frames in file (arrival) order, all radars interleaved, or only ``radar``'s."""

@@ -194,7 +194,8 @@ def test_unwritable_output_is_one_line(board, tmp_path, capsys):
 # --- emulate (a real subprocess: signals, stdout lines) ---------------------------------------------------------------
 def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
     cmd = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar", "emulate", "--count", "2",
-           "--seed", "3"]
+           "--seed", "3", "--link-latency-ms", "30", "--link-bytes-per-s", "1e6", "--clock-drift-ppm", "20",
+           "--clock-drift-ppm", "-35", "--readout-ms", "0.5"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         paths = []
@@ -211,6 +212,9 @@ def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
         frames = {}
         for name, path in zip("HV", paths):
             with Position2Go(path, timeout_s=2.0) as p:
+                t = p._clock()
+                p.frame_format()  # the reply comes through the board process's link: 30 ms and more
+                assert p._clock() - t >= 0.030
                 it = p.stream()
                 frames[name] = [next(it) for _ in range(3)]
                 it.close()
@@ -225,6 +229,16 @@ def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_emulate_timing_options_map_to_each_board(capsys):
+    timing = cli_radar._BoardTiming(0.5, (20.0, -35.0), 1e6, 1.0, 2.0)
+    assert timing.emulator_kwargs(1) == {"readout_s": 0.0005, "clock_drift_ppm": -35.0, "link_bytes_per_s": 1e6,
+                                         "link_latency_s": 0.001, "link_jitter_s": 0.002}
+    assert cli_radar._BoardTiming(clock_drift_ppm=(7.0,)).emulator_kwargs(1)["clock_drift_ppm"] == 7.0
+    argv = ["radar", "emulate", "--count", "2", "--clock-drift-ppm", "1", "--clock-drift-ppm", "2",
+            "--clock-drift-ppm", "3"]
+    assert_one_line_error(*run(argv, capsys), "--clock-drift-ppm", 2)
 
 
 def test_capture_refuses_to_overwrite_unless_asked(board, tmp_path, capsys):

@@ -443,23 +443,52 @@ def usb_reset_cmd(serial_number, vid, pid):
 class _FlightClock:
     """Maps the emulators' monotonic clock onto simulated flight time (0 when the first board starts)."""
 
-    def __init__(self, t0_s: float):
-        self.t0_s = t0_s
+    def __init__(self, t0_s: float, readout_s: float = 0.0):
+        self.t0_s, self.readout_s = t0_s, readout_s
 
     def source(self, synthesizer):
-        # The emulator passes the time the frame became ready (its chirps just ended); the simulator wants the
-        # acquisition start (hw_docs/frames.md §8).
+        # The emulator passes the time the frame became ready (its chirps ended readout_s before); the simulator
+        # wants the acquisition start (hw_docs/frames.md §8).
         def frame(config, frame_number, t_ready_s):
-            return synthesizer(config, frame_number, max(0.0, t_ready_s - config.frame_duration_s - self.t0_s))
+            t_start = t_ready_s - self.readout_s - config.frame_duration_s - self.t0_s
+            return synthesizer(config, frame_number, max(0.0, t_start))
         return frame
 
 
-def _frame_source(index: int, seed: int, t0_s: float):
+def _frame_source(index: int, seed: int, t0_s: float, readout_s: float = 0.0):
     """Board ``index``'s frame source: the simulator's H (0) or V (1) radar flying the first demo flight."""
     import mifly.sim as sim
 
     _name, scenario, trajectory = sim.demo_scenarios(seed)[0]
-    return _FlightClock(t0_s).source(sim.FrameSynthesizer(scenario, trajectory, radar=BOARD_NAMES[index]))
+    return _FlightClock(t0_s, readout_s).source(sim.FrameSynthesizer(scenario, trajectory,
+                                                                     radar=BOARD_NAMES[index]))
+
+
+@dataclasses.dataclass(frozen=True)
+class _BoardTiming:
+    """The emulated boards' timing options (``emulate --readout-ms`` …), as emulator keyword arguments."""
+
+    readout_ms: float = 0.0
+    clock_drift_ppm: tuple = ()
+    link_bytes_per_s: float | None = None
+    link_latency_ms: float = 0.0
+    link_jitter_ms: float = 0.0
+
+    def emulator_kwargs(self, index: int) -> dict:
+        drift = self.clock_drift_ppm
+        return {"readout_s": self.readout_ms * 1e-3,
+                "clock_drift_ppm": float(drift[min(index, len(drift) - 1)]) if drift else 0.0,
+                "link_bytes_per_s": self.link_bytes_per_s, "link_latency_s": self.link_latency_ms * 1e-3,
+                "link_jitter_s": self.link_jitter_ms * 1e-3}
+
+    def argv(self) -> list:
+        out = ["--readout-ms", repr(self.readout_ms), "--link-latency-ms", repr(self.link_latency_ms),
+               "--link-jitter-ms", repr(self.link_jitter_ms)]
+        for d in self.clock_drift_ppm:
+            out += ["--clock-drift-ppm", repr(d)]
+        if self.link_bytes_per_s is not None:
+            out += ["--link-bytes-per-s", repr(self.link_bytes_per_s)]
+        return out
 
 
 BOARD_NAMES = ("H", "V")
@@ -477,12 +506,27 @@ BOARD_NAMES = ("H", "V")
               help="Serve only this board of --count (used for the per-board processes).")
 @click.option("--flight-t0-s", type=float, default=None, hidden=True,
               help="Monotonic clock time at which the simulated flight starts (shared by the board processes).")
-def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_s):
+@click.option("--readout-ms", type=click.FloatRange(0, 1000), default=0.0, show_default=True,
+              help="Time from a frame's last chirp to the frame going out (unknown for the real board).")
+@click.option("--clock-drift-ppm", type=click.FloatRange(-10000, 10000), multiple=True,
+              help="Crystal error of each board's frame timer (repeat per board; one value: every board).")
+@click.option("--link-bytes-per-s", type=click.FloatRange(1, 1e10), default=None,
+              help="USB-like link throughput: a message takes its length / this to come through [instantaneous].")
+@click.option("--link-latency-ms", type=click.FloatRange(0, 1000), default=0.0, show_default=True,
+              help="Fixed delay of every message through the link.")
+@click.option("--link-jitter-ms", type=click.FloatRange(0, 1000), default=0.0, show_default=True,
+              help="Extra delay of each message, uniform in [0, this).")
+def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_s, readout_ms, clock_drift_ppm,
+                link_bytes_per_s, link_latency_ms, link_jitter_ms):
     """Emulated Position2Go boards on pseudo-terminals; prints each device path on its own line when ready.
 
     Serves until SIGINT or SIGTERM. With --count 2 each board is served by its own process (as real boards are
-    separate devices), so neither waits for the other's frame synthesis or interpreter lock.
+    separate devices), so neither waits for the other's frame synthesis or interpreter lock. The timing options
+    model the board's readout, its crystal and a USB link (hw_docs/position2go.md §Timing).
     """
+    if len(clock_drift_ppm) > count:
+        raise click.BadParameter(f"give at most --count ({count}) values", param_hint="--clock-drift-ppm")
+    timing = _BoardTiming(readout_ms, tuple(clock_drift_ppm), link_bytes_per_s, link_latency_ms, link_jitter_ms)
     if flight_t0_s is None:
         flight_t0_s = time.monotonic()
     if frame_kind == "sim" and seed < 0:
@@ -498,28 +542,29 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, board_index, flight_t0_
         if board_index is None and count > 1:
             parent = click.get_current_context().parent
             verbose = (parent.params.get("verbose") or 0) if parent is not None else 0
-            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose)
+            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose, timing)
         else:
             indices = range(count) if board_index is None else [board_index]
             # a per-board process also ends when the process that started it is gone (killed without a signal)
             parent = os.getppid() if board_index is not None else None
-            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent)
+            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent, timing)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
 def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                done: threading.Event, parent_pid: int | None = None) -> None:
+                done: threading.Event, parent_pid: int | None = None, timing: _BoardTiming = _BoardTiming()) -> None:
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
     servers = []
     try:
         for i in indices:
-            source = _frame_source(i, seed, flight_t0_s) if frame_kind == "sim" else None
+            kw = timing.emulator_kwargs(i)
+            source = _frame_source(i, seed, flight_t0_s, kw["readout_s"]) if frame_kind == "sim" else None
             emulator = Position2GoEmulator(source, clock=time.monotonic, deaf_timeout_s=deaf_timeout_s,
-                                           seed=seed * 2 + i)
+                                           seed=seed * 2 + i, **kw)
             server = PtyServer(emulator)
             server.start()
             servers.append((BOARD_NAMES[i], server))
@@ -549,13 +594,13 @@ def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flig
 
 
 def _serve_in_processes(count: int, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                        done: threading.Event, verbose: int) -> None:
+                        done: threading.Event, verbose: int, timing: _BoardTiming = _BoardTiming()) -> None:
     """One child process per board; their device paths are printed in board order as each becomes ready."""
     import subprocess
 
     base = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar"] + ["-v"] * verbose + [
         "emulate", "--count", str(count), "--seed", str(seed), "--deaf-timeout-s", repr(deaf_timeout_s),
-        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)]
+        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)] + timing.argv()
     children = []
     try:
         for i in range(count):
