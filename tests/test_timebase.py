@@ -114,3 +114,17 @@ def test_timing_round_trips_and_validates():
         FrameTimebase().stamp(0, math.inf, BYTES, t)
     with pytest.raises(ValueError, match="frame_number"):
         FrameTimebase().stamp(1.0, 1.0, BYTES, t)
+
+
+def test_simulated_frames_carry_a_plausible_arrival_after_their_acquisition():
+    from mifly.sim import Scenario, simulate_flight
+    from mifly.sim.trajectory import trajectory_1d
+
+    sc = Scenario(noise_free=True)
+    fl = simulate_flight(sc, trajectory_1d(0, duration_s=0.5))
+    for name, frames in fl.frames.items():
+        end = fl.acquisition_start_s[name] + sc.config_for(name).frame_duration_s
+        arrival = np.array([f.arrival_s for f in frames])
+        stamp = np.array([f.timestamp_s for f in frames])
+        assert np.all(arrival > end + sc.frame_latency_s) and np.all(arrival - end < 0.02)
+        assert np.allclose(stamp, end - sc.config_for(name).frame_duration_s / 2 + sc.frame_latency_s, atol=1e-12)

@@ -13,7 +13,10 @@ from mifly.sim.trajectory import Trajectory
 from mifly.sim.imu import simulate_imu
 from radar_hal.frame import RadarFrame
 
-__all__ = ["Flight", "simulate_flight", "frame_start_times_s"]
+__all__ = ["Flight", "simulate_flight", "frame_start_times_s", "SIM_LINK_BYTES_PER_S"]
+
+#: Throughput of the simulated board → host link (about what USB full speed carries), bytes/s: only for arrival_s.
+SIM_LINK_BYTES_PER_S = 1.0e6
 
 
 def frame_start_times_s(scenario: Scenario, radar: str, duration_s: float) -> np.ndarray:
@@ -36,7 +39,9 @@ class Flight:
 
     Attributes:
         frames: {"H": [RadarFrame], "V": [RadarFrame]}; stamps = acquisition mid-point + frame_latency_s (host
-            clock, frames.md §8); frame numbers count from ``first_frame_number`` and wrap at 65536.
+            clock, frames.md §8: the residual the driver's time base leaves); ``arrival_s`` = acquisition end +
+            frame_latency_s + the frame message through a ``SIM_LINK_BYTES_PER_S`` link; frame numbers count from
+            ``first_frame_number`` and wrap at 65536.
         imu: ImuLog on the IMU clock (noisy, biased), covering every frame's attitude instant.
         scenario, trajectory: what was simulated.
         acquisition_start_s: {"H": (n,), "V": (n,)} host times the frames' first chirps started.
@@ -75,8 +80,10 @@ def simulate_flight(scenario: Scenario, trajectory: Trajectory) -> Flight:
         t0 = frame_start_times_s(scenario, name, trajectory.duration_s)
         first = scenario.first_frame_number[name]
         stamp_offset = cfg.frame_duration_s / 2.0 + scenario.frame_latency_s
+        arrival_offset = stamp_offset + cfg.frame_duration_s / 2.0 + (cfg.frame_bytes + 24) / SIM_LINK_BYTES_PER_S
         frames[name] = [RadarFrame(frame_number=(first + k) % 0x10000, timestamp_s=float(t + stamp_offset),
-                                   codes=synth.codes(cfg, float(t), k), rx_mask=3 if cfg.num_rx == 2 else 1)
+                                   codes=synth.codes(cfg, float(t), k), rx_mask=3 if cfg.num_rx == 2 else 1,
+                                   arrival_s=float(t + arrival_offset))
                         for k, t in enumerate(t0)]
         starts[name] = t0
     imu = simulate_imu(scenario, trajectory, -0.05, trajectory.duration_s + 0.05)

@@ -112,7 +112,8 @@ class Scenario:
         radar: ChirpConfig of both radars (reference for η); radar_configs: optional per-radar override.
         iq_sign: +1 → I + jQ = TX·conj(RX) (frames.md §6); −1 → its conjugate.
         frame_period_s, frame_phase_s, clock_drift_ppm: per-radar frame timing (host clock), first frame start,
-            and frame-clock error; frame_latency_s: acquisition mid-point → host stamp (both radars).
+            and frame-clock error; frame_latency_s: acquisition mid-point → host stamp (both radars): the residual
+            latency the driver's time base does not remove, which RadarCalibration.latency_s calibrates.
         first_frame_number: per-radar device counter of the first frame (uint16, wraps).
         dc_offset_codes: per radar (2 rx, 2 [I, Q]) ADC offsets; iq_gain_imbalance (Q gain − 1) and
             iq_phase_imbalance_rad (Q phase error); adc_bits: 12.
