@@ -148,14 +148,16 @@ class FrameTimebase:
             as constant over it).
         max_points: cap on the frames kept, whatever the interval.
         slope_tolerance: largest relative difference accepted between the fitted and the nominal frame interval
-            (1e-3 = 1000 ppm, far beyond a crystal's error); the fit is clamped to it.
+            (3e-4 = 300 ppm: several times a crystal's error plus the host clock's slewing); the fit is clamped to it.
+        min_span_s: until the kept frames span this long, the nominal interval is the slope (a slope from a short
+            span of jittery arrivals is worse than the nominal one); without a nominal interval the fit is used.
         reset_tolerance_s: a frame arriving this much earlier than the fit allows is taken as a discontinuity (a
             trigger restart nobody reported, a corrupted frame number) and the fit starts again from it, s.
         modulus: the board counter's modulus (2^16).
     """
 
-    def __init__(self, *, window_s: float = 10.0, max_points: int = 1024, slope_tolerance: float = 1e-3,
-                 reset_tolerance_s: float = 3e-3, modulus: int = COUNTER_MODULUS):
+    def __init__(self, *, window_s: float = 10.0, max_points: int = 1024, slope_tolerance: float = 3e-4,
+                 min_span_s: float = 1.0, reset_tolerance_s: float = 3e-3, modulus: int = COUNTER_MODULUS):
         if _finite(window_s, "window_s") <= 0:
             raise ValueError(f"window_s must be positive, got {window_s!r}")
         if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 2:
@@ -165,6 +167,7 @@ class FrameTimebase:
         self.window_s = float(window_s)
         self.max_points = max_points
         self.slope_tolerance = _finite(slope_tolerance, "slope_tolerance")
+        self.min_span_s = _finite(min_span_s, "min_span_s")
         self.reset_tolerance_s = _finite(reset_tolerance_s, "reset_tolerance_s")
         self.modulus = modulus
         self.resets = 0  # discontinuities detected from the data (not counting epoch changes)
@@ -269,6 +272,9 @@ class FrameTimebase:
         hull, nominal = self._hull, self._nominal
         if len(hull) == 1:
             self._line = None if nominal is None else (hull[0][1] - nominal * hull[0][0], nominal)
+            return
+        if nominal is not None and (self._pts[-1][0] - self._pts[0][0]) * nominal < self.min_span_s:
+            self._line = (min(y - nominal * k for k, y in hull), nominal)
             return
         k_mean = self._sum_k / len(self._pts)
         ks = [p[0] for p in hull]

@@ -506,11 +506,11 @@ def test_link_jitter_is_seeded_and_bounded():
             send(emu, 1, Rbas.get_frame_data(False))
             clock.t += 0.005
             emu.read_output()
-        return [a.arrival_s - a.sent_s for a in emu.acquisitions]
+        return [a.arrival_s - a.ready_s for a in emu.acquisitions]  # sent 0.1 ms late: the link starts at ready
 
     a = arrivals(1)
     assert a == arrivals(1) and a != arrivals(2)
-    assert min(a) >= 0 and max(a) < 0.002 and np.std(a) > 2e-4
+    assert min(a) >= 1e-4 and max(a) < 0.002 and np.std(a) > 2e-4 and sum(x > 1e-4 for x in a) > 15
 
 
 def test_timing_options_are_validated():
