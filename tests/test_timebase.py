@@ -128,3 +128,54 @@ def test_simulated_frames_carry_a_plausible_arrival_after_their_acquisition():
         stamp = np.array([f.timestamp_s for f in frames])
         assert np.all(arrival > end + sc.frame_latency_s) and np.all(arrival - end < 0.02)
         assert np.allclose(stamp, end - sc.config_for(name).frame_duration_s / 2 + sc.frame_latency_s, atol=1e-12)
+
+
+def test_worked_timeline_of_frames_md_section_8():
+    """hw_docs/frames.md §8's worked timeline, radar rows: the emulator's true instants and the stamp."""
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.protocol import FrameFormat, Rbas, StreamDecoder, encode_payload_message
+
+    class Clock:
+        t = 99.0
+
+        def __call__(self):
+            return self.t
+
+    clock = Clock()
+    rate = 6168 / 5.0e-3  # 1.2336 MB/s: 5.0 ms for the default frame message
+    emu = Position2GoEmulator(clock=clock, readout_s=0.5e-3, link_latency_s=0.5e-3, link_bytes_per_s=rate)
+    dec = StreamDecoder()
+
+    def send(payload):
+        emu.receive(encode_payload_message(1, payload))
+        clock.t += 0.02
+        dec.feed(emu.read_output())
+        return dec.messages()
+
+    send(Rbas.set_automatic_trigger(0))
+    send(FrameFormat(64, 16, 3).encode())
+    clock.t = 99.557
+    emu.receive(encode_payload_message(1, Rbas.set_automatic_trigger(11_000)))
+    for _ in range(41):  # frames 0…40, each requested as soon as the one before has arrived
+        emu.receive(encode_payload_message(1, Rbas.get_frame_data(True)))
+        while not any(getattr(m, "payload", b"x")[:1] == b"\x00" for m in dec.messages()):
+            clock.t = emu.next_deadline()
+            emu.poll()
+            dec.feed(emu.read_output())
+    a = emu.acquisitions[-1]
+    assert a.index == 40 and a.frame_number == 40
+    for got, want in ((a.start_s, 100.0), (a.mid_s, 100.004), (a.ready_s, 100.0085), (a.arrival_s, 100.014)):
+        assert got == pytest.approx(want, abs=1e-9)
+
+    link = LinkModel(readout_s=0.5e-3, latency_s=0.5e-3, bytes_per_s=rate)
+    timing = FrameTiming(epoch=1, frame_interval_s=0.011, acquisition_s=16 * 500e-6, link=link)
+    assert timing.offset_s(6168) == pytest.approx(0.010, abs=1e-12)
+    tb = FrameTimebase()
+    missed, late = 0.2e-3, 1.3e-3  # the path the model misses (latency_s); frame 40's own host delay
+    for acq in emu.acquisitions:
+        arrival = acq.arrival_s + missed + (late if acq.index == 40 else 0.0)
+        stamp = tb.stamp(acq.frame_number, arrival, 6168, timing)
+    assert arrival == pytest.approx(100.0155, abs=1e-9)
+    assert arrival - timing.offset_s(6168) == pytest.approx(100.0055, abs=1e-9)
+    assert stamp == pytest.approx(100.0042, abs=1e-9)
+    assert stamp - missed == pytest.approx(a.mid_s, abs=1e-9)  # t_obs = timestamp_s − latency_s = t_mid
