@@ -238,6 +238,8 @@ class Position2GoEmulator:
         self._link_rng = np.random.default_rng([seed, 0x11E])
         self._link: collections.deque[tuple[float, bytes]] = collections.deque()  # (arrival time, message)
         self._link_free_s = -math.inf  # when the link has finished sending what it was given
+        self._send_since_s: float | None = None
+        self._put_arrival_s = -math.inf
         self.acquisitions: collections.deque[Acquisition] = collections.deque(maxlen=1 << 17)
         self.trigger_runs = 0
         self.boot_trigger_us = int(boot_trigger_us)
@@ -398,29 +400,31 @@ class Position2GoEmulator:
         self._dispatch(ep, payload)
 
     # --- output ---------------------------------------------------------------------------------------------
-    def _emit(self, tag_or_ep, payload: bytes, *, since_s: float | None = None) -> float:
+    def _emit(self, tag_or_ep, payload: bytes) -> None:
         ep = tag_or_ep if isinstance(tag_or_ep, int) else self.endpoint_numbers[tag_or_ep]
-        return self._put(encode_payload_message(ep, payload), since_s)
+        self._put(encode_payload_message(ep, payload))
 
     def _status(self, ep: int, code: int) -> None:
         self._put(encode_status_message(ep, code))
 
-    def _put(self, message: bytes, since_s: float | None = None) -> float:
-        """Queue a message for the host; returns when its last byte reaches the host (this emulator's clock).
-        ``since_s``: when the board would have started sending it (a frame: its ready time), if this emulator is
-        late; the link then hides that lateness as far as its own delay allows."""
+    def _put(self, message: bytes) -> None:
+        """Queue a message for the host; ``_put_arrival_s`` = when its last byte reaches the host (this emulator's
+        clock). ``_send_since_s`` (set for a frame: its ready time) = when the board would have started sending it,
+        if this emulator is late; the link then hides that lateness as far as its own delay allows."""
         now = self.clock()
+        since, self._send_since_s = self._send_since_s, None
         if not self._link_on:
             self._out += message
-            return now
-        start = max(self._link_free_s, now if since_s is None else min(now, since_s))
+            self._put_arrival_s = now
+            return
+        start = max(self._link_free_s, now if since is None else min(now, since))
         self._link_free_s = start + (len(message) / self.link_bytes_per_s if self.link_bytes_per_s else 0.0)
         arrival = self._link_free_s + self.link_latency_s + self.link_jitter_s * float(self._link_rng.random())
         arrival = max(arrival, now)  # not before this emulator put it out
         if self._link:
             arrival = max(arrival, self._link[-1][0])  # one pipe: messages arrive in order
         self._link.append((arrival, message))
-        return arrival
+        self._put_arrival_s = arrival
 
     def _dispatch(self, ep: int, payload: bytes) -> None:
         if ep == 0:
@@ -670,7 +674,9 @@ class Position2GoEmulator:
         codes, payload = prepared[1:] if prepared is not None and prepared[0] == key else self._synthesize(key)
         s.last_codes = codes
         self._last_sent_s = self.clock()
-        arrival = self._emit(ep, payload, since_s=t_ready)
+        self._send_since_s = t_ready
+        self._emit(ep, payload)
+        arrival = self._put_arrival_s
         self.frames_sent += 1
         acq = self.acquisition_s()
         if index is None:

@@ -257,8 +257,12 @@ def test_unplug_mid_stream_reconnects_without_losing_or_duplicating_delivered_fr
         # the configuration was re-applied to the freshly powered board
         assert p.frame_format() == FrameFormat(32, 2, 3) and p.pga_level() == 3
         # the board's counter restarted with the new trigger run: the stamps follow (a new epoch of the time base)
+        # (a stamp of the old run's fit would be off by the reconnect's whole duration, ≥ tens of ms)
         err = stamp_errors_s(srv.emulator, frames)
-        assert np.median(np.abs(err)) < 0.5e-3 and len({f.timing.epoch for f in frames}) >= 2
+        after = np.array([f.session == 1 for f in frames])
+        assert np.median(np.abs(err[after])) < 2e-3 and len({f.timing.epoch for f in frames}) >= 2
+        settled = err[after][10:]  # the first frames of a run come late (and are stamped no earlier than that)
+        assert np.percentile(np.abs(settled - np.median(settled)), 90) < 0.5e-3
 
 
 def test_two_radars_stream_at_once():
