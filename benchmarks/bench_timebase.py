@@ -18,7 +18,8 @@ what ``RadarCalibration.latency_s`` calibrates). ``cal_*``: the error of ``times
 half of each capture, with ``latency_s`` = the median residual of its first half (a calibration on held-out data,
 as the localizer applies it). ``p99_steady``: p99 without the first 0.5 s of the stream (its first frames come
 late while the other board's driver starts, and a stamp cannot be better than its frame's own arrival until later
-frames arrive). ``replay_identical``: the reader's recomputed stamps equal the live ones bit for bit.
+frames arrive). ``fit_restarts``: discontinuities the time base detected from the data (expected 0: every trigger
+run is reported to it). ``replay_identical``: the reader's recomputed stamps equal the live ones bit for bit.
 """
 from __future__ import annotations
 
@@ -142,6 +143,7 @@ def run_link(label: str, link: tuple, seconds: float) -> dict:
             cal = np.abs(err[half:, 0] - np.median(err[:half, 0]))
             row["radars"][name] = {
                 "frames": len(replay), "dropped": result.stats[name].dropped,
+                "fit_restarts": drivers[name].drv.timebase.resets,
                 "median_ms": round(float(np.median(e)) * 1e3, 3), "p99_ms": round(float(np.percentile(e, 99)) * 1e3, 3),
                 "max_ms": round(float(e.max()) * 1e3, 3),
                 "p99_steady_ms": round(float(np.percentile(steady, 99)) * 1e3, 3),
@@ -164,13 +166,14 @@ def main() -> None:
         print(json.dumps(rows))
         return
     print(f"{'link':8} {'transfer':>9} {'jitter':>7}  radar {'frames':>6} {'dropped':>7} {'median':>7} {'p99':>7} "
-          f"{'max':>7} {'p99st':>7} {'signed':>7} {'naive50':>8} {'naive99':>8} {'cal50':>7} {'cal99':>7} replay")
+          f"{'max':>7} {'p99st':>7} {'signed':>7} {'naive50':>8} {'naive99':>8} {'cal50':>7} {'cal99':>7} restarts "
+          "replay")
     for r in rows:
         for name, s in r["radars"].items():
             print(f"{r['link']:8} {r['transfer_ms']:7.2f}ms {r['jitter_ms']:5.1f}ms  {name:5} {s['frames']:6d} "
                   f"{s['dropped']:7d} {s['median_ms']:5.3f}ms {s['p99_ms']:5.3f}ms {s['max_ms']:5.2f}ms {s['p99_steady_ms']:5.3f}ms "
                   f"{s['median_signed_ms']:5.3f}ms {s['naive_median_ms']:6.3f}ms {s['naive_p99_ms']:6.2f}ms "
-                  f"{s['cal_median_ms']:5.3f}ms {s['cal_p99_ms']:5.3f}ms "
+                  f"{s['cal_median_ms']:5.3f}ms {s['cal_p99_ms']:5.3f}ms {s['fit_restarts']:8d} "
                   f"{'identical' if s['replay_identical'] else 'DIFFERENT'}")
     for key, what in (("", "timestamp_s"), ("cal_", "timestamp_s - latency_s")):
         ok = all(s[key + "median_ms"] <= 0.3 and s[key + "p99_ms"] <= 1.0 and s["replay_identical"]
