@@ -19,9 +19,7 @@ host lie above the line and do not move it, so host jitter and stalls are remove
 the counter's 16-bit wrap is unwrapped; the fitted slope follows the board's crystal. A new trigger run (the board
 resets its counter when the trigger starts; a reconnect powers it up again) is a new ``epoch``; without that
 information a frame that arrives earlier than the fit allows (by more than ``reset_tolerance_s``) also starts
-afresh, and so do ``sustain_frames`` frames in a row that are all late by the same amount of at least half an
-interval (a counter that skipped, or that counts fetched frames only, after a drop: not a stall, whose frames
-arrive together and so are late by amounts one interval apart).
+afresh.
 """
 from __future__ import annotations
 
@@ -155,21 +153,15 @@ class FrameTimebase:
             span of jittery arrivals is worse than the nominal one); without a nominal interval the fit is used.
         reset_tolerance_s: a frame arriving this much earlier than the fit allows is taken as a discontinuity (a
             trigger restart nobody reported, a corrupted frame number) and the fit starts again from it, s.
-        sustain_frames: that many consecutive frames late by the same amount (within a quarter interval) of at
-            least half an interval (and ``reset_tolerance_s``) also start the fit again.
         modulus: the board counter's modulus (2^16).
     """
 
     def __init__(self, *, window_s: float = 10.0, max_points: int = 1024, slope_tolerance: float = 3e-4,
-                 min_span_s: float = 1.0, reset_tolerance_s: float = 3e-3, sustain_frames: int = 8,
-                 modulus: int = COUNTER_MODULUS):
+                 min_span_s: float = 1.0, reset_tolerance_s: float = 3e-3, modulus: int = COUNTER_MODULUS):
         if _finite(window_s, "window_s") <= 0:
             raise ValueError(f"window_s must be positive, got {window_s!r}")
         if isinstance(max_points, bool) or not isinstance(max_points, int) or max_points < 2:
             raise ValueError(f"max_points must be an integer >= 2, got {max_points!r}")
-        if isinstance(sustain_frames, bool) or not isinstance(sustain_frames, int) or sustain_frames < 2:
-            raise ValueError(f"sustain_frames must be an integer >= 2, got {sustain_frames!r}")
-        self.sustain_frames = sustain_frames
         if isinstance(modulus, bool) or not isinstance(modulus, int) or modulus < 2:
             raise ValueError(f"modulus must be an integer >= 2, got {modulus!r}")
         self.window_s = float(window_s)
@@ -190,7 +182,6 @@ class FrameTimebase:
         self._last: tuple | None = None  # (frame_number, k, y)
         self._line: tuple | None = None  # (a, b): mid-point estimate a + b·k
         self._nominal: float | None = None
-        self._late: deque = deque(maxlen=self.sustain_frames)  # the latest frames' lateness against the fit, s
 
     @property
     def period_s(self) -> float | None:
@@ -239,21 +230,12 @@ class FrameTimebase:
             delta += self.modulus * max(0, round((expected - delta) / self.modulus))
         k = last_k + delta
         if self._line is not None or self._nominal is not None:
-            late = y - self._at(k)
-            self._late.append(late)
-            if late < -self.reset_tolerance_s or self._sustained_offset(period):
+            if y - self._at(k) < -self.reset_tolerance_s:
                 self.resets += 1
                 self.reset()
                 self._run, self._nominal = run, timing.frame_interval_s
                 return self._add(fn, 0, y)
         return self._add(fn, k, y)
-
-    def _sustained_offset(self, period: float | None) -> bool:
-        lates = self._late
-        if period is None or len(lates) < self.sustain_frames:
-            return False
-        lo = min(lates)
-        return lo >= max(0.5 * period, self.reset_tolerance_s) and max(lates) - lo < 0.25 * period
 
     # --- the fit ------------------------------------------------------------------------------------------------
     def _window_frames(self) -> int:

@@ -179,20 +179,3 @@ def test_worked_timeline_of_frames_md_section_8():
     assert arrival - timing.offset_s(6168) == pytest.approx(100.0055, abs=1e-9)
     assert stamp == pytest.approx(100.0042, abs=1e-9)
     assert stamp - missed == pytest.approx(a.mid_s, abs=1e-9)  # t_obs = timestamp_s − latency_s = t_mid
-
-
-def test_a_counter_that_skips_after_a_drop_is_followed_after_a_few_frames():
-    """If the board counted only fetched frames, a drop shifts every later frame by the frames lost."""
-    numbers, arr, mid = arrivals(1200, seed=9)
-    keep = np.r_[0:600, 606:1200]  # frames 600…605 overwritten, but the counter goes on 599, 600, 601, …
-    numbers = list(range(len(keep)))
-    tb = FrameTimebase()
-    err = np.abs(run(tb, numbers, arr[keep], TIMING) - mid[keep])
-    assert tb.resets == 1 and np.percentile(err[620:], 99) < 0.5e-3 and np.percentile(err[:600], 99) < 0.5e-3
-
-
-def test_a_stall_is_not_taken_for_a_counter_skip():
-    numbers, arr, mid = arrivals(1500, seed=10, stalls=[(400, 0.2), (900, 0.09), (1200, 0.4)])
-    tb = FrameTimebase()
-    run(tb, numbers, arr, TIMING)
-    assert tb.resets == 0
