@@ -179,3 +179,13 @@ def test_worked_timeline_of_frames_md_section_8():
     assert arrival - timing.offset_s(6168) == pytest.approx(100.0055, abs=1e-9)
     assert stamp == pytest.approx(100.0042, abs=1e-9)
     assert stamp - missed == pytest.approx(a.mid_s, abs=1e-9)  # t_obs = timestamp_s − latency_s = t_mid
+
+
+def test_a_host_running_a_constant_backlog_behind_does_not_move_the_stamps():
+    """Frames 500…800 all arrive 12 ms late (two frames queued in the receive buffer): the fit stays."""
+    numbers, arr, mid = arrivals(1200, seed=11)
+    arr = arr.copy()
+    arr[500:800] += 0.012
+    tb = FrameTimebase()
+    err = np.abs(run(tb, numbers, arr, TIMING) - mid)
+    assert tb.resets == 0 and np.percentile(err[500:800], 99) < 0.5e-3
