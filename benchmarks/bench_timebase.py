@@ -19,7 +19,9 @@ half of each capture, with ``latency_s`` = the median residual of its first half
 as the localizer applies it). ``p99_steady``: p99 without the first 0.5 s of the stream (its first frames come
 late while the other board's driver starts, and a stamp cannot be better than its frame's own arrival until later
 frames arrive). ``fit_restarts``: discontinuities the time base detected from the data (expected 0: every trigger
-run is reported to it). ``replay_identical``: the reader's recomputed stamps equal the live ones bit for bit.
+run is reported to it). A 1 s warm-up capture runs first and is not reported. Run it on an otherwise idle machine: the
+host's scheduling is what the fit removes, but a host that is behind from a run's first frame on cannot be seen to
+be behind until it catches up. ``replay_identical``: the reader's recomputed stamps equal the live ones bit for bit.
 """
 from __future__ import annotations
 
@@ -161,6 +163,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="capture length per link")
     ap.add_argument("--json", action="store_true", help="print the rows as one JSON array")
     args = ap.parse_args()
+    run_link("warm-up", LINKS["instant"], 1.0)  # first use of every code path in this process: not reported
     rows = [run_link(label, link, args.seconds) for label, link in LINKS.items()]
     if args.json:
         print(json.dumps(rows))
