@@ -174,7 +174,8 @@ def main() -> None:
     for r in rows:
         for name, s in r["radars"].items():
             print(f"{r['link']:8} {r['transfer_ms']:7.2f}ms {r['jitter_ms']:5.1f}ms  {name:5} {s['frames']:6d} "
-                  f"{s['dropped']:7d} {s['median_ms']:5.3f}ms {s['p99_ms']:5.3f}ms {s['max_ms']:5.2f}ms {s['p99_steady_ms']:5.3f}ms "
+                  f"{s['dropped']:7d} {s['median_ms']:5.3f}ms {s['p99_ms']:5.3f}ms {s['max_ms']:5.2f}ms "
+                  f"{s['p99_steady_ms']:5.3f}ms "
                   f"{s['median_signed_ms']:5.3f}ms {s['naive_median_ms']:6.3f}ms {s['naive_p99_ms']:6.2f}ms "
                   f"{s['cal_median_ms']:5.3f}ms {s['cal_p99_ms']:5.3f}ms {s['fit_restarts']:8d} "
                   f"{'identical' if s['replay_identical'] else 'DIFFERENT'}")

@@ -10,8 +10,9 @@ Frame timing: with the automatic trigger started at t0 with interval T (T·(1 + 
 board's crystal), frame k (k = 0, 1, …; frame number k mod 2^16) is acquired from t0 + (k+1)·T − A to
 t0 + (k+1)·T (A = chirps × chirp period) and is ready ``readout_s`` later; ``acquisitions`` logs each sent frame's
 true instants. A USB-like link (``link_bytes_per_s``, ``link_latency_s``, ``link_jitter_s``) holds each message
-back until it would have finished arriving at the host; by default the link is instantaneous. "Get frame data" sends the newest ready frame not sent yet; frames not
-fetched before the next one is ready are overwritten. With wait=1 and nothing new, the reply waits for the
+back until it would have finished arriving at the host; by default the link is instantaneous.
+"Get frame data" sends the newest ready frame not sent yet; frames not fetched before the next one is ready are
+overwritten. With wait=1 and nothing new, the reply waits for the
 next frame and sends exactly that one (last sent + 1) even if this emulator wakes up late for it; meanwhile host
 bytes are queued (the firmware busy-waits). The emulator's own lateness in sending a frame also delays the host's
 next request; that request is judged at the time it would have come from a board without that delay (``_lag_s``),
@@ -224,7 +225,8 @@ class Position2GoEmulator:
         self.rx_buffer_bytes = rx_buffer_bytes
         self.algorithm_time_us = int(algorithm_time_us)
         for name, v, lo, hi in (("readout_s", readout_s, 0.0, 1.0), ("clock_drift_ppm", clock_drift_ppm, -1e4, 1e4),
-                                ("link_latency_s", link_latency_s, 0.0, 1.0), ("link_jitter_s", link_jitter_s, 0.0, 1.0)):
+                                ("link_latency_s", link_latency_s, 0.0, 1.0),
+                                ("link_jitter_s", link_jitter_s, 0.0, 1.0)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name} must be a number within {lo}…{hi}, got {v!r}")
         if link_bytes_per_s is not None and (isinstance(link_bytes_per_s, bool)
