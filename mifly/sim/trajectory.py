@@ -35,10 +35,12 @@ def _flatten(amp: np.ndarray, freq: np.ndarray, phase: np.ndarray):
     return 2 * np.pi * freq[k], phase[k, ax], place
 
 
-def _sinusoids(terms, t: np.ndarray, derivative: bool) -> np.ndarray:
-    """Σ of the flattened terms at times t (...) → (..., 3)."""
+def _sinusoids(terms, t: np.ndarray, derivative) -> np.ndarray:
+    """Σ of the flattened terms at times t (...) → (..., 3); ``derivative`` 0/False, 1/True or 2 (time order)."""
     omega, phase, place = terms
     arg = t[..., None] * omega + phase  # (..., M)
+    if derivative == 2:
+        return -np.sin(arg) @ (place * omega[:, None] ** 2)
     if derivative:
         return np.cos(arg) @ (place * omega[:, None])
     return np.sin(arg) @ place
@@ -98,6 +100,31 @@ class Trajectory:
         """Velocity in the anchor frame, shape ``t.shape + (3,)``, m/s."""
         t = as_finite_array(t_s, "t_s")
         return self.linear_velocity_m_s + _sinusoids(self._pos_terms, t, True)
+
+    def acceleration(self, t_s) -> np.ndarray:
+        """Acceleration in the anchor frame, shape ``t.shape + (3,)``, m/s² (gravity not included)."""
+        t = as_finite_array(t_s, "t_s")
+        return _sinusoids(self._pos_terms, t, 2)
+
+    def rpy_rate(self, t_s) -> np.ndarray:
+        """Time derivatives of roll, pitch, yaw, shape ``t.shape + (3,)``, rad/s."""
+        t = as_finite_array(t_s, "t_s")
+        return _sinusoids(self._rpy_terms, t, True)
+
+    def angular_velocity_body(self, t_s) -> np.ndarray:
+        """Body angular velocity ``ω`` with ``dR_df^a/dt = R_df^a [ω]×`` (what a gyro measures), shape
+        ``t.shape + (3,)``, rad/s, body frame. With ``R = Rz(yaw) Rx(pitch) Ry(roll)``:
+        ``ω = roll' e_y + Ry(roll)ᵀ (pitch' e_x + Rx(pitch)ᵀ yaw' e_z)``."""
+        rpy = self.rpy(t_s)
+        rate = self.rpy_rate(t_s)
+        roll, pitch = rpy[..., 0], rpy[..., 1]
+        cp, sp = np.cos(pitch), np.sin(pitch)
+        cr, sr = np.cos(roll), np.sin(roll)
+        # Rx(pitch)ᵀ e_z = (0, sin p, cos p); Ry(roll)ᵀ (x, y, z) = (cr x − sr z, y, sr x + cr z).
+        x = rate[..., 1]
+        y = rate[..., 2] * sp
+        z = rate[..., 2] * cp
+        return np.stack([cr * x - sr * z, y + rate[..., 0], sr * x + cr * z], axis=-1)
 
     def rpy(self, t_s) -> np.ndarray:
         """Roll, pitch, yaw of ``R_df^a``, shape ``t.shape + (3,)``, rad."""
