@@ -115,8 +115,9 @@ class FilterConfig:
         measurement_variance_scale: multiplies each observation's own variances (CRB-style → actual).
         use_radial_velocity: also use the Doppler range rate of observations that carry one.
         radial_velocity_sigma_m_s: its σ, m/s.
-        attitude_axes: what the attitude source (the flight controller) is used for: "yaw" (heading only —
-            roll and pitch are observable from the accelerometer and the radars) or "full" (its whole attitude).
+        attitude_axes: what the attitude source (the flight controller) is used for: "full" (its whole attitude)
+            or "yaw" (heading only; roll and pitch are then observable from the accelerometer and the radars, but
+            weakly — a tilt error and a horizontal accelerometer bias look alike until the drone turns).
         attitude_sigma_rad: (3,) σ of the attitude source's error about body x, y, z, rad (its bias included: the
             source's error is not white); "yaw" uses the last.
         attitude_period_s: the attitude source is applied at most this often (batch runs), s.
@@ -144,7 +145,7 @@ class FilterConfig:
     measurement_variance_scale: float = 1.5
     use_radial_velocity: bool = True
     radial_velocity_sigma_m_s: float = 0.05
-    attitude_axes: str = "yaw"
+    attitude_axes: str = "full"
     attitude_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
     attitude_period_s: float = 0.05
     gate_probability: float = 0.9999
@@ -340,9 +341,10 @@ class ImuRadarFilter:
             raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
         self._baseline = {n: b[i] for i, n in enumerate(RADAR_NAMES)}
         self._arm = {n: self._arms[i] for i, n in enumerate(RADAR_NAMES)}
-        from scipy.stats import chi2
+        from scipy.special import gammaincinv
 
-        self._gate = {k: float(chi2.ppf(self.config.gate_probability, k)) for k in (1, 2, 3)}
+        # chi-square quantile with k degrees of freedom = 2 · inverse regularized lower gamma(k/2, p)
+        self._gate = {k: 2.0 * float(gammaincinv(k / 2.0, self.config.gate_probability)) for k in (1, 2, 3)}
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -450,17 +452,21 @@ class ImuRadarFilter:
         t_s = float(t_s)
         if self._t is not None and t_s < self._t:
             raise ValueError(f"t_s {t_s:.6f} s is before the filter time {self._t:.6f} s (IMU samples in order)")
+        self._imu_step(t_s, w, f)
+        return self.state()
+
+    def _imu_step(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
         if self._sample is not None and t_s - self._sample[0] > self.config.max_imu_dt_s:
             attitude = self._attitude_meas
             self.reset()  # an IMU gap cannot be integrated: start over
             self._attitude_meas = attitude
+        self._take_sample(t_s, w, f)
+
+    def _take_sample(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
         if self._init and self._sample is not None:
-            w_mean = 0.5 * (self._sample[1] + w)
-            f_mean = 0.5 * (self._sample[2] + f)
-            self._integrate(t_s - self._t, w_mean, f_mean)
+            self._integrate(t_s - self._t, 0.5 * (self._sample[1] + w), 0.5 * (self._sample[2] + f))
         self._t = t_s
         self._sample = (t_s, w.copy(), f.copy())
-        return self.state()
 
     def _propagate_to(self, t_s: float) -> None:
         """Integrate to ``t_s`` with the held sample (between two IMU samples)."""
@@ -479,9 +485,9 @@ class ImuRadarFilter:
         acc = R_mid @ a + _GRAVITY
         self._p = self._p + self._v * dt + 0.5 * acc * dt * dt
         self._v = self._v + acc * dt
-        R = self._R @ dR
-        u, _, vt = np.linalg.svd(R)  # keep it orthonormal
-        R_old, self._R = self._R, u @ vt
+        R_old = self._R
+        R = R_old @ dR
+        self._R = 1.5 * R - 0.5 * R @ R.T @ R  # one Newton step back onto the rotations (rounding only)
         F = np.eye(STATE_DIM)
         F[_P, _V] = np.eye(3) * dt
         F[_V, _TH] = -R_old @ _skew(a) * dt
@@ -719,7 +725,7 @@ class ImuRadarFilter:
                     if t_obs[j] >= imu.t_s[0]:
                         updates.append(self.update(obs[j]))
                     j += 1
-            self.propagate(t, imu.gyro_rad_s[k], imu.accel_m_s2[k])
+            self._imu_step(t, imu.gyro_rad_s[k], imu.accel_m_s2[k])
             if fix_t is not None and t >= fix_t:
                 self.initialize_from_fix(initial_fix)
                 self._t = t
