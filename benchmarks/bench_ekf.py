@@ -18,7 +18,8 @@ Errors: 3D position error against the truth at each output's time, and the rotat
 
 Gap recovery (flight at 1 m/s, 10 ms gap): all radar frames dropped for 1 s (and for 3 s, longer than the filter's
 ``max_coast_s``, which re-initializes): error and σ at the end of the gap, time from the gap's end until the 3D
-error stays below 1.5× the filter's p90 over the second before the gap.
+error stays below 1.5× the filter's p90 over the second before the gap, and until its position σ is back within
+1.5× its median over that second.
 """
 from __future__ import annotations
 
@@ -27,11 +28,15 @@ import json
 import sys
 import time
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mifly.ekf import FilterConfig, ImuRadarFilter
 from mifly.fix import PoseFix
+from mifly.frames import matrix_to_euler
+from mifly.imu import ImuLog
 from mifly.localizer import Localizer, LocalizerConfig
 from mifly.sim import Scenario, Trajectory, realistic_calibration, simulate_flight
 from mifly.sim.anchor import AnchorModulation
@@ -62,6 +67,14 @@ def lissajous(speed_m_s: float, duration_s: float, seed: int) -> Trajectory:
                       rpy_amp_rad=np.concatenate([tilt, yaw]), rpy_freq_hz=np.concatenate([freq, [0.1]]),
                       rpy_phase_rad=np.concatenate([phase, rng.uniform(0, 2 * np.pi, (1, 3))]),
                       name=f"lissajous-{speed_m_s:g}mps")
+
+
+def perfect_attitude(flight):
+    """The flight with its attitude log replaced by the true attitude (same clock, same samples)."""
+    off = flight.scenario.imu_clock_offset_s
+    _, R = flight.trajectory.pose(flight.imu.t_s - off)
+    log = ImuLog(t_s=flight.imu.t_s, rpy_rad=np.stack(matrix_to_euler(R), axis=-1))
+    return replace(flight, imu=log)
 
 
 def make_flight(speed: float, gap_s: float, seconds: float, seed: int):
@@ -116,9 +129,9 @@ def track_errors(flight, track, t_from: float, t_to: float):
     return span, m, e, rot
 
 
-def filter_run(flight, inertial, observations, warmup_s: float) -> dict:
+def filter_run(flight, inertial, observations, warmup_s: float, config: FilterConfig) -> dict:
     cal = flight.scenario.true_calibration
-    filt = ImuRadarFilter(cal, FilterConfig())
+    filt = ImuRadarFilter(cal, config)
     t0 = time.perf_counter()
     track = filt.run(observations, inertial.samples, flight.imu)
     cost = time.perf_counter() - t0
@@ -137,11 +150,11 @@ def observations_of(flight, loc: Localizer) -> list:
     return [loc.observe(name, f) for name in ("H", "V") for f in flight.frames[name]]
 
 
-def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: float) -> dict:
+def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: float, config: FilterConfig) -> dict:
     """Drop every observation stamped within [gap_start_s, gap_start_s + gap_s) (host clock)."""
     cal = flight.scenario.true_calibration
     kept = [o for o in observations if not gap_start_s <= o.t_s < gap_start_s + gap_s]
-    filt = ImuRadarFilter(cal, FilterConfig())
+    filt = ImuRadarFilter(cal, config)
     track = filt.run(kept, inertial.samples, flight.imu)
     off_cal = cal.imu_time_offset_s
     g0, g1 = gap_start_s + off_cal, gap_start_s + gap_s + off_cal
@@ -151,6 +164,8 @@ def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: floa
     after = (track.t_s >= g1) & (track.t_s <= g1 + 2.0)
     p_true, _ = flight.trajectory.pose(track.t_s[after] - off)
     e_after = np.where(track.valid[after], np.linalg.norm(track.position_m[after] - p_true, axis=1), np.inf)
+    soon = track.t_s[after] <= g1 + 0.5
+    peak_after = float(e_after[soon & np.isfinite(e_after)].max())
     bad = np.nonzero(~(e_after < threshold))[0]
     t_after = track.t_s[after]
     if bad.size == 0:
@@ -164,12 +179,19 @@ def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: floa
     peak = float(np.linalg.norm(track.position_m[in_gap] - p_gap, axis=1).max()) if in_gap.any() else float("nan")
     k_end = int(np.searchsorted(track.t_s, g1) - 1)
     p_end, _ = flight.trajectory.pose(np.array([track.t_s[k_end] - off]))
-    err_end = float(np.linalg.norm(track.position_m[k_end] - p_end[0])) if track.valid[k_end] else float("nan")
+    err_end = float(np.linalg.norm(track.position_m[k_end] - p_end[0]))  # coasting state, valid or not
     sigma_end = float(track.position_sigma_m()[k_end])
     reinit = sum(u.initialized for u in track.updates)
-    return {"gap_s": gap_s, "error_at_gap_end_m": err_end, "peak_valid_error_in_gap_m": peak, "sigma_at_gap_end_m": sigma_end,
+    sig = track.position_sigma_m()
+    before = track.valid & (track.t_s >= g0 - 1.0) & (track.t_s < g0)
+    sig_band = 1.5 * float(np.median(sig[before]))
+    late = np.nonzero((track.t_s >= g1) & ~(sig <= sig_band))[0]
+    sig_reconverge = float(track.t_s[late[-1] + 1] - g1) if late.size and late[-1] + 1 < len(sig) else 0.0
+    return {"gap_s": gap_s, "error_at_gap_end_m": err_end, "peak_valid_error_in_gap_m": peak,
+            "peak_error_after_gap_m": peak_after, "sigma_at_gap_end_m": sigma_end,
             "valid_at_gap_end": bool(track.valid[k_end]), "threshold_m": threshold,
-            "reconverge_s": reconverge, "initializations": int(reinit)}
+            "reconverge_s": reconverge, "sigma_band_m": sig_band, "sigma_reconverge_s": sig_reconverge,
+            "initializations": int(reinit)}
 
 
 def main(argv=None) -> int:
@@ -180,9 +202,14 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=float, default=0.5, help="filter outputs this long after the first frame "
                                                               "are not scored, s")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--perfect-attitude", action="store_true",
+                    help="give both methods the true attitude instead of the flight controller's (isolates the "
+                         "radar and motion errors from the attitude source's bias)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     rows = []
+    # A perfect attitude source is trusted as such; the flight controller's gets the default σ (bias included).
+    config = FilterConfig(attitude_sigma_rad=(1e-4,) * 3) if args.perfect_attitude else FilterConfig()
     print(f"{'speed':>6} {'gap':>5} | {'single-shot: avail  p50   p90  rot50':<38} | "
           f"{'ekf: avail  p50   p90  rot50  acc':<36}")
     print(f"{'m/s':>6} {'ms':>5} | {'':>14}%    cm    cm   deg   | {'':>8}%    cm    cm   deg    %")
@@ -190,10 +217,12 @@ def main(argv=None) -> int:
     for speed in args.speeds:
         for gap_ms in args.gaps_ms:
             flight, inertial = make_flight(speed, gap_ms * 1e-3, args.seconds, args.seed)
+            if args.perfect_attitude:
+                flight = perfect_attitude(flight)
             loc = localizer_for(flight)
             ss = single_shot(flight, loc)
             obs = observations_of(flight, loc)
-            ek = filter_run(flight, inertial, obs, args.warmup)
+            ek = filter_run(flight, inertial, obs, args.warmup, config)
             rows.append({"speed_m_s": speed, "gap_ms": gap_ms, "single_shot": ss, "ekf": ek})
             print(f"{speed:6.2f} {gap_ms:5.0f} | {100 * ss['availability']:18.1f} {100 * ss.get('p50_m', np.nan):5.2f} "
                   f"{100 * ss.get('p90_m', np.nan):5.2f} {ss.get('rot_p50_deg', np.nan):5.2f}   | "
@@ -204,18 +233,22 @@ def main(argv=None) -> int:
     recovery = []
     if recovery_input is None:
         flight, inertial = make_flight(1.0, 0.010, args.seconds, args.seed)
+        if args.perfect_attitude:
+            flight = perfect_attitude(flight)
         loc = localizer_for(flight)
         recovery_input = (flight, inertial, observations_of(flight, loc))
     start = min(2.0, 0.3 * args.seconds)
     for gap in (1.0, 3.0):
         if start + gap + 1.0 > args.seconds:
             continue
-        r = gap_recovery(*recovery_input, start, gap)
+        r = gap_recovery(*recovery_input, start, gap, config)
         recovery.append(r)
         print(f"gap {gap:.0f} s at 1 m/s: error at gap end {100 * r['error_at_gap_end_m']:.1f} cm, peak valid "
-              f"{100 * r['peak_valid_error_in_gap_m']:.1f} cm "
+              f"{100 * r['peak_valid_error_in_gap_m']:.1f} cm, peak in the 0.5 s after "
+              f"{100 * r['peak_error_after_gap_m']:.1f} cm "
               f"(σ {100 * r['sigma_at_gap_end_m']:.1f} cm, output {'valid' if r['valid_at_gap_end'] else 'invalid'}),"
-              f" re-converged below {100 * r['threshold_m']:.1f} cm {r['reconverge_s']:.2f} s after the gap, "
+              f" error below {100 * r['threshold_m']:.1f} cm for good {r['reconverge_s']:.2f} s after the gap, "
+              f"σ back below {100 * r['sigma_band_m']:.1f} cm after {r['sigma_reconverge_s']:.2f} s, "
               f"{r['initializations']} initializations")
     rates = [r["ekf"]["imu_samples_per_s"] for r in rows]
     if rates:

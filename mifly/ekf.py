@@ -3,9 +3,10 @@ measurements — a separate method beside the single-shot localizer (hw_docs/fus
 
 Nominal state: position ``p`` and velocity ``v`` of the drone in the anchor frame (m, m/s), attitude ``R = R_df^a``
 (body → anchor, also given as a Hamilton scalar-first quaternion; hw_docs/frames.md §4), gyro bias ``b_g`` (rad/s)
-and accelerometer bias ``b_a`` (m/s², both body frame). Error state (15,):
-``δx = [δp (0:3), δv (3:6), δθ (6:9), δb_g (9:12), δb_a (12:15)]`` with ``R_true = R · Exp(δθ)`` (a body-frame
-attitude error).
+and accelerometer bias ``b_a`` (m/s², both body frame), and the attitude source's bias ``β`` (rad, anchor frame:
+the flight controller reports ``Exp(β) R_true``; its z component is the heading bias). Error state (18,):
+``δx = [δp (0:3), δv (3:6), δθ (6:9), δb_g (9:12), δb_a (12:15), δβ (15:18)]`` with ``R_true = R · Exp(δθ)``
+(a body-frame attitude error).
 
 * Propagation per IMU sample: ``ω = ω_m − b_g``, ``a = f_m − b_a`` (specific force, body frame: a level hovering
   drone reads ``+g`` on body z), ``ṗ = v``, ``v̇ = R a + g_a`` with ``g_a = (0, 0, −g)`` (z_a is up), ``Ṙ = R[ω]×``.
@@ -45,8 +46,8 @@ METHOD = "ekf"
 #: Standard gravity, m/s²; the anchor frame's gravity vector is ``(0, 0, −GRAVITY_M_S2)``.
 GRAVITY_M_S2 = 9.81
 #: Error-state dimension.
-STATE_DIM = 15
-_P, _V, _TH, _BG, _BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+STATE_DIM = 18
+_P, _V, _TH, _BG, _BA, _BT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 _GRAVITY = np.array([0.0, 0.0, -GRAVITY_M_S2])
 
 
@@ -118,8 +119,12 @@ class FilterConfig:
         attitude_axes: what the attitude source (the flight controller) is used for: "full" (its whole attitude)
             or "yaw" (heading only; roll and pitch are then observable from the accelerometer and the radars, but
             weakly — a tilt error and a horizontal accelerometer bias look alike until the drone turns).
-        attitude_sigma_rad: (3,) σ of the attitude source's error about body x, y, z, rad (its bias included: the
-            source's error is not white); "yaw" uses the last.
+        attitude_sigma_rad: (3,) σ of the attitude source's white error about body x, y, z, rad ("yaw" uses the
+            last).
+        attitude_bias_sigma_rad: (3,) prior σ of the attitude source's slowly varying bias β (a state; a rotation
+            about the anchor frame's x, y, z applied to the true attitude), rad. Its z part, the heading bias, is
+            unobservable (hw_docs/fusion.md §5): its σ stays in the covariance, as it should.
+        attitude_bias_walk: random walk of β, rad/√s.
         attitude_period_s: the attitude source is applied at most this often (batch runs), s.
         gate_probability: chi-square gate: an innovation beyond this quantile of its distribution is rejected.
         init_pair_dt_s: (re-)initialization needs an H and a V observation this close in time, s.
@@ -146,7 +151,9 @@ class FilterConfig:
     use_radial_velocity: bool = True
     radial_velocity_sigma_m_s: float = 0.05
     attitude_axes: str = "full"
-    attitude_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
+    attitude_sigma_rad: tuple = (float(np.deg2rad(0.3)),) * 3
+    attitude_bias_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
+    attitude_bias_walk: float = 2e-4
     attitude_period_s: float = 0.05
     gate_probability: float = 0.9999
     init_pair_dt_s: float = 0.03
@@ -164,7 +171,7 @@ class FilterConfig:
             "range_sigma_floor_m": (0.0, 1.0), "sin_sigma_floor": (0.0, 1.0),
             "measurement_variance_scale": (0.0, 1e4), "radial_velocity_sigma_m_s": (0.0, 10.0),
             "attitude_period_s": (0.0, 10.0), "init_pair_dt_s": (0.0, 1.0), "max_coast_s": (0.0, 60.0),
-            "max_imu_dt_s": (0.0, 10.0), "max_lag_s": (0.0, 10.0),
+            "max_imu_dt_s": (0.0, 10.0), "max_lag_s": (0.0, 10.0), "attitude_bias_walk": (0.0, 1.0),
         }
         for name, (lo, hi) in positive.items():
             v = getattr(self, name)
@@ -179,10 +186,11 @@ class FilterConfig:
         r = self.reinit_after_rejections
         if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 10_000:
             raise ValueError(f"reinit_after_rejections must be an integer within [1, 10000], got {r!r}")
-        att = as_finite_array(self.attitude_sigma_rad, "attitude_sigma_rad", shape=(3,))
-        if np.any(att <= 0) or np.any(att > 3.2):
-            raise ValueError(f"attitude_sigma_rad must lie within (0, 3.2] rad per axis, got {att.tolist()}")
-        object.__setattr__(self, "attitude_sigma_rad", tuple(float(x) for x in att))
+        for name in ("attitude_sigma_rad", "attitude_bias_sigma_rad"):
+            att = as_finite_array(getattr(self, name), name, shape=(3,))
+            if np.any(att <= 0) or np.any(att > 3.2):
+                raise ValueError(f"{name} must lie within (0, 3.2] rad per axis, got {att.tolist()}")
+            object.__setattr__(self, name, tuple(float(x) for x in att))
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,7 +202,9 @@ class FilterState:
         position_m, velocity_m_s: (3,) drone in the anchor frame, m and m/s.
         R_df_a: (3, 3) attitude body → anchor; quat_wxyz: (4,) the same, Hamilton scalar-first, w ≥ 0.
         gyro_bias_rad_s, accel_bias_m_s2: (3,) estimated biases (body frame).
-        covariance: (15, 15) of the error state ``[δp, δv, δθ, δb_g, δb_a]`` (m, m/s, rad body frame, rad/s, m/s²).
+        attitude_source_bias_rad: (3,) estimated bias β of the attitude source (anchor frame), rad.
+        covariance: (18, 18) of the error state ``[δp, δv, δθ, δb_g, δb_a, δβ]`` (m, m/s, rad body frame, rad/s,
+            m/s², rad).
         valid: initialized and not coasting beyond ``max_coast_s``.
     """
 
@@ -205,6 +215,7 @@ class FilterState:
     quat_wxyz: np.ndarray
     gyro_bias_rad_s: np.ndarray
     accel_bias_m_s2: np.ndarray
+    attitude_source_bias_rad: np.ndarray
     covariance: np.ndarray
     valid: bool
 
@@ -237,8 +248,8 @@ class FilterTrack:
     Attributes:
         t_s: (N,) IMU-clock times, s.
         position_m, velocity_m_s: (N, 3); R_df_a: (N, 3, 3); quat_wxyz: (N, 4); gyro_bias_rad_s,
-            accel_bias_m_s2: (N, 3) — NaN where ``valid`` is False before the first initialization.
-        covariance: (N, 15, 15) error-state covariance (NaN before initialization).
+            accel_bias_m_s2, attitude_source_bias_rad: (N, 3) — NaN before the first initialization.
+        covariance: (N, 18, 18) error-state covariance (NaN before initialization).
         valid: (N,) bool — initialized and not coasting beyond ``max_coast_s`` (never a stale pose as new).
         updates: [UpdateResult] of every radar observation and attitude measurement, in time order.
     """
@@ -250,6 +261,7 @@ class FilterTrack:
     quat_wxyz: np.ndarray
     gyro_bias_rad_s: np.ndarray
     accel_bias_m_s2: np.ndarray
+    attitude_source_bias_rad: np.ndarray
     covariance: np.ndarray
     valid: np.ndarray
     updates: list = field(default_factory=list)
@@ -271,7 +283,7 @@ def radar_measurement(position_m: np.ndarray, velocity_m_s: np.ndarray, R_df_a: 
         position_m, velocity_m_s: (3,) drone in the anchor frame; R_df_a: (3, 3); omega_rad_s: (3,) bias-corrected
             body rate; baseline: (3,) the radar's RX baseline axis in the body frame; lever_arm_m: (3,).
     Returns:
-        ``h (3,) = (r, s, ṙ)`` and ``H (3, 15)`` = ∂h/∂δx for ``R_true = R Exp(δθ)`` and ``b_g`` entering ω as
+        ``h (3,) = (r, s, ṙ)`` and ``H (3, 18)`` = ∂h/∂δx for ``R_true = R Exp(δθ)`` and ``b_g`` entering ω as
         ``ω = ω_m − b_g``.
     """
     Rt = R_df_a.T
@@ -301,7 +313,7 @@ def radar_measurement(position_m: np.ndarray, velocity_m_s: np.ndarray, R_df_a: 
 
 
 def yaw_measurement(R_df_a: np.ndarray):
-    """Yaw of ``R_df_a`` (frames.md §4: ``atan2(−R₀₁, R₁₁)``) and its Jacobian (15,) for ``R Exp(δθ)``.
+    """Yaw of ``R_df_a`` (frames.md §4: ``atan2(−R₀₁, R₁₁)``) and its Jacobian (STATE_DIM,) for ``R Exp(δθ)``.
 
     Valid away from pitch = ±90°. ``∂(R e_j)/∂δθ = −R [e_j]×``.
     """
@@ -353,7 +365,7 @@ class ImuRadarFilter:
         self._t = None  # filter time (IMU clock)
         self._sample = None  # held IMU sample (gyro, accel)
         self._init = False
-        self._p = self._v = self._R = self._bg = self._ba = None
+        self._p = self._v = self._R = self._bg = self._ba = self._beta = None
         self._P = None
         self._last_accept_t = None
         self._rejections = 0
@@ -380,7 +392,8 @@ class ImuRadarFilter:
             return None
         return FilterState(t_s=float(self._t), position_m=self._p.copy(), velocity_m_s=self._v.copy(),
                            R_df_a=self._R.copy(), quat_wxyz=matrix_to_quat(self._R), gyro_bias_rad_s=self._bg.copy(),
-                           accel_bias_m_s2=self._ba.copy(), covariance=self._P.copy(), valid=self.valid())
+                           accel_bias_m_s2=self._ba.copy(), attitude_source_bias_rad=self._beta.copy(),
+                           covariance=self._P.copy(), valid=self.valid())
 
     def observation_time_s(self, observation: RadarObservation) -> float:
         """IMU-clock time of an observation: ``t_s − latency_s(radar) + imu_time_offset_s`` (frames.md §7–8)."""
@@ -388,13 +401,13 @@ class ImuRadarFilter:
         return float(observation.t_s) - float(cal.radars[observation.radar].latency_s) + cal.imu_time_offset_s
 
     def initialize(self, t_s: float, position_m, velocity_m_s, R_df_a, covariance=None, *,
-                   gyro_bias_rad_s=None, accel_bias_m_s2=None) -> None:
+                   gyro_bias_rad_s=None, accel_bias_m_s2=None, attitude_source_bias_rad=None) -> None:
         """Set the state at IMU-clock time ``t_s``.
 
         Args:
             position_m, velocity_m_s: (3,) anchor frame; R_df_a: (3, 3) proper rotation.
-            covariance: (15, 15) symmetric positive definite, or None for the configured initial σ.
-            gyro_bias_rad_s, accel_bias_m_s2: (3,) initial biases (zero if None).
+            covariance: (18, 18) symmetric positive definite, or None for the configured initial σ.
+            gyro_bias_rad_s, accel_bias_m_s2, attitude_source_bias_rad: (3,) initial biases (zero if None).
         """
         check_range(t_s, "t_s")
         p = as_finite_array(position_m, "position_m", shape=(3,)).copy()
@@ -406,6 +419,8 @@ class ImuRadarFilter:
                                                                            shape=(3,)).copy()
         ba = np.zeros(3) if accel_bias_m_s2 is None else as_finite_array(accel_bias_m_s2, "accel_bias_m_s2",
                                                                            shape=(3,)).copy()
+        beta = np.zeros(3) if attitude_source_bias_rad is None else as_finite_array(
+            attitude_source_bias_rad, "attitude_source_bias_rad", shape=(3,)).copy()
         if covariance is None:
             P = self._initial_covariance()
         else:
@@ -417,7 +432,7 @@ class ImuRadarFilter:
             except np.linalg.LinAlgError:
                 raise ValueError("covariance must be positive definite") from None
         self._t = float(t_s)
-        self._p, self._v, self._R, self._bg, self._ba, self._P = p, v, R, bg, ba, P
+        self._p, self._v, self._R, self._bg, self._ba, self._beta, self._P = p, v, R, bg, ba, beta, P
         self._init = True
         self._last_accept_t = float(t_s)
         self._rejections = 0
@@ -435,7 +450,7 @@ class ImuRadarFilter:
         c = self.config
         sig = np.concatenate([np.full(3, c.init_position_sigma_m), np.full(3, c.init_velocity_sigma_m_s),
                               np.full(3, c.init_attitude_sigma_rad), np.full(3, c.init_gyro_bias_sigma_rad_s),
-                              np.full(3, c.init_accel_bias_sigma_m_s2)])
+                              np.full(3, c.init_accel_bias_sigma_m_s2), np.asarray(c.attitude_bias_sigma_rad)])
         return np.diag(sig ** 2)
 
     # -- propagation -----------------------------------------------------------------------------------------
@@ -495,7 +510,8 @@ class ImuRadarFilter:
         F[_TH, _TH] = dR.T
         F[_TH, _BG] = -np.eye(3) * dt
         q = np.concatenate([np.full(3, c.accel_noise_density ** 2 * dt), np.full(3, c.gyro_noise_density ** 2 * dt),
-                            np.full(3, c.gyro_bias_walk ** 2 * dt), np.full(3, c.accel_bias_walk ** 2 * dt)])
+                            np.full(3, c.gyro_bias_walk ** 2 * dt), np.full(3, c.accel_bias_walk ** 2 * dt),
+                            np.full(3, c.attitude_bias_walk ** 2 * dt)])
         P = F @ self._P @ F.T
         P[3:, 3:] += np.diag(q)
         self._P = 0.5 * (P + P.T)
@@ -583,12 +599,15 @@ class ImuRadarFilter:
             return UpdateResult(t_s, "attitude", False, reason="stale: older than max_lag_s")
         self._propagate_to(t_s)
         sigma = np.asarray(self.config.attitude_sigma_rad)
-        if self.config.attitude_axes == "full":
+        if self.config.attitude_axes == "full":  # R_m = Exp(β) R_true: Log(R_m Rᵀ) ≈ β + R δθ
             H = np.zeros((3, STATE_DIM))
-            H[:, _TH] = np.eye(3)
-            y = _log(self._R.T @ R_m)
+            H[:, _TH] = self._R
+            H[:, _BT] = np.eye(3)
+            y = _log(R_m @ self._R.T) - self._beta
             return self._apply(y, H, np.diag(sigma ** 2), t_s, "attitude")
-        y, H = yaw_measurement(self._R)
+        y, H = yaw_measurement(self._R)  # yaw(Exp(β_z e_z) R) = yaw(R) + β_z
+        y += self._beta[2]
+        H[15 + 2] = 1.0
         yaw_m = math.atan2(-R_m[0, 1], R_m[1, 1])
         innovation = (yaw_m - y + math.pi) % (2 * math.pi) - math.pi
         return self._apply(np.array([innovation]), H[None], np.array([[sigma[2] ** 2]]), t_s, "attitude")
@@ -613,6 +632,7 @@ class ImuRadarFilter:
         self._R = self._R @ _exp(dx[_TH])
         self._bg = self._bg + dx[_BG]
         self._ba = self._ba + dx[_BA]
+        self._beta = self._beta + dx[_BT]
         G = np.eye(STATE_DIM)
         G[_TH, _TH] = np.eye(3) - 0.5 * _skew(dx[_TH])
         P = G @ P @ G.T
@@ -638,7 +658,7 @@ class ImuRadarFilter:
         if self._init:
             R = self._R
         elif self._attitude_meas is not None:
-            R = self._attitude_meas[1]
+            R = self._attitude_meas[1]  # β = 0 (its prior) at the first initialization
         else:
             return None
         pair = {obs.radar: obs, other.radar: other}
@@ -657,16 +677,16 @@ class ImuRadarFilter:
             P = self._P.copy()
             P[:6, :] = 0.0
             P[:, :6] = 0.0
-            bg, ba = self._bg, self._ba
+            bg, ba, beta = self._bg, self._ba, self._beta
         else:
             P = self._initial_covariance()
-            bg = ba = None
+            bg = ba = beta = None
         dt_pair = abs(self.observation_time_s(other) - t)
         P[_P, _P] = cov[0] + (self.config.init_position_sigma_m ** 2 + (3.0 * dt_pair) ** 2) * np.eye(3)
         P[_V, _V] = self.config.init_velocity_sigma_m_s ** 2 * np.eye(3)
         t_now = self._t if self._t is not None else t
         self.initialize(max(t_now, t), pos[0], np.zeros(3), R, 0.5 * (P + P.T), gyro_bias_rad_s=bg,
-                        accel_bias_m_s2=ba)
+                        accel_bias_m_s2=ba, attitude_source_bias_rad=beta)
         return UpdateResult(t, obs.radar, True, reason="", initialized=True)
 
     # -- batch -----------------------------------------------------------------------------------------------
@@ -707,6 +727,7 @@ class ImuRadarFilter:
         out_R = np.full((n, 3, 3), np.nan)
         out_bg = np.full((n, 3), np.nan)
         out_ba = np.full((n, 3), np.nan)
+        out_beta = np.full((n, 3), np.nan)
         out_P = np.full((n, STATE_DIM, STATE_DIM), np.nan)
         valid = np.zeros(n, dtype=bool)
         updates = []
@@ -735,12 +756,13 @@ class ImuRadarFilter:
                 next_att = t + self.config.attitude_period_s - 1e-9
             if self._init:
                 out_p[k], out_v[k], out_R[k] = self._p, self._v, self._R
-                out_bg[k], out_ba[k], out_P[k] = self._bg, self._ba, self._P
+                out_bg[k], out_ba[k], out_beta[k], out_P[k] = self._bg, self._ba, self._beta, self._P
                 valid[k] = self.valid()
         quat = np.full((n, 4), np.nan)
         ok = ~np.isnan(out_R[:, 0, 0])
         if ok.any():
             quat[ok] = matrix_to_quat(out_R[ok])
         return FilterTrack(t_s=imu.t_s.copy(), position_m=out_p, velocity_m_s=out_v, R_df_a=out_R, quat_wxyz=quat,
-                           gyro_bias_rad_s=out_bg, accel_bias_m_s2=out_ba, covariance=out_P, valid=valid,
+                           gyro_bias_rad_s=out_bg, accel_bias_m_s2=out_ba, attitude_source_bias_rad=out_beta,
+                           covariance=out_P, valid=valid,
                            updates=updates)

@@ -217,6 +217,9 @@ def test_filter_tracks_a_flight_at_the_imu_rate(world):
     # The position covariance is consistent with the errors (within a factor ~3 either way).
     sigma = track.position_sigma_m()[m]
     assert 0.3 < np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(sigma ** 2)) < 3.0
+    # The heading bias of the attitude source is unobservable: its σ stays at its prior (nothing invents it).
+    prior = FilterConfig().attitude_bias_sigma_rad[2]
+    assert np.sqrt(track.covariance[-1, 17, 17]) > 0.8 * prior
     # Before the first H/V pair there is no pose (NaN, invalid), never an invented one.
     assert not track.valid[0] and np.isnan(track.position_m[0]).all()
 
@@ -245,7 +248,8 @@ def test_recovers_after_a_gap(world):
     _, e_before, _ = _errors(scenario, traj, track, 1.5, 2.5 + off)
     k_end = np.searchsorted(track.t_s, 3.5 + off) - 1
     sig = track.position_sigma_m()
-    assert track.valid[k_end] and sig[k_end] > 2 * np.median(sig[track.valid & (track.t_s < 2.5)])
+    k_start = np.searchsorted(track.t_s, 2.5 + off)
+    assert track.valid[k_end] and sig[k_end] > 1.3 * sig[k_start]  # the covariance grew while coasting
     _, e_end, _ = _errors(scenario, traj, track, 3.45 + off, 3.5 + off)
     assert e_end.max() < 3 * sig[k_end]
     _, e_after, _ = _errors(scenario, traj, track, 3.8 + off, None)
