@@ -2,7 +2,7 @@
 a controlled time gap between the two radars' frames, and the filter's recovery after the radars go silent.
 
     .venv/bin/python benchmarks/bench_ekf.py [--seconds 6] [--speeds 0.5 1 2] [--gaps-ms 0 10 25] [--seed 0]
-                                             [--json FILE]
+                                             [--perfect-attitude] [--filter-option NAME=VALUE ...] [--json FILE]
 
 Each flight is a 3D Lissajous figure in front of the anchor scaled to the given peak speed, with the tilt a
 multirotor needs for its acceleration (roll = a_x/g, pitch = −a_y/g) and a slow yaw wobble; the drone and anchor
@@ -14,7 +14,8 @@ flight controller's attitude log (its heading reference).
 
 Errors: 3D position error against the truth at each output's time, and the rotation error (geodesic angle of
 ``R_trueᵀ R``). Single-shot: over its fixes, availability = fixes / pairs. Filter: over its IMU-rate outputs from
-``--warmup`` s after the first frame on, availability = valid outputs / IMU samples in that span.
+``--warmup`` s after the first frame on, availability = valid outputs / IMU samples in that span; NEES = mean of
+``eᵀ P⁻¹ e`` over those outputs (e the position error, P its covariance: 3 when the covariance is right).
 
 Gap recovery (flight at 1 m/s, 10 ms gap): all radar frames dropped for 1 s (and for 3 s, longer than the filter's
 ``max_coast_s``, which re-initializes): error and σ at the end of the gap, time from the gap's end until the 3D
@@ -24,6 +25,7 @@ error stays below 1.5× the filter's p90 over the second before the gap, and unt
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import sys
 import time
@@ -139,9 +141,13 @@ def filter_run(flight, inertial, observations, warmup_s: float, config: FilterCo
     t_first = min(stamps) + cal.imu_time_offset_s
     t_last = max(stamps) + cal.imu_time_offset_s
     span, m, e, rot = track_errors(flight, track, t_first + warmup_s, t_last)
+    off = flight.scenario.imu_clock_offset_s
+    d = track.position_m[m] - flight.trajectory.pose(track.t_s[m] - off)[0]
+    nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(track.covariance[m][:, :3, :3]), d)
     radar = [u for u in track.updates if u.source != "attitude"]
     return {"availability": float(m.sum() / max(span.sum(), 1)), "p50_m": pct(e, 50), "p90_m": pct(e, 90),
             "rot_p50_deg": pct(rot, 50), "rot_p90_deg": pct(rot, 90), "outputs": int(m.sum()),
+            "position_nees_mean": float(nees.mean()) if len(nees) else float("nan"),
             "radar_accepted": float(np.mean([u.accepted for u in radar])) if radar else 0.0,
             "imu_samples_per_s": len(inertial.samples) / cost}
 
@@ -205,14 +211,29 @@ def main(argv=None) -> int:
     ap.add_argument("--perfect-attitude", action="store_true",
                     help="give both methods the true attitude instead of the flight controller's (isolates the "
                          "radar and motion errors from the attitude source's bias)")
+    ap.add_argument("--filter-option", action="append", default=[], metavar="NAME=VALUE",
+                    help="a FilterConfig field for the filter, VALUE a Python literal (repeatable), e.g. "
+                         "attitude_axes='yaw' or use_radial_velocity=False")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     rows = []
-    # A perfect attitude source is trusted as such; the flight controller's gets the default σ (bias included).
-    config = FilterConfig(attitude_sigma_rad=(1e-4,) * 3) if args.perfect_attitude else FilterConfig()
+    options = {}
+    for item in args.filter_option:
+        name, _, value = item.partition("=")
+        try:
+            options[name.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            ap.error(f"--filter-option {item!r}: VALUE must be a Python literal")
+    if args.perfect_attitude:  # a perfect attitude source is trusted as such
+        options.setdefault("attitude_sigma_rad", (1e-4,) * 3)
+        options.setdefault("attitude_bias_sigma_rad", (1e-4,) * 3)
+    try:
+        config = FilterConfig(**options)
+    except (TypeError, ValueError) as exc:
+        ap.error(f"--filter-option: {exc}")
     print(f"{'speed':>6} {'gap':>5} | {'single-shot: avail  p50   p90  rot50':<38} | "
-          f"{'ekf: avail  p50   p90  rot50  acc':<36}")
-    print(f"{'m/s':>6} {'ms':>5} | {'':>14}%    cm    cm   deg   | {'':>8}%    cm    cm   deg    %")
+          f"{'ekf: avail  p50   p90  rot50  acc  NEES':<42}")
+    print(f"{'m/s':>6} {'ms':>5} | {'':>14}%    cm    cm   deg   | {'':>8}%    cm    cm   deg    %   (3)")
     recovery_input = None
     for speed in args.speeds:
         for gap_ms in args.gaps_ms:
@@ -227,7 +248,8 @@ def main(argv=None) -> int:
             print(f"{speed:6.2f} {gap_ms:5.0f} | {100 * ss['availability']:18.1f} {100 * ss.get('p50_m', np.nan):5.2f} "
                   f"{100 * ss.get('p90_m', np.nan):5.2f} {ss.get('rot_p50_deg', np.nan):5.2f}   | "
                   f"{100 * ek['availability']:9.1f} {100 * ek['p50_m']:5.2f} {100 * ek['p90_m']:5.2f} "
-                  f"{ek['rot_p50_deg']:5.2f} {100 * ek['radar_accepted']:5.1f}", flush=True)
+                  f"{ek['rot_p50_deg']:5.2f} {100 * ek['radar_accepted']:5.1f} {ek['position_nees_mean']:5.2f}",
+                  flush=True)
             if speed == 1.0 and gap_ms == 10.0:
                 recovery_input = (flight, inertial, obs)
     recovery = []
