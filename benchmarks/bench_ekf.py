@@ -35,8 +35,8 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mifly.ekf import FilterConfig, ImuRadarFilter
-from mifly.fix import PoseFix
+from mifly.ekf import FilterConfig, ImuRadarFilter, radar_measurement
+from mifly.fix import PoseFix, RadarObservation
 from mifly.frames import matrix_to_euler
 from mifly.imu import ImuLog
 from mifly.localizer import Localizer, LocalizerConfig
@@ -152,6 +152,28 @@ def filter_run(flight, inertial, observations, warmup_s: float, config: FilterCo
             "imu_samples_per_s": len(inertial.samples) / cost}
 
 
+def observation_check(flight, observations) -> dict:
+    """The localizer's observations against the truth at their acquisition mid-points: errors of range and
+    direction cosine divided by their stated σ (mean, std), and the Doppler radial-velocity error (std, m/s)."""
+    cal = flight.scenario.true_calibration
+    rows = []
+    for o in observations:
+        if not isinstance(o, RadarObservation):
+            continue
+        t = np.array([o.t_s - flight.scenario.frame_latency_s])
+        p, R = flight.trajectory.pose(t)
+        w = flight.trajectory.angular_velocity_body(t)
+        rc = cal.radars[o.radar]
+        h, _ = radar_measurement(p[0], flight.trajectory.velocity(t)[0], R[0], w[0], rc.R_body_from_radar[:, 0],
+                                 rc.lever_arm_m)
+        rows.append(((o.range_m - h[0]) / np.sqrt(o.var_range_m2), (o.sin_angle - h[1]) / np.sqrt(o.var_sin),
+                     o.radial_velocity_m_s - h[2]))
+    a = np.array(rows)
+    return {"range_z_mean": float(a[:, 0].mean()), "range_z_std": float(a[:, 0].std()),
+            "sin_z_mean": float(a[:, 1].mean()), "sin_z_std": float(a[:, 1].std()),
+            "radial_velocity_err_std_m_s": float(np.nanstd(a[:, 2]))}
+
+
 def observations_of(flight, loc: Localizer) -> list:
     return [loc.observe(name, f) for name in ("H", "V") for f in flight.frames[name]]
 
@@ -244,7 +266,8 @@ def main(argv=None) -> int:
             ss = single_shot(flight, loc)
             obs = observations_of(flight, loc)
             ek = filter_run(flight, inertial, obs, args.warmup, config)
-            rows.append({"speed_m_s": speed, "gap_ms": gap_ms, "single_shot": ss, "ekf": ek})
+            rows.append({"speed_m_s": speed, "gap_ms": gap_ms, "single_shot": ss, "ekf": ek,
+                         "observations": observation_check(flight, obs)})
             print(f"{speed:6.2f} {gap_ms:5.0f} | {100 * ss['availability']:18.1f} {100 * ss.get('p50_m', np.nan):5.2f} "
                   f"{100 * ss.get('p90_m', np.nan):5.2f} {ss.get('rot_p50_deg', np.nan):5.2f}   | "
                   f"{100 * ek['availability']:9.1f} {100 * ek['p50_m']:5.2f} {100 * ek['p90_m']:5.2f} "
@@ -272,6 +295,13 @@ def main(argv=None) -> int:
               f" error below {100 * r['threshold_m']:.1f} cm for good {r['reconverge_s']:.2f} s after the gap, "
               f"σ back below {100 * r['sigma_band_m']:.1f} cm after {r['sigma_reconverge_s']:.2f} s, "
               f"{r['initializations']} initializations")
+    if rows:
+        oc = [r["observations"] for r in rows]
+        print("observations against the truth, error/σ: range mean {:+.2f}…{:+.2f}, std {:.2f}…{:.2f}; direction "
+              "cosine mean {:+.2f}…{:+.2f}, std {:.2f}…{:.2f}; Doppler radial velocity error std {:.1f}…{:.1f} cm/s"
+              .format(*(f(o[k] * (100 if k.startswith("radial") else 1) for o in oc)
+                        for k in ("range_z_mean", "range_z_std", "sin_z_mean", "sin_z_std",
+                                  "radial_velocity_err_std_m_s") for f in (min, max))))
     rates = [r["ekf"]["imu_samples_per_s"] for r in rows]
     if rates:
         print(f"filter cost: {np.median(rates):.0f} IMU samples/s (median over flights, with its radar updates)")

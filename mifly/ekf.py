@@ -745,6 +745,9 @@ class ImuRadarFilter:
                 while j < len(obs) and t_obs[j] <= t:
                     if t_obs[j] >= imu.t_s[0]:
                         updates.append(self.update(obs[j]))
+                    else:
+                        updates.append(UpdateResult(float(t_obs[j]), obs[j].radar, False,
+                                                    reason="before the first IMU sample"))
                     j += 1
             self._imu_step(t, imu.gyro_rad_s[k], imu.accel_m_s2[k])
             if fix_t is not None and t >= fix_t:
@@ -758,6 +761,9 @@ class ImuRadarFilter:
                 out_p[k], out_v[k], out_R[k] = self._p, self._v, self._R
                 out_bg[k], out_ba[k], out_beta[k], out_P[k] = self._bg, self._ba, self._beta, self._P
                 valid[k] = self.valid()
+        updates.extend(UpdateResult(float(t_obs[i]), obs[i].radar, False, reason="after the last IMU sample")
+                       for i in range(j, len(obs)))
+        updates.sort(key=lambda u: u.t_s)
         quat = np.full((n, 4), np.nan)
         ok = ~np.isnan(out_R[:, 0, 0])
         if ok.any():
