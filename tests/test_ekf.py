@@ -358,3 +358,30 @@ def test_bad_input_names_the_parameter(world):
         f.update(RadarObservation(**{**good.__dict__, "range_m": float("nan")}))
     with pytest.raises(ValueError, match="observation.radar"):
         f.update(RadarObservation(**{**good.__dict__, "radar": "X"}))
+
+
+def test_runs_from_an_initial_fix_without_an_attitude_source(world):
+    """Gyro-only heading after a single-shot-style fix: no output before the fix, tracking right after it. (Over
+    longer times the heading drifts with the gyro's z bias: hw_docs/fusion.md §5.)"""
+    from mifly.fix import PoseFix
+    from mifly.frames import matrix_to_euler, matrix_to_quat
+
+    scenario, traj, inertial, attitude = world
+    cal = scenario.true_calibration
+    t_fix = 0.3  # host clock; the truth at the acquisition mid-points
+    p, R = traj.pose(t_fix - scenario.frame_latency_s)
+    fix = PoseFix(t_s=t_fix, position_m=p, R_df_a=R, rpy_rad=np.array(matrix_to_euler(R)), quat_wxyz=matrix_to_quat(R),
+                  anchor_in_body_m=-R.T @ p, covariance_m2=np.eye(3) * 1e-4)
+    obs = synthetic_observations(scenario, traj, seed=8)
+    track = ImuRadarFilter(cal).run(obs, inertial.samples, None, initial_fix=fix)
+    off = cal.imu_time_offset_s
+    assert not track.valid[track.t_s < t_fix + off - 0.01].any() and track.valid[-1]
+    _, e, rot = _errors(scenario, traj, track, t_from=t_fix + off, t_to=t_fix + off + 1.0)
+    assert np.percentile(e, 90) < 0.03 and np.percentile(rot, 90) < 1.0
+    yaw_sigma = np.sqrt(track.covariance[:, 8, 8])
+    k0 = np.searchsorted(track.t_s, t_fix + off)
+    assert yaw_sigma[k0 + 400] > yaw_sigma[k0]  # nothing observes the heading: its σ grows at first
+    # The heading-only attitude mode runs the same flight.
+    track = ImuRadarFilter(cal, FilterConfig(attitude_axes="yaw")).run(obs, inertial.samples, attitude)
+    _, e, _ = _errors(scenario, traj, track, t_from=1.0)
+    assert np.percentile(e, 90) < 0.04
