@@ -20,8 +20,9 @@ the flight controller reports ``Exp(β) R_true``; its z component is the heading
 * Innovation gating: an observation whose normalised innovation squared exceeds the chi-square quantile
   ``gate_probability`` for its dimension is rejected; a run of rejections or a long gap re-initializes.
 
-Times are on the IMU clock (hw_docs/frames.md §7–8): a radar observation stamped ``t_s`` (host clock) is applied at
-``t_s − latency_s(radar) + imu_time_offset_s``.
+Times are on the IMU clock (hw_docs/frames.md §7–8): a radar observation at ``t_s`` (host clock; the localizer's
+``observe`` has already removed the radar's ``latency_s``, so it is the acquisition instant) is applied at
+``t_s + imu_time_offset_s``.
 """
 from __future__ import annotations
 
@@ -396,9 +397,9 @@ class ImuRadarFilter:
                            covariance=self._P.copy(), valid=self.valid())
 
     def observation_time_s(self, observation: RadarObservation) -> float:
-        """IMU-clock time of an observation: ``t_s − latency_s(radar) + imu_time_offset_s`` (frames.md §7–8)."""
-        cal = self.calibration
-        return float(observation.t_s) - float(cal.radars[observation.radar].latency_s) + cal.imu_time_offset_s
+        """IMU-clock time of an observation: ``t_s + imu_time_offset_s`` (frames.md §7–8; ``t_s`` already has the
+        radar's ``latency_s`` removed by the localizer)."""
+        return float(observation.t_s) + self.calibration.imu_time_offset_s
 
     def initialize(self, t_s: float, position_m, velocity_m_s, R_df_a, covariance=None, *,
                    gyro_bias_rad_s=None, accel_bias_m_s2=None, attitude_source_bias_rad=None) -> None:
