@@ -66,17 +66,24 @@ def test_odometry_velocity_is_in_body_frd():
 
 
 def test_vision_position_estimate_worked_example():
+    # frames.md §10 example (heading 90°: the anchor's +y points east), with a little roll and pitch.
     Rt = euler_to_matrix(2 * DEG, 5 * DEG, 10 * DEG)
-    m = _one(encode(vision_position_estimate_message(99, P, Rt, C, reset_counter=2)))
+    m = _one(encode(vision_position_estimate_message(99, P, Rt, C, heading_deg=90.0, reset_counter=2)))
     assert m.get_type() == "VISION_POSITION_ESTIMATE"
     assert m.usec == 99
-    np.testing.assert_allclose([m.x, m.y, m.z], [-2.0, 0.5, -0.3], rtol=1e-6)
-    # right wing down, nose up, nose left → FRD roll +, pitch +, yaw − (clockwise positive)
-    assert m.roll > 0 and m.pitch > 0 and m.yaw < 0
-    roll, pitch, yaw = euler_frd(Rt)
+    # NED, centred on the anchor: 0.5 m south, 2 m west, 0.3 m up
+    np.testing.assert_allclose([m.x, m.y, m.z], [-0.5, -2.0, -0.3], rtol=1e-6, atol=1e-7)
+    # right wing down, nose up; the compass yaw of a nose 10° left of east is 80°
+    assert m.roll > 0 and m.pitch > 0
+    assert m.yaw == pytest.approx(80 * DEG, abs=1e-6)
+    roll, pitch, yaw = euler_frd(Rt, 90.0)
     assert (m.roll, m.pitch, m.yaw) == pytest.approx((roll, pitch, yaw), abs=1e-7)
-    assert yaw == pytest.approx(-10 * DEG, abs=1e-9)
-    assert m.covariance[0] == pytest.approx(4e-4)
+    assert euler_frd(Rt)[2] == pytest.approx(-10 * DEG, abs=1e-9)   # w.r.t. LOCAL_FRD: clockwise positive
+    # covariance in NED: north = −anchor x (σ 1 cm), east = anchor y (σ 2 cm), cov(N, E) = −5e-5
+    assert m.covariance[0] == pytest.approx(1e-4)
+    assert m.covariance[6] == pytest.approx(4e-4)
+    assert m.covariance[1] == pytest.approx(-5e-5)
+    assert m.covariance[11] == pytest.approx(9e-4)
     assert m.reset_counter == 2
 
 
@@ -103,8 +110,9 @@ def test_decoded_fields_match_the_fix(q, p, t_us, reset):
     assert m.time_usec == t_us and m.reset_counter == reset % 256
     np.testing.assert_allclose([m.x, m.y, m.z], F @ np.asarray(p), atol=1e-4)
     np.testing.assert_allclose(quat_to_matrix(np.asarray(m.q) / np.linalg.norm(m.q)), F @ Rq @ F, atol=1e-6)
-    v = _one(encode(vision_position_estimate_message(t_us, p, Rq, C, reset_counter=reset)))
-    np.testing.assert_allclose(_aero(v.roll, v.pitch, v.yaw), F @ Rq @ F, atol=1e-5)
+    v = _one(encode(vision_position_estimate_message(t_us, p, Rq, C, heading_deg=0.0, reset_counter=reset)))
+    np.testing.assert_allclose(_aero(v.roll, v.pitch, v.yaw), F @ Rq @ F, atol=1e-5)  # heading 0: NED = LOCAL_FRD
+    np.testing.assert_allclose([v.x, v.y, v.z], F @ np.asarray(p), atol=1e-4)
 
 
 def test_decoder_survives_garbage_and_finds_the_message_after_it():

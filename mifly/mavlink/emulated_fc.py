@@ -65,7 +65,8 @@ class ReceivedPose:
         time_usec: the stamp in the message, µs (FC clock, as the companion claims).
         t_host_of_stamp_s: the host instant ``time_usec`` truly denotes (the FC clock mapped exactly), s.
         reset_counter: as sent.
-        position_local_frd_m: (3,) x, y, z as sent (LOCAL_FRD).
+        position_local_frd_m: (3,) x, y, z as sent, in LOCAL_FRD (VISION_POSITION_ESTIMATE: read as NED, as flight
+            stacks do, and turned into LOCAL_FRD by the true heading).
         R_local_body: (3, 3) attitude as sent, body FRD → LOCAL_FRD.
         truth_local_frd_m: (3,) true position at ``t_host_of_stamp_s`` in LOCAL_FRD (from the truth in NED).
         truth_R_local_body: (3, 3) true attitude then.
@@ -398,10 +399,11 @@ class EmulatedFlightController:
             w, x, y, z = m.q
             R = Rotation.from_quat([x, y, z, w]).as_matrix()
         else:
+            # No frame field: read as local NED (as PX4 and ArduPilot do), brought to LOCAL_FRD for comparison.
             stamp = int(m.usec)
-            p = np.array([m.x, m.y, m.z], dtype=float)
+            p = self._L.T @ np.array([m.x, m.y, m.z], dtype=float)
             # aeronautical: R = Rz(yaw) Ry(pitch) Rx(roll)
-            R = Rotation.from_euler("ZYX", [m.yaw, m.pitch, m.roll]).as_matrix()
+            R = self._L.T @ Rotation.from_euler("ZYX", [m.yaw, m.pitch, m.roll]).as_matrix()
         t_host_stamp = self.host_time_s(stamp * 1e-6)
         p_true, R_true = self.truth_local_frd(t_host_stamp)
         rec = ReceivedPose(msg_type=mtype, t_host_received_s=t_rx, t_fc_received_s=self.fc_time_s(t_rx),

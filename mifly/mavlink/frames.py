@@ -24,7 +24,7 @@ from mifly.validate import as_finite_array, check_range
 
 __all__ = [
     "FRD_FROM_RFU", "anchor_to_local_frd", "local_frd_to_anchor", "body_to_body_frd", "body_frd_to_body",
-    "ned_from_local_frd", "quat_local_frd_from_body_frd", "attitude_from_fc", "fc_attitude_from_anchor",
+    "ned_from_local_frd", "ned_from_anchor", "quat_local_frd_from_body_frd", "attitude_from_fc", "fc_attitude_from_anchor",
     "pose_covariance_21", "covariance_6x6_from_21", "quality_from_covariance", "COVARIANCE_21_INDEX",
     "QUALITY_BEST_SIGMA_M",
 ]
@@ -123,6 +123,11 @@ def ned_from_local_frd(heading_deg) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def ned_from_anchor(heading_deg) -> np.ndarray:
+    """(3, 3) anchor-frame coordinates → NED (axes only; origin stays at the anchor): ``Rz(heading) · F``."""
+    return ned_from_local_frd(heading_deg) @ FRD_FROM_RFU
+
+
 def _rotations(R, name: str) -> np.ndarray:
     R = as_finite_array(R, name, shape=(..., 3, 3))
     RtR = np.swapaxes(R, -1, -2) @ R
@@ -167,8 +172,8 @@ def _cov(c, name: str, shape=(3, 3)) -> np.ndarray:
     return 0.5 * (c + c.T)
 
 
-def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None) -> np.ndarray:
-    """MAVLink's 21-element pose covariance (LOCAL_FRD, states x, y, z, roll, pitch, yaw) from anchor-frame parts.
+def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None, *, heading_deg=None) -> np.ndarray:
+    """MAVLink's 21-element pose covariance (states x, y, z, roll, pitch, yaw) from anchor-frame parts.
 
     Args:
         position_cov_m2: (3, 3) covariance of the position in the anchor frame, m², or None (unknown).
@@ -176,6 +181,8 @@ def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None) 
             None (unknown: the rotation rows and columns are NaN).
         cross_cov: (3, 3) position–rotation cross-covariance ``E[δp δθᵀ]`` (anchor frame), m·rad, or None (0 when
             both blocks are known, else NaN).
+        heading_deg: None → the axes of LOCAL_FRD (ODOMETRY); a heading → the axes of NED
+            (VISION_POSITION_ESTIMATE, see :func:`ned_from_anchor`).
 
     Returns:
         (21,) float64, row-major upper triangle of the 6×6 matrix (``COVARIANCE_21_INDEX``); all NaN when the
@@ -184,7 +191,7 @@ def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None) 
     if position_cov_m2 is None:
         return np.full(21, np.nan)
     full = np.full((6, 6), np.nan)
-    F = FRD_FROM_RFU
+    F = FRD_FROM_RFU if heading_deg is None else ned_from_anchor(heading_deg)
     full[:3, :3] = F @ _cov(position_cov_m2, "position_cov_m2") @ F.T
     if rotation_cov_rad2 is not None:
         full[3:, 3:] = F @ _cov(rotation_cov_rad2, "rotation_cov_rad2") @ F.T

@@ -341,7 +341,8 @@ class FlightControllerLink:
 
     def send_vision_position_estimate(self, t_host_s: float, position_m, R_df_a, position_cov_m2=None, *,
                                       reset_counter: int, **kwargs) -> SendResult:
-        """VISION_POSITION_ESTIMATE instead of ODOMETRY (older stacks); as :meth:`send_odometry`."""
+        """VISION_POSITION_ESTIMATE instead of ODOMETRY (older stacks), in the anchor-centred NED frame (the
+        link's heading); as :meth:`send_odometry`."""
         return self._send_pose("vision_position_estimate", t_host_s, position_m, R_df_a, position_cov_m2,
                                reset_counter, kwargs)
 
@@ -359,8 +360,13 @@ class FlightControllerLink:
         if time_usec is None:
             self._counts["send_refused"] += 1
             return SendResult(False, reason=NO_TIME_SYNC)
-        build = odometry_message if kind == "odometry" else vision_position_estimate_message
-        msg = build(time_usec, position_m, R_df_a, position_cov_m2, reset_counter=reset_counter, **kwargs)
+        if kind == "odometry":
+            msg = odometry_message(time_usec, position_m, R_df_a, position_cov_m2, reset_counter=reset_counter,
+                                   **kwargs)
+        else:
+            msg = vision_position_estimate_message(time_usec, position_m, R_df_a, position_cov_m2,
+                                                   heading_deg=self.heading_deg, reset_counter=reset_counter,
+                                                   **kwargs)
         data, t_write, err = self._write(msg)
         if err:
             return SendResult(False, data, t_write, time_usec, err)

@@ -11,8 +11,8 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mifly.mavlink.frames import (_TRIU, FRD_FROM_RFU, anchor_to_local_frd, pose_covariance_21, quality_from_covariance,
-                                  quat_local_frd_from_body_frd)
+from mifly.mavlink.frames import (_TRIU, FRD_FROM_RFU, anchor_to_local_frd, ned_from_anchor, ned_from_local_frd,
+                                  pose_covariance_21, quality_from_covariance, quat_local_frd_from_body_frd)
 from mifly.validate import as_finite_array
 
 __all__ = ["odometry_message", "vision_position_estimate_message", "encode", "decode", "euler_frd",
@@ -44,13 +44,21 @@ def _attitude(R_df_a) -> np.ndarray:
     return as_finite_array(R_df_a, "R_df_a", shape=(3, 3))
 
 
-def euler_frd(R_df_a) -> tuple[float, float, float]:
-    """Aeronautical roll, pitch, yaw (rad) of body FRD w.r.t. LOCAL_FRD: ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    R = FRD_FROM_RFU @ _attitude(R_df_a) @ FRD_FROM_RFU
+def _aero_euler(R: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad) with ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (aeronautical, FRD body)."""
     pitch = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))
     if math.cos(pitch) < 1e-9:
         return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
     return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+
+
+def euler_frd(R_df_a, heading_deg=None) -> tuple[float, float, float]:
+    """Aeronautical roll, pitch, yaw (rad) of body FRD w.r.t. LOCAL_FRD (``heading_deg`` None) or w.r.t. NED
+    (a heading: then these are the flight controller's own attitude angles)."""
+    R = FRD_FROM_RFU @ _attitude(R_df_a) @ FRD_FROM_RFU
+    if heading_deg is not None:
+        R = ned_from_local_frd(heading_deg) @ R
+    return _aero_euler(R)
 
 
 def _nan21() -> list[float]:
@@ -115,15 +123,20 @@ def odometry_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *
 
 
 def vision_position_estimate_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *,
-                                     rotation_cov_rad2=None, cross_cov=None,
+                                     heading_deg: float, rotation_cov_rad2=None, cross_cov=None,
                                      reset_counter: int = 0) -> mavlink2.MAVLink_vision_position_estimate_message:
-    """VISION_POSITION_ESTIMATE for one fix (older stacks): LOCAL_FRD position, aeronautical Euler angles of
-    body FRD w.r.t. LOCAL_FRD (:func:`euler_frd`), the same covariance as ODOMETRY. Arguments as
-    :func:`odometry_message`."""
+    """VISION_POSITION_ESTIMATE for one fix (older stacks).
+
+    The message has no frame field and flight stacks read it as local **NED** (PX4 maps it to its NED pose frame;
+    ArduPilot's MAVLink visual-odometry backend likewise), so it is sent in the NED frame centred on the anchor:
+    position ``Rz(heading) · F · p^a``, aeronautical angles of body FRD w.r.t. NED (the flight controller's own
+    attitude, referred back through the same heading), covariance rotated alike. Other arguments as
+    :func:`odometry_message`.
+    """
     t = _time_usec(time_usec)
-    p = anchor_to_local_frd(as_finite_array(position_m, "position_m", shape=(3,)))
-    roll, pitch, yaw = euler_frd(R_df_a)
-    cov = pose_covariance_21(position_cov_m2, rotation_cov_rad2, cross_cov)
+    p = ned_from_anchor(heading_deg) @ as_finite_array(position_m, "position_m", shape=(3,))
+    roll, pitch, yaw = euler_frd(R_df_a, heading_deg)
+    cov = pose_covariance_21(position_cov_m2, rotation_cov_rad2, cross_cov, heading_deg=heading_deg)
     return mavlink2.MAVLink_vision_position_estimate_message(
         usec=t, x=float(p[0]), y=float(p[1]), z=float(p[2]), roll=roll, pitch=pitch, yaw=yaw,
         covariance=[float(x) for x in cov], reset_counter=_reset_counter(reset_counter))

@@ -51,8 +51,8 @@ class TimeSync:
         jump_count: consecutive far samples that restart the estimate.
     """
 
-    def __init__(self, *, window_s: float = 120.0, max_samples: int = 240, max_rtt_s: float = 0.05,
-                 min_samples: int = 3, drift_min_span_s: float = 10.0, jump_threshold_s: float = 0.05,
+    def __init__(self, *, window_s: float = 30.0, max_samples: int = 300, max_rtt_s: float = 0.05,
+                 min_samples: int = 3, drift_min_span_s: float = 2.0, jump_threshold_s: float = 0.5,
                  jump_count: int = 5):
         self.window_s = float(check_range(window_s, "window_s", 0.0, None, lo_open=True))
         if not isinstance(max_samples, int) or max_samples < 3:
