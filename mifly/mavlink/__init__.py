@@ -10,10 +10,12 @@ Pure modules (no I/O):
   ODOMETRY ``q``), ``attitude_from_fc(q_ned_frd, heading_deg) -> R_df_a`` (ATTITUDE_QUATERNION → body→anchor) and
   ``fc_attitude_from_anchor(R_df_a, heading_deg) -> q_ned_frd``, ``pose_covariance_21(position_cov_m2,
   rotation_cov_rad2=None, cross_cov=None)`` (anchor-frame inputs → the 21 floats in LOCAL_FRD, MAVLink order),
-  ``covariance_6x6_from_21(c21)``, ``quality_from_covariance(position_cov_m2) -> int`` (ODOMETRY ``quality``, %).
+  ``covariance_6x6_from_21(c21)``, ``quality_from_covariance(position_cov_m2) -> int`` (ODOMETRY ``quality``, %),
+  ``ned_from_anchor(heading_deg)`` (anchor axes → NED, for VISION_POSITION_ESTIMATE).
 * :mod:`mifly.mavlink.odometry` — ``odometry_message(time_usec, position_m, R_df_a, position_cov_m2, ...,
-  velocity_m_s=None, reset_counter=0)`` and ``vision_position_estimate_message(...)`` build pymavlink message
-  objects (anchor-frame inputs, frames.md §10 mapping applied); ``encode(msg, system_id, component_id) -> bytes``
+  velocity_m_s=None, reset_counter=0)`` (LOCAL_FRD / BODY_FRD) and ``vision_position_estimate_message(...,
+  heading_deg=...)`` (anchor-centred NED, as flight stacks read that message) build pymavlink message objects
+  (anchor-frame inputs, frames.md §10 mapping applied); ``encode(msg, system_id, component_id) -> bytes``
   and ``decode(data) -> list`` (pymavlink's own parser).
 * :mod:`mifly.mavlink.timesync` — ``TimeSync``: the flight controller's clock against the host's from TIMESYNC
   exchanges (``add_exchange(t_host_sent_s, t_fc_s, t_host_received_s)``; ``synced``, ``offset_s``, ``jitter_s``,
