@@ -64,3 +64,21 @@ def percentile_table(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float
 def paper_table() -> dict[str, dict[str, float]]:
     """The paper's Table I in :func:`percentile_table`'s layout."""
     return {axis: {f"p{q}": v for q, v in zip(PERCENTILES, vals)} for axis, vals in PAPER_TABLE_I.items()}
+
+
+def anchor_off_boresight_rad(position_m, R_df_a) -> np.ndarray:
+    """Angle between the radars' nominal boresight (body ``y``) and the direction from the drone to the anchor.
+
+    Args:
+        position_m: (N, 3) drone positions in the anchor frame (the anchor is at the origin), m.
+        R_df_a: (N, 3, 3) attitudes, body → anchor.
+    Returns:
+        (N,) angles in [0, π], rad.
+    """
+    p = as_finite_array(position_m, "position_m", shape=(None, 3))
+    R = as_finite_array(R_df_a, "R_df_a", shape=(p.shape[0], 3, 3))
+    rng = np.linalg.norm(p, axis=1)
+    if np.any(rng <= 0):
+        raise ValueError("position_m must not be at the anchor (range 0)")
+    u_body = np.einsum("nji,nj->ni", R, -p) / rng[:, None]
+    return np.arccos(np.clip(u_body[:, 1], -1.0, 1.0))

@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "demo": "mifly.cli.demo:demo",
     "radar": "mifly.cli.radar:radar",
     "anchor": "mifly.cli.anchor:anchor",
+    "eval": "mifly.cli.eval:eval_cmd",
 }
 
 

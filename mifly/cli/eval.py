@@ -1,0 +1,215 @@
+"""``mifly eval``: MiFly's poses against a motion-capture export — the paper's Table I, plots, HTML report.
+
+``mifly eval POSES... --mocap MOCAP... [options]`` pairs the files in order (one flight each). ``mifly eval simulate
+-o DIR`` writes a simulated flight's poses and Motive export to try it without a lab. ``--json`` prints
+``{"units", "pairs", "availability", "time_offset_s", "alignment": {"R", "t_m", "rms_m", …}, "errors", …}``
+(hw_docs/evaluation.md §6). Exit codes: 0 done, 2 bad input or a flight that cannot be aligned (one line on stderr).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from mifly.cli.errors import CliError
+
+EXIT_BAD_INPUT = 2
+
+
+class _EvalCommand(click.Command):
+    """``mifly eval`` itself, plus ``mifly eval simulate …`` dispatched to :data:`simulate`.
+
+    A group cannot take POSES... positionals and subcommands at once; the one word "simulate" in first place
+    selects the simulator, anything else is a poses file.
+    """
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        if args and args[0] == "simulate":
+            return simulate.make_context(f"{info_name} simulate", list(args[1:]), parent=parent, **extra)
+        return super().make_context(info_name, args, parent=parent, **extra)
+
+
+def _label(axis: str) -> str:
+    name = "3D" if axis == "3d" else axis.upper() if len(axis) == 1 else axis.capitalize()
+    return f"{name} ({'cm' if axis in ('x', 'y', 'z', '3d') else 'deg'})"
+
+
+def _print_text(ev) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from mifly.evaluation import AXES, POSITION_AXES, paper_table
+
+    console = Console(file=sys.stdout)
+    cols = [("all flights", ev.table)] + ([(f.name, f.table) for f in ev.flights] if len(ev.flights) > 1 else [])
+    cols.append(("paper, Table I", paper_table()))
+    table = Table(title="Localization & rotation error against motion capture (p10 / p50 / p90)")
+    table.add_column("Axis", style="bold", no_wrap=True)
+    for name, _ in cols:
+        table.add_column(Path(name).name, justify="right", no_wrap=True)
+    for axis in AXES:
+        fmt = (lambda v: f"{v * 100:.1f}") if axis in POSITION_AXES else (lambda v: f"{v:.2f}")
+        table.add_row(_label(axis), *[" / ".join(fmt(t[axis][q]) for q in ("p10", "p50", "p90")) for _, t in cols],
+                      end_section=(axis == "yaw"))
+    console.print(table)
+    console.print(f"{ev.pairs} pose rows, availability {ev.availability * 100:.1f} % (rows with a fix), "
+                  f"{sum(f.evaluated for f in ev.flights)} fixes compared with motion capture.")
+    for f in ev.flights:
+        a = f.alignment
+        tau = f"{a.time_offset_s:.4f} s" + (" (given)" if a.given["time"] else
+                                            f" ± {a.time_offset_sigma_s * 1e3:.2f} ms")
+        anchor = ("given" if a.given["anchor"] else
+                  f"σ ≤ {np.max(a.anchor_sigma_deg):.3f}° / {np.max(a.anchor_sigma_m) * 1e3:.2f} mm")
+        console.print(f"{f.name}: time offset {tau}; anchor at "
+                      f"({', '.join(f'{v:.4f}' for v in a.anchor_in_mocap.t_m)}) m in the mocap frame ({anchor}); "
+                      f"fit RMS {a.rms_m * 1e3:.1f} mm, {a.rms_deg:.2f}°; lever arm "
+                      f"({', '.join(f'{v * 1e3:.1f}' for v in a.body_in_rigid.t_m)}) mm"
+                      f"{' (given)' if a.given['lever_arm'] else ''}; {f.mocap_missing} mocap samples missing.")
+
+
+@click.command("eval", cls=_EvalCommand,
+               epilog="Try it without a lab: 'mifly eval simulate -o DIR' (see 'mifly eval simulate --help').")
+@click.argument("poses", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--mocap", "mocaps", multiple=True, required=True, type=click.Path(exists=True, dir_okay=False),
+              help="Motive CSV export or TUM trajectory; one per POSES file, in the same order.")
+@click.option("--rigid-body", help="Rigid body (Motive name) of the drone, when the export has several.")
+@click.option("--mocap-up", type=click.Choice(["y", "z"]), default=None,
+              help="Up axis of the mocap frame (default: y for Motive, z for TUM); a sanity check only.")
+@click.option("--time-offset", "time_offsets", type=float, multiple=True,
+              help="t_poses = t_mocap + S, seconds (once for all flights or once per flight); default: estimated.")
+@click.option("--max-time-offset", type=float, default=60.0, show_default=True,
+              help="Search range of the estimated offset: the two recordings started within this many seconds.")
+@click.option("--anchor-pose", type=click.Path(exists=True, dir_okay=False),
+              help="YAML/JSON: the anchor's pose in the mocap frame (position_m, quaternion_wxyz or R); "
+                   "default: estimated.")
+@click.option("--body-offset", type=click.Path(exists=True, dir_okay=False),
+              help="YAML/JSON: the drone body frame's pose in the rigid-body frame (position_m = lever arm, "
+                   "quaternion_wxyz or R); default: rotation estimated, lever arm from --lever-arm.")
+@click.option("--lever-arm", type=float, nargs=3, default=None, metavar="X Y Z",
+              help="The drone's reference point in rigid-body coordinates, m (default 0 0 0: pivot at the IMU).")
+@click.option("--estimate-lever-arm", is_flag=True, help="Estimate the lever arm (needs attitude changes).")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False, writable=True),
+              help="Write one self-contained HTML report (tables and plots) here.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
+def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset, anchor_pose, body_offset,
+             lever_arm, estimate_lever_arm, report_path, as_json):
+    """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
+    capture: Table I percentiles, availability, time offset and alignment with their σ."""
+    from mifly.eval.align import read_pose_file
+    from mifly.eval.mocap import read_mocap
+    from mifly.eval.poses import load_poses
+    from mifly.eval.session import evaluate_flight, Evaluation
+
+    if len(poses) != len(mocaps):
+        raise click.UsageError(f"{len(poses)} POSES file(s) but {len(mocaps)} --mocap file(s): give one --mocap "
+                               "per POSES file, in the same order")
+    if time_offsets and len(time_offsets) not in (1, len(poses)):
+        raise click.UsageError(f"--time-offset given {len(time_offsets)} times: give it once or once per flight")
+    if body_offset and (lever_arm is not None or estimate_lever_arm):
+        raise click.UsageError("--body-offset already holds the lever arm: drop --lever-arm/--estimate-lever-arm")
+    if lever_arm is not None and estimate_lever_arm:
+        raise click.UsageError("--lever-arm and --estimate-lever-arm exclude each other")
+    if not 0 < max_time_offset <= 3600:
+        raise click.UsageError(f"--max-time-offset must be in (0, 3600] s, got {max_time_offset:g}")
+    anchor = read_pose_file(anchor_pose, "--anchor-pose") if anchor_pose else None
+    body = read_pose_file(body_offset, "--body-offset") if body_offset else None
+    flights = []
+    for k, (pf, mf) in enumerate(zip(poses, mocaps)):
+        track = load_poses(pf)
+        mocap = read_mocap(mf, rigid_body, up_axis=mocap_up)
+        tau = (time_offsets[0] if len(time_offsets) == 1 else time_offsets[k]) if time_offsets else None
+        try:
+            flights.append(evaluate_flight(track, mocap, time_offset_s=tau, anchor_in_mocap=anchor,
+                                           body_in_rigid=body, lever_arm_m=lever_arm,
+                                           estimate_lever_arm=estimate_lever_arm, max_offset_s=max_time_offset,
+                                           name=Path(pf).name))
+        except ValueError as exc:
+            raise CliError(f"{pf} with {mf}: {exc}", EXIT_BAD_INPUT) from None
+    ev = Evaluation(flights)
+    for f in flights:
+        for w in f.warnings:
+            click.echo(f"mifly: warning: {f.name}: {w}", err=True)
+    if report_path:
+        from mifly.eval.report import write_html
+
+        write_html(ev, report_path)
+    if as_json:
+        click.echo(json.dumps(ev.to_json()))
+    else:
+        _print_text(ev)
+        if report_path:
+            click.echo(f"report: {report_path}")
+
+
+@click.command("simulate")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Directory to write into (created).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--seconds", type=float, default=30.0, show_default=True, help="Length of each flight.")
+@click.option("--flights", type=int, default=1, show_default=True, help="Number of flights (same room, anchor).")
+@click.option("--rate", type=click.Choice(["120", "240"]), default="240", show_default=True,
+              help="Motion-capture frame rate, Hz.")
+@click.option("--units", type=click.Choice(["Meters", "Millimeters"]), default="Meters", show_default=True,
+              help="Length Units of the Motive export.")
+@click.option("--tum", is_flag=True, help="Also write each mocap trajectory as a TUM file.")
+@click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
+def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
+    """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
+    import dataclasses
+
+    from mifly.eval.mocap import format_motive_csv, format_tum
+    from mifly.eval.poses import format_poses_csv
+    from mifly.frames import matrix_to_quat
+    from mifly.sim.mocap import default_setup, simulate_session
+
+    if seed < 0:
+        raise click.UsageError(f"--seed must be >= 0, got {seed}")
+    if not 5.0 <= seconds <= 600.0:
+        raise click.UsageError(f"--seconds must be within 5…600, got {seconds:g}")
+    if not 1 <= flights <= 20:
+        raise click.UsageError(f"--flights must be within 1…20, got {flights}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    room = default_setup(seed, rate_hz=float(rate))
+    written, truth = [], {"anchor_in_mocap": {"position_m": room.anchor_in_mocap.t_m.tolist(),
+                                              "quaternion_wxyz": matrix_to_quat(room.anchor_in_mocap.R).tolist()},
+                          "body_in_rigid": {"position_m": room.body_in_rigid.t_m.tolist(),
+                                            "quaternion_wxyz": matrix_to_quat(room.body_in_rigid.R).tolist()},
+                          "flights": []}
+    for k in range(flights):
+        s0 = simulate_session(seed * 100 + k, seconds)  # this flight's clocks
+        setup = dataclasses.replace(room, clock_offset_s=s0.setup.clock_offset_s, lead_s=s0.setup.lead_s)
+        s = simulate_session(seed * 100 + k, seconds, setup=setup)
+        pf, mf = out / f"flight{k + 1}_poses.csv", out / f"flight{k + 1}_mocap.csv"
+        pf.write_text(format_poses_csv(s.poses))
+        mf.write_text(format_motive_csv(s.take, units))
+        written += [str(pf), str(mf)]
+        if tum:
+            p, q = s.take.bodies[s.rigid_body]
+            tf = out / f"flight{k + 1}_mocap.tum"
+            tf.write_text(format_tum(s.take.t_s, p, q))
+            written.append(str(tf))
+        truth["flights"].append({"poses": str(pf), "mocap": str(mf), "time_offset_s": setup.clock_offset_s,
+                                 "noise_m": [0.01, 0.004, 0.008], "noise_deg": [0.5, 0.5, 1.0]})
+    import yaml
+
+    (out / "anchor_pose.yaml").write_text("# the anchor's pose in the mocap frame (simulated truth)\n"
+                                          + yaml.safe_dump(truth["anchor_in_mocap"]))
+    (out / "truth.json").write_text(json.dumps(truth, indent=1))
+    written += [str(out / "anchor_pose.yaml"), str(out / "truth.json")]
+    lever = " ".join(f"{v:.4f}" for v in room.body_in_rigid.t_m)
+    poses_args = " ".join(str(out / f"flight{k + 1}_poses.csv") for k in range(flights))
+    mocap_args = " ".join(f"--mocap {out / f'flight{k + 1}_mocap.csv'}" for k in range(flights))
+    command = (f"mifly eval {poses_args} {mocap_args} --rigid-body drone --lever-arm {lever} "
+               f"--report {out / 'report.html'}")
+    if as_json:
+        click.echo(json.dumps({"files": written, "truth": truth, "command": command}))
+    else:
+        for w in written:
+            click.echo(f"wrote {w}")
+        click.echo(f"next: {command}")
+
+
