@@ -158,8 +158,6 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
 def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
     """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
-    import dataclasses
-
     from mifly.eval.mocap import format_motive_csv, format_tum
     from mifly.eval.poses import format_poses_csv
     from mifly.frames import matrix_to_quat
@@ -180,9 +178,10 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
                                             "quaternion_wxyz": matrix_to_quat(room.body_in_rigid.R).tolist()},
                           "flights": []}
     for k in range(flights):
-        s0 = simulate_session(seed * 100 + k, seconds)  # this flight's clocks
-        setup = dataclasses.replace(room, clock_offset_s=s0.setup.clock_offset_s, lead_s=s0.setup.lead_s)
-        s = simulate_session(seed * 100 + k, seconds, setup=setup)
+        s = simulate_session(seed * 100 + k, seconds, mocap_kw={"anchor_in_mocap": room.anchor_in_mocap,
+                                                                "body_in_rigid": room.body_in_rigid,
+                                                                "rate_hz": room.rate_hz})
+        setup = s.setup
         pf, mf = out / f"flight{k + 1}_poses.csv", out / f"flight{k + 1}_mocap.csv"
         pf.write_text(format_poses_csv(s.poses))
         mf.write_text(format_motive_csv(s.take, units))

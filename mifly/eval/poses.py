@@ -94,7 +94,9 @@ def parse_poses_csv(text: str, source: str = "<poses csv>") -> PoseTrack:
 
         def num(k, required):
             cell = row[k].strip()
-            if not cell and not required:
+            if not cell:
+                if required:
+                    raise PosesFormatError(f"{source}: line {line}: field {POSES_COLUMNS[k]} is empty on a fix")
                 return math.nan
             try:
                 v = float(cell)

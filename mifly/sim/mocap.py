@@ -184,15 +184,16 @@ class SimulatedSession:
 
 
 def simulate_session(seed: int = 0, duration_s: float = 30.0, *, pose_rate_hz: float = 50.0,
-                     poses_t0_s: float | None = None, setup: MocapSetup | None = None, trajectory=None,
-                     **pose_kw) -> SimulatedSession:
+                     poses_t0_s: float | None = None, setup: MocapSetup | None = None, mocap_kw: dict | None = None,
+                     trajectory=None, **pose_kw) -> SimulatedSession:
     """A whole flight for trying the evaluation: a 3D flight, poses = truth + noise at ``pose_rate_hz``
     (:func:`simulate_poses`, ``pose_kw`` passed on), and the Motive take of the same flight.
 
     Clocks as in a lab: the poses clock starts at ``poses_t0_s`` (default a seeded 100–1000 s, like a host's
     monotonic clock); the take is started a seeded 1–20 s before the first pose row and exported from a later
-    frame, so its Time column starts at a seeded 0–30 s. ``setup`` (default ``default_setup(seed)``) keeps its
-    own clock_offset_s only when given.
+    frame, so its Time column starts at a seeded 0–30 s. ``setup`` is used as given (its own clock offset);
+    otherwise ``default_setup(seed)`` with those clocks and the fields of ``mocap_kw`` (e.g. ``rate_hz``,
+    ``noise_m``, ``anchor_in_mocap``).
     """
     rng = np.random.default_rng([int(seed), 7104])
     traj = trajectory if trajectory is not None else trajectory_3d(seed, duration_s=duration_s)
@@ -201,7 +202,9 @@ def simulate_session(seed: int = 0, duration_s: float = 30.0, *, pose_rate_hz: f
     t = t0 + rng.uniform(0.0, 1.0) * period + np.arange(int(traj.duration_s * pose_rate_hz)) * period
     lead, time0 = float(rng.uniform(1.0, 20.0)), float(rng.uniform(0.0, 30.0))
     if setup is None:
-        setup = default_setup(seed, lead_s=lead, clock_offset_s=float(t[0]) - lead - time0)
+        kw = dict(lead_s=lead, clock_offset_s=float(t[0]) - lead - time0)
+        kw.update(mocap_kw or {})
+        setup = default_setup(seed, **kw)
     poses, injected = simulate_poses(traj, t, t0_s=t0, seed=seed, **pose_kw)
     take = simulate_mocap(traj, setup, float(t[0]), float(t[-1]), t0_s=t0, seed=seed)
     return SimulatedSession(poses=poses, take=take, setup=setup, trajectory=traj, injected=injected)
