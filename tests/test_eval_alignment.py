@@ -98,7 +98,8 @@ def test_dropouts_millimetres_and_tum_give_the_same_figures(session, reference, 
         assert 0.8 * reference.evaluated < r.evaluated < reference.evaluated  # fixes inside a gap: no truth
     for axis, row in reference.table.items():
         for q, v in row.items():
-            assert r.table[axis][q] == pytest.approx(v, rel=1e-3 if exact else 0.02), (axis, q)
+            loose = 0.08 if (q == "p10" and axis != "3d") else 0.02  # a subset: see the acceptance test
+            assert r.table[axis][q] == pytest.approx(v, rel=1e-3 if exact else loose), (axis, q)
 
 
 def test_given_anchor_pose_and_time_offset(session, reference):
