@@ -21,10 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
-from scipy.signal import correlate
-from scipy.spatial.transform import Rotation
-
 from mifly.frames import matrix_to_quat, quat_to_matrix
 from mifly.validate import as_finite_array
 
@@ -197,6 +193,29 @@ class MocapInterpolator:
 
 # --- coarse time offset -------------------------------------------------------------------------------------------
 
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 with zero padding (σ in samples); shape kept."""
+    half = int(np.ceil(4 * sigma))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    k /= k.sum()
+    if x.ndim == 1:
+        return np.convolve(x, k, mode="same") if x.size >= k.size else _smooth(x[:, None], sigma)[:, 0]
+    pad = np.zeros((half, x.shape[1]))
+    xp = np.concatenate([pad, x, pad])
+    out = np.zeros_like(x, dtype=float)
+    for j, w in enumerate(k):
+        out += w * xp[j:j + x.shape[0]]
+    return out
+
+
+def _correlate(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``c[k + len(x) − 1] = Σ_i x[i] y[i + k]`` for k = −(len(x) − 1) … len(y) − 1 (FFT)."""
+    n = x.size + y.size - 1
+    size = 1 << int(np.ceil(np.log2(max(n, 1))))
+    c = np.fft.irfft(np.fft.rfft(y, size) * np.conj(np.fft.rfft(x, size)), size)
+    return np.concatenate([c[size - (x.size - 1):], c[:y.size]]) if x.size > 1 else c[:y.size]
+
+
 def _grid_signals(t, p, q, max_gap_s):
     """Speed (m/s) and rotation-rate magnitude (rad/s) on a uniform grid of step _GRID_DT_S, with validity.
 
@@ -208,11 +227,11 @@ def _grid_signals(t, p, q, max_gap_s):
     ok = interp.valid(g)
     pg, qg = interp(g)
     s = _SMOOTH_S / _GRID_DT_S
-    w = gaussian_filter1d(ok.astype(float), s, mode="constant")
-    good = w > 0.9 * gaussian_filter1d(np.ones_like(w), s, mode="constant")
+    w = _smooth(ok.astype(float), s)
+    good = w > 0.9 * _smooth(np.ones_like(w), s)
     good &= ok
-    ps = gaussian_filter1d(pg * ok[:, None], s, axis=0, mode="constant") / np.maximum(w, 1e-9)[:, None]
-    qs = gaussian_filter1d(qg * ok[:, None], s, axis=0, mode="constant")
+    ps = _smooth(pg * ok[:, None], s) / np.maximum(w, 1e-9)[:, None]
+    qs = _smooth(qg * ok[:, None], s)
     qs /= np.maximum(np.linalg.norm(qs, axis=1, keepdims=True), 1e-12)
     speed = np.zeros(g.size)
     rate = np.zeros(g.size)
@@ -234,7 +253,7 @@ def _masked_ncc(a, ma, b, mb):
     fa, fb = ma.astype(float), mb.astype(float)
 
     def c(x, y):  # Σ_i x[i] y[i + k]
-        return correlate(y, x, mode="full", method="fft")
+        return _correlate(x, y)
 
     n = np.rint(c(fa, fb))
     sa, sb = c(a, fb), c(fa, b)
@@ -383,6 +402,15 @@ def _qlog(q: np.ndarray) -> np.ndarray:
     return q[..., 1:] * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
 
 
+def _expmap(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix of the rotation vector ``phi`` (3,) (Rodrigues)."""
+    theta = float(np.linalg.norm(phi))
+    K = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if theta < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(theta) / theta * K + (1 - np.cos(theta)) / theta ** 2 * (K @ K)
+
+
 def _irls_huber(fun, x, steps, k: float = 3.0, iterations: int = 30):
     """Gauss–Newton with Huber weights (iteratively reweighted least squares) on normalized residuals.
 
@@ -498,8 +526,8 @@ def align(t_p, p_p, q_p, mocap: MocapInterpolator, *, time_offset_s: float | Non
     def unpack(xf):
         x = x0.copy()
         x[free] = xf
-        Ram = Rotation.from_rotvec(x[1:4]).as_matrix() @ R0
-        Rb = Rb0 @ Rotation.from_rotvec(x[7:10]).as_matrix()
+        Ram = _expmap(x[1:4]) @ R0
+        Rb = Rb0 @ _expmap(x[7:10])
         return x[0], Ram, x[4:7], Rb, x[10:13]
 
     qp = matrix_to_quat(Rp)

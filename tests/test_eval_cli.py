@@ -1,0 +1,140 @@
+"""`mifly eval` and `mifly eval simulate`: JSON shape, text output, HTML report, one-line errors."""
+import base64
+import io
+import json
+import re
+
+import numpy as np
+import pytest
+
+from mifly.cli.main import main
+
+ERROR_AXES = {"x", "y", "z", "3d", "roll", "pitch", "yaw"}
+
+
+def run(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    out, err = capsys.readouterr()
+    return info.value.code, out, err
+
+
+def assert_one_line_error(err, prefix="mifly: error: "):
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(prefix) and "Traceback" not in err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sim")
+    with pytest.raises(SystemExit) as info:
+        main(["eval", "simulate", "-o", str(d), "--seed", "2", "--seconds", "20", "--flights", "2", "--tum",
+              "--rate", "120", "--json"])
+    assert info.value.code == 0
+    return d
+
+
+def test_simulate_writes_the_files(simulated, capsys):
+    names = sorted(p.name for p in simulated.iterdir())
+    assert names == ["anchor_pose.yaml", "flight1_mocap.csv", "flight1_mocap.tum", "flight1_poses.csv",
+                     "flight2_mocap.csv", "flight2_mocap.tum", "flight2_poses.csv", "truth.json"]
+    head = (simulated / "flight1_mocap.csv").read_text().splitlines()
+    assert head[0].startswith("Format Version,1.23,") and "Rotation Type,Quaternion" in head[0]
+    assert head[6].startswith("Frame,Time (Seconds),X,Y,Z,W,X,Y,Z")
+    assert (simulated / "flight1_poses.csv").read_text().startswith("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n")
+
+
+def _eval_args(d, flights=(1, 2), mocap_ext="csv"):
+    truth = json.loads((d / "truth.json").read_text())
+    lever = [f"{v:.6f}" for v in truth["body_in_rigid"]["position_m"]]
+    args = ["eval"] + [str(d / f"flight{k}_poses.csv") for k in flights]
+    for k in flights:
+        args += ["--mocap", str(d / f"flight{k}_mocap.{mocap_ext}")]
+    return args + ["--lever-arm", *lever], truth
+
+
+def test_json_shape_and_truth(simulated, capsys, tmp_path):
+    args, truth = _eval_args(simulated)
+    report = tmp_path / "out.html"
+    code, out, err = run(args + ["--rigid-body", "drone", "--json", "--report", str(report)], capsys)
+    assert code == 0, err
+    d = json.loads(out)  # stdout holds only the JSON
+    assert {"units", "pairs", "availability", "time_offset_s", "alignment", "errors"} <= set(d)
+    assert d["units"] == {"position": "m", "rotation": "deg"}
+    assert isinstance(d["pairs"], int) and 0 < d["availability"] <= 1
+    assert set(d["errors"]) == ERROR_AXES
+    assert all(set(v) == {"p10", "p50", "p90"} and v["p10"] <= v["p50"] <= v["p90"] for v in d["errors"].values())
+    al = d["alignment"]
+    assert np.array(al["R"]).shape == (3, 3) and len(al["t_m"]) == 3 and al["rms_m"] > 0
+    assert np.allclose(al["t_m"], truth["anchor_in_mocap"]["position_m"], atol=2e-3)
+    assert len(d["flights"]) == 2 and d["pairs"] == sum(f["pairs"] for f in d["flights"])
+    for f, t in zip(d["flights"], truth["flights"]):
+        assert abs(f["time_offset_s"] - t["time_offset_s"]) < 2e-3
+    assert d["time_offset_s"] == d["flights"][0]["time_offset_s"]
+    assert 0.004 < d["errors"]["3d"]["p50"] < 0.03  # injected σ = (10, 4, 8) mm → 3D median ≈ 1.2 cm
+    _check_report(report.read_text())
+
+
+def _check_report(text):
+    assert text.startswith("<!DOCTYPE html>") and text.rstrip().endswith("</html>")
+    assert "<script" not in text and "http" not in text  # self-contained
+    pngs = re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", text)
+    assert len(pngs) == 5
+    from matplotlib import image
+
+    for b64 in pngs:
+        raw = base64.b64decode(b64)
+        assert raw[:8] == b"\x89PNG\r\n\x1a\n"
+        img = image.imread(io.BytesIO(raw), format="png")
+        assert img.shape[0] > 200 and img.shape[1] > 300
+        gray = img[..., :3].mean(axis=2)
+        assert gray.std() > 0.05 and (gray < 0.5).mean() > 0.002  # drawn on, not blank
+    for title in ("Error CDFs", "Error against time", "Error against range", "Error against angle off boresight",
+                  "Top view"):
+        assert title in text
+
+
+def test_text_output_and_tum_input(simulated, capsys):
+    args, _ = _eval_args(simulated, flights=(1,), mocap_ext="tum")
+    code, out, err = run(args + ["--mocap-up", "y"], capsys)
+    assert code == 0, err
+    assert "3D (cm)" in out and "paper, Table I" in out and "time offset" in out and "availability" in out
+    assert err == ""
+
+
+def test_given_time_offset_and_anchor_pose(simulated, capsys):
+    args, truth = _eval_args(simulated, flights=(1,))
+    tau = truth["flights"][0]["time_offset_s"]
+    code, out, err = run(args + ["--rigid-body", "drone", "--time-offset", str(tau), "--anchor-pose",
+                                 str(simulated / "anchor_pose.yaml"), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["time_offset_s"] == tau and d["time_offset_sigma_s"] == 0
+    assert d["alignment"]["given"] is True
+    assert np.allclose(d["alignment"]["t_m"], truth["anchor_in_mocap"]["position_m"])
+
+
+def test_errors_are_one_line(simulated, capsys, tmp_path):
+    args, _ = _eval_args(simulated)
+    code, _, err = run(args, capsys)  # two rigid bodies in the export, none chosen
+    assert code == 2 and "--rigid-body NAME" in assert_one_line_error(err)
+    code, _, err = run(["eval", str(simulated / "flight1_poses.csv")], capsys)
+    assert code == 2 and "--mocap" in assert_one_line_error(err, "mifly: usage error: ")
+    code, _, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(simulated / "flight1_mocap.csv"),
+                        "--mocap", str(simulated / "flight2_mocap.csv")], capsys)
+    assert code == 2 and "one --mocap per POSES" in assert_one_line_error(err, "mifly: usage error: ")
+    broken = tmp_path / "broken.csv"
+    text = (simulated / "flight1_mocap.csv").read_text().splitlines()
+    text[20] = text[20].replace(",", ",x", 3)
+    broken.write_text("\n".join(text) + "\n")
+    code, _, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(broken), "--rigid-body", "drone"],
+                       capsys)
+    line = assert_one_line_error(err)
+    assert code == 2 and "line 21" in line and "broken.csv" in line
+    code, _, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(simulated / "flight1_mocap.csv"),
+                        "--rigid-body", "drone", "--time-offset", "1e6"], capsys)
+    assert code == 2 and "--time-offset" in assert_one_line_error(err)
+    code, _, err = run(["eval", "simulate", "-o", str(tmp_path / "x"), "--seconds", "1"], capsys)
+    assert code == 2 and "--seconds" in assert_one_line_error(err, "mifly: usage error: ")
