@@ -33,7 +33,8 @@ class FlightResult:
         poses_source, mocap_source, rigid_body: where the data came from.
         pairs: pose rows (radar frame pairs); fixes: rows with a fix; evaluated: fixes with mocap truth.
         alignment: time offset and transforms with their σ.
-        rows: (n,) indices of the evaluated fixes among the poses rows; t_s: (n,) their poses-clock times; position_m, truth_m: (n, 3) anchor frame, m.
+        rows: (n,) indices of the evaluated fixes among the poses rows; t_s: (n,) their poses-clock times;
+            position_m, truth_m: (n, 3) MiFly's and the mocap's positions, anchor frame, m.
         errors: axis → (n,) absolute errors (m; degrees for roll, pitch, yaw), :func:`mifly.evaluation.pose_errors`.
         range_m: (n,) true range to the anchor; off_boresight_deg: (n,) true anchor angle off the body y axis.
         truth_path_m: (K, 3) the mocap trajectory over the flight, anchor frame (for the top view).
