@@ -38,7 +38,7 @@ def simulated(tmp_path_factory):
 
 def test_simulate_writes_the_files(simulated, capsys):
     names = sorted(p.name for p in simulated.iterdir())
-    assert names == ["anchor_pose.yaml", "flight1_mocap.csv", "flight1_mocap.tum", "flight1_poses.csv",
+    assert names == ["anchor_pose.yaml", "body_offset.yaml", "flight1_mocap.csv", "flight1_mocap.tum", "flight1_poses.csv",
                      "flight2_mocap.csv", "flight2_mocap.tum", "flight2_poses.csv", "truth.json"]
     head = (simulated / "flight1_mocap.csv").read_text().splitlines()
     assert head[0].startswith("Format Version,1.23,") and "Rotation Type,Quaternion" in head[0]
@@ -114,6 +114,25 @@ def test_given_time_offset_and_anchor_pose(simulated, capsys):
     assert d["time_offset_s"] == tau and d["time_offset_sigma_s"] == 0
     assert d["alignment"]["given"] is True
     assert np.allclose(d["alignment"]["t_m"], truth["anchor_in_mocap"]["position_m"])
+
+
+def test_body_offset_file_full_or_lever_arm_only(simulated, capsys, tmp_path):
+    args, truth = _eval_args(simulated, flights=(1,))
+    base = args[:args.index("--lever-arm")] + ["--rigid-body", "drone", "--json"]
+    code, out, err = run(base + ["--body-offset", str(simulated / "body_offset.yaml")], capsys)
+    assert code == 0, err
+    body = json.loads(out)["alignment"]["body"]
+    assert body["rotation_given"] and body["lever_arm_given"]
+    assert np.allclose(body["lever_arm_m"], truth["body_in_rigid"]["position_m"])
+    lever_only = tmp_path / "lever.yaml"
+    lever_only.write_text(f"lever_arm_m: {truth['body_in_rigid']['position_m']}\n")
+    code, out, err = run(base + ["--body-offset", str(lever_only)], capsys)
+    assert code == 0, err
+    body = json.loads(out)["alignment"]["body"]
+    assert not body["rotation_given"] and body["lever_arm_given"]
+    assert np.allclose(body["quat_wxyz"], truth["body_in_rigid"]["quaternion_wxyz"], atol=2e-3)
+    code, _, err = run(base + ["--body-offset", str(lever_only), "--lever-arm", "0", "0", "0"], capsys)
+    assert code == 2 and "already gives the lever arm" in assert_one_line_error(err, "mifly: usage error: ")
 
 
 def test_errors_are_one_line(simulated, capsys, tmp_path):

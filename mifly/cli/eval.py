@@ -87,7 +87,8 @@ def _print_text(ev) -> None:
                    "default: estimated.")
 @click.option("--body-offset", type=click.Path(exists=True, dir_okay=False),
               help="YAML/JSON: the drone body frame's pose in the rigid-body frame (position_m = lever arm, "
-                   "quaternion_wxyz or R); default: rotation estimated, lever arm from --lever-arm.")
+                   "quaternion_wxyz or R; either may be left out); default: rotation estimated, lever arm from "
+                   "--lever-arm.")
 @click.option("--lever-arm", type=float, nargs=3, default=None, metavar="X Y Z",
               help="The drone's reference point in rigid-body coordinates, m (default 0 0 0: pivot at the IMU).")
 @click.option("--estimate-lever-arm", is_flag=True, help="Estimate the lever arm (needs attitude changes).")
@@ -98,7 +99,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
              lever_arm, estimate_lever_arm, report_path, as_json):
     """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
     capture: Table I percentiles, availability, time offset and alignment with their σ."""
-    from mifly.eval.align import read_pose_file
+    from mifly.eval.align import read_body_offset_file, read_pose_file
     from mifly.eval.mocap import read_mocap
     from mifly.eval.poses import load_poses
     from mifly.eval.session import evaluate_flight, Evaluation
@@ -108,14 +109,16 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
                                "per POSES file, in the same order")
     if time_offsets and len(time_offsets) not in (1, len(poses)):
         raise click.UsageError(f"--time-offset given {len(time_offsets)} times: give it once or once per flight")
-    if body_offset and (lever_arm is not None or estimate_lever_arm):
-        raise click.UsageError("--body-offset already holds the lever arm: drop --lever-arm/--estimate-lever-arm")
     if lever_arm is not None and estimate_lever_arm:
         raise click.UsageError("--lever-arm and --estimate-lever-arm exclude each other")
     if not 0 < max_time_offset <= 3600:
         raise click.UsageError(f"--max-time-offset must be in (0, 3600] s, got {max_time_offset:g}")
     anchor = read_pose_file(anchor_pose, "--anchor-pose") if anchor_pose else None
-    body = read_pose_file(body_offset, "--body-offset") if body_offset else None
+    body_rotation, file_lever = read_body_offset_file(body_offset) if body_offset else (None, None)
+    if file_lever is not None:
+        if lever_arm is not None or estimate_lever_arm:
+            raise click.UsageError("--body-offset already gives the lever arm: drop --lever-arm/--estimate-lever-arm")
+        lever_arm = file_lever
     flights = []
     for k, (pf, mf) in enumerate(zip(poses, mocaps)):
         track = load_poses(pf)
@@ -123,7 +126,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         tau = (time_offsets[0] if len(time_offsets) == 1 else time_offsets[k]) if time_offsets else None
         try:
             flights.append(evaluate_flight(track, mocap, time_offset_s=tau, anchor_in_mocap=anchor,
-                                           body_in_rigid=body, lever_arm_m=lever_arm,
+                                           body_rotation=body_rotation, lever_arm_m=lever_arm,
                                            estimate_lever_arm=estimate_lever_arm, max_offset_s=max_time_offset,
                                            name=Path(pf).name))
         except ValueError as exc:
@@ -197,8 +200,10 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
 
     (out / "anchor_pose.yaml").write_text("# the anchor's pose in the mocap frame (simulated truth)\n"
                                           + yaml.safe_dump(truth["anchor_in_mocap"]))
+    (out / "body_offset.yaml").write_text("# the drone body frame's pose in the rigid body's frame (simulated truth)\n"
+                                          + yaml.safe_dump(truth["body_in_rigid"]))
     (out / "truth.json").write_text(json.dumps(truth, indent=1))
-    written += [str(out / "anchor_pose.yaml"), str(out / "truth.json")]
+    written += [str(out / "anchor_pose.yaml"), str(out / "body_offset.yaml"), str(out / "truth.json")]
     lever = " ".join(f"{v:.4f}" for v in room.body_in_rigid.t_m)
     poses_args = " ".join(str(out / f"flight{k + 1}_poses.csv") for k in range(flights))
     mocap_args = " ".join(f"--mocap {out / f'flight{k + 1}_mocap.csv'}" for k in range(flights))

@@ -25,6 +25,7 @@ from mifly.frames import matrix_to_quat, quat_to_matrix
 from mifly.validate import as_finite_array
 
 __all__ = ["RigidTransform", "Alignment", "AlignmentError", "MocapInterpolator", "umeyama", "read_pose_file",
+           "read_body_offset_file",
            "coarse_time_offset", "align", "LIMITS"]
 
 #: Refusal thresholds and the coarse search's parameters (hw_docs/evaluation.md §5).
@@ -94,14 +95,7 @@ def umeyama(src, dst) -> tuple[np.ndarray, np.ndarray, float]:
     return R, t, rms
 
 
-def read_pose_file(path, what: str = "pose") -> RigidTransform:
-    """Read a frame's pose from YAML or JSON (hw_docs/evaluation.md §5.2)::
-
-        position_m: [x, y, z]              # origin, metres (alias: t_m / lever_arm_m)
-        quaternion_wxyz: [w, x, y, z]      # rotation, Hamilton scalar first — or:  R: [[…], […], […]]
-
-    ``what`` names the file's role in error messages.
-    """
+def _load_mapping(path, what: str) -> dict:
     import yaml
 
     p = Path(path)
@@ -114,29 +108,51 @@ def read_pose_file(path, what: str = "pose") -> RigidTransform:
         raise ValueError(f"{what} file {path}: not valid YAML/JSON ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{what} file {path}: expected a mapping with position_m and quaternion_wxyz or R")
+    return data
+
+
+def _pose_from_mapping(data: dict, path, what: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(R or None, t or None)`` from a pose mapping; raises ValueError naming the file and key."""
     pos_keys = [k for k in ("position_m", "t_m", "lever_arm_m") if k in data]
-    if len(pos_keys) > 1:
-        raise ValueError(f"{what} file {path}: give only one of {', '.join(pos_keys)}")
     try:
-        t = as_finite_array(data[pos_keys[0]], f"{what} file {path}: {pos_keys[0]}", shape=(3,)) if pos_keys \
-            else np.zeros(3)
+        if len(pos_keys) > 1:
+            raise ValueError(f"give only one of {', '.join(pos_keys)}")
+        t = as_finite_array(data[pos_keys[0]], pos_keys[0], shape=(3,)) if pos_keys else None
         if "quaternion_wxyz" in data and "R" in data:
-            raise ValueError(f"{what} file {path}: give quaternion_wxyz or R, not both")
+            raise ValueError("give quaternion_wxyz or R, not both")
+        R = None
         if "quaternion_wxyz" in data:
-            q = as_finite_array(data["quaternion_wxyz"], f"{what} file {path}: quaternion_wxyz", shape=(4,))
+            q = as_finite_array(data["quaternion_wxyz"], "quaternion_wxyz", shape=(4,))
             if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-                raise ValueError(f"{what} file {path}: quaternion_wxyz has norm {np.linalg.norm(q):.6f}, not 1")
+                raise ValueError(f"quaternion_wxyz has norm {np.linalg.norm(q):.6f}, not 1")
             R = quat_to_matrix(q / np.linalg.norm(q))
         elif "R" in data:
-            R = as_finite_array(data["R"], f"{what} file {path}: R", shape=(3, 3))
-        else:
-            R = np.eye(3)
-        if not pos_keys and "quaternion_wxyz" not in data and "R" not in data:
-            raise ValueError(f"{what} file {path}: no position_m, quaternion_wxyz or R")
-        return RigidTransform(R, t)
+            R = RigidTransform(as_finite_array(data["R"], "R", shape=(3, 3)), np.zeros(3)).R
+        if R is None and t is None:
+            raise ValueError("no position_m, quaternion_wxyz or R")
+        return R, t
     except ValueError as exc:
-        msg = str(exc)
-        raise ValueError(msg if msg.startswith(f"{what} file") else f"{what} file {path}: {msg}") from None
+        raise ValueError(f"{what} file {path}: {exc}") from None
+
+
+def read_pose_file(path, what: str = "pose") -> RigidTransform:
+    """Read a frame's pose from YAML or JSON (hw_docs/evaluation.md §4.4)::
+
+        position_m: [x, y, z]              # origin, metres (alias: t_m / lever_arm_m)
+        quaternion_wxyz: [w, x, y, z]      # rotation, Hamilton scalar first — or:  R: [[…], […], […]]
+
+    Both keys are required. ``what`` names the file's role in error messages.
+    """
+    R, t = _pose_from_mapping(_load_mapping(path, what), path, what)
+    if R is None or t is None:
+        raise ValueError(f"{what} file {path}: needs both position_m and quaternion_wxyz (or R)")
+    return RigidTransform(R, t)
+
+
+def read_body_offset_file(path, what: str = "--body-offset") -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The drone body frame's pose in the rigid-body frame, each part optional: ``(R_df^rb or None, lever arm
+    l^rb or None)`` — a part the file leaves out is estimated (rotation) or taken from elsewhere (lever arm)."""
+    return _pose_from_mapping(_load_mapping(path, what), path, what)
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:

@@ -92,8 +92,8 @@ def _truth(interp: MocapInterpolator, a: Alignment, t_s: np.ndarray):
 
 def evaluate_flight(poses: PoseTrack, mocap: MocapTrack, *, time_offset_s: float | None = None,
                     anchor_in_mocap: RigidTransform | None = None, body_in_rigid: RigidTransform | None = None,
-                    lever_arm_m=None, estimate_lever_arm: bool = False, max_offset_s: float = 60.0,
-                    name: str | None = None) -> FlightResult:
+                    body_rotation=None, lever_arm_m=None, estimate_lever_arm: bool = False,
+                    max_offset_s: float = 60.0, name: str | None = None) -> FlightResult:
     """Align one flight and compute its errors.
 
     Args:
@@ -101,8 +101,8 @@ def evaluate_flight(poses: PoseTrack, mocap: MocapTrack, *, time_offset_s: float
         time_offset_s: given τ (``t_poses = t_mocap + τ``), or None to estimate.
         anchor_in_mocap: the anchor's pose in the mocap frame, or None to estimate.
         body_in_rigid: the body frame's pose in the rigid-body frame (rotation and lever arm), or None: then the
-            rotation is estimated and the lever arm is ``lever_arm_m`` (default zero: the rigid body's pivot at
-            the drone's reference point), or estimated when ``estimate_lever_arm``.
+            rotation is ``body_rotation`` (3, 3) or estimated, and the lever arm is ``lever_arm_m`` (default zero:
+            the rigid body's pivot at the drone's reference point), or estimated when ``estimate_lever_arm``.
     Raises:
         AlignmentError (a ValueError) when the flight cannot be aligned.
     """
@@ -116,7 +116,6 @@ def evaluate_flight(poses: PoseTrack, mocap: MocapTrack, *, time_offset_s: float
     if body_in_rigid is not None:
         body_rotation, lever = body_in_rigid.R, body_in_rigid.t_m
     else:
-        body_rotation = None
         lever = None if estimate_lever_arm else (np.zeros(3) if lever_arm_m is None else np.asarray(lever_arm_m))
     interp = MocapInterpolator.of(mocap)
     t, p, q = poses.t_s[fix], poses.position_m[fix], poses.quat_wxyz[fix]
