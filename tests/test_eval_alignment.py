@@ -6,7 +6,7 @@ from mifly.eval.align import (AlignmentError, MocapInterpolator, RigidTransform,
 from mifly.eval.mocap import format_motive_csv, format_tum, parse_motive_csv, parse_tum
 from mifly.eval.session import evaluate_flight
 from mifly.evaluation import percentile_table
-from mifly.frames import euler_to_matrix, matrix_to_quat
+from mifly.frames import euler_to_matrix, matrix_to_quat, quat_to_matrix
 from mifly.sim.mocap import simulate_session
 from mifly.sim.trajectory import trajectory_linear, trajectory_static
 
@@ -210,3 +210,19 @@ def test_rigid_transform_checks():
         RigidTransform(np.diag([1.0, 1.0, -1.0]), np.zeros(3))
     T = RigidTransform(euler_to_matrix(0.1, 0.2, 0.3), np.array([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(T.inverse().apply(T.apply([[0.5, -1, 2]])), [[0.5, -1, 2]])
+
+
+def test_z_up_export_gives_the_same_figures_and_a_wrong_up_axis_warns(session, reference):
+    from mifly.sim.mocap import Y_UP_FROM_Z_UP
+
+    pos, q = session.take.bodies["drone"]
+    Rz = Y_UP_FROM_Z_UP.T  # Y-up room coordinates → a Z-up export of the same room
+    q_z = matrix_to_quat(np.einsum("ij,njk->nik", Rz, quat_to_matrix(q)))
+    text = format_tum(session.take.t_s, pos @ Rz.T, q_z)
+    lever = session.setup.body_in_rigid.t_m
+    r = evaluate_flight(session.poses, parse_tum(text, up_axis="z"), lever_arm_m=lever)
+    assert r.warnings == []
+    assert np.allclose(r.alignment.anchor_in_mocap.R, Rz @ reference.alignment.anchor_in_mocap.R, atol=1e-6)
+    assert r.table["3d"] == pytest.approx(reference.table["3d"], rel=1e-4)
+    wrong = evaluate_flight(session.poses, parse_tum(text, up_axis="y"), lever_arm_m=lever)
+    assert len(wrong.warnings) == 1 and "--mocap-up" in wrong.warnings[0]

@@ -430,12 +430,19 @@ def _expmap(phi: np.ndarray) -> np.ndarray:
 def _irls_huber(fun, x, steps, k: float = 3.0, iterations: int = 30):
     """Gauss–Newton with Huber weights (iteratively reweighted least squares) on normalized residuals.
 
-    ``fun(x) → r (m,)`` residuals already divided by their σ; ``steps`` (n,) forward-difference steps.
+    ``fun(x) → r (m,)`` residuals already divided by their σ; ``steps`` (n,) forward-difference steps. Stops when
+    the step is below a thousandth of ``steps``, or the Huber cost stops falling (a step that raised it is undone).
     Returns ``(x, J, r, w)`` at the solution: Jacobian (m, n), residuals, Huber weights ``min(1, k/|r|)``.
     """
+    def huber(r):
+        a = np.abs(r)
+        return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
+
     x = np.asarray(x, dtype=float).copy()
+    r = fun(x)
+    cost = huber(r)
+    J = None
     for _ in range(iterations):
-        r = fun(x)
         J = np.empty((r.size, x.size))
         for j in range(x.size):
             xj = x.copy()
@@ -444,10 +451,15 @@ def _irls_huber(fun, x, steps, k: float = 3.0, iterations: int = 30):
         w = np.minimum(1.0, k / np.maximum(np.abs(r), 1e-12))
         H = J.T @ (w[:, None] * J)
         dx = -np.linalg.lstsq(H, J.T @ (w * r), rcond=None)[0]
-        x = x + dx
-        if np.all(np.abs(dx) <= 1e-3 * steps):
+        x_new = x + dx
+        r_new = fun(x_new)
+        cost_new = huber(r_new)
+        if cost_new > cost:  # Gauss–Newton overshot: keep the better point
             break
-    r = fun(x)
+        converged = np.all(np.abs(dx) <= 1e-3 * steps) or cost - cost_new <= 1e-12 * cost
+        x, r, cost = x_new, r_new, cost_new
+        if converged:
+            break
     w = np.minimum(1.0, k / np.maximum(np.abs(r), 1e-12))
     return x, J, r, w
 
