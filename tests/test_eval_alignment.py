@@ -226,3 +226,13 @@ def test_z_up_export_gives_the_same_figures_and_a_wrong_up_axis_warns(session, r
     assert r.table["3d"] == pytest.approx(reference.table["3d"], rel=1e-4)
     wrong = evaluate_flight(session.poses, parse_tum(text, up_axis="y"), lever_arm_m=lever)
     assert len(wrong.warnings) == 1 and "--mocap-up" in wrong.warnings[0]
+
+
+def test_poses_from_the_localizer_itself():
+    s = simulate_session(6, 5.0, localizer=True, mocap_kw=MOCAP)
+    assert s.injected is None and s.poses.availability > 0.5
+    r = evaluate_flight(s.poses, parse_motive_csv(format_motive_csv(s.take), "drone"),
+                        anchor_in_mocap=s.setup.anchor_in_mocap, lever_arm_m=s.setup.body_in_rigid.t_m)
+    # the localizer's stamps trail the world by its frame latency (a few ms): τ absorbs it
+    assert abs(r.alignment.time_offset_s - s.setup.clock_offset_s) < 0.01
+    assert 0.005 < r.table["3d"]["p50"] < 0.06  # the demo's MiFly figures are ~2 cm median

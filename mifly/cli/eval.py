@@ -158,8 +158,11 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.option("--units", type=click.Choice(["Meters", "Millimeters"]), default="Meters", show_default=True,
               help="Length Units of the Motive export.")
 @click.option("--tum", is_flag=True, help="Also write each mocap trajectory as a TUM file.")
+@click.option("--poses", "poses_from", type=click.Choice(["noise", "localizer"]), default="noise", show_default=True,
+              help="noise: truth + known Gaussian noise (fast); localizer: both radars and the IMU simulated and the "
+                   "MiFly localizer run on them (about 2 s of computing per second of flight).")
 @click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
-def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
+def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, as_json):
     """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
     from mifly.eval.mocap import format_motive_csv, format_tum
     from mifly.eval.poses import format_poses_csv
@@ -183,7 +186,8 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
     for k in range(flights):
         s = simulate_session(seed * 100 + k, seconds, mocap_kw={"anchor_in_mocap": room.anchor_in_mocap,
                                                                 "body_in_rigid": room.body_in_rigid,
-                                                                "rate_hz": room.rate_hz})
+                                                                "rate_hz": room.rate_hz},
+                             localizer=poses_from == "localizer")
         setup = s.setup
         pf, mf = out / f"flight{k + 1}_poses.csv", out / f"flight{k + 1}_mocap.csv"
         pf.write_text(format_poses_csv(s.poses))
@@ -194,8 +198,9 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, as_json):
             tf = out / f"flight{k + 1}_mocap.tum"
             tf.write_text(format_tum(s.take.t_s, p, q))
             written.append(str(tf))
-        truth["flights"].append({"poses": str(pf), "mocap": str(mf), "time_offset_s": setup.clock_offset_s,
-                                 "noise_m": [0.01, 0.004, 0.008], "noise_deg": [0.5, 0.5, 1.0]})
+        noise = ({"noise_m": [0.01, 0.004, 0.008], "noise_deg": [0.5, 0.5, 1.0]} if poses_from == "noise" else
+                 {"poses_from": "MiFly localizer on the simulated radars and IMU"})
+        truth["flights"].append({"poses": str(pf), "mocap": str(mf), "time_offset_s": setup.clock_offset_s, **noise})
     import yaml
 
     (out / "anchor_pose.yaml").write_text("# the anchor's pose in the mocap frame (simulated truth)\n"

@@ -171,9 +171,41 @@ def simulate_poses(trajectory: Trajectory, t_s: np.ndarray, *, t0_s: float = 0.0
     return track, {"position_m": dp, "rpy_deg": np.degrees(drpy)}
 
 
+def localized_poses(trajectory: Trajectory, seed: int = 0) -> PoseTrack:
+    """MiFly's own poses of a simulated flight: both radars and the IMU simulated (:func:`mifly.sim.simulate_flight`,
+    the demo's LOS radio settings and a realistic calibration) and the MiFly localizer run on them. Row times are
+    the fixes' host stamps (trajectory time + the simulated frame latency)."""
+    from mifly.frames import RADAR_NAMES
+    from mifly.localizer import Localizer, LocalizerConfig
+    from mifly.fix import PoseFix
+    from mifly.sim.anchor import AnchorModulation
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+    from mifly.sim.flight import simulate_flight
+    from mifly.sim.scenario import Scenario, realistic_calibration
+
+    scenario = Scenario(anchor=AnchorModulation(clock_error_ppm=20.0), true_calibration=realistic_calibration(seed),
+                        snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=seed)
+    flight = simulate_flight(scenario, trajectory)
+    loc = Localizer({n: scenario.config_for(n) for n in RADAR_NAMES},
+                    {"H": scenario.anchor.f_h_hz, "V": scenario.anchor.f_v_hz}, scenario.true_calibration,
+                    LocalizerConfig(method="mifly", iq_sign=scenario.iq_sign))
+    results = loc.run(flight.frames["H"], flight.frames["V"], flight.imu)
+    n = len(results)
+    fix = np.array([isinstance(r, PoseFix) for r in results], dtype=bool)
+    pos = np.full((n, 3), np.nan)
+    quat = np.full((n, 4), np.nan)
+    for k, r in enumerate(results):
+        if fix[k]:
+            pos[k], quat[k] = r.position_m, r.quat_wxyz
+    reasons = tuple("" if fix[k] else str(results[k].reason) for k in range(n))
+    return PoseTrack(t_s=np.array([r.t_s for r in results], dtype=float), fix=fix, position_m=pos, quat_wxyz=quat,
+                     reasons=reasons, source="<simulated MiFly poses>")
+
+
 @dataclass
 class SimulatedSession:
-    """One simulated evaluation flight: the poses, the Motive take and everything that was injected."""
+    """One simulated evaluation flight: the poses, the Motive take and everything that was injected
+    (``injected`` is None when the poses come from the localizer: their errors are the localizer's own)."""
 
     poses: PoseTrack
     take: MotiveTake
@@ -185,7 +217,7 @@ class SimulatedSession:
 
 def simulate_session(seed: int = 0, duration_s: float = 30.0, *, pose_rate_hz: float = 50.0,
                      poses_t0_s: float | None = None, setup: MocapSetup | None = None, mocap_kw: dict | None = None,
-                     trajectory=None, **pose_kw) -> SimulatedSession:
+                     trajectory=None, localizer: bool = False, **pose_kw) -> SimulatedSession:
     """A whole flight for trying the evaluation: a 3D flight, poses = truth + noise at ``pose_rate_hz``
     (:func:`simulate_poses`, ``pose_kw`` passed on), and the Motive take of the same flight.
 
@@ -193,7 +225,8 @@ def simulate_session(seed: int = 0, duration_s: float = 30.0, *, pose_rate_hz: f
     monotonic clock); the take is started a seeded 1–20 s before the first pose row and exported from a later
     frame, so its Time column starts at a seeded 0–30 s. ``setup`` is used as given (its own clock offset);
     otherwise ``default_setup(seed)`` with those clocks and the fields of ``mocap_kw`` (e.g. ``rate_hz``,
-    ``noise_m``, ``anchor_in_mocap``).
+    ``noise_m``, ``anchor_in_mocap``). ``localizer=True`` replaces truth + noise by :func:`localized_poses` (the
+    poses clock is then the simulator's host clock, trajectory time 0 at 0).
     """
     rng = np.random.default_rng([int(seed), 7104])
     traj = trajectory if trajectory is not None else trajectory_3d(seed, duration_s=duration_s)
@@ -201,10 +234,14 @@ def simulate_session(seed: int = 0, duration_s: float = 30.0, *, pose_rate_hz: f
     period = 1.0 / pose_rate_hz
     t = t0 + rng.uniform(0.0, 1.0) * period + np.arange(int(traj.duration_s * pose_rate_hz)) * period
     lead, time0 = float(rng.uniform(1.0, 20.0)), float(rng.uniform(0.0, 30.0))
+    if localizer:
+        poses, injected, t0 = localized_poses(traj, seed), None, 0.0
+        t = poses.t_s
     if setup is None:
         kw = dict(lead_s=lead, clock_offset_s=float(t[0]) - lead - time0)
         kw.update(mocap_kw or {})
         setup = default_setup(seed, **kw)
-    poses, injected = simulate_poses(traj, t, t0_s=t0, seed=seed, **pose_kw)
+    if not localizer:
+        poses, injected = simulate_poses(traj, t, t0_s=t0, seed=seed, **pose_kw)
     take = simulate_mocap(traj, setup, float(t[0]), float(t[-1]), t0_s=t0, seed=seed)
     return SimulatedSession(poses=poses, take=take, setup=setup, trajectory=traj, injected=injected)
