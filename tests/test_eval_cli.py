@@ -157,3 +157,9 @@ def test_errors_are_one_line(simulated, capsys, tmp_path):
     assert code == 2 and "--time-offset" in assert_one_line_error(err)
     code, _, err = run(["eval", "simulate", "-o", str(tmp_path / "x"), "--seconds", "1"], capsys)
     assert code == 2 and "--seconds" in assert_one_line_error(err, "mifly: usage error: ")
+    code, _, err = run(["eval", "simulate", "-o", str(simulated)], capsys)  # files of the earlier run
+    assert code == 2 and "--overwrite" in assert_one_line_error(err)
+    existing = tmp_path / "old.html"
+    existing.write_text("keep me")
+    code, _, err = run(args + ["--rigid-body", "drone", "--report", str(existing)], capsys)
+    assert code == 2 and "--overwrite" in assert_one_line_error(err) and existing.read_text() == "keep me"

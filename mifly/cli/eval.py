@@ -14,7 +14,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_existing
 
 EXIT_BAD_INPUT = 2
 
@@ -94,9 +94,10 @@ def _print_text(ev) -> None:
 @click.option("--estimate-lever-arm", is_flag=True, help="Estimate the lever arm (needs attitude changes).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, writable=True),
               help="Write one self-contained HTML report (tables and plots) here.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --report file.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
 def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset, anchor_pose, body_offset,
-             lever_arm, estimate_lever_arm, report_path, as_json):
+             lever_arm, estimate_lever_arm, report_path, overwrite, as_json):
     """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
     capture: Table I percentiles, availability, time offset and alignment with their σ."""
     from mifly.eval.align import read_body_offset_file, read_pose_file
@@ -113,6 +114,8 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         raise click.UsageError("--lever-arm and --estimate-lever-arm exclude each other")
     if not 0 < max_time_offset <= 3600:
         raise click.UsageError(f"--max-time-offset must be in (0, 3600] s, got {max_time_offset:g}")
+    if report_path:
+        refuse_existing(report_path, overwrite, "--report")
     anchor = read_pose_file(anchor_pose, "--anchor-pose") if anchor_pose else None
     body_rotation, file_lever = read_body_offset_file(body_offset) if body_offset else (None, None)
     if file_lever is not None:
@@ -136,9 +139,10 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         for w in f.warnings:
             click.echo(f"mifly: warning: {f.name}: {w}", err=True)
     if report_path:
-        from mifly.eval.report import write_html
+        from mifly.cli.anchor import write_file_atomic  # the project's one atomic writer (no half file on failure)
+        from mifly.eval.report import render_html
 
-        write_html(ev, report_path)
+        write_file_atomic(report_path, render_html(ev), "--report")
     if as_json:
         click.echo(json.dumps(ev.to_json()))
     else:
@@ -161,8 +165,9 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.option("--poses", "poses_from", type=click.Choice(["noise", "localizer"]), default="noise", show_default=True,
               help="noise: truth + known Gaussian noise (fast); localizer: both radars and the IMU simulated and the "
                    "MiFly localizer run on them (about 2 s of computing per second of flight).")
+@click.option("--overwrite", is_flag=True, help="Replace files of an earlier run in DIR.")
 @click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
-def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, as_json):
+def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, overwrite, as_json):
     """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
     from mifly.eval.mocap import format_motive_csv, format_tum
     from mifly.eval.poses import format_poses_csv
@@ -176,6 +181,10 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, as_j
     if not 1 <= flights <= 20:
         raise click.UsageError(f"--flights must be within 1…20, got {flights}")
     out = Path(out_dir)
+    names = [f"flight{k + 1}_{kind}" for k in range(flights) for kind in
+             ("poses.csv", "mocap.csv") + (("mocap.tum",) if tum else ())]
+    for name in names + ["anchor_pose.yaml", "body_offset.yaml", "truth.json"]:
+        refuse_existing(str(out / name), overwrite, "-o")
     out.mkdir(parents=True, exist_ok=True)
     room = default_setup(seed, rate_hz=float(rate))
     written, truth = [], {"anchor_in_mocap": {"position_m": room.anchor_in_mocap.t_m.tolist(),
