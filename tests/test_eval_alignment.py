@@ -1,6 +1,7 @@
 """mifly eval against simulated motion capture: acceptance figures, file variants, alignment pieces, refusals."""
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from mifly.eval.align import (AlignmentError, MocapInterpolator, RigidTransform, align, read_pose_file, umeyama)
 from mifly.eval.mocap import format_motive_csv, format_tum, parse_motive_csv, parse_tum
@@ -236,3 +237,33 @@ def test_poses_from_the_localizer_itself():
     # the localizer's stamps trail the world by its frame latency (a few ms): τ absorbs it
     assert abs(r.alignment.time_offset_s - s.setup.clock_offset_s) < 0.01
     assert 0.005 < r.table["3d"]["p50"] < 0.06  # the demo's MiFly figures are ~2 cm median
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), n=st.integers(3, 60), spread=st.floats(0.05, 10.0))
+def test_umeyama_round_trip_property(seed, n, spread):
+    rng = np.random.default_rng(seed)
+    src = rng.normal(0, spread, (n, 3))
+    if np.linalg.svd(src - src.mean(axis=0), compute_uv=False)[1] < 1e-3 * spread:
+        return  # (nearly) collinear points do not fix a rotation
+    R = euler_to_matrix(*rng.uniform(-np.pi, np.pi, 3))
+    t = rng.uniform(-100, 100, 3)
+    Rh, th, rms = umeyama(src, src @ R.T + t)
+    assert np.allclose(Rh, R, atol=1e-8) and np.allclose(th, t, atol=1e-6 * max(1.0, spread)) and rms < 1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), as_json=st.booleans())
+def test_pose_file_round_trip_property(tmp_path_factory, seed, as_json):
+    import json as _json
+
+    import yaml
+
+    rng = np.random.default_rng(seed)
+    R = euler_to_matrix(*rng.uniform(-np.pi, np.pi, 3))
+    t = rng.uniform(-50, 50, 3)
+    data = {"position_m": t.tolist(), "quaternion_wxyz": matrix_to_quat(R).tolist()}
+    f = tmp_path_factory.mktemp("pose") / ("p.json" if as_json else "p.yaml")
+    f.write_text(_json.dumps(data) if as_json else yaml.safe_dump(data))
+    T = read_pose_file(f)
+    assert np.allclose(T.R, R, atol=1e-12) and np.allclose(T.t_m, t, atol=1e-12)
