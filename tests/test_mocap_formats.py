@@ -177,3 +177,19 @@ def test_poses_csv_parse_and_errors():
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,1,0,0,0,fix\n0.5,0,0,0,1,0,0,0,fix\n")
     with pytest.raises(PosesFormatError, match="norm"):
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,2,0,0,0,fix\n")
+
+
+def test_track_from_recording_records_and_fix_objects():
+    from mifly.eval.poses import track_from_records
+    from mifly.fix import NoFix
+
+    recs = [{"t_s": 1.0, "status": "fix", "position_m": [0.1, -2.0, 0.2], "quat_wxyz": [1, 0, 0, 0], "reason": None},
+            {"t_s": 1.02, "status": "nofix", "reason": "V: anchor not found", "position_m": None, "quat_wxyz": None},
+            NoFix(t_s=1.04, reason="pairing: no V frame", radar=None)]
+    tr = track_from_records(recs, "flight.mcap")
+    assert list(tr.fix) == [True, False, False] and tr.reasons[1:] == ("V: anchor not found", "pairing: no V frame")
+    with pytest.raises(PosesFormatError, match="flight.mcap: record 2: a fix with an empty"):
+        track_from_records([recs[0], {"t_s": 2.0, "status": "fix", "position_m": [float("nan")] * 3,
+                                      "quat_wxyz": [1, 0, 0, 0]}], "flight.mcap")
+    with pytest.raises(PosesFormatError, match="line 3: field status"):
+        track_from_records([recs[0], {"t_s": 2.0, "status": "maybe"}], "p.csv", first_line=2)

@@ -17,7 +17,8 @@ import numpy as np
 
 from mifly.validate import as_finite_array
 
-__all__ = ["PoseTrack", "POSES_COLUMNS", "parse_poses_csv", "format_poses_csv", "load_poses", "PosesFormatError"]
+__all__ = ["PoseTrack", "POSES_COLUMNS", "parse_poses_csv", "format_poses_csv", "load_poses", "track_from_records",
+           "PosesFormatError"]
 
 POSES_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "status")
 
@@ -148,11 +149,23 @@ def format_poses_csv(track: PoseTrack) -> str:
 
 
 def load_poses(path) -> PoseTrack:
-    """Read a flight's poses: a poses CSV, or a flight recording (``.mcap``) when ``mifly.flight_recording``
-    is available in this build."""
+    """Read a flight's poses: a poses CSV (through the project's reader ``mifly.poses_csv`` when this build has it,
+    else :func:`parse_poses_csv`), or a flight recording (``.mcap``) through ``mifly.flight_recording``."""
     p = Path(path)
     if p.suffix.lower() == ".mcap":
         return _poses_from_recording(p)
+    try:
+        from mifly.poses_csv import read_poses_csv
+    except ImportError:
+        read_poses_csv = None
+    if read_poses_csv is not None:
+        try:
+            rows = read_poses_csv(p)
+        except UnicodeDecodeError:
+            raise PosesFormatError(f"{path}: not a text poses CSV (a flight recording must end in .mcap)") from None
+        except ValueError as exc:
+            raise PosesFormatError(str(exc)) from None
+        return track_from_records(rows, str(path), first_line=2)
     try:
         text = p.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError:
@@ -160,23 +173,73 @@ def load_poses(path) -> PoseTrack:
     return parse_poses_csv(text, source=str(path))
 
 
+def track_from_records(records, source: str, first_line: int | None = None) -> PoseTrack:
+    """A PoseTrack from fix records: dicts (``{"t_s", "status", "position_m", "quat_wxyz", "reason"}`` as a
+    flight recording holds them, or poses-CSV rows ``{"t_s", "x_m" … "qz", "status"}``) or PoseFix / NoFix.
+
+    ``first_line``: the file line of the first record (for messages), None when records are not lines.
+    """
+    from mifly.fix import PoseFix
+
+    t, fix, pos, quat, reasons = [], [], [], [], []
+    for k, rec in enumerate(records):
+        where = f"{source}: line {first_line + k}" if first_line is not None else f"{source}: record {k + 1}"
+        if isinstance(rec, dict):
+            status = str(rec.get("status", ""))
+            ok = status == "fix"
+            if not ok and not status.startswith("nofix"):
+                raise PosesFormatError(f"{where}: field status: {status!r} is neither 'fix' nor 'nofix:<reason>'")
+            if "position_m" in rec:
+                p_, q_ = rec.get("position_m"), rec.get("quat_wxyz")
+            else:
+                p_ = [rec.get(c) for c in POSES_COLUMNS[1:4]]
+                q_ = [rec.get(c) for c in POSES_COLUMNS[4:8]]
+            reason = str(rec.get("reason") or (status.split(":", 1)[1] if ":" in status else ""))
+            ti = rec.get("t_s")
+        else:
+            ok = isinstance(rec, PoseFix)
+            p_, q_ = (rec.position_m, rec.quat_wxyz) if ok else (None, None)
+            reason = "" if ok else str(getattr(rec, "reason", ""))
+            ti = rec.t_s
+        try:
+            ti = float(ti)
+        except (TypeError, ValueError):
+            raise PosesFormatError(f"{where}: field t_s: {ti!r} is not a number") from None
+        if not math.isfinite(ti):
+            raise PosesFormatError(f"{where}: field t_s is not finite")
+        if t and ti < t[-1]:
+            raise PosesFormatError(f"{where}: field t_s: {ti} goes back in time")
+        if ok:
+            try:
+                pv = np.asarray(p_, dtype=float).reshape(3)
+                qv = np.asarray(q_, dtype=float).reshape(4)
+            except (TypeError, ValueError):
+                raise PosesFormatError(f"{where}: a fix without a full position and quaternion") from None
+            if not (np.all(np.isfinite(pv)) and np.all(np.isfinite(qv))):
+                raise PosesFormatError(f"{where}: a fix with an empty or non-finite position or quaternion")
+            n = float(np.linalg.norm(qv))
+            if abs(n - 1.0) > 1e-3:
+                raise PosesFormatError(f"{where}: quaternion qw..qz has norm {n:.6f}, not 1")
+            pos.append(pv)
+            quat.append(qv / n)
+        else:
+            pos.append(np.full(3, np.nan))
+            quat.append(np.full(4, np.nan))
+        t.append(ti)
+        fix.append(ok)
+        reasons.append("" if ok else reason)
+    return PoseTrack(t_s=np.array(t, dtype=float), fix=np.array(fix, dtype=bool),
+                     position_m=np.array(pos, dtype=float).reshape(-1, 3),
+                     quat_wxyz=np.array(quat, dtype=float).reshape(-1, 4), reasons=tuple(reasons), source=source)
+
+
 def _poses_from_recording(path: Path) -> PoseTrack:
     try:
-        from mifly.flight_recording import FlightRecordingReader  # written in parallel (field deployment)
+        from mifly.flight_recording import FlightRecordingReader  # the field deployment's recording reader
     except ImportError:
         raise PosesFormatError(f"{path}: reading flight recordings needs mifly.flight_recording, which this "
                                "build does not have; run 'mifly localize' to get a poses CSV") from None
-    from mifly.fix import PoseFix
-
-    fixes = list(FlightRecordingReader(path).fixes())
-    n = len(fixes)
-    t = np.array([f.t_s for f in fixes], dtype=float)
-    ok = np.array([isinstance(f, PoseFix) for f in fixes], dtype=bool)
-    pos = np.full((n, 3), np.nan)
-    quat = np.full((n, 4), np.nan)
-    for k, f in enumerate(fixes):
-        if ok[k]:
-            pos[k] = f.position_m
-            quat[k] = f.quat_wxyz
-    reasons = tuple("" if ok[k] else str(fixes[k].reason) for k in range(n))
-    return PoseTrack(t_s=t, fix=ok, position_m=pos, quat_wxyz=quat, reasons=reasons, source=str(path))
+    records = list(FlightRecordingReader(path).fixes())
+    if not records:
+        raise PosesFormatError(f"{path}: the recording holds no fix records (localize it with 'mifly localize')")
+    return track_from_records(records, str(path))

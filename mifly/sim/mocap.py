@@ -176,8 +176,8 @@ def localized_poses(trajectory: Trajectory, seed: int = 0) -> PoseTrack:
     the demo's LOS radio settings and a realistic calibration) and the MiFly localizer run on them. Row times are
     the fixes' host stamps (trajectory time + the simulated frame latency)."""
     from mifly.frames import RADAR_NAMES
+    from mifly.eval.poses import track_from_records
     from mifly.localizer import Localizer, LocalizerConfig
-    from mifly.fix import PoseFix
     from mifly.sim.anchor import AnchorModulation
     from mifly.sim.demo import DEMO_SNR_DB_AT_1M
     from mifly.sim.flight import simulate_flight
@@ -189,17 +189,8 @@ def localized_poses(trajectory: Trajectory, seed: int = 0) -> PoseTrack:
     loc = Localizer({n: scenario.config_for(n) for n in RADAR_NAMES},
                     {"H": scenario.anchor.f_h_hz, "V": scenario.anchor.f_v_hz}, scenario.true_calibration,
                     LocalizerConfig(method="mifly", iq_sign=scenario.iq_sign))
-    results = loc.run(flight.frames["H"], flight.frames["V"], flight.imu)
-    n = len(results)
-    fix = np.array([isinstance(r, PoseFix) for r in results], dtype=bool)
-    pos = np.full((n, 3), np.nan)
-    quat = np.full((n, 4), np.nan)
-    for k, r in enumerate(results):
-        if fix[k]:
-            pos[k], quat[k] = r.position_m, r.quat_wxyz
-    reasons = tuple("" if fix[k] else str(results[k].reason) for k in range(n))
-    return PoseTrack(t_s=np.array([r.t_s for r in results], dtype=float), fix=fix, position_m=pos, quat_wxyz=quat,
-                     reasons=reasons, source="<simulated MiFly poses>")
+    return track_from_records(loc.run(flight.frames["H"], flight.frames["V"], flight.imu),
+                              "<simulated MiFly poses>")
 
 
 @dataclass
