@@ -159,10 +159,11 @@ def test_poses_csv_parse_and_errors():
     text = ("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status,snr_h_db\n"
             "1.0,0.1,-2.0,0.3,1,0,0,0,fix,20\n"
             "1.02,,,,,,,,nofix:H: anchor not found,\n"
-            "1.04,0.1,-2.0,0.3,0,0,0,1,fix,21\n")
+            "1.04,0.1,-2.0,0.3,0,0,0,1,fix,21\n"
+            "1.03,,,,,,,,nofix:V: no V frame,\n")  # a no-fix stamped at one frame's time: earlier, accepted
     tr = parse_poses_csv(text)
-    assert list(tr.fix) == [True, False, True] and tr.reasons[1] == "H: anchor not found"
-    assert np.isnan(tr.position_m[1]).all() and tr.availability == pytest.approx(2 / 3)
+    assert list(tr.fix) == [True, False, True, False] and tr.reasons[1] == "H: anchor not found"
+    assert np.isnan(tr.position_m[1]).all() and tr.availability == pytest.approx(2 / 4)
     back = parse_poses_csv(format_poses_csv(tr))
     np.testing.assert_allclose(back.position_m[tr.fix], tr.position_m[tr.fix])
     with pytest.raises(PosesFormatError, match="line 1: the header must start with t_s,x_m"):
@@ -173,7 +174,7 @@ def test_poses_csv_parse_and_errors():
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,,0,0,1,0,0,0,fix\n")
     with pytest.raises(PosesFormatError, match="line 2: field status: 'ok'"):
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,1,0,0,0,ok\n")
-    with pytest.raises(PosesFormatError, match="line 3: field t_s: 0.5 goes back"):
+    with pytest.raises(PosesFormatError, match="line 3: field t_s: 0.5 is not after the previous fix"):
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,1,0,0,0,fix\n0.5,0,0,0,1,0,0,0,fix\n")
     with pytest.raises(PosesFormatError, match="norm"):
         parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,2,0,0,0,fix\n")

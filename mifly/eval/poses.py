@@ -32,7 +32,8 @@ class PoseTrack:
     """Every row of a flight's poses output.
 
     Attributes:
-        t_s: (N,) row times (fix instant, localizer host clock), s.
+        t_s: (N,) row times (fix instant, localizer host clock), s; strictly increasing over the fixes (a no-fix
+            row may carry one frame's stamp, a little before the previous fix's).
         fix: (N,) bool, True where the row is a fix.
         position_m: (N, 3) drone position in the anchor frame, m; NaN on no-fix rows.
         quat_wxyz: (N, 4) body → anchor attitude, scalar first; NaN on no-fix rows.
@@ -85,6 +86,7 @@ def parse_poses_csv(text: str, source: str = "<poses csv>") -> PoseTrack:
         raise PosesFormatError(f"{source}: line 1: the header must start with {','.join(POSES_COLUMNS)}, "
                                f"got {','.join(got)}")
     t, fix, pos, quat, reasons = [], [], [], [], []
+    last_fix_t = -math.inf
     for line, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -116,8 +118,9 @@ def parse_poses_csv(text: str, source: str = "<poses csv>") -> PoseTrack:
             raise PosesFormatError(f"{source}: line {line}: field status: {status!r} is neither 'fix' nor "
                                    "'nofix:<reason>'")
         ti = num(0, True)
-        if t and ti < t[-1]:
-            raise PosesFormatError(f"{source}: line {line}: field t_s: {ti} goes back in time")
+        if ok and ti <= last_fix_t:  # no-fix rows may be stamped at one frame's time, a little earlier
+            raise PosesFormatError(f"{source}: line {line}: field t_s: {ti} is not after the previous fix's")
+        last_fix_t = ti if ok else last_fix_t
         vals = [num(k, ok) for k in range(1, 8)]
         if ok:
             n = math.sqrt(sum(v * v for v in vals[3:]))
@@ -182,6 +185,7 @@ def track_from_records(records, source: str, first_line: int | None = None) -> P
     from mifly.fix import PoseFix
 
     t, fix, pos, quat, reasons = [], [], [], [], []
+    last_fix_t = -math.inf
     for k, rec in enumerate(records):
         where = f"{source}: line {first_line + k}" if first_line is not None else f"{source}: record {k + 1}"
         if isinstance(rec, dict):
@@ -207,9 +211,10 @@ def track_from_records(records, source: str, first_line: int | None = None) -> P
             raise PosesFormatError(f"{where}: field t_s: {ti!r} is not a number") from None
         if not math.isfinite(ti):
             raise PosesFormatError(f"{where}: field t_s is not finite")
-        if t and ti < t[-1]:
-            raise PosesFormatError(f"{where}: field t_s: {ti} goes back in time")
+        if ok and ti <= last_fix_t:  # no-fix rows may be stamped at one frame's time, a little earlier
+            raise PosesFormatError(f"{where}: field t_s: {ti} is not after the previous fix's")
         if ok:
+            last_fix_t = ti
             try:
                 pv = np.asarray(p_, dtype=float).reshape(3)
                 qv = np.asarray(q_, dtype=float).reshape(4)
