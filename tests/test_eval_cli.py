@@ -38,7 +38,8 @@ def simulated(tmp_path_factory):
 
 def test_simulate_writes_the_files(simulated, capsys):
     names = sorted(p.name for p in simulated.iterdir())
-    assert names == ["anchor_pose.yaml", "body_offset.yaml", "flight1_mocap.csv", "flight1_mocap.tum", "flight1_poses.csv",
+    assert names == ["anchor_pose.yaml", "body_offset.yaml", "flight1_mocap.csv", "flight1_mocap.tum",
+                     "flight1_poses.csv",
                      "flight2_mocap.csv", "flight2_mocap.tum", "flight2_poses.csv", "truth.json"]
     head = (simulated / "flight1_mocap.csv").read_text().splitlines()
     assert head[0].startswith("Format Version,1.23,") and "Rotation Type,Quaternion" in head[0]
