@@ -43,13 +43,13 @@ def _print_text(ev) -> None:
 
     from mifly.evaluation import AXES, POSITION_AXES, paper_table
 
-    console = Console(file=sys.stdout)
+    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 160)  # a pipe gets whole rows
     cols = [("all flights", ev.table)] + ([(f.name, f.table) for f in ev.flights] if len(ev.flights) > 1 else [])
     cols.append(("paper, Table I", paper_table()))
     table = Table(title="Localization & rotation error against motion capture (p10 / p50 / p90)")
     table.add_column("Axis", style="bold", no_wrap=True)
     for name, _ in cols:
-        table.add_column(Path(name).name, justify="right", no_wrap=True)
+        table.add_column(name, justify="right", no_wrap=True)
     for axis in AXES:
         fmt = (lambda v: f"{v * 100:.1f}") if axis in POSITION_AXES else (lambda v: f"{v:.2f}")
         table.add_row(_label(axis), *[" / ".join(fmt(t[axis][q]) for q in ("p10", "p50", "p90")) for _, t in cols],
@@ -131,7 +131,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
             flights.append(evaluate_flight(track, mocap, time_offset_s=tau, anchor_in_mocap=anchor,
                                            body_rotation=body_rotation, lever_arm_m=lever_arm,
                                            estimate_lever_arm=estimate_lever_arm, max_offset_s=max_time_offset,
-                                           name=Path(pf).name))
+                                           name=Path(pf).stem))
         except ValueError as exc:
             raise CliError(f"{pf} with {mf}: {exc}", EXIT_BAD_INPUT) from None
     ev = Evaluation(flights)

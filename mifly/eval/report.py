@@ -111,14 +111,14 @@ def figures_png(ev: Evaluation) -> dict:
     fig, ax = plt.subplots(figsize=(6.5, 6))
     for f in ev.flights:
         line, = ax.plot(f.truth_path_m[:, 0], f.truth_path_m[:, 1], "-", lw=1, label=f"{f.name}: motion capture")
-        ax.plot(f.position_m[:, 0], f.position_m[:, 1], ".", ms=2, color=line.get_color(), alpha=0.4,
+        ax.plot(f.position_m[:, 0], f.position_m[:, 1], ".", ms=3, color=line.get_color(), alpha=0.4,
                 label=f"{f.name}: MiFly")
     ax.plot([0], [0], "k^", ms=9, label="anchor")
     ax.set_xlabel("x_a (m)")
     ax.set_ylabel("y_a (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, markerscale=3)
+    ax.legend(fontsize=8)
     out["top"] = ("Top view", "Both trajectories seen from above in the anchor frame (the anchor at the origin, "
                   "facing −y): the motion-capture truth as a line, MiFly's fixes as dots.", _png(fig))
     return out
