@@ -194,3 +194,23 @@ def test_track_from_recording_records_and_fix_objects():
                                       "quat_wxyz": [1, 0, 0, 0]}], "flight.mcap")
     with pytest.raises(PosesFormatError, match="line 3: field status"):
         track_from_records([recs[0], {"t_s": 2.0, "status": "maybe"}], "p.csv", first_line=2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), n=st.integers(1, 30), nofix=st.floats(0.0, 1.0))
+def test_poses_csv_write_parse_round_trip(seed, n, nofix):
+    from mifly.eval.poses import PoseTrack
+
+    rng = np.random.default_rng(seed)
+    fix = rng.uniform(size=n) >= nofix
+    pos = rng.uniform(-5, 5, (n, 3))
+    quat = matrix_to_quat(euler_to_matrix(rng.uniform(-3, 3, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-3, 3, n)))
+    pos[~fix], quat[~fix] = np.nan, np.nan
+    reasons = tuple("" if f else rng.choice(["H: weak", "V: no V frame, late", "imu: gap"]) for f in fix)
+    track = PoseTrack(t_s=100.0 + np.cumsum(rng.uniform(0.005, 0.05, n)), fix=fix, position_m=pos, quat_wxyz=quat,
+                      reasons=reasons)
+    back = parse_poses_csv(format_poses_csv(track))
+    assert np.array_equal(back.fix, fix) and back.reasons == reasons
+    np.testing.assert_allclose(back.t_s, track.t_s, atol=1e-6)
+    np.testing.assert_allclose(back.position_m[fix], pos[fix], atol=1e-6)
+    np.testing.assert_allclose(back.quat_wxyz[fix], quat[fix], atol=1e-8)
