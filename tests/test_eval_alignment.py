@@ -267,3 +267,16 @@ def test_pose_file_round_trip_property(tmp_path_factory, seed, as_json):
     f.write_text(_json.dumps(data) if as_json else yaml.safe_dump(data))
     T = read_pose_file(f)
     assert np.allclose(T.R, R, atol=1e-12) and np.allclose(T.t_m, t, atol=1e-12)
+
+
+def test_time_offset_found_across_the_search_range_and_refused_beyond_it():
+    s = simulate_session(8, 20.0, mocap_kw=dict(MOCAP, lead_s=50.0))
+    pos, q = s.take.bodies["drone"]
+    m = MocapInterpolator(s.take.t_s, pos, q, max_gap_s=0.03)
+    f = s.poses.fix
+    args = (s.poses.t_s[f], s.poses.position_m[f], s.poses.quat_wxyz[f], m)
+    a = align(*args, lever_arm_m=s.setup.body_in_rigid.t_m)  # the take started 50 s before the poses
+    assert abs(a.time_offset_s - s.setup.clock_offset_s) < 1e-3
+    assert s.poses.t_s[0] - s.take.t_s[0] - a.time_offset_s == pytest.approx(50.0, abs=0.05)
+    with pytest.raises(AlignmentError, match="±30 s"):
+        align(*args, lever_arm_m=s.setup.body_in_rigid.t_m, max_offset_s=30.0)

@@ -38,6 +38,7 @@ LIMITS = {
     "max_sigma_lever_m": 0.005,    # σ of an estimated lever arm (any axis)
     "min_speed_std_m_s": 0.02,     # motion needed by the coarse search (either signal)
     "min_rate_std_deg_s": 0.5,
+    "distinct_ratio": 0.5,         # best offset's fit RMS / median RMS elsewhere must be below this
 }
 _GRID_DT_S = 0.02
 _SMOOTH_S = 0.15
@@ -527,7 +528,8 @@ def align(t_p, p_p, q_p, mocap: MocapInterpolator, *, time_offset_s: float | Non
         if best is None:
             raise AlignmentError("no candidate time offset leaves enough fixes with motion-capture truth "
                                  f"(at least {LIMITS['min_pairs']}): give --time-offset")
-        tau0, (R0, t0, _rms, _n) = best
+        tau0, (R0, t0, best_rms, _n) = best
+        _check_distinct(tau0, best_rms, coarse_rows, initial, float(t_p[0] - mocap.t[0]), max_offset_s)
     else:
         tau0 = float(time_offset_s)
         init = initial(tau0)
@@ -609,6 +611,26 @@ def align(t_p, p_p, q_p, mocap: MocapInterpolator, *, time_offset_s: float | Non
                     pairs=int(tp.size), given=given, coarse=coarse_rows)
     _check_observable(out)
     return out
+
+
+def _check_distinct(tau0, best_rms, coarse_rows, initial, start, max_offset_s) -> None:
+    """Refuse a clock offset whose fit is not clearly better than the fit at other offsets of the search window.
+
+    At the true offset the rigid fit leaves only MiFly's error; anywhere else it also leaves the motion. When the
+    best candidate's RMS is not below LIMITS["distinct_ratio"] × the median RMS at other offsets (the other
+    candidates and 12 offsets spread over the window), the true offset is outside the window or the motion does
+    not tell offsets apart.
+    """
+    others = [rms for tau, _score, rms in coarse_rows if abs(tau - tau0) >= 1.0 and np.isfinite(rms)]
+    for tau in np.linspace(start - max_offset_s, start + max_offset_s, 12):
+        if abs(tau - tau0) >= 1.0:
+            init = initial(float(tau))
+            if init is not None:
+                others.append(init[2])
+    if len(others) >= 3 and best_rms > LIMITS["distinct_ratio"] * float(np.median(others)):
+        raise AlignmentError(f"no time offset within ±{max_offset_s:g} s of the recordings' start difference lines "
+                             f"the trajectories up (best fit {best_rms * 1e3:.0f} mm RMS, elsewhere "
+                             f"{np.median(others) * 1e3:.0f} mm): widen --max-time-offset or give --time-offset")
 
 
 def _check_observable(a: Alignment) -> None:
