@@ -183,18 +183,23 @@ def _parse_float(cell: str, source: str, line: int, what: str) -> float:
     return v
 
 
-def parse_motive_csv(text: str, rigid_body: str | None = None, *, up_axis: str = "y",
+def parse_motive_csv(text, rigid_body: str | None = None, *, up_axis: str = "y",
                      source: str = "<motive csv>") -> MocapTrack:
     """Parse a Motive CSV export and return one rigid body's trajectory.
 
     Args:
-        text: the whole file.
+        text: the whole file, or an open text file (read line by line: a long take need not fit in memory).
         rigid_body: the rigid body's name; may be omitted when the export holds exactly one.
         up_axis: "y" (Motive's default) or "z" (a custom export axis convention).
     Raises:
         MocapFormatError naming the line and field of the first problem.
     """
-    rows = list(csv.reader(io.StringIO(text)))
+    reader = csv.reader(io.StringIO(text) if isinstance(text, str) else text)
+    rows = []  # the header rows only; data rows are streamed (a long take has hundreds of thousands)
+    for row in reader:
+        rows.append(row)
+        if (row and row[0].strip() == "Frame") or len(rows) >= 24:
+            break
     if not rows or not rows[0]:
         raise MocapFormatError(source, "empty file")
     meta = _metadata(rows[0], source)
@@ -265,8 +270,7 @@ def parse_motive_csv(text: str, rigid_body: str | None = None, *, up_axis: str =
     t, vals = [], []
     missing = 0
     last_t = -math.inf
-    for i in range(axis_row + 1, len(rows)):
-        row = rows[i]
+    for i, row in enumerate(reader, start=axis_row + 1):
         line = i + 1
         if not row or all(not c.strip() for c in row):
             continue
@@ -366,9 +370,21 @@ def _read_text(path) -> str:
         raise MocapFormatError(str(path), f"not a text file ({exc.reason})") from None
 
 
+def _first_line(path) -> str:
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            return fh.readline()
+    except UnicodeDecodeError as exc:
+        raise MocapFormatError(str(path), f"not a text file ({exc.reason})") from None
+
+
 def read_motive_csv(path, rigid_body: str | None = None, *, up_axis: str = "y") -> MocapTrack:
-    """:func:`parse_motive_csv` of a file."""
-    return parse_motive_csv(_read_text(path), rigid_body, up_axis=up_axis, source=str(path))
+    """:func:`parse_motive_csv` of a file, streamed."""
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            return parse_motive_csv(fh, rigid_body, up_axis=up_axis, source=str(path))
+    except UnicodeDecodeError as exc:
+        raise MocapFormatError(str(path), f"not a text file ({exc.reason})") from None
 
 
 def read_tum(path, *, up_axis: str = "z") -> MocapTrack:
@@ -379,9 +395,8 @@ def read_tum(path, *, up_axis: str = "z") -> MocapTrack:
 def read_mocap(path, rigid_body: str | None = None, *, up_axis: str | None = None) -> MocapTrack:
     """A Motive CSV export or a TUM file, told apart by the first line. ``up_axis`` None = the format's usual
     one (Motive "y", TUM "z")."""
-    text = _read_text(path)
-    if sniff_format(text) == "motive":
-        return parse_motive_csv(text, rigid_body, up_axis=up_axis or "y", source=str(path))
+    if sniff_format(_first_line(path)) == "motive":
+        return read_motive_csv(path, rigid_body, up_axis=up_axis or "y")
     if rigid_body is not None:
         raise MocapFormatError(str(path), "--rigid-body applies to Motive CSV exports; this is a TUM file")
-    return parse_tum(text, up_axis=up_axis or "z", source=str(path))
+    return parse_tum(_read_text(path), up_axis=up_axis or "z", source=str(path))
