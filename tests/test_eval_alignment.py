@@ -230,7 +230,7 @@ def test_z_up_export_gives_the_same_figures_and_a_wrong_up_axis_warns(session, r
 
 
 def test_poses_from_the_localizer_itself():
-    s = simulate_session(6, 5.0, localizer=True, mocap_kw=MOCAP)
+    s = simulate_session(6, 4.0, localizer=True, mocap_kw=MOCAP)
     assert s.injected is None and s.poses.availability > 0.5
     r = evaluate_flight(s.poses, parse_motive_csv(format_motive_csv(s.take), "drone"),
                         anchor_in_mocap=s.setup.anchor_in_mocap, lever_arm_m=s.setup.body_in_rigid.t_m)
