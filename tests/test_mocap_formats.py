@@ -5,7 +5,7 @@ from hypothesis import given, settings, strategies as st
 
 from mifly.eval.mocap import (MocapFormatError, MotiveTake, format_motive_csv, format_tum, parse_motive_csv,
                               parse_tum, read_mocap, sniff_format)
-from mifly.eval.poses import PosesFormatError, format_poses_csv, parse_poses_csv
+from mifly.eval.poses import PosesFormatError, load_poses, write_poses
 from mifly.frames import euler_to_matrix, matrix_to_quat
 
 # A Motive 2.x export written by hand the way Motive lays it out (two rigid bodies, Mean Marker Error columns, a
@@ -155,29 +155,57 @@ def test_sniff_and_read_mocap(tmp_path):
         read_mocap(g, "drone")
 
 
-def test_poses_csv_parse_and_errors():
+HEADER = "t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n"
+
+
+def _poses_file(tmp_path, text, name="poses.csv"):
+    f = tmp_path / name
+    f.write_text(text)
+    return f
+
+
+def test_poses_csv_load_and_errors(tmp_path):
     text = ("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status,snr_h_db\n"
             "1.0,0.1,-2.0,0.3,1,0,0,0,fix,20\n"
             "1.02,,,,,,,,nofix:H: anchor not found,\n"
             "1.04,0.1,-2.0,0.3,0,0,0,1,fix,21\n"
             "1.03,,,,,,,,nofix:V: no V frame,\n")  # a no-fix stamped at one frame's time: earlier, accepted
-    tr = parse_poses_csv(text)
+    tr = load_poses(_poses_file(tmp_path, text))
     assert list(tr.fix) == [True, False, True, False] and tr.reasons[1] == "H: anchor not found"
     assert np.isnan(tr.position_m[1]).all() and tr.availability == pytest.approx(2 / 4)
-    back = parse_poses_csv(format_poses_csv(tr))
+    write_poses(tmp_path / "back.csv", tr)
+    back = load_poses(tmp_path / "back.csv")
     np.testing.assert_allclose(back.position_m[tr.fix], tr.position_m[tr.fix])
-    with pytest.raises(PosesFormatError, match="line 1: the header must start with t_s,x_m"):
-        parse_poses_csv("t,x,y,z,qw,qx,qy,qz,status\n")
-    with pytest.raises(PosesFormatError, match="line 2: field y_m: 'a' is not a number"):
-        parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,a,0,1,0,0,0,fix\n")
-    with pytest.raises(PosesFormatError, match="line 2: field x_m is empty on a fix"):
-        parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,,0,0,1,0,0,0,fix\n")
-    with pytest.raises(PosesFormatError, match="line 2: field status: 'ok'"):
-        parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,1,0,0,0,ok\n")
-    with pytest.raises(PosesFormatError, match="line 3: field t_s: 0.5 is not after the previous fix"):
-        parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,1,0,0,0,fix\n0.5,0,0,0,1,0,0,0,fix\n")
-    with pytest.raises(PosesFormatError, match="norm"):
-        parse_poses_csv("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n1,0,0,0,2,0,0,0,fix\n")
+    for body, match in [
+            ("t,x,y,z,qw,qx,qy,qz,status\n", "header must start with t_s,x_m"),
+            (HEADER + "1,0,a,0,1,0,0,0,fix\n", "line 2: .*'a'"),
+            (HEADER + "1,,0,0,1,0,0,0,fix\n", "data row 1: a fix with an empty"),
+            (HEADER + "1,0,0,0,1,0,0,0,ok\n", "line 2: status must be 'fix' or 'nofix:<reason>'"),
+            (HEADER + "1,0,0,0,1,0,0,0,fix\n0.5,0,0,0,1,0,0,0,fix\n", "data row 2: field t_s: 0.5 is not after"),
+            (HEADER + "1,0,0,0,2,0,0,0,fix\n", "norm")]:
+        with pytest.raises(PosesFormatError, match=match):
+            load_poses(_poses_file(tmp_path, body, "bad.csv"))
+
+
+def test_poses_from_a_flight_recording(tmp_path):
+    from mifly.flight_recording import FlightRecordingWriter, radar_config_from_chirp
+    from radar_hal.config import ChirpConfig
+
+    path = tmp_path / "flight.mcap"
+    cfg = radar_config_from_chirp(ChirpConfig())
+    with FlightRecordingWriter(path, radars={"H": cfg, "V": cfg}, settings={}, fsync_interval_s=None) as w:
+        w.write_fix({"t_s": 10.0, "status": "fix", "position_m": [0.1, -2.0, 0.2], "quat_wxyz": [1.0, 0, 0, 0],
+                     "reason": None})
+        w.write_fix({"t_s": 10.02, "status": "nofix", "reason": "V: anchor not found", "position_m": None,
+                     "quat_wxyz": None})
+    tr = load_poses(path)
+    assert list(tr.fix) == [True, False] and tr.reasons[1] == "V: anchor not found"
+    np.testing.assert_allclose(tr.position_m[0], [0.1, -2.0, 0.2])
+    empty = tmp_path / "empty.mcap"
+    with FlightRecordingWriter(empty, radars={"H": cfg}, settings={}, fsync_interval_s=None):
+        pass
+    with pytest.raises(PosesFormatError, match="no fix records .*mifly localize"):
+        load_poses(empty)
 
 
 def test_track_from_recording_records_and_fix_objects():
@@ -192,13 +220,13 @@ def test_track_from_recording_records_and_fix_objects():
     with pytest.raises(PosesFormatError, match="flight.mcap: record 2: a fix with an empty"):
         track_from_records([recs[0], {"t_s": 2.0, "status": "fix", "position_m": [float("nan")] * 3,
                                       "quat_wxyz": [1, 0, 0, 0]}], "flight.mcap")
-    with pytest.raises(PosesFormatError, match="line 3: field status"):
-        track_from_records([recs[0], {"t_s": 2.0, "status": "maybe"}], "p.csv", first_line=2)
+    with pytest.raises(PosesFormatError, match="data row 2: field status"):
+        track_from_records([recs[0], {"t_s": 2.0, "status": "maybe"}], "p.csv", what="data row")
 
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2 ** 31), n=st.integers(1, 30), nofix=st.floats(0.0, 1.0))
-def test_poses_csv_write_parse_round_trip(seed, n, nofix):
+def test_poses_csv_write_load_round_trip(tmp_path_factory, seed, n, nofix):
     from mifly.eval.poses import PoseTrack
 
     rng = np.random.default_rng(seed)
@@ -209,8 +237,10 @@ def test_poses_csv_write_parse_round_trip(seed, n, nofix):
     reasons = tuple("" if f else rng.choice(["H: weak", "V: no V frame, late", "imu: gap"]) for f in fix)
     track = PoseTrack(t_s=100.0 + np.cumsum(rng.uniform(0.005, 0.05, n)), fix=fix, position_m=pos, quat_wxyz=quat,
                       reasons=reasons)
-    back = parse_poses_csv(format_poses_csv(track))
+    f = tmp_path_factory.mktemp("poses") / "p.csv"
+    write_poses(f, track)
+    back = load_poses(f)
     assert np.array_equal(back.fix, fix) and back.reasons == reasons
-    np.testing.assert_allclose(back.t_s, track.t_s, atol=1e-6)
-    np.testing.assert_allclose(back.position_m[fix], pos[fix], atol=1e-6)
-    np.testing.assert_allclose(back.quat_wxyz[fix], quat[fix], atol=1e-8)
+    np.testing.assert_array_equal(back.t_s, track.t_s)  # shortest round-trip repr: the same float64
+    np.testing.assert_array_equal(back.position_m[fix], pos[fix])
+    np.testing.assert_allclose(back.quat_wxyz[fix], quat[fix], atol=1e-15)

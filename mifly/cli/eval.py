@@ -170,7 +170,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, overwrite, as_json):
     """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
     from mifly.eval.mocap import format_motive_csv, format_tum
-    from mifly.eval.poses import format_poses_csv
+    from mifly.eval.poses import write_poses
     from mifly.frames import matrix_to_quat
     from mifly.sim.mocap import default_setup, simulate_session
 
@@ -199,7 +199,7 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, over
                              localizer=poses_from == "localizer")
         setup = s.setup
         pf, mf = out / f"flight{k + 1}_poses.csv", out / f"flight{k + 1}_mocap.csv"
-        pf.write_text(format_poses_csv(s.poses))
+        write_poses(pf, s.poses)
         mf.write_text(format_motive_csv(s.take, units))
         written += [str(pf), str(mf)]
         if tum:

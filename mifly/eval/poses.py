@@ -2,13 +2,11 @@
 
 The CSV's first columns are exactly ``t_s,x_m,y_m,z_m,qw,qx,qy,qz,status`` (anchor frame; body → anchor
 quaternion, Hamilton, scalar first; ``status`` = ``fix`` or ``nofix:<reason>``); more columns may follow and are
-ignored. :func:`load_poses` is the one entry point; it reads a poses CSV (or a flight recording, when the
-recording reader is available) into a :class:`PoseTrack`.
+ignored (format and reader: :mod:`mifly.poses_csv`). :func:`load_poses` is the one entry point; it reads a poses
+CSV or a flight recording's fix records (:mod:`mifly.flight_recording`) into a :class:`PoseTrack`.
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +15,7 @@ import numpy as np
 
 from mifly.validate import as_finite_array
 
-__all__ = ["PoseTrack", "POSES_COLUMNS", "parse_poses_csv", "format_poses_csv", "load_poses", "track_from_records",
-           "PosesFormatError"]
+__all__ = ["PoseTrack", "POSES_COLUMNS", "load_poses", "write_poses", "track_from_records", "PosesFormatError"]
 
 POSES_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "status")
 
@@ -74,120 +71,52 @@ class PoseTrack:
         return float(self.fix.mean()) if len(self) else 0.0
 
 
-def parse_poses_csv(text: str, source: str = "<poses csv>") -> PoseTrack:
-    """Parse a poses CSV (see the module docstring). Raises PosesFormatError naming the line and field."""
-    reader = csv.reader(io.StringIO(text))
-    try:
-        header = next(reader)
-    except StopIteration:
-        raise PosesFormatError(f"{source}: empty file") from None
-    got = tuple(h.strip() for h in header[:len(POSES_COLUMNS)])
-    if got != POSES_COLUMNS:
-        raise PosesFormatError(f"{source}: line 1: the header must start with {','.join(POSES_COLUMNS)}, "
-                               f"got {','.join(got)}")
-    t, fix, pos, quat, reasons = [], [], [], [], []
-    last_fix_t = -math.inf
-    for line, row in enumerate(reader, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) < len(POSES_COLUMNS):
-            raise PosesFormatError(f"{source}: line {line}: {len(row)} fields, expected at least "
-                                   f"{len(POSES_COLUMNS)}")
-        status = row[8].strip()
-
-        def num(k, required):
-            cell = row[k].strip()
-            if not cell:
-                if required:
-                    raise PosesFormatError(f"{source}: line {line}: field {POSES_COLUMNS[k]} is empty on a fix")
-                return math.nan
-            try:
-                v = float(cell)
-            except ValueError:
-                raise PosesFormatError(f"{source}: line {line}: field {POSES_COLUMNS[k]}: {cell!r} is not a "
-                                       "number") from None
-            if required and not math.isfinite(v):
-                raise PosesFormatError(f"{source}: line {line}: field {POSES_COLUMNS[k]} is {cell!r} on a fix")
-            return v
-
-        if status == "fix":
-            ok = True
-        elif status.startswith("nofix"):
-            ok = False
-        else:
-            raise PosesFormatError(f"{source}: line {line}: field status: {status!r} is neither 'fix' nor "
-                                   "'nofix:<reason>'")
-        ti = num(0, True)
-        if ok and ti <= last_fix_t:  # no-fix rows may be stamped at one frame's time, a little earlier
-            raise PosesFormatError(f"{source}: line {line}: field t_s: {ti} is not after the previous fix's")
-        last_fix_t = ti if ok else last_fix_t
-        vals = [num(k, ok) for k in range(1, 8)]
-        if ok:
-            n = math.sqrt(sum(v * v for v in vals[3:]))
-            if abs(n - 1.0) > 1e-3:
-                raise PosesFormatError(f"{source}: line {line}: quaternion qw..qz has norm {n:.6f}, not 1")
-            vals[3:] = [v / n for v in vals[3:]]
-        t.append(ti)
-        fix.append(ok)
-        pos.append(vals[:3] if ok else [math.nan] * 3)
-        quat.append(vals[3:] if ok else [math.nan] * 4)
-        reasons.append("" if ok else status.split(":", 1)[1].strip() if ":" in status else "")
-    return PoseTrack(t_s=np.array(t, dtype=float), fix=np.array(fix, dtype=bool),
-                     position_m=np.array(pos, dtype=float).reshape(-1, 3),
-                     quat_wxyz=np.array(quat, dtype=float).reshape(-1, 4), reasons=tuple(reasons), source=source)
-
-
-def format_poses_csv(track: PoseTrack) -> str:
-    """The poses CSV of ``track`` (the same columns ``mifly localize`` writes), as text."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(POSES_COLUMNS)
-    for k in range(len(track)):
-        if track.fix[k]:
-            w.writerow([f"{track.t_s[k]:.6f}"] + [f"{v:.6f}" for v in track.position_m[k]]
-                       + [f"{v:.9f}" for v in track.quat_wxyz[k]] + ["fix"])
-        else:
-            w.writerow([f"{track.t_s[k]:.6f}"] + [""] * 7 + [f"nofix:{track.reasons[k]}"])
-    return buf.getvalue()
-
-
 def load_poses(path) -> PoseTrack:
-    """Read a flight's poses: a poses CSV (through the project's reader ``mifly.poses_csv`` when this build has it,
-    else :func:`parse_poses_csv`), or a flight recording (``.mcap``) through ``mifly.flight_recording``."""
+    """Read a flight's poses: a poses CSV (the project's reader, :func:`mifly.poses_csv.read_poses_csv`, then the
+    checks of :func:`track_from_records`), or a flight recording (``.mcap``, its fix records)."""
+    from mifly.poses_csv import read_poses_csv
+
     p = Path(path)
     if p.suffix.lower() == ".mcap":
         return _poses_from_recording(p)
     try:
-        from mifly.poses_csv import read_poses_csv
-    except ImportError:
-        read_poses_csv = None
-    if read_poses_csv is not None:
-        try:
-            rows = read_poses_csv(p)
-        except UnicodeDecodeError:
-            raise PosesFormatError(f"{path}: not a text poses CSV (a flight recording must end in .mcap)") from None
-        except ValueError as exc:
-            raise PosesFormatError(str(exc)) from None
-        return track_from_records(rows, str(path), first_line=2)
-    try:
-        text = p.read_text(encoding="utf-8-sig")
+        rows = read_poses_csv(p)
     except UnicodeDecodeError:
         raise PosesFormatError(f"{path}: not a text poses CSV (a flight recording must end in .mcap)") from None
-    return parse_poses_csv(text, source=str(path))
+    except ValueError as exc:
+        raise PosesFormatError(str(exc)) from None
+    return track_from_records(rows, str(path), what="data row")
 
 
-def track_from_records(records, source: str, first_line: int | None = None) -> PoseTrack:
+def write_poses(path, track: PoseTrack) -> int:
+    """Write ``track`` as a poses CSV with the project's writer (:func:`mifly.poses_csv.write_poses_csv`)."""
+    from mifly.poses_csv import write_poses_csv
+
+    rows = []
+    for k in range(len(track)):
+        row = {"t_s": float(track.t_s[k])}
+        if track.fix[k]:
+            row.update(zip(POSES_COLUMNS[1:4], map(float, track.position_m[k])))
+            row.update(zip(POSES_COLUMNS[4:8], map(float, track.quat_wxyz[k])))
+            row["status"] = "fix"
+        else:
+            row["status"] = f"nofix:{track.reasons[k]}"
+        rows.append(row)
+    return write_poses_csv(path, rows)
+
+
+def track_from_records(records, source: str, what: str = "record") -> PoseTrack:
     """A PoseTrack from fix records: dicts (``{"t_s", "status", "position_m", "quat_wxyz", "reason"}`` as a
     flight recording holds them, or poses-CSV rows ``{"t_s", "x_m" … "qz", "status"}``) or PoseFix / NoFix.
 
-    ``first_line``: the file line of the first record (for messages), None when records are not lines.
+    ``what`` names a record in messages ("record 3", "data row 3").
     """
     from mifly.fix import PoseFix
 
     t, fix, pos, quat, reasons = [], [], [], [], []
     last_fix_t = -math.inf
     for k, rec in enumerate(records):
-        where = f"{source}: line {first_line + k}" if first_line is not None else f"{source}: record {k + 1}"
+        where = f"{source}: {what} {k + 1}"
         if isinstance(rec, dict):
             status = str(rec.get("status", ""))
             ok = status == "fix"
@@ -239,12 +168,10 @@ def track_from_records(records, source: str, first_line: int | None = None) -> P
 
 
 def _poses_from_recording(path: Path) -> PoseTrack:
-    try:
-        from mifly.flight_recording import FlightRecordingReader  # the field deployment's recording reader
-    except ImportError:
-        raise PosesFormatError(f"{path}: reading flight recordings needs mifly.flight_recording, which this "
-                               "build does not have; run 'mifly localize' to get a poses CSV") from None
+    from mifly.flight_recording import FlightRecordingReader
+
     records = list(FlightRecordingReader(path).fixes())
     if not records:
-        raise PosesFormatError(f"{path}: the recording holds no fix records (localize it with 'mifly localize')")
+        raise PosesFormatError(f"{path}: the recording holds no fix records (a radar-only capture): run "
+                               "'mifly localize' on it and evaluate the poses CSV")
     return track_from_records(records, str(path))
