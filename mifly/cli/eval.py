@@ -164,7 +164,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.option("--tum", is_flag=True, help="Also write each mocap trajectory as a TUM file.")
 @click.option("--poses", "poses_from", type=click.Choice(["noise", "localizer"]), default="noise", show_default=True,
               help="noise: truth + known Gaussian noise (fast); localizer: both radars and the IMU simulated and the "
-                   "MiFly localizer run on them (about 2 s of computing per second of flight).")
+                   "MiFly localizer run on them (one to two seconds of computing per second of flight).")
 @click.option("--overwrite", is_flag=True, help="Replace files of an earlier run in DIR.")
 @click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
 def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, overwrite, as_json):
