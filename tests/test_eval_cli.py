@@ -164,3 +164,31 @@ def test_errors_are_one_line(simulated, capsys, tmp_path):
     existing.write_text("keep me")
     code, _, err = run(args + ["--rigid-body", "drone", "--report", str(existing)], capsys)
     assert code == 2 and "--overwrite" in assert_one_line_error(err) and existing.read_text() == "keep me"
+
+
+def test_a_flight_recording_directly(tmp_path, capsys):
+    from mifly.eval.mocap import format_motive_csv
+    from mifly.flight_recording import FlightRecordingWriter, radar_config_from_chirp
+    from mifly.sim.mocap import simulate_session
+    from radar_hal.config import ChirpConfig
+
+    s = simulate_session(9, 12.0, mocap_kw={"rate_hz": 120.0})
+    rec = tmp_path / "flight.mcap"
+    cfg = radar_config_from_chirp(ChirpConfig())
+    with FlightRecordingWriter(rec, radars={"H": cfg, "V": cfg}, settings={}, fsync_interval_s=None) as w:
+        for k in range(len(s.poses)):
+            if s.poses.fix[k]:
+                w.write_fix({"t_s": float(s.poses.t_s[k]), "status": "fix", "reason": None,
+                             "position_m": s.poses.position_m[k].tolist(), "quat_wxyz": s.poses.quat_wxyz[k].tolist()})
+            else:
+                w.write_fix({"t_s": float(s.poses.t_s[k]), "status": "nofix", "reason": s.poses.reasons[k],
+                             "position_m": None, "quat_wxyz": None})
+    take = tmp_path / "take.csv"
+    take.write_text(format_motive_csv(s.take))
+    lever = [f"{v:.6f}" for v in s.setup.body_in_rigid.t_m]
+    code, out, err = run(["eval", str(rec), "--mocap", str(take), "--rigid-body", "drone", "--lever-arm", *lever,
+                          "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    assert d["pairs"] == len(s.poses) and d["availability"] == pytest.approx(s.poses.availability)
+    assert abs(d["time_offset_s"] - s.setup.clock_offset_s) < 2e-3
