@@ -31,8 +31,10 @@ def _injected_table(session, rows):
 
 @pytest.fixture(scope="module")
 def session():
-    """A 60-s 3D flight, poses at 80 Hz = truth + known noise; the Motive take at 120 Hz without dropouts."""
-    return simulate_session(5, 60.0, pose_rate_hz=80.0, mocap_kw=MOCAP, noise_m=NOISE_M, noise_deg=NOISE_DEG)
+    """A 90-s 3D flight, poses at 90 Hz (both radars at their fastest) = truth + known noise; the Motive take at
+    120 Hz without dropouts. The anchor ↔ mocap translation's σ is then ≈ 0.5 mm (the anchor lies 2–3 m from the
+    flight, so the rotation's uncertainty moves its origin): the 1 mm acceptance holds with a margin of ~2 σ."""
+    return simulate_session(5, 90.0, pose_rate_hz=90.0, mocap_kw=MOCAP, noise_m=NOISE_M, noise_deg=NOISE_DEG)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,7 @@ def test_acceptance_time_offset_alignment_and_percentiles(session, reference):
     assert _angle_deg(a.anchor_in_mocap.R, s.anchor_in_mocap.R) < 0.05
     assert np.max(np.abs(a.anchor_in_mocap.t_m - s.anchor_in_mocap.t_m)) < 1e-3
     assert _angle_deg(a.body_in_rigid.R, s.body_in_rigid.R) < 0.05
-    assert reference.evaluated > 4000 and reference.pairs == len(session.poses)
+    assert reference.evaluated > 7000 and reference.pairs == len(session.poses)
     assert reference.availability == pytest.approx(session.poses.availability)
     got, want = reference.table, _injected_table(session, reference.rows)
     for axis in want:
