@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "run": "mifly.cli.run:run",
     "localize": "mifly.cli.localize:localize",
     "rehearse": "mifly.cli.rehearse:rehearse",
+    "eval": "mifly.cli.eval:eval_cmd",
 }
 
 
