@@ -51,9 +51,9 @@ def _radar_configs(scenario) -> dict:
     return {"H": scenario.radar, "V": scenario.radar}
 
 
-def _reason_key(reason: str) -> str:
-    text = reason.split(":", 1)[-1].strip()
-    return " ".join(w for w in text.split() if not any(c.isdigit() for c in w))[:60]
+def _reason_key(no_fix) -> str:
+    """The countable part of a NoFix reason (radar names and short reasons, no numbers)."""
+    return no_fix.key
 
 
 def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = None, *,
@@ -100,7 +100,7 @@ def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = N
             accepted[method] += sum(isinstance(r, PoseFix) for r in res)
             for r in res:
                 if not isinstance(r, PoseFix):
-                    key = _reason_key(r.reason)
+                    key = _reason_key(r)
                     reasons[method][key] = reasons[method].get(key, 0) + 1
             mine = [i for i, r in enumerate(res) if isinstance(r, PoseFix)]
             if not mine:

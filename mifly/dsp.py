@@ -384,6 +384,9 @@ class SidebandPair:
         mirror_ratio_db: (B,) best detection statistic of the mirrored hypothesis (sidebands at −κ_b ∓ κ_m, i.e. a
             conjugated spectrum) over the best one of the expected hypothesis, dB. Well above 0 means the I/Q sign
             is the other way round (near 0 only when the beat is within about a bin of DC).
+        detection_statistic: (B,) scan maximum ``T_max`` of :mod:`mifly.detection` on the data with the
+            interferers removed (NaN if no ``scan_steering`` was given).
+        detection_noise_bin: (B,) the noise power per bin and block it was normalized by (from the residual).
     """
 
     kappa: np.ndarray
@@ -395,6 +398,8 @@ class SidebandPair:
     own_peak_power: np.ndarray
     n_interferers: np.ndarray
     mirror_ratio_db: np.ndarray
+    detection_statistic: np.ndarray = None
+    detection_noise_bin: np.ndarray = None
 
 
 def _circ_dist(a, b, N):
@@ -426,7 +431,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
                        n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
                        interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 6,
                        newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
-                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0) -> SidebandPair:
+                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0,
+                       scan_steering: np.ndarray | None = None) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
 
     Steps: (1) detection on the Hann spectrum summed over all blocks, jointly over both sidebands with the
@@ -447,6 +453,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         kappa_beat_lo, kappa_beat_hi: beat-frequency window (anchor range window, Doppler margin included), bins.
         n_rx: R, number of RX antennas in the blocks.
         tol_bins: allowed deviation of each sideband from its nominal place (modulation-frequency tolerance).
+        scan_steering: ``(N, 2, G)`` steering of the detection scan (:func:`mifly.detection.scan_statistic`);
+            None skips the detection statistic.
     """
     x = _complex_blocks(x, "x", 3)
     B, Q, N = x.shape
@@ -579,6 +587,19 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     noise = noise_per_bin(resid)  # per bin, per block
+    if scan_steering is not None:
+        from mifly.detection import scan_statistic
+
+        # the detection statistic sees the data with every modelled interferer (and the trend) removed; its
+        # noise normalization is the residual's mean power per remaining degree of freedom
+        n_cols = T + 2 + valid.sum(axis=1)
+        noise_scan = N * np.einsum("bqn,bqn->b", resid.real, resid.real) + \
+            N * np.einsum("bqn,bqn->b", resid.imag, resid.imag)
+        noise_scan = noise_scan / (Q * (N - n_cols))
+        y = resid + np.swapaxes(bmm(A[:, :, :2], amp[:, :2]), 1, 2)
+        t_scan, _ = scan_statistic(y, scan_steering, noise_scan)
+    else:
+        t_scan = noise_scan = np.full(B, np.nan)
     a_sb = amp[:, :2, :]  # (B, 2, Q)
     eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
 
@@ -590,7 +611,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
-                        n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db)
+                        n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
+                        detection_statistic=t_scan, detection_noise_bin=noise_scan)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ class RadarObservation:
 
     Attributes:
         radar: "H" or "V".
-        t_s: the frame's time stamp (host clock), s.
+        t_s: the observation time, host clock: the frame's stamp minus the radar's calibrated ``latency_s``, s.
         range_m: one-way range from the radar's origin to the anchor, m (range bias removed; Doppler-corrected
             for method "mifly" when the frame has ≥ 2 chirps).
         sin_angle: direction cosine along the radar's RX baseline, ``sin φ`` (RX phase offset removed).
@@ -25,6 +25,8 @@ class RadarObservation:
         radial_velocity_m_s: radial velocity from the sidebands' carrier-phase progression, m/s, positive =
             range increasing (NaN for the baseline or single-chirp frames).
         var_range_m2, var_sin: CRB-style variances at the measured SNR (hw_docs/localizer.md §6).
+        detection_ratio: ours' detection statistic over its threshold (≥ 1 for every observation; NaN for the
+            baseline, which gates on ``snr_db``).
     """
 
     radar: str
@@ -39,6 +41,7 @@ class RadarObservation:
     radial_velocity_m_s: float
     var_range_m2: float
     var_sin: float
+    detection_ratio: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,14 +83,47 @@ class NoFix:
 
     Attributes:
         t_s: time of the frame or fix that failed, s.
-        reason: human-readable, starting with the radar's name when one radar is at fault.
-        radar: "H", "V" or None (both / pairing / IMU).
+        reason: human-readable. Each failing part is ``"<who>: <short reason>: <details>"`` and the parts are
+            joined by ``"; "``; ``<who>`` is a radar name ("H", "V") when a radar is at fault, so a pair whose
+            two radars both failed starts with ``"H: …; V: …"``. ``<short reason>`` is a fixed phrase without
+            numbers (countable); numbers go into ``<details>``.
+        radar: "H" or "V" when exactly one radar is at fault, else None (both radars / pairing / IMU / geometry).
+        reasons: ``{who: short reason}`` for every failing part (who = "H", "V", or "pair" for a reason that is
+            not one radar's); empty only for records built by hand.
+        details: ``{who: details}`` (the numbers behind each short reason; may be empty strings).
     """
 
     t_s: float
     reason: str
     radar: str | None = None
+    reasons: dict = field(default_factory=dict)
+    details: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
         return False
+
+    @property
+    def key(self) -> str:
+        """The reason without details, e.g. ``"H: anchor not detected; V: anchor not detected"`` (for counting)."""
+        if not self.reasons:
+            return self.reason
+        return "; ".join(f"{who}: {why}" for who, why in self.reasons.items())
+
+    @classmethod
+    def of(cls, t_s: float, who: str, why: str, detail: str = "") -> "NoFix":
+        """One failing part: ``who`` = "H"/"V" (a radar) or "pair"; ``why`` a short fixed phrase."""
+        text = f"{who}: {why}" + (f": {detail}" if detail else "")
+        return cls(float(t_s), text, who if who in ("H", "V") else None, {who: why}, {who: detail})
+
+    @classmethod
+    def combine(cls, t_s: float, parts: list) -> "NoFix":
+        """All of ``parts`` (NoFix records, e.g. both radars') as one NoFix at ``t_s``, in the given order."""
+        reasons, details, texts = {}, {}, []
+        for p in parts:
+            texts.append(p.reason)
+            reasons.update(p.reasons or {p.radar or "pair": p.reason})
+            details.update(p.details)
+        radars = {p.radar for p in parts}
+        radar = next(iter(radars)) if len(radars) == 1 else None
+        return cls(float(t_s), "; ".join(texts), radar, reasons, details)

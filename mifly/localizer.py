@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from calibration.model import Calibration
-from mifly import dsp, geometry
+from mifly import detection, dsp, geometry
 from mifly.fix import NoFix, PoseFix, RadarObservation
 from mifly.frames import RADAR_NAMES, euler_to_matrix, matrix_to_euler, matrix_to_quat, wrap_angle
 from mifly.imu import ImuLog
@@ -31,8 +31,13 @@ from radar_hal.frame import RadarFrame
 __all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation", "METHODS", "DEFAULT_SNR_THRESHOLD_DB"]
 
 METHODS = ("mifly", "baseline")
-#: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5).
-DEFAULT_SNR_THRESHOLD_DB = {"mifly": 3.0, "baseline": 8.0}
+#: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5). Ours
+#: has none: it decides by the detection test (``false_alarm_probability``); Eq. 7 is still reported.
+DEFAULT_SNR_THRESHOLD_DB = {"mifly": None, "baseline": 8.0}
+#: Grid step of ours' detection scan over the beat window, bins (the maximum is interpolated between).
+SCAN_STEP_BINS = 0.25
+#: Fewest earlier fixes within ``velocity_window_s`` for a fitted velocity (else Doppler range rate only).
+MIN_VELOCITY_FIXES = 4
 ADC_MAX_CODE = 4095
 #: A frame whose sideband pair is this much stronger mirrored through DC is refused as "wrong iq_sign", dB.
 MIRROR_REJECT_DB = 6.0
@@ -45,8 +50,12 @@ class LocalizerConfig:
     Attributes:
         method: "mifly" (ours) or "baseline" (the paper's plain method).
         snr_threshold_db: reject observations whose paper SNR (Eq. 7) is below this, dB. None: the method's
-            default (:data:`DEFAULT_SNR_THRESHOLD_DB`: ours 3 dB, baseline 8 dB — the baseline's single-block
-            Eq. 7 scatters more, noise-only frames reach 2–3 dB; ours' 2M-block value sits at −7 ± 0.6 dB).
+            default (:data:`DEFAULT_SNR_THRESHOLD_DB`: baseline 8 dB — its single-block Eq. 7 reaches 2–3 dB on
+            noise alone; ours none, it decides by the detection test; a number given is applied to ours too).
+        false_alarm_probability: ours' detection test: probability per radar frame that a frame without the
+            anchor passes it (hw_docs/localizer.md §5.1; :mod:`mifly.detection`).
+        velocity_window_s: ours: the drone velocity across the two frames of a pair (translation compensation)
+            comes from a line fitted to this localizer's fixes over the preceding window, s (0: Doppler only).
         max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m.
         iq_sign: +1 if the board's I + jQ is TX·conj(RX) (frames.md §6), −1 for the conjugate.
         max_pair_dt_s: an H frame without a V frame this close in time gives no fix, s.
@@ -70,6 +79,8 @@ class LocalizerConfig:
 
     method: str = "mifly"
     snr_threshold_db: float | None = None
+    false_alarm_probability: float = 1e-4
+    velocity_window_s: float = 0.25
     max_rx_range_diff_m: float = 0.15
     iq_sign: int = 1
     max_pair_dt_s: float = 0.05
@@ -100,13 +111,18 @@ class LocalizerConfig:
         for name in ("doppler_correction", "motion_compensation"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if not (isinstance(self.false_alarm_probability, float) and 1e-12 <= self.false_alarm_probability <= 0.5):
+            raise ValueError(f"false_alarm_probability must be a float within [1e-12, 0.5], "
+                             f"got {self.false_alarm_probability!r}")
         limits = {
-            "snr_threshold_db": (-30.0, 60.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
+            "velocity_window_s": (0.0, 5.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
             "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
             "snr_gap_bins": (0.5, 8.0), "interferer_min_db": (0.0, 60.0), "max_speed_m_s": (0.0, 50.0),
             "direction_excess_sigma": (0.0, 100.0), "rate_window_s": (1e-3, 1.0),
             "attitude_sigma_rad": (0.0, 0.5),
         }
+        if self.snr_threshold_db is not None:
+            limits["snr_threshold_db"] = (-30.0, 60.0)
         for name, (lo, hi) in limits.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
@@ -137,6 +153,9 @@ class _RadarSetup:
     sin_per_rad: float
     rx_phase_offset_rad: float
     range_bias_m: float
+    latency_s: float
+    scan_steering: np.ndarray
+    scan_width_bins: float
 
 
 class Localizer:
@@ -165,6 +184,7 @@ class Localizer:
         self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
         self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
         self._imu_cache = None
+        self._history: list = []  # (t_fix, position) of recent one-at-a-time fixes (velocity for translation)
         b, _ = geometry.mounting_axes(self._R_mount)
         if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
             raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
@@ -197,10 +217,26 @@ class Localizer:
                              f"({(2 * c.snr_gap_bins + 1) * range_per_bin:.2f} m) for the paper's SNR")
         cal = self.calibration.radars[name]
         lam = cfg.wavelength_m
+        N = cfg.samples_per_chirp
+        n_grid = int(np.ceil((kb_hi - kb_lo) / SCAN_STEP_BINS)) + 1
+        kb_grid = kb_lo + SCAN_STEP_BINS * np.arange(n_grid)
+        kap = np.stack([kb_grid - km, kb_grid + km])  # (2, G)
+        steering = np.exp(-2j * np.pi / N * dsp.centred_index(N)[:, None, None] * kap[None])  # (N, 2, G)
         return _RadarSetup(name=name, cfg=cfg, f_mod_hz=float(f_mod), kappa_mod=km, kappa_beat_lo=kb_lo,
                            kappa_beat_hi=kb_hi, tol_bins=tol, range_per_bin_m=range_per_bin, wavelength_m=lam,
                            sin_per_rad=lam / (2.0 * np.pi * cfg.rx_spacing_m),
-                           rx_phase_offset_rad=float(cal.rx_phase_offset_rad), range_bias_m=float(cal.range_bias_m))
+                           rx_phase_offset_rad=float(cal.rx_phase_offset_rad), range_bias_m=float(cal.range_bias_m),
+                           latency_s=float(getattr(cal, "latency_s", 0.0)), scan_steering=steering,
+                           scan_width_bins=float(kb_grid[-1] - kb_grid[0]))
+
+    def detection_threshold(self, radar: str, num_chirps: int) -> float:
+        """Ours' detection threshold on ``T_max`` for a frame of ``radar`` with ``num_chirps`` chirps
+        (:func:`mifly.detection.detection_threshold` at ``false_alarm_probability``)."""
+        st, c = self._setup[radar], self.config
+        Q, N = 2 * int(num_chirps), st.cfg.samples_per_chirp
+        n_cols = (c.trend_order + 1) + 2 + c.max_interferers
+        return detection.detection_threshold(c.false_alarm_probability, Q, N, st.scan_width_bins,
+                                             float(2 * Q * max(N - n_cols, 1)))
 
     def _check_frame(self, name: str, frame, where: str) -> None:
         if not isinstance(frame, RadarFrame):
@@ -235,10 +271,12 @@ class Localizer:
         self._check_frame("V", frame_v, "frame_v")
         if not isinstance(imu, ImuLog):
             raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
+        t_h = float(frame_h.timestamp_s) - self._setup["H"].latency_s
+        t_v = float(frame_v.timestamp_s) - self._setup["V"].latency_s
         with dsp.single_thread_blas():
             oh = self._observe_batch("H", [frame_h])[0]
             ov = self._observe_batch("V", [frame_v])[0]
-            return self._fix_pairs([(oh, ov, frame_h.timestamp_s, frame_v.timestamp_s)], imu)[0]
+            return self._fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
 
     def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:
         """Fixes for a whole recording: each H frame paired with the closest-in-time unused V frame.
@@ -252,8 +290,8 @@ class Localizer:
                 raise ValueError(f"{label} must be a list of RadarFrame, got {type(frames).__name__}")
             for i, f in enumerate(frames):
                 self._check_frame(name, f, f"{label}[{i}]")
-        th = np.array([f.timestamp_s for f in frames_h], dtype=float)
-        tv = np.array([f.timestamp_s for f in frames_v], dtype=float)
+        th = np.array([f.timestamp_s for f in frames_h], dtype=float) - self._setup["H"].latency_s
+        tv = np.array([f.timestamp_s for f in frames_v], dtype=float) - self._setup["V"].latency_s
         order_h = np.argsort(th, kind="stable")
         order_v = np.argsort(tv, kind="stable")
         fh = [frames_h[i] for i in order_h]
@@ -273,8 +311,9 @@ class Localizer:
         for i, j in enumerate(pairs):
             if j < 0 or abs(tv[j] - th[i]) > self.config.max_pair_dt_s:
                 nearest = "none" if j < 0 else f"{abs(tv[j] - th[i]):.4f} s away"
-                out[i] = NoFix(float(th[i]), f"V: no V frame within {self.config.max_pair_dt_s:g} s of the H frame "
-                                             f"at {th[i]:.4f} s (closest unused: {nearest})", "V")
+                out[i] = NoFix.of(float(th[i]), "V", "no V frame close in time",
+                                  f"none within {self.config.max_pair_dt_s:g} s of the H frame at {th[i]:.4f} s "
+                                  f"(closest unused: {nearest})")
             else:
                 todo.append((i, (obs_h[i], obs_v[j], th[i], tv[j])))
         for (i, _), res in zip(todo, self._fix_pairs([p for _, p in todo], imu)):
@@ -294,13 +333,15 @@ class Localizer:
                 cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
                 x = dsp.prepare_cube(cube, self.config.iq_sign)
                 dead = np.all(x == 0.0, axis=(1, 2, 3))  # constant codes: stuck ADC or RX disconnected
+                lat = self._setup[name].latency_s
                 for i in np.asarray(chunk)[dead]:
-                    out[i] = NoFix(float(frames[i].timestamp_s), f"{name}: frame carries no signal (every sample "
-                                   "of every chirp equal: ADC stuck or RX disconnected)", name)
+                    out[i] = NoFix.of(float(frames[i].timestamp_s) - lat, name, "frame carries no signal",
+                                      "every sample of every chirp equal (ADC stuck or RX disconnected)")
                 live = [i for i, d in zip(chunk, dead) if not d]
                 if not live:
                     continue
-                t = np.array([frames[i].timestamp_s for i in live], dtype=float)
+                # observation time: the stamp minus this radar's calibrated latency (hw_docs/localizer.md §6)
+                t = np.array([frames[i].timestamp_s for i in live], dtype=float) - lat
                 if self.config.method == "mifly":
                     res = self._observe_ours(name, x[~dead], t)
                 else:
@@ -315,7 +356,7 @@ class Localizer:
         sp = dsp.find_sideband_pair(
             x.reshape(B, R * M, N), st.kappa_mod, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=R, tol_bins=st.tol_bins,
             pad=c.detection_zero_pad, max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,
-            trend_order=c.trend_order)
+            trend_order=c.trend_order, scan_steering=st.scan_steering)
         bin_hz = st.cfg.bin_hz
         f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * bin_hz
         f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], st.cfg.chirp_period_s)
@@ -334,16 +375,19 @@ class Localizer:
         var_range = st.range_per_bin_m ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
         var_sin = st.sin_per_rad ** 2 / (M * sp.eta.sum(axis=1))
         snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
-        mirrored = [(sp.mirror_ratio_db > MIRROR_REJECT_DB,
-                     lambda b: f"spectrum looks conjugated: the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} "
-                               f"dB stronger mirrored through DC; check iq_sign (now {c.iq_sign:+d}, "
-                               "hw_docs/frames.md §6)")]
-        checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz,
-                   lambda b: f"measured modulation frequency {f_mod_meas[b]:.0f} Hz is "
-                             f"{abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from nominal {st.f_mod_hz:.0f} Hz "
-                             f"(tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
+        u = self.detection_threshold(name, M)
+        stat = sp.detection_statistic
+        first = [(sp.mirror_ratio_db > MIRROR_REJECT_DB, "spectrum looks conjugated",
+                  lambda b: f"the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} dB stronger mirrored "
+                            f"through DC; check iq_sign (now {c.iq_sign:+d}, hw_docs/frames.md §6)"),
+                 (~(stat >= u), "anchor not detected",
+                  lambda b: f"detection statistic {stat[b]:.1f} below threshold {u:.1f} "
+                            f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)")]
+        checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
+                   lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from "
+                             f"nominal {st.f_mod_hz:.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
         return self._records(name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                             extra_checks=checks, first_checks=mirrored)
+                             extra_checks=checks, first_checks=first, detection_statistic=stat / u)
 
     def _observe_baseline(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
         st, c = self._setup[name], self.config
@@ -361,33 +405,34 @@ class Localizer:
                              var_range, var_sin, extra_checks=[])
 
     def _records(self, name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                 extra_checks, first_checks=()) -> list:
+                 extra_checks, first_checks=(), detection_statistic=None) -> list:
+        """RadarObservation or NoFix per frame; checks are ``(bad (B,), short reason, details(b) -> str)``, the
+        first failing one names the NoFix (order: first_checks, Eq. 7 gate, RX ranges, |s| ≤ 1, extra_checks)."""
         c = self.config
+        thr = c.snr_threshold_db
+        checks = list(first_checks)
+        if thr is not None:
+            checks.append((~(snr >= thr), "anchor sideband SNR below threshold",
+                           lambda b: f"Eq. 7 SNR {snr[b]:.1f} dB below threshold {thr:.1f} dB"))
+        checks += [(np.abs(rng_rx[:, 0] - rng_rx[:, 1]) > c.max_rx_range_diff_m, "RX ranges disagree",
+                    lambda b: f"RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "
+                              f"(limit {c.max_rx_range_diff_m:.3f} m)"),
+                   (np.abs(s) > 1.0, "no physical angle",
+                    lambda b: f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1")]
+        checks += list(extra_checks)
+        det = np.full(t.shape, np.nan) if detection_statistic is None else detection_statistic
         out = []
         for b in range(t.shape[0]):
-            reason = next((msg(b) for bad, msg in first_checks if bad[b]), None)
-            if reason is not None:
-                pass
-            elif not snr[b] >= c.snr_threshold_db:
-                reason = f"anchor sideband SNR {snr[b]:.1f} dB below threshold {c.snr_threshold_db:.1f} dB"
-            elif abs(rng_rx[b, 0] - rng_rx[b, 1]) > c.max_rx_range_diff_m:
-                reason = (f"RX ranges disagree: RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "
-                          f"(limit {c.max_rx_range_diff_m:.3f} m)")
-            elif abs(s[b]) > 1.0:
-                reason = f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1 (no physical angle)"
-            else:
-                for bad, msg in extra_checks:
-                    if bad[b]:
-                        reason = msg(b)
-                        break
-            if reason is not None:
-                out.append(NoFix(float(t[b]), f"{name}: {reason}", name))
+            failed = next(((why, detail) for bad, why, detail in checks if bad[b]), None)
+            if failed is not None:
+                out.append(NoFix.of(float(t[b]), name, failed[0], failed[1](b)))
                 continue
             out.append(RadarObservation(
                 radar=name, t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
                 angle_rad=float(np.arcsin(s[b])), snr_db=float(snr[b]), snr_post_fft_db=float(snr_post[b]),
                 f_mod_measured_hz=float(f_mod_meas[b]), range_rx_m=np.array(rng_rx[b], dtype=float),
-                radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]), var_sin=float(var_sin[b])))
+                radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]), var_sin=float(var_sin[b]),
+                detection_ratio=float(det[b])))
         return out
 
     # ------------------------------------------------------------------------------------------------------
@@ -424,26 +469,31 @@ class Localizer:
             arms[:, i] = R_rel @ self._arms[i]
         return mounts, arms
 
-    def _fix_pairs(self, pairs: list, imu: ImuLog) -> list:
-        """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]``."""
+    def _fix_pairs(self, pairs: list, imu: ImuLog, history: bool = False) -> list:
+        """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]`` (observation times, sorted by H time for ``run``).
+
+        ``history``: use and extend this localizer's record of recent fixes for the velocity (one-at-a-time
+        ``fix``); otherwise (``run``) the velocity comes from the batch's own earlier fixes.
+        """
         c = self.config
         out = [None] * len(pairs)
         good = []
         for k, (oh, ov, t_h, t_v) in enumerate(pairs):
             t_fix = 0.5 * (float(t_h) + float(t_v))
+            failed = [o for o in (oh, ov) if isinstance(o, NoFix)]
             if abs(float(t_h) - float(t_v)) > c.max_pair_dt_s:
-                out[k] = NoFix(t_fix, f"V: no V frame within {c.max_pair_dt_s:g} s of the H frame "
-                                      f"(pair is {abs(float(t_h) - float(t_v)):.4f} s apart)", "V")
-            elif isinstance(oh, NoFix):
-                out[k] = NoFix(t_fix, oh.reason, oh.radar)
-            elif isinstance(ov, NoFix):
-                out[k] = NoFix(t_fix, ov.reason, ov.radar)
+                failed.append(NoFix.of(t_fix, "V", "no V frame close in time",
+                                       f"pair is {abs(float(t_h) - float(t_v)):.4f} s apart "
+                                       f"(limit {c.max_pair_dt_s:g} s)"))
+            if failed:
+                out[k] = NoFix.combine(t_fix, failed)
             else:
                 good.append(k)
         if not good:
             return out
         obs = [(pairs[k][0], pairs[k][1]) for k in good]
-        t_fix = np.array([0.5 * (float(pairs[k][2]) + float(pairs[k][3])) for k in good])
+        t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
+        t_fix = t_frames.mean(axis=1)
         r = np.array([[o.range_m for o in p] for p in obs])
         s = np.array([[o.sin_angle for o in p] for p in obs])
         vr = np.array([[o.var_range_m2 for o in p] for p in obs])
@@ -458,14 +508,26 @@ class Localizer:
         if c.method == "mifly":
             R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
             arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
-            if c.motion_compensation:
-                t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
-                vel = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
-                r = r + np.where(np.isfinite(vel), vel, 0.0) * (t_fix[:, None] - t_frames)
-                if covered.any():
-                    R_mount[covered], arms[covered] = self._mountings_at_fix_time(
-                        imu, t_imu[covered], R[covered], t_frames[covered] - t_fix[covered, None])
+            dt = t_frames - t_fix[:, None]  # (B, 2): each frame's time relative to the fix instant
+            if c.motion_compensation and covered.any():
+                R_mount[covered], arms[covered] = self._mountings_at_fix_time(
+                    imu, t_imu[covered], R[covered], dt[covered])
             p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
+            if c.motion_compensation:
+                # translation between the two frames: each radar saw the anchor at p(t_i) = p(t_fix) + ṗ·dt_i,
+                # i.e. from a lever arm shifted by −ṗ·dt_i. Along each line of sight ṗ is the Doppler range rate;
+                # across it, the drift of the recent fixes (body frame), when there are enough of them.
+                pos0, _ = geometry.pose_from_anchor(p_df, R)
+                v_a = self._fix_velocity(t_fix, pos0, history)  # (B, 3) drone velocity, anchor frame; NaN: none
+                pdot = -np.einsum("bji,bj->bi", R, np.nan_to_num(v_a))  # anchor drift in the body frame
+                rate = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
+                rate = np.where(np.isfinite(rate), rate, 0.0)
+                d = p_df[:, None, :] - arms  # (B, 2, 3)
+                u = d / np.linalg.norm(d, axis=-1, keepdims=True)
+                along = np.einsum("bik,bk->bi", u, pdot)
+                pdot_i = pdot[:, None, :] + (rate - along)[..., None] * u
+                arms = arms - pdot_i * dt[..., None]
+                p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
             inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
         else:
             p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)
@@ -477,18 +539,67 @@ class Localizer:
         quat = matrix_to_quat(R)
         for n, k in enumerate(good):
             if inconsistent[n]:
-                out[k] = NoFix(float(t_fix[n]), f"anchor direction inconsistent: s_H² + s_V² exceeds 1 by "
-                                                f"{excess[n]:.3f} (noise σ {sig[n]:.3f})", None)
+                out[k] = NoFix.of(float(t_fix[n]), "pair", "anchor direction inconsistent",
+                                  f"s_H² + s_V² exceeds 1 by {excess[n]:.3f} (noise σ {sig[n]:.3f})")
             elif not covered[n]:
-                out[k] = NoFix(float(t_fix[n]), f"IMU log [{imu.t_s[0]:.4f}, {imu.t_s[-1]:.4f}] s does not cover "
-                                                f"the fix time {t_imu[n]:.4f} s (stamp + imu_time_offset_s)", None)
+                out[k] = NoFix.of(float(t_fix[n]), "pair", "IMU log does not cover the fix time",
+                                  f"IMU log [{imu.t_s[0]:.4f}, {imu.t_s[-1]:.4f}] s, fix time {t_imu[n]:.4f} s "
+                                  "(fix time + imu_time_offset_s)")
             else:
                 oh, ov = obs[n]
                 out[k] = PoseFix(t_s=float(t_fix[n]), position_m=pos[n].copy(), R_df_a=R[n].copy(),
                                  rpy_rad=rpy[n].copy(), quat_wxyz=quat[n].copy(), anchor_in_body_m=p_df[n].copy(),
                                  covariance_m2=cov_a[n].copy(), snr_db={"H": oh.snr_db, "V": ov.snr_db},
                                  observations={"H": oh, "V": ov}, method=c.method)
+        if history and c.method == "mifly":
+            for n in range(n_good):
+                if isinstance(out[good[n]], PoseFix):
+                    self._remember(float(t_fix[n]), pos[n])
         return out
+
+    # ------------------------------------------------------------------------------------------------------
+    def _remember(self, t: float, pos: np.ndarray) -> None:
+        hist = self._history
+        if hist and t <= hist[-1][0]:
+            hist.clear()  # time went backwards (a new recording): forget
+        hist.append((t, pos.copy()))
+        while hist and hist[0][0] < t - self.config.velocity_window_s:
+            hist.pop(0)
+
+    def _fix_velocity(self, t_fix: np.ndarray, pos: np.ndarray, history: bool) -> np.ndarray:
+        """Drone velocity (anchor frame) at each fix from a line fitted to the fixes of the preceding
+        ``velocity_window_s`` (this call's earlier fixes for a batch; the remembered ones one at a time). NaN
+        where fewer than :data:`MIN_VELOCITY_FIXES` are available."""
+        w = self.config.velocity_window_s
+        out = np.full((len(t_fix), 3), np.nan)
+        if w <= 0:
+            return out
+        if history:
+            hist = [h for h in self._history if t_fix[0] - w <= h[0] < t_fix[0]]
+            if len(hist) >= MIN_VELOCITY_FIXES:
+                tt = np.array([h[0] for h in hist])
+                pp = np.array([h[1] for h in hist])
+                out[0] = _slope(tt, pp)
+            return self._clip_speed(out)
+        order = np.argsort(t_fix, kind="stable")
+        ts, ps = t_fix[order], pos[order]
+        lo = np.searchsorted(ts, ts - w, side="left")
+        for j in range(len(ts)):
+            if j - lo[j] >= MIN_VELOCITY_FIXES:
+                out[order[j]] = _slope(ts[lo[j]:j], ps[lo[j]:j])
+        return self._clip_speed(out)
+
+    def _clip_speed(self, v: np.ndarray) -> np.ndarray:
+        """Velocities longer than ``max_speed_m_s`` (an outlier fix in the window) are scaled down to it."""
+        n = np.linalg.norm(v, axis=1, keepdims=True)
+        lim = self.config.max_speed_m_s
+        return np.where(n > lim, v * (lim / np.where(n > lim, n, 1.0)), v)
+
+
+def _slope(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Least-squares slope of ``p (n, 3)`` against ``t (n,)``."""
+    tc = t - t.mean()
+    return (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / max(float(tc @ tc), 1e-12)
 
 
 def _pair_closest(th: np.ndarray, tv: np.ndarray, max_dt_s: float) -> list:

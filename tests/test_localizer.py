@@ -151,12 +151,29 @@ def test_noise_only_frame_gives_no_fix(method):
         assert isinstance(o, NoFix) and o.radar == "V" and o.reason.startswith("V: ")
 
 
-def test_weak_anchor_is_below_the_snr_threshold():
+def test_weak_anchor_is_not_detected():
     rng = np.random.default_rng(28)
     fh, fv = frames_for([0.0, -2.0, 0.0], np.zeros(3), 0.0, rng, scene_h={"eta_db": -12.0})
     fix = localizer().fix(fh, fv, IMU_STILL)
     assert isinstance(fix, NoFix) and fix.radar == "H"
-    assert "below threshold 3.0 dB" in fix.reason
+    assert fix.reason.startswith("H: anchor not detected: detection statistic")
+    assert fix.reasons == {"H": "anchor not detected"} and fix.key == "H: anchor not detected"
+    base = localizer("baseline").fix(fh, fv, IMU_STILL)
+    assert isinstance(base, NoFix) and base.reason.startswith("H: anchor sideband SNR below threshold: Eq. 7 SNR")
+    assert "below threshold 8.0 dB" in base.reason
+
+
+def test_a_pair_names_every_radar_that_failed():
+    rng = np.random.default_rng(128)
+    fh, fv = frames_for([0.0, -2.0, 0.0], np.zeros(3), 0.0, rng, scene_h={"eta_db": -12.0},
+                        scene_v={"rx_range_offset_m": (0.0, 0.6), "eta_db": 30.0})
+    fix = localizer().fix(fh, fv, IMU_STILL)
+    assert isinstance(fix, NoFix) and fix.radar is None
+    assert fix.reasons == {"H": "anchor not detected", "V": "RX ranges disagree"}
+    assert fix.reason.startswith("H: anchor not detected: ") and "; V: RX ranges disagree: RX1 " in fix.reason
+    assert fix.key == "H: anchor not detected; V: RX ranges disagree"
+    out = localizer().run([fh], [fv], IMU_STILL)[0]
+    assert out.reasons == fix.reasons and out.reason == fix.reason
 
 
 def test_rx_ranges_that_disagree_are_rejected():
@@ -197,7 +214,7 @@ def test_pairing_closest_in_time_each_v_once_and_missing_v():
     out = localizer(max_pair_dt_s=0.02).run([fh[i] for i in order], fv[::-1], IMU_STILL)
     assert [round(o.t_s, 1) for o in out] == [round(x, 1) for x in t]  # H time order
     bad = [i for i, o in enumerate(out) if isinstance(o, NoFix)]
-    assert bad == [5] and "no V frame within 0.02 s" in out[5].reason and out[5].radar == "V"
+    assert bad == [5] and "none within 0.02 s" in out[5].reason and out[5].radar == "V"
     for i, o in enumerate(out):
         if i != 5:
             assert o.observations["V"].t_s == pytest.approx(pairs[i][1].timestamp_s)
@@ -300,13 +317,17 @@ def test_against_the_project_simulator():
 
 
 def test_snr_threshold_defaults_per_method_and_override():
-    assert LocalizerConfig().snr_threshold_db == 3.0
+    assert LocalizerConfig().snr_threshold_db is None  # ours decides by the detection test
+    assert LocalizerConfig().false_alarm_probability == 1e-4
     assert LocalizerConfig(method="baseline").snr_threshold_db == 8.0
     assert LocalizerConfig(method="baseline", snr_threshold_db=2.0).snr_threshold_db == 2.0
     rng = np.random.default_rng(36)
     frame = to_frame(anchor_if(CFG, Scene(range_m=2.0, eta_db=11.0), 0.0, rng), 0.0)
     strict = localizer("baseline", snr_threshold_db=20.0).observe("H", frame)
     assert isinstance(strict, NoFix) and "below threshold 20.0 dB" in strict.reason
+    ours = localizer(snr_threshold_db=20.0).observe("H", frame)  # a number given applies to ours too
+    assert isinstance(ours, NoFix) and ours.reasons == {"H": "anchor sideband SNR below threshold"}
+    assert isinstance(localizer().observe("H", frame), RadarObservation)
 
 
 def test_wrong_iq_sign_gives_no_fix_with_the_reason_not_a_mirrored_pose():
