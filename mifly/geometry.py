@@ -13,7 +13,7 @@ from mifly.validate import as_finite_array
 
 __all__ = [
     "mounting_axes", "direction_from_cosines", "solve_anchor_position", "paper_position", "paper_position_in_body",
-    "paper_x_shrink_m", "pose_from_anchor",
+    "paper_x_shrink_m", "pose_from_anchor", "check_paper_mounting", "PAPER_MAX_BORESIGHT_DEG",
 ]
 
 
@@ -145,23 +145,63 @@ def paper_x_shrink_m(range_m, phi_rad, theta_rad):
     return np.asarray(range_m) * np.sin(phi_rad) * (1.0 - np.cos(theta_rad))
 
 
+#: The paper's Eq. 3–5 describe radars looking along body +y; mountings whose mean boresight is further from it
+#: than this are refused by :func:`paper_position_in_body`, deg.
+PAPER_MAX_BORESIGHT_DEG = 45.0
+
+
+def check_paper_mounting(R_body_from_radar: np.ndarray) -> np.ndarray:
+    """Validate mountings ``(2, 3, 3)`` for the baseline geometry; returns them as a float array.
+
+    Each must be a proper rotation (orthonormal, det +1), the two RX baselines must not be (nearly) parallel and
+    their plane must face the mean boresight within :data:`PAPER_MAX_BORESIGHT_DEG` (else an anchor and its
+    mirror image through that plane give the same direction cosines), and the mean boresight must be within
+    :data:`PAPER_MAX_BORESIGHT_DEG` of body +y, the direction Eq. 3–5 assume
+    (they cannot place an anchor behind the body's x–z plane). Anything else raises ValueError saying why.
+    """
+    R = as_finite_array(R_body_from_radar, "R_body_from_radar", shape=(2, 3, 3))
+    for i, name in enumerate(("H", "V")):
+        if not np.allclose(R[i].T @ R[i], np.eye(3), atol=1e-6) or np.linalg.det(R[i]) < 0:
+            raise ValueError(f"R_body_from_radar[{name}] must be a proper rotation (orthonormal, det +1)")
+    b, f = R[:, :, 0], R[:, :, 1]
+    if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
+        raise ValueError("R_body_from_radar: the H and V radars' RX baselines must not be (nearly) parallel")
+    fm = f.sum(axis=0)
+    normal = np.cross(b[0], b[1])
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(normal @ fm) / max(np.linalg.norm(normal) * np.linalg.norm(fm),
+                                                                        1e-12)))))
+    if tilt > PAPER_MAX_BORESIGHT_DEG:
+        raise ValueError(f"R_body_from_radar: the plane of the two RX baselines is tilted {90 - tilt:.0f}° from "
+                         f"facing the mean boresight (at most {90 - PAPER_MAX_BORESIGHT_DEG:.0f}° from face-on "
+                         "allowed); two direction cosines cannot tell an anchor from its mirror image then")
+    n = np.linalg.norm(fm)
+    angle = 90.0 if n < 1e-9 else float(np.degrees(np.arccos(np.clip(fm[1] / n, -1.0, 1.0))))
+    if angle > PAPER_MAX_BORESIGHT_DEG:
+        raise ValueError(f"R_body_from_radar: the baseline's Eq. 3–5 assume radars looking along body +y; this "
+                         f"mounting's mean boresight is {angle:.0f}° from it (limit {PAPER_MAX_BORESIGHT_DEG:.0f}°)"
+                         " — use method 'mifly', whose geometry takes any mounting")
+    return R
+
+
 def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
                            var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray,
-                           iterations: int = 3):
+                           iterations: int = 4):
     """Baseline geometry: Eq. 3–5 with the two radars' ranges averaged (paper footnote), φ from H, θ from V.
 
-    Eq. 3–5 assume co-located, nominally mounted radars (H baseline = body x, V baseline = body z). The calibration
-    is applied by converting the measurements to what such radars at the mean lever arm would have seen, at the
-    current estimate (a fixed point, ``iterations`` passes): ``s_i' = s_i + b_i,nom·u_m − b_i·u_i`` and
-    ``r_i' = r_i + |P − l_m| − |P − l_i|``. With the nominal calibration the corrections are zero and this is the
-    paper's formula exactly. Returns ``p (B, 3)`` and the covariance ``(B, 3, 3)`` propagated through the Jacobian
-    of Eq. 3–5.
+    Eq. 3–5 assume co-located, nominally mounted radars (H baseline = body x, V baseline = body z, both looking
+    along +y). Any other proper mounting (:func:`check_paper_mounting`; refused otherwise) and the lever arms are
+    applied by converting the measurements to what such nominal radars at the mean lever arm would have seen, at
+    the position ``P`` the real radars' measurements give (:func:`solve_anchor_position`, ``iterations``
+    Gauss–Newton steps): ``s_i' = s_i + b_i,nom·u_m − b_i·u_i`` and ``r_i' = r_i + |P − l_m| − |P − l_i|``. This
+    holds for a mounting far from nominal too (a radar upside down, turned 90° about its boresight). With the
+    nominal calibration the corrections are zero and this is the paper's formula exactly. Returns ``p (B, 3)``
+    and the covariance ``(B, 3, 3)`` propagated through the Jacobian of Eq. 3–5.
     """
     range_m = as_finite_array(range_m, "range_m", shape=(None, 2))
     sin_angle = as_finite_array(sin_angle, "sin_angle", shape=range_m.shape)
     var_range_m2 = as_finite_array(var_range_m2, "var_range_m2", shape=range_m.shape)
     var_sin = as_finite_array(var_sin, "var_sin", shape=range_m.shape)
-    R_mount = as_finite_array(R_body_from_radar, "R_body_from_radar", shape=(2, 3, 3))
+    R_mount = check_paper_mounting(R_body_from_radar)
     arms = as_finite_array(lever_arm_m, "lever_arm_m", shape=(2, 3))
     b = R_mount[:, :, 0]
     b_nom = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -169,8 +209,11 @@ def paper_position_in_body(range_m: np.ndarray, sin_angle: np.ndarray, var_range
     s_eff = sin_angle.copy()
     r_eff = range_m.copy()
     calibrated = not (np.allclose(b, b_nom) and np.allclose(arms, 0.0))
-    for _ in range(max(1, iterations) if calibrated else 0):
-        P = l_m + paper_position(r_eff.mean(axis=1), np.clip(s_eff[:, 0], -1, 1), np.clip(s_eff[:, 1], -1, 1))
+    if calibrated:
+        # the conversion point: the exact position for these mountings (a fixed-point iteration on Eq. 3–5
+        # itself diverges when a baseline is far from nominal, e.g. a radar turned 90° about its boresight)
+        P, _, _, _ = solve_anchor_position(range_m, sin_angle, np.maximum(var_range_m2, 1e-12),
+                                           np.maximum(var_sin, 1e-12), R_mount, arms, iterations=max(1, iterations))
         d_m = P - l_m
         rho_m = np.linalg.norm(d_m, axis=1)
         u_m = d_m / rho_m[:, None]

@@ -188,6 +188,11 @@ class Localizer:
         b, _ = geometry.mounting_axes(self._R_mount)
         if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
             raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
+        if self.config.method == "baseline":
+            try:
+                geometry.check_paper_mounting(self._R_mount)
+            except ValueError as exc:
+                raise ValueError(f"calibration: {exc}") from None
 
     # ------------------------------------------------------------------------------------------------------
     def _make_setup(self, name: str, cfg, f_mod) -> _RadarSetup:

@@ -163,3 +163,80 @@ def test_baseline_applies_the_calibration_and_keeps_eq3_5(mount, x, y, z):
     r0, s0 = measure(p - l_m, R_DEF, ARMS0)
     ideal, _ = geometry.paper_position_in_body(r0, s0, var, var, R_DEF, ARMS0)
     assert np.allclose(got, ideal + l_m, atol=1e-3)
+
+
+def _random_rotation(draw):
+    q = np.array([draw(st.floats(-1.0, 1.0)) for _ in range(4)])
+    n = np.linalg.norm(q)
+    if n < 1e-3:
+        return np.eye(3)
+    w, x, y, z = q / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+@st.composite
+def any_mountings(draw):
+    """Any proper rotation per radar (not only small misalignments), lever arms up to 10 cm."""
+    R = np.stack([_random_rotation(draw) for _ in range(2)])
+    arms = np.array([[draw(st.floats(-0.1, 0.1)) for _ in range(3)] for _ in range(2)])
+    return R, arms
+
+
+@settings(max_examples=150, deadline=None)
+@given(any_mountings(), st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(0.8, 5.0))
+def test_baseline_with_any_mounting_is_right_or_refused(mount, a, c, r_true):
+    """Every proper mounting either gives the point ideal co-located nominal radars at the mean lever arm would
+    give (Eq. 3–5 as the paper has them), or is refused with a ValueError saying why — never a wrong point."""
+    R_mount, arms = mount
+    b, f = R_mount[:, :, 0], R_mount[:, :, 1]
+    fm = f.sum(axis=0)
+    # an anchor in front of both radars and of the nominal +y direction, in the direction (a, 1, c) of the mean
+    # boresight's frame
+    l_m = arms.mean(axis=0)
+    var = np.full((1, 2), 1e-6)
+    normal = np.cross(b[0], b[1])
+    parallel = np.linalg.norm(normal) < 0.1
+    off_deg = np.degrees(np.arccos(np.clip(fm[1] / max(np.linalg.norm(fm), 1e-12), -1, 1)))
+    face = abs(normal @ fm) / max(np.linalg.norm(normal) * np.linalg.norm(fm), 1e-12)
+    tilted = np.degrees(np.arccos(min(1.0, face))) > geometry.PAPER_MAX_BORESIGHT_DEG
+    if parallel or tilted or off_deg > geometry.PAPER_MAX_BORESIGHT_DEG:
+        with pytest.raises(ValueError, match="R_body_from_radar"):
+            geometry.paper_position_in_body(np.ones((1, 2)), np.zeros((1, 2)), var, var, R_mount, arms)
+        return
+    u = np.array([a, 1.0, c]) / np.linalg.norm([a, 1.0, c])
+    p = (l_m + r_true * u)[None]
+    if np.any(np.einsum("ij,ij->i", p - arms, f) <= 0.05 * r_true):  # behind a radar: it cannot see it
+        return
+    if (u @ normal) * np.sign(normal @ fm) < 0.1 * np.linalg.norm(normal):
+        return  # on the far side of the baselines' plane: its mirror image gives the same cosines (any method)
+    r, s = measure(p, R_mount, arms)
+    got, _ = geometry.paper_position_in_body(r, s, var, var, R_mount, arms)
+    r0, s0 = measure(p - l_m, R_DEF, ARMS0)
+    ideal, _ = geometry.paper_position_in_body(r0, s0, var, var, R_DEF, ARMS0)
+    assert np.allclose(got, ideal + l_m, atol=2e-3), (got, ideal + l_m, p)
+
+
+@pytest.mark.parametrize("which, R_extra", [(0, rot_y(np.pi)), (1, rot_y(np.pi / 2))])
+def test_baseline_with_a_radar_upside_down_or_turned_90_degrees(which, R_extra):
+    """The two mountings that used to give metre-level baseline errors (H upside down, V turned 90°)."""
+    R_mount = R_DEF.copy()
+    R_mount[which] = R_extra  # R_body_from_radar itself: H Ry(180°) has baseline −x, V Ry(+90°) baseline −z
+    p = np.array([[0.4, 2.0, -0.3], [-0.6, 2.5, 0.5]])
+    r, s = measure(p, R_mount, ARMS0)
+    var = np.full((2, 2), 1e-6)
+    got, _ = geometry.paper_position_in_body(r, s, var, var, R_mount, ARMS0)
+    r0, s0 = measure(p, R_DEF, ARMS0)
+    ideal, _ = geometry.paper_position_in_body(r0, s0, var, var, R_DEF, ARMS0)
+    assert np.allclose(got, ideal, atol=1e-4)
+    assert np.all(np.linalg.norm(got - p, axis=1) < 0.1)  # the paper's own Eq. 3–5 error only
+
+
+def test_baseline_refuses_radars_not_looking_along_body_y():
+    R_mount = np.stack([rot_x(np.pi / 2) @ R for R in R_DEF])  # both look along body +z
+    var = np.full((1, 2), 1e-6)
+    with pytest.raises(ValueError, match="mean boresight is 90°"):
+        geometry.paper_position_in_body(np.ones((1, 2)), np.zeros((1, 2)), var, var, R_mount, ARMS0)
+    with pytest.raises(ValueError, match="proper rotation"):
+        geometry.paper_position_in_body(np.ones((1, 2)), np.zeros((1, 2)), var, var, -R_DEF, ARMS0)
