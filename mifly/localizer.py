@@ -36,6 +36,8 @@ METHODS = ("mifly", "baseline")
 DEFAULT_SNR_THRESHOLD_DB = {"mifly": None, "baseline": 8.0}
 #: Grid step of ours' detection scan over the beat window, bins (the maximum is interpolated between).
 SCAN_STEP_BINS = 0.25
+#: The RX-range check's limit is at least this many σ of the difference's noise (hw_docs/localizer.md §5).
+RX_DIFF_SIGMA = 5.0
 #: Fewest earlier fixes within ``velocity_window_s`` for a fitted velocity (else Doppler range rate only).
 MIN_VELOCITY_FIXES = 4
 ADC_MAX_CODE = 4095
@@ -56,7 +58,8 @@ class LocalizerConfig:
             anchor passes it (hw_docs/localizer.md §5.1; :mod:`mifly.detection`).
         velocity_window_s: ours: the drone velocity across the two frames of a pair (translation compensation)
             comes from a line fitted to this localizer's fixes over the preceding window, s (0: Doppler only).
-        max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m.
+        max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m (or by more than
+            :data:`RX_DIFF_SIGMA` σ of the difference's noise at the measured SNR, if that is larger).
         iq_sign: +1 if the board's I + jQ is TX·conj(RX) (frames.md §6), −1 for the conjugate.
         max_pair_dt_s: an H frame without a V frame this close in time gives no fix, s.
         min_range_m, max_range_m: the anchor search window, m (sets the sideband search bands).
@@ -392,7 +395,8 @@ class Localizer:
                    lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from "
                              f"nominal {st.f_mod_hz:.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
         return self._records(name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                             extra_checks=checks, first_checks=first, detection_statistic=stat / u)
+                             extra_checks=checks, first_checks=first, detection_statistic=stat / u,
+                             rx_diff_noise_m=np.sqrt(4.0 * var_range))
 
     def _observe_baseline(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
         st, c = self._setup[name], self.config
@@ -410,7 +414,7 @@ class Localizer:
                              var_range, var_sin, extra_checks=[])
 
     def _records(self, name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                 extra_checks, first_checks=(), detection_statistic=None) -> list:
+                 extra_checks, first_checks=(), detection_statistic=None, rx_diff_noise_m=None) -> list:
         """RadarObservation or NoFix per frame; checks are ``(bad (B,), short reason, details(b) -> str)``, the
         first failing one names the NoFix (order: first_checks, Eq. 7 gate, RX ranges, |s| ≤ 1, extra_checks)."""
         c = self.config
@@ -419,9 +423,14 @@ class Localizer:
         if thr is not None:
             checks.append((~(snr >= thr), "anchor sideband SNR below threshold",
                            lambda b: f"Eq. 7 SNR {snr[b]:.1f} dB below threshold {thr:.1f} dB"))
-        checks += [(np.abs(rng_rx[:, 0] - rng_rx[:, 1]) > c.max_rx_range_diff_m, "RX ranges disagree",
+        # ours: the RX ranges' difference has noise 4·var(range) (each RX alone has half the blocks); the limit
+        # is the configured one or RX_DIFF_SIGMA of that noise, whichever is larger (weak anchors stay usable)
+        limit = np.full(t.shape, c.max_rx_range_diff_m)
+        if rx_diff_noise_m is not None:  # ours
+            limit = np.maximum(limit, RX_DIFF_SIGMA * rx_diff_noise_m)
+        checks += [(np.abs(rng_rx[:, 0] - rng_rx[:, 1]) > limit, "RX ranges disagree",
                     lambda b: f"RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "
-                              f"(limit {c.max_rx_range_diff_m:.3f} m)"),
+                              f"(limit {limit[b]:.3f} m)"),
                    (np.abs(s) > 1.0, "no physical angle",
                     lambda b: f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1")]
         checks += list(extra_checks)
