@@ -8,7 +8,7 @@ harmonics, cross-pol, free-running radars). Measures
 
 and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
 
-    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3]
+    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3]
 """
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=6.0, help="simulated flight duration")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="batch runs per method (the fastest counts)")
     args = ap.parse_args()
 
     sc = Scenario(seed=args.seed)
@@ -45,29 +46,36 @@ def main() -> None:
     tv = np.array([f.timestamp_s for f in fv])
     pairs = [(h, fv[int(np.argmin(np.abs(tv - h.timestamp_s)))]) for h in fh]
 
-    rows = {}
-    for method in ("mifly", "baseline"):
-        loc = Localizer(cfgs, f_mod, sc.true_calibration, LocalizerConfig(method=method, iq_sign=sc.iq_sign))
+    locs = {m: Localizer(cfgs, f_mod, sc.true_calibration, LocalizerConfig(method=m, iq_sign=sc.iq_sign))
+            for m in ("mifly", "baseline")}
+    for loc in locs.values():
         loc.run(fh[:8], fv[:8], flight.imu)  # warm-up (imports, caches)
 
-        t0 = time.perf_counter()
-        out = loc.run(fh, fv, flight.imu)
-        batch_s = time.perf_counter() - t0
-
-        lat = []
-        for h, v in pairs:
+    # The machine may be shared: the methods are measured interleaved (batch runs alternate, repeats keep the
+    # fastest; one-at-a-time fixes alternate pair by pair), so a load change hits both alike and the ratios hold.
+    batch = {m: [] for m in locs}
+    outs = {}
+    for _ in range(args.repeats):
+        for m, loc in locs.items():
+            t0 = time.perf_counter()
+            outs[m] = loc.run(fh, fv, flight.imu)
+            batch[m].append(time.perf_counter() - t0)
+    lat = {m: [] for m in locs}
+    for h, v in pairs:
+        for m, loc in locs.items():
             t1 = time.perf_counter()
             loc.fix(h, v, flight.imu)
-            lat.append(time.perf_counter() - t1)
-        lat = np.array(lat)
-
+            lat[m].append(time.perf_counter() - t1)
+    rows = {}
+    for m in locs:
+        out, la = outs[m], np.array(lat[m])
         fixes = [o for o in out if isinstance(o, PoseFix)]
         truth, _ = flight.truth_at(np.array([o.t_s for o in fixes]))
         err = np.linalg.norm(np.array([o.position_m for o in fixes]) - truth, axis=1)
-        rows[method] = dict(batch_fps=len(out) / batch_s, single_fps=len(lat) / lat.sum(),
-                            p50=np.percentile(lat, 50) * 1e3, p90=np.percentile(lat, 90) * 1e3,
-                            p99=np.percentile(lat, 99) * 1e3, rate=len(fixes) / len(out),
-                            med=np.median(err) * 100, e90=np.percentile(err, 90) * 100)
+        rows[m] = dict(batch_fps=len(out) / min(batch[m]), single_fps=len(la) / la.sum(),
+                       p50=np.percentile(la, 50) * 1e3, p90=np.percentile(la, 90) * 1e3,
+                       p99=np.percentile(la, 99) * 1e3, rate=len(fixes) / len(out),
+                       med=np.median(err) * 100, e90=np.percentile(err, 90) * 100)
 
     print(f"{'method':9s} {'batch fix/s':>11s} {'single fix/s':>12s} {'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s}"
           f" {'fix rate':>8s} {'median cm':>9s} {'p90 cm':>7s}")
@@ -75,8 +83,10 @@ def main() -> None:
         print(f"{m:9s} {r['batch_fps']:11.0f} {r['single_fps']:12.0f} {r['p50']:7.2f} {r['p90']:7.2f} {r['p99']:7.2f}"
               f" {r['rate']:8.2f} {r['med']:9.2f} {r['e90']:7.2f}")
     a, b = rows["mifly"], rows["baseline"]
-    print(f"ours / baseline: batch throughput x{a['batch_fps'] / b['batch_fps']:.3f}, "
-          f"single-fix latency p50 x{a['p50'] / b['p50']:.1f}, median error x{a['med'] / b['med']:.2f}")
+    print(f"ours / baseline in this run: batch cost x{b['batch_fps'] / a['batch_fps']:.1f} "
+          f"(throughput x{a['batch_fps'] / b['batch_fps']:.3f}), one-at-a-time latency p50 x{a['p50'] / b['p50']:.1f}, "
+          f"p99 x{a['p99'] / b['p99']:.1f}; median error x{a['med'] / b['med']:.2f}")
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores)")
 
 
 if __name__ == "__main__":

@@ -125,15 +125,14 @@ def single_thread_blas():
 
 
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched matrix product ``a @ b`` over leading axes (broadcasting), via ``einsum(optimize=True)``.
+    """Batched matrix product ``a @ b`` over leading axes (broadcasting).
 
-    numpy's stacked ``matmul`` calls BLAS once per small matrix; with a threaded BLAS on a busy machine that is
-    100× slower than the arithmetic. The optimized einsum path batches the work instead.
+    numpy's stacked ``matmul`` calls BLAS once per small matrix; with a *threaded* BLAS on a busy machine that is
+    100× slower than the arithmetic, so the localizer runs with BLAS pinned to one thread
+    (:func:`single_thread_blas`), where ``matmul`` measured 1.3–2× faster than the batched einsum this used
+    before (hw_docs/localizer.md §8).
     """
-    batch = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
-    if int(np.prod(batch)) <= 1:
-        return np.matmul(a, b)
-    return np.einsum("...ij,...jk->...ik", a, b, optimize=_PAIR_PATH)
+    return np.matmul(a, b)
 
 
 _PAIR_PATH = ["einsum_path", (0, 1)]  # two operands: skip einsum's path search
@@ -293,10 +292,16 @@ def noise_floor(power: np.ndarray, n_blocks: int, quantile: float = 0.1) -> np.n
     A square-wave anchor puts tones every few bins, so the median is not noise; the ``quantile`` point of a
     Gamma(Q) variable, divided out, turns the low quantile into the mean noise power. Returns ``(...)``.
     """
+    factor = _gamma_ppf(quantile, n_blocks) / n_blocks
+    return np.quantile(power, quantile, axis=-1) / factor
+
+
+@functools.lru_cache(maxsize=64)
+def _gamma_ppf(q: float, k: int) -> float:
+    """``scipy.stats.gamma.ppf(q, k)``, cached (it costs ~0.1 ms a call, and the arguments repeat)."""
     from scipy.stats import gamma
 
-    factor = gamma.ppf(quantile, n_blocks) / n_blocks
-    return np.quantile(power, quantile, axis=-1) / factor
+    return float(gamma.ppf(q, k))
 
 
 def noise_per_bin(x: np.ndarray) -> np.ndarray:
@@ -504,11 +509,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
     # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker
     # neighbour shows in the residual of the next round.
-    from scipy.stats import gamma
-
     floor = noise_floor(S, Q)[:, None]
     # a tone is modelled if it is both interferer_min_db above the floor and significant for Q-block averaging
-    significant = gamma.ppf(1.0 - 1e-3, Q) / Q
+    significant = _gamma_ppf(1.0 - 1e-3, Q) / Q
     threshold = floor * max(10.0 ** (interferer_min_db / 10.0), significant)
     grid_k = np.arange(L) / pad
     far_sb = np.ones((B, L), dtype=bool)
@@ -532,8 +535,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
         A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
         if T:
-            A = A - np.einsum("nt,btc->bnc", trend_c, np.einsum("nt,bnc->btc", trend_c, A, optimize=_PAIR_PATH),
-                              optimize=_PAIR_PATH)
+            A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = bmm(AH, A) + eye
         amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
