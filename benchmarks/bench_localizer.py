@@ -8,7 +8,7 @@ harmonics, cross-pol, free-running radars). Measures
 
 and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
 
-    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3]
+    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3] [--clock cpu|wall]
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=6.0, help="simulated flight duration")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3, help="batch runs per method (the fastest counts)")
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu", help="process CPU time or wall-clock time")
     args = ap.parse_args()
 
     sc = Scenario(seed=args.seed)
@@ -53,19 +54,22 @@ def main() -> None:
 
     # The machine may be shared: the methods are measured interleaved (batch runs alternate, repeats keep the
     # fastest; one-at-a-time fixes alternate pair by pair), so a load change hits both alike and the ratios hold.
+    # Times are this process's CPU time (``--clock cpu``, the default: what one core spends, unaffected by waiting
+    # for a core on a loaded machine) or wall-clock time (``--clock wall``).
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     batch = {m: [] for m in locs}
     outs = {}
     for _ in range(args.repeats):
         for m, loc in locs.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             outs[m] = loc.run(fh, fv, flight.imu)
-            batch[m].append(time.perf_counter() - t0)
+            batch[m].append(clock() - t0)
     lat = {m: [] for m in locs}
     for h, v in pairs:
         for m, loc in locs.items():
-            t1 = time.perf_counter()
+            t1 = clock()
             loc.fix(h, v, flight.imu)
-            lat[m].append(time.perf_counter() - t1)
+            lat[m].append(clock() - t1)
     rows = {}
     for m in locs:
         out, la = outs[m], np.array(lat[m])
@@ -86,7 +90,8 @@ def main() -> None:
     print(f"ours / baseline in this run: batch cost x{b['batch_fps'] / a['batch_fps']:.1f} "
           f"(throughput x{a['batch_fps'] / b['batch_fps']:.3f}), one-at-a-time latency p50 x{a['p50'] / b['p50']:.1f}, "
           f"p99 x{a['p99'] / b['p99']:.1f}; median error x{a['med'] / b['med']:.2f}")
-    print(f"load average during the run: {os.getloadavg()[0]:.1f} (on {os.cpu_count()} cores)")
+    print(f"times: {args.clock} clock; load average during the run: {os.getloadavg()[0]:.1f} "
+          f"(on {os.cpu_count()} cores)")
 
 
 if __name__ == "__main__":

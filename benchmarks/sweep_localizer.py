@@ -113,6 +113,8 @@ def run_cell(geom, snr_db, pairs, seed, rng):
     eta = {k: link_eta_db(sc, p, R, k) for k in RADAR_NAMES}
     flight = simulate_flight(sc, trajectory_static(p, rpy, duration_s=pairs * sc.frame_period_s["H"] + 0.03))
     out = localizer_for(sc).run(flight.frames["H"], flight.frames["V"], flight.imu)
+    # an H frame at the end of the flight without a V frame is not a pair: availability is over real pairs
+    out = [o for o in out if isinstance(o, PoseFix) or o.reasons != {"V": "no V frame close in time"}]
     fixes = [o for o in out if isinstance(o, PoseFix)]
     reasons = Counter(o.key for o in out if not isinstance(o, PoseFix))
     err = np.array([np.linalg.norm(o.anchor_in_body_m - p_df) for o in fixes])

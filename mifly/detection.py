@@ -116,7 +116,7 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
     Args:
         y: complex ``(B, Q, N)`` data with the interferers removed.
         steering: complex ``(N, 2, G)`` = ``exp(−j 2π κ n_c / N)`` at the lower (index 0) and upper (1) sideband of
-            each of G grid values of κ_b (consecutive, equally spaced).
+            each of G grid values of κ_b (consecutive, equally spaced); or one per frame, ``(B, N, 2, G)``.
         noise_per_bin: ``(B,)`` noise power per FFT bin and block.
     Returns:
         ``T_max (B,)`` (parabolic interpolation of the grid maximum, never below it) and ``index (B,)`` of the
@@ -124,7 +124,10 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
     """
     B, Q, N = y.shape
     G = steering.shape[-1]
-    Y = (y.reshape(B * Q, N) @ steering.reshape(N, 2 * G)).reshape(B, Q, 2 * G)
+    if steering.ndim == 4:  # one steering per frame
+        Y = y @ steering.reshape(B, N, 2 * G)
+    else:
+        Y = (y.reshape(B * Q, N) @ steering.reshape(N, 2 * G)).reshape(B, Q, 2 * G)
     T = (Y.real * Y.real + Y.imag * Y.imag).sum(axis=1).reshape(B, 2, G).sum(axis=1) / noise_per_bin[:, None]
     i = np.argmax(T, axis=1)
     rows = np.arange(B)

@@ -454,18 +454,26 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     Args:
         x: complex ``(B, R·M, N)``, DC removed, blocks ordered RX-major (``q = rx · M + chirp``).
-        kappa_mod: nominal modulation frequency, bins (positive).
+        kappa_mod: nominal modulation frequency, bins (positive); a scalar or one per frame ``(B,)`` (the H and V
+            frames of one pair go through together).
         kappa_beat_lo, kappa_beat_hi: beat-frequency window (anchor range window, Doppler margin included), bins.
         n_rx: R, number of RX antennas in the blocks.
         tol_bins: allowed deviation of each sideband from its nominal place (modulation-frequency tolerance).
-        scan_steering: ``(N, 2, G)`` steering of the detection scan (:func:`mifly.detection.scan_statistic`);
-            None skips the detection statistic.
+        scan_steering: ``(N, 2, G)`` (or per frame ``(B, N, 2, G)``) steering of the detection scan
+            (:func:`mifly.detection.scan_statistic`); None skips the detection statistic.
     """
     x = _complex_blocks(x, "x", 3)
     B, Q, N = x.shape
     if not isinstance(n_rx, (int, np.integer)) or n_rx < 1 or Q % n_rx:
         raise ValueError(f"n_rx must be a positive integer dividing the {Q} blocks of x, got {n_rx!r}")
-    check_range(kappa_mod, "kappa_mod", 0.0, N / 2, lo_open=True)
+    try:
+        km = np.broadcast_to(np.asarray(kappa_mod, dtype=float), (B,))
+    except ValueError:
+        raise ValueError(f"kappa_mod must be a scalar or one value per frame ({B}), got shape "
+                         f"{np.shape(kappa_mod)}") from None
+    if not np.all(np.isfinite(km)) or np.any(km <= 0.0) or np.any(km > N / 2):
+        raise ValueError(f"kappa_mod must be within (0, {N / 2}] bins, got {kappa_mod!r}")
+    kappa_mod = km  # (B,)
     check_range(kappa_beat_lo, "kappa_beat_lo", -N / 2, N / 2)
     check_range(kappa_beat_hi, "kappa_beat_hi", kappa_beat_lo, N / 2)
     check_range(tol_bins, "tol_bins", 0.0, N / 4)
@@ -482,15 +490,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
-    i_lo = np.mod(np.rint((kb_grid - kappa_mod) * pad).astype(int), L)
-    i_up = np.mod(np.rint((kb_grid + kappa_mod) * pad).astype(int), L)
+    km_col = kappa_mod[:, None]
+    at = lambda i: np.take_along_axis(S, np.mod(np.rint(i * pad).astype(int), L), axis=-1)  # noqa: E731
     # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
-    J = np.minimum(S[:, i_lo], S[:, i_up])
+    J = np.minimum(at(kb_grid - km_col), at(kb_grid + km_col))
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
     # the same statistic if the spectrum were conjugated (wrong iq_sign): tones at −κ_b − κ_m and −κ_b + κ_m
-    i_lo_m = np.mod(np.rint((-kb_grid - kappa_mod) * pad).astype(int), L)
-    i_up_m = np.mod(np.rint((-kb_grid + kappa_mod) * pad).astype(int), L)
-    J_mirror = np.minimum(S[:, i_lo_m], S[:, i_up_m])
+    J_mirror = np.minimum(at(-kb_grid - km_col), at(-kb_grid + km_col))
     tiny = np.finfo(float).tiny
     mirror_ratio_db = 10.0 * np.log10((J_mirror.max(axis=-1) + tiny) / (J.max(axis=-1) + tiny))
 

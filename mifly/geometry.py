@@ -57,7 +57,7 @@ def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: 
 
 def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
                           var_sin: np.ndarray, R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray,
-                          iterations: int = 3):
+                          iterations: int = 3, start_m: np.ndarray | None = None):
     """Anchor position in the body frame from both radars, exact 2-element-array geometry with lever arms.
 
     Each radar i measures ``r_i = |p − l_i|`` and ``s_i = b_i·(p − l_i)/|p − l_i|``. The four measurements are
@@ -68,6 +68,8 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     Args:
         range_m, sin_angle, var_range_m2, var_sin: (B, 2), columns H then V.
         R_body_from_radar: (2, 3, 3) or per fix (B, 2, 3, 3); lever_arm_m: (2, 3) or (B, 2, 3).
+        start_m: optional (B, 3) start of the Gauss–Newton steps (e.g. a solution for slightly different lever
+            arms); ``excess`` is then still that of the direction-cosine start.
     Returns:
         ``p (B, 3)`` anchor in body, m; ``cov (B, 3, 3)`` m²; ``excess (B,)`` of the start direction;
         ``sigma_excess (B,)`` its 1-σ noise scale (``2 √(Σ s_i² var_i)``).
@@ -85,7 +87,8 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
     arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
     u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
-    p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0
+    p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else \
+        as_finite_array(start_m, "start_m", shape=(B, 3)).copy()
     w = np.concatenate([1.0 / np.asarray(var_range_m2, float), 1.0 / np.asarray(var_sin, float)], axis=1)  # (B, 4)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)

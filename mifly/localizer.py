@@ -14,6 +14,7 @@ fusion (Eq. 13–15).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -282,8 +283,10 @@ class Localizer:
         t_h = float(frame_h.timestamp_s) - self._setup["H"].latency_s
         t_v = float(frame_v.timestamp_s) - self._setup["V"].latency_s
         with dsp.single_thread_blas():
-            oh = self._observe_batch("H", [frame_h])[0]
-            ov = self._observe_batch("V", [frame_v])[0]
+            both = self._observe_pair_together(frame_h, frame_v)
+            if both is None:
+                both = self._observe_batch("H", [frame_h])[0], self._observe_batch("V", [frame_v])[0]
+            oh, ov = both
             return self._fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
 
     def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:
@@ -358,13 +361,47 @@ class Localizer:
                     out[i] = r
         return out
 
-    def _observe_ours(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
-        st, c = self._setup[name], self.config
+    def _sideband_pairs(self, names: list, x: np.ndarray) -> dsp.SidebandPair:
+        """:func:`dsp.find_sideband_pair` on ``x (B, R, M, N)``, frame b from radar ``names[b]`` (one radar for
+        a batch, or the H and V frames of one pair together when their setups allow it)."""
+        c = self.config
         B, R, M, N = x.shape
-        sp = dsp.find_sideband_pair(
-            x.reshape(B, R * M, N), st.kappa_mod, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=R, tol_bins=st.tol_bins,
+        st = self._setup[names[0]]
+        if len(set(names)) == 1:
+            km, steering = st.kappa_mod, st.scan_steering
+        else:
+            km = np.array([self._setup[n].kappa_mod for n in names])
+            steering = np.stack([self._setup[n].scan_steering for n in names])
+        return dsp.find_sideband_pair(
+            x.reshape(B, R * M, N), km, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=R, tol_bins=st.tol_bins,
             pad=c.detection_zero_pad, max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,
-            trend_order=c.trend_order, scan_steering=st.scan_steering)
+            trend_order=c.trend_order, scan_steering=steering)
+
+    def _observe_pair_together(self, frame_h: RadarFrame, frame_v: RadarFrame):
+        """Ours on one H and one V frame in a single batched call (half the per-call overhead of two), or None
+        when their shapes or search windows differ or a frame carries no signal (then the general path)."""
+        sh, sv = self._setup["H"], self._setup["V"]
+        if self.config.method != "mifly" or frame_h.codes.shape != frame_v.codes.shape or any(
+                getattr(sh, k) != getattr(sv, k) for k in ("kappa_beat_lo", "kappa_beat_hi", "tol_bins")) \
+                or sh.scan_steering.shape != sv.scan_steering.shape:
+            return None
+        x = dsp.prepare_cube(np.stack([frame_h.iq(), frame_v.iq()]), self.config.iq_sign)
+        if np.any(np.all(x == 0.0, axis=(1, 2, 3))):
+            return None
+        sp = self._sideband_pairs(["H", "V"], x)
+        out = []
+        for i, (name, frame) in enumerate((("H", frame_h), ("V", frame_v))):
+            one = dataclasses.replace(sp, **{f.name: getattr(sp, f.name)[i:i + 1] for f in dataclasses.fields(sp)})
+            t = np.array([float(frame.timestamp_s) - self._setup[name].latency_s])
+            out.append(self._ours_records(name, one, t, x.shape[1:])[0])
+        return out
+
+    def _observe_ours(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
+        return self._ours_records(name, self._sideband_pairs([name] * x.shape[0], x), t, x.shape[1:])
+
+    def _ours_records(self, name: str, sp: dsp.SidebandPair, t: np.ndarray, shape: tuple) -> list:
+        st, c = self._setup[name], self.config
+        R, M, N = shape
         bin_hz = st.cfg.bin_hz
         f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * bin_hz
         f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], st.cfg.chirp_period_s)
@@ -541,7 +578,9 @@ class Localizer:
                 along = np.einsum("bik,bk->bi", u, pdot)
                 pdot_i = pdot[:, None, :] + (rate - along)[..., None] * u
                 arms = arms - pdot_i * dt[..., None]
-                p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
+                # the arms moved by millimetres: two Gauss–Newton steps from the first solution suffice
+                p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms, iterations=2,
+                                                                           start_m=p_df)
             inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
         else:
             p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)

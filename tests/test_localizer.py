@@ -353,3 +353,19 @@ def test_constant_frame_is_no_fix_saying_why(method):
     codes = np.full((16, 2, 2, 64), 2048, dtype=np.uint16)
     out = localizer(method).observe("H", RadarFrame(3, 1.0, codes))
     assert isinstance(out, NoFix) and "no signal" in out.reason and out.radar == "H"
+
+
+def test_fix_one_at_a_time_equals_the_observations_of_each_radar_alone():
+    """fix() runs the H and V frames through the estimator together; the result is each radar's own."""
+    rng = np.random.default_rng(129)
+    fh, fv = frames_for([0.3, -2.2, -0.2], np.zeros(3), 0.0, rng, clutter=MILD_CLUTTER)
+    loc = localizer()
+    fix = loc.fix(fh, fv, IMU_STILL)
+    assert isinstance(fix, PoseFix)
+    for name, frame in (("H", fh), ("V", fv)):
+        alone = loc.observe(name, frame)
+        together = fix.observations[name]
+        assert together.range_m == pytest.approx(alone.range_m, abs=2e-4)  # batch-wide CLEAN rounds may differ
+        assert together.sin_angle == pytest.approx(alone.sin_angle, abs=1e-4)
+        assert together.snr_db == pytest.approx(alone.snr_db, abs=0.05)
+        assert together.detection_ratio == pytest.approx(alone.detection_ratio, rel=1e-3)
