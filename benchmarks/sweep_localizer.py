@@ -35,7 +35,7 @@ from mifly.sim.anchor import AnchorModulation  # noqa: E402
 from mifly.sim.link import ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling  # noqa: E402
 from mifly.sim.scenario import ImuModel  # noqa: E402
 
-SNR_DB = (0.0, 3.0, 6.0, 10.0, 15.0, 25.0)
+SNR_DB = (0.0, 1.5, 3.0, 6.0, 10.0, 15.0, 25.0)
 #: (name, range m, azimuth deg, elevation deg, roll deg, pitch deg, one-way NLOS dB)
 GEOMETRIES = [
     ("nominal 2 m", 2.0, 0, 0, 0, 0, 0),

@@ -39,6 +39,11 @@ class DemoResult:
     no_fix_reasons: dict = field(default_factory=dict)
     own_3d: dict = field(default_factory=dict)
 
+    @property
+    def availability(self) -> dict:
+        """method → fraction of the offered frame pairs that gave a pose fix."""
+        return {m: (self.accepted[m] / self.pairs if self.pairs else 0.0) for m in METHODS}
+
     def to_json(self) -> dict:
         return {"units": {"position": "m", "rotation": "deg"}, "fixes": int(self.fixes),
                 "methods": {m: self.tables[m] for m in METHODS}, "paper": paper_table()}

@@ -232,19 +232,38 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
         a = amp.reshape(B, Cn, groups, Q // groups, 1)
         r = resid.reshape(B, groups, Q // groups, N)
     for _ in range(steps):
-        W = _weights(k, N)  # (B, C[, G], N, 3)
+        W = None if groups is None else _weights(k, N)  # (B, C, G, N, 3)
         if groups is None:
-            # one batched product (B, Q, N) @ (B, N, 3C) instead of a broadcast over the tones
-            Wm = np.moveaxis(W, 2, 1).reshape(B, N, Cn * 3)
-            Dr = np.moveaxis(bmm(resid, Wm).reshape(B, Q, Cn, 3), 2, 1)
-            own = np.einsum("bnc,bcnk->bck", cols, W)[:, :, None, :]
-            Cw = None if Tt is None else np.einsum("tn,bcnk->bctk", Tt, W)
+            # the weights built directly in (B, N, C, 3) layout: one batched product (B, Q, N) @ (B, N, 3C) for
+            # all tones, and the trend products as one matmul too (no copies, few calls)
+            E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
+            Wn = E[..., None] * _gpow_cached(N)[None, :, None, :]  # (B, N, C, 3)
+            flat = Wn.reshape(B, N, Cn * 3)
+            Dr = np.moveaxis((resid @ flat).reshape(B, Q, Cn, 3), 2, 1)
+            own = np.einsum("bnc,bnck->bck", cols, Wn)[:, :, None, :]
+            Cw = None if Tt is None else np.moveaxis((Tt @ flat).reshape(B, Tt.shape[0], Cn, 3), 2, 1)
         else:
             Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
             own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
             Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
         k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
     return k
+
+
+@functools.lru_cache(maxsize=16)
+def _centred_cached(n_samples: int) -> np.ndarray:
+    c = centred_index(n_samples)
+    c.flags.writeable = False
+    return c
+
+
+@functools.lru_cache(maxsize=16)
+def _gpow_cached(n_samples: int) -> np.ndarray:
+    """``[1, g, g²]`` with ``g = −j 2π n_c / N``: ``(N, 3)`` (the DTFT-derivative weights of :func:`_weights`)."""
+    g = -2j * np.pi / n_samples * centred_index(n_samples)
+    out = np.stack([np.ones_like(g), g, g * g], axis=-1)
+    out.flags.writeable = False
+    return out
 
 
 def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
@@ -551,13 +570,23 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     def relax_pass(kappa, kappa_int):
         nonlocal resid
         A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
-        kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+        if K and interferer_steps == 1:
+            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
+            # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
+            # the residual and its own column, so the sidebands' first step and the interferers' step are one
+            # call (identical numbers, a third fewer calls)
+            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend)
+            kappa, ki = k_all[:, :2], k_all[:, 2:]
+            if newton_steps > 1:
+                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend)
+        else:
+            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+            if K:
+                ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps,
+                                   trend=trend)
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
         if K:
-            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
-            # leaves a residual whose rectangular sidelobes would bias the sidebands
-            ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps, trend=trend)
             # an interferer that wanders off its detection or into the trend zone is collinear with other
             # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
             drift = np.abs(ki - kappa_detected) > 0.75

@@ -29,6 +29,10 @@ def test_run_demo_on_a_short_flight_reports_both_methods():
     assert stages[-1][1] == stages[-1][2] == 3
     assert 0 < result.fixes <= result.pairs
     assert result.accepted["mifly"] >= result.fixes and result.accepted["baseline"] >= result.fixes
+    assert result.availability["mifly"] == pytest.approx(result.accepted["mifly"] / result.pairs)
+    assert 0.0 < result.availability["baseline"] <= result.availability["mifly"] <= 1.0
+    assert all(k.startswith(("H: ", "V: ", "pair: ")) and not any(c.isdigit() for c in k)
+               for k in result.no_fix_reasons["baseline"])  # countable: radar names and short reasons only
     for m in METHODS:
         _check_table(result.tables[m])
     assert result.tables["mifly"]["3d"]["p50"] < result.tables["baseline"]["3d"]["p50"]

@@ -39,6 +39,14 @@ def _print_table(result) -> None:
                   f"{result.pairs} pairs; accepted: baseline {result.accepted['baseline']}, "
                   f"MiFly {result.accepted['mifly']}.")
     console.print(f"MiFly median 3D error is {m / b:.2f}× the baseline's on the same data.")
+    avail = result.availability
+    console.print("Availability (frame pairs with a fix): "
+                  + ", ".join(f"{name} {100 * avail[k]:.1f} %" for k, name in (("baseline", "baseline"),
+                                                                             ("mifly", "MiFly"))) + ".")
+    for k, name in (("mifly", "MiFly"), ("baseline", "baseline")):
+        top = sorted(result.no_fix_reasons[k].items(), key=lambda kv: -kv[1])[:3]
+        if top:
+            console.print(f"{name} no-fix reasons: " + "; ".join(f"{why} ×{n}" for why, n in top) + ".")
     own = result.own_3d
     console.print("Over each method's own fixes, 3D median / p90: "
                   + "; ".join(f"{name} {own[k]['p50'] * 100:.1f} / {own[k]['p90'] * 100:.1f} cm "
