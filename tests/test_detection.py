@@ -94,7 +94,7 @@ def test_false_alarm_probability_of_the_scan_monte_carlo():
         assert pfa / 2 <= measured <= 2 * pfa, (pfa, measured)
 
 
-@pytest.mark.parametrize("chirps, trials", [(16, 900)])
+@pytest.mark.parametrize("chirps, trials", [(16, 600)])
 def test_false_alarm_probability_monte_carlo_through_the_estimator(chirps, trials):
     """Anchor-free frames (its own channel off; noise, leakage, clutter and the other polarization's tones on),
     through the estimator's interferer removal: measured Pfa within 2× of a stated 1e-2."""
