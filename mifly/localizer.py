@@ -456,6 +456,10 @@ class Localizer:
         first failing one names the NoFix (order: first_checks, Eq. 7 gate, RX ranges, |s| ≤ 1, extra_checks)."""
         c = self.config
         thr = c.snr_threshold_db
+        # a sideband may sit up to a bin or so outside its search zone; beyond that (or a range ≤ 0, which the
+        # geometry cannot use) the pick is not the anchor
+        per_bin = self._setup[name].range_per_bin_m
+        lo_m, hi_m = c.min_range_m - 2.0 * per_bin, c.max_range_m + 2.0 * per_bin
         checks = list(first_checks)
         if thr is not None:
             checks.append((~(snr >= thr), "anchor sideband SNR below threshold",
@@ -469,7 +473,9 @@ class Localizer:
                     lambda b: f"RX1 {rng_rx[b, 0]:.3f} m, RX2 {rng_rx[b, 1]:.3f} m "
                               f"(limit {limit[b]:.3f} m)"),
                    (np.abs(s) > 1.0, "no physical angle",
-                    lambda b: f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1")]
+                    lambda b: f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1"),
+                   (~((rng > max(lo_m, 0.0)) & (rng < hi_m)), "range outside the search window",
+                    lambda b: f"{rng[b]:.3f} m, window {c.min_range_m:g}–{c.max_range_m:g} m")]
         checks += list(extra_checks)
         det = np.full(t.shape, np.nan) if detection_statistic is None else detection_statistic
         out = []

@@ -369,3 +369,16 @@ def test_fix_one_at_a_time_equals_the_observations_of_each_radar_alone():
         assert together.sin_angle == pytest.approx(alone.sin_angle, abs=1e-4)
         assert together.snr_db == pytest.approx(alone.snr_db, abs=0.05)
         assert together.detection_ratio == pytest.approx(alone.detection_ratio, rel=1e-3)
+
+
+@pytest.mark.parametrize("method", ["mifly", "baseline"])
+def test_anchor_outside_the_range_window_is_no_fix_not_an_error(method):
+    """An anchor far beyond max_range_m (its sidebands outside the search zones, the picks elsewhere): NoFix."""
+    rng = np.random.default_rng(130)
+    out = []
+    for k in range(6):
+        frame = to_frame(anchor_if(CFG, Scene(range_m=0.5, eta_db=25.0, clutter=CLUTTER), 0.0, rng), 0.0)
+        out.append(localizer(method, min_range_m=2.0, max_range_m=5.0).observe("H", frame))
+    for o in out:
+        assert isinstance(o, NoFix) or 2.0 - 1.5 <= o.range_m <= 5.0 + 1.5
+    assert any(isinstance(o, NoFix) for o in out)
