@@ -103,7 +103,7 @@ class LocalizerConfig:
     motion_compensation: bool = True
     rate_window_s: float = 0.05
     attitude_sigma_rad: float = 0.0
-    batch_size: int = 64
+    batch_size: int = 32
 
     def __post_init__(self):
         if self.method not in METHODS:
