@@ -119,8 +119,8 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
             each of G grid values of κ_b (consecutive, equally spaced); or one per frame, ``(B, N, 2, G)``.
         noise_per_bin: ``(B,)`` noise power per FFT bin and block.
     Returns:
-        ``T_max (B,)`` (parabolic interpolation of the grid maximum, never below it) and ``index (B,)`` of the
-        grid maximum.
+        ``T_max (B,)`` (parabolic interpolation of the grid maximum, never below it), ``index (B,)`` of the grid
+        maximum, and ``sides (B, 2)``: the lower and the upper sideband's share of T at that grid point.
     """
     B, Q, N = y.shape
     G = steering.shape[-1]
@@ -128,7 +128,8 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
         Y = y @ steering.reshape(B, N, 2 * G)
     else:
         Y = (y.reshape(B * Q, N) @ steering.reshape(N, 2 * G)).reshape(B, Q, 2 * G)
-    T = (Y.real * Y.real + Y.imag * Y.imag).sum(axis=1).reshape(B, 2, G).sum(axis=1) / noise_per_bin[:, None]
+    sides = (Y.real * Y.real + Y.imag * Y.imag).sum(axis=1).reshape(B, 2, G) / noise_per_bin[:, None, None]
+    T = sides.sum(axis=1)
     i = np.argmax(T, axis=1)
     rows = np.arange(B)
     c = T[rows, i]
@@ -137,4 +138,4 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
     den = left - 2.0 * c + right
     inner = (i > 0) & (i < G - 1) & (den < 0)
     peak = np.where(inner, c - 0.125 * (right - left) ** 2 / np.where(inner, den, -1.0), c)
-    return np.maximum(peak, c), i
+    return np.maximum(peak, c), i, sides[rows, :, i]

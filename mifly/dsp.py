@@ -411,6 +411,7 @@ class SidebandPair:
         detection_statistic: (B,) scan maximum ``T_max`` of :mod:`mifly.detection` on the data with the
             interferers removed (NaN if no ``scan_steering`` was given).
         detection_noise_bin: (B,) the noise power per bin and block it was normalized by (from the residual).
+        detection_sides: (B, 2) the lower and upper sideband's parts of the statistic at its maximum.
     """
 
     kappa: np.ndarray
@@ -424,6 +425,7 @@ class SidebandPair:
     mirror_ratio_db: np.ndarray
     detection_statistic: np.ndarray = None
     detection_noise_bin: np.ndarray = None
+    detection_sides: np.ndarray = None
 
 
 def _circ_dist(a, b, N):
@@ -634,9 +636,10 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             N * np.einsum("bqn,bqn->b", resid.imag, resid.imag)
         noise_scan = noise_scan / (Q * (N - n_cols))
         y = resid + np.swapaxes(bmm(A[:, :, :2], amp[:, :2]), 1, 2)
-        t_scan, _ = scan_statistic(y, scan_steering, noise_scan)
+        t_scan, _, t_sides = scan_statistic(y, scan_steering, noise_scan)
     else:
         t_scan = noise_scan = np.full(B, np.nan)
+        t_sides = np.full((B, 2), np.nan)
     a_sb = amp[:, :2, :]  # (B, 2, Q)
     eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
 
@@ -649,7 +652,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
                         n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
-                        detection_statistic=t_scan, detection_noise_bin=noise_scan)
+                        detection_statistic=t_scan, detection_noise_bin=noise_scan, detection_sides=t_sides)
 
 
 # --------------------------------------------------------------------------------------------------------------

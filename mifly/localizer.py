@@ -57,6 +57,8 @@ class LocalizerConfig:
             noise alone; ours none, it decides by the detection test; a number given is applied to ours too).
         false_alarm_probability: ours' detection test: probability per radar frame that a frame without the
             anchor passes it (hw_docs/localizer.md §5.1; :mod:`mifly.detection`).
+        max_sideband_imbalance_db: ours: the detected pair's two sidebands (each with its noise) may differ by
+            at most this much, dB — an anchor's are equal (hw_docs/localizer.md §5.1).
         velocity_window_s: ours: the drone velocity across the two frames of a pair (translation compensation)
             comes from a line fitted to this localizer's fixes over the preceding window, s (0: Doppler only).
         max_rx_range_diff_m: reject frames whose RX1 and RX2 ranges differ by more, m (or by more than
@@ -84,6 +86,7 @@ class LocalizerConfig:
     method: str = "mifly"
     snr_threshold_db: float | None = None
     false_alarm_probability: float = 1e-4
+    max_sideband_imbalance_db: float = 10.0
     velocity_window_s: float = 0.25
     max_rx_range_diff_m: float = 0.15
     iq_sign: int = 1
@@ -119,7 +122,7 @@ class LocalizerConfig:
             raise ValueError(f"false_alarm_probability must be a float within [1e-12, 0.5], "
                              f"got {self.false_alarm_probability!r}")
         limits = {
-            "velocity_window_s": (0.0, 5.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
+            "velocity_window_s": (0.0, 5.0), "max_sideband_imbalance_db": (0.0, 100.0), "max_rx_range_diff_m": (1e-4, 10.0), "max_pair_dt_s": (0.0, 10.0),
             "min_range_m": (0.0, 100.0), "max_range_m": (0.01, 100.0), "f_mod_tolerance_hz": (0.0, 1e5),
             "snr_gap_bins": (0.5, 8.0), "interferer_min_db": (0.0, 60.0), "max_speed_m_s": (0.0, 50.0),
             "direction_excess_sigma": (0.0, 100.0), "rate_window_s": (1e-3, 1.0),
@@ -422,12 +425,20 @@ class Localizer:
         snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
         u = self.detection_threshold(name, M)
         stat = sp.detection_statistic
+        # a real anchor's two first-order sidebands carry equal power (a real switching waveform: |c₋₁| = |c₁|);
+        # a strong tone on one side and a weak one on the other is a pair of unrelated tones (the other
+        # channel's sideband and a harmonic, say) that happens to sit at this channel's spacing
+        lo_up = sp.detection_sides
+        imbalance_db = 10.0 * np.log10(np.maximum(lo_up.max(axis=1), 1e-300) / np.maximum(lo_up.min(axis=1), 1e-300))
         first = [(sp.mirror_ratio_db > MIRROR_REJECT_DB, "spectrum looks conjugated",
                   lambda b: f"the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} dB stronger mirrored "
                             f"through DC; check iq_sign (now {c.iq_sign:+d}, hw_docs/frames.md §6)"),
                  (~(stat >= u), "anchor not detected",
                   lambda b: f"detection statistic {stat[b]:.1f} below threshold {u:.1f} "
-                            f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)")]
+                            f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)"),
+                 (imbalance_db > c.max_sideband_imbalance_db, "anchor not detected",
+                  lambda b: f"the sideband pair's powers differ by {imbalance_db[b]:.1f} dB (limit "
+                            f"{c.max_sideband_imbalance_db:g} dB): unrelated tones at this channel's spacing")]
         checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
                    lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from "
                              f"nominal {st.f_mod_hz:.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]

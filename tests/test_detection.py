@@ -59,6 +59,18 @@ def _statistic(loc, cfg, x):
     return sp.detection_statistic
 
 
+def _detected(loc, cfg, x, u):
+    """The localizer's decision: the statistic reaches u and the two sidebands' parts are balanced."""
+    st, c = loc._setup["H"], loc.config
+    sp = dsp.find_sideband_pair(dsp.prepare_cube(x), st.kappa_mod, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=2,
+                                tol_bins=st.tol_bins, pad=c.detection_zero_pad, max_interferers=c.max_interferers,
+                                interferer_min_db=c.interferer_min_db, trend_order=c.trend_order,
+                                scan_steering=st.scan_steering)
+    sides = sp.detection_sides
+    imbalance_db = 10 * np.log10(sides.max(axis=1) / sides.min(axis=1))
+    return (sp.detection_statistic >= u) & (imbalance_db <= c.max_sideband_imbalance_db)
+
+
 def _threshold(loc, cfg, pfa):
     st, c = loc._setup["H"], loc.config
     Q, N = 2 * cfg.chirps_per_frame, cfg.samples_per_chirp
@@ -87,7 +99,7 @@ def test_false_alarm_probability_of_the_scan_monte_carlo():
     t = np.empty(B)
     for k in range(0, B, 5000):
         x = (rng.standard_normal((5000, Q, N)) + 1j * rng.standard_normal((5000, Q, N))) / np.sqrt(2.0)
-        t[k:k + 5000], _ = detection.scan_statistic(x, st.scan_steering, np.full(5000, float(N)))
+        t[k:k + 5000], _, _ = detection.scan_statistic(x, st.scan_steering, np.full(5000, float(N)))
     for pfa in (1e-2, 1e-3):
         u = detection.detection_threshold(pfa, Q, N, st.scan_width_bins)
         measured = np.mean(t >= u)
@@ -104,8 +116,7 @@ def test_false_alarm_probability_monte_carlo_through_the_estimator(chirps, trial
     u = _threshold(loc, cfg, pfa)
     hits = 0
     for k in range(0, trials, 300):
-        t = _statistic(loc, cfg, _cubes(rng, min(300, trials - k), cfg, loc._setup["H"]))
-        hits += int(np.sum(t >= u))
+        hits += int(np.sum(_detected(loc, cfg, _cubes(rng, min(300, trials - k), cfg, loc._setup["H"]), u)))
     measured = hits / trials
     assert pfa / 2 <= measured <= 2 * pfa, (hits, trials)
 
@@ -119,8 +130,7 @@ def test_detection_probability_monte_carlo():
     rng = np.random.default_rng(42)
     for eta_db in (-5.5, -4.0, -2.5):
         predicted = float(detection.detection_probability(10 ** (eta_db / 10), u, Q))
-        t = _statistic(loc, cfg, _cubes(rng, 300, cfg, st, eta_db=eta_db))
-        measured = float(np.mean(t >= u))
+        measured = float(np.mean(_detected(loc, cfg, _cubes(rng, 300, cfg, st, eta_db=eta_db), u)))
         # the analysis is for the statistic at the true beat; the scan's maximum can only be larger
         assert predicted - 0.06 <= measured <= predicted + 0.10, (eta_db, predicted, measured)
     # at the issue's availability goal (≥ 3 dB per chirp, RX and sideband) detection is certain
