@@ -50,15 +50,6 @@ def _cubes(rng, B, cfg, st, eta_db=None, other=True):
     return x
 
 
-def _statistic(loc, cfg, x):
-    st, c = loc._setup["H"], loc.config
-    sp = dsp.find_sideband_pair(dsp.prepare_cube(x), st.kappa_mod, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=2,
-                                tol_bins=st.tol_bins, pad=c.detection_zero_pad, max_interferers=c.max_interferers,
-                                interferer_min_db=c.interferer_min_db, trend_order=c.trend_order,
-                                scan_steering=st.scan_steering)
-    return sp.detection_statistic
-
-
 def _detected(loc, cfg, x, u):
     """The localizer's decision: the statistic reaches u and the two sidebands' parts are balanced."""
     st, c = loc._setup["H"], loc.config
