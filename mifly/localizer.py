@@ -4,13 +4,14 @@ Two methods share one pipeline (hw_docs/localizer.md):
 
 * ``"mifly"`` — all chirps and both RX combined, both sidebands (range independent of the exact modulation
   frequency, which is measured), ML sub-bin frequency with clutter/leakage subtraction, Doppler-corrected range,
-  exact direction-cosine geometry with lever arms.
+  a detection test with a stated false-alarm probability (:mod:`mifly.detection`), exact direction-cosine
+  geometry with lever arms, both frames referred to one instant (rotation and translation).
 * ``"baseline"`` — the paper's plain method: first chirp, RX1 range, ×16 zero-padded FFT peak pick of the lower
   sideband with the nominal f_mod (Eq. 1), phase difference at that peak (Eq. 2), Eq. 3–5 with the two ranges
   averaged.
 
-Both apply the same calibration, the paper's SNR threshold (Eq. 7), the RX-range consistency check and the IMU
-fusion (Eq. 13–15).
+Both apply the same calibration (observation time = stamp − ``latency_s``), the RX-range consistency check and the
+IMU fusion (Eq. 13–15); the baseline gates on the paper's SNR (Eq. 7), which both report on every observation.
 """
 from __future__ import annotations
 
