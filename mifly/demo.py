@@ -39,6 +39,11 @@ class DemoResult:
     no_fix_reasons: dict = field(default_factory=dict)
     own_3d: dict = field(default_factory=dict)
 
+    @property
+    def availability(self) -> dict:
+        """method → fraction of the offered frame pairs that gave a pose fix."""
+        return {m: (self.accepted[m] / self.pairs if self.pairs else 0.0) for m in METHODS}
+
     def to_json(self) -> dict:
         return {"units": {"position": "m", "rotation": "deg"}, "fixes": int(self.fixes),
                 "methods": {m: self.tables[m] for m in METHODS}, "paper": paper_table()}
@@ -51,9 +56,9 @@ def _radar_configs(scenario) -> dict:
     return {"H": scenario.radar, "V": scenario.radar}
 
 
-def _reason_key(reason: str) -> str:
-    text = reason.split(":", 1)[-1].strip()
-    return " ".join(w for w in text.split() if not any(c.isdigit() for c in w))[:60]
+def _reason_key(no_fix) -> str:
+    """The countable part of a NoFix reason (radar names and short reasons, no numbers)."""
+    return no_fix.key
 
 
 def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = None, *,
@@ -100,7 +105,7 @@ def run_demo(seed: int = 0, progress: Callable[[str, int, int], None] | None = N
             accepted[method] += sum(isinstance(r, PoseFix) for r in res)
             for r in res:
                 if not isinstance(r, PoseFix):
-                    key = _reason_key(r.reason)
+                    key = _reason_key(r)
                     reasons[method][key] = reasons[method].get(key, 0) + 1
             mine = [i for i, r in enumerate(res) if isinstance(r, PoseFix)]
             if not mine:

@@ -125,15 +125,14 @@ def single_thread_blas():
 
 
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched matrix product ``a @ b`` over leading axes (broadcasting), via ``einsum(optimize=True)``.
+    """Batched matrix product ``a @ b`` over leading axes (broadcasting).
 
-    numpy's stacked ``matmul`` calls BLAS once per small matrix; with a threaded BLAS on a busy machine that is
-    100× slower than the arithmetic. The optimized einsum path batches the work instead.
+    numpy's stacked ``matmul`` calls BLAS once per small matrix; with a *threaded* BLAS on a busy machine that is
+    100× slower than the arithmetic, so the localizer runs with BLAS pinned to one thread
+    (:func:`single_thread_blas`), where ``matmul`` measured 1.3–2× faster than the batched einsum this used
+    before (hw_docs/localizer.md §8).
     """
-    batch = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
-    if int(np.prod(batch)) <= 1:
-        return np.matmul(a, b)
-    return np.einsum("...ij,...jk->...ik", a, b, optimize=_PAIR_PATH)
+    return np.matmul(a, b)
 
 
 _PAIR_PATH = ["einsum_path", (0, 1)]  # two operands: skip einsum's path search
@@ -233,19 +232,38 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
         a = amp.reshape(B, Cn, groups, Q // groups, 1)
         r = resid.reshape(B, groups, Q // groups, N)
     for _ in range(steps):
-        W = _weights(k, N)  # (B, C[, G], N, 3)
+        W = None if groups is None else _weights(k, N)  # (B, C, G, N, 3)
         if groups is None:
-            # one batched product (B, Q, N) @ (B, N, 3C) instead of a broadcast over the tones
-            Wm = np.moveaxis(W, 2, 1).reshape(B, N, Cn * 3)
-            Dr = np.moveaxis(bmm(resid, Wm).reshape(B, Q, Cn, 3), 2, 1)
-            own = np.einsum("bnc,bcnk->bck", cols, W)[:, :, None, :]
-            Cw = None if Tt is None else np.einsum("tn,bcnk->bctk", Tt, W)
+            # the weights built directly in (B, N, C, 3) layout: one batched product (B, Q, N) @ (B, N, 3C) for
+            # all tones, and the trend products as one matmul too (no copies, few calls)
+            E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
+            Wn = E[..., None] * _gpow_cached(N)[None, :, None, :]  # (B, N, C, 3)
+            flat = Wn.reshape(B, N, Cn * 3)
+            Dr = np.moveaxis((resid @ flat).reshape(B, Q, Cn, 3), 2, 1)
+            own = np.einsum("bnc,bnck->bck", cols, Wn)[:, :, None, :]
+            Cw = None if Tt is None else np.moveaxis((Tt @ flat).reshape(B, Tt.shape[0], Cn, 3), 2, 1)
         else:
             Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
             own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
             Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
         k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
     return k
+
+
+@functools.lru_cache(maxsize=16)
+def _centred_cached(n_samples: int) -> np.ndarray:
+    c = centred_index(n_samples)
+    c.flags.writeable = False
+    return c
+
+
+@functools.lru_cache(maxsize=16)
+def _gpow_cached(n_samples: int) -> np.ndarray:
+    """``[1, g, g²]`` with ``g = −j 2π n_c / N``: ``(N, 3)`` (the DTFT-derivative weights of :func:`_weights`)."""
+    g = -2j * np.pi / n_samples * centred_index(n_samples)
+    out = np.stack([np.ones_like(g), g, g * g], axis=-1)
+    out.flags.writeable = False
+    return out
 
 
 def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
@@ -293,10 +311,16 @@ def noise_floor(power: np.ndarray, n_blocks: int, quantile: float = 0.1) -> np.n
     A square-wave anchor puts tones every few bins, so the median is not noise; the ``quantile`` point of a
     Gamma(Q) variable, divided out, turns the low quantile into the mean noise power. Returns ``(...)``.
     """
+    factor = _gamma_ppf(quantile, n_blocks) / n_blocks
+    return np.quantile(power, quantile, axis=-1) / factor
+
+
+@functools.lru_cache(maxsize=64)
+def _gamma_ppf(q: float, k: int) -> float:
+    """``scipy.stats.gamma.ppf(q, k)``, cached (it costs ~0.1 ms a call, and the arguments repeat)."""
     from scipy.stats import gamma
 
-    factor = gamma.ppf(quantile, n_blocks) / n_blocks
-    return np.quantile(power, quantile, axis=-1) / factor
+    return float(gamma.ppf(q, k))
 
 
 def noise_per_bin(x: np.ndarray) -> np.ndarray:
@@ -384,6 +408,10 @@ class SidebandPair:
         mirror_ratio_db: (B,) best detection statistic of the mirrored hypothesis (sidebands at −κ_b ∓ κ_m, i.e. a
             conjugated spectrum) over the best one of the expected hypothesis, dB. Well above 0 means the I/Q sign
             is the other way round (near 0 only when the beat is within about a bin of DC).
+        detection_statistic: (B,) scan maximum ``T_max`` of :mod:`mifly.detection` on the data with the
+            interferers removed (NaN if no ``scan_steering`` was given).
+        detection_noise_bin: (B,) the noise power per bin and block it was normalized by (from the residual).
+        detection_sides: (B, 2) the lower and upper sideband's parts of the statistic at its maximum.
     """
 
     kappa: np.ndarray
@@ -395,6 +423,9 @@ class SidebandPair:
     own_peak_power: np.ndarray
     n_interferers: np.ndarray
     mirror_ratio_db: np.ndarray
+    detection_statistic: np.ndarray = None
+    detection_noise_bin: np.ndarray = None
+    detection_sides: np.ndarray = None
 
 
 def _circ_dist(a, b, N):
@@ -426,7 +457,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
                        n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
                        interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 6,
                        newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
-                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0) -> SidebandPair:
+                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0,
+                       scan_steering: np.ndarray | None = None) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
 
     Steps: (1) detection on the Hann spectrum summed over all blocks, jointly over both sidebands with the
@@ -443,16 +475,26 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     Args:
         x: complex ``(B, R·M, N)``, DC removed, blocks ordered RX-major (``q = rx · M + chirp``).
-        kappa_mod: nominal modulation frequency, bins (positive).
+        kappa_mod: nominal modulation frequency, bins (positive); a scalar or one per frame ``(B,)`` (the H and V
+            frames of one pair go through together).
         kappa_beat_lo, kappa_beat_hi: beat-frequency window (anchor range window, Doppler margin included), bins.
         n_rx: R, number of RX antennas in the blocks.
         tol_bins: allowed deviation of each sideband from its nominal place (modulation-frequency tolerance).
+        scan_steering: ``(N, 2, G)`` (or per frame ``(B, N, 2, G)``) steering of the detection scan
+            (:func:`mifly.detection.scan_statistic`); None skips the detection statistic.
     """
     x = _complex_blocks(x, "x", 3)
     B, Q, N = x.shape
     if not isinstance(n_rx, (int, np.integer)) or n_rx < 1 or Q % n_rx:
         raise ValueError(f"n_rx must be a positive integer dividing the {Q} blocks of x, got {n_rx!r}")
-    check_range(kappa_mod, "kappa_mod", 0.0, N / 2, lo_open=True)
+    try:
+        km = np.broadcast_to(np.asarray(kappa_mod, dtype=float), (B,))
+    except ValueError:
+        raise ValueError(f"kappa_mod must be a scalar or one value per frame ({B}), got shape "
+                         f"{np.shape(kappa_mod)}") from None
+    if not np.all(np.isfinite(km)) or np.any(km <= 0.0) or np.any(km > N / 2):
+        raise ValueError(f"kappa_mod must be within (0, {N / 2}] bins, got {kappa_mod!r}")
+    kappa_mod = km  # (B,)
     check_range(kappa_beat_lo, "kappa_beat_lo", -N / 2, N / 2)
     check_range(kappa_beat_hi, "kappa_beat_hi", kappa_beat_lo, N / 2)
     check_range(tol_bins, "tol_bins", 0.0, N / 4)
@@ -469,15 +511,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
-    i_lo = np.mod(np.rint((kb_grid - kappa_mod) * pad).astype(int), L)
-    i_up = np.mod(np.rint((kb_grid + kappa_mod) * pad).astype(int), L)
+    km_col = kappa_mod[:, None]
+    at = lambda i: np.take_along_axis(S, np.mod(np.rint(i * pad).astype(int), L), axis=-1)  # noqa: E731
     # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
-    J = np.minimum(S[:, i_lo], S[:, i_up])
+    J = np.minimum(at(kb_grid - km_col), at(kb_grid + km_col))
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
     # the same statistic if the spectrum were conjugated (wrong iq_sign): tones at −κ_b − κ_m and −κ_b + κ_m
-    i_lo_m = np.mod(np.rint((-kb_grid - kappa_mod) * pad).astype(int), L)
-    i_up_m = np.mod(np.rint((-kb_grid + kappa_mod) * pad).astype(int), L)
-    J_mirror = np.minimum(S[:, i_lo_m], S[:, i_up_m])
+    J_mirror = np.minimum(at(-kb_grid - km_col), at(-kb_grid + km_col))
     tiny = np.finfo(float).tiny
     mirror_ratio_db = 10.0 * np.log10((J_mirror.max(axis=-1) + tiny) / (J.max(axis=-1) + tiny))
 
@@ -496,11 +536,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
     # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker
     # neighbour shows in the residual of the next round.
-    from scipy.stats import gamma
-
     floor = noise_floor(S, Q)[:, None]
     # a tone is modelled if it is both interferer_min_db above the floor and significant for Q-block averaging
-    significant = gamma.ppf(1.0 - 1e-3, Q) / Q
+    significant = _gamma_ppf(1.0 - 1e-3, Q) / Q
     threshold = floor * max(10.0 ** (interferer_min_db / 10.0), significant)
     grid_k = np.arange(L) / pad
     far_sb = np.ones((B, L), dtype=bool)
@@ -524,8 +562,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
         A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
         if T:
-            A = A - np.einsum("nt,btc->bnc", trend_c, np.einsum("nt,bnc->btc", trend_c, A, optimize=_PAIR_PATH),
-                              optimize=_PAIR_PATH)
+            A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = bmm(AH, A) + eye
         amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
@@ -535,13 +572,23 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     def relax_pass(kappa, kappa_int):
         nonlocal resid
         A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
-        kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+        if K and interferer_steps == 1:
+            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
+            # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
+            # the residual and its own column, so the sidebands' first step and the interferers' step are one
+            # call (identical numbers, a third fewer calls)
+            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend)
+            kappa, ki = k_all[:, :2], k_all[:, 2:]
+            if newton_steps > 1:
+                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend)
+        else:
+            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+            if K:
+                ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps,
+                                   trend=trend)
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
         if K:
-            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
-            # leaves a residual whose rectangular sidelobes would bias the sidebands
-            ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps, trend=trend)
             # an interferer that wanders off its detection or into the trend zone is collinear with other
             # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
             drift = np.abs(ki - kappa_detected) > 0.75
@@ -579,6 +626,20 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     noise = noise_per_bin(resid)  # per bin, per block
+    if scan_steering is not None:
+        from mifly.detection import scan_statistic
+
+        # the detection statistic sees the data with every modelled interferer (and the trend) removed; its
+        # noise normalization is the residual's mean power per remaining degree of freedom
+        n_cols = T + 2 + valid.sum(axis=1)
+        noise_scan = N * np.einsum("bqn,bqn->b", resid.real, resid.real) + \
+            N * np.einsum("bqn,bqn->b", resid.imag, resid.imag)
+        noise_scan = noise_scan / (Q * (N - n_cols))
+        y = resid + np.swapaxes(bmm(A[:, :, :2], amp[:, :2]), 1, 2)
+        t_scan, _, t_sides = scan_statistic(y, scan_steering, noise_scan)
+    else:
+        t_scan = noise_scan = np.full(B, np.nan)
+        t_sides = np.full((B, 2), np.nan)
     a_sb = amp[:, :2, :]  # (B, 2, Q)
     eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
 
@@ -590,7 +651,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
-                        n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db)
+                        n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
+                        detection_statistic=t_scan, detection_noise_bin=noise_scan, detection_sides=t_sides)
 
 
 # --------------------------------------------------------------------------------------------------------------
