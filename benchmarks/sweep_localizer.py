@@ -11,7 +11,7 @@ the position covariance from the CRB-style range and direction-cosine variances 
 propagated through the exact geometry (hw_docs/localizer.md §7), its 3D-error percentiles by Monte Carlo.
 
     .venv/bin/python benchmarks/sweep_localizer.py [--pairs 40] [--seed 1] [--plot hw_docs/localizer-availability.png]
-        [--quick] [--no-motion] [--no-false-alarms]
+        [--quick] [--no-motion] [--no-false-alarms] [--fidelity]
 """
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ from mifly.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
 from mifly.sim import Scenario, simulate_flight, trajectory_linear, trajectory_static  # noqa: E402
 from mifly.sim.anchor import AnchorModulation  # noqa: E402
 from mifly.sim.link import ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling  # noqa: E402
-from mifly.sim.scenario import ImuModel  # noqa: E402
+from mifly.sim.scenario import ImuModel, realistic_fidelity  # noqa: E402
 
 SNR_DB = (0.0, 1.5, 3.0, 6.0, 10.0, 15.0, 25.0)
 #: (name, range m, azimuth deg, elevation deg, roll deg, pitch deg, one-way NLOS dB)
@@ -102,11 +102,13 @@ def localizer_for(sc: Scenario, **cfg) -> Localizer:
                      LocalizerConfig(iq_sign=sc.iq_sign, **cfg))
 
 
-def run_cell(geom, snr_db, pairs, seed, rng):
+def run_cell(geom, snr_db, pairs, seed, rng, fidelity=False):
     name, rng_m, az, el, roll, pitch, nlos = geom
     p, rpy, p_df = pose_for(rng_m, az, el, roll, pitch)
     R = euler_to_matrix(*rpy)
     base = Scenario(imu=IDEAL_IMU, occlusion_db=float(nlos), seed=seed)
+    if fidelity:  # IF chain, the other radar's chirps, a floor 1.2 m below the anchor (simulator.md §14)
+        base = realistic_fidelity(base)
     eta0 = {k: link_eta_db(base, p, R, k) for k in RADAR_NAMES}
     shift = snr_db - min(eta0.values())
     sc = base.with_(snr_db_at_1m=float(np.clip(base.snr_db_at_1m + shift, -30.0, 120.0)))
@@ -210,6 +212,9 @@ def main() -> None:
     ap.add_argument("--fa-frames", type=int, default=1500, help="anchor-free frames per radar and setting")
     ap.add_argument("--no-motion", action="store_true")
     ap.add_argument("--no-false-alarms", action="store_true")
+    ap.add_argument("--fidelity", action="store_true",
+                    help="cells with the IF chain, the other radar's chirps and floor multipath (simulator.md §14); "
+                         "the SNR column stays the link budget before the IF filter")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
@@ -217,7 +222,7 @@ def main() -> None:
     geoms = [g for g in GEOMETRIES if not args.quick or g[0] in QUICK]
     for gi, g in enumerate(geoms):
         for snr in SNR_DB:
-            rows.append(run_cell(g, snr, args.pairs, args.seed * 1000 + gi * 10 + int(snr), rng))
+            rows.append(run_cell(g, snr, args.pairs, args.seed * 1000 + gi * 10 + int(snr), rng, args.fidelity))
     print(f"| cell | SNR dB (H / V) | fixes | availability | p50 / CRB p50 (cm) | p90 / CRB p90 (cm) | "
           f"ratio p50 / p90 | goal | main NoFix reasons |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -12,20 +12,21 @@ import threading
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.params import FiniteFloat
 
 
 @click.command("rehearse")
-@click.option("--seconds", type=click.FloatRange(1, 3600), default=20.0, show_default=True, help="Flight length.")
+@click.option("--seconds", type=FiniteFloat(1, 3600), default=20.0, show_default=True, help="Flight length.")
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Simulation seed.")
-@click.option("--unplug-at", type=click.FloatRange(0), default=None,
+@click.option("--unplug-at", type=FiniteFloat(0), default=None,
               help="Pull the H radar's cable at this flight time (s) for --outage-s.")
-@click.option("--attitude-gap-at", type=click.FloatRange(0), default=None,
+@click.option("--attitude-gap-at", type=FiniteFloat(0), default=None,
               help="The flight controller stops sending its attitude at this flight time (s) for --outage-s.")
-@click.option("--link-drop-at", type=click.FloatRange(0), default=None,
+@click.option("--link-drop-at", type=FiniteFloat(0), default=None,
               help="The MAVLink link goes silent both ways at this flight time (s) for --outage-s.")
-@click.option("--outage-s", type=click.FloatRange(0.05, 60), default=1.0, show_default=True,
+@click.option("--outage-s", type=FiniteFloat(0.05, 60), default=1.0, show_default=True,
               help="Length of each fault.")
-@click.option("--frame-interval-ms", type=click.FloatRange(11, 1000), default=25.0, show_default=True,
+@click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=25.0, show_default=True,
               help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--json", "as_json", is_flag=True,

@@ -18,6 +18,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.params import FiniteFloat
 
 EXIT_MAVLINK = 10
 EXIT_RECORD = 11
@@ -293,24 +294,24 @@ def _port(ctx, param, value):
 @click.option("--mavlink", "mavlink_url", required=True, metavar="URL",
               help="pymavlink connection string: /dev/ttyACM0,921600 | udpin:0.0.0.0:14540 | udpout:HOST:PORT | "
                    "tcp:HOST:PORT.")
-@click.option("--anchor-h-hz", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--anchor-h-hz", type=FiniteFloat(0, lo_open=True), default=None,
               help="The anchor's H modulation frequency.")
-@click.option("--anchor-v-hz", type=click.FloatRange(0, min_open=True), default=None,
+@click.option("--anchor-v-hz", type=FiniteFloat(0, lo_open=True), default=None,
               help="The anchor's V modulation frequency.")
 @click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
               help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), default=None,
               help="Calibration file (default: identity calibration).")
-@click.option("--anchor-heading-deg", type=click.FloatRange(-360, 360), default=None,
+@click.option("--anchor-heading-deg", type=FiniteFloat(-360, 360), default=None,
               help="Compass heading (clockwise from north) of the anchor frame's +y axis; overrides the "
                    "calibration's heading_deg.")
 @click.option("--record", type=click.Path(dir_okay=False), default=None,
               help="Write a flight recording (.mcap, hw_docs/recording-format.md).")
-@click.option("--seconds", type=click.FloatRange(0, min_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
+@click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout at the end.")
 @click.option("--message", type=click.Choice(["odometry", "vision-position-estimate"]), default="odometry",
               show_default=True, help="What to send to the flight controller.")
-@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+@click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True), default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
