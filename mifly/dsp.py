@@ -207,45 +207,95 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
     return k
 
 
+def _newton_parts(X0, X1, X2, max_step_bins: float, c=None, n_samples: int | None = None,
+                  axis: int = -1) -> np.ndarray:
+    """:func:`_newton_step` with the DTFT and its derivatives as separate arrays summed over ``axis`` (and the
+    trend products ``c = (c0, c1, c2)`` summed over the same axis), so batched products need no transposes."""
+    P0 = (X0.real * X0.real + X0.imag * X0.imag).sum(axis)
+    P1 = 2.0 * (X1.real * X0.real + X1.imag * X0.imag).sum(axis)
+    P2 = 2.0 * (X2.real * X0.real + X2.imag * X0.imag + X1.real * X1.real + X1.imag * X1.imag).sum(axis)
+    P0 = np.maximum(P0, 1e-300)
+    g1 = P1 / P0
+    g2 = P2 / P0 - g1 * g1
+    if c is not None:
+        c0, c1, c2 = c
+        D0 = n_samples - (c0.real * c0.real + c0.imag * c0.imag).sum(axis)
+        D1 = -2.0 * (c1.real * c0.real + c1.imag * c0.imag).sum(axis)
+        D2 = -2.0 * (c2.real * c0.real + c2.imag * c0.imag + c1.real * c1.real + c1.imag * c1.imag).sum(axis)
+        D0 = np.maximum(D0, 1e-9 * n_samples)
+        h1 = D1 / D0
+        g1 = g1 - h1
+        g2 = g2 - (D2 / D0 - h1 * h1)
+    concave = g2 < 0
+    step = np.where(concave, -g1 / np.where(concave, g2, -1.0), np.sign(g1) * 0.05)
+    return np.clip(step, -max_step_bins, max_step_bins)
+
+
+def _derivative_rows(resid: np.ndarray, trend: np.ndarray | None) -> np.ndarray:
+    """``[r, g·r, g²·r, Tᵀ, g·Tᵀ, g²·Tᵀ]`` stacked on the row axis: ``(B, 3Q + 3T, N)``, ``g = −j 2π n_c / N``.
+
+    Times the steering ``E = exp(−j 2π κ n_c / N) (B, N, C)`` this gives, in one batched product, every block's
+    DTFT at each tone and its first two κ-derivatives, and the same for the trend columns (:func:`_refine_tones`).
+    """
+    B, Q, N = resid.shape
+    gp = _gpow_cached(N)  # (N, 3)
+    rows = [resid * gp[:, k] for k in range(3)]
+    if trend is not None and trend.shape[1]:
+        rows.append(np.broadcast_to(_trend_rows(trend), (B, 3 * trend.shape[1], N)))
+    return np.concatenate(rows, axis=1)
+
+
+def _trend_rows(trend: np.ndarray) -> np.ndarray:
+    gp = _gpow_cached(trend.shape[0])
+    return np.concatenate([trend.T * gp[:, k] for k in range(3)], axis=0)  # (3T, N)
+
+
 def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
                   max_step_bins: float = 0.3, groups: int | None = None,
-                  trend: np.ndarray | None = None) -> np.ndarray:
+                  trend: np.ndarray | None = None, rows: np.ndarray | None = None,
+                  steering: np.ndarray | None = None) -> np.ndarray:
     """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
 
     ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' (trend-projected) columns at their fitted frequencies,
     ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
-    (None: no projection). Returns ``(B, C)`` (or ``(B, C, groups)``).
+    (None: no projection). Optional, to avoid recomputing what the caller has: ``rows``
+    (:func:`_derivative_rows` of ``resid`` and ``trend``) and ``steering`` = ``exp(−j 2π κ n_c / N)`` at
+    ``kappa``, ``(B, N, C)`` (first step only). Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
-    # Small products go through einsum, not matmul: a batch of tiny GEMMs is dispatched to (threaded) BLAS one
-    # matrix at a time, which costs far more than the arithmetic on a loaded machine.
     Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
     N = resid.shape[-1]
     B, Q = resid.shape[0], resid.shape[1]
     Cn = cols.shape[2]
     k = np.asarray(kappa, dtype=float)
     if groups is None:
-        a = amp[..., None]  # (B, C, Q, 1)
-    else:
-        if Q % groups:
-            raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
-        k = np.repeat(k[..., None], groups, axis=-1)
-        a = amp.reshape(B, Cn, groups, Q // groups, 1)
-        r = resid.reshape(B, groups, Q // groups, N)
+        # every product is one matmul of stacked rows (B, 3Q + 3T, N) by the steering (B, N, C): the DTFT
+        # derivatives of resid + a·(own column) are rows@E + a·(colsᵀ·E)@[1, g, g²]
+        if rows is None:
+            rows = _derivative_rows(resid, trend)
+        nT = 0 if Tt is None else Tt.shape[0]
+        ampT = np.swapaxes(amp, 1, 2)  # (B, Q, C)
+        gp = _gpow_cached(N)
+        for step in range(steps):
+            if step == 0 and steering is not None:
+                E = steering
+            else:
+                E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
+            out = rows @ E  # (B, 3Q + 3T, C)
+            own = np.swapaxes(cols * E, 1, 2) @ gp  # (B, C, 3)
+            X = [out[:, j * Q:(j + 1) * Q] + ampT * own[:, None, :, j] for j in range(3)]  # (B, Q, C) each
+            cw = None if not nT else [out[:, 3 * Q + j * nT:3 * Q + (j + 1) * nT] for j in range(3)]
+            k = k + _newton_parts(X[0], X[1], X[2], max_step_bins, cw, N, axis=1)
+        return k
+    if Q % groups:
+        raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
+    k = np.repeat(k[..., None], groups, axis=-1)
+    a = amp.reshape(B, Cn, groups, Q // groups, 1)
+    r = resid.reshape(B, groups, Q // groups, N)
     for _ in range(steps):
-        W = None if groups is None else _weights(k, N)  # (B, C, G, N, 3)
-        if groups is None:
-            # the weights built directly in (B, N, C, 3) layout: one batched product (B, Q, N) @ (B, N, 3C) for
-            # all tones, and the trend products as one matmul too (no copies, few calls)
-            E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
-            Wn = E[..., None] * _gpow_cached(N)[None, :, None, :]  # (B, N, C, 3)
-            flat = Wn.reshape(B, N, Cn * 3)
-            Dr = np.moveaxis((resid @ flat).reshape(B, Q, Cn, 3), 2, 1)
-            own = np.einsum("bnc,bnck->bck", cols, Wn)[:, :, None, :]
-            Cw = None if Tt is None else np.moveaxis((Tt @ flat).reshape(B, Tt.shape[0], Cn, 3), 2, 1)
-        else:
-            Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
-            own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
-            Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
+        W = _weights(k, N)  # (B, C, G, N, 3)
+        Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
+        own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
+        Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
         k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
     return k
 
@@ -560,32 +610,37 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
         # Frisch–Waugh theorem the same as fitting the trend columns alongside)
         col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
-        A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
+        Ep = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :])  # (B, N, C)
+        A = Ep * col_mask[:, None, :]
         if T:
             A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = bmm(AH, A) + eye
         amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
         model = bmm(A, amp)  # (B, N, Q)
-        return A, amp, x_detr - np.swapaxes(model, 1, 2)
+        return A, amp, x_detr - np.swapaxes(model, 1, 2), Ep
 
     def relax_pass(kappa, kappa_int):
         nonlocal resid
-        A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+        A, amp, resid, Ep = fit(np.concatenate([kappa, kappa_int], axis=1))
+        rows = _derivative_rows(resid, trend)  # shared by every refinement of this pass (same residual)
         if K and interferer_steps == 1:
             # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
             # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
             # the residual and its own column, so the sidebands' first step and the interferers' step are one
             # call (identical numbers, a third fewer calls)
-            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend)
+            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend,
+                                  rows=rows, steering=np.conj(Ep))
             kappa, ki = k_all[:, :2], k_all[:, 2:]
             if newton_steps > 1:
-                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend)
+                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend,
+                                      rows=rows)
         else:
-            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend, rows=rows,
+                                  steering=np.conj(Ep[:, :, :2]))
             if K:
                 ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps,
-                                   trend=trend)
+                                   trend=trend, rows=rows, steering=np.conj(Ep[:, :, 2:2 + K]))
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
         if K:
@@ -622,7 +677,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
     for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
         kappa, kappa_int = relax_pass(kappa, kappa_int)
-    A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+    A, amp, resid, _ = fit(np.concatenate([kappa, kappa_int], axis=1))
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     noise = noise_per_bin(resid)  # per bin, per block
