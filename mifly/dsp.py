@@ -606,78 +606,99 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     eye = np.eye(C) * (1e-9 * N)
     trend_c = trend.astype(complex)
 
-    def fit(kappa_all):
+    def fit(rows_b, kappa_all):
         # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
-        # Frisch–Waugh theorem the same as fitting the trend columns alongside)
-        col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
-        Ep = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :])  # (B, N, C)
+        # Frisch–Waugh theorem the same as fitting the trend columns alongside); frames ``rows_b`` of the batch
+        xb = x_detr[rows_b]
+        nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
+        col_mask = np.concatenate([np.ones((len(xb), 2), dtype=bool), valid[rows_b, :nk]], axis=1).astype(float)
+        Ep = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :])  # (b, N, C)
         A = Ep * col_mask[:, None, :]
         if T:
             A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
-        G = bmm(AH, A) + eye
-        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
-        model = bmm(A, amp)  # (B, N, Q)
-        return A, amp, x_detr - np.swapaxes(model, 1, 2), Ep
+        G = bmm(AH, A) + eye[:nk + 2, :nk + 2]
+        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(xb, 1, 2)))  # (b, C, Q)
+        model = bmm(A, amp)  # (b, N, Q)
+        return A, amp, xb - np.swapaxes(model, 1, 2), Ep
 
-    def relax_pass(kappa, kappa_int):
-        nonlocal resid
-        A, amp, resid, Ep = fit(np.concatenate([kappa, kappa_int], axis=1))
-        rows = _derivative_rows(resid, trend)  # shared by every refinement of this pass (same residual)
+    def relax_pass(rows_b, nk):
+        """One RELAX pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty: an
+        empty slot is a zero column, decoupled from the rest, so leaving it out changes nothing); updates kappa,
+        kappa_int, valid and resid there."""
+        kap, kint = kappa[rows_b], kappa_int[rows_b, :nk]
+        A, amp, res, Ep = fit(rows_b, np.concatenate([kap, kint], axis=1))
+        resid[rows_b] = res
+        rows = _derivative_rows(res, trend)  # shared by every refinement of this pass (same residual)
         if K and interferer_steps == 1:
             # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
             # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
             # the residual and its own column, so the sidebands' first step and the interferers' step are one
             # call (identical numbers, a third fewer calls)
-            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend,
+            k_all = _refine_tones(res, A, amp, np.concatenate([kap, kint], axis=1), 1, trend=trend,
                                   rows=rows, steering=np.conj(Ep))
-            kappa, ki = k_all[:, :2], k_all[:, 2:]
+            kap, ki = k_all[:, :2], k_all[:, 2:]
             if newton_steps > 1:
-                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend,
-                                      rows=rows)
+                kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps - 1, trend=trend, rows=rows)
         else:
-            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend, rows=rows,
-                                  steering=np.conj(Ep[:, :, :2]))
+            kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps, trend=trend, rows=rows,
+                                steering=np.conj(Ep[:, :, :2]))
             if K:
-                ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps,
-                                   trend=trend, rows=rows, steering=np.conj(Ep[:, :, 2:2 + K]))
+                ki = _refine_tones(res, A[:, :, 2:], amp[:, 2:], kint, interferer_steps,
+                                   trend=trend, rows=rows, steering=np.conj(Ep[:, :, 2:]))
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
-        kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
-        if K:
+        k0 = kappa0[rows_b]
+        kappa[rows_b] = np.clip(kap, k0 - 0.5, k0 + 0.5)
+        if nk:
             # an interferer that wanders off its detection or into the trend zone is collinear with other
             # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
-            drift = np.abs(ki - kappa_detected) > 0.75
+            drift = np.abs(ki - kappa_detected[rows_b, :nk]) > 0.75
             into_trend = (T > 0) & (_circ_dist(ki, 0.0, N) < 0.5)
-            valid[:] = valid & ~(drift | into_trend)
-            kappa_int = np.where(valid, ki, kappa_int)
-        return kappa, kappa_int
+            v = valid[rows_b, :nk] & ~(drift | into_trend)
+            valid[rows_b, :nk] = v
+            kappa_int[rows_b, :nk] = np.where(v, ki, kint)
 
     kappa = kappa0.copy()
-    resid = x_detr
+    resid = x_detr.copy()
     kappa_detected = np.zeros((B, K))
+    # CLEAN rounds stop when no frame of the batch found anything new above the threshold. (Stopping per frame
+    # would be cheaper in a batch but measurably worse next to strong clutter: the extra passes keep refining.)
+    active = np.arange(B)
+    near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
     for r in range(rounds):
-        Sr = S if r == 0 else hann_power_spectrum(resid, pad)
+        fb = active
+        Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
         is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
-        ok = is_max & far_sb & (Sr > threshold)
+        ok = is_max & far_sb[fb] & (Sr > threshold[fb])
         if T:
             # detrending leaves ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the
             # residual of the joint model (trend columns included), where they are gone
-            ok &= _circ_dist(grid_k, 0.0, N)[None, :] > (trend_zone_bins if r == 0 else 0.75)
-        for j in range(r * per_round):
-            ok &= ~valid[:, j:j + 1] | (_circ_dist(grid_k[None, :], kappa_int[:, j:j + 1], N) > 0.75)
+            ok &= near_dc > (trend_zone_bins if r == 0 else 0.75)
+        if r:
+            # not within 0.75 bins of an interferer already modelled
+            j = r * per_round
+            close = _circ_dist(grid_k[None, :, None], kappa_int[fb, None, :j], N) <= 0.75  # (b, L, j)
+            ok &= ~np.any(close & valid[fb, None, :j], axis=-1)
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
-        valid[:, sl] = np.take_along_axis(score, top, axis=-1) > 0
-        kappa_int[:, sl] = _interp_peak(Sr, top, pad)
-        kappa_detected[:, sl] = kappa_int[:, sl]
-        kappa, kappa_int = relax_pass(kappa, kappa_int)
-        if not valid[:, sl].any():
-            break  # nothing left above the threshold anywhere in the batch
+        found = np.take_along_axis(score, top, axis=-1) > 0
+        valid[fb, sl] = found
+        ki = _interp_peak(Sr, top, pad)
+        kappa_int[fb, sl] = ki
+        kappa_detected[fb, sl] = ki
+        relax_pass(fb, (r + 1) * per_round)
+        used = (r + 1) * per_round
+        active = fb if valid[fb, sl].any() else fb[:0]
+        if not active.size:
+            break  # nothing left above the threshold in any frame
         # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
+    everything = np.arange(B)
+    if not K:
+        used = 0
     for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
-        kappa, kappa_int = relax_pass(kappa, kappa_int)
-    A, amp, resid, _ = fit(np.concatenate([kappa, kappa_int], axis=1))
+        relax_pass(everything, used)
+    A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1))
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     noise = noise_per_bin(resid)  # per bin, per block
