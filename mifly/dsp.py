@@ -231,36 +231,15 @@ def _newton_parts(X0, X1, X2, max_step_bins: float, c=None, n_samples: int | Non
     return np.clip(step, -max_step_bins, max_step_bins)
 
 
-def _derivative_rows(resid: np.ndarray, trend: np.ndarray | None) -> np.ndarray:
-    """``[r, g·r, g²·r, Tᵀ, g·Tᵀ, g²·Tᵀ]`` stacked on the row axis: ``(B, 3Q + 3T, N)``, ``g = −j 2π n_c / N``.
-
-    Times the steering ``E = exp(−j 2π κ n_c / N) (B, N, C)`` this gives, in one batched product, every block's
-    DTFT at each tone and its first two κ-derivatives, and the same for the trend columns (:func:`_refine_tones`).
-    """
-    B, Q, N = resid.shape
-    gp = _gpow_cached(N)  # (N, 3)
-    rows = [resid * gp[:, k] for k in range(3)]
-    if trend is not None and trend.shape[1]:
-        rows.append(np.broadcast_to(_trend_rows(trend), (B, 3 * trend.shape[1], N)))
-    return np.concatenate(rows, axis=1)
-
-
-def _trend_rows(trend: np.ndarray) -> np.ndarray:
-    gp = _gpow_cached(trend.shape[0])
-    return np.concatenate([trend.T * gp[:, k] for k in range(3)], axis=0)  # (3T, N)
-
-
 def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
                   max_step_bins: float = 0.3, groups: int | None = None,
-                  trend: np.ndarray | None = None, rows: np.ndarray | None = None,
-                  steering: np.ndarray | None = None) -> np.ndarray:
+                  trend: np.ndarray | None = None, steering: np.ndarray | None = None) -> np.ndarray:
     """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
 
     ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' (trend-projected) columns at their fitted frequencies,
     ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
-    (None: no projection). Optional, to avoid recomputing what the caller has: ``rows``
-    (:func:`_derivative_rows` of ``resid`` and ``trend``) and ``steering`` = ``exp(−j 2π κ n_c / N)`` at
-    ``kappa``, ``(B, N, C)`` (first step only). Returns ``(B, C)`` (or ``(B, C, groups)``).
+    (None: no projection); ``steering`` (optional, first step only) = ``exp(−j 2π κ n_c / N)`` at ``kappa``,
+    ``(B, N, C)``, when the caller has it. Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
     Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
     N = resid.shape[-1]
@@ -268,22 +247,24 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
     Cn = cols.shape[2]
     k = np.asarray(kappa, dtype=float)
     if groups is None:
-        # every product is one matmul of stacked rows (B, 3Q + 3T, N) by the steering (B, N, C): the DTFT
-        # derivatives of resid + a·(own column) are rows@E + a·(colsᵀ·E)@[1, g, g²]
-        if rows is None:
-            rows = _derivative_rows(resid, trend)
-        nT = 0 if Tt is None else Tt.shape[0]
+        # the DTFT derivatives of resid + a·(own column) at every tone in one batched product: the weights
+        # E·[1, g, g²] built in (B, N, 3, C) layout, so resid @ W gives (B, Q, 3, C) with no transposes; the own
+        # column's share is (colsᵀ·E) @ [1, g, g²] and the trend's Tᵀ @ W
         ampT = np.swapaxes(amp, 1, 2)  # (B, Q, C)
-        gp = _gpow_cached(N)
+        gp = _gpow_cached(N)  # (N, 3)
         for step in range(steps):
             if step == 0 and steering is not None:
                 E = steering
             else:
                 E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
-            out = rows @ E  # (B, 3Q + 3T, C)
+            W = (E[:, :, None, :] * gp[None, :, :, None]).reshape(B, N, 3 * Cn)
+            out = (resid @ W).reshape(B, Q, 3, Cn)
             own = np.swapaxes(cols * E, 1, 2) @ gp  # (B, C, 3)
-            X = [out[:, j * Q:(j + 1) * Q] + ampT * own[:, None, :, j] for j in range(3)]  # (B, Q, C) each
-            cw = None if not nT else [out[:, 3 * Q + j * nT:3 * Q + (j + 1) * nT] for j in range(3)]
+            X = [out[:, :, j] + ampT * own[:, None, :, j] for j in range(3)]  # (B, Q, C) each
+            cw = None
+            if Tt is not None:
+                tw = (Tt @ W).reshape(B, Tt.shape[0], 3, Cn)
+                cw = [tw[:, :, j] for j in range(3)]
             k = k + _newton_parts(X[0], X[1], X[2], max_step_bins, cw, N, axis=1)
         return k
     if Q % groups:
@@ -629,23 +610,22 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         kap, kint = kappa[rows_b], kappa_int[rows_b, :nk]
         A, amp, res, Ep = fit(rows_b, np.concatenate([kap, kint], axis=1))
         resid[rows_b] = res
-        rows = _derivative_rows(res, trend)  # shared by every refinement of this pass (same residual)
         if K and interferer_steps == 1:
             # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
             # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
             # the residual and its own column, so the sidebands' first step and the interferers' step are one
             # call (identical numbers, a third fewer calls)
             k_all = _refine_tones(res, A, amp, np.concatenate([kap, kint], axis=1), 1, trend=trend,
-                                  rows=rows, steering=np.conj(Ep))
+                                  steering=np.conj(Ep))
             kap, ki = k_all[:, :2], k_all[:, 2:]
             if newton_steps > 1:
-                kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps - 1, trend=trend, rows=rows)
+                kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps - 1, trend=trend)
         else:
-            kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps, trend=trend, rows=rows,
+            kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps, trend=trend,
                                 steering=np.conj(Ep[:, :, :2]))
             if K:
                 ki = _refine_tones(res, A[:, :, 2:], amp[:, 2:], kint, interferer_steps,
-                                   trend=trend, rows=rows, steering=np.conj(Ep[:, :, 2:]))
+                                   trend=trend, steering=np.conj(Ep[:, :, 2:]))
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         k0 = kappa0[rows_b]
         kappa[rows_b] = np.clip(kap, k0 - 0.5, k0 + 0.5)
@@ -663,10 +643,10 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_detected = np.zeros((B, K))
     # CLEAN rounds stop when no frame of the batch found anything new above the threshold. (Stopping per frame
     # would be cheaper in a batch but measurably worse next to strong clutter: the extra passes keep refining.)
-    active = np.arange(B)
+    everything = slice(None)  # all frames of the batch (the passes take a frame selection)
     near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
     for r in range(rounds):
-        fb = active
+        fb = everything
         Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
         is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
         ok = is_max & far_sb[fb] & (Sr > threshold[fb])
@@ -689,11 +669,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         kappa_detected[fb, sl] = ki
         relax_pass(fb, (r + 1) * per_round)
         used = (r + 1) * per_round
-        active = fb if valid[fb, sl].any() else fb[:0]
-        if not active.size:
+        if not valid[:, sl].any():
             break  # nothing left above the threshold in any frame
         # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
-    everything = np.arange(B)
     if not K:
         used = 0
     for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
