@@ -515,27 +515,30 @@ class Localizer:
         t = np.asarray(t_imu_s, dtype=float).reshape(-1)
         return cached[1](t).as_matrix()
 
-    def _mountings_at_fix_time(self, imu: ImuLog, t_imu: np.ndarray, R_fix: np.ndarray, dt_frames: np.ndarray):
+    def _rate_window(self, imu: ImuLog, t_imu: np.ndarray):
+        """The IMU times ``t_imu ∓ rate_window_s`` (clipped to the log) of :meth:`_mountings_at_fix_time`."""
+        h = self.config.rate_window_s
+        return np.clip(t_imu - h, imu.t_s[0], imu.t_s[-1]), np.clip(t_imu + h, imu.t_s[0], imu.t_s[-1])
+
+    def _mountings_at_fix_time(self, imu: ImuLog, t_imu: np.ndarray, R_fix: np.ndarray, dt_frames: np.ndarray,
+                               R01: np.ndarray | None = None):
         """Both radars' mountings and lever arms as seen from the body at the fix time.
 
         The two radars free-run, so each frame saw the anchor at its own time ``t_fix + dt``. Rotating each
         mounting by the body's attitude change over ``dt`` refers both measurements to the fix time. The change
         comes from the angular rate over ±``rate_window_s`` of the IMU log — differencing two noisy samples a few
-        ms apart would add more error than it removes. Returns ``(B, 2, 3, 3)`` and ``(B, 2, 3)``.
+        ms apart would add more error than it removes. ``R01``: the attitudes at the :meth:`_rate_window` times
+        (``(2B, 3, 3)``, start times first) if the caller has them. Returns ``(B, 2, 3, 3)`` and ``(B, 2, 3)``.
         """
-        h = self.config.rate_window_s
-        t0 = np.clip(t_imu - h, imu.t_s[0], imu.t_s[-1])
-        t1 = np.clip(t_imu + h, imu.t_s[0], imu.t_s[-1])
-        R01 = self._attitude(imu, np.concatenate([t0, t1]))
+        t0, t1 = self._rate_window(imu, t_imu)
+        if R01 is None:
+            R01 = self._attitude(imu, np.concatenate([t0, t1]))
         R0, R1 = R01[:len(t0)], R01[len(t0):]
-        w_anchor = Rotation.from_matrix(R1 @ np.swapaxes(R0, 1, 2)).as_rotvec() / np.maximum(t1 - t0, 1e-9)[:, None]
+        w_anchor = _rotvec(R1 @ np.swapaxes(R0, 1, 2)) / np.maximum(t1 - t0, 1e-9)[:, None]
         w_body = np.einsum("bji,bj->bi", R_fix, w_anchor)
-        mounts = np.empty((len(t_imu), 2, 3, 3))
-        arms = np.empty((len(t_imu), 2, 3))
-        for i in range(2):
-            R_rel = Rotation.from_rotvec(w_body * dt_frames[:, i:i + 1]).as_matrix()  # body(t_i) → body(t_fix)
-            mounts[:, i] = R_rel @ self._R_mount[i]
-            arms[:, i] = R_rel @ self._arms[i]
+        R_rel = _rotvec_matrix(w_body[:, None, :] * dt_frames[:, :, None])  # (B, 2, 3, 3): body(t_i) → body(t_fix)
+        mounts = R_rel @ self._R_mount[None]
+        arms = (R_rel @ self._arms[None, :, :, None])[..., 0]
         return mounts, arms
 
     def _fix_pairs(self, pairs: list, imu: ImuLog, history: bool = False) -> list:
@@ -572,15 +575,23 @@ class Localizer:
         covered = imu.covers(t_imu)
         n_good = len(good)
         R = np.tile(np.eye(3), (n_good, 1, 1))
+        R01 = None
         if covered.any():
-            R[covered] = self._attitude(imu, t_imu[covered])
+            if c.method == "mifly" and c.motion_compensation:
+                # the fix-time attitudes and those of the rate window in one interpolation call
+                t0, t1 = self._rate_window(imu, t_imu[covered])
+                n_cov = len(t0)
+                R_all = self._attitude(imu, np.concatenate([t_imu[covered], t0, t1]))
+                R[covered], R01 = R_all[:n_cov], R_all[n_cov:]
+            else:
+                R[covered] = self._attitude(imu, t_imu[covered])
         if c.method == "mifly":
             R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
             arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
             dt = t_frames - t_fix[:, None]  # (B, 2): each frame's time relative to the fix instant
             if c.motion_compensation and covered.any():
                 R_mount[covered], arms[covered] = self._mountings_at_fix_time(
-                    imu, t_imu[covered], R[covered], dt[covered])
+                    imu, t_imu[covered], R[covered], dt[covered], R01)
             p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
             if c.motion_compensation:
                 # translation between the two frames: each radar saw the anchor at p(t_i) = p(t_fix) + ṗ·dt_i,
@@ -665,6 +676,39 @@ class Localizer:
         n = np.linalg.norm(v, axis=1, keepdims=True)
         lim = self.config.max_speed_m_s
         return np.where(n > lim, v * (lim / np.where(n > lim, n, 1.0)), v)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis × angle, rad) of rotation matrices ``(..., 3, 3)`` → ``(..., 3)``.
+
+    Closed form (the skew part of R is sin θ [k]×) for angles below π/2 — the attitude changes over the rate
+    window are a few degrees at most; larger ones go through scipy (stable near π).
+    """
+    skew = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin_t = np.linalg.norm(skew, axis=-1)
+    cos_t = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    theta = np.arctan2(sin_t, cos_t)
+    small = sin_t < 1e-8
+    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin_t))
+    out = skew * scale[..., None]
+    big = cos_t <= 0.0
+    if np.any(big):
+        out[big] = Rotation.from_matrix(R[big]).as_rotvec()
+    return out
+
+
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``v (..., 3)`` (rad): Rodrigues' formula."""
+    theta2 = np.einsum("...i,...i->...", v, v)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    ts = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(ts) / ts)  # sin θ / θ
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))  # (1 − cos θ) / θ²
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
 def _slope(t: np.ndarray, p: np.ndarray) -> np.ndarray:
