@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -299,11 +300,17 @@ def _gpow_cached(n_samples: int) -> np.ndarray:
 
 def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
     """Orthonormal basis ``(N, order + 1)`` of polynomials of degree ≤ ``order`` in the sample index."""
+    return _polynomial_basis_cached(int(n_samples), int(order)).copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _polynomial_basis_cached(n_samples: int, order: int) -> np.ndarray:
     if order < 0:
-        return np.zeros((n_samples, 0))
-    nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
-    V = np.vander(nc, order + 1, increasing=True)
-    q, _ = np.linalg.qr(V)
+        q = np.zeros((n_samples, 0))
+    else:
+        nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
+        q, _ = np.linalg.qr(np.vander(nc, order + 1, increasing=True))
+    q.flags.writeable = False
     return q
 
 
@@ -317,10 +324,17 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     import scipy.fft
 
     N = x.shape[-1]
-    F = scipy.fft.fft((x * np.hanning(N)).astype(np.complex64), n=N * pad, axis=-1)
+    F = scipy.fft.fft((x * _hann_cached(N)).astype(np.complex64), n=N * pad, axis=-1)
     P = F.real * F.real
     P += F.imag * F.imag
     return P.sum(axis=-2, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _hann_cached(n_samples: int) -> np.ndarray:
+    w = np.hanning(n_samples)
+    w.flags.writeable = False
+    return w
 
 
 def gaussian_peak_offset(left, centre, right) -> np.ndarray:
@@ -343,7 +357,19 @@ def noise_floor(power: np.ndarray, n_blocks: int, quantile: float = 0.1) -> np.n
     Gamma(Q) variable, divided out, turns the low quantile into the mean noise power. Returns ``(...)``.
     """
     factor = _gamma_ppf(quantile, n_blocks) / n_blocks
-    return np.quantile(power, quantile, axis=-1) / factor
+    return _quantile_last_axis(power, quantile) / factor
+
+
+def _quantile_last_axis(a: np.ndarray, q: float) -> np.ndarray:
+    """``np.quantile(a, q, axis=-1)`` (its default linear interpolation) by a partial sort of the two order
+    statistics it needs (np.quantile's general machinery costs more than the selection on short rows)."""
+    n = a.shape[-1]
+    pos = q * (n - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(a, (lo, hi), axis=-1)
+    v_lo, v_hi = part[..., lo], part[..., hi]
+    return v_lo + (pos - lo) * (v_hi - v_lo)
 
 
 @functools.lru_cache(maxsize=64)
@@ -536,7 +562,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
     nc = centred_index(N)
-    trend = polynomial_basis(N, trend_order)  # (N, T) orthonormal
+    trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
     x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
     S = hann_power_spectrum(x_detr, pad)  # (B, L)
 
