@@ -270,16 +270,14 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
         return k
     if Q % groups:
         raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
-    k = np.repeat(k[..., None], groups, axis=-1)
-    a = amp.reshape(B, Cn, groups, Q // groups, 1)
-    r = resid.reshape(B, groups, Q // groups, N)
-    for _ in range(steps):
-        W = _weights(k, N)  # (B, C, G, N, 3)
-        Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
-        own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
-        Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
-        k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
-    return k
+    # one frequency per group of blocks: each group is a frame of its own for the path above
+    G, Qg = groups, Q // groups
+    kg = np.repeat(k[:, None, :], G, axis=1).reshape(B * G, Cn)
+    ag = np.swapaxes(amp.reshape(B, Cn, G, Qg), 1, 2).reshape(B * G, Cn, Qg)
+    cg = np.repeat(cols[:, None], G, axis=1).reshape(B * G, N, Cn)
+    sg = None if steering is None else np.repeat(steering[:, None], G, axis=1).reshape(B * G, N, Cn)
+    kg = _refine_tones(resid.reshape(B * G, Qg, N), cg, ag, kg, steps, max_step_bins, trend=trend, steering=sg)
+    return np.swapaxes(kg.reshape(B, G, Cn), 1, 2)
 
 
 @functools.lru_cache(maxsize=16)
