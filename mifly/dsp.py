@@ -703,7 +703,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1))
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
-    noise = noise_per_bin(resid)  # per bin, per block
+    Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
+    noise = np.median((Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2), axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
     if scan_steering is not None:
         from mifly.detection import scan_statistic
 
@@ -723,10 +724,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     # the spectrum the estimator sees for each sideband: residual + that sideband (clutter, leakage and other
     # modelled tones removed); the paper's SNR is evaluated on it
-    own = resid[:, None, :, :] + np.einsum("bnc,bcq->bcqn", A[:, :, :2], amp[:, :2, :])  # (B, 2, Q, N)
-    F = np.fft.fft(own, axis=-1)
+    # (B, 2, Q, N), by linearity from the residual's FFT and the sideband columns' FFT
+    Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
+    F = Fr[:, None, :, :] + a_sb[..., None] * Fc[:, :, None, :]
     raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)  # (B, 2, N)
-    raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
+    E_sb = np.exp((-2j * np.pi / N) * (nc[None, :, None] * kappa[:, None, :]))  # (B, N, 2)
+    X_sb = np.swapaxes(resid @ E_sb, 1, 2) + a_sb * (A[:, :, :2] * E_sb).sum(axis=1)[..., None]  # (B, 2, Q)
+    raw_peak = (X_sb.real ** 2 + X_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
                         n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
