@@ -257,7 +257,7 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
             if step == 0 and steering is not None:
                 E = steering
             else:
-                E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
+                E = _tone_exp(k, N, -1.0)  # (B, N, C)
             W = (E[:, :, None, :] * gp[None, :, :, None]).reshape(B, N, 3 * Cn)
             out = (resid @ W).reshape(B, Q, 3, Cn)
             own = np.swapaxes(cols * E, 1, 2) @ gp  # (B, C, 3)
@@ -278,6 +278,23 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
     sg = None if steering is None else np.repeat(steering[:, None], G, axis=1).reshape(B * G, N, Cn)
     kg = _refine_tones(resid.reshape(B * G, Qg, N), cg, ag, kg, steps, max_step_bins, trend=trend, steering=sg)
     return np.swapaxes(kg.reshape(B, G, Cn), 1, 2)
+
+
+def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
+    """``exp(sign · j 2π κ n_c / N)`` for tones ``kappa (B, C)``: ``(B, N, C)``.
+
+    With ``n = m·p + q`` the exponential is the product of one over the coarse index p and one over the fine
+    index q: N/m + m complex exponentials per tone instead of N (a few ulp from the direct form).
+    """
+    N = n_samples
+    m = 8 if N % 8 == 0 and N >= 32 else 1
+    th = (sign * 2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
+    if m == 1:
+        return np.exp(1j * (_centred_cached(N)[None, :, None] * th[:, None, :]))
+    B, C = th.shape
+    hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
+    lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
+    return (hi * lo).reshape(B, N, C)
 
 
 @functools.lru_cache(maxsize=16)
@@ -617,7 +634,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         xb = x_detr[rows_b]
         nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
         col_mask = np.concatenate([np.ones((len(xb), 2), dtype=bool), valid[rows_b, :nk]], axis=1).astype(float)
-        Ep = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :])  # (b, N, C)
+        Ep = _tone_exp(kappa_all, N, 1.0)  # (b, N, C)
         A = Ep * col_mask[:, None, :]
         if T:
             A = A - trend_c @ (trend_c.T @ A)
@@ -728,7 +745,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
     F = Fr[:, None, :, :] + a_sb[..., None] * Fc[:, :, None, :]
     raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)  # (B, 2, N)
-    E_sb = np.exp((-2j * np.pi / N) * (nc[None, :, None] * kappa[:, None, :]))  # (B, N, 2)
+    E_sb = _tone_exp(kappa, N, -1.0)  # (B, N, 2)
     X_sb = np.swapaxes(resid @ E_sb, 1, 2) + a_sb * (A[:, :, :2] * E_sb).sum(axis=1)[..., None]  # (B, 2, Q)
     raw_peak = (X_sb.real ** 2 + X_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,

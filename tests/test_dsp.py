@@ -183,3 +183,12 @@ def test_single_thread_blas_restores_the_thread_count():
         assert get() == 2
     finally:
         put(before)
+
+
+@pytest.mark.parametrize("n_samples", [64, 128, 40, 30, 7])
+def test_split_tone_exponential_matches_the_direct_form(n_samples):
+    k = np.random.default_rng(n_samples).uniform(-n_samples / 2, n_samples / 2, size=(5, 3))
+    nc = dsp.centred_index(n_samples)
+    for sign in (-1.0, 1.0):
+        direct = np.exp(sign * 2j * np.pi / n_samples * nc[None, :, None] * k[:, None, :])
+        assert np.abs(dsp._tone_exp(k, n_samples, sign) - direct).max() < 1e-12
