@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,47 +208,93 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
     return k
 
 
+def _newton_parts(X0, X1, X2, max_step_bins: float, c=None, n_samples: int | None = None,
+                  axis: int = -1) -> np.ndarray:
+    """:func:`_newton_step` with the DTFT and its derivatives as separate arrays summed over ``axis`` (and the
+    trend products ``c = (c0, c1, c2)`` summed over the same axis), so batched products need no transposes."""
+    P0 = (X0.real * X0.real + X0.imag * X0.imag).sum(axis)
+    P1 = 2.0 * (X1.real * X0.real + X1.imag * X0.imag).sum(axis)
+    P2 = 2.0 * (X2.real * X0.real + X2.imag * X0.imag + X1.real * X1.real + X1.imag * X1.imag).sum(axis)
+    P0 = np.maximum(P0, 1e-300)
+    g1 = P1 / P0
+    g2 = P2 / P0 - g1 * g1
+    if c is not None:
+        c0, c1, c2 = c
+        D0 = n_samples - (c0.real * c0.real + c0.imag * c0.imag).sum(axis)
+        D1 = -2.0 * (c1.real * c0.real + c1.imag * c0.imag).sum(axis)
+        D2 = -2.0 * (c2.real * c0.real + c2.imag * c0.imag + c1.real * c1.real + c1.imag * c1.imag).sum(axis)
+        D0 = np.maximum(D0, 1e-9 * n_samples)
+        h1 = D1 / D0
+        g1 = g1 - h1
+        g2 = g2 - (D2 / D0 - h1 * h1)
+    concave = g2 < 0
+    step = np.where(concave, -g1 / np.where(concave, g2, -1.0), np.sign(g1) * 0.05)
+    return np.clip(step, -max_step_bins, max_step_bins)
+
+
 def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
                   max_step_bins: float = 0.3, groups: int | None = None,
-                  trend: np.ndarray | None = None) -> np.ndarray:
+                  trend: np.ndarray | None = None, steering: np.ndarray | None = None) -> np.ndarray:
     """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
 
     ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' (trend-projected) columns at their fitted frequencies,
     ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
-    (None: no projection). Returns ``(B, C)`` (or ``(B, C, groups)``).
+    (None: no projection); ``steering`` (optional, first step only) = ``exp(−j 2π κ n_c / N)`` at ``kappa``,
+    ``(B, N, C)``, when the caller has it. Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
-    # Small products go through einsum, not matmul: a batch of tiny GEMMs is dispatched to (threaded) BLAS one
-    # matrix at a time, which costs far more than the arithmetic on a loaded machine.
     Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
     N = resid.shape[-1]
     B, Q = resid.shape[0], resid.shape[1]
     Cn = cols.shape[2]
     k = np.asarray(kappa, dtype=float)
     if groups is None:
-        a = amp[..., None]  # (B, C, Q, 1)
-    else:
-        if Q % groups:
-            raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
-        k = np.repeat(k[..., None], groups, axis=-1)
-        a = amp.reshape(B, Cn, groups, Q // groups, 1)
-        r = resid.reshape(B, groups, Q // groups, N)
-    for _ in range(steps):
-        W = None if groups is None else _weights(k, N)  # (B, C, G, N, 3)
-        if groups is None:
-            # the weights built directly in (B, N, C, 3) layout: one batched product (B, Q, N) @ (B, N, 3C) for
-            # all tones, and the trend products as one matmul too (no copies, few calls)
-            E = np.exp((-2j * np.pi / N) * (_centred_cached(N)[None, :, None] * k[:, None, :]))  # (B, N, C)
-            Wn = E[..., None] * _gpow_cached(N)[None, :, None, :]  # (B, N, C, 3)
-            flat = Wn.reshape(B, N, Cn * 3)
-            Dr = np.moveaxis((resid @ flat).reshape(B, Q, Cn, 3), 2, 1)
-            own = np.einsum("bnc,bnck->bck", cols, Wn)[:, :, None, :]
-            Cw = None if Tt is None else np.moveaxis((Tt @ flat).reshape(B, Tt.shape[0], Cn, 3), 2, 1)
-        else:
-            Dr = np.einsum("bgqn,bcgnk->bcgqk", r, W)
-            own = np.einsum("bnc,bcgnk->bcgk", cols, W)[:, :, :, None, :]
-            Cw = None if Tt is None else np.einsum("tn,bcgnk->bcgtk", Tt, W)
-        k = k + _newton_step(Dr + a * own, max_step_bins, Cw, N)
-    return k
+        # the DTFT derivatives of resid + a·(own column) at every tone in one batched product: the weights
+        # E·[1, g, g²] built in (B, N, 3, C) layout, so resid @ W gives (B, Q, 3, C) with no transposes; the own
+        # column's share is (colsᵀ·E) @ [1, g, g²] and the trend's Tᵀ @ W
+        ampT = np.swapaxes(amp, 1, 2)  # (B, Q, C)
+        gp = _gpow_cached(N)  # (N, 3)
+        for step in range(steps):
+            if step == 0 and steering is not None:
+                E = steering
+            else:
+                E = _tone_exp(k, N, -1.0)  # (B, N, C)
+            W = (E[:, :, None, :] * gp[None, :, :, None]).reshape(B, N, 3 * Cn)
+            out = (resid @ W).reshape(B, Q, 3, Cn)
+            own = np.swapaxes(cols * E, 1, 2) @ gp  # (B, C, 3)
+            X = [out[:, :, j] + ampT * own[:, None, :, j] for j in range(3)]  # (B, Q, C) each
+            cw = None
+            if Tt is not None:
+                tw = (Tt @ W).reshape(B, Tt.shape[0], 3, Cn)
+                cw = [tw[:, :, j] for j in range(3)]
+            k = k + _newton_parts(X[0], X[1], X[2], max_step_bins, cw, N, axis=1)
+        return k
+    if Q % groups:
+        raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
+    # one frequency per group of blocks: each group is a frame of its own for the path above
+    G, Qg = groups, Q // groups
+    kg = np.repeat(k[:, None, :], G, axis=1).reshape(B * G, Cn)
+    ag = np.swapaxes(amp.reshape(B, Cn, G, Qg), 1, 2).reshape(B * G, Cn, Qg)
+    cg = np.repeat(cols[:, None], G, axis=1).reshape(B * G, N, Cn)
+    sg = None if steering is None else np.repeat(steering[:, None], G, axis=1).reshape(B * G, N, Cn)
+    kg = _refine_tones(resid.reshape(B * G, Qg, N), cg, ag, kg, steps, max_step_bins, trend=trend, steering=sg)
+    return np.swapaxes(kg.reshape(B, G, Cn), 1, 2)
+
+
+def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
+    """``exp(sign · j 2π κ n_c / N)`` for tones ``kappa (B, C)``: ``(B, N, C)``.
+
+    With ``n = m·p + q`` the exponential is the product of one over the coarse index p and one over the fine
+    index q: N/m + m complex exponentials per tone instead of N (a few ulp from the direct form).
+    """
+    N = n_samples
+    m = 8 if N % 8 == 0 and N >= 32 else 1
+    th = (sign * 2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
+    if m == 1:
+        return np.exp(1j * (_centred_cached(N)[None, :, None] * th[:, None, :]))
+    B, C = th.shape
+    hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
+    lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
+    return (hi * lo).reshape(B, N, C)
 
 
 @functools.lru_cache(maxsize=16)
@@ -268,11 +315,17 @@ def _gpow_cached(n_samples: int) -> np.ndarray:
 
 def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
     """Orthonormal basis ``(N, order + 1)`` of polynomials of degree ≤ ``order`` in the sample index."""
+    return _polynomial_basis_cached(int(n_samples), int(order)).copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _polynomial_basis_cached(n_samples: int, order: int) -> np.ndarray:
     if order < 0:
-        return np.zeros((n_samples, 0))
-    nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
-    V = np.vander(nc, order + 1, increasing=True)
-    q, _ = np.linalg.qr(V)
+        q = np.zeros((n_samples, 0))
+    else:
+        nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
+        q, _ = np.linalg.qr(np.vander(nc, order + 1, increasing=True))
+    q.flags.writeable = False
     return q
 
 
@@ -286,10 +339,17 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     import scipy.fft
 
     N = x.shape[-1]
-    F = scipy.fft.fft((x * np.hanning(N)).astype(np.complex64), n=N * pad, axis=-1)
+    F = scipy.fft.fft((x * _hann_cached(N)).astype(np.complex64), n=N * pad, axis=-1)
     P = F.real * F.real
     P += F.imag * F.imag
     return P.sum(axis=-2, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _hann_cached(n_samples: int) -> np.ndarray:
+    w = np.hanning(n_samples)
+    w.flags.writeable = False
+    return w
 
 
 def gaussian_peak_offset(left, centre, right) -> np.ndarray:
@@ -312,7 +372,19 @@ def noise_floor(power: np.ndarray, n_blocks: int, quantile: float = 0.1) -> np.n
     Gamma(Q) variable, divided out, turns the low quantile into the mean noise power. Returns ``(...)``.
     """
     factor = _gamma_ppf(quantile, n_blocks) / n_blocks
-    return np.quantile(power, quantile, axis=-1) / factor
+    return _quantile_last_axis(power, quantile) / factor
+
+
+def _quantile_last_axis(a: np.ndarray, q: float) -> np.ndarray:
+    """``np.quantile(a, q, axis=-1)`` (its default linear interpolation) by a partial sort of the two order
+    statistics it needs (np.quantile's general machinery costs more than the selection on short rows)."""
+    n = a.shape[-1]
+    pos = q * (n - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(a, (lo, hi), axis=-1)
+    v_lo, v_hi = part[..., lo], part[..., hi]
+    return v_lo + (pos - lo) * (v_hi - v_lo)
 
 
 @functools.lru_cache(maxsize=64)
@@ -505,7 +577,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
     nc = centred_index(N)
-    trend = polynomial_basis(N, trend_order)  # (N, T) orthonormal
+    trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
     x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
     S = hann_power_spectrum(x_detr, pad)  # (B, L)
 
@@ -556,76 +628,100 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     eye = np.eye(C) * (1e-9 * N)
     trend_c = trend.astype(complex)
 
-    def fit(kappa_all):
+    def fit(rows_b, kappa_all):
         # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
-        # Frisch–Waugh theorem the same as fitting the trend columns alongside)
-        col_mask = np.concatenate([np.ones((B, 2), dtype=bool), valid], axis=1).astype(float)  # (B, 2+K)
-        A = np.exp(2j * np.pi / N * nc[None, :, None] * kappa_all[:, None, :]) * col_mask[:, None, :]  # (B,N,C)
+        # Frisch–Waugh theorem the same as fitting the trend columns alongside); frames ``rows_b`` of the batch
+        xb = x_detr[rows_b]
+        nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
+        col_mask = np.concatenate([np.ones((len(xb), 2), dtype=bool), valid[rows_b, :nk]], axis=1).astype(float)
+        Ep = _tone_exp(kappa_all, N, 1.0)  # (b, N, C)
+        A = Ep * col_mask[:, None, :]
         if T:
             A = A - trend_c @ (trend_c.T @ A)
         AH = np.conj(np.swapaxes(A, 1, 2))
-        G = bmm(AH, A) + eye
-        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(x_detr, 1, 2)))  # (B, C, Q)
-        model = bmm(A, amp)  # (B, N, Q)
-        return A, amp, x_detr - np.swapaxes(model, 1, 2)
+        G = bmm(AH, A) + eye[:nk + 2, :nk + 2]
+        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(xb, 1, 2)))  # (b, C, Q)
+        model = bmm(A, amp)  # (b, N, Q)
+        return A, amp, xb - np.swapaxes(model, 1, 2), Ep
 
-    def relax_pass(kappa, kappa_int):
-        nonlocal resid
-        A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+    def relax_pass(rows_b, nk):
+        """One RELAX pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty: an
+        empty slot is a zero column, decoupled from the rest, so leaving it out changes nothing); updates kappa,
+        kappa_int, valid and resid there."""
+        kap, kint = kappa[rows_b], kappa_int[rows_b, :nk]
+        A, amp, res, Ep = fit(rows_b, np.concatenate([kap, kint], axis=1))
+        resid[rows_b] = res
         if K and interferer_steps == 1:
             # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
             # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
             # the residual and its own column, so the sidebands' first step and the interferers' step are one
             # call (identical numbers, a third fewer calls)
-            k_all = _refine_tones(resid, A, amp, np.concatenate([kappa, kappa_int], axis=1), 1, trend=trend)
-            kappa, ki = k_all[:, :2], k_all[:, 2:]
+            k_all = _refine_tones(res, A, amp, np.concatenate([kap, kint], axis=1), 1, trend=trend,
+                                  steering=np.conj(Ep))
+            kap, ki = k_all[:, :2], k_all[:, 2:]
             if newton_steps > 1:
-                kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps - 1, trend=trend)
+                kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps - 1, trend=trend)
         else:
-            kappa = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, newton_steps, trend=trend)
+            kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps, trend=trend,
+                                steering=np.conj(Ep[:, :, :2]))
             if K:
-                ki = _refine_tones(resid, A[:, :, 2:2 + K], amp[:, 2:2 + K], kappa_int, interferer_steps,
-                                   trend=trend)
+                ki = _refine_tones(res, A[:, :, 2:], amp[:, 2:], kint, interferer_steps,
+                                   trend=trend, steering=np.conj(Ep[:, :, 2:]))
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
-        kappa = np.clip(kappa, kappa0 - 0.5, kappa0 + 0.5)
-        if K:
+        k0 = kappa0[rows_b]
+        kappa[rows_b] = np.clip(kap, k0 - 0.5, k0 + 0.5)
+        if nk:
             # an interferer that wanders off its detection or into the trend zone is collinear with other
             # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
-            drift = np.abs(ki - kappa_detected) > 0.75
+            drift = np.abs(ki - kappa_detected[rows_b, :nk]) > 0.75
             into_trend = (T > 0) & (_circ_dist(ki, 0.0, N) < 0.5)
-            valid[:] = valid & ~(drift | into_trend)
-            kappa_int = np.where(valid, ki, kappa_int)
-        return kappa, kappa_int
+            v = valid[rows_b, :nk] & ~(drift | into_trend)
+            valid[rows_b, :nk] = v
+            kappa_int[rows_b, :nk] = np.where(v, ki, kint)
 
     kappa = kappa0.copy()
-    resid = x_detr
+    resid = x_detr.copy()
     kappa_detected = np.zeros((B, K))
+    # CLEAN rounds stop when no frame of the batch found anything new above the threshold. (Stopping per frame
+    # would be cheaper in a batch but measurably worse next to strong clutter: the extra passes keep refining.)
+    everything = slice(None)  # all frames of the batch (the passes take a frame selection)
+    near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
     for r in range(rounds):
-        Sr = S if r == 0 else hann_power_spectrum(resid, pad)
+        fb = everything
+        Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
         is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
-        ok = is_max & far_sb & (Sr > threshold)
+        ok = is_max & far_sb[fb] & (Sr > threshold[fb])
         if T:
             # detrending leaves ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the
             # residual of the joint model (trend columns included), where they are gone
-            ok &= _circ_dist(grid_k, 0.0, N)[None, :] > (trend_zone_bins if r == 0 else 0.75)
-        for j in range(r * per_round):
-            ok &= ~valid[:, j:j + 1] | (_circ_dist(grid_k[None, :], kappa_int[:, j:j + 1], N) > 0.75)
+            ok &= near_dc > (trend_zone_bins if r == 0 else 0.75)
+        if r:
+            # not within 0.75 bins of an interferer already modelled
+            j = r * per_round
+            close = _circ_dist(grid_k[None, :, None], kappa_int[fb, None, :j], N) <= 0.75  # (b, L, j)
+            ok &= ~np.any(close & valid[fb, None, :j], axis=-1)
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
-        valid[:, sl] = np.take_along_axis(score, top, axis=-1) > 0
-        kappa_int[:, sl] = _interp_peak(Sr, top, pad)
-        kappa_detected[:, sl] = kappa_int[:, sl]
-        kappa, kappa_int = relax_pass(kappa, kappa_int)
+        found = np.take_along_axis(score, top, axis=-1) > 0
+        valid[fb, sl] = found
+        ki = _interp_peak(Sr, top, pad)
+        kappa_int[fb, sl] = ki
+        kappa_detected[fb, sl] = ki
+        relax_pass(fb, (r + 1) * per_round)
+        used = (r + 1) * per_round
         if not valid[:, sl].any():
-            break  # nothing left above the threshold anywhere in the batch
+            break  # nothing left above the threshold in any frame
         # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
+    if not K:
+        used = 0
     for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
-        kappa, kappa_int = relax_pass(kappa, kappa_int)
-    A, amp, resid = fit(np.concatenate([kappa, kappa_int], axis=1))
+        relax_pass(everything, used)
+    A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1))
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
-    noise = noise_per_bin(resid)  # per bin, per block
+    Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
+    noise = np.median((Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2), axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
     if scan_steering is not None:
         from mifly.detection import scan_statistic
 
@@ -645,10 +741,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
 
     # the spectrum the estimator sees for each sideband: residual + that sideband (clutter, leakage and other
     # modelled tones removed); the paper's SNR is evaluated on it
-    own = resid[:, None, :, :] + np.einsum("bnc,bcq->bcqn", A[:, :, :2], amp[:, :2, :])  # (B, 2, Q, N)
-    F = np.fft.fft(own, axis=-1)
+    # (B, 2, Q, N), by linearity from the residual's FFT and the sideband columns' FFT
+    Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
+    F = Fr[:, None, :, :] + a_sb[..., None] * Fc[:, :, None, :]
     raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)  # (B, 2, N)
-    raw_peak = np.sum(np.abs(dtft(own, kappa)) ** 2, axis=-1)  # (B, 2)
+    E_sb = _tone_exp(kappa, N, -1.0)  # (B, N, 2)
+    X_sb = np.swapaxes(resid @ E_sb, 1, 2) + a_sb * (A[:, :, :2] * E_sb).sum(axis=1)[..., None]  # (B, 2, Q)
+    raw_peak = (X_sb.real ** 2 + X_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
                         n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
