@@ -107,8 +107,8 @@ def run_cell(geom, snr_db, pairs, seed, rng, fidelity=False):
     p, rpy, p_df = pose_for(rng_m, az, el, roll, pitch)
     R = euler_to_matrix(*rpy)
     base = Scenario(imu=IDEAL_IMU, occlusion_db=float(nlos), seed=seed)
-    if fidelity:  # IF chain, the other radar's chirps, a floor 1.2 m below the anchor (simulator.md §14)
-        base = realistic_fidelity(base)
+    if fidelity:  # IF chain, the other radar's chirps, a floor 1.2 m below the anchor or the drone, whichever
+        base = realistic_fidelity(base, floor_m=min(0.0, float(p[2])) - 1.2)  # is lower (simulator.md §14)
     eta0 = {k: link_eta_db(base, p, R, k) for k in RADAR_NAMES}
     shift = snr_db - min(eta0.values())
     sc = base.with_(snr_db_at_1m=float(np.clip(base.snr_db_at_1m + shift, -30.0, 120.0)))

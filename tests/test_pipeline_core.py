@@ -97,13 +97,15 @@ def test_frames_used_once_pairs_close_and_mutually_nearest(events):
             if isinstance(e, Pair):
                 assert abs(e.t_h_s - e.t_v_s) <= 0.02
                 used += [e.h, e.v]
-                pairs.append(e)
+                # pairing is causal (a pair goes out as soon as it can, for latency): judge it against the frames
+                # that had arrived when it was made
+                pairs.append((e, {k: list(v) for k, v in stamps.items()}))
             else:
                 used.append(e.item)
     assert len(used) == len(set(used))
-    for e in pairs:  # no frame of the other radar was strictly closer to both and also left unpaired
+    for e, arrived in pairs:  # no frame of the other radar that had arrived was closer and also left unpaired
         for r, mine, theirs in (("H", e.t_h_s, e.t_v_s), ("V", e.t_v_s, e.t_h_s)):
-            nearest = min(stamps[r], key=lambda x: abs(x - theirs))
+            nearest = min(arrived[r], key=lambda x: abs(x - theirs))
             assert abs(nearest - theirs) >= abs(mine - theirs) - 1e-12 or (r, nearest) in used
 
 
