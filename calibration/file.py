@@ -1,0 +1,244 @@
+"""The calibration file: YAML, versioned, with values, their σ and where they came from.
+
+Layout (``version: 1``; meanings of every value in hw_docs/frames.md §7, the procedure in hw_docs/calibration.md)::
+
+    version: 1
+    radars:
+      H:
+        rx_phase_offset_rad: 0.412
+        range_bias_m: 0.137
+        R_body_from_radar: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+        lever_arm_m: [0.03, 0.04, 0.01]
+        latency_s: 0.0
+      V: {...}
+    imu_time_offset_s: 0.0042
+    heading_deg: 73.5              # or null where not calibrated
+    sigma:                         # optional; 1-σ per parameter, names as in `mifly calibrate solve --json`
+      H.rx_phase_offset_rad: 0.003
+      H.R_body_from_radar: 0.05    # one angle, degrees
+    provenance:                    # optional
+      recordings: [step1.mcap, ...]
+      date: "2026-12-15T10:00:00+00:00"
+      tool_version: "0.1.0"
+      residuals: {...}
+
+:func:`load_calibration` is what ``mifly run``, ``mifly localize`` and ``mifly rehearse`` call; every problem with
+a file raises :class:`CalibrationFileError` (a ValueError) whose message names the file and the field.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+import yaml
+
+from calibration.model import Calibration, RadarCalibration
+from mifly.frames import RADAR_NAMES
+
+__all__ = ["FILE_VERSION", "CalibrationFile", "CalibrationFileError", "load_calibration", "load_calibration_file",
+           "save_calibration", "tool_version", "PARAMETER_NAMES"]
+
+FILE_VERSION = 1
+
+#: Names of the calibrated parameters (as in the file's ``sigma`` map and the solver's JSON output).
+PARAMETER_NAMES = tuple(f"{r}.{p}" for r in RADAR_NAMES for p in ("rx_phase_offset_rad", "range_bias_m",
+                                                                  "R_body_from_radar", "latency_s")) \
+    + ("imu_time_offset_s", "heading_deg")
+
+_RADAR_FIELDS = ("rx_phase_offset_rad", "range_bias_m", "R_body_from_radar", "lever_arm_m", "latency_s")
+_TOP_FIELDS = ("version", "radars", "imu_time_offset_s", "heading_deg", "sigma", "provenance")
+
+
+class CalibrationFileError(ValueError):
+    """A calibration file that cannot be used; the message names the file and the offending field."""
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationFile:
+    """A loaded calibration file: the record, the σ per parameter (may be empty) and the provenance."""
+
+    calibration: Calibration
+    sigma: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+
+
+def tool_version() -> str:
+    """The installed mifly package version ("unknown" when running from a bare source tree)."""
+    try:
+        from importlib.metadata import version
+        return version("mifly")
+    except Exception:  # noqa: BLE001 - metadata missing is not an error for a file writer
+        return "unknown"
+
+
+def save_calibration(path, calibration: Calibration, sigma: dict | None = None,
+                     provenance: dict | None = None) -> None:
+    """Write ``calibration`` (with optional σ and provenance) to ``path`` as a version-1 YAML file.
+
+    ``provenance`` gets ``date`` (UTC, ISO 8601) and ``tool_version`` filled in when missing.
+    """
+    if not isinstance(calibration, Calibration):
+        raise ValueError(f"calibration must be a Calibration, got {type(calibration).__name__}")
+    d = calibration.to_dict()
+    doc = {"version": FILE_VERSION, "radars": d["radars"], "imu_time_offset_s": d["imu_time_offset_s"],
+           "heading_deg": d["heading_deg"]}
+    if sigma:
+        doc["sigma"] = {str(k): _plain(v) for k, v in sigma.items()}
+        _check_sigma(doc["sigma"], str(path))
+    prov = dict(provenance or {})
+    prov.setdefault("date", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    prov.setdefault("tool_version", tool_version())
+    doc["provenance"] = _plain(prov)
+    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
+    tmp = f"{os.fspath(path)}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write("# MiFly calibration (hw_docs/calibration.md); values in SI units, sigma = 1-σ "
+                "(rotations: one angle in degrees)\n")
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def load_calibration(path) -> Calibration:
+    """The :class:`Calibration` held in the file at ``path`` (raises :class:`CalibrationFileError`)."""
+    return load_calibration_file(path).calibration
+
+
+def load_calibration_file(path) -> CalibrationFile:
+    """Load and validate a calibration file: record, σ and provenance (raises :class:`CalibrationFileError`)."""
+    where = os.fspath(path)
+    try:
+        with open(path, "r", encoding="utf-8") as f:
+            text = f.read()
+    except OSError as exc:
+        raise CalibrationFileError(f"{where}: cannot read calibration file: {exc.strerror or exc}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise CalibrationFileError(f"{where}: not valid YAML{at}") from None
+    return parse_calibration_document(doc, where)
+
+
+def parse_calibration_document(doc, where: str = "calibration") -> CalibrationFile:
+    """Validate an already-parsed document (a dict) as :func:`load_calibration_file` does."""
+    def fail(field_name: str, msg: str):
+        raise CalibrationFileError(f"{where}: {field_name}: {msg}")
+
+    if not isinstance(doc, dict):
+        raise CalibrationFileError(f"{where}: not a calibration file (expected a mapping with 'version: "
+                                   f"{FILE_VERSION}' at the top)")
+    unknown = sorted(set(map(str, doc)) - set(_TOP_FIELDS))
+    if unknown:
+        fail(unknown[0], f"unknown field (allowed: {', '.join(_TOP_FIELDS)})")
+    if "version" not in doc:
+        fail("version", "missing")
+    if doc["version"] != FILE_VERSION or isinstance(doc["version"], bool):
+        fail("version", f"unsupported version {doc['version']!r} (this tool reads version {FILE_VERSION})")
+    radars = doc.get("radars")
+    if not isinstance(radars, dict):
+        fail("radars", "missing or not a mapping of H and V")
+    for n in RADAR_NAMES:
+        if n not in radars:
+            fail(f"radars.{n}", "missing")
+    extra = sorted(set(map(str, radars)) - set(RADAR_NAMES))
+    if extra:
+        fail(f"radars.{extra[0]}", f"unknown radar (allowed: {', '.join(RADAR_NAMES)})")
+    cal_radars = {}
+    for n in RADAR_NAMES:
+        r = radars[n]
+        base = f"radars.{n}"
+        if not isinstance(r, dict):
+            fail(base, "must be a mapping")
+        extra = sorted(set(map(str, r)) - set(_RADAR_FIELDS))
+        if extra:
+            fail(f"{base}.{extra[0]}", f"unknown field (allowed: {', '.join(_RADAR_FIELDS)})")
+        kw = {}
+        for key in ("rx_phase_offset_rad", "range_bias_m", "latency_s"):
+            if key in r:
+                kw[key] = _number(r[key], f"{base}.{key}", fail)
+        for key, shape in (("R_body_from_radar", (3, 3)), ("lever_arm_m", (3,))):
+            if key not in r:
+                fail(f"{base}.{key}", "missing")
+            kw[key] = _array(r[key], f"{base}.{key}", shape, fail)
+        if "rx_phase_offset_rad" not in kw:
+            fail(f"{base}.rx_phase_offset_rad", "missing")
+        if "range_bias_m" not in kw:
+            fail(f"{base}.range_bias_m", "missing")
+        try:
+            cal_radars[n] = RadarCalibration(**kw)
+        except ValueError as exc:
+            name = next((k for k in _RADAR_FIELDS if str(exc).startswith(k)), "")
+            fail(f"{base}.{name}" if name else base, str(exc)[len(name):].strip() if name else str(exc))
+    if "imu_time_offset_s" not in doc:
+        fail("imu_time_offset_s", "missing")
+    offset = _number(doc["imu_time_offset_s"], "imu_time_offset_s", fail)
+    heading = doc.get("heading_deg")
+    if heading is not None:
+        heading = _number(heading, "heading_deg", fail)
+    try:
+        cal = Calibration(radars=cal_radars, imu_time_offset_s=offset, heading_deg=heading)
+    except ValueError as exc:
+        name = next((k for k in ("imu_time_offset_s", "heading_deg") if str(exc).startswith(k)), "calibration")
+        fail(name, str(exc)[len(name):].strip() if name != "calibration" else str(exc))
+    sigma = doc.get("sigma") or {}
+    if not isinstance(sigma, dict):
+        fail("sigma", "must be a mapping of parameter name to 1-σ value")
+    _check_sigma(sigma, where)
+    prov = doc.get("provenance") or {}
+    if not isinstance(prov, dict):
+        fail("provenance", "must be a mapping")
+    if "recordings" in prov and not (isinstance(prov["recordings"], list)
+                                     and all(isinstance(x, str) for x in prov["recordings"])):
+        fail("provenance.recordings", "must be a list of file names")
+    return CalibrationFile(calibration=cal, sigma={str(k): float(v) for k, v in sigma.items()}, provenance=prov)
+
+
+def _check_sigma(sigma: dict, where: str) -> None:
+    for k, v in sigma.items():
+        if k not in PARAMETER_NAMES:
+            raise CalibrationFileError(f"{where}: sigma.{k}: unknown parameter (allowed: "
+                                       f"{', '.join(PARAMETER_NAMES)})")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise CalibrationFileError(f"{where}: sigma.{k}: must be a finite number >= 0, got {v!r}")
+
+
+def _number(v, name: str, fail) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        fail(name, f"must be a number, got {v!r}")
+    if not math.isfinite(v):
+        fail(name, f"must be finite, got {v!r}")
+    return float(v)
+
+
+def _array(v, name: str, shape: tuple, fail) -> np.ndarray:
+    def numeric(x):
+        return not isinstance(x, bool) and isinstance(x, (int, float))
+
+    ok = isinstance(v, list) and len(v) == shape[0]
+    if ok and len(shape) == 2:
+        ok = all(isinstance(row, list) and len(row) == shape[1] and all(numeric(x) for x in row) for row in v)
+    elif ok:
+        ok = all(numeric(x) for x in v)
+    if not ok:
+        fail(name, f"must be a {'×'.join(map(str, shape))} list of numbers, got {v!r}")
+    a = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(a)):
+        fail(name, "contains NaN or infinite values")
+    return a
+
+
+def _plain(v):
+    """numpy scalars/arrays → plain Python for YAML."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
