@@ -229,6 +229,15 @@ class Localizer:
         with dsp.single_thread_blas():
             return self._observe_batch(radar, [frame])[0]
 
+    def observe_batch(self, radar: str, frames: list) -> list:
+        """:meth:`observe` for many frames of one radar at once (batched DSP); one result per frame, in order."""
+        if radar not in RADAR_NAMES:
+            raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
+        for i, f in enumerate(frames):
+            self._check_frame(radar, f, f"frames[{i}]")
+        with dsp.single_thread_blas():
+            return self._observe_batch(radar, list(frames))
+
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog) -> PoseFix | NoFix:
         """One pose from an H and a V frame and the IMU log."""
         self._check_frame("H", frame_h, "frame_h")
