@@ -290,3 +290,36 @@ def simulate_session(seed: int, errors: TrueErrors = TrueErrors(), stations=PROC
             assert abs(what["latency_s"][n] - truth.radars[n].latency_s) < 1e-9
         recs.append(rec)
     return recs, truth
+
+
+def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s: float = 7.0) -> dict:
+    """Localizer 3D position errors (m) on one simulated flight with the true errors ``truth``, for each named
+    calibration in ``calibrations`` ({label: Calibration}); the same frames and IMU for all.
+
+    The flight controller's attitude is north-referenced (heading ``truth.heading_deg``); each calibration's own
+    ``heading_deg`` refers it back to the anchor frame, as ``mifly run`` does."""
+    from mifly.fix import PoseFix
+    from mifly.frames import matrix_to_euler
+    from mifly.imu import ImuLog
+    from mifly.localizer import Localizer
+    from mifly.sim import trajectory_3d
+
+    sc, shift = bench_scenario(truth, 7919 + seed, frame_period_s={"H": 0.020, "V": 0.021})
+    traj = trajectory_3d(seed, duration_s=duration_s)
+    flight = simulate_flight(sc, traj)
+    frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
+    R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
+    R_enu = rot_z(-math.radians(truth.heading_deg)) @ R_imu
+    mean_latency = 0.5 * (truth.radars["H"].latency_s + truth.radars["V"].latency_s)
+    out = {}
+    for label, cal in calibrations.items():
+        R_a = rot_z(math.radians(cal.heading_deg or 0.0)) @ R_enu
+        imu = ImuLog(t_s=flight.imu.t_s, rpy_rad=np.stack(matrix_to_euler(R_a), axis=-1))
+        loc = Localizer({n: sc.config_for(n) for n in RADAR_NAMES}, {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz},
+                        cal)
+        fixes = [f for f in loc.run(frames["H"], frames["V"], imu) if isinstance(f, PoseFix)]
+        t = np.array([f.t_s for f in fixes])
+        p_true, _ = traj.pose(t - mean_latency)
+        err = np.linalg.norm(np.array([f.position_m for f in fixes]) - p_true, axis=1)
+        out[label] = {"t_s": t, "error_m": err}
+    return out

@@ -25,20 +25,53 @@ degree of freedom. A rotation's σ is the RMS 1-σ angle of its baseline directi
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import savgol_coeffs, savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
 from calibration.data import BenchStep
 from calibration.model import Calibration, RadarCalibration
-from mifly import dsp
 from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, rot_z, wrap_angle
 
 __all__ = ["SolveOptions", "CalibrationResult", "CalibrationRefused", "solve", "motion_summary",
-           "imu_clock_offset", "evaluate_fit", "SIGMA_LIMITS"]
+           "imu_clock_offset", "check_calibration", "SIGMA_LIMITS", "canonical_mounting"]
+
+
+@contextlib.contextmanager
+def single_thread_blas():
+    """Every OpenBLAS loaded in the process (numpy's and scipy's own) limited to one thread for the block.
+
+    The solve's matrices are small (thousands × tens); on a busy 2-core machine a threaded BLAS makes scipy's SVD
+    inside ``least_squares`` 10× slower (measured)."""
+    ctls = []
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
+        for path in libs:
+            lib = ctypes.CDLL(path)
+            for prefix, suffix in (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"),
+                                   ("openblas", "")):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    get.restype = ctypes.c_int
+                    put.argtypes = [ctypes.c_int]
+                    ctls.append((put, get()))
+                    put(1)
+                    break
+    except (OSError, AttributeError, ValueError):
+        pass
+    try:
+        yield
+    finally:
+        for put, n in ctls:
+            put(n)
 
 
 class CalibrationRefused(ValueError):
@@ -52,7 +85,8 @@ class SolveOptions:
     Attributes:
         tape_sigma_m: 1-σ of a tape reading, m.
         axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m.
-        attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis, rad.
+        attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
+        attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
         range_floor_m: added in quadrature to each frame's range σ (model floor), m.
         transport_min_s: assumed fixed part of the MAVLink transport delay, s (its uncertainty: transport_sigma_s).
         transport_sigma_s: 1-σ of that fixed part, s.
@@ -67,6 +101,7 @@ class SolveOptions:
     transport_min_s: float = 0.5e-3
     transport_sigma_s: float = 1e-3 / math.sqrt(12.0)
     outlier_sigma: float = 5.0
+    attitude_smoothing_s: float = 0.05
     check_observability: bool = True
 
 
@@ -164,8 +199,11 @@ def _advice(name: str, motion: dict) -> str:
 class _Attitude:
     """Slerp of one step's FC attitude samples with its exact derivative (body angular velocity per interval)."""
 
-    def __init__(self, t_fc_s: np.ndarray, R: np.ndarray):
+    def __init__(self, t_fc_s: np.ndarray, R: np.ndarray, smoothing_s: float = 0.0):
         self.t = t_fc_s
+        self.noise_gain = 1.0
+        if smoothing_s > 0 and len(t_fc_s) > 7:
+            R, self.noise_gain = _smoothed(t_fc_s, R, smoothing_s)
         self.R = R
         self.dt = np.diff(t_fc_s)
         self.rotvec = Rotation.from_matrix(np.einsum("nji,njk->nik", R[:-1], R[1:])).as_rotvec()
@@ -178,8 +216,23 @@ class _Attitude:
         return A, self.rotvec[j] / self.dt[j][:, None]
 
 
-def _skew_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.cross(a, b)
+def _smoothed(t: np.ndarray, R: np.ndarray, window_s: float) -> tuple[np.ndarray, float]:
+    """Savitzky–Golay (order 2) smoothing of an attitude stream over ``window_s``, on sign-aligned quaternions.
+
+    Unsmoothed white attitude noise puts a kink at every sample into the slerp, and the cost as a function of a
+    time offset then has local minima one sample period apart. Returns the smoothed (N, 3, 3) and the filter's
+    white-noise gain (σ out / σ in)."""
+    dt = float(np.median(np.diff(t)))
+    n = int(round(window_s / dt)) | 1
+    if n < 5 or n > len(t):
+        return R, 1.0
+    q = Rotation.from_matrix(R).as_quat()
+    flip = np.cumprod(np.where(np.einsum("ni,ni->n", q[1:], q[:-1]) < 0, -1.0, 1.0))
+    q[1:] *= flip[:, None]
+    qs = savgol_filter(q, n, 2, axis=0, mode="interp")
+    coeff = savgol_coeffs(n, 2)
+    return Rotation.from_quat(qs / np.linalg.norm(qs, axis=1, keepdims=True)).as_matrix(), \
+        float(np.sqrt(np.sum(coeff ** 2)))
 
 
 class _Problem:
@@ -194,7 +247,8 @@ class _Problem:
         self.arms = {n: np.asarray(lever_arm_m[n], dtype=float) for n in RADAR_NAMES}
         self.names = tuple([f"{n}.{p}" for n in RADAR_NAMES for p in _RADAR_PARAMS] + ["heading_rad"]
                            + [f"{s.name}.p_{a}" for s in steps for a in "xyz"])
-        self.att = [_Attitude(s.attitude.t_fc_s, s.attitude.R_body_enu) for s in steps]
+        self.att = [_Attitude(s.attitude.t_fc_s, s.attitude.R_body_enu, opts.attitude_smoothing_s) for s in steps]
+        self.att_sigma = opts.attitude_sigma_rad * max(a.noise_gain for a in self.att)
         self.masks = [{n: np.ones(len(s.radars[n]), dtype=bool) for n in RADAR_NAMES} for s in steps]
         self.sig = None
         self.free = np.ones(len(self.names), dtype=bool)
@@ -239,7 +293,7 @@ class _Problem:
     def sigmas(self, k: int, n: str, s_pred, mask):
         ser = self.steps[k].radars[n]
         sr = np.sqrt(ser.var_range_m2[mask] + self.opts.range_floor_m ** 2)
-        att = self.opts.attitude_sigma_rad ** 2 * np.clip(1.0 - s_pred ** 2, 0.0, 1.0) / ser.sin_per_rad ** 2
+        att = self.att_sigma ** 2 * np.clip(1.0 - s_pred ** 2, 0.0, 1.0) / ser.sin_per_rad ** 2
         return sr, np.sqrt(ser.var_dphi_rad2[mask] + att)
 
     def freeze(self, x) -> None:
@@ -409,7 +463,7 @@ def _fit(problem: _Problem, x: np.ndarray):
 def solve(steps: list, lever_arm_m: dict | None = None, opts: SolveOptions | None = None) -> CalibrationResult:
     """Joint calibration from bench steps (see module docstring). Raises :class:`CalibrationRefused` when the
     motion does not determine a parameter (naming it and the motion to add), ValueError on unusable input."""
-    with dsp.single_thread_blas():  # small dense problems: threaded BLAS only adds contention
+    with single_thread_blas():  # small dense problems: threaded BLAS only adds contention
         return _solve(steps, lever_arm_m, opts)
 
 
@@ -431,7 +485,12 @@ def _solve(steps: list, lever_arm_m: dict | None, opts: SolveOptions | None) -> 
             for n, flip in (("H", flip_h), ("V", flip_v)):
                 R0[n] = DEFAULT_MOUNTING[n][0] @ (rot_y(np.pi) if flip else np.eye(3))
             prob = _Problem(steps, lever_arm_m, R0, off, opts)
-            x1, r1 = prob.run(_initial(prob, steps), "soft_l1")
+            # Branch search on every 4th frame (the branches differ grossly; the full fit follows).
+            for k in range(len(steps)):
+                for n in RADAR_NAMES:
+                    prob.masks[k][n][:] = False
+                    prob.masks[k][n][::4] = True
+            x1, r1 = prob.run(_initial(prob, steps), "soft_l1", max_nfev=40)
             if best is None or r1.cost < best[2]:
                 best = (prob, x1, r1.cost)
     prob, x1, _ = best
@@ -548,22 +607,71 @@ def _residual_stats(prob: _Problem, x, s2: float, steps: list):
     return stats, fit
 
 
-def evaluate_fit(cal: Calibration, steps: list, opts: SolveOptions | None = None) -> dict:
-    """How well a fixed calibration explains new steps (``mifly calibrate check``): the station positions are
-    re-fitted, nothing else; returns per-radar residual statistics (same keys as a solve's)."""
+_BLOCKS = {f"{n}.{p}": [5 * i + j for j in idx] for i, n in enumerate(RADAR_NAMES)
+           for p, idx in (("rx_phase_offset_rad", [0]), ("range_bias_m", [1]), ("R_body_from_radar", [2, 3]),
+                          ("latency_s", [4]))}
+_BLOCKS["heading_deg"] = [10]
+
+
+def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, lever_arm_m: dict | None = None,
+                      opts: SolveOptions | None = None) -> dict:
+    """Does a calibration still fit new recordings (``mifly calibrate check``)?
+
+    The station positions are fitted with everything else held at ``cal``; then each parameter in turn is freed
+    as well. A parameter *moved* when freeing it improves χ² by more than 25 (5σ) and its change exceeds 3× the
+    combined σ of the file (``sigma``, the names of the solve) and of the new fit. Returns
+    ``{"residuals": ..., "moved": [{"parameter", "change", "unit", "n_sigma", "delta_chi2"}], "fits": bool}``.
+    """
     opts = SolveOptions(check_observability=False) if opts is None else opts
-    off = cal.imu_time_offset_s
-    R0 = {n: cal.radars[n].R_body_from_radar for n in RADAR_NAMES}
-    prob = _Problem(steps, {n: cal.radars[n].lever_arm_m for n in RADAR_NAMES}, R0, off, opts)
-    x = np.zeros(len(prob.names))
-    for i, n in enumerate(RADAR_NAMES):
-        r = cal.radars[n]
-        x[5 * i:5 * i + 5] = (r.rx_phase_offset_rad, r.range_bias_m, 0.0, 0.0, r.latency_s)
-    x[10] = math.radians(cal.heading_deg or 0.0)
-    x0 = _initial(prob, steps)
-    x[11:] = x0[11:]
-    free = np.zeros(len(x), dtype=bool)
-    free[11:] = True
-    x, r = prob.run(x, "soft_l1", free=free)
-    stats, fit = _residual_stats(prob, x, float(2.0 * r.cost / max(r.fun.size - int(free.sum()), 1)), steps)
-    return {"residuals": stats, "fit": fit, "x": x, "names": prob.names}
+    sigma = sigma or {}
+    with single_thread_blas():
+        off = cal.imu_time_offset_s
+        R0 = {n: cal.radars[n].R_body_from_radar for n in RADAR_NAMES}
+        arms = lever_arm_m or {n: cal.radars[n].lever_arm_m for n in RADAR_NAMES}
+        prob = _Problem(steps, arms, R0, off, opts)
+        x = np.zeros(len(prob.names))
+        for i, n in enumerate(RADAR_NAMES):
+            r = cal.radars[n]
+            x[5 * i:5 * i + 5] = (r.rx_phase_offset_rad, r.range_bias_m, 0.0, 0.0, r.latency_s)
+        x[10] = math.radians(cal.heading_deg or 0.0)
+        x[11:] = _initial(prob, steps)[11:]
+        free = np.zeros(len(x), dtype=bool)
+        free[11:] = True
+        x, _ = prob.run(x, "soft_l1", free=free)
+        x, r0 = prob.run(x, "linear", free=free)
+        chi0 = 2.0 * r0.cost
+        moved = []
+        for name, idx in _BLOCKS.items():
+            f = free.copy()
+            f[idx] = True
+            x1, r1 = prob.run(x, "linear", free=f, max_nfev=50)
+            prob.masks  # masks unchanged: same data
+            dchi = chi0 - 2.0 * r1.cost
+            J = r1.jac
+            s2 = 2.0 * r1.cost / max(r1.fun.size - int(f.sum()), 1)
+            try:
+                cov = np.linalg.inv(J.T @ J) * s2
+            except np.linalg.LinAlgError:
+                continue
+            cols = [int(np.flatnonzero(f).tolist().index(j)) for j in idx]
+            if name.endswith("R_body_from_radar"):
+                change = math.degrees(float(np.linalg.norm(x1[idx])))
+                s_new = math.degrees(math.sqrt(float(cov[np.ix_(cols, cols)].trace())))
+                unit = "deg"
+            elif name == "heading_deg":
+                change = math.degrees(float(wrap_angle(x1[idx[0]] - x[idx[0]])))
+                s_new = math.degrees(math.sqrt(float(cov[cols[0], cols[0]])))
+                unit = "deg"
+            else:
+                d = x1[idx[0]] - x[idx[0]]
+                change = float(wrap_angle(d)) if name.endswith("_rad") else float(d)
+                s_new = math.sqrt(float(cov[cols[0], cols[0]]))
+                unit = "rad" if name.endswith("_rad") else ("s" if name.endswith("_s") else "m")
+            s_comb = math.sqrt(s_new ** 2 + float(sigma.get(name, 0.0)) ** 2)
+            n_sigma = abs(change) / s_comb if s_comb > 0 else math.inf
+            if dchi > 25.0 and n_sigma > 3.0:
+                moved.append({"parameter": name, "change": change, "unit": unit, "n_sigma": n_sigma,
+                              "delta_chi2": dchi})
+        moved.sort(key=lambda m: -m["delta_chi2"])
+        stats, fit = _residual_stats(prob, x, float(2.0 * r0.cost / max(r0.fun.size - int(free.sum()), 1)), steps)
+    return {"residuals": stats, "fit": fit, "moved": moved, "fits": not moved}

@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "demo": "mifly.cli.demo:demo",
     "radar": "mifly.cli.radar:radar",
     "anchor": "mifly.cli.anchor:anchor",
+    "calibrate": "mifly.cli.calibrate:calibrate",
 }
 
 

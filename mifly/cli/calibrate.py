@@ -1,0 +1,245 @@
+"""``mifly calibrate``: bench calibration — simulate a session, solve recordings, show and check a calibration file.
+
+The procedure: hw_docs/calibration.md. The solve: calibration.solve. The file: calibration.file.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+
+import click
+
+from mifly.cli.errors import CliError
+
+#: ``mifly calibrate check`` exit status when the calibration no longer fits.
+EXIT_MOVED = 3
+#: ``mifly calibrate solve`` exit status when the recordings do not determine a parameter.
+EXIT_REFUSED = 4
+
+
+@click.group("calibrate")
+def calibrate():
+    """Bench calibration: RX phase, RX order, range bias, mounting, time offsets, heading (hw_docs/calibration.md)."""
+
+
+def _parse_rx_order(text: str | None):
+    if text is None:
+        return None
+    out = {}
+    for part in text.split(","):
+        name, _, val = part.partition("=")
+        name, val = name.strip(), val.strip().lower()
+        if name not in ("H", "V") or val not in ("normal", "reversed"):
+            raise click.BadParameter("expected H=normal|reversed,V=normal|reversed", param_hint="--rx-order")
+        out[name] = val == "reversed"
+    if set(out) != {"H", "V"}:
+        raise click.BadParameter("give both radars, e.g. H=reversed,V=normal", param_hint="--rx-order")
+    return out
+
+
+@calibrate.command("simulate")
+@click.option("--seed", type=click.IntRange(min=0), required=True, help="Seed of the true calibration and noise.")
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Directory for the station recordings and truth.json (created).")
+@click.option("--max-mounting-error-deg", type=click.FloatRange(0, 30), default=10.0, show_default=True,
+              help="True mounting error per axis drawn within ±this.")
+@click.option("--max-range-bias-m", type=click.FloatRange(0, 1), default=0.3, show_default=True)
+@click.option("--max-imu-time-offset-s", type=click.FloatRange(0, 0.5), default=0.05, show_default=True)
+@click.option("--max-latency-s", type=click.FloatRange(0, 0.05), default=0.008, show_default=True,
+              help="Per-radar latency drawn in [0, this].")
+@click.option("--rx-order", help="Force the RX order, e.g. H=reversed,V=normal (default: random per radar).")
+@click.option("--heading-deg", type=click.FloatRange(-360, 360), help="Anchor heading (default: random).")
+def simulate_cmd(seed, out_dir, max_mounting_error_deg, max_range_bias_m, max_imu_time_offset_s, max_latency_s,
+                 rx_order, heading_deg):
+    """Simulated bench recordings of the documented procedure with a random realistic true calibration."""
+    from calibration.bench import PROCEDURE, TrueErrors, draw_truth, simulate_station, truth_parameters
+    from calibration.recording_io import write_bench_recording
+
+    errors = TrueErrors(max_mounting_error_deg=max_mounting_error_deg, max_range_bias_m=max_range_bias_m,
+                        max_imu_time_offset_s=max_imu_time_offset_s, max_latency_s=max_latency_s,
+                        rx_order_reversed=_parse_rx_order(rx_order), heading_deg=heading_deg)
+    truth = draw_truth(seed, errors)
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    for i, station in enumerate(PROCEDURE):
+        rec, _ = simulate_station(station, truth, seed, i)
+        path = os.path.join(out_dir, f"{station.name}.mcap")
+        write_bench_recording(path, rec)
+        paths.append(path)
+        click.echo(f"{path}: {len(rec.frames['H'])} H + {len(rec.frames['V'])} V frames, "
+                   f"{len(rec.attitude_t_fc_s)} attitude samples, tape {rec.tape_distance_m:.3f} m")
+    with open(os.path.join(out_dir, "truth.json"), "w", encoding="utf-8") as fh:
+        json.dump({"parameters": truth_parameters(truth)}, fh, indent=1)
+    click.echo(f"{os.path.join(out_dir, 'truth.json')}: the true calibration")
+
+
+def _load_steps(recordings, iq_sign: int):
+    from calibration.observe import bench_step
+    from calibration.recording_io import read_bench_recording
+
+    recs = [read_bench_recording(p) for p in recordings]
+    lever = recs[0].lever_arm_m
+    for p, r in zip(recordings, recs):
+        if any(tuple(r.lever_arm_m[n]) != tuple(lever[n]) for n in ("H", "V")):
+            raise CliError(f"{p}: lever arms differ from {recordings[0]}'s (one drone per solve)")
+    steps = []
+    for p, r in zip(recordings, recs):
+        step = bench_step(r, iq_sign)
+        steps.append(type(step)(name=os.path.basename(p), radars=step.radars, attitude=step.attitude,
+                                tape_distance_m=step.tape_distance_m, on_axis=step.on_axis))
+    return steps, lever
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if hasattr(v, "tolist"):
+        return _jsonable(v.tolist())
+    return v
+
+
+def _sigma_map(parameters: dict) -> dict:
+    return {k: float(v["sigma"]) for k, v in parameters.items() if math.isfinite(v["sigma"])}
+
+
+@calibrate.command("solve")
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "out_path", type=click.Path(dir_okay=False), required=True,
+              help="Calibration file to write (YAML).")
+@click.option("--plot", "plot_dir", type=click.Path(file_okay=False), help="Write PNGs of residuals and fits here.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
+@click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+              help="The boards' I/Q convention (hw_docs/frames.md §6).")
+def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign):
+    """Joint calibration from bench recordings (one per station); writes the calibration file."""
+    from calibration.file import save_calibration
+    from calibration.solve import CalibrationRefused, solve
+
+    steps, lever = _load_steps(recordings, int(iq_sign))
+    try:
+        result = solve(steps, lever)
+    except CalibrationRefused as exc:
+        raise CliError(f"calibration refused: {exc}", EXIT_REFUSED) from None
+    residuals = _jsonable(result.residuals)
+    residuals["rx_order_reversed"] = result.rx_order_reversed
+    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters),
+                     provenance={"recordings": [os.path.abspath(p) for p in recordings], "residuals": residuals})
+    if plot_dir:
+        from calibration.plots import plot_fit
+
+        written = plot_fit(result.fit, plot_dir)
+    if as_json:
+        click.echo(json.dumps({"parameters": _jsonable(result.parameters), "residuals": residuals,
+                               "file": out_path}))
+        return
+    click.echo(_parameters_text(result.parameters, result.rx_order_reversed))
+    r = result.residuals
+    for n in ("H", "V"):
+        rr = r["radars"][n]
+        click.echo(f"{n} residuals: range rms {rr['range_rms_m'] * 1000:.1f} mm, phase rms "
+                   f"{rr['phase_rms_rad']:.4f} rad ({rr['frames_used']} frames, "
+                   f"{rr['frames_dropped_as_outliers']} outliers dropped)")
+    click.echo(f"χ² per degree of freedom {r['chi2_per_dof']:.2f}; H–V baseline angle "
+               f"{r['H_V_baseline_angle_deg']:.2f}°")
+    if plot_dir:
+        click.echo(f"plots: {', '.join(written)}")
+    click.echo(f"calibration written to {out_path}")
+
+
+def _parameters_text(parameters: dict, flipped: dict | None = None) -> str:
+    lines = []
+    for name, pv in parameters.items():
+        v, s = pv["value"], pv["sigma"]
+        if name.endswith("R_body_from_radar"):
+            import numpy as np
+
+            R = np.asarray(v)
+            extra = ""
+            if flipped is not None:
+                extra = f", RX order {'REVERSED' if flipped[name[0]] else 'normal'}"
+            lines.append(f"{name:24s} baseline {np.array2string(R[:, 0], precision=4)} ± {s:.3f}°{extra}")
+        elif name.endswith("_deg"):
+            lines.append(f"{name:24s} {v:10.3f} ± {s:.3f} °")
+        elif name.endswith("_s"):
+            lines.append(f"{name:24s} {v * 1000:10.3f} ± {s * 1000:.3f} ms")
+        elif name.endswith("_m"):
+            lines.append(f"{name:24s} {v * 100:10.2f} ± {s * 100:.2f} cm")
+        else:
+            lines.append(f"{name:24s} {v:10.4f} ± {s:.4f} rad")
+    return "\n".join(lines)
+
+
+@calibrate.command("show")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the file's content as one JSON object.")
+def show_cmd(file, as_json):
+    """Print a calibration file: values, σ, provenance."""
+    from calibration.file import load_calibration_file
+
+    f = load_calibration_file(file)
+    cal = f.calibration
+    if as_json:
+        click.echo(json.dumps({"calibration": cal.to_dict(), "sigma": f.sigma,
+                               "provenance": _jsonable(f.provenance)}))
+        return
+    for n in ("H", "V"):
+        r = cal.radars[n]
+        click.echo(f"{n}: rx_phase_offset {r.rx_phase_offset_rad:+.4f} rad"
+                   f"{_pm(f.sigma, n + '.rx_phase_offset_rad', '{:.4f}')}, range_bias "
+                   f"{r.range_bias_m * 100:+.2f} cm{_pm(f.sigma, n + '.range_bias_m', '{:.2f}', 100)}, latency "
+                   f"{r.latency_s * 1000:.2f} ms{_pm(f.sigma, n + '.latency_s', '{:.2f}', 1000)}")
+        click.echo(f"   R_body_from_radar {r.R_body_from_radar.round(4).tolist()}"
+                   f"{_pm(f.sigma, n + '.R_body_from_radar', '{:.3f}°')}; lever arm {r.lever_arm_m.tolist()} m")
+    click.echo(f"imu_time_offset {cal.imu_time_offset_s * 1000:+.2f} ms"
+               f"{_pm(f.sigma, 'imu_time_offset_s', '{:.2f}', 1000)}; heading "
+               + ("not calibrated" if cal.heading_deg is None else
+                  f"{cal.heading_deg:.2f}°{_pm(f.sigma, 'heading_deg', '{:.2f}')}"))
+    p = f.provenance
+    if p:
+        click.echo(f"made {p.get('date', '?')} by mifly {p.get('tool_version', '?')} from "
+                   f"{len(p.get('recordings', []))} recording(s)")
+        res = p.get("residuals") or {}
+        for n in ("H", "V"):
+            rr = (res.get("radars") or {}).get(n)
+            if rr:
+                click.echo(f"   {n} residuals: range rms {rr['range_rms_m'] * 1000:.1f} mm, phase rms "
+                           f"{rr['phase_rms_rad']:.4f} rad")
+
+
+def _pm(sigma: dict, name: str, fmt: str, scale: float = 1.0) -> str:
+    return f" ± {fmt.format(sigma[name] * scale)}" if name in sigma else ""
+
+
+@calibrate.command("check")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("recordings", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
+@click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True)
+def check_cmd(file, recordings, as_json, iq_sign):
+    """Does the calibration still fit new recordings? A moved parameter (a bumped radar) is named; exit 3."""
+    from calibration.file import load_calibration_file
+    from calibration.solve import check_calibration
+
+    f = load_calibration_file(file)
+    steps, lever = _load_steps(recordings, int(iq_sign))
+    out = check_calibration(f.calibration, steps, f.sigma, lever)
+    res = _jsonable(out["residuals"])
+    if as_json:
+        click.echo(json.dumps({"fits": out["fits"], "moved": _jsonable(out["moved"]), "residuals": res}))
+    else:
+        for n in ("H", "V"):
+            rr = res["radars"][n]
+            click.echo(f"{n} residuals: range rms {rr['range_rms_m'] * 1000:.1f} mm, phase rms "
+                       f"{rr['phase_rms_rad']:.4f} rad")
+        for m in out["moved"]:
+            shown = f"{m['change']:+.3f} {m['unit']}" if m["unit"] != "m" else f"{m['change'] * 100:+.2f} cm"
+            click.echo(f"MOVED: {m['parameter']} changed by {shown} ({m['n_sigma']:.0f}σ, Δχ² {m['delta_chi2']:.0f})")
+        click.echo("calibration fits" if out["fits"] else "calibration no longer fits: re-calibrate")
+    if not out["fits"]:
+        sys.exit(EXIT_MOVED)
