@@ -1,7 +1,8 @@
 """Bench calibration over simulated seeds: accuracy against truth, σ against the Monte Carlo spread, RX-order flip,
 and the localizer's accuracy with the estimated against the true calibration.
 
-    .venv/bin/python benchmarks/bench_calibration.py [--seeds 100] [--first 0] [--no-flight] [--json OUT]
+    .venv/bin/python benchmarks/bench_calibration.py [--seeds 100] [--first 0] [--flight-seeds N] [--no-flight]
+        [--json OUT]        (or --merge A.json B.json: the summary over several runs' rows)
 
 Per seed: the documented procedure (calibration.bench.PROCEDURE: three tripod stations) is simulated with a random
 true calibration (calibration.bench.draw_truth), observed through the localizer's DSP, solved jointly; then one 7-s
@@ -108,12 +109,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=100)
     ap.add_argument("--first", type=int, default=0)
+    ap.add_argument("--flight-seeds", type=int, default=None,
+                    help="fly the localizer check on only the first N seeds (default: all)")
     ap.add_argument("--no-flight", action="store_true")
     ap.add_argument("--json", help="write every seed's row and the summary here")
+    ap.add_argument("--merge", nargs="+", metavar="JSON", help="only summarize the rows of earlier --json runs")
     args = ap.parse_args()
+    if args.merge:
+        rows = []
+        for path in args.merge:
+            with open(path) as f:
+                rows += json.load(f)["rows"]
+        print(json.dumps(summarize(rows), indent=1))
+        return 0
     rows = []
     for seed in range(args.first, args.first + args.seeds):
-        row = run_seed(seed, not args.no_flight)
+        fly = not args.no_flight and (args.flight_seeds is None or seed - args.first < args.flight_seeds)
+        row = run_seed(seed, fly)
         rows.append(row)
         if "refused" in row:
             print(f"seed {seed}: REFUSED {row['refused']}", flush=True)

@@ -24,16 +24,16 @@ from mifly.validate import check_range
 
 __all__ = ["Segment", "Station", "PROCEDURE", "BenchMotion", "TrueErrors", "draw_truth", "BenchRecording",
            "simulate_session", "simulate_station", "truth_parameters", "DRONE_LEVER_ARMS_M", "BENCH_FRAME_PERIOD_S",
-           "TAPE_SIGMA_M", "AXIS_SIGMA_M"]
+           "TAPE_TOLERANCE_M", "AXIS_TOLERANCE_M"]
 
 #: The simulated drone's radar lever arms (measured on the airframe, known to the solve), m.
 DRONE_LEVER_ARMS_M = {"H": (0.03, 0.04, 0.01), "V": (-0.03, 0.04, -0.01)}
 #: Radar frame periods on the bench (slower than in flight: the sweeps are slow), s.
 BENCH_FRAME_PERIOD_S = {"H": 0.050, "V": 0.053}
-#: 1-σ of a tape reading (the procedure's "±1 cm"), m.
-TAPE_SIGMA_M = 0.01
-#: 1-σ of placing the drone's reference point on the anchor's normal axis with the tape, m.
-AXIS_SIGMA_M = 0.01
+#: Tolerance of a tape reading (the procedure's "±1 cm"; the simulated error is uniform within it), m.
+TAPE_TOLERANCE_M = 0.01
+#: Tolerance of placing the drone's reference point on the anchor's normal axis (chalk line), m.
+AXIS_TOLERANCE_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -259,7 +259,7 @@ def simulate_station(station: Station, truth: Calibration, seed: int, index: int
     rng = np.random.default_rng([int(seed), 0x57A7, index])
     sc, shift = bench_scenario(truth, seed * 16 + index, anchor)
     z = rng.uniform(-0.2, 0.2)
-    x = rng.normal(0.0, AXIS_SIGMA_M)
+    x = rng.uniform(-AXIS_TOLERANCE_M, AXIS_TOLERANCE_M)
     D = station.distance_m + rng.uniform(-0.05, 0.05)
     center = np.array([x, -math.sqrt(D * D - x * x - z * z), z])
     aim = np.deg2rad([rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-8, 8)])
@@ -268,7 +268,7 @@ def simulate_station(station: Station, truth: Calibration, seed: int, index: int
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
     t_fc, t_host, q = fc_attitude(flight.imu.t_s, R_imu, truth.heading_deg, sc.imu_clock_offset_s, rng)
-    tape = float(np.linalg.norm(center) + rng.normal(0.0, TAPE_SIGMA_M))
+    tape = float(np.linalg.norm(center) + rng.uniform(-TAPE_TOLERANCE_M, TAPE_TOLERANCE_M))
     rec = BenchRecording(name=station.name, frames=frames, radar_configs={n: sc.config_for(n) for n in RADAR_NAMES},
                          f_mod_hz={"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, attitude_t_fc_s=t_fc,
                          attitude_t_host_s=t_host, attitude_q_frd_ned=q, tape_distance_m=tape, on_axis=True,

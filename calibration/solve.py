@@ -83,8 +83,8 @@ class SolveOptions:
     """Noise model and limits of the solve.
 
     Attributes:
-        tape_sigma_m: 1-σ of a tape reading, m.
-        axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m.
+        tape_sigma_m: 1-σ of a tape reading, m (±1 cm tolerance, uniform: 1 cm / √3).
+        axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m (±1 cm, uniform).
         attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
         attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
         range_floor_m: added in quadrature to each frame's range σ (model floor), m.
@@ -94,8 +94,8 @@ class SolveOptions:
         check_observability: refuse when a parameter's σ exceeds :data:`SIGMA_LIMITS`.
     """
 
-    tape_sigma_m: float = 0.01
-    axis_sigma_m: float = 0.01
+    tape_sigma_m: float = 0.01 / math.sqrt(3.0)
+    axis_sigma_m: float = 0.01 / math.sqrt(3.0)
     attitude_sigma_rad: float = math.radians(0.2)
     range_floor_m: float = 0.001
     transport_min_s: float = 0.5e-3

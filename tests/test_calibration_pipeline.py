@@ -1,0 +1,124 @@
+"""End to end on the frame-level simulator: ``mifly calibrate simulate`` → ``solve --json`` → ``show`` → ``check``
+(and a bumped radar flagged by ``check``)."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from calibration.bench import PROCEDURE, draw_truth, simulate_station, TrueErrors
+from calibration.file import load_calibration
+from calibration.model import Calibration, RadarCalibration
+from calibration.recording_io import read_bench_recording, write_bench_recording
+from mifly.cli.main import main
+from mifly.frames import rot_x
+
+NAMES = {"H.rx_phase_offset_rad", "V.rx_phase_offset_rad", "H.range_bias_m", "V.range_bias_m", "imu_time_offset_s",
+         "heading_deg", "H.R_body_from_radar", "V.R_body_from_radar", "H.latency_s", "V.latency_s"}
+
+
+def run(capsys, *argv):
+    with pytest.raises(SystemExit) as exc:
+        main(list(argv))
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bench")
+    code = main_noexit(["calibrate", "simulate", "--seed", "3", "-o", str(d), "--rx-order", "H=reversed,V=normal"])
+    assert code == 0
+    return d
+
+
+def main_noexit(argv):
+    try:
+        main(argv)
+    except SystemExit as exc:
+        return exc.code
+    return 0
+
+
+def test_solve_json_shape_and_truth(session, capsys):
+    recs = sorted(str(p) for p in session.glob("*.mcap"))
+    assert len(recs) == len(PROCEDURE)
+    cal_path = session / "cal.yaml"
+    code, out, err = run(capsys, "calibrate", "solve", *recs, "-o", str(cal_path), "--json", "--plot",
+                         str(session / "plots"))
+    assert code == 0, err
+    doc = json.loads(out)
+    assert set(doc) == {"parameters", "residuals", "file"}
+    assert doc["file"] == str(cal_path)
+    assert set(doc["parameters"]) == NAMES
+    for name, pv in doc["parameters"].items():
+        assert set(pv) == {"value", "sigma"}
+        if name.endswith("R_body_from_radar"):
+            assert np.asarray(pv["value"]).shape == (3, 3) and isinstance(pv["sigma"], float)
+    assert doc["residuals"]["rx_order_reversed"] == {"H": True, "V": False}
+    truth = json.loads((session / "truth.json").read_text())["parameters"]
+    assert set(truth) == NAMES
+    p = doc["parameters"]
+    for name in NAMES:
+        v, s, t = p[name]["value"], p[name]["sigma"], truth[name]
+        if name.endswith("R_body_from_radar"):
+            e = math.degrees(math.acos(min(1.0, np.asarray(v)[:, 0] @ np.asarray(t)[:, 0])))
+        elif name == "heading_deg":
+            e = (v - t + 180) % 360 - 180
+        elif name.endswith("_rad"):
+            e = (v - t + math.pi) % (2 * math.pi) - math.pi
+        else:
+            e = v - t
+        assert abs(e) <= 4 * s, (name, e, s)
+    cal = load_calibration(cal_path)
+    assert cal.heading_deg == pytest.approx(p["heading_deg"]["value"])
+    assert sorted(os.listdir(session / "plots")) == sorted(
+        [f"{st.name}-fit.png" for st in PROCEDURE] + ["residuals.png"])
+    code, out, err = run(capsys, "calibrate", "show", str(cal_path))
+    assert code == 0 and "heading" in out and "residuals" in out
+    code, out, err = run(capsys, "calibrate", "check", str(cal_path), recs[1], "--json")
+    assert code == 0, out + err
+    assert json.loads(out)["fits"] is True
+
+
+def test_bumped_radar_is_flagged(session, capsys, tmp_path):
+    """Re-record one station with the V radar knocked 3° about the body's x axis: check names V's mounting."""
+    truth = draw_truth(3, TrueErrors(rx_order_reversed={"H": True, "V": False}))
+    v = truth.radars["V"]
+    bumped = Calibration(radars={"H": truth.radars["H"], "V": RadarCalibration(
+        rx_phase_offset_rad=v.rx_phase_offset_rad, range_bias_m=v.range_bias_m,
+        R_body_from_radar=rot_x(math.radians(3.0)) @ v.R_body_from_radar, lever_arm_m=v.lever_arm_m,
+        latency_s=v.latency_s)}, imu_time_offset_s=truth.imu_time_offset_s, heading_deg=truth.heading_deg)
+    rec, _ = simulate_station(PROCEDURE[1], bumped, 3, 7)
+    path = tmp_path / "after-crash.mcap"
+    write_bench_recording(path, rec)
+    code, out, err = run(capsys, "calibrate", "check", str(session / "cal.yaml"), str(path), "--json")
+    assert code == 3, out + err
+    doc = json.loads(out)
+    assert doc["fits"] is False
+    assert doc["moved"][0]["parameter"] == "V.R_body_from_radar"
+    assert doc["moved"][0]["change"] == pytest.approx(3.0, abs=0.6)
+
+
+def test_recording_round_trip(tmp_path):
+    truth = draw_truth(4)
+    rec, _ = simulate_station(PROCEDURE[2], truth, 4, 0)
+    path = tmp_path / "s.mcap"
+    write_bench_recording(path, rec)
+    back = read_bench_recording(path)
+    assert back.tape_distance_m == rec.tape_distance_m and back.on_axis
+    for n in ("H", "V"):
+        assert len(back.frames[n]) == len(rec.frames[n])
+        assert all(np.array_equal(a.codes, b.codes) and a.timestamp_s == b.timestamp_s
+                   for a, b in zip(back.frames[n], rec.frames[n]))
+    assert np.array_equal(back.attitude_q_frd_ned, rec.attitude_q_frd_ned)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    code, out, err = run(capsys, "calibrate", "solve", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "c.yaml"))
+    assert code != 0 and err.count("\n") == 1 and "missing.mcap" in err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("version: 7\n")
+    code, out, err = run(capsys, "calibrate", "show", str(bad))
+    assert code == 2 and "version" in err and err.count("\n") == 1
