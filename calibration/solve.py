@@ -182,6 +182,11 @@ def _advice(name: str, motion: dict) -> str:
             tips.append("no tape reading: measure the distance anchor → drone reference point with the tape at "
                         "one station at least (better three, at different distances)")
     elif what == "latency_s":
+        if radar == "V" and no_tilt:
+            tips.append("no tilt: add a pitch sweep of ±15° at 20–40°/s (the V radar's timing shows only when "
+                        "its direction cosine changes)")
+        if radar == "H" and no_pan:
+            tips.append("no pan: add a pan sweep of ±30° at 20–40°/s")
         if motion["peak_rate_deg_s"] < 20.0:
             tips.append(f"sweeps too slow (peak {motion['peak_rate_deg_s']:.0f}°/s): sweep at 20–40°/s")
     elif what in ("rx_phase_offset_rad", "R_body_from_radar"):
