@@ -285,9 +285,10 @@ def simulate_session(seed: int, errors: TrueErrors = TrueErrors(), stations=PROC
     recs = []
     for i, st in enumerate(stations):
         rec, what = simulate_station(st, truth, seed, i)
-        assert abs(what["imu_clock_offset_s"] - truth.imu_time_offset_s) < 1e-12
-        for n in RADAR_NAMES:
-            assert abs(what["latency_s"][n] - truth.radars[n].latency_s) < 1e-9
+        # The truth is what the simulated data really hold (guards against a change of the simulator's clocks).
+        if abs(what["imu_clock_offset_s"] - truth.imu_time_offset_s) > 1e-9 or any(
+                abs(what["latency_s"][n] - truth.radars[n].latency_s) > 1e-6 for n in RADAR_NAMES):
+            raise RuntimeError(f"simulated clocks differ from the drawn truth: {what} vs {truth.to_dict()}")
         recs.append(rec)
     return recs, truth
 

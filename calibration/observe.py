@@ -16,8 +16,9 @@ def _localizer(radar_configs: dict, f_mod_hz: dict, iq_sign: int = 1) -> Localiz
     return Localizer(radar_configs, f_mod_hz, Calibration.identity(), LocalizerConfig(iq_sign=iq_sign))
 
 
-def radar_series(localizer: Localizer, radar: str, frames: list) -> RadarSeries:
-    """Observations of ``radar`` in ``frames`` (list of RadarFrame) with the phase offset and range bias left in.
+def radar_series(localizer: Localizer, radar: str, frames: list, config) -> RadarSeries:
+    """Observations of ``radar`` in ``frames`` (list of RadarFrame; ``config`` the radar's ChirpConfig, as given
+    to ``localizer``) with the phase offset and range bias left in.
 
     The localizer with an identity calibration reports ``s = sin_per_rad · wrap(Δφ)`` and the raw range; Δφ is
     recovered exactly as ``s / sin_per_rad`` (both within (−π, π]).
@@ -25,11 +26,9 @@ def radar_series(localizer: Localizer, radar: str, frames: list) -> RadarSeries:
     if localizer.calibration.radars[radar].rx_phase_offset_rad != 0.0 or \
             localizer.calibration.radars[radar].range_bias_m != 0.0:
         raise ValueError("radar_series needs a localizer with zero phase offset and range bias")
-    obs = localizer.observe_batch(radar, frames) if hasattr(localizer, "observe_batch") else \
-        [localizer.observe(radar, f) for f in frames]
+    obs = localizer.observe_batch(radar, frames)
     good = [o for o in obs if not isinstance(o, NoFix)]
-    cfg = localizer._setup[radar].cfg  # noqa: SLF001 - the same ChirpConfig the caller passed in
-    k = cfg.wavelength_m / (2.0 * np.pi * cfg.rx_spacing_m)
+    k = config.wavelength_m / (2.0 * np.pi * config.rx_spacing_m)
     if not good:
         return RadarSeries(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), k, len(obs))
     return RadarSeries(
@@ -53,7 +52,7 @@ def attitude_series(t_fc_s, t_host_s, q_frd_ned) -> AttitudeSeries:
 def bench_step(rec, iq_sign: int = 1) -> BenchStep:
     """A :class:`calibration.bench.BenchRecording` (or anything with its attributes) → :class:`BenchStep`."""
     loc = _localizer(rec.radar_configs, rec.f_mod_hz, iq_sign)
-    radars = {n: radar_series(loc, n, list(rec.frames[n])) for n in RADAR_NAMES}
+    radars = {n: radar_series(loc, n, list(rec.frames[n]), rec.radar_configs[n]) for n in RADAR_NAMES}
     att = attitude_series(rec.attitude_t_fc_s, rec.attitude_t_host_s, rec.attitude_q_frd_ned)
     return BenchStep(name=rec.name, radars=radars, attitude=att, tape_distance_m=rec.tape_distance_m,
                      on_axis=bool(rec.on_axis))

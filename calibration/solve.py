@@ -650,7 +650,6 @@ def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, 
             f = free.copy()
             f[idx] = True
             x1, r1 = prob.run(x, "linear", free=f, max_nfev=50)
-            prob.masks  # masks unchanged: same data
             dchi = chi0 - 2.0 * r1.cost
             J = r1.jac
             s2 = 2.0 * r1.cost / max(r1.fun.size - int(f.sum()), 1)

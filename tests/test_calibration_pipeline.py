@@ -122,3 +122,18 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     bad.write_text("version: 7\n")
     code, out, err = run(capsys, "calibrate", "show", str(bad))
     assert code == 2 and "version" in err and err.count("\n") == 1
+
+
+def test_observe_batch_equals_observe():
+    from calibration.model import Calibration
+    from mifly.localizer import Localizer
+
+    rec, _ = simulate_station(PROCEDURE[1], draw_truth(9), 9, 0)
+    loc = Localizer(rec.radar_configs, rec.f_mod_hz, Calibration.identity())
+    frames = rec.frames["V"][:5]
+    batch = loc.observe_batch("V", frames)
+    for f, b in zip(frames, batch):
+        o = loc.observe("V", f)
+        assert (o.range_m, o.sin_angle, o.t_s) == pytest.approx((b.range_m, b.sin_angle, b.t_s), abs=1e-9)
+    with pytest.raises(ValueError, match="radar must be one of"):
+        loc.observe_batch("X", frames)

@@ -54,18 +54,17 @@ def _parse_rx_order(text: str | None):
 def simulate_cmd(seed, out_dir, max_mounting_error_deg, max_range_bias_m, max_imu_time_offset_s, max_latency_s,
                  rx_order, heading_deg):
     """Simulated bench recordings of the documented procedure with a random realistic true calibration."""
-    from calibration.bench import PROCEDURE, TrueErrors, draw_truth, simulate_station, truth_parameters
+    from calibration.bench import TrueErrors, simulate_session, truth_parameters
     from calibration.recording_io import write_bench_recording
 
     errors = TrueErrors(max_mounting_error_deg=max_mounting_error_deg, max_range_bias_m=max_range_bias_m,
                         max_imu_time_offset_s=max_imu_time_offset_s, max_latency_s=max_latency_s,
                         rx_order_reversed=_parse_rx_order(rx_order), heading_deg=heading_deg)
-    truth = draw_truth(seed, errors)
     os.makedirs(out_dir, exist_ok=True)
+    recs, truth = simulate_session(seed, errors)
     paths = []
-    for i, station in enumerate(PROCEDURE):
-        rec, _ = simulate_station(station, truth, seed, i)
-        path = os.path.join(out_dir, f"{station.name}.mcap")
+    for rec in recs:
+        path = os.path.join(out_dir, f"{rec.name}.mcap")
         write_bench_recording(path, rec)
         paths.append(path)
         click.echo(f"{path}: {len(rec.frames['H'])} H + {len(rec.frames['V'])} V frames, "
