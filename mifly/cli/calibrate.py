@@ -85,6 +85,7 @@ def _load_steps(recordings, iq_sign: int):
             raise CliError(f"{p}: lever arms differ from {recordings[0]}'s (one drone per solve)")
     steps = []
     for p, r in zip(recordings, recs):
+        click.echo(f"{p}: observing {len(r.frames['H'])} H + {len(r.frames['V'])} V frames", err=True)
         step = bench_step(r, iq_sign)
         steps.append(type(step)(name=os.path.basename(p), radars=step.radars, attitude=step.attitude,
                                 tape_distance_m=step.tape_distance_m, on_axis=step.on_axis))
