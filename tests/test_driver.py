@@ -108,7 +108,9 @@ def test_full_session_discover_info_configure_stream_1000_reset():
         counters = [CountingSource.counter(f) for f in frames]
         assert all(b > a for a, b in zip(counters, counters[1:]))
         numbers = [f.frame.frame_number for f in frames]
-        assert sum(((b - a - 1) & 0xFFFF) for a, b in zip(numbers, numbers[1:])) == st.dropped
+        # Frames overwritten before the first fetch count as dropped too (the counter restarts at 0 with the
+        # trigger); on a loaded machine the first 1.5 ms frame can be gone before the first request arrives.
+        assert numbers[0] + sum(((b - a - 1) & 0xFFFF) for a, b in zip(numbers, numbers[1:])) == st.dropped
         arrivals = [f.arrival_s for f in frames]
         assert all(b >= a for a, b in zip(arrivals, arrivals[1:]))
         for f in frames[:50]:
@@ -461,3 +463,75 @@ def test_frames_overwritten_before_the_first_fetch_count_as_dropped():
         srv.emulator.clock = lambda: time.monotonic() + 0.12  # the host asks 120 ms after the start: frame 1 due
         f = p.get_frame(wait=True)
         assert f.frame.frame_number >= 1 and p.stats.dropped == f.frame.frame_number
+
+
+def test_bytes_queued_before_the_host_closed_do_not_reach_the_next_open():
+    """A real /dev/ttyACM* flushes on last close: a reply the host never read must not greet the next open."""
+    import serial
+    from radar_hal.pty_server import PtyServer
+    from radar_hal.protocol import Rbas, encode_payload_message
+    emu = Position2GoEmulator(deaf_timeout_s=0.2)
+    with PtyServer(emu) as srv:
+        with serial.Serial(srv.device_path, timeout=2.0) as port:
+            sent = srv.bytes_to_host
+            port.write(encode_payload_message(0, b"\x00"))  # query endpoints; never read the reply
+            deadline = time.monotonic() + 2.0
+            while srv.bytes_to_host == sent and time.monotonic() < deadline:  # until it sits in the pty
+                threading.Event().wait(0.001)
+            assert srv.bytes_to_host > sent
+            closes = srv.host_closes
+        deadline = time.monotonic() + 2.0
+        while srv.host_closes == closes and time.monotonic() < deadline:  # the server saw the close
+            threading.Event().wait(0.001)
+        assert srv.host_closes == closes + 1
+        with serial.Serial(srv.device_path, timeout=0.3) as port:
+            assert port.read(64) == b""  # nothing stale
+            port.write(encode_payload_message(1, Rbas.set_automatic_trigger(0)))
+            reply = port.read(4)
+            assert reply == bytes([0x5B, 0x01, 0x00, 0x00])  # the reply to *this* request, in step
+
+
+def test_frames_missed_while_a_board_is_lost_count_as_dropped_and_the_loss_is_visible():
+    with rig(watch="board lost") as (srv, p, src, events):
+        p.configure(ChirpConfig(chirps_per_frame=1, samples_per_chirp=32))
+        interval = 0.02
+        got, resumed = threading.Event(), threading.Event()
+        frames = []
+
+        def on_frame(f):
+            frames.append(f)
+            if len(frames) == 10:
+                got.set()
+            if f.session == 1:
+                resumed.set()
+        p.start(on_frame, frame_interval_s=interval)
+        assert got.wait(10)
+        assert p.lost_for_s is None
+        dropped_before = p.stats.dropped
+        srv.unplug()
+        assert events.event.wait(10), events.lines
+        # while the board is away its frames are being missed: the count grows and the loss is visible
+        deadline = time.monotonic() + 5
+        while (p.stats.dropped - dropped_before) < 5 and time.monotonic() < deadline:
+            threading.Event().wait(0.01)
+        lost = p.lost_for_s
+        assert lost is not None and lost > 0
+        assert p.stats.dropped - dropped_before >= 5
+        missed_while_lost = p.stats.dropped - dropped_before
+        srv.replug()
+        assert resumed.wait(20), events.lines[-5:]
+        p.stop()
+        assert p.lost_for_s is None
+        # the outage stays counted after the reconnect (about outage / interval frames), and never shrinks
+        assert p.stats.dropped - dropped_before >= missed_while_lost
+
+
+def test_progress_line_says_which_board_is_lost():
+    import io
+    from mifly.cli.radar import _Progress
+    out = io.StringIO()
+    prog = _Progress(10.0, stream=out, clock=iter([0.0, 2.0, 3.0]).__next__)
+    prog.update({"H": 100, "V": 90}, {"H": 0, "V": 12}, lost={"H": None, "V": 1.5})
+    line = out.getvalue()
+    assert "V: 90 frames" in line and "12 dropped  BOARD LOST 1.5 s, reconnecting" in line
+    assert "H: 100 frames" in line and line.count("BOARD LOST") == 1
