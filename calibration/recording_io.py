@@ -1,7 +1,15 @@
-"""Bench recordings on disk: the radar recording (MCAP, radar_hal.recording) plus a JSON sidecar.
+"""Bench recordings on disk.
 
-A station's recording is ``NAME.mcap`` (both radars' raw frame payloads and configurations, hw_docs/recording-format.md)
-and ``NAME.mcap.bench.json`` beside it::
+A station's recording is a flight recording (format version 2, ``mifly.flight_recording``; hw_docs/
+recording-format.md): both radars' raw frames and configurations, the flight controller's ATTITUDE_QUATERNION
+messages as received (raw bytes, host arrival time, FC ``time_boot_ms``), the anchor's modulation frequencies in the
+settings, and the bench facts in the info metadata under ``"bench"``::
+
+    {"station": "station-1-2.0m", "tape_distance_m": 2.013, "on_axis": true,
+     "lever_arm_m": {"H": [x, y, z], "V": [x, y, z]}}
+
+Also read (written by earlier versions of this tool): a radar recording (format version 1) with a JSON sidecar
+``NAME.mcap.bench.json`` beside it::
 
     {"format": "mifly-bench-sidecar", "version": 1, "station": "station-1-2.0m",
      "tape_distance_m": 2.013, "on_axis": true,
@@ -9,12 +17,10 @@ and ``NAME.mcap.bench.json`` beside it::
      "attitude": {"t_fc_s": [...], "t_host_s": [...], "q_frd_ned": [[w, x, y, z], ...]}}
 
 ``attitude`` holds the flight controller's ATTITUDE_QUATERNION stream (body FRD → NED) with the FC's own sample
-time and the host arrival time. (When the flight-recording format that carries MAVLink in the same file is
-available, it replaces the sidecar.)
+time and the host arrival time.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 
@@ -24,9 +30,9 @@ from calibration.bench import BenchRecording
 from mifly.frames import RADAR_NAMES
 from radar_hal.config import ChirpConfig
 from radar_hal.protocol.frame_message import encode_frame_message
-from radar_hal.recording import RecordingError, RecordingReader, RecordingWriter
+from radar_hal.recording import RecordingError, RecordingReader
 
-__all__ = ["write_bench_recording", "read_bench_recording", "sidecar_path", "SIDECAR_FORMAT"]
+__all__ = ["write_bench_recording", "read_bench_recording", "sidecar_path", "SIDECAR_FORMAT", "CLOCK_ORIGIN_S"]
 
 SIDECAR_FORMAT = "mifly-bench-sidecar"
 SIDECAR_VERSION = 1
@@ -36,26 +42,41 @@ def sidecar_path(path) -> str:
     return f"{os.fspath(path)}.bench.json"
 
 
-def _chirp_dict(cfg: ChirpConfig) -> dict:
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+#: The simulated host and FC clocks are relabelled by this much on disk (MAVLink's time_boot_ms is unsigned).
+CLOCK_ORIGIN_S = 100.0
 
 
 def write_bench_recording(path, rec: BenchRecording) -> None:
-    """Write ``rec`` as ``path`` (MCAP radar recording) and its sidecar."""
-    radars = {n: {"chirp_config": _chirp_dict(rec.radar_configs[n])} for n in RADAR_NAMES}
-    with RecordingWriter(path, radars=radars, metadata={"bench_station": rec.name}, fsync_interval_s=None) as w:
-        events = sorted(((f.timestamp_s, n, f) for n in RADAR_NAMES for f in rec.frames[n]), key=lambda e: e[0])
-        for t, n, f in events:
-            w.write_frame(n, encode_frame_message(f.frame_number, f.codes, rx_mask=f.rx_mask), t, f.frame_number)
-    side = {"format": SIDECAR_FORMAT, "version": SIDECAR_VERSION, "station": rec.name,
-            "tape_distance_m": rec.tape_distance_m, "on_axis": bool(rec.on_axis),
-            "lever_arm_m": {n: [float(v) for v in rec.lever_arm_m[n]] for n in RADAR_NAMES},
-            "f_mod_hz": {n: float(rec.f_mod_hz[n]) for n in RADAR_NAMES},
-            "attitude": {"t_fc_s": np.asarray(rec.attitude_t_fc_s).tolist(),
-                         "t_host_s": np.asarray(rec.attitude_t_host_s).tolist(),
-                         "q_frd_ned": np.asarray(rec.attitude_q_frd_ned).tolist()}}
-    with open(sidecar_path(path), "w", encoding="utf-8") as fh:
-        json.dump(side, fh)
+    """Write ``rec`` as a flight recording (version 2) at ``path``.
+
+    Both clocks are shifted by :data:`CLOCK_ORIGIN_S` (offsets between them unchanged) so that the FC's
+    ``time_boot_ms`` is positive; FC times are rounded to the millisecond as MAVLink carries them."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from mifly.flight_recording import FlightRecordingWriter, radar_config_from_chirp
+
+    radars = {n: radar_config_from_chirp(rec.radar_configs[n]) for n in RADAR_NAMES}
+    bench = {"station": rec.name, "tape_distance_m": rec.tape_distance_m, "on_axis": bool(rec.on_axis),
+             "lever_arm_m": {n: [float(v) for v in rec.lever_arm_m[n]] for n in RADAR_NAMES}}
+    settings = {"f_mod_hz": {n: float(rec.f_mod_hz[n]) for n in RADAR_NAMES},
+                "command": ["mifly", "calibrate", "simulate"]}
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    o = CLOCK_ORIGIN_S
+    events = [(f.timestamp_s + o, 0, n, f) for n in RADAR_NAMES for f in rec.frames[n]]
+    q = np.asarray(rec.attitude_q_frd_ned, dtype=float)
+    events += [(float(t) + o, 1, float(tf) + o, q[i]) for i, (t, tf) in
+               enumerate(zip(rec.attitude_t_host_s, rec.attitude_t_fc_s))]
+    events.sort(key=lambda e: (e[0], e[1]))
+    with FlightRecordingWriter(path, radars=radars, settings=settings, metadata={"bench": bench},
+                               fsync_interval_s=None) as w:
+        for t, kind, a, b in events:
+            if kind == 0:
+                w.write_frame(a, encode_frame_message(b.frame_number, b.codes, rx_mask=b.rx_mask), t, b.frame_number)
+            else:
+                msg = mavlink2.MAVLink_attitude_quaternion_message(
+                    int(round(a * 1000.0)), float(b[0]), float(b[1]), float(b[2]), float(b[3]), 0.0, 0.0, 0.0,
+                    [0.0, 0.0, 0.0, 0.0])
+                w.write_mavlink("rx", t, msg.pack(mav), msg.to_dict())
 
 
 def read_bench_recording(path) -> BenchRecording:
@@ -63,6 +84,10 @@ def read_bench_recording(path) -> BenchRecording:
 
     Raises ValueError (RecordingError) naming the file and what is wrong."""
     where = os.fspath(path)
+    from mifly.flight_recording import FlightRecordingReader
+
+    if FlightRecordingReader(path).version == 2:
+        return _read_v2(path)
     reader = RecordingReader(path)
     missing = [n for n in RADAR_NAMES if n not in reader.radars]
     if missing:
@@ -104,3 +129,37 @@ def read_bench_recording(path) -> BenchRecording:
     except (KeyError, TypeError, ValueError) as exc:
         raise RecordingError(f"{side_path}: malformed sidecar ({exc})") from None
     return rec
+
+
+def _read_v2(path) -> BenchRecording:
+    from mifly.flight_recording import FlightRecordingReader
+
+    where = os.fspath(path)
+    r = FlightRecordingReader(path)
+    try:
+        configs = r.chirp_configs()
+    except (TypeError, ValueError) as exc:
+        raise RecordingError(f"{where}: no usable chirp configuration ({exc})") from None
+    missing = [n for n in RADAR_NAMES if n not in configs]
+    if missing:
+        raise RecordingError(f"{where}: no radar {missing[0]} (a bench recording holds both H and V)")
+    meta = r.metadata()
+    f_mod = meta.get("f_mod_hz")
+    if not isinstance(f_mod, dict) or not all(n in f_mod for n in RADAR_NAMES):
+        raise RecordingError(f"{where}: the settings carry no f_mod_hz for H and V (the anchor's modulation)")
+    bench = (meta.get("info") or {}).get("bench") or {}
+    att = r.attitude_samples()
+    if att.t_fc_s.size < 2:
+        raise RecordingError(f"{where}: fewer than 2 ATTITUDE_QUATERNION messages (the flight controller's attitude)")
+    try:
+        tape = bench.get("tape_distance_m")
+        arms = bench.get("lever_arm_m") or {n: [0.0, 0.0, 0.0] for n in RADAR_NAMES}
+        return BenchRecording(
+            name=str(bench.get("station") or os.path.basename(where)),
+            frames={n: list(r.frames(n)) for n in RADAR_NAMES}, radar_configs={n: configs[n] for n in RADAR_NAMES},
+            f_mod_hz={n: float(f_mod[n]) for n in RADAR_NAMES}, attitude_t_fc_s=att.t_fc_s,
+            attitude_t_host_s=att.t_host_s, attitude_q_frd_ned=att.q_frd_ned_wxyz,
+            tape_distance_m=None if tape is None else float(tape), on_axis=bool(bench.get("on_axis", False)),
+            lever_arm_m={n: tuple(float(v) for v in arms[n]) for n in RADAR_NAMES})
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RecordingError(f"{where}: malformed bench metadata ({exc})") from None

@@ -137,9 +137,16 @@ class CalibrationResult:
 
 
 def imu_clock_offset(steps: list, opts: SolveOptions) -> tuple[float, float]:
-    """IMU clock − host clock from the attitude samples: ``max(t_fc − t_host) + transport_min`` and its σ."""
+    """IMU clock − host clock from the attitude samples: ``max(t_fc − t_host) + transport_min`` and its σ.
+
+    FC times that are whole milliseconds (MAVLink's ``time_boot_ms``, rounded) lift the envelope by half a
+    millisecond; that is taken off."""
+    t_fc = np.concatenate([s.attitude.t_fc_s for s in steps])
     d = np.concatenate([s.attitude.t_fc_s - s.attitude.t_host_s for s in steps])
-    return float(d.max() + opts.transport_min_s), float(opts.transport_sigma_s)
+    ms = t_fc * 1000.0
+    quantum = 1e-3 if np.all(np.abs(ms - np.round(ms)) < 1e-6) else 0.0
+    return float(d.max() - quantum / 2 + opts.transport_min_s), float(math.hypot(opts.transport_sigma_s,
+                                                                                 quantum / math.sqrt(12.0)))
 
 
 def motion_summary(steps: list) -> dict:
