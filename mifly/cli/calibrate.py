@@ -74,11 +74,47 @@ def simulate_cmd(seed, out_dir, max_mounting_error_deg, max_range_bias_m, max_im
     click.echo(f"{os.path.join(out_dir, 'truth.json')}: the true calibration")
 
 
-def _load_steps(recordings, iq_sign: int):
+def _parse_overrides(tapes, axes, arms, recordings) -> tuple[dict, set, dict]:
+    names = {os.path.basename(p): p for p in recordings}
+    tape = {}
+    for t in tapes:
+        name, _, val = t.rpartition("=")
+        if name not in names:
+            raise click.BadParameter(f"{name!r} is not one of the recordings given", param_hint="--tape")
+        try:
+            tape[name] = float(val)
+        except ValueError:
+            raise click.BadParameter(f"{val!r} is not a distance in metres", param_hint="--tape") from None
+    for a in axes:
+        if a not in names:
+            raise click.BadParameter(f"{a!r} is not one of the recordings given", param_hint="--on-axis")
+    lever = {}
+    for a in arms:
+        radar, _, val = a.partition("=")
+        try:
+            xyz = tuple(float(v) for v in val.split(","))
+        except ValueError:
+            xyz = ()
+        if radar not in ("H", "V") or len(xyz) != 3:
+            raise click.BadParameter(f"expected H=x,y,z or V=x,y,z in metres, got {a!r}", param_hint="--lever-arm")
+        lever[radar] = xyz
+    return tape, set(axes), lever
+
+
+def _load_steps(recordings, iq_sign: int, tapes=(), axes=(), arms=()):
+    from dataclasses import replace
+
     from calibration.observe import bench_step
     from calibration.recording_io import read_bench_recording
 
-    recs = [read_bench_recording(p) for p in recordings]
+    tape, on_axis, lever_over = _parse_overrides(tapes, axes, arms, recordings)
+    recs = []
+    for p in recordings:
+        r = read_bench_recording(p)
+        base = os.path.basename(p)
+        r = replace(r, tape_distance_m=tape.get(base, r.tape_distance_m), on_axis=r.on_axis or base in on_axis,
+                    lever_arm_m={n: lever_over.get(n, r.lever_arm_m[n]) for n in ("H", "V")})
+        recs.append(r)
     lever = recs[0].lever_arm_m
     for p, r in zip(recordings, recs):
         if any(tuple(r.lever_arm_m[n]) != tuple(lever[n]) for n in ("H", "V")):
@@ -116,12 +152,18 @@ def _sigma_map(parameters: dict) -> dict:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
 @click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
               help="The boards' I/Q convention (hw_docs/frames.md §6).")
-def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign):
+@click.option("--tape", "tapes", multiple=True, metavar="RECORDING=METRES",
+              help="Tape reading of a station (overrides the recording's own); repeat per recording.")
+@click.option("--on-axis", "axes", multiple=True, metavar="RECORDING",
+              help="This station was on the anchor's axis (if the recording does not say so); repeatable.")
+@click.option("--lever-arm", "arms", multiple=True, metavar="RADAR=X,Y,Z",
+              help="Radar lever arm in the body frame, m (overrides the recording's); e.g. H=0.03,0.04,0.01.")
+def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign, tapes, axes, arms):
     """Joint calibration from bench recordings (one per station); writes the calibration file."""
     from calibration.file import save_calibration
     from calibration.solve import CalibrationRefused, solve
 
-    steps, lever = _load_steps(recordings, int(iq_sign))
+    steps, lever = _load_steps(recordings, int(iq_sign), tapes, axes, arms)
     try:
         result = solve(steps, lever)
     except CalibrationRefused as exc:
