@@ -87,6 +87,9 @@ class SolveOptions:
         axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m (±1 cm, uniform).
         attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
         attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
+        latency_floor_s: added in quadrature to each latency's σ: the systematic error of a radar's timing seen
+            on noise-free simulated recordings (0.1–0.5 ms: where within its 8-ms frame the DSP's angle refers to),
+            which the covariance does not contain.
         range_floor_m: added in quadrature to each frame's range σ (model floor), m.
         transport_min_s: assumed fixed part of the MAVLink transport delay, s (its uncertainty: transport_sigma_s).
         transport_sigma_s: 1-σ of that fixed part, s.
@@ -102,6 +105,7 @@ class SolveOptions:
     transport_sigma_s: float = 1e-3 / math.sqrt(12.0)
     outlier_sigma: float = 5.0
     attitude_smoothing_s: float = 0.05
+    latency_floor_s: float = 0.5e-3
     check_observability: bool = True
 
 
@@ -536,7 +540,7 @@ def _result(prob: _Problem, x, r, off: float, off_sigma: float, steps: list,
         iw = [prob.index(f"{n}.mount_y"), prob.index(f"{n}.mount_z")]
         rot_sigma = math.degrees(math.sqrt(cov[np.ix_(iw, iw)].trace())) if not unobservable[iw].any() else math.inf
         il = prob.index(f"{n}.latency_s")
-        lat_sigma = math.sqrt(sig[il] ** 2 + off_sigma ** 2)
+        lat_sigma = math.sqrt(sig[il] ** 2 + off_sigma ** 2 + opts.latency_floor_s ** 2)
         params[f"{n}.rx_phase_offset_rad"] = {"value": d, "sigma": float(sig[prob.index(f'{n}.rx_phase_offset_rad')])}
         params[f"{n}.range_bias_m"] = {"value": float(b), "sigma": float(sig[prob.index(f'{n}.range_bias_m')])}
         params[f"{n}.R_body_from_radar"] = {"value": R.tolist(), "sigma": rot_sigma}
