@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from calibration.bench import flight_errors, simulate_session, truth_parameters  # noqa: E402
 from calibration.observe import bench_step  # noqa: E402
-from calibration.solve import CalibrationRefused, solve  # noqa: E402
+from calibration.solve import CalibrationRefused, SolveOptions, solve  # noqa: E402
 
 SCALARS = ("H.rx_phase_offset_rad", "V.rx_phase_offset_rad", "H.range_bias_m", "V.range_bias_m", "H.latency_s",
            "V.latency_s", "imu_time_offset_s", "heading_deg")
@@ -63,6 +63,7 @@ def run_seed(seed: int, flight: bool) -> dict:
     flips_true = {n: bool(truth.radars[n].R_body_from_radar[:, 0] @ np.eye(3)[:, 0] < 0) if n == "H" else
                   bool(truth.radars[n].R_body_from_radar[:, 0] @ np.array([0.0, 0.0, 1.0]) < 0) for n in ("H", "V")}
     row = {"seed": seed, "errors": parameter_errors(res, truth), "flip_ok": flips_true == res.rx_order_reversed,
+           "latency_floor_s": SolveOptions().latency_floor_s,
            "flips": flips_true, "chi2": res.residuals["chi2_per_dof"], "t_sim_obs_s": t1 - t0, "t_solve_s": t2 - t1}
     if flight:
         fe = flight_errors(truth, {"true": truth, "estimated": res.calibration}, seed)
@@ -74,6 +75,14 @@ def run_seed(seed: int, flight: bool) -> dict:
 
 def summarize(rows: list) -> dict:
     ok = [r for r in rows if "errors" in r]
+    floor = SolveOptions().latency_floor_s
+    for r in ok:
+        # Rows written before the latency σ floor existed: add it (in quadrature, exactly what the solve now does).
+        if "latency_floor_s" not in r:
+            for n in ("H.latency_s", "V.latency_s"):
+                e, s = r["errors"][n]
+                r["errors"][n] = (e, math.hypot(s, floor))
+            r["latency_floor_s"] = floor
     summary = {"seeds": len(rows), "refused": len(rows) - len(ok), "flip_found": sum(r["flip_ok"] for r in ok)}
     per = {}
     for name in SCALARS + ROTATIONS:

@@ -243,13 +243,12 @@ def replace_radar(r: RadarCalibration) -> RadarCalibration:
 
 
 def fc_attitude(imu_t_s: np.ndarray, R_df_a: np.ndarray, heading_deg: float, imu_clock_offset_s: float,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The flight controller's view of an IMU log: FC times, host arrival times (transport delay: a fixed part
-    drawn in 0–1 ms plus exponential jitter of mean 0.7 ms) and quaternions FRD → NED (north-referenced)."""
+                rng: np.random.Generator, transport_fixed_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The flight controller's view of an IMU log: FC times, host arrival times (transport delay: the link's fixed
+    part ``transport_fixed_s`` plus exponential jitter of mean 0.7 ms) and quaternions FRD → NED (north-referenced)."""
     R_enu = rot_z(-math.radians(heading_deg)) @ R_df_a
     q = matrix_to_quat(body_enu_to_frd_ned(R_enu))
-    d_fixed = rng.uniform(0.0, 1e-3)
-    t_host = imu_t_s - imu_clock_offset_s + d_fixed + rng.exponential(0.7e-3, imu_t_s.shape)
+    t_host = imu_t_s - imu_clock_offset_s + transport_fixed_s + rng.exponential(0.7e-3, imu_t_s.shape)
     return imu_t_s.copy(), t_host, q
 
 
@@ -267,7 +266,10 @@ def simulate_station(station: Station, truth: Calibration, seed: int, index: int
     flight = simulate_flight(sc, motion)
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
-    t_fc, t_host, q = fc_attitude(flight.imu.t_s, R_imu, truth.heading_deg, sc.imu_clock_offset_s, rng)
+    # The MAVLink link's fixed delay belongs to the session (same cable, same host): 0–1 ms.
+    transport_fixed = float(np.random.default_rng([int(seed), 0x7A9]).uniform(0.0, 1e-3))
+    t_fc, t_host, q = fc_attitude(flight.imu.t_s, R_imu, truth.heading_deg, sc.imu_clock_offset_s, rng,
+                                  transport_fixed)
     tape = float(np.linalg.norm(center) + rng.uniform(-TAPE_TOLERANCE_M, TAPE_TOLERANCE_M))
     rec = BenchRecording(name=station.name, frames=frames, radar_configs={n: sc.config_for(n) for n in RADAR_NAMES},
                          f_mod_hz={"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, attitude_t_fc_s=t_fc,

@@ -58,7 +58,7 @@ def synth_session(seed, stations=PROCEDURE, errors=TrueErrors(), **kw):
     return [synth_step(st, truth, rng, **kw) for st in stations], truth
 
 
-OPTS = SolveOptions(attitude_sigma_rad=0.0, transport_min_s=0.5e-3, transport_sigma_s=1e-5)
+OPTS = SolveOptions(attitude_sigma_rad=0.0, transport_min_s=0.5e-3, transport_sigma_s=1e-5, latency_floor_s=0.0)
 
 
 @pytest.mark.parametrize("seed, flips", [(1, {"H": False, "V": False}), (2, {"H": True, "V": False}),
