@@ -10,7 +10,7 @@ import pytest
 from calibration.bench import PROCEDURE, draw_truth, simulate_station, TrueErrors
 from calibration.file import load_calibration
 from calibration.model import Calibration, RadarCalibration
-from calibration.recording_io import read_bench_recording, write_bench_recording
+from calibration.recording_io import CLOCK_ORIGIN_S, read_bench_recording, write_bench_recording
 from mifly.cli.main import main
 from mifly.frames import rot_x
 
@@ -108,11 +108,16 @@ def test_recording_round_trip(tmp_path):
     write_bench_recording(path, rec)
     back = read_bench_recording(path)
     assert back.tape_distance_m == rec.tape_distance_m and back.on_axis
+    o = CLOCK_ORIGIN_S  # both clocks relabelled on disk (MAVLink's time_boot_ms is unsigned)
     for n in ("H", "V"):
         assert len(back.frames[n]) == len(rec.frames[n])
-        assert all(np.array_equal(a.codes, b.codes) and a.timestamp_s == b.timestamp_s
+        assert all(np.array_equal(a.codes, b.codes) and a.timestamp_s == b.timestamp_s + o
                    for a, b in zip(back.frames[n], rec.frames[n]))
-    assert np.array_equal(back.attitude_q_frd_ned, rec.attitude_q_frd_ned)
+    k = np.argsort(back.attitude_t_fc_s, kind="stable")  # the file keeps arrival order
+    assert np.allclose(back.attitude_q_frd_ned[k], rec.attitude_q_frd_ned, atol=1e-6)  # MAVLink floats
+    assert np.array_equal(back.attitude_t_host_s[k], rec.attitude_t_host_s + o)
+    assert np.allclose(back.attitude_t_fc_s[k], np.round((rec.attitude_t_fc_s + o) * 1000) / 1000, atol=1e-12)
+    assert back.lever_arm_m == rec.lever_arm_m and back.f_mod_hz == rec.f_mod_hz
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -137,3 +142,35 @@ def test_observe_batch_equals_observe():
         assert (o.range_m, o.sin_angle, o.t_s) == pytest.approx((b.range_m, b.sin_angle, b.t_s), abs=1e-9)
     with pytest.raises(ValueError, match="radar must be one of"):
         loc.observe_batch("X", frames)
+
+
+def test_v1_recording_with_sidecar_is_read(tmp_path):
+    """A radar recording (format 1) plus its JSON sidecar: the earlier bench format."""
+    import json as _json
+
+    from radar_hal.protocol.frame_message import encode_frame_message
+    from radar_hal.recording import RecordingWriter
+    from mifly.flight_recording import radar_config_from_chirp
+    from calibration.recording_io import sidecar_path
+
+    rec, _ = simulate_station(PROCEDURE[2], draw_truth(4), 4, 0)
+    path = tmp_path / "v1.mcap"
+    with RecordingWriter(path, radars={n: radar_config_from_chirp(rec.radar_configs[n]) for n in ("H", "V")},
+                         fsync_interval_s=None) as w:
+        for n in ("H", "V"):
+            for f in rec.frames[n][:20]:
+                w.write_frame(n, encode_frame_message(f.frame_number, f.codes), f.timestamp_s, f.frame_number)
+    side = {"format": "mifly-bench-sidecar", "version": 1, "station": "v1", "tape_distance_m": 2.5, "on_axis": True,
+            "lever_arm_m": {"H": [0, 0, 0], "V": [0, 0, 0.01]}, "f_mod_hz": {"H": 40e3, "V": 66e3},
+            "attitude": {"t_fc_s": rec.attitude_t_fc_s.tolist(), "t_host_s": rec.attitude_t_host_s.tolist(),
+                         "q_frd_ned": rec.attitude_q_frd_ned.tolist()}}
+    with open(sidecar_path(path), "w") as fh:
+        _json.dump(side, fh)
+    back = read_bench_recording(path)
+    assert len(back.frames["H"]) == 20 and back.tape_distance_m == 2.5 and back.lever_arm_m["V"] == (0, 0, 0.01)
+    assert np.array_equal(back.attitude_t_fc_s, rec.attitude_t_fc_s)
+    side["version"] = 9
+    with open(sidecar_path(path), "w") as fh:
+        _json.dump(side, fh)
+    with pytest.raises(ValueError, match="not a mifly-bench-sidecar version 1"):
+        read_bench_recording(path)
