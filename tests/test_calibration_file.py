@@ -111,3 +111,17 @@ def test_not_a_calibration_file(tmp_path, text):
 def test_missing_file(tmp_path):
     with pytest.raises(CalibrationFileError, match="cannot read"):
         load_calibration(tmp_path / "nope.yaml")
+
+
+def test_mifly_run_reads_the_file(tmp_path):
+    """``mifly run``, ``localize`` and ``rehearse`` load calibrations through calibration.file."""
+    from mifly.cli.run import load_calibration_file
+
+    path = tmp_path / "cal.yaml"
+    cal = _cal(3, 200.0)
+    save_calibration(path, cal)
+    _same(load_calibration_file(str(path)), cal)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("version: 1\nradars: {H: {}, V: {}}\nimu_time_offset_s: 0\n")
+    with pytest.raises(CalibrationFileError, match="radars.H"):
+        load_calibration_file(str(bad))
