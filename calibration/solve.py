@@ -143,13 +143,14 @@ class CalibrationResult:
 def imu_clock_offset(steps: list, opts: SolveOptions) -> tuple[float, float]:
     """IMU clock − host clock from the attitude samples: ``max(t_fc − t_host) + transport_min`` and its σ.
 
-    FC times that are whole milliseconds (MAVLink's ``time_boot_ms``, rounded) lift the envelope by half a
-    millisecond; that is taken off."""
+    FC times that are whole milliseconds (MAVLink's ``time_boot_ms``) may have been rounded, truncated or be
+    exact — a flight controller does not say — so no shift is applied and the quantum's uncertainty (1 ms / √12)
+    is added to the σ."""
     t_fc = np.concatenate([s.attitude.t_fc_s for s in steps])
     d = np.concatenate([s.attitude.t_fc_s - s.attitude.t_host_s for s in steps])
     ms = t_fc * 1000.0
     quantum = 1e-3 if np.all(np.abs(ms - np.round(ms)) < 1e-6) else 0.0
-    return float(d.max() - quantum / 2 + opts.transport_min_s), float(math.hypot(opts.transport_sigma_s,
+    return float(d.max() + opts.transport_min_s), float(math.hypot(opts.transport_sigma_s,
                                                                                  quantum / math.sqrt(12.0)))
 
 
