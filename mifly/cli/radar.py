@@ -677,23 +677,52 @@ def usb_reset_cmd(serial_number, vid, pid):
 class _FlightClock:
     """Maps the emulators' monotonic clock onto simulated flight time (0 when the first board starts)."""
 
-    def __init__(self, t0_s: float):
-        self.t0_s = t0_s
+    def __init__(self, t0_s: float, readout_s: float = 0.0):
+        self.t0_s, self.readout_s = t0_s, readout_s
 
     def source(self, synthesizer):
-        # The emulator passes the time the frame became ready (its chirps just ended); the simulator wants the
-        # acquisition start (hw_docs/frames.md §8).
+        # The emulator passes the time the frame became ready (its chirps ended readout_s before); the simulator
+        # wants the acquisition start (hw_docs/frames.md §8).
         def frame(config, frame_number, t_ready_s):
-            return synthesizer(config, frame_number, max(0.0, t_ready_s - config.frame_duration_s - self.t0_s))
+            t_start = t_ready_s - self.readout_s - config.frame_duration_s - self.t0_s
+            return synthesizer(config, frame_number, max(0.0, t_start))
         return frame
 
 
-def _frame_source(index: int, seed: int, t0_s: float):
+def _frame_source(index: int, seed: int, t0_s: float, readout_s: float = 0.0):
     """Board ``index``'s frame source: the simulator's H (0) or V (1) radar flying the first demo flight."""
     import mifly.sim as sim
 
     _name, scenario, trajectory = sim.demo_scenarios(seed)[0]
-    return _FlightClock(t0_s).source(sim.FrameSynthesizer(scenario, trajectory, radar=BOARD_NAMES[index]))
+    return _FlightClock(t0_s, readout_s).source(sim.FrameSynthesizer(scenario, trajectory,
+                                                                     radar=BOARD_NAMES[index]))
+
+
+@dataclasses.dataclass(frozen=True)
+class _BoardTiming:
+    """The emulated boards' timing options (``emulate --readout-ms`` …), as emulator keyword arguments."""
+
+    readout_ms: float = 0.0
+    clock_drift_ppm: tuple = ()
+    link_bytes_per_s: float | None = None
+    link_latency_ms: float = 0.0
+    link_jitter_ms: float = 0.0
+
+    def emulator_kwargs(self, index: int) -> dict:
+        drift = self.clock_drift_ppm
+        return {"readout_s": self.readout_ms * 1e-3,
+                "clock_drift_ppm": float(drift[min(index, len(drift) - 1)]) if drift else 0.0,
+                "link_bytes_per_s": self.link_bytes_per_s, "link_latency_s": self.link_latency_ms * 1e-3,
+                "link_jitter_s": self.link_jitter_ms * 1e-3}
+
+    def argv(self) -> list:
+        out = ["--readout-ms", repr(self.readout_ms), "--link-latency-ms", repr(self.link_latency_ms),
+               "--link-jitter-ms", repr(self.link_jitter_ms)]
+        for d in self.clock_drift_ppm:
+            out += ["--clock-drift-ppm", repr(d)]
+        if self.link_bytes_per_s is not None:
+            out += ["--link-bytes-per-s", repr(self.link_bytes_per_s)]
+        return out
 
 
 BOARD_NAMES = ("H", "V")
@@ -733,14 +762,26 @@ BOARD_NAMES = ("H", "V")
               help="Serve only this board of --count (used for the per-board processes).")
 @click.option("--flight-t0-s", type=float, default=None, hidden=True,
               help="Monotonic clock time at which the simulated flight starts (shared by the board processes).")
+@click.option("--readout-ms", type=FiniteFloat(0, 1000, unit="ms"), default=0.0, show_default=True,
+              help="Time from a frame's last chirp to the frame going out (unknown for the real board).")
+@click.option("--clock-drift-ppm", type=FiniteFloat(-10000, 10000, unit="ppm"), multiple=True,
+              help="Crystal error of each board's frame timer (repeat per board; one value: every board).")
+@click.option("--link-bytes-per-s", type=FiniteFloat(1, 1e10, unit="bytes/s"), default=None,
+              help="USB-like link throughput: a message takes its length / this to come through [instantaneous].")
+@click.option("--link-latency-ms", type=FiniteFloat(0, 1000, unit="ms"), default=0.0, show_default=True,
+              help="Fixed delay of every message through the link.")
+@click.option("--link-jitter-ms", type=FiniteFloat(0, 1000, unit="ms"), default=0.0, show_default=True,
+              help="Extra delay of each message, uniform in [0, this).")
 def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, firmware, endpoints, temperature_mode, adc_notify,
                 fft_info, rx_mask_selection, rx_mask_zero, rx_buffer_bytes, algorithm_time_us, reset_hook,
-                boot_trigger_us, doppler_build, board_index, flight_t0_s):
+                boot_trigger_us, doppler_build, board_index, flight_t0_s, readout_ms, clock_drift_ppm,
+                link_bytes_per_s, link_latency_ms, link_jitter_ms):
     """Emulated Position2Go boards on pseudo-terminals; prints each device path on its own line when ready.
 
     Serves until SIGINT or SIGTERM. With --count 2 each board is served by its own process (as real boards are
     separate devices), so neither waits for the other's frame synthesis or interpreter lock. The firmware
-    generation and the points the fact sheet leaves uncertain are options (hw_docs/position2go.md).
+    generation and the points the fact sheet leaves uncertain are options, and the timing options model the board's
+    readout, its crystal and a USB link (hw_docs/position2go.md).
     """
     device = dict(firmware=firmware, endpoints=None if endpoints is None else int(endpoints),
                   temperature_mode=temperature_mode, adc_notify_on_frame_format=adc_notify, fft_info=fft_info,
@@ -752,6 +793,9 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, firmware, endpoints, te
         Position2GoEmulator(**device)
     except ValueError as exc:
         raise CliError(f"emulate: {exc}", 2) from None
+    if len(clock_drift_ppm) > count:
+        raise click.BadParameter(f"give at most --count ({count}) values", param_hint="--clock-drift-ppm")
+    timing = _BoardTiming(readout_ms, tuple(clock_drift_ppm), link_bytes_per_s, link_latency_ms, link_jitter_ms)
     if flight_t0_s is None:
         flight_t0_s = time.monotonic()
     if frame_kind == "sim" and seed < 0:
@@ -767,29 +811,31 @@ def emulate_cmd(count, seed, deaf_timeout_s, frame_kind, firmware, endpoints, te
         if board_index is None and count > 1:
             parent = click.get_current_context().parent
             verbose = (parent.params.get("verbose") or 0) if parent is not None else 0
-            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose,
+            _serve_in_processes(count, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, verbose, timing,
                                 click.get_current_context())
         else:
             indices = range(count) if board_index is None else [board_index]
             # a per-board process also ends when the process that started it is gone (killed without a signal)
             parent = os.getppid() if board_index is not None else None
-            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent, device)
+            _serve_here(indices, seed, deaf_timeout_s, frame_kind, flight_t0_s, done, parent, timing, device)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
 def _serve_here(indices, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                done: threading.Event, parent_pid: int | None = None, device: dict | None = None) -> None:
+                done: threading.Event, parent_pid: int | None = None, timing: _BoardTiming = _BoardTiming(),
+                device: dict | None = None) -> None:
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
     servers = []
     try:
         for i in indices:
-            source = _frame_source(i, seed, flight_t0_s) if frame_kind == "sim" else None
+            kw = timing.emulator_kwargs(i)
+            source = _frame_source(i, seed, flight_t0_s, kw["readout_s"]) if frame_kind == "sim" else None
             emulator = Position2GoEmulator(source, clock=time.monotonic, deaf_timeout_s=deaf_timeout_s,
-                                           seed=seed * 2 + i, **(device or {}))
+                                           seed=seed * 2 + i, **kw, **(device or {}))
             server = PtyServer(emulator)
             server.start()
             servers.append((BOARD_NAMES[i], server))
@@ -822,7 +868,8 @@ def _device_args(ctx: click.Context) -> list[str]:
     """The device options of ``ctx`` (the emulate command) as command-line words, for a per-board process."""
     words = []
     for param in ctx.command.params:
-        if param.name in ("count", "seed", "deaf_timeout_s", "frame_kind", "board_index", "flight_t0_s") \
+        if param.name in ("count", "seed", "deaf_timeout_s", "frame_kind", "board_index", "flight_t0_s",
+                          "readout_ms", "clock_drift_ppm", "link_bytes_per_s", "link_latency_ms", "link_jitter_ms") \
                 or ctx.get_parameter_source(param.name) != click.core.ParameterSource.COMMANDLINE:
             continue
         value = ctx.params[param.name]
@@ -837,13 +884,14 @@ def _device_args(ctx: click.Context) -> list[str]:
 
 
 def _serve_in_processes(count: int, seed: int, deaf_timeout_s: float, frame_kind: str, flight_t0_s: float,
-                        done: threading.Event, verbose: int, ctx: click.Context) -> None:
+                        done: threading.Event, verbose: int, timing: _BoardTiming = _BoardTiming(),
+                        ctx: click.Context | None = None) -> None:
     """One child process per board; their device paths are printed in board order as each becomes ready."""
     import subprocess
 
     base = [sys.executable, "-c", "from mifly.cli.main import main; main()", "radar"] + ["-v"] * verbose + [
         "emulate", "--count", str(count), "--seed", str(seed), "--deaf-timeout-s", repr(deaf_timeout_s),
-        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)] + _device_args(ctx)
+        "--frames", frame_kind, "--flight-t0-s", repr(flight_t0_s)] + timing.argv() + (_device_args(ctx) if ctx else [])
     children = []
     try:
         for i in range(count):
