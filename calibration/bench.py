@@ -313,7 +313,6 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
     R_enu = rot_z(-math.radians(truth.heading_deg)) @ R_imu
-    mean_latency = 0.5 * (truth.radars["H"].latency_s + truth.radars["V"].latency_s)
     out = {}
     for label, cal in calibrations.items():
         R_a = rot_z(math.radians(cal.heading_deg or 0.0)) @ R_enu
@@ -322,7 +321,11 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
                         cal)
         fixes = [f for f in loc.run(frames["H"], frames["V"], imu) if isinstance(f, PoseFix)]
         t = np.array([f.t_s for f in fixes])
-        p_true, _ = traj.pose(t - mean_latency)
+        # The world the fix saw: the mean of its two frames' true acquisition mid-points (an observation's time is
+        # its stamp minus this calibration's latency, frames.md §8).
+        t_true = np.array([np.mean([f.observations[n].t_s + cal.radars[n].latency_s - truth.radars[n].latency_s
+                                    for n in RADAR_NAMES]) for f in fixes])
+        p_true, _ = traj.pose(t_true)
         err = np.linalg.norm(np.array([f.position_m for f in fixes]) - p_true, axis=1)
         out[label] = {"t_s": t, "error_m": err}
     return out
