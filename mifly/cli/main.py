@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     "localize": "mifly.cli.localize:localize",
     "rehearse": "mifly.cli.rehearse:rehearse",
     "eval": "mifly.cli.eval:eval_cmd",
+    "calibrate": "mifly.cli.calibrate:calibrate",
 }
 
 
