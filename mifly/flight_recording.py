@@ -51,15 +51,15 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
 
 from radar_hal.frame import RadarFrame
 from radar_hal.recording import (CONFIG_SCHEMA, END_SCHEMA, END_TOPIC, FORMAT_NAME, FRAME_SCHEMA, INFO_SCHEMA,
-                                 INFO_TOPIC, PROFILE, RecordingError, RecordingReader, _json_bytes, _NAME_RE, _Scan,
-                                 config_topic, frame_topic)
+                                 INFO_TOPIC, PROFILE, RecordingError, RecordingReader, _json_bytes, _Scan,
+                                 check_writer_args, config_topic, frame_topic)
 
 __all__ = ["FlightRecordingWriter", "FlightRecordingReader", "RecordedFlightFrame", "MavlinkRecord",
            "AttitudeSamples", "RecordingError", "FLIGHT_FORMAT_VERSION", "radar_config_from_chirp",
@@ -273,18 +273,9 @@ class FlightRecordingWriter:
     def __init__(self, path: str | os.PathLike, *, radars: dict[str, dict], settings: dict,
                  metadata: dict | None = None, fsync_interval_s: float | None = 1.0,
                  wall_clock_ns: Callable[[], int] = time.time_ns, monotonic_s: Callable[[], float] = time.monotonic):
-        if not isinstance(radars, dict) or not radars:
-            raise ValueError("radars must be a non-empty dict of radar name → configuration")
-        for name, cfg in radars.items():
-            if not isinstance(name, str) or not _NAME_RE.match(name):
-                raise ValueError(f"radars: name {name!r} must be 1–32 characters of A–Z, a–z, 0–9, _ or -")
-            if not isinstance(cfg, dict):
-                raise ValueError(f"radars[{name!r}] must be a dict, got {type(cfg).__name__}")
+        check_writer_args(radars, fsync_interval_s)
         if not isinstance(settings, dict):
             raise ValueError(f"settings must be a dict, got {type(settings).__name__}")
-        if fsync_interval_s is not None and not (isinstance(fsync_interval_s, (int, float))
-                                                 and math.isfinite(fsync_interval_s) and fsync_interval_s >= 0):
-            raise ValueError(f"fsync_interval_s must be >= 0 or None, got {fsync_interval_s!r}")
         settings = self._settings_doc(settings)
         config_blobs = {n: _json_bytes({"radar": n, "config": c}, f"radars[{n!r}]") for n, c in radars.items()}
         self._monotonic_s = monotonic_s

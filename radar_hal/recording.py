@@ -128,6 +128,20 @@ def _json_bytes(obj: Any, what: str) -> bytes:
 
 
 # --- writer ---------------------------------------------------------------------------------------------------------
+def check_writer_args(radars, fsync_interval_s) -> None:
+    """Validate a recording writer's ``radars`` (name → configuration dict) and ``fsync_interval_s``."""
+    if not isinstance(radars, dict) or not radars:
+        raise ValueError("radars must be a non-empty dict of radar name → configuration")
+    for name, cfg in radars.items():
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise ValueError(f"radars: name {name!r} must be 1–32 characters of A–Z, a–z, 0–9, _ or -")
+        if not isinstance(cfg, dict):
+            raise ValueError(f"radars[{name!r}] must be a dict, got {type(cfg).__name__}")
+    if fsync_interval_s is not None and not (isinstance(fsync_interval_s, (int, float))
+                                             and math.isfinite(fsync_interval_s) and fsync_interval_s >= 0):
+        raise ValueError(f"fsync_interval_s must be >= 0 or None, got {fsync_interval_s!r}")
+
+
 class RecordingWriter:
     """Append-only recording of one or more radars' raw frames.
 
@@ -146,16 +160,7 @@ class RecordingWriter:
     def __init__(self, path: str | os.PathLike, *, radars: dict[str, dict], metadata: dict | None = None,
                  fsync_interval_s: float | None = 1.0, wall_clock_ns: Callable[[], int] = time.time_ns,
                  monotonic_s: Callable[[], float] = time.monotonic):
-        if not isinstance(radars, dict) or not radars:
-            raise ValueError("radars must be a non-empty dict of radar name → configuration")
-        for name, cfg in radars.items():
-            if not isinstance(name, str) or not _NAME_RE.match(name):
-                raise ValueError(f"radars: name {name!r} must be 1–32 characters of A–Z, a–z, 0–9, _ or -")
-            if not isinstance(cfg, dict):
-                raise ValueError(f"radars[{name!r}] must be a dict, got {type(cfg).__name__}")
-        if fsync_interval_s is not None and not (isinstance(fsync_interval_s, (int, float))
-                                                 and math.isfinite(fsync_interval_s) and fsync_interval_s >= 0):
-            raise ValueError(f"fsync_interval_s must be >= 0 or None, got {fsync_interval_s!r}")
+        check_writer_args(radars, fsync_interval_s)
         config_blobs = {name: _json_bytes({"radar": name, "config": cfg}, f"radars[{name!r}]")
                         for name, cfg in radars.items()}
         self._monotonic_s = monotonic_s

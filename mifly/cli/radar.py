@@ -191,9 +191,10 @@ def _validate_port(port: str) -> str:
 
 
 # --- the group ------------------------------------------------------------------------------------------------------
-def configure_logging(verbose: int) -> None:
-    """Driver events (resyncs, reconnects) go to stderr only when asked: errors already end as one line."""
-    logger = logging.getLogger("radar_hal")
+def configure_logging(verbose: int, name: str = "radar_hal") -> None:
+    """Events of logger ``name`` (default the drivers': resyncs, reconnects) go to stderr only when asked: errors
+    already end as one line."""
+    logger = logging.getLogger(name)
     for h in list(logger.handlers):
         if getattr(h, "_mifly_cli", False):
             logger.removeHandler(h)

@@ -363,12 +363,4 @@ def configure_logging(verbose: int) -> None:
     from mifly.cli.radar import configure_logging as radar_logging
 
     radar_logging(verbose)
-    logger = logging.getLogger("mifly")
-    for h in list(logger.handlers):
-        if getattr(h, "_mifly_cli", False):
-            logger.removeHandler(h)
-    handler = logging.StreamHandler(sys.stderr) if verbose else logging.NullHandler()
-    handler._mifly_cli = True
-    handler.setFormatter(logging.Formatter("mifly: %(levelname)s %(name)s: %(message)s"))
-    logger.addHandler(handler)
-    logger.setLevel(logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.NOTSET)
+    radar_logging(verbose, "mifly")
