@@ -285,3 +285,148 @@ def check_cmd(file, recordings, as_json, iq_sign):
         click.echo("calibration fits" if out["fits"] else "calibration no longer fits: re-calibrate")
     if not out["fits"]:
         sys.exit(EXIT_MOVED)
+
+
+def _parse_lever_arms(arms) -> dict:
+    lever = {}
+    for a in arms:
+        radar, _, val = a.partition("=")
+        try:
+            xyz = tuple(float(v) for v in val.split(","))
+        except ValueError:
+            xyz = ()
+        if radar not in ("H", "V") or len(xyz) != 3 or not all(math.isfinite(v) and abs(v) < 1.0 for v in xyz):
+            raise click.BadParameter(f"expected H=x,y,z or V=x,y,z in metres (|v| < 1), got {a!r}",
+                                     param_hint="--lever-arm")
+        lever[radar] = xyz
+    if set(lever) != {"H", "V"}:
+        raise click.BadParameter("give both radars' lever arms, e.g. --lever-arm H=0.03,0.04,0.01 --lever-arm "
+                                 "V=-0.03,0.04,-0.01 (measured on the airframe, body frame, m)",
+                                 param_hint="--lever-arm")
+    return lever
+
+
+def _port(ctx, param, value):
+    from mifly.cli.radar import _validate_port
+
+    return _validate_port(value)
+
+
+def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m: dict, out_path: str,
+                  record_dir: str, prompt, confirm, echo, stations=None, iq_sign: int = 1,
+                  frame_interval_s: dict | None = None, radar_kwargs: dict | None = None,
+                  link_kwargs: dict | None = None, wait_link_s: float = 5.0, on_recording=None,
+                  status_period_s: float = 1.0, command: list | None = None):
+    """Open both radars (as ``mifly run`` does) and the flight-controller link, run
+    :func:`calibration.guide.run_guide`, close everything; write ``out_path`` when the solve succeeds.
+    Returns the :class:`calibration.guide.GuideOutcome`."""
+    from calibration.bench import PROCEDURE
+    from calibration.guide import StationRecorder, run_guide
+    from mifly.cli.radar import device_errors, read_device_config
+    from mifly.cli.run import command_line
+    from mifly.mavlink.link import FlightControllerLink, LinkError
+    from mifly.pipeline import call_with_timeout
+    from radar_hal.driver import Position2Go
+    import logging
+    import time
+
+    radars, configs = {}, {}
+    link = None
+    log = logging.getLogger("mifly.calibrate")
+    try:
+        for name in ("H", "V"):
+            port = ports[name]
+            with device_errors(port):
+                p = Position2Go(port, **(radar_kwargs or {}))
+                p.open()
+                radars[name] = p
+                cfg = read_device_config(p)
+            interval = (frame_interval_s or {}).get(name) or cfg["min_frame_interval_s"]
+            configs[name] = {"port": port, **cfg, "frame_interval_s": interval}
+        recorder = StationRecorder(radars, configs, f_mod_hz, lever_arm_m,
+                                   frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars},
+                                   settings={"command": command or command_line(), "mavlink": mavlink_url})
+        try:
+            link = FlightControllerLink(mavlink_url, heading_deg=0.0, on_message=recorder.on_mavlink,
+                                        **(link_kwargs or {}))
+        except LinkError as exc:
+            from mifly.cli.run import EXIT_MAVLINK
+
+            raise CliError(str(exc), EXIT_MAVLINK) from None
+        link.start()
+        t_wait = time.monotonic()
+        if not link.wait_heartbeat(wait_link_s):
+            from mifly.cli.run import EXIT_MAVLINK
+
+            raise CliError(f"no heartbeat from the flight controller at {mavlink_url} within {wait_link_s:g} s: "
+                           "check the connection (the guide records its attitude)", EXIT_MAVLINK)
+        link.wait_synced(max(0.0, wait_link_s - (time.monotonic() - t_wait)))
+        with device_errors(f"{ports['H']} / {ports['V']}"):
+            outcome = run_guide(recorder, record_dir, prompt=prompt, confirm=confirm, echo=echo,
+                                stations=stations or PROCEDURE, iq_sign=iq_sign, on_recording=on_recording,
+                                status_period_s=status_period_s)
+    finally:
+        if link is not None:
+            link.stop()
+        call_with_timeout([p.close for p in radars.values()], 5.0, log, "close a radar")
+    if outcome.result is not None:
+        _save_result(out_path, outcome.result, outcome.recordings)
+    return outcome
+
+
+def _save_result(out_path: str, result, recordings) -> dict:
+    from calibration.file import save_calibration
+
+    residuals = _jsonable(result.residuals)
+    residuals["rx_order_reversed"] = result.rx_order_reversed
+    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters),
+                     provenance={"recordings": [os.path.abspath(p) for p in recordings], "residuals": residuals})
+    return residuals
+
+
+@calibrate.command("guide")
+@click.option("--radar-h", "radar_h", required=True, callback=_port, metavar="PORT",
+              help="The H radar: device path, pyserial URL, `auto` or `sn:SERIAL` (as `mifly run`).")
+@click.option("--radar-v", "radar_v", required=True, callback=_port, metavar="PORT", help="The V radar (as --radar-h).")
+@click.option("--mavlink", "mavlink_url", required=True, metavar="URL",
+              help="pymavlink connection string of the flight controller (as `mifly run`).")
+@click.option("-o", "--output", "out_path", type=click.Path(dir_okay=False), required=True,
+              help="Calibration file to write (YAML).")
+@click.option("--record-dir", type=click.Path(file_okay=False), default=None,
+              help="Where the station recordings go (default: beside the output, `<output>-stations/`).")
+@click.option("--lever-arm", "arms", multiple=True, metavar="RADAR=X,Y,Z", required=True,
+              help="Radar lever arm in the body frame, m, measured on the airframe; give H= and V=.")
+@click.option("--anchor-h-hz", type=float, default=None, help="The anchor's H modulation frequency.")
+@click.option("--anchor-v-hz", type=float, default=None, help="The anchor's V modulation frequency.")
+@click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
+              help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
+@click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
+              help="The boards' I/Q convention (hw_docs/frames.md §6).")
+@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+              help="Both radars' automatic-trigger interval (default: each board's minimum).")
+def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_h_hz, anchor_v_hz, anchor_file,
+              iq_sign, frame_interval_ms):
+    """Interactive bench calibration: tells each step of hw_docs/calibration.md, records it, shows whether the
+    motion was enough, solves over all stations and writes the calibration file (exit 4 when refused)."""
+    from mifly.cli.run import anchor_f_mod
+
+    lever = _parse_lever_arms(arms)
+    f_mod, _, _ = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
+    record_dir = record_dir or (os.path.splitext(out_path)[0] + "-stations")
+    interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
+
+    def prompt(text, type_):
+        return click.prompt(text, type=type_, default="" if type_ is str else None,
+                            show_default=False)
+
+    def confirm(text, default):
+        return click.confirm(text, default=default)
+
+    outcome = guide_session(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
+                            lever_arm_m=lever, out_path=out_path, record_dir=record_dir, prompt=prompt,
+                            confirm=confirm, echo=click.echo, iq_sign=int(iq_sign), frame_interval_s=interval)
+    if outcome.result is None:
+        raise CliError(f"calibration refused: {outcome.refusal} (recordings kept in {record_dir}; add the "
+                       f"motion and run `mifly calibrate solve`)", EXIT_REFUSED)
+    click.echo(_parameters_text(outcome.result.parameters, outcome.result.rx_order_reversed))
+    click.echo(f"calibration written to {out_path} (recordings in {record_dir})")

@@ -1,0 +1,218 @@
+"""`mifly calibrate guide`: the step logic (pure), and the session end to end against the radar emulators on
+pseudo-terminals and the emulated flight controller, all driven by one bench motion (calibration.bench), the
+technician's answers scripted.
+
+End to end here: one station (station 2: hold + mixed, 11 s) → solved, file written; one hold-only station → the
+live verdict says what to add and the solve refuses. The full three-station session (≈ 50 s of recording) is not
+run as a test.
+"""
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from calibration.bench import PROCEDURE, Segment, Station, draw_truth, simulate_station, station_motion, TrueErrors
+from calibration.guide import (coverage, coverage_line, missing_motion, part_instruction, station_parts,
+                               wanted_motion)
+
+TIMEOUT_S = 60.0
+
+
+# ------------------------------------------------------------------------------------------------ pure logic
+def test_parts_follow_the_documented_procedure():
+    p = station_parts(PROCEDURE[0])
+    assert [x.label for x in p] == ["hold level (tape reading)", "pan ±30°", "tilt ±20°", "roll ±20°", "mixed"]
+    assert [x.start_s for x in p] == [0.0, 4.0, 10.0, 16.0, 22.0]
+    assert sum(x.duration_s for x in p) == pytest.approx(PROCEDURE[0].duration_s)
+    texts = [part_instruction(x) for x in p]
+    assert texts[0].startswith("hold level and still")
+    assert texts[1].startswith("pan 0 → +30° → −30° → 0") and texts[2].startswith("tilt (pitch) 0 → +20°")
+    assert texts[3].startswith("roll 0 → +20°") and "±15° roll, ±12° pitch, ±20° pan" in texts[4]
+    assert [x.label for x in station_parts(PROCEDURE[1])] == ["hold level (tape reading)", "mixed"]
+    assert wanted_motion(PROCEDURE[1]) == {"pan", "tilt", "roll", "rate"}
+    assert wanted_motion(Station("hold", 2.0, (Segment(4.0),))) == set()
+
+
+def _att(rec, frac=1.0):
+    n = max(2, int(len(rec.attitude_t_fc_s) * frac))
+    return rec.attitude_t_fc_s[:n], rec.attitude_t_host_s[:n], rec.attitude_q_frd_ned[:n]
+
+
+def test_coverage_is_the_solves_motion_summary_and_names_what_is_missing():
+    from calibration.observe import attitude_series
+    from calibration.data import BenchStep
+    from calibration.solve import motion_summary
+
+    rec, _ = simulate_station(PROCEDURE[1], draw_truth(4), 4, 1)
+    m = coverage(*_att(rec))
+    step = BenchStep("x", _empty_radars(), attitude_series(*_att(rec)))
+    assert m == motion_summary([step])
+    assert m["yaw_span_deg"] > 30 and m["pitch_span_deg"] > 20 and m["roll_span_deg"] > 25
+    assert missing_motion(m, wanted_motion(PROCEDURE[1])) == []
+    assert coverage_line(m).startswith(f"covered: pan {m['yaw_span_deg']:.0f}°, tilt")
+    # the hold part only: everything is missing, in the solve's words
+    held = coverage(*_att(rec, 4.0 / PROCEDURE[1].duration_s * 0.9))
+    tips = missing_motion(held, {"pan", "tilt", "roll", "rate"})
+    assert [t.split(":")[0] for t in tips] == ["no pan", "no roll", "no tilt", "sweeps too slow (peak "
+                                               f"{held['peak_rate_deg_s']:.0f}°/s)"]
+    assert missing_motion(held, {"tilt"}) == ["no tilt: add a pitch sweep of ±15°"]
+    assert coverage([1.0], [1.0], [[1, 0, 0, 0]]) is None
+    assert coverage_line(None).startswith("covered: no attitude")
+
+
+def _empty_radars():
+    from calibration.data import RadarSeries
+
+    e = RadarSeries(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), 1.0)
+    return {"H": e, "V": e}
+
+
+# ------------------------------------------------------------------------------------------------ end to end
+class _World:
+    """One bench motion for both radar emulators and the FC; its t = 0 is set when a station's recording starts
+    (before: held level, as the technician holds the drone before pressing Enter)."""
+
+    def __init__(self, seed: int):
+        from calibration.bench import bench_scenario
+
+        self.truth = draw_truth(seed, TrueErrors(max_mounting_error_deg=5.0))
+        self.scenario, _ = bench_scenario(self.truth, seed)
+        self.center = np.array([0.004, -math.sqrt(1.52 ** 2 - 0.1 ** 2 - 0.004 ** 2), 0.1])
+        self.t0 = time.monotonic()
+        self.motion = station_motion(PROCEDURE[1], self.center)
+        self.lock = threading.Lock()
+
+    def start(self, station: Station, t0: float) -> None:
+        with self.lock:
+            self.motion, self.t0 = station_motion(station, self.center), t0
+
+    def pose(self, t_host_s):
+        with self.lock:
+            m, t0 = self.motion, self.t0
+        return m.pose(float(t_host_s) - t0)
+
+    def source(self, radar: str):
+        from mifly.sim import FrameSynthesizer
+
+        synths = {}
+
+        def src(config, frame_number, t_ready_s):
+            with self.lock:
+                m, t0 = self.motion, self.t0
+            s = synths.get(id(m))
+            if s is None:
+                s = synths[id(m)] = FrameSynthesizer(self.scenario, m, radar)
+            return s(config, frame_number, t_ready_s - config.frame_duration_s - t0)
+        return src
+
+
+@pytest.fixture(scope="module")
+def bench():
+    from mifly.mavlink.emulated_fc import EmulatedFlightController
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+
+    world = _World(5)
+    servers = {n: PtyServer(Position2GoEmulator(world.source(n), clock=time.monotonic, seed=i + 1)).start()
+               for i, n in enumerate(("H", "V"))}
+    # FC clock a few seconds from the host's: the calibration record holds |imu_time_offset_s| ≤ 10 s
+    # (hw_docs/calibration.md §9: a real FC's boot clock is reconciled through TIMESYNC, not done yet)
+    fc = EmulatedFlightController(world, heading_deg=float(world.truth.heading_deg), seed=5, flight_t0_host_s=0.0,
+                                  fc_clock_at_start_s=time.monotonic() + 3.0, default_attitude_rate_hz=100.0)
+    fc.start()
+    try:
+        yield world, {n: s.device_path for n, s in servers.items()}, fc
+    finally:
+        fc.stop()
+        for s in servers.values():
+            s.close()
+
+
+def _session(bench, tmp_path, stations, answers, confirms):
+    from mifly.cli.calibrate import guide_session
+    from calibration.bench import DRONE_LEVER_ARMS_M
+
+    world, ports, fc = bench
+    said, asked = [], []
+    answers, confirms = list(answers), list(confirms)
+
+    def prompt(text, type_):
+        asked.append(text)
+        return type_(answers.pop(0))
+
+    def confirm(text, default):
+        asked.append(text)
+        return confirms.pop(0)
+
+    t_start = time.monotonic()
+    out = tmp_path / "cal.yaml"
+    outcome = guide_session(
+        ports=ports, mavlink_url=fc.url_for_companion,
+        f_mod_hz={"H": world.scenario.anchor.f_h_hz, "V": world.scenario.anchor.f_v_hz},
+        lever_arm_m=DRONE_LEVER_ARMS_M, out_path=str(out), record_dir=str(tmp_path / "stations"), prompt=prompt,
+        confirm=confirm, echo=said.append, stations=stations, frame_interval_s={"H": 0.050, "V": 0.053},
+        radar_kwargs={"timeout_s": 2.0}, link_kwargs={"link_timeout_s": 1.0, "attitude_rate_hz": 100.0},
+        wait_link_s=10.0, on_recording=lambda i, t0: world.start(stations[i], t0), command=["mifly", "test"])
+    assert time.monotonic() - t_start < TIMEOUT_S
+    return outcome, out, said, asked
+
+
+def test_guide_one_station_end_to_end(bench, tmp_path):
+    from calibration.file import load_calibration_file
+    from calibration.recording_io import read_bench_recording
+
+    stations = (PROCEDURE[1],)
+    outcome, out, said, asked = _session(bench, tmp_path, stations, ["1.52", ""], [])
+    assert asked[0].startswith("Station 1: with the drone level and still, enter the tape distance")
+    assert asked[1] == f"press Enter to start recording station 1 ({PROCEDURE[1].duration_s:g} s)"
+    assert any(s.startswith("  now: mixed: all three together") for s in said)
+    assert any("covered: pan" in s and "/11 s" in s for s in said)
+    assert "Station 1: enough" in said, said
+    assert outcome.refusal is None, outcome.refusal
+    assert out.exists()
+    f = load_calibration_file(str(out))
+    assert f.provenance["recordings"] == [str(tmp_path / "stations" / "station-2-1.5m.mcap")]
+    rec = read_bench_recording(outcome.recordings[0])
+    assert rec.tape_distance_m == 1.52 and rec.on_axis and rec.lever_arm_m["V"] == (-0.03, 0.04, -0.01)
+    assert len(rec.frames["H"]) > 100 and len(rec.attitude_t_fc_s) > 500
+    # the solve ran on the live recording: the RX order and the heading of the emulated world are found
+    world = bench[0]
+    for n in ("H", "V"):
+        b_true = world.truth.radars[n].R_body_from_radar[:, 0]
+        assert f.calibration.radars[n].R_body_from_radar[:, 0] @ b_true > math.cos(math.radians(3.0))
+    dh = (f.calibration.heading_deg - world.truth.heading_deg + 180.0) % 360.0 - 180.0
+    assert abs(dh) < 3.0
+
+
+def test_guide_refuses_when_the_motion_is_too_small(bench, tmp_path):
+    hold = Station("station-hold", 1.5, (Segment(4.0, (0.0, 0.0, 0.0), "hold level (tape reading)"),
+                                         Segment(0.5, (0.0, 0.0, 1.0), "pan ±30°")))
+    outcome, out, said, asked = _session(bench, tmp_path, (hold,), ["1.52", ""], [False])
+    verdict = next(s for s in said if s.startswith("Station 1: not enough: "))
+    assert "no pan: add a pan sweep of ±30°" in verdict
+    assert asked[-1] == "Record station 1 again?"
+    assert outcome.result is None and not out.exists()
+    assert "is not determined by these recordings" in outcome.refusal
+
+
+def _cli(argv, capsys):
+    from mifly.cli.main import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+def test_guide_cli_usage_errors_are_one_line(tmp_path, capsys):
+    base = ["calibrate", "guide", "--radar-h", str(tmp_path / "x"), "--radar-v", str(tmp_path / "y"), "--mavlink",
+            "udpin:127.0.0.1:0", "-o", str(tmp_path / "c.yaml"), "--anchor-h-hz", "40000", "--anchor-v-hz", "66000"]
+    for arms, code, what in ((["H=0.03,0.04", "V=0,0,0"], 2, "--lever-arm"), (["H=0.03,0.04,0.01"], 2, "both radars"),
+                             (["H=0.03,0.04,0.01", "V=0,0,0"], 3, str(tmp_path / "x"))):
+        got, out, err = _cli(base + [w for a in arms for w in ("--lever-arm", a)], capsys)
+        assert got == code and out == "" and "Traceback" not in err, (got, err)
+        assert what in err.strip().splitlines()[-1], err
+    assert not (tmp_path / "c.yaml").exists()
