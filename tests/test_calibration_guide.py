@@ -118,10 +118,10 @@ def bench():
     world = _World(5)
     servers = {n: PtyServer(Position2GoEmulator(world.source(n), clock=time.monotonic, seed=i + 1)).start()
                for i, n in enumerate(("H", "V"))}
-    # FC clock a few seconds from the host's: the calibration record holds |imu_time_offset_s| ≤ 10 s
-    # (hw_docs/calibration.md §9: a real FC's boot clock is reconciled through TIMESYNC, not done yet)
+    # the FC's boot clock (73 s at start, 40 ppm fast) is nowhere near the host's: the guide refers it through
+    # TIMESYNC
     fc = EmulatedFlightController(world, heading_deg=float(world.truth.heading_deg), seed=5, flight_t0_host_s=0.0,
-                                  fc_clock_at_start_s=time.monotonic() + 3.0, default_attitude_rate_hz=100.0)
+                                  default_attitude_rate_hz=100.0)
     fc.start()
     try:
         yield world, {n: s.device_path for n, s in servers.items()}, fc
@@ -160,26 +160,52 @@ def _session(bench, tmp_path, stations, answers, confirms):
     return outcome, out, said, asked
 
 
-def test_guide_one_station_end_to_end(bench, tmp_path):
+def test_guide_one_station_end_to_end(bench, tmp_path, capsys, monkeypatch):
+    """Through the command line, the technician's answers on stdin."""
+    import io
+
     from calibration.file import load_calibration_file
+    from calibration.guide import StationRecorder
     from calibration.recording_io import read_bench_recording
 
-    stations = (PROCEDURE[1],)
-    outcome, out, said, asked = _session(bench, tmp_path, stations, ["1.52", ""], [])
-    assert asked[0].startswith("Station 1: with the drone level and still, enter the tape distance")
-    assert asked[1] == f"press Enter to start recording station 1 ({PROCEDURE[1].duration_s:g} s)"
-    assert any(s.startswith("  now: mixed: all three together") for s in said)
-    assert any("covered: pan" in s and "/11 s" in s for s in said)
-    assert "Station 1: enough" in said, said
-    assert outcome.refusal is None, outcome.refusal
-    assert out.exists()
+    world, ports, fc = bench
+    station = PROCEDURE[1]
+    # the emulated world starts the station's motion when the recording starts (the technician follows the
+    # announcements); station 2 only (hold + mixed, 11 s)
+    started = []
+    original = StationRecorder.start
+
+    def start(self, path, name, tape, on_axis=True):
+        t0 = original(self, path, name, tape, on_axis)
+        world.start(station, t0)
+        started.append(name)
+        return t0
+    monkeypatch.setattr(StationRecorder, "start", start)
+    monkeypatch.setattr("sys.stdin", io.StringIO("1.52\n\n"))
+    out = tmp_path / "cal.yaml"
+    t_start = time.monotonic()
+    code, stdout, err = _cli(["calibrate", "guide", "--radar-h", ports["H"], "--radar-v", ports["V"], "--mavlink",
+                              fc.url_for_companion, "-o", str(out), "--lever-arm", "H=0.03,0.04,0.01",
+                              "--lever-arm", "V=-0.03,0.04,-0.01", "--anchor-h-hz", str(world.scenario.anchor.f_h_hz),
+                              "--anchor-v-hz", str(world.scenario.anchor.f_v_hz), "--frame-interval-ms", "50", "--station", "2"], capsys)
+    assert time.monotonic() - t_start < TIMEOUT_S
+    assert code in (0, None), err
+    assert started == [station.name]
+    assert "Station 1: with the drone level and still, enter the tape distance" in stdout
+    assert f"press Enter to start recording station 1 ({station.duration_s:g} s)" in stdout
+    assert "  now: mixed: all three together" in stdout and "/11 s  covered: pan" in stdout
+    assert "Station 1: enough" in stdout, stdout
+    assert f"calibration written to {out}" in stdout
     f = load_calibration_file(str(out))
-    assert f.provenance["recordings"] == [str(tmp_path / "stations" / "station-2-1.5m.mcap")]
-    rec = read_bench_recording(outcome.recordings[0])
+    assert f.provenance["imu_clock"] == "timesync"
+    # the emulated FC's stamps are its exact clock; the link's transport adds ≤ a few ms: small residual
+    assert abs(f.calibration.imu_time_offset_s) < 0.01 and f.sigma["imu_time_offset_s"] >= 1e-3 / math.sqrt(12)
+    rec_path = tmp_path / "cal-stations" / "station-2-1.5m.mcap"
+    assert f.provenance["recordings"] == [str(rec_path)]
+    rec = read_bench_recording(str(rec_path))
     assert rec.tape_distance_m == 1.52 and rec.on_axis and rec.lever_arm_m["V"] == (-0.03, 0.04, -0.01)
     assert len(rec.frames["H"]) > 100 and len(rec.attitude_t_fc_s) > 500
     # the solve ran on the live recording: the RX order and the heading of the emulated world are found
-    world = bench[0]
     for n in ("H", "V"):
         b_true = world.truth.radars[n].R_body_from_radar[:, 0]
         assert f.calibration.radars[n].R_body_from_radar[:, 0] @ b_true > math.cos(math.radians(3.0))

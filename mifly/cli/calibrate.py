@@ -5,9 +5,11 @@ The procedure: hw_docs/calibration.md. The solve: calibration.solve. The file: c
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import sys
+import time
 
 import click
 
@@ -160,7 +162,6 @@ def _sigma_map(parameters: dict) -> dict:
               help="Radar lever arm in the body frame, m (overrides the recording's); e.g. H=0.03,0.04,0.01.")
 def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign, tapes, axes, arms):
     """Joint calibration from bench recordings (one per station); writes the calibration file."""
-    from calibration.file import save_calibration
     from calibration.solve import CalibrationRefused, solve
 
     steps, lever = _load_steps(recordings, int(iq_sign), tapes, axes, arms)
@@ -168,10 +169,7 @@ def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign, tapes, axes, arm
         result = solve(steps, lever)
     except CalibrationRefused as exc:
         raise CliError(f"calibration refused: {exc}", EXIT_REFUSED) from None
-    residuals = _jsonable(result.residuals)
-    residuals["rx_order_reversed"] = result.rx_order_reversed
-    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters),
-                     provenance={"recordings": [os.path.abspath(p) for p in recordings], "residuals": residuals})
+    residuals = _save_result(out_path, result, recordings)
     if plot_dir:
         from calibration.plots import plot_fit
 
@@ -327,8 +325,6 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
     from mifly.mavlink.link import FlightControllerLink, LinkError
     from mifly.pipeline import call_with_timeout
     from radar_hal.driver import Position2Go
-    import logging
-    import time
 
     radars, configs = {}, {}
     link = None
@@ -364,23 +360,33 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
         with device_errors(f"{ports['H']} / {ports['V']}"):
             outcome = run_guide(recorder, record_dir, prompt=prompt, confirm=confirm, echo=echo,
                                 stations=stations or PROCEDURE, iq_sign=iq_sign, on_recording=on_recording,
-                                status_period_s=status_period_s)
+                                status_period_s=status_period_s,
+                                fc_to_host=lambda: link.timesync.fc_to_host_s if link.timesync.synced else None)
     finally:
         if link is not None:
             link.stop()
         call_with_timeout([p.close for p in radars.values()], 5.0, log, "close a radar")
     if outcome.result is not None:
-        _save_result(out_path, outcome.result, outcome.recordings)
+        _save_result(out_path, outcome.result, outcome.recordings, imu_clock=outcome.imu_clock)
     return outcome
 
 
-def _save_result(out_path: str, result, recordings) -> dict:
+#: What ``imu_time_offset_s`` is relative to, per provenance ``imu_clock`` (written by ``calibrate guide``).
+IMU_CLOCK_MEANING = {"fc": "FC time_boot_ms − host clock",
+                     "timesync": "FC time_boot_ms mapped to the host clock by TIMESYNC − host clock (the residual "
+                                 "after TIMESYNC, as mifly run applies it)"}
+
+
+def _save_result(out_path: str, result, recordings, imu_clock: str | None = None) -> dict:
     from calibration.file import save_calibration
 
     residuals = _jsonable(result.residuals)
     residuals["rx_order_reversed"] = result.rx_order_reversed
-    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters),
-                     provenance={"recordings": [os.path.abspath(p) for p in recordings], "residuals": residuals})
+    provenance = {"recordings": [os.path.abspath(p) for p in recordings], "residuals": residuals}
+    if imu_clock is not None:
+        provenance["imu_clock"] = imu_clock
+        provenance["imu_time_offset_meaning"] = IMU_CLOCK_MEANING[imu_clock]
+    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters), provenance=provenance)
     return residuals
 
 
@@ -404,27 +410,39 @@ def _save_result(out_path: str, result, recordings) -> dict:
               help="The boards' I/Q convention (hw_docs/frames.md §6).")
 @click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
+@click.option("--station", "only", multiple=True, type=click.IntRange(1, 3), metavar="N",
+              help="Record only station N of the procedure (repeatable; default: all three).")
 def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_h_hz, anchor_v_hz, anchor_file,
-              iq_sign, frame_interval_ms):
+              iq_sign, frame_interval_ms, only):
     """Interactive bench calibration: tells each step of hw_docs/calibration.md, records it, shows whether the
     motion was enough, solves over all stations and writes the calibration file (exit 4 when refused)."""
     from mifly.cli.run import anchor_f_mod
 
+    from calibration.bench import PROCEDURE
+
     lever = _parse_lever_arms(arms)
+    stations = tuple(st for i, st in enumerate(PROCEDURE) if not only or i + 1 in only)
     f_mod, _, _ = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
     record_dir = record_dir or (os.path.splitext(out_path)[0] + "-stations")
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
 
     def prompt(text, type_):
-        return click.prompt(text, type=type_, default="" if type_ is str else None,
-                            show_default=False)
+        if type_ is float:
+            type_ = click.FloatRange(0.1, 50.0)
+        return click.prompt(text, type=type_, default="" if type_ is str else None, show_default=False)
 
     def confirm(text, default):
         return click.confirm(text, default=default)
 
-    outcome = guide_session(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
-                            lever_arm_m=lever, out_path=out_path, record_dir=record_dir, prompt=prompt,
-                            confirm=confirm, echo=click.echo, iq_sign=int(iq_sign), frame_interval_s=interval)
+    try:
+        outcome = guide_session(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
+                                lever_arm_m=lever, out_path=out_path, record_dir=record_dir, prompt=prompt,
+                                confirm=confirm, echo=click.echo, iq_sign=int(iq_sign), frame_interval_s=interval,
+                                stations=stations)
+    except click.Abort:
+        raise CliError(f"calibration guide stopped (station recordings so far in {record_dir})", 1) from None
+    except ValueError as exc:  # the solve on unusable data (e.g. an FC clock the calibration record cannot hold)
+        raise CliError(f"calibration failed: {exc} (recordings kept in {record_dir})", 2) from None
     if outcome.result is None:
         raise CliError(f"calibration refused: {outcome.refusal} (recordings kept in {record_dir}; add the "
                        f"motion and run `mifly calibrate solve`)", EXIT_REFUSED)
