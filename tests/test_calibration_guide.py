@@ -6,7 +6,6 @@ End to end here: one station (station 2: hold + mixed, 11 s) → solved, file wr
 live verdict says what to add and the solve refuses. The full three-station session (≈ 50 s of recording) is not
 run as a test.
 """
-import json
 import math
 import threading
 import time
@@ -242,3 +241,74 @@ def test_guide_cli_usage_errors_are_one_line(tmp_path, capsys):
         assert got == code and out == "" and "Traceback" not in err, (got, err)
         assert what in err.strip().splitlines()[-1], err
     assert not (tmp_path / "c.yaml").exists()
+
+
+# ------------------------------------------------------------------------------------------------ session logic, fakes
+class _FakeRecorder:
+    """Plays simulated station recordings (calibration.bench) instead of devices: ``start`` writes nothing, ``stop``
+    writes the next queued recording to the path — what the technician's motion would have produced."""
+
+    def __init__(self, recs):
+        from calibration.bench import DRONE_LEVER_ARMS_M
+
+        self.queue = list(recs)
+        self.frames = {"H": 0, "V": 0}
+        self.lever_arm_m = DRONE_LEVER_ARMS_M
+        self.t = 0.0
+        self.tapes = []
+
+    def clock(self):
+        return self.t
+
+    def start(self, path, station, tape, on_axis=True):
+        self.path, self.tapes = path, self.tapes + [tape]
+        self.rec = self.queue.pop(0)
+        return self.t
+
+    def attitude(self):
+        r = self.rec
+        return r.attitude_t_fc_s, r.attitude_t_host_s, r.attitude_q_frd_ned
+
+    def stream_error(self):
+        return None
+
+    def stop(self):
+        from dataclasses import replace
+
+        from calibration.recording_io import write_bench_recording
+
+        rec = replace(self.rec, tape_distance_m=self.tapes[-1])
+        write_bench_recording(self.path, rec)
+        self.frames = {n: len(rec.frames[n]) for n in ("H", "V")}
+
+
+def test_guide_repeats_a_station_whose_motion_was_not_enough(tmp_path):
+    from calibration.guide import run_guide
+
+    truth = draw_truth(7)
+    full, _ = simulate_station(PROCEDURE[0], truth, 7, 0)
+    still = Station(PROCEDURE[0].name, 2.0, (Segment(6.0, (0.0, 0.0, 0.0), "hold level (tape reading)"),))
+    held, _ = simulate_station(still, truth, 7, 0)
+    rec = _FakeRecorder([held, full])
+
+    def wait(s):  # virtual time: each wait advances the fake clock
+        rec.t += max(s, 1e-3)
+        return False
+    said, asked = [], []
+    answers = ["2.01", "", ""]
+    out = run_guide(rec, str(tmp_path), prompt=lambda t, ty: (asked.append(t), ty(answers.pop(0)))[1],
+                    confirm=lambda t, d: (asked.append(t), True)[1], echo=said.append, stations=(PROCEDURE[0],),
+                    wait=wait)
+    assert rec.tapes == [2.01, 2.01]
+    nowsaid = [s for s in said if s.startswith("  now: ")]
+    assert [s.split(":")[1].split()[0] for s in nowsaid] == ["hold", "pan", "tilt", "roll", "mixed"] * 2
+    verdicts = [s for s in said if s.startswith("Station 1: ") and ("enough" in s)]
+    assert verdicts[0].startswith("Station 1: not enough: no pan: add a pan sweep of ±30°") and "no tilt" in verdicts[0]
+    assert verdicts[1] == "Station 1: enough"
+    assert "Record station 1 again?" in asked
+    assert "no TIMESYNC mapping of the flight controller's clock: the attitude is taken on its own clock" in said
+    assert out.refusal is None and out.imu_clock == "fc"
+    got = out.result.calibration
+    assert abs(got.imu_time_offset_s - truth.imu_time_offset_s) < 3e-3
+    for n in ("H", "V"):
+        assert got.radars[n].R_body_from_radar[:, 0] @ truth.radars[n].R_body_from_radar[:, 0] > 0.99

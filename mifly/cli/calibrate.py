@@ -14,6 +14,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.params import FiniteFloat
 
 #: ``mifly calibrate check`` exit status when the calibration no longer fits.
 EXIT_MOVED = 3
@@ -402,8 +403,10 @@ def _save_result(out_path: str, result, recordings, imu_clock: str | None = None
               help="Where the station recordings go (default: beside the output, `<output>-stations/`).")
 @click.option("--lever-arm", "arms", multiple=True, metavar="RADAR=X,Y,Z", required=True,
               help="Radar lever arm in the body frame, m, measured on the airframe; give H= and V=.")
-@click.option("--anchor-h-hz", type=float, default=None, help="The anchor's H modulation frequency.")
-@click.option("--anchor-v-hz", type=float, default=None, help="The anchor's V modulation frequency.")
+@click.option("--anchor-h-hz", type=FiniteFloat(0, lo_open=True), default=None,
+              help="The anchor's H modulation frequency.")
+@click.option("--anchor-v-hz", type=FiniteFloat(0, lo_open=True), default=None,
+              help="The anchor's V modulation frequency.")
 @click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
               help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
 @click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
