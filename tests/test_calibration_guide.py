@@ -204,12 +204,15 @@ def test_guide_one_station_end_to_end(bench, tmp_path, capsys, monkeypatch):
     rec = read_bench_recording(str(rec_path))
     assert rec.tape_distance_m == 1.52 and rec.on_axis and rec.lever_arm_m["V"] == (-0.03, 0.04, -0.01)
     assert len(rec.frames["H"]) > 100 and len(rec.attitude_t_fc_s) > 500
-    # the solve ran on the live recording: the RX order and the heading of the emulated world are found
+    # the solve ran on the live recording: the RX order, the mountings and the heading of the emulated world come
+    # out (a sign, clock or frame error in the guide's plumbing is tens of degrees off; the solve's own accuracy is
+    # tested on simulated recordings in test_calibration_solve.py; here, over 5 runs, 0.7–3.2°, 1.5–5σ)
+    errs = {}
     for n in ("H", "V"):
         b_true = world.truth.radars[n].R_body_from_radar[:, 0]
-        assert f.calibration.radars[n].R_body_from_radar[:, 0] @ b_true > math.cos(math.radians(3.0))
-    dh = (f.calibration.heading_deg - world.truth.heading_deg + 180.0) % 360.0 - 180.0
-    assert abs(dh) < 3.0
+        errs[n] = math.degrees(math.acos(min(1.0, f.calibration.radars[n].R_body_from_radar[:, 0] @ b_true)))
+    errs["heading"] = abs((f.calibration.heading_deg - world.truth.heading_deg + 180.0) % 360.0 - 180.0)
+    assert max(errs.values()) < 8.0, errs
 
 
 def test_guide_refuses_when_the_motion_is_too_small(bench, tmp_path):
