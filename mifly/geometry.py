@@ -47,12 +47,22 @@ def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: 
     beta = (s_v - c * s_h) / det
     in_plane = alpha[..., None] * b_h + beta[..., None] * b_v
     q = np.sum(in_plane ** 2, axis=-1)
-    n = np.cross(b_h, b_v)
+    n = _cross(b_h, b_v)
     n2 = np.sum(n * n, axis=-1)
     gamma = np.sqrt(np.maximum(1.0 - q, 0.0) / n2)
     sign = np.where(np.sum(n * forward, axis=-1) >= 0, 1.0, -1.0)
     u = in_plane + (sign * gamma)[..., None] * n
     return u, q - 1.0
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) vectors (the same products; np.cross's generality costs ~20 µs a call)."""
+    a, b = np.broadcast_arrays(a, b)
+    out = np.empty(a.shape)
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
@@ -89,43 +99,40 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
     p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else \
         as_finite_array(start_m, "start_m", shape=(B, 3)).copy()
-    w = np.concatenate([1.0 / np.asarray(var_range_m2, float), 1.0 / np.asarray(var_sin, float)], axis=1)  # (B, 4)
+    w = np.concatenate([1.0 / var_range_m2, 1.0 / var_sin], axis=1)[:, :, None]  # (B, 4, 1)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)
-        JW = J * w[:, :, None]
-        H = bmm(np.swapaxes(J, 1, 2), JW)
-        g = np.einsum("bki,bk->bi", JW, res)
+        JW = J * w
+        H = np.swapaxes(J, 1, 2) @ JW
+        g = (JW * res[:, :, None]).sum(axis=1)
         p = p - np.linalg.solve(_damped(H), g[..., None])[..., 0]
     J, _ = _residuals(p, r, s, b, arms)
-    H = bmm(np.swapaxes(J, 1, 2), J * w[:, :, None])
-    cov = np.linalg.inv(_damped(H))
-    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * np.asarray(var_sin, float), axis=1))
+    cov = np.linalg.inv(_damped(np.swapaxes(J, 1, 2) @ (J * w)))
+    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
     return p, cov, excess, sigma_excess
+
+
+_EYE3 = np.eye(3)
 
 
 def _damped(H: np.ndarray) -> np.ndarray:
     """``H + 1e-12 · trace(H) · I``: keeps degenerate (grazing, inconsistent) geometries solvable; they are
     rejected by the caller from ``excess``."""
-    tr = np.trace(H, axis1=-2, axis2=-1)
-    return H + (1e-12 * tr + 1e-300)[:, None, None] * np.eye(3)
+    tr = H[:, 0, 0] + H[:, 1, 1] + H[:, 2, 2]
+    return H + (1e-12 * tr + 1e-300)[:, None, None] * _EYE3
 
 
 def _residuals(p, r, s, b, arms):
     """Residuals (B, 4) = [|p−l_H| − r_H, |p−l_V| − r_V, b_H·u_H − s_H, b_V·u_V − s_V] and their Jacobian (B, 4, 3).
 
-    ``b``: (B, 2, 3) baseline axes, ``arms``: (B, 2, 3)."""
-    B = p.shape[0]
-    J = np.empty((B, 4, 3))
-    res = np.empty((B, 4))
-    for i in range(2):
-        d = p - arms[:, i]
-        rho = np.linalg.norm(d, axis=1)
-        u = d / rho[:, None]
-        bu = np.sum(u * b[:, i], axis=1)
-        res[:, i] = rho - r[:, i]
-        J[:, i, :] = u
-        res[:, 2 + i] = bu - s[:, i]
-        J[:, 2 + i, :] = (b[:, i] - bu[:, None] * u) / rho[:, None]
+    ``b``: (B, 2, 3) baseline axes, ``arms``: (B, 2, 3). Both radars at once (few numpy calls: the one-fix path
+    is call-overhead bound)."""
+    d = p[:, None, :] - arms  # (B, 2, 3)
+    rho = np.sqrt((d * d).sum(axis=-1))[..., None]  # (B, 2, 1)
+    u = d / rho
+    bu = (u * b).sum(axis=-1)[..., None]  # (B, 2, 1)
+    J = np.concatenate([u, (b - bu * u) / rho], axis=1)  # (B, 4, 3)
+    res = np.concatenate([rho - r[..., None], bu - s[..., None]], axis=1)[..., 0]  # (B, 4)
     return J, res
 
 
