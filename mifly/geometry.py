@@ -6,6 +6,8 @@ and the direction cosine ``s = sin φ`` along its RX baseline ``b = R_body_from_
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mifly.dsp import bmm
@@ -99,6 +101,14 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
     p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else \
         as_finite_array(start_m, "start_m", shape=(B, 3)).copy()
+    if B == 1:
+        # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
+        # calls per step otherwise, which is most of its cost at B = 1
+        p1, cov1 = _gauss_newton_one(p[0].tolist(), r[0].tolist(), s[0].tolist(),
+                                     (1.0 / var_range_m2[0]).tolist() + (1.0 / var_sin[0]).tolist(),
+                                     b[0].tolist(), arms[0].tolist(), max(1, iterations))
+        sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
+        return np.array([p1]), np.array([cov1]), excess, sigma_excess
     w = np.concatenate([1.0 / var_range_m2, 1.0 / var_sin], axis=1)[:, :, None]  # (B, 4, 1)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)
@@ -110,6 +120,59 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     cov = np.linalg.inv(_damped(np.swapaxes(J, 1, 2) @ (J * w)))
     sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
     return p, cov, excess, sigma_excess
+
+
+def _gauss_newton_one(p: list, r: list, s: list, w: list, b: list, arms: list, iterations: int):
+    """:func:`solve_anchor_position`'s Gauss–Newton steps and covariance for a single fix, on Python floats.
+
+    ``p`` start (3), ``r``, ``s`` (2), ``w`` the four weights [1/var_r_H, 1/var_r_V, 1/var_s_H, 1/var_s_V], ``b``
+    and ``arms`` (2 × 3). The same arithmetic as the batched path (:func:`_residuals`, :func:`_damped`) up to
+    rounding. Returns ``p`` (3,) and the covariance (3 × 3) as lists.
+    """
+    px, py, pz = p
+    for it in range(iterations + 1):
+        rows = [None] * 4
+        res = [0.0] * 4
+        for i in range(2):
+            (ax, ay, az), (bx, by, bz) = arms[i], b[i]
+            dx, dy, dz = px - ax, py - ay, pz - az
+            rho = math.sqrt(dx * dx + dy * dy + dz * dz)
+            ux, uy, uz = dx / rho, dy / rho, dz / rho
+            bu = ux * bx + uy * by + uz * bz
+            rows[i] = (ux, uy, uz)
+            rows[2 + i] = ((bx - bu * ux) / rho, (by - bu * uy) / rho, (bz - bu * uz) / rho)
+            res[i] = rho - r[i]
+            res[2 + i] = bu - s[i]
+        h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+        for (j0, j1, j2), wk, rk in zip(rows, w, res):
+            a0, a1, a2 = wk * j0, wk * j1, wk * j2
+            h00 += a0 * j0
+            h01 += a0 * j1
+            h02 += a0 * j2
+            h11 += a1 * j1
+            h12 += a1 * j2
+            h22 += a2 * j2
+            g0 += a0 * rk
+            g1 += a1 * rk
+            g2 += a2 * rk
+        damp = 1e-12 * (h00 + h11 + h22) + 1e-300
+        h00 += damp
+        h11 += damp
+        h22 += damp
+        # inverse of the symmetric 3 × 3 by cofactors
+        c00 = h11 * h22 - h12 * h12
+        c01 = h02 * h12 - h01 * h22
+        c02 = h01 * h12 - h02 * h11
+        c11 = h00 * h22 - h02 * h02
+        c12 = h01 * h02 - h00 * h12
+        c22 = h00 * h11 - h01 * h01
+        det = h00 * c00 + h01 * c01 + h02 * c02
+        if it == iterations:
+            return [px, py, pz], [[c00 / det, c01 / det, c02 / det], [c01 / det, c11 / det, c12 / det],
+                                  [c02 / det, c12 / det, c22 / det]]
+        px -= (c00 * g0 + c01 * g1 + c02 * g2) / det
+        py -= (c01 * g0 + c11 * g1 + c12 * g2) / det
+        pz -= (c02 * g0 + c12 * g1 + c22 * g2) / det
 
 
 _EYE3 = np.eye(3)

@@ -240,3 +240,22 @@ def test_baseline_refuses_radars_not_looking_along_body_y():
         geometry.paper_position_in_body(np.ones((1, 2)), np.zeros((1, 2)), var, var, R_mount, ARMS0)
     with pytest.raises(ValueError, match="proper rotation"):
         geometry.paper_position_in_body(np.ones((1, 2)), np.zeros((1, 2)), var, var, -R_DEF, ARMS0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(mountings(), st.floats(-0.7, 0.7), st.floats(0.8, 5.0), st.floats(-0.7, 0.7), st.floats(-0.02, 0.02),
+       st.floats(-0.05, 0.05), st.integers(1, 4))
+def test_single_fix_path_agrees_with_the_batched_solve(mount, x, y, z, dr, ds, iterations):
+    """B = 1 runs the Gauss–Newton on Python floats; it must give the batched path's numbers up to rounding,
+    also from a noisy (inconsistent) measurement and with few iterations (not yet converged)."""
+    R_mount, arms = mount
+    p = np.array([[x, y, z]])
+    r, s = measure(p, R_mount, arms)
+    r, s = r + np.array([[dr, -dr]]), np.clip(s + np.array([[ds, -0.5 * ds]]), -0.99, 0.99)
+    vr, vs = np.array([[1e-4, 3e-4]]), np.array([[2e-4, 5e-5]])
+    two = geometry.solve_anchor_position(np.repeat(r, 2, 0), np.repeat(s, 2, 0), np.repeat(vr, 2, 0),
+                                         np.repeat(vs, 2, 0), R_mount, arms, iterations=iterations)
+    one = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms, iterations=iterations)
+    assert np.allclose(one[0][0], two[0][0], rtol=0, atol=1e-11)
+    assert np.allclose(one[1][0], two[1][0], rtol=1e-9, atol=1e-18)
+    assert one[2][0] == two[2][0] and one[3][0] == two[3][0]
