@@ -208,25 +208,28 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
     return k
 
 
-def _newton_parts(X0, X1, X2, max_step_bins: float, c=None, n_samples: int | None = None,
-                  axis: int = -1) -> np.ndarray:
-    """:func:`_newton_step` with the DTFT and its derivatives as separate arrays summed over ``axis`` (and the
-    trend products ``c = (c0, c1, c2)`` summed over the same axis), so batched products need no transposes."""
-    P0 = (X0.real * X0.real + X0.imag * X0.imag).sum(axis)
-    P1 = 2.0 * (X1.real * X0.real + X1.imag * X0.imag).sum(axis)
-    P2 = 2.0 * (X2.real * X0.real + X2.imag * X0.imag + X1.real * X1.real + X1.imag * X1.imag).sum(axis)
-    P0 = np.maximum(P0, 1e-300)
-    g1 = P1 / P0
-    g2 = P2 / P0 - g1 * g1
-    if c is not None:
-        c0, c1, c2 = c
-        D0 = n_samples - (c0.real * c0.real + c0.imag * c0.imag).sum(axis)
-        D1 = -2.0 * (c1.real * c0.real + c1.imag * c0.imag).sum(axis)
-        D2 = -2.0 * (c2.real * c0.real + c2.imag * c0.imag + c1.real * c1.real + c1.imag * c1.imag).sum(axis)
-        D0 = np.maximum(D0, 1e-9 * n_samples)
-        h1 = D1 / D0
+def _power_derivatives(X: np.ndarray):
+    """``Σ_axis1 Re(X_j conj X_0)`` for j = 0, 1, 2 ``(B, 3, C)`` and ``Σ_axis1 |X_1|²`` ``(B, C)`` of
+    ``X (B, Q, 3, C)``: the sums the Newton step on the DTFT needs."""
+    x1 = X[:, :, 1]
+    return (X * np.conj(X[:, :, :1])).real.sum(axis=1), (x1.real * x1.real + x1.imag * x1.imag).sum(axis=1)
+
+
+def _newton_stacked(X: np.ndarray, max_step_bins: float, tw: np.ndarray | None = None,
+                    n_samples: int | None = None) -> np.ndarray:
+    """:func:`_newton_step` (with the trend projection) on the DTFT and its derivatives stacked as
+    ``X (B, Q, 3, C)``, summed over Q, and the trend products ``tw (B, T, 3, C)`` summed over T: one step per
+    tone ``(B, C)``, with no transposes and few numpy calls."""
+    S, S11 = _power_derivatives(X)
+    P0 = np.maximum(S[:, 0], 1e-300)
+    g1 = 2.0 * S[:, 1] / P0
+    g2 = 2.0 * (S[:, 2] + S11) / P0 - g1 * g1
+    if tw is not None:
+        D, D11 = _power_derivatives(tw)
+        D0 = np.maximum(n_samples - D[:, 0], 1e-9 * n_samples)
+        h1 = -2.0 * D[:, 1] / D0
         g1 = g1 - h1
-        g2 = g2 - (D2 / D0 - h1 * h1)
+        g2 = g2 - (-2.0 * (D[:, 2] + D11) / D0 - h1 * h1)
     concave = g2 < 0
     step = np.where(concave, -g1 / np.where(concave, g2, -1.0), np.sign(g1) * 0.05)
     return np.clip(step, -max_step_bins, max_step_bins)
@@ -259,14 +262,11 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
             else:
                 E = _tone_exp(k, N, -1.0)  # (B, N, C)
             W = (E[:, :, None, :] * gp[None, :, :, None]).reshape(B, N, 3 * Cn)
-            out = (resid @ W).reshape(B, Q, 3, Cn)
-            own = np.swapaxes(cols * E, 1, 2) @ gp  # (B, C, 3)
-            X = [out[:, :, j] + ampT * own[:, None, :, j] for j in range(3)]  # (B, Q, C) each
-            cw = None
-            if Tt is not None:
-                tw = (Tt @ W).reshape(B, Tt.shape[0], 3, Cn)
-                cw = [tw[:, :, j] for j in range(3)]
-            k = k + _newton_parts(X[0], X[1], X[2], max_step_bins, cw, N, axis=1)
+            X = (resid @ W).reshape(B, Q, 3, Cn)
+            own = gp.T @ (cols * E)  # (B, 3, C)
+            X += ampT[:, :, None, :] * own[:, None]  # (B, Q, 3, C): DTFT and derivatives of resid + own tone
+            tw = None if Tt is None else (Tt @ W).reshape(B, Tt.shape[0], 3, Cn)
+            k = k + _newton_stacked(X, max_step_bins, tw, N)
         return k
     if Q % groups:
         raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
@@ -505,11 +505,17 @@ def _circ_dist(a, b, N):
     return np.abs(d)
 
 
+_NEIGHBOURS = np.array([-1, 0, 1])
+
+
 def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
     """Gaussian-interpolated kappa of grid peaks ``idx (B, K)`` of ``S (B, L)``, wrapped to [−N/2, N/2)."""
     L = S.shape[-1]
-    take = lambda i: np.take_along_axis(S, np.mod(i, L), axis=-1)
-    off = gaussian_peak_offset(take(idx - 1), take(idx), take(idx + 1))
+    # the three samples around each peak in one gather, their logs in one call (gaussian_peak_offset's numbers)
+    v = np.log(np.maximum(S[np.arange(S.shape[0])[:, None, None], np.mod(idx[..., None] + _NEIGHBOURS, L)], 1e-300))
+    la, lb, lc = v[..., 0], v[..., 1], v[..., 2]
+    den = la - 2.0 * lb + lc
+    off = np.clip(np.where(den < 0, 0.5 * (la - lc) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
     k = (idx + off) / pad
     N = L // pad
     return np.mod(k + 0.5 * N, N) - 0.5 * N
@@ -584,7 +590,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
     km_col = kappa_mod[:, None]
-    at = lambda i: np.take_along_axis(S, np.mod(np.rint(i * pad).astype(int), L), axis=-1)  # noqa: E731
+    rows_all = np.arange(B)[:, None]
+    at = lambda i: S[rows_all, np.mod(np.rint(i * pad).astype(int), L)]  # noqa: E731
     # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
     J = np.minimum(at(kb_grid - km_col), at(kb_grid + km_col))
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
@@ -600,7 +607,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     for s, sign in enumerate((-1.0, 1.0)):
         centre = np.rint((kb0 + sign * kappa_mod) * pad).astype(int)
         cand = np.mod(centre[:, None] + offs, L)
-        best = cand[np.arange(B), np.argmax(np.take_along_axis(S, cand, axis=-1), axis=-1)]
+        best = cand[np.arange(B), np.argmax(S[rows_all, cand], axis=-1)]
         predicted = kb0 + sign * kappa_mod
         k0 = _interp_peak(S, best[:, None], pad)[:, 0]
         kappa0[:, s] = predicted + (np.mod(k0 - predicted + 0.5 * N, N) - 0.5 * N)  # unwrapped (may exceed N/2)
@@ -703,7 +710,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
-        found = np.take_along_axis(score, top, axis=-1) > 0
+        found = score[rows_all, top] > 0
         valid[fb, sl] = found
         ki = _interp_peak(Sr, top, pad)
         kappa_int[fb, sl] = ki

@@ -192,3 +192,18 @@ def test_split_tone_exponential_matches_the_direct_form(n_samples):
     for sign in (-1.0, 1.0):
         direct = np.exp(sign * 2j * np.pi / n_samples * nc[None, :, None] * k[:, None, :])
         assert np.abs(dsp._tone_exp(k, n_samples, sign) - direct).max() < 1e-12
+
+
+def test_stacked_newton_step_is_the_plain_newton_step():
+    """The estimator's stacked step (X (B, Q, 3, C), trend products (B, T, 3, C)) gives _newton_step's numbers."""
+    rng = np.random.default_rng(7)
+    B, Q, C, T, N = 3, 8, 5, 3, 64
+    X = rng.normal(size=(B, Q, 3, C)) + 1j * rng.normal(size=(B, Q, 3, C))
+    tw = 0.3 * (rng.normal(size=(B, T, 3, C)) + 1j * rng.normal(size=(B, T, 3, C)))
+    D = np.moveaxis(X, 3, 1)  # (B, C, Q, 3): _newton_step's layout
+    Ct = np.moveaxis(tw, 3, 1)
+    for trend in (None, tw):
+        want = dsp._newton_step(D, 0.3, None if trend is None else Ct, N)
+        got = dsp._newton_stacked(X, 0.3, trend, N)
+        assert got.shape == (B, C)
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
