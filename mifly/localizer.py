@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from calibration.model import Calibration
 from mifly import detection, dsp, geometry
@@ -191,7 +191,6 @@ class Localizer:
         cal = self.calibration.radars
         self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
         self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
-        self._imu_cache = None
         self._history: list = []  # (t_fix, position) of recent one-at-a-time fixes (velocity for translation)
         b, _ = geometry.mounting_axes(self._R_mount)
         if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
@@ -506,14 +505,22 @@ class Localizer:
 
     # ------------------------------------------------------------------------------------------------------
     def _attitude(self, imu: ImuLog, t_imu_s: np.ndarray) -> np.ndarray:
-        """``imu.rotation_at`` with the interpolator kept for the last log seen (building it is O(log length),
-        which would dominate one-fix-at-a-time use). Same slerp of the same ``R_df^a`` samples."""
-        cached = self._imu_cache
-        if cached is None or cached[0] is not imu:
-            mats = euler_to_matrix(imu.rpy_rad[:, 0], imu.rpy_rad[:, 1], imu.rpy_rad[:, 2])
-            cached = self._imu_cache = (imu, Slerp(imu.t_s, Rotation.from_matrix(mats)))
+        """``imu.rotation_at`` (spherical interpolation of the ``R_df^a`` samples) for times inside the log,
+        computed only for the intervals the times fall in: ``R_i · exp(α log(R_iᵀ R_{i+1}))``, the same slerp
+        as scipy's ``Slerp`` to rounding, without building an interpolator over the whole log (the live path
+        gets a new IMU window with every pair). Returns ``(K, 3, 3)``."""
         t = np.asarray(t_imu_s, dtype=float).reshape(-1)
-        return cached[1](t).as_matrix()
+        ts = imu.t_s
+        if ts.shape[0] < 2:
+            i = np.zeros(t.shape, dtype=int)
+            return euler_to_matrix(*imu.rpy_rad[i].T)
+        i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+        span = ts[i + 1] - ts[i]
+        alpha = np.where(span > 0, (t - ts[i]) / np.where(span > 0, span, 1.0), 0.0)
+        ends = euler_to_matrix(*imu.rpy_rad[np.concatenate([i, i + 1])].T)  # (2K, 3, 3)
+        R0, R1 = ends[:t.shape[0]], ends[t.shape[0]:]
+        rel = _rotvec(np.swapaxes(R0, 1, 2) @ R1)  # (K, 3) rotation vector of each interval, body frame
+        return R0 @ _rotvec_matrix(alpha[:, None] * rel)
 
     def _rate_window(self, imu: ImuLog, t_imu: np.ndarray):
         """The IMU times ``t_imu ∓ rate_window_s`` (clipped to the log) of :meth:`_mountings_at_fix_time`."""
