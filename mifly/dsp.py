@@ -696,7 +696,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     for r in range(rounds):
         fb = everything
         Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
-        is_max = (Sr > np.roll(Sr, 1, axis=-1)) & (Sr >= np.roll(Sr, -1, axis=-1))
+        # local maxima (circular): greater than the left neighbour, not less than the right one
+        is_max = (Sr > np.concatenate((Sr[:, -1:], Sr[:, :-1]), axis=1)) & \
+            (Sr >= np.concatenate((Sr[:, 1:], Sr[:, :1]), axis=1))
         ok = is_max & far_sb[fb] & (Sr > threshold[fb])
         if T:
             # detrending leaves ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the

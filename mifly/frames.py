@@ -74,11 +74,31 @@ def matrix_to_euler(R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def matrix_to_quat(R) -> np.ndarray:
     """Rotation matrix ``(..., 3, 3)`` → Hamilton quaternion ``(..., 4)`` as ``(w, x, y, z)`` with ``w >= 0``."""
     R = as_finite_array(R, "R")
-    from scipy.spatial.transform import Rotation
-
+    if R.ndim < 2 or R.shape[-2:] != (3, 3):
+        raise ValueError(f"R must have shape (..., 3, 3), got {R.shape}")
     flat = R.reshape(-1, 3, 3)
-    q = Rotation.from_matrix(flat).as_quat()  # scalar last
-    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+    # Shepperd's method (the one scipy's Rotation.from_matrix uses), vectorized without scipy's per-call
+    # overhead (~0.3 ms): build the quaternion from the largest of trace, R00, R11, R22, then normalize
+    d = np.stack([flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2]], axis=1)
+    tr = d.sum(axis=1)
+    choice = np.argmax(np.concatenate([d, tr[:, None]], axis=1), axis=1)
+    q = np.empty((flat.shape[0], 4))  # (w, x, y, z)
+    q[:, 0] = 1.0 + tr
+    q[:, 1] = flat[:, 2, 1] - flat[:, 1, 2]
+    q[:, 2] = flat[:, 0, 2] - flat[:, 2, 0]
+    q[:, 3] = flat[:, 1, 0] - flat[:, 0, 1]
+    for i in range(3):
+        sel = choice == i
+        if np.any(sel):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            Rs = flat[sel]
+            qs = np.empty((Rs.shape[0], 4))
+            qs[:, 1 + i] = 1.0 - tr[sel] + 2.0 * Rs[:, i, i]
+            qs[:, 1 + j] = Rs[:, j, i] + Rs[:, i, j]
+            qs[:, 1 + k] = Rs[:, k, i] + Rs[:, i, k]
+            qs[:, 0] = Rs[:, k, j] - Rs[:, j, k]
+            q[sel] = qs
+    q /= np.sqrt((q * q).sum(axis=1, keepdims=True))
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q.reshape(R.shape[:-2] + (4,))
 

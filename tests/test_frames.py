@@ -63,3 +63,18 @@ def test_bad_input_names_parameter():
         euler_to_matrix(0, float("nan"), 0)
     with pytest.raises(ValueError, match="R must have shape"):
         matrix_to_euler(np.eye(2))
+
+
+def test_quaternion_matches_scipy_including_half_turns():
+    """matrix_to_quat is Shepperd's method in numpy; it must agree with scipy's from_matrix (w ≥ 0), also for
+    rotations by π about each axis, where the trace branch is not the one used."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(500, random_state=3).as_matrix()
+    R = np.concatenate([R, np.eye(3)[None], np.diag([1.0, -1.0, -1.0])[None], np.diag([-1.0, 1.0, -1.0])[None],
+                        np.diag([-1.0, -1.0, 1.0])[None]])
+    q = Rotation.from_matrix(R).as_quat()
+    q = np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    assert np.allclose(matrix_to_quat(R), q, rtol=0, atol=1e-14)
+    assert matrix_to_quat(R[:6].reshape(2, 3, 3, 3)).shape == (2, 3, 4)
