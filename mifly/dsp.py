@@ -211,8 +211,12 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
 def _power_derivatives(X: np.ndarray):
     """``Σ_axis1 Re(X_j conj X_0)`` for j = 0, 1, 2 ``(B, 3, C)`` and ``Σ_axis1 |X_1|²`` ``(B, C)`` of
     ``X (B, Q, 3, C)``: the sums the Newton step on the DTFT needs."""
-    x1 = X[:, :, 1]
-    return (X * np.conj(X[:, :, :1])).real.sum(axis=1), (x1.real * x1.real + x1.imag * x1.imag).sum(axis=1)
+    # as (1 × Q) @ (Q × 1) products per (derivative, tone): faster than elementwise products and a sum over the
+    # middle axis (measured 1.1–1.8× at B = 2…32)
+    Xt = np.moveaxis(X, 1, -1)  # (B, 3, C, Q) view
+    S = (Xt[..., None, :] @ np.conj(Xt[:, 0])[:, None, :, :, None])[..., 0, 0].real
+    x1 = Xt[:, 1]
+    return S, (x1[..., None, :] @ np.conj(x1[..., None]))[..., 0, 0].real
 
 
 def _newton_stacked(X: np.ndarray, max_step_bins: float, tw: np.ndarray | None = None,
