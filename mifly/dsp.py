@@ -734,7 +734,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
-    noise = np.median((Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2), axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
+    Pr = (Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2)  # (B, N)
+    noise = np.median(Pr, axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
     if scan_steering is not None:
         from mifly.detection import scan_statistic
 
@@ -756,8 +757,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # modelled tones removed); the paper's SNR is evaluated on it
     # (B, 2, Q, N), by linearity from the residual's FFT and the sideband columns' FFT
     Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
-    F = Fr[:, None, :, :] + a_sb[..., None] * Fc[:, :, None, :]
-    raw_bins = (F.real ** 2 + F.imag ** 2).sum(axis=-2)  # (B, 2, N)
+    # Σ_q |Fr_q + a_q Fc|² = Σ_q |Fr_q|² + |Fc|² Σ_q |a_q|² + 2 Re(conj(Fc) Σ_q conj(a_q) Fr_q), without forming
+    # the (B, 2, Q, N) spectra
+    cross = np.conj(a_sb) @ Fr  # (B, 2, N)
+    a2 = (a_sb.real ** 2 + a_sb.imag ** 2).sum(axis=-1)  # (B, 2)
+    raw_bins = Pr[:, None, :] + (Fc.real ** 2 + Fc.imag ** 2) * a2[..., None] + \
+        2.0 * (Fc.real * cross.real + Fc.imag * cross.imag)
+    raw_bins = np.maximum(raw_bins, 0.0)  # (B, 2, N); rounding cannot make a power negative
     E_sb = _tone_exp(kappa, N, -1.0)  # (B, N, 2)
     X_sb = np.swapaxes(resid @ E_sb, 1, 2) + a_sb * (A[:, :, :2] * E_sb).sum(axis=1)[..., None]  # (B, 2, Q)
     raw_peak = (X_sb.real ** 2 + X_sb.imag ** 2).sum(axis=-1)  # (B, 2)
