@@ -249,7 +249,8 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
     (None: no projection); ``steering`` (optional, first step only) = ``exp(−j 2π κ n_c / N)`` at ``kappa``,
     ``(B, N, C)``, when the caller has it. Returns ``(B, C)`` (or ``(B, C, groups)``).
     """
-    Tt = None if trend is None or trend.shape[1] == 0 else trend.T.astype(complex)
+    # the trend basis is real: its products with complex arrays are real products on their (re, im) pairs
+    Tt = None if trend is None or trend.shape[1] == 0 else trend.T
     N = resid.shape[-1]
     B, Q = resid.shape[0], resid.shape[1]
     Cn = cols.shape[2]
@@ -269,7 +270,7 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
             X = (resid @ W).reshape(B, Q, 3, Cn)
             own = gp.T @ (cols * E)  # (B, 3, C)
             X += ampT[:, :, None, :] * own[:, None]  # (B, Q, 3, C): DTFT and derivatives of resid + own tone
-            tw = None if Tt is None else (Tt @ W).reshape(B, Tt.shape[0], 3, Cn)
+            tw = None if Tt is None else (Tt @ W.view(np.float64)).view(np.complex128).reshape(B, Tt.shape[0], 3, Cn)
             k = k + _newton_stacked(X, max_step_bins, tw, N)
         return k
     if Q % groups:
@@ -637,7 +638,6 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     T = trend.shape[1]
     C = 2 + K
     eye = np.eye(C) * (1e-9 * N)
-    trend_c = trend.astype(complex)
 
     def fit(rows_b, kappa_all):
         # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
@@ -648,7 +648,8 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         Ep = _tone_exp(kappa_all, N, 1.0)  # (b, N, C)
         A = Ep * col_mask[:, None, :]
         if T:
-            A = A - trend_c @ (trend_c.T @ A)
+            Af = A.view(np.float64)  # (b, N, 2C): the real trend basis acts on re and im alike
+            A = (Af - trend @ (trend.T @ Af)).view(np.complex128)
         AH = np.conj(np.swapaxes(A, 1, 2))
         G = bmm(AH, A) + eye[:nk + 2, :nk + 2]
         amp = np.linalg.solve(G, bmm(AH, np.swapaxes(xb, 1, 2)))  # (b, C, Q)
