@@ -6,6 +6,8 @@ and the direction cosine ``s = sin φ`` along its RX baseline ``b = R_body_from_
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mifly.dsp import bmm
@@ -47,12 +49,22 @@ def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: 
     beta = (s_v - c * s_h) / det
     in_plane = alpha[..., None] * b_h + beta[..., None] * b_v
     q = np.sum(in_plane ** 2, axis=-1)
-    n = np.cross(b_h, b_v)
+    n = _cross(b_h, b_v)
     n2 = np.sum(n * n, axis=-1)
     gamma = np.sqrt(np.maximum(1.0 - q, 0.0) / n2)
     sign = np.where(np.sum(n * forward, axis=-1) >= 0, 1.0, -1.0)
     u = in_plane + (sign * gamma)[..., None] * n
     return u, q - 1.0
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) vectors (the same products; np.cross's generality costs ~20 µs a call)."""
+    a, b = np.broadcast_arrays(a, b)
+    out = np.empty(a.shape)
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_m2: np.ndarray,
@@ -89,43 +101,101 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
     u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
     p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else \
         as_finite_array(start_m, "start_m", shape=(B, 3)).copy()
-    w = np.concatenate([1.0 / np.asarray(var_range_m2, float), 1.0 / np.asarray(var_sin, float)], axis=1)  # (B, 4)
+    if B == 1:
+        # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
+        # calls per step otherwise, which is most of its cost at B = 1
+        p1, cov1 = _gauss_newton_one(p[0].tolist(), r[0].tolist(), s[0].tolist(),
+                                     (1.0 / var_range_m2[0]).tolist() + (1.0 / var_sin[0]).tolist(),
+                                     b[0].tolist(), arms[0].tolist(), max(1, iterations))
+        sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
+        return np.array([p1]), np.array([cov1]), excess, sigma_excess
+    w = np.concatenate([1.0 / var_range_m2, 1.0 / var_sin], axis=1)[:, :, None]  # (B, 4, 1)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)
-        JW = J * w[:, :, None]
-        H = bmm(np.swapaxes(J, 1, 2), JW)
-        g = np.einsum("bki,bk->bi", JW, res)
+        JW = J * w
+        H = np.swapaxes(J, 1, 2) @ JW
+        g = (JW * res[:, :, None]).sum(axis=1)
         p = p - np.linalg.solve(_damped(H), g[..., None])[..., 0]
     J, _ = _residuals(p, r, s, b, arms)
-    H = bmm(np.swapaxes(J, 1, 2), J * w[:, :, None])
-    cov = np.linalg.inv(_damped(H))
-    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * np.asarray(var_sin, float), axis=1))
+    cov = np.linalg.inv(_damped(np.swapaxes(J, 1, 2) @ (J * w)))
+    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
     return p, cov, excess, sigma_excess
+
+
+def _gauss_newton_one(p: list, r: list, s: list, w: list, b: list, arms: list, iterations: int):
+    """:func:`solve_anchor_position`'s Gauss–Newton steps and covariance for a single fix, on Python floats.
+
+    ``p`` start (3), ``r``, ``s`` (2), ``w`` the four weights [1/var_r_H, 1/var_r_V, 1/var_s_H, 1/var_s_V], ``b``
+    and ``arms`` (2 × 3). The same arithmetic as the batched path (:func:`_residuals`, :func:`_damped`) up to
+    rounding. Returns ``p`` (3,) and the covariance (3 × 3) as lists.
+    """
+    px, py, pz = p
+    for it in range(iterations + 1):
+        rows = [None] * 4
+        res = [0.0] * 4
+        for i in range(2):
+            (ax, ay, az), (bx, by, bz) = arms[i], b[i]
+            dx, dy, dz = px - ax, py - ay, pz - az
+            rho = math.sqrt(dx * dx + dy * dy + dz * dz)
+            ux, uy, uz = dx / rho, dy / rho, dz / rho
+            bu = ux * bx + uy * by + uz * bz
+            rows[i] = (ux, uy, uz)
+            rows[2 + i] = ((bx - bu * ux) / rho, (by - bu * uy) / rho, (bz - bu * uz) / rho)
+            res[i] = rho - r[i]
+            res[2 + i] = bu - s[i]
+        h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+        for (j0, j1, j2), wk, rk in zip(rows, w, res):
+            a0, a1, a2 = wk * j0, wk * j1, wk * j2
+            h00 += a0 * j0
+            h01 += a0 * j1
+            h02 += a0 * j2
+            h11 += a1 * j1
+            h12 += a1 * j2
+            h22 += a2 * j2
+            g0 += a0 * rk
+            g1 += a1 * rk
+            g2 += a2 * rk
+        damp = 1e-12 * (h00 + h11 + h22) + 1e-300
+        h00 += damp
+        h11 += damp
+        h22 += damp
+        # inverse of the symmetric 3 × 3 by cofactors
+        c00 = h11 * h22 - h12 * h12
+        c01 = h02 * h12 - h01 * h22
+        c02 = h01 * h12 - h02 * h11
+        c11 = h00 * h22 - h02 * h02
+        c12 = h01 * h02 - h00 * h12
+        c22 = h00 * h11 - h01 * h01
+        det = h00 * c00 + h01 * c01 + h02 * c02
+        if it == iterations:
+            return [px, py, pz], [[c00 / det, c01 / det, c02 / det], [c01 / det, c11 / det, c12 / det],
+                                  [c02 / det, c12 / det, c22 / det]]
+        px -= (c00 * g0 + c01 * g1 + c02 * g2) / det
+        py -= (c01 * g0 + c11 * g1 + c12 * g2) / det
+        pz -= (c02 * g0 + c12 * g1 + c22 * g2) / det
+
+
+_EYE3 = np.eye(3)
 
 
 def _damped(H: np.ndarray) -> np.ndarray:
     """``H + 1e-12 · trace(H) · I``: keeps degenerate (grazing, inconsistent) geometries solvable; they are
     rejected by the caller from ``excess``."""
-    tr = np.trace(H, axis1=-2, axis2=-1)
-    return H + (1e-12 * tr + 1e-300)[:, None, None] * np.eye(3)
+    tr = H[:, 0, 0] + H[:, 1, 1] + H[:, 2, 2]
+    return H + (1e-12 * tr + 1e-300)[:, None, None] * _EYE3
 
 
 def _residuals(p, r, s, b, arms):
     """Residuals (B, 4) = [|p−l_H| − r_H, |p−l_V| − r_V, b_H·u_H − s_H, b_V·u_V − s_V] and their Jacobian (B, 4, 3).
 
-    ``b``: (B, 2, 3) baseline axes, ``arms``: (B, 2, 3)."""
-    B = p.shape[0]
-    J = np.empty((B, 4, 3))
-    res = np.empty((B, 4))
-    for i in range(2):
-        d = p - arms[:, i]
-        rho = np.linalg.norm(d, axis=1)
-        u = d / rho[:, None]
-        bu = np.sum(u * b[:, i], axis=1)
-        res[:, i] = rho - r[:, i]
-        J[:, i, :] = u
-        res[:, 2 + i] = bu - s[:, i]
-        J[:, 2 + i, :] = (b[:, i] - bu[:, None] * u) / rho[:, None]
+    ``b``: (B, 2, 3) baseline axes, ``arms``: (B, 2, 3). Both radars at once (few numpy calls: the one-fix path
+    is call-overhead bound)."""
+    d = p[:, None, :] - arms  # (B, 2, 3)
+    rho = np.sqrt((d * d).sum(axis=-1))[..., None]  # (B, 2, 1)
+    u = d / rho
+    bu = (u * b).sum(axis=-1)[..., None]  # (B, 2, 1)
+    J = np.concatenate([u, (b - bu * u) / rho], axis=1)  # (B, 4, 3)
+    res = np.concatenate([rho - r[..., None], bu - s[..., None]], axis=1)[..., 0]  # (B, 4)
     return J, res
 
 
