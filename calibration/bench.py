@@ -24,7 +24,7 @@ from mifly.validate import check_range
 
 __all__ = ["Segment", "Station", "PROCEDURE", "BenchMotion", "TrueErrors", "draw_truth", "BenchRecording",
            "simulate_session", "simulate_station", "truth_parameters", "DRONE_LEVER_ARMS_M", "BENCH_FRAME_PERIOD_S",
-           "TAPE_TOLERANCE_M", "AXIS_TOLERANCE_M"]
+           "TAPE_TOLERANCE_M", "AXIS_TOLERANCE_M", "FcClock", "session_fc_clock", "timesync_exchanges"]
 
 #: The simulated drone's radar lever arms (measured on the airframe, known to the solve), m.
 DRONE_LEVER_ARMS_M = {"H": (0.03, 0.04, 0.01), "V": (-0.03, 0.04, -0.01)}
@@ -141,7 +141,7 @@ class TrueErrors:
 
     max_mounting_error_deg: float = 10.0
     max_range_bias_m: float = 0.3
-    max_imu_time_offset_s: float = 0.05
+    max_imu_time_offset_s: float = 0.004
     max_latency_s: float = 0.008
     rx_order_reversed: dict | None = None  # {"H": bool, "V": bool}; None = random
     heading_deg: float | None = None  # None = random in [0, 360)
@@ -149,15 +149,17 @@ class TrueErrors:
     def __post_init__(self):
         check_range(self.max_mounting_error_deg, "max_mounting_error_deg", 0.0, 30.0)
         check_range(self.max_range_bias_m, "max_range_bias_m", 0.0, 1.0)
-        check_range(self.max_imu_time_offset_s, "max_imu_time_offset_s", 0.0, 0.5)
+        # the residual comes from the FC's TIMESYNC turnaround: 2·|residual| must stay a realistic round trip
+        check_range(self.max_imu_time_offset_s, "max_imu_time_offset_s", 0.0, 0.02)
         check_range(self.max_latency_s, "max_latency_s", 0.0, 0.05)
         if self.heading_deg is not None:
             check_range(self.heading_deg, "heading_deg", -360.0, 360.0)
 
 
 def draw_truth(seed: int, errors: TrueErrors = TrueErrors()) -> Calibration:
-    """A random realistic true calibration (new-semantics times: ``imu_time_offset_s`` = IMU clock − host clock,
-    ``latency_s`` = frame stamp − acquisition mid-point). Phase offsets anywhere in ±π; RX order reversed on either
+    """A random realistic true calibration (times as frames.md §7: ``imu_time_offset_s`` = what remains of the
+    attitude's time after the TIMESYNC mapping to the host clock, ``latency_s`` = frame stamp − acquisition
+    mid-point). Phase offsets anywhere in ±π; RX order reversed on either
     radar at random (a 180° turn about the boresight); mounting errors up to ``max_mounting_error_deg`` per axis."""
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -201,11 +203,15 @@ class BenchRecording:
         frames: {"H": [RadarFrame], "V": [RadarFrame]} (stamps on the host clock).
         radar_configs: {"H": ChirpConfig, "V": ChirpConfig}.
         f_mod_hz: {"H": Hz, "V": Hz} nominal anchor modulation frequencies.
-        attitude_t_fc_s, attitude_t_host_s: (N,) FC-clock sample times and host arrival times, s.
+        attitude_t_fc_s, attitude_t_host_s: (N,) FC-clock sample times (``time_boot_ms``: the FC's own clock, s since
+            its boot) and host arrival times, s.
         attitude_q_frd_ned: (N, 4) ATTITUDE_QUATERNION (w, x, y, z), body FRD → NED.
         tape_distance_m: tape reading anchor → drone reference point (None = not measured), m.
         on_axis: drone placed on the anchor's normal axis.
         lever_arm_m: {"H": (3,), "V": (3,)} radar lever arms as measured on the airframe, m.
+        timesync: (K, 3) the TIMESYNC exchanges the host made with the FC during the recording: host send time,
+            the FC's answer ``tc1`` (s, FC clock), host receive time; in host-time order. They map the FC clock to
+            the host's exactly as the live pipeline does (:func:`calibration.observe.map_fc_times`).
     """
 
     name: str
@@ -218,6 +224,7 @@ class BenchRecording:
     tape_distance_m: float | None
     on_axis: bool
     lever_arm_m: dict
+    timesync: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def bench_scenario(truth: Calibration, seed: int, anchor: AnchorModulation | None = None,
@@ -226,10 +233,12 @@ def bench_scenario(truth: Calibration, seed: int, anchor: AnchorModulation | Non
     ``truth.radars[n].latency_s`` (the simulator has one common ``frame_latency_s``).
 
     The IMU has no constant attitude bias here: a constant IMU bias is indistinguishable from mounting and
-    heading, and the calibration is relative to the IMU's own axes."""
+    heading, and the calibration is relative to the IMU's own axes. The simulated IMU's samples are stamped with
+    the host instants they hold (``imu_clock_offset_s`` = 0): the flight controller's clock and the residual
+    ``truth.imu_time_offset_s`` are applied on top by :func:`simulate_station` (:class:`FcClock`)."""
     lat = 0.004
     sim_cal = Calibration(radars={n: replace_radar(truth.radars[n]) for n in RADAR_NAMES},
-                          imu_time_offset_s=truth.imu_time_offset_s - lat)
+                          imu_time_offset_s=-lat)
     sc = Scenario(anchor=anchor or AnchorModulation(), true_calibration=sim_cal, snr_db_at_1m=35.0,
                   frame_period_s=dict(frame_period_s or BENCH_FRAME_PERIOD_S), frame_latency_s=lat,
                   imu=ImuModel(bias_rad=(0.0, 0.0, 0.0)), seed=int(seed))
@@ -242,14 +251,64 @@ def replace_radar(r: RadarCalibration) -> RadarCalibration:
                             R_body_from_radar=r.R_body_from_radar, lever_arm_m=r.lever_arm_m, latency_s=0.0)
 
 
-def fc_attitude(imu_t_s: np.ndarray, R_df_a: np.ndarray, heading_deg: float, imu_clock_offset_s: float,
-                rng: np.random.Generator, transport_fixed_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The flight controller's view of an IMU log: FC times, host arrival times (transport delay: the link's fixed
-    part ``transport_fixed_s`` plus exponential jitter of mean 0.7 ms) and quaternions FRD → NED (north-referenced)."""
+@dataclass(frozen=True)
+class FcClock:
+    """A flight controller's clock and TIMESYNC behaviour (one bench session: same FC, cable and host).
+
+    ``t_fc = boot_offset_s + (1 + drift_ppm·1e-6) · t_host``. The FC answers a TIMESYNC request
+    ``turnaround_s`` after it arrives and reads its clock for ``tc1`` at ``read_fraction`` of that turnaround;
+    the host's estimator assumes the FC read its clock at the round trip's midpoint, so the mapped time of an
+    attitude sample is late by ``(1/2 − read_fraction) · turnaround_s`` — the residual that ``imu_time_offset_s``
+    holds (frames.md §7). Transport each way: ``transport_fixed_s`` plus exponential jitter (mean 0.7 ms)."""
+
+    boot_offset_s: float
+    drift_ppm: float
+    turnaround_s: float
+    read_fraction: float
+    transport_fixed_s: float
+
+    def fc_time(self, t_host_s):
+        return self.boot_offset_s + (1.0 + self.drift_ppm * 1e-6) * np.asarray(t_host_s, dtype=float)
+
+    @property
+    def residual_s(self) -> float:
+        """The TIMESYNC-mapped attitude time minus the attitude's true host instant, s."""
+        return (0.5 - self.read_fraction) * self.turnaround_s
+
+
+def session_fc_clock(seed: int, residual_s: float) -> FcClock:
+    """The FC clock of bench session ``seed`` with the mapping residual ``residual_s``: booted 30–900 s before
+    the host's clock origin, ±40 ppm, TIMESYNC turnaround ``2|residual| + 0.5–3 ms``, link delay 0–1 ms."""
+    rng = np.random.default_rng([int(seed), 0x7A9])
+    transport_fixed = float(rng.uniform(0.0, 1e-3))
+    turnaround = 2.0 * abs(residual_s) + float(rng.uniform(0.5e-3, 3e-3))
+    return FcClock(boot_offset_s=float(rng.uniform(30.0, 900.0)), drift_ppm=float(rng.uniform(-40.0, 40.0)),
+                   turnaround_s=turnaround, read_fraction=0.5 - residual_s / turnaround,
+                   transport_fixed_s=transport_fixed)
+
+
+def timesync_exchanges(clock: FcClock, t0_s: float, t1_s: float, rng: np.random.Generator,
+                       period_s: float = 0.2) -> np.ndarray:
+    """``(K, 3)`` TIMESYNC exchanges (host send, FC ``tc1`` in s rounded to the ns as sent, host receive) every
+    ``period_s`` over ``[t0_s, t1_s]`` (host clock), as ``mifly.mavlink.link`` makes them."""
+    sent = np.arange(t0_s, t1_s, period_s)
+    up = clock.transport_fixed_s + rng.exponential(0.7e-3, sent.shape)
+    down = clock.transport_fixed_s + rng.exponential(0.7e-3, sent.shape)
+    tc1 = np.round(clock.fc_time(sent + up + clock.read_fraction * clock.turnaround_s) * 1e9) * 1e-9
+    return np.stack([sent, tc1, sent + up + clock.turnaround_s + down], axis=1)
+
+
+def fc_attitude(imu_t_s: np.ndarray, R_df_a: np.ndarray, heading_deg: float, clock: FcClock,
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The flight controller's view of an IMU log whose samples hold the host instants ``imu_t_s``: the FC's
+    ``time_boot_ms`` times (exact here; MAVLink's millisecond is applied on writing), host arrival times (sent
+    at once; the link's fixed delay plus exponential jitter of mean 0.7 ms) and quaternions FRD → NED
+    (north-referenced). The stamps are late by the clock's mapping residual, which is how the FC's clock and
+    its TIMESYNC answers differ in this simulation."""
     R_enu = rot_z(-math.radians(heading_deg)) @ R_df_a
     q = matrix_to_quat(body_enu_to_frd_ned(R_enu))
-    t_host = imu_t_s - imu_clock_offset_s + transport_fixed_s + rng.exponential(0.7e-3, imu_t_s.shape)
-    return imu_t_s.copy(), t_host, q
+    t_host = imu_t_s + clock.transport_fixed_s + rng.exponential(0.7e-3, imu_t_s.shape)
+    return clock.fc_time(imu_t_s), t_host, q
 
 
 def simulate_station(station: Station, truth: Calibration, seed: int, index: int = 0,
@@ -266,18 +325,18 @@ def simulate_station(station: Station, truth: Calibration, seed: int, index: int
     flight = simulate_flight(sc, motion)
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
-    # The MAVLink link's fixed delay belongs to the session (same cable, same host): 0–1 ms.
-    transport_fixed = float(np.random.default_rng([int(seed), 0x7A9]).uniform(0.0, 1e-3))
-    t_fc, t_host, q = fc_attitude(flight.imu.t_s, R_imu, truth.heading_deg, sc.imu_clock_offset_s, rng,
-                                  transport_fixed)
+    # The FC's clock, its TIMESYNC answers and the link belong to the session (same FC, cable and host).
+    clock = session_fc_clock(seed, truth.imu_time_offset_s)
+    t_fc, t_host, q = fc_attitude(flight.imu.t_s - sc.imu_clock_offset_s, R_imu, truth.heading_deg, clock, rng)
+    sync = timesync_exchanges(clock, float(t_host[0]) - 1.0, float(t_host[-1]), rng)
     tape = float(np.linalg.norm(center) + rng.uniform(-TAPE_TOLERANCE_M, TAPE_TOLERANCE_M))
     rec = BenchRecording(name=station.name, frames=frames, radar_configs={n: sc.config_for(n) for n in RADAR_NAMES},
                          f_mod_hz={"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, attitude_t_fc_s=t_fc,
                          attitude_t_host_s=t_host, attitude_q_frd_ned=q, tape_distance_m=tape, on_axis=True,
-                         lever_arm_m={n: tuple(DRONE_LEVER_ARMS_M[n]) for n in RADAR_NAMES})
+                         lever_arm_m={n: tuple(DRONE_LEVER_ARMS_M[n]) for n in RADAR_NAMES}, timesync=sync)
     true_latency = {n: float(np.median(np.array([f.timestamp_s for f in frames[n]]) - flight.acquisition_start_s[n]
                                        - sc.config_for(n).frame_duration_s / 2)) for n in RADAR_NAMES}
-    return rec, {"center_m": center, "imu_clock_offset_s": sc.imu_clock_offset_s, "latency_s": true_latency}
+    return rec, {"center_m": center, "imu_time_offset_s": clock.residual_s, "latency_s": true_latency}
 
 
 def simulate_session(seed: int, errors: TrueErrors = TrueErrors(), stations=PROCEDURE,
@@ -288,7 +347,7 @@ def simulate_session(seed: int, errors: TrueErrors = TrueErrors(), stations=PROC
     for i, st in enumerate(stations):
         rec, what = simulate_station(st, truth, seed, i)
         # The truth is what the simulated data really hold (guards against a change of the simulator's clocks).
-        if abs(what["imu_clock_offset_s"] - truth.imu_time_offset_s) > 1e-9 or any(
+        if abs(what["imu_time_offset_s"] - truth.imu_time_offset_s) > 1e-9 or any(
                 abs(what["latency_s"][n] - truth.radars[n].latency_s) > 1e-6 for n in RADAR_NAMES):
             raise RuntimeError(f"simulated clocks differ from the drawn truth: {what} vs {truth.to_dict()}")
         recs.append(rec)
@@ -301,8 +360,10 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
 
     The flight controller's attitude is north-referenced (heading ``truth.heading_deg``); each calibration's own
     ``heading_deg`` refers it back to the anchor frame, as ``mifly run`` does."""
+    from calibration.data import frd_ned_to_body_enu
+    from calibration.observe import map_fc_times
     from mifly.fix import PoseFix
-    from mifly.frames import matrix_to_euler
+    from mifly.frames import matrix_to_euler, quat_to_matrix
     from mifly.imu import ImuLog
     from mifly.localizer import Localizer
     from mifly.sim import trajectory_3d
@@ -312,11 +373,18 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
     flight = simulate_flight(sc, traj)
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
-    R_enu = rot_z(-math.radians(truth.heading_deg)) @ R_imu
+    # The attitude as the live pipeline has it: the FC's stream (same clock model as the bench) mapped to the host
+    # clock through the TIMESYNC exchanges (calibration.observe.map_fc_times, what mifly.pipeline does live).
+    rng = np.random.default_rng([int(seed), 0xF1])
+    clock = session_fc_clock(seed + 7919, truth.imu_time_offset_s)
+    t_fc, t_arr, q = fc_attitude(flight.imu.t_s - sc.imu_clock_offset_s, R_imu, truth.heading_deg, clock, rng)
+    sync = timesync_exchanges(clock, float(t_arr[0]) - 1.0, float(t_arr[-1]), rng)
+    t_map, keep = map_fc_times(sync, t_fc, t_arr)
+    R_enu = frd_ned_to_body_enu(quat_to_matrix(q[keep]))
     out = {}
     for label, cal in calibrations.items():
         R_a = rot_z(math.radians(cal.heading_deg or 0.0)) @ R_enu
-        imu = ImuLog(t_s=flight.imu.t_s, rpy_rad=np.stack(matrix_to_euler(R_a), axis=-1))
+        imu = ImuLog(t_s=t_map, rpy_rad=np.stack(matrix_to_euler(R_a), axis=-1))
         loc = Localizer({n: sc.config_for(n) for n in RADAR_NAMES}, {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz},
                         cal)
         fixes = [f for f in loc.run(frames["H"], frames["V"], imu) if isinstance(f, PoseFix)]

@@ -86,27 +86,32 @@ class AttitudeSeries:
     """Flight-controller attitude samples.
 
     Attributes:
-        t_fc_s: (N,) strictly increasing sample times on the flight controller's clock, s.
+        t_s: (N,) strictly increasing sample times: the FC's ``time_boot_ms`` mapped to the host clock through
+            TIMESYNC exactly as the live pipeline maps them (:func:`calibration.observe.map_fc_times`), s.
         t_host_s: (N,) host monotonic time each sample arrived, s.
         R_body_enu: (N, 3, 3) attitude, our body frame → ENU (from ATTITUDE_QUATERNION via
             :func:`frd_ned_to_body_enu`).
+        fc_time_quantum_s: the resolution of the FC's own times before the mapping (1 ms for ``time_boot_ms``;
+            0 = exact), s.
     """
 
-    t_fc_s: np.ndarray
+    t_s: np.ndarray
     t_host_s: np.ndarray
     R_body_enu: np.ndarray
+    fc_time_quantum_s: float = 0.0
 
     def __post_init__(self):
-        t = as_finite_array(self.t_fc_s, "t_fc_s", shape=(None,))
+        t = as_finite_array(self.t_s, "t_s", shape=(None,))
         if t.shape[0] < 2 or np.any(np.diff(t) <= 0):
-            raise ValueError("t_fc_s must hold at least 2 strictly increasing samples")
-        object.__setattr__(self, "t_fc_s", t)
+            raise ValueError("t_s must hold at least 2 strictly increasing samples")
+        object.__setattr__(self, "t_s", t)
         object.__setattr__(self, "t_host_s", as_finite_array(self.t_host_s, "t_host_s", shape=t.shape))
         R = as_finite_array(self.R_body_enu, "R_body_enu", shape=(t.shape[0], 3, 3))
         object.__setattr__(self, "R_body_enu", R)
+        check_range(self.fc_time_quantum_s, "fc_time_quantum_s", 0.0, 1.0)
 
     def __len__(self) -> int:
-        return int(self.t_fc_s.shape[0])
+        return int(self.t_s.shape[0])
 
 
 @dataclass(frozen=True, eq=False)

@@ -68,8 +68,9 @@ class Calibration:
 
     Attributes:
         radars: {"H": RadarCalibration, "V": RadarCalibration}.
-        imu_time_offset_s: IMU clock minus host clock at the same instant (the attitude for a fix at host time t
-            is read at ``t + imu_time_offset_s``), s — the IMU clock only; radar latency is ``latency_s``.
+        imu_time_offset_s: what remains after the TIMESYNC mapping of the FC's attitude times to the host clock
+            (the attitude for a fix at host time t is read at ``t + imu_time_offset_s`` on the mapped stream;
+            frames.md §7), s — not the FC − host clock offset; radar latency is ``latency_s``.
         heading_deg: compass heading (degrees clockwise from north, the flight controller's yaw reference) of
             the anchor frame's +y axis; None where not calibrated (hw_docs/frames.md).
     """

@@ -10,9 +10,11 @@ Measurement model (conventions: hw_docs/frames.md; procedure and meanings: hw_do
     Δφ       = wrap( (b_i · u) / sin_per_rad + δ_i ),   b_i = R_i · x̂ (RX baseline in the body frame)
 
 with ``p_s`` the drone reference point of step ``s`` (fixed: the tripod pivots about it), priors from the tape
-(``|p_s|`` = reading ± 1 cm) and from placing the drone on the anchor's axis (``p_s,x = 0 ± 1 cm``). The IMU
-clock offset comes from the attitude samples' FC and host times (the upper envelope of ``t_fc − t_host``);
-``latency_i`` is then what the motion says about each radar's timing.
+(``|p_s|`` = reading ± 1 cm) and from placing the drone on the anchor's axis (``p_s,x = 0 ± 1 cm``). The attitude's
+times are the FC's ``time_boot_ms`` mapped to the host clock through the recorded TIMESYNC exchanges, as the live
+pipeline maps them (:func:`calibration.observe.map_fc_times`); ``imu_time_offset`` is what remains after that
+mapping (frames.md §7), from the upper envelope of ``t_mapped − t_arrival``; ``latency_i`` is then what the motion
+says about each radar's timing.
 
 A two-element array measures only the direction cosine along its baseline, so a mounting is determined up to a
 rotation about its own RX baseline: the solve estimates ``R_i = R_i0 · exp([0, w_y, w_z]×)`` (two degrees of
@@ -140,18 +142,32 @@ class CalibrationResult:
     fit: list = field(default_factory=list)
 
 
-def imu_clock_offset(steps: list, opts: SolveOptions) -> tuple[float, float]:
-    """IMU clock − host clock from the attitude samples: ``max(t_fc − t_host) + transport_min`` and its σ.
+def imu_clock_offset(steps: list, opts: SolveOptions, window_s: float = 1.0) -> tuple[float, float]:
+    """``imu_time_offset_s`` (frames.md §7: the attitude's time after the TIMESYNC mapping minus the host time of
+    the same instant) from the attitude samples, and its σ.
 
-    FC times that are whole milliseconds (MAVLink's ``time_boot_ms``) may have been rounded, truncated or be
-    exact — a flight controller does not say — so no shift is applied and the quantum's uncertainty (1 ms / √12)
-    is added to the σ."""
-    t_fc = np.concatenate([s.attitude.t_fc_s for s in steps])
-    d = np.concatenate([s.attitude.t_fc_s - s.attitude.t_host_s for s in steps])
-    ms = t_fc * 1000.0
-    quantum = 1e-3 if np.all(np.abs(ms - np.round(ms)) < 1e-6) else 0.0
-    return float(d.max() + opts.transport_min_s), float(math.hypot(opts.transport_sigma_s,
-                                                                                 quantum / math.sqrt(12.0)))
+    A sample cannot arrive before the instant it holds plus the link's fixed delay, so within every ``window_s``
+    the quickest arrival bounds the residual: ``max(t_mapped − t_arrival) + transport_min``. The live mapping
+    wanders by a fraction of a millisecond as TIMESYNC answers come in, so the estimate is the median of the
+    windows' bounds (what the mapping gives typically, not at its most favourable instant), and its σ adds that
+    wander's spread over the independent recordings. FC times carried as whole milliseconds (MAVLink's
+    ``time_boot_ms``) may have been rounded, truncated or be exact — a flight controller does not say — so no
+    shift is applied and the quantum's uncertainty (``quantum / √12``) is added to the σ."""
+    bounds, per_step = [], []
+    for s in steps:
+        t, d = s.attitude.t_s, s.attitude.t_s - s.attitude.t_host_s
+        k = np.floor((t - t[0]) / window_s).astype(int)
+        b = np.full(k.max() + 1, -np.inf)
+        np.maximum.at(b, k, d)
+        b = b[np.isfinite(b)]
+        bounds.append(b)
+        per_step.append(float(np.median(b)))
+    allb = np.concatenate(bounds)
+    est = float(np.median(allb))
+    wander = 1.4826 * float(np.median(np.abs(allb - est))) / math.sqrt(len(steps))
+    quantum = max(float(s.attitude.fc_time_quantum_s) for s in steps)
+    sigma = math.sqrt(opts.transport_sigma_s ** 2 + quantum ** 2 / 12.0 + wander ** 2)
+    return est + opts.transport_min_s, float(sigma)
 
 
 def motion_summary(steps: list) -> dict:
@@ -162,7 +178,7 @@ def motion_summary(steps: list) -> dict:
         roll, pitch, yaw = matrix_to_euler(R)
         yaw = np.unwrap(yaw)
         spans.append([np.ptp(roll), np.ptp(pitch), np.ptp(yaw)])
-        t = s.attitude.t_fc_s
+        t = s.attitude.t_s
         if len(t) > 10:
             k = max(1, int(round(0.05 / max(np.median(np.diff(t)), 1e-6))))
             dR = np.einsum("nji,njk->nik", R[:-k], R[k:])
@@ -264,7 +280,7 @@ class _Problem:
         self.arms = {n: np.asarray(lever_arm_m[n], dtype=float) for n in RADAR_NAMES}
         self.names = tuple([f"{n}.{p}" for n in RADAR_NAMES for p in _RADAR_PARAMS] + ["heading_rad"]
                            + [f"{s.name}.p_{a}" for s in steps for a in "xyz"])
-        self.att = [_Attitude(s.attitude.t_fc_s, s.attitude.R_body_enu, opts.attitude_smoothing_s) for s in steps]
+        self.att = [_Attitude(s.attitude.t_s, s.attitude.R_body_enu, opts.attitude_smoothing_s) for s in steps]
         self.att_sigma = opts.attitude_sigma_rad * max(a.noise_gain for a in self.att)
         self.masks = [{n: np.ones(len(s.radars[n]), dtype=bool) for n in RADAR_NAMES} for s in steps]
         self.sig = None
@@ -411,8 +427,8 @@ def _initial(problem: _Problem, steps: list) -> np.ndarray:
     x = np.zeros(len(problem.names))
     # Heading: the technician faces the drone at the anchor during the first hold: anchor-frame yaw ≈ 0.
     first = next((s for s in steps if s.on_axis), steps[0])
-    t0 = first.attitude.t_fc_s[0]
-    hold = first.attitude.t_fc_s < t0 + 2.0
+    t0 = first.attitude.t_s[0]
+    hold = first.attitude.t_s < t0 + 2.0
     _, _, yaw = matrix_to_euler(first.attitude.R_body_enu[hold])
     yaw_enu = float(np.angle(np.mean(np.exp(1j * yaw))))
     x[10] = -yaw_enu

@@ -118,6 +118,9 @@ def test_recording_round_trip(tmp_path):
     assert np.array_equal(back.attitude_t_host_s[k], rec.attitude_t_host_s + o)
     assert np.allclose(back.attitude_t_fc_s[k], np.round((rec.attitude_t_fc_s + o) * 1000) / 1000, atol=1e-12)
     assert back.lever_arm_m == rec.lever_arm_m and back.f_mod_hz == rec.f_mod_hz
+    # The TIMESYNC exchanges come back as sent and received (ns resolution), so the mapping replays as recorded.
+    assert back.timesync.shape == rec.timesync.shape and len(rec.timesync) > 50
+    assert np.allclose(back.timesync, rec.timesync + o, atol=2e-9)
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
@@ -163,14 +166,86 @@ def test_v1_recording_with_sidecar_is_read(tmp_path):
     side = {"format": "mifly-bench-sidecar", "version": 1, "station": "v1", "tape_distance_m": 2.5, "on_axis": True,
             "lever_arm_m": {"H": [0, 0, 0], "V": [0, 0, 0.01]}, "f_mod_hz": {"H": 40e3, "V": 66e3},
             "attitude": {"t_fc_s": rec.attitude_t_fc_s.tolist(), "t_host_s": rec.attitude_t_host_s.tolist(),
-                         "q_frd_ned": rec.attitude_q_frd_ned.tolist()}}
+                         "q_frd_ned": rec.attitude_q_frd_ned.tolist()},
+            "timesync": rec.timesync.tolist()}
     with open(sidecar_path(path), "w") as fh:
         _json.dump(side, fh)
     back = read_bench_recording(path)
     assert len(back.frames["H"]) == 20 and back.tape_distance_m == 2.5 and back.lever_arm_m["V"] == (0, 0, 0.01)
     assert np.array_equal(back.attitude_t_fc_s, rec.attitude_t_fc_s)
+    assert np.array_equal(back.timesync, rec.timesync)
     side["version"] = 9
     with open(sidecar_path(path), "w") as fh:
         _json.dump(side, fh)
     with pytest.raises(ValueError, match="not a mifly-bench-sidecar version 1"):
         read_bench_recording(path)
+
+
+def test_bench_offset_through_the_pipeline_attitude_path_is_not_counted_twice():
+    """A calibration solved from simulated bench recordings (FC clock hundreds of seconds ahead of the host's,
+    mapped through the recorded TIMESYNC exchanges), applied to a flight's FC stream fed through the live
+    pipeline's attitude path (TimeSync mapping, then + imu_time_offset_s): the attitude read for a fix instant
+    is the attitude of that instant, to within the offset's σ; without the offset it is late by the residual."""
+    import types
+
+    from scipy.spatial.transform import Rotation
+
+    from calibration.bench import fc_attitude, session_fc_clock, simulate_session, timesync_exchanges
+    from calibration.observe import bench_step
+    from calibration.solve import solve
+    from mifly.localizer import Localizer
+    from mifly.mavlink.timesync import TimeSync
+    from mifly.pipeline import LivePipeline
+    from mifly.sim import trajectory_3d
+
+    seed = 1
+    recs, truth = simulate_session(seed)
+    assert recs[0].attitude_t_fc_s[0] - recs[0].attitude_t_host_s[0] > 29.0  # a large raw FC − host offset
+    res = solve([bench_step(r) for r in recs], {n: recs[0].lever_arm_m[n] for n in ("H", "V")})
+    off, off_sigma = res.parameters["imu_time_offset_s"]["value"], res.parameters["imu_time_offset_s"]["sigma"]
+    assert abs(truth.imu_time_offset_s) > 1.5e-3 and abs(off - truth.imu_time_offset_s) < 3 * off_sigma
+
+    traj = trajectory_3d(seed, duration_s=6.0)
+    t_true = np.arange(0.0, 6.0, 0.005)
+    _, R_a = traj.pose(t_true)
+    clock = session_fc_clock(seed + 1000, truth.imu_time_offset_s)  # the same FC, another power-up
+    rng = np.random.default_rng(5)
+    t_fc, t_arr, q = fc_attitude(t_true, R_a, truth.heading_deg, clock, rng)
+    sync = timesync_exchanges(clock, -1.0, float(t_arr[-1]), rng)
+    ts = TimeSync()
+    loc = Localizer({n: recs[0].radar_configs[n] for n in ("H", "V")}, recs[0].f_mod_hz, res.calibration)
+    # the true heading: a heading error would turn the attitude by a constant yaw and blur the timing comparison
+    pipe = LivePipeline({"H": None, "V": None}, loc, link=types.SimpleNamespace(timesync=ts),
+                        heading_deg=truth.heading_deg)
+    events = sorted([(float(r), 0, (s, tc, r)) for s, tc, r in sync] + [(float(a), 1, i) for i, a in enumerate(t_arr)])
+    t_fix = list(np.arange(2.0, 5.5, 0.02))
+    offsets = {"calibrated": off, "none": 0.0}
+    delta = {k: [] for k in offsets}
+
+    def query(t):
+        """The true instant of the attitude read for instant t, minus t (along the rotation rate), s."""
+        _, R_t = traj.pose(np.array([t]))
+        _, R_next = traj.pose(np.array([t + 1e-3]))
+        rate = Rotation.from_matrix(R_t[0].T @ R_next[0]).as_rotvec() / 1e-3
+        if np.linalg.norm(rate) < 0.3:
+            return
+        for key, o in offsets.items():
+            win = pipe.attitude.window(t + o)
+            assert not hasattr(win, "reason"), win
+            err = Rotation.from_matrix(R_t[0].T @ win.imu.rotation_at(t + o)).as_rotvec()
+            delta[key].append(err @ rate / (rate @ rate))
+
+    for t, kind, x in events:
+        while t_fix and t > t_fix[0] + 0.05:
+            query(t_fix.pop(0))
+        if kind == 0:
+            ts.add_exchange(*x)
+        else:
+            w, x1, y1, z1 = q[x]
+            pipe.on_mavlink(types.SimpleNamespace(direction="rx", t_host_s=t, msg_type="ATTITUDE_QUATERNION", data=b"",
+                                                  fields={"time_boot_ms": int(round(t_fc[x] * 1000.0)), "q1": w,
+                                                          "q2": x1, "q3": y1, "q4": z1}))
+    assert pipe.attitude_samples > 1000 and len(delta["none"]) > 20
+    assert abs(np.median(delta["calibrated"])) < 3 * off_sigma + 0.3e-3
+    # without the offset the mapped stream is late by the residual: the attitude read is that much older
+    assert abs(np.median(delta["none"]) + truth.imu_time_offset_s) < 0.5e-3

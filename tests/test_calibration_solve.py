@@ -32,7 +32,7 @@ def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, fram
     t_fc = np.arange(-0.1 + off, motion.duration_s + 0.1 + off, 0.005)
     _, R_a = motion.pose(t_fc - off)
     R_enu = rot_z(-psi) @ R_a
-    att = AttitudeSeries(t_fc_s=t_fc, t_host_s=t_fc - off + 0.5e-3,
+    att = AttitudeSeries(t_s=t_fc, t_host_s=t_fc - off + 0.5e-3,
                          R_body_enu=frd_ned_to_body_enu(body_enu_to_frd_ned(R_enu)))
     radars = {}
     for n, phase0 in (("H", 0.0013), ("V", 0.021)):

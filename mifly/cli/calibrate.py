@@ -46,7 +46,8 @@ def _parse_rx_order(text: str | None):
 @click.option("--max-mounting-error-deg", type=click.FloatRange(0, 30), default=10.0, show_default=True,
               help="True mounting error per axis drawn within ±this.")
 @click.option("--max-range-bias-m", type=click.FloatRange(0, 1), default=0.3, show_default=True)
-@click.option("--max-imu-time-offset-s", type=click.FloatRange(0, 0.5), default=0.05, show_default=True)
+@click.option("--max-imu-time-offset-s", type=click.FloatRange(0, 0.02), default=0.004, show_default=True,
+              help="Residual after the TIMESYNC mapping (frames.md §7) drawn in ±this.")
 @click.option("--max-latency-s", type=click.FloatRange(0, 0.05), default=0.008, show_default=True,
               help="Per-radar latency drawn in [0, this].")
 @click.option("--rx-order", help="Force the RX order, e.g. H=reversed,V=normal (default: random per radar).")
