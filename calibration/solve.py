@@ -89,9 +89,10 @@ class SolveOptions:
         axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m (±1 cm, uniform).
         attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
         attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
-        latency_floor_s: added in quadrature to each latency's σ: the systematic error of a radar's timing seen
-            on noise-free simulated recordings (0.1–0.5 ms: where within its 8-ms frame the DSP's angle refers to),
-            which the covariance does not contain.
+        latency_floor_s: added in quadrature to each latency's σ: the systematic error of a radar's timing that
+            the covariance does not contain (hw_docs/calibration.md §6: the ramp-only sampling puts a frame's
+            samples 0.1 ms before ``t_mid``; under the simulator's default impairments the V radar's phase
+            difference refers to up to 0.4 ms before it).
         range_floor_m: added in quadrature to each frame's range σ (model floor), m.
         transport_min_s: assumed fixed part of the MAVLink transport delay, s (its uncertainty: transport_sigma_s).
         transport_sigma_s: 1-σ of that fixed part, s.
