@@ -22,7 +22,7 @@ from calibration.bench import PROCEDURE, Station
 from mifly.frames import RADAR_NAMES
 
 __all__ = ["Part", "station_parts", "part_instruction", "coverage", "coverage_line", "wanted_motion",
-           "missing_motion", "StationRecorder", "GuideOutcome", "run_guide", "host_referred"]
+           "missing_motion", "StationRecorder", "GuideOutcome", "run_guide"]
 
 #: The motion words of the solve's advice ("no pan: …") → the sweep they ask for.
 _TIP_MOTION = {"no pan": "pan", "no tilt": "tilt", "no roll": "roll", "sweeps too slow": "rate"}
@@ -255,25 +255,9 @@ class GuideOutcome:
     recordings: list
     result: object = None
     refusal: str | None = None
-    imu_clock: str = "fc"
+    imu_clock: str = "timesync"
 
 
-#: 1-σ of a whole-millisecond FC stamp (``time_boot_ms``: rounded or truncated, the FC does not say), s.
-_MS_QUANTUM_SIGMA_S = 1e-3 / math.sqrt(12.0)
-
-
-def host_referred(step, fc_to_host):
-    """``step`` with its attitude times mapped from the FC clock to the host clock by ``fc_to_host`` (the link's
-    TIMESYNC estimate: ``t_fc_s → t_host_s``), so that the solved ``imu_time_offset_s`` is what remains after
-    TIMESYNC — the quantity ``mifly run`` applies on top of its own TIMESYNC mapping. The FC clock's drift within
-    and between stations goes with the mapping."""
-    from calibration.data import AttitudeSeries
-
-    a = step.attitude
-    t = np.array([fc_to_host(float(x)) for x in a.t_fc_s])
-    att = AttitudeSeries(t_fc_s=t, t_host_s=a.t_host_s, R_body_enu=a.R_body_enu)
-    return type(step)(name=step.name, radars=step.radars, attitude=att, tape_distance_m=step.tape_distance_m,
-                      on_axis=step.on_axis)
 
 
 def _read_step(path: str, iq_sign: int):
@@ -287,7 +271,7 @@ def _read_step(path: str, iq_sign: int):
 
 def run_guide(recorder: StationRecorder, out_dir: str, *, prompt, confirm, echo, stations=PROCEDURE,
               iq_sign: int = 1, status_period_s: float = 1.0, on_recording=None, wait=None,
-              max_tries: int = 3, fc_to_host=None) -> GuideOutcome:
+              max_tries: int = 3) -> GuideOutcome:
     """The session: for each station, tell the set-up, take the tape reading, record the motion while telling each
     part and showing the coverage, judge the coverage (repeat the station if asked), then solve all stations.
 
@@ -299,10 +283,6 @@ def run_guide(recorder: StationRecorder, out_dir: str, *, prompt, confirm, echo,
         on_recording(station_index, t_host_start_s): called when a station's recording starts (emulators use it).
         wait(seconds) -> bool: waits up to ``seconds``; True = stop early (default: a plain timed wait).
         max_tries: recordings of one station at most.
-        fc_to_host(): the link's FC → host clock mapping now (a callable ``t_fc_s → t_host_s``) or None when it has
-            none; asked after each station. With a mapping the solve sees host-referred attitude times
-            (:func:`host_referred`) and ``imu_time_offset_s`` is the residual after TIMESYNC; without, the FC clock
-            (``mifly calibrate solve``'s convention) and the session says so.
     Returns a :class:`GuideOutcome`; raises ``calibration.solve.CalibrationRefused`` never (it is in the outcome).
     """
     from calibration.solve import CalibrationRefused, solve
@@ -311,7 +291,6 @@ def run_guide(recorder: StationRecorder, out_dir: str, *, prompt, confirm, echo,
     wait = wait or (lambda s: stop_ev.wait(s))
     os.makedirs(out_dir, exist_ok=True)
     paths, steps, lever = [], [], None
-    mapped = fc_to_host is not None
     for i, st in enumerate(stations):
         parts = station_parts(st)
         echo(f"Station {i + 1} of {len(stations)}: put the tripod at {st.distance_m:g} m on the line (the anchor's "
@@ -363,24 +342,14 @@ def run_guide(recorder: StationRecorder, out_dir: str, *, prompt, confirm, echo,
         paths.append(path)
         step = type(step)(name=os.path.basename(path), radars=step.radars, attitude=step.attitude,
                           tape_distance_m=step.tape_distance_m, on_axis=step.on_axis)
-        mapping = None if fc_to_host is None else fc_to_host()
-        if mapping is None:
-            mapped = False
-            echo("no TIMESYNC mapping of the flight controller's clock: the attitude is taken on its own clock")
-        else:
-            step = host_referred(step, mapping)
-        steps.append(step)
+        steps.append(step)  # its attitude times are already TIMESYNC-mapped (calibration.observe.bench_step)
         lever = rec.lever_arm_m
-    imu_clock = "timesync" if mapped else "fc"
     echo(f"Solving over {len(steps)} station(s)…")
     try:
         result = solve(steps, lever)
     except CalibrationRefused as exc:
-        return GuideOutcome(paths, None, str(exc), imu_clock)
-    if mapped:  # host-referred times are no longer whole milliseconds: the solve cannot see the stamp quantum
-        p = result.parameters["imu_time_offset_s"]
-        p["sigma"] = float(math.hypot(p["sigma"], _MS_QUANTUM_SIGMA_S))
-    return GuideOutcome(paths, result, None, imu_clock)
+        return GuideOutcome(paths, None, str(exc), "timesync")
+    return GuideOutcome(paths, result, None, "timesync")
 
 
 def _record_station(recorder, parts, duration_s, t0, echo, wait, status_period_s) -> None:

@@ -309,8 +309,7 @@ def test_guide_repeats_a_station_whose_motion_was_not_enough(tmp_path):
     assert verdicts[0].startswith("Station 1: not enough: no pan: add a pan sweep of ±30°") and "no tilt" in verdicts[0]
     assert verdicts[1] == "Station 1: enough"
     assert "Record station 1 again?" in asked
-    assert "no TIMESYNC mapping of the flight controller's clock: the attitude is taken on its own clock" in said
-    assert out.refusal is None and out.imu_clock == "fc"
+    assert out.refusal is None and out.imu_clock == "timesync"  # the recordings' TIMESYNC maps the FC clock
     got = out.result.calibration
     assert abs(got.imu_time_offset_s - truth.imu_time_offset_s) < 3e-3
     for n in ("H", "V"):

@@ -362,8 +362,7 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
         with device_errors(f"{ports['H']} / {ports['V']}"):
             outcome = run_guide(recorder, record_dir, prompt=prompt, confirm=confirm, echo=echo,
                                 stations=stations or PROCEDURE, iq_sign=iq_sign, on_recording=on_recording,
-                                status_period_s=status_period_s,
-                                fc_to_host=lambda: link.timesync.fc_to_host_s if link.timesync.synced else None)
+                                status_period_s=status_period_s)
     finally:
         if link is not None:
             link.stop()
