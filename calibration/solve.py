@@ -27,53 +27,21 @@ degree of freedom. A rotation's σ is the RMS 1-σ angle of its baseline directi
 """
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.signal import savgol_coeffs, savgol_filter
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from calibration.data import BenchStep
 from calibration.model import Calibration, RadarCalibration
+from mifly.dsp import single_thread_blas
 from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, rot_z, wrap_angle
 
 __all__ = ["SolveOptions", "CalibrationResult", "CalibrationRefused", "solve", "motion_summary",
            "imu_clock_offset", "check_calibration", "SIGMA_LIMITS", "canonical_mounting"]
-
-
-@contextlib.contextmanager
-def single_thread_blas():
-    """Every OpenBLAS loaded in the process (numpy's and scipy's own) limited to one thread for the block.
-
-    The solve's matrices are small (thousands × tens); on a busy 2-core machine a threaded BLAS makes scipy's SVD
-    inside ``least_squares`` 10× slower (measured)."""
-    ctls = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
-        for path in libs:
-            lib = ctypes.CDLL(path)
-            for prefix, suffix in (("scipy_openblas", "64_"), ("scipy_openblas", ""), ("openblas", "64_"),
-                                   ("openblas", "")):
-                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
-                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
-                if get is not None and put is not None:
-                    get.restype = ctypes.c_int
-                    put.argtypes = [ctypes.c_int]
-                    ctls.append((put, get()))
-                    put(1)
-                    break
-    except (OSError, AttributeError, ValueError):
-        pass
-    try:
-        yield
-    finally:
-        for put, n in ctls:
-            put(n)
 
 
 class CalibrationRefused(ValueError):
@@ -497,7 +465,7 @@ def _fit(problem: _Problem, x: np.ndarray):
 def solve(steps: list, lever_arm_m: dict | None = None, opts: SolveOptions | None = None) -> CalibrationResult:
     """Joint calibration from bench steps (see module docstring). Raises :class:`CalibrationRefused` when the
     motion does not determine a parameter (naming it and the motion to add), ValueError on unusable input."""
-    with single_thread_blas():  # small dense problems: threaded BLAS only adds contention
+    with single_thread_blas(rescan=True):  # small dense problems: threaded BLAS only adds contention
         return _solve(steps, lever_arm_m, opts)
 
 
@@ -658,7 +626,7 @@ def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, 
     """
     opts = SolveOptions(check_observability=False) if opts is None else opts
     sigma = sigma or {}
-    with single_thread_blas():
+    with single_thread_blas(rescan=True):
         off = cal.imu_time_offset_s
         R0 = {n: cal.radars[n].R_body_from_radar for n in RADAR_NAMES}
         arms = lever_arm_m or {n: cal.radars[n].lever_arm_m for n in RADAR_NAMES}

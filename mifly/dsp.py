@@ -73,17 +73,19 @@ def dtft(x: np.ndarray, kappa) -> np.ndarray:
     return np.einsum("...qn,...n->...q", x, E)
 
 
-_BLAS_THREADS = None  # (get, set) of the loaded OpenBLAS, False if not found
+_BLAS_THREADS = None  # [(get, set), …] of every loaded OpenBLAS (numpy's, scipy's own), [] if none found
 
 
-def _openblas_thread_control():
+def _openblas_thread_controls(rescan: bool = False) -> list:
+    """``(get, set)`` thread-count functions of every OpenBLAS loaded in the process (Linux), found once and
+    cached; ``rescan`` looks again (a library loaded since, e.g. scipy's own when scipy.linalg was imported later)."""
     global _BLAS_THREADS
-    if _BLAS_THREADS is None:
-        _BLAS_THREADS = False
+    if _BLAS_THREADS is None or rescan:
+        found = []
         try:
             import ctypes
 
-            with open("/proc/self/maps") as fh:  # the BLAS numpy actually loaded (Linux)
+            with open("/proc/self/maps") as fh:  # the BLAS libraries actually loaded
                 libs = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
             for path in libs:
                 lib = ctypes.CDLL(path)
@@ -94,35 +96,39 @@ def _openblas_thread_control():
                     if get is not None and put is not None:
                         get.restype = ctypes.c_int
                         put.argtypes = [ctypes.c_int]
-                        _BLAS_THREADS = (get, put)
-                        return _BLAS_THREADS
+                        found.append((get, put))
+                        break
         except (OSError, AttributeError, ValueError):
-            _BLAS_THREADS = False
+            pass
+        _BLAS_THREADS = found
     return _BLAS_THREADS
 
 
-@contextlib.contextmanager
-def single_thread_blas():
-    """Run the block with OpenBLAS limited to one thread (restored afterwards); a no-op if it is not found.
+def _openblas_thread_control():
+    """The first loaded OpenBLAS's ``(get, set)``, or False if none is loaded."""
+    controls = _openblas_thread_controls()
+    return controls[0] if controls else False
 
-    The estimator makes many small batched products; a threaded BLAS on a busy machine makes them 10–100×
-    slower than single-threaded (measured), which is also what "one core" throughput means. Process-global while
-    active.
+
+@contextlib.contextmanager
+def single_thread_blas(rescan: bool = False):
+    """Run the block with every loaded OpenBLAS limited to one thread (restored afterwards); a no-op without one.
+
+    The estimator makes many small batched products, and the calibration solve small dense SVDs; a threaded BLAS on
+    a busy machine makes them 10–100× slower than single-threaded (measured), which is also what "one core"
+    throughput means. Process-global while active. ``rescan``: see :func:`_openblas_thread_controls`.
     """
-    ctl = _openblas_thread_control()
-    if not ctl:
-        yield
-        return
-    get, put = ctl
-    n = get()
-    if n <= 1:
-        yield
-        return
-    put(1)
+    saved = []
+    for get, put in _openblas_thread_controls(rescan):
+        n = get()
+        if n > 1:
+            put(1)
+            saved.append((put, n))
     try:
         yield
     finally:
-        put(n)
+        for put, n in saved:
+            put(n)
 
 
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
