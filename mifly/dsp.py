@@ -308,6 +308,68 @@ def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
     return (hi * lo).reshape(B, N, C)
 
 
+def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray, step: bool,
+               max_step_bins: float):
+    """Joint least squares of tones ``kappa_all (b, C)`` (bins; ``col_mask (b, C)`` 0 for an empty slot, a zero
+    column) on trend-projected data ``xb (b, Q, N)`` with trend-projected columns (by the Frisch–Waugh theorem the
+    same as fitting the trend columns ``trend (N, T)`` alongside). With ``step``, also one joint Gauss–Newton step
+    of all the frequencies (variable projection with Kaufman's approximation of the Jacobian).
+
+    Returns ``(A, amp, resid, dkappa)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual ``(b, Q, N)``,
+    the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``).
+    """
+    b, Q, N = xb.shape
+    Cb = kappa_all.shape[1]
+    T = trend.shape[1]
+    E = _tone_exp(kappa_all, N, 1.0) * col_mask[:, None, :]  # (b, N, C)
+    # with the step, the columns' κ-derivatives ride along: d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…)
+    AD = np.concatenate([E, E * _jg_cached(N)[None, :, None]], axis=2) if step else E  # (b, N, 2C)
+    if T:
+        f = AD.view(np.float64)  # the real trend basis acts on re and im alike
+        AD = (f - trend @ (trend.T @ f)).view(np.complex128)
+    ADc = np.conj(AD)
+    gram = bmm(np.swapaxes(ADc, 1, 2), AD)  # (b, 2C, 2C): AᴴA, AᴴD, DᴴA, DᴴD in one product
+    XA = bmm(xb, ADc)  # (b, Q, 2C): (Aᴴxᵀ)ᵀ and (Dᴴxᵀ)ᵀ
+    A = AD[:, :, :Cb]
+    G = gram[:, :Cb, :Cb] + _ridge_cached(Cb, N)
+    rhs = np.swapaxes(XA[:, :, :Cb], 1, 2)
+    if step:
+        rhs = np.concatenate([rhs, gram[:, :Cb, Cb:]], axis=2)
+    sol = np.linalg.inv(G) @ rhs  # C ≤ 14: the explicit inverse is 1.7× quicker than solve here (same accuracy)
+    amp = sol[:, :, :Q]  # (b, C, Q)
+    res = xb - bmm(np.swapaxes(amp, 1, 2), np.swapaxes(A, 1, 2))  # (b, Q, N)
+    if not step:
+        return A, amp, res, None
+    # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
+    # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᴴ G⁻¹ AᴴD
+    DHR = np.swapaxes(XA[:, :, Cb:], 1, 2) - bmm(gram[:, Cb:, :Cb], amp)
+    grad = -2.0 * (DHR * np.conj(amp)).real.sum(axis=-1)
+    DPD = gram[:, Cb:, Cb:] - bmm(gram[:, Cb:, :Cb], sol[:, :, Q:])
+    H = 2.0 * (DPD * np.conj(bmm(amp, np.conj(np.swapaxes(amp, 1, 2))))).real
+    # an empty slot has a zero row and column: a unit diagonal there (its step is 0); a tiny ridge keeps two
+    # nearly coincident tones from a singular matrix
+    d = np.einsum("bkk->bk", H)
+    H[:, np.arange(Cb), np.arange(Cb)] = d + (1.0 - col_mask) + 1e-12 * d.max(axis=1, keepdims=True) + 1e-300
+    dk = -np.linalg.solve(H, grad[..., None])[..., 0]
+    return A, amp, res, np.clip(dk, -max_step_bins, max_step_bins) * col_mask
+
+
+@functools.lru_cache(maxsize=64)
+def _ridge_cached(n_cols: int, n_samples: int) -> np.ndarray:
+    """The least squares' tiny ridge ``1e-9·N·I`` ``(C, C)``: an empty (zero) column gets amplitude 0."""
+    r = np.eye(n_cols) * (1e-9 * n_samples)
+    r.flags.writeable = False
+    return r
+
+
+@functools.lru_cache(maxsize=16)
+def _jg_cached(n_samples: int) -> np.ndarray:
+    """``j 2π n_c / N``, ``(N,)``: the κ-derivative factor of ``exp(+j 2π κ n_c / N)``."""
+    c = 2j * np.pi / n_samples * centred_index(n_samples)
+    c.flags.writeable = False
+    return c
+
+
 @functools.lru_cache(maxsize=16)
 def _centred_cached(n_samples: int) -> np.ndarray:
     c = centred_index(n_samples)
@@ -544,9 +606,9 @@ def _with_single_thread_blas(fn):
 @_with_single_thread_blas
 def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
                        n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
-                       interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 6,
-                       newton_steps: int = 2, trend_order: int = 2, interferer_steps: int = 1,
-                       interferer_rounds: int = 6, trend_zone_bins: float = 2.0,
+                       interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 0,
+                       newton_steps: int = 1, trend_order: int = 2, interferer_rounds: int = 6,
+                       trend_zone_bins: float = 2.0, max_step_bins: float = 0.3,
                        scan_steering: np.ndarray | None = None) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.
 
@@ -555,9 +617,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     own peak within ``tol_bins`` of its predicted place, Gaussian-interpolated; (3) the strongest other peaks
     (clutter, leakage, harmonics, cross-pol tones) more than ``interferer_min_db`` above the noise floor (per
     block, and significant at the 10⁻³ level for the Q-block average) and more than ``exclusion_bins`` from both
-    sidebands are modelled; (4) RELAX: joint least-squares amplitudes of all
-    tones per block, then each sideband's frequency is re-estimated by Newton ML on the unwindowed data with all
-    other tones subtracted (so clutter sidelobes do not bias it); repeated ``relax_iters`` times.
+    sidebands are modelled, found in up to ``interferer_rounds`` CLEAN rounds on the residual; (4) after every
+    round a relaxation pass: joint least-squares amplitudes of all tones per block on the unwindowed data, then
+    ``newton_steps`` joint Gauss–Newton steps of all tone frequencies at once (variable projection: the exact
+    gradient of the residual power with the amplitudes eliminated, Kaufman's approximation of its curvature), so
+    clutter sidelobes do not bias the sidebands and close tones converge together. A frame stops after the first
+    round from the second on that finds nothing new (``relax_iters`` further passes for all frames after that);
+    its numbers do not depend on the other frames of the batch.
     TX→RX leakage and the nearest clutter sit within a fraction of a bin of DC, where a tone cannot be told from a
     slow trend: they are modelled by polynomial columns ``1, n, …, n^trend_order`` in the same least squares (and
     removed before detection), which needs no frequency estimate and leaves tones a few bins away untouched.
@@ -587,9 +653,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     check_range(kappa_beat_lo, "kappa_beat_lo", -N / 2, N / 2)
     check_range(kappa_beat_hi, "kappa_beat_hi", kappa_beat_lo, N / 2)
     check_range(tol_bins, "tol_bins", 0.0, N / 4)
-    for name, v, lo in (("pad", pad, 1), ("max_interferers", max_interferers, 0), ("relax_iters", relax_iters, 1),
+    for name, v, lo in (("pad", pad, 1), ("max_interferers", max_interferers, 0), ("relax_iters", relax_iters, 0),
                         ("newton_steps", newton_steps, 1), ("trend_order", trend_order, -1),
-                        ("interferer_steps", interferer_steps, 0), ("interferer_rounds", interferer_rounds, 1)):
+                        ("interferer_rounds", interferer_rounds, 1)):
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
@@ -642,49 +708,24 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_int = np.zeros((B, K))
 
     T = trend.shape[1]
-    C = 2 + K
-    eye = np.eye(C) * (1e-9 * N)
-
-    def fit(rows_b, kappa_all):
-        # joint least squares of all tones on the trend-projected data with trend-projected columns (by the
-        # Frisch–Waugh theorem the same as fitting the trend columns alongside); frames ``rows_b`` of the batch
-        xb = x_detr[rows_b]
+    def fit(rows_b, kappa_all, step: bool):
         nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
-        col_mask = np.concatenate([np.ones((len(xb), 2), dtype=bool), valid[rows_b, :nk]], axis=1).astype(float)
-        Ep = _tone_exp(kappa_all, N, 1.0)  # (b, N, C)
-        A = Ep * col_mask[:, None, :]
-        if T:
-            Af = A.view(np.float64)  # (b, N, 2C): the real trend basis acts on re and im alike
-            A = (Af - trend @ (trend.T @ Af)).view(np.complex128)
-        AH = np.conj(np.swapaxes(A, 1, 2))
-        G = bmm(AH, A) + eye[:nk + 2, :nk + 2]
-        amp = np.linalg.solve(G, bmm(AH, np.swapaxes(xb, 1, 2)))  # (b, C, Q)
-        model = bmm(A, amp)  # (b, N, Q)
-        return A, amp, xb - np.swapaxes(model, 1, 2), Ep
+        col_mask = np.ones(kappa_all.shape)
+        col_mask[:, 2:] = valid[rows_b, :nk]
+        return _joint_fit(x_detr[rows_b], kappa_all, col_mask, trend, step, max_step_bins)
 
     def relax_pass(rows_b, nk):
-        """One RELAX pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty: an
-        empty slot is a zero column, decoupled from the rest, so leaving it out changes nothing); updates kappa,
-        kappa_int, valid and resid there."""
-        kap, kint = kappa[rows_b], kappa_int[rows_b, :nk]
-        A, amp, res, Ep = fit(rows_b, np.concatenate([kap, kint], axis=1))
-        resid[rows_b] = res
-        if K and interferer_steps == 1:
-            # interferers are refined too: near DC the trend columns distort them, and a mis-placed interferer
-            # leaves a residual whose rectangular sidelobes would bias the sidebands. Each tone's step uses only
-            # the residual and its own column, so the sidebands' first step and the interferers' step are one
-            # call (identical numbers, a third fewer calls)
-            k_all = _refine_tones(res, A, amp, np.concatenate([kap, kint], axis=1), 1, trend=trend,
-                                  steering=np.conj(Ep))
-            kap, ki = k_all[:, :2], k_all[:, 2:]
-            if newton_steps > 1:
-                kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps - 1, trend=trend)
-        else:
-            kap = _refine_tones(res, A[:, :, :2], amp[:, :2], kap, newton_steps, trend=trend,
-                                steering=np.conj(Ep[:, :, :2]))
-            if K:
-                ki = _refine_tones(res, A[:, :, 2:], amp[:, 2:], kint, interferer_steps,
-                                   trend=trend, steering=np.conj(Ep[:, :, 2:]))
+        """One relaxation pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty:
+        an empty slot is a zero column, decoupled from the rest, so leaving it out changes nothing): joint fit,
+        then ``newton_steps`` joint Gauss–Newton steps of every tone's frequency; updates kappa, kappa_int,
+        valid and resid there."""
+        k_all = np.concatenate([kappa[rows_b], kappa_int[rows_b, :nk]], axis=1)
+        for i in range(newton_steps):
+            _, _, res, dk = fit(rows_b, k_all, True)
+            if i == 0:
+                resid[rows_b] = res  # the residual at the pass's starting frequencies, for the next CLEAN round
+            k_all = k_all + dk
+        kap, ki = k_all[:, :2], k_all[:, 2:]
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         k0 = kappa0[rows_b]
         kappa[rows_b] = np.clip(kap, k0 - 0.5, k0 + 0.5)
@@ -695,17 +736,20 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             into_trend = (T > 0) & (_circ_dist(ki, 0.0, N) < 0.5)
             v = valid[rows_b, :nk] & ~(drift | into_trend)
             valid[rows_b, :nk] = v
-            kappa_int[rows_b, :nk] = np.where(v, ki, kint)
+            kappa_int[rows_b, :nk] = np.where(v, ki, kappa_int[rows_b, :nk])
 
     kappa = kappa0.copy()
     resid = x_detr.copy()
     kappa_detected = np.zeros((B, K))
-    # CLEAN rounds stop when no frame of the batch found anything new above the threshold. (Stopping per frame
-    # would be cheaper in a batch but measurably worse next to strong clutter: the extra passes keep refining.)
-    everything = slice(None)  # all frames of the batch (the passes take a frame selection)
+    # CLEAN rounds, each followed by a relaxation pass, per frame: a frame stops after the first round (from the
+    # second on) that finds nothing new above the threshold. Round 0 looks at the detrended spectrum with the
+    # trend zone excluded, where a strong tone just outside the zone can hide its neighbours, so every frame gets
+    # at least two rounds. A frame's numbers do not depend on the others in the batch.
+    active = np.ones(B, dtype=bool)
+    used = 0
     near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
     for r in range(rounds):
-        fb = everything
+        fb = np.flatnonzero(active)
         Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
         # local maxima (circular): greater than the left neighbour, not less than the right one
         is_max = (Sr > np.concatenate((Sr[:, -1:], Sr[:, :-1]), axis=1)) & \
@@ -723,21 +767,24 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
-        found = score[rows_all, top] > 0
+        found = score[np.arange(len(fb))[:, None], top] > 0
         valid[fb, sl] = found
         ki = _interp_peak(Sr, top, pad)
         kappa_int[fb, sl] = ki
         kappa_detected[fb, sl] = ki
-        relax_pass(fb, (r + 1) * per_round)
+        if r:
+            active[fb] = found.any(axis=1)
+            fb = fb[active[fb]]
+            if not len(fb):
+                break  # nothing left above the threshold in any frame
         used = (r + 1) * per_round
-        if not valid[:, sl].any():
-            break  # nothing left above the threshold in any frame
-        # the next round looks for weaker tones in this pass's residual (frequencies one Newton step stale)
-    if not K:
-        used = 0
-    for _ in range(max(0, relax_iters - rounds) if K else relax_iters):
+        relax_pass(fb, used)
+        # the next round looks for weaker tones in this pass's residual (frequencies one step stale)
+    everything = np.arange(B)
+    # without interferer slots there are no CLEAN rounds: the two passes every frame gets otherwise
+    for _ in range(relax_iters + (0 if K else 2)):
         relax_pass(everything, used)
-    A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1))
+    A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1), False)
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
