@@ -309,27 +309,34 @@ def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
 
 
 def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray, step: bool,
-               max_step_bins: float):
+               max_step_bins: float, xw: np.ndarray | None = None):
     """Joint least squares of tones ``kappa_all (b, C)`` (bins; ``col_mask (b, C)`` 0 for an empty slot, a zero
     column) on trend-projected data ``xb (b, Q, N)`` with trend-projected columns (by the Frisch–Waugh theorem the
     same as fitting the trend columns ``trend (N, T)`` alongside). With ``step``, also one joint Gauss–Newton step
     of all the frequencies (variable projection with Kaufman's approximation of the Jacobian).
 
     Returns ``(A, amp, resid, dkappa)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual ``(b, Q, N)``,
-    the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``).
+    the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``). With ``xw`` (the same data
+    Hann-windowed, complex64, :func:`_hann_windowed`) ``resid`` is instead the Hann-windowed residual in
+    complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`).
     """
     b, Q, N = xb.shape
     Cb = kappa_all.shape[1]
     T = trend.shape[1]
+    # a relaxation pass (``xw`` given) runs its large products in single precision (``xb`` then complex64): they
+    # only steer the frequencies, whose gradient they give to ~1e-6 relative; the final fit is double throughout
+    ctype, ftype = (np.complex64, np.float32) if xw is not None else (np.complex128, np.float64)
     E = _tone_exp(kappa_all, N, 1.0) * col_mask[:, None, :]  # (b, N, C)
     # with the step, the columns' κ-derivatives ride along: d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…)
-    AD = np.concatenate([E, E * _jg_cached(N)[None, :, None]], axis=2) if step else E  # (b, N, 2C)
+    AD = (np.concatenate([E, E * _jg_cached(N)[None, :, None]], axis=2) if step else E).astype(ctype, copy=False)
     if T:
-        f = AD.view(np.float64)  # the real trend basis acts on re and im alike
-        AD = (f - trend @ (trend.T @ f)).view(np.complex128)
+        f = AD.view(ftype)  # the real trend basis acts on re and im alike
+        tr = trend.astype(ftype, copy=False)
+        AD = (f - tr @ (tr.T @ f)).view(ctype)
     ADc = np.conj(AD)
-    gram = bmm(np.swapaxes(ADc, 1, 2), AD)  # (b, 2C, 2C): AᴴA, AᴴD, DᴴA, DᴴD in one product
-    XA = bmm(xb, ADc)  # (b, Q, 2C): (Aᴴxᵀ)ᵀ and (Dᴴxᵀ)ᵀ
+    # (b, 2C, 2C): AᴴA, AᴴD, DᴴA, DᴴD in one product; (b, Q, 2C): (Aᴴxᵀ)ᵀ and (Dᴴxᵀ)ᵀ
+    gram = bmm(np.swapaxes(ADc, 1, 2), AD).astype(np.complex128, copy=False)
+    XA = bmm(xb, ADc).astype(np.complex128, copy=False)
     A = AD[:, :, :Cb]
     G = gram[:, :Cb, :Cb] + _ridge_cached(Cb, N)
     rhs = np.swapaxes(XA[:, :, :Cb], 1, 2)
@@ -337,7 +344,12 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
         rhs = np.concatenate([rhs, gram[:, :Cb, Cb:]], axis=2)
     sol = np.linalg.inv(G) @ rhs  # C ≤ 14: the explicit inverse is 1.7× quicker than solve here (same accuracy)
     amp = sol[:, :, :Q]  # (b, C, Q)
-    res = xb - bmm(np.swapaxes(amp, 1, 2), np.swapaxes(A, 1, 2))  # (b, Q, N)
+    if xw is None:
+        res = xb - bmm(np.swapaxes(amp, 1, 2), np.swapaxes(A, 1, 2))  # (b, Q, N)
+    else:
+        # the window rides on the columns
+        hA = A * _hann_cached(N).astype(np.float32)[None, :, None]
+        res = xw - bmm(np.swapaxes(amp, 1, 2).astype(np.complex64), np.swapaxes(hA, 1, 2))
     if not step:
         return A, amp, res, None
     # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
@@ -402,6 +414,25 @@ def _polynomial_basis_cached(n_samples: int, order: int) -> np.ndarray:
     return q
 
 
+def _hann_windowed(x: np.ndarray) -> np.ndarray:
+    """``x (..., N)`` times the Hann window, complex64."""
+    out = np.empty(x.shape, np.complex64)
+    np.multiply(x, _hann_cached(x.shape[-1]), out=out, casting="same_kind")
+    return out
+
+
+def _power_spectrum(xw: np.ndarray, pad: int) -> np.ndarray:
+    """``Σ_blocks |FFT_{N·pad}(xw)|²`` of already windowed blocks ``xw (..., Q, N)`` (complex64) → ``(..., N·pad)``
+    float64: :func:`hann_power_spectrum` without the window."""
+    import scipy.fft
+
+    F = scipy.fft.fft(xw, n=xw.shape[-1] * pad, axis=-1)
+    v = F.view(np.float32)  # (..., Q, 2L): re, im interleaved; squared in place, summed over the blocks first
+    np.multiply(v, v, out=v)  # (3× quicker than |F|² through the strided .real/.imag views)
+    s = np.add.reduce(v, axis=-2, dtype=np.float64)
+    return s[..., 0::2] + s[..., 1::2]
+
+
 def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     """Hann-windowed, ``pad``-times zero-padded power spectrum summed over blocks.
 
@@ -411,11 +442,7 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     """
     import scipy.fft
 
-    N = x.shape[-1]
-    F = scipy.fft.fft((x * _hann_cached(N)).astype(np.complex64), n=N * pad, axis=-1)
-    P = F.real * F.real
-    P += F.imag * F.imag
-    return P.sum(axis=-2, dtype=np.float64)
+    return _power_spectrum(_hann_windowed(x), pad)
 
 
 @functools.lru_cache(maxsize=16)
@@ -662,7 +689,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     nc = centred_index(N)
     trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
     x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
-    S = hann_power_spectrum(x_detr, pad)  # (B, L)
+    x_win = _hann_windowed(x_detr)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
+    x_single = x_detr.astype(np.complex64)  # the relaxation passes' products (see _joint_fit)
+    S = _power_spectrum(x_win, pad)  # (B, L): hann_power_spectrum(x_detr, pad)
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
@@ -712,7 +741,9 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
         col_mask = np.ones(kappa_all.shape)
         col_mask[:, 2:] = valid[rows_b, :nk]
-        return _joint_fit(x_detr[rows_b], kappa_all, col_mask, trend, step, max_step_bins)
+        if step:
+            return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, x_win[rows_b])
+        return _joint_fit(x_detr[rows_b], kappa_all, col_mask, trend, False, max_step_bins)
 
     def relax_pass(rows_b, nk):
         """One relaxation pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty:
@@ -723,7 +754,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         for i in range(newton_steps):
             _, _, res, dk = fit(rows_b, k_all, True)
             if i == 0:
-                resid[rows_b] = res  # the residual at the pass's starting frequencies, for the next CLEAN round
+                wresid[rows_b] = res  # the windowed residual at the pass's starting frequencies, for the next round
             k_all = k_all + dk
         kap, ki = k_all[:, :2], k_all[:, 2:]
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
@@ -739,7 +770,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             kappa_int[rows_b, :nk] = np.where(v, ki, kappa_int[rows_b, :nk])
 
     kappa = kappa0.copy()
-    resid = x_detr.copy()
+    wresid = x_win.copy()
     kappa_detected = np.zeros((B, K))
     # CLEAN rounds, each followed by a relaxation pass, per frame: a frame stops after the first round (from the
     # second on) that finds nothing new above the threshold. Round 0 looks at the detrended spectrum with the
@@ -750,7 +781,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
     for r in range(rounds):
         fb = np.flatnonzero(active)
-        Sr = S[fb] if r == 0 else hann_power_spectrum(resid[fb], pad)
+        Sr = S[fb] if r == 0 else _power_spectrum(wresid[fb], pad)
         # local maxima (circular): greater than the left neighbour, not less than the right one
         is_max = (Sr > np.concatenate((Sr[:, -1:], Sr[:, :-1]), axis=1)) & \
             (Sr >= np.concatenate((Sr[:, 1:], Sr[:, :1]), axis=1))
