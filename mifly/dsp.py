@@ -291,6 +291,24 @@ def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: n
     return np.swapaxes(kg.reshape(B, G, Cn), 1, 2)
 
 
+def _tone_columns(kappa: np.ndarray, col_mask: np.ndarray, n_samples: int, derivatives: bool, dtype) -> np.ndarray:
+    """``col_mask · exp(+j 2π κ n_c / N)`` for tones ``kappa (B, C)`` as ``(B, N, C)`` of ``dtype``, and with
+    ``derivatives`` their κ-derivatives (times ``j 2π n_c / N``) alongside: ``(B, N, 2C)``. :func:`_tone_exp`'s
+    coarse × fine factorization, with the mask on the fine factor and the products written in place."""
+    N = n_samples
+    B, C = kappa.shape
+    W = 2 * C if derivatives else C
+    m = 8 if N % 8 == 0 and N >= 32 else 1
+    th = (2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
+    out = np.empty((B, N // m, m, W), dtype)
+    hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
+    lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :])) * col_mask[:, None, None, :]
+    np.multiply(hi, lo, out=out[..., :C], casting="same_kind")
+    if derivatives:
+        np.multiply(out[..., :C], _jg_cached(N).astype(dtype).reshape(1, N // m, m, 1), out=out[..., C:])
+    return out.reshape(B, N, W)
+
+
 def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
     """``exp(sign · j 2π κ n_c / N)`` for tones ``kappa (B, C)``: ``(B, N, C)``.
 
@@ -326,13 +344,13 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     # a relaxation pass (``xw`` given) runs its large products in single precision (``xb`` then complex64): they
     # only steer the frequencies, whose gradient they give to ~1e-6 relative; the final fit is double throughout
     ctype, ftype = (np.complex64, np.float32) if xw is not None else (np.complex128, np.float64)
-    E = _tone_exp(kappa_all, N, 1.0) * col_mask[:, None, :]  # (b, N, C)
-    # with the step, the columns' κ-derivatives ride along: d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…)
-    AD = (np.concatenate([E, E * _jg_cached(N)[None, :, None]], axis=2) if step else E).astype(ctype, copy=False)
+    # the columns E (empty slots zero) and, with the step, their κ-derivatives alongside:
+    # d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…); built in place in the working precision
+    AD = _tone_columns(kappa_all, col_mask, N, step, ctype)  # (b, N, C) or (b, N, 2C)
     if T:
         f = AD.view(ftype)  # the real trend basis acts on re and im alike
         tr = trend.astype(ftype, copy=False)
-        AD = (f - tr @ (tr.T @ f)).view(ctype)
+        f -= tr @ (tr.T @ f)
     ADc = np.conj(AD)
     # (b, 2C, 2C): AᴴA, AᴴD, DᴴA, DᴴD in one product; (b, Q, 2C): (Aᴴxᵀ)ᵀ and (Dᴴxᵀ)ᵀ
     gram = bmm(np.swapaxes(ADc, 1, 2), AD).astype(np.complex128, copy=False)
