@@ -30,6 +30,7 @@ import math
 import numpy as np
 from scipy import optimize, special, stats
 
+from mifly.dsp import block_power_sum
 from mifly.validate import check_range
 
 __all__ = ["derivative_variance", "false_alarm_probability", "detection_threshold", "detection_probability",
@@ -128,7 +129,7 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
         Y = y @ steering.reshape(B, N, 2 * G)
     else:
         Y = (y.reshape(B * Q, N) @ steering.reshape(N, 2 * G)).reshape(B, Q, 2 * G)
-    sides = (Y.real * Y.real + Y.imag * Y.imag).sum(axis=1).reshape(B, 2, G) / noise_per_bin[:, None, None]
+    sides = block_power_sum(Y).reshape(B, 2, G) / noise_per_bin[:, None, None]
     T = sides.sum(axis=1)
     i = np.argmax(T, axis=1)
     rows = np.arange(B)

@@ -76,6 +76,18 @@ def test_clutter_and_leakage_do_not_bias_the_sidebands():
     assert naive >= 5 * robust  # the subtraction is what makes the difference
 
 
+def test_a_frame_gives_the_same_numbers_alone_or_in_any_batch():
+    # the CLEAN rounds stop per frame: the live path (one pair at a time) and `run` (batches) agree
+    rng = np.random.default_rng(16)
+    x, _ = sideband_blocks(rng, 12, 15.0, 8, clutter=[(0.04, 60.0), (1.37, 45.0), (3.71, 40.0), (5.23, 35.0)])
+    whole = estimate(x)
+    for size in (1, 2, 5):
+        parts = [estimate(x[i:i + size]) for i in range(0, len(x), size)]
+        for name in ("kappa", "kappa_rx", "amplitude", "eta", "detection_statistic", "n_interferers"):
+            got = np.concatenate([getattr(p, name) for p in parts])
+            np.testing.assert_allclose(got, getattr(whole, name), rtol=1e-12, atol=1e-12, err_msg=name)
+
+
 def test_cross_pol_sidebands_at_the_other_frequency_are_not_picked():
     rng = np.random.default_rng(12)
     km_other = 19.8  # 66 kHz next to 40 kHz at the default bin width
