@@ -142,7 +142,6 @@ def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.matmul(a, b)
 
 
-_PAIR_PATH = ["einsum_path", (0, 1)]  # two operands: skip einsum's path search
 
 
 def _weights(kappa: np.ndarray, n_samples: int) -> np.ndarray:
@@ -468,8 +467,6 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
     window's fast sidelobe decay keeps strong near-DC clutter from masking or pulling the detection. Computed in
     single precision: it only locates peaks, every estimate is refined on the exact double-precision data.
     """
-    import scipy.fft
-
     return _power_spectrum(_hann_windowed(x), pad)
 
 
@@ -716,7 +713,6 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
-    nc = centred_index(N)
     trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
     x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
     x_win = _hann_windowed(x_detr)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
