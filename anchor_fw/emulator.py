@@ -187,6 +187,7 @@ class AnchorEmulator:
         self.crash: str | None = None
         self.machine: FakeMachine | None = None
         self._listening_machine: FakeMachine | None = None
+        self._reset_pending = False  # a reset happened and the restarted firmware has not written yet
         self._stdin = _ByteQueue()
         self._master: int | None = None
         self._slave: int | None = None
@@ -236,6 +237,12 @@ class AnchorEmulator:
 
     # --- threads -------------------------------------------------------------------------------------------
     def _write_out(self, data: bytes) -> None:
+        if self._reset_pending:
+            # the restarted firmware's first output: the USB connection was down from the reset until now (the
+            # port re-enumerates as the firmware comes up), so bytes that reached the pty meanwhile — including
+            # the tail of a write the kernel delivered after the reset's flush — never reached a real board
+            self._reset_pending = False
+            self._drop_input()
         if self._on_output is not None:
             self._on_output()
         with self._write_lock:
@@ -282,6 +289,7 @@ class AnchorEmulator:
                 return   # stdin closed: the emulator is stopping
             except (MachineReset, PowerLoss):
                 self._drop_input()
+                self._reset_pending = True
                 continue
             except Exception:
                 self.crash = traceback.format_exc()
