@@ -34,6 +34,7 @@ from mifly.dsp import block_power_sum
 from mifly.validate import check_range
 
 __all__ = ["derivative_variance", "false_alarm_probability", "detection_threshold", "detection_probability",
+           "pair_outside_scan",
            "scan_statistic"]
 
 
@@ -140,3 +141,22 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
     inner = (i > 0) & (i < G - 1) & (den < 0)
     peak = np.where(inner, c - 0.125 * (right - left) ** 2 / np.where(inner, den, -1.0), c)
     return np.maximum(peak, c), i, sides[rows, :, i]
+
+
+def pair_outside_scan(kappa: np.ndarray, kappa_beat_lo: float, kappa_beat_hi: float,
+                      margin_bins: float = 0.5) -> np.ndarray:
+    """Whether each refined sideband pair ``kappa (B, 2)`` (bins, lower and upper) is centred more than
+    ``margin_bins`` outside the scanned beat window ``[kappa_beat_lo, kappa_beat_hi]``: ``(B,)`` bool.
+
+    The scan statistic looks only inside the window. A pair the estimator settled on outside it is a pair of other
+    tones at about this channel's spacing just beyond the window's edge (the other channel's first-order tone and
+    its wrapped third harmonic, for instance) whose sidelobes reach the scan — not the anchor, whose beat is inside
+    the window by construction of its range and Doppler limits (estimation noise at a detectable SNR is a small
+    fraction of a bin).
+    """
+    k = np.asarray(kappa, dtype=float)
+    if k.ndim != 2 or k.shape[1] != 2:
+        raise ValueError(f"kappa must have shape (B, 2), got {k.shape}")
+    check_range(margin_bins, "margin_bins", 0.0)
+    centre = k.mean(axis=1)
+    return (centre < kappa_beat_lo - margin_bins) | (centre > kappa_beat_hi + margin_bins)

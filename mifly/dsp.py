@@ -659,7 +659,7 @@ def _with_single_thread_blas(fn):
 def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, kappa_beat_hi: float, *,
                        n_rx: int, tol_bins: float, pad: int = 2, max_interferers: int = 12,
                        interferer_min_db: float = 3.0, exclusion_bins: float = 2.0, relax_iters: int = 0,
-                       newton_steps: int = 1, trend_order: int = 2, interferer_rounds: int = 6,
+                       newton_steps: int = 1, trend_order: int = 2, interferer_rounds: int = 3,
                        trend_zone_bins: float = 2.0, max_step_bins: float = 0.3,
                        scan_steering: np.ndarray | None = None) -> SidebandPair:
     """Find and refine the anchor's sidebands at ``kappa_beat ∓ kappa_mod`` in a batch of frames.

@@ -439,6 +439,7 @@ class Localizer:
         # channel's sideband and a harmonic, say) that happens to sit at this channel's spacing
         lo_up = sp.detection_sides
         imbalance_db = 10.0 * np.log10(np.maximum(lo_up.max(axis=1), 1e-300) / np.maximum(lo_up.min(axis=1), 1e-300))
+        outside = detection.pair_outside_scan(sp.kappa, st.kappa_beat_lo, st.kappa_beat_hi)
         first = [(sp.mirror_ratio_db > MIRROR_REJECT_DB, "spectrum looks conjugated",
                   lambda b: f"the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} dB stronger mirrored "
                             f"through DC; check iq_sign (now {c.iq_sign:+d}, hw_docs/frames.md §6)"),
@@ -447,7 +448,11 @@ class Localizer:
                             f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)"),
                  (imbalance_db > c.max_sideband_imbalance_db, "anchor not detected",
                   lambda b: f"the sideband pair's powers differ by {imbalance_db[b]:.1f} dB (limit "
-                            f"{c.max_sideband_imbalance_db:g} dB): unrelated tones at this channel's spacing")]
+                            f"{c.max_sideband_imbalance_db:g} dB): unrelated tones at this channel's spacing"),
+                 (outside, "anchor not detected",
+                  lambda b: f"the sideband pair found is centred at {sp.kappa[b].mean():.2f} bins, outside the "
+                            f"scanned beat window {st.kappa_beat_lo:.2f}–{st.kappa_beat_hi:.2f} bins: other tones "
+                            f"beyond its edge")]
         checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
                    lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from "
                              f"nominal {st.f_mod_hz:.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]

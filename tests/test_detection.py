@@ -15,7 +15,7 @@ def _localizer(chirps):
     return Localizer({"H": cfg, "V": cfg}, F_MOD, None, LocalizerConfig()), cfg
 
 
-def _cubes(rng, B, cfg, st, eta_db=None, other=True):
+def _cubes(rng, B, cfg, st, eta_db=None, other=True, kb_v=None):
     """``(B, Q, N)`` H-radar blocks (RX-major), own generator: complex noise of unit power per sample, a strong
     leakage trend near DC, three clutter tones, the V channel's sideband pair and third harmonics (cross-pol),
     and — if ``eta_db`` is given — the H sideband pair at that post-FFT SNR per block, random beat in the window
@@ -30,11 +30,12 @@ def _cubes(rng, B, cfg, st, eta_db=None, other=True):
         ph = rng.uniform(0, 2 * np.pi, (B, Q, 1)) if random_phase else rng.uniform(0, 2 * np.pi, (B, 1, 1))
         return amp * np.exp(1j * (2 * np.pi * np.asarray(kappa)[:, None, None] * n / N + ph))
 
-    # the other channel is the same anchor: its beat is at the anchor's range, 1.5–4.8 m here. (Below ≈ 1.3 m
-    # and above ≈ 5 m its first-order sideband and its wrapped third harmonic are 24.4 bins apart and both in
-    # this channel's zones — a pair at this channel's spacing within the f_mod tolerance: a confuser of the
-    # 40/66 kHz plan at 64 samples, not of the detector; hw_docs/localizer.md §5.1.)
-    kb_v = rng.uniform(1.5, 4.8, B) / cfg.range_resolution_m
+    # the other channel is the same anchor: its beat is at the anchor's range, 1.5–4.8 m here (``kb_v`` to
+    # override). Its first-order tone and its wrapped third harmonic are 24.4 bins apart, centred 7.6 bins from
+    # its beat: below ≈ 1.3 m and above ≈ 5 m that pair sits at this channel's spacing inside the scanned window
+    # (a confuser of the 40/66 kHz plan at 64 samples, not of the detector; hw_docs/localizer.md §5.1); near 1.5 m
+    # and 4.8 m it sits just outside the window, where the detector must not take it.
+    kb_v = rng.uniform(1.5, 4.8, B) / cfg.range_resolution_m if kb_v is None else np.full(B, float(kb_v))
     x += tone(rng.uniform(0.02, 0.08, B), 10 ** 4.5, random_phase=False)  # TX leakage, 45 dB
     for k0, db in ((1.9, 35.0), (4.4, 30.0), (7.1, 25.0)):  # static clutter (positive beats: 1.4–5.3 m)
         x += tone(np.full(B, k0) + rng.uniform(-0.2, 0.2, B), 10 ** (db / 10), random_phase=False)
@@ -59,7 +60,8 @@ def _detected(loc, cfg, x, u):
                                 scan_steering=st.scan_steering)
     sides = sp.detection_sides
     imbalance_db = 10 * np.log10(sides.max(axis=1) / sides.min(axis=1))
-    return (sp.detection_statistic >= u) & (imbalance_db <= c.max_sideband_imbalance_db)
+    inside = ~detection.pair_outside_scan(sp.kappa, st.kappa_beat_lo, st.kappa_beat_hi)
+    return (sp.detection_statistic >= u) & (imbalance_db <= c.max_sideband_imbalance_db) & inside
 
 
 def _threshold(loc, cfg, pfa):
@@ -110,6 +112,18 @@ def test_false_alarm_probability_monte_carlo_through_the_estimator(chirps, trial
         hits += int(np.sum(_detected(loc, cfg, _cubes(rng, min(300, trials - k), cfg, loc._setup["H"]), u)))
     measured = hits / trials
     assert pfa / 2 <= measured <= 2 * pfa, (hits, trials)
+
+
+@pytest.mark.parametrize("range_v_m", [1.5, 4.85])
+def test_the_other_channels_tone_pair_just_outside_the_window_is_not_detected(range_v_m):
+    """This channel off; the other channel's first-order tone and wrapped third harmonic form a pair at about this
+    channel's spacing centred ≈ 1.5 bins beyond the scanned window's edge. Its sidelobes reach the scan, and the
+    estimator's sideband search settles on it; the decision must not count it (stated Pfa 1e-2)."""
+    loc, cfg = _localizer(16)
+    st = loc._setup["H"]
+    x = _cubes(np.random.default_rng([48, int(range_v_m * 100)]), 200, cfg, st, kb_v=range_v_m / cfg.range_resolution_m)
+    detected = _detected(loc, cfg, x, _threshold(loc, cfg, 1e-2))
+    assert np.mean(detected) <= 2e-2, int(np.sum(detected))
 
 
 def test_detection_probability_monte_carlo():
