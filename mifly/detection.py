@@ -126,6 +126,9 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
     """
     B, Q, N = y.shape
     G = steering.shape[-1]
+    # single precision: T is compared with a threshold of ~100 and needs ~1e-6 relative at most
+    y = y.astype(np.complex64, copy=False)
+    steering = steering.astype(np.complex64, copy=False)
     if steering.ndim == 4:  # one steering per frame
         Y = y @ steering.reshape(B, N, 2 * G)
     else:

@@ -633,6 +633,21 @@ def _circ_dist(a, b, N):
 _NEIGHBOURS = np.array([-1, 0, 1])
 
 
+def _near_tones(kappa: np.ndarray, valid: np.ndarray, pad: int, n_samples: int, within_bins: float) -> np.ndarray:
+    """``(b, N·pad)`` bool: the grid points (κ = i / pad, circular) within ``within_bins`` of a valid tone of
+    ``kappa (b, J)`` — the same set as comparing every grid point with every tone, built from the few grid points
+    around each tone."""
+    b, J = kappa.shape
+    L = n_samples * pad
+    reach = int(np.ceil(within_bins * pad)) + 1
+    cand = np.floor(kappa * pad).astype(int)[..., None] + np.arange(-reach, reach + 1)  # (b, J, n)
+    hit = (_circ_dist(cand / pad, kappa[..., None], n_samples) <= within_bins) & valid[..., None]
+    out = np.zeros((b, L), dtype=bool)
+    rows = np.broadcast_to(np.arange(b)[:, None, None], cand.shape)
+    out[rows[hit], np.mod(cand[hit], L)] = True
+    return out
+
+
 def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
     """Gaussian-interpolated kappa of grid peaks ``idx (B, K)`` of ``S (B, L)``, wrapped to [−N/2, N/2)."""
     L = S.shape[-1]
@@ -819,8 +834,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         if r:
             # not within 0.75 bins of an interferer already modelled
             j = r * per_round
-            close = _circ_dist(grid_k[None, :, None], kappa_int[fb, None, :j], N) <= 0.75  # (b, L, j)
-            ok &= ~np.any(close & valid[fb, None, :j], axis=-1)
+            ok &= ~_near_tones(kappa_int[fb, :j], valid[fb, :j], pad, N, 0.75)
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)

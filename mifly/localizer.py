@@ -233,7 +233,8 @@ class Localizer:
         n_grid = int(np.ceil((kb_hi - kb_lo) / SCAN_STEP_BINS)) + 1
         kb_grid = kb_lo + SCAN_STEP_BINS * np.arange(n_grid)
         kap = np.stack([kb_grid - km, kb_grid + km])  # (2, G)
-        steering = np.exp(-2j * np.pi / N * dsp.centred_index(N)[:, None, None] * kap[None])  # (N, 2, G)
+        # (N, 2, G), single precision as the scan uses it
+        steering = np.exp(-2j * np.pi / N * dsp.centred_index(N)[:, None, None] * kap[None]).astype(np.complex64)
         return _RadarSetup(name=name, cfg=cfg, f_mod_hz=float(f_mod), kappa_mod=km, kappa_beat_lo=kb_lo,
                            kappa_beat_hi=kb_hi, tol_bins=tol, range_per_bin_m=range_per_bin, wavelength_m=lam,
                            sin_per_rad=lam / (2.0 * np.pi * cfg.rx_spacing_m),

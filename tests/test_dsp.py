@@ -219,3 +219,13 @@ def test_stacked_newton_step_is_the_plain_newton_step():
         got = dsp._newton_stacked(X, 0.3, trend, N)
         assert got.shape == (B, C)
         assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-40.0, 40.0), st.booleans()), min_size=1, max_size=8), st.sampled_from([1, 2, 4]))
+def test_grid_points_near_modelled_tones_match_the_all_pairs_comparison(tones, pad):
+    k = np.array([[t for t, _ in tones]])
+    v = np.array([[ok for _, ok in tones]])
+    grid_k = np.arange(N * pad) / pad
+    expected = np.any((dsp._circ_dist(grid_k[None, :, None], k[:, None, :], N) <= 0.75) & v[:, None, :], axis=-1)
+    np.testing.assert_array_equal(dsp._near_tones(k, v, pad, N, 0.75), expected)
