@@ -770,10 +770,10 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     far_sb = np.ones((B, L), dtype=bool)
     for s in range(2):
         far_sb &= _circ_dist(grid_k[None, :], kappa0[:, s:s + 1], N) > exclusion_bins
-    K = max(0, int(max_interferers))
+    K_max = K = max(0, int(max_interferers))
     rounds = max(1, int(interferer_rounds)) if K else 0
     per_round = -(-K // rounds) if K else 0
-    K = per_round * rounds
+    K = per_round * rounds  # slots; the ones past max_interferers are never filled
     valid = np.zeros((B, K), dtype=bool)
     kappa_int = np.zeros((B, K))
 
@@ -838,7 +838,10 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
-        found = score[np.arange(len(fb))[:, None], top] > 0
+        sc_top = score[np.arange(len(fb))[:, None], top]
+        # at most max_interferers modelled at a time: the round's strongest picks first
+        rank = np.argsort(np.argsort(-sc_top, axis=1), axis=1)
+        found = (sc_top > 0) & (rank < (K_max - valid[fb].sum(axis=1))[:, None])
         valid[fb, sl] = found
         ki = _interp_peak(Sr, top, pad)
         kappa_int[fb, sl] = ki

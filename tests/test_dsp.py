@@ -229,3 +229,12 @@ def test_grid_points_near_modelled_tones_match_the_all_pairs_comparison(tones, p
     grid_k = np.arange(N * pad) / pad
     expected = np.any((dsp._circ_dist(grid_k[None, :, None], k[:, None, :], N) <= 0.75) & v[:, None, :], axis=-1)
     np.testing.assert_array_equal(dsp._near_tones(k, v, pad, N, 0.75), expected)
+
+
+@pytest.mark.parametrize("max_interferers", [1, 2, 5, 7])
+def test_no_more_interferers_than_asked_for(max_interferers):
+    rng = np.random.default_rng(17)
+    x, _ = sideband_blocks(rng, 8, 20.0, 4, clutter=[(0.04, 50.0), (2.3, 40.0), (4.1, 35.0), (5.6, 30.0), (7.4, 28.0)])
+    sp = estimate(x, max_interferers=max_interferers)
+    assert np.all(sp.n_interferers <= max_interferers)
+    assert np.all(sp.n_interferers >= min(max_interferers, 3))  # the strongest ones are modelled
