@@ -25,6 +25,7 @@ its ODOMETRY bytes written.
 from __future__ import annotations
 
 import collections
+import itertools
 import logging
 import math
 import queue
@@ -238,11 +239,17 @@ class AttitudeHistory:
     Args:
         keep_s: samples older than the newest by more than this are forgotten.
         max_gap_s: consecutive samples further apart are a gap.
-        history_s: how far before the fix time a window reaches.
+        history_s: how far before the fix time a window reaches, and (unless ``future_s``) how far after it.
+        future_s: how far after the fix time a window reaches (None: ``history_s``). The localizer reads the
+            attitude within its rate window and the pair's frame times of the fix time; a window that ran on to
+            the newest sample would cost time in proportion to the history held (a whole flight, offline).
     """
 
-    def __init__(self, *, keep_s: float = 2.0, max_gap_s: float = 0.1, history_s: float = 0.15):
+    def __init__(self, *, keep_s: float = 2.0, max_gap_s: float = 0.1, history_s: float = 0.15,
+                 future_s: float | None = None):
         self.keep_s, self.max_gap_s, self.history_s = float(keep_s), float(max_gap_s), float(history_s)
+        self.future_s = self.history_s if future_s is None else float(future_s)
+        self._t_array: np.ndarray | None = None  # the times as an array, until the next add (offline: built once)
         self._t: collections.deque = collections.deque()
         self._rpy: collections.deque = collections.deque()
         self._seq: collections.deque = collections.deque()
@@ -256,6 +263,7 @@ class AttitudeHistory:
                 self.refused += 1
                 return False
             self._t.append(t_s)
+            self._t_array = None
             self._rpy.append(np.asarray(rpy_rad, dtype=float).copy())
             self._seq.append(int(seq))
             while self._t and self._t[0] < t_s - self.keep_s:
@@ -266,6 +274,7 @@ class AttitudeHistory:
     def clear(self) -> None:
         with self._cond:
             self._t.clear(), self._rpy.clear(), self._seq.clear()
+            self._t_array = None
 
     @property
     def latest_s(self) -> float | None:
@@ -283,10 +292,13 @@ class AttitudeHistory:
             return True
 
     def window(self, t_query_s: float) -> AttitudeWindow | NoFix:
-        """The samples of the gap-free run bracketing ``t_query_s`` from ``t_query_s − history_s`` on, or a NoFix
-        saying why not (no attitude, not yet, a gap, too old)."""
+        """The samples of the gap-free run bracketing ``t_query_s`` from ``t_query_s − history_s`` to
+        ``t_query_s + future_s`` (with the samples just outside, so both ends are bracketed), or a NoFix saying why
+        not (no attitude, not yet, a gap, too old)."""
         with self._cond:
-            t = np.fromiter(self._t, float, len(self._t))
+            if self._t_array is None:
+                self._t_array = np.fromiter(self._t, float, len(self._t))
+            t = self._t_array
             if t.size == 0:
                 return NoFix(t_query_s, "attitude: no attitude from the flight controller", None)
             j = int(np.searchsorted(t, t_query_s, side="left"))  # first sample ≥ t_query
@@ -303,7 +315,7 @@ class AttitudeHistory:
             while start > 0 and t[start] > t_query_s - self.history_s and t[start] - t[start - 1] <= self.max_gap_s:
                 start -= 1
             end = j
-            while end + 1 < t.size and t[end + 1] - t[end] <= self.max_gap_s:
+            while end + 1 < t.size and t[end] < t_query_s + self.future_s and t[end + 1] - t[end] <= self.max_gap_s:
                 end += 1
             if end == start:  # one sample exactly at the query: widen to a neighbour (ImuLog needs two)
                 if end + 1 < t.size and t[end + 1] - t[end] <= self.max_gap_s:
@@ -312,7 +324,7 @@ class AttitudeHistory:
                     start -= 1
                 else:
                     return NoFix(t_query_s, "attitude gap: an isolated sample at the fix time", None)
-            rpy = np.stack([self._rpy[i] for i in range(start, end + 1)])
+            rpy = np.stack(list(itertools.islice(self._rpy, start, end + 1)))  # (deque indexing is O(n) each)
             seq0, seq1 = self._seq[start], self._seq[end]
         return AttitudeWindow(ImuLog(t[start:end + 1].copy(), rpy), seq0, seq1)
 

@@ -125,6 +125,15 @@ def test_window_brackets_the_query_and_keeps_history():
     assert w.last - w.first + 1 == len(w.imu.t_s)
 
 
+def test_window_reaches_future_s_after_the_query_not_the_newest_sample():
+    h = _history(np.arange(0, 30.0, 0.01), keep_s=math.inf, history_s=0.1, future_s=0.05)
+    w = h.window(10.005)
+    assert w.imu.t_s[0] <= 9.905 + 1e-9 and 10.055 - 1e-9 <= w.imu.t_s[-1] <= 10.065 + 1e-9
+    np.testing.assert_allclose(w.imu.rpy_rad[:, 2], 0.01 * np.arange(w.first, w.last + 1))  # samples and seqs agree
+    g = _history(np.arange(0, 30.0, 0.01), keep_s=math.inf, history_s=0.1)
+    assert 29.1 - 1e-9 <= g.window(29.0).imu.t_s[-1] <= 29.11 + 1e-9  # future_s defaults to history_s
+
+
 def test_window_reasons():
     assert "no attitude" in AttitudeHistory().window(1.0).reason
     h = _history([0.0, 0.01, 0.02])
