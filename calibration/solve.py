@@ -3,13 +3,15 @@
 Measurement model (conventions: hw_docs/frames.md; procedure and meanings: hw_docs/calibration.md §5). For radar
 ``i`` and a frame stamped ``t`` (host clock) in step ``s``:
 
-    R_df^a   = Rz(ψ) · R_df^enu(t − latency_i + imu_time_offset)     (FC attitude, slerp on the FC clock)
+    R_df^a   = Rz(ψ) · R_df^enu(t − latency_i − Δ_i + imu_time_offset)   (FC attitude, slerp on the FC clock)
     o        = p_s + R_df^a · arm_i                                   (radar origin, anchor frame)
     u        = R_df^aᵀ · (−o / |o|)                                   (anchor direction, body frame)
     range    = |o| + range_bias_i
     Δφ       = wrap( (b_i · u) / sin_per_rad + δ_i ),   b_i = R_i · x̂ (RX baseline in the body frame)
 
-with ``p_s`` the drone reference point of step ``s`` (fixed: the tripod pivots about it), priors from the tape
+with ``Δ_i = t_mid − t_c`` the radar's sample offset (frames.md §8: a frame's measurements refer to the centroid of
+its ADC samples, not to its acquisition mid-point; ``RadarSeries.sample_offset_s``), ``p_s`` the drone reference
+point of step ``s`` (fixed: the tripod pivots about it), priors from the tape
 (``|p_s|`` = reading ± 1 cm) and from placing the drone on the anchor's axis (``p_s,x = 0 ± 1 cm``). The attitude's
 times are the FC's ``time_boot_ms`` mapped to the host clock through the recorded TIMESYNC exchanges, as the live
 pipeline maps them (:func:`calibration.observe.map_fc_times`); ``imu_time_offset`` is what remains after that
@@ -57,10 +59,14 @@ class SolveOptions:
         axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m (±1 cm, uniform).
         attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
         attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
+            The latency is the time shift of the interpolated stream that fits the radar's phase, so the stream's
+            noise slope must stay well below the sweep rates: 0.15 s leaves 3 °/s RMS of 0.2° white noise at
+            200 Hz (0.05 s left 10 °/s, which scattered the latencies 1.4× beyond their σ; hw_docs/calibration.md
+            §6), and is short against the sweeps' 2–3 s half periods.
         latency_floor_s: added in quadrature to each latency's σ: the systematic error of a radar's timing that
-            the covariance does not contain (hw_docs/calibration.md §6: the ramp-only sampling puts a frame's
-            samples 0.1 ms before ``t_mid``; under the simulator's default impairments the V radar's phase
-            difference refers to up to 0.4 ms before it).
+            the covariance does not contain (hw_docs/calibration.md §6, measured: clutter leaking into the
+            sideband phases shifts the instant a station's phase refers to by up to ±0.6 ms with the geometry;
+            the V radar's latency comes out 0.35 ms late on average at the bench SNR).
         range_floor_m: added in quadrature to each frame's range σ (model floor), m.
         transport_min_s: assumed fixed part of the MAVLink transport delay, s (its uncertainty: transport_sigma_s).
         transport_sigma_s: 1-σ of that fixed part, s.
@@ -75,7 +81,7 @@ class SolveOptions:
     transport_min_s: float = 0.5e-3
     transport_sigma_s: float = 1e-3 / math.sqrt(12.0)
     outlier_sigma: float = 5.0
-    attitude_smoothing_s: float = 0.05
+    attitude_smoothing_s: float = 0.15
     latency_floor_s: float = 0.5e-3
     check_observability: bool = True
 
@@ -274,7 +280,8 @@ class _Problem:
         d, bias, R, lat = rp[n]
         ser = self.steps[k].radars[n]
         t = ser.t_s if mask is None else ser.t_s[mask]
-        A, w = self.att[k](t - lat + self.off)
+        # the measurements refer to the frame's sampling centroid t_c = t_mid − sample_offset (frames.md §8)
+        A, w = self.att[k](t - lat - ser.sample_offset_s + self.off)
         Rz = rot_z(psi)
         Ra = Rz @ A
         q = np.einsum("kji,j->ki", Ra, p[k])  # Raᵀ p

@@ -35,3 +35,17 @@ def test_worked_examples():
     q = np.array([math.cos(math.radians(ψ / 2)), 0.0, 0.0, math.sin(math.radians(ψ / 2))])
     R_a = anchor_from_enu(ψ) @ frd_ned_to_body_enu(quat_to_matrix(q))
     assert np.allclose(R_a, np.eye(3), atol=1e-12)
+
+
+def test_sample_offset_is_the_simulated_samples_centroid():
+    """calibration.observe.sample_offset_s against the simulator's own sample instants (frames.md §8 t_c)."""
+    from calibration.observe import sample_offset_s
+    from mifly.sim.synth import sample_times_s
+    from radar_hal.config import ChirpConfig
+
+    for cfg in (ChirpConfig(), ChirpConfig(samples_per_chirp=128, chirps_per_frame=4),
+                ChirpConfig(ramp_time_s=150e-6, samples_per_chirp=32)):
+        _, t_abs = sample_times_s(cfg, 10.0)
+        t_mid = 10.0 + cfg.frame_duration_s / 2
+        assert abs((t_mid - float(t_abs.mean())) - sample_offset_s(cfg)) < 1e-12
+    assert abs(sample_offset_s(ChirpConfig()) - 0.10234e-3) < 1e-8

@@ -21,7 +21,7 @@ SIG_R, SIG_P = 0.003, 0.015
 ARMS = {"H": np.array([0.03, 0.04, 0.01]), "V": np.array([-0.03, 0.04, -0.01])}
 
 
-def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, frame_period=0.05):
+def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, frame_period=0.05, sample_offset=0.0):
     D = station.distance_m if distance is None else distance
     z = rng.uniform(-0.2, 0.2)
     x = rng.uniform(-0.01, 0.01) if on_axis else rng.uniform(-0.4, 0.4)
@@ -38,7 +38,7 @@ def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, fram
     for n, phase0 in (("H", 0.0013), ("V", 0.021)):
         rc = truth.radars[n]
         t = np.arange(phase0, motion.duration_s, frame_period)
-        pos, Ra = motion.pose(t)  # the world at the acquisition instant
+        pos, Ra = motion.pose(t - sample_offset)  # the world at the frame's sampling centroid
         o = pos + Ra @ rc.lever_arm_m
         r = np.linalg.norm(o, axis=1)
         u_radar = np.einsum("ji,kj->ki", rc.R_body_from_radar, np.einsum("kji,kj->ki", Ra, -o / r[:, None]))
@@ -46,7 +46,7 @@ def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, fram
         radars[n] = RadarSeries(t_s=t + rc.latency_s, range_m=r + rc.range_bias_m + SIG_R * rng.standard_normal(len(t)),
                                 dphi_rad=wrap_angle(s / K + rc.rx_phase_offset_rad + SIG_P * rng.standard_normal(len(t))),
                                 var_range_m2=np.full(len(t), SIG_R ** 2), var_dphi_rad2=np.full(len(t), SIG_P ** 2),
-                                sin_per_rad=K)
+                                sin_per_rad=K, sample_offset_s=sample_offset)
     return BenchStep(name=station.name, radars=radars, attitude=att,
                      tape_distance_m=float(np.linalg.norm(p) + rng.uniform(-0.01, 0.01)) if tape else None,
                      on_axis=on_axis)
@@ -112,6 +112,24 @@ def test_sigma_matches_monte_carlo_spread():
         spread = np.std(errs[name], ddof=1)
         ratio = np.median(sig[name]) / spread
         assert 0.55 < ratio < 1.8, (name, ratio)  # 12 draws: the spread itself is uncertain by ~±25 %
+
+
+def test_latency_is_referred_to_the_sampling_centroid():
+    """Measurements that refer to t_mid − Δ (the frames' sample centroid): the solve returns latency = stamp −
+    t_mid when told Δ, and is late by Δ when not."""
+    delta = 8e-3  # large against the latency σ (0.5–0.9 ms here), so the test can tell
+    steps, truth = synth_session(5, sample_offset=delta)
+    res = solve(steps, ARMS, OPTS)
+    blind = [BenchStep(name=s.name, radars={n: RadarSeries(r.t_s, r.range_m, r.dphi_rad, r.var_range_m2,
+                                                           r.var_dphi_rad2, r.sin_per_rad, r.rejected, 0.0)
+                                            for n, r in s.radars.items()},
+                       attitude=s.attitude, tape_distance_m=s.tape_distance_m, on_axis=s.on_axis) for s in steps]
+    res_blind = solve(blind, ARMS, OPTS)
+    for n in ("H", "V"):
+        p, t = res.parameters[f"{n}.latency_s"], truth.radars[n].latency_s
+        assert p["sigma"] < delta / 8
+        assert abs(p["value"] - t) < 4 * p["sigma"]
+        assert abs(res_blind.parameters[f"{n}.latency_s"]["value"] - t - delta) < 4 * p["sigma"]
 
 
 def test_canonical_mounting_reaches_any_baseline():
