@@ -12,7 +12,7 @@ import pytest
 from calibration.bench import PROCEDURE, Segment, Station, TrueErrors, draw_truth, station_motion
 from calibration.data import AttitudeSeries, BenchStep, RadarSeries, frd_ned_to_body_enu, body_enu_to_frd_ned
 from calibration.solve import CalibrationRefused, SolveOptions, canonical_mounting, solve
-from mifly.frames import DEFAULT_MOUNTING, rot_y, rot_z, wrap_angle
+from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_y, rot_z, wrap_angle
 from radar_hal.config import ChirpConfig
 
 CFG = ChirpConfig()
@@ -21,7 +21,8 @@ SIG_R, SIG_P = 0.003, 0.015
 ARMS = {"H": np.array([0.03, 0.04, 0.01]), "V": np.array([-0.03, 0.04, -0.01])}
 
 
-def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, frame_period=0.05, sample_offset=0.0):
+def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, frame_period=0.05, sample_offset=0.0,
+               attitude_noise_rad=0.0):
     D = station.distance_m if distance is None else distance
     z = rng.uniform(-0.2, 0.2)
     x = rng.uniform(-0.01, 0.01) if on_axis else rng.uniform(-0.4, 0.4)
@@ -31,6 +32,8 @@ def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, fram
     psi = math.radians(truth.heading_deg)
     t_fc = np.arange(-0.1 + off, motion.duration_s + 0.1 + off, 0.005)
     _, R_a = motion.pose(t_fc - off)
+    if attitude_noise_rad:  # the FC's white attitude noise per axis and sample
+        R_a = R_a @ euler_to_matrix(*(attitude_noise_rad * rng.standard_normal((3, len(t_fc)))))
     R_enu = rot_z(-psi) @ R_a
     att = AttitudeSeries(t_s=t_fc, t_host_s=t_fc - off + 0.5e-3,
                          R_body_enu=frd_ned_to_body_enu(body_enu_to_frd_ned(R_enu)))
@@ -112,6 +115,25 @@ def test_sigma_matches_monte_carlo_spread():
         spread = np.std(errs[name], ddof=1)
         ratio = np.median(sig[name]) / spread
         assert 0.55 < ratio < 1.8, (name, ratio)  # 12 draws: the spread itself is uncertain by ~±25 %
+
+
+def test_latency_sigma_holds_with_white_attitude_noise():
+    """0.2° of white attitude noise per 200-Hz sample: the latencies' σ against their spread over noise draws. The
+    fitted latency is a time shift of the interpolated attitude stream, so the stream's noise slope must neither
+    scatter it nor pass for motion in its σ (hw_docs/calibration.md §6)."""
+    truth = draw_truth(12)
+    opts = SolveOptions(transport_min_s=0.5e-3, transport_sigma_s=1e-5, latency_floor_s=0.0)
+    errs, sig = {"H": [], "V": []}, {"H": [], "V": []}
+    for k in range(12):
+        rng = np.random.default_rng(200 + k)
+        steps = [synth_step(st, truth, rng, attitude_noise_rad=math.radians(0.2)) for st in PROCEDURE[:2]]
+        res = solve(steps, ARMS, opts)
+        for n in errs:
+            errs[n].append(res.parameters[f"{n}.latency_s"]["value"] - truth.radars[n].latency_s)
+            sig[n].append(res.parameters[f"{n}.latency_s"]["sigma"])
+    for n in errs:
+        ratio = np.median(sig[n]) / np.std(errs[n], ddof=1)
+        assert 0.6 < ratio < 1.8, (n, ratio)  # 12 draws: the spread itself is uncertain by ~±25 %
 
 
 def test_latency_is_referred_to_the_sampling_centroid():
