@@ -14,12 +14,9 @@ __all__ = ["radar_series", "attitude_series", "bench_step", "map_fc_times", "sam
 
 
 def sample_offset_s(config) -> float:
-    """``t_mid − t_c`` (frames.md §8) of a frame taken with ``config``: how far the centroid of the frame's ADC
-    sample instants lies before its acquisition mid-point, s. Each chirp period is the sampled ramp (sample n at
-    ``n / fs`` after the chirp starts) followed by the chirp overhead, so the chirps' sample centroids sit
-    ``T_chirp/2 − (N − 1)/(2 fs)`` before their periods' centres (0.102 ms for 64 samples over 300 µs in a 500 µs
-    period). A frame's range and phase difference are equal-weight averages over its chirps and refer to ``t_c``."""
-    return float(config.chirp_period_s / 2.0 - (config.samples_per_chirp - 1) / (2.0 * config.fs_hz))
+    """``t_mid − t_c`` (frames.md §8) of a frame taken with ``config`` (``ChirpConfig.sampling_centroid_offset_s``),
+    s. A frame's range and phase difference are equal-weight averages over its chirps and refer to ``t_c``."""
+    return float(config.sampling_centroid_offset_s)
 
 
 def _localizer(radar_configs: dict, f_mod_hz: dict, iq_sign: int = 1) -> Localizer:
@@ -39,7 +36,9 @@ def radar_series(localizer: Localizer, radar: str, frames: list, config) -> Rada
     obs = localizer.observe_batch(radar, frames)
     good = [o for o in obs if not isinstance(o, NoFix)]
     k = config.wavelength_m / (2.0 * np.pi * config.rx_spacing_m)
-    dc = sample_offset_s(config)
+    # the localizer's observation times already refer to the sampling centroid (t_obs = stamp − latency − Δ,
+    # frames.md §8): the series' times are t_c, and no further offset applies
+    dc = 0.0
     if not good:
         return RadarSeries(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), k, len(obs), dc)
     return RadarSeries(

@@ -10,7 +10,8 @@ Two methods share one pipeline (hw_docs/localizer.md):
   sideband with the nominal f_mod (Eq. 1), phase difference at that peak (Eq. 2), Eq. 3–5 with the two ranges
   averaged.
 
-Both apply the same calibration (observation time = stamp − ``latency_s``), the RX-range consistency check and the
+Both apply the same calibration (observation time = stamp − ``latency_s`` − the sampling-centroid offset, i.e. the
+frame's sampling centroid, hw_docs/frames.md §8), the RX-range consistency check and the
 IMU fusion (Eq. 13–15); the baseline gates on the paper's SNR (Eq. 7), which both report on every observation.
 """
 from __future__ import annotations
@@ -161,7 +162,7 @@ class _RadarSetup:
     sin_per_rad: float
     rx_phase_offset_rad: float
     range_bias_m: float
-    latency_s: float
+    latency_s: float  # stamp − observation time: the calibration's latency_s plus the sampling-centroid offset
     scan_steering: np.ndarray
     scan_width_bins: float
 
@@ -239,7 +240,9 @@ class Localizer:
                            kappa_beat_hi=kb_hi, tol_bins=tol, range_per_bin_m=range_per_bin, wavelength_m=lam,
                            sin_per_rad=lam / (2.0 * np.pi * cfg.rx_spacing_m),
                            rx_phase_offset_rad=float(cal.rx_phase_offset_rad), range_bias_m=float(cal.range_bias_m),
-                           latency_s=float(getattr(cal, "latency_s", 0.0)), scan_steering=steering,
+                           # observations refer to the frame's sampling centroid t_c = t_mid − Δ (frames.md §8)
+                           latency_s=float(getattr(cal, "latency_s", 0.0)) + cfg.sampling_centroid_offset_s,
+                           scan_steering=steering,
                            scan_width_bins=float(kb_grid[-1] - kb_grid[0]))
 
     def detection_threshold(self, radar: str, num_chirps: int) -> float:

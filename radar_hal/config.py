@@ -119,6 +119,14 @@ class ChirpConfig:
         return self.ramp_time_s + self.chirp_overhead_s
 
     @property
+    def sampling_centroid_offset_s(self) -> float:
+        """``t_mid − t_c`` (hw_docs/frames.md §8): how far the mean instant of a frame's ADC samples lies before
+        its acquisition mid-point, s. Each chirp samples its ramp from the chirp's start (sample n at ``n / fs``)
+        and the chirp overhead follows, so every chirp's samples are centred ``T_chirp/2 − (N − 1)/(2 fs)`` before
+        its period's centre (0.102 ms for 64 samples over 300 µs in a 500 µs period)."""
+        return self.chirp_period_s / 2.0 - (self.samples_per_chirp - 1) / (2.0 * self.fs_hz)
+
+    @property
     def frame_duration_s(self) -> float:
         """Time the chirps of one frame take, s."""
         return self.chirps_per_frame * self.chirp_period_s

@@ -67,9 +67,11 @@ def test_posefix_fields_are_consistent():
     rng = np.random.default_rng(22)
     rpy = np.array([0.05, -0.03, 0.2])
     fh, fv = frames_for([0.3, -2.0, 0.2], rpy, 1.0, rng)
-    fix = localizer().fix(fh, fv, ImuLog(np.array([0.0, 2.0]), np.tile(rpy, (2, 1))))
+    loc = localizer()
+    fix = loc.fix(fh, fv, ImuLog(np.array([0.0, 2.0]), np.tile(rpy, (2, 1))))
     assert isinstance(fix, PoseFix)
-    assert fix.t_s == pytest.approx(1.0005)
+    # the mean of the two stamps, referred to the frames' sampling centroid (hw_docs/frames.md §8)
+    assert fix.t_s == pytest.approx(1.0005 - loc._setup["H"].cfg.sampling_centroid_offset_s)
     assert np.allclose(fix.R_df_a, euler_to_matrix(*rpy))
     assert np.allclose(fix.rpy_rad, rpy)
     assert np.allclose(quat_to_matrix(fix.quat_wxyz), fix.R_df_a) and fix.quat_wxyz[0] >= 0
@@ -217,7 +219,8 @@ def test_pairing_closest_in_time_each_v_once_and_missing_v():
     assert bad == [5] and "none within 0.02 s" in out[5].reason and out[5].radar == "V"
     for i, o in enumerate(out):
         if i != 5:
-            assert o.observations["V"].t_s == pytest.approx(pairs[i][1].timestamp_s)
+            # the stamp referred to the frame's sampling centroid (hw_docs/frames.md §8)
+            assert o.observations["V"].t_s == pytest.approx(pairs[i][1].timestamp_s - CFG.sampling_centroid_offset_s)
 
 
 def test_imu_time_offset_selects_the_attitude():
@@ -226,7 +229,8 @@ def test_imu_time_offset_selects_the_attitude():
     rpy = np.stack([np.zeros(101), np.zeros(101), 0.02 * t_imu], axis=1)  # slow yaw
     fh, fv = frames_for([0.0, -2.0, 0.0], [0, 0, 0.02 * 4.5], 4.0, rng, dt_v=0.0)
     fix = localizer(calibration=Calibration(imu_time_offset_s=0.5)).fix(fh, fv, ImuLog(t_imu, rpy))
-    assert fix.rpy_rad[2] == pytest.approx(0.02 * 4.5, abs=1e-9)
+    # attitude read at the fix time (the frames' sampling centroid) + the offset
+    assert fix.rpy_rad[2] == pytest.approx(0.02 * (4.5 - CFG.sampling_centroid_offset_s), abs=1e-9)
     assert np.linalg.norm(fix.position_m - [0, -2, 0]) < 0.05
 
 
