@@ -44,15 +44,14 @@ class RadarSeries:
     """One radar's observations over a step, uncalibrated.
 
     Attributes:
-        t_s: (K,) frame stamps on the host clock, s.
+        t_s: (K,) observation times on the host clock: each frame's stamp referred to its sampling centroid
+            (``timestamp_s − Δ``, frames.md §8, as the localizer reports them with an identity calibration), s.
         range_m: (K,) measured range (range bias included), m.
         dphi_rad: (K,) measured RX phase difference arg(X_RX1·conj(X_RX2)) (phase offset included), rad.
         var_range_m2: (K,) range variance from the DSP, m².
         var_dphi_rad2: (K,) phase-difference variance from the DSP, rad².
         sin_per_rad: λ / (2π d): direction cosine per radian of phase difference (frames.md §5.2).
         rejected: frames the DSP refused (no anchor seen), count.
-        sample_offset_s: the frame's acquisition mid-point minus its sampling centroid (frames.md §8: ``t_mid −
-            t_c``, from the chirp configuration), s: the measurements refer to ``t_s − latency − sample_offset_s``.
     """
 
     t_s: np.ndarray
@@ -62,7 +61,6 @@ class RadarSeries:
     var_dphi_rad2: np.ndarray
     sin_per_rad: float
     rejected: int = 0
-    sample_offset_s: float = 0.0
 
     def __post_init__(self):
         t = as_finite_array(self.t_s, "t_s", shape=(None,))
@@ -75,14 +73,13 @@ class RadarSeries:
         object.__setattr__(self, "t_s", t)
         object.__setattr__(self, "dphi_rad", wrap_angle(self.dphi_rad))
         check_range(self.sin_per_rad, "sin_per_rad", 0.0, 10.0, lo_open=True)
-        check_range(self.sample_offset_s, "sample_offset_s", -1.0, 1.0)
 
     def __len__(self) -> int:
         return int(self.t_s.shape[0])
 
     def subset(self, mask: np.ndarray) -> "RadarSeries":
         return RadarSeries(self.t_s[mask], self.range_m[mask], self.dphi_rad[mask], self.var_range_m2[mask],
-                           self.var_dphi_rad2[mask], self.sin_per_rad, self.rejected, self.sample_offset_s)
+                           self.var_dphi_rad2[mask], self.sin_per_rad, self.rejected)
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,13 +10,7 @@ from mifly.frames import RADAR_NAMES, quat_to_matrix
 from mifly.localizer import Localizer, LocalizerConfig
 from mifly.mavlink.timesync import TimeSync
 
-__all__ = ["radar_series", "attitude_series", "bench_step", "map_fc_times", "sample_offset_s"]
-
-
-def sample_offset_s(config) -> float:
-    """``t_mid − t_c`` (frames.md §8) of a frame taken with ``config`` (``ChirpConfig.sampling_centroid_offset_s``),
-    s. A frame's range and phase difference are equal-weight averages over its chirps and refer to ``t_c``."""
-    return float(config.sampling_centroid_offset_s)
+__all__ = ["radar_series", "attitude_series", "bench_step", "map_fc_times"]
 
 
 def _localizer(radar_configs: dict, f_mod_hz: dict, iq_sign: int = 1) -> Localizer:
@@ -25,7 +19,8 @@ def _localizer(radar_configs: dict, f_mod_hz: dict, iq_sign: int = 1) -> Localiz
 
 def radar_series(localizer: Localizer, radar: str, frames: list, config) -> RadarSeries:
     """Observations of ``radar`` in ``frames`` (list of RadarFrame; ``config`` the radar's ChirpConfig, as given
-    to ``localizer``) with the phase offset and range bias left in, and the frames' :func:`sample_offset_s`.
+    to ``localizer``) with the phase offset and range bias left in, at the localizer's observation times (the
+    frames' sampling centroids, frames.md §8).
 
     The localizer with an identity calibration reports ``s = sin_per_rad · wrap(Δφ)`` and the raw range; Δφ is
     recovered exactly as ``s / sin_per_rad`` (both within (−π, π]).
@@ -36,17 +31,13 @@ def radar_series(localizer: Localizer, radar: str, frames: list, config) -> Rada
     obs = localizer.observe_batch(radar, frames)
     good = [o for o in obs if not isinstance(o, NoFix)]
     k = config.wavelength_m / (2.0 * np.pi * config.rx_spacing_m)
-    # the localizer's observation times already refer to the sampling centroid (t_obs = stamp − latency − Δ,
-    # frames.md §8): the series' times are t_c, and no further offset applies
-    dc = 0.0
     if not good:
-        return RadarSeries(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), k, len(obs), dc)
+        return RadarSeries(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), k, len(obs))
     return RadarSeries(
         t_s=np.array([o.t_s for o in good]), range_m=np.array([o.range_m for o in good]),
         dphi_rad=np.array([o.sin_angle for o in good]) / k,
         var_range_m2=np.array([o.var_range_m2 for o in good]),
-        var_dphi_rad2=np.array([o.var_sin for o in good]) / (k * k), sin_per_rad=k, rejected=len(obs) - len(good),
-        sample_offset_s=dc)
+        var_dphi_rad2=np.array([o.var_sin for o in good]) / (k * k), sin_per_rad=k, rejected=len(obs) - len(good))
 
 
 def map_fc_times(timesync, t_fc_s, t_arrival_s) -> tuple[np.ndarray, np.ndarray]:

@@ -3,14 +3,15 @@
 Measurement model (conventions: hw_docs/frames.md; procedure and meanings: hw_docs/calibration.md §5). For radar
 ``i`` and a frame stamped ``t`` (host clock) in step ``s``:
 
-    R_df^a   = Rz(ψ) · R_df^enu(t − latency_i − Δ_i + imu_time_offset)   (FC attitude, slerp on the FC clock)
+    R_df^a   = Rz(ψ) · R_df^enu(t − Δ_i − latency_i + imu_time_offset)   (FC attitude, slerp on the FC clock)
     o        = p_s + R_df^a · arm_i                                   (radar origin, anchor frame)
     u        = R_df^aᵀ · (−o / |o|)                                   (anchor direction, body frame)
     range    = |o| + range_bias_i
     Δφ       = wrap( (b_i · u) / sin_per_rad + δ_i ),   b_i = R_i · x̂ (RX baseline in the body frame)
 
 with ``Δ_i = t_mid − t_c`` the radar's sample offset (frames.md §8: a frame's measurements refer to the centroid of
-its ADC samples, not to its acquisition mid-point; ``RadarSeries.sample_offset_s``), ``p_s`` the drone reference
+its ADC samples, not to its acquisition mid-point; ``RadarSeries.t_s`` is ``t − Δ_i`` already, the localizer's
+observation time), ``p_s`` the drone reference
 point of step ``s`` (fixed: the tripod pivots about it), priors from the tape
 (``|p_s|`` = reading ± 1 cm) and from placing the drone on the anchor's axis (``p_s,x = 0 ± 1 cm``). The attitude's
 times are the FC's ``time_boot_ms`` mapped to the host clock through the recorded TIMESYNC exchanges, as the live
@@ -280,8 +281,8 @@ class _Problem:
         d, bias, R, lat = rp[n]
         ser = self.steps[k].radars[n]
         t = ser.t_s if mask is None else ser.t_s[mask]
-        # the measurements refer to the frame's sampling centroid t_c = t_mid − sample_offset (frames.md §8)
-        A, w = self.att[k](t - lat - ser.sample_offset_s + self.off)
+        # the series' times are the frames' sampling centroids t_c (frames.md §8): there the measurements refer
+        A, w = self.att[k](t - lat + self.off)
         Rz = rot_z(psi)
         Ra = Rz @ A
         q = np.einsum("kji,j->ki", Ra, p[k])  # Raᵀ p

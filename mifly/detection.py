@@ -133,7 +133,7 @@ def scan_statistic(y: np.ndarray, steering: np.ndarray, noise_per_bin: np.ndarra
         Y = y @ steering.reshape(B, N, 2 * G)
     else:
         Y = (y.reshape(B * Q, N) @ steering.reshape(N, 2 * G)).reshape(B, Q, 2 * G)
-    sides = block_power_sum(Y).reshape(B, 2, G) / noise_per_bin[:, None, None]
+    sides = block_power_sum(Y, overwrite=True).reshape(B, 2, G) / noise_per_bin[:, None, None]  # Y is scratch
     T = sides.sum(axis=1)
     i = np.argmax(T, axis=1)
     rows = np.arange(B)

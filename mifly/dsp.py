@@ -297,12 +297,10 @@ def _tone_columns(kappa: np.ndarray, col_mask: np.ndarray, n_samples: int, deriv
     N = n_samples
     B, C = kappa.shape
     W = 2 * C if derivatives else C
-    m = 8 if N % 8 == 0 and N >= 32 else 1
-    th = (2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
+    hi, lo = _tone_factors(kappa, N, 1.0)
+    m = lo.shape[2]
     out = np.empty((B, N // m, m, W), dtype)
-    hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
-    lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :])) * col_mask[:, None, None, :]
-    np.multiply(hi, lo, out=out[..., :C], casting="same_kind")
+    np.multiply(hi, lo * col_mask[:, None, None, :], out=out[..., :C], casting="same_kind")
     if derivatives:
         np.multiply(out[..., :C], _jg_cached(N).astype(dtype).reshape(1, N // m, m, 1), out=out[..., C:])
     return out.reshape(B, N, W)
@@ -314,15 +312,21 @@ def _tone_exp(kappa: np.ndarray, n_samples: int, sign: float) -> np.ndarray:
     With ``n = m·p + q`` the exponential is the product of one over the coarse index p and one over the fine
     index q: N/m + m complex exponentials per tone instead of N (a few ulp from the direct form).
     """
+    hi, lo = _tone_factors(kappa, n_samples, sign)
+    B, C = np.shape(kappa)
+    return (hi * lo).reshape(B, n_samples, C)
+
+
+def _tone_factors(kappa: np.ndarray, n_samples: int, sign: float):
+    """The coarse and fine factors of ``exp(sign · j 2π κ n_c / N)`` with ``n = m·p + q``: ``hi (B, N/m, 1, C)``
+    over p (the centring included) and ``lo (B, 1, m, C)`` over q; their product reshaped to ``(B, N, C)`` is the
+    exponential (m = 8 when N allows it, else 1)."""
     N = n_samples
     m = 8 if N % 8 == 0 and N >= 32 else 1
     th = (sign * 2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
-    if m == 1:
-        return np.exp(1j * (_centred_cached(N)[None, :, None] * th[:, None, :]))
-    B, C = th.shape
     hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
     lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
-    return (hi * lo).reshape(B, N, C)
+    return hi, lo
 
 
 def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray, step: bool,
@@ -438,13 +442,15 @@ def _hann_windowed(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def block_power_sum(F: np.ndarray) -> np.ndarray:
+def block_power_sum(F: np.ndarray, overwrite: bool = False) -> np.ndarray:
     """``Σ_q |F_q|²`` over the blocks axis of complex ``F (..., Q, L)`` → ``(..., L)`` (float64): the squares of
-    the interleaved (re, im) pairs, summed over the blocks first (about 3× quicker than through the strided
-    ``.real``/``.imag`` views)."""
+    the interleaved (re, im) pairs, summed over the blocks first. ``overwrite``: square ``F`` in place, for a
+    scratch array the caller does not need again — that is where it pays (an FFT's output: 2.2–2.4× on a CLEAN
+    round's spectrum, `benchmarks/bench_dsp_kernels.py`); without it, it is no quicker than ``.real``/``.imag``."""
     F = np.ascontiguousarray(F)
     v = F.view(F.real.dtype)
-    s = np.add.reduce(v * v, axis=-2, dtype=np.float64)
+    sq = np.multiply(v, v, out=v) if overwrite else v * v
+    s = np.add.reduce(sq, axis=-2, dtype=np.float64)
     return s[..., 0::2] + s[..., 1::2]
 
 
@@ -453,11 +459,7 @@ def _power_spectrum(xw: np.ndarray, pad: int) -> np.ndarray:
     float64: :func:`hann_power_spectrum` without the window."""
     import scipy.fft
 
-    F = scipy.fft.fft(xw, n=xw.shape[-1] * pad, axis=-1)
-    v = F.view(np.float32)  # (..., Q, 2L): re, im interleaved; squared in place, summed over the blocks first
-    np.multiply(v, v, out=v)  # (3× quicker than |F|² through the strided .real/.imag views)
-    s = np.add.reduce(v, axis=-2, dtype=np.float64)
-    return s[..., 0::2] + s[..., 1::2]
+    return block_power_sum(scipy.fft.fft(xw, n=xw.shape[-1] * pad, axis=-1), overwrite=True)
 
 
 def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
@@ -862,7 +864,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
 
     Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
-    Pr = block_power_sum(Fr)  # (B, N)
+    Pr = (Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2)  # (B, N); Fr is needed again below
     noise = np.median(Pr, axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
     if scan_steering is not None:
         from mifly.detection import scan_statistic

@@ -162,7 +162,7 @@ class _RadarSetup:
     sin_per_rad: float
     rx_phase_offset_rad: float
     range_bias_m: float
-    latency_s: float  # stamp − observation time: the calibration's latency_s plus the sampling-centroid offset
+    stamp_to_obs_s: float  # stamp − observation time: the calibration's latency_s plus the sampling-centroid offset
     scan_steering: np.ndarray
     scan_width_bins: float
 
@@ -241,7 +241,7 @@ class Localizer:
                            sin_per_rad=lam / (2.0 * np.pi * cfg.rx_spacing_m),
                            rx_phase_offset_rad=float(cal.rx_phase_offset_rad), range_bias_m=float(cal.range_bias_m),
                            # observations refer to the frame's sampling centroid t_c = t_mid − Δ (frames.md §8)
-                           latency_s=float(getattr(cal, "latency_s", 0.0)) + cfg.sampling_centroid_offset_s,
+                           stamp_to_obs_s=float(getattr(cal, "latency_s", 0.0)) + cfg.sampling_centroid_offset_s,
                            scan_steering=steering,
                            scan_width_bins=float(kb_grid[-1] - kb_grid[0]))
 
@@ -296,8 +296,8 @@ class Localizer:
         self._check_frame("V", frame_v, "frame_v")
         if not isinstance(imu, ImuLog):
             raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
-        t_h = float(frame_h.timestamp_s) - self._setup["H"].latency_s
-        t_v = float(frame_v.timestamp_s) - self._setup["V"].latency_s
+        t_h = float(frame_h.timestamp_s) - self._setup["H"].stamp_to_obs_s
+        t_v = float(frame_v.timestamp_s) - self._setup["V"].stamp_to_obs_s
         with dsp.single_thread_blas():
             both = self._observe_pair_together(frame_h, frame_v)
             if both is None:
@@ -317,8 +317,8 @@ class Localizer:
                 raise ValueError(f"{label} must be a list of RadarFrame, got {type(frames).__name__}")
             for i, f in enumerate(frames):
                 self._check_frame(name, f, f"{label}[{i}]")
-        th = np.array([f.timestamp_s for f in frames_h], dtype=float) - self._setup["H"].latency_s
-        tv = np.array([f.timestamp_s for f in frames_v], dtype=float) - self._setup["V"].latency_s
+        th = np.array([f.timestamp_s for f in frames_h], dtype=float) - self._setup["H"].stamp_to_obs_s
+        tv = np.array([f.timestamp_s for f in frames_v], dtype=float) - self._setup["V"].stamp_to_obs_s
         order_h = np.argsort(th, kind="stable")
         order_v = np.argsort(tv, kind="stable")
         fh = [frames_h[i] for i in order_h]
@@ -360,7 +360,7 @@ class Localizer:
                 cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
                 x = dsp.prepare_cube(cube, self.config.iq_sign)
                 dead = np.all(x == 0.0, axis=(1, 2, 3))  # constant codes: stuck ADC or RX disconnected
-                lat = self._setup[name].latency_s
+                lat = self._setup[name].stamp_to_obs_s
                 for i in np.asarray(chunk)[dead]:
                     out[i] = NoFix.of(float(frames[i].timestamp_s) - lat, name, "frame carries no signal",
                                       "every sample of every chirp equal (ADC stuck or RX disconnected)")
@@ -408,7 +408,7 @@ class Localizer:
         out = []
         for i, (name, frame) in enumerate((("H", frame_h), ("V", frame_v))):
             one = dataclasses.replace(sp, **{f.name: getattr(sp, f.name)[i:i + 1] for f in dataclasses.fields(sp)})
-            t = np.array([float(frame.timestamp_s) - self._setup[name].latency_s])
+            t = np.array([float(frame.timestamp_s) - self._setup[name].stamp_to_obs_s])
             out.append(self._ours_records(name, one, t, x.shape[1:])[0])
         return out
 

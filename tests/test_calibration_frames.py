@@ -38,8 +38,7 @@ def test_worked_examples():
 
 
 def test_sample_offset_is_the_simulated_samples_centroid():
-    """calibration.observe.sample_offset_s against the simulator's own sample instants (frames.md §8 t_c)."""
-    from calibration.observe import sample_offset_s
+    """ChirpConfig.sampling_centroid_offset_s against the simulator's own sample instants (frames.md §8 t_c)."""
     from mifly.sim.synth import sample_times_s
     from radar_hal.config import ChirpConfig
 
@@ -47,5 +46,5 @@ def test_sample_offset_is_the_simulated_samples_centroid():
                 ChirpConfig(ramp_time_s=150e-6, samples_per_chirp=32)):
         _, t_abs = sample_times_s(cfg, 10.0)
         t_mid = 10.0 + cfg.frame_duration_s / 2
-        assert abs((t_mid - float(t_abs.mean())) - sample_offset_s(cfg)) < 1e-12
-    assert abs(sample_offset_s(ChirpConfig()) - 0.10234e-3) < 1e-8
+        assert abs((t_mid - float(t_abs.mean())) - cfg.sampling_centroid_offset_s) < 1e-12
+    assert abs(ChirpConfig().sampling_centroid_offset_s - 0.10234e-3) < 1e-8

@@ -46,10 +46,11 @@ def synth_step(station, truth, rng, distance=None, on_axis=True, tape=True, fram
         r = np.linalg.norm(o, axis=1)
         u_radar = np.einsum("ji,kj->ki", rc.R_body_from_radar, np.einsum("kji,kj->ki", Ra, -o / r[:, None]))
         s = u_radar[:, 0]
-        radars[n] = RadarSeries(t_s=t + rc.latency_s, range_m=r + rc.range_bias_m + SIG_R * rng.standard_normal(len(t)),
+        # series times as the localizer gives them: the stamp (t_mid + latency) referred to the sampling centroid
+        radars[n] = RadarSeries(t_s=t + rc.latency_s - sample_offset, range_m=r + rc.range_bias_m + SIG_R * rng.standard_normal(len(t)),
                                 dphi_rad=wrap_angle(s / K + rc.rx_phase_offset_rad + SIG_P * rng.standard_normal(len(t))),
                                 var_range_m2=np.full(len(t), SIG_R ** 2), var_dphi_rad2=np.full(len(t), SIG_P ** 2),
-                                sin_per_rad=K, sample_offset_s=sample_offset)
+                                sin_per_rad=K)
     return BenchStep(name=station.name, radars=radars, attitude=att,
                      tape_distance_m=float(np.linalg.norm(p) + rng.uniform(-0.01, 0.01)) if tape else None,
                      on_axis=on_axis)
@@ -137,13 +138,13 @@ def test_latency_sigma_holds_with_white_attitude_noise():
 
 
 def test_latency_is_referred_to_the_sampling_centroid():
-    """Measurements that refer to t_mid − Δ (the frames' sample centroid): the solve returns latency = stamp −
-    t_mid when told Δ, and is late by Δ when not."""
+    """Measurements that refer to t_mid − Δ (the frames' sample centroid): with the series at the observation
+    times t_c (stamp − Δ) the solve returns latency = stamp − t_mid; with the series at the stamps it is late by Δ."""
     delta = 8e-3  # large against the latency σ (0.5–0.9 ms here), so the test can tell
     steps, truth = synth_session(5, sample_offset=delta)
     res = solve(steps, ARMS, OPTS)
-    blind = [BenchStep(name=s.name, radars={n: RadarSeries(r.t_s, r.range_m, r.dphi_rad, r.var_range_m2,
-                                                           r.var_dphi_rad2, r.sin_per_rad, r.rejected, 0.0)
+    blind = [BenchStep(name=s.name, radars={n: RadarSeries(r.t_s + delta, r.range_m, r.dphi_rad, r.var_range_m2,
+                                                           r.var_dphi_rad2, r.sin_per_rad, r.rejected)
                                             for n, r in s.radars.items()},
                        attitude=s.attitude, tape_distance_m=s.tape_distance_m, on_axis=s.on_axis) for s in steps]
     res_blind = solve(blind, ARMS, OPTS)

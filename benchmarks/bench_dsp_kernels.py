@@ -1,0 +1,73 @@
+"""Two small kernels of the estimator against the plain numpy forms they replace, in one process (ratios):
+
+* a CLEAN round's spectrum (32 frames × 32 blocks, ×2 zero-padded FFT of 64 samples, complex64):
+  ``dsp._power_spectrum`` (the FFT's interleaved re/im floats squared in place, summed over the blocks first) against
+  the FFT followed by ``P = F.real * F.real; P += F.imag * F.imag; P.sum(axis=-2)`` (the form it replaced), and
+  ``dsp.block_power_sum`` alone against ``(F.real**2 + F.imag**2).sum(axis=-2)``;
+* the explicit inverse ``inv(G) @ rhs`` against ``solve(G, rhs)`` for the amplitudes of a relaxation pass (32 Gram
+  matrices 14 × 14 with 32 + 14 right-hand sides).
+
+    .venv/bin/python benchmarks/bench_dsp_kernels.py [--repeats 200]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import timeit  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mifly import dsp  # noqa: E402
+
+
+def best_us(fn, repeats: int) -> float:
+    return min(timeit.repeat(fn, number=repeats, repeat=5)) / repeats * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=200)
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    import scipy.fft
+
+    xw = (rng.standard_normal((32, 32, 64)) + 1j * rng.standard_normal((32, 32, 64))).astype(np.complex64)
+
+    def before():
+        F = scipy.fft.fft(xw, n=128, axis=-1)
+        P = F.real * F.real
+        P += F.imag * F.imag
+        return P.sum(axis=-2, dtype=np.float64)
+
+    t_before = best_us(before, args.repeats)
+    t_after = best_us(lambda: dsp._power_spectrum(xw, 2), args.repeats)
+    t_fft = best_us(lambda: scipy.fft.fft(xw, n=128, axis=-1), args.repeats)
+    assert np.allclose(before(), dsp._power_spectrum(xw, 2), rtol=1e-5)
+    print(f"CLEAN spectrum: before {t_before:.0f} us, ours {t_after:.0f} us (x{t_before / t_after:.2f}); "
+          f"the FFT alone {t_fft:.0f} us")
+    F = scipy.fft.fft(xw, n=128, axis=-1)
+    plain = best_us(lambda: (F.real ** 2 + F.imag ** 2).sum(axis=-2, dtype=np.float64), args.repeats)
+    ours = best_us(lambda: dsp.block_power_sum(F), args.repeats)
+    inplace = best_us(lambda: dsp.block_power_sum(F.copy(), overwrite=True), args.repeats)
+    copy = best_us(lambda: F.copy(), args.repeats)
+    assert np.allclose(dsp.block_power_sum(F), (F.real.astype(float) ** 2 + F.imag.astype(float) ** 2).sum(axis=-2),
+                       rtol=1e-5)
+    print(f"block power sum: plain {plain:.0f} us, ours {ours:.0f} us (x{plain / ours:.2f}), "
+          f"in place {inplace - copy:.0f} us (x{plain / (inplace - copy):.2f}, the input copy excluded)")
+
+    A = rng.standard_normal((32, 64, 14)) + 1j * rng.standard_normal((32, 64, 14))
+    G = np.conj(np.swapaxes(A, 1, 2)) @ A
+    rhs = rng.standard_normal((32, 14, 46)) + 1j * rng.standard_normal((32, 14, 46))
+    t_solve = best_us(lambda: np.linalg.solve(G, rhs), args.repeats)
+    t_inv = best_us(lambda: np.linalg.inv(G) @ rhs, args.repeats)
+    rel = np.abs(np.linalg.inv(G) @ rhs - np.linalg.solve(G, rhs)).max() / np.abs(np.linalg.solve(G, rhs)).max()
+    print(f"amplitudes: solve {t_solve:.0f} us, inv @ {t_inv:.0f} us (x{t_solve / t_inv:.2f}; largest relative "
+          f"difference {rel:.1e})")
+
+
+if __name__ == "__main__":
+    main()
