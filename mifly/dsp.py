@@ -14,6 +14,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import os
+import sys
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +24,7 @@ import numpy as np
 from mifly.validate import check_range
 
 __all__ = [
-    "bmm", "prepare_cube", "centred_index", "polynomial_basis", "single_thread_blas", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
+    "bmm", "prepare_cube", "centred_index", "polynomial_basis", "single_thread_blas", "heap_headroom", "dtft", "newton_refine", "hann_power_spectrum", "gaussian_peak_offset",
     "gamma_median_factor", "noise_floor", "noise_per_bin", "paper_snr_db", "phase_difference", "doppler_hz_from_sidebands",
     "frequency_crb_bins2", "SidebandPair", "find_sideband_pair", "BaselinePeak", "baseline_peak",
 ]
@@ -131,6 +134,57 @@ def single_thread_blas(rescan: bool = False):
             put(n)
 
 
+_M_TOP_PAD = -2  # glibc mallopt parameter
+_GLIBC_TOP_PAD_DEFAULT = 128 * 1024  # glibc's documented default of M_TOP_PAD (mallopt(3))
+HEAP_HEADROOM_BYTES = 16 * 1024 * 1024
+_heap = {"depth": 0, "mallopt": None}
+_heap_lock = threading.Lock()
+
+
+def _glibc_mallopt():
+    """glibc's ``mallopt`` (ctypes), or False where there is none (another C library, another OS) or the user set
+    ``MALLOC_TOP_PAD_`` (then their choice stands)."""
+    if _heap["mallopt"] is None:
+        fn = False
+        if sys.platform.startswith("linux") and "MALLOC_TOP_PAD_" not in os.environ:
+            try:
+                import ctypes
+
+                libc = ctypes.CDLL(None)
+                if hasattr(libc, "gnu_get_libc_version"):
+                    fn = libc.mallopt
+                    fn.argtypes = [ctypes.c_int, ctypes.c_int]
+                    fn.restype = ctypes.c_int
+            except (OSError, AttributeError):
+                fn = False
+        _heap["mallopt"] = fn
+    return _heap["mallopt"]
+
+
+@contextlib.contextmanager
+def heap_headroom(pad_bytes: int = HEAP_HEADROOM_BYTES):
+    """Run the block with glibc keeping ``pad_bytes`` of freed heap instead of returning it to the OS at once
+    (``mallopt(M_TOP_PAD)``; restored to glibc's default when the outermost block ends); a no-op elsewhere.
+
+    A batch of frames makes temporaries of a few MB. With glibc's default 128 KiB top pad the heap is trimmed
+    after nearly every one and grown again for the next, and each regrowth page-faults the memory in afresh: a
+    quarter of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py`, 1.2×
+    with the headroom). Process-global while active, like :func:`single_thread_blas`.
+    """
+    fn = _glibc_mallopt()
+    with _heap_lock:
+        if fn and _heap["depth"] == 0:
+            fn(_M_TOP_PAD, int(pad_bytes))
+        _heap["depth"] += 1
+    try:
+        yield
+    finally:
+        with _heap_lock:
+            _heap["depth"] -= 1
+            if fn and _heap["depth"] == 0:
+                fn(_M_TOP_PAD, _GLIBC_TOP_PAD_DEFAULT)
+
+
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched matrix product ``a @ b`` over leading axes (broadcasting).
 
@@ -213,83 +267,6 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
     return k
 
 
-def _power_derivatives(X: np.ndarray):
-    """``Σ_axis1 Re(X_j conj X_0)`` for j = 0, 1, 2 ``(B, 3, C)`` and ``Σ_axis1 |X_1|²`` ``(B, C)`` of
-    ``X (B, Q, 3, C)``: the sums the Newton step on the DTFT needs."""
-    # as (1 × Q) @ (Q × 1) products per (derivative, tone): faster than elementwise products and a sum over the
-    # middle axis (measured 1.1–1.8× at B = 2…32)
-    Xt = np.moveaxis(X, 1, -1)  # (B, 3, C, Q) view
-    S = (Xt[..., None, :] @ np.conj(Xt[:, 0])[:, None, :, :, None])[..., 0, 0].real
-    x1 = Xt[:, 1]
-    return S, (x1[..., None, :] @ np.conj(x1[..., None]))[..., 0, 0].real
-
-
-def _newton_stacked(X: np.ndarray, max_step_bins: float, tw: np.ndarray | None = None,
-                    n_samples: int | None = None) -> np.ndarray:
-    """:func:`_newton_step` (with the trend projection) on the DTFT and its derivatives stacked as
-    ``X (B, Q, 3, C)``, summed over Q, and the trend products ``tw (B, T, 3, C)`` summed over T: one step per
-    tone ``(B, C)``, with no transposes and few numpy calls."""
-    S, S11 = _power_derivatives(X)
-    P0 = np.maximum(S[:, 0], 1e-300)
-    g1 = 2.0 * S[:, 1] / P0
-    g2 = 2.0 * (S[:, 2] + S11) / P0 - g1 * g1
-    if tw is not None:
-        D, D11 = _power_derivatives(tw)
-        D0 = np.maximum(n_samples - D[:, 0], 1e-9 * n_samples)
-        h1 = -2.0 * D[:, 1] / D0
-        g1 = g1 - h1
-        g2 = g2 - (-2.0 * (D[:, 2] + D11) / D0 - h1 * h1)
-    concave = g2 < 0
-    step = np.where(concave, -g1 / np.where(concave, g2, -1.0), np.sign(g1) * 0.05)
-    return np.clip(step, -max_step_bins, max_step_bins)
-
-
-def _refine_tones(resid: np.ndarray, cols: np.ndarray, amp: np.ndarray, kappa: np.ndarray, steps: int,
-                  max_step_bins: float = 0.3, groups: int | None = None,
-                  trend: np.ndarray | None = None, steering: np.ndarray | None = None) -> np.ndarray:
-    """Newton ML of each selected tone on ``resid + its own fitted component`` (RELAX), without forming it.
-
-    ``resid (B, Q, N)``, ``cols (B, N, C)`` the tones' (trend-projected) columns at their fitted frequencies,
-    ``amp (B, C, Q)``, ``kappa (B, C)``; ``trend (N, T)`` the orthonormal trend basis projected out of the data
-    (None: no projection); ``steering`` (optional, first step only) = ``exp(−j 2π κ n_c / N)`` at ``kappa``,
-    ``(B, N, C)``, when the caller has it. Returns ``(B, C)`` (or ``(B, C, groups)``).
-    """
-    # the trend basis is real: its products with complex arrays are real products on their (re, im) pairs
-    Tt = None if trend is None or trend.shape[1] == 0 else trend.T
-    N = resid.shape[-1]
-    B, Q = resid.shape[0], resid.shape[1]
-    Cn = cols.shape[2]
-    k = np.asarray(kappa, dtype=float)
-    if groups is None:
-        # the DTFT derivatives of resid + a·(own column) at every tone in one batched product: the weights
-        # E·[1, g, g²] built in (B, N, 3, C) layout, so resid @ W gives (B, Q, 3, C) with no transposes; the own
-        # column's share is (colsᵀ·E) @ [1, g, g²] and the trend's Tᵀ @ W
-        ampT = np.swapaxes(amp, 1, 2)  # (B, Q, C)
-        gp = _gpow_cached(N)  # (N, 3)
-        for step in range(steps):
-            if step == 0 and steering is not None:
-                E = steering
-            else:
-                E = _tone_exp(k, N, -1.0)  # (B, N, C)
-            W = (E[:, :, None, :] * gp[None, :, :, None]).reshape(B, N, 3 * Cn)
-            X = (resid @ W).reshape(B, Q, 3, Cn)
-            own = gp.T @ (cols * E)  # (B, 3, C)
-            X += ampT[:, :, None, :] * own[:, None]  # (B, Q, 3, C): DTFT and derivatives of resid + own tone
-            tw = None if Tt is None else (Tt @ W.view(np.float64)).view(np.complex128).reshape(B, Tt.shape[0], 3, Cn)
-            k = k + _newton_stacked(X, max_step_bins, tw, N)
-        return k
-    if Q % groups:
-        raise ValueError(f"groups must divide the number of blocks {Q}, got {groups}")
-    # one frequency per group of blocks: each group is a frame of its own for the path above
-    G, Qg = groups, Q // groups
-    kg = np.repeat(k[:, None, :], G, axis=1).reshape(B * G, Cn)
-    ag = np.swapaxes(amp.reshape(B, Cn, G, Qg), 1, 2).reshape(B * G, Cn, Qg)
-    cg = np.repeat(cols[:, None], G, axis=1).reshape(B * G, N, Cn)
-    sg = None if steering is None else np.repeat(steering[:, None], G, axis=1).reshape(B * G, N, Cn)
-    kg = _refine_tones(resid.reshape(B * G, Qg, N), cg, ag, kg, steps, max_step_bins, trend=trend, steering=sg)
-    return np.swapaxes(kg.reshape(B, G, Cn), 1, 2)
-
-
 def _tone_columns(kappa: np.ndarray, col_mask: np.ndarray, n_samples: int, derivatives: bool, dtype) -> np.ndarray:
     """``col_mask · exp(+j 2π κ n_c / N)`` for tones ``kappa (B, C)`` as ``(B, N, C)`` of ``dtype``, and with
     ``derivatives`` their κ-derivatives (times ``j 2π n_c / N``) alongside: ``(B, N, 2C)``. :func:`_tone_exp`'s
@@ -324,29 +301,48 @@ def _tone_factors(kappa: np.ndarray, n_samples: int, sign: float):
     N = n_samples
     m = 8 if N % 8 == 0 and N >= 32 else 1
     th = (sign * 2.0 * np.pi / N) * np.asarray(kappa, dtype=float)  # (B, C)
-    hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
-    lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
+    # the path depends on the tones per frame, not on the batch size: a frame gets the same numbers in any batch
+    if th.shape[-1] < 4 or m == 1:
+        hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
+        lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
+        return hi, lo
+    # several tones: two complex exponentials per tone, w = e^{jθ} and the centring e^{−jθ(N−1)/2}, and the
+    # powers by running products (m and N/m factors: a few ulp, like the direct form; 2.8× quicker at 32 × 14)
+    B, C = th.shape
+    z = np.exp(1j * (th[..., None] * np.array([1.0, -0.5 * (N - 1)])))  # (B, C, 2)
+    lo = np.empty((B, 1, m, C), complex)
+    lo[:, 0, 0] = 1.0
+    lo[:, 0, 1:] = z[:, None, :, 0]
+    np.cumprod(lo[:, 0], axis=1, out=lo[:, 0])
+    hi = np.empty((B, N // m, 1, C), complex)
+    hi[:, 0, 0] = z[..., 1]
+    hi[:, 1:, 0] = (lo[:, 0, m - 1] * z[..., 0])[:, None, :]  # w^m
+    np.cumprod(hi[:, :, 0], axis=1, out=hi[:, :, 0])
     return hi, lo
 
 
 def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray, step: bool,
-               max_step_bins: float, xw: np.ndarray | None = None):
+               max_step_bins: float, xw: np.ndarray | None = None, groups: int | None = None):
     """Joint least squares of tones ``kappa_all (b, C)`` (bins; ``col_mask (b, C)`` 0 for an empty slot, a zero
     column) on trend-projected data ``xb (b, Q, N)`` with trend-projected columns (by the Frisch–Waugh theorem the
     same as fitting the trend columns ``trend (N, T)`` alongside). With ``step``, also one joint Gauss–Newton step
     of all the frequencies (variable projection with Kaufman's approximation of the Jacobian).
 
-    Returns ``(A, amp, resid, dkappa)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual ``(b, Q, N)``,
-    the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``). With ``xw`` (the same data
-    Hann-windowed, complex64, :func:`_hann_windowed`) ``resid`` is instead the Hann-windowed residual in
-    complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`).
+    Returns ``(A, amp, resid, dkappa, dkappa_groups)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual
+    ``(b, Q, N)``, the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``). With ``xw`` (the
+    same data Hann-windowed, complex64, :func:`_hann_windowed`) ``resid`` is instead the Hann-windowed residual in
+    complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`). With ``groups`` (and ``step``),
+    ``dkappa_groups (b, C, groups)`` is each tone's own Gauss–Newton step on each of ``groups`` equal consecutive
+    groups of blocks alone (the RX antennas), the other tones held (a RELAX step), from the same products (None
+    without ``groups``).
+
+    Complex64 ``xb`` runs the large products (columns, Gram matrix, data products, residual) in single precision
+    — to ~1e-7 relative, far below any noise the data carry; the small systems are solved in double either way.
     """
     b, Q, N = xb.shape
     Cb = kappa_all.shape[1]
     T = trend.shape[1]
-    # a relaxation pass (``xw`` given) runs its large products in single precision (``xb`` then complex64): they
-    # only steer the frequencies, whose gradient they give to ~1e-6 relative; the final fit is double throughout
-    ctype, ftype = (np.complex64, np.float32) if xw is not None else (np.complex128, np.float64)
+    ctype, ftype = (np.complex64, np.float32) if xb.dtype == np.complex64 else (np.complex128, np.float64)
     # the columns E (empty slots zero) and, with the step, their κ-derivatives alongside:
     # d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…); built in place in the working precision
     AD = _tone_columns(kappa_all, col_mask, N, step, ctype)  # (b, N, C) or (b, N, 2C)
@@ -359,24 +355,44 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     gram = bmm(np.swapaxes(ADc, 1, 2), AD).astype(np.complex128, copy=False)
     XA = bmm(xb, ADc).astype(np.complex128, copy=False)
     A = AD[:, :, :Cb]
-    G = gram[:, :Cb, :Cb] + _ridge_cached(Cb, N)
+    # AᴴA is real: with the centred time index the columns' products are Dirichlet kernels, and the trend basis
+    # is even or odd in it, so (TᵀA)ᴴ(TᵀA) is real too; only rounding makes the imaginary part nonzero. A real
+    # inverse acting on the (re, im) pairs of the right-hand side is 2× quicker than the complex one.
+    G = gram[:, :Cb, :Cb].real + _ridge_cached(Cb, N)
     rhs = np.swapaxes(XA[:, :, :Cb], 1, 2)
     if step:
         rhs = np.concatenate([rhs, gram[:, :Cb, Cb:]], axis=2)
-    sol = np.linalg.inv(G) @ rhs  # C ≤ 14: the explicit inverse is 1.7× quicker than solve here (same accuracy)
+    else:
+        rhs = np.ascontiguousarray(rhs)
+    # C ≤ 14: the explicit inverse is 1.7× quicker than solve here (same accuracy)
+    sol = (np.linalg.inv(G) @ rhs.view(np.float64)).view(np.complex128)
     amp = sol[:, :, :Q]  # (b, C, Q)
     if xw is None:
-        res = xb - bmm(np.swapaxes(amp, 1, 2), np.swapaxes(A, 1, 2))  # (b, Q, N)
+        res = bmm(np.swapaxes(amp, 1, 2).astype(ctype, copy=False), np.swapaxes(A, 1, 2))  # (b, Q, N)
+        np.subtract(xb, res, out=res)
     else:
         # the window rides on the columns
         hA = A * _hann_cached(N).astype(np.float32)[None, :, None]
-        res = xw - bmm(np.swapaxes(amp, 1, 2).astype(np.complex64), np.swapaxes(hA, 1, 2))
+        res = bmm(np.swapaxes(amp, 1, 2).astype(np.complex64), np.swapaxes(hA, 1, 2))
+        np.subtract(xw, res, out=res)
     if not step:
-        return A, amp, res, None
+        return A, amp, res, None, None
     # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
     # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᴴ G⁻¹ AᴴD
     DHR = np.swapaxes(XA[:, :, Cb:], 1, 2) - bmm(gram[:, Cb:, :Cb], amp)
-    grad = -2.0 * (DHR * np.conj(amp)).real.sum(axis=-1)
+    gq = (DHR * np.conj(amp)).real  # (b, C, Q)
+    grad = -2.0 * gq.sum(axis=-1)
+    dk_groups = None
+    if groups is not None:
+        # one tone alone on one group's blocks, the others held (RELAX): the same gradient summed over the group;
+        # Kaufman's curvature with only the tone's own column (and the trend) projected out
+        kk = np.arange(Cb)
+        aa, ad, dd = gram[:, kk, kk].real, gram[:, kk, Cb + kk], gram[:, Cb + kk, Cb + kk].real
+        own = dd - (ad.real ** 2 + ad.imag ** 2) / np.maximum(aa, 1e-300)  # (b, C)
+        a2 = (amp.real ** 2 + amp.imag ** 2).reshape(b, Cb, groups, Q // groups).sum(axis=-1)
+        h = 2.0 * own[..., None] * a2
+        g = -2.0 * gq.reshape(b, Cb, groups, Q // groups).sum(axis=-1)
+        dk_groups = np.clip(-g / np.where(h > 0, h, np.inf), -max_step_bins, max_step_bins)
     DPD = gram[:, Cb:, Cb:] - bmm(gram[:, Cb:, :Cb], sol[:, :, Q:])
     H = 2.0 * (DPD * np.conj(bmm(amp, np.conj(np.swapaxes(amp, 1, 2))))).real
     # an empty slot has a zero row and column: a unit diagonal there (its step is 0); a tiny ridge keeps two
@@ -384,7 +400,7 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     d = np.einsum("bkk->bk", H)
     H[:, np.arange(Cb), np.arange(Cb)] = d + (1.0 - col_mask) + 1e-12 * d.max(axis=1, keepdims=True) + 1e-300
     dk = -np.linalg.solve(H, grad[..., None])[..., 0]
-    return A, amp, res, np.clip(dk, -max_step_bins, max_step_bins) * col_mask
+    return A, amp, res, np.clip(dk, -max_step_bins, max_step_bins) * col_mask, dk_groups
 
 
 @functools.lru_cache(maxsize=64)
@@ -410,15 +426,6 @@ def _centred_cached(n_samples: int) -> np.ndarray:
     return c
 
 
-@functools.lru_cache(maxsize=16)
-def _gpow_cached(n_samples: int) -> np.ndarray:
-    """``[1, g, g²]`` with ``g = −j 2π n_c / N``: ``(N, 3)`` (the DTFT-derivative weights of :func:`_weights`)."""
-    g = -2j * np.pi / n_samples * centred_index(n_samples)
-    out = np.stack([np.ones_like(g), g, g * g], axis=-1)
-    out.flags.writeable = False
-    return out
-
-
 def polynomial_basis(n_samples: int, order: int) -> np.ndarray:
     """Orthonormal basis ``(N, order + 1)`` of polynomials of degree ≤ ``order`` in the sample index."""
     return _polynomial_basis_cached(int(n_samples), int(order)).copy()
@@ -433,6 +440,15 @@ def _polynomial_basis_cached(n_samples: int, order: int) -> np.ndarray:
         q, _ = np.linalg.qr(np.vander(nc, order + 1, increasing=True))
     q.flags.writeable = False
     return q
+
+
+@functools.lru_cache(maxsize=16)
+def _complex_basis_cached(n_samples: int, order: int) -> tuple:
+    """The trend basis of :func:`polynomial_basis` as complex arrays ``(N, T)`` and its transpose ``(T, N)``."""
+    q = _polynomial_basis_cached(n_samples, order).astype(np.complex128)
+    qt = np.ascontiguousarray(q.T)
+    q.flags.writeable = qt.flags.writeable = False
+    return q, qt
 
 
 def _hann_windowed(x: np.ndarray) -> np.ndarray:
@@ -559,6 +575,11 @@ def paper_snr_db(power_bins: np.ndarray, peak_power, band_lo, band_hi, peak_kapp
         raise ValueError("power_bins must be a finite array (..., N)")
     check_range(band_hi, "band_hi", band_lo)
     check_range(gap_bins, "gap_bins", 0.0)
+    return _paper_snr_db(power_bins, peak_power, band_lo, band_hi, peak_kappa, gap_bins)
+
+
+def _paper_snr_db(power_bins: np.ndarray, peak_power, band_lo, band_hi, peak_kappa, gap_bins: float) -> np.ndarray:
+    """:func:`paper_snr_db` on inputs the caller has already checked (the estimator's own spectra)."""
     N = power_bins.shape[-1]
     k = np.arange(int(np.ceil(band_lo)), int(np.floor(band_hi)) + 1)
     vals = np.take(power_bins, np.mod(k, N), axis=-1)
@@ -731,7 +752,14 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
     L = N * pad
     trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
-    x_detr = x - (x.reshape(-1, N) @ trend @ trend.T).reshape(x.shape) if trend.shape[1] else x
+    if trend.shape[1]:
+        # complex @ complex goes to BLAS; complex @ float does not (3× slower here)
+        tc = _complex_basis_cached(N, trend_order)  # (N, T) and (T, N), complex
+        x_detr = (x.reshape(-1, N) @ tc[0]) @ tc[1]
+        np.subtract(x.reshape(-1, N), x_detr, out=x_detr)
+        x_detr = x_detr.reshape(x.shape)
+    else:
+        x_detr = x
     x_win = _hann_windowed(x_detr)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
     x_single = x_detr.astype(np.complex64)  # the relaxation passes' products (see _joint_fit)
     S = _power_spectrum(x_win, pad)  # (B, L): hann_power_spectrum(x_detr, pad)
@@ -752,14 +780,11 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # (2) each sideband's own peak near its predicted place
     half = int(np.ceil(tol_bins * pad)) + 1
     offs = np.arange(-half, half + 1)
-    kappa0 = np.empty((B, 2))
-    for s, sign in enumerate((-1.0, 1.0)):
-        centre = np.rint((kb0 + sign * kappa_mod) * pad).astype(int)
-        cand = np.mod(centre[:, None] + offs, L)
-        best = cand[np.arange(B), np.argmax(S[rows_all, cand], axis=-1)]
-        predicted = kb0 + sign * kappa_mod
-        k0 = _interp_peak(S, best[:, None], pad)[:, 0]
-        kappa0[:, s] = predicted + (np.mod(k0 - predicted + 0.5 * N, N) - 0.5 * N)  # unwrapped (may exceed N/2)
+    predicted = kb0[:, None] + np.array([-1.0, 1.0]) * kappa_mod[:, None]  # (B, 2): lower, upper
+    cand = np.mod(np.rint(predicted * pad).astype(int)[..., None] + offs, L)  # (B, 2, n)
+    best = np.take_along_axis(cand, np.argmax(S[rows_all[..., None], cand], axis=-1)[..., None], axis=-1)[..., 0]
+    k0 = _interp_peak(S, best, pad)
+    kappa0 = predicted + (np.mod(k0 - predicted + 0.5 * N, N) - 0.5 * N)  # unwrapped (may exceed N/2)
 
     # (3)+(4) interferers found in rounds on the residual (CLEAN), every round followed by a RELAX pass. The Hann
     # main lobe (±2 bins) cannot split tones closer than that; once the strong one is modelled, the weaker
@@ -769,9 +794,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     significant = _gamma_ppf(1.0 - 1e-3, Q) / Q
     threshold = floor * max(10.0 ** (interferer_min_db / 10.0), significant)
     grid_k = np.arange(L) / pad
-    far_sb = np.ones((B, L), dtype=bool)
-    for s in range(2):
-        far_sb &= _circ_dist(grid_k[None, :], kappa0[:, s:s + 1], N) > exclusion_bins
+    far_sb = (_circ_dist(grid_k[None, :, None], kappa0[:, None, :], N) > exclusion_bins).all(axis=-1)  # (B, L)
     K_max = K = max(0, int(max_interferers))
     rounds = max(1, int(interferer_rounds)) if K else 0
     per_round = -(-K // rounds) if K else 0
@@ -780,13 +803,13 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     kappa_int = np.zeros((B, K))
 
     T = trend.shape[1]
-    def fit(rows_b, kappa_all, step: bool):
+    def fit(rows_b, kappa_all, final: bool = False):
         nk = kappa_all.shape[1] - 2  # interferer slots in use (the later rounds' slots are still empty)
         col_mask = np.ones(kappa_all.shape)
         col_mask[:, 2:] = valid[rows_b, :nk]
-        if step:
-            return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, x_win[rows_b])
-        return _joint_fit(x_detr[rows_b], kappa_all, col_mask, trend, False, max_step_bins)
+        if final:
+            return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, groups=n_rx)
+        return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, x_win[rows_b])
 
     def relax_pass(rows_b, nk):
         """One relaxation pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty:
@@ -795,7 +818,7 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
         valid and resid there."""
         k_all = np.concatenate([kappa[rows_b], kappa_int[rows_b, :nk]], axis=1)
         for i in range(newton_steps):
-            _, _, res, dk = fit(rows_b, k_all, True)
+            _, _, res, dk, _ = fit(rows_b, k_all)
             if i == 0:
                 wresid[rows_b] = res  # the windowed residual at the pass's starting frequencies, for the next round
             k_all = k_all + dk
@@ -860,22 +883,24 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # without interferer slots there are no CLEAN rounds: the two passes every frame gets otherwise
     for _ in range(relax_iters + (0 if K else 2)):
         relax_pass(everything, used)
-    A, amp, resid, _ = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1), False)
-    kappa_rx = _refine_tones(resid, A[:, :, :2], amp[:, :2], kappa, 1, groups=n_rx, trend=trend)
+    # the final fit: amplitudes and residual at the final frequencies, and each sideband's RELAX step on each RX
+    # alone from the same products (the RX ranges' consistency check); the joint step is not taken
+    A, amp, resid, _, dk_rx = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1), final=True)
+    kappa_rx = kappa[..., None] + dk_rx[:, :2]  # (B, 2, R)
 
+    # the residual and the columns are complex64 (the final fit's products); the amplitudes are complex128
     Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
-    Pr = (Fr.real ** 2 + Fr.imag ** 2).sum(axis=-2)  # (B, N); Fr is needed again below
-    noise = np.median(Pr, axis=-1) / (gamma_median_factor(Q) * Q)  # noise_per_bin
+    Pr = block_power_sum(Fr)  # (B, N); Fr is needed again below
+    noise = _quantile_last_axis(Pr, 0.5) / (gamma_median_factor(Q) * Q)  # noise_per_bin (the median)
     if scan_steering is not None:
         from mifly.detection import scan_statistic
 
         # the detection statistic sees the data with every modelled interferer (and the trend) removed; its
         # noise normalization is the residual's mean power per remaining degree of freedom
         n_cols = T + 2 + valid.sum(axis=1)
-        noise_scan = N * np.einsum("bqn,bqn->b", resid.real, resid.real) + \
-            N * np.einsum("bqn,bqn->b", resid.imag, resid.imag)
-        noise_scan = noise_scan / (Q * (N - n_cols))
-        y = resid + np.swapaxes(bmm(A[:, :, :2], amp[:, :2]), 1, 2)
+        rv = resid.reshape(B, -1).view(resid.real.dtype)
+        noise_scan = N * np.add.reduce(rv * rv, axis=1, dtype=np.float64) / (Q * (N - n_cols))
+        y = resid + np.swapaxes(bmm(A[:, :, :2], amp[:, :2].astype(resid.dtype)), 1, 2)
         t_scan, _, t_sides = scan_statistic(y, scan_steering, noise_scan)
     else:
         t_scan = noise_scan = np.full(B, np.nan)
@@ -889,12 +914,12 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
     # Σ_q |Fr_q + a_q Fc|² = Σ_q |Fr_q|² + |Fc|² Σ_q |a_q|² + 2 Re(conj(Fc) Σ_q conj(a_q) Fr_q), without forming
     # the (B, 2, Q, N) spectra
-    cross = np.conj(a_sb) @ Fr  # (B, 2, N)
+    cross = np.conj(a_sb).astype(Fr.dtype) @ Fr  # (B, 2, N)
     a2 = (a_sb.real ** 2 + a_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     raw_bins = Pr[:, None, :] + (Fc.real ** 2 + Fc.imag ** 2) * a2[..., None] + \
         2.0 * (Fc.real * cross.real + Fc.imag * cross.imag)
     raw_bins = np.maximum(raw_bins, 0.0)  # (B, 2, N); rounding cannot make a power negative
-    E_sb = _tone_exp(kappa, N, -1.0)  # (B, N, 2)
+    E_sb = _tone_exp(kappa, N, -1.0).astype(resid.dtype)  # (B, N, 2)
     X_sb = np.swapaxes(resid @ E_sb, 1, 2) + a_sb * (A[:, :, :2] * E_sb).sum(axis=1)[..., None]  # (B, 2, Q)
     raw_peak = (X_sb.real ** 2 + X_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     return SidebandPair(kappa=kappa, kappa_rx=kappa_rx, amplitude=a_sb.reshape(B, 2, n_rx, Q // n_rx), eta=eta,

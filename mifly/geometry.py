@@ -95,19 +95,35 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
         raise ValueError("range_m, var_range_m2 and var_sin must be positive")
     R_body_from_radar = as_finite_array(R_body_from_radar, "R_body_from_radar", shape=(..., 2, 3, 3))
     lever_arm_m = as_finite_array(lever_arm_m, "lever_arm_m", shape=(..., 2, 3))
+    if start_m is not None:
+        start_m = as_finite_array(start_m, "start_m", shape=(B, 3))
+    return _solve_anchor_position(r, s, var_range_m2, var_sin, R_body_from_radar, lever_arm_m, iterations,
+                                         start_m)
+
+
+def _solve_anchor_position(r: np.ndarray, s: np.ndarray, var_range_m2: np.ndarray, var_sin: np.ndarray,
+                                  R_body_from_radar: np.ndarray, lever_arm_m: np.ndarray, iterations: int = 3,
+                                  start_m: np.ndarray | None = None, start_excess: tuple | None = None):
+    """:func:`solve_anchor_position` on inputs the caller has already checked (finite float arrays of the
+    documented shapes, ranges and variances positive), for the localizer's per-fix path, where the checks cost
+    as much as the solve. ``start_excess``: ``(excess, sigma_excess)`` of a previous call with the same ``s`` and
+    mountings (they do not depend on the lever arms), to skip recomputing them."""
+    B = r.shape[0]
     R = np.broadcast_to(R_body_from_radar, (B, 2, 3, 3))
     b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
     arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
-    u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
-    p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else \
-        as_finite_array(start_m, "start_m", shape=(B, 3)).copy()
+    if start_m is None or start_excess is None:
+        u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
+        sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
+    else:
+        excess, sigma_excess = start_excess
+    p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else np.array(start_m, dtype=float)
     if B == 1:
         # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
         # calls per step otherwise, which is most of its cost at B = 1
         p1, cov1 = _gauss_newton_one(p[0].tolist(), r[0].tolist(), s[0].tolist(),
                                      (1.0 / var_range_m2[0]).tolist() + (1.0 / var_sin[0]).tolist(),
                                      b[0].tolist(), arms[0].tolist(), max(1, iterations))
-        sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
         return np.array([p1]), np.array([cov1]), excess, sigma_excess
     w = np.concatenate([1.0 / var_range_m2, 1.0 / var_sin], axis=1)[:, :, None]  # (B, 4, 1)
     for _ in range(max(1, iterations)):
@@ -118,7 +134,6 @@ def solve_anchor_position(range_m: np.ndarray, sin_angle: np.ndarray, var_range_
         p = p - np.linalg.solve(_damped(H), g[..., None])[..., 0]
     J, _ = _residuals(p, r, s, b, arms)
     cov = np.linalg.inv(_damped(np.swapaxes(J, 1, 2) @ (J * w)))
-    sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
     return p, cov, excess, sigma_excess
 
 
@@ -320,6 +335,13 @@ def pose_from_anchor(anchor_in_body_m: np.ndarray, R_df_a: np.ndarray, cov_body_
     """
     p = as_finite_array(anchor_in_body_m, "anchor_in_body_m", shape=(None, 3))
     R = as_finite_array(R_df_a, "R_df_a", shape=(p.shape[0], 3, 3))
+    return _pose_from_anchor(p, R, cov_body_m2, attitude_sigma_rad)
+
+
+def _pose_from_anchor(p: np.ndarray, R: np.ndarray, cov_body_m2: np.ndarray | None = None,
+                             attitude_sigma_rad: float = 0.0):
+    """:func:`pose_from_anchor` on inputs the caller has already checked (finite float arrays ``(B, 3)`` and
+    ``(B, 3, 3)``)."""
     position = -np.einsum("bij,bj->bi", R, p)
     if cov_body_m2 is None:
         return position, None

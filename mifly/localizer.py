@@ -278,7 +278,7 @@ class Localizer:
         if radar not in RADAR_NAMES:
             raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
         self._check_frame(radar, frame, "frame")
-        with dsp.single_thread_blas():
+        with dsp.single_thread_blas(), dsp.heap_headroom():
             return self._observe_batch(radar, [frame])[0]
 
     def observe_batch(self, radar: str, frames: list) -> list:
@@ -287,7 +287,7 @@ class Localizer:
             raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
         for i, f in enumerate(frames):
             self._check_frame(radar, f, f"frames[{i}]")
-        with dsp.single_thread_blas():
+        with dsp.single_thread_blas(), dsp.heap_headroom():
             return self._observe_batch(radar, list(frames))
 
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog) -> PoseFix | NoFix:
@@ -298,7 +298,7 @@ class Localizer:
             raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
         t_h = float(frame_h.timestamp_s) - self._setup["H"].stamp_to_obs_s
         t_v = float(frame_v.timestamp_s) - self._setup["V"].stamp_to_obs_s
-        with dsp.single_thread_blas():
+        with dsp.single_thread_blas(), dsp.heap_headroom():
             both = self._observe_pair_together(frame_h, frame_v)
             if both is None:
                 both = self._observe_batch("H", [frame_h])[0], self._observe_batch("V", [frame_v])[0]
@@ -324,7 +324,7 @@ class Localizer:
         fh = [frames_h[i] for i in order_h]
         fv = [frames_v[i] for i in order_v]
         th, tv = th[order_h], tv[order_v]
-        with dsp.single_thread_blas():
+        with dsp.single_thread_blas(), dsp.heap_headroom():
             return self._run_sorted(fh, fv, th, tv, imu)
 
     def _run_sorted(self, fh: list, fv: list, th: np.ndarray, tv: np.ndarray, imu: ImuLog) -> list:
@@ -429,8 +429,9 @@ class Localizer:
         s = st.sin_per_rad * wrap_angle(dphi - st.rx_phase_offset_rad)
         bands = [(st.kappa_beat_lo + sg * st.kappa_mod - st.tol_bins, st.kappa_beat_hi + sg * st.kappa_mod + st.tol_bins)
                  for sg in (-1.0, 1.0)]
-        snr_sb = np.stack([dsp.paper_snr_db(sp.own_power_bins[:, i], sp.own_peak_power[:, i], bands[i][0], bands[i][1],
-                                            sp.kappa[:, i], c.snr_gap_bins) for i in range(2)], axis=1)
+        # the estimator's own (finite) spectra: the checks of the public paper_snr_db are not needed here
+        snr_sb = np.stack([dsp._paper_snr_db(sp.own_power_bins[:, i], sp.own_peak_power[:, i], bands[i][0],
+                                             bands[i][1], sp.kappa[:, i], c.snr_gap_bins) for i in range(2)], axis=1)
         snr = snr_sb.min(axis=1)
         eta_total = sp.eta * (R * M)  # per sideband, integrated over blocks
         var_range = st.range_per_bin_m ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
@@ -617,12 +618,16 @@ class Localizer:
             if c.motion_compensation and covered.any():
                 R_mount[covered], arms[covered] = self._mountings_at_fix_time(
                     imu, t_imu[covered], R[covered], dt[covered], R01)
-            p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms)
+            # checked once here (the observations' numbers), not again inside every geometry call
+            for name, v in (("range_m", r), ("sin_angle", s), ("var_range_m2", vr), ("var_sin", vs)):
+                if not np.all(np.isfinite(v)) or (name != "sin_angle" and np.any(v <= 0)):
+                    raise ValueError(f"observation {name} must be finite{'' if name == 'sin_angle' else ' and positive'}")
+            p_df, cov_df, excess, sig = geometry._solve_anchor_position(r, s, vr, vs, R_mount, arms)
             if c.motion_compensation:
                 # translation between the two frames: each radar saw the anchor at p(t_i) = p(t_fix) + ṗ·dt_i,
                 # i.e. from a lever arm shifted by −ṗ·dt_i. Along each line of sight ṗ is the Doppler range rate;
                 # across it, the drift of the recent fixes (body frame), when there are enough of them.
-                pos0, _ = geometry.pose_from_anchor(p_df, R)
+                pos0, _ = geometry._pose_from_anchor(p_df, R)
                 v_a = self._fix_velocity(t_fix, pos0, history)  # (B, 3) drone velocity, anchor frame; NaN: none
                 pdot = -np.einsum("bji,bj->bi", R, np.nan_to_num(v_a))  # anchor drift in the body frame
                 rate = np.array([[o.radial_velocity_m_s for o in p] for p in obs])
@@ -633,15 +638,15 @@ class Localizer:
                 pdot_i = pdot[:, None, :] + (rate - along)[..., None] * u
                 arms = arms - pdot_i * dt[..., None]
                 # the arms moved by millimetres: two Gauss–Newton steps from the first solution suffice
-                p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, R_mount, arms, iterations=2,
-                                                                           start_m=p_df)
+                p_df, cov_df, excess, sig = geometry._solve_anchor_position(
+                    r, s, vr, vs, R_mount, arms, iterations=2, start_m=p_df, start_excess=(excess, sig))
             inconsistent = excess > c.direction_excess_sigma * sig + 1e-9
         else:
             p_df, cov_df = geometry.paper_position_in_body(r, s, vr, vs, self._R_mount, self._arms)
             excess = sig = np.zeros(n_good)
             inconsistent = np.zeros(n_good, dtype=bool)
         covered &= ~inconsistent
-        pos, cov_a = geometry.pose_from_anchor(p_df, R, cov_df, c.attitude_sigma_rad)
+        pos, cov_a = geometry._pose_from_anchor(p_df, R, cov_df, c.attitude_sigma_rad)
         rpy = np.stack(matrix_to_euler(R), axis=-1)
         quat = matrix_to_quat(R)
         for n, k in enumerate(good):

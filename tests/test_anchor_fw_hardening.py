@@ -128,10 +128,12 @@ def test_bytes_sent_after_reboot_are_dropped_like_a_real_reset(tmp_path):
         fd = os.open(emu.device, os.O_RDWR | os.O_NOCTTY)
         try:
             os.write(fd, b"req=1 REBOOT\r\nreq=2 ID\r\nreq=3 GET\r\n")
-            _lines_until(fd, b"req=1")
+            first = _lines_until(fd, b"req=1")
             assert emu.wait_booted(2, timeout_s=10)
             os.write(fd, b"req=4 ID\r\n")
-            text = _lines_until(fd, b"req=4")
+            # on a loaded machine the first read can already hold the restarted firmware's READY: keep what came
+            # after the REBOOT reply
+            text = first[first.index(b"req=1"):] + _lines_until(fd, b"req=4")
         finally:
             os.close(fd)
     assert b"req=2" not in text and b"req=3" not in text, text

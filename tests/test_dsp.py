@@ -88,6 +88,25 @@ def test_a_frame_gives_the_same_numbers_alone_or_in_any_batch():
             np.testing.assert_allclose(got, getattr(whole, name), rtol=1e-12, atol=1e-12, err_msg=name)
 
 
+def test_each_rx_alone_reaches_its_own_bound_and_agrees_with_its_ml():
+    # kappa_rx (the RX ranges' consistency check): each sideband refined on one RX's blocks alone
+    M = 16
+    crb_rx = np.sqrt(dsp.frequency_crb_bins2(10 ** 1.5 * M, N))  # one RX, one sideband, η = 15 dB per block
+    rng = np.random.default_rng(21)
+    x, kb = sideband_blocks(rng, 200, 15.0, M, clutter=[(0.04, 60.0), (1.37, 45.0), (3.71, 40.0)])
+    sp = estimate(x)
+    err = sp.kappa_rx.mean(axis=1) - kb[:, None]  # (B, R): the two sidebands' mean on each RX
+    assert np.sqrt(np.mean(err ** 2)) <= 1.25 * crb_rx / np.sqrt(2)
+    # without clutter, against each RX's own periodogram maximum (Newton to convergence)
+    x, kb = sideband_blocks(rng, 200, 15.0, M)
+    sp = estimate(x, max_interferers=0, trend_order=-1)
+    ml = np.stack([np.stack([dsp.newton_refine(x[:, g * M:(g + 1) * M], sp.kappa[:, s], steps=6)
+                             for g in range(2)], axis=-1) for s in range(2)], axis=1)  # (B, 2, R)
+    got, want = sp.kappa_rx - sp.kappa[..., None], ml - sp.kappa[..., None]
+    assert np.corrcoef(got.ravel(), want.ravel())[0, 1] > 0.9
+    assert np.sqrt(np.mean((got - want) ** 2)) < 0.3 * crb_rx
+
+
 def test_cross_pol_sidebands_at_the_other_frequency_are_not_picked():
     rng = np.random.default_rng(12)
     km_other = 19.8  # 66 kHz next to 40 kHz at the default bin width
@@ -197,28 +216,14 @@ def test_single_thread_blas_restores_the_thread_count():
         put(before)
 
 
+@pytest.mark.parametrize("tones", [3, 14])  # the direct factors, and the running products from 4 tones on
 @pytest.mark.parametrize("n_samples", [64, 128, 40, 30, 7])
-def test_split_tone_exponential_matches_the_direct_form(n_samples):
-    k = np.random.default_rng(n_samples).uniform(-n_samples / 2, n_samples / 2, size=(5, 3))
+def test_split_tone_exponential_matches_the_direct_form(n_samples, tones):
+    k = np.random.default_rng(n_samples).uniform(-n_samples / 2, n_samples / 2, size=(5, tones))
     nc = dsp.centred_index(n_samples)
     for sign in (-1.0, 1.0):
         direct = np.exp(sign * 2j * np.pi / n_samples * nc[None, :, None] * k[:, None, :])
         assert np.abs(dsp._tone_exp(k, n_samples, sign) - direct).max() < 1e-12
-
-
-def test_stacked_newton_step_is_the_plain_newton_step():
-    """The estimator's stacked step (X (B, Q, 3, C), trend products (B, T, 3, C)) gives _newton_step's numbers."""
-    rng = np.random.default_rng(7)
-    B, Q, C, T, N = 3, 8, 5, 3, 64
-    X = rng.normal(size=(B, Q, 3, C)) + 1j * rng.normal(size=(B, Q, 3, C))
-    tw = 0.3 * (rng.normal(size=(B, T, 3, C)) + 1j * rng.normal(size=(B, T, 3, C)))
-    D = np.moveaxis(X, 3, 1)  # (B, C, Q, 3): _newton_step's layout
-    Ct = np.moveaxis(tw, 3, 1)
-    for trend in (None, tw):
-        want = dsp._newton_step(D, 0.3, None if trend is None else Ct, N)
-        got = dsp._newton_stacked(X, 0.3, trend, N)
-        assert got.shape == (B, C)
-        assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
 
 
 @settings(max_examples=60, deadline=None)
