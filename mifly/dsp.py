@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import inspect
 import math
 import os
 import sys
@@ -267,19 +268,21 @@ def newton_refine(x: np.ndarray, kappa, steps: int = 2, max_step_bins: float = 0
     return k
 
 
-def _tone_columns(kappa: np.ndarray, col_mask: np.ndarray, n_samples: int, derivatives: bool, dtype) -> np.ndarray:
-    """``col_mask · exp(+j 2π κ n_c / N)`` for tones ``kappa (B, C)`` as ``(B, N, C)`` of ``dtype``, and with
-    ``derivatives`` their κ-derivatives (times ``j 2π n_c / N``) alongside: ``(B, N, 2C)``. :func:`_tone_exp`'s
-    coarse × fine factorization, with the mask on the fine factor and the products written in place."""
+def _tone_columns(kappa: np.ndarray, col_mask: np.ndarray, n_samples: int, derivatives: int, dtype) -> np.ndarray:
+    """``col_mask · exp(+j 2π κ n_c / N)`` for tones ``kappa (B, C)`` as ``(B, N, C)`` of ``dtype``, and the
+    κ-derivatives (times ``j 2π n_c / N``) of the first ``derivatives`` tones alongside: ``(B, N, C + derivatives)``.
+    :func:`_tone_exp`'s coarse × fine factorization, with the mask on the fine factor and the products written in
+    place."""
     N = n_samples
     B, C = kappa.shape
-    W = 2 * C if derivatives else C
+    W = C + derivatives
     hi, lo = _tone_factors(kappa, N, 1.0)
     m = lo.shape[2]
     out = np.empty((B, N // m, m, W), dtype)
-    np.multiply(hi, lo * col_mask[:, None, None, :], out=out[..., :C], casting="same_kind")
+    # the small factors in the working precision first, so the large product runs in it
+    np.multiply(hi.astype(dtype), (lo * col_mask[:, None, None, :]).astype(dtype), out=out[..., :C])
     if derivatives:
-        np.multiply(out[..., :C], _jg_cached(N).astype(dtype).reshape(1, N // m, m, 1), out=out[..., C:])
+        np.multiply(out[..., :derivatives], _jg_cached(N, dtype).reshape(1, N // m, m, 1), out=out[..., C:])
     return out.reshape(B, N, W)
 
 
@@ -325,7 +328,8 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
                max_step_bins: float, xw: np.ndarray | None = None, groups: int | None = None):
     """Joint least squares of tones ``kappa_all (b, C)`` (bins; ``col_mask (b, C)`` 0 for an empty slot, a zero
     column) on trend-projected data ``xb (b, Q, N)`` with trend-projected columns (by the Frisch–Waugh theorem the
-    same as fitting the trend columns ``trend (N, T)`` alongside). With ``step``, also one joint Gauss–Newton step
+    same as fitting the trend columns ``trend (N, T)``, the basis of :func:`polynomial_basis` of order T − 1,
+    alongside). With ``step``, also one joint Gauss–Newton step
     of all the frequencies (variable projection with Kaufman's approximation of the Jacobian).
 
     Returns ``(A, amp, resid, dkappa, dkappa_groups)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual
@@ -333,8 +337,9 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     same data Hann-windowed, complex64, :func:`_hann_windowed`) ``resid`` is instead the Hann-windowed residual in
     complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`). With ``groups`` (and ``step``),
     ``dkappa_groups (b, C, groups)`` is each tone's own Gauss–Newton step on each of ``groups`` equal consecutive
-    groups of blocks alone (the RX antennas), the other tones held (a RELAX step), from the same products (None
-    without ``groups``).
+    groups of blocks alone (the RX antennas), the other tones held (a RELAX step), from the same products — for
+    the first two tones (the sidebands) only: ``(b, 2, groups)``; the joint step is not formed then (``dkappa``
+    None). ``dkappa_groups`` is None without ``groups``.
 
     Complex64 ``xb`` runs the large products (columns, Gram matrix, data products, residual) in single precision
     — to ~1e-7 relative, far below any noise the data carry; the small systems are solved in double either way.
@@ -345,61 +350,63 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     ctype, ftype = (np.complex64, np.float32) if xb.dtype == np.complex64 else (np.complex128, np.float64)
     # the columns E (empty slots zero) and, with the step, their κ-derivatives alongside:
     # d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…); built in place in the working precision
-    AD = _tone_columns(kappa_all, col_mask, N, step, ctype)  # (b, N, C) or (b, N, 2C)
+    # a relaxation pass steps every tone; the final fit (``groups``) needs only the sidebands' derivatives
+    nd = (2 if groups is not None else Cb) if step else 0
+    AD = _tone_columns(kappa_all, col_mask, N, nd, ctype)  # (b, N, C + nd)
     if T:
         f = AD.view(ftype)  # the real trend basis acts on re and im alike
-        tr = trend.astype(ftype, copy=False)
+        tr = trend if trend.dtype == ftype else _polynomial_basis_as(N, T - 1, ftype)
         f -= tr @ (tr.T @ f)
     ADc = np.conj(AD)
     # (b, 2C, 2C): AᴴA, AᴴD, DᴴA, DᴴD in one product; (b, Q, 2C): (Aᴴxᵀ)ᵀ and (Dᴴxᵀ)ᵀ
-    gram = bmm(np.swapaxes(ADc, 1, 2), AD).astype(np.complex128, copy=False)
+    # The Gram matrix [A D]ᴴ[A D] is real: with the centred time index, Σ_n e^{j2πΔn_c/N} (n_c)^p is real for
+    # even p (AᴴA, DᴴD) and imaginary for odd p, where D's factor j makes AᴴD real; the trend basis is even or odd
+    # in n_c, so its part (TᵀA)ᴴ(TᵀD) is real too. Only rounding makes the imaginary part nonzero (~1e-7 of the
+    # real part in complex64), so it is dropped, and every small system below is real.
+    gram = bmm(np.swapaxes(ADc, 1, 2), AD).real.astype(np.float64)  # (b, C', C'), C' = C or 2C
     XA = bmm(xb, ADc).astype(np.complex128, copy=False)
     A = AD[:, :, :Cb]
-    # AᴴA is real: with the centred time index the columns' products are Dirichlet kernels, and the trend basis
-    # is even or odd in it, so (TᵀA)ᴴ(TᵀA) is real too; only rounding makes the imaginary part nonzero. A real
-    # inverse acting on the (re, im) pairs of the right-hand side is 2× quicker than the complex one.
-    G = gram[:, :Cb, :Cb].real + _ridge_cached(Cb, N)
-    rhs = np.swapaxes(XA[:, :, :Cb], 1, 2)
-    if step:
-        rhs = np.concatenate([rhs, gram[:, :Cb, Cb:]], axis=2)
-    else:
-        rhs = np.ascontiguousarray(rhs)
-    # C ≤ 14: the explicit inverse is 1.7× quicker than solve here (same accuracy)
-    sol = (np.linalg.inv(G) @ rhs.view(np.float64)).view(np.complex128)
-    amp = sol[:, :, :Q]  # (b, C, Q)
+    # C ≤ 14: the explicit (real) inverse is 1.7× quicker than solve here (same accuracy); it acts on the (re, im)
+    # pairs of the complex right-hand side
+    Ginv = np.linalg.inv(gram[:, :Cb, :Cb] + _ridge_cached(Cb, N))
+    rhs = np.ascontiguousarray(np.swapaxes(XA[:, :, :Cb], 1, 2))  # (b, C, Q): Aᴴxᵀ
+    amp = (Ginv @ rhs.view(np.float64)).view(np.complex128)  # (b, C, Q)
     if xw is None:
-        res = bmm(np.swapaxes(amp, 1, 2).astype(ctype, copy=False), np.swapaxes(A, 1, 2))  # (b, Q, N)
+        res = bmm(np.swapaxes(amp, 1, 2).astype(ctype), np.swapaxes(A, 1, 2))  # (b, Q, N)
         np.subtract(xb, res, out=res)
     else:
         # the window rides on the columns
-        hA = A * _hann_cached(N).astype(np.float32)[None, :, None]
+        hA = A * _hann_cached(N, np.float32)[None, :, None]
         res = bmm(np.swapaxes(amp, 1, 2).astype(np.complex64), np.swapaxes(hA, 1, 2))
         np.subtract(xw, res, out=res)
     if not step:
         return A, amp, res, None, None
     # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
-    # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᴴ G⁻¹ AᴴD
-    DHR = np.swapaxes(XA[:, :, Cb:], 1, 2) - bmm(gram[:, Cb:, :Cb], amp)
-    gq = (DHR * np.conj(amp)).real  # (b, C, Q)
-    grad = -2.0 * gq.sum(axis=-1)
-    dk_groups = None
+    # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᵀ G⁻¹ AᴴD (real)
+    DA = np.ascontiguousarray(gram[:, Cb:, :Cb])  # DᴴA (nd, C)
+    DHR = np.swapaxes(XA[:, :, Cb:], 1, 2) - (DA @ amp.view(np.float64)).view(np.complex128)  # (b, nd, Q)
+    gq = (DHR * np.conj(amp[:, :nd])).real  # (b, nd, Q)
     if groups is not None:
         # one tone alone on one group's blocks, the others held (RELAX): the same gradient summed over the group;
         # Kaufman's curvature with only the tone's own column (and the trend) projected out
-        kk = np.arange(Cb)
-        aa, ad, dd = gram[:, kk, kk].real, gram[:, kk, Cb + kk], gram[:, Cb + kk, Cb + kk].real
-        own = dd - (ad.real ** 2 + ad.imag ** 2) / np.maximum(aa, 1e-300)  # (b, C)
-        a2 = (amp.real ** 2 + amp.imag ** 2).reshape(b, Cb, groups, Q // groups).sum(axis=-1)
+        kk = np.arange(nd)
+        aa, ad, dd = gram[:, kk, kk], gram[:, kk, Cb + kk], gram[:, Cb + kk, Cb + kk]
+        own = dd - ad * ad / np.maximum(aa, 1e-300)  # (b, nd)
+        a2 = (amp[:, :nd].real ** 2 + amp[:, :nd].imag ** 2).reshape(b, nd, groups, Q // groups).sum(axis=-1)
         h = 2.0 * own[..., None] * a2
-        g = -2.0 * gq.reshape(b, Cb, groups, Q // groups).sum(axis=-1)
+        g = -2.0 * gq.reshape(b, nd, groups, Q // groups).sum(axis=-1)
         dk_groups = np.clip(-g / np.where(h > 0, h, np.inf), -max_step_bins, max_step_bins)
-    DPD = gram[:, Cb:, Cb:] - bmm(gram[:, Cb:, :Cb], sol[:, :, Q:])
-    H = 2.0 * (DPD * np.conj(bmm(amp, np.conj(np.swapaxes(amp, 1, 2))))).real
+        return A, amp, res, None, dk_groups  # the per-group steps are what this fit is for
+    grad = -2.0 * gq.sum(axis=-1)
+    dk_groups = None
+    DPD = gram[:, Cb:, Cb:] - DA @ (Ginv @ gram[:, :Cb, Cb:])
+    av = amp.view(np.float64)  # (b, C, 2Q): Re conj(amp ampᴴ) = Σ_q (re re + im im)
+    H = (DPD * (av @ np.swapaxes(av, 1, 2))) * 2.0
     # an empty slot has a zero row and column: a unit diagonal there (its step is 0); a tiny ridge keeps two
     # nearly coincident tones from a singular matrix
-    d = np.einsum("bkk->bk", H)
-    H[:, np.arange(Cb), np.arange(Cb)] = d + (1.0 - col_mask) + 1e-12 * d.max(axis=1, keepdims=True) + 1e-300
-    dk = -np.linalg.solve(H, grad[..., None])[..., 0]
+    d = H.reshape(b, Cb * Cb)[:, ::Cb + 1]  # the diagonal, a view into H
+    d += (1.0 - col_mask) + (1e-12 * d.max(axis=1, keepdims=True) + 1e-300)
+    dk = -(np.linalg.inv(H) @ grad[..., None])[..., 0]  # as quick as solve's overhead alone at these sizes
     return A, amp, res, np.clip(dk, -max_step_bins, max_step_bins) * col_mask, dk_groups
 
 
@@ -412,9 +419,9 @@ def _ridge_cached(n_cols: int, n_samples: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _jg_cached(n_samples: int) -> np.ndarray:
+def _jg_cached(n_samples: int, dtype=np.complex128) -> np.ndarray:
     """``j 2π n_c / N``, ``(N,)``: the κ-derivative factor of ``exp(+j 2π κ n_c / N)``."""
-    c = 2j * np.pi / n_samples * centred_index(n_samples)
+    c = (2j * np.pi / n_samples * centred_index(n_samples)).astype(dtype)
     c.flags.writeable = False
     return c
 
@@ -438,6 +445,14 @@ def _polynomial_basis_cached(n_samples: int, order: int) -> np.ndarray:
     else:
         nc = centred_index(n_samples) / max(1.0, 0.5 * n_samples)
         q, _ = np.linalg.qr(np.vander(nc, order + 1, increasing=True))
+    q.flags.writeable = False
+    return q
+
+
+@functools.lru_cache(maxsize=16)
+def _polynomial_basis_as(n_samples: int, order: int, dtype) -> np.ndarray:
+    """:func:`polynomial_basis` in ``dtype`` (read-only, cached)."""
+    q = _polynomial_basis_cached(n_samples, order).astype(dtype)
     q.flags.writeable = False
     return q
 
@@ -489,8 +504,8 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _hann_cached(n_samples: int) -> np.ndarray:
-    w = np.hanning(n_samples)
+def _hann_cached(n_samples: int, dtype=np.float64) -> np.ndarray:
+    w = np.hanning(n_samples).astype(dtype)
     w.flags.writeable = False
     return w
 
@@ -750,6 +765,20 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
                         ("interferer_rounds", interferer_rounds, 1)):
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    return _sideband_pair(x, kappa_mod, kappa_beat_lo, kappa_beat_hi, n_rx, tol_bins, pad, max_interferers,
+                          interferer_min_db, exclusion_bins, relax_iters, newton_steps, trend_order,
+                          interferer_rounds, trend_zone_bins, max_step_bins, scan_steering)
+
+
+def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, kappa_beat_hi: float, n_rx: int,
+                   tol_bins: float, pad: int, max_interferers: int, interferer_min_db: float, exclusion_bins: float,
+                   relax_iters: int, newton_steps: int, trend_order: int, interferer_rounds: int,
+                   trend_zone_bins: float, max_step_bins: float, scan_steering=None) -> SidebandPair:
+    """:func:`find_sideband_pair` on inputs the caller has already checked: ``x`` a finite complex128
+    ``(B, Q, N)``, ``kappa_mod`` a float ``(B,)`` within (0, N/2], the rest as documented there (the localizer
+    checks its configuration once, not on every frame). Call it with single-threaded BLAS
+    (:func:`single_thread_blas`)."""
+    B, Q, N = x.shape
     L = N * pad
     trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
     if trend.shape[1]:
@@ -844,49 +873,51 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
     # at least two rounds. A frame's numbers do not depend on the others in the batch.
     active = np.ones(B, dtype=bool)
     used = 0
+    # where a round may pick a tone: away from both sidebands and, with a trend, from DC — detrending leaves
+    # ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the residual of the joint
+    # model (trend columns included), where they are gone
     near_dc = _circ_dist(grid_k, 0.0, N)[None, :]
+    allowed = [far_sb & (near_dc > trend_zone_bins), far_sb & (near_dc > 0.75)] if T else [far_sb, far_sb]
+    around = np.concatenate(([L - 1], np.arange(L), [0]))  # each grid point's circular neighbours
     for r in range(rounds):
         fb = np.flatnonzero(active)
-        Sr = S[fb] if r == 0 else _power_spectrum(wresid[fb], pad)
+        rows = slice(None) if len(fb) == B else fb  # all frames: views instead of copies
+        Sr = S if r == 0 else _power_spectrum(wresid[rows], pad)
         # local maxima (circular): greater than the left neighbour, not less than the right one
-        is_max = (Sr > np.concatenate((Sr[:, -1:], Sr[:, :-1]), axis=1)) & \
-            (Sr >= np.concatenate((Sr[:, 1:], Sr[:, :1]), axis=1))
-        ok = is_max & far_sb[fb] & (Sr > threshold[fb])
-        if T:
-            # detrending leaves ghost peaks within ~2 bins of DC in the first spectrum; later rounds look at the
-            # residual of the joint model (trend columns included), where they are gone
-            ok &= near_dc > (trend_zone_bins if r == 0 else 0.75)
+        ext = Sr[:, around]
+        ok = (Sr > ext[:, :-2]) & (Sr >= ext[:, 2:]) & allowed[min(r, 1)][rows] & (Sr > threshold[rows])
         if r:
             # not within 0.75 bins of an interferer already modelled
             j = r * per_round
-            ok &= ~_near_tones(kappa_int[fb, :j], valid[fb, :j], pad, N, 0.75)
+            ok &= ~_near_tones(kappa_int[rows, :j], valid[rows, :j], pad, N, 0.75)
         score = np.where(ok, Sr, -1.0)
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
         sc_top = score[np.arange(len(fb))[:, None], top]
         # at most max_interferers modelled at a time: the round's strongest picks first
         rank = np.argsort(np.argsort(-sc_top, axis=1), axis=1)
-        found = (sc_top > 0) & (rank < (K_max - valid[fb].sum(axis=1))[:, None])
-        valid[fb, sl] = found
+        found = (sc_top > 0) & (rank < (K_max - valid[rows].sum(axis=1))[:, None])
+        valid[rows, sl] = found
         ki = _interp_peak(Sr, top, pad)
-        kappa_int[fb, sl] = ki
-        kappa_detected[fb, sl] = ki
+        kappa_int[rows, sl] = ki
+        kappa_detected[rows, sl] = ki
         if r:
             active[fb] = found.any(axis=1)
             fb = fb[active[fb]]
             if not len(fb):
                 break  # nothing left above the threshold in any frame
+            rows = slice(None) if len(fb) == B else fb
         used = (r + 1) * per_round
-        relax_pass(fb, used)
+        relax_pass(rows, used)
         # the next round looks for weaker tones in this pass's residual (frequencies one step stale)
-    everything = np.arange(B)
+    everything = slice(None)
     # without interferer slots there are no CLEAN rounds: the two passes every frame gets otherwise
     for _ in range(relax_iters + (0 if K else 2)):
         relax_pass(everything, used)
     # the final fit: amplitudes and residual at the final frequencies, and each sideband's RELAX step on each RX
     # alone from the same products (the RX ranges' consistency check); the joint step is not taken
     A, amp, resid, _, dk_rx = fit(everything, np.concatenate([kappa, kappa_int[:, :used]], axis=1), final=True)
-    kappa_rx = kappa[..., None] + dk_rx[:, :2]  # (B, 2, R)
+    kappa_rx = kappa[..., None] + dk_rx  # (B, 2, R)
 
     # the residual and the columns are complex64 (the final fit's products); the amplitudes are complex128
     Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
@@ -926,6 +957,11 @@ def find_sideband_pair(x: np.ndarray, kappa_mod: float, kappa_beat_lo: float, ka
                         noise_bin=noise, own_power_bins=raw_bins, own_peak_power=raw_peak,
                         n_interferers=valid.sum(axis=1), mirror_ratio_db=mirror_ratio_db,
                         detection_statistic=t_scan, detection_noise_bin=noise_scan, detection_sides=t_sides)
+
+
+# find_sideband_pair's keyword defaults, for callers of _sideband_pair (one place for them)
+SEARCH_DEFAULTS = {k: p.default for k, p in inspect.signature(find_sideband_pair).parameters.items()
+                   if p.kind is inspect.Parameter.KEYWORD_ONLY and p.default is not inspect.Parameter.empty}
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -16,7 +16,6 @@ IMU fusion (Eq. 13–15); the baseline gates on the paper's SNR (Eq. 7), which b
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -228,9 +227,16 @@ class Localizer:
         if (kb_hi - kb_lo) < 2.0 * c.snr_gap_bins + 1.0:
             raise ValueError(f"max_range_m - min_range_m must span more than 2·snr_gap_bins + 1 FFT bins "
                              f"({(2 * c.snr_gap_bins + 1) * range_per_bin:.2f} m) for the paper's SNR")
+        N = cfg.samples_per_chirp
+        # the estimator's search limits, checked here once (the per-frame path does not check them again)
+        if not (-N / 2 <= kb_lo <= kb_hi <= N / 2):
+            raise ValueError(f"radar_configs[{name!r}]: the beat window {kb_lo:.2f}–{kb_hi:.2f} bins (min_range_m, "
+                             f"max_range_m, max_speed_m_s) must lie within ±{N / 2:g} bins")
+        if not 0.0 < km <= N / 2 or not 0.0 <= tol <= N / 4:
+            raise ValueError(f"f_mod_hz[{name!r}] / f_mod_tolerance_hz: {km:.2f} ± {tol:.2f} bins must lie within "
+                             f"(0, {N / 2:g}] ± [0, {N / 4:g}] bins")
         cal = self.calibration.radars[name]
         lam = cfg.wavelength_m
-        N = cfg.samples_per_chirp
         n_grid = int(np.ceil((kb_hi - kb_lo) / SCAN_STEP_BINS)) + 1
         kb_grid = kb_lo + SCAN_STEP_BINS * np.arange(n_grid)
         kap = np.stack([kb_grid - km, kb_grid + km])  # (2, G)
@@ -384,14 +390,17 @@ class Localizer:
         B, R, M, N = x.shape
         st = self._setup[names[0]]
         if len(set(names)) == 1:
-            km, steering = st.kappa_mod, st.scan_steering
+            km, steering = np.full(B, st.kappa_mod), st.scan_steering
         else:
             km = np.array([self._setup[n].kappa_mod for n in names])
             steering = np.stack([self._setup[n].scan_steering for n in names])
-        return dsp.find_sideband_pair(
-            x.reshape(B, R * M, N), km, st.kappa_beat_lo, st.kappa_beat_hi, n_rx=R, tol_bins=st.tol_bins,
-            pad=c.detection_zero_pad, max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,
-            trend_order=c.trend_order, scan_steering=steering)
+        # the search limits and the configuration were checked once (construction), the cube is prepare_cube's:
+        # the unchecked entry point, with find_sideband_pair's defaults for what the configuration does not set
+        return dsp._sideband_pair(
+            x.reshape(B, R * M, N), km, st.kappa_beat_lo, st.kappa_beat_hi,
+            **dict(dsp.SEARCH_DEFAULTS, n_rx=R, tol_bins=st.tol_bins, pad=c.detection_zero_pad,
+                   max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,
+                   trend_order=c.trend_order, scan_steering=steering))
 
     def _observe_pair_together(self, frame_h: RadarFrame, frame_v: RadarFrame):
         """Ours on one H and one V frame in a single batched call (half the per-call overhead of two), or None
@@ -405,39 +414,61 @@ class Localizer:
         if np.any(np.all(x == 0.0, axis=(1, 2, 3))):
             return None
         sp = self._sideband_pairs(["H", "V"], x)
-        out = []
-        for i, (name, frame) in enumerate((("H", frame_h), ("V", frame_v))):
-            one = dataclasses.replace(sp, **{f.name: getattr(sp, f.name)[i:i + 1] for f in dataclasses.fields(sp)})
-            t = np.array([float(frame.timestamp_s) - self._setup[name].stamp_to_obs_s])
-            out.append(self._ours_records(name, one, t, x.shape[1:])[0])
-        return out
+        t = np.array([float(frame_h.timestamp_s) - sh.stamp_to_obs_s, float(frame_v.timestamp_s) - sv.stamp_to_obs_s])
+        return self._ours_records(["H", "V"], sp, t, x.shape[1:])
 
     def _observe_ours(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
-        return self._ours_records(name, self._sideband_pairs([name] * x.shape[0], x), t, x.shape[1:])
+        return self._ours_records([name] * x.shape[0], self._sideband_pairs([name] * x.shape[0], x), t, x.shape[1:])
 
-    def _ours_records(self, name: str, sp: dsp.SidebandPair, t: np.ndarray, shape: tuple) -> list:
-        st, c = self._setup[name], self.config
+    def _row_constants(self, names: list, num_chirps: int) -> dict:
+        """The per-radar constants ``_ours_records`` needs, for frames from radars ``names``: scalars when they are
+        all one radar's, else ``(B,)`` arrays (the H and V frames of one pair)."""
+        keys = ("bin_hz", "chirp_period_s", "center_hz", "beat_hz_per_m")
+        skeys = ("range_per_bin_m", "range_bias_m", "sin_per_rad", "rx_phase_offset_rad", "kappa_mod", "f_mod_hz")
+
+        def one(n):
+            st = self._setup[n]
+            return [getattr(st.cfg, k) for k in keys] + [getattr(st, k) for k in skeys] + \
+                [self.detection_threshold(n, num_chirps)]
+        names_all = keys + skeys + ("threshold",)
+        if len(set(names)) == 1:
+            return dict(zip(names_all, one(names[0])))
+        cols = np.array([one(n) for n in names]).T
+        return dict(zip(names_all, cols))
+
+    def _ours_records(self, names: list, sp: dsp.SidebandPair, t: np.ndarray, shape: tuple) -> list:
+        """Records (RadarObservation or NoFix) of frames ``b`` from radar ``names[b]``: one radar's batch, or the H
+        and V frames of one pair (the search window and its tolerance are then the same for both)."""
+        c = self.config
+        st = self._setup[names[0]]
         R, M, N = shape
-        bin_hz = st.cfg.bin_hz
-        f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * bin_hz
-        f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], st.cfg.chirp_period_s)
-        velocity = f_d * SPEED_OF_LIGHT_M_S / (2.0 * st.cfg.center_hz)
-        corr = np.where(np.isfinite(f_d) & c.doppler_correction, f_d, 0.0) / st.cfg.beat_hz_per_m
-        rng = sp.kappa.mean(axis=1) * st.range_per_bin_m - corr - st.range_bias_m
-        rng_rx = sp.kappa_rx.mean(axis=1) * st.range_per_bin_m - corr[:, None] - st.range_bias_m
+        k = self._row_constants(names, M)
+        col = (lambda v: v) if np.ndim(k["kappa_mod"]) == 0 else (lambda v: v[:, None])
+        at = (lambda v, b: v) if np.ndim(k["kappa_mod"]) == 0 else (lambda v, b: v[b])
+        f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * k["bin_hz"]
+        f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], k["chirp_period_s"])
+        velocity = f_d * SPEED_OF_LIGHT_M_S / (2.0 * k["center_hz"])
+        corr = np.where(np.isfinite(f_d) & c.doppler_correction, f_d, 0.0) / k["beat_hz_per_m"]
+        rng = sp.kappa.mean(axis=1) * k["range_per_bin_m"] - corr - k["range_bias_m"]
+        rng_rx = sp.kappa_rx.mean(axis=1) * col(k["range_per_bin_m"]) - corr[:, None] - col(k["range_bias_m"])
         dphi = dsp.phase_difference(sp.amplitude[:, :, 0, :], sp.amplitude[:, :, 1, :], axis=(1, 2))
-        s = st.sin_per_rad * wrap_angle(dphi - st.rx_phase_offset_rad)
-        bands = [(st.kappa_beat_lo + sg * st.kappa_mod - st.tol_bins, st.kappa_beat_hi + sg * st.kappa_mod + st.tol_bins)
-                 for sg in (-1.0, 1.0)]
-        # the estimator's own (finite) spectra: the checks of the public paper_snr_db are not needed here
-        snr_sb = np.stack([dsp._paper_snr_db(sp.own_power_bins[:, i], sp.own_peak_power[:, i], bands[i][0],
-                                             bands[i][1], sp.kappa[:, i], c.snr_gap_bins) for i in range(2)], axis=1)
-        snr = snr_sb.min(axis=1)
+        s = k["sin_per_rad"] * wrap_angle(dphi - k["rx_phase_offset_rad"])
+        # the paper's SNR over each sideband's band; the bands depend on the radar's f_mod
+        snr = np.empty(len(names))
+        for name in dict.fromkeys(names):
+            rows = [b for b, n in enumerate(names) if n == name]
+            rows = slice(None) if len(rows) == len(names) else rows
+            km = self._setup[name].kappa_mod
+            # the estimator's own (finite) spectra: the checks of the public paper_snr_db are not needed here
+            snr[rows] = np.minimum(*(dsp._paper_snr_db(
+                sp.own_power_bins[rows, i], sp.own_peak_power[rows, i], st.kappa_beat_lo + sg * km - st.tol_bins,
+                st.kappa_beat_hi + sg * km + st.tol_bins, sp.kappa[rows, i], c.snr_gap_bins)
+                for i, sg in enumerate((-1.0, 1.0))))
         eta_total = sp.eta * (R * M)  # per sideband, integrated over blocks
-        var_range = st.range_per_bin_m ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
-        var_sin = st.sin_per_rad ** 2 / (M * sp.eta.sum(axis=1))
+        var_range = k["range_per_bin_m"] ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
+        var_sin = k["sin_per_rad"] ** 2 / (M * sp.eta.sum(axis=1))
         snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
-        u = self.detection_threshold(name, M)
+        u = k["threshold"]
         stat = sp.detection_statistic
         # a real anchor's two first-order sidebands carry equal power (a real switching waveform: |c₋₁| = |c₁|);
         # a strong tone on one side and a weak one on the other is a pair of unrelated tones (the other
@@ -449,7 +480,7 @@ class Localizer:
                   lambda b: f"the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} dB stronger mirrored "
                             f"through DC; check iq_sign (now {c.iq_sign:+d}, hw_docs/frames.md §6)"),
                  (~(stat >= u), "anchor not detected",
-                  lambda b: f"detection statistic {stat[b]:.1f} below threshold {u:.1f} "
+                  lambda b: f"detection statistic {stat[b]:.1f} below threshold {at(u, b):.1f} "
                             f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)"),
                  (imbalance_db > c.max_sideband_imbalance_db, "anchor not detected",
                   lambda b: f"the sideband pair's powers differ by {imbalance_db[b]:.1f} dB (limit "
@@ -458,10 +489,11 @@ class Localizer:
                   lambda b: f"the sideband pair found is centred at {sp.kappa[b].mean():.2f} bins, outside the "
                             f"scanned beat window {st.kappa_beat_lo:.2f}–{st.kappa_beat_hi:.2f} bins: other tones "
                             f"beyond its edge")]
-        checks = [(np.abs(f_mod_meas - st.f_mod_hz) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
-                   lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - st.f_mod_hz):.0f} Hz from "
-                             f"nominal {st.f_mod_hz:.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
-        return self._records(name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
+        f_nom = k["f_mod_hz"]
+        checks = [(np.abs(f_mod_meas - f_nom) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
+                   lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - at(f_nom, b)):.0f} Hz from "
+                             f"nominal {at(f_nom, b):.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
+        return self._records(names, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
                              extra_checks=checks, first_checks=first, detection_statistic=stat / u,
                              rx_diff_noise_m=np.sqrt(4.0 * var_range))
 
@@ -477,19 +509,23 @@ class Localizer:
         var_range = st.range_per_bin_m ** 2 * (dsp.frequency_crb_bins2(bp.eta, N) + quant)
         var_sin = st.sin_per_rad ** 2 / bp.eta
         nan = np.full(t.shape, np.nan)
-        return self._records(name, t, rng_rx[:, 0], s, bp.snr_paper_db, 10.0 * np.log10(bp.eta), nan, rng_rx, nan,
+        return self._records([name] * len(t), t, rng_rx[:, 0], s, bp.snr_paper_db, 10.0 * np.log10(bp.eta), nan, rng_rx, nan,
                              var_range, var_sin, extra_checks=[])
 
-    def _records(self, name, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
+    def _records(self, names, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
                  extra_checks, first_checks=(), detection_statistic=None, rx_diff_noise_m=None) -> list:
-        """RadarObservation or NoFix per frame; checks are ``(bad (B,), short reason, details(b) -> str)``, the
-        first failing one names the NoFix (order: first_checks, Eq. 7 gate, RX ranges, |s| ≤ 1, extra_checks)."""
+        """RadarObservation or NoFix per frame (frame b from radar ``names[b]``); checks are ``(bad (B,), short
+        reason, details(b) -> str)``, the first failing one names the NoFix (order: first_checks, Eq. 7 gate, RX
+        ranges, |s| ≤ 1, extra_checks)."""
         c = self.config
         thr = c.snr_threshold_db
         # a sideband may sit up to a bin or so outside its search zone; beyond that (or a range ≤ 0, which the
         # geometry cannot use) the pick is not the anchor
-        per_bin = self._setup[name].range_per_bin_m
-        lo_m, hi_m = c.min_range_m - 2.0 * per_bin, c.max_range_m + 2.0 * per_bin
+        per_bin = np.array([self._setup[n].range_per_bin_m for n in dict.fromkeys(names)])
+        if per_bin.size > 1:
+            per_bin = np.array([self._setup[n].range_per_bin_m for n in names])
+        lo_m = np.maximum(c.min_range_m - 2.0 * per_bin, 0.0)
+        hi_m = c.max_range_m + 2.0 * per_bin
         checks = list(first_checks)
         if thr is not None:
             checks.append((~(snr >= thr), "anchor sideband SNR below threshold",
@@ -504,7 +540,7 @@ class Localizer:
                               f"(limit {limit[b]:.3f} m)"),
                    (np.abs(s) > 1.0, "no physical angle",
                     lambda b: f"phase difference gives |sin φ| = {abs(s[b]):.3f} > 1"),
-                   (~((rng > max(lo_m, 0.0)) & (rng < hi_m)), "range outside the search window",
+                   (~((rng > lo_m) & (rng < hi_m)), "range outside the search window",
                     lambda b: f"{rng[b]:.3f} m, window {c.min_range_m:g}–{c.max_range_m:g} m")]
         checks += list(extra_checks)
         det = np.full(t.shape, np.nan) if detection_statistic is None else detection_statistic
@@ -512,10 +548,10 @@ class Localizer:
         for b in range(t.shape[0]):
             failed = next(((why, detail) for bad, why, detail in checks if bad[b]), None)
             if failed is not None:
-                out.append(NoFix.of(float(t[b]), name, failed[0], failed[1](b)))
+                out.append(NoFix.of(float(t[b]), names[b], failed[0], failed[1](b)))
                 continue
             out.append(RadarObservation(
-                radar=name, t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
+                radar=names[b], t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
                 angle_rad=float(np.arcsin(s[b])), snr_db=float(snr[b]), snr_post_fft_db=float(snr_post[b]),
                 f_mod_measured_hz=float(f_mod_meas[b]), range_rx_m=np.array(rng_rx[b], dtype=float),
                 radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]), var_sin=float(var_sin[b]),
