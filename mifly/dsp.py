@@ -459,8 +459,8 @@ def _polynomial_basis_as(n_samples: int, order: int, dtype) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _complex_basis_cached(n_samples: int, order: int) -> tuple:
-    """The trend basis of :func:`polynomial_basis` as complex arrays ``(N, T)`` and its transpose ``(T, N)``."""
-    q = _polynomial_basis_cached(n_samples, order).astype(np.complex128)
+    """The trend basis of :func:`polynomial_basis` as complex64 arrays ``(N, T)`` and its transpose ``(T, N)``."""
+    q = _polynomial_basis_cached(n_samples, order).astype(np.complex64)
     qt = np.ascontiguousarray(q.T)
     q.flags.writeable = qt.flags.writeable = False
     return q, qt
@@ -781,17 +781,17 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     B, Q, N = x.shape
     L = N * pad
     trend = _polynomial_basis_cached(N, trend_order)  # (N, T) orthonormal (read-only, computed once per N)
+    # every product downstream runs in single precision (see _joint_fit), so the trend is removed in it too: its
+    # rounding (~1e-7 of the TX leakage, 60 dB above the noise) is 1e-4 of the noise
+    x_single = x.astype(np.complex64)  # (B, Q, N)
     if trend.shape[1]:
         # complex @ complex goes to BLAS; complex @ float does not (3× slower here)
-        tc = _complex_basis_cached(N, trend_order)  # (N, T) and (T, N), complex
-        x_detr = (x.reshape(-1, N) @ tc[0]) @ tc[1]
-        np.subtract(x.reshape(-1, N), x_detr, out=x_detr)
-        x_detr = x_detr.reshape(x.shape)
-    else:
-        x_detr = x
-    x_win = _hann_windowed(x_detr)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
-    x_single = x_detr.astype(np.complex64)  # the relaxation passes' products (see _joint_fit)
-    S = _power_spectrum(x_win, pad)  # (B, L): hann_power_spectrum(x_detr, pad)
+        tc = _complex_basis_cached(N, trend_order)  # (N, T) and (T, N), complex64
+        flat = x_single.reshape(-1, N)
+        proj = (flat @ tc[0]) @ tc[1]
+        x_single = np.subtract(flat, proj, out=proj).reshape(x.shape)
+    x_win = _hann_windowed(x_single)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
+    S = _power_spectrum(x_win, pad)  # (B, L): hann_power_spectrum of the detrended data
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
@@ -920,7 +920,9 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     kappa_rx = kappa[..., None] + dk_rx  # (B, 2, R)
 
     # the residual and the columns are complex64 (the final fit's products); the amplitudes are complex128
-    Fr = np.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
+    import scipy.fft  # 3-4× quicker than numpy's on complex64
+
+    Fr = scipy.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
     Pr = block_power_sum(Fr)  # (B, N); Fr is needed again below
     noise = _quantile_last_axis(Pr, 0.5) / (gamma_median_factor(Q) * Q)  # noise_per_bin (the median)
     if scan_steering is not None:
@@ -942,7 +944,7 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     # the spectrum the estimator sees for each sideband: residual + that sideband (clutter, leakage and other
     # modelled tones removed); the paper's SNR is evaluated on it
     # (B, 2, Q, N), by linearity from the residual's FFT and the sideband columns' FFT
-    Fc = np.swapaxes(np.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
+    Fc = np.swapaxes(scipy.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
     # Σ_q |Fr_q + a_q Fc|² = Σ_q |Fr_q|² + |Fc|² Σ_q |a_q|² + 2 Re(conj(Fc) Σ_q conj(a_q) Fr_q), without forming
     # the (B, 2, Q, N) spectra
     cross = np.conj(a_sb).astype(Fr.dtype) @ Fr  # (B, 2, N)

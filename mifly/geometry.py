@@ -57,6 +57,21 @@ def direction_from_cosines(b_h: np.ndarray, b_v: np.ndarray, s_h, s_v, forward: 
     return u, q - 1.0
 
 
+def _direction_one(b_h: list, b_v: list, s_h: float, s_v: float, forward: list):
+    """:func:`direction_from_cosines` for one fix on Python floats: ``(u (3 floats), |α b_h + β b_v|²)``."""
+    c = b_h[0] * b_v[0] + b_h[1] * b_v[1] + b_h[2] * b_v[2]
+    det = 1.0 - c * c
+    alpha, beta = (s_h - c * s_v) / det, (s_v - c * s_h) / det
+    ip = [alpha * b_h[k] + beta * b_v[k] for k in range(3)]
+    q = ip[0] * ip[0] + ip[1] * ip[1] + ip[2] * ip[2]
+    n = [b_h[1] * b_v[2] - b_h[2] * b_v[1], b_h[2] * b_v[0] - b_h[0] * b_v[2], b_h[0] * b_v[1] - b_h[1] * b_v[0]]
+    n2 = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
+    gamma = math.sqrt(max(1.0 - q, 0.0) / n2)
+    if n[0] * forward[0] + n[1] * forward[1] + n[2] * forward[2] < 0:
+        gamma = -gamma
+    return [ip[k] + gamma * n[k] for k in range(3)], q
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``np.cross`` of (..., 3) vectors (the same products; np.cross's generality costs ~20 µs a call)."""
     a, b = np.broadcast_arrays(a, b)
@@ -112,19 +127,32 @@ def _solve_anchor_position(r: np.ndarray, s: np.ndarray, var_range_m2: np.ndarra
     R = np.broadcast_to(R_body_from_radar, (B, 2, 3, 3))
     b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
     arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
+    if B == 1:
+        # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
+        # calls per step otherwise, which is most of its cost at B = 1
+        rr, ss, vs = r[0].tolist(), s[0].tolist(), var_sin[0].tolist()
+        bb, aa = b[0].tolist(), arms[0].tolist()
+        if start_m is None or start_excess is None:
+            ff = f[0].tolist()
+            u0, q = _direction_one(bb[0], bb[1], ss[0], ss[1], [ff[0][k] + ff[1][k] for k in range(3)])
+            excess = np.array([q - 1.0])
+            sigma_excess = np.array([2.0 * math.sqrt(ss[0] ** 2 * vs[0] + ss[1] ** 2 * vs[1])])
+        else:
+            excess, sigma_excess = start_excess
+        if start_m is None:
+            rm = 0.5 * (rr[0] + rr[1])
+            p0 = [0.5 * (aa[0][k] + aa[1][k]) + rm * u0[k] for k in range(3)]
+        else:
+            p0 = np.asarray(start_m, dtype=float).reshape(3).tolist()
+        p1, cov1 = _gauss_newton_one(p0, rr, ss, [1.0 / v for v in var_range_m2[0].tolist()] + [1.0 / v for v in vs],
+                                     bb, aa, max(1, iterations))
+        return np.array([p1]), np.array([cov1]), excess, sigma_excess
     if start_m is None or start_excess is None:
         u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
         sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
     else:
         excess, sigma_excess = start_excess
     p = arms.mean(axis=1) + r.mean(axis=1)[:, None] * u0 if start_m is None else np.array(start_m, dtype=float)
-    if B == 1:
-        # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
-        # calls per step otherwise, which is most of its cost at B = 1
-        p1, cov1 = _gauss_newton_one(p[0].tolist(), r[0].tolist(), s[0].tolist(),
-                                     (1.0 / var_range_m2[0]).tolist() + (1.0 / var_sin[0]).tolist(),
-                                     b[0].tolist(), arms[0].tolist(), max(1, iterations))
-        return np.array([p1]), np.array([cov1]), excess, sigma_excess
     w = np.concatenate([1.0 / var_range_m2, 1.0 / var_sin], axis=1)[:, :, None]  # (B, 4, 1)
     for _ in range(max(1, iterations)):
         J, res = _residuals(p, r, s, b, arms)

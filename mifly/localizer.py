@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calibration.model import Calibration
-from mifly import detection, dsp, geometry
+from mifly import detection, dsp, geometry, rot3
 from mifly.fix import NoFix, PoseFix, RadarObservation
 from mifly.frames import RADAR_NAMES, euler_to_matrix, matrix_to_euler, matrix_to_quat, wrap_angle
 from mifly.imu import ImuLog
@@ -42,6 +42,9 @@ SCAN_STEP_BINS = 0.25
 RX_DIFF_SIGMA = 5.0
 #: Fewest earlier fixes within ``velocity_window_s`` for a fitted velocity (else Doppler range rate only).
 MIN_VELOCITY_FIXES = 4
+#: At most this many attitude instants are interpolated on Python floats (mifly.rot3): the one-fix path needs three,
+#: where numpy's per-call overhead outweighs the arithmetic; batches take the vectorized path.
+SCALAR_PATH_MAX = 4
 ADC_MAX_CODE = 4095
 #: A frame whose sideband pair is this much stronger mirrored through DC is refused as "wrong iq_sign", dB.
 MIRROR_REJECT_DB = 6.0
@@ -570,6 +573,18 @@ class Localizer:
             i = np.zeros(t.shape, dtype=int)
             return euler_to_matrix(*imu.rpy_rad[i].T)
         i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+        if t.shape[0] <= SCALAR_PATH_MAX:
+            out = []
+            for tk, t_lo, t_hi, r0, r1 in zip(t.tolist(), ts[i].tolist(), ts[i + 1].tolist(),
+                                              imu.rpy_rad[i].tolist(), imu.rpy_rad[i + 1].tolist()):
+                alpha = (tk - t_lo) / (t_hi - t_lo) if t_hi > t_lo else 0.0
+                R0 = rot3.euler(*r0)
+                rel = rot3.rotvec(rot3.mul(rot3.transpose(R0), rot3.euler(*r1)))
+                if rel is None:  # an interval turning by more than 90°: the general path below
+                    break
+                out.append(rot3.mul(R0, rot3.exp((alpha * rel[0], alpha * rel[1], alpha * rel[2]))))
+            else:
+                return np.array(out).reshape(-1, 3, 3)
         span = ts[i + 1] - ts[i]
         alpha = np.where(span > 0, (t - ts[i]) / np.where(span > 0, span, 1.0), 0.0)
         ends = euler_to_matrix(*imu.rpy_rad[np.concatenate([i, i + 1])].T)  # (2K, 3, 3)
@@ -595,6 +610,10 @@ class Localizer:
         t0, t1 = self._rate_window(imu, t_imu)
         if R01 is None:
             R01 = self._attitude(imu, np.concatenate([t0, t1]))
+        if len(t0) == 1:
+            one = self._mountings_one(float(t1[0] - t0[0]), R01, R_fix[0], dt_frames[0])
+            if one is not None:
+                return one
         R0, R1 = R01[:len(t0)], R01[len(t0):]
         w_anchor = _rotvec(R1 @ np.swapaxes(R0, 1, 2)) / np.maximum(t1 - t0, 1e-9)[:, None]
         w_body = np.einsum("bji,bj->bi", R_fix, w_anchor)
@@ -602,6 +621,22 @@ class Localizer:
         mounts = R_rel @ self._R_mount[None]
         arms = (R_rel @ self._arms[None, :, :, None])[..., 0]
         return mounts, arms
+
+    def _mountings_one(self, span_s: float, R01: np.ndarray, R_fix: np.ndarray, dt_frames: np.ndarray):
+        """:meth:`_mountings_at_fix_time` for one fix on Python floats (:mod:`mifly.rot3`); None when the rate
+        window turned by more than 90° (then the general path)."""
+        R0, R1 = (tuple(m) for m in R01.reshape(2, 9).tolist())
+        w = rot3.rotvec(rot3.mul(R1, rot3.transpose(R0)))
+        if w is None:
+            return None
+        k = 1.0 / max(span_s, 1e-9)
+        w_body = rot3.apply(rot3.transpose(tuple(R_fix.reshape(9).tolist())), (w[0] * k, w[1] * k, w[2] * k))
+        mounts, arms = [], []
+        for dt, Rm, arm in zip(dt_frames.tolist(), self._R_mount.reshape(2, 9).tolist(), self._arms.tolist()):
+            R_rel = rot3.exp((w_body[0] * dt, w_body[1] * dt, w_body[2] * dt))
+            mounts.append(rot3.mul(R_rel, tuple(Rm)))
+            arms.append(rot3.apply(R_rel, arm))
+        return np.array(mounts).reshape(1, 2, 3, 3), np.array(arms).reshape(1, 2, 3)
 
     def _fix_pairs(self, pairs: list, imu: ImuLog, history: bool = False) -> list:
         """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]`` (observation times, sorted by H time for ``run``).
@@ -655,9 +690,9 @@ class Localizer:
                 R_mount[covered], arms[covered] = self._mountings_at_fix_time(
                     imu, t_imu[covered], R[covered], dt[covered], R01)
             # checked once here (the observations' numbers), not again inside every geometry call
-            for name, v in (("range_m", r), ("sin_angle", s), ("var_range_m2", vr), ("var_sin", vs)):
-                if not np.all(np.isfinite(v)) or (name != "sin_angle" and np.any(v <= 0)):
-                    raise ValueError(f"observation {name} must be finite{'' if name == 'sin_angle' else ' and positive'}")
+            if not (np.all(np.isfinite(s)) and np.all(np.stack([r, vr, vs]) > 0.0) and np.all(np.isfinite(vr + vs + r))):
+                raise ValueError("observations: range_m, var_range_m2, var_sin must be finite and positive, "
+                                 "sin_angle finite")
             p_df, cov_df, excess, sig = geometry._solve_anchor_position(r, s, vr, vs, R_mount, arms)
             if c.motion_compensation:
                 # translation between the two frames: each radar saw the anchor at p(t_i) = p(t_fix) + ṗ·dt_i,
@@ -683,8 +718,12 @@ class Localizer:
             inconsistent = np.zeros(n_good, dtype=bool)
         covered &= ~inconsistent
         pos, cov_a = geometry._pose_from_anchor(p_df, R, cov_df, c.attitude_sigma_rad)
-        rpy = np.stack(matrix_to_euler(R), axis=-1)
-        quat = matrix_to_quat(R)
+        if n_good == 1:
+            Rt = tuple(R[0].reshape(9).tolist())
+            rpy, quat = np.array([rot3.to_euler(Rt)]), np.array([rot3.to_quat(Rt)])
+        else:
+            rpy = np.stack(matrix_to_euler(R), axis=-1)
+            quat = matrix_to_quat(R)
         for n, k in enumerate(good):
             if inconsistent[n]:
                 out[k] = NoFix.of(float(t_fix[n]), "pair", "anchor direction inconsistent",
