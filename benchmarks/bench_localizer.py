@@ -8,7 +8,13 @@ harmonics, cross-pol, free-running radars). Measures
 
 and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
 
-    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3] [--clock cpu|wall]
+    .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3] [--single-repeats 5]
+        [--clock cpu|wall]
+
+The one-at-a-time loop runs ``--single-repeats`` times over the same pairs. Its percentiles are those of the first
+run (what one flight sees, interruptions by the rest of the machine included) and, per pair, of the fastest of
+the runs: the cost of the work itself, without the shared machine's sporadic interruptions, which on a busy
+2-core machine add ~0.5–1.5 ms to a few fixes of every run and so set the single-run p99.
 """
 from __future__ import annotations
 
@@ -31,6 +37,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=6.0, help="simulated flight duration")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3, help="batch runs per method (the fastest counts)")
+    ap.add_argument("--single-repeats", type=int, default=5,
+                    help="one-at-a-time runs over the pairs (first run and per-pair fastest are reported)")
     ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu", help="process CPU time or wall-clock time")
     args = ap.parse_args()
 
@@ -64,21 +72,24 @@ def main() -> None:
             t0 = clock()
             outs[m] = loc.run(fh, fv, flight.imu)
             batch[m].append(clock() - t0)
-    lat = {m: [] for m in locs}
-    for h, v in pairs:
-        for m, loc in locs.items():
-            t1 = clock()
-            loc.fix(h, v, flight.imu)
-            lat[m].append(clock() - t1)
+    runs = max(1, args.single_repeats)
+    lat = {m: np.zeros((runs, len(pairs))) for m in locs}
+    for k in range(runs):
+        for i, (h, v) in enumerate(pairs):
+            for m, loc in locs.items():
+                t1 = clock()
+                loc.fix(h, v, flight.imu)
+                lat[m][k, i] = clock() - t1
     rows = {}
     for m in locs:
-        out, la = outs[m], np.array(lat[m])
+        out, la, best = outs[m], lat[m][0], lat[m].min(axis=0)
         fixes = [o for o in out if isinstance(o, PoseFix)]
         truth, _ = flight.truth_at(np.array([o.t_s for o in fixes]))
         err = np.linalg.norm(np.array([o.position_m for o in fixes]) - truth, axis=1)
         rows[m] = dict(batch_fps=len(out) / min(batch[m]), single_fps=len(la) / la.sum(),
                        p50=np.percentile(la, 50) * 1e3, p90=np.percentile(la, 90) * 1e3,
-                       p99=np.percentile(la, 99) * 1e3, rate=len(fixes) / len(out),
+                       p99=np.percentile(la, 99) * 1e3, b50=np.percentile(best, 50) * 1e3,
+                       b99=np.percentile(best, 99) * 1e3, rate=len(fixes) / len(out),
                        med=np.median(err) * 100, e90=np.percentile(err, 90) * 100)
 
     print(f"{'method':9s} {'batch fix/s':>11s} {'single fix/s':>12s} {'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s}"
@@ -90,6 +101,9 @@ def main() -> None:
     print(f"ours / baseline in this run: batch cost x{b['batch_fps'] / a['batch_fps']:.1f} "
           f"(throughput x{a['batch_fps'] / b['batch_fps']:.3f}), one-at-a-time latency p50 x{a['p50'] / b['p50']:.1f}, "
           f"p99 x{a['p99'] / b['p99']:.1f}; median error x{a['med'] / b['med']:.2f}")
+    if runs > 1:
+        print(f"one at a time, each pair's fastest of {runs} runs: ours p50 / p99 {a['b50']:.2f} / {a['b99']:.2f} ms, "
+              f"baseline {b['b50']:.2f} / {b['b99']:.2f} ms (x{a['b50'] / b['b50']:.1f}, x{a['b99'] / b['b99']:.1f})")
     print(f"times: {args.clock} clock; load average during the run: {os.getloadavg()[0]:.1f} "
           f"(on {os.cpu_count()} cores)")
 

@@ -363,28 +363,28 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     # even p (AᴴA, DᴴD) and imaginary for odd p, where D's factor j makes AᴴD real; the trend basis is even or odd
     # in n_c, so its part (TᵀA)ᴴ(TᵀD) is real too. Only rounding makes the imaginary part nonzero (~1e-7 of the
     # real part in complex64), so it is dropped, and every small system below is real.
-    gram = bmm(np.swapaxes(ADc, 1, 2), AD).real.astype(np.float64)  # (b, C', C'), C' = C or 2C
+    gram = bmm(ADc.swapaxes(1, 2), AD).real.astype(np.float64)  # (b, C', C'), C' = C or 2C
     XA = bmm(xb, ADc).astype(np.complex128, copy=False)
     A = AD[:, :, :Cb]
     # C ≤ 14: the explicit (real) inverse is 1.7× quicker than solve here (same accuracy); it acts on the (re, im)
     # pairs of the complex right-hand side
     Ginv = np.linalg.inv(gram[:, :Cb, :Cb] + _ridge_cached(Cb, N))
-    rhs = np.ascontiguousarray(np.swapaxes(XA[:, :, :Cb], 1, 2))  # (b, C, Q): Aᴴxᵀ
+    rhs = np.ascontiguousarray(XA[:, :, :Cb].swapaxes(1, 2))  # (b, C, Q): Aᴴxᵀ
     amp = (Ginv @ rhs.view(np.float64)).view(np.complex128)  # (b, C, Q)
     if xw is None:
-        res = bmm(np.swapaxes(amp, 1, 2).astype(ctype), np.swapaxes(A, 1, 2))  # (b, Q, N)
+        res = bmm(amp.swapaxes(1, 2).astype(ctype), A.swapaxes(1, 2))  # (b, Q, N)
         np.subtract(xb, res, out=res)
     else:
         # the window rides on the columns
         hA = A * _hann_cached(N, np.float32)[None, :, None]
-        res = bmm(np.swapaxes(amp, 1, 2).astype(np.complex64), np.swapaxes(hA, 1, 2))
+        res = bmm(amp.swapaxes(1, 2).astype(np.complex64), hA.swapaxes(1, 2))
         np.subtract(xw, res, out=res)
     if not step:
         return A, amp, res, None, None
     # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
     # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᵀ G⁻¹ AᴴD (real)
     DA = np.ascontiguousarray(gram[:, Cb:, :Cb])  # DᴴA (nd, C)
-    DHR = np.swapaxes(XA[:, :, Cb:], 1, 2) - (DA @ amp.view(np.float64)).view(np.complex128)  # (b, nd, Q)
+    DHR = XA[:, :, Cb:].swapaxes(1, 2) - (DA @ amp.view(np.float64)).view(np.complex128)  # (b, nd, Q)
     gq = (DHR * np.conj(amp[:, :nd])).real  # (b, nd, Q)
     if groups is not None:
         # one tone alone on one group's blocks, the others held (RELAX): the same gradient summed over the group;
@@ -395,19 +395,20 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
         a2 = (amp[:, :nd].real ** 2 + amp[:, :nd].imag ** 2).reshape(b, nd, groups, Q // groups).sum(axis=-1)
         h = 2.0 * own[..., None] * a2
         g = -2.0 * gq.reshape(b, nd, groups, Q // groups).sum(axis=-1)
-        dk_groups = np.clip(-g / np.where(h > 0, h, np.inf), -max_step_bins, max_step_bins)
+        dk_groups = np.minimum(np.maximum(-g / np.where(h > 0, h, np.inf), -max_step_bins), max_step_bins)
         return A, amp, res, None, dk_groups  # the per-group steps are what this fit is for
-    grad = -2.0 * gq.sum(axis=-1)
-    dk_groups = None
+    # the step −H⁻¹g with g and H both halved (the factors 2 cancel): g/2 = −Σ_q gq, H/2 as below
+    g_half = gq.sum(axis=-1)[..., None]  # (b, C, 1), the sign folded into the step below
     DPD = gram[:, Cb:, Cb:] - DA @ (Ginv @ gram[:, :Cb, Cb:])
     av = amp.view(np.float64)  # (b, C, 2Q): Re conj(amp ampᴴ) = Σ_q (re re + im im)
-    H = (DPD * (av @ np.swapaxes(av, 1, 2))) * 2.0
+    H = DPD * (av @ av.swapaxes(1, 2))
     # an empty slot has a zero row and column: a unit diagonal there (its step is 0); a tiny ridge keeps two
     # nearly coincident tones from a singular matrix
     d = H.reshape(b, Cb * Cb)[:, ::Cb + 1]  # the diagonal, a view into H
     d += (1.0 - col_mask) + (1e-12 * d.max(axis=1, keepdims=True) + 1e-300)
-    dk = -(np.linalg.inv(H) @ grad[..., None])[..., 0]  # as quick as solve's overhead alone at these sizes
-    return A, amp, res, np.clip(dk, -max_step_bins, max_step_bins) * col_mask, dk_groups
+    dk = (np.linalg.inv(H) @ g_half)[..., 0]  # inv: as quick as solve's overhead alone at these sizes
+    dk_groups = None
+    return A, amp, res, np.minimum(np.maximum(dk, -max_step_bins), max_step_bins) * col_mask, dk_groups
 
 
 @functools.lru_cache(maxsize=64)
@@ -491,6 +492,13 @@ def _power_spectrum(xw: np.ndarray, pad: int) -> np.ndarray:
     import scipy.fft
 
     return block_power_sum(scipy.fft.fft(xw, n=xw.shape[-1] * pad, axis=-1), overwrite=True)
+
+
+def _padded_power_spectrum(xp: np.ndarray) -> np.ndarray:
+    """:func:`_power_spectrum` of blocks already zero-padded to the FFT length, ``xp (..., Q, L)``."""
+    import scipy.fft
+
+    return block_power_sum(scipy.fft.fft(xp, axis=-1), overwrite=True)
 
 
 def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
@@ -632,7 +640,8 @@ class SidebandPair:
 
     Attributes:
         kappa: (B, 2) refined sideband frequencies, bins.
-        kappa_rx: (B, 2, R) the same refined on each RX alone (one Newton step from ``kappa``), bins.
+        kappa_rx: (B, 2, R) the same refined on each RX alone (one Gauss–Newton step from ``kappa`` on that RX's
+            blocks, the other tones held), bins.
         amplitude: (B, 2, R, M) complex amplitudes per sideband, RX and chirp (joint least squares), ADC codes.
         eta: (B, 2) post-FFT SNR per chirp and RX of each sideband (linear, estimated).
         noise_bin: (B,) noise power per FFT bin and block.
@@ -693,7 +702,7 @@ def _interp_peak(S: np.ndarray, idx: np.ndarray, pad: int) -> np.ndarray:
     v = np.log(np.maximum(S[np.arange(S.shape[0])[:, None, None], np.mod(idx[..., None] + _NEIGHBOURS, L)], 1e-300))
     la, lb, lc = v[..., 0], v[..., 1], v[..., 2]
     den = la - 2.0 * lb + lc
-    off = np.clip(np.where(den < 0, 0.5 * (la - lc) / np.where(den < 0, den, -1.0), 0.0), -0.5, 0.5)
+    off = np.minimum(np.maximum(np.where(den < 0, 0.5 * (la - lc) / np.where(den < 0, den, -1.0), 0.0), -0.5), 0.5)
     k = (idx + off) / pad
     N = L // pad
     return np.mod(k + 0.5 * N, N) - 0.5 * N
@@ -790,8 +799,12 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         flat = x_single.reshape(-1, N)
         proj = (flat @ tc[0]) @ tc[1]
         x_single = np.subtract(flat, proj, out=proj).reshape(x.shape)
-    x_win = _hann_windowed(x_single)  # (B, Q, N) complex64: the CLEAN rounds' residuals are formed windowed
-    S = _power_spectrum(x_win, pad)  # (B, L): hann_power_spectrum of the detrended data
+    # the Hann-windowed data, zero-padded to L in place (an FFT of the padded array needs no copy): the CLEAN
+    # rounds' residuals are formed windowed, in a buffer of the same layout
+    x_win_padded = np.zeros((B, Q, L), np.complex64)
+    x_win = x_win_padded[..., :N]  # (B, Q, N) view
+    np.multiply(x_single, _hann_cached(N, np.float32), out=x_win)
+    S = _padded_power_spectrum(x_win_padded)  # (B, L): hann_power_spectrum of the detrended data
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
@@ -849,12 +862,12 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         for i in range(newton_steps):
             _, _, res, dk, _ = fit(rows_b, k_all)
             if i == 0:
-                wresid[rows_b] = res  # the windowed residual at the pass's starting frequencies, for the next round
+                wresid[rows_b, :, :N] = res  # the windowed residual at the pass's starting frequencies, for the next round
             k_all = k_all + dk
         kap, ki = k_all[:, :2], k_all[:, 2:]
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
         k0 = kappa0[rows_b]
-        kappa[rows_b] = np.clip(kap, k0 - 0.5, k0 + 0.5)
+        kappa[rows_b] = np.minimum(np.maximum(kap, k0 - 0.5), k0 + 0.5)
         if nk:
             # an interferer that wanders off its detection or into the trend zone is collinear with other
             # columns: drop it rather than let an ill-conditioned fit leak into the sidebands
@@ -865,7 +878,7 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
             kappa_int[rows_b, :nk] = np.where(v, ki, kappa_int[rows_b, :nk])
 
     kappa = kappa0.copy()
-    wresid = x_win.copy()
+    wresid = np.zeros_like(x_win_padded)  # (B, Q, L), the padding stays zero
     kappa_detected = np.zeros((B, K))
     # CLEAN rounds, each followed by a relaxation pass, per frame: a frame stops after the first round (from the
     # second on) that finds nothing new above the threshold. Round 0 looks at the detrended spectrum with the
@@ -882,7 +895,7 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     for r in range(rounds):
         fb = np.flatnonzero(active)
         rows = slice(None) if len(fb) == B else fb  # all frames: views instead of copies
-        Sr = S if r == 0 else _power_spectrum(wresid[rows], pad)
+        Sr = S if r == 0 else _padded_power_spectrum(wresid[rows])
         # local maxima (circular): greater than the left neighbour, not less than the right one
         ext = Sr[:, around]
         ok = (Sr > ext[:, :-2]) & (Sr >= ext[:, 2:]) & allowed[min(r, 1)][rows] & (Sr > threshold[rows])
@@ -939,16 +952,16 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         t_scan = noise_scan = np.full(B, np.nan)
         t_sides = np.full((B, 2), np.nan)
     a_sb = amp[:, :2, :]  # (B, 2, Q)
-    eta = np.maximum(N * N * np.mean(np.abs(a_sb) ** 2, axis=-1) / noise[:, None] - 1.0, 1e-3)
+    a2 = (a_sb.real ** 2 + a_sb.imag ** 2).sum(axis=-1)  # (B, 2): Σ_q |a_q|²
+    eta = np.maximum((N * N / Q) * a2 / noise[:, None] - 1.0, 1e-3)
 
     # the spectrum the estimator sees for each sideband: residual + that sideband (clutter, leakage and other
     # modelled tones removed); the paper's SNR is evaluated on it
     # (B, 2, Q, N), by linearity from the residual's FFT and the sideband columns' FFT
-    Fc = np.swapaxes(scipy.fft.fft(A[:, :, :2], axis=1), 1, 2)  # (B, 2, N)
+    Fc = scipy.fft.fft(A[:, :, :2], axis=1).swapaxes(1, 2)  # (B, 2, N)
     # Σ_q |Fr_q + a_q Fc|² = Σ_q |Fr_q|² + |Fc|² Σ_q |a_q|² + 2 Re(conj(Fc) Σ_q conj(a_q) Fr_q), without forming
     # the (B, 2, Q, N) spectra
     cross = np.conj(a_sb).astype(Fr.dtype) @ Fr  # (B, 2, N)
-    a2 = (a_sb.real ** 2 + a_sb.imag ** 2).sum(axis=-1)  # (B, 2)
     raw_bins = Pr[:, None, :] + (Fc.real ** 2 + Fc.imag ** 2) * a2[..., None] + \
         2.0 * (Fc.real * cross.real + Fc.imag * cross.imag)
     raw_bins = np.maximum(raw_bins, 0.0)  # (B, 2, N); rounding cannot make a power negative

@@ -124,9 +124,9 @@ def _solve_anchor_position(r: np.ndarray, s: np.ndarray, var_range_m2: np.ndarra
     as much as the solve. ``start_excess``: ``(excess, sigma_excess)`` of a previous call with the same ``s`` and
     mountings (they do not depend on the lever arms), to skip recomputing them."""
     B = r.shape[0]
-    R = np.broadcast_to(R_body_from_radar, (B, 2, 3, 3))
+    R = R_body_from_radar if R_body_from_radar.shape == (B, 2, 3, 3) else np.broadcast_to(R_body_from_radar, (B, 2, 3, 3))
     b, f = R[..., 0], R[..., 1]  # (B, 2, 3)
-    arms = np.broadcast_to(np.asarray(lever_arm_m, dtype=float), (B, 2, 3))
+    arms = lever_arm_m if lever_arm_m.shape == (B, 2, 3) else np.broadcast_to(lever_arm_m, (B, 2, 3))
     if B == 1:
         # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
         # calls per step otherwise, which is most of its cost at B = 1

@@ -452,8 +452,8 @@ class Localizer:
         f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], k["chirp_period_s"])
         velocity = f_d * SPEED_OF_LIGHT_M_S / (2.0 * k["center_hz"])
         corr = np.where(np.isfinite(f_d) & c.doppler_correction, f_d, 0.0) / k["beat_hz_per_m"]
-        rng = sp.kappa.mean(axis=1) * k["range_per_bin_m"] - corr - k["range_bias_m"]
-        rng_rx = sp.kappa_rx.mean(axis=1) * col(k["range_per_bin_m"]) - corr[:, None] - col(k["range_bias_m"])
+        rng = 0.5 * sp.kappa.sum(axis=1) * k["range_per_bin_m"] - corr - k["range_bias_m"]
+        rng_rx = 0.5 * sp.kappa_rx.sum(axis=1) * col(k["range_per_bin_m"]) - corr[:, None] - col(k["range_bias_m"])
         dphi = dsp.phase_difference(sp.amplitude[:, :, 0, :], sp.amplitude[:, :, 1, :], axis=(1, 2))
         s = k["sin_per_rad"] * wrap_angle(dphi - k["rx_phase_offset_rad"])
         # the paper's SNR over each sideband's band; the bands depend on the radar's f_mod
@@ -470,7 +470,7 @@ class Localizer:
         eta_total = sp.eta * (R * M)  # per sideband, integrated over blocks
         var_range = k["range_per_bin_m"] ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
         var_sin = k["sin_per_rad"] ** 2 / (M * sp.eta.sum(axis=1))
-        snr_post = 10.0 * np.log10(sp.eta.mean(axis=1))
+        snr_post = 10.0 * np.log10(0.5 * sp.eta.sum(axis=1))
         u = k["threshold"]
         stat = sp.detection_statistic
         # a real anchor's two first-order sidebands carry equal power (a real switching waveform: |c₋₁| = |c₁|);
@@ -662,7 +662,7 @@ class Localizer:
             return out
         obs = [(pairs[k][0], pairs[k][1]) for k in good]
         t_frames = np.array([[float(pairs[k][2]), float(pairs[k][3])] for k in good])
-        t_fix = t_frames.mean(axis=1)
+        t_fix = 0.5 * t_frames.sum(axis=1)
         r = np.array([[o.range_m for o in p] for p in obs])
         s = np.array([[o.sin_angle for o in p] for p in obs])
         vr = np.array([[o.var_range_m2 for o in p] for p in obs])
@@ -683,8 +683,8 @@ class Localizer:
             else:
                 R[covered] = self._attitude(imu, t_imu[covered])
         if c.method == "mifly":
-            R_mount = np.broadcast_to(self._R_mount, (n_good, 2, 3, 3)).copy()
-            arms = np.broadcast_to(self._arms, (n_good, 2, 3)).copy()
+            R_mount = np.repeat(self._R_mount[None], n_good, axis=0)
+            arms = np.repeat(self._arms[None], n_good, axis=0)
             dt = t_frames - t_fix[:, None]  # (B, 2): each frame's time relative to the fix instant
             if c.motion_compensation and covered.any():
                 R_mount[covered], arms[covered] = self._mountings_at_fix_time(
