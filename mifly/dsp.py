@@ -808,14 +808,16 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
 
     # (1) joint detection over the beat window
     kb_grid = np.arange(int(np.ceil(kappa_beat_lo * pad)), int(np.floor(kappa_beat_hi * pad)) + 1) / pad
-    km_col = kappa_mod[:, None]
     rows_all = np.arange(B)[:, None]
-    at = lambda i: S[rows_all, np.mod(np.rint(i * pad).astype(int), L)]  # noqa: E731
+    # S at κ_b ∓ κ_m and, for the conjugated-spectrum check, at −κ_b ∓ κ_m: one gather (B, 4, G)
+    places = np.array([1.0, 1.0, -1.0, -1.0])[:, None, None] * kb_grid \
+        + np.array([-1.0, 1.0, -1.0, 1.0])[:, None, None] * kappa_mod[None, :, None]  # (4, B, G)
+    vals = S[rows_all[None], np.mod(np.rint(places * pad).astype(int), L)]
     # both sidebands must be there: a single strong tone (cross-pol, harmonic, clutter) cannot win on its own
-    J = np.minimum(at(kb_grid - km_col), at(kb_grid + km_col))
+    J = np.minimum(vals[0], vals[1])
     kb0 = kb_grid[np.argmax(J, axis=-1)]  # (B,)
     # the same statistic if the spectrum were conjugated (wrong iq_sign): tones at −κ_b − κ_m and −κ_b + κ_m
-    J_mirror = np.minimum(at(-kb_grid - km_col), at(-kb_grid + km_col))
+    J_mirror = np.minimum(vals[2], vals[3])
     tiny = np.finfo(float).tiny
     mirror_ratio_db = 10.0 * np.log10((J_mirror.max(axis=-1) + tiny) / (J.max(axis=-1) + tiny))
 
@@ -907,9 +909,12 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         top = np.argpartition(-score, per_round - 1, axis=-1)[:, :per_round]
         sl = slice(r * per_round, (r + 1) * per_round)
         sc_top = score[np.arange(len(fb))[:, None], top]
-        # at most max_interferers modelled at a time: the round's strongest picks first
-        rank = np.argsort(np.argsort(-sc_top, axis=1), axis=1)
-        found = (sc_top > 0) & (rank < (K_max - valid[rows].sum(axis=1))[:, None])
+        # at most max_interferers modelled at a time: the round's strongest picks first (the ranks are needed only
+        # when a frame has fewer free slots than a round's picks)
+        found = sc_top > 0
+        budget = K_max - valid[rows].sum(axis=1)
+        if budget.min() < per_round:
+            found &= np.argsort(np.argsort(-sc_top, axis=1), axis=1) < budget[:, None]
         valid[rows, sl] = found
         ki = _interp_peak(Sr, top, pad)
         kappa_int[rows, sl] = ki
