@@ -5,7 +5,9 @@
   the FFT followed by ``P = F.real * F.real; P += F.imag * F.imag; P.sum(axis=-2)`` (the form it replaced), and
   ``dsp.block_power_sum`` alone against ``(F.real**2 + F.imag**2).sum(axis=-2)``;
 * the explicit inverse ``inv(G) @ rhs`` against ``solve(G, rhs)`` for the amplitudes of a relaxation pass (32 Gram
-  matrices 14 × 14 with 32 + 14 right-hand sides).
+  matrices 14 × 14 with 32 + 14 right-hand sides);
+* for the estimator's Gram matrices of tone columns, which are real with the centred time index, the real inverse
+  acting on the (re, im) pairs of the right-hand side against the complex inverse.
 
     .venv/bin/python benchmarks/bench_dsp_kernels.py [--repeats 200]
 """
@@ -67,6 +69,22 @@ def main() -> None:
     rel = np.abs(np.linalg.inv(G) @ rhs - np.linalg.solve(G, rhs)).max() / np.abs(np.linalg.solve(G, rhs)).max()
     print(f"amplitudes: solve {t_solve:.0f} us, inv @ {t_inv:.0f} us (x{t_solve / t_inv:.2f}; largest relative "
           f"difference {rel:.1e})")
+
+    # the estimator's Gram matrices are real (centred time index): the real inverse on the (re, im) pairs of the
+    # right-hand side against the complex inverse of the same matrices
+    nc = dsp.centred_index(64)
+    kap = rng.uniform(-30, 30, (32, 14))
+    Ac = np.exp(2j * np.pi / 64 * nc[None, :, None] * kap[:, None, :])
+    Gc = np.conj(np.swapaxes(Ac, 1, 2)) @ Ac + 1e-6 * np.eye(14)
+    Gr = np.ascontiguousarray(Gc.real)
+    rc = np.ascontiguousarray(rhs)
+    t_cplx = best_us(lambda: np.linalg.inv(Gc) @ rc, args.repeats)
+    t_real = best_us(lambda: (np.linalg.inv(Gr) @ rc.view(np.float64)).view(np.complex128), args.repeats)
+    want = np.linalg.inv(Gc) @ rc
+    rel = np.abs((np.linalg.inv(Gr) @ rc.view(np.float64)).view(np.complex128) - want).max() / np.abs(want).max()
+    print(f"real Gram: complex inv @ {t_cplx:.0f} us, real inv on (re, im) {t_real:.0f} us (x{t_cplx / t_real:.2f}; "
+          f"imaginary part of the Gram matrix {np.abs(Gc.imag).max() / np.abs(Gc.real).max():.1e} of its real part, "
+          f"largest relative difference {rel:.1e})")
 
 
 if __name__ == "__main__":

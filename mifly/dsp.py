@@ -168,8 +168,8 @@ def heap_headroom(pad_bytes: int = HEAP_HEADROOM_BYTES):
     (``mallopt(M_TOP_PAD)``; restored to glibc's default when the outermost block ends); a no-op elsewhere.
 
     A batch of frames makes temporaries of a few MB. With glibc's default 128 KiB top pad the heap is trimmed
-    after nearly every one and grown again for the next, and each regrowth page-faults the memory in afresh: a
-    quarter of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py`, 1.2×
+    after nearly every one and grown again for the next, and each regrowth page-faults the memory in afresh: about
+    a fifth of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py`, 1.2×
     with the headroom). Process-global while active, like :func:`single_thread_blas`.
     """
     fn = _glibc_mallopt()

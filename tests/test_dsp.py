@@ -199,6 +199,23 @@ def test_bad_inputs_name_the_parameter():
         dsp.paper_snr_db(np.ones(N), 1.0, 0.0, 5.0, 2.0, -1.0)
 
 
+def test_heap_headroom_nests_and_restores():
+    calls = []
+    saved = dsp._heap["mallopt"]
+    dsp._heap["mallopt"] = lambda param, value: calls.append((param, value)) or 1
+    try:
+        with dsp.heap_headroom():
+            with dsp.heap_headroom():  # nested: set once, restored once, by the outermost block
+                assert dsp._heap["depth"] == 2
+            assert len(calls) == 1
+        assert dsp._heap["depth"] == 0
+        assert calls == [(dsp._M_TOP_PAD, dsp.HEAP_HEADROOM_BYTES), (dsp._M_TOP_PAD, dsp._GLIBC_TOP_PAD_DEFAULT)]
+    finally:
+        dsp._heap["mallopt"] = saved
+    with dsp.heap_headroom():  # the real one (or none off glibc) does not fail
+        assert dsp._heap["depth"] == 1
+
+
 def test_single_thread_blas_restores_the_thread_count():
     ctl = dsp._openblas_thread_control()
     if not ctl:  # no OpenBLAS in this process: the guard must be a no-op
