@@ -81,7 +81,7 @@ def test_a_frame_gives_the_same_numbers_alone_or_in_any_batch():
     rng = np.random.default_rng(16)
     x, _ = sideband_blocks(rng, 12, 15.0, 8, clutter=[(0.04, 60.0), (1.37, 45.0), (3.71, 40.0), (5.23, 35.0)])
     whole = estimate(x)
-    for size in (1, 2, 5):
+    for size in (1, 2, 4, 5):  # 4: once a (4, ...) intermediate broadcast against a batch of four
         parts = [estimate(x[i:i + size]) for i in range(0, len(x), size)]
         for name in ("kappa", "kappa_rx", "amplitude", "eta", "detection_statistic", "n_interferers"):
             got = np.concatenate([getattr(p, name) for p in parts])
