@@ -10,24 +10,9 @@ import pytest
 import yaml
 
 from anchor_fw.client import AnchorClient, AnchorReplyError
-from anchor_fw.emulator import AnchorEmulator
-from mifly.cli.main import main
 
 
-@pytest.fixture
-def emu(tmp_path):
-    e = AnchorEmulator(tmp_path / "flash")
-    e.start()
-    assert e.wait_booted(1, timeout_s=10)
-    yield e
-    e.stop()
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as exc:
-        main(["anchor", *argv])
-    out, err = capsys.readouterr()
-    return exc.value.code, out, err
+from anchor_cli_support import run
 
 
 def test_set_save_reboot_read_back_verify(emu, capsys, tmp_path):
