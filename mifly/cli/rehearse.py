@@ -6,7 +6,6 @@ Exit codes: 0 ok · 2 bad arguments · 1 the rehearsal itself failed (an emulato
 from __future__ import annotations
 
 import json
-import signal
 import threading
 
 import click
@@ -37,25 +36,18 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
              verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
     from mifly import rehearsal
-    from mifly.cli.run import StatusDisplay, configure_logging
+    from mifly.cli.run import configure_logging, live_session
 
     configure_logging(verbose)
     stop = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *a: stop.set())
-    display = StatusDisplay(title="mifly rehearse")
-    try:
-        result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
-                                    link_drop_at=link_drop_at, outage_s=outage_s, record=record,
-                                    frame_interval_s=frame_interval_ms / 1e3, on_status=display.update, stop=stop)
-    except RuntimeError as exc:
-        raise CliError(f"rehearsal failed: {exc}", 1) from None
-    finally:
-        display.close()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
+    with live_session(stop, title="mifly rehearse") as display:
+        try:
+            result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
+                                        link_drop_at=link_drop_at, outage_s=outage_s, record=record,
+                                        frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
+                                        stop=stop)
+        except RuntimeError as exc:
+            raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
     if as_json:
         click.echo(json.dumps(out))

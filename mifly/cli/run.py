@@ -6,6 +6,7 @@ cannot be opened · 11 cannot write the recording.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -135,6 +136,23 @@ def status_lines(s: dict) -> list[str]:
     if s["nofix"]:
         lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
     return lines
+
+
+@contextlib.contextmanager
+def live_session(stop: threading.Event, title: str = "mifly run"):
+    """A live command's session: SIGINT and SIGTERM set ``stop`` (when run in the main thread; the previous
+    handlers come back afterwards) and a :class:`StatusDisplay` titled ``title``, closed at the end, is yielded."""
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *a: stop.set())
+    display = StatusDisplay(title=title)
+    try:
+        yield display
+    finally:
+        display.close()
+        for sig, h in previous.items():
+            signal.signal(sig, h)
 
 
 class StatusDisplay:
@@ -332,22 +350,13 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
             raise CliError(f"{record} exists: choose another file or pass --overwrite", 2)
     configure_logging(verbose)
     stop = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *a: stop.set())
-    display = StatusDisplay()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
-    try:
+    with live_session(stop) as display:
         summary = run_field(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
                             calibration=calibration, heading_deg=heading, heading_source=heading_source,
                             record=record, seconds=seconds, message=message, anchor_settings=anchor_settings,
                             anchor_source=anchor_source, calibration_source=calibration_file,
                             frame_interval_s=interval, stop=stop, on_status=display.update)
-    finally:
-        display.close()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
     out = summary.to_json()
     if as_json:
         click.echo(json.dumps(out))
