@@ -7,7 +7,12 @@
 * the explicit inverse ``inv(G) @ rhs`` against ``solve(G, rhs)`` for the amplitudes of a relaxation pass (32 Gram
   matrices 14 × 14 with 32 + 14 right-hand sides);
 * for the estimator's Gram matrices of tone columns, which are real with the centred time index, the real inverse
-  acting on the (re, im) pairs of the right-hand side against the complex inverse.
+  acting on the (re, im) pairs of the right-hand side against the complex inverse;
+* the tone columns' coarse × fine factors for 32 frames × 14 tones: the running products ``dsp._tone_factors`` uses
+  from 4 tones a frame on, against one complex exponential per factor entry;
+* the detrending of 32 frames' blocks: complex128 data × the real basis (numpy's mixed-type loop, the form before)
+  against complex64 data × the complex64 basis (BLAS);
+* numpy's FFT against scipy's on the same complex64 blocks (the residual spectra).
 
     .venv/bin/python benchmarks/bench_dsp_kernels.py [--repeats 200]
 """
@@ -85,6 +90,37 @@ def main() -> None:
     print(f"real Gram: complex inv @ {t_cplx:.0f} us, real inv on (re, im) {t_real:.0f} us (x{t_cplx / t_real:.2f}; "
           f"imaginary part of the Gram matrix {np.abs(Gc.imag).max() / np.abs(Gc.real).max():.1e} of its real part, "
           f"largest relative difference {rel:.1e})")
+
+
+    kap14 = rng.uniform(-30, 30, (32, 14))
+    N, m = 64, 8
+
+    def direct_factors():
+        th = (2.0 * np.pi / N) * kap14
+        hi = np.exp(1j * ((np.arange(N // m) * m - 0.5 * (N - 1))[None, :, None, None] * th[:, None, None, :]))
+        lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
+        return hi, lo
+
+    t_direct = best_us(direct_factors, args.repeats)
+    t_running = best_us(lambda: dsp._tone_factors(kap14, N, 1.0), args.repeats)
+    err = max(np.abs(a - b).max() for a, b in zip(direct_factors(), dsp._tone_factors(kap14, N, 1.0)))
+    print(f"tone factors (32 x 14 tones): direct {t_direct:.0f} us, running products {t_running:.0f} us "
+          f"(x{t_direct / t_running:.2f}; largest difference {err:.1e})")
+
+    x = (rng.standard_normal((32, 32, 64)) + 1j * rng.standard_normal((32, 32, 64))).astype(np.complex64)
+    flat = x.reshape(-1, 64)
+    flat128 = flat.astype(np.complex128)  # the data as the detrending had them before: complex128
+    T = dsp.polynomial_basis(64, 2)
+    Tc = dsp._polynomial_basis_as(64, 2, np.complex64)
+    t_mixed = best_us(lambda: flat128 - (flat128 @ T) @ T.T, args.repeats)
+    t_blas = best_us(lambda: flat - (flat @ Tc) @ Tc.T, args.repeats)
+    print(f"detrend (32 x 32 blocks): complex128 @ float {t_mixed:.0f} us, complex64 @ complex64 {t_blas:.0f} us "
+          f"(x{t_mixed / t_blas:.2f})")
+
+    t_np = best_us(lambda: np.fft.fft(x, axis=-1), args.repeats)
+    t_sp = best_us(lambda: scipy.fft.fft(x, axis=-1), args.repeats)
+    assert np.fft.fft(x, axis=-1).dtype == scipy.fft.fft(x, axis=-1).dtype
+    print(f"FFT of 32 x 32 complex64 blocks: numpy {t_np:.0f} us, scipy {t_sp:.0f} us (x{t_np / t_sp:.2f})")
 
 
 if __name__ == "__main__":

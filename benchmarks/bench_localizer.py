@@ -28,6 +28,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from mifly import dsp  # noqa: E402
 from mifly.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
 from mifly.sim import Scenario, simulate_flight, trajectory_3d  # noqa: E402
 
@@ -67,11 +68,22 @@ def main() -> None:
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     batch = {m: [] for m in locs}
     outs = {}
+    # ours' batch also without the heap headroom (dsp.heap_headroom made a no-op), interleaved with the rest
+    no_headroom = []
+    mallopt = dsp._glibc_mallopt()
     for _ in range(args.repeats):
         for m, loc in locs.items():
             t0 = clock()
             outs[m] = loc.run(fh, fv, flight.imu)
             batch[m].append(clock() - t0)
+        if mallopt:
+            dsp._heap["mallopt"] = False
+            try:
+                t0 = clock()
+                locs["mifly"].run(fh, fv, flight.imu)
+                no_headroom.append(clock() - t0)
+            finally:
+                dsp._heap["mallopt"] = mallopt
     runs = max(1, args.single_repeats)
     lat = {m: np.zeros((runs, len(pairs))) for m in locs}
     for k in range(runs):
@@ -101,6 +113,9 @@ def main() -> None:
     print(f"ours / baseline in this run: batch cost x{b['batch_fps'] / a['batch_fps']:.1f} "
           f"(throughput x{a['batch_fps'] / b['batch_fps']:.3f}), one-at-a-time latency p50 x{a['p50'] / b['p50']:.1f}, "
           f"p99 x{a['p99'] / b['p99']:.1f}; median error x{a['med'] / b['med']:.2f}")
+    if no_headroom:
+        print(f"ours' batch without the heap headroom (glibc's default top pad): {len(outs['mifly']) / min(no_headroom):.0f} "
+              f"fixes/s, x{min(no_headroom) / min(batch['mifly']):.2f} the time with it")
     if runs > 1:
         print(f"one at a time, each pair's fastest of {runs} runs: ours p50 / p99 {a['b50']:.2f} / {a['b99']:.2f} ms, "
               f"baseline {b['b50']:.2f} / {b['b99']:.2f} ms (x{a['b50'] / b['b50']:.1f}, x{a['b99'] / b['b99']:.1f})")

@@ -169,8 +169,8 @@ def heap_headroom(pad_bytes: int = HEAP_HEADROOM_BYTES):
 
     A batch of frames makes temporaries of a few MB. With glibc's default 128 KiB top pad the heap is trimmed
     after nearly every one and grown again for the next, and each regrowth page-faults the memory in afresh: about
-    a fifth of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py`, 1.2×
-    with the headroom). Process-global while active, like :func:`single_thread_blas`.
+    a quarter of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py` runs
+    the batch with and without it). Process-global while active, like :func:`single_thread_blas`.
     """
     fn = _glibc_mallopt()
     with _heap_lock:
@@ -310,7 +310,8 @@ def _tone_factors(kappa: np.ndarray, n_samples: int, sign: float):
         lo = np.exp(1j * (np.arange(m)[None, None, :, None] * th[:, None, None, :]))
         return hi, lo
     # several tones: two complex exponentials per tone, w = e^{jθ} and the centring e^{−jθ(N−1)/2}, and the
-    # powers by running products (m and N/m factors: a few ulp, like the direct form; 2.8× quicker at 32 × 14)
+    # powers by running products (m and N/m factors: a few ulp, like the direct form; 2.7× quicker at 32 × 14
+    # tones, benchmarks/bench_dsp_kernels.py)
     B, C = th.shape
     z = np.exp(1j * (th[..., None] * np.array([1.0, -0.5 * (N - 1)])))  # (B, C, 2)
     lo = np.empty((B, 1, m, C), complex)
@@ -324,18 +325,18 @@ def _tone_factors(kappa: np.ndarray, n_samples: int, sign: float):
     return hi, lo
 
 
-def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray, step: bool,
+def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, trend: np.ndarray,
                max_step_bins: float, xw: np.ndarray | None = None, groups: int | None = None):
     """Joint least squares of tones ``kappa_all (b, C)`` (bins; ``col_mask (b, C)`` 0 for an empty slot, a zero
     column) on trend-projected data ``xb (b, Q, N)`` with trend-projected columns (by the Frisch–Waugh theorem the
     same as fitting the trend columns ``trend (N, T)``, the basis of :func:`polynomial_basis` of order T − 1,
-    alongside). With ``step``, also one joint Gauss–Newton step
-    of all the frequencies (variable projection with Kaufman's approximation of the Jacobian).
+    alongside), and one joint Gauss–Newton step of all the frequencies (variable projection with Kaufman's
+    approximation of the Jacobian).
 
     Returns ``(A, amp, resid, dkappa, dkappa_groups)``: columns ``(b, N, C)``, amplitudes ``(b, C, Q)``, residual
-    ``(b, Q, N)``, the step ``(b, C)`` bins clipped to ``±max_step_bins`` (None without ``step``). With ``xw`` (the
+    ``(b, Q, N)``, the step ``(b, C)`` bins clipped to ``±max_step_bins``. With ``xw`` (the
     same data Hann-windowed, complex64, :func:`_hann_windowed`) ``resid`` is instead the Hann-windowed residual in
-    complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`). With ``groups`` (and ``step``),
+    complex64, all a CLEAN round's spectrum needs (:func:`_power_spectrum`). With ``groups``,
     ``dkappa_groups (b, C, groups)`` is each tone's own Gauss–Newton step on each of ``groups`` equal consecutive
     groups of blocks alone (the RX antennas), the other tones held (a RELAX step), from the same products — for
     the first two tones (the sidebands) only: ``(b, 2, groups)``; the joint step is not formed then (``dkappa``
@@ -348,10 +349,10 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     Cb = kappa_all.shape[1]
     T = trend.shape[1]
     ctype, ftype = (np.complex64, np.float32) if xb.dtype == np.complex64 else (np.complex128, np.float64)
-    # the columns E (empty slots zero) and, with the step, their κ-derivatives alongside:
-    # d/dκ exp(+j 2π κ n_c / N) = j 2π n_c / N · exp(…); built in place in the working precision
-    # a relaxation pass steps every tone; the final fit (``groups``) needs only the sidebands' derivatives
-    nd = (2 if groups is not None else Cb) if step else 0
+    # the columns E (empty slots zero) and their κ-derivatives alongside: d/dκ exp(+j 2π κ n_c / N) =
+    # j 2π n_c / N · exp(…); built in place in the working precision. A relaxation pass steps every tone; the
+    # final fit (``groups``) needs only the sidebands' derivatives
+    nd = 2 if groups is not None else Cb
     AD = _tone_columns(kappa_all, col_mask, N, nd, ctype)  # (b, N, C + nd)
     if T:
         f = AD.view(ftype)  # the real trend basis acts on re and im alike
@@ -376,11 +377,9 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
         np.subtract(xb, res, out=res)
     else:
         # the window rides on the columns
-        hA = A * _hann_cached(N, np.float32)[None, :, None]
+        hA = A * _hann_cached(N)[None, :, None]
         res = bmm(amp.swapaxes(1, 2).astype(np.complex64), hA.swapaxes(1, 2))
         np.subtract(xw, res, out=res)
-    if not step:
-        return A, amp, res, None, None
     # cost Σ_q ‖r_q‖²: gradient −2 Re Σ_q conj(a_kq) (Dᴴ r_q)_k with Dᴴr = Dᴴx − DᴴA·amp; Gauss–Newton matrix
     # 2 Re[(Dᴴ P⊥ D) ⊙ conj(amp ampᴴ)] with Dᴴ P⊥ D = DᴴD − (AᴴD)ᵀ G⁻¹ AᴴD (real)
     DA = np.ascontiguousarray(gram[:, Cb:, :Cb])  # DᴴA (nd, C)
@@ -407,8 +406,7 @@ def _joint_fit(xb: np.ndarray, kappa_all: np.ndarray, col_mask: np.ndarray, tren
     d = H.reshape(b, Cb * Cb)[:, ::Cb + 1]  # the diagonal, a view into H
     d += (1.0 - col_mask) + (1e-12 * d.max(axis=1, keepdims=True) + 1e-300)
     dk = (np.linalg.inv(H) @ g_half)[..., 0]  # inv: as quick as solve's overhead alone at these sizes
-    dk_groups = None
-    return A, amp, res, np.minimum(np.maximum(dk, -max_step_bins), max_step_bins) * col_mask, dk_groups
+    return A, amp, res, np.minimum(np.maximum(dk, -max_step_bins), max_step_bins) * col_mask, None
 
 
 @functools.lru_cache(maxsize=64)
@@ -423,13 +421,6 @@ def _ridge_cached(n_cols: int, n_samples: int) -> np.ndarray:
 def _jg_cached(n_samples: int, dtype=np.complex128) -> np.ndarray:
     """``j 2π n_c / N``, ``(N,)``: the κ-derivative factor of ``exp(+j 2π κ n_c / N)``."""
     c = (2j * np.pi / n_samples * centred_index(n_samples)).astype(dtype)
-    c.flags.writeable = False
-    return c
-
-
-@functools.lru_cache(maxsize=16)
-def _centred_cached(n_samples: int) -> np.ndarray:
-    c = centred_index(n_samples)
     c.flags.writeable = False
     return c
 
@@ -458,18 +449,10 @@ def _polynomial_basis_as(n_samples: int, order: int, dtype) -> np.ndarray:
     return q
 
 
-@functools.lru_cache(maxsize=16)
-def _complex_basis_cached(n_samples: int, order: int) -> tuple:
-    """The trend basis of :func:`polynomial_basis` as complex64 arrays ``(N, T)`` and its transpose ``(T, N)``."""
-    q = _polynomial_basis_cached(n_samples, order).astype(np.complex64)
-    qt = np.ascontiguousarray(q.T)
-    q.flags.writeable = qt.flags.writeable = False
-    return q, qt
-
-
-def _hann_windowed(x: np.ndarray) -> np.ndarray:
-    """``x (..., N)`` times the Hann window, complex64."""
-    out = np.empty(x.shape, np.complex64)
+def _hann_windowed(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``x (..., N)`` times the Hann window, complex64 (into ``out`` if given)."""
+    if out is None:
+        out = np.empty(x.shape, np.complex64)
     np.multiply(x, _hann_cached(x.shape[-1]), out=out, casting="same_kind")
     return out
 
@@ -512,8 +495,9 @@ def hann_power_spectrum(x: np.ndarray, pad: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _hann_cached(n_samples: int, dtype=np.float64) -> np.ndarray:
-    w = np.hanning(n_samples).astype(dtype)
+def _hann_cached(n_samples: int) -> np.ndarray:
+    """The Hann window ``(N,)`` in single precision (what the complex64 spectra use), read-only."""
+    w = np.hanning(n_samples).astype(np.float32)
     w.flags.writeable = False
     return w
 
@@ -794,16 +778,16 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     # rounding (~1e-7 of the TX leakage, 60 dB above the noise) is 1e-4 of the noise
     x_single = x.astype(np.complex64)  # (B, Q, N)
     if trend.shape[1]:
-        # complex @ complex goes to BLAS; complex @ float does not (3× slower here)
-        tc = _complex_basis_cached(N, trend_order)  # (N, T) and (T, N), complex64
+        # complex @ complex goes to BLAS; complex @ float does not (4× slower here, bench_dsp_kernels)
+        tc = _polynomial_basis_as(N, trend_order, np.complex64)  # (N, T)
         flat = x_single.reshape(-1, N)
-        proj = (flat @ tc[0]) @ tc[1]
+        proj = (flat @ tc) @ tc.T
         x_single = np.subtract(flat, proj, out=proj).reshape(x.shape)
     # the Hann-windowed data, zero-padded to L in place (an FFT of the padded array needs no copy): the CLEAN
     # rounds' residuals are formed windowed, in a buffer of the same layout
     x_win_padded = np.zeros((B, Q, L), np.complex64)
     x_win = x_win_padded[..., :N]  # (B, Q, N) view
-    np.multiply(x_single, _hann_cached(N, np.float32), out=x_win)
+    _hann_windowed(x_single, out=x_win)
     S = _padded_power_spectrum(x_win_padded)  # (B, L): hann_power_spectrum of the detrended data
 
     # (1) joint detection over the beat window
@@ -852,8 +836,8 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         col_mask = np.ones(kappa_all.shape)
         col_mask[:, 2:] = valid[rows_b, :nk]
         if final:
-            return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, groups=n_rx)
-        return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, True, max_step_bins, x_win[rows_b])
+            return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, max_step_bins, groups=n_rx)
+        return _joint_fit(x_single[rows_b], kappa_all, col_mask, trend, max_step_bins, x_win[rows_b])
 
     def relax_pass(rows_b, nk):
         """One relaxation pass on frames ``rows_b`` with the first ``nk`` interferer slots (the others are empty:
@@ -864,7 +848,8 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
         for i in range(newton_steps):
             _, _, res, dk, _ = fit(rows_b, k_all)
             if i == 0:
-                wresid[rows_b, :, :N] = res  # the windowed residual at the pass's starting frequencies, for the next round
+                # the windowed residual at the pass's starting frequencies, for the next round
+                wresid[rows_b, :, :N] = res
             k_all = k_all + dk
         kap, ki = k_all[:, :2], k_all[:, 2:]
         # the ML peak is within a fraction of a bin of the Hann detection; never let a bad fit walk away
@@ -938,7 +923,7 @@ def _sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, k
     kappa_rx = kappa[..., None] + dk_rx  # (B, 2, R)
 
     # the residual and the columns are complex64 (the final fit's products); the amplitudes are complex128
-    import scipy.fft  # 3-4× quicker than numpy's on complex64
+    import scipy.fft  # ≈ 7× quicker than numpy's on these complex64 blocks (bench_dsp_kernels)
 
     Fr = scipy.fft.fft(resid, axis=-1)  # (B, Q, N): shared by the noise estimate and the sidebands' own spectra
     Pr = block_power_sum(Fr)  # (B, N); Fr is needed again below

@@ -512,8 +512,8 @@ class Localizer:
         var_range = st.range_per_bin_m ** 2 * (dsp.frequency_crb_bins2(bp.eta, N) + quant)
         var_sin = st.sin_per_rad ** 2 / bp.eta
         nan = np.full(t.shape, np.nan)
-        return self._records([name] * len(t), t, rng_rx[:, 0], s, bp.snr_paper_db, 10.0 * np.log10(bp.eta), nan, rng_rx, nan,
-                             var_range, var_sin, extra_checks=[])
+        return self._records([name] * len(t), t, rng_rx[:, 0], s, bp.snr_paper_db, 10.0 * np.log10(bp.eta), nan,
+                             rng_rx, nan, var_range, var_sin, extra_checks=[])
 
     def _records(self, names, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
                  extra_checks, first_checks=(), detection_statistic=None, rx_diff_noise_m=None) -> list:
@@ -524,9 +524,7 @@ class Localizer:
         thr = c.snr_threshold_db
         # a sideband may sit up to a bin or so outside its search zone; beyond that (or a range ≤ 0, which the
         # geometry cannot use) the pick is not the anchor
-        per_bin = np.array([self._setup[n].range_per_bin_m for n in dict.fromkeys(names)])
-        if per_bin.size > 1:
-            per_bin = np.array([self._setup[n].range_per_bin_m for n in names])
+        per_bin = np.array([self._setup[n].range_per_bin_m for n in names])
         lo_m = np.maximum(c.min_range_m - 2.0 * per_bin, 0.0)
         hi_m = c.max_range_m + 2.0 * per_bin
         checks = list(first_checks)
@@ -690,7 +688,8 @@ class Localizer:
                 R_mount[covered], arms[covered] = self._mountings_at_fix_time(
                     imu, t_imu[covered], R[covered], dt[covered], R01)
             # checked once here (the observations' numbers), not again inside every geometry call
-            if not (np.all(np.isfinite(s)) and np.all(np.stack([r, vr, vs]) > 0.0) and np.all(np.isfinite(vr + vs + r))):
+            pos = np.stack([r, vr, vs])
+            if not (np.isfinite(s).all() and np.isfinite(pos).all() and (pos > 0.0).all()):
                 raise ValueError("observations: range_m, var_range_m2, var_sin must be finite and positive, "
                                  "sin_angle finite")
             p_df, cov_df, excess, sig = geometry._solve_anchor_position(r, s, vr, vs, R_mount, arms)
