@@ -28,7 +28,7 @@ import timeit  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mifly import dsp  # noqa: E402
+from mifly.core import dsp  # noqa: E402
 
 
 def best_us(fn, repeats: int) -> float:

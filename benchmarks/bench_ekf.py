@@ -35,11 +35,11 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mifly.ekf import FilterConfig, ImuRadarFilter, radar_measurement
-from mifly.fix import PoseFix, RadarObservation
-from mifly.frames import matrix_to_euler
-from mifly.imu import ImuLog
-from mifly.localizer import Localizer, LocalizerConfig
+from mifly.core.ekf import FilterConfig, ImuRadarFilter, radar_measurement
+from mifly.core.fix import PoseFix, RadarObservation
+from mifly.core.frames import matrix_to_euler
+from mifly.core.imu import ImuLog
+from mifly.core.localizer import Localizer, LocalizerConfig
 from mifly.sim import Scenario, Trajectory, realistic_calibration, simulate_flight
 from mifly.sim.anchor import AnchorModulation
 from mifly.sim.imu import simulate_inertial

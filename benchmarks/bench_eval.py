@@ -14,9 +14,9 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mifly.eval.mocap import format_motive_csv, parse_motive_csv  # noqa: E402
-from mifly.eval.session import evaluate_flight  # noqa: E402
-from mifly.sim.mocap import simulate_session  # noqa: E402
+from mifly.offline.eval.mocap import format_motive_csv, parse_motive_csv  # noqa: E402
+from mifly.offline.eval.session import evaluate_flight  # noqa: E402
+from mifly.offline.eval.mocap_sim import simulate_session  # noqa: E402
 
 
 def _angle_deg(Ra, Rb):

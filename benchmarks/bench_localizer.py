@@ -28,8 +28,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mifly import dsp  # noqa: E402
-from mifly.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
+from mifly.core import dsp  # noqa: E402
+from mifly.core.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
 from mifly.sim import Scenario, simulate_flight, trajectory_3d  # noqa: E402
 
 

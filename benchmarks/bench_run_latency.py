@@ -26,11 +26,11 @@ def cpu_per_pair(seconds: float, seed: int) -> dict:
     """CPU time of the per-pair work (see module docstring), ms."""
     import time
 
-    from calibration.model import Calibration
-    from mifly.localizer import Localizer
-    from mifly.mavlink.odometry import encode, odometry_message
-    from mifly.pipeline import AttitudeHistory, PairingCore, Pair, fix_record
-    from mifly.rehearsal import flight_for
+    from mifly.core.calibration_record import Calibration
+    from mifly.core.localizer import Localizer
+    from mifly.field.mavlink.odometry import encode, odometry_message
+    from mifly.field.pipeline import AttitudeHistory, PairingCore, Pair, fix_record
+    from mifly.field.rehearsal import flight_for
     from mifly.sim import simulate_flight
 
     scenario, trajectory, cal = flight_for(seed, seconds)
@@ -98,7 +98,7 @@ def main() -> None:
     if args.cpu:
         print(json.dumps(cpu_per_pair(min(args.seconds, 3.0), args.seed), indent=1))
         return
-    from mifly.rehearsal import rehearse
+    from mifly.field.rehearsal import rehearse
 
     rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if args.record else None
     r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,

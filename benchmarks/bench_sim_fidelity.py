@@ -18,7 +18,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import time  # noqa: E402
 
-from mifly.demo import run_demo  # noqa: E402
+from mifly.offline.demo import run_demo  # noqa: E402
 from mifly.sim import demo_scenarios  # noqa: E402
 from mifly.sim.scenario import REALISTIC_IF_CHAIN, realistic_fidelity  # noqa: E402
 

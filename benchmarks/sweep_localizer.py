@@ -27,9 +27,9 @@ from collections import Counter  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mifly import geometry  # noqa: E402
-from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix  # noqa: E402
-from mifly.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
+from mifly.core import geometry  # noqa: E402
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix  # noqa: E402
+from mifly.core.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
 from mifly.sim import Scenario, simulate_flight, trajectory_linear, trajectory_static  # noqa: E402
 from mifly.sim.anchor import AnchorModulation  # noqa: E402
 from mifly.sim.link import ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling  # noqa: E402

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from calibration.data import body_enu_to_frd_ned
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix, matrix_to_quat, rot_y, rot_z
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix, matrix_to_quat, rot_y, rot_z
 from mifly.sim import AnchorModulation, ImuModel, Scenario, Trajectory, simulate_flight
-from mifly.validate import check_range
+from mifly.core.validate import check_range
 
 __all__ = ["Segment", "Station", "PROCEDURE", "BenchMotion", "TrueErrors", "draw_truth", "BenchRecording",
            "simulate_session", "simulate_station", "truth_parameters", "DRONE_LEVER_ARMS_M", "BENCH_FRAME_PERIOD_S",
@@ -290,7 +290,7 @@ def session_fc_clock(seed: int, residual_s: float) -> FcClock:
 def timesync_exchanges(clock: FcClock, t0_s: float, t1_s: float, rng: np.random.Generator,
                        period_s: float = 0.2) -> np.ndarray:
     """``(K, 3)`` TIMESYNC exchanges (host send, FC ``tc1`` in s rounded to the ns as sent, host receive) every
-    ``period_s`` over ``[t0_s, t1_s]`` (host clock), as ``mifly.mavlink.link`` makes them."""
+    ``period_s`` over ``[t0_s, t1_s]`` (host clock), as ``mifly.field.mavlink.link`` makes them."""
     sent = np.arange(t0_s, t1_s, period_s)
     up = clock.transport_fixed_s + rng.exponential(0.7e-3, sent.shape)
     down = clock.transport_fixed_s + rng.exponential(0.7e-3, sent.shape)
@@ -362,10 +362,10 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
     ``heading_deg`` refers it back to the anchor frame, as ``mifly run`` does."""
     from calibration.data import frd_ned_to_body_enu
     from calibration.observe import map_fc_times
-    from mifly.fix import PoseFix
-    from mifly.frames import matrix_to_euler, quat_to_matrix
-    from mifly.imu import ImuLog
-    from mifly.localizer import Localizer
+    from mifly.core.fix import PoseFix
+    from mifly.core.frames import matrix_to_euler, quat_to_matrix
+    from mifly.core.imu import ImuLog
+    from mifly.core.localizer import Localizer
     from mifly.sim import trajectory_3d
 
     sc, shift = bench_scenario(truth, 7919 + seed, frame_period_s={"H": 0.020, "V": 0.021})
@@ -374,7 +374,7 @@ def flight_errors(truth: Calibration, calibrations: dict, seed: int, duration_s:
     frames = {n: [replace(f, timestamp_s=f.timestamp_s + shift[n]) for f in flight.frames[n]] for n in RADAR_NAMES}
     R_imu = euler_to_matrix(flight.imu.rpy_rad[:, 0], flight.imu.rpy_rad[:, 1], flight.imu.rpy_rad[:, 2])
     # The attitude as the live pipeline has it: the FC's stream (same clock model as the bench) mapped to the host
-    # clock through the TIMESYNC exchanges (calibration.observe.map_fc_times, what mifly.pipeline does live).
+    # clock through the TIMESYNC exchanges (calibration.observe.map_fc_times, what mifly.field.pipeline does live).
     rng = np.random.default_rng([int(seed), 0xF1])
     clock = session_fc_clock(seed + 7919, truth.imu_time_offset_s)
     t_fc, t_arr, q = fc_attitude(flight.imu.t_s - sc.imu_clock_offset_s, R_imu, truth.heading_deg, clock, rng)

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mifly.frames import RADAR_NAMES, rot_z, wrap_angle
-from mifly.validate import as_finite_array, check_range
+from mifly.core.frames import RADAR_NAMES, rot_z, wrap_angle
+from mifly.core.validate import as_finite_array, check_range
 
 __all__ = ["RadarSeries", "AttitudeSeries", "BenchStep", "frd_ned_to_body_enu", "body_enu_to_frd_ned",
            "FRD_FROM_BODY", "anchor_from_enu"]

@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import RADAR_NAMES
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import RADAR_NAMES
 
 __all__ = ["FILE_VERSION", "CalibrationFile", "CalibrationFileError", "load_calibration", "load_calibration_file",
            "save_calibration", "tool_version", "PARAMETER_NAMES"]

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibration.bench import PROCEDURE, Station
-from mifly.frames import RADAR_NAMES
+from mifly.core.frames import RADAR_NAMES
 
 __all__ = ["Part", "station_parts", "part_instruction", "coverage", "coverage_line", "wanted_motion",
            "missing_motion", "StationRecorder", "GuideOutcome", "run_guide"]

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.data import AttitudeSeries, BenchStep, RadarSeries, frd_ned_to_body_enu
-from calibration.model import Calibration
-from mifly.fix import NoFix
-from mifly.frames import RADAR_NAMES, quat_to_matrix
-from mifly.localizer import Localizer, LocalizerConfig
-from mifly.mavlink.timesync import TimeSync
+from mifly.core.calibration_record import Calibration
+from mifly.core.fix import NoFix
+from mifly.core.frames import RADAR_NAMES, quat_to_matrix
+from mifly.core.localizer import Localizer, LocalizerConfig
+from mifly.core.timesync import TimeSync
 
 __all__ = ["radar_series", "attitude_series", "bench_step", "map_fc_times"]
 
@@ -41,8 +41,8 @@ def radar_series(localizer: Localizer, radar: str, frames: list, config) -> Rada
 
 
 def map_fc_times(timesync, t_fc_s, t_arrival_s) -> tuple[np.ndarray, np.ndarray]:
-    """FC attitude times → host clock, exactly as the live pipeline maps them (``mifly.pipeline``: each sample,
-    when it arrives, through the :class:`~mifly.mavlink.timesync.TimeSync` fed with the TIMESYNC answers received
+    """FC attitude times → host clock, exactly as the live pipeline maps them (``mifly.field.pipeline``: each sample,
+    when it arrives, through the :class:`~mifly.core.timesync.TimeSync` fed with the TIMESYNC answers received
     so far; samples before the first mapping, or not later than the previous one, are dropped).
 
     Args:

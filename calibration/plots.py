@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from mifly.frames import RADAR_NAMES, wrap_angle
+from mifly.core.frames import RADAR_NAMES, wrap_angle
 
 __all__ = ["plot_fit"]
 

@@ -30,7 +30,7 @@ import os
 import numpy as np
 
 from calibration.bench import BenchRecording
-from mifly.frames import RADAR_NAMES
+from mifly.core.frames import RADAR_NAMES
 from radar_hal.config import ChirpConfig
 from radar_hal.protocol.frame_message import encode_frame_message
 from radar_hal.recording import RecordingError, RecordingReader
@@ -180,7 +180,7 @@ def _read_v2(path) -> BenchRecording:
 
 def timesync_exchanges(records) -> np.ndarray:
     """``(K, 3)`` TIMESYNC exchanges (host send, FC ``tc1`` s, host receive) from a recording's MAVLink messages
-    (``FlightRecordingReader.mavlink()``), matched as ``mifly.mavlink.link`` matches them: our request
+    (``FlightRecordingReader.mavlink()``), matched as ``mifly.field.mavlink.link`` matches them: our request
     ``tc1 = 0`` (sent, "tx") and the FC's answer carrying the request's ``ts1`` back (received, "rx")."""
     pending, out = {}, []
     for m in records:

@@ -39,9 +39,9 @@ from scipy.signal import savgol_coeffs, savgol_filter
 from scipy.spatial.transform import Rotation
 
 from calibration.data import BenchStep
-from calibration.model import Calibration, RadarCalibration
-from mifly.dsp import single_thread_blas
-from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, rot_z, wrap_angle
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.dsp import single_thread_blas
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, rot_z, wrap_angle
 
 __all__ = ["SolveOptions", "CalibrationResult", "CalibrationRefused", "solve", "motion_summary",
            "imu_clock_offset", "check_calibration", "SIGMA_LIMITS", "canonical_mounting"]

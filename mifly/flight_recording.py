@@ -90,7 +90,7 @@ SETTINGS_SCHEMA = {
     "description": "What the flight ran with: calibration, anchor, heading and its source, command line.",
     "type": "object",
     "properties": {
-        "calibration": {"type": ["object", "null"], "description": "calibration.model.Calibration.to_dict()"},
+        "calibration": {"type": ["object", "null"], "description": "mifly.core.calibration_record.Calibration.to_dict()"},
         "calibration_source": {"type": ["string", "null"]},
         "f_mod_hz": {"type": ["object", "null"], "description": "{H, V}: anchor modulation frequencies, Hz"},
         "anchor": {"type": ["object", "null"], "description": "anchor settings (YAML of `mifly anchor dump`)"},
@@ -690,8 +690,8 @@ class FlightRecordingReader:
         return [obj for _, obj in self._topic(lambda t: t == ATTITUDE_TOPIC)]
 
     def imu_log(self):
-        """All of :meth:`imu_samples` as one ``mifly.imu.ImuLog`` (duplicate/out-of-order times dropped)."""
-        from mifly.imu import ImuLog
+        """All of :meth:`imu_samples` as one ``mifly.core.imu.ImuLog`` (duplicate/out-of-order times dropped)."""
+        from mifly.core.imu import ImuLog
 
         t, rpy = [], []
         for s in self.imu_samples():

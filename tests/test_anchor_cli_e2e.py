@@ -7,8 +7,8 @@ from anchor_fw.client import AnchorClient
 from anchor_fw.emulator import AnchorEmulator
 from mifly.cli.anchor import anchor_modulation
 from mifly.cli.main import main
-from mifly.fix import NoFix
-from mifly.localizer import Localizer
+from mifly.core.fix import NoFix
+from mifly.core.localizer import Localizer
 from mifly.sim import AnchorModulation, FrameSynthesizer, Scenario, trajectory_static
 from radar_hal.frame import RadarFrame
 

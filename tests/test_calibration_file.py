@@ -5,8 +5,8 @@ import yaml
 from hypothesis import given, settings, strategies as st
 
 from calibration.file import (CalibrationFileError, load_calibration, load_calibration_file, save_calibration)
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import euler_to_matrix, rot_y
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import euler_to_matrix, rot_y
 
 
 def _cal(seed=0, heading=12.5):

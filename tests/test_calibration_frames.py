@@ -5,7 +5,7 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from calibration.data import anchor_from_enu, body_enu_to_frd_ned, frd_ned_to_body_enu
-from mifly.frames import euler_to_matrix, quat_to_matrix
+from mifly.core.frames import euler_to_matrix, quat_to_matrix
 
 angles = st.floats(-math.pi, math.pi, allow_nan=False)
 

@@ -110,7 +110,7 @@ class _World:
 
 @pytest.fixture(scope="module")
 def bench():
-    from mifly.mavlink.emulated_fc import EmulatedFlightController
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 

@@ -4,7 +4,7 @@ import pytest
 import yaml
 
 from calibration import Calibration, RadarCalibration
-from mifly.frames import DEFAULT_MOUNTING, rot_x
+from mifly.core.frames import DEFAULT_MOUNTING, rot_x
 
 
 def test_identity_is_the_nominal_mounting_and_no_offsets():

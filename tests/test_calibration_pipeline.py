@@ -9,10 +9,10 @@ import pytest
 
 from calibration.bench import PROCEDURE, draw_truth, simulate_station, TrueErrors
 from calibration.file import load_calibration
-from calibration.model import Calibration, RadarCalibration
+from mifly.core.calibration_record import Calibration, RadarCalibration
 from calibration.recording_io import CLOCK_ORIGIN_S, read_bench_recording, write_bench_recording
 from mifly.cli.main import main
-from mifly.frames import rot_x
+from mifly.core.frames import rot_x
 
 NAMES = {"H.rx_phase_offset_rad", "V.rx_phase_offset_rad", "H.range_bias_m", "V.range_bias_m", "imu_time_offset_s",
          "heading_deg", "H.R_body_from_radar", "V.R_body_from_radar", "H.latency_s", "V.latency_s"}
@@ -133,8 +133,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 
 def test_observe_batch_equals_observe():
-    from calibration.model import Calibration
-    from mifly.localizer import Localizer
+    from mifly.core.calibration_record import Calibration
+    from mifly.core.localizer import Localizer
 
     rec, _ = simulate_station(PROCEDURE[1], draw_truth(9), 9, 0)
     loc = Localizer(rec.radar_configs, rec.f_mod_hz, Calibration.identity())
@@ -193,9 +193,9 @@ def test_bench_offset_through_the_pipeline_attitude_path_is_not_counted_twice():
     from calibration.bench import fc_attitude, session_fc_clock, simulate_session, timesync_exchanges
     from calibration.observe import bench_step
     from calibration.solve import solve
-    from mifly.localizer import Localizer
-    from mifly.mavlink.timesync import TimeSync
-    from mifly.pipeline import LivePipeline
+    from mifly.core.localizer import Localizer
+    from mifly.core.timesync import TimeSync
+    from mifly.field.pipeline import LivePipeline
     from mifly.sim import trajectory_3d
 
     seed = 1

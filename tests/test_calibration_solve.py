@@ -12,7 +12,7 @@ import pytest
 from calibration.bench import PROCEDURE, Segment, Station, TrueErrors, draw_truth, station_motion
 from calibration.data import AttitudeSeries, BenchStep, RadarSeries, frd_ned_to_body_enu, body_enu_to_frd_ned
 from calibration.solve import CalibrationRefused, SolveOptions, canonical_mounting, solve
-from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_y, rot_z, wrap_angle
+from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_y, rot_z, wrap_angle
 from radar_hal.config import ChirpConfig
 
 CFG = ChirpConfig()

@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 
 from mifly.cli.main import main
 from mifly.flight_recording import FlightRecordingReader
-from mifly.poses_csv import POSE_COLUMNS, read_poses_csv
+from mifly.offline.poses_csv import POSE_COLUMNS, read_poses_csv
 from test_flight_recording import check_frame_transform, check_pose_in_frame, validate
 
 # Low frame rate keeps the real-time rehearsal within a shared, loaded CI machine's means.
@@ -78,7 +78,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     # what was sent is in the recording: decodable ODOMETRY, one per sent fix
     tx = [m for m in reader.mavlink("tx") if m.decoded and m.decoded["mavpackettype"] == "ODOMETRY"]
     assert len(tx) == s["sent"]
-    from mifly.mavlink.odometry import decode
+    from mifly.field.mavlink.odometry import decode
 
     for m in tx:
         (msg,) = decode(m.raw)
@@ -99,7 +99,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     # the live path loses no accuracy: the flight controller's p50 is within 1.2× of the offline fixes' p50
     import numpy as np
 
-    from mifly.rehearsal import flight_for
+    from mifly.field.rehearsal import flight_for
 
     info = reader.metadata()["info"]["rehearsal"]
     _, trajectory, _ = flight_for(info["seed"], info["seconds"])
@@ -110,7 +110,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
 
 
 def test_rehearse_faults_stop_and_resume_with_reset():
-    from mifly.rehearsal import rehearse
+    from mifly.field.rehearsal import rehearse
 
     r = rehearse(8.0, seed=2, unplug_at=1.5, attitude_gap_at=3.7, link_drop_at=5.9, outage_s=0.8,
                  frame_interval_s=float(INTERVAL_MS) / 1e3)
@@ -126,8 +126,8 @@ def test_rehearse_faults_stop_and_resume_with_reset():
 
 
 def test_run_cli_against_emulators(tmp_path, capsys):
-    from mifly.mavlink.emulated_fc import EmulatedFlightController
-    from mifly.rehearsal import BoardProcess, flight_for
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+    from mifly.field.rehearsal import BoardProcess, flight_for
 
     t0 = time.monotonic()
     scenario, trajectory, cal = flight_for(3, 4.0)

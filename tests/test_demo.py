@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from mifly.demo import METHODS, run_demo
-from mifly.evaluation import AXES
+from mifly.offline.demo import METHODS, run_demo
+from mifly.offline.error_stats import AXES
 from mifly.sim import demo_scenarios, trajectory_1d
 
 KEYS = {"p10", "p50", "p90"}

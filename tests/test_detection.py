@@ -1,10 +1,10 @@
-"""The anchor detection test (mifly.detection): analytic false-alarm and detection probabilities checked by Monte
+"""The anchor detection test (mifly.core.detection): analytic false-alarm and detection probabilities checked by Monte
 Carlo through the estimator's own interferer removal (noise, TX leakage, clutter, the other channel's tones)."""
 import numpy as np
 import pytest
 
-from mifly import detection, dsp
-from mifly.localizer import Localizer, LocalizerConfig
+from mifly.core import detection, dsp
+from mifly.core.localizer import Localizer, LocalizerConfig
 from radar_hal.config import ChirpConfig
 
 F_MOD = {"H": 40e3, "V": 66e3}

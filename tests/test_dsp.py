@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly import dsp
+from mifly.core import dsp
 
 N = 64
 NC = dsp.centred_index(N)

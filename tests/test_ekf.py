@@ -1,4 +1,4 @@
-"""Method "ekf" (mifly.ekf) and the simulated gyro/accelerometer (mifly.sim.imu.simulate_inertial).
+"""Method "ekf" (mifly.core.ekf) and the simulated gyro/accelerometer (mifly.sim.imu.simulate_inertial).
 
 Synthetic radar observations here are computed from the trajectory independently of the filter's model: the
 anchor's direction is rotated into each radar's own frame (frames.md §5) and its x component taken; the range rate
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mifly import geometry
-from mifly.ekf import (STATE_DIM, FilterConfig, ImuRadarFilter, InertialSamples, UpdateResult, _exp,
+from mifly.core import geometry
+from mifly.core.ekf import (STATE_DIM, FilterConfig, ImuRadarFilter, InertialSamples, UpdateResult, _exp,
                        radar_measurement, yaw_measurement)
-from mifly.fix import NoFix, RadarObservation
-from mifly.frames import euler_to_matrix
+from mifly.core.fix import NoFix, RadarObservation
+from mifly.core.frames import euler_to_matrix
 from mifly.sim import Scenario, realistic_calibration, simulate_flight, trajectory_3d, trajectory_static
 from mifly.sim.imu import InertialModel, simulate_imu, simulate_inertial
 
@@ -300,7 +300,7 @@ def test_incremental_api_initializes_from_a_pair_once_an_attitude_is_known(world
 
 
 def test_on_simulated_radar_frames_through_the_localizer():
-    from mifly.localizer import Localizer, LocalizerConfig
+    from mifly.core.localizer import Localizer, LocalizerConfig
 
     cal = realistic_calibration(0)
     scenario = Scenario(true_calibration=cal, snr_db_at_1m=35.0, seed=7)
@@ -363,8 +363,8 @@ def test_bad_input_names_the_parameter(world):
 def test_runs_from_an_initial_fix_without_an_attitude_source(world):
     """Gyro-only heading after a single-shot-style fix: no output before the fix, tracking right after it. (Over
     longer times the heading drifts with the gyro's z bias: hw_docs/fusion.md §5.)"""
-    from mifly.fix import PoseFix
-    from mifly.frames import matrix_to_euler, matrix_to_quat
+    from mifly.core.fix import PoseFix
+    from mifly.core.frames import matrix_to_euler, matrix_to_quat
 
     scenario, traj, inertial, attitude = world
     cal = scenario.true_calibration

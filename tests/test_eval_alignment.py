@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.eval.align import (AlignmentError, MocapInterpolator, RigidTransform, align, read_pose_file, umeyama)
-from mifly.eval.mocap import format_motive_csv, format_tum, parse_motive_csv, parse_tum
-from mifly.eval.session import evaluate_flight
-from mifly.evaluation import percentile_table
-from mifly.frames import euler_to_matrix, matrix_to_quat, quat_to_matrix
-from mifly.sim.mocap import simulate_session
+from mifly.offline.eval.align import (AlignmentError, MocapInterpolator, RigidTransform, align, read_pose_file, umeyama)
+from mifly.offline.eval.mocap import format_motive_csv, format_tum, parse_motive_csv, parse_tum
+from mifly.offline.eval.session import evaluate_flight
+from mifly.offline.error_stats import percentile_table
+from mifly.core.frames import euler_to_matrix, matrix_to_quat, quat_to_matrix
+from mifly.offline.eval.mocap_sim import simulate_session
 from mifly.sim.trajectory import trajectory_linear, trajectory_static
 
 NOISE_M = (0.01, 0.006, 0.008)   # injected position noise per anchor axis, m
@@ -216,7 +216,7 @@ def test_rigid_transform_checks():
 
 
 def test_z_up_export_gives_the_same_figures_and_a_wrong_up_axis_warns(session, reference):
-    from mifly.sim.mocap import Y_UP_FROM_Z_UP
+    from mifly.offline.eval.mocap_sim import Y_UP_FROM_Z_UP
 
     pos, q = session.take.bodies["drone"]
     Rz = Y_UP_FROM_Z_UP.T  # Y-up room coordinates → a Z-up export of the same room

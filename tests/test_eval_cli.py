@@ -167,9 +167,9 @@ def test_errors_are_one_line(simulated, capsys, tmp_path):
 
 
 def test_a_flight_recording_directly(tmp_path, capsys):
-    from mifly.eval.mocap import format_motive_csv
+    from mifly.offline.eval.mocap import format_motive_csv
     from mifly.flight_recording import FlightRecordingWriter, radar_config_from_chirp
-    from mifly.sim.mocap import simulate_session
+    from mifly.offline.eval.mocap_sim import simulate_session
     from radar_hal.config import ChirpConfig
 
     s = simulate_session(9, 12.0, mocap_kw={"rate_hz": 120.0})

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from mifly.evaluation import AXES, PAPER_TABLE_I, paper_table, percentile_table, pose_errors
-from mifly.frames import euler_to_matrix
+from mifly.offline.error_stats import AXES, PAPER_TABLE_I, paper_table, percentile_table, pose_errors
+from mifly.core.frames import euler_to_matrix
 
 
 def test_pose_errors_per_axis_and_norm():

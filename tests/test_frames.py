@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.frames import (DEFAULT_MOUNTING, angle_error, euler_to_matrix, matrix_to_euler, matrix_to_quat,
+from mifly.core.frames import (DEFAULT_MOUNTING, angle_error, euler_to_matrix, matrix_to_euler, matrix_to_quat,
                           quat_to_matrix, wrap_angle)
 
 D90 = np.pi / 2

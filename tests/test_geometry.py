@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly import geometry
-from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_x, rot_y, rot_z
+from mifly.core import geometry
+from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_x, rot_y, rot_z
 
 DEG = np.pi / 180
 R_DEF = np.stack([DEFAULT_MOUNTING[n][0] for n in ("H", "V")])

@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix, quat_to_matrix, rot_x, rot_z
-from mifly.imu import ImuLog
-from mifly.localizer import Localizer, LocalizerConfig, NoFix, PoseFix, RadarObservation
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix, quat_to_matrix, rot_x, rot_z
+from mifly.core.imu import ImuLog
+from mifly.core.localizer import Localizer, LocalizerConfig, NoFix, PoseFix, RadarObservation
 from radar_hal.config import ChirpConfig
 from radar_hal.frame import RadarFrame
 from test_localizer_synth import Scene, anchor_if, pose_truth, radar_view, to_frame

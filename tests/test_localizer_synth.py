@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mifly.frames import DEFAULT_MOUNTING, euler_to_matrix
+from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C, ChirpConfig
 from radar_hal.frame import RadarFrame
 

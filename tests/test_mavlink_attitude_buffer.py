@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from mifly.mavlink.attitude_buffer import GAP, NOT_YET, TOO_OLD, AttitudeBuffer, slerp_wxyz
+from mifly.field.mavlink.attitude_buffer import GAP, NOT_YET, TOO_OLD, AttitudeBuffer, slerp_wxyz
 
 
 def yaw_q(deg):

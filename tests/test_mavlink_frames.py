@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mifly.frames import euler_to_matrix, quat_to_matrix
-from mifly.mavlink.frames import (COVARIANCE_21_INDEX, FRD_FROM_RFU, anchor_to_local_frd, attitude_from_fc,
+from mifly.core.frames import euler_to_matrix, quat_to_matrix
+from mifly.field.mavlink.fc_frames import (COVARIANCE_21_INDEX, FRD_FROM_RFU, anchor_to_local_frd, attitude_from_fc,
                                   body_frd_to_body, body_to_body_frd, covariance_6x6_from_21,
                                   fc_attitude_from_anchor, local_frd_to_anchor, ned_from_local_frd,
                                   pose_covariance_21, quality_from_covariance, quat_local_frd_from_body_frd)

@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from mifly.mavlink.emulated_fc import EmulatedFlightController
-from mifly.mavlink.link import GAP, LINK_LOST, NO_TIME_SYNC, NOT_YET, FlightControllerLink, LinkError
-from mifly.mavlink.odometry import decode
+from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+from mifly.field.mavlink.link import GAP, LINK_LOST, NO_TIME_SYNC, NOT_YET, FlightControllerLink, LinkError
+from mifly.field.mavlink.odometry import decode
 from mifly.sim import trajectory_2d
 
 HEADING = 35.0
@@ -239,7 +239,7 @@ def test_bad_arguments():
 
 
 def _fc_heartbeat(seq=0):
-    from mifly.mavlink.odometry import encode, mavlink2
+    from mifly.field.mavlink.odometry import encode, mavlink2
     return encode(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), system_id=1, component_id=1, seq=seq)
 
 

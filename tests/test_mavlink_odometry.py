@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mifly.frames import euler_to_matrix, quat_to_matrix
-from mifly.mavlink.odometry import (ESTIMATOR_TYPE, decode, encode, euler_frd, odometry_message,
+from mifly.core.frames import euler_to_matrix, quat_to_matrix
+from mifly.field.mavlink.odometry import (ESTIMATOR_TYPE, decode, encode, euler_frd, odometry_message,
                                     vision_position_estimate_message)
 
 DEG = math.pi / 180

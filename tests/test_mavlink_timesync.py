@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mifly.mavlink.timesync import NotSynced, TimeSync
+from mifly.core.timesync import NotSynced, TimeSync
 
 OFFSET_S = -812.345678   # FC booted long after the host
 DRIFT = 45e-6            # FC clock 45 ppm fast

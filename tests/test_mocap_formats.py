@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.eval.mocap import (MocapFormatError, MotiveTake, format_motive_csv, format_tum, parse_motive_csv,
+from mifly.offline.eval.mocap import (MocapFormatError, MotiveTake, format_motive_csv, format_tum, parse_motive_csv,
                               parse_tum, read_mocap, sniff_format)
-from mifly.eval.poses import PosesFormatError, load_poses, write_poses
-from mifly.frames import euler_to_matrix, matrix_to_quat
+from mifly.offline.eval.poses import PosesFormatError, load_poses, write_poses
+from mifly.core.frames import euler_to_matrix, matrix_to_quat
 
 # A Motive 2.x export written by hand the way Motive lays it out (two rigid bodies, Mean Marker Error columns, a
 # rigid-body marker and a loose marker, one frame with the drone lost, millimetres).
@@ -209,8 +209,8 @@ def test_poses_from_a_flight_recording(tmp_path):
 
 
 def test_track_from_recording_records_and_fix_objects():
-    from mifly.eval.poses import track_from_records
-    from mifly.fix import NoFix
+    from mifly.offline.eval.poses import track_from_records
+    from mifly.core.fix import NoFix
 
     recs = [{"t_s": 1.0, "status": "fix", "position_m": [0.1, -2.0, 0.2], "quat_wxyz": [1, 0, 0, 0], "reason": None},
             {"t_s": 1.02, "status": "nofix", "reason": "V: anchor not found", "position_m": None, "quat_wxyz": None},
@@ -227,7 +227,7 @@ def test_track_from_recording_records_and_fix_objects():
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2 ** 31), n=st.integers(1, 30), nofix=st.floats(0.0, 1.0))
 def test_poses_csv_write_load_round_trip(tmp_path_factory, seed, n, nofix):
-    from mifly.eval.poses import PoseTrack
+    from mifly.offline.eval.poses import PoseTrack
 
     rng = np.random.default_rng(seed)
     fix = rng.uniform(size=n) >= nofix

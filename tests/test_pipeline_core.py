@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.fix import NoFix
-from mifly.pipeline import (AttitudeHistory, AttitudeWindow, Pair, PairingCore, PipelineConfig, SendGate,
+from mifly.core.fix import NoFix
+from mifly.field.pipeline import (AttitudeHistory, AttitudeWindow, Pair, PairingCore, PipelineConfig, SendGate,
                             StaleCheck, Unpaired, fix_record, percentile_ms, reason_key)
-from mifly.poses_csv import POSE_COLUMNS, read_poses_csv, write_poses_csv
+from mifly.offline.poses_csv import POSE_COLUMNS, read_poses_csv, write_poses_csv
 
 
 # --- pairing ---------------------------------------------------------------------------------------------------
@@ -216,7 +216,7 @@ def test_percentile():
 
 
 def test_poses_csv_round_trip(tmp_path):
-    from mifly.fix import PoseFix
+    from mifly.core.fix import PoseFix
 
     fix = PoseFix(t_s=1.0 + 1 / 3, position_m=np.array([0.1, -2.0, 1 / 7]), R_df_a=np.eye(3),
                   rpy_rad=np.zeros(3), quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), anchor_in_body_m=np.zeros(3),
@@ -262,8 +262,8 @@ class _Link:
 
 
 def _pipeline(heading_deg):
-    from mifly.localizer import Localizer
-    from mifly.pipeline import LivePipeline
+    from mifly.core.localizer import Localizer
+    from mifly.field.pipeline import LivePipeline
     from radar_hal.config import ChirpConfig
 
     loc = Localizer({"H": ChirpConfig(), "V": ChirpConfig()}, {"H": 40e3, "V": 66e3})
@@ -273,8 +273,8 @@ def _pipeline(heading_deg):
 
 
 def test_attitude_from_the_fc_is_referred_to_the_anchor_frame():
-    from mifly.frames import euler_to_matrix
-    from mifly.mavlink.frames import fc_attitude_from_anchor
+    from mifly.core.frames import euler_to_matrix
+    from mifly.field.mavlink.fc_frames import fc_attitude_from_anchor
 
     p = _pipeline(35.0)
     R = euler_to_matrix(0.1, -0.05, 0.3)
@@ -331,7 +331,7 @@ def test_a_failing_disk_ends_the_recording_not_the_pipeline():
 
 
 def test_delivery_lag_against_the_board_schedule():
-    from mifly.pipeline import DeliveryLag
+    from mifly.field.pipeline import DeliveryLag
 
     d = DeliveryLag(0.01)
     assert d.update(65534, 1.000) == 0.0

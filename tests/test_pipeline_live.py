@@ -6,8 +6,8 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
-from mifly.localizer import Localizer
-from mifly.pipeline import LivePipeline, Pair, PipelineConfig
+from mifly.core.localizer import Localizer
+from mifly.field.pipeline import LivePipeline, Pair, PipelineConfig
 from mifly.sim import Scenario, simulate_flight, trajectory_linear
 from radar_hal.driver import StreamedFrame
 from radar_hal.protocol.frame_message import encode_frame_message

@@ -1,12 +1,12 @@
-"""The one-fix path's Python-float rotations (mifly.rot3 and the scalar branches that use them) against the numpy
+"""The one-fix path's Python-float rotations (mifly.core.rot3 and the scalar branches that use them) against the numpy
 functions they stand in for."""
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from mifly import geometry, rot3
-from mifly.frames import euler_to_matrix, matrix_to_euler, matrix_to_quat
-from mifly.imu import ImuLog
-from mifly.localizer import Localizer, _rotvec, _rotvec_matrix
+from mifly.core import geometry, rot3
+from mifly.core.frames import euler_to_matrix, matrix_to_euler, matrix_to_quat
+from mifly.core.imu import ImuLog
+from mifly.core.localizer import Localizer, _rotvec, _rotvec_matrix
 from mifly.sim import Scenario
 
 angle = st.floats(-3.1, 3.1)

@@ -6,9 +6,9 @@ anchor clock error); the localizer is given that same calibration, as the demo d
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from mifly.frames import angle_error, matrix_to_euler
-from mifly.imu import ImuLog
-from mifly.localizer import Localizer, LocalizerConfig, PoseFix
+from mifly.core.frames import angle_error, matrix_to_euler
+from mifly.core.imu import ImuLog
+from mifly.core.localizer import Localizer, LocalizerConfig, PoseFix
 from mifly.sim import AnchorModulation, FrameSynthesizer, Scenario, realistic_calibration, trajectory_static
 from radar_hal.frame import RadarFrame
 

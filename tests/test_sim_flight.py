@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, angle_error, matrix_to_euler
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, angle_error, matrix_to_euler
 from mifly.sim import (FLIGHT_LIMITS, Scenario, demo_scenarios, flight_envelope, frame_start_times_s,
                        realistic_calibration, simulate_flight, trajectory_1d, trajectory_2d, trajectory_3d,
                        trajectory_static)

@@ -2,8 +2,8 @@
 import numpy as np
 from hypothesis import given, settings, strategies as st
 
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import RADAR_NAMES, euler_to_matrix
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import RADAR_NAMES, euler_to_matrix
 from mifly.sim import AnchorModulation, FrameSynthesizer, Scenario, realistic_calibration, trajectory_static
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C
 from radar_hal.frame import RadarFrame

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.frames import euler_to_matrix
-from calibration.model import Calibration, RadarCalibration
+from mifly.core.frames import euler_to_matrix
+from mifly.core.calibration_record import Calibration, RadarCalibration
 from mifly.sim import (AnchorModulation, FrameSynthesizer, Scenario, trajectory_linear, trajectory_static)
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C
 from radar_hal.frame import RadarFrame

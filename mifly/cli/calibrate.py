@@ -324,8 +324,8 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
     from calibration.guide import StationRecorder, run_guide
     from mifly.cli.radar import device_errors, read_device_config
     from mifly.cli.run import command_line
-    from mifly.mavlink.link import FlightControllerLink, LinkError
-    from mifly.pipeline import call_with_timeout
+    from mifly.field.mavlink.link import FlightControllerLink, LinkError
+    from mifly.field.pipeline import call_with_timeout
     from radar_hal.driver import Position2Go
 
     radars, configs = {}, {}

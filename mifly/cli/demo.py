@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from mifly.evaluation import AXES, POSITION_AXES, paper_table
+from mifly.offline.error_stats import AXES, POSITION_AXES, paper_table
 
 
 def _fmt(axis: str, value: float) -> str:
@@ -63,7 +63,7 @@ def demo(seed: int, as_json: bool):
     """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly and the paper."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from mifly.demo import run_demo
+    from mifly.offline.demo import run_demo
 
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), transient=True, console=_stderr_console()) as bar:

@@ -41,7 +41,7 @@ def _print_text(ev) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from mifly.evaluation import AXES, POSITION_AXES, paper_table
+    from mifly.offline.error_stats import AXES, POSITION_AXES, paper_table
 
     console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 160)  # a pipe gets whole rows
     cols = [("all flights", ev.table)] + ([(f.name, f.table) for f in ev.flights] if len(ev.flights) > 1 else [])
@@ -100,10 +100,10 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
              lever_arm, estimate_lever_arm, report_path, overwrite, as_json):
     """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
     capture: Table I percentiles, availability, time offset and alignment with their σ."""
-    from mifly.eval.align import read_body_offset_file, read_pose_file
-    from mifly.eval.mocap import read_mocap
-    from mifly.eval.poses import load_poses
-    from mifly.eval.session import evaluate_flight, Evaluation
+    from mifly.offline.eval.align import read_body_offset_file, read_pose_file
+    from mifly.offline.eval.mocap import read_mocap
+    from mifly.offline.eval.poses import load_poses
+    from mifly.offline.eval.session import evaluate_flight, Evaluation
 
     if len(poses) != len(mocaps):
         raise click.UsageError(f"{len(poses)} POSES file(s) but {len(mocaps)} --mocap file(s): give one --mocap "
@@ -140,7 +140,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
             click.echo(f"mifly: warning: {f.name}: {w}", err=True)
     if report_path:
         from mifly.cli.anchor import write_file_atomic  # the project's one atomic writer (no half file on failure)
-        from mifly.eval.report import render_html
+        from mifly.offline.eval.report import render_html
 
         write_file_atomic(report_path, render_html(ev), "--report")
     if as_json:
@@ -169,10 +169,10 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.option("--json", "as_json", is_flag=True, help="Print the written files and the truth as one JSON object.")
 def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, overwrite, as_json):
     """Write simulated flights for 'mifly eval': poses CSV (truth + noise) and a Motive CSV export of the truth."""
-    from mifly.eval.mocap import format_motive_csv, format_tum
-    from mifly.eval.poses import write_poses
-    from mifly.frames import matrix_to_quat
-    from mifly.sim.mocap import default_setup, simulate_session
+    from mifly.offline.eval.mocap import format_motive_csv, format_tum
+    from mifly.offline.eval.poses import write_poses
+    from mifly.core.frames import matrix_to_quat
+    from mifly.offline.eval.mocap_sim import default_setup, simulate_session
 
     if seed < 0:
         raise click.UsageError(f"--seed must be >= 0, got {seed}")

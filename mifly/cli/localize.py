@@ -17,10 +17,10 @@ EXIT_RECORDING = 9
 def localize_file(path: str, calibration=None):
     """``(records, reader)``: every fix / NoFix record of the recording at ``path``, localized with the settings it
     was recorded with (``calibration`` overrides the recorded one)."""
-    from calibration.model import Calibration
+    from mifly.core.calibration_record import Calibration
     from mifly.flight_recording import FlightRecordingReader, RecordingError
-    from mifly.localizer import Localizer, LocalizerConfig
-    from mifly.pipeline import localize_recording
+    from mifly.core.localizer import Localizer, LocalizerConfig
+    from mifly.field.pipeline import localize_recording
 
     try:
         reader = FlightRecordingReader(path)
@@ -57,8 +57,8 @@ def localize_file(path: str, calibration=None):
 def localize(recording, output, calibration_file, as_json):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit)."""
     from mifly.cli.run import load_calibration_file
-    from mifly.pipeline import reason_key
-    from mifly.poses_csv import write_poses_csv
+    from mifly.field.pipeline import reason_key
+    from mifly.offline.poses_csv import write_poses_csv
 
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     records, _ = localize_file(recording, calibration)

@@ -35,7 +35,7 @@ from mifly.cli.params import FiniteFloat
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, record, as_json,
              verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
-    from mifly import rehearsal
+    from mifly.field import rehearsal
     from mifly.cli.run import configure_logging, live_session
 
     configure_logging(verbose)

@@ -36,7 +36,7 @@ def load_calibration_file(path: str):
         return load_calibration(path)
     import yaml
 
-    from calibration.model import Calibration
+    from mifly.core.calibration_record import Calibration
 
     try:
         with open(path, encoding="utf-8") as fh:
@@ -222,16 +222,16 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None):
-    """Open both radars and the flight-controller link, run :class:`mifly.pipeline.LivePipeline`, close
+    """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
     (then runs anyway: poses are sent once the link is up). Device and link errors propagate (the CLI turns them
     into one line)."""
     from mifly.cli.radar import device_errors, jsonable, read_device_config
     from mifly.flight_recording import FlightRecordingWriter
-    from mifly.localizer import Localizer, LocalizerConfig
-    from mifly.mavlink.link import FlightControllerLink, LinkError
-    from mifly.pipeline import LivePipeline
+    from mifly.core.localizer import Localizer, LocalizerConfig
+    from mifly.field.mavlink.link import FlightControllerLink, LinkError
+    from mifly.field.pipeline import LivePipeline
     from radar_hal.driver import Position2Go
 
     lcfg = localizer_config or LocalizerConfig()
@@ -291,7 +291,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     finally:
         if link is not None:
             link.stop()
-        from mifly.pipeline import call_with_timeout
+        from mifly.field.pipeline import call_with_timeout
 
         call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),
                           "close a radar")

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from mifly.validate import check_range
+from mifly.core.validate import check_range
 
 __all__ = ["AnchorModulation", "fourier_coefficients", "modulation_waveform", "CHANNELS"]
 

@@ -5,8 +5,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mifly.frames import RADAR_NAMES
-from mifly.imu import ImuLog
+from mifly.core.frames import RADAR_NAMES
+from mifly.core.imu import ImuLog
 from mifly.sim.scenario import Scenario
 from mifly.sim.synth import FrameSynthesizer
 from mifly.sim.trajectory import Trajectory

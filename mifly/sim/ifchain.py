@@ -25,7 +25,7 @@ from functools import cached_property
 import numpy as np
 from scipy import signal
 
-from mifly.validate import check_range
+from mifly.core.validate import check_range
 
 __all__ = ["IfChain", "residual_phase_noise_std_rad"]
 

@@ -6,12 +6,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mifly.ekf import GRAVITY_M_S2, InertialSamples
-from mifly.frames import matrix_to_euler, wrap_angle
-from mifly.imu import ImuLog
+from mifly.core.ekf import GRAVITY_M_S2, InertialSamples
+from mifly.core.frames import matrix_to_euler, wrap_angle
+from mifly.core.imu import ImuLog
 from mifly.sim.scenario import Scenario
 from mifly.sim.trajectory import Trajectory
-from mifly.validate import check_range
+from mifly.core.validate import check_range
 
 __all__ = ["simulate_imu", "InertialModel", "SimulatedInertial", "simulate_inertial"]
 
@@ -75,7 +75,7 @@ class SimulatedInertial:
     """Output of :func:`simulate_inertial`.
 
     Attributes:
-        samples: :class:`mifly.ekf.InertialSamples` (what the filter gets).
+        samples: :class:`mifly.core.ekf.InertialSamples` (what the filter gets).
         gyro_bias_rad_s, accel_bias_m_s2: (N, 3) the true biases in each sample (for evaluation).
     """
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mifly.sim.ifchain import IfChain
-from mifly.validate import check_range
+from mifly.core.validate import check_range
 from radar_hal.config import ChirpConfig
 
 __all__ = ["RadarInterference", "crossing_bursts", "burst_samples"]

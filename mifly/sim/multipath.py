@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mifly.validate import as_finite_array, check_range
+from mifly.core.validate import as_finite_array, check_range
 
 __all__ = ["MultipathPlane", "mirror_point"]
 

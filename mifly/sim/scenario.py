@@ -8,13 +8,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from calibration.model import Calibration, RadarCalibration
-from mifly.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix
+from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, euler_to_matrix
 from mifly.sim.anchor import AnchorModulation
 from mifly.sim.ifchain import IfChain
 from mifly.sim.interference import RadarInterference
 from mifly.sim.multipath import MultipathPlane
-from mifly.validate import as_finite_array, check_range
+from mifly.core.validate import as_finite_array, check_range
 from radar_hal.config import ChirpConfig
 
 __all__ = ["Scenario", "ImuModel", "ClutterReflector", "DEFAULT_CLUTTER", "realistic_calibration",
@@ -205,7 +205,7 @@ class Scenario:
         check_range(self.radar_beamwidth_deg, "radar_beamwidth_deg", 5.0, 179.0)
         check_range(self.anchor_beamwidth_deg, "anchor_beamwidth_deg", 5.0, 179.0)
         if not isinstance(self.true_calibration, Calibration):
-            raise ValueError("true_calibration must be a calibration.model.Calibration")
+            raise ValueError("true_calibration must be a mifly.core.calibration_record.Calibration")
         if self.iq_sign not in (1, -1):
             raise ValueError(f"iq_sign must be +1 or -1, got {self.iq_sign!r}")
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731

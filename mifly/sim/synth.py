@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mifly.frames import RADAR_NAMES
+from mifly.core.frames import RADAR_NAMES
 from mifly.sim.anchor import CHANNELS, AnchorModulation, modulation_waveform
 from mifly.sim.ifchain import residual_phase_noise_std_rad
 from mifly.sim.interference import burst_samples, crossing_bursts
@@ -23,7 +23,7 @@ from mifly.sim.link import (ANCHOR_POLARIZATION, pattern_power_gain, polarizatio
                             sideband_amplitude_codes)
 from mifly.sim.scenario import Scenario
 from mifly.sim.trajectory import Trajectory
-from mifly.validate import as_finite_array, check_range
+from mifly.core.validate import as_finite_array, check_range
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C_M_S, ChirpConfig
 
 __all__ = ["Scatterer", "fmcw_if", "two_way_delay_s", "synthesize_if", "adc_quantize", "sample_times_s",

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mifly.frames import euler_to_matrix
-from mifly.validate import as_finite_array, check_range
+from mifly.core.frames import euler_to_matrix
+from mifly.core.validate import as_finite_array, check_range
 
 __all__ = ["Trajectory", "trajectory_1d", "trajectory_2d", "trajectory_3d", "trajectory_static",
            "flight_envelope", "FLIGHT_LIMITS"]

@@ -1,0 +1,775 @@
+"""Method "ekf": an error-state (multiplicative) Kalman filter over the IMU with the radars' observations as
+measurements — a separate method beside the single-shot localizer (hw_docs/fusion.md).
+
+Nominal state: position ``p`` and velocity ``v`` of the drone in the anchor frame (m, m/s), attitude ``R = R_df^a``
+(body → anchor, also given as a Hamilton scalar-first quaternion; hw_docs/frames.md §4), gyro bias ``b_g`` (rad/s)
+and accelerometer bias ``b_a`` (m/s², both body frame), and the attitude source's bias ``β`` (rad, anchor frame:
+the flight controller reports ``Exp(β) R_true``; its z component is the heading bias). Error state (18,):
+``δx = [δp (0:3), δv (3:6), δθ (6:9), δb_g (9:12), δb_a (12:15), δβ (15:18)]`` with ``R_true = R · Exp(δθ)``
+(a body-frame attitude error).
+
+* Propagation per IMU sample: ``ω = ω_m − b_g``, ``a = f_m − b_a`` (specific force, body frame: a level hovering
+  drone reads ``+g`` on body z), ``ṗ = v``, ``v̇ = R a + g_a`` with ``g_a = (0, 0, −g)`` (z_a is up), ``Ṙ = R[ω]×``.
+* Radar measurement, per observation at its own time stamp (no pairing): the vector from radar i to the anchor
+  in the body frame is ``d = −Rᵀ p − l_i`` (anchor at the origin of ``a``, lever arm ``l_i``), and the radar
+  measures ``r = |d|`` and ``s = b_i · d / |d|`` (frames.md §5.1, the model of :mod:`mifly.core.geometry`), optionally
+  also the Doppler range rate ``ṙ = u · ḋ``.
+* Attitude measurement (optional): the flight controller's attitude, the heading reference — yaw about the
+  anchor's vertical is unobservable from the gyro and the radars alone (rotating the drone and its position about
+  the vertical through the anchor changes no radar measurement).
+* Innovation gating: an observation whose normalised innovation squared exceeds the chi-square quantile
+  ``gate_probability`` for its dimension is rejected; a run of rejections or a long gap re-initializes.
+
+Times are on the IMU clock (hw_docs/frames.md §7–8): a radar observation at ``t_s`` (host clock; the localizer's
+``observe`` has already removed the radar's ``latency_s``, so it is the acquisition instant) is applied at
+``t_s + imu_time_offset_s``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mifly.core.calibration_record import Calibration
+from mifly.core import geometry
+from mifly.core.fix import NoFix, PoseFix, RadarObservation
+from mifly.core.frames import RADAR_NAMES, matrix_to_quat
+from mifly.core.imu import ImuLog
+from mifly.core.validate import as_finite_array, check_range
+
+__all__ = ["ImuRadarFilter", "FilterConfig", "FilterState", "FilterTrack", "InertialSamples", "UpdateResult",
+           "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "METHOD"]
+
+#: The method's name (beside the single-shot localizer's "mifly" and "baseline").
+METHOD = "ekf"
+#: Standard gravity, m/s²; the anchor frame's gravity vector is ``(0, 0, −GRAVITY_M_S2)``.
+GRAVITY_M_S2 = 9.81
+#: Error-state dimension.
+STATE_DIM = 18
+_P, _V, _TH, _BG, _BA, _BT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
+_GRAVITY = np.array([0.0, 0.0, -GRAVITY_M_S2])
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    """``[w]×`` (3, 3) for w (3,)."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _exp(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``Exp(φ)`` of a rotation vector (3,) (Rodrigues)."""
+    angle = float(np.linalg.norm(phi))
+    K = _skew(phi)
+    if angle < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + (math.sin(angle) / angle) * K + ((1.0 - math.cos(angle)) / angle ** 2) * K @ K
+
+
+def _log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) of a rotation matrix."""
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class InertialSamples:
+    """Raw gyro and accelerometer samples on the IMU clock (body frame ``df``, hw_docs/frames.md §3).
+
+    Attributes:
+        t_s: (N,) strictly increasing sample times on the IMU clock, s.
+        gyro_rad_s: (N, 3) angular rate ``ω`` with ``dR_df^a/dt = R_df^a [ω]×``, rad/s.
+        accel_m_s2: (N, 3) specific force ``f = Rᵀ (a − g_a)``, m/s² (a level drone at rest reads (0, 0, +g)).
+    """
+
+    t_s: np.ndarray
+    gyro_rad_s: np.ndarray
+    accel_m_s2: np.ndarray
+
+    def __post_init__(self):
+        t = as_finite_array(self.t_s, "t_s", shape=(None,))
+        if t.shape[0] < 2:
+            raise ValueError(f"t_s must hold at least 2 samples, got {t.shape[0]}")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("t_s must be strictly increasing")
+        object.__setattr__(self, "t_s", t)
+        object.__setattr__(self, "gyro_rad_s", as_finite_array(self.gyro_rad_s, "gyro_rad_s", shape=(t.shape[0], 3)))
+        object.__setattr__(self, "accel_m_s2", as_finite_array(self.accel_m_s2, "accel_m_s2", shape=(t.shape[0], 3)))
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Noise model and logic of :class:`ImuRadarFilter` (units in the names; hw_docs/fusion.md §3).
+
+    Attributes:
+        gyro_noise_density: white gyro noise, rad/s/√Hz.
+        accel_noise_density: white accelerometer noise, m/s²/√Hz.
+        gyro_bias_walk: gyro bias random walk, rad/s²/√Hz.
+        accel_bias_walk: accelerometer bias random walk, m/s³/√Hz.
+        init_position_sigma_m: floor added to the initial fix's position σ, m.
+        init_velocity_sigma_m_s: initial velocity σ (the velocity starts at zero unless given), m/s.
+        init_attitude_sigma_rad: initial attitude σ per axis, rad.
+        init_gyro_bias_sigma_rad_s, init_accel_bias_sigma_m_s2: initial bias σ per axis.
+        range_sigma_floor_m, sin_sigma_floor: added in quadrature to each observation's own σ (model error).
+        measurement_variance_scale: multiplies each observation's own variances (CRB-style → actual).
+        use_radial_velocity: also use the Doppler range rate of observations that carry one.
+        radial_velocity_sigma_m_s: its σ, m/s.
+        attitude_axes: what the attitude source (the flight controller) is used for: "full" (its whole attitude)
+            or "yaw" (heading only; roll and pitch are then observable from the accelerometer and the radars, but
+            weakly — a tilt error and a horizontal accelerometer bias look alike until the drone turns).
+        attitude_sigma_rad: (3,) σ of the attitude source's white error about body x, y, z, rad ("yaw" uses the
+            last).
+        attitude_bias_sigma_rad: (3,) prior σ of the attitude source's slowly varying bias β (a state; a rotation
+            about the anchor frame's x, y, z applied to the true attitude), rad. Its z part, the heading bias, is
+            unobservable (hw_docs/fusion.md §5): its σ stays in the covariance, as it should.
+        attitude_bias_walk: random walk of β, rad/√s.
+        attitude_period_s: the attitude source is applied at most this often (batch runs), s.
+        gate_probability: chi-square gate: an innovation beyond this quantile of its distribution is rejected.
+        init_pair_dt_s: (re-)initialization needs an H and a V observation this close in time, s.
+        max_coast_s: with no accepted radar update for this long the output is flagged invalid and the next
+            pair re-initializes position and velocity, s.
+        reinit_after_rejections: this many consecutive gated-out radar observations re-initialize too.
+        max_imu_dt_s: a longer interval between IMU samples resets the filter (it cannot be integrated), s.
+        max_lag_s: an observation this much older than the filter time is still applied (against the state moved
+            back along v and ω); older ones are refused, s.
+    """
+
+    gyro_noise_density: float = 5e-4
+    accel_noise_density: float = 4e-3
+    gyro_bias_walk: float = 2e-5
+    accel_bias_walk: float = 2e-4
+    init_position_sigma_m: float = 0.02
+    init_velocity_sigma_m_s: float = 1.0
+    init_attitude_sigma_rad: float = float(np.deg2rad(1.0))
+    init_gyro_bias_sigma_rad_s: float = float(np.deg2rad(1.0))
+    init_accel_bias_sigma_m_s2: float = 0.1
+    range_sigma_floor_m: float = 0.003
+    sin_sigma_floor: float = 0.002
+    measurement_variance_scale: float = 1.5
+    use_radial_velocity: bool = True
+    radial_velocity_sigma_m_s: float = 0.05
+    attitude_axes: str = "full"
+    attitude_sigma_rad: tuple = (float(np.deg2rad(0.3)),) * 3
+    attitude_bias_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
+    attitude_bias_walk: float = 2e-4
+    attitude_period_s: float = 0.05
+    gate_probability: float = 0.9999
+    init_pair_dt_s: float = 0.03
+    max_coast_s: float = 2.0
+    reinit_after_rejections: int = 10
+    max_imu_dt_s: float = 0.05
+    max_lag_s: float = 0.1
+
+    def __post_init__(self):
+        positive = {
+            "gyro_noise_density": (0.0, 1.0), "accel_noise_density": (0.0, 10.0), "gyro_bias_walk": (0.0, 1.0),
+            "accel_bias_walk": (0.0, 10.0), "init_position_sigma_m": (0.0, 10.0),
+            "init_velocity_sigma_m_s": (0.0, 50.0), "init_attitude_sigma_rad": (0.0, 3.2),
+            "init_gyro_bias_sigma_rad_s": (0.0, 1.0), "init_accel_bias_sigma_m_s2": (0.0, 10.0),
+            "range_sigma_floor_m": (0.0, 1.0), "sin_sigma_floor": (0.0, 1.0),
+            "measurement_variance_scale": (0.0, 1e4), "radial_velocity_sigma_m_s": (0.0, 10.0),
+            "attitude_period_s": (0.0, 10.0), "init_pair_dt_s": (0.0, 1.0), "max_coast_s": (0.0, 60.0),
+            "max_imu_dt_s": (0.0, 10.0), "max_lag_s": (0.0, 10.0), "attitude_bias_walk": (0.0, 1.0),
+        }
+        for name, (lo, hi) in positive.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"{name} must be a number, got {v!r}")
+            check_range(v, name, lo, hi, lo_open=True)
+        check_range(self.gate_probability, "gate_probability", 0.0, 1.0, lo_open=True, hi_open=True)
+        if self.attitude_axes not in ("yaw", "full"):
+            raise ValueError(f"attitude_axes must be 'yaw' or 'full', got {self.attitude_axes!r}")
+        if not isinstance(self.use_radial_velocity, bool):
+            raise ValueError(f"use_radial_velocity must be a bool, got {self.use_radial_velocity!r}")
+        r = self.reinit_after_rejections
+        if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 10_000:
+            raise ValueError(f"reinit_after_rejections must be an integer within [1, 10000], got {r!r}")
+        for name in ("attitude_sigma_rad", "attitude_bias_sigma_rad"):
+            att = as_finite_array(getattr(self, name), name, shape=(3,))
+            if np.any(att <= 0) or np.any(att > 3.2):
+                raise ValueError(f"{name} must lie within (0, 3.2] rad per axis, got {att.tolist()}")
+            object.__setattr__(self, name, tuple(float(x) for x in att))
+
+
+@dataclass(frozen=True, eq=False)
+class FilterState:
+    """The filter's estimate at one instant.
+
+    Attributes:
+        t_s: IMU-clock time, s.
+        position_m, velocity_m_s: (3,) drone in the anchor frame, m and m/s.
+        R_df_a: (3, 3) attitude body → anchor; quat_wxyz: (4,) the same, Hamilton scalar-first, w ≥ 0.
+        gyro_bias_rad_s, accel_bias_m_s2: (3,) estimated biases (body frame).
+        attitude_source_bias_rad: (3,) estimated bias β of the attitude source (anchor frame), rad.
+        covariance: (18, 18) of the error state ``[δp, δv, δθ, δb_g, δb_a, δβ]`` (m, m/s, rad body frame, rad/s,
+            m/s², rad).
+        valid: initialized and not coasting beyond ``max_coast_s``.
+    """
+
+    t_s: float
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    R_df_a: np.ndarray
+    quat_wxyz: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    accel_bias_m_s2: np.ndarray
+    attitude_source_bias_rad: np.ndarray
+    covariance: np.ndarray
+    valid: bool
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Outcome of one measurement.
+
+    Attributes:
+        t_s: IMU-clock time it was applied at, s.
+        source: "H", "V" (radar) or "attitude".
+        accepted: whether it changed the state (an initialization counts).
+        nis: normalised innovation squared (NaN when not computed).
+        reason: "" when accepted, else why not ("gated: …", "not initialized: …", "stale: …").
+        initialized: this measurement (re-)initialized the filter.
+    """
+
+    t_s: float
+    source: str
+    accepted: bool
+    nis: float = float("nan")
+    reason: str = ""
+    initialized: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class FilterTrack:
+    """Output of :meth:`ImuRadarFilter.run`, one row per IMU sample (IMU rate).
+
+    Attributes:
+        t_s: (N,) IMU-clock times, s.
+        position_m, velocity_m_s: (N, 3); R_df_a: (N, 3, 3); quat_wxyz: (N, 4); gyro_bias_rad_s,
+            accel_bias_m_s2, attitude_source_bias_rad: (N, 3) — NaN before the first initialization.
+        covariance: (N, 18, 18) error-state covariance (NaN before initialization).
+        valid: (N,) bool — initialized and not coasting beyond ``max_coast_s`` (never a stale pose as new).
+        updates: [UpdateResult] of every radar observation and attitude measurement, in time order.
+    """
+
+    t_s: np.ndarray
+    position_m: np.ndarray
+    velocity_m_s: np.ndarray
+    R_df_a: np.ndarray
+    quat_wxyz: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    accel_bias_m_s2: np.ndarray
+    attitude_source_bias_rad: np.ndarray
+    covariance: np.ndarray
+    valid: np.ndarray
+    updates: list = field(default_factory=list)
+
+    def position_sigma_m(self) -> np.ndarray:
+        """(N,) ``√trace`` of the position covariance, m."""
+        return np.sqrt(np.trace(self.covariance[:, _P, _P], axis1=1, axis2=2))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+def radar_measurement(position_m: np.ndarray, velocity_m_s: np.ndarray, R_df_a: np.ndarray, omega_rad_s: np.ndarray,
+                      baseline: np.ndarray, lever_arm_m: np.ndarray):
+    """One radar's predicted measurement and its Jacobian with respect to the error state.
+
+    Model (frames.md §5.1, as in :func:`mifly.core.geometry.solve_anchor_position`): ``d = −Rᵀ p − l`` (radar → anchor,
+    body frame), ``r = |d|``, ``s = b·d/r``, range rate ``ṙ = u·ḋ`` with ``ḋ = −Rᵀ v + ω × Rᵀ p``.
+
+    Args:
+        position_m, velocity_m_s: (3,) drone in the anchor frame; R_df_a: (3, 3); omega_rad_s: (3,) bias-corrected
+            body rate; baseline: (3,) the radar's RX baseline axis in the body frame; lever_arm_m: (3,).
+    Returns:
+        ``h (3,) = (r, s, ṙ)`` and ``H (3, 18)`` = ∂h/∂δx for ``R_true = R Exp(δθ)`` and ``b_g`` entering ω as
+        ``ω = ω_m − b_g``.
+    """
+    Rt = R_df_a.T
+    m = Rt @ position_m
+    n = Rt @ velocity_m_s
+    d = -m - lever_arm_m
+    r = float(np.linalg.norm(d))
+    u = d / r
+    s = float(baseline @ u)
+    d_dot = -n + np.cross(omega_rad_s, m)
+    r_dot = float(u @ d_dot)
+    Mx, Nx, Wx = _skew(m), _skew(n), _skew(omega_rad_s)
+    dd = np.zeros((3, STATE_DIM))  # ∂d/∂δx
+    dd[:, _P] = -Rt
+    dd[:, _TH] = -Mx
+    ddot = np.zeros((3, STATE_DIM))  # ∂ḋ/∂δx
+    ddot[:, _P] = Wx @ Rt
+    ddot[:, _V] = -Rt
+    ddot[:, _TH] = -Nx + Wx @ Mx
+    ddot[:, _BG] = Mx
+    du = (np.eye(3) - np.outer(u, u)) / r @ dd  # ∂u/∂δx
+    H = np.empty((3, STATE_DIM))
+    H[0] = u @ dd
+    H[1] = (baseline - s * u) / r @ dd
+    H[2] = d_dot @ du + u @ ddot
+    return np.array([r, s, r_dot]), H
+
+
+def yaw_measurement(R_df_a: np.ndarray):
+    """Yaw of ``R_df_a`` (frames.md §4: ``atan2(−R₀₁, R₁₁)``) and its Jacobian (STATE_DIM,) for ``R Exp(δθ)``.
+
+    Valid away from pitch = ±90°. ``∂(R e_j)/∂δθ = −R [e_j]×``.
+    """
+    A, B = -R_df_a[0, 1], R_df_a[1, 1]
+    dA = (R_df_a @ _skew(np.array([0.0, 1.0, 0.0])))[0]
+    dB = -(R_df_a @ _skew(np.array([0.0, 1.0, 0.0])))[1]
+    H = np.zeros(STATE_DIM)
+    H[_TH] = (B * dA - A * dB) / (A * A + B * B)
+    return math.atan2(A, B), H
+
+
+class ImuRadarFilter:
+    """Error-state EKF fusing the IMU's gyro and accelerometer with the radars' observations (module docstring).
+
+    Incremental use: :meth:`initialize` (or let :meth:`update` initialize from the first H/V pair once an attitude
+    is known from :meth:`update_attitude`), then in time order :meth:`propagate` for every IMU sample,
+    :meth:`update` for every radar observation and :meth:`update_attitude` for the heading source. Batch use:
+    :meth:`run`.
+
+    Args:
+        calibration: mountings, lever arms, per-radar latency and the IMU time offset (identity by default).
+        config: :class:`FilterConfig`.
+    """
+
+    def __init__(self, calibration: Calibration | None = None, config: FilterConfig | None = None):
+        self.config = FilterConfig() if config is None else config
+        if not isinstance(self.config, FilterConfig):
+            raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")
+        self.calibration = Calibration.identity() if calibration is None else calibration
+        if not isinstance(self.calibration, Calibration):
+            raise ValueError(f"calibration must be a Calibration, got {type(self.calibration).__name__}")
+        cal = self.calibration.radars
+        self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
+        self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
+        b, _ = geometry.mounting_axes(self._R_mount)
+        if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
+            raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
+        self._baseline = {n: b[i] for i, n in enumerate(RADAR_NAMES)}
+        self._arm = {n: self._arms[i] for i, n in enumerate(RADAR_NAMES)}
+        from scipy.special import gammaincinv
+
+        # chi-square quantile with k degrees of freedom = 2 · inverse regularized lower gamma(k/2, p)
+        self._gate = {k: 2.0 * float(gammaincinv(k / 2.0, self.config.gate_probability)) for k in (1, 2, 3)}
+        self.reset()
+
+    # -- state -----------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget everything (uninitialized, no IMU sample held)."""
+        self._t = None  # filter time (IMU clock)
+        self._sample = None  # held IMU sample (gyro, accel)
+        self._init = False
+        self._p = self._v = self._R = self._bg = self._ba = self._beta = None
+        self._P = None
+        self._last_accept_t = None
+        self._rejections = 0
+        self._pending = {}  # radar → latest observation awaiting (re-)initialization
+        self._attitude_meas = None  # (t, R) latest heading/attitude source sample
+
+    @property
+    def initialized(self) -> bool:
+        return self._init
+
+    @property
+    def time_s(self) -> float | None:
+        """The filter's current IMU-clock time (None before the first IMU sample)."""
+        return self._t
+
+    def valid(self) -> bool:
+        """Initialized and not coasting beyond ``max_coast_s``."""
+        return bool(self._init and self._t is not None and self._last_accept_t is not None
+                    and self._t - self._last_accept_t <= self.config.max_coast_s)
+
+    def state(self) -> FilterState | None:
+        """The current estimate, or None before initialization."""
+        if not self._init:
+            return None
+        return FilterState(t_s=float(self._t), position_m=self._p.copy(), velocity_m_s=self._v.copy(),
+                           R_df_a=self._R.copy(), quat_wxyz=matrix_to_quat(self._R), gyro_bias_rad_s=self._bg.copy(),
+                           accel_bias_m_s2=self._ba.copy(), attitude_source_bias_rad=self._beta.copy(),
+                           covariance=self._P.copy(), valid=self.valid())
+
+    def observation_time_s(self, observation: RadarObservation) -> float:
+        """IMU-clock time of an observation: ``t_s + imu_time_offset_s`` (frames.md §7–8; ``t_s`` already has the
+        radar's ``latency_s`` removed by the localizer)."""
+        return float(observation.t_s) + self.calibration.imu_time_offset_s
+
+    def initialize(self, t_s: float, position_m, velocity_m_s, R_df_a, covariance=None, *,
+                   gyro_bias_rad_s=None, accel_bias_m_s2=None, attitude_source_bias_rad=None) -> None:
+        """Set the state at IMU-clock time ``t_s``.
+
+        Args:
+            position_m, velocity_m_s: (3,) anchor frame; R_df_a: (3, 3) proper rotation.
+            covariance: (18, 18) symmetric positive definite, or None for the configured initial σ.
+            gyro_bias_rad_s, accel_bias_m_s2, attitude_source_bias_rad: (3,) initial biases (zero if None).
+        """
+        check_range(t_s, "t_s")
+        p = as_finite_array(position_m, "position_m", shape=(3,)).copy()
+        v = as_finite_array(velocity_m_s, "velocity_m_s", shape=(3,)).copy()
+        R = as_finite_array(R_df_a, "R_df_a", shape=(3, 3)).copy()
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise ValueError("R_df_a must be a proper rotation matrix")
+        bg = np.zeros(3) if gyro_bias_rad_s is None else as_finite_array(gyro_bias_rad_s, "gyro_bias_rad_s",
+                                                                           shape=(3,)).copy()
+        ba = np.zeros(3) if accel_bias_m_s2 is None else as_finite_array(accel_bias_m_s2, "accel_bias_m_s2",
+                                                                           shape=(3,)).copy()
+        beta = np.zeros(3) if attitude_source_bias_rad is None else as_finite_array(
+            attitude_source_bias_rad, "attitude_source_bias_rad", shape=(3,)).copy()
+        if covariance is None:
+            P = self._initial_covariance()
+        else:
+            P = as_finite_array(covariance, "covariance", shape=(STATE_DIM, STATE_DIM)).copy()
+            if not np.allclose(P, P.T, atol=1e-12 + 1e-9 * np.abs(P).max()):
+                raise ValueError("covariance must be symmetric")
+            try:
+                np.linalg.cholesky(P)
+            except np.linalg.LinAlgError:
+                raise ValueError("covariance must be positive definite") from None
+        self._t = float(t_s)
+        self._p, self._v, self._R, self._bg, self._ba, self._beta, self._P = p, v, R, bg, ba, beta, P
+        self._init = True
+        self._last_accept_t = float(t_s)
+        self._rejections = 0
+        self._pending = {}
+
+    def initialize_from_fix(self, fix: PoseFix, velocity_m_s=(0.0, 0.0, 0.0)) -> None:
+        """Start from a single-shot fix (its time stamp mapped to the IMU clock with ``imu_time_offset_s``)."""
+        if not isinstance(fix, PoseFix):
+            raise ValueError(f"fix must be a PoseFix, got {type(fix).__name__}")
+        P = self._initial_covariance()
+        P[_P, _P] = fix.covariance_m2 + self.config.init_position_sigma_m ** 2 * np.eye(3)
+        self.initialize(fix.t_s + self.calibration.imu_time_offset_s, fix.position_m, velocity_m_s, fix.R_df_a, P)
+
+    def _initial_covariance(self) -> np.ndarray:
+        c = self.config
+        sig = np.concatenate([np.full(3, c.init_position_sigma_m), np.full(3, c.init_velocity_sigma_m_s),
+                              np.full(3, c.init_attitude_sigma_rad), np.full(3, c.init_gyro_bias_sigma_rad_s),
+                              np.full(3, c.init_accel_bias_sigma_m_s2), np.asarray(c.attitude_bias_sigma_rad)])
+        return np.diag(sig ** 2)
+
+    # -- propagation -----------------------------------------------------------------------------------------
+    def propagate(self, t_s: float, gyro_rad_s, accel_m_s2) -> FilterState | None:
+        """Take one IMU sample (IMU clock ``t_s``, body-frame ``gyro_rad_s (3,)`` rad/s, specific force
+        ``accel_m_s2 (3,)`` m/s²): integrate from the filter time to ``t_s`` and hold the sample.
+
+        Returns the state at ``t_s`` (None before initialization). Raises ValueError for a time before the
+        filter's. A gap longer than ``max_imu_dt_s`` cannot be integrated: the filter is reset (uninitialized).
+        """
+        check_range(t_s, "t_s")
+        w = as_finite_array(gyro_rad_s, "gyro_rad_s", shape=(3,))
+        f = as_finite_array(accel_m_s2, "accel_m_s2", shape=(3,))
+        t_s = float(t_s)
+        if self._t is not None and t_s < self._t:
+            raise ValueError(f"t_s {t_s:.6f} s is before the filter time {self._t:.6f} s (IMU samples in order)")
+        self._imu_step(t_s, w, f)
+        return self.state()
+
+    def _imu_step(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
+        if self._sample is not None and t_s - self._sample[0] > self.config.max_imu_dt_s:
+            attitude = self._attitude_meas
+            self.reset()  # an IMU gap cannot be integrated: start over
+            self._attitude_meas = attitude
+        self._take_sample(t_s, w, f)
+
+    def _take_sample(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
+        if self._init and self._sample is not None:
+            self._integrate(t_s - self._t, 0.5 * (self._sample[1] + w), 0.5 * (self._sample[2] + f))
+        self._t = t_s
+        self._sample = (t_s, w.copy(), f.copy())
+
+    def _propagate_to(self, t_s: float) -> None:
+        """Integrate to ``t_s`` with the held sample (between two IMU samples)."""
+        if self._init and self._sample is not None and t_s > self._t:
+            self._integrate(t_s - self._t, self._sample[1], self._sample[2])
+        self._t = max(self._t, t_s) if self._t is not None else t_s
+
+    def _integrate(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+        if dt <= 0:
+            return
+        c = self.config
+        w = gyro - self._bg
+        a = accel - self._ba
+        dR = _exp(w * dt)
+        R_mid = self._R @ _exp(0.5 * w * dt)
+        acc = R_mid @ a + _GRAVITY
+        self._p = self._p + self._v * dt + 0.5 * acc * dt * dt
+        self._v = self._v + acc * dt
+        R_old = self._R
+        R = R_old @ dR
+        self._R = 1.5 * R - 0.5 * R @ R.T @ R  # one Newton step back onto the rotations (rounding only)
+        F = np.eye(STATE_DIM)
+        F[_P, _V] = np.eye(3) * dt
+        F[_V, _TH] = -R_old @ _skew(a) * dt
+        F[_V, _BA] = -R_old * dt
+        F[_TH, _TH] = dR.T
+        F[_TH, _BG] = -np.eye(3) * dt
+        q = np.concatenate([np.full(3, c.accel_noise_density ** 2 * dt), np.full(3, c.gyro_noise_density ** 2 * dt),
+                            np.full(3, c.gyro_bias_walk ** 2 * dt), np.full(3, c.accel_bias_walk ** 2 * dt),
+                            np.full(3, c.attitude_bias_walk ** 2 * dt)])
+        P = F @ self._P @ F.T
+        P[3:, 3:] += np.diag(q)
+        self._P = 0.5 * (P + P.T)
+
+    # -- measurements ----------------------------------------------------------------------------------------
+    def update(self, observation: RadarObservation | NoFix) -> UpdateResult:
+        """Apply one radar observation at its own time (IMU clock, :meth:`observation_time_s`).
+
+        A NoFix is ignored (returned as not accepted with its reason). Before initialization the observation is
+        kept; an H and a V observation within ``init_pair_dt_s`` then initialize the filter, which needs an
+        attitude (from :meth:`update_attitude`, or the filter's own after a re-initialization).
+        """
+        if isinstance(observation, NoFix):
+            return UpdateResult(float(observation.t_s), observation.radar or "?", False, reason=observation.reason)
+        if not isinstance(observation, RadarObservation):
+            raise ValueError(f"observation must be a RadarObservation, got {type(observation).__name__}")
+        if observation.radar not in RADAR_NAMES:
+            raise ValueError(f"observation.radar must be one of {RADAR_NAMES}, got {observation.radar!r}")
+        for name in ("t_s", "range_m", "sin_angle", "var_range_m2", "var_sin"):
+            v = getattr(observation, name)
+            if not isinstance(v, (int, float, np.floating)) or not math.isfinite(v):
+                raise ValueError(f"observation.{name} must be a finite number, got {v!r}")
+        if observation.range_m <= 0 or observation.var_range_m2 <= 0 or observation.var_sin <= 0:
+            raise ValueError("observation.range_m, var_range_m2 and var_sin must be positive")
+        radar = observation.radar
+        t = self.observation_time_s(observation)
+        if self._t is None:
+            return UpdateResult(t, radar, False, reason="not initialized: no IMU sample yet")
+        lag = self._t - t
+        if lag > self.config.max_lag_s:
+            return UpdateResult(t, radar, False, reason=f"stale: {lag:.4f} s older than the filter time "
+                                                        f"(max_lag_s {self.config.max_lag_s:g})")
+        needs_init = not self._init or (self._last_accept_t is not None
+                                        and self._t - self._last_accept_t > self.config.max_coast_s)
+        if needs_init:
+            return self._try_initialize(observation, t)
+        self._propagate_to(t)
+        result = self._radar_update(observation, t, max(lag, 0.0))
+        if result.accepted:
+            self._rejections = 0
+            self._last_accept_t = max(self._last_accept_t, t)
+            self._pending = {}
+        else:
+            self._rejections += 1
+            self._pending[radar] = observation
+            if self._rejections >= self.config.reinit_after_rejections:
+                other = self._pending.get("V" if radar == "H" else "H")
+                if other is not None and abs(self.observation_time_s(other) - t) <= self.config.init_pair_dt_s:
+                    init = self._initialize_from_pair(observation, other, t)
+                    if init is not None:
+                        return init
+        return result
+
+    def _radar_update(self, obs: RadarObservation, t: float, lag: float) -> UpdateResult:
+        c = self.config
+        p, v, R = self._p, self._v, self._R
+        omega = self._sample[1] - self._bg if self._sample is not None else np.zeros(3)
+        if lag > 0:  # the state at the observation's time, moved back along v and ω
+            p = p - v * lag
+            R = R @ _exp(-omega * lag)
+        h, H = radar_measurement(p, v, R, omega, self._baseline[obs.radar], self._arm[obs.radar])
+        z = [obs.range_m, obs.sin_angle]
+        var = [c.measurement_variance_scale * obs.var_range_m2 + c.range_sigma_floor_m ** 2,
+               c.measurement_variance_scale * obs.var_sin + c.sin_sigma_floor ** 2]
+        rows = [0, 1]
+        vr = obs.radial_velocity_m_s
+        if c.use_radial_velocity and isinstance(vr, (int, float, np.floating)) and math.isfinite(vr):
+            z.append(vr)
+            var.append(c.radial_velocity_sigma_m_s ** 2)
+            rows.append(2)
+        return self._apply(np.array(z) - h[rows], H[rows], np.diag(var), t, obs.radar)
+
+    def update_attitude(self, t_s: float, R_df_a) -> UpdateResult:
+        """Apply the heading/attitude source (the flight controller's attitude ``R_df_a (3, 3)``) at IMU-clock
+        ``t_s`` (≥ the filter time minus ``max_lag_s``); before initialization it is kept for initializing."""
+        check_range(t_s, "t_s")
+        R_m = as_finite_array(R_df_a, "R_df_a", shape=(3, 3))
+        if not np.allclose(R_m @ R_m.T, np.eye(3), atol=1e-6) or np.linalg.det(R_m) < 0:
+            raise ValueError("R_df_a must be a proper rotation matrix")
+        t_s = float(t_s)
+        self._attitude_meas = (t_s, R_m.copy())
+        if not self._init:
+            return UpdateResult(t_s, "attitude", False, reason="not initialized: kept for initialization")
+        if self._t - t_s > self.config.max_lag_s:
+            return UpdateResult(t_s, "attitude", False, reason="stale: older than max_lag_s")
+        self._propagate_to(t_s)
+        sigma = np.asarray(self.config.attitude_sigma_rad)
+        if self.config.attitude_axes == "full":  # R_m = Exp(β) R_true: Log(R_m Rᵀ) ≈ β + R δθ
+            H = np.zeros((3, STATE_DIM))
+            H[:, _TH] = self._R
+            H[:, _BT] = np.eye(3)
+            y = _log(R_m @ self._R.T) - self._beta
+            return self._apply(y, H, np.diag(sigma ** 2), t_s, "attitude")
+        y, H = yaw_measurement(self._R)  # yaw(Exp(β_z e_z) R) = yaw(R) + β_z
+        y += self._beta[2]
+        H[15 + 2] = 1.0
+        yaw_m = math.atan2(-R_m[0, 1], R_m[1, 1])
+        innovation = (yaw_m - y + math.pi) % (2 * math.pi) - math.pi
+        return self._apply(np.array([innovation]), H[None], np.array([[sigma[2] ** 2]]), t_s, "attitude")
+
+    def _apply(self, y: np.ndarray, H: np.ndarray, Rn: np.ndarray, t: float, source: str) -> UpdateResult:
+        """Gate, then Kalman update (Joseph form), inject the error state and reset its covariance."""
+        P = self._P
+        PHt = P @ H.T
+        S = H @ PHt + Rn
+        S_inv = np.linalg.inv(S)
+        nis = float(y @ S_inv @ y)
+        gate = self._gate[len(y)]
+        if nis > gate:
+            return UpdateResult(t, source, False, nis, f"gated: NIS {nis:.1f} > {gate:.1f} "
+                                                       f"(chi-square {len(y)} dof, p {self.config.gate_probability})")
+        K = PHt @ S_inv
+        dx = K @ y
+        IKH = np.eye(STATE_DIM) - K @ H
+        P = IKH @ P @ IKH.T + K @ Rn @ K.T
+        self._p = self._p + dx[_P]
+        self._v = self._v + dx[_V]
+        self._R = self._R @ _exp(dx[_TH])
+        self._bg = self._bg + dx[_BG]
+        self._ba = self._ba + dx[_BA]
+        self._beta = self._beta + dx[_BT]
+        G = np.eye(STATE_DIM)
+        G[_TH, _TH] = np.eye(3) - 0.5 * _skew(dx[_TH])
+        P = G @ P @ G.T
+        self._P = 0.5 * (P + P.T)
+        return UpdateResult(t, source, True, nis)
+
+    # -- (re-)initialization ---------------------------------------------------------------------------------
+    def _try_initialize(self, obs: RadarObservation, t: float) -> UpdateResult:
+        self._pending[obs.radar] = obs
+        other = self._pending.get("V" if obs.radar == "H" else "H")
+        if other is None or abs(self.observation_time_s(other) - t) > self.config.init_pair_dt_s:
+            return UpdateResult(t, obs.radar, False, reason="not initialized: waiting for an H/V pair within "
+                                                           f"{self.config.init_pair_dt_s:g} s")
+        res = self._initialize_from_pair(obs, other, t)
+        if res is None:
+            return UpdateResult(t, obs.radar, False, reason="not initialized: no attitude yet (yaw is unobservable "
+                                                           "from the IMU and radars; call update_attitude)")
+        return res
+
+    def _initialize_from_pair(self, obs: RadarObservation, other: RadarObservation, t: float) -> UpdateResult | None:
+        """Position from an H/V pair by the single-shot geometry at the current attitude. Keeps the attitude and
+        biases (and their covariance) of a running filter; velocity restarts at zero."""
+        if self._init:
+            R = self._R
+        elif self._attitude_meas is not None:
+            R = self._attitude_meas[1]  # β = 0 (its prior) at the first initialization
+        else:
+            return None
+        pair = {obs.radar: obs, other.radar: other}
+        oh, ov = pair["H"], pair["V"]
+        r = np.array([[oh.range_m, ov.range_m]])
+        s = np.array([[oh.sin_angle, ov.sin_angle]])
+        vr = np.array([[oh.var_range_m2, ov.var_range_m2]])
+        vs = np.array([[oh.var_sin, ov.var_sin]])
+        p_df, cov_df, excess, sig = geometry.solve_anchor_position(r, s, vr, vs, self._R_mount, self._arms)
+        if excess[0] > 4.0 * sig[0] + 1e-9:
+            self._pending.pop(obs.radar, None)
+            return UpdateResult(t, obs.radar, False, reason=f"not initialized: pair inconsistent "
+                                                           f"(s_H² + s_V² − 1 = {excess[0]:.3f})")
+        pos, cov = geometry.pose_from_anchor(p_df, R[None], cov_df, self.config.init_attitude_sigma_rad)
+        if self._init:
+            P = self._P.copy()
+            P[:6, :] = 0.0
+            P[:, :6] = 0.0
+            bg, ba, beta = self._bg, self._ba, self._beta
+        else:
+            P = self._initial_covariance()
+            bg = ba = beta = None
+        dt_pair = abs(self.observation_time_s(other) - t)
+        P[_P, _P] = cov[0] + (self.config.init_position_sigma_m ** 2 + (3.0 * dt_pair) ** 2) * np.eye(3)
+        P[_V, _V] = self.config.init_velocity_sigma_m_s ** 2 * np.eye(3)
+        t_now = self._t if self._t is not None else t
+        self.initialize(max(t_now, t), pos[0], np.zeros(3), R, 0.5 * (P + P.T), gyro_bias_rad_s=bg,
+                        accel_bias_m_s2=ba, attitude_source_bias_rad=beta)
+        return UpdateResult(t, obs.radar, True, reason="", initialized=True)
+
+    # -- batch -----------------------------------------------------------------------------------------------
+    def run(self, observations: list, imu: InertialSamples, attitude: ImuLog | None = None,
+            initial_fix: PoseFix | None = None) -> FilterTrack:
+        """Filter a whole recording; one output row per IMU sample.
+
+        Args:
+            observations: RadarObservation (and NoFix, skipped) from both radars, any order; each applied at its
+                own time (:meth:`observation_time_s`).
+            imu: the gyro/accelerometer samples (IMU clock).
+            attitude: the flight controller's attitude log (IMU clock), the heading reference, applied every
+                ``attitude_period_s``; None to run on the gyro alone after ``initial_fix``.
+            initial_fix: start from this single-shot fix instead of the first H/V pair.
+        Raises ValueError when neither ``attitude`` nor ``initial_fix`` is given (nothing fixes the yaw).
+        """
+        if not isinstance(imu, InertialSamples):
+            raise ValueError(f"imu must be an InertialSamples, got {type(imu).__name__}")
+        if attitude is not None and not isinstance(attitude, ImuLog):
+            raise ValueError(f"attitude must be an ImuLog or None, got {type(attitude).__name__}")
+        if attitude is None and initial_fix is None:
+            raise ValueError("attitude: give the flight controller's attitude log or an initial_fix — the yaw "
+                             "about the anchor's vertical is unobservable from the IMU and radars alone")
+        if not isinstance(observations, (list, tuple)):
+            raise ValueError(f"observations must be a list, got {type(observations).__name__}")
+        for i, o in enumerate(observations):
+            if not isinstance(o, (RadarObservation, NoFix)):
+                raise ValueError(f"observations[{i}] must be a RadarObservation or NoFix, got {type(o).__name__}")
+        self.reset()
+        obs = [o for o in observations if isinstance(o, RadarObservation)]
+        t_obs = np.array([self.observation_time_s(o) for o in obs], dtype=float)
+        order = np.argsort(t_obs, kind="stable")
+        obs = [obs[i] for i in order]
+        t_obs = t_obs[order]
+        n = len(imu)
+        out_p = np.full((n, 3), np.nan)
+        out_v = np.full((n, 3), np.nan)
+        out_R = np.full((n, 3, 3), np.nan)
+        out_bg = np.full((n, 3), np.nan)
+        out_ba = np.full((n, 3), np.nan)
+        out_beta = np.full((n, 3), np.nan)
+        out_P = np.full((n, STATE_DIM, STATE_DIM), np.nan)
+        valid = np.zeros(n, dtype=bool)
+        updates = []
+        if attitude is not None:
+            covered = attitude.covers(imu.t_s)
+            R_att = np.full((n, 3, 3), np.nan)
+            if covered.any():
+                R_att[covered] = attitude.rotation_at(imu.t_s[covered])
+        next_att = -np.inf
+        j = 0
+        fix_t = None if initial_fix is None else initial_fix.t_s + self.calibration.imu_time_offset_s
+        for k in range(n):
+            t = float(imu.t_s[k])
+            if k > 0:
+                while j < len(obs) and t_obs[j] <= t:
+                    if t_obs[j] >= imu.t_s[0]:
+                        updates.append(self.update(obs[j]))
+                    else:
+                        updates.append(UpdateResult(float(t_obs[j]), obs[j].radar, False,
+                                                    reason="before the first IMU sample"))
+                    j += 1
+            self._imu_step(t, imu.gyro_rad_s[k], imu.accel_m_s2[k])
+            if fix_t is not None and t >= fix_t:
+                self.initialize_from_fix(initial_fix)
+                self._t = t
+                fix_t = None
+            if attitude is not None and covered[k] and t >= next_att:
+                updates.append(self.update_attitude(t, R_att[k]))
+                next_att = t + self.config.attitude_period_s - 1e-9
+            if self._init:
+                out_p[k], out_v[k], out_R[k] = self._p, self._v, self._R
+                out_bg[k], out_ba[k], out_beta[k], out_P[k] = self._bg, self._ba, self._beta, self._P
+                valid[k] = self.valid()
+        updates.extend(UpdateResult(float(t_obs[i]), obs[i].radar, False, reason="after the last IMU sample")
+                       for i in range(j, len(obs)))
+        updates.sort(key=lambda u: u.t_s)
+        quat = np.full((n, 4), np.nan)
+        ok = ~np.isnan(out_R[:, 0, 0])
+        if ok.any():
+            quat[ok] = matrix_to_quat(out_R[ok])
+        return FilterTrack(t_s=imu.t_s.copy(), position_m=out_p, velocity_m_s=out_v, R_df_a=out_R, quat_wxyz=quat,
+                           gyro_bias_rad_s=out_bg, accel_bias_m_s2=out_ba, attitude_source_bias_rad=out_beta,
+                           covariance=out_P, valid=valid,
+                           updates=updates)

@@ -1,0 +1,414 @@
+"""An emulated flight controller on loopback UDP, for tests and ``mifly rehearse``.
+
+It plays the device side of the same protocol a PX4 flight controller speaks on its companion link: heartbeat
+(1 Hz, MAV_AUTOPILOT_PX4, system 1 component 1), TIMESYNC answers from its own clock (booted before the host
+started it, running ``drift_ppm`` fast), its own TIMESYNC requests, ATTITUDE_QUATERNION (body FRD → NED) from a
+flight's true attitude with white attitude noise at the rate asked by MAV_CMD_SET_MESSAGE_INTERVAL (50 Hz until
+asked), HIGHRES_IMU when ``offer_highres_imu``, COMMAND_ACK. It records every ODOMETRY and VISION_POSITION_ESTIMATE
+it receives with its arrival time and the truth at the message's ``time_usec``.
+
+Its frame geometry is written here from the definitions (anchor heading, axis directions in NED), not taken from
+:mod:`mifly.field.mavlink.fc_frames`, so a mistake there shows as an error here.
+
+Faults: :meth:`EmulatedFlightController.attitude_gap` (no ATTITUDE_QUATERNION for a while) and
+:meth:`EmulatedFlightController.link_drop` (nothing sent, everything received ignored), at flight times.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+from scipy.spatial.transform import Rotation
+
+from mifly.core.validate import check_range
+
+__all__ = ["EmulatedFlightController", "ReceivedPose"]
+
+_ATT = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+_IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
+_G = 9.80665
+
+
+def _ned_axes(heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, L)``: columns of A are the anchor axes x, y, z in NED; columns of L the LOCAL_FRD axes in NED."""
+    h = math.radians(heading_deg)
+    toward_anchor = np.array([math.cos(h), math.sin(h), 0.0])         # anchor +y, compass heading h
+    right = np.array([math.cos(h + math.pi / 2), math.sin(h + math.pi / 2), 0.0])  # anchor +x
+    up = np.array([0.0, 0.0, -1.0])                                    # anchor +z
+    A = np.column_stack([right, toward_anchor, up])
+    L = np.column_stack([toward_anchor, right, -up])                   # forward, right, down
+    return A, L
+
+
+#: Columns: the body FRD axes (forward, right, down) in the body frame df (x right, y forward, z up).
+_BODY_FRD_IN_DF = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _quat_wxyz(R: np.ndarray) -> np.ndarray:
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q if w >= 0 else -q
+
+
+@dataclass(frozen=True, eq=False)
+class ReceivedPose:
+    """One pose message the emulated FC received.
+
+    Attributes:
+        msg_type: "ODOMETRY" or "VISION_POSITION_ESTIMATE".
+        t_host_received_s, t_fc_received_s: arrival on the host clock and on the FC clock, s.
+        time_usec: the stamp in the message, µs (FC clock, as the companion claims).
+        t_host_of_stamp_s: the host instant ``time_usec`` truly denotes (the FC clock mapped exactly), s.
+        reset_counter: as sent.
+        position_local_frd_m: (3,) x, y, z as sent, in LOCAL_FRD (VISION_POSITION_ESTIMATE: read as NED, as flight
+            stacks do, and turned into LOCAL_FRD by the true heading).
+        R_local_body: (3, 3) attitude as sent, body FRD → LOCAL_FRD.
+        truth_local_frd_m: (3,) true position at ``t_host_of_stamp_s`` in LOCAL_FRD (from the truth in NED).
+        truth_R_local_body: (3, 3) true attitude then.
+        fields: the decoded message.
+    """
+
+    msg_type: str
+    t_host_received_s: float
+    t_fc_received_s: float
+    time_usec: int
+    t_host_of_stamp_s: float
+    reset_counter: int
+    position_local_frd_m: np.ndarray
+    R_local_body: np.ndarray
+    truth_local_frd_m: np.ndarray
+    truth_R_local_body: np.ndarray
+    fields: dict
+
+    @property
+    def position_error_m(self) -> float:
+        """3D distance between the sent and the true position, m."""
+        return float(np.linalg.norm(self.position_local_frd_m - self.truth_local_frd_m))
+
+    @property
+    def attitude_error_rad(self) -> float:
+        """Angle of the rotation between the sent and the true attitude, rad."""
+        dR = self.R_local_body.T @ self.truth_R_local_body
+        return float(math.acos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+class EmulatedFlightController:
+    """A PX4-like flight controller on ``127.0.0.1`` (UDP), driven by a flight's truth.
+
+    Args:
+        truth: an object with ``pose(t_s) -> (position_m (3,), R_df_a (3, 3))`` in the anchor frame
+            (:class:`mifly.sim.Trajectory`).
+        heading_deg: compass heading of the anchor frame's ``+y`` axis.
+        seed: seeds the attitude noise.
+        flight_t0_host_s: host time of the flight's t = 0 (default: when :meth:`start` is called).
+        fc_clock_at_start_s: the FC clock (s since its boot) when :meth:`start` is called.
+        drift_ppm: the FC clock runs this much faster than the host's.
+        attitude_noise_rad: standard deviation of the white rotation noise per axis on each attitude sample.
+        default_attitude_rate_hz: ATTITUDE_QUATERNION rate before any SET_MESSAGE_INTERVAL.
+        offer_highres_imu: accept SET_MESSAGE_INTERVAL for HIGHRES_IMU (else answer UNSUPPORTED).
+        timesync_request_hz: rate of the FC's own TIMESYNC requests (0 = none).
+        answer_timesync: answer the companion's TIMESYNC requests (False: a stack that does not).
+        clock: the host monotonic clock (s).
+    """
+
+    def __init__(self, truth, *, heading_deg: float = 35.0, seed: int = 0, flight_t0_host_s: float | None = None,
+                 fc_clock_at_start_s: float = 73.125, drift_ppm: float = 40.0, attitude_noise_rad: float = 0.002,
+                 default_attitude_rate_hz: float = 50.0, offer_highres_imu: bool = True,
+                 timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic):
+        if not hasattr(truth, "pose"):
+            raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
+        self.truth = truth
+        self.heading_deg = float(check_range(heading_deg, "heading_deg", -360.0, 360.0))
+        self._A, self._L = _ned_axes(self.heading_deg)
+        self._rng = np.random.default_rng([int(seed), 0xFC])
+        self._t0 = flight_t0_host_s
+        self._fc_at_start = float(check_range(fc_clock_at_start_s, "fc_clock_at_start_s", 0.0))
+        self.drift_ppm = float(check_range(drift_ppm, "drift_ppm", -1000.0, 1000.0))
+        self.attitude_noise_rad = float(check_range(attitude_noise_rad, "attitude_noise_rad", 0.0, 0.5))
+        self._intervals = {_ATT: 1.0 / float(check_range(default_attitude_rate_hz, "default_attitude_rate_hz",
+                                                           0.0, 1000.0, lo_open=True))}
+        self.offer_highres_imu = bool(offer_highres_imu)
+        self._ts_period = 1.0 / timesync_request_hz if timesync_request_hz > 0 else math.inf
+        self.answer_timesync = bool(answer_timesync)
+        self._clock = clock
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind(("127.0.0.1", 0))
+        self.port = self._sock.getsockname()[1]
+        self._mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        self._parser = mavlink2.MAVLink(None)
+        self._parser.robust_parsing = True
+        self._peer = None
+        self._host_start = math.nan
+        self._lock = threading.Condition()
+        self._received: list[ReceivedPose] = []
+        self._gaps: list[tuple[float, float]] = []
+        self._drops: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._counts = {"attitude_sent": 0, "highres_imu_sent": 0, "timesync_answered": 0, "heartbeats_sent": 0,
+                        "interval_commands": 0, "rx_messages": 0, "rx_ignored_during_drop": 0, "bad_data": 0,
+                        "companion_heartbeats": 0}
+        self._companion_sync: list[tuple[float, float]] = []  # (t_fc_mid_s, companion tc1 − FC midpoint, s)
+        self._pending_ts: set[int] = set()
+        self.companion = None
+        self.companion_type = None
+
+    # ------------------------------------------------------------------ clock (the truth)
+    def fc_time_s(self, t_host_s: float) -> float:
+        """The FC clock at host time ``t_host_s`` (exact)."""
+        return self._fc_at_start + (float(t_host_s) - self._host_start) * (1.0 + self.drift_ppm * 1e-6)
+
+    def host_time_s(self, t_fc_s: float) -> float:
+        """Inverse of :meth:`fc_time_s`."""
+        return self._host_start + (float(t_fc_s) - self._fc_at_start) / (1.0 + self.drift_ppm * 1e-6)
+
+    @property
+    def flight_t0_host_s(self) -> float:
+        return self._t0
+
+    @property
+    def url_for_companion(self) -> str:
+        """The connection string the companion (``mifly run --mavlink``) uses to reach this FC."""
+        return f"udpout:127.0.0.1:{self.port}"
+
+    # ------------------------------------------------------------------ truth in the FC's frames
+    def truth_ned(self, t_host_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(position NED relative to the anchor (3,), R_ned_frd (3, 3))`` at host time ``t_host_s``."""
+        p_a, R_df_a = self.truth.pose(float(t_host_s) - self._t0)
+        p_a, R_df_a = np.asarray(p_a, float).reshape(3), np.asarray(R_df_a, float).reshape(3, 3)
+        return self._A @ p_a, self._A @ R_df_a @ _BODY_FRD_IN_DF
+
+    def truth_local_frd(self, t_host_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(position LOCAL_FRD (3,), R_local_body (3, 3))`` at host time ``t_host_s``."""
+        p_ned, R_ned = self.truth_ned(t_host_s)
+        return self._L.T @ p_ned, self._L.T @ R_ned
+
+    # ------------------------------------------------------------------ faults
+    def attitude_gap(self, at_s: float, duration_s: float) -> None:
+        """No ATTITUDE_QUATERNION during flight times ``[at_s, at_s + duration_s)``."""
+        check_range(duration_s, "duration_s", 0.0, None, lo_open=True)
+        with self._lock:
+            self._gaps.append((float(check_range(at_s, "at_s")), float(at_s) + float(duration_s)))
+
+    def link_drop(self, at_s: float, duration_s: float) -> None:
+        """Send nothing and ignore everything received during flight times ``[at_s, at_s + duration_s)``."""
+        check_range(duration_s, "duration_s", 0.0, None, lo_open=True)
+        with self._lock:
+            self._drops.append((float(check_range(at_s, "at_s")), float(at_s) + float(duration_s)))
+
+    def inject_bytes(self, data: bytes) -> None:
+        """Send raw ``data`` to the companion (fault injection: corrupted or foreign bytes)."""
+        if self._peer is not None:
+            self._sock.sendto(bytes(data), self._peer)
+
+    @staticmethod
+    def _inside(spans, t) -> bool:
+        return any(a <= t < b for a, b in spans)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "EmulatedFlightController":
+        if self._thread is not None:
+            return self
+        self._host_start = self._clock()
+        if self._t0 is None:
+            self._t0 = self._host_start
+        self._thread = threading.Thread(target=self._run, name="mifly-emulated-fc", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+        self._sock.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ------------------------------------------------------------------ results
+    def received(self) -> list[ReceivedPose]:
+        with self._lock:
+            return list(self._received)
+
+    def wait_received(self, n: int, timeout_s: float) -> bool:
+        """Wait until at least ``n`` poses have been received (True) or ``timeout_s`` passed (False)."""
+        with self._lock:
+            return self._lock.wait_for(lambda: len(self._received) >= n, timeout=float(timeout_s))
+
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        """Wait until ``predicate(stats_dict)`` holds, re-checked after every message the FC handles."""
+        with self._lock:
+            return self._lock.wait_for(lambda: predicate(self._stats_locked()), timeout=float(timeout_s))
+
+    def stats(self) -> dict:
+        with self._lock:
+            return self._stats_locked()
+
+    def _stats_locked(self) -> dict:
+        sync = [o for _, o in self._companion_sync[-20:]]
+        return {**self._counts, "attitude_rate_hz": 1.0 / self._intervals[_ATT] if _ATT in self._intervals else 0,
+                "highres_imu_rate_hz": 1.0 / self._intervals[_IMU] if _IMU in self._intervals else 0,
+                "received": len(self._received), "companion": self.companion,
+                "companion_clock_offset_s": float(np.median(sync)) if sync else math.nan,
+                "companion_sync_samples": len(self._companion_sync)}
+
+    # ------------------------------------------------------------------ loop
+    def _send(self, msg) -> None:
+        if self._peer is None:
+            return
+        try:
+            self._sock.sendto(bytes(msg.pack(self._mav)), self._peer)
+        except OSError:
+            pass
+
+    def _run(self) -> None:
+        next_hb = next_ts = 0.0
+        next_att = next_imu = 0.0
+        self._sock.settimeout(0.002)
+        while not self._stop.is_set():
+            now = self._clock()
+            t_flight = now - self._t0
+            with self._lock:
+                dropped = self._inside(self._drops, t_flight)
+                gap = self._inside(self._gaps, t_flight)
+            if not dropped and self._peer is not None:
+                if now >= next_hb:
+                    next_hb = now + 1.0
+                    self._send(mavlink2.MAVLink_heartbeat_message(
+                        mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mavlink2.MAV_STATE_STANDBY, 3))
+                    self._counts["heartbeats_sent"] += 1
+                if now >= next_ts:
+                    next_ts = now + self._ts_period
+                    ts1 = int(round(self.fc_time_s(now) * 1e9))
+                    self._pending_ts.add(ts1)
+                    self._send(mavlink2.MAVLink_timesync_message(tc1=0, ts1=ts1))
+                if now >= next_att and _ATT in self._intervals:
+                    next_att = max(next_att + self._intervals[_ATT], now)
+                    if not gap:
+                        self._send_attitude(now)
+                if now >= next_imu and _IMU in self._intervals:
+                    next_imu = max(next_imu + self._intervals[_IMU], now)
+                    self._send_highres_imu(now)
+            due = [next_hb, next_ts] + ([next_att] if _ATT in self._intervals else []) \
+                + ([next_imu] if _IMU in self._intervals else [])
+            wait = min(max(min(due) - self._clock(), 0.0002), 0.01) if self._peer is not None else 0.01
+            try:
+                self._sock.settimeout(wait)
+                data, addr = self._sock.recvfrom(65536)
+            except (socket.timeout, BlockingIOError):
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue
+            t_rx = self._clock()
+            with self._lock:
+                if self._inside(self._drops, t_rx - self._t0):
+                    self._counts["rx_ignored_during_drop"] += 1
+                    continue
+            self._peer = addr
+            try:
+                msgs = self._parser.parse_buffer(data) or []
+            except Exception:
+                msgs = []
+                self._counts["bad_data"] += 1
+            for m in msgs:
+                try:
+                    self._handle(m, t_rx)
+                except Exception:
+                    self._counts["bad_data"] += 1
+
+    def _noisy(self, R: np.ndarray) -> np.ndarray:
+        if self.attitude_noise_rad <= 0:
+            return R
+        return R @ Rotation.from_rotvec(self.attitude_noise_rad * self._rng.standard_normal(3)).as_matrix()
+
+    def _send_attitude(self, now: float) -> None:
+        _, R_ned = self.truth_ned(now)
+        q = _quat_wxyz(self._noisy(R_ned))
+        t_ms = int(self.fc_time_s(now) * 1000.0)
+        self._send(mavlink2.MAVLink_attitude_quaternion_message(
+            t_ms & 0xFFFFFFFF, float(q[0]), float(q[1]), float(q[2]), float(q[3]), 0.0, 0.0, 0.0, [0, 0, 0, 0]))
+        self._counts["attitude_sent"] += 1
+
+    def _send_highres_imu(self, now: float) -> None:
+        _, R0 = self.truth_ned(now)
+        _, R1 = self.truth_ned(now + 1e-3)
+        gyro = Rotation.from_matrix(R0.T @ R1).as_rotvec() / 1e-3
+        acc = R0.T @ np.array([0.0, 0.0, -_G])  # specific force of a hovering vehicle, body FRD
+        acc = acc + 0.02 * self._rng.standard_normal(3)
+        gyro = gyro + 0.002 * self._rng.standard_normal(3)
+        t_us = int(self.fc_time_s(now) * 1e6)
+        self._send(mavlink2.MAVLink_highres_imu_message(
+            t_us, *[float(v) for v in acc], *[float(v) for v in gyro], 0.2, 0.0, 0.4, 1013.0, 0.0, 0.0, 25.0,
+            0x003F, 0))
+        self._counts["highres_imu_sent"] += 1
+
+    def _handle(self, m, t_rx: float) -> None:
+        mtype = m.get_type()
+        self._counts["rx_messages"] += 1
+        if mtype == "BAD_DATA":
+            self._counts["bad_data"] += 1
+            return
+        if mtype == "HEARTBEAT":
+            self._counts["companion_heartbeats"] += 1
+            self.companion = (m.get_srcSystem(), m.get_srcComponent())
+            self.companion_type = (int(m.type), int(m.autopilot))
+        elif mtype == "TIMESYNC":
+            t_fc = self.fc_time_s(t_rx)
+            if m.tc1 == 0 and self.answer_timesync:
+                self._send(mavlink2.MAVLink_timesync_message(tc1=int(round(t_fc * 1e9)), ts1=m.ts1))
+                self._counts["timesync_answered"] += 1
+            elif m.ts1 in self._pending_ts:
+                self._pending_ts.discard(m.ts1)
+                mid = 0.5 * (m.ts1 * 1e-9 + t_fc)
+                with self._lock:
+                    self._companion_sync.append((mid, m.tc1 * 1e-9 - mid))
+        elif mtype == "COMMAND_LONG" and m.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._counts["interval_commands"] += 1
+            msg_id, interval_us = int(m.param1), float(m.param2)
+            if msg_id == _ATT or (msg_id == _IMU and self.offer_highres_imu):
+                with self._lock:
+                    if interval_us < 0:
+                        self._intervals.pop(msg_id, None)
+                    else:
+                        default = 1.0 / 50.0
+                        self._intervals[msg_id] = max(interval_us * 1e-6, 1e-3) if interval_us > 0 else default
+                result = mavlink2.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink2.MAV_RESULT_UNSUPPORTED
+            self._send(mavlink2.MAVLink_command_ack_message(m.command, result))
+        elif mtype in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
+            self._record_pose(m, mtype, t_rx)
+        with self._lock:
+            self._lock.notify_all()
+
+    def _record_pose(self, m, mtype: str, t_rx: float) -> None:
+        if mtype == "ODOMETRY":
+            stamp = int(m.time_usec)
+            p = np.array([m.x, m.y, m.z], dtype=float)
+            w, x, y, z = m.q
+            R = Rotation.from_quat([x, y, z, w]).as_matrix()
+        else:
+            # No frame field: read as local NED (as PX4 and ArduPilot do), brought to LOCAL_FRD for comparison.
+            stamp = int(m.usec)
+            p = self._L.T @ np.array([m.x, m.y, m.z], dtype=float)
+            # aeronautical: R = Rz(yaw) Ry(pitch) Rx(roll)
+            R = self._L.T @ Rotation.from_euler("ZYX", [m.yaw, m.pitch, m.roll]).as_matrix()
+        t_host_stamp = self.host_time_s(stamp * 1e-6)
+        p_true, R_true = self.truth_local_frd(t_host_stamp)
+        rec = ReceivedPose(msg_type=mtype, t_host_received_s=t_rx, t_fc_received_s=self.fc_time_s(t_rx),
+                           time_usec=stamp, t_host_of_stamp_s=t_host_stamp, reset_counter=int(m.reset_counter),
+                           position_local_frd_m=p, R_local_body=R, truth_local_frd_m=p_true,
+                           truth_R_local_body=R_true, fields=m.to_dict())
+        with self._lock:
+            self._received.append(rec)

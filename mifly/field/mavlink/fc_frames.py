@@ -1,0 +1,232 @@
+"""Anchor/body frames ↔ the MAVLink frames a flight controller speaks (hw_docs/frames.md §10). Pure functions.
+
+* ``MAV_FRAME_LOCAL_FRD`` ("local"), origin at the anchor: ``x`` = anchor ``+y`` (horizontal, toward the anchor),
+  ``y`` = anchor ``+x``, ``z`` = anchor ``−z`` (down).
+* ``MAV_FRAME_BODY_FRD``: ``x`` = body ``+y`` (forward), ``y`` = body ``+x`` (right), ``z`` = body ``−z`` (down).
+
+Both are the same fixed axis permutation ``FRD_FROM_RFU`` (a proper rotation: 180° about ``(1, 1, 0)/√2``), so
+``v_local = FRD_FROM_RFU @ v_anchor`` and ``v_body_frd = FRD_FROM_RFU @ v_body``; it is its own inverse.
+
+The flight controller's attitude (ATTITUDE_QUATERNION, body FRD → NED) is referred to the anchor frame by the
+anchor heading ``heading_deg`` — the compass heading (clockwise from north) of the anchor frame's ``+y`` axis,
+i.e. of LOCAL_FRD's ``x`` axis: ``R_ned_local = Rz_down(heading)``, ``R_df^a = F · R_ned_local^T · R_ned_frd · F``.
+
+Quaternions are Hamilton, scalar first ``(w, x, y, z)``, as MAVLink sends them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mifly.core.frames import matrix_to_quat, quat_to_matrix
+from mifly.core.validate import as_finite_array, check_range
+
+__all__ = [
+    "FRD_FROM_RFU", "anchor_to_local_frd", "local_frd_to_anchor", "body_to_body_frd", "body_frd_to_body",
+    "ned_from_local_frd", "ned_from_anchor", "quat_local_frd_from_body_frd", "attitude_from_fc", "fc_attitude_from_anchor",
+    "pose_covariance_21", "covariance_6x6_from_21", "quality_from_covariance", "COVARIANCE_21_INDEX",
+    "QUALITY_BEST_SIGMA_M",
+]
+
+#: Right–forward–up (anchor frame, body frame ``df``) → forward–right–down (LOCAL_FRD, BODY_FRD).
+FRD_FROM_RFU = np.array([[0.0, 1.0, 0.0],
+                         [1.0, 0.0, 0.0],
+                         [0.0, 0.0, -1.0]])
+FRD_FROM_RFU.setflags(write=False)
+
+#: ``COVARIANCE_21_INDEX[i, j]`` is the position of the 6×6 element (i, j) (either triangle) in MAVLink's
+#: 21-element row-major upper triangle over ``(x, y, z, roll, pitch, yaw)``.
+COVARIANCE_21_INDEX = np.zeros((6, 6), dtype=int)
+_k = 0
+for _i in range(6):
+    for _j in range(_i, 6):
+        COVARIANCE_21_INDEX[_i, _j] = COVARIANCE_21_INDEX[_j, _i] = _k
+        _k += 1
+COVARIANCE_21_INDEX.setflags(write=False)
+del _i, _j, _k
+
+_TRIU = np.triu_indices(6)
+
+#: Worst-axis position standard deviation that maps to quality 100, m.
+QUALITY_BEST_SIGMA_M = 0.01
+
+
+def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z), w ≥ 0, of one rotation matrix (Shepperd's method; ~µs, no scipy), or batches via scipy."""
+    if R.ndim != 2:
+        return matrix_to_quat(R)
+    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    out = np.array(q)
+    out /= math.sqrt(float(out @ out))
+    return -out if out[0] < 0 else out
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of one unit quaternion (w, x, y, z), or batches via scipy."""
+    if q.ndim != 1:
+        return quat_to_matrix(q)
+    w, x, y, z = (float(v) for v in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _vectors(v, name: str) -> np.ndarray:
+    return as_finite_array(v, name, shape=(..., 3))
+
+
+def anchor_to_local_frd(p_anchor) -> np.ndarray:
+    """Anchor-frame position or vector ``(..., 3)`` → MAV_FRAME_LOCAL_FRD coordinates ``(..., 3)``."""
+    return _vectors(p_anchor, "p_anchor") @ FRD_FROM_RFU.T
+
+
+def local_frd_to_anchor(p_local) -> np.ndarray:
+    """MAV_FRAME_LOCAL_FRD ``(..., 3)`` → anchor frame ``(..., 3)``."""
+    return _vectors(p_local, "p_local") @ FRD_FROM_RFU
+
+
+def body_to_body_frd(v_body) -> np.ndarray:
+    """Body-frame (``df``, right–forward–up) vector ``(..., 3)`` → MAV_FRAME_BODY_FRD ``(..., 3)``."""
+    return _vectors(v_body, "v_body") @ FRD_FROM_RFU.T
+
+
+def body_frd_to_body(v_body_frd) -> np.ndarray:
+    """MAV_FRAME_BODY_FRD ``(..., 3)`` → body frame ``df`` ``(..., 3)``."""
+    return _vectors(v_body_frd, "v_body_frd") @ FRD_FROM_RFU
+
+
+def _heading_rad(heading_deg) -> float:
+    check_range(heading_deg, "heading_deg", -720.0, 720.0)
+    return math.radians(float(heading_deg))
+
+
+def ned_from_local_frd(heading_deg) -> np.ndarray:
+    """``R_ned_local`` (3, 3): LOCAL_FRD coordinates → NED, a rotation by the heading about the down axis."""
+    h = _heading_rad(heading_deg)
+    c, s = math.cos(h), math.sin(h)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def ned_from_anchor(heading_deg) -> np.ndarray:
+    """(3, 3) anchor-frame coordinates → NED (axes only; origin stays at the anchor): ``Rz(heading) · F``."""
+    return ned_from_local_frd(heading_deg) @ FRD_FROM_RFU
+
+
+def _rotations(R, name: str) -> np.ndarray:
+    R = as_finite_array(R, name, shape=(..., 3, 3))
+    RtR = np.swapaxes(R, -1, -2) @ R
+    if float(np.abs(RtR - np.eye(3)).max()) > 1e-6 or not np.all(np.linalg.det(R) > 0):
+        raise ValueError(f"{name} must be a rotation matrix (orthonormal, det +1)")
+    return R
+
+
+def quat_local_frd_from_body_frd(R_df_a) -> np.ndarray:
+    """ODOMETRY ``q`` ``(..., 4)`` (w, x, y, z): body FRD → LOCAL_FRD, for the attitude ``R_df_a`` (body → anchor)."""
+    R = _rotations(R_df_a, "R_df_a")
+    return _quat_from_matrix(FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+
+
+def _unit_quat(q, name: str) -> np.ndarray:
+    q = as_finite_array(q, name, shape=(..., 4))
+    n = np.linalg.norm(q, axis=-1)
+    if np.any(np.abs(n - 1.0) > 1e-3):
+        raise ValueError(f"{name} must be a unit quaternion (|q| = 1 ± 1e-3), got |q| = {n}")
+    return q / n[..., None]
+
+
+def attitude_from_fc(q_ned_frd, heading_deg) -> np.ndarray:
+    """``R_df_a`` ``(..., 3, 3)`` (body → anchor) from the FC attitude quaternion ``(..., 4)`` (body FRD → NED)."""
+    R_ned_frd = _matrix_from_quat(_unit_quat(q_ned_frd, "q_ned_frd"))
+    R_local_frd = ned_from_local_frd(heading_deg).T @ R_ned_frd
+    return FRD_FROM_RFU @ R_local_frd @ FRD_FROM_RFU
+
+
+def fc_attitude_from_anchor(R_df_a, heading_deg) -> np.ndarray:
+    """Inverse of :func:`attitude_from_fc`: the FC quaternion ``(..., 4)`` (body FRD → NED) for ``R_df_a``."""
+    R = _rotations(R_df_a, "R_df_a")
+    return _quat_from_matrix(ned_from_local_frd(heading_deg) @ FRD_FROM_RFU @ R @ FRD_FROM_RFU)
+
+
+def _cov(c, name: str, shape=(3, 3)) -> np.ndarray:
+    c = as_finite_array(c, name, shape=shape)
+    if float(np.abs(c - c.T).max()) > 1e-9 * max(float(np.abs(c).max()), 1e-12):
+        raise ValueError(f"{name} must be symmetric")
+    if np.any(np.diag(c) < 0):
+        raise ValueError(f"{name} must have a non-negative diagonal")
+    return 0.5 * (c + c.T)
+
+
+def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None, *, heading_deg=None) -> np.ndarray:
+    """MAVLink's 21-element pose covariance (states x, y, z, roll, pitch, yaw) from anchor-frame parts.
+
+    Args:
+        position_cov_m2: (3, 3) covariance of the position in the anchor frame, m², or None (unknown).
+        rotation_cov_rad2: (3, 3) covariance of the small rotation error about the anchor-frame axes, rad², or
+            None (unknown: the rotation rows and columns are NaN).
+        cross_cov: (3, 3) position–rotation cross-covariance ``E[δp δθᵀ]`` (anchor frame), m·rad, or None (0 when
+            both blocks are known, else NaN).
+        heading_deg: None → the axes of LOCAL_FRD (ODOMETRY); a heading → the axes of NED
+            (VISION_POSITION_ESTIMATE, see :func:`ned_from_anchor`).
+
+    Returns:
+        (21,) float64, row-major upper triangle of the 6×6 matrix (``COVARIANCE_21_INDEX``); all NaN when the
+        position covariance is unknown (MAVLink: "NaN in the first element if unknown").
+    """
+    if position_cov_m2 is None:
+        return np.full(21, np.nan)
+    full = np.full((6, 6), np.nan)
+    F = FRD_FROM_RFU if heading_deg is None else ned_from_anchor(heading_deg)
+    full[:3, :3] = F @ _cov(position_cov_m2, "position_cov_m2") @ F.T
+    if rotation_cov_rad2 is not None:
+        full[3:, 3:] = F @ _cov(rotation_cov_rad2, "rotation_cov_rad2") @ F.T
+        if cross_cov is None:
+            full[:3, 3:] = 0.0
+        else:
+            full[:3, 3:] = F @ as_finite_array(cross_cov, "cross_cov", shape=(3, 3)) @ F.T
+        full[3:, :3] = full[:3, 3:].T
+    elif cross_cov is not None:
+        raise ValueError("cross_cov needs rotation_cov_rad2")
+    return full[_TRIU]
+
+
+def covariance_6x6_from_21(c21) -> np.ndarray:
+    """The symmetric 6×6 matrix (MAVLink order x, y, z, roll, pitch, yaw) from its 21-element upper triangle."""
+    c = np.asarray(c21, dtype=float)
+    if c.shape != (21,):
+        raise ValueError(f"c21 must have shape (21,), got {c.shape}")
+    return c[COVARIANCE_21_INDEX]
+
+
+def quality_from_covariance(position_cov_m2) -> int:
+    """ODOMETRY ``quality`` (%) from the position covariance (any frame: it uses the worst-axis σ).
+
+    ``σ = sqrt(largest eigenvalue)``; quality = ``round(100 − 50·log10(σ / 1 cm))`` clipped to [1, 100]: 1 cm or
+    better → 100, 10 cm → 50, 1 m or worse → 1. Unknown covariance (None or NaN) → 0 ("unknown" in MAVLink).
+    """
+    if position_cov_m2 is None:
+        return 0
+    c = np.asarray(position_cov_m2, dtype=float)
+    if c.shape != (3, 3):
+        raise ValueError(f"position_cov_m2 must have shape (3, 3), got {c.shape}")
+    if not np.all(np.isfinite(c)):
+        return 0
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0))
+    if sigma <= QUALITY_BEST_SIGMA_M:
+        return 100
+    return int(np.clip(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1, 100))

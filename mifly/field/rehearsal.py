@@ -1,0 +1,264 @@
+"""``mifly rehearse``: a field deployment without hardware — one simulated flight drives both radar emulators (on
+pseudo-terminals, in real time) and an emulated flight controller (loopback UDP); ``mifly run``'s own code path
+(:func:`mifly.cli.run.run_field`) localizes and sends ODOMETRY; the flight controller compares what it received
+with the truth at each message's ``time_usec``.
+
+The flight: a 3D Lissajous trajectory (``mifly.sim.trajectory_3d``) in front of the anchor, the demo's channel and
+SNR, the drone's calibration errors of ``mifly.sim.realistic_calibration`` (given to the localizer, as the demo
+does), an anchor heading of 35° and the emulated FC's attitude noise. Each board synthesizes every frame for the
+instant its chirps start (emulator clock = host monotonic clock, flight time 0 at ``t0``).
+
+Faults (s after streaming starts): ``unplug_at`` pulls the H radar's cable for ``outage_s`` (the pty disappears and comes
+back, the board powers up again — as tests/test_driver.py does), ``attitude_gap_at`` stops ATTITUDE_QUATERNION for
+``outage_s``, ``link_drop_at`` silences the MAVLink link both ways for ``outage_s``.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["RehearsalResult", "rehearse", "REHEARSAL_HEADING_DEG", "outage_report"]
+
+REHEARSAL_HEADING_DEG = 35.0
+
+
+@dataclass
+class RehearsalResult:
+    """The run's summary, the poses the flight controller received, the faults' windows, the record path."""
+
+    summary: object  # mifly.field.pipeline.RunSummary
+    received: list
+    faults: dict
+    t0_s: float
+    fc_stats: dict
+    seconds: float
+    record: str | None
+    outages: dict = field(default_factory=dict)
+
+    def errors_3d_m(self) -> np.ndarray:
+        return np.array([r.position_error_m for r in self.received], dtype=float)
+
+    def fc_stale(self) -> int:
+        """Poses the flight controller received that were not newer than the one before (never should be)."""
+        t = [r.time_usec for r in self.received]
+        return int(sum(1 for a, b in zip(t, t[1:]) if b <= a))
+
+    def to_json(self) -> dict:
+        from mifly.field.pipeline import percentile_ms
+
+        s = self.summary.to_json()
+        e = self.errors_3d_m()
+        err = {k: (round(float(np.percentile(e, q)), 5) if e.size else None)
+               for k, q in (("p10", 10), ("p50", 50), ("p90", 90))}
+        return {"seconds": s["seconds"], "pairs": s["pairs"], "fixes": s["fixes"], "sent": s["sent"],
+                "stale_sent": max(s["stale_sent"], self.fc_stale()), "resets": s["resets"], "errors": {"3d": err},
+                "latency_ms": {"p50": percentile_ms(self.summary.latency_s, 50),
+                               "p99": percentile_ms(self.summary.latency_s, 99)},
+                "record": self.record}
+
+
+def outage_report(received: list, t0_s: float, start_s: float, duration_s: float) -> dict:
+    """How the poses the FC received behaved around an outage at flight times ``[start, start + duration]``:
+    ``during`` (poses received strictly inside it, after a 0.15 s grace for what was in flight), ``resume_s``
+    (first pose after its end − its end, None if none), ``reset_before``/``reset_after`` (reset_counter of the last
+    pose before and the first after)."""
+    a, b = t0_s + start_s, t0_s + start_s + duration_s
+    before = [r for r in received if r.t_host_received_s < a]
+    during = [r for r in received if a + 0.15 < r.t_host_received_s < b]
+    after = [r for r in received if r.t_host_received_s >= b]
+    return {"during": len(during), "resume_s": (after[0].t_host_received_s - b) if after else None,
+            "reset_before": before[-1].reset_counter if before else None,
+            "reset_after": after[0].reset_counter if after else None}
+
+
+def flight_for(seed: int, seconds: float):
+    """``(scenario, trajectory, true calibration)`` of the rehearsal flight for ``seed`` (deterministic). A
+    rehearsal recording's info metadata holds ``rehearsal: {seed, seconds, flight_t0_s}``: the truth of a fix at host
+    time t is ``trajectory.pose(t − flight_t0_s)``."""
+    from mifly.sim import Scenario, realistic_calibration, trajectory_3d
+    from mifly.sim.anchor import AnchorModulation
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+
+    true_cal = realistic_calibration(seed)
+    scenario = Scenario(anchor=AnchorModulation(clock_error_ppm=20.0), true_calibration=true_cal,
+                        snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=seed * 100 + 4)
+    trajectory = trajectory_3d(seed * 100 + 4, duration_s=max(seconds + 5.0, 1.0))
+    return scenario, trajectory, true_cal
+
+
+def board_main(argv=None) -> None:
+    """Child process: one emulated board on a pty synthesizing the flight. Prints its device path, then obeys
+    ``unplug`` / ``replug`` lines on stdin; ends at ``close`` or when stdin closes (the parent is gone)."""
+    import sys
+
+    from mifly.sim import FrameSynthesizer
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+
+    name, seed, seconds, t0 = (argv or sys.argv[1:])[:4]
+    seed, seconds, t0 = int(seed), float(seconds), float(t0)
+    scenario, trajectory, _ = flight_for(seed, seconds)
+    synth = FrameSynthesizer(scenario, trajectory, radar=name)
+
+    def source(config, frame_number, t_ready_s):
+        # the emulator gives the instant the frame became ready; the simulator wants its acquisition start, on the
+        # flight's clock (the trajectory is defined before t0 as well, so no clamping: the FC uses the same truth)
+        return synth(config, frame_number, t_ready_s - config.frame_duration_s - t0)
+
+    emu = Position2GoEmulator(source, clock=time.monotonic, seed=seed * 2 + ("H", "V").index(name))
+    server = PtyServer(emu).start()
+    try:
+        sys.stdout.write(server.device_path + "\n")
+        sys.stdout.flush()
+        for line in sys.stdin:
+            cmd = line.strip()
+            if cmd == "unplug":
+                server.unplug()
+            elif cmd == "replug":
+                server.replug()
+            elif cmd == "close":
+                break
+    finally:
+        server.close()
+
+
+class BoardProcess:
+    """An emulated Position2Go served by its own process (its frame synthesis then never competes with the
+    pipeline for this interpreter), with the cable pulled and plugged back on command."""
+
+    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None):
+        import os
+        import subprocess
+        import sys
+
+        self.name = name
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", "from mifly.field.rehearsal import board_main; board_main()", name, str(seed),
+             repr(float(seconds)), repr(float(t0))], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
+        self.device_path: str | None = None
+        self._lock = threading.Lock()
+
+    def wait_ready(self, timeout_s: float) -> str:
+        import select
+
+        r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+        line = self._proc.stdout.readline() if r else ""
+        if not line.strip():
+            raise RuntimeError(f"emulated radar {self.name} did not start (exit code {self._proc.poll()})")
+        self.device_path = line.strip()
+        return self.device_path
+
+    def command(self, cmd: str) -> None:
+        with self._lock:
+            try:
+                self._proc.stdin.write(cmd + "\n")
+                self._proc.stdin.flush()
+            except (OSError, ValueError):
+                pass
+
+    def close(self) -> None:
+        import subprocess
+
+        self.command("close")
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._proc.stdout.close()
+
+
+def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = None,
+             attitude_gap_at: float | None = None, link_drop_at: float | None = None, outage_s: float = 1.0,
+             record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
+             stop: threading.Event | None = None, heading_deg: float = REHEARSAL_HEADING_DEG,
+             attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
+             board_cpus: set | None = None) -> RehearsalResult:
+    """Fly one simulated flight through the live pipeline (see module docstring)."""
+    from mifly.core.calibration_record import Calibration
+    from mifly.cli.run import run_field
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+
+    if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"seconds must be a positive number, got {seconds!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    faults = {k: v for k, v in (("unplug", unplug_at), ("attitude_gap", attitude_gap_at), ("link_drop", link_drop_at))
+              if v is not None}
+    for k, v in faults.items():
+        if not (isinstance(v, (int, float)) and 0 <= v and v + outage_s <= seconds):
+            raise ValueError(f"{k.replace('_', '-')}-at must be within [0, seconds − {outage_s:g}], got {v!r}")
+    scenario, trajectory, true_cal = flight_for(seed, seconds)
+    # The attitude reaches the localizer on the host clock through TIMESYNC: no IMU clock offset to correct.
+    calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=heading_deg)
+    t0 = time.monotonic()  # flight time 0 (the trajectory is defined for earlier times too)
+    boards = {}
+    fc = None
+    timers: list[threading.Timer] = []
+    done = stop or threading.Event()
+    try:
+        for i, name in enumerate(("H", "V")):
+            boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
+        for b in boards.values():
+            b.wait_ready(timeout_s=60.0)
+        fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0)
+        fc.start()
+        started = {}
+
+        def on_ready(pipeline):
+            # Fault times count from the moment the pipeline starts streaming (start-up time varies with the load).
+            base = time.monotonic() - t0
+            started["base"] = base
+            if attitude_gap_at is not None:
+                fc.attitude_gap(base + attitude_gap_at, outage_s)
+            if link_drop_at is not None:
+                fc.link_drop(base + link_drop_at, outage_s)
+            if unplug_at is None:
+                return
+            board = boards["H"]
+
+            def at(t_run, fn):
+                tm = threading.Timer(max(0.0, t0 + base + t_run - time.monotonic()), fn)
+                tm.daemon = True
+                tm.start()
+                timers.append(tm)
+            at(unplug_at, lambda: board.command("unplug"))
+            at(unplug_at + outage_s, lambda: board.command("replug"))
+
+        ports = {n: b.device_path for n, b in boards.items()}
+        interval = None if frame_interval_s is None else {
+            "H": frame_interval_s, "V": frame_interval_v_s if frame_interval_v_s is not None else frame_interval_s * 1.04}
+        summary = run_field(ports=ports, mavlink_url=fc.url_for_companion, f_mod_hz={"H": scenario.anchor.f_h_hz,
+                                                                                       "V": scenario.anchor.f_v_hz},
+                            calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
+                            calibration_source="simulator (true calibration)", record=record,
+                            seconds=seconds, frame_interval_s=interval,
+                            command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)],
+                            stop=done, on_status=on_status, on_ready=on_ready,
+                            radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
+                            link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
+                            wait_link_s=10.0,
+                            metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
+                                                    "heading_deg": heading_deg}})
+        received = fc.received()
+        result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
+                                 seconds=seconds, record=record)
+        base = started.get("base", 0.0)
+        result.outages = {k: outage_report(received, t0, base + v, outage_s) for k, v in faults.items()}
+        return result
+    finally:
+        for tm in timers:
+            tm.cancel()
+        if fc is not None:
+            fc.stop()
+        for b in boards.values():
+            b.close()
