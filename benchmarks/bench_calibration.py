@@ -23,7 +23,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from calibration.bench import flight_errors, simulate_session, truth_parameters  # noqa: E402
 from calibration.observe import bench_step  # noqa: E402
-from calibration.solve import CalibrationRefused, SolveOptions, solve  # noqa: E402
+from calibration.measurement_model import SolveOptions  # noqa: E402
+from calibration.solve import CalibrationRefused, solve  # noqa: E402
 
 SCALARS = ("H.rx_phase_offset_rad", "V.rx_phase_offset_rad", "H.range_bias_m", "V.range_bias_m", "H.latency_s",
            "V.latency_s", "imu_time_offset_s", "heading_deg")

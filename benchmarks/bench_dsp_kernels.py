@@ -1,14 +1,14 @@
 """Two small kernels of the estimator against the plain numpy forms they replace, in one process (ratios):
 
 * a CLEAN round's spectrum (32 frames × 32 blocks, ×2 zero-padded FFT of 64 samples, complex64):
-  ``dsp._power_spectrum`` (the FFT's interleaved re/im floats squared in place, summed over the blocks first) against
+  ``spectra._power_spectrum`` (the FFT's interleaved re/im floats squared in place, summed over the blocks first) against
   the FFT followed by ``P = F.real * F.real; P += F.imag * F.imag; P.sum(axis=-2)`` (the form it replaced), and
   ``dsp.block_power_sum`` alone against ``(F.real**2 + F.imag**2).sum(axis=-2)``;
 * the explicit inverse ``inv(G) @ rhs`` against ``solve(G, rhs)`` for the amplitudes of a relaxation pass (32 Gram
   matrices 14 × 14 with 32 + 14 right-hand sides);
 * for the estimator's Gram matrices of tone columns, which are real with the centred time index, the real inverse
   acting on the (re, im) pairs of the right-hand side against the complex inverse;
-* the tone columns' coarse × fine factors for 32 frames × 14 tones: the running products ``dsp._tone_factors`` uses
+* the tone columns' coarse × fine factors for 32 frames × 14 tones: the running products ``tones._tone_factors`` uses
   from 4 tones a frame on, against one complex exponential per factor entry;
 * the detrending of 32 frames' blocks: complex128 data × the real basis (numpy's mixed-type loop, the form before)
   against complex64 data × the complex64 basis (BLAS);
@@ -29,6 +29,7 @@ import timeit  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mifly.core import dsp  # noqa: E402
+from mifly.core.dsp import spectra, tones  # noqa: E402
 
 
 def best_us(fn, repeats: int) -> float:
@@ -51,9 +52,9 @@ def main() -> None:
         return P.sum(axis=-2, dtype=np.float64)
 
     t_before = best_us(before, args.repeats)
-    t_after = best_us(lambda: dsp._power_spectrum(xw, 2), args.repeats)
+    t_after = best_us(lambda: spectra._power_spectrum(xw, 2), args.repeats)
     t_fft = best_us(lambda: scipy.fft.fft(xw, n=128, axis=-1), args.repeats)
-    assert np.allclose(before(), dsp._power_spectrum(xw, 2), rtol=1e-5)
+    assert np.allclose(before(), spectra._power_spectrum(xw, 2), rtol=1e-5)
     print(f"CLEAN spectrum: before {t_before:.0f} us, ours {t_after:.0f} us (x{t_before / t_after:.2f}); "
           f"the FFT alone {t_fft:.0f} us")
     F = scipy.fft.fft(xw, n=128, axis=-1)
@@ -102,8 +103,8 @@ def main() -> None:
         return hi, lo
 
     t_direct = best_us(direct_factors, args.repeats)
-    t_running = best_us(lambda: dsp._tone_factors(kap14, N, 1.0), args.repeats)
-    err = max(np.abs(a - b).max() for a, b in zip(direct_factors(), dsp._tone_factors(kap14, N, 1.0)))
+    t_running = best_us(lambda: tones._tone_factors(kap14, N, 1.0), args.repeats)
+    err = max(np.abs(a - b).max() for a, b in zip(direct_factors(), tones._tone_factors(kap14, N, 1.0)))
     print(f"tone factors (32 x 14 tones): direct {t_direct:.0f} us, running products {t_running:.0f} us "
           f"(x{t_direct / t_running:.2f}; largest difference {err:.1e})")
 
@@ -111,7 +112,7 @@ def main() -> None:
     flat = x.reshape(-1, 64)
     flat128 = flat.astype(np.complex128)  # the data as the detrending had them before: complex128
     T = dsp.polynomial_basis(64, 2)
-    Tc = dsp._polynomial_basis_as(64, 2, np.complex64)
+    Tc = tones._polynomial_basis_as(64, 2, np.complex64)
     t_mixed = best_us(lambda: flat128 - (flat128 @ T) @ T.T, args.repeats)
     t_blas = best_us(lambda: flat - (flat @ Tc) @ Tc.T, args.repeats)
     print(f"detrend (32 x 32 blocks): complex128 @ float {t_mixed:.0f} us, complex64 @ complex64 {t_blas:.0f} us "

@@ -28,7 +28,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mifly.core import dsp  # noqa: E402
+from mifly.core.dsp import kernels  # noqa: E402
 from mifly.core.localizer import Localizer, LocalizerConfig, PoseFix  # noqa: E402
 from mifly.sim import Scenario, simulate_flight, trajectory_3d  # noqa: E402
 
@@ -70,20 +70,20 @@ def main() -> None:
     outs = {}
     # ours' batch also without the heap headroom (dsp.heap_headroom made a no-op), interleaved with the rest
     no_headroom = []
-    mallopt = dsp._glibc_mallopt()
+    mallopt = kernels._glibc_mallopt()
     for _ in range(args.repeats):
         for m, loc in locs.items():
             t0 = clock()
             outs[m] = loc.run(fh, fv, flight.imu)
             batch[m].append(clock() - t0)
         if mallopt:
-            dsp._heap["mallopt"] = False
+            kernels._heap["mallopt"] = False
             try:
                 t0 = clock()
                 locs["mifly"].run(fh, fv, flight.imu)
                 no_headroom.append(clock() - t0)
             finally:
-                dsp._heap["mallopt"] = mallopt
+                kernels._heap["mallopt"] = mallopt
     runs = max(1, args.single_repeats)
     lat = {m: np.zeros((runs, len(pairs))) for m in locs}
     for k in range(runs):

@@ -29,7 +29,9 @@ def cpu_per_pair(seconds: float, seed: int) -> dict:
     from mifly.core.calibration_record import Calibration
     from mifly.core.localizer import Localizer
     from mifly.field.mavlink.odometry import encode, odometry_message
-    from mifly.field.pipeline import AttitudeHistory, PairingCore, Pair, fix_record
+    from mifly.field.attitude import AttitudeHistory
+    from mifly.field.pairing import Pair, PairingCore
+    from mifly.field.records import fix_record
     from mifly.field.rehearsal import flight_for
     from mifly.sim import simulate_flight
 
@@ -98,11 +100,13 @@ def main() -> None:
     if args.cpu:
         print(json.dumps(cpu_per_pair(min(args.seconds, 3.0), args.seed), indent=1))
         return
+    from mifly.cli.run import cli_board_access
     from mifly.field.rehearsal import rehearse
 
     rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if args.record else None
     r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,
-                 frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus)
+                 frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus,
+                 board_access=cli_board_access())
     s = r.summary
     lat = np.asarray(s.latency_s) * 1e3
     loc = np.asarray(s.localizer_s) * 1e3

@@ -143,7 +143,7 @@ def false_alarms(frames_per_radar: int, seed: int) -> list:
                 fl = simulate_flight(sc, trajectory_static(p, rpy, duration_s=frames_per_radar * 0.021 + 0.03))
                 loc = localizer_for(sc, false_alarm_probability=pfa)
                 frames = fl.frames[radar][:frames_per_radar]
-                obs = loc._observe_batch(radar, frames)
+                obs = loc._observer.observe_batch(radar, frames)
                 count[radar] = sum(1 for o in obs if not hasattr(o, "reason")
                                    or "anchor not detected" not in o.reason)
                 total += len(frames)

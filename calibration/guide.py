@@ -2,7 +2,7 @@
 each station recorded live, the motion's coverage shown, then the joint solve.
 
 Pure part: what to say for each station (:func:`station_parts`, :func:`part_instruction`), how much of the motion a
-station's attitude stream covers (:func:`coverage`, the solve's own :func:`calibration.solve.motion_summary`) and
+station's attitude stream covers (:func:`coverage`, the solve's own :func:`calibration.advice.motion_summary`) and
 what is missing (:func:`missing_motion`, the solve's own advice, so the live verdict and the solve's refusal say the
 same). Shell part: :class:`StationRecorder` writes one station as a flight recording (format version 2, exactly
 what ``mifly calibrate solve`` reads: ``calibration.recording_io``) from radars and a flight-controller link opened
@@ -80,7 +80,7 @@ def wanted_motion(station: Station) -> set:
 
 
 def _attitude_step(t_fc_s, t_host_s, q_frd_ned):
-    """A BenchStep holding only the attitude (what :func:`calibration.solve.motion_summary` reads)."""
+    """A BenchStep holding only the attitude (what :func:`calibration.advice.motion_summary` reads)."""
     from calibration.data import BenchStep, RadarSeries
     from calibration.observe import attitude_series
 
@@ -90,11 +90,11 @@ def _attitude_step(t_fc_s, t_host_s, q_frd_ned):
 
 
 def coverage(t_fc_s, t_host_s, q_frd_ned) -> dict | None:
-    """The motion a station's ATTITUDE_QUATERNION samples cover (``calibration.solve.motion_summary``: roll /
+    """The motion a station's ATTITUDE_QUATERNION samples cover (``calibration.advice.motion_summary``: roll /
     pitch / yaw spans, deg; peak rate, deg/s), or None with fewer than 2 distinct samples.
 
     Args: (N,) FC times, (N,) host arrival times, (N, 4) quaternions (w, x, y, z) body FRD → NED."""
-    from calibration.solve import motion_summary
+    from calibration.advice import motion_summary
 
     t = np.asarray(t_fc_s, dtype=float)
     if t.size < 2 or np.unique(t).size < 2:
@@ -105,11 +105,11 @@ def coverage(t_fc_s, t_host_s, q_frd_ned) -> dict | None:
 def missing_motion(motion: dict, wanted: set) -> list[str]:
     """What of ``wanted`` the ``motion`` (a :func:`coverage`) lacks, as the solve's own advice lines (its
     thresholds: the same words as a refusal of ``mifly calibrate solve``)."""
-    from calibration.solve import _advice  # the solve's observability advice: one place for its thresholds
+    from calibration.advice import motion_to_add  # the solve's observability advice: one place for its thresholds
 
     tips: dict = {}
     for name in _ADVICE_PARAMETERS:
-        for tip in _advice(name, motion).split("; "):
+        for tip in motion_to_add(name, motion).split("; "):
             kind = next((m for w, m in _TIP_MOTION.items() if tip.startswith(w)), None)
             if kind in wanted and kind not in tips:
                 tips[kind] = tip

@@ -1,32 +1,16 @@
 """The joint bench-calibration solve: every step's radar observations + FC attitude + tape readings → calibration.
 
-Measurement model (conventions: hw_docs/frames.md; procedure and meanings: hw_docs/calibration.md §5). For radar
-``i`` and a frame stamped ``t`` (host clock) in step ``s``:
-
-    R_df^a   = Rz(ψ) · R_df^enu(t − Δ_i − latency_i + imu_time_offset)   (FC attitude, slerp on the FC clock)
-    o        = p_s + R_df^a · arm_i                                   (radar origin, anchor frame)
-    u        = R_df^aᵀ · (−o / |o|)                                   (anchor direction, body frame)
-    range    = |o| + range_bias_i
-    Δφ       = wrap( (b_i · u) / sin_per_rad + δ_i ),   b_i = R_i · x̂ (RX baseline in the body frame)
-
-with ``Δ_i = t_mid − t_c`` the radar's sample offset (frames.md §8: a frame's measurements refer to the centroid of
-its ADC samples, not to its acquisition mid-point; ``RadarSeries.t_s`` is ``t − Δ_i`` already, the localizer's
-observation time), ``p_s`` the drone reference
-point of step ``s`` (fixed: the tripod pivots about it), priors from the tape
-(``|p_s|`` = reading ± 1 cm) and from placing the drone on the anchor's axis (``p_s,x = 0 ± 1 cm``). The attitude's
-times are the FC's ``time_boot_ms`` mapped to the host clock through the recorded TIMESYNC exchanges, as the live
-pipeline maps them (:func:`calibration.observe.map_fc_times`); ``imu_time_offset`` is what remains after that
-mapping (frames.md §7), from the upper envelope of ``t_mapped − t_arrival``; ``latency_i`` is then what the motion
-says about each radar's timing.
-
-A two-element array measures only the direction cosine along its baseline, so a mounting is determined up to a
-rotation about its own RX baseline: the solve estimates ``R_i = R_i0 · exp([0, w_y, w_z]×)`` (two degrees of
-freedom, the baseline's direction over the whole sphere) and keeps the rotation about the baseline at its start
-``R_i0`` — the nominal mounting or the nominal turned 180° about the boresight (RX order reversed). Both branches
-of both radars are solved and the best fit kept, so the flip is found whatever the start.
+The model it fits (the residuals, their Jacobian, the parameter vector): :mod:`calibration.measurement_model`.
+``imu_time_offset`` comes first, from the upper envelope of ``t_mapped − t_arrival`` of the attitude samples
+(:func:`imu_clock_offset`); the least squares then fit everything else. Both mounting branches (nominal, or turned
+180° about the boresight: RX order reversed) of both radars are solved and the best fit kept, so the flip is found
+whatever the start.
 
 Uncertainty: ``C = s² (JᵀJ)⁻¹`` from the weighted Jacobian at the solution, ``s²`` the residual variance per
-degree of freedom. A rotation's σ is the RMS 1-σ angle of its baseline direction (degrees).
+degree of freedom. A rotation's σ is the RMS 1-σ angle of its baseline direction (degrees). A σ beyond
+:data:`SIGMA_LIMITS` refuses the calibration (:class:`CalibrationRefused`, with the advice of
+:func:`calibration.advice.motion_to_add`); :func:`check_calibration` asks whether an existing calibration still fits
+new recordings.
 """
 from __future__ import annotations
 
@@ -34,65 +18,26 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.signal import savgol_coeffs, savgol_filter
-from scipy.spatial.transform import Rotation
 
+from calibration.advice import motion_summary, motion_to_add
 from calibration.data import BenchStep
+from calibration.measurement_model import JointProblem, SolveOptions, canonical_mounting
 from mifly.core.calibration_record import Calibration, RadarCalibration
 from mifly.core.dsp import single_thread_blas
-from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, rot_z, wrap_angle
+from mifly.core.frames import DEFAULT_MOUNTING, RADAR_NAMES, matrix_to_euler, rot_y, wrap_angle
 
-__all__ = ["SolveOptions", "CalibrationResult", "CalibrationRefused", "solve", "motion_summary",
-           "imu_clock_offset", "check_calibration", "SIGMA_LIMITS", "canonical_mounting"]
+__all__ = ["CalibrationResult", "CalibrationRefused", "solve", "imu_clock_offset", "check_calibration",
+           "SIGMA_LIMITS"]
 
 
 class CalibrationRefused(ValueError):
     """The recordings do not determine a parameter; the message names it and the motion to add."""
 
 
-@dataclass(frozen=True)
-class SolveOptions:
-    """Noise model and limits of the solve.
-
-    Attributes:
-        tape_sigma_m: 1-σ of a tape reading, m (±1 cm tolerance, uniform: 1 cm / √3).
-        axis_sigma_m: 1-σ of placing the drone on the anchor's normal axis, m (±1 cm, uniform).
-        attitude_sigma_rad: 1-σ white attitude noise of the flight controller per axis and sample, rad.
-        attitude_smoothing_s: Savitzky–Golay window applied to the attitude stream before interpolation, s.
-            The latency is the time shift of the interpolated stream that fits the radar's phase, so the stream's
-            noise slope must stay well below the sweep rates: 0.15 s leaves 3 °/s RMS of 0.2° white noise at
-            200 Hz (0.05 s left 10 °/s, which scattered the latencies 1.4× beyond their σ; hw_docs/calibration.md
-            §6), and is short against the sweeps' 2–3 s half periods.
-        latency_floor_s: added in quadrature to each latency's σ: the systematic error of a radar's timing that
-            the covariance does not contain (hw_docs/calibration.md §6, measured: clutter leaking into the
-            sideband phases shifts the instant a station's phase refers to by up to ±0.6 ms with the geometry;
-            the V radar's latency comes out 0.35 ms late on average at the bench SNR).
-        range_floor_m: added in quadrature to each frame's range σ (model floor), m.
-        transport_min_s: assumed fixed part of the MAVLink transport delay, s (its uncertainty: transport_sigma_s).
-        transport_sigma_s: 1-σ of that fixed part, s.
-        outlier_sigma: after the robust pass, residuals beyond this many σ are dropped.
-        check_observability: refuse when a parameter's σ exceeds :data:`SIGMA_LIMITS`.
-    """
-
-    tape_sigma_m: float = 0.01 / math.sqrt(3.0)
-    axis_sigma_m: float = 0.01 / math.sqrt(3.0)
-    attitude_sigma_rad: float = math.radians(0.2)
-    range_floor_m: float = 0.001
-    transport_min_s: float = 0.5e-3
-    transport_sigma_s: float = 1e-3 / math.sqrt(12.0)
-    outlier_sigma: float = 5.0
-    attitude_smoothing_s: float = 0.15
-    latency_floor_s: float = 0.5e-3
-    check_observability: bool = True
-
-
 #: Largest σ at which a parameter counts as determined (the refusal threshold), in the parameter's unit
 #: (rotations and heading in degrees).
 SIGMA_LIMITS = {"rx_phase_offset_rad": 0.05, "range_bias_m": 0.03, "R_body_from_radar": 1.0, "latency_s": 0.005,
                 "heading_deg": 1.0}
-
-_RADAR_PARAMS = ("rx_phase_offset_rad", "range_bias_m", "mount_y", "mount_z", "latency_s")
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,261 +91,7 @@ def imu_clock_offset(steps: list, opts: SolveOptions, window_s: float = 1.0) -> 
     return est + opts.transport_min_s, float(sigma)
 
 
-def motion_summary(steps: list) -> dict:
-    """What the recordings' motion contains: roll/pitch/yaw spans (deg), peak rate (deg/s), tape/axis stations."""
-    spans, rates = [], []
-    for s in steps:
-        R = s.attitude.R_body_enu
-        roll, pitch, yaw = matrix_to_euler(R)
-        yaw = np.unwrap(yaw)
-        spans.append([np.ptp(roll), np.ptp(pitch), np.ptp(yaw)])
-        t = s.attitude.t_s
-        if len(t) > 10:
-            k = max(1, int(round(0.05 / max(np.median(np.diff(t)), 1e-6))))
-            dR = np.einsum("nji,njk->nik", R[:-k], R[k:])
-            ang = np.linalg.norm(Rotation.from_matrix(dR).as_rotvec(), axis=1) / (t[k:] - t[:-k])
-            rates.append(np.percentile(ang, 99))
-    spans = np.degrees(np.max(spans, axis=0)) if spans else np.zeros(3)
-    return {"roll_span_deg": float(spans[0]), "pitch_span_deg": float(spans[1]), "yaw_span_deg": float(spans[2]),
-            "peak_rate_deg_s": float(np.degrees(max(rates))) if rates else 0.0,
-            "tape_stations": int(sum(s.tape_distance_m is not None for s in steps)),
-            "axis_stations": int(sum(bool(s.on_axis) for s in steps))}
-
-
-def _advice(name: str, motion: dict) -> str:
-    """The motion to add for an undetermined parameter ``name``, from what the recordings lack."""
-    radar, _, what = name.partition(".")
-    tips = []
-    no_tilt = motion["pitch_span_deg"] < 15.0
-    no_roll = motion["roll_span_deg"] < 15.0
-    no_pan = motion["yaw_span_deg"] < 20.0
-    if name == "heading_deg":
-        if motion["axis_stations"] == 0:
-            tips.append("no station on the anchor's axis: place the drone on the anchor's normal axis (tape-check "
-                        "equal distances to the anchor's edges) for one station")
-        if no_tilt and no_roll:
-            tips.append("no tilt: add a pitch sweep of ±15° and a roll sweep of ±15° (heading separates from the "
-                        "H radar's yaw mounting only when the drone tilts)")
-    elif what == "range_bias_m":
-        if motion["tape_stations"] == 0:
-            tips.append("no tape reading: measure the distance anchor → drone reference point with the tape at "
-                        "one station at least (better three, at different distances)")
-    elif what == "latency_s":
-        if radar == "V" and no_tilt:
-            tips.append("no tilt: add a pitch sweep of ±15° at 20–40°/s (the V radar's timing shows only when "
-                        "its direction cosine changes)")
-        if radar == "H" and no_pan:
-            tips.append("no pan: add a pan sweep of ±30° at 20–40°/s")
-        if motion["peak_rate_deg_s"] < 20.0:
-            tips.append(f"sweeps too slow (peak {motion['peak_rate_deg_s']:.0f}°/s): sweep at 20–40°/s")
-    elif what in ("rx_phase_offset_rad", "R_body_from_radar"):
-        if radar == "V" and no_tilt:
-            tips.append("no tilt: add a pitch sweep of ±15°")
-        if radar == "H" and no_pan:
-            tips.append("no pan: add a pan sweep of ±30°")
-        if no_roll:
-            tips.append("no roll: add a roll sweep of ±15°")
-    if not tips:
-        tips.append("add the full sweep station of hw_docs/calibration.md (pan ±30°, tilt ±20°, roll ±20°)")
-    return "; ".join(tips)
-
-
-class _Attitude:
-    """Slerp of one step's FC attitude samples with its exact derivative (body angular velocity per interval)."""
-
-    def __init__(self, t_fc_s: np.ndarray, R: np.ndarray, smoothing_s: float = 0.0):
-        self.t = t_fc_s
-        self.noise_gain = 1.0
-        if smoothing_s > 0 and len(t_fc_s) > 7:
-            R, self.noise_gain = _smoothed(t_fc_s, R, smoothing_s)
-        self.R = R
-        self.dt = np.diff(t_fc_s)
-        self.rotvec = Rotation.from_matrix(np.einsum("nji,njk->nik", R[:-1], R[1:])).as_rotvec()
-
-    def __call__(self, tq: np.ndarray):
-        """``(A (K, 3, 3), ω_body (K, 3))`` at FC times ``tq`` (clamped to the samples)."""
-        j = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, len(self.t) - 2)
-        f = np.clip((tq - self.t[j]) / self.dt[j], 0.0, 1.0)
-        A = self.R[j] @ Rotation.from_rotvec(self.rotvec[j] * f[:, None]).as_matrix()
-        return A, self.rotvec[j] / self.dt[j][:, None]
-
-
-def _smoothed(t: np.ndarray, R: np.ndarray, window_s: float) -> tuple[np.ndarray, float]:
-    """Savitzky–Golay (order 2) smoothing of an attitude stream over ``window_s``, on sign-aligned quaternions.
-
-    Unsmoothed white attitude noise puts a kink at every sample into the slerp, and the cost as a function of a
-    time offset then has local minima one sample period apart. Returns the smoothed (N, 3, 3) and the filter's
-    white-noise gain (σ out / σ in)."""
-    dt = float(np.median(np.diff(t)))
-    n = int(round(window_s / dt)) | 1
-    if n < 5 or n > len(t):
-        return R, 1.0
-    q = Rotation.from_matrix(R).as_quat()
-    flip = np.cumprod(np.where(np.einsum("ni,ni->n", q[1:], q[:-1]) < 0, -1.0, 1.0))
-    q[1:] *= flip[:, None]
-    qs = savgol_filter(q, n, 2, axis=0, mode="interp")
-    coeff = savgol_coeffs(n, 2)
-    return Rotation.from_quat(qs / np.linalg.norm(qs, axis=1, keepdims=True)).as_matrix(), \
-        float(np.sqrt(np.sum(coeff ** 2)))
-
-
-class _Problem:
-    """Residuals and their analytic Jacobian for the joint solve, for one choice of mounting branches.
-
-    Parameter vector: per radar (H then V) ``δ, bias, w_y, w_z, latency``; then ``ψ`` (heading, rad); then the
-    reference point ``p_s`` (3) of every step. Residual σ are frozen per least-squares stage (:meth:`freeze`).
-    """
-
-    def __init__(self, steps: list, lever_arm_m: dict, R0: dict, off_s: float, opts: SolveOptions):
-        self.steps, self.R0, self.off, self.opts = steps, R0, off_s, opts
-        self.arms = {n: np.asarray(lever_arm_m[n], dtype=float) for n in RADAR_NAMES}
-        self.names = tuple([f"{n}.{p}" for n in RADAR_NAMES for p in _RADAR_PARAMS] + ["heading_rad"]
-                           + [f"{s.name}.p_{a}" for s in steps for a in "xyz"])
-        self.att = [_Attitude(s.attitude.t_s, s.attitude.R_body_enu, opts.attitude_smoothing_s) for s in steps]
-        self.att_sigma = opts.attitude_sigma_rad * max(a.noise_gain for a in self.att)
-        self.masks = [{n: np.ones(len(s.radars[n]), dtype=bool) for n in RADAR_NAMES} for s in steps]
-        self.sig = None
-        self.free = np.ones(len(self.names), dtype=bool)
-        self._cache = (None, None)
-
-    def index(self, name: str) -> int:
-        return self.names.index(name)
-
-    def mounting(self, n: str, wy: float, wz: float) -> np.ndarray:
-        return self.R0[n] @ Rotation.from_rotvec([0.0, wy, wz]).as_matrix()
-
-    def unpack(self, x):
-        rp = {}
-        for i, n in enumerate(RADAR_NAMES):
-            d, b, wy, wz, lat = x[5 * i:5 * i + 5]
-            rp[n] = (d, b, self.mounting(n, wy, wz), lat)
-        return rp, x[10], x[11:].reshape(-1, 3)
-
-    def _geometry(self, x, k: int, n: str, mask=None):
-        rp, psi, p = self.unpack(x)
-        d, bias, R, lat = rp[n]
-        ser = self.steps[k].radars[n]
-        t = ser.t_s if mask is None else ser.t_s[mask]
-        # the series' times are the frames' sampling centroids t_c (frames.md §8): there the measurements refer
-        A, w = self.att[k](t - lat + self.off)
-        Rz = rot_z(psi)
-        Ra = Rz @ A
-        q = np.einsum("kji,j->ki", Ra, p[k])  # Raᵀ p
-        ob = q + self.arms[n]
-        r = np.linalg.norm(ob, axis=1)
-        oh = ob / r[:, None]
-        u = -oh
-        b = R[:, 0]
-        s = u @ b
-        return dict(Ra=Ra, q=q, r=r, oh=oh, u=u, s=s, w=w, b=b, d=d, bias=bias, psi=psi, p=p[k], lat=lat,
-                    k1=ser.sin_per_rad)
-
-    def predict(self, x, k: int, n: str, mask=None):
-        """(range_m, Δφ_rad unwrapped, direction cosine) predicted for step k, radar n."""
-        g = self._geometry(x, k, n, mask)
-        return g["r"] + g["bias"], g["s"] / g["k1"] + g["d"], g["s"]
-
-    def sigmas(self, k: int, n: str, s_pred, mask):
-        ser = self.steps[k].radars[n]
-        sr = np.sqrt(ser.var_range_m2[mask] + self.opts.range_floor_m ** 2)
-        att = self.att_sigma ** 2 * np.clip(1.0 - s_pred ** 2, 0.0, 1.0) / ser.sin_per_rad ** 2
-        return sr, np.sqrt(ser.var_dphi_rad2[mask] + att)
-
-    def freeze(self, x) -> None:
-        """Fix each residual's σ at the current estimate (keeps residuals and Jacobian consistent)."""
-        self.sig = {}
-        for k in range(len(self.steps)):
-            for n in RADAR_NAMES:
-                m = self.masks[k][n]
-                _, _, s = self.predict(x, k, n, m)
-                self.sig[k, n] = self.sigmas(k, n, s, m)
-
-    def _evaluate(self, x):
-        if self._cache[0] is not None and np.array_equal(self._cache[0], x):
-            return self._cache[1]
-        rows_f, rows_j = [], []
-        npar = len(self.names)
-        ez = np.array([0.0, 0.0, 1.0])
-        for k, st in enumerate(self.steps):
-            for i, n in enumerate(RADAR_NAMES):
-                m = self.masks[k][n]
-                ser = st.radars[n]
-                g = self._geometry(x, k, n, m)
-                sr, sp = self.sig[k, n]
-                K = len(g["r"])
-                # Range.
-                fr = (ser.range_m[m] - g["r"] - g["bias"]) / sr
-                # Phase (wrapped).
-                fp = wrap_angle(ser.dphi_rad[m] - (g["s"] / g["k1"] + g["d"])) / sp
-                Jr = np.zeros((K, npar))
-                Jp = np.zeros((K, npar))
-                oh, r = g["oh"], g["r"]
-                gs = -(g["b"][None, :] - (oh @ g["b"])[:, None] * oh) / r[:, None]  # ∂s/∂o_b
-                dq_lat = np.cross(g["w"], g["q"])
-                dq_psi = -np.einsum("kji,j->ki", g["Ra"], np.cross(ez, g["p"]))
-                base = 5 * i
-                Jr[:, base + 1] = 1.0
-                Jp[:, base + 0] = 1.0
-                # Mounting: ∂b/∂w numerically (3 numbers), then ∂s/∂w = u · ∂b/∂w.
-                _, _, wy, wz, _ = x[base:base + 5]
-                h = 1e-7
-                db = np.stack([(self.mounting(n, wy + h, wz)[:, 0] - self.mounting(n, wy - h, wz)[:, 0]) / (2 * h),
-                               (self.mounting(n, wy, wz + h)[:, 0] - self.mounting(n, wy, wz - h)[:, 0]) / (2 * h)],
-                              axis=1)
-                Jp[:, base + 2:base + 4] = g["u"] @ db / g["k1"]
-                Jr[:, base + 4] = np.einsum("ki,ki->k", oh, dq_lat)
-                Jp[:, base + 4] = np.einsum("ki,ki->k", gs, dq_lat) / g["k1"]
-                Jr[:, 10] = np.einsum("ki,ki->k", oh, dq_psi)
-                Jp[:, 10] = np.einsum("ki,ki->k", gs, dq_psi) / g["k1"]
-                ip = 11 + 3 * k
-                Jr[:, ip:ip + 3] = np.einsum("kij,kj->ki", g["Ra"], oh)
-                Jp[:, ip:ip + 3] = np.einsum("kij,kj->ki", g["Ra"], gs) / g["k1"]
-                rows_f += [fr, fp]
-                rows_j += [-Jr / sr[:, None], -Jp / sp[:, None]]
-            p = x[11 + 3 * k:14 + 3 * k]
-            if st.tape_distance_m is not None:
-                J = np.zeros((1, npar))
-                J[0, 11 + 3 * k:14 + 3 * k] = p / np.linalg.norm(p) / self.opts.tape_sigma_m
-                rows_f.append(np.atleast_1d((np.linalg.norm(p) - st.tape_distance_m) / self.opts.tape_sigma_m))
-                rows_j.append(J)
-            if st.on_axis:
-                J = np.zeros((1, npar))
-                J[0, 11 + 3 * k] = 1.0 / self.opts.axis_sigma_m
-                rows_f.append(np.atleast_1d(p[0] / self.opts.axis_sigma_m))
-                rows_j.append(J)
-        out = (np.concatenate(rows_f), np.concatenate(rows_j))
-        self._cache = (x.copy(), out)
-        return out
-
-    def full(self, xf):
-        x = self.x_fixed.copy()
-        x[self.free] = xf
-        return x
-
-    def fun(self, xf):
-        return self._evaluate(self.full(xf))[0]
-
-    def jac(self, xf):
-        return self._evaluate(self.full(xf))[1][:, self.free]
-
-    def run(self, x0, loss: str, free=None, max_nfev: int = 100):
-        """least_squares over the free parameters starting at ``x0``; returns (x, scipy result)."""
-        self.free = np.ones(len(self.names), dtype=bool) if free is None else free
-        self.x_fixed = np.asarray(x0, dtype=float).copy()
-        self.freeze(self.x_fixed)
-        kw = {"loss": loss, "f_scale": 3.0} if loss != "linear" else {"loss": "linear"}
-        r = least_squares(self.fun, self.x_fixed[self.free], jac=self.jac, x_scale="jac", max_nfev=max_nfev,
-                          method="trf", **kw)
-        return self.full(r.x), r
-
-    def residuals(self, x, parts: bool = False):
-        """Weighted residuals at ``x`` (σ frozen if frozen, else evaluated at ``x``)."""
-        if self.sig is None:
-            self.freeze(x)
-        return self._evaluate(np.asarray(x, dtype=float))[0]
-
-
-def _initial(problem: _Problem, steps: list) -> np.ndarray:
+def _initial(problem: JointProblem, steps: list) -> np.ndarray:
     x = np.zeros(len(problem.names))
     # Heading: the technician faces the drone at the anchor during the first hold: anchor-frame yaw ≈ 0.
     first = next((s for s in steps if s.on_axis), steps[0])
@@ -424,33 +115,18 @@ def _initial(problem: _Problem, steps: list) -> np.ndarray:
     return x
 
 
-def canonical_mounting(radar: str, baseline: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(R_start, w)`` for an RX baseline direction ``baseline`` (body frame): ``R_start`` is the nominal mounting
-    or the nominal turned 180° about its boresight, whichever baseline is closer; ``w`` (3,) the smallest rotation
-    vector (⊥ x̂) with ``R_start · exp(w) · x̂ = baseline``."""
-    b = np.asarray(baseline, dtype=float) / np.linalg.norm(baseline)
-    R_nom = DEFAULT_MOUNTING[radar][0]
-    R_start = R_nom if b @ R_nom[:, 0] >= 0 else R_nom @ rot_y(np.pi)
-    v = R_start.T @ b
-    axis = np.cross([1.0, 0.0, 0.0], v)
-    sn = np.linalg.norm(axis)
-    angle = math.atan2(sn, v[0])
-    w = np.zeros(3) if sn < 1e-15 else axis / sn * angle
-    return R_start, w
-
-
-def _recentered(prob: "_Problem", x: np.ndarray, steps, lever_arm_m, off, opts):
+def _recentered(prob: "JointProblem", x: np.ndarray, steps, lever_arm_m, off, opts):
     """The same solution in the canonical mounting parametrization (small w about the nearer branch)."""
     rp, _, _ = prob.unpack(x)
     R0, x = {}, x.copy()
     for i, n in enumerate(RADAR_NAMES):
         R0[n], w = canonical_mounting(n, rp[n][2][:, 0])
         x[5 * i + 2:5 * i + 4] = w[1:]
-    new = _Problem(steps, lever_arm_m, R0, off, opts)
+    new = JointProblem(steps, lever_arm_m, R0, off, opts)
     return new, x
 
 
-def _fit(problem: _Problem, x: np.ndarray):
+def _fit(problem: JointProblem, x: np.ndarray):
     """From a robust fit ``x``: outlier rejection, then plain least squares (for the covariance), twice."""
     for _ in range(2):
         for k, st in enumerate(problem.steps):
@@ -494,7 +170,7 @@ def _solve(steps: list, lever_arm_m: dict | None, opts: SolveOptions | None) -> 
             R0 = {}
             for n, flip in (("H", flip_h), ("V", flip_v)):
                 R0[n] = DEFAULT_MOUNTING[n][0] @ (rot_y(np.pi) if flip else np.eye(3))
-            prob = _Problem(steps, lever_arm_m, R0, off, opts)
+            prob = JointProblem(steps, lever_arm_m, R0, off, opts)
             # Branch search on every 4th frame (the branches differ grossly; the full fit follows).
             for k in range(len(steps)):
                 for n in RADAR_NAMES:
@@ -510,7 +186,7 @@ def _solve(steps: list, lever_arm_m: dict | None, opts: SolveOptions | None) -> 
     return _result(prob, x, r, off, off_sigma, steps, opts)
 
 
-def _result(prob: _Problem, x, r, off: float, off_sigma: float, steps: list,
+def _result(prob: JointProblem, x, r, off: float, off_sigma: float, steps: list,
             opts: SolveOptions) -> CalibrationResult:
     J = r.jac
     m, nparam = J.shape
@@ -570,11 +246,11 @@ def _check(result: CalibrationResult, motion: dict) -> None:
         parts = []
         for name, s, limit in bad:
             shown = "unconstrained" if not math.isfinite(s) else f"σ {s:.3g} > {limit:g}"
-            parts.append(f"{name} is not determined by these recordings ({shown}): {_advice(name, motion)}")
+            parts.append(f"{name} is not determined by these recordings ({shown}): {motion_to_add(name, motion)}")
         raise CalibrationRefused("; ".join(parts))
 
 
-def _residual_stats(prob: _Problem, x, s2: float, steps: list):
+def _residual_stats(prob: JointProblem, x, s2: float, steps: list):
     stats = {"chi2_per_dof": s2, "radars": {}, "steps": {}}
     fit = []
     agg = {n: {"r": [], "p": [], "used": 0, "dropped": 0, "rejected": 0} for n in RADAR_NAMES}
@@ -638,7 +314,7 @@ def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, 
         off = cal.imu_time_offset_s
         R0 = {n: cal.radars[n].R_body_from_radar for n in RADAR_NAMES}
         arms = lever_arm_m or {n: cal.radars[n].lever_arm_m for n in RADAR_NAMES}
-        prob = _Problem(steps, arms, R0, off, opts)
+        prob = JointProblem(steps, arms, R0, off, opts)
         x = np.zeros(len(prob.names))
         for i, n in enumerate(RADAR_NAMES):
             r = cal.radars[n]

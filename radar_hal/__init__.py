@@ -13,7 +13,7 @@ __all__ = ["ChirpConfig", "RadarFrame", "RadarHalError", "ProtocolError", "Devic
            "ReadTimeout", "NotAPosition2Go", "DeviceGone", "VerificationError", "Position2Go", "StreamedFrame",
            "StreamStats", "Position2GoEmulator", "PtyServer"]
 
-_LAZY = {"Position2Go": "driver", "StreamedFrame": "driver", "StreamStats": "driver",
+_LAZY = {"Position2Go": "driver", "StreamedFrame": "streaming", "StreamStats": "streaming",
          "Position2GoEmulator": "emulator", "PtyServer": "pty_server"}
 
 

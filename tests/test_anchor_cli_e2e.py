@@ -5,7 +5,7 @@ import pytest
 
 from anchor_fw.client import AnchorClient
 from anchor_fw.emulator import AnchorEmulator
-from mifly.cli.anchor import anchor_modulation
+from mifly.cli.anchor_emulate import anchor_modulation
 from mifly.cli.main import main
 from mifly.core.fix import NoFix
 from mifly.core.localizer import Localizer

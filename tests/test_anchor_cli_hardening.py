@@ -232,7 +232,7 @@ def test_plan_calls_exact_only_what_the_firmware_calls_exact(emu, capsys):
         assert rc == 0, err
         fw_exact = json.loads(out)["channels"]["H"]["exact"]
         assert not (a.exact and not fw_exact), (f, a)
-    from anchor_fw.planner import _anchor_pwm
+    from anchor_fw.planner.search import _anchor_pwm
     assert not _anchor_pwm(40000.0, 220000 / 3, 0.5).exact      # 73.333 kHz: the firmware never calls it exact
 
 

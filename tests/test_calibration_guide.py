@@ -43,7 +43,7 @@ def _att(rec, frac=1.0):
 def test_coverage_is_the_solves_motion_summary_and_names_what_is_missing():
     from calibration.observe import attitude_series
     from calibration.data import BenchStep
-    from calibration.solve import motion_summary
+    from calibration.advice import motion_summary
 
     rec, _ = simulate_station(PROCEDURE[1], draw_truth(4), 4, 1)
     m = coverage(*_att(rec))

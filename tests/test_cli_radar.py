@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import serial
 
-from mifly.cli import radar as cli_radar
+from mifly.cli import radar_session as cli_radar
 from mifly.cli.errors import CliError
 from mifly.cli.main import main
 from radar_hal import discovery, errors as hal, recording

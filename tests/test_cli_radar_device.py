@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import serial
 
-from mifly.cli import radar as cli_radar
+from mifly.cli import radar_session as cli_radar
+from mifly.cli.radar_emulate import _BoardTiming
 from radar_hal.driver import Position2Go
 from radar_hal.emulator import Position2GoEmulator
 from radar_hal.pty_server import PtyServer
@@ -237,10 +238,10 @@ def test_emulate_prints_paths_serves_and_stops_on_sigterm(tmp_path):
 
 
 def test_emulate_timing_options_map_to_each_board(capsys):
-    timing = cli_radar._BoardTiming(0.5, (20.0, -35.0), 1e6, 1.0, 2.0)
+    timing = _BoardTiming(0.5, (20.0, -35.0), 1e6, 1.0, 2.0)
     assert timing.emulator_kwargs(1) == {"readout_s": 0.0005, "clock_drift_ppm": -35.0, "link_bytes_per_s": 1e6,
                                          "link_latency_s": 0.001, "link_jitter_s": 0.002}
-    assert cli_radar._BoardTiming(clock_drift_ppm=(7.0,)).emulator_kwargs(1)["clock_drift_ppm"] == 7.0
+    assert _BoardTiming(clock_drift_ppm=(7.0,)).emulator_kwargs(1)["clock_drift_ppm"] == 7.0
     argv = ["radar", "emulate", "--count", "2", "--clock-drift-ppm", "1", "--clock-drift-ppm", "2",
             "--clock-drift-ppm", "3"]
     assert_one_line_error(*run(argv, capsys), "--clock-drift-ppm", 2)

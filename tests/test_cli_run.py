@@ -110,10 +110,11 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
 
 
 def test_rehearse_faults_stop_and_resume_with_reset():
+    from mifly.cli.run import cli_board_access
     from mifly.field.rehearsal import rehearse
 
     r = rehearse(8.0, seed=2, unplug_at=1.5, attitude_gap_at=3.7, link_drop_at=5.9, outage_s=0.8,
-                 frame_interval_s=float(INTERVAL_MS) / 1e3)
+                 frame_interval_s=float(INTERVAL_MS) / 1e3, board_access=cli_board_access())
     s = r.to_json()
     assert s["stale_sent"] == 0 and s["sent"] > 0
     for kind, o in r.outages.items():

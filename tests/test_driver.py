@@ -9,10 +9,11 @@ import pytest
 
 from radar_hal import errors as E
 from radar_hal.config import ChirpConfig
-from radar_hal.driver import Position2Go, StreamedFrame
+from radar_hal.driver import Position2Go
 from radar_hal.emulator import Position2GoEmulator
 from radar_hal.protocol import (AdcConfig, BandwidthPerSecond, FrameFormat, PayloadMessage, StatusMessage,
                                 TargetList, decode_frame_message)
+from radar_hal.streaming import StreamedFrame
 
 FAST = ChirpConfig(chirps_per_frame=1, samples_per_chirp=32)
 
@@ -445,7 +446,7 @@ def test_queries_while_streaming_keep_frames_in_order():
 
 
 def test_automatic_pipeline_depth_covers_a_300ms_stall_within_the_byte_budget():
-    from radar_hal.driver import PIPELINE_MAX_BYTES, PIPELINE_MAX_DEPTH
+    from radar_hal.streaming import PIPELINE_MAX_BYTES, PIPELINE_MAX_DEPTH
 
     p = Position2Go("/nonexistent")  # never opened
     assert p.effective_pipeline_depth() == 0  # no trigger running
@@ -536,7 +537,7 @@ def test_frames_missed_while_a_board_is_lost_count_as_dropped_and_the_loss_is_vi
 
 def test_progress_line_says_which_board_is_lost():
     import io
-    from mifly.cli.radar import _Progress
+    from mifly.cli.radar_capture import _Progress
     out = io.StringIO()
     prog = _Progress(10.0, stream=out, clock=iter([0.0, 2.0, 3.0]).__next__)
     prog.update({"H": 100, "V": 90}, {"H": 0, "V": 12}, lost={"H": None, "V": 1.5})

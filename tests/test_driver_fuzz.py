@@ -10,7 +10,8 @@ from hypothesis import strategies as st
 
 from radar_hal.config import ChirpConfig
 from radar_hal.driver import Position2Go
-from radar_hal.emulator import Position2GoEmulator, TestPattern
+from radar_hal.emulator import Position2GoEmulator
+from radar_hal.emulator_frames import TestPattern
 from radar_hal.errors import RadarHalError
 
 FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

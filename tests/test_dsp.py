@@ -4,6 +4,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from mifly.core import dsp
+from mifly.core.dsp import kernels
+from mifly.core.dsp.sideband import _circ_dist, _near_tones
+from mifly.core.dsp.tones import _tone_exp
 
 N = 64
 NC = dsp.centred_index(N)
@@ -201,23 +204,23 @@ def test_bad_inputs_name_the_parameter():
 
 def test_heap_headroom_nests_and_restores():
     calls = []
-    saved = dsp._heap["mallopt"]
-    dsp._heap["mallopt"] = lambda param, value: calls.append((param, value)) or 1
+    saved = kernels._heap["mallopt"]
+    kernels._heap["mallopt"] = lambda param, value: calls.append((param, value)) or 1
     try:
         with dsp.heap_headroom():
             with dsp.heap_headroom():  # nested: set once, restored once, by the outermost block
-                assert dsp._heap["depth"] == 2
+                assert kernels._heap["depth"] == 2
             assert len(calls) == 1
-        assert dsp._heap["depth"] == 0
-        assert calls == [(dsp._M_TOP_PAD, dsp.HEAP_HEADROOM_BYTES), (dsp._M_TOP_PAD, dsp._GLIBC_TOP_PAD_DEFAULT)]
+        assert kernels._heap["depth"] == 0
+        assert calls == [(kernels._M_TOP_PAD, dsp.HEAP_HEADROOM_BYTES), (kernels._M_TOP_PAD, kernels._GLIBC_TOP_PAD_DEFAULT)]
     finally:
-        dsp._heap["mallopt"] = saved
+        kernels._heap["mallopt"] = saved
     with dsp.heap_headroom():  # the real one (or none off glibc) does not fail
-        assert dsp._heap["depth"] == 1
+        assert kernels._heap["depth"] == 1
 
 
 def test_single_thread_blas_restores_the_thread_count():
-    ctl = dsp._openblas_thread_control()
+    ctl = kernels._openblas_thread_control()
     if not ctl:  # no OpenBLAS in this process: the guard must be a no-op
         with dsp.single_thread_blas():
             pass
@@ -240,7 +243,7 @@ def test_split_tone_exponential_matches_the_direct_form(n_samples, tones):
     nc = dsp.centred_index(n_samples)
     for sign in (-1.0, 1.0):
         direct = np.exp(sign * 2j * np.pi / n_samples * nc[None, :, None] * k[:, None, :])
-        assert np.abs(dsp._tone_exp(k, n_samples, sign) - direct).max() < 1e-12
+        assert np.abs(_tone_exp(k, n_samples, sign) - direct).max() < 1e-12
 
 
 @settings(max_examples=60, deadline=None)
@@ -249,8 +252,8 @@ def test_grid_points_near_modelled_tones_match_the_all_pairs_comparison(tones, p
     k = np.array([[t for t, _ in tones]])
     v = np.array([[ok for _, ok in tones]])
     grid_k = np.arange(N * pad) / pad
-    expected = np.any((dsp._circ_dist(grid_k[None, :, None], k[:, None, :], N) <= 0.75) & v[:, None, :], axis=-1)
-    np.testing.assert_array_equal(dsp._near_tones(k, v, pad, N, 0.75), expected)
+    expected = np.any((_circ_dist(grid_k[None, :, None], k[:, None, :], N) <= 0.75) & v[:, None, :], axis=-1)
+    np.testing.assert_array_equal(_near_tones(k, v, pad, N, 0.75), expected)
 
 
 @pytest.mark.parametrize("max_interferers", [1, 2, 5, 7])

@@ -11,8 +11,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mifly.core import geometry
-from mifly.core.ekf import (STATE_DIM, FilterConfig, ImuRadarFilter, InertialSamples, UpdateResult, _exp,
-                       radar_measurement, yaw_measurement)
+from mifly.core.ekf import (STATE_DIM, FilterConfig, ImuRadarFilter, InertialSamples, UpdateResult,
+                            radar_measurement, yaw_measurement)
+from mifly.core.ekf.state import _exp
 from mifly.core.fix import NoFix, RadarObservation
 from mifly.core.frames import euler_to_matrix
 from mifly.sim import Scenario, realistic_calibration, simulate_flight, trajectory_3d, trajectory_static

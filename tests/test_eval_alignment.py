@@ -3,7 +3,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mifly.offline.eval.align import (AlignmentError, MocapInterpolator, RigidTransform, align, read_pose_file, umeyama)
+from mifly.offline.eval.align import align
+from mifly.offline.eval.time_offset import AlignmentError, MocapInterpolator
+from mifly.offline.eval.transforms import RigidTransform, read_pose_file, umeyama
 from mifly.offline.eval.mocap import format_motive_csv, format_tum, parse_motive_csv, parse_tum
 from mifly.offline.eval.session import evaluate_flight
 from mifly.offline.error_stats import percentile_table

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mifly.core.localizer import _rotvec, _rotvec_matrix
+from mifly.core.attitude_motion import _rotvec, _rotvec_matrix
 
 
 @pytest.mark.parametrize("angle_rad", [0.0, 1e-9, 1e-5, 1e-3, 0.1, 1.0, 1.5, 2.5, 3.1])

@@ -9,8 +9,11 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from mifly.core.fix import NoFix
-from mifly.field.pipeline import (AttitudeHistory, AttitudeWindow, Pair, PairingCore, PipelineConfig, SendGate,
-                            StaleCheck, Unpaired, fix_record, percentile_ms, reason_key)
+from mifly.field.attitude import AttitudeHistory, AttitudeWindow
+from mifly.field.pairing import Pair, PairingCore, Unpaired
+from mifly.field.pipeline import PipelineConfig
+from mifly.field.records import fix_record, percentile_ms, reason_key
+from mifly.field.send_gate import SendGate, StaleCheck
 from mifly.offline.poses_csv import POSE_COLUMNS, read_poses_csv, write_poses_csv
 
 
@@ -331,7 +334,7 @@ def test_a_failing_disk_ends_the_recording_not_the_pipeline():
 
 
 def test_delivery_lag_against_the_board_schedule():
-    from mifly.field.pipeline import DeliveryLag
+    from mifly.field.send_gate import DeliveryLag
 
     d = DeliveryLag(0.01)
     assert d.update(65534, 1.000) == 0.0

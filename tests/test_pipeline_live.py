@@ -7,9 +7,10 @@ import threading
 from dataclasses import dataclass
 
 from mifly.core.localizer import Localizer
-from mifly.field.pipeline import LivePipeline, Pair, PipelineConfig
+from mifly.field.pairing import Pair
+from mifly.field.pipeline import LivePipeline, PipelineConfig
 from mifly.sim import Scenario, simulate_flight, trajectory_linear
-from radar_hal.driver import StreamedFrame
+from radar_hal.streaming import StreamedFrame
 from radar_hal.protocol.frame_message import encode_frame_message
 
 

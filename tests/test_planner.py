@@ -281,10 +281,10 @@ def test_plan_is_fast_for_many_channels():
 
 
 def test_refusal_says_when_the_search_hit_its_limit(monkeypatch):
-    import anchor_fw.planner as planner
+    import anchor_fw.planner.search as planner_search
     cfg = DEFAULT.with_(samples_per_chirp=256)
     plan(3, 3.0, radar=cfg, suggest=False)                       # feasible with the normal budget
-    monkeypatch.setattr(planner, "SEARCH_BUDGET_NODES", 1)
+    monkeypatch.setattr(planner_search, "SEARCH_BUDGET_NODES", 1)
     with pytest.raises(PlanError, match="search stopped at its limit of 1 nodes"):
         plan(3, 3.0, radar=cfg, suggest=False)
 

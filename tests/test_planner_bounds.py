@@ -32,7 +32,7 @@ def test_cli_fine_grid_exits_2_quickly_with_the_smallest_grid(capsys):
 
 
 def test_the_bound_still_allows_the_grid_it_names(monkeypatch):
-    monkeypatch.setattr(planner, "MAX_CANDIDATES", 150)    # a small bound keeps the test fast; the rule is the same
+    monkeypatch.setattr(planner.search, "MAX_CANDIDATES", 150)    # a small bound keeps the test fast; the rule is the same
     with pytest.raises(ValueError) as e:
         plan(1, 5.0, grid_hz=1)
     smallest = float(str(e.value).split("at least ")[1].split(" Hz")[0])

@@ -333,7 +333,7 @@ def test_record_validates(tmp_path):
 def test_malformed_frame_message_is_a_recording_error(tmp_path):
     path = tmp_path / "r.mcap"
     w = rec.RecordingWriter(path, radars={"H": {}})
-    w._append(w._frame_channels["H"], 1, b'{"radar": "H", "frame_number": 1}', 0)  # a writer bug / foreign tool
+    w._mcap.append(w._frame_channels["H"], 1, b'{"radar": "H", "frame_number": 1}', 0)  # a writer bug / foreign tool
     w.close()
     with pytest.raises(rec.RecordingError, match="malformed frame message"):
         list(rec.RecordingReader(path).frames())

@@ -6,7 +6,8 @@ from hypothesis import given, settings, strategies as st
 from mifly.core import geometry, rot3
 from mifly.core.frames import euler_to_matrix, matrix_to_euler, matrix_to_quat
 from mifly.core.imu import ImuLog
-from mifly.core.localizer import Localizer, _rotvec, _rotvec_matrix
+from mifly.core.attitude_motion import _rotvec, _rotvec_matrix, attitude_at, mountings_at_fix_time
+from mifly.core.localizer import Localizer
 from mifly.sim import Scenario
 
 angle = st.floats(-3.1, 3.1)
@@ -67,14 +68,15 @@ def test_attitude_and_mountings_on_floats_match_the_vectorized_path():
     imu = ImuLog(t_s=t, rpy_rad=np.cumsum(rng.normal(0.0, 0.01, (t.size, 3)), axis=0))
     for _ in range(20):
         times = rng.uniform(0.01, 1.99, 3)
-        few = loc._attitude(imu, times)  # 3 instants: Python floats
-        many = loc._attitude(imu, np.concatenate([times, rng.uniform(0.01, 1.99, 5)]))[:3]  # numpy
+        few = attitude_at(imu, times)  # 3 instants: Python floats
+        many = attitude_at(imu, np.concatenate([times, rng.uniform(0.01, 1.99, 5)]))[:3]  # numpy
         np.testing.assert_allclose(few, many, atol=1e-13)
-        R01 = loc._attitude(imu, times[1:] + [-0.004, 0.004])
+        R01 = attitude_at(imu, times[1:] + [-0.004, 0.004])
         dt = rng.uniform(-0.02, 0.02, (1, 2))
-        one = loc._mountings_at_fix_time(imu, times[:1], few[:1], dt, R01)
+        mount = loc._R_mount, loc._arms, loc.config.rate_window_s
+        one = mountings_at_fix_time(imu, times[:1], few[:1], dt, *mount, R01)
         # the vectorized path: the same fix twice
-        both = loc._mountings_at_fix_time(imu, np.repeat(times[:1], 2), np.repeat(few[:1], 2, 0), np.repeat(dt, 2, 0),
-                                          R01[[0, 0, 1, 1]])
+        both = mountings_at_fix_time(imu, np.repeat(times[:1], 2), np.repeat(few[:1], 2, 0), np.repeat(dt, 2, 0),
+                                     *mount, R01[[0, 0, 1, 1]])
         for a, b in zip(one, both):
             np.testing.assert_allclose(a, b[:1], atol=1e-13)

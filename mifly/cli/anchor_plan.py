@@ -60,7 +60,7 @@ def radar_from_options(samples=None, chirps=None, bandwidth_hz=None, f_lower_hz=
 
 def radar_from_device(port: str) -> ChirpConfig:
     """Read the chirp configuration from a Position2Go (real or emulated) at ``port``."""
-    from mifly.cli.radar import device_errors
+    from mifly.cli.radar_session import device_errors
     from radar_hal.driver import Position2Go
 
     try:

@@ -14,7 +14,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
-from mifly.cli.params import FiniteFloat
+from mifly.cli.run import anchor_options
 
 #: ``mifly calibrate check`` exit status when the calibration no longer fits.
 EXIT_MOVED = 3
@@ -92,6 +92,12 @@ def _parse_overrides(tapes, axes, arms, recordings) -> tuple[dict, set, dict]:
     for a in axes:
         if a not in names:
             raise click.BadParameter(f"{a!r} is not one of the recordings given", param_hint="--on-axis")
+    return tape, set(axes), _lever_arm_values(arms)
+
+
+def _lever_arm_values(arms, bound_m: float | None = None) -> dict:
+    """``--lever-arm RADAR=X,Y,Z`` values → ``{radar: (x, y, z)}`` (m); with ``bound_m`` every coordinate must also
+    be finite and below it in magnitude."""
     lever = {}
     for a in arms:
         radar, _, val = a.partition("=")
@@ -99,10 +105,13 @@ def _parse_overrides(tapes, axes, arms, recordings) -> tuple[dict, set, dict]:
             xyz = tuple(float(v) for v in val.split(","))
         except ValueError:
             xyz = ()
-        if radar not in ("H", "V") or len(xyz) != 3:
-            raise click.BadParameter(f"expected H=x,y,z or V=x,y,z in metres, got {a!r}", param_hint="--lever-arm")
+        if radar not in ("H", "V") or len(xyz) != 3 or (
+                bound_m is not None and not all(math.isfinite(v) and abs(v) < bound_m for v in xyz)):
+            bound = "" if bound_m is None else f" (|v| < {bound_m:g})"
+            raise click.BadParameter(f"expected H=x,y,z or V=x,y,z in metres{bound}, got {a!r}",
+                                     param_hint="--lever-arm")
         lever[radar] = xyz
-    return tape, set(axes), lever
+    return lever
 
 
 def _load_steps(recordings, iq_sign: int, tapes=(), axes=(), arms=()):
@@ -288,17 +297,7 @@ def check_cmd(file, recordings, as_json, iq_sign):
 
 
 def _parse_lever_arms(arms) -> dict:
-    lever = {}
-    for a in arms:
-        radar, _, val = a.partition("=")
-        try:
-            xyz = tuple(float(v) for v in val.split(","))
-        except ValueError:
-            xyz = ()
-        if radar not in ("H", "V") or len(xyz) != 3 or not all(math.isfinite(v) and abs(v) < 1.0 for v in xyz):
-            raise click.BadParameter(f"expected H=x,y,z or V=x,y,z in metres (|v| < 1), got {a!r}",
-                                     param_hint="--lever-arm")
-        lever[radar] = xyz
+    lever = _lever_arm_values(arms, bound_m=1.0)
     if set(lever) != {"H", "V"}:
         raise click.BadParameter("give both radars' lever arms, e.g. --lever-arm H=0.03,0.04,0.01 --lever-arm "
                                  "V=-0.03,0.04,-0.01 (measured on the airframe, body frame, m)",
@@ -307,7 +306,7 @@ def _parse_lever_arms(arms) -> dict:
 
 
 def _port(ctx, param, value):
-    from mifly.cli.radar import _validate_port
+    from mifly.cli.radar_session import _validate_port
 
     return _validate_port(value)
 
@@ -322,25 +321,18 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
     Returns the :class:`calibration.guide.GuideOutcome`."""
     from calibration.bench import PROCEDURE
     from calibration.guide import StationRecorder, run_guide
-    from mifly.cli.radar import device_errors, read_device_config
-    from mifly.cli.run import command_line
+    from mifly.cli.radar_session import device_errors
+    from mifly.cli.run import cli_board_access, command_line
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
-    from mifly.field.pipeline import call_with_timeout
-    from radar_hal.driver import Position2Go
+    from mifly.field.session import open_radars
+    from mifly.field.worker import call_with_timeout
 
-    radars, configs = {}, {}
+    radars = {}
     link = None
     log = logging.getLogger("mifly.calibrate")
     try:
-        for name in ("H", "V"):
-            port = ports[name]
-            with device_errors(port):
-                p = Position2Go(port, **(radar_kwargs or {}))
-                p.open()
-                radars[name] = p
-                cfg = read_device_config(p)
-            interval = (frame_interval_s or {}).get(name) or cfg["min_frame_interval_s"]
-            configs[name] = {"port": port, **cfg, "frame_interval_s": interval}
+        configs = open_radars(ports, cli_board_access(), radars, radar_kwargs=radar_kwargs or {},
+                              frame_interval_s=frame_interval_s)
         recorder = StationRecorder(radars, configs, f_mod_hz, lever_arm_m,
                                    frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars},
                                    settings={"command": command or command_line(), "mavlink": mavlink_url})
@@ -403,12 +395,7 @@ def _save_result(out_path: str, result, recordings, imu_clock: str | None = None
               help="Where the station recordings go (default: beside the output, `<output>-stations/`).")
 @click.option("--lever-arm", "arms", multiple=True, metavar="RADAR=X,Y,Z", required=True,
               help="Radar lever arm in the body frame, m, measured on the airframe; give H= and V=.")
-@click.option("--anchor-h-hz", type=FiniteFloat(0, lo_open=True), default=None,
-              help="The anchor's H modulation frequency.")
-@click.option("--anchor-v-hz", type=FiniteFloat(0, lo_open=True), default=None,
-              help="The anchor's V modulation frequency.")
-@click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
-              help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
+@anchor_options
 @click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
               help="The boards' I/Q convention (hw_docs/frames.md §6).")
 @click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,

@@ -100,7 +100,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
              lever_arm, estimate_lever_arm, report_path, overwrite, as_json):
     """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
     capture: Table I percentiles, availability, time offset and alignment with their σ."""
-    from mifly.offline.eval.align import read_body_offset_file, read_pose_file
+    from mifly.offline.eval.transforms import read_body_offset_file, read_pose_file
     from mifly.offline.eval.mocap import read_mocap
     from mifly.offline.eval.poses import load_poses
     from mifly.offline.eval.session import evaluate_flight, Evaluation
@@ -139,7 +139,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         for w in f.warnings:
             click.echo(f"mifly: warning: {f.name}: {w}", err=True)
     if report_path:
-        from mifly.cli.anchor import write_file_atomic  # the project's one atomic writer (no half file on failure)
+        from mifly.cli.anchor_provision import write_file_atomic  # the one atomic writer (no half file on failure)
         from mifly.offline.eval.report import render_html
 
         write_file_atomic(report_path, render_html(ev), "--report")

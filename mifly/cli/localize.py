@@ -20,7 +20,7 @@ def localize_file(path: str, calibration=None):
     from mifly.core.calibration_record import Calibration
     from mifly.flight_recording import FlightRecordingReader, RecordingError
     from mifly.core.localizer import Localizer, LocalizerConfig
-    from mifly.field.pipeline import localize_recording
+    from mifly.field.replay import localize_recording
 
     try:
         reader = FlightRecordingReader(path)
@@ -57,7 +57,7 @@ def localize_file(path: str, calibration=None):
 def localize(recording, output, calibration_file, as_json):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit)."""
     from mifly.cli.run import load_calibration_file
-    from mifly.field.pipeline import reason_key
+    from mifly.field.records import reason_key
     from mifly.offline.poses_csv import write_poses_csv
 
     calibration = load_calibration_file(calibration_file) if calibration_file else None

@@ -36,16 +36,16 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
              verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
     from mifly.field import rehearsal
-    from mifly.cli.run import configure_logging, live_session
+    from mifly.cli.run import cli_board_access, configure_logging, live_session, session_errors
 
     configure_logging(verbose)
     stop = threading.Event()
-    with live_session(stop, title="mifly rehearse") as display:
+    with live_session(stop, title="mifly rehearse") as display, session_errors():
         try:
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
-                                        stop=stop)
+                                        stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

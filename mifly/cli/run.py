@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import logging
 import math
 import os
 import signal
@@ -20,6 +19,7 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.params import FiniteFloat
+from mifly.field.session import BoardAccess, SessionError, run_field
 
 EXIT_MAVLINK = 10
 EXIT_RECORD = 11
@@ -27,30 +27,10 @@ EXIT_RECORD = 11
 
 # --- settings helpers (shared with localize and rehearse) ---------------------------------------------------------
 def load_calibration_file(path: str):
-    """A Calibration from a calibration file (YAML/JSON: ``radars``, ``imu_time_offset_s``, ``heading_deg``)."""
-    try:
-        from calibration.file import load_calibration  # the versioned calibration file, where present
-    except ImportError:
-        load_calibration = None
-    if load_calibration is not None:
-        return load_calibration(path)
-    import yaml
+    """A Calibration from a calibration file (the versioned YAML/JSON of ``calibration.file``)."""
+    from calibration.file import load_calibration
 
-    from mifly.core.calibration_record import Calibration
-
-    try:
-        with open(path, encoding="utf-8") as fh:
-            doc = yaml.safe_load(fh)
-    except OSError as exc:
-        raise CliError(f"cannot read calibration file {path}: {exc.strerror or exc}", 2) from None
-    except yaml.YAMLError:
-        raise CliError(f"{path}: not valid YAML", 2) from None
-    if not isinstance(doc, dict) or "radars" not in doc:
-        raise CliError(f"{path}: not a calibration file (no 'radars' mapping)", 2)
-    try:
-        return Calibration.from_dict(doc)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CliError(f"{path}: {exc}", 2) from None
+    return load_calibration(path)
 
 
 def anchor_f_mod(h_hz: float | None, v_hz: float | None, anchor_file: str | None) -> tuple[dict, dict | None, str]:
@@ -79,6 +59,23 @@ def anchor_f_mod(h_hz: float | None, v_hz: float | None, anchor_file: str | None
         raise click.UsageError("the anchor's modulation: give --anchor-h-hz and --anchor-v-hz, or --anchor FILE "
                                "(the YAML of `mifly anchor dump`)")
     return {"H": float(h_hz), "V": float(v_hz)}, None, "--anchor-h-hz/--anchor-v-hz"
+
+
+def anchor_options(command):
+    """The anchor's modulation options of a command that localizes — ``--anchor-h-hz``, ``--anchor-v-hz`` and
+    ``--anchor FILE`` (parameters ``anchor_h_hz``, ``anchor_v_hz``, ``anchor_file``; read by :func:`anchor_f_mod`)."""
+    options = (
+        click.option("--anchor-h-hz", type=FiniteFloat(0, lo_open=True), default=None,
+                     help="The anchor's H modulation frequency."),
+        click.option("--anchor-v-hz", type=FiniteFloat(0, lo_open=True), default=None,
+                     help="The anchor's V modulation frequency."),
+        click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
+                     help="The anchor's settings: the YAML of `mifly anchor dump` (instead of "
+                          "--anchor-h-hz/--anchor-v-hz)."),
+    )
+    for option in reversed(options):  # as stacked decorators: the first option is listed first
+        command = option(command)
+    return command
 
 
 def resolve_heading(heading_deg: float | None, calibration) -> tuple[float, str]:
@@ -215,92 +212,28 @@ class StatusDisplay:
 
 
 # --- the run --------------------------------------------------------------------------------------------------------
-def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
-              record: str | None, seconds: float | None, message: str = "odometry", anchor_settings=None,
-              anchor_source: str | None = None, calibration_source: str | None = None,
-              frame_interval_s: dict | None = None, command: list | None = None, stop: threading.Event | None = None,
-              on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
-              localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
-              wait_link_s: float = 5.0, metadata: dict | None = None):
-    """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
-    everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
-    uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
-    (then runs anyway: poses are sent once the link is up). Device and link errors propagate (the CLI turns them
-    into one line)."""
-    from mifly.cli.radar import device_errors, jsonable, read_device_config
-    from mifly.flight_recording import FlightRecordingWriter
-    from mifly.core.localizer import Localizer, LocalizerConfig
-    from mifly.field.mavlink.link import FlightControllerLink, LinkError
-    from mifly.field.pipeline import LivePipeline
-    from radar_hal.driver import Position2Go
+#: exit code of each kind of :class:`mifly.field.session.SessionError`.
+SESSION_EXIT_CODES = {"settings": 2, "recording": EXIT_RECORD, "mavlink": EXIT_MAVLINK}
 
-    lcfg = localizer_config or LocalizerConfig()
-    radars, configs = {}, {}
-    writer = link = None
+
+def cli_board_access():
+    """The CLI's :class:`mifly.field.session.BoardAccess`: a board's failure ends as one line with its exit code."""
+    from mifly.cli.radar_session import device_errors, jsonable, read_device_config
+
+    return BoardAccess(errors=device_errors, describe=read_device_config, to_json=jsonable)
+
+
+@contextlib.contextmanager
+def session_errors():
+    """A field session that cannot start (:class:`mifly.field.session.SessionError`) → one line, its exit code."""
     try:
-        for name in ("H", "V"):
-            port = ports[name]
-            with device_errors(port):
-                # a pulled cable is waited for (10 min) rather than ending the flight's localization
-                p = Position2Go(port, **({"reconnect_timeout_s": 600.0} if radar_kwargs is None else radar_kwargs))
-                p.open()
-                radars[name] = p
-                cfg = read_device_config(p)
-            interval = (frame_interval_s or {}).get(name) or cfg["min_frame_interval_s"]
-            configs[name] = {"port": port, **cfg, "frame_interval_s": interval}
-        chirp = {n: radars[n].chirp_config() for n in radars}
-        try:
-            localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
-        except ValueError as exc:
-            raise CliError(f"cannot localize with these settings: {exc}", 2) from None
-        if record is not None:
-            settings = {"calibration": None if calibration is None else calibration.to_dict(),
-                        "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
-                        "anchor_source": anchor_source, "heading_deg": heading_deg, "heading_source": heading_source,
-                        "command": command or command_line(), "message": message, "mavlink": mavlink_url,
-                        "localizer": jsonable(lcfg)}
-            try:
-                writer = FlightRecordingWriter(record, radars=configs, settings=settings,
-                                               metadata={"host": os.uname().nodename, **(metadata or {})})
-            except OSError as exc:
-                raise CliError(f"cannot write {record}: {exc.strerror or exc}", EXIT_RECORD) from None
-        pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
-                                recorder=writer, message=message, config=pipeline_config,
-                                frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger)
-        pipeline.warm_up(chirp)
-        try:
-            link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
-                                        **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
-        except LinkError as exc:
-            raise CliError(str(exc), EXIT_MAVLINK) from None
-        pipeline.link = link
-        link.start()
-        t_wait = time.monotonic()
-        if not (link.wait_heartbeat(wait_link_s)
-                and link.wait_synced(max(0.0, wait_link_s - (time.monotonic() - t_wait)))):
-            (logger or logging.getLogger("mifly.run")).warning(
-                "no flight controller clock mapping after %.1f s (%s): localizing and recording; poses are sent "
-                "once the link is up", wait_link_s, link.state.reason)
-        if on_ready is not None:
-            on_ready(pipeline)
-        with device_errors(f"{ports['H']} / {ports['V']}"):
-            summary = pipeline.run(seconds, stop=stop, on_status=on_status)
-        if writer is not None:
-            writer.write_event(time.monotonic(), "end", json.dumps(summary.to_json()))
-        return summary
-    finally:
-        if link is not None:
-            link.stop()
-        from mifly.field.pipeline import call_with_timeout
-
-        call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),
-                          "close a radar")
-        if writer is not None:
-            writer.close(stats={n: jsonable(p.stats) for n, p in radars.items()})
+        yield
+    except SessionError as exc:
+        raise CliError(str(exc), SESSION_EXIT_CODES[exc.kind]) from None
 
 
 def _port(ctx, param, value):
-    from mifly.cli.radar import _validate_port
+    from mifly.cli.radar_session import _validate_port
 
     return _validate_port(value)
 
@@ -312,12 +245,7 @@ def _port(ctx, param, value):
 @click.option("--mavlink", "mavlink_url", required=True, metavar="URL",
               help="pymavlink connection string: /dev/ttyACM0,921600 | udpin:0.0.0.0:14540 | udpout:HOST:PORT | "
                    "tcp:HOST:PORT.")
-@click.option("--anchor-h-hz", type=FiniteFloat(0, lo_open=True), default=None,
-              help="The anchor's H modulation frequency.")
-@click.option("--anchor-v-hz", type=FiniteFloat(0, lo_open=True), default=None,
-              help="The anchor's V modulation frequency.")
-@click.option("--anchor", "anchor_file", type=click.Path(dir_okay=False), default=None,
-              help="The anchor's settings: the YAML of `mifly anchor dump` (instead of --anchor-h-hz/--anchor-v-hz).")
+@anchor_options
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), default=None,
               help="Calibration file (default: identity calibration).")
 @click.option("--anchor-heading-deg", type=FiniteFloat(-360, 360), default=None,
@@ -351,12 +279,13 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
     configure_logging(verbose)
     stop = threading.Event()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
-    with live_session(stop) as display:
+    with live_session(stop) as display, session_errors():
         summary = run_field(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
                             calibration=calibration, heading_deg=heading, heading_source=heading_source,
-                            record=record, seconds=seconds, message=message, anchor_settings=anchor_settings,
-                            anchor_source=anchor_source, calibration_source=calibration_file,
-                            frame_interval_s=interval, stop=stop, on_status=display.update)
+                            record=record, seconds=seconds, board_access=cli_board_access(), message=message,
+                            anchor_settings=anchor_settings, anchor_source=anchor_source,
+                            calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
+                            stop=stop, on_status=display.update)
     out = summary.to_json()
     if as_json:
         click.echo(json.dumps(out))
@@ -369,7 +298,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
 
 def configure_logging(verbose: int) -> None:
     """Pipeline / driver / link events on stderr only when asked (-v)."""
-    from mifly.cli.radar import configure_logging as radar_logging
+    from mifly.cli.radar_session import configure_logging as radar_logging
 
     radar_logging(verbose)
     radar_logging(verbose, "mifly")

@@ -30,7 +30,7 @@ import math
 import numpy as np
 from scipy import optimize, special, stats
 
-from mifly.core.dsp import block_power_sum
+from mifly.core.dsp.spectra import block_power_sum
 from mifly.core.validate import check_range
 
 __all__ = ["derivative_variance", "false_alarm_probability", "detection_threshold", "detection_probability",

@@ -1,6 +1,6 @@
 """``mifly rehearse``: a field deployment without hardware — one simulated flight drives both radar emulators (on
 pseudo-terminals, in real time) and an emulated flight controller (loopback UDP); ``mifly run``'s own code path
-(:func:`mifly.cli.run.run_field`) localizes and sends ODOMETRY; the flight controller compares what it received
+(:func:`mifly.field.session.run_field`) localizes and sends ODOMETRY; the flight controller compares what it received
 with the truth at each message's ``time_usec``.
 
 The flight: a 3D Lissajous trajectory (``mifly.sim.trajectory_3d``) in front of the anchor, the demo's channel and
@@ -48,7 +48,7 @@ class RehearsalResult:
         return int(sum(1 for a, b in zip(t, t[1:]) if b <= a))
 
     def to_json(self) -> dict:
-        from mifly.field.pipeline import percentile_ms
+        from mifly.field.records import percentile_ms
 
         s = self.summary.to_json()
         e = self.errors_3d_m()
@@ -182,11 +182,13 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
              stop: threading.Event | None = None, heading_deg: float = REHEARSAL_HEADING_DEG,
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
-             board_cpus: set | None = None) -> RehearsalResult:
-    """Fly one simulated flight through the live pipeline (see module docstring)."""
+             board_cpus: set | None = None, board_access) -> RehearsalResult:
+    """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
+    :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
+    the pipeline's status (e.g. a display)."""
     from mifly.core.calibration_record import Calibration
-    from mifly.cli.run import run_field
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+    from mifly.field.session import run_field
 
     if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise ValueError(f"seconds must be a positive number, got {seconds!r}")
@@ -241,7 +243,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                                                                        "V": scenario.anchor.f_v_hz},
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
-                            seconds=seconds, frame_interval_s=interval,
+                            seconds=seconds, board_access=board_access, frame_interval_s=interval,
                             command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)],
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},

@@ -36,7 +36,7 @@ _COV_INDEX = {"cov_xx_m2": 0, "cov_xy_m2": 1, "cov_xz_m2": 2, "cov_yy_m2": 4, "c
 
 
 def row_from_fix_record(rec: dict) -> dict:
-    """A CSV row from a fix record (``mifly.field.pipeline.fix_record`` / ``FlightRecordingReader.fixes()``)."""
+    """A CSV row from a fix record (``mifly.field.records.fix_record`` / ``FlightRecordingReader.fixes()``)."""
     row = {"t_s": rec["t_s"]}
     if rec["status"] == "fix":
         row.update(zip(("x_m", "y_m", "z_m"), rec["position_m"]))

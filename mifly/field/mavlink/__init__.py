@@ -17,6 +17,8 @@ Pure modules (no I/O):
   heading_deg=...)`` (anchor-centred NED, as flight stacks read that message) build pymavlink message objects
   (anchor-frame inputs, frames.md §10 mapping applied); ``encode(msg, system_id, component_id) -> bytes``
   and ``decode(data) -> list`` (pymavlink's own parser).
+* :mod:`mifly.field.mavlink.receiving` — ``handle_each(parser, data, handle, counts)``: a receiving loop's
+  parse-and-dispatch of one buffer, broken messages counted in ``counts["bad_data"]``.
 * :mod:`mifly.core.timesync` — ``TimeSync``: the flight controller's clock against the host's from TIMESYNC
   exchanges (``add_exchange(t_host_sent_s, t_fc_s, t_host_received_s)``; ``synced``, ``offset_s``, ``jitter_s``,
   ``drift_ppm``, ``host_to_fc_s(t)``, ``fc_to_host_s(t)``, ``host_to_fc_usec(t_host_s)``).

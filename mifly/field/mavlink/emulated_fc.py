@@ -26,6 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from scipy.spatial.transform import Rotation
 
 from mifly.core.validate import check_range
+from mifly.field.mavlink.receiving import handle_each
+from mifly.field.worker import Worker
 
 __all__ = ["EmulatedFlightController", "ReceivedPose"]
 
@@ -148,8 +150,7 @@ class EmulatedFlightController:
         self._received: list[ReceivedPose] = []
         self._gaps: list[tuple[float, float]] = []
         self._drops: list[tuple[float, float]] = []
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._worker = Worker(self._run, "mifly-emulated-fc")
         self._counts = {"attitude_sent": 0, "highres_imu_sent": 0, "timesync_answered": 0, "heartbeats_sent": 0,
                         "interval_commands": 0, "rx_messages": 0, "rx_ignored_during_drop": 0, "bad_data": 0,
                         "companion_heartbeats": 0}
@@ -212,19 +213,16 @@ class EmulatedFlightController:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "EmulatedFlightController":
-        if self._thread is not None:
+        if self._worker.started:
             return self
         self._host_start = self._clock()
         if self._t0 is None:
             self._t0 = self._host_start
-        self._thread = threading.Thread(target=self._run, name="mifly-emulated-fc", daemon=True)
-        self._thread.start()
+        self._worker.start()
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        self._worker.stop(timeout_s)
         self._sock.close()
 
     def __enter__(self):
@@ -273,7 +271,7 @@ class EmulatedFlightController:
         next_hb = next_ts = 0.0
         next_att = next_imu = 0.0
         self._sock.settimeout(0.002)
-        while not self._stop.is_set():
+        while not self._worker.stopped:
             now = self._clock()
             t_flight = now - self._t0
             with self._lock:
@@ -307,7 +305,7 @@ class EmulatedFlightController:
             except (socket.timeout, BlockingIOError):
                 continue
             except OSError:
-                if self._stop.is_set():
+                if self._worker.stopped:
                     return
                 continue
             t_rx = self._clock()
@@ -316,16 +314,7 @@ class EmulatedFlightController:
                     self._counts["rx_ignored_during_drop"] += 1
                     continue
             self._peer = addr
-            try:
-                msgs = self._parser.parse_buffer(data) or []
-            except Exception:
-                msgs = []
-                self._counts["bad_data"] += 1
-            for m in msgs:
-                try:
-                    self._handle(m, t_rx)
-                except Exception:
-                    self._counts["bad_data"] += 1
+            handle_each(self._parser, data, lambda m: self._handle(m, t_rx), self._counts)
 
     def _noisy(self, R: np.ndarray) -> np.ndarray:
         if self.attitude_noise_rad <= 0:

@@ -29,8 +29,10 @@ from mifly.field.mavlink.attitude_buffer import GAP, NOT_YET, TOO_OLD, AttitudeB
 from mifly.field.mavlink.fc_frames import attitude_from_fc
 from mifly.field.mavlink.odometry import COMPANION_COMPONENT_ID, mavlink2, odometry_message, \
     vision_position_estimate_message
+from mifly.field.mavlink.receiving import handle_each
 from mifly.core.timesync import NotSynced, TimeSync
 from mifly.core.validate import check_range
+from mifly.field.worker import Worker
 
 __all__ = ["FlightControllerLink", "LinkState", "AttitudeResult", "SendResult", "MavlinkEvent", "LinkError",
            "LINK_LOST", "NO_TIME_SYNC", "NOT_YET", "GAP", "TOO_OLD", "open_connection"]
@@ -216,8 +218,7 @@ class FlightControllerLink:
         self._tx_lock = threading.Lock()
         self._attitude_cv = threading.Condition(self._lock)
         self._fc_seen = threading.Event()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._worker = Worker(self._run, "mifly-mavlink-rx")
         self._pending_sync: dict[int, float] = {}
         self._last_fc_rx_s = math.nan
         self._autopilot = None
@@ -232,16 +233,11 @@ class FlightControllerLink:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FlightControllerLink":
-        if self._thread is not None:
-            return self
-        self._thread = threading.Thread(target=self._run, name="mifly-mavlink-rx", daemon=True)
-        self._thread.start()
+        self._worker.start()
         return self
 
     def stop(self, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        self._worker.stop(timeout_s)
         try:
             self._conn.close()
         except Exception:
@@ -424,7 +420,7 @@ class FlightControllerLink:
             self._state = LinkState(up, reason, st.fc, self._autopilot, st.since_s)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while not self._worker.stopped:
             try:
                 self._periodic(self._clock())
                 ready = self._conn.select(0.01)
@@ -435,21 +431,12 @@ class FlightControllerLink:
             except Exception as exc:  # a serial port unplugged, a socket error: report, keep trying
                 with self._lock:
                     self._conn_error = f"connection error: {exc}"
-                self._stop.wait(0.1)
+                self._worker.wait_stop(0.1)
                 continue
             if not data:
                 continue
             t = self._clock()
-            try:
-                msgs = self._rx_mav.parse_buffer(bytes(data)) or []
-            except Exception:
-                msgs = []
-                self._counts["bad_data"] += 1
-            for msg in msgs:
-                try:
-                    self._handle(msg, t)
-                except Exception:
-                    self._counts["bad_data"] += 1
+            handle_each(self._rx_mav, bytes(data), lambda msg: self._handle(msg, t), self._counts)
 
     def _periodic(self, now: float) -> None:
         if now >= self._next["heartbeat"]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mifly.offline.eval.align import RigidTransform
+from mifly.offline.eval.transforms import RigidTransform
 from mifly.offline.eval.mocap import MotiveTake
 from mifly.offline.eval.poses import PoseTrack
 from mifly.core.frames import euler_to_matrix, matrix_to_quat, rot_x, rot_y, rot_z

@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mifly.offline.eval.align import Alignment, MocapInterpolator, RigidTransform, align
+from mifly.offline.eval.align import Alignment, align
+from mifly.offline.eval.time_offset import MocapInterpolator
+from mifly.offline.eval.transforms import RigidTransform
 from mifly.offline.eval.mocap import MocapTrack
 from mifly.offline.eval.poses import PoseTrack
 from mifly.offline.error_stats import AXES, anchor_off_boresight_rad, percentile_table, pose_errors

@@ -1,333 +1,33 @@
-"""Method "ekf": an error-state (multiplicative) Kalman filter over the IMU with the radars' observations as
-measurements — a separate method beside the single-shot localizer (hw_docs/fusion.md).
-
-Nominal state: position ``p`` and velocity ``v`` of the drone in the anchor frame (m, m/s), attitude ``R = R_df^a``
-(body → anchor, also given as a Hamilton scalar-first quaternion; hw_docs/frames.md §4), gyro bias ``b_g`` (rad/s)
-and accelerometer bias ``b_a`` (m/s², both body frame), and the attitude source's bias ``β`` (rad, anchor frame:
-the flight controller reports ``Exp(β) R_true``; its z component is the heading bias). Error state (18,):
-``δx = [δp (0:3), δv (3:6), δθ (6:9), δb_g (9:12), δb_a (12:15), δβ (15:18)]`` with ``R_true = R · Exp(δθ)``
-(a body-frame attitude error).
-
-* Propagation per IMU sample: ``ω = ω_m − b_g``, ``a = f_m − b_a`` (specific force, body frame: a level hovering
-  drone reads ``+g`` on body z), ``ṗ = v``, ``v̇ = R a + g_a`` with ``g_a = (0, 0, −g)`` (z_a is up), ``Ṙ = R[ω]×``.
-* Radar measurement, per observation at its own time stamp (no pairing): the vector from radar i to the anchor
-  in the body frame is ``d = −Rᵀ p − l_i`` (anchor at the origin of ``a``, lever arm ``l_i``), and the radar
-  measures ``r = |d|`` and ``s = b_i · d / |d|`` (frames.md §5.1, the model of :mod:`mifly.core.geometry`), optionally
-  also the Doppler range rate ``ṙ = u · ḋ``.
-* Attitude measurement (optional): the flight controller's attitude, the heading reference — yaw about the
-  anchor's vertical is unobservable from the gyro and the radars alone (rotating the drone and its position about
-  the vertical through the anchor changes no radar measurement).
-* Innovation gating: an observation whose normalised innovation squared exceeds the chi-square quantile
-  ``gate_probability`` for its dimension is rejected; a run of rejections or a long gap re-initializes.
-
-Times are on the IMU clock (hw_docs/frames.md §7–8): a radar observation at ``t_s`` (host clock; the localizer's
-``observe`` has already removed the radar's ``latency_s``, so it is the acquisition instant) is applied at
-``t_s + imu_time_offset_s``.
+"""The error-state Kalman filter itself: :class:`ImuRadarFilter` — IMU propagation (midpoint integration of the
+nominal state, the 18 × 18 covariance), radar and attitude updates with chi-square gating (Joseph form, error-state
+injection and reset), (re-)initialization from an H/V pair, and the batch :meth:`ImuRadarFilter.run`. The model is
+described in :mod:`mifly.core.ekf`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mifly.core.calibration_record import Calibration
 from mifly.core import geometry
+from mifly.core.ekf.config import FilterConfig
+from mifly.core.ekf.measurements import radar_measurement, yaw_measurement
+from mifly.core.ekf.state import (GRAVITY_M_S2, STATE_DIM, _BA, _BG, _BT, _P, _TH, _V, FilterState, FilterTrack,
+                                  InertialSamples, UpdateResult, _exp, _log, _skew)
 from mifly.core.fix import NoFix, PoseFix, RadarObservation
 from mifly.core.frames import RADAR_NAMES, matrix_to_quat
 from mifly.core.imu import ImuLog
+from mifly.core.mountings import radar_mountings
 from mifly.core.validate import as_finite_array, check_range
 
-__all__ = ["ImuRadarFilter", "FilterConfig", "FilterState", "FilterTrack", "InertialSamples", "UpdateResult",
-           "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "METHOD"]
+__all__ = ["ImuRadarFilter"]
 
-#: The method's name (beside the single-shot localizer's "mifly" and "baseline").
-METHOD = "ekf"
-#: Standard gravity, m/s²; the anchor frame's gravity vector is ``(0, 0, −GRAVITY_M_S2)``.
-GRAVITY_M_S2 = 9.81
-#: Error-state dimension.
-STATE_DIM = 18
-_P, _V, _TH, _BG, _BA, _BT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), slice(15, 18)
 _GRAVITY = np.array([0.0, 0.0, -GRAVITY_M_S2])
 
 
-def _skew(w: np.ndarray) -> np.ndarray:
-    """``[w]×`` (3, 3) for w (3,)."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def _exp(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``Exp(φ)`` of a rotation vector (3,) (Rodrigues)."""
-    angle = float(np.linalg.norm(phi))
-    K = _skew(phi)
-    if angle < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (math.sin(angle) / angle) * K + ((1.0 - math.cos(angle)) / angle ** 2) * K @ K
-
-
-def _log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) of a rotation matrix."""
-    return Rotation.from_matrix(R).as_rotvec()
-
-
-# ---------------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class InertialSamples:
-    """Raw gyro and accelerometer samples on the IMU clock (body frame ``df``, hw_docs/frames.md §3).
-
-    Attributes:
-        t_s: (N,) strictly increasing sample times on the IMU clock, s.
-        gyro_rad_s: (N, 3) angular rate ``ω`` with ``dR_df^a/dt = R_df^a [ω]×``, rad/s.
-        accel_m_s2: (N, 3) specific force ``f = Rᵀ (a − g_a)``, m/s² (a level drone at rest reads (0, 0, +g)).
-    """
-
-    t_s: np.ndarray
-    gyro_rad_s: np.ndarray
-    accel_m_s2: np.ndarray
-
-    def __post_init__(self):
-        t = as_finite_array(self.t_s, "t_s", shape=(None,))
-        if t.shape[0] < 2:
-            raise ValueError(f"t_s must hold at least 2 samples, got {t.shape[0]}")
-        if np.any(np.diff(t) <= 0):
-            raise ValueError("t_s must be strictly increasing")
-        object.__setattr__(self, "t_s", t)
-        object.__setattr__(self, "gyro_rad_s", as_finite_array(self.gyro_rad_s, "gyro_rad_s", shape=(t.shape[0], 3)))
-        object.__setattr__(self, "accel_m_s2", as_finite_array(self.accel_m_s2, "accel_m_s2", shape=(t.shape[0], 3)))
-
-    def __len__(self) -> int:
-        return int(self.t_s.shape[0])
-
-
-@dataclass(frozen=True)
-class FilterConfig:
-    """Noise model and logic of :class:`ImuRadarFilter` (units in the names; hw_docs/fusion.md §3).
-
-    Attributes:
-        gyro_noise_density: white gyro noise, rad/s/√Hz.
-        accel_noise_density: white accelerometer noise, m/s²/√Hz.
-        gyro_bias_walk: gyro bias random walk, rad/s²/√Hz.
-        accel_bias_walk: accelerometer bias random walk, m/s³/√Hz.
-        init_position_sigma_m: floor added to the initial fix's position σ, m.
-        init_velocity_sigma_m_s: initial velocity σ (the velocity starts at zero unless given), m/s.
-        init_attitude_sigma_rad: initial attitude σ per axis, rad.
-        init_gyro_bias_sigma_rad_s, init_accel_bias_sigma_m_s2: initial bias σ per axis.
-        range_sigma_floor_m, sin_sigma_floor: added in quadrature to each observation's own σ (model error).
-        measurement_variance_scale: multiplies each observation's own variances (CRB-style → actual).
-        use_radial_velocity: also use the Doppler range rate of observations that carry one.
-        radial_velocity_sigma_m_s: its σ, m/s.
-        attitude_axes: what the attitude source (the flight controller) is used for: "full" (its whole attitude)
-            or "yaw" (heading only; roll and pitch are then observable from the accelerometer and the radars, but
-            weakly — a tilt error and a horizontal accelerometer bias look alike until the drone turns).
-        attitude_sigma_rad: (3,) σ of the attitude source's white error about body x, y, z, rad ("yaw" uses the
-            last).
-        attitude_bias_sigma_rad: (3,) prior σ of the attitude source's slowly varying bias β (a state; a rotation
-            about the anchor frame's x, y, z applied to the true attitude), rad. Its z part, the heading bias, is
-            unobservable (hw_docs/fusion.md §5): its σ stays in the covariance, as it should.
-        attitude_bias_walk: random walk of β, rad/√s.
-        attitude_period_s: the attitude source is applied at most this often (batch runs), s.
-        gate_probability: chi-square gate: an innovation beyond this quantile of its distribution is rejected.
-        init_pair_dt_s: (re-)initialization needs an H and a V observation this close in time, s.
-        max_coast_s: with no accepted radar update for this long the output is flagged invalid and the next
-            pair re-initializes position and velocity, s.
-        reinit_after_rejections: this many consecutive gated-out radar observations re-initialize too.
-        max_imu_dt_s: a longer interval between IMU samples resets the filter (it cannot be integrated), s.
-        max_lag_s: an observation this much older than the filter time is still applied (against the state moved
-            back along v and ω); older ones are refused, s.
-    """
-
-    gyro_noise_density: float = 5e-4
-    accel_noise_density: float = 4e-3
-    gyro_bias_walk: float = 2e-5
-    accel_bias_walk: float = 2e-4
-    init_position_sigma_m: float = 0.02
-    init_velocity_sigma_m_s: float = 1.0
-    init_attitude_sigma_rad: float = float(np.deg2rad(1.0))
-    init_gyro_bias_sigma_rad_s: float = float(np.deg2rad(1.0))
-    init_accel_bias_sigma_m_s2: float = 0.1
-    range_sigma_floor_m: float = 0.003
-    sin_sigma_floor: float = 0.002
-    measurement_variance_scale: float = 1.5
-    use_radial_velocity: bool = True
-    radial_velocity_sigma_m_s: float = 0.05
-    attitude_axes: str = "full"
-    attitude_sigma_rad: tuple = (float(np.deg2rad(0.3)),) * 3
-    attitude_bias_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
-    attitude_bias_walk: float = 2e-4
-    attitude_period_s: float = 0.05
-    gate_probability: float = 0.9999
-    init_pair_dt_s: float = 0.03
-    max_coast_s: float = 2.0
-    reinit_after_rejections: int = 10
-    max_imu_dt_s: float = 0.05
-    max_lag_s: float = 0.1
-
-    def __post_init__(self):
-        positive = {
-            "gyro_noise_density": (0.0, 1.0), "accel_noise_density": (0.0, 10.0), "gyro_bias_walk": (0.0, 1.0),
-            "accel_bias_walk": (0.0, 10.0), "init_position_sigma_m": (0.0, 10.0),
-            "init_velocity_sigma_m_s": (0.0, 50.0), "init_attitude_sigma_rad": (0.0, 3.2),
-            "init_gyro_bias_sigma_rad_s": (0.0, 1.0), "init_accel_bias_sigma_m_s2": (0.0, 10.0),
-            "range_sigma_floor_m": (0.0, 1.0), "sin_sigma_floor": (0.0, 1.0),
-            "measurement_variance_scale": (0.0, 1e4), "radial_velocity_sigma_m_s": (0.0, 10.0),
-            "attitude_period_s": (0.0, 10.0), "init_pair_dt_s": (0.0, 1.0), "max_coast_s": (0.0, 60.0),
-            "max_imu_dt_s": (0.0, 10.0), "max_lag_s": (0.0, 10.0), "attitude_bias_walk": (0.0, 1.0),
-        }
-        for name, (lo, hi) in positive.items():
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)):
-                raise ValueError(f"{name} must be a number, got {v!r}")
-            check_range(v, name, lo, hi, lo_open=True)
-        check_range(self.gate_probability, "gate_probability", 0.0, 1.0, lo_open=True, hi_open=True)
-        if self.attitude_axes not in ("yaw", "full"):
-            raise ValueError(f"attitude_axes must be 'yaw' or 'full', got {self.attitude_axes!r}")
-        if not isinstance(self.use_radial_velocity, bool):
-            raise ValueError(f"use_radial_velocity must be a bool, got {self.use_radial_velocity!r}")
-        r = self.reinit_after_rejections
-        if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 10_000:
-            raise ValueError(f"reinit_after_rejections must be an integer within [1, 10000], got {r!r}")
-        for name in ("attitude_sigma_rad", "attitude_bias_sigma_rad"):
-            att = as_finite_array(getattr(self, name), name, shape=(3,))
-            if np.any(att <= 0) or np.any(att > 3.2):
-                raise ValueError(f"{name} must lie within (0, 3.2] rad per axis, got {att.tolist()}")
-            object.__setattr__(self, name, tuple(float(x) for x in att))
-
-
-@dataclass(frozen=True, eq=False)
-class FilterState:
-    """The filter's estimate at one instant.
-
-    Attributes:
-        t_s: IMU-clock time, s.
-        position_m, velocity_m_s: (3,) drone in the anchor frame, m and m/s.
-        R_df_a: (3, 3) attitude body → anchor; quat_wxyz: (4,) the same, Hamilton scalar-first, w ≥ 0.
-        gyro_bias_rad_s, accel_bias_m_s2: (3,) estimated biases (body frame).
-        attitude_source_bias_rad: (3,) estimated bias β of the attitude source (anchor frame), rad.
-        covariance: (18, 18) of the error state ``[δp, δv, δθ, δb_g, δb_a, δβ]`` (m, m/s, rad body frame, rad/s,
-            m/s², rad).
-        valid: initialized and not coasting beyond ``max_coast_s``.
-    """
-
-    t_s: float
-    position_m: np.ndarray
-    velocity_m_s: np.ndarray
-    R_df_a: np.ndarray
-    quat_wxyz: np.ndarray
-    gyro_bias_rad_s: np.ndarray
-    accel_bias_m_s2: np.ndarray
-    attitude_source_bias_rad: np.ndarray
-    covariance: np.ndarray
-    valid: bool
-
-
-@dataclass(frozen=True)
-class UpdateResult:
-    """Outcome of one measurement.
-
-    Attributes:
-        t_s: IMU-clock time it was applied at, s.
-        source: "H", "V" (radar) or "attitude".
-        accepted: whether it changed the state (an initialization counts).
-        nis: normalised innovation squared (NaN when not computed).
-        reason: "" when accepted, else why not ("gated: …", "not initialized: …", "stale: …").
-        initialized: this measurement (re-)initialized the filter.
-    """
-
-    t_s: float
-    source: str
-    accepted: bool
-    nis: float = float("nan")
-    reason: str = ""
-    initialized: bool = False
-
-
-@dataclass(frozen=True, eq=False)
-class FilterTrack:
-    """Output of :meth:`ImuRadarFilter.run`, one row per IMU sample (IMU rate).
-
-    Attributes:
-        t_s: (N,) IMU-clock times, s.
-        position_m, velocity_m_s: (N, 3); R_df_a: (N, 3, 3); quat_wxyz: (N, 4); gyro_bias_rad_s,
-            accel_bias_m_s2, attitude_source_bias_rad: (N, 3) — NaN before the first initialization.
-        covariance: (N, 18, 18) error-state covariance (NaN before initialization).
-        valid: (N,) bool — initialized and not coasting beyond ``max_coast_s`` (never a stale pose as new).
-        updates: [UpdateResult] of every radar observation and attitude measurement, in time order.
-    """
-
-    t_s: np.ndarray
-    position_m: np.ndarray
-    velocity_m_s: np.ndarray
-    R_df_a: np.ndarray
-    quat_wxyz: np.ndarray
-    gyro_bias_rad_s: np.ndarray
-    accel_bias_m_s2: np.ndarray
-    attitude_source_bias_rad: np.ndarray
-    covariance: np.ndarray
-    valid: np.ndarray
-    updates: list = field(default_factory=list)
-
-    def position_sigma_m(self) -> np.ndarray:
-        """(N,) ``√trace`` of the position covariance, m."""
-        return np.sqrt(np.trace(self.covariance[:, _P, _P], axis1=1, axis2=2))
-
-
-# ---------------------------------------------------------------------------------------------------------------
-def radar_measurement(position_m: np.ndarray, velocity_m_s: np.ndarray, R_df_a: np.ndarray, omega_rad_s: np.ndarray,
-                      baseline: np.ndarray, lever_arm_m: np.ndarray):
-    """One radar's predicted measurement and its Jacobian with respect to the error state.
-
-    Model (frames.md §5.1, as in :func:`mifly.core.geometry.solve_anchor_position`): ``d = −Rᵀ p − l`` (radar → anchor,
-    body frame), ``r = |d|``, ``s = b·d/r``, range rate ``ṙ = u·ḋ`` with ``ḋ = −Rᵀ v + ω × Rᵀ p``.
-
-    Args:
-        position_m, velocity_m_s: (3,) drone in the anchor frame; R_df_a: (3, 3); omega_rad_s: (3,) bias-corrected
-            body rate; baseline: (3,) the radar's RX baseline axis in the body frame; lever_arm_m: (3,).
-    Returns:
-        ``h (3,) = (r, s, ṙ)`` and ``H (3, 18)`` = ∂h/∂δx for ``R_true = R Exp(δθ)`` and ``b_g`` entering ω as
-        ``ω = ω_m − b_g``.
-    """
-    Rt = R_df_a.T
-    m = Rt @ position_m
-    n = Rt @ velocity_m_s
-    d = -m - lever_arm_m
-    r = float(np.linalg.norm(d))
-    u = d / r
-    s = float(baseline @ u)
-    d_dot = -n + np.cross(omega_rad_s, m)
-    r_dot = float(u @ d_dot)
-    Mx, Nx, Wx = _skew(m), _skew(n), _skew(omega_rad_s)
-    dd = np.zeros((3, STATE_DIM))  # ∂d/∂δx
-    dd[:, _P] = -Rt
-    dd[:, _TH] = -Mx
-    ddot = np.zeros((3, STATE_DIM))  # ∂ḋ/∂δx
-    ddot[:, _P] = Wx @ Rt
-    ddot[:, _V] = -Rt
-    ddot[:, _TH] = -Nx + Wx @ Mx
-    ddot[:, _BG] = Mx
-    du = (np.eye(3) - np.outer(u, u)) / r @ dd  # ∂u/∂δx
-    H = np.empty((3, STATE_DIM))
-    H[0] = u @ dd
-    H[1] = (baseline - s * u) / r @ dd
-    H[2] = d_dot @ du + u @ ddot
-    return np.array([r, s, r_dot]), H
-
-
-def yaw_measurement(R_df_a: np.ndarray):
-    """Yaw of ``R_df_a`` (frames.md §4: ``atan2(−R₀₁, R₁₁)``) and its Jacobian (STATE_DIM,) for ``R Exp(δθ)``.
-
-    Valid away from pitch = ±90°. ``∂(R e_j)/∂δθ = −R [e_j]×``.
-    """
-    A, B = -R_df_a[0, 1], R_df_a[1, 1]
-    dA = (R_df_a @ _skew(np.array([0.0, 1.0, 0.0])))[0]
-    dB = -(R_df_a @ _skew(np.array([0.0, 1.0, 0.0])))[1]
-    H = np.zeros(STATE_DIM)
-    H[_TH] = (B * dA - A * dB) / (A * A + B * B)
-    return math.atan2(A, B), H
-
-
 class ImuRadarFilter:
-    """Error-state EKF fusing the IMU's gyro and accelerometer with the radars' observations (module docstring).
+    """Error-state EKF fusing the IMU's gyro and accelerometer with the radars' observations (:mod:`mifly.core.ekf`).
 
     Incremental use: :meth:`initialize` (or let :meth:`update` initialize from the first H/V pair once an attitude
     is known from :meth:`update_attitude`), then in time order :meth:`propagate` for every IMU sample,
@@ -346,12 +46,7 @@ class ImuRadarFilter:
         self.calibration = Calibration.identity() if calibration is None else calibration
         if not isinstance(self.calibration, Calibration):
             raise ValueError(f"calibration must be a Calibration, got {type(self.calibration).__name__}")
-        cal = self.calibration.radars
-        self._R_mount = np.stack([cal[n].R_body_from_radar for n in RADAR_NAMES])
-        self._arms = np.stack([cal[n].lever_arm_m for n in RADAR_NAMES])
-        b, _ = geometry.mounting_axes(self._R_mount)
-        if np.linalg.norm(np.cross(b[0], b[1])) < 0.1:
-            raise ValueError("calibration: the H and V radars' RX baselines must not be (nearly) parallel")
+        self._R_mount, self._arms, b = radar_mountings(self.calibration)
         self._baseline = {n: b[i] for i, n in enumerate(RADAR_NAMES)}
         self._arm = {n: self._arms[i] for i, n in enumerate(RADAR_NAMES)}
         from scipy.special import gammaincinv

@@ -1,0 +1,66 @@
+"""The recorded form of the live pipeline's outcomes (FIX_SCHEMA of ``mifly.flight_recording``; also the poses
+CSV's source): :func:`fix_record` for a PoseFix / NoFix, :func:`frame_ref` for the frames it came from,
+:func:`reason_key` (a NoFix reason without its numbers, for counting) and :func:`percentile_ms` (latencies in s →
+a percentile in ms). Pure functions.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from mifly.core.fix import NoFix, PoseFix
+from mifly.field.attitude import AttitudeWindow
+
+__all__ = ["reason_key", "frame_ref", "fix_record", "percentile_ms"]
+
+_NUM = re.compile(r"[0-9(\[]")
+
+
+def reason_key(reason) -> str:
+    """A NoFix (or its reason text) → a short key without numbers: the text up to its first digit, ``(`` or
+    ``[``, e.g. ``"H: anchor sideband SNR 1.2 dB below threshold 3.0 dB"`` → ``"H: anchor sideband SNR"``. A NoFix
+    with a ``code`` attribute (newer localizers) gives ``"<radar>: <code>"``."""
+    if isinstance(reason, NoFix):
+        code = getattr(reason, "code", None)
+        if code:
+            return f"{reason.radar}: {code}" if reason.radar else str(code)
+        reason = reason.reason
+    text = str(reason)
+    m = _NUM.search(text)
+    key = (text[:m.start()] if m else text).strip().rstrip(":,;=").strip()
+    return key or text.strip()
+
+
+def frame_ref(index, frame_number, timestamp_s, arrival_s) -> dict:
+    """One frame of a fix record: its index in the pairing, frame number, stamp and arrival (s)."""
+    return {"index": int(index), "frame_number": int(frame_number), "timestamp_s": float(timestamp_s),
+            "arrival_s": None if arrival_s is None else float(arrival_s)}
+
+
+def fix_record(outcome: PoseFix | NoFix, *, frames: dict | None = None, imu: AttitudeWindow | None = None,
+               t_done_s: float | None = None, sent: bool = False, t_sent_s: float | None = None,
+               reset_counter: int | None = None, not_sent_reason: str | None = None) -> dict:
+    """The recorded form (FIX_SCHEMA of mifly.flight_recording) of one localizer outcome."""
+    rec: dict = {"t_s": float(outcome.t_s), "frames": frames or {"H": None, "V": None},
+                 "imu": None if imu is None else {"first": imu.first, "last": imu.last},
+                 "t_done_s": t_done_s, "sent": bool(sent), "t_sent_s": t_sent_s, "reset_counter": reset_counter}
+    if isinstance(outcome, PoseFix):
+        rec.update(status="fix", reason=None, reason_key=None, radar=None,
+                   position_m=[float(v) for v in outcome.position_m],
+                   quat_wxyz=[float(v) for v in outcome.quat_wxyz],
+                   covariance_m2=[float(v) for v in np.asarray(outcome.covariance_m2).reshape(-1)],
+                   snr_db={k: float(v) for k, v in outcome.snr_db.items()})
+        if not_sent_reason:
+            rec["not_sent_reason"] = not_sent_reason
+    else:
+        rec.update(status="nofix", reason=outcome.reason, reason_key=reason_key(outcome), radar=outcome.radar,
+                   position_m=None, quat_wxyz=None, covariance_m2=None, snr_db=None)
+    return rec
+
+
+def percentile_ms(values_s, q: float) -> float | None:
+    """The q-th percentile of latencies in s, as ms rounded to 0.001 ms; None when there are none."""
+    if len(values_s) == 0:
+        return None
+    return round(float(np.percentile(np.asarray(values_s, dtype=float), q)) * 1e3, 3)

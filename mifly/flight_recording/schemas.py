@@ -1,0 +1,161 @@
+"""Format version 2, the flight recording: its topics and the JSON schemas of the channels it adds to version 1
+(hw_docs/recording-format.md §8), and the Foxglove well-known schemas ``foxglove.PoseInFrame`` /
+``foxglove.FrameTransform`` with the functions building those messages from a fix (position m, quaternion w x y z,
+body → anchor). The schema titles (``mifly.flight.Settings``, ``mifly.imu.Attitude``, …) are names inside the file
+format, not module paths.
+"""
+from __future__ import annotations
+
+from radar_hal.recording.schemas import FRAME_SCHEMA
+
+FLIGHT_FORMAT_VERSION = 2
+SETTINGS_TOPIC = "/flight/settings"
+EVENT_TOPIC = "/flight/event"
+FIX_TOPIC = "/localizer/fix"
+ATTITUDE_TOPIC = "/imu/attitude"
+POSE_TOPIC = "/pose"
+TF_TOPIC = "/tf"
+MAVLINK_TOPICS = {"rx": "/mavlink/rx", "tx": "/mavlink/tx"}
+ANCHOR_FRAME_ID = "anchor"
+BODY_FRAME_ID = "body"
+_S = "https://json-schema.org/draft/2020-12/schema"
+
+# --- schemas --------------------------------------------------------------------------------------------------------
+FLIGHT_FRAME_SCHEMA = {**FRAME_SCHEMA, "properties": {
+    **FRAME_SCHEMA["properties"],
+    "timestamp_s": {"type": "number", "description": "the frame's stamp as the live pipeline used it (host "
+                                                     "monotonic s); absent: equal to arrival_s"},
+    "session": {"type": "integer", "description": "driver reconnect count when the frame arrived"}}}
+
+SETTINGS_SCHEMA = {
+    "$schema": _S, "title": "mifly.flight.Settings",
+    "description": "What the flight ran with: calibration, anchor, heading and its source, command line.",
+    "type": "object",
+    "properties": {
+        "calibration": {"type": ["object", "null"], "description": "mifly.core.calibration_record.Calibration.to_dict()"},
+        "calibration_source": {"type": ["string", "null"]},
+        "f_mod_hz": {"type": ["object", "null"], "description": "{H, V}: anchor modulation frequencies, Hz"},
+        "anchor": {"type": ["object", "null"], "description": "anchor settings (YAML of `mifly anchor dump`)"},
+        "anchor_source": {"type": ["string", "null"]},
+        "heading_deg": {"type": ["number", "null"], "description": "compass heading of the anchor frame's +y"},
+        "heading_source": {"type": ["string", "null"]},
+        "command": {"type": "array", "items": {"type": "string"}},
+        "localizer": {"type": "object", "description": "LocalizerConfig fields"},
+        "message": {"type": ["string", "null"], "description": "odometry or vision-position-estimate"},
+        "mavlink": {"type": ["string", "null"], "description": "connection string"},
+    },
+    "required": ["calibration", "f_mod_hz", "heading_deg", "command"],
+}
+
+MAVLINK_SCHEMA = {
+    "$schema": _S, "title": "mifly.mavlink.Message",
+    "description": "One MAVLink message as received (rx) or sent (tx) by the companion computer.",
+    "type": "object",
+    "properties": {
+        "direction": {"enum": ["rx", "tx"]},
+        "t_host_s": {"type": "number", "description": "host monotonic s: rx = arrival, tx = bytes written"},
+        "raw": {"type": "string", "contentEncoding": "base64", "description": "the message's bytes on the wire"},
+        "msg_id": {"type": ["integer", "null"]},
+        "name": {"type": ["string", "null"], "description": "e.g. ATTITUDE_QUATERNION"},
+        "fields": {"type": ["object", "null"], "description": "decoded fields (pymavlink to_dict, bytes as hex)"},
+    },
+    "required": ["direction", "t_host_s", "raw"],
+}
+
+ATTITUDE_SCHEMA = {
+    "$schema": _S, "title": "mifly.imu.Attitude",
+    "description": "One attitude sample as given to the localizer (body df → anchor frame).",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer", "description": "0, 1, 2, ... in write order"},
+        "t_s": {"type": "number", "description": "sample time on the host monotonic clock (FC time mapped), s"},
+        "t_fc_s": {"type": ["number", "null"], "description": "the flight controller's own time stamp, s"},
+        "arrival_s": {"type": ["number", "null"], "description": "host monotonic s when it arrived"},
+        "q_frd_ned_wxyz": {"type": ["array", "null"], "items": {"type": "number"},
+                           "description": "the FC's attitude, body FRD → NED, Hamilton w, x, y, z"},
+        "rpy_rad": {"type": "array", "items": {"type": "number"},
+                    "description": "roll, pitch, yaw of R_df^a (hw_docs/frames.md §4), rad"},
+    },
+    "required": ["seq", "t_s", "rpy_rad"],
+}
+
+FIX_SCHEMA = {
+    "$schema": _S, "title": "mifly.localizer.Fix",
+    "description": "One localizer outcome: a pose fix or a NoFix with its reason.",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer"},
+        "status": {"enum": ["fix", "nofix"]},
+        "t_s": {"type": ["number", "null"], "description": "fix instant, host monotonic s"},
+        "reason": {"type": ["string", "null"]},
+        "reason_key": {"type": ["string", "null"], "description": "reason without numbers (for counting)"},
+        "radar": {"type": ["string", "null"]},
+        "frames": {"type": "object", "description": "{H, V}: {index, frame_number, timestamp_s, arrival_s} or null"},
+        "imu": {"type": ["object", "null"], "description": "{first, last}: attitude seq range given to the localizer"},
+        "position_m": {"type": ["array", "null"], "items": {"type": "number"}},
+        "quat_wxyz": {"type": ["array", "null"], "items": {"type": "number"}},
+        "covariance_m2": {"type": ["array", "null"], "items": {"type": "number"}, "description": "3×3 row-major"},
+        "snr_db": {"type": ["object", "null"]},
+        "t_done_s": {"type": ["number", "null"], "description": "host s when the localizer returned"},
+        "sent": {"type": "boolean"},
+        "t_sent_s": {"type": ["number", "null"], "description": "host s when its MAVLink bytes were written"},
+        "reset_counter": {"type": ["integer", "null"]},
+    },
+    "required": ["seq", "status", "t_s"],
+}
+
+EVENT_SCHEMA = {
+    "$schema": _S, "title": "mifly.flight.Event",
+    "description": "A discontinuity or state change of the live pipeline.",
+    "type": "object",
+    "properties": {"t_s": {"type": "number"}, "kind": {"type": "string"}, "detail": {"type": "string"},
+                   "reset_counter": {"type": ["integer", "null"]}},
+    "required": ["t_s", "kind"],
+}
+
+# The Foxglove well-known schemas, as published in foxglove/foxglove-sdk schemas/jsonschema/{PoseInFrame,
+# FrameTransform}.json (required fields and types; optional lineage fields left out).
+_TIME = {"type": "object", "title": "time", "properties": {
+    "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_VEC3 = {"title": "foxglove.Vector3", "type": "object",
+         "properties": {k: {"type": "number"} for k in "xyz"}, "required": ["x", "y", "z"]}
+_QUAT = {"title": "foxglove.Quaternion", "type": "object",
+         "properties": {k: {"type": "number"} for k in "xyzw"}, "required": ["x", "y", "z", "w"]}
+POSE_IN_FRAME_SCHEMA = {
+    "title": "foxglove.PoseInFrame", "description": "A timestamped pose for an object or reference frame in 3D space",
+    "type": "object",
+    "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
+                   "pose": {"title": "foxglove.Pose", "type": "object",
+                            "properties": {"position": _VEC3, "orientation": _QUAT},
+                            "required": ["position", "orientation"]}},
+    "required": ["timestamp", "frame_id", "pose"],
+}
+FRAME_TRANSFORM_SCHEMA = {
+    "title": "foxglove.FrameTransform", "description": "A transform between two reference frames in 3D space",
+    "type": "object",
+    "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
+                   "translation": _VEC3, "rotation": _QUAT},
+    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+}
+
+
+def foxglove_time(ns: int) -> dict:
+    """Foxglove ``time`` from UTC nanoseconds (≥ 0)."""
+    ns = max(0, int(ns))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def pose_in_frame(ns: int, position_m, quat_wxyz) -> dict:
+    """``foxglove.PoseInFrame`` of the drone in the anchor frame (quaternion body → anchor, x y z w)."""
+    p = [float(v) for v in position_m]
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return {"timestamp": foxglove_time(ns), "frame_id": ANCHOR_FRAME_ID,
+            "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": {"x": x, "y": y, "z": z, "w": w}}}
+
+
+def frame_transform(ns: int, position_m, quat_wxyz) -> dict:
+    """``foxglove.FrameTransform`` anchor → body: the body frame's origin and orientation in the anchor frame."""
+    p = [float(v) for v in position_m]
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    return {"timestamp": foxglove_time(ns), "parent_frame_id": ANCHOR_FRAME_ID, "child_frame_id": BODY_FRAME_ID,
+            "translation": {"x": p[0], "y": p[1], "z": p[2]}, "rotation": {"x": x, "y": y, "z": z, "w": w}}
