@@ -5,7 +5,13 @@ flight), the emulated flight controller on loopback UDP, the pipeline pinned to 
 frame synthesis — standing in for the real boards — on the other core when there is one). Prints the latency
 p50/p99, the localizer's share of it, and what was sent.
 
-    .venv/bin/python benchmarks/bench_run_latency.py [--seconds 20] [--interval-ms 11] [--record]
+    .venv/bin/python benchmarks/bench_run_latency.py [--seconds 20] [--interval-ms 11] [--attitude-hz 20,50,200]
+        [--record] [--compare-offline]
+
+One run per attitude rate (the link asks for it, the emulated flight controller grants at most it): poses per pair,
+the stages of each sent pose (``stages_ms``: pairing, wait, attitude, fix, send; ``from_ready`` pair decided →
+bytes written; ``from_acquisition`` later frame's acquisition mid-point → bytes written), how many fixes used a
+propagated attitude, and with ``--compare-offline`` the FC's errors against ``mifly localize`` on the recording.
 
 ``--cpu`` measures instead the pipeline's own work per pair, in CPU time of the one thread doing it (so a loaded
 machine's waiting for a core does not count): pairing, the attitude window, ``Localizer.fix``, encoding ODOMETRY
@@ -90,6 +96,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--record", action="store_true", help="also write the flight recording (costs CPU)")
     ap.add_argument("--cpu", action="store_true", help="CPU time of the per-pair work only (see docstring)")
+    ap.add_argument("--attitude-hz", default="20,50,200",
+                    help="comma-separated attitude rates, one run each (the link asks, the emulated FC grants)")
+    ap.add_argument("--compare-offline", action="store_true",
+                    help="record each run and compare the FC's errors with `mifly localize` on the recording")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -103,25 +113,54 @@ def main() -> None:
     from mifly.cli.run import cli_board_access
     from mifly.field.rehearsal import rehearse
 
-    rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if args.record else None
-    r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,
-                 frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus,
-                 board_access=cli_board_access())
-    s = r.summary
-    lat = np.asarray(s.latency_s) * 1e3
-    loc = np.asarray(s.localizer_s) * 1e3
-    out = {"seconds": round(s.seconds, 2), "interval_ms": args.interval_ms, "pairs": s.pairs, "fixes": s.fixes,
-           "sent": s.sent, "stale_sent": s.stale_sent, "nofix": dict(sorted(s.nofix.items())),
-           "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
-                          "p90": round(float(np.percentile(lat, 90)), 3) if lat.size else None,
-                          "p99": round(float(np.percentile(lat, 99)), 3) if lat.size else None},
-           "localizer_ms": {"p50": round(float(np.percentile(loc, 50)), 3) if loc.size else None,
-                            "p99": round(float(np.percentile(loc, 99)), 3) if loc.size else None},
-           "localizer_share_of_latency_p50": round(float(np.percentile(loc, 50) / np.percentile(lat, 50)), 3)
-           if lat.size and loc.size else None,
-           "errors_3d_m": r.to_json()["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
-           "board_cpus": sorted(board_cpus) if board_cpus else None, "load_avg_1min": os.getloadavg()[0]}
-    print(json.dumps(out, indent=1))
+    rates = [float(v) for v in args.attitude_hz.split(",")]
+    results = []
+    for hz in rates:
+        rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if (args.record or args.compare_offline) else None
+        r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,
+                     frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus,
+                     board_access=cli_board_access(), attitude_rate_hz=hz)
+        s = r.summary
+        lat = np.asarray(s.latency_s) * 1e3
+        loc = np.asarray(s.localizer_s) * 1e3
+        j = r.to_json()
+        out = {"attitude_hz_asked": hz, "attitude_hz_received": j["attitude"]["rate_hz"],
+               "propagated_fixes": j["attitude"]["propagated_fixes"],
+               "seconds": round(s.seconds, 2), "interval_ms": args.interval_ms, "pairs": s.pairs, "fixes": s.fixes,
+               "sent": s.sent, "poses_per_pair": round(s.sent / s.pairs, 4) if s.pairs else None,
+               "stale_sent": s.stale_sent, "behind": s.behind, "nofix": dict(sorted(s.nofix.items())),
+               "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 3) if lat.size else None,
+                              "p90": round(float(np.percentile(lat, 90)), 3) if lat.size else None,
+                              "p99": round(float(np.percentile(lat, 99)), 3) if lat.size else None},
+               "stages_ms": j["stages_ms"],
+               "localizer_ms": {"p50": round(float(np.percentile(loc, 50)), 3) if loc.size else None,
+                                "p99": round(float(np.percentile(loc, 99)), 3) if loc.size else None},
+               "errors_3d_m": j["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
+               "board_cpus": sorted(board_cpus) if board_cpus else None, "load_avg_1min": os.getloadavg()[0]}
+        if args.compare_offline:
+            out["offline"] = offline_errors(rec)
+            p50 = out["errors_3d_m"]["p50"]
+            out["live_over_offline_p50"] = round(p50 / out["offline"]["p50"], 3) if p50 and out["offline"]["p50"] \
+                else None
+        results.append(out)
+        print(json.dumps(out, indent=1), flush=True)
+
+
+def offline_errors(path: str) -> dict:
+    """``mifly localize``'s fixes of a rehearsal recording against the flight's truth: 3D error p10/p50/p90 (m)
+    over every fix offline (pairs the live run lost included)."""
+    from mifly.cli.localize import localize_file
+    from mifly.field.rehearsal import flight_for
+    from mifly.flight_recording import FlightRecordingReader
+
+    records, _ = localize_file(path)
+    info = FlightRecordingReader(path).metadata()["info"]["rehearsal"]
+    _, trajectory, _ = flight_for(info["seed"], info["seconds"])
+    fixes = [r for r in records if r["status"] == "fix"]
+    truth, _ = trajectory.pose(np.array([f["t_s"] for f in fixes]) - info["flight_t0_s"])
+    e = np.linalg.norm(np.array([f["position_m"] for f in fixes]) - truth, axis=1)
+    return {"fixes": len(fixes), **{k: round(float(np.percentile(e, q)), 5) for k, q in
+                                    (("p10", 10), ("p50", 50), ("p90", 90))}}
 
 
 if __name__ == "__main__":

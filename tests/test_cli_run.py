@@ -43,8 +43,12 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
                           "--record", str(rec), "--json"], capsys)
     assert code == 0, err
     s = json.loads(out)
-    assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record"}
+    assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
+                      "stages_ms", "attitude", "behind", "nofix"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
+    assert set(s["stages_ms"]) == {"pairing", "wait", "attitude", "fix", "send", "total", "from_ready",
+                                  "from_acquisition"}
+    assert s["stages_ms"]["total"] == s["latency_ms"] and s["attitude"]["rate_hz"] > 50 and s["behind"] == 0
     assert s["stale_sent"] == 0 and s["fixes"] >= 10 and s["sent"] >= 1, s
     assert s["errors"]["3d"]["p50"] < 0.1 and s["resets"] >= 1 and s["record"] == str(rec)
 
@@ -155,7 +159,8 @@ def test_run_cli_against_emulators(tmp_path, capsys):
             b.close()
     assert code == 0, err
     s = json.loads(out)
-    assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record"]
+    assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
+                       "stages_ms", "attitude", "behind"]
     assert s["pairs"] > 0 and s["stale_sent"] == 0 and s["sent"] == len(fc.received())
     assert "anchor heading -20° (from calibration heading_deg)" in err
     if s["sent"]:

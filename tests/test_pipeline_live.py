@@ -122,7 +122,7 @@ def test_live_pipeline_rules_on_a_controlled_clock():
     link = FakeLink(clock, down=(1.2, 1.5))
     p = LivePipeline(radars, loc, link=link, heading_deg=0.0, heading_source="test", clock=clock,
                      frame_interval_s={"H": 0.05, "V": 0.052},
-                     config=PipelineConfig(attitude_wait_s=0.001, max_fix_age_s=1.0, reacquire_gap_s=0.5))
+                     config=PipelineConfig(max_fix_age_s=1.0, reacquire_gap_s=0.5))
     imu = flight.imu
     for i, (t, rpy) in enumerate(zip(imu.t_s - scenario.imu_clock_offset_s, imu.rpy_rad)):
         p.attitude.add(t, rpy, i)
@@ -134,9 +134,9 @@ def test_live_pipeline_rules_on_a_controlled_clock():
             feeder.frame_handled()
         return out
 
-    def process_pair(pair):
+    def process_pair(pair, t_paired_s=None):
         try:
-            process(pair)
+            process(pair, t_paired_s)
         finally:
             feeder.frame_handled()
     p._handle_frame, p._process_pair = handle_frame, process_pair

@@ -1,7 +1,8 @@
 """``mifly rehearse``: a simulated flight through ``mifly run``'s own code path (radar emulators on ptys, an
 emulated flight controller on loopback UDP); the flight controller scores what it received against the truth.
 
-Exit codes: 0 ok · 2 bad arguments · 1 the rehearsal itself failed (an emulator did not start, ...).
+Exit codes: 0 ok · 2 bad arguments · 1 the rehearsal itself failed (an emulator did not start, ...) · 12 the
+pipeline fell behind (pairs lost to lateness; printed after the summary).
 """
 from __future__ import annotations
 
@@ -27,16 +28,19 @@ from mifly.cli.params import FiniteFloat
               help="Length of each fault.")
 @click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=25.0, show_default=True,
               help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
+@click.option("--attitude-hz", type=FiniteFloat(1, 500), default=100.0, show_default=True,
+              help="Attitude rate the link asks for and the most the emulated flight controller grants.")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--json", "as_json", is_flag=True,
               help='Print {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors": {"3d": {"p10", '
-                   '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record"} (errors in m).')
+                   '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
+                   '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix"} (errors in m).')
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
-def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, record, as_json,
-             verbose):
+def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz, record,
+             as_json, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
     from mifly.field import rehearsal
-    from mifly.cli.run import cli_board_access, configure_logging, live_session, session_errors
+    from mifly.cli.run import cli_board_access, configure_logging, fell_behind, live_session, session_errors
 
     configure_logging(verbose)
     stop = threading.Event()
@@ -45,13 +49,19 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
+                                        attitude_rate_hz=attitude_hz,
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
     if as_json:
         click.echo(json.dumps(out))
-        return
+    else:
+        _print_summary(out, result)
+    fell_behind(out)
+
+
+def _print_summary(out: dict, result) -> None:
     e = out["errors"]["3d"]
     lat = out["latency_ms"]
     fmt = lambda v, k=100: "-" if v is None else f"{v * k:.1f}"  # noqa: E731

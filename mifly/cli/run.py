@@ -2,7 +2,8 @@
 
 Exit codes: 0 ok · 2 bad arguments / unusable calibration or anchor file · 3 no such port / no board · 4 port busy or
 no permission · 5 not a Position2Go · 6 unexpected firmware answer · 7 board lost for good · 10 MAVLink connection
-cannot be opened · 11 cannot write the recording.
+cannot be opened · 11 cannot write the recording · 12 fell behind (pairs lost to lateness; printed after the
+summary).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from mifly.field.session import BoardAccess, SessionError, run_field
 
 EXIT_MAVLINK = 10
 EXIT_RECORD = 11
+EXIT_BEHIND = 12
 
 
 # --- settings helpers (shared with localize and rehearse) ---------------------------------------------------------
@@ -130,6 +132,12 @@ def status_lines(s: dict) -> list[str]:
     lat = s["latency_ms"]
     lines.append(f"MAVLink {'up' if s['link']['up'] else 'DOWN'} ({s['link']['reason']}); latency p50 "
                  f"{_fmt(lat['p50'], '.2f')} ms, p99 {_fmt(lat['p99'], '.2f')} ms")
+    if "stages_ms" in s:
+        st = s["stages_ms"]
+        lines.append(f"attitude {s.get('attitude_hz', 0):.0f} Hz ({s.get('attitude_propagated', 0)} fixes propagated); "
+                     "stages p99 ms: " + ", ".join(f"{k} {_fmt(st[k]['p99'], '.2f')}" for k in
+                                                  ("pairing", "wait", "attitude", "fix", "send"))
+                     + (f"; BEHIND: {s['behind']} pairs dropped" if s.get("behind") else ""))
     if s["nofix"]:
         lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
     return lines
@@ -294,6 +302,22 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
         click.echo(f"{out['fixes']} fixes from {out['pairs']} pairs in {out['seconds']:.1f} s, {out['sent']} sent, "
                    f"{out['resets']} resets, stale sent {out['stale_sent']}; latency p50 {_fmt(lat['p50'], '.2f')} ms, "
                    f"p99 {_fmt(lat['p99'], '.2f')} ms" + (f" → {out['record']}" if out["record"] else ""))
+    fell_behind(out)
+
+
+def late_pairs(out: dict) -> int:
+    """Pairs a run lost to lateness: dropped from a full backlog, skipped as too old when their turn came, or
+    delivered late against their board's schedule (the summary's ``behind`` and its ``nofix`` counts)."""
+    late = sum(int(v) for k, v in (out.get("nofix") or {}).items() if k.startswith(("skipped", "stale")))
+    return late if late else int(out.get("behind") or 0)
+
+
+def fell_behind(out: dict) -> None:
+    """A run that fell behind says so: one line on stderr and exit code 12 (after its summary was printed)."""
+    n = late_pairs(out)
+    if n:
+        raise CliError(f"fell behind: {n} of {out['pairs']} pairs lost to lateness (see the summary's nofix counts)",
+                       EXIT_BEHIND)
 
 
 def configure_logging(verbose: int) -> None:

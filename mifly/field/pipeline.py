@@ -15,6 +15,12 @@ without devices — lives beside it:
   ``percentile_ms``.
 * ``mifly.field.replay`` — ``localize_recording``: a recording through the same pairing and attitude windows.
 
+Real time (hw_docs/field.md): the loop never waits for the flight controller — a fix instant past the newest
+attitude sample is reached by propagating it with its body rates, up to ``attitude_horizon_s`` — and every pair is
+localized in order; only when more than ``max_backlog_pairs`` pairs wait does the oldest go, counted
+("skipped: pipeline behind"). Each sent pose's stages are timed: the later frame's arrival → pair ready → processing
+started → attitude → fix → bytes written (``stages_ms`` in the summary and the status).
+
 Times: host monotonic seconds throughout (hw_docs/frames.md §8). Latency = the later frame of a pair arrived →
 its ODOMETRY bytes written.
 """
@@ -26,7 +32,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -34,7 +40,8 @@ import numpy as np
 from mifly.core.fix import NoFix, PoseFix
 from mifly.core.frames import RADAR_NAMES
 from mifly.core.imu import ImuLog
-from mifly.field.attitude import AttitudeHistory, attitude_sample
+from mifly.field.attitude import (AttitudeHistory, attitude_sample, inflate_position_covariance,
+                                  propagation_sigma_rad)
 from mifly.field.pairing import Pair, PairingCore
 from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
@@ -51,9 +58,16 @@ class PipelineConfig:
 
     Attributes:
         max_pair_dt_s: two frames further apart than this are not paired.
-        attitude_wait_s: after a pair is complete, how long to wait for an attitude sample past the fix time.
-        attitude_max_gap_s: attitude samples further apart than this are a gap (no fix across it).
+        attitude_max_gap_s: attitude samples further apart than this are a gap (no fix across it); above the
+            spacing of the slowest attitude stream to be flown with (10 Hz: 0.1 s).
         attitude_history_s: attitude kept before the fix time for the localizer's rate window.
+        attitude_horizon_s: a fix instant up to this far past the newest attitude sample is reached by propagating
+            that sample with its body rates; further, a NoFix (the loop never waits for the autopilot).
+        attitude_rate_sigma_rad_s: 1-σ error of the autopilot's body rates, rad/s (enters the pose covariance of a
+            propagated fix as ``σ_ω τ``).
+        attitude_accel_rad_s2: angular acceleration the propagation does not model, rad/s² (enters as ``½ α τ²``).
+        max_backlog_pairs: at most this many pairs wait to be localized; when more do, the oldest are dropped
+            (counted, "skipped: pipeline behind").
         reacquire_gap_s: a fix after this long without a sent fix is a re-acquisition (reset_counter + 1).
         max_fix_age_s: a fix whose later frame arrived, or whose fix instant lies, longer ago than this is stale:
             never sent (and a pair already this old when its turn comes is not localized).
@@ -61,9 +75,12 @@ class PipelineConfig:
     """
 
     max_pair_dt_s: float = 0.05
-    attitude_wait_s: float = 0.02
-    attitude_max_gap_s: float = 0.1
+    attitude_max_gap_s: float = 0.25
     attitude_history_s: float = 0.15
+    attitude_horizon_s: float = 0.15
+    attitude_rate_sigma_rad_s: float = 0.02
+    attitude_accel_rad_s2: float = 5.0
+    max_backlog_pairs: int = 8
     reacquire_gap_s: float = 0.25
     max_fix_age_s: float = 0.2
     radar_silence_s: float = 0.25
@@ -108,12 +125,38 @@ class RunSummary:
     reset_counters: list = field(default_factory=list)
     events: list = field(default_factory=list)
     localizer_s: list = field(default_factory=list)
+    stages_s: dict = field(default_factory=dict)
+    attitude_samples: int = 0
+    attitude_propagated: int = 0
+    behind: int = 0
+
+    @property
+    def attitude_hz(self) -> float:
+        """Attitude samples received per second over the run."""
+        return self.attitude_samples / self.seconds if self.seconds > 0 else 0.0
 
     def to_json(self) -> dict:
         return {"seconds": round(self.seconds, 3), "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,
                 "nofix": dict(sorted(self.nofix.items())), "resets": self.resets, "stale_sent": self.stale_sent,
                 "latency_ms": {"p50": percentile_ms(self.latency_s, 50), "p99": percentile_ms(self.latency_s, 99)},
-                "record": self.record}
+                "record": self.record, "stages_ms": stages_ms(self.stages_s),
+                "attitude": {"rate_hz": round(self.attitude_hz, 1), "samples": self.attitude_samples,
+                             "propagated_fixes": self.attitude_propagated},
+                "behind": self.behind}
+
+
+#: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
+#: ``pairing`` later frame's arrival → pair decided; ``wait`` → its processing started; ``attitude`` → attitude
+#: window ready; ``fix`` → localizer returned; ``send`` → ODOMETRY bytes written. ``total``: arrival → bytes written
+#: (= ``latency_ms``); ``from_ready``: pair decided → bytes written; ``from_acquisition``: the later frame's
+#: acquisition mid-point → bytes written.
+STAGES = ("pairing", "wait", "attitude", "fix", "send", "total", "from_ready", "from_acquisition")
+
+
+def stages_ms(stages_s: dict) -> dict:
+    """``{stage: {"p50": ms, "p99": ms}}`` for every stage in :data:`STAGES` (None where no pose was sent)."""
+    return {k: {"p50": percentile_ms(stages_s.get(k, []), 50), "p99": percentile_ms(stages_s.get(k, []), 99)}
+            for k in STAGES}
 
 
 class LivePipeline:
@@ -147,7 +190,8 @@ class LivePipeline:
         self.log = logger or log
         c = self.config
         self.pairing = PairingCore(c.max_pair_dt_s)
-        self.attitude = AttitudeHistory(max_gap_s=c.attitude_max_gap_s, history_s=c.attitude_history_s)
+        self.attitude = AttitudeHistory(max_gap_s=c.attitude_max_gap_s, history_s=c.attitude_history_s,
+                                        horizon_s=c.attitude_horizon_s)
         self.gate = SendGate(reacquire_gap_s=c.reacquire_gap_s, max_fix_age_s=c.max_fix_age_s)
         self.stale = StaleCheck(2 * c.max_fix_age_s)
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
@@ -159,6 +203,11 @@ class LivePipeline:
         self.fixes = self.sent = self.pairs = 0
         self.latency_s: list[float] = []
         self.localizer_s: list[float] = []
+        self.stages_s: dict[str, list[float]] = {k: [] for k in STAGES}
+        self.attitude_propagated = 0
+        self.behind = 0  # pairs dropped because more than max_backlog_pairs waited
+        self._attitude_arrivals: collections.deque = collections.deque(maxlen=1024)
+        self._quat_seen_s = -math.inf
         self.reset_counters: list[int] = []
         self.events: list[dict] = []
         self.last_pose: dict | None = None
@@ -173,7 +222,8 @@ class LivePipeline:
 
     # --- MAVLink side (called in the link's thread) ---
     def on_mavlink(self, event) -> None:
-        """The link's ``on_message``: record every message; feed ATTITUDE_QUATERNION to the attitude history."""
+        """The link's ``on_message``: record every message; feed ATTITUDE_QUATERNION (or, from an autopilot that
+        streams only that, ATTITUDE) to the attitude history."""
         direction = getattr(event, "direction", "rx")
         t = float(getattr(event, "t_host_s"))
         fields = getattr(event, "fields", None)
@@ -181,8 +231,16 @@ class LivePipeline:
         if self.recorder is not None:
             decoded = None if fields is None else {"mavpackettype": name, **fields}
             self._rec("write_mavlink", direction, t, bytes(getattr(event, "data", b"")), decoded)
-        if direction == "rx" and name == "ATTITUDE_QUATERNION" and fields is not None:
-            self._on_attitude(t, fields)
+        if direction == "rx" and fields is not None:
+            if name == "ATTITUDE_QUATERNION":
+                self._quat_seen_s = t
+                self._on_attitude(t, fields)
+            elif name == "ATTITUDE" and t - self._quat_seen_s > 1.0:  # Euler only while no quaternion arrives
+                try:
+                    q = _quat_from_euler_ned(float(fields["roll"]), float(fields["pitch"]), float(fields["yaw"]))
+                except (KeyError, TypeError, ValueError):
+                    return
+                self._on_attitude(t, {**fields, "q1": q[0], "q2": q[1], "q3": q[2], "q4": q[3]})
 
     def _fc_to_host(self, t_fc_s: float) -> float | None:
         ts = getattr(self.link, "timesync", None)
@@ -191,7 +249,7 @@ class LivePipeline:
         return float(ts.fc_to_host_s(t_fc_s))
 
     def _on_attitude(self, arrival_s: float, fields: dict) -> None:
-        from mifly.field.mavlink.fc_frames import attitude_from_fc
+        from mifly.field.mavlink.fc_frames import attitude_from_fc, body_frd_to_body
 
         q = [fields["q1"], fields["q2"], fields["q3"], fields["q4"]]
         t_fc = float(fields["time_boot_ms"]) / 1000.0
@@ -203,19 +261,28 @@ class LivePipeline:
         except ValueError:
             return  # not a unit quaternion: a broken message never becomes an attitude
         rpy = attitude_sample(R)
+        rate = None
+        try:  # body rates FRD (rollspeed about forward, pitchspeed about right, yawspeed about down) → body df
+            w = np.array([float(fields["rollspeed"]), float(fields["pitchspeed"]), float(fields["yawspeed"])])
+            if np.all(np.isfinite(w)):
+                rate = body_frd_to_body(w)
+        except (KeyError, TypeError, ValueError):
+            rate = None
         with self._att_lock:
             if self.attitude.latest_s is not None and t_host <= self.attitude.latest_s:
                 return
             seq = self._att_seq
             if self.recorder is not None:
                 got = self._rec("write_attitude", {"t_s": t_host, "t_fc_s": t_fc, "arrival_s": arrival_s,
-                                                               "q_frd_ned_wxyz": [float(v) for v in q],
-                                                               "rpy_rad": [float(v) for v in rpy]})
+                                                   "q_frd_ned_wxyz": [float(v) for v in q],
+                                                   "rpy_rad": [float(v) for v in rpy],
+                                                   "rate_rad_s": None if rate is None else [float(v) for v in rate]})
                 if got is not None:
                     seq = got
             self._att_seq = seq + 1
-            self.attitude.add(t_host, rpy, seq)
+            self.attitude.add(t_host, rpy, seq, rate)
             self.attitude_samples += 1
+            self._attitude_arrivals.append(arrival_s)
 
     def _rec(self, method: str, *args, **kwargs):
         """A recording write (``method`` of the writer); a failing disk (full, removed) ends the recording, never
@@ -304,17 +371,18 @@ class LivePipeline:
         return {"H": frame_ref(pair.index_h, h.frame.frame_number, pair.t_h_s, h.arrival_s),
                 "V": frame_ref(pair.index_v, v.frame.frame_number, pair.t_v_s, v.arrival_s)}
 
-    def _process_pair(self, pair: Pair) -> None:
+    def _process_pair(self, pair: Pair, t_paired_s: float | None = None) -> None:
         self.pairs += 1
+        t_start = self.clock()
         refs = self._refs(pair)
         t_imu = 0.5 * (pair.t_h_s + pair.t_v_s) + self.localizer.calibration.imu_time_offset_s
-        self.attitude.wait_past(t_imu, pair.t_ready_s + self.config.attitude_wait_s, self.clock)
         win = self.attitude.window(t_imu)
         if isinstance(win, NoFix):
-            if "gap" in win.reason or "none" in win.reason:
+            if "gap" in win.reason or "none" in win.reason or "horizon" in win.reason or "rate" in win.reason:
                 self.gate.discontinuity("attitude gap")
             self._nofix(win, frames=refs)
             return
+        t_att = self.clock()
         lag = max(self._frame_lag.pop(("H", pair.index_h), 0.0), self._frame_lag.pop(("V", pair.index_v), 0.0))
         if lag > self.config.max_fix_age_s:  # delivered late against the board's schedule: old however it looks
             self.gate.discontinuity("frames delivered late")
@@ -330,6 +398,13 @@ class LivePipeline:
             outcome = self.localizer.fix(pair.h.frame, pair.v.frame, win.imu)
         except ValueError as exc:
             outcome = NoFix(0.5 * (pair.t_h_s + pair.t_v_s), f"localizer refused the pair: {exc}", None)
+        sigma = None
+        if isinstance(outcome, PoseFix) and win.propagated_s > 0.0:
+            c = self.config
+            sigma = propagation_sigma_rad(win.propagated_s, c.attitude_rate_sigma_rad_s, c.attitude_accel_rad_s2)
+            outcome = replace(outcome, covariance_m2=inflate_position_covariance(outcome.covariance_m2,
+                                                                                 outcome.position_m, sigma))
+            self.attitude_propagated += 1
         t_done = self.clock()
         self.localizer_s.append(t_done - t0)
         if isinstance(outcome, NoFix):
@@ -350,6 +425,12 @@ class LivePipeline:
                 self.stale.written(pair.seq, outcome.t_s, pair.t_ready_s, t_sent)
                 self.sent += 1
                 self.latency_s.append(t_sent - pair.t_ready_s)
+                t_paired = pair.t_ready_s if t_paired_s is None else t_paired_s
+                for k, v in (("pairing", t_paired - pair.t_ready_s), ("wait", t_start - t_paired),
+                             ("attitude", t_att - t_start), ("fix", t_done - t_att), ("send", t_sent - t_done),
+                             ("total", t_sent - pair.t_ready_s), ("from_ready", t_sent - t_paired),
+                             ("from_acquisition", t_sent - max(pair.t_h_s, pair.t_v_s))):
+                    self.stages_s[k].append(v)
                 self.reset_counters.append(d.reset_counter)
                 if d.reset:
                     self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
@@ -359,7 +440,7 @@ class LivePipeline:
                           "rpy_deg": [math.degrees(float(v)) for v in outcome.rpy_rad], "sent": sent}
         self._record_outcome(fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent, t_sent_s=t_sent,
                                         reset_counter=d.reset_counter if sent else None,
-                                        not_sent_reason=None if sent else d.reason))
+                                        not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma))
 
     def _send(self, fix: PoseFix, reset_counter: int):
         link = self.link
@@ -403,12 +484,15 @@ class LivePipeline:
                          "lag_ms": round(st.lag_s * 1e3, 1)}
         recent = self.latency_s[-200:]
         state = getattr(self.link, "state", None)
+        att_hz = float(sum(1 for t in self._attitude_arrivals if t > now - 1.0))
         return {"radars": radars, "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,
                 "nofix": dict(self.nofix.most_common(5)), "last_pose": self.last_pose,
                 "link": {"up": bool(getattr(state, "up", False)), "reason": str(getattr(state, "reason", ""))},
                 "latency_ms": {"p50": percentile_ms(recent, 50), "p99": percentile_ms(recent, 99)},
                 "resets": self.gate.resets, "reset_counter": self.gate.reset_counter,
-                "heading_deg": self.heading_deg, "heading_source": self.heading_source}
+                "heading_deg": self.heading_deg, "heading_source": self.heading_source,
+                "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
+                "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
             on_status: Callable[[dict], None] | None = None, status_period_s: float = 0.25) -> RunSummary:
@@ -426,6 +510,7 @@ class LivePipeline:
                           frame_interval_s=self.frame_interval_s.get(name))
                 started.append(drv)
             last_status = -math.inf
+            backlog: collections.deque = collections.deque()
             while True:
                 now = self.clock()
                 if (seconds is not None and now - t0 >= seconds) or stop.is_set() or self._stop.is_set():
@@ -435,7 +520,7 @@ class LivePipeline:
                     error = failed.stream_error
                     break
                 try:
-                    first = self._q.get(timeout=0.05)
+                    first = self._q.get(timeout=0.0 if backlog else 0.05)
                 except queue.Empty:
                     first = None
                 items = [] if first is None else [first]
@@ -444,22 +529,24 @@ class LivePipeline:
                         items.append(self._q.get_nowait())
                     except queue.Empty:
                         break
-                pairs = []
                 for name, sf in items:
                     for ev in self._handle_frame(name, sf):
                         if isinstance(ev, Pair):
-                            pairs.append(ev)
+                            backlog.append((ev, self.clock()))
                         else:
                             other = "V" if ev.radar_missing == "H" else "H"
                             refs = {"H": None, "V": None}
                             refs[other] = frame_ref(ev.index, ev.item.frame.frame_number, ev.t_s, ev.item.arrival_s)
                             self._nofix(NoFix(ev.t_s, ev.reason, ev.radar_missing), frames=refs)
-                for p in pairs[:-1]:  # fell behind: only the newest pair can still make a fresh pose
+                while len(backlog) > self.config.max_backlog_pairs:  # truly behind: the oldest goes first
+                    p, _ = backlog.popleft()
                     self.pairs += 1
-                    self._nofix(NoFix(0.5 * (p.t_h_s + p.t_v_s), "skipped: a newer pair was waiting", None),
-                                frames=self._refs(p))
-                if pairs:
-                    self._process_pair(pairs[-1])
+                    self.behind += 1
+                    self._nofix(NoFix(0.5 * (p.t_h_s + p.t_v_s), f"skipped: pipeline behind (more than "
+                                      f"{self.config.max_backlog_pairs} pairs waiting)", None), frames=self._refs(p))
+                if backlog:  # one pair per turn, so new frames and the link are looked at between fixes
+                    p, t_paired = backlog.popleft()
+                    self._process_pair(p, t_paired)
                 now = self.clock()
                 self._check_silence(now)
                 self._check_link()
@@ -474,4 +561,17 @@ class LivePipeline:
                           nofix=dict(self.nofix), resets=self.gate.resets, stale_sent=self.stale.stale_sent,
                           latency_s=list(self.latency_s), record=getattr(self.recorder, "path", None),
                           reset_counters=list(self.reset_counters), events=list(self.events),
-                          localizer_s=list(self.localizer_s))
+                          localizer_s=list(self.localizer_s), stages_s={k: list(v) for k, v in self.stages_s.items()},
+                          attitude_samples=self.attitude_samples, attitude_propagated=self.attitude_propagated,
+                          behind=self.behind)
+
+
+def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:
+    """MAVLink ATTITUDE's Euler angles (body FRD → NED, yaw–pitch–roll, rad) as a Hamilton quaternion (w, x, y, z)."""
+    if not all(math.isfinite(v) for v in (roll_rad, pitch_rad, yaw_rad)):
+        raise ValueError("ATTITUDE angles must be finite")
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)

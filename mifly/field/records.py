@@ -40,10 +40,19 @@ def frame_ref(index, frame_number, timestamp_s, arrival_s) -> dict:
 
 def fix_record(outcome: PoseFix | NoFix, *, frames: dict | None = None, imu: AttitudeWindow | None = None,
                t_done_s: float | None = None, sent: bool = False, t_sent_s: float | None = None,
-               reset_counter: int | None = None, not_sent_reason: str | None = None) -> dict:
-    """The recorded form (FIX_SCHEMA of mifly.flight_recording) of one localizer outcome."""
+               reset_counter: int | None = None, not_sent_reason: str | None = None,
+               attitude_sigma_rad: float | None = None) -> dict:
+    """The recorded form (FIX_SCHEMA of mifly.flight_recording) of one localizer outcome. A window propagated past
+    its newest sample adds ``propagated_s``, ``until_s`` and the attitude σ its fix's covariance took
+    (``attitude_sigma_rad``) to ``imu``, so a replay rebuilds the same window and covariance."""
+    imu_rec = None
+    if imu is not None:
+        imu_rec = {"first": imu.first, "last": imu.last}
+        if imu.propagated_s > 0.0:
+            imu_rec.update(propagated_s=float(imu.propagated_s), until_s=float(imu.until_s),
+                           attitude_sigma_rad=None if attitude_sigma_rad is None else float(attitude_sigma_rad))
     rec: dict = {"t_s": float(outcome.t_s), "frames": frames or {"H": None, "V": None},
-                 "imu": None if imu is None else {"first": imu.first, "last": imu.last},
+                 "imu": imu_rec,
                  "t_done_s": t_done_s, "sent": bool(sent), "t_sent_s": t_sent_s, "reset_counter": reset_counter}
     if isinstance(outcome, PoseFix):
         rec.update(status="fix", reason=None, reason_key=None, radar=None,

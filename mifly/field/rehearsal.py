@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mifly.field.pipeline import PipelineConfig
+
 __all__ = ["RehearsalResult", "rehearse", "REHEARSAL_HEADING_DEG", "outage_report"]
 
 REHEARSAL_HEADING_DEG = 35.0
@@ -58,17 +60,19 @@ class RehearsalResult:
                 "stale_sent": max(s["stale_sent"], self.fc_stale()), "resets": s["resets"], "errors": {"3d": err},
                 "latency_ms": {"p50": percentile_ms(self.summary.latency_s, 50),
                                "p99": percentile_ms(self.summary.latency_s, 99)},
-                "record": self.record}
+                "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
+                "nofix": s["nofix"]}
 
 
-def outage_report(received: list, t0_s: float, start_s: float, duration_s: float) -> dict:
+def outage_report(received: list, t0_s: float, start_s: float, duration_s: float, grace_s: float = 0.15) -> dict:
     """How the poses the FC received behaved around an outage at flight times ``[start, start + duration]``:
-    ``during`` (poses received strictly inside it, after a 0.15 s grace for what was in flight), ``resume_s``
+    ``during`` (poses received strictly inside it, after ``grace_s`` for what was in flight — for an attitude gap
+    also the propagation horizon, within which a pose is still valid), ``resume_s``
     (first pose after its end − its end, None if none), ``reset_before``/``reset_after`` (reset_counter of the last
     pose before and the first after)."""
     a, b = t0_s + start_s, t0_s + start_s + duration_s
     before = [r for r in received if r.t_host_received_s < a]
-    during = [r for r in received if a + 0.15 < r.t_host_received_s < b]
+    during = [r for r in received if a + grace_s < r.t_host_received_s < b]
     after = [r for r in received if r.t_host_received_s >= b]
     return {"during": len(during), "resume_s": (after[0].t_host_received_s - b) if after else None,
             "reset_before": before[-1].reset_counter if before else None,
@@ -182,10 +186,12 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
              stop: threading.Event | None = None, heading_deg: float = REHEARSAL_HEADING_DEG,
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
-             board_cpus: set | None = None, board_access) -> RehearsalResult:
+             board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
+             pipeline_config: PipelineConfig | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
-    the pipeline's status (e.g. a display)."""
+    the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
+    flight controller grants; ``attitude_message``: "quaternion" or "euler" (ATTITUDE only)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -212,7 +218,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
         for b in boards.values():
             b.wait_ready(timeout_s=60.0)
-        fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0)
+        fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
+                                      max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message)
         fc.start()
         started = {}
 
@@ -248,14 +255,17 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
-                            wait_link_s=10.0,
+                            wait_link_s=10.0, pipeline_config=pipeline_config,
                             metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
                                                     "heading_deg": heading_deg}})
         received = fc.received()
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
                                  seconds=seconds, record=record)
         base = started.get("base", 0.0)
-        result.outages = {k: outage_report(received, t0, base + v, outage_s) for k, v in faults.items()}
+        horizon = PipelineConfig().attitude_horizon_s
+        result.outages = {k: outage_report(received, t0, base + v, outage_s,
+                                           grace_s=0.15 + (horizon if k == "attitude_gap" else 0.0))
+                          for k, v in faults.items()}
         return result
     finally:
         for tm in timers:

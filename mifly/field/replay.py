@@ -4,13 +4,14 @@ attitude windows, so that a recording reproduces the live fixes bit for bit.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
-from mifly.core.fix import NoFix
+from mifly.core.fix import NoFix, PoseFix
 from mifly.core.frames import RADAR_NAMES
 from mifly.core.imu import ImuLog
-from mifly.field.attitude import AttitudeHistory, AttitudeWindow
+from mifly.field.attitude import AttitudeHistory, AttitudeWindow, inflate_position_covariance, propagate_attitude
 from mifly.field.pairing import PairingCore, Unpaired
 from mifly.field.records import fix_record, frame_ref
 
@@ -20,8 +21,8 @@ __all__ = ["localize_recording"]
 def localize_recording(reader, localizer, *, max_pair_dt_s: float | None = None) -> list[dict]:
     """Fix records for every pair of a flight recording, paired exactly as live (:class:`PairingCore` over the
     recorded frames in file order) and localized with the attitude window the live run used for that pair (its
-    recorded seq range), or, for a pair the live run did not localize, the window :class:`AttitudeHistory` gives
-    over all recorded samples. Records are in pairing order; unpaired frames give NoFix records too.
+    recorded seq range, propagated past its newest sample exactly as live when the live run did so), or, for a pair
+    the live run did not localize, the window :class:`AttitudeHistory` gives over all recorded samples. Records are in pairing order; unpaired frames give NoFix records too.
 
     Args:
         reader: a ``FlightRecordingReader``.
@@ -57,11 +58,18 @@ def localize_recording(reader, localizer, *, max_pair_dt_s: float | None = None)
                       "V": frame_ref(ev.index_v, v.frame_number, v.timestamp_s, v.arrival_s)}
             rng = live.get((ev.index_h, ev.index_v))
             win = None
+            sigma = None
             if rng is not None and rng["first"] in seq_pos and rng["last"] in seq_pos:
                 chunk = samples[seq_pos[rng["first"]]:seq_pos[rng["last"]] + 1]
-                win = AttitudeWindow(ImuLog(np.array([s["t_s"] for s in chunk], dtype=float),
-                                            np.array([s["rpy_rad"] for s in chunk], dtype=float)),
-                                     rng["first"], rng["last"])
+                t = np.array([s["t_s"] for s in chunk], dtype=float)
+                rpy = np.array([s["rpy_rad"] for s in chunk], dtype=float)
+                if rng.get("propagated_s") and chunk[-1].get("rate_rad_s") is not None:
+                    t, rpy = propagate_attitude(t, rpy, chunk[-1]["rate_rad_s"], rng["until_s"])
+                    sigma = rng.get("attitude_sigma_rad")
+                    win = AttitudeWindow(ImuLog(t, rpy), rng["first"], rng["last"], propagated_s=rng["propagated_s"],
+                                         until_s=rng["until_s"])
+                else:
+                    win = AttitudeWindow(ImuLog(t, rpy), rng["first"], rng["last"])
             else:
                 w = hist.window(0.5 * (ev.t_h_s + ev.t_v_s) + offset)
                 if isinstance(w, NoFix):
@@ -72,5 +80,8 @@ def localize_recording(reader, localizer, *, max_pair_dt_s: float | None = None)
                 outcome = localizer.fix(h.frame, v.frame, win.imu)
             except ValueError as exc:
                 outcome = NoFix(0.5 * (ev.t_h_s + ev.t_v_s), f"localizer refused the pair: {exc}", None)
-            out.append(fix_record(outcome, frames=frames, imu=win))
+            if isinstance(outcome, PoseFix) and sigma is not None:  # as live: the propagation's attitude σ
+                outcome = replace(outcome, covariance_m2=inflate_position_covariance(outcome.covariance_m2,
+                                                                                     outcome.position_m, sigma))
+            out.append(fix_record(outcome, frames=frames, imu=win, attitude_sigma_rad=sigma))
     return out

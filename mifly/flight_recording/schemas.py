@@ -75,6 +75,9 @@ ATTITUDE_SCHEMA = {
                            "description": "the FC's attitude, body FRD → NED, Hamilton w, x, y, z"},
         "rpy_rad": {"type": "array", "items": {"type": "number"},
                     "description": "roll, pitch, yaw of R_df^a (hw_docs/frames.md §4), rad"},
+        "rate_rad_s": {"type": ["array", "null"], "items": {"type": "number"},
+                       "description": "body rate sent with the sample, body frame df (x right, y forward, z up), "
+                                      "rad/s; null when the autopilot sent none"},
     },
     "required": ["seq", "t_s", "rpy_rad"],
 }
@@ -91,7 +94,8 @@ FIX_SCHEMA = {
         "reason_key": {"type": ["string", "null"], "description": "reason without numbers (for counting)"},
         "radar": {"type": ["string", "null"]},
         "frames": {"type": "object", "description": "{H, V}: {index, frame_number, timestamp_s, arrival_s} or null"},
-        "imu": {"type": ["object", "null"], "description": "{first, last}: attitude seq range given to the localizer"},
+        "imu": {"type": ["object", "null"], "description": "{first, last}: attitude seq range given to the localizer; "
+                "with propagated_s, until_s, attitude_sigma_rad when the window was propagated past sample last"},
         "position_m": {"type": ["array", "null"], "items": {"type": "number"}},
         "quat_wxyz": {"type": ["array", "null"], "items": {"type": "number"}},
         "covariance_m2": {"type": ["array", "null"], "items": {"type": "number"}, "description": "3×3 row-major"},

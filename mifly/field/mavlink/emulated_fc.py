@@ -112,6 +112,10 @@ class EmulatedFlightController:
         drift_ppm: the FC clock runs this much faster than the host's.
         attitude_noise_rad: standard deviation of the white rotation noise per axis on each attitude sample.
         default_attitude_rate_hz: ATTITUDE_QUATERNION rate before any SET_MESSAGE_INTERVAL.
+        max_attitude_rate_hz: the most attitude the link grants whatever is requested (ArduPilot's stream rates, a
+            busy telemetry radio); None = as requested.
+        attitude_message: "quaternion" (ATTITUDE_QUATERNION) or "euler" (ATTITUDE only, as a stack that does not
+            offer the quaternion); both carry the body rates (FRD, rad/s) of the truth plus ``rate_noise_rad_s``.
         offer_highres_imu: accept SET_MESSAGE_INTERVAL for HIGHRES_IMU (else answer UNSUPPORTED).
         timesync_request_hz: rate of the FC's own TIMESYNC requests (0 = none).
         answer_timesync: answer the companion's TIMESYNC requests (False: a stack that does not).
@@ -121,7 +125,9 @@ class EmulatedFlightController:
     def __init__(self, truth, *, heading_deg: float = 35.0, seed: int = 0, flight_t0_host_s: float | None = None,
                  fc_clock_at_start_s: float = 73.125, drift_ppm: float = 40.0, attitude_noise_rad: float = 0.002,
                  default_attitude_rate_hz: float = 50.0, offer_highres_imu: bool = True,
-                 timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic):
+                 timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic,
+                 max_attitude_rate_hz: float | None = None, attitude_message: str = "quaternion",
+                 rate_noise_rad_s: float = 0.002):
         if not hasattr(truth, "pose"):
             raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
         self.truth = truth
@@ -135,6 +141,13 @@ class EmulatedFlightController:
         self._intervals = {_ATT: 1.0 / float(check_range(default_attitude_rate_hz, "default_attitude_rate_hz",
                                                            0.0, 1000.0, lo_open=True))}
         self.offer_highres_imu = bool(offer_highres_imu)
+        if attitude_message not in ("quaternion", "euler"):
+            raise ValueError(f"attitude_message must be 'quaternion' or 'euler', got {attitude_message!r}")
+        self.attitude_message = attitude_message
+        self._min_att_interval_s = 0.0 if max_attitude_rate_hz is None else 1.0 / float(
+            check_range(max_attitude_rate_hz, "max_attitude_rate_hz", 0.0, 1000.0, lo_open=True))
+        self._intervals[_ATT] = max(self._intervals[_ATT], self._min_att_interval_s)
+        self.rate_noise_rad_s = float(check_range(rate_noise_rad_s, "rate_noise_rad_s", 0.0, 1.0))
         self._ts_period = 1.0 / timesync_request_hz if timesync_request_hz > 0 else math.inf
         self.answer_timesync = bool(answer_timesync)
         self._clock = clock
@@ -323,10 +336,21 @@ class EmulatedFlightController:
 
     def _send_attitude(self, now: float) -> None:
         _, R_ned = self.truth_ned(now)
-        q = _quat_wxyz(self._noisy(R_ned))
+        _, R_next = self.truth_ned(now + 1e-3)
+        rate = Rotation.from_matrix(R_ned.T @ R_next).as_rotvec() / 1e-3  # body FRD, rad/s
+        rate = rate + self.rate_noise_rad_s * self._rng.standard_normal(3)
+        R_meas = self._noisy(R_ned)
         t_ms = int(self.fc_time_s(now) * 1000.0)
+        if self.attitude_message == "euler":
+            yaw, pitch, roll = Rotation.from_matrix(R_meas).as_euler("ZYX")
+            self._send(mavlink2.MAVLink_attitude_message(t_ms & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),
+                                                         *[float(v) for v in rate]))
+            self._counts["attitude_sent"] += 1
+            return
+        q = _quat_wxyz(R_meas)
         self._send(mavlink2.MAVLink_attitude_quaternion_message(
-            t_ms & 0xFFFFFFFF, float(q[0]), float(q[1]), float(q[2]), float(q[3]), 0.0, 0.0, 0.0, [0, 0, 0, 0]))
+            t_ms & 0xFFFFFFFF, float(q[0]), float(q[1]), float(q[2]), float(q[3]), *[float(v) for v in rate],
+            [0, 0, 0, 0]))
         self._counts["attitude_sent"] += 1
 
     def _send_highres_imu(self, now: float) -> None:
@@ -372,6 +396,8 @@ class EmulatedFlightController:
                     else:
                         default = 1.0 / 50.0
                         self._intervals[msg_id] = max(interval_us * 1e-6, 1e-3) if interval_us > 0 else default
+                        if msg_id == _ATT:
+                            self._intervals[_ATT] = max(self._intervals[_ATT], self._min_att_interval_s)
                 result = mavlink2.MAV_RESULT_ACCEPTED
             else:
                 result = mavlink2.MAV_RESULT_UNSUPPORTED
