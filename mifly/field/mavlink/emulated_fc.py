@@ -52,9 +52,33 @@ _BODY_FRD_IN_DF = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 
 
 
 def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
-    return q if w >= 0 else -q
+    """Hamilton (w, x, y, z), w ≥ 0, of a rotation matrix (Shepperd's method: the largest of the four first; plain
+    numpy, since this runs at the attitude rate beside the pipeline)."""
+    t = np.trace(R)
+    d = np.array([t, R[0, 0], R[1, 1], R[2, 2]])
+    k = int(np.argmax(d))
+    if k == 0:
+        w = 0.5 * np.sqrt(1.0 + t)
+        q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        v = np.zeros(3)
+        v[i] = 0.5 * np.sqrt(max(1.0 + 2 * R[i, i] - t, 0.0))
+        v[j] = (R[j, i] + R[i, j]) / (4 * v[i])
+        v[m] = (R[m, i] + R[i, m]) / (4 * v[i])
+        q = np.array([(R[m, j] - R[j, m]) / (4 * v[i]), *v])
+    q = q / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """exp([v]×) (Rodrigues), plain numpy."""
+    a = float(np.linalg.norm(v))
+    if a < 1e-15:
+        return np.eye(3)
+    k = v / a
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(a) * K + (1.0 - math.cos(a)) * (K @ K)
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,12 +356,13 @@ class EmulatedFlightController:
     def _noisy(self, R: np.ndarray) -> np.ndarray:
         if self.attitude_noise_rad <= 0:
             return R
-        return R @ Rotation.from_rotvec(self.attitude_noise_rad * self._rng.standard_normal(3)).as_matrix()
+        return R @ _rotvec_matrix(self.attitude_noise_rad * self._rng.standard_normal(3))
 
     def _send_attitude(self, now: float) -> None:
         _, R_ned = self.truth_ned(now)
         _, R_next = self.truth_ned(now + 1e-3)
-        rate = Rotation.from_matrix(R_ned.T @ R_next).as_rotvec() / 1e-3  # body FRD, rad/s
+        A = R_ned.T @ R_next  # the body's turn over 1 ms: its rotation vector to O(θ³) (θ ≈ 1e-3 rad)
+        rate = 0.5 * np.array([A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1]]) / 1e-3  # body FRD, rad/s
         rate = rate + self.rate_noise_rad_s * self._rng.standard_normal(3)
         R_meas = self._noisy(R_ned)
         t_ms = int(self.fc_time_s(now) * 1000.0)
