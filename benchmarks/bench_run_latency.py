@@ -11,7 +11,8 @@ p50/p99, the localizer's share of it, and what was sent.
 One run per attitude rate (the link asks for it, the emulated flight controller grants at most it): poses per pair,
 the stages of each sent pose (``stages_ms``: pairing, wait, attitude, fix, send; ``from_ready`` pair decided →
 bytes written; ``from_acquisition`` later frame's acquisition mid-point → bytes written), how many fixes used a
-propagated attitude, and with ``--compare-offline`` the FC's errors against ``mifly localize`` on the recording.
+propagated attitude, the velocity the FC received against the flight's true velocity (error p50/p90 and its NEES,
+3 = covariance honest), and with ``--compare-offline`` the FC's errors against ``mifly localize`` on the recording.
 
 ``--cpu`` measures instead the pipeline's own work per pair, in CPU time of the one thread doing it (so a loaded
 machine's waiting for a core does not count): pairing, the attitude window, ``Localizer.fix``, encoding ODOMETRY
@@ -137,6 +138,7 @@ def main() -> None:
                                 "p99": round(float(np.percentile(loc, 99)), 3) if loc.size else None},
                "errors_3d_m": j["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
                "board_cpus": sorted(board_cpus) if board_cpus else None, "load_avg_1min": os.getloadavg()[0]}
+        out["velocity"] = velocity_errors(r, args.seed, args.seconds)
         if args.compare_offline:
             out["offline"] = offline_errors(rec)
             p50 = out["errors_3d_m"]["p50"]
@@ -144,6 +146,39 @@ def main() -> None:
                 else None
         results.append(out)
         print(json.dumps(out, indent=1), flush=True)
+
+
+def velocity_errors(r, seed: int, seconds: float) -> dict:
+    """The ODOMETRY velocity the emulated FC received against the flight's true velocity at each message's stamp
+    (central difference of the trajectory over ±1 ms), in LOCAL_FRD: how many poses carried one, the 3D error
+    p50/p90 (m/s), and the NEES ``eᵀ C⁻¹ e`` (mean and median; 3 and 2.37 for an honest Gaussian covariance)."""
+    from mifly.field.mavlink.fc_frames import anchor_to_local_frd
+    from mifly.field.rehearsal import flight_for
+
+    _, trajectory, _ = flight_for(seed, seconds)
+    err, nees = [], []
+    for p in r.received:
+        f = p.fields
+        v_body = np.array([f.get("vx", np.nan), f.get("vy", np.nan), f.get("vz", np.nan)], dtype=float)
+        if p.msg_type != "ODOMETRY" or not np.isfinite(v_body).all():
+            continue
+        t = p.t_host_of_stamp_s - r.t0_s
+        (pa, _), (pb, _) = trajectory.pose(np.array([t - 1e-3])), trajectory.pose(np.array([t + 1e-3]))
+        v_true = anchor_to_local_frd((pb[0] - pa[0]) / 2e-3)
+        v = p.R_local_body @ v_body
+        full = np.zeros((6, 6))
+        full[np.triu_indices(6)] = np.asarray(f["velocity_covariance"], dtype=float)
+        c_body = np.triu(full)[:3, :3]
+        c_body = c_body + np.triu(c_body, 1).T
+        c = p.R_local_body @ c_body @ p.R_local_body.T
+        e = v - v_true
+        err.append(float(np.linalg.norm(e)))
+        nees.append(float(e @ np.linalg.solve(c, e)))
+    if not err:
+        return {"poses_with_velocity": 0}
+    return {"poses_with_velocity": len(err),
+            "error_3d_m_s": {k: round(float(np.percentile(err, q)), 4) for k, q in (("p50", 50), ("p90", 90))},
+            "nees": {"mean": round(float(np.mean(nees)), 2), "p50": round(float(np.median(nees)), 2)}}
 
 
 def offline_errors(path: str) -> dict:

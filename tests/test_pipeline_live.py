@@ -6,6 +6,8 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 
+import numpy as np
+
 from mifly.core.localizer import Localizer
 from mifly.field.pairing import Pair
 from mifly.field.pipeline import LivePipeline, PipelineConfig
@@ -94,17 +96,18 @@ class FakeLink:
             return t
 
     def __init__(self, clock, down):
-        self.clock, self.down, self.sent = clock, down, []
+        self.clock, self.down, self.sent, self.velocities = clock, down, [], []
 
     @property
     def state(self):
         t = self.clock()
         return State(not (self.down[0] <= t < self.down[1]))
 
-    def send_odometry(self, t_fix, position, R, cov, *, reset_counter):
+    def send_odometry(self, t_fix, position, R, cov, *, reset_counter, velocity_m_s=None, velocity_cov_m2_s2=None):
         if not self.state.up:
             return type("R", (), {"sent": False, "reason": "link lost"})()
         self.sent.append((t_fix, reset_counter, self.clock()))
+        self.velocities.append((reset_counter, velocity_m_s, velocity_cov_m2_s2))
         return type("R", (), {"sent": True, "t_write_s": self.clock(), "reason": None})()
 
 
@@ -122,7 +125,7 @@ def test_live_pipeline_rules_on_a_controlled_clock():
     link = FakeLink(clock, down=(1.2, 1.5))
     p = LivePipeline(radars, loc, link=link, heading_deg=0.0, heading_source="test", clock=clock,
                      frame_interval_s={"H": 0.05, "V": 0.052},
-                     config=PipelineConfig(max_fix_age_s=1.0, reacquire_gap_s=0.5))
+                     config=PipelineConfig(max_fix_age_s=1.0, reacquire_gap_s=0.5, velocity_window_s=0.3))
     imu = flight.imu
     for i, (t, rpy) in enumerate(zip(imu.t_s - scenario.imu_clock_offset_s, imu.rpy_rad)):
         p.attitude.add(t, rpy, i)
@@ -156,3 +159,15 @@ def test_live_pipeline_rules_on_a_controlled_clock():
     assert before and after_reconnect and after_link
     assert after_reconnect[0] > before[-1] and after_link[0] > after_reconnect[-1]
     assert s.sent < s.fixes  # the fixes made while the link was down were not sent (nor later)
+    # ODOMETRY velocity: none for the first fixes after each reset (too few to fit a line through), then the
+    # flight's constant velocity within its stated covariance
+    by_counter = {}
+    for c, v, cov in link.velocities:
+        by_counter.setdefault(c, []).append((v, cov))
+    for c, seq in by_counter.items():
+        assert seq[0][0] is None, f"reset_counter {c}: a velocity from a single fix"
+    with_v = [(v, cov) for v, cov in (x[1:] for x in link.velocities) if v is not None]
+    assert len(with_v) >= 10 and s.velocity_sent == len(with_v)
+    for v, cov in with_v:
+        e = np.asarray(v) - np.array([0.2, 0.1, 0.0])
+        assert float(e @ np.linalg.solve(cov, e)) < 16.3  # χ²(3) at 0.999

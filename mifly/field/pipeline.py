@@ -45,6 +45,7 @@ from mifly.field.attitude import (AttitudeHistory, attitude_sample, inflate_posi
 from mifly.field.pairing import Pair, PairingCore
 from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
+from mifly.field.velocity import VelocityConfig, VelocityTrack
 from mifly.field.worker import call_with_timeout
 
 __all__ = ["PipelineConfig", "LivePipeline", "RunSummary"]
@@ -72,6 +73,10 @@ class PipelineConfig:
         max_fix_age_s: a fix whose later frame arrived, or whose fix instant lies, longer ago than this is stale:
             never sent (and a pair already this old when its turn comes is not localized).
         radar_silence_s: a radar without a frame for this long is reported silent (event, discontinuity).
+        send_velocity: send the velocity fitted to the recent fixes (and its covariance) in ODOMETRY
+            (:mod:`mifly.field.velocity`); False: NaN ("unknown").
+        velocity_window_s: the fixes of the last this-long are fitted for the velocity.
+        velocity_accel_m_s2: the acceleration the fitted line does not model, m/s² (enters its covariance).
     """
 
     max_pair_dt_s: float = 0.05
@@ -84,9 +89,16 @@ class PipelineConfig:
     reacquire_gap_s: float = 0.25
     max_fix_age_s: float = 0.2
     radar_silence_s: float = 0.25
+    send_velocity: bool = True
+    velocity_window_s: float = 0.2
+    velocity_accel_m_s2: float = 1.0
 
     def __post_init__(self):
+        if not isinstance(self.send_velocity, bool):
+            raise ValueError(f"send_velocity must be True or False, got {self.send_velocity!r}")
         for name in self.__dataclass_fields__:
+            if name == "send_velocity":
+                continue
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -129,6 +141,7 @@ class RunSummary:
     attitude_samples: int = 0
     attitude_propagated: int = 0
     behind: int = 0
+    velocity_sent: int = 0
 
     @property
     def attitude_hz(self) -> float:
@@ -142,7 +155,7 @@ class RunSummary:
                 "record": self.record, "stages_ms": stages_ms(self.stages_s),
                 "attitude": {"rate_hz": round(self.attitude_hz, 1), "samples": self.attitude_samples,
                              "propagated_fixes": self.attitude_propagated},
-                "behind": self.behind}
+                "behind": self.behind, "velocity": {"sent": self.velocity_sent}}
 
 
 #: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
@@ -194,6 +207,8 @@ class LivePipeline:
                                         horizon_s=c.attitude_horizon_s)
         self.gate = SendGate(reacquire_gap_s=c.reacquire_gap_s, max_fix_age_s=c.max_fix_age_s)
         self.stale = StaleCheck(2 * c.max_fix_age_s)
+        self.velocity = VelocityTrack(VelocityConfig(window_s=c.velocity_window_s, accel_m_s2=c.velocity_accel_m_s2))
+        self.velocity_sent = 0
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
         # the board's schedule is known only when the trigger interval is (else no lag check)
         self._lag = {n: DeliveryLag(self.frame_interval_s[n]) if self.frame_interval_s.get(n) else None
@@ -415,15 +430,18 @@ class LivePipeline:
             self.radar_status[n].snr_db = outcome.snr_db.get(n)
         link_up = self._check_link()
         d = self.gate.decide(pair.seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
-        sent, t_sent = False, None
+        sent, t_sent, vel = False, None, None
         if d.send:
-            res = self._send(outcome, d.reset_counter)
+            if self.config.send_velocity and self.message == "odometry":
+                vel = self.velocity.update(outcome.t_s, outcome.position_m, outcome.covariance_m2, restart=d.reset)
+            res = self._send(outcome, d.reset_counter, vel)
             if res is not None and getattr(res, "sent", False):
                 sent = True
                 t_sent = float(res.t_write_s)
                 self.gate.commit(d, pair.seq, outcome.t_s)
                 self.stale.written(pair.seq, outcome.t_s, pair.t_ready_s, t_sent)
                 self.sent += 1
+                self.velocity_sent += vel is not None
                 self.latency_s.append(t_sent - pair.t_ready_s)
                 t_paired = pair.t_ready_s if t_paired_s is None else t_paired_s
                 for k, v in (("pairing", t_paired - pair.t_ready_s), ("wait", t_start - t_paired),
@@ -436,17 +454,23 @@ class LivePipeline:
                     self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
             else:
                 d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
+                vel = None
         self.last_pose = {"t_s": outcome.t_s, "position_m": [float(v) for v in outcome.position_m],
                           "rpy_deg": [math.degrees(float(v)) for v in outcome.rpy_rad], "sent": sent}
         self._record_outcome(fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent, t_sent_s=t_sent,
                                         reset_counter=d.reset_counter if sent else None,
-                                        not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma))
+                                        not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
+                                        velocity=vel))
 
-    def _send(self, fix: PoseFix, reset_counter: int):
+    def _send(self, fix: PoseFix, reset_counter: int, velocity=None):
         link = self.link
         if self.message == "odometry":
+            if velocity is None:
+                return link.send_odometry(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
+                                          reset_counter=reset_counter)
             return link.send_odometry(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
-                                      reset_counter=reset_counter)
+                                      reset_counter=reset_counter, velocity_m_s=velocity[0],
+                                      velocity_cov_m2_s2=velocity[1])
         return link.send_vision_position_estimate(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
                                                   reset_counter=reset_counter)
 
@@ -492,6 +516,7 @@ class LivePipeline:
                 "resets": self.gate.resets, "reset_counter": self.gate.reset_counter,
                 "heading_deg": self.heading_deg, "heading_source": self.heading_source,
                 "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
+                "velocity_sent": self.velocity_sent,
                 "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
@@ -563,7 +588,7 @@ class LivePipeline:
                           reset_counters=list(self.reset_counters), events=list(self.events),
                           localizer_s=list(self.localizer_s), stages_s={k: list(v) for k, v in self.stages_s.items()},
                           attitude_samples=self.attitude_samples, attitude_propagated=self.attitude_propagated,
-                          behind=self.behind)
+                          behind=self.behind, velocity_sent=self.velocity_sent)
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:

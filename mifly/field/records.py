@@ -41,10 +41,12 @@ def frame_ref(index, frame_number, timestamp_s, arrival_s) -> dict:
 def fix_record(outcome: PoseFix | NoFix, *, frames: dict | None = None, imu: AttitudeWindow | None = None,
                t_done_s: float | None = None, sent: bool = False, t_sent_s: float | None = None,
                reset_counter: int | None = None, not_sent_reason: str | None = None,
-               attitude_sigma_rad: float | None = None) -> dict:
+               attitude_sigma_rad: float | None = None, velocity: tuple | None = None) -> dict:
     """The recorded form (FIX_SCHEMA of mifly.flight_recording) of one localizer outcome. A window propagated past
     its newest sample adds ``propagated_s``, ``until_s`` and the attitude σ its fix's covariance took
-    (``attitude_sigma_rad``) to ``imu``, so a replay rebuilds the same window and covariance."""
+    (``attitude_sigma_rad``) to ``imu``, so a replay rebuilds the same window and covariance. ``velocity``: the
+    ``(velocity_m_s (3,), covariance_m2_s2 (3, 3))`` sent with the fix (anchor frame), recorded as
+    ``velocity_m_s`` and ``velocity_cov_m2_s2`` (row-major)."""
     imu_rec = None
     if imu is not None:
         imu_rec = {"first": imu.first, "last": imu.last}
@@ -62,6 +64,9 @@ def fix_record(outcome: PoseFix | NoFix, *, frames: dict | None = None, imu: Att
                    snr_db={k: float(v) for k, v in outcome.snr_db.items()})
         if not_sent_reason:
             rec["not_sent_reason"] = not_sent_reason
+        if velocity is not None:
+            rec["velocity_m_s"] = [float(v) for v in velocity[0]]
+            rec["velocity_cov_m2_s2"] = [float(v) for v in np.asarray(velocity[1]).reshape(-1)]
     else:
         rec.update(status="nofix", reason=outcome.reason, reason_key=reason_key(outcome), radar=outcome.radar,
                    position_m=None, quat_wxyz=None, covariance_m2=None, snr_db=None)
