@@ -15,7 +15,9 @@ import click
 
 from anchor_fw.client import CHANNELS
 from mifly.cli.anchor_session import EXIT_BAD_INPUT
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.outputs import check_output, write_output
+from mifly.cli.params import FiniteFloat
 
 
 def anchor_modulation(modulation: dict):
@@ -38,13 +40,6 @@ def anchor_modulation(modulation: dict):
     return AnchorModulation(**kw)
 
 
-def _write_atomic(path: str, text: str) -> None:
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-
-
 def _check_writable_dir(path: str, option: str) -> None:
     """CliError (exit 2) unless path is, or can be made, a directory this process can create files in."""
     try:
@@ -62,7 +57,7 @@ def _check_writable_dir(path: str, option: str) -> None:
 @click.option("--modulation-file", type=click.Path(dir_okay=False), default=None,
               help="Keep this JSON file updated with what the emulated switches do (for a radar simulator).")
 @click.option("--overwrite", is_flag=True, help="Replace --modulation-file if it exists.")
-@click.option("--clock-error-ppm", type=float, default=0.0, show_default=True,
+@click.option("--clock-error-ppm", type=FiniteFloat(-1000, 1000, unit="ppm"), default=0.0, show_default=True,
               help="Crystal error of the emulated board, reported with the modulation.")
 def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
     """Serve the anchor firmware on a pseudo-terminal; prints its path first, runs until SIGINT/SIGTERM.
@@ -73,8 +68,9 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
 
     if flash_dir is not None:
         _check_writable_dir(flash_dir, "--flash-dir")
+    target = None
     if modulation_file:
-        refuse_existing(modulation_file, overwrite, "--modulation-file")
+        target = check_output(modulation_file, "--modulation-file", overwrite=overwrite)
     tmp = tempfile.TemporaryDirectory(prefix="mifly-anchor-flash-") if flash_dir is None else None
     published = {"text": None, "error": None}
     emu = None
@@ -84,21 +80,21 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
             text = emu.modulation_json()
             if text != published["text"]:
                 try:
-                    _write_atomic(modulation_file, text)
-                except OSError as exc:      # reported by the main loop; the firmware thread keeps serving
-                    published["error"] = exc.strerror or str(exc)
+                    write_output(target, text)
+                except CliError as exc:      # reported by the main loop; the firmware thread keeps serving
+                    published["error"] = str(exc)
                     return
                 published["text"] = text
 
     emu = AnchorEmulator(flash_dir or tmp.name, clock_error_ppm=clock_error_ppm, on_output=publish)
     if modulation_file:
         try:   # written now (switches still idle), through a sibling temporary file: both must be creatable
-            _write_atomic(modulation_file, emu.modulation_json())
-        except OSError as exc:
+            write_output(target, emu.modulation_json())
+            target = target.written()
+        except CliError:
             if tmp is not None:
                 tmp.cleanup()
-            raise CliError(f"--modulation-file {modulation_file} cannot be written: {exc.strerror or exc}",
-                           EXIT_BAD_INPUT) from None
+            raise
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -110,8 +106,7 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
             if emu.crash is not None:
                 raise CliError("the emulated firmware crashed (traceback above)", 1)
             if published["error"] is not None:
-                raise CliError(f"--modulation-file {modulation_file} can no longer be written: "
-                               f"{published['error']}", 1)
+                raise CliError(f"--modulation-file can no longer be written: {published['error']}", 1)
     finally:
         emu.stop()
         for sig, handler in previous.items():

@@ -3,16 +3,13 @@
 ``set`` and ``apply`` (a YAML file from ``dump``, or one anchor of a ``mifly anchor plan --json`` file) build the
 settings from the anchor's current ones, round them as the anchor stores them (with a note), let the frequency
 planner judge what the firmware will really output (exit 6 unless ``--force``), write, save and read back until
-confirmed (exit 40 if not). ``write_file_atomic`` is the project's one atomic text writer.
+confirmed (exit 40 if not). ``dump -o`` writes through :mod:`mifly.cli.outputs`, the one output rule.
 """
 from __future__ import annotations
 
-import errno
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import replace
 from importlib.metadata import PackageNotFoundError, version
 
@@ -23,7 +20,8 @@ from anchor_fw.client import (CHANNELS, AnchorClient, AnchorSettings, firmware_p
 from mifly.cli.anchor_session import (EXIT_BAD_INPUT, EXIT_NOT_CONFIRMED, EXIT_PLANNER, _Options, _connect,
                                       _describe_channels, _echo_json, _json_flag, _reply_timeout, _wait_option,
                                       typed_fields)
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.outputs import check_output, write_output
 
 
 def _tool_name() -> str:
@@ -304,33 +302,6 @@ def _read_text(path: str) -> str:
         raise CliError(f"cannot read {path}: {exc.strerror or exc}", EXIT_BAD_INPUT) from None
 
 
-def write_file_atomic(path: str, text: str, option: str) -> None:
-    """Write text to path through a temporary file in the same directory: a failed write leaves no half file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = None, None
-    umask = os.umask(0)
-    os.umask(umask)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".mifly-", dir=folder)
-        os.fchmod(fd, 0o666 & ~umask)          # the permissions a plain open() would have given
-        with os.fdopen(fd, "w") as fh:
-            fd = None
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        tmp = None
-    except OSError as exc:
-        bad_path = exc.errno in (errno.ENOENT, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR, errno.EROFS)
-        raise CliError(f"cannot write {option} {path}: {exc.strerror or exc}",
-                       EXIT_BAD_INPUT if bad_path else 1) from None
-    finally:
-        if fd is not None:
-            os.close(fd)
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 @click.command("dump")
 @click.argument("port")
 @click.option("-o", "--output", default="-", show_default=True, help="YAML file to write ('-' is stdout).")
@@ -341,16 +312,16 @@ def dump(opts: _Options, port, output, overwrite):
     """Write the anchor's settings and status (with provenance) as YAML."""
     from anchor_fw.settings_yaml import dump_document, dumps
 
-    refuse_existing(output, overwrite, "--output")
+    out = check_output(output, "--output", overwrite=overwrite, stdout_ok=True)
     with _connect(opts, port) as c:
         ident = c.identify()
         settings = c.get_settings()
         status = c.status()
     text = dumps(dump_document(settings, status, ident, port=c.port, tool=_tool_name()))
-    if output == "-":
+    if out.kind == "stdout":
         click.echo(text, nl=False)
     else:
-        write_file_atomic(output, text, "--output")
+        write_output(out, text)
 
 
 @click.command("verify")

@@ -41,7 +41,9 @@ def shorten(text: str, limit: int = MAX_ERROR_CHARS) -> str:
 
 
 def refuse_existing(path: str, overwrite: bool, option: str) -> None:
-    """The one rule for files a command writes: an existing file is replaced only with ``--overwrite`` (exit 2)."""
+    """An existing file is replaced only with ``--overwrite`` (exit 2). The whole rule for outputs — devices and
+    pipes never renamed over, the location probed before the work, the atomic write — is
+    :func:`mifly.cli.outputs.check_output`, which new code uses instead."""
     import os
 
     if path != "-" and os.path.lexists(path) and not overwrite:

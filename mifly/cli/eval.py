@@ -14,7 +14,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.params import OFFSET_S, SEED, BoundedInt, FiniteFloat
+from mifly.cli.outputs import check_output, check_output_dir, output_path, write_output
 
 EXIT_BAD_INPUT = 2
 
@@ -78,9 +80,9 @@ def _print_text(ev) -> None:
 @click.option("--rigid-body", help="Rigid body (Motive name) of the drone, when the export has several.")
 @click.option("--mocap-up", type=click.Choice(["y", "z"]), default=None,
               help="Up axis of the mocap frame (default: y for Motive, z for TUM); a sanity check only.")
-@click.option("--time-offset", "time_offsets", type=float, multiple=True,
+@click.option("--time-offset", "time_offsets", type=OFFSET_S, multiple=True,
               help="t_poses = t_mocap + S, seconds (once for all flights or once per flight); default: estimated.")
-@click.option("--max-time-offset", type=float, default=60.0, show_default=True,
+@click.option("--max-time-offset", type=FiniteFloat(0, 3600, lo_open=True, unit="s"), default=60.0, show_default=True,
               help="Search range of the estimated offset: the two recordings started within this many seconds.")
 @click.option("--anchor-pose", type=click.Path(exists=True, dir_okay=False),
               help="YAML/JSON: the anchor's pose in the mocap frame (position_m, quaternion_wxyz or R); "
@@ -89,10 +91,10 @@ def _print_text(ev) -> None:
               help="YAML/JSON: the drone body frame's pose in the rigid-body frame (position_m = lever arm, "
                    "quaternion_wxyz or R; either may be left out); default: rotation estimated, lever arm from "
                    "--lever-arm.")
-@click.option("--lever-arm", type=float, nargs=3, default=None, metavar="X Y Z",
-              help="The drone's reference point in rigid-body coordinates, m (default 0 0 0: pivot at the IMU).")
+@click.option("--lever-arm", type=FiniteFloat(-2, 2, unit="m"), nargs=3, default=None, metavar="X Y Z",
+              help="The drone's reference point in rigid-body coordinates, m (default 0 0 0: pivot at the IMU; |each| <= 2 m).")
 @click.option("--estimate-lever-arm", is_flag=True, help="Estimate the lever arm (needs attitude changes).")
-@click.option("--report", "report_path", type=click.Path(dir_okay=False, writable=True),
+@click.option("--report", "report_path", type=click.Path(dir_okay=False),
               help="Write one self-contained HTML report (tables and plots) here.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --report file.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
@@ -112,10 +114,7 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         raise click.UsageError(f"--time-offset given {len(time_offsets)} times: give it once or once per flight")
     if lever_arm is not None and estimate_lever_arm:
         raise click.UsageError("--lever-arm and --estimate-lever-arm exclude each other")
-    if not 0 < max_time_offset <= 3600:
-        raise click.UsageError(f"--max-time-offset must be in (0, 3600] s, got {max_time_offset:g}")
-    if report_path:
-        refuse_existing(report_path, overwrite, "--report")
+    report = check_output(report_path, "--report", overwrite=overwrite) if report_path else None
     anchor = read_pose_file(anchor_pose, "--anchor-pose") if anchor_pose else None
     body_rotation, file_lever = read_body_offset_file(body_offset) if body_offset else (None, None)
     if file_lever is not None:
@@ -138,11 +137,10 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
     for f in flights:
         for w in f.warnings:
             click.echo(f"mifly: warning: {f.name}: {w}", err=True)
-    if report_path:
-        from mifly.cli.anchor_provision import write_file_atomic  # the one atomic writer (no half file on failure)
+    if report is not None:
         from mifly.offline.eval.report import render_html
 
-        write_file_atomic(report_path, render_html(ev), "--report")
+        write_output(report, render_html(ev))     # atomic: no half file on failure
     if as_json:
         click.echo(json.dumps(ev.to_json()))
     else:
@@ -154,9 +152,11 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
 @click.command("simulate")
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Directory to write into (created).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
-@click.option("--seconds", type=float, default=30.0, show_default=True, help="Length of each flight.")
-@click.option("--flights", type=int, default=1, show_default=True, help="Number of flights (same room, anchor).")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--seconds", type=FiniteFloat(5, 600, unit="s"), default=30.0, show_default=True,
+              help="Length of each flight.")
+@click.option("--flights", type=BoundedInt(1, 20), default=1, show_default=True,
+              help="Number of flights (same room, anchor).")
 @click.option("--rate", type=click.Choice(["120", "240"]), default="240", show_default=True,
               help="Motion-capture frame rate, Hz.")
 @click.option("--units", type=click.Choice(["Meters", "Millimeters"]), default="Meters", show_default=True,
@@ -174,18 +174,11 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, over
     from mifly.core.frames import matrix_to_quat
     from mifly.offline.eval.mocap_sim import default_setup, simulate_session
 
-    if seed < 0:
-        raise click.UsageError(f"--seed must be >= 0, got {seed}")
-    if not 5.0 <= seconds <= 600.0:
-        raise click.UsageError(f"--seconds must be within 5…600, got {seconds:g}")
-    if not 1 <= flights <= 20:
-        raise click.UsageError(f"--flights must be within 1…20, got {flights}")
-    out = Path(out_dir)
+    out = Path(check_output_dir(out_dir, "-o"))          # before the simulation: one clean line, exit 2
     names = [f"flight{k + 1}_{kind}" for k in range(flights) for kind in
              ("poses.csv", "mocap.csv") + (("mocap.tum",) if tum else ())]
-    for name in names + ["anchor_pose.yaml", "body_offset.yaml", "truth.json"]:
-        refuse_existing(str(out / name), overwrite, "-o")
-    out.mkdir(parents=True, exist_ok=True)
+    targets = {name: check_output(out / name, "-o", overwrite=overwrite)
+               for name in names + ["anchor_pose.yaml", "body_offset.yaml", "truth.json"]}
     room = default_setup(seed, rate_hz=float(rate))
     written, truth = [], {"anchor_in_mocap": {"position_m": room.anchor_in_mocap.t_m.tolist(),
                                               "quaternion_wxyz": matrix_to_quat(room.anchor_in_mocap.R).tolist()},
@@ -199,24 +192,25 @@ def simulate(out_dir, seed, seconds, flights, rate, units, tum, poses_from, over
                              localizer=poses_from == "localizer")
         setup = s.setup
         pf, mf = out / f"flight{k + 1}_poses.csv", out / f"flight{k + 1}_mocap.csv"
-        write_poses(pf, s.poses)
-        mf.write_text(format_motive_csv(s.take, units))
+        with output_path(targets[pf.name]) as tmp:
+            write_poses(tmp, s.poses)
+        write_output(targets[mf.name], format_motive_csv(s.take, units))
         written += [str(pf), str(mf)]
         if tum:
             p, q = s.take.bodies[s.rigid_body]
             tf = out / f"flight{k + 1}_mocap.tum"
-            tf.write_text(format_tum(s.take.t_s, p, q))
+            write_output(targets[tf.name], format_tum(s.take.t_s, p, q))
             written.append(str(tf))
         noise = ({"noise_m": [0.01, 0.004, 0.008], "noise_deg": [0.5, 0.5, 1.0]} if poses_from == "noise" else
                  {"poses_from": "MiFly localizer on the simulated radars and IMU"})
         truth["flights"].append({"poses": str(pf), "mocap": str(mf), "time_offset_s": setup.clock_offset_s, **noise})
     import yaml
 
-    (out / "anchor_pose.yaml").write_text("# the anchor's pose in the mocap frame (simulated truth)\n"
-                                          + yaml.safe_dump(truth["anchor_in_mocap"]))
-    (out / "body_offset.yaml").write_text("# the drone body frame's pose in the rigid body's frame (simulated truth)\n"
-                                          + yaml.safe_dump(truth["body_in_rigid"]))
-    (out / "truth.json").write_text(json.dumps(truth, indent=1))
+    write_output(targets["anchor_pose.yaml"], "# the anchor's pose in the mocap frame (simulated truth)\n"
+                 + yaml.safe_dump(truth["anchor_in_mocap"]))
+    write_output(targets["body_offset.yaml"], "# the drone body frame's pose in the rigid body's frame (simulated "
+                 "truth)\n" + yaml.safe_dump(truth["body_in_rigid"]))
+    write_output(targets["truth.json"], json.dumps(truth, indent=1))
     written += [str(out / "anchor_pose.yaml"), str(out / "body_offset.yaml"), str(out / "truth.json")]
     lever = " ".join(f"{v:.4f}" for v in room.body_in_rigid.t_m)
     poses_args = " ".join(str(out / f"flight{k + 1}_poses.csv") for k in range(flights))

@@ -43,3 +43,45 @@ class FiniteFloat(click.ParamType):
 
     def __repr__(self) -> str:
         return f"FiniteFloat({self.lo}, {self.hi})"
+
+
+class BoundedInt(click.ParamType):
+    """An integer within ``[lo, hi]``, refused in the same words as :class:`FiniteFloat` ("must be an integer >= lo
+    and <= hi, got '…'"), so every range message of the command line reads alike."""
+
+    name = "integer"
+
+    def __init__(self, lo: int | None = None, hi: int | None = None, *, unit: str = ""):
+        self.lo, self.hi, self.unit = lo, hi, unit
+
+    def _describe(self) -> str:
+        parts = ([f">= {self.lo}"] if self.lo is not None else []) + ([f"<= {self.hi}"] if self.hi is not None else [])
+        unit = f" ({self.unit})" if self.unit else ""
+        return "an integer" + (f" {' and '.join(parts)}" if parts else "") + unit
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, int) and not isinstance(value, bool):
+            x = value
+        else:
+            try:
+                x = int(str(value).strip(), 10)
+            except (TypeError, ValueError):
+                self.fail(f"must be {self._describe()}, got {value!r}", param, ctx)
+        if (self.lo is not None and x < self.lo) or (self.hi is not None and x > self.hi):
+            self.fail(f"must be {self._describe()}, got {value!r}", param, ctx)
+        return x
+
+    def __repr__(self) -> str:
+        return f"BoundedInt({self.lo}, {self.hi})"
+
+
+#: The shared option types (hw_docs/cli.md §3): one range and one message for the same quantity everywhere.
+#: A seed of the simulators (numpy's generators take any integer >= 0).
+SEED = BoundedInt(0, 2 ** 32 - 1)
+#: A radar's automatic-trigger interval, ms: above 0, at most a minute (the board's own minimum is checked when it
+#: is known).
+FRAME_INTERVAL_MS = FiniteFloat(0, 60000, lo_open=True, unit="ms")
+#: A length of time to record or simulate, s: above 0, at most a day.
+SECONDS = FiniteFloat(0, 86400, lo_open=True, unit="s")
+#: A time offset between two clocks, s (any finite value; a search range is a separate, positive option).
+OFFSET_S = FiniteFloat(unit="s")

@@ -15,7 +15,8 @@ import time
 
 import click
 
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.outputs import check_output
 from mifly.cli.params import FiniteFloat
 from mifly.cli.radar_session import (EXIT_RECORDING, _emit_json, _first_line, _main_thread, _notices, _open_radar,
                                      _validate_port, device_errors, jsonable, read_device_config)
@@ -57,21 +58,6 @@ class _Progress:
         if self.tty:
             self.stream.write("\n")
             self.stream.flush()
-
-
-def _probe_output(path: str, option: str = "-o") -> None:
-    """Refuse an output file that cannot be created before any board is touched (exit 2)."""
-    existed = os.path.exists(path)
-    try:
-        if existed:
-            with open(path, "r+b"):
-                pass
-        else:
-            with open(path, "xb"):
-                pass
-            os.unlink(path)
-    except OSError as exc:
-        raise CliError(f"{option} {path} cannot be written: {exc.strerror or exc}", 2) from None
 
 
 def _parse_radars(port, radars, name) -> dict[str, str]:
@@ -154,11 +140,8 @@ def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name,
     from radar_hal.recording import RecordingWriteError, RecordingWriter, record
 
     ports = _parse_radars(port, radars, name)
-    if os.path.isdir(output):
-        raise click.BadParameter(f"{output} is a directory", param_hint="-o")
-    refuse_existing(output, overwrite, "-o")
+    target = check_output(output, "-o", overwrite=overwrite, stream=True)   # before any board is touched
     chirp = _load_chirp_file(chirp_file) if chirp_file else None
-    _probe_output(output)
     interrupted = threading.Event()
     boards: dict = {}
     progress = _Progress(seconds)
@@ -189,7 +172,7 @@ def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name,
             metadata = {"command": " ".join(["mifly", "radar", "capture"] + sys.argv[3:]) if sys.argv[1:3] ==
                         ["radar", "capture"] else f"mifly radar capture -o {output}", "host": os.uname().nodename}
             try:
-                writer = RecordingWriter(output, radars=configs, metadata=metadata)
+                writer = RecordingWriter(target.real, radars=configs, metadata=metadata)
             except OSError as exc:
                 raise CliError(f"-o {output} cannot be written: {exc.strerror or exc}", 2) from None
             intervals = {n: c["frame_interval_s"] for n, c in configs.items()}

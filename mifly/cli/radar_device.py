@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import click
 
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.outputs import check_output, write_output
 from mifly.cli.params import FiniteFloat
 from mifly.cli.radar_session import (EXIT_USB, _emit_json, _err, _first_line, _notices, _open_radar,
                                      _validate_port, device_errors, jsonable, read_device_config)
@@ -120,8 +121,7 @@ def configure_cmd(port, samples_per_chirp, chirps_per_frame, f_lower_hz, f_upper
     """
     from radar_hal.config import ChirpConfig
 
-    if save:
-        refuse_existing(save, overwrite, "--save")
+    target = check_output(save, "--save", overwrite=overwrite) if save else None
     changes = {k: v for k, v in (("samples_per_chirp", None if samples_per_chirp is None else int(samples_per_chirp)),
                                  ("chirps_per_frame", chirps_per_frame), ("f_lower_hz", f_lower_hz),
                                  ("f_upper_hz", f_upper_hz), ("num_rx", num_rx),
@@ -148,12 +148,8 @@ def configure_cmd(port, samples_per_chirp, chirps_per_frame, f_lower_hz, f_upper
 
         keep = {k: v for k, v in cfg["chirp_config"].items() if k in ChirpConfig.__dataclass_fields__
                 and k != "adc_bits"}
-        try:
-            with open(save, "w", encoding="utf-8") as fh:
-                yaml.safe_dump({"chirp_config": keep, "pga_level": doc["pga_level"], "tx_power": doc["tx_power"]},
-                               fh, sort_keys=False)
-        except OSError as exc:
-            raise CliError(f"--save {save} cannot be written: {exc.strerror or exc}", 2) from None
+        write_output(target, yaml.safe_dump({"chirp_config": keep, "pga_level": doc["pga_level"],
+                                             "tx_power": doc["tx_power"]}, sort_keys=False))
     if as_json:
         _emit_json(doc)
         return

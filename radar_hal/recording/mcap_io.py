@@ -14,10 +14,10 @@ import os
 import struct
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterator
 
-from mcap.records import Channel, Chunk, Message
+from mcap.records import Channel, Chunk, Message, Statistics
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -107,9 +107,14 @@ class Damage:
     offset: int
     length: int
     reason: str
+    #: MCAP log times (UTC ns): the latest of the readable messages before the damage, and the first one after it
+    #: (None at the start or end of the file): where in the recording's time the loss is.
+    before_ns: int | None = None
+    after_ns: int | None = None
 
     def to_json(self) -> dict:
-        return {"offset": self.offset, "length": self.length, "reason": self.reason}
+        return {"offset": self.offset, "length": self.length, "reason": self.reason, "before_ns": self.before_ns,
+                "after_ns": self.after_ns}
 
 
 def _valid_chunk_at(data: bytes, pos: int) -> int:
@@ -143,6 +148,50 @@ class McapScan:
         self.complete = False
         self.damaged: list[Damage] = []
         self.orphans = 0  # messages whose channel definition was lost in a damaged chunk
+        #: per channel id: messages read, messages missing between them (gaps in the writer's 0, 1, 2… sequence),
+        #: first and last MCAP log time (UTC ns).
+        self.counts: dict[int, int] = {}
+        self.gaps: dict[int, int] = {}
+        self.first_ns: dict[int, int] = {}
+        self.last_ns: dict[int, int] = {}
+        #: messages per channel id the closed file's summary says were written (None without a summary).
+        self.written: dict[int, int] | None = None
+        #: offset where a cut file's last, incomplete record starts (None if the file is closed or ends cleanly).
+        self.cut_at: int | None = None
+        self.size = 0
+        self.channels: dict[int, Channel] = {}
+        self._next_seq: dict[int, int] = {}
+        self._last_ns: int | None = None
+        self._awaiting_after: list[int] = []
+
+    def _count(self, msg: Message) -> None:
+        """Book-keeping of one readable message (counts, sequence gaps, times, the damage it ends)."""
+        cid = msg.channel_id
+        self.counts[cid] = self.counts.get(cid, 0) + 1
+        gap = (msg.sequence - self._next_seq.get(cid, 0)) & 0xFFFFFFFF
+        if gap and gap < 0x80000000:
+            self.gaps[cid] = self.gaps.get(cid, 0) + gap
+        self._next_seq[cid] = (msg.sequence + 1) & 0xFFFFFFFF
+        self.first_ns.setdefault(cid, msg.log_time)
+        self.last_ns[cid] = msg.log_time
+        self._last_ns = msg.log_time if self._last_ns is None else max(self._last_ns, msg.log_time)
+        for i in self._awaiting_after:
+            self.damaged[i] = replace(self.damaged[i], after_ns=msg.log_time)
+        self._awaiting_after.clear()
+
+    def tail_lost(self) -> dict[int, int]:
+        """Per channel id, messages the summary says were written after the last readable one (closed files)."""
+        if self.written is None:
+            return {}
+        return {cid: n - self._next_seq.get(cid, 0) for cid, n in self.written.items()
+                if n - self._next_seq.get(cid, 0) > 0}
+
+    def lost(self) -> dict[int, int]:
+        """Per channel id, messages written but unreadable: sequence gaps plus, for a closed file, the tail."""
+        out = dict(self.gaps)
+        for cid, n in self.tail_lost().items():
+            out[cid] = out.get(cid, 0) + n
+        return {cid: n for cid, n in out.items() if n > 0}
     def _resync(self, start: int, reason: str) -> bool:
         """Find the next intact chunk after a bad record at ``start``; seek there. False if there is none."""
         self.fh.seek(start + 1)
@@ -156,7 +205,8 @@ class McapScan:
                 break
             pos += 1
         resume = start + 1 + pos
-        self.damaged.append(Damage(start, resume - start, reason))
+        self.damaged.append(Damage(start, resume - start, reason, before_ns=self._last_ns))
+        self._awaiting_after.append(len(self.damaged) - 1)
         self.fh.seek(resume)
         return True
 
@@ -187,6 +237,9 @@ class McapScan:
                 if opcode == 0x04:
                     rec = Channel.read(_stream(data[pos + 9:pos + 9 + length]))
                     out[rec.id] = rec
+                elif opcode == 0x0B:
+                    stats = Statistics.read(_stream(data[pos + 9:pos + 9 + length]))
+                    self.written = {int(k): int(v) for k, v in stats.channel_message_counts.items()}
                 pos += 9 + length
             return out
         except Exception:  # noqa: BLE001 — a damaged summary only means no help from it
@@ -200,6 +253,10 @@ class McapScan:
         The data section of a recording holds only chunks (opcode 0x06), each followed by message-index records
         (0x07), then a data-end record (0x0F) and the summary. Anything else there is damage.
         """
+        here = self.fh.tell()
+        self.fh.seek(0, os.SEEK_END)
+        self.size = self.fh.tell()
+        self.fh.seek(here)
         magic = self.fh.read(len(MCAP_MAGIC))
         if magic != MCAP_MAGIC:
             if MCAP_MAGIC.startswith(magic):
@@ -207,12 +264,15 @@ class McapScan:
                 return
             raise RecordingError("not an MCAP file (bad magic bytes)")
         channels: dict[int, Channel] = self._summary_channels()
+        self.channels = channels  # every channel known so far (filled in as the walk goes)
         in_summary = False
         while True:
             start = self.fh.tell()
             head = self.fh.read(9)
             if len(head) < 9:
                 self.truncated = len(head) > 0 or not self.complete
+                if len(head) > 0:
+                    self.cut_at = start
                 return
             opcode, length = struct.unpack("<BQ", head)
             body = self.fh.read(length) if 0 < opcode <= 0x0F and length <= (1 << 32) else b""
@@ -225,6 +285,7 @@ class McapScan:
             elif in_summary:
                 if len(body) < length:  # cut inside the summary: every message was already read
                     self.truncated = True
+                    self.cut_at = start
                     return
                 continue
             elif opcode == 0 or opcode > 0x0F or length > (1 << 32) or len(body) < length:
@@ -239,6 +300,7 @@ class McapScan:
                         if isinstance(rec, Channel):
                             channels[rec.id] = rec
                         elif isinstance(rec, Message):
+                            self._count(rec)
                             yield rec, channels
                     continue
             elif opcode == 0x07:  # message index: u16 channel, u32 byte length, (u64 time, u64 offset) pairs
@@ -257,6 +319,7 @@ class McapScan:
             if self._resync(start, bad):
                 continue
             self.truncated = True
+            self.cut_at = start
             return
 
 
