@@ -12,6 +12,11 @@ Its frame geometry is written here from the definitions (anchor heading, axis di
 
 Faults: :meth:`EmulatedFlightController.attitude_gap` (no ATTITUDE_QUATERNION for a while) and
 :meth:`EmulatedFlightController.link_drop` (nothing sent, everything received ignored), at flight times.
+
+Signing (``signing_key``): as a PX4 or ArduPilot autopilot with a key installed, it signs everything it sends (its
+``link_id``) and ignores every message that is not correctly signed — checked by pymavlink's own signing code, so
+the companion's separate implementation (``mifly.field.mavlink.signing``) is tested against an independent one. It
+answers the sender of the latest message it accepted (with a key: the latest correctly signed one).
 """
 from __future__ import annotations
 
@@ -144,6 +149,9 @@ class EmulatedFlightController:
         timesync_request_hz: rate of the FC's own TIMESYNC requests (0 = none).
         answer_timesync: answer the companion's TIMESYNC requests (False: a stack that does not).
         clock: the host monotonic clock (s).
+        signing_key: 32-byte MAVLink 2 signing key, or None (unsigned).
+        link_id: the link id of its signatures.
+        bind_host, bind_port: the UDP address it listens on (default: loopback, a free port).
     """
 
     def __init__(self, truth, *, heading_deg: float = 35.0, seed: int = 0, flight_t0_host_s: float | None = None,
@@ -151,7 +159,8 @@ class EmulatedFlightController:
                  default_attitude_rate_hz: float = 50.0, offer_highres_imu: bool = True,
                  timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic,
                  max_attitude_rate_hz: float | None = None, attitude_message: str = "quaternion",
-                 rate_noise_rad_s: float = 0.002):
+                 rate_noise_rad_s: float = 0.002, signing_key: bytes | None = None, link_id: int = 1,
+                 bind_host: str = "127.0.0.1", bind_port: int = 0):
         if not hasattr(truth, "pose"):
             raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
         self.truth = truth
@@ -175,12 +184,33 @@ class EmulatedFlightController:
         self._ts_period = 1.0 / timesync_request_hz if timesync_request_hz > 0 else math.inf
         self.answer_timesync = bool(answer_timesync)
         self._clock = clock
+        if not isinstance(link_id, int) or isinstance(link_id, bool) or not 0 <= link_id <= 255:
+            raise ValueError(f"link_id must be an integer in 0..255, got {link_id!r}")
+        if not isinstance(bind_port, int) or isinstance(bind_port, bool) or not 0 <= bind_port <= 65535:
+            raise ValueError(f"bind_port must be an integer in 0..65535, got {bind_port!r}")
+        if signing_key is not None and (not isinstance(signing_key, (bytes, bytearray)) or len(signing_key) != 32
+                                        or not any(signing_key)):
+            raise ValueError("signing_key must be 32 bytes, not all zero")
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.bind(("127.0.0.1", 0))
-        self.port = self._sock.getsockname()[1]
+        try:
+            self._sock.bind((str(bind_host), bind_port))
+        except OSError:
+            self._sock.close()
+            raise
+        self.host, self.port = self._sock.getsockname()[:2]
         self._mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         self._parser = mavlink2.MAVLink(None)
         self._parser.robust_parsing = True
+        self.signing = signing_key is not None
+        self.link_id = int(link_id)
+        if signing_key is not None:
+            epoch_ts = max(0, int((time.time() - 1420070400) * 100_000))  # 10 µs since 2015-01-01 UTC
+            for mav in (self._mav, self._parser):
+                mav.signing.secret_key = bytes(signing_key)
+                mav.signing.timestamp = epoch_ts
+            self._mav.signing.link_id = self.link_id
+            self._mav.signing.sign_outgoing = True
+            self._parser.signing.allow_unsigned_callback = None  # unsigned or wrongly signed: refused
         self._peer = None
         self._host_start = math.nan
         self._lock = threading.Condition()
@@ -190,7 +220,7 @@ class EmulatedFlightController:
         self._worker = Worker(self._run, "mifly-emulated-fc")
         self._counts = {"attitude_sent": 0, "highres_imu_sent": 0, "timesync_answered": 0, "heartbeats_sent": 0,
                         "interval_commands": 0, "rx_messages": 0, "rx_ignored_during_drop": 0, "bad_data": 0,
-                        "companion_heartbeats": 0}
+                        "companion_heartbeats": 0, "rx_refused_signature": 0}
         self._companion_sync: list[tuple[float, float]] = []  # (t_fc_mid_s, companion tc1 − FC midpoint, s)
         self._pending_ts: set[int] = set()
         self.companion = None
@@ -212,7 +242,8 @@ class EmulatedFlightController:
     @property
     def url_for_companion(self) -> str:
         """The connection string the companion (``mifly run --mavlink``) uses to reach this FC."""
-        return f"udpout:127.0.0.1:{self.port}"
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
+        return f"udpout:{host}:{self.port}"
 
     # ------------------------------------------------------------------ truth in the FC's frames
     def truth_ned(self, t_host_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -350,8 +381,7 @@ class EmulatedFlightController:
                 if self._inside(self._drops, t_rx - self._t0):
                     self._counts["rx_ignored_during_drop"] += 1
                     continue
-            self._peer = addr
-            handle_each(self._parser, data, lambda m: self._handle(m, t_rx), self._counts)
+            handle_each(self._parser, data, lambda m: self._handle(m, t_rx, addr), self._counts)
 
     def _noisy(self, R: np.ndarray) -> np.ndarray:
         if self.attitude_noise_rad <= 0:
@@ -391,12 +421,16 @@ class EmulatedFlightController:
             0x003F, 0))
         self._counts["highres_imu_sent"] += 1
 
-    def _handle(self, m, t_rx: float) -> None:
+    def _handle(self, m, t_rx: float, addr=None) -> None:
         mtype = m.get_type()
         self._counts["rx_messages"] += 1
         if mtype == "BAD_DATA":
             self._counts["bad_data"] += 1
+            if "signature" in str(getattr(m, "reason", "")).lower():
+                self._counts["rx_refused_signature"] += 1
             return
+        if addr is not None:
+            self._peer = addr  # the sender of the latest message accepted
         if mtype == "HEARTBEAT":
             self._counts["companion_heartbeats"] += 1
             self.companion = (m.get_srcSystem(), m.get_srcComponent())

@@ -14,10 +14,24 @@ TIMESYNC both ways: the link asks the FC (to map the FC's clock), and it answers
 estimate of the FC's clock. A flight controller that maps companion timestamps itself (PX4's ``sync_stamp``)
 then finds an offset of ≈ 0, and the ``time_usec`` we send — the fix instant on the FC clock — reaches its
 estimator unchanged; before our mapping exists we do not answer, and send no pose.
+
+Trust (hw_docs/flight-controller.md §8): the autopilot is the ``target`` given, or the first autopilot heartbeat
+(logged). With a ``signing_key`` every message we send is signed (MAVLink 2 signing, our ``link_id``) and only
+correctly signed messages are accepted (:mod:`mifly.field.mavlink.signing`). With or without a key, a second
+autopilot, a changed autopilot id, attitude or clock messages from another system, and an attitude sample that jumps
+beyond what the body rates allow are refused (:mod:`mifly.field.mavlink.trust`); on UDP, once the autopilot is
+known, datagrams from any other source address are dropped unread and we send to the autopilot's address only.
+Refused messages never reach ``on_message`` (so neither the pipeline nor the recording's MAVLink channel sees
+them); they go to ``on_refused(event, cause)`` and are counted by cause (:meth:`FlightControllerLink.trust_status`).
+The key is never logged, recorded, or put in a status, stats or error message.
 """
 from __future__ import annotations
 
+import copy
+import logging
 import math
+import select
+import socket
 import threading
 import time
 from collections import deque
@@ -30,12 +44,19 @@ from mifly.field.mavlink.fc_frames import attitude_from_fc
 from mifly.field.mavlink.odometry import COMPANION_COMPONENT_ID, mavlink2, odometry_message, \
     vision_position_estimate_message
 from mifly.field.mavlink.receiving import handle_each
+from mifly.field.mavlink.signing import SignatureCheck, signing_timestamp
+from mifly.field.mavlink.trust import AttitudeContinuity, quat_from_euler_wxyz, refusal_text
 from mifly.core.timesync import NotSynced, TimeSync
 from mifly.core.validate import check_range
 from mifly.field.worker import Worker
 
 __all__ = ["FlightControllerLink", "LinkState", "AttitudeResult", "SendResult", "MavlinkEvent", "LinkError",
            "LINK_LOST", "NO_TIME_SYNC", "NOT_YET", "GAP", "TOO_OLD", "open_connection"]
+
+log = logging.getLogger("mifly.field.mavlink.link")
+
+#: messages whose content is fused (attitude) or moves the clock mapping: only ever from the autopilot.
+_FUSED_TYPES = frozenset({"ATTITUDE_QUATERNION", "ATTITUDE", "TIMESYNC", "HIGHRES_IMU"})
 
 LINK_LOST = "link lost"
 NO_TIME_SYNC = "no time sync"
@@ -117,6 +138,13 @@ class _Transport:
     def select(self, timeout_s: float) -> bool:
         return bool(self.conn.select(timeout_s))
 
+    def recv_from(self, n: int = 4096) -> tuple[bytes, None]:
+        """``(bytes, None)``: a byte stream has no source address."""
+        return self.recv(n), None
+
+    def lock_peer(self, addr) -> None:
+        """A byte stream has one peer: nothing to lock."""
+
     def recv(self, n: int = 4096) -> bytes:
         if self._kind == "serial":
             return bytes(self.conn.port.read(n))
@@ -144,13 +172,93 @@ class _Transport:
         self.conn.close()
 
 
+class _UdpTransport:
+    """UDP, with the source address of every datagram (pymavlink's UDP class sends to every address that ever sent
+    it a datagram, and reads from anyone).
+
+    ``udpin:HOST:PORT`` binds exactly ``(HOST, PORT)`` — ``0.0.0.0`` listens on every interface, ``127.0.0.1`` on
+    loopback only — without SO_REUSEADDR, so a second process cannot bind the same port beside us; it answers the
+    latest sender until :meth:`lock_peer` names the autopilot's address, then that address only.
+    ``udpout:HOST:PORT`` sends to ``(HOST, PORT)`` from an ephemeral port.
+    """
+
+    def __init__(self, host: str, port: int, listen: bool):
+        self.listen = listen
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if listen:
+                self.sock.bind((host, port))
+                self.peer = None
+            else:
+                self.peer = (socket.gethostbyname(host), port)
+            self.sock.setblocking(False)
+        except OSError:
+            self.sock.close()
+            raise
+        self.locked = None
+
+    @property
+    def local_address(self) -> tuple:
+        return self.sock.getsockname()
+
+    def select(self, timeout_s: float) -> bool:
+        return bool(select.select([self.sock], [], [], timeout_s)[0])
+
+    def recv_from(self, n: int = 65536) -> tuple[bytes, tuple | None]:
+        try:
+            data, addr = self.sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError):
+            return b"", None
+        except ConnectionRefusedError:  # udpout before anyone listens there (ICMP port unreachable)
+            return b"", None
+        if self.listen and self.locked is None:
+            self.peer = addr
+        return data, addr
+
+    def recv(self, n: int = 65536) -> bytes:
+        return self.recv_from(n)[0]
+
+    def lock_peer(self, addr) -> None:
+        """From now on only ``addr`` is read from (the link drops the rest) and, for ``udpin``, written to."""
+        self.locked = addr
+        if self.listen and addr is not None:
+            self.peer = addr
+
+    def write(self, data: bytes) -> None:
+        if self.peer is not None:
+            try:
+                self.sock.sendto(data, self.peer)
+            except ConnectionRefusedError:
+                pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _udp_url(url: str):
+    """``(host, port, listen)`` of a ``udpin:``/``udp:``/``udpout:`` URL, else None."""
+    for prefix, listen in (("udpin:", True), ("udp:", True), ("udpout:", False)):
+        if url.startswith(prefix):
+            host, sep, port = url[len(prefix):].rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+                raise LinkError(f"cannot open MAVLink connection {url!r}: UDP addresses are {prefix}HOST:PORT")
+            return host, int(port), listen
+    return None
+
+
 def open_connection(url: str, baud: int = 921600):
-    """A pymavlink transport for ``url`` (serial device or ``DEVICE,BAUD``, ``udpin:HOST:PORT``,
-    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:…``). Raises LinkError with one line."""
+    """A transport for ``url`` (serial device or ``DEVICE,BAUD``, ``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
+    ``tcp:HOST:PORT``, ``tcpin:…``). Raises LinkError with one line."""
     from pymavlink import mavutil
 
     if not isinstance(url, str) or not url.strip():
         raise LinkError(f"MAVLink URL must be a non-empty string, got {url!r}")
+    udp = _udp_url(url.strip())
+    if udp is not None:
+        try:
+            return _UdpTransport(*udp)
+        except OSError as exc:
+            raise LinkError(f"cannot open MAVLink connection {url!r}: {exc.strerror or exc}") from None
     try:
         conn = mavutil.mavlink_connection(url, baud=int(baud), source_system=255, source_component=0,
                                           autoreconnect=False, retries=0)
@@ -178,8 +286,16 @@ class FlightControllerLink:
         clock: host monotonic clock (s), injectable for tests.
         on_message: called with a :class:`MavlinkEvent` for every message received (receive thread) and sent
             (the sender's thread). Exceptions from it are counted (``stats()["hook_errors"]``), not raised.
-        connection: an already open pymavlink transport (``recv``, ``write``, ``select``, ``close``) instead of
-            ``url``.
+        connection: an already open transport (``recv_from``, ``lock_peer``, ``write``, ``select``, ``close``)
+            instead of ``url``.
+        signing_key: the 32-byte MAVLink 2 signing key (:func:`mifly.field.mavlink.signing.load_key`), or None:
+            unsigned, as before.
+        link_id: the link id in our signatures (0–255).
+        fc_link_id: the link id the autopilot must sign with; None = the one its first verified message carries.
+        on_refused: called with ``(MavlinkEvent, cause)`` for every message refused (receive thread; exceptions
+            counted in ``hook_errors``).
+        attitude_check: the :class:`~mifly.field.mavlink.trust.AttitudeContinuity` every attitude sample must pass
+            (default: its defaults).
     """
 
     def __init__(self, url: str | None, *, heading_deg: float, baud: int = 921600, system_id: int | None = None,
@@ -187,7 +303,9 @@ class FlightControllerLink:
                  attitude_rate_hz: float = 200.0, highres_imu_rate_hz: float = 0.0,
                  heartbeat_period_s: float = 1.0, timesync_period_s: float = 0.2, link_timeout_s: float = 2.0,
                  max_attitude_gap_s: float = 0.05, attitude_history_s: float = 5.0, clock=time.monotonic,
-                 on_message=None, connection=None, timesync: TimeSync | None = None):
+                 on_message=None, connection=None, timesync: TimeSync | None = None, signing_key: bytes | None = None,
+                 link_id: int = 0, fc_link_id: int | None = None, on_refused=None,
+                 attitude_check: AttitudeContinuity | None = None):
         self.heading_deg = float(check_range(heading_deg, "heading_deg", -360.0, 360.0))
         self.url = url
         check_range(attitude_rate_hz, "attitude_rate_hz", 0.0, 1000.0, lo_open=True)
@@ -199,14 +317,41 @@ class FlightControllerLink:
             raise ValueError(f"system_id must be in 1..255, got {system_id!r}")
         if not 1 <= int(component_id) <= 255:
             raise ValueError(f"component_id must be in 1..255, got {component_id!r}")
+        if isinstance(link_id, bool) or not isinstance(link_id, int) or not 0 <= link_id <= 255:
+            raise ValueError(f"link_id must be an integer in 0..255, got {link_id!r}")
+        if fc_link_id is not None and (isinstance(fc_link_id, bool) or not isinstance(fc_link_id, int)
+                                       or not 0 <= fc_link_id <= 255):
+            raise ValueError(f"fc_link_id must be an integer in 0..255 or None, got {fc_link_id!r}")
+        if target is not None:
+            if len(tuple(target)) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 255
+                                                  for v in target):
+                raise ValueError(f"target must be (system, component), each in 1..255, got {target!r}")
         self._clock = clock
         self._hook = on_message
+        self._refused_hook = on_refused
         self._conn = connection if connection is not None else open_connection(url, baud)
         self._own_system = system_id
         self._tx_mav = mavlink2.MAVLink(None, srcSystem=int(system_id or 1), srcComponent=int(component_id))
-        self._rx_mav = mavlink2.MAVLink(None)
-        self._rx_mav.robust_parsing = True
+        self._signature = None
+        self.link_id = int(link_id)
+        if signing_key is not None:
+            target_ids = {tuple(target): fc_link_id} if target is not None and fc_link_id is not None else {}
+            self._signature = SignatureCheck(signing_key, link_ids=target_ids)
+            sig = self._tx_mav.signing
+            sig.secret_key, sig.link_id, sig.sign_outgoing = bytes(signing_key), self.link_id, True
+            sig.timestamp = signing_timestamp()
+        self._fc_link_id = fc_link_id
+        self._parsers: dict = {}
         self._target = tuple(target) if target is not None else None
+        self._fc_addr = None
+        self.fc_chosen_by = None
+        self._attitude_check = {"ATTITUDE_QUATERNION": attitude_check or AttitudeContinuity(),
+                                "ATTITUDE": AttitudeContinuity() if attitude_check is None else copy.deepcopy(attitude_check)}
+        self._refusals = {c: 0 for c in ("unsigned", "bad_signature", "replayed", "other_link_id", "other_address",
+                                         "second_autopilot", "autopilot_id_changed", "other_system",
+                                         "attitude_jump")}
+        self._last_refusal: dict | None = None
+        self._other_autopilots: dict = {}
         self._intervals = {_MSG_ATTITUDE_QUATERNION: int(round(1e6 / attitude_rate_hz))}
         if highres_imu_rate_hz > 0:
             self._intervals[_MSG_HIGHRES_IMU] = int(round(1e6 / highres_imu_rate_hz))
@@ -226,7 +371,8 @@ class FlightControllerLink:
         self._conn_error: str | None = None
         self._counts = {"rx": 0, "tx": 0, "bad_data": 0, "attitude": 0, "highres_imu": 0, "timesync_answers": 0,
                         "timesync_requests_answered": 0, "hook_errors": 0, "odometry": 0,
-                        "vision_position_estimate": 0, "send_refused": 0, "link_losses": 0}
+                        "vision_position_estimate": 0, "send_refused": 0, "link_losses": 0,
+                        "other_system_messages": 0}
         self._attitude_arrivals: deque[float] = deque(maxlen=2048)
         self.highres_imu: dict | None = None
         self._next = {"heartbeat": 0.0, "timesync": 0.0, "interval": 0.0}
@@ -326,7 +472,42 @@ class FlightControllerLink:
                     "link_reason": self._state.reason, "fc": self._state.fc, "autopilot": self._autopilot,
                     "timesync": self.timesync.summary(),
                     "message_interval_result": {int(k): v for k, v in self._interval_result.items()},
-                    "attitude_restarts": self._attitude.restarts, "attitude_newest_fc_s": self._attitude.newest_s}
+                    "attitude_restarts": self._attitude.restarts, "attitude_newest_fc_s": self._attitude.newest_s,
+                    "refused": dict(self._refusals), "signing": self._signature is not None}
+
+    @property
+    def local_address(self) -> tuple | None:
+        """``(host, port)`` our UDP socket is bound to (None for serial and TCP)."""
+        addr = getattr(self._conn, "local_address", None)
+        return None if addr is None else tuple(addr)[:2]
+
+    @property
+    def signing(self) -> bool:
+        """Whether messages are signed and only signed ones accepted."""
+        return self._signature is not None
+
+    def trust_status(self) -> dict:
+        """What the link trusts and what it refused, as plain JSON (never the key): ``signing``, ``link_id`` (ours,
+        None unsigned), ``fc_link_id`` (the autopilot's, once known), ``fc`` ``[system, component]`` or None,
+        ``fc_address`` (``"host:port"`` on UDP), ``fc_chosen_by`` ("target" or "first autopilot heartbeat"),
+        ``refused`` ``{cause: count}``, ``refused_total``, ``refused_text`` (the status line's words),
+        ``last_refused`` (cause, message type, sender, address, host time), ``other_autopilots`` (the
+        ``[system, component]`` of every other system that claimed to be an autopilot), ``attitude_jumps_accepted``
+        (estimator resets accepted after the settling time)."""
+        with self._lock:
+            fc = self._state.fc
+            fc_link = None
+            if self._signature is not None and fc is not None:
+                fc_link = self._signature.link_id_of(fc)
+            return {"signing": self._signature is not None,
+                    "link_id": self.link_id if self._signature is not None else None,
+                    "fc_link_id": fc_link, "fc": None if fc is None else list(fc),
+                    "fc_address": None if self._fc_addr is None else f"{self._fc_addr[0]}:{self._fc_addr[1]}",
+                    "fc_chosen_by": self.fc_chosen_by, "refused": dict(self._refusals),
+                    "refused_total": sum(self._refusals.values()), "refused_text": refusal_text(self._refusals),
+                    "last_refused": None if self._last_refusal is None else dict(self._last_refusal),
+                    "other_autopilots": sorted(list(k) for k in self._other_autopilots),
+                    "attitude_jumps_accepted": sum(c.jumps_accepted for c in self._attitude_check.values())}
 
     # ------------------------------------------------------------------ sending poses
     def send_odometry(self, t_host_s: float, position_m, R_df_a, position_cov_m2=None, *, reset_counter: int,
@@ -372,6 +553,9 @@ class FlightControllerLink:
     # ------------------------------------------------------------------ internals
     def _write(self, msg) -> tuple[bytes, float, str | None]:
         with self._tx_lock:
+            if self._signature is not None:  # never behind the clock or anything verified (MAVLink signing)
+                sig = self._tx_mav.signing
+                sig.timestamp = max(sig.timestamp, self._signature.local_timestamp())
             data = bytes(msg.pack(self._tx_mav))
             try:
                 self._conn.write(data)
@@ -424,7 +608,7 @@ class FlightControllerLink:
             try:
                 self._periodic(self._clock())
                 ready = self._conn.select(0.01)
-                data = self._conn.recv(4096) if ready else b""
+                data, addr = self._conn.recv_from(4096) if ready else (b"", None)
                 if self._conn_error is not None and data:
                     with self._lock:
                         self._conn_error = None
@@ -436,7 +620,103 @@ class FlightControllerLink:
             if not data:
                 continue
             t = self._clock()
-            handle_each(self._rx_mav, bytes(data), lambda msg: self._handle(msg, t), self._counts)
+            if addr is not None and self._fc_addr is not None and addr != self._fc_addr:
+                self._refuse("other_address", t, bytes(data), None, None, addr)
+                continue
+            handle_each(self._parser_for(addr), bytes(data), lambda msg: self._handle(msg, t, addr), self._counts)
+
+    def _parser_for(self, addr):
+        """One parser per source address: bytes of one sender never complete another's message."""
+        parser = self._parsers.get(addr)
+        if parser is None:
+            if len(self._parsers) >= 16:
+                self._parsers.pop(next(iter(self._parsers)))
+            parser = self._parsers[addr] = mavlink2.MAVLink(None)
+            parser.robust_parsing = True
+        return parser
+
+    def _refuse(self, cause: str, t: float, data: bytes, msg, src, addr) -> None:
+        """Count a refused message (never fused, never given to ``on_message``); log the first of each cause."""
+        mtype = msg.get_type() if msg is not None else "DATAGRAM"
+        with self._lock:
+            first = self._refusals[cause] == 0
+            self._refusals[cause] += 1
+            self._last_refusal = {"cause": cause, "t_host_s": t, "msg_type": mtype,
+                                  "src": None if src is None else list(src),
+                                  "address": None if addr is None else f"{addr[0]}:{addr[1]}"}
+        if first:
+            where = "" if addr is None else f" from {addr[0]}:{addr[1]}"
+            who = "" if src is None else f" (system {src[0]}, component {src[1]})"
+            log.warning("refused a MAVLink message: %s, %s%s%s (further ones are counted)", cause, mtype, who, where)
+        if self._refused_hook is None:
+            return
+        try:
+            fields = msg.to_dict() if msg is not None else {}
+        except Exception:
+            fields = {}
+        try:
+            self._refused_hook(MavlinkEvent("rx", bytes(data), t, mtype, fields, src), cause)
+        except Exception:
+            self._counts["hook_errors"] += 1
+
+    def _latch(self, src, addr, autopilot: int, t: float) -> None:
+        """Under the lock: ``src`` (heard at ``addr``) is the autopilot from now on."""
+        self._autopilot = autopilot
+        self._fc_addr = addr
+        self._conn.lock_peer(addr)
+        if self._own_system is None:
+            self._tx_mav.srcSystem = src[0]
+        self.fc_chosen_by = "target" if self._target is not None else "first autopilot heartbeat"
+        self._state = LinkState(False, self._state.reason, src, autopilot, t)
+        where = "" if addr is None else f" at {addr[0]}:{addr[1]}"
+        if self._target is None:
+            log.warning("flight controller: system %d component %d (MAV_AUTOPILOT %d)%s, the first autopilot "
+                        "heartbeat heard; give --target-system/--target-component to name it", src[0], src[1],
+                        autopilot, where)
+        else:
+            log.info("flight controller: system %d component %d (MAV_AUTOPILOT %d)%s, as given", src[0], src[1],
+                     autopilot, where)
+        self._fc_seen.set()
+
+    def _trusted(self, msg, mtype: str, src, addr, t: float) -> str | None:
+        """None if ``msg`` comes from the autopilot and may be used, else the refusal cause (or "ignore" for a
+        harmless message of another system, e.g. a ground station's heartbeat)."""
+        if self._signature is not None:
+            cause = self._signature.check(msg.get_msgbuf())
+            if cause is not None:
+                return cause
+        with self._lock:
+            fc = self._state.fc
+            claims_autopilot = mtype == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            if claims_autopilot and fc is None:
+                if self._target is None or self._target == src:
+                    self._latch(src, addr, int(msg.autopilot), t)
+                    return None
+                self._other_autopilots[src] = t
+                return "second_autopilot"
+            if claims_autopilot and src != fc:
+                self._other_autopilots[src] = t
+                if len(self._other_autopilots) > 64:
+                    self._other_autopilots.pop(next(iter(self._other_autopilots)))
+                alive = t - self._last_fc_rx_s <= self.link_timeout_s
+                return "second_autopilot" if alive else "autopilot_id_changed"
+            if claims_autopilot and int(msg.autopilot) != self._autopilot:
+                return "autopilot_id_changed"
+            if fc is None or src != fc:
+                return "other_system" if mtype in _FUSED_TYPES else "ignore"
+        if mtype == "ATTITUDE_QUATERNION":
+            q = (msg.q1, msg.q2, msg.q3, msg.q4)
+        elif mtype == "ATTITUDE":
+            angles = (msg.roll, msg.pitch, msg.yaw)
+            q = quat_from_euler_wxyz(*angles) if all(math.isfinite(v) for v in angles) else None
+        else:
+            return None
+        if q is None or not all(math.isfinite(v) for v in q) or abs(math.sqrt(sum(v * v for v in q)) - 1.0) >= 1e-2:
+            return None  # not an attitude: ignored below, never fused downstream
+        rate = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        with self._lock:
+            ok = self._attitude_check[mtype].check(msg.time_boot_ms * 1e-3, t, q, rate)
+        return None if ok else "attitude_jump"
 
     def _periodic(self, now: float) -> None:
         if now >= self._next["heartbeat"]:
@@ -468,7 +748,7 @@ class FlightControllerLink:
                     fc[0], fc[1], mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, self._interval_tries[msg_id] - 1,
                     float(msg_id), float(self._intervals[msg_id]), 0, 0, 0, 0, 0))
 
-    def _handle(self, msg, t: float) -> None:
+    def _handle(self, msg, t: float, addr=None) -> None:
         mtype = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         self._counts["rx"] += 1
@@ -476,19 +756,15 @@ class FlightControllerLink:
             self._counts["bad_data"] += 1
             self._emit("rx", msg.get_msgbuf() if hasattr(msg, "get_msgbuf") else b"", t, msg, src)
             return
+        cause = self._trusted(msg, mtype, src, addr, t)
+        if cause == "ignore":
+            self._counts["other_system_messages"] += 1
+            return
+        if cause is not None:
+            self._refuse(cause, t, bytes(msg.get_msgbuf()), msg, src, addr)
+            return
         self._emit("rx", msg.get_msgbuf(), t, msg, src)
         with self._lock:
-            fc = self._state.fc
-            if fc is None and mtype == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID \
-                    and (self._target is None or self._target == src):
-                fc = src
-                self._autopilot = int(msg.autopilot)
-                if self._own_system is None:
-                    self._tx_mav.srcSystem = src[0]
-                self._state = LinkState(False, self._state.reason, fc, self._autopilot, t)
-                self._fc_seen.set()
-            if fc is None or src != fc:
-                return
             self._attitude_cv.notify_all()
             self._last_fc_rx_s = t
             self._update_state(t)
