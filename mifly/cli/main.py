@@ -22,6 +22,7 @@ SUBCOMMANDS = {
     "rehearse": "mifly.cli.rehearse:rehearse",
     "eval": "mifly.cli.eval:eval_cmd",
     "calibrate": "mifly.cli.calibrate:calibrate",
+    "site": "mifly.cli.site:site",
     "recording": "mifly.cli.recording:recording",
 }
 
