@@ -30,6 +30,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import os
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,9 +40,21 @@ from mifly.core.calibration_record import Calibration, RadarCalibration
 from mifly.core.frames import RADAR_NAMES
 
 __all__ = ["FILE_VERSION", "CalibrationFile", "CalibrationFileError", "load_calibration", "load_calibration_file",
-           "save_calibration", "tool_version", "PARAMETER_NAMES"]
+           "save_calibration", "calibration_text", "tool_version", "PARAMETER_NAMES"]
 
 FILE_VERSION = 1
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML's safe loader that also reads the numbers people write as numbers: PyYAML follows YAML 1.1, where
+    ``1.0e9`` and ``1e-3`` (no sign in the exponent, or no point) are text; YAML 1.2 and every other reader call them
+    numbers."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
 
 #: Names of the calibrated parameters (as in the file's ``sigma`` map and the solver's JSON output).
 PARAMETER_NAMES = tuple(f"{r}.{p}" for r in RADAR_NAMES for p in ("rx_phase_offset_rad", "range_bias_m",
@@ -74,9 +87,8 @@ def tool_version() -> str:
         return "unknown"
 
 
-def save_calibration(path, calibration: Calibration, sigma: dict | None = None,
-                     provenance: dict | None = None) -> None:
-    """Write ``calibration`` (with optional σ and provenance) to ``path`` as a version-1 YAML file.
+def calibration_text(calibration: Calibration, sigma: dict | None = None, provenance: dict | None = None) -> str:
+    """``calibration`` (with optional σ and provenance) as the text of a version-1 YAML file.
 
     ``provenance`` gets ``date`` (UTC, ISO 8601) and ``tool_version`` filled in when missing.
     """
@@ -87,18 +99,39 @@ def save_calibration(path, calibration: Calibration, sigma: dict | None = None,
            "heading_deg": d["heading_deg"]}
     if sigma:
         doc["sigma"] = {str(k): _plain(v) for k, v in sigma.items()}
-        _check_sigma(doc["sigma"], str(path))
+        _check_sigma(doc["sigma"], "calibration")
     prov = dict(provenance or {})
     prov.setdefault("date", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
     prov.setdefault("tool_version", tool_version())
     doc["provenance"] = _plain(prov)
-    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
-    tmp = f"{os.fspath(path)}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write("# MiFly calibration (hw_docs/calibration.md); values in SI units, sigma = 1-σ "
-                "(rotations: one angle in degrees)\n")
-        f.write(text)
-    os.replace(tmp, path)
+    return ("# MiFly calibration (hw_docs/calibration.md); values in SI units, sigma = 1-σ "
+            "(rotations: one angle in degrees)\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None,
+                                                                  width=120))
+
+
+def save_calibration(path, calibration: Calibration, sigma: dict | None = None,
+                     provenance: dict | None = None) -> None:
+    """Write :func:`calibration_text` to ``path``: through a temporary file beside it, renamed into place (a
+    failed write leaves the old file). A ``path`` that exists and is not a regular file (a directory, a device
+    node) is refused with ValueError, never renamed over. The command line writes through ``mifly.cli.outputs``."""
+    import stat
+    import tempfile
+
+    text = calibration_text(calibration, sigma, provenance)
+    path = os.path.realpath(os.fspath(path))
+    if os.path.lexists(path) and not stat.S_ISREG(os.stat(path).st_mode):
+        raise ValueError(f"path {path} exists and is not a regular file: not written over")
+    fd, tmp = tempfile.mkstemp(prefix=".mifly-", suffix=".yaml", dir=os.path.dirname(path) or ".")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
 
 
 def load_calibration(path) -> Calibration:
@@ -115,7 +148,7 @@ def load_calibration_file(path) -> CalibrationFile:
     except OSError as exc:
         raise CalibrationFileError(f"{where}: cannot read calibration file: {exc.strerror or exc}") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
@@ -207,6 +240,8 @@ def _check_sigma(sigma: dict, where: str) -> None:
 
 
 def _number(v, name: str, fail) -> float:
+    if isinstance(v, str):
+        fail(name, f"must be a number, got the text {v!r} (write it as digits, e.g. 0.012 or 1.2e-2, unquoted)")
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         fail(name, f"must be a number, got {v!r}")
     if not math.isfinite(v):

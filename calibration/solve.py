@@ -158,11 +158,7 @@ def _solve(steps: list, lever_arm_m: dict | None, opts: SolveOptions | None) -> 
     if not steps or not all(isinstance(s, BenchStep) for s in steps):
         raise ValueError("steps must be a non-empty list of BenchStep")
     lever_arm_m = lever_arm_m or {n: np.zeros(3) for n in RADAR_NAMES}
-    for s in steps:
-        for n in RADAR_NAMES:
-            if len(s.radars[n]) < 10:
-                raise CalibrationRefused(f"{s.name}: radar {n} saw the anchor in only {len(s.radars[n])} frames "
-                                         f"({s.radars[n].rejected} rejected): check the anchor is on and in view")
+    require_observations(steps, CalibrationRefused)
     off, off_sigma = imu_clock_offset(steps, opts)
     best = None
     for flip_h in (False, True):
@@ -299,6 +295,23 @@ _BLOCKS = {f"{n}.{p}": [5 * i + j for j in idx] for i, n in enumerate(RADAR_NAME
 _BLOCKS["heading_deg"] = [10]
 
 
+#: Observations of the anchor each radar needs in each station for a solve or a check.
+MIN_OBSERVATIONS = 10
+
+
+def require_observations(steps: list, error=ValueError) -> None:
+    """``error`` naming the first station where a radar saw the anchor in fewer than :data:`MIN_OBSERVATIONS`
+    frames (an anchor off or out of view, or a recording cut short)."""
+    for s in steps:
+        for n in RADAR_NAMES:
+            k = len(s.radars[n])
+            if k < MIN_OBSERVATIONS:
+                hint = ("check the anchor is on and in view" if s.radars[n].rejected
+                        else "the recording may be cut short (`mifly recording check` says)")
+                raise error(f"{s.name}: radar {n} saw the anchor in only {k} frames ({s.radars[n].rejected} "
+                            f"rejected; at least {MIN_OBSERVATIONS} are needed): {hint}")
+
+
 def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, lever_arm_m: dict | None = None,
                       opts: SolveOptions | None = None) -> dict:
     """Does a calibration still fit new recordings (``mifly calibrate check``)?
@@ -310,6 +323,7 @@ def check_calibration(cal: Calibration, steps: list, sigma: dict | None = None, 
     """
     opts = SolveOptions(check_observability=False) if opts is None else opts
     sigma = sigma or {}
+    require_observations(steps)
     with single_thread_blas(rescan=True):
         off = cal.imu_time_offset_s
         R0 = {n: cal.radars[n].R_body_from_radar for n in RADAR_NAMES}

@@ -125,3 +125,52 @@ def test_mifly_run_reads_the_file(tmp_path):
     bad.write_text("version: 1\nradars: {H: {}, V: {}}\nimu_time_offset_s: 0\n")
     with pytest.raises(CalibrationFileError, match="radars.H"):
         load_calibration_file(str(bad))
+
+
+@settings(max_examples=30, deadline=None)
+@given(x=st.floats(-9.99, 9.99, allow_nan=False), form=st.sampled_from(["{:.3e}", "{:.2E}", "{:e}", "{:.1e}"]))
+def test_numbers_written_in_exponent_form_are_numbers(tmp_path_factory, x, form):
+    """YAML 1.1 (PyYAML) reads `1.0e9` and `1e-3` as text; a person means a number."""
+    path = tmp_path_factory.mktemp("cal") / "cal.yaml"
+    save_calibration(path, _cal())
+    text = path.read_text()
+    written = form.format(x).replace("e+", "e").replace("E+", "E")   # no sign in the exponent: YAML 1.1 text
+    doc = yaml.safe_load(text)
+    doc["radars"]["H"]["range_bias_m"] = "@@"
+    path.write_text(yaml.safe_dump(doc).replace("'@@'", written))
+    assert load_calibration(path).radars["H"].range_bias_m == float(written)
+
+
+def test_an_exponent_out_of_range_says_why(tmp_path):
+    path = tmp_path / "cal.yaml"
+    save_calibration(path, _cal())
+    doc = yaml.safe_load(path.read_text())
+    doc["radars"]["H"]["range_bias_m"] = "@@"
+    path.write_text(yaml.safe_dump(doc).replace("'@@'", "1.0e9"))
+    with pytest.raises(CalibrationFileError, match=r"radars\.H\.range_bias_m: must be <= 10\.0, got 1000000000\.0"):
+        load_calibration(path)
+    path.write_text(yaml.safe_dump(doc).replace("'@@'", "'1,5'"))
+    with pytest.raises(CalibrationFileError, match=r"range_bias_m: must be a number, got the text '1,5'"):
+        load_calibration(path)
+
+
+def test_save_never_renames_over_a_device_or_directory(tmp_path):
+    (tmp_path / "d").mkdir()
+    with pytest.raises(ValueError, match="not a regular file"):
+        save_calibration(tmp_path / "d", _cal())
+    with pytest.raises(ValueError, match="not a regular file"):
+        save_calibration("/dev/null", _cal())
+    assert (tmp_path / "d").is_dir() and not list(tmp_path.glob(".mifly-*"))
+
+
+def test_check_with_too_few_observations_names_the_station():
+    """`calibrate check` on a recording cut short used to end in 'math domain error'."""
+    from calibration.data import AttitudeSeries, BenchStep, RadarSeries
+    from calibration.solve import check_calibration
+
+    one = RadarSeries(np.zeros(1), np.ones(1), np.zeros(1), np.full(1, 1e-6), np.full(1, 1e-4), 1.0)
+    att = AttitudeSeries(t_s=np.arange(3) * 0.01, t_host_s=np.arange(3) * 0.01,
+                         R_body_enu=np.repeat(np.eye(3)[None], 3, axis=0))
+    step = BenchStep(name="trunc.mcap", radars={"H": one, "V": one}, attitude=att, tape_distance_m=2.0, on_axis=True)
+    with pytest.raises(ValueError, match=r"trunc\.mcap: radar H saw the anchor in only 1 frames .*cut short"):
+        check_calibration(Calibration.identity(), [step])

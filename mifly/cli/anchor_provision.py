@@ -280,9 +280,7 @@ def apply_cmd(opts: _Options, port, file, plan_path, anchor_id, max_range_m, sam
             return settings_with(current, anchor_id=aid, channels={"H": {"f_hz": f_h, "enabled": True},
                                                                   "V": {"f_hz": f_v, "enabled": True}})
     else:
-        from anchor_fw.settings_yaml import loads
-
-        partial = loads(_read_text(file))
+        partial = _load_settings_file(file)
 
         def build(current):
             return settings_with(current, anchor_id=partial.anchor_id, sysclk_hz=partial.sysclk_hz,
@@ -290,6 +288,26 @@ def apply_cmd(opts: _Options, port, file, plan_path, anchor_id, max_range_m, sam
                                            for ch, s in partial.channels.items()})
     _write(opts, port, build, radar=radar, max_range_m=max_range_m, force=force, no_save=no_save, wait_s=wait_s,
            as_json=as_json)
+
+
+def _load_settings_file(path: str):
+    """The settings of a YAML FILE (from ``dump``); a ``mifly anchor plan --json`` file given as FILE is recognised
+    and ``--plan`` suggested; every error names the file (exit 2)."""
+    from anchor_fw.settings_yaml import loads
+
+    text = _read_text(path)
+    shown = "stdin" if path == "-" else path
+    try:
+        return loads(text)
+    except ValueError as exc:
+        try:
+            doc = json.loads(text)
+        except ValueError:
+            doc = None
+        if isinstance(doc, dict) and ("anchors" in doc or "error" in doc):
+            raise CliError(f"{shown} is a `mifly anchor plan --json` file, not anchor settings: give it as --plan "
+                           f"{shown}", EXIT_BAD_INPUT) from None
+        raise CliError(f"{shown}: {exc}", EXIT_BAD_INPUT) from None
 
 
 def _read_text(path: str) -> str:
@@ -341,11 +359,11 @@ def verify(opts: _Options, port, file, f_h_hz, f_v_hz, duty, wait_s, allow_unsav
     Confirmed means: settings equal, active and saved, and every enabled channel's PWM really outputs the
     frequency the firmware's plan gives. Exit 40 if not confirmed within --wait-s.
     """
-    from anchor_fw.settings_yaml import loads, status_channels
+    from anchor_fw.settings_yaml import status_channels
 
     if file is not None and any(x is not None for x in (f_h_hz, f_v_hz, duty)):
         raise click.UsageError("give either FILE or --h/--v/--duty, not both")
-    partial = loads(_read_text(file)) if file is not None else None
+    partial = _load_settings_file(file) if file is not None else None
     with _connect(opts, port) as c:
         current = c.get_settings()
         if partial is not None:

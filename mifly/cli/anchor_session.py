@@ -17,7 +17,7 @@ import click
 from anchor_fw.client import (CHANNELS, AnchorClient, AnchorError, AnchorProtocolError, AnchorReplyError,
                               AnchorSettings, AnchorTimeout, stored_f_hz)
 from anchor_fw.discovery import DiscoveryError, resolve_port
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_non_serial_port
 
 EXIT_BAD_INPUT = 2
 EXIT_PORT = 3
@@ -101,6 +101,7 @@ def _connect(opts: _Options, port: str):
         device = resolve_port(port, vid=opts.vid, pid=opts.pid)
     except DiscoveryError as exc:
         raise CliError(str(exc), EXIT_PORT) from None
+    refuse_non_serial_port(device, "`mifly anchor list`")
     client = AnchorClient(device, timeout_s=opts.timeout_s, retries=opts.retries)
     try:
         try:

@@ -14,6 +14,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.params import SEED
 from mifly.cli.run import anchor_options
 
 #: ``mifly calibrate check`` exit status when the calibration no longer fits.
@@ -43,7 +44,7 @@ def _parse_rx_order(text: str | None):
 
 
 @calibrate.command("simulate")
-@click.option("--seed", type=click.IntRange(min=0), required=True, help="Seed of the true calibration and noise.")
+@click.option("--seed", type=SEED, required=True, help="Seed of the true calibration and noise.")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True,
               help="Directory for the station recordings and truth.json (created).")
 @click.option("--max-mounting-error-deg", type=click.FloatRange(0, 30), default=10.0, show_default=True,
@@ -55,26 +56,28 @@ def _parse_rx_order(text: str | None):
               help="Per-radar latency drawn in [0, this].")
 @click.option("--rx-order", help="Force the RX order, e.g. H=reversed,V=normal (default: random per radar).")
 @click.option("--heading-deg", type=click.FloatRange(-360, 360), help="Anchor heading (default: random).")
+@click.option("--overwrite", is_flag=True, help="Replace files of an earlier run in DIR.")
 def simulate_cmd(seed, out_dir, max_mounting_error_deg, max_range_bias_m, max_imu_time_offset_s, max_latency_s,
-                 rx_order, heading_deg):
+                 rx_order, heading_deg, overwrite):
     """Simulated bench recordings of the documented procedure with a random realistic true calibration."""
-    from calibration.bench import TrueErrors, simulate_session, truth_parameters
+    from calibration.bench import PROCEDURE, TrueErrors, simulate_session, truth_parameters
     from calibration.recording_io import write_bench_recording
+    from mifly.cli.outputs import check_output, check_output_dir, output_path, write_output
 
     errors = TrueErrors(max_mounting_error_deg=max_mounting_error_deg, max_range_bias_m=max_range_bias_m,
                         max_imu_time_offset_s=max_imu_time_offset_s, max_latency_s=max_latency_s,
                         rx_order_reversed=_parse_rx_order(rx_order), heading_deg=heading_deg)
-    os.makedirs(out_dir, exist_ok=True)
+    check_output_dir(out_dir, "-o")                      # before the simulation: one clean line, exit 2
+    targets = {name: check_output(os.path.join(out_dir, name), "-o", overwrite=overwrite)
+               for name in [f"{st.name}.mcap" for st in PROCEDURE] + ["truth.json"]}
     recs, truth = simulate_session(seed, errors)
-    paths = []
     for rec in recs:
         path = os.path.join(out_dir, f"{rec.name}.mcap")
-        write_bench_recording(path, rec)
-        paths.append(path)
+        with output_path(targets[f"{rec.name}.mcap"]) as tmp:
+            write_bench_recording(tmp, rec)
         click.echo(f"{path}: {len(rec.frames['H'])} H + {len(rec.frames['V'])} V frames, "
                    f"{len(rec.attitude_t_fc_s)} attitude samples, tape {rec.tape_distance_m:.3f} m")
-    with open(os.path.join(out_dir, "truth.json"), "w", encoding="utf-8") as fh:
-        json.dump({"parameters": truth_parameters(truth)}, fh, indent=1)
+    write_output(targets["truth.json"], json.dumps({"parameters": truth_parameters(truth)}, indent=1))
     click.echo(f"{os.path.join(out_dir, 'truth.json')}: the true calibration")
 
 
@@ -161,6 +164,7 @@ def _sigma_map(parameters: dict) -> dict:
 @click.argument("recordings", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("-o", "--output", "out_path", type=click.Path(dir_okay=False), required=True,
               help="Calibration file to write (YAML).")
+@click.option("--overwrite", is_flag=True, help="Replace the -o file if it exists.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), help="Write PNGs of residuals and fits here.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
 @click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
@@ -171,16 +175,20 @@ def _sigma_map(parameters: dict) -> dict:
               help="This station was on the anchor's axis (if the recording does not say so); repeatable.")
 @click.option("--lever-arm", "arms", multiple=True, metavar="RADAR=X,Y,Z",
               help="Radar lever arm in the body frame, m (overrides the recording's); e.g. H=0.03,0.04,0.01.")
-def solve_cmd(recordings, out_path, plot_dir, as_json, iq_sign, tapes, axes, arms):
+def solve_cmd(recordings, out_path, overwrite, plot_dir, as_json, iq_sign, tapes, axes, arms):
     """Joint calibration from bench recordings (one per station); writes the calibration file."""
     from calibration.solve import CalibrationRefused, solve
+    from mifly.cli.outputs import check_output, check_output_dir
 
+    target = check_output(out_path, "-o", overwrite=overwrite)      # before the solve: one clean line, exit 2
+    if plot_dir:
+        check_output_dir(plot_dir, "--plot")
     steps, lever = _load_steps(recordings, int(iq_sign), tapes, axes, arms)
     try:
         result = solve(steps, lever)
     except CalibrationRefused as exc:
         raise CliError(f"calibration refused: {exc}", EXIT_REFUSED) from None
-    residuals = _save_result(out_path, result, recordings)
+    residuals = _save_result(target, result, recordings)
     if plot_dir:
         from calibration.plots import plot_fit
 
@@ -315,16 +323,19 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
                   record_dir: str, prompt, confirm, echo, stations=None, iq_sign: int = 1,
                   frame_interval_s: dict | None = None, radar_kwargs: dict | None = None,
                   link_kwargs: dict | None = None, wait_link_s: float = 5.0, on_recording=None,
-                  status_period_s: float = 1.0, command: list | None = None):
+                  status_period_s: float = 1.0, command: list | None = None, signing_key: bytes | None = None,
+                  target: tuple | None = None, link_report: dict | None = None):
     """Open both radars (as ``mifly run`` does) and the flight-controller link, run
     :func:`calibration.guide.run_guide`, close everything; write ``out_path`` when the solve succeeds.
+    ``signing_key`` / ``target``: the link's security, as for ``mifly run`` (the recordings note whether signing was
+    on and the link id, never the key); ``link_report`` is filled with the link's trust status at the end.
     Returns the :class:`calibration.guide.GuideOutcome`."""
     from calibration.bench import PROCEDURE
     from calibration.guide import StationRecorder, run_guide
     from mifly.cli.radar_session import device_errors
     from mifly.cli.run import cli_board_access, command_line
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
-    from mifly.field.session import open_radars
+    from mifly.field.session import open_radars, signing_note
     from mifly.field.worker import call_with_timeout
 
     radars = {}
@@ -335,10 +346,12 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
                               frame_interval_s=frame_interval_s)
         recorder = StationRecorder(radars, configs, f_mod_hz, lever_arm_m,
                                    frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars},
-                                   settings={"command": command or command_line(), "mavlink": mavlink_url})
+                                   settings={"command": command or command_line(), "mavlink": mavlink_url,
+                                             "mavlink_signing": signing_note(signing_key, 0),
+                                             "mavlink_target": None if target is None else list(target)})
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=0.0, on_message=recorder.on_mavlink,
-                                        **(link_kwargs or {}))
+                                        signing_key=signing_key, target=target, **(link_kwargs or {}))
         except LinkError as exc:
             from mifly.cli.run import EXIT_MAVLINK
 
@@ -348,8 +361,10 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
         if not link.wait_heartbeat(wait_link_s):
             from mifly.cli.run import EXIT_MAVLINK
 
+            refused = link.trust_status()["refused_text"]
             raise CliError(f"no heartbeat from the flight controller at {mavlink_url} within {wait_link_s:g} s: "
-                           "check the connection (the guide records its attitude)", EXIT_MAVLINK)
+                           "check the connection (the guide records its attitude)"
+                           + (f"; refused: {refused}" if refused else ""), EXIT_MAVLINK)
         link.wait_synced(max(0.0, wait_link_s - (time.monotonic() - t_wait)))
         with device_errors(f"{ports['H']} / {ports['V']}"):
             outcome = run_guide(recorder, record_dir, prompt=prompt, confirm=confirm, echo=echo,
@@ -358,6 +373,8 @@ def guide_session(*, ports: dict, mavlink_url: str, f_mod_hz: dict, lever_arm_m:
     finally:
         if link is not None:
             link.stop()
+            if link_report is not None:
+                link_report.update(link.trust_status())
         call_with_timeout([p.close for p in radars.values()], 5.0, log, "close a radar")
     if outcome.result is not None:
         _save_result(out_path, outcome.result, outcome.recordings, imu_clock=outcome.imu_clock)
@@ -370,8 +387,11 @@ IMU_CLOCK_MEANING = {"fc": "FC time_boot_ms − host clock",
                                  "after TIMESYNC, as mifly run applies it)"}
 
 
-def _save_result(out_path: str, result, recordings, imu_clock: str | None = None) -> dict:
-    from calibration.file import save_calibration
+def _save_result(out_path, result, recordings, imu_clock: str | None = None) -> dict:
+    """Write the solve's calibration file through the one output rule (``out_path``: a path, replaced if it
+    exists, or an already checked :class:`mifly.cli.outputs.Output`); returns the residuals recorded with it."""
+    from calibration.file import calibration_text
+    from mifly.cli.outputs import Output, check_output, write_output
 
     residuals = _jsonable(result.residuals)
     residuals["rx_order_reversed"] = result.rx_order_reversed
@@ -379,8 +399,13 @@ def _save_result(out_path: str, result, recordings, imu_clock: str | None = None
     if imu_clock is not None:
         provenance["imu_clock"] = imu_clock
         provenance["imu_time_offset_meaning"] = IMU_CLOCK_MEANING[imu_clock]
-    save_calibration(out_path, result.calibration, sigma=_sigma_map(result.parameters), provenance=provenance)
+    target = out_path if isinstance(out_path, Output) else check_output(out_path, "-o", overwrite=True)
+    write_output(target, calibration_text(result.calibration, sigma=_sigma_map(result.parameters),
+                                          provenance=provenance))
     return residuals
+
+
+from mifly.cli.mavlink import link_security_options  # noqa: E402  (the guide's link-security options)
 
 
 @calibrate.command("guide")
@@ -402,14 +427,18 @@ def _save_result(out_path: str, result, recordings, imu_clock: str | None = None
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--station", "only", multiple=True, type=click.IntRange(1, 3), metavar="N",
               help="Record only station N of the procedure (repeatable; default: all three).")
+@link_security_options
 def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_h_hz, anchor_v_hz, anchor_file,
-              iq_sign, frame_interval_ms, only):
+              iq_sign, frame_interval_ms, only, mavlink_key, target_system, target_component):
     """Interactive bench calibration: tells each step of hw_docs/calibration.md, records it, shows whether the
     motion was enough, solves over all stations and writes the calibration file (exit 4 when refused)."""
-    from mifly.cli.run import anchor_f_mod
+    from mifly.cli.mavlink import link_security, trust_lines
+    from mifly.cli.run import anchor_f_mod, refuse_one_port_twice
 
     from calibration.bench import PROCEDURE
 
+    refuse_one_port_twice(radar_h, radar_v)
+    signing_key, target = link_security(mavlink_key, target_system, target_component)
     lever = _parse_lever_arms(arms)
     stations = tuple(st for i, st in enumerate(PROCEDURE) if not only or i + 1 in only)
     f_mod, _, _ = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
@@ -424,15 +453,20 @@ def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_
     def confirm(text, default):
         return click.confirm(text, default=default)
 
+    trust: dict = {}
+
     try:
         outcome = guide_session(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
                                 lever_arm_m=lever, out_path=out_path, record_dir=record_dir, prompt=prompt,
                                 confirm=confirm, echo=click.echo, iq_sign=int(iq_sign), frame_interval_s=interval,
-                                stations=stations)
+                                stations=stations, signing_key=signing_key, target=target, link_report=trust)
     except click.Abort:
         raise CliError(f"calibration guide stopped (station recordings so far in {record_dir})", 1) from None
     except ValueError as exc:  # the solve on unusable data (e.g. an FC clock the calibration record cannot hold)
         raise CliError(f"calibration failed: {exc} (recordings kept in {record_dir})", 2) from None
+    finally:
+        for line in trust_lines(trust):
+            click.echo(line, err=True)
     if outcome.result is None:
         raise CliError(f"calibration refused: {outcome.refusal} (recordings kept in {record_dir}; add the "
                        f"motion and run `mifly calibrate solve`)", EXIT_REFUSED)

@@ -6,6 +6,8 @@ import sys
 
 import click
 
+from mifly.cli.params import SEED
+
 from mifly.offline.error_stats import AXES, POSITION_AXES, paper_table
 
 
@@ -57,7 +59,7 @@ def _print_table(result) -> None:
 
 
 @click.command("demo")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
 def demo(seed: int, as_json: bool):
     """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly and the paper."""

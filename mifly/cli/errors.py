@@ -50,6 +50,59 @@ def refuse_existing(path: str, overwrite: bool, option: str) -> None:
         raise CliError(f"{option} {path} exists: choose another file or pass --overwrite", 2)
 
 
+#: exit status of a PORT that exists but is not a serial port (a file, a directory, /dev/null, /dev/urandom), for
+#: ``mifly radar`` and ``mifly anchor`` alike (hw_docs/cli.md §2): the same code as a device that does not answer
+#: like the expected board.
+EXIT_NOT_A_SERIAL_PORT = 5
+
+
+def _tty_majors() -> set[int] | None:
+    """Major device numbers of the kernel's tty drivers (/proc/tty/drivers), None where the OS does not say."""
+    try:
+        with open("/proc/tty/drivers", encoding="ascii", errors="replace") as fh:
+            lines = fh.read().splitlines()
+    except OSError:
+        return None
+    majors = set()
+    for line in lines:
+        parts = line.split()
+        if len(parts) >= 4 and parts[-3].isdigit():
+            majors.add(int(parts[-3]))
+    return majors or None
+
+
+def not_a_serial_port(port: str) -> str | None:
+    """Why the local path ``port`` is not a serial port (a regular file, a directory, a character device no tty
+    driver owns, as /dev/null), or None if it may be one (or is not a local path: ``auto``, ``sn:…``, a URL)."""
+    import os
+    import stat
+
+    if "://" in port or ":" in port.split("/")[0] or not os.path.exists(port):
+        return None
+    try:
+        st = os.stat(port)
+    except OSError:
+        return None
+    if stat.S_ISDIR(st.st_mode):
+        return "a directory"
+    if stat.S_ISREG(st.st_mode):
+        return "a regular file"
+    if not stat.S_ISCHR(st.st_mode):
+        return "not a character device"
+    majors = _tty_majors()
+    if majors is not None and os.major(st.st_rdev) not in majors:
+        return f"character device {os.major(st.st_rdev)}:{os.minor(st.st_rdev)}, which no tty driver owns"
+    return None
+
+
+def refuse_non_serial_port(port: str, hint: str) -> None:
+    """CliError (exit :data:`EXIT_NOT_A_SERIAL_PORT`) if ``port`` exists but is not a serial port; ``hint`` names
+    the command that lists the boards."""
+    why = not_a_serial_port(port)
+    if why is not None:
+        raise CliError(f"{port} is not a serial port ({why}): pass a board's port ({hint})", EXIT_NOT_A_SERIAL_PORT)
+
+
 def exit_code_for(exc: BaseException) -> int:
     if isinstance(exc, CliError):
         return exc.exit_code

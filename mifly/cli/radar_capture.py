@@ -17,7 +17,7 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.outputs import check_output
-from mifly.cli.params import FiniteFloat
+from mifly.cli.params import FRAME_INTERVAL_MS, SECONDS, FiniteFloat
 from mifly.cli.radar_session import (EXIT_RECORDING, _emit_json, _first_line, _main_thread, _notices, _open_radar,
                                      _validate_port, device_errors, jsonable, read_device_config)
 
@@ -112,12 +112,12 @@ def _load_chirp_file(path: str) -> dict:
               help="A board to record under NAME (repeat for both: --radar H=PORT --radar V=PORT), instead of PORT.")
 @click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
               help="Recording file to write (.mcap, hw_docs/recording-format.md).")
-@click.option("--seconds", required=True, type=FiniteFloat(0, 86400, lo_open=True, unit="s"),
+@click.option("--seconds", required=True, type=SECONDS,
               help="How long to capture.")
 @click.option("--json", "as_json", is_flag=True,
               help='Print only {"frames", "dropped", "seconds", "file", "interrupted"} as JSON on stdout '
                    "(frames and dropped per radar name with --radar).")
-@click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True, unit="ms"), default=None,
+@click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Automatic-trigger interval (default: the board's minimum frame interval).")
 @click.option("--name", default="H", show_default=True, help="Radar name in the recording (with PORT).")
 @click.option("--chirp-config", "chirp_file", type=click.Path(dir_okay=False), default=None,

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 
 import click
 
-from mifly.cli.errors import CliError
+from mifly.cli.errors import CliError, refuse_non_serial_port
 
 EXIT_NO_PORT = 3
 EXIT_BUSY = 4
@@ -120,6 +120,7 @@ def _port_error(port: str, exc: BaseException) -> CliError:
 def _open_radar(port: str, timeout_s: float, deaf_timeout_s: float | None = None, pipeline_depth: int | None = None):
     from radar_hal.driver import Position2Go
 
+    refuse_non_serial_port(port, "`mifly radar list`")
     kwargs = {"timeout_s": timeout_s, "pipeline_depth": pipeline_depth}
     if deaf_timeout_s is not None:
         kwargs["deaf_timeout_s"] = deaf_timeout_s

@@ -395,8 +395,12 @@ def read_tum(path, *, up_axis: str = "z") -> MocapTrack:
 def read_mocap(path, rigid_body: str | None = None, *, up_axis: str | None = None) -> MocapTrack:
     """A Motive CSV export or a TUM file, told apart by the first line. ``up_axis`` None = the format's usual
     one (Motive "y", TUM "z")."""
-    if sniff_format(_first_line(path)) == "motive":
+    first = _first_line(path)
+    if sniff_format(first) == "motive":
         return read_motive_csv(path, rigid_body, up_axis=up_axis or "y")
+    if not first.strip() and not _read_text(path).strip():
+        raise MocapFormatError(str(path), "the file is empty (expected a Motive CSV export or a TUM trajectory)")
     if rigid_body is not None:
-        raise MocapFormatError(str(path), "--rigid-body applies to Motive CSV exports; this is a TUM file")
+        raise MocapFormatError(str(path), "--rigid-body applies to Motive CSV exports; this is a TUM file (its first "
+                               "line does not start with 'Format Version')")
     return parse_tum(_read_text(path), up_axis=up_axis or "z", source=str(path))
