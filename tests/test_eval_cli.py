@@ -192,3 +192,64 @@ def test_a_flight_recording_directly(tmp_path, capsys):
     d = json.loads(out)
     assert d["pairs"] == len(s.poses) and d["availability"] == pytest.approx(s.poses.availability)
     assert abs(d["time_offset_s"] - s.setup.clock_offset_s) < 2e-3
+
+
+def _scaled_poses(src, dst, factor):
+    lines = src.read_text().splitlines()
+    out = [lines[0]]
+    for ln in lines[1:]:
+        f = ln.split(",")
+        f[1:4] = [repr(float(v) * factor) if v else v for v in f[1:4]]
+        out.append(",".join(f))
+    dst.write_text("\n".join(out) + "\n")
+    return dst
+
+
+def test_wrong_units_are_named_before_the_alignment(simulated, capsys, tmp_path):
+    """Poses ×1000 used to end in "no time offset within ±60 s … widen --max-time-offset"."""
+    mm = _scaled_poses(simulated / "flight1_poses.csv", tmp_path / "mm.csv", 1000.0)
+    code, out, err = run(["eval", str(mm), "--mocap", str(simulated / "flight1_mocap.csv"), "--rigid-body", "drone"],
+                         capsys)
+    line = assert_one_line_error(err)
+    assert code == 2 and "from the anchor (median)" in line and "are they in millimetres?" in line
+    code, out, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(simulated / "flight1_mocap.csv"),
+                          "--lever-arm", "1e6", "0", "0"], capsys)
+    line = assert_one_line_error(err, "mifly: usage error: ")
+    assert code == 2 and "--lever-arm" in line and "<= 2 (m)" in line
+
+
+def test_nan_time_offset_is_refused_up_front(simulated, capsys):
+    code, out, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(simulated / "flight1_mocap.csv"),
+                          "--time-offset", "nan"], capsys)
+    line = assert_one_line_error(err, "mifly: usage error: ")
+    assert code == 2 and "--time-offset" in line and "'nan'" in line
+
+
+def test_empty_mocap_file_says_it_is_empty(simulated, capsys, tmp_path):
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    code, out, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(empty), "--rigid-body", "drone"],
+                         capsys)
+    assert code == 2 and assert_one_line_error(err) == f"mifly: error: {empty}: the file is empty (expected a Motive " \
+                                                       "CSV export or a TUM trajectory)"
+
+
+def test_simulate_checks_its_directory_first_and_follows_the_overwrite_rule(simulated, capsys, tmp_path):
+    code, out, err = run(["eval", "simulate", "-o", "/proc/mifly-nope", "--seconds", "5"], capsys)
+    assert code == 2 and assert_one_line_error(err).startswith("mifly: error: -o /proc/mifly-nope cannot be created:")
+    code, out, err = run(["eval", "simulate", "-o", str(simulated), "--seconds", "5"], capsys)
+    assert code == 2 and "exists: choose another file or pass --overwrite" in assert_one_line_error(err)
+    report = tmp_path / "r"
+    report.mkdir()
+    code, out, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap", str(simulated / "flight1_mocap.csv"),
+                          "--report", str(report)], capsys)
+    assert code == 2 and "is a directory" in assert_one_line_error(err, "mifly: usage error: ")
+    sock = tmp_path / "sock"
+    import socket
+
+    with socket.socket(socket.AF_UNIX) as s:
+        s.bind(str(sock))
+        code, out, err = run(["eval", str(simulated / "flight1_poses.csv"), "--mocap",
+                              str(simulated / "flight1_mocap.csv"), "--report", str(sock)], capsys)
+    assert code == 2 and assert_one_line_error(err) == f"mifly: error: --report {sock} is a socket: it is never " \
+                                                       "written over; choose a file"

@@ -24,6 +24,42 @@ __all__ = ["FlightResult", "Evaluation", "evaluate_flight", "evaluate", "UP_TILT
 
 #: Warn when the estimated anchor "up" (z_a) is further than this from the declared mocap up axis.
 UP_TILT_WARN_DEG = 10.0
+#: Plausibility bounds checked before any alignment (wrong units otherwise end in "no time offset found"): MiFly's
+#: poses are within this many metres of the anchor (the radars see it to about 10 m) ...
+MAX_POSE_RANGE_M = 50.0
+#: ... a motion-capture volume's coordinates within this many metres of its origin ...
+MAX_MOCAP_COORD_M = 200.0
+#: ... the drone's reference point within this many metres of the rigid body's pivot ...
+MAX_LEVER_ARM_M = 2.0
+#: ... and the poses and the motion capture move over extents within this factor of each other.
+MAX_EXTENT_RATIO = 100.0
+
+
+def check_plausible(poses: PoseTrack, mocap: MocapTrack, lever_arm_m=None) -> None:
+    """ValueError saying what looks wrong when the poses, the motion capture or the lever arm are off by a unit
+    (millimetres read as metres, ×1000) or otherwise implausible; checked before the alignment."""
+    p = poses.position_m[poses.fix]
+    r = float(np.median(np.linalg.norm(p, axis=1))) if len(p) else 0.0
+    if r > MAX_POSE_RANGE_M:
+        raise ValueError(f"the poses are {r:.4g} m from the anchor (median): MiFly's fixes are within "
+                         f"{MAX_POSE_RANGE_M:g} m; are they in millimetres? (the poses CSV is in metres)")
+    m = mocap.position_m
+    c = float(np.median(np.max(np.abs(m), axis=1))) if len(m) else 0.0
+    if c > MAX_MOCAP_COORD_M:
+        raise ValueError(f"the motion-capture positions are {c:.4g} m from its origin (median): a "
+                         f"capture volume is within {MAX_MOCAP_COORD_M:g} m; are they in millimetres? (Motive's "
+                         "'Length Units' line says which; TUM files are in metres)")
+    if lever_arm_m is not None:
+        arm = float(np.linalg.norm(np.asarray(lever_arm_m, dtype=float)))
+        if not np.isfinite(arm) or arm > MAX_LEVER_ARM_M:
+            raise ValueError(f"the lever arm is {arm:.4g} m long: the drone's reference point is within "
+                             f"{MAX_LEVER_ARM_M:g} m of the rigid body's pivot; is it in millimetres?")
+    if len(p) >= 2 and len(m) >= 2:
+        ep = float(np.linalg.norm(np.ptp(p, axis=0)))
+        em = float(np.linalg.norm(np.ptp(m, axis=0)))
+        if min(ep, em) > 1e-3 and max(ep / em, em / ep) > MAX_EXTENT_RATIO:
+            raise ValueError(f"the poses move over {ep:.4g} m but the motion capture over {em:.4g} m "
+                             f"(×{max(ep / em, em / ep):.0f}): their units differ (millimetres and metres?)")
 
 
 @dataclass
@@ -119,6 +155,7 @@ def evaluate_flight(poses: PoseTrack, mocap: MocapTrack, *, time_offset_s: float
         body_rotation, lever = body_in_rigid.R, body_in_rigid.t_m
     else:
         lever = None if estimate_lever_arm else (np.zeros(3) if lever_arm_m is None else np.asarray(lever_arm_m))
+    check_plausible(poses, mocap, lever)
     interp = MocapInterpolator.of(mocap)
     t, p, q = poses.t_s[fix], poses.position_m[fix], poses.quat_wxyz[fix]
     a = align(t, p, q, interp, time_offset_s=time_offset_s, anchor_in_mocap=anchor_in_mocap,
