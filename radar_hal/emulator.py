@@ -39,7 +39,8 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
 
     Use: ``receive(bytes)`` with what the host wrote, ``poll()`` to let time pass, ``read_output()`` for the
     bytes the device sends; ``next_deadline()`` is the clock time at which ``poll()`` will have work.
-    ``process(bytes)`` does all three. ``power_cycle()`` models unplug/replug. ``prepare_next_frame()`` (call
+    ``process(bytes)`` does all three. ``power_cycle()`` models unplug/replug, ``host_closed()`` a host that closed
+    the port (its unread bytes are gone). ``prepare_next_frame()`` (call
     when idle) synthesizes the next frame ahead. ``frames_sent``, ``frames_overwritten`` (never fetched: the host
     was late) and ``host_late_max_s`` count what the host saw.
 
@@ -176,6 +177,15 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
             self.trigger_runs += 1
         if count:
             self.power_cycles += 1
+
+    def host_closed(self) -> None:
+        """The host closed the port: drop every byte queued for it and not yet delivered (this emulator's output and
+        the messages still on their way through the link), as a tty drops unread input at its last close. Requests
+        already received are still answered (the board does not see the host's close), to whoever has the port
+        open by then."""
+        self._out.clear()
+        self._link.clear()
+        self._link_free_s = -math.inf
 
     @property
     def state(self) -> str:

@@ -6,10 +6,19 @@ closes the pty and removes the symlink (the host's open port fails, as with a pu
 ``replug()`` power-cycles the emulator and serves it on a fresh pty behind the same symlink. Whenever everything
 has been written out, the thread lets the emulator synthesize its next frame ahead (``prepare_next_frame``).
 
-Like a real ``/dev/ttyACM*``, which flushes on the last close, bytes still queued towards the host when it closes
-the port never reach the next open: the server holds no descriptor of the slave side, sees the host's close as
-EIO on the master, then flushes the slave's queues and drops what the device had not yet sent. While no host has
-the port open the device keeps running and its output is discarded.
+**One pty per host session.** A real ``/dev/ttyACM*`` drops unread input at its last close, so a host that closes
+the port and opens it again reads only replies to what it sends next. A pty keeps its buffers across closes, and a
+host that reopens at once (a C library's disconnect + connect takes microseconds) would read them before any server
+could flush them. So the server never lets a pty be opened twice: when a host opens the pty behind ``device_path``,
+the server — before it answers anything on it — creates the next pty and points the symlink there. The session's
+pty is served until its host closes it (EIO on the master: the server holds no descriptor of that slave), then the
+server closes it, with everything in it, and drops what the device had not yet sent
+(``Position2GoEmulator.host_closed``). A host that opens ``device_path`` again gets the fresh pty. While a session
+is live the fresh pty is held by the server under an exclusive ``flock``: a second program that locks the port
+(every mifly command does) finds the device busy, as it would on a board in use; once the session ends the lock is
+released (a host that reopened at once waits for that, ``radar_hal.port_claim``). A host must open
+``device_path``, not the pty it points to (``slave_name``), which is gone after one session. While no host has the
+port open the device keeps running and its output is discarded.
 """
 from __future__ import annotations
 
@@ -21,11 +30,55 @@ import termios
 import threading
 import tty
 
+try:
+    import fcntl
+except ImportError:  # no flock: the fresh pty is not locked
+    fcntl = None
+
 from .emulator import Position2GoEmulator
 
 _MAX_WAIT_S = 0.05
 #: How often the server looks whether a host has opened the port while none has it open, s.
 _CLOSED_POLL_S = 0.005
+
+
+class _Pty:
+    """One pseudo-terminal: the master, the slave's name and, while the server holds it, a slave descriptor."""
+
+    def __init__(self, *, hold: bool):
+        self.master, slave = os.openpty()
+        try:
+            tty.setraw(slave)
+            self.path = os.ttyname(slave)
+        except BaseException:
+            os.close(self.master)
+            os.close(slave)
+            raise
+        self.held = -1
+        if hold:  # kept open and locked until the session before it ends
+            self.held = slave
+            if fcntl is not None:
+                try:
+                    fcntl.flock(slave, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    pass
+        else:
+            os.close(slave)  # held open, the master would never see a host's close
+        os.set_blocking(self.master, False)
+
+    def release(self) -> None:
+        """Let go of the slave (and its lock): from now on EIO on the master means no host has it open."""
+        if self.held >= 0:
+            os.close(self.held)
+            self.held = -1
+
+    def close(self) -> None:
+        self.release()
+        try:
+            os.close(self.master)
+        except OSError:
+            pass
+        self.master = -1
 
 
 class PtyServer:
@@ -44,16 +97,18 @@ class PtyServer:
             link_path = os.path.join(self._own_dir, "usb-Infineon_IFX_CDC-if00")
         self.device_path = link_path
         self._lock = threading.Lock()
-        self._master = -1
-        self._slave_path = ""
-        self._host_open = False
-        self.host_closes = 0
+        self._served: _Pty | None = None  # the session's pty, or (no session) the one device_path points to
+        self._fresh: _Pty | None = None  # while a session is live: the pty device_path points to, held
+        self._host_open = False  # a session is live: a host has the served pty open
+        self.host_closes = 0  # sessions ended (a host closed the port)
+        self.sessions = 0  # sessions started (a host opened the port)
         self._wake_r, self._wake_w = os.pipe()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._plugged = False
         self._to_host_extra = bytearray()
         self._to_device_extra = bytearray()
+        self._out = bytearray()
         self.bytes_to_host = 0
         self.bytes_from_host = 0
         self.error: BaseException | None = None
@@ -94,11 +149,17 @@ class PtyServer:
 
     @property
     def slave_name(self) -> str:
+        """The pty the next host to open ``device_path`` gets (gone after that host's session)."""
         return os.readlink(self.device_path)
 
     @property
     def plugged(self) -> bool:
         return self._plugged
+
+    @property
+    def host_open(self) -> bool:
+        """A host has the port open (a session is live)."""
+        return self._host_open
 
     def unplug(self) -> None:
         """Pull the cable: the pty disappears, the host's port fails, the symlink is removed."""
@@ -128,19 +189,19 @@ class PtyServer:
         self._wake()
 
     # --- internals ----------------------------------------------------------------------------------------
-    def _plug(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)
-        self._slave_path = os.ttyname(slave)
-        os.close(slave)  # holding it open would keep the host's queued bytes alive across its close (see above)
-        os.set_blocking(master, False)
-        self._master = master
-        self._host_open = False
+    def _publish(self, pty: _Pty) -> None:
+        """Point ``device_path`` at ``pty`` (atomically: a host opening meanwhile gets the old or the new one)."""
         tmp = self.device_path + ".new"
         if os.path.lexists(tmp):
             os.unlink(tmp)
-        os.symlink(self._slave_path, tmp)
+        os.symlink(pty.path, tmp)
         os.replace(tmp, self.device_path)
+
+    def _plug(self) -> None:
+        self._served = _Pty(hold=False)
+        self._fresh = None
+        self._host_open = False
+        self._publish(self._served)
         self._out = bytearray()
         self._plugged = True
 
@@ -155,17 +216,43 @@ class PtyServer:
                 return None
             raise
 
-    def _host_closed_locked(self) -> None:
-        """The host's last close: flush both queues of the slave and drop what the device had not yet sent."""
+    def _session_started_locked(self) -> None:
+        """A host opened the served pty: before anything is answered on it, the next host is given a fresh one."""
+        self._host_open = True
+        self.sessions += 1
+        try:
+            fresh = _Pty(hold=True)
+        except OSError:  # no pty left: this one is served again after the session (flushed, see below)
+            return
+        try:
+            self._publish(fresh)
+        except OSError:
+            fresh.close()
+            return
+        self._fresh = fresh
+
+    def _session_ended_locked(self) -> None:
+        """The host closed the served pty: it goes with everything in it, and so does what the device had not yet
+        sent; the fresh pty (maybe opened already by a host that reconnected at once) is let go and served next."""
         self._host_open = False
         self.host_closes += 1
         self._out.clear()
+        self.emulator.host_closed()
+        if self._fresh is None:  # fallback (no second pty could be made): flush what reached the pty unread
+            self._flush_input(self._served.path)
+            return
+        self._served.close()
+        self._served, self._fresh = self._fresh, None
+        self._served.release()
+
+    @staticmethod
+    def _flush_input(path: str) -> None:
         try:
-            fd = os.open(self._slave_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            fd = os.open(path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
         except OSError:
             return
         try:
-            termios.tcflush(fd, termios.TCIOFLUSH)
+            termios.tcflush(fd, termios.TCIFLUSH)
         finally:
             os.close(fd)
 
@@ -177,11 +264,10 @@ class PtyServer:
             os.unlink(self.device_path)
         except FileNotFoundError:
             pass
-        try:
-            os.close(self._master)
-        except OSError:
-            pass
-        self._master = -1
+        for pty in (self._served, self._fresh):
+            if pty is not None:
+                pty.close()
+        self._served = self._fresh = None
         self._host_open = False
 
     def _wake(self) -> None:
@@ -201,7 +287,7 @@ class PtyServer:
         emu = self.emulator
         while not self._stop.is_set():
             with self._lock:
-                master = self._master if self._plugged else -1
+                master = self._served.master if self._plugged else -1
                 if master >= 0:
                     if self._to_device_extra:
                         emu.receive(bytes(self._to_device_extra))
@@ -214,7 +300,7 @@ class PtyServer:
                     if not self._host_open:
                         data = self._read_host_locked(master)
                         if data is not None:  # a host has opened the port
-                            self._host_open = True
+                            self._session_started_locked()
                             if data:
                                 self.bytes_from_host += len(data)
                                 emu.receive(data)
@@ -236,7 +322,7 @@ class PtyServer:
             if self._wake_r in r:
                 os.read(self._wake_r, 4096)
             with self._lock:
-                if not self._plugged or self._master != master:
+                if not self._plugged or self._served.master != master:
                     continue
                 if self._to_device_extra:
                     emu.receive(bytes(self._to_device_extra))
@@ -247,7 +333,7 @@ class PtyServer:
                 if master in r:
                     data = self._read_host_locked(master)
                     if data is None:
-                        self._host_closed_locked()
+                        self._session_ended_locked()
                         continue
                     if data:
                         self.bytes_from_host += len(data)
@@ -258,7 +344,7 @@ class PtyServer:
                         n = os.write(master, self._out)
                     except OSError as exc:
                         if exc.errno == errno.EIO:
-                            self._host_closed_locked()
+                            self._session_ended_locked()
                             continue
                         if exc.errno != errno.EAGAIN:
                             raise
