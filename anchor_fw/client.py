@@ -2,8 +2,10 @@
 
 The serial port, the clock and sleeping are injected (``serial_factory``, ``monotonic_fn``, ``sleep_fn``) so tests
 run against a fake serial object or the emulator's pty with no patching. Every read has a deadline; a timeout error
-carries the partial line that did arrive. Replies are matched to requests by their ``req=`` id, so stale lines, boot
-banners (``READY``/``WARN``) and anything that is not an ``OK``/``ERR`` reply are skipped.
+carries the partial line that did arrive. An open port is claimed for this program (``radar_hal.port_claim``: an
+exclusive lock, and no other process holding the device), as the radar driver claims its own. Replies are matched
+to requests by their ``req=`` id, so stale lines, boot banners (``READY``/``WARN``) and anything that is not an
+``OK``/``ERR`` reply are skipped.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import serial
 
 from anchor_fw.firmware import config_store as _limits
 from anchor_fw.firmware.pwm_plan import choose_sysclk_mhz, hz_to_mhz, plan_mhz
+from radar_hal.port_claim import claim
 
 PROTO_VERSION = 1
 CHANNELS = ("H", "V")
@@ -307,9 +310,18 @@ class AnchorClient:
     def open(self) -> "AnchorClient":
         if self._ser is None:
             try:
-                self._ser = self._factory(self.port, baudrate=self.baudrate, timeout=0.05)
+                ser = self._factory(self.port, baudrate=self.baudrate, timeout=0.05)
             except (serial.SerialException, OSError) as exc:
                 raise AnchorError(f"cannot open {self.port}: {exc}") from None
+            try:
+                claim(ser, self.port)  # the same claim as the radar driver's (hw_docs/anchor.md)
+            except (serial.SerialException, OSError) as exc:
+                try:
+                    ser.close()
+                except (serial.SerialException, OSError):
+                    pass
+                raise AnchorError(f"cannot open {self.port}: {exc}") from None
+            self._ser = ser
             self._buf.clear()
             try:
                 self._ser.reset_input_buffer()

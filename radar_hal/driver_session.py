@@ -1,7 +1,7 @@
 """The session with one Position2Go: its serial port, byte I/O, request/status exchanges, resync and the handshake.
 
 ``Position2GoSession`` is the base of ``radar_hal.driver.Position2Go`` (whose ``__init__`` sets the state used here):
-opening and closing the port (``BAUDRATE``), one request's exchange (the payload messages from any endpoint until the
+opening and closing the port (``BAUDRATE``; claimed for this program by ``radar_hal.port_claim``), one request's exchange (the payload messages from any endpoint until the
 status of its endpoint), recovery after garbage, a partial message or a timeout (resync; waiting out the board's deaf
 state when it stopped answering), bounded retries, the handshake (endpoint list and firmware info, each asked until
 two answers agree: there is no CRC) and the cache of change notifications. hw_docs/position2go.md §1-§2.
@@ -14,6 +14,7 @@ import serial
 
 from .errors import (DEAFENING_PROTOCOL_CODES, DeviceGone, DeviceStatusError, MalformedReply, NotAPosition2Go,
                      ProtocolError, ProtocolStatusError, ReadTimeout, Truncated, status_error)
+from .port_claim import claim
 from .protocol import (SUPPORTED_VERSIONS, AdcConfig, BandwidthPerSecond, ChirpDuration, EndpointList, Ep0,
                        FirmwareInfo, FmcwConfig, FrameFormat, MinFrameInterval, PayloadMessage, StatusMessage,
                        TargetList, Temperature, TxPower, encode_payload_message)
@@ -72,11 +73,13 @@ class Position2GoSession:
 
     def _open_port(self) -> None:
         try:
+            # the lock is taken by claim() (pyserial's exclusive=True would refuse a holder that is just closing)
             self._ser = self._factory(self.port, baudrate=BAUDRATE, timeout=self.poll_s,
-                                      write_timeout=self.timeout_s, rtscts=False, dsrdtr=False, exclusive=True)
+                                      write_timeout=self.timeout_s, rtscts=False, dsrdtr=False)
+            claim(self._ser, self.port)
             self._ser.reset_input_buffer()
         except (serial.SerialException, OSError, ValueError) as exc:
-            self._ser = None
+            self._close_port()
             raise DeviceGone(f"cannot open {self.port}: {exc}") from exc
         self._dec.reset()
         self._inflight = 0
