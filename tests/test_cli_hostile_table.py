@@ -1,4 +1,5 @@
-"""hw_docs/cli.md §5 is the documented answer to hostile input: run every row of its anchor and radar tables."""
+"""hw_docs/cli.md §5 is the documented answer to hostile input: run every row of its anchor, radar and files
+tables."""
 import json
 import re
 import shlex
@@ -23,6 +24,7 @@ def _rows(section: str):
 
 ROWS = _rows("anchor")
 RADAR_ROWS = _rows("radar")
+FILE_ROWS = _rows("files")
 
 
 @pytest.fixture(scope="module")
@@ -32,11 +34,13 @@ def places(tmp_path_factory):
     emu.start()
     assert emu.wait_booted(1, timeout_s=10)
     (tmp / "existing").write_text("keep")
+    (tmp / "dir").mkdir()
     (tmp / "plan2.json").write_text(json.dumps({"anchors": [{"id": 0, "f_h_hz": 40000.0, "f_v_hz": 146666.7},
                                                             {"id": 1, "f_h_hz": 66666.7, "f_v_hz": 173333.3}]}))
     (tmp / "refusal.json").write_text(json.dumps({"error": "no plan: 2 anchors at 0.3–5 m ..."}))
     yield {"APORT": emu.device, "NOFILE": str(tmp / "nope"), "EXISTING": str(tmp / "existing"),
-           "HUGE": "x" * 100_000, "PLAN2": str(tmp / "plan2.json"), "REFUSAL": str(tmp / "refusal.json")}
+           "HUGE": "x" * 100_000, "PLAN2": str(tmp / "plan2.json"), "REFUSAL": str(tmp / "refusal.json"),
+           "DIR": str(tmp / "dir")}
     emu.stop()
 
 
@@ -103,3 +107,47 @@ def test_documented_radar_row(radar_places, capsys, cmd, code, err):
     else:
         assert first == err
     assert len(lines) == 1 and "Traceback" not in got
+
+
+@pytest.fixture(scope="module")
+def file_places(tmp_path_factory):
+    from calibration.file import save_calibration
+    from mifly.core.calibration_record import Calibration
+    from test_recording_cli import flip_bits, write_flight
+
+    tmp = tmp_path_factory.mktemp("hostile-files")
+    rec = write_flight(tmp / "rec.mcap")
+    damaged = tmp / "damaged.mcap"
+    damaged.write_bytes(rec.read_bytes())
+    flip_bits(damaged)
+    cut = tmp / "cut.mcap"
+    cut.write_bytes(rec.read_bytes()[:rec.stat().st_size // 2])
+    (tmp / "existing").write_text("keep")
+    (tmp / "empty").write_bytes(b"")
+    (tmp / "poses.csv").write_text("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status\n0.0,0.0,-2.0,0.0,1.0,0.0,0.0,0.0,fix\n")
+    save_calibration(tmp / "cal.yaml", Calibration.identity())
+    text = (tmp / "cal.yaml").read_text()
+    (tmp / "bigbias.yaml").write_text(text.replace("range_bias_m: 0.0", "range_bias_m: 1.0e9", 1))
+    return {"REC": str(rec), "DAMAGED3": str(damaged), "CUTHALF": str(cut), "EXISTING": str(tmp / "existing"),
+            "EMPTY": str(tmp / "empty"), "POSES": str(tmp / "poses.csv"), "BIGBIAS": str(tmp / "bigbias.yaml"),
+            "NOFILE": str(tmp / "nope")}
+
+
+@pytest.mark.parametrize("cmd, code, err", FILE_ROWS, ids=[r[0][:60] for r in FILE_ROWS])
+def test_documented_file_row(file_places, capsys, cmd, code, err):
+    argv = [file_places.get(a, a) for a in shlex.split(cmd)]
+    with pytest.raises(SystemExit) as exc:
+        main(argv[1:])
+    _, got = capsys.readouterr()
+    lines = got.strip().splitlines()
+    first = lines[0] if lines else ""
+    for name, value in sorted(file_places.items(), key=lambda kv: -len(kv[1])):
+        first = first.replace(value, name)
+    assert exc.value.code == code, got
+    if err.endswith("…"):
+        assert first.startswith(err[:-1]), first
+    else:
+        assert first == err
+    assert "Traceback" not in got
+    if code != 0:
+        assert len(lines) == 1, got

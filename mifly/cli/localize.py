@@ -155,9 +155,9 @@ def localize(recording, output, overwrite, calibration_file, as_json):
         click.echo(f"{fixes} fixes from {pairs} pairs ({len(records)} poses" + (f" → {output})" if output else ")"))
         for k, v in nofix.most_common():
             click.echo(f"  no fix ×{v}: {k}")
-    if "live" in out:
-        click.echo(f"mifly: warning: {_live_warning(fixes, live, calibration_file is not None)}", err=True)
+    if report.corrupt:  # a failure is one line: the live comparison and the cut are in the JSON then
+        raise CliError(f"{recording}: {report.damage_text()}", EXIT_RECORDING)
     if not report.complete:
         click.echo(f"mifly: warning: {recording}: {report.cut_text()}", err=True)
-    if report.corrupt:
-        raise CliError(f"{recording}: {report.damage_text()}", EXIT_RECORDING)
+    if "live" in out:
+        click.echo(f"mifly: warning: {_live_warning(fixes, live, calibration_file is not None)}", err=True)
