@@ -44,7 +44,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     assert code == 0, err
     s = json.loads(out)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
-                      "stages_ms", "attitude", "behind", "nofix"}
+                      "stages_ms", "attitude", "behind", "nofix", "mavlink"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
     assert set(s["stages_ms"]) == {"pairing", "wait", "attitude", "fix", "send", "total", "from_ready",
                                   "from_acquisition"}
@@ -160,7 +160,7 @@ def test_run_cli_against_emulators(tmp_path, capsys):
     assert code == 0, err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
-                       "stages_ms", "attitude", "behind", "velocity"]
+                       "stages_ms", "attitude", "behind", "velocity", "mavlink", "ekf2_ev_delay_ms"]
     assert s["velocity"]["sent"] <= s["sent"]
     assert s["pairs"] > 0 and s["stale_sent"] == 0 and s["sent"] == len(fc.received())
     assert "anchor heading -20° (from calibration heading_deg)" in err

@@ -22,6 +22,8 @@ SUBCOMMANDS = {
     "rehearse": "mifly.cli.rehearse:rehearse",
     "eval": "mifly.cli.eval:eval_cmd",
     "calibrate": "mifly.cli.calibrate:calibrate",
+    "mavlink": "mifly.cli.mavlink:mavlink",
+    "fc": "mifly.cli.fc:fc",
     "site": "mifly.cli.site:site",
     "recording": "mifly.cli.recording:recording",
 }

@@ -1,8 +1,10 @@
 """``mifly rehearse``: a simulated flight through ``mifly run``'s own code path (radar emulators on ptys, an
 emulated flight controller on loopback UDP); the flight controller scores what it received against the truth.
 
-Exit codes: 0 ok · 2 bad arguments · 1 the rehearsal itself failed (an emulator did not start, ...) · 12 the
-pipeline fell behind (pairs lost to lateness; printed after the summary).
+Exit codes: 0 ok · 2 bad arguments (or an unusable ``--mavlink-key`` file) · 1 the rehearsal itself failed (an
+emulator did not start, ...) · 12 the pipeline fell behind (pairs lost to lateness; printed after the summary) ·
+130 interrupted (SIGINT or SIGTERM: the flight stops, the recording is closed and readable, the summary so far is
+printed, then ``mifly: interrupted``).
 """
 from __future__ import annotations
 
@@ -12,7 +14,10 @@ import threading
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import FiniteFloat
+
+EXIT_INTERRUPTED = 130
 
 
 @click.command("rehearse")
@@ -35,13 +40,19 @@ from mifly.cli.params import FiniteFloat
               help='Print {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors": {"3d": {"p10", '
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
                    '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix"} (errors in m).')
+@link_security_options(target=False)
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz, record,
-             as_json, verbose):
-    """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight."""
+             as_json, mavlink_key, verbose):
+    """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
+
+    With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
+    only signed ones.
+    """
     from mifly.field import rehearsal
     from mifly.cli.run import cli_board_access, configure_logging, fell_behind, live_session, session_errors
 
+    signing_key, _ = link_security(mavlink_key)
     configure_logging(verbose)
     stop = threading.Event()
     with live_session(stop, title="mifly rehearse") as display, session_errors():
@@ -49,7 +60,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
-                                        attitude_rate_hz=attitude_hz,
+                                        attitude_rate_hz=attitude_hz, signing_key=signing_key,
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
@@ -58,6 +69,9 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         click.echo(json.dumps(out))
     else:
         _print_summary(out, result)
+    if display.interrupted_by is not None:  # the flight was cut short: hw_docs/cli.md §1
+        click.echo("mifly: interrupted", err=True)
+        raise click.exceptions.Exit(EXIT_INTERRUPTED)
     fell_behind(out)
 
 
@@ -69,6 +83,8 @@ def _print_summary(out: dict, result) -> None:
                f"stale sent {out['stale_sent']}, resets {out['resets']}; 3D error at the flight controller p10 "
                f"{fmt(e['p10'])} / p50 {fmt(e['p50'])} / p90 {fmt(e['p90'])} cm; latency p50 "
                f"{fmt(lat['p50'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms" + (f" → {out['record']}" if out["record"] else ""))
+    for line in trust_lines(result.mavlink):
+        click.echo(line)
     for kind, o in result.outages.items():
         resume = "never" if o["resume_s"] is None else f"{o['resume_s']:.2f} s after"
         click.echo(f"  {kind}: {o['during']} poses during the outage, resumed {resume}, reset_counter "

@@ -1,9 +1,10 @@
 """``mifly run``: the live pipeline on the companion computer — two radars and a flight controller.
 
-Exit codes: 0 ok · 2 bad arguments / unusable calibration or anchor file · 3 no such port / no board · 4 port busy or
-no permission · 5 not a Position2Go · 6 unexpected firmware answer · 7 board lost for good · 10 MAVLink connection
-cannot be opened · 11 cannot write the recording · 12 fell behind (pairs lost to lateness; printed after the
-summary).
+Exit codes: 0 ok · 2 bad arguments / unusable calibration, anchor or key file / one port for both radars · 3 no such
+port / no board · 4 port busy or no permission · 5 not a Position2Go · 6 unexpected firmware answer · 7 board lost
+for good · 10 MAVLink connection cannot be opened · 11 cannot write the recording · 12 fell behind (pairs lost to
+lateness; printed after the summary) · 13 no pose reached the flight controller (none heard, or fixes made but none
+sent; printed after the summary).
 """
 from __future__ import annotations
 
@@ -19,12 +20,14 @@ import time
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import FiniteFloat
 from mifly.field.session import BoardAccess, SessionError, run_field
 
 EXIT_MAVLINK = 10
 EXIT_RECORD = 11
 EXIT_BEHIND = 12
+EXIT_NOTHING_SENT = 13
 
 
 # --- settings helpers (shared with localize and rehearse) ---------------------------------------------------------
@@ -55,12 +58,33 @@ def anchor_f_mod(h_hz: float | None, v_hz: float | None, anchor_file: str | None
         if missing:
             raise CliError(f"{anchor_file}: channel(s) {', '.join(missing)} missing or disabled: the localizer needs "
                            "both the H and V modulation", 2)
+        check_anchor_settings(settings, anchor_file)
         return ({ch: float(settings.channels[ch].f_hz) for ch in ("H", "V")},
                 settings_yaml.settings_to_data(settings), f"--anchor {anchor_file}")
     if h_hz is None or v_hz is None:
         raise click.UsageError("the anchor's modulation: give --anchor-h-hz and --anchor-v-hz, or --anchor FILE "
                                "(the YAML of `mifly anchor dump`)")
     return {"H": float(h_hz), "V": float(v_hz)}, None, "--anchor-h-hz/--anchor-v-hz"
+
+
+def check_anchor_settings(settings, source: str) -> None:
+    """The validation ``mifly anchor apply`` applies to a settings file (the firmware's limits, then the frequency
+    planner on what the firmware's PWM will really output, with apply's default range), as one exit-2 line naming
+    ``source``: an anchor file ``apply`` would refuse is refused here too."""
+    from mifly.cli.anchor_provision import _planner_check
+
+    try:
+        settings.validate()
+        problems = _planner_check(settings, None, 5.0, force=True)  # force: return the problems, not apply's hint
+    except ValueError as exc:
+        raise CliError(f"{source}: {exc}", 2) from None
+    except CliError as exc:
+        raise CliError(f"{source}: {exc}", 2) from None
+    if problems:
+        h, v = settings.channels["H"].f_hz, settings.channels["V"].f_hz
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        raise CliError(f"{source}: the frequency planner rejects H {h:g} Hz / V {v:g} Hz, as `mifly anchor apply` "
+                       f"does: {problems[0]}{more}", 2)
 
 
 def anchor_options(command):
@@ -140,18 +164,24 @@ def status_lines(s: dict) -> list[str]:
                      + (f"; BEHIND: {s['behind']} pairs dropped" if s.get("behind") else ""))
     if s["nofix"]:
         lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
+    lines += trust_lines(s.get("mavlink_trust") or {})
     return lines
 
 
 @contextlib.contextmanager
 def live_session(stop: threading.Event, title: str = "mifly run"):
     """A live command's session: SIGINT and SIGTERM set ``stop`` (when run in the main thread; the previous
-    handlers come back afterwards) and a :class:`StatusDisplay` titled ``title``, closed at the end, is yielded."""
+    handlers come back afterwards) and a :class:`StatusDisplay` titled ``title``, closed at the end, is yielded; its
+    ``interrupted_by`` is the signal that stopped the session (None if none did)."""
     previous = {}
+    display = StatusDisplay(title=title)
+
+    def on_signal(signum, frame):
+        display.interrupted_by = signum
+        stop.set()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *a: stop.set())
-    display = StatusDisplay(title=title)
+            previous[sig] = signal.signal(sig, on_signal)
     try:
         yield display
     finally:
@@ -167,6 +197,7 @@ class StatusDisplay:
         self.stream = stream or sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.clock, self.title = clock, title
+        self.interrupted_by = None
         self._last = -math.inf
         self._live = None
         if self.tty:
@@ -199,6 +230,8 @@ class StatusDisplay:
         t.add_row("no fix", "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()) or "-")
         if "heading_deg" in s:
             t.add_row("heading", f"{s['heading_deg']:g}° (from {s['heading_source']})")
+        for line in trust_lines(s.get("mavlink_trust") or {}):
+            t.add_row("MAVLink trust", line.removeprefix("MAVLink trust: "))
         return Panel(t, title=self.title)
 
     def update(self, s: dict) -> None:
@@ -246,6 +279,72 @@ def _port(ctx, param, value):
     return _validate_port(value)
 
 
+def _same_port(a: str, b: str) -> bool:
+    """Whether two radar PORT options name one board: the same text (``sn:`` serial numbers case-blind, as they are
+    matched), or two paths to one device node."""
+    if a.lower().startswith("sn:") and b.lower().startswith("sn:"):
+        return a[3:].lower() == b[3:].lower()
+    if a == b and a != "auto":
+        return True
+    try:
+        return os.path.exists(a) and os.path.exists(b) and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def refuse_one_port_twice(radar_h: str, radar_v: str) -> None:
+    """One port for both radars is refused at once (as ``radar capture`` does), before any port is opened."""
+    if _same_port(radar_h, radar_v):
+        raise click.BadParameter(f"port {radar_v} given for two radars (--radar-h is the same board)",
+                                 param_hint="--radar-v")
+
+
+def ev_delay_ms(out: dict, mavlink_url: str) -> dict | None:
+    """What EKF2_EV_DELAY should be (hw_docs/flight-controller.md §5), from the run's measured latency, as
+    ``{"before_px4_timesync_converged", "after", "acquisition_to_written_p50", "wire"}`` (ms), or None when no pose
+    was sent. While PX4's own TIMESYNC filter has not converged it stamps each pose at its arrival, so the delay must
+    cover the later frame's acquisition → bytes written (``stages_ms.from_acquisition`` p50; the fix instant lies up
+    to half the pair's spacing earlier still) plus the ODOMETRY's time on the wire (245 bytes at the serial baud
+    rate, 10 bits a byte); once it has converged the stamp is the fix instant and the delay is 0."""
+    p50 = ((out.get("stages_ms") or {}).get("from_acquisition") or {}).get("p50")
+    if p50 is None:
+        return None
+    wire_ms = 0.0
+    _dev, sep, baud = mavlink_url.rpartition(",")
+    if sep and baud.strip().isdigit() and int(baud) > 0:
+        wire_ms = 245 * 10 / int(baud) * 1e3
+    elif not mavlink_url.startswith(("udp", "tcp")):
+        wire_ms = 245 * 10 / 921600 * 1e3
+    return {"before_px4_timesync_converged": round(p50 + wire_ms, 1), "after": 0.0,
+            "acquisition_to_written_p50": round(p50, 2), "wire": round(wire_ms, 2)}
+
+
+def ev_delay_line(d: dict | None) -> str | None:
+    """The summary's EKF2_EV_DELAY line for :func:`ev_delay_ms`'s figures."""
+    if d is None:
+        return None
+    return (f"EKF2_EV_DELAY: {d['before_px4_timesync_converged']:.0f} ms until PX4's TIMESYNC filter has converged "
+            f"(it stamps poses at arrival until then: acquisition → written p50 {d['acquisition_to_written_p50']:.1f}"
+            f" ms + {d['wire']:.1f} ms on the wire), 0 ms after (the stamps are the fix instants); "
+            "hw_docs/flight-controller.md §5")
+
+
+def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
+    """A run in which no pose reached the flight controller says so: one line and exit 13 (after the summary)."""
+    if out.get("sent"):
+        return
+    refused = trust.get("refused_text")
+    why = f" ({trust.get('refused_total', 0)} messages refused: {refused})" if refused else ""
+    if trust.get("fc") is None:
+        raise CliError(f"no flight controller was heard on {mavlink_url}: nothing was sent{why}; check --mavlink, "
+                       "the wiring" + (" and that the autopilot has the same --mavlink-key" if trust.get("signing")
+                                       else ""), EXIT_NOTHING_SENT)
+    if out.get("fixes"):
+        raise CliError(f"{out['fixes']} fixes but none sent to the flight controller {trust['fc'][0]}/"
+                       f"{trust['fc'][1]} (its link never came up with a clock mapping: see the summary's nofix and "
+                       f"the status){why}", EXIT_NOTHING_SENT)
+
+
 @click.command("run")
 @click.option("--radar-h", "radar_h", required=True, callback=_port, metavar="PORT",
               help="The H radar: device path, pyserial URL, `auto` or `sn:SERIAL`.")
@@ -268,15 +367,19 @@ def _port(ctx, param, value):
 @click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True), default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
+@link_security_options
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, calibration_file, anchor_heading_deg,
-        record, seconds, as_json, message, frame_interval_ms, overwrite, verbose):
+        record, seconds, as_json, message, frame_interval_ms, overwrite, mavlink_key, target_system, target_component,
+        verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
     last pose, the MAVLink link and the latency (later frame of a pair arrived → its ODOMETRY bytes written).
     """
+    refuse_one_port_twice(radar_h, radar_v)
     f_mod, anchor_settings, anchor_source = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
+    signing_key, target = link_security(mavlink_key, target_system, target_component)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     heading, heading_source = resolve_heading(anchor_heading_deg, calibration)
     if record is not None:
@@ -287,14 +390,21 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
     configure_logging(verbose)
     stop = threading.Event()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
+    trust: dict = {}
     with live_session(stop) as display, session_errors():
         summary = run_field(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
                             calibration=calibration, heading_deg=heading, heading_source=heading_source,
                             record=record, seconds=seconds, board_access=cli_board_access(), message=message,
                             anchor_settings=anchor_settings, anchor_source=anchor_source,
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
-                            stop=stop, on_status=display.update)
+                            stop=stop, on_status=display.update, signing_key=signing_key, target=target,
+                            link_report=trust)
+    from mifly.field.session import trust_json
+
     out = summary.to_json()
+    out["mavlink"] = trust_json(trust)
+    out["ekf2_ev_delay_ms"] = ev_delay_ms(out, mavlink_url)
+    suggestion = ev_delay_line(out["ekf2_ev_delay_ms"])
     if as_json:
         click.echo(json.dumps(out))
     else:
@@ -302,6 +412,11 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
         click.echo(f"{out['fixes']} fixes from {out['pairs']} pairs in {out['seconds']:.1f} s, {out['sent']} sent, "
                    f"{out['resets']} resets, stale sent {out['stale_sent']}; latency p50 {_fmt(lat['p50'], '.2f')} ms, "
                    f"p99 {_fmt(lat['p99'], '.2f')} ms" + (f" → {out['record']}" if out["record"] else ""))
+        for line in trust_lines(trust):
+            click.echo(line)
+        if suggestion is not None:
+            click.echo(suggestion)
+    nothing_sent(out, trust, mavlink_url)
     fell_behind(out)
 
 

@@ -40,6 +40,7 @@ class RehearsalResult:
     seconds: float
     record: str | None
     outages: dict = field(default_factory=dict)
+    mavlink: dict = field(default_factory=dict)  # the link's trust status at the end (never the key)
 
     def errors_3d_m(self) -> np.ndarray:
         return np.array([r.position_error_m for r in self.received], dtype=float)
@@ -51,6 +52,7 @@ class RehearsalResult:
 
     def to_json(self) -> dict:
         from mifly.field.records import percentile_ms
+        from mifly.field.session import trust_json
 
         s = self.summary.to_json()
         e = self.errors_3d_m()
@@ -61,7 +63,8 @@ class RehearsalResult:
                 "latency_ms": {"p50": percentile_ms(self.summary.latency_s, 50),
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
-                "nofix": s["nofix"]}
+                "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats)}
+
 
 
 def outage_report(received: list, t0_s: float, start_s: float, duration_s: float, grace_s: float = 0.15) -> dict:
@@ -187,11 +190,13 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              stop: threading.Event | None = None, heading_deg: float = REHEARSAL_HEADING_DEG,
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
-             pipeline_config: PipelineConfig | None = None) -> RehearsalResult:
+             pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
+             link_id: int = 0) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
-    flight controller grants; ``attitude_message``: "quaternion" or "euler" (ATTITUDE only)."""
+    flight controller grants; ``attitude_message``: "quaternion" or "euler" (ATTITUDE only). ``signing_key``: both
+    the emulated flight controller and the link sign with it and accept only signed messages (our ``link_id``)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -213,13 +218,15 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     fc = None
     timers: list[threading.Timer] = []
     done = stop or threading.Event()
+    trust: dict = {}
     try:
         for i, name in enumerate(("H", "V")):
             boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
         for b in boards.values():
             b.wait_ready(timeout_s=60.0)
         fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
-                                      max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message)
+                                      max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
+                                      signing_key=signing_key)
         fc.start()
         started = {}
 
@@ -257,10 +264,11 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
                             wait_link_s=10.0, pipeline_config=pipeline_config,
                             metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
-                                                    "heading_deg": heading_deg}})
+                                                    "heading_deg": heading_deg}},
+                            signing_key=signing_key, link_id=link_id, link_report=trust)
         received = fc.received()
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
-                                 seconds=seconds, record=record)
+                                 seconds=seconds, record=record, mavlink=trust)
         base = started.get("base", 0.0)
         horizon = PipelineConfig().attitude_horizon_s
         result.outages = {k: outage_report(received, t0, base + v, outage_s,

@@ -18,7 +18,47 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, ContextManager
 
-__all__ = ["BoardAccess", "SessionError", "open_radars", "run_field"]
+__all__ = ["BoardAccess", "SessionError", "open_radars", "run_field", "REFUSED_EVENTS_PER_CAUSE", "signing_note",
+           "trust_json"]
+
+#: refused MAVLink messages recorded as events, per cause (the rest are counted in the end event).
+REFUSED_EVENTS_PER_CAUSE = 20
+
+
+def trust_json(trust: dict, fc_stats: dict | None = None) -> dict:
+    """A run's MAVLink trust for its JSON summary (``signing``, ``link_id``, ``fc_link_id``, ``fc``,
+    ``fc_chosen_by``, ``refused`` by cause, ``refused_total``) — never the key; with ``fc_stats`` (an emulated flight
+    controller's) also ``fc_refused_signature``, what it refused for a bad or missing signature."""
+    out = {k: trust.get(k) for k in ("signing", "link_id", "fc_link_id", "fc", "fc_chosen_by", "refused",
+                                     "refused_total")}
+    if fc_stats is not None:
+        out["fc_refused_signature"] = fc_stats.get("rx_refused_signature", 0)
+    return out
+
+
+def signing_note(signing_key: bytes | None, link_id: int) -> dict:
+    """What a recording notes about signing: ``{"enabled": bool, "link_id": int | None}`` — never the key."""
+    return {"enabled": signing_key is not None, "link_id": int(link_id) if signing_key is not None else None}
+
+
+class _RefusedEvents:
+    """The link's ``on_refused``: the first :data:`REFUSED_EVENTS_PER_CAUSE` refusals of each cause become
+    recording events (kind ``mavlink-refused``; message type, sender, cause — never the bytes' meaning trusted)."""
+
+    def __init__(self, writer):
+        self.writer = writer
+        self.counts: dict = {}
+
+    def __call__(self, event, cause: str) -> None:
+        n = self.counts.get(cause, 0)
+        self.counts[cause] = n + 1
+        if self.writer is None or n >= REFUSED_EVENTS_PER_CAUSE:
+            return
+        src = "" if event.src is None else f" from system {event.src[0]} component {event.src[1]}"
+        try:
+            self.writer.write_event(float(event.t_host_s), "mavlink-refused", f"{cause}: {event.msg_type}{src}")
+        except (ValueError, OSError):
+            pass
 
 
 class SessionError(Exception):
@@ -74,13 +114,22 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               frame_interval_s: dict | None = None, command: list | None = None, stop: threading.Event | None = None,
               on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
-              wait_link_s: float = 5.0, metadata: dict | None = None):
+              wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
+              link_id: int = 0, target: tuple | None = None, link_report: dict | None = None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
     (then runs anyway: poses are sent once the link is up). ``command``: the invoking command's words, recorded.
     Device and link errors propagate (through ``board_access.errors``); a session that cannot start raises
-    :class:`SessionError`."""
+    :class:`SessionError`.
+
+    Link security: ``signing_key`` (32 bytes) signs the link and accepts only signed messages, with our
+    ``link_id``; ``target`` ``(system, component)`` names the autopilot (else the first autopilot heartbeat). The
+    recording notes whether signing was on and the link id (settings ``mavlink_signing``), never the key; every
+    refused message becomes an event (``mavlink-refused``, at most :data:`REFUSED_EVENTS_PER_CAUSE` per cause) and the
+    end event ``mavlink-trust`` holds the counts. The status given to ``on_status`` carries ``mavlink_trust``
+    (:meth:`mifly.field.mavlink.link.FlightControllerLink.trust_status`); ``link_report``, if given, is filled with
+    the same at the end (and also when the link was opened but the run failed)."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
@@ -104,6 +153,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                         "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
                         "anchor_source": anchor_source, "heading_deg": heading_deg, "heading_source": heading_source,
                         "command": command, "message": message, "mavlink": mavlink_url,
+                        "mavlink_signing": signing_note(signing_key, link_id),
+                        "mavlink_target": None if target is None else list(target),
                         "localizer": board_access.to_json(lcfg)}
             try:
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
@@ -116,10 +167,21 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         pipeline.warm_up(chirp)
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
+                                        on_refused=_RefusedEvents(writer), signing_key=signing_key, link_id=link_id,
+                                        target=target,
                                         **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
         except LinkError as exc:
             raise SessionError(str(exc), "mavlink") from None
         pipeline.link = link
+        if writer is not None:
+            note = signing_note(signing_key, link_id)
+            writer.write_event(time.monotonic(), "mavlink-signing", "on, link id %d" % note["link_id"]
+                               if note["enabled"] else "off")
+        if on_status is not None:
+            status_callback = on_status
+
+            def on_status(s, _link=link):
+                status_callback({**s, "mavlink_trust": _link.trust_status()})
         link.start()
         t_wait = time.monotonic()
         if not (link.wait_heartbeat(wait_link_s)
@@ -132,11 +194,14 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         with board_access.errors(f"{ports['H']} / {ports['V']}"):
             summary = pipeline.run(seconds, stop=stop, on_status=on_status)
         if writer is not None:
+            writer.write_event(time.monotonic(), "mavlink-trust", json.dumps(link.trust_status()))
             writer.write_event(time.monotonic(), "end", json.dumps(summary.to_json()))
         return summary
     finally:
         if link is not None:
             link.stop()
+            if link_report is not None:
+                link_report.update(link.trust_status())
         call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),
                           "close a radar")
         if writer is not None:
