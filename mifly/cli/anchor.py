@@ -20,7 +20,7 @@ from mifly.cli.anchor_device import get, info, list_cmd, outputs, reboot
 from mifly.cli.anchor_emulate import emulate
 from mifly.cli.anchor_plan import plan
 from mifly.cli.anchor_provision import apply_cmd, dump, set_cmd, verify
-from mifly.cli.anchor_session import DEFAULT_TIMEOUT_S, EXIT_BAD_INPUT, SECONDS, _Options
+from mifly.cli.anchor_session import DEFAULT_TIMEOUT_S, SECONDS, _Options
 from mifly.cli.errors import CliError
 
 
@@ -35,14 +35,14 @@ def _usb_id(text: str) -> int:
 
 
 class _OneLineErrors(click.Group):
-    """Turns a subcommand's usage errors into one-line CliErrors (exit 2) instead of click's usage block."""
+    """A subcommand's usage errors reach ``mifly.cli.main`` as they are (one ``mifly: usage error: …`` line, exit 2,
+    the same words as every other group's); other click errors become one-line CliErrors."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
-        except click.UsageError as exc:
-            sub = f" {ctx.invoked_subcommand}" if ctx.invoked_subcommand else ""
-            raise CliError(f"{exc.format_message()} (see `mifly anchor{sub} --help`)", EXIT_BAD_INPUT) from None
+        except click.UsageError:
+            raise
         except click.ClickException as exc:
             raise CliError(exc.format_message(), exc.exit_code) from None
 
