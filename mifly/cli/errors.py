@@ -50,6 +50,9 @@ def refuse_existing(path: str, overwrite: bool, option: str) -> None:
         raise CliError(f"{option} {path} exists: choose another file or pass --overwrite", 2)
 
 
+#: exit status of a command stopped by SIGINT or SIGTERM (after closing what it wrote): ``mifly: interrupted``.
+EXIT_INTERRUPTED = 130
+
 #: exit status of a PORT that exists but is not a serial port (a file, a directory, /dev/null, /dev/urandom), for
 #: ``mifly radar`` and ``mifly anchor`` alike (hw_docs/cli.md §2): the same code as a device that does not answer
 #: like the expected board.

@@ -1,7 +1,8 @@
 """``mifly radar capture`` and ``replay``: record boards' raw frames into a recording file, and summarise one.
 
 ``capture`` takes PORT or one ``--radar NAME=PORT`` per board, refuses an unwritable output before touching a board,
-shows a live progress line on stderr and stops early on Ctrl-C/SIGTERM with the file closed; ``replay`` reads the
+shows a live progress line on stderr and stops early on Ctrl-C/SIGTERM with the file closed (the summary is printed,
+then ``mifly: interrupted``, exit 130); ``replay`` reads the
 file back (hw_docs/recording-format.md), recovering every intact frame of a cut or damaged one.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ import time
 
 import click
 
-from mifly.cli.errors import CliError
+from mifly.cli.errors import EXIT_INTERRUPTED, CliError
 from mifly.cli.outputs import check_output
 from mifly.cli.params import FRAME_INTERVAL_MS, SECONDS, FiniteFloat
 from mifly.cli.radar_session import (EXIT_RECORDING, _emit_json, _first_line, _main_thread, _notices, _open_radar,
@@ -133,7 +134,7 @@ def _load_chirp_file(path: str) -> dict:
 def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name, chirp_file, overwrite, timeout_s,
                 deaf_timeout_s, pipeline_depth):
     """Record raw frames from PORT (or every --radar NAME=PORT) for N seconds into FILE, with a live progress
-    line on stderr. Ctrl-C or SIGTERM stops early and closes the file.
+    line on stderr. Ctrl-C or SIGTERM stops early, closes the file, prints the summary and exits 130.
 
     PORT is a device path (or pyserial URL), `auto` for the only connected board, or `sn:SERIAL`.
     """
@@ -219,6 +220,9 @@ def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name,
         drop = dropped if len(ports) == 1 else sum(dropped.values())
         click.echo(f"captured {total} frames{per} in {summary['seconds']:.3f} s "
                    f"({total / max(elapsed, 1e-9):.1f} frames/s), {drop} dropped{note} → {summary['file']}")
+    if interrupted.is_set():  # the file is closed and the summary printed (hw_docs/cli.md §1)
+        click.echo("mifly: interrupted", err=True)
+        raise click.exceptions.Exit(EXIT_INTERRUPTED)
 
 
 @click.command("replay")
