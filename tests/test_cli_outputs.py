@@ -130,3 +130,13 @@ def test_calibrate_solve_checks_its_output_before_the_solve(tmp_path, capsys):
     assert code == 2 and "exists: choose another file or pass --overwrite" in err
     code, out, err = run(capsys, "calibrate", "simulate", "--seed", "1", "-o", "/sys/mifly-nope")
     assert code == 2 and err == "mifly: error: -o /sys/mifly-nope cannot be created: Operation not permitted\n"
+
+
+def test_an_output_that_is_an_input_is_refused_even_with_overwrite(tmp_path, capsys):
+    from test_recording_cli import write_flight
+
+    rec = write_flight(tmp_path / "f.mcap", n=2)
+    code, out, err = run(capsys, "localize", str(rec), "-o", str(rec), "--overwrite")
+    assert code == 2 and err == (f"mifly: error: -o {rec} is the recording or calibration this command reads "
+                                 f"({rec}): write the output elsewhere\n")
+    assert rec.read_bytes().startswith(b"\x89MCAP")

@@ -178,9 +178,10 @@ def _sigma_map(parameters: dict) -> dict:
 def solve_cmd(recordings, out_path, overwrite, plot_dir, as_json, iq_sign, tapes, axes, arms):
     """Joint calibration from bench recordings (one per station); writes the calibration file."""
     from calibration.solve import CalibrationRefused, solve
-    from mifly.cli.outputs import check_output, check_output_dir
+    from mifly.cli.outputs import check_output, check_output_dir, refuse_inputs
 
     target = check_output(out_path, "-o", overwrite=overwrite)      # before the solve: one clean line, exit 2
+    refuse_inputs(target, recordings, "one of the recordings")
     if plot_dir:
         check_output_dir(plot_dir, "--plot")
     steps, lever = _load_steps(recordings, int(iq_sign), tapes, axes, arms)

@@ -16,7 +16,7 @@ import numpy as np
 
 from mifly.cli.errors import CliError
 from mifly.cli.params import OFFSET_S, SEED, BoundedInt, FiniteFloat
-from mifly.cli.outputs import check_output, check_output_dir, output_path, write_output
+from mifly.cli.outputs import check_output, check_output_dir, output_path, refuse_inputs, write_output
 
 EXIT_BAD_INPUT = 2
 
@@ -115,6 +115,8 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
     if lever_arm is not None and estimate_lever_arm:
         raise click.UsageError("--lever-arm and --estimate-lever-arm exclude each other")
     report = check_output(report_path, "--report", overwrite=overwrite) if report_path else None
+    if report is not None:
+        refuse_inputs(report, [*poses, *mocaps, anchor_pose, body_offset], "one of the input files")
     anchor = read_pose_file(anchor_pose, "--anchor-pose") if anchor_pose else None
     body_rotation, file_lever = read_body_offset_file(body_offset) if body_offset else (None, None)
     if file_lever is not None:

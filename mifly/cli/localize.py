@@ -121,7 +121,7 @@ def localize(recording, output, overwrite, calibration_file, as_json):
     """
     import os
 
-    from mifly.cli.outputs import check_output, output_path
+    from mifly.cli.outputs import check_output, output_path, refuse_inputs
     from mifly.cli.run import load_calibration_file
     from mifly.field.records import reason_key
     from mifly.flight_recording import RecordingError
@@ -129,6 +129,8 @@ def localize(recording, output, overwrite, calibration_file, as_json):
     from mifly.offline.poses_csv import write_poses_csv
 
     target = check_output(output, "-o", overwrite=overwrite) if output else None   # before the work
+    if target is not None:
+        refuse_inputs(target, [recording, calibration_file], "the recording or calibration this command reads")
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     records, reader = localize_file(recording, calibration)
     try:

@@ -114,6 +114,15 @@ def check_output(path, option: str, *, overwrite: bool = False, stdout_ok: bool 
     _fail(option, path, f"is {kind}: it is never written over; choose a file")
 
 
+def refuse_inputs(out: Output, inputs, what: str = "an input of this command") -> None:
+    """CliError (exit 2) when ``out`` is one of the files the command reads (``--overwrite`` would destroy it)."""
+    if out.kind == "stdout":
+        return
+    for p in inputs:
+        if p and os.path.exists(p) and os.path.realpath(p) == out.real:
+            raise CliError(f"{out.option} {out.path} is {what} ({p}): write the output elsewhere", EXIT_BAD_OUTPUT)
+
+
 def check_output_dir(path, option: str) -> str:
     """A directory for several outputs: created if missing, and probed for a new file (CliError exit 2 if it is not
     a directory or cannot take files). Returns the path; each file in it is then checked with :func:`check_output`."""
