@@ -160,3 +160,8 @@ def test_recording_info_reads_version_1(tmp_path, capsys):
         w.write_frame("H", encode_frame_message(0, np.zeros((1, 2, 2, 32), dtype=np.uint16)), 10.0, 0)
     code, out, err = run(capsys, "recording", "info", str(p), "--json")
     assert code == 0 and json.loads(out)["version"] == 1 and json.loads(out)["frames"] == {"H": 1}
+
+
+def test_radar_replay_of_a_flight_recording_points_to_recording_info(flight, capsys):
+    code, out, err = run(capsys, "radar", "replay", str(flight))
+    assert code == 9 and err.strip().endswith("(a flight recording: `mifly recording info FILE` reads it)")

@@ -246,7 +246,9 @@ def replay_cmd(file, as_json, decode):
                 f.frame  # noqa: B018 - decoding is the check
                 decoded += 1
     except RecordingError as exc:
-        raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+        hint = (" (a flight recording: `mifly recording info FILE` reads it)" if "format version 2" in str(exc)
+                else "")
+        raise CliError(f"cannot read recording: {exc}{hint}", EXIT_RECORDING) from None
     except Exception as exc:  # a payload the codec rejects
         raise CliError(f"{file}: frame does not decode: {_first_line(exc)}", EXIT_RECORDING) from None
     out = {"file": os.path.abspath(file), "radars": {}, "complete": summary.complete, "truncated": summary.truncated,
