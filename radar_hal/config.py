@@ -1,7 +1,11 @@
 """Chirp configuration of a Position2Go and the metrics derived from it (SI units).
 
 The configuration is what is set on (or read back from) the device; the properties are derived metrics.
-Defaults are the board's power-on values (../shared/reference/position2go-protocol.md §7).
+``ChirpConfig()`` holds the board's power-on chirp with the sample rate a set-frame-format gives it
+(``sample_rate_hz=None``: samples / ramp time); :data:`POWER_ON_CHIRP` is the power-on chirp exactly as a fresh
+board reports it, sample rate included (:data:`POWER_ON_ADC_RATE_HZ`). Those, and
+:func:`frame_format_adc_rate_hz` (the rate a set-frame-format sets), are the one definition the emulator, the
+anchor planner and the CLI use (hw_docs/position2go.md §3, hw_docs/anchor-planning.md §5).
 """
 from __future__ import annotations
 
@@ -13,6 +17,17 @@ SPEED_OF_LIGHT_M_S = 299_792_458.0
 RF_MIN_HZ = 24.025e9
 RF_MAX_HZ = 24.225e9
 ALLOWED_SAMPLES = (32, 64, 128, 256)
+
+#: The ADC rate a Position2Go reports from power-on until its first set-frame-format, Hz: the firmware's sampling
+#: constant, 10^8 / ((300 µs × 100) / 64) in integer arithmetic (Infineon's Position2Go firmware configuration).
+POWER_ON_ADC_RATE_HZ = 10**8 // ((300 * 100) // 64)  # 213 675
+
+
+def frame_format_adc_rate_hz(samples_per_chirp: int, chirp_time_us: float) -> int:
+    """The ADC rate a set-frame-format gives the board, Hz: samples × 10^6 / chirp time (µs), which stays at its
+    value (300 µs at power-on) — 213 333 Hz for 64 samples. Reported as a whole number of Hz; that it is truncated
+    (not rounded, nor quantised by the ADC timer) is an assumption to check on a board."""
+    return int(samples_per_chirp * 1e6 / round(float(chirp_time_us), 6))
 
 
 @dataclass(frozen=True)
@@ -140,3 +155,16 @@ class ChirpConfig:
     def with_(self, **changes) -> "ChirpConfig":
         """A copy with some fields changed (validated)."""
         return replace(self, **changes)
+
+
+#: The chirp a Position2Go reports from power-on until it is configured (what ``mifly run`` flies with on a board
+#: nobody configured): ``ChirpConfig()`` with the power-on ADC rate.
+POWER_ON_CHIRP = ChirpConfig(sample_rate_hz=float(POWER_ON_ADC_RATE_HZ))
+
+
+def as_configured(cfg: ChirpConfig) -> ChirpConfig:
+    """``cfg`` as the board reports it once configured with it: a sample rate left to the firmware (None) becomes
+    what a set-frame-format sets (:func:`frame_format_adc_rate_hz`)."""
+    if cfg.sample_rate_hz is not None:
+        return cfg
+    return cfg.with_(sample_rate_hz=float(frame_format_adc_rate_hz(cfg.samples_per_chirp, cfg.ramp_time_s * 1e6)))

@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import ChirpConfig
+from .config import POWER_ON_ADC_RATE_HZ, ChirpConfig
 from .emulator_endpoints import OK, PENDING, DeviceState, EndpointHandlers
 from .emulator_frames import CHIRP_OVERHEAD_US, Acquisition, FrameSource, FrameTimeline, Overwrite, TestPattern
 from .protocol import (PAYLOAD_START, TAIL, AdcConfig, FmcwConfig, FrameFormat, Target, encode_payload_message,
@@ -63,7 +63,8 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
         reset_hook: "empty" (two OK statuses, nothing resets: the P2G behaviour), "reboot" (one OK status, then
             the device state returns to power-on) or None (status 0xFFFF).
         boot_trigger_us: automatic-trigger interval at power-on (0 = not running).
-        boot_adc_rate_hz: ADC rate reported before the first set-frame-format (213 675 Hz).
+        boot_adc_rate_hz: ADC rate reported before the first set-frame-format (``radar_hal.config.
+            POWER_ON_ADC_RATE_HZ``, 213 675 Hz); a set-frame-format sets ``frame_format_adc_rate_hz``.
         targets: target records the RTDC endpoint reports.
         doppler_build: a Doppler firmware build (set-frame-format requires 1 chirp).
         readout_s: end of a frame's last chirp → the frame is ready to go out, s (not known for the board).
@@ -80,7 +81,7 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
                  fft_info: bool | None = None, rx_mask_selection: bool | None = None,
                  rx_mask_zero: str = "accept", rx_buffer_bytes: int = 512, algorithm_time_us: int = 0,
                  reset_hook: str | None = "empty", boot_trigger_us: int = 150_000,
-                 boot_adc_rate_hz: int = 213_675, targets: tuple[Target, ...] = (), doppler_build: bool = False,
+                 boot_adc_rate_hz: int = POWER_ON_ADC_RATE_HZ, targets: tuple[Target, ...] = (), doppler_build: bool = False,
                  description: str = DESCRIPTION, seed: int = 0, readout_s: float = 0.0,
                  clock_drift_ppm: float = 0.0, link_bytes_per_s: float | None = None, link_latency_s: float = 0.0,
                  link_jitter_s: float = 0.0):

@@ -10,12 +10,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .config import POWER_ON_ADC_RATE_HZ, POWER_ON_CHIRP, frame_format_adc_rate_hz
 from .protocol import (ENDPOINT_TYPES, AdcCalibration, AdcConfig, AlgoCalibration, BandwidthPerSecond, ChirpDuration,
                        DeviceInfo, DopplerConfig, DriverVersion, DspSettings, EndpointInfo, EndpointList, FftInfo,
                        FirmwareInfo, FlagState, FmcwConfig, FrameFormat, MinFrameInterval, PgaLevel, RangeThreshold,
                        TargetList, Temperature, TxPower)
 
 RF_MIN_KHZ, RF_MAX_KHZ = 24_025_000, 24_225_000
+_BOOT = POWER_ON_CHIRP  # the power-on chirp, from its one definition
 
 OK, BUSY, FRAME_TIMEOUT, BAD_INTERVAL, NO_ANTENNA, NO_SENSOR, BAD_FORMAT = 0, 2, 4, 5, 6, 7, 8
 FREQ_RANGE, TX_RANGE, SIGNAL_PART, PARAM_RANGE, BAD_DIRECTION = 9, 0x0A, 0x0B, 0x0C, 0x20
@@ -27,16 +29,16 @@ PENDING = object()
 class DeviceState:
     """Everything a power cycle resets."""
 
-    samples: int = 64
-    chirps: int = 16
+    samples: int = _BOOT.samples_per_chirp
+    chirps: int = _BOOT.chirps_per_frame
     rx_mask: int = 3
     signal_part: int = 2
-    chirp_time_us: float = 300.0
-    adc_rate_hz: int = 213_675
+    chirp_time_us: float = round(_BOOT.ramp_time_s * 1e6, 6)
+    adc_rate_hz: int = POWER_ON_ADC_RATE_HZ
     adc_resolution: int = 12
     adc_post_cal: int = 0
-    lower_khz: int = RF_MIN_KHZ
-    upper_khz: int = RF_MAX_KHZ
+    lower_khz: int = int(round(_BOOT.f_lower_hz / 1e3))
+    upper_khz: int = int(round(_BOOT.f_upper_hz / 1e3))
     direction: int = 0
     tx_power: int = 7
     pga_level: int = 4
@@ -151,7 +153,7 @@ class EndpointHandlers:
             return BAD_FORMAT
         if f.samples_per_chirp not in (32, 64, 128, 256):
             return RATE_RANGE
-        s.adc_rate_hz = int(f.samples_per_chirp * 1e6 / s.chirp_time_us)
+        s.adc_rate_hz = frame_format_adc_rate_hz(f.samples_per_chirp, s.chirp_time_us)
         if f.chirps_per_frame * f.samples_per_chirp * 2 * 2 * 2 > 32768:
             return BAD_FORMAT
         s.samples, s.chirps, s.rx_mask, s.signal_part = (f.samples_per_chirp, f.chirps_per_frame, f.rx_mask,

@@ -7,10 +7,10 @@ import pytest
 
 from anchor_fw.planner import (PlanError, RadarParams, check_frequencies, harmonic_level, plan, plot_plan,
                                spectrum_chart)
-from radar_hal.config import ChirpConfig
+from radar_hal.config import POWER_ON_CHIRP, ChirpConfig, as_configured
 
-DEFAULT = ChirpConfig()
-FS = DEFAULT.fs_hz
+DEFAULT = ChirpConfig()  # the power-on chirp as a set-frame-format leaves it (213 333 Hz), for explicit radars
+FS = POWER_ON_CHIRP.fs_hz  # the planner's default radar: as a fresh board reports it (213 675 Hz)
 
 
 def clean_pairs(grid_hz, **kw):
@@ -139,7 +139,8 @@ def test_check_names_sideband_and_what_it_hits():
     problems = check_frequencies(40e3, 64e3)
     assert problems
     assert any(p.startswith("H sideband -40.0 kHz") and "V sideband -64.0 kHz" in p for p in problems)
-    assert any("V 3rd harmonic +192.0 kHz (aliased to -21.3 kHz)" in p and "overlaps" in p for p in problems)
+    aliased = f"{(192e3 - FS) / 1e3:+.1f} kHz"  # −21.7 kHz at the power-on 213.675 kHz
+    assert any(f"V 3rd harmonic +192.0 kHz (aliased to {aliased})" in p and "overlaps" in p for p in problems)
     # a sideband pair that is too close is reported once, not from both sides
     assert len([p for p in problems if "V sideband -64.0 kHz" in p and "H sideband -40.0 kHz" in p]) == 1
 
@@ -261,12 +262,12 @@ def test_spectrum_chart_marks_used_bands_where_they_are():
                 assert any(u.low_hz < hi and u.high_hz >= lo for u in used), (label, col)
         assert cells.count("#") >= 2 * 6
     assert clutter[-width:][32:39] == "CCCCCCC"            # 0 … 22.2 kHz = columns 32…38
-    assert "tightest clearance" in chart and "1.13 bins" in chart
+    assert "tightest clearance" in chart and "1.02 bins" in chart  # 1.13 at 213.333 kHz (anchor-planning.md §5)
 
 
 def test_plot_writes_png(tmp_path):
     out = tmp_path / "plan.png"
-    plot_plan(plan(2, 3.0, radar=DEFAULT.with_(samples_per_chirp=128)), out)
+    plot_plan(plan(2, 3.0, radar=as_configured(ChirpConfig(samples_per_chirp=128))), out)
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
 

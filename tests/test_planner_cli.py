@@ -4,6 +4,7 @@ import json
 import pytest
 
 from mifly.cli.main import main
+from radar_hal.config import frame_format_adc_rate_hz
 
 
 def run(argv, capsys):
@@ -44,7 +45,7 @@ def test_json_plan_radar_options(capsys):
     d = json.loads(out)
     assert len(d["anchors"]) == 2 and d["guard_bins"] == 1.5
     assert d["radar"]["samples_per_chirp"] == 128
-    assert d["radar"]["sample_rate_hz"] == pytest.approx(128 / 300e-6)
+    assert d["radar"]["sample_rate_hz"] == frame_format_adc_rate_hz(128, 300.0)  # what the board sets for 128
     freqs = [a[k] for a in d["anchors"] for k in ("f_h_hz", "f_v_hz")]
     assert len(set(freqs)) == 4
 

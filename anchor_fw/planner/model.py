@@ -14,7 +14,7 @@ from functools import lru_cache
 import numpy as np
 
 from anchor_fw.firmware.pwm_plan import choose_sysclk, solve_pwm
-from radar_hal.config import ChirpConfig
+from radar_hal.config import POWER_ON_CHIRP, ChirpConfig
 
 SIDEBAND_MODES = ("both", "clean")
 #: own harmonics closer than this to a used sideband's position count as "the same position" (harmless).
@@ -206,7 +206,7 @@ class _Model:
 def _make_model(radar, *, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, duty, sidebands,
                 if_lowpass_hz, iq_sign) -> _Model:
     if radar is None:
-        radar = ChirpConfig()
+        radar = POWER_ON_CHIRP
     params = RadarParams.from_config(radar)
     for name, v in (("max_range_m", max_range_m), ("min_range_m", min_range_m), ("guard_bins", guard_bins),
                     ("duty", duty)):

@@ -19,7 +19,7 @@ import numpy as np
 from anchor_fw.firmware.pwm_plan import choose_sysclk, solve_pwm
 from anchor_fw.planner.frequency_plan import AnchorFrequencies, Plan
 from anchor_fw.planner.model import RadarParams, _clearances, _make_model, _Model, _pwm_problem
-from radar_hal.config import ALLOWED_SAMPLES, ChirpConfig
+from radar_hal.config import ALLOWED_SAMPLES, POWER_ON_CHIRP, ChirpConfig, frame_format_adc_rate_hz
 
 #: at most this many anchors are planned (2 channels each).
 MAX_ANCHORS = 16
@@ -353,7 +353,8 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
         n_anchors: anchors to plan (1…16); each has an H and a V channel.
         max_range_m, min_range_m: the anchor's range interval (m); it sets each band's width.
         clutter_range_m: static clutter extends to this range (m); None = max_range_m.
-        radar: the chirp configuration (default: the Position2Go power-on one).
+        radar: the chirp configuration (default: ``radar_hal.config.POWER_ON_CHIRP``, the Position2Go's power-on
+            chirp as a fresh board reports it, 213 675 Hz sampling).
         guard_bins: minimum gap in FFT bins between a used sideband and anything else.
         max_harmonic: highest harmonic order |n| considered.
         grid_hz: plan on multiples of this step; None = the preferred grids in order (RadarParams.preferred_grids).
@@ -377,7 +378,7 @@ def plan(n_anchors: int, max_range_m: float, *, min_range_m: float = 0.3, clutte
             or not 1 <= n_anchors <= MAX_ANCHORS:
         raise ValueError(f"n_anchors must be an integer within 1…{MAX_ANCHORS}, got {n_anchors!r}")
     n_anchors = int(n_anchors)
-    radar = ChirpConfig() if radar is None else radar
+    radar = POWER_ON_CHIRP if radar is None else radar
     kw = dict(min_range_m=min_range_m, clutter_range_m=clutter_range_m, guard_bins=guard_bins,
               max_harmonic=max_harmonic, duty=duty, sidebands=sidebands, if_lowpass_hz=if_lowpass_hz, iq_sign=iq_sign)
     model = _make_model(radar, max_range_m=max_range_m, **kw)
@@ -442,7 +443,7 @@ def _suggest(n_anchors, radar, max_range_m, grid_hz, kw, _feasible) -> list[str]
     for n in ALLOWED_SAMPLES:
         if n <= n_now:
             continue
-        fs = None if radar.sample_rate_hz is None else radar.sample_rate_hz * n / n_now
+        fs = float(frame_format_adc_rate_hz(n, radar.ramp_time_s * 1e6))  # what the board sets for n samples
         try:
             bigger = radar.with_(samples_per_chirp=n, sample_rate_hz=fs)
         except ValueError:

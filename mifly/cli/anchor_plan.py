@@ -15,7 +15,7 @@ import click
 from anchor_fw import planner
 from anchor_fw.planner import SIDEBAND_MODES, PlanError, plan as make_plan, plot_plan, spectrum_chart
 from mifly.cli.errors import CliError, refuse_existing
-from radar_hal.config import ALLOWED_SAMPLES, ChirpConfig
+from radar_hal.config import ALLOWED_SAMPLES, POWER_ON_CHIRP, ChirpConfig, as_configured
 
 EXIT_BAD_INPUT = 2
 EXIT_PORT = 3
@@ -30,12 +30,15 @@ _RADAR_OPTIONS = ("samples", "chirps", "bandwidth_hz", "f_lower_hz", "f_upper_hz
 
 def radar_from_options(samples=None, chirps=None, bandwidth_hz=None, f_lower_hz=None, f_upper_hz=None,
                        ramp_time_s=None, sample_rate_hz=None, chirp_overhead_s=None) -> ChirpConfig:
-    """A ChirpConfig from the CLI's radar options; unset ones keep the Position2Go power-on values.
+    """A ChirpConfig from the CLI's radar options; unset ones keep the Position2Go's power-on values as a fresh
+    board reports them (``radar_hal.config.POWER_ON_CHIRP``: 213 675 Hz sampling).
 
-    A bandwidth alone is centred on the default band centre; with one edge it extends from that edge.
-    Raises ValueError naming the option.
+    Samples, chirps or a ramp time need a set-frame-format (or set-ADC) on the board, which recomputes its ADC rate:
+    without ``sample_rate_hz`` the rate is then the one the board sets (``frame_format_adc_rate_hz``: 213 333 Hz for
+    64 samples over 300 µs). A bandwidth alone is centred on the default band centre; with one edge it extends from
+    that edge. Raises ValueError naming the option.
     """
-    base = ChirpConfig()
+    base = POWER_ON_CHIRP
     lower, upper = f_lower_hz, f_upper_hz
     if bandwidth_hz is not None:
         if not bandwidth_hz > 0:
@@ -52,8 +55,12 @@ def radar_from_options(samples=None, chirps=None, bandwidth_hz=None, f_lower_hz=
             lower, upper = base.center_hz - bandwidth_hz / 2, base.center_hz + bandwidth_hz / 2
     changes = {"f_lower_hz": lower, "f_upper_hz": upper, "samples_per_chirp": samples, "chirps_per_frame": chirps,
                "ramp_time_s": ramp_time_s, "sample_rate_hz": sample_rate_hz, "chirp_overhead_s": chirp_overhead_s}
+    reframed = sample_rate_hz is None and any(v is not None for v in (samples, chirps, ramp_time_s))
+    if reframed:
+        changes["sample_rate_hz"] = None  # left to the board: as_configured gives what it sets
     try:
-        return base.with_(**{k: v for k, v in changes.items() if v is not None})
+        cfg = base.with_(**{k: v for k, v in changes.items() if v is not None or k == "sample_rate_hz" and reframed})
+        return as_configured(cfg)
     except ValueError as exc:
         raise ValueError(f"invalid radar options: {exc}") from None
 
@@ -120,10 +127,12 @@ def _plan_text(p) -> str:
 @click.option("--f-lower-hz", type=float, default=None, help="Chirp start frequency, Hz.")
 @click.option("--f-upper-hz", type=float, default=None, help="Chirp stop frequency, Hz.")
 @click.option("--ramp-time-s", type=float, default=None, help="Ramp time, s [300e-6].")
-@click.option("--sample-rate-hz", type=float, default=None, help="ADC sample rate, Hz [samples / ramp time].")
+@click.option("--sample-rate-hz", type=float, default=None,
+              help="ADC sample rate, Hz [213675 at power-on; with --samples/--chirps/--ramp-time-s what the board "
+                   "sets then: samples / ramp time, whole Hz].")
 @click.option("--chirp-overhead-s", type=float, default=None, help="Ramp-down + settle time per chirp, s [200e-6].")
 @click.option("--from-radar", "port", default=None, metavar="PORT",
-              help="Read the radar configuration from a Position2Go at PORT instead.")
+              help="Read the radar configuration from a Position2Go at PORT instead (its reported values).")
 @click.option("--json", "as_json", is_flag=True, help="Print only JSON.")
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the spectrum allocation as a PNG.")
