@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 import re
 from contextlib import contextmanager
 
@@ -18,6 +17,7 @@ from anchor_fw.client import (CHANNELS, AnchorClient, AnchorError, AnchorProtoco
                               AnchorSettings, AnchorTimeout, stored_f_hz)
 from anchor_fw.discovery import DiscoveryError, resolve_port
 from mifly.cli.errors import CliError, refuse_non_serial_port
+from mifly.cli.params import FiniteFloat
 
 EXIT_BAD_INPUT = 2
 EXIT_PORT = 3
@@ -27,22 +27,8 @@ EXIT_PLANNER = 6
 EXIT_NOT_CONFIRMED = 40
 
 
-class _Seconds(click.ParamType):
-    """A duration option: a finite number of seconds > 0 (negative, zero, NaN and infinity are refused)."""
-
-    name = "seconds"
-
-    def convert(self, value, param, ctx):
-        try:
-            x = float(value)
-        except (TypeError, ValueError):
-            self.fail(f"must be a number of seconds > 0, got {value!r}", param, ctx)
-        if not (math.isfinite(x) and x > 0):
-            self.fail(f"must be a finite number of seconds > 0, got {value!r}", param, ctx)
-        return x
-
-
-SECONDS = _Seconds()
+#: A duration option: a finite number of seconds > 0 (the shared type, mifly.cli.params).
+SECONDS = FiniteFloat(0, None, lo_open=True, unit="seconds")
 DEFAULT_TIMEOUT_S = 1.0
 
 
