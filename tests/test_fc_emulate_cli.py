@@ -248,7 +248,7 @@ def test_fc_emulate_refuses_an_unsigned_companion(tmp_path):
     fc = Proc(["fc", "emulate", "--port", "0", "--mavlink-key", key, "--json"])
     try:
         url = fc.line("out", lambda s: s.startswith("udpout:"), 30.0)
-        link = FlightControllerLink(url, heading_deg=35.0).start()         # no key
+        link = FlightControllerLink(url, heading_deg=35.0, heartbeat_period_s=0.1).start()         # no key
         try:
             assert link.wait_for(lambda s: s["tx"] >= 3, 10.0)
         finally:
@@ -276,7 +276,7 @@ def test_fc_emulate_port_in_use_is_exit_10(capsys):
 def test_rehearse_signed_is_as_accurate_as_unsigned(tmp_path, capsys):
     key = _key_file(tmp_path)
     rec = tmp_path / "signed.mcap"
-    common = ["rehearse", "--seconds", "4", "--seed", "1", "--frame-interval-ms", "60", "--json"]
+    common = ["rehearse", "--seconds", "3", "--seed", "1", "--frame-interval-ms", "50", "--json"]
     code, out, err = run(common + ["--mavlink-key", key, "--record", str(rec)], capsys)
     assert code == 0, err
     signed = json.loads(out)
@@ -310,3 +310,29 @@ def test_rehearse_interrupted_exits_130_with_a_readable_recording(tmp_path):
     assert p.out and " poses sent of " in p.out[0]
     r = FlightRecordingReader(str(rec))
     assert len(r.fixes()) > 0
+
+
+# ------------------------------------------------------------------------------------------------ install-key
+def test_install_key_on_an_emulated_autopilot_and_confirm_it(tmp_path, capsys):
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+    from mifly.sim import trajectory_2d
+
+    key = _key_file(tmp_path)
+    fc = EmulatedFlightController(trajectory_2d(seed=3, duration_s=30.0), heading_deg=35.0).start()
+    try:
+        assert not fc.signing
+        code, out, err = run(["mavlink", "install-key", "--mavlink", fc.url_for_companion, "--mavlink-key", key,
+                              "--wait-s", "5"], capsys)
+        assert code == 0, err
+        assert fc.signing and fc.stats()["setup_signing"] >= 1
+        assert err.strip() == (f"signing key installed on autopilot 1/1: it signs with it (its link id 1); give "
+                               f"--mavlink-key {key} to mifly run")
+        _no_key_in(out + err)
+        other = tmp_path / "other.key"
+        write_key_file(str(other), bytes(range(60, 92)))
+        code, out, err = run(["mavlink", "install-key", "--mavlink", fc.url_for_companion, "--mavlink-key",
+                              str(other), "--wait-s", "1"], capsys)
+        assert code == 14 and "already has a key ignores unsigned messages" in err
+        assert fc.signing and fc.stats()["rx_refused_signature"] > 0
+    finally:
+        fc.stop()

@@ -282,7 +282,8 @@ def test_unsigned_autopilot_is_never_trusted_with_a_key(trajectory):
 
 def test_wrong_key_on_the_autopilot_means_no_link(trajectory):
     fc = EmulatedFlightController(trajectory, heading_deg=HEADING, seed=1, signing_key=OTHER_KEY).start()
-    link = FlightControllerLink(fc.url_for_companion, heading_deg=HEADING, signing_key=KEY).start()
+    link = FlightControllerLink(fc.url_for_companion, heading_deg=HEADING, signing_key=KEY,
+                                heartbeat_period_s=0.1).start()
     try:
         assert fc.wait_for(lambda s: s["rx_refused_signature"] >= 2, TIMEOUT)   # the FC refuses us
         assert fc.stats()["companion_heartbeats"] == 0 and link.state.fc is None

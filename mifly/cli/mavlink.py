@@ -7,7 +7,11 @@ flight controller (``run``, ``calibrate guide``, ``rehearse``, ``fc emulate``).
   :func:`link_security` turns them into ``(key bytes | None, target | None)``, refusing a key file that others may
   read, or a malformed one, with exit 2 (the error names the file, never the key).
 
-Exit codes: 0 done · 2 bad input (an unusable key file, an existing output without ``--overwrite``).
+* ``mifly mavlink install-key --mavlink URL --mavlink-key FILE`` sends the key to the autopilot (SETUP_SIGNING), then
+  reconnects signed and waits for a heartbeat signed with it: exit 0 only once the autopilot signs with the key.
+
+Exit codes: 0 done · 2 bad input (an unusable key file, an existing output without ``--overwrite``) · 10 the MAVLink
+connection cannot be opened · 14 ``install-key``: no autopilot heard, or it did not sign with the key afterwards.
 """
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ import click
 from mifly.cli.errors import CliError
 
 EXIT_BAD_KEY = 2
+EXIT_NOT_INSTALLED = 14
 
 
 def load_signing_key(path: str | None) -> bytes | None:
@@ -101,3 +106,59 @@ def keygen(output, overwrite):
     except KeyFileError as exc:
         raise CliError(f"-o {exc}" if str(exc).startswith(output) else str(exc), EXIT_BAD_KEY) from None
     click.echo(f"signing key written to {output} (mode 0600)", err=True)
+
+
+@mavlink.command("install-key")
+@click.option("--mavlink", "mavlink_url", required=True, metavar="URL",
+              help="The autopilot's connection (as `mifly run`; USB is the secure link the MAVLink specification asks "
+                   "for).")
+@click.option("--mavlink-key", "mavlink_key", required=True, type=click.Path(dir_okay=False), metavar="FILE",
+              help="The key file to install (`mifly mavlink keygen`).")
+@click.option("--target-system", type=click.IntRange(1, 255), default=None, metavar="N",
+              help="The autopilot's system id (default: the first autopilot heard).")
+@click.option("--target-component", type=click.IntRange(1, 255), default=None, metavar="N",
+              help="The autopilot's component id (default 1 with --target-system).")
+@click.option("--wait-s", type=click.FloatRange(0, 120, min_open=True), default=10.0, show_default=True,
+              help="How long to wait for the autopilot, before and after.")
+def install_key(mavlink_url, mavlink_key, target_system, target_component, wait_s):
+    """Install a signing key on the autopilot (SETUP_SIGNING) and confirm that it then signs with it.
+
+    An autopilot without a key accepts the key unsigned; one that has a key accepts a new one only signed with the
+    old (PX4), so run this once per autopilot, over USB. The key is never printed.
+    """
+    from mifly.field.mavlink.link import FlightControllerLink, LinkError
+
+    from mifly.cli.run import configure_logging
+
+    key, target = link_security(mavlink_key, target_system, target_component)
+    configure_logging(0)
+
+    def open_link(signing_key):
+        try:
+            return FlightControllerLink(mavlink_url, heading_deg=0.0, target=target, signing_key=signing_key).start()
+        except LinkError as exc:
+            raise CliError(str(exc), 10) from None
+
+    link = open_link(None)
+    try:
+        if not link.wait_heartbeat(wait_s):
+            raise CliError(f"no autopilot heard on {mavlink_url} within {wait_s:g} s: nothing was installed (an "
+                           "autopilot that already has a key ignores unsigned messages)", EXIT_NOT_INSTALLED)
+        fc = link.state.fc
+        for _ in range(3):  # SETUP_SIGNING has no acknowledgement: sent three times, then checked below
+            link.send_setup_signing(key)
+    finally:
+        link.stop()
+    link = open_link(key)
+    try:
+        ok = link.wait_heartbeat(wait_s)
+        trust = link.trust_status()
+    finally:
+        link.stop()
+    if not ok:
+        refused = trust.get("refused_text") or "nothing heard"
+        raise CliError(f"the autopilot {fc[0]}/{fc[1]} did not sign with the key within {wait_s:g} s (refused: "
+                       f"{refused}); an autopilot that already has a key takes a new one only signed with the old",
+                       EXIT_NOT_INSTALLED)
+    click.echo(f"signing key installed on autopilot {fc[0]}/{fc[1]}: it signs with it (its link id "
+               f"{trust.get('fc_link_id')}); give --mavlink-key {mavlink_key} to mifly run", err=True)

@@ -13,8 +13,9 @@ Its frame geometry is written here from the definitions (anchor heading, axis di
 Faults: :meth:`EmulatedFlightController.attitude_gap` (no ATTITUDE_QUATERNION for a while) and
 :meth:`EmulatedFlightController.link_drop` (nothing sent, everything received ignored), at flight times.
 
-Signing (``signing_key``): as a PX4 or ArduPilot autopilot with a key installed, it signs everything it sends (its
-``link_id``) and ignores every message that is not correctly signed — checked by pymavlink's own signing code, so
+Signing (``signing_key``, or a key installed later with SETUP_SIGNING, accepted unsigned only while it has none, as
+PX4 does): as a PX4 or ArduPilot autopilot with a key installed, it signs everything it sends (its ``link_id``) and
+ignores every message that is not correctly signed — checked by pymavlink's own signing code, so
 the companion's separate implementation (``mifly.field.mavlink.signing``) is tested against an independent one. It
 answers the sender of the latest message it accepted (with a key: the latest correctly signed one).
 """
@@ -220,7 +221,7 @@ class EmulatedFlightController:
         self._worker = Worker(self._run, "mifly-emulated-fc")
         self._counts = {"attitude_sent": 0, "highres_imu_sent": 0, "timesync_answered": 0, "heartbeats_sent": 0,
                         "interval_commands": 0, "rx_messages": 0, "rx_ignored_during_drop": 0, "bad_data": 0,
-                        "companion_heartbeats": 0, "rx_refused_signature": 0}
+                        "companion_heartbeats": 0, "rx_refused_signature": 0, "setup_signing": 0}
         self._companion_sync: list[tuple[float, float]] = []  # (t_fc_mid_s, companion tc1 − FC midpoint, s)
         self._pending_ts: set[int] = set()
         self.companion = None
@@ -428,6 +429,8 @@ class EmulatedFlightController:
             self._counts["bad_data"] += 1
             if "signature" in str(getattr(m, "reason", "")).lower():
                 self._counts["rx_refused_signature"] += 1
+            with self._lock:
+                self._lock.notify_all()
             return
         if addr is not None:
             self._peer = addr  # the sender of the latest message accepted
@@ -463,8 +466,28 @@ class EmulatedFlightController:
             self._send(mavlink2.MAVLink_command_ack_message(m.command, result))
         elif mtype in ("ODOMETRY", "VISION_POSITION_ESTIMATE"):
             self._record_pose(m, mtype, t_rx)
+        elif mtype == "SETUP_SIGNING" and (m.target_system, m.target_component) == (1, 1):
+            self._setup_signing(bytes(m.secret_key), int(m.initial_timestamp))
         with self._lock:
             self._lock.notify_all()
+
+    def _setup_signing(self, key: bytes, initial_timestamp: int) -> None:
+        """SETUP_SIGNING as PX4 handles it: accepted unsigned only while no key is installed (with a key, the
+        parser has already refused anything not signed with it); an all-zero key turns signing off."""
+        self._counts["setup_signing"] += 1
+        if not any(key):
+            for mav in (self._mav, self._parser):
+                mav.signing.secret_key = None
+                mav.signing.sign_outgoing = False
+            self.signing = False
+            return
+        for mav in (self._mav, self._parser):
+            mav.signing.secret_key = key
+            mav.signing.timestamp = max(mav.signing.timestamp, initial_timestamp)
+        self._mav.signing.link_id = self.link_id
+        self._mav.signing.sign_outgoing = True
+        self._parser.signing.allow_unsigned_callback = None
+        self.signing = True
 
     def _record_pose(self, m, mtype: str, t_rx: float) -> None:
         if mtype == "ODOMETRY":

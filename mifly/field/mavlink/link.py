@@ -550,6 +550,20 @@ class FlightControllerLink:
         self._counts[kind] += 1
         return SendResult(True, data, t_write, time_usec, None, msg.to_dict())
 
+    def send_setup_signing(self, key: bytes, initial_timestamp: int | None = None) -> bool:
+        """Send SETUP_SIGNING (#256) with ``key`` to the autopilot (installs or changes its signing key; the
+        MAVLink specification asks that this only be done over a secure link, e.g. USB). False (nothing sent) before
+        an autopilot was heard. The message is never handed to ``on_message``: it holds the key."""
+        from mifly.field.mavlink.signing import _check_key
+
+        key = _check_key(key)
+        fc = self.state.fc
+        if fc is None:
+            return False
+        ts = signing_timestamp() if initial_timestamp is None else int(initial_timestamp)
+        _data, _t, err = self._write(mavlink2.MAVLink_setup_signing_message(fc[0], fc[1], key, ts))
+        return err is None
+
     # ------------------------------------------------------------------ internals
     def _write(self, msg) -> tuple[bytes, float, str | None]:
         with self._tx_lock:
@@ -569,7 +583,7 @@ class FlightControllerLink:
         return data, t, err
 
     def _emit(self, direction, data, t, msg, src) -> None:
-        if self._hook is None:
+        if self._hook is None or msg.get_type() == "SETUP_SIGNING":  # a key never reaches a hook or a recording
             return
         try:
             fields = msg.to_dict()
@@ -702,7 +716,9 @@ class FlightControllerLink:
                 return "second_autopilot" if alive else "autopilot_id_changed"
             if claims_autopilot and int(msg.autopilot) != self._autopilot:
                 return "autopilot_id_changed"
-            if fc is None or src != fc:
+            if fc is None:
+                return "ignore"  # nothing is trusted before the autopilot's heartbeat, nothing refused either
+            if src != fc:
                 return "other_system" if mtype in _FUSED_TYPES else "ignore"
         if mtype == "ATTITUDE_QUATERNION":
             q = (msg.q1, msg.q2, msg.q3, msg.q4)
