@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from mifly.cli.main import main
 from mifly.core.calibration_record import Calibration
@@ -165,3 +166,32 @@ def test_recording_info_reads_version_1(tmp_path, capsys):
 def test_radar_replay_of_a_flight_recording_points_to_recording_info(flight, capsys):
     code, out, err = run(capsys, "radar", "replay", str(flight))
     assert code == 9 and err.strip().endswith("(a flight recording: `mifly recording info FILE` reads it)")
+
+
+@pytest.fixture(scope="module")
+def small_flight(tmp_path_factory):
+    return write_flight(tmp_path_factory.mktemp("small") / "small.mcap", n=6)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_every_message_is_read_or_counted_lost_whatever_bits_flip(small_flight, tmp_path, data):
+    """Random bit flips anywhere after the opening messages and before the summary of a closed recording: every
+    message written is either read or counted lost on its channel, and a loss always comes with a damaged region."""
+    raw = small_flight.read_bytes()
+    clean = inspect_recording(small_flight)
+    start = raw.find(b'"payload":"')                          # inside the first frame's chunk: past the opening
+    summary_start = int.from_bytes(raw[-28:-20], "little")     # the footer's summary_start (footer: 29 bytes)
+    end = summary_start - 13                                   # the data-end record precedes the summary
+    flips = data.draw(st.lists(st.tuples(st.integers(start, end - 1), st.integers(0, 7)), min_size=1, max_size=4))
+    bad = bytearray(raw)
+    for off, bit in flips:
+        bad[off] ^= 1 << bit
+    p = tmp_path / "flipped.mcap"
+    p.write_bytes(bytes(bad))
+    rep = inspect_recording(p)
+    assert rep.complete and rep.unknown_lost == 0
+    for topic, c in clean.channels.items():
+        got = rep.channels.get(topic)
+        assert got is not None and got.messages + got.lost == c.messages, (topic, flips)
+    assert bool(rep.lost) <= bool(rep.damaged)
