@@ -434,11 +434,12 @@ def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_
     """Interactive bench calibration: tells each step of hw_docs/calibration.md, records it, shows whether the
     motion was enough, solves over all stations and writes the calibration file (exit 4 when refused)."""
     from mifly.cli.mavlink import link_security, trust_lines
-    from mifly.cli.run import anchor_f_mod, refuse_one_port_twice
+    from mifly.cli.run import anchor_f_mod, configure_logging, refuse_one_port_twice
 
     from calibration.bench import PROCEDURE
 
     refuse_one_port_twice(radar_h, radar_v)
+    configure_logging(0)  # link events stay off the technician's console (the trust line ends the session)
     signing_key, target = link_security(mavlink_key, target_system, target_component)
     lever = _parse_lever_arms(arms)
     stations = tuple(st for i, st in enumerate(PROCEDURE) if not only or i + 1 in only)

@@ -5,7 +5,8 @@ It listens on UDP (default ``127.0.0.1:14580``, where PX4's onboard link listens
 companion uses (``udpout:HOST:PORT``) on stdout once ready, and plays a PX4-like autopilot (system 1, component 1):
 heartbeat, TIMESYNC both ways, ATTITUDE_QUATERNION at the rate asked for (body rates included), COMMAND_ACK. Its
 attitude is that of the flight ``mifly radar emulate --seed N`` flies (the first demo flight of seed N), from the
-moment it starts. With ``--mavlink-key`` it signs everything and ignores whatever is not correctly signed. Ends at
+moment it starts or from ``--flight-t0-s`` (give both emulators the same monotonic time to fly one flight: the poses
+it receives are then scored against the radars' own truth). With ``--mavlink-key`` it signs everything and ignores whatever is not correctly signed. Ends at
 SIGINT/SIGTERM (or after ``--seconds``) and reports on stderr what it received.
 
 Exit codes: 0 done · 2 bad input (an unusable key file) · 10 the UDP address cannot be bound (in use, not local).
@@ -45,11 +46,15 @@ def fc():
               help="The most ATTITUDE_QUATERNION it grants whatever is asked (default: as asked).")
 @click.option("--attitude-noise-rad", type=FiniteFloat(0, 0.5), default=0.002, show_default=True,
               help="White noise on each attitude sample, rad per axis.")
+@click.option("--flight-t0-s", type=FiniteFloat(0), default=None,
+              help="The monotonic clock time (CLOCK_MONOTONIC, s) of the flight's t = 0; give `mifly radar emulate` "
+                   "the same to fly one flight (default: when this starts).")
 @click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: a signal).")
 @click.option("--json", "as_json", is_flag=True,
               help='At the end print {"url", "received", "errors_3d_m": {"p50", "p90"}, "stats"} on stdout.')
 @link_security_options(target=False)
-def emulate(host, port, seed, heading_deg, max_attitude_hz, attitude_noise_rad, seconds, as_json, mavlink_key):
+def emulate(host, port, seed, heading_deg, max_attitude_hz, attitude_noise_rad, flight_t0_s, seconds, as_json,
+            mavlink_key):
     """An emulated PX4-like flight controller on UDP; prints the companion's connection string when ready."""
     import numpy as np
 
@@ -61,7 +66,7 @@ def emulate(host, port, seed, heading_deg, max_attitude_hz, attitude_noise_rad, 
     try:
         fc_emu = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, signing_key=key,
                                           bind_host=host, bind_port=port, max_attitude_rate_hz=max_attitude_hz,
-                                          attitude_noise_rad=attitude_noise_rad)
+                                          attitude_noise_rad=attitude_noise_rad, flight_t0_host_s=flight_t0_s)
     except OSError as exc:
         raise CliError(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}", EXIT_BIND) from None
     except ValueError as exc:

@@ -108,6 +108,23 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
     return configs
 
 
+def _guard_status(pipeline) -> None:
+    """Retry ``pipeline.status()`` when it raises ``RuntimeError`` (it counts the attitude arrivals by iterating a
+    deque that the link's thread appends to without a shared lock: "deque mutated during iteration" would otherwise
+    end the run from inside the status display). A snapshot is retried a few times, then skipped for this turn."""
+    status = pipeline.status
+
+    def guarded():
+        for _ in range(5):
+            try:
+                return status()
+            except RuntimeError:
+                continue
+        return None
+
+    pipeline.status = guarded
+
+
 def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
               record: str | None, seconds: float | None, board_access: BoardAccess, message: str = "odometry",
               anchor_settings=None, anchor_source: str | None = None, calibration_source: str | None = None,
@@ -179,9 +196,11 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                                if note["enabled"] else "off")
         if on_status is not None:
             status_callback = on_status
+            _guard_status(pipeline)
 
             def on_status(s, _link=link):
-                status_callback({**s, "mavlink_trust": _link.trust_status()})
+                if s is not None:
+                    status_callback({**s, "mavlink_trust": _link.trust_status()})
         link.start()
         t_wait = time.monotonic()
         if not (link.wait_heartbeat(wait_link_s)
