@@ -67,8 +67,12 @@ class Flight:
         return {k: len(v) for k, v in self.frames.items()}
 
 
-def simulate_flight(scenario: Scenario, trajectory: Trajectory) -> Flight:
-    """Simulate both radars (each with its own frame clock) and the IMU over ``[0, trajectory.duration_s]``."""
+def simulate_flight(scenario: Scenario, trajectory: Trajectory, *, synthesizer=None) -> Flight:
+    """Simulate both radars (each with its own frame clock) and the IMU over ``[0, trajectory.duration_s]``.
+
+    ``synthesizer(scenario, trajectory, radar)`` makes each radar's frame source (default
+    :class:`~mifly.sim.synth.FrameSynthesizer`; :func:`mifly.sim.site_flight.simulate_site_flight` passes one that
+    sees several anchors)."""
     if not isinstance(scenario, Scenario):
         raise ValueError("scenario must be a mifly.sim.Scenario")
     if not isinstance(trajectory, Trajectory):
@@ -77,7 +81,7 @@ def simulate_flight(scenario: Scenario, trajectory: Trajectory) -> Flight:
     starts = {name: frame_start_times_s(scenario, name, trajectory.duration_s) for name in RADAR_NAMES}
     for name in RADAR_NAMES:
         cfg = scenario.config_for(name)
-        synth = FrameSynthesizer(scenario, trajectory, name)
+        synth = (synthesizer or FrameSynthesizer)(scenario, trajectory, name)
         synth.set_other_radar(starts[RADAR_NAMES[1 - RADAR_NAMES.index(name)]])
         t0 = starts[name]
         first = scenario.first_frame_number[name]

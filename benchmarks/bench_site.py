@@ -1,0 +1,175 @@
+"""Several anchors along a corridor: availability, accuracy, the gain where two anchors are in view, handoff steps,
+and the consistency test against a wrong frequency and a moved anchor (simulated; seeds fixed).
+
+The corridor (``mifly.sim.site_flight.corridor_site``): ``--anchors`` anchors on one wall, ``--spacing-m`` apart,
+frequencies from the planner for 256 samples per chirp; the drone flies back and forth ``--standoff-m`` in front
+of the wall from 1 m before the first anchor to 1 m past the last, at up to 1 m/s, level and facing the wall.
+Every ``--stride``-th H frame is paired with the nearest V frame and localized by ``SiteLocalizer`` (every anchor
+searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_anchor``) is "that anchor alone".
+
+    .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
+        [--seed 1] [--faults]
+
+Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
+``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
+with the middle anchor 30 cm from where the site file says.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+
+def _pairs(flight, stride):
+    fh, fv = flight.frames["H"], flight.frames["V"]
+    tv = np.array([f.timestamp_s for f in fv])
+    for h in fh[::stride]:
+        v = fv[int(np.argmin(np.abs(tv - h.timestamp_s)))]
+        yield h, v, flight.truth_at(0.5 * (h.timestamp_s + v.timestamp_s))[0]
+
+
+def run(site_true, site_used, args, label):
+    from mifly.core.fix import NoFix
+    from mifly.core.localizer_config import LocalizerConfig
+    from mifly.core.site_localizer import SiteFix, SiteLocalizer
+    from mifly.sim import Scenario
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+    from mifly.sim.site_flight import SiteWorld, corridor_flight, simulate_site_flight
+    from radar_hal.config import ChirpConfig
+
+    radar = ChirpConfig().with_(samples_per_chirp=256)
+    sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed)
+    xs = [a.position_m[0] for a in site_true.anchors]
+    tr = corridor_flight(min(xs) - 1.0, max(xs) + 1.0, standoff_m=args.standoff_m)
+    flight = simulate_site_flight(sc, SiteWorld(site_true), tr)
+    loc = SiteLocalizer({"H": radar, "V": radar}, site_used, sc.true_calibration,
+                        LocalizerConfig(iq_sign=sc.iq_sign))
+    rows = []
+    for h, v, truth in _pairs(flight, args.stride):
+        out = loc.fix(h, v, flight.imu)
+        alone = {}
+        per = out.per_anchor if isinstance(out, SiteFix) else loc.last_per_anchor
+        for k, p in per.items():
+            alone[k] = None if isinstance(p, NoFix) else float(np.linalg.norm(p.position_m - truth))
+        rows.append({"t": out.t_s, "x": float(truth[0]), "truth": truth, "fix": out,
+                     "err": float(np.linalg.norm(out.position_m - truth)) if isinstance(out, SiteFix) else None,
+                     "anchors": out.anchors if isinstance(out, SiteFix) else (), "alone": alone,
+                     "rejected": dict(out.rejected) if isinstance(out, SiteFix) else {}})
+    return rows
+
+
+def summarize(rows, ids):
+    errs = np.array([r["err"] for r in rows if r["err"] is not None])
+    out = {"pairs": len(rows), "poses": int(errs.size), "availability": round(errs.size / len(rows), 4),
+           "p50_m": round(float(np.percentile(errs, 50)), 4), "p90_m": round(float(np.percentile(errs, 90)), 4)}
+    # each anchor alone on the same pairs: its availability (its own cone) and its errors where it has a fix
+    out["alone"] = {}
+    for k in ids:
+        e = np.array([r["alone"][k] for r in rows if r["alone"].get(k) is not None])
+        out["alone"][k] = {"availability": round(e.size / len(rows), 4),
+                           "p50_m": round(float(np.median(e)), 4) if e.size else None}
+    # where two or more anchors were fused: fused p50 against the better anchor alone on those pairs
+    multi = [r for r in rows if len(r["anchors"]) >= 2]
+    if multi:
+        fused = np.median([r["err"] for r in multi])
+        best = min(np.median([r["alone"][k] for r in multi if r["alone"].get(k) is not None] or [np.inf])
+                   for k in ids)
+        out["two_or_more"] = {"pairs": len(multi), "fused_p50_m": round(float(fused), 4),
+                              "better_alone_p50_m": round(float(best), 4), "gain": round(float(best / fused), 3)}
+    # handoffs: consecutive poses whose anchor sets differ; step = change of the error vector (the truth's motion
+    # taken out), against the local p50 (poses within ±0.5 s)
+    steps = []
+    posed = [r for r in rows if r["err"] is not None]
+    for a, b in zip(posed, posed[1:]):
+        if set(a["anchors"]) != set(b["anchors"]) and b["t"] - a["t"] < 0.2:
+            step = float(np.linalg.norm((b["fix"].position_m - b["truth"]) - (a["fix"].position_m - a["truth"])))
+            local = np.median([r["err"] for r in posed if abs(r["t"] - b["t"]) <= 0.5])
+            steps.append((step, float(local), a["x"]))
+    if steps:
+        worst = max(steps, key=lambda s: s[0] / s[1])
+        out["handoffs"] = {"count": len(steps), "largest_step_m": round(max(s[0] for s in steps), 4),
+                           "worst_step_over_local_p50": round(worst[0] / worst[1], 2), "at_x_m": round(worst[2], 2)}
+    return out
+
+
+def coverage_map(rows, ids, bin_m=0.5):
+    lo = np.floor(min(r["x"] for r in rows) / bin_m) * bin_m
+    lines = ["x (m)   seen  poses  " + " ".join(f"{k:>5}" for k in ids)]
+    x = lo
+    while x <= max(r["x"] for r in rows):
+        sel = [r for r in rows if x <= r["x"] < x + bin_m]
+        if sel:
+            seen = np.median([sum(v is not None for v in r["alone"].values()) for r in sel]) if sel else 0
+            avail = np.mean([r["err"] is not None for r in sel])
+            per = [np.mean([r["alone"].get(k) is not None for r in sel]) for k in ids]
+            lines.append(f"{x:5.1f}   {seen:4.1f}  {avail:5.0%}  " + " ".join(f"{p:5.0%}" for p in per))
+        x += bin_m
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--anchors", type=int, default=3)
+    ap.add_argument("--spacing-m", type=float, default=3.0)
+    ap.add_argument("--standoff-m", type=float, default=2.0)
+    ap.add_argument("--stride", type=int, default=2, help="localize every N-th H frame")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--faults", action="store_true", help="also a wrong frequency and a moved anchor")
+    args = ap.parse_args()
+
+    from mifly.core.site import site_document, site_from_document
+    from mifly.sim.site_flight import corridor_site
+
+    site = corridor_site(args.anchors, args.spacing_m)
+    ids = [a.id for a in site.anchors]
+    rows = run(site, site, args, "nominal")
+    print(f"corridor: {args.anchors} anchors {args.spacing_m:g} m apart, standoff {args.standoff_m:g} m, "
+          f"{len(rows)} pairs")
+    print(coverage_map(rows, ids))
+    result = {"anchors": args.anchors, "spacing_m": args.spacing_m, "standoff_m": args.standoff_m,
+              "nominal": summarize(rows, ids)}
+    if args.faults:
+        mid = args.anchors // 2
+        doc = site_document(site)
+        wrong = copy.deepcopy(doc)  # the middle anchor's entry holds the next anchor's frequencies (swapped)
+        nxt = (mid + 1) % args.anchors
+        for key in ("f_h_hz", "f_v_hz"):
+            wrong["anchors"][mid][key], wrong["anchors"][nxt][key] = doc["anchors"][nxt][key], \
+                doc["anchors"][mid][key]
+        r = run(site, site_from_document(wrong), args, "swapped")
+        result["swapped_frequencies"] = dict(summarize(r, ids), **_fault_counts(r, [ids[mid], ids[nxt]]))
+        moved = copy.deepcopy(doc)
+        moved["anchors"][mid]["position_m"][0] += 0.3
+        r = run(site_from_document(moved), site, args, "moved")
+        result["moved_30cm"] = dict(summarize(r, ids), **_fault_counts(r, [ids[mid]]))
+    print(json.dumps(result, indent=1))
+
+
+def _fault_counts(rows, bad_ids):
+    """Pairs where a faulty anchor gave a single-anchor fix, split by whether another anchor gave one too: how often
+    a faulty one was fused, rejected (named in the SiteFix), or the pair refused (a NoFix: anchors disagree, or the
+    pose jumps from the track); each pair counted once (fused wins over rejected), and the pose error there."""
+    from mifly.core.fix import NoFix
+
+    out = {}
+    for name, pick in (("with_another", lambda r: sum(v is not None for v in r["alone"].values()) >= 2),
+                       ("alone", lambda r: sum(v is not None for v in r["alone"].values()) == 1)):
+        seen = [r for r in rows if any(r["alone"].get(k) is not None for k in bad_ids) and pick(r)]
+        fused = [r for r in seen if set(bad_ids) & set(r["anchors"])]
+        rejected = [r for r in seen if r not in fused and set(bad_ids) & set(r["rejected"])]
+        refused = [r for r in seen if isinstance(r["fix"], NoFix)]
+        e = [r["err"] for r in fused]
+        out[name] = {"pairs": len(seen), "fused": len(fused), "rejected": len(rejected), "refused": len(refused),
+                     "fused_err_p50_m": round(float(np.median(e)), 3) if e else None}
+    return {"faulty": out}
+
+
+if __name__ == "__main__":
+    main()

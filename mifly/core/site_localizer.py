@@ -1,0 +1,242 @@
+"""The localizer over several anchors of a site: every anchor searched in every frame pair, one pose in the site frame.
+
+For each anchor of the :class:`~mifly.core.site.Site` a :class:`~mifly.core.localizer.Localizer` at that anchor's
+frequencies looks for it in the pair (detection at its stated false-alarm probability, per anchor: with n anchors a
+pair's chance of one false detection is about n times it; the other anchors' sidebands are strong tones that its
+interferer search models and subtracts, like clutter). Each detection gives a single-anchor fix.
+
+**Why the anchors' yaw does not enter the position.** The attitude comes from the IMU referred to the site frame
+(``R_df^s``, via the site's heading), and a single-anchor fix is the anchor's position seen in the body frame,
+``p_anch^df``, turned by the attitude: the drone sits at ``p^s = position_m(anchor) − R_df^s p_anch^df``. So each
+anchor's localizer is given the site-frame attitude (its "anchor frame" is then the site's axes centred on the
+anchor) and its position plus the anchor's surveyed position is the site-frame fix; the anchor's own orientation
+shapes only what it can see (its antenna pattern), not where the drone is. Its covariance is the fix's plus the
+survey's ``diag(σ_position²)``.
+
+**Fusion** (``fuse_site_fixes``): covariance-weighted (information) mean of the anchors' site-frame fixes. With
+three or more, the set's residual χ² (3(n−1) degrees of freedom) is tested at ``consistency_p``; while it fails,
+the anchor whose removal leaves the most consistent rest is rejected (a reflection taken for the anchor, a wrong
+frequency or pose in the site file). With two that disagree, the one that agrees
+with the track is kept; without one, the pair is a NoFix naming both.
+
+**The track** (``SiteLocalizer``): the last fused pose, held for ``memory_s``; the drone may have flown up to
+``track_speed_m_s · Δt`` since (a hard radius: the part of a difference beyond it is tested against both
+covariances). A fused pose that jumps from the track beyond the same χ²(3) quantile — an anchor whose frequencies or pose in the site file are wrong, seen alone — is
+refused (NoFix "pose jumps from the track", naming the anchors) unless one of its anchors alone agrees with the
+track; after ``memory_s`` without a pose the next one starts a new track (a re-acquisition). Where a single anchor
+is in view and no track is held, a wrong entry for it cannot be told from the truth. The fused covariance is the information sum's inverse: it says how many anchors contributed (and which: the
+fix's ``anchors``). The anchors' errors are treated as independent (the attitude error they share is small against
+the survey's).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mifly.core.calibration_record import Calibration
+from mifly.core.fix import NoFix, PoseFix
+from mifly.core.imu import ImuLog
+from mifly.core.localizer import Localizer
+from mifly.core.localizer_config import LocalizerConfig
+from mifly.core.site import Site
+from radar_hal.frame import RadarFrame
+
+__all__ = ["SiteFix", "SiteLocalizer", "fuse_site_fixes", "CHI2_3"]
+
+#: χ²(3) quantiles: P(d² ≤ q) for 3 degrees of freedom.
+CHI2_3 = {0.99: 11.345, 0.999: 16.266, 0.9999: 21.108}
+
+
+@dataclass(frozen=True, eq=False)
+class SiteFix(PoseFix):
+    """A pose in the site frame from one or more anchors (:class:`~mifly.core.fix.PoseFix` with ``position_m`` and
+    ``R_df_a`` in the site frame ``s``; ``anchor_in_body_m`` is that of the first contributing anchor).
+
+    Attributes (besides PoseFix's):
+        anchors: ids of the anchors whose fixes were fused, in site order.
+        rejected: {anchor id: why its fix was left out} (failed the consistency test).
+        per_anchor: {anchor id: its single-anchor PoseFix (site frame) or NoFix}, every anchor of the site.
+    """
+
+    anchors: tuple = ()
+    rejected: dict = field(default_factory=dict)
+    per_anchor: dict = field(default_factory=dict)
+
+
+def _site_frame_fix(fix: PoseFix, anchor) -> tuple[np.ndarray, np.ndarray]:
+    """A single-anchor fix (attitude in the site frame) → ``(position (3,), covariance (3, 3))`` in the site frame."""
+    p = np.asarray(fix.position_m, dtype=float) + anchor.position_m
+    c = np.asarray(fix.covariance_m2, dtype=float) + np.diag(np.asarray(anchor.sigma_position_m, dtype=float) ** 2)
+    return p, c
+
+
+def _information_mean(ps: list, cs: list) -> tuple[np.ndarray, np.ndarray]:
+    infos = [np.linalg.inv(c) for c in cs]
+    info = np.sum(infos, axis=0)
+    cov = np.linalg.inv(info)
+    mean = cov @ np.sum([I @ p for I, p in zip(infos, ps)], axis=0)
+    return mean, 0.5 * (cov + cov.T)
+
+
+def _chi2(ids: list, fixes: dict) -> tuple[float, np.ndarray]:
+    """The fused mean of ``ids`` and its residual χ² ``Σ_j (p_j − p̄)ᵀ C_j⁻¹ (p_j − p̄)`` (3(n−1) degrees of freedom)."""
+    p, _ = _information_mean([fixes[j][0] for j in ids], [fixes[j][1] for j in ids])
+    return float(sum((fixes[j][0] - p) @ np.linalg.solve(fixes[j][1], fixes[j][0] - p) for j in ids)), p
+
+
+def fuse_site_fixes(fixes: dict, *, consistency_p: float = 0.999, previous: tuple | None = None) -> tuple:
+    """Fuse site-frame fixes ``{anchor id: (position (3,), covariance (3, 3))}`` (module docstring).
+
+    With three or more the set's residual χ² is tested against its 3(n−1)-degree quantile at ``consistency_p``;
+    while it fails, the anchor whose removal leaves the most consistent set (smallest χ²) is rejected — not simply
+    the one farthest from the rest, since two anchors at wide angles can combine into a precise, and wrong, mean.
+    ``previous``: ``(position (3,), covariance (3, 3), reach_m)`` of the track (the last fused pose and how far the
+    drone may have flown since), or None (used only to choose between two anchors that disagree).
+
+    Returns ``(position (3,), covariance (3, 3), used ids (tuple), rejected {id: reason})``; position None when two
+    anchors disagree and nothing tells which is right (``rejected`` then names both).
+    """
+    from scipy.stats import chi2
+
+    if consistency_p not in CHI2_3:
+        raise ValueError(f"consistency_p must be one of {sorted(CHI2_3)}, got {consistency_p!r}")
+    ids = list(fixes)
+    if not ids:
+        raise ValueError("fixes must hold at least one anchor's fix")
+    rejected = {}
+    while len(ids) >= 3:
+        x2, _ = _chi2(ids, fixes)
+        limit = float(chi2.ppf(consistency_p, 3 * (len(ids) - 1)))
+        if x2 <= limit:
+            break
+        best = min(ids, key=lambda k: _chi2([j for j in ids if j != k], fixes)[0])
+        rest = [j for j in ids if j != best]
+        _, pr = _chi2(rest, fixes)
+        rejected[best] = (f"disagrees with anchors {', '.join(rest)} by {np.linalg.norm(fixes[best][0] - pr):.3f} m "
+                          f"(the {len(ids)} fixes' χ² {x2:.1f} > {limit:.1f}; without it the rest agree best)")
+        ids = rest
+    q = CHI2_3[consistency_p]
+    if len(ids) == 2:
+        a, b = ids
+        e = fixes[a][0] - fixes[b][0]
+        d2 = float(e @ np.linalg.solve(fixes[a][1] + fixes[b][1], e))
+        if d2 > q:
+            why = f"anchors {a} and {b} disagree by {np.linalg.norm(e):.3f} m (d² {d2:.1f} > {q:.1f})"
+            if previous is None:
+                return None, None, (), {a: why, b: why}
+            da = [_jump_d2(fixes[k][0], fixes[k][1], previous) for k in (a, b)]
+            keep = a if da[0] <= da[1] else b
+            drop = b if keep == a else a
+            if min(da) > q:  # neither agrees with the track either
+                return None, None, (), {a: why, b: why}
+            rejected[drop] = why + f"; {keep} agrees with the previous pose"
+            ids = [keep]
+    p, c = _information_mean([fixes[j][0] for j in ids], [fixes[j][1] for j in ids])
+    return p, c, tuple(ids), rejected
+
+
+def _jump_d2(p: np.ndarray, c: np.ndarray, previous: tuple) -> float:
+    """Mahalanobis d² of ``p`` from the track ``(position, covariance, reach_m)``: the part of the difference beyond
+    the distance ``reach_m`` the drone may have flown, against both covariances."""
+    e = p - previous[0]
+    n = float(np.linalg.norm(e))
+    if n > 0.0:
+        e = e * max(0.0, 1.0 - previous[2] / n)
+    return float(e @ np.linalg.solve(c + previous[1], e))
+
+
+class SiteLocalizer:
+    """Single-shot poses in the site frame from an H and a V frame and the IMU (module docstring).
+
+    Args:
+        radar_configs: {"H": ChirpConfig, "V": ChirpConfig}.
+        site: the :class:`~mifly.core.site.Site` (anchor ids, frequencies, surveyed positions with σ).
+        calibration: the drone's calibration (as for :class:`~mifly.core.localizer.Localizer`).
+        config: the :class:`~mifly.core.localizer_config.LocalizerConfig` every anchor's localizer uses.
+        consistency_p: confidence of the consistency test (a key of :data:`CHI2_3`).
+        memory_s: the track (the last fused pose) is held this long, s.
+        track_speed_m_s: the fastest the drone flies: how far from the track a new pose may be, per second of age.
+    """
+
+    def __init__(self, radar_configs: dict, site: Site, calibration: Calibration | None = None,
+                 config: LocalizerConfig | None = None, *, consistency_p: float = 0.999, memory_s: float = 5.0,
+                 track_speed_m_s: float = 2.0):
+        if not isinstance(site, Site):
+            raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
+        if consistency_p not in CHI2_3:
+            raise ValueError(f"consistency_p must be one of {sorted(CHI2_3)}, got {consistency_p!r}")
+        if not (isinstance(memory_s, (int, float)) and 0.0 <= memory_s < 10.0):
+            raise ValueError(f"memory_s must be within [0, 10) s, got {memory_s!r}")
+        self.site = site
+        if not (isinstance(track_speed_m_s, (int, float)) and 0.0 < track_speed_m_s < 100.0):
+            raise ValueError(f"track_speed_m_s must be within (0, 100) m/s, got {track_speed_m_s!r}")
+        self.consistency_p, self.memory_s = consistency_p, float(memory_s)
+        self.track_speed_m_s = float(track_speed_m_s)
+        self.localizers = {a.id: Localizer(radar_configs, {"H": a.f_h_hz, "V": a.f_v_hz}, calibration, config)
+                           for a in site.anchors}
+        self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
+        #: {anchor id: single-anchor PoseFix (site frame) or NoFix} of the last pair, whatever its outcome
+        self.last_per_anchor: dict = {}
+
+    @property
+    def config(self) -> LocalizerConfig:
+        return next(iter(self.localizers.values())).config
+
+    @property
+    def calibration(self) -> Calibration:
+        return next(iter(self.localizers.values())).calibration
+
+    def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu_site: ImuLog) -> SiteFix | NoFix:
+        """One site-frame pose from a pair; ``imu_site`` is the attitude ``R_df^s`` (the IMU referred to the site
+        frame). NoFix names every anchor searched and why none gave a usable fix."""
+        singles, site_fixes = {}, {}
+        for a in self.site.anchors:
+            out = self.localizers[a.id].fix(frame_h, frame_v, imu_site)
+            singles[a.id] = out
+            if isinstance(out, PoseFix):
+                site_fixes[a.id] = _site_frame_fix(out, a)
+        per_anchor = {}
+        for k, v in singles.items():
+            if isinstance(v, PoseFix):
+                ps, cs = site_fixes[k]
+                per_anchor[k] = PoseFix(t_s=v.t_s, position_m=ps, R_df_a=v.R_df_a, rpy_rad=v.rpy_rad,
+                                        quat_wxyz=v.quat_wxyz, anchor_in_body_m=v.anchor_in_body_m,
+                                        covariance_m2=cs, snr_db=v.snr_db, observations=v.observations,
+                                        method=v.method)
+            else:
+                per_anchor[k] = v
+        self.last_per_anchor = per_anchor
+        t_fix = next(iter(singles.values())).t_s
+        if not site_fixes:
+            parts = "; ".join(f"{k}: {v.key}" for k, v in singles.items())
+            return NoFix(float(t_fix), f"no anchor of the site gave a fix ({parts})", None,
+                         {k: v.key for k, v in singles.items()}, {k: v.reason for k, v in singles.items()})
+        prev = None
+        if self._previous is not None and 0.0 < t_fix - self._previous[0] <= self.memory_s:
+            # the drone may have flown up to track_speed_m_s·Δt since: a hard radius around the last pose
+            prev = (self._previous[1], self._previous[2], self.track_speed_m_s * (t_fix - self._previous[0]))
+        p, c, used, rejected = fuse_site_fixes(site_fixes, consistency_p=self.consistency_p, previous=prev)
+        if p is None:
+            why = next(iter(rejected.values()))
+            return NoFix.of(float(t_fix), "pair", "anchors disagree", why)
+        if prev is not None and _jump_d2(p, c, prev) > CHI2_3[self.consistency_p]:
+            # the fused pose leaves the track: keep an anchor that agrees with it alone, else refuse the pair
+            ok = [k for k in used if _jump_d2(*site_fixes[k], prev) <= CHI2_3[self.consistency_p]]
+            if not ok:
+                jump = float(np.linalg.norm(p - prev[0]))
+                return NoFix.of(float(t_fix), "pair", "pose jumps from the track",
+                                f"{jump:.3f} m from the pose {t_fix - self._previous[0]:.3f} s before, with anchors "
+                                f"{', '.join(used)} (a wrong frequency or anchor pose in the site file?)")
+            for k in used:
+                if k not in ok:
+                    rejected[k] = f"its fix leaves the track by {np.linalg.norm(site_fixes[k][0] - prev[0]):.3f} m"
+            used = tuple(ok)
+            p, c = _information_mean([site_fixes[k][0] for k in used], [site_fixes[k][1] for k in used])
+        first = singles[used[0]]
+        self._previous = (float(t_fix), p, c)
+        snr = {n: max(float(singles[k].snr_db[n]) for k in used) for n in ("H", "V")}
+        return SiteFix(t_s=float(t_fix), position_m=p, R_df_a=first.R_df_a, rpy_rad=first.rpy_rad,
+                       quat_wxyz=first.quat_wxyz, anchor_in_body_m=first.anchor_in_body_m, covariance_m2=c,
+                       snr_db=snr, observations={k: singles[k].observations for k in used}, method=first.method,
+                       anchors=used, rejected=rejected, per_anchor=per_anchor)
