@@ -24,6 +24,11 @@ Pure modules (no I/O):
   ``drift_ppm``, ``host_to_fc_s(t)``, ``fc_to_host_s(t)``, ``host_to_fc_usec(t_host_s)``).
 * :mod:`mifly.field.mavlink.attitude_buffer` — ``AttitudeBuffer``: recent ``R_df_a`` samples on the FC clock,
   ``lookup(t_fc_s) -> (R_df_a | None, reason)`` by spherical interpolation, never extrapolating.
+* :mod:`mifly.field.mavlink.signing` — MAVLink 2 signing: the key file (``load_key``, ``write_key_file``,
+  ``new_key``; owner-only mode enforced, the key in no message) and ``SignatureCheck.check(msgbuf) -> cause | None``
+  (unsigned, bad_signature, replayed, other_link_id; the signature verified before a stream's timestamp moves).
+* :mod:`mifly.field.mavlink.trust` — ``AttitudeContinuity`` (an attitude sample that turned further than the body
+  rates allow is refused), the refusal causes' words (``CAUSE_TEXT``, ``refusal_text``).
 
 Device shell:
 
@@ -35,9 +40,12 @@ Device shell:
   ``fc_time_usec(t_host_s)``; ``send_odometry(...)`` / ``send_vision_position_estimate(...)`` (anchor-frame pose,
   host-clock fix instant) → ``SendResult(sent, data, t_write_s, reason, time_usec)``; ``stats()``.
   ``on_message(MavlinkEvent)`` is called with every message received and sent (``direction`` ``"rx"``/``"tx"``,
-  raw ``data`` bytes, host ``t_host_s``, ``msg_type``, decoded ``fields`` dict).
+  raw ``data`` bytes, host ``t_host_s``, ``msg_type``, decoded ``fields`` dict) — only messages of the trusted
+  autopilot; refused ones go to ``on_refused(event, cause)`` and are counted (``trust_status()``). ``signing_key``,
+  ``link_id``, ``target`` set the link's security (hw_docs/flight-controller.md §8).
 * :mod:`mifly.field.mavlink.emulated_fc` — ``EmulatedFlightController(truth, heading_deg=..., seed=0, ...)`` on
-  loopback UDP: ``start()``, ``url_for_companion``, ``received() -> list[ReceivedPose]`` (with the truth at each
+  loopback UDP (or ``bind_host``/``bind_port``; ``signing_key`` signs and checks with pymavlink's own code, and
+  SETUP_SIGNING installs a key as PX4 does): ``start()``, ``url_for_companion``, ``received() -> list[ReceivedPose]`` (with the truth at each
   pose's ``time_usec``), ``wait_received(n, timeout_s)``, ``attitude_gap(at_s, duration_s)``,
   ``link_drop(at_s, duration_s)``, ``stats()``, ``stop()``.
 """
