@@ -253,3 +253,13 @@ def test_simulate_checks_its_directory_first_and_follows_the_overwrite_rule(simu
                               str(simulated / "flight1_mocap.csv"), "--report", str(sock)], capsys)
     assert code == 2 and assert_one_line_error(err) == f"mifly: error: --report {sock} is a socket: it is never " \
                                                        "written over; choose a file"
+
+
+def test_a_damaged_flight_recording_as_poses_is_reported(simulated, capsys, tmp_path):
+    from test_recording_cli import flip_bits, write_flight
+
+    rec = flip_bits(write_flight(tmp_path / "f.mcap"))
+    code, out, err = run(["eval", str(rec), "--mocap", str(simulated / "flight1_mocap.csv")], capsys)
+    first = err.splitlines()[0]
+    assert first.startswith(f"mifly: warning: {rec}: corrupt recording: 3 message(s) lost") and \
+        first.endswith("; its intact fixes are evaluated")

@@ -126,6 +126,13 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
     flights = []
     for k, (pf, mf) in enumerate(zip(poses, mocaps)):
         track = load_poses(pf)
+        if Path(pf).suffix.lower() == ".mcap":    # a flight recording: say what of it could not be read
+            from mifly.flight_recording.inspect import inspect_recording
+
+            rep = inspect_recording(pf)
+            for problem in (rep.damage_text(), rep.cut_text()):
+                if problem:
+                    click.echo(f"mifly: warning: {pf}: {problem}; its intact fixes are evaluated", err=True)
         mocap = read_mocap(mf, rigid_body, up_axis=mocap_up)
         tau = (time_offsets[0] if len(time_offsets) == 1 else time_offsets[k]) if time_offsets else None
         try:
