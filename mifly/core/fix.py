@@ -12,7 +12,9 @@ class RadarObservation:
 
     Attributes:
         radar: "H" or "V".
-        t_s: the observation time, host clock: the frame's stamp minus the radar's calibrated ``latency_s``, s.
+        t_s: the observation time, host clock: the frame's stamp minus the radar's calibrated ``latency_s`` and
+            minus the sampling-centroid offset Δ (``ChirpConfig.sampling_centroid_offset_s``, 0.102 ms for 64
+            samples over a 300-µs ramp; hw_docs/frames.md §8): the frame's sampling centroid, s.
         range_m: one-way range from the radar's origin to the anchor, m (range bias removed; Doppler-corrected
             for method "mifly" when the frame has ≥ 2 chirps).
         sin_angle: direction cosine along the radar's RX baseline, ``sin φ`` (RX phase offset removed).
