@@ -1,6 +1,6 @@
 """Frame stamps against the true acquisition mid-points: a two-board capture through USB-like links of 0–5 ms.
 
-Acceptance (issue 12): |timestamp_s − true acquisition mid-point| median ≤ 0.3 ms and p99 ≤ 1 ms on both radars,
+Goal: |timestamp_s − true acquisition mid-point| median ≤ 0.3 ms and p99 ≤ 1 ms on both radars,
 with transfer delays of 0–5 ms, host stalls and dropped frames; replay gives identical stamps.
 
     .venv/bin/python benchmarks/bench_timebase.py [--seconds 20] [--json]

@@ -1,6 +1,6 @@
 """Two emulated Position2Go radars streaming at their minimum frame interval into one recording: frames, drops, rates.
 
-Acceptance (issue 3): 60 s at the minimum frame interval loses 0 frames.
+Goal: 60 s at the minimum frame interval loses 0 frames.
 
     .venv/bin/python benchmarks/bench_two_radars.py [--seconds 60] [--frames sim|noise] [--pipeline-depth N]
                                                     [--keep FILE]
