@@ -174,3 +174,17 @@ def test_check_with_too_few_observations_names_the_station():
     step = BenchStep(name="trunc.mcap", radars={"H": one, "V": one}, attitude=att, tape_distance_m=2.0, on_axis=True)
     with pytest.raises(ValueError, match=r"trunc\.mcap: radar H saw the anchor in only 1 frames .*cut short"):
         check_calibration(Calibration.identity(), [step])
+
+
+def test_a_cut_station_recording_is_named_with_a_warning(tmp_path, capsys):
+    from mifly.cli.calibrate import _warn_damage
+    from test_recording_cli import write_flight
+
+    rec = write_flight(tmp_path / "station.mcap", n=4)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(rec.read_bytes()[:rec.stat().st_size // 2])
+    _warn_damage(rec)
+    assert capsys.readouterr().err == ""
+    _warn_damage(cut)
+    err = capsys.readouterr().err
+    assert err.startswith(f"mifly: warning: {cut}: not closed: cut at byte ") and "intact frames are used" in err

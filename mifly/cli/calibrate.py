@@ -117,6 +117,19 @@ def _lever_arm_values(arms, bound_m: float | None = None) -> dict:
     return lever
 
 
+def _warn_damage(path) -> None:
+    """A warning line for a station recording that is damaged or was cut short (its intact frames are used)."""
+    from mifly.flight_recording.inspect import inspect_recording
+
+    try:
+        rep = inspect_recording(path)
+    except ValueError:   # read_bench_recording already accepted it; a version-1 file with a sidecar, say
+        return
+    for problem in (rep.damage_text(), rep.cut_text()):
+        if problem:
+            click.echo(f"mifly: warning: {path}: {problem}; its intact frames are used", err=True)
+
+
 def _load_steps(recordings, iq_sign: int, tapes=(), axes=(), arms=()):
     from dataclasses import replace
 
@@ -127,6 +140,7 @@ def _load_steps(recordings, iq_sign: int, tapes=(), axes=(), arms=()):
     recs = []
     for p in recordings:
         r = read_bench_recording(p)
+        _warn_damage(p)
         base = os.path.basename(p)
         r = replace(r, tape_distance_m=tape.get(base, r.tape_distance_m), on_axis=r.on_axis or base in on_axis,
                     lever_arm_m={n: lever_over.get(n, r.lever_arm_m[n]) for n in ("H", "V")})

@@ -42,8 +42,10 @@ def _print(rep) -> None:
         state = "closed, intact" if rep.complete else "not closed (cut short)"
     click.echo(f"{rep.path}: {kind}, {rep.size} bytes, {state}")
     span = rep.span_s()
-    if span is not None:
+    if span is not None and rep.times_ok:
         click.echo(f"  time span {span[0]:.3f}–{span[1]:.3f} s ({span[1] - span[0]:.3f} s)")
+    elif span is not None:
+        click.echo("  time span: the messages' log times do not follow the recording's start (a simulated clock)")
     for topic, c in rep.channels.items():
         when = "" if c.first_s is None else f"  {c.first_s:.3f}–{c.last_s:.3f} s"
         lost = f", {c.lost} lost" if c.lost else ""

@@ -73,6 +73,13 @@ class RecordingReport:
         lasts = [c.last_s for c in self.channels.values() if c.last_s is not None]
         return (min(firsts), max(lasts)) if firsts else None
 
+    @property
+    def times_ok(self) -> bool:
+        """Whether the messages' log times follow the recording's start (not so in recordings written with a
+        simulated clock, e.g. ``calibrate simulate``'s): only then are times shown with damage and cuts."""
+        span = self.span_s()
+        return span is not None and span[0] >= -1.0 and span[1] >= span[0]
+
     def seconds(self, ns: int | None) -> float | None:
         """An MCAP log time as seconds since the recording started (None without a start time)."""
         if ns is None or self._wall0_ns is None:
@@ -92,7 +99,7 @@ class RecordingReport:
 
     def where(self, d: Damage) -> str:
         """Where damage ``d`` is: its bytes, the recording time around it, why."""
-        a, b = self.seconds(d.before_ns), self.seconds(d.after_ns)
+        a, b = (self.seconds(d.before_ns), self.seconds(d.after_ns)) if self.times_ok else (None, None)
         when = ""
         if a is not None and b is not None and b >= a:
             when = f" at {a:.3f}–{b:.3f} s"
@@ -122,7 +129,8 @@ class RecordingReport:
             return None
         at = f"at byte {self.cut_at} of {self.size}" if self.cut_at is not None else f"after {self.size} bytes"
         span = self.span_s()
-        last = f"; every complete message up to {span[1]:.3f} s is read" if span else ""
+        last = (f"; every complete message up to {span[1]:.3f} s is read" if span and self.times_ok
+                else "; every complete message is read")
         return (f"not closed: cut {at} (a crash, a power loss or an incomplete copy){last}; whatever came after is "
                 "not in the file")
 
