@@ -106,7 +106,7 @@ def emulate(flash_dir, modulation_file, overwrite, clock_error_ppm):
             if emu.crash is not None:
                 raise CliError("the emulated firmware crashed (traceback above)", 1)
             if published["error"] is not None:
-                raise CliError(f"--modulation-file can no longer be written: {published['error']}", 1)
+                raise CliError(f"{published['error']} (while serving)", 1)
     finally:
         emu.stop()
         for sig, handler in previous.items():
