@@ -195,3 +195,16 @@ def test_every_message_is_read_or_counted_lost_whatever_bits_flip(small_flight, 
         got = rep.channels.get(topic)
         assert got is not None and got.messages + got.lost == c.messages, (topic, flips)
     assert bool(rep.lost) <= bool(rep.damaged)
+
+
+@pytest.mark.parametrize("needle, said", [(b'"f_mod_hz":{"H"', "the flight's settings (the anchor modulation "
+                                           "frequencies) cannot be read: damaged or missing near the start"),
+                                          (b'{"radar":"V","config"', "found ['H'] (the recording lists ['H', 'V']: "
+                                           "a configuration is damaged")])
+def test_localize_names_damage_to_the_opening_messages(small_flight, tmp_path, capsys, needle, said):
+    bad = bytearray(small_flight.read_bytes())
+    bad[bad.find(needle) + 5] ^= 1
+    p = tmp_path / "bad.mcap"
+    p.write_bytes(bytes(bad))
+    code, out, err = run(capsys, "localize", str(p))
+    assert code == 9 and said in err and len(err.strip().splitlines()) == 1

@@ -33,10 +33,17 @@ def localize_file(path: str, calibration=None):
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
     if set(chirp) != {"H", "V"}:
-        raise CliError(f"{path}: a flight recording needs an H and a V radar, found {sorted(chirp)}", EXIT_RECORDING)
+        listed = (reader.info or {}).get("radars") or []
+        lost = "" if set(listed) == set(chirp) else (f" (the recording lists {sorted(listed)}: a configuration is "
+                                                     "damaged; `mifly recording info` shows where)")
+        raise CliError(f"{path}: a flight recording needs an H and a V radar, found {sorted(chirp)}{lost}",
+                       EXIT_RECORDING)
     if md.get("f_mod_hz") is None:
-        raise CliError(f"{path}: no anchor modulation frequencies recorded (a version-1 radar recording, not a "
-                       "flight recording)", EXIT_RECORDING)
+        if reader.version == 1:
+            raise CliError(f"{path}: no anchor modulation frequencies recorded (a version-1 radar recording, not a "
+                           "flight recording)", EXIT_RECORDING)
+        raise CliError(f"{path}: the flight's settings (the anchor modulation frequencies) cannot be read: damaged "
+                       "or missing near the start of the file (`mifly recording info` shows where)", EXIT_RECORDING)
     if calibration is None and md.get("calibration") is not None:
         try:
             calibration = Calibration.from_dict(md["calibration"])
