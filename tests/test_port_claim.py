@@ -182,3 +182,42 @@ def test_port_busy_is_a_serial_error_with_ebusy():
 
 def test_no_proc_means_no_holders(tmp_path):
     assert port_claim.other_holders("/dev/ttyACM0", proc=str(tmp_path)) == []
+
+
+def test_a_board_behind_a_pyserial_url_is_used_unclaimed():
+    """A URL cannot be locked or looked up in /proc: the driver opens it as given and talks to the board."""
+    import socket
+    import threading
+
+    emu = Position2GoEmulator(deaf_timeout_s=0.2)
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    done = threading.Event()
+
+    def serve():
+        conn, _ = listener.accept()
+        conn.settimeout(0.01)
+        with conn:
+            while not done.is_set():
+                try:
+                    data = conn.recv(4096)
+                    if not data:
+                        return  # the host closed
+                except socket.timeout:
+                    data = b""
+                out = emu.process(data)
+                if out:
+                    conn.sendall(out)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        url = f"socket://127.0.0.1:{port}"
+        assert port_claim.device_path(url) is None
+        with Position2Go(url, timeout_s=1.0, reconnect=False) as p:
+            assert p.firmware_info().version == "1.1.0"
+    finally:
+        done.set()
+        t.join(timeout=5)
+        listener.close()
+    assert not t.is_alive()
