@@ -328,6 +328,9 @@ def test_install_key_on_an_emulated_autopilot_and_confirm_it(tmp_path, capsys):
         assert err.strip() == (f"signing key installed on autopilot 1/1: it signs with it (its link id 1); give "
                                f"--mavlink-key {key} to mifly run")
         _no_key_in(out + err)
+        code, out, err = run(["mavlink", "install-key", "--mavlink", fc.url_for_companion, "--mavlink-key", key,
+                              "--wait-s", "5"], capsys)
+        assert code == 0 and "already signs with this key" in err and fc.stats()["setup_signing"] <= 3
         other = tmp_path / "other.key"
         write_key_file(str(other), bytes(range(60, 92)))
         code, out, err = run(["mavlink", "install-key", "--mavlink", fc.url_for_companion, "--mavlink-key",

@@ -139,6 +139,16 @@ def install_key(mavlink_url, mavlink_key, target_system, target_component, wait_
         except LinkError as exc:
             raise CliError(str(exc), 10) from None
 
+    link = open_link(key)  # already signing with this key? then there is nothing to install
+    try:
+        already = link.wait_heartbeat(min(wait_s, 3.0))
+        trust = link.trust_status()
+    finally:
+        link.stop()
+    if already:
+        click.echo(f"autopilot {trust['fc'][0]}/{trust['fc'][1]} already signs with this key (its link id "
+                   f"{trust.get('fc_link_id')}): nothing to install", err=True)
+        return
     link = open_link(None)
     try:
         if not link.wait_heartbeat(wait_s):

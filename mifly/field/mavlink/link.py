@@ -322,6 +322,8 @@ class FlightControllerLink:
         if fc_link_id is not None and (isinstance(fc_link_id, bool) or not isinstance(fc_link_id, int)
                                        or not 0 <= fc_link_id <= 255):
             raise ValueError(f"fc_link_id must be an integer in 0..255 or None, got {fc_link_id!r}")
+        if fc_link_id is not None and target is None:
+            raise ValueError("fc_link_id needs target: the link id is held for the autopilot named there")
         if target is not None:
             if len(tuple(target)) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 255
                                                   for v in target):
@@ -706,12 +708,13 @@ class FlightControllerLink:
                 if self._target is None or self._target == src:
                     self._latch(src, addr, int(msg.autopilot), t)
                     return None
-                self._other_autopilots[src] = t
-                return "second_autopilot"
-            if claims_autopilot and src != fc:
+            if claims_autopilot:
                 self._other_autopilots[src] = t
                 if len(self._other_autopilots) > 64:
                     self._other_autopilots.pop(next(iter(self._other_autopilots)))
+            if claims_autopilot and fc is None:
+                return "second_autopilot"  # not the target given
+            if claims_autopilot and src != fc:
                 alive = t - self._last_fc_rx_s <= self.link_timeout_s
                 return "second_autopilot" if alive else "autopilot_id_changed"
             if claims_autopilot and int(msg.autopilot) != self._autopilot:
