@@ -178,6 +178,9 @@ class SiteLocalizer:
         self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
         #: {anchor id: single-anchor PoseFix (site frame) or NoFix} of the last pair, whatever its outcome
         self.last_per_anchor: dict = {}
+        #: {anchor id: its localizer's own PoseFix or NoFix} of the last pair: the position relative to the anchor,
+        #: site axes, without the survey's σ (what mifly.core.site_survey solves from)
+        self.last_singles: dict = {}
 
     @property
     def config(self) -> LocalizerConfig:
@@ -207,6 +210,7 @@ class SiteLocalizer:
             else:
                 per_anchor[k] = v
         self.last_per_anchor = per_anchor
+        self.last_singles = dict(singles)
         t_fix = next(iter(singles.values())).t_s
         if not site_fixes:
             parts = "; ".join(f"{k}: {v.key}" for k, v in singles.items())
