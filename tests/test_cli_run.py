@@ -160,7 +160,7 @@ def test_run_cli_against_emulators(tmp_path, capsys):
     assert code == 0, err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
-                       "stages_ms", "attitude", "behind", "velocity", "mavlink", "ekf2_ev_delay_ms"]
+                       "stages_ms", "attitude", "behind", "velocity", "output", "mavlink", "ekf2_ev_delay_ms"]
     assert s["velocity"]["sent"] <= s["sent"]
     assert s["pairs"] > 0 and s["stale_sent"] == 0 and s["sent"] == len(fc.received())
     assert "anchor heading -20° (from calibration heading_deg)" in err

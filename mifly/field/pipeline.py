@@ -45,6 +45,7 @@ from mifly.field.attitude import (AttitudeHistory, attitude_sample, inflate_posi
 from mifly.field.pairing import Pair, PairingCore
 from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
+from mifly.field.output_policy import MESSAGES, PoseOutput, output_for
 from mifly.field.velocity import VelocityConfig, VelocityTrack
 from mifly.field.worker import call_with_timeout
 
@@ -142,6 +143,8 @@ class RunSummary:
     attitude_propagated: int = 0
     behind: int = 0
     velocity_sent: int = 0
+    output: dict | None = None
+    rate_limited: int = 0
 
     @property
     def attitude_hz(self) -> float:
@@ -155,7 +158,8 @@ class RunSummary:
                 "record": self.record, "stages_ms": stages_ms(self.stages_s),
                 "attitude": {"rate_hz": round(self.attitude_hz, 1), "samples": self.attitude_samples,
                              "propagated_fixes": self.attitude_propagated},
-                "behind": self.behind, "velocity": {"sent": self.velocity_sent}}
+                "behind": self.behind, "velocity": {"sent": self.velocity_sent},
+                "output": dict(self.output or {}, rate_limited=self.rate_limited)}
 
 
 #: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
@@ -184,7 +188,8 @@ class LivePipeline:
         heading_deg: the anchor heading the attitude is referred with (logged with ``heading_source``).
         recorder: a ``FlightRecordingWriter`` or None.
         frame_interval_s: per radar automatic-trigger interval (None = the board's minimum).
-        message: "odometry" or "vision-position-estimate".
+        message: "auto" (from the autopilot's heartbeat: :mod:`mifly.field.output_policy`), "odometry" or
+            "vision-position-estimate".
     """
 
     def __init__(self, radars: dict, localizer, *, link=None, heading_deg: float = 0.0,
@@ -193,8 +198,8 @@ class LivePipeline:
                  clock: Callable[[], float] = time.monotonic, logger: logging.Logger | None = None):
         if set(radars) != set(RADAR_NAMES):
             raise ValueError(f"radars must be a dict with keys {RADAR_NAMES}")
-        if message not in ("odometry", "vision-position-estimate"):
-            raise ValueError(f"message must be 'odometry' or 'vision-position-estimate', got {message!r}")
+        if message not in MESSAGES:
+            raise ValueError(f"message must be one of {', '.join(MESSAGES)}, got {message!r}")
         self.radars, self.localizer, self.link = radars, localizer, link
         self.config = config or PipelineConfig(max_pair_dt_s=localizer.config.max_pair_dt_s)
         self.heading_deg, self.heading_source = float(heading_deg), heading_source
@@ -209,6 +214,9 @@ class LivePipeline:
         self.stale = StaleCheck(2 * c.max_fix_age_s)
         self.velocity = VelocityTrack(VelocityConfig(window_s=c.velocity_window_s, accel_m_s2=c.velocity_accel_m_s2))
         self.velocity_sent = 0
+        self.rate_limited = 0  # fixes not sent: closer to the last one sent than the autopilot uses
+        self._output: PoseOutput | None = None
+        self._last_sent_fix_s: float | None = None
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
         # the board's schedule is known only when the trigger interval is (else no lag check)
         self._lag = {n: DeliveryLag(self.frame_interval_s[n]) if self.frame_interval_s.get(n) else None
@@ -431,14 +439,22 @@ class LivePipeline:
         link_up = self._check_link()
         d = self.gate.decide(pair.seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
         sent, t_sent, vel = False, None, None
+        out = self.output()
+        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
+                and outcome.t_s - self._last_sent_fix_s < out.min_interval_s:
+            self.rate_limited += 1
+            d = Decision(False, f"rate limit: {(outcome.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
+                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
+                         d.reset_counter)
         if d.send:
-            if self.config.send_velocity and self.message == "odometry":
+            if self.config.send_velocity and out.message == "odometry":
                 vel = self.velocity.update(outcome.t_s, outcome.position_m, outcome.covariance_m2, restart=d.reset)
-            res = self._send(outcome, d.reset_counter, vel)
+            res = self._send(outcome, d.reset_counter, vel, out)
             if res is not None and getattr(res, "sent", False):
                 sent = True
                 t_sent = float(res.t_write_s)
                 self.gate.commit(d, pair.seq, outcome.t_s)
+                self._last_sent_fix_s = outcome.t_s
                 self.stale.written(pair.seq, outcome.t_s, pair.t_ready_s, t_sent)
                 self.sent += 1
                 self.velocity_sent += vel is not None
@@ -462,17 +478,28 @@ class LivePipeline:
                                         not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
                                         velocity=vel))
 
-    def _send(self, fix: PoseFix, reset_counter: int, velocity=None):
+    def output(self) -> PoseOutput:
+        """How poses go to the autopilot now (:func:`mifly.field.output_policy.output_for` for the autopilot the
+        link has latched on and the requested message); a change is logged as an event."""
+        autopilot = getattr(getattr(self.link, "state", None), "autopilot", None)
+        if self._output is None or self._output.autopilot != autopilot:
+            self._output = output_for(autopilot, self.message)
+            if autopilot is not None:
+                self._event("output", self._output.why)
+                self.log.info("pose output: %s", self._output.why)
+        return self._output
+
+    def _send(self, fix: PoseFix, reset_counter: int, velocity=None, out: PoseOutput | None = None):
         link = self.link
-        if self.message == "odometry":
-            if velocity is None:
-                return link.send_odometry(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
-                                          reset_counter=reset_counter)
+        out = out or self.output()
+        kw = {} if out.rotation_cov_rad2 is None else {"rotation_cov_rad2": out.rotation_cov_rad2}
+        if out.message == "odometry":
+            if velocity is not None:
+                kw.update(velocity_m_s=velocity[0], velocity_cov_m2_s2=velocity[1])
             return link.send_odometry(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
-                                      reset_counter=reset_counter, velocity_m_s=velocity[0],
-                                      velocity_cov_m2_s2=velocity[1])
+                                      reset_counter=reset_counter, **kw)
         return link.send_vision_position_estimate(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
-                                                  reset_counter=reset_counter)
+                                                  reset_counter=reset_counter, **kw)
 
     def warm_up(self, radar_configs: dict) -> None:
         """One localization of noise frames before streaming, so that the first real pair does not pay for lazy
@@ -516,7 +543,8 @@ class LivePipeline:
                 "resets": self.gate.resets, "reset_counter": self.gate.reset_counter,
                 "heading_deg": self.heading_deg, "heading_source": self.heading_source,
                 "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
-                "velocity_sent": self.velocity_sent,
+                "velocity_sent": self.velocity_sent, "output": self._output.why if self._output else None,
+                "rate_limited": self.rate_limited,
                 "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
@@ -588,7 +616,9 @@ class LivePipeline:
                           reset_counters=list(self.reset_counters), events=list(self.events),
                           localizer_s=list(self.localizer_s), stages_s={k: list(v) for k, v in self.stages_s.items()},
                           attitude_samples=self.attitude_samples, attitude_propagated=self.attitude_propagated,
-                          behind=self.behind, velocity_sent=self.velocity_sent)
+                          behind=self.behind, velocity_sent=self.velocity_sent,
+                          output=self.output().to_json() if self.link is not None else None,
+                          rate_limited=self.rate_limited)
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:
