@@ -208,3 +208,15 @@ def test_localize_names_damage_to_the_opening_messages(small_flight, tmp_path, c
     p.write_bytes(bytes(bad))
     code, out, err = run(capsys, "localize", str(p))
     assert code == 9 and said in err and len(err.strip().splitlines()) == 1
+
+
+def test_recording_check_decodes_every_frame(tmp_path, capsys):
+    p = tmp_path / "undecodable.mcap"
+    with FlightRecordingWriter(p, radars={"H": radar_config_from_chirp(ChirpConfig())}, settings={},
+                               fsync_interval_s=None) as w:
+        w.write_frame("H", b"\x00\x01\x02", 1.0, 0)
+    code, out, err = run(capsys, "recording", "info", str(p))
+    assert code == 0
+    code, out, err = run(capsys, "recording", "check", str(p), "--json")
+    assert code == 9 and json.loads(out)["undecodable_frames"] == 1
+    assert err.startswith(f"mifly: error: {p}: 1 frame(s) do not decode; the first: H frame 0 (frame number 0): ")

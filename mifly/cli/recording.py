@@ -2,8 +2,9 @@
 holds — channels, message counts, time span, what the live run made — and what it lost: damaged regions (bytes, the
 recording time around them, why) and whether it was closed or cut.
 
-``info`` describes the file and exits 0 whatever its state; ``check`` prints the same and exits 9 when the file is
-damaged in the middle or was not closed (cut short), with one line saying what was lost and where. Both exit 9 for
+``info`` describes the file and exits 0 whatever its state; ``check`` prints the same, decodes every frame with the
+protocol codec, and exits 9 when the file is damaged in the middle, was not closed (cut short), or holds a frame the
+codec refuses, with one line saying what was lost and where. Both exit 9 for
 a file that is not a recording at all (hw_docs/cli.md §2).
 """
 from __future__ import annotations
@@ -79,16 +80,40 @@ def info_cmd(file, as_json):
         _print(rep)
 
 
+def _undecodable(path) -> tuple[int, str | None]:
+    """How many recorded frames the protocol codec refuses, and the first one's description."""
+    from mifly.flight_recording import FlightRecordingReader, RecordingError
+
+    bad, first = 0, None
+    try:
+        for f in FlightRecordingReader(path).recorded_frames():
+            try:
+                f.frame  # noqa: B018 - decoding is the check
+            except Exception as exc:  # noqa: BLE001 - any codec refusal is a bad frame
+                bad += 1
+                if first is None:
+                    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                    first = f"{f.radar} frame {f.index} (frame number {f.frame_number}): {text}"
+    except RecordingError as exc:
+        raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+    return bad, first
+
+
 @recording.command("check")
 @_options
 def check_cmd(file, as_json):
-    """As `info`, and exit 9 (one line on stderr: what was lost, where) if the file is damaged or not closed."""
+    """As `info`, also decoding every frame; exit 9 (one line on stderr: what was lost, where) if the file is
+    damaged, not closed, or holds a frame the codec refuses."""
     rep = _report(file)
+    bad, first = _undecodable(file)
     if as_json:
-        click.echo(json.dumps(rep.to_json()))
+        click.echo(json.dumps({**rep.to_json(), "undecodable_frames": bad}))
     else:
         _print(rep)
+        click.echo("  every frame decodes" if not bad else f"  {bad} frame(s) do not decode")
     if rep.corrupt:
         raise CliError(f"{file}: {rep.damage_text()}", EXIT_RECORDING)
     if not rep.complete:
         raise CliError(f"{file}: {rep.cut_text()}", EXIT_RECORDING)
+    if bad:
+        raise CliError(f"{file}: {bad} frame(s) do not decode; the first: {first}", EXIT_RECORDING)
