@@ -128,10 +128,10 @@ def install_key(mavlink_url, mavlink_key, target_system, target_component, wait_
     """
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
 
-    from mifly.cli.run import configure_logging
+    from mifly.cli.radar_session import configure_logging
 
     key, target = link_security(mavlink_key, target_system, target_component)
-    configure_logging(0)
+    configure_logging(0, "mifly")  # link events stay off the console: the result is the one line below
 
     def open_link(signing_key):
         try:
