@@ -140,3 +140,17 @@ def test_an_output_that_is_an_input_is_refused_even_with_overwrite(tmp_path, cap
     assert code == 2 and err == (f"mifly: error: -o {rec} is the recording or calibration this command reads "
                                  f"({rec}): write the output elsewhere\n")
     assert rec.read_bytes().startswith(b"\x89MCAP")
+
+
+def test_dev_stdout_is_written_in_place_when_it_is_a_pipe(tmp_path):
+    """/dev/stdout resolves to /proc/self/fd/1 → 'pipe:[…]', which is no path: it is opened by its own name."""
+    import subprocess
+    import sys
+
+    from test_recording_cli import write_flight
+
+    rec = write_flight(tmp_path / "f.mcap", n=2)
+    p = subprocess.run([sys.executable, "-c", "from mifly.cli.main import main; main()", "localize", str(rec), "-o",
+                        "/dev/stdout"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status")

@@ -53,8 +53,8 @@ class Output:
         return Output(self.path, self.option, "replace", self.real) if self.kind == "new" else self
 
 
-def _fail(out_or_option, path: str, what: str, code: int = EXIT_BAD_OUTPUT):
-    raise CliError(f"{out_or_option} {path} {what}", code)
+def _fail(option: str, path: str, what: str, code: int = EXIT_BAD_OUTPUT):
+    raise CliError(f"{option} {path} {what}", code)
 
 
 def _probe_dir(folder: str, option: str, path: str) -> None:
@@ -83,7 +83,7 @@ def check_output(path, option: str, *, overwrite: bool = False, stdout_ok: bool 
         _fail(option, "''", "is not a file name")
     real = os.path.realpath(path)
     try:
-        st = os.stat(real)
+        st = os.stat(path)   # through links, as the kernel does: /dev/stdout → /proc/self/fd/1 → a pipe or a tty
     except FileNotFoundError:
         if os.path.lexists(path):
             _fail(option, path, "is a symbolic link to a file that does not exist: remove it or choose another file")
@@ -105,9 +105,9 @@ def check_output(path, option: str, *, overwrite: bool = False, stdout_ok: bool 
             _probe_dir(os.path.dirname(real) or ".", option, path)
         return Output(path, option, "replace", real)
     if (stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)) and not stream:
-        if not os.access(real, os.W_OK):
+        if not os.access(path, os.W_OK):
             _fail(option, path, "cannot be written: Permission denied")
-        return Output(path, option, "in-place", real)
+        return Output(path, option, "in-place", path)   # opened by its own name: the kernel follows the link
     kind = ("a character device or pipe (a recording must be a regular file)" if stream and
             (stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)) else
             "a block device" if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a regular file")
