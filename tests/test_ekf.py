@@ -239,6 +239,24 @@ def test_gating_rejects_an_outlier(world):
     assert e.max() < 0.05
 
 
+def test_a_wild_doppler_is_dropped_alone_not_the_observation(world):
+    """Doppler tails at low SNR: a 1 m/s error in one observation's radial velocity drops only that row; its range
+    and angle are still used (before, the whole observation was gated)."""
+    scenario, traj, inertial, attitude = world
+    obs = synthetic_observations(scenario, traj, seed=2)
+    k = next(i for i, o in enumerate(obs) if o.radar == "H" and abs(o.t_s - 3.0) < 0.011)
+    o = obs[k]
+    obs[k] = RadarObservation(**{**o.__dict__, "radial_velocity_m_s": o.radial_velocity_m_s + 1.0})
+    filt = ImuRadarFilter(scenario.true_calibration)
+    track = filt.run(obs, inertial.samples, attitude)
+    t_k = o.t_s + scenario.true_calibration.imu_time_offset_s
+    upd = [u for u in track.updates if u.source == "H" and abs(u.t_s - t_k) < 1e-6]
+    assert len(upd) == 1 and upd[0].accepted
+    assert filt.doppler_rejected == 1
+    _, e, _ = _errors(scenario, traj, track, t_from=1.0)
+    assert e.max() < 0.05
+
+
 def test_recovers_after_a_gap(world):
     scenario, traj, inertial, attitude = world
     off = scenario.true_calibration.imu_time_offset_s

@@ -53,6 +53,7 @@ class ImuRadarFilter:
 
         # chi-square quantile with k degrees of freedom = 2 · inverse regularized lower gamma(k/2, p)
         self._gate = {k: 2.0 * float(gammaincinv(k / 2.0, self.config.gate_probability)) for k in (1, 2, 3)}
+        self.doppler_rejected = 0  # Doppler rows dropped by their own gate (the range and angle still used)
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -275,9 +276,16 @@ class ImuRadarFilter:
         rows = [0, 1]
         vr = obs.radial_velocity_m_s
         if c.use_radial_velocity and isinstance(vr, (int, float, np.floating)) and math.isfinite(vr):
-            z.append(vr)
-            var.append(c.radial_velocity_sigma_m_s ** 2)
-            rows.append(2)
+            # the Doppler row has heavy tails at low SNR: a wild one is dropped on its own (its own 1-dof gate),
+            # never taking the range and angle of the same observation with it
+            y_d = vr - h[2]
+            S_d = float(H[2] @ self._P @ H[2]) + c.radial_velocity_sigma_m_s ** 2
+            if y_d * y_d / S_d <= self._gate[1]:
+                z.append(vr)
+                var.append(c.radial_velocity_sigma_m_s ** 2)
+                rows.append(2)
+            else:
+                self.doppler_rejected += 1
         return self._apply(np.array(z) - h[rows], H[rows], np.diag(var), t, obs.radar)
 
     def update_attitude(self, t_s: float, R_df_a) -> UpdateResult:
