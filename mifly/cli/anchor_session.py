@@ -16,7 +16,7 @@ import click
 from anchor_fw.client import (CHANNELS, AnchorClient, AnchorError, AnchorProtocolError, AnchorReplyError,
                               AnchorSettings, AnchorTimeout, stored_f_hz)
 from anchor_fw.discovery import DiscoveryError, resolve_port
-from mifly.cli.errors import CliError, refuse_non_serial_port
+from mifly.cli.errors import EXIT_NOT_A_SERIAL_PORT, CliError, refuse_non_serial_port
 from mifly.cli.params import FiniteFloat
 
 EXIT_BAD_INPUT = 2
@@ -93,6 +93,10 @@ def _connect(opts: _Options, port: str):
         try:
             client.open()
         except AnchorError as exc:
+            low = str(exc).lower()
+            if "inappropriate ioctl" in low or "is a directory" in low:   # as radar_session maps it
+                raise CliError(f"{device} is not a serial port: pass a board's port (`mifly anchor list`)",
+                               EXIT_NOT_A_SERIAL_PORT) from None
             raise CliError(f"{exc}; check the port (`mifly anchor list`) and that no other program holds it",
                            EXIT_PORT) from None
         yield client
