@@ -290,3 +290,56 @@ def test_wrong_key_on_the_autopilot_means_no_link(trajectory):
     finally:
         link.stop()
         fc.stop()
+
+
+def test_a_forger_during_a_signed_rehearsal_changes_no_pose():
+    """The whole field chain (radar emulators, pipeline, signed link, signed emulated FC) while a forger writes
+    through the FC's own socket every 10 ms: unsigned and wrongly signed upside-down attitude, forged TIMESYNC
+    answers, and replays of the FC's own signed messages. The poses the FC receives stay as accurate as in any
+    rehearsal; every forgery is counted by its cause."""
+    import threading
+
+    from mifly.cli.run import cli_board_access
+    from mifly.field.rehearsal import rehearse
+
+    stop = threading.Event()
+    threads = []
+
+    def forger(fc):
+        captured = []
+        send = fc._send
+
+        def capture(msg):            # what the genuine FC sends, signed, to play back later
+            send(msg)
+            if msg.get_type() in ("ATTITUDE_QUATERNION", "TIMESYNC", "HEARTBEAT") and len(captured) < 500:
+                captured.append(bytes(msg.get_msgbuf()))
+        fc._send = capture
+
+        def loop():
+            k = 0
+            while not stop.wait(0.01):
+                t_ms = int(fc.fc_time_s(time.monotonic()) * 1000) + 2
+                flip = _attitude_msg(t_ms, (0.0, 0.0, 0.0, 1.0))
+                fc.inject_bytes(flip.pack(_packer()))
+                fc.inject_bytes(_attitude_msg(t_ms + 1, (0.0, 1.0, 0.0, 0.0)).pack(_packer(OTHER_KEY)))
+                fc.inject_bytes(mavlink2.MAVLink_timesync_message(tc1=int(1e18), ts1=k).pack(_packer()))
+                if len(captured) > 20:
+                    fc.inject_bytes(captured[k % 20])
+                k += 1
+        t = threading.Thread(target=loop, daemon=True)
+        t.start()
+        threads.append(t)
+
+    try:
+        r = rehearse(3.0, seed=2, frame_interval_s=0.06, board_access=cli_board_access(), signing_key=KEY,
+                     on_fc_started=forger)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(2.0)
+    refused = r.mavlink["refused"]
+    assert refused["unsigned"] > 20 and refused["bad_signature"] > 20 and refused["replayed"] > 10, refused
+    assert r.mavlink["fc"] == [1, 1] and r.mavlink["signing"]
+    e = r.errors_3d_m()
+    assert e.size > 10 and float(np.percentile(e, 90)) < 0.15, np.percentile(e, [50, 90])
+    assert max(p.attitude_error_rad for p in r.received) < math.radians(3.0)

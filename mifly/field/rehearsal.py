@@ -191,12 +191,14 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
-             link_id: int = 0) -> RehearsalResult:
+             link_id: int = 0, on_fc_started=None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
     flight controller grants; ``attitude_message``: "quaternion" or "euler" (ATTITUDE only). ``signing_key``: both
-    the emulated flight controller and the link sign with it and accept only signed messages (our ``link_id``)."""
+    the emulated flight controller and the link sign with it and accept only signed messages (our ``link_id``).
+    ``on_fc_started(fc)``: called with the started emulated flight controller (fault injection, e.g. a forger
+    writing through its socket)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -228,6 +230,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                       max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
                                       signing_key=signing_key)
         fc.start()
+        if on_fc_started is not None:
+            on_fc_started(fc)
         started = {}
 
         def on_ready(pipeline):

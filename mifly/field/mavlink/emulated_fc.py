@@ -274,7 +274,10 @@ class EmulatedFlightController:
     def inject_bytes(self, data: bytes) -> None:
         """Send raw ``data`` to the companion (fault injection: corrupted or foreign bytes)."""
         if self._peer is not None:
-            self._sock.sendto(bytes(data), self._peer)
+            try:
+                self._sock.sendto(bytes(data), self._peer)
+            except OSError:  # stopped (socket closed) or the companion gone: as the FC's own sends
+                pass
 
     @staticmethod
     def _inside(spans, t) -> bool:
