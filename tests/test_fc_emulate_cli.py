@@ -339,3 +339,47 @@ def test_install_key_on_an_emulated_autopilot_and_confirm_it(tmp_path, capsys):
         assert fc.signing and fc.stats()["rx_refused_signature"] > 0
     finally:
         fc.stop()
+
+
+def test_calibrate_guide_signs_its_link(tmp_path):
+    """guide_session with a key: the link to a signed autopilot comes up signed (the technician then stops at the
+    first prompt); with another key on the autopilot, the guide says nothing was heard and names what it refused."""
+    import click
+
+    from mifly.cli.calibrate import guide_session
+    from mifly.cli.errors import CliError
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+    from mifly.sim import trajectory_2d
+    from radar_hal.emulator import Position2GoEmulator
+    from radar_hal.pty_server import PtyServer
+
+    from calibration.bench import DRONE_LEVER_ARMS_M, PROCEDURE
+
+    servers = {n: PtyServer(Position2GoEmulator(None, clock=time.monotonic, seed=i + 1)).start()
+               for i, n in enumerate(("H", "V"))}
+
+    def stop_at_prompt(text, type_):
+        raise click.Abort()
+
+    def session(fc, key, report):
+        return guide_session(ports={n: s.device_path for n, s in servers.items()}, mavlink_url=fc.url_for_companion,
+                             f_mod_hz={"H": 40e3, "V": 66e3}, lever_arm_m=DRONE_LEVER_ARMS_M,
+                             out_path=str(tmp_path / "cal.yaml"), record_dir=str(tmp_path / "st"),
+                             prompt=stop_at_prompt, confirm=lambda t, d: False, echo=lambda t: None,
+                             stations=(PROCEDURE[1],), radar_kwargs={"timeout_s": 2.0}, wait_link_s=3.0,
+                             signing_key=key, link_report=report, command=["mifly", "test"])
+    try:
+        with EmulatedFlightController(trajectory_2d(seed=1, duration_s=30.0), signing_key=KEY) as fc:
+            report: dict = {}
+            with pytest.raises(click.Abort):
+                session(fc, KEY, report)
+            assert report["signing"] and report["fc"] == [1, 1] and report["fc_link_id"] == 1
+            assert report["refused_total"] == 0
+            report = {}
+            with pytest.raises(CliError) as e:
+                session(fc, bytes(range(80, 112)), report)
+            assert e.value.exit_code == 10 and "no heartbeat from the flight controller" in str(e.value)
+            assert fc.stats()["rx_refused_signature"] > 0
+    finally:
+        for s in servers.values():
+            s.close()
