@@ -22,6 +22,7 @@ from mifly.cli.anchor_plan import plan
 from mifly.cli.anchor_provision import apply_cmd, dump, set_cmd, verify
 from mifly.cli.anchor_session import DEFAULT_TIMEOUT_S, SECONDS, _Options
 from mifly.cli.errors import CliError
+from mifly.cli.params import BoundedInt
 
 
 def _usb_id(text: str) -> int:
@@ -51,7 +52,7 @@ class _OneLineErrors(click.Group):
 @click.option("--timeout-s", "timeout_s", type=SECONDS, default=None,
               help=f"Seconds to wait for each reply [{DEFAULT_TIMEOUT_S:g}] (also accepted after the command).")
 @click.option("--timeout", "old_timeout_s", type=SECONDS, default=None, hidden=True)
-@click.option("--retries", type=int, default=2, show_default=True, help="Resends after a timeout.")
+@click.option("--retries", type=BoundedInt(0, 100), default=2, show_default=True, help="Resends after a timeout.")
 @click.option("--vid", default=f"{ANCHOR_VID:04x}", show_default=True, help="USB vendor id of anchors (hex).")
 @click.option("--pid", default=f"{ANCHOR_PID:04x}", show_default=True, help="USB product id of anchors (hex).")
 @click.pass_context
@@ -60,8 +61,6 @@ def anchor(ctx, timeout_s, old_timeout_s, retries, vid, pid):
 
     PORT is a device path or pyserial URL, `auto` (the only anchor plugged in) or `sn:SERIAL`.
     """
-    if retries < 0:
-        raise click.BadParameter("must be >= 0", param_hint="--retries")
     timeout_s = timeout_s or old_timeout_s or DEFAULT_TIMEOUT_S
     ctx.obj = _Options(timeout_s, retries, _usb_id(vid), _usb_id(pid))
 

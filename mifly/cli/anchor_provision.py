@@ -22,6 +22,7 @@ from mifly.cli.anchor_session import (EXIT_BAD_INPUT, EXIT_NOT_CONFIRMED, EXIT_P
                                       typed_fields)
 from mifly.cli.errors import CliError
 from mifly.cli.outputs import check_output, write_output
+from mifly.cli.params import BoundedInt, FiniteFloat
 
 
 def _tool_name() -> str:
@@ -112,11 +113,11 @@ def _finish_write(c: AnchorClient, want: AnchorSettings, result, *, saved: bool,
 
 def _write_options(f):
     for opt in reversed([
-        click.option("--max-range", "max_range_m", type=float, default=5.0, show_default=True,
+        click.option("--max-range", "max_range_m", type=FiniteFloat(0, 1000, lo_open=True, unit="m"), default=5.0, show_default=True,
                      help="Farthest drone-anchor range the planner must keep clean, m."),
-        click.option("--samples", type=int, default=None, help="Radar samples per chirp [64]."),
-        click.option("--bandwidth-hz", type=float, default=None, help="Radar swept bandwidth, Hz [200e6]."),
-        click.option("--ramp-time-s", type=float, default=None, help="Radar ramp time, s [300e-6]."),
+        click.option("--samples", type=BoundedInt(1, 4096), default=None, help="Radar samples per chirp [64]."),
+        click.option("--bandwidth-hz", type=FiniteFloat(0, lo_open=True, unit="Hz"), default=None, help="Radar swept bandwidth, Hz [200e6]."),
+        click.option("--ramp-time-s", type=FiniteFloat(0, lo_open=True, unit="s"), default=None, help="Radar ramp time, s [300e-6]."),
         click.option("--force", is_flag=True, help="Write even if the frequency planner rejects the pair."),
         click.option("--no-save", is_flag=True, help="Apply now but do not save to flash."),
         _wait_option(5.0, "Seconds to wait for the anchor to confirm.", "--verify-timeout"),
@@ -155,7 +156,7 @@ def _write(opts, port, build, *, radar, max_range_m, force, no_save, wait_s, as_
 @click.option("--v-duty", type=float, default=None, help="Duty of V only.")
 @click.option("--enable", "enable", type=click.Choice(["h", "v", "both", "none"]), default=None,
               help="Which channels modulate [unchanged; a channel given a frequency is enabled].")
-@click.option("--anchor-id", type=int, default=None, help="Anchor id 0..255.")
+@click.option("--anchor-id", type=BoundedInt(0, 255), default=None, help="Anchor id 0..255.")
 @click.option("--sysclk-hz", default=None, help="RP2040 clock: 'auto' or Hz the PLL can make.")
 @_write_options
 @click.pass_obj

@@ -14,7 +14,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
-from mifly.cli.params import SEED
+from mifly.cli.params import SEED, FiniteFloat
 from mifly.cli.run import anchor_options
 
 #: ``mifly calibrate check`` exit status when the calibration no longer fits.
@@ -47,15 +47,15 @@ def _parse_rx_order(text: str | None):
 @click.option("--seed", type=SEED, required=True, help="Seed of the true calibration and noise.")
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), required=True,
               help="Directory for the station recordings and truth.json (created).")
-@click.option("--max-mounting-error-deg", type=click.FloatRange(0, 30), default=10.0, show_default=True,
+@click.option("--max-mounting-error-deg", type=FiniteFloat(0, 30, unit="deg"), default=10.0, show_default=True,
               help="True mounting error per axis drawn within ±this.")
-@click.option("--max-range-bias-m", type=click.FloatRange(0, 1), default=0.3, show_default=True)
-@click.option("--max-imu-time-offset-s", type=click.FloatRange(0, 0.02), default=0.004, show_default=True,
+@click.option("--max-range-bias-m", type=FiniteFloat(0, 1, unit="m"), default=0.3, show_default=True)
+@click.option("--max-imu-time-offset-s", type=FiniteFloat(0, 0.02, unit="s"), default=0.004, show_default=True,
               help="Residual after the TIMESYNC mapping (frames.md §7) drawn in ±this.")
-@click.option("--max-latency-s", type=click.FloatRange(0, 0.05), default=0.008, show_default=True,
+@click.option("--max-latency-s", type=FiniteFloat(0, 0.05, unit="s"), default=0.008, show_default=True,
               help="Per-radar latency drawn in [0, this].")
 @click.option("--rx-order", help="Force the RX order, e.g. H=reversed,V=normal (default: random per radar).")
-@click.option("--heading-deg", type=click.FloatRange(-360, 360), help="Anchor heading (default: random).")
+@click.option("--heading-deg", type=FiniteFloat(-360, 360, unit="deg"), help="Anchor heading (default: random).")
 @click.option("--overwrite", is_flag=True, help="Replace files of an earlier run in DIR.")
 def simulate_cmd(seed, out_dir, max_mounting_error_deg, max_range_bias_m, max_imu_time_offset_s, max_latency_s,
                  rx_order, heading_deg, overwrite):

@@ -18,7 +18,7 @@ import click
 
 from mifly.cli.errors import EXIT_INTERRUPTED, CliError
 from mifly.cli.outputs import check_output
-from mifly.cli.params import FRAME_INTERVAL_MS, SECONDS, FiniteFloat
+from mifly.cli.params import FRAME_INTERVAL_MS, SECONDS, BoundedInt, FiniteFloat
 from mifly.cli.radar_session import (EXIT_RECORDING, _emit_json, _first_line, _main_thread, _notices, _open_radar,
                                      _validate_port, device_errors, jsonable, read_device_config)
 
@@ -128,7 +128,7 @@ def _load_chirp_file(path: str) -> dict:
               help="Read timeout per request.")
 @click.option("--deaf-timeout-s", default=10.5, show_default=True, type=FiniteFloat(0, 60, lo_open=True, unit="s"),
               help="Silence kept before retrying a board that stopped answering (it ignores input for 10 s).")
-@click.option("--pipeline-depth", type=click.IntRange(0, 32), default=None,
+@click.option("--pipeline-depth", type=BoundedInt(0, 32), default=None,
               help="Get-frame requests kept queued at the board (default: automatic; 0 = strictly one at a time, "
                    "the fallback if a board misbehaves with queued requests — hw_docs/position2go.md §2).")
 def capture_cmd(port, radars, output, seconds, as_json, frame_interval_ms, name, chirp_file, overwrite, timeout_s,

@@ -9,7 +9,7 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.outputs import check_output, write_output
-from mifly.cli.params import FiniteFloat
+from mifly.cli.params import BoundedInt, FiniteFloat
 from mifly.cli.radar_session import (EXIT_USB, _emit_json, _err, _first_line, _notices, _open_radar,
                                      _validate_port, device_errors, jsonable, read_device_config)
 
@@ -98,14 +98,14 @@ def info_cmd(port, as_json, timeout_s, deaf_timeout_s):
 @click.argument("port", callback=lambda c, p, v: _validate_port(v))
 @click.option("--samples", "samples_per_chirp", type=click.Choice(["32", "64", "128", "256"]), default=None,
               help="Samples per chirp and RX.")
-@click.option("--chirps", "chirps_per_frame", type=click.IntRange(1, 64), default=None, help="Chirps per frame.")
+@click.option("--chirps", "chirps_per_frame", type=BoundedInt(1, 64), default=None, help="Chirps per frame.")
 @click.option("--f-lower-hz", type=FiniteFloat(24.0e9, 24.25e9, unit="Hz"), default=None, help="Chirp start.")
 @click.option("--f-upper-hz", type=FiniteFloat(24.0e9, 24.25e9, unit="Hz"), default=None, help="Chirp stop.")
-@click.option("--num-rx", type=click.IntRange(1, 2), default=None, help="Receive antennas in each frame.")
+@click.option("--num-rx", type=BoundedInt(1, 2), default=None, help="Receive antennas in each frame.")
 @click.option("--rx-spacing-mm", type=FiniteFloat(0.1, 100, unit="mm"), default=None,
               help="RX1–RX2 spacing of this hardware revision (6.22 mm on HW 1.2; the board cannot report it).")
-@click.option("--pga-level", type=click.IntRange(0, 7), default=None, help="IF gain (PGA112 level).")
-@click.option("--tx-power", type=click.IntRange(0, 7), default=None, help="TX power setting.")
+@click.option("--pga-level", type=BoundedInt(0, 7), default=None, help="IF gain (PGA112 level).")
+@click.option("--tx-power", type=BoundedInt(0, 7), default=None, help="TX power setting.")
 @click.option("--save", "save", type=click.Path(dir_okay=False), default=None,
               help="Also write the configuration applied to this YAML file (for `capture --chirp-config`).")
 @click.option("--overwrite", is_flag=True, help="Replace the --save file if it exists.")

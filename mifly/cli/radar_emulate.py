@@ -19,7 +19,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
-from mifly.cli.params import FiniteFloat
+from mifly.cli.params import SEED, BoundedInt, FiniteFloat
 from mifly.cli.radar_session import _err, _first_line, _main_thread
 
 
@@ -78,9 +78,9 @@ BOARD_NAMES = ("H", "V")
 
 
 @click.command("emulate")
-@click.option("--count", type=click.IntRange(1, 2), default=1, show_default=True,
+@click.option("--count", type=BoundedInt(1, 2), default=1, show_default=True,
               help="Boards to emulate (2 = the H and V radars of one simulated flight, one process each).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed.")
 @click.option("--deaf-timeout-s", type=FiniteFloat(0, 60, lo_open=True, unit="s"), default=10.0, show_default=True,
               help="How long an emulated board ignores input after a framing error (10 s on the real board).")
 @click.option("--frames", "frame_kind", type=click.Choice(["sim", "noise"]), default="sim", show_default=True,
@@ -98,18 +98,18 @@ BOARD_NAMES = ("H", "V")
               help="Whether frames honour rx_mask (default by generation; older boards always send both RX).")
 @click.option("--rx-mask-zero", type=click.Choice(["accept", "reject"]), default="accept", show_default=True,
               help="What set-frame-format does with rx_mask 0 (uncertain on the real board).")
-@click.option("--rx-buffer-bytes", type=click.IntRange(1, 0xFFFF), default=512, show_default=True,
+@click.option("--rx-buffer-bytes", type=BoundedInt(1, 0xFFFF), default=512, show_default=True,
               help="Device receive buffer; longer host payloads get status 0x0006.")
-@click.option("--algorithm-time-us", type=click.IntRange(0, 1_000_000), default=0, show_default=True,
+@click.option("--algorithm-time-us", type=BoundedInt(0, 1_000_000), default=0, show_default=True,
               help="Added to the minimum frame interval (12000 when the FMCW-algorithm build flag is set).")
 @click.option("--reset-hook", type=click.Choice(["empty", "reboot", "none"]), default="empty", show_default=True,
               help="Firmware-reset behaviour: two OK statuses (P2G), one OK then a reboot, or status 0xFFFF.")
-@click.option("--boot-trigger-us", type=click.IntRange(0, 0xFFFFFFFF), default=150_000, show_default=True,
+@click.option("--boot-trigger-us", type=BoundedInt(0, 0xFFFFFFFF), default=150_000, show_default=True,
               help="Automatic-trigger interval at power-on (0 = not running).")
 @click.option("--doppler-build", is_flag=True, help="Emulate a Doppler firmware build (one chirp per frame).")
-@click.option("--board-index", type=click.IntRange(0, 1), default=None, hidden=True,
+@click.option("--board-index", type=BoundedInt(0, 1), default=None, hidden=True,
               help="Serve only this board of --count (used for the per-board processes).")
-@click.option("--flight-t0-s", type=float, default=None, hidden=True,
+@click.option("--flight-t0-s", type=FiniteFloat(unit="s"), default=None, hidden=True,
               help="Monotonic clock time at which the simulated flight starts (shared by the board processes).")
 @click.option("--readout-ms", type=FiniteFloat(0, 1000, unit="ms"), default=0.0, show_default=True,
               help="Time from a frame's last chirp to the frame going out (unknown for the real board).")
