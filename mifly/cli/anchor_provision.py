@@ -365,6 +365,8 @@ def verify(opts: _Options, port, file, f_h_hz, f_v_hz, duty, wait_s, allow_unsav
     if file is not None and any(x is not None for x in (f_h_hz, f_v_hz, duty)):
         raise click.UsageError("give either FILE or --h/--v/--duty, not both")
     partial = _load_settings_file(file) if file is not None else None
+    for ch, f in (("H", f_h_hz), ("V", f_v_hz)):   # local validation before touching the wire
+        validate_channel(ch, f, duty)
     with _connect(opts, port) as c:
         current = c.get_settings()
         if partial is not None:
