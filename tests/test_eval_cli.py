@@ -263,3 +263,14 @@ def test_a_damaged_flight_recording_as_poses_is_reported(simulated, capsys, tmp_
     first = err.splitlines()[0]
     assert first.startswith(f"mifly: warning: {rec}: corrupt recording: 3 message(s) lost") and \
         first.endswith("; its intact fixes are evaluated")
+
+
+def test_pose_times_in_milliseconds_are_named(simulated, capsys, tmp_path):
+    lines = (simulated / "flight1_poses.csv").read_text().splitlines()
+    ms = tmp_path / "ms.csv"
+    ms.write_text("\n".join([lines[0]] + [",".join([repr(float(ln.split(",")[0]) * 1000.0)] + ln.split(",")[1:])
+                                          for ln in lines[1:]]) + "\n")
+    code, out, err = run(["eval", str(ms), "--mocap", str(simulated / "flight1_mocap.csv"), "--rigid-body", "drone"],
+                         capsys)
+    line = assert_one_line_error(err)
+    assert code == 2 and "s apart (median)" in line and "are their times in milliseconds?" in line

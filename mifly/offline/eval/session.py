@@ -31,8 +31,11 @@ MAX_POSE_RANGE_M = 50.0
 MAX_MOCAP_COORD_M = 200.0
 #: ... the drone's reference point within this many metres of the rigid body's pivot ...
 MAX_LEVER_ARM_M = 2.0
-#: ... and the poses and the motion capture move over extents within this factor of each other.
+#: ... and the poses and the motion capture move over extents within this factor of each other; a pose comes at
+#: least every this many seconds (the radars' frame interval is at most a second) and a mocap sample too.
 MAX_EXTENT_RATIO = 100.0
+MAX_POSE_STEP_S = 2.0
+MAX_MOCAP_STEP_S = 1.0
 
 
 def check_plausible(poses: PoseTrack, mocap: MocapTrack, lever_arm_m=None) -> None:
@@ -54,6 +57,17 @@ def check_plausible(poses: PoseTrack, mocap: MocapTrack, lever_arm_m=None) -> No
         if not np.isfinite(arm) or arm > MAX_LEVER_ARM_M:
             raise ValueError(f"the lever arm is {arm:.4g} m long: the drone's reference point is within "
                              f"{MAX_LEVER_ARM_M:g} m of the rigid body's pivot; is it in millimetres?")
+    if len(poses.t_s) >= 3:
+        step = float(np.median(np.diff(poses.t_s)))
+        if step > MAX_POSE_STEP_S:
+            raise ValueError(f"the poses are {step:.4g} s apart (median): MiFly makes one every 11–1000 ms; are "
+                             "their times in milliseconds? (t_s is in seconds)")
+    if len(mocap.t_s) >= 3:
+        step = float(np.median(np.diff(mocap.t_s)))
+        if step > MAX_MOCAP_STEP_S:
+            raise ValueError(f"the motion-capture samples are {step:.4g} s apart (median): a capture runs at tens "
+                             "to hundreds of hertz; are its times in milliseconds? (Motive's 'Time (Seconds)' "
+                             "column and TUM's first column are in seconds)")
     if len(p) >= 2 and len(m) >= 2:
         ep = float(np.linalg.norm(np.ptp(p, axis=0)))
         em = float(np.linalg.norm(np.ptp(m, axis=0)))
