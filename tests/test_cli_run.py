@@ -44,7 +44,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     assert code == 0, err
     s = json.loads(out)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
-                      "stages_ms", "attitude", "behind", "nofix", "mavlink"}
+                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
     assert set(s["stages_ms"]) == {"pairing", "wait", "attitude", "fix", "send", "total", "from_ready",
                                   "from_acquisition"}

@@ -120,3 +120,21 @@ def test_the_pipeline_sends_ardupilot_at_most_50_hz():
     j = s.to_json()["output"]
     assert j["message"] == "vision-position-estimate" and j["autopilot_name"] == "ArduPilot"
     assert j["rate_limited"] == s.rate_limited
+
+
+def test_rehearse_with_an_ardupilot_sends_vision_position_estimate_at_most_50_hz(tmp_path):
+    """The whole field chain against an emulated flight controller whose heartbeat says ArduPilot: `--message auto`
+    sends VISION_POSITION_ESTIMATE (read as NED, compared with the truth), no two within 20 ms, all covariance
+    entries finite, as accurate as ODOMETRY to a PX4."""
+    from mifly.cli.run import cli_board_access
+    from mifly.field.rehearsal import rehearse
+
+    r = rehearse(5.0, seed=2, frame_interval_s=0.012, board_access=cli_board_access(), fc_autopilot="ardupilot")
+    j = r.to_json()
+    assert j["output"]["message"] == "vision-position-estimate" and j["output"]["autopilot_name"] == "ArduPilot"
+    got = r.received
+    assert got and all(p.msg_type == "VISION_POSITION_ESTIMATE" for p in got)
+    t = np.array([p.time_usec for p in got]) * 1e-6
+    assert np.diff(t).min() >= 0.020 - 1e-6 and j["output"]["rate_limited"] > 0
+    assert all(all(math.isfinite(v) for v in p.fields["covariance"]) for p in got)
+    assert j["stale_sent"] == 0 and j["errors"]["3d"]["p50"] < 0.06

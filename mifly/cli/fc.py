@@ -52,10 +52,13 @@ def fc():
 @click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: a signal).")
 @click.option("--json", "as_json", is_flag=True,
               help='At the end print {"url", "received", "errors_3d_m": {"p50", "p90"}, "stats"} on stdout.')
+@click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
+              help="What its heartbeat says it is (a companion's `mifly run --message auto` follows it).")
 @link_security_options(target=False)
 def emulate(host, port, seed, heading_deg, max_attitude_hz, attitude_noise_rad, flight_t0_s, seconds, as_json,
-            mavlink_key):
-    """An emulated PX4-like flight controller on UDP; prints the companion's connection string when ready."""
+            autopilot, mavlink_key):
+    """An emulated flight controller on UDP (a PX4 by its heartbeat, or an ArduPilot); prints the companion's
+    connection string when ready."""
     import numpy as np
 
     import mifly.sim as sim
@@ -66,7 +69,8 @@ def emulate(host, port, seed, heading_deg, max_attitude_hz, attitude_noise_rad, 
     try:
         fc_emu = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, signing_key=key,
                                           bind_host=host, bind_port=port, max_attitude_rate_hz=max_attitude_hz,
-                                          attitude_noise_rad=attitude_noise_rad, flight_t0_host_s=flight_t0_s)
+                                          attitude_noise_rad=attitude_noise_rad, flight_t0_host_s=flight_t0_s,
+                                          autopilot=autopilot)
     except OSError as exc:
         raise CliError(f"cannot listen on udp {host}:{port}: {exc.strerror or exc}", EXIT_BIND) from None
     except ValueError as exc:

@@ -35,15 +35,19 @@ EXIT_INTERRUPTED = 130
               help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
 @click.option("--attitude-hz", type=FiniteFloat(1, 500), default=100.0, show_default=True,
               help="Attitude rate the link asks for and the most the emulated flight controller grants.")
+@click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
+              help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--json", "as_json", is_flag=True,
               help='Print {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors": {"3d": {"p10", '
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
-                   '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix"} (errors in m).')
+                   '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix", "mavlink", "velocity": '
+                   '{"sent"}, "output": {"message", "autopilot", "autopilot_name", "min_interval_s", "why", '
+                   '"rate_limited"}} (errors in m).')
 @link_security_options(target=False)
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
-def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz, record,
-             as_json, mavlink_key, verbose):
+def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
+             autopilot, record, as_json, mavlink_key, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -60,7 +64,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
-                                        attitude_rate_hz=attitude_hz, signing_key=signing_key,
+                                        attitude_rate_hz=attitude_hz, signing_key=signing_key, fc_autopilot=autopilot,
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None

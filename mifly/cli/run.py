@@ -362,8 +362,9 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
               help="Write a flight recording (.mcap, hw_docs/recording-format.md).")
 @click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout at the end.")
-@click.option("--message", type=click.Choice(["odometry", "vision-position-estimate"]), default="odometry",
-              show_default=True, help="What to send to the flight controller.")
+@click.option("--message", type=click.Choice(["auto", "odometry", "vision-position-estimate"]), default="auto",
+              show_default=True, help="What to send to the flight controller: auto = by its heartbeat (PX4: "
+              "ODOMETRY; ArduPilot: VISION_POSITION_ESTIMATE in NED, finite covariance, at most 50 Hz).")
 @click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True), default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")

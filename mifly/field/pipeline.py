@@ -535,7 +535,9 @@ class LivePipeline:
                          "lag_ms": round(st.lag_s * 1e3, 1)}
         recent = self.latency_s[-200:]
         state = getattr(self.link, "state", None)
-        att_hz = float(sum(1 for t in self._attitude_arrivals if t > now - 1.0))
+        with self._att_lock:  # the link thread appends to it
+            arrivals = list(self._attitude_arrivals)
+        att_hz = float(sum(1 for t in arrivals if t > now - 1.0))
         return {"radars": radars, "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,
                 "nofix": dict(self.nofix.most_common(5)), "last_pose": self.last_pose,
                 "link": {"up": bool(getattr(state, "up", False)), "reason": str(getattr(state, "reason", ""))},

@@ -63,7 +63,8 @@ class RehearsalResult:
                 "latency_ms": {"p50": percentile_ms(self.summary.latency_s, 50),
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
-                "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats)}
+                "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
+                "output": s["output"]}
 
 
 
@@ -191,14 +192,15 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
-             link_id: int = 0, on_fc_started=None) -> RehearsalResult:
+             link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4") -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
     flight controller grants; ``attitude_message``: "quaternion" or "euler" (ATTITUDE only). ``signing_key``: both
     the emulated flight controller and the link sign with it and accept only signed messages (our ``link_id``).
     ``on_fc_started(fc)``: called with the started emulated flight controller (fault injection, e.g. a forger
-    writing through its socket)."""
+    writing through its socket). ``fc_autopilot``: "px4" or "ardupilot", what the emulated flight controller's
+    heartbeat says it is (the pose message follows it: ``mifly.field.output_policy``)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -228,7 +230,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             b.wait_ready(timeout_s=60.0)
         fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
                                       max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
-                                      signing_key=signing_key)
+                                      signing_key=signing_key, autopilot=fc_autopilot)
         fc.start()
         if on_fc_started is not None:
             on_fc_started(fc)

@@ -108,25 +108,8 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
     return configs
 
 
-def _guard_status(pipeline) -> None:
-    """Retry ``pipeline.status()`` when it raises ``RuntimeError`` (it counts the attitude arrivals by iterating a
-    deque that the link's thread appends to without a shared lock: "deque mutated during iteration" would otherwise
-    end the run from inside the status display). A snapshot is retried a few times, then skipped for this turn."""
-    status = pipeline.status
-
-    def guarded():
-        for _ in range(5):
-            try:
-                return status()
-            except RuntimeError:
-                continue
-        return None
-
-    pipeline.status = guarded
-
-
 def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
-              record: str | None, seconds: float | None, board_access: BoardAccess, message: str = "odometry",
+              record: str | None, seconds: float | None, board_access: BoardAccess, message: str = "auto",
               anchor_settings=None, anchor_source: str | None = None, calibration_source: str | None = None,
               frame_interval_s: dict | None = None, command: list | None = None, stop: threading.Event | None = None,
               on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
@@ -196,7 +179,6 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                                if note["enabled"] else "off")
         if on_status is not None:
             status_callback = on_status
-            _guard_status(pipeline)
 
             def on_status(s, _link=link):
                 if s is not None:

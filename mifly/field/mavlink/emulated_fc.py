@@ -37,6 +37,10 @@ from mifly.field.worker import Worker
 
 __all__ = ["EmulatedFlightController", "ReceivedPose"]
 
+#: The autopilot the emulated flight controller says it is (its HEARTBEAT's MAV_AUTOPILOT); it behaves alike either
+#: way (the pose messages it reads, the streams it sends), so the companion's choice of output is what is tested.
+AUTOPILOTS = {"px4": mavlink2.MAV_AUTOPILOT_PX4, "ardupilot": mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA}
+
 _ATT = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 _IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
 _G = 9.80665
@@ -161,10 +165,13 @@ class EmulatedFlightController:
                  timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic,
                  max_attitude_rate_hz: float | None = None, attitude_message: str = "quaternion",
                  rate_noise_rad_s: float = 0.002, signing_key: bytes | None = None, link_id: int = 1,
-                 bind_host: str = "127.0.0.1", bind_port: int = 0):
+                 bind_host: str = "127.0.0.1", bind_port: int = 0, autopilot: str = "px4"):
         if not hasattr(truth, "pose"):
             raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
         self.truth = truth
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
+        self.autopilot = autopilot
         self.heading_deg = float(check_range(heading_deg, "heading_deg", -360.0, 360.0))
         self._A, self._L = _ned_axes(self.heading_deg)
         self._rng = np.random.default_rng([int(seed), 0xFC])
@@ -353,7 +360,7 @@ class EmulatedFlightController:
                 if now >= next_hb:
                     next_hb = now + 1.0
                     self._send(mavlink2.MAVLink_heartbeat_message(
-                        mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                        mavlink2.MAV_TYPE_QUADROTOR, AUTOPILOTS[self.autopilot],
                         mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mavlink2.MAV_STATE_STANDBY, 3))
                     self._counts["heartbeats_sent"] += 1
                 if now >= next_ts:
