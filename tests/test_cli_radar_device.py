@@ -280,7 +280,7 @@ def test_capture_ctrl_c_stops_early_and_closes_the_recording(board, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err_lines
+    assert proc.returncode == 130, err_lines  # hw_docs/cli.md §1: interrupted
     summary = json.loads(out)
     assert summary["frames"] >= 1 and summary["seconds"] < 30
     s = RecordingReader(path).summary()
@@ -443,7 +443,7 @@ def test_capture_json_ctrl_c_says_interrupted_and_sigterm_closes_the_file(board,
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-        assert proc.returncode == 0
+        assert proc.returncode == 130  # hw_docs/cli.md §1: interrupted, whichever signal
         summary = json.loads(out)
         assert summary["interrupted"] is True and summary["seconds"] < 30
         s = RecordingReader(path).summary()
