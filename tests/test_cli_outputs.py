@@ -154,3 +154,32 @@ def test_dev_stdout_is_written_in_place_when_it_is_a_pipe(tmp_path):
                         "/dev/stdout"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert p.stdout.startswith("t_s,x_m,y_m,z_m,qw,qx,qy,qz,status")
+
+
+def test_run_rehearse_and_guide_follow_the_one_rule_before_touching_anything(tmp_path, capsys):
+    """An existing --record / -o is refused (exit 2, the option named) before any board, link or emulator starts;
+    a directory or a device is never taken for a recording."""
+    from mifly.cli.main import main
+
+    def cli(argv):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        return exc.value.code, capsys.readouterr().err
+
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"keep")
+    cases = [
+        ["run", "--radar-h", str(tmp_path / "h"), "--radar-v", str(tmp_path / "v"), "--mavlink", "udpin:127.0.0.1:0",
+         "--anchor-h-hz", "40000", "--anchor-v-hz", "66000", "--anchor-heading-deg", "0", "--record", str(old)],
+        ["rehearse", "--seconds", "1", "--record", str(old)],
+        ["calibrate", "guide", "--radar-h", str(tmp_path / "h"), "--radar-v", str(tmp_path / "v"), "--mavlink",
+         "udpin:127.0.0.1:0", "-o", str(old), "--anchor-h-hz", "40000", "--anchor-v-hz", "66000",
+         "--lever-arm", "H=0,0,0", "--lever-arm", "V=0,0,0"],
+    ]
+    for argv in cases:
+        code, err = cli(argv)
+        assert code == 2 and "exists: choose another file or pass --overwrite" in err, (argv[0], err)
+        assert old.read_bytes() == b"keep"
+    for target in (str(tmp_path), "/dev/null"):
+        code, err = cli(["rehearse", "--seconds", "1", "--record", target])
+        assert code == 2 and "--record" in err and "Traceback" not in err, err

@@ -108,9 +108,9 @@ def test_plot_written(tmp_path, capsys):
 
 def test_plot_unwritable(tmp_path, capsys):
     code, out, err = run(["anchor", "plan", "--plot", str(tmp_path / "no" / "such" / "dir.png")], capsys)
-    assert code == 1
+    assert code == 2  # the location is checked before the plan is searched (hw_docs/cli.md §3)
     assert_one_line_error(err)
-    assert "cannot write the plot" in err
+    assert "--plot" in err and "cannot be written" in err
 
 
 def test_antialias_changes_the_plan(capsys):

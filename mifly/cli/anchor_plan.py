@@ -14,7 +14,8 @@ import click
 
 from anchor_fw import planner
 from anchor_fw.planner import SIDEBAND_MODES, PlanError, plan as make_plan, plot_plan, spectrum_chart
-from mifly.cli.errors import CliError, refuse_existing
+from mifly.cli.errors import CliError
+from mifly.cli.outputs import check_output, output_path
 from radar_hal.config import ALLOWED_SAMPLES, POWER_ON_CHIRP, ChirpConfig, as_configured
 
 EXIT_BAD_INPUT = 2
@@ -148,15 +149,12 @@ def plan(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_h
                       f_lower_hz=f_lower_hz, f_upper_hz=f_upper_hz, ramp_time_s=ramp_time_s,
                       sample_rate_hz=sample_rate_hz, chirp_overhead_s=chirp_overhead_s)
     try:
-        if plot_path:
-            refuse_existing(plot_path, overwrite, "--plot")
+        target = check_output(plot_path, "--plot", overwrite=overwrite) if plot_path else None  # before the work
         p = _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty,
                  sidebands, if_lowpass_hz, antialias, int(iq_sign), radar_opts, port)
-        if plot_path:
-            try:
-                plot_plan(p, plot_path)
-            except OSError as exc:
-                raise CliError(f"cannot write the plot to {plot_path}: {exc.strerror or exc}", 1) from None
+        if target is not None:
+            with output_path(target) as path:  # atomically; a device node is never renamed over
+                plot_plan(p, path)
     except (CliError, ValueError) as exc:
         message = _option_names(CliError.describe(exc)) if type(exc) is ValueError else CliError.describe(exc)
         if as_json:

@@ -442,9 +442,10 @@ from mifly.cli.mavlink import link_security_options  # noqa: E402  (the guide's 
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--station", "only", multiple=True, type=click.IntRange(1, 3), metavar="N",
               help="Record only station N of the procedure (repeatable; default: all three).")
+@click.option("--overwrite", is_flag=True, help="Replace the -o file if it exists.")
 @link_security_options
 def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_h_hz, anchor_v_hz, anchor_file,
-              iq_sign, frame_interval_ms, only, mavlink_key, target_system, target_component):
+              iq_sign, frame_interval_ms, only, overwrite, mavlink_key, target_system, target_component):
     """Interactive bench calibration: tells each step of hw_docs/calibration.md, records it, shows whether the
     motion was enough, solves over all stations and writes the calibration file (exit 4 when refused)."""
     from mifly.cli.mavlink import link_security, trust_lines
@@ -452,7 +453,10 @@ def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_
 
     from calibration.bench import PROCEDURE
 
+    from mifly.cli.outputs import check_output
+
     refuse_one_port_twice(radar_h, radar_v)
+    check_output(out_path, "-o", overwrite=overwrite)  # the one output rule, before the bench session
     configure_logging(0)  # link events stay off the technician's console (the trust line ends the session)
     signing_key, target = link_security(mavlink_key, target_system, target_component)
     lever = _parse_lever_arms(arms)

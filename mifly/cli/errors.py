@@ -40,16 +40,6 @@ def shorten(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     return _cut(text, limit - 20)
 
 
-def refuse_existing(path: str, overwrite: bool, option: str) -> None:
-    """An existing file is replaced only with ``--overwrite`` (exit 2). The whole rule for outputs — devices and
-    pipes never renamed over, the location probed before the work, the atomic write — is
-    :func:`mifly.cli.outputs.check_output`, which new code uses instead."""
-    import os
-
-    if path != "-" and os.path.lexists(path) and not overwrite:
-        raise CliError(f"{option} {path} exists: choose another file or pass --overwrite", 2)
-
-
 #: exit status of a command stopped by SIGINT or SIGTERM (after closing what it wrote): ``mifly: interrupted``.
 EXIT_INTERRUPTED = 130
 

@@ -38,6 +38,7 @@ EXIT_INTERRUPTED = 130
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
+@click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
 @click.option("--json", "as_json", is_flag=True,
               help='Print {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors": {"3d": {"p10", '
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
@@ -47,7 +48,7 @@ EXIT_INTERRUPTED = 130
 @link_security_options(target=False)
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             autopilot, record, as_json, mavlink_key, verbose):
+             autopilot, record, overwrite, as_json, mavlink_key, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -57,6 +58,10 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     from mifly.cli.run import cli_board_access, configure_logging, fell_behind, live_session, session_errors
 
     signing_key, _ = link_security(mavlink_key)
+    if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
+        from mifly.cli.outputs import check_output
+
+        check_output(record, "--record", overwrite=overwrite, stream=True)
     configure_logging(verbose)
     stop = threading.Event()
     with live_session(stop, title="mifly rehearse") as display, session_errors():

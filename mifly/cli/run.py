@@ -383,11 +383,10 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
     signing_key, target = link_security(mavlink_key, target_system, target_component)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     heading, heading_source = resolve_heading(anchor_heading_deg, calibration)
-    if record is not None:
-        if os.path.isdir(record):
-            raise click.BadParameter(f"{record} is a directory", param_hint="--record")
-        if os.path.exists(record) and not overwrite:
-            raise CliError(f"{record} exists: choose another file or pass --overwrite", 2)
+    if record is not None:  # the one output rule (hw_docs/cli.md §3), before any board is touched
+        from mifly.cli.outputs import check_output
+
+        check_output(record, "--record", overwrite=overwrite, stream=True)
     configure_logging(verbose)
     stop = threading.Event()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
