@@ -14,7 +14,7 @@ import time
 import click
 
 from mifly.cli.errors import CliError
-from mifly.cli.params import SEED, FiniteFloat
+from mifly.cli.params import FRAME_INTERVAL_MS, SEED, FiniteFloat
 from mifly.cli.run import anchor_options
 
 #: ``mifly calibrate check`` exit status when the calibration no longer fits.
@@ -438,7 +438,7 @@ from mifly.cli.mavlink import link_security_options  # noqa: E402  (the guide's 
 @anchor_options
 @click.option("--iq-sign", type=click.Choice(["1", "-1"]), default="1", show_default=True,
               help="The boards' I/Q convention (hw_docs/frames.md §6).")
-@click.option("--frame-interval-ms", type=click.FloatRange(0, 60000, min_open=True), default=None,
+@click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--station", "only", multiple=True, type=click.IntRange(1, 3), metavar="N",
               help="Record only station N of the procedure (repeatable; default: all three).")

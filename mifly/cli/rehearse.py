@@ -15,14 +15,14 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
-from mifly.cli.params import FiniteFloat
+from mifly.cli.params import SEED, FiniteFloat
 
 EXIT_INTERRUPTED = 130
 
 
 @click.command("rehearse")
 @click.option("--seconds", type=FiniteFloat(1, 3600), default=20.0, show_default=True, help="Flight length.")
-@click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="Simulation seed.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed.")
 @click.option("--unplug-at", type=FiniteFloat(0), default=None,
               help="Pull the H radar's cable at this flight time (s) for --outage-s.")
 @click.option("--attitude-gap-at", type=FiniteFloat(0), default=None,

@@ -21,7 +21,7 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
-from mifly.cli.params import FiniteFloat
+from mifly.cli.params import FRAME_INTERVAL_MS, FiniteFloat
 from mifly.field.session import BoardAccess, SessionError, run_field
 
 EXIT_MAVLINK = 10
@@ -365,7 +365,7 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @click.option("--message", type=click.Choice(["auto", "odometry", "vision-position-estimate"]), default="auto",
               show_default=True, help="What to send to the flight controller: auto = by its heartbeat (PX4: "
               "ODOMETRY; ArduPilot: VISION_POSITION_ESTIMATE in NED, finite covariance, at most 50 Hz).")
-@click.option("--frame-interval-ms", type=FiniteFloat(0, 60000, lo_open=True), default=None,
+@click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
 @link_security_options
