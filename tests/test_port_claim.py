@@ -115,9 +115,10 @@ def test_radar_driver_refuses_a_port_another_program_holds(plain_pty):
 
 @linux_proc
 def test_radar_info_exits_4_naming_busy_when_another_program_holds_the_port(plain_pty, capsys):
-    with Process(_HOLDER, plain_pty):
+    with Process(_HOLDER, plain_pty) as holder:
         code, out, err = run_radar(capsys, "info", plain_pty, "--timeout-s", "0.2")
     assert code == 4 and "busy" in err and len(err.strip().splitlines()) == 1
+    assert f"process {holder.p.pid}" in err  # the holder is named, as the anchor commands do
 
 
 def test_radar_driver_refuses_a_locked_port_and_takes_it_once_released(plain_pty):

@@ -105,6 +105,8 @@ def _port_error(port: str, exc: BaseException) -> CliError:
     if code == errno.ENOENT or "no such file" in low or "could not open port" in low and "errno 2]" in low:
         return CliError(f"no such port: {port} (connected boards: `mifly radar list`)", EXIT_NO_PORT)
     if code in (errno.EBUSY, errno.EAGAIN, errno.EWOULDBLOCK) or "exclusively lock" in low or "busy" in low:
+        if "is busy:" in text:  # the port claim's own words name the holder (radar_hal.port_claim.PortBusy)
+            return CliError(f"{text} (close it, e.g. another mifly or a serial terminal)", EXIT_BUSY)
         return CliError(f"port {port} is busy: another program has it open (close it, e.g. another mifly or a "
                         "serial terminal; `fuser` shows who)", EXIT_BUSY)
     if code in (errno.EACCES, errno.EPERM) or "permission denied" in low:
