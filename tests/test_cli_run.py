@@ -208,3 +208,12 @@ def test_localize_errors_are_one_line(tmp_path, capsys):
 def test_rehearse_bad_fault_time_is_one_line(capsys):
     code, out, err = run(["rehearse", "--seconds", "3", "--unplug-at", "2.5"], capsys)
     _one_line_error(code, out, err, "unplug-at", 2)
+
+
+@pytest.mark.parametrize("value, what", [("91,0,0", "latitude must be within"), ("1,2", "three numbers"),
+                                         ("a,b,c", "three numbers"), ("0,0,nan", "altitude must be within")])
+def test_set_origin_is_checked_before_anything_starts(value, what, capsys, tmp_path):
+    code, out, err = run(["run", "--radar-h", str(tmp_path / "h"), "--radar-v", str(tmp_path / "v"), "--mavlink",
+                          "udpin:127.0.0.1:0", "--anchor-h-hz", "40000", "--anchor-v-hz", "66000",
+                          "--anchor-heading-deg", "0", "--set-origin", value], capsys)
+    assert code == 2 and "--set-origin" in err and what in err and err.count("\n") == 1

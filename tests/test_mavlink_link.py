@@ -304,3 +304,30 @@ def test_attitude_time_alignment_on_a_fast_yaw():
     finally:
         link.stop()
         fc.stop()
+
+
+def test_global_origin_is_set_and_confirmed_by_the_autopilot(trajectory):
+    """--set-origin: SET_GPS_GLOBAL_ORIGIN once the autopilot is known, until it reports the origin back."""
+    fc, link, events = _pair(trajectory, fc_kwargs={"autopilot": "ardupilot"}, origin=(-35.3632621, 149.1652299, 584.0))
+    try:
+        assert link.wait_for(lambda _s: link.origin_status()["confirmed"], TIMEOUT), link.origin_status()
+        st = link.origin_status()
+        assert st["tries"] >= 1 and st["requested"] == [-35.3632621, 149.1652299, 584.0]
+        assert st["reported"] == pytest.approx([-35.3632621, 149.1652299, 584.0], abs=1e-6)
+        assert fc.origin == pytest.approx((-35.3632621, 149.1652299, 584.0), abs=1e-6)
+        sent = [e for e in events if e.direction == "tx" and e.msg_type == "SET_GPS_GLOBAL_ORIGIN"]
+        assert sent and sent[0].fields["latitude"] == -353632621 and sent[0].fields["altitude"] == 584000
+        n = len(sent)
+        assert not link.wait_for(lambda _s: len([e for e in events if e.msg_type == "SET_GPS_GLOBAL_ORIGIN"]) > n, 1.5)
+    finally:
+        link.stop()
+        fc.stop()
+
+
+@pytest.mark.parametrize("origin, what", [((91, 0, 0), "latitude"), ((0, 181, 0), "longitude"),
+                                          ((0, 0, float("nan")), "altitude"), ((1, 2), "origin must be")])
+def test_a_bad_origin_is_refused(origin, what):
+    from mifly.field.mavlink.link import check_origin
+
+    with pytest.raises(ValueError, match=what):
+        check_origin(origin)

@@ -368,17 +368,22 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
+@click.option("--set-origin", "origin", default=None, metavar="LAT,LON,ALT",
+              help="Send SET_GPS_GLOBAL_ORIGIN (degrees, degrees, metres above sea level) once the autopilot is "
+                   "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
+                   "is set (hw_docs/flight-controller.md §3).")
 @link_security_options
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, calibration_file, anchor_heading_deg,
-        record, seconds, as_json, message, frame_interval_ms, overwrite, mavlink_key, target_system, target_component,
-        verbose):
+        record, seconds, as_json, message, frame_interval_ms, overwrite, origin, mavlink_key, target_system,
+        target_component, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
     last pose, the MAVLink link and the latency (later frame of a pair arrived → its ODOMETRY bytes written).
     """
     refuse_one_port_twice(radar_h, radar_v)
+    origin = parse_origin(origin)
     f_mod, anchor_settings, anchor_source = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
     signing_key, target = link_security(mavlink_key, target_system, target_component)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
@@ -398,11 +403,13 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
                             anchor_settings=anchor_settings, anchor_source=anchor_source,
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
-                            link_report=trust)
+                            link_report=trust, origin=origin)
     from mifly.field.session import trust_json
 
     out = summary.to_json()
     out["mavlink"] = trust_json(trust)
+    if origin is not None:
+        out["origin"] = trust.get("origin")
     out["ekf2_ev_delay_ms"] = ev_delay_ms(out, mavlink_url)
     suggestion = ev_delay_line(out["ekf2_ev_delay_ms"])
     if as_json:
@@ -416,8 +423,29 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
             click.echo(line)
         if suggestion is not None:
             click.echo(suggestion)
+        if origin is not None:
+            o = trust.get("origin") or {}
+            click.echo("global origin " + ("set and confirmed by the autopilot" if o.get("confirmed") else
+                                           f"NOT confirmed by the autopilot after {o.get('tries', 0)} tries")
+                       + f": {origin[0]:.7f}°, {origin[1]:.7f}°, {origin[2]:.1f} m")
     nothing_sent(out, trust, mavlink_url)
     fell_behind(out)
+
+
+def parse_origin(text: str | None):
+    """``--set-origin LAT,LON,ALT`` → ``(lat °, lon °, alt m)`` or None; usage error naming the option."""
+    if text is None:
+        return None
+    from mifly.field.mavlink.link import check_origin
+
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        if len(parts) != 3:
+            raise ValueError(f"must be LAT,LON,ALT (three numbers), got {text!r}")
+        return check_origin(tuple(float(p) for p in parts))
+    except ValueError as exc:
+        msg = str(exc) if "origin" in str(exc) or "must be" in str(exc) else f"must be three numbers, got {text!r}"
+        raise click.BadParameter(msg, param_hint="--set-origin") from None
 
 
 def late_pairs(out: dict) -> int:

@@ -74,7 +74,8 @@ def output_for(autopilot: int | None, requested: str = "auto") -> PoseOutput:
         if ardu:
             return PoseOutput("vision-position-estimate", autopilot, gap, rot,
                               "ArduPilot: VISION_POSITION_ESTIMATE in NED (its MAVLink backend takes ODOMETRY's "
-                              "position as NED), finite covariance, at most 50 Hz")
+                              "position as NED), finite covariance, at most 50 Hz; without GNSS the anchor heading "
+                              "must be magnetic unless an origin is set (--set-origin)")
         if autopilot == MAV_AUTOPILOT_PX4:
             return PoseOutput("odometry", autopilot, 0.0, None, "PX4: ODOMETRY in LOCAL_FRD")
         who = "no autopilot heartbeat yet" if autopilot is None else f"MAV_AUTOPILOT {int(autopilot)}"

@@ -115,7 +115,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               on_status=None, on_ready=None, link_kwargs: dict | None = None, pipeline_config=None,
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
-              link_id: int = 0, target: tuple | None = None, link_report: dict | None = None):
+              link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
+              origin: tuple | None = None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -168,7 +169,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
                                         on_refused=_RefusedEvents(writer), signing_key=signing_key, link_id=link_id,
-                                        target=target,
+                                        target=target, origin=origin,
                                         **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
         except LinkError as exc:
             raise SessionError(str(exc), "mavlink") from None
@@ -203,6 +204,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             link.stop()
             if link_report is not None:
                 link_report.update(link.trust_status())
+                if origin is not None:
+                    link_report["origin"] = link.origin_status()
         call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),
                           "close a radar")
         if writer is not None:

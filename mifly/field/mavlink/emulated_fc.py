@@ -172,6 +172,7 @@ class EmulatedFlightController:
         if autopilot not in AUTOPILOTS:
             raise ValueError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
         self.autopilot = autopilot
+        self.origin: tuple | None = None  # (lat °, lon °, alt m) a companion set with SET_GPS_GLOBAL_ORIGIN
         self.heading_deg = float(check_range(heading_deg, "heading_deg", -360.0, 360.0))
         self._A, self._L = _ned_axes(self.heading_deg)
         self._rng = np.random.default_rng([int(seed), 0xFC])
@@ -478,6 +479,11 @@ class EmulatedFlightController:
             self._record_pose(m, mtype, t_rx)
         elif mtype == "SETUP_SIGNING" and (m.target_system, m.target_component) == (1, 1):
             self._setup_signing(bytes(m.secret_key), int(m.initial_timestamp))
+        elif mtype == "SET_GPS_GLOBAL_ORIGIN" and m.target_system == 1:
+            # as ArduPilot and PX4 do: take the origin and report it back (GPS_GLOBAL_ORIGIN)
+            self.origin = (m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+            self._counts["set_origin"] = self._counts.get("set_origin", 0) + 1
+            self._send(mavlink2.MAVLink_gps_global_origin_message(m.latitude, m.longitude, m.altitude, 0))
         with self._lock:
             self._lock.notify_all()
 

@@ -69,6 +69,26 @@ class LinkError(RuntimeError):
     """The connection could not be opened (one line, for the CLI)."""
 
 
+#: SET_GPS_GLOBAL_ORIGIN is sent at most this many times (once a second) until the autopilot reports it back.
+ORIGIN_TRIES = 10
+
+
+def check_origin(origin) -> tuple:
+    """``(lat°, lon°, alt m)`` checked (WGS-84 latitude and longitude in degrees, altitude above mean sea level in
+    metres), or ValueError naming what is wrong."""
+    try:
+        lat, lon, alt = (float(v) for v in origin)
+    except (TypeError, ValueError):
+        raise ValueError(f"origin must be (latitude °, longitude °, altitude m), got {origin!r}") from None
+    if not (math.isfinite(lat) and -90.0 <= lat <= 90.0):
+        raise ValueError(f"origin latitude must be within [-90, 90]°, got {lat!r}")
+    if not (math.isfinite(lon) and -180.0 <= lon <= 180.0):
+        raise ValueError(f"origin longitude must be within [-180, 180]°, got {lon!r}")
+    if not (math.isfinite(alt) and -1000.0 <= alt <= 10000.0):
+        raise ValueError(f"origin altitude must be within [-1000, 10000] m, got {alt!r}")
+    return lat, lon, alt
+
+
 @dataclass(frozen=True)
 class MavlinkEvent:
     """One message through the link. ``direction`` "rx" or "tx"; ``data`` its raw bytes; ``t_host_s`` arrival
@@ -305,7 +325,7 @@ class FlightControllerLink:
                  max_attitude_gap_s: float = 0.05, attitude_history_s: float = 5.0, clock=time.monotonic,
                  on_message=None, connection=None, timesync: TimeSync | None = None, signing_key: bytes | None = None,
                  link_id: int = 0, fc_link_id: int | None = None, on_refused=None,
-                 attitude_check: AttitudeContinuity | None = None):
+                 attitude_check: AttitudeContinuity | None = None, origin: tuple | None = None):
         self.heading_deg = float(check_range(heading_deg, "heading_deg", -360.0, 360.0))
         self.url = url
         check_range(attitude_rate_hz, "attitude_rate_hz", 0.0, 1000.0, lo_open=True)
@@ -328,6 +348,9 @@ class FlightControllerLink:
             if len(tuple(target)) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 255
                                                   for v in target):
                 raise ValueError(f"target must be (system, component), each in 1..255, got {target!r}")
+        self._origin = None if origin is None else check_origin(origin)
+        self._origin_state = {"requested": None if self._origin is None else list(self._origin), "confirmed": False,
+                              "tries": 0, "reported": None}
         self._clock = clock
         self._hook = on_message
         self._refused_hook = on_refused
@@ -377,7 +400,7 @@ class FlightControllerLink:
                         "other_system_messages": 0}
         self._attitude_arrivals: deque[float] = deque(maxlen=2048)
         self.highres_imu: dict | None = None
-        self._next = {"heartbeat": 0.0, "timesync": 0.0, "interval": 0.0}
+        self._next = {"heartbeat": 0.0, "timesync": 0.0, "interval": 0.0, "origin": 0.0}
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FlightControllerLink":
@@ -487,6 +510,13 @@ class FlightControllerLink:
     def signing(self) -> bool:
         """Whether messages are signed and only signed ones accepted."""
         return self._signature is not None
+
+    def origin_status(self) -> dict:
+        """The global origin this link sets (``--set-origin``): ``requested`` [lat°, lon°, alt m] or None,
+        ``confirmed`` (the autopilot reported it back in GPS_GLOBAL_ORIGIN), ``tries`` (SET_GPS_GLOBAL_ORIGIN sent),
+        ``reported`` (the origin the autopilot last reported, [lat°, lon°, alt m], or None)."""
+        with self._lock:
+            return {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in self._origin_state.items()}
 
     def trust_status(self) -> dict:
         """What the link trusts and what it refused, as plain JSON (never the key): ``signing``, ``link_id`` (ours,
@@ -766,6 +796,15 @@ class FlightControllerLink:
                 self._write(mavlink2.MAVLink_command_long_message(
                     fc[0], fc[1], mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, self._interval_tries[msg_id] - 1,
                     float(msg_id), float(self._intervals[msg_id]), 0, 0, 0, 0, 0))
+        if self._origin is not None and not self._origin_state["confirmed"] and now >= self._next["origin"] \
+                and self._origin_state["tries"] < ORIGIN_TRIES:
+            # SET_GPS_GLOBAL_ORIGIN until the autopilot reports the origin back (GPS_GLOBAL_ORIGIN): verify, not hope
+            self._next["origin"] = now + 1.0
+            with self._lock:
+                self._origin_state["tries"] += 1
+            lat, lon, alt = self._origin
+            self._write(mavlink2.MAVLink_set_gps_global_origin_message(
+                fc[0], int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1e3)), 0))
 
     def _handle(self, msg, t: float, addr=None) -> None:
         mtype = msg.get_type()
@@ -806,6 +845,13 @@ class FlightControllerLink:
                     answer = False
                 else:
                     answer = False
+            elif mtype == "GPS_GLOBAL_ORIGIN":
+                got = [msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3]
+                self._origin_state["reported"] = got
+                if self._origin is not None and abs(msg.latitude - round(self._origin[0] * 1e7)) <= 1 \
+                        and abs(msg.longitude - round(self._origin[1] * 1e7)) <= 1 \
+                        and abs(msg.altitude - round(self._origin[2] * 1e3)) <= 10:
+                    self._origin_state["confirmed"] = True
             elif mtype == "HIGHRES_IMU":
                 self._counts["highres_imu"] += 1
                 self.highres_imu = {**msg.to_dict(), "t_host_s": t}
