@@ -383,3 +383,37 @@ def test_calibrate_guide_signs_its_link(tmp_path):
     finally:
         for s in servers.values():
             s.close()
+
+
+def test_rehearse_ctrl_c_to_the_whole_group_still_exits_130():
+    """A terminal's Ctrl-C reaches the boards' and the flight controller's processes too: they ignore it and end
+    when the rehearsal closes them, so the run still ends with its summary, `mifly: interrupted` and 130."""
+    import os
+
+    proc = subprocess.Popen(MIFLY + ["rehearse", "--seconds", "60", "--frame-interval-ms", "100"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                            start_new_session=True)  # its own process group, as a shell gives a command
+    err: list[str] = []
+    cv = threading.Condition()
+
+    def read():
+        for ln in proc.stderr:
+            with cv:
+                err.append(ln.rstrip("\n"))
+                cv.notify_all()
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        with cv:
+            assert cv.wait_for(lambda: any(ln.startswith("mifly: fixes ") and " sent 0," not in ln for ln in err)
+                               or proc.poll() is not None, timeout=90.0), err[-5:]
+        os.killpg(proc.pid, signal.SIGINT)  # the whole group, boards and flight controller included
+        proc.stdout.read()
+        code = proc.wait(timeout=60.0)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    with cv:
+        cv.wait_for(lambda: err and err[-1] == "mifly: interrupted", timeout=10.0)
+    assert code == 130, err[-5:]
+    assert err[-1] == "mifly: interrupted" and "Traceback" not in "\n".join(err)

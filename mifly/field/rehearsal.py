@@ -101,9 +101,12 @@ def flight_for(seed: int, seconds: float):
 def board_main(argv=None) -> None:
     """Child process: one emulated board on a pty synthesizing the flight. Prints its device path, then obeys
     ``unplug`` / ``replug`` lines on stdin; ends at ``close`` or when stdin closes (the parent is gone)."""
+    import signal
     import sys
 
     from mifly.sim import FrameSynthesizer
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the whole group: the parent ends us via stdin
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
@@ -185,6 +188,129 @@ class BoardProcess:
         self._proc.stdout.close()
 
 
+def fc_main(argv=None) -> None:
+    """Child process: the emulated flight controller of one rehearsal flight (as on its own hardware, it never
+    competes with the pipeline for its interpreter). ``argv[0]``: its settings as JSON; the first stdin line is
+    ``key HEX`` or ``key -`` (a signing key never goes on a command line); then it prints its connection string and
+    obeys ``gap AT DUR``, ``drop AT DUR`` (flight times, s), ``dump`` (one line: the poses received and its stats,
+    pickled, base64) and ``stop``."""
+    import base64
+    import json
+    import pickle
+    import signal
+    import sys
+
+    from mifly.field.mavlink.emulated_fc import EmulatedFlightController
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C reaches the whole group: the parent ends us via stdin
+    cfg = json.loads((argv or sys.argv[1:])[0])
+    key_line = sys.stdin.readline().split()
+    key = None if len(key_line) < 2 or key_line[1] == "-" else bytes.fromhex(key_line[1])
+    _, trajectory, _ = flight_for(int(cfg["seed"]), float(cfg["seconds"]))
+    fc = EmulatedFlightController(trajectory, heading_deg=cfg["heading_deg"], seed=cfg["seed"],
+                                  flight_t0_host_s=cfg["t0"], max_attitude_rate_hz=cfg["attitude_rate_hz"],
+                                  attitude_message=cfg["attitude_message"], signing_key=key,
+                                  autopilot=cfg["autopilot"])
+    fc.start()
+    try:
+        sys.stdout.write(fc.url_for_companion + "\n")
+        sys.stdout.flush()
+        for line in sys.stdin:
+            words = line.split()
+            if not words:
+                continue
+            if words[0] == "gap":
+                fc.attitude_gap(float(words[1]), float(words[2]))
+            elif words[0] == "drop":
+                fc.link_drop(float(words[1]), float(words[2]))
+            elif words[0] == "dump":
+                blob = pickle.dumps({"received": fc.received(), "stats": fc.stats()})
+                sys.stdout.write(base64.b64encode(blob).decode() + "\n")
+                sys.stdout.flush()
+            elif words[0] == "stop":
+                break
+    finally:
+        fc.stop()
+
+
+class FcProcess:
+    """The emulated flight controller in its own process (:func:`fc_main`), with the part of
+    :class:`~mifly.field.mavlink.emulated_fc.EmulatedFlightController`'s interface a rehearsal uses."""
+
+    def __init__(self, *, seed: int, seconds: float, t0: float, heading_deg: float, attitude_rate_hz: float,
+                 attitude_message: str, autopilot: str, signing_key: bytes | None, cpus: set | None = None,
+                 timeout_s: float = 60.0):
+        import json
+        import os
+        import select
+        import subprocess
+        import sys
+
+        cfg = {"seed": seed, "seconds": seconds, "t0": t0, "heading_deg": heading_deg,
+               "attitude_rate_hz": attitude_rate_hz, "attitude_message": attitude_message, "autopilot": autopilot}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", "from mifly.field.rehearsal import fc_main; fc_main()", json.dumps(cfg)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
+        self._lock = threading.Lock()
+        self._command("key " + ("-" if signing_key is None else bytes(signing_key).hex()))
+        r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+        line = self._proc.stdout.readline() if r else ""
+        if not line.strip():
+            raise RuntimeError(f"emulated flight controller did not start (exit code {self._proc.poll()})")
+        self.url_for_companion = line.strip()
+        self._dump: dict | None = None
+
+    def _command(self, cmd: str) -> None:
+        with self._lock:
+            try:
+                self._proc.stdin.write(cmd + "\n")
+                self._proc.stdin.flush()
+            except (OSError, ValueError):
+                pass
+
+    def attitude_gap(self, at_s: float, duration_s: float) -> None:
+        self._command(f"gap {float(at_s)!r} {float(duration_s)!r}")
+
+    def link_drop(self, at_s: float, duration_s: float) -> None:
+        self._command(f"drop {float(at_s)!r} {float(duration_s)!r}")
+
+    def _fetch(self, timeout_s: float = 30.0) -> dict:
+        import base64
+        import pickle
+        import select
+
+        if self._dump is None:
+            self._command("dump")
+            r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+            line = self._proc.stdout.readline() if r else ""
+            if not line.strip():
+                raise RuntimeError("the emulated flight controller did not report what it received")
+            self._dump = pickle.loads(base64.b64decode(line))  # our own child's output
+        return self._dump
+
+    def received(self) -> list:
+        return list(self._fetch()["received"])
+
+    def stats(self) -> dict:
+        return dict(self._fetch()["stats"])
+
+    def stop(self) -> None:
+        import subprocess
+
+        self._command("stop")
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self._proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._proc.stdout.close()
+
+
 def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = None,
              attitude_gap_at: float | None = None, link_drop_at: float | None = None, outage_s: float = 1.0,
              record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
@@ -192,7 +318,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              attitude_rate_hz: float = 100.0, frame_interval_v_s: float | None = None,
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
-             link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4") -> RehearsalResult:
+             link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
+             fc_cpus: set | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -200,7 +327,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     the emulated flight controller and the link sign with it and accept only signed messages (our ``link_id``).
     ``on_fc_started(fc)``: called with the started emulated flight controller (fault injection, e.g. a forger
     writing through its socket). ``fc_autopilot``: "px4" or "ardupilot", what the emulated flight controller's
-    heartbeat says it is (the pose message follows it: ``mifly.field.output_policy``)."""
+    heartbeat says it is (the pose message follows it: ``mifly.field.output_policy``). ``fc_process``: run the
+    emulated flight controller in its own process (on ``fc_cpus``), as a real one runs on its own hardware, so its
+    work does not share the pipeline's interpreter (not with ``on_fc_started``, which needs the object itself)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -228,10 +357,17 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
         for b in boards.values():
             b.wait_ready(timeout_s=60.0)
-        fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
-                                      max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
-                                      signing_key=signing_key, autopilot=fc_autopilot)
-        fc.start()
+        if fc_process:
+            if on_fc_started is not None:
+                raise ValueError("on_fc_started needs the flight controller in this process (fc_process=False)")
+            fc = FcProcess(seed=seed, seconds=seconds, t0=t0, heading_deg=heading_deg,
+                           attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
+                           autopilot=fc_autopilot, signing_key=signing_key, cpus=fc_cpus)
+        else:
+            fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
+                                          max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
+                                          signing_key=signing_key, autopilot=fc_autopilot)
+            fc.start()
         if on_fc_started is not None:
             on_fc_started(fc)
         started = {}
