@@ -1,9 +1,10 @@
 """Latency of the live pipeline (`mifly run`'s code path): later frame of a pair arrived → its ODOMETRY bytes written.
 
 Both radars at their 11 ms minimum frame interval (emulated boards on ptys, one process each, synthesizing the
-flight), the emulated flight controller on loopback UDP in its own process (``--fc-in-process``: in the pipeline's,
-as `mifly rehearse` runs it), the pipeline pinned to one core (the boards, their frame synthesis and the flight
-controller — standing in for real hardware — on the other core when there is one). Prints the latency
+flight), the emulated flight controller on loopback UDP in the pipeline's process as `mifly rehearse` runs it
+(``--fc-process``: in its own process, on the boards' core, as a real autopilot is its own hardware), the pipeline
+pinned to one core (the boards and their frame synthesis — standing in for real hardware — on the other core when
+there is one). Prints the latency
 p50/p99, the localizer's share of it, and what was sent.
 
     .venv/bin/python benchmarks/bench_run_latency.py [--seconds 20] [--interval-ms 11] [--attitude-hz 20,50,200]
@@ -100,9 +101,9 @@ def main() -> None:
     ap.add_argument("--cpu", action="store_true", help="CPU time of the per-pair work only (see docstring)")
     ap.add_argument("--attitude-hz", default="20,50,200",
                     help="comma-separated attitude rates, one run each (the link asks, the emulated FC grants)")
-    ap.add_argument("--fc-in-process", action="store_true",
-                    help="run the emulated flight controller in the pipeline's process (its threads then share the "
-                         "pipeline's interpreter and core)")
+    ap.add_argument("--fc-process", action="store_true",
+                    help="run the emulated flight controller in its own process on the boards' core (default: in the "
+                         "pipeline's, whose interpreter and core its threads then share)")
     ap.add_argument("--compare-offline", action="store_true",
                     help="record each run and compare the FC's errors with `mifly localize` on the recording")
     args = ap.parse_args()
@@ -124,7 +125,7 @@ def main() -> None:
         rec = os.path.join(tempfile.mkdtemp(), "bench.mcap") if (args.record or args.compare_offline) else None
         r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,
                      frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus,
-                     board_access=cli_board_access(), attitude_rate_hz=hz, fc_process=not args.fc_in_process,
+                     board_access=cli_board_access(), attitude_rate_hz=hz, fc_process=args.fc_process,
                      fc_cpus=board_cpus)
         s = r.summary
         lat = np.asarray(s.latency_s) * 1e3
@@ -142,7 +143,7 @@ def main() -> None:
                "localizer_ms": {"p50": round(float(np.percentile(loc, 50)), 3) if loc.size else None,
                                 "p99": round(float(np.percentile(loc, 99)), 3) if loc.size else None},
                "errors_3d_m": j["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
-               "board_cpus": sorted(board_cpus) if board_cpus else None, "fc_in_process": args.fc_in_process,
+               "board_cpus": sorted(board_cpus) if board_cpus else None, "fc_process": args.fc_process,
                "load_avg_1min": os.getloadavg()[0]}
         out["velocity"] = velocity_errors(r, args.seed, args.seconds)
         if args.compare_offline:

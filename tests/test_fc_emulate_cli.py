@@ -390,7 +390,7 @@ def test_rehearse_ctrl_c_to_the_whole_group_still_exits_130():
     when the rehearsal closes them, so the run still ends with its summary, `mifly: interrupted` and 130."""
     import os
 
-    proc = subprocess.Popen(MIFLY + ["rehearse", "--seconds", "60", "--frame-interval-ms", "100"],
+    proc = subprocess.Popen(MIFLY + ["rehearse", "--seconds", "60", "--frame-interval-ms", "100", "--fc-process"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # its own process group, as a shell gives a command
     err: list[str] = []

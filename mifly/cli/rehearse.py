@@ -37,8 +37,9 @@ EXIT_INTERRUPTED = 130
               help="Attitude rate the link asks for and the most the emulated flight controller grants.")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
-@click.option("--fc-in-process", is_flag=True,
-              help="Run the emulated flight controller in this process (default: its own, as real hardware).")
+@click.option("--fc-process", is_flag=True,
+              help="Run the emulated flight controller in its own process, as real hardware is (default: in this "
+                   "one, where its threads share the pipeline's interpreter).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
 @click.option("--json", "as_json", is_flag=True,
@@ -50,7 +51,7 @@ EXIT_INTERRUPTED = 130
 @link_security_options(target=False)
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             autopilot, fc_in_process, record, overwrite, as_json, mavlink_key, verbose):
+             autopilot, fc_process, record, overwrite, as_json, mavlink_key, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -72,7 +73,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
                                         attitude_rate_hz=attitude_hz, signing_key=signing_key, fc_autopilot=autopilot,
-                                        fc_process=not fc_in_process,
+                                        fc_process=fc_process,
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
