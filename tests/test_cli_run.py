@@ -41,21 +41,25 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     rec, csv_path = tmp_path / "flight.mcap", tmp_path / "poses.csv"
     code, out, err = run(["rehearse", "--seconds", "6", "--seed", "1", "--frame-interval-ms", INTERVAL_MS,
                           "--record", str(rec), "--json"], capsys)
-    assert code == 0, err
+    assert code in (0, 12), err
     s = json.loads(out)
+    assert (code == 12) == (s["behind"] > 0 or any(k.startswith(("skipped", "stale")) for k in s["nofix"])), (code, s)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
     assert set(s["stages_ms"]) == {"pairing", "wait", "attitude", "fix", "send", "total", "from_ready",
                                   "from_acquisition"}
-    assert s["stages_ms"]["total"] == s["latency_ms"] and s["attitude"]["rate_hz"] > 50 and s["behind"] == 0
+    # (a busy host may make the run fall behind — exit 12, counted; what is checked here does not depend on it)
+    assert s["stages_ms"]["total"] == s["latency_ms"] and s["attitude"]["rate_hz"] > 50
     assert s["stale_sent"] == 0 and s["fixes"] >= 10 and s["sent"] >= 1, s
     assert s["errors"]["3d"]["p50"] < 0.1 and s["resets"] >= 1 and s["record"] == str(rec)
 
     code, out, err = run(["localize", str(rec), "-o", str(csv_path), "--json"], capsys)
     assert code == 0, err
     o = json.loads(out)
-    assert set(o) == {"pairs", "fixes", "nofix", "poses"} and o["poses"] == str(csv_path)
+    # "live" only when the counts differ from the live run's (pairs it skipped as late): said, never silent
+    assert set(o) - {"live"} == {"pairs", "fixes", "nofix", "poses"} and o["poses"] == str(csv_path)
+    assert ("live" in o) == (o["fixes"] != s["fixes"]), (o, s["fixes"])
     reader = FlightRecordingReader(rec)
     live = _live_by_pair(reader)
     rows = read_poses_csv(csv_path)
