@@ -1,7 +1,7 @@
 """Find connected Position2Go boards and recover a stuck one.
 
-The board is a USB CDC-ACM virtual COM port (VID 0x058B Infineon, PID 0x0058; see
-../shared/reference/position2go-protocol.md §1). Serial ports come from pyserial's port listing; pyusb adds what a
+The board is a USB CDC-ACM virtual COM port (VID 0x058B Infineon, PID 0x0058; hw_docs/position2go.md §1).
+Serial ports come from pyserial's port listing; pyusb adds what a
 serial port cannot tell (USB descriptors) and can issue a USB port reset. pyusb needs libusb and, on Linux, read/write
 access to the USB device node (hw_docs/udev/90-position2go.rules); without either, listing still works and each board
 carries a note saying why its USB details are missing.

@@ -4,7 +4,8 @@ Layers: ``ProtocolError`` (the bytes did not form a valid message), ``DeviceStat
 with a non-zero status; one subclass per documented code, carrying code, endpoint and meaning), ``ReadTimeout``
 (no complete reply in time; carries the partial bytes), ``NotAPosition2Go`` (the port does not speak the
 protocol), ``DeviceGone`` (the port vanished: unplugged) and ``VerificationError`` (a read-back differs from
-what was written). Status-code tables follow ../shared/reference/position2go-protocol.md §2.6 and §10.
+what was written). The status-code tables below follow the board's host protocol as Infineon's host communication library
+(ComLib) documents it; the wire protocol as implemented is in hw_docs/position2go.md §1.
 """
 from __future__ import annotations
 
