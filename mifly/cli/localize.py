@@ -38,7 +38,7 @@ def localize_file(path: str, calibration=None):
                                                      "damaged; `mifly recording info` shows where)")
         raise CliError(f"{path}: a flight recording needs an H and a V radar, found {sorted(chirp)}{lost}",
                        EXIT_RECORDING)
-    if md.get("f_mod_hz") is None:
+    if md.get("f_mod_hz") is None and not isinstance(md.get("site"), dict):
         if reader.version == 1:
             raise CliError(f"{path}: no anchor modulation frequencies recorded (a version-1 radar recording, not a "
                            "flight recording)", EXIT_RECORDING)
@@ -55,7 +55,17 @@ def localize_file(path: str, calibration=None):
     if isinstance(md.get("localizer"), dict):
         known = {k: v for k, v in md["localizer"].items() if k in LocalizerConfig.__dataclass_fields__}
         lcfg = LocalizerConfig(**known)
-    localizer = Localizer(chirp, {k: float(v) for k, v in md["f_mod_hz"].items()}, calibration, lcfg)
+    if isinstance(md.get("site"), dict):  # a flight over several anchors: the site it was flown with
+        from mifly.core.site import SiteError, site_from_document
+        from mifly.core.site_localizer import SiteLocalizer
+
+        try:
+            site = site_from_document(md["site"], f"{path}: the site recorded with the flight")
+        except SiteError as exc:
+            raise CliError(str(exc), EXIT_RECORDING) from None
+        localizer = SiteLocalizer(chirp, site, calibration, lcfg)
+    else:
+        localizer = Localizer(chirp, {k: float(v) for k, v in md["f_mod_hz"].items()}, calibration, lcfg)
     try:
         return localize_recording(reader, localizer), reader
     except RecordingError as exc:

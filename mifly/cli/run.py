@@ -353,11 +353,14 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
               help="pymavlink connection string: /dev/ttyACM0,921600 | udpin:0.0.0.0:14540 | udpout:HOST:PORT | "
                    "tcp:HOST:PORT.")
 @anchor_options
+@click.option("--site", "site_file", type=click.Path(dir_okay=False), default=None,
+              help="Several anchors (hw_docs/site.md) instead of one: poses in the site frame, every anchor of the "
+                   "site searched in every pair.")
 @click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False), default=None,
               help="Calibration file (default: identity calibration).")
 @click.option("--anchor-heading-deg", type=FiniteFloat(-360, 360), default=None,
-              help="Compass heading (clockwise from north) of the anchor frame's +y axis; overrides the "
-                   "calibration's heading_deg.")
+              help="Compass heading (clockwise from north) of the anchor frame's +y axis (with --site: of the "
+                   "site frame's); overrides the calibration's (or the site's) heading_deg.")
 @click.option("--record", type=click.Path(dir_okay=False), default=None,
               help="Write a flight recording (.mcap, hw_docs/recording-format.md).")
 @click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
@@ -374,9 +377,9 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
                    "is set (hw_docs/flight-controller.md §3).")
 @link_security_options
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
-def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, calibration_file, anchor_heading_deg,
-        record, seconds, as_json, message, frame_interval_ms, overwrite, origin, mavlink_key, target_system,
-        target_component, verbose):
+def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
+        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, origin, mavlink_key,
+        target_system, target_component, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -384,10 +387,26 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
     """
     refuse_one_port_twice(radar_h, radar_v)
     origin = parse_origin(origin)
-    f_mod, anchor_settings, anchor_source = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
+    site = None
+    if site_file is not None:
+        if anchor_file is not None or anchor_h_hz is not None or anchor_v_hz is not None:
+            raise click.UsageError("give either --site FILE or the anchor (--anchor FILE or --anchor-h-hz/"
+                                   "--anchor-v-hz), not both")
+        from mifly.cli.site import load_site
+
+        site = load_site(site_file, check_frequencies=False)  # against the boards' own chirp once they are open
+        f_mod, anchor_settings, anchor_source = None, None, f"--site {site_file}"
+    else:
+        f_mod, anchor_settings, anchor_source = anchor_f_mod(anchor_h_hz, anchor_v_hz, anchor_file)
     signing_key, target = link_security(mavlink_key, target_system, target_component)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
-    heading, heading_source = resolve_heading(anchor_heading_deg, calibration)
+    if site is not None and anchor_heading_deg is None and site.heading_deg is not None:
+        heading, heading_source = float(site.heading_deg), f"site {site_file} heading_deg"
+    elif site is not None and anchor_heading_deg is None:
+        raise click.UsageError(f"the site frame's heading is unknown: give --anchor-heading-deg DEG (compass heading "
+                               f"of the site frame's +y axis) or heading_deg in {site_file}")
+    else:
+        heading, heading_source = resolve_heading(anchor_heading_deg, calibration)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before any board is touched
         from mifly.cli.outputs import check_output
 
@@ -403,7 +422,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, ca
                             anchor_settings=anchor_settings, anchor_source=anchor_source,
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
-                            link_report=trust, origin=origin)
+                            link_report=trust, origin=origin, site=site)
     from mifly.field.session import trust_json
 
     out = summary.to_json()

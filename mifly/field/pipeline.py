@@ -145,6 +145,7 @@ class RunSummary:
     velocity_sent: int = 0
     output: dict | None = None
     rate_limited: int = 0
+    anchor_use: dict = field(default_factory=dict)
 
     @property
     def attitude_hz(self) -> float:
@@ -159,7 +160,8 @@ class RunSummary:
                 "attitude": {"rate_hz": round(self.attitude_hz, 1), "samples": self.attitude_samples,
                              "propagated_fixes": self.attitude_propagated},
                 "behind": self.behind, "velocity": {"sent": self.velocity_sent},
-                "output": dict(self.output or {}, rate_limited=self.rate_limited)}
+                "output": dict(self.output or {}, rate_limited=self.rate_limited),
+                **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {})}
 
 
 #: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
@@ -215,6 +217,7 @@ class LivePipeline:
         self.velocity = VelocityTrack(VelocityConfig(window_s=c.velocity_window_s, accel_m_s2=c.velocity_accel_m_s2))
         self.velocity_sent = 0
         self.rate_limited = 0  # fixes not sent: closer to the last one sent than the autopilot uses
+        self.anchor_use: collections.Counter = collections.Counter()  # site poses: fixes per anchor set
         self._output: PoseOutput | None = None
         self._last_sent_fix_s: float | None = None
         self.radar_status = {n: RadarStatus() for n in RADAR_NAMES}
@@ -434,6 +437,8 @@ class LivePipeline:
             self._nofix(outcome, frames=refs, imu=win, t_done_s=t_done)
             return
         self.fixes += 1
+        if getattr(outcome, "anchors", None):
+            self.anchor_use["+".join(outcome.anchors)] += 1
         for n in RADAR_NAMES:
             self.radar_status[n].snr_db = outcome.snr_db.get(n)
         link_up = self._check_link()
@@ -620,7 +625,7 @@ class LivePipeline:
                           attitude_samples=self.attitude_samples, attitude_propagated=self.attitude_propagated,
                           behind=self.behind, velocity_sent=self.velocity_sent,
                           output=self.output().to_json() if self.link is not None else None,
-                          rate_limited=self.rate_limited)
+                          rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use))
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:

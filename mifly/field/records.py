@@ -64,6 +64,10 @@ def fix_record(outcome: PoseFix | NoFix, *, frames: dict | None = None, imu: Att
                    snr_db={k: float(v) for k, v in outcome.snr_db.items()})
         if not_sent_reason:
             rec["not_sent_reason"] = not_sent_reason
+        if getattr(outcome, "anchors", None):  # a site-frame pose: which anchors it fused, which it left out
+            rec["anchors"] = list(outcome.anchors)
+            if outcome.rejected:
+                rec["rejected"] = dict(outcome.rejected)
         if velocity is not None:
             rec["velocity_m_s"] = [float(v) for v in velocity[0]]
             rec["velocity_cov_m2_s2"] = [float(v) for v in np.asarray(velocity[1]).reshape(-1)]

@@ -116,7 +116,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
-              origin: tuple | None = None):
+              origin: tuple | None = None, site=None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -146,7 +146,15 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                               radar_kwargs={"reconnect_timeout_s": 600.0} if radar_kwargs is None else radar_kwargs)
         chirp = {n: radars[n].chirp_config() for n in radars}
         try:
-            localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
+            if site is not None:  # several anchors: poses in the site frame (mifly.core.site_localizer)
+                from mifly.core.site import check_site_frequencies
+                from mifly.core.site_localizer import SiteLocalizer
+
+                for n in sorted(chirp):  # the site's frequencies against the chirp the boards really run
+                    check_site_frequencies(site, chirp[n], where=f"site (radar {n}'s chirp)")
+                localizer = SiteLocalizer(chirp, site, calibration, lcfg)
+            else:
+                localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
         except ValueError as exc:
             raise SessionError(f"cannot localize with these settings: {exc}", "settings") from None
         if record is not None:
@@ -157,6 +165,10 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                         "mavlink_signing": signing_note(signing_key, link_id),
                         "mavlink_target": None if target is None else list(target),
                         "localizer": board_access.to_json(lcfg)}
+            if site is not None:
+                from mifly.core.site import site_document
+
+                settings["site"] = site_document(site)
             try:
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
                                                metadata={"host": os.uname().nodename, **(metadata or {})})
