@@ -104,6 +104,12 @@ FIX_SCHEMA = {
         "sent": {"type": "boolean"},
         "t_sent_s": {"type": ["number", "null"], "description": "host s when its MAVLink bytes were written"},
         "reset_counter": {"type": ["integer", "null"]},
+        "velocity_m_s": {"type": "array", "items": {"type": "number"},
+                         "description": "anchor-frame velocity sent with the fix (m/s), when one was"},
+        "velocity_cov_m2_s2": {"type": "array", "items": {"type": "number"}, "description": "its 3×3, row-major"},
+        "anchors": {"type": "array", "items": {"type": "string"},
+                    "description": "a site-frame pose: the ids of the anchors fused into it"},
+        "rejected": {"type": "object", "description": "a site-frame pose: {anchor id: why its fix was left out}"},
     },
     "required": ["seq", "status", "t_s"],
 }
