@@ -17,7 +17,7 @@ from __future__ import annotations
 import errno
 import os
 import time as _time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 

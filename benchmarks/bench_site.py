@@ -12,7 +12,9 @@ searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_a
 
 Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
-with the middle anchor 30 cm from where the site file says.
+with the middle anchor 30 cm from where the site file says. ``--survey`` solves the anchors' positions from the
+nominal flight's single-anchor fixes (``mifly.core.site_survey``, the first anchor given) and prints each one's
+error against the truth, its stated σ and their ratio.
 """
 from __future__ import annotations
 
@@ -61,7 +63,9 @@ def run(site_true, site_used, args, label):
         rows.append({"t": out.t_s, "x": float(truth[0]), "truth": truth, "fix": out,
                      "err": float(np.linalg.norm(out.position_m - truth)) if isinstance(out, SiteFix) else None,
                      "anchors": out.anchors if isinstance(out, SiteFix) else (), "alone": alone,
-                     "rejected": dict(out.rejected) if isinstance(out, SiteFix) else {}})
+                     "rejected": dict(out.rejected) if isinstance(out, SiteFix) else {},
+                     "singles": {k: (np.asarray(f.position_m), np.asarray(f.covariance_m2))
+                                 for k, f in loc.last_singles.items() if not isinstance(f, NoFix)}})
     return rows
 
 
@@ -122,6 +126,7 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=2, help="localize every N-th H frame")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--faults", action="store_true", help="also a wrong frequency and a moved anchor")
+    ap.add_argument("--survey", action="store_true", help="also solve the anchor positions from the fixes")
     args = ap.parse_args()
 
     from mifly.core.site import site_document, site_from_document
@@ -135,6 +140,16 @@ def main() -> None:
     print(coverage_map(rows, ids))
     result = {"anchors": args.anchors, "spacing_m": args.spacing_m, "standoff_m": args.standoff_m,
               "nominal": summarize(rows, ids)}
+    if args.survey:
+        from mifly.core.site_survey import solve_anchor_positions
+
+        a0 = site.anchors[0]
+        r = solve_anchor_positions([row["singles"] for row in rows], a0.id, a0.position_m, ids)
+        result["survey"] = {"pairs_used": r.pairs_used, "chi2_per_dof": round(r.residual_chi2 / max(r.dof, 1), 2),
+                            "unobservable": r.unobservable, "anchors": {
+                                a.id: {"error_m": [round(float(v), 4) for v in r.positions_m[a.id] - a.position_m],
+                                       "sigma_m": [round(float(v), 4) for v in np.sqrt(np.diag(r.covariance_m2[a.id]))]}
+                                for a in site.anchors[1:] if a.id in r.positions_m}}
     if args.faults:
         mid = args.anchors // 2
         doc = site_document(site)

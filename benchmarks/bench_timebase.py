@@ -31,7 +31,6 @@ import multiprocessing as mp
 import os
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np

@@ -45,13 +45,13 @@ __all__ = ["FILE_VERSION", "CalibrationFile", "CalibrationFileError", "load_cali
 FILE_VERSION = 1
 
 
-class _Loader(yaml.SafeLoader):
+class NumberLoader(yaml.SafeLoader):
     """YAML's safe loader that also reads the numbers people write as numbers: PyYAML follows YAML 1.1, where
     ``1.0e9`` and ``1e-3`` (no sign in the exponent, or no point) are text; YAML 1.2 and every other reader call them
-    numbers."""
+    numbers. Every YAML file a person writes for this project is read with it (calibration, site)."""
 
 
-_Loader.add_implicit_resolver(
+NumberLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
     list("-+0123456789."))
@@ -148,7 +148,7 @@ def load_calibration_file(path) -> CalibrationFile:
     except OSError as exc:
         raise CalibrationFileError(f"{where}: cannot read calibration file: {exc.strerror or exc}") from None
     try:
-        doc = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+        doc = yaml.load(text, Loader=NumberLoader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

@@ -70,7 +70,9 @@ def _fileno(ser) -> int | None:
         return None
     try:
         fd = get()
-    except (OSError, ValueError, AttributeError, NotImplementedError, serial.SerialException):
+    except (OSError, ValueError, AttributeError):
+        # no descriptor to lock: loop:// raises io.UnsupportedOperation (an OSError and a ValueError), an unopened
+        # socket:// an AttributeError, a port not open PortNotOpenError (a SerialException, itself an OSError)
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
 

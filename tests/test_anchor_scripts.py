@@ -3,7 +3,6 @@
 The interpreters here are small stand-in scripts (a real ``python -m venv`` with pip takes ~20 s): ``good`` answers
 ``-m pip --version``, ``nopip`` does not, and the fake base ``python`` creates a ``.venv`` with either.
 """
-import os
 import stat
 import subprocess
 from pathlib import Path

@@ -13,7 +13,7 @@ from calibration.bench import PROCEDURE, Segment, Station, TrueErrors, draw_trut
 from calibration.data import AttitudeSeries, BenchStep, RadarSeries, frd_ned_to_body_enu, body_enu_to_frd_ned
 from calibration.measurement_model import SolveOptions, canonical_mounting
 from calibration.solve import CalibrationRefused, solve
-from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_y, rot_z, wrap_angle
+from mifly.core.frames import DEFAULT_MOUNTING, euler_to_matrix, rot_z, wrap_angle
 from radar_hal.config import ChirpConfig
 
 CFG = ChirpConfig()

@@ -11,6 +11,7 @@ import yaml
 from mcap.reader import make_reader
 
 from mifly.cli.main import main
+from mifly.cli.run import late_pairs
 from mifly.flight_recording import FlightRecordingReader
 from mifly.offline.poses_csv import POSE_COLUMNS, read_poses_csv
 from test_flight_recording import check_frame_transform, check_pose_in_frame, validate
@@ -43,7 +44,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
                           "--record", str(rec), "--json"], capsys)
     assert code in (0, 12), err
     s = json.loads(out)
-    assert (code == 12) == (s["behind"] > 0 or any(k.startswith(("skipped", "stale")) for k in s["nofix"])), (code, s)
+    assert (code == 12) == (late_pairs(s) > 0), (code, s)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}

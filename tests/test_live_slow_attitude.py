@@ -4,7 +4,7 @@ recording rebuilds every live fix — propagated windows and their covariance in
 from __future__ import annotations
 
 from mifly.cli.localize import localize_file
-from mifly.cli.run import cli_board_access
+from mifly.cli.run import cli_board_access, late_pairs
 from mifly.field.rehearsal import rehearse
 from mifly.flight_recording import FlightRecordingReader
 
@@ -20,7 +20,7 @@ def test_twenty_hertz_euler_attitude_is_propagated_and_replays_identically(tmp_p
     assert not any(k.startswith("attitude: none yet") for k in s["nofix"]), s["nofix"]
     # every pair gives a fix unless the machine was too busy for it — then it is counted as lost to lateness
     # (a shared machine may be; what this test checks does not depend on it)
-    late = sum(v for k, v in s["nofix"].items() if k.startswith(("skipped", "stale")))  # behind included
+    late = late_pairs(s)
     assert s["fixes"] + late >= 0.8 * s["pairs"] and s["fixes"] >= 50 and s["errors"]["3d"]["p50"] < 0.1, s
     reader = FlightRecordingReader(rec)
     live = {(f["frames"]["H"]["index"], f["frames"]["V"]["index"]): f for f in reader.fixes()

@@ -3,7 +3,6 @@ VISION_POSITION_ESTIMATE with every covariance entry finite, pinned against a wo
 from __future__ import annotations
 
 import math
-import threading
 
 import numpy as np
 import pytest
@@ -65,7 +64,6 @@ def test_the_pipeline_sends_ardupilot_at_most_50_hz():
     and no two poses less than 20 ms apart (the others counted, recorded as not sent)."""
     import test_pipeline_live as L
     from mifly.core.localizer import Localizer
-    from mifly.field.pairing import Pair
     from mifly.field.pipeline import LivePipeline, PipelineConfig
     from mifly.sim import Scenario, simulate_flight, trajectory_linear
 
@@ -94,23 +92,7 @@ def test_the_pipeline_sends_ardupilot_at_most_50_hz():
                      clock=clock, message="auto", config=PipelineConfig(max_fix_age_s=1.0))
     for i, (t, rpy) in enumerate(zip(flight.imu.t_s - scenario.imu_clock_offset_s, flight.imu.rpy_rad)):
         p.attitude.add(t, rpy, i)
-    handle, process = p._handle_frame, p._process_pair
-
-    def handle_frame(name, sf):
-        out = handle(name, sf)
-        if not any(isinstance(e, Pair) for e in out):
-            feeder.frame_handled()
-        return out
-
-    def process_pair(pair, t_paired_s=None):
-        try:
-            process(pair, t_paired_s)
-        finally:
-            feeder.frame_handled()
-    p._handle_frame, p._process_pair = handle_frame, process_pair
-    stop = threading.Event()
-    threading.Thread(target=lambda: (feeder.done.wait(60), stop.set()), daemon=True).start()
-    s = p.run(stop=stop)
+    s = L.run_fed(p, feeder)
     t = np.array([x[0] for x in link.vpe])
     assert len(t) >= 10 and link.sent == [] and s.sent == len(t)
     assert np.diff(t).min() >= 0.020 - 1e-9

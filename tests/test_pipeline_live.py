@@ -111,6 +111,28 @@ class FakeLink:
         return type("R", (), {"sent": True, "t_write_s": self.clock(), "reason": None})()
 
 
+def run_fed(pipeline, feeder, timeout_s: float = 60.0):
+    """Run ``pipeline`` on the frames ``feeder`` delivers, each frame counted as handled once the pair it completed
+    (if any) was localized, until the feeder has delivered them all; returns the RunSummary."""
+    handle, process = pipeline._handle_frame, pipeline._process_pair
+
+    def handle_frame(name, sf):
+        out = handle(name, sf)
+        if not any(isinstance(e, Pair) for e in out):
+            feeder.frame_handled()
+        return out
+
+    def process_pair(pair, t_paired_s=None):
+        try:
+            process(pair, t_paired_s)
+        finally:
+            feeder.frame_handled()
+    pipeline._handle_frame, pipeline._process_pair = handle_frame, process_pair
+    stop = threading.Event()
+    threading.Thread(target=lambda: (feeder.done.wait(timeout_s), stop.set()), daemon=True).start()
+    return pipeline.run(stop=stop)
+
+
 def test_live_pipeline_rules_on_a_controlled_clock():
     scenario = Scenario(noise_free=True, seed=1, frame_period_s={"H": 0.05, "V": 0.052},
                         frame_phase_s={"H": 0.001, "V": 0.011})
@@ -129,23 +151,7 @@ def test_live_pipeline_rules_on_a_controlled_clock():
     imu = flight.imu
     for i, (t, rpy) in enumerate(zip(imu.t_s - scenario.imu_clock_offset_s, imu.rpy_rad)):
         p.attitude.add(t, rpy, i)
-    handle, process = p._handle_frame, p._process_pair
-
-    def handle_frame(name, sf):  # a frame counts as handled once the pair it completed (if any) was localized
-        out = handle(name, sf)
-        if not any(isinstance(e, Pair) for e in out):
-            feeder.frame_handled()
-        return out
-
-    def process_pair(pair, t_paired_s=None):
-        try:
-            process(pair, t_paired_s)
-        finally:
-            feeder.frame_handled()
-    p._handle_frame, p._process_pair = handle_frame, process_pair
-    stop = threading.Event()
-    threading.Thread(target=lambda: (feeder.done.wait(60), stop.set()), daemon=True).start()
-    s = p.run(stop=stop)
+    s = run_fed(p, feeder)
     assert s.fixes >= 20 and s.stale_sent == 0
     t_sent = [t for t, _, _ in link.sent]
     assert t_sent == sorted(set(t_sent)) and len(t_sent) == s.sent  # each once, in order

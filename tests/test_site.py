@@ -115,11 +115,17 @@ def test_refusals_name_the_anchor_and_field(path, value, message):
         site_from_document(_with(path, value), "site.yaml")
 
 
-def test_yaml_numbers_as_a_person_writes_them():
-    # YAML 1.1 reads 5.0e4 (no sign after the e) as a string
-    d = yaml.safe_load(yaml.safe_dump(GOOD).replace("50000", "5.0e4"))
-    assert isinstance(d["anchors"][0]["f_h_hz"], str)
-    assert site_from_document(d).anchor("A").f_h_hz == 50000.0
+def test_yaml_numbers_as_a_person_writes_them(tmp_path):
+    # YAML 1.1 reads 5.0e4 (no sign after the e) as a string; the site file is read as a person means it
+    from mifly.cli.site import load_site
+
+    text = yaml.safe_dump(GOOD).replace("50000", "5.0e4")
+    assert isinstance(yaml.safe_load(text)["anchors"][0]["f_h_hz"], str)
+    path = tmp_path / "site.yaml"
+    path.write_text(text)
+    assert load_site(str(path), check_frequencies=False).anchor("A").f_h_hz == 50000.0
+    with pytest.raises(SiteError, match="anchor A.f_h_hz: must be a number, got '5.0e4'"):
+        site_from_document(yaml.safe_load(text))  # the record itself takes numbers only
 
 
 def test_colliding_and_unresolvable_frequencies_are_named():

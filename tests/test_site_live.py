@@ -3,7 +3,6 @@ site, sends site-frame poses, records which anchors each fused, and `mifly local
 the same poses; the CLI refuses a site together with an anchor."""
 from __future__ import annotations
 
-import threading
 
 import numpy as np
 import pytest
@@ -12,7 +11,6 @@ import test_pipeline_live as L
 from mifly.core.localizer_config import LocalizerConfig
 from mifly.core.site import site_document
 from mifly.core.site_localizer import SiteLocalizer
-from mifly.field.pairing import Pair
 from mifly.field.pipeline import LivePipeline, PipelineConfig
 from mifly.sim import Scenario, trajectory_linear
 from mifly.sim.demo import DEMO_SNR_DB_AT_1M
@@ -50,23 +48,7 @@ def test_site_poses_through_the_live_pipeline_and_back_from_the_recording(tmp_pa
                                      "q_frd_ned_wxyz": [1.0, 0.0, 0.0, 0.0], "rpy_rad": [float(v) for v in rpy],
                                      "rate_rad_s": None})
         p.attitude.add(t, rpy, seq)
-    handle, process = p._handle_frame, p._process_pair
-
-    def handle_frame(name, sf):
-        out = handle(name, sf)
-        if not any(isinstance(e, Pair) for e in out):
-            feeder.frame_handled()
-        return out
-
-    def process_pair(pair, t_paired_s=None):
-        try:
-            process(pair, t_paired_s)
-        finally:
-            feeder.frame_handled()
-    p._handle_frame, p._process_pair = handle_frame, process_pair
-    stop = threading.Event()
-    threading.Thread(target=lambda: (feeder.done.wait(120), stop.set()), daemon=True).start()
-    s = p.run(stop=stop)
+    s = L.run_fed(p, feeder, 120.0)
     writer.close()
     assert s.fixes >= 15 and s.sent == len(link.sent) and s.stale_sent == 0
     j = s.to_json()

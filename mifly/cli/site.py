@@ -18,6 +18,7 @@ def load_site(path: str, *, check_frequencies: bool = True, max_range_m: float =
     unless ``check_frequencies`` is False)."""
     import yaml
 
+    from calibration.file import NumberLoader
     from mifly.core.site import SiteError, check_site_frequencies, site_from_document
 
     try:
@@ -28,7 +29,7 @@ def load_site(path: str, *, check_frequencies: bool = True, max_range_m: float =
     except UnicodeDecodeError:
         raise SiteError(f"{path}: not a site file (not UTF-8 text)") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=NumberLoader)  # noqa: S506 - a SafeLoader subclass: 5.0e4 is a number
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""

@@ -114,12 +114,6 @@ def _fail(where: str, field_name: str, msg: str):
 
 
 def _number(v, where: str, name: str, *, lo: float | None = None, lo_open: bool = False) -> float:
-    # YAML 1.1 reads "1.0e9" (no sign after the e) as a string: a person wrote a number
-    if isinstance(v, str):
-        try:
-            v = float(v.strip())
-        except ValueError:
-            _fail(where, name, f"must be a number, got {v!r}")
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
         _fail(where, name, f"must be a number, got {v!r}")
     v = float(v)

@@ -137,32 +137,20 @@ def board_main(argv=None) -> None:
         server.close()
 
 
-class BoardProcess:
-    """An emulated Position2Go served by its own process (its frame synthesis then never competes with the
-    pipeline for this interpreter), with the cable pulled and plugged back on command."""
+class _Child:
+    """A child process of the rehearsal (one emulated device) driven by lines on its stdin and answering with lines
+    on its stdout; pinned to ``cpus`` if given. The device's own interpreter never competes with the pipeline's."""
 
-    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None):
+    def __init__(self, what: str, code: str, args: list, cpus: set | None = None):
         import os
         import subprocess
         import sys
 
-        self.name = name
+        self.what = what
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from mifly.field.rehearsal import board_main; board_main()", name, str(seed),
-             repr(float(seconds)), repr(float(t0))], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            [sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
             preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
-        self.device_path: str | None = None
         self._lock = threading.Lock()
-
-    def wait_ready(self, timeout_s: float) -> str:
-        import select
-
-        r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
-        line = self._proc.stdout.readline() if r else ""
-        if not line.strip():
-            raise RuntimeError(f"emulated radar {self.name} did not start (exit code {self._proc.poll()})")
-        self.device_path = line.strip()
-        return self.device_path
 
     def command(self, cmd: str) -> None:
         with self._lock:
@@ -172,10 +160,20 @@ class BoardProcess:
             except (OSError, ValueError):
                 pass
 
-    def close(self) -> None:
+    def read_line(self, timeout_s: float, failing: str) -> str:
+        """The child's next stdout line, or RuntimeError ``failing`` when none comes within ``timeout_s``."""
+        import select
+
+        r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+        line = self._proc.stdout.readline() if r else ""
+        if not line.strip():
+            raise RuntimeError(f"{failing} (exit code {self._proc.poll()})")
+        return line.strip()
+
+    def close(self, last_command: str) -> None:
         import subprocess
 
-        self.command("close")
+        self.command(last_command)
         try:
             self._proc.stdin.close()
         except OSError:
@@ -186,6 +184,24 @@ class BoardProcess:
             self._proc.kill()
             self._proc.wait()
         self._proc.stdout.close()
+
+
+class BoardProcess(_Child):
+    """An emulated Position2Go served by its own process (:func:`board_main`), with the cable pulled and plugged
+    back on command."""
+
+    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None):
+        super().__init__(f"emulated radar {name}", "from mifly.field.rehearsal import board_main; board_main()",
+                         [name, str(seed), repr(float(seconds)), repr(float(t0))], cpus)
+        self.name = name
+        self.device_path: str | None = None
+
+    def wait_ready(self, timeout_s: float) -> str:
+        self.device_path = self.read_line(timeout_s, f"emulated radar {self.name} did not start")
+        return self.device_path
+
+    def close(self) -> None:
+        super().close("close")
 
 
 def fc_main(argv=None) -> None:
@@ -233,7 +249,7 @@ def fc_main(argv=None) -> None:
         fc.stop()
 
 
-class FcProcess:
+class FcProcess(_Child):
     """The emulated flight controller in its own process (:func:`fc_main`), with the part of
     :class:`~mifly.field.mavlink.emulated_fc.EmulatedFlightController`'s interface a rehearsal uses."""
 
@@ -241,51 +257,28 @@ class FcProcess:
                  attitude_message: str, autopilot: str, signing_key: bytes | None, cpus: set | None = None,
                  timeout_s: float = 60.0):
         import json
-        import os
-        import select
-        import subprocess
-        import sys
 
         cfg = {"seed": seed, "seconds": seconds, "t0": t0, "heading_deg": heading_deg,
                "attitude_rate_hz": attitude_rate_hz, "attitude_message": attitude_message, "autopilot": autopilot}
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", "from mifly.field.rehearsal import fc_main; fc_main()", json.dumps(cfg)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
-        self._lock = threading.Lock()
-        self._command("key " + ("-" if signing_key is None else bytes(signing_key).hex()))
-        r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
-        line = self._proc.stdout.readline() if r else ""
-        if not line.strip():
-            raise RuntimeError(f"emulated flight controller did not start (exit code {self._proc.poll()})")
-        self.url_for_companion = line.strip()
+        super().__init__("emulated flight controller", "from mifly.field.rehearsal import fc_main; fc_main()",
+                         [json.dumps(cfg)], cpus)
+        self.command("key " + ("-" if signing_key is None else bytes(signing_key).hex()))
+        self.url_for_companion = self.read_line(timeout_s, "emulated flight controller did not start")
         self._dump: dict | None = None
 
-    def _command(self, cmd: str) -> None:
-        with self._lock:
-            try:
-                self._proc.stdin.write(cmd + "\n")
-                self._proc.stdin.flush()
-            except (OSError, ValueError):
-                pass
-
     def attitude_gap(self, at_s: float, duration_s: float) -> None:
-        self._command(f"gap {float(at_s)!r} {float(duration_s)!r}")
+        self.command(f"gap {float(at_s)!r} {float(duration_s)!r}")
 
     def link_drop(self, at_s: float, duration_s: float) -> None:
-        self._command(f"drop {float(at_s)!r} {float(duration_s)!r}")
+        self.command(f"drop {float(at_s)!r} {float(duration_s)!r}")
 
     def _fetch(self, timeout_s: float = 30.0) -> dict:
         import base64
         import pickle
-        import select
 
         if self._dump is None:
-            self._command("dump")
-            r, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
-            line = self._proc.stdout.readline() if r else ""
-            if not line.strip():
-                raise RuntimeError("the emulated flight controller did not report what it received")
+            self.command("dump")
+            line = self.read_line(timeout_s, "the emulated flight controller did not report what it received")
             self._dump = pickle.loads(base64.b64decode(line))  # our own child's output
         return self._dump
 
@@ -296,19 +289,7 @@ class FcProcess:
         return dict(self._fetch()["stats"])
 
     def stop(self) -> None:
-        import subprocess
-
-        self._command("stop")
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        self._proc.stdout.close()
+        self.close("stop")
 
 
 def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = None,
