@@ -16,6 +16,7 @@ import click
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
+from mifly.cli.run import live_view_option
 
 EXIT_INTERRUPTED = 130
 
@@ -49,16 +50,18 @@ EXIT_INTERRUPTED = 130
                    '{"sent"}, "output": {"message", "autopilot", "autopilot_name", "min_interval_s", "why", '
                    '"rate_limited"}} (errors in m).')
 @link_security_options(target=False)
+@live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             autopilot, fc_process, record, overwrite, as_json, mavlink_key, verbose):
+             autopilot, fc_process, record, overwrite, as_json, mavlink_key, foxglove, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
     only signed ones.
     """
     from mifly.field import rehearsal
-    from mifly.cli.run import cli_board_access, configure_logging, fell_behind, live_session, session_errors
+    from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
+                               session_errors)
 
     signing_key, _ = link_security(mavlink_key)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
@@ -67,17 +70,19 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         check_output(record, "--record", overwrite=overwrite, stream=True)
     configure_logging(verbose)
     stop = threading.Event()
-    with live_session(stop, title="mifly rehearse") as display, session_errors():
+    with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors():
         try:
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
                                         attitude_rate_hz=attitude_hz, signing_key=signing_key, fc_autopilot=autopilot,
-                                        fc_process=fc_process,
+                                        fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
+    if view is not None:
+        out["live_view"] = view.stats()
     if as_json:
         click.echo(json.dumps(out))
     else:

@@ -252,6 +252,53 @@ class StatusDisplay:
             self._live = None
 
 
+# --- the live view (--foxglove) --------------------------------------------------------------------------------------
+class LiveViewAddress(click.ParamType):
+    """``--foxglove``: ``PORT`` (on 127.0.0.1) or ``HOST:PORT``, PORT an integer 0…65535 (0 = any free port) →
+    ``(host, port)``."""
+
+    name = "[HOST:]PORT"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        host, _, port = str(value).strip().rpartition(":")
+        host = host.strip("[]") or "127.0.0.1"
+        if not port.isdigit() or int(port) > 65535:
+            self.fail(f"must be PORT (an integer >= 0 and <= 65535; 0 = any free port) or HOST:PORT, got {value!r}",
+                      param, ctx)
+        return host, int(port)
+
+
+def live_view_option(command):
+    """The ``--foxglove [HOST:]PORT`` option of a live command (parameter ``foxglove``; :func:`live_view`)."""
+    return click.option("--foxglove", type=LiveViewAddress(), default=None, metavar="[HOST:]PORT",
+                        help="Stream the pose, transforms, spectra, detections and status to the Foxglove app on "
+                             "this WebSocket port (0 = any free one; HOST 0.0.0.0 for other machines; "
+                             "hw_docs/live-view.md).")(command)
+
+
+@contextlib.contextmanager
+def live_view(address):
+    """The ``--foxglove`` view (:class:`mifly.field.live_view.FoxgloveView`) for ``(host, port)``, closed at the end,
+    or None without the option. A port that cannot be listened on (in use, not permitted) is one line, exit 2,
+    before anything else starts; the address is announced on stderr."""
+    if address is None:
+        yield None
+        return
+    from mifly.field.live_view import FoxgloveView, LiveViewError
+
+    try:
+        view = FoxgloveView(address[1], address[0])
+    except LiveViewError as exc:
+        raise CliError(f"--foxglove: {exc}; pick another port, or 0 for any free one", 2) from None
+    click.echo(f"mifly: live view on {view.url} (Foxglove app: Open connection → Foxglove WebSocket)", err=True)
+    try:
+        yield view
+    finally:
+        view.close()
+
+
 # --- the run --------------------------------------------------------------------------------------------------------
 #: exit code of each kind of :class:`mifly.field.session.SessionError`.
 SESSION_EXIT_CODES = {"settings": 2, "recording": EXIT_RECORD, "mavlink": EXIT_MAVLINK}
@@ -376,10 +423,11 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
                    "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
                    "is set (hw_docs/flight-controller.md §3).")
 @link_security_options
+@live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
         anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, origin, mavlink_key,
-        target_system, target_component, verbose):
+        target_system, target_component, foxglove, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -415,14 +463,14 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
     stop = threading.Event()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
     trust: dict = {}
-    with live_session(stop) as display, session_errors():
+    with live_view(foxglove) as view, live_session(stop) as display, session_errors():
         summary = run_field(ports={"H": radar_h, "V": radar_v}, mavlink_url=mavlink_url, f_mod_hz=f_mod,
                             calibration=calibration, heading_deg=heading, heading_source=heading_source,
                             record=record, seconds=seconds, board_access=cli_board_access(), message=message,
                             anchor_settings=anchor_settings, anchor_source=anchor_source,
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
-                            link_report=trust, origin=origin, site=site)
+                            link_report=trust, origin=origin, site=site, observers=[view] if view else ())
     from mifly.field.session import trust_json
 
     out = summary.to_json()
@@ -431,6 +479,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
         out["origin"] = trust.get("origin")
     out["ekf2_ev_delay_ms"] = ev_delay_ms(out, mavlink_url)
     suggestion = ev_delay_line(out["ekf2_ev_delay_ms"])
+    if view is not None:
+        out["live_view"] = view.stats()
     if as_json:
         click.echo(json.dumps(out))
     else:

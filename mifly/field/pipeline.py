@@ -192,12 +192,17 @@ class LivePipeline:
         frame_interval_s: per radar automatic-trigger interval (None = the board's minimum).
         message: "auto" (from the autopilot's heartbeat: :mod:`mifly.field.output_policy`), "odometry" or
             "vision-position-estimate".
+        observers: outputs at the edge (e.g. :class:`mifly.field.live_view.FoxgloveView`), called in the pipeline
+            thread: ``on_frame(radar, RadarFrame)`` for every frame, ``on_outcome(PoseFix | NoFix, fix record)``
+            for every outcome (each method optional). They must return at once; one that raises is logged, never
+            ends the run.
     """
 
     def __init__(self, radars: dict, localizer, *, link=None, heading_deg: float = 0.0,
                  heading_source: str = "default", config: PipelineConfig | None = None, recorder=None,
                  frame_interval_s: dict | None = None, message: str = "odometry",
-                 clock: Callable[[], float] = time.monotonic, logger: logging.Logger | None = None):
+                 clock: Callable[[], float] = time.monotonic, logger: logging.Logger | None = None,
+                 observers=()):
         if set(radars) != set(RADAR_NAMES):
             raise ValueError(f"radars must be a dict with keys {RADAR_NAMES}")
         if message not in MESSAGES:
@@ -208,6 +213,8 @@ class LivePipeline:
         self.recorder, self.message, self.clock = recorder, message, clock
         self.frame_interval_s = frame_interval_s or {}
         self.log = logger or log
+        self._on_frame_obs = [o.on_frame for o in observers if hasattr(o, "on_frame")]
+        self._on_outcome_obs = [o.on_outcome for o in observers if hasattr(o, "on_outcome")]
         c = self.config
         self.pairing = PairingCore(c.max_pair_dt_s)
         self.attitude = AttitudeHistory(max_gap_s=c.attitude_max_gap_s, history_s=c.attitude_history_s,
@@ -340,13 +347,22 @@ class LivePipeline:
     def _on_frame(self, name: str, sf) -> None:
         self._q.put((name, sf))
 
-    def _record_outcome(self, rec: dict) -> None:
+    def _record_outcome(self, rec: dict, outcome=None) -> None:
         if self.recorder is not None:
             self._rec("write_fix", rec)
+        for fn in self._on_outcome_obs:
+            self._observe(fn, outcome, rec)
+
+    def _observe(self, fn, *args) -> None:
+        """An observer's call: its failure is logged, never the run's."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - an output at the edge must not end the localization
+            self.log.warning("observer %s failed: %s: %s", getattr(fn, "__qualname__", fn), type(exc).__name__, exc)
 
     def _nofix(self, outcome: NoFix, **kw) -> None:
         self.nofix[reason_key(outcome)] += 1
-        self._record_outcome(fix_record(outcome, **kw))
+        self._record_outcome(fix_record(outcome, **kw), outcome)
 
     def _handle_frame(self, name: str, sf) -> list:
         st = self.radar_status[name]
@@ -370,6 +386,8 @@ class LivePipeline:
             ts = float(frame.timestamp_s)
             self._rec("write_frame", name, sf.payload, arrival, frame.frame_number,
                       timestamp_s=None if ts == arrival else ts, session=session)
+        for fn in self._on_frame_obs:
+            self._observe(fn, name, frame)
         return self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
 
     def _check_silence(self, now: float) -> None:
@@ -481,7 +499,7 @@ class LivePipeline:
         self._record_outcome(fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent, t_sent_s=t_sent,
                                         reset_counter=d.reset_counter if sent else None,
                                         not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
-                                        velocity=vel))
+                                        velocity=vel), outcome)
 
     def output(self) -> PoseOutput:
         """How poses go to the autopilot now (:func:`mifly.field.output_policy.output_for` for the autopilot the

@@ -300,7 +300,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
-             fc_cpus: set | None = None) -> RehearsalResult:
+             fc_cpus: set | None = None, observers=()) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -310,7 +310,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     writing through its socket). ``fc_autopilot``: "px4" or "ardupilot", what the emulated flight controller's
     heartbeat says it is (the pose message follows it: ``mifly.field.output_policy``). ``fc_process``: run the
     emulated flight controller in its own process (on ``fc_cpus``), as a real one runs on its own hardware, so its
-    work does not share the pipeline's interpreter (not with ``on_fc_started``, which needs the object itself)."""
+    work does not share the pipeline's interpreter (not with ``on_fc_started``, which needs the object itself).
+    ``observers``: as :func:`~mifly.field.session.run_field`'s (a live view); one with ``set_truth`` is given the
+    flight's truth, ``truth(t_host_s) → (position_m, R_df_a)``."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -373,6 +375,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             at(unplug_at, lambda: board.command("unplug"))
             at(unplug_at + outage_s, lambda: board.command("replug"))
 
+        for o in observers:
+            if hasattr(o, "set_truth"):
+                o.set_truth(lambda t_s: trajectory.pose(t_s - t0))
         ports = {n: b.device_path for n, b in boards.items()}
         interval = None if frame_interval_s is None else {
             "H": frame_interval_s, "V": frame_interval_v_s if frame_interval_v_s is not None else frame_interval_s * 1.04}
@@ -388,7 +393,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             wait_link_s=10.0, pipeline_config=pipeline_config,
                             metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
                                                     "heading_deg": heading_deg}},
-                            signing_key=signing_key, link_id=link_id, link_report=trust)
+                            signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers)
         received = fc.received()
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
                                  seconds=seconds, record=record, mavlink=trust)

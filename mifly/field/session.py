@@ -116,7 +116,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
-              origin: tuple | None = None, site=None):
+              origin: tuple | None = None, site=None, observers=()):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -130,7 +130,12 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     refused message becomes an event (``mavlink-refused``, at most :data:`REFUSED_EVENTS_PER_CAUSE` per cause) and the
     end event ``mavlink-trust`` holds the counts. The status given to ``on_status`` carries ``mavlink_trust``
     (:meth:`mifly.field.mavlink.link.FlightControllerLink.trust_status`); ``link_report``, if given, is filled with
-    the same at the end (and also when the link was opened but the run failed)."""
+    the same at the end (and also when the link was opened but the run failed).
+
+    ``observers`` (e.g. :class:`mifly.field.live_view.FoxgloveView`): given to the pipeline (``on_frame``,
+    ``on_outcome``); also, where they have them, ``on_start(info)`` once before streaming, with ``info`` =
+    ``{"calibration", "chirp", "f_mod_hz", "site", "localizer_config"}``, and ``on_status(status)`` with each status
+    (as ``on_status``). Each must return at once."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
@@ -176,7 +181,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 raise SessionError(f"cannot write {record}: {exc.strerror or exc}", "recording") from None
         pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
                                 recorder=writer, message=message, config=pipeline_config,
-                                frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger)
+                                frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger,
+                                observers=observers)
         pipeline.warm_up(chirp)
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
@@ -190,12 +196,17 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             note = signing_note(signing_key, link_id)
             writer.write_event(time.monotonic(), "mavlink-signing", "on, link id %d" % note["link_id"]
                                if note["enabled"] else "off")
-        if on_status is not None:
+        watchers = [o.on_status for o in observers if hasattr(o, "on_status")]
+        if on_status is not None or watchers:
             status_callback = on_status
 
             def on_status(s, _link=link):
                 if s is not None:
-                    status_callback({**s, "mavlink_trust": _link.trust_status()})
+                    s = {**s, "mavlink_trust": _link.trust_status()}
+                    if status_callback is not None:
+                        status_callback(s)
+                    for w in watchers:
+                        w(s)
         link.start()
         t_wait = time.monotonic()
         if not (link.wait_heartbeat(wait_link_s)
@@ -203,6 +214,10 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             (logger or logging.getLogger("mifly.run")).warning(
                 "no flight controller clock mapping after %.1f s (%s): localizing and recording; poses are sent "
                 "once the link is up", wait_link_s, link.state.reason)
+        for o in observers:
+            if hasattr(o, "on_start"):
+                o.on_start({"calibration": localizer.calibration, "chirp": chirp, "f_mod_hz": f_mod_hz, "site": site,
+                            "localizer_config": lcfg})
         if on_ready is not None:
             on_ready(pipeline)
         with board_access.errors(f"{ports['H']} / {ports['V']}"):
