@@ -2,7 +2,9 @@
 a controlled time gap between the two radars' frames, and the filter's recovery after the radars go silent.
 
     .venv/bin/python benchmarks/bench_ekf.py [--seconds 6] [--speeds 0.5 1 2] [--gaps-ms 0 10 25] [--seed 0]
-                                             [--perfect-attitude] [--filter-option NAME=VALUE ...] [--json FILE]
+                                             [--perfect-attitude] [--filter-option NAME=VALUE ...]
+                                             [--fixed-doppler-sigma] [--snr-db-at-1m 35]
+                                             [--imu-noise-scale 1] [--imu-noise FILE.yaml] [--json FILE]
 
 Each flight is a 3D Lissajous figure in front of the anchor scaled to the given peak speed, with the tilt a
 multirotor needs for its acceleration (roll = a_x/g, pitch = −a_y/g) and a slow yaw wobble; the drone and anchor
@@ -10,7 +12,9 @@ carry the demo's realistic calibration (mounting errors, lever arms, range biase
 localizers are handed it. Both radars run at 50 Hz on one clock with the V radar's frames ``gap`` later than the H
 radar's; the single-shot method gets exactly those pairs (``Localizer.fix(H_k, V_k)``), the filter gets every
 frame's observation (``Localizer.observe``) at its own time, the simulated gyro/accelerometer (400 Hz) and the
-flight controller's attitude log (its heading reference).
+flight controller's attitude log (its heading reference). The filter is given both radars' chirps, so every
+observation's Doppler row carries its own variance from its SNR (``mifly.core.ekf.doppler``);
+``--fixed-doppler-sigma`` gives every Doppler row the fixed ``radial_velocity_sigma_m_s`` instead (as before).
 
 Errors: 3D position error against the truth at each output's time, and the rotation error (geodesic angle of
 ``R_trueᵀ R``). Single-shot: over its fixes, availability = fixes / pairs. Filter: over its IMU-rate outputs from
@@ -35,14 +39,14 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mifly.core.ekf import FilterConfig, ImuRadarFilter, radar_measurement
+from mifly.core.ekf import FilterConfig, ImuRadarFilter, imu_noise_config, radar_measurement, with_doppler_variance
 from mifly.core.fix import PoseFix, RadarObservation
 from mifly.core.frames import matrix_to_euler
 from mifly.core.imu import ImuLog
 from mifly.core.localizer import Localizer, LocalizerConfig
 from mifly.sim import Scenario, Trajectory, realistic_calibration, simulate_flight
 from mifly.sim.anchor import AnchorModulation
-from mifly.sim.imu import simulate_inertial
+from mifly.sim.imu import InertialModel, simulate_inertial
 
 G = 9.81
 FRAME_PERIOD_S = 0.020
@@ -79,16 +83,25 @@ def perfect_attitude(flight):
     return replace(flight, imu=log)
 
 
-def make_flight(speed: float, gap_s: float, seconds: float, seed: int):
+def make_flight(speed: float, gap_s: float, seconds: float, seed: int, snr_db_at_1m: float = 35.0,
+                inertial_model=None):
     cal = realistic_calibration(seed)
-    scenario = Scenario(anchor=AnchorModulation(clock_error_ppm=20.0), true_calibration=cal, snr_db_at_1m=35.0,
+    scenario = Scenario(anchor=AnchorModulation(clock_error_ppm=20.0), true_calibration=cal, snr_db_at_1m=snr_db_at_1m,
                         frame_period_s={"H": FRAME_PERIOD_S, "V": FRAME_PERIOD_S},
                         frame_phase_s={"H": 0.002, "V": 0.002 + gap_s}, clock_drift_ppm={"H": 0.0, "V": 0.0},
                         seed=seed)
     trajectory = lissajous(speed, seconds, seed)
     flight = simulate_flight(scenario, trajectory)
-    inertial = simulate_inertial(scenario, trajectory, -0.05, trajectory.duration_s + 0.05)
+    inertial = simulate_inertial(scenario, trajectory, -0.05, trajectory.duration_s + 0.05,
+                                 **({} if inertial_model is None else {"model": inertial_model}))
     return flight, inertial
+
+
+def scaled_imu(scale: float) -> InertialModel:
+    """The simulator's default IMU with its white noise and bias random walks multiplied by ``scale``."""
+    m = InertialModel()
+    return replace(m, gyro_noise_density=m.gyro_noise_density * scale, accel_noise_density=m.accel_noise_density * scale,
+                   gyro_bias_walk=m.gyro_bias_walk * scale, accel_bias_walk=m.accel_bias_walk * scale)
 
 
 def localizer_for(flight) -> Localizer:
@@ -131,9 +144,16 @@ def track_errors(flight, track, t_from: float, t_to: float):
     return span, m, e, rot
 
 
-def filter_run(flight, inertial, observations, warmup_s: float, config: FilterConfig) -> dict:
+def chirps_of(flight, doppler_variance: bool = True):
+    """The radars' chirps for the filter's per-observation Doppler variance (None: the fixed σ)."""
+    sc = flight.scenario
+    return {n: sc.config_for(n) for n in ("H", "V")} if doppler_variance else None
+
+
+def filter_run(flight, inertial, observations, warmup_s: float, config: FilterConfig,
+               doppler_variance: bool = True) -> dict:
     cal = flight.scenario.true_calibration
-    filt = ImuRadarFilter(cal, config)
+    filt = ImuRadarFilter(cal, config, chirps_of(flight, doppler_variance))
     t0 = time.perf_counter()
     track = filt.run(observations, inertial.samples, flight.imu)
     cost = time.perf_counter() - t0
@@ -145,7 +165,8 @@ def filter_run(flight, inertial, observations, warmup_s: float, config: FilterCo
     d = track.position_m[m] - flight.trajectory.pose(track.t_s[m] - off)[0]
     nees = np.einsum("ni,nij,nj->n", d, np.linalg.inv(track.covariance[m][:, :3, :3]), d)
     radar = [u for u in track.updates if u.source != "attitude"]
-    return {"availability": float(m.sum() / max(span.sum(), 1)), "p50_m": pct(e, 50), "p90_m": pct(e, 90),
+    n_radar = sum(1 for u in radar if u.accepted)
+    return {"doppler_rejected": filt.doppler_rejected / max(n_radar, 1),"availability": float(m.sum() / max(span.sum(), 1)), "p50_m": pct(e, 50), "p90_m": pct(e, 90),
             "rot_p50_deg": pct(rot, 50), "rot_p90_deg": pct(rot, 90), "outputs": int(m.sum()),
             "position_nees_mean": float(nees.mean()) if len(nees) else float("nan"),
             "radar_accepted": float(np.mean([u.accepted for u in radar])) if radar else 0.0,
@@ -160,6 +181,7 @@ def observation_check(flight, observations) -> dict:
     for o in observations:
         if not isinstance(o, RadarObservation):
             continue
+        o = with_doppler_variance(o, flight.scenario.config_for(o.radar))
         t = np.array([o.t_s - flight.scenario.frame_latency_s])
         p, R = flight.trajectory.pose(t)
         w = flight.trajectory.angular_velocity_body(t)
@@ -167,22 +189,27 @@ def observation_check(flight, observations) -> dict:
         h, _ = radar_measurement(p[0], flight.trajectory.velocity(t)[0], R[0], w[0], rc.R_body_from_radar[:, 0],
                                  rc.lever_arm_m)
         rows.append(((o.range_m - h[0]) / np.sqrt(o.var_range_m2), (o.sin_angle - h[1]) / np.sqrt(o.var_sin),
-                     o.radial_velocity_m_s - h[2]))
+                     o.radial_velocity_m_s - h[2], np.sqrt(o.var_radial_velocity_m2_s2)))
     a = np.array(rows)
+    dz = a[:, 2] / a[:, 3]
     return {"range_z_mean": float(a[:, 0].mean()), "range_z_std": float(a[:, 0].std()),
             "sin_z_mean": float(a[:, 1].mean()), "sin_z_std": float(a[:, 1].std()),
-            "radial_velocity_err_std_m_s": float(np.nanstd(a[:, 2]))}
+            "radial_velocity_err_std_m_s": float(np.nanstd(a[:, 2])),
+            "radial_velocity_sigma_median_m_s": float(np.nanmedian(a[:, 3])),
+            "radial_velocity_z_std": float(np.nanstd(dz)),
+            "radial_velocity_z_abs_p99": float(np.nanpercentile(np.abs(dz), 99))}
 
 
 def observations_of(flight, loc: Localizer) -> list:
     return [loc.observe(name, f) for name in ("H", "V") for f in flight.frames[name]]
 
 
-def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: float, config: FilterConfig) -> dict:
+def gap_recovery(flight, inertial, observations, gap_start_s: float, gap_s: float, config: FilterConfig,
+                 doppler_variance: bool = True) -> dict:
     """Drop every observation stamped within [gap_start_s, gap_start_s + gap_s) (host clock)."""
     cal = flight.scenario.true_calibration
     kept = [o for o in observations if not gap_start_s <= o.t_s < gap_start_s + gap_s]
-    filt = ImuRadarFilter(cal, config)
+    filt = ImuRadarFilter(cal, config, chirps_of(flight, doppler_variance))
     track = filt.run(kept, inertial.samples, flight.imu)
     off_cal = cal.imu_time_offset_s
     g0, g1 = gap_start_s + off_cal, gap_start_s + gap_s + off_cal
@@ -236,6 +263,15 @@ def main(argv=None) -> int:
     ap.add_argument("--filter-option", action="append", default=[], metavar="NAME=VALUE",
                     help="a FilterConfig field for the filter, VALUE a Python literal (repeatable), e.g. "
                          "attitude_axes='yaw' or use_radial_velocity=False")
+    ap.add_argument("--snr-db-at-1m", type=float, default=35.0, help="the anchor's SNR at 1 m (default 35 dB)")
+    ap.add_argument("--imu-noise-scale", type=float, default=1.0,
+                    help="multiply the simulated IMU's white noise and bias walks by this (the filter keeps its "
+                         "own settings: a user's IMU that is not the one configured)")
+    ap.add_argument("--imu-noise", metavar="FILE.yaml",
+                    help="the filter's IMU noise settings from this file (an imu: block, hw_docs/fusion.md §3.1)")
+    ap.add_argument("--fixed-doppler-sigma", action="store_true",
+                    help="the Doppler row at the fixed radial_velocity_sigma_m_s (the filter before the "
+                         "per-observation Doppler variance) instead of each observation's own")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     rows = []
@@ -253,19 +289,28 @@ def main(argv=None) -> int:
         config = FilterConfig(**options)
     except (TypeError, ValueError) as exc:
         ap.error(f"--filter-option: {exc}")
+    if args.imu_noise:
+        import yaml
+
+        try:
+            with open(args.imu_noise, encoding="utf-8") as fh:
+                config = imu_noise_config(yaml.safe_load(fh), config, args.imu_noise)
+        except (OSError, yaml.YAMLError, ValueError) as exc:
+            ap.error(f"--imu-noise: {exc}")
     print(f"{'speed':>6} {'gap':>5} | {'single-shot: avail  p50   p90  rot50':<38} | "
           f"{'ekf: avail  p50   p90  rot50  acc  NEES':<42}")
     print(f"{'m/s':>6} {'ms':>5} | {'':>14}%    cm    cm   deg   | {'':>8}%    cm    cm   deg    %   (3)")
     recovery_input = None
     for speed in args.speeds:
         for gap_ms in args.gaps_ms:
-            flight, inertial = make_flight(speed, gap_ms * 1e-3, args.seconds, args.seed)
+            flight, inertial = make_flight(speed, gap_ms * 1e-3, args.seconds, args.seed, args.snr_db_at_1m,
+                                           scaled_imu(args.imu_noise_scale))
             if args.perfect_attitude:
                 flight = perfect_attitude(flight)
             loc = localizer_for(flight)
             ss = single_shot(flight, loc)
             obs = observations_of(flight, loc)
-            ek = filter_run(flight, inertial, obs, args.warmup, config)
+            ek = filter_run(flight, inertial, obs, args.warmup, config, not args.fixed_doppler_sigma)
             rows.append({"speed_m_s": speed, "gap_ms": gap_ms, "single_shot": ss, "ekf": ek,
                          "observations": observation_check(flight, obs)})
             print(f"{speed:6.2f} {gap_ms:5.0f} | {100 * ss['availability']:18.1f} {100 * ss.get('p50_m', np.nan):5.2f} "
@@ -277,7 +322,8 @@ def main(argv=None) -> int:
                 recovery_input = (flight, inertial, obs)
     recovery = []
     if recovery_input is None:
-        flight, inertial = make_flight(1.0, 0.010, args.seconds, args.seed)
+        flight, inertial = make_flight(1.0, 0.010, args.seconds, args.seed, args.snr_db_at_1m,
+                                       scaled_imu(args.imu_noise_scale))
         if args.perfect_attitude:
             flight = perfect_attitude(flight)
         loc = localizer_for(flight)
@@ -286,7 +332,7 @@ def main(argv=None) -> int:
     for gap in (1.0, 3.0):
         if start + gap + 1.0 > args.seconds:
             continue
-        r = gap_recovery(*recovery_input, start, gap, config)
+        r = gap_recovery(*recovery_input, start, gap, config, not args.fixed_doppler_sigma)
         recovery.append(r)
         print(f"gap {gap:.0f} s at 1 m/s: error at gap end {100 * r['error_at_gap_end_m']:.1f} cm, peak valid "
               f"{100 * r['peak_valid_error_in_gap_m']:.1f} cm, peak in the 0.5 s after "
@@ -302,6 +348,12 @@ def main(argv=None) -> int:
               .format(*(f(o[k] * (100 if k.startswith("radial") else 1) for o in oc)
                         for k in ("range_z_mean", "range_z_std", "sin_z_mean", "sin_z_std",
                                   "radial_velocity_err_std_m_s") for f in (min, max))))
+        print("Doppler error over its own σ (SNR, chirp; mifly.core.ekf.doppler): std {:.2f}…{:.2f}, |z| p99 "
+              "{:.1f}…{:.1f}; σ median {:.1f}…{:.1f} cm/s; Doppler rows gated out {:.1f}…{:.1f} % of accepted "
+              "observations".format(*(f(v) for vals in (
+                  [o["radial_velocity_z_std"] for o in oc], [o["radial_velocity_z_abs_p99"] for o in oc],
+                  [100 * o["radial_velocity_sigma_median_m_s"] for o in oc],
+                  [100 * r["ekf"]["doppler_rejected"] for r in rows]) for f in (min, max, ) for v in [vals])))
     rates = [r["ekf"]["imu_samples_per_s"] for r in rows]
     if rates:
         print(f"filter cost: {np.median(rates):.0f} IMU samples/s (median over flights, with its radar updates)")

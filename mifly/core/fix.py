@@ -29,6 +29,9 @@ class RadarObservation:
         var_range_m2, var_sin: CRB-style variances at the measured SNR (hw_docs/localizer.md §6).
         detection_ratio: ours' detection statistic over its threshold (≥ 1 for every observation; NaN for the
             baseline, which gates on ``snr_db``).
+        var_radial_velocity_m2_s2: variance of ``radial_velocity_m_s`` at the measured SNR, (m/s)² (optional: NaN
+            when not computed; :func:`mifly.core.ekf.doppler.with_doppler_variance` fills it from ``snr_post_fft_db``
+            and the chirp, hw_docs/fusion.md §3).
     """
 
     radar: str
@@ -44,6 +47,7 @@ class RadarObservation:
     var_range_m2: float
     var_sin: float
     detection_ratio: float = float("nan")
+    var_radial_velocity_m2_s2: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,8 @@ the flight controller reports ``Exp(β) R_true``; its z component is the heading
 * Radar measurement, per observation at its own time stamp (no pairing): the vector from radar i to the anchor
   in the body frame is ``d = −Rᵀ p − l_i`` (anchor at the origin of ``a``, lever arm ``l_i``), and the radar
   measures ``r = |d|`` and ``s = b_i · d / |d|`` (frames.md §5.1, the model of :mod:`mifly.core.geometry`), optionally
-  also the Doppler range rate ``ṙ = u · ḋ``.
+  also the Doppler range rate ``ṙ = u · ḋ``, whose variance comes from the observation's own SNR and the chirp
+  (:mod:`~mifly.core.ekf.doppler`).
 * Attitude measurement (optional): the flight controller's attitude, the heading reference — yaw about the
   anchor's vertical is unobservable from the gyro and the radars alone (rotating the drone and its position about
   the vertical through the anchor changes no radar measurement).
@@ -30,10 +31,12 @@ in, :class:`FilterState`, :class:`UpdateResult`, :class:`FilterTrack` out), :mod
 (the radar and yaw measurement models with their Jacobians) and :mod:`~mifly.core.ekf.imu_radar_filter`
 (:class:`ImuRadarFilter`: propagation, updates, gating, (re-)initialization, the batch run).
 """
-from mifly.core.ekf.config import METHOD, FilterConfig
+from mifly.core.ekf.config import IMU_NOISE_FIELDS, METHOD, FilterConfig, imu_noise_config
+from mifly.core.ekf.doppler import doppler_velocity_crb, doppler_velocity_variance, with_doppler_variance
 from mifly.core.ekf.imu_radar_filter import ImuRadarFilter
 from mifly.core.ekf.measurements import radar_measurement, yaw_measurement
 from mifly.core.ekf.state import GRAVITY_M_S2, STATE_DIM, FilterState, FilterTrack, InertialSamples, UpdateResult
 
 __all__ = ["ImuRadarFilter", "FilterConfig", "FilterState", "FilterTrack", "InertialSamples", "UpdateResult",
-           "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "yaw_measurement", "METHOD"]
+           "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "yaw_measurement", "METHOD",
+           "IMU_NOISE_FIELDS", "imu_noise_config", "doppler_velocity_variance", "doppler_velocity_crb", "with_doppler_variance"]

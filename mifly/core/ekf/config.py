@@ -3,13 +3,14 @@ source's use, gating and re-initialization; validated on construction, units in 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from mifly.core.validate import as_finite_array, check_range
 
-__all__ = ["FilterConfig", "METHOD"]
+__all__ = ["FilterConfig", "METHOD", "IMU_NOISE_FIELDS", "imu_noise_config"]
 
 #: The method's name (beside the single-shot localizer's "mifly" and "baseline").
 METHOD = "ekf"
@@ -31,7 +32,9 @@ class FilterConfig:
         range_sigma_floor_m, sin_sigma_floor: added in quadrature to each observation's own σ (model error).
         measurement_variance_scale: multiplies each observation's own variances (CRB-style → actual).
         use_radial_velocity: also use the Doppler range rate of observations that carry one.
-        radial_velocity_sigma_m_s: its σ, m/s.
+        radial_velocity_sigma_m_s: its σ for an observation that carries no variance of its own, m/s.
+        radial_velocity_sigma_floor_m_s: added in quadrature to an observation's own Doppler σ (its
+            ``var_radial_velocity_m2_s2`` times ``measurement_variance_scale``), m/s.
         attitude_axes: what the attitude source (the flight controller) is used for: "full" (its whole attitude)
             or "yaw" (heading only; roll and pitch are then observable from the accelerometer and the radars, but
             weakly — a tilt error and a horizontal accelerometer bias look alike until the drone turns).
@@ -66,6 +69,7 @@ class FilterConfig:
     measurement_variance_scale: float = 1.5
     use_radial_velocity: bool = True
     radial_velocity_sigma_m_s: float = 0.05
+    radial_velocity_sigma_floor_m_s: float = 0.05
     attitude_axes: str = "full"
     attitude_sigma_rad: tuple = (float(np.deg2rad(0.3)),) * 3
     attitude_bias_sigma_rad: tuple = (float(np.deg2rad(0.5)),) * 3
@@ -86,6 +90,7 @@ class FilterConfig:
             "init_gyro_bias_sigma_rad_s": (0.0, 1.0), "init_accel_bias_sigma_m_s2": (0.0, 10.0),
             "range_sigma_floor_m": (0.0, 1.0), "sin_sigma_floor": (0.0, 1.0),
             "measurement_variance_scale": (0.0, 1e4), "radial_velocity_sigma_m_s": (0.0, 10.0),
+            "radial_velocity_sigma_floor_m_s": (0.0, 10.0),
             "attitude_period_s": (0.0, 10.0), "init_pair_dt_s": (0.0, 1.0), "max_coast_s": (0.0, 60.0),
             "max_imu_dt_s": (0.0, 10.0), "max_lag_s": (0.0, 10.0), "attitude_bias_walk": (0.0, 1.0),
         }
@@ -107,3 +112,51 @@ class FilterConfig:
             if np.any(att <= 0) or np.any(att > 3.2):
                 raise ValueError(f"{name} must lie within (0, 3.2] rad per axis, got {att.tolist()}")
             object.__setattr__(self, name, tuple(float(x) for x in att))
+
+
+#: The IMU's noise settings (the ``imu:`` block of an IMU noise file), with their units and upper limits.
+IMU_NOISE_FIELDS = {"gyro_noise_density": ("rad/s/√Hz", 1.0), "accel_noise_density": ("m/s²/√Hz", 10.0),
+                    "gyro_bias_walk": ("rad/s²/√Hz", 1.0), "accel_bias_walk": ("m/s³/√Hz", 10.0)}
+
+
+def imu_noise_config(doc, base: FilterConfig | None = None, where: str = "imu noise") -> FilterConfig:
+    """``base`` (default ``FilterConfig()``) with the IMU's own noise settings from an already-parsed document
+    (hw_docs/fusion.md §3.1: how to read them off a datasheet or an Allan-variance plot)::
+
+        imu:
+          gyro_noise_density: 2.4e-4     # rad/s/√Hz
+          accel_noise_density: 1.8e-3    # m/s²/√Hz
+          gyro_bias_walk: 2.0e-5         # rad/s²/√Hz
+          accel_bias_walk: 2.0e-4        # m/s³/√Hz
+          source: "BMI088 datasheet ×2 for vibration"   # optional, free text
+
+    All four numbers are required (a missing one would silently be the simulator's). The ``imu:`` level may be
+    left out. Raises ValueError ``"<where>: imu.<name>: …"`` naming the parameter.
+    """
+    base = FilterConfig() if base is None else base
+    if not isinstance(base, FilterConfig):
+        raise ValueError(f"base must be a FilterConfig, got {type(base).__name__}")
+    block = doc.get("imu", doc) if isinstance(doc, dict) else doc
+    if not isinstance(doc, dict) or (isinstance(doc, dict) and "imu" in doc and set(doc) != {"imu"}):
+        extra = sorted(set(map(str, doc)) - {"imu"}) if isinstance(doc, dict) else []
+        raise ValueError(f"{where}: " + (f"{extra[0]}: unknown field (allowed: imu)" if extra else
+                                         "expected a mapping with an 'imu:' block"))
+    if not isinstance(block, dict):
+        raise ValueError(f"{where}: imu: must be a mapping of {', '.join(IMU_NOISE_FIELDS)}")
+    unknown = sorted(set(map(str, block)) - set(IMU_NOISE_FIELDS) - {"source"})
+    if unknown:
+        raise ValueError(f"{where}: imu.{unknown[0]}: unknown field (allowed: {', '.join(IMU_NOISE_FIELDS)}, "
+                         "source)")
+    values = {}
+    for name, (unit, hi) in IMU_NOISE_FIELDS.items():
+        if name not in block:
+            raise ValueError(f"{where}: imu.{name}: missing ({unit}; hw_docs/fusion.md §3.1 says how to read it "
+                             "off the IMU's datasheet or an Allan-variance plot)")
+        v = block[name]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and 0 < v <= hi
+        if not ok:
+            raise ValueError(f"{where}: imu.{name}: must be a finite number > 0 and <= {hi:g} ({unit}), got {v!r}")
+        values[name] = float(v)
+    if "source" in block and not isinstance(block["source"], str):
+        raise ValueError(f"{where}: imu.source: must be text, got {block['source']!r}")
+    return replace(base, **values)

@@ -12,7 +12,9 @@ import numpy as np
 from mifly.core.calibration_record import Calibration
 from mifly.core import geometry
 from mifly.core.ekf.config import FilterConfig
+from mifly.core.ekf.doppler import with_doppler_variance
 from mifly.core.ekf.measurements import radar_measurement, yaw_measurement
+from mifly.core.ekf.smoother import SmootherNodes, pack_nominal
 from mifly.core.ekf.state import (GRAVITY_M_S2, STATE_DIM, _BA, _BG, _BT, _P, _TH, _V, FilterState, FilterTrack,
                                   InertialSamples, UpdateResult, _exp, _log, _skew)
 from mifly.core.fix import NoFix, PoseFix, RadarObservation
@@ -37,15 +39,28 @@ class ImuRadarFilter:
     Args:
         calibration: mountings, lever arms, per-radar latency and the IMU time offset (identity by default).
         config: :class:`FilterConfig`.
+        chirp_configs: optional ``{"H": ChirpConfig, "V": ChirpConfig}``, the radars' chirps: an observation
+            without its own Doppler variance (``var_radial_velocity_m2_s2`` NaN) gets one from its SNR and its chirp
+            (:func:`mifly.core.ekf.doppler.with_doppler_variance`); without them such an observation's Doppler row
+            takes ``radial_velocity_sigma_m_s``.
     """
 
-    def __init__(self, calibration: Calibration | None = None, config: FilterConfig | None = None):
+    def __init__(self, calibration: Calibration | None = None, config: FilterConfig | None = None,
+                 chirp_configs: dict | None = None):
         self.config = FilterConfig() if config is None else config
         if not isinstance(self.config, FilterConfig):
             raise ValueError(f"config must be a FilterConfig, got {type(self.config).__name__}")
         self.calibration = Calibration.identity() if calibration is None else calibration
         if not isinstance(self.calibration, Calibration):
             raise ValueError(f"calibration must be a Calibration, got {type(self.calibration).__name__}")
+        if chirp_configs is not None and not isinstance(chirp_configs, dict):
+            raise ValueError(f"chirp_configs must be a dict radar → ChirpConfig, got {type(chirp_configs).__name__}")
+        self._chirp = dict(chirp_configs or {})
+        for name, cfg in self._chirp.items():
+            if name not in RADAR_NAMES or not all(hasattr(cfg, k) for k in ("chirps_per_frame", "num_rx",
+                                                                              "chirp_period_s", "center_hz")):
+                raise ValueError(f"chirp_configs[{name!r}] must be a ChirpConfig of radar H or V, got "
+                                 f"{type(cfg).__name__}")
         self._R_mount, self._arms, b = radar_mountings(self.calibration)
         self._baseline = {n: b[i] for i, n in enumerate(RADAR_NAMES)}
         self._arm = {n: self._arms[i] for i, n in enumerate(RADAR_NAMES)}
@@ -54,6 +69,7 @@ class ImuRadarFilter:
         # chi-square quantile with k degrees of freedom = 2 · inverse regularized lower gamma(k/2, p)
         self._gate = {k: 2.0 * float(gammaincinv(k / 2.0, self.config.gate_probability)) for k in (1, 2, 3)}
         self.doppler_rejected = 0  # Doppler rows dropped by their own gate (the range and angle still used)
+        self._nodes = None  # smoother nodes [t, x_prior, P_prior, F, x_post, P_post, segment_start] when kept
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -61,6 +77,7 @@ class ImuRadarFilter:
         """Forget everything (uninitialized, no IMU sample held)."""
         self._t = None  # filter time (IMU clock)
         self._sample = None  # held IMU sample (gyro, accel)
+        self._imu_dt = None  # interval between the last two IMU samples, s
         self._init = False
         self._p = self._v = self._R = self._bg = self._ba = self._beta = None
         self._P = None
@@ -134,6 +151,12 @@ class ImuRadarFilter:
         self._last_accept_t = float(t_s)
         self._rejections = 0
         self._pending = {}
+        if self._nodes is not None:
+            x = self._nominal()
+            self._nodes.append([self._t, x, P.copy(), None, x, P.copy(), True])
+
+    def _nominal(self) -> np.ndarray:
+        return pack_nominal(self._p, self._v, self._R, self._bg, self._ba, self._beta)
 
     def initialize_from_fix(self, fix: PoseFix, velocity_m_s=(0.0, 0.0, 0.0)) -> None:
         """Start from a single-shot fix (its time stamp mapped to the IMU clock with ``imu_time_offset_s``)."""
@@ -175,18 +198,20 @@ class ImuRadarFilter:
         self._take_sample(t_s, w, f)
 
     def _take_sample(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
+        if self._sample is not None and t_s > self._sample[0]:
+            self._imu_dt = t_s - self._sample[0]
         if self._init and self._sample is not None:
-            self._integrate(t_s - self._t, 0.5 * (self._sample[1] + w), 0.5 * (self._sample[2] + f))
+            self._integrate(t_s - self._t, 0.5 * (self._sample[1] + w), 0.5 * (self._sample[2] + f), t_s)
         self._t = t_s
         self._sample = (t_s, w.copy(), f.copy())
 
     def _propagate_to(self, t_s: float) -> None:
         """Integrate to ``t_s`` with the held sample (between two IMU samples)."""
         if self._init and self._sample is not None and t_s > self._t:
-            self._integrate(t_s - self._t, self._sample[1], self._sample[2])
+            self._integrate(t_s - self._t, self._sample[1], self._sample[2], t_s)
         self._t = max(self._t, t_s) if self._t is not None else t_s
 
-    def _integrate(self, dt: float, gyro: np.ndarray, accel: np.ndarray) -> None:
+    def _integrate(self, dt: float, gyro: np.ndarray, accel: np.ndarray, t_end: float) -> None:
         if dt <= 0:
             return
         c = self.config
@@ -212,6 +237,9 @@ class ImuRadarFilter:
         P = F @ self._P @ F.T
         P[3:, 3:] += np.diag(q)
         self._P = 0.5 * (P + P.T)
+        if self._nodes is not None:
+            x = self._nominal()
+            self._nodes.append([float(t_end), x, self._P, F, x, self._P, False])
 
     # -- measurements ----------------------------------------------------------------------------------------
     def update(self, observation: RadarObservation | NoFix) -> UpdateResult:
@@ -234,6 +262,8 @@ class ImuRadarFilter:
         if observation.range_m <= 0 or observation.var_range_m2 <= 0 or observation.var_sin <= 0:
             raise ValueError("observation.range_m, var_range_m2 and var_sin must be positive")
         radar = observation.radar
+        if radar in self._chirp:
+            observation = with_doppler_variance(observation, self._chirp[radar])
         t = self.observation_time_s(observation)
         if self._t is None:
             return UpdateResult(t, radar, False, reason="not initialized: no IMU sample yet")
@@ -278,15 +308,30 @@ class ImuRadarFilter:
         if c.use_radial_velocity and isinstance(vr, (int, float, np.floating)) and math.isfinite(vr):
             # the Doppler row has heavy tails at low SNR: a wild one is dropped on its own (its own 1-dof gate),
             # never taking the range and angle of the same observation with it
+            # the predicted range rate uses the held gyro sample's ω, whose white noise (σ² = density² / dt per
+            # sample) is in no state: it adds (∂ṙ/∂ω) σ² (∂ṙ/∂ω)ᵀ, with ∂ṙ/∂ω = −∂ṙ/∂b_g
+            var_d = self.doppler_variance(obs)
+            if self._imu_dt is not None:
+                var_d += c.gyro_noise_density ** 2 / self._imu_dt * float(H[2, _BG] @ H[2, _BG])
             y_d = vr - h[2]
-            S_d = float(H[2] @ self._P @ H[2]) + c.radial_velocity_sigma_m_s ** 2
+            S_d = float(H[2] @ self._P @ H[2]) + var_d
             if y_d * y_d / S_d <= self._gate[1]:
                 z.append(vr)
-                var.append(c.radial_velocity_sigma_m_s ** 2)
+                var.append(var_d)
                 rows.append(2)
             else:
                 self.doppler_rejected += 1
         return self._apply(np.array(z) - h[rows], H[rows], np.diag(var), t, obs.radar)
+
+    def doppler_variance(self, observation: RadarObservation) -> float:
+        """The Doppler row's variance, (m/s)²: ``measurement_variance_scale × var_radial_velocity_m2_s2 +
+        radial_velocity_sigma_floor_m_s²`` when the observation carries its own variance (finite, > 0), else
+        ``radial_velocity_sigma_m_s²``."""
+        c = self.config
+        v = observation.var_radial_velocity_m2_s2
+        if isinstance(v, (int, float, np.floating)) and math.isfinite(v) and v > 0:
+            return c.measurement_variance_scale * float(v) + c.radial_velocity_sigma_floor_m_s ** 2
+        return c.radial_velocity_sigma_m_s ** 2
 
     def update_attitude(self, t_s: float, R_df_a) -> UpdateResult:
         """Apply the heading/attitude source (the flight controller's attitude ``R_df_a (3, 3)``) at IMU-clock
@@ -341,6 +386,9 @@ class ImuRadarFilter:
         G[_TH, _TH] = np.eye(3) - 0.5 * _skew(dx[_TH])
         P = G @ P @ G.T
         self._P = 0.5 * (P + P.T)
+        if self._nodes:
+            self._nodes[-1][4] = self._nominal()
+            self._nodes[-1][5] = self._P
         return UpdateResult(t, source, True, nis)
 
     # -- (re-)initialization ---------------------------------------------------------------------------------
@@ -395,7 +443,7 @@ class ImuRadarFilter:
 
     # -- batch -----------------------------------------------------------------------------------------------
     def run(self, observations: list, imu: InertialSamples, attitude: ImuLog | None = None,
-            initial_fix: PoseFix | None = None) -> FilterTrack:
+            initial_fix: PoseFix | None = None, *, keep_smoother_data: bool = False) -> FilterTrack:
         """Filter a whole recording; one output row per IMU sample.
 
         Args:
@@ -405,6 +453,9 @@ class ImuRadarFilter:
             attitude: the flight controller's attitude log (IMU clock), the heading reference, applied every
                 ``attitude_period_s``; None to run on the gyro alone after ``initial_fix``.
             initial_fix: start from this single-shot fix instead of the first H/V pair.
+            keep_smoother_data: also keep every propagation step's predicted and updated state, covariance and
+                transition (``track.nodes``, ``track.node_index``) for :func:`mifly.core.ekf.smoother.smooth_track`
+                — about 7.8 kB per node, a node per IMU sample and per radar observation.
         Raises ValueError when neither ``attitude`` nor ``initial_fix`` is given (nothing fixes the yaw).
         """
         if not isinstance(imu, InertialSamples):
@@ -419,7 +470,11 @@ class ImuRadarFilter:
         for i, o in enumerate(observations):
             if not isinstance(o, (RadarObservation, NoFix)):
                 raise ValueError(f"observations[{i}] must be a RadarObservation or NoFix, got {type(o).__name__}")
+        if not isinstance(keep_smoother_data, bool):
+            raise ValueError(f"keep_smoother_data must be a bool, got {keep_smoother_data!r}")
         self.reset()
+        self._nodes = [] if keep_smoother_data else None
+        node_index = np.full(len(imu), -1, dtype=np.int64)
         obs = [o for o in observations if isinstance(o, RadarObservation)]
         t_obs = np.array([self.observation_time_s(o) for o in obs], dtype=float)
         order = np.argsort(t_obs, kind="stable")
@@ -465,6 +520,8 @@ class ImuRadarFilter:
                 out_p[k], out_v[k], out_R[k] = self._p, self._v, self._R
                 out_bg[k], out_ba[k], out_beta[k], out_P[k] = self._bg, self._ba, self._beta, self._P
                 valid[k] = self.valid()
+                if self._nodes:
+                    node_index[k] = len(self._nodes) - 1
         updates.extend(UpdateResult(float(t_obs[i]), obs[i].radar, False, reason="after the last IMU sample")
                        for i in range(j, len(obs)))
         updates.sort(key=lambda u: u.t_s)
@@ -472,7 +529,25 @@ class ImuRadarFilter:
         ok = ~np.isnan(out_R[:, 0, 0])
         if ok.any():
             quat[ok] = matrix_to_quat(out_R[ok])
+        nodes = None
+        if self._nodes is not None:
+            nodes = _stack_nodes(self._nodes)
+            self._nodes = None
         return FilterTrack(t_s=imu.t_s.copy(), position_m=out_p, velocity_m_s=out_v, R_df_a=out_R, quat_wxyz=quat,
                            gyro_bias_rad_s=out_bg, accel_bias_m_s2=out_ba, attitude_source_bias_rad=out_beta,
-                           covariance=out_P, valid=valid,
-                           updates=updates)
+                           covariance=out_P, valid=valid, updates=updates, nodes=nodes,
+                           node_index=node_index if nodes is not None else None)
+
+
+def _stack_nodes(nodes: list) -> SmootherNodes:
+    K = len(nodes)
+    eye = np.eye(STATE_DIM)
+    if K == 0:
+        z = np.zeros((0, STATE_DIM, STATE_DIM))
+        return SmootherNodes(np.zeros(0), np.zeros((0, 24)), z, z.copy(), np.zeros((0, 24)), z.copy(),
+                             np.zeros(0, dtype=bool))
+    return SmootherNodes(t_s=np.array([n[0] for n in nodes], dtype=float),
+                         x_prior=np.array([n[1] for n in nodes]), P_prior=np.array([n[2] for n in nodes]),
+                         F=np.array([eye if n[3] is None else n[3] for n in nodes]),
+                         x_post=np.array([n[4] for n in nodes]), P_post=np.array([n[5] for n in nodes]),
+                         segment_start=np.array([n[6] for n in nodes], dtype=bool))

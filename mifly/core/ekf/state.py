@@ -132,6 +132,9 @@ class FilterTrack:
         covariance: (N, 18, 18) error-state covariance (NaN before initialization).
         valid: (N,) bool — initialized and not coasting beyond ``max_coast_s`` (never a stale pose as new).
         updates: [UpdateResult] of every radar observation and attitude measurement, in time order.
+        nodes: the forward pass's nodes for the smoother (``mifly.core.ekf.smoother.SmootherNodes``) when run with
+            ``keep_smoother_data=True``, else None.
+        node_index: (N,) int, the node each row's estimate is (−1 before initialization), or None.
     """
 
     t_s: np.ndarray
@@ -145,6 +148,8 @@ class FilterTrack:
     covariance: np.ndarray
     valid: np.ndarray
     updates: list = field(default_factory=list)
+    nodes: object = None
+    node_index: np.ndarray | None = None
 
     def position_sigma_m(self) -> np.ndarray:
         """(N,) ``√trace`` of the position covariance, m."""
