@@ -14,7 +14,8 @@ Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and 
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
 with the middle anchor 30 cm from where the site file says. ``--survey`` solves the anchors' positions from the
 nominal flight's single-anchor fixes (``mifly.core.site_survey``, the first anchor given) and prints each one's
-error against the truth, its stated σ and their ratio.
+error against the truth, its stated σ (random + the attitude's systematic part, ``--attitude-sigma-deg``) and
+their ratio.
 """
 from __future__ import annotations
 
@@ -127,6 +128,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--faults", action="store_true", help="also a wrong frequency and a moved anchor")
     ap.add_argument("--survey", action="store_true", help="also solve the anchor positions from the fixes")
+    ap.add_argument("--attitude-sigma-deg", type=float, nargs=2, default=(0.5, 0.5), metavar=("TILT", "YAW"),
+                    help="the survey's constant attitude error σ (as `mifly site solve --attitude-sigma-deg`)")
     args = ap.parse_args()
 
     from mifly.core.site import site_document, site_from_document
@@ -144,12 +147,21 @@ def main() -> None:
         from mifly.core.site_survey import solve_anchor_positions
 
         a0 = site.anchors[0]
-        r = solve_anchor_positions([row["singles"] for row in rows], a0.id, a0.position_m, ids)
-        result["survey"] = {"pairs_used": r.pairs_used, "chi2_per_dof": round(r.residual_chi2 / max(r.dof, 1), 2),
-                            "unobservable": r.unobservable, "anchors": {
-                                a.id: {"error_m": [round(float(v), 4) for v in r.positions_m[a.id] - a.position_m],
-                                       "sigma_m": [round(float(v), 4) for v in np.sqrt(np.diag(r.covariance_m2[a.id]))]}
-                                for a in site.anchors[1:] if a.id in r.positions_m}}
+        r = solve_anchor_positions([row["singles"] for row in rows], a0.id, a0.position_m, ids,
+                                   attitude_sigma_rad=tuple(np.radians(args.attitude_sigma_deg)))
+
+        def _entry(a):
+            e = r.positions_m[a.id] - a.position_m
+            s = np.sqrt(np.diag(r.covariance_m2[a.id]))
+            return {"error_m": [round(float(v), 4) for v in e], "sigma_m": [round(float(v), 4) for v in s],
+                    "sigma_random_m": [round(float(v), 4) for v in np.sqrt(np.diag(r.covariance_random_m2[a.id]))],
+                    "error_over_sigma": [round(float(v), 2) for v in e / s],
+                    "nees": round(float(e @ np.linalg.solve(r.covariance_m2[a.id], e)), 2)}
+
+        result["survey"] = {"pairs_used": r.pairs_used, "pairs_rejected": r.pairs_rejected,
+                            "chi2_per_dof": round(r.residual_chi2 / max(r.dof, 1), 2), "scale": round(r.scale, 3),
+                            "attitude_sigma_deg": list(args.attitude_sigma_deg), "unobservable": r.unobservable,
+                            "anchors": {a.id: _entry(a) for a in site.anchors[1:] if a.id in r.positions_m}}
     if args.faults:
         mid = args.anchors // 2
         doc = site_document(site)
