@@ -146,31 +146,59 @@ def anchor_spectrum(frame, cfg, *, f_mod_hz: float | None = None, iq_sign: int =
         raise ValueError(f"max_range_m must be a positive number, got {max_range_m!r}")
     if f_mod_hz is not None and not (isinstance(f_mod_hz, (int, float)) and math.isfinite(f_mod_hz)):
         raise ValueError(f"f_mod_hz must be a finite number or None, got {f_mod_hz!r}")
-    x = frame.iq()  # (rx, chirps, samples)
-    x = x - x.mean(axis=-1, keepdims=True)
+    import scipy.fft
+
+    c = np.asarray(frame.codes, dtype=np.float32)  # (chirps, rx, I/Q, samples)
+    x = (c[:, :, 0, :] + 1j * c[:, :, 1, :]).astype(np.complex64)
+    x -= x.mean(axis=-1, keepdims=True)
     if iq_sign == -1:
         x = np.conj(x)
     n = x.shape[-1]
     L = n * pad
-    spec = np.fft.fft(x * np.hanning(n), n=L, axis=-1)
-    power = np.mean(spec.real ** 2 + spec.imag ** 2, axis=(0, 1))  # (L,) in FFT order
+    spec = scipy.fft.fft(x * _hann32(n), n=L, axis=-1)
+    power = np.mean(spec.real ** 2 + spec.imag ** 2, axis=(0, 1), dtype=np.float64)  # (L,) in FFT order
     step_m = cfg.range_resolution_m / pad
-    k = np.arange(int(min(max_range_m, 0.5 * cfg.fs_hz / cfg.beat_hz_per_m) / step_m) + 1)
+    k = np.arange(int(min(max_range_m, 0.5 * cfg.fs_hz / cfg.beat_hz_per_m) / step_m) + 1, dtype=float)
     idx = np.arange(L)
 
     def at(bins):
-        return 10.0 * np.log10(np.interp(bins, idx, power, period=L) + 1e-12)
+        return np.round(10.0 * np.log10(np.interp(bins, idx, power, period=L) + 1e-12), 2).tolist()
 
-    out = {"range_m": [round(float(v), 4) for v in k * step_m], "profile_db": _rounded(at(k)),
-           "lower_db": None, "upper_db": None}
+    out = {"range_m": np.round(k * step_m, 4).tolist(), "profile_db": at(k), "lower_db": None, "upper_db": None}
     if f_mod_hz is not None:
         km = float(f_mod_hz) / cfg.bin_hz * pad
-        out["lower_db"], out["upper_db"] = _rounded(at(k - km)), _rounded(at(k + km))
+        out["lower_db"], out["upper_db"] = at(k - km), at(k + km)
     return out
 
 
-def _rounded(a) -> list:
-    return [round(float(v), 2) for v in a]
+_HANN: dict = {}
+
+
+def _hann32(n: int) -> np.ndarray:
+    if n not in _HANN:
+        _HANN[n] = np.hanning(n).astype(np.float32)
+    return _HANN[n]
+
+
+def _quat_wxyz(R) -> np.ndarray:
+    """A rotation matrix as a Hamilton quaternion (w, x, y, z), w ≥ 0 (:func:`mifly.core.frames.matrix_to_quat`
+    without its checks, for a matrix that is already a rotation)."""
+    R = np.asarray(R, dtype=float)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    else:
+        i = int(np.argmax([R[0, 0], R[1, 1], R[2, 2]]))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        q = np.empty(4)
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
 
 
 def _finite(v):
@@ -257,6 +285,8 @@ class FoxgloveView:
         host: address to listen on (127.0.0.1: this machine only; 0.0.0.0: every interface).
         frame_id: the pose's frame until :meth:`on_start` says ("anchor", or "site" with a site).
         spectrum_hz: at most this many spectra per radar and second (the rest are counted in ``decimated``).
+        pair_hz: at most this many pairs' outcomes per second (pose, transforms, detections, error; the rest are
+            counted in ``decimated``): a display needs no more, and each costs the view's thread CPU.
         status_period_s: at most one status per this interval.
         queue_size: items waiting for the view's thread; beyond, new ones are dropped (``dropped``).
         truth: optional ``truth(t_s) → (position_m (3,), R_df_a (3, 3))`` in the pose's frame at host time t_s
@@ -266,12 +296,13 @@ class FoxgloveView:
     """
 
     def __init__(self, port: int = 0, host: str = "127.0.0.1", *, frame_id: str = "anchor",
-                 spectrum_hz: float = 10.0, status_period_s: float = 0.2, queue_size: int = 1024,
+                 spectrum_hz: float = 10.0, pair_hz: float = 30.0, status_period_s: float = 0.2,
+                 queue_size: int = 1024,
                  truth: Callable | None = None, clock: Callable[[], float] = time.monotonic):
         port = check_port(port)
         if not isinstance(host, str) or not host:
             raise ValueError(f"host must be a non-empty string, got {host!r}")
-        for name, v in (("spectrum_hz", spectrum_hz), ("status_period_s", status_period_s)):
+        for name, v in (("spectrum_hz", spectrum_hz), ("pair_hz", pair_hz), ("status_period_s", status_period_s)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         if isinstance(queue_size, bool) or not isinstance(queue_size, int) or queue_size < 1:
@@ -283,9 +314,12 @@ class FoxgloveView:
             raise LiveViewError(f"the Foxglove SDK is not installed (pip install foxglove-sdk): {exc}") from None
         self.host, self.frame_id, self.clock = host, str(frame_id), clock
         self.spectrum_period_s = 1.0 / float(spectrum_hz)
+        self.pair_period_s = 1.0 / float(pair_hz)
+        self._last_pair = -math.inf
         self.status_period_s = float(status_period_s)
         self.truth = truth
         self.published = self.dropped = self.decimated = self.errors = 0
+        self.cpu_s = 0.0  # CPU time the view's thread spent publishing
         self._count_lock = threading.Lock()
         self._subs: dict[str, int] = {}
         self._sub_cond = threading.Condition()
@@ -331,7 +365,7 @@ class FoxgloveView:
 
     def stats(self) -> dict:
         """``{"port", "published", "dropped", "decimated", "errors"}``: messages handed to the server, items the
-        full queue refused, spectra skipped for the rate limit, items that failed to publish."""
+        full queue refused, spectra and outcomes skipped for the rate limits, items that failed to publish."""
         return {"port": self.port, "published": self.published, "dropped": self.dropped,
                 "decimated": self.decimated, "errors": self.errors}
 
@@ -411,9 +445,17 @@ class FoxgloveView:
         self._put(("spectrum", radar, frame))
 
     def on_outcome(self, outcome, record: dict) -> None:
-        """One pair's (or unpaired frame's) outcome and its fix record: pose, transforms, detections, error."""
-        if any(self._subs.values()):
-            self._put(("outcome", outcome, record))
+        """One pair's (or unpaired frame's) outcome and its fix record: pose, transforms, detections, error; at
+        most ``pair_hz`` a second."""
+        frames = record.get("frames") or {}
+        if not any(self._subs.values()) or not (frames.get("H") and frames.get("V")):
+            return  # nobody watches, or an unpaired frame (no pair: nothing to show)
+        now = self.clock()
+        if now - self._last_pair < self.pair_period_s:
+            self.decimated += 1
+            return
+        self._last_pair = now
+        self._put(("outcome", outcome, record))
 
     def on_status(self, status: dict) -> None:
         """The pipeline's status, at most every ``status_period_s``."""
@@ -495,10 +537,12 @@ class FoxgloveView:
                 if self._closed.is_set():
                     return
                 continue
+            c0 = time.thread_time()
             try:
                 getattr(self, "_do_" + item[0])(*item[1:])
             except Exception as exc:  # noqa: BLE001 - one bad item never stops the view
                 self._failed(f"publishing {item[0]}", exc)
+            self.cpu_s += time.thread_time() - c0
 
     def _pose_msg(self, t_s, p, q, frame_id):
         from foxglove.messages import Pose, PoseInFrame, Quaternion, Vector3
@@ -538,14 +582,12 @@ class FoxgloveView:
                 p_true, R_true = truth(t)
                 p_true = np.asarray(p_true, dtype=float)
                 if self._subs.get(TRUTH_TOPIC):
-                    self._log(TRUTH_TOPIC, self._pose_msg(t, p_true, matrix_to_quat(np.asarray(R_true)), None))
+                    self._log(TRUTH_TOPIC, self._pose_msg(t, p_true, _quat_wxyz(R_true), None))
                 if self._subs.get(ERROR_TOPIC):
                     e = p - p_true
                     self._log(ERROR_TOPIC, {"timestamp": self._time(t), "t_s": t,
                                             "error_m": float(np.linalg.norm(e)), "error_xyz_m": _jsonable(e),
                                             "sent": bool(record.get("sent"))})
-        if not (record.get("frames") or {}).get("H") or not (record.get("frames") or {}).get("V"):
-            return  # an unpaired frame: no pair, nothing detected
         for n, d in detections_of(outcome).items():
             if not self._subs.get(detection_topic(n)):
                 continue
