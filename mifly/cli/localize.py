@@ -1,10 +1,14 @@
 """``mifly localize RECORDING``: offline localization of a flight recording (the live run's fixes, bit for bit).
 
-Exit codes: 0 ok · 2 bad arguments / calibration file / unusable output · 9 unreadable recording, or one damaged in
-the middle (every intact pair is still localized and written first; the error line says what was lost and where).
+``--method ekf`` runs the IMU–radar filter over the recording instead (its gyro and accelerometer from the recorded
+HIGHRES_IMU messages), ``--smooth`` the fixed-interval RTS smoother over it (hw_docs/fusion.md §8).
+
+Exit codes: 0 ok · 2 bad arguments / calibration file / IMU noise file / unusable output · 9 unreadable recording,
+or one damaged in the middle (every intact pair is still localized and written first; the error line says what was lost and where).
 A recording that was cut short (not closed) is localized up to the cut with a warning, exit 0, as ``mifly radar
 replay`` treats a cut version-1 recording. When the fix count differs from what the recording says the live run made,
-a warning says by how many and why (pairs the live run skipped as late, pairs it never localized).
+a warning says by how many and why (pairs the live run skipped as late, pairs it never localized). 15: ``--method
+ekf`` on a recording without the IMU samples it needs (the line names what is missing).
 """
 from __future__ import annotations
 
@@ -16,15 +20,28 @@ import click
 from mifly.cli.errors import CliError
 
 EXIT_RECORDING = 9
+EXIT_NO_IMU = 15
 
 
 def localize_file(path: str, calibration=None):
     """``(records, reader)``: every fix / NoFix record of the recording at ``path``, localized with the settings it
     was recorded with (``calibration`` overrides the recorded one)."""
+    from mifly.flight_recording import RecordingError
+    from mifly.field.replay import localize_recording
+
+    reader, _chirp, _calibration, localizer, _site = open_recording(path, calibration)
+    try:
+        return localize_recording(reader, localizer), reader
+    except RecordingError as exc:
+        raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+
+
+def open_recording(path: str, calibration=None):
+    """``(reader, chirp_configs, calibration, localizer, site_or_None)`` of the recording at ``path``, with the
+    settings it was recorded with (``calibration`` overrides the recorded one); CliError (exit 9) when unusable."""
     from mifly.core.calibration_record import Calibration
     from mifly.flight_recording import FlightRecordingReader, RecordingError
     from mifly.core.localizer import Localizer, LocalizerConfig
-    from mifly.field.replay import localize_recording
 
     try:
         reader = FlightRecordingReader(path)
@@ -55,6 +72,7 @@ def localize_file(path: str, calibration=None):
     if isinstance(md.get("localizer"), dict):
         known = {k: v for k, v in md["localizer"].items() if k in LocalizerConfig.__dataclass_fields__}
         lcfg = LocalizerConfig(**known)
+    site = None
     if isinstance(md.get("site"), dict):  # a flight over several anchors: the site it was flown with
         from mifly.core.site import SiteError, site_from_document
         from mifly.core.site_localizer import SiteLocalizer
@@ -66,10 +84,76 @@ def localize_file(path: str, calibration=None):
         localizer = SiteLocalizer(chirp, site, calibration, lcfg)
     else:
         localizer = Localizer(chirp, {k: float(v) for k, v in md["f_mod_hz"].items()}, calibration, lcfg)
+    return reader, chirp, calibration, localizer, site
+
+
+def load_imu_noise(path: str | None):
+    """``(FilterConfig, source)``: the filter's settings with the IMU noise of the YAML file at ``path`` (an
+    ``imu:`` block, hw_docs/fusion.md §3.1), or the defaults (the simulator's IMU) when None; CliError exit 2."""
+    import yaml
+
+    from calibration.file import NumberLoader
+    from mifly.core.ekf import FilterConfig, imu_noise_config
+
+    if path is None:
+        return FilterConfig(), None
     try:
-        return localize_recording(reader, localizer), reader
+        with open(path, encoding="utf-8") as fh:
+            doc = yaml.load(fh, Loader=NumberLoader)  # noqa: S506 - a SafeLoader subclass
+    except OSError as exc:
+        raise CliError(f"--imu-noise {path}: cannot read: {exc.strerror or exc}", 2) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise CliError(f"--imu-noise {path}: not valid YAML" + (f" at line {mark.line + 1}" if mark else ""),
+                       2) from None
+    try:
+        return imu_noise_config(doc, where=f"--imu-noise {path}"), path
+    except ValueError as exc:
+        raise CliError(str(exc), 2) from None
+
+
+def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float) -> tuple[list[dict], dict]:
+    """``(rows, summary)``: method "ekf" (and, with ``smooth``, the RTS smoother) over the recording at ``path`` —
+    poses CSV rows at ``rate_hz`` (:func:`mifly.offline.smoothing.track_rows`) and counts for the summary."""
+    from mifly.core.fix import RadarObservation
+    from mifly.flight_recording import RecordingError
+    from mifly.offline.smoothing import NoInertialData, ekf_tracks, inertial_from_recording, track_rows
+
+    reader, chirp, calibration, localizer, site = open_recording(path, calibration)
+    if site is not None:
+        raise CliError(f"{path}: --method ekf: a site recording (several anchors) is not supported, the filter "
+                       "knows one anchor; use --method single", 2)
+    try:
+        try:
+            inertial = inertial_from_recording(reader)
+        except NoInertialData as exc:
+            raise CliError(f"{path}: --method ekf needs the IMU: {exc}; record with the flight controller "
+                           "streaming HIGHRES_IMU, or use --method single", EXIT_NO_IMU) from None
+        attitude_samples = reader.imu_samples()
+        if len(attitude_samples) < 2:
+            raise CliError(f"{path}: --method ekf needs the IMU: no attitude samples (/imu/attitude), the heading "
+                           "reference", EXIT_NO_IMU)
+        attitude = reader.imu_log()
+        observations = []
+        for name in ("H", "V"):
+            frames = list(reader.frames(name))
+            if frames:
+                observations += localizer.observe_batch(name, frames)
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+    except ValueError as exc:
+        raise CliError(f"{path}: the localizer refused a frame: {str(exc).splitlines()[0]}", EXIT_RECORDING) from None
+    track, smoothed = ekf_tracks(observations, inertial, attitude, calibration, config, chirp, smooth)
+    offset = 0.0 if calibration is None else calibration.imu_time_offset_s
+    out = smoothed if smoothed is not None else track
+    rows = track_rows(out, offset, rate_hz, "ekf-smoothed" if smooth else "ekf")
+    radar = [u for u in track.updates if u.source != "attitude"]
+    n_obs = sum(1 for o in observations if isinstance(o, RadarObservation))
+    summary = {"imu_samples": len(inertial), "observations": n_obs,
+               "accepted": sum(1 for u in radar if u.accepted),
+               "initializations": sum(1 for u in track.updates if u.initialized),
+               "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix")}
+    return rows, summary
 
 
 def compare_with_live(records: list[dict], live_records: list[dict]) -> dict | None:
@@ -130,11 +214,23 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
               help='Print {"pairs", "fixes", "nofix": {reason: count}, "poses": CSV path or null} on stdout, plus '
                    '"live" when the live run made a different number of fixes and "recording" when the file is '
                    "damaged or cut.")
-def localize(recording, output, overwrite, calibration_file, as_json):
+@click.option("--method", type=click.Choice(["single", "ekf"]), default=None,
+              help="single: the single-shot fixes of every H/V pair, as live (default); ekf: the IMU-radar filter "
+                   "over every frame and the recorded HIGHRES_IMU (hw_docs/fusion.md).")
+@click.option("--smooth", is_flag=True,
+              help="With --method ekf (implied): the fixed-interval RTS smoother over the filter, every pose from "
+                   "the whole flight, with its covariance.")
+@click.option("--imu-noise", "imu_noise_file", type=click.Path(dir_okay=False), default=None,
+              help="YAML with the IMU's noise (imu: gyro_noise_density, accel_noise_density, gyro_bias_walk, "
+                   "accel_bias_walk; hw_docs/fusion.md §3.1) for --method ekf; default the simulator's.")
+@click.option("--rate", "rate_hz", type=click.FloatRange(0.1, 1000.0), default=50.0, show_default=True,
+              help="--method ekf: poses written per second (Hz; at most the IMU rate).")
+def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit).
 
     A recording damaged in the middle is localized from every intact chunk, then reported on stderr (what was
-    lost, where) with exit 9; one cut short is localized up to the cut, with a warning.
+    lost, where) with exit 9; one cut short is localized up to the cut, with a warning. --method ekf / --smooth:
+    the IMU-radar filter (and smoother) instead, poses at --rate with velocity and covariance.
     """
     import os
 
@@ -147,8 +243,32 @@ def localize(recording, output, overwrite, calibration_file, as_json):
 
     target = check_output(output, "-o", overwrite=overwrite) if output else None   # before the work
     if target is not None:
-        refuse_inputs(target, [recording, calibration_file], "the recording or calibration this command reads")
+        refuse_inputs(target, [recording, calibration_file, imu_noise_file],
+                      "the recording, calibration or IMU noise file this command reads")
+    if smooth and method == "single":
+        raise click.UsageError("--smooth smooths the filter: use it with --method ekf (or alone)")
+    if imu_noise_file is not None and method == "single":
+        raise click.UsageError("--imu-noise sets the filter's IMU: use it with --method ekf")
+    method = method or ("ekf" if smooth or imu_noise_file else "single")
     calibration = load_calibration_file(calibration_file) if calibration_file else None
+    if method == "ekf":
+        config, source = load_imu_noise(imu_noise_file)
+        rows, summary = ekf_localize(recording, calibration, config, smooth, rate_hz)
+        if target is not None:
+            with output_path(target) as path:
+                write_poses_csv(path, rows)
+        out = {"method": "ekf", "smoothed": smooth, **summary, "imu_noise": source,
+               "poses": os.path.abspath(output) if output else None}
+        if as_json:
+            click.echo(json.dumps(out))
+        else:
+            click.echo(f"{'smoothed ' if smooth else ''}ekf: {summary['valid']} valid poses of {summary['rows']} at "
+                       f"{rate_hz:g} Hz from {summary['imu_samples']} IMU samples and {summary['observations']} "
+                       f"radar observations ({summary['accepted']} accepted)" + (f" → {output}" if output else ""))
+        if source is None:
+            click.echo("mifly: warning: no --imu-noise: the filter assumes the simulator's IMU noise; give your "
+                       "IMU's (hw_docs/fusion.md §3.1)", err=True)
+        return
     records, reader = localize_file(recording, calibration)
     try:
         report = inspect_recording(recording)
