@@ -25,6 +25,7 @@ SUBCOMMANDS = {
     "mavlink": "mifly.cli.mavlink:mavlink",
     "fc": "mifly.cli.fc:fc",
     "site": "mifly.cli.site:site",
+    "sitl": "mifly.cli.sitl:sitl",
     "recording": "mifly.cli.recording:recording",
 }
 

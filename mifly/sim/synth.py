@@ -135,8 +135,10 @@ class FrameSynthesizer:
     def __init__(self, scenario: Scenario, trajectory: Trajectory, radar: str = "H"):
         if not isinstance(scenario, Scenario):
             raise ValueError("scenario must be a mifly.sim.Scenario")
-        if not isinstance(trajectory, Trajectory):
-            raise ValueError("trajectory must be a mifly.sim.Trajectory")
+        if not isinstance(trajectory, Trajectory) and not all(
+                callable(getattr(trajectory, m, None)) for m in ("pose", "position")):
+            raise ValueError("trajectory must be a mifly.sim.Trajectory (or have its pose and position methods, "
+                             "as mifly.sim.sampled_trajectory.SampledTrajectory does)")
         if radar not in RADAR_NAMES:
             raise ValueError(f"radar must be one of {RADAR_NAMES}, got {radar!r}")
         self.scenario = scenario

@@ -1,0 +1,139 @@
+"""``mifly sitl``: a closed loop on one machine — PX4 SITL (SIH) flies on MiFly's poses alone (hw_docs/sitl.md).
+
+Exit codes: 0 the flight flew and landed · 2 bad arguments (no PX4 build at ``--px4``, a start point outside the
+anchor's view, an output refused) · 1 the loop itself failed (an emulator did not start, …) · 10 PX4's links could
+not be opened (a port in use: another PX4 or ground station) · 12 the loop fell behind (printed after the
+report) · 16 PX4 did not fly: it never fused the poses, refused offboard or arming, or did not reach the start
+point (the line says which step) · 130 interrupted.
+"""
+from __future__ import annotations
+
+import json
+import threading
+
+import click
+
+from mifly.cli.errors import CliError
+from mifly.cli.params import SEED, FiniteFloat
+from mifly.cli.run import live_view_option
+
+EXIT_DID_NOT_FLY = 16
+EXIT_INTERRUPTED = 130
+
+
+def _triple(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        parts = [float(p) for p in str(value).split(",")]
+        if len(parts) != 3 or not all(abs(p) < 1e3 for p in parts):
+            raise ValueError
+    except ValueError:
+        raise click.BadParameter(f"must be X,Y,Z (three numbers, m, anchor frame), got {value!r}") from None
+    return tuple(parts)
+
+
+@click.command("sitl")
+@click.option("--px4", "px4_build", type=click.Path(file_okay=False), default=None, metavar="BUILD_DIR",
+              help="PX4 build directory (build/px4_sitl_sih) to start PX4 SITL from; without it, attach to a PX4 SITL "
+                   "already running on this machine.")
+@click.option("--seconds", type=FiniteFloat(5, 3600), default=60.0, show_default=True,
+              help="Length of the pattern (the hold, for hover).")
+@click.option("--pattern", type=click.Choice(["hover", "square", "figure8"]), default="hover", show_default=True)
+@click.option("--anchor-heading-deg", type=FiniteFloat(-360, 360), default=30.0, show_default=True,
+              help="The anchor's heading as PX4's compass gives it (the localizer is told this).")
+@click.option("--start", default="0,-2,0", show_default=True, callback=_triple, metavar="X,Y,Z",
+              help="Start point in the anchor frame (m): x right along its face, y towards it, z up.")
+@click.option("--anchor-height-m", type=FiniteFloat(0.2, 10), default=1.0, show_default=True,
+              help="Height of the anchor above the ground the vehicle starts from.")
+@click.option("--unplug-at", type=FiniteFloat(0), default=None,
+              help="Pull the H radar's cable this long (s) after the pattern began, for 2 s.")
+@click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=30.0, show_default=True,
+              help="The H radar's frame interval (V's is 4 % longer); 30 ms is what this 2-core machine sustains "
+                   "with PX4 alongside.")
+@click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed (radars, anchor).")
+@click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
+@click.option("--plot", type=click.Path(dir_okay=False), default=None,
+              help="Write a figure of setpoint, truth and poses (PNG).")
+@click.option("--overwrite", is_flag=True, help="Replace --record / --plot files that exist.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (hw_docs/sitl.md §5).")
+@live_view_option
+@click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
+def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m, unplug_at, frame_interval_ms,
+         seed, record, plot, overwrite, as_json, foxglove, verbose):
+    """Closed loop: PX4 SITL flies a pattern in front of the anchor on MiFly's poses alone (GPS off)."""
+    from mifly.cli.outputs import check_output
+    from mifly.cli.run import cli_board_access, configure_logging, live_session, live_view, session_errors
+    from mifly.field.sitl.loop import SitlSettings, sitl as fly
+    from mifly.field.sitl.px4 import Px4Error
+
+    try:
+        settings = SitlSettings(px4_build=px4_build, seconds=seconds, pattern=pattern,
+                                anchor_heading_deg=anchor_heading_deg, start_m=start, anchor_height_m=anchor_height_m,
+                                unplug_at_s=unplug_at, frame_interval_s=frame_interval_ms / 1e3, record=record,
+                                seed=seed, plot=plot)
+    except ValueError as exc:
+        raise CliError(str(exc), 2) from None
+    if px4_build is not None:
+        from mifly.field.sitl.px4 import Px4Process
+
+        try:
+            Px4Process(px4_build, {})
+        except Px4Error as exc:
+            raise CliError(str(exc), 2) from None
+    for path, opt in ((record, "--record"), (plot, "--plot")):
+        if path is not None:
+            check_output(path, opt, overwrite=overwrite, stream=opt == "--record")
+    configure_logging(verbose)
+    stop = threading.Event()
+    with live_view(foxglove) as view, live_session(stop, title="mifly sitl") as display, session_errors():
+        try:
+            result = fly(settings, board_access=cli_board_access(), on_status=display.update, stop=stop,
+                         observers=[view] if view else (), log=lambda line: click.echo(f"mifly sitl: {line}", err=True))
+        except Px4Error as exc:
+            if display.interrupted_by is not None:
+                click.echo("mifly: interrupted", err=True)
+                raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
+            raise CliError(str(exc), EXIT_DID_NOT_FLY) from None
+        except OSError as exc:
+            if getattr(exc, "errno", None) == 98:  # EADDRINUSE
+                raise CliError(f"a PX4 link port is in use ({exc}): another PX4 or ground station is running", 10) \
+                    from None
+            raise
+        except RuntimeError as exc:
+            raise CliError(f"sitl failed: {exc}", 1) from None
+    out = result.report
+    if view is not None:
+        out["live_view"] = view.stats()
+    if as_json:
+        click.echo(json.dumps(out))
+    else:
+        _print(out)
+    if display.interrupted_by is not None:
+        click.echo("mifly: interrupted", err=True)
+        raise click.exceptions.Exit(EXIT_INTERRUPTED)
+    if result.behind:
+        from mifly.cli.run import EXIT_BEHIND
+
+        raise CliError("fell behind: the pipeline lost pairs to lateness or the emulators synthesized more than 5 % "
+                       "of frames past the truth (see the report's run and boards)", EXIT_BEHIND)
+
+
+def _print(out: dict) -> None:
+    cm = lambda v: "-" if v is None else f"{v * 100:.1f}"  # noqa: E731
+    h, p = out["hold_error_m"]["3d"], out["pose_error_m"]["3d"]
+    ev = out.get("ev") or {}
+    click.echo(f"{out['pattern']} for {out['seconds']:g} s at anchor heading {out['anchor_heading_deg']:g}°: "
+               f"hold error p50 {cm(h['p50'])} / p90 {cm(h['p90'])} / max {cm(h['max'])} cm; our pose error p50 "
+               f"{cm(p['p50'])} / p90 {cm(p['p90'])} cm; EV fused {ev.get('first_fusion_s')} s after the first pose, "
+               f"{'-' if ev.get('share') is None else round(ev['share'] * 100, 1)} % of the flight")
+    if "legs" in out:
+        click.echo(f"legs {out['legs']['legs']}, wrong-way {out['legs']['wrong_way']}")
+    if "unplug" in out:
+        u = out["unplug"]
+        click.echo(f"outage: drift {cm(u['drift_m'])} cm, back within 10 cm after {u['recovery_s']} s, stale poses "
+                   f"{u['stale_poses']}, reset_counter {u['reset_counter']['before']} → {u['reset_counter']['after']}")
+    fov = out.get("field_of_view") or {}
+    if fov.get("left"):
+        click.echo(f"the vehicle left the anchor's field of view (radar {fov['radar_max_deg']}°, anchor "
+                   f"{fov['anchor_max_deg']}°)")

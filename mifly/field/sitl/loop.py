@@ -1,0 +1,560 @@
+"""``mifly sitl``: a simulated PX4 flies on MiFly's poses alone.
+
+One machine runs the whole loop (hw_docs/sitl.md): PX4 SITL with its SIH simulator (started here from a build, or
+attached to), both Position2Go emulators in their own processes, and ``mifly run``'s own code path
+(:func:`mifly.field.session.run_field`) on PX4's onboard MAVLink link. PX4's true state (HIL_STATE_QUATERNION on its
+SIH link) goes only to the emulators, which synthesize every frame for the pose the vehicle really had during its
+chirps; the localizer sees frames and PX4's own attitude estimate, nothing else. This module then flies the vehicle
+as a ground station would — offboard position setpoints over the ground-station link: arm, climb to the start point
+in front of the anchor, fly the pattern, land — and scores the flight from what it logged
+(:mod:`mifly.field.sitl.report`).
+
+The anchor is placed in SIH's world once PX4's estimator has settled: SIH always starts the vehicle at true yaw 0,
+so PX4 is told a magnetic declination that makes its heading of the anchor equal ``anchor_heading_deg`` (what the
+localizer is told, as an installer reads it off the drone's compass), and the anchor is put where a vehicle on the
+ground at home, facing it, is at ``(start_x, start_y, −anchor_height)`` in the anchor frame (hw_docs/sitl.md §3).
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mifly.core.validate import as_finite_array, check_range
+from mifly.field.sitl.board import SitlBoardProcess, truth_line
+from mifly.field.sitl.patterns import PATTERNS, make_pattern
+from mifly.field.sitl.px4 import COMPANION_URL, GCS_URL, TRUTH_URL, Px4Error, Px4Links, Px4Process, sitl_parameters
+from mifly.field.sitl.report import TruthLog, error_table, ev_fusion, field_of_view, leg_directions, outage_recovery
+from mifly.field.sitl.truth import AnchorPlacement, TruthSmoother, truth_from_hil, truth_in_anchor_frame
+
+__all__ = ["SitlSettings", "SitlResult", "sitl", "OUTAGE_S"]
+
+#: How long ``unplug_at`` pulls the H radar's cable, s.
+OUTAGE_S = 2.0
+#: Half-power half-beamwidths of the simulated radar and anchor antennas (mifly.sim.Scenario defaults), deg.
+RADAR_HALF_ANGLE_DEG = 35.0
+ANCHOR_HALF_ANGLE_DEG = 45.0
+
+
+@dataclass
+class SitlSettings:
+    """What ``mifly sitl`` flies (its options; hw_docs/sitl.md §2).
+
+    Attributes:
+        px4_build: a PX4 ``build/px4_sitl_sih`` directory to start PX4 from, or None to attach to a running one.
+        seconds: the pattern's length (the hold for ``hover``), s.
+        pattern: ``hover``, ``square`` or ``figure8``.
+        anchor_heading_deg: the anchor's heading as the autopilot's compass gives it (told to the localizer).
+        start_m: (3,) the start point in the anchor frame, m.
+        anchor_height_m: height of the anchor's phase centre above the ground the vehicle starts on, m.
+        unplug_at_s: pull the H radar's cable this long after the pattern began, for ``OUTAGE_S``; None = never.
+        frame_interval_s: the H radar's frame interval (V's is 4 % longer), s.
+        record: flight recording path (None: a temporary file, removed at the end).
+        seed: the simulated radars' and anchor's seed.
+        settle_s: hold at the start point before the pattern begins, s.
+        yaw_settle_s: wait after PX4 answers before its heading is compared with the truth, s.
+        gcs_url, truth_url, companion_url: the three links (pymavlink connection strings; PX4 SITL's ports by
+            default: hw_docs/sitl.md §2).
+    """
+
+    px4_build: str | None
+    seconds: float = 60.0
+    pattern: str = "hover"
+    anchor_heading_deg: float = 30.0
+    start_m: tuple = (0.0, -2.0, 0.0)
+    anchor_height_m: float = 1.0
+    unplug_at_s: float | None = None
+    frame_interval_s: float = 0.030
+    record: str | None = None
+    seed: int = 0
+    settle_s: float = 5.0
+    yaw_settle_s: float = 8.0
+    attitude_rate_hz: float = 200.0
+    truth_rate_hz: float = 200.0
+    plot: str | None = None
+    gcs_url: str = GCS_URL
+    truth_url: str = TRUTH_URL
+    companion_url: str = COMPANION_URL
+
+    def __post_init__(self):
+        check_range(self.seconds, "seconds", 1.0, 3600.0)
+        if self.pattern not in PATTERNS:
+            raise ValueError(f"pattern must be one of {', '.join(PATTERNS)}, got {self.pattern!r}")
+        check_range(self.anchor_heading_deg, "anchor_heading_deg", -360.0, 360.0)
+        s = as_finite_array(self.start_m, "start_m", shape=(3,))
+        if not (s[1] < -0.5 and math.hypot(s[0], s[2]) < -s[1]):
+            raise ValueError("start must be in front of the anchor (y < −0.5 m, within 45° of its boresight), got "
+                             f"{tuple(float(v) for v in s)}")
+        self.start_m = tuple(float(v) for v in s)
+        check_range(self.anchor_height_m, "anchor_height_m", 0.2, 10.0)
+        if self.start_m[2] <= -self.anchor_height_m + 0.3:
+            raise ValueError(f"start z must be at least 0.3 m above the ground (z > {-self.anchor_height_m + 0.3:g} "
+                             f"with the anchor {self.anchor_height_m:g} m up), got {self.start_m[2]:g}")
+        if self.unplug_at_s is not None:
+            check_range(self.unplug_at_s, "unplug_at_s", 0.0, self.seconds - OUTAGE_S)
+        check_range(self.frame_interval_s, "frame_interval_s", 0.011, 1.0)
+
+
+@dataclass
+class SitlResult:
+    report: dict
+    summary: object = None
+    px4_log: str | None = None
+    behind: bool = False
+    problems: list = field(default_factory=list)
+
+
+class _Recorder:
+    """The truth relay and log: every HIL_STATE_QUATERNION → the boards (once the anchor is placed) and the log."""
+
+    def __init__(self, home: tuple, latency_s: float):
+        self.home = home
+        self.latency_s = latency_s
+        self.smoother = TruthSmoother()
+        self.placement: AnchorPlacement | None = None
+        self.boards: list = []
+        self.lock = threading.Lock()
+        self.ned: list = []  # (t, p_ned smoothed, q_ned_frd)
+        self.anchor_frame: list = []  # (t, p_a, R_df_a)
+
+    def __call__(self, msg, t_host_s: float) -> None:
+        sample = truth_from_hil(msg, t_host_s, home=self.home, latency_s=self.latency_s)
+        p = self.smoother.update(sample)
+        with self.lock:
+            self.ned.append((sample.t_s, p, sample.q_ned_frd))
+            placement = self.placement
+        if placement is None:
+            return
+        p_a, R, v_a, w = truth_in_anchor_frame(sample, placement, p)
+        line = truth_line(sample.t_s, p_a, R, v_a, w)
+        for b in self.boards:
+            b.command(line)
+        with self.lock:
+            self.anchor_frame.append((sample.t_s, p_a, R))
+
+    def latest_ned(self):
+        with self.lock:
+            return self.ned[-1] if self.ned else None
+
+    def truth_log(self) -> TruthLog:
+        with self.lock:
+            rows = list(self.anchor_frame)
+        t, keep = [], []
+        for i, r in enumerate(rows):
+            if not t or r[0] > t[-1]:
+                t.append(r[0])
+                keep.append(i)
+        return TruthLog(np.array(t), np.array([rows[i][1] for i in keep]).reshape(-1, 3),
+                        np.array([rows[i][2] for i in keep]).reshape(-1, 3, 3))
+
+
+def _yaw_deg(q) -> float:
+    w, x, y, z = (float(v) for v in q)
+    return math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _wrap_deg(a: float) -> float:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threading.Event | None = None,
+         observers=(), log=None) -> SitlResult:
+    """Fly one closed-loop flight (module docstring); returns the report (hw_docs/sitl.md §5). ``log(line)``:
+    progress lines for the operator (stderr in the CLI). Raises :class:`Px4Error` when PX4 cannot be started or
+    does not fly (the message says which step)."""
+    from mifly.core.calibration_record import Calibration
+    from mifly.field.mavlink.fc_frames import ned_from_anchor as ned_from_anchor_deg
+    from mifly.field.rehearsal import flight_for
+    from mifly.field.session import run_field
+
+    say = log or (lambda line: None)
+    stop = stop or threading.Event()
+    D = float(settings.anchor_heading_deg)
+    # the declination that makes PX4's heading of an anchor facing true north equal D (module docstring)
+    px4 = None
+    if settings.px4_build is not None:
+        px4 = Px4Process(settings.px4_build, sitl_parameters(mag_declination_deg=_wrap_deg(D)))
+    scenario, _, true_cal = flight_for(settings.seed, 1.0)
+    calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=D)
+    home = None
+    rec = None
+    links = None
+    boards: dict = {}
+    tmp_record = None
+    record = settings.record
+    if record is None:
+        fd, tmp_record = tempfile.mkstemp(prefix="mifly-sitl-", suffix=".mcap")
+        os.close(fd)
+        os.unlink(tmp_record)
+        record = tmp_record
+    pipeline_done = threading.Event()
+    run_out: dict = {}
+    flight: dict = {"events": []}
+    try:
+        if px4 is not None:
+            say(f"starting PX4 SITL (SIH) from {px4.build_dir}; its console: {px4.log_path}")
+            px4.start()
+        rec_holder: dict = {}
+        links = Px4Links(gcs_url=settings.gcs_url, truth_url=settings.truth_url,
+                         on_truth=lambda m, t: rec_holder["rec"](m, t) if "rec" in rec_holder else None)
+        links.start()
+        links.wait_heartbeat(60.0)
+        home = _home(links)
+        rec = _Recorder(home, latency_s=0.002)
+        rec_holder["rec"] = rec
+        links.set_message_interval(115, settings.truth_rate_hz, link=links.truth)  # HIL_STATE_QUATERNION
+        for msg_id, hz in ((230, 10.0), (32, 30.0), (331, 30.0), (31, 30.0), (245, 2.0)):
+            links.set_message_interval(msg_id, hz)
+        links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth (HIL_STATE_QUATERNION)")
+        # --- where the anchor goes: PX4's yaw against the true yaw, once its estimator has settled ----------------
+        say(f"waiting {settings.yaw_settle_s:g} s for PX4's heading estimate to settle")
+        stop.wait(settings.yaw_settle_s)
+        att = links.wait_for(lambda: _px4_attitude(links), 10.0, "PX4's attitude (ATTITUDE_QUATERNION)")
+        truth_now = rec.latest_ned()
+        offset = _wrap_deg(_yaw_deg(att) - _yaw_deg(truth_now[2]))
+        h_true = _wrap_deg(D - offset)
+        facing = _wrap_deg(h_true - _yaw_deg(truth_now[2]))
+        if abs(facing) > 20.0:
+            raise Px4Error(f"the vehicle would not face the anchor: PX4's heading is {_yaw_deg(att):.1f}° where an "
+                           f"anchor at {D:g}° needs about {D:g}°; start PX4 with EKF2_MAG_DECL so that it reads the "
+                           "anchor heading while the vehicle faces it (hw_docs/sitl.md §3), or give --px4")
+        start = np.array(settings.start_m)
+        ground_a = np.array([start[0], start[1], -settings.anchor_height_m])
+        p_anchor = np.asarray(truth_now[1]) - ned_from_anchor_deg(h_true) @ ground_a
+        placement = AnchorPlacement(p_anchor, h_true)
+        flight["placement"] = {"anchor_ned_m": [round(float(v), 4) for v in p_anchor],
+                               "heading_true_deg": round(h_true, 3), "px4_yaw_offset_deg": round(offset, 3)}
+        say(f"anchor placed: true heading {h_true:.1f}° (PX4's yaw is {offset:+.1f}° from the truth), "
+            f"at NED {np.round(p_anchor, 3).tolist()}")
+        # --- the boards, fed with the truth from now on ---------------------------------------------------------
+        for name in ("H", "V"):
+            boards[name] = SitlBoardProcess(name, settings.seed)
+        for b in boards.values():
+            b.wait_ready(60.0)
+        with rec.lock:
+            rec.boards = list(boards.values())
+            rec.placement = placement
+        # --- mifly run's own path on the onboard link ------------------------------------------------------------
+        ready = threading.Event()
+        pipeline_stop = threading.Event()  # noqa: F841 — read in finally
+
+        def run():
+            try:
+                interval = {"H": settings.frame_interval_s, "V": settings.frame_interval_s * 1.04}
+                run_out["summary"] = run_field(
+                    ports={n: b.device_path for n, b in boards.items()}, mavlink_url=settings.companion_url,
+                    f_mod_hz={"H": scenario.anchor.f_h_hz, "V": scenario.anchor.f_v_hz}, calibration=calibration,
+                    heading_deg=D, heading_source="sitl", calibration_source="simulator (true calibration)",
+                    record=record, seconds=None, board_access=board_access, frame_interval_s=interval,
+                    command=["mifly", "sitl"], stop=pipeline_stop, on_status=on_status,
+                    on_ready=lambda p: ready.set(),
+                    radar_kwargs={"reconnect_timeout_s": 30.0, "deaf_timeout_s": 0.5},
+                    link_kwargs={"link_timeout_s": 1.0, "attitude_rate_hz": settings.attitude_rate_hz},
+                    wait_link_s=20.0, metadata={"sitl": {"placement": flight["placement"], "pattern": settings.pattern,
+                                                         "start_m": list(settings.start_m)}},
+                    **({"observers": list(observers)} if observers else {}))
+            except BaseException as exc:  # noqa: BLE001 — handed to the main thread
+                run_out["error"] = exc
+            finally:
+                pipeline_done.set()
+
+        runner = threading.Thread(target=run, name="sitl-run", daemon=True)
+        runner.start()
+        _wait_either(ready, pipeline_done, 60.0, stop)
+        if "error" in run_out:
+            raise run_out["error"]
+        if not ready.is_set():
+            raise Px4Error("mifly run's pipeline did not start streaming within 60 s")
+        flight["t_stream_s"] = time.monotonic()
+        _fly(settings, links, rec, boards, flight, stop, say)
+    finally:
+        problems: list = []
+        px4_log = None
+        if "pipeline_stop" in locals():
+            pipeline_stop.set()
+            pipeline_done.wait(30.0)
+        for b in boards.values():
+            b.close()
+        if links is not None:
+            links.close()
+        if px4 is not None:
+            px4.stop()
+            px4_log = px4.log_path
+    if "error" in run_out:
+        raise run_out["error"]
+    summary = run_out.get("summary")
+    report = _report(settings, flight, rec, links, summary, record, boards)
+    if tmp_record is not None:
+        try:
+            os.unlink(tmp_record)
+        except OSError:
+            pass
+        report["record"] = None
+    if settings.plot:
+        _plot(settings.plot, settings, flight, rec, record_fixes=flight.get("fixes"))
+        report["plot"] = settings.plot
+    behind = bool(summary is not None and summary.behind) or bool(report["boards"].get("propagated_share", 0) > 0.05)
+    report["behind"] = behind
+    return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind, problems=problems)
+
+
+def _wait_either(a: threading.Event, b: threading.Event, timeout_s: float, stop: threading.Event) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not (a.is_set() or b.is_set() or stop.is_set()):
+        a.wait(0.05)
+
+
+def _home(links: Px4Links) -> tuple:
+    """SIH's home (the projection's reference): its SIH_LOC_LAT0 / _LON0 / _H0 parameters."""
+    out = {}
+    for name in ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0"):
+        n0 = len(links.messages("PARAM_VALUE"))
+        for _attempt in range(5):
+            links.gcs.mav.param_request_read_send(links.target[0], links.target[1], name.encode(), -1)
+            try:
+                _, m = links.wait_for(lambda: next((x for x in links.messages("PARAM_VALUE")[n0:]
+                                                   if x[1].param_id == name), None), 1.0, f"parameter {name}")
+                out[name] = float(m.param_value)
+                break
+            except Px4Error:
+                continue
+        if name not in out:
+            raise Px4Error(f"PX4 did not answer the parameter {name} (is this SIH?)")
+    return out["SIH_LOC_LAT0"], out["SIH_LOC_LON0"], out["SIH_LOC_H0"]
+
+
+def _px4_attitude(links: Px4Links):
+    """PX4's attitude estimate (w, x, y, z) from its ODOMETRY on the ground-station link."""
+    od = links.last("ODOMETRY")
+    return None if od is None else list(od[1].q)
+
+
+def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, flight: dict,
+         stop: threading.Event, say) -> None:
+    """Wait for EV fusion, arm in offboard, climb, settle, fly the pattern (with the outage), land."""
+    from mifly.field.mavlink.fc_frames import ned_from_anchor as ned_from_anchor_deg
+
+    D = float(settings.anchor_heading_deg)
+    R_ned_a = ned_from_anchor_deg(D)  # PX4's local frame is the anchor frame turned to NED (hw_docs/sitl.md §3)
+    yaw = math.radians(D)
+    start = np.array(settings.start_m)
+    pattern = make_pattern(settings.pattern, start, settings.seconds)
+    flight["pattern"] = pattern
+    state = {"target": start.copy(), "vel": np.zeros(3), "t_pattern0": None, "run": True}
+
+    def setpoints():
+        while state["run"] and not stop.is_set():
+            if state["t_pattern0"] is not None:
+                p, v = pattern.setpoint(time.monotonic() - state["t_pattern0"])
+            else:
+                p, v = state["target"], state["vel"]
+            links.send_setpoint(R_ned_a @ p, R_ned_a @ v, yaw)
+            time.sleep(0.05)
+
+    say("waiting for PX4 to fuse the poses (ESTIMATOR_STATUS: horizontal and vertical position valid)")
+    links.wait_for(lambda: _fused(links), 60.0, "external-vision fusion (no valid position from our poses)")
+    flight["t_fused_s"] = time.monotonic()
+    sender = threading.Thread(target=setpoints, name="sitl-setpoints", daemon=True)
+    sender.start()
+    try:
+        stop.wait(1.0)
+        result = links.set_mode("offboard")
+        if result != 0:
+            raise Px4Error(f"PX4 refused offboard mode (MAV_RESULT {result}); its messages: "
+                           f"{'; '.join(links.statustexts()[-3:])}")
+        result = links.arm(True)
+        if result != 0:
+            raise Px4Error(f"PX4 refused to arm (MAV_RESULT {result}); its messages: "
+                           f"{'; '.join(links.statustexts()[-3:])}")
+        flight["t_armed_s"] = time.monotonic()
+        say("armed in offboard; climbing to the start point")
+        links.wait_for(lambda: _near(rec, start, 0.15), 30.0, "reaching the start point (within 15 cm)")
+        flight["t_start_reached_s"] = time.monotonic()
+        stop.wait(settings.settle_s)
+        t0 = time.monotonic()
+        state["t_pattern0"] = t0
+        flight["t_pattern0_s"] = t0
+        say(f"flying the {settings.pattern} pattern for {pattern.duration_s:.1f} s")
+        if settings.unplug_at_s is not None:
+            board = boards["H"]
+            t_out = t0 + settings.unplug_at_s
+            _sleep_until(t_out, stop)
+            board.command("unplug")
+            flight["t_unplug_s"] = time.monotonic()
+            say(f"H radar unplugged for {OUTAGE_S:g} s")
+            _sleep_until(t_out + OUTAGE_S, stop)
+            board.command("replug")
+            flight["t_replug_s"] = time.monotonic()
+        _sleep_until(t0 + pattern.duration_s, stop)
+        flight["t_pattern_end_s"] = time.monotonic()
+        state["t_pattern0"] = None
+        state["target"] = start.copy()
+        say("landing")
+        links.land()
+        flight["t_land_s"] = time.monotonic()
+        try:
+            links.wait_for(lambda: not links.armed(), 40.0, "disarming after the landing")
+        except Px4Error as exc:
+            flight["events"].append(str(exc))
+        flight["t_end_s"] = time.monotonic()
+    finally:
+        state["run"] = False
+        sender.join(1.0)
+
+
+def _sleep_until(t: float, stop: threading.Event) -> None:
+    while not stop.is_set():
+        left = t - time.monotonic()
+        if left <= 0:
+            return
+        stop.wait(min(left, 0.2))
+
+
+def _fused(links: Px4Links) -> bool:
+    es = links.last("ESTIMATOR_STATUS")
+    return bool(es and (es[1].flags & 24) and (es[1].flags & 32))
+
+
+def _near(rec: _Recorder, target_a, within_m: float) -> bool:
+    with rec.lock:
+        last = rec.anchor_frame[-1] if rec.anchor_frame else None
+    return last is not None and float(np.linalg.norm(last[1] - target_a)) <= within_m
+
+
+def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: Px4Links | None, summary,
+            record: str, boards: dict) -> dict:
+    from mifly.flight_recording import FlightRecordingReader
+
+    truth = rec.truth_log() if rec is not None else TruthLog(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    out: dict = {"pattern": settings.pattern, "seconds": settings.seconds,
+                 "anchor_heading_deg": settings.anchor_heading_deg, "start_m": list(settings.start_m),
+                 "frame_interval_ms": round(settings.frame_interval_s * 1e3, 3),
+                 "placement": flight.get("placement"), "events": flight.get("events", [])}
+    # our poses against the truth at their fix instants
+    fixes = []
+    try:
+        with FlightRecordingReader(record) as r:
+            for f in r.fixes():
+                if f.get("position_m") is not None:
+                    fixes.append((float(f["t_s"]), np.array(f["position_m"], dtype=float),
+                                  int(f.get("reset_counter") or 0)))
+    except (OSError, ValueError):
+        pass
+    flight["fixes"] = fixes
+    t_fix = np.array([f[0] for f in fixes])
+    ok = truth.covers(t_fix) if t_fix.size else np.zeros(0, bool)
+    err = (np.array([f[1] for f in fixes])[ok] - truth.at(t_fix[ok])) if ok.any() else np.zeros((0, 3))
+    out["pose_error_m"] = error_table(err)
+    out["poses"] = {"fixes": len(fixes), "scored": int(ok.sum())}
+    # the hold error of the truth against the setpoint, over the pattern
+    pattern = flight.get("pattern")
+    t0 = flight.get("t_pattern0_s")
+    t1 = flight.get("t_pattern_end_s")
+    if pattern is not None and t0 is not None and t1 is not None and len(truth):
+        w = truth.window(t0, t1)
+        if settings.unplug_at_s is not None:  # the outage and 3 s after it are scored separately
+            w &= ~truth.window(t0 + settings.unplug_at_s, t0 + settings.unplug_at_s + OUTAGE_S + 3.0)
+        sp = np.array([pattern.setpoint(t - t0)[0] for t in truth.t_s[w]]).reshape(-1, 3)
+        out["hold_error_m"] = error_table(truth.position_m[w] - sp)
+        out["field_of_view"] = field_of_view(truth, truth.window(flight.get("t_armed_s", t0), t1),
+                                             radar_half_angle_deg=RADAR_HALF_ANGLE_DEG,
+                                             anchor_half_angle_deg=ANCHOR_HALF_ANGLE_DEG)
+        if pattern.legs:
+            out["legs"] = leg_directions(pattern.legs, truth, t0)
+        if settings.unplug_at_s is not None and "t_unplug_s" in flight:
+            out["unplug"] = outage_recovery(truth, lambda t: pattern.setpoint(t - t0)[0], flight["t_unplug_s"],
+                                            flight["t_replug_s"])
+            out["unplug"]["stale_poses"] = int(sum(1 for f in fixes if flight["t_unplug_s"] + 0.15 < f[0]
+                                                   < flight["t_replug_s"]))
+            before = [f[2] for f in fixes if f[0] < flight["t_unplug_s"]]
+            after = [f[2] for f in fixes if f[0] > flight["t_replug_s"]]
+            out["unplug"]["reset_counter"] = {"before": before[-1] if before else None,
+                                              "after": after[0] if after else None}
+    else:
+        out["hold_error_m"] = error_table(np.zeros((0, 3)))
+    # PX4's side
+    if links is not None:
+        es = links.messages("ESTIMATOR_STATUS")
+        t_es = np.array([t for t, _ in es])
+        flags = np.array([m.flags for _, m in es], dtype=np.int64)
+        t_first_pose = fixes[0][0] if fixes else None
+        out["ev"] = ev_fusion(t_es, flags, t_first_pose, flight.get("t_armed_s", np.inf), flight.get("t_land_s", 0.0))
+        out["ev"]["first_fusion_s"] = (round(flight["t_fused_s"] - t_first_pose, 3)
+                                       if "t_fused_s" in flight and t_first_pose is not None else None)
+        w = (t_es >= flight.get("t_armed_s", np.inf)) & (t_es <= flight.get("t_land_s", 0.0))
+        ratios = {}
+        for key, attr in (("horizontal", "pos_horiz_ratio"), ("vertical", "pos_vert_ratio")):
+            v = np.array([getattr(m, attr) for _, m in es], dtype=float)[w] if w.any() else np.zeros(0)
+            v = v[np.isfinite(v)]
+            ratios[key] = ({"p50": round(float(np.percentile(v, 50)), 3), "p90": round(float(np.percentile(v, 90)), 3),
+                            "max": round(float(v.max()), 3)} if v.size else None)
+        out["ev_test_ratio"] = ratios
+        od = links.messages("ODOMETRY")
+        counters = [int(m.reset_counter) for _, m in od]
+        out["resets"] = {"ours": int(summary.resets) if summary is not None else None,
+                         "px4": int(sum(1 for a, b in zip(counters, counters[1:]) if a != b))}
+        out["truth"] = {"samples": links.truth_count, "rejected": links.truth_bad,
+                        "rate_hz": round(links.truth_count / max(1e-9, (flight.get("t_end_s") or time.monotonic())
+                                                               - flight.get("t_stream_s", time.monotonic())), 1)
+                        if "t_stream_s" in flight else None}
+        out["px4_messages"] = links.statustexts()[-10:]
+    out["timeline_s"] = {k[2:-2]: round(flight[k] - flight.get("t_stream_s", flight[k]), 3)
+                         for k in ("t_fused_s", "t_armed_s", "t_start_reached_s", "t_pattern0_s", "t_unplug_s",
+                                   "t_replug_s", "t_pattern_end_s", "t_land_s", "t_end_s") if k in flight}
+    stats = {n: b.stats for n, b in boards.items()}
+    frames = sum(s.get("frames", 0) for s in stats.values())
+    prop = sum(s.get("propagated", 0) for s in stats.values())
+    out["boards"] = {"per_radar": stats, "propagated_share": round(prop / frames, 4) if frames else None}
+    out["run"] = summary.to_json() if summary is not None else None
+    out["record"] = record
+    return out
+
+
+def _plot(path: str, settings: SitlSettings, flight: dict, rec: _Recorder | None, record_fixes) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    truth = rec.truth_log() if rec is not None else None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    t0 = flight.get("t_pattern0_s")
+    pattern = flight.get("pattern")
+    if truth is not None and len(truth):
+        axes[0].plot(truth.position_m[:, 0], truth.position_m[:, 1], lw=1.0, label="truth (PX4 SIH)")
+    if record_fixes:
+        P = np.array([f[1] for f in record_fixes])
+        axes[0].plot(P[:, 0], P[:, 1], ".", ms=1.5, alpha=0.5, label="MiFly poses")
+    if pattern is not None and t0 is not None:
+        ts = np.linspace(0, pattern.duration_s, 400)
+        S = np.array([pattern.setpoint(t)[0] for t in ts])
+        axes[0].plot(S[:, 0], S[:, 1], "k--", lw=1.0, label="setpoint")
+        if truth is not None and len(truth):
+            w = truth.window(t0, t0 + pattern.duration_s)
+            sp = np.array([pattern.setpoint(t - t0)[0] for t in truth.t_s[w]]).reshape(-1, 3)
+            e = np.linalg.norm(truth.position_m[w] - sp, axis=1)
+            axes[1].plot(truth.t_s[w] - t0, e * 100, lw=1.0, label="|truth − setpoint|")
+        if record_fixes and truth is not None and len(truth):
+            tf = np.array([f[0] for f in record_fixes])
+            ok = truth.covers(tf) & (tf >= t0) & (tf <= t0 + pattern.duration_s)
+            if ok.any():
+                pe = np.linalg.norm(np.array([f[1] for f in record_fixes])[ok] - truth.at(tf[ok]), axis=1)
+                axes[1].plot(tf[ok] - t0, pe * 100, ".", ms=1.5, alpha=0.5, label="|MiFly pose − truth|")
+        if "t_unplug_s" in flight:
+            axes[1].axvspan(flight["t_unplug_s"] - t0, flight["t_replug_s"] - t0, color="0.85", label="H radar out")
+    axes[0].set_xlabel("x (anchor frame, m): along the anchor face")
+    axes[0].set_ylabel("y (m): towards the anchor")
+    axes[0].set_aspect("equal", adjustable="datalim")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xlabel("time since the pattern began (s)")
+    axes[1].set_ylabel("error (cm)")
+    axes[1].legend(fontsize=8)
+    fig.suptitle(f"mifly sitl --pattern {settings.pattern}, anchor heading {settings.anchor_heading_deg:g}°")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,284 @@
+"""PX4 SITL (SIH) for ``mifly sitl``: the process, its parameters, and the two MAVLink links the loop uses besides
+``mifly run``'s own.
+
+* :class:`Px4Process` starts ``bin/px4`` from a PX4 build directory (headless, the SIH quadrotor), in a fresh
+  working directory of its own (so no saved parameters of an earlier run apply), with every parameter of
+  :func:`sitl_parameters` set at start-up through PX4's ``PX4_PARAM_<name>`` environment variables (read by its
+  start-up script before the estimator and the commander start: no restart is needed for EKF2_HGT_REF).
+* :class:`Px4Links` holds the ground-station link (PX4 sends to UDP 14550 and listens on 18570): heartbeats,
+  commands (mode, arm, land), position setpoints, and what the report needs (HEARTBEAT, ESTIMATOR_STATUS,
+  LOCAL_POSITION_NED, PX4's own ODOMETRY, STATUSTEXT); and the SIH display link (PX4 sends to 19410, listens on
+  19450), whose HIL_STATE_QUATERNION is the simulator's true state. ``mifly run`` keeps the onboard link
+  (14540 ↔ 14580) to itself, exactly as on a real companion computer.
+
+Ports, parameters and message meanings are documented in hw_docs/sitl.md.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+
+from mifly.field.worker import Worker
+
+__all__ = ["Px4Process", "Px4Links", "sitl_parameters", "PX4_MODE", "GCS_URL", "TRUTH_URL", "COMPANION_URL",
+           "Px4Error"]
+
+GCS_URL = "udpin:0.0.0.0:14550"
+TRUTH_URL = "udpin:0.0.0.0:19410"
+COMPANION_URL = "udpin:0.0.0.0:14540"
+
+#: PX4's custom main modes (custom_mode bits 16–23) and the auto sub-modes (bits 24–31) used here.
+PX4_MODE = {"manual": (1, 0), "altctl": (2, 0), "posctl": (3, 0), "auto_loiter": (4, 3), "auto_land": (4, 6),
+            "offboard": (6, 0)}
+
+
+class Px4Error(RuntimeError):
+    """PX4 could not be started, did not answer, or refused a command; the message says which."""
+
+
+def sitl_parameters(*, mag_declination_deg: float, ev_delay_ms: float = 0.0) -> dict:
+    """The parameters ``mifly sitl`` sets (hw_docs/sitl.md §2 explains each). Integers are ints, reals floats."""
+    return {
+        # external vision: horizontal and vertical position from our ODOMETRY, height reference = vision
+        "EKF2_EV_CTRL": 3, "EKF2_HGT_REF": 3, "EKF2_EV_NOISE_MD": 0, "EKF2_EV_DELAY": float(ev_delay_ms),
+        # nothing else gives position or height: no GPS, no baro height, no range finder
+        "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_RNG_CTRL": 0,
+        # the declination EKF2 applies to the magnetometer heading (no GPS to look it up)
+        "EKF2_DECL_TYPE": 0, "EKF2_MAG_DECL": float(mag_declination_deg),
+        # fly without GPS, RC or a ground station's manual control; offboard loss → land
+        "COM_ARM_WO_GPS": 1, "COM_RC_IN_MODE": 4, "NAV_RCL_ACT": 0, "NAV_DLL_ACT": 0, "COM_RCL_EXCEPT": 4,
+        "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4, "COM_DISARM_PRFLT": 60.0,
+        "CBRK_SUPPLY_CHK": 894281,
+    }
+
+
+class Px4Process:
+    """One PX4 SITL (SIH quadrotor) run from ``build_dir`` (the directory holding ``bin/px4`` and ``etc``).
+
+    Args:
+        build_dir: e.g. ``PX4-Autopilot/build/px4_sitl_sih``.
+        params: parameter name → value, set at start-up (``PX4_PARAM_<name>``).
+        log_path: where PX4's console output goes (default: inside its working directory).
+    """
+
+    def __init__(self, build_dir: str, params: dict, *, log_path: str | None = None):
+        exe = os.path.join(build_dir, "bin", "px4")
+        if not os.path.isfile(exe) or not os.access(exe, os.X_OK):
+            raise Px4Error(f"--px4: no PX4 build at {build_dir!r} (bin/px4 not found; hw_docs/sitl.md §1 builds one)")
+        self.build_dir = os.path.abspath(build_dir)
+        self.exe = os.path.abspath(exe)
+        self.params = dict(params)
+        self.workdir = tempfile.mkdtemp(prefix="mifly-px4-")
+        self.log_path = log_path or os.path.join(self.workdir, "px4.log")
+        self._proc: subprocess.Popen | None = None
+        self._log = None
+
+    def start(self) -> None:
+        env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim")
+        for k, v in self.params.items():
+            env[f"PX4_PARAM_{k}"] = str(v)
+        self._log = open(self.log_path, "w")
+        # px4 [-d] [-w working_dir] [rootfs directory]: the rootfs (etc/) comes from the build, state goes to workdir
+        self._proc = subprocess.Popen([self.exe, "-d", "-w", self.workdir, os.path.join(self.build_dir, "etc")],
+                                      cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def log_tail(self, n: int = 20) -> str:
+        try:
+            with open(self.log_path, errors="replace") as fh:
+                return "".join(fh.readlines()[-n:])
+        except OSError:
+            return ""
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._proc is not None and self._proc.poll() is None:
+            try:
+                os.killpg(self._proc.pid, signal.SIGTERM)
+                self._proc.wait(timeout_s)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                try:
+                    os.killpg(self._proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self._proc.wait()
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+def _int_param_as_float(value: int) -> float:
+    """PX4 sends and takes INT32 parameters as the int's bytes in PARAM_SET's float field."""
+    import struct
+
+    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+
+
+class Px4Links:
+    """The ground-station and truth links to one PX4 SITL (module docstring). Messages are kept as
+    ``(t_host_s, message)`` lists by type (``log``); ``on_truth(msg, t_host_s)`` is called for every
+    HIL_STATE_QUATERNION from the reader thread. ``clock``: the host monotonic clock."""
+
+    KEEP = ("HEARTBEAT", "ESTIMATOR_STATUS", "LOCAL_POSITION_NED", "ODOMETRY", "STATUSTEXT", "COMMAND_ACK",
+            "PARAM_VALUE", "EXTENDED_SYS_STATE")
+
+    def __init__(self, *, gcs_url: str = GCS_URL, truth_url: str = TRUTH_URL, on_truth=None, clock=time.monotonic):
+        from pymavlink import mavutil
+
+        self.clock = clock
+        self.on_truth = on_truth
+        self.gcs = mavutil.mavlink_connection(gcs_url, source_system=255, source_component=190, dialect="common")
+        self.truth = mavutil.mavlink_connection(truth_url, source_system=255, source_component=191, dialect="common")
+        self.log: dict[str, list] = {k: [] for k in self.KEEP}
+        self.truth_count = 0
+        self.truth_bad = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._workers = [Worker(self._read_gcs, name="px4-gcs"), Worker(self._read_truth, name="px4-truth"),
+                         Worker(self._heartbeats, name="px4-heartbeat")]
+        self.target = (1, 1)
+        self._boot_s = clock()
+
+    # ---- threads ---------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        for w in self._workers:
+            w.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        for w in self._workers:
+            w.stop(2.0)
+        for c in (self.gcs, self.truth):
+            try:
+                c.close()
+            except OSError:
+                pass
+
+    def _read_gcs(self) -> None:
+        while not self._stop.is_set():
+            try:
+                m = self.gcs.recv_match(blocking=True, timeout=0.1)
+            except (OSError, ValueError):
+                continue
+            if m is None:
+                continue
+            kind = m.get_type()
+            if kind in self.log:
+                if kind == "HEARTBEAT" and m.get_srcComponent() != 1:
+                    continue
+                with self._lock:
+                    self.log[kind].append((self.clock(), m))
+
+    def _read_truth(self) -> None:
+        while not self._stop.is_set():
+            try:
+                m = self.truth.recv_match(type="HIL_STATE_QUATERNION", blocking=True, timeout=0.1)
+            except (OSError, ValueError):
+                continue
+            if m is None:
+                continue
+            t = self.clock()
+            self.truth_count += 1
+            if self.on_truth is not None:
+                try:
+                    self.on_truth(m, t)
+                except ValueError:
+                    self.truth_bad += 1
+
+    def _heartbeats(self) -> None:
+        from pymavlink.dialects.v20 import common as mav
+
+        while not self._stop.wait(0.5):
+            for c in (self.gcs, self.truth):
+                try:
+                    c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+                except OSError:
+                    pass
+
+    # ---- queries ---------------------------------------------------------------------------------------------
+    def messages(self, kind: str) -> list:
+        with self._lock:
+            return list(self.log[kind])
+
+    def last(self, kind: str):
+        with self._lock:
+            return self.log[kind][-1] if self.log[kind] else None
+
+    def wait_for(self, predicate, timeout_s: float, what: str, poll_s: float = 0.05):
+        """Poll ``predicate()`` until it returns something truthy; Px4Error naming ``what`` on timeout."""
+        end = self.clock() + timeout_s
+        while self.clock() < end:
+            v = predicate()
+            if v:
+                return v
+            if self._stop.wait(poll_s):
+                break
+        raise Px4Error(f"PX4: {what} did not happen within {timeout_s:g} s")
+
+    def armed(self) -> bool:
+        hb = self.last("HEARTBEAT")
+        return bool(hb and hb[1].base_mode & 128)
+
+    def mode(self) -> tuple | None:
+        hb = self.last("HEARTBEAT")
+        if not hb:
+            return None
+        cm = int(hb[1].custom_mode)
+        return (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+
+    def statustexts(self) -> list[str]:
+        return [m.text for _, m in self.messages("STATUSTEXT")]
+
+    # ---- commands --------------------------------------------------------------------------------------------
+    def wait_heartbeat(self, timeout_s: float) -> None:
+        """Wait for PX4's heartbeat on the ground-station link and truth on the SIH link."""
+        self.wait_for(lambda: self.last("HEARTBEAT") is not None, timeout_s, "a heartbeat on the ground-station link")
+        hb = self.last("HEARTBEAT")[1]
+        self.target = (hb.get_srcSystem(), hb.get_srcComponent())
+
+    def command_long(self, command: int, *params, link=None) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        (link or self.gcs).mav.command_long_send(self.target[0], self.target[1], command, 0, *p)
+
+    def command(self, command: int, *params, timeout_s: float = 3.0, what: str = "") -> int:
+        """Send COMMAND_LONG and wait for its COMMAND_ACK; returns the MAV_RESULT (0 = accepted)."""
+        n0 = len(self.messages("COMMAND_ACK"))
+        for _attempt in range(3):
+            self.command_long(command, *params)
+            try:
+                t, ack = self.wait_for(lambda: next((a for a in self.messages("COMMAND_ACK")[n0:]
+                                                     if a[1].command == command), None), timeout_s / 3, what)
+                return int(ack.result)
+            except Px4Error:
+                continue
+        raise Px4Error(f"PX4 did not acknowledge {what or command}")
+
+    def set_message_interval(self, msg_id: int, rate_hz: float, *, link=None) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (511) on ``link`` (the ground-station link by default)."""
+        self.command_long(511, float(msg_id), 1e6 / rate_hz, link=link)
+
+    def set_mode(self, name: str) -> int:
+        main, sub = PX4_MODE[name]
+        return self.command(176, 1.0, float(main), float(sub), what=f"the switch to {name}")
+
+    def arm(self, arm: bool = True) -> int:
+        return self.command(400, 1.0 if arm else 0.0, what="arming" if arm else "disarming")
+
+    def land(self) -> int:
+        return self.command(21, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan, what="the landing")
+
+    def send_setpoint(self, position_ned_m, velocity_ned_m_s, yaw_rad: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: position, velocity feed-forward and yaw (acceleration and yaw rate
+        ignored: type_mask 0b1001_1100_0000)."""
+        ms = int((self.clock() - self._boot_s) * 1e3) & 0xFFFFFFFF
+        x, y, z = (float(v) for v in position_ned_m)
+        vx, vy, vz = (float(v) for v in velocity_ned_m_s)
+        self.gcs.mav.set_position_target_local_ned_send(ms, self.target[0], self.target[1], 1, 0b100111000000,
+                                                        x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, float(yaw_rad), 0.0)
