@@ -14,9 +14,9 @@ host load falls on all alike:
 
 Prints per mode the pipeline thread's wall and CPU time per pair (median of the rounds' means) and the ratio to the
 baseline, the process CPU per pair (the view's own thread and the server's included) and the view's thread's own, what
-the view published, dropped (queue full) and decimated (spectra and outcomes over the rate limits) per flight second, what the reading client
-received (messages, bytes per flight second); then, with ``--capacity``, how many spectra per second the view can
-publish to a reading client when nothing is decimated.
+the view published, dropped (queue full) and decimated (spectra and outcomes over the rate limits) per flight second,
+what the reading client received (messages, bytes per flight second); then, with ``--capacity``, how many spectra
+per second the view can publish to a reading client when nothing is decimated.
 
     .venv/bin/python benchmarks/bench_live_view.py [--seconds 4] [--rounds 5] [--spectrum-hz 10] [--pair-hz 30]
         [--capacity]
@@ -28,7 +28,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -63,11 +62,16 @@ print(json.dumps({"messages": n, "bytes": nbytes}), flush=True)
 
 
 class _Clock:
+    """The flight's clock (the pipeline's); ``continued`` runs on across rounds (the view's: its rate limits)."""
+
     def __init__(self):
-        self.t = 0.0
+        self.t = self.offset = 0.0
 
     def __call__(self):
         return self.t
+
+    def continued(self):
+        return self.offset + self.t
 
 
 class _Radar:
@@ -154,6 +158,7 @@ def flight_frames(seconds: float, seed: int):
 
 def one_round(loc, events, imu, view, clock: _Clock) -> dict:
     cpu0 = 0.0 if view is None else view.cpu_s
+    clock.offset += events[-1][0] - events[0][0] + 1.0
     """The flight's frames through a fresh pipeline; the pipeline thread's wall and CPU time per pair."""
     from mifly.field.pairing import Pair
     from mifly.field.pipeline import LivePipeline, PipelineConfig
@@ -230,7 +235,7 @@ def main() -> None:
               *[f(n) for n in "HV" for f in (lv.spectrum_topic, lv.detection_topic)]]
     clocks = {m: _Clock() for m in ("view, no client", "view, client", "view, stalled client")}
     views = {m: lv.FoxgloveView(0, spectrum_hz=args.spectrum_hz, pair_hz=args.pair_hz,
-                                   clock=clocks[m]) for m in clocks}
+                                   clock=clocks[m].continued) for m in clocks}
     for v in views.values():
         v.on_start(info)
         v.set_truth(lambda t: trajectory.pose(t))
@@ -255,7 +260,8 @@ def main() -> None:
     flight_s = args.seconds * args.rounds
     base = {k: float(np.median([x[k] for x in rounds["baseline"]])) for k in ("wall_ms", "cpu_ms", "process_cpu_ms")}
     out = {"pairs_per_round": rounds["baseline"][0]["pairs"], "fixes_per_round": rounds["baseline"][0]["fixes"],
-           "rounds": args.rounds, "spectrum_hz": args.spectrum_hz, "pair_hz": args.pair_hz, "load_avg_1min": round(os.getloadavg()[0], 2),
+           "rounds": args.rounds, "spectrum_hz": args.spectrum_hz, "pair_hz": args.pair_hz,
+           "load_avg_1min": round(os.getloadavg()[0], 2),
            "modes": {}}
     for m in modes:
         med = {k: float(np.median([x[k] for x in rounds[m]]))

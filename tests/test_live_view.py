@@ -335,3 +335,17 @@ def test_cli_refuses_a_bad_or_busy_port_in_one_line(capsys):
         assert code == 2 and err.count("\n") == 1 and "in use" in err  # before any radar port is looked at
     finally:
         taken.close()
+
+
+def test_the_layout_file_names_only_channels_the_view_advertises():
+    import re
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "hw_docs" / "foxglove-layout.json").read_text())
+    text = json.dumps(layout["configById"])
+    used = set(re.findall(r'"(/[a-z_]+(?:/[A-Za-z_]+)*)[.\[]?', text))
+    with FoxgloveView(0) as view, ViewClient("127.0.0.1", view.port, timeout_s=TIMEOUT_S) as client:
+        advertised = set(client.wait_advertised(used))  # a topic the view does not have: TimeoutError
+    assert {lv.POSE_TOPIC, lv.STATUS_TOPIC, spectrum_topic("H"), lv.ERROR_TOPIC} <= used == advertised
+    panels = {k.split("!")[0] for k in layout["configById"]}
+    assert {"3D", "Plot", "RawMessages"} <= panels

@@ -29,7 +29,8 @@ Times: the pipeline's host monotonic seconds, published as UTC (the offset betwe
 ``time.monotonic`` taken once when the view starts, as the flight recording does).
 
 Also here: :class:`ViewClient`, a minimal client of the protocol over a plain socket (subscribe, receive), for
-tests, the benchmark and scripts that check a view without the app.
+tests, the benchmark and scripts that check a view without the app. (Over 600 lines for that reason: the server's
+side and the client that checks it are kept in one place, so they speak the same protocol.)
 """
 from __future__ import annotations
 
@@ -438,7 +439,7 @@ class FoxgloveView:
         if not self._subs.get(spectrum_topic(radar)):
             return
         now = self.clock()
-        if now - self._last_spectrum.get(radar, -math.inf) < self.spectrum_period_s:
+        if 0.0 <= now - self._last_spectrum.get(radar, -math.inf) < self.spectrum_period_s:
             self.decimated += 1
             return
         self._last_spectrum[radar] = now
@@ -451,7 +452,7 @@ class FoxgloveView:
         if not any(self._subs.values()) or not (frames.get("H") and frames.get("V")):
             return  # nobody watches, or an unpaired frame (no pair: nothing to show)
         now = self.clock()
-        if now - self._last_pair < self.pair_period_s:
+        if 0.0 <= now - self._last_pair < self.pair_period_s:
             self.decimated += 1
             return
         self._last_pair = now
@@ -460,7 +461,7 @@ class FoxgloveView:
     def on_status(self, status: dict) -> None:
         """The pipeline's status, at most every ``status_period_s``."""
         now = self.clock()
-        if now - self._last_status < self.status_period_s or not self._subs.get(STATUS_TOPIC):
+        if 0.0 <= now - self._last_status < self.status_period_s or not self._subs.get(STATUS_TOPIC):
             return
         self._last_status = now
         self._put(("status", now, status))
