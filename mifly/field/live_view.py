@@ -313,6 +313,10 @@ class FoxgloveView:
             from foxglove.channels import FrameTransformsChannel, PoseInFrameChannel
         except ImportError as exc:  # pragma: no cover - the SDK is a dependency
             raise LiveViewError(f"the Foxglove SDK is not installed (pip install foxglove-sdk): {exc}") from None
+        # the server logs a client's own failures (a dropped connection) on the "foxglove" loggers: kept off the
+        # terminal unless logging is configured for them (they are the client's business, not the run's)
+        if not logging.getLogger("foxglove").handlers:
+            logging.getLogger("foxglove").addHandler(logging.NullHandler())
         self.host, self.frame_id, self.clock = host, str(frame_id), clock
         self.spectrum_period_s = 1.0 / float(spectrum_hz)
         self.pair_period_s = 1.0 / float(pair_hz)
