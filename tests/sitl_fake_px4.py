@@ -9,7 +9,7 @@ it receives — the loop is closed through MiFly's ODOMETRY exactly as with PX4 
   ESTIMATOR_STATUS (horizontal and vertical position valid while ODOMETRY arrives), its own ODOMETRY (the attitude
   in its NED), COMMAND_ACK for SET_MESSAGE_INTERVAL / DO_SET_MODE / ARM_DISARM / NAV_LAND, PARAM_VALUE for SIH's
   home, and it takes SET_POSITION_TARGET_LOCAL_NED;
-* SIH display link (it sends to ``truth_port``): HIL_STATE_QUATERNION of the true state at 100 Hz, with PX4's
+* SIH display link (it sends to ``truth_port``): HIL_STATE_QUATERNION of the true state at 50 Hz, with PX4's
   units and its ``time_usec`` of 0.
 
 Its geometry is written here from the definitions, not taken from the project's frame helpers: the true world has
@@ -30,7 +30,8 @@ from mifly.field.mavlink.emulated_fc import EmulatedFlightController
 from mifly.field.sitl.truth import geodetic_from_local_ned
 from mifly.sim.sampled_trajectory import SampledTrajectory
 
-HOME = (47.397742, 8.545594, 489.4)
+#: SIH's home: its SIH_LOC_* parameters are float32, and SIH projects about the float32 values (as sent in PARAM_VALUE)
+HOME = tuple(float(np.float32(v)) for v in (47.397742, 8.545594, 489.4))
 #: body FRD axes in the body frame df (x right, y forward, z up); anchor axes in the true NED (anchor +y north)
 _B = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _A_TRUE = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -59,7 +60,7 @@ class FakePx4:
         self.track = SampledTrajectory(horizon_s=0.2, name="fake px4")
         self._append(time.monotonic())
         self.fc = EmulatedFlightController(self.track, heading_deg=heading_deg, seed=1, flight_t0_host_s=0.0,
-                                           max_attitude_rate_hz=200.0, attitude_noise_rad=0.0)
+                                           max_attitude_rate_hz=50.0, attitude_noise_rad=0.0)
         self._gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._gcs.bind(("127.0.0.1", 0))
         self._gcs.settimeout(0.02)
@@ -114,7 +115,7 @@ class FakePx4:
         return np.array([y, x, -z])
 
     def _physics(self) -> None:
-        dt = 0.01
+        dt = 0.02
         k = 0
         nxt = time.monotonic()
         while not self._stop.is_set():
@@ -139,14 +140,14 @@ class FakePx4:
                     self.armed, self.landing = False, False
             self._append(now)
             self._send_truth()
-            if k % 10 == 0:
+            if k % 5 == 0:
                 self._send_estimator(now)
-            if k % 3 == 0:
+            if k % 2 == 0:
                 self._send_gcs(mav.MAVLink_odometry_message(
                     int(now * 1e6), mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, 0.0, 0.0, 0.0,
                     _quat(self._px4_axes() @ _B), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [math.nan] * 21, [math.nan] * 21,
                     0, mav.MAV_ESTIMATOR_TYPE_NAIVE, 100))
-            if k % 50 == 0:
+            if k % 25 == 0:
                 base = 1 | (128 if self.armed else 0)
                 self._send_gcs(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
                                                              (self.mode[0] << 16) | (self.mode[1] << 24),

@@ -367,7 +367,10 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
         if result != 0:
             raise Px4Error(f"PX4 refused offboard mode (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
-        result = links.arm(True)
+        for _attempt in range(5):  # a preflight check may fail for a moment (a pose late): try again, as a GCS does
+            result = links.arm(True)
+            if result == 0 or stop.wait(1.0):
+                break
         if result != 0:
             raise Px4Error(f"PX4 refused to arm (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
@@ -440,7 +443,7 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
     try:
         with FlightRecordingReader(record) as r:
             for f in r.fixes():
-                if f.get("position_m") is not None:
+                if f.get("position_m") is not None and f.get("sent"):  # the poses PX4 was given
                     fixes.append((float(f["t_s"]), np.array(f["position_m"], dtype=float),
                                   int(f.get("reset_counter") or 0)))
     except (OSError, ValueError):

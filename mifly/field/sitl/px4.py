@@ -46,6 +46,9 @@ def sitl_parameters(*, mag_declination_deg: float, ev_delay_ms: float = 0.0) -> 
     return {
         # external vision: horizontal and vertical position from our ODOMETRY, height reference = vision
         "EKF2_EV_CTRL": 3, "EKF2_HGT_REF": 3, "EKF2_EV_NOISE_MD": 0, "EKF2_EV_DELAY": float(ev_delay_ms),
+        # the floors EKF2 puts under our variances: EVP for position; with a LOCAL_FRD pose also the orientation
+        # variance, which it takes from EVA_NOISE when (as we do) the pose carries none — 0.1 m by default
+        "EKF2_EVP_NOISE": 0.01, "EKF2_EVA_NOISE": 0.01,
         # nothing else gives position or height: no GPS, no baro height, no range finder
         "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_RNG_CTRL": 0,
         # the declination EKF2 applies to the magnetometer heading (no GPS to look it up)
