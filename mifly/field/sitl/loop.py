@@ -137,6 +137,15 @@ class _Recorder:
         with self.lock:
             self.anchor_frame.append((sample.t_s, p_a, R))
 
+    def pose_at(self, t_s: float):
+        """The logged true pose ``(p^a, R_df^a)`` nearest before ``t_s`` (for a live view; None before the first)."""
+        with self.lock:
+            rows = self.anchor_frame[-400:]
+        if not rows:
+            return None
+        best = min(rows, key=lambda r: abs(r[0] - t_s))
+        return best[1], best[2]
+
     def latest_ned(self):
         with self.lock:
             return self.ned[-1] if self.ned else None
@@ -239,6 +248,10 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
         with rec.lock:
             rec.boards = list(boards.values())
             rec.placement = placement
+        views = [o for o in observers if hasattr(o, "publish_setpoint_pose")]
+        for v in views:  # the live view shows the truth and the error at every fix, and the setpoints
+            if hasattr(v, "set_truth"):
+                v.set_truth(rec.pose_at)
         # --- mifly run's own path on the onboard link ------------------------------------------------------------
         ready = threading.Event()
         pipeline_stop = threading.Event()  # noqa: F841 — read in finally
@@ -271,7 +284,7 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
         if not ready.is_set():
             raise Px4Error("mifly run's pipeline did not start streaming within 60 s")
         flight["t_stream_s"] = time.monotonic()
-        _fly(settings, links, rec, boards, flight, stop, say)
+        _fly(settings, links, rec, boards, flight, stop, say, views)
     finally:
         problems: list = []
         px4_log = None
@@ -335,7 +348,7 @@ def _px4_attitude(links: Px4Links):
 
 
 def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, flight: dict,
-         stop: threading.Event, say) -> None:
+         stop: threading.Event, say, views=()) -> None:
     """Wait for EV fusion, arm in offboard, climb, settle, fly the pattern (with the outage), land."""
     from mifly.field.mavlink.fc_frames import ned_from_anchor as ned_from_anchor_deg
 
@@ -354,6 +367,8 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
             else:
                 p, v = state["target"], state["vel"]
             links.send_setpoint(R_ned_a @ p, R_ned_a @ v, yaw)
+            for view in views:
+                view.publish_setpoint_pose(time.monotonic(), p, (1.0, 0.0, 0.0, 0.0))
             time.sleep(0.05)
 
     say("waiting for PX4 to fuse the poses (ESTIMATOR_STATUS: horizontal and vertical position valid)")
