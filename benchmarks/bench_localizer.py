@@ -1,4 +1,5 @@
-"""Localizer throughput and latency on one core: ours ("mifly") and the paper's baseline side by side.
+"""Localizer throughput and latency on one core: ours ("mifly", numpy estimator), ours compiled ("mifly-numba")
+and the paper's baseline side by side.
 
 Frames come from the project simulator (demo conditions: η ≈ 20 dB per chirp and RX at 2 m, clutter, leakage,
 harmonics, cross-pol, free-running radars). Measures
@@ -7,6 +8,9 @@ harmonics, cross-pol, free-running radars). Measures
 * one fix at a time: ``Localizer.fix`` per pair → fixes per second and latency percentiles;
 
 and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
+"mifly" is ours with ``kernels="numpy"`` (the reference implementation), "mifly-numba" the same estimator
+compiled (``kernels="numba"``, :mod:`mifly.core.dsp.numba_kernels`; compiled or loaded from numba's cache by
+``Localizer.warm_up`` before timing); without numba its row is the numpy path again and its status line says so.
 
     .venv/bin/python benchmarks/bench_localizer.py [--seconds 6] [--seed 3] [--repeats 3] [--single-repeats 5]
         [--clock cpu|wall]
@@ -56,8 +60,11 @@ def main() -> None:
     tv = np.array([f.timestamp_s for f in fv])
     pairs = [(h, fv[int(np.argmin(np.abs(tv - h.timestamp_s)))]) for h in fh]
 
-    locs = {m: Localizer(cfgs, f_mod, sc.true_calibration, LocalizerConfig(method=m, iq_sign=sc.iq_sign))
-            for m in ("mifly", "baseline")}
+    kinds = {"mifly": ("mifly", "numpy"), "mifly-numba": ("mifly", "numba"), "baseline": ("baseline", "auto")}
+    locs = {m: Localizer(cfgs, f_mod, sc.true_calibration, LocalizerConfig(method=meth, iq_sign=sc.iq_sign,
+                                                                           kernels=kern))
+            for m, (meth, kern) in kinds.items()}
+    print(f"mifly-numba: {locs['mifly-numba'].kernels_status}; warm-up {locs['mifly-numba'].warm_up():.2f} s")
     for loc in locs.values():
         loc.run(fh[:8], fv[:8], flight.imu)  # warm-up (imports, caches)
 
@@ -104,21 +111,29 @@ def main() -> None:
                        b99=np.percentile(best, 99) * 1e3, rate=len(fixes) / len(out),
                        med=np.median(err) * 100, e90=np.percentile(err, 90) * 100)
 
-    print(f"{'method':9s} {'batch fix/s':>11s} {'single fix/s':>12s} {'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s}"
+    print(f"{'method':11s} {'batch fix/s':>11s} {'single fix/s':>12s} {'p50 ms':>7s} {'p90 ms':>7s} {'p99 ms':>7s}"
           f" {'fix rate':>8s} {'median cm':>9s} {'p90 cm':>7s}")
     for m, r in rows.items():
-        print(f"{m:9s} {r['batch_fps']:11.0f} {r['single_fps']:12.0f} {r['p50']:7.2f} {r['p90']:7.2f} {r['p99']:7.2f}"
+        print(f"{m:11s} {r['batch_fps']:11.0f} {r['single_fps']:12.0f} {r['p50']:7.2f} {r['p90']:7.2f} {r['p99']:7.2f}"
               f" {r['rate']:8.2f} {r['med']:9.2f} {r['e90']:7.2f}")
     a, b = rows["mifly"], rows["baseline"]
     print(f"ours / baseline in this run: batch cost x{b['batch_fps'] / a['batch_fps']:.1f} "
           f"(throughput x{a['batch_fps'] / b['batch_fps']:.3f}), one-at-a-time latency p50 x{a['p50'] / b['p50']:.1f}, "
           f"p99 x{a['p99'] / b['p99']:.1f}; median error x{a['med'] / b['med']:.2f}")
+    n = rows["mifly-numba"]
+    print(f"ours compiled (mifly-numba) / baseline in this run: batch cost x{b['batch_fps'] / n['batch_fps']:.1f}, "
+          f"one-at-a-time latency p50 x{n['p50'] / b['p50']:.1f}, p99 x{n['p99'] / b['p99']:.1f}; against ours on "
+          f"numpy: batch x{n['batch_fps'] / a['batch_fps']:.2f} the throughput, p50 x{a['p50'] / n['p50']:.2f} and "
+          f"p99 x{a['p99'] / n['p99']:.2f} quicker")
+    print(f"mifly-numba against the goal (one at a time p99 <= 1.5 ms, batch >= 5000 pairs/s): p99 {n['p99']:.2f} ms "
+          f"(fastest of {runs}: {n['b99']:.2f} ms), batch {n['batch_fps']:.0f} pairs/s")
     if no_headroom:
         print(f"ours' batch without the heap headroom (glibc's default top pad): {len(outs['mifly']) / min(no_headroom):.0f} "
               f"fixes/s, x{min(no_headroom) / min(batch['mifly']):.2f} the time with it")
     if runs > 1:
         print(f"one at a time, each pair's fastest of {runs} runs: ours p50 / p99 {a['b50']:.2f} / {a['b99']:.2f} ms, "
-              f"baseline {b['b50']:.2f} / {b['b99']:.2f} ms (x{a['b50'] / b['b50']:.1f}, x{a['b99'] / b['b99']:.1f})")
+              f"baseline {b['b50']:.2f} / {b['b99']:.2f} ms (x{a['b50'] / b['b50']:.1f}, x{a['b99'] / b['b99']:.1f}); "
+              f"ours compiled {n['b50']:.2f} / {n['b99']:.2f} ms (x{n['b50'] / b['b50']:.1f}, x{n['b99'] / b['b99']:.1f})")
     print(f"times: {args.clock} clock; load average during the run: {os.getloadavg()[0]:.1f} "
           f"(on {os.cpu_count()} cores)")
 

@@ -21,6 +21,9 @@ with :mod:`mifly.core.attitude_motion`).
 """
 from __future__ import annotations
 
+import logging
+import os
+
 import numpy as np
 
 from mifly.core.calibration_record import Calibration
@@ -35,6 +38,8 @@ from mifly.core.pair_fix import PairFixer
 from radar_hal.frame import RadarFrame
 
 __all__ = ["Localizer", "LocalizerConfig", "PoseFix", "NoFix", "RadarObservation"]
+
+_log = logging.getLogger(__name__)
 
 
 class Localizer:
@@ -66,8 +71,19 @@ class Localizer:
                 geometry.check_paper_mounting(self._R_mount)
             except ValueError as exc:
                 raise ValueError(f"calibration: {exc}") from None
-        self._observer = FrameObserver(self._setup, self.config)  # frames → observation records
+        self.kernels, self.kernels_status = _resolve_kernels(self.config, radar_configs)
+        self._observer = FrameObserver(self._setup, self.config, self.kernels)  # frames → observation records
         self._fixer = PairFixer(self.config, self.calibration, self._R_mount, self._arms)  # pairs → pose fixes
+
+    def warm_up(self) -> float:
+        """Compile ours' estimator kernels (or load them from numba's on-disk cache) now, so that the first frame
+        does not pay for it; returns the seconds it took (0.0 on the numpy path). The live pipeline calls it
+        before its first frame."""
+        if self.kernels != "numba":
+            return 0.0
+        from mifly.core.dsp import numba_kernels
+
+        return numba_kernels.warm_up()
 
     def detection_threshold(self, radar: str, num_chirps: int) -> float:
         """Ours' detection threshold on ``T_max`` for a frame of ``radar`` with ``num_chirps`` chirps
@@ -148,6 +164,28 @@ class Localizer:
         for (i, _), res in zip(todo, self._fixer.fix_pairs([p for _, p in todo], imu)):
             out[i] = res
         return out
+
+
+def _resolve_kernels(config: LocalizerConfig, radar_configs: dict) -> tuple:
+    """``(kernels, status)``: the estimator implementation this localizer runs ("numba" or "numpy") and a
+    sentence saying which (and why not numba, when it was asked for and cannot run); logged once."""
+    want = config.kernels
+    if want == "auto":
+        env = os.environ.get("MIFLY_KERNELS", "").strip().lower()
+        if env == "numpy":
+            return "numpy", "numpy estimator (MIFLY_KERNELS=numpy)"
+    if config.method != "mifly":
+        return "numpy", "numpy (the baseline has no compiled path)"
+    if want == "numpy":
+        return "numpy", "numpy estimator (selected)"
+    from mifly.core.dsp import numba_kernels
+
+    kinds = [numba_kernels.resolve(want, radar_configs[n].samples_per_chirp, config.detection_zero_pad)
+             for n in RADAR_NAMES]
+    kernels, status = next((k for k in kinds if k[0] == "numpy"), kinds[0])
+    asked = want == "numba" or os.environ.get("MIFLY_KERNELS", "").strip().lower() == "numba"
+    (_log.warning if asked and kernels != "numba" else _log.info)("localizer: %s", status)
+    return kernels, status
 
 
 def _pair_closest(th: np.ndarray, tv: np.ndarray, max_dt_s: float) -> list:

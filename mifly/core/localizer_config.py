@@ -9,9 +9,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["LocalizerConfig", "METHODS", "DEFAULT_SNR_THRESHOLD_DB"]
+__all__ = ["LocalizerConfig", "METHODS", "KERNELS", "DEFAULT_SNR_THRESHOLD_DB"]
 
 METHODS = ("mifly", "baseline")
+#: Implementations of ours' estimator (hw_docs/localizer.md §8.4): "numba" the compiled kernel
+#: (:mod:`mifly.core.dsp.numba_kernels`), "numpy" the reference, "auto" numba where it is importable.
+KERNELS = ("auto", "numpy", "numba")
 #: Eq. 7 threshold per method when LocalizerConfig.snr_threshold_db is None, dB (hw_docs/localizer.md §5). Ours
 #: has none: it decides by the detection test (``false_alarm_probability``); Eq. 7 is still reported.
 DEFAULT_SNR_THRESHOLD_DB = {"mifly": None, "baseline": 8.0}
@@ -53,6 +56,9 @@ class LocalizerConfig:
         rate_window_s: half-window over which the IMU attitude is differenced for that angular rate, s.
         attitude_sigma_rad: 1-σ IMU attitude error per axis added to the fix covariance (0: radar noise only).
         batch_size: frames processed together by :meth:`mifly.core.localizer.Localizer.run`.
+        kernels: ours' estimator implementation, one of :data:`KERNELS`: "auto" (the default) is the environment
+            variable ``MIFLY_KERNELS`` if set, else "numba" where numba is importable; "numba" where it is not (or
+            for a chirp it does not support) runs "numpy" and says so (``Localizer.kernels_status``).
     """
 
     method: str = "mifly"
@@ -79,12 +85,15 @@ class LocalizerConfig:
     rate_window_s: float = 0.05
     attitude_sigma_rad: float = 0.0
     batch_size: int = 32
+    kernels: str = "auto"
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.snr_threshold_db is None:
             object.__setattr__(self, "snr_threshold_db", DEFAULT_SNR_THRESHOLD_DB[self.method])
+        if self.kernels not in KERNELS:
+            raise ValueError(f"kernels must be one of {KERNELS}, got {self.kernels!r}")
         if self.iq_sign not in (1, -1):
             raise ValueError(f"iq_sign must be +1 or -1, got {self.iq_sign!r}")
         for name in ("doppler_correction", "motion_compensation"):

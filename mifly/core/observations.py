@@ -36,11 +36,16 @@ class FrameObserver:
     Args:
         setup: {"H": RadarSetup, "V": RadarSetup} (:func:`mifly.core.radar_setup.make_radar_setup`).
         config: the :class:`~mifly.core.localizer_config.LocalizerConfig` the setups were made with.
+        kernels: "numpy" (the reference estimator, :func:`mifly.core.dsp.sideband._sideband_pair`) or "numba"
+            (its compiled form, :func:`mifly.core.dsp.numba_kernels.sideband_pair`), as resolved by the localizer.
     """
 
-    def __init__(self, setup: dict, config: LocalizerConfig):
+    def __init__(self, setup: dict, config: LocalizerConfig, kernels: str = "numpy"):
+        if kernels not in ("numpy", "numba"):
+            raise ValueError(f"kernels must be 'numpy' or 'numba', got {kernels!r}")
         self._setup = setup
         self.config = config
+        self.kernels = kernels
 
     def observe_batch(self, name: str, frames: list) -> list:
         """A record per frame of radar ``name``, in order (frames grouped by chirp count, ``batch_size`` at a time)."""
@@ -85,7 +90,10 @@ class FrameObserver:
             steering = np.stack([self._setup[n].scan_steering for n in names])
         # the search limits and the configuration were checked once (construction), the cube is prepare_cube's:
         # the unchecked entry point, with find_sideband_pair's defaults for what the configuration does not set
-        return _sideband_pair(
+        estimator = _sideband_pair
+        if self.kernels == "numba":
+            from mifly.core.dsp.numba_kernels import sideband_pair as estimator
+        return estimator(
             x.reshape(B, R * M, N), km, st.kappa_beat_lo, st.kappa_beat_hi,
             **dict(dsp.SEARCH_DEFAULTS, n_rx=R, tol_bins=st.tol_bins, pad=c.detection_zero_pad,
                    max_interferers=c.max_interferers, interferer_min_db=c.interferer_min_db,

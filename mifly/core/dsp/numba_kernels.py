@@ -1,0 +1,749 @@
+"""The estimator compiled: :func:`sideband_pair` is :func:`mifly.core.dsp.sideband._sideband_pair` (the numpy
+reference) as one numba kernel that runs every frame of a batch through all its steps without returning to Python.
+
+Why: one frame pair at a time, the numpy estimator is about 600 numpy calls on arrays of a few thousand elements,
+and numpy's per-call overhead (1–5 µs each) is most of its cost; in a batch its temporaries of a few MB are.
+Compiled, the same steps run as loops over each frame's own arrays (the large products through BLAS, the FFTs by
+a radix-2 kernel on split real/imaginary rows), in the same precision as the reference: complex64 for the
+products on the data, float64 for the small systems. The numbers agree with the reference to rounding (the
+FFTs, products and exponentials round differently); ``tests/test_fast_fix.py`` holds every fix to the numpy
+path within 0.1 mm and 0.01° and the NoFix decisions identical.
+
+numba is optional: :data:`AVAILABLE` is False when it cannot be imported (then :data:`STATUS` says why and the
+localizer runs the numpy path). The kernels are compiled with ``cache=True`` (the machine code is kept on disk
+next to this file, or in ``NUMBA_CACHE_DIR``); :func:`warm_up` compiles or loads them so the first live frame does
+not pay for it. Supported shapes: samples per chirp N and the detection spectrum's length N·pad both powers of
+two (:func:`supports`); other configurations take the numpy path.
+
+Array shapes (B frames, Q = R·M blocks of N samples, L = N·pad): see :func:`sideband_pair`.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+try:  # optional dependency: without it the numpy path runs
+    import numba as _numba
+
+    AVAILABLE = True
+    STATUS = f"numba {_numba.__version__}"
+except ImportError as _exc:  # pragma: no cover - exercised only where numba is absent
+    _numba = None
+    AVAILABLE = False
+    STATUS = f"numba not importable ({_exc}); the numpy path runs"
+
+__all__ = ["AVAILABLE", "STATUS", "supports", "resolve", "sideband_pair", "power_spectrum", "warm_up"]
+
+#: The environment variable that picks the implementation when the localizer's ``kernels`` is "auto".
+ENV_VAR = "MIFLY_KERNELS"
+
+
+def _jit(fn):
+    """``numba.njit(cache=True)`` where numba is importable, else the plain Python function (never used by the
+    localizer then, but importable)."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, nogil=True)(fn)
+
+
+def supports(n_samples: int, pad: int) -> bool:
+    """Whether the compiled estimator handles ``n_samples`` per chirp at ``pad``-times zero padding (both FFT
+    lengths powers of two, N ≥ 8)."""
+    L = n_samples * pad
+    return AVAILABLE and n_samples >= 8 and (n_samples & (n_samples - 1)) == 0 and (L & (L - 1)) == 0
+
+
+def resolve(requested: str, n_samples: int, pad: int) -> tuple:
+    """The estimator implementation that runs for ``requested`` ("auto", "numpy" or "numba"; "auto" reads
+    :data:`ENV_VAR`) on chirps of ``n_samples`` at ``pad``-times zero padding: ``("numba" | "numpy", status)``,
+    the status a sentence saying which and, when numba was asked for and cannot run, why."""
+    import os
+
+    want = requested
+    if want == "auto":
+        env = os.environ.get(ENV_VAR, "").strip().lower()
+        if env and env not in ("auto", "numpy", "numba"):
+            raise ValueError(f"{ENV_VAR} must be auto, numpy or numba, got {env!r}")
+        want = env if env in ("numpy", "numba") else "auto"
+    if want == "numpy":
+        return "numpy", "numpy estimator (selected)"
+    if not AVAILABLE:
+        return "numpy", f"numpy estimator: {STATUS}"
+    if not supports(n_samples, pad):
+        return "numpy", (f"numpy estimator: the compiled one needs N and N·pad powers of two "
+                         f"(N = {n_samples}, pad = {pad})")
+    return "numba", f"compiled estimator ({STATUS})"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# small scalar helpers
+
+
+@_jit
+def _fmod_np(a, b):
+    """``np.mod(a, b)`` for floats (the result takes the sign of ``b``)."""
+    m = np.fmod(a, b)
+    if m != 0.0 and ((b < 0.0) != (m < 0.0)):
+        m += b
+    return m
+
+
+@_jit
+def _circ_dist(a, b, n):
+    return abs(_fmod_np(a - b + 0.5 * n, n) - 0.5 * n)
+
+
+@_jit
+def _interp_peak(S, idx, pad, N):
+    """Gaussian-interpolated κ of grid peak ``idx`` of spectrum ``S (L,)``, wrapped to [−N/2, N/2)."""
+    L = S.shape[0]
+    la = math.log(max(S[(idx - 1) % L], 1e-300))
+    lb = math.log(max(S[idx % L], 1e-300))
+    lc = math.log(max(S[(idx + 1) % L], 1e-300))
+    den = la - 2.0 * lb + lc
+    off = 0.5 * (la - lc) / den if den < 0 else 0.0
+    off = min(max(off, -0.5), 0.5)
+    k = (idx + off) / pad
+    return _fmod_np(k + 0.5 * N, N) - 0.5 * N
+
+
+@_jit
+def _quantile(a, q):
+    """``np.quantile(a, q)`` (linear interpolation) of a 1-D array."""
+    s = np.sort(a)
+    n = s.shape[0]
+    pos = q * (n - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, n - 1)
+    return s[lo] + (pos - lo) * (s[hi] - s[lo])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# FFT: radix-2 decimation in time on split (re, im) float32 arrays laid out (L, rows), the rows innermost
+
+
+def _fft_tables(L: int):
+    """Bit-reversal permutation ``(L,)`` int64 and twiddles ``exp(−2πj k / L)``, ``k < L/2``, as float32 re, im."""
+    bits = L.bit_length() - 1
+    rev = np.array([int(format(i, f"0{bits}b")[::-1], 2) if bits else 0 for i in range(L)], dtype=np.int64)
+    tw = np.exp(-2j * np.pi * np.arange(max(L // 2, 1)) / L)
+    return rev, tw.real.astype(np.float32), tw.imag.astype(np.float32)
+
+
+@_jit
+def _fft_inplace(re, im, twr, twi):
+    """In-place FFT along axis 0 of ``re, im (L, rows)`` whose rows were loaded in bit-reversed order."""
+    L = re.shape[0]
+    R = re.shape[1]
+    h = 1
+    while h < L:
+        step = L // (2 * h)
+        for s in range(0, L, 2 * h):
+            for k in range(h):
+                wr = twr[k * step]
+                wi = twi[k * step]
+                i0 = s + k
+                i1 = i0 + h
+                for q in range(R):
+                    br = re[i1, q] * wr - im[i1, q] * wi
+                    bi = re[i1, q] * wi + im[i1, q] * wr
+                    ar = re[i0, q]
+                    ai = im[i0, q]
+                    re[i0, q] = ar + br
+                    im[i0, q] = ai + bi
+                    re[i1, q] = ar - br
+                    im[i1, q] = ai - bi
+        h *= 2
+
+
+@_jit
+def _fft_rows(x, rev, twr, twi, re, im):
+    """FFT of length ``L = len(rev)`` of each row of complex ``x (rows, n ≤ L)`` (zero-padded) into
+    ``re, im (L, rows)`` float32."""
+    R, n = x.shape
+    L = rev.shape[0]
+    for i in range(L):
+        j = rev[i]
+        if j < n:
+            for q in range(R):
+                v = x[q, j]
+                re[i, q] = v.real
+                im[i, q] = v.imag
+        else:
+            for q in range(R):
+                re[i, q] = 0.0
+                im[i, q] = 0.0
+    _fft_inplace(re, im, twr, twi)
+
+
+@_jit
+def _power_rows(x, rev, twr, twi, re, im, out):
+    """``Σ_rows |FFT_L(x_row)|²`` → ``out (L,)`` float64 (the rows' squares in float32, summed in float64, as
+    :func:`mifly.core.dsp.spectra.block_power_sum`)."""
+    _fft_rows(x, rev, twr, twi, re, im)
+    L, R = re.shape
+    for i in range(L):
+        s = 0.0
+        for q in range(R):
+            s += re[i, q] * re[i, q] + im[i, q] * im[i, q]
+        out[i] = s
+
+
+def power_spectrum(x: np.ndarray, L: int) -> np.ndarray:
+    """``Σ_q |FFT_L(x_q)|²`` of complex ``x (Q, n)``, ``n ≤ L`` (zero-padded), ``L`` a power of two → ``(L,)``
+    float64: the compiled counterpart of :func:`mifly.core.dsp.spectra._power_spectrum` without the window (its
+    property test compares the two)."""
+    x = np.ascontiguousarray(x, dtype=np.complex64)
+    if x.ndim != 2 or not 1 <= x.shape[1] <= L or L < 1 or L & (L - 1):
+        raise ValueError(f"x must be (Q, n ≤ L) with L a power of two, got shape {x.shape} and L = {L}")
+    rev, twr, twi = _fft_tables(L)
+    re = np.empty((L, x.shape[0]), np.float32)
+    im = np.empty((L, x.shape[0]), np.float32)
+    out = np.empty(L)
+    _power_rows(x, rev, twr, twi, re, im, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the joint fit of tones (tones._joint_fit) for one frame
+
+
+@_jit
+def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, windowed, xw, groups):
+    """:func:`mifly.core.dsp.tones._joint_fit` for one frame: ``xb (Q, N)`` complex64 detrended data and its
+    transpose ``xbT (N, Q)``, tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative columns of the first
+    ``nd`` tones, ``trend (N, T)`` float64, ``jg (N,)`` complex64 ``j2πn_c/N``, ``hann (N,)`` float32.
+
+    Returns ``(At (C, N) complex64, amp (C, Q) complex128, res (Q, N) complex64, dk (C,), dk_groups (2, groups))``:
+    ``At`` the tone columns as rows, ``res`` Hann-windowed (``windowed``, from ``xw``) or plain; ``dk`` the joint
+    step (zeros when ``groups`` > 0), ``dk_groups`` the per-group steps of the first two tones (zeros unless
+    ``groups`` > 0)."""
+    Q, N = xb.shape
+    C = kappa_all.shape[0]
+    W = C + nd
+    T = trend.shape[1]
+    half = 0.5 * (N - 1)
+    # the columns as rows: ADt[w] = col_mask · exp(+j 2π κ n_c / N), then the κ-derivatives of the first nd
+    ADt = np.empty((W, N), np.complex64)
+    for c in range(C):
+        # exp(jθ n_c) by running products from exp(−jθ (N−1)/2) (double precision: ~N ulp, far below complex64's)
+        th = 2.0 * math.pi / N * kappa_all[c]
+        m = col_mask[c]
+        wr, wi = math.cos(th), math.sin(th)
+        zr, zi = m * math.cos(th * half), -m * math.sin(th * half)
+        for n in range(N):
+            ADt[c, n] = complex(zr, zi)
+            zr, zi = zr * wr - zi * wi, zr * wi + zi * wr
+    for d in range(nd):
+        for n in range(N):
+            ADt[C + d, n] = ADt[d, n] * jg[n]
+    # trend projection (the real basis acts on re and im alike) and the stacked (re | im) rows for the Gram matrix
+    Mt = np.empty((W, 2 * N), np.float32)
+    for w in range(W):
+        for t in range(T):
+            cr = 0.0
+            ci = 0.0
+            for n in range(N):
+                cr += trend[n, t] * ADt[w, n].real
+                ci += trend[n, t] * ADt[w, n].imag
+            for n in range(N):
+                ADt[w, n] = complex(ADt[w, n].real - trend[n, t] * cr, ADt[w, n].imag - trend[n, t] * ci)
+        for n in range(N):
+            Mt[w, n] = ADt[w, n].real
+            Mt[w, N + n] = ADt[w, n].imag
+    # the Gram matrix Re([A D]ᴴ[A D]) (real: tones.py), one real product
+    gram = np.dot(Mt, Mt.T.copy()).astype(np.float64)
+    XAt = np.dot(np.conj(ADt), xbT).astype(np.complex128)  # (W, Q): (Aᴴxᵀ) and (Dᴴxᵀ)
+    G = gram[:C, :C].copy()
+    for c in range(C):
+        G[c, c] += 1e-9 * N
+    Ginv = np.linalg.inv(G)
+    amp = np.zeros((C, Q), np.complex128)
+    for c in range(C):
+        for k in range(C):
+            g = Ginv[c, k]
+            for q in range(Q):
+                amp[c, q] += g * XAt[k, q]
+    ampT = np.empty((Q, C), np.complex64)
+    for q in range(Q):
+        for c in range(C):
+            ampT[q, c] = amp[c, q]
+    if windowed:
+        At = np.empty((C, N), np.complex64)
+        for c in range(C):
+            for n in range(N):
+                At[c, n] = ADt[c, n] * hann[n]
+        res = np.dot(ampT, At)
+        for q in range(Q):
+            for n in range(N):
+                res[q, n] = xw[q, n] - res[q, n]
+    else:
+        res = np.dot(ampT, ADt[:C].copy())
+        for q in range(Q):
+            for n in range(N):
+                res[q, n] = xb[q, n] - res[q, n]
+    # gradient of the residual power: DHR = Dᴴx − DᴴA·amp; gq = Re(DHR · conj(amp))
+    gq = np.empty((nd, Q))
+    dhr = np.empty(Q, np.complex128)
+    for d in range(nd):
+        dhr[:] = XAt[C + d]
+        for c in range(C):
+            g = gram[C + d, c]
+            for q in range(Q):
+                dhr[q] -= g * amp[c, q]
+        for q in range(Q):
+            a = amp[d, q]
+            gq[d, q] = dhr[q].real * a.real + dhr[q].imag * a.imag
+    dk = np.zeros(C)
+    dkg = np.zeros((2, max(groups, 1)))
+    if groups > 0:
+        per = Q // groups
+        for d in range(nd):
+            aa = gram[d, d]
+            ad = gram[d, C + d]
+            dd = gram[C + d, C + d]
+            own = dd - ad * ad / max(aa, 1e-300)
+            for gi in range(groups):
+                a2 = 0.0
+                gs = 0.0
+                for q in range(gi * per, (gi + 1) * per):
+                    a2 += amp[d, q].real ** 2 + amp[d, q].imag ** 2
+                    gs += gq[d, q]
+                h = 2.0 * own * a2
+                g = -2.0 * gs
+                step = -g / h if h > 0 else 0.0
+                dkg[d, gi] = min(max(step, -max_step), max_step)
+        return ADt[:C].copy(), amp, res, dk, dkg
+    g_half = np.zeros(C)
+    for c in range(C):
+        for q in range(Q):
+            g_half[c] += gq[c, q]
+    DA = gram[C:, :C].copy()
+    GAD = np.dot(Ginv, gram[:C, C:].copy())
+    DPD = gram[C:, C:] - np.dot(DA, GAD)
+    H = np.empty((C, C))
+    for i in range(C):
+        for j in range(i + 1):
+            s = 0.0
+            for q in range(Q):
+                s += amp[i, q].real * amp[j, q].real + amp[i, q].imag * amp[j, q].imag
+            H[i, j] = DPD[i, j] * s
+            H[j, i] = DPD[j, i] * s
+    dmax = H[0, 0]
+    for i in range(1, C):
+        dmax = max(dmax, H[i, i])
+    for i in range(C):
+        H[i, i] += (1.0 - col_mask[i]) + (1e-12 * dmax + 1e-300)
+    Hinv = np.linalg.inv(H)
+    for i in range(C):
+        s = 0.0
+        for j in range(C):
+            s += Hinv[i, j] * g_half[j]
+        dk[i] = min(max(s, -max_step), max_step) * col_mask[i]
+    return ADt[:C].copy(), amp, res, dk, dkg
+
+
+# --------------------------------------------------------------------------------------------------------------
+# one frame through the whole estimator
+
+
+@_jit
+def _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trend, jg, hann, max_step,
+                wresid):
+    """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place."""
+    N = xs.shape[1]
+    T = trend.shape[1]
+    C = 2 + nk
+    k_all = np.empty(C)
+    k_all[:2] = kappa
+    k_all[2:] = kappa_int[:nk]
+    mask = np.ones(C)
+    for j in range(nk):
+        mask[2 + j] = 1.0 if valid[j] else 0.0
+    for i in range(newton_steps):
+        _, _, res, dk, _ = _joint_fit(xs, xsT, k_all, mask, C, trend, jg, hann, max_step, True, xw, 0)
+        if i == 0:
+            wresid[:, :N] = res
+        k_all = k_all + dk
+    for s in range(2):
+        kappa[s] = min(max(k_all[s], kappa0[s] - 0.5), kappa0[s] + 0.5)
+    for j in range(nk):
+        ki = k_all[2 + j]
+        drift = abs(ki - kappa_det[j]) > 0.75
+        into_trend = T > 0 and _circ_dist(ki, 0.0, N) < 0.5
+        v = valid[j] and not (drift or into_trend)
+        valid[j] = v
+        if v:
+            kappa_int[j] = ki
+
+
+@_jit
+def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, interferer_min_db, exclusion_bins,
+           relax_iters, newton_steps, trend, trend_zone_bins, max_step, steering, hann, jg, g_floor, g_signif,
+           g_median, revL, twrL, twiL, revN, twrN, twiN,
+           o_kappa, o_kappa_rx, o_amp, o_eta, o_noise, o_own_bins, o_own_peak, o_nint, o_mirror, o_tscan,
+           o_noise_scan, o_sides):
+    """One frame ``x (Q, N)`` complex128 (DC removed) through :func:`mifly.core.dsp.sideband._sideband_pair`;
+    the results are written into row views ``o_*`` (shapes of :class:`~mifly.core.dsp.sideband.SidebandPair`
+    without the batch axis, the amplitudes ``(2, Q)``)."""
+    Q, N = x.shape
+    L = N * pad
+    T = trend.shape[1]
+    # ---- detrended data (complex64), Hann-windowed copy zero-padded, its spectrum
+    xs = np.empty((Q, N), np.complex64)
+    for q in range(Q):
+        for n in range(N):
+            xs[q, n] = x[q, n]
+    if T:
+        for q in range(Q):
+            for t in range(T):
+                cr = 0.0
+                ci = 0.0
+                for n in range(N):
+                    cr += xs[q, n].real * trend[n, t]
+                    ci += xs[q, n].imag * trend[n, t]
+                for n in range(N):
+                    xs[q, n] = complex(xs[q, n].real - cr * trend[n, t], xs[q, n].imag - ci * trend[n, t])
+    xsT = xs.T.copy()
+    xw = np.empty((Q, N), np.complex64)
+    for q in range(Q):
+        for n in range(N):
+            xw[q, n] = xs[q, n] * hann[n]
+    reL = np.empty((L, Q), np.float32)
+    imL = np.empty((L, Q), np.float32)
+    S = np.empty(L)
+    _power_rows(xw, revL, twrL, twiL, reL, imL, S)
+
+    # ---- (1) joint detection over the beat window, (2) each sideband's own peak
+    g0 = int(math.ceil(kb_lo * pad))
+    g1 = int(math.floor(kb_hi * pad))
+    best_J = -1.0
+    best_Jm = -1.0
+    kb0 = 0.0
+    for g in range(g0, g1 + 1):
+        kb = g / pad
+        v_lo = S[int(np.rint((kb - km) * pad)) % L]
+        v_up = S[int(np.rint((kb + km) * pad)) % L]
+        J = min(v_lo, v_up)
+        if J > best_J:
+            best_J = J
+            kb0 = kb
+        m_lo = S[int(np.rint((-kb - km) * pad)) % L]
+        m_up = S[int(np.rint((-kb + km) * pad)) % L]
+        best_Jm = max(best_Jm, min(m_lo, m_up))
+    tiny = 2.2250738585072014e-308
+    o_mirror[0] = 10.0 * math.log10((best_Jm + tiny) / (best_J + tiny))
+    half = int(math.ceil(tol_bins * pad)) + 1
+    kappa0 = np.empty(2)
+    for s in range(2):
+        pred = kb0 + (2 * s - 1) * km
+        base = int(np.rint(pred * pad))
+        best = (base - half) % L
+        for o in range(-half + 1, half + 1):
+            c = (base + o) % L
+            if S[c] > S[best]:
+                best = c
+        k0 = _interp_peak(S, best, pad, N)
+        kappa0[s] = pred + (_fmod_np(k0 - pred + 0.5 * N, N) - 0.5 * N)
+
+    # ---- (3)+(4) CLEAN rounds, each followed by a relaxation pass
+    K = per_round * rounds
+    kappa = kappa0.copy()
+    kappa_int = np.zeros(max(K, 1))
+    kappa_det = np.zeros(max(K, 1))
+    valid = np.zeros(max(K, 1), np.bool_)
+    wresid = np.zeros((Q, N), np.complex64)
+    used = 0
+    if K:
+        floor = _quantile(S, 0.1) / g_floor
+        threshold = floor * max(10.0 ** (interferer_min_db / 10.0), g_signif)
+        allowed0 = np.empty(L, np.bool_)
+        allowed1 = np.empty(L, np.bool_)
+        for i in range(L):
+            gk = i / pad
+            far = _circ_dist(gk, kappa0[0], N) > exclusion_bins and _circ_dist(gk, kappa0[1], N) > exclusion_bins
+            near_dc = _circ_dist(gk, 0.0, N)
+            if T:
+                allowed0[i] = far and near_dc > trend_zone_bins
+                allowed1[i] = far and near_dc > 0.75
+            else:
+                allowed0[i] = far
+                allowed1[i] = far
+        Sr = S
+        score = np.empty(L)
+        near = np.zeros(L, np.bool_)
+        reach = int(math.ceil(0.75 * pad)) + 1
+        top = np.empty(per_round, np.int64)
+        sc_top = np.empty(per_round)
+        for r in range(rounds):
+            if r:
+                Sr = np.empty(L)
+                _power_rows(wresid, revL, twrL, twiL, reL, imL, Sr)
+                near[:] = False
+                for j in range(r * per_round):
+                    if valid[j]:
+                        k = kappa_int[j]
+                        base = int(math.floor(k * pad))
+                        for o in range(-reach, reach + 1):
+                            c = base + o
+                            if _circ_dist(c / pad, k, N) <= 0.75:
+                                near[c % L] = True
+            allowed = allowed0 if r == 0 else allowed1
+            for i in range(L):
+                v = Sr[i]
+                ok = v > Sr[(i - 1) % L] and v >= Sr[(i + 1) % L] and allowed[i] and v > threshold
+                if r and near[i]:
+                    ok = False
+                score[i] = v if ok else -1.0
+            # the round's per_round largest scores, strongest first
+            for j in range(per_round):
+                bi = 0
+                bv = -np.inf
+                for i in range(L):
+                    if score[i] > bv:
+                        bv = score[i]
+                        bi = i
+                top[j] = bi
+                sc_top[j] = bv
+                score[bi] = -np.inf
+            n_valid = 0
+            for j in range(K):
+                if valid[j]:
+                    n_valid += 1
+            budget = K_max - n_valid
+            any_found = False
+            for j in range(per_round):
+                found = sc_top[j] > 0 and j < budget
+                slot = r * per_round + j
+                valid[slot] = found
+                ki = _interp_peak(Sr, top[j], pad, N)
+                kappa_int[slot] = ki
+                kappa_det[slot] = ki
+                any_found = any_found or found
+            if r and not any_found:
+                break
+            used = (r + 1) * per_round
+            _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trend, jg, hann,
+                        max_step, wresid)
+    for _ in range(relax_iters + (0 if K else 2)):
+        _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trend, jg, hann,
+                    max_step, wresid)
+
+    # ---- the final fit: amplitudes, residual and each sideband's step on each RX alone
+    C = 2 + used
+    k_all = np.empty(C)
+    k_all[:2] = kappa
+    k_all[2:] = kappa_int[:used]
+    mask = np.ones(C)
+    n_valid = 0
+    for j in range(used):
+        mask[2 + j] = 1.0 if valid[j] else 0.0
+    for j in range(K):
+        if valid[j]:
+            n_valid += 1
+    A, amp, resid, _, dk_rx = _joint_fit(xs, xsT, k_all, mask, 2, trend, jg, hann, max_step, False, xw, n_rx)
+
+    # ---- outputs (sideband._pair_outputs)
+    for s in range(2):
+        o_kappa[s] = kappa[s]
+        for g in range(n_rx):
+            o_kappa_rx[s, g] = kappa[s] + dk_rx[s, g]
+    o_nint[0] = n_valid
+    reN = np.empty((N, Q), np.float32)
+    imN = np.empty((N, Q), np.float32)
+    _fft_rows(resid, revN, twrN, twiN, reN, imN)  # Fr, (N, Q) split
+    Pr = np.empty(N)
+    for n in range(N):
+        s_ = 0.0
+        for q in range(Q):
+            s_ += reN[n, q] * reN[n, q] + imN[n, q] * imN[n, q]
+        Pr[n] = s_
+    noise = _quantile(Pr, 0.5) / (g_median * Q)
+    o_noise[0] = noise
+    # detection statistic on the data with the interferers and trend removed
+    n_cols = T + 2 + n_valid
+    rsq = 0.0
+    for q in range(Q):
+        for n in range(N):
+            v = resid[q, n]
+            rsq += v.real * v.real + v.imag * v.imag
+    noise_scan = N * rsq / (Q * (N - n_cols))
+    o_noise_scan[0] = noise_scan
+    y = resid.copy()
+    for q in range(Q):
+        a0 = np.complex64(amp[0, q])
+        a1 = np.complex64(amp[1, q])
+        for n in range(N):
+            y[q, n] += A[0, n] * a0 + A[1, n] * a1
+    Y = np.dot(y, steering)  # (Q, 2G)
+    G2 = steering.shape[1]
+    G = G2 // 2
+    Tsc = np.zeros(G)
+    side = np.zeros(G2)
+    for g in range(G2):
+        s_ = 0.0
+        for q in range(Q):
+            v = Y[q, g]
+            s_ += v.real * v.real + v.imag * v.imag
+        s_ /= noise_scan
+        Tsc[g % G] += s_
+        side[g] = s_
+    ib = 0
+    for g in range(1, G):
+        if Tsc[g] > Tsc[ib]:
+            ib = g
+    c0 = Tsc[ib]
+    left = Tsc[max(ib - 1, 0)]
+    right = Tsc[min(ib + 1, G - 1)]
+    den = left - 2.0 * c0 + right
+    peak = c0 - 0.125 * (right - left) ** 2 / den if (ib > 0 and ib < G - 1 and den < 0) else c0
+    o_tscan[0] = max(peak, c0)
+    o_sides[0] = side[ib]
+    o_sides[1] = side[G + ib]
+    # SNR per sideband
+    a2 = np.zeros(2)
+    for s in range(2):
+        for q in range(Q):
+            o_amp[s, q] = amp[s, q]
+            a2[s] += amp[s, q].real ** 2 + amp[s, q].imag ** 2
+        o_eta[s] = max((N * N / Q) * a2[s] / noise - 1.0, 1e-3)
+    # each sideband's own spectrum (residual + that sideband), by linearity from the residual's FFT
+    Ac = np.empty((2, N), np.complex64)
+    for s in range(2):
+        for n in range(N):
+            Ac[s, n] = A[s, n]
+    reC = np.empty((N, 2), np.float32)
+    imC = np.empty((N, 2), np.float32)
+    _fft_rows(Ac, revN, twrN, twiN, reC, imC)
+    half_n = 0.5 * (N - 1)
+    for s in range(2):
+        for n in range(N):
+            cr = 0.0
+            ci = 0.0
+            for q in range(Q):
+                a = amp[s, q]
+                # conj(a) · Fr
+                cr += a.real * reN[n, q] + a.imag * imN[n, q]
+                ci += a.real * imN[n, q] - a.imag * reN[n, q]
+            fr = reC[n, s]
+            fi = imC[n, s]
+            v = Pr[n] + (fr * fr + fi * fi) * a2[s] + 2.0 * (fr * cr + fi * ci)
+            o_own_bins[s, n] = max(v, 0.0)
+        th = -2.0 * math.pi / N * kappa[s]
+        E = np.empty(N, np.complex64)
+        ae = 0.0 + 0.0j
+        for n in range(N):
+            ph = th * (n - half_n)
+            E[n] = complex(math.cos(ph), math.sin(ph))
+            ae += A[s, n] * E[n]
+        pk = 0.0
+        for q in range(Q):
+            xe = 0.0 + 0.0j
+            for n in range(N):
+                xe += resid[q, n] * E[n]
+            v = xe + amp[s, q] * ae
+            pk += v.real * v.real + v.imag * v.imag
+        o_own_peak[s] = pk
+
+
+@_jit
+def _frames(x, km, steer_idx, steerings, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round,
+            interferer_min_db, exclusion_bins, relax_iters, newton_steps, trend, trend_zone_bins, max_step, hann, jg,
+            g_floor, g_signif, g_median, revL, twrL, twiL, revN, twrN, twiN,
+            o_kappa, o_kappa_rx, o_amp, o_eta, o_noise, o_own_bins, o_own_peak, o_nint, o_mirror, o_tscan,
+            o_noise_scan, o_sides):
+    """:func:`_frame` for every frame of ``x (B, Q, N)``, frame b with ``km[b]`` and ``steerings[steer_idx[b]]``."""
+    for b in range(x.shape[0]):
+        _frame(x[b], km[b], kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, interferer_min_db,
+               exclusion_bins, relax_iters, newton_steps, trend, trend_zone_bins, max_step, steerings[steer_idx[b]],
+               hann, jg, g_floor, g_signif, g_median, revL, twrL, twiL, revN, twrN, twiN,
+               o_kappa[b], o_kappa_rx[b], o_amp[b], o_eta[b], o_noise[b:b + 1], o_own_bins[b], o_own_peak[b],
+               o_nint[b:b + 1], o_mirror[b:b + 1], o_tscan[b:b + 1], o_noise_scan[b:b + 1], o_sides[b])
+
+
+_TABLES: dict = {}
+
+
+def _tables(N: int, pad: int, trend_order: int):
+    """The per-configuration constants of the kernel (FFT tables, trend basis, Hann window, derivative factor),
+    computed once per ``(N, pad, trend_order)``."""
+    key = (N, pad, trend_order)
+    if key not in _TABLES:
+        from mifly.core.dsp.spectra import _hann_cached, centred_index
+        from mifly.core.dsp.tones import _polynomial_basis_cached
+
+        trend = np.ascontiguousarray(_polynomial_basis_cached(N, trend_order), dtype=np.float64)
+        if trend.shape[1] == 0:
+            trend = np.zeros((N, 0))
+        hann = np.ascontiguousarray(_hann_cached(N), dtype=np.float32)
+        jg = (2j * np.pi / N * centred_index(N)).astype(np.complex64)
+        _TABLES[key] = (trend, hann, jg) + _fft_tables(N * pad) + _fft_tables(N)
+    return _TABLES[key]
+
+
+def sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, kappa_beat_hi: float, n_rx: int,
+                  tol_bins: float, pad: int, max_interferers: int, interferer_min_db: float, exclusion_bins: float,
+                  relax_iters: int, newton_steps: int, trend_order: int, interferer_rounds: int,
+                  trend_zone_bins: float, max_step_bins: float, scan_steering=None):
+    """:func:`mifly.core.dsp.sideband._sideband_pair` compiled (same arguments, same checked inputs: ``x`` finite
+    complex ``(B, Q, N)`` DC removed, ``kappa_mod (B,)`` bins; ``scan_steering (N, 2, G)`` or ``(B, N, 2, G)``
+    complex64, required here). Returns the same :class:`~mifly.core.dsp.sideband.SidebandPair`; its
+    ``amplitude`` is ``(B, 2, R, M)``. Only where :func:`supports` ``(N, pad)``."""
+    from mifly.core.dsp.sideband import SidebandPair
+    from mifly.core.dsp.spectra import _gamma_ppf, gamma_median_factor
+
+    if not AVAILABLE:
+        raise RuntimeError(STATUS)
+    if scan_steering is None:
+        raise ValueError("scan_steering is required by the compiled estimator")
+    x = np.ascontiguousarray(x, dtype=np.complex128)
+    B, Q, N = x.shape
+    if not supports(N, pad):
+        raise ValueError(f"the compiled estimator needs N and N·pad powers of two, got N = {N}, pad = {pad}")
+    st = np.asarray(scan_steering)
+    if st.ndim == 3:
+        steerings = np.ascontiguousarray(st.reshape(1, N, -1), dtype=np.complex64)
+        idx = np.zeros(B, np.int64)
+    else:
+        steerings = np.ascontiguousarray(st.reshape(B, N, -1), dtype=np.complex64)
+        idx = np.arange(B, dtype=np.int64)
+    km = np.ascontiguousarray(np.broadcast_to(np.asarray(kappa_mod, dtype=float), (B,)))
+    K_max = max(0, int(max_interferers))
+    rounds = max(1, int(interferer_rounds)) if K_max else 0
+    per_round = -(-K_max // rounds) if K_max else 0
+    trend, hann, jg, revL, twrL, twiL, revN, twrN, twiN = _tables(N, int(pad), int(trend_order))
+    R = int(n_rx)
+    o = dict(kappa=np.empty((B, 2)), kappa_rx=np.empty((B, 2, R)), amp=np.empty((B, 2, Q), np.complex128),
+             eta=np.empty((B, 2)), noise=np.empty(B), own_bins=np.empty((B, 2, N)), own_peak=np.empty((B, 2)),
+             nint=np.empty(B, np.int64), mirror=np.empty(B), tscan=np.empty(B), noise_scan=np.empty(B),
+             sides=np.empty((B, 2)))
+    _frames(x, km, idx, steerings, float(kappa_beat_lo), float(kappa_beat_hi), float(tol_bins), int(pad), R, K_max,
+            rounds, per_round, float(interferer_min_db), float(exclusion_bins), int(relax_iters), int(newton_steps),
+            trend, float(trend_zone_bins), float(max_step_bins), hann, jg, _gamma_ppf(0.1, Q) / Q,
+            _gamma_ppf(1.0 - 1e-3, Q) / Q, gamma_median_factor(Q), revL, twrL, twiL, revN, twrN, twiN,
+            o["kappa"], o["kappa_rx"], o["amp"], o["eta"], o["noise"], o["own_bins"], o["own_peak"], o["nint"],
+            o["mirror"], o["tscan"], o["noise_scan"], o["sides"])
+    return SidebandPair(kappa=o["kappa"], kappa_rx=o["kappa_rx"], amplitude=o["amp"].reshape(B, 2, R, Q // R),
+                        eta=o["eta"], noise_bin=o["noise"], own_power_bins=o["own_bins"], own_peak_power=o["own_peak"],
+                        n_interferers=o["nint"], mirror_ratio_db=o["mirror"], detection_statistic=o["tscan"],
+                        detection_noise_bin=o["noise_scan"], detection_sides=o["sides"])
+
+
+def warm_up() -> float:
+    """Compile the kernels (or load them from numba's on-disk cache) by running them once on a small synthetic
+    frame; returns the seconds it took (0.0 without numba). Call it before the first live frame."""
+    if not AVAILABLE:
+        return 0.0
+    t0 = time.perf_counter()
+    N, Q, pad = 16, 4, 2
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1, Q, N)) + 1j * rng.standard_normal((1, Q, N))
+    x -= x.mean(axis=-1, keepdims=True)
+    nc = np.arange(N) - 0.5 * (N - 1)
+    kap = np.array([[-1.0], [1.0]]) * 3.0 + np.linspace(0.5, 2.0, 7)
+    steering = np.exp(-2j * np.pi / N * nc[:, None, None] * kap[None]).astype(np.complex64)
+    sideband_pair(x, np.array([3.0]), 0.5, 2.0, 2, 0.5, pad, 4, 3.0, 2.0, 0, 1, 2, 2, 2.0, 0.3, steering)
+    power_spectrum(x[0], N * pad)
+    return time.perf_counter() - t0
