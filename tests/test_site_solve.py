@@ -13,7 +13,8 @@ import yaml
 from mifly.core.site import site_document, site_from_document
 from mifly.sim import Scenario, trajectory_linear
 from mifly.sim.demo import DEMO_SNR_DB_AT_1M
-from mifly.sim.site_flight import SiteWorld, corridor_site, simulate_site_flight, write_site_recording
+from mifly.offline.site_recording import write_site_recording
+from mifly.sim.site_flight import SiteWorld, corridor_site, simulate_site_flight
 from radar_hal.config import ChirpConfig
 
 R256 = ChirpConfig().with_(samples_per_chirp=256)

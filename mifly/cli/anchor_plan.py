@@ -9,6 +9,7 @@ included), 3 the --from-radar port is missing or unusable, 5 the radar there gav
 from __future__ import annotations
 
 import json
+import math
 
 import click
 
@@ -138,16 +139,66 @@ def _plan_text(p) -> str:
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the spectrum allocation as a PNG.")
 @click.option("--overwrite", is_flag=True, help="Replace the --plot file if it exists.")
-def plan(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty, sidebands,
-         if_lowpass_hz, antialias, iq_sign, samples, chirps, bandwidth_hz, f_lower_hz, f_upper_hz, ramp_time_s,
-         sample_rate_hz, chirp_overhead_s, port, as_json, plot_path, overwrite):
+@click.option("--site", "site_file", type=click.Path(dir_okay=False), default=None,
+              help="Check a site file's frequencies against its geometry instead of planning: which anchors are seen "
+                   "together over the flight volume, and whether their sidebands collide there (hw_docs/"
+                   "anchor-planning.md §7).")
+@click.option("--volume", default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
+              help="With --site: the flight volume's lowest and highest corner, site frame, m [the anchors' box "
+                   "widened by --max-range, ±0.5 m in height].")
+@click.option("--step-m", type=float, default=0.25, show_default=True, help="With --site: grid step, m.")
+@click.option("--drone-yaw-deg", "yaws", type=float, multiple=True,
+              help="With --site: the drone's heading(s) in the site frame, degrees (repeatable) [every 10°].")
+@click.option("--radar-fov-deg", type=float, default=45.0, show_default=True,
+              help="With --site: an anchor is seen within this angle of the radars' boresight, degrees.")
+@click.option("--anchor-fov-deg", type=float, default=45.0, show_default=True,
+              help="With --site: the drone is seen by an anchor within this angle of its boresight, degrees.")
+@click.pass_context
+def plan(ctx, n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty,
+         sidebands, if_lowpass_hz, antialias, iq_sign, samples, chirps, bandwidth_hz, f_lower_hz, f_upper_hz,
+         ramp_time_s, sample_rate_hz, chirp_overhead_s, port, as_json, plot_path, overwrite, site_file, volume,
+         step_m, yaws, radar_fov_deg, anchor_fov_deg):
     """Assign (f_H, f_V) per anchor so every used sideband stays clear of the rest, DC/clutter and Nyquist.
 
-    `mifly anchor apply PORT --plan FILE [--anchor-id N]` writes one anchor of the --json output.
+    `mifly anchor apply PORT --plan FILE [--anchor-id N]` writes one anchor of the --json output. With --site,
+    check a site's frequencies against its geometry instead (exit 6 when sidebands of anchors seen together
+    collide somewhere in the flight volume).
     """
     radar_opts = dict(samples=None if samples is None else int(samples), chirps=chirps, bandwidth_hz=bandwidth_hz,
                       f_lower_hz=f_lower_hz, f_upper_hz=f_upper_hz, ramp_time_s=ramp_time_s,
                       sample_rate_hz=sample_rate_hz, chirp_overhead_s=chirp_overhead_s)
+    site_only = ("volume", "yaws")
+    src = click.core.ParameterSource
+    if site_file is None:
+        given = [n for n in site_only + ("step_m", "radar_fov_deg", "anchor_fov_deg")
+                 if ctx.get_parameter_source(n) not in (src.DEFAULT, None)]
+        if given:
+            raise CliError(f"--{given[0].replace('_', '-').replace('yaws', 'drone-yaw-deg')} needs --site",
+                           EXIT_BAD_INPUT)
+    else:
+        try:
+            for n, opt in (("n_anchors", "--anchors"), ("grid_hz", "--grid-hz"), ("plot_path", "--plot"),
+                           ("if_lowpass_hz", "--if-lowpass-hz"), ("antialias", "--antialias")):
+                if ctx.get_parameter_source(n) not in (src.DEFAULT, None):
+                    raise CliError(f"{opt} does not apply to --site (the site file holds the anchors and their "
+                                   "frequencies)", EXIT_BAD_INPUT)
+            report, text = _site_check(site_file, volume, step_m, yaws, radar_fov_deg, anchor_fov_deg, max_range_m,
+                                       min_range_m, clutter_range_m, guard_bins, max_harmonic, duty, sidebands,
+                                       int(iq_sign), radar_opts, port)
+        except (CliError, ValueError) as exc:
+            message = CliError.describe(exc)
+            if as_json:
+                click.echo(json.dumps({"error": message}))
+            raise CliError(message, exc.exit_code if isinstance(exc, CliError) else EXIT_BAD_INPUT) from None
+        ok = not report.collisions
+        if as_json:
+            click.echo(json.dumps({"site": site_file, "ok": ok, **report.to_json()}))
+        else:
+            click.echo(text)
+        if not ok:
+            raise CliError(f"{site_file}: sidebands of anchors seen together collide at {report.collision_positions} "
+                           f"of {report.positions} positions (listed above)", EXIT_NO_PLAN)
+        return
     try:
         target = check_output(plot_path, "--plot", overwrite=overwrite) if plot_path else None  # before the work
         p = _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_harmonic, grid_hz, duty,
@@ -201,3 +252,77 @@ def _run(n_anchors, max_range_m, min_range_m, clutter_range_m, guard_bins, max_h
 
 def _progress(message: str) -> None:
     click.echo(f"planning: {message}", err=True)
+
+
+def _parse_volume(text: str):
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not all(map(math.isfinite, v)) or any(v[i + 3] < v[i] for i in range(3)):
+        raise CliError(f"--volume must be X0,Y0,Z0,X1,Y1,Z1 (the lowest then the highest corner, m), got {text!r}",
+                       EXIT_BAD_INPUT)
+    return [v[:3], v[3:]]
+
+
+def _site_check(site_file, volume, step_m, yaws, radar_fov_deg, anchor_fov_deg, max_range_m, min_range_m,
+                clutter_range_m, guard_bins, max_harmonic, duty, sidebands, iq_sign, radar_opts, port):
+    """``(report, text)`` of ``mifly anchor plan --site`` (mifly.core.site_plan.check_site_plan)."""
+    import numpy as np
+
+    from mifly.cli.site_file import load_site
+    from mifly.core.site_plan import VisibilityModel, check_site_plan
+
+    given = [name for name in _RADAR_OPTIONS if radar_opts[name] is not None]
+    if port is not None and given:
+        raise CliError("--from-radar cannot be combined with radar options", EXIT_BAD_INPUT)
+    radar = radar_from_device(port) if port is not None else radar_from_options(**radar_opts)
+    site = load_site(site_file, check_frequencies=False)
+    try:
+        model = VisibilityModel(radar_half_fov_deg=radar_fov_deg, anchor_half_fov_deg=anchor_fov_deg,
+                                min_range_m=min_range_m, max_range_m=max_range_m)
+    except ValueError as exc:
+        raise CliError(str(exc).replace("radar_half_fov_deg", "--radar-fov-deg").replace(
+            "anchor_half_fov_deg", "--anchor-fov-deg").replace("min_range_m", "--min-range").replace(
+            "max_range_m", "--max-range"), EXIT_BAD_INPUT) from None
+    if volume is None:
+        t = np.stack([a.position_m for a in site.anchors])
+        vol = [[t[:, 0].min() - max_range_m, t[:, 1].min() - max_range_m, t[:, 2].min() - 0.5],
+               [t[:, 0].max() + max_range_m, t[:, 1].max() + max_range_m, t[:, 2].max() + 0.5]]
+    else:
+        vol = _parse_volume(volume)
+    try:
+        r = check_site_plan(site, vol, step_m=step_m, headings_deg=list(yaws) or None, model=model, radar=radar,
+                            guard_bins=guard_bins, max_harmonic=max_harmonic, duty=duty, sidebands=sidebands,
+                            iq_sign=iq_sign, clutter_range_m=clutter_range_m)
+    except ValueError as exc:
+        raise CliError(str(exc).replace("step_m", "--step-m").replace("volume_m", "--volume").replace(
+            "headings_deg", "--drone-yaw-deg").replace("guard_bins", "--guard-bins").replace(
+            "max_harmonic", "--max-harmonic").replace("duty", "--duty"), EXIT_BAD_INPUT) from None
+    v = r.volume_m
+    heads = "every 10°" if not yaws else ", ".join(f"{y:g}°" for y in yaws)
+    lines = [f"{site_file}: {len(site.anchors)} anchors ({', '.join(a.id for a in site.anchors)}); flight volume "
+             f"x {v[0, 0]:g}…{v[1, 0]:g}, y {v[0, 1]:g}…{v[1, 1]:g}, z {v[0, 2]:g}…{v[1, 2]:g} m, {r.positions} "
+             f"positions {r.step_m:g} m apart, headings {heads}",
+             f"seen: within ±{radar_fov_deg:g}° of the radars' boresight, ±{anchor_fov_deg:g}° of an anchor's, "
+             f"{min_range_m:g}–{max_range_m:g} m; {radar.samples_per_chirp} samples per chirp",
+             f"coverage: {r.covered:.0%} of positions see an anchor, {r.multi:.0%} see two or more (best heading); "
+             "each anchor: " + ", ".join(f"{k} {f:.0%}" for k, f in r.visible.items())]
+    lines.append("seen together: " + (", ".join(f"{k} at {n} positions" for k, n in r.together.items())
+                                      or "no two anchors anywhere"))
+    if r.never_together:
+        lines.append("never seen together: " + ", ".join(r.never_together) + " (their sidebands cannot meet)")
+    if r.largest_set:
+        lines.append("most anchors seen at once: " + "+".join(r.largest_set))
+    if not r.collisions:
+        lines.append(f"sideband collisions: none — every used sideband keeps its {guard_bins:g}-bin guard from the "
+                     "anchors seen with it at every position")
+    else:
+        lines.append(f"sideband collisions at {r.collision_positions} of {r.positions} positions:")
+        for k, c in sorted(r.collisions.items(), key=lambda kv: kv[1]["gap_bins"])[:10]:
+            a = c["at_m"]
+            lines.append(f"  {c['text']}: at {c['positions']} positions, worst {c['gap_bins']:.2f} bins apart at "
+                         f"({a[0]:+.2f}, {a[1]:+.2f}, {a[2]:+.2f}) m")
+        if len(r.collisions) > 10:
+            lines.append(f"  … and {len(r.collisions) - 10} more")
+    return r, "\n".join(lines)

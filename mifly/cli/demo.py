@@ -10,6 +10,9 @@ from mifly.cli.params import SEED
 
 from mifly.offline.error_stats import AXES, POSITION_AXES, paper_table
 
+#: the site scenarios (mifly.sim.site_scenarios.SITE_SCENARIOS; named here so the command line loads without it)
+SITE_SCENARIOS = ("corridor", "l_hall", "docking_pads")
+
 
 def _fmt(axis: str, value: float) -> str:
     return f"{value * 100:.1f}" if axis in POSITION_AXES else f"{value:.1f}"
@@ -58,14 +61,65 @@ def _print_table(result) -> None:
                   "(calibration estimation is not part of the demo yet). Scenarios: hw_docs/simulator.md.")
 
 
+def _print_site(result) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 160)
+    console.print(f"{result.description}.")
+    table = Table(title="Availability and 3D error per metre flown")
+    for name, just in (("flown (m)", "right"), ("x, y (m)", "right"), ("pairs", "right"), ("poses", "right"),
+                       ("p50 / p90 (cm)", "right"), ("fused from", "left"), ("detected", "left")):
+        table.add_column(name, justify=just, no_wrap=True)
+    for b in result.bins:
+        err = "—" if b["p50_m"] is None else f"{b['p50_m'] * 100:.1f} / {b['p90_m'] * 100:.1f}"
+        table.add_row(f"{b['from_m']:.0f}–{b['to_m']:.0f}", f"{b['x_m']:+.1f}, {b['y_m']:+.1f}", str(b["pairs"]),
+                      f"{b['availability'] * 100:.0f} %", err,
+                      ", ".join(f"{k} ×{n}" for k, n in sorted(b["anchors"].items())) or "—",
+                      ", ".join(f"{k} ×{n}" for k, n in b["detected"].items() if n) or "—")
+    console.print(table)
+    overall = "no poses" if result.p50_m is None else \
+        f"3D error p50 {result.p50_m * 100:.1f} cm, p90 {result.p90_m * 100:.1f} cm"
+    console.print(f"{result.pairs} pairs, poses for {result.availability * 100:.1f} %; {overall}; poses by anchor "
+                  "set: " + ", ".join(f"{k} {n}" for k, n in sorted(result.by_anchors.items())) + ".")
+    console.print("Simulated (each anchor with its own clutter and multipath; the localizer given the true "
+                  "calibration). Scenarios: hw_docs/site.md §6.")
+
+
+def _run_site(name: str, seed: int, as_json: bool) -> None:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from mifly.offline.site_demo import run_site_demo
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), transient=True, console=_stderr_console()) as bar:
+        task = bar.add_task("starting", total=None)
+
+        def progress(stage, done, total):
+            bar.update(task, description=stage, completed=done, total=total)
+
+        result = run_site_demo(name, seed=seed, progress=progress)
+    if as_json:
+        click.echo(json.dumps(result.to_json()))
+    else:
+        _print_site(result)
+
+
 @click.command("demo")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
-def demo(seed: int, as_json: bool):
+@click.option("--site", "site_name", type=click.Choice(SITE_SCENARIOS), default=None,
+              help="Instead: a flight through a site of several anchors (corridor: 20 m past four anchors), its "
+                   "availability and error per metre flown and which anchors contributed.")
+def demo(seed: int, as_json: bool, site_name: str | None):
     """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly and the paper."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mifly.offline.demo import run_demo
+
+    if site_name is not None:
+        _run_site(site_name, seed, as_json)
+        return
 
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), transient=True, console=_stderr_console()) as bar:

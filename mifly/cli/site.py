@@ -17,42 +17,13 @@ import numpy as np
 
 from mifly.cli.errors import CliError
 from mifly.cli.params import FiniteFloat
+from mifly.cli.site_file import load_site  # re-exported: `mifly run --site` and the tests use it
 
 __all__ = ["site", "load_site", "survey_pairs"]
 
 EXIT_BAD_INPUT = 2
 EXIT_REFUSED = 4
 EXIT_RECORDING = 9
-
-
-def load_site(path: str, *, check_frequencies: bool = True, max_range_m: float = 5.0, radar=None):
-    """The :class:`mifly.core.site.Site` in the file at ``path``, validated (with its frequencies checked against
-    the radars' chirp ``radar`` — a ``ChirpConfig``, None: the Position2Go's power-on chirp — up to ``max_range_m``
-    unless ``check_frequencies`` is False)."""
-    import yaml
-
-    from calibration.file import NumberLoader
-    from mifly.core.site import SiteError, check_site_frequencies, site_from_document
-
-    try:
-        with open(path, "r", encoding="utf-8") as f:
-            text = f.read()
-    except OSError as exc:
-        raise SiteError(f"{path}: cannot read site file: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise SiteError(f"{path}: not a site file (not UTF-8 text)") from None
-    try:
-        doc = yaml.load(text, Loader=NumberLoader)  # noqa: S506 - a SafeLoader subclass: 5.0e4 is a number
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise SiteError(f"{path}: not valid YAML{at}") from None
-    if doc is None:
-        raise SiteError(f"{path}: the file is empty (a site file starts with 'version: 1' and lists 'anchors')")
-    site = site_from_document(doc, path)
-    if check_frequencies:
-        check_site_frequencies(site, radar, max_range_m=max_range_m, where=path)
-    return site
 
 
 def _chirp_options(f):

@@ -27,8 +27,7 @@ from mifly.sim.scenario import Scenario
 from mifly.sim.synth import FrameSynthesizer, Scatterer
 from mifly.sim.trajectory import Trajectory
 
-__all__ = ["SiteWorld", "SiteFrameSynthesizer", "simulate_site_flight", "corridor_site", "corridor_flight",
-           "write_site_recording"]
+__all__ = ["SiteWorld", "SiteFrameSynthesizer", "simulate_site_flight", "corridor_site", "corridor_flight"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,22 +40,38 @@ class SiteWorld:
             (missing ids: none).
         clock_error_ppm: {anchor id: the anchor clock's error} (missing: 0).
         duty: the anchors' switching duty (both channels).
+        clutter: {anchor id: tuple of :class:`mifly.sim.scenario.ClutterReflector` in that anchor's frame} — the
+            static reflectors around each anchor (its wall, a door frame, a cabinet), added to the scenario's own
+            clutter (which is in the site frame); missing ids: none.
     """
 
     site: Site
     multipath: dict = field(default_factory=dict)
     clock_error_ppm: dict = field(default_factory=dict)
     duty: float = 0.5
+    clutter: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if not isinstance(self.site, Site):
             raise ValueError("site must be a mifly.core.site.Site")
         ids = {a.id for a in self.site.anchors}
-        for name in ("multipath", "clock_error_ppm"):
+        for name in ("multipath", "clock_error_ppm", "clutter"):
             d = getattr(self, name)
             if not isinstance(d, dict) or not set(d) <= ids:
                 raise ValueError(f"{name} must map anchor ids of the site ({', '.join(sorted(ids))}) to values, "
                                  f"got {d!r}")
+
+    def clutter_in_site(self) -> tuple:
+        """Every anchor's own clutter reflectors, moved to the site frame (tuple of ``ClutterReflector``)."""
+        from mifly.sim.scenario import ClutterReflector
+
+        out = []
+        for a in self.site.anchors:
+            for c in self.clutter.get(a.id, ()):
+                if not isinstance(c, ClutterReflector):
+                    raise ValueError(f"clutter[{a.id!r}] must hold mifly.sim.scenario.ClutterReflector")
+                out.append(ClutterReflector(tuple(float(v) for v in a.to_site(c.position_m)), c.snr_db_at_1m))
+        return tuple(out)
 
     def modulation(self, anchor_id: str) -> AnchorModulation:
         a = self.site.anchor(anchor_id)
@@ -74,6 +89,9 @@ class SiteFrameSynthesizer(FrameSynthesizer):
             raise ValueError("world must be a mifly.sim.site_flight.SiteWorld")
         if scenario.interference is not None:
             raise ValueError("scenario.interference is not modelled with several anchors: set it to None")
+        extra = world.clutter_in_site()
+        if extra:
+            scenario = scenario.with_(clutter=tuple(scenario.clutter) + extra)
         super().__init__(scenario, trajectory, radar)
         self.world = world
         self._anchors = []
@@ -140,39 +158,3 @@ def corridor_flight(x_from_m: float, x_to_m: float, *, standoff_m: float = 2.0, 
                       pos_phase_rad=[[-np.pi / 2, 0.0, 0.0], [0.0, 0.0, 0.0]],
                       rpy_amp_rad=[[0.02, 0.02, 0.08]], rpy_freq_hz=[0.15], rpy_phase_rad=[[0.0, 1.0, 2.0]], name=name)
 
-
-def write_site_recording(path, scenario: Scenario, site: Site, flight: Flight, *, latency_s: float = 0.004) -> None:
-    """A flight recording (format version 2) of a simulated flight past a site, as ``mifly run --site`` records one
-    but without fixes: both radars' frames in arrival order (each ``latency_s`` after its acquisition mid-point),
-    every attitude sample of ``flight.imu`` on the host clock, and the settings ``mifly localize`` and ``mifly site
-    solve`` read — the scenario's true calibration, its I/Q sign and ``site`` (the site the flight is flown with: the
-    survey's prior, which need not be the true one)."""
-    from mifly.core.site import site_document
-    from mifly.flight_recording.writer import FlightRecordingWriter, radar_config_from_chirp
-    from radar_hal.protocol.frame_message import encode_frame_message
-
-    if not isinstance(site, Site):
-        raise ValueError("site must be a mifly.core.site.Site")
-    if not (isinstance(latency_s, (int, float)) and 0.0 <= latency_s < 1.0):
-        raise ValueError(f"latency_s must be within [0, 1) s, got {latency_s!r}")
-    radars = {}
-    for n in ("H", "V"):
-        ts = [f.timestamp_s for f in flight.frames[n]]
-        period = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.05
-        radars[n] = radar_config_from_chirp(scenario.radar, frame_interval_s=period)
-    settings = {"calibration": scenario.true_calibration.to_dict(), "f_mod_hz": None, "site": site_document(site),
-                "localizer": {"iq_sign": scenario.iq_sign}}
-    writer = FlightRecordingWriter(str(path), radars=radars, settings=settings, fsync_interval_s=None)
-    try:
-        offset = scenario.imu_clock_offset_s
-        for t, rpy in zip(flight.imu.t_s - offset, flight.imu.rpy_rad):
-            writer.write_attitude({"t_s": float(t), "t_fc_s": float(t), "arrival_s": float(t),
-                                   "q_frd_ned_wxyz": [1.0, 0.0, 0.0, 0.0], "rpy_rad": [float(v) for v in rpy],
-                                   "rate_rad_s": None})
-        frames = sorted(((f.timestamp_s, n, f) for n in ("H", "V") for f in flight.frames[n]),
-                        key=lambda x: (x[0], x[1]))
-        for t, n, f in frames:
-            writer.write_frame(n, encode_frame_message(f.frame_number, f.codes, rx_mask=f.rx_mask),
-                               float(t) + float(latency_s), int(f.frame_number), timestamp_s=float(t))
-    finally:
-        writer.close()
