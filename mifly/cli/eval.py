@@ -65,11 +65,15 @@ def _print_text(ev) -> None:
                                             f" ± {a.time_offset_sigma_s * 1e3:.2f} ms")
         anchor = ("given" if a.given["anchor"] else
                   f"σ ≤ {np.max(a.anchor_sigma_deg):.3f}° / {np.max(a.anchor_sigma_m) * 1e3:.2f} mm")
-        console.print(f"{f.name}: time offset {tau}; anchor at "
+        console.print(f"{f.name}: time offset {tau}; {'site frame' if f.frame == 'site' else 'anchor'} at "
                       f"({', '.join(f'{v:.4f}' for v in a.anchor_in_mocap.t_m)}) m in the mocap frame ({anchor}); "
                       f"fit RMS {a.rms_m * 1e3:.1f} mm, {a.rms_deg:.2f}°; lever arm "
                       f"({', '.join(f'{v * 1e3:.1f}' for v in a.body_in_rigid.t_m)}) mm"
                       f"{' (given)' if a.given['lever_arm'] else ''}; {f.mocap_missing} mocap samples missing.")
+        if f.frame == "site":
+            console.print(f"{f.name}: 3D error p50 / p90 by the anchors fused: " + "; ".join(
+                f"{k} {v['p50_m'] * 100:.1f} / {v['p90_m'] * 100:.1f} cm ({v['fixes']})"
+                for k, v in f.by_anchors().items()) + ".")
 
 
 @click.command("eval", cls=_EvalCommand,

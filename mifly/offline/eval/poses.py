@@ -36,6 +36,8 @@ class PoseTrack:
         quat_wxyz: (N, 4) body → anchor attitude, scalar first; NaN on no-fix rows.
         reasons: (N,) "" for fixes, the no-fix reason otherwise.
         source: file name, for messages.
+        anchor_sets: (N,) for a flight over a site (``mifly run --site``): the anchors each fix fused, "A0+A1"
+            ("" on no-fix rows); empty for a single anchor. With them the positions are in the site frame.
     """
 
     t_s: np.ndarray
@@ -44,6 +46,12 @@ class PoseTrack:
     quat_wxyz: np.ndarray
     reasons: tuple = ()
     source: str = "<poses>"
+    anchor_sets: tuple = ()
+
+    @property
+    def frame(self) -> str:
+        """"site" for a flight over several anchors (``anchor_sets`` given), else "anchor"."""
+        return "site" if self.anchor_sets else "anchor"
 
     def __post_init__(self):
         t = as_finite_array(self.t_s, "t_s", shape=(None,))
@@ -57,6 +65,9 @@ class PoseTrack:
             raise ValueError("position_m must be (N, 3) and quat_wxyz (N, 4)")
         as_finite_array(p[fix], "position_m of fixes")
         as_finite_array(q[fix], "quat_wxyz of fixes")
+        if self.anchor_sets and len(self.anchor_sets) != n:
+            raise ValueError(f"anchor_sets must have one entry per row ({n}), got {len(self.anchor_sets)}")
+        object.__setattr__(self, "anchor_sets", tuple(str(a) for a in self.anchor_sets))
         for k, v in (("t_s", t), ("fix", fix), ("position_m", p), ("quat_wxyz", q)):
             object.__setattr__(self, k, v)
         if not self.reasons:
@@ -113,7 +124,7 @@ def track_from_records(records, source: str, what: str = "record") -> PoseTrack:
     """
     from mifly.core.fix import PoseFix
 
-    t, fix, pos, quat, reasons = [], [], [], [], []
+    t, fix, pos, quat, reasons, sets = [], [], [], [], [], []
     last_fix_t = -math.inf
     for k, rec in enumerate(records):
         where = f"{source}: {what} {k + 1}"
@@ -129,11 +140,16 @@ def track_from_records(records, source: str, what: str = "record") -> PoseTrack:
                 q_ = [rec.get(c) for c in POSES_COLUMNS[4:8]]
             reason = str(rec.get("reason") or (status.split(":", 1)[1] if ":" in status else ""))
             ti = rec.get("t_s")
+            used = rec.get("anchors")
         else:
             ok = isinstance(rec, PoseFix)
             p_, q_ = (rec.position_m, rec.quat_wxyz) if ok else (None, None)
             reason = "" if ok else str(getattr(rec, "reason", ""))
             ti = rec.t_s
+            used = getattr(rec, "anchors", None)
+        if used is not None and not isinstance(used, (list, tuple)):
+            raise PosesFormatError(f"{where}: field anchors: {used!r} is not a list of anchor ids")
+        sets.append("+".join(str(a) for a in used) if (ok and used) else ("" if used is None else "-"))
         try:
             ti = float(ti)
         except (TypeError, ValueError):
@@ -162,9 +178,13 @@ def track_from_records(records, source: str, what: str = "record") -> PoseTrack:
         t.append(ti)
         fix.append(ok)
         reasons.append("" if ok else reason)
+    # a site flight names the anchors of every fix (hw_docs/recording-format.md); "-" marked a record that had the
+    # field but no fix, "" one without the field
+    site = any(x not in ("", "-") for x in sets)
     return PoseTrack(t_s=np.array(t, dtype=float), fix=np.array(fix, dtype=bool),
                      position_m=np.array(pos, dtype=float).reshape(-1, 3),
-                     quat_wxyz=np.array(quat, dtype=float).reshape(-1, 4), reasons=tuple(reasons), source=source)
+                     quat_wxyz=np.array(quat, dtype=float).reshape(-1, 4), reasons=tuple(reasons), source=source,
+                     anchor_sets=tuple("" if x == "-" else x for x in sets) if site else ())
 
 
 def _poses_from_recording(path: Path) -> PoseTrack:

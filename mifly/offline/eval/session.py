@@ -86,12 +86,16 @@ class FlightResult:
         pairs: pose rows (radar frame pairs); fixes: rows with a fix; evaluated: fixes with mocap truth.
         alignment: time offset and transforms with their σ.
         rows: (n,) indices of the evaluated fixes among the poses rows; t_s: (n,) their poses-clock times;
-            position_m, truth_m: (n, 3) MiFly's and the mocap's positions, anchor frame, m.
+            position_m, truth_m: (n, 3) MiFly's and the mocap's positions, anchor frame (site frame for a flight
+            over a site: ``frame``), m.
         errors: axis → (n,) absolute errors (m; degrees for roll, pitch, yaw), :func:`mifly.offline.error_stats.pose_errors`.
         range_m: (n,) true range to the anchor; off_boresight_deg: (n,) true anchor angle off the body y axis.
         truth_path_m: (K, 3) the mocap trajectory over the flight, anchor frame (for the top view).
         nofix_t_s: times of the no-fix rows; mocap_missing: mocap samples skipped (not tracked).
         warnings: sanity-check messages (e.g. the anchor's up axis far from the mocap's).
+        frame: "anchor", or "site" for a flight over several anchors (the poses' and ``anchor_in_mocap``'s frame
+            is then the site frame; ``range_m`` and ``off_boresight_deg`` are to the site's origin).
+        anchor_sets: (n,) per evaluated fix of a site flight, the anchors it fused ("A0+A1"); empty otherwise.
     """
 
     name: str
@@ -113,10 +117,17 @@ class FlightResult:
     nofix_t_s: np.ndarray
     mocap_missing: int = 0
     warnings: list = field(default_factory=list)
+    frame: str = "anchor"
+    anchor_sets: tuple = ()
 
     @property
     def availability(self) -> float:
         return self.fixes / self.pairs if self.pairs else 0.0
+
+    def by_anchors(self) -> dict:
+        """For a site flight: {anchor set "A0+A1": {"fixes", "p50_m", "p90_m"}} of the 3D error of the evaluated
+        fixes each set gave (empty for a single anchor)."""
+        return _by_anchors(self.anchor_sets, self.errors["3d"]) if self.anchor_sets else {}
 
     @property
     def table(self) -> dict:
@@ -129,7 +140,19 @@ class FlightResult:
                 "evaluated": self.evaluated, "availability": self.availability,
                 "time_offset_s": a.time_offset_s, "time_offset_sigma_s": a.time_offset_sigma_s,
                 "alignment": a.to_json(), "errors": self.table, "mocap_missing": self.mocap_missing,
-                "warnings": list(self.warnings)}
+                "warnings": list(self.warnings), **self._site_json()}
+
+    def _site_json(self) -> dict:
+        return {"frame": "site", "by_anchors": self.by_anchors()} if self.frame == "site" else {}
+
+
+def _by_anchors(sets, err_3d) -> dict:
+    out = {}
+    sets = np.asarray(sets, dtype=object)
+    for k in sorted(set(sets.tolist())):
+        e = np.asarray(err_3d)[sets == k]
+        out[k] = {"fixes": int(e.size), "p50_m": float(np.percentile(e, 50)), "p90_m": float(np.percentile(e, 90))}
+    return out
 
 
 def _truth(interp: MocapInterpolator, a: Alignment, t_s: np.ndarray):
@@ -192,7 +215,9 @@ def evaluate_flight(poses: PoseTrack, mocap: MocapTrack, *, time_offset_s: float
         rows=np.nonzero(fix)[0][ok], t_s=t[ok], position_m=p[ok],
         truth_m=p_true, errors=errors, range_m=np.linalg.norm(p_true, axis=1),
         off_boresight_deg=np.degrees(anchor_off_boresight_rad(p_true, R_true)), truth_path_m=path,
-        nofix_t_s=poses.t_s[~fix], mocap_missing=mocap.missing, warnings=warnings)
+        nofix_t_s=poses.t_s[~fix], mocap_missing=mocap.missing, warnings=warnings, frame=poses.frame,
+        anchor_sets=tuple(np.asarray(poses.anchor_sets, dtype=object)[np.nonzero(fix)[0][ok]].tolist())
+        if poses.anchor_sets else ())
 
 
 @dataclass
@@ -227,7 +252,16 @@ class Evaluation:
                 "evaluated": sum(f.evaluated for f in self.flights),
                 "time_offset_sigma_s": first.alignment.time_offset_sigma_s,
                 "flights": [f.to_json() for f in self.flights],
-                "warnings": [w for f in self.flights for w in f.warnings]}
+                "warnings": [w for f in self.flights for w in f.warnings], **self._site_json()}
+
+    def _site_json(self) -> dict:
+        """For flights over a site: the frame and the 3D error per anchor set over every flight."""
+        site = [f for f in self.flights if f.frame == "site"]
+        if not site:
+            return {}
+        return {"frame": "site" if len(site) == len(self.flights) else "mixed",
+                "by_anchors": _by_anchors([s for f in site for s in f.anchor_sets],
+                                          np.concatenate([f.errors["3d"] for f in site]))}
 
 
 def evaluate(pairs, **kw) -> Evaluation:
