@@ -67,7 +67,7 @@ from mifly.field.worker import Worker
 
 __all__ = ["ArduPilotProcess", "ArduPilotLinks", "ArduPilotError", "ardupilot_parameters", "sitl_parameters",
            "write_parameter_file", "truth_sample_from", "local_ned_from_latlon", "latlon_from_local_ned", "fused",
-           "estimator_ratios", "home_of", "set_origin", "takeoff", "attitude", "request_streams", "COPTER_MODE",
+           "estimator_ratios", "home_of", "set_origin", "takeoff", "takeoff_complete", "landed_state", "attitude", "request_streams", "COPTER_MODE",
            "MODE_ALIASES", "GCS_URL", "COMPANION_URL", "LATLON_TO_M", "EKF_POS_HORIZ_REL", "EKF_POS_HORIZ_ABS",
            "EKF_POS_VERT_ABS", "EKF_UNINITIALIZED", "EXTNAV_TEXT", "STREAM_RATES_HZ", "DEFAULT_HOME"]
 
@@ -103,8 +103,12 @@ EKF_STATUS_REPORT = 193
 ATTITUDE_QUATERNION = 31
 LOCAL_POSITION_NED = 32
 HOME_POSITION = 242
+EXTENDED_SYS_STATE = 245
+#: EXTENDED_SYS_STATE.landed_state values (MAV_LANDED_STATE).
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
 #: What :func:`request_streams` asks for on the ground-station link (message id → Hz), besides SIM_STATE.
-STREAM_RATES_HZ = {EKF_STATUS_REPORT: 10.0, LOCAL_POSITION_NED: 30.0, ATTITUDE_QUATERNION: 30.0, HOME_POSITION: 1.0}
+STREAM_RATES_HZ = {EKF_STATUS_REPORT: 10.0, LOCAL_POSITION_NED: 30.0, ATTITUDE_QUATERNION: 30.0, HOME_POSITION: 1.0,
+                   EXTENDED_SYS_STATE: 5.0}
 
 
 class ArduPilotError(RuntimeError):
@@ -607,7 +611,20 @@ def set_origin(links: ArduPilotLinks, lat_deg: float, lon_deg: float, alt_m: flo
 
 def takeoff(links: ArduPilotLinks, altitude_m: float) -> int:
     """MAV_CMD_NAV_TAKEOFF (22) in GUIDED, armed, on the ground: climb to ``altitude_m`` above home (param7).
-    ArduCopter ignores position targets while landed, so this comes after arming and before the first setpoint
-    that should move it. Returns the MAV_RESULT (0 = accepted; refused without a home, i.e. without an origin)."""
+    ArduCopter ignores position targets while landed, and a position target received during the take-off ends it
+    (``ModeGuided::set_destination`` leaves the TakeOff sub-mode): so the sequence is arm → this → wait for
+    :func:`takeoff_complete` → only then setpoints. Returns the MAV_RESULT (0 = accepted; refused without a home,
+    i.e. without an origin, or when not armed and landed)."""
     check_range(altitude_m, "altitude_m", 0.1, 100.0)
     return links.command(22, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, float(altitude_m), what="the take-off")
+
+
+def landed_state(links: ArduPilotLinks) -> int | None:
+    """MAV_LANDED_STATE of the latest EXTENDED_SYS_STATE (1 on the ground, 2 in the air, 3 taking off, 4 landing)."""
+    m = links.last("EXTENDED_SYS_STATE")
+    return None if m is None else int(m[1].landed_state)
+
+
+def takeoff_complete(links: ArduPilotLinks) -> bool:
+    """The take-off has ended: ArduCopter reports itself in the air (not taking off, not on the ground)."""
+    return landed_state(links) == LANDED_IN_AIR
