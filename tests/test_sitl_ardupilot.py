@@ -133,6 +133,9 @@ def test_process_command_line(tmp_path):
     files = cmd[cmd.index("--defaults") + 1].split(",")
     assert files[0] == str(parm / "copter.parm") and open(files[1]).read() == "VISO_TYPE 1\n"
     assert cmd[cmd.index("--home") + 1] == "-35.0000000,149.0000000,584,210"
+    assert cmd[cmd.index("-I") + 1] == "0" and proc.gcs_url == "tcp:127.0.0.1:5760"
+    two = ap.ArduPilotProcess(str(exe), {}, instance=2)
+    assert two.gcs_url == "tcp:127.0.0.1:5780" and two.companion_url == "tcp:127.0.0.1:5782"
     assert not proc.alive()
     with pytest.raises(ValueError):
         ap.ArduPilotProcess(str(exe), {}, (-35.0, 149.0, 584.0, float("nan")))

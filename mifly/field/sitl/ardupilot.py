@@ -66,7 +66,7 @@ from mifly.field.sitl.truth import TruthSample
 from mifly.field.worker import Worker
 
 __all__ = ["ArduPilotProcess", "ArduPilotLinks", "ArduPilotError", "ardupilot_parameters", "sitl_parameters",
-           "write_parameter_file", "truth_sample_from", "local_ned_from_latlon", "latlon_from_local_ned", "fused",
+           "write_parameter_file", "instance_urls", "truth_sample_from", "local_ned_from_latlon", "latlon_from_local_ned", "fused",
            "estimator_ratios", "home_of", "set_origin", "takeoff", "takeoff_complete", "landed_state", "attitude", "request_streams", "COPTER_MODE",
            "MODE_ALIASES", "GCS_URL", "COMPANION_URL", "LATLON_TO_M", "EKF_POS_HORIZ_REL", "EKF_POS_HORIZ_ABS",
            "EKF_POS_VERT_ABS", "EKF_UNINITIALIZED", "EXTNAV_TEXT", "STREAM_RATES_HZ", "DEFAULT_HOME"]
@@ -249,6 +249,12 @@ def truth_sample_from(msg, t_host_s: float, home: tuple, *, latency_s: float = 0
     return TruthSample(float(t_host_s) - latency_s, pos, vel, q / n, rates)
 
 
+def instance_urls(instance: int = 0) -> tuple:
+    """``(gcs_url, companion_url)`` of SITL instance ``instance`` (TCP 5760 and 5762, plus 10 per instance)."""
+    base = 5760 + 10 * int(instance)
+    return f"tcp:127.0.0.1:{base}", f"tcp:127.0.0.1:{base + 2}"
+
+
 # ---- the process --------------------------------------------------------------------------------------------------
 def _find_upwards(start: str, rel: str) -> str | None:
     d = os.path.abspath(start)
@@ -272,10 +278,13 @@ class ArduPilotProcess:
             the binary); "" for none.
         model: the SITL frame (``quad``).
         log_path: where its console output goes (default: inside its working directory).
+        instance: SITL's ``-I``: every port moves by ``10 × instance`` (``gcs_url``, ``companion_url``), so
+            several can run on one machine (``libraries/AP_HAL_SITL/SITL_cmdline.cpp``).
     """
 
     def __init__(self, build_dir_or_binary: str, params: dict, home: tuple = DEFAULT_HOME, *,
-                 defaults: str | None = None, model: str = "quad", log_path: str | None = None):
+                 defaults: str | None = None, model: str = "quad", log_path: str | None = None,
+                 instance: int = 0):
         p = os.path.abspath(build_dir_or_binary)
         candidates = [p] if os.path.isfile(p) else [os.path.join(p, "bin", "arducopter"),
                                                       os.path.join(p, "build", "sitl", "bin", "arducopter")]
@@ -297,6 +306,10 @@ class ArduPilotProcess:
                                                                         "copter.parm")) or ""
         self.defaults = defaults
         self.model = model
+        if isinstance(instance, bool) or not isinstance(instance, int) or not 0 <= instance <= 99:
+            raise ValueError(f"instance must be an integer 0–99, got {instance!r}")
+        self.instance = instance
+        self.gcs_url, self.companion_url = instance_urls(instance)
         self.workdir = tempfile.mkdtemp(prefix="mifly-ardupilot-")
         self.param_file = write_parameter_file(self.params, os.path.join(self.workdir, "mifly.parm"))
         self.log_path = log_path or os.path.join(self.workdir, "arducopter.log")
@@ -306,7 +319,7 @@ class ArduPilotProcess:
     def command_line(self) -> list:
         files = ",".join(f for f in (self.defaults, self.param_file) if f)
         lat, lon, alt, hdg = self.home
-        return [self.exe, "--model", self.model, "--speedup", "1", "--defaults", files,
+        return [self.exe, "--model", self.model, "--speedup", "1", "-I", str(self.instance), "--defaults", files,
                 "--home", f"{lat:.7f},{lon:.7f},{alt:g},{hdg:g}"]
 
     def start(self) -> None:
