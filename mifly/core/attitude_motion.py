@@ -15,7 +15,8 @@ from mifly.core import rot3
 from mifly.core.frames import euler_to_matrix
 from mifly.core.imu import ImuLog
 
-__all__ = ["attitude_at", "rate_window", "mountings_at_fix_time", "SCALAR_PATH_MAX"]
+__all__ = ["attitude_at", "attitude_floats", "rate_window", "mountings_at_fix_time", "mountings_floats",
+           "SCALAR_PATH_MAX"]
 
 #: At most this many attitude instants are interpolated on Python floats (mifly.core.rot3): the one-fix path needs three,
 #: where numpy's per-call overhead outweighs the arithmetic; batches take the vectorized path.
@@ -34,16 +35,8 @@ def attitude_at(imu: ImuLog, t_imu_s: np.ndarray) -> np.ndarray:
         return euler_to_matrix(*imu.rpy_rad[i].T)
     i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
     if t.shape[0] <= SCALAR_PATH_MAX:
-        out = []
-        for tk, t_lo, t_hi, r0, r1 in zip(t.tolist(), ts[i].tolist(), ts[i + 1].tolist(),
-                                          imu.rpy_rad[i].tolist(), imu.rpy_rad[i + 1].tolist()):
-            alpha = (tk - t_lo) / (t_hi - t_lo) if t_hi > t_lo else 0.0
-            R0 = rot3.euler(*r0)
-            rel = rot3.rotvec(rot3.mul(rot3.transpose(R0), rot3.euler(*r1)))
-            if rel is None:  # an interval turning by more than 90°: the general path below
-                break
-            out.append(rot3.mul(R0, rot3.exp((alpha * rel[0], alpha * rel[1], alpha * rel[2]))))
-        else:
+        out = _slerp_floats(imu, t, i)
+        if out is not None:
             return np.array(out).reshape(-1, 3, 3)
     span = ts[i + 1] - ts[i]
     alpha = np.where(span > 0, (t - ts[i]) / np.where(span > 0, span, 1.0), 0.0)
@@ -51,6 +44,34 @@ def attitude_at(imu: ImuLog, t_imu_s: np.ndarray) -> np.ndarray:
     R0, R1 = ends[:t.shape[0]], ends[t.shape[0]:]
     rel = _rotvec(np.swapaxes(R0, 1, 2) @ R1)  # (K, 3) rotation vector of each interval, body frame
     return R0 @ _rotvec_matrix(alpha[:, None] * rel)
+
+
+def attitude_floats(imu: ImuLog, t_imu_s: list):
+    """:func:`attitude_at` for a few times (at most :data:`SCALAR_PATH_MAX`) on Python floats: a list of row-major
+    9-tuples, or None where an interval turns by more than 90° or the log has one sample (then call
+    :func:`attitude_at`)."""
+    ts = imu.t_s
+    if ts.shape[0] < 2 or len(t_imu_s) > SCALAR_PATH_MAX:
+        return None
+    t = np.array(t_imu_s, dtype=float)
+    i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+    return _slerp_floats(imu, t, i)
+
+
+def _slerp_floats(imu: ImuLog, t: np.ndarray, i: np.ndarray):
+    """The slerp of :func:`attitude_at` at times ``t (K,)`` in intervals ``i (K,)`` on Python floats
+    (:mod:`mifly.core.rot3`): K row-major 9-tuples, or None when an interval turns by more than 90°."""
+    out = []
+    ts = imu.t_s
+    for tk, t_lo, t_hi, r0, r1 in zip(t.tolist(), ts[i].tolist(), ts[i + 1].tolist(),
+                                      imu.rpy_rad[i].tolist(), imu.rpy_rad[i + 1].tolist()):
+        alpha = (tk - t_lo) / (t_hi - t_lo) if t_hi > t_lo else 0.0
+        R0 = rot3.euler(*r0)
+        rel = rot3.rotvec(rot3.mul(rot3.transpose(R0), rot3.euler(*r1)))
+        if rel is None:  # an interval turning by more than 90°: the general path
+            return None
+        out.append(rot3.mul(R0, rot3.exp((alpha * rel[0], alpha * rel[1], alpha * rel[2]))))
+    return out
 
 
 def rate_window(imu: ImuLog, t_imu: np.ndarray, rate_window_s: float):
@@ -92,17 +113,30 @@ def _mountings_one(span_s: float, R01: np.ndarray, R_fix: np.ndarray, dt_frames:
     """:func:`mountings_at_fix_time` for one fix on Python floats (:mod:`mifly.core.rot3`); None when the rate
     window turned by more than 90° (then the general path)."""
     R0, R1 = (tuple(m) for m in R01.reshape(2, 9).tolist())
+    one = mountings_floats(span_s, R0, R1, tuple(R_fix.reshape(9).tolist()), dt_frames.tolist(),
+                           R_mount.reshape(2, 9).tolist(), lever_arms.tolist())
+    if one is None:
+        return None
+    return np.array(one[0]).reshape(1, 2, 3, 3), np.array(one[1]).reshape(1, 2, 3)
+
+
+def mountings_floats(span_s: float, R0: tuple, R1: tuple, R_fix: tuple, dt_frames: list, R_mount: list,
+                     lever_arms: list):
+    """:func:`mountings_at_fix_time` for one fix on Python floats: the attitudes ``R0, R1`` at the rate window's
+    ends ``span_s`` apart and ``R_fix`` at the fix (row-major 9-tuples), each radar's ``dt_frames`` (2, s), its
+    mounting (2 row-major 9-sequences) and lever arm (2 × 3, m). Returns ``(mounts, arms)`` (2 9-tuples, 2
+    3-tuples), or None when the rate window turned by more than 90°."""
     w = rot3.rotvec(rot3.mul(R1, rot3.transpose(R0)))
     if w is None:
         return None
     k = 1.0 / max(span_s, 1e-9)
-    w_body = rot3.apply(rot3.transpose(tuple(R_fix.reshape(9).tolist())), (w[0] * k, w[1] * k, w[2] * k))
+    w_body = rot3.apply(rot3.transpose(R_fix), (w[0] * k, w[1] * k, w[2] * k))
     mounts, arms = [], []
-    for dt, Rm, arm in zip(dt_frames.tolist(), R_mount.reshape(2, 9).tolist(), lever_arms.tolist()):
+    for dt, Rm, arm in zip(dt_frames, R_mount, lever_arms):
         R_rel = rot3.exp((w_body[0] * dt, w_body[1] * dt, w_body[2] * dt))
         mounts.append(rot3.mul(R_rel, tuple(Rm)))
         arms.append(rot3.apply(R_rel, arm))
-    return np.array(mounts).reshape(1, 2, 3, 3), np.array(arms).reshape(1, 2, 3)
+    return mounts, arms
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:

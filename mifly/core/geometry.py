@@ -15,7 +15,7 @@ from mifly.core.validate import as_finite_array
 
 __all__ = [
     "mounting_axes", "direction_from_cosines", "solve_anchor_position", "paper_position", "paper_position_in_body",
-    "paper_x_shrink_m", "pose_from_anchor", "check_paper_mounting", "PAPER_MAX_BORESIGHT_DEG",
+    "paper_x_shrink_m", "pose_from_anchor", "check_paper_mounting", "PAPER_MAX_BORESIGHT_DEG", "solve_one_floats",
 ]
 
 
@@ -130,23 +130,13 @@ def _solve_anchor_position(r: np.ndarray, s: np.ndarray, var_range_m2: np.ndarra
     if B == 1:
         # one fix (the live path): the same steps on Python floats — a 3-unknown Gauss–Newton is ~40 numpy
         # calls per step otherwise, which is most of its cost at B = 1
-        rr, ss, vs = r[0].tolist(), s[0].tolist(), var_sin[0].tolist()
-        bb, aa = b[0].tolist(), arms[0].tolist()
-        if start_m is None or start_excess is None:
-            ff = f[0].tolist()
-            u0, q = _direction_one(bb[0], bb[1], ss[0], ss[1], [ff[0][k] + ff[1][k] for k in range(3)])
-            excess = np.array([q - 1.0])
-            sigma_excess = np.array([2.0 * math.sqrt(ss[0] ** 2 * vs[0] + ss[1] ** 2 * vs[1])])
-        else:
-            excess, sigma_excess = start_excess
-        if start_m is None:
-            rm = 0.5 * (rr[0] + rr[1])
-            p0 = [0.5 * (aa[0][k] + aa[1][k]) + rm * u0[k] for k in range(3)]
-        else:
-            p0 = np.asarray(start_m, dtype=float).reshape(3).tolist()
-        p1, cov1 = _gauss_newton_one(p0, rr, ss, [1.0 / v for v in var_range_m2[0].tolist()] + [1.0 / v for v in vs],
-                                     bb, aa, max(1, iterations))
-        return np.array([p1]), np.array([cov1]), excess, sigma_excess
+        if start_excess is not None:
+            start_excess = (float(start_excess[0][0]), float(start_excess[1][0]))
+        p1, cov1, excess, sigma_excess = solve_one_floats(
+            r[0].tolist(), s[0].tolist(), var_range_m2[0].tolist(), var_sin[0].tolist(), b[0].tolist(),
+            f[0].tolist(), arms[0].tolist(), iterations,
+            None if start_m is None else np.asarray(start_m, dtype=float).reshape(3).tolist(), start_excess)
+        return np.array([p1]), np.array([cov1]), np.array([excess]), np.array([sigma_excess])
     if start_m is None or start_excess is None:
         u0, excess = direction_from_cosines(b[:, 0], b[:, 1], s[:, 0], s[:, 1], f.sum(axis=1))
         sigma_excess = 2.0 * np.sqrt(np.sum(s ** 2 * var_sin, axis=1))
@@ -163,6 +153,28 @@ def _solve_anchor_position(r: np.ndarray, s: np.ndarray, var_range_m2: np.ndarra
     J, _ = _residuals(p, r, s, b, arms)
     cov = np.linalg.inv(_damped(np.swapaxes(J, 1, 2) @ (J * w)))
     return p, cov, excess, sigma_excess
+
+
+def solve_one_floats(r: list, s: list, var_r: list, var_s: list, b: list, f: list, arms: list, iterations: int = 3,
+                     start: list | None = None, start_excess: tuple | None = None):
+    """:func:`solve_anchor_position` for one fix on Python floats (inputs checked by the caller): ``r, s, var_r,
+    var_s`` (2: H, V), the baseline and boresight axes ``b, f`` and lever arms ``arms`` (2 × 3, body frame, m),
+    optional ``start`` (3) and ``start_excess`` ``(excess, sigma_excess)`` of a previous call with the same ``s``
+    and mountings. Returns ``(p (3 floats), cov (3 × 3 lists), excess, sigma_excess)``."""
+    if start is None or start_excess is None:
+        u0, q = _direction_one(b[0], b[1], s[0], s[1], [f[0][k] + f[1][k] for k in range(3)])
+        excess = q - 1.0
+        sigma_excess = 2.0 * math.sqrt(s[0] ** 2 * var_s[0] + s[1] ** 2 * var_s[1])
+    else:
+        excess, sigma_excess = start_excess
+    if start is None:
+        rm = 0.5 * (r[0] + r[1])
+        p0 = [0.5 * (arms[0][k] + arms[1][k]) + rm * u0[k] for k in range(3)]
+    else:
+        p0 = list(start)
+    p1, cov1 = _gauss_newton_one(p0, r, s, [1.0 / v for v in var_r] + [1.0 / v for v in var_s], b, arms,
+                                 max(1, iterations))
+    return p1, cov1, excess, sigma_excess
 
 
 def _gauss_newton_one(p: list, r: list, s: list, w: list, b: list, arms: list, iterations: int):

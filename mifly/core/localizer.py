@@ -121,6 +121,8 @@ class Localizer:
             if both is None:
                 both = self._observer.observe_batch("H", [frame_h])[0], self._observer.observe_batch("V", [frame_v])[0]
             oh, ov = both
+            if self.kernels == "numba":  # the fast path: the pair's pose on Python floats (same steps)
+                return self._fixer.fix_one(oh, ov, t_h, t_v, imu)
             return self._fixer.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
 
     def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:

@@ -46,6 +46,7 @@ class FrameObserver:
         self._setup = setup
         self.config = config
         self.kernels = kernels
+        self._row_cache: dict = {}  # per-radar constants of the records, per (radars, chirps)
 
     def observe_batch(self, name: str, frames: list) -> list:
         """A record per frame of radar ``name``, in order (frames grouped by chirp count, ``batch_size`` at a time)."""
@@ -119,7 +120,11 @@ class FrameObserver:
 
     def _row_constants(self, names: list, num_chirps: int) -> dict:
         """The per-radar constants ``_ours_records`` needs, for frames from radars ``names``: scalars when they are
-        all one radar's, else ``(B,)`` arrays (the H and V frames of one pair)."""
+        all one radar's, else ``(B,)`` arrays (the H and V frames of one pair). Cached per (names, chirps)."""
+        key = (tuple(names) if len(set(names)) > 1 else (names[0],), num_chirps)
+        cache = self._row_cache
+        if key in cache:
+            return cache[key]
         keys = ("bin_hz", "chirp_period_s", "center_hz", "beat_hz_per_m")
         skeys = ("range_per_bin_m", "range_bias_m", "sin_per_rad", "rx_phase_offset_rad", "kappa_mod", "f_mod_hz")
 
@@ -129,19 +134,21 @@ class FrameObserver:
                 [detection_threshold(st, self.config, num_chirps)]
         names_all = keys + skeys + ("threshold",)
         if len(set(names)) == 1:
-            return dict(zip(names_all, one(names[0])))
-        cols = np.array([one(n) for n in names]).T
-        return dict(zip(names_all, cols))
+            out = dict(zip(names_all, one(names[0])))
+        else:
+            out = dict(zip(names_all, np.array([one(n) for n in names]).T))
+        cache[key] = out
+        return out
 
-    def _ours_records(self, names: list, sp: dsp.SidebandPair, t: np.ndarray, shape: tuple) -> list:
-        """Records (RadarObservation or NoFix) of frames ``b`` from radar ``names[b]``: one radar's batch, or the H
-        and V frames of one pair (the search window and its tolerance are then the same for both)."""
+    def _ours_numbers(self, names: list, sp: dsp.SidebandPair, k: dict, shape: tuple) -> dict:
+        """The numbers of ours' records of frames from radars ``names`` (numpy; the compiled counterpart is
+        :func:`mifly.core.dsp.numba_kernels.record_numbers`): ``(B,)`` arrays ``f_mod_meas`` (Hz), ``velocity``
+        (m/s), ``rng`` (m), ``s``, ``snr`` (dB, Eq. 7), ``var_range`` (m²), ``var_sin``, ``snr_post`` (dB),
+        ``stat`` and its threshold ``u``, ``imbalance_db``, ``outside`` (bool), and ``rng_rx (B, R)`` (m)."""
         c = self.config
         st = self._setup[names[0]]
         R, M, N = shape
-        k = self._row_constants(names, M)
         col = (lambda v: v) if np.ndim(k["kappa_mod"]) == 0 else (lambda v: v[:, None])
-        at = (lambda v, b: v) if np.ndim(k["kappa_mod"]) == 0 else (lambda v, b: v[b])
         f_mod_meas = 0.5 * (sp.kappa[:, 1] - sp.kappa[:, 0]) * k["bin_hz"]
         f_d = dsp.doppler_hz_from_sidebands(sp.amplitude[:, 0], sp.amplitude[:, 1], k["chirp_period_s"])
         velocity = f_d * SPEED_OF_LIGHT_M_S / (2.0 * k["center_hz"])
@@ -165,19 +172,52 @@ class FrameObserver:
         var_range = k["range_per_bin_m"] ** 2 / 4.0 * dsp.frequency_crb_bins2(eta_total, N).sum(axis=1)
         var_sin = k["sin_per_rad"] ** 2 / (M * sp.eta.sum(axis=1))
         snr_post = 10.0 * np.log10(0.5 * sp.eta.sum(axis=1))
-        u = k["threshold"]
-        stat = sp.detection_statistic
         # a real anchor's two first-order sidebands carry equal power (a real switching waveform: |c₋₁| = |c₁|);
         # a strong tone on one side and a weak one on the other is a pair of unrelated tones (the other
         # channel's sideband and a harmonic, say) that happens to sit at this channel's spacing
         lo_up = sp.detection_sides
         imbalance_db = 10.0 * np.log10(np.maximum(lo_up.max(axis=1), 1e-300) / np.maximum(lo_up.min(axis=1), 1e-300))
         outside = detection.pair_outside_scan(sp.kappa, st.kappa_beat_lo, st.kappa_beat_hi)
+        return dict(f_mod_meas=f_mod_meas, velocity=velocity, rng=rng, rng_rx=rng_rx, s=s, snr=snr,
+                    var_range=var_range, var_sin=var_sin, snr_post=snr_post, stat=sp.detection_statistic,
+                    u=np.broadcast_to(k["threshold"], rng.shape), imbalance_db=imbalance_db, outside=outside)
+
+    def _compiled_numbers(self, names: list, sp: dsp.SidebandPair, k: dict) -> dict:
+        """:meth:`_ours_numbers` by the compiled kernel (:func:`mifly.core.dsp.numba_kernels.record_numbers`)."""
+        from mifly.core.dsp import numba_kernels
+
+        key = ("consts", tuple(names), sp.kappa.shape[0])
+        cache = self._row_cache
+        consts = cache.get(key)
+        if consts is None:
+            consts = np.ascontiguousarray(np.broadcast_to(
+                np.array([k[n] for n in numba_kernels.RECORD_CONSTANTS], dtype=float).T,
+                (len(names), len(numba_kernels.RECORD_CONSTANTS))))
+            cache[key] = consts
+        st = self._setup[names[0]]
+        c = self.config
+        return numba_kernels.record_numbers(sp, consts, st.kappa_beat_lo, st.kappa_beat_hi, st.tol_bins,
+                                            c.snr_gap_bins, c.doppler_correction, SPEED_OF_LIGHT_M_S)
+
+    def _ours_records(self, names: list, sp: dsp.SidebandPair, t: np.ndarray, shape: tuple) -> list:
+        """Records (RadarObservation or NoFix) of frames ``b`` from radar ``names[b]``: one radar's batch, or the H
+        and V frames of one pair (the search window and its tolerance are then the same for both)."""
+        c = self.config
+        st = self._setup[names[0]]
+        R, M, N = shape
+        k = self._row_constants(names, M)
+        at = (lambda v, b: v) if np.ndim(k["kappa_mod"]) == 0 else (lambda v, b: v[b])
+        if self.kernels == "numba":
+            v = self._compiled_numbers(names, sp, k)
+        else:
+            v = self._ours_numbers(names, sp, k, shape)
+        f_mod_meas, stat, u, imbalance_db, outside = (v[n] for n in ("f_mod_meas", "stat", "u", "imbalance_db",
+                                                                     "outside"))
         first = [(sp.mirror_ratio_db > MIRROR_REJECT_DB, "spectrum looks conjugated",
                   lambda b: f"the anchor's sideband pair is {sp.mirror_ratio_db[b]:.1f} dB stronger mirrored "
                             f"through DC; check iq_sign (now {c.iq_sign:+d}, hw_docs/frames.md §6)"),
                  (~(stat >= u), "anchor not detected",
-                  lambda b: f"detection statistic {stat[b]:.1f} below threshold {at(u, b):.1f} "
+                  lambda b: f"detection statistic {stat[b]:.1f} below threshold {u[b]:.1f} "
                             f"(false-alarm probability {c.false_alarm_probability:.0e} per frame)"),
                  (imbalance_db > c.max_sideband_imbalance_db, "anchor not detected",
                   lambda b: f"the sideband pair's powers differ by {imbalance_db[b]:.1f} dB (limit "
@@ -190,9 +230,9 @@ class FrameObserver:
         checks = [(np.abs(f_mod_meas - f_nom) > c.f_mod_tolerance_hz, "modulation frequency off nominal",
                    lambda b: f"measured {f_mod_meas[b]:.0f} Hz is {abs(f_mod_meas[b] - at(f_nom, b)):.0f} Hz from "
                              f"nominal {at(f_nom, b):.0f} Hz (tolerance {c.f_mod_tolerance_hz:.0f} Hz)")]
-        return self._records(names, t, rng, s, snr, snr_post, f_mod_meas, rng_rx, velocity, var_range, var_sin,
-                             extra_checks=checks, first_checks=first, detection_statistic=stat / u,
-                             rx_diff_noise_m=np.sqrt(4.0 * var_range))
+        return self._records(names, t, v["rng"], v["s"], v["snr"], v["snr_post"], f_mod_meas, v["rng_rx"],
+                             v["velocity"], v["var_range"], v["var_sin"], extra_checks=checks, first_checks=first,
+                             detection_statistic=stat / u, rx_diff_noise_m=np.sqrt(4.0 * v["var_range"]))
 
     def _observe_baseline(self, name: str, x: np.ndarray, t: np.ndarray) -> list:
         st, c = self._setup[name], self.config

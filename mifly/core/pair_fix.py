@@ -8,10 +8,13 @@ fixes) before the exact geometry (:mod:`mifly.core.geometry`); the baseline uses
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mifly.core import geometry, rot3
-from mifly.core.attitude_motion import attitude_at, mountings_at_fix_time, rate_window
+from mifly.core.attitude_motion import (attitude_at, attitude_floats, mountings_at_fix_time, mountings_floats,
+                                        rate_window)
 from mifly.core.calibration_record import Calibration
 from mifly.core.fix import NoFix, PoseFix
 from mifly.core.frames import matrix_to_euler, matrix_to_quat
@@ -40,6 +43,95 @@ class PairFixer:
         self._R_mount = R_mount
         self._arms = lever_arms
         self._history: list = []  # (t_fix, position) of recent one-at-a-time fixes (velocity for translation)
+        # the mountings and lever arms as Python floats, for fix_one
+        self._mount_rows = [tuple(m) for m in np.asarray(R_mount, dtype=float).reshape(2, 9).tolist()]
+        self._arm_rows = [tuple(a) for a in np.asarray(lever_arms, dtype=float).reshape(2, 3).tolist()]
+
+    def fix_one(self, oh, ov, t_h: float, t_v: float, imu: ImuLog):
+        """``fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]`` — one pair, with this localizer's record of
+        recent fixes — on Python floats (:mod:`mifly.core.rot3`, :func:`mifly.core.geometry.solve_one_floats`):
+        the same steps and numbers to rounding, without numpy's per-call overhead on 3-vectors and 3 × 3
+        matrices. The unusual cases (a NoFix observation, a pair too far apart, the baseline, an IMU log that does
+        not cover the fix, a rate window turning by more than 90°) take :meth:`fix_pairs`."""
+        c = self.config
+        t_h, t_v = float(t_h), float(t_v)
+        general = lambda: self.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]  # noqa: E731
+        if c.method != "mifly" or isinstance(oh, NoFix) or isinstance(ov, NoFix) or abs(t_h - t_v) > c.max_pair_dt_s:
+            return general()
+        t_fix = 0.5 * (t_h + t_v)
+        t_imu = t_fix + self.calibration.imu_time_offset_s
+        ts0, ts1 = float(imu.t_s[0]), float(imu.t_s[-1])
+        if not ts0 <= t_imu <= ts1:
+            return general()
+        r, s = [oh.range_m, ov.range_m], [oh.sin_angle, ov.sin_angle]
+        vr, vs = [oh.var_range_m2, ov.var_range_m2], [oh.var_sin, ov.var_sin]
+        if not (all(math.isfinite(v) for v in s) and all(math.isfinite(v) and v > 0.0 for v in r + vr + vs)):
+            raise ValueError("observations: range_m, var_range_m2, var_sin must be finite and positive, "
+                             "sin_angle finite")
+        dt = [t_h - t_fix, t_v - t_fix]
+        mounts, arms = self._mount_rows, self._arm_rows
+        if c.motion_compensation:
+            h = c.rate_window_s
+            t0, t1 = min(max(t_imu - h, ts0), ts1), min(max(t_imu + h, ts0), ts1)
+            Rs = attitude_floats(imu, [t_imu, t0, t1])
+            if Rs is None:
+                return general()
+            R = Rs[0]
+            one = mountings_floats(t1 - t0, Rs[1], Rs[2], R, dt, mounts, arms)
+            if one is None:
+                return general()
+            mounts, arms = one
+        else:
+            Rs = attitude_floats(imu, [t_imu])
+            if Rs is None:
+                return general()
+            R = Rs[0]
+        b = [(m[0], m[3], m[6]) for m in mounts]
+        f = [(m[1], m[4], m[7]) for m in mounts]
+        p, cov, excess, sig = geometry.solve_one_floats(r, s, vr, vs, b, f, arms, 3)
+        if c.motion_compensation:
+            # translation between the two frames (fix_pairs): the lever arms shifted by −ṗ·dt_i
+            v_a = self._velocity_one(t_fix)  # drone velocity, anchor frame; None: Doppler only
+            pdot = [-v for v in rot3.apply(rot3.transpose(R), v_a)] if v_a is not None else [0.0, 0.0, 0.0]
+            moved = []
+            for i, o in enumerate((oh, ov)):
+                rate = o.radial_velocity_m_s if math.isfinite(o.radial_velocity_m_s) else 0.0
+                d = [p[k] - arms[i][k] for k in range(3)]
+                n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                u = [d[k] / n for k in range(3)]
+                along = u[0] * pdot[0] + u[1] * pdot[1] + u[2] * pdot[2]
+                moved.append(tuple(arms[i][k] - (pdot[k] + (rate - along) * u[k]) * dt[i] for k in range(3)))
+            p, cov, excess, sig = geometry.solve_one_floats(r, s, vr, vs, b, f, moved, 2, p, (excess, sig))
+        if excess > c.direction_excess_sigma * sig + 1e-9:
+            return NoFix.of(t_fix, "pair", "anchor direction inconsistent",
+                            f"s_H² + s_V² exceeds 1 by {excess:.3f} (noise σ {sig:.3f})")
+        pos = [-v for v in rot3.apply(R, p)]
+        Rm = np.array(R).reshape(3, 3)
+        cov_b = np.array(cov)
+        if c.attitude_sigma_rad > 0:
+            px = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+            cov_b = cov_b + c.attitude_sigma_rad ** 2 * (px @ px.T)
+        pos_a = np.array(pos)
+        out = PoseFix(t_s=t_fix, position_m=pos_a, R_df_a=Rm, rpy_rad=np.array(rot3.to_euler(R)),
+                      quat_wxyz=np.array(rot3.to_quat(R)), anchor_in_body_m=np.array(p),
+                      covariance_m2=Rm @ cov_b @ Rm.T, snr_db={"H": oh.snr_db, "V": ov.snr_db},
+                      observations={"H": oh, "V": ov}, method=c.method)
+        self._remember(t_fix, pos_a)
+        return out
+
+    def _velocity_one(self, t_fix: float):
+        """:meth:`_fix_velocity` for one fix from the remembered fixes on Python floats: a 3-tuple (anchor frame,
+        m/s, clipped to ``max_speed_m_s``) or None (fewer than :data:`MIN_VELOCITY_FIXES`)."""
+        w = self.config.velocity_window_s
+        if w <= 0:
+            return None
+        hist = [h for h in self._history if t_fix - w <= h[0] < t_fix]
+        if len(hist) < MIN_VELOCITY_FIXES:
+            return None
+        v = _slope(np.array([h[0] for h in hist]), np.array([h[1] for h in hist])).tolist()
+        n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        lim = self.config.max_speed_m_s
+        return tuple(x * (lim / n) for x in v) if n > lim else tuple(v)
 
     def fix_pairs(self, pairs: list, imu: ImuLog, history: bool = False) -> list:
         """Pose fixes for ``[(obs_h, obs_v, t_h, t_v), ...]`` (observation times, sorted by H time for ``run``).

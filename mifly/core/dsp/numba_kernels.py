@@ -34,7 +34,8 @@ except ImportError as _exc:  # pragma: no cover - exercised only where numba is 
     AVAILABLE = False
     STATUS = f"numba not importable ({_exc}); the numpy path runs"
 
-__all__ = ["AVAILABLE", "STATUS", "supports", "resolve", "sideband_pair", "power_spectrum", "warm_up"]
+__all__ = ["AVAILABLE", "STATUS", "supports", "resolve", "sideband_pair", "power_spectrum", "record_numbers",
+           "RECORD_CONSTANTS", "RECORD_NUMBERS", "warm_up"]
 
 #: The environment variable that picks the implementation when the localizer's ``kernels`` is "auto".
 ENV_VAR = "MIFLY_KERNELS"
@@ -211,22 +212,27 @@ def power_spectrum(x: np.ndarray, L: int) -> np.ndarray:
 
 
 @_jit
-def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, windowed, xw, groups):
-    """:func:`mifly.core.dsp.tones._joint_fit` for one frame: ``xb (Q, N)`` complex64 detrended data and its
-    transpose ``xbT (N, Q)``, tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative columns of the first
-    ``nd`` tones, ``trend (N, T)`` float64, ``jg (N,)`` complex64 ``j2πn_c/N``, ``hann (N,)`` float32.
+def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mode, groups, res_out):
+    """:func:`mifly.core.dsp.tones._joint_fit` for one frame, on split real/imaginary arrays.
 
-    Returns ``(At (C, N) complex64, amp (C, Q) complex128, res (Q, N) complex64, dk (C,), dk_groups (2, groups))``:
-    ``At`` the tone columns as rows, ``res`` Hann-windowed (``windowed``, from ``xw``) or plain; ``dk`` the joint
-    step (zeros when ``groups`` > 0), ``dk_groups`` the per-group steps of the first two tones (zeros unless
-    ``groups`` > 0)."""
-    Q, N = xb.shape
+    ``Xs (2N, 2Q)`` float32 the detrended data transposed as ``[[re, im], [im, −re]]`` (one real product gives
+    ``x · conj(columns)``), ``xs_split (2Q, N)`` float32 the data the residual is taken from (rows: re then im;
+    Hann-windowed for ``mode`` 1, plain for 2), tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative
+    columns of the first ``nd`` tones, ``trT (T, N)`` the trend basis transposed, ``g (N,)`` ``2π n_c / N``,
+    ``hann (N,)`` float32. ``mode`` 0: no residual; 1: the Hann-windowed residual, 2: the plain one, into
+    ``res_out (2Q, N)`` float32.
+
+    Returns ``(Mt (C + nd, 2N) float32, amp (C, 2Q) float64, dk (C,), dk_groups (2, groups))``: the trend-projected
+    columns as rows (re then im), the amplitudes (re then im per tone), the joint step (zeros when ``groups`` > 0)
+    and the per-group steps of the first two tones (zeros unless ``groups`` > 0)."""
+    N2, Q2 = Xs.shape
+    N = N2 // 2
+    Q = Q2 // 2
     C = kappa_all.shape[0]
     W = C + nd
-    T = trend.shape[1]
+    T = trT.shape[0]
     half = 0.5 * (N - 1)
-    # the columns as rows: ADt[w] = col_mask · exp(+j 2π κ n_c / N), then the κ-derivatives of the first nd
-    ADt = np.empty((W, N), np.complex64)
+    Mt = np.empty((W, 2 * N), np.float32)
     for c in range(C):
         # exp(jθ n_c) by running products from exp(−jθ (N−1)/2) (double precision: ~N ulp, far below complex64's)
         th = 2.0 * math.pi / N * kappa_all[c]
@@ -234,68 +240,57 @@ def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, wind
         wr, wi = math.cos(th), math.sin(th)
         zr, zi = m * math.cos(th * half), -m * math.sin(th * half)
         for n in range(N):
-            ADt[c, n] = complex(zr, zi)
+            Mt[c, n] = zr
+            Mt[c, N + n] = zi
             zr, zi = zr * wr - zi * wi, zr * wi + zi * wr
-    for d in range(nd):
+    for d in range(nd):  # d/dκ: times j g_n
         for n in range(N):
-            ADt[C + d, n] = ADt[d, n] * jg[n]
-    # trend projection (the real basis acts on re and im alike) and the stacked (re | im) rows for the Gram matrix
-    Mt = np.empty((W, 2 * N), np.float32)
-    for w in range(W):
+            Mt[C + d, n] = -g[n] * Mt[d, N + n]
+            Mt[C + d, N + n] = g[n] * Mt[d, n]
+    for w in range(W):  # the trend projection, on re and im alike
         for t in range(T):
             cr = 0.0
             ci = 0.0
             for n in range(N):
-                cr += trend[n, t] * ADt[w, n].real
-                ci += trend[n, t] * ADt[w, n].imag
+                cr += trT[t, n] * Mt[w, n]
+                ci += trT[t, n] * Mt[w, N + n]
             for n in range(N):
-                ADt[w, n] = complex(ADt[w, n].real - trend[n, t] * cr, ADt[w, n].imag - trend[n, t] * ci)
-        for n in range(N):
-            Mt[w, n] = ADt[w, n].real
-            Mt[w, N + n] = ADt[w, n].imag
-    # the Gram matrix Re([A D]ᴴ[A D]) (real: tones.py), one real product
-    gram = np.dot(Mt, Mt.T.copy()).astype(np.float64)
-    XAt = np.dot(np.conj(ADt), xbT).astype(np.complex128)  # (W, Q): (Aᴴxᵀ) and (Dᴴxᵀ)
+                Mt[w, n] -= trT[t, n] * cr
+                Mt[w, N + n] -= trT[t, n] * ci
+    gram = np.dot(Mt, Mt.T).astype(np.float64)  # Re([A D]ᴴ[A D]) (real: tones.py)
+    XA = np.dot(Mt, Xs).astype(np.float64)  # (W, 2Q): x · conj(columns), re then im
     G = gram[:C, :C].copy()
     for c in range(C):
         G[c, c] += 1e-9 * N
     Ginv = np.linalg.inv(G)
-    amp = np.zeros((C, Q), np.complex128)
-    for c in range(C):
-        for k in range(C):
-            g = Ginv[c, k]
-            for q in range(Q):
-                amp[c, q] += g * XAt[k, q]
-    ampT = np.empty((Q, C), np.complex64)
-    for q in range(Q):
-        for c in range(C):
-            ampT[q, c] = amp[c, q]
-    if windowed:
-        At = np.empty((C, N), np.complex64)
-        for c in range(C):
-            for n in range(N):
-                At[c, n] = ADt[c, n] * hann[n]
-        res = np.dot(ampT, At)
+    amp = np.dot(Ginv, XA[:C].copy())  # (C, 2Q)
+    if mode:
+        # residual = data − ampᵀ · columns (Hann-windowed for mode 1), as one real product
+        L = np.empty((2 * Q, 2 * C), np.float32)
         for q in range(Q):
+            for c in range(C):
+                ar = np.float32(amp[c, q])
+                ai = np.float32(amp[c, Q + q])
+                L[q, c] = ar
+                L[q, C + c] = -ai
+                L[Q + q, c] = ai
+                L[Q + q, C + c] = ar
+        Rh = np.empty((2 * C, N), np.float32)
+        for c in range(C):
             for n in range(N):
-                res[q, n] = xw[q, n] - res[q, n]
-    else:
-        res = np.dot(ampT, ADt[:C].copy())
-        for q in range(Q):
+                h = hann[n] if mode == 1 else np.float32(1.0)
+                Rh[c, n] = Mt[c, n] * h
+                Rh[C + c, n] = Mt[c, N + n] * h
+        fit = np.dot(L, Rh)
+        for q in range(2 * Q):
             for n in range(N):
-                res[q, n] = xb[q, n] - res[q, n]
+                res_out[q, n] = xs_split[q, n] - fit[q, n]
     # gradient of the residual power: DHR = Dᴴx − DᴴA·amp; gq = Re(DHR · conj(amp))
+    DHR = XA[C:] - np.dot(gram[C:, :C].copy(), amp)  # (nd, 2Q)
     gq = np.empty((nd, Q))
-    dhr = np.empty(Q, np.complex128)
     for d in range(nd):
-        dhr[:] = XAt[C + d]
-        for c in range(C):
-            g = gram[C + d, c]
-            for q in range(Q):
-                dhr[q] -= g * amp[c, q]
         for q in range(Q):
-            a = amp[d, q]
-            gq[d, q] = dhr[q].real * a.real + dhr[q].imag * a.imag
+            gq[d, q] = DHR[d, q] * amp[d, q] + DHR[d, Q + q] * amp[d, Q + q]
     dk = np.zeros(C)
     dkg = np.zeros((2, max(groups, 1)))
     if groups > 0:
@@ -309,13 +304,13 @@ def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, wind
                 a2 = 0.0
                 gs = 0.0
                 for q in range(gi * per, (gi + 1) * per):
-                    a2 += amp[d, q].real ** 2 + amp[d, q].imag ** 2
+                    a2 += amp[d, q] ** 2 + amp[d, Q + q] ** 2
                     gs += gq[d, q]
-                h = 2.0 * own * a2
-                g = -2.0 * gs
-                step = -g / h if h > 0 else 0.0
+                h2 = 2.0 * own * a2
+                gg = -2.0 * gs
+                step = -gg / h2 if h2 > 0 else 0.0
                 dkg[d, gi] = min(max(step, -max_step), max_step)
-        return ADt[:C].copy(), amp, res, dk, dkg
+        return Mt, amp, dk, dkg
     g_half = np.zeros(C)
     for c in range(C):
         for q in range(Q):
@@ -323,14 +318,7 @@ def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, wind
     DA = gram[C:, :C].copy()
     GAD = np.dot(Ginv, gram[:C, C:].copy())
     DPD = gram[C:, C:] - np.dot(DA, GAD)
-    H = np.empty((C, C))
-    for i in range(C):
-        for j in range(i + 1):
-            s = 0.0
-            for q in range(Q):
-                s += amp[i, q].real * amp[j, q].real + amp[i, q].imag * amp[j, q].imag
-            H[i, j] = DPD[i, j] * s
-            H[j, i] = DPD[j, i] * s
+    H = DPD * np.dot(amp, amp.T)  # Kaufman's curvature ⊙ Re(amp ampᴴ)
     dmax = H[0, 0]
     for i in range(1, C):
         dmax = max(dmax, H[i, i])
@@ -342,7 +330,7 @@ def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, wind
         for j in range(C):
             s += Hinv[i, j] * g_half[j]
         dk[i] = min(max(s, -max_step), max_step) * col_mask[i]
-    return ADt[:C].copy(), amp, res, dk, dkg
+    return Mt, amp, dk, dkg
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -350,11 +338,11 @@ def _joint_fit(xb, xbT, kappa_all, col_mask, nd, trend, jg, hann, max_step, wind
 
 
 @_jit
-def _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trend, jg, hann, max_step,
-                wresid):
-    """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place."""
-    N = xs.shape[1]
-    T = trend.shape[1]
+def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trT, g, hann,
+                max_step, wresid, need_resid):
+    """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place; the windowed residual of
+    its first step into ``wresid (2Q, N)`` when ``need_resid`` (a next CLEAN round will look at it)."""
+    N = Xs.shape[0] // 2
     C = 2 + nk
     k_all = np.empty(C)
     k_all[:2] = kappa
@@ -363,12 +351,12 @@ def _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, nk, new
     for j in range(nk):
         mask[2 + j] = 1.0 if valid[j] else 0.0
     for i in range(newton_steps):
-        _, _, res, dk, _ = _joint_fit(xs, xsT, k_all, mask, C, trend, jg, hann, max_step, True, xw, 0)
-        if i == 0:
-            wresid[:, :N] = res
+        mode = 1 if (i == 0 and need_resid) else 0
+        _, _, dk, _ = _joint_fit(Xs, xw_split, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
         k_all = k_all + dk
     for s in range(2):
         kappa[s] = min(max(k_all[s], kappa0[s] - 0.5), kappa0[s] + 0.5)
+    T = trT.shape[0]
     for j in range(nk):
         ki = k_all[2 + j]
         drift = abs(ki - kappa_det[j]) > 0.75
@@ -380,8 +368,32 @@ def _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, nk, new
 
 
 @_jit
+def _power_rows_split(xs, rev, twr, twi, re, im, out):
+    """:func:`_power_rows` of rows given split, ``xs (2Q, n)`` float32 (re rows then im rows)."""
+    R = xs.shape[0] // 2
+    n = xs.shape[1]
+    L = rev.shape[0]
+    for i in range(L):
+        j = rev[i]
+        if j < n:
+            for q in range(R):
+                re[i, q] = xs[q, j]
+                im[i, q] = xs[R + q, j]
+        else:
+            for q in range(R):
+                re[i, q] = 0.0
+                im[i, q] = 0.0
+    _fft_inplace(re, im, twr, twi)
+    for i in range(L):
+        s = 0.0
+        for q in range(R):
+            s += re[i, q] * re[i, q] + im[i, q] * im[i, q]
+        out[i] = s
+
+
+@_jit
 def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, interferer_min_db, exclusion_bins,
-           relax_iters, newton_steps, trend, trend_zone_bins, max_step, steering, hann, jg, g_floor, g_signif,
+           relax_iters, newton_steps, trend, trend_zone_bins, max_step, steering, hann, gfac, g_floor, g_signif,
            g_median, revL, twrL, twiL, revN, twrN, twiN,
            o_kappa, o_kappa_rx, o_amp, o_eta, o_noise, o_own_bins, o_own_peak, o_nint, o_mirror, o_tscan,
            o_noise_scan, o_sides):
@@ -406,11 +418,26 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
                     ci += xs[q, n].imag * trend[n, t]
                 for n in range(N):
                     xs[q, n] = complex(xs[q, n].real - cr * trend[n, t], xs[q, n].imag - ci * trend[n, t])
-    xsT = xs.T.copy()
     xw = np.empty((Q, N), np.complex64)
     for q in range(Q):
         for n in range(N):
             xw[q, n] = xs[q, n] * hann[n]
+    # the split forms the fits use: Xs = [[re, im], [im, −re]] transposed, the windowed and plain rows (re; im)
+    trT = trend.T.copy()
+    Xs = np.empty((2 * N, 2 * Q), np.float32)
+    xw_split = np.empty((2 * Q, N), np.float32)
+    xs_split = np.empty((2 * Q, N), np.float32)
+    for q in range(Q):
+        for n in range(N):
+            v = xs[q, n]
+            Xs[n, q] = v.real
+            Xs[n, Q + q] = v.imag
+            Xs[N + n, q] = v.imag
+            Xs[N + n, Q + q] = -v.real
+            xs_split[q, n] = v.real
+            xs_split[Q + q, n] = v.imag
+            xw_split[q, n] = xw[q, n].real
+            xw_split[Q + q, n] = xw[q, n].imag
     reL = np.empty((L, Q), np.float32)
     imL = np.empty((L, Q), np.float32)
     S = np.empty(L)
@@ -454,7 +481,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     kappa_int = np.zeros(max(K, 1))
     kappa_det = np.zeros(max(K, 1))
     valid = np.zeros(max(K, 1), np.bool_)
-    wresid = np.zeros((Q, N), np.complex64)
+    wresid = np.zeros((2 * Q, N), np.float32)
     used = 0
     if K:
         floor = _quantile(S, 0.1) / g_floor
@@ -480,7 +507,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
         for r in range(rounds):
             if r:
                 Sr = np.empty(L)
-                _power_rows(wresid, revL, twrL, twiL, reL, imL, Sr)
+                _power_rows_split(wresid, revL, twrL, twiL, reL, imL, Sr)
                 near[:] = False
                 for j in range(r * per_round):
                     if valid[j]:
@@ -525,11 +552,11 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             if r and not any_found:
                 break
             used = (r + 1) * per_round
-            _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trend, jg, hann,
-                        max_step, wresid)
+            _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+                        max_step, wresid, r < rounds - 1)
     for _ in range(relax_iters + (0 if K else 2)):
-        _relax_pass(xs, xsT, xw, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trend, jg, hann,
-                    max_step, wresid)
+        _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+                    max_step, wresid, False)
 
     # ---- the final fit: amplitudes, residual and each sideband's step on each RX alone
     C = 2 + used
@@ -543,7 +570,20 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     for j in range(K):
         if valid[j]:
             n_valid += 1
-    A, amp, resid, _, dk_rx = _joint_fit(xs, xsT, k_all, mask, 2, trend, jg, hann, max_step, False, xw, n_rx)
+    res_split = np.empty((2 * Q, N), np.float32)
+    Mt, amp_s, _, dk_rx = _joint_fit(Xs, xs_split, k_all, mask, 2, trT, gfac, hann, max_step, 2, n_rx, res_split)
+    A = np.empty((2, N), np.complex64)  # the sidebands' (trend-projected) columns
+    for s in range(2):
+        for n in range(N):
+            A[s, n] = complex(Mt[s, n], Mt[s, N + n])
+    amp = np.empty((C, Q), np.complex128)
+    for c in range(C):
+        for q in range(Q):
+            amp[c, q] = complex(amp_s[c, q], amp_s[c, Q + q])
+    resid = np.empty((Q, N), np.complex64)
+    for q in range(Q):
+        for n in range(N):
+            resid[q, n] = complex(res_split[q, n], res_split[Q + q, n])
 
     # ---- outputs (sideband._pair_outputs)
     for s in range(2):
@@ -650,7 +690,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
 
 @_jit
 def _frames(x, km, steer_idx, steerings, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round,
-            interferer_min_db, exclusion_bins, relax_iters, newton_steps, trend, trend_zone_bins, max_step, hann, jg,
+            interferer_min_db, exclusion_bins, relax_iters, newton_steps, trend, trend_zone_bins, max_step, hann, g,
             g_floor, g_signif, g_median, revL, twrL, twiL, revN, twrN, twiN,
             o_kappa, o_kappa_rx, o_amp, o_eta, o_noise, o_own_bins, o_own_peak, o_nint, o_mirror, o_tscan,
             o_noise_scan, o_sides):
@@ -658,9 +698,118 @@ def _frames(x, km, steer_idx, steerings, kb_lo, kb_hi, tol_bins, pad, n_rx, K_ma
     for b in range(x.shape[0]):
         _frame(x[b], km[b], kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, interferer_min_db,
                exclusion_bins, relax_iters, newton_steps, trend, trend_zone_bins, max_step, steerings[steer_idx[b]],
-               hann, jg, g_floor, g_signif, g_median, revL, twrL, twiL, revN, twrN, twiN,
+               hann, g, g_floor, g_signif, g_median, revL, twrL, twiL, revN, twrN, twiN,
                o_kappa[b], o_kappa_rx[b], o_amp[b], o_eta[b], o_noise[b:b + 1], o_own_bins[b], o_own_peak[b],
                o_nint[b:b + 1], o_mirror[b:b + 1], o_tscan[b:b + 1], o_noise_scan[b:b + 1], o_sides[b])
+
+
+#: The per-frame constants :func:`record_numbers` takes, in column order (radar_setup / ChirpConfig names).
+RECORD_CONSTANTS = ("bin_hz", "chirp_period_s", "center_hz", "beat_hz_per_m", "range_per_bin_m", "range_bias_m",
+                    "sin_per_rad", "rx_phase_offset_rad", "kappa_mod", "f_mod_hz", "threshold")
+#: The per-frame numbers :func:`record_numbers` returns, in column order (observations._ours_numbers' names).
+RECORD_NUMBERS = ("f_mod_meas", "velocity", "rng", "s", "snr", "var_range", "var_sin", "snr_post", "stat", "u",
+                  "imbalance_db", "outside")
+
+
+@_jit
+def _paper_snr(P, peak, lo, hi, kappa, gap):
+    """:func:`mifly.core.dsp.baseline._paper_snr_db` of one spectrum ``P (N,)``."""
+    N = P.shape[0]
+    den = 0.0
+    for k in range(int(math.ceil(lo)), int(math.floor(hi)) + 1):
+        if abs(k - kappa) > gap:
+            den += P[k % N]
+    return 10.0 * math.log10(max(peak, 1e-300) / max(den, 1e-300))
+
+
+@_jit
+def _record_numbers(kappa, kappa_rx, amp, eta, own_bins, own_peak, tscan, sides, consts, kb_lo, kb_hi, tol, gap,
+                    doppler_correction, light, out, out_rx):
+    B = kappa.shape[0]
+    R = amp.shape[2]
+    M = amp.shape[3]
+    N = own_bins.shape[2]
+    for b in range(B):
+        cb = consts[b]
+        bin_hz, T_chirp, f_c, beat_per_m, rpb, bias = cb[0], cb[1], cb[2], cb[3], cb[4], cb[5]
+        sin_per_rad, rx_off, km, u = cb[6], cb[7], cb[8], cb[10]
+        k0, k1 = kappa[b, 0], kappa[b, 1]
+        f_mod_meas = 0.5 * (k1 - k0) * bin_hz
+        # Doppler from the progression of the sidebands' product across chirps (sideband.doppler_hz_from_sidebands)
+        if M < 2:
+            f_d = np.nan
+        else:
+            rho = 0.0 + 0.0j
+            for r in range(R):
+                for m in range(1, M):
+                    z1 = amp[b, 0, r, m] * amp[b, 1, r, m]
+                    z0 = amp[b, 0, r, m - 1] * amp[b, 1, r, m - 1]
+                    rho += z1 * np.conj(z0)
+            f_d = math.atan2(rho.imag, rho.real) / (4.0 * math.pi * T_chirp)
+        velocity = f_d * light / (2.0 * f_c)
+        corr = (f_d if (math.isfinite(f_d) and doppler_correction) else 0.0) / beat_per_m
+        rng = 0.5 * (k0 + k1) * rpb - corr - bias
+        for g in range(R):
+            out_rx[b, g] = 0.5 * (kappa_rx[b, 0, g] + kappa_rx[b, 1, g]) * rpb - corr - bias
+        # RX phase difference over both sidebands and every chirp (sideband.phase_difference), wrapped
+        acc = 0.0 + 0.0j
+        for sb in range(2):
+            for m in range(M):
+                acc += amp[b, sb, 0, m] * np.conj(amp[b, sb, 1, m])
+        dphi = math.atan2(acc.imag, acc.real) - rx_off
+        w = _fmod_np(dphi + math.pi, 2.0 * math.pi) - math.pi
+        if w == -math.pi:
+            w = math.pi
+        s = sin_per_rad * w
+        snr = min(_paper_snr(own_bins[b, 0], own_peak[b, 0], kb_lo - km - tol, kb_hi - km + tol, k0, gap),
+                  _paper_snr(own_bins[b, 1], own_peak[b, 1], kb_lo + km - tol, kb_hi + km + tol, k1, gap))
+        crb = 0.0
+        for i in range(2):
+            crb += 6.0 * N * N / (4.0 * math.pi ** 2 * (eta[b, i] * (R * M)) * (N * N - 1.0))
+        var_range = rpb ** 2 / 4.0 * crb
+        e_sum = eta[b, 0] + eta[b, 1]
+        var_sin = sin_per_rad ** 2 / (M * e_sum)
+        snr_post = 10.0 * math.log10(0.5 * e_sum)
+        lo_up_max = max(sides[b, 0], sides[b, 1])
+        lo_up_min = min(sides[b, 0], sides[b, 1])
+        imbalance_db = 10.0 * math.log10(max(lo_up_max, 1e-300) / max(lo_up_min, 1e-300))
+        centre = 0.5 * (k0 + k1)
+        outside = 1.0 if (centre < kb_lo - 0.5 or centre > kb_hi + 0.5) else 0.0
+        out[b, 0] = f_mod_meas
+        out[b, 1] = velocity
+        out[b, 2] = rng
+        out[b, 3] = s
+        out[b, 4] = snr
+        out[b, 5] = var_range
+        out[b, 6] = var_sin
+        out[b, 7] = snr_post
+        out[b, 8] = tscan[b]
+        out[b, 9] = u
+        out[b, 10] = imbalance_db
+        out[b, 11] = outside
+
+
+def record_numbers(sp, consts: np.ndarray, kappa_beat_lo: float, kappa_beat_hi: float, tol_bins: float,
+                   snr_gap_bins: float, doppler_correction: bool, speed_of_light_m_s: float) -> dict:
+    """The numbers of ours' observation records of a batch, compiled: the counterpart of
+    :meth:`mifly.core.observations.FrameObserver._ours_numbers` (same names, ``(B,)`` arrays; ``rng_rx (B, R)``),
+    from a :class:`~mifly.core.dsp.sideband.SidebandPair` and ``consts (B, 11)`` (:data:`RECORD_CONSTANTS`)."""
+    B = sp.kappa.shape[0]
+    R = sp.amplitude.shape[2]
+    out = np.empty((B, len(RECORD_NUMBERS)))
+    out_rx = np.empty((B, R))
+    _record_numbers(np.ascontiguousarray(sp.kappa, dtype=float), np.ascontiguousarray(sp.kappa_rx, dtype=float),
+                    np.ascontiguousarray(sp.amplitude, dtype=np.complex128), np.ascontiguousarray(sp.eta, dtype=float),
+                    np.ascontiguousarray(sp.own_power_bins, dtype=float),
+                    np.ascontiguousarray(sp.own_peak_power, dtype=float),
+                    np.ascontiguousarray(sp.detection_statistic, dtype=float),
+                    np.ascontiguousarray(sp.detection_sides, dtype=float), np.ascontiguousarray(consts, dtype=float),
+                    float(kappa_beat_lo), float(kappa_beat_hi), float(tol_bins), float(snr_gap_bins),
+                    bool(doppler_correction), float(speed_of_light_m_s), out, out_rx)
+    res = {k: out[:, i] for i, k in enumerate(RECORD_NUMBERS)}
+    res["outside"] = res["outside"] > 0.5
+    res["rng_rx"] = out_rx
+    return res
 
 
 _TABLES: dict = {}
@@ -678,8 +827,8 @@ def _tables(N: int, pad: int, trend_order: int):
         if trend.shape[1] == 0:
             trend = np.zeros((N, 0))
         hann = np.ascontiguousarray(_hann_cached(N), dtype=np.float32)
-        jg = (2j * np.pi / N * centred_index(N)).astype(np.complex64)
-        _TABLES[key] = (trend, hann, jg) + _fft_tables(N * pad) + _fft_tables(N)
+        g = 2.0 * np.pi / N * centred_index(N)  # the κ-derivative factor j·g of exp(+j 2π κ n_c / N)
+        _TABLES[key] = (trend, hann, g) + _fft_tables(N * pad) + _fft_tables(N)
     return _TABLES[key]
 
 
@@ -713,7 +862,7 @@ def sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, ka
     K_max = max(0, int(max_interferers))
     rounds = max(1, int(interferer_rounds)) if K_max else 0
     per_round = -(-K_max // rounds) if K_max else 0
-    trend, hann, jg, revL, twrL, twiL, revN, twrN, twiN = _tables(N, int(pad), int(trend_order))
+    trend, hann, g, revL, twrL, twiL, revN, twrN, twiN = _tables(N, int(pad), int(trend_order))
     R = int(n_rx)
     o = dict(kappa=np.empty((B, 2)), kappa_rx=np.empty((B, 2, R)), amp=np.empty((B, 2, Q), np.complex128),
              eta=np.empty((B, 2)), noise=np.empty(B), own_bins=np.empty((B, 2, N)), own_peak=np.empty((B, 2)),
@@ -721,7 +870,7 @@ def sideband_pair(x: np.ndarray, kappa_mod: np.ndarray, kappa_beat_lo: float, ka
              sides=np.empty((B, 2)))
     _frames(x, km, idx, steerings, float(kappa_beat_lo), float(kappa_beat_hi), float(tol_bins), int(pad), R, K_max,
             rounds, per_round, float(interferer_min_db), float(exclusion_bins), int(relax_iters), int(newton_steps),
-            trend, float(trend_zone_bins), float(max_step_bins), hann, jg, _gamma_ppf(0.1, Q) / Q,
+            trend, float(trend_zone_bins), float(max_step_bins), hann, g, _gamma_ppf(0.1, Q) / Q,
             _gamma_ppf(1.0 - 1e-3, Q) / Q, gamma_median_factor(Q), revL, twrL, twiL, revN, twrN, twiN,
             o["kappa"], o["kappa_rx"], o["amp"], o["eta"], o["noise"], o["own_bins"], o["own_peak"], o["nint"],
             o["mirror"], o["tscan"], o["noise_scan"], o["sides"])
@@ -744,6 +893,7 @@ def warm_up() -> float:
     nc = np.arange(N) - 0.5 * (N - 1)
     kap = np.array([[-1.0], [1.0]]) * 3.0 + np.linspace(0.5, 2.0, 7)
     steering = np.exp(-2j * np.pi / N * nc[:, None, None] * kap[None]).astype(np.complex64)
-    sideband_pair(x, np.array([3.0]), 0.5, 2.0, 2, 0.5, pad, 4, 3.0, 2.0, 0, 1, 2, 2, 2.0, 0.3, steering)
+    sp = sideband_pair(x, np.array([3.0]), 0.5, 2.0, 2, 0.5, pad, 4, 3.0, 2.0, 0, 1, 2, 2, 2.0, 0.3, steering)
+    record_numbers(sp, np.ones((1, len(RECORD_CONSTANTS))), 0.5, 2.0, 0.5, 1.5, True, 3e8)
     power_spectrum(x[0], N * pad)
     return time.perf_counter() - t0
