@@ -8,11 +8,14 @@ Every ``--stride``-th H frame is paired with the nearest V frame and localized b
 searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_anchor``) is "that anchor alone".
 
     .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
-        [--seed 1] [--faults]
+        [--seed 1] [--faults] [--survey] [--room]
+    .venv/bin/python benchmarks/bench_site.py --cone [--standoff-m 2.5]
 
 Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
-with the middle anchor 30 cm from where the site file says. ``--survey`` solves the anchors' positions from the
+with the middle anchor 30 cm from where the site file says. ``--room`` runs the nominal flight again with each
+anchor's own clutter, its own multipath (the floor and the facing wall), and both (the simulated sites' room,
+hw_docs/site.md §6). ``--survey`` solves the anchors' positions from the
 nominal flight's single-anchor fixes (``mifly.core.site_survey``, the first anchor given) and prints each one's
 error against the truth, its stated σ (random + the attitude's systematic part, ``--attitude-sigma-deg``) and
 their ratio.
@@ -38,7 +41,7 @@ def _pairs(flight, stride):
         yield h, v, flight.truth_at(0.5 * (h.timestamp_s + v.timestamp_s))[0]
 
 
-def run(site_true, site_used, args, label):
+def run(site_true, site_used, args, label, world_kw=None):
     from mifly.core.fix import NoFix
     from mifly.core.localizer_config import LocalizerConfig
     from mifly.core.site_localizer import SiteFix, SiteLocalizer
@@ -51,7 +54,7 @@ def run(site_true, site_used, args, label):
     sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed)
     xs = [a.position_m[0] for a in site_true.anchors]
     tr = corridor_flight(min(xs) - 1.0, max(xs) + 1.0, standoff_m=args.standoff_m)
-    flight = simulate_site_flight(sc, SiteWorld(site_true), tr)
+    flight = simulate_site_flight(sc, SiteWorld(site_true, **(world_kw or {})), tr)
     loc = SiteLocalizer({"H": radar, "V": radar}, site_used, sc.true_calibration,
                         LocalizerConfig(iq_sign=sc.iq_sign))
     rows = []
@@ -128,9 +131,17 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--faults", action="store_true", help="also a wrong frequency and a moved anchor")
     ap.add_argument("--survey", action="store_true", help="also solve the anchor positions from the fixes")
+    ap.add_argument("--room", action="store_true",
+                    help="also the same flight with each anchor's own clutter, multipath, and both "
+                         "(mifly.sim.site_scenarios: anchor_clutter, anchor_multipath)")
     ap.add_argument("--attitude-sigma-deg", type=float, nargs=2, default=(0.5, 0.5), metavar=("TILT", "YAW"),
                     help="the survey's constant attitude error σ (as `mifly site solve --attitude-sigma-deg`)")
+    ap.add_argument("--cone", action="store_true",
+                    help="only: one anchor's detection cone (a pass across it --standoff-m in front, facing its wall)")
     args = ap.parse_args()
+    if args.cone:
+        cone(args)
+        return
 
     from mifly.core.site import site_document, site_from_document
     from mifly.sim.site_flight import corridor_site
@@ -162,6 +173,14 @@ def main() -> None:
                             "chi2_per_dof": round(r.residual_chi2 / max(r.dof, 1), 2), "scale": round(r.scale, 3),
                             "attitude_sigma_deg": list(args.attitude_sigma_deg), "unobservable": r.unobservable,
                             "anchors": {a.id: _entry(a) for a in site.anchors[1:] if a.id in r.positions_m}}
+    if args.room:
+        from mifly.sim.site_scenarios import anchor_clutter, anchor_multipath
+
+        for name, kw in (("clutter", {"clutter": anchor_clutter(site, args.seed)}),
+                         ("multipath", {"multipath": anchor_multipath(site)}),
+                         ("clutter_and_multipath", {"clutter": anchor_clutter(site, args.seed),
+                                                    "multipath": anchor_multipath(site)})):
+            result.setdefault("room", {})[name] = summarize(run(site, site, args, name, kw), ids)
     if args.faults:
         mid = args.anchors // 2
         doc = site_document(site)
@@ -177,6 +196,49 @@ def main() -> None:
         r = run(site_from_document(moved), site, args, "moved")
         result["moved_30cm"] = dict(summarize(r, ids), **_fault_counts(r, [ids[mid]]))
     print(json.dumps(result, indent=1))
+
+
+def cone(args, bin_deg=5.0):
+    """One anchor, the drone flying across it ``--standoff-m`` in front (facing the wall, level) from 1.2 standoffs
+    + 1 m to one side to as far to the other, frames every 0.1 s: the share of pairs with a single-anchor fix and
+    their p50 error per ``bin_deg`` of the anchor's angle off the radars' boresight."""
+    from mifly.core.fix import NoFix
+    from mifly.core.localizer_config import LocalizerConfig
+    from mifly.core.site_localizer import SiteLocalizer
+    from mifly.sim import Scenario
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+    from mifly.sim.site_flight import SiteWorld, corridor_flight, corridor_site, simulate_site_flight
+    from radar_hal.config import ChirpConfig
+
+    radar = ChirpConfig().with_(samples_per_chirp=256)
+    sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed, frame_period_s={"H": 0.1, "V": 0.1},
+                  frame_phase_s={"H": 0.001, "V": 0.011})
+    site = corridor_site(1)
+    reach = 1.2 * args.standoff_m + 1.0
+    half = corridor_flight(-reach, reach, standoff_m=args.standoff_m, peak_speed_m_s=1.5)
+    tr = corridor_flight(-reach, reach, standoff_m=args.standoff_m, peak_speed_m_s=1.5,
+                         duration_s=0.5 * half.duration_s)  # one way
+    flight = simulate_site_flight(sc, SiteWorld(site), tr)
+    loc = SiteLocalizer({"H": radar, "V": radar}, site, sc.true_calibration, LocalizerConfig(iq_sign=sc.iq_sign))
+    rows = []
+    for h, v, truth in _pairs(flight, 1):
+        loc.fix(h, v, flight.imu)
+        f = loc.last_singles["A0"]
+        ang = float(np.degrees(np.arctan2(truth[0], -truth[1])))
+        rows.append((ang, None if isinstance(f, NoFix) else float(np.linalg.norm(f.position_m - truth))))
+    print(f"one anchor, the drone {args.standoff_m:g} m in front, {len(rows)} pairs")
+    print("angle (deg)  pairs  fixes  p50 (cm)")
+    out = []
+    for lo in np.arange(-90.0, 90.0, bin_deg):
+        sel = [e for a, e in rows if lo <= a < lo + bin_deg]
+        if sel:
+            ok = [e for e in sel if e is not None]
+            p50 = float(np.median(ok)) if ok else None
+            print(f"{lo:+5.0f}…{lo + bin_deg:+3.0f}  {len(sel):5d}  {len(ok) / len(sel):5.0%}  "
+                  + ("—" if p50 is None else f"{p50 * 100:.1f}"))
+            out.append({"from_deg": float(lo), "pairs": len(sel), "fixes": len(ok),
+                        "p50_m": None if p50 is None else round(p50, 4)})
+    print(json.dumps({"standoff_m": args.standoff_m, "bins": out}))
 
 
 def _fault_counts(rows, bad_ids):
