@@ -10,6 +10,7 @@ searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_a
     .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
         [--seed 1] [--faults] [--survey] [--room]
     .venv/bin/python benchmarks/bench_site.py --cone [--standoff-m 2.5]
+    .venv/bin/python benchmarks/bench_site.py --static-bias [--standoff-m 2] [--seed 2]
 
 Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
@@ -136,11 +137,17 @@ def main() -> None:
                          "(mifly.sim.site_scenarios: anchor_clutter, anchor_multipath)")
     ap.add_argument("--attitude-sigma-deg", type=float, nargs=2, default=(0.5, 0.5), metavar=("TILT", "YAW"),
                     help="the survey's constant attitude error σ (as `mifly site solve --attitude-sigma-deg`)")
+    ap.add_argument("--static-bias", action="store_true",
+                    help="only: one anchor's fixes of a hovering drone in a noise-free simulation, 0–37° off "
+                         "boresight: the mean error the localizer and the simulator leave between them")
     ap.add_argument("--cone", action="store_true",
                     help="only: one anchor's detection cone (a pass across it --standoff-m in front, facing its wall)")
     args = ap.parse_args()
     if args.cone:
         cone(args)
+        return
+    if args.static_bias:
+        static_bias(args)
         return
 
     from mifly.core.site import site_document, site_from_document
@@ -239,6 +246,76 @@ def cone(args, bin_deg=5.0):
             out.append({"from_deg": float(lo), "pairs": len(sel), "fixes": len(ok),
                         "p50_m": None if p50 is None else round(p50, 4)})
     print(json.dumps({"standoff_m": args.standoff_m, "bins": out}))
+
+
+def static_bias(args):
+    """The drone hovering ``--standoff-m`` in front of one anchor's wall, level and facing it, at 0, ±1 and ±1.5 m to
+    the side, 5 s each (100 pairs), in a noise-free simulation (no thermal noise, clutter, leakage, DC offset, I/Q imbalance, IMU
+    noise or bias): every single-anchor fix's error, its mean and spread per position — what the simulator and the
+    localizer leave between them (a survey by flying inherits it: hw_docs/site.md §3). Then two anchors 3 m apart
+    with the drone between them (x = 1.5 m: both at the same range; 1.2 m): each anchor's fix with the other's
+    echo in the same frames."""
+    from mifly.core.fix import NoFix
+    from mifly.core.localizer_config import LocalizerConfig
+    from mifly.core.site_localizer import SiteLocalizer
+    from mifly.sim import Scenario, trajectory_static
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+    from mifly.sim.site_flight import SiteWorld, corridor_site, simulate_site_flight
+    from radar_hal.config import ChirpConfig
+
+    radar = ChirpConfig().with_(samples_per_chirp=256)
+    site = corridor_site(1)
+    out = []
+    for x in (-1.5, -1.0, 0.0, 1.0, 1.5):
+        sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed, noise_free=True,
+                      frame_period_s={"H": 0.05, "V": 0.05}, frame_phase_s={"H": 0.001, "V": 0.011})
+        flight = simulate_site_flight(sc, SiteWorld(site), trajectory_static((x, -args.standoff_m, 0.0),
+                                                                             duration_s=5.0))
+        loc = SiteLocalizer({"H": radar, "V": radar}, site, sc.true_calibration, LocalizerConfig(iq_sign=sc.iq_sign))
+        e = []
+        for h, v, truth in _pairs(flight, 1):
+            loc.fix(h, v, flight.imu)
+            f = loc.last_singles["A0"]
+            if not isinstance(f, NoFix):
+                e.append(np.asarray(f.position_m) - truth)
+        e = np.array(e)
+        ang = float(np.degrees(np.arctan2(x, args.standoff_m)))
+        row = {"x_m": x, "off_boresight_deg": round(ang, 1), "fixes": len(e),
+               "mean_error_m": [round(float(v), 5) for v in e.mean(axis=0)],
+               "spread_m": [round(float(v), 5) for v in e.std(axis=0)],
+               "mean_sigma_m": [round(float(v), 5) for v in e.std(axis=0) / np.sqrt(max(len(e), 1))]}
+        print(f"x {x:+.1f} m ({ang:+.0f}°): {len(e)} fixes, mean error (cm) "
+              + ", ".join(f"{v * 100:+.2f}" for v in row["mean_error_m"])
+              + " (± " + ", ".join(f"{v * 100:.2f}" for v in row["mean_sigma_m"]) + "); spread "
+              + ", ".join(f"{v * 100:.2f}" for v in row["spread_m"]))
+        out.append(row)
+    # two anchors 3 m apart, the drone between them: each anchor's fix with the other anchor's echo in the frames
+    pair_site = corridor_site(2, 3.0)
+    two = []
+    for x in (1.5, 1.2):
+        sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed, noise_free=True,
+                      frame_period_s={"H": 0.05, "V": 0.05}, frame_phase_s={"H": 0.001, "V": 0.011})
+        flight = simulate_site_flight(sc, SiteWorld(pair_site), trajectory_static((x, -args.standoff_m, 0.0),
+                                                                                  duration_s=5.0))
+        loc = SiteLocalizer({"H": radar, "V": radar}, pair_site, sc.true_calibration,
+                            LocalizerConfig(iq_sign=sc.iq_sign))
+        e = {"A0": [], "A1": []}
+        for h, v, truth in _pairs(flight, 1):
+            loc.fix(h, v, flight.imu)
+            for k in e:
+                f = loc.last_singles[k]
+                if not isinstance(f, NoFix):
+                    e[k].append(np.asarray(f.position_m) - (truth - pair_site.anchor(k).position_m))
+        row = {"x_m": x, "anchors": {}}
+        for k, v in e.items():
+            v = np.array(v)
+            row["anchors"][k] = {"fixes": len(v), "mean_error_m": [round(float(c), 5) for c in v.mean(axis=0)],
+                                 "mean_sigma_m": [round(float(c), 5) for c in v.std(axis=0) / np.sqrt(len(v))]}
+            print(f"two anchors 3 m apart, x {x:+.1f} m: {k} {len(v)} fixes, mean error (cm) "
+                  + ", ".join(f"{c * 100:+.2f}" for c in v.mean(axis=0)) + " (± "
+                  + ", ".join(f"{c * 100:.2f}" for c in v.std(axis=0) / np.sqrt(len(v))) + ")")
+        two.append(row)
+    print(json.dumps({"standoff_m": args.standoff_m, "positions": out, "two_anchors": two}))
 
 
 def _fault_counts(rows, bad_ids):
