@@ -58,9 +58,14 @@ class FrameObserver:
         for idx in by_chirps.values():
             for k in range(0, len(idx), bs):
                 chunk = idx[k:k + bs]
-                cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
-                x = dsp.prepare_cube(cube, self.config.iq_sign)
-                dead = np.all(x == 0.0, axis=(1, 2, 3))  # constant codes: stuck ADC or RX disconnected
+                if self.kernels == "numba":  # the codes straight to the DC-removed cube
+                    from mifly.core.dsp.numba_kernels import prepare_frames
+
+                    x, dead = prepare_frames([frames[i].codes for i in chunk], self.config.iq_sign)
+                else:
+                    cube = np.stack([frames[i].iq() for i in chunk])  # (B, R, M, N)
+                    x = dsp.prepare_cube(cube, self.config.iq_sign)
+                    dead = np.all(x == 0.0, axis=(1, 2, 3))  # constant codes: stuck ADC or RX disconnected
                 lat = self._setup[name].stamp_to_obs_s
                 for i in np.asarray(chunk)[dead]:
                     out[i] = NoFix.of(float(frames[i].timestamp_s) - lat, name, "frame carries no signal",
@@ -86,9 +91,12 @@ class FrameObserver:
         st = self._setup[names[0]]
         if len(set(names)) == 1:
             km, steering = np.full(B, st.kappa_mod), st.scan_steering
-        else:
-            km = np.array([self._setup[n].kappa_mod for n in names])
-            steering = np.stack([self._setup[n].scan_steering for n in names])
+        else:  # the per-frame modulation frequencies and steerings of a mixed batch, built once per radar order
+            key = ("steering", tuple(names))
+            if key not in self._row_cache:
+                self._row_cache[key] = (np.array([self._setup[n].kappa_mod for n in names]),
+                                        np.stack([self._setup[n].scan_steering for n in names]))
+            km, steering = self._row_cache[key]
         # the search limits and the configuration were checked once (construction), the cube is prepare_cube's:
         # the unchecked entry point, with find_sideband_pair's defaults for what the configuration does not set
         estimator = _sideband_pair
@@ -108,8 +116,14 @@ class FrameObserver:
                 getattr(sh, k) != getattr(sv, k) for k in ("kappa_beat_lo", "kappa_beat_hi", "tol_bins")) \
                 or sh.scan_steering.shape != sv.scan_steering.shape:
             return None
-        x = dsp.prepare_cube(np.stack([frame_h.iq(), frame_v.iq()]), self.config.iq_sign)
-        if np.any(np.all(x == 0.0, axis=(1, 2, 3))):
+        if self.kernels == "numba":  # the codes straight to the DC-removed cube, and whether a frame is dead
+            from mifly.core.dsp.numba_kernels import prepare_pair
+
+            x, dead = prepare_pair(frame_h.codes, frame_v.codes, self.config.iq_sign)
+        else:
+            x = dsp.prepare_cube(np.stack([frame_h.iq(), frame_v.iq()]), self.config.iq_sign)
+            dead = np.any(np.all(x == 0.0, axis=(1, 2, 3)))
+        if dead:
             return None
         sp = self._sideband_pairs(["H", "V"], x)
         t = np.array([float(frame_h.timestamp_s) - sh.stamp_to_obs_s, float(frame_v.timestamp_s) - sv.stamp_to_obs_s])

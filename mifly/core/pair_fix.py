@@ -128,7 +128,7 @@ class PairFixer:
         hist = [h for h in self._history if t_fix - w <= h[0] < t_fix]
         if len(hist) < MIN_VELOCITY_FIXES:
             return None
-        v = _slope(np.array([h[0] for h in hist]), np.array([h[1] for h in hist])).tolist()
+        v = _slope_floats([h[0] for h in hist], [h[1].tolist() for h in hist])
         n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         lim = self.config.max_speed_m_s
         return tuple(x * (lim / n) for x in v) if n > lim else tuple(v)
@@ -276,6 +276,16 @@ class PairFixer:
         n = np.linalg.norm(v, axis=1, keepdims=True)
         lim = self.config.max_speed_m_s
         return np.where(n > lim, v * (lim / np.where(n > lim, n, 1.0)), v)
+
+
+def _slope_floats(t: list, p: list) -> list:
+    """:func:`_slope` on Python floats: ``t`` (n) s, ``p`` (n × 3) → the slope (3)."""
+    n = len(t)
+    tm = sum(t) / n
+    pm = [sum(q[k] for q in p) / n for k in range(3)]
+    tc = [x - tm for x in t]
+    den = max(sum(x * x for x in tc), 1e-12)
+    return [sum(tc[i] * (p[i][k] - pm[k]) for i in range(n)) / den for k in range(3)]
 
 
 def _slope(t: np.ndarray, p: np.ndarray) -> np.ndarray:

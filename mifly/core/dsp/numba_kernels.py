@@ -34,7 +34,9 @@ except ImportError as _exc:  # pragma: no cover - exercised only where numba is 
     AVAILABLE = False
     STATUS = f"numba not importable ({_exc}); the numpy path runs"
 
-__all__ = ["AVAILABLE", "STATUS", "supports", "resolve", "sideband_pair", "power_spectrum", "record_numbers",
+__all__ = ["AVAILABLE", "STATUS", "supports", "resolve", "prepare_frames", "prepare_pair", "sideband_pair",
+           "power_spectrum",
+           "record_numbers",
            "RECORD_CONSTANTS", "RECORD_NUMBERS", "warm_up"]
 
 #: The environment variable that picks the implementation when the localizer's ``kernels`` is "auto".
@@ -703,6 +705,52 @@ def _frames(x, km, steer_idx, steerings, kb_lo, kb_hi, tol_bins, pad, n_rx, K_ma
                o_nint[b:b + 1], o_mirror[b:b + 1], o_tscan[b:b + 1], o_noise_scan[b:b + 1], o_sides[b])
 
 
+@_jit
+def _prepare(codes, iq_sign, out, b):
+    """Frame ``codes (chirps, rx, 2, samples)`` (I, Q ADC codes) → ``out[b] (rx, chirps, samples)`` complex, each
+    chirp's mean removed, conjugated for ``iq_sign`` −1; returns whether every chirp was constant (a dead frame)."""
+    M, R, _, N = codes.shape
+    dead = True
+    for m in range(M):
+        for r in range(R):
+            si = 0.0
+            sq = 0.0
+            for n in range(N):
+                si += codes[m, r, 0, n]
+                sq += codes[m, r, 1, n]
+            mi = si / N
+            mq = sq / N
+            for n in range(N):
+                vi = codes[m, r, 0, n] - mi
+                vq = codes[m, r, 1, n] - mq
+                if vi != 0.0 or vq != 0.0:
+                    dead = False
+                out[b, r, m, n] = complex(vi, vq if iq_sign != -1 else -vq)
+    return dead
+
+
+def prepare_frames(codes: list, iq_sign: int):
+    """:func:`mifly.core.dsp.spectra.prepare_cube` of frames' ``codes (chirps, rx, 2, samples)`` (all of one
+    shape) straight from the ADC codes: ``(x (B, rx, chirps, samples) complex128, dead (B,) bool)`` — ``dead``
+    where a frame's every chirp is constant (``prepare_cube``'s all-zero test). The codes are integers, so the
+    means and differences are exact and the cube is ``prepare_cube``'s bit for bit."""
+    M, R, _, N = codes[0].shape
+    out = np.empty((len(codes), R, M, N), np.complex128)
+    dead = np.array([_prepare(np.ascontiguousarray(c), int(iq_sign), out, b) for b, c in enumerate(codes)],
+                    dtype=bool)
+    return out, dead
+
+
+def prepare_pair(codes_h: np.ndarray, codes_v: np.ndarray, iq_sign: int):
+    """:func:`prepare_frames` of an H and a V frame of one shape: ``(x (2, rx, chirps, samples), dead)``, ``dead``
+    True when either frame is."""
+    M, R, _, N = codes_h.shape
+    out = np.empty((2, R, M, N), np.complex128)
+    dead_h = _prepare(np.ascontiguousarray(codes_h), int(iq_sign), out, 0)
+    dead_v = _prepare(np.ascontiguousarray(codes_v), int(iq_sign), out, 1)
+    return out, bool(dead_h or dead_v)
+
+
 #: The per-frame constants :func:`record_numbers` takes, in column order (radar_setup / ChirpConfig names).
 RECORD_CONSTANTS = ("bin_hz", "chirp_period_s", "center_hz", "beat_hz_per_m", "range_per_bin_m", "range_bias_m",
                     "sin_per_rad", "rx_phase_offset_rad", "kappa_mod", "f_mod_hz", "threshold")
@@ -895,5 +943,7 @@ def warm_up() -> float:
     steering = np.exp(-2j * np.pi / N * nc[:, None, None] * kap[None]).astype(np.complex64)
     sp = sideband_pair(x, np.array([3.0]), 0.5, 2.0, 2, 0.5, pad, 4, 3.0, 2.0, 0, 1, 2, 2, 2.0, 0.3, steering)
     record_numbers(sp, np.ones((1, len(RECORD_CONSTANTS))), 0.5, 2.0, 0.5, 1.5, True, 3e8)
+    for dtype in (np.uint16, np.int16, np.int32, np.int64):  # the code types a RadarFrame may carry
+        prepare_pair(np.zeros((2, 2, 2, N), dtype), np.zeros((2, 2, 2, N), dtype), 1)
     power_spectrum(x[0], N * pad)
     return time.perf_counter() - t0
