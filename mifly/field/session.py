@@ -162,6 +162,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
         except ValueError as exc:
             raise SessionError(f"cannot localize with these settings: {exc}", "settings") from None
+        for one in getattr(localizer, "localizers", {"": localizer}).values():
+            one.warm_up()  # the compiled estimator compiled (or loaded from numba's cache) before the first frame
         if record is not None:
             settings = {"calibration": None if calibration is None else calibration.to_dict(),
                         "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
