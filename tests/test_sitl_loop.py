@@ -7,8 +7,8 @@ import socket
 import numpy as np
 import pytest
 
-from mifly.cli.run import cli_board_access
-from mifly.field.sitl.loop import SitlSettings, sitl
+from calibration.file import save_calibration
+from mifly.field.sitl.loop import SitlSettings, sitl, sitl_calibration
 from tests.sitl_fake_px4 import FakePx4
 
 
@@ -20,22 +20,25 @@ def _free_udp_port() -> int:
     return port
 
 
-def _fly(pattern: str, seconds: float, heading_deg: float, **kw):
+def _fly(pattern: str, seconds: float, heading_deg: float, tmp_path, **kw):
+    cal = tmp_path / "drone.yaml"
+    save_calibration(cal, sitl_calibration(0, heading_deg))
     gcs, truth = _free_udp_port(), _free_udp_port()
     fake = FakePx4(gcs_port=gcs, truth_port=truth, heading_deg=heading_deg).start()
     try:
         settings = SitlSettings(px4_build=None, seconds=seconds, pattern=pattern, anchor_heading_deg=heading_deg,
                                 gcs_url=f"udpin:127.0.0.1:{gcs}", truth_url=f"udpin:127.0.0.1:{truth}",
-                                companion_url=fake.companion_url, yaw_settle_s=0.3, settle_s=1.0, **kw)
+                                companion_url=fake.companion_url, yaw_settle_s=0.3, settle_s=1.0,
+                                calibration_file=str(cal), **kw)
         lines = []
-        result = sitl(settings, board_access=cli_board_access(), log=lines.append)
+        result = sitl(settings, log=lines.append)
         return result, fake, lines
     finally:
         fake.stop()
 
 
-def test_square_closed_on_our_poses_goes_the_right_way():
-    result, fake, lines = _fly("square", 10.0, 200.0)
+def test_square_closed_on_our_poses_goes_the_right_way(tmp_path):
+    result, fake, lines = _fly("square", 10.0, 200.0, tmp_path)
     r = result.report
     assert r["placement"]["heading_true_deg"] == pytest.approx(0.0, abs=0.5)  # the fake's anchor faces north
     assert np.allclose(r["placement"]["anchor_ned_m"], [2.0, 0.0, -1.0], atol=0.02)
@@ -51,8 +54,8 @@ def test_square_closed_on_our_poses_goes_the_right_way():
     assert any("anchor placed" in line for line in lines)
 
 
-def test_hover_through_a_radar_outage():
-    result, _, _ = _fly("hover", 7.0, 30.0, unplug_at_s=2.0)
+def test_hover_through_a_radar_outage(tmp_path):
+    result, _, _ = _fly("hover", 7.0, 30.0, tmp_path, unplug_at_s=2.0)
     u = result.report["unplug"]
     assert u["stale_poses"] == 0
     assert u["reset_counter"]["after"] == u["reset_counter"]["before"] + 1

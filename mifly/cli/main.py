@@ -77,3 +77,7 @@ def main(argv=None) -> int:
         click.echo(f"mifly: error: {CliError.describe(exc)}", err=True)
         code = exit_code_for(exc)
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -51,7 +51,11 @@ def _triple(ctx, param, value):
 @click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=30.0, show_default=True,
               help="The H radar's frame interval (V's is 4 % longer); 30 ms is what this 2-core machine sustains "
                    "with PX4 alongside.")
+@click.option("--instance", type=click.IntRange(0, 9), default=0, show_default=True,
+              help="PX4 SITL instance (px4 -i N): its UDP ports are PX4's defaults + N (hw_docs/sitl.md §2).")
 @click.option("--seed", type=SEED, default=0, show_default=True, help="Simulation seed (radars, anchor).")
+@click.option("--calibration", "calibration_file", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="The calibration mifly run is given (default: the simulated drone's true one, as rehearse does).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
               help="Write a figure of setpoint, truth and poses (PNG).")
@@ -60,18 +64,33 @@ def _triple(ctx, param, value):
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m, unplug_at, frame_interval_ms,
-         seed, record, plot, overwrite, as_json, foxglove, verbose):
+         instance, seed, calibration_file, record, plot, overwrite, as_json, foxglove, verbose):
     """Closed loop: PX4 SITL flies a pattern in front of the anchor on MiFly's poses alone (GPS off)."""
+    import os
+    import tempfile
+
     from mifly.cli.outputs import check_output
-    from mifly.cli.run import cli_board_access, configure_logging, live_session, live_view, session_errors
-    from mifly.field.sitl.loop import SitlSettings, sitl as fly
+    from mifly.cli.run import configure_logging, live_session, live_view
+    from mifly.field.sitl.loop import SitlSettings, sitl as fly, sitl_calibration
     from mifly.field.sitl.px4 import Px4Error
 
+    tmp_cal = None
+    if calibration_file is None:  # the simulated drone's true calibration, as rehearse gives its localizer
+        from calibration.file import save_calibration
+
+        fd, tmp_cal = tempfile.mkstemp(prefix="mifly-sitl-", suffix=".yaml")
+        os.close(fd)
+        save_calibration(tmp_cal, sitl_calibration(seed, anchor_heading_deg))
+        calibration_file = tmp_cal
+    run_view = None
+    if foxglove is not None:  # the loop's view on PORT (truth, setpoints); mifly run's own on PORT + 1
+        run_view = f"{foxglove[0]}:{foxglove[1] + 1 if foxglove[1] else 0}"
     try:
         settings = SitlSettings(px4_build=px4_build, seconds=seconds, pattern=pattern,
                                 anchor_heading_deg=anchor_heading_deg, start_m=start, anchor_height_m=anchor_height_m,
                                 unplug_at_s=unplug_at, frame_interval_s=frame_interval_ms / 1e3, record=record,
-                                seed=seed, plot=plot)
+                                seed=seed, plot=plot, instance=instance, calibration_file=calibration_file,
+                                run_foxglove=run_view)
     except ValueError as exc:
         raise CliError(str(exc), 2) from None
     if px4_build is not None:
@@ -86,22 +105,12 @@ def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m
             check_output(path, opt, overwrite=overwrite, stream=opt == "--record")
     configure_logging(verbose)
     stop = threading.Event()
-    with live_view(foxglove) as view, live_session(stop, title="mifly sitl") as display, session_errors():
-        try:
-            result = fly(settings, board_access=cli_board_access(), on_status=display.update, stop=stop,
-                         observers=[view] if view else (), log=lambda line: click.echo(f"mifly sitl: {line}", err=True))
-        except Px4Error as exc:
-            if display.interrupted_by is not None:
-                click.echo("mifly: interrupted", err=True)
-                raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
-            raise CliError(str(exc), EXIT_DID_NOT_FLY) from None
-        except OSError as exc:
-            if getattr(exc, "errno", None) == 98:  # EADDRINUSE
-                raise CliError(f"a PX4 link port is in use ({exc}): another PX4 or ground station is running", 10) \
-                    from None
-            raise
-        except RuntimeError as exc:
-            raise CliError(f"sitl failed: {exc}", 1) from None
+    try:
+        with live_view(foxglove) as view, live_session(stop, title="mifly sitl") as display:
+            result = _fly(fly, settings, stop, view, display)
+    finally:
+        if tmp_cal is not None:
+            os.unlink(tmp_cal)
     out = result.report
     if view is not None:
         out["live_view"] = view.stats()
@@ -112,11 +121,34 @@ def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m
     if display.interrupted_by is not None:
         click.echo("mifly: interrupted", err=True)
         raise click.exceptions.Exit(EXIT_INTERRUPTED)
+    if result.error:
+        raise CliError(result.error, EXIT_DID_NOT_FLY)
     if result.behind:
         from mifly.cli.run import EXIT_BEHIND
 
         raise CliError("fell behind: the pipeline lost pairs to lateness or the emulators synthesized more than 5 % "
                        "of frames past the truth (see the report's run and boards)", EXIT_BEHIND)
+
+
+def _fly(fly, settings, stop, view, display):
+    """Run the loop; its failures as one line with their exit codes."""
+    from mifly.field.sitl.px4 import Px4Error
+
+    try:
+        return fly(settings, stop=stop, observers=[view] if view else (),
+                   log=lambda line: click.echo(f"mifly sitl: {line}", err=True))
+    except Px4Error as exc:
+        if display.interrupted_by is not None:
+            click.echo("mifly: interrupted", err=True)
+            raise click.exceptions.Exit(EXIT_INTERRUPTED) from None
+        raise CliError(str(exc), EXIT_DID_NOT_FLY) from None
+    except OSError as exc:
+        if getattr(exc, "errno", None) == 98:  # EADDRINUSE
+            raise CliError(f"a PX4 link port is in use ({exc}): another PX4 or ground station is running", 10) \
+                from None
+        raise
+    except RuntimeError as exc:
+        raise CliError(f"sitl failed: {exc}", 1) from None
 
 
 def _print(out: dict) -> None:

@@ -147,8 +147,11 @@ class _Child:
         import sys
 
         self.what = what
+        # one BLAS thread: an emulator's small matrix products gain nothing from more, and idle BLAS threads that
+        # spin compete with the pipeline for this machine's cores (measured: two synthesizing boards 18 % faster)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self._proc = subprocess.Popen(
-            [sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            [sys.executable, "-c", code, *args], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
             preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)))
         self._lock = threading.Lock()
 

@@ -28,11 +28,11 @@ import numpy as np
 from mifly.core.validate import as_finite_array, check_range
 from mifly.field.sitl.board import SitlBoardProcess, truth_line
 from mifly.field.sitl.patterns import PATTERNS, make_pattern
-from mifly.field.sitl.px4 import COMPANION_URL, GCS_URL, TRUTH_URL, Px4Error, Px4Links, Px4Process, sitl_parameters
+from mifly.field.sitl.px4 import Px4Error, Px4Links, Px4Process, px4_urls, sitl_parameters
 from mifly.field.sitl.report import TruthLog, error_table, ev_fusion, field_of_view, leg_directions, outage_recovery
 from mifly.field.sitl.truth import AnchorPlacement, TruthSmoother, truth_from_hil, truth_in_anchor_frame
 
-__all__ = ["SitlSettings", "SitlResult", "sitl", "OUTAGE_S"]
+__all__ = ["SitlSettings", "SitlResult", "sitl", "sitl_calibration", "RunProcess", "OUTAGE_S"]
 
 #: How long ``unplug_at`` pulls the H radar's cable, s.
 OUTAGE_S = 2.0
@@ -58,8 +58,12 @@ class SitlSettings:
         seed: the simulated radars' and anchor's seed.
         settle_s: hold at the start point before the pattern begins, s.
         yaw_settle_s: wait after PX4 answers before its heading is compared with the truth, s.
-        gcs_url, truth_url, companion_url: the three links (pymavlink connection strings; PX4 SITL's ports by
-            default: hw_docs/sitl.md §2).
+        calibration_file: the drone's calibration file ``mifly run`` is given (required; ``mifly sitl`` writes the
+            simulated drone's true calibration, as ``mifly rehearse`` gives its localizer).
+        run_foxglove: ``[HOST:]PORT`` for ``mifly run --foxglove`` (its live view), or None.
+        instance: the PX4 SITL instance (``px4 -i N``): its ports are the defaults' + N.
+        gcs_url, truth_url, companion_url: the three links (pymavlink connection strings; None: those of PX4 SITL
+            ``instance``, :func:`mifly.field.sitl.px4.px4_urls`; hw_docs/sitl.md §2).
     """
 
     px4_build: str | None
@@ -75,11 +79,14 @@ class SitlSettings:
     settle_s: float = 5.0
     yaw_settle_s: float = 8.0
     attitude_rate_hz: float = 200.0
-    truth_rate_hz: float = 200.0
+    truth_rate_hz: float = 100.0
     plot: str | None = None
-    gcs_url: str = GCS_URL
-    truth_url: str = TRUTH_URL
-    companion_url: str = COMPANION_URL
+    instance: int = 0
+    calibration_file: str | None = None
+    run_foxglove: str | None = None
+    gcs_url: str | None = None
+    truth_url: str | None = None
+    companion_url: str | None = None
 
     def __post_init__(self):
         check_range(self.seconds, "seconds", 1.0, 3600.0)
@@ -98,6 +105,12 @@ class SitlSettings:
         if self.unplug_at_s is not None:
             check_range(self.unplug_at_s, "unplug_at_s", 0.0, self.seconds - OUTAGE_S)
         check_range(self.frame_interval_s, "frame_interval_s", 0.011, 1.0)
+        if not self.calibration_file or not os.path.isfile(self.calibration_file):
+            raise ValueError(f"calibration_file must be an existing calibration file, got {self.calibration_file!r}")
+        urls = px4_urls(self.instance)
+        self.gcs_url = self.gcs_url or urls["gcs"]
+        self.truth_url = self.truth_url or urls["truth"]
+        self.companion_url = self.companion_url or urls["companion"]
 
 
 @dataclass
@@ -107,6 +120,7 @@ class SitlResult:
     px4_log: str | None = None
     behind: bool = False
     problems: list = field(default_factory=list)
+    error: str | None = None  # why PX4 did not fly the whole flight (the report covers what it did)
 
 
 class _Recorder:
@@ -121,6 +135,7 @@ class _Recorder:
         self.lock = threading.Lock()
         self.ned: list = []  # (t, p_ned smoothed, q_ned_frd)
         self.anchor_frame: list = []  # (t, p_a, R_df_a)
+        self.views: list = []  # live views shown the truth (every 5th sample)
 
     def __call__(self, msg, t_host_s: float) -> None:
         sample = truth_from_hil(msg, t_host_s, home=self.home, latency_s=self.latency_s)
@@ -136,6 +151,13 @@ class _Recorder:
             b.command(line)
         with self.lock:
             self.anchor_frame.append((sample.t_s, p_a, R))
+            n = len(self.anchor_frame)
+        if self.views and n % 5 == 0:
+            from mifly.core.frames import matrix_to_quat
+
+            q = matrix_to_quat(R)
+            for view in self.views:
+                view.publish_truth_pose(sample.t_s, p_a, q)
 
     def pose_at(self, t_s: float):
         """The logged true pose ``(p^a, R_df^a)`` nearest before ``t_s`` (for a live view; None before the first)."""
@@ -171,15 +193,22 @@ def _wrap_deg(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
-def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threading.Event | None = None,
-         observers=(), log=None) -> SitlResult:
+def sitl_calibration(seed: int, heading_deg: float):
+    """The simulated drone's true calibration (its radars' as the emulators of ``seed`` build them), with the
+    heading: what ``mifly sitl`` gives ``mifly run`` (``calibration.save_calibration`` writes it)."""
+    from mifly.core.calibration_record import Calibration
+    from mifly.field.rehearsal import flight_for
+
+    _, _, true_cal = flight_for(int(seed), 1.0)
+    return Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=float(heading_deg))
+
+
+def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observers=(), log=None) -> SitlResult:
     """Fly one closed-loop flight (module docstring); returns the report (hw_docs/sitl.md §5). ``log(line)``:
     progress lines for the operator (stderr in the CLI). Raises :class:`Px4Error` when PX4 cannot be started or
     does not fly (the message says which step)."""
-    from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.fc_frames import ned_from_anchor as ned_from_anchor_deg
     from mifly.field.rehearsal import flight_for
-    from mifly.field.session import run_field
 
     say = log or (lambda line: None)
     stop = stop or threading.Event()
@@ -187,9 +216,9 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
     # the declination that makes PX4's heading of an anchor facing true north equal D (module docstring)
     px4 = None
     if settings.px4_build is not None:
-        px4 = Px4Process(settings.px4_build, sitl_parameters(mag_declination_deg=_wrap_deg(D)))
-    scenario, _, true_cal = flight_for(settings.seed, 1.0)
-    calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=D)
+        px4 = Px4Process(settings.px4_build, sitl_parameters(mag_declination_deg=_wrap_deg(D)),
+                         instance=settings.instance)
+    scenario, _, _ = flight_for(settings.seed, 1.0)
     home = None
     rec = None
     links = None
@@ -201,7 +230,6 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
         os.close(fd)
         os.unlink(tmp_record)
         record = tmp_record
-    pipeline_done = threading.Event()
     run_out: dict = {}
     flight: dict = {"events": []}
     try:
@@ -217,7 +245,9 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
         rec = _Recorder(home, latency_s=0.002)
         rec_holder["rec"] = rec
         links.set_message_interval(115, settings.truth_rate_hz, link=links.truth)  # HIL_STATE_QUATERNION
-        for msg_id, hz in ((230, 10.0), (32, 30.0), (331, 30.0), (31, 30.0), (245, 2.0)):
+        links.set_message_interval(93, 0.0, link=links.truth)  # HIL_ACTUATOR_CONTROLS (200 Hz there): not read
+        links.quiet_ground_station_link()
+        for msg_id, hz in ((230, 10.0), (32, 10.0), (331, 10.0), (245, 2.0)):
             links.set_message_interval(msg_id, hz)
         links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth (HIL_STATE_QUATERNION)")
         # --- where the anchor goes: PX4's yaw against the true yaw, once its estimator has settled ----------------
@@ -249,48 +279,28 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
             rec.boards = list(boards.values())
             rec.placement = placement
         views = [o for o in observers if hasattr(o, "publish_setpoint_pose")]
-        for v in views:  # the live view shows the truth and the error at every fix, and the setpoints
-            if hasattr(v, "set_truth"):
-                v.set_truth(rec.pose_at)
-        # --- mifly run's own path on the onboard link ------------------------------------------------------------
-        ready = threading.Event()
-        pipeline_stop = threading.Event()  # noqa: F841 — read in finally
-
-        def run():
-            try:
-                interval = {"H": settings.frame_interval_s, "V": settings.frame_interval_s * 1.04}
-                run_out["summary"] = run_field(
-                    ports={n: b.device_path for n, b in boards.items()}, mavlink_url=settings.companion_url,
-                    f_mod_hz={"H": scenario.anchor.f_h_hz, "V": scenario.anchor.f_v_hz}, calibration=calibration,
-                    heading_deg=D, heading_source="sitl", calibration_source="simulator (true calibration)",
-                    record=record, seconds=None, board_access=board_access, frame_interval_s=interval,
-                    command=["mifly", "sitl"], stop=pipeline_stop, on_status=on_status,
-                    on_ready=lambda p: ready.set(),
-                    radar_kwargs={"reconnect_timeout_s": 30.0, "deaf_timeout_s": 0.5},
-                    link_kwargs={"link_timeout_s": 1.0, "attitude_rate_hz": settings.attitude_rate_hz},
-                    wait_link_s=20.0, metadata={"sitl": {"placement": flight["placement"], "pattern": settings.pattern,
-                                                         "start_m": list(settings.start_m)}},
-                    **({"observers": list(observers)} if observers else {}))
-            except BaseException as exc:  # noqa: BLE001 — handed to the main thread
-                run_out["error"] = exc
-            finally:
-                pipeline_done.set()
-
-        runner = threading.Thread(target=run, name="sitl-run", daemon=True)
-        runner.start()
-        _wait_either(ready, pipeline_done, 60.0, stop)
-        if "error" in run_out:
-            raise run_out["error"]
-        if not ready.is_set():
-            raise Px4Error("mifly run's pipeline did not start streaming within 60 s")
+        rec.views = views  # the loop's live view: the truth and the setpoints (the pipeline's: run's own)
+        # --- mifly run itself, in its own process (as on a companion computer), on the onboard link -------------
+        run_proc = RunProcess(_run_argv(settings, boards, scenario, record, D), say=say)
+        run_out["process"] = run_proc
+        say("mifly run started: " + " ".join(run_proc.argv[3:]))
         flight["t_stream_s"] = time.monotonic()
-        _fly(settings, links, rec, boards, flight, stop, say, views)
+        try:
+            _fly(settings, links, rec, boards, flight, stop, say, views)
+        except Px4Error as exc:  # PX4 did not fly: the report still says how far it got (exit 16 after it)
+            flight["error"] = str(exc)
+            say(f"stopped: {exc}")
+            if links.armed():  # never leave it flying: land (an attached PX4 keeps running)
+                try:
+                    links.land()
+                    links.wait_for(lambda: not links.armed(), 40.0, "disarming after the landing")
+                except Px4Error as exc2:
+                    flight["events"].append(str(exc2))
     finally:
         problems: list = []
         px4_log = None
-        if "pipeline_stop" in locals():
-            pipeline_stop.set()
-            pipeline_done.wait(30.0)
+        if "process" in run_out:
+            run_out["summary"], run_out["run_exit"] = run_out["process"].stop()
         for b in boards.values():
             b.close()
         if links is not None:
@@ -298,8 +308,6 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
         if px4 is not None:
             px4.stop()
             px4_log = px4.log_path
-    if "error" in run_out:
-        raise run_out["error"]
     summary = run_out.get("summary")
     report = _report(settings, flight, rec, links, summary, record, boards)
     if tmp_record is not None:
@@ -311,15 +319,85 @@ def sitl(settings: SitlSettings, *, board_access, on_status=None, stop: threadin
     if settings.plot:
         _plot(settings.plot, settings, flight, rec, record_fixes=flight.get("fixes"))
         report["plot"] = settings.plot
-    behind = bool(summary is not None and summary.behind) or bool(report["boards"].get("propagated_share", 0) > 0.05)
+    behind = bool(summary is not None and summary.get("behind")) or bool(
+        (report["boards"].get("propagated_share") or 0) > 0.05)
     report["behind"] = behind
-    return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind, problems=problems)
+    report["error"] = flight.get("error")
+    return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind, problems=problems,
+                      error=flight.get("error"))
 
 
-def _wait_either(a: threading.Event, b: threading.Event, timeout_s: float, stop: threading.Event) -> None:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end and not (a.is_set() or b.is_set() or stop.is_set()):
-        a.wait(0.05)
+def _run_argv(settings: SitlSettings, boards: dict, scenario, record: str, heading_deg: float) -> list:
+    """``mifly run``'s arguments for this flight: the two emulated boards, PX4's onboard link, the anchor's
+    frequencies, the calibration file, the heading, the frame interval, the recording, JSON at the end."""
+    argv = ["--radar-h", boards["H"].device_path, "--radar-v", boards["V"].device_path,
+            "--mavlink", settings.companion_url, "--anchor-h-hz", repr(float(scenario.anchor.f_h_hz)),
+            "--anchor-v-hz", repr(float(scenario.anchor.f_v_hz)), "--calibration", settings.calibration_file,
+            "--anchor-heading-deg", repr(float(heading_deg)),
+            "--frame-interval-ms", repr(round(settings.frame_interval_s * 1e3, 6)),
+            "--record", record, "--overwrite", "--json"]
+    if settings.run_foxglove is not None:
+        argv += ["--foxglove", settings.run_foxglove]
+    return argv
+
+
+class RunProcess:
+    """``mifly run`` in a child process: its JSON summary on stdout, its status lines on stderr (kept in a file,
+    shown on failure). :meth:`stop` interrupts it as Ctrl-C would and returns ``(summary dict or None, exit)``."""
+
+    def __init__(self, argv: list, *, say=None):
+        import subprocess
+        import sys
+
+        self.argv = [sys.executable, "-m", "mifly.cli.main", "run", *argv]
+        fd, self.stderr_path = tempfile.mkstemp(prefix="mifly-sitl-run-", suffix=".log")
+        os.close(fd)
+        self._err = open(self.stderr_path, "w")
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        self._proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=self._err,
+                                      text=True, env=env)
+        self.say = say
+
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    def stderr_tail(self, n: int = 5) -> str:
+        try:
+            with open(self.stderr_path, errors="replace") as fh:
+                return " | ".join(line.strip() for line in fh.readlines()[-n:])
+        except OSError:
+            return ""
+
+    def stop(self, timeout_s: float = 30.0):
+        import json
+        import signal
+        import subprocess
+
+        if self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = self._proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            out, _ = self._proc.communicate()
+        self._err.close()
+        summary = None
+        for line in (out or "").splitlines():
+            if line.startswith("{"):
+                try:
+                    summary = json.loads(line)
+                except ValueError:
+                    pass
+        if summary is None:  # keep its log: the operator needs it
+            if self.say is not None:
+                self.say(f"mifly run ended (exit {self._proc.returncode}) without a summary: {self.stderr_tail()} "
+                         f"(its log: {self.stderr_path})")
+            return summary, self._proc.returncode
+        try:
+            os.unlink(self.stderr_path)
+        except OSError:
+            pass
+        return summary, self._proc.returncode
 
 
 def _home(links: Px4Links) -> tuple:
@@ -391,7 +469,7 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
                            f"{'; '.join(links.statustexts()[-3:])}")
         flight["t_armed_s"] = time.monotonic()
         say("armed in offboard; climbing to the start point")
-        links.wait_for(lambda: _near(rec, start, 0.15), 30.0, "reaching the start point (within 15 cm)")
+        links.wait_for(lambda: _near(rec, start, 0.3), 40.0, "reaching the start point (within 30 cm)")
         flight["t_start_reached_s"] = time.monotonic()
         stop.wait(settings.settle_s)
         t0 = time.monotonic()
@@ -514,7 +592,7 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
         out["ev_test_ratio"] = ratios
         od = links.messages("ODOMETRY")
         counters = [int(m.reset_counter) for _, m in od]
-        out["resets"] = {"ours": int(summary.resets) if summary is not None else None,
+        out["resets"] = {"ours": int(summary["resets"]) if summary is not None else None,
                          "px4": int(sum(1 for a, b in zip(counters, counters[1:]) if a != b))}
         out["truth"] = {"samples": links.truth_count, "rejected": links.truth_bad,
                         "rate_hz": round(links.truth_count / max(1e-9, (flight.get("t_end_s") or time.monotonic())
@@ -528,7 +606,7 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
     frames = sum(s.get("frames", 0) for s in stats.values())
     prop = sum(s.get("propagated", 0) for s in stats.values())
     out["boards"] = {"per_radar": stats, "propagated_share": round(prop / frames, 4) if frames else None}
-    out["run"] = summary.to_json() if summary is not None else None
+    out["run"] = summary
     out["record"] = record
     return out
 

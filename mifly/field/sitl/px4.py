@@ -5,11 +5,12 @@
   working directory of its own (so no saved parameters of an earlier run apply), with every parameter of
   :func:`sitl_parameters` set at start-up through PX4's ``PX4_PARAM_<name>`` environment variables (read by its
   start-up script before the estimator and the commander start: no restart is needed for EKF2_HGT_REF).
-* :class:`Px4Links` holds the ground-station link (PX4 sends to UDP 14550 and listens on 18570): heartbeats,
+* :class:`Px4Links` holds the ground-station link (PX4 listens on UDP 18570 + instance): heartbeats,
   commands (mode, arm, land), position setpoints, and what the report needs (HEARTBEAT, ESTIMATOR_STATUS,
-  LOCAL_POSITION_NED, PX4's own ODOMETRY, STATUSTEXT); and the SIH display link (PX4 sends to 19410, listens on
-  19450), whose HIL_STATE_QUATERNION is the simulator's true state. ``mifly run`` keeps the onboard link
-  (14540 ↔ 14580) to itself, exactly as on a real companion computer.
+  LOCAL_POSITION_NED, PX4's own ODOMETRY, STATUSTEXT); and the SIH display link (PX4 listens on 19450 +
+  instance), whose HIL_STATE_QUATERNION is the simulator's true state. ``mifly run`` keeps the onboard link (PX4
+  listens on 14580 + instance) to itself, exactly as on a real companion computer. All three are opened towards
+  PX4's listening port (:func:`px4_urls`).
 
 Ports, parameters and message meanings are documented in hw_docs/sitl.md.
 """
@@ -26,15 +27,28 @@ import time
 from mifly.field.worker import Worker
 
 __all__ = ["Px4Process", "Px4Links", "sitl_parameters", "PX4_MODE", "GCS_URL", "TRUTH_URL", "COMPANION_URL",
-           "Px4Error"]
+           "Px4Error", "px4_urls"]
 
-GCS_URL = "udpin:0.0.0.0:14550"
-TRUTH_URL = "udpin:0.0.0.0:19410"
-COMPANION_URL = "udpin:0.0.0.0:14540"
+def px4_urls(instance: int = 0) -> dict:
+    """The three links of PX4 SITL instance ``instance`` as pymavlink connection strings. Each is opened towards
+    the port PX4 listens on (``udpout``): PX4 answers whoever talks to it, so nothing here depends on its default
+    remote ports (14550 and 14540, which a ground station or a second instance may hold)."""
+    if isinstance(instance, bool) or not isinstance(instance, int) or not 0 <= instance <= 9:
+        raise ValueError(f"instance must be an integer 0..9, got {instance!r}")
+    return {"gcs": f"udpout:127.0.0.1:{18570 + instance}", "truth": f"udpout:127.0.0.1:{19450 + instance}",
+            "companion": f"udpout:127.0.0.1:{14580 + instance}"}
+
+
+GCS_URL, TRUTH_URL, COMPANION_URL = (px4_urls(0)[k] for k in ("gcs", "truth", "companion"))
 
 #: PX4's custom main modes (custom_mode bits 16–23) and the auto sub-modes (bits 24–31) used here.
 PX4_MODE = {"manual": (1, 0), "altctl": (2, 0), "posctl": (3, 0), "auto_loiter": (4, 3), "auto_land": (4, 6),
             "offboard": (6, 0)}
+
+
+#: Message ids of PX4's default ground-station streams that the loop does not use (stopped on that link).
+QUIET_STREAMS = (24, 26, 27, 29, 30, 31, 33, 36, 42, 62, 63, 64, 65, 74, 83, 85, 87, 100, 105, 106, 116, 125, 129, 137,
+                 141, 147, 241, 242)
 
 
 class Px4Error(RuntimeError):
@@ -49,10 +63,13 @@ def sitl_parameters(*, mag_declination_deg: float, ev_delay_ms: float = 0.0) -> 
         # the floors EKF2 puts under our variances: EVP for position; with a LOCAL_FRD pose also the orientation
         # variance, which it takes from EVA_NOISE when (as we do) the pose carries none — 0.1 m by default
         "EKF2_EVP_NOISE": 0.01, "EKF2_EVA_NOISE": 0.01,
+        # the IMU noise SIH really simulates in flight (0.5–1.7 m/s² and 0.03–0.14 rad/s white, per axis): with the
+        # defaults (0.35, 0.015) EKF2 trusts its IMU too much and lags the poses
+        "EKF2_ACC_NOISE": 1.0, "EKF2_GYR_NOISE": 0.1,
         # nothing else gives position or height: no GPS, no baro height, no range finder
         "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_RNG_CTRL": 0,
-        # the declination EKF2 applies to the magnetometer heading (no GPS to look it up)
-        "EKF2_DECL_TYPE": 0, "EKF2_MAG_DECL": float(mag_declination_deg),
+        # the declination EKF2 applies to the magnetometer heading: the parameter's (bit 1), not a lookup (bit 0)
+        "EKF2_DECL_TYPE": 2, "EKF2_MAG_DECL": float(mag_declination_deg),
         # fly without GPS, RC or a ground station's manual control; offboard loss → land
         "COM_ARM_WO_GPS": 1, "COM_RC_IN_MODE": 4, "NAV_RCL_ACT": 0, "NAV_DLL_ACT": 0, "COM_RCL_EXCEPT": 4,
         "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4, "COM_DISARM_PRFLT": 60.0,
@@ -69,13 +86,15 @@ class Px4Process:
         log_path: where PX4's console output goes (default: inside its working directory).
     """
 
-    def __init__(self, build_dir: str, params: dict, *, log_path: str | None = None):
+    def __init__(self, build_dir: str, params: dict, *, log_path: str | None = None, instance: int = 0):
         exe = os.path.join(build_dir, "bin", "px4")
         if not os.path.isfile(exe) or not os.access(exe, os.X_OK):
             raise Px4Error(f"--px4: no PX4 build at {build_dir!r} (bin/px4 not found; hw_docs/sitl.md §1 builds one)")
         self.build_dir = os.path.abspath(build_dir)
         self.exe = os.path.abspath(exe)
         self.params = dict(params)
+        px4_urls(instance)  # validates it
+        self.instance = instance
         self.workdir = tempfile.mkdtemp(prefix="mifly-px4-")
         self.log_path = log_path or os.path.join(self.workdir, "px4.log")
         self._proc: subprocess.Popen | None = None
@@ -87,7 +106,8 @@ class Px4Process:
             env[f"PX4_PARAM_{k}"] = str(v)
         self._log = open(self.log_path, "w")
         # px4 [-d] [-w working_dir] [rootfs directory]: the rootfs (etc/) comes from the build, state goes to workdir
-        self._proc = subprocess.Popen([self.exe, "-d", "-w", self.workdir, os.path.join(self.build_dir, "etc")],
+        self._proc = subprocess.Popen([self.exe, "-d", "-i", str(self.instance), "-w", self.workdir,
+                                       os.path.join(self.build_dir, "etc")],
                                       cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
                                       stderr=subprocess.STDOUT, start_new_session=True)
 
@@ -264,8 +284,16 @@ class Px4Links:
         raise Px4Error(f"PX4 did not acknowledge {what or command}")
 
     def set_message_interval(self, msg_id: int, rate_hz: float, *, link=None) -> None:
-        """MAV_CMD_SET_MESSAGE_INTERVAL (511) on ``link`` (the ground-station link by default)."""
-        self.command_long(511, float(msg_id), 1e6 / rate_hz, link=link)
+        """MAV_CMD_SET_MESSAGE_INTERVAL (511) on ``link`` (the ground-station link by default); ``rate_hz`` 0 stops
+        the message."""
+        self.command_long(511, float(msg_id), 1e6 / rate_hz if rate_hz > 0 else -1.0, link=link)
+
+    def quiet_ground_station_link(self) -> None:
+        """Stop the streams PX4 sends a ground station by default that the loop does not read (about 400 messages
+        a second: attitude, global position, servo outputs, RC channels, targets …), so parsing them does not take
+        the interpreter the pipeline shares."""
+        for msg_id in QUIET_STREAMS:
+            self.set_message_interval(msg_id, 0.0)
 
     def set_mode(self, name: str) -> int:
         main, sub = PX4_MODE[name]
