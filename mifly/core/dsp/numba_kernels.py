@@ -1,13 +1,16 @@
 """The estimator compiled: :func:`sideband_pair` is :func:`mifly.core.dsp.sideband._sideband_pair` (the numpy
-reference) as one numba kernel that runs every frame of a batch through all its steps without returning to Python.
+reference) as one numba kernel that runs every frame of a batch through all its steps without returning to Python;
+:func:`prepare_frames` is ``prepare_cube`` from the ADC codes and :func:`record_numbers` the numbers of the
+observation records (``FrameObserver._ours_numbers``). The localizer's fast path (``LocalizerConfig.kernels``,
+hw_docs/localizer.md §8.4).
 
-Why: one frame pair at a time, the numpy estimator is about 600 numpy calls on arrays of a few thousand elements,
-and numpy's per-call overhead (1–5 µs each) is most of its cost; in a batch its temporaries of a few MB are.
-Compiled, the same steps run as loops over each frame's own arrays (the large products through BLAS, the FFTs by
-a radix-2 kernel on split real/imaginary rows), in the same precision as the reference: complex64 for the
-products on the data, float64 for the small systems. The numbers agree with the reference to rounding (the
-FFTs, products and exponentials round differently); ``tests/test_fast_fix.py`` holds every fix to the numpy
-path within 0.1 mm and 0.01° and the NoFix decisions identical.
+Why: one frame pair at a time the numpy path is about 1500 Python and numpy calls a fix (cProfile) on arrays of a
+few thousand elements, and their per-call overhead is most of its cost. Compiled, the same steps run as loops over
+each frame's own arrays (the large products through BLAS, the FFTs by a radix-2 kernel on split real/imaginary
+rows), in the same precision as the reference: complex64 / float32 for the products on the data, float64 for the
+small systems. The numbers agree with the reference to rounding (the FFTs, products and exponentials round
+differently); ``tests/test_fast_fix.py`` holds every fix to the numpy path within 0.1 mm and 0.01° and the NoFix
+decisions identical, and each kernel to its numpy counterpart.
 
 numba is optional: :data:`AVAILABLE` is False when it cannot be imported (then :data:`STATUS` says why and the
 localizer runs the numpy path). The kernels are compiled with ``cache=True`` (the machine code is kept on disk
