@@ -19,6 +19,11 @@ not pay for it. Supported shapes: samples per chirp N and the detection spectrum
 two (:func:`supports`); other configurations take the numpy path.
 
 Array shapes (B frames, Q = R·M blocks of N samples, L = N·pad): see :func:`sideband_pair`.
+
+This file is longer than the project's ~600-line guide (≈ 950 lines) because it is the compiled counterpart of
+three numpy modules at once (``sideband``, ``tones``, and the numbers of ``observations``' records) and numba
+compiles and caches per module: one file keeps the kernels that call one another in one compile and one cache
+entry set, beside the wrappers that hold their numpy references' signatures.
 """
 from __future__ import annotations
 
