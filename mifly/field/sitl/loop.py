@@ -247,7 +247,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         links.set_message_interval(115, settings.truth_rate_hz, link=links.truth)  # HIL_STATE_QUATERNION
         links.set_message_interval(93, 0.0, link=links.truth)  # HIL_ACTUATOR_CONTROLS (200 Hz there): not read
         links.quiet_ground_station_link()
-        for msg_id, hz in ((230, 10.0), (32, 10.0), (331, 10.0), (245, 2.0)):
+        for msg_id, hz in ((230, 10.0), (32, 10.0), (331, 10.0), (245, 2.0), (31, 20.0)):
             links.set_message_interval(msg_id, hz)
         links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth (HIL_STATE_QUATERNION)")
         # --- where the anchor goes: PX4's yaw against the true yaw, once its estimator has settled ----------------
@@ -420,9 +420,10 @@ def _home(links: Px4Links) -> tuple:
 
 
 def _px4_attitude(links: Px4Links):
-    """PX4's attitude estimate (w, x, y, z) from its ODOMETRY on the ground-station link."""
-    od = links.last("ODOMETRY")
-    return None if od is None else list(od[1].q)
+    """PX4's attitude estimate (w, x, y, z), body FRD → NED: its ATTITUDE_QUATERNION on the ground-station link
+    (what the localizer gets on the onboard link)."""
+    a = links.last("ATTITUDE_QUATERNION")
+    return None if a is None else [a[1].q1, a[1].q2, a[1].q3, a[1].q4]
 
 
 def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, flight: dict,
@@ -592,6 +593,7 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
         out["ev_test_ratio"] = ratios
         od = links.messages("ODOMETRY")
         counters = [int(m.reset_counter) for _, m in od]
+        out["px4_heading_error_deg"] = _heading_error(links.messages("ATTITUDE_QUATERNION"), rec, flight)
         out["resets"] = {"ours": int(summary["resets"]) if summary is not None else None,
                          "px4": int(sum(1 for a, b in zip(counters, counters[1:]) if a != b))}
         out["truth"] = {"samples": links.truth_count, "rejected": links.truth_bad,
@@ -609,6 +611,32 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
     out["run"] = summary
     out["record"] = record
     return out
+
+
+def _heading_error(attitudes: list, rec: "_Recorder | None", flight: dict) -> dict | None:
+    """How far PX4's heading strayed, while armed, from the offset it had when the anchor was placed: PX4's yaw
+    (its ATTITUDE_QUATERNION, ground-station link) minus the true yaw at the same instant, minus that offset, deg. Our poses
+    take PX4's attitude, so this error turns them about the anchor (at 2 m, 1° is 3.5 cm across)."""
+    if rec is None or not attitudes or "placement" not in flight:
+        return None
+    with rec.lock:
+        ned = list(rec.ned)
+    if not ned:
+        return None
+    t_true = np.array([r[0] for r in ned])
+    yaw_true = np.array([_yaw_deg(r[2]) for r in ned])
+    t0, t1 = flight.get("t_armed_s", np.inf), flight.get("t_land_s", flight.get("t_end_s", 0.0))
+    base = flight["placement"]["px4_yaw_offset_deg"]
+    err = []
+    for t, m in attitudes:
+        if t0 <= t <= t1:
+            i = int(np.clip(np.searchsorted(t_true, t), 0, t_true.size - 1))
+            err.append(_wrap_deg(_yaw_deg((m.q1, m.q2, m.q3, m.q4)) - yaw_true[i] - base))
+    if not err:
+        return None
+    e = np.abs(np.array(err))
+    return {"p50": round(float(np.median(e)), 3), "p90": round(float(np.percentile(e, 90)), 3),
+            "max": round(float(e.max()), 3), "mean_signed": round(float(np.mean(err)), 3)}
 
 
 def _plot(path: str, settings: SitlSettings, flight: dict, rec: _Recorder | None, record_fixes) -> None:

@@ -47,7 +47,7 @@ PX4_MODE = {"manual": (1, 0), "altctl": (2, 0), "posctl": (3, 0), "auto_loiter":
 
 
 #: Message ids of PX4's default ground-station streams that the loop does not use (stopped on that link).
-QUIET_STREAMS = (24, 26, 27, 29, 30, 31, 33, 36, 42, 62, 63, 64, 65, 74, 83, 85, 87, 100, 105, 106, 116, 125, 129, 137,
+QUIET_STREAMS = (24, 26, 27, 29, 30, 33, 36, 42, 62, 63, 64, 65, 74, 83, 85, 87, 100, 105, 106, 116, 125, 129, 137,
                  141, 147, 241, 242)
 
 
@@ -70,10 +70,17 @@ def sitl_parameters(*, mag_declination_deg: float, ev_delay_ms: float = 0.0) -> 
         "EKF2_GPS_CTRL": 0, "EKF2_BARO_CTRL": 0, "EKF2_RNG_CTRL": 0,
         # the declination EKF2 applies to the magnetometer heading: the parameter's (bit 1), not a lookup (bit 0)
         "EKF2_DECL_TYPE": 2, "EKF2_MAG_DECL": float(mag_declination_deg),
+        # magnetic heading fusion at all times, weighted as a heading good to 0.05 rad: with PX4's defaults (3-axis
+        # fusion once airborne, heading noise 0.3 rad) its heading strayed 4–9° from the truth within seconds of
+        # take-off in SIH, and our poses, which take the autopilot's attitude, turned with it (hw_docs/sitl.md §6)
+        "EKF2_MAG_TYPE": 1, "EKF2_HEAD_NOISE": 0.05,
         # fly without GPS, RC or a ground station's manual control; offboard loss → land
         "COM_ARM_WO_GPS": 1, "COM_RC_IN_MODE": 4, "NAV_RCL_ACT": 0, "NAV_DLL_ACT": 0, "COM_RCL_EXCEPT": 4,
         "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 4, "COM_DISARM_PRFLT": 60.0,
         "CBRK_SUPPLY_CHK": 894281,
+        # a stiffer position loop than PX4's defaults (0.95, 1.8, 0.4): SIH's IMU noise shakes the vehicle by
+        # about 10 cm even on perfect positions, and these gains hold it tighter (hw_docs/sitl.md §6 measures both)
+        "MPC_XY_P": 1.5, "MPC_XY_VEL_P_ACC": 2.6, "MPC_XY_VEL_I_ACC": 0.8,
     }
 
 
@@ -150,7 +157,7 @@ class Px4Links:
     HIL_STATE_QUATERNION from the reader thread. ``clock``: the host monotonic clock."""
 
     KEEP = ("HEARTBEAT", "ESTIMATOR_STATUS", "LOCAL_POSITION_NED", "ODOMETRY", "STATUSTEXT", "COMMAND_ACK",
-            "PARAM_VALUE", "EXTENDED_SYS_STATE")
+            "PARAM_VALUE", "EXTENDED_SYS_STATE", "ATTITUDE_QUATERNION")
 
     def __init__(self, *, gcs_url: str = GCS_URL, truth_url: str = TRUTH_URL, on_truth=None, clock=time.monotonic):
         from pymavlink import mavutil
