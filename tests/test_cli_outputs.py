@@ -137,7 +137,7 @@ def test_an_output_that_is_an_input_is_refused_even_with_overwrite(tmp_path, cap
 
     rec = write_flight(tmp_path / "f.mcap", n=2)
     code, out, err = run(capsys, "localize", str(rec), "-o", str(rec), "--overwrite")
-    assert code == 2 and err == (f"mifly: error: -o {rec} is the recording or calibration this command reads "
+    assert code == 2 and err == (f"mifly: error: -o {rec} is the recording, calibration or IMU noise file this command reads "
                                  f"({rec}): write the output elsewhere\n")
     assert rec.read_bytes().startswith(b"\x89MCAP")
 
