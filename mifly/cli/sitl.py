@@ -37,6 +37,10 @@ def _triple(ctx, param, value):
 @click.option("--px4", "px4_build", type=click.Path(file_okay=False), default=None, metavar="BUILD_DIR",
               help="PX4 build directory (build/px4_sitl_sih) to start PX4 SITL from; without it, attach to a PX4 SITL "
                    "already running on this machine.")
+@click.option("--ardupilot", "ardupilot_build", type=click.Path(file_okay=False), default=None, metavar="BUILD_DIR",
+              help="ArduCopter SITL build directory (build/sitl) to start instead of PX4 (hw_docs/sitl-ardupilot.md).")
+@click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default=None,
+              help="The autopilot to attach to when neither --px4 nor --ardupilot starts one (default px4).")
 @click.option("--seconds", type=FiniteFloat(5, 3600), default=60.0, show_default=True,
               help="Length of the pattern (the hold, for hover).")
 @click.option("--pattern", type=click.Choice(["hover", "square", "figure8"]), default="hover", show_default=True)
@@ -63,11 +67,19 @@ def _triple(ctx, param, value):
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (hw_docs/sitl.md §5).")
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
-def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m, unplug_at, frame_interval_ms,
+def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading_deg, start, anchor_height_m, unplug_at, frame_interval_ms,
          instance, seed, calibration_file, record, plot, overwrite, as_json, foxglove, verbose):
     """Closed loop: PX4 SITL flies a pattern in front of the anchor on MiFly's poses alone (GPS off)."""
     import os
     import tempfile
+
+    if px4_build is not None and ardupilot_build is not None:
+        raise CliError("give --px4 or --ardupilot, not both", 2)
+    if autopilot is not None and (px4_build or ardupilot_build) and \
+            autopilot != ("ardupilot" if ardupilot_build else "px4"):
+        raise CliError(f"--autopilot {autopilot} contradicts the build given", 2)
+    autopilot = "ardupilot" if ardupilot_build else (autopilot or "px4")
+    build = ardupilot_build or px4_build
 
     from mifly.cli.outputs import check_output
     from mifly.cli.run import configure_logging, live_session, live_view
@@ -86,7 +98,7 @@ def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m
     if foxglove is not None:  # the loop's view on PORT (truth, setpoints); mifly run's own on PORT + 1
         run_view = f"{foxglove[0]}:{foxglove[1] + 1 if foxglove[1] else 0}"
     try:
-        settings = SitlSettings(px4_build=px4_build, seconds=seconds, pattern=pattern,
+        settings = SitlSettings(px4_build=build, autopilot=autopilot, seconds=seconds, pattern=pattern,
                                 anchor_heading_deg=anchor_heading_deg, start_m=start, anchor_height_m=anchor_height_m,
                                 unplug_at_s=unplug_at, frame_interval_s=frame_interval_ms / 1e3, record=record,
                                 seed=seed, plot=plot, instance=instance, calibration_file=calibration_file,
@@ -100,6 +112,13 @@ def sitl(px4_build, seconds, pattern, anchor_heading_deg, start, anchor_height_m
             Px4Process(px4_build, {})
         except Px4Error as exc:
             raise CliError(str(exc), 2) from None
+    if ardupilot_build is not None:
+        from mifly.field.sitl.ardupilot import ArduPilotError, ArduPilotProcess
+
+        try:
+            ArduPilotProcess(ardupilot_build, {})
+        except ArduPilotError as exc:
+            raise CliError(f"--ardupilot: {exc}", 2) from None
     for path, opt in ((record, "--record"), (plot, "--plot")):
         if path is not None:
             check_output(path, opt, overwrite=overwrite, stream=opt == "--record")

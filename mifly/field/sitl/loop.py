@@ -61,6 +61,8 @@ class SitlSettings:
         calibration_file: the drone's calibration file ``mifly run`` is given (required; ``mifly sitl`` writes the
             simulated drone's true calibration, as ``mifly rehearse`` gives its localizer).
         run_foxglove: ``[HOST:]PORT`` for ``mifly run --foxglove`` (its live view), or None.
+        autopilot: "px4" (PX4 SITL with SIH; ``px4_build`` its build directory) or "ardupilot" (ArduCopter SITL;
+            ``px4_build`` its ``build/sitl`` directory; hw_docs/sitl-ardupilot.md).
         instance: the PX4 SITL instance (``px4 -i N``): its ports are the defaults' + N.
         gcs_url, truth_url, companion_url: the three links (pymavlink connection strings; None: those of PX4 SITL
             ``instance``, :func:`mifly.field.sitl.px4.px4_urls`; hw_docs/sitl.md §2).
@@ -82,6 +84,7 @@ class SitlSettings:
     truth_rate_hz: float = 100.0
     plot: str | None = None
     instance: int = 0
+    autopilot: str = "px4"
     calibration_file: str | None = None
     run_foxglove: str | None = None
     gcs_url: str | None = None
@@ -107,7 +110,15 @@ class SitlSettings:
         check_range(self.frame_interval_s, "frame_interval_s", 0.011, 1.0)
         if not self.calibration_file or not os.path.isfile(self.calibration_file):
             raise ValueError(f"calibration_file must be an existing calibration file, got {self.calibration_file!r}")
-        urls = px4_urls(self.instance)
+        if self.autopilot not in ("px4", "ardupilot"):
+            raise ValueError(f"autopilot must be 'px4' or 'ardupilot', got {self.autopilot!r}")
+        if self.autopilot == "ardupilot":
+            from mifly.field.sitl.ardupilot import instance_urls
+
+            gcs, companion = instance_urls(self.instance)
+            urls = {"gcs": gcs, "truth": gcs, "companion": companion}
+        else:
+            urls = px4_urls(self.instance)
         self.gcs_url = self.gcs_url or urls["gcs"]
         self.truth_url = self.truth_url or urls["truth"]
         self.companion_url = self.companion_url or urls["companion"]
@@ -126,8 +137,10 @@ class SitlResult:
 class _Recorder:
     """The truth relay and log: every HIL_STATE_QUATERNION → the boards (once the anchor is placed) and the log."""
 
-    def __init__(self, home: tuple, latency_s: float):
+    def __init__(self, home: tuple, latency_s: float, to_sample=None):
         self.home = home
+        self.to_sample = to_sample or (lambda msg, t, home, latency_s: truth_from_hil(msg, t, home=home,
+                                                                                       latency_s=latency_s))
         self.latency_s = latency_s
         self.smoother = TruthSmoother()
         self.placement: AnchorPlacement | None = None
@@ -138,7 +151,7 @@ class _Recorder:
         self.views: list = []  # live views shown the truth (every 5th sample)
 
     def __call__(self, msg, t_host_s: float) -> None:
-        sample = truth_from_hil(msg, t_host_s, home=self.home, latency_s=self.latency_s)
+        sample = self.to_sample(msg, t_host_s, self.home, self.latency_s)
         p = self.smoother.update(sample)
         with self.lock:
             self.ned.append((sample.t_s, p, sample.q_ned_frd))
@@ -215,7 +228,15 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
     D = float(settings.anchor_heading_deg)
     # the declination that makes PX4's heading of an anchor facing true north equal D (module docstring)
     px4 = None
-    if settings.px4_build is not None:
+    ardu = settings.autopilot == "ardupilot"
+    if ardu:
+        from mifly.field.sitl import ardupilot as ap
+    if settings.px4_build is not None and ardu:
+        # ArduCopter's SITL takes the heading it starts with: the vehicle faces the anchor, its compass reads D
+        lat, lon, alt, _ = ap.DEFAULT_HOME
+        px4 = ap.ArduPilotProcess(settings.px4_build, ap.sitl_parameters(), home=(lat, lon, alt, D),
+                                  instance=settings.instance)
+    elif settings.px4_build is not None:
         px4 = Px4Process(settings.px4_build, sitl_parameters(mag_declination_deg=_wrap_deg(D)),
                          instance=settings.instance)
     scenario, _, _ = flight_for(settings.seed, 1.0)
@@ -234,24 +255,39 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
     flight: dict = {"events": []}
     try:
         if px4 is not None:
-            say(f"starting PX4 SITL (SIH) from {px4.build_dir}; its console: {px4.log_path}")
+            say(f"starting {'ArduCopter SITL' if ardu else 'PX4 SITL (SIH)'} from {px4.build_dir}; its console: "
+                f"{px4.log_path}")
             px4.start()
         rec_holder: dict = {}
-        links = Px4Links(gcs_url=settings.gcs_url, truth_url=settings.truth_url,
-                         on_truth=lambda m, t: rec_holder["rec"](m, t) if "rec" in rec_holder else None)
+        on_truth = lambda m, t: rec_holder["rec"](m, t) if "rec" in rec_holder else None  # noqa: E731
+        if ardu:
+            try:
+                links = ap.ArduPilotLinks(gcs_url=settings.gcs_url, on_truth=on_truth)
+            except ap.ArduPilotError as exc:
+                raise Px4Error(str(exc)) from None
+        else:
+            links = Px4Links(gcs_url=settings.gcs_url, truth_url=settings.truth_url, on_truth=on_truth)
         links.start()
         links.wait_heartbeat(60.0)
-        home = _home(links)
-        rec = _Recorder(home, latency_s=0.002)
+        if ardu:  # the truth and the streams first: the home is where the truth began; then the EKF origin
+            ap.request_streams(links, settings.truth_rate_hz)
+            home = ap.home_of(links)
+            ap.set_origin(links, *home)
+            rec = _Recorder(home, latency_s=0.003,
+                            to_sample=lambda m, t, h, lat: ap.truth_sample_from(m, t, h, latency_s=lat))
+        else:
+            home = _home(links)
+            rec = _Recorder(home, latency_s=0.002)
         rec_holder["rec"] = rec
-        links.set_message_interval(115, settings.truth_rate_hz, link=links.truth)  # HIL_STATE_QUATERNION
-        links.set_message_interval(93, 0.0, link=links.truth)  # HIL_ACTUATOR_CONTROLS (200 Hz there): not read
-        links.quiet_ground_station_link()
-        for msg_id, hz in ((230, 10.0), (32, 10.0), (331, 10.0), (245, 2.0), (31, 20.0)):
-            links.set_message_interval(msg_id, hz)
-        links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth (HIL_STATE_QUATERNION)")
+        if not ardu:
+            links.set_message_interval(115, settings.truth_rate_hz, link=links.truth)  # HIL_STATE_QUATERNION
+            links.set_message_interval(93, 0.0, link=links.truth)  # HIL_ACTUATOR_CONTROLS (200 Hz there): unread
+            links.quiet_ground_station_link()
+            for msg_id, hz in ((230, 10.0), (32, 10.0), (331, 10.0), (245, 2.0), (31, 20.0)):
+                links.set_message_interval(msg_id, hz)
+        links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth")
         # --- where the anchor goes: PX4's yaw against the true yaw, once its estimator has settled ----------------
-        say(f"waiting {settings.yaw_settle_s:g} s for PX4's heading estimate to settle")
+        say(f"waiting {settings.yaw_settle_s:g} s for the autopilot's heading estimate to settle")
         stop.wait(settings.yaw_settle_s)
         att = links.wait_for(lambda: _px4_attitude(links), 10.0, "PX4's attitude (ATTITUDE_QUATERNION)")
         truth_now = rec.latest_ned()
@@ -268,7 +304,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         placement = AnchorPlacement(p_anchor, h_true)
         flight["placement"] = {"anchor_ned_m": [round(float(v), 4) for v in p_anchor],
                                "heading_true_deg": round(h_true, 3), "px4_yaw_offset_deg": round(offset, 3)}
-        say(f"anchor placed: true heading {h_true:.1f}° (PX4's yaw is {offset:+.1f}° from the truth), "
+        say(f"anchor placed: true heading {h_true:.1f}° (the autopilot's yaw is {offset:+.1f}° from the truth), "
             f"at NED {np.round(p_anchor, 3).tolist()}")
         # --- the boards, fed with the truth from now on ---------------------------------------------------------
         for name in ("H", "V"):
@@ -450,26 +486,40 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
                 view.publish_setpoint_pose(time.monotonic(), p, (1.0, 0.0, 0.0, 0.0))
             time.sleep(0.05)
 
-    say("waiting for PX4 to fuse the poses (ESTIMATOR_STATUS: horizontal and vertical position valid)")
-    links.wait_for(lambda: _fused(links), 60.0, "external-vision fusion (no valid position from our poses)")
+    ardu = settings.autopilot == "ardupilot"
+    if ardu:
+        from mifly.field.sitl import ardupilot as ap
+    say("waiting for the autopilot to fuse the poses (horizontal and vertical position valid)")
+    links.wait_for(lambda: (ap.fused(links) if ardu else _fused(links)), 60.0,
+                   "external-vision fusion (no valid position from our poses)")
     flight["t_fused_s"] = time.monotonic()
     sender = threading.Thread(target=setpoints, name="sitl-setpoints", daemon=True)
-    sender.start()
+    if not ardu:  # PX4 takes off towards the setpoints it is streamed before offboard; ArduCopter after its take-off
+        sender.start()
     try:
         stop.wait(1.0)
         result = links.set_mode("offboard")
         if result != 0:
-            raise Px4Error(f"PX4 refused offboard mode (MAV_RESULT {result}); its messages: "
+            raise Px4Error(f"the autopilot refused offboard/GUIDED mode (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
-        for _attempt in range(5):  # a preflight check may fail for a moment (a pose late): try again, as a GCS does
+        # a pre-flight check may fail for a while (a pose late, ArduCopter's "Gyros inconsistent" while its
+        # simulated IMUs settle after boot): try again for up to 30 s, as a ground station's operator does
+        for _attempt in range(30):
             result = links.arm(True)
             if result == 0 or stop.wait(1.0):
                 break
         if result != 0:
-            raise Px4Error(f"PX4 refused to arm (MAV_RESULT {result}); its messages: "
+            raise Px4Error(f"the autopilot refused to arm (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
         flight["t_armed_s"] = time.monotonic()
-        say("armed in offboard; climbing to the start point")
+        if ardu:  # GUIDED: the take-off command first; a position target during the take-off would end it
+            result = ap.takeoff(links, float(settings.anchor_height_m + start[2]))
+            if result != 0:
+                raise Px4Error(f"ArduCopter refused the take-off (MAV_RESULT {result}); its messages: "
+                               f"{'; '.join(links.statustexts()[-3:])}")
+            links.wait_for(lambda: ap.takeoff_complete(links), 40.0, "the take-off (EXTENDED_SYS_STATE in the air)")
+            sender.start()
+        say("armed; climbing to the start point")
         links.wait_for(lambda: _near(rec, start, 0.3), 40.0, "reaching the start point (within 30 cm)")
         flight["t_start_reached_s"] = time.monotonic()
         stop.wait(settings.settle_s)
@@ -501,7 +551,8 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
         flight["t_end_s"] = time.monotonic()
     finally:
         state["run"] = False
-        sender.join(1.0)
+        if sender.is_alive():
+            sender.join(1.0)
 
 
 def _sleep_until(t: float, stop: threading.Event) -> None:
@@ -576,7 +627,8 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
         out["hold_error_m"] = error_table(np.zeros((0, 3)))
     # PX4's side
     if links is not None:
-        es = links.messages("ESTIMATOR_STATUS")
+        ardu = settings.autopilot == "ardupilot"
+        es = links.messages("EKF_STATUS_REPORT" if ardu else "ESTIMATOR_STATUS")
         t_es = np.array([t for t, _ in es])
         flags = np.array([m.flags for _, m in es], dtype=np.int64)
         t_first_pose = fixes[0][0] if fixes else None
@@ -585,17 +637,20 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
                                        if "t_fused_s" in flight and t_first_pose is not None else None)
         w = (t_es >= flight.get("t_armed_s", np.inf)) & (t_es <= flight.get("t_land_s", 0.0))
         ratios = {}
-        for key, attr in (("horizontal", "pos_horiz_ratio"), ("vertical", "pos_vert_ratio")):
+        attrs = ((("horizontal", "pos_horiz_variance"), ("vertical", "pos_vert_variance")) if ardu else
+                 (("horizontal", "pos_horiz_ratio"), ("vertical", "pos_vert_ratio")))
+        for key, attr in attrs:  # EKF3's *_variance fields are the square roots of its test ratios
             v = np.array([getattr(m, attr) for _, m in es], dtype=float)[w] if w.any() else np.zeros(0)
+            if ardu:
+                v = v * v
             v = v[np.isfinite(v)]
             ratios[key] = ({"p50": round(float(np.percentile(v, 50)), 3), "p90": round(float(np.percentile(v, 90)), 3),
                             "max": round(float(v.max()), 3)} if v.size else None)
         out["ev_test_ratio"] = ratios
-        od = links.messages("ODOMETRY")
-        counters = [int(m.reset_counter) for _, m in od]
         out["px4_heading_error_deg"] = _heading_error(links.messages("ATTITUDE_QUATERNION"), rec, flight)
-        out["resets"] = {"ours": int(summary["resets"]) if summary is not None else None,
-                         "px4": int(sum(1 for a, b in zip(counters, counters[1:]) if a != b))}
+        out["ekf_position_error_m"] = _ekf_error(links.messages("LOCAL_POSITION_NED"), truth, settings, flight)
+        out["autopilot"] = settings.autopilot
+        out["resets"] = {"ours": int(summary["resets"]) if summary is not None else None}
         out["truth"] = {"samples": links.truth_count, "rejected": links.truth_bad,
                         "rate_hz": round(links.truth_count / max(1e-9, (flight.get("t_end_s") or time.monotonic())
                                                                - flight.get("t_stream_s", time.monotonic())), 1)
@@ -611,6 +666,23 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
     out["run"] = summary
     out["record"] = record
     return out
+
+
+def _ekf_error(local_positions: list, truth: TruthLog, settings: SitlSettings, flight: dict) -> dict:
+    """The autopilot's own position estimate (LOCAL_POSITION_NED, its local frame = the anchor frame turned to NED
+    by the anchor heading) against the truth at the message's arrival, while armed: ``error_table``."""
+    from mifly.field.mavlink.fc_frames import ned_from_anchor
+
+    t0, t1 = flight.get("t_armed_s", np.inf), flight.get("t_land_s", flight.get("t_end_s", 0.0))
+    rows = [(t, np.array([m.x, m.y, m.z])) for t, m in local_positions if t0 <= t <= t1]
+    if not rows or not len(truth):
+        return error_table(np.zeros((0, 3)))
+    t = np.array([r[0] for r in rows])
+    ok = truth.covers(t)
+    if not ok.any():
+        return error_table(np.zeros((0, 3)))
+    est_a = np.array([r[1] for r in rows])[ok] @ ned_from_anchor(settings.anchor_heading_deg)  # NED → anchor axes
+    return error_table(est_a - truth.at(t[ok]))
 
 
 def _heading_error(attitudes: list, rec: "_Recorder | None", flight: dict) -> dict | None:
