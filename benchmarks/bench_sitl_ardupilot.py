@@ -1,4 +1,4 @@
-"""The closed loop with ArduCopter SITL: ``mifly sitl --autopilot ardupilot`` checked against its acceptance figures.
+"""The closed loop with ArduCopter SITL: ``mifly sitl --ardupilot BUILD`` checked against its acceptance figures.
 
 One flight (hw_docs/sitl-ardupilot.md): EKF3 uses our poses (external navigation) with GPS off, pre-arm clean, arms in
 GUIDED, takes off to 1 m (the start point ``0,-2,0`` with the anchor 1 m up), holds 20 s, lands. Checked:
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
         print("bench_sitl_ardupilot: no ArduCopter SITL build given (--build DIR or MIFLY_ARDUPILOT_BUILD; "
               "hw_docs/sitl-ardupilot.md §1): nothing run")
         return 0
-    cmd = [sys.executable, "-m", "mifly.cli.main", "sitl", "--autopilot", "ardupilot", "--sitl-build", a.build,
+    cmd = [sys.executable, "-m", "mifly.cli.main", "sitl", "--ardupilot", a.build,
            "--pattern", "hover", "--seconds", f"{a.seconds:g}", "--anchor-heading-deg", "30", "--json"]
     if a.plot:
         cmd += ["--plot", a.plot, "--overwrite"]

@@ -2,7 +2,6 @@
 parameters, the process's command line, the fusion test), and — only where ``MIFLY_ARDUPILOT_BUILD`` names an
 ArduCopter SITL build (hw_docs/sitl-ardupilot.md §1) — the running simulator: its truth on the ground-station link
 at the heading it was started with, and the closed loop flown on our poses once the loop has ``autopilot``."""
-import dataclasses
 import math
 import os
 import stat
@@ -204,17 +203,15 @@ def test_sitl_truth_at_the_home_heading():
 
 
 @needs_build
-def test_sitl_hover_on_our_poses():
-    from mifly.cli.run import cli_board_access
-    from mifly.field.sitl.loop import SitlSettings, sitl
+def test_sitl_hover_on_our_poses(tmp_path):
+    from calibration.file import save_calibration
+    from mifly.field.sitl.loop import SitlSettings, sitl, sitl_calibration
 
-    names = {f.name for f in dataclasses.fields(SitlSettings)}
-    if "autopilot" not in names:
-        pytest.skip("mifly.field.sitl.loop has no autopilot setting yet (--autopilot ardupilot not wired)")
-    kw = {"autopilot": "ardupilot", ("sitl_build" if "sitl_build" in names else "px4_build"): BUILD}
-    if "px4_build" in names and "px4_build" not in kw:
-        kw["px4_build"] = None
-    settings_ = SitlSettings(seconds=20.0, pattern="hover", anchor_heading_deg=30.0, **kw)
-    r = sitl(settings_, board_access=cli_board_access()).report
+    cal = tmp_path / "drone.yaml"
+    save_calibration(cal, sitl_calibration(0, 30.0))
+    settings_ = SitlSettings(px4_build=BUILD, autopilot="ardupilot", seconds=20.0, pattern="hover",
+                             anchor_heading_deg=30.0, calibration_file=str(cal))
+    r = sitl(settings_).report
+    assert r["error"] is None
     assert r["hold_error_m"]["3d"]["p90"] <= 0.10
     assert r["pose_error_m"]["3d"]["p50"] <= 0.03
