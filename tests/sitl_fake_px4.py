@@ -6,8 +6,8 @@ it receives — the loop is closed through MiFly's ODOMETRY exactly as with PX4 
 * onboard link: :class:`mifly.field.mavlink.emulated_fc.EmulatedFlightController` (heartbeat, TIMESYNC,
   ATTITUDE_QUATERNION of the vehicle's true attitude, records every ODOMETRY) with this vehicle as its truth;
 * ground-station link (it sends to ``gcs_port``): HEARTBEAT with PX4's custom modes and the armed flag,
-  ESTIMATOR_STATUS (horizontal and vertical position valid while ODOMETRY arrives), its own ODOMETRY (the attitude
-  in its NED), COMMAND_ACK for SET_MESSAGE_INTERVAL / DO_SET_MODE / ARM_DISARM / NAV_LAND, PARAM_VALUE for SIH's
+  ESTIMATOR_STATUS (horizontal and vertical position valid while ODOMETRY arrives), ATTITUDE_QUATERNION and its
+  own ODOMETRY (the attitude in its NED), COMMAND_ACK for SET_MESSAGE_INTERVAL / DO_SET_MODE / ARM_DISARM / NAV_LAND, PARAM_VALUE for SIH's
   home, and it takes SET_POSITION_TARGET_LOCAL_NED;
 * SIH display link (it sends to ``truth_port``): HIL_STATE_QUATERNION of the true state at 50 Hz, with PX4's
   units and its ``time_usec`` of 0.
@@ -143,6 +143,9 @@ class FakePx4:
             if k % 5 == 0:
                 self._send_estimator(now)
             if k % 2 == 0:
+                q = _quat(self._px4_axes() @ _B)  # its attitude estimate in its own NED
+                self._send_gcs(mav.MAVLink_attitude_quaternion_message(int(now * 1e3) & 0xFFFFFFFF, *q, 0.0, 0.0, 0.0,
+                                                                       [0.0, 0.0, 0.0, 0.0]))
                 self._send_gcs(mav.MAVLink_odometry_message(
                     int(now * 1e6), mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD, 0.0, 0.0, 0.0,
                     _quat(self._px4_axes() @ _B), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [math.nan] * 21, [math.nan] * 21,
