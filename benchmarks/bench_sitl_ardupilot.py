@@ -49,6 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--build", default=os.environ.get("MIFLY_ARDUPILOT_BUILD"),
                     help="ArduCopter SITL: build/sitl directory, source tree or the arducopter binary")
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--heading", type=float, default=30.0, help="anchor heading, deg (the vehicle starts facing it)")
     ap.add_argument("--plot", default=None)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
               "hw_docs/sitl-ardupilot.md §1): nothing run")
         return 0
     cmd = [sys.executable, "-m", "mifly.cli.main", "sitl", "--ardupilot", a.build,
-           "--pattern", "hover", "--seconds", f"{a.seconds:g}", "--anchor-heading-deg", "30", "--json"]
+           "--pattern", "hover", "--seconds", f"{a.seconds:g}", "--anchor-heading-deg", f"{a.heading:g}", "--json"]
     if a.plot:
         cmd += ["--plot", a.plot, "--overwrite"]
     t0 = time.monotonic()
