@@ -478,10 +478,13 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
     def setpoints():
         while state["run"] and not stop.is_set():
             if state["t_pattern0"] is not None:
-                p, v = pattern.setpoint(time.monotonic() - state["t_pattern0"])
+                p, v, a = pattern.setpoint_full(time.monotonic() - state["t_pattern0"])
             else:
-                p, v = state["target"], state["vel"]
-            links.send_setpoint(R_ned_a @ p, R_ned_a @ v, yaw)
+                p, v, a = state["target"], state["vel"], np.zeros(3)
+            if ardu:  # ArduCopter: position and velocity (its acceleration field is not what feeds its controller)
+                links.send_setpoint(R_ned_a @ p, R_ned_a @ v, yaw)
+            else:
+                links.send_setpoint(R_ned_a @ p, R_ned_a @ v, yaw, R_ned_a @ a)
             for view in views:
                 view.publish_setpoint_pose(time.monotonic(), p, (1.0, 0.0, 0.0, 0.0))
             time.sleep(0.05)

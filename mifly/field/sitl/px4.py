@@ -312,11 +312,13 @@ class Px4Links:
     def land(self) -> int:
         return self.command(21, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan, what="the landing")
 
-    def send_setpoint(self, position_ned_m, velocity_ned_m_s, yaw_rad: float) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED: position, velocity feed-forward and yaw (acceleration and yaw rate
-        ignored: type_mask 0b1001_1100_0000)."""
+    def send_setpoint(self, position_ned_m, velocity_ned_m_s, yaw_rad: float, acceleration_ned_m_s2=None) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED: position, velocity and (if given) acceleration feed-forward, and yaw (yaw
+        rate ignored: type_mask 0b1000_0000_0000; without an acceleration also 0b0001_1100_0000)."""
         ms = int((self.clock() - self._boot_s) * 1e3) & 0xFFFFFFFF
         x, y, z = (float(v) for v in position_ned_m)
         vx, vy, vz = (float(v) for v in velocity_ned_m_s)
-        self.gcs.mav.set_position_target_local_ned_send(ms, self.target[0], self.target[1], 1, 0b100111000000,
-                                                        x, y, z, vx, vy, vz, 0.0, 0.0, 0.0, float(yaw_rad), 0.0)
+        mask = 0b100000000000 if acceleration_ned_m_s2 is not None else 0b100111000000
+        ax, ay, az = (0.0, 0.0, 0.0) if acceleration_ned_m_s2 is None else (float(v) for v in acceleration_ned_m_s2)
+        self.gcs.mav.set_position_target_local_ned_send(ms, self.target[0], self.target[1], 1, mask,
+                                                        x, y, z, vx, vy, vz, ax, ay, az, float(yaw_rad), 0.0)
