@@ -151,12 +151,12 @@ def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading
 
 def _fly(fly, settings, stop, view, display):
     """Run the loop; its failures as one line with their exit codes."""
-    from mifly.field.sitl.px4 import Px4Error
+    from mifly.field.sitl.links import AutopilotError
 
     try:
         return fly(settings, stop=stop, observers=[view] if view else (),
                    log=lambda line: click.echo(f"mifly sitl: {line}", err=True))
-    except Px4Error as exc:
+    except AutopilotError as exc:
         if display.interrupted_by is not None:
             click.echo("mifly: interrupted", err=True)
             raise click.exceptions.Exit(EXIT_INTERRUPTED) from None

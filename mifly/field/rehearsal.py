@@ -173,7 +173,9 @@ class _Child:
             raise RuntimeError(f"{failing} (exit code {self._proc.poll()})")
         return line.strip()
 
-    def close(self, last_command: str) -> None:
+    def close(self, last_command: str) -> list[str]:
+        """Send ``last_command``, close its stdin, wait for it (killed after 10 s); returns the lines it printed
+        that were not read yet."""
         import subprocess
 
         self.command(last_command)
@@ -186,7 +188,12 @@ class _Child:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
+        try:
+            rest = self._proc.stdout.read().splitlines()
+        except (OSError, ValueError):
+            rest = []
         self._proc.stdout.close()
+        return rest
 
 
 class BoardProcess(_Child):

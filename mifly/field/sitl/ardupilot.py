@@ -56,12 +56,12 @@ import os
 import signal
 import subprocess
 import tempfile
-import threading
 import time
 
 import numpy as np
 
 from mifly.core.validate import as_finite_array, check_range
+from mifly.field.sitl.links import AutopilotError, AutopilotLinks
 from mifly.field.sitl.truth import TruthSample
 from mifly.field.worker import Worker
 
@@ -111,7 +111,7 @@ STREAM_RATES_HZ = {EKF_STATUS_REPORT: 10.0, LOCAL_POSITION_NED: 30.0, ATTITUDE_Q
                    EXTENDED_SYS_STATE: 5.0}
 
 
-class ArduPilotError(RuntimeError):
+class ArduPilotError(AutopilotError):
     """ArduPilot SITL could not be started, did not answer, or refused a command; the message says which."""
 
 
@@ -377,7 +377,7 @@ def _connect(url: str, timeout_s: float, source_component: int):
         time.sleep(0.5)
 
 
-class ArduPilotLinks:
+class ArduPilotLinks(AutopilotLinks):
     """The ground-station link to one ArduCopter SITL, which also carries the truth (module docstring). Messages
     are kept as ``(t_host_s, message)`` lists by type; ``on_truth(msg, t_host_s)`` is called for every SIM_STATE
     from the reader thread (a ValueError it raises counts in ``truth_bad``). ``truth`` is the same connection as
@@ -386,26 +386,22 @@ class ArduPilotLinks:
     KEEP = ("HEARTBEAT", "EKF_STATUS_REPORT", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "STATUSTEXT",
             "COMMAND_ACK", "PARAM_VALUE", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "EXTENDED_SYS_STATE",
             "ESTIMATOR_STATUS", "ODOMETRY")
+    Error = ArduPilotError
+    who = "ArduPilot"
 
     def __init__(self, *, gcs_url: str = GCS_URL, on_truth=None, clock=time.monotonic, connect_timeout_s: float = 60.0,
                  truth_url: str | None = None):
         if truth_url not in (None, gcs_url):
             raise ValueError("ArduPilot SITL sends its truth (SIM_STATE) on the ground-station link: no truth_url")
-        self.clock = clock
+        super().__init__(clock)
         self.on_truth = on_truth
         self.gcs = _connect(gcs_url, connect_timeout_s, 190)
         self.truth = self.gcs
-        self.log: dict[str, list] = {k: [] for k in self.KEEP}
         self.truth_count = 0
         self.truth_bad = 0
         self.truth_first = None  # (t_host_s, SIM_STATE)
         self.truth_last = None
-        self._lock = threading.Lock()
-        self._send_lock = threading.Lock()
-        self._stop = threading.Event()
         self._workers = [Worker(self._read, name="ardupilot-gcs"), Worker(self._heartbeats, name="ardupilot-hb")]
-        self.target = (1, 1)
-        self._boot_s = clock()
 
     # ---- threads ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -448,44 +444,18 @@ class ArduPilotLinks:
             if kind in self.log:
                 if kind == "HEARTBEAT" and (m.get_srcComponent() != 1 or m.type == 6):  # the autopilot's only
                     continue
-                with self._lock:
-                    self.log[kind].append((t, m))
+                self._keep(kind, t, m)
 
     def _heartbeats(self) -> None:
         from pymavlink.dialects.v20 import ardupilotmega as mav
 
         while not self._stop.wait(0.5):
             try:
-                with self._send_lock:
-                    self.gcs.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                mav.MAV_STATE_ACTIVE)
+                self.send("heartbeat_send", mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
             except OSError:
                 pass
 
-    # ---- queries ---------------------------------------------------------------------------------------------
-    def messages(self, kind: str) -> list:
-        with self._lock:
-            return list(self.log[kind])
-
-    def last(self, kind: str):
-        with self._lock:
-            return self.log[kind][-1] if self.log[kind] else None
-
-    def wait_for(self, predicate, timeout_s: float, what: str, poll_s: float = 0.05):
-        """Poll ``predicate()`` until it returns something truthy; ArduPilotError naming ``what`` on timeout."""
-        end = self.clock() + timeout_s
-        while self.clock() < end:
-            v = predicate()
-            if v:
-                return v
-            if self._stop.wait(poll_s):
-                break
-        raise ArduPilotError(f"ArduPilot: {what} did not happen within {timeout_s:g} s")
-
-    def armed(self) -> bool:
-        hb = self.last("HEARTBEAT")
-        return bool(hb and hb[1].base_mode & 128)
-
+    # ---- queries and commands: AutopilotLinks, and ArduCopter's own ------------------------------------------
     def mode(self) -> int | None:
         """ArduCopter's mode number (:data:`COPTER_MODE`) from its latest HEARTBEAT."""
         hb = self.last("HEARTBEAT")
@@ -494,38 +464,6 @@ class ArduPilotLinks:
     def mode_name(self) -> str | None:
         m = self.mode()
         return next((k for k, v in COPTER_MODE.items() if v == m), None if m is None else str(m))
-
-    def statustexts(self) -> list[str]:
-        return [m.text for _, m in self.messages("STATUSTEXT")]
-
-    # ---- commands --------------------------------------------------------------------------------------------
-    def wait_heartbeat(self, timeout_s: float) -> None:
-        """Wait for the autopilot's heartbeat on the ground-station link."""
-        self.wait_for(lambda: self.last("HEARTBEAT") is not None, timeout_s, "a heartbeat on the ground-station link")
-        hb = self.last("HEARTBEAT")[1]
-        self.target = (hb.get_srcSystem(), hb.get_srcComponent())
-
-    def send(self, fn_name: str, *args) -> None:
-        """``self.gcs.mav.<fn_name>(*args)`` under the link's send lock (pymavlink's sender is not thread-safe)."""
-        with self._send_lock:
-            getattr(self.gcs.mav, fn_name)(*args)
-
-    def command_long(self, command: int, *params, link=None) -> None:
-        p = list(params) + [0.0] * (7 - len(params))
-        self.send("command_long_send", self.target[0], self.target[1], command, 0, *p)
-
-    def command(self, command: int, *params, timeout_s: float = 3.0, what: str = "") -> int:
-        """Send COMMAND_LONG and wait for its COMMAND_ACK; returns the MAV_RESULT (0 = accepted)."""
-        n0 = len(self.messages("COMMAND_ACK"))
-        for _attempt in range(3):
-            self.command_long(command, *params)
-            try:
-                _, ack = self.wait_for(lambda: next((a for a in self.messages("COMMAND_ACK")[n0:]
-                                                     if a[1].command == command), None), timeout_s / 3, what)
-                return int(ack.result)
-            except ArduPilotError:
-                continue
-        raise ArduPilotError(f"ArduPilot did not acknowledge {what or command}")
 
     def set_message_interval(self, msg_id: int, rate_hz: float, *, link=None) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL (511). ArduPilot keeps whole milliseconds and serves the interval from
@@ -539,9 +477,6 @@ class ArduPilotLinks:
         if key not in COPTER_MODE:
             raise ValueError(f"unknown mode {name!r}; one of {', '.join(list(COPTER_MODE) + list(MODE_ALIASES))}")
         return self.command(176, 1.0, float(COPTER_MODE[key]), what=f"the switch to {key.upper()}")
-
-    def arm(self, arm: bool = True) -> int:
-        return self.command(400, 1.0 if arm else 0.0, what="arming" if arm else "disarming")
 
     def land(self) -> int:
         """LAND mode (ArduCopter lands where it is and disarms on the ground)."""

@@ -136,22 +136,9 @@ class SitlBoardProcess(_Child):
         return self.device_path
 
     def close(self) -> None:
-        import subprocess
-
-        self.command("close")
-        try:
-            self._proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self._proc.wait(10.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        try:
-            for line in self._proc.stdout.read().splitlines():
-                if line.startswith("{"):
+        for line in super().close("close"):  # its last line is its statistics
+            if line.startswith("{"):
+                try:
                     self.stats = json.loads(line)
-        except (OSError, ValueError):
-            pass
-        self._proc.stdout.close()
+                except ValueError:
+                    pass

@@ -21,13 +21,14 @@ import os
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from mifly.core.validate import as_finite_array, check_range
 from mifly.field.sitl.board import SitlBoardProcess, truth_line
 from mifly.field.sitl.patterns import PATTERNS, make_pattern
+from mifly.field.sitl.links import AutopilotError
 from mifly.field.sitl.px4 import Px4Error, Px4Links, Px4Process, px4_urls, sitl_parameters
 from mifly.field.sitl.report import TruthLog, error_table, ev_fusion, field_of_view, leg_directions, outage_recovery
 from mifly.field.sitl.truth import AnchorPlacement, TruthSmoother, truth_from_hil, truth_in_anchor_frame
@@ -130,7 +131,6 @@ class SitlResult:
     summary: object = None
     px4_log: str | None = None
     behind: bool = False
-    problems: list = field(default_factory=list)
     error: str | None = None  # why PX4 did not fly the whole flight (the report covers what it did)
 
 
@@ -172,15 +172,6 @@ class _Recorder:
             for view in self.views:
                 view.publish_truth_pose(sample.t_s, p_a, q)
 
-    def pose_at(self, t_s: float):
-        """The logged true pose ``(p^a, R_df^a)`` nearest before ``t_s`` (for a live view; None before the first)."""
-        with self.lock:
-            rows = self.anchor_frame[-400:]
-        if not rows:
-            return None
-        best = min(rows, key=lambda r: abs(r[0] - t_s))
-        return best[1], best[2]
-
     def latest_ned(self):
         with self.lock:
             return self.ned[-1] if self.ned else None
@@ -218,7 +209,7 @@ def sitl_calibration(seed: int, heading_deg: float):
 
 def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observers=(), log=None) -> SitlResult:
     """Fly one closed-loop flight (module docstring); returns the report (hw_docs/sitl.md §5). ``log(line)``:
-    progress lines for the operator (stderr in the CLI). Raises :class:`Px4Error` when PX4 cannot be started or
+    progress lines for the operator (stderr in the CLI). Raises :class:`mifly.field.sitl.links.AutopilotError` when the autopilot cannot be started or
     does not fly (the message says which step)."""
     from mifly.field.mavlink.fc_frames import ned_from_anchor as ned_from_anchor_deg
     from mifly.field.rehearsal import flight_for
@@ -261,10 +252,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         rec_holder: dict = {}
         on_truth = lambda m, t: rec_holder["rec"](m, t) if "rec" in rec_holder else None  # noqa: E731
         if ardu:
-            try:
-                links = ap.ArduPilotLinks(gcs_url=settings.gcs_url, on_truth=on_truth)
-            except ap.ArduPilotError as exc:
-                raise Px4Error(str(exc)) from None
+            links = ap.ArduPilotLinks(gcs_url=settings.gcs_url, on_truth=on_truth)
         else:
             links = Px4Links(gcs_url=settings.gcs_url, truth_url=settings.truth_url, on_truth=on_truth)
         links.start()
@@ -295,7 +283,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         h_true = _wrap_deg(D - offset)
         facing = _wrap_deg(h_true - _yaw_deg(truth_now[2]))
         if abs(facing) > 20.0:
-            raise Px4Error(f"the vehicle would not face the anchor: PX4's heading is {_yaw_deg(att):.1f}° where an "
+            raise AutopilotError(f"the vehicle would not face the anchor: PX4's heading is {_yaw_deg(att):.1f}° where an "
                            f"anchor at {D:g}° needs about {D:g}°; start PX4 with EKF2_MAG_DECL so that it reads the "
                            "anchor heading while the vehicle faces it (hw_docs/sitl.md §3), or give --px4")
         start = np.array(settings.start_m)
@@ -323,17 +311,16 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         flight["t_stream_s"] = time.monotonic()
         try:
             _fly(settings, links, rec, boards, flight, stop, say, views)
-        except Px4Error as exc:  # PX4 did not fly: the report still says how far it got (exit 16 after it)
+        except AutopilotError as exc:  # PX4 did not fly: the report still says how far it got (exit 16 after it)
             flight["error"] = str(exc)
             say(f"stopped: {exc}")
             if links.armed():  # never leave it flying: land (an attached PX4 keeps running)
                 try:
                     links.land()
                     links.wait_for(lambda: not links.armed(), 40.0, "disarming after the landing")
-                except Px4Error as exc2:
+                except AutopilotError as exc2:
                     flight["events"].append(str(exc2))
     finally:
-        problems: list = []
         px4_log = None
         if "process" in run_out:
             run_out["summary"], run_out["run_exit"] = run_out["process"].stop()
@@ -359,7 +346,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         (report["boards"].get("propagated_share") or 0) > 0.05)
     report["behind"] = behind
     report["error"] = flight.get("error")
-    return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind, problems=problems,
+    return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind,
                       error=flight.get("error"))
 
 
@@ -503,7 +490,7 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
         stop.wait(1.0)
         result = links.set_mode("offboard")
         if result != 0:
-            raise Px4Error(f"the autopilot refused offboard/GUIDED mode (MAV_RESULT {result}); its messages: "
+            raise AutopilotError(f"the autopilot refused offboard/GUIDED mode (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
         # a pre-flight check may fail for a while (a pose late, ArduCopter's "Gyros inconsistent" while its
         # simulated IMUs settle after boot): try again for up to 30 s, as a ground station's operator does
@@ -512,13 +499,13 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
             if result == 0 or stop.wait(1.0):
                 break
         if result != 0:
-            raise Px4Error(f"the autopilot refused to arm (MAV_RESULT {result}); its messages: "
+            raise AutopilotError(f"the autopilot refused to arm (MAV_RESULT {result}); its messages: "
                            f"{'; '.join(links.statustexts()[-3:])}")
         flight["t_armed_s"] = time.monotonic()
         if ardu:  # GUIDED: the take-off command first; a position target during the take-off would end it
             result = ap.takeoff(links, float(settings.anchor_height_m + start[2]))
             if result != 0:
-                raise Px4Error(f"ArduCopter refused the take-off (MAV_RESULT {result}); its messages: "
+                raise AutopilotError(f"ArduCopter refused the take-off (MAV_RESULT {result}); its messages: "
                                f"{'; '.join(links.statustexts()[-3:])}")
             links.wait_for(lambda: ap.takeoff_complete(links), 40.0, "the take-off (EXTENDED_SYS_STATE in the air)")
             sender.start()
@@ -549,7 +536,7 @@ def _fly(settings: SitlSettings, links: Px4Links, rec: _Recorder, boards: dict, 
         flight["t_land_s"] = time.monotonic()
         try:
             links.wait_for(lambda: not links.armed(), 40.0, "disarming after the landing")
-        except Px4Error as exc:
+        except AutopilotError as exc:
             flight["events"].append(str(exc))
         flight["t_end_s"] = time.monotonic()
     finally:

@@ -21,9 +21,9 @@ import os
 import signal
 import subprocess
 import tempfile
-import threading
 import time
 
+from mifly.field.sitl.links import AutopilotError, AutopilotLinks
 from mifly.field.worker import Worker
 
 __all__ = ["Px4Process", "Px4Links", "sitl_parameters", "PX4_MODE", "GCS_URL", "TRUTH_URL", "COMPANION_URL",
@@ -51,7 +51,7 @@ QUIET_STREAMS = (24, 26, 27, 29, 30, 33, 36, 42, 62, 63, 64, 65, 74, 83, 85, 87,
                  141, 147, 241, 242)
 
 
-class Px4Error(RuntimeError):
+class Px4Error(AutopilotError):
     """PX4 could not be started, did not answer, or refused a command; the message says which."""
 
 
@@ -144,37 +144,28 @@ class Px4Process:
             self._log = None
 
 
-def _int_param_as_float(value: int) -> float:
-    """PX4 sends and takes INT32 parameters as the int's bytes in PARAM_SET's float field."""
-    import struct
-
-    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-
-
-class Px4Links:
-    """The ground-station and truth links to one PX4 SITL (module docstring). Messages are kept as
+class Px4Links(AutopilotLinks):
+    """The ground-station and truth links to one PX4 SITL (module docstring; the log, waits and commands:
+    :class:`mifly.field.sitl.links.AutopilotLinks`). Messages are kept as
     ``(t_host_s, message)`` lists by type (``log``); ``on_truth(msg, t_host_s)`` is called for every
     HIL_STATE_QUATERNION from the reader thread. ``clock``: the host monotonic clock."""
 
     KEEP = ("HEARTBEAT", "ESTIMATOR_STATUS", "LOCAL_POSITION_NED", "ODOMETRY", "STATUSTEXT", "COMMAND_ACK",
             "PARAM_VALUE", "EXTENDED_SYS_STATE", "ATTITUDE_QUATERNION")
+    Error = Px4Error
+    who = "PX4"
 
     def __init__(self, *, gcs_url: str = GCS_URL, truth_url: str = TRUTH_URL, on_truth=None, clock=time.monotonic):
         from pymavlink import mavutil
 
-        self.clock = clock
+        super().__init__(clock)
         self.on_truth = on_truth
         self.gcs = mavutil.mavlink_connection(gcs_url, source_system=255, source_component=190, dialect="common")
         self.truth = mavutil.mavlink_connection(truth_url, source_system=255, source_component=191, dialect="common")
-        self.log: dict[str, list] = {k: [] for k in self.KEEP}
         self.truth_count = 0
         self.truth_bad = 0
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._workers = [Worker(self._read_gcs, name="px4-gcs"), Worker(self._read_truth, name="px4-truth"),
                          Worker(self._heartbeats, name="px4-heartbeat")]
-        self.target = (1, 1)
-        self._boot_s = clock()
 
     # ---- threads ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -203,8 +194,7 @@ class Px4Links:
             if kind in self.log:
                 if kind == "HEARTBEAT" and m.get_srcComponent() != 1:
                     continue
-                with self._lock:
-                    self.log[kind].append((self.clock(), m))
+                self._keep(kind, self.clock(), m)
 
     def _read_truth(self) -> None:
         while not self._stop.is_set():
@@ -228,67 +218,19 @@ class Px4Links:
         while not self._stop.wait(0.5):
             for c in (self.gcs, self.truth):
                 try:
-                    c.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE)
+                    self.send("heartbeat_send", mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                              mav.MAV_STATE_ACTIVE, link=c)
                 except OSError:
                     pass
 
-    # ---- queries ---------------------------------------------------------------------------------------------
-    def messages(self, kind: str) -> list:
-        with self._lock:
-            return list(self.log[kind])
-
-    def last(self, kind: str):
-        with self._lock:
-            return self.log[kind][-1] if self.log[kind] else None
-
-    def wait_for(self, predicate, timeout_s: float, what: str, poll_s: float = 0.05):
-        """Poll ``predicate()`` until it returns something truthy; Px4Error naming ``what`` on timeout."""
-        end = self.clock() + timeout_s
-        while self.clock() < end:
-            v = predicate()
-            if v:
-                return v
-            if self._stop.wait(poll_s):
-                break
-        raise Px4Error(f"PX4: {what} did not happen within {timeout_s:g} s")
-
-    def armed(self) -> bool:
-        hb = self.last("HEARTBEAT")
-        return bool(hb and hb[1].base_mode & 128)
-
+    # ---- queries and commands: AutopilotLinks, and PX4's own -------------------------------------------------
     def mode(self) -> tuple | None:
+        """PX4's ``(main mode, sub mode)`` from its latest HEARTBEAT's custom_mode."""
         hb = self.last("HEARTBEAT")
         if not hb:
             return None
         cm = int(hb[1].custom_mode)
         return (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
-
-    def statustexts(self) -> list[str]:
-        return [m.text for _, m in self.messages("STATUSTEXT")]
-
-    # ---- commands --------------------------------------------------------------------------------------------
-    def wait_heartbeat(self, timeout_s: float) -> None:
-        """Wait for PX4's heartbeat on the ground-station link and truth on the SIH link."""
-        self.wait_for(lambda: self.last("HEARTBEAT") is not None, timeout_s, "a heartbeat on the ground-station link")
-        hb = self.last("HEARTBEAT")[1]
-        self.target = (hb.get_srcSystem(), hb.get_srcComponent())
-
-    def command_long(self, command: int, *params, link=None) -> None:
-        p = list(params) + [0.0] * (7 - len(params))
-        (link or self.gcs).mav.command_long_send(self.target[0], self.target[1], command, 0, *p)
-
-    def command(self, command: int, *params, timeout_s: float = 3.0, what: str = "") -> int:
-        """Send COMMAND_LONG and wait for its COMMAND_ACK; returns the MAV_RESULT (0 = accepted)."""
-        n0 = len(self.messages("COMMAND_ACK"))
-        for _attempt in range(3):
-            self.command_long(command, *params)
-            try:
-                t, ack = self.wait_for(lambda: next((a for a in self.messages("COMMAND_ACK")[n0:]
-                                                     if a[1].command == command), None), timeout_s / 3, what)
-                return int(ack.result)
-            except Px4Error:
-                continue
-        raise Px4Error(f"PX4 did not acknowledge {what or command}")
 
     def set_message_interval(self, msg_id: int, rate_hz: float, *, link=None) -> None:
         """MAV_CMD_SET_MESSAGE_INTERVAL (511) on ``link`` (the ground-station link by default); ``rate_hz`` 0 stops
@@ -306,9 +248,6 @@ class Px4Links:
         main, sub = PX4_MODE[name]
         return self.command(176, 1.0, float(main), float(sub), what=f"the switch to {name}")
 
-    def arm(self, arm: bool = True) -> int:
-        return self.command(400, 1.0 if arm else 0.0, what="arming" if arm else "disarming")
-
     def land(self) -> int:
         return self.command(21, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, math.nan, what="the landing")
 
@@ -320,5 +259,5 @@ class Px4Links:
         vx, vy, vz = (float(v) for v in velocity_ned_m_s)
         mask = 0b100000000000 if acceleration_ned_m_s2 is not None else 0b100111000000
         ax, ay, az = (0.0, 0.0, 0.0) if acceleration_ned_m_s2 is None else (float(v) for v in acceleration_ned_m_s2)
-        self.gcs.mav.set_position_target_local_ned_send(ms, self.target[0], self.target[1], 1, mask,
-                                                        x, y, z, vx, vy, vz, ax, ay, az, float(yaw_rad), 0.0)
+        self.send("set_position_target_local_ned_send", ms, self.target[0], self.target[1], 1, mask,
+                  x, y, z, vx, vy, vz, ax, ay, az, float(yaw_rad), 0.0)
