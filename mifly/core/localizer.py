@@ -75,6 +75,11 @@ class Localizer:
         self._observer = FrameObserver(self._setup, self.config, self.kernels)  # frames → observation records
         self._fixer = PairFixer(self.config, self.calibration, self._R_mount, self._arms)  # pairs → pose fixes
 
+    @property
+    def f_mod_hz(self) -> dict:
+        """``{"H": Hz, "V": Hz}``: the anchor's nominal modulation frequencies this localizer searches for."""
+        return {n: float(self._setup[n].f_mod_hz) for n in RADAR_NAMES}
+
     def warm_up(self) -> float:
         """Compile ours' estimator kernels (or load them from numba's on-disk cache) now, so that the first frame
         does not pay for it; returns the seconds it took (0.0 on the numpy path). The live pipeline calls it

@@ -13,9 +13,9 @@ def as_finite_array(value, name: str, *, shape: tuple | None = None, dtype=float
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be numeric: {exc}") from None
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # (the method: np.all's dispatch costs more than the test on small arrays)
         raise ValueError(f"{name} contains NaN or infinite values")
-    if shape is not None:
+    if shape is not None and arr.shape != shape:  # an exact match needs no pattern matching
         check_shape(arr, name, shape)
     return arr
 

@@ -12,8 +12,6 @@ stated horizon; the attitude error this adds enters the pose covariance (:func:`
 """
 from __future__ import annotations
 
-import collections
-import itertools
 import math
 import threading
 from dataclasses import dataclass
@@ -125,53 +123,74 @@ class AttitudeHistory:
         self.keep_s, self.max_gap_s, self.history_s = float(keep_s), float(max_gap_s), float(history_s)
         self.future_s = self.history_s if future_s is None else float(future_s)
         self.horizon_s, self.margin_s = float(horizon_s), float(margin_s)
-        self._rate: collections.deque = collections.deque()
-        self._t_array: np.ndarray | None = None  # the times as an array, until the next add (offline: built once)
-        self._t: collections.deque = collections.deque()
-        self._rpy: collections.deque = collections.deque()
-        self._seq: collections.deque = collections.deque()
+        # The samples live in growable arrays, the held ones at [_lo, _hi): a window is then a slice (no copy of
+        # the history per fix), and forgetting old samples only moves _lo.
+        self._lo = self._hi = 0
+        self._tb = np.empty(256)
+        self._rpyb = np.empty((256, 3))
+        self._seqb = np.empty(256, dtype=np.int64)
+        self._rateb = np.full((256, 3), np.nan)  # NaN: no body rate came with the sample
         self._cond = threading.Condition()
         self.refused = 0
+
+    def _make_room(self) -> None:
+        """Room for one more sample at ``_hi`` (``self._cond`` held): the held samples move to the front, into
+        arrays twice as large when they fill more than half."""
+        n = self._hi - self._lo
+        cap = self._tb.shape[0]
+        if 2 * n > cap:
+            cap *= 2
+        for name in ("_tb", "_rpyb", "_seqb", "_rateb"):
+            old = getattr(self, name)
+            new = np.empty((cap,) + old.shape[1:], dtype=old.dtype)
+            new[:n] = old[self._lo:self._hi]
+            setattr(self, name, new)
+        self._lo, self._hi = 0, n
 
     def add(self, t_s: float, rpy_rad, seq: int, rate_rad_s=None) -> bool:
         """Add one sample (``rate_rad_s``: (3,) body rate, rad/s, body frame df, or None when not known)."""
         t_s = float(t_s)
+        rpy = np.asarray(rpy_rad, dtype=float).reshape(3)
+        rate = None if rate_rad_s is None else np.asarray(rate_rad_s, dtype=float).reshape(3)
         with self._cond:
-            if not math.isfinite(t_s) or (self._t and t_s <= self._t[-1]):
+            if not math.isfinite(t_s) or (self._hi > self._lo and t_s <= self._tb[self._hi - 1]):
                 self.refused += 1
                 return False
-            self._t.append(t_s)
-            self._t_array = None
-            self._rpy.append(np.asarray(rpy_rad, dtype=float).copy())
-            self._seq.append(int(seq))
-            self._rate.append(None if rate_rad_s is None else np.asarray(rate_rad_s, dtype=float).reshape(3).copy())
-            while self._t and self._t[0] < t_s - self.keep_s:
-                self._t.popleft(), self._rpy.popleft(), self._seq.popleft(), self._rate.popleft()
+            if self._hi == self._tb.shape[0]:
+                self._make_room()
+            i = self._hi
+            self._tb[i] = t_s
+            self._rpyb[i] = rpy
+            self._seqb[i] = int(seq)
+            self._rateb[i] = np.nan if rate is None else rate
+            self._hi = i + 1
+            lo = self._lo
+            while self._tb[lo] < t_s - self.keep_s:
+                lo += 1
+            self._lo = lo
             self._cond.notify_all()
         return True
 
     def clear(self) -> None:
         with self._cond:
-            self._t.clear(), self._rpy.clear(), self._seq.clear(), self._rate.clear()
-            self._t_array = None
+            self._lo = self._hi = 0
 
     @property
     def latest_s(self) -> float | None:
         with self._cond:
-            return self._t[-1] if self._t else None
+            return float(self._tb[self._hi - 1]) if self._hi > self._lo else None
 
     def __len__(self) -> int:
         with self._cond:
-            return len(self._t)
+            return self._hi - self._lo
 
     def window(self, t_query_s: float) -> AttitudeWindow | NoFix:
         """The samples of the gap-free run bracketing ``t_query_s`` from ``t_query_s − history_s`` to
         ``t_query_s + future_s`` (with the samples just outside, so both ends are bracketed), or a NoFix saying why
         not (no attitude, not yet, a gap, too old)."""
         with self._cond:
-            if self._t_array is None:
-                self._t_array = np.fromiter(self._t, float, len(self._t))
-            t = self._t_array
+            base = self._lo
+            t = self._tb[base:self._hi]
             if t.size == 0:
                 return NoFix(t_query_s, "attitude: no attitude from the flight controller", None)
             j = int(np.searchsorted(t, t_query_s, side="left"))  # first sample ≥ t_query
@@ -196,28 +215,30 @@ class AttitudeHistory:
                     start -= 1
                 else:
                     return NoFix(t_query_s, "attitude gap: an isolated sample at the fix time", None)
-            rpy = np.stack(list(itertools.islice(self._rpy, start, end + 1)))  # (deque indexing is O(n) each)
-            seq0, seq1 = self._seq[start], self._seq[end]
+            rpy = self._rpyb[base + start:base + end + 1].copy()
+            seq0, seq1 = int(self._seqb[base + start]), int(self._seqb[base + end])
         return AttitudeWindow(ImuLog(t[start:end + 1].copy(), rpy), seq0, seq1)
 
     def _propagated(self, t: np.ndarray, t_query_s: float) -> AttitudeWindow | NoFix:
         """The window for a fix instant past the newest sample (``self._cond`` held): the gap-free run ending at
         the newest sample, propagated with its body rate to ``t_query_s + margin_s``."""
         ahead = t_query_s - float(t[-1])
-        rate = self._rate[-1]
+        rate = self._rateb[self._hi - 1].copy()
         if self.horizon_s <= 0.0:
             return NoFix(t_query_s, f"attitude: none yet after the fix time (newest {ahead:.3f} s before it)", None)
         if ahead > self.horizon_s:
             return NoFix(t_query_s, f"attitude: newest sample {ahead:.3f} s before the fix time, beyond the "
                                     f"{self.horizon_s:.3f} s propagation horizon", None)
-        if rate is None or not np.all(np.isfinite(rate)):
+        if not np.isfinite(rate).all():
             return NoFix(t_query_s, f"attitude: newest sample {ahead:.3f} s before the fix time and no body rate "
                                     "to propagate it", None)
         end = t.size - 1
         start = end
         while start > 0 and t[start] > t_query_s - self.history_s and t[start] - t[start - 1] <= self.max_gap_s:
             start -= 1
-        rpy = np.stack(list(itertools.islice(self._rpy, start, end + 1)))
+        base = self._lo
+        rpy = self._rpyb[base + start:base + end + 1]
         until = t_query_s + self.margin_s
         tt, rr = propagate_attitude(t[start:end + 1], rpy, rate, until)
-        return AttitudeWindow(ImuLog(tt, rr), self._seq[start], self._seq[end], propagated_s=ahead, until_s=until)
+        return AttitudeWindow(ImuLog(tt, rr), int(self._seqb[base + start]), int(self._seqb[base + end]),
+                              propagated_s=ahead, until_s=until)

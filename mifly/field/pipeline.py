@@ -362,7 +362,8 @@ class LivePipeline:
 
     def _nofix(self, outcome: NoFix, **kw) -> None:
         self.nofix[reason_key(outcome)] += 1
-        self._record_outcome(fix_record(outcome, **kw), outcome)
+        if self.recorder is not None or self._on_outcome_obs:  # the record is built only for someone to read
+            self._record_outcome(fix_record(outcome, **kw), outcome)
 
     def _handle_frame(self, name: str, sf) -> list:
         st = self.radar_status[name]
@@ -496,6 +497,8 @@ class LivePipeline:
                 vel = None
         self.last_pose = {"t_s": outcome.t_s, "position_m": [float(v) for v in outcome.position_m],
                           "rpy_deg": [math.degrees(float(v)) for v in outcome.rpy_rad], "sent": sent}
+        if self.recorder is None and not self._on_outcome_obs:
+            return
         self._record_outcome(fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent, t_sent_s=t_sent,
                                         reset_counter=d.reset_counter if sent else None,
                                         not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
@@ -524,22 +527,50 @@ class LivePipeline:
         return link.send_vision_position_estimate(fix.t_s, fix.position_m, fix.R_df_a, fix.covariance_m2,
                                                   reset_counter=reset_counter, **kw)
 
-    def warm_up(self, radar_configs: dict) -> None:
-        """One localization of noise frames before streaming, so that the first real pair does not pay for lazy
-        imports and first-call set-up (seconds on a loaded machine, which would make every early pose stale)."""
+    def warm_up(self, radar_configs: dict) -> dict:
+        """Localize before streaming, so that the first real pair pays for no lazy import, first call, compile or
+        cache load (seconds on a loaded machine, which would make every early pose stale): a pair the simulator
+        synthesizes for these chirps with the drone 2 m in front of each anchor (it runs every step of a fix — detection, the
+        fits, the geometry, the pose), then a pair of noise frames (the NoFix path). Returns ``{"seconds": s,
+        "fix": bool}``: how long it took and whether the simulated pair gave a pose (logged when it did not: the
+        first real pair may then still be slow)."""
         from radar_hal.frame import RadarFrame
 
+        t0 = time.perf_counter()
+        imu = ImuLog(np.array([0.0, 1.0]), np.zeros((2, 3)))
+        got_fix = False
+        try:
+            from mifly.sim import FrameSynthesizer, Scenario
+            from mifly.sim.anchor import AnchorModulation
+            from mifly.sim.trajectory import trajectory_static
+
+            singles = getattr(self.localizer, "localizers", None) or {"": self.localizer}
+            for one in singles.values():
+                f_mod = one.f_mod_hz
+                scenario = Scenario(radar_configs={n: radar_configs[n] for n in RADAR_NAMES},
+                                    anchor=AnchorModulation(f_h_hz=f_mod["H"], f_v_hz=f_mod["V"]),
+                                    iq_sign=one.config.iq_sign, seed=0)
+                flight = trajectory_static((0.0, -2.0, 0.0), duration_s=1.0)  # the anchor frame: drone at −y
+                frames = [RadarFrame(frame_number=1, timestamp_s=0.5, codes=FrameSynthesizer(
+                    scenario, flight, radar=n)(radar_configs[n], 1, 0.5 - 0.5 * radar_configs[n].frame_duration_s))
+                          for n in RADAR_NAMES]
+                got_fix = isinstance(one.fix(frames[0], frames[1], imu), PoseFix) or got_fix
+        except (ValueError, TypeError, AttributeError) as exc:  # a configuration the simulator does not model
+            self.log.info("warm-up: no simulated pair for these chirps (%s); noise frames only", exc)
         rng = np.random.default_rng(0)
         frames = []
         for n in RADAR_NAMES:
             cfg = radar_configs[n]
             codes = rng.integers(2000, 2100, (cfg.chirps_per_frame, 2, 2, cfg.samples_per_chirp), dtype=np.uint16)
             frames.append(RadarFrame(frame_number=0, timestamp_s=1.0, codes=codes))
-        imu = ImuLog(np.array([0.9, 1.1]), np.zeros((2, 3)))
         try:
-            self.localizer.fix(frames[0], frames[1], imu)
+            self.localizer.fix(frames[0], frames[1], ImuLog(np.array([0.9, 1.1]), np.zeros((2, 3))))
         except ValueError:
             pass
+        seconds = time.perf_counter() - t0
+        if not got_fix:
+            self.log.info("warm-up: the simulated pair gave no pose; the first real pair may be slow")
+        return {"seconds": seconds, "fix": got_fix}
 
     # --- run ---
     def stop(self) -> None:

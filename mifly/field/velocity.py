@@ -80,15 +80,16 @@ def fit_velocity(t_s: np.ndarray, position_m: np.ndarray, covariance_m2: np.ndar
             raise ValueError(f"{name} must be finite")
     if not (math.isfinite(accel_m_s2) and accel_m_s2 >= 0):
         raise ValueError(f"accel_m_s2 must be a finite number ≥ 0, got {accel_m_s2!r}")
-    tc = t - t.mean()
+    t_mean = t.mean()
+    tc = t - t_mean
     stt = float(tc @ tc)
     if not stt > 0.0:
         raise ValueError("t_s must not be all equal")
     w = tc / stt
     v = w @ p
-    cov = np.einsum("i,ijk->jk", w * w, c)
-    lag = float(t.max() - t.mean())
-    cov = cov + np.eye(3) * (accel_m_s2 * lag) ** 2
+    cov = ((w * w) @ c.reshape(n, 9)).reshape(3, 3)  # Σ c_i² Σ_i
+    lag = float(t.max() - t_mean)
+    cov.flat[::4] += (accel_m_s2 * lag) ** 2
     return v, 0.5 * (cov + cov.T)
 
 
@@ -114,16 +115,15 @@ class VelocityTrack:
         c = self.config
         if restart or (self._fixes and not t_s > self._fixes[-1][0]):
             self._fixes.clear()
-        self._fixes.append((float(t_s), np.asarray(position_m, dtype=float).copy(),
-                            np.asarray(covariance_m2, dtype=float).reshape(3, 3).copy()))
+        self._fixes.append((float(t_s), np.array(position_m, dtype=float).reshape(3),
+                            np.array(covariance_m2, dtype=float).reshape(3, 3)))
         while self._fixes[0][0] < t_s - c.window_s:
             self._fixes.popleft()
         if len(self._fixes) < c.min_fixes or t_s - self._fixes[0][0] < 0.5 * c.window_s:
             return None
-        t = np.array([f[0] for f in self._fixes])
-        v, cov = fit_velocity(t, np.stack([f[1] for f in self._fixes]), np.stack([f[2] for f in self._fixes]),
-                              c.accel_m_s2)
-        if float(np.linalg.norm(v)) > c.max_speed_m_s:
+        ts, ps, cs = zip(*self._fixes)
+        v, cov = fit_velocity(np.array(ts), np.array(ps), np.array(cs), c.accel_m_s2)
+        if math.sqrt(float(v @ v)) > c.max_speed_m_s:
             self.outliers += 1
             return None
         self.estimates += 1

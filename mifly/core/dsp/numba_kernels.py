@@ -353,13 +353,21 @@ def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, ne
     """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place; the windowed residual of
     its first step into ``wresid (2Q, N)`` when ``need_resid`` (a next CLEAN round will look at it)."""
     N = Xs.shape[0] // 2
-    C = 2 + nk
+    # Only the valid tones are columns: an invalid slot's column would be masked to zero, and a zero column adds
+    # exact zeros to every product, nothing to the amplitudes and no step (tones._joint_fit's col_mask), so leaving
+    # it out gives the same fit for less work (5–8 of the 12 slots are valid in a typical frame).
+    slots = np.empty(nk, np.int64)
+    n_on = 0
+    for j in range(nk):
+        if valid[j]:
+            slots[n_on] = j
+            n_on += 1
+    C = 2 + n_on
     k_all = np.empty(C)
     k_all[:2] = kappa
-    k_all[2:] = kappa_int[:nk]
+    for i in range(n_on):
+        k_all[2 + i] = kappa_int[slots[i]]
     mask = np.ones(C)
-    for j in range(nk):
-        mask[2 + j] = 1.0 if valid[j] else 0.0
     for i in range(newton_steps):
         mode = 1 if (i == 0 and need_resid) else 0
         _, _, dk, _ = _joint_fit(Xs, xw_split, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
@@ -367,8 +375,9 @@ def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, ne
     for s in range(2):
         kappa[s] = min(max(k_all[s], kappa0[s] - 0.5), kappa0[s] + 0.5)
     T = trT.shape[0]
-    for j in range(nk):
-        ki = k_all[2 + j]
+    for i in range(n_on):
+        j = slots[i]
+        ki = k_all[2 + i]
         drift = abs(ki - kappa_det[j]) > 0.75
         into_trend = T > 0 and _circ_dist(ki, 0.0, N) < 0.5
         v = valid[j] and not (drift or into_trend)
@@ -569,17 +578,23 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
                     max_step, wresid, False)
 
     # ---- the final fit: amplitudes, residual and each sideband's step on each RX alone
-    C = 2 + used
-    k_all = np.empty(C)
-    k_all[:2] = kappa
-    k_all[2:] = kappa_int[:used]
-    mask = np.ones(C)
     n_valid = 0
-    for j in range(used):
-        mask[2 + j] = 1.0 if valid[j] else 0.0
     for j in range(K):
         if valid[j]:
             n_valid += 1
+    n_on = 0  # the valid tones only (as in _relax_pass)
+    for j in range(used):
+        if valid[j]:
+            n_on += 1
+    C = 2 + n_on
+    k_all = np.empty(C)
+    k_all[:2] = kappa
+    i = 2
+    for j in range(used):
+        if valid[j]:
+            k_all[i] = kappa_int[j]
+            i += 1
+    mask = np.ones(C)
     res_split = np.empty((2 * Q, N), np.float32)
     Mt, amp_s, _, dk_rx = _joint_fit(Xs, xs_split, k_all, mask, 2, trT, gfac, hann, max_step, 2, n_rx, res_split)
     A = np.empty((2, N), np.complex64)  # the sidebands' (trend-projected) columns

@@ -128,10 +128,20 @@ def ned_from_anchor(heading_deg) -> np.ndarray:
     return ned_from_local_frd(heading_deg) @ FRD_FROM_RFU
 
 
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
+
 def _rotations(R, name: str) -> np.ndarray:
     R = as_finite_array(R, name, shape=(..., 3, 3))
-    RtR = np.swapaxes(R, -1, -2) @ R
-    if float(np.abs(RtR - np.eye(3)).max()) > 1e-6 or not np.all(np.linalg.det(R) > 0):
+    if R.ndim == 2:  # one matrix (every pose sent): the same test without the batch machinery
+        (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        ok = float(np.abs(R.T @ R - _EYE3).max()) <= 1e-6 and det > 0
+    else:
+        RtR = np.swapaxes(R, -1, -2) @ R
+        ok = float(np.abs(RtR - _EYE3).max()) <= 1e-6 and bool(np.all(np.linalg.det(R) > 0))
+    if not ok:
         raise ValueError(f"{name} must be a rotation matrix (orthonormal, det +1)")
     return R
 
@@ -167,9 +177,21 @@ def _cov(c, name: str, shape=(3, 3)) -> np.ndarray:
     c = as_finite_array(c, name, shape=shape)
     if float(np.abs(c - c.T).max()) > 1e-9 * max(float(np.abs(c).max()), 1e-12):
         raise ValueError(f"{name} must be symmetric")
-    if np.any(np.diag(c) < 0):
+    if float(c.diagonal().min()) < 0:
         raise ValueError(f"{name} must have a non-negative diagonal")
     return 0.5 * (c + c.T)
+
+
+def _frd(c: np.ndarray) -> np.ndarray:
+    """``FRD_FROM_RFU @ c @ FRD_FROM_RFU.T`` of a (3, 3) matrix, as the permutation and sign it is (exact)."""
+    out = c[_FRD_PERM][:, _FRD_PERM]
+    out *= _FRD_SIGNS
+    out += 0.0  # −0.0 → +0.0, as the matrix product gives it
+    return out
+
+
+_FRD_PERM = np.array([1, 0, 2])
+_FRD_SIGNS = np.array([[1.0, 1.0, -1.0], [1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]])
 
 
 def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None, *, heading_deg=None) -> np.ndarray:
@@ -190,6 +212,10 @@ def pose_covariance_21(position_cov_m2, rotation_cov_rad2=None, cross_cov=None, 
     """
     if position_cov_m2 is None:
         return np.full(21, np.nan)
+    if rotation_cov_rad2 is None and cross_cov is None and heading_deg is None:  # ODOMETRY's case: position only
+        full = np.full((6, 6), np.nan)
+        full[:3, :3] = _frd(_cov(position_cov_m2, "position_cov_m2"))
+        return full[_TRIU]
     full = np.full((6, 6), np.nan)
     F = FRD_FROM_RFU if heading_deg is None else ned_from_anchor(heading_deg)
     full[:3, :3] = F @ _cov(position_cov_m2, "position_cov_m2") @ F.T
@@ -229,4 +255,4 @@ def quality_from_covariance(position_cov_m2) -> int:
     sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0))
     if sigma <= QUALITY_BEST_SIGMA_M:
         return 100
-    return int(np.clip(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1, 100))
+    return int(min(max(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1), 100))
