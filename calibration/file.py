@@ -13,6 +13,11 @@ Layout (``version: 1``; meanings of every value in hw_docs/frames.md §7, the pr
       V: {...}
     imu_time_offset_s: 0.0042
     heading_deg: 73.5              # or null where not calibrated
+    imu_noise:                     # optional (`mifly calibrate imu`, hw_docs/fusion.md §3.2): all four, or none
+      gyro_noise_density: 5.0e-4   # rad/s/√Hz
+      accel_noise_density: 4.0e-3  # m/s²/√Hz
+      gyro_bias_walk: 2.0e-5       # rad/s²/√Hz
+      accel_bias_walk: 2.0e-4      # m/s³/√Hz
     sigma:                         # optional; 1-σ per parameter, names as in `mifly calibrate solve --json`
       H.rx_phase_offset_rad: 0.003
       H.R_body_from_radar: 0.05    # one angle, degrees
@@ -21,6 +26,11 @@ Layout (``version: 1``; meanings of every value in hw_docs/frames.md §7, the pr
       date: "2026-12-15T10:00:00+00:00"
       tool_version: "0.1.0"
       residuals: {...}
+      imu_noise: {...}             # with an imu_noise block: the still recording, per-axis values, Allan summary
+
+A file without ``imu_noise`` (every file written before it existed) loads as before; adding an optional block does
+not change the version (the rule of hw_docs/recording-format.md §7: only a changed meaning or encoding of an
+existing field does). An older mifly refuses a file with the block, naming it as an unknown field.
 
 :func:`load_calibration` is what ``mifly run``, ``mifly localize`` and ``mifly rehearse`` call; every problem with
 a file raises :class:`CalibrationFileError` (a ValueError) whose message names the file and the field.
@@ -36,7 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 
-from mifly.core.calibration_record import Calibration, RadarCalibration
+from mifly.core.calibration_record import IMU_NOISE_NAMES, Calibration, RadarCalibration
 from mifly.core.frames import RADAR_NAMES
 
 __all__ = ["FILE_VERSION", "CalibrationFile", "CalibrationFileError", "load_calibration", "load_calibration_file",
@@ -62,7 +72,7 @@ PARAMETER_NAMES = tuple(f"{r}.{p}" for r in RADAR_NAMES for p in ("rx_phase_offs
     + ("imu_time_offset_s", "heading_deg")
 
 _RADAR_FIELDS = ("rx_phase_offset_rad", "range_bias_m", "R_body_from_radar", "lever_arm_m", "latency_s")
-_TOP_FIELDS = ("version", "radars", "imu_time_offset_s", "heading_deg", "sigma", "provenance")
+_TOP_FIELDS = ("version", "radars", "imu_time_offset_s", "heading_deg", "imu_noise", "sigma", "provenance")
 
 
 class CalibrationFileError(ValueError):
@@ -97,6 +107,8 @@ def calibration_text(calibration: Calibration, sigma: dict | None = None, proven
     d = calibration.to_dict()
     doc = {"version": FILE_VERSION, "radars": d["radars"], "imu_time_offset_s": d["imu_time_offset_s"],
            "heading_deg": d["heading_deg"]}
+    if calibration.imu_noise is not None:
+        doc["imu_noise"] = {k: calibration.imu_noise[k] for k in IMU_NOISE_NAMES}
     if sigma:
         doc["sigma"] = {str(k): _plain(v) for k, v in sigma.items()}
         _check_sigma(doc["sigma"], "calibration")
@@ -212,8 +224,9 @@ def parse_calibration_document(doc, where: str = "calibration") -> CalibrationFi
     heading = doc.get("heading_deg")
     if heading is not None:
         heading = _number(heading, "heading_deg", fail)
+    imu_noise = _imu_noise_block(doc.get("imu_noise"), fail)
     try:
-        cal = Calibration(radars=cal_radars, imu_time_offset_s=offset, heading_deg=heading)
+        cal = Calibration(radars=cal_radars, imu_time_offset_s=offset, heading_deg=heading, imu_noise=imu_noise)
     except ValueError as exc:
         name = next((k for k in ("imu_time_offset_s", "heading_deg") if str(exc).startswith(k)), "calibration")
         fail(name, str(exc)[len(name):].strip() if name != "calibration" else str(exc))
@@ -227,7 +240,32 @@ def parse_calibration_document(doc, where: str = "calibration") -> CalibrationFi
     if "recordings" in prov and not (isinstance(prov["recordings"], list)
                                      and all(isinstance(x, str) for x in prov["recordings"])):
         fail("provenance.recordings", "must be a list of file names")
+    if "imu_noise" in prov and not isinstance(prov["imu_noise"], dict):
+        fail("provenance.imu_noise", "must be a mapping")
     return CalibrationFile(calibration=cal, sigma={str(k): float(v) for k, v in sigma.items()}, provenance=prov)
+
+
+def _imu_noise_block(block, fail) -> dict | None:
+    """The ``imu_noise`` block's four numbers (None when absent), each checked against the filter's own limits."""
+    if block is None:
+        return None
+    from mifly.core.ekf.config import IMU_NOISE_FIELDS
+
+    if not isinstance(block, dict):
+        fail("imu_noise", f"must be a mapping of {', '.join(IMU_NOISE_NAMES)}")
+    unknown = sorted(set(map(str, block)) - set(IMU_NOISE_NAMES))
+    if unknown:
+        fail(f"imu_noise.{unknown[0]}", f"unknown field (allowed: {', '.join(IMU_NOISE_NAMES)})")
+    out = {}
+    for name in IMU_NOISE_NAMES:
+        unit, hi = IMU_NOISE_FIELDS[name]
+        if name not in block:
+            fail(f"imu_noise.{name}", f"missing ({unit}; the block holds all four numbers or is left out)")
+        v = _number(block[name], f"imu_noise.{name}", fail)
+        if not 0 < v <= hi:
+            fail(f"imu_noise.{name}", f"must be > 0 and <= {hi:g} ({unit}), got {v!r}")
+        out[name] = v
+    return out
 
 
 def _check_sigma(sigma: dict, where: str) -> None:

@@ -1,4 +1,5 @@
-"""PNG plots of a calibration fit: measured against fitted, and residuals, per station and radar."""
+"""PNG plots of a calibration fit: measured against fitted, and residuals, per station and radar; and the IMU's
+Allan deviations with the lines fitted to them (``mifly calibrate imu --plot``)."""
 from __future__ import annotations
 
 import os
@@ -7,7 +8,7 @@ import numpy as np
 
 from mifly.core.frames import RADAR_NAMES, wrap_angle
 
-__all__ = ["plot_fit"]
+__all__ = ["plot_fit", "plot_allan"]
 
 
 def plot_fit(fit: list, out_dir: str) -> list:
@@ -62,3 +63,47 @@ def plot_fit(fit: list, out_dir: str) -> list:
     plt.close(fig)
     paths.append(path)
     return paths
+
+
+def plot_allan(result, path: str, title: str = "") -> str:
+    """A PNG at ``path`` of ``result``'s Allan deviations (:class:`calibration.imu_noise.ImuNoiseResult`): per sensor
+    each axis's curve with its ±1σ band, the fitted −½ and +½ lines of each axis (dashed where only a bound is
+    known) and the points read off them (N at τ = 1 s, K at τ = 3 s). Returns ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from calibration.imu_noise import AXES, BIAS_WALK_TAU_S, MIN_FIT_CLUSTERS, SENSORS, UNITS, WHITE_NOISE_TAU_S
+
+    fig, panels = plt.subplots(1, 2, figsize=(12, 5))
+    colours = ("tab:red", "tab:green", "tab:blue")
+    for ax, sensor in zip(panels, SENSORS):
+        c = result.curves[sensor]
+        for i, (name, col) in enumerate(zip(AXES, colours)):
+            a = result.axes[sensor][name]
+            s = c.adev[:, i]
+            ax.loglog(c.tau_s, s, "-", color=col, lw=1.2, label=f"{name}")
+            ax.fill_between(c.tau_s, s * (1 - c.rel_sigma), s * (1 + c.rel_sigma), color=col, alpha=0.15, lw=0)
+            t = np.logspace(np.log10(c.tau_s[0]), np.log10(c.tau_s[-1]), 50)
+            ax.loglog(t, a.noise_density / np.sqrt(t), ":" if not a.noise_density_resolved else "--", color=col,
+                      lw=0.8)
+            ax.loglog(t, a.bias_walk * np.sqrt(t / 3.0), ":" if not a.bias_walk_resolved else "--", color=col,
+                      lw=0.8)
+            ax.loglog([WHITE_NOISE_TAU_S], [a.noise_density], "o", color=col, ms=5)
+            ax.loglog([BIAS_WALK_TAU_S], [a.bias_walk], "s", color=col, ms=5)
+        reliable = c.tau_s[c.clusters >= MIN_FIT_CLUSTERS]
+        if reliable.size:
+            ax.axvline(reliable[-1], color="0.4", lw=0.8, ls="-.", label=f"T/{MIN_FIT_CLUSTERS}: fitted up to here")
+        u = UNITS[sensor]
+        ax.set_xlabel("τ (s)")
+        ax.set_ylabel(f"Allan deviation ({u['sample']})")
+        ax.set_title(f"{sensor}: −½ line (N at 1 s, ●), +½ line (K at 3 s, ■); dotted: bound only", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, format="png")
+    plt.close(fig)
+    return path

@@ -274,6 +274,14 @@ def show_cmd(file, as_json):
                f"{_pm(f.sigma, 'imu_time_offset_s', '{:.2f}', 1000)}; heading "
                + ("not calibrated" if cal.heading_deg is None else
                   f"{cal.heading_deg:.2f}°{_pm(f.sigma, 'heading_deg', '{:.2f}')}"))
+    if cal.imu_noise is not None:
+        from mifly.core.ekf.config import IMU_NOISE_FIELDS
+
+        src = (f.provenance.get("imu_noise") or {})
+        click.echo("imu_noise " + ", ".join(f"{k} {v:.3e} {IMU_NOISE_FIELDS[k][0]}" for k, v in cal.imu_noise.items())
+                   + (f" (from {src.get('recording', '?')}, {src.get('date', '?')})" if src else ""))
+    else:
+        click.echo("imu_noise not identified (`mifly calibrate imu`)")
     p = f.provenance
     if p:
         click.echo(f"made {p.get('date', '?')} by mifly {p.get('tool_version', '?')} from "
@@ -405,6 +413,8 @@ IMU_CLOCK_MEANING = {"fc": "FC time_boot_ms − host clock",
 def _save_result(out_path, result, recordings, imu_clock: str | None = None) -> dict:
     """Write the solve's calibration file through the one output rule (``out_path``: a path, replaced if it
     exists, or an already checked :class:`mifly.cli.outputs.Output`); returns the residuals recorded with it."""
+    from dataclasses import replace
+
     from calibration.file import calibration_text
     from mifly.cli.outputs import Output, check_output, write_output
 
@@ -415,9 +425,28 @@ def _save_result(out_path, result, recordings, imu_clock: str | None = None) -> 
         provenance["imu_clock"] = imu_clock
         provenance["imu_time_offset_meaning"] = IMU_CLOCK_MEANING[imu_clock]
     target = out_path if isinstance(out_path, Output) else check_output(out_path, "-o", overwrite=True)
-    write_output(target, calibration_text(result.calibration, sigma=_sigma_map(result.parameters),
-                                          provenance=provenance))
+    cal = result.calibration
+    kept = _kept_imu_noise(target)
+    if kept is not None:   # the IMU's noise belongs to the IMU, not to the radars' calibration: it stays
+        cal = replace(cal, imu_noise=kept.calibration.imu_noise)
+        if "imu_noise" in kept.provenance:
+            provenance["imu_noise"] = kept.provenance["imu_noise"]
+        click.echo(f"mifly: {target.path}: its imu_noise block (`calibrate imu`) is kept", err=True)
+    write_output(target, calibration_text(cal, sigma=_sigma_map(result.parameters), provenance=provenance))
     return residuals
+
+
+def _kept_imu_noise(target):
+    """The calibration file a solve is about to replace, when it holds an imu_noise block (else None)."""
+    from calibration.file import CalibrationFileError, load_calibration_file
+
+    if target.kind != "replace":
+        return None
+    try:
+        f = load_calibration_file(target.real)
+    except CalibrationFileError:
+        return None
+    return f if f.calibration.imu_noise is not None else None
 
 
 from mifly.cli.mavlink import link_security_options  # noqa: E402  (the guide's link-security options)
@@ -492,3 +521,164 @@ def guide_cmd(radar_h, radar_v, mavlink_url, out_path, record_dir, arms, anchor_
                        f"motion and run `mifly calibrate solve`)", EXIT_REFUSED)
     click.echo(_parameters_text(outcome.result.parameters, outcome.result.rx_order_reversed))
     click.echo(f"calibration written to {out_path} (recordings in {record_dir})")
+
+
+#: ``mifly calibrate imu``: the still recording cannot be read / holds no IMU samples.
+EXIT_UNREADABLE_RECORDING = 9
+EXIT_NO_IMU_SAMPLES = 15
+
+_IMU_JSON_HELP = ('Print one JSON object on stdout and nothing else there: {"recording", "kind" (csv | '
+                  'flight-recording), "axes_meaning", "samples", "duration_s", "sample_interval_s", "imu_noise": '
+                  '{gyro_noise_density, accel_noise_density, gyro_bias_walk, accel_bias_walk} (what the filter '
+                  'gets: the largest axis), "axes": {gyro|accel: {x|y|z: {noise_density, noise_density_sigma, '
+                  'noise_density_resolved, bias_walk, bias_walk_sigma, bias_walk_resolved, bias_walk_fit, '
+                  'bias_instability, bias_instability_tau_s, bias_instability_resolved, fit_chi2_per_dof, fit_ok, '
+                  'fit_tau_range_s}}}, "units": {gyro|accel: {...}}, "allan": {gyro|accel: {tau_s, clusters, x, y, '
+                  'z}}, "notes", "warnings", "file" (the calibration file written, or null), "plot" (or null)}; '
+                  'σ are 1-σ, null where only an upper bound is known.')
+
+
+def _fmt_sigma(v: float, s) -> str:
+    return f"± {s / v * 100:4.1f} %" if s is not None and v > 0 else "(bound) "
+
+
+def _imu_text(result, rec, path: str) -> list[str]:
+    """The per-axis table and the Allan curve summary of ``calibrate imu``."""
+    import numpy as np
+
+    from calibration.imu_noise import AXES, SENSORS, UNITS
+
+    lines = [f"{path}: {result.samples} samples over {result.duration_s:.1f} s at "
+             f"{1.0 / result.sample_interval_s:.1f} Hz (axes: {rec.axes})"]
+    for sensor in SENSORS:
+        u = UNITS[sensor]
+        lines.append(f"{sensor:5s}  noise density, −½ at 1 s ({u['noise_density']})   bias walk, +½ at 3 s "
+                     f"({u['bias_walk']})   bias instability ({u['bias_instability']})   fit χ²/dof")
+        for ax in AXES:
+            a = result.axes[sensor][ax]
+            nd = f"{a.noise_density:9.3e} {_fmt_sigma(a.noise_density, a.noise_density_sigma)}"
+            bw = (f"{a.bias_walk:9.3e} {_fmt_sigma(a.bias_walk, a.bias_walk_sigma)}" if a.bias_walk_resolved else
+                  f"≤ {a.bias_walk:9.3e} (+½ not seen)")
+            bi = f"{'≤ ' if not a.bias_instability_resolved else ''}{a.bias_instability:9.3e} at {a.bias_instability_tau_s:.3g} s"
+            lines.append(f"  {ax}    {nd:<36s}  {bw:<34s}  {bi:<28s}  {a.fit_chi2_per_dof:.2f}"
+                         + ("" if a.fit_ok else "  POOR FIT"))
+    for sensor in SENSORS:
+        c = result.curves[sensor]
+        reliable = c.clusters >= 9
+        decades = [t for t in (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+                   if c.tau_s[0] <= t <= c.tau_s[reliable][-1]]
+        cells = []
+        for t in decades:
+            i = int(np.argmin(np.abs(np.log(c.tau_s / t))))
+            cells.append(f"{t:g} s: " + "/".join(f"{c.adev[i, k]:.2e}" for k in range(3)))
+        lines.append(f"Allan deviation {sensor} x/y/z ({UNITS[sensor]['sample']}; τ {c.tau_s[0]:.3g}–"
+                     f"{c.tau_s[reliable][-1]:.3g} s reliable, to {c.tau_s[-1]:.3g} s): " + ", ".join(cells))
+    v = result.filter_values()
+    lines.append("filter (the largest axis): " + ", ".join(
+        f"{k} {v[k]:.3e}" for k in ("gyro_noise_density", "accel_noise_density", "gyro_bias_walk",
+                                    "accel_bias_walk")))
+    return lines
+
+
+def _imu_provenance(result, rec, path: str) -> dict:
+    import datetime as dt
+
+    from calibration.file import tool_version
+
+    return {"recording": os.path.abspath(path), "kind": rec.kind, "axes": rec.axes,
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "tool_version": tool_version(),
+            "samples": result.samples, "duration_s": round(result.duration_s, 6),
+            "sample_rate_hz": round(1.0 / result.sample_interval_s, 6),
+            "method": "overlapping Allan deviation; N: the −½ line at τ = 1 s, K: the +½ line at τ = 3 s, the "
+                      "largest axis of each sensor (hw_docs/fusion.md §3.2)",
+            "per_axis": {s: {ax: a.to_json() for ax, a in d.items()} for s, d in result.axes.items()},
+            "notes": list(result.notes)}
+
+
+@calibrate.command("imu")
+@click.argument("recording", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="Calibration file (from `calibrate solve`) to put the IMU noise in (its imu_noise block; the rest "
+                   "is kept). Without it the values are only printed.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an imu_noise block the -o file already holds (and a --plot file that exists).")
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None,
+              help="Write a PNG of the Allan deviations with the fitted −½ and +½ lines here.")
+@click.option("--json", "as_json", is_flag=True, help=_IMU_JSON_HELP)
+def imu_cmd(recording, out_path, overwrite, plot_path, as_json):
+    """Identify the IMU's noise from a still recording by Allan deviation (hw_docs/fusion.md §3.2).
+
+    RECORDING: a flight recording with HIGHRES_IMU messages (`mifly run --record`, the drone standing still) or a
+    CSV with the header t_s,gx_rad_s,gy_rad_s,gz_rad_s,ax_m_s2,ay_m_s2,az_m_s2. Prints per axis the white-noise
+    density (the −½ slope read at τ = 1 s), the bias random walk (the +½ slope read at τ = 3 s) and the bias
+    instability, and the Allan curve; with -o keeps the four numbers the filter takes (the largest axis of each) in
+    the calibration file, where `mifly localize --method ekf` finds them. A slope the recording is too short to
+    show is reported as an upper bound and that bound is used. Record at least 30 min (hours for a real MEMS part).
+    """
+    from dataclasses import replace
+
+    from calibration.file import CalibrationFileError, calibration_text, load_calibration_file
+    from calibration.imu_noise import identify_imu_noise
+    from calibration.imu_still import NoImuSamples, UnreadableRecording, read_still_recording
+    from mifly.cli.outputs import check_output, output_path, refuse_inputs, write_output
+
+    calib = target = plot_target = None
+    if out_path is not None:          # before the work: the file must be a calibration file this tool reads
+        if not os.path.isfile(out_path):
+            raise CliError(f"-o {out_path}: no such calibration file: `calibrate imu` adds the IMU noise to the "
+                           "calibration file of `mifly calibrate solve` (without -o it only prints)", 2)
+        try:
+            calib = load_calibration_file(out_path)
+        except CalibrationFileError as exc:
+            raise CliError(str(exc), 2) from None
+        if calib.calibration.imu_noise is not None and not overwrite:
+            made = (calib.provenance.get("imu_noise") or {}).get("date", "an earlier run")
+            raise CliError(f"-o {out_path} already holds an imu_noise block ({made}): pass --overwrite to "
+                           "replace it", 2)
+        target = check_output(out_path, "-o", overwrite=True)
+        refuse_inputs(target, [recording], "the recording")
+    if plot_path is not None:
+        plot_target = check_output(plot_path, "--plot", overwrite=overwrite)
+        refuse_inputs(plot_target, [recording, out_path], "the recording or the calibration file")
+    if not os.path.isfile(recording):
+        raise CliError(f"{recording}: no such file", 2)
+    try:
+        rec = read_still_recording(recording)
+    except UnreadableRecording as exc:
+        raise CliError(str(exc), EXIT_UNREADABLE_RECORDING) from None
+    except NoImuSamples as exc:
+        raise CliError(str(exc), EXIT_NO_IMU_SAMPLES) from None
+    except ValueError as exc:
+        raise CliError(str(exc), 2) from None
+    for w in rec.warnings:
+        click.echo(f"mifly: warning: {w}", err=True)
+    try:
+        result = identify_imu_noise(rec.t_s, rec.gyro_rad_s, rec.accel_m_s2, t_name=rec.t_name,
+                                    gyro_name=rec.gyro_name, accel_name=rec.accel_name)
+    except ValueError as exc:
+        raise CliError(str(exc), 2) from None
+    values = result.filter_values()
+    if target is not None:
+        prov = dict(calib.provenance)
+        prov["imu_noise"] = _imu_provenance(result, rec, recording)
+        text = calibration_text(replace(calib.calibration, imu_noise=values), sigma=calib.sigma, provenance=prov)
+        write_output(target, text)
+    if plot_target is not None:
+        from calibration.plots import plot_allan
+
+        with output_path(plot_target) as tmp:
+            plot_allan(result, tmp, title=f"{os.path.basename(recording)}: {result.duration_s:.0f} s at "
+                                          f"{1.0 / result.sample_interval_s:.0f} Hz")
+    if as_json:
+        out = {"recording": recording, "kind": rec.kind, "axes_meaning": rec.axes, **result.to_json(),
+               "warnings": list(rec.warnings), "file": out_path, "plot": plot_path}
+        click.echo(json.dumps(_jsonable(out)))
+        return
+    for line in _imu_text(result, rec, recording):
+        click.echo(line)
+    for note in result.notes:
+        click.echo(f"note: {note}")
+    if plot_path:
+        click.echo(f"plot: {plot_path}")
+    if out_path:
+        click.echo(f"IMU noise written to {out_path} (imu_noise; `mifly localize --method ekf` uses it)")

@@ -89,7 +89,7 @@ def open_recording(path: str, calibration=None):
 
 def load_imu_noise(path: str | None):
     """``(FilterConfig, source)``: the filter's settings with the IMU noise of the YAML file at ``path`` (an
-    ``imu:`` block, hw_docs/fusion.md §3.1), or the defaults (the simulator's IMU) when None; CliError exit 2."""
+    ``imu:`` block, hw_docs/fusion.md §3.1), or ``(FilterConfig(), None)`` when None; CliError exit 2."""
     import yaml
 
     from calibration.file import NumberLoader
@@ -112,14 +112,43 @@ def load_imu_noise(path: str | None):
         raise CliError(str(exc), 2) from None
 
 
-def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float) -> tuple[list[dict], dict]:
+def imu_noise_setting(config, noise_file: str | None, calibration, calibration_file: str | None,
+                      recording: str) -> tuple:
+    """``(FilterConfig, {"source", "file", <the four numbers>})``: ``--imu-noise`` when given (``config`` is its
+    FilterConfig), else the IMU noise of the calibration in use — ``--calibration FILE``'s, or the one recorded with
+    the flight (``mifly calibrate imu``, hw_docs/fusion.md §3.2) — else the defaults (the simulator's IMU)."""
+    from dataclasses import replace
+
+    from mifly.core.ekf import IMU_NOISE_FIELDS, FilterConfig
+
+    if noise_file is not None:
+        source, where = "imu-noise-file", noise_file
+    elif calibration is not None and calibration.imu_noise is not None:
+        source = "calibration-file" if calibration_file is not None else "recording"
+        where = calibration_file if calibration_file is not None else recording
+        try:
+            config = replace(FilterConfig(), **calibration.imu_noise)
+        except ValueError as exc:
+            what = "--calibration " + calibration_file if calibration_file else f"{recording}: the recorded calibration"
+            raise CliError(f"{what}: imu_noise: {str(exc).splitlines()[0]}",
+                           2 if calibration_file else EXIT_RECORDING) from None
+    else:
+        source, where, config = "default", None, FilterConfig()
+    return config, {"source": source, "file": where, **{k: getattr(config, k) for k in IMU_NOISE_FIELDS}}
+
+
+def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *, imu_noise_file: str | None = None,
+                 calibration_file: str | None = None) -> tuple[list[dict], dict]:
     """``(rows, summary)``: method "ekf" (and, with ``smooth``, the RTS smoother) over the recording at ``path`` —
-    poses CSV rows at ``rate_hz`` (:func:`mifly.offline.smoothing.track_rows`) and counts for the summary."""
+    poses CSV rows at ``rate_hz`` (:func:`mifly.offline.smoothing.track_rows`) and counts for the summary, whose
+    ``imu_noise`` says which IMU noise the filter used (:func:`imu_noise_setting`; ``config`` is the one of
+    ``imu_noise_file`` when that is given)."""
     from mifly.core.fix import RadarObservation
     from mifly.flight_recording import RecordingError
     from mifly.offline.smoothing import NoInertialData, ekf_tracks, inertial_from_recording, track_rows
 
     reader, chirp, calibration, localizer, site = open_recording(path, calibration)
+    config, imu_noise = imu_noise_setting(config, imu_noise_file, calibration, calibration_file, path)
     if site is not None:
         raise CliError(f"{path}: --method ekf: a site recording (several anchors) is not supported, the filter "
                        "knows one anchor; use --method single", 2)
@@ -152,7 +181,7 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float) -
     summary = {"imu_samples": len(inertial), "observations": n_obs,
                "accepted": sum(1 for u in radar if u.accepted),
                "initializations": sum(1 for u in track.updates if u.initialized),
-               "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix")}
+               "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix"), "imu_noise": imu_noise}
     return rows, summary
 
 
@@ -213,7 +242,10 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
 @click.option("--json", "as_json", is_flag=True,
               help='Print {"pairs", "fixes", "nofix": {reason: count}, "poses": CSV path or null} on stdout, plus '
                    '"live" when the live run made a different number of fixes and "recording" when the file is '
-                   "damaged or cut.")
+                   'damaged or cut. --method ekf: {"method", "smoothed", "imu_samples", "observations", "accepted", '
+                   '"initializations", "rows", "valid", "imu_noise": {"source": imu-noise-file | calibration-file | '
+                   'recording | default, "file", gyro_noise_density, accel_noise_density, gyro_bias_walk, '
+                   'accel_bias_walk}, "poses"}.')
 @click.option("--method", type=click.Choice(["single", "ekf"]), default=None,
               help="single: the single-shot fixes of every H/V pair, as live (default); ekf: the IMU-radar filter "
                    "over every frame and the recorded HIGHRES_IMU (hw_docs/fusion.md).")
@@ -222,7 +254,8 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
                    "the whole flight, with its covariance.")
 @click.option("--imu-noise", "imu_noise_file", type=click.Path(dir_okay=False), default=None,
               help="YAML with the IMU's noise (imu: gyro_noise_density, accel_noise_density, gyro_bias_walk, "
-                   "accel_bias_walk; hw_docs/fusion.md §3.1) for --method ekf; default the simulator's.")
+                   "accel_bias_walk; hw_docs/fusion.md §3.1) for --method ekf; it wins over the calibration's "
+                   "imu_noise (`mifly calibrate imu`), and without either the simulator's IMU is assumed.")
 @click.option("--rate", "rate_hz", type=click.FloatRange(0.1, 1000.0), default=50.0, show_default=True,
               help="--method ekf: poses written per second (Hz; at most the IMU rate).")
 def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz):
@@ -252,22 +285,29 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
     method = method or ("ekf" if smooth or imu_noise_file else "single")
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     if method == "ekf":
-        config, source = load_imu_noise(imu_noise_file)
-        rows, summary = ekf_localize(recording, calibration, config, smooth, rate_hz)
+        config, _ = load_imu_noise(imu_noise_file)
+        rows, summary = ekf_localize(recording, calibration, config, smooth, rate_hz, imu_noise_file=imu_noise_file,
+                                     calibration_file=calibration_file)
         if target is not None:
             with output_path(target) as path:
                 write_poses_csv(path, rows)
-        out = {"method": "ekf", "smoothed": smooth, **summary, "imu_noise": source,
+        out = {"method": "ekf", "smoothed": smooth, **summary,
                "poses": os.path.abspath(output) if output else None}
+        noise = summary["imu_noise"]
         if as_json:
             click.echo(json.dumps(out))
         else:
+            said = {"imu-noise-file": f"--imu-noise {noise['file']}", "calibration-file":
+                    f"the calibration {noise['file']}", "recording": "the calibration recorded with the flight",
+                    "default": "the simulator's defaults"}[noise["source"]]
             click.echo(f"{'smoothed ' if smooth else ''}ekf: {summary['valid']} valid poses of {summary['rows']} at "
                        f"{rate_hz:g} Hz from {summary['imu_samples']} IMU samples and {summary['observations']} "
-                       f"radar observations ({summary['accepted']} accepted)" + (f" → {output}" if output else ""))
-        if source is None:
-            click.echo("mifly: warning: no --imu-noise: the filter assumes the simulator's IMU noise; give your "
-                       "IMU's (hw_docs/fusion.md §3.1)", err=True)
+                       f"radar observations ({summary['accepted']} accepted); IMU noise from {said}"
+                       + (f" → {output}" if output else ""))
+        if noise["source"] == "default":
+            click.echo("mifly: warning: no IMU noise in the calibration and no --imu-noise: the filter assumes the "
+                       "simulator's IMU; run `mifly calibrate imu` on a still recording (hw_docs/fusion.md §3.2)",
+                       err=True)
         return
     records, reader = localize_file(recording, calibration)
     try:

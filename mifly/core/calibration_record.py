@@ -1,6 +1,7 @@
 """The calibration record the localizer consumes (meanings in hw_docs/frames.md §7)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +63,32 @@ class RadarCalibration:
                       if k in d})
 
 
+#: The IMU noise a calibration may carry (``Calibration.imu_noise``): the names of ``mifly.core.ekf.FilterConfig``'s
+#: four IMU settings — gyro rad/s/√Hz, accelerometer m/s²/√Hz, gyro bias walk rad/s²/√Hz, accelerometer bias walk
+#: m/s³/√Hz (hw_docs/fusion.md §3).
+IMU_NOISE_NAMES = ("gyro_noise_density", "accel_noise_density", "gyro_bias_walk", "accel_bias_walk")
+
+
+def _imu_noise(value) -> dict | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ValueError(f"imu_noise must be None or a mapping of {', '.join(IMU_NOISE_NAMES)}, got "
+                         f"{type(value).__name__}")
+    names = set(map(str, value))
+    if names != set(IMU_NOISE_NAMES):
+        wrong = sorted(names - set(IMU_NOISE_NAMES)) or sorted(set(IMU_NOISE_NAMES) - names)
+        raise ValueError(f"imu_noise must hold exactly {', '.join(IMU_NOISE_NAMES)} ({wrong[0]}: "
+                         f"{'unknown' if wrong[0] in names else 'missing'})")
+    out = {}
+    for name in IMU_NOISE_NAMES:
+        v = value[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"imu_noise.{name} must be a finite number > 0, got {v!r}")
+        out[name] = float(v)
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """Everything the localizer needs to correct: per-radar terms, the IMU time offset and the anchor heading.
@@ -73,11 +100,15 @@ class Calibration:
             frames.md §7), s — not the FC − host clock offset; radar latency is ``latency_s``.
         heading_deg: compass heading (degrees clockwise from north, the flight controller's yaw reference) of
             the anchor frame's +y axis; None where not calibrated (hw_docs/frames.md).
+        imu_noise: the IMU's own noise densities and bias walks, ``{name: value}`` for the names of
+            :data:`IMU_NOISE_NAMES` (identified by ``mifly calibrate imu``, used by method "ekf";
+            hw_docs/fusion.md §3.2), or None where not identified.
     """
 
     radars: dict = field(default_factory=lambda: {n: RadarCalibration.nominal(n) for n in RADAR_NAMES})
     imu_time_offset_s: float = 0.0
     heading_deg: float | None = None
+    imu_noise: dict | None = None
 
     def __post_init__(self):
         missing = [n for n in RADAR_NAMES if n not in self.radars]
@@ -86,17 +117,23 @@ class Calibration:
         check_range(self.imu_time_offset_s, "imu_time_offset_s", -10.0, 10.0)
         if self.heading_deg is not None:
             check_range(self.heading_deg, "heading_deg", -360.0, 360.0)
+        object.__setattr__(self, "imu_noise", _imu_noise(self.imu_noise))
 
     @classmethod
     def identity(cls) -> "Calibration":
         return cls()
 
     def to_dict(self) -> dict:
-        return {"radars": {n: c.to_dict() for n, c in self.radars.items()},
-                "imu_time_offset_s": float(self.imu_time_offset_s),
-                "heading_deg": None if self.heading_deg is None else float(self.heading_deg)}
+        """Plain data; ``imu_noise`` only when the calibration has one (a dict without it is the older layout)."""
+        d = {"radars": {n: c.to_dict() for n, c in self.radars.items()},
+             "imu_time_offset_s": float(self.imu_time_offset_s),
+             "heading_deg": None if self.heading_deg is None else float(self.heading_deg)}
+        if self.imu_noise is not None:
+            d["imu_noise"] = dict(self.imu_noise)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
         return cls(radars={n: RadarCalibration.from_dict(c) for n, c in d["radars"].items()},
-                   imu_time_offset_s=d.get("imu_time_offset_s", 0.0), heading_deg=d.get("heading_deg"))
+                   imu_time_offset_s=d.get("imu_time_offset_s", 0.0), heading_deg=d.get("heading_deg"),
+                   imu_noise=d.get("imu_noise"))
