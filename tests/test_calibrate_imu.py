@@ -4,9 +4,9 @@ the still-recording readers (calibration.imu_still), the calibration file's imu_
 
 Tolerances (all seeded): the Allan deviation at τ has relative 1-σ error δ = 1/√(2(T/τ − 1)) (IEEE 952's
 conservative figure), so a point is checked to 3δ. The white-noise density from a 30-min recording has a 1-σ of
-0.2–0.4 % (the tool's own σ; 0.2 % measured over 16 seeds × 6 axes), checked to 3σ and 1.5 %; the bias walk's
-1-σ is ≈ 18 % there (measured over the same 96 axes, std of the tool's z-scores 0.8–1.05), checked to 3σ of the
-tool's own σ and to 55 % (3 × 18 %).
+0.26–0.31 % (benchmarks/bench_calibrate_imu.py --seeds 16: 48 axes per sensor), checked to 3 of the tool's own σ
+and to 1.5 %; the bias walk's 1-σ is 14–18 % there (the tool's z-scores have a standard deviation of 1.04–1.18:
+its σ is honest), checked to 3 of the tool's own σ and to 55 % (3 × 18 %).
 """
 import json
 import math
