@@ -190,3 +190,34 @@ def test_warm_up_localizes_a_simulated_pair():
         assert loc.f_mod_hz == f_mod
         out = LivePipeline({"H": object(), "V": object()}, loc).warm_up(cfg)
         assert out["fix"] is True and out["seconds"] > 0
+
+
+# ---------------------------------------------------------------- one attitude message
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: sum(v * v for v in q) > 0.1),
+       st.floats(-360.0, 360.0))
+def test_one_message_attitude_is_the_batch_one(q, heading):
+    from mifly.core.frames import matrix_to_euler
+    from mifly.field.attitude import attitude_sample
+    from mifly.field.mavlink.fc_frames import attitude_from_fc, attitude_from_fc_one
+
+    q = np.array(q) / np.linalg.norm(q)
+    R1, R0 = attitude_from_fc_one(q, heading), attitude_from_fc(q, heading)
+    np.testing.assert_allclose(R1, R0, rtol=0, atol=1e-14)
+    r, p, y = matrix_to_euler(R0)
+    np.testing.assert_allclose(attitude_sample(R1), [r, p, y], rtol=0, atol=1e-9)
+
+
+def test_one_message_attitude_refuses_what_the_batch_one_refuses():
+    from mifly.field.mavlink.fc_frames import attitude_from_fc_one, body_frd_to_body, body_frd_to_body_one
+
+    for bad in ([1.0, 0.0, 0.0, math.nan], [1.0, 0.0, 0.0, math.inf], [1.1, 0.0, 0.0, 0.0], [1.0, 0.0]):
+        with pytest.raises(ValueError):
+            attitude_from_fc_one(bad, 0.0)
+    with pytest.raises(ValueError, match="heading_deg"):
+        attitude_from_fc_one([1.0, 0.0, 0.0, 0.0], math.nan)
+    assert body_frd_to_body_one([0.1, math.nan, 0.0]) is None
+    v = [0.1, -0.2, 0.0]
+    assert body_frd_to_body_one(v).tobytes() == body_frd_to_body(np.array(v)).tobytes()

@@ -84,9 +84,17 @@ def inflate_position_covariance(cov_m2: np.ndarray, position_m: np.ndarray, sigm
 
 
 def attitude_sample(R_df_a: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (3,) of ``R_df^a`` as the ImuLog holds them (hw_docs/frames.md §4)."""
-    r, p, y = matrix_to_euler(np.asarray(R_df_a, dtype=float))
-    return np.array([float(r), float(p), float(y)])
+    """Roll, pitch, yaw (3,) of ``R_df^a`` as the ImuLog holds them (hw_docs/frames.md §4): the scalar form of
+    :func:`mifly.core.frames.matrix_to_euler` (one matrix per attitude message), equal to it to rounding."""
+    R = np.asarray(R_df_a, dtype=float)
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        r, p, y = matrix_to_euler(R)  # its errors, naming the parameter
+        return np.array([float(r), float(p), float(y)])
+    (m00, _m01, _m02), (m10, m11, _m12), (m20, m21, m22) = R.tolist()
+    pitch = math.asin(min(max(m21, -1.0), 1.0))
+    if math.cos(pitch) < 1e-9:
+        return np.array([0.0, pitch, math.atan2(m10, m00)])
+    return np.array([math.atan2(-m20, m22), pitch, math.atan2(-_m01, m11)])
 
 
 @dataclass(frozen=True, eq=False)

@@ -282,7 +282,7 @@ class LivePipeline:
         return float(ts.fc_to_host_s(t_fc_s))
 
     def _on_attitude(self, arrival_s: float, fields: dict) -> None:
-        from mifly.field.mavlink.fc_frames import attitude_from_fc, body_frd_to_body
+        from mifly.field.mavlink.fc_frames import attitude_from_fc_one, body_frd_to_body_one
 
         q = [fields["q1"], fields["q2"], fields["q3"], fields["q4"]]
         t_fc = float(fields["time_boot_ms"]) / 1000.0
@@ -290,15 +290,12 @@ class LivePipeline:
         if t_host is None:
             return
         try:
-            R = attitude_from_fc(np.asarray(q, dtype=float), self.heading_deg)
+            R = attitude_from_fc_one(q, self.heading_deg)
         except ValueError:
             return  # not a unit quaternion: a broken message never becomes an attitude
         rpy = attitude_sample(R)
-        rate = None
         try:  # body rates FRD (rollspeed about forward, pitchspeed about right, yawspeed about down) → body df
-            w = np.array([float(fields["rollspeed"]), float(fields["pitchspeed"]), float(fields["yawspeed"])])
-            if np.all(np.isfinite(w)):
-                rate = body_frd_to_body(w)
+            rate = body_frd_to_body_one((fields["rollspeed"], fields["pitchspeed"], fields["yawspeed"]))
         except (KeyError, TypeError, ValueError):
             rate = None
         with self._att_lock:
