@@ -7,18 +7,26 @@ and m/s² specific force, stamped ``time_usec`` on the flight controller's clock
 (``x_df = y_frd``, ``y_df = x_frd``, ``z_df = −z_frd``, hw_docs/frames.md §10) and put on the attitude's clock
 through the recorded attitude samples' own ``t_fc_s`` → ``t_s`` pairs (the TIMESYNC mapping the live run used).
 A recording without them has no inertial data and the method cannot run (:func:`inertial_from_recording` says so).
+
+Every row carries the filter's consistency monitor (``consistency``: consistent / overconfident / underconfident /
+unknown, ``nis_window``: the windowed mean NIS per degree of freedom; hw_docs/fusion.md §9). Where it finds the
+covariance overconfident, :func:`track_rows` given the recording's single-shot fixes (``fallback``) puts those fixes
+in place of the filter's rows (``method`` "single"): the consumer falls back to single-shot fixes.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from mifly.core.ekf import FilterTrack, ImuRadarFilter, InertialSamples
+from mifly.core.ekf import CONSISTENCY_STATES, FilterTrack, ImuRadarFilter, InertialSamples
+from mifly.core.ekf.consistency import OVERCONFIDENT
 from mifly.core.ekf.smoother import smooth_track
-from mifly.core.fix import RadarObservation
+from mifly.core.fix import PoseFix, RadarObservation
 from mifly.core.frames import RADAR_NAMES
+from mifly.core.validate import check_range
+from mifly.offline.poses_csv import row_from_fix_record
 
 __all__ = ["NoInertialData", "inertial_from_recording", "inertial_from_mavlink", "ekf_tracks", "track_rows",
-           "FRD_TO_DF"]
+           "consistency_summary", "FRD_TO_DF"]
 
 #: ``v_df = FRD_TO_DF @ v_frd`` (swap forward and right, flip down to up; a proper rotation).
 FRD_TO_DF = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -88,21 +96,33 @@ def ekf_tracks(observations: list, inertial: InertialSamples, attitude, calibrat
     return track, (smooth_track(track) if smooth else None)
 
 
-def track_rows(track: FilterTrack, imu_time_offset_s: float, rate_hz: float, method: str) -> list[dict]:
+def track_rows(track: FilterTrack, imu_time_offset_s: float, rate_hz: float, method: str, *,
+               fallback=None) -> list[dict]:
     """Poses CSV rows (``mifly.offline.poses_csv``) from a track, one every ``round(imu rate / rate_hz)`` IMU
     samples: ``t_s`` on the recording's host clock (``t_imu − imu_time_offset_s``), position, quaternion, status
     (``fix``, or ``nofix:`` why the filter had no valid output), the position covariance (``cov_*_m2``), the
-    velocity ``vx_m_s, vy_m_s, vz_m_s`` and its covariance ``cov_vxx_m2_s2 … cov_vzz_m2_s2`` (anchor frame), and
-    ``method`` (``ekf`` or ``ekf-smoothed``)."""
+    velocity ``vx_m_s, vy_m_s, vz_m_s`` and its covariance ``cov_vxx_m2_s2 … cov_vzz_m2_s2`` (anchor frame),
+    ``method`` (``ekf`` or ``ekf-smoothed``), and the consistency monitor's ``consistency`` and ``nis_window`` at
+    that row (when the track has them).
+
+    ``fallback``: the recording's single-shot fixes — a list of ``PoseFix`` or fix records (``status`` "fix",
+    ``t_s``, ``position_m``, ``quat_wxyz``, ``covariance_m2``; NoFix records are skipped), or a callable returning
+    one, called only if needed — for the rows where the monitor finds the filter's covariance overconfident: each
+    run of such rows is replaced by the fixes stamped within it (``method`` "single", their own ``t_s``, position,
+    attitude and covariance, ``consistency`` still "overconfident"), or, with none there, by ``nofix:`` rows saying
+    so. Without ``fallback`` those rows stay the filter's, and their ``consistency`` says not to trust them.
+    """
     n = len(track.t_s)
     if n == 0:
         return []
+    check_range(rate_hz, "rate_hz", 0.0, None, lo_open=True)
     dt = float(np.median(np.diff(track.t_s))) if n > 1 else 1.0
     step = max(1, int(round(1.0 / (rate_hz * dt))))
     rows = []
     pos_keys = ("cov_xx_m2", "cov_xy_m2", "cov_xz_m2", "cov_yy_m2", "cov_yz_m2", "cov_zz_m2")
     vel_keys = ("cov_vxx_m2_s2", "cov_vxy_m2_s2", "cov_vxz_m2_s2", "cov_vyy_m2_s2", "cov_vyz_m2_s2", "cov_vzz_m2_s2")
     iu = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    untrusted = []
     for k in range(0, n, step):
         row = {"t_s": float(track.t_s[k] - imu_time_offset_s)}
         if track.valid[k]:
@@ -118,5 +138,79 @@ def track_rows(track: FilterTrack, imu_time_offset_s: float, rate_hz: float, met
         else:
             row["status"] = "nofix:filter coasting beyond max_coast_s (no radar update)"
         row["method"] = method
+        if track.consistency is not None:
+            row["consistency"] = CONSISTENCY_STATES[int(track.consistency[k])]
+            row["nis_window"] = float(track.nis_window[k])
+        untrusted.append(bool(track.valid[k] and track.consistency is not None
+                              and track.consistency[k] == OVERCONFIDENT))
         rows.append(row)
-    return rows
+    if fallback is None or not any(untrusted):
+        return rows
+    fixes = _fallback_fixes(fallback() if callable(fallback) else fallback)
+    t_fix = np.array([f["t_s"] for f in fixes], dtype=float)
+    out = []
+    i = 0
+    while i < len(rows):
+        if not untrusted[i]:
+            out.append(rows[i])
+            i += 1
+            continue
+        j = i
+        while j < len(rows) and untrusted[j]:
+            j += 1
+        t0 = rows[i]["t_s"]
+        t1 = rows[j]["t_s"] if j < len(rows) else rows[-1]["t_s"] + step * dt
+        inside = np.nonzero((t_fix >= t0) & (t_fix < t1))[0]
+        extra = {"consistency": rows[i]["consistency"]}
+        if inside.size:
+            out.extend({**fixes[m], "method": "single", **extra, "nis_window": rows[i]["nis_window"]}
+                       for m in inside)
+        else:
+            out.extend({"t_s": r["t_s"], "status": "nofix:filter covariance overconfident (consistency monitor) and no "
+                        "single-shot fix to fall back to", "method": method, **extra, "nis_window": r["nis_window"]}
+                       for r in rows[i:j])
+        i = j
+    return out
+
+
+def _fallback_fixes(fixes) -> list[dict]:
+    """Poses CSV rows of the single-shot fixes (PoseFix or fix records), NoFix skipped, in time order."""
+    if not isinstance(fixes, (list, tuple)):
+        raise ValueError(f"fallback must be a list of single-shot fixes (or a callable giving one), got "
+                         f"{type(fixes).__name__}")
+    out = []
+    for i, f in enumerate(fixes):
+        if isinstance(f, PoseFix):
+            cov = np.asarray(f.covariance_m2, dtype=float)
+            row = {"t_s": float(f.t_s), "status": "fix"}
+            row.update(zip(("x_m", "y_m", "z_m"), map(float, f.position_m)))
+            row.update(zip(("qw", "qx", "qy", "qz"), map(float, f.quat_wxyz)))
+            row.update({k: float(cov[i_, j_]) for k, (i_, j_) in zip(
+                ("cov_xx_m2", "cov_xy_m2", "cov_xz_m2", "cov_yy_m2", "cov_yz_m2", "cov_zz_m2"),
+                [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)])})
+        elif isinstance(f, dict) and "status" in f and "t_s" in f:
+            if f["status"] != "fix":
+                continue
+            row = row_from_fix_record(f)
+            row.pop("sent", None)
+            row.pop("reset_counter", None)
+        elif hasattr(f, "reason") and hasattr(f, "t_s"):  # a NoFix
+            continue
+        else:
+            raise ValueError(f"fallback[{i}] must be a PoseFix or a fix record, got {type(f).__name__}")
+        out.append(row)
+    out.sort(key=lambda r: r["t_s"])
+    return out
+
+
+def consistency_summary(track: FilterTrack) -> dict:
+    """The consistency monitor over a run, for a summary: ``{"rows": {state: count of valid rows}, "untrusted":
+    valid rows found overconfident, "worst": the verdict with the largest windowed NIS in words ("" if none)}``."""
+    if not isinstance(track, FilterTrack):
+        raise ValueError(f"track must be a FilterTrack, got {type(track).__name__}")
+    if track.consistency is None:
+        return {"rows": {}, "untrusted": 0, "worst": ""}
+    codes = track.consistency[track.valid]
+    counts = {name: int(np.sum(codes == i)) for i, name in enumerate(CONSISTENCY_STATES)}
+    worst = max((v for v in track.verdicts or [] if v.state != "unknown"), key=lambda v: v.mean_per_dof, default=None)
+    return {"rows": counts, "untrusted": counts["overconfident"], "worst": "" if worst is None else worst.reason}

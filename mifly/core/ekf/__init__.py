@@ -20,6 +20,10 @@ the flight controller reports ``Exp(β) R_true``; its z component is the heading
   the vertical through the anchor changes no radar measurement).
 * Innovation gating: an observation whose normalised innovation squared exceeds the chi-square quantile
   ``gate_probability`` for its dimension is rejected; a run of rejections or a long gap re-initializes.
+* Consistency monitor: the radar updates' NIS over a sliding window against the chi-square bounds of the window's
+  degrees of freedom, and the same window's whitened innovations tested for a persistent error, say whether the
+  covariance is to be trusted ("consistent", "overconfident" — then a consumer falls back to single-shot fixes —,
+  "underconfident", "unknown"); :mod:`~mifly.core.ekf.consistency`.
 
 Times are on the IMU clock (hw_docs/frames.md §7–8): a radar observation at ``t_s`` (host clock; the localizer's
 ``observe`` has already removed the radar's ``latency_s``, so it is the acquisition instant) is applied at
@@ -29,9 +33,13 @@ The package: :mod:`~mifly.core.ekf.config` (:class:`FilterConfig`, the noise mod
 :mod:`~mifly.core.ekf.state` (the error state's layout, its rotation maps, and the records: :class:`InertialSamples`
 in, :class:`FilterState`, :class:`UpdateResult`, :class:`FilterTrack` out), :mod:`~mifly.core.ekf.measurements`
 (the radar and yaw measurement models with their Jacobians) and :mod:`~mifly.core.ekf.imu_radar_filter`
-(:class:`ImuRadarFilter`: propagation, updates, gating, (re-)initialization, the batch run).
+(:class:`ImuRadarFilter`: propagation, updates, gating, (re-)initialization, the batch run),
+:mod:`~mifly.core.ekf.consistency` (the consistency monitor, NIS and NEES), :mod:`~mifly.core.ekf.doppler` (the
+Doppler row's variance) and :mod:`~mifly.core.ekf.smoother` (the RTS smoother).
 """
 from mifly.core.ekf.config import IMU_NOISE_FIELDS, METHOD, FilterConfig, imu_noise_config
+from mifly.core.ekf.consistency import (CONSISTENCY_STATES, ConsistencyMonitor, ConsistencyVerdict,
+                                        consistency_verdict, nees, nees_verdict)
 from mifly.core.ekf.doppler import doppler_velocity_crb, doppler_velocity_variance, with_doppler_variance
 from mifly.core.ekf.imu_radar_filter import ImuRadarFilter
 from mifly.core.ekf.measurements import radar_measurement, yaw_measurement
@@ -39,4 +47,5 @@ from mifly.core.ekf.state import GRAVITY_M_S2, STATE_DIM, FilterState, FilterTra
 
 __all__ = ["ImuRadarFilter", "FilterConfig", "FilterState", "FilterTrack", "InertialSamples", "UpdateResult",
            "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "yaw_measurement", "METHOD",
-           "IMU_NOISE_FIELDS", "imu_noise_config", "doppler_velocity_variance", "doppler_velocity_crb", "with_doppler_variance"]
+           "IMU_NOISE_FIELDS", "imu_noise_config", "doppler_velocity_variance", "doppler_velocity_crb", "with_doppler_variance",
+           "CONSISTENCY_STATES", "ConsistencyMonitor", "ConsistencyVerdict", "consistency_verdict", "nees", "nees_verdict"]

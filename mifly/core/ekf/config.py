@@ -53,6 +53,12 @@ class FilterConfig:
         max_imu_dt_s: a longer interval between IMU samples resets the filter (it cannot be integrated), s.
         max_lag_s: an observation this much older than the filter time is still applied (against the state moved
             back along v and ω); older ones are refused, s.
+        consistency_window: the consistency monitor judges the last this many radar updates, accepted and
+            rejected (:mod:`mifly.core.ekf.consistency`; 100 is 1 s of two radars at 50 Hz).
+        consistency_probability: two-sided probability of its chi-square bounds on the window's mean NIS.
+        consistency_min_updates: it gives a verdict once the window holds this many updates ("unknown" before).
+        consistency_bias_test: it also tests the window's whitened innovations for a persistent error (the
+            innovation-bias test, which sees a state covariance too small where the NIS cannot); False: NIS alone.
     """
 
     gyro_noise_density: float = 5e-4
@@ -81,6 +87,10 @@ class FilterConfig:
     reinit_after_rejections: int = 10
     max_imu_dt_s: float = 0.05
     max_lag_s: float = 0.1
+    consistency_window: int = 100
+    consistency_probability: float = 0.99
+    consistency_min_updates: int = 20
+    consistency_bias_test: bool = True
 
     def __post_init__(self):
         positive = {
@@ -102,11 +112,17 @@ class FilterConfig:
         check_range(self.gate_probability, "gate_probability", 0.0, 1.0, lo_open=True, hi_open=True)
         if self.attitude_axes not in ("yaw", "full"):
             raise ValueError(f"attitude_axes must be 'yaw' or 'full', got {self.attitude_axes!r}")
-        if not isinstance(self.use_radial_velocity, bool):
-            raise ValueError(f"use_radial_velocity must be a bool, got {self.use_radial_velocity!r}")
+        for name in ("use_radial_velocity", "consistency_bias_test"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         r = self.reinit_after_rejections
         if isinstance(r, bool) or not isinstance(r, int) or not 1 <= r <= 10_000:
             raise ValueError(f"reinit_after_rejections must be an integer within [1, 10000], got {r!r}")
+        for name, hi in (("consistency_window", 100_000), ("consistency_min_updates", self.consistency_window)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= hi:
+                raise ValueError(f"{name} must be an integer within [1, {hi}], got {v!r}")
+        check_range(self.consistency_probability, "consistency_probability", 0.0, 1.0, lo_open=True, hi_open=True)
         for name in ("attitude_sigma_rad", "attitude_bias_sigma_rad"):
             att = as_finite_array(getattr(self, name), name, shape=(3,))
             if np.any(att <= 0) or np.any(att > 3.2):

@@ -8,10 +8,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from mifly.core.calibration_record import Calibration
 from mifly.core import geometry
 from mifly.core.ekf.config import FilterConfig
+from mifly.core.ekf.consistency import UNKNOWN, ConsistencyMonitor, ConsistencyVerdict
 from mifly.core.ekf.doppler import with_doppler_variance
 from mifly.core.ekf.measurements import radar_measurement, yaw_measurement
 from mifly.core.ekf.smoother import SmootherNodes, pack_nominal
@@ -70,6 +72,8 @@ class ImuRadarFilter:
         self._gate = {k: 2.0 * float(gammaincinv(k / 2.0, self.config.gate_probability)) for k in (1, 2, 3)}
         self.doppler_rejected = 0  # Doppler rows dropped by their own gate (the range and angle still used)
         self._nodes = None  # smoother nodes [t, x_prior, P_prior, F, x_post, P_post, segment_start] when kept
+        self.monitor = ConsistencyMonitor(self.config.consistency_window, self.config.consistency_probability,
+                                          self.config.consistency_min_updates)
         self.reset()
 
     # -- state -----------------------------------------------------------------------------------------------
@@ -85,6 +89,7 @@ class ImuRadarFilter:
         self._rejections = 0
         self._pending = {}  # radar → latest observation awaiting (re-)initialization
         self._attitude_meas = None  # (t, R) latest heading/attitude source sample
+        self.monitor.reset()  # kept across a re-initialization (its evidence is why), not across a reset
 
     @property
     def initialized(self) -> bool:
@@ -100,6 +105,17 @@ class ImuRadarFilter:
         return bool(self._init and self._t is not None and self._last_accept_t is not None
                     and self._t - self._last_accept_t <= self.config.max_coast_s)
 
+    def trusted(self) -> bool:
+        """:meth:`valid` and the consistency monitor does not find the covariance overconfident (else a consumer
+        falls back to single-shot fixes; :meth:`consistency` says why)."""
+        return self.valid() and self.monitor.verdict.trusted
+
+    def consistency(self) -> ConsistencyVerdict:
+        """The consistency monitor's current verdict (:mod:`~mifly.core.ekf.consistency`: the radar updates'
+        windowed NIS and innovation bias): state, windowed mean NIS per degree of freedom, bounds, the bias statistic
+        and the reason in words."""
+        return self.monitor.verdict
+
     def state(self) -> FilterState | None:
         """The current estimate, or None before initialization."""
         if not self._init:
@@ -107,7 +123,7 @@ class ImuRadarFilter:
         return FilterState(t_s=float(self._t), position_m=self._p.copy(), velocity_m_s=self._v.copy(),
                            R_df_a=self._R.copy(), quat_wxyz=matrix_to_quat(self._R), gyro_bias_rad_s=self._bg.copy(),
                            accel_bias_m_s2=self._ba.copy(), attitude_source_bias_rad=self._beta.copy(),
-                           covariance=self._P.copy(), valid=self.valid())
+                           covariance=self._P.copy(), valid=self.valid(), consistency=self.monitor.verdict)
 
     def observation_time_s(self, observation: RadarObservation) -> float:
         """IMU-clock time of an observation: ``t_s + imu_time_offset_s`` (frames.md §7–8; ``t_s`` already has the
@@ -277,6 +293,9 @@ class ImuRadarFilter:
             return self._try_initialize(observation, t)
         self._propagate_to(t)
         result = self._radar_update(observation, t, max(lag, 0.0))
+        if result.dof and math.isfinite(result.nis):  # the monitor: every gated update, accepted or not
+            self.monitor.add(result.nis, result.dof, result.accepted, self._gate[result.dof],
+                             whitened=result.whitened if self.config.consistency_bias_test else None, channel=radar)
         if result.accepted:
             self._rejections = 0
             self._last_accept_t = max(self._last_accept_t, t)
@@ -321,7 +340,8 @@ class ImuRadarFilter:
                 rows.append(2)
             else:
                 self.doppler_rejected += 1
-        return self._apply(np.array(z) - h[rows], H[rows], np.diag(var), t, obs.radar)
+        return self._apply(np.array(z) - h[rows], H[rows], np.diag(var), t, obs.radar,
+                           tuple(("range", "sin", "doppler")[i] for i in rows))
 
     def doppler_variance(self, observation: RadarObservation) -> float:
         """The Doppler row's variance, (m/s)²: ``measurement_variance_scale × var_radial_velocity_m2_s2 +
@@ -361,7 +381,8 @@ class ImuRadarFilter:
         innovation = (yaw_m - y + math.pi) % (2 * math.pi) - math.pi
         return self._apply(np.array([innovation]), H[None], np.array([[sigma[2] ** 2]]), t_s, "attitude")
 
-    def _apply(self, y: np.ndarray, H: np.ndarray, Rn: np.ndarray, t: float, source: str) -> UpdateResult:
+    def _apply(self, y: np.ndarray, H: np.ndarray, Rn: np.ndarray, t: float, source: str,
+               rows: tuple = ()) -> UpdateResult:
         """Gate, then Kalman update (Joseph form), inject the error state and reset its covariance."""
         P = self._P
         PHt = P @ H.T
@@ -369,9 +390,12 @@ class ImuRadarFilter:
         S_inv = np.linalg.inv(S)
         nis = float(y @ S_inv @ y)
         gate = self._gate[len(y)]
+        row_nis = tuple(float(v) for v in y * y / np.diag(S))
+        whitened = tuple(float(v) for v in solve_triangular(np.linalg.cholesky(S), y, lower=True))  # L⁻¹ y, S = L Lᵀ
         if nis > gate:
             return UpdateResult(t, source, False, nis, f"gated: NIS {nis:.1f} > {gate:.1f} "
-                                                       f"(chi-square {len(y)} dof, p {self.config.gate_probability})")
+                                                       f"(chi-square {len(y)} dof, p {self.config.gate_probability})",
+                                dof=len(y), rows=rows, row_nis=row_nis, whitened=whitened)
         K = PHt @ S_inv
         dx = K @ y
         IKH = np.eye(STATE_DIM) - K @ H
@@ -389,7 +413,7 @@ class ImuRadarFilter:
         if self._nodes:
             self._nodes[-1][4] = self._nominal()
             self._nodes[-1][5] = self._P
-        return UpdateResult(t, source, True, nis)
+        return UpdateResult(t, source, True, nis, dof=len(y), rows=rows, row_nis=row_nis, whitened=whitened)
 
     # -- (re-)initialization ---------------------------------------------------------------------------------
     def _try_initialize(self, obs: RadarObservation, t: float) -> UpdateResult:
@@ -489,6 +513,10 @@ class ImuRadarFilter:
         out_beta = np.full((n, 3), np.nan)
         out_P = np.full((n, STATE_DIM, STATE_DIM), np.nan)
         valid = np.zeros(n, dtype=bool)
+        cons = np.full(n, UNKNOWN, dtype=np.int8)
+        nis_w = np.full(n, np.nan)
+        verdicts: list = []
+        verdict_index = np.full(n, -1, dtype=np.int64)
         updates = []
         if attitude is not None:
             covered = attitude.covers(imu.t_s)
@@ -516,6 +544,12 @@ class ImuRadarFilter:
             if attitude is not None and covered[k] and t >= next_att:
                 updates.append(self.update_attitude(t, R_att[k]))
                 next_att = t + self.config.attitude_period_s - 1e-9
+            if len(self.monitor):  # the monitor's verdict in force at this row
+                if not verdicts or verdicts[-1] is not self.monitor.verdict:
+                    verdicts.append(self.monitor.verdict)
+                verdict_index[k] = len(verdicts) - 1
+                cons[k] = verdicts[-1].code
+                nis_w[k] = verdicts[-1].mean_per_dof
             if self._init:
                 out_p[k], out_v[k], out_R[k] = self._p, self._v, self._R
                 out_bg[k], out_ba[k], out_beta[k], out_P[k] = self._bg, self._ba, self._beta, self._P
@@ -536,7 +570,8 @@ class ImuRadarFilter:
         return FilterTrack(t_s=imu.t_s.copy(), position_m=out_p, velocity_m_s=out_v, R_df_a=out_R, quat_wxyz=quat,
                            gyro_bias_rad_s=out_bg, accel_bias_m_s2=out_ba, attitude_source_bias_rad=out_beta,
                            covariance=out_P, valid=valid, updates=updates, nodes=nodes,
-                           node_index=node_index if nodes is not None else None)
+                           node_index=node_index if nodes is not None else None, consistency=cons,
+                           nis_window=nis_w, verdicts=verdicts, verdict_index=verdict_index)
 
 
 def _stack_nodes(nodes: list) -> SmootherNodes:

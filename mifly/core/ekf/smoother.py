@@ -132,7 +132,8 @@ def rts_smooth(x_post, P_post, x_prior, P_prior, F, segment_start=None, *, diffe
 def smooth_track(track: FilterTrack) -> FilterTrack:
     """The smoothed counterpart of a filter run kept with ``keep_smoother_data=True``: the same rows (IMU samples),
     each the smoothed estimate at its node, with the smoothed covariance; ``valid`` and ``updates`` as the
-    filter's. Raises ValueError for a track without its nodes."""
+    filter's, and so are the consistency monitor's states (the forward pass's innovations: hw_docs/fusion.md §9).
+    Raises ValueError for a track without its nodes."""
     if not isinstance(track, FilterTrack):
         raise ValueError(f"track must be a FilterTrack, got {type(track).__name__}")
     nodes = track.nodes
@@ -153,4 +154,8 @@ def smooth_track(track: FilterTrack) -> FilterTrack:
         quat[have] = matrix_to_quat(R[have])
     return FilterTrack(t_s=track.t_s.copy(), position_m=x[:, 0:3], velocity_m_s=x[:, 3:6], R_df_a=R, quat_wxyz=quat,
                        gyro_bias_rad_s=x[:, 15:18], accel_bias_m_s2=x[:, 18:21], attitude_source_bias_rad=x[:, 21:24],
-                       covariance=P, valid=track.valid.copy(), updates=list(track.updates))
+                       covariance=P, valid=track.valid.copy(), updates=list(track.updates),
+                       consistency=None if track.consistency is None else track.consistency.copy(),
+                       nis_window=None if track.nis_window is None else track.nis_window.copy(),
+                       verdicts=None if track.verdicts is None else list(track.verdicts),
+                       verdict_index=None if track.verdict_index is None else track.verdict_index.copy())

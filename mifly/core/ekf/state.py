@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mifly.core.ekf.consistency import OVERCONFIDENT
 from mifly.core.validate import as_finite_array
 
 __all__ = ["FilterState", "FilterTrack", "InertialSamples", "UpdateResult", "GRAVITY_M_S2", "STATE_DIM"]
@@ -86,6 +87,9 @@ class FilterState:
         covariance: (18, 18) of the error state ``[δp, δv, δθ, δb_g, δb_a, δβ]`` (m, m/s, rad body frame, rad/s,
             m/s², rad).
         valid: initialized and not coasting beyond ``max_coast_s``.
+        consistency: the consistency monitor's verdict on the covariance (a
+            :class:`mifly.core.ekf.consistency.ConsistencyVerdict`: state, windowed NIS, innovation bias, bounds,
+            reason), or None.
     """
 
     t_s: float
@@ -98,6 +102,13 @@ class FilterState:
     attitude_source_bias_rad: np.ndarray
     covariance: np.ndarray
     valid: bool
+    consistency: object = None
+
+    @property
+    def trusted(self) -> bool:
+        """Valid and its covariance not flagged overconfident by the consistency monitor (else a consumer falls
+        back to single-shot fixes, hw_docs/fusion.md §9)."""
+        return bool(self.valid and (self.consistency is None or self.consistency.trusted))
 
 
 @dataclass(frozen=True)
@@ -111,6 +122,12 @@ class UpdateResult:
         nis: normalised innovation squared (NaN when not computed).
         reason: "" when accepted, else why not ("gated: …", "not initialized: …", "stale: …").
         initialized: this measurement (re-)initialized the filter.
+        dof: the rows ``nis`` was computed over (0 when not computed).
+        rows: a radar update's rows by name ("range", "sin", "doppler"; empty for the attitude).
+        row_nis: each row's own ``y_i² / S_ii`` (innovation squared over its predicted variance: 1 on average when
+            that row's noise model is right), in the order of ``rows`` (of the innovation for the attitude).
+        whitened: the whitened innovation ``L⁻¹ y`` (``S = L Lᵀ``, Cholesky, rows in that order): N(0, I) and white
+            over successive updates when the filter's model is right (the consistency monitor's bias test).
     """
 
     t_s: float
@@ -119,6 +136,10 @@ class UpdateResult:
     nis: float = float("nan")
     reason: str = ""
     initialized: bool = False
+    dof: int = 0
+    rows: tuple = ()
+    row_nis: tuple = ()
+    whitened: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,6 +156,14 @@ class FilterTrack:
         nodes: the forward pass's nodes for the smoother (``mifly.core.ekf.smoother.SmootherNodes``) when run with
             ``keep_smoother_data=True``, else None.
         node_index: (N,) int, the node each row's estimate is (−1 before initialization), or None.
+        consistency: (N,) int8, the consistency monitor's state at each row, an index into
+            :data:`mifly.core.ekf.consistency.CONSISTENCY_STATES` (0 consistent, 1 overconfident, 2 underconfident,
+            3 unknown), or None (a track made without the monitor).
+        nis_window: (N,) the monitor's windowed mean NIS per degree of freedom at each row (NaN before any radar
+            update), or None.
+        verdicts: the monitor's :class:`~mifly.core.ekf.consistency.ConsistencyVerdict` after each radar update it
+            took, in time order (reasons in words); verdict_index: (N,) int, the one in force at each row (−1 before
+            the first), or None.
     """
 
     t_s: np.ndarray
@@ -150,7 +179,26 @@ class FilterTrack:
     updates: list = field(default_factory=list)
     nodes: object = None
     node_index: np.ndarray | None = None
+    consistency: np.ndarray | None = None
+    nis_window: np.ndarray | None = None
+    verdicts: list | None = None
+    verdict_index: np.ndarray | None = None
 
     def position_sigma_m(self) -> np.ndarray:
         """(N,) ``√trace`` of the position covariance, m."""
         return np.sqrt(np.trace(self.covariance[:, _P, _P], axis1=1, axis2=2))
+
+    def trusted(self) -> np.ndarray:
+        """(N,) bool: valid and not flagged overconfident by the consistency monitor — where False on a valid row,
+        the covariance is smaller than the errors and a consumer falls back to single-shot fixes
+        (hw_docs/fusion.md §9). Without the monitor's states, ``valid``."""
+        if self.consistency is None:
+            return self.valid.copy()
+        return self.valid & (self.consistency != OVERCONFIDENT)
+
+    def consistency_reason(self, k: int) -> str:
+        """The monitor's verdict at row ``k`` in words ("" without the monitor or before its first verdict)."""
+        if self.verdicts is None or self.verdict_index is None:
+            return ""
+        i = int(self.verdict_index[k])
+        return self.verdicts[i].reason if i >= 0 else ""
