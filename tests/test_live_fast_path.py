@@ -221,3 +221,41 @@ def test_one_message_attitude_refuses_what_the_batch_one_refuses():
     assert body_frd_to_body_one([0.1, math.nan, 0.0]) is None
     v = [0.1, -0.2, 0.0]
     assert body_frd_to_body_one(v).tobytes() == body_frd_to_body(np.array(v)).tobytes()
+
+
+# ---------------------------------------------------------------- observing ahead
+
+
+def test_fix_observed_is_fix_bit_for_bit_on_the_compiled_path():
+    """A pair fixed from observations made frame by frame (as the live loop makes them, the earlier frame while
+    it waits for its partner) equals the pair fixed together, bit for bit, on the compiled estimator."""
+    from mifly.core.dsp import numba_kernels as nk
+    from mifly.core.localizer import Localizer, LocalizerConfig, PoseFix
+    from mifly.sim import Scenario, simulate_flight, trajectory_3d
+
+    if not nk.AVAILABLE:
+        pytest.skip(nk.STATUS)
+    sc = Scenario(seed=5)
+    flight = simulate_flight(sc, trajectory_3d(seed=5, duration_s=1.0))
+    cfgs = sc.radar_configs or {"H": sc.radar, "V": sc.radar}
+    loc = Localizer(cfgs, {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, sc.true_calibration,
+                    LocalizerConfig(iq_sign=sc.iq_sign, kernels="numba"))
+    assert loc.observes_ahead
+    fixes = 0
+    for h, v in zip(flight.frames["H"], flight.frames["V"]):
+        a = loc.fix(h, v, flight.imu)
+        for obs_h, obs_v in ((loc.observe("H", h), None), (None, loc.observe("V", v)),
+                             (loc.observe("H", h), loc.observe("V", v))):
+            b = loc.fix_observed(h, v, flight.imu, obs_h, obs_v)
+            assert type(a) is type(b)
+            if isinstance(a, PoseFix):
+                assert a.position_m.tobytes() == b.position_m.tobytes()
+                assert np.asarray(a.covariance_m2).tobytes() == np.asarray(b.covariance_m2).tobytes()
+                assert a.R_df_a.tobytes() == b.R_df_a.tobytes()
+            else:
+                assert a.reason == b.reason
+        fixes += isinstance(a, PoseFix)
+    assert fixes >= 0.9 * len(flight.frames["H"])
+    numpy_loc = Localizer(cfgs, {"H": sc.anchor.f_h_hz, "V": sc.anchor.f_v_hz}, sc.true_calibration,
+                          LocalizerConfig(iq_sign=sc.iq_sign, kernels="numpy"))
+    assert not numpy_loc.observes_ahead  # its batched pair rounds differently: the live loop does not use it

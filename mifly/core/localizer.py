@@ -130,6 +130,32 @@ class Localizer:
                 return self._fixer.fix_one(oh, ov, t_h, t_v, imu)
             return self._fixer.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
 
+    @property
+    def observes_ahead(self) -> bool:
+        """Whether :meth:`fix_observed` with observations from :meth:`observe` equals :meth:`fix` bit for bit (the
+        compiled estimator runs each frame alone either way; the numpy path batches the pair, which rounds
+        differently) — the live loop then observes each frame as it arrives, before its partner does."""
+        return self.kernels == "numba" and self.config.method == "mifly"
+
+    def fix_observed(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog, obs_h=None,
+                     obs_v=None) -> PoseFix | NoFix:
+        """:meth:`fix` with either frame's observation already made (``obs_h``/``obs_v``: what :meth:`observe`
+        returned for that very frame, or None to observe it now). See :attr:`observes_ahead`."""
+        if obs_h is None and obs_v is None:
+            return self.fix(frame_h, frame_v, imu)
+        radar_setup.check_frame(self._setup["H"], frame_h, "frame_h")
+        radar_setup.check_frame(self._setup["V"], frame_v, "frame_v")
+        if not isinstance(imu, ImuLog):
+            raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
+        t_h = float(frame_h.timestamp_s) - self._setup["H"].stamp_to_obs_s
+        t_v = float(frame_v.timestamp_s) - self._setup["V"].stamp_to_obs_s
+        with dsp.single_thread_blas(), dsp.heap_headroom():
+            oh = obs_h if obs_h is not None else self._observer.observe_batch("H", [frame_h])[0]
+            ov = obs_v if obs_v is not None else self._observer.observe_batch("V", [frame_v])[0]
+            if self.kernels == "numba":
+                return self._fixer.fix_one(oh, ov, t_h, t_v, imu)
+            return self._fixer.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
+
     def run(self, frames_h: list, frames_v: list, imu: ImuLog) -> list:
         """Fixes for a whole recording: each H frame paired with the closest-in-time unused V frame.
 

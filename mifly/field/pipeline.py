@@ -249,6 +249,12 @@ class LivePipeline:
         self.recording_error: OSError | None = None
         self._att_seq = 0
         self._att_lock = threading.Lock()
+        # frames waiting for their partner, observed while the loop is idle (Localizer.observes_ahead): the pair's
+        # fix then observes only the later frame (a frame's observation is half of a fix)
+        self._ahead = bool(getattr(localizer, "observes_ahead", False))
+        self._to_observe: dict = {}  # (radar, index) → StreamedFrame, in arrival order
+        self._observed: dict = {}  # (radar, index) → what Localizer.observe returned
+        self.observed_ahead = 0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self.log.info("anchor heading %.2f° (source: %s)", self.heading_deg, heading_source)
@@ -386,7 +392,34 @@ class LivePipeline:
                       timestamp_s=None if ts == arrival else ts, session=session)
         for fn in self._on_frame_obs:
             self._observe(fn, name, frame)
-        return self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
+        events = self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
+        if self._ahead:
+            index = st.frames - 1
+            decided = set()
+            for ev in events:  # frames whose fate is decided need no observation ahead
+                decided.update((("H", ev.index_h), ("V", ev.index_v)) if isinstance(ev, Pair)
+                               else ((("V" if ev.radar_missing == "H" else "H"), ev.index),))
+            for key in decided:
+                self._to_observe.pop(key, None)
+                if not any(isinstance(ev, Pair) and key in (("H", ev.index_h), ("V", ev.index_v)) for ev in events):
+                    self._observed.pop(key, None)
+            if (name, index) not in decided:
+                self._to_observe[(name, index)] = sf
+                while len(self._to_observe) > 8:  # never more than a few wait; bounded whatever happens
+                    self._to_observe.pop(next(iter(self._to_observe)))
+        return events
+
+    def _observe_one_ahead(self) -> None:
+        """Observe the oldest frame still waiting for its partner (the loop is idle)."""
+        key = next(iter(self._to_observe))
+        sf = self._to_observe.pop(key)
+        try:
+            self._observed[key] = self.localizer.observe(key[0], sf.frame)
+        except ValueError:
+            return  # the pair's fix refuses the frame and says why
+        self.observed_ahead += 1
+        while len(self._observed) > 8:
+            self._observed.pop(next(iter(self._observed)))
 
     def _check_silence(self, now: float) -> None:
         for name, st in self.radar_status.items():
@@ -437,7 +470,12 @@ class LivePipeline:
                                                                 "old (pipeline behind)", None), frames=refs)
             return
         try:
-            outcome = self.localizer.fix(pair.h.frame, pair.v.frame, win.imu)
+            obs_h = self._observed.pop(("H", pair.index_h), None)
+            obs_v = self._observed.pop(("V", pair.index_v), None)
+            if obs_h is not None or obs_v is not None:
+                outcome = self.localizer.fix_observed(pair.h.frame, pair.v.frame, win.imu, obs_h, obs_v)
+            else:
+                outcome = self.localizer.fix(pair.h.frame, pair.v.frame, win.imu)
         except ValueError as exc:
             outcome = NoFix(0.5 * (pair.t_h_s + pair.t_v_s), f"localizer refused the pair: {exc}", None)
         sigma = None
@@ -597,7 +635,7 @@ class LivePipeline:
                 "heading_deg": self.heading_deg, "heading_source": self.heading_source,
                 "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
                 "velocity_sent": self.velocity_sent, "output": self._output.why if self._output else None,
-                "rate_limited": self.rate_limited,
+                "rate_limited": self.rate_limited, "observed_ahead": self.observed_ahead,
                 "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
@@ -653,6 +691,8 @@ class LivePipeline:
                 if backlog:  # one pair per turn, so new frames and the link are looked at between fixes
                     p, t_paired = backlog.popleft()
                     self._process_pair(p, t_paired)
+                elif self._to_observe and self._q.empty():  # idle: observe a frame that waits for its partner
+                    self._observe_one_ahead()
                 now = self.clock()
                 self._check_silence(now)
                 self._check_link()
