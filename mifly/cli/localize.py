@@ -1,7 +1,9 @@
 """``mifly localize RECORDING``: offline localization of a flight recording (the live run's fixes, bit for bit).
 
 ``--method ekf`` runs the IMU–radar filter over the recording instead (its gyro and accelerometer from the recorded
-HIGHRES_IMU messages), ``--smooth`` the fixed-interval RTS smoother over it (hw_docs/fusion.md §8).
+HIGHRES_IMU messages: ``mifly run --imu-hz N`` / ``mifly rehearse --imu-hz N`` record them), ``--smooth`` the
+fixed-interval RTS smoother over it (hw_docs/fusion.md §8). Where the filter's consistency monitor finds its
+covariance overconfident, the recording's single-shot fixes are written in place of its rows (``method`` single).
 
 Exit codes: 0 ok · 2 bad arguments / calibration file / IMU noise file / unusable output · 9 unreadable recording,
 or one damaged in the middle (every intact pair is still localized and written first; the error line says what was lost and where).
@@ -145,7 +147,8 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
     ``imu_noise_file`` when that is given)."""
     from mifly.core.fix import RadarObservation
     from mifly.flight_recording import RecordingError
-    from mifly.offline.smoothing import NoInertialData, ekf_tracks, inertial_from_recording, track_rows
+    from mifly.offline.smoothing import (NoInertialData, consistency_summary, ekf_tracks, inertial_from_recording,
+                                         track_rows)
 
     reader, chirp, calibration, localizer, site = open_recording(path, calibration)
     config, imu_noise = imu_noise_setting(config, imu_noise_file, calibration, calibration_file, path)
@@ -175,13 +178,18 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
     track, smoothed = ekf_tracks(observations, inertial, attitude, calibration, config, chirp, smooth)
     offset = 0.0 if calibration is None else calibration.imu_time_offset_s
     out = smoothed if smoothed is not None else track
-    rows = track_rows(out, offset, rate_hz, "ekf-smoothed" if smooth else "ekf")
+    # where the consistency monitor finds the covariance overconfident, the recording's single-shot fixes instead
+    # (localized only then)
+    rows = track_rows(out, offset, rate_hz, "ekf-smoothed" if smooth else "ekf",
+                      fallback=lambda: localize_file(path, calibration)[0])
     radar = [u for u in track.updates if u.source != "attitude"]
     n_obs = sum(1 for o in observations if isinstance(o, RadarObservation))
     summary = {"imu_samples": len(inertial), "observations": n_obs,
                "accepted": sum(1 for u in radar if u.accepted),
                "initializations": sum(1 for u in track.updates if u.initialized),
                "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix"), "imu_noise": imu_noise}
+    summary["consistency"] = {**consistency_summary(track),
+                              "fallback_rows": sum(1 for r in rows if r.get("method") == "single")}
     return rows, summary
 
 
@@ -245,7 +253,9 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
                    'damaged or cut. --method ekf: {"method", "smoothed", "imu_samples", "observations", "accepted", '
                    '"initializations", "rows", "valid", "imu_noise": {"source": imu-noise-file | calibration-file | '
                    'recording | default, "file", gyro_noise_density, accel_noise_density, gyro_bias_walk, '
-                   'accel_bias_walk}, "poses"}.')
+                   'accel_bias_walk}, "consistency": {"rows": {consistent | overconfident | underconfident | unknown: '
+                   'valid filter outputs, one per IMU sample}, "untrusted": outputs found overconfident, "worst": the worst verdict in words, '
+                   '"fallback_rows": single-shot fixes written in their place}, "poses"}.')
 @click.option("--method", type=click.Choice(["single", "ekf"]), default=None,
               help="single: the single-shot fixes of every H/V pair, as live (default); ekf: the IMU-radar filter "
                    "over every frame and the recorded HIGHRES_IMU (hw_docs/fusion.md).")
@@ -304,6 +314,10 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
                        f"{rate_hz:g} Hz from {summary['imu_samples']} IMU samples and {summary['observations']} "
                        f"radar observations ({summary['accepted']} accepted); IMU noise from {said}"
                        + (f" → {output}" if output else ""))
+            c = summary["consistency"]
+            if c["untrusted"]:
+                click.echo(f"  consistency: {c['untrusted']} filter outputs overconfident ({c['worst']}); "
+                           f"{c['fallback_rows']} single-shot fixes written in their place")
         if noise["source"] == "default":
             click.echo("mifly: warning: no IMU noise in the calibration and no --imu-noise: the filter assumes the "
                        "simulator's IMU; run `mifly calibrate imu` on a still recording (hw_docs/fusion.md §3.2)",

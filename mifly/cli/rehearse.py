@@ -16,7 +16,7 @@ import click
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
-from mifly.cli.run import live_view_option
+from mifly.cli.run import imu_line, live_view_option
 
 EXIT_INTERRUPTED = 130
 
@@ -36,6 +36,10 @@ EXIT_INTERRUPTED = 130
               help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
 @click.option("--attitude-hz", type=FiniteFloat(1, 500), default=100.0, show_default=True,
               help="Attitude rate the link asks for and the most the emulated flight controller grants.")
+@click.option("--imu-hz", "imu_hz", type=FiniteFloat(0, 1000), default=0.0, show_default=True,
+              help="Ask the flight controller for HIGHRES_IMU at this rate (0 = not requested); the emulated one "
+                   "streams the flight's specific force and body rates with the simulator's IMU noise, at most "
+                   "250 Hz. The --record recording keeps them: `mifly localize --method ekf` runs on it.")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--fc-process", is_flag=True,
@@ -48,12 +52,14 @@ EXIT_INTERRUPTED = 130
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
                    '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix", "mavlink", "velocity": '
                    '{"sent"}, "output": {"message", "autopilot", "autopilot_name", "min_interval_s", "why", '
-                   '"rate_limited"}} (errors in m).')
+                   '"rate_limited"}} (errors in m); with --imu-hz also "imu": {"requested_hz", "received", '
+                   '"interval_result", "fc_sent"} (HIGHRES_IMU messages received, the MAV_RESULT of the interval '
+                   'request or null, messages the emulated flight controller sent).')
 @link_security_options(target=False)
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             autopilot, fc_process, record, overwrite, as_json, mavlink_key, foxglove, verbose):
+             imu_hz, autopilot, fc_process, record, overwrite, as_json, mavlink_key, foxglove, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -75,7 +81,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
                                         frame_interval_s=frame_interval_ms / 1e3, on_status=display.update,
-                                        attitude_rate_hz=attitude_hz, signing_key=signing_key, fc_autopilot=autopilot,
+                                        attitude_rate_hz=attitude_hz, imu_rate_hz=imu_hz, signing_key=signing_key,
+                                        fc_autopilot=autopilot,
                                         fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access())
         except RuntimeError as exc:
@@ -103,6 +110,8 @@ def _print_summary(out: dict, result) -> None:
                f"{fmt(lat['p50'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms" + (f" → {out['record']}" if out["record"] else ""))
     for line in trust_lines(result.mavlink):
         click.echo(line)
+    if out.get("imu"):
+        click.echo(imu_line(out["imu"]))
     for kind, o in result.outages.items():
         resume = "never" if o["resume_s"] is None else f"{o['resume_s']:.2f} s after"
         click.echo(f"  {kind}: {o['during']} poses during the outage, resumed {resume}, reset_counter "

@@ -411,13 +411,20 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @click.option("--record", type=click.Path(dir_okay=False), default=None,
               help="Write a flight recording (.mcap, hw_docs/recording-format.md).")
 @click.option("--seconds", type=FiniteFloat(0, lo_open=True), default=None, help="Stop after N s (default: Ctrl-C).")
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON summary on stdout at the end.")
+@click.option("--json", "as_json", is_flag=True,
+              help='Print one JSON summary on stdout at the end (hw_docs/cli.md); with --imu-hz also "imu": '
+                   '{"requested_hz", "received", "interval_result"}.')
 @click.option("--message", type=click.Choice(["auto", "odometry", "vision-position-estimate"]), default="auto",
               show_default=True, help="What to send to the flight controller: auto = by its heartbeat (PX4: "
               "ODOMETRY; ArduPilot: VISION_POSITION_ESTIMATE in NED, finite covariance, at most 50 Hz).")
 @click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
+@click.option("--imu-hz", "imu_hz", type=FiniteFloat(0, 1000), default=0.0, show_default=True,
+              help="Ask the flight controller for HIGHRES_IMU at this rate with MAV_CMD_SET_MESSAGE_INTERVAL (0 = "
+                   "not requested; asked again whenever the link comes back). The --record recording keeps every "
+                   "message, so `mifly localize --method ekf` and `mifly calibrate imu` can use it "
+                   "(hw_docs/flight-controller.md §4.1).")
 @click.option("--set-origin", "origin", default=None, metavar="LAT,LON,ALT",
               help="Send SET_GPS_GLOBAL_ORIGIN (degrees, degrees, metres above sea level) once the autopilot is "
                    "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
@@ -426,8 +433,8 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
-        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, origin, mavlink_key,
-        target_system, target_component, foxglove, verbose):
+        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, origin,
+        mavlink_key, target_system, target_component, foxglove, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -470,13 +477,16 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             anchor_settings=anchor_settings, anchor_source=anchor_source,
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
-                            link_report=trust, origin=origin, site=site, observers=[view] if view else ())
+                            link_report=trust, origin=origin, site=site, observers=[view] if view else (),
+                            imu_rate_hz=imu_hz)
     from mifly.field.session import trust_json
 
     out = summary.to_json()
     out["mavlink"] = trust_json(trust)
     if origin is not None:
         out["origin"] = trust.get("origin")
+    if imu_hz:
+        out["imu"] = trust.get("imu")
     out["ekf2_ev_delay_ms"] = ev_delay_ms(out, mavlink_url)
     suggestion = ev_delay_line(out["ekf2_ev_delay_ms"])
     if view is not None:
@@ -492,6 +502,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
             click.echo(line)
         if suggestion is not None:
             click.echo(suggestion)
+        if out.get("imu"):
+            click.echo(imu_line(out["imu"]))
         if origin is not None:
             o = trust.get("origin") or {}
             click.echo("global origin " + ("set and confirmed by the autopilot" if o.get("confirmed") else
@@ -499,6 +511,18 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                        + f": {origin[0]:.7f}°, {origin[1]:.7f}°, {origin[2]:.1f} m")
     nothing_sent(out, trust, mavlink_url)
     fell_behind(out)
+
+
+def imu_line(imu: dict) -> str:
+    """The summary's line on the HIGHRES_IMU stream (``--imu-hz``)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    res = imu.get("interval_result")
+    said = "never answered" if res is None else ("accepted" if res == mavlink2.MAV_RESULT_ACCEPTED else
+                                                 f"refused (MAV_RESULT {res})")
+    return (f"HIGHRES_IMU: asked for {imu['requested_hz']:g} Hz, the flight controller {said}; "
+            f"{imu['received']} received" + ("" if imu["received"] or res != mavlink2.MAV_RESULT_ACCEPTED else
+                                              " — `localize --method ekf` will have no IMU"))
 
 
 def parse_origin(text: str | None):

@@ -41,6 +41,7 @@ class RehearsalResult:
     record: str | None
     outages: dict = field(default_factory=dict)
     mavlink: dict = field(default_factory=dict)  # the link's trust status at the end (never the key)
+    imu: dict | None = None  # with imu_rate_hz: the HIGHRES_IMU stream (session.imu_report + the FC's "fc_sent")
 
     def errors_3d_m(self) -> np.ndarray:
         return np.array([r.position_error_m for r in self.received], dtype=float)
@@ -56,6 +57,7 @@ class RehearsalResult:
 
         s = self.summary.to_json()
         e = self.errors_3d_m()
+        extra = {} if self.imu is None else {"imu": dict(self.imu)}
         err = {k: (round(float(np.percentile(e, q)), 5) if e.size else None)
                for k, q in (("p10", 10), ("p50", 50), ("p90", 90))}
         return {"seconds": s["seconds"], "pairs": s["pairs"], "fixes": s["fixes"], "sent": s["sent"],
@@ -64,7 +66,7 @@ class RehearsalResult:
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
-                "output": s["output"]}
+                "output": s["output"], **extra}
 
 
 
@@ -310,7 +312,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
-             fc_cpus: set | None = None, observers=()) -> RehearsalResult:
+             fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -322,7 +324,10 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     emulated flight controller in its own process (on ``fc_cpus``), as a real one runs on its own hardware, so its
     work does not share the pipeline's interpreter (not with ``on_fc_started``, which needs the object itself).
     ``observers``: as :func:`~mifly.field.session.run_field`'s (a live view); one with ``set_truth`` is given the
-    flight's truth, ``truth(t_host_s) → (position_m, R_df_a)``."""
+    flight's truth, ``truth(t_host_s) → (position_m, R_df_a)``. ``imu_rate_hz`` > 0: the link asks for
+    HIGHRES_IMU at that rate (the emulated flight controller streams the flight's specific force and body rates, at
+    most 250 Hz: :mod:`mifly.field.mavlink.emulated_fc`), the recording keeps every message, and the result's
+    ``imu`` (JSON ``imu``) says ``{"requested_hz", "received", "interval_result", "fc_sent"}``."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -331,6 +336,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         raise ValueError(f"seconds must be a positive number, got {seconds!r}")
     if not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if not (isinstance(imu_rate_hz, (int, float)) and math.isfinite(imu_rate_hz) and 0 <= imu_rate_hz <= 1000):
+        raise ValueError(f"imu_rate_hz must be a number in [0, 1000], got {imu_rate_hz!r}")
     faults = {k: v for k, v in (("unplug", unplug_at), ("attitude_gap", attitude_gap_at), ("link_drop", link_drop_at))
               if v is not None}
     for k, v in faults.items():
@@ -338,7 +345,16 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             raise ValueError(f"{k.replace('_', '-')}-at must be within [0, seconds − {outage_s:g}], got {v!r}")
     scenario, trajectory, true_cal = flight_for(seed, seconds)
     # The attitude reaches the localizer on the host clock through TIMESYNC: no IMU clock offset to correct.
-    calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=heading_deg)
+    # With the IMU streamed, the calibration also says the emulated IMU's noise (what `mifly calibrate imu` on a still
+    # recording of it would find): `localize --method ekf` on the recording then uses it, and says so.
+    imu_noise = None
+    if imu_rate_hz:
+        from mifly.core.calibration_record import IMU_NOISE_NAMES
+        from mifly.sim.imu import InertialModel
+
+        imu_noise = {k: getattr(InertialModel(), k) for k in IMU_NOISE_NAMES}
+    calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=heading_deg,
+                              imu_noise=imu_noise)
     t0 = time.monotonic()  # flight time 0 (the trajectory is defined for earlier times too)
     boards = {}
     fc = None
@@ -396,17 +412,22 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
                             seconds=seconds, board_access=board_access, frame_interval_s=interval,
-                            command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)],
+                            command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)]
+                            + (["--imu-hz", f"{imu_rate_hz:g}"] if imu_rate_hz else []),
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
                             wait_link_s=10.0, pipeline_config=pipeline_config,
                             metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
-                                                    "heading_deg": heading_deg}},
-                            signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers)
+                                                    "heading_deg": heading_deg,
+                                                    **({"imu_rate_hz": imu_rate_hz} if imu_rate_hz else {})}},
+                            signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers,
+                            imu_rate_hz=imu_rate_hz)
         received = fc.received()
-        result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc.stats(),
-                                 seconds=seconds, record=record, mavlink=trust)
+        fc_stats = fc.stats()
+        imu = None if not imu_rate_hz else {**trust.pop("imu", {}), "fc_sent": fc_stats.get("highres_imu_sent", 0)}
+        result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc_stats,
+                                 seconds=seconds, record=record, mavlink=trust, imu=imu)
         base = started.get("base", 0.0)
         horizon = PipelineConfig().attitude_horizon_s
         result.outages = {k: outage_report(received, t0, base + v, outage_s,

@@ -36,6 +36,16 @@ def trust_json(trust: dict, fc_stats: dict | None = None) -> dict:
     return out
 
 
+def imu_report(link, requested_hz: float) -> dict:
+    """The HIGHRES_IMU stream of a link: ``{"requested_hz", "received", "interval_result"}`` (messages received;
+    the MAV_RESULT the flight controller answered the interval request with, None if it never answered)."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    st = link.stats()
+    return {"requested_hz": float(requested_hz), "received": int(st.get("highres_imu", 0)),
+            "interval_result": st.get("message_interval_result", {}).get(mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU)}
+
+
 def signing_note(signing_key: bytes | None, link_id: int) -> dict:
     """What a recording notes about signing: ``{"enabled": bool, "link_id": int | None}`` — never the key."""
     return {"enabled": signing_key is not None, "link_id": int(link_id) if signing_key is not None else None}
@@ -116,7 +126,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
-              origin: tuple | None = None, site=None, observers=()):
+              origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -135,7 +145,13 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     ``observers`` (e.g. :class:`mifly.field.live_view.FoxgloveView`): given to the pipeline (``on_frame``,
     ``on_outcome``); also, where they have them, ``on_start(info)`` once before streaming, with ``info`` =
     ``{"calibration", "chirp", "f_mod_hz", "site", "localizer_config"}``, and ``on_status(status)`` with each status
-    (as ``on_status``). Each must return at once."""
+    (as ``on_status``). Each must return at once.
+
+    ``imu_rate_hz`` > 0: the link also asks the flight controller for HIGHRES_IMU at that rate (as for the attitude:
+    MAV_CMD_SET_MESSAGE_INTERVAL, again after the link comes back); every message received is recorded, so the
+    recording holds the IMU ``mifly localize --method ekf`` needs. ``link_report`` then also gets ``imu``:
+    ``{"requested_hz", "received", "interval_result"}`` (HIGHRES_IMU messages received; the COMMAND_ACK result of
+    the request, None if none came)."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
@@ -186,11 +202,13 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                                 frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger,
                                 observers=observers)
         pipeline.warm_up(chirp)
+        kwargs = {"link_timeout_s": 0.5} if link_kwargs is None else dict(link_kwargs)
+        if imu_rate_hz:
+            kwargs["highres_imu_rate_hz"] = float(imu_rate_hz)
         try:
             link = FlightControllerLink(mavlink_url, heading_deg=heading_deg, on_message=pipeline.on_mavlink,
                                         on_refused=_RefusedEvents(writer), signing_key=signing_key, link_id=link_id,
-                                        target=target, origin=origin,
-                                        **({"link_timeout_s": 0.5} if link_kwargs is None else link_kwargs))
+                                        target=target, origin=origin, **kwargs)
         except LinkError as exc:
             raise SessionError(str(exc), "mavlink") from None
         pipeline.link = link
@@ -233,6 +251,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             link.stop()
             if link_report is not None:
                 link_report.update(link.trust_status())
+                if imu_rate_hz:
+                    link_report["imu"] = imu_report(link, imu_rate_hz)
                 if origin is not None:
                     link_report["origin"] = link.origin_status()
         call_with_timeout([p.close for p in radars.values()], 5.0, logger or logging.getLogger("mifly.run"),

@@ -4,8 +4,21 @@ It plays the device side of the same protocol a PX4 flight controller speaks on 
 (1 Hz, MAV_AUTOPILOT_PX4, system 1 component 1), TIMESYNC answers from its own clock (booted before the host
 started it, running ``drift_ppm`` fast), its own TIMESYNC requests, ATTITUDE_QUATERNION (body FRD → NED) from a
 flight's true attitude with white attitude noise at the rate asked by MAV_CMD_SET_MESSAGE_INTERVAL (50 Hz until
-asked), HIGHRES_IMU when ``offer_highres_imu``, COMMAND_ACK. It records every ODOMETRY and VISION_POSITION_ESTIMATE
-it receives with its arrival time and the truth at the message's ``time_usec``.
+asked), HIGHRES_IMU when ``offer_highres_imu`` and only once asked (see below), COMMAND_ACK. It records every ODOMETRY
+and VISION_POSITION_ESTIMATE it receives with its arrival time and the truth at the message's ``time_usec``.
+
+HIGHRES_IMU (message id 105): not sent until a MAV_CMD_SET_MESSAGE_INTERVAL asks for it; then answered
+MAV_RESULT_ACCEPTED and streamed at the interval asked, but never faster than ``max_highres_imu_rate_hz`` (250 Hz by
+default; interval 0 = the default rate, 50 Hz; −1 = stop), as PX4 answers such a request. Each message is the
+flight's truth at the instant it is sent, ``time_usec`` that instant on the FC clock (exact): the specific force
+``f = Rᵀ (a − g)`` (m/s², body FRD, gravity as an accelerometer measures it: level at rest ``zacc`` ≈ −9.81) and the
+body rates (rad/s, body FRD), through the simulator's IMU model (:class:`mifly.sim.imu.InertialModel`, the one the
+filter benchmarks use, same equations as :func:`mifly.sim.imu.simulate_inertial`): a turn-on bias per axis (σ
+0.05 m/s², 0.5°/s), a bias random walk (2e-4 m/s³/√Hz, 2e-5 rad/s²/√Hz, stepped by the time since the previous
+sample) and white noise of density 4e-3 m/s²/√Hz and 5e-4 rad/s/√Hz (per-sample σ = density·√rate), seeded by
+``seed`` apart from the attitude noise. ``fields_updated`` marks the accelerometer and gyro fields (0x003F);
+the magnetometer, pressure and temperature fields are zero and unmarked. Unlike PX4, which subtracts its
+estimator's bias estimates and averages over its integration interval, the biases here are all in the message.
 
 Its frame geometry is written here from the definitions (anchor heading, axis directions in NED), not taken from
 :mod:`mifly.field.mavlink.fc_frames`, so a mistake there shows as an error here.
@@ -43,7 +56,13 @@ AUTOPILOTS = {"px4": mavlink2.MAV_AUTOPILOT_PX4, "ardupilot": mavlink2.MAV_AUTOP
 
 _ATT = mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 _IMU = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
-_G = 9.80665
+#: HIGHRES_IMU.fields_updated: the accelerometer's and gyro's three axes (PX4 marks these in every message, and the
+#: magnetometer and baro fields only when it has a new sample of them: the emulator has none).
+HIGHRES_IMU_FIELDS = (mavlink2.HIGHRES_IMU_UPDATED_XACC | mavlink2.HIGHRES_IMU_UPDATED_YACC
+                      | mavlink2.HIGHRES_IMU_UPDATED_ZACC | mavlink2.HIGHRES_IMU_UPDATED_XGYRO
+                      | mavlink2.HIGHRES_IMU_UPDATED_YGYRO | mavlink2.HIGHRES_IMU_UPDATED_ZGYRO)
+#: The HIGHRES_IMU rate when a request gives interval 0 ("the default rate").
+DEFAULT_HIGHRES_IMU_RATE_HZ = 50.0
 
 
 def _ned_axes(heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +170,10 @@ class EmulatedFlightController:
         attitude_message: "quaternion" (ATTITUDE_QUATERNION) or "euler" (ATTITUDE only, as a stack that does not
             offer the quaternion); both carry the body rates (FRD, rad/s) of the truth plus ``rate_noise_rad_s``.
         offer_highres_imu: accept SET_MESSAGE_INTERVAL for HIGHRES_IMU (else answer UNSUPPORTED).
+        max_highres_imu_rate_hz: the most HIGHRES_IMU it streams whatever is requested (a faster request is
+            accepted and served at this rate).
+        imu_model: the accelerometer and gyro of HIGHRES_IMU (:class:`mifly.sim.imu.InertialModel`; default its
+            defaults; its ``rate_hz`` is not used, the rate is the one requested). All noise terms 0: the truth.
         timesync_request_hz: rate of the FC's own TIMESYNC requests (0 = none).
         answer_timesync: answer the companion's TIMESYNC requests (False: a stack that does not).
         clock: the host monotonic clock (s).
@@ -165,7 +188,8 @@ class EmulatedFlightController:
                  timesync_request_hz: float = 2.0, answer_timesync: bool = True, clock=time.monotonic,
                  max_attitude_rate_hz: float | None = None, attitude_message: str = "quaternion",
                  rate_noise_rad_s: float = 0.002, signing_key: bytes | None = None, link_id: int = 1,
-                 bind_host: str = "127.0.0.1", bind_port: int = 0, autopilot: str = "px4"):
+                 bind_host: str = "127.0.0.1", bind_port: int = 0, autopilot: str = "px4",
+                 max_highres_imu_rate_hz: float = 250.0, imu_model=None):
         if not hasattr(truth, "pose"):
             raise ValueError("truth must have a pose(t_s) method (e.g. a mifly.sim.Trajectory)")
         self.truth = truth
@@ -183,6 +207,19 @@ class EmulatedFlightController:
         self._intervals = {_ATT: 1.0 / float(check_range(default_attitude_rate_hz, "default_attitude_rate_hz",
                                                            0.0, 1000.0, lo_open=True))}
         self.offer_highres_imu = bool(offer_highres_imu)
+        self.max_highres_imu_rate_hz = float(check_range(max_highres_imu_rate_hz, "max_highres_imu_rate_hz", 0.0,
+                                                         1000.0, lo_open=True))
+        from mifly.sim.imu import InertialModel
+
+        self.imu_model = InertialModel() if imu_model is None else imu_model
+        if not isinstance(self.imu_model, InertialModel):
+            raise ValueError(f"imu_model must be a mifly.sim.imu.InertialModel, got {type(imu_model).__name__}")
+        # its own stream of random numbers: the attitude noise is the same whether HIGHRES_IMU is streamed or not
+        self._imu_rng = np.random.default_rng([int(seed), 0xFC, 0x1A2])
+        m = self.imu_model
+        self._accel_bias = m.accel_bias_sigma_m_s2 * self._imu_rng.standard_normal(3)  # body FRD, m/s²
+        self._gyro_bias = m.gyro_bias_sigma_rad_s * self._imu_rng.standard_normal(3)  # body FRD, rad/s
+        self._imu_last_s: float | None = None
         if attitude_message not in ("quaternion", "euler"):
             raise ValueError(f"attitude_message must be 'quaternion' or 'euler', got {attitude_message!r}")
         self.attitude_message = attitude_message
@@ -420,18 +457,52 @@ class EmulatedFlightController:
             [0, 0, 0, 0]))
         self._counts["attitude_sent"] += 1
 
+    def imu_truth(self, t_host_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(specific force (3,) m/s², body rates (3,) rad/s)``, both body FRD, of the truth at host time
+        ``t_host_s`` (no bias, no noise): ``f = Rᵀ (a − g)`` with gravity ``g`` down (level at rest f_z = −g) and
+        ``ω`` with ``Ṙ = R [ω]×``. From the truth's ``acceleration`` and ``angular_velocity_body`` (a
+        :class:`mifly.sim.Trajectory`), else central differences of its ``pose`` over ±1 ms."""
+        from mifly.core.ekf import GRAVITY_M_S2
+
+        t = float(t_host_s) - self._t0
+        tr = self.truth
+        if hasattr(tr, "acceleration") and hasattr(tr, "angular_velocity_body"):
+            _, R = tr.pose(t)
+            R = np.asarray(R, float).reshape(3, 3)
+            a = np.asarray(tr.acceleration(t), float).reshape(3)
+            w_df = np.asarray(tr.angular_velocity_body(t), float).reshape(3)
+        else:
+            h = 1e-3
+            (p0, R0), (p1, R), (p2, R2) = (tr.pose(t - h), tr.pose(t), tr.pose(t + h))
+            p0, p1, p2 = (np.asarray(p, float).reshape(3) for p in (p0, p1, p2))
+            R0, R, R2 = (np.asarray(M, float).reshape(3, 3) for M in (R0, R, R2))
+            a = (p2 - 2.0 * p1 + p0) / h ** 2
+            w_df = Rotation.from_matrix(R0.T @ R2).as_rotvec() / (2.0 * h)
+        f_df = R.T @ (a + np.array([0.0, 0.0, GRAVITY_M_S2]))  # the anchor's z is up: gravity is −g ẑ
+        return _BODY_FRD_IN_DF.T @ f_df, _BODY_FRD_IN_DF.T @ w_df
+
     def _send_highres_imu(self, now: float) -> None:
-        _, R0 = self.truth_ned(now)
-        _, R1 = self.truth_ned(now + 1e-3)
-        gyro = Rotation.from_matrix(R0.T @ R1).as_rotvec() / 1e-3
-        acc = R0.T @ np.array([0.0, 0.0, -_G])  # specific force of a hovering vehicle, body FRD
-        acc = acc + 0.02 * self._rng.standard_normal(3)
-        gyro = gyro + 0.002 * self._rng.standard_normal(3)
-        t_us = int(self.fc_time_s(now) * 1e6)
+        f, w = self.imu_truth(now)
+        m = self.imu_model
+        interval = self._intervals.get(_IMU, 1.0 / DEFAULT_HIGHRES_IMU_RATE_HZ)
+        dt = interval if self._imu_last_s is None else min(max(now - self._imu_last_s, 0.0), 1.0)
+        self._imu_last_s = now
+        rng = self._imu_rng
+        self._accel_bias = self._accel_bias + m.accel_bias_walk * math.sqrt(dt) * rng.standard_normal(3)
+        self._gyro_bias = self._gyro_bias + m.gyro_bias_walk * math.sqrt(dt) * rng.standard_normal(3)
+        root_rate = math.sqrt(1.0 / interval)
+        acc = f + self._accel_bias + m.accel_noise_density * root_rate * rng.standard_normal(3)
+        gyro = w + self._gyro_bias + m.gyro_noise_density * root_rate * rng.standard_normal(3)
+        t_us = int(round(self.fc_time_s(now) * 1e6))
         self._send(mavlink2.MAVLink_highres_imu_message(
-            t_us, *[float(v) for v in acc], *[float(v) for v in gyro], 0.2, 0.0, 0.4, 1013.0, 0.0, 0.0, 25.0,
-            0x003F, 0))
+            t_us, *[float(v) for v in acc], *[float(v) for v in gyro], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            HIGHRES_IMU_FIELDS, 0))
         self._counts["highres_imu_sent"] += 1
+
+    def imu_biases(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(accelerometer bias (3,) m/s², gyro bias (3,) rad/s)`` in body FRD now (the truth, for tests)."""
+        with self._lock:
+            return self._accel_bias.copy(), self._gyro_bias.copy()
 
     def _handle(self, m, t_rx: float, addr=None) -> None:
         mtype = m.get_type()
@@ -467,10 +538,12 @@ class EmulatedFlightController:
                     if interval_us < 0:
                         self._intervals.pop(msg_id, None)
                     else:
-                        default = 1.0 / 50.0
+                        default = 1.0 / (DEFAULT_HIGHRES_IMU_RATE_HZ if msg_id == _IMU else 50.0)
                         self._intervals[msg_id] = max(interval_us * 1e-6, 1e-3) if interval_us > 0 else default
                         if msg_id == _ATT:
                             self._intervals[_ATT] = max(self._intervals[_ATT], self._min_att_interval_s)
+                        else:
+                            self._intervals[_IMU] = max(self._intervals[_IMU], 1.0 / self.max_highres_imu_rate_hz)
                 result = mavlink2.MAV_RESULT_ACCEPTED
             else:
                 result = mavlink2.MAV_RESULT_UNSUPPORTED
