@@ -282,6 +282,12 @@ class FrameStreaming:
         self._thread = threading.Thread(target=run, name=f"p2g-stream-{self.port}", daemon=True)
         self._thread.start()
 
+    @property
+    def stream_native_id(self) -> int | None:
+        """The OS thread id of the background stream started by ``start`` (None when not streaming)."""
+        t = self._thread
+        return t.native_id if t is not None and t.is_alive() else None
+
     def stop(self) -> None:
         """End background streaming started by ``start`` (waits for the thread)."""
         t = self._thread

@@ -78,6 +78,11 @@ class PipelineConfig:
             (:mod:`mifly.field.velocity`); False: NaN ("unknown").
         velocity_window_s: the fixes of the last this-long are fitted for the velocity.
         velocity_accel_m_s2: the acceleration the fitted line does not model, m/s² (enters its covariance).
+        rt_priority: 0 (default): the loop runs at the normal priority; 1–99: the pipeline thread asks Linux for
+            the real-time FIFO policy at this priority while it streams (``sched_setscheduler``; needs root or
+            CAP_SYS_NICE / an rtprio limit — refused, it says so once and runs on at the normal priority), so no
+            process of normal priority on the machine delays a fix once its frames are in. The radar readers and
+            the MAVLink link keep the normal priority.
     """
 
     max_pair_dt_s: float = 0.05
@@ -93,12 +98,16 @@ class PipelineConfig:
     send_velocity: bool = True
     velocity_window_s: float = 0.2
     velocity_accel_m_s2: float = 1.0
+    rt_priority: int = 0
 
     def __post_init__(self):
         if not isinstance(self.send_velocity, bool):
             raise ValueError(f"send_velocity must be True or False, got {self.send_velocity!r}")
+        if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) \
+                or not 0 <= self.rt_priority <= 99:
+            raise ValueError(f"rt_priority must be an integer in 0–99 (0: normal priority), got {self.rt_priority!r}")
         for name in self.__dataclass_fields__:
-            if name == "send_velocity":
+            if name in ("send_velocity", "rt_priority"):
                 continue
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -255,6 +264,7 @@ class LivePipeline:
         self._to_observe: dict = {}  # (radar, index) → StreamedFrame, in arrival order
         self._observed: dict = {}  # (radar, index) → what Localizer.observe returned
         self.observed_ahead = 0
+        self.rt_priority_granted = 0
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self.log.info("anchor heading %.2f° (source: %s)", self.heading_deg, heading_source)
@@ -608,6 +618,53 @@ class LivePipeline:
         return {"seconds": seconds, "fix": got_fix}
 
     # --- run ---
+    def _enter_rt_priority(self):
+        """The calling thread to SCHED_FIFO at ``config.rt_priority`` (0: nothing); returns what to restore, or
+        None. A refusal (no permission, not Linux) is logged once and the loop runs on at the normal priority."""
+        prio = self.config.rt_priority
+        self.rt_priority_granted = 0
+        if not prio:
+            return None
+        import os
+
+        try:
+            old = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (AttributeError, OSError) as exc:
+            self.log.warning("real-time priority %d refused (%s): the loop runs at the normal priority", prio,
+                             getattr(exc, "strerror", None) or exc)
+            self._event("priority", f"real-time priority {prio} refused: normal priority")
+            return None
+        # The threads that feed the loop (each radar's reader, the MAVLink receiver) one below it: they hold the
+        # interpreter lock the loop needs in short bursts, and a normal process must not preempt them mid-burst.
+        feeders = []
+        ids = [getattr(d, "stream_native_id", None) for d in self.radars.values()]
+        ids.append(getattr(getattr(self.link, "_worker", None), "native_id", None))
+        for tid in ids:
+            if not isinstance(tid, int):
+                continue
+            try:
+                was = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+                feeders.append((tid, was))
+            except OSError:
+                pass
+        self.rt_priority_granted = prio
+        self._event("priority", f"pipeline thread at real-time FIFO priority {prio}, {len(feeders)} input "
+                                f"thread(s) at {max(1, prio - 1)}")
+        return [(0, old)] + feeders
+
+    def _leave_rt_priority(self, restore) -> None:
+        if restore is None:
+            return
+        import os
+
+        for tid, (policy, param) in restore:
+            try:
+                os.sched_setscheduler(tid, policy, param)
+            except OSError:
+                pass  # a thread that ended meanwhile
+
     def stop(self) -> None:
         self._stop.set()
 
@@ -648,11 +705,13 @@ class LivePipeline:
         t0 = self.clock()
         started = []
         error = None
+        restore = None
         try:
             for name, drv in self.radars.items():
                 drv.start(lambda sf, name=name: self._on_frame(name, sf),
                           frame_interval_s=self.frame_interval_s.get(name))
                 started.append(drv)
+            restore = self._enter_rt_priority()  # after the readers started: they keep the normal priority
             last_status = -math.inf
             backlog: collections.deque = collections.deque()
             while True:
@@ -700,6 +759,7 @@ class LivePipeline:
                     last_status = now
                     on_status(self.status())
         finally:
+            self._leave_rt_priority(restore)
             call_with_timeout([d.stop for d in started], 3.0, self.log, "stop a radar stream")
         if error is not None:
             raise error

@@ -34,6 +34,12 @@ class Worker:
         return self._thread is not None
 
     @property
+    def native_id(self) -> int | None:
+        """The OS thread id of the running loop (None before it started or after it ended)."""
+        t = self._thread
+        return t.native_id if t is not None and t.is_alive() else None
+
+    @property
     def stopped(self) -> bool:
         """Whether :meth:`stop` has been called."""
         return self._stop.is_set()
