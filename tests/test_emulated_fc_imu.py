@@ -359,3 +359,21 @@ def test_run_imu_hz_against_emulators(tmp_path, capsys):
     reader = FlightRecordingReader(rec)
     n = sum(1 for m in reader.mavlink("rx") if m.decoded and m.decoded["mavpackettype"] == "HIGHRES_IMU")
     assert n == s["imu"]["received"]
+
+
+@pytest.mark.parametrize("command", ["rehearse", "run"])
+def test_imu_hz_out_of_range_is_a_usage_error(command, capsys):
+    argv = [command, "--imu-hz", "-1"] + (["--radar-h", "/dev/null-x", "--radar-v", "/dev/null-y", "--mavlink",
+                                            "udpin:127.0.0.1:1"] if command == "run" else [])
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == "" and "--imu-hz" in err and "Traceback" not in err
+
+
+def test_imu_summary_line():
+    from mifly.cli.run import imu_line
+
+    ok = imu_line({"requested_hz": 200.0, "received": 2890, "interval_result": 0})
+    assert ok == "HIGHRES_IMU: asked for 200 Hz, the flight controller accepted; 2890 received"
+    assert "will have no IMU" in imu_line({"requested_hz": 200.0, "received": 0, "interval_result": 0})
+    assert "refused (MAV_RESULT 3)" in imu_line({"requested_hz": 50.0, "received": 0, "interval_result": 3})
+    assert "never answered" in imu_line({"requested_hz": 50.0, "received": 0, "interval_result": None})

@@ -254,8 +254,9 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
                    '"initializations", "rows", "valid", "imu_noise": {"source": imu-noise-file | calibration-file | '
                    'recording | default, "file", gyro_noise_density, accel_noise_density, gyro_bias_walk, '
                    'accel_bias_walk}, "consistency": {"rows": {consistent | overconfident | underconfident | unknown: '
-                   'valid filter outputs, one per IMU sample}, "untrusted": outputs found overconfident, "worst": the worst verdict in words, '
-                   '"fallback_rows": single-shot fixes written in their place}, "poses"}.')
+                   'valid filter outputs, one per IMU sample}, "untrusted": outputs found overconfident, "worst": the '
+                   'worst verdict in words, "fallback_rows": single-shot fixes written in their place}, "poses"}; '
+                   'the CSV adds the monitor\'s "consistency" and "nis_window" columns.')
 @click.option("--method", type=click.Choice(["single", "ekf"]), default=None,
               help="single: the single-shot fixes of every H/V pair, as live (default); ekf: the IMU-radar filter "
                    "over every frame and the recorded HIGHRES_IMU (hw_docs/fusion.md).")
