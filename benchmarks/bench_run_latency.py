@@ -1,14 +1,15 @@
 """Latency of the live pipeline (`mifly run`'s code path): later frame of a pair arrived → its ODOMETRY bytes written.
 
 Both radars at their 11 ms minimum frame interval (emulated boards on ptys, one process each, synthesizing the
-flight), the emulated flight controller on loopback UDP in the pipeline's process as `mifly rehearse` runs it
-(``--fc-process``: in its own process, on the boards' core, as a real autopilot is its own hardware), the pipeline
-pinned to one core (the boards and their frame synthesis — standing in for real hardware — on the other core when
-there is one). Prints the latency
+flight), the emulated flight controller on loopback UDP in its own process on the boards' core, as `mifly
+rehearse` runs it and a real autopilot is its own hardware (``--fc-in-process``: as threads of the pipeline's
+process), the pipeline pinned to one core (the boards and their frame synthesis — standing in for real hardware —
+on the other core when there is one) at real-time priority 20 as `mifly run` asks by default (``--rt-priority 0``:
+the normal priority). Prints the latency
 p50/p99, the localizer's share of it, and what was sent.
 
     .venv/bin/python benchmarks/bench_run_latency.py [--seconds 20] [--interval-ms 11] [--attitude-hz 20,50,200]
-        [--record] [--compare-offline]
+        [--record] [--compare-offline] [--fc-in-process] [--rt-priority N]
 
 One run per attitude rate (the link asks for it, the emulated flight controller grants at most it): poses per pair,
 the stages of each sent pose (``stages_ms``: pairing, wait, attitude, fix, send; ``from_ready`` pair decided →
@@ -101,9 +102,15 @@ def main() -> None:
     ap.add_argument("--cpu", action="store_true", help="CPU time of the per-pair work only (see docstring)")
     ap.add_argument("--attitude-hz", default="20,50,200",
                     help="comma-separated attitude rates, one run each (the link asks, the emulated FC grants)")
-    ap.add_argument("--fc-process", action="store_true",
-                    help="run the emulated flight controller in its own process on the boards' core (default: in the "
-                         "pipeline's, whose interpreter and core its threads then share)")
+    ap.add_argument("--fc-process", dest="fc_process", action="store_true", default=True,
+                    help="run the emulated flight controller in its own process on the boards' core, as `mifly "
+                         "rehearse` does by default and a real autopilot is its own hardware (the default)")
+    ap.add_argument("--fc-in-process", dest="fc_process", action="store_false",
+                    help="run it as threads of the pipeline's process, whose interpreter and core they then share")
+    ap.add_argument("--rt-priority", type=int, default=20,
+                    help="the pipeline thread at this real-time FIFO priority (1–99; its input threads one below) "
+                         "while streaming, as `mifly run --rt-priority` (0: normal priority; needs root or "
+                         "CAP_SYS_NICE, else refused and said so)")
     ap.add_argument("--compare-offline", action="store_true",
                     help="record each run and compare the FC's errors with `mifly localize` on the recording")
     args = ap.parse_args()
@@ -117,7 +124,11 @@ def main() -> None:
         print(json.dumps(cpu_per_pair(min(args.seconds, 3.0), args.seed), indent=1))
         return
     from mifly.cli.run import cli_board_access
+    from mifly.core.localizer import LocalizerConfig
+    from mifly.field.pipeline import PipelineConfig
     from mifly.field.rehearsal import rehearse
+
+    pipeline_config = PipelineConfig(max_pair_dt_s=LocalizerConfig().max_pair_dt_s, rt_priority=args.rt_priority)
 
     rates = [float(v) for v in args.attitude_hz.split(",")]
     results = []
@@ -126,7 +137,7 @@ def main() -> None:
         r = rehearse(args.seconds, seed=args.seed, frame_interval_s=args.interval_ms / 1e3,
                      frame_interval_v_s=args.interval_ms / 1e3, record=rec, board_cpus=board_cpus,
                      board_access=cli_board_access(), attitude_rate_hz=hz, fc_process=args.fc_process,
-                     fc_cpus=board_cpus)
+                     fc_cpus=board_cpus, pipeline_config=pipeline_config)
         s = r.summary
         lat = np.asarray(s.latency_s) * 1e3
         loc = np.asarray(s.localizer_s) * 1e3
@@ -144,6 +155,8 @@ def main() -> None:
                                 "p99": round(float(np.percentile(loc, 99)), 3) if loc.size else None},
                "errors_3d_m": j["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
                "board_cpus": sorted(board_cpus) if board_cpus else None, "fc_process": args.fc_process,
+               "rt_priority": args.rt_priority,
+               "priority_events": [e["detail"] for e in s.events if e.get("kind") == "priority"],
                "load_avg_1min": os.getloadavg()[0]}
         out["velocity"] = velocity_errors(r, args.seed, args.seconds)
         if args.compare_offline:

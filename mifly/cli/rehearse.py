@@ -42,9 +42,11 @@ EXIT_INTERRUPTED = 130
                    "250 Hz. The --record recording keeps them: `mifly localize --method ekf` runs on it.")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
-@click.option("--fc-process", is_flag=True,
-              help="Run the emulated flight controller in its own process, as real hardware is (default: in this "
-                   "one, where its threads share the pipeline's interpreter).")
+@click.option("--fc-process/--fc-in-process", "fc_process", default=True, show_default=True,
+              help="Run the emulated flight controller in its own process, as a real one is its own hardware "
+                   "(--fc-in-process: as threads of this one, sharing the pipeline's interpreter: slower).")
+@click.option("--rt-priority", "rt_priority", type=click.IntRange(0, 99), default=20, show_default=True,
+              help="Run the pipeline thread at this real-time (SCHED_FIFO) priority while streaming, its input threads one below, so no other process on the computer delays a fix (0 = normal priority). Needs root, CAP_SYS_NICE or an rtprio limit; refused, the loop runs at the normal priority and says so (hw_docs/field.md §7).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
 @click.option("--json", "as_json", is_flag=True,
@@ -52,14 +54,16 @@ EXIT_INTERRUPTED = 130
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
                    '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix", "mavlink", "velocity": '
                    '{"sent"}, "output": {"message", "autopilot", "autopilot_name", "min_interval_s", "why", '
-                   '"rate_limited"}} (errors in m); with --imu-hz also "imu": {"requested_hz", "received", '
+                   '"rate_limited"}, "priority": {"asked", "granted"}} (errors in m); with --imu-hz also "imu": '
+                   '{"requested_hz", "received", '
                    '"interval_result", "fc_sent"} (HIGHRES_IMU messages received, the MAV_RESULT of the interval '
                    'request or null, messages the emulated flight controller sent).')
 @link_security_options(target=False)
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             imu_hz, autopilot, fc_process, record, overwrite, as_json, mavlink_key, foxglove, verbose):
+             imu_hz, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key, foxglove,
+             verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -67,7 +71,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     """
     from mifly.field import rehearsal
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
-                               session_errors)
+                               pipeline_config_for, priority_line, session_errors)
 
     signing_key, _ = link_security(mavlink_key)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
@@ -84,7 +88,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         attitude_rate_hz=attitude_hz, imu_rate_hz=imu_hz, signing_key=signing_key,
                                         fc_autopilot=autopilot,
                                         fc_process=fc_process, observers=[view] if view else (),
-                                        stop=stop, board_access=cli_board_access())
+                                        stop=stop, board_access=cli_board_access(),
+                                        pipeline_config=pipeline_config_for(rt_priority))
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
@@ -110,6 +115,10 @@ def _print_summary(out: dict, result) -> None:
                f"{fmt(lat['p50'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms" + (f" → {out['record']}" if out["record"] else ""))
     for line in trust_lines(result.mavlink):
         click.echo(line)
+    from mifly.cli.run import priority_line
+
+    if priority_line(out.get("priority")):
+        click.echo(priority_line(out.get("priority")))
     if out.get("imu"):
         click.echo(imu_line(out["imu"]))
     for kind, o in result.outages.items():

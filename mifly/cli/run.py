@@ -425,6 +425,8 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
                    "not requested; asked again whenever the link comes back). The --record recording keeps every "
                    "message, so `mifly localize --method ekf` and `mifly calibrate imu` can use it "
                    "(hw_docs/flight-controller.md §4.1).")
+@click.option("--rt-priority", "rt_priority", type=click.IntRange(0, 99), default=20, show_default=True,
+              help="Run the pipeline thread at this real-time (SCHED_FIFO) priority while streaming, its input threads one below, so no other process on the computer delays a fix (0 = normal priority). Needs root, CAP_SYS_NICE or an rtprio limit; refused, the loop runs at the normal priority and says so (hw_docs/field.md §7).")
 @click.option("--set-origin", "origin", default=None, metavar="LAT,LON,ALT",
               help="Send SET_GPS_GLOBAL_ORIGIN (degrees, degrees, metres above sea level) once the autopilot is "
                    "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
@@ -433,8 +435,8 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
-        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, origin,
-        mavlink_key, target_system, target_component, foxglove, verbose):
+        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, rt_priority,
+        origin, mavlink_key, target_system, target_component, foxglove, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -478,7 +480,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
-                            imu_rate_hz=imu_hz)
+                            imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority))
     from mifly.field.session import trust_json
 
     out = summary.to_json()
@@ -502,6 +504,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
             click.echo(line)
         if suggestion is not None:
             click.echo(suggestion)
+        if priority_line(out.get("priority")):
+            click.echo(priority_line(out.get("priority")))
         if out.get("imu"):
             click.echo(imu_line(out["imu"]))
         if origin is not None:
@@ -511,6 +515,24 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                        + f": {origin[0]:.7f}°, {origin[1]:.7f}°, {origin[2]:.1f} m")
     nothing_sent(out, trust, mavlink_url)
     fell_behind(out)
+
+
+def pipeline_config_for(rt_priority: int):
+    """The live pipeline's settings for ``--rt-priority`` (the rest at their defaults)."""
+    from mifly.core.localizer import LocalizerConfig
+    from mifly.field.pipeline import PipelineConfig
+
+    return PipelineConfig(max_pair_dt_s=LocalizerConfig().max_pair_dt_s, rt_priority=int(rt_priority))
+
+
+def priority_line(priority: dict) -> str | None:
+    """The summary's line on the real-time priority, or None when none was asked."""
+    if not priority or not priority.get("asked"):
+        return None
+    if priority.get("granted"):
+        return f"pipeline at real-time priority {priority['granted']}"
+    return (f"real-time priority {priority['asked']} refused by the OS: the pipeline ran at the normal priority "
+            "(give --rt-priority 0 not to ask)")
 
 
 def imu_line(imu: dict) -> str:

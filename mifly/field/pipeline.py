@@ -155,6 +155,7 @@ class RunSummary:
     output: dict | None = None
     rate_limited: int = 0
     anchor_use: dict = field(default_factory=dict)
+    rt_priority: dict = field(default_factory=lambda: {"asked": 0, "granted": 0})
 
     @property
     def attitude_hz(self) -> float:
@@ -170,6 +171,7 @@ class RunSummary:
                              "propagated_fixes": self.attitude_propagated},
                 "behind": self.behind, "velocity": {"sent": self.velocity_sent},
                 "output": dict(self.output or {}, rate_limited=self.rate_limited),
+                "priority": dict(self.rt_priority),
                 **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {})}
 
 
@@ -771,7 +773,8 @@ class LivePipeline:
                           attitude_samples=self.attitude_samples, attitude_propagated=self.attitude_propagated,
                           behind=self.behind, velocity_sent=self.velocity_sent,
                           output=self.output().to_json() if self.link is not None else None,
-                          rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use))
+                          rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use),
+                          rt_priority={"asked": self.config.rt_priority, "granted": self.rt_priority_granted})
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:

@@ -66,7 +66,7 @@ class RehearsalResult:
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
-                "output": s["output"], **extra}
+                "output": s["output"], "priority": s["priority"], **extra}
 
 
 
