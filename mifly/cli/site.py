@@ -132,7 +132,8 @@ class _Capture:
         from mifly.core.fix import PoseFix
 
         out = self.localizer.fix(frame_h, frame_v, imu)
-        self.pairs.append({k: (np.asarray(f.position_m, dtype=float), np.asarray(f.covariance_m2, dtype=float))
+        self.pairs.append({k: (np.asarray(f.position_m, dtype=float), np.asarray(f.covariance_m2, dtype=float),
+                               np.asarray(f.R_df_a, dtype=float))
                            for k, f in self.localizer.last_singles.items() if isinstance(f, PoseFix)})
         return out
 
@@ -174,8 +175,8 @@ def _open_site_recording(path: str):
 
 def survey_pairs(path: str, opened=None):
     """``(site, pairs)`` of one flight recording made with ``--site``: the site it was flown with and, per frame
-    pair, ``{anchor id: (fix (3,), covariance (3, 3))}`` of every anchor detected (m, m²; the position relative to
-    the anchor in site axes), localized as ``mifly localize`` does (the recorded calibration and settings).
+    pair, ``{anchor id: (fix (3,), covariance (3, 3), attitude R_df^s (3, 3))}`` of every anchor detected (m, m²;
+    the position relative to the anchor in site axes, and the attitude it was turned by), localized as ``mifly localize`` does (the recorded calibration and settings).
     Raises CliError: exit 9 when the recording cannot be read, exit 2 when it was not flown with a site.
     ``opened``: what :func:`_open_site_recording` returned for it, if already read."""
     from mifly.core.site_localizer import SiteLocalizer
@@ -217,8 +218,24 @@ def solved_site(prior, result, reference_id: str, recordings, attitude_sigma_deg
                       "pairs_rejected": result.pairs_rejected,
                       "chi2_per_dof": round(result.residual_chi2 / result.dof, 3) if result.dof else None,
                       "attitude_sigma_deg": [float(v) for v in attitude_sigma_deg],
+                      "correlation_time": round(float(result.correlation_time), 3),
+                      "aligned_to": result.aligned_to,
                       "unobservable": sorted(result.unobservable)}
+    if result.attitude_estimated:
+        off, sd = _offset_deg(result)
+        prov["survey"]["attitude_offset_deg"] = {"roll": round(off[0], 4), "pitch": round(off[1], 4),
+                                                 "heading": round(off[2], 4)}
+        prov["survey"]["attitude_offset_sigma_deg"] = {"roll": round(sd[0], 4), "pitch": round(sd[1], 4),
+                                                       "heading": round(sd[2], 4)}
     return Site(anchors=tuple(anchors), site_frame=prior.site_frame, heading_deg=prior.heading_deg, provenance=prov)
+
+
+def _offset_deg(result):
+    """The attitude's constant error the solve found (roll, pitch about the body axes; heading about the vertical)
+    and its σ, degrees."""
+    off = [float(np.degrees(v)) for v in result.attitude_offset_rad]
+    sd = [float(np.degrees(np.sqrt(max(result.attitude_offset_covariance_rad2[i, i], 0.0)))) for i in range(3)]
+    return off, sd
 
 
 def _solve_json(prior, result, reference_id, site_out, out_path, n_pairs):
@@ -235,6 +252,8 @@ def _solve_json(prior, result, reference_id, site_out, out_path, n_pairs):
             entry.update(role="solved", sigma_m=[float(np.sqrt(max(c[i, i], 0.0))) for i in range(3)],
                          moved_m=[float(v) for v in a.position_m - prior.anchor(a.id).position_m],
                          covariance_m2=[[float(x) for x in r] for r in c],
+                         separation_m=float(np.linalg.norm(result.positions_m[a.id]
+                                                           - result.positions_m[reference_id])),
                          sigma_random_m=[float(np.sqrt(max(result.covariance_random_m2[a.id][i, i], 0.0)))
                                          for i in range(3)],
                          sigma_attitude_m=[float(np.sqrt(max(result.covariance_attitude_m2[a.id][i, i], 0.0)))
@@ -251,7 +270,9 @@ def _solve_json(prior, result, reference_id, site_out, out_path, n_pairs):
             "pairs_rejected": result.pairs_rejected, "covisible_pairs": {f"{a}+{b}": v for (a, b), v in covis},
             "chi2": result.residual_chi2, "dof": result.dof, "scale": result.scale,
             "condition": result.condition, "unobservable": result.unobservable, "anchors": anchors,
-            "file": out_path}
+            "correlation_time": result.correlation_time, "aligned_to": result.aligned_to,
+            "attitude_offset": None if not result.attitude_estimated else
+            dict(zip(("deg", "sigma_deg"), _offset_deg(result))), "file": out_path}
 
 
 @site.command("solve")
@@ -266,8 +287,12 @@ def _solve_json(prior, result, reference_id, site_out, out_path, n_pairs):
               help="1-σ of the autopilot's attitude error that stays constant over the flights (its level "
                    "calibration; its heading's offset from the site frame): it turns the solved layout about the "
                    "reference anchor and enters every σ.")
+@click.option("--align", "align_id", default=None, metavar="ID",
+              help="Define the site's horizontal axes by the anchors: the bearing from the reference to anchor ID "
+                   "is kept as the site file has it, and the autopilot's heading offset from that frame is solved "
+                   "(reported, with σ) instead of entering every σ [the autopilot's heading defines the axes].")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object.")
-def solve_cmd(recordings, out_path, overwrite, reference_id, attitude_sigma_deg, as_json):
+def solve_cmd(recordings, out_path, overwrite, reference_id, attitude_sigma_deg, align_id, as_json):
     """Survey the anchors by flying: every anchor's position relative to a reference anchor, from flights recorded
     with `mifly run --site` in which several anchors were seen together; writes the site file with the solved
     positions and their σ (hw_docs/site.md §3)."""
@@ -293,6 +318,9 @@ def solve_cmd(recordings, out_path, overwrite, reference_id, attitude_sigma_deg,
     elif reference_id not in ids:
         raise CliError(f"--reference: {reference_id!r} is not an anchor of the site ({', '.join(ids)})",
                        EXIT_BAD_INPUT)
+    if align_id is not None and (align_id not in ids or align_id == reference_id):
+        raise CliError(f"--align: {align_id!r} must be an anchor of the site other than the reference {reference_id} "
+                       f"({', '.join(ids)})", EXIT_BAD_INPUT)
     if len(ids) < 2:
         raise CliError(f"{recordings[0]}: the site has one anchor ({ids[0]}): there is nothing to survey",
                        EXIT_BAD_INPUT)
@@ -308,7 +336,9 @@ def solve_cmd(recordings, out_path, overwrite, reference_id, attitude_sigma_deg,
         raise CliError(f"survey refused: anchors {', '.join(ever)} were detected, but never two in one pair "
                        f"({len(pairs)} pairs): fly where neighbouring anchors' cones overlap", EXIT_REFUSED)
     result = solve_anchor_positions(pairs, reference_id, prior.anchor(reference_id).position_m, ids,
-                                    attitude_sigma_rad=tuple(math.radians(v) for v in attitude_sigma_deg))
+                                    attitude_sigma_rad=tuple(math.radians(v) for v in attitude_sigma_deg),
+                                    align_id=align_id,
+                                    align_position_m=None if align_id is None else prior.anchor(align_id).position_m)
     if len(result.positions_m) < 2:
         raise CliError(f"survey refused: no anchor was seen together with the reference {reference_id} or an anchor "
                        f"linked to it (give --reference another anchor)", EXIT_REFUSED)
@@ -323,7 +353,13 @@ def solve_cmd(recordings, out_path, overwrite, reference_id, attitude_sigma_deg,
         return
     click.echo(f"{len(pairs)} pairs from {len(recordings)} recording(s); {result.pairs_used} with two or more "
                f"anchors used" + (f", {result.pairs_rejected} dropped as outliers" if result.pairs_rejected else "")
-               + f"; χ²/dof {result.residual_chi2 / max(result.dof, 1):.2f}; reference {reference_id}")
+               + f"; χ²/dof {result.residual_chi2 / max(result.dof, 1):.2f}; fixes correlated over "
+               f"{result.correlation_time:.1f} pairs; reference {reference_id}"
+               + (f"; axes aligned to {result.aligned_to}" if result.aligned_to else ""))
+    if result.attitude_estimated:
+        off, sd = _offset_deg(result)
+        click.echo(f"attitude's constant error: roll {off[0]:+.2f}° ± {sd[0]:.2f}°, pitch {off[1]:+.2f}° ± "
+                   f"{sd[1]:.2f}°, heading {off[2]:+.2f}° ± {sd[2]:.2f}°")
     for a in out.anchors:
         p = a.position_m
         if a.id == reference_id:

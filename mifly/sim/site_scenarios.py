@@ -29,7 +29,7 @@ from mifly.sim.site_flight import SiteWorld, corridor_flight, corridor_site
 from mifly.sim.trajectory import Trajectory
 
 __all__ = ["SiteScenario", "SITE_SCENARIOS", "site_scenario", "l_hall_site", "docking_pads_site",
-           "l_hall_flight", "docking_pads_flight", "anchor_clutter", "anchor_multipath"]
+           "l_hall_flight", "docking_pads_flight", "anchor_clutter", "anchor_multipath", "survey_flight"]
 
 #: The site scenarios by name (``mifly demo --site NAME``).
 SITE_SCENARIOS = ("corridor", "l_hall", "docking_pads")
@@ -102,6 +102,40 @@ def l_hall_flight(duration_s: float = 12.0, name: str = "l_hall") -> Trajectory:
 def docking_pads_flight(duration_s: float | None = None, name: str = "docking_pads") -> Trajectory:
     """From hovering in front of pad 1 (``x_s = 0.5``, 1.5 m out) to pad 2 (``x_s = 4.5``) and back."""
     return corridor_flight(0.5, 4.5, standoff_m=1.5, peak_speed_m_s=0.8, duration_s=duration_s, name=name)
+
+
+def survey_flight(site: Site, first_id: str, second_id: str, *, standoff_m: float | None = None,
+                  duration_s: float = 40.0, yaw_sway_deg: float = 20.0, name: str = "survey") -> Trajectory:
+    """A survey flight for two neighbouring anchors (hw_docs/site.md §3, the survey procedure): a slow figure in
+    front of the midpoint between ``first_id`` and ``second_id``, where both cones overlap, facing their wall.
+    The drone drifts ±¼ of the spacing along the anchors' line, ±0.4 m in and out around ``standoff_m`` (default
+    0.7 × the spacing, within 1.5–3.5 m: each anchor then about 35° off the radars' boresight), ±0.3 m up and down,
+    and turns ±``yaw_sway_deg`` about its facing heading, each at its own slow rate (periods 23–37 s), so the
+    fixes see the pair from many ranges, angles and headings. The two anchors must face the same way (one wall)."""
+    a, b = site.anchor(first_id), site.anchor(second_id)
+    if abs(((a.yaw_deg - b.yaw_deg) + 180.0) % 360.0 - 180.0) > 1.0:
+        raise ValueError(f"survey_flight: anchors {first_id} and {second_id} face different ways "
+                         f"(yaw {a.yaw_deg:g}° and {b.yaw_deg:g}°): fly each wall's neighbours on their own")
+    spacing = float(np.linalg.norm((b.position_m - a.position_m)[:2]))
+    if not spacing >= 0.5:
+        raise ValueError(f"survey_flight: anchors {first_id} and {second_id} are {spacing:.2f} m apart "
+                         "horizontally: at least 0.5 m")
+    d = float(np.clip(0.7 * spacing, 1.5, 3.5)) if standoff_m is None else float(standoff_m)
+    if not 0.8 <= d <= 5.0:
+        raise ValueError(f"survey_flight: standoff_m must be within [0.8, 5] m, got {standoff_m!r}")
+    if not 0.0 <= float(yaw_sway_deg) <= 40.0:
+        raise ValueError(f"survey_flight: yaw_sway_deg must be within [0, 40]°, got {yaw_sway_deg!r}")
+    R = a.R_site_from_anchor
+    along = (b.position_m - a.position_m) / np.linalg.norm(b.position_m - a.position_m)
+    front = -R[:, 1]  # the anchor's face looks along −y_a
+    mid = 0.5 * (a.position_m + b.position_m) + d * front
+    amp = [list(0.25 * spacing * along), list(0.4 * front), [0.0, 0.0, 0.3]]
+    return Trajectory(duration_s=float(duration_s), center_m=mid, pos_amp_m=amp,
+                      pos_freq_hz=[1 / 29.0, 1 / 37.0, 1 / 23.0],
+                      pos_phase_rad=[[0.0] * 3, [0.7] * 3, [1.9] * 3],
+                      rpy_center_rad=[0.0, 0.0, float(np.radians(a.yaw_deg))],
+                      rpy_amp_rad=[[0.0, 0.0, float(np.radians(yaw_sway_deg))], [0.02, 0.02, 0.0]],
+                      rpy_freq_hz=[1 / 31.0, 0.15], rpy_phase_rad=[[0.0, 0.0, 0.4], [0.0, 1.0, 0.0]], name=name)
 
 
 def anchor_clutter(site: Site, seed: int) -> dict:
