@@ -43,6 +43,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     code, out, err = run(["rehearse", "--seconds", "6", "--seed", "1", "--frame-interval-ms", INTERVAL_MS,
                           "--record", str(rec), "--json"], capsys)
     assert code in (0, 12), err
+    assert "compiling the localizer" not in err  # the kernels were loaded (conftest), not compiled: no note
     s = json.loads(out)
     assert (code == 12) == (late_pairs(s) > 0), (code, s)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
@@ -225,3 +226,26 @@ def test_set_origin_is_checked_before_anything_starts(value, what, capsys, tmp_p
                           "udpin:127.0.0.1:0", "--anchor-h-hz", "40000", "--anchor-v-hz", "66000",
                           "--anchor-heading-deg", "0", "--set-origin", value], capsys)
     assert code == 2 and "--set-origin" in err and what in err and err.count("\n") == 1
+
+
+def test_a_long_warm_up_is_announced(monkeypatch, capsys):
+    """A warm-up that outlasts COMPILE_NOTICE_AFTER_S (the first compile after an install: about a minute) is told
+    on stderr without -v, as one note, before streaming (a quick one says nothing: the rehearse test above)."""
+    import mifly.field.session as session
+    from mifly.core.localizer import Localizer
+
+    done = []
+    original = Localizer.warm_up
+
+    def slow(self):
+        out = original(self)
+        time.sleep(0.3)
+        done.append(True)
+        return out
+
+    monkeypatch.setattr(session, "COMPILE_NOTICE_AFTER_S", 0.05)
+    monkeypatch.setattr(Localizer, "warm_up", slow)
+    code, out, err = run(["rehearse", "--seconds", "1", "--json"], capsys)
+    assert code in (0, 12) and done, err
+    notes = [ln for ln in err.splitlines() if ln.startswith("mifly: note: compiling the localizer's estimator")]
+    assert len(notes) == 1, err

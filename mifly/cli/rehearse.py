@@ -71,7 +71,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     """
     from mifly.field import rehearsal
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
-                               pipeline_config_for, priority_line, session_errors)
+                               cli_notice, pipeline_config_for, priority_line, session_errors)
 
     signing_key, _ = link_security(mavlink_key)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
@@ -89,7 +89,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         fc_autopilot=autopilot,
                                         fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access(),
-                                        pipeline_config=pipeline_config_for(rt_priority))
+                                        pipeline_config=pipeline_config_for(rt_priority),
+                                        on_notice=cli_notice)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

@@ -480,7 +480,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             calibration_source=calibration_file, frame_interval_s=interval, command=command_line(),
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
-                            imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority))
+                            imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority),
+                            on_notice=cli_notice)
     from mifly.field.session import trust_json
 
     out = summary.to_json()
@@ -515,6 +516,11 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                        + f": {origin[0]:.7f}°, {origin[1]:.7f}°, {origin[2]:.1f} m")
     nothing_sent(out, trust, mavlink_url)
     fell_behind(out)
+
+
+def cli_notice(message: str) -> None:
+    """A note a person must see without -v (e.g. a minute-long first compile): one stderr line."""
+    click.echo(f"mifly: note: {message}", err=True)
 
 
 def pipeline_config_for(rt_priority: int):

@@ -312,7 +312,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              board_cpus: set | None = None, board_access, attitude_message: str = "quaternion",
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
-             fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0) -> RehearsalResult:
+             fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
+             on_notice=None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -422,7 +423,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                                     "heading_deg": heading_deg,
                                                     **({"imu_rate_hz": imu_rate_hz} if imu_rate_hz else {})}},
                             signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers,
-                            imu_rate_hz=imu_rate_hz)
+                            imu_rate_hz=imu_rate_hz, on_notice=on_notice)
         received = fc.received()
         fc_stats = fc.stats()
         imu = None if not imu_rate_hz else {**trust.pop("imu", {}), "fc_sent": fc_stats.get("highres_imu_sent", 0)}

@@ -118,6 +118,10 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
     return configs
 
 
+#: A warm-up (the estimator's compile or cache load) longer than this, s, is a compile: the person is told.
+COMPILE_NOTICE_AFTER_S = 3.0
+
+
 def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
               record: str | None, seconds: float | None, board_access: BoardAccess, message: str = "auto",
               anchor_settings=None, anchor_source: str | None = None, calibration_source: str | None = None,
@@ -126,7 +130,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               localizer_config=None, radar_kwargs: dict | None = None, logger: logging.Logger | None = None,
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
-              origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0):
+              origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0,
+              on_notice=None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -178,8 +183,19 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
         except ValueError as exc:
             raise SessionError(f"cannot localize with these settings: {exc}", "settings") from None
-        for one in getattr(localizer, "localizers", {"": localizer}).values():
-            one.warm_up()  # the compiled estimator compiled (or loaded from numba's cache) before the first frame
+        # the compiled estimator compiled (or loaded from numba's cache) before the first frame; a compile (the
+        # first run after an install or an update) takes about a minute, which a person is told instead of waiting
+        notice = on_notice or (logger or logging.getLogger("mifly.run")).warning
+        timer = threading.Timer(COMPILE_NOTICE_AFTER_S, notice, args=(
+            "compiling the localizer's estimator (the first run after an install or an update takes about a "
+            "minute; later runs load it from numba's cache)",))
+        timer.daemon = True
+        timer.start()
+        try:
+            for one in getattr(localizer, "localizers", {"": localizer}).values():
+                one.warm_up()
+        finally:
+            timer.cancel()
         if record is not None:
             settings = {"calibration": None if calibration is None else calibration.to_dict(),
                         "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
