@@ -3,7 +3,7 @@ anchors 3 m and 5 m apart, flown with the survey pattern of hw_docs/site.md §3 
 
 Two anchors on one wall (``mifly.sim.site_flight.corridor_site(2, spacing)``, 256 samples per chirp, the planner's
 frequencies); the drone flies ``mifly.sim.site_scenarios.survey_flight`` for ``--duration-s`` (a slow figure in
-front of the midpoint, 0.7 × the spacing out, turning ±20°), both radars every 100 ms; every pair is localized by
+front of the midpoint, 0.75 × the spacing out and ±¼ of it in and out, turning ±20°), both radars every 100 ms; every pair is localized by
 ``SiteLocalizer`` and every anchor's single-anchor fix kept, with the attitude it was turned by, as `mifly site
 solve` keeps them. The simulated autopilot has its constant attitude error (roll 0.3°, pitch −0.25°, heading 0.35°).
 Three solves of the same fixes, all with ``--attitude-sigma-deg 0.5 0.5``:

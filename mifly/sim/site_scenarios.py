@@ -108,8 +108,9 @@ def survey_flight(site: Site, first_id: str, second_id: str, *, standoff_m: floa
                   duration_s: float = 40.0, yaw_sway_deg: float = 20.0, name: str = "survey") -> Trajectory:
     """A survey flight for two neighbouring anchors (hw_docs/site.md §3, the survey procedure): a slow figure in
     front of the midpoint between ``first_id`` and ``second_id``, where both cones overlap, facing their wall.
-    The drone drifts ±¼ of the spacing along the anchors' line, ±0.4 m in and out around ``standoff_m`` (default
-    0.7 × the spacing, within 1.5–3.5 m: each anchor then about 35° off the radars' boresight), ±0.3 m up and down,
+    The drone drifts ±¼ of the spacing along the anchors' line, ±¼ of it in and out (0.4–1 m) around ``standoff_m``
+    (default 0.75 × the spacing, within 1.5–3.5 m: each anchor then 27–45° off the radars' boresight over the
+    figure; the multipath's bias changes with the range, and the figure shows and averages it), ±0.3 m up and down,
     and turns ±``yaw_sway_deg`` about its facing heading, each at its own slow rate (periods 23–37 s), so the
     fixes see the pair from many ranges, angles and headings. The two anchors must face the same way (one wall)."""
     a, b = site.anchor(first_id), site.anchor(second_id)
@@ -120,7 +121,8 @@ def survey_flight(site: Site, first_id: str, second_id: str, *, standoff_m: floa
     if not spacing >= 0.5:
         raise ValueError(f"survey_flight: anchors {first_id} and {second_id} are {spacing:.2f} m apart "
                          "horizontally: at least 0.5 m")
-    d = float(np.clip(0.7 * spacing, 1.5, 3.5)) if standoff_m is None else float(standoff_m)
+    d = float(np.clip(0.75 * spacing, 1.5, 3.5)) if standoff_m is None else float(standoff_m)
+    sway = float(np.clip(0.25 * spacing, 0.4, 1.0))
     if not 0.8 <= d <= 5.0:
         raise ValueError(f"survey_flight: standoff_m must be within [0.8, 5] m, got {standoff_m!r}")
     if not 0.0 <= float(yaw_sway_deg) <= 40.0:
@@ -129,7 +131,7 @@ def survey_flight(site: Site, first_id: str, second_id: str, *, standoff_m: floa
     along = (b.position_m - a.position_m) / np.linalg.norm(b.position_m - a.position_m)
     front = -R[:, 1]  # the anchor's face looks along −y_a
     mid = 0.5 * (a.position_m + b.position_m) + d * front
-    amp = [list(0.25 * spacing * along), list(0.4 * front), [0.0, 0.0, 0.3]]
+    amp = [list(0.25 * spacing * along), list(sway * front), [0.0, 0.0, 0.3]]
     return Trajectory(duration_s=float(duration_s), center_m=mid, pos_amp_m=amp,
                       pos_freq_hz=[1 / 29.0, 1 / 37.0, 1 / 23.0],
                       pos_phase_rad=[[0.0] * 3, [0.7] * 3, [1.9] * 3],
