@@ -602,6 +602,8 @@ class LivePipeline:
                     scenario, flight, radar=n)(radar_configs[n], 1, 0.5 - 0.5 * radar_configs[n].frame_duration_s))
                           for n in RADAR_NAMES]
                 got_fix = isinstance(one.fix(frames[0], frames[1], imu), PoseFix) or got_fix
+                if getattr(one, "observes_ahead", False):  # the live path: one frame observed ahead, then the pair
+                    one.fix_observed(frames[0], frames[1], imu, one.observe("H", frames[0]), None)
         except (ValueError, TypeError, AttributeError) as exc:  # a configuration the simulator does not model
             self.log.info("warm-up: no simulated pair for these chirps (%s); noise frames only", exc)
         rng = np.random.default_rng(0)

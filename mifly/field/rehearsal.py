@@ -14,6 +14,7 @@ back, the board powers up again — as tests/test_driver.py does), ``attitude_ga
 """
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -344,6 +345,12 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     for k, v in faults.items():
         if not (isinstance(v, (int, float)) and 0 <= v and v + outage_s <= seconds):
             raise ValueError(f"{k.replace('_', '-')}-at must be within [0, seconds − {outage_s:g}], got {v!r}")
+    from mifly.core.dsp import numba_kernels
+    from mifly.field.session import warm_up_announced
+
+    # compile (or load) the estimator before the flight's clock starts: a first compile takes about a minute, and
+    # the boards and the flight controller fly the trajectory from t0 on
+    warm_up_announced([numba_kernels.warm_up], on_notice or logging.getLogger("mifly.rehearse").warning)
     scenario, trajectory, true_cal = flight_for(seed, seconds)
     # The attitude reaches the localizer on the host clock through TIMESYNC: no IMU clock offset to correct.
     # With the IMU streamed, the calibration also says the emulated IMU's noise (what `mifly calibrate imu` on a still

@@ -122,6 +122,22 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
 COMPILE_NOTICE_AFTER_S = 3.0
 
 
+def warm_up_announced(calls, notice) -> None:
+    """Run the warm-up ``calls`` (each compiles or loads the estimator's kernels); one that outlasts
+    :data:`COMPILE_NOTICE_AFTER_S` is a compile (the first run after an install or an update takes about a
+    minute), which ``notice(message)`` tells the person instead of a silent wait."""
+    timer = threading.Timer(COMPILE_NOTICE_AFTER_S, notice, args=(
+        "compiling the localizer's estimator (the first run after an install or an update takes about a minute; "
+        "later runs load it from numba's cache)",))
+    timer.daemon = True
+    timer.start()
+    try:
+        for call in calls:
+            call()
+    finally:
+        timer.cancel()
+
+
 def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, heading_deg: float, heading_source: str,
               record: str | None, seconds: float | None, board_access: BoardAccess, message: str = "auto",
               anchor_settings=None, anchor_source: str | None = None, calibration_source: str | None = None,
@@ -183,19 +199,9 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
         except ValueError as exc:
             raise SessionError(f"cannot localize with these settings: {exc}", "settings") from None
-        # the compiled estimator compiled (or loaded from numba's cache) before the first frame; a compile (the
-        # first run after an install or an update) takes about a minute, which a person is told instead of waiting
-        notice = on_notice or (logger or logging.getLogger("mifly.run")).warning
-        timer = threading.Timer(COMPILE_NOTICE_AFTER_S, notice, args=(
-            "compiling the localizer's estimator (the first run after an install or an update takes about a "
-            "minute; later runs load it from numba's cache)",))
-        timer.daemon = True
-        timer.start()
-        try:
-            for one in getattr(localizer, "localizers", {"": localizer}).values():
-                one.warm_up()
-        finally:
-            timer.cancel()
+        # the compiled estimator compiled (or loaded from numba's cache) before the first frame
+        warm_up_announced([one.warm_up for one in getattr(localizer, "localizers", {"": localizer}).values()],
+                          on_notice or (logger or logging.getLogger("mifly.run")).warning)
         if record is not None:
             settings = {"calibration": None if calibration is None else calibration.to_dict(),
                         "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,

@@ -874,7 +874,9 @@ def record_numbers(sp, consts: np.ndarray, kappa_beat_lo: float, kappa_beat_hi: 
                     np.ascontiguousarray(sp.own_power_bins, dtype=float),
                     np.ascontiguousarray(sp.own_peak_power, dtype=float),
                     np.ascontiguousarray(sp.detection_statistic, dtype=float),
-                    np.ascontiguousarray(sp.detection_sides, dtype=float), np.ascontiguousarray(consts, dtype=float),
+                    np.ascontiguousarray(sp.detection_sides, dtype=float),
+                    np.array(consts, dtype=float, order="C"),  # a copy: writeable (numba compiles a read-only
+                    # array apart: the single-radar constants come broadcast, read-only)
                     float(kappa_beat_lo), float(kappa_beat_hi), float(tol_bins), float(snr_gap_bins),
                     bool(doppler_correction), float(speed_of_light_m_s), out, out_rx)
     res = {k: out[:, i] for i, k in enumerate(RECORD_NUMBERS)}
