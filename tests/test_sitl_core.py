@@ -195,3 +195,16 @@ def test_field_of_view_and_outage_recovery():
     turned = TruthLog(t, p, np.repeat(euler_to_matrix(0.0, 0.0, math.radians(50))[None], t.size, axis=0))
     assert field_of_view(turned, np.ones(t.size, bool), radar_half_angle_deg=35.0,
                          anchor_half_angle_deg=45.0)["left"] is True
+
+
+def test_a_sitl_run_that_lost_pairs_to_lateness_fell_behind():
+    """As `mifly run` counts it: frames the boards delivered late (PX4 alongside at 11 ms frames: 1212 of 3907)
+    are a run that fell behind, not only a full backlog; so is too much propagated truth."""
+    from mifly.field.sitl.loop import fell_behind
+
+    ok = {"behind": 0, "nofix": {"H: anchor not detected: detection statistic": 26}}
+    assert not fell_behind(ok, {"propagated_share": 0.01}) and not fell_behind(None, {})
+    assert fell_behind({"behind": 0, "nofix": {"stale: frames delivered": 1212}}, {"propagated_share": 0.0})
+    assert fell_behind({"behind": 0, "nofix": {"skipped: frames": 3}}, {})
+    assert fell_behind({"behind": 2, "nofix": {}}, {})
+    assert fell_behind(ok, {"propagated_share": 0.06})

@@ -570,10 +570,10 @@ def parse_origin(text: str | None):
 
 
 def late_pairs(out: dict) -> int:
-    """Pairs a run lost to lateness: dropped from a full backlog, skipped as too old when their turn came, or
-    delivered late against their board's schedule (the summary's ``behind`` and its ``nofix`` counts)."""
-    late = sum(int(v) for k, v in (out.get("nofix") or {}).items() if k.startswith(("skipped", "stale")))
-    return late if late else int(out.get("behind") or 0)
+    """Pairs a run lost to lateness (:func:`mifly.field.records.late_pairs`)."""
+    from mifly.field.records import late_pairs as count
+
+    return count(out)
 
 
 def fell_behind(out: dict) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 from mifly.core.fix import NoFix, PoseFix
 from mifly.field.attitude import AttitudeWindow
 
-__all__ = ["reason_key", "frame_ref", "fix_record", "percentile_ms"]
+__all__ = ["reason_key", "frame_ref", "fix_record", "percentile_ms", "late_pairs"]
 
 _NUM = re.compile(r"[0-9(\[]")
 
@@ -82,3 +82,11 @@ def percentile_ms(values_s, q: float) -> float | None:
     if len(values_s) == 0:
         return None
     return round(float(np.percentile(np.asarray(values_s, dtype=float), q)) * 1e3, 3)
+
+
+def late_pairs(summary: dict) -> int:
+    """Pairs a run lost to lateness, from its JSON summary: dropped from a full backlog, skipped as too old when
+    their turn came, or delivered late against their board's schedule (its ``nofix`` counts of "skipped…" and
+    "stale…", else its ``behind``). Non-zero: the run fell behind (exit 12)."""
+    late = sum(int(v) for k, v in (summary.get("nofix") or {}).items() if k.startswith(("skipped", "stale")))
+    return late if late else int(summary.get("behind") or 0)

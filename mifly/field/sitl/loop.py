@@ -125,6 +125,16 @@ class SitlSettings:
         self.companion_url = self.companion_url or urls["companion"]
 
 
+def fell_behind(summary: dict | None, boards: dict) -> bool:
+    """Whether the loop fell behind: `mifly run` lost pairs to lateness — a full backlog, too old when their turn
+    came, or frames the boards delivered late against their schedule, as `run` itself counts it
+    (:func:`mifly.field.records.late_pairs`) — or the emulators synthesized more than 5 % of their frames from
+    truth propagated past the newest sample (``boards["propagated_share"]``)."""
+    from mifly.field.records import late_pairs
+
+    return bool(summary is not None and late_pairs(summary)) or bool((boards.get("propagated_share") or 0) > 0.05)
+
+
 @dataclass
 class SitlResult:
     report: dict
@@ -342,8 +352,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
     if settings.plot:
         _plot(settings.plot, settings, flight, rec, record_fixes=flight.get("fixes"))
         report["plot"] = settings.plot
-    behind = bool(summary is not None and summary.get("behind")) or bool(
-        (report["boards"].get("propagated_share") or 0) > 0.05)
+    behind = fell_behind(summary, report["boards"])
     report["behind"] = behind
     report["error"] = flight.get("error")
     return SitlResult(report=report, summary=summary, px4_log=px4_log, behind=behind,
