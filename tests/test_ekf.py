@@ -61,14 +61,20 @@ def synthetic_observations(scenario, traj, seed: int, periods=(0.020, 0.021), dr
     return out
 
 
-@pytest.fixture(scope="module")
-def world():
+def simulated_world():
+    """The seeded 5 s flight the filter tests share (tests/test_ekf_consistency.py too): (scenario, trajectory,
+    inertial samples, attitude samples)."""
     cal = realistic_calibration(1)
     scenario = Scenario(true_calibration=cal, seed=5)
     traj = trajectory_3d(2, duration_s=5.0)
     inertial = simulate_inertial(scenario, traj, -0.05, traj.duration_s + 0.05)
     attitude = simulate_imu(scenario, traj, -0.05, traj.duration_s + 0.05)
     return scenario, traj, inertial, attitude
+
+
+@pytest.fixture(scope="module")
+def world():
+    return simulated_world()
 
 
 def _errors(scenario, traj, track, t_from=None, t_to=None):

@@ -22,8 +22,8 @@ from mifly.core.ekf.smoother import smooth_track
 from mifly.core.fix import NoFix, PoseFix, RadarObservation
 from mifly.core.frames import matrix_to_euler, matrix_to_quat
 from mifly.offline.smoothing import consistency_summary, track_rows
-from mifly.sim import Scenario, realistic_calibration, trajectory_3d
-from mifly.sim.imu import InertialModel, simulate_imu, simulate_inertial
+from mifly.sim.imu import InertialModel, simulate_inertial
+from test_ekf import _measure, simulated_world
 
 DT = 0.02
 SIGMA_Z = 0.05  # m, the true measurement noise
@@ -222,18 +222,11 @@ def _observations(scenario, traj, seed: int, sigma_r=0.005, sigma_s=0.003, sigma
     cal = scenario.true_calibration
     out = []
 
-    def measure(radar, t):
-        p, R = traj.pose(t)
-        rc = cal.radars[radar]
-        d = np.einsum("ji,nkj,nk->ni", rc.R_body_from_radar, R, -(p + np.einsum("nij,j->ni", R, rc.lever_arm_m)))
-        r = np.linalg.norm(d, axis=1)
-        return r, d[:, 0] / r
-
     for radar, period in (("H", 0.020), ("V", 0.021)):
         stamps = np.arange(0.005, traj.duration_s - 0.01, period)
         t = stamps - scenario.frame_latency_s
-        r, s = measure(radar, t)
-        vr = (measure(radar, t + 1e-4)[0] - measure(radar, t - 1e-4)[0]) / 2e-4
+        r, s = _measure(traj, cal, radar, t)
+        vr = (_measure(traj, cal, radar, t + 1e-4)[0] - _measure(traj, cal, radar, t - 1e-4)[0]) / 2e-4
         for k, stamp in enumerate(stamps):
             rk = r[k] + sigma_r * rng.standard_normal()
             sk = s[k] + sigma_s * rng.standard_normal()
@@ -247,12 +240,7 @@ def _observations(scenario, traj, seed: int, sigma_r=0.005, sigma_s=0.003, sigma
 
 @pytest.fixture(scope="module")
 def world():
-    cal = realistic_calibration(1)
-    scenario = Scenario(true_calibration=cal, seed=5)
-    traj = trajectory_3d(2, duration_s=5.0)
-    inertial = simulate_inertial(scenario, traj, -0.05, traj.duration_s + 0.05)
-    attitude = simulate_imu(scenario, traj, -0.05, traj.duration_s + 0.05)
-    return scenario, traj, inertial, attitude
+    return simulated_world()
 
 
 #: the observations' own variances as they are (no margin, no floor): the model the simulation draws from
