@@ -22,22 +22,12 @@ from hypothesis import strategies as st
 
 from calibration.imu_noise import AXES, allan_deviation, check_samples, identify_axis, identify_imu_noise
 from calibration.imu_still import CSV_COLUMNS, parse_still_csv, write_still_csv
+from test_localize_ekf import run
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 #: the simulator's IMU (mifly.sim.imu.InertialModel defaults): gyro N, K; accelerometer N, K
 SIM = {"gyro_noise_density": 5e-4, "gyro_bias_walk": 2e-5, "accel_noise_density": 4e-3, "accel_bias_walk": 2e-4}
-
-
-def run(args, capsys):
-    from mifly.cli.main import main
-    try:
-        main(args)
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def reference_adev(y: np.ndarray, m: int, tau0: float) -> float:

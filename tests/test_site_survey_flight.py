@@ -20,18 +20,10 @@ from mifly.sim.scenario import ImuModel
 from mifly.sim.site_flight import SiteWorld, corridor_site, simulate_site_flight
 from mifly.sim.site_scenarios import survey_flight
 from radar_hal.config import ChirpConfig
+from test_cli_radar import run
 
 R256 = ChirpConfig().with_(samples_per_chirp=256)
 PERIODS = dict(frame_period_s={"H": 0.1, "V": 0.1}, frame_phase_s={"H": 0.001, "V": 0.011})
-
-
-def _run(args, capsys):
-    from mifly.cli.main import main
-
-    with pytest.raises(SystemExit) as e:
-        main(args)
-    out = capsys.readouterr()
-    return e.value.code, out.out, out.err
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +41,7 @@ def survey(tmp_path_factory):
 def test_a_survey_flight_recovers_the_truth_within_3_sigma(survey, tmp_path, capsys):
     truth, rec = survey
     out = tmp_path / "site.yaml"
-    code, text, err = _run(["site", "solve", str(rec), "-o", str(out), "--align", "A1", "--json"], capsys)
+    code, text, err = run(["site", "solve", str(rec), "-o", str(out), "--align", "A1", "--json"], capsys)
     assert code == 0, err
     j = json.loads(text)
     assert j["aligned_to"] == "A1" and j["pairs_used"] >= 120 and j["correlation_time"] >= 1.0
@@ -64,7 +56,7 @@ def test_a_survey_flight_recovers_the_truth_within_3_sigma(survey, tmp_path, cap
     true_heading = math.degrees(ImuModel().bias_rad[2])
     assert heading_sigma < 0.2 and abs(heading - true_heading) <= 3 * heading_sigma, (heading, heading_sigma)
     assert a1["separation_m"] == pytest.approx(3.0, abs=3 * s[0] + 1e-6)
-    code, text, err = _run(["site", "solve", str(rec), "-o", str(out), "--overwrite", "--align", "A1"], capsys)
+    code, text, err = run(["site", "solve", str(rec), "-o", str(out), "--overwrite", "--align", "A1"], capsys)
     assert code == 0 and "heading" in text and "axes aligned to A1" in text and "correlated over" in text
 
 
@@ -72,7 +64,7 @@ def test_a_survey_flight_recovers_the_truth_within_3_sigma(survey, tmp_path, cap
                                       ("A0", "--align: 'A0' must be an anchor of the site other than the reference")])
 def test_a_bad_align_is_one_line_naming_the_option(survey, tmp_path, capsys, opt, msg):
     _, rec = survey
-    code, _, err = _run(["site", "solve", str(rec), "-o", str(tmp_path / "s.yaml"), "--align", opt], capsys)
+    code, _, err = run(["site", "solve", str(rec), "-o", str(tmp_path / "s.yaml"), "--align", opt], capsys)
     assert code == 2 and msg in err and err.count("\n") == 1 and "Traceback" not in err
 
 
