@@ -10,21 +10,14 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from mifly.cli.main import main
 from mifly.cli.run import late_pairs
 from mifly.flight_recording import FlightRecordingReader
 from mifly.offline.poses_csv import POSE_COLUMNS, read_poses_csv
+from test_cli_radar import run
 from test_flight_recording import check_frame_transform, check_pose_in_frame, validate
 
 # Low frame rate keeps the real-time rehearsal within a shared, loaded CI machine's means.
 INTERVAL_MS = "100"
-
-
-def run(argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
 
 
 def _one_line_error(code, out, err, pattern, expected):
@@ -138,7 +131,9 @@ def test_rehearse_faults_stop_and_resume_with_reset():
     assert any(k.startswith("attitude") for k in r.summary.nofix)
 
 
-def test_run_cli_against_emulators(tmp_path, capsys):
+def start_emulators(tmp_path):
+    """Both radar boards (a process each) and the emulated flight controller (heading −20°) on one seeded 4 s flight,
+    and that flight's anchor file: (calibration, boards, fc, anchor path). Stop them with ``stop_emulators``."""
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.rehearsal import BoardProcess, flight_for
 
@@ -150,6 +145,17 @@ def test_run_cli_against_emulators(tmp_path, capsys):
     anchor.write_text(yaml.safe_dump({"anchor_protocol_version": 1, "settings": {"anchor_id": 1, "channels": {
         "H": {"f_hz": scenario.anchor.f_h_hz, "duty": 0.5, "enabled": True},
         "V": {"f_hz": scenario.anchor.f_v_hz, "duty": 0.5, "enabled": True}}}}))
+    return cal, boards, fc, anchor
+
+
+def stop_emulators(boards, fc):
+    fc.stop()
+    for b in boards.values():
+        b.close()
+
+
+def test_run_cli_against_emulators(tmp_path, capsys):
+    cal, boards, fc, anchor = start_emulators(tmp_path)
     calib = tmp_path / "cal.yaml"
     d = cal.to_dict()
     d.update(imu_time_offset_s=0.0, heading_deg=-20.0)
@@ -162,9 +168,7 @@ def test_run_cli_against_emulators(tmp_path, capsys):
                               "--record", str(rec), "--seconds", "3", "--frame-interval-ms", INTERVAL_MS, "--json"],
                              capsys)
     finally:
-        fc.stop()
-        for b in boards.values():
-            b.close()
+        stop_emulators(boards, fc)
     assert code == 0, err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",

@@ -23,6 +23,8 @@ from mifly.field.mavlink.link import FlightControllerLink
 from mifly.sim import trajectory_3d
 from mifly.sim.imu import InertialModel
 from mifly.sim.trajectory import trajectory_static
+from test_cli_radar import run
+from test_cli_run import start_emulators, stop_emulators
 
 TIMEOUT = 5.0
 IMU_ID = mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU
@@ -221,13 +223,6 @@ def test_link_asks_again_after_the_link_comes_back():
 
 
 # ---------------------------------------------------------------------------------------------- end to end
-def run(argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
-
-
 @pytest.fixture(scope="module")
 def imu_recording(tmp_path_factory):
     """One short rehearsal with HIGHRES_IMU at 200 Hz, recorded: (its JSON, the recording's path)."""
@@ -327,19 +322,9 @@ def test_localize_ekf_falls_back_to_single_shot(imu_recording, monkeypatch):
 def test_run_imu_hz_against_emulators(tmp_path, capsys):
     """`mifly run --imu-hz 100` asks the flight controller for HIGHRES_IMU, records every one, and says so in its
     JSON (the JSON without --imu-hz is unchanged: tests/test_cli_run.py)."""
-    import yaml
-
-    from mifly.field.rehearsal import BoardProcess, flight_for
     from mifly.flight_recording import FlightRecordingReader
 
-    t0 = time.monotonic()
-    scenario, trajectory, cal = flight_for(3, 4.0)
-    boards = {n: BoardProcess(n, 3, 4.0, t0) for n in ("H", "V")}
-    fc = EmulatedFlightController(trajectory, heading_deg=-20.0, seed=3, flight_t0_host_s=t0).start()
-    anchor = tmp_path / "anchor.yaml"
-    anchor.write_text(yaml.safe_dump({"anchor_protocol_version": 1, "settings": {"anchor_id": 1, "channels": {
-        "H": {"f_hz": scenario.anchor.f_h_hz, "duty": 0.5, "enabled": True},
-        "V": {"f_hz": scenario.anchor.f_v_hz, "duty": 0.5, "enabled": True}}}}))
+    _, boards, fc, anchor = start_emulators(tmp_path)
     rec = tmp_path / "run.mcap"
     try:
         ports = [b.wait_ready(60.0) for b in boards.values()]
@@ -348,9 +333,7 @@ def test_run_imu_hz_against_emulators(tmp_path, capsys):
                               "--record", str(rec), "--seconds", "3", "--frame-interval-ms", "100", "--imu-hz",
                               "100", "--json"], capsys)
     finally:
-        fc.stop()
-        for b in boards.values():
-            b.close()
+        stop_emulators(boards, fc)
     assert code in (0, 12), err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
