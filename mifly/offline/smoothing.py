@@ -30,6 +30,10 @@ __all__ = ["NoInertialData", "inertial_from_recording", "inertial_from_mavlink",
 
 #: ``v_df = FRD_TO_DF @ v_frd`` (swap forward and right, flip down to up; a proper rotation).
 FRD_TO_DF = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+#: the poses CSV's covariance columns (position; velocity) and the upper-triangle entries (i, j) each holds
+_POS_COV_KEYS = ("cov_xx_m2", "cov_xy_m2", "cov_xz_m2", "cov_yy_m2", "cov_yz_m2", "cov_zz_m2")
+_VEL_COV_KEYS = ("cov_vxx_m2_s2", "cov_vxy_m2_s2", "cov_vxz_m2_s2", "cov_vyy_m2_s2", "cov_vyz_m2_s2", "cov_vzz_m2_s2")
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 _IMU_FIELDS = ("time_usec", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro")
 
 
@@ -119,9 +123,6 @@ def track_rows(track: FilterTrack, imu_time_offset_s: float, rate_hz: float, met
     dt = float(np.median(np.diff(track.t_s))) if n > 1 else 1.0
     step = max(1, int(round(1.0 / (rate_hz * dt))))
     rows = []
-    pos_keys = ("cov_xx_m2", "cov_xy_m2", "cov_xz_m2", "cov_yy_m2", "cov_yz_m2", "cov_zz_m2")
-    vel_keys = ("cov_vxx_m2_s2", "cov_vxy_m2_s2", "cov_vxz_m2_s2", "cov_vyy_m2_s2", "cov_vyz_m2_s2", "cov_vzz_m2_s2")
-    iu = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
     untrusted = []
     for k in range(0, n, step):
         row = {"t_s": float(track.t_s[k] - imu_time_offset_s)}
@@ -130,9 +131,9 @@ def track_rows(track: FilterTrack, imu_time_offset_s: float, rate_hz: float, met
             row.update(zip(("qw", "qx", "qy", "qz"), map(float, track.quat_wxyz[k])))
             row["status"] = "fix"
             P = track.covariance[k]
-            row.update({key: float(P[i, j]) for key, (i, j) in zip(pos_keys, iu)})
+            row.update({key: float(P[i, j]) for key, (i, j) in zip(_POS_COV_KEYS, _UPPER)})
             row.update(zip(("vx_m_s", "vy_m_s", "vz_m_s"), map(float, track.velocity_m_s[k])))
-            row.update({key: float(P[3 + i, 3 + j]) for key, (i, j) in zip(vel_keys, iu)})
+            row.update({key: float(P[3 + i, 3 + j]) for key, (i, j) in zip(_VEL_COV_KEYS, _UPPER)})
         elif np.isnan(track.position_m[k, 0]):
             row["status"] = "nofix:filter not initialized (waiting for an H/V pair and the attitude)"
         else:
@@ -185,9 +186,7 @@ def _fallback_fixes(fixes) -> list[dict]:
             row = {"t_s": float(f.t_s), "status": "fix"}
             row.update(zip(("x_m", "y_m", "z_m"), map(float, f.position_m)))
             row.update(zip(("qw", "qx", "qy", "qz"), map(float, f.quat_wxyz)))
-            row.update({k: float(cov[i_, j_]) for k, (i_, j_) in zip(
-                ("cov_xx_m2", "cov_xy_m2", "cov_xz_m2", "cov_yy_m2", "cov_yz_m2", "cov_zz_m2"),
-                [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)])})
+            row.update({k: float(cov[i_, j_]) for k, (i_, j_) in zip(_POS_COV_KEYS, _UPPER)})
         elif isinstance(f, dict) and "status" in f and "t_s" in f:
             if f["status"] != "fix":
                 continue
