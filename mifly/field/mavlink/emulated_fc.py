@@ -538,12 +538,10 @@ class EmulatedFlightController:
                     if interval_us < 0:
                         self._intervals.pop(msg_id, None)
                     else:
-                        default = 1.0 / (DEFAULT_HIGHRES_IMU_RATE_HZ if msg_id == _IMU else 50.0)
-                        self._intervals[msg_id] = max(interval_us * 1e-6, 1e-3) if interval_us > 0 else default
-                        if msg_id == _ATT:
-                            self._intervals[_ATT] = max(self._intervals[_ATT], self._min_att_interval_s)
-                        else:
-                            self._intervals[_IMU] = max(self._intervals[_IMU], 1.0 / self.max_highres_imu_rate_hz)
+                        fastest, default_hz = ((self._min_att_interval_s, 50.0) if msg_id == _ATT else
+                                               (1.0 / self.max_highres_imu_rate_hz, DEFAULT_HIGHRES_IMU_RATE_HZ))
+                        asked = max(interval_us * 1e-6, 1e-3) if interval_us > 0 else 1.0 / default_hz
+                        self._intervals[msg_id] = max(asked, fastest)
                 result = mavlink2.MAV_RESULT_ACCEPTED
             else:
                 result = mavlink2.MAV_RESULT_UNSUPPORTED
