@@ -301,12 +301,12 @@ def _screen(used: list, linked: set, limit: float) -> list:
     return [p for i, p in enumerate(used) if i not in bad]
 
 
-def _solve_twice(*args, **kw):
+def _solve_twice(used, linked, reference_id, t_ref, unknown, theta_idx, *args, **kw):
     """:func:`_solve`, then again with the attitude's columns at the first solve's fitted geometry."""
-    out = _solve(*args, **kw)
-    if not args[5]:  # no attitude parameter: linear already
+    out = _solve(used, linked, reference_id, t_ref, unknown, theta_idx, *args, **kw)
+    if not theta_idx:  # no attitude parameter: linear already
         return out[:6]
-    return _solve(*args, **kw, lin=out[6])[:6]
+    return _solve(used, linked, reference_id, t_ref, unknown, theta_idx, *args, **kw, lin=out[6])[:6]
 
 
 def solve_anchor_positions(pairs: list, reference_id: str, reference_position_m, anchor_ids: list, *,
@@ -447,7 +447,6 @@ def solve_anchor_positions(pairs: list, reference_id: str, reference_position_m,
             for axis in range(3):
                 series = [r[k][axis] for r in resid if k in r]
                 tau = max(tau, _tau(series))
-    if correlated and unknown:
         tau = max(tau, _batch_factor(used, linked, reference_id, t_ref, unknown, scale))
     if unknown and scale * tau > 1.0:  # the data's information, not the attitude prior's, is what was optimistic
         positions, theta, cov, N_data, _, _ = _solve_twice(used, linked, reference_id, t_ref, unknown, theta_idx,
