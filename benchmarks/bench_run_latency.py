@@ -156,6 +156,7 @@ def main() -> None:
                "errors_3d_m": j["errors"]["3d"], "pipeline_cpu": sorted(os.sched_getaffinity(0)),
                "board_cpus": sorted(board_cpus) if board_cpus else None, "fc_process": args.fc_process,
                "rt_priority": args.rt_priority,
+               "observed_ahead_share": round(s.observed_ahead / s.pairs, 3) if s.pairs else None,
                "priority_events": [e["detail"] for e in s.events if e.get("kind") == "priority"],
                "load_avg_1min": os.getloadavg()[0]}
         out["velocity"] = velocity_errors(r, args.seed, args.seconds)

@@ -71,7 +71,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     """
     from mifly.field import rehearsal
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
-                               cli_notice, pipeline_config_for, priority_line, session_errors)
+                               cli_notice, pipeline_config_for, session_errors)
 
     signing_key, _ = link_security(mavlink_key)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
@@ -118,8 +118,9 @@ def _print_summary(out: dict, result) -> None:
         click.echo(line)
     from mifly.cli.run import priority_line
 
-    if priority_line(out.get("priority")):
-        click.echo(priority_line(out.get("priority")))
+    line = priority_line(out.get("priority"))
+    if line:
+        click.echo(line)
     if out.get("imu"):
         click.echo(imu_line(out["imu"]))
     for kind, o in result.outages.items():

@@ -505,8 +505,9 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
             click.echo(line)
         if suggestion is not None:
             click.echo(suggestion)
-        if priority_line(out.get("priority")):
-            click.echo(priority_line(out.get("priority")))
+        line = priority_line(out.get("priority"))
+        if line:
+            click.echo(line)
         if out.get("imu"):
             click.echo(imu_line(out["imu"]))
         if origin is not None:

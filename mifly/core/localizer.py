@@ -115,20 +115,7 @@ class Localizer:
 
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog) -> PoseFix | NoFix:
         """One pose from an H and a V frame and the IMU log."""
-        radar_setup.check_frame(self._setup["H"], frame_h, "frame_h")
-        radar_setup.check_frame(self._setup["V"], frame_v, "frame_v")
-        if not isinstance(imu, ImuLog):
-            raise ValueError(f"imu must be an ImuLog, got {type(imu).__name__}")
-        t_h = float(frame_h.timestamp_s) - self._setup["H"].stamp_to_obs_s
-        t_v = float(frame_v.timestamp_s) - self._setup["V"].stamp_to_obs_s
-        with dsp.single_thread_blas(), dsp.heap_headroom():
-            both = self._observer.observe_pair_together(frame_h, frame_v)
-            if both is None:
-                both = self._observer.observe_batch("H", [frame_h])[0], self._observer.observe_batch("V", [frame_v])[0]
-            oh, ov = both
-            if self.kernels == "numba":  # the fast path: the pair's pose on Python floats (same steps)
-                return self._fixer.fix_one(oh, ov, t_h, t_v, imu)
-            return self._fixer.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
+        return self.fix_observed(frame_h, frame_v, imu)
 
     @property
     def observes_ahead(self) -> bool:
@@ -140,9 +127,8 @@ class Localizer:
     def fix_observed(self, frame_h: RadarFrame, frame_v: RadarFrame, imu: ImuLog, obs_h=None,
                      obs_v=None) -> PoseFix | NoFix:
         """:meth:`fix` with either frame's observation already made (``obs_h``/``obs_v``: what :meth:`observe`
-        returned for that very frame, or None to observe it now). See :attr:`observes_ahead`."""
-        if obs_h is None and obs_v is None:
-            return self.fix(frame_h, frame_v, imu)
+        returned for that very frame, or None to observe it now; both None: the pair observed together, in one
+        batched call). See :attr:`observes_ahead`."""
         radar_setup.check_frame(self._setup["H"], frame_h, "frame_h")
         radar_setup.check_frame(self._setup["V"], frame_v, "frame_v")
         if not isinstance(imu, ImuLog):
@@ -150,9 +136,13 @@ class Localizer:
         t_h = float(frame_h.timestamp_s) - self._setup["H"].stamp_to_obs_s
         t_v = float(frame_v.timestamp_s) - self._setup["V"].stamp_to_obs_s
         with dsp.single_thread_blas(), dsp.heap_headroom():
-            oh = obs_h if obs_h is not None else self._observer.observe_batch("H", [frame_h])[0]
-            ov = obs_v if obs_v is not None else self._observer.observe_batch("V", [frame_v])[0]
-            if self.kernels == "numba":
+            both = self._observer.observe_pair_together(frame_h, frame_v) if obs_h is None and obs_v is None \
+                else None
+            if both is None:
+                both = (obs_h if obs_h is not None else self._observer.observe_batch("H", [frame_h])[0],
+                        obs_v if obs_v is not None else self._observer.observe_batch("V", [frame_v])[0])
+            oh, ov = both
+            if self.kernels == "numba":  # the fast path: the pair's pose on Python floats (same steps)
                 return self._fixer.fix_one(oh, ov, t_h, t_v, imu)
             return self._fixer.fix_pairs([(oh, ov, t_h, t_v)], imu, history=True)[0]
 

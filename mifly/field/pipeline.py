@@ -81,8 +81,8 @@ class PipelineConfig:
         rt_priority: 0 (default): the loop runs at the normal priority; 1–99: the pipeline thread asks Linux for
             the real-time FIFO policy at this priority while it streams (``sched_setscheduler``; needs root or
             CAP_SYS_NICE / an rtprio limit — refused, it says so once and runs on at the normal priority), so no
-            process of normal priority on the machine delays a fix once its frames are in. The radar readers and
-            the MAVLink link keep the normal priority.
+            process of normal priority on the machine delays a fix once its frames are in. The threads that feed
+            it (each radar's reader, the MAVLink receiver) run one priority below it meanwhile.
     """
 
     max_pair_dt_s: float = 0.05
@@ -156,6 +156,7 @@ class RunSummary:
     rate_limited: int = 0
     anchor_use: dict = field(default_factory=dict)
     rt_priority: dict = field(default_factory=lambda: {"asked": 0, "granted": 0})
+    observed_ahead: int = 0
 
     @property
     def attitude_hz(self) -> float:
@@ -407,15 +408,14 @@ class LivePipeline:
         events = self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
         if self._ahead:
             index = st.frames - 1
-            decided = set()
-            for ev in events:  # frames whose fate is decided need no observation ahead
-                decided.update((("H", ev.index_h), ("V", ev.index_v)) if isinstance(ev, Pair)
-                               else ((("V" if ev.radar_missing == "H" else "H"), ev.index),))
-            for key in decided:
+            paired = {k for ev in events if isinstance(ev, Pair) for k in (("H", ev.index_h), ("V", ev.index_v))}
+            unpaired = {("V" if ev.radar_missing == "H" else "H", ev.index) for ev in events
+                        if not isinstance(ev, Pair)}
+            for key in paired | unpaired:  # frames whose fate is decided need no observation ahead
                 self._to_observe.pop(key, None)
-                if not any(isinstance(ev, Pair) and key in (("H", ev.index_h), ("V", ev.index_v)) for ev in events):
-                    self._observed.pop(key, None)
-            if (name, index) not in decided:
+            for key in unpaired:  # nor the observation of one that found no partner
+                self._observed.pop(key, None)
+            if (name, index) not in paired | unpaired:
                 self._to_observe[(name, index)] = sf
                 while len(self._to_observe) > 8:  # never more than a few wait; bounded whatever happens
                     self._to_observe.pop(next(iter(self._to_observe)))
@@ -484,10 +484,10 @@ class LivePipeline:
         try:
             obs_h = self._observed.pop(("H", pair.index_h), None)
             obs_v = self._observed.pop(("V", pair.index_v), None)
-            if obs_h is not None or obs_v is not None:
-                outcome = self.localizer.fix_observed(pair.h.frame, pair.v.frame, win.imu, obs_h, obs_v)
-            else:
+            if obs_h is None and obs_v is None:  # (also any localizer without fix_observed: a site's)
                 outcome = self.localizer.fix(pair.h.frame, pair.v.frame, win.imu)
+            else:
+                outcome = self.localizer.fix_observed(pair.h.frame, pair.v.frame, win.imu, obs_h, obs_v)
         except ValueError as exc:
             outcome = NoFix(0.5 * (pair.t_h_s + pair.t_v_s), f"localizer refused the pair: {exc}", None)
         sigma = None
@@ -641,7 +641,7 @@ class LivePipeline:
             return None
         # The threads that feed the loop (each radar's reader, the MAVLink receiver) one below it: they hold the
         # interpreter lock the loop needs in short bursts, and a normal process must not preempt them mid-burst.
-        feeders = []
+        feeders, failed = [], []
         ids = [getattr(d, "stream_native_id", None) for d in self.radars.values()]
         ids.append(getattr(getattr(self.link, "_worker", None), "native_id", None))
         for tid in ids:
@@ -651,11 +651,12 @@ class LivePipeline:
                 was = (os.sched_getscheduler(tid), os.sched_getparam(tid))
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
                 feeders.append((tid, was))
-            except OSError:
-                pass
+            except OSError as exc:  # ended meanwhile, or refused: it runs on at its own priority, said below
+                failed.append(f"thread {tid}: {getattr(exc, 'strerror', None) or exc}")
         self.rt_priority_granted = prio
         self._event("priority", f"pipeline thread at real-time FIFO priority {prio}, {len(feeders)} input "
-                                f"thread(s) at {max(1, prio - 1)}")
+                                f"thread(s) at {max(1, prio - 1)}"
+                                + (f" ({len(failed)} not raised: {'; '.join(failed)})" if failed else ""))
         return [(0, old)] + feeders
 
     def _leave_rt_priority(self, restore) -> None:
@@ -666,8 +667,10 @@ class LivePipeline:
         for tid, (policy, param) in restore:
             try:
                 os.sched_setscheduler(tid, policy, param)
-            except OSError:
-                pass  # a thread that ended meanwhile
+            except ProcessLookupError:
+                continue  # an input thread that ended meanwhile: nothing left to restore
+            except OSError as exc:
+                self.log.warning("could not restore thread %d's scheduling policy: %s", tid, exc)
 
     def stop(self) -> None:
         self._stop.set()
@@ -715,7 +718,7 @@ class LivePipeline:
                 drv.start(lambda sf, name=name: self._on_frame(name, sf),
                           frame_interval_s=self.frame_interval_s.get(name))
                 started.append(drv)
-            restore = self._enter_rt_priority()  # after the readers started: they keep the normal priority
+            restore = self._enter_rt_priority()  # after the readers started: their threads exist to be raised
             last_status = -math.inf
             backlog: collections.deque = collections.deque()
             while True:
@@ -776,7 +779,8 @@ class LivePipeline:
                           behind=self.behind, velocity_sent=self.velocity_sent,
                           output=self.output().to_json() if self.link is not None else None,
                           rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use),
-                          rt_priority={"asked": self.config.rt_priority, "granted": self.rt_priority_granted})
+                          rt_priority={"asked": self.config.rt_priority, "granted": self.rt_priority_granted},
+                          observed_ahead=self.observed_ahead)
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:

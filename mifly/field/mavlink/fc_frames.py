@@ -169,9 +169,10 @@ def attitude_from_fc(q_ned_frd, heading_deg) -> np.ndarray:
 
 
 def attitude_from_fc_one(q_ned_frd, heading_deg) -> np.ndarray:
-    """:func:`attitude_from_fc` of one quaternion ``(w, x, y, z)`` (any sequence of 4 numbers) with scalar
-    arithmetic — the per-message path of the live loop, which receives one attitude every few ms. The same
-    result to rounding; the same ValueError for a non-finite or non-unit quaternion."""
+    """:func:`attitude_from_fc` of one quaternion ``(w, x, y, z)`` (any sequence of 4 numbers) — the per-message
+    path of the live loop, which receives one attitude every few ms: the checks on Python floats, then the same
+    matrix steps without the batch machinery. The same result to rounding; the same ValueError for a non-finite or
+    non-unit quaternion."""
     try:
         w, x, y, z = (float(v) for v in q_ned_frd)
     except (TypeError, ValueError):
@@ -181,18 +182,8 @@ def attitude_from_fc_one(q_ned_frd, heading_deg) -> np.ndarray:
         raise ValueError("q_ned_frd contains NaN or infinite values")
     if abs(n - 1.0) > 1e-3:
         raise ValueError(f"q_ned_frd must be a unit quaternion (|q| = 1 ± 1e-3), got |q| = {n}")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    h = _heading_rad(heading_deg)
-    c, s_ = math.cos(h), math.sin(h)
-    # R_ned_frd rows, then R_local_frd = Rz(h)ᵀ R_ned_frd, then F · R_local_frd · F (F swaps x, y and negates z)
-    r0 = (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y))
-    r1 = (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x))
-    r2 = (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-    l0 = [c * r0[k] + s_ * r1[k] for k in range(3)]
-    l1 = [-s_ * r0[k] + c * r1[k] for k in range(3)]
-    return np.array([[l1[1], l1[0], -l1[2]],
-                     [l0[1], l0[0], -l0[2]],
-                     [-r2[1], -r2[0], r2[2]]]) + 0.0
+    R_ned_frd = _matrix_from_quat(np.array((w, x, y, z)) / n)  # as attitude_from_fc, on one sample
+    return _frd(ned_from_local_frd(heading_deg).T @ R_ned_frd)
 
 
 def body_frd_to_body_one(v_body_frd) -> np.ndarray | None:

@@ -1,0 +1,97 @@
+"""CPU cost of the live loop's small per-pair and per-message steps, one at a time (µs per call, best of
+``--repeats`` runs of ``--calls`` calls each; process CPU time, BLAS on one thread):
+
+* ``odometry_message`` — one ODOMETRY with position, attitude, covariance and velocity;
+* ``velocity_update`` — :class:`mifly.field.velocity.VelocityTrack` adding a fix and fitting its window;
+* ``attitude_message`` — one ATTITUDE_QUATERNION into R_df^a, its roll/pitch/yaw and its body rates (the scalar
+  path the pipeline takes) beside the batch functions on one sample (``attitude_message_batch``);
+* ``attitude_add_window`` — one sample into :class:`mifly.field.attitude.AttitudeHistory` (200 Hz, 2 s held)
+  and the window for a fix instant bracketed by it;
+* ``attitude_add_propagated`` — the same with the fix instant past the newest sample (propagated).
+
+    .venv/bin/python benchmarks/bench_live_parts.py [--calls 3000] [--repeats 5]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def _cost_us(fn, calls: int, repeats: int) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.process_time()
+        for _ in range(calls):
+            fn()
+        best = min(best, time.process_time() - t0)
+    return round(best / calls * 1e6, 2)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=3000)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+
+    from mifly.core.frames import euler_to_matrix, matrix_to_euler
+    from mifly.field.attitude import AttitudeHistory, attitude_sample
+    from mifly.field.mavlink.fc_frames import (attitude_from_fc, attitude_from_fc_one, body_frd_to_body,
+                                               body_frd_to_body_one)
+    from mifly.field.mavlink.odometry import odometry_message
+    from mifly.field.velocity import VelocityConfig, VelocityTrack
+
+    R = euler_to_matrix(0.1, 0.05, 0.3)
+    p, v = np.array([0.3, -2.0, 0.4]), np.array([0.1, 0.2, 0.0])
+    C = np.diag([1e-4, 2e-4, 3e-4])
+    C[0, 1] = C[1, 0] = 1e-5
+    Cv = np.eye(3) * 1e-3
+    q = np.array([0.9, 0.1, 0.2, 0.3])
+    q /= np.linalg.norm(q)
+    w = (0.1, -0.2, 0.3)
+    track = VelocityTrack(VelocityConfig(window_s=0.2, accel_m_s2=1.0))
+    t = [0.0]
+
+    def velocity():
+        t[0] += 0.025
+        track.update(t[0], p + t[0] * v, C)
+
+    hist = AttitudeHistory(max_gap_s=0.25, history_s=0.15, horizon_s=0.15)
+    k = [0]
+    for _ in range(400):
+        hist.add(k[0] * 0.005, np.array([0.01, 0.02, 0.3]), k[0], np.array([0.1, 0.0, 0.2]))
+        k[0] += 1
+
+    def add_window(ahead_s):
+        def fn():
+            hist.add(k[0] * 0.005, np.array([0.01, 0.02, 0.3]), k[0], np.array([0.1, 0.0, 0.2]))
+            hist.window(k[0] * 0.005 + ahead_s)
+            k[0] += 1
+        return fn
+
+    out = {
+        "odometry_message": _cost_us(lambda: odometry_message(123456, p, R, C, velocity_m_s=v, velocity_cov_m2_s2=Cv,
+                                                              reset_counter=1), args.calls, args.repeats),
+        "velocity_update": _cost_us(velocity, args.calls, args.repeats),
+        "attitude_message": _cost_us(lambda: (attitude_sample(attitude_from_fc_one(q, 30.0)),
+                                              body_frd_to_body_one(w)), args.calls, args.repeats),
+        "attitude_message_batch": _cost_us(lambda: (matrix_to_euler(attitude_from_fc(q, 30.0)),
+                                                    body_frd_to_body(np.array(w))), args.calls, args.repeats),
+        "attitude_add_window": _cost_us(add_window(-0.012), args.calls, args.repeats),
+        "attitude_add_propagated": _cost_us(add_window(0.004), args.calls, args.repeats),
+        "unit": "µs per call (CPU time, best of the repeats)",
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
