@@ -151,6 +151,13 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
                                          track_rows)
 
     reader, chirp, calibration, localizer, site = open_recording(path, calibration)
+    if not smooth:
+        try:
+            live_steps = bool(reader.ekf_steps())
+        except RecordingError as exc:
+            raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+        if live_steps:  # made live with --method ekf: its steps replayed, the same poses bit for bit
+            return live_filter_localize(path, reader, chirp, localizer, config, imu_noise_file)
     config, imu_noise = imu_noise_setting(config, imu_noise_file, calibration, calibration_file, path)
     if site is not None:
         raise CliError(f"{path}: --method ekf: a site recording (several anchors) is not supported, the filter "
@@ -190,6 +197,56 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
                "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix"), "imu_noise": imu_noise}
     summary["consistency"] = {**consistency_summary(track),
                               "fallback_rows": sum(1 for r in rows if r.get("method") == "single")}
+    return rows, summary
+
+
+def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_noise_file: str | None):
+    """``(rows, summary)`` of a recording made live with ``--method ekf``: the live filter's recorded steps replayed
+    (:func:`mifly.offline.smoothing.replay_live_filter`) with its recorded settings — a pose per radar frame, the live
+    poses bit for bit unless ``--imu-noise`` (``config``) or ``--calibration`` changes the filter. The summary has
+    the keys of :func:`ekf_localize`'s plus ``live_filter``: ``{"replayed": true, "steps", "poses", "recorded",
+    "identical", "differing", "health"}``."""
+    from dataclasses import replace
+
+    from mifly.core.ekf import IMU_NOISE_FIELDS
+    from mifly.core.ekf.live import LiveFilterSettings
+    from mifly.flight_recording import RecordingError
+    from mifly.offline.smoothing import compare_live_poses, live_pose_rows, replay_live_filter
+
+    try:
+        settings = LiveFilterSettings.from_json(reader.metadata().get("ekf") or {})
+    except ValueError as exc:
+        raise CliError(f"{path}: the recorded live filter settings: {exc}", EXIT_RECORDING) from None
+    source, where = "recording", path
+    if imu_noise_file is not None:
+        settings = replace(settings, filter=replace(settings.filter, **{k: getattr(config, k)
+                                                                         for k in IMU_NOISE_FIELDS}))
+        source, where = "imu-noise-file", imu_noise_file
+    try:
+        poses, live = replay_live_filter(reader, localizer, chirp, settings)
+        recorded = reader.ekf_poses()
+        steps = len(reader.ekf_steps())
+    except RecordingError as exc:
+        raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
+    except ValueError as exc:
+        raise CliError(f"{path}: the live filter's steps: {str(exc).splitlines()[0]}", EXIT_RECORDING) from None
+    rows = live_pose_rows(poses)
+    health = live.health()
+    valid = [p for p in poses if p.valid]
+    states = ("consistent", "overconfident", "underconfident", "unknown")
+    counts = {k: sum(1 for p in valid if p.consistency == k) for k in states}
+    worst = max((p for p in valid if p.consistency == "overconfident"), key=lambda p: p.nis_window, default=None)
+    summary = {"imu_samples": health["imu_samples"], "observations": health["observations"],
+               "accepted": health["accepted"], "initializations": health["initializations"], "rows": len(rows),
+               "valid": len(valid),
+               "imu_noise": {"source": source, "file": where,
+                             **{k: getattr(settings.filter, k) for k in IMU_NOISE_FIELDS}},
+               "consistency": {"rows": counts, "untrusted": counts["overconfident"],
+                               "worst": "" if worst is None else f"overconfident: mean NIS {worst.nis_window:.2f} per "
+                                                                 "degree of freedom",
+                               "fallback_rows": 0},
+               "live_filter": {"replayed": True, "steps": steps, **compare_live_poses(poses, recorded),
+                               "health": health}}
     return rows, summary
 
 
@@ -268,7 +325,9 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
                    "accel_bias_walk; hw_docs/fusion.md §3.1) for --method ekf; it wins over the calibration's "
                    "imu_noise (`mifly calibrate imu`), and without either the simulator's IMU is assumed.")
 @click.option("--rate", "rate_hz", type=click.FloatRange(0.1, 1000.0), default=50.0, show_default=True,
-              help="--method ekf: poses written per second (Hz; at most the IMU rate).")
+              help="--method ekf: poses written per second (Hz; at most the IMU rate). On a recording made live "
+                   "with --method ekf (without --smooth) the live filter's recorded steps are replayed instead: a "
+                   "pose per radar frame, the live poses bit for bit, and the JSON adds \"live_filter\".")
 def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit).
 

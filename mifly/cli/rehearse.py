@@ -40,6 +40,10 @@ EXIT_INTERRUPTED = 130
               help="Ask the flight controller for HIGHRES_IMU at this rate (0 = not requested); the emulated one "
                    "streams the flight's specific force and body rates with the simulator's IMU noise, at most "
                    "250 Hz. The --record recording keeps them: `mifly localize --method ekf` runs on it.")
+@click.option("--method", type=click.Choice(["single", "ekf"]), default="single", show_default=True,
+              help="single: a single-shot fix per H/V pair; ekf: the IMU-radar filter, a pose per radar frame from "
+                   "the flight controller's HIGHRES_IMU (asked at 200 Hz unless --imu-hz says otherwise), with "
+                   "velocity and covariance (hw_docs/fusion.md §10); the summary adds \"ekf\" (hw_docs/cli.md).")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--fc-process/--fc-in-process", "fc_process", default=True, show_default=True,
@@ -62,7 +66,7 @@ EXIT_INTERRUPTED = 130
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             imu_hz, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key, foxglove,
+             imu_hz, method, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key, foxglove,
              verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
@@ -78,6 +82,12 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         from mifly.cli.outputs import check_output
 
         check_output(record, "--record", overwrite=overwrite, stream=True)
+    if method == "ekf" and not imu_hz:
+        from mifly.cli.run import cli_notice
+        from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
+
+        imu_hz = IMU_RATE_FOR_EKF_HZ
+        cli_notice(f"--method ekf: asking for HIGHRES_IMU at {imu_hz:g} Hz (--imu-hz not given)")
     configure_logging(verbose)
     stop = threading.Event()
     with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors():
@@ -90,7 +100,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access(),
                                         pipeline_config=pipeline_config_for(rt_priority),
-                                        on_notice=cli_notice)
+                                        on_notice=cli_notice, method=method)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
@@ -123,6 +133,10 @@ def _print_summary(out: dict, result) -> None:
         click.echo(line)
     if out.get("imu"):
         click.echo(imu_line(out["imu"]))
+    if out.get("ekf"):
+        from mifly.cli.run import ekf_line
+
+        click.echo(ekf_line(out["ekf"]))
     for kind, o in result.outages.items():
         resume = "never" if o["resume_s"] is None else f"{o['resume_s']:.2f} s after"
         click.echo(f"  {kind}: {o['during']} poses during the outage, resumed {resume}, reset_counter "

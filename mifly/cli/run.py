@@ -162,6 +162,14 @@ def status_lines(s: dict) -> list[str]:
                      "stages p99 ms: " + ", ".join(f"{k} {_fmt(st[k]['p99'], '.2f')}" for k in
                                                   ("pairing", "wait", "attitude", "fix", "send"))
                      + (f"; BEHIND: {s['behind']} pairs dropped" if s.get("behind") else ""))
+    if s.get("ekf"):
+        e = s["ekf"]
+        tr, c = e.get("test_ratio") or {}, e.get("consistency") or {}
+        lines.append(f"ekf: {e.get('valid', 0)}/{e.get('poses', 0)} poses valid, {e.get('imu_samples', 0)} IMU "
+                     f"samples; test ratio p50 {_fmt(tr.get('p50'), '.2f')} p99 {_fmt(tr.get('p99'), '.2f')}, "
+                     f"{e.get('rejected', 0)} rejected, {e.get('initializations', 0)} initializations, "
+                     f"{e.get('filter_resets', 0)} resets; consistency {c.get('state', 'unknown')}"
+                     + ("" if c.get("trusted", True) else "  COVARIANCE NOT TRUSTED"))
     if s["nofix"]:
         lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
     lines += trust_lines(s.get("mavlink_trust") or {})
@@ -425,6 +433,10 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
                    "not requested; asked again whenever the link comes back). The --record recording keeps every "
                    "message, so `mifly localize --method ekf` and `mifly calibrate imu` can use it "
                    "(hw_docs/flight-controller.md §4.1).")
+@click.option("--method", type=click.Choice(["single", "ekf"]), default="single", show_default=True,
+              help="single: a single-shot fix per H/V pair; ekf: the IMU-radar filter, a pose per radar frame from "
+                   "the flight controller's HIGHRES_IMU (asked at 200 Hz unless --imu-hz says otherwise), with "
+                   "velocity and covariance (hw_docs/fusion.md §10); the summary adds \"ekf\" (hw_docs/cli.md).")
 @click.option("--rt-priority", "rt_priority", type=click.IntRange(0, 99), default=20, show_default=True,
               help="Run the pipeline thread at this real-time (SCHED_FIFO) priority while streaming, its input threads one below, so no other process on the computer delays a fix (0 = normal priority). Needs root, CAP_SYS_NICE or an rtprio limit; refused, the loop runs at the normal priority and says so (hw_docs/field.md §7).")
 @click.option("--set-origin", "origin", default=None, metavar="LAT,LON,ALT",
@@ -435,8 +447,8 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
-        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, rt_priority,
-        origin, mavlink_key, target_system, target_component, foxglove, verbose):
+        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, method,
+        rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -468,6 +480,13 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
         from mifly.cli.outputs import check_output
 
         check_output(record, "--record", overwrite=overwrite, stream=True)
+    if method == "ekf" and site is not None:
+        raise click.UsageError("--method ekf knows one anchor: not with --site (use --method single)")
+    if method == "ekf" and not imu_hz:
+        from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
+
+        imu_hz = IMU_RATE_FOR_EKF_HZ
+        cli_notice(f"--method ekf: asking for HIGHRES_IMU at {imu_hz:g} Hz (--imu-hz not given)")
     configure_logging(verbose)
     stop = threading.Event()
     interval = None if frame_interval_ms is None else {"H": frame_interval_ms / 1e3, "V": frame_interval_ms / 1e3}
@@ -481,7 +500,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
                             imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority),
-                            on_notice=cli_notice)
+                            on_notice=cli_notice, **({"method": method} if method != "single" else {}))
     from mifly.field.session import trust_json
 
     out = summary.to_json()
@@ -510,6 +529,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
             click.echo(line)
         if out.get("imu"):
             click.echo(imu_line(out["imu"]))
+        if out.get("ekf"):
+            click.echo(ekf_line(out["ekf"]))
         if origin is not None:
             o = trust.get("origin") or {}
             click.echo("global origin " + ("set and confirmed by the autopilot" if o.get("confirmed") else
@@ -552,6 +573,18 @@ def imu_line(imu: dict) -> str:
     return (f"HIGHRES_IMU: asked for {imu['requested_hz']:g} Hz, the flight controller {said}; "
             f"{imu['received']} received" + ("" if imu["received"] or res != mavlink2.MAV_RESULT_ACCEPTED else
                                               " — `localize --method ekf` will have no IMU"))
+
+
+def ekf_line(ekf: dict) -> str:
+    """The summary's line on the live IMU–radar filter (``--method ekf``)."""
+    tr = ekf.get("test_ratio") or {}
+    c = ekf.get("consistency") or {}
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    return (f"ekf: {ekf.get('valid', 0)} valid poses of {ekf.get('poses', 0)} ({ekf.get('frames', 0)} frames, "
+            f"{ekf.get('imu_samples', 0)} IMU samples); updates {ekf.get('accepted', 0)} accepted, "
+            f"{ekf.get('rejected', 0)} rejected, innovation test ratio p50 {fmt(tr.get('p50'))} / p99 "
+            f"{fmt(tr.get('p99'))}; initializations {ekf.get('initializations', 0)}, resets "
+            f"{ekf.get('filter_resets', 0)}; consistency {c.get('state', 'unknown')}")
 
 
 def parse_origin(text: str | None):

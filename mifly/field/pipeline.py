@@ -157,6 +157,7 @@ class RunSummary:
     anchor_use: dict = field(default_factory=dict)
     rt_priority: dict = field(default_factory=lambda: {"asked": 0, "granted": 0})
     observed_ahead: int = 0
+    ekf: dict | None = None  # --method ekf: the live filter's health (mifly.field.live_filter)
 
     @property
     def attitude_hz(self) -> float:
@@ -173,7 +174,8 @@ class RunSummary:
                 "behind": self.behind, "velocity": {"sent": self.velocity_sent},
                 "output": dict(self.output or {}, rate_limited=self.rate_limited),
                 "priority": dict(self.rt_priority),
-                **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {})}
+                **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {}),
+                **({"ekf": self.ekf} if self.ekf is not None else {})}
 
 
 #: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
@@ -204,6 +206,10 @@ class LivePipeline:
         frame_interval_s: per radar automatic-trigger interval (None = the board's minimum).
         message: "auto" (from the autopilot's heartbeat: :mod:`mifly.field.output_policy`), "odometry" or
             "vision-position-estimate".
+        live_filter: a :class:`mifly.field.live_filter.LiveFilterStage`: method "ekf" — every frame goes to the
+            IMU–radar filter (no pairing), with the flight controller's HIGHRES_IMU and attitude, and its poses are
+            sent (one per radar frame; ``pairs`` then counts frames, ``fixes`` the filter's valid poses). None
+            (default): the single-shot method.
         observers: outputs at the edge (e.g. :class:`mifly.field.live_view.FoxgloveView`), called in the pipeline
             thread: ``on_frame(radar, RadarFrame)`` for every frame, ``on_outcome(PoseFix | NoFix, fix record)``
             for every outcome (each method optional). They must return at once; one that raises is logged, never
@@ -214,7 +220,7 @@ class LivePipeline:
                  heading_source: str = "default", config: PipelineConfig | None = None, recorder=None,
                  frame_interval_s: dict | None = None, message: str = "odometry",
                  clock: Callable[[], float] = time.monotonic, logger: logging.Logger | None = None,
-                 observers=()):
+                 observers=(), live_filter=None):
         if set(radars) != set(RADAR_NAMES):
             raise ValueError(f"radars must be a dict with keys {RADAR_NAMES}")
         if message not in MESSAGES:
@@ -268,6 +274,9 @@ class LivePipeline:
         self._observed: dict = {}  # (radar, index) → what Localizer.observe returned
         self.observed_ahead = 0
         self.rt_priority_granted = 0
+        self._ekf = live_filter
+        self._ekf_seq = 0
+        self._ekf_frames: dict = {}  # (radar, index) → (arrival_s, acquisition t_s) of a frame whose pose is due
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self.log.info("anchor heading %.2f° (source: %s)", self.heading_deg, heading_source)
@@ -287,6 +296,8 @@ class LivePipeline:
             if name == "ATTITUDE_QUATERNION":
                 self._quat_seen_s = t
                 self._on_attitude(t, fields)
+            elif name == "HIGHRES_IMU" and self._ekf is not None:
+                self._on_highres_imu(fields)
             elif name == "ATTITUDE" and t - self._quat_seen_s > 1.0:  # Euler only while no quaternion arrives
                 try:
                     q = _quat_from_euler_ned(float(fields["roll"]), float(fields["pitch"]), float(fields["yaw"]))
@@ -299,6 +310,23 @@ class LivePipeline:
         if ts is None or not getattr(ts, "synced", False):
             return None
         return float(ts.fc_to_host_s(t_fc_s))
+
+    def _on_highres_imu(self, fields: dict) -> None:
+        """A HIGHRES_IMU sample for the live filter: its ``time_usec`` on the host clock (TIMESYNC, as the attitude),
+        gyro and specific force body FRD → ``df``; queued for the pipeline thread."""
+        from mifly.field.mavlink.fc_frames import body_frd_to_body_one
+
+        try:
+            t_fc = float(fields["time_usec"]) * 1e-6
+            g = body_frd_to_body_one((fields["xgyro"], fields["ygyro"], fields["zgyro"]))
+            a = body_frd_to_body_one((fields["xacc"], fields["yacc"], fields["zacc"]))
+        except (KeyError, TypeError, ValueError):
+            return
+        if g is None or a is None or not math.isfinite(t_fc):
+            return
+        t_host = self._fc_to_host(t_fc)
+        if t_host is not None:
+            self._q.put(("imu", (t_host, g, a)))
 
     def _on_attitude(self, arrival_s: float, fields: dict) -> None:
         from mifly.field.mavlink.fc_frames import attitude_from_fc_one, body_frd_to_body_one
@@ -330,6 +358,8 @@ class LivePipeline:
                     seq = got
             self._att_seq = seq + 1
             self.attitude.add(t_host, rpy, seq, rate)
+            if self._ekf is not None:  # the filter's heading reference, in order with the IMU samples
+                self._q.put(("att", (t_host, R)))
             self.attitude_samples += 1
             self._attitude_arrivals.append(arrival_s)
 
@@ -389,7 +419,8 @@ class LivePipeline:
         if st.frames and session != st.session and self._lag[name] is not None:
             self._lag[name].reset()
             st.reconnects += 1
-            self.gate.discontinuity(f"radar {name} reconnected")
+            if self._ekf is None:  # the filter is continuous across one radar's reconnect
+                self.gate.discontinuity(f"radar {name} reconnected")
             self._event("radar-reconnected", f"{name} radar reconnected (session {session})")
         if st.silent:
             st.silent = False
@@ -405,6 +436,8 @@ class LivePipeline:
                       timestamp_s=None if ts == arrival else ts, session=session)
         for fn in self._on_frame_obs:
             self._observe(fn, name, frame)
+        if self._ekf is not None:
+            return []
         events = self.pairing.push(name, sf, float(frame.timestamp_s), arrival, session)
         if self._ahead:
             index = st.frames - 1
@@ -439,7 +472,8 @@ class LivePipeline:
                 continue
             if now - st.last_arrival_s > self.config.radar_silence_s:
                 st.silent = True
-                self.gate.discontinuity(f"radar {name} silent")
+                if self._ekf is None:  # the filter goes on with the other radar and the IMU
+                    self.gate.discontinuity(f"radar {name} silent")
                 self._event("radar-silent", f"{name} radar: no frame for {now - st.last_arrival_s:.2f} s")
 
     def _check_link(self) -> bool:
@@ -550,6 +584,84 @@ class LivePipeline:
                                         reset_counter=d.reset_counter if sent else None,
                                         not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
                                         velocity=vel), outcome)
+
+    # --- method "ekf": the live IMU–radar filter (mifly.field.live_filter) ---
+    def _ekf_item(self, name: str, item) -> None:
+        """One queued item for the live filter: an IMU sample, an attitude sample or a radar frame."""
+        stage = self._ekf
+        if name == "imu":
+            poses = stage.imu(*item)
+        elif name == "att":
+            poses = stage.attitude(*item)
+        else:
+            self._handle_frame(name, item)
+            index = self.radar_status[name].frames - 1
+            self.pairs += 1
+            self._ekf_frames[(name, index)] = (float(item.arrival_s), float(item.frame.timestamp_s))
+            while len(self._ekf_frames) > 64:  # a frame whose pose never came (refused, not initialized) is forgotten
+                self._ekf_frames.pop(next(iter(self._ekf_frames)))
+            poses = stage.frame(name, index, item.frame)
+        if poses:
+            self._ekf_emit(poses)
+
+    def _ekf_emit(self, poses: list) -> None:
+        """Send, count and record the live filter's poses (the steps that made them recorded first)."""
+        if not poses and not self._ekf._steps:
+            return
+        self._ekf.flush_steps(self.clock())
+        for pose in poses:
+            self._ekf_pose(pose)
+
+    def _ekf_pose(self, pose) -> None:
+        from mifly.field.live_filter import pose_record
+
+        frame = self._ekf_frames.pop(pose.frame, None) if pose.frame is not None else None
+        now = self.clock()
+        t_ready = frame[0] if frame is not None else now
+        if not pose.valid:
+            self.nofix[reason_key(pose.reason)] += 1
+            self._rec("write_ekf_pose", pose_record(pose, not_sent_reason=pose.reason))
+            return
+        self.fixes += 1
+        if pose.reset:
+            self.gate.discontinuity(pose.reason)
+        link_up = self._check_link()
+        self._ekf_seq += 1
+        d = self.gate.decide(self._ekf_seq, pose.t_s, t_ready, now, link_up)
+        out = self.output()
+        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
+                and pose.t_s - self._last_sent_fix_s < out.min_interval_s:
+            self.rate_limited += 1
+            d = Decision(False, f"rate limit: {(pose.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
+                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
+                         d.reset_counter)
+        sent, t_sent = False, None
+        if d.send:
+            fix = _FilterPose(pose.t_s, pose.position_m, pose.R_df_a, pose.covariance[:3, :3])
+            vel = None
+            if self.config.send_velocity and out.message == "odometry":
+                vel = (pose.velocity_m_s, pose.covariance[3:6, 3:6])
+            res = self._send(fix, d.reset_counter, vel, out)
+            if res is not None and getattr(res, "sent", False):
+                sent, t_sent = True, float(res.t_write_s)
+                self.gate.commit(d, self._ekf_seq, pose.t_s)
+                self._last_sent_fix_s = pose.t_s
+                self.stale.written(self._ekf_seq, pose.t_s, t_ready, t_sent)
+                self.sent += 1
+                self.velocity_sent += vel is not None
+                self.latency_s.append(t_sent - t_ready)
+                self.stages_s["total"].append(t_sent - t_ready)
+                if frame is not None:
+                    self.stages_s["from_acquisition"].append(t_sent - frame[1])
+                self.reset_counters.append(d.reset_counter)
+                if d.reset:
+                    self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
+            else:
+                d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
+        self.last_pose = {"t_s": pose.t_s, "position_m": [float(v) for v in pose.position_m],
+                          "rpy_deg": [math.degrees(float(v)) for v in attitude_sample(pose.R_df_a)], "sent": sent}
+        self._rec("write_ekf_pose", pose_record(pose, sent=sent, reset_counter=d.reset_counter if sent else None,
+                                                t_sent_s=t_sent, not_sent_reason=None if sent else d.reason))
 
     def output(self) -> PoseOutput:
         """How poses go to the autopilot now (:func:`mifly.field.output_policy.output_for` for the autopilot the
@@ -700,7 +812,8 @@ class LivePipeline:
                 "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
                 "velocity_sent": self.velocity_sent, "output": self._output.why if self._output else None,
                 "rate_limited": self.rate_limited, "observed_ahead": self.observed_ahead,
-                "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()})}
+                "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()}),
+                **({"ekf": self._ekf.health(recent=2000)} if self._ekf is not None else {})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
             on_status: Callable[[dict], None] | None = None, status_period_s: float = 0.25) -> RunSummary:
@@ -739,6 +852,11 @@ class LivePipeline:
                         items.append(self._q.get_nowait())
                     except queue.Empty:
                         break
+                if self._ekf is not None and items:  # queue what arrived, then apply it in time order
+                    for name, sf in items:
+                        self._ekf_item(name, sf)
+                    self._ekf_emit(self._ekf.drain())
+                    items = []
                 for name, sf in items:
                     for ev in self._handle_frame(name, sf):
                         if isinstance(ev, Pair):
@@ -760,6 +878,8 @@ class LivePipeline:
                 elif self._to_observe and self._q.empty():  # idle: observe a frame that waits for its partner
                     self._observe_one_ahead()
                 now = self.clock()
+                if self._ekf is not None:
+                    self._ekf_emit(self._ekf.tick(now))
                 self._check_silence(now)
                 self._check_link()
                 if on_status is not None and now - last_status >= status_period_s:
@@ -768,6 +888,8 @@ class LivePipeline:
         finally:
             self._leave_rt_priority(restore)
             call_with_timeout([d.stop for d in started], 3.0, self.log, "stop a radar stream")
+            if self._ekf is not None:
+                self._ekf.flush_steps(self.clock())
         if error is not None:
             raise error
         return RunSummary(seconds=self.clock() - t0, pairs=self.pairs, fixes=self.fixes, sent=self.sent,
@@ -780,7 +902,18 @@ class LivePipeline:
                           output=self.output().to_json() if self.link is not None else None,
                           rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use),
                           rt_priority={"asked": self.config.rt_priority, "granted": self.rt_priority_granted},
-                          observed_ahead=self.observed_ahead)
+                          observed_ahead=self.observed_ahead,
+                          ekf=None if self._ekf is None else self._ekf.health())
+
+
+@dataclass(frozen=True)
+class _FilterPose:
+    """What :meth:`LivePipeline._send` reads of a pose: the live filter's, as a fix."""
+
+    t_s: float
+    position_m: np.ndarray
+    R_df_a: np.ndarray
+    covariance_m2: np.ndarray
 
 
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:

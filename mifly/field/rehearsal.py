@@ -67,7 +67,8 @@ class RehearsalResult:
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
-                "output": s["output"], "priority": s["priority"], **extra}
+                "output": s["output"], "priority": s["priority"], **extra,
+                **({"ekf": s["ekf"]} if "ekf" in s else {})}
 
 
 
@@ -314,7 +315,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
-             on_notice=None) -> RehearsalResult:
+             on_notice=None, method: str = "single") -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -329,7 +330,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     flight's truth, ``truth(t_host_s) → (position_m, R_df_a)``. ``imu_rate_hz`` > 0: the link asks for
     HIGHRES_IMU at that rate (the emulated flight controller streams the flight's specific force and body rates, at
     most 250 Hz: :mod:`mifly.field.mavlink.emulated_fc`), the recording keeps every message, and the result's
-    ``imu`` (JSON ``imu``) says ``{"requested_hz", "received", "interval_result", "fc_sent"}``."""
+    ``imu`` (JSON ``imu``) says ``{"requested_hz", "received", "interval_result", "fc_sent"}``. ``method`` "ekf":
+    the live IMU–radar filter (:func:`~mifly.field.session.run_field`), HIGHRES_IMU at
+    :data:`mifly.field.live_filter.IMU_RATE_FOR_EKF_HZ` unless ``imu_rate_hz`` says otherwise."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -340,6 +343,12 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if not (isinstance(imu_rate_hz, (int, float)) and math.isfinite(imu_rate_hz) and 0 <= imu_rate_hz <= 1000):
         raise ValueError(f"imu_rate_hz must be a number in [0, 1000], got {imu_rate_hz!r}")
+    if method not in ("single", "ekf"):
+        raise ValueError(f"method must be 'single' or 'ekf', got {method!r}")
+    if method == "ekf" and not imu_rate_hz:
+        from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
+
+        imu_rate_hz = IMU_RATE_FOR_EKF_HZ
     faults = {k: v for k, v in (("unplug", unplug_at), ("attitude_gap", attitude_gap_at), ("link_drop", link_drop_at))
               if v is not None}
     for k, v in faults.items():
@@ -421,7 +430,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             calibration_source="simulator (true calibration)", record=record,
                             seconds=seconds, board_access=board_access, frame_interval_s=interval,
                             command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)]
-                            + (["--imu-hz", f"{imu_rate_hz:g}"] if imu_rate_hz else []),
+                            + (["--imu-hz", f"{imu_rate_hz:g}"] if imu_rate_hz else [])
+                            + (["--method", "ekf"] if method == "ekf" else []),
                             stop=done, on_status=on_status, on_ready=on_ready,
                             radar_kwargs={"reconnect_timeout_s": 10.0, "deaf_timeout_s": 0.5},
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
@@ -430,7 +440,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                                     "heading_deg": heading_deg,
                                                     **({"imu_rate_hz": imu_rate_hz} if imu_rate_hz else {})}},
                             signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers,
-                            imu_rate_hz=imu_rate_hz, on_notice=on_notice)
+                            imu_rate_hz=imu_rate_hz, on_notice=on_notice,
+                            **({"method": method} if method != "single" else {}))
         received = fc.received()
         fc_stats = fc.stats()
         imu = None if not imu_rate_hz else {**trust.pop("imu", {}), "fc_sent": fc_stats.get("highres_imu_sent", 0)}

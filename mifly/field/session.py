@@ -147,7 +147,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
               origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0,
-              on_notice=None):
+              on_notice=None, method: str = "single"):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -172,13 +172,24 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     MAV_CMD_SET_MESSAGE_INTERVAL, again after the link comes back); every message received is recorded, so the
     recording holds the IMU ``mifly localize --method ekf`` needs. ``link_report`` then also gets ``imu``:
     ``{"requested_hz", "received", "interval_result"}`` (HIGHRES_IMU messages received; the COMMAND_ACK result of
-    the request, None if none came)."""
+    the request, None if none came).
+
+    ``method`` "ekf": the live IMU–radar filter (:mod:`mifly.field.live_filter`) instead of single-shot fixes — a
+    pose per radar frame from the flight controller's HIGHRES_IMU (ask for it with ``imu_rate_hz``), its attitude and
+    every frame; the filter's IMU noise is the calibration's ``imu_noise`` (else the simulator's IMU, logged). The
+    recording then also holds the filter's steps and poses (``/ekf/steps``, ``/ekf/pose``) and its settings
+    (``ekf``), and the summary its health (``ekf``)."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
     from mifly.field.worker import call_with_timeout
     from mifly.flight_recording import FlightRecordingWriter
 
+    if method not in ("single", "ekf"):
+        raise ValueError(f"method must be 'single' or 'ekf', got {method!r}")
+    if method == "ekf" and site is not None:
+        raise SessionError("--method ekf: a site (several anchors) is not supported, the filter knows one anchor; "
+                           "use --method single", "settings")
     lcfg = localizer_config or LocalizerConfig()
     radars = {}
     writer = link = None
@@ -202,6 +213,16 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
         # the compiled estimator compiled (or loaded from numba's cache) before the first frame
         warm_up_announced([one.warm_up for one in getattr(localizer, "localizers", {"": localizer}).values()],
                           on_notice or (logger or logging.getLogger("mifly.run")).warning)
+        stage = None
+        if method == "ekf":
+            from mifly.field.live_filter import LiveFilterSettings, LiveFilterStage, filter_config_for
+
+            fcfg, noise_source = filter_config_for(localizer.calibration)
+            if noise_source == "default":
+                (logger or logging.getLogger("mifly.run")).warning(
+                    "--method ekf: no imu_noise in the calibration: the filter assumes the simulator's IMU (run "
+                    "`mifly calibrate imu` on a still recording)")
+            stage = LiveFilterStage(localizer, chirp, LiveFilterSettings(filter=fcfg, imu_noise_source=noise_source))
         if record is not None:
             settings = {"calibration": None if calibration is None else calibration.to_dict(),
                         "calibration_source": calibration_source, "f_mod_hz": f_mod_hz, "anchor": anchor_settings,
@@ -210,19 +231,25 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                         "mavlink_signing": signing_note(signing_key, link_id),
                         "mavlink_target": None if target is None else list(target),
                         "localizer": board_access.to_json(lcfg)}
+            if stage is not None:
+                settings["method"] = "ekf"
+                settings["ekf"] = stage.settings.to_json()
             if site is not None:
                 from mifly.core.site import site_document
 
                 settings["site"] = site_document(site)
             try:
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
-                                               metadata={"host": os.uname().nodename, **(metadata or {})})
+                                               metadata={"host": os.uname().nodename, **(metadata or {})},
+                                               **({"ekf": True} if stage is not None else {}))
             except OSError as exc:
                 raise SessionError(f"cannot write {record}: {exc.strerror or exc}", "recording") from None
         pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,
                                 recorder=writer, message=message, config=pipeline_config,
                                 frame_interval_s={n: configs[n]["frame_interval_s"] for n in radars}, logger=logger,
-                                observers=observers)
+                                observers=observers, **({"live_filter": stage} if stage is not None else {}))
+        if stage is not None and writer is not None:
+            stage.write_steps = lambda t, steps, _p=pipeline: _p._rec("write_ekf_steps", t, steps)
         pipeline.warm_up(chirp)
         kwargs = {"link_timeout_s": 0.5} if link_kwargs is None else dict(link_kwargs)
         if imu_rate_hz:

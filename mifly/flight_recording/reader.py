@@ -14,8 +14,8 @@ from typing import Iterator
 
 import numpy as np
 
-from mifly.flight_recording.schemas import (ATTITUDE_TOPIC, EVENT_TOPIC, FIX_TOPIC, FLIGHT_FORMAT_VERSION,
-                                            MAVLINK_TOPICS, POSE_TOPIC, SETTINGS_TOPIC)
+from mifly.flight_recording.schemas import (ATTITUDE_TOPIC, EKF_POSE_TOPIC, EKF_STEPS_TOPIC, EVENT_TOPIC, FIX_TOPIC,
+                                            FLIGHT_FORMAT_VERSION, MAVLINK_TOPICS, POSE_TOPIC, SETTINGS_TOPIC)
 from radar_hal.frame import RadarFrame
 from radar_hal.recording.mcap_io import McapScan, RecordingError, json_messages
 from radar_hal.recording.reader import RecordingReader, check_info_message
@@ -230,6 +230,21 @@ class FlightRecordingReader:
     def fixes(self) -> list[dict]:
         """Every fix / NoFix record (FIX_SCHEMA), in order."""
         return [obj for _, obj in self._topic(lambda t: t == FIX_TOPIC)]
+
+    def ekf_steps(self) -> list:
+        """Every step the live IMU-radar filter took (``/ekf/steps``, EKF_STEPS_SCHEMA), in order; empty for a
+        recording made without ``--method ekf``."""
+        out: list = []
+        for _, obj in self._topic(lambda t: t == EKF_STEPS_TOPIC):
+            steps = obj.get("steps") if isinstance(obj, dict) else None
+            if not isinstance(steps, list):
+                raise RecordingError(f"malformed {EKF_STEPS_TOPIC} message in {self.path}: no steps list")
+            out.extend(steps)
+        return out
+
+    def ekf_poses(self) -> list[dict]:
+        """Every live filter output (``/ekf/pose``, EKF_POSE_SCHEMA), in order."""
+        return [obj for _, obj in self._topic(lambda t: t == EKF_POSE_TOPIC)]
 
     def events(self) -> list[dict]:
         return [obj for _, obj in self._topic(lambda t: t == EVENT_TOPIC)]

@@ -16,6 +16,8 @@ ATTITUDE_TOPIC = "/imu/attitude"
 POSE_TOPIC = "/pose"
 TF_TOPIC = "/tf"
 MAVLINK_TOPICS = {"rx": "/mavlink/rx", "tx": "/mavlink/tx"}
+EKF_STEPS_TOPIC = "/ekf/steps"
+EKF_POSE_TOPIC = "/ekf/pose"
 ANCHOR_FRAME_ID = "anchor"
 BODY_FRAME_ID = "body"
 _S = "https://json-schema.org/draft/2020-12/schema"
@@ -121,6 +123,38 @@ EVENT_SCHEMA = {
     "properties": {"t_s": {"type": "number"}, "kind": {"type": "string"}, "detail": {"type": "string"},
                    "reset_counter": {"type": ["integer", "null"]}},
     "required": ["t_s", "kind"],
+}
+
+EKF_STEPS_SCHEMA = {
+    "$schema": _S, "title": "mifly.ekf.Steps",
+    "description": "The steps the live IMU-radar filter took (mifly run --method ekf), in order, since the previous "
+                   "message: [\"imu\", t, gx, gy, gz, ax, ay, az] (IMU clock s, body df rad/s and m/s²), [\"att\", "
+                   "t, R_df_a row-major (9)], [\"obs\", radar, index, frame_number, t_frame_s] (the frame's "
+                   "observation is recomputed from the recorded frame), [\"exp\", t_limit] (the horizon expired).",
+    "type": "object",
+    "properties": {"t_s": {"type": "number", "description": "host time the batch was written"},
+                   "steps": {"type": "array", "items": {"type": "array"}}},
+    "required": ["t_s", "steps"],
+}
+
+EKF_POSE_SCHEMA = {
+    "$schema": _S, "title": "mifly.ekf.Pose",
+    "description": "One output of the live IMU-radar filter: after a radar frame, or from the IMU alone (coast).",
+    "type": "object",
+    "properties": {
+        "seq": {"type": "integer"}, "t_s": {"type": "number", "description": "the pose instant, host clock"},
+        "source": {"type": "string", "enum": ["H", "V", "coast"]},
+        "frame": {"type": ["array", "null"], "description": "[radar, index] of the frame"},
+        "valid": {"type": "boolean"}, "reason": {"type": "string"}, "reset": {"type": "boolean"},
+        "position_m": {"type": "array"}, "velocity_m_s": {"type": "array"}, "quat_wxyz": {"type": "array"},
+        "covariance": {"type": "array", "description": "6 × 6 of position and velocity, row-major"},
+        "position_sigma_m": {"type": ["number", "null"]},
+        "accepted": {"type": ["boolean", "null"]}, "nis": {"type": ["number", "null"]},
+        "dof": {"type": ["integer", "null"]}, "update_reason": {"type": ["string", "null"]},
+        "consistency": {"type": "string"}, "nis_window": {"type": ["number", "null"]},
+        "sent": {"type": "boolean"}, "reset_counter": {"type": ["integer", "null"]},
+        "t_sent_s": {"type": ["number", "null"]}, "not_sent_reason": {"type": ["string", "null"]}},
+    "required": ["seq", "t_s", "source", "valid"],
 }
 
 # The Foxglove well-known schemas, as published in foxglove/foxglove-sdk schemas/jsonschema/{PoseInFrame,

@@ -15,7 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from mifly.flight_recording.schemas import (ATTITUDE_SCHEMA, ATTITUDE_TOPIC, EVENT_SCHEMA, EVENT_TOPIC, FIX_SCHEMA,
+from mifly.flight_recording.schemas import (ATTITUDE_SCHEMA, ATTITUDE_TOPIC, EKF_POSE_SCHEMA, EKF_POSE_TOPIC,
+                                            EKF_STEPS_SCHEMA, EKF_STEPS_TOPIC, EVENT_SCHEMA, EVENT_TOPIC, FIX_SCHEMA,
                                             FIX_TOPIC, FLIGHT_FORMAT_VERSION, FLIGHT_FRAME_SCHEMA,
                                             FRAME_TRANSFORM_SCHEMA, MAVLINK_SCHEMA, MAVLINK_TOPICS,
                                             POSE_IN_FRAME_SCHEMA, POSE_TOPIC, SETTINGS_SCHEMA, SETTINGS_TOPIC,
@@ -75,11 +76,14 @@ class FlightRecordingWriter:
         metadata: free-form JSON in the info message (host, tool version, ...).
         fsync_interval_s: 0 = fsync after every message, None = never (the OS still has every message).
         wall_clock_ns, monotonic_s: clocks mapping host monotonic seconds to MCAP log times (UTC ns).
+        ekf: also the live IMU-radar filter's channels ``/ekf/steps`` and ``/ekf/pose`` (``write_ekf_steps``,
+            ``write_ekf_pose``).
     """
 
     def __init__(self, path: str | os.PathLike, *, radars: dict[str, dict], settings: dict,
                  metadata: dict | None = None, fsync_interval_s: float | None = 1.0,
-                 wall_clock_ns: Callable[[], int] = time.time_ns, monotonic_s: Callable[[], float] = time.monotonic):
+                 wall_clock_ns: Callable[[], int] = time.time_ns, monotonic_s: Callable[[], float] = time.monotonic,
+                 ekf: bool = False):
         check_writer_args(radars, fsync_interval_s)
         if not isinstance(settings, dict):
             raise ValueError(f"settings must be a dict, got {type(settings).__name__}")
@@ -105,6 +109,10 @@ class FlightRecordingWriter:
                     "fix": reg(FIX_TOPIC, ids["fix"]), "attitude": reg(ATTITUDE_TOPIC, ids["attitude"]),
                     "pose": reg(POSE_TOPIC, ids["pose"]), "tf": reg(TF_TOPIC, ids["tf"]),
                     "rx": reg(MAVLINK_TOPICS["rx"], ids["mavlink"]), "tx": reg(MAVLINK_TOPICS["tx"], ids["mavlink"])}
+        if ekf:  # the live filter's channels (mifly run --method ekf); other recordings have none
+            eids = self._mcap.register_json_schemas({"ekf_steps": EKF_STEPS_SCHEMA, "ekf_pose": EKF_POSE_SCHEMA})
+            self._ch["ekf_steps"] = reg(EKF_STEPS_TOPIC, eids["ekf_steps"])
+            self._ch["ekf_pose"] = reg(EKF_POSE_TOPIC, eids["ekf_pose"])
         self._config_ch = {n: reg(config_topic(n), ids["config"], {"radar": n}) for n in radars}
         self._frame_ch = {n: reg(frame_topic(n), ids["frame"], {"radar": n}) for n in radars}
         self._append(self._ch["info"], self._wall0_ns, info_blob)
@@ -113,6 +121,7 @@ class FlightRecordingWriter:
         self._append(self._ch["settings"], self._wall0_ns, json_bytes(settings, "settings"))
         self._attitude_seq = 0
         self._fix_seq = 0
+        self._ekf_seq = 0
         self._mcap.fsync()
         self._fsync_stop = threading.Event()
         self._fsync_thread = None
@@ -238,6 +247,33 @@ class FlightRecordingWriter:
             self._put("pose", self._ch["pose"], t_log, pose_in_frame(ns, obj["position_m"], obj["quat_wxyz"]),
                       "pose")
             self._put("tf", self._ch["tf"], t_log, frame_transform(ns, obj["position_m"], obj["quat_wxyz"]), "tf")
+        return seq
+
+    def _ekf_channel(self, key: str) -> int:
+        if key not in self._ch:
+            raise ValueError("this recording was opened without the live filter's channels (ekf=True)")
+        return self._ch[key]
+
+    def write_ekf_steps(self, t_s: float, steps: list) -> None:
+        """A batch of the live filter's steps (EKF_STEPS_SCHEMA), in the order they were taken."""
+        if not isinstance(steps, list):
+            raise ValueError(f"steps must be a list, got {type(steps).__name__}")
+        t = self._time(t_s, "t_s")
+        self._put("ekf_steps", self._ekf_channel("ekf_steps"), t, {"t_s": t, "steps": steps}, "ekf steps")
+
+    def write_ekf_pose(self, record: dict) -> int:
+        """One live filter output (EKF_POSE_SCHEMA without ``seq``); a valid one also goes to ``/pose`` and
+        ``/tf``. Returns its ``seq``."""
+        with self._counter_lock:
+            seq = self._ekf_seq
+            self._ekf_seq += 1
+        obj = _plain({**record, "seq": seq})
+        t = self._time(record["t_s"], "t_s")
+        self._put("ekf_pose", self._ekf_channel("ekf_pose"), t, obj, "ekf pose")
+        if obj.get("valid"):
+            ns = self.log_time_ns(t)
+            self._put("pose", self._ch["pose"], t, pose_in_frame(ns, obj["position_m"], obj["quat_wxyz"]), "pose")
+            self._put("tf", self._ch["tf"], t, frame_transform(ns, obj["position_m"], obj["quat_wxyz"]), "tf")
         return seq
 
     def write_event(self, t_s: float, kind: str, detail: str = "", reset_counter: int | None = None) -> None:

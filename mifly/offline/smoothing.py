@@ -26,7 +26,7 @@ from mifly.core.validate import check_range
 from mifly.offline.poses_csv import row_from_fix_record
 
 __all__ = ["NoInertialData", "inertial_from_recording", "inertial_from_mavlink", "ekf_tracks", "track_rows",
-           "consistency_summary", "FRD_TO_DF"]
+           "consistency_summary", "FRD_TO_DF", "replay_live_filter", "live_pose_rows", "compare_live_poses"]
 
 #: ``v_df = FRD_TO_DF @ v_frd`` (swap forward and right, flip down to up; a proper rotation).
 FRD_TO_DF = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -213,3 +213,78 @@ def consistency_summary(track: FilterTrack) -> dict:
     counts = {name: int(np.sum(codes == i)) for i, name in enumerate(CONSISTENCY_STATES)}
     worst = max((v for v in track.verdicts or [] if v.state != "unknown"), key=lambda v: v.mean_per_dof, default=None)
     return {"rows": counts, "untrusted": counts["overconfident"], "worst": "" if worst is None else worst.reason}
+
+
+# --- the live filter's recorded steps (mifly run --method ekf) ----------------------------------------------------
+def replay_live_filter(reader, localizer, chirp_configs: dict, settings, calibration=None):
+    """``(poses, live_filter)``: the live IMU–radar filter's recorded steps (``reader.ekf_steps()``) through
+    :func:`mifly.core.ekf.live.replay` with ``settings`` (a :class:`~mifly.core.ekf.live.LiveFilterSettings`, the
+    recorded one unless the caller changed it), each ``obs`` step's observation recomputed from the recorded frame
+    by ``localizer`` as live (:func:`~mifly.core.ekf.live.observe_frame`). The same steps, settings, calibration
+    and frames give the live poses bit for bit. ValueError when a step names a frame the recording does not hold."""
+    from mifly.core.ekf.live import LiveFilter, observe_frame, replay
+
+    frames = {n: list(reader.recorded_frames(n)) for n in RADAR_NAMES}
+    cal = calibration if calibration is not None else localizer.calibration
+
+    def observe(radar, index, frame_number, t_frame_s):
+        got = frames.get(radar) or []
+        if not 0 <= index < len(got) or got[index].frame_number != frame_number:
+            raise ValueError(f"the live filter's step names radar {radar}'s frame {index} (number {frame_number}), "
+                             "which the recording does not hold")
+        return observe_frame(localizer, radar, got[index].frame)
+
+    live = LiveFilter(ImuRadarFilter(cal, settings.filter, {n: chirp_configs[n] for n in RADAR_NAMES}),
+                      settings.live)
+    return replay(live, reader.ekf_steps(), observe), live
+
+
+def live_pose_rows(poses) -> list[dict]:
+    """Poses CSV rows of the live filter's poses (one per radar frame, and the coast poses): position, quaternion,
+    status (``fix`` or ``nofix:`` why not valid), the position and velocity covariances, velocity, ``method``
+    ``ekf``, ``source`` (H, V or coast), ``reset`` (1 on the first pose after a discontinuity), ``consistency`` and
+    ``nis_window``."""
+    rows = []
+    for p in poses:
+        row = {"t_s": float(p.t_s)}
+        if p.valid:
+            from mifly.core.frames import matrix_to_quat
+
+            row.update(zip(("x_m", "y_m", "z_m"), map(float, p.position_m)))
+            row.update(zip(("qw", "qx", "qy", "qz"), map(float, matrix_to_quat(p.R_df_a))))
+            row["status"] = "fix"
+            P = p.covariance
+            row.update({key: float(P[i, j]) for key, (i, j) in zip(_POS_COV_KEYS, _UPPER)})
+            row.update(zip(("vx_m_s", "vy_m_s", "vz_m_s"), map(float, p.velocity_m_s)))
+            row.update({key: float(P[3 + i, 3 + j]) for key, (i, j) in zip(_VEL_COV_KEYS, _UPPER)})
+        else:
+            row["status"] = f"nofix:{p.reason}"
+        row.update({"method": "ekf", "source": p.source, "reset": int(p.reset), "consistency": p.consistency,
+                    "nis_window": float(p.nis_window)})
+        rows.append(row)
+    return rows
+
+
+def compare_live_poses(poses, recorded: list[dict]) -> dict:
+    """How replayed poses compare with the live run's recorded ones (``/ekf/pose``): ``{"poses", "recorded",
+    "identical", "differing"}`` — identical: the same instant, validity, position, velocity and 6 × 6 covariance,
+    bit for bit (the recording's JSON holds every float exactly)."""
+    from mifly.core.ekf.live import pose_record
+
+    same = 0
+    for p, r in zip(poses, recorded):
+        mine = pose_record(p)
+        keys = ("t_s", "valid", "source", "position_m", "velocity_m_s", "covariance", "quat_wxyz")
+        if all(_plain_eq(mine[k], r.get(k)) for k in keys):
+            same += 1
+    return {"poses": len(poses), "recorded": len(recorded), "identical": same,
+            "differing": max(len(poses), len(recorded)) - same}
+
+
+def _plain_eq(a, b) -> bool:
+    """Equal as the recording stores them (NaN as null)."""
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(_plain_eq(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and a != a:
+        return b is None
+    return a == b

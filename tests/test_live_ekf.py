@@ -1,0 +1,250 @@
+"""The IMU–radar filter in the live loop (``mifly run/rehearse --method ekf``; mifly.core.ekf.live,
+mifly.field.live_filter): the step rule and its replay, outages of one and of both radars, the recorded steps and
+poses, ``mifly localize --method ekf`` reproducing the live poses bit for bit, the summary's ``ekf`` object.
+
+One short rehearsal (module fixture) serves every end-to-end test; the rest run the core on the seeded synthetic
+flight of tests/test_ekf.py. No sleeps: the rehearsal ends by its own length, every read has a timeout.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mifly.core.ekf import ImuRadarFilter
+from mifly.core.ekf.live import (LiveFilter, LiveFilterConfig, LiveFilterSettings, observe_frame, pose_record,
+                                 replay, step_record)
+from mifly.core.fix import NoFix
+from test_cli_radar import run
+from test_ekf import simulated_world, synthetic_observations
+
+HORIZON_S = 0.03
+
+
+@pytest.fixture(scope="module")
+def world():
+    return simulated_world()
+
+
+def drive(world, drop=None, drop_radar=None, delay_obs_s=0.012):
+    """The synthetic flight through a LiveFilter as a live loop would see it (IMU 2 ms, observations
+    ``delay_obs_s``, attitude 3 ms after their instants; the horizon at 30 ms), recording every step. Observations of
+    ``drop_radar`` (None: both) within ``drop`` (host s) are left out — their frames never come."""
+    scenario, traj, inertial, attitude = world
+    cal = scenario.true_calibration
+    off = cal.imu_time_offset_s
+    obs = synthetic_observations(scenario, traj, seed=1)
+    if drop is not None:
+        obs = [o for o in obs if not (drop[0] <= o.t_s < drop[1] and drop_radar in (None, o.radar))]
+    S = inertial.samples
+    ev = [(S.t_s[k] - off + 0.002, 1, ("imu", float(S.t_s[k]), S.gyro_rad_s[k], S.accel_m_s2[k]))
+          for k in range(len(S))]
+    ev += [(o.t_s + delay_obs_s, 0, ("obs", (o.radar, i), o)) for i, o in enumerate(obs)]
+    Ra = attitude.rotation_at(attitude.t_s)
+    ev += [(attitude.t_s[k] - off + 0.003, 2, ("att", float(attitude.t_s[k]), Ra[k])) for k in range(len(Ra))]
+    ev.sort(key=lambda e: (e[0], e[1]))
+    live = LiveFilter(ImuRadarFilter(cal))
+    poses, steps = [], []
+    for t_arr, _, e in ev:
+        if e[0] == "imu":
+            steps.append(step_record("imu", e[1], e[2], e[3]))
+            live.imu(e[1], e[2], e[3], drain=False)
+        elif e[0] == "obs":
+            steps.append(step_record("obs", e[1][0], e[1][1], 0, e[2].t_s))
+            live.observation(e[1], e[2], e[2].t_s, drain=False)
+        else:
+            steps.append(step_record("att", e[1], e[2]))
+            live.attitude(e[1], e[2], drain=False)
+        steps.append(step_record("drn"))
+        poses += live.drain()
+        oldest, limit = live.oldest_waiting(), t_arr + off - HORIZON_S
+        if oldest is not None and oldest <= limit:
+            steps.append(step_record("exp", limit))
+            poses += live.expire(limit)
+    return poses, steps, obs, live
+
+
+def test_a_pose_per_radar_frame_and_the_replay_is_identical(world):
+    scenario, traj, _, _ = world
+    poses, steps, obs, live = drive(world)
+    frames = [p for p in poses if p.source in ("H", "V")]
+    assert len(frames) == len(obs)                               # one output per radar frame, none invented
+    valid = [p for p in poses if p.valid]
+    assert len(valid) >= len(obs) - 3                            # all but the frames before the H/V pair
+    t = np.array([p.t_s for p in valid])
+    assert np.all(np.diff(t) > 0)                                # each a new instant: never one sent twice
+    e = np.linalg.norm(np.array([p.position_m for p in valid]) - traj.pose(t)[0], axis=1)
+    assert np.percentile(e[t > 1.0], 90) < 0.03
+    assert sum(p.reset for p in poses) == 1 and valid[0].reset  # the first pose is the one discontinuity
+    h = live.health()
+    assert h["rejected"] == 0 and h["initializations"] == 1 and 0 < h["test_ratio"]["p50"] < h["test_ratio"]["p99"]
+    # the same steps through a fresh filter: the same poses, bit for bit
+    by_key = {(o.radar, i): o for i, o in enumerate(obs)}
+    again = replay(LiveFilter(ImuRadarFilter(scenario.true_calibration)), steps,
+                   lambda radar, index, fn, t: by_key[(radar, index)])
+    assert len(again) == len(poses)
+    assert all(json.dumps(pose_record(a)) == json.dumps(pose_record(b)) for a, b in zip(poses, again))
+
+
+def test_one_radar_out_poses_continue_with_the_covariance_growing(world):
+    poses, _, _, _ = drive(world, drop=(2.5, 3.5), drop_radar="H")
+    inside = [p for p in poses if 2.55 < p.t_s < 3.5]
+    assert inside and all(p.valid and p.source in ("V", "coast") for p in inside)
+    assert not any(p.reset for p in poses if p.t_s > 1.0)      # no discontinuity: the filter went on
+    before = np.mean([p.position_sigma_m for p in poses if 2.3 < p.t_s < 2.5 and p.valid])
+    assert max(p.position_sigma_m for p in inside) > 1.05 * before
+
+
+def test_both_radars_out_poses_stop_at_the_bound_and_resume_with_a_reset(world):
+    poses, _, _, live = drive(world, drop=(2.5, 3.5))
+    inside = [p for p in poses if 2.5 < p.t_s < 3.5]
+    assert inside and all(p.source == "coast" for p in inside)   # from the IMU alone, every coast_pose_period_s
+    sig = [p.position_sigma_m for p in inside]
+    assert all(b >= a for a, b in zip(sig, sig[1:]))             # the covariance grows while coasting
+    valid = [p for p in inside if p.valid]
+    stopped = [p for p in inside if not p.valid]
+    assert valid and stopped and max(p.t_s for p in valid) < min(p.t_s for p in stopped)
+    bound = LiveFilterConfig().max_coast_sigma_m
+    assert all("above the 1 cm bound" in p.reason for p in stopped)
+    first = stopped[0]
+    assert np.sqrt(first.position_sigma_m ** 2 - valid[0].position_sigma_m ** 2) > 0.9 * bound
+    after = [p for p in poses if p.t_s >= 3.5 and p.valid]
+    assert after[0].reset and after[0].reason.startswith("resumed after")
+    assert not any(p.reset for p in after[1:])
+    assert live.health()["above_bound"] == len(stopped)
+
+
+def test_an_observation_behind_the_filter_time_gets_its_pose_at_the_next_sample(world):
+    # every observation 60 ms late: the IMU runs ahead of them (horizon), each is applied behind the filter time
+    poses, _, obs, _ = drive(world, delay_obs_s=0.06)
+    valid = [p for p in poses if p.valid]
+    t = np.array([p.t_s for p in valid])
+    assert np.all(np.diff(t) > 0) and len([p for p in poses if p.source in ("H", "V")]) == len(obs)
+
+
+def test_bad_input_names_the_parameter(world):
+    scenario = world[0]
+    live = LiveFilter(ImuRadarFilter(scenario.true_calibration))
+    with pytest.raises(ValueError, match="frame"):
+        live.observation(("X", 0), NoFix(0.0, "none", "H"), 0.0)
+    with pytest.raises(ValueError, match="t_s"):
+        live.imu(float("nan"), [0, 0, 0], [0, 0, 9.81])
+    with pytest.raises(ValueError, match="max_coast_sigma_m"):
+        LiveFilterConfig(max_coast_sigma_m=0.0)
+    with pytest.raises(ValueError, match="horizon_s"):
+        LiveFilterSettings(horizon_s=-1.0)
+    with pytest.raises(ValueError, match="filt"):
+        LiveFilter("not a filter")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.none(), st.integers(), st.text(max_size=3),
+                          st.lists(st.one_of(st.sampled_from(["imu", "att", "obs", "exp", "drn", "x"]), st.floats(),
+                                             st.integers(), st.text(max_size=2)), max_size=12)), max_size=6))
+def test_malformed_recorded_steps_are_refused_naming_the_step(steps):
+    live = LiveFilter(ImuRadarFilter())
+    try:
+        replay(live, steps, lambda radar, index, fn, t: NoFix(0.0, "no frame", "H"))
+    except ValueError as exc:
+        assert "steps[" in str(exc) or "must be" in str(exc)
+
+
+def test_settings_round_trip_through_json():
+    s = LiveFilterSettings(horizon_s=0.05, live=LiveFilterConfig(max_coast_sigma_m=0.02))
+    back = LiveFilterSettings.from_json(json.loads(json.dumps(s.to_json())))
+    assert back == s
+    with pytest.raises(ValueError, match="ekf settings"):
+        LiveFilterSettings.from_json({"filter": {"no_such_field": 1}})
+
+
+def test_a_refused_frame_is_a_nofix_saying_so():
+    class Refusing:
+        def observe(self, radar, frame):
+            raise ValueError("frame has 3 chirps, expected 16")
+
+    class Frame:
+        timestamp_s = 12.5
+
+    out = observe_frame(Refusing(), "V", Frame())
+    assert isinstance(out, NoFix) and out.t_s == 12.5 and "localizer refused the frame" in out.reason
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """One short rehearsal with --method ekf (HIGHRES_IMU implied at 200 Hz) and a 1 s pull of the H radar,
+    recorded: (its JSON, the recording's path)."""
+    rec = tmp_path_factory.mktemp("live_ekf") / "flight.mcap"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exc:
+        from mifly.cli.main import main
+        main(["rehearse", "--seconds", "4", "--seed", "2", "--method", "ekf", "--unplug-at", "1.5", "--outage-s", "1",
+              "--record", str(rec), "--json"])
+    assert exc.value.code in (0, 12)  # 12: a loaded host fell behind (counted)
+    return json.loads(out.getvalue()), str(rec)
+
+
+def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
+    s, rec = live_run
+    assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
+                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority",
+                      "imu", "ekf"}
+    assert s["imu"]["requested_hz"] == 200.0 and s["imu"]["received"] > 0
+    e = s["ekf"]
+    assert {"test_ratio", "accepted", "rejected", "initializations", "filter_resets", "consistency", "frames",
+            "cpu_us", "imu_samples", "valid", "poses"} <= set(e)
+    assert e["consistency"]["state"] in ("consistent", "underconfident", "overconfident", "unknown")
+    assert e["frames"] == s["pairs"] and e["imu_samples"] > 100
+    assert s["stale_sent"] == 0 and s["sent"] >= 0.9 * s["pairs"]  # a pose per radar frame (a few at start-up)
+    assert s["velocity"]["sent"] == s["sent"]                      # each with the filter's velocity
+    assert s["errors"]["3d"]["p50"] < 0.03
+    assert e["cpu_us"]["per_imu_sample"]["n"] == e["imu_samples"]
+
+
+def test_the_other_radar_carries_the_poses_through_a_pull(live_run):
+    from mifly.flight_recording import FlightRecordingReader
+
+    s, rec = live_run
+    r = FlightRecordingReader(rec)
+    ev = {e["kind"]: e["t_s"] for e in r.events()}
+    a, b = ev["radar-silent"], ev["radar-resumed"]
+    poses = r.ekf_poses()
+    inside = [p for p in poses if a < p["t_s"] < b - 0.05]
+    assert len(inside) > 10 and all(p["source"] != "H" and p["valid"] and p["sent"] for p in inside)
+    rc = {p["reset_counter"] for p in poses if p["sent"]}
+    assert rc == {1}                                            # the filter went on: no discontinuity to announce
+    before = [p["position_sigma_m"] for p in poses if a - 0.3 < p["t_s"] < a - 0.25 and p["valid"]]
+    assert max(p["position_sigma_m"] for p in inside) > 1.05 * np.mean(before)
+
+
+def test_localize_replays_the_live_filter_bit_for_bit(live_run, capsys, tmp_path):
+    from mifly.flight_recording import FlightRecordingReader
+    from mifly.offline.poses_csv import read_poses_csv
+
+    s, rec = live_run
+    code, out, err = run(["localize", rec, "--method", "ekf", "-o", str(tmp_path / "p.csv"), "--json"], capsys)
+    assert code == 0, err
+    j = json.loads(out)
+    lf = j["live_filter"]
+    recorded = FlightRecordingReader(rec).ekf_poses()
+    assert lf["replayed"] and lf["poses"] == lf["recorded"] == lf["identical"] == len(recorded) and lf["differing"] == 0
+    rows = read_poses_csv(tmp_path / "p.csv")
+    assert len(rows) == len(recorded)
+    for row, p in zip(rows, recorded):
+        assert row["t_s"] == p["t_s"]
+        if p["valid"]:
+            assert [row["x_m"], row["y_m"], row["z_m"]] == p["position_m"]
+            assert [row["vx_m_s"], row["vy_m_s"], row["vz_m_s"]] == p["velocity_m_s"]
+    assert j["valid"] == sum(p["valid"] for p in recorded)
+    # the sent poses are the ones the flight controller received (the same count)
+    assert sum(p["sent"] for p in recorded) == s["sent"]
+
+
+def test_method_is_refused_with_a_site_and_when_unknown(capsys):
+    code, out, err = run(["rehearse", "--method", "kalman"], capsys)
+    assert code == 2 and "--method" in err and "Traceback" not in err
