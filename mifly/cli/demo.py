@@ -1,4 +1,4 @@
-"""``mifly demo``: simulated flights, baseline vs MiFly vs the paper's Table I."""
+"""``mifly demo``: simulated flights, baseline vs MiFly (single-shot, and fused with the IMU) vs the paper's Table I."""
 from __future__ import annotations
 
 import json
@@ -23,42 +23,49 @@ def _label(axis: str) -> str:
     return f"{name} ({'cm' if axis in POSITION_AXES else 'deg'})"
 
 
+#: The demo's columns: method key → heading.
+_COLUMNS = (("baseline", "baseline (paper's method)"), ("mifly", "MiFly (ours)"), ("ekf", "MiFly + IMU filter"),
+            ("smoother", "MiFly + IMU smoothed"))
+_NAMES = {"baseline": "baseline", "mifly": "MiFly", "ekf": "filter", "smoother": "smoother"}
+
+
 def _print_table(result) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(file=sys.stdout)
+    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 160)  # a pipe gets whole rows
     paper = paper_table()
     table = Table(title="Localization & rotation error (10th / 50th / 90th percentile)")
     table.add_column("Axis", style="bold", no_wrap=True)
-    for group in ("baseline (paper's method)", "MiFly (ours)", "paper, Table I"):
-        table.add_column(group, justify="right", no_wrap=True)
+    for _, heading in _COLUMNS:
+        table.add_column(heading, justify="right", no_wrap=True)
+    table.add_column("paper, Table I", justify="right", no_wrap=True)
     for axis in AXES:
         row = [_label(axis)]
-        for t in (result.tables["baseline"], result.tables["mifly"], paper):
+        for t in [result.tables[k] for k, _ in _COLUMNS] + [paper]:
             row.append(" / ".join(_fmt(axis, t[axis][k]) for k in ("p10", "p50", "p90")))
         table.add_row(*row, end_section=(axis == "yaw"))
     console.print(table)
-    b, m = result.tables["baseline"]["3d"]["p50"], result.tables["mifly"]["3d"]["p50"]
-    console.print(f"{result.fixes} fixes evaluated (frame pairs where both methods produced a pose) out of "
-                  f"{result.pairs} pairs; accepted: baseline {result.accepted['baseline']}, "
-                  f"MiFly {result.accepted['mifly']}.")
-    console.print(f"MiFly median 3D error is {m / b:.2f}× the baseline's on the same data.")
+    p50 = {k: result.tables[k]["3d"]["p50"] for k, _ in _COLUMNS}
+    console.print(f"{result.fixes} frame pairs evaluated (where every method has a pose) out of {result.pairs}; "
+                  "poses: " + ", ".join(f"{_NAMES[k]} {result.accepted[k]}" for k, _ in _COLUMNS) + ".")
+    console.print(f"MiFly median 3D error is {p50['mifly'] / p50['baseline']:.2f}× the baseline's on the same data; "
+                  f"with the IMU, the filter's {p50['ekf'] / p50['mifly']:.2f}× and the smoother's "
+                  f"{p50['smoother'] / p50['mifly']:.2f}× MiFly's single-shot median.")
     avail = result.availability
-    console.print("Availability (frame pairs with a fix): "
-                  + ", ".join(f"{name} {100 * avail[k]:.1f} %" for k, name in (("baseline", "baseline"),
-                                                                             ("mifly", "MiFly"))) + ".")
+    console.print("Availability (frame pairs with a pose): "
+                  + ", ".join(f"{_NAMES[k]} {100 * avail[k]:.1f} %" for k, _ in _COLUMNS) + ".")
     for k, name in (("mifly", "MiFly"), ("baseline", "baseline")):
         top = sorted(result.no_fix_reasons[k].items(), key=lambda kv: -kv[1])[:3]
         if top:
             console.print(f"{name} no-fix reasons: " + "; ".join(f"{why} ×{n}" for why, n in top) + ".")
     own = result.own_3d
-    console.print("Over each method's own fixes, 3D median / p90: "
-                  + "; ".join(f"{name} {own[k]['p50'] * 100:.1f} / {own[k]['p90'] * 100:.1f} cm "
-                              f"({result.accepted[k]} fixes)" for k, name in (("baseline", "baseline"),
-                                                                              ("mifly", "MiFly"))) + ".")
-    console.print("Calibration: both localizers were given the simulator's true calibration "
-                  "(calibration estimation is not part of the demo yet). Scenarios: hw_docs/simulator.md.")
+    console.print("Over each method's own poses, 3D median / p90: "
+                  + "; ".join(f"{_NAMES[k]} {own[k]['p50'] * 100:.1f} / {own[k]['p90'] * 100:.1f} cm "
+                              f"({result.accepted[k]})" for k, _ in _COLUMNS) + ".")
+    console.print("Calibration: every localizer was given the simulator's true calibration "
+                  "(calibration estimation is not part of the demo yet). The filter: its default configuration, "
+                  "whose IMU noise is the simulated IMU's (hw_docs/fusion.md). Scenarios: hw_docs/simulator.md.")
 
 
 def _print_site(result) -> None:
@@ -112,7 +119,8 @@ def _run_site(name: str, seed: int, as_json: bool) -> None:
               help="Instead: a flight through a site of several anchors (corridor: 20 m past four anchors), its "
                    "availability and error per metre flown and which anchors contributed.")
 def demo(seed: int, as_json: bool, site_name: str | None):
-    """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly and the paper."""
+    """Simulate flights like the paper's (1D/2D/3D, LOS and NLOS) and compare baseline, MiFly, MiFly fused with
+    the IMU (filter and smoother) and the paper."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from mifly.offline.demo import run_demo
