@@ -274,3 +274,54 @@ def test_pose_times_in_milliseconds_are_named(simulated, capsys, tmp_path):
                          capsys)
     line = assert_one_line_error(err)
     assert code == 2 and "s apart (median)" in line and "are their times in milliseconds?" in line
+
+
+def _noisier_poses(src, dst, sigma_m, seed=0):
+    """A copy of the poses CSV ``src`` with Gaussian noise of ``sigma_m`` per axis added to every fix."""
+    from dataclasses import replace
+
+    from mifly.offline.eval.poses import load_poses, write_poses
+
+    t = load_poses(src)
+    noise = np.random.default_rng(seed).normal(0.0, sigma_m, t.position_m.shape)
+    write_poses(dst, replace(t, position_m=t.position_m + np.where(t.fix[:, None], noise, 0.0)))
+
+
+def test_compare_aligns_once_and_shows_the_sets_side_by_side(simulated, capsys, tmp_path):
+    args, truth = _eval_args(simulated, flights=(1,))
+    ref = simulated / "flight1_poses.csv"
+    noisier = tmp_path / "noisier.csv"
+    _noisier_poses(ref, noisier, 0.02)
+    code, out, err = run(args + ["--rigid-body", "drone", "--json"], capsys)
+    assert code == 0, err
+    alone = json.loads(out)
+    cmp_args = args[:2] + [str(noisier)] + args[2:]
+    code, out, err = run(cmp_args + ["--rigid-body", "drone", "--compare", "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    assert set(d) == {"units", "reference", "time_offset_s", "time_offset_sigma_s", "alignment", "compared"}
+    assert d["reference"] == str(ref) and [c["poses"] for c in d["compared"]] == [str(ref), str(noisier)]
+    assert [c["name"] for c in d["compared"]] == ["flight1_poses", "noisier"]
+    # the reference is evaluated exactly as on its own; the other set with the reference's alignment
+    assert d["time_offset_s"] == alone["time_offset_s"] and d["alignment"] == alone["alignment"]
+    assert d["compared"][0]["errors"] == alone["errors"]
+    a, b = (c["errors"]["3d"]["p50"] for c in d["compared"])
+    assert b > 2.0 * a  # 2 cm per axis added to ~1 cm: the side-by-side shows it
+    assert d["compared"][1]["errors"]["yaw"] == alone["errors"]["yaw"]  # same attitudes, same alignment
+    code, out, err = run(cmp_args + ["--rigid-body", "drone", "--compare"], capsys)
+    assert code == 0, err
+    assert "flight1_poses" in out and "noisier" in out and "alignment from flight1_poses, used for every set" in out
+
+
+@pytest.mark.parametrize("extra, why", [
+    ([], "two or more POSES"),
+    (["--report", "r.html"], "writes no --report"),
+    (["--time-offset", "1", "--time-offset", "2"], "at most once"),
+])
+def test_compare_refuses_what_it_cannot_do_in_one_line(simulated, capsys, tmp_path, extra, why):
+    args, _ = _eval_args(simulated, flights=(1,))
+    if why != "two or more POSES":
+        args = args[:2] + [args[1]] + args[2:]
+    code, out, err = run(args + ["--compare"] + [e if e != "r.html" else str(tmp_path / e) for e in extra], capsys)
+    assert code == 2 and out == ""
+    assert why in assert_one_line_error(err, prefix="mifly: usage error: ")

@@ -1,9 +1,11 @@
 """``mifly eval``: MiFly's poses against a motion-capture export — the paper's Table I, plots, HTML report.
 
-``mifly eval POSES... --mocap MOCAP... [options]`` pairs the files in order (one flight each). ``mifly eval simulate
--o DIR`` writes a simulated flight's poses and Motive export to try it without a lab. ``--json`` prints
-``{"units", "pairs", "availability", "time_offset_s", "alignment": {"R", "t_m", "rms_m", …}, "errors", …}``
-(hw_docs/evaluation.md §6). Exit codes: 0 done, 2 bad input or a flight that cannot be aligned (one line on stderr).
+``mifly eval POSES... --mocap MOCAP... [options]`` pairs the files in order (one flight each). ``mifly eval POSES...
+--mocap MOCAP --compare`` evaluates several pose sets of one flight (single-shot, filter, smoother; two versions)
+against the one take with one alignment, side by side. ``mifly eval simulate -o DIR`` writes a simulated flight's
+poses and Motive export to try it without a lab. ``--json`` prints ``{"units", "pairs", "availability",
+"time_offset_s", "alignment": {"R", "t_m", "rms_m", …}, "errors", …}`` (hw_docs/evaluation.md §6; with
+``--compare`` §6.1). Exit codes: 0 done, 2 bad input or a flight that cannot be aligned (one line on stderr).
 """
 from __future__ import annotations
 
@@ -76,6 +78,47 @@ def _print_text(ev) -> None:
                 for k, v in f.by_anchors().items()) + ".")
 
 
+def _print_compare(evs: list) -> None:
+    """The ``--compare`` table: one column per pose set, then each set's availability and the shared alignment."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from mifly.offline.error_stats import AXES, POSITION_AXES
+
+    console = Console(file=sys.stdout, width=None if sys.stdout.isatty() else 160)
+    table = Table(title="Pose sets of one flight against motion capture, one alignment (p10 / p50 / p90)")
+    table.add_column("Axis", style="bold", no_wrap=True)
+    for ev in evs:
+        table.add_column(ev.flights[0].name, justify="right", no_wrap=True)
+    for axis in AXES:
+        fmt = (lambda v: f"{v * 100:.1f}") if axis in POSITION_AXES else (lambda v: f"{v:.2f}")
+        table.add_row(_label(axis), *[" / ".join(fmt(ev.table[axis][q]) for q in ("p10", "p50", "p90"))
+                                      for ev in evs], end_section=(axis == "yaw"))
+    console.print(table)
+    ref = evs[0].flights[0]
+    for ev in evs:
+        f = ev.flights[0]
+        console.print(f"{f.name}: {f.pairs} pose rows, availability {ev.availability * 100:.1f} %, {f.evaluated} "
+                      f"poses compared; 3D p50 {ev.table['3d']['p50'] / evs[0].table['3d']['p50']:.2f}× "
+                      f"{ref.name}'s.")
+    a = ref.alignment
+    console.print(f"alignment from {ref.name}, used for every set: time offset {a.time_offset_s:.4f} s, anchor at "
+                  f"({', '.join(f'{v:.4f}' for v in a.anchor_in_mocap.t_m)}) m in the mocap frame, fit RMS "
+                  f"{a.rms_m * 1e3:.1f} mm, {a.rms_deg:.2f}°.")
+
+
+def _compare_json(evs: list, paths) -> dict:
+    """The ``--compare`` JSON: the reference's alignment once, then each set's figures (hw_docs/evaluation.md §6.1)."""
+    ref = evs[0].flights[0].alignment
+    return {"units": {"position": "m", "rotation": "deg"}, "reference": str(paths[0]),
+            "time_offset_s": ref.time_offset_s, "time_offset_sigma_s": ref.time_offset_sigma_s,
+            "alignment": ref.to_json(),
+            "compared": [{"poses": str(p), "name": ev.flights[0].name, "pairs": ev.pairs,
+                          "availability": ev.availability, "evaluated": ev.flights[0].evaluated,
+                          "errors": ev.table, "warnings": list(ev.flights[0].warnings)}
+                         for p, ev in zip(paths, evs)]}
+
+
 @click.command("eval", cls=_EvalCommand,
                epilog="Try it without a lab: 'mifly eval simulate -o DIR' (see 'mifly eval simulate --help').")
 @click.argument("poses", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
@@ -101,9 +144,12 @@ def _print_text(ev) -> None:
 @click.option("--report", "report_path", type=click.Path(dir_okay=False),
               help="Write one self-contained HTML report (tables and plots) here.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --report file.")
+@click.option("--compare", is_flag=True,
+              help="POSES are pose sets of one flight (e.g. localize's single-shot, --method ekf and --smooth "
+                   "outputs), all against the one --mocap: aligned once, from the first, and shown side by side.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object to stdout and nothing else there.")
 def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset, anchor_pose, body_offset,
-             lever_arm, estimate_lever_arm, report_path, overwrite, as_json):
+             lever_arm, estimate_lever_arm, report_path, overwrite, compare, as_json):
     """Evaluate MiFly POSES (poses CSV of 'mifly localize' / 'mifly run', or flight recordings) against motion
     capture: Table I percentiles, availability, time offset and alignment with their σ."""
     from mifly.offline.eval.transforms import read_body_offset_file, read_pose_file
@@ -111,7 +157,16 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
     from mifly.offline.eval.poses import load_poses
     from mifly.offline.eval.session import evaluate_flight, Evaluation
 
-    if len(poses) != len(mocaps):
+    if compare:
+        if len(poses) < 2 or len(mocaps) != 1:
+            raise click.UsageError(f"--compare takes two or more POSES of one flight and one --mocap, got "
+                                   f"{len(poses)} POSES and {len(mocaps)} --mocap")
+        if len(time_offsets) > 1:
+            raise click.UsageError("--compare: give --time-offset at most once (one flight)")
+        if report_path:
+            raise click.UsageError("--compare writes no --report: run 'mifly eval' on one POSES file for its report")
+        mocaps = mocaps * len(poses)
+    elif len(poses) != len(mocaps):
         raise click.UsageError(f"{len(poses)} POSES file(s) but {len(mocaps)} --mocap file(s): give one --mocap "
                                "per POSES file, in the same order")
     if time_offsets and len(time_offsets) not in (1, len(poses)):
@@ -127,6 +182,8 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
         if lever_arm is not None or estimate_lever_arm:
             raise click.UsageError("--body-offset already gives the lever arm: drop --lever-arm/--estimate-lever-arm")
         lever_arm = file_lever
+    stems = [Path(pf).stem for pf in poses]
+    names = stems if len(set(stems)) == len(stems) else [str(pf) for pf in poses]  # --compare's columns, told apart
     flights = []
     for k, (pf, mf) in enumerate(zip(poses, mocaps)):
         track = load_poses(pf)
@@ -139,13 +196,30 @@ def eval_cmd(poses, mocaps, rigid_body, mocap_up, time_offsets, max_time_offset,
                     click.echo(f"mifly: warning: {pf}: {problem}; its intact fixes are evaluated", err=True)
         mocap = read_mocap(mf, rigid_body, up_axis=mocap_up)
         tau = (time_offsets[0] if len(time_offsets) == 1 else time_offsets[k]) if time_offsets else None
+        shared = {}
+        if compare and flights:  # the reference's alignment, for every other set of the flight
+            a = flights[0].alignment
+            shared = {"time_offset_s": a.time_offset_s, "anchor_in_mocap": a.anchor_in_mocap,
+                      "body_in_rigid": a.body_in_rigid}
         try:
-            flights.append(evaluate_flight(track, mocap, time_offset_s=tau, anchor_in_mocap=anchor,
-                                           body_rotation=body_rotation, lever_arm_m=lever_arm,
-                                           estimate_lever_arm=estimate_lever_arm, max_offset_s=max_time_offset,
-                                           name=Path(pf).stem))
+            flights.append(evaluate_flight(track, mocap, **({"time_offset_s": tau, "anchor_in_mocap": anchor,
+                                                              "body_rotation": body_rotation,
+                                                              "lever_arm_m": lever_arm,
+                                                              "estimate_lever_arm": estimate_lever_arm}
+                                                             if not shared else shared),
+                                           max_offset_s=max_time_offset, name=names[k]))
         except ValueError as exc:
             raise CliError(f"{pf} with {mf}: {exc}", EXIT_BAD_INPUT) from None
+    if compare:
+        evs = [Evaluation([f]) for f in flights]
+        for f in flights:
+            for w in f.warnings:
+                click.echo(f"mifly: warning: {f.name}: {w}", err=True)
+        if as_json:
+            click.echo(json.dumps(_compare_json(evs, poses)))
+        else:
+            _print_compare(evs)
+        return
     ev = Evaluation(flights)
     for f in flights:
         for w in f.warnings:
