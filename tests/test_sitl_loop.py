@@ -12,6 +12,13 @@ from mifly.field.sitl.loop import SitlSettings, sitl, sitl_calibration
 from tests.sitl_fake_px4 import FakePx4
 
 
+#: The radars' frame interval in these flights. The loop is real time: both emulators synthesize every frame from the
+#: stand-in's truth as it is due. At the loop's 30 ms default a machine busy with other work (load 3 on 2 cores,
+#: measured) delivered a quarter of the frames late, the stand-in's 0.3 s fusion timeout lapsed and the fusion share
+#: fell to 0.40–0.77; at 50 ms the same load left it at 0.86, so the test checks the loop, not the machine's load.
+FRAME_INTERVAL_S = 0.05
+
+
 def _free_udp_port() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -29,7 +36,7 @@ def _fly(pattern: str, seconds: float, heading_deg: float, tmp_path, **kw):
         settings = SitlSettings(px4_build=None, seconds=seconds, pattern=pattern, anchor_heading_deg=heading_deg,
                                 gcs_url=f"udpin:127.0.0.1:{gcs}", truth_url=f"udpin:127.0.0.1:{truth}",
                                 companion_url=fake.companion_url, yaw_settle_s=0.3, settle_s=1.0,
-                                calibration_file=str(cal), **kw)
+                                calibration_file=str(cal), **{"frame_interval_s": FRAME_INTERVAL_S, **kw})
         lines = []
         result = sitl(settings, log=lines.append)
         return result, fake, lines
