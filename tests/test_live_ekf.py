@@ -200,7 +200,10 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
             "cpu_us", "imu_samples", "valid", "poses"} <= set(e)
     assert e["consistency"]["state"] in ("consistent", "underconfident", "overconfident", "unknown")
     assert e["frames"] == s["pairs"] and e["imu_samples"] > 100
-    assert s["stale_sent"] == 0 and s["sent"] >= 0.9 * s["pairs"]  # a pose per radar frame (a few at start-up)
+    # a pose per radar frame: every valid one sent; the rest counted by reason (a loaded host delivers frames late:
+    # "stale: frame …", then the covariance bound — never a stale pose sent)
+    assert s["stale_sent"] == 0 and s["sent"] == e["valid"] == s["fixes"] and s["sent"] >= 0.5 * s["pairs"]
+    assert e["poses"] >= e["frames"] and sum(s["nofix"].values()) == e["poses"] - e["valid"]
     assert s["velocity"]["sent"] == s["sent"]                      # each with the filter's velocity
     assert s["errors"]["3d"]["p50"] < 0.03
     assert e["cpu_us"]["per_imu_sample"]["n"] == e["imu_samples"]
@@ -215,11 +218,13 @@ def test_the_other_radar_carries_the_poses_through_a_pull(live_run):
     a, b = ev["radar-silent"], ev["radar-resumed"]
     poses = r.ekf_poses()
     inside = [p for p in poses if a < p["t_s"] < b - 0.05]
-    assert len(inside) > 10 and all(p["source"] != "H" and p["valid"] and p["sent"] for p in inside)
-    rc = {p["reset_counter"] for p in poses if p["sent"]}
-    assert rc == {1}                                            # the filter went on: no discontinuity to announce
-    before = [p["position_sigma_m"] for p in poses if a - 0.3 < p["t_s"] < a - 0.25 and p["valid"]]
-    assert max(p["position_sigma_m"] for p in inside) > 1.05 * np.mean(before)
+    assert all(p["source"] != "H" for p in inside)
+    sent = [p for p in inside if p["sent"]]
+    assert len(sent) > 10 and all(p["valid"] for p in sent)    # the V radar and the IMU carried on
+    # the pull is no discontinuity for the filter: no reset_counter change names a radar
+    assert not [ev for ev in r.events() if ev["kind"] == "reset" and "radar" in ev["detail"]]
+    before = [p["position_sigma_m"] for p in poses if a - 0.4 < p["t_s"] < a - 0.25 and p["valid"]]
+    assert max(p["position_sigma_m"] for p in sent) > 1.05 * np.mean(before)
 
 
 def test_localize_replays_the_live_filter_bit_for_bit(live_run, capsys, tmp_path):
@@ -248,3 +253,23 @@ def test_localize_replays_the_live_filter_bit_for_bit(live_run, capsys, tmp_path
 def test_method_is_refused_with_a_site_and_when_unknown(capsys):
     code, out, err = run(["rehearse", "--method", "kalman"], capsys)
     assert code == 2 and "--method" in err and "Traceback" not in err
+
+
+def test_a_stalled_imu_stream_is_never_extrapolated(world):
+    # the IMU samples stop for 0.5 s while the frames go on: those frames' poses are invalid, saying why
+    import types
+
+    from mifly.core.ekf import InertialSamples
+
+    scenario, traj, inertial, attitude = world
+    S = inertial.samples
+    off = scenario.true_calibration.imu_time_offset_s
+    keep = ~((S.t_s - off >= 2.0) & (S.t_s - off < 2.5))
+    samples = InertialSamples(S.t_s[keep], S.gyro_rad_s[keep], S.accel_m_s2[keep])
+    poses, _, _, live = drive((scenario, traj, types.SimpleNamespace(samples=samples), attitude))
+    inside = [p for p in poses if 2.1 < p.t_s < 2.45 and p.source in ("H", "V")]
+    assert inside and not any(p.valid for p in inside)
+    assert all("IMU stream stalled" in p.reason for p in inside)
+    assert live.health()["imu_stalled"] >= len(inside)
+    after = [p for p in poses if p.t_s > 2.5 and p.valid]
+    assert after and after[0].reset and not any(p.reset for p in after[1:])

@@ -18,8 +18,10 @@ The rule (hw_docs/fusion.md §10): everything waits in one time-ordered queue (I
 * :meth:`LiveFilter.expire` (``t_limit``): the caller's horizon — it calls it when the oldest waiting item has
   waited longer than its horizon (host clock), with the newest IMU-clock time that may be settled. Everything up
   to ``t_limit`` is then applied in time order, an observation past the newest IMU sample by propagating that
-  sample (never waiting for the IMU stream). A sample that arrives later for an instant already passed is dropped
-  and counted (``imu_late``).
+  sample (never waiting for the IMU stream) — but not further than ``max_imu_dt_s`` past it: with the IMU stream
+  silent longer, a frame's pose is invalid ("IMU stream stalled", counted ``imu_stalled``), and the filter
+  restarts when the samples resume (the gap resets it). A sample that arrives later for an instant already passed
+  is dropped and counted (``imu_late``).
 
 Poses: one per radar frame (observation or frame without a detection) at the filter's time after it (its own
 instant; for an observation that came behind the filter's time — the other radar's later frame arrived first —
@@ -88,13 +90,16 @@ class LiveFilterSettings:
 
     Attributes:
         horizon_s: an item (IMU sample, observation, attitude) whose instant lies more than this far in the past
-            (host clock) is applied now, whatever else has arrived (the IMU propagated from its newest sample).
+            (host clock) is applied now, whatever else has arrived (the IMU propagated from its newest sample):
+            80 ms — frames delivered up to that late are still applied in their time order (later ones, up to the
+            filter's ``max_lag_s`` more, behind it), and while no frame comes the IMU-only poses are that old when
+            sent (the send gate's limit is 0.2 s).
         live: the output rules (:class:`~mifly.core.ekf.live.LiveFilterConfig`).
         filter: the filter's :class:`~mifly.core.ekf.FilterConfig` (its IMU noise from the calibration).
         imu_noise_source: "calibration" (the calibration's ``imu_noise``) or "default" (the simulator's IMU).
     """
 
-    horizon_s: float = 0.03
+    horizon_s: float = 0.08
     live: LiveFilterConfig = LiveFilterConfig()
     filter: FilterConfig = FilterConfig()
     imu_noise_source: str = "default"
@@ -122,7 +127,7 @@ class LiveFilterSettings:
             filt = replace(FilterConfig(), **fdoc)
         except TypeError as exc:
             raise ValueError(f"ekf settings: {exc}") from None
-        return cls(horizon_s=float(doc.get("horizon_s", 0.03)), live=live, filter=filt,
+        return cls(horizon_s=float(doc.get("horizon_s", 0.08)), live=live, filter=filt,
                    imu_noise_source=str(doc.get("imu_noise_source", "default")))
 
 
@@ -186,6 +191,8 @@ class LiveStats:
     valid: int = 0
     coast: int = 0
     above_bound: int = 0
+    imu_stalled: int = 0
+    stale: int = 0
     test_ratios: list = field(default_factory=list)
     cpu_imu_s: list = field(default_factory=list)
     cpu_update_s: list = field(default_factory=list)
@@ -333,6 +340,15 @@ class LiveFilter:
     def _take_observation(self, frame: tuple, outcome, t: float, out: list) -> None:
         ft = self.filter.time_s
         behind = self.filter.initialized and ((ft is not None and t < ft) or t <= self._last_pose_t)
+        held = self.filter._sample[0] if self.filter._sample is not None else None
+        if self.filter.initialized and held is not None and t - held > self.filter.config.max_imu_dt_s:
+            # applied at the horizon with the IMU stream silent: no propagation of one old sample that far
+            self.stats.imu_stalled += 1
+            out.append(self._invalid(t, frame[0], frame, UpdateResult(t, frame[0], False, reason="IMU stalled"),
+                                     f"IMU stream stalled: its newest sample is {(t - held) * 1e3:.0f} ms older "
+                                     f"than this frame (more than max_imu_dt_s {self.filter.config.max_imu_dt_s:g} s)"))
+            self._need_reset = "IMU stream resumed"
+            return
         if isinstance(outcome, NoFix):
             self.stats.no_detection += 1
             res = UpdateResult(t, frame[0], False, reason=outcome.reason)
@@ -354,7 +370,11 @@ class LiveFilter:
             self._check_reinit(res)
             if res.initialized:
                 self._lam_ref = _lam_max(self.filter._P)
-        if self.filter.initialized and behind:  # its pose would repeat the last instant: at the next IMU sample
+        if res.reason.startswith("stale"):  # delivered too late to be used: lost to lateness, not a discontinuity
+            self.stats.stale += 1
+            out.append(self._invalid(t, frame[0], frame, res, f"stale: frame {res.reason[len('stale: '):]}",
+                                     discontinuity=False))
+        elif self.filter.initialized and behind:  # its pose would repeat the last instant: at the next IMU sample
             self._deferred.append((frame, res))
         elif self.filter.initialized:
             out.append(self._pose(frame[0], frame, res))
@@ -404,11 +424,11 @@ class LiveFilter:
                         covariance=P[:6, :6].copy(), position_sigma_m=sigma, update=res,
                         consistency=verdict.state, nis_window=float(verdict.mean_per_dof))
 
-    def _invalid(self, t: float, source: str, frame, res, reason: str) -> LivePose:
+    def _invalid(self, t: float, source: str, frame, res, reason: str, discontinuity: bool = True) -> LivePose:
         self.stats.poses += 1
         nan3 = np.full(3, np.nan)
-        if not self._need_reset:
-            self._need_reset = "filter initialized"
+        if discontinuity and not self._need_reset:
+            self._need_reset = "filter initialized" if not self.filter.initialized else "resumed after " + reason
         verdict = self.filter.consistency()
         return LivePose(t_s=t - self.offset_s, source=source, frame=frame, valid=False, reason=reason, reset=False,
                         position_m=nan3, velocity_m_s=nan3.copy(), R_df_a=np.full((3, 3), np.nan),
@@ -429,6 +449,7 @@ class LiveFilter:
                 "filter_resets": s.filter_resets, "imu_samples": s.imu_samples, "imu_late": s.imu_late,
                 "observations": s.observations, "no_detection": s.no_detection, "expiries": s.expiries,
                 "poses": s.poses, "valid": s.valid, "coast": s.coast, "above_bound": s.above_bound,
+                "imu_stalled": s.imu_stalled, "stale": s.stale,
                 "consistency": {"state": v.state,
                                 "mean_nis_per_dof": None if not math.isfinite(v.mean_per_dof)
                                 else round(float(v.mean_per_dof), 4),

@@ -1,0 +1,148 @@
+"""The IMU–radar filter in the live loop: ``mifly rehearse --method ekf`` with HIGHRES_IMU at 200 Hz, then
+``mifly localize --method ekf`` on its recording.
+
+    .venv/bin/python benchmarks/bench_live_ekf.py [--seconds 20] [--seeds 3,4] [--frame-interval-ms 25]
+        [--imu-hz 200] [--unplug-at S]
+
+Per run (each seed one rehearsal, the emulated boards and flight controller in their own processes, as `mifly
+rehearse` runs them), it prints:
+
+* **poses per radar frame**: poses sent / frames the filter observed, and whether the loop kept every frame —
+  frames the drivers delivered (recorded) = frames observed by the filter, the drivers' dropped counts (frames the
+  boards numbered but that never arrived), and the poses refused as stale;
+* **accuracy live vs offline**: the 3D error the emulated flight controller measured on every pose it received
+  (p50/p90), the error of the replayed poses against the flight's truth, whether ``localize --method ekf`` on the
+  recording reproduced every live pose bit for bit (``identical`` of ``recorded``), and the single-shot fixes of
+  ``mifly localize`` on the same recording against the same truth for comparison;
+* **CPU** per IMU sample (the filter's propagation), per radar update (its update) and per observation (the
+  localizer's per-frame DSP), thread CPU time of the pipeline thread measured live (p50/p99, µs);
+* the load average before and after (the machine is shared).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MIFLY = [sys.executable, "-m", "mifly.cli.main"]
+
+
+def _errors(reader, rows) -> np.ndarray:
+    """3D errors (m) of valid pose rows (t_s host clock) against the rehearsal flight's truth."""
+    from mifly.field.rehearsal import flight_for
+
+    info = reader.metadata()["info"]["rehearsal"]
+    _, traj, _ = flight_for(int(info["seed"]), float(info["seconds"]))
+    t0 = float(info["flight_t0_s"])
+    ok = [r for r in rows if r["status"] == "fix"]
+    if not ok:
+        return np.zeros(0)
+    t = np.array([r["t_s"] for r in ok]) - t0
+    p = np.array([[r["x_m"], r["y_m"], r["z_m"]] for r in ok])
+    return np.linalg.norm(p - traj.pose(t)[0], axis=1)
+
+
+def pct(e: np.ndarray, q: float):
+    return round(float(np.percentile(e, q)) * 100, 2) if e.size else None
+
+
+def one_run(seed: int, seconds: float, interval_ms: float, imu_hz: float, unplug_at: float | None,
+            work: str) -> dict:
+    from mifly.flight_recording import FlightRecordingReader
+    from mifly.offline.poses_csv import read_poses_csv
+
+    rec = os.path.join(work, f"live-{seed}.mcap")
+    cmd = MIFLY + ["rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed), "--method", "ekf", "--imu-hz",
+                   f"{imu_hz:g}", "--frame-interval-ms", f"{interval_ms:g}", "--record", rec, "--overwrite", "--json"]
+    if unplug_at is not None:
+        cmd += ["--unplug-at", f"{unplug_at:g}"]
+    load0 = os.getloadavg()[0]
+    live = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=seconds * 10 + 300)
+    if live.returncode not in (0, 12):
+        raise RuntimeError(f"rehearse failed ({live.returncode}): {live.stderr.strip()[-500:]}")
+    s = json.loads(live.stdout)
+    load1 = os.getloadavg()[0]
+    ekf_csv, single_csv = os.path.join(work, f"ekf-{seed}.csv"), os.path.join(work, f"single-{seed}.csv")
+    off = subprocess.run(MIFLY + ["localize", rec, "--method", "ekf", "-o", ekf_csv, "--overwrite", "--json"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    if off.returncode != 0:
+        raise RuntimeError(f"localize --method ekf failed: {off.stderr.strip()}")
+    o = json.loads(off.stdout)
+    single = subprocess.run(MIFLY + ["localize", rec, "-o", single_csv, "--overwrite", "--json"],
+                            capture_output=True, text=True, cwd=ROOT, timeout=600)
+    if single.returncode != 0:
+        raise RuntimeError(f"localize failed: {single.stderr.strip()}")
+    reader = FlightRecordingReader(rec)
+    end = reader.summary()["end"] or {}
+    recorded_frames = end.get("frames", {})
+    dropped = {n: st.get("dropped") for n, st in (end.get("stats") or {}).items()}
+    e = s["ekf"]
+    replay_err = _errors(reader, read_poses_csv(ekf_csv))
+    single_err = _errors(reader, read_poses_csv(single_csv))
+    poses = reader.ekf_poses()
+    stale_refused = sum(1 for p in poses if p["valid"] and not p["sent"]
+                        and str(p.get("not_sent_reason") or "").startswith("stale"))
+    lf = o["live_filter"]
+    return {
+        "seed": seed, "seconds": s["seconds"], "load": [round(load0, 2), round(load1, 2)],
+        "frames": {"recorded": recorded_frames, "observed": e["frames"], "driver_dropped": dropped,
+                   "kept_every_frame": e["frames"] == sum(recorded_frames.values())
+                   and not any(dropped.values())},
+        "poses_per_frame": round(s["sent"] / e["frames"], 4) if e["frames"] else None,
+        "sent": s["sent"], "valid": e["valid"], "stale_sent": s["stale_sent"], "stale_refused": stale_refused,
+        "nofix": s["nofix"], "resets": s["resets"],
+        "imu": {"received": s["imu"]["received"], "integrated": e["imu_samples"], "late": e["imu_late"],
+                "rate_hz": round(e["imu_samples"] / s["seconds"], 1)},
+        "errors_cm": {"live_at_fc": {"p50": _cm(s["errors"]["3d"]["p50"]), "p90": _cm(s["errors"]["3d"]["p90"])},
+                      "replayed": {"p50": pct(replay_err, 50), "p90": pct(replay_err, 90), "n": int(replay_err.size)},
+                      "single_shot": {"p50": pct(single_err, 50), "p90": pct(single_err, 90),
+                                      "n": int(single_err.size)}},
+        "replay": {"poses": lf["poses"], "recorded": lf["recorded"], "identical": lf["identical"],
+                   "differing": lf["differing"]},
+        "cpu_us": e["cpu_us"], "latency_ms": s["latency_ms"],
+        "from_acquisition_ms": s["stages_ms"]["from_acquisition"],
+        "health": {k: e[k] for k in ("test_ratio", "accepted", "rejected", "initializations", "filter_resets")}
+        | {"consistency": e["consistency"]["state"]},
+    }
+
+
+def _cm(v):
+    return None if v is None else round(v * 100, 2)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--seeds", default="3,4")
+    ap.add_argument("--frame-interval-ms", type=float, default=25.0)
+    ap.add_argument("--imu-hz", type=float, default=200.0)
+    ap.add_argument("--unplug-at", type=float, default=None, help="pull the H radar for 1 s at this time")
+    a = ap.parse_args(argv)
+    seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
+    with tempfile.TemporaryDirectory() as work:
+        for seed in seeds:
+            r = one_run(seed, a.seconds, a.frame_interval_ms, a.imu_hz, a.unplug_at, work)
+            print(json.dumps(r))
+            f, er, c = r["frames"], r["errors_cm"], r["cpu_us"]
+            print(f"seed {seed}: {r['sent']} poses sent for {f['observed']} radar frames "
+                  f"({r['poses_per_frame'] * 100:.1f} % per frame), kept every frame: {f['kept_every_frame']} "
+                  f"(dropped {f['driver_dropped']}), stale sent {r['stale_sent']}; 3D error live at the FC p50/p90 "
+                  f"{er['live_at_fc']['p50']}/{er['live_at_fc']['p90']} cm, replayed {er['replayed']['p50']}/"
+                  f"{er['replayed']['p90']} cm, single-shot {er['single_shot']['p50']}/{er['single_shot']['p90']} cm;"
+                  f" replay identical {r['replay']['identical']}/{r['replay']['recorded']}; CPU per IMU sample "
+                  f"{c['per_imu_sample']['p50']}/{c['per_imu_sample']['p99']} µs, per radar update "
+                  f"{c['per_radar_update']['p50']}/{c['per_radar_update']['p99']} µs, per observation "
+                  f"{c['per_observation']['p50']}/{c['per_observation']['p99']} µs (p50/p99); load {r['load']}",
+                  file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
