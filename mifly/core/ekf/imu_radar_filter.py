@@ -190,12 +190,13 @@ class ImuRadarFilter:
         return np.diag(sig ** 2)
 
     # -- propagation -----------------------------------------------------------------------------------------
-    def propagate(self, t_s: float, gyro_rad_s, accel_m_s2) -> FilterState | None:
+    def propagate(self, t_s: float, gyro_rad_s, accel_m_s2, *, state: bool = True) -> FilterState | None:
         """Take one IMU sample (IMU clock ``t_s``, body-frame ``gyro_rad_s (3,)`` rad/s, specific force
         ``accel_m_s2 (3,)`` m/s²): integrate from the filter time to ``t_s`` and hold the sample.
 
-        Returns the state at ``t_s`` (None before initialization). Raises ValueError for a time before the
-        filter's. A gap longer than ``max_imu_dt_s`` cannot be integrated: the filter is reset (uninitialized).
+        Returns the state at ``t_s`` (None before initialization; always None with ``state=False``, which skips
+        building it — the live loop's per-sample path). Raises ValueError for a time before the filter's. A gap
+        longer than ``max_imu_dt_s`` cannot be integrated: the filter is reset (uninitialized).
         """
         check_range(t_s, "t_s")
         w = as_finite_array(gyro_rad_s, "gyro_rad_s", shape=(3,))
@@ -204,7 +205,7 @@ class ImuRadarFilter:
         if self._t is not None and t_s < self._t:
             raise ValueError(f"t_s {t_s:.6f} s is before the filter time {self._t:.6f} s (IMU samples in order)")
         self._imu_step(t_s, w, f)
-        return self.state()
+        return self.state() if state else None
 
     def _imu_step(self, t_s: float, w: np.ndarray, f: np.ndarray) -> None:
         if self._sample is not None and t_s - self._sample[0] > self.config.max_imu_dt_s:

@@ -321,7 +321,7 @@ class LiveFilter:
             self.stats.imu_late += 1
             return
         c0 = self._cpu() if self._cpu else 0.0
-        self.filter.propagate(t, payload[0], payload[1])
+        self.filter.propagate(t, payload[0], payload[1], state=False)
         if self._cpu:
             self.stats.cpu_imu_s.append(self._cpu() - c0)
         self.stats.imu_samples += 1
