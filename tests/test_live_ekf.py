@@ -273,3 +273,18 @@ def test_a_stalled_imu_stream_is_never_extrapolated(world):
     assert live.health()["imu_stalled"] >= len(inside)
     after = [p for p in poses if p.t_s > 2.5 and p.valid]
     assert after and after[0].reset and not any(p.reset for p in after[1:])
+
+
+def test_the_status_shows_the_filter_health_and_an_untrusted_covariance():
+    from mifly.cli.run import ekf_line, status_lines
+
+    e = {"valid": 3, "poses": 4, "imu_samples": 10, "frames": 4, "test_ratio": {"p50": 0.1, "p99": 0.5},
+         "accepted": 3, "rejected": 1, "initializations": 1, "filter_resets": 0,
+         "consistency": {"state": "overconfident", "trusted": False}}
+    s = {"radars": {}, "fixes": 3, "pairs": 4, "sent": 3, "resets": 1, "reset_counter": 1, "last_pose": None,
+         "link": {"up": True, "reason": "ok"}, "latency_ms": {"p50": 1.0, "p99": 2.0}, "nofix": {}, "ekf": e}
+    line = [x for x in status_lines(s) if x.startswith("ekf:")]
+    assert line and "test ratio p50 0.10 p99 0.50" in line[0] and "1 rejected" in line[0]
+    assert "COVARIANCE NOT TRUSTED" in line[0]
+    assert "consistency overconfident" in ekf_line(e)
+    assert not [x for x in status_lines({**s, "ekf": None}) if x.startswith("ekf:")]  # single: as before

@@ -163,17 +163,23 @@ def status_lines(s: dict) -> list[str]:
                                                   ("pairing", "wait", "attitude", "fix", "send"))
                      + (f"; BEHIND: {s['behind']} pairs dropped" if s.get("behind") else ""))
     if s.get("ekf"):
-        e = s["ekf"]
-        tr, c = e.get("test_ratio") or {}, e.get("consistency") or {}
-        lines.append(f"ekf: {e.get('valid', 0)}/{e.get('poses', 0)} poses valid, {e.get('imu_samples', 0)} IMU "
-                     f"samples; test ratio p50 {_fmt(tr.get('p50'), '.2f')} p99 {_fmt(tr.get('p99'), '.2f')}, "
-                     f"{e.get('rejected', 0)} rejected, {e.get('initializations', 0)} initializations, "
-                     f"{e.get('filter_resets', 0)} resets; consistency {c.get('state', 'unknown')}"
-                     + ("" if c.get("trusted", True) else "  COVARIANCE NOT TRUSTED"))
+        lines.append("ekf: " + ekf_status(s["ekf"]))
     if s["nofix"]:
         lines.append("no fix: " + "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()))
     lines += trust_lines(s.get("mavlink_trust") or {})
     return lines
+
+
+def ekf_status(e: dict, rich: bool = False) -> str:
+    """The live filter's health in one status row (``--method ekf``): poses valid, IMU samples, the innovation test
+    ratios, rejected updates, (re-)initializations, resets, the consistency monitor's verdict."""
+    tr, c = e.get("test_ratio") or {}, e.get("consistency") or {}
+    warn = "" if c.get("trusted", True) else ("  [red]COVARIANCE NOT TRUSTED[/red]" if rich else
+                                              "  COVARIANCE NOT TRUSTED")
+    return (f"{e.get('valid', 0)}/{e.get('poses', 0)} poses valid, {e.get('imu_samples', 0)} IMU samples; test ratio "
+            f"p50 {_fmt(tr.get('p50'), '.2f')} p99 {_fmt(tr.get('p99'), '.2f')}, {e.get('rejected', 0)} rejected, "
+            f"{e.get('initializations', 0)} initializations, {e.get('filter_resets', 0)} resets; consistency "
+            f"{c.get('state', 'unknown')}" + warn)
 
 
 @contextlib.contextmanager
@@ -236,6 +242,8 @@ class StatusDisplay:
         t.add_row("latency", f"p50 {_fmt(s['latency_ms']['p50'], '.2f')} ms  p99 {_fmt(s['latency_ms']['p99'], '.2f')}"
                              " ms")
         t.add_row("no fix", "; ".join(f"{k} ×{v}" for k, v in s["nofix"].items()) or "-")
+        if s.get("ekf"):
+            t.add_row("ekf", ekf_status(s["ekf"], rich=True))
         if "heading_deg" in s:
             t.add_row("heading", f"{s['heading_deg']:g}° (from {s['heading_source']})")
         for line in trust_lines(s.get("mavlink_trust") or {}):
