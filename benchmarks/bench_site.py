@@ -42,10 +42,14 @@ def _pairs(flight, stride):
         yield h, v, flight.truth_at(0.5 * (h.timestamp_s + v.timestamp_s))[0]
 
 
-def run(site_true, site_used, args, label, world_kw=None):
-    from mifly.core.fix import NoFix
-    from mifly.core.localizer_config import LocalizerConfig
-    from mifly.core.site_localizer import SiteFix, SiteLocalizer
+def simulate(site_true, args, world_kw=None, x_range=None):
+    """The corridor flight past the anchors of ``site_true`` (their own clutter and multipath: ``world_kw``), from
+    1 m before the first anchor to 1 m past the last (``x_range``: those of another site, for a single anchor flown
+    along the same corridor). ``--cache DIR`` keeps each simulated flight (keyed by everything it depends on)."""
+    import hashlib
+    import pickle
+
+    from mifly.core.site import site_document
     from mifly.sim import Scenario
     from mifly.sim.demo import DEMO_SNR_DB_AT_1M
     from mifly.sim.site_flight import SiteWorld, corridor_flight, simulate_site_flight
@@ -54,8 +58,30 @@ def run(site_true, site_used, args, label, world_kw=None):
     radar = ChirpConfig().with_(samples_per_chirp=256)
     sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed)
     xs = [a.position_m[0] for a in site_true.anchors]
-    tr = corridor_flight(min(xs) - 1.0, max(xs) + 1.0, standoff_m=args.standoff_m)
+    lo, hi = (min(xs) - 1.0, max(xs) + 1.0) if x_range is None else x_range
+    tr = corridor_flight(lo, hi, standoff_m=args.standoff_m)
+    path = None
+    if getattr(args, "cache", None):
+        key = repr((site_document(site_true), sorted((k, repr(v)) for k, v in (world_kw or {}).items()), args.seed,
+                    args.standoff_m, lo, hi))
+        path = os.path.join(args.cache, hashlib.sha1(key.encode()).hexdigest()[:16] + ".pkl")
+        if os.path.exists(path):
+            with open(path, "rb") as f:
+                return sc, radar, pickle.load(f)
     flight = simulate_site_flight(sc, SiteWorld(site_true, **(world_kw or {})), tr)
+    if path is not None:
+        os.makedirs(args.cache, exist_ok=True)
+        with open(path, "wb") as f:
+            pickle.dump(flight, f)
+    return sc, radar, flight
+
+
+def run(site_true, site_used, args, label, world_kw=None):
+    from mifly.core.fix import NoFix
+    from mifly.core.localizer_config import LocalizerConfig
+    from mifly.core.site_localizer import SiteFix, SiteLocalizer
+
+    sc, radar, flight = simulate(site_true, args, world_kw)
     loc = SiteLocalizer({"H": radar, "V": radar}, site_used, sc.true_calibration,
                         LocalizerConfig(iq_sign=sc.iq_sign))
     rows = []
@@ -94,17 +120,22 @@ def summarize(rows, ids):
                               "better_alone_p50_m": round(float(best), 4), "gain": round(float(best / fused), 3)}
     # handoffs: consecutive poses whose anchor sets differ; step = change of the error vector (the truth's motion
     # taken out), against the local p50 (poses within ±0.5 s)
-    steps = []
+    steps, same = [], []
     posed = [r for r in rows if r["err"] is not None]
     for a, b in zip(posed, posed[1:]):
-        if set(a["anchors"]) != set(b["anchors"]) and b["t"] - a["t"] < 0.2:
+        if b["t"] - a["t"] < 0.2:
             step = float(np.linalg.norm((b["fix"].position_m - b["truth"]) - (a["fix"].position_m - a["truth"])))
             local = np.median([r["err"] for r in posed if abs(r["t"] - b["t"]) <= 0.5])
-            steps.append((step, float(local), a["x"]))
+            (steps if set(a["anchors"]) != set(b["anchors"]) else same).append((step, float(local), a["x"]))
     if steps:
         worst = max(steps, key=lambda s: s[0] / s[1])
         out["handoffs"] = {"count": len(steps), "largest_step_m": round(max(s[0] for s in steps), 4),
                            "worst_step_over_local_p50": round(worst[0] / worst[1], 2), "at_x_m": round(worst[2], 2)}
+        if same:  # for comparison: the steps between consecutive poses from the same anchors
+            r = np.array([s[0] / s[1] for s in same])
+            out["handoffs"]["same_set_steps"] = {"count": len(same), "p50_over_local_p50": round(float(np.median(r)), 2),
+                                                 "p99_over_local_p50": round(float(np.percentile(r, 99)), 2),
+                                                 "largest_over_local_p50": round(float(r.max()), 2)}
     return out
 
 
@@ -140,9 +171,17 @@ def main() -> None:
     ap.add_argument("--static-bias", action="store_true",
                     help="only: one anchor's fixes of a hovering drone in a noise-free simulation, 0–37° off "
                          "boresight: the mean error the localizer and the simulator leave between them")
+    ap.add_argument("--acceptance", action="store_true",
+                    help="only: every acceptance figure against its goal, single-anchor baselines flown alone")
+    ap.add_argument("--worlds", nargs="+", choices=("nominal", "room"), default=("nominal", "room"),
+                    help="with --acceptance: the worlds to fly (room: each anchor's own clutter and multipath)")
+    ap.add_argument("--cache", metavar="DIR", help="keep the simulated flights in DIR and reuse them")
     ap.add_argument("--cone", action="store_true",
                     help="only: one anchor's detection cone (a pass across it --standoff-m in front, facing its wall)")
     args = ap.parse_args()
+    if args.acceptance:
+        acceptance(args)
+        return
     if args.cone:
         cone(args)
         return
@@ -202,6 +241,160 @@ def main() -> None:
         moved["anchors"][mid]["position_m"][0] += 0.3
         r = run(site_from_document(moved), site, args, "moved")
         result["moved_30cm"] = dict(summarize(r, ids), **_fault_counts(r, [ids[mid]]))
+    print(json.dumps(result, indent=1))
+
+
+def single_anchor_errors(site, anchor_id, args, world_kw=None):
+    """Anchor ``anchor_id`` of ``site`` alone in the world (its own clutter and multipath from ``world_kw``, no other
+    anchor's echo), the same corridor flight, localized by the single-anchor ``Localizer`` (as ``--anchor`` does):
+    per pair (the same pairs as :func:`run`) the 3D error of its fix in the site frame, or None."""
+    from mifly.core.fix import NoFix
+    from mifly.core.localizer import Localizer
+    from mifly.core.localizer_config import LocalizerConfig
+    from mifly.core.site import site_document, site_from_document
+
+    doc = site_document(site)
+    doc["anchors"] = [a for a in doc["anchors"] if a["id"] == anchor_id]
+    one = site_from_document(doc)
+    kw = {name: {anchor_id: d[anchor_id]} for name, d in (world_kw or {}).items() if anchor_id in d}
+    xs = [a.position_m[0] for a in site.anchors]
+    sc, radar, flight = simulate(one, args, kw, x_range=(min(xs) - 1.0, max(xs) + 1.0))
+    a = one.anchors[0]
+    loc = Localizer({"H": radar, "V": radar}, {"H": a.f_h_hz, "V": a.f_v_hz}, sc.true_calibration,
+                    LocalizerConfig(iq_sign=sc.iq_sign))
+    out = []
+    for h, v, truth in _pairs(flight, args.stride):
+        f = loc.fix(h, v, flight.imu)
+        out.append(None if isinstance(f, NoFix) else float(np.linalg.norm(f.position_m + a.position_m - truth)))
+    return out
+
+
+def acceptance_figures(rows, base, site):
+    """The corridor's acceptance figures against their goals: ``rows`` from :func:`run`, ``base`` {anchor id:
+    :func:`single_anchor_errors`} on the same pairs. "At the same ranges": per pair, the anchor nearest the drone
+    flown alone (its single-anchor fix, or none outside its cone)."""
+    ids = [a.id for a in site.anchors]
+    pos = {a.id: a.position_m for a in site.anchors}
+    n = len(rows)
+    fused = [r["err"] for r in rows]
+    near = [min(ids, key=lambda k: np.linalg.norm(r["truth"] - pos[k])) for r in rows]
+    near_range = [float(np.linalg.norm(r["truth"] - pos[k])) for r, k in zip(rows, near)]
+    b = [base[k][i] for i, k in enumerate(near)]
+    both = [i for i in range(n) if b[i] is not None and fused[i] is not None]
+    pct = lambda v, q: round(float(np.percentile(v, q)), 4) if len(v) else None  # noqa: E731
+    f_all = [e for e in fused if e is not None]
+    out = {"pairs": n, "availability": round(len(f_all) / n, 4),
+           "alone_availability": {k: round(sum(e is not None for e in base[k]) / n, 4) for k in ids},
+           "p50_m": pct(f_all, 50), "p90_m": pct(f_all, 90),
+           "baseline_nearest_alone": {"pairs": sum(e is not None for e in b),
+                                      "p50_m": pct([e for e in b if e is not None], 50),
+                                      "p90_m": pct([e for e in b if e is not None], 90)},
+           "same_pairs": {"pairs": len(both), "fused_p50_m": pct([fused[i] for i in both], 50),
+                          "fused_p90_m": pct([fused[i] for i in both], 90),
+                          "alone_p50_m": pct([b[i] for i in both], 50), "alone_p90_m": pct([b[i] for i in both], 90)}}
+    bins = []
+    for lo, hi in ((0.0, 2.1), (2.1, 2.3), (2.3, 2.6), (2.6, 9.9)):
+        sel = [i for i in both if lo <= near_range[i] < hi]
+        if sel:
+            bins.append({"nearest_range_m": [lo, hi], "pairs": len(sel),
+                         "fused_p50_m": pct([fused[i] for i in sel], 50), "alone_p50_m": pct([b[i] for i in sel], 50),
+                         "fused_p90_m": pct([fused[i] for i in sel], 90), "alone_p90_m": pct([b[i] for i in sel], 90)})
+    out["by_nearest_range"] = bins
+    # two anchors in view: two or more anchors gave a single-anchor fix in this pair
+    two = [r for r in rows if sum(v is not None for v in r["alone"].values()) >= 2 and r["err"] is not None]
+    if two:
+        ix = [rows.index(r) for r in two]
+        fused_p50 = float(np.median([r["err"] for r in two]))
+        here = min(float(np.median(e)) for e in ([r["alone"][k] for r in two if r["alone"].get(k) is not None]
+                                                  for k in ids) if e)
+        own = min(float(np.median(e)) for e in ([base[k][i] for i in ix if base[k][i] is not None] for k in ids)
+                  if e)
+        out["two_in_view"] = {"pairs": len(two), "fused_p50_m": round(fused_p50, 4),
+                              "better_alone_same_frames_p50_m": round(here, 4), "gain_same_frames": round(here / fused_p50, 3),
+                              "better_alone_own_world_p50_m": round(own, 4), "gain_own_world": round(own / fused_p50, 3)}
+    out["handoffs"] = summarize(rows, ids).get("handoffs")
+    return out
+
+
+def print_acceptance(name, acc, faults=None):
+    """One line per acceptance figure: measured, goal, met."""
+    def line(what, value, goal, ok):
+        print(f"  {what:<58} {value:<28} {goal:<18} {'met' if ok else 'NOT MET'}")
+
+    print(f"acceptance, {name} ({acc['pairs']} pairs):")
+    line("poses along the whole corridor", f"{acc['availability']:.1%}", "≥ 95 %", acc["availability"] >= 0.95)
+    print("    each anchor alone (its own cone): " + ", ".join(f"{k} {v:.0%}" for k, v in
+                                                          acc["alone_availability"].items()))
+    sp = acc["same_pairs"]
+    line("3D p50, fused vs nearest anchor alone (same pairs)",
+         f"{sp['fused_p50_m'] * 100:.2f} vs {sp['alone_p50_m'] * 100:.2f} cm", "no worse",
+         sp["fused_p50_m"] <= sp["alone_p50_m"])
+    line("3D p90, fused vs nearest anchor alone (same pairs)",
+         f"{sp['fused_p90_m'] * 100:.2f} vs {sp['alone_p90_m'] * 100:.2f} cm", "no worse",
+         sp["fused_p90_m"] <= sp["alone_p90_m"])
+    for bn in acc["by_nearest_range"]:
+        print(f"    nearest anchor {bn['nearest_range_m'][0]:.1f}–{bn['nearest_range_m'][1]:.1f} m, {bn['pairs']} "
+              f"pairs: p50 {bn['fused_p50_m'] * 100:.2f} vs {bn['alone_p50_m'] * 100:.2f} cm, p90 "
+              f"{bn['fused_p90_m'] * 100:.2f} vs {bn['alone_p90_m'] * 100:.2f} cm")
+    t = acc.get("two_in_view")
+    if t:
+        line(f"two in view ({t['pairs']} pairs): better alone (same frames) / fused",
+             f"{t['better_alone_same_frames_p50_m'] * 100:.2f} / {t['fused_p50_m'] * 100:.2f} cm = ×{t['gain_same_frames']:.2f}",
+             "≥ ×1.2", t["gain_same_frames"] >= 1.2)
+        line("  the same, the better anchor flown alone in its own world",
+             f"{t['better_alone_own_world_p50_m'] * 100:.2f} / {t['fused_p50_m'] * 100:.2f} cm = ×{t['gain_own_world']:.2f}",
+             "≥ ×1.2", t["gain_own_world"] >= 1.2)
+    h = acc.get("handoffs")
+    if h:
+        line(f"largest handoff step / local p50 ({h['count']} handoffs)",
+             f"×{h['worst_step_over_local_p50']:.2f} (largest {h['largest_step_m'] * 100:.1f} cm)", "< ×3",
+             h["worst_step_over_local_p50"] < 3.0)
+        if "same_set_steps" in h:
+            q = h["same_set_steps"]
+            print(f"    steps between poses from the same anchors ({q['count']}): p50 ×{q['p50_over_local_p50']:.2f}, "
+                  f"p99 ×{q['p99_over_local_p50']:.2f}, largest ×{q['largest_over_local_p50']:.2f} the local p50")
+    for fname, fc in (faults or {}).items():
+        for where, c in fc["faulty"].items():
+            line(f"{fname}, {where.replace('_', ' ')}: faulty fix averaged in",
+                 f"{c['fused']} of {c['pairs']} (rejected {c['rejected']}, refused {c['refused']})", "0",
+                 c["fused"] == 0)
+
+
+def acceptance(args):
+    """The corridor acceptance (module docstring): nominal and room worlds, single-anchor baselines flown alone in the
+    same run, a swapped frequency and a moved anchor."""
+    from mifly.core.site import site_document, site_from_document
+    from mifly.sim.site_flight import corridor_site
+    from mifly.sim.site_scenarios import anchor_clutter, anchor_multipath
+
+    site = corridor_site(args.anchors, args.spacing_m)
+    ids = [a.id for a in site.anchors]
+    worlds = {"nominal": {}, "room": {"clutter": anchor_clutter(site, args.seed), "multipath": anchor_multipath(site)}}
+    result = {"anchors": args.anchors, "spacing_m": args.spacing_m, "standoff_m": args.standoff_m,
+              "seed": args.seed, "stride": args.stride}
+    for name in args.worlds:
+        kw = worlds[name]
+        rows = run(site, site, args, name, kw)
+        print(f"{name}: {args.anchors} anchors {args.spacing_m:g} m apart, standoff {args.standoff_m:g} m, "
+              f"{len(rows)} pairs; coverage (anchors seen, poses, each anchor's detections per 0.5 m):")
+        print(coverage_map(rows, ids))
+        base = {k: single_anchor_errors(site, k, args, kw) for k in ids}
+        acc = acceptance_figures(rows, base, site)
+        mid = args.anchors // 2
+        doc = site_document(site)
+        wrong = copy.deepcopy(doc)
+        nxt = (mid + 1) % args.anchors
+        for key in ("f_h_hz", "f_v_hz"):
+            wrong["anchors"][mid][key], wrong["anchors"][nxt][key] = doc["anchors"][nxt][key], doc["anchors"][mid][key]
+        faults = {"swapped frequencies": _fault_counts(run(site, site_from_document(wrong), args, "swapped", kw),
+                                                       [ids[mid], ids[nxt]])}
+        moved = copy.deepcopy(doc)
+        moved["anchors"][mid]["position_m"][0] += 0.3
+        moved_site = site_from_document(moved)
+        faults["anchor moved 30 cm"] = _fault_counts(run(moved_site, site, args, "moved", kw), [ids[mid]])
+        acc["faults"] = faults
+        print_acceptance(name, acc, faults)
+        result[name] = acc
     print(json.dumps(result, indent=1))
 
 

@@ -146,6 +146,67 @@ def _jump_d2(p: np.ndarray, c: np.ndarray, previous: tuple) -> float:
     return float(e @ np.linalg.solve(c + previous[1], e))
 
 
+def _psd_part(m: np.ndarray) -> np.ndarray:
+    """The positive semi-definite part of a symmetric matrix (its negative eigenvalues set to 0)."""
+    w, v = np.linalg.eigh(0.5 * (m + m.T))
+    return (v * np.clip(w, 0.0, None)) @ v.T
+
+
+def scatter_excess(history: list, *, min_fixes: int = 6) -> np.ndarray | None:
+    """The covariance one anchor's recent fixes show beyond what they state: ``history`` ``[(t_s, position (3,),
+    covariance (3, 3))]`` of that anchor's fixes within the window, the newest included. A quadratic in time is
+    fitted to the positions (the drone's own motion over the window); the residuals' sample covariance, less the
+    fixes' mean stated covariance, positive part, is what the stated covariance leaves out — multipath, whose
+    error changes from pair to pair as the paths' phases do, a reflection's wandering pull. None with fewer than
+    ``min_fixes`` fixes (the fit leaves too few degrees of freedom)."""
+    n = len(history)
+    if n < max(int(min_fixes), 4):
+        return None
+    t = np.array([h[0] for h in history], dtype=float)
+    t = t - t[-1]
+    span = float(t[-1] - t[0])
+    if not span > 0.0:
+        return None
+    tau = t / span
+    A = np.stack([np.ones(n), tau, tau * tau], axis=1)
+    P = np.array([h[1] for h in history], dtype=float)
+    coef, *_ = np.linalg.lstsq(A, P, rcond=None)
+    r = P - A @ coef
+    sample = r.T @ r / (n - 3)
+    stated = np.mean([h[2] for h in history], axis=0)
+    return _psd_part(sample - stated)
+
+
+@dataclass
+class _PairEvidence:
+    """What two anchors seen together say about each other over the flight: the information-weighted sum of their
+    fixes' differences (forgotten with the evidence memory), how many pairs, and how far each was from the track."""
+
+    info: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    b: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    n: float = 0.0
+    track: np.ndarray = field(default_factory=lambda: np.zeros(2))  # Σ d² from the track of the first, second
+    t_s: float | None = None
+
+    def add(self, t_s: float, d: np.ndarray, cov: np.ndarray, memory_s: float, track_d2: tuple | None) -> None:
+        if self.t_s is not None:
+            k = float(np.exp(-max(0.0, t_s - self.t_s) / memory_s))
+            self.info, self.b, self.n, self.track = k * self.info, k * self.b, k * self.n, k * self.track
+        self.t_s = t_s
+        w = np.linalg.inv(cov)
+        self.info = self.info + w
+        self.b = self.b + w @ d
+        self.n += 1.0
+        if track_d2 is not None:
+            self.track = self.track + np.minimum(np.asarray(track_d2, dtype=float), 1e6)
+
+    def offset(self, systematic: np.ndarray) -> tuple[np.ndarray, float]:
+        """The mean difference (first − second) and its χ² against its covariance plus ``systematic``."""
+        cov = np.linalg.inv(self.info)
+        mean = cov @ self.b
+        return mean, float(mean @ np.linalg.solve(cov + systematic, mean))
+
+
 class SiteLocalizer:
     """Single-shot poses in the site frame from an H and a V frame and the IMU (module docstring).
 
@@ -161,7 +222,8 @@ class SiteLocalizer:
 
     def __init__(self, radar_configs: dict, site: Site, calibration: Calibration | None = None,
                  config: LocalizerConfig | None = None, *, consistency_p: float = 0.999, memory_s: float = 5.0,
-                 track_speed_m_s: float = 2.0):
+                 track_speed_m_s: float = 2.0, scatter_window_s: float = 1.0, evidence_memory_s: float = 30.0,
+                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5):
         if not isinstance(site, Site):
             raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
         if consistency_p not in CHI2_3:
@@ -171,11 +233,25 @@ class SiteLocalizer:
         self.site = site
         if not (isinstance(track_speed_m_s, (int, float)) and 0.0 < track_speed_m_s < 100.0):
             raise ValueError(f"track_speed_m_s must be within (0, 100) m/s, got {track_speed_m_s!r}")
+        for name, v, lo, hi in (("scatter_window_s", scatter_window_s, 0.0, 10.0),
+                                ("evidence_memory_s", evidence_memory_s, 1.0, 3600.0),
+                                ("bias_allowance_m", bias_allowance_m, 0.0, 1.0)):
+            if not (isinstance(v, (int, float)) and lo <= v <= hi):
+                raise ValueError(f"{name} must be within [{lo:g}, {hi:g}], got {v!r}")
+        if not (isinstance(evidence_min_pairs, int) and 1 <= evidence_min_pairs <= 1000):
+            raise ValueError(f"evidence_min_pairs must be an integer within [1, 1000], got {evidence_min_pairs!r}")
         self.consistency_p, self.memory_s = consistency_p, float(memory_s)
         self.track_speed_m_s = float(track_speed_m_s)
+        self.scatter_window_s = float(scatter_window_s)
+        self.evidence_memory_s, self.bias_allowance_m = float(evidence_memory_s), float(bias_allowance_m)
+        self.evidence_min_pairs = int(evidence_min_pairs)
         self.localizers = {a.id: Localizer(radar_configs, {"H": a.f_h_hz, "V": a.f_v_hz}, calibration, config)
                            for a in site.anchors}
         self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
+        self._history: dict = {a.id: [] for a in site.anchors}  # recent (t, position, covariance) per anchor
+        self._evidence: dict = {}  # {(id, id) in site order: _PairEvidence}
+        #: {anchor id: why it is left out} — anchors whose fixes disagree with the others' over many pairs
+        self.inconsistent: dict = {}
         #: {anchor id: single-anchor PoseFix (site frame) or NoFix} of the last pair, whatever its outcome
         self.last_per_anchor: dict = {}
         #: {anchor id: its localizer's own PoseFix or NoFix} of the last pair: the position relative to the anchor,
@@ -190,15 +266,70 @@ class SiteLocalizer:
     def calibration(self) -> Calibration:
         return next(iter(self.localizers.values())).calibration
 
+    def _honest(self, anchor_id: str, t_s: float, p: np.ndarray, c_fix: np.ndarray) -> np.ndarray:
+        """The fix's covariance plus what this anchor's recent fixes scatter beyond their stated covariance
+        (:func:`scatter_excess` over ``scatter_window_s``); the fix joins the anchor's history."""
+        h = [e for e in self._history[anchor_id] if 0.0 < t_s - e[0] <= self.scatter_window_s]
+        h.append((t_s, p, c_fix))
+        self._history[anchor_id] = h
+        q = scatter_excess(h) if self.scatter_window_s > 0 else None
+        return c_fix if q is None else c_fix + q
+
+    def _weigh_evidence(self, t_s: float, fixes: dict, prev: tuple | None) -> None:
+        """Every two anchors seen together add their fixes' difference to their evidence; then every pair of anchors
+        whose mean difference exceeds its covariance plus the survey's σ and ``bias_allowance_m`` (χ² beyond the
+        0.9999 quantile, after ``evidence_min_pairs`` pairs) marks one of them inconsistent with the site: the one
+        also inconsistent with another anchor, or whose partner agrees with a third, or else the one farther from
+        the track over those pairs (``self.inconsistent``, with the reason; an anchor that agrees again is
+        restored)."""
+        ids = [a.id for a in self.site.anchors if a.id in fixes]
+        for i, j in enumerate(ids):
+            for k in ids[i + 1:]:
+                (pj, cj), (pk, ck) = fixes[j], fixes[k]
+                td = None if prev is None else (_jump_d2(pj, cj[1], prev), _jump_d2(pk, ck[1], prev))
+                self._evidence.setdefault((j, k), _PairEvidence()).add(t_s, pj - pk, cj[0] + ck[0],
+                                                                       self.evidence_memory_s, td)
+        bad, good = [], set()
+        for (j, k), ev in self._evidence.items():
+            if ev.n < self.evidence_min_pairs:
+                continue
+            sj, sk = (np.asarray(self.site.anchor(x).sigma_position_m, dtype=float) ** 2 for x in (j, k))
+            mean, x2 = ev.offset(np.diag(sj + sk) + self.bias_allowance_m ** 2 * np.eye(3))
+            if x2 > CHI2_3[0.9999]:
+                bad.append((j, k, mean, x2, ev))
+            elif x2 <= CHI2_3[0.99]:
+                good.update(((j, k), (k, j)))
+        count = {}
+        for j, k, *_ in bad:
+            count[j], count[k] = count.get(j, 0) + 1, count.get(k, 0) + 1
+        vouched = {a for a, _ in good}
+        out = {}
+        for j, k, mean, x2, ev in bad:
+            if count[j] != count[k]:
+                who = j if count[j] > count[k] else k
+            elif (j in vouched) != (k in vouched):
+                who = k if j in vouched else j
+            else:
+                who = j if ev.track[0] > ev.track[1] else k
+            other = k if who == j else j
+            out[who] = (f"inconsistent with the site: over {ev.n:.0f} pairs seen together with {other} its fixes sit "
+                        f"{np.linalg.norm(mean):.3f} m from {other}'s (χ² {x2:.1f} > {CHI2_3[0.9999]:.1f}; a wrong "
+                        "frequency or anchor pose in the site file?)")
+        self.inconsistent = out
+
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu_site: ImuLog) -> SiteFix | NoFix:
         """One site-frame pose from a pair; ``imu_site`` is the attitude ``R_df^s`` (the IMU referred to the site
         frame). NoFix names every anchor searched and why none gave a usable fix."""
-        singles, site_fixes = {}, {}
+        singles, site_fixes, parts = {}, {}, {}
         for a in self.site.anchors:
             out = self.localizers[a.id].fix(frame_h, frame_v, imu_site)
             singles[a.id] = out
             if isinstance(out, PoseFix):
-                site_fixes[a.id] = _site_frame_fix(out, a)
+                p, c = _site_frame_fix(out, a)
+                c_fix = c - np.diag(np.asarray(a.sigma_position_m, dtype=float) ** 2)
+                c_rand = self._honest(a.id, float(out.t_s), p, np.asarray(out.covariance_m2, dtype=float))
+                site_fixes[a.id] = (p, c + (c_rand - c_fix))
+                parts[a.id] = c_rand
         per_anchor = {}
         for k, v in singles.items():
             if isinstance(v, PoseFix):
@@ -213,14 +344,22 @@ class SiteLocalizer:
         self.last_singles = dict(singles)
         t_fix = next(iter(singles.values())).t_s
         if not site_fixes:
-            parts = "; ".join(f"{k}: {v.key}" for k, v in singles.items())
-            return NoFix(float(t_fix), f"no anchor of the site gave a fix ({parts})", None,
+            parts_text = "; ".join(f"{k}: {v.key}" for k, v in singles.items())
+            return NoFix(float(t_fix), f"no anchor of the site gave a fix ({parts_text})", None,
                          {k: v.key for k, v in singles.items()}, {k: v.reason for k, v in singles.items()})
         prev = None
         if self._previous is not None and 0.0 < t_fix - self._previous[0] <= self.memory_s:
             # the drone may have flown up to track_speed_m_s·Δt since: a hard radius around the last pose
             prev = (self._previous[1], self._previous[2], self.track_speed_m_s * (t_fix - self._previous[0]))
-        p, c, used, rejected = fuse_site_fixes(site_fixes, consistency_p=self.consistency_p, previous=prev)
+        self._weigh_evidence(float(t_fix), {k: (site_fixes[k][0], (parts[k], site_fixes[k][1]))
+                                            for k in site_fixes}, prev)
+        left_out = {k: self.inconsistent[k] for k in site_fixes if k in self.inconsistent}
+        if len(left_out) == len(site_fixes):
+            return NoFix.of(float(t_fix), "pair", "anchors inconsistent with the site",
+                            "; ".join(f"{k}: {why}" for k, why in left_out.items()))
+        usable = {k: v for k, v in site_fixes.items() if k not in left_out}
+        p, c, used, rejected = fuse_site_fixes(usable, consistency_p=self.consistency_p, previous=prev)
+        rejected = dict(left_out, **rejected)
         if p is None:
             why = next(iter(rejected.values()))
             return NoFix.of(float(t_fix), "pair", "anchors disagree", why)
