@@ -9,7 +9,8 @@ rehearse` runs them), it prints:
 
 * **poses per radar frame**: poses sent / frames the filter observed, and whether the loop kept every frame —
   frames the drivers delivered (recorded) = frames observed by the filter, the drivers' dropped counts (frames the
-  boards numbered but that never arrived), and the poses refused as stale;
+  boards numbered but that never arrived), and the frames that arrived too late to be applied (``ekf.stale``:
+  the boards, synthesizing on the same cores, fell behind);
 * **accuracy live vs offline**: the 3D error the emulated flight controller measured on every pose it received
   (p50/p90), the error of the replayed poses against the flight's truth, whether ``localize --method ekf`` on the
   recording reproduced every live pose bit for bit (``identical`` of ``recorded``), and the single-shot fixes of
@@ -17,12 +18,19 @@ rehearse` runs them), it prints:
 * **CPU** per IMU sample (the filter's propagation), per radar update (its update) and per observation (the
   localizer's per-frame DSP), thread CPU time of the pipeline thread measured live (p50/p99, µs);
 * the load average before and after (the machine is shared).
+
+``--synthetic-outages`` instead drives the filter's step rule (mifly.core.ekf.live) with the seeded synthetic flight
+of tests/test_ekf.py as a live loop would see it (tests/test_live_ekf.py's ``drive``), the H radar or both radars
+silent for 1 s from 2.5 s, and prints how the poses behaved: how many were sent during the outage, the largest
+position σ before, at the last valid pose and at most, when the poses stopped, and whether the first pose after
+carried a reset.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -93,8 +101,9 @@ def one_run(seed: int, seconds: float, interval_ms: float, imu_hz: float, unplug
     return {
         "seed": seed, "seconds": s["seconds"], "load": [round(load0, 2), round(load1, 2)],
         "frames": {"recorded": recorded_frames, "observed": e["frames"], "driver_dropped": dropped,
+                   "too_late": e.get("stale", 0),
                    "kept_every_frame": e["frames"] == sum(recorded_frames.values())
-                   and not any(dropped.values())},
+                   and not any(dropped.values()) and not e.get("stale", 0)},
         "poses_per_frame": round(s["sent"] / e["frames"], 4) if e["frames"] else None,
         "sent": s["sent"], "valid": e["valid"], "stale_sent": s["stale_sent"], "stale_refused": stale_refused,
         "nofix": s["nofix"], "resets": s["resets"],
@@ -117,6 +126,29 @@ def _cm(v):
     return None if v is None else round(v * 100, 2)
 
 
+def synthetic_outages() -> None:
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_ekf import simulated_world
+    from test_live_ekf import drive
+
+    world = simulated_world()
+    for radar in ("H", None):
+        poses, _, _, live = drive(world, drop=(2.5, 3.5), drop_radar=radar)
+        inside = [p for p in poses if 2.5 <= p.t_s < 3.5]
+        valid = [p for p in inside if p.valid]
+        before = [p.position_sigma_m for p in poses if 2.3 < p.t_s < 2.5 and p.valid]
+        after = [p for p in poses if p.t_s >= 3.5 and p.valid]
+        print(json.dumps({"out": "H" if radar else "both", "valid_inside": len(valid),
+                          "invalid_inside": len(inside) - len(valid),
+                          "stopped_after_s": None if len(valid) == len(inside) else round(max(p.t_s for p in valid)
+                                                                                          - 2.5, 3),
+                          "sigma_cm": {"before": round(100 * float(np.mean(before)), 2),
+                                       "last_valid": round(100 * valid[-1].position_sigma_m, 2),
+                                       "max": round(100 * max(p.position_sigma_m for p in inside), 2)},
+                          "reasons": sorted({re.split(r"\d", p.reason)[0].strip() for p in inside if not p.valid}),
+                          "first_after_reset": bool(after[0].reset), "resets": sum(p.reset for p in poses)}))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -124,7 +156,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frame-interval-ms", type=float, default=25.0)
     ap.add_argument("--imu-hz", type=float, default=200.0)
     ap.add_argument("--unplug-at", type=float, default=None, help="pull the H radar for 1 s at this time")
+    ap.add_argument("--synthetic-outages", action="store_true", help="the step rule on the synthetic flight, one "
+                    "and both radars out for 1 s (no rehearsal)")
     a = ap.parse_args(argv)
+    if a.synthetic_outages:
+        synthetic_outages()
+        return 0
     seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
     with tempfile.TemporaryDirectory() as work:
         for seed in seeds:
@@ -133,7 +170,8 @@ def main(argv=None) -> int:
             f, er, c = r["frames"], r["errors_cm"], r["cpu_us"]
             print(f"seed {seed}: {r['sent']} poses sent for {f['observed']} radar frames "
                   f"({r['poses_per_frame'] * 100:.1f} % per frame), kept every frame: {f['kept_every_frame']} "
-                  f"(dropped {f['driver_dropped']}), stale sent {r['stale_sent']}; 3D error live at the FC p50/p90 "
+                  f"(dropped {f['driver_dropped']}, too late to use {f['too_late']}), stale sent {r['stale_sent']}; "
+                  f"3D error live at the FC p50/p90 "
                   f"{er['live_at_fc']['p50']}/{er['live_at_fc']['p90']} cm, replayed {er['replayed']['p50']}/"
                   f"{er['replayed']['p90']} cm, single-shot {er['single_shot']['p50']}/{er['single_shot']['p90']} cm;"
                   f" replay identical {r['replay']['identical']}/{r['replay']['recorded']}; CPU per IMU sample "

@@ -67,7 +67,7 @@ class LiveFilterConfig:
             3 × 3 position covariance) exceeds this is not sent (invalid, saying so): 10 cm.
         max_coast_sigma_m: nor one whose largest position variance has grown by more than this squared since the
             last accepted radar update (``√(λ_now − λ_update)``: the uncertainty the IMU alone added, dead
-            reckoning); 1 cm — with the simulator's IMU reached about 0.6 s after both radars went quiet.
+            reckoning); 1 cm — with the simulator's IMU reached 0.51 s after both radars went quiet (hw_docs/fusion.md §10.1).
         coast_pose_period_s: with no radar frame for this long, a pose from the IMU alone every this long.
         attitude_period_s: the attitude source is applied at most this often (as the batch run does).
     """
