@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-from mifly.flight_recording.schemas import FIX_TOPIC
+from mifly.flight_recording.schemas import EKF_POSE_TOPIC, FIX_TOPIC
 from radar_hal.recording.mcap_io import Damage, McapScan, RecordingError, json_messages
 from radar_hal.recording.schemas import END_TOPIC, INFO_TOPIC
 
@@ -47,7 +47,8 @@ class RecordingReport:
     channels: dict[str, ChannelStats] = field(default_factory=dict)
     unknown_lost: int = 0       # messages whose channel definition was lost
     end: dict | None = None
-    live: dict | None = None    # {"fix", "nofix", "skipped"} of the live run's records (flight recordings)
+    live: dict | None = None    # {"fix", "nofix", "skipped"} of the live run's records (flight recordings; with
+    #                              --method ekf the live filter's poses: valid, not valid, frames too late to use)
     _wall0_ns: int | None = None
 
     @property
@@ -178,6 +179,14 @@ def inspect_recording(path) -> RecordingReport:
                 else:
                     live["nofix"] += 1
                     if str(obj.get("reason") or "").startswith("skipped"):
+                        live["skipped"] += 1
+            elif topic == EKF_POSE_TOPIC and isinstance(obj, dict):
+                seen_fix = True
+                if obj.get("valid"):
+                    live["fix"] += 1
+                else:
+                    live["nofix"] += 1
+                    if str(obj.get("reason") or "").startswith("stale"):
                         live["skipped"] += 1
         channels = dict(topics)
         if rep.info is None:
