@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy import signal
 
 from mifly.core.validate import check_range
 
@@ -66,6 +65,8 @@ class IfChain:
 
     @cached_property
     def _zpk(self) -> list:
+        from scipy import signal  # here, not at import: scipy.signal takes ~1 s to load, and most flights use no filter
+
         out = []
         if self.highpass_hz:
             out.append(signal.butter(self.highpass_order, 2 * math.pi * self.highpass_hz, "highpass", analog=True,
@@ -77,6 +78,8 @@ class IfChain:
 
     def response(self, f_hz) -> np.ndarray:
         """Complex gain ``H(j2πf)`` at IF frequencies ``f_hz`` (any shape, either sign), same shape."""
+        from scipy import signal
+
         f = np.asarray(f_hz, dtype=float)
         h = np.ones(f.shape, dtype=complex)
         for z, p, k in self._zpk:
@@ -86,6 +89,8 @@ class IfChain:
 
     @cached_property
     def _lowpass_residues(self):
+        from scipy import signal
+
         z, p, k = signal.butter(self.lowpass_order, 2 * math.pi * self.lowpass_hz, "lowpass", analog=True,
                                 output="zpk")
         # Partial fractions of an all-pole filter: h(t) = Σ r_i exp(p_i t) for t ≥ 0.

@@ -3,15 +3,18 @@ the raw gyro and accelerometer samples (truth + bias + bias random walk + white 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mifly.core.ekf import GRAVITY_M_S2, InertialSamples
 from mifly.core.frames import matrix_to_euler, wrap_angle
 from mifly.core.imu import ImuLog
 from mifly.sim.scenario import Scenario
 from mifly.sim.trajectory import Trajectory
 from mifly.core.validate import check_range
+
+if TYPE_CHECKING:  # the filter's package loads scipy.stats (~1 s); a process that only synthesizes frames skips it
+    from mifly.core.ekf import InertialSamples
 
 __all__ = ["simulate_imu", "InertialModel", "SimulatedInertial", "simulate_inertial"]
 
@@ -93,6 +96,8 @@ def simulate_inertial(scenario: Scenario, trajectory: Trajectory, t_host_start_s
     ``f = Rᵀ (a − g_a)``, ``g_a = (0, 0, −9.81)`` (a level hovering drone reads +9.81 on body z), plus a turn-on bias,
     a bias random walk and white noise (none of these when ``scenario.noise_free``). Seeded by ``scenario.seed``.
     """
+    from mifly.core.ekf import GRAVITY_M_S2, InertialSamples
+
     model = InertialModel() if model is None else model
     if not isinstance(model, InertialModel):
         raise ValueError(f"model must be an InertialModel, got {type(model).__name__}")
