@@ -253,6 +253,9 @@ def test_localize_replays_the_live_filter_bit_for_bit(live_run, capsys, tmp_path
 def test_method_is_refused_with_a_site_and_when_unknown(capsys):
     code, out, err = run(["rehearse", "--method", "kalman"], capsys)
     assert code == 2 and "--method" in err and "Traceback" not in err
+    code, out, err = run(["run", "--radar-h", "/dev/null-h", "--radar-v", "/dev/null-v", "--mavlink",
+                          "udpin:127.0.0.1:9", "--site", "site.yaml", "--method", "ekf"], capsys)
+    assert code == 2 and "--method ekf" in err and "--site" in err and len(err.strip().splitlines()) == 1
 
 
 def test_a_stalled_imu_stream_is_never_extrapolated(world):

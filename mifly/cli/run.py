@@ -463,6 +463,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
     last pose, the MAVLink link and the latency (later frame of a pair arrived → its ODOMETRY bytes written).
     """
     refuse_one_port_twice(radar_h, radar_v)
+    if method == "ekf" and site_file is not None:
+        raise click.UsageError("--method ekf knows one anchor: not with --site (use --method single)")
     origin = parse_origin(origin)
     site = None
     if site_file is not None:
@@ -488,8 +490,6 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
         from mifly.cli.outputs import check_output
 
         check_output(record, "--record", overwrite=overwrite, stream=True)
-    if method == "ekf" and site is not None:
-        raise click.UsageError("--method ekf knows one anchor: not with --site (use --method single)")
     if method == "ekf" and not imu_hz:
         from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
 
