@@ -291,3 +291,29 @@ def test_the_status_shows_the_filter_health_and_an_untrusted_covariance():
     assert "COVARIANCE NOT TRUSTED" in line[0]
     assert "consistency overconfident" in ekf_line(e)
     assert not [x for x in status_lines({**s, "ekf": None}) if x.startswith("ekf:")]  # single: as before
+
+
+def test_localize_refuses_live_steps_naming_a_frame_the_recording_lacks(tmp_path, capsys):
+    import numpy as np_
+
+    from mifly.core.calibration_record import Calibration
+    from mifly.flight_recording import FlightRecordingWriter, radar_config_from_chirp
+    from radar_hal.config import ChirpConfig
+    from radar_hal.protocol import encode_frame_message
+
+    cfg = ChirpConfig()
+    path = tmp_path / "bad.mcap"
+    w = FlightRecordingWriter(path, radars={"H": radar_config_from_chirp(cfg), "V": radar_config_from_chirp(cfg)},
+                              settings={"calibration": Calibration.identity().to_dict(), "method": "ekf",
+                                        "ekf": LiveFilterSettings().to_json(),
+                                        "f_mod_hz": {"H": 40000.0, "V": 66000.0}, "heading_deg": 0.0},
+                              fsync_interval_s=None, ekf=True)
+    codes = np_.random.default_rng(1).integers(0, 4096, (cfg.chirps_per_frame, 2, 2, cfg.samples_per_chirp),
+                                               dtype=np_.uint16)
+    w.write_frame("H", encode_frame_message(0, codes), 100.004, 0, timestamp_s=100.0)
+    w.write_ekf_steps(100.01, [step_record("imu", 100.0, [0, 0, 0], [0, 0, 9.81]),
+                               step_record("obs", "V", 7, 7, 100.0)])
+    w.close()
+    code, out, err = run(["localize", str(path), "--method", "ekf"], capsys)
+    assert code == 9 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "radar V's frame 7" in err
