@@ -28,7 +28,7 @@ import functools
 import math
 
 import numpy as np
-from scipy import optimize, special, stats
+from scipy import special
 
 from mifly.core.dsp.spectra import block_power_sum
 from mifly.core.validate import check_range
@@ -50,7 +50,12 @@ def _pfa_known_noise(u, nu: int, lam2: float, width_bins: float):
     log_f_chi = (nu - 1) * np.log(np.maximum(r, 1e-300)) - 0.5 * r * r - (0.5 * nu - 1.0) * math.log(2.0) \
         - special.gammaln(0.5 * nu)
     crossings = width_bins * math.sqrt(lam2 / (2.0 * math.pi)) * np.exp(log_f_chi)
-    return stats.chi2.sf(2.0 * u, nu) + crossings
+    return special.chdtrc(nu, 2.0 * u) + crossings  # scipy.stats.chi2.sf(2u, ν), its own function
+
+
+def _chi2_pdf(x, df: float):
+    """``scipy.stats.chi2.pdf(x, df)`` for x > 0, by its own formula (scipy.stats takes ~1 s to import)."""
+    return np.exp(special.xlogy(df / 2.0 - 1, x) - x / 2.0 - special.gammaln(df / 2.0) - (np.log(2) * df) / 2.0)
 
 
 def _noise_quadrature(noise_dof: float | None, n: int = 41):
@@ -61,7 +66,7 @@ def _noise_quadrature(noise_dof: float | None, n: int = 41):
     m = float(noise_dof)
     sd = math.sqrt(2.0 / m)
     w = np.linspace(max(1e-3, 1.0 - 7.0 * sd), 1.0 + 9.0 * sd, 4 * n + 1)
-    p = stats.chi2.pdf(w * m, m) * m
+    p = _chi2_pdf(w * m, m) * m
     p /= p.sum()
     return w, p
 
@@ -100,6 +105,8 @@ def detection_threshold(pfa: float, n_blocks: int, n_samples: int, width_bins: f
     lo, hi = 2.0 * Q, 2.0 * Q + 10.0
     while f(hi) > 0:
         hi = 2.0 * Q + 2.0 * (hi - 2.0 * Q)
+    from scipy import optimize
+
     return float(optimize.brentq(f, lo, hi, xtol=1e-6))
 
 
@@ -107,6 +114,8 @@ def detection_probability(eta, threshold: float, n_blocks: int) -> np.ndarray:
     """Probability that ``T`` at the anchor's true κ_b reaches ``threshold`` for post-FFT SNR ``eta`` (linear, per
     block and sideband; scalar or array): ``P(χ'²_{4Q}(4Qη) ≥ 2u)``. A lower bound for ``T_max``, which also
     takes the noise maxima next to the anchor (they matter only where Pd is small)."""
+    from scipy import stats  # here: ~1 s to import, and only this function needs it
+
     eta = np.asarray(eta, dtype=float)
     Q = int(n_blocks)
     return stats.ncx2.sf(2.0 * float(threshold), 4 * Q, np.maximum(4.0 * Q * eta, 1e-12))

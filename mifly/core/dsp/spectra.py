@@ -133,10 +133,11 @@ def _quantile_last_axis(a: np.ndarray, q: float) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _gamma_ppf(q: float, k: int) -> float:
-    """``scipy.stats.gamma.ppf(q, k)``, cached (it costs ~0.1 ms a call, and the arguments repeat)."""
-    from scipy.stats import gamma
+    """``scipy.stats.gamma.ppf(q, k)``, cached (it costs ~0.1 ms a call, and the arguments repeat): its own function,
+    ``scipy.special.gammaincinv(k, q)`` (scipy.stats takes ~1 s to import)."""
+    from scipy import special
 
-    return float(gamma.ppf(q, k))
+    return float(special.gammaincinv(k, q))
 
 
 def noise_per_bin(x: np.ndarray) -> np.ndarray:
