@@ -96,8 +96,42 @@ def run(site_true, site_used, args, label, world_kw=None):
                      "anchors": out.anchors if isinstance(out, SiteFix) else (), "alone": alone,
                      "rejected": dict(out.rejected) if isinstance(out, SiteFix) else {},
                      "singles": {k: (np.asarray(f.position_m), np.asarray(f.covariance_m2))
-                                 for k, f in loc.last_singles.items() if not isinstance(f, NoFix)}})
+                                 for k, f in loc.last_singles.items() if not isinstance(f, NoFix)},
+                     "honest": {k: np.asarray(f.covariance_m2) for k, f in per.items() if not isinstance(f, NoFix)}})
     return rows
+
+
+def covariance_honesty(rows, site, bins=((0, 20), (20, 30), (30, 40), (40, 90))):
+    """Per bin of the anchor's angle off the radars' boresight: every single-anchor fix's NEES against the covariance
+    its localizer states (with the survey's σ) and against the site localizer's (plus what the anchor's recent fixes
+    scatter beyond it), and the RMS error along the line of sight against the stated σ there. χ²(3): median 2.37."""
+    out = []
+    acc = {b: {"stated": [], "honest": [], "los": [], "sigma_los": []} for b in bins}
+    for r in rows:
+        for k, (p_rel, c) in r["singles"].items():
+            a = site.anchor(k)
+            rel = r["truth"] - a.position_m
+            e = p_rel - rel
+            ang = abs(float(np.degrees(np.arctan2(rel[0], -rel[1]))))
+            b = next((b for b in bins if b[0] <= ang < b[1]), None)
+            if b is None or k not in r["honest"]:
+                continue
+            cs = c + np.diag(np.asarray(a.sigma_position_m, dtype=float) ** 2)
+            u = rel / np.linalg.norm(rel)
+            acc[b]["stated"].append(float(e @ np.linalg.solve(cs, e)))
+            acc[b]["honest"].append(float(e @ np.linalg.solve(r["honest"][k], e)))
+            acc[b]["los"].append(float(e @ u))
+            acc[b]["sigma_los"].append(float(np.sqrt(u @ c @ u)))
+    for b in bins:
+        d = acc[b]
+        if d["stated"]:
+            out.append({"off_boresight_deg": list(b), "fixes": len(d["stated"]),
+                        "nees_stated_p50": round(float(np.median(d["stated"])), 1),
+                        "nees_honest_p50": round(float(np.median(d["honest"])), 2),
+                        "nees_honest_p90": round(float(np.percentile(d["honest"], 90)), 1),
+                        "los_rms_m": round(float(np.sqrt(np.mean(np.square(d["los"])))), 4),
+                        "stated_sigma_los_p50_m": round(float(np.median(d["sigma_los"])), 4)})
+    return out
 
 
 def summarize(rows, ids):
@@ -131,6 +165,22 @@ def summarize(rows, ids):
         worst = max(steps, key=lambda s: s[0] / s[1])
         out["handoffs"] = {"count": len(steps), "largest_step_m": round(max(s[0] for s in steps), 4),
                            "worst_step_over_local_p50": round(worst[0] / worst[1], 2), "at_x_m": round(worst[2], 2)}
+        # the same with the pair-to-pair noise averaged: the mean error of the 3 poses after the change against
+        # that of the 3 before (within 0.5 s), against the local p50
+        ev = [r["fix"].position_m - r["truth"] for r in posed]
+        ts = [r["t"] for r in posed]
+        mean_steps, mean_same = [], []
+        for i in range(3, len(posed) - 2):
+            if ts[i + 2] - ts[i - 3] > 0.6:
+                continue
+            step = float(np.linalg.norm(np.mean(ev[i:i + 3], axis=0) - np.mean(ev[i - 3:i], axis=0)))
+            local = float(np.median([r["err"] for r in posed if abs(r["t"] - ts[i]) <= 0.5]))
+            changed = set(posed[i - 1]["anchors"]) != set(posed[i]["anchors"])
+            (mean_steps if changed else mean_same).append(step / local)
+        if mean_steps:
+            out["handoffs"]["three_pose_mean_step_over_local_p50"] = round(max(mean_steps), 2)
+            if mean_same:
+                out["handoffs"]["three_pose_mean_step_same_set_p99"] = round(float(np.percentile(mean_same, 99)), 2)
         if same:  # for comparison: the steps between consecutive poses from the same anchors
             r = np.array([s[0] / s[1] for s in same])
             out["handoffs"]["same_set_steps"] = {"count": len(same), "p50_over_local_p50": round(float(np.median(r)), 2),
@@ -349,6 +399,11 @@ def print_acceptance(name, acc, faults=None):
         line(f"largest handoff step / local p50 ({h['count']} handoffs)",
              f"×{h['worst_step_over_local_p50']:.2f} (largest {h['largest_step_m'] * 100:.1f} cm)", "< ×3",
              h["worst_step_over_local_p50"] < 3.0)
+        if "three_pose_mean_step_over_local_p50" in h:
+            line("  the same, mean of the 3 poses after against the 3 before",
+                 f"×{h['three_pose_mean_step_over_local_p50']:.2f} (same anchors: p99 "
+                 f"×{h.get('three_pose_mean_step_same_set_p99', float('nan')):.2f})", "< ×3",
+                 h["three_pose_mean_step_over_local_p50"] < 3.0)
         if "same_set_steps" in h:
             q = h["same_set_steps"]
             print(f"    steps between poses from the same anchors ({q['count']}): p50 ×{q['p50_over_local_p50']:.2f}, "
@@ -380,6 +435,13 @@ def acceptance(args):
         print(coverage_map(rows, ids))
         base = {k: single_anchor_errors(site, k, args, kw) for k in ids}
         acc = acceptance_figures(rows, base, site)
+        acc["covariance"] = covariance_honesty(rows, site)
+        print("single-anchor fixes, NEES (χ²(3) median 2.37) against the stated covariance and the site localizer's:")
+        for c in acc["covariance"]:
+            print(f"  {c['off_boresight_deg'][0]:2d}–{c['off_boresight_deg'][1]:2d}° off boresight, {c['fixes']:3d} "
+                  f"fixes: stated p50 {c['nees_stated_p50']:7.1f}, honest p50 {c['nees_honest_p50']:5.2f} p90 "
+                  f"{c['nees_honest_p90']:5.1f}; along the line of sight RMS {c['los_rms_m'] * 100:.2f} cm against "
+                  f"a stated σ {c['stated_sigma_los_p50_m'] * 100:.2f} cm")
         mid = args.anchors // 2
         doc = site_document(site)
         wrong = copy.deepcopy(doc)

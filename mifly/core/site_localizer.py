@@ -13,20 +13,44 @@ anchor) and its position plus the anchor's surveyed position is the site-frame f
 shapes only what it can see (its antenna pattern), not where the drone is. Its covariance is the fix's plus the
 survey's ``diag(σ_position²)``.
 
+**An honest covariance** (``scatter_window_s``, :func:`scatter_excess`). A single-anchor fix states the noise of its
+own frame pair; multipath adds an error the estimator does not model (in the simulated room of the corridor
+benchmark, fixes within 20° of boresight have a median NEES of 116 against their stated covariance, χ²(3)'s being
+2.37: ``benchmarks/bench_site.py --acceptance``) and which changes from pair to pair as the paths' phases do. Each anchor's fixes over the last second are fitted with a quadratic in
+time (the drone's own motion); what their residuals scatter beyond the stated covariances (the positive part of the
+difference) is added to every new fix's covariance, so the fusion weighs the anchors by what they really give.
+
 **Fusion** (``fuse_site_fixes``): covariance-weighted (information) mean of the anchors' site-frame fixes. With
 three or more, the set's residual χ² (3(n−1) degrees of freedom) is tested at ``consistency_p``; while it fails,
 the anchor whose removal leaves the most consistent rest is rejected (a reflection taken for the anchor, a wrong
 frequency or pose in the site file). With two that disagree, the one that agrees
 with the track is kept; without one, the pair is a NoFix naming both.
 
+**Consistency over the flight** (``evidence_memory_s``, ``bias_allowance_m``, ``evidence_min_pairs``). One pair's
+test cannot see a 30 cm survey error where two anchors overlap at the edges of their cones (each fix is 10–20 cm
+uncertain there). Every two anchors seen together therefore accumulate their fixes' difference (information
+weighted, forgotten over ``evidence_memory_s``); its mean is tested against its covariance plus both anchors'
+survey σ and ``bias_allowance_m`` (what a neighbour's echo and multipath leave that does not average out). Beyond
+the 0.9999 quantile, after ``evidence_min_pairs`` pairs, one of the two is *inconsistent with the site*: the one
+also inconsistent with another anchor, or else the one whose partner agrees with a confirmed third, or else the one
+farther from the track over those pairs. It is left out of every pose from then on and named (``rejected``, or a
+NoFix "anchors inconsistent with the site"), until its fixes agree again.
+
+**Confirmation** (``confirm_within_s``). The anchors of the flight's first pose are *confirmed*; so is every anchor
+later found consistent with a confirmed one over ``evidence_min_pairs`` pairs seen together, or taking over (alone)
+from a pose at most ``confirm_within_s`` old within the track's reach. While a confirmed anchor is in view, an
+unconfirmed one is compared with it but not fused ("not fused yet"). An unconfirmed anchor with no confirmed one in
+view and no recent pose to take over from gives no pose (NoFix "anchors not confirmed"): a wrong entry — another
+anchor's frequencies, a moved anchor — would show nowhere else. So the anchors beyond a faulty one along a corridor
+are not confirmed either in that flight, and the NoFix says why.
+
 **The track** (``SiteLocalizer``): the last fused pose, held for ``memory_s``; the drone may have flown up to
 ``track_speed_m_s · Δt`` since (a hard radius: the part of a difference beyond it is tested against both
-covariances). A fused pose that jumps from the track beyond the same χ²(3) quantile — an anchor whose frequencies or pose in the site file are wrong, seen alone — is
-refused (NoFix "pose jumps from the track", naming the anchors) unless one of its anchors alone agrees with the
-track; after ``memory_s`` without a pose the next one starts a new track (a re-acquisition). Where a single anchor
-is in view and no track is held, a wrong entry for it cannot be told from the truth. The fused covariance is the information sum's inverse: it says how many anchors contributed (and which: the
-fix's ``anchors``). The anchors' errors are treated as independent (the attitude error they share is small against
-the survey's).
+covariances). A fused pose that jumps from the track beyond the same χ²(3) quantile is refused (NoFix "pose jumps
+from the track", naming the anchors) unless one of its anchors alone agrees with the track; after ``memory_s``
+without a pose the next one starts a new track (a re-acquisition). The fused covariance is the information sum's
+inverse: it says how many anchors contributed (and which: the fix's ``anchors``). The anchors' errors are treated
+as independent (the attitude error they share is small against the survey's).
 """
 from __future__ import annotations
 
@@ -218,12 +242,18 @@ class SiteLocalizer:
         consistency_p: confidence of the consistency test (a key of :data:`CHI2_3`).
         memory_s: the track (the last fused pose) is held this long, s.
         track_speed_m_s: the fastest the drone flies: how far from the track a new pose may be, per second of age.
+        scatter_window_s: each anchor's fixes over this long show what its covariance leaves out (0: not used), s.
+        evidence_memory_s: what two anchors seen together say about each other is forgotten over this long, s.
+        bias_allowance_m: what the mean difference of two anchors' fixes may be without a fault (a neighbour's echo,
+            multipath that does not average out), m, on top of the survey's σ.
+        evidence_min_pairs: pairs seen together before two anchors are found consistent or not.
+        confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s.
     """
 
     def __init__(self, radar_configs: dict, site: Site, calibration: Calibration | None = None,
                  config: LocalizerConfig | None = None, *, consistency_p: float = 0.999, memory_s: float = 5.0,
                  track_speed_m_s: float = 2.0, scatter_window_s: float = 1.0, evidence_memory_s: float = 30.0,
-                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5):
+                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5, confirm_within_s: float = 1.0):
         if not isinstance(site, Site):
             raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
         if consistency_p not in CHI2_3:
@@ -235,7 +265,8 @@ class SiteLocalizer:
             raise ValueError(f"track_speed_m_s must be within (0, 100) m/s, got {track_speed_m_s!r}")
         for name, v, lo, hi in (("scatter_window_s", scatter_window_s, 0.0, 10.0),
                                 ("evidence_memory_s", evidence_memory_s, 1.0, 3600.0),
-                                ("bias_allowance_m", bias_allowance_m, 0.0, 1.0)):
+                                ("bias_allowance_m", bias_allowance_m, 0.0, 1.0),
+                                ("confirm_within_s", confirm_within_s, 0.0, 10.0)):
             if not (isinstance(v, (int, float)) and lo <= v <= hi):
                 raise ValueError(f"{name} must be within [{lo:g}, {hi:g}], got {v!r}")
         if not (isinstance(evidence_min_pairs, int) and 1 <= evidence_min_pairs <= 1000):
@@ -245,6 +276,7 @@ class SiteLocalizer:
         self.scatter_window_s = float(scatter_window_s)
         self.evidence_memory_s, self.bias_allowance_m = float(evidence_memory_s), float(bias_allowance_m)
         self.evidence_min_pairs = int(evidence_min_pairs)
+        self.confirm_within_s = float(confirm_within_s)
         self.localizers = {a.id: Localizer(radar_configs, {"H": a.f_h_hz, "V": a.f_v_hz}, calibration, config)
                            for a in site.anchors}
         self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
@@ -252,6 +284,9 @@ class SiteLocalizer:
         self._evidence: dict = {}  # {(id, id) in site order: _PairEvidence}
         #: {anchor id: why it is left out} — anchors whose fixes disagree with the others' over many pairs
         self.inconsistent: dict = {}
+        #: {anchor id: how it was confirmed} — the anchors of the flight's first pose, and every anchor since found
+        #: consistent with a confirmed one (seen together, or taking over from a pose at most confirm_within_s old)
+        self.confirmed: dict = {}
         #: {anchor id: single-anchor PoseFix (site frame) or NoFix} of the last pair, whatever its outcome
         self.last_per_anchor: dict = {}
         #: {anchor id: its localizer's own PoseFix or NoFix} of the last pair: the position relative to the anchor,
@@ -299,11 +334,14 @@ class SiteLocalizer:
                 bad.append((j, k, mean, x2, ev))
             elif x2 <= CHI2_3[0.99]:
                 good.update(((j, k), (k, j)))
+                for a, b in ((j, k), (k, j)):
+                    if a in self.confirmed and b not in self.confirmed:
+                        self.confirmed[b] = f"consistent with {a} over {ev.n:.0f} pairs seen together"
         count = {}
         for j, k, *_ in bad:
             count[j], count[k] = count.get(j, 0) + 1, count.get(k, 0) + 1
-        vouched = {a for a, _ in good}
-        out = {}
+        vouched = {a for a, _ in good if a in self.confirmed} or {a for a, _ in good}
+        found = {}
         for j, k, mean, x2, ev in bad:
             if count[j] != count[k]:
                 who = j if count[j] > count[k] else k
@@ -312,10 +350,11 @@ class SiteLocalizer:
             else:
                 who = j if ev.track[0] > ev.track[1] else k
             other = k if who == j else j
-            out[who] = (f"inconsistent with the site: over {ev.n:.0f} pairs seen together with {other} its fixes sit "
-                        f"{np.linalg.norm(mean):.3f} m from {other}'s (χ² {x2:.1f} > {CHI2_3[0.9999]:.1f}; a wrong "
-                        "frequency or anchor pose in the site file?)")
-        self.inconsistent = out
+            found.setdefault(who, []).append(f"over {ev.n:.0f} pairs seen together with {other} its fixes sit "
+                                             f"{np.linalg.norm(mean):.3f} m from {other}'s (χ² {x2:.1f} > "
+                                             f"{CHI2_3[0.9999]:.1f})")
+        self.inconsistent = {who: "inconsistent with the site: " + "; ".join(parts) + " — a wrong frequency or "
+                             "anchor pose in the site file?" for who, parts in found.items()}
 
     def fix(self, frame_h: RadarFrame, frame_v: RadarFrame, imu_site: ImuLog) -> SiteFix | NoFix:
         """One site-frame pose from a pair; ``imu_site`` is the attitude ``R_df^s`` (the IMU referred to the site
@@ -357,6 +396,26 @@ class SiteLocalizer:
         if len(left_out) == len(site_fixes):
             return NoFix.of(float(t_fix), "pair", "anchors inconsistent with the site",
                             "; ".join(f"{k}: {why}" for k, why in left_out.items()))
+        fresh = prev is not None and t_fix - self._previous[0] <= self.confirm_within_s
+        if self.confirmed and not fresh and not any(k in self.confirmed for k in site_fixes if k not in left_out):
+            # nothing confirmed in view and no recent pose to take over from: an anchor never checked against a
+            # confirmed one could be a wrong entry (its frequency, its pose) and nothing would show it
+            age = "no pose yet" if self._previous is None else f"the last pose {t_fix - self._previous[0]:.2f} s ago"
+            for k in site_fixes:
+                left_out.setdefault(k, f"not confirmed: never found consistent with a confirmed anchor "
+                                       f"({', '.join(self.confirmed)}), and {age} (more than "
+                                       f"{self.confirm_within_s:g} s) to take over from")
+            if len(left_out) == len(site_fixes):
+                return NoFix.of(float(t_fix), "pair", "anchors not confirmed",
+                                "; ".join(f"{k}: {why}" for k, why in left_out.items()))
+        if any(k in self.confirmed for k in site_fixes if k not in left_out):
+            # a confirmed anchor in view: an unconfirmed one is compared with it (its evidence), not yet fused
+            for k in site_fixes:
+                if k not in left_out and k not in self.confirmed:
+                    n = max((ev.n for (a, b), ev in self._evidence.items() if k in (a, b)
+                             and (b if a == k else a) in self.confirmed), default=0.0)
+                    left_out[k] = (f"not fused yet: being checked against the confirmed anchors in view "
+                                   f"({n:.0f} of {self.evidence_min_pairs} pairs)")
         usable = {k: v for k, v in site_fixes.items() if k not in left_out}
         p, c, used, rejected = fuse_site_fixes(usable, consistency_p=self.consistency_p, previous=prev)
         rejected = dict(left_out, **rejected)
@@ -377,6 +436,13 @@ class SiteLocalizer:
             used = tuple(ok)
             p, c = _information_mean([site_fixes[k][0] for k in used], [site_fixes[k][1] for k in used])
         first = singles[used[0]]
+        if not self.confirmed:
+            self.confirmed = {k: "the flight's first pose" for k in used}
+        elif fresh:
+            for k in used:
+                if k not in self.confirmed:
+                    self.confirmed[k] = (f"took over from the pose {t_fix - self._previous[0]:.2f} s before, "
+                                         "within its reach")
         self._previous = (float(t_fix), p, c)
         snr = {n: max(float(singles[k].snr_db[n]) for k in used) for n in ("H", "V")}
         return SiteFix(t_s=float(t_fix), position_m=p, R_df_a=first.R_df_a, rpy_rad=first.rpy_rad,
