@@ -43,6 +43,7 @@ from mifly.core.imu import ImuLog
 from mifly.field.attitude import (AttitudeHistory, attitude_sample, inflate_position_covariance,
                                   propagation_sigma_rad)
 from mifly.field.pairing import Pair, PairingCore
+from mifly.field.quiet_heap import QuietHeap
 from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
 from mifly.field.output_policy import MESSAGES, PoseOutput, output_for
@@ -158,6 +159,7 @@ class RunSummary:
     rt_priority: dict = field(default_factory=lambda: {"asked": 0, "granted": 0})
     observed_ahead: int = 0
     ekf: dict | None = None  # --method ekf: the live filter's health (mifly.field.live_filter)
+    gc: dict = field(default_factory=dict)  # the garbage collector while streaming (mifly.field.quiet_heap)
 
     @property
     def attitude_hz(self) -> float:
@@ -175,7 +177,8 @@ class RunSummary:
                 "output": dict(self.output or {}, rate_limited=self.rate_limited),
                 "priority": dict(self.rt_priority),
                 **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {}),
-                **({"ekf": self.ekf} if self.ekf is not None else {})}
+                **({"ekf": self.ekf} if self.ekf is not None else {}),
+                **({"gc": dict(self.gc)} if self.gc else {})}
 
 
 #: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
@@ -822,6 +825,7 @@ class LivePipeline:
         if self.link is None:
             raise ValueError("link must be set before run()")
         stop = stop or self._stop
+        heap = QuietHeap().enter()  # start-up state frozen: no full collection of it while streaming
         t0 = self.clock()
         started = []
         error = None
@@ -887,6 +891,7 @@ class LivePipeline:
                     on_status(self.status())
         finally:
             self._leave_rt_priority(restore)
+            heap.exit()
             call_with_timeout([d.stop for d in started], 3.0, self.log, "stop a radar stream")
             if self._ekf is not None:
                 self._ekf.flush_steps(self.clock())
@@ -903,7 +908,7 @@ class LivePipeline:
                           rate_limited=self.rate_limited, anchor_use=dict(self.anchor_use),
                           rt_priority={"asked": self.config.rt_priority, "granted": self.rt_priority_granted},
                           observed_ahead=self.observed_ahead,
-                          ekf=None if self._ekf is None else self._ekf.health())
+                          ekf=None if self._ekf is None else self._ekf.health(), gc=heap.stats())
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,7 @@ class RehearsalResult:
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
                 "output": s["output"], "priority": s["priority"], **extra,
-                **({"ekf": s["ekf"]} if "ekf" in s else {})}
+                **({"ekf": s["ekf"]} if "ekf" in s else {}), **({"gc": s["gc"]} if "gc" in s else {})}
 
 
 
