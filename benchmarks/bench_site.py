@@ -42,10 +42,10 @@ def _pairs(flight, stride):
         yield h, v, flight.truth_at(0.5 * (h.timestamp_s + v.timestamp_s))[0]
 
 
-def simulate(site_true, args, world_kw=None, x_range=None):
-    """The corridor flight past the anchors of ``site_true`` (their own clutter and multipath: ``world_kw``), from
-    1 m before the first anchor to 1 m past the last (``x_range``: those of another site, for a single anchor flown
-    along the same corridor). ``--cache DIR`` keeps each simulated flight (keyed by everything it depends on)."""
+def simulate(site_true, args, world_kw=None):
+    """The corridor flight past the anchors of ``site_true`` (a :class:`SiteWorld` of ``world_kw``: their own
+    clutter, multipath, anchors switched off), from 1 m before the first anchor to 1 m past the last. ``--cache
+    DIR`` keeps each simulated flight (keyed by everything it depends on)."""
     import hashlib
     import pickle
 
@@ -58,7 +58,7 @@ def simulate(site_true, args, world_kw=None, x_range=None):
     radar = ChirpConfig().with_(samples_per_chirp=256)
     sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed)
     xs = [a.position_m[0] for a in site_true.anchors]
-    lo, hi = (min(xs) - 1.0, max(xs) + 1.0) if x_range is None else x_range
+    lo, hi = min(xs) - 1.0, max(xs) + 1.0
     tr = corridor_flight(lo, hi, standoff_m=args.standoff_m)
     path = None
     if getattr(args, "cache", None):
@@ -295,21 +295,18 @@ def main() -> None:
 
 
 def single_anchor_errors(site, anchor_id, args, world_kw=None):
-    """Anchor ``anchor_id`` of ``site`` alone in the world (its own clutter and multipath from ``world_kw``, no other
-    anchor's echo), the same corridor flight, localized by the single-anchor ``Localizer`` (as ``--anchor`` does):
-    per pair (the same pairs as :func:`run`) the 3D error of its fix in the site frame, or None."""
+    """Anchor ``anchor_id`` of ``site`` alone in the world (its own clutter and multipath from ``world_kw``; the other
+    anchors switched off, so its echo, its square-wave phases and the thermal noise are those of the corridor run,
+    frame for frame), the same flight, localized by the single-anchor ``Localizer`` (as ``--anchor`` does): per pair
+    (the same pairs as :func:`run`) the 3D error of its fix in the site frame, or None."""
     from mifly.core.fix import NoFix
     from mifly.core.localizer import Localizer
     from mifly.core.localizer_config import LocalizerConfig
-    from mifly.core.site import site_document, site_from_document
 
-    doc = site_document(site)
-    doc["anchors"] = [a for a in doc["anchors"] if a["id"] == anchor_id]
-    one = site_from_document(doc)
     kw = {name: {anchor_id: d[anchor_id]} for name, d in (world_kw or {}).items() if anchor_id in d}
-    xs = [a.position_m[0] for a in site.anchors]
-    sc, radar, flight = simulate(one, args, kw, x_range=(min(xs) - 1.0, max(xs) + 1.0))
-    a = one.anchors[0]
+    kw["off"] = tuple(a.id for a in site.anchors if a.id != anchor_id)
+    sc, radar, flight = simulate(site, args, kw)
+    a = site.anchor(anchor_id)
     loc = Localizer({"H": radar, "V": radar}, {"H": a.f_h_hz, "V": a.f_v_hz}, sc.true_calibration,
                     LocalizerConfig(iq_sign=sc.iq_sign))
     out = []

@@ -60,3 +60,24 @@ def test_a_short_flight_past_the_docking_pads_is_localized_over_both_pads():
     assert r.pairs >= 14 and r.availability >= 0.7, r.to_json()
     used = {k for s in r.by_anchors for k in s.split("+")}
     assert len(used) >= 2 and r.p50_m < 0.25
+
+
+def test_anchors_switched_off_leave_the_others_frame_for_frame():
+    """SiteWorld.off: the echoes superpose — all anchors on = A0 alone + A1 alone − neither (the clutter and
+    leakage counted once), noise-free, with each anchor's multipath."""
+    from mifly.sim import Scenario, trajectory_static
+    from mifly.sim.site_flight import SiteFrameSynthesizer, SiteWorld, corridor_site
+    from mifly.sim.site_scenarios import anchor_multipath
+    from radar_hal.config import ChirpConfig
+
+    r = ChirpConfig().with_(samples_per_chirp=256)
+    site = corridor_site(2, 3.0)
+    sc = Scenario(radar=r, noise_free=True, seed=3)
+    tr = trajectory_static([1.4, -2.0, 0.1])
+    x = {off: SiteFrameSynthesizer(sc, SiteWorld(site, multipath=anchor_multipath(site), off=off), tr,
+                                   "V").complex_if(r, 0, 0.1) for off in ((), ("A0",), ("A1",), ("A0", "A1"))}
+    assert np.abs(x[("A1",)] - x[("A0", "A1")]).max() > 0.1  # A0's echo is there
+    np.testing.assert_allclose(x[()], x[("A1",)] + x[("A0",)] - x[("A0", "A1")], rtol=0,
+                               atol=1e-9 * np.abs(x[()]).max())
+    with pytest.raises(ValueError, match="off must be a tuple of anchor ids"):
+        SiteWorld(site, off=("Z",))

@@ -43,6 +43,9 @@ class SiteWorld:
         clutter: {anchor id: tuple of :class:`mifly.sim.scenario.ClutterReflector` in that anchor's frame} — the
             static reflectors around each anchor (its wall, a door frame, a cabinet), added to the scenario's own
             clutter (which is in the site frame); missing ids: none.
+        off: ids of anchors switched off (taken down): no echo of theirs. The others keep everything they have
+            with the whole site (their own square-wave phases, drawn per anchor), so one anchor flown with the
+            rest off is that anchor alone, frame for frame.
     """
 
     site: Site
@@ -50,6 +53,7 @@ class SiteWorld:
     clock_error_ppm: dict = field(default_factory=dict)
     duty: float = 0.5
     clutter: dict = field(default_factory=dict)
+    off: tuple = ()
 
     def __post_init__(self):
         if not isinstance(self.site, Site):
@@ -60,6 +64,9 @@ class SiteWorld:
             if not isinstance(d, dict) or not set(d) <= ids:
                 raise ValueError(f"{name} must map anchor ids of the site ({', '.join(sorted(ids))}) to values, "
                                  f"got {d!r}")
+        if not (isinstance(self.off, tuple) and set(self.off) <= ids):
+            raise ValueError(f"off must be a tuple of anchor ids of the site ({', '.join(sorted(ids))}), "
+                             f"got {self.off!r}")
 
     def clutter_in_site(self) -> tuple:
         """Every anchor's own clutter reflectors, moved to the site frame (tuple of ``ClutterReflector``)."""
@@ -96,6 +103,8 @@ class SiteFrameSynthesizer(FrameSynthesizer):
         self.world = world
         self._anchors = []
         for k, a in enumerate(world.site.anchors):
+            if a.id in world.off:
+                continue
             sub = scenario.with_(anchor=world.modulation(a.id), multipath=tuple(world.multipath.get(a.id, ())),
                                  seed=int(scenario.seed) * 64 + k + 1)  # its own square-wave phases
             self._anchors.append((a.R_site_from_anchor, a.position_m, FrameSynthesizer(sub, trajectory, radar)))
