@@ -525,6 +525,6 @@ def replay(live: LiveFilter, steps, observe) -> list[LivePose]:
                 out += live.expire(s[1])
             else:
                 out += live.drain()
-        except (TypeError, IndexError) as exc:
-            raise ValueError(f"steps[{i}] is malformed: {exc}") from None
+        except (TypeError, IndexError, ValueError) as exc:
+            raise ValueError(f"steps[{i}] ({s[0]}): {exc}") from None
     return out
