@@ -218,8 +218,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             from mifly.field.live_filter import LiveFilterSettings, LiveFilterStage, filter_config_for
 
             fcfg, noise_source = filter_config_for(localizer.calibration)
-            if noise_source == "default":
-                (logger or logging.getLogger("mifly.run")).warning(
+            if noise_source == "default":  # a person must see this without -v
+                (on_notice or (logger or logging.getLogger("mifly.run")).warning)(
                     "--method ekf: no imu_noise in the calibration: the filter assumes the simulator's IMU (run "
                     "`mifly calibrate imu` on a still recording)")
             stage = LiveFilterStage(localizer, chirp, LiveFilterSettings(filter=fcfg, imu_noise_source=noise_source))
