@@ -19,6 +19,7 @@ rehearse` runs them), it prints:
   localizer's per-frame DSP), thread CPU time of the pipeline thread measured live (p50/p99, µs);
 * the load average before and after (the machine is shared).
 
+``--cpu`` instead times the filter alone (the same synthetic flight, thread CPU time, three passes).
 ``--synthetic-outages`` instead drives the filter's step rule (mifly.core.ekf.live) with the seeded synthetic flight
 of tests/test_ekf.py as a live loop would see it (tests/test_live_ekf.py's ``drive``), the H radar or both radars
 silent for 1 s from 2.5 s, and prints how the poses behaved: how many were sent during the outage, the largest
@@ -149,6 +150,25 @@ def synthetic_outages() -> None:
                           "first_after_reset": bool(after[0].reset), "resets": sum(p.reset for p in poses)}))
 
 
+def cpu_only() -> None:
+    """The filter's own CPU per IMU sample and per radar update (thread CPU time), the synthetic flight of
+    tests/test_ekf.py through the step rule, one thread, nothing else of the live loop (no DSP, no I/O)."""
+    import time
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_ekf import simulated_world
+    from test_live_ekf import drive
+
+    world = simulated_world()
+    for _ in range(3):
+        _, _, _, live = drive(world, cpu_clock=time.thread_time)
+        st = live.stats
+        us = lambda v: {"p50": round(float(np.percentile(v, 50)) * 1e6, 1),  # noqa: E731
+                        "p99": round(float(np.percentile(v, 99)) * 1e6, 1), "n": len(v)}
+        print(json.dumps({"per_imu_sample_us": us(st.cpu_imu_s), "per_radar_update_us": us(st.cpu_update_s),
+                          "load": round(os.getloadavg()[0], 2)}))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -158,7 +178,12 @@ def main(argv=None) -> int:
     ap.add_argument("--unplug-at", type=float, default=None, help="pull the H radar for 1 s at this time")
     ap.add_argument("--synthetic-outages", action="store_true", help="the step rule on the synthetic flight, one "
                     "and both radars out for 1 s (no rehearsal)")
+    ap.add_argument("--cpu", action="store_true", help="the filter's CPU per IMU sample and per radar update on "
+                    "the synthetic flight, one thread, nothing else (no rehearsal)")
     a = ap.parse_args(argv)
+    if a.cpu:
+        cpu_only()
+        return 0
     if a.synthetic_outages:
         synthetic_outages()
         return 0

@@ -31,7 +31,7 @@ def world():
     return simulated_world()
 
 
-def drive(world, drop=None, drop_radar=None, delay_obs_s=0.012):
+def drive(world, drop=None, drop_radar=None, delay_obs_s=0.012, cpu_clock=None):
     """The synthetic flight through a LiveFilter as a live loop would see it (IMU 2 ms, observations
     ``delay_obs_s``, attitude 3 ms after their instants; the horizon at 30 ms), recording every step. Observations of
     ``drop_radar`` (None: both) within ``drop`` (host s) are left out — their frames never come."""
@@ -48,7 +48,7 @@ def drive(world, drop=None, drop_radar=None, delay_obs_s=0.012):
     Ra = attitude.rotation_at(attitude.t_s)
     ev += [(attitude.t_s[k] - off + 0.003, 2, ("att", float(attitude.t_s[k]), Ra[k])) for k in range(len(Ra))]
     ev.sort(key=lambda e: (e[0], e[1]))
-    live = LiveFilter(ImuRadarFilter(cal))
+    live = LiveFilter(ImuRadarFilter(cal), cpu_clock=cpu_clock)
     poses, steps = [], []
     for t_arr, _, e in ev:
         if e[0] == "imu":
