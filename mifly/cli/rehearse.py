@@ -83,7 +83,6 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
 
         check_output(record, "--record", overwrite=overwrite, stream=True)
     if method == "ekf" and not imu_hz:
-        from mifly.cli.run import cli_notice
         from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
 
         imu_hz = IMU_RATE_FOR_EKF_HZ

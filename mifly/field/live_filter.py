@@ -11,14 +11,13 @@ poses bit for bit (:func:`mifly.offline.smoothing.replay_live_filter`). hw_docs/
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import replace
 
 from mifly.core.ekf import FilterConfig, ImuRadarFilter
-from mifly.core.fix import NoFix
 from mifly.core.ekf.live import (LiveFilter, LiveFilterSettings, LivePose, observe_frame, pose_record,
                                  step_record)
+from mifly.core.fix import NoFix
 
 __all__ = ["LiveFilterStage", "LiveFilterSettings", "filter_config_for", "pose_record", "IMU_RATE_FOR_EKF_HZ"]
 

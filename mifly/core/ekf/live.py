@@ -1,9 +1,10 @@
 """The IMU–radar filter as the live loop runs it (``mifly run --method ekf``): one deterministic sequence of steps.
 
 :class:`LiveFilter` wraps an :class:`~mifly.core.ekf.ImuRadarFilter`. The live loop hands it, in the order they
-reach the loop, four kinds of step — an IMU sample (:meth:`LiveFilter.imu`), a radar frame's observation
-(:meth:`LiveFilter.observation`), the flight controller's attitude (:meth:`LiveFilter.attitude`) and a horizon
-expiry (:meth:`LiveFilter.expire`) — and it answers each with the poses that step completed (:class:`LivePose`).
+reach the loop, five kinds of step — an IMU sample (:meth:`LiveFilter.imu`), a radar frame's observation
+(:meth:`LiveFilter.observation`), the flight controller's attitude (:meth:`LiveFilter.attitude`), each queued
+(``drain=False``: what arrived together is queued first), a drain (:meth:`LiveFilter.drain`) and a horizon expiry
+(:meth:`LiveFilter.expire`) — and it answers each with the poses that step completed (:class:`LivePose`).
 Nothing here reads a clock: which step comes when is the caller's, and it records the steps
 (:func:`step_record`), so that :func:`replay` of the same steps gives the same poses bit for bit
 (``mifly localize --method ekf`` on the recording).
@@ -27,9 +28,10 @@ Poses: one per radar frame (observation or frame without a detection) at the fil
 instant; for an observation that came behind the filter's time — the other radar's later frame arrived first —
 or at the instant of the pose before, at the next IMU sample not yet given one, so that no two poses share an
 instant), and, when no frame gave one for ``coast_pose_period_s`` (both radars out), one per that period from the
-IMU alone. A pose is *valid* (to be sent) while the filter is initialized, not coasting beyond ``max_coast_s``, and
-its largest position σ is at most ``max_position_sigma_m``; otherwise it is a :class:`LivePose` with ``valid``
-False and the reason. The first valid pose, the first after a filter reset or re-initialization, and the first
+IMU alone. A pose is *valid* (to be sent) while the filter is initialized, not coasting beyond ``max_coast_s``, its
+largest position σ is at most ``max_position_sigma_m`` and has grown by at most ``max_coast_sigma_m`` since the last
+accepted radar update; otherwise it is a :class:`LivePose` with ``valid`` False and the reason (also for a frame
+too late to be applied: "stale: frame …"). The first valid pose, the first after a filter reset or re-initialization, and the first
 after invalid ones carry ``reset`` (the caller bumps ``reset_counter``).
 """
 from __future__ import annotations
