@@ -91,6 +91,28 @@ def main() -> None:
                 no_headroom.append(clock() - t0)
             finally:
                 kernels._heap["mallopt"] = mallopt
+    # where the compiled batch spends its time: one more batch run with the kernel's entry point timed
+    kernel_share = None
+    if locs["mifly-numba"].kernels == "numba":
+        from mifly.core.dsp import numba_kernels
+
+        inner, spent = numba_kernels._frames, [0.0]
+
+        def timed(*a):
+            t = clock()
+            try:
+                return inner(*a)
+            finally:
+                spent[0] += clock() - t
+
+        numba_kernels._frames = timed
+        try:
+            t0 = clock()
+            locs["mifly-numba"].run(fh, fv, flight.imu)
+            total = clock() - t0
+        finally:
+            numba_kernels._frames = inner
+        kernel_share = spent[0] / total
     runs = max(1, args.single_repeats)
     lat = {m: np.zeros((runs, len(pairs))) for m in locs}
     for k in range(runs):
@@ -127,6 +149,10 @@ def main() -> None:
           f"p99 x{a['p99'] / n['p99']:.2f} quicker")
     print(f"mifly-numba against the goal (one at a time p99 <= 1.5 ms, batch >= 5000 pairs/s): p99 {n['p99']:.2f} ms "
           f"(fastest of {runs}: {n['b99']:.2f} ms), batch {n['batch_fps']:.0f} pairs/s")
+    if kernel_share is not None:
+        print(f"mifly-numba batch: the compiled estimator kernel (every frame's fits, spectra and scan) takes "
+              f"{100 * kernel_share:.0f} % of the batch time (one more run, timed inside); with nothing else to do "
+              f"the batch would reach {n['batch_fps'] / kernel_share:.0f} pairs/s")
     if no_headroom:
         print(f"ours' batch without the heap headroom (glibc's default top pad): {len(outs['mifly']) / min(no_headroom):.0f} "
               f"fixes/s, x{min(no_headroom) / min(batch['mifly']):.2f} the time with it")
