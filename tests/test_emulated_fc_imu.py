@@ -245,7 +245,7 @@ def test_rehearse_imu_hz_records_highres_imu(imu_recording):
     # the shape without --imu-hz, plus "imu"
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority",
-                      "imu"}
+                      "imu", "gc"}
     imu = s["imu"]
     assert set(imu) == {"requested_hz", "received", "interval_result", "fc_sent"}
     assert imu["requested_hz"] == 200.0 and imu["interval_result"] == mavlink2.MAV_RESULT_ACCEPTED
@@ -337,7 +337,7 @@ def test_run_imu_hz_against_emulators(tmp_path, capsys):
     assert code in (0, 12), err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
-                       "stages_ms", "attitude", "behind", "velocity", "output", "priority", "mavlink", "imu",
+                       "stages_ms", "attitude", "behind", "velocity", "output", "priority", "gc", "mavlink", "imu",
                        "ekf2_ev_delay_ms"]
     assert s["imu"]["requested_hz"] == 100.0 and s["imu"]["interval_result"] == mavlink2.MAV_RESULT_ACCEPTED
     assert s["imu"]["received"] >= 100 and fc.stats()["highres_imu_rate_hz"] == pytest.approx(100.0)
