@@ -40,7 +40,7 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     s = json.loads(out)
     assert (code == 12) == (late_pairs(s) > 0), (code, s)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
-                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority"}
+                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority", "gc"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
     # the default real-time priority is asked for; granted where the OS allows it (root, CAP_SYS_NICE), else 0
     assert s["priority"]["asked"] == 20 and s["priority"]["granted"] in (0, 20)
@@ -172,7 +172,7 @@ def test_run_cli_against_emulators(tmp_path, capsys):
     assert code == 0, err
     s = json.loads(out)
     assert list(s) == ["seconds", "pairs", "fixes", "sent", "nofix", "resets", "stale_sent", "latency_ms", "record",
-                       "stages_ms", "attitude", "behind", "velocity", "output", "priority", "mavlink",
+                       "stages_ms", "attitude", "behind", "velocity", "output", "priority", "gc", "mavlink",
                        "ekf2_ev_delay_ms"]
     assert s["velocity"]["sent"] <= s["sent"]
     assert s["pairs"] > 0 and s["stale_sent"] == 0 and s["sent"] == len(fc.received())
