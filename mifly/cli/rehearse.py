@@ -16,6 +16,7 @@ import click
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
+from mifly.cli.demo import SITE_SCENARIOS
 from mifly.cli.run import imu_line, live_view_option
 
 EXIT_INTERRUPTED = 130
@@ -32,8 +33,9 @@ EXIT_INTERRUPTED = 130
               help="The MAVLink link goes silent both ways at this flight time (s) for --outage-s.")
 @click.option("--outage-s", type=FiniteFloat(0.05, 60), default=1.0, show_default=True,
               help="Length of each fault.")
-@click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=25.0, show_default=True,
-              help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase).")
+@click.option("--frame-interval-ms", type=FiniteFloat(11, 1000), default=None,
+              help="The H radar's frame interval (the V radar's is 4 % longer, so the two drift in phase) "
+                   "[default: 25; 100 with --site].")
 @click.option("--attitude-hz", type=FiniteFloat(1, 500), default=100.0, show_default=True,
               help="Attitude rate the link asks for and the most the emulated flight controller grants.")
 @click.option("--imu-hz", "imu_hz", type=FiniteFloat(0, 1000), default=0.0, show_default=True,
@@ -44,6 +46,10 @@ EXIT_INTERRUPTED = 130
               help="single: a single-shot fix per H/V pair; ekf: the IMU-radar filter, a pose per radar frame from "
                    "the flight controller's HIGHRES_IMU (asked at 200 Hz unless --imu-hz says otherwise), with "
                    "velocity and covariance (hw_docs/fusion.md §10); the summary adds \"ekf\" (hw_docs/cli.md).")
+@click.option("--site", "site_name", type=click.Choice(SITE_SCENARIOS), default=None,
+              help="Fly through a simulated site of several anchors instead (hw_docs/site.md §6): poses in the "
+                   "site frame over every anchor, as `mifly run --site`; the boards at 256 samples per chirp; the "
+                   "summary adds \"site\": {\"fixes_by_anchors\"}. Not with --method ekf or --unplug-at.")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--fc-process/--fc-in-process", "fc_process", default=True, show_default=True,
@@ -66,8 +72,8 @@ EXIT_INTERRUPTED = 130
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             imu_hz, method, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key, foxglove,
-             verbose):
+             imu_hz, method, site_name, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key,
+             foxglove, verbose):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -77,6 +83,13 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
                                cli_notice, pipeline_config_for, session_errors)
 
+    if site_name is not None and method == "ekf":
+        raise click.UsageError("--site and --method ekf: the filter knows one anchor (use --method single)")
+    if site_name is not None and unplug_at is not None:
+        raise click.UsageError("--site and --unplug-at: a board that powers up again is back at its power-on chirp "
+                               "(64 samples), which the site's frequencies are not planned for")
+    if frame_interval_ms is None:
+        frame_interval_ms = 100.0 if site_name is not None else 25.0
     signing_key, _ = link_security(mavlink_key)
     if record is not None:  # the one output rule (hw_docs/cli.md §3), before the boards start
         from mifly.cli.outputs import check_output
@@ -99,7 +112,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access(),
                                         pipeline_config=pipeline_config_for(rt_priority),
-                                        on_notice=cli_notice, method=method)
+                                        on_notice=cli_notice, method=method, site=site_name)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

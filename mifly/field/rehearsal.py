@@ -8,6 +8,13 @@ SNR, the drone's calibration errors of ``mifly.sim.realistic_calibration`` (give
 does), an anchor heading of 35° and the emulated FC's attitude noise. Each board synthesizes every frame for the
 instant its chirps start (emulator clock = host monotonic clock, flight time 0 at ``t0``).
 
+With a site (``site=NAME``, one of :data:`mifly.sim.site_scenarios.SITE_SCENARIOS`): the flight is that site
+scenario's (several anchors, each with its own clutter and multipath, the trajectory and attitude in the site
+frame), both boards synthesize every anchor's echo in each frame (:class:`mifly.sim.site_flight.SiteFrameSynthesizer`)
+at 256 samples per chirp — the boards come up configured so, as an operator configures them for a site — and the
+pipeline localizes over every anchor of the site (``run --site``'s path); the site frame's +y has the rehearsal's
+heading, and the flight controller scores the site-frame poses against the site-frame truth.
+
 Faults (s after streaming starts): ``unplug_at`` pulls the H radar's cable for ``outage_s`` (the pty disappears and comes
 back, the board powers up again — as tests/test_driver.py does), ``attitude_gap_at`` stops ATTITUDE_QUATERNION for
 ``outage_s``, ``link_drop_at`` silences the MAVLink link both ways for ``outage_s``.
@@ -68,7 +75,8 @@ class RehearsalResult:
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
                 "output": s["output"], "priority": s["priority"], **extra,
-                **({"ekf": s["ekf"]} if "ekf" in s else {}), **({"gc": s["gc"]} if "gc" in s else {})}
+                **({"ekf": s["ekf"]} if "ekf" in s else {}), **({"gc": s["gc"]} if "gc" in s else {}),
+                **({"site": s["site"]} if "site" in s else {})}
 
 
 
@@ -102,6 +110,39 @@ def flight_for(seed: int, seconds: float):
     return scenario, trajectory, true_cal
 
 
+#: Samples per chirp of a site rehearsal's boards: what the site scenarios' anchor frequencies are planned for.
+SITE_SAMPLES_PER_CHIRP = 256
+#: The boards' frame interval in a site rehearsal when none is given, s (every anchor is searched in every frame).
+SITE_FRAME_INTERVAL_S = 0.1
+
+
+def site_flight_for(name: str, seed: int, seconds: float):
+    """``(scenario, world, trajectory, true calibration, site)`` of a rehearsal through the site scenario ``name``
+    (deterministic): :func:`mifly.sim.site_scenarios.site_scenario` with the clutter of ``seed``, its flight stretched
+    to ``seconds`` + 5 s where it is shorter, the boards' chirp at :data:`SITE_SAMPLES_PER_CHIRP` samples, the
+    demo's SNR and the drone's calibration errors of ``realistic_calibration(seed)``. The truth of a fix at host time
+    t is ``trajectory.pose(t − flight_t0_s)`` in the site frame."""
+    from mifly.sim import Scenario, realistic_calibration
+    from mifly.sim.demo import DEMO_SNR_DB_AT_1M
+    from mifly.sim.site_scenarios import site_scenario
+    from radar_hal.config import ChirpConfig
+
+    scen = site_scenario(name, seed=seed + 1)
+    if scen.trajectory.duration_s < seconds + 5.0:
+        scen = site_scenario(name, seed=seed + 1, duration_s=seconds + 5.0)
+    true_cal = realistic_calibration(seed)
+    scenario = Scenario(radar=ChirpConfig().with_(samples_per_chirp=SITE_SAMPLES_PER_CHIRP), true_calibration=true_cal,
+                        snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=seed * 100 + 4)
+    return scenario, scen.world, scen.trajectory, true_cal, scen.site
+
+
+def _trajectory_for(seed: int, seconds: float, site: str | None):
+    """The rehearsal flight's trajectory (site frame with ``site``, else the anchor frame)."""
+    if site:
+        return site_flight_for(site, seed, seconds)[2]
+    return flight_for(seed, seconds)[1]
+
+
 def board_main(argv=None) -> None:
     """Child process: one emulated board on a pty synthesizing the flight. Prints its device path, then obeys
     ``unplug`` / ``replug`` lines on stdin; ends at ``close`` or when stdin closes (the parent is gone)."""
@@ -114,10 +155,18 @@ def board_main(argv=None) -> None:
     from radar_hal.emulator import Position2GoEmulator
     from radar_hal.pty_server import PtyServer
 
-    name, seed, seconds, t0 = (argv or sys.argv[1:])[:4]
+    args = (argv or sys.argv[1:])
+    name, seed, seconds, t0 = args[:4]
+    site = args[4] if len(args) > 4 and args[4] else None
     seed, seconds, t0 = int(seed), float(seconds), float(t0)
-    scenario, trajectory, _ = flight_for(seed, seconds)
-    synth = FrameSynthesizer(scenario, trajectory, radar=name)
+    if site:
+        from mifly.sim.site_flight import SiteFrameSynthesizer
+
+        scenario, world, trajectory, _, _ = site_flight_for(site, seed, seconds)
+        synth = SiteFrameSynthesizer(scenario, world, trajectory, radar=name)
+    else:
+        scenario, trajectory, _ = flight_for(seed, seconds)
+        synth = FrameSynthesizer(scenario, trajectory, radar=name)
 
     def source(config, frame_number, t_ready_s):
         # the emulator gives the instant the frame became ready; the simulator wants its acquisition start, on the
@@ -125,6 +174,11 @@ def board_main(argv=None) -> None:
         return synth(config, frame_number, t_ready_s - config.frame_duration_s - t0)
 
     emu = Position2GoEmulator(source, clock=time.monotonic, seed=seed * 2 + ("H", "V").index(name))
+    if site:  # configured for the site, as a set-frame-format leaves a board (radar_hal.config)
+        from radar_hal.config import frame_format_adc_rate_hz
+
+        emu.s.samples = SITE_SAMPLES_PER_CHIRP
+        emu.s.adc_rate_hz = frame_format_adc_rate_hz(SITE_SAMPLES_PER_CHIRP, emu.s.chirp_time_us)
     server = PtyServer(emu).start()
     try:
         sys.stdout.write(server.device_path + "\n")
@@ -204,9 +258,10 @@ class BoardProcess(_Child):
     """An emulated Position2Go served by its own process (:func:`board_main`), with the cable pulled and plugged
     back on command."""
 
-    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None):
+    def __init__(self, name: str, seed: int, seconds: float, t0: float, cpus: set | None = None,
+                 site: str | None = None):
         super().__init__(f"emulated radar {name}", "from mifly.field.rehearsal import board_main; board_main()",
-                         [name, str(seed), repr(float(seconds)), repr(float(t0))], cpus)
+                         [name, str(seed), repr(float(seconds)), repr(float(t0)), site or ""], cpus)
         self.name = name
         self.device_path: str | None = None
 
@@ -236,7 +291,7 @@ def fc_main(argv=None) -> None:
     cfg = json.loads((argv or sys.argv[1:])[0])
     key_line = sys.stdin.readline().split()
     key = None if len(key_line) < 2 or key_line[1] == "-" else bytes.fromhex(key_line[1])
-    _, trajectory, _ = flight_for(int(cfg["seed"]), float(cfg["seconds"]))
+    trajectory = _trajectory_for(int(cfg["seed"]), float(cfg["seconds"]), cfg.get("site"))
     fc = EmulatedFlightController(trajectory, heading_deg=cfg["heading_deg"], seed=cfg["seed"],
                                   flight_t0_host_s=cfg["t0"], max_attitude_rate_hz=cfg["attitude_rate_hz"],
                                   attitude_message=cfg["attitude_message"], signing_key=key,
@@ -269,11 +324,12 @@ class FcProcess(_Child):
 
     def __init__(self, *, seed: int, seconds: float, t0: float, heading_deg: float, attitude_rate_hz: float,
                  attitude_message: str, autopilot: str, signing_key: bytes | None, cpus: set | None = None,
-                 timeout_s: float = 60.0):
+                 timeout_s: float = 60.0, site: str | None = None):
         import json
 
         cfg = {"seed": seed, "seconds": seconds, "t0": t0, "heading_deg": heading_deg,
-               "attitude_rate_hz": attitude_rate_hz, "attitude_message": attitude_message, "autopilot": autopilot}
+               "attitude_rate_hz": attitude_rate_hz, "attitude_message": attitude_message, "autopilot": autopilot,
+               "site": site}
         super().__init__("emulated flight controller", "from mifly.field.rehearsal import fc_main; fc_main()",
                          [json.dumps(cfg)], cpus)
         self.command("key " + ("-" if signing_key is None else bytes(signing_key).hex()))
@@ -315,7 +371,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
-             on_notice=None, method: str = "single") -> RehearsalResult:
+             on_notice=None, method: str = "single", site: str | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -332,7 +388,11 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     most 250 Hz: :mod:`mifly.field.mavlink.emulated_fc`), the recording keeps every message, and the result's
     ``imu`` (JSON ``imu``) says ``{"requested_hz", "received", "interval_result", "fc_sent"}``. ``method`` "ekf":
     the live IMU–radar filter (:func:`~mifly.field.session.run_field`), HIGHRES_IMU at
-    :data:`mifly.field.live_filter.IMU_RATE_FOR_EKF_HZ` unless ``imu_rate_hz`` says otherwise."""
+    :data:`mifly.field.live_filter.IMU_RATE_FOR_EKF_HZ` unless ``imu_rate_hz`` says otherwise. ``site``: a site
+    scenario's name (module docstring): poses in its site frame over every anchor, the boards at 256 samples per
+    chirp, ``frame_interval_s`` None → :data:`SITE_FRAME_INTERVAL_S`; not with ``unplug_at`` (a board that powers up
+    again is back at its power-on chirp, which the site's frequencies are not planned for) nor ``method`` "ekf"
+    (the filter knows one anchor)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -345,6 +405,18 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         raise ValueError(f"imu_rate_hz must be a number in [0, 1000], got {imu_rate_hz!r}")
     if method not in ("single", "ekf"):
         raise ValueError(f"method must be 'single' or 'ekf', got {method!r}")
+    if site is not None:
+        from mifly.sim.site_scenarios import SITE_SCENARIOS
+
+        if site not in SITE_SCENARIOS:
+            raise ValueError(f"site must be one of {', '.join(SITE_SCENARIOS)}, got {site!r}")
+        if method == "ekf":
+            raise ValueError("site: the filter (method 'ekf') knows one anchor; a site rehearses with 'single'")
+        if unplug_at is not None:
+            raise ValueError("unplug-at with a site: a board that powers up again is back at its power-on chirp (64 "
+                             "samples), which the site's frequencies are not planned for")
+        if frame_interval_s is None:
+            frame_interval_s = SITE_FRAME_INTERVAL_S
     if method == "ekf" and not imu_rate_hz:
         from mifly.field.live_filter import IMU_RATE_FOR_EKF_HZ
 
@@ -360,7 +432,11 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     # compile (or load) the estimator before the flight's clock starts: a first compile takes about a minute, and
     # the boards and the flight controller fly the trajectory from t0 on
     warm_up_announced([numba_kernels.warm_up], on_notice or logging.getLogger("mifly.rehearse").warning)
-    scenario, trajectory, true_cal = flight_for(seed, seconds)
+    site_obj = None
+    if site is not None:
+        scenario, _, trajectory, true_cal, site_obj = site_flight_for(site, seed, seconds)
+    else:
+        scenario, trajectory, true_cal = flight_for(seed, seconds)
     # The attitude reaches the localizer on the host clock through TIMESYNC: no IMU clock offset to correct.
     # With the IMU streamed, the calibration also says the emulated IMU's noise (what `mifly calibrate imu` on a still
     # recording of it would find): `localize --method ekf` on the recording then uses it, and says so.
@@ -380,7 +456,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     trust: dict = {}
     try:
         for i, name in enumerate(("H", "V")):
-            boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus)
+            boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus, site=site)
         for b in boards.values():
             b.wait_ready(timeout_s=60.0)
         if fc_process:
@@ -388,7 +464,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                 raise ValueError("on_fc_started needs the flight controller in this process (fc_process=False)")
             fc = FcProcess(seed=seed, seconds=seconds, t0=t0, heading_deg=heading_deg,
                            attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
-                           autopilot=fc_autopilot, signing_key=signing_key, cpus=fc_cpus)
+                           autopilot=fc_autopilot, signing_key=signing_key, cpus=fc_cpus, site=site)
         else:
             fc = EmulatedFlightController(trajectory, heading_deg=heading_deg, seed=seed, flight_t0_host_s=t0,
                                           max_attitude_rate_hz=attitude_rate_hz, attitude_message=attitude_message,
@@ -422,14 +498,20 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
             if hasattr(o, "set_truth"):
                 o.set_truth(lambda t_s: trajectory.pose(t_s - t0))
         ports = {n: b.device_path for n, b in boards.items()}
+        # V 4 % slower than H, so pairing meets every phase between them; with a site's long frames 0.2 % (a pair is
+        # at most max_pair_dt_s = 50 ms apart, and both streams start within milliseconds of each other)
+        ratio = 1.002 if site is not None else 1.04
         interval = None if frame_interval_s is None else {
-            "H": frame_interval_s, "V": frame_interval_v_s if frame_interval_v_s is not None else frame_interval_s * 1.04}
-        summary = run_field(ports=ports, mavlink_url=fc.url_for_companion, f_mod_hz={"H": scenario.anchor.f_h_hz,
-                                                                                       "V": scenario.anchor.f_v_hz},
+            "H": frame_interval_s, "V": frame_interval_v_s if frame_interval_v_s is not None else frame_interval_s * ratio}
+        summary = run_field(ports=ports, mavlink_url=fc.url_for_companion,
+                            f_mod_hz=None if site_obj is not None else {"H": scenario.anchor.f_h_hz,
+                                                                        "V": scenario.anchor.f_v_hz},
+                            site=site_obj,
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
                             seconds=seconds, board_access=board_access, frame_interval_s=interval,
                             command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)]
+                            + (["--site", site] if site else [])
                             + (["--imu-hz", f"{imu_rate_hz:g}"] if imu_rate_hz else [])
                             + (["--method", "ekf"] if method == "ekf" else []),
                             stop=done, on_status=on_status, on_ready=on_ready,
@@ -437,7 +519,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             link_kwargs={"link_timeout_s": 0.5, "attitude_rate_hz": attitude_rate_hz},
                             wait_link_s=10.0, pipeline_config=pipeline_config,
                             metadata={"rehearsal": {"seed": seed, "seconds": seconds, "flight_t0_s": t0,
-                                                    "heading_deg": heading_deg,
+                                                    "heading_deg": heading_deg, **({"site": site} if site else {}),
                                                     **({"imu_rate_hz": imu_rate_hz} if imu_rate_hz else {})}},
                             signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers,
                             imu_rate_hz=imu_rate_hz, on_notice=on_notice,

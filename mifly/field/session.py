@@ -24,6 +24,10 @@ __all__ = ["BoardAccess", "SessionError", "open_radars", "run_field", "REFUSED_E
 #: refused MAVLink messages recorded as events, per cause (the rest are counted in the end event).
 REFUSED_EVENTS_PER_CAUSE = 20
 
+#: The farthest range a site's anchors are searched at (``LocalizerConfig.max_range_m``) when no localizer
+#: configuration is given: the range ``mifly anchor plan`` plans frequencies for by default, m.
+SITE_MAX_RANGE_M = 5.0
+
 
 def trust_json(trust: dict, fc_stats: dict | None = None) -> dict:
     """A run's MAVLink trust for its JSON summary (``signing``, ``link_id``, ``fc_link_id``, ``fc``,
@@ -190,7 +194,9 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     if method == "ekf" and site is not None:
         raise SessionError("--method ekf: a site (several anchors) is not supported, the filter knows one anchor; "
                            "use --method single", "settings")
-    lcfg = localizer_config or LocalizerConfig()
+    # a site's frequencies are planned (mifly anchor plan, default 5 m) and checked below for a search window up to
+    # SITE_MAX_RANGE_M: the localizer searches that window, not the single-anchor default's
+    lcfg = localizer_config or (LocalizerConfig(max_range_m=SITE_MAX_RANGE_M) if site is not None else LocalizerConfig())
     radars = {}
     writer = link = None
     try:
@@ -204,7 +210,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 from mifly.core.site_localizer import SiteLocalizer
 
                 for n in sorted(chirp):  # the site's frequencies against the chirp the boards really run
-                    check_site_frequencies(site, chirp[n], where=f"site (radar {n}'s chirp)")
+                    check_site_frequencies(site, chirp[n], max_range_m=lcfg.max_range_m,
+                                           where=f"site (radar {n}'s chirp)")
                 localizer = SiteLocalizer(chirp, site, calibration, lcfg)
             else:
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
