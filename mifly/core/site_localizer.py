@@ -38,7 +38,9 @@ NoFix "anchors inconsistent with the site"), until its fixes agree again.
 
 **Confirmation** (``confirm_within_s``). The anchors of the flight's first pose are *confirmed*; so is every anchor
 later found consistent with a confirmed one over ``evidence_min_pairs`` pairs seen together, or taking over (alone)
-from a pose at most ``confirm_within_s`` old within the track's reach. While a confirmed anchor is in view, an
+from a pose at most ``confirm_within_s`` old within the track's reach — by default the closest two anchors' distance
+over ``track_speed_m_s``: an entry with another anchor's frequencies puts the drone as far off as two anchors are
+apart, beyond the reach of so recent a pose. While a confirmed anchor is in view, an
 unconfirmed one is compared with it but not fused ("not fused yet"). An unconfirmed anchor with no confirmed one in
 view and no recent pose to take over from gives no pose (NoFix "anchors not confirmed"): a wrong entry — another
 anchor's frequencies, a moved anchor — would show nowhere else. So the anchors beyond a faulty one along a corridor
@@ -247,13 +249,14 @@ class SiteLocalizer:
         bias_allowance_m: what the mean difference of two anchors' fixes may be without a fault (a neighbour's echo,
             multipath that does not average out), m, on top of the survey's σ.
         evidence_min_pairs: pairs seen together before two anchors are found consistent or not.
-        confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s.
+        confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s (None: the
+            closest two anchors' distance over ``track_speed_m_s``, at most ``memory_s``).
     """
 
     def __init__(self, radar_configs: dict, site: Site, calibration: Calibration | None = None,
                  config: LocalizerConfig | None = None, *, consistency_p: float = 0.999, memory_s: float = 5.0,
                  track_speed_m_s: float = 2.0, scatter_window_s: float = 1.0, evidence_memory_s: float = 30.0,
-                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5, confirm_within_s: float = 1.0):
+                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5, confirm_within_s: float | None = None):
         if not isinstance(site, Site):
             raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
         if consistency_p not in CHI2_3:
@@ -266,7 +269,8 @@ class SiteLocalizer:
         for name, v, lo, hi in (("scatter_window_s", scatter_window_s, 0.0, 10.0),
                                 ("evidence_memory_s", evidence_memory_s, 1.0, 3600.0),
                                 ("bias_allowance_m", bias_allowance_m, 0.0, 1.0),
-                                ("confirm_within_s", confirm_within_s, 0.0, 10.0)):
+                                ("confirm_within_s", 0.0 if confirm_within_s is None else confirm_within_s, 0.0,
+                                 10.0)):
             if not (isinstance(v, (int, float)) and lo <= v <= hi):
                 raise ValueError(f"{name} must be within [{lo:g}, {hi:g}], got {v!r}")
         if not (isinstance(evidence_min_pairs, int) and 1 <= evidence_min_pairs <= 1000):
@@ -276,6 +280,13 @@ class SiteLocalizer:
         self.scatter_window_s = float(scatter_window_s)
         self.evidence_memory_s, self.bias_allowance_m = float(evidence_memory_s), float(bias_allowance_m)
         self.evidence_min_pairs = int(evidence_min_pairs)
+        if confirm_within_s is None:
+            # a wrong frequency puts the drone where another anchor's fix would: as far off as two anchors are
+            # apart; a take-over refutes it while the track's reach is shorter than the closest two
+            pos = [a.position_m for a in site.anchors]
+            closest = min((float(np.linalg.norm(p - q)) for i, p in enumerate(pos) for q in pos[i + 1:]),
+                          default=np.inf)
+            confirm_within_s = min(self.memory_s, closest / self.track_speed_m_s)
         self.confirm_within_s = float(confirm_within_s)
         self.localizers = {a.id: Localizer(radar_configs, {"H": a.f_h_hz, "V": a.f_v_hz}, calibration, config)
                            for a in site.anchors}
