@@ -211,7 +211,10 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
     from mifly.core.ekf import IMU_NOISE_FIELDS
     from mifly.core.ekf.live import LiveFilterSettings
     from mifly.flight_recording import RecordingError
-    from mifly.offline.smoothing import compare_live_poses, live_pose_rows, replay_live_filter
+    from mifly.field.live_filter import fallback_fixer
+    from mifly.field.pipeline import PipelineConfig
+    from mifly.field.velocity import VelocityConfig, VelocityTrack
+    from mifly.offline.smoothing import compare_live_outputs, live_output_rows, replay_live_filter
 
     try:
         settings = LiveFilterSettings.from_json(reader.metadata().get("ekf") or {})
@@ -223,19 +226,31 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
                                                                          for k in IMU_NOISE_FIELDS}))
         source, where = "imu-noise-file", imu_noise_file
     try:
-        poses, live = replay_live_filter(reader, localizer, chirp, settings)
+        outputs, live, rule = replay_live_filter(reader, localizer, chirp, settings,
+                                                 fix=fallback_fixer(reader, localizer))
         recorded = reader.ekf_poses()
+        recorded_fixes = [r for r in reader.fixes() if r.get("fallback")]
         steps = len(reader.ekf_steps())
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
     except ValueError as exc:
         raise CliError(f"{path}: the live filter's steps: {str(exc).splitlines()[0]}", EXIT_RECORDING) from None
-    rows = live_pose_rows(poses)
+    # the velocity sent with the fallback's fixes: a line over the fixes of each fallback, as live
+    pc = PipelineConfig()
+    track = VelocityTrack(VelocityConfig(window_s=pc.velocity_window_s, accel_m_s2=pc.velocity_accel_m_s2))
+    velocities = {}
+    for k, o in enumerate(outputs):
+        if o.source == "single" and o.choice.out:
+            velocities[k] = track.update(o.pose.t_s, o.pose.position_m, o.pose.covariance_m2,
+                                         restart=o.choice.switch is not None)
+    rows = live_output_rows(outputs, velocities)
     health = live.health()
+    poses = [o.pose for o in outputs if o.source == "filter"]
     valid = [p for p in poses if p.valid]
     states = ("consistent", "overconfident", "underconfident", "unknown")
     counts = {k: sum(1 for p in valid if p.consistency == k) for k in states}
     worst = max((p for p in valid if p.consistency == "overconfident"), key=lambda p: p.nis_window, default=None)
+    fb = rule.summary()
     summary = {"imu_samples": health["imu_samples"], "observations": health["observations"],
                "accepted": health["accepted"], "initializations": health["initializations"], "rows": len(rows),
                "valid": len(valid),
@@ -244,9 +259,10 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
                "consistency": {"rows": counts, "untrusted": counts["overconfident"],
                                "worst": "" if worst is None else f"overconfident: mean NIS {worst.nis_window:.2f} per "
                                                                  "degree of freedom",
-                               "fallback_rows": 0},
-               "live_filter": {"replayed": True, "steps": steps, **compare_live_poses(poses, recorded),
-                               "health": health}}
+                               "fallback_rows": sum(1 for r in rows if r.get("output") == "single")},
+               "live_filter": {"replayed": True, "steps": steps,
+                               **compare_live_outputs(outputs, recorded, recorded_fixes, velocities),
+                               "health": {**health, "fallback": fb}}}
     return rows, summary
 
 
@@ -386,7 +402,8 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
     records, reader = localize_file(recording, calibration)
     try:
         report = inspect_recording(recording)
-        live = compare_with_live(records, reader.fixes())
+        # (the single-shot fixes a --method ekf run sent in its fallback are not the single-shot method's run)
+        live = compare_with_live(records, [r for r in reader.fixes() if not r.get("fallback")])
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
     pairs = sum(1 for r in records if (r["frames"].get("H") and r["frames"].get("V")))

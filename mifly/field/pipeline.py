@@ -280,6 +280,7 @@ class LivePipeline:
         self._ekf = live_filter
         self._ekf_seq = 0
         self._ekf_frames: dict = {}  # (radar, index) → (arrival_s, acquisition t_s) of a frame whose pose is due
+        self._ekf_latest: tuple | None = None  # the latest pair's single-shot fix (outcome, pair, window, σ, t_done)
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self.log.info("anchor heading %.2f° (source: %s)", self.heading_deg, heading_source)
@@ -604,6 +605,11 @@ class LivePipeline:
             while len(self._ekf_frames) > 64:  # a frame whose pose never came (refused, not initialized) is forgotten
                 self._ekf_frames.pop(next(iter(self._ekf_frames)))
             poses = stage.frame(name, index, item.frame)
+            # paired as the single-shot method pairs, for the fallback's fixes (the pair's frames already observed)
+            for ev in self.pairing.push(name, item, float(item.frame.timestamp_s), float(item.arrival_s),
+                                        int(getattr(item, "session", 0))):
+                if isinstance(ev, Pair):
+                    self._ekf_pair_fix(ev)
         if poses:
             self._ekf_emit(poses)
 
@@ -614,6 +620,9 @@ class LivePipeline:
         self._ekf.flush_steps(self.clock())
         for pose in poses:
             self._ekf_pose(pose)
+        got = self._ekf.rule.catch_up() if poses else None
+        if got is not None:  # just switched to the fallback: the latest pair's fix, newer than the last pose passed on
+            self._ekf_single_out(got[1], *self._ekf_latest)
 
     def _ekf_pose(self, pose) -> None:
         from mifly.field.live_filter import pose_record
@@ -621,13 +630,25 @@ class LivePipeline:
         frame = self._ekf_frames.pop(pose.frame, None) if pose.frame is not None else None
         now = self.clock()
         t_ready = frame[0] if frame is not None else now
+        rule = self._ekf.rule
+        was = rule.state
+        choice = rule.filter_pose(pose)
+        if rule.state != was:
+            self._event("fallback", ("single-shot fixes sent: the filter's covariance is overconfident" if
+                                     rule.state == "single" else "the filter's poses resume: its covariance trusted"
+                                     f" for {rule.config.resume_updates} poses"))
         if not pose.valid:
             self.nofix[reason_key(pose.reason)] += 1
             self._rec("write_ekf_pose", pose_record(pose, not_sent_reason=pose.reason))
             return
         self.fixes += 1
+        if not choice.out:  # held: single-shot fixes go out instead (the fallback)
+            self._rec("write_ekf_pose", pose_record(pose, not_sent_reason=choice.reason))
+            return
         if pose.reset:
             self.gate.discontinuity(pose.reason)
+        if choice.switch is not None and choice.switch.reset:
+            self.gate.discontinuity(choice.switch.reason)
         link_up = self._check_link()
         self._ekf_seq += 1
         d = self.gate.decide(self._ekf_seq, pose.t_s, t_ready, now, link_up)
@@ -657,6 +678,7 @@ class LivePipeline:
                 if frame is not None:
                     self.stages_s["from_acquisition"].append(t_sent - frame[1])
                 self.reset_counters.append(d.reset_counter)
+                self._ekf.sent_by_source["filter"] += 1
                 if d.reset:
                     self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
             else:
@@ -664,7 +686,97 @@ class LivePipeline:
         self.last_pose = {"t_s": pose.t_s, "position_m": [float(v) for v in pose.position_m],
                           "rpy_deg": [math.degrees(float(v)) for v in attitude_sample(pose.R_df_a)], "sent": sent}
         self._rec("write_ekf_pose", pose_record(pose, sent=sent, reset_counter=d.reset_counter if sent else None,
-                                                t_sent_s=t_sent, not_sent_reason=None if sent else d.reason))
+                                                t_sent_s=t_sent, not_sent_reason=None if sent else d.reason,
+                                                output="filter", switch=choice.switch))
+
+    def _ekf_pair_fix(self, pair: Pair) -> None:
+        """The single-shot fix of an H/V pair for the fallback — the pair's Localizer fix with the observations the
+        filter already made of its frames, as ``--method single`` makes it — recorded as a ``fix`` step and given to
+        the fallback rule; sent when the rule passes it on (in the fallback), else kept as the latest."""
+        stage = self._ekf
+        t_mid = 0.5 * (pair.t_h_s + pair.t_v_s)
+        if self.clock() - pair.t_ready_s > self.config.max_fix_age_s:  # a fix from it would be stale
+            stage.fallback_unfixed["stale pair"] = stage.fallback_unfixed.get("stale pair", 0) + 1
+            return
+        win = self.attitude.window(t_mid + self.localizer.calibration.imu_time_offset_s)
+        if isinstance(win, NoFix):
+            key = reason_key(win)
+            stage.fallback_unfixed[key] = stage.fallback_unfixed.get(key, 0) + 1
+            return
+        t0, c0 = self.clock(), stage._cpu()
+        obs_h = stage.observed.get(("H", pair.index_h))
+        obs_v = stage.observed.get(("V", pair.index_v))
+        try:
+            outcome = self.localizer.fix_observed(pair.h.frame, pair.v.frame, win.imu, obs_h, obs_v)
+        except ValueError as exc:
+            outcome = NoFix(t_mid, f"localizer refused the pair: {exc}", None)
+        sigma = None
+        if win.propagated_s > 0.0:
+            c = self.config
+            sigma = propagation_sigma_rad(win.propagated_s, c.attitude_rate_sigma_rad_s, c.attitude_accel_rad_s2)
+            if isinstance(outcome, PoseFix):
+                outcome = replace(outcome, covariance_m2=inflate_position_covariance(
+                    outcome.covariance_m2, outcome.position_m, sigma))
+        t_done = self.clock()
+        stage.cpu_fix_s.append(stage._cpu() - c0)
+        self.localizer_s.append(t_done - t0)
+        stage.fix_step(pair.index_h, pair.index_v, pair.h.frame.frame_number, pair.v.frame.frame_number, win, sigma)
+        self._ekf_latest = (outcome, pair, win, sigma, t_done)
+        choice = stage.rule.pair_fix(outcome)
+        if choice is not None:
+            self._ekf_single_out(choice, outcome, pair, win, sigma, t_done)
+
+    def _ekf_single_out(self, choice, outcome, pair: Pair, win, sigma, t_done: float) -> None:
+        """Send (through the send gate) and record a single-shot fix the fallback rule judged."""
+        stage = self._ekf
+        refs = self._refs(pair)
+        stage.flush_steps(self.clock())  # the fix step before the record of what it gave
+        extra = {"output": "single" if choice.out else None, "fallback": True,
+                 "switch": None if choice.switch is None else choice.switch.to_json()}
+        if not choice.out:
+            self._record_outcome({**fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, not_sent_reason=
+                                               choice.reason, attitude_sigma_rad=sigma), **extra}, outcome)
+            return
+        if choice.switch is not None and choice.switch.reset:
+            self.gate.discontinuity(choice.switch.reason)
+        vel = self.velocity.update(outcome.t_s, outcome.position_m, outcome.covariance_m2,
+                                   restart=choice.switch is not None)  # the fixes of this fallback only
+        link_up = self._check_link()
+        self._ekf_seq += 1
+        d = self.gate.decide(self._ekf_seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
+        out = self.output()
+        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
+                and outcome.t_s - self._last_sent_fix_s < out.min_interval_s:
+            self.rate_limited += 1
+            d = Decision(False, f"rate limit: {(outcome.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
+                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
+                         d.reset_counter)
+        sent, t_sent = False, None
+        send_vel = vel if self.config.send_velocity and out.message == "odometry" else None
+        if d.send:
+            res = self._send(outcome, d.reset_counter, send_vel, out)
+            if res is not None and getattr(res, "sent", False):
+                sent, t_sent = True, float(res.t_write_s)
+                self.gate.commit(d, self._ekf_seq, outcome.t_s)
+                self._last_sent_fix_s = outcome.t_s
+                self.stale.written(self._ekf_seq, outcome.t_s, pair.t_ready_s, t_sent)
+                self.sent += 1
+                self.velocity_sent += send_vel is not None
+                self.latency_s.append(t_sent - pair.t_ready_s)
+                self.stages_s["total"].append(t_sent - pair.t_ready_s)
+                self.stages_s["from_acquisition"].append(t_sent - max(pair.t_h_s, pair.t_v_s))
+                self.reset_counters.append(d.reset_counter)
+                stage.sent_by_source["single"] += 1
+                if d.reset:
+                    self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
+            else:
+                d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
+        self.last_pose = {"t_s": outcome.t_s, "position_m": [float(v) for v in outcome.position_m],
+                          "rpy_deg": [math.degrees(float(v)) for v in outcome.rpy_rad], "sent": sent}
+        self._record_outcome({**fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent,
+                                           t_sent_s=t_sent, reset_counter=d.reset_counter if sent else None,
+                                           not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
+                                           velocity=vel), **extra}, outcome)
 
     def output(self) -> PoseOutput:
         """How poses go to the autopilot now (:func:`mifly.field.output_policy.output_for` for the autopilot the

@@ -112,6 +112,12 @@ FIX_SCHEMA = {
         "anchors": {"type": "array", "items": {"type": "string"},
                     "description": "a site-frame pose: the ids of the anchors fused into it"},
         "rejected": {"type": "object", "description": "a site-frame pose: {anchor id: why its fix was left out}"},
+        "fallback": {"type": "boolean", "description": "--method ekf: a single-shot fix made while the filter's "
+                     "covariance was not trusted (the fallback)"},
+        "output": {"type": ["string", "null"], "description": "--method ekf fallback: 'single' when passed on to the "
+                   "send gate in the filter's place"},
+        "switch": {"type": ["object", "null"], "description": "--method ekf fallback: the switch of source this fix "
+                   "reported (t_s, to, since_s, step_m, mahalanobis, reset, reason)"},
     },
     "required": ["seq", "status", "t_s"],
 }
@@ -130,7 +136,9 @@ EKF_STEPS_SCHEMA = {
     "description": "The steps the live IMU-radar filter took (mifly run --method ekf), in order, since the previous "
                    "message: [\"imu\", t, gx, gy, gz, ax, ay, az] (IMU clock s, body df rad/s and m/s²), [\"att\", "
                    "t, R_df_a row-major (9)], [\"obs\", radar, index, frame_number, t_frame_s] (the frame's "
-                   "observation is recomputed from the recorded frame), [\"exp\", t_limit] (the horizon expired).",
+                   "observation is recomputed from the recorded frame), [\"exp\", t_limit] (the horizon expired), "
+                   "[\"drn\"], [\"fix\", index_h, index_v, frame_number_h, frame_number_v, first, last, "
+                   "propagated_s, until_s, attitude_sigma_rad] (a single-shot fix of the fallback).",
     "type": "object",
     "properties": {"t_s": {"type": "number", "description": "host time the batch was written"},
                    "steps": {"type": "array", "items": {"type": "array"}}},
@@ -153,7 +161,10 @@ EKF_POSE_SCHEMA = {
         "dof": {"type": ["integer", "null"]}, "update_reason": {"type": ["string", "null"]},
         "consistency": {"type": "string"}, "nis_window": {"type": ["number", "null"]},
         "sent": {"type": "boolean"}, "reset_counter": {"type": ["integer", "null"]},
-        "t_sent_s": {"type": ["number", "null"]}, "not_sent_reason": {"type": ["string", "null"]}},
+        "t_sent_s": {"type": ["number", "null"]}, "not_sent_reason": {"type": ["string", "null"]},
+        "output": {"type": ["string", "null"], "description": "'filter' when the fallback rule passed it on to the "
+                   "send gate; null when held (single-shot fixes went out instead) or not valid"},
+        "switch": {"type": ["object", "null"], "description": "the switch back from the fallback this pose reported"}},
     "required": ["seq", "t_s", "source", "valid"],
 }
 

@@ -26,7 +26,8 @@ from mifly.core.validate import check_range
 from mifly.offline.poses_csv import row_from_fix_record
 
 __all__ = ["NoInertialData", "inertial_from_recording", "inertial_from_mavlink", "ekf_tracks", "track_rows",
-           "consistency_summary", "FRD_TO_DF", "replay_live_filter", "live_pose_rows", "compare_live_poses"]
+           "consistency_summary", "FRD_TO_DF", "replay_live_filter", "live_pose_rows", "compare_live_poses",
+           "live_output_rows", "compare_live_outputs"]
 
 #: ``v_df = FRD_TO_DF @ v_frd`` (swap forward and right, flip down to up; a proper rotation).
 FRD_TO_DF = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -216,13 +217,17 @@ def consistency_summary(track: FilterTrack) -> dict:
 
 
 # --- the live filter's recorded steps (mifly run --method ekf) ----------------------------------------------------
-def replay_live_filter(reader, localizer, chirp_configs: dict, settings, calibration=None):
-    """``(poses, live_filter)``: the live IMU–radar filter's recorded steps (``reader.ekf_steps()``) through
-    :func:`mifly.core.ekf.live.replay` with ``settings`` (a :class:`~mifly.core.ekf.live.LiveFilterSettings`, the
-    recorded one unless the caller changed it), each ``obs`` step's observation recomputed from the recorded frame
-    by ``localizer`` as live (:func:`~mifly.core.ekf.live.observe_frame`). The same steps, settings, calibration
-    and frames give the live poses bit for bit. ValueError when a step names a frame the recording does not hold."""
-    from mifly.core.ekf.live import LiveFilter, observe_frame, replay
+def replay_live_filter(reader, localizer, chirp_configs: dict, settings, calibration=None, *, fix=None):
+    """``(outputs, live_filter, rule)``: the live IMU–radar filter's recorded steps (``reader.ekf_steps()``) through
+    :func:`mifly.core.ekf.live.replay_outputs` with ``settings`` (a :class:`~mifly.core.ekf.live.LiveFilterSettings`,
+    the recorded one unless the caller changed it) and its fallback rule, each ``obs`` step's observation recomputed
+    from the recorded frame by ``localizer`` as live (:func:`~mifly.core.ekf.live.observe_frame`), each ``fix``
+    step's single-shot fix by ``fix(FixStep, obs_h, obs_v)`` (None: the fallback's fixes are not replayed). The
+    same steps, settings, calibration and frames give the live outputs bit for bit — the filter's poses and the
+    fallback's fixes, each with the rule's choice. ValueError when a step names a frame the recording does not
+    hold."""
+    from mifly.core.ekf.fallback import FallbackRule
+    from mifly.core.ekf.live import LiveFilter, observe_frame, replay_outputs
 
     frames = {n: list(reader.recorded_frames(n)) for n in RADAR_NAMES}
     cal = calibration if calibration is not None else localizer.calibration
@@ -236,7 +241,42 @@ def replay_live_filter(reader, localizer, chirp_configs: dict, settings, calibra
 
     live = LiveFilter(ImuRadarFilter(cal, settings.filter, {n: chirp_configs[n] for n in RADAR_NAMES}),
                       settings.live)
-    return replay(live, reader.ekf_steps(), observe), live
+    rule = FallbackRule(settings.fallback)
+    return replay_outputs(live, reader.ekf_steps(), observe, rule=rule, fix=fix), live, rule
+
+
+def live_output_rows(outputs, velocities: dict | None = None) -> list[dict]:
+    """Poses CSV rows of a replay's outputs in order (:func:`replay_live_filter`): each filter pose as
+    :func:`live_pose_rows` makes it, and each single-shot fix of the fallback (``method`` "single", ``source``
+    "single"), with ``output``: ``filter`` / ``single`` when the fallback rule passed it on to the send gate,
+    ``held`` for a valid filter pose held in the fallback, empty otherwise — the rows whose ``output`` is set are
+    the stream the live run sent (less what the send gate refused: the recording's ``sent``). ``velocities``:
+    ``{output index: (v, cov)}`` of the fallback fixes, as the live run sent them."""
+    rows = []
+    for k, o in enumerate(outputs):
+        if o.source == "filter":
+            row = live_pose_rows([o.pose])[0]
+            if o.choice is not None:
+                row["output"] = "filter" if o.choice.out else ("held" if o.pose.valid else "")
+            rows.append(row)
+            continue
+        f = o.pose
+        row = {"t_s": float(f.t_s)}
+        if isinstance(f, PoseFix):
+            cov = np.asarray(f.covariance_m2, dtype=float)
+            row.update(zip(("x_m", "y_m", "z_m"), map(float, f.position_m)))
+            row.update(zip(("qw", "qx", "qy", "qz"), map(float, f.quat_wxyz)))
+            row["status"] = "fix"
+            row.update({key: float(cov[i, j]) for key, (i, j) in zip(_POS_COV_KEYS, _UPPER)})
+            vel = (velocities or {}).get(k)
+            if vel is not None:
+                row.update(zip(("vx_m_s", "vy_m_s", "vz_m_s"), map(float, vel[0])))
+                row.update({key: float(vel[1][i, j]) for key, (i, j) in zip(_VEL_COV_KEYS, _UPPER)})
+        else:
+            row["status"] = f"nofix:{f.reason}"
+        row.update({"method": "single", "source": "single", "output": "single" if o.choice.out else ""})
+        rows.append(row)
+    return rows
 
 
 def live_pose_rows(poses) -> list[dict]:
@@ -269,16 +309,65 @@ def compare_live_poses(poses, recorded: list[dict]) -> dict:
     """How replayed poses compare with the live run's recorded ones (``/ekf/pose``): ``{"poses", "recorded",
     "identical", "differing"}`` — identical: the same instant, validity, position, velocity and 6 × 6 covariance,
     bit for bit (the recording's JSON holds every float exactly)."""
+    return compare_live_outputs([_Bare(p) for p in poses], recorded, [])
+
+
+class _Bare:
+    """A filter pose without the fallback rule's choice (:func:`compare_live_poses`)."""
+
+    source, choice = "filter", None
+
+    def __init__(self, pose):
+        self.pose = pose
+
+
+def compare_live_outputs(outputs, recorded: list[dict], recorded_fixes: list[dict],
+                         velocities: dict | None = None) -> dict:
+    """How a replay's outputs (:func:`replay_live_filter`) compare with the live run's records: the filter's poses
+    with ``/ekf/pose`` (instant, validity, position, velocity, covariance, attitude and, where recorded, what the
+    fallback rule made of it: ``output``) and the fallback's single-shot fixes with the ``/fixes`` records marked
+    ``fallback`` (instant, status, position, attitude, covariance, ``output`` and the velocity sent, given
+    ``velocities``), each in order, bit for bit. ``{"poses", "recorded", "identical", "differing", "fallback":
+    {"fixes", "recorded", "identical", "differing"}, "sent_stream": {"sent", "filter", "single", "identical"}}`` —
+    ``sent_stream``: the poses the live run sent (``sent``) and how many of them, by source, the replay reproduced."""
     from mifly.core.ekf.live import pose_record
 
+    filt = [o for o in outputs if o.source == "filter"]
+    singles = [(k, o) for k, o in enumerate(outputs) if o.source == "single"]
     same = 0
-    for p, r in zip(poses, recorded):
-        mine = pose_record(p)
-        keys = ("t_s", "valid", "source", "position_m", "velocity_m_s", "covariance", "quat_wxyz")
-        if all(_plain_eq(mine[k], r.get(k)) for k in keys):
-            same += 1
-    return {"poses": len(poses), "recorded": len(recorded), "identical": same,
-            "differing": max(len(poses), len(recorded)) - same}
+    sent_same = {"filter": 0, "single": 0}
+    keys = ("t_s", "valid", "source", "position_m", "velocity_m_s", "covariance", "quat_wxyz")
+    for o, r in zip(filt, recorded):
+        mine = pose_record(o.pose)
+        ok = all(_plain_eq(mine[k], r.get(k)) for k in keys)
+        if ok and o.choice is not None and "output" in r:
+            ok = r["output"] == ("filter" if o.choice.out else None)
+        same += ok
+        sent_same["filter"] += bool(ok and r.get("sent"))
+    fsame = 0
+    for (k, o), r in zip(singles, recorded_fixes):
+        f = o.pose
+        ok = _plain_eq(float(f.t_s), r.get("t_s")) and r.get("output") == ("single" if o.choice.out else None)
+        if isinstance(f, PoseFix):
+            ok = ok and r.get("status") == "fix" and _plain_eq([float(v) for v in f.position_m], r.get("position_m")) \
+                and _plain_eq([float(v) for v in f.quat_wxyz], r.get("quat_wxyz")) \
+                and _plain_eq([float(v) for v in np.asarray(f.covariance_m2).reshape(-1)], r.get("covariance_m2"))
+            vel = (velocities or {}).get(k)
+            if velocities is not None and ok:
+                ok = (vel is None) == ("velocity_m_s" not in r) and (
+                    vel is None or _plain_eq([float(v) for v in vel[0]], r["velocity_m_s"]))
+        else:
+            ok = ok and r.get("status") == "nofix" and r.get("reason") == f.reason
+        fsame += ok
+        sent_same["single"] += bool(ok and r.get("sent"))
+    sent = {"filter": sum(1 for r in recorded if r.get("sent")),
+            "single": sum(1 for r in recorded_fixes if r.get("sent"))}
+    return {"poses": len(filt), "recorded": len(recorded), "identical": same,
+            "differing": max(len(filt), len(recorded)) - same,
+            "fallback": {"fixes": len(singles), "recorded": len(recorded_fixes), "identical": fsame,
+                         "differing": max(len(singles), len(recorded_fixes)) - fsame},
+            "sent_stream": {"sent": sent["filter"] + sent["single"], "filter": sent["filter"], "single": sent["single"],
+                            "identical": sent_same["filter"] + sent_same["single"]}}
 
 
 def _plain_eq(a, b) -> bool:

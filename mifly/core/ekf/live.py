@@ -43,19 +43,24 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from mifly.core.ekf.config import FilterConfig
+from mifly.core.ekf.fallback import FILTER, SINGLE, Choice, FallbackConfig, FallbackRule
 from mifly.core.ekf.imu_radar_filter import ImuRadarFilter
 from mifly.core.ekf.state import UpdateResult
 from mifly.core.fix import NoFix, RadarObservation
 from mifly.core.frames import RADAR_NAMES, matrix_to_quat
 
-__all__ = ["LiveFilterConfig", "LiveFilterSettings", "LivePose", "LiveFilter", "replay", "step_record",
-           "STEP_KINDS", "pose_record", "observe_frame"]
+__all__ = ["LiveFilterConfig", "LiveFilterSettings", "LivePose", "LiveFilter", "replay", "replay_outputs",
+           "step_record", "STEP_KINDS", "pose_record", "observe_frame", "FixStep", "Output"]
 
 #: The recorded step kinds (:func:`step_record`): ``["imu", t, gx, gy, gz, ax, ay, az]``, ``["att", t, R (9,
 #: row-major)]``, ``["obs", radar, index, frame_number, t_frame_s]`` (the frame's observation is recomputed from
 #: the recorded frame), ``["exp", t_limit]`` (:meth:`LiveFilter.expire`), ``["drn"]`` (:meth:`LiveFilter.drain`;
-#: the steps before it were queued without draining).
-STEP_KINDS = ("imu", "att", "obs", "exp", "drn")
+#: the steps before it were queued without draining), ``["fix", index_h, index_v, frame_number_h, frame_number_v,
+#: first, last, propagated_s, until_s, attitude_sigma_rad]`` (a single-shot fix of that H/V pair made for the
+#: fallback, :mod:`mifly.core.ekf.fallback`: the attitude window of samples ``first``–``last`` (recorded ``seq``),
+#: propagated to ``until_s`` by ``propagated_s`` with ``attitude_sigma_rad`` — both null when not propagated; the
+#: fix is recomputed from the recorded frames with the observations the ``obs`` steps made).
+STEP_KINDS = ("imu", "att", "obs", "exp", "drn", "fix")
 
 _RANK_UPDATE, _RANK_IMU = 0, 1  # at equal times an observation goes before the sample (as the batch run does)
 
@@ -99,21 +104,27 @@ class LiveFilterSettings:
         live: the output rules (:class:`~mifly.core.ekf.live.LiveFilterConfig`).
         filter: the filter's :class:`~mifly.core.ekf.FilterConfig` (its IMU noise from the calibration).
         imu_noise_source: "calibration" (the calibration's ``imu_noise``) or "default" (the simulator's IMU).
+        fallback: when single-shot fixes go out instead of the filter's poses
+            (:class:`~mifly.core.ekf.fallback.FallbackConfig`); a recording made before the fallback existed reads
+            as ``enabled=False``.
     """
 
     horizon_s: float = 0.08
     live: LiveFilterConfig = LiveFilterConfig()
     filter: FilterConfig = FilterConfig()
     imu_noise_source: str = "default"
+    fallback: FallbackConfig = FallbackConfig()
 
     def __post_init__(self):
         h = self.horizon_s
         if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or not 0 < h <= 1.0:
             raise ValueError(f"horizon_s must be a number in (0, 1] s, got {h!r}")
+        if not isinstance(self.fallback, FallbackConfig):
+            raise ValueError(f"fallback must be a FallbackConfig, got {type(self.fallback).__name__}")
 
     def to_json(self) -> dict:
         return {"horizon_s": self.horizon_s, "live": asdict(self.live), "filter": _config_json(self.filter),
-                "imu_noise_source": self.imu_noise_source}
+                "imu_noise_source": self.imu_noise_source, "fallback": asdict(self.fallback)}
 
     @classmethod
     def from_json(cls, doc: dict) -> "LiveFilterSettings":
@@ -127,10 +138,12 @@ class LiveFilterSettings:
                 if isinstance(v, list):
                     fdoc[k] = tuple(v)
             filt = replace(FilterConfig(), **fdoc)
+            fb = doc.get("fallback")
+            fallback = FallbackConfig(enabled=False) if fb is None else FallbackConfig(**fb)
         except TypeError as exc:
             raise ValueError(f"ekf settings: {exc}") from None
         return cls(horizon_s=float(doc.get("horizon_s", 0.08)), live=live, filter=filt,
-                   imu_noise_source=str(doc.get("imu_noise_source", "default")))
+                   imu_noise_source=str(doc.get("imu_noise_source", "default")), fallback=fallback)
 
 
 def _config_json(cfg: FilterConfig) -> dict:
@@ -459,8 +472,12 @@ class LiveFilter:
 
 
 def pose_record(pose: LivePose, *, sent: bool = False, reset_counter: int | None = None,
-                t_sent_s: float | None = None, not_sent_reason: str | None = None) -> dict:
-    """The recorded form of one live filter output (``/ekf/pose``, hw_docs/recording-format.md)."""
+                t_sent_s: float | None = None, not_sent_reason: str | None = None, output: str | None = None,
+                switch=None) -> dict:
+    """The recorded form of one live filter output (``/ekf/pose``, hw_docs/recording-format.md). ``output``:
+    "filter" when the fallback rule passed it on to the send gate, None when not (held in the fallback, or not
+    valid); ``switch``: the :class:`~mifly.core.ekf.fallback.Switch` it reports (the first filter pose after the
+    fallback)."""
     u = pose.update
     rec = {"t_s": pose.t_s, "source": pose.source, "frame": None if pose.frame is None else list(pose.frame),
            "valid": pose.valid, "reason": pose.reason, "reset": pose.reset,
@@ -471,7 +488,8 @@ def pose_record(pose: LivePose, *, sent: bool = False, reset_counter: int | None
            "accepted": None if u is None else bool(u.accepted), "nis": None if u is None else u.nis,
            "dof": None if u is None else u.dof, "update_reason": None if u is None else u.reason,
            "consistency": pose.consistency, "nis_window": pose.nis_window,
-           "sent": bool(sent), "reset_counter": reset_counter, "t_sent_s": t_sent_s, "not_sent_reason": not_sent_reason}
+           "sent": bool(sent), "reset_counter": reset_counter, "t_sent_s": t_sent_s, "not_sent_reason": not_sent_reason,
+           "output": output, "switch": None if switch is None else switch.to_json()}
     return rec
 
 
@@ -504,29 +522,105 @@ def step_record(kind: str, *args) -> list:
         return ["exp", float(args[0])]
     if kind == "drn":
         return ["drn"]
+    if kind == "fix":
+        ih, iv, fn_h, fn_v, first, last, propagated_s, until_s, sigma = args
+        opt = (lambda v: None if v is None else float(v))
+        return ["fix", int(ih), int(iv), int(fn_h), int(fn_v), int(first), int(last), float(propagated_s),
+                opt(until_s), opt(sigma)]
     raise ValueError(f"kind must be one of {STEP_KINDS}, got {kind!r}")
+
+
+@dataclass(frozen=True)
+class FixStep:
+    """A recorded ``fix`` step (:data:`STEP_KINDS`): the H/V pair's frame indexes and numbers, and the attitude
+    window (``first``–``last`` recorded attitude ``seq``, ``propagated_s`` past the newest to ``until_s`` with
+    ``attitude_sigma_rad``; 0 / None / None when not propagated)."""
+
+    index_h: int
+    index_v: int
+    frame_number_h: int
+    frame_number_v: int
+    first: int
+    last: int
+    propagated_s: float
+    until_s: float | None
+    attitude_sigma_rad: float | None
+
+    @classmethod
+    def from_step(cls, s) -> "FixStep":
+        if len(s) != 10:
+            raise ValueError(f"a fix step has 10 entries, got {len(s)}")
+        opt = (lambda v: None if v is None else float(v))
+        return cls(int(s[1]), int(s[2]), int(s[3]), int(s[4]), int(s[5]), int(s[6]), float(s[7]), opt(s[8]),
+                   opt(s[9]))
+
+
+@dataclass(frozen=True)
+class Output:
+    """One output of a replay in order (:func:`replay_outputs`): ``source`` "filter" (``pose`` a
+    :class:`LivePose`) or "single" (``pose`` the ``PoseFix``/``NoFix`` of ``fix``, a :class:`FixStep`), and the
+    fallback rule's :class:`~mifly.core.ekf.fallback.Choice` (None without a rule)."""
+
+    source: str
+    pose: object
+    choice: Choice | None
+    fix: FixStep | None = None
 
 
 def replay(live: LiveFilter, steps, observe) -> list[LivePose]:
     """The poses of recorded ``steps`` (:func:`step_record` lists, in order) through ``live``; ``observe(radar,
     index, frame_number, t_frame_s)`` → the frame's RadarObservation or NoFix (recomputed from the recorded frame).
-    Raises ValueError naming a malformed step."""
-    out: list[LivePose] = []
+    ``fix`` steps are skipped (they make no filter pose). Raises ValueError naming a malformed step."""
+    return [o.pose for o in replay_outputs(live, steps, observe) if o.source == FILTER]
+
+
+def replay_outputs(live: LiveFilter, steps, observe, *, rule: FallbackRule | None = None, fix=None) -> list[Output]:
+    """Every output of recorded ``steps`` in the order the live loop made them: the filter's poses and, with a
+    ``rule`` (:class:`~mifly.core.ekf.fallback.FallbackRule`), the single-shot fixes of the ``fix`` steps —
+    ``fix(FixStep, obs_h, obs_v)`` → ``PoseFix``/``NoFix`` (recomputed from the recorded frames, with the
+    observations the ``obs`` steps made of them; every pair's, as live, so the localizer's record of its recent
+    fixes is the live one) — each fix the rule judged (:meth:`~mifly.core.ekf.fallback.FallbackRule.pair_fix`,
+    :meth:`~mifly.core.ekf.fallback.FallbackRule.catch_up` after each batch of filter poses) with its
+    :class:`Choice`, as live. Raises ValueError naming a malformed step."""
+    out: list[Output] = []
+    seen: dict = {}  # (radar, index) → the observation an obs step made, the last few
+    latest = [None]  # the FixStep of the latest pair's fix
+
+    def emit(poses):
+        for p in poses:
+            out.append(Output(FILTER, p, None if rule is None else rule.filter_pose(p)))
+        if poses and rule is not None:  # the fallback just entered: the latest pair's fix, as live
+            got = rule.catch_up()
+            if got is not None:
+                out.append(Output(SINGLE, got[0], got[1], latest[0]))
+
     for i, s in enumerate(steps):
         if not isinstance(s, (list, tuple)) or not s or s[0] not in STEP_KINDS:
             raise ValueError(f"steps[{i}] must be a recorded step ({', '.join(STEP_KINDS)}), got {s!r}")
         try:
             if s[0] == "imu":
-                out += live.imu(s[1], s[2:5], s[5:8], drain=False)
+                emit(live.imu(s[1], s[2:5], s[5:8], drain=False))
             elif s[0] == "att":
-                out += live.attitude(s[1], np.asarray(s[2:11], dtype=float).reshape(3, 3), drain=False)
+                emit(live.attitude(s[1], np.asarray(s[2:11], dtype=float).reshape(3, 3), drain=False))
             elif s[0] == "obs":
                 outcome = observe(s[1], int(s[2]), int(s[3]), float(s[4]))
-                out += live.observation((s[1], int(s[2])), outcome, float(outcome.t_s), drain=False)
+                seen[(s[1], int(s[2]))] = outcome
+                while len(seen) > 64:
+                    seen.pop(next(iter(seen)))
+                emit(live.observation((s[1], int(s[2])), outcome, float(outcome.t_s), drain=False))
             elif s[0] == "exp":
-                out += live.expire(s[1])
+                emit(live.expire(s[1]))
+            elif s[0] == "drn":
+                emit(live.drain())
             else:
-                out += live.drain()
+                fs = FixStep.from_step(s)
+                if rule is None or fix is None:
+                    continue
+                got = fix(fs, seen.get(("H", fs.index_h)), seen.get(("V", fs.index_v)))
+                latest[0] = fs
+                ch = rule.pair_fix(got)
+                if ch is not None:
+                    out.append(Output(SINGLE, got, ch, fs))
         except (TypeError, IndexError, ValueError) as exc:
             raise ValueError(f"steps[{i}] ({s[0]}): {exc}") from None
     return out
