@@ -505,8 +505,8 @@ def static_bias(args):
     the side, 5 s each (100 pairs), in a noise-free simulation (no thermal noise, clutter, leakage, DC offset, I/Q imbalance, IMU
     noise or bias): every single-anchor fix's error, its mean and spread per position — what the simulator and the
     localizer leave between them (a survey by flying inherits it: hw_docs/site.md §3). Then two anchors 3 m apart
-    with the drone between them (x = 1.5 m: both at the same range; 1.2 m): each anchor's fix with the other's
-    echo in the same frames."""
+    with the drone between them (x = 1.5 m: both at the same range; 1.2 m): A0's fix with A1's echo in the same
+    frames and with A1 switched off, noise-free and with the thermal noise."""
     from mifly.core.fix import NoFix
     from mifly.core.localizer_config import LocalizerConfig
     from mifly.core.site_localizer import SiteLocalizer
@@ -541,32 +541,34 @@ def static_bias(args):
               + " (± " + ", ".join(f"{v * 100:.2f}" for v in row["mean_sigma_m"]) + "); spread "
               + ", ".join(f"{v * 100:.2f}" for v in row["spread_m"]))
         out.append(row)
-    # two anchors 3 m apart, the drone between them: each anchor's fix with the other anchor's echo in the frames
+    # two anchors 3 m apart, the drone between them: A0's fix with A1's echo in the frames and with A1 switched off
+    # (the same frames otherwise), noise-free and with the thermal noise: what the neighbour's echo adds
     pair_site = corridor_site(2, 3.0)
     two = []
-    for x in (1.5, 1.2):
-        sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed, noise_free=True,
-                      frame_period_s={"H": 0.05, "V": 0.05}, frame_phase_s={"H": 0.001, "V": 0.011})
-        flight = simulate_site_flight(sc, SiteWorld(pair_site), trajectory_static((x, -args.standoff_m, 0.0),
-                                                                                  duration_s=5.0))
-        loc = SiteLocalizer({"H": radar, "V": radar}, pair_site, sc.true_calibration,
-                            LocalizerConfig(iq_sign=sc.iq_sign))
-        e = {"A0": [], "A1": []}
-        for h, v, truth in _pairs(flight, 1):
-            loc.fix(h, v, flight.imu)
-            for k in e:
-                f = loc.last_singles[k]
-                if not isinstance(f, NoFix):
-                    e[k].append(np.asarray(f.position_m) - (truth - pair_site.anchor(k).position_m))
-        row = {"x_m": x, "anchors": {}}
-        for k, v in e.items():
-            v = np.array(v)
-            row["anchors"][k] = {"fixes": len(v), "mean_error_m": [round(float(c), 5) for c in v.mean(axis=0)],
-                                 "mean_sigma_m": [round(float(c), 5) for c in v.std(axis=0) / np.sqrt(len(v))]}
-            print(f"two anchors 3 m apart, x {x:+.1f} m: {k} {len(v)} fixes, mean error (cm) "
-                  + ", ".join(f"{c * 100:+.2f}" for c in v.mean(axis=0)) + " (± "
-                  + ", ".join(f"{c * 100:.2f}" for c in v.std(axis=0) / np.sqrt(len(v))) + ")")
-        two.append(row)
+    for noise_free in (True, False):
+        for x in (1.5, 1.2):
+            sc = Scenario(radar=radar, snr_db_at_1m=DEMO_SNR_DB_AT_1M, seed=args.seed, noise_free=noise_free,
+                          frame_period_s={"H": 0.05, "V": 0.05}, frame_phase_s={"H": 0.001, "V": 0.011})
+            row = {"x_m": x, "noise_free": noise_free, "A0": {}}
+            for label, off in (("with_A1", ()), ("A1_off", ("A1",))):
+                flight = simulate_site_flight(sc, SiteWorld(pair_site, off=off),
+                                              trajectory_static((x, -args.standoff_m, 0.0), duration_s=5.0))
+                loc = SiteLocalizer({"H": radar, "V": radar}, pair_site, sc.true_calibration,
+                                    LocalizerConfig(iq_sign=sc.iq_sign))
+                e = []
+                for h, v, truth in _pairs(flight, 1):
+                    loc.fix(h, v, flight.imu)
+                    f = loc.last_singles["A0"]
+                    if not isinstance(f, NoFix):
+                        e.append(np.asarray(f.position_m) - (truth - pair_site.anchor("A0").position_m))
+                e = np.array(e)
+                row["A0"][label] = {"fixes": len(e), "mean_error_m": [round(float(c), 5) for c in e.mean(axis=0)],
+                                    "mean_sigma_m": [round(float(c), 5) for c in e.std(axis=0) / np.sqrt(len(e))]}
+                print(f"two anchors 3 m apart, x {x:+.1f} m, {'noise-free' if noise_free else 'thermal noise'}, "
+                      f"A1 {'on' if not off else 'off'}: A0 {len(e)} fixes, mean error (cm) "
+                      + ", ".join(f"{c * 100:+.2f}" for c in e.mean(axis=0)) + " (± "
+                      + ", ".join(f"{c * 100:.2f}" for c in e.std(axis=0) / np.sqrt(len(e))) + ")")
+            two.append(row)
     print(json.dumps({"standoff_m": args.standoff_m, "positions": out, "two_anchors": two}))
 
 
