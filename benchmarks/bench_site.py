@@ -7,12 +7,20 @@ of the wall from 1 m before the first anchor to 1 m past the last, at up to 1 m/
 Every ``--stride``-th H frame is paired with the nearest V frame and localized by ``SiteLocalizer`` (every anchor
 searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_anchor``) is "that anchor alone".
 
+    .venv/bin/python benchmarks/bench_site.py --acceptance [--stride 4] [--seed 1] [--worlds nominal room]
+        [--cache DIR]
     .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
         [--seed 1] [--faults] [--survey] [--room]
     .venv/bin/python benchmarks/bench_site.py --cone [--standoff-m 2.5]
     .venv/bin/python benchmarks/bench_site.py --static-bias [--standoff-m 2] [--seed 2]
 
 Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
+``--acceptance`` prints every acceptance figure of the corridor against its goal, for the nominal world and the
+room (each anchor's own clutter and multipath): poses along the corridor; 3D p50/p90 against each pair's nearest
+anchor flown alone (the same flight with the other anchors switched off, localized by the single-anchor
+``Localizer``: the same frames, phases and noise); the gain where two anchors are in view; the handoff steps; a
+swapped frequency and a moved anchor; and every single-anchor fix's NEES against its stated and its honest
+covariance, per angle off boresight. ``--cache DIR`` keeps the simulated flights for the next run.
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
 with the middle anchor 30 cm from where the site file says. ``--room`` runs the nominal flight again with each
 anchor's own clutter, its own multipath (the floor and the facing wall), and both (the simulated sites' room,

@@ -30,7 +30,7 @@ with the track is kept; without one, the pair is a NoFix naming both.
 test cannot see a 30 cm survey error where two anchors overlap at the edges of their cones (each fix is 10–20 cm
 uncertain there). Every two anchors seen together therefore accumulate their fixes' difference (information
 weighted, forgotten over ``evidence_memory_s``); its mean is tested against its covariance plus both anchors'
-survey σ and ``bias_allowance_m`` (what a neighbour's echo and multipath leave that does not average out). Beyond
+survey σ and ``bias_allowance_m`` (what multipath and the fixes at the cones' edges leave that does not average out). Beyond
 the 0.9999 quantile, after ``evidence_min_pairs`` pairs, one of the two is *inconsistent with the site*: the one
 also inconsistent with another anchor, or else the one whose partner agrees with a confirmed third, or else the one
 farther from the track over those pairs. It is left out of every pose from then on and named (``rejected``, or a
@@ -246,8 +246,8 @@ class SiteLocalizer:
         track_speed_m_s: the fastest the drone flies: how far from the track a new pose may be, per second of age.
         scatter_window_s: each anchor's fixes over this long show what its covariance leaves out (0: not used), s.
         evidence_memory_s: what two anchors seen together say about each other is forgotten over this long, s.
-        bias_allowance_m: what the mean difference of two anchors' fixes may be without a fault (a neighbour's echo,
-            multipath that does not average out), m, on top of the survey's σ.
+        bias_allowance_m: what the mean difference of two anchors' fixes may be without a fault (multipath, the
+            cones' edges: what does not average out), m, on top of the survey's σ.
         evidence_min_pairs: pairs seen together before two anchors are found consistent or not.
         confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s (None: the
             closest two anchors' distance over ``track_speed_m_s``, at most ``memory_s``).
