@@ -2,7 +2,7 @@
 ``mifly localize --method ekf`` on its recording.
 
     .venv/bin/python benchmarks/bench_live_ekf.py [--seconds 20] [--seeds 3,4] [--frame-interval-ms 25]
-        [--imu-hz 200] [--unplug-at S]
+        [--imu-hz 200] [--unplug-at S] [--mistuned measK]
 
 Per run (each seed one rehearsal, the emulated boards and flight controller in their own processes, as `mifly
 rehearse` runs them), it prints:
@@ -18,6 +18,16 @@ rehearse` runs them), it prints:
 * **CPU** per IMU sample (the filter's propagation), per radar update (its update) and per observation (the
   localizer's per-frame DSP), thread CPU time of the pipeline thread measured live (p50/p99, µs);
 * the load average before and after (the machine is shared).
+
+``--mistuned measK`` runs each rehearsal with the live filter told measurement variances K times too small
+(``measurement_variance_scale`` and the σ floors: ``meas5`` as tests/test_ekf_fallback.py does; ``meas2`` leaves the
+monitor near its bound, so it switches back and forth), so that the consistency monitor says overconfident and the
+poses fall back to single-shot fixes (hw_docs/fusion.md §10, the fallback). It adds, per run: the poses sent
+from each source, the time in fallback, the switches (their position step in cm and in σ of the combined
+covariance, with or without ``reset_counter`` + 1), the 3D error and position NEES (3 = honest) of the poses sent
+from each source and of the filter's poses held meanwhile, the replay of the sent stream, and the CPU per
+single-shot fix. (The filter's settings are changed in the rehearsal's own process, by replacing
+``mifly.field.live_filter.filter_config_for``: rehearse has no option for a mis-tuned filter.)
 
 ``--cpu`` instead times the filter alone (the same synthetic flight, thread CPU time, three passes).
 ``--synthetic-outages`` instead drives the filter's step rule (mifly.core.ekf.live) with the seeded synthetic flight
@@ -62,13 +72,69 @@ def pct(e: np.ndarray, q: float):
     return round(float(np.percentile(e, q)) * 100, 2) if e.size else None
 
 
+#: the rehearsal's process with the live filter mis-tuned (--mistuned): argv[1] the variant, the rest mifly's argv
+_MISTUNED = r"""
+import math, sys
+from dataclasses import replace
+import mifly.field.live_filter as lf
+orig, variant = lf.filter_config_for, sys.argv[1]
+def mistuned(cal):
+    cfg, src = orig(cal)
+    k = 1.0 / float(variant[len("meas"):])
+    cfg = replace(cfg, measurement_variance_scale=cfg.measurement_variance_scale * k,
+                  range_sigma_floor_m=cfg.range_sigma_floor_m * math.sqrt(k),
+                  sin_sigma_floor=cfg.sin_sigma_floor * math.sqrt(k),
+                  radial_velocity_sigma_m_s=cfg.radial_velocity_sigma_m_s * math.sqrt(k),
+                  radial_velocity_sigma_floor_m_s=cfg.radial_velocity_sigma_floor_m_s * math.sqrt(k))
+    return cfg, src
+lf.filter_config_for = mistuned
+from mifly.cli.main import main
+sys.argv = ["mifly"] + sys.argv[2:]
+main(sys.argv[1:])
+"""
+
+
+def _rows_nees(reader, rows) -> float | None:
+    """Mean 3-dof position NEES (3 = honest) of valid pose rows against the rehearsal flight's truth."""
+    from mifly.field.rehearsal import flight_for
+
+    info = reader.metadata()["info"]["rehearsal"]
+    _, traj, _ = flight_for(int(info["seed"]), float(info["seconds"]))
+    ok = [r for r in rows if r["status"] == "fix"]
+    if not ok:
+        return None
+    t = np.array([r["t_s"] for r in ok]) - float(info["flight_t0_s"])
+    e = np.array([[r["x_m"], r["y_m"], r["z_m"]] for r in ok]) - traj.pose(t)[0]
+    keys = (("cov_xx_m2", "cov_xy_m2", "cov_xz_m2"), ("cov_xy_m2", "cov_yy_m2", "cov_yz_m2"),
+            ("cov_xz_m2", "cov_yz_m2", "cov_zz_m2"))
+    P = np.array([[[r[k] for k in row] for row in keys] for r in ok])
+    return round(float(np.mean(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0]))), 2)
+
+
+def fallback_report(reader, rows, s: dict, lf: dict) -> dict:
+    """The fallback of one run (--mistuned): sources, switches, errors and NEES by source, the sent stream's replay."""
+    fb = s["ekf"]["fallback"]
+    by = {}
+    for name in ("filter", "single", "held"):
+        sel = [r for r in rows if r.get("output") == name]
+        e = _errors(reader, sel)
+        by[name] = {"n": len(sel), "p50_cm": pct(e, 50), "p90_cm": pct(e, 90), "nees": _rows_nees(reader, sel)}
+    return {"sent": fb["sent"], "seconds_in_fallback": fb["seconds"], "switches": fb["switches"],
+            "switch_resets": fb["switch_resets"],
+            "switch_steps": [{"to": w["to"], "step_cm": None if w["step_m"] is None else round(w["step_m"] * 100, 2),
+                              "sigma": None if w["mahalanobis"] is None else round(w["mahalanobis"], 2),
+                              "reset": w["reset"]} for w in fb["recent_switches"]],
+            "by_output": by, "sent_stream_replay": lf["sent_stream"], "fallback_replay": lf["fallback"],
+            "cpu_per_single_fix_us": s["ekf"]["cpu_us"].get("per_single_fix")}
+
+
 def one_run(seed: int, seconds: float, interval_ms: float, imu_hz: float, unplug_at: float | None,
-            work: str) -> dict:
+            work: str, mistuned: str | None = None) -> dict:
     from mifly.flight_recording import FlightRecordingReader
     from mifly.offline.poses_csv import read_poses_csv
 
     rec = os.path.join(work, f"live-{seed}.mcap")
-    cmd = MIFLY + ["rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed), "--method", "ekf", "--imu-hz",
+    cmd = ([sys.executable, "-c", _MISTUNED, mistuned] if mistuned else MIFLY) + ["rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed), "--method", "ekf", "--imu-hz",
                    f"{imu_hz:g}", "--frame-interval-ms", f"{interval_ms:g}", "--record", rec, "--overwrite", "--json"]
     if unplug_at is not None:
         cmd += ["--unplug-at", f"{unplug_at:g}"]
@@ -120,6 +186,7 @@ def one_run(seed: int, seconds: float, interval_ms: float, imu_hz: float, unplug
         "from_acquisition_ms": s["stages_ms"]["from_acquisition"],
         "health": {k: e[k] for k in ("test_ratio", "accepted", "rejected", "initializations", "filter_resets")}
         | {"consistency": e["consistency"]["state"]},
+        **({"fallback": fallback_report(reader, read_poses_csv(ekf_csv), s, lf)} if mistuned else {}),
     }
 
 
@@ -178,9 +245,17 @@ def main(argv=None) -> int:
     ap.add_argument("--unplug-at", type=float, default=None, help="pull the H radar for 1 s at this time")
     ap.add_argument("--synthetic-outages", action="store_true", help="the step rule on the synthetic flight, one "
                     "and both radars out for 1 s (no rehearsal)")
+    ap.add_argument("--mistuned", default=None, metavar="measK", help="the live filter told measurement variances K "
+                    "times too small (e.g. meas5, meas2): the fallback")
     ap.add_argument("--cpu", action="store_true", help="the filter's CPU per IMU sample and per radar update on "
                     "the synthetic flight, one thread, nothing else (no rehearsal)")
     a = ap.parse_args(argv)
+    if a.mistuned is not None:
+        try:
+            if not a.mistuned.startswith("meas") or float(a.mistuned[4:]) <= 0:
+                raise ValueError
+        except ValueError:
+            ap.error(f"--mistuned must be measK with K > 0 (e.g. meas5), got {a.mistuned!r}")
     if a.cpu:
         cpu_only()
         return 0
@@ -190,7 +265,7 @@ def main(argv=None) -> int:
     seeds = [int(x) for x in a.seeds.split(",") if x.strip()]
     with tempfile.TemporaryDirectory() as work:
         for seed in seeds:
-            r = one_run(seed, a.seconds, a.frame_interval_ms, a.imu_hz, a.unplug_at, work)
+            r = one_run(seed, a.seconds, a.frame_interval_ms, a.imu_hz, a.unplug_at, work, a.mistuned)
             print(json.dumps(r))
             f, er, c = r["frames"], r["errors_cm"], r["cpu_us"]
             print(f"seed {seed}: {r['sent']} poses sent for {f['observed']} radar frames "
@@ -204,6 +279,14 @@ def main(argv=None) -> int:
                   f"{c['per_radar_update']['p50']}/{c['per_radar_update']['p99']} µs, per observation "
                   f"{c['per_observation']['p50']}/{c['per_observation']['p99']} µs (p50/p99); load {r['load']}",
                   file=sys.stderr)
+            if "fallback" in r:
+                fb = r["fallback"]
+                print(f"  fallback: sent {fb['sent']}, {fb['seconds_in_fallback']:.2f} s in fallback, "
+                      f"{fb['switches']} switches ({fb['switch_resets']} with a reset), steps {fb['switch_steps']}; "
+                      + "; ".join(f"{k} n {v['n']} p50/p90 {v['p50_cm']}/{v['p90_cm']} cm NEES {v['nees']}"
+                                  for k, v in fb["by_output"].items())
+                      + f"; sent stream replayed {fb['sent_stream_replay']['identical']}/"
+                        f"{fb['sent_stream_replay']['sent']}", file=sys.stderr)
     return 0
 
 

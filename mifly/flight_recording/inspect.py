@@ -48,7 +48,9 @@ class RecordingReport:
     unknown_lost: int = 0       # messages whose channel definition was lost
     end: dict | None = None
     live: dict | None = None    # {"fix", "nofix", "skipped"} of the live run's records (flight recordings; with
-    #                              --method ekf the live filter's poses: valid, not valid, frames too late to use)
+    #                              --method ekf the live filter's poses: valid, not valid, frames too late to use;
+    #                              and, when it fell back, "fallback_fixes", "fallback_sent": the single-shot fixes
+    #                              made in the fallback, and those sent)
     _wall0_ns: int | None = None
 
     @property
@@ -172,6 +174,11 @@ def inspect_recording(path) -> RecordingReport:
                 rep._wall0_ns = w0 if isinstance(w0, int) else None
             elif topic == END_TOPIC:
                 rep.end = obj
+            elif topic == FIX_TOPIC and isinstance(obj, dict) and obj.get("fallback"):
+                # --method ekf: a single-shot fix of the fallback (the filter's poses are counted below)
+                seen_fix = True
+                live["fallback_fixes"] = live.get("fallback_fixes", 0) + 1
+                live["fallback_sent"] = live.get("fallback_sent", 0) + bool(obj.get("sent"))
             elif topic == FIX_TOPIC and isinstance(obj, dict):
                 seen_fix = True
                 if obj.get("status") == "fix":
