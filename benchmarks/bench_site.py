@@ -12,6 +12,7 @@ searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_a
     .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
         [--seed 1] [--faults] [--survey] [--room]
     .venv/bin/python benchmarks/bench_site.py --cone [--standoff-m 2.5]
+    .venv/bin/python benchmarks/bench_site.py --coverage [--anchors 3] [--spacing-m 3]
     .venv/bin/python benchmarks/bench_site.py --static-bias [--standoff-m 2] [--seed 2]
 
 Prints a coverage map (anchors seen and availability per 0.5 m of corridor) and one JSON summary.
@@ -234,11 +235,23 @@ def main() -> None:
     ap.add_argument("--worlds", nargs="+", choices=("nominal", "room"), default=("nominal", "room"),
                     help="with --acceptance: the worlds to fly (room: each anchor's own clutter and multipath)")
     ap.add_argument("--cache", metavar="DIR", help="keep the simulated flights in DIR and reuse them")
+    ap.add_argument("--coverage", action="store_true",
+                    help="only: how many anchors each point in front of the wall sees (the planner's visibility "
+                         "model), for --anchors and --spacing-m")
     ap.add_argument("--cone", action="store_true",
                     help="only: one anchor's detection cone (a pass across it --standoff-m in front, facing its wall)")
     args = ap.parse_args()
     if args.acceptance:
         acceptance(args)
+        return
+    if args.coverage:
+        from mifly.sim.site_flight import corridor_site
+
+        text, counts = geometric_coverage(corridor_site(args.anchors, args.spacing_m))
+        print(f"{args.anchors} anchors {args.spacing_m:g} m apart: anchors seen, facing the wall")
+        print(text)
+        print(json.dumps({"anchors": args.anchors, "spacing_m": args.spacing_m,
+                          "counts": {str(k): v for k, v in counts.items()}}))
         return
     if args.cone:
         cone(args)
@@ -463,6 +476,25 @@ def acceptance(args):
         print_acceptance(name, acc, faults)
         result[name] = acc
     print(json.dumps(result, indent=1))
+
+
+def geometric_coverage(site, standoffs_m=(1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0), step_m=0.5):
+    """How many anchors each point in front of the wall sees, by the planner's visibility model (``mifly anchor
+    plan --site``: within ±45° of the radars' boresight and of the anchor's, 0.2–5 m), the drone level and facing
+    the wall: one row per standoff, one column per ``step_m`` along the wall from 1 m before the first anchor to
+    1 m past the last. Returns (text, {standoff: [counts]})."""
+    from mifly.core.site_plan import visibility
+
+    xs = [a.position_m[0] for a in site.anchors]
+    grid = np.arange(min(xs) - 1.0, max(xs) + 1.0 + 1e-9, step_m)
+    lines = ["standoff (m) \\ x (m) " + " ".join(f"{x:4.1f}" for x in grid)]
+    out = {}
+    for d in standoffs_m:
+        pos = np.stack([grid, np.full_like(grid, -d), np.zeros_like(grid)], axis=1)
+        n = visibility(site, pos, [0.0]).sum(axis=-1)[0]
+        out[d] = [int(v) for v in n]
+        lines.append(f"{d:12.1f}        " + " ".join(f"{v:4d}" for v in n))
+    return "\n".join(lines), out
 
 
 def cone(args, bin_deg=5.0):
