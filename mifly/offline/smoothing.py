@@ -325,7 +325,7 @@ def compare_live_outputs(outputs, recorded: list[dict], recorded_fixes: list[dic
                          velocities: dict | None = None) -> dict:
     """How a replay's outputs (:func:`replay_live_filter`) compare with the live run's records: the filter's poses
     with ``/ekf/pose`` (instant, validity, position, velocity, covariance, attitude and, where recorded, what the
-    fallback rule made of it: ``output``) and the fallback's single-shot fixes with the ``/fixes`` records marked
+    fallback rule made of it: ``output``) and the fallback's single-shot fixes with the ``/localizer/fix`` records marked
     ``fallback`` (instant, status, position, attitude, covariance, ``output`` and the velocity sent, given
     ``velocities``), each in order, bit for bit. ``{"poses", "recorded", "identical", "differing", "fallback":
     {"fixes", "recorded", "identical", "differing"}, "sent_stream": {"sent", "filter", "single", "identical"}}`` —
