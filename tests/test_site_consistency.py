@@ -107,3 +107,33 @@ def test_swapped_frequencies_are_never_averaged_in():
     assert all(not ({"A1", "A2"} & set(f.anchors)) for f, _ in poses)
     assert max(np.linalg.norm(f.position_m - t) for f, t in poses) < 0.15
     assert "A2" in loc.inconsistent
+
+
+def test_a_barely_detected_fix_is_not_fused_with_a_clearly_detected_one():
+    """At the edge of its cone an anchor is detected barely above its threshold: while another anchor is detected
+    clearly, it is left out and named; alone, it is used."""
+    from types import SimpleNamespace
+
+    site = corridor_site(2, 3.0)
+    loc = SiteLocalizer({"H": R256, "V": R256}, site)
+
+    class _Fixed:
+        def __init__(self, rel, ratio, seen=True):
+            self.rel, self.ratio, self.seen = np.asarray(rel, float), ratio, seen
+
+        def fix(self, t, _v, _imu):
+            if not self.seen:
+                return NoFix.of(t, "H", "anchor not detected")
+            o = SimpleNamespace(detection_ratio=self.ratio)
+            return PoseFix(t_s=t, position_m=self.rel, R_df_a=np.eye(3), rpy_rad=np.zeros(3),
+                           quat_wxyz=np.array([1.0, 0, 0, 0]), anchor_in_body_m=-self.rel,
+                           covariance_m2=np.eye(3) * 1e-4, snr_db={"H": 20.0, "V": 20.0},
+                           observations={"H": o, "V": o})
+
+    loc.localizers = {"A0": _Fixed([1.5, -2.0, 0.0], 9.0), "A1": _Fixed([-1.5, -2.0, 0.0], 1.4)}
+    f = loc.fix(0.0, None, None)
+    assert isinstance(f, SiteFix) and f.anchors == ("A0",)
+    assert f.rejected["A1"].startswith("not fused: detected at 1.40× its threshold")
+    loc.localizers["A0"].seen = False
+    f = loc.fix(0.08, None, None)
+    assert isinstance(f, SiteFix) and f.anchors == ("A1",)  # alone, the weak one is used (confirmed by take-over)

@@ -26,6 +26,11 @@ the anchor whose removal leaves the most consistent rest is rejected (a reflecti
 frequency or pose in the site file). With two that disagree, the one that agrees
 with the track is kept; without one, the pair is a NoFix naming both.
 
+**Barely detected** (``fuse_min_margin``). At the edge of an anchor's cone its detection statistic is barely above
+the threshold, where an estimator's errors leave their Cramér–Rao bound and the stated covariance (and even the
+scatter's) is too small in the tails. Such a fix (below twice the threshold, H or V) is not fused while another
+anchor is detected clearly; alone, it is used.
+
 **Consistency over the flight** (``evidence_memory_s``, ``bias_allowance_m``, ``evidence_min_pairs``). One pair's
 test cannot see a 30 cm survey error where two anchors overlap at the edges of their cones (each fix is 10–20 cm
 uncertain there). Every two anchors seen together therefore accumulate their fixes' difference (information
@@ -249,6 +254,8 @@ class SiteLocalizer:
         bias_allowance_m: what the mean difference of two anchors' fixes may be without a fault (multipath, the
             cones' edges: what does not average out), m, on top of the survey's σ.
         evidence_min_pairs: pairs seen together before two anchors are found consistent or not.
+        fuse_min_margin: a fix whose detection statistic is below this many times its threshold (H or V) is not
+            fused while another anchor's is at or above it.
         confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s (None: the
             closest two anchors' distance over ``track_speed_m_s``, at most ``memory_s``).
     """
@@ -256,7 +263,8 @@ class SiteLocalizer:
     def __init__(self, radar_configs: dict, site: Site, calibration: Calibration | None = None,
                  config: LocalizerConfig | None = None, *, consistency_p: float = 0.999, memory_s: float = 5.0,
                  track_speed_m_s: float = 2.0, scatter_window_s: float = 1.0, evidence_memory_s: float = 30.0,
-                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5, confirm_within_s: float | None = None):
+                 bias_allowance_m: float = 0.05, evidence_min_pairs: int = 5, confirm_within_s: float | None = None,
+                 fuse_min_margin: float = 2.0):
         if not isinstance(site, Site):
             raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
         if consistency_p not in CHI2_3:
@@ -269,6 +277,7 @@ class SiteLocalizer:
         for name, v, lo, hi in (("scatter_window_s", scatter_window_s, 0.0, 10.0),
                                 ("evidence_memory_s", evidence_memory_s, 1.0, 3600.0),
                                 ("bias_allowance_m", bias_allowance_m, 0.0, 1.0),
+                                ("fuse_min_margin", fuse_min_margin, 1.0, 100.0),
                                 ("confirm_within_s", 0.0 if confirm_within_s is None else confirm_within_s, 0.0,
                                  10.0)):
             if not (isinstance(v, (int, float)) and lo <= v <= hi):
@@ -280,6 +289,7 @@ class SiteLocalizer:
         self.scatter_window_s = float(scatter_window_s)
         self.evidence_memory_s, self.bias_allowance_m = float(evidence_memory_s), float(bias_allowance_m)
         self.evidence_min_pairs = int(evidence_min_pairs)
+        self.fuse_min_margin = float(fuse_min_margin)
         if confirm_within_s is None:
             # a wrong frequency puts the drone where another anchor's fix would: as far off as two anchors are
             # apart; a take-over refutes it while the track's reach is shorter than the closest two
@@ -427,6 +437,15 @@ class SiteLocalizer:
                              and (b if a == k else a) in self.confirmed), default=0.0)
                     left_out[k] = (f"not fused yet: being checked against the confirmed anchors in view "
                                    f"({n:.0f} of {self.evidence_min_pairs} pairs)")
+        # a fix detected barely above the threshold (the edge of its anchor's cone) has heavier tails than its
+        # covariance: it is not fused with one detected clearly
+        margin = {k: min(float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V"))
+                  for k in site_fixes}  # NaN (the baseline, or no observations): not judged
+        if any(margin[k] >= self.fuse_min_margin for k in site_fixes if k not in left_out):
+            for k in site_fixes:
+                if k not in left_out and margin[k] < self.fuse_min_margin:
+                    left_out[k] = (f"not fused: detected at {margin[k]:.2f}× its threshold, with an anchor detected "
+                                   f"above {self.fuse_min_margin:g}× in view")
         usable = {k: v for k, v in site_fixes.items() if k not in left_out}
         p, c, used, rejected = fuse_site_fixes(usable, consistency_p=self.consistency_p, previous=prev)
         rejected = dict(left_out, **rejected)
