@@ -29,7 +29,8 @@ with the track is kept; without one, the pair is a NoFix naming both.
 **Barely detected** (``fuse_min_margin``). At the edge of an anchor's cone its detection statistic is barely above
 the threshold, where an estimator's errors leave their Cramér–Rao bound and the stated covariance (and even the
 scatter's) is too small in the tails. Such a fix (below twice the threshold, H or V) is not fused while another
-anchor is detected clearly; alone, it is used.
+anchor is detected clearly; alone, it is used. An anchor fused in the last pose stays while above ¾ of that (1.5×),
+so the anchor set does not flicker at a cone's edge.
 
 **Consistency over the flight** (``evidence_memory_s``, ``bias_allowance_m``, ``evidence_min_pairs``). One pair's
 test cannot see a 30 cm survey error where two anchors overlap at the edges of their cones (each fix is 10–20 cm
@@ -255,7 +256,7 @@ class SiteLocalizer:
             cones' edges: what does not average out), m, on top of the survey's σ.
         evidence_min_pairs: pairs seen together before two anchors are found consistent or not.
         fuse_min_margin: a fix whose detection statistic is below this many times its threshold (H or V) is not
-            fused while another anchor's is at or above it.
+            fused while another anchor's is at or above it (¾ of it for an anchor fused in the last pose).
         confirm_within_s: an unconfirmed anchor may take over alone from a pose at most this old, s (None: the
             closest two anchors' distance over ``track_speed_m_s``, at most ``memory_s``).
     """
@@ -303,6 +304,7 @@ class SiteLocalizer:
         self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
         self._history: dict = {a.id: [] for a in site.anchors}  # recent (t, position, covariance) per anchor
         self._evidence: dict = {}  # {(id, id) in site order: _PairEvidence}
+        self._last_used: set = set()  # the anchors of the last pose
         #: {anchor id: why it is left out} — anchors whose fixes disagree with the others' over many pairs
         self.inconsistent: dict = {}
         #: {anchor id: how it was confirmed} — the anchors of the flight's first pose, and every anchor since found
@@ -441,9 +443,11 @@ class SiteLocalizer:
         # covariance: it is not fused with one detected clearly
         margin = {k: min(float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V"))
                   for k in site_fixes}  # NaN (the baseline, or no observations): not judged
+        # hysteresis: an anchor fused in the last pose stays while above ¾ of the margin (no flicker at the edge)
+        need = {k: self.fuse_min_margin * (0.75 if k in self._last_used else 1.0) for k in site_fixes}
         if any(margin[k] >= self.fuse_min_margin for k in site_fixes if k not in left_out):
             for k in site_fixes:
-                if k not in left_out and margin[k] < self.fuse_min_margin:
+                if k not in left_out and margin[k] < need[k]:
                     left_out[k] = (f"not fused: detected at {margin[k]:.2f}× its threshold, with an anchor detected "
                                    f"above {self.fuse_min_margin:g}× in view")
         usable = {k: v for k, v in site_fixes.items() if k not in left_out}
@@ -474,6 +478,7 @@ class SiteLocalizer:
                     self.confirmed[k] = (f"took over from the pose {t_fix - self._previous[0]:.2f} s before, "
                                          "within its reach")
         self._previous = (float(t_fix), p, c)
+        self._last_used = set(used)
         snr = {n: max(float(singles[k].snr_db[n]) for k in used) for n in ("H", "V")}
         return SiteFix(t_s=float(t_fix), position_m=p, R_df_a=first.R_df_a, rpy_rad=first.rpy_rad,
                        quat_wxyz=first.quat_wxyz, anchor_in_body_m=first.anchor_in_body_m, covariance_m2=c,
