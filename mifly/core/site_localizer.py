@@ -16,15 +16,16 @@ survey's ``diag(σ_position²)``.
 **An honest covariance** (``scatter_window_s``, :func:`scatter_excess`). A single-anchor fix states the noise of its
 own frame pair; multipath adds an error the estimator does not model (in the simulated room of the corridor
 benchmark, fixes within 20° of boresight have a median NEES of 116 against their stated covariance, χ²(3)'s being
-2.37: ``benchmarks/bench_site.py --acceptance``) and which changes from pair to pair as the paths' phases do. Each anchor's fixes over the last second are fitted with a quadratic in
-time (the drone's own motion); what their residuals scatter beyond the stated covariances (the positive part of the
-difference) is added to every new fix's covariance, so the fusion weighs the anchors by what they really give.
+2.37: ``benchmarks/bench_site.py --acceptance``) and which changes from pair to pair as the paths' phases do. Each
+anchor's fixes over the last second are fitted with a quadratic in time (the drone's own motion); what their
+residuals scatter beyond the stated covariances (the positive part of the difference) is added to every new fix's
+covariance, so the fusion weighs the anchors by what they really give.
 
 **Fusion** (``fuse_site_fixes``): covariance-weighted (information) mean of the anchors' site-frame fixes. With
-three or more, the set's residual χ² (3(n−1) degrees of freedom) is tested at ``consistency_p``; while it fails,
-the anchor whose removal leaves the most consistent rest is rejected (a reflection taken for the anchor, a wrong
-frequency or pose in the site file). With two that disagree, the one that agrees
-with the track is kept; without one, the pair is a NoFix naming both.
+three or more, the set's residual χ² (3(n−1) degrees of freedom) is tested at ``consistency_p``; while it fails, the
+anchor whose removal leaves the most consistent rest is rejected (a reflection taken for the anchor, a wrong
+frequency or pose in the site file). With two that disagree, the one that agrees with the track is kept; without
+one, the pair is a NoFix naming both.
 
 **Barely detected** (``fuse_min_margin``). At the edge of an anchor's cone its detection statistic is barely above
 the threshold, where an estimator's errors leave their Cramér–Rao bound and the stated covariance (and even the
@@ -35,22 +36,22 @@ so the anchor set does not flicker at a cone's edge.
 **Consistency over the flight** (``evidence_memory_s``, ``bias_allowance_m``, ``evidence_min_pairs``). One pair's
 test cannot see a 30 cm survey error where two anchors overlap at the edges of their cones (each fix is 10–20 cm
 uncertain there). Every two anchors seen together therefore accumulate their fixes' difference (information
-weighted, forgotten over ``evidence_memory_s``); its mean is tested against its covariance plus both anchors'
-survey σ and ``bias_allowance_m`` (what multipath and the fixes at the cones' edges leave that does not average out). Beyond
-the 0.9999 quantile, after ``evidence_min_pairs`` pairs, one of the two is *inconsistent with the site*: the one
-also inconsistent with another anchor, or else the one whose partner agrees with a confirmed third, or else the one
-farther from the track over those pairs. It is left out of every pose from then on and named (``rejected``, or a
+weighted, forgotten over ``evidence_memory_s``); its mean is tested against its covariance plus both anchors' survey
+σ and ``bias_allowance_m`` (what multipath and the fixes at the cones' edges leave that does not average out).
+Beyond the 0.9999 quantile, after ``evidence_min_pairs`` pairs, one of the two is *inconsistent with the site*: the
+one also inconsistent with another anchor, or else the one whose partner agrees with a confirmed third, or else the
+one farther from the track over those pairs. It is left out of every pose from then on and named (``rejected``, or a
 NoFix "anchors inconsistent with the site"), until its fixes agree again.
 
 **Confirmation** (``confirm_within_s``). The anchors of the flight's first pose are *confirmed*; so is every anchor
 later found consistent with a confirmed one over ``evidence_min_pairs`` pairs seen together, or taking over (alone)
 from a pose at most ``confirm_within_s`` old within the track's reach — by default the closest two anchors' distance
 over ``track_speed_m_s``: an entry with another anchor's frequencies puts the drone as far off as two anchors are
-apart, beyond the reach of so recent a pose. While a confirmed anchor is in view, an
-unconfirmed one is compared with it but not fused ("not fused yet"). An unconfirmed anchor with no confirmed one in
-view and no recent pose to take over from gives no pose (NoFix "anchors not confirmed"): a wrong entry — another
-anchor's frequencies, a moved anchor — would show nowhere else. So the anchors beyond a faulty one along a corridor
-are not confirmed either in that flight, and the NoFix says why.
+apart, beyond the reach of so recent a pose. While a confirmed anchor is in view, an unconfirmed one is compared
+with it but not fused ("not fused yet"). An unconfirmed anchor with no confirmed one in view and no recent pose to
+take over from gives no pose (NoFix "anchors not confirmed"): a wrong entry — another anchor's frequencies, a moved
+anchor — would show nowhere else. So the anchors beyond a faulty one along a corridor are not confirmed either in
+that flight, and the NoFix says why.
 
 **The track** (``SiteLocalizer``): the last fused pose, held for ``memory_s``; the drone may have flown up to
 ``track_speed_m_s · Δt`` since (a hard radius: the part of a difference beyond it is tested against both
@@ -441,8 +442,10 @@ class SiteLocalizer:
                                    f"({n:.0f} of {self.evidence_min_pairs} pairs)")
         # a fix detected barely above the threshold (the edge of its anchor's cone) has heavier tails than its
         # covariance: it is not fused with one detected clearly
-        margin = {k: min(float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V"))
-                  for k in site_fixes}  # NaN (the baseline, or no observations): not judged
+        margin = {}  # the smaller of H's and V's detection statistic over its threshold; NaN (the baseline): not judged
+        for k in site_fixes:
+            r = [float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V")]
+            margin[k] = float("nan") if any(np.isnan(r)) else min(r)
         # hysteresis: an anchor fused in the last pose stays while above ¾ of the margin (no flicker at the edge)
         need = {k: self.fuse_min_margin * (0.75 if k in self._last_used else 1.0) for k in site_fixes}
         if any(margin[k] >= self.fuse_min_margin for k in site_fixes if k not in left_out):
