@@ -137,3 +137,12 @@ def test_a_barely_detected_fix_is_not_fused_with_a_clearly_detected_one():
     loc.localizers["A0"].seen = False
     f = loc.fix(0.08, None, None)
     assert isinstance(f, SiteFix) and f.anchors == ("A1",)  # alone, the weak one is used (confirmed by take-over)
+
+
+def test_take_over_window_is_the_closest_anchors_distance_over_the_track_speed():
+    """A wrong frequency puts the drone as far off as two anchors are apart: a take-over refutes it while the track
+    cannot have flown that far."""
+    assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(3, 3.0)).confirm_within_s == 1.5
+    assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(2, 5.0), track_speed_m_s=4.0).confirm_within_s == 1.25
+    assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(1)).confirm_within_s == 5.0  # memory_s
+    assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(2, 3.0), confirm_within_s=0.4).confirm_within_s == 0.4
