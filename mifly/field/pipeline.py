@@ -694,6 +694,8 @@ class LivePipeline:
         filter already made of its frames, as ``--method single`` makes it — recorded as a ``fix`` step and given to
         the fallback rule; sent when the rule passes it on (in the fallback), else kept as the latest."""
         stage = self._ekf
+        if not stage.rule.config.enabled:  # the filter's poses are sent whatever the monitor says
+            return
         t_mid = 0.5 * (pair.t_h_s + pair.t_v_s)
         if self.clock() - pair.t_ready_s > self.config.max_fix_age_s:  # a fix from it would be stale
             stage.fallback_unfixed["stale pair"] = stage.fallback_unfixed.get("stale pair", 0) + 1

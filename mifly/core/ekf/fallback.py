@@ -3,9 +3,9 @@ filter's covariance is overconfident — the single-shot fixes (hw_docs/fusion.m
 
 :class:`FallbackRule` is pure: it sees, in the order the live loop made them, every pose of the live filter
 (:meth:`FallbackRule.filter_pose`) and the single-shot fix of every H/V pair (:meth:`FallbackRule.pair_fix`,
-:meth:`FallbackRule.catch_up`),
-and answers each with a :class:`Choice`: pass it on to the send gate or hold it, and, for the first pose of a source
-after a switch, the :class:`Switch` with the position step and whether it needs ``reset_counter`` + 1. The same
+:meth:`FallbackRule.catch_up`), and answers each with a :class:`Choice`: pass it on to the send gate or hold it,
+and, for the first pose of a source after a switch, the :class:`Switch` with the position step and whether it needs
+``reset_counter`` + 1. The same
 sequence (recorded: the filter's steps and the ``fix`` steps, :mod:`mifly.core.ekf.live`) gives the same choices —
 ``mifly localize --method ekf`` reproduces the stream sent, the fallback included.
 
