@@ -203,7 +203,8 @@ def test_the_fallback_sends_single_shot_fixes_live(fallback_run):
     assert fb["state"] == "single" and fb["entered"] >= 1 and fb["seconds"] > 1.0
     assert fb["sent"]["single"] > 30 and fb["sent"]["filter"] + fb["sent"]["single"] == s["sent"]
     assert s["stale_sent"] == 0 and s["errors"]["3d"]["p50"] < 0.05
-    assert fb["recent_switches"][0]["to"] == "single" and fb["recent_switches"][0]["mahalanobis"] < 4.1
+    w = fb["recent_switches"][0]  # a reset only for a step beyond the noise
+    assert w["to"] == "single" and w["reset"] == (w["mahalanobis"] > math.sqrt(FallbackConfig().jump_bound))
     assert "SINGLE-SHOT FIXES" in fallback_status(e) and "switches" in fallback_status(e)
     r = FlightRecordingReader(rec)
     singles = [x for x in r.fixes() if x.get("fallback")]
