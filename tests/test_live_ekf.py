@@ -317,3 +317,17 @@ def test_localize_refuses_live_steps_naming_a_frame_the_recording_lacks(tmp_path
     code, out, err = run(["localize", str(path), "--method", "ekf"], capsys)
     assert code == 9 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert "radar V's frame 7" in err
+
+
+def test_status_and_summary_lines_say_when_single_shot_fixes_are_sent():
+    from mifly.cli.run import ekf_line, ekf_status
+
+    e = {"valid": 10, "poses": 12, "imu_samples": 400, "test_ratio": {"p50": 0.5, "p99": 2.0},
+         "consistency": {"state": "overconfident", "trusted": False},
+         "fallback": {"state": "single", "sent": {"filter": 3, "single": 9}, "seconds": 1.25, "switches": 1,
+                      "switch_resets": 0}}
+    for line in (ekf_status(e), ekf_line(e)):
+        assert "sending SINGLE-SHOT FIXES (fallback); sent 3 filter / 9 single-shot, 1.2 s in fallback" in line
+    back = dict(e, fallback=dict(e["fallback"], state="filter"))
+    assert "sending filter;" in ekf_status(back)
+    assert "sending" not in ekf_status({k: v for k, v in e.items() if k != "fallback"})

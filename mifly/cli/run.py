@@ -179,7 +179,15 @@ def ekf_status(e: dict, rich: bool = False) -> str:
     return (f"{e.get('valid', 0)}/{e.get('poses', 0)} poses valid, {e.get('imu_samples', 0)} IMU samples; test ratio "
             f"p50 {_fmt(tr.get('p50'), '.2f')} p99 {_fmt(tr.get('p99'), '.2f')}, {e.get('rejected', 0)} rejected, "
             f"{e.get('initializations', 0)} initializations, {e.get('filter_resets', 0)} resets; consistency "
-            f"{c.get('state', 'unknown')}" + warn)
+            f"{c.get('state', 'unknown')}" + warn + _fallback_phrase(e))
+
+
+def _fallback_phrase(e: dict) -> str:
+    """"; sending …" from the ekf health's ``fallback`` (single-shot fixes while the filter is not trusted)."""
+    from mifly.field.live_filter import fallback_status
+
+    text = fallback_status(e)
+    return f"; {text}" if text else ""
 
 
 @contextlib.contextmanager
@@ -592,7 +600,7 @@ def ekf_line(ekf: dict) -> str:
             f"{ekf.get('imu_samples', 0)} IMU samples); updates {ekf.get('accepted', 0)} accepted, "
             f"{ekf.get('rejected', 0)} rejected, innovation test ratio p50 {fmt(tr.get('p50'))} / p99 "
             f"{fmt(tr.get('p99'))}; initializations {ekf.get('initializations', 0)}, resets "
-            f"{ekf.get('filter_resets', 0)}; consistency {c.get('state', 'unknown')}")
+            f"{ekf.get('filter_resets', 0)}; consistency {c.get('state', 'unknown')}" + _fallback_phrase(ekf))
 
 
 def parse_origin(text: str | None):
