@@ -158,6 +158,7 @@ def main() -> None:
                "rt_priority": args.rt_priority,
                "observed_ahead_share": round(s.observed_ahead / s.pairs, 3) if s.pairs else None,
                "priority_events": [e["detail"] for e in s.events if e.get("kind") == "priority"],
+               "gc": dict(s.gc),
                "load_avg_1min": os.getloadavg()[0]}
         out["velocity"] = velocity_errors(r, args.seed, args.seconds)
         if args.compare_offline:
