@@ -203,7 +203,8 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
     # a pose per radar frame: every valid one sent; the rest counted by reason (a loaded host delivers frames late:
     # "stale: frame …", then the covariance bound — never a stale pose sent)
     assert s["stale_sent"] == 0 and s["sent"] == e["valid"] == s["fixes"] and s["sent"] >= 0.5 * s["pairs"]
-    assert e["poses"] >= e["frames"] and sum(s["nofix"].values()) == e["poses"] - e["valid"]
+    # (a run may stop with its last frames still waiting for an IMU sample past them: they get no pose)
+    assert e["poses"] >= e["frames"] - e["frames_waiting"] and sum(s["nofix"].values()) == e["poses"] - e["valid"]
     assert s["velocity"]["sent"] == s["sent"]                      # each with the filter's velocity
     assert s["errors"]["3d"]["p50"] < 0.03
     assert e["cpu_us"]["per_imu_sample"]["n"] == e["imu_samples"]

@@ -38,8 +38,12 @@ def test_localize_on_the_site_recording_rebuilds_the_live_poses(site_run, capsys
     code, out, err = run(["localize", str(rec), "--json"], capsys)
     assert code == 0, err
     d = json.loads(out)
+    live_fixes = json.loads(proc.stdout)["fixes"]
+    if "live" not in d:  # only when the live run made a different number of fixes
+        assert d["fixes"] == live_fixes
+        return
     live = d["live"]
-    assert live["lost_fixes"] == 0 and live["fixes"] == json.loads(proc.stdout)["fixes"]
+    assert live["lost_fixes"] == 0 and live["fixes"] == live_fixes
     assert d["fixes"] == live["fixes"] + live["skipped_fixed"]  # what the live run skipped as late fixes here
 
 

@@ -454,7 +454,8 @@ class LiveFilter:
     def health(self, recent: int | None = None) -> dict:
         """The filter's health for a status or summary: ``test_ratio`` p50/p99 (each radar update's NIS over its
         gate: above 1 = rejected), ``accepted``, ``rejected`` (gated), ``doppler_rejected``, ``initializations``,
-        ``filter_resets`` (IMU gaps), ``consistency`` (state, mean NIS per dof, reason), counts of poses."""
+        ``filter_resets`` (IMU gaps), ``consistency`` (state, mean NIS per dof, reason), counts of poses;
+        ``frames_waiting``: radar frames queued for an IMU sample past them (at the end of a run: never applied)."""
         s = self.stats
         r = np.asarray(s.test_ratios, dtype=float)
         v = self.filter.consistency()
@@ -465,6 +466,7 @@ class LiveFilter:
                 "observations": s.observations, "no_detection": s.no_detection, "expiries": s.expiries,
                 "poses": s.poses, "valid": s.valid, "coast": s.coast, "above_bound": s.above_bound,
                 "imu_stalled": s.imu_stalled, "stale": s.stale,
+                "frames_waiting": sum(1 for item in self._queue if item[3] == "obs"),
                 "consistency": {"state": v.state,
                                 "mean_nis_per_dof": None if not math.isfinite(v.mean_per_dof)
                                 else round(float(v.mean_per_dof), 4),
