@@ -6,8 +6,9 @@ freeze before the first frame), runs alternating in one process so that a load c
 
 Per run: the collections of each generation while streaming, the longest pause, the run's latency p99 (frame
 arrival → bytes written) and pair-ready → bytes written p99; then the medians per arm. The emulated flight
-controller runs in its own process, as `rehearse` does by default. Each run is a process of its own (as a real
-`mifly rehearse` is: the collector's state carries over from one run to the next within a process).
+controller runs in its own process and the pipeline at real-time priority 20, `rehearse`'s defaults: each run is
+the real command, `mifly rehearse … --json`, in a process of its own (as a real run is: the collector's state
+carries over from one run to the next within a process, and depends on what the process imported).
 """
 from __future__ import annotations
 
@@ -18,10 +19,8 @@ import statistics
 import subprocess
 import sys
 
-from mifly.cli.run import cli_board_access
 from mifly.field import pipeline
 from mifly.field.quiet_heap import QuietHeap
-from mifly.field.rehearsal import rehearse
 
 
 class _CountOnly(QuietHeap):
@@ -44,11 +43,25 @@ class _CountOnly(QuietHeap):
 
 
 def child(arm: str, seconds: float, frame_interval_ms: float, seed: int) -> None:
-    """One run in this process, one JSON row on stdout."""
+    """One run of the real command (``mifly rehearse … --json``, its defaults: real-time priority 20, the autopilot
+    in its own process) in this process, one JSON row on stdout."""
+    import contextlib
+    import io
+
+    from mifly.cli.main import main as cli_main
+
     pipeline.QuietHeap = QuietHeap if arm == "frozen" else _CountOnly
-    res = rehearse(seconds, seed=seed, board_access=cli_board_access(), fc_process=True,
-                   frame_interval_s=frame_interval_ms / 1e3)
-    j = res.to_json()
+    buf = io.StringIO()
+    code = 0
+    with contextlib.redirect_stdout(buf):
+        try:
+            cli_main(["rehearse", "--seconds", repr(seconds), "--seed", str(seed), "--frame-interval-ms",
+                      repr(frame_interval_ms), "--json"])
+        except SystemExit as exc:
+            code = exc.code or 0
+    if code not in (0, 12):  # 12: fell behind (the summary is printed first)
+        raise SystemExit(f"mifly rehearse exited {code}")
+    j = json.loads(buf.getvalue().strip().splitlines()[-1])
     g = j["gc"]
     print(json.dumps({"gen2": g["collections"][2], "gen1": g["collections"][1], "pause_ms": g["longest_pause_ms"],
                       "p99_ms": j["latency_ms"]["p99"], "from_ready_p99_ms": j["stages_ms"]["from_ready"]["p99"],

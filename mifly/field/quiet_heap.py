@@ -4,7 +4,7 @@ Why: the collector's oldest generation is scanned when enough objects have survi
 every tracked object of the process — the modules of numpy, scipy, numba and the toolkit, the compiled kernels'
 dispatchers, the simulator's flight in a rehearsal. Measured in ``mifly rehearse --seconds 20`` (25 ms frames, the
 collector's callbacks timing each collection while streaming): a full collection of 80 and of 191 ms in two of
-four runs (whether one falls into the stream depends on the collector's counters at start-up), a pause of the whole
+seven runs (whether one falls into the stream depends on the collector's counters at start-up), a pause of the whole
 process — the pipeline thread, the radar readers, the MAVLink receiver — that delays a
 handful of pairs by up to its length and sets the run's latency p99. Everything alive when streaming starts is
 start-up state that lives to the end, so :class:`QuietHeap` collects once before the first frame and freezes
