@@ -2,7 +2,7 @@
 import gc
 
 from mifly.field.pipeline import RunSummary
-from mifly.field.quiet_heap import QuietHeap
+from mifly.field.quiet_heap import OLDEST_THRESHOLD_WHILE_STREAMING, QuietHeap
 
 
 class _Cycle:
@@ -12,15 +12,19 @@ class _Cycle:
 
 def test_enter_freezes_what_is_alive_and_exit_unfreezes_it():
     assert gc.get_freeze_count() == 0
+    before = gc.get_threshold()
     heap = QuietHeap().enter()
     try:
         assert gc.get_freeze_count() > 0  # the start-up state is out of the collector's scans
+        assert gc.get_threshold() == (before[0], before[1], OLDEST_THRESHOLD_WHILE_STREAMING)  # no full collection
         assert heap.freeze_s > 0.0
         assert heap.enter() is heap and gc.callbacks.count(heap._callback) == 1  # idempotent
     finally:
         heap.exit()
     assert gc.get_freeze_count() == 0 and heap._callback not in gc.callbacks
+    assert gc.get_threshold() == before
     heap.exit()  # a second exit is harmless
+    assert gc.get_threshold() == before
 
 
 def test_collections_while_streaming_are_counted_with_the_longest_pause():
