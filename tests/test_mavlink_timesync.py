@@ -123,3 +123,28 @@ def test_bad_arguments():
         TimeSync(max_rtt_s=0)
     with pytest.raises(ValueError, match="t_fc_s"):
         TimeSync().add_exchange(0.0, float("nan"), 0.001)
+
+
+def _simulated_clock_exchanges(ts, t_step_s=40.0, rate_after=0.97):
+    """TIMESYNC exchanges every 0.2 s with a simulated autopilot whose clock runs at host rate, then from
+    ``t_step_s`` at ``rate_after`` (PX4 SITL's clock slowing with the computer's load), 1 ms round trips."""
+    fc = lambda t: t if t < t_step_s else t_step_s + rate_after * (t - t_step_s)  # noqa: E731
+    for k in range(int(60.0 / 0.2)):
+        t = 0.2 * k
+        ts.add_exchange(t, fc(t + 0.0005), t + 0.001)
+    return fc
+
+
+def test_a_short_window_follows_a_simulated_clock_whose_rate_changes():
+    """--timesync-window-s: the 30-s default fits a crystal's steady rate; 20 s after a 3 % rate step it still puts
+    the autopilot's samples about 50 ms off, where a 3-s window is within a few milliseconds."""
+    from mifly.core.timesync import TimeSync
+    from mifly.field.sitl.loop import SITL_TIMESYNC_WINDOW_S
+
+    errors = {}
+    for window in (30.0, SITL_TIMESYNC_WINDOW_S):
+        ts = TimeSync(window_s=window)
+        fc = _simulated_clock_exchanges(ts)
+        t_host = 59.8  # a sample stamped by the autopilot now, mapped back to the host's clock
+        errors[window] = abs(ts.fc_to_host_s(fc(t_host)) - t_host)
+    assert errors[30.0] > 0.03 and errors[SITL_TIMESYNC_WINDOW_S] < 0.005, errors

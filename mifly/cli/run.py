@@ -170,6 +170,13 @@ def status_lines(s: dict) -> list[str]:
     return lines
 
 
+def _timesync(window_s: float):
+    """The flight controller's clock mapping over ``window_s`` (``--timesync-window-s``)."""
+    from mifly.core.timesync import TimeSync
+
+    return TimeSync(window_s=float(window_s))
+
+
 def ekf_status(e: dict, rich: bool = False) -> str:
     """The live filter's health in one status row (``--method ekf``): poses valid, IMU samples, the innovation test
     ratios, rejected updates, (re-)initializations, resets, the consistency monitor's verdict."""
@@ -444,6 +451,11 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @click.option("--frame-interval-ms", type=FRAME_INTERVAL_MS, default=None,
               help="Both radars' automatic-trigger interval (default: each board's minimum).")
 @click.option("--overwrite", is_flag=True, help="Replace the --record file if it exists.")
+@click.option("--timesync-window-s", "timesync_window_s", type=FiniteFloat(1, 300), default=30.0, show_default=True,
+              help="How far back the flight controller's clock mapping looks (TIMESYNC exchanges, 5 a second). A "
+                   "real autopilot's crystal runs at a steady rate, which the default fits; a simulated one (PX4 SITL) "
+                   "speeds up and slows down with the computer's load, and a short window follows it "
+                   "(hw_docs/flight-controller.md).")
 @click.option("--imu-hz", "imu_hz", type=FiniteFloat(0, 1000), default=0.0, show_default=True,
               help="Ask the flight controller for HIGHRES_IMU at this rate with MAV_CMD_SET_MESSAGE_INTERVAL (0 = "
                    "not requested; asked again whenever the link comes back). The --record recording keeps every "
@@ -463,8 +475,8 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
-        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, imu_hz, method,
-        rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose):
+        anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, timesync_window_s, imu_hz,
+        method, rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -516,7 +528,9 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             stop=stop, on_status=display.update, signing_key=signing_key, target=target,
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
                             imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority),
-                            on_notice=cli_notice, **({"method": method} if method != "single" else {}))
+                            on_notice=cli_notice, **({"method": method} if method != "single" else {}),
+                            **({} if timesync_window_s == 30.0 else {"link_kwargs": {
+                                "link_timeout_s": 0.5, "timesync": _timesync(timesync_window_s)}}))
     from mifly.field.session import trust_json
 
     out = summary.to_json()

@@ -125,6 +125,11 @@ class SitlSettings:
         self.companion_url = self.companion_url or urls["companion"]
 
 
+#: The clock mapping's window for a simulated autopilot, s: PX4 SIH's clock ran 3 % slow against the host's over a
+#: loaded 80-s flight and stepped by 0.5 s within seconds, which the 30-s default trailed by 0.15 s and more.
+SITL_TIMESYNC_WINDOW_S = 3.0
+
+
 def fell_behind(summary: dict | None, boards: dict) -> bool:
     """Whether the loop fell behind: `mifly run` lost pairs to lateness — a full backlog, too old when their turn
     came, or frames the boards delivered late against their schedule, as `run` itself counts it
@@ -367,6 +372,7 @@ def _run_argv(settings: SitlSettings, boards: dict, scenario, record: str, headi
             "--anchor-v-hz", repr(float(scenario.anchor.f_v_hz)), "--calibration", settings.calibration_file,
             "--anchor-heading-deg", repr(float(heading_deg)),
             "--frame-interval-ms", repr(round(settings.frame_interval_s * 1e3, 6)),
+            "--timesync-window-s", repr(float(SITL_TIMESYNC_WINDOW_S)),
             "--record", record, "--overwrite", "--json"]
     if settings.run_foxglove is not None:
         argv += ["--foxglove", settings.run_foxglove]
