@@ -109,6 +109,12 @@ class Site:
         return np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
 
 
+
+#: The farthest range a site's frequencies are planned and checked for by default (``mifly anchor plan``'s), m: a
+#: live run searches its anchors up to here when no localizer configuration says otherwise.
+PLANNED_MAX_RANGE_M = 5.0
+
+
 def _fail(where: str, field_name: str, msg: str):
     raise SiteError(f"{where}: {field_name}: {msg}")
 
@@ -242,7 +248,7 @@ def site_from_document(doc, where: str = "site") -> Site:
     return site
 
 
-def check_site_frequencies(site: Site, radar=None, *, max_range_m: float = 5.0, where: str = "site",
+def check_site_frequencies(site: Site, radar=None, *, max_range_m: float = PLANNED_MAX_RANGE_M, where: str = "site",
                            **planner_options) -> None:
     """Refuse (:class:`SiteError`) a site whose anchors' frequencies collide or that the radars' chirp ``radar``
     (a ``radar_hal.config.ChirpConfig``; None: the planner's default) cannot resolve up to ``max_range_m``: every

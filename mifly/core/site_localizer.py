@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mifly.core.calibration_record import Calibration
+from mifly.core.dsp.spectra import chi2_ppf
 from mifly.core.fix import NoFix, PoseFix
 from mifly.core.imu import ImuLog
 from mifly.core.localizer import Localizer
@@ -130,9 +131,6 @@ def fuse_site_fixes(fixes: dict, *, consistency_p: float = 0.999, previous: tupl
     Returns ``(position (3,), covariance (3, 3), used ids (tuple), rejected {id: reason})``; position None when two
     anchors disagree and nothing tells which is right (``rejected`` then names both).
     """
-    from scipy import special  # χ² quantile below by the function scipy.stats calls (that module: ~1 s to import,
-    # which a live run would pay at its first fused pose)
-
     if consistency_p not in CHI2_3:
         raise ValueError(f"consistency_p must be one of {sorted(CHI2_3)}, got {consistency_p!r}")
     ids = list(fixes)
@@ -141,7 +139,7 @@ def fuse_site_fixes(fixes: dict, *, consistency_p: float = 0.999, previous: tupl
     rejected = {}
     while len(ids) >= 3:
         x2, _ = _chi2(ids, fixes)
-        limit = 2.0 * float(special.gammaincinv(1.5 * (len(ids) - 1), consistency_p))  # chi2.ppf(p, 3(n − 1))
+        limit = chi2_ppf(consistency_p, 3 * (len(ids) - 1))
         if x2 <= limit:
             break
         best = min(ids, key=lambda k: _chi2([j for j in ids if j != k], fixes)[0])

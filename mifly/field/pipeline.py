@@ -549,12 +549,7 @@ class LivePipeline:
         d = self.gate.decide(pair.seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
         sent, t_sent, vel = False, None, None
         out = self.output()
-        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
-                and outcome.t_s - self._last_sent_fix_s < out.min_interval_s:
-            self.rate_limited += 1
-            d = Decision(False, f"rate limit: {(outcome.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
-                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
-                         d.reset_counter)
+        d = self._rate_limited(d, outcome.t_s, out)
         if d.send:
             if self.config.send_velocity and out.message == "odometry":
                 vel = self.velocity.update(outcome.t_s, outcome.position_m, outcome.covariance_m2, restart=d.reset)
@@ -562,21 +557,13 @@ class LivePipeline:
             if res is not None and getattr(res, "sent", False):
                 sent = True
                 t_sent = float(res.t_write_s)
-                self.gate.commit(d, pair.seq, outcome.t_s)
-                self._last_sent_fix_s = outcome.t_s
-                self.stale.written(pair.seq, outcome.t_s, pair.t_ready_s, t_sent)
-                self.sent += 1
-                self.velocity_sent += vel is not None
-                self.latency_s.append(t_sent - pair.t_ready_s)
+                self._written(d, pair.seq, outcome.t_s, pair.t_ready_s, t_sent, vel is not None)
                 t_paired = pair.t_ready_s if t_paired_s is None else t_paired_s
                 for k, v in (("pairing", t_paired - pair.t_ready_s), ("wait", t_start - t_paired),
                              ("attitude", t_att - t_start), ("fix", t_done - t_att), ("send", t_sent - t_done),
                              ("total", t_sent - pair.t_ready_s), ("from_ready", t_sent - t_paired),
                              ("from_acquisition", t_sent - max(pair.t_h_s, pair.t_v_s))):
                     self.stages_s[k].append(v)
-                self.reset_counters.append(d.reset_counter)
-                if d.reset:
-                    self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
             else:
                 d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
                 vel = None
@@ -653,12 +640,7 @@ class LivePipeline:
         self._ekf_seq += 1
         d = self.gate.decide(self._ekf_seq, pose.t_s, t_ready, now, link_up)
         out = self.output()
-        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
-                and pose.t_s - self._last_sent_fix_s < out.min_interval_s:
-            self.rate_limited += 1
-            d = Decision(False, f"rate limit: {(pose.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
-                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
-                         d.reset_counter)
+        d = self._rate_limited(d, pose.t_s, out)
         sent, t_sent = False, None
         if d.send:
             fix = _FilterPose(pose.t_s, pose.position_m, pose.R_df_a, pose.covariance[:3, :3])
@@ -668,19 +650,11 @@ class LivePipeline:
             res = self._send(fix, d.reset_counter, vel, out)
             if res is not None and getattr(res, "sent", False):
                 sent, t_sent = True, float(res.t_write_s)
-                self.gate.commit(d, self._ekf_seq, pose.t_s)
-                self._last_sent_fix_s = pose.t_s
-                self.stale.written(self._ekf_seq, pose.t_s, t_ready, t_sent)
-                self.sent += 1
-                self.velocity_sent += vel is not None
-                self.latency_s.append(t_sent - t_ready)
+                self._written(d, self._ekf_seq, pose.t_s, t_ready, t_sent, vel is not None)
                 self.stages_s["total"].append(t_sent - t_ready)
                 if frame is not None:
                     self.stages_s["from_acquisition"].append(t_sent - frame[1])
-                self.reset_counters.append(d.reset_counter)
                 self._ekf.sent_by_source["filter"] += 1
-                if d.reset:
-                    self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
             else:
                 d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
         self.last_pose = {"t_s": pose.t_s, "position_m": [float(v) for v in pose.position_m],
@@ -747,30 +721,17 @@ class LivePipeline:
         self._ekf_seq += 1
         d = self.gate.decide(self._ekf_seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
         out = self.output()
-        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
-                and outcome.t_s - self._last_sent_fix_s < out.min_interval_s:
-            self.rate_limited += 1
-            d = Decision(False, f"rate limit: {(outcome.t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last "
-                                f"pose sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
-                         d.reset_counter)
+        d = self._rate_limited(d, outcome.t_s, out)
         sent, t_sent = False, None
         send_vel = vel if self.config.send_velocity and out.message == "odometry" else None
         if d.send:
             res = self._send(outcome, d.reset_counter, send_vel, out)
             if res is not None and getattr(res, "sent", False):
                 sent, t_sent = True, float(res.t_write_s)
-                self.gate.commit(d, self._ekf_seq, outcome.t_s)
-                self._last_sent_fix_s = outcome.t_s
-                self.stale.written(self._ekf_seq, outcome.t_s, pair.t_ready_s, t_sent)
-                self.sent += 1
-                self.velocity_sent += send_vel is not None
-                self.latency_s.append(t_sent - pair.t_ready_s)
+                self._written(d, self._ekf_seq, outcome.t_s, pair.t_ready_s, t_sent, send_vel is not None)
                 self.stages_s["total"].append(t_sent - pair.t_ready_s)
                 self.stages_s["from_acquisition"].append(t_sent - max(pair.t_h_s, pair.t_v_s))
-                self.reset_counters.append(d.reset_counter)
                 stage.sent_by_source["single"] += 1
-                if d.reset:
-                    self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
             else:
                 d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
         self.last_pose = {"t_s": outcome.t_s, "position_m": [float(v) for v in outcome.position_m],
@@ -779,6 +740,30 @@ class LivePipeline:
                                            t_sent_s=t_sent, reset_counter=d.reset_counter if sent else None,
                                            not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
                                            velocity=vel), **extra}, outcome)
+
+    def _rate_limited(self, d: Decision, t_s: float, out: PoseOutput) -> Decision:
+        """``d``, or a refusal when a pose for ``t_s`` would come sooner after the last one sent than the autopilot
+        uses them (``out.min_interval_s``; counted in ``rate_limited``)."""
+        if d.send and out.min_interval_s and self._last_sent_fix_s is not None \
+                and t_s - self._last_sent_fix_s < out.min_interval_s:
+            self.rate_limited += 1
+            return Decision(False, f"rate limit: {(t_s - self._last_sent_fix_s) * 1e3:.1f} ms after the last pose "
+                                   f"sent (the autopilot uses one per {out.min_interval_s * 1e3:.0f} ms)",
+                            d.reset_counter)
+        return d
+
+    def _written(self, d: Decision, seq: int, t_s: float, t_ready_s: float, t_sent_s: float, velocity: bool) -> None:
+        """The bookkeeping of a pose whose bytes were written: the send gate's and the stale check's state, the
+        counts, its latency and reset counter (an event when it is a reset)."""
+        self.gate.commit(d, seq, t_s)
+        self._last_sent_fix_s = t_s
+        self.stale.written(seq, t_s, t_ready_s, t_sent_s)
+        self.sent += 1
+        self.velocity_sent += velocity
+        self.latency_s.append(t_sent_s - t_ready_s)
+        self.reset_counters.append(d.reset_counter)
+        if d.reset:
+            self._event("reset", f"reset_counter {d.reset_counter}: {d.reason}")
 
     def output(self) -> PoseOutput:
         """How poses go to the autopilot now (:func:`mifly.field.output_policy.output_for` for the autopilot the

@@ -24,10 +24,6 @@ __all__ = ["BoardAccess", "SessionError", "open_radars", "run_field", "REFUSED_E
 #: refused MAVLink messages recorded as events, per cause (the rest are counted in the end event).
 REFUSED_EVENTS_PER_CAUSE = 20
 
-#: The farthest range a site's anchors are searched at (``LocalizerConfig.max_range_m``) when no localizer
-#: configuration is given: the range ``mifly anchor plan`` plans frequencies for by default, m.
-SITE_MAX_RANGE_M = 5.0
-
 
 def trust_json(trust: dict, fc_stats: dict | None = None) -> dict:
     """A run's MAVLink trust for its JSON summary (``signing``, ``link_id``, ``fc_link_id``, ``fc``,
@@ -194,9 +190,13 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     if method == "ekf" and site is not None:
         raise SessionError("--method ekf: a site (several anchors) is not supported, the filter knows one anchor; "
                            "use --method single", "settings")
-    # a site's frequencies are planned (mifly anchor plan, default 5 m) and checked below for a search window up to
-    # SITE_MAX_RANGE_M: the localizer searches that window, not the single-anchor default's
-    lcfg = localizer_config or (LocalizerConfig(max_range_m=SITE_MAX_RANGE_M) if site is not None else LocalizerConfig())
+    # a site's frequencies are planned and checked (below) for a search window up to PLANNED_MAX_RANGE_M: the
+    # localizer searches that window, not the single-anchor default's
+    if localizer_config is None and site is not None:
+        from mifly.core.site import PLANNED_MAX_RANGE_M
+
+        localizer_config = LocalizerConfig(max_range_m=PLANNED_MAX_RANGE_M)
+    lcfg = localizer_config or LocalizerConfig()
     radars = {}
     writer = link = None
     try:

@@ -140,6 +140,12 @@ def _gamma_ppf(q: float, k: int) -> float:
     return float(special.gammaincinv(k, q))
 
 
+def chi2_ppf(q: float, dof: float) -> float:
+    """``scipy.stats.chi2.ppf(q, dof)`` by the function it calls, ``2·gammaincinv(dof/2, q)`` (bit for bit, cached;
+    scipy.stats takes about a second to import, in every process that would load it for this)."""
+    return 2.0 * _gamma_ppf(float(q), 0.5 * float(dof))
+
+
 def noise_per_bin(x: np.ndarray) -> np.ndarray:
     """Noise power per FFT bin and block, from the median over the N bins of ``Σ_q |FFT_N(x_q)|²``.
 

@@ -47,8 +47,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import special
 
+from mifly.core.dsp.spectra import chi2_ppf
 from mifly.core.validate import as_finite_array, check_range
 
 __all__ = ["CONSISTENCY_STATES", "CONSISTENT", "OVERCONFIDENT", "UNDERCONFIDENT", "UNKNOWN", "ConsistencyVerdict",
@@ -65,19 +65,13 @@ def _check_probability(probability) -> float:
     return float(probability)
 
 
-def _chi2_ppf(q: float, dof: float) -> float:
-    """``scipy.stats.chi2.ppf(q, dof)`` by the function it calls, ``2·gammaincinv(dof/2, q)`` (bit for bit;
-    scipy.stats takes about a second to import, in every process that loads the filter)."""
-    return 2.0 * float(special.gammaincinv(0.5 * dof, q))
-
-
 def mean_chi2_bounds(dof_total: float, probability: float) -> tuple[float, float]:
     """Two-sided ``probability`` interval of ``X / D`` for ``X ~ χ²(D)``, ``D = dof_total`` (> 0, may be
     fractional: an effective count): ``(χ²_D⁻¹((1 − p)/2) / D, χ²_D⁻¹((1 + p)/2) / D)``, dimensionless."""
     check_range(dof_total, "dof_total", 0.0, 1e9, lo_open=True)
     p = _check_probability(probability)
     d = float(dof_total)
-    return float(_chi2_ppf(0.5 * (1.0 - p), d) / d), float(_chi2_ppf(0.5 * (1.0 + p), d) / d)
+    return float(chi2_ppf(0.5 * (1.0 - p), d) / d), float(chi2_ppf(0.5 * (1.0 + p), d) / d)
 
 
 @dataclass(frozen=True)
@@ -302,7 +296,7 @@ class ConsistencyMonitor:
         c = len(self._wsum)
         bound = self._bias_bounds.get(c)
         if bound is None:
-            bound = self._bias_bounds[c] = float(_chi2_ppf(0.5 * (1.0 + self.probability), c))
+            bound = self._bias_bounds[c] = float(chi2_ppf(0.5 * (1.0 + self.probability), c))
         return float(t), c, bound
 
     def __len__(self) -> int:

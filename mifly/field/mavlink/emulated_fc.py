@@ -45,7 +45,10 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mifly.core import rot3
 from mifly.core.validate import check_range
+from mifly.field.mavlink.fc_frames import _matrix_from_quat
+from mifly.field.mavlink.odometry import _aero_euler
 from mifly.field.mavlink.receiving import handle_each
+from mifly.field.mavlink.trust import quat_from_euler_wxyz
 from mifly.field.worker import Worker
 
 __all__ = ["EmulatedFlightController", "ReceivedPose"]
@@ -80,34 +83,9 @@ def _ned_axes(heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
 _BODY_FRD_IN_DF = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 
-# Aeronautical (ZYX) Euler angles and quaternions by their formulas: scipy's Rotation would cost this process, which
-# runs on its own as an autopilot does, most of a second of scipy.spatial imports before its first heartbeat.
-
-
-def _zyx_matrix(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    """``Rz(yaw) Ry(pitch) Rx(roll)`` (aeronautical yaw–pitch–roll; body → NED)."""
-    cy, sy, cp, sp, cr, sr = (math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll),
-                              math.sin(roll))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def _zyx_angles(R: np.ndarray) -> tuple[float, float, float]:
-    """``(yaw, pitch, roll)`` of ``R = Rz(yaw) Ry(pitch) Rx(roll)``, pitch in [−π/2, π/2]."""
-    pitch = -math.asin(min(max(float(R[2, 0]), -1.0), 1.0))
-    if abs(R[2, 0]) > 1.0 - 1e-12:  # gimbal lock: the roll folded into the yaw
-        return math.atan2(-R[0, 1], R[1, 1]), pitch, 0.0
-    return math.atan2(R[1, 0], R[0, 0]), pitch, math.atan2(R[2, 1], R[2, 2])
-
-
-def _quat_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
-    """Rotation matrix of the Hamilton quaternion ``(w, x, y, z)``, normalized first (as a receiver must)."""
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+# Aeronautical Euler angles, quaternions and small rotations by the package's own formulas (fc_frames, odometry,
+# trust): scipy's Rotation would cost this process, which runs on its own as an autopilot does, most of a second of
+# scipy.spatial imports before its first heartbeat.
 
 
 def _small_rotvec(R: np.ndarray) -> np.ndarray:
@@ -484,7 +462,7 @@ class EmulatedFlightController:
         R_meas = self._noisy(R_ned)
         t_ms = int(self.fc_time_s(now) * 1000.0)
         if self.attitude_message == "euler":
-            yaw, pitch, roll = _zyx_angles(R_meas)
+            roll, pitch, yaw = _aero_euler(R_meas)
             self._send(mavlink2.MAVLink_attitude_message(t_ms & 0xFFFFFFFF, float(roll), float(pitch), float(yaw),
                                                          *[float(v) for v in rate]))
             self._counts["attitude_sent"] += 1
@@ -619,13 +597,14 @@ class EmulatedFlightController:
             stamp = int(m.time_usec)
             p = np.array([m.x, m.y, m.z], dtype=float)
             w, x, y, z = m.q
-            R = _quat_matrix(w, x, y, z)
+            q = np.array([w, x, y, z], dtype=float)
+            R = _matrix_from_quat(q / np.linalg.norm(q))  # normalized first, as a receiver must
         else:
             # No frame field: read as local NED (as PX4 and ArduPilot do), brought to LOCAL_FRD for comparison.
             stamp = int(m.usec)
             p = self._L.T @ np.array([m.x, m.y, m.z], dtype=float)
             # aeronautical: R = Rz(yaw) Ry(pitch) Rx(roll)
-            R = self._L.T @ _zyx_matrix(m.yaw, m.pitch, m.roll)
+            R = self._L.T @ _matrix_from_quat(np.array(quat_from_euler_wxyz(m.roll, m.pitch, m.yaw)))
         t_host_stamp = self.host_time_s(stamp * 1e-6)
         p_true, R_true = self.truth_local_frd(t_host_stamp)
         rec = ReceivedPose(msg_type=mtype, t_host_received_s=t_rx, t_fc_received_s=self.fc_time_s(t_rx),
