@@ -208,3 +208,80 @@ def test_a_sitl_run_that_lost_pairs_to_lateness_fell_behind():
     assert fell_behind({"behind": 0, "nofix": {"skipped: frames": 3}}, {})
     assert fell_behind({"behind": 2, "nofix": {}}, {})
     assert fell_behind(ok, {"propagated_share": 0.06})
+
+
+# ---- --autopilot-param: validated, written, read back -----------------------------------------------------------
+
+class _ParamLinks:
+    """The slice of an autopilot link ``read_parameters`` uses: PARAM_REQUEST_READ answered from ``held`` (a name
+    it does not hold gets no answer, as PX4 does), PARAM_VALUE kept as the links keep it."""
+
+    Error = __import__("mifly.field.sitl.links", fromlist=["AutopilotError"]).AutopilotError
+
+    def __init__(self, held: dict):
+        self.held, self.target, self.log = held, (1, 1), []
+        self.gcs = SimpleNamespace(mav=SimpleNamespace(param_request_read_send=self._request))
+
+    def _request(self, system, component, name, index):
+        name = name.decode()
+        if name in self.held:
+            value, kind = self.held[name]
+            self.log.append((0.0, SimpleNamespace(param_id=name, param_value=value, param_type=kind)))
+
+    def messages(self, kind):
+        assert kind == "PARAM_VALUE"
+        return list(self.log)
+
+    def wait_for(self, predicate, timeout_s, what, poll_s=0.05):
+        v = predicate()  # answers are synchronous here: no waiting needed, and none done
+        if v:
+            return v
+        raise self.Error(f"{what} did not happen within {timeout_s:g} s")
+
+
+def _bytewise_int(i: int) -> float:
+    import struct
+    return struct.unpack("<f", struct.pack("<i", i))[0]
+
+
+def test_autopilot_overrides_validate_and_keep_the_last():
+    from mifly.field.sitl.loop import autopilot_overrides
+
+    assert autopilot_overrides([("MPC_XY_P", 1.2), ("EKF2_EV_CTRL", 3), ("MPC_XY_P", 1.4)]) == \
+        (("MPC_XY_P", 1.4), ("EKF2_EV_CTRL", 3))
+    for bad, word in ((("mpc_xy_p", 1.0), "mpc_xy_p"), (("A" * 17, 1.0), "A" * 17), (("MPC_XY_P", float("nan")),
+                      "MPC_XY_P"), (("MPC_XY_P", True), "MPC_XY_P"), (("MPC_XY_P",), "NAME")):
+        with pytest.raises(ValueError, match="autopilot_params") as exc:
+            autopilot_overrides([bad])
+        assert word in str(exc.value)
+
+
+def test_parameter_value_decodes_px4_bytewise_and_ardupilot_cast_integers():
+    from mifly.field.sitl.loop import parameter_value
+
+    msg = SimpleNamespace(param_value=_bytewise_int(3), param_type=6)  # PX4: INT32 3 in the float's bits
+    assert parameter_value(msg, bytewise=True) == 3.0
+    assert parameter_value(SimpleNamespace(param_value=3.0, param_type=6), bytewise=False) == 3.0
+    assert parameter_value(SimpleNamespace(param_value=1.5, param_type=9), bytewise=True) == 1.5
+    assert parameter_value(SimpleNamespace(param_value=_bytewise_int(-7), param_type=6), bytewise=True) == -7.0
+
+
+def test_verify_parameters_catches_unknown_and_refused_values():
+    from mifly.field.sitl.links import AutopilotError
+    from mifly.field.sitl.loop import verify_parameters
+
+    links = _ParamLinks({"MPC_XY_P": (1.2000000476837158, 9), "EKF2_EV_CTRL": (_bytewise_int(3), 6)})
+    verify_parameters(links, (("MPC_XY_P", 1.2), ("EKF2_EV_CTRL", 3)))  # float32 rounding and bytewise ints pass
+    with pytest.raises(AutopilotError, match=r"EKF2_EV_CTRL=5: the autopilot holds 3"):
+        verify_parameters(links, (("EKF2_EV_CTRL", 5),))
+    with pytest.raises(AutopilotError, match=r"did not answer the parameter MPC_XY_Q \(unknown to this build\?\)"):
+        verify_parameters(links, (("MPC_XY_Q", 1.0),))
+
+
+def test_sitl_cli_refuses_bad_autopilot_params_in_one_line(capsys):
+    from tests.test_cli_radar import assert_one_line_error, run
+
+    for args, needle in ((["--autopilot-param", "MPC_XY_P=1.2"], "needs --px4 or --ardupilot"),
+                         (["--px4", "/nonexistent", "--autopilot-param", "MPC_XY_P=x"], "VALUE a number"),
+                         (["--px4", "/nonexistent", "--autopilot-param", "mpc=1"], "is not a parameter name")):
+        assert_one_line_error(*run(["sitl", *args], capsys), needle)

@@ -33,6 +33,26 @@ def _triple(ctx, param, value):
     return tuple(parts)
 
 
+def _params(ctx, param, values):
+    """``NAME=VALUE`` options → ``((NAME, int or float), ...)``; a value with a point or exponent is a float."""
+    from mifly.field.sitl.loop import autopilot_overrides
+
+    out: list = []
+    for text in values:
+        name, sep, raw = str(text).partition("=")
+        try:
+            value = float(raw) if any(c in raw for c in ".eEn") else int(raw, 10)
+        except ValueError:
+            value = None
+        if not sep or value is None:
+            raise click.BadParameter(f"{text!r}: must be NAME=VALUE with VALUE a number")
+        try:
+            out = list(autopilot_overrides(out + [(name.strip(), value)]))
+        except ValueError as exc:
+            raise click.BadParameter(f"{text!r}: {str(exc).removeprefix('autopilot_params: ')}") from None
+    return tuple(out)
+
+
 @click.command("sitl")
 @click.option("--px4", "px4_build", type=click.Path(file_okay=False), default=None, metavar="BUILD_DIR",
               help="PX4 build directory (build/px4_sitl_sih) to start PX4 SITL from; without it, attach to a PX4 SITL "
@@ -64,11 +84,15 @@ def _triple(ctx, param, value):
 @click.option("--plot", type=click.Path(dir_okay=False), default=None,
               help="Write a figure of setpoint, truth and poses (PNG).")
 @click.option("--overwrite", is_flag=True, help="Replace --record / --plot files that exist.")
+@click.option("--autopilot-param", "autopilot_params", multiple=True, callback=_params, metavar="NAME=VALUE",
+              help="Set an autopilot parameter over mifly sitl's own (hw_docs/sitl.md §2), e.g. MPC_XY_P=1.2; "
+                   "repeatable; read back after start-up (a name the build does not hold stops the flight). Only "
+                   "with --px4 or --ardupilot.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as one JSON object (hw_docs/sitl.md §5).")
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading_deg, start, anchor_height_m, unplug_at, frame_interval_ms,
-         instance, seed, calibration_file, record, plot, overwrite, as_json, foxglove, verbose):
+         instance, seed, calibration_file, record, plot, overwrite, autopilot_params, as_json, foxglove, verbose):
     """Closed loop: PX4 SITL flies a pattern in front of the anchor on MiFly's poses alone (GPS off)."""
     import os
     import tempfile
@@ -78,6 +102,8 @@ def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading
     if autopilot is not None and (px4_build or ardupilot_build) and \
             autopilot != ("ardupilot" if ardupilot_build else "px4"):
         raise CliError(f"--autopilot {autopilot} contradicts the build given", 2)
+    if autopilot_params and px4_build is None and ardupilot_build is None:
+        raise CliError("--autopilot-param needs --px4 or --ardupilot: an autopilot already running keeps its own", 2)
     autopilot = "ardupilot" if ardupilot_build else (autopilot or "px4")
     build = ardupilot_build or px4_build
 
@@ -102,7 +128,7 @@ def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading
                                 anchor_heading_deg=anchor_heading_deg, start_m=start, anchor_height_m=anchor_height_m,
                                 unplug_at_s=unplug_at, frame_interval_s=frame_interval_ms / 1e3, record=record,
                                 seed=seed, plot=plot, instance=instance, calibration_file=calibration_file,
-                                run_foxglove=run_view)
+                                run_foxglove=run_view, autopilot_params=autopilot_params)
     except ValueError as exc:
         raise CliError(str(exc), 2) from None
     if px4_build is not None:

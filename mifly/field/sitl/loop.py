@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import struct
 import tempfile
 import threading
 import time
@@ -91,8 +93,10 @@ class SitlSettings:
     gcs_url: str | None = None
     truth_url: str | None = None
     companion_url: str | None = None
+    autopilot_params: tuple = ()
 
     def __post_init__(self):
+        self.autopilot_params = autopilot_overrides(self.autopilot_params)
         check_range(self.seconds, "seconds", 1.0, 3600.0)
         if self.pattern not in PATTERNS:
             raise ValueError(f"pattern must be one of {', '.join(PATTERNS)}, got {self.pattern!r}")
@@ -240,10 +244,12 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
     if settings.px4_build is not None and ardu:
         # ArduCopter's SITL takes the heading it starts with: the vehicle faces the anchor, its compass reads D
         lat, lon, alt, _ = ap.DEFAULT_HOME
-        px4 = ap.ArduPilotProcess(settings.px4_build, ap.sitl_parameters(), home=(lat, lon, alt, D),
+        px4 = ap.ArduPilotProcess(settings.px4_build, {**ap.sitl_parameters(), **dict(settings.autopilot_params)},
+                                  home=(lat, lon, alt, D),
                                   instance=settings.instance)
     elif settings.px4_build is not None:
-        px4 = Px4Process(settings.px4_build, sitl_parameters(mag_declination_deg=_wrap_deg(D)),
+        px4 = Px4Process(settings.px4_build, {**sitl_parameters(mag_declination_deg=_wrap_deg(D)),
+                                              **dict(settings.autopilot_params)},
                          instance=settings.instance)
     scenario, _, _ = flight_for(settings.seed, 1.0)
     home = None
@@ -272,6 +278,9 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
             links = Px4Links(gcs_url=settings.gcs_url, truth_url=settings.truth_url, on_truth=on_truth)
         links.start()
         links.wait_heartbeat(60.0)
+        if px4 is not None and settings.autopilot_params:  # verify after write: a typo must not fly on the default
+            verify_parameters(links, settings.autopilot_params, bytewise=not ardu)
+            say("autopilot parameters read back: " + ", ".join(f"{n}={v:g}" for n, v in settings.autopilot_params))
         if ardu:  # the truth and the streams first: the home is where the truth began; then the EKF origin
             ap.request_streams(links, settings.truth_rate_hz)
             home = ap.home_of(links)
@@ -440,21 +449,78 @@ class RunProcess:
 
 def _home(links: Px4Links) -> tuple:
     """SIH's home (the projection's reference): its SIH_LOC_LAT0 / _LON0 / _H0 parameters."""
+    out = read_parameters(links, ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0"), what="(is this SIH?)")
+    return tuple(float(out[n].param_value) for n in ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0"))
+
+
+def read_parameters(links, names, *, what: str = "") -> dict:
+    """``{name: PARAM_VALUE message}`` read back from the autopilot (PARAM_REQUEST_READ, up to five tries of 1 s each
+    per name).
+
+    Raises:
+        links.Error (an AutopilotError): a name the autopilot did not answer (``what`` is appended to the message).
+    """
     out = {}
-    for name in ("SIH_LOC_LAT0", "SIH_LOC_LON0", "SIH_LOC_H0"):
+    for name in names:
         n0 = len(links.messages("PARAM_VALUE"))
         for _attempt in range(5):
             links.gcs.mav.param_request_read_send(links.target[0], links.target[1], name.encode(), -1)
             try:
                 _, m = links.wait_for(lambda: next((x for x in links.messages("PARAM_VALUE")[n0:]
                                                    if x[1].param_id == name), None), 1.0, f"parameter {name}")
-                out[name] = float(m.param_value)
+                out[name] = m
                 break
-            except Px4Error:
+            except AutopilotError:
                 continue
         if name not in out:
-            raise Px4Error(f"PX4 did not answer the parameter {name} (is this SIH?)")
-    return out["SIH_LOC_LAT0"], out["SIH_LOC_LON0"], out["SIH_LOC_H0"]
+            raise links.Error(f"the autopilot did not answer the parameter {name} {what}".rstrip())
+    return out
+
+
+def parameter_value(msg, *, bytewise: bool) -> float:
+    """A PARAM_VALUE's value: integer types carried bytewise in the float's bits (PX4, ``bytewise``) or cast to
+    float (ArduPilot); MAVLink's parameter protocol allows both (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)."""
+    v = float(msg.param_value)
+    kind = int(getattr(msg, "param_type", 9))
+    if bytewise and kind in _INT_PARAM_FORMATS:
+        return float(struct.unpack(_INT_PARAM_FORMATS[kind], struct.pack("<f", v)[:struct.calcsize(
+            _INT_PARAM_FORMATS[kind])])[0])
+    return v
+
+
+#: MAV_PARAM_TYPE → the little-endian struct format of its bytes at the start of the float's four
+_INT_PARAM_FORMATS = {1: "<B", 2: "<b", 3: "<H", 4: "<h", 5: "<I", 6: "<i"}
+
+
+def verify_parameters(links, params, *, bytewise: bool = True) -> None:
+    """Read every ``(name, value)`` of ``params`` back and raise ``links.Error`` naming the first the autopilot does
+    not hold (unknown to this build, or refused): a typo must not fly silently on the default. ``bytewise``: how
+    the autopilot encodes integer parameters (:func:`parameter_value`)."""
+    got = read_parameters(links, [n for n, _ in params], what="(unknown to this build?)")
+    for name, value in params:
+        held = parameter_value(got[name], bytewise=bytewise)
+        if not math.isclose(held, float(value), rel_tol=1e-6, abs_tol=1e-6):
+            raise links.Error(f"--autopilot-param {name}={value:g}: the autopilot holds {held:g}")
+
+
+def autopilot_overrides(pairs) -> tuple:
+    """``((NAME, value), ...)`` validated: names of upper-case letters, digits and underscores (≤ 16 characters, a
+    MAVLink parameter id), values finite numbers (ints kept ints); a later duplicate replaces an earlier one.
+
+    Raises:
+        ValueError: naming ``autopilot_params`` and the bad entry.
+    """
+    out: dict = {}
+    for item in pairs:
+        if not (isinstance(item, (tuple, list)) and len(item) == 2):
+            raise ValueError(f"autopilot_params entries must be (NAME, value), got {item!r}")
+        name, value = item
+        if not (isinstance(name, str) and 0 < len(name) <= 16 and re.fullmatch(r"[A-Z0-9_]+", name)):
+            raise ValueError(f"autopilot_params: {name!r} is not a parameter name (A–Z, 0–9, _; at most 16)")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"autopilot_params: {name} must be a finite number, got {value!r}")
+        out[name] = value
+    return tuple(out.items())
 
 
 def _px4_attitude(links: Px4Links):
@@ -587,7 +653,8 @@ def _report(settings: SitlSettings, flight: dict, rec: _Recorder | None, links: 
     out: dict = {"pattern": settings.pattern, "seconds": settings.seconds,
                  "anchor_heading_deg": settings.anchor_heading_deg, "start_m": list(settings.start_m),
                  "frame_interval_ms": round(settings.frame_interval_s * 1e3, 3),
-                 "placement": flight.get("placement"), "events": flight.get("events", [])}
+                 "placement": flight.get("placement"), "events": flight.get("events", []),
+                 "autopilot_params": dict(settings.autopilot_params)}
     # our poses against the truth at their fix instants
     fixes = []
     try:
