@@ -285,3 +285,18 @@ def test_sitl_cli_refuses_bad_autopilot_params_in_one_line(capsys):
                          (["--px4", "/nonexistent", "--autopilot-param", "MPC_XY_P=x"], "VALUE a number"),
                          (["--px4", "/nonexistent", "--autopilot-param", "mpc=1"], "is not a parameter name")):
         assert_one_line_error(*run(["sitl", *args], capsys), needle)
+
+
+def test_an_autopilot_process_s_working_directory_is_discarded(tmp_path):
+    import os
+
+    from mifly.field.sitl.px4 import Px4Process
+
+    exe = tmp_path / "build" / "bin" / "px4"
+    exe.parent.mkdir(parents=True)
+    exe.write_text("#!/bin/sh\nexit 0\n")
+    exe.chmod(0o755)
+    p = Px4Process(str(tmp_path / "build"), {"MPC_XY_P": 1.2})
+    assert os.path.isdir(p.workdir)
+    p.discard()
+    assert not os.path.exists(p.workdir)

@@ -135,14 +135,14 @@ def sitl(px4_build, ardupilot_build, autopilot, seconds, pattern, anchor_heading
         from mifly.field.sitl.px4 import Px4Process
 
         try:
-            Px4Process(px4_build, {})
+            Px4Process(px4_build, {}).discard()  # the build is checked; its unused working directory goes
         except Px4Error as exc:
             raise CliError(str(exc), 2) from None
     if ardupilot_build is not None:
         from mifly.field.sitl.ardupilot import ArduPilotError, ArduPilotProcess
 
         try:
-            ArduPilotProcess(ardupilot_build, {})
+            ArduPilotProcess(ardupilot_build, {}).discard()
         except ArduPilotError as exc:
             raise CliError(f"--ardupilot: {exc}", 2) from None
     for path, opt in ((record, "--record"), (plot, "--plot")):

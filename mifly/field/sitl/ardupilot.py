@@ -53,6 +53,7 @@ import contextlib
 import io
 import math
 import os
+import shutil
 import signal
 import subprocess
 import tempfile
@@ -356,6 +357,13 @@ class ArduPilotProcess:
         if self._log is not None:
             self._log.close()
             self._log = None
+
+    def discard(self) -> None:
+        """Remove the working directory this process was given (its console log, parameters and flight logs);
+        call after :meth:`stop`."""
+        if self._proc is not None and self._proc.poll() is None:
+            raise RuntimeError("discard() before stop(): the autopilot is still running")
+        shutil.rmtree(self.workdir, ignore_errors=True)
 
 
 # ---- the links ----------------------------------------------------------------------------------------------------

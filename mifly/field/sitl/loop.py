@@ -265,6 +265,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         record = tmp_record
     run_out: dict = {}
     flight: dict = {"events": []}
+    completed = False  # the flight ran to its end: the autopilot's working directory is not needed afterwards
     try:
         if px4 is not None:
             say(f"starting {'ArduCopter SITL' if ardu else 'PX4 SITL (SIH)'} from {px4.build_dir}; its console: "
@@ -344,6 +345,7 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
                     links.wait_for(lambda: not links.armed(), 40.0, "disarming after the landing")
                 except AutopilotError as exc2:
                     flight["events"].append(str(exc2))
+        completed = "error" not in flight
     finally:
         px4_log = None
         if "process" in run_out:
@@ -354,7 +356,11 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
             links.close()
         if px4 is not None:
             px4.stop()
-            px4_log = px4.log_path
+            if completed:  # its console and flight logs (~20 MB a minute) are kept only where a flight failed
+                px4.discard()
+            else:
+                px4_log = px4.log_path
+                say(f"the autopilot's console and logs are kept in {px4.workdir}")
     summary = run_out.get("summary")
     report = _report(settings, flight, rec, links, summary, record, boards)
     if tmp_record is not None:

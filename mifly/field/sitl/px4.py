@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import subprocess
 import tempfile
@@ -142,6 +143,13 @@ class Px4Process:
         if self._log is not None:
             self._log.close()
             self._log = None
+
+    def discard(self) -> None:
+        """Remove the working directory this process was given (its console log, parameters and flight logs);
+        call after :meth:`stop`."""
+        if self._proc is not None and self._proc.poll() is None:
+            raise RuntimeError("discard() before stop(): the autopilot is still running")
+        shutil.rmtree(self.workdir, ignore_errors=True)
 
 
 class Px4Links(AutopilotLinks):
