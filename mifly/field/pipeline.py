@@ -1,8 +1,8 @@
 """The live pipeline of ``mifly run``: two radar streams → pairing → one fix at a time → ODOMETRY, recorded.
 
 This is the device shell (:class:`LivePipeline`: driver threads queue frames; one thread pairs, localizes, sends,
-records; :class:`RunSummary` is what a run reports). Its functional core — pure, injected clocks, unit-tested
-without devices — lives beside it:
+records). It orchestrates the modules beside it. Its functional core — pure, injected clocks, unit-tested without
+devices:
 
 * ``mifly.field.pairing`` — :class:`~mifly.field.pairing.PairingCore` pairs the two radars' frames in arrival
   order; each frame is used at most once.
@@ -14,6 +14,16 @@ without devices — lives beside it:
 * ``mifly.field.records`` — ``fix_record`` (the recorded form of a fix / NoFix), ``reason_key``,
   ``percentile_ms``.
 * ``mifly.field.replay`` — ``localize_recording``: a recording through the same pairing and attitude windows.
+
+Its parts (the names they define that callers import from here are re-exported):
+
+* ``mifly.field.pipeline_config`` — :class:`~mifly.field.pipeline_config.PipelineConfig`, the loop's settings.
+* ``mifly.field.run_summary`` — what a run reports: :class:`~mifly.field.run_summary.RunSummary`, each radar's
+  ``RadarStatus``, the timed stages of a sent pose (``STAGES``, ``stages_ms``).
+* ``mifly.field.filter_output`` — :class:`~mifly.field.filter_output.FilterOutput`, the ``--method ekf`` path: the
+  live filter's poses and the fallback's single-shot fixes through this pipeline's send gate and recording.
+* ``mifly.field.rt_priority`` — the real-time priority of the loop and its input threads while streaming.
+* ``mifly.field.warm_up`` — one localization before streaming, so that the first real pair is not slow.
 
 Real time (hw_docs/field.md): the loop never waits for the flight controller — a fix instant past the newest
 attitude sample is reached by propagating it with its body rates, up to ``attitude_horizon_s`` — and every pair is
@@ -32,167 +42,30 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Callable
-
-import numpy as np
 
 from mifly.core.fix import NoFix, PoseFix
 from mifly.core.frames import RADAR_NAMES
-from mifly.core.imu import ImuLog
 from mifly.field.attitude import (AttitudeHistory, attitude_sample, inflate_position_covariance,
                                   propagation_sigma_rad)
+from mifly.field.filter_output import FilterOutput
+from mifly.field.mavlink.trust import quat_from_euler_wxyz
 from mifly.field.pairing import Pair, PairingCore
+from mifly.field.pipeline_config import PipelineConfig
 from mifly.field.quiet_heap import QuietHeap
 from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
+from mifly.field.rt_priority import enter_rt_priority, leave_rt_priority
+from mifly.field.run_summary import STAGES, RadarStatus, RunSummary, stages_ms
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
 from mifly.field.output_policy import MESSAGES, PoseOutput, output_for
 from mifly.field.velocity import VelocityConfig, VelocityTrack
+from mifly.field.warm_up import warm_up
 from mifly.field.worker import call_with_timeout
 
-__all__ = ["PipelineConfig", "LivePipeline", "RunSummary"]
+__all__ = ["PipelineConfig", "LivePipeline", "RunSummary", "RadarStatus", "STAGES", "stages_ms"]
 
 log = logging.getLogger("mifly.field.pipeline")
-
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    """Live pipeline settings (s).
-
-    Attributes:
-        max_pair_dt_s: two frames further apart than this are not paired.
-        attitude_max_gap_s: attitude samples further apart than this are a gap (no fix across it); above the
-            spacing of the slowest attitude stream to be flown with (10 Hz: 0.1 s).
-        attitude_history_s: attitude kept before the fix time for the localizer's rate window.
-        attitude_horizon_s: a fix instant up to this far past the newest attitude sample is reached by propagating
-            that sample with its body rates; further, a NoFix (the loop never waits for the autopilot).
-        attitude_rate_sigma_rad_s: 1-σ error of the autopilot's body rates, rad/s (enters the pose covariance of a
-            propagated fix as ``σ_ω τ``).
-        attitude_accel_rad_s2: angular acceleration the propagation does not model, rad/s² (enters as ``½ α τ²``).
-        max_backlog_pairs: at most this many pairs wait to be localized; when more do, the oldest are dropped
-            (counted, "skipped: pipeline behind").
-        reacquire_gap_s: a fix after this long without a sent fix is a re-acquisition (reset_counter + 1).
-        max_fix_age_s: a fix whose later frame arrived, or whose fix instant lies, longer ago than this is stale:
-            never sent (and a pair already this old when its turn comes is not localized).
-        radar_silence_s: a radar without a frame for this long is reported silent (event, discontinuity).
-        send_velocity: send the velocity fitted to the recent fixes (and its covariance) in ODOMETRY
-            (:mod:`mifly.field.velocity`); False: NaN ("unknown").
-        velocity_window_s: the fixes of the last this-long are fitted for the velocity.
-        velocity_accel_m_s2: the acceleration the fitted line does not model, m/s² (enters its covariance).
-        rt_priority: 0 (default): the loop runs at the normal priority; 1–99: the pipeline thread asks Linux for
-            the real-time FIFO policy at this priority while it streams (``sched_setscheduler``; needs root or
-            CAP_SYS_NICE / an rtprio limit — refused, it says so once and runs on at the normal priority), so no
-            process of normal priority on the machine delays a fix once its frames are in. The threads that feed
-            it (each radar's reader, the MAVLink receiver) run one priority below it meanwhile.
-    """
-
-    max_pair_dt_s: float = 0.05
-    attitude_max_gap_s: float = 0.25
-    attitude_history_s: float = 0.15
-    attitude_horizon_s: float = 0.15
-    attitude_rate_sigma_rad_s: float = 0.02
-    attitude_accel_rad_s2: float = 5.0
-    max_backlog_pairs: int = 8
-    reacquire_gap_s: float = 0.25
-    max_fix_age_s: float = 0.2
-    radar_silence_s: float = 0.25
-    send_velocity: bool = True
-    velocity_window_s: float = 0.2
-    velocity_accel_m_s2: float = 1.0
-    rt_priority: int = 0
-
-    def __post_init__(self):
-        if not isinstance(self.send_velocity, bool):
-            raise ValueError(f"send_velocity must be True or False, got {self.send_velocity!r}")
-        if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) \
-                or not 0 <= self.rt_priority <= 99:
-            raise ValueError(f"rt_priority must be an integer in 0–99 (0: normal priority), got {self.rt_priority!r}")
-        for name in self.__dataclass_fields__:
-            if name in ("send_velocity", "rt_priority"):
-                continue
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-
-
-@dataclass
-class RadarStatus:
-    frames: int = 0
-    dropped: int = 0
-    reconnects: int = 0
-    session: int = 0
-    last_arrival_s: float | None = None
-    snr_db: float | None = None
-    silent: bool = False
-    lag_s: float = 0.0
-    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=200))
-
-    def rate_hz(self, now_s: float) -> float:
-        n = sum(1 for t in self.recent if t > now_s - 1.0)
-        return float(n)
-
-
-@dataclass
-class RunSummary:
-    """What ``mifly run`` prints with ``--json`` (plus details for the panel and tests)."""
-
-    seconds: float
-    pairs: int
-    fixes: int
-    sent: int
-    nofix: dict
-    resets: int
-    stale_sent: int
-    latency_s: list
-    record: str | None
-    reset_counters: list = field(default_factory=list)
-    events: list = field(default_factory=list)
-    localizer_s: list = field(default_factory=list)
-    stages_s: dict = field(default_factory=dict)
-    attitude_samples: int = 0
-    attitude_propagated: int = 0
-    behind: int = 0
-    velocity_sent: int = 0
-    output: dict | None = None
-    rate_limited: int = 0
-    anchor_use: dict = field(default_factory=dict)
-    rt_priority: dict = field(default_factory=lambda: {"asked": 0, "granted": 0})
-    observed_ahead: int = 0
-    ekf: dict | None = None  # --method ekf: the live filter's health (mifly.field.live_filter)
-    gc: dict = field(default_factory=dict)  # the garbage collector while streaming (mifly.field.quiet_heap)
-
-    @property
-    def attitude_hz(self) -> float:
-        """Attitude samples received per second over the run."""
-        return self.attitude_samples / self.seconds if self.seconds > 0 else 0.0
-
-    def to_json(self) -> dict:
-        return {"seconds": round(self.seconds, 3), "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,
-                "nofix": dict(sorted(self.nofix.items())), "resets": self.resets, "stale_sent": self.stale_sent,
-                "latency_ms": {"p50": percentile_ms(self.latency_s, 50), "p99": percentile_ms(self.latency_s, 99)},
-                "record": self.record, "stages_ms": stages_ms(self.stages_s),
-                "attitude": {"rate_hz": round(self.attitude_hz, 1), "samples": self.attitude_samples,
-                             "propagated_fixes": self.attitude_propagated},
-                "behind": self.behind, "velocity": {"sent": self.velocity_sent},
-                "output": dict(self.output or {}, rate_limited=self.rate_limited),
-                "priority": dict(self.rt_priority),
-                **({"site": {"fixes_by_anchors": dict(sorted(self.anchor_use.items()))}} if self.anchor_use else {}),
-                **({"ekf": self.ekf} if self.ekf is not None else {}),
-                **({"gc": dict(self.gc)} if self.gc else {})}
-
-
-#: The stages of one sent pose, in order, as ``stages_ms`` names them (each the time from the previous instant):
-#: ``pairing`` later frame's arrival → pair decided; ``wait`` → its processing started; ``attitude`` → attitude
-#: window ready; ``fix`` → localizer returned; ``send`` → ODOMETRY bytes written. ``total``: arrival → bytes written
-#: (= ``latency_ms``); ``from_ready``: pair decided → bytes written; ``from_acquisition``: the later frame's
-#: acquisition mid-point → bytes written.
-STAGES = ("pairing", "wait", "attitude", "fix", "send", "total", "from_ready", "from_acquisition")
-
-
-def stages_ms(stages_s: dict) -> dict:
-    """``{stage: {"p50": ms, "p99": ms}}`` for every stage in :data:`STAGES` (None where no pose was sent)."""
-    return {k: {"p50": percentile_ms(stages_s.get(k, []), 50), "p99": percentile_ms(stages_s.get(k, []), 99)}
-            for k in STAGES}
 
 
 class LivePipeline:
@@ -278,9 +151,7 @@ class LivePipeline:
         self.observed_ahead = 0
         self.rt_priority_granted = 0
         self._ekf = live_filter
-        self._ekf_seq = 0
-        self._ekf_frames: dict = {}  # (radar, index) → (arrival_s, acquisition t_s) of a frame whose pose is due
-        self._ekf_latest: tuple | None = None  # the latest pair's single-shot fix (outcome, pair, window, σ, t_done)
+        self._ekf_out = None if live_filter is None else FilterOutput(self, live_filter)  # its poses' path
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self.log.info("anchor heading %.2f° (source: %s)", self.heading_deg, heading_source)
@@ -576,171 +447,6 @@ class LivePipeline:
                                         not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
                                         velocity=vel), outcome)
 
-    # --- method "ekf": the live IMU–radar filter (mifly.field.live_filter) ---
-    def _ekf_item(self, name: str, item) -> None:
-        """One queued item for the live filter: an IMU sample, an attitude sample or a radar frame."""
-        stage = self._ekf
-        if name == "imu":
-            poses = stage.imu(*item)
-        elif name == "att":
-            poses = stage.attitude(*item)
-        else:
-            self._handle_frame(name, item)
-            index = self.radar_status[name].frames - 1
-            self.pairs += 1
-            self._ekf_frames[(name, index)] = (float(item.arrival_s), float(item.frame.timestamp_s))
-            while len(self._ekf_frames) > 64:  # a frame whose pose never came (refused, not initialized) is forgotten
-                self._ekf_frames.pop(next(iter(self._ekf_frames)))
-            poses = stage.frame(name, index, item.frame)
-            # paired as the single-shot method pairs, for the fallback's fixes (the pair's frames already observed)
-            for ev in self.pairing.push(name, item, float(item.frame.timestamp_s), float(item.arrival_s),
-                                        int(getattr(item, "session", 0))):
-                if isinstance(ev, Pair):
-                    self._ekf_pair_fix(ev)
-        if poses:
-            self._ekf_emit(poses)
-
-    def _ekf_emit(self, poses: list) -> None:
-        """Send, count and record the live filter's poses (the steps that made them recorded first)."""
-        if not poses and not self._ekf._steps:
-            return
-        self._ekf.flush_steps(self.clock())
-        for pose in poses:
-            self._ekf_pose(pose)
-        got = self._ekf.rule.catch_up() if poses else None
-        if got is not None:  # just switched to the fallback: the latest pair's fix, newer than the last pose passed on
-            self._ekf_single_out(got[1], *self._ekf_latest)
-
-    def _ekf_pose(self, pose) -> None:
-        from mifly.field.live_filter import pose_record
-
-        frame = self._ekf_frames.pop(pose.frame, None) if pose.frame is not None else None
-        now = self.clock()
-        t_ready = frame[0] if frame is not None else now
-        rule = self._ekf.rule
-        was = rule.state
-        choice = rule.filter_pose(pose)
-        if rule.state != was:
-            self._event("fallback", ("single-shot fixes sent: the filter's covariance is overconfident" if
-                                     rule.state == "single" else "the filter's poses resume: its covariance trusted"
-                                     f" for {rule.config.resume_updates} poses"))
-        if not pose.valid:
-            self.nofix[reason_key(pose.reason)] += 1
-            self._rec("write_ekf_pose", pose_record(pose, not_sent_reason=pose.reason))
-            return
-        self.fixes += 1
-        if not choice.out:  # held: single-shot fixes go out instead (the fallback)
-            self._rec("write_ekf_pose", pose_record(pose, not_sent_reason=choice.reason))
-            return
-        if pose.reset:
-            self.gate.discontinuity(pose.reason)
-        if choice.switch is not None and choice.switch.reset:
-            self.gate.discontinuity(choice.switch.reason)
-        link_up = self._check_link()
-        self._ekf_seq += 1
-        d = self.gate.decide(self._ekf_seq, pose.t_s, t_ready, now, link_up)
-        out = self.output()
-        d = self._rate_limited(d, pose.t_s, out)
-        sent, t_sent = False, None
-        if d.send:
-            fix = _FilterPose(pose.t_s, pose.position_m, pose.R_df_a, pose.covariance[:3, :3])
-            vel = None
-            if self.config.send_velocity and out.message == "odometry":
-                vel = (pose.velocity_m_s, pose.covariance[3:6, 3:6])
-            res = self._send(fix, d.reset_counter, vel, out)
-            if res is not None and getattr(res, "sent", False):
-                sent, t_sent = True, float(res.t_write_s)
-                self._written(d, self._ekf_seq, pose.t_s, t_ready, t_sent, vel is not None)
-                self.stages_s["total"].append(t_sent - t_ready)
-                if frame is not None:
-                    self.stages_s["from_acquisition"].append(t_sent - frame[1])
-                self._ekf.sent_by_source["filter"] += 1
-            else:
-                d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
-        self.last_pose = {"t_s": pose.t_s, "position_m": [float(v) for v in pose.position_m],
-                          "rpy_deg": [math.degrees(float(v)) for v in attitude_sample(pose.R_df_a)], "sent": sent}
-        self._rec("write_ekf_pose", pose_record(pose, sent=sent, reset_counter=d.reset_counter if sent else None,
-                                                t_sent_s=t_sent, not_sent_reason=None if sent else d.reason,
-                                                output="filter", switch=choice.switch))
-
-    def _ekf_pair_fix(self, pair: Pair) -> None:
-        """The single-shot fix of an H/V pair for the fallback — the pair's Localizer fix with the observations the
-        filter already made of its frames, as ``--method single`` makes it — recorded as a ``fix`` step and given to
-        the fallback rule; sent when the rule passes it on (in the fallback), else kept as the latest."""
-        stage = self._ekf
-        if not stage.rule.config.enabled:  # the filter's poses are sent whatever the monitor says
-            return
-        t_mid = 0.5 * (pair.t_h_s + pair.t_v_s)
-        if self.clock() - pair.t_ready_s > self.config.max_fix_age_s:  # a fix from it would be stale
-            stage.fallback_unfixed["stale pair"] = stage.fallback_unfixed.get("stale pair", 0) + 1
-            return
-        win = self.attitude.window(t_mid + self.localizer.calibration.imu_time_offset_s)
-        if isinstance(win, NoFix):
-            key = reason_key(win)
-            stage.fallback_unfixed[key] = stage.fallback_unfixed.get(key, 0) + 1
-            return
-        t0, c0 = self.clock(), stage._cpu()
-        obs_h = stage.observed.get(("H", pair.index_h))
-        obs_v = stage.observed.get(("V", pair.index_v))
-        try:
-            outcome = self.localizer.fix_observed(pair.h.frame, pair.v.frame, win.imu, obs_h, obs_v)
-        except ValueError as exc:
-            outcome = NoFix(t_mid, f"localizer refused the pair: {exc}", None)
-        sigma = None
-        if win.propagated_s > 0.0:
-            c = self.config
-            sigma = propagation_sigma_rad(win.propagated_s, c.attitude_rate_sigma_rad_s, c.attitude_accel_rad_s2)
-            if isinstance(outcome, PoseFix):
-                outcome = replace(outcome, covariance_m2=inflate_position_covariance(
-                    outcome.covariance_m2, outcome.position_m, sigma))
-        t_done = self.clock()
-        stage.cpu_fix_s.append(stage._cpu() - c0)
-        self.localizer_s.append(t_done - t0)
-        stage.fix_step(pair.index_h, pair.index_v, pair.h.frame.frame_number, pair.v.frame.frame_number, win, sigma)
-        self._ekf_latest = (outcome, pair, win, sigma, t_done)
-        choice = stage.rule.pair_fix(outcome)
-        if choice is not None:
-            self._ekf_single_out(choice, outcome, pair, win, sigma, t_done)
-
-    def _ekf_single_out(self, choice, outcome, pair: Pair, win, sigma, t_done: float) -> None:
-        """Send (through the send gate) and record a single-shot fix the fallback rule judged."""
-        stage = self._ekf
-        refs = self._refs(pair)
-        stage.flush_steps(self.clock())  # the fix step before the record of what it gave
-        extra = {"output": "single" if choice.out else None, "fallback": True,
-                 "switch": None if choice.switch is None else choice.switch.to_json()}
-        if not choice.out:
-            self._record_outcome({**fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, not_sent_reason=
-                                               choice.reason, attitude_sigma_rad=sigma), **extra}, outcome)
-            return
-        if choice.switch is not None and choice.switch.reset:
-            self.gate.discontinuity(choice.switch.reason)
-        vel = self.velocity.update(outcome.t_s, outcome.position_m, outcome.covariance_m2,
-                                   restart=choice.switch is not None)  # the fixes of this fallback only
-        link_up = self._check_link()
-        self._ekf_seq += 1
-        d = self.gate.decide(self._ekf_seq, outcome.t_s, pair.t_ready_s, self.clock(), link_up)
-        out = self.output()
-        d = self._rate_limited(d, outcome.t_s, out)
-        sent, t_sent = False, None
-        send_vel = vel if self.config.send_velocity and out.message == "odometry" else None
-        if d.send:
-            res = self._send(outcome, d.reset_counter, send_vel, out)
-            if res is not None and getattr(res, "sent", False):
-                sent, t_sent = True, float(res.t_write_s)
-                self._written(d, self._ekf_seq, outcome.t_s, pair.t_ready_s, t_sent, send_vel is not None)
-                self.stages_s["total"].append(t_sent - pair.t_ready_s)
-                self.stages_s["from_acquisition"].append(t_sent - max(pair.t_h_s, pair.t_v_s))
-                stage.sent_by_source["single"] += 1
-            else:
-                d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
-        self.last_pose = {"t_s": outcome.t_s, "position_m": [float(v) for v in outcome.position_m],
-                          "rpy_deg": [math.degrees(float(v)) for v in outcome.rpy_rad], "sent": sent}
-        self._record_outcome({**fix_record(outcome, frames=refs, imu=win, t_done_s=t_done, sent=sent,
-                                           t_sent_s=t_sent, reset_counter=d.reset_counter if sent else None,
-                                           not_sent_reason=None if sent else d.reason, attitude_sigma_rad=sigma,
-                                           velocity=vel), **extra}, outcome)
-
     def _rate_limited(self, d: Decision, t_s: float, out: PoseOutput) -> Decision:
         """``d``, or a refusal when a pose for ``t_s`` would come sooner after the last one sent than the autopilot
         uses them (``out.min_interval_s``; counted in ``rate_limited``)."""
@@ -789,102 +495,22 @@ class LivePipeline:
                                                   reset_counter=reset_counter, **kw)
 
     def warm_up(self, radar_configs: dict) -> dict:
-        """Localize before streaming, so that the first real pair pays for no lazy import, first call, compile or
-        cache load (seconds on a loaded machine, which would make every early pose stale): a pair the simulator
-        synthesizes for these chirps with the drone 2 m in front of each anchor (it runs every step of a fix — detection, the
-        fits, the geometry, the pose), then a pair of noise frames (the NoFix path). Returns ``{"seconds": s,
-        "fix": bool}``: how long it took and whether the simulated pair gave a pose (logged when it did not: the
-        first real pair may then still be slow)."""
-        from radar_hal.frame import RadarFrame
-
-        t0 = time.perf_counter()
-        imu = ImuLog(np.array([0.0, 1.0]), np.zeros((2, 3)))
-        got_fix = False
-        try:
-            from mifly.sim import FrameSynthesizer, Scenario
-            from mifly.sim.anchor import AnchorModulation
-            from mifly.sim.trajectory import trajectory_static
-
-            singles = getattr(self.localizer, "localizers", None) or {"": self.localizer}
-            for one in singles.values():
-                f_mod = one.f_mod_hz
-                scenario = Scenario(radar_configs={n: radar_configs[n] for n in RADAR_NAMES},
-                                    anchor=AnchorModulation(f_h_hz=f_mod["H"], f_v_hz=f_mod["V"]),
-                                    iq_sign=one.config.iq_sign, seed=0)
-                flight = trajectory_static((0.0, -2.0, 0.0), duration_s=1.0)  # the anchor frame: drone at −y
-                frames = [RadarFrame(frame_number=1, timestamp_s=0.5, codes=FrameSynthesizer(
-                    scenario, flight, radar=n)(radar_configs[n], 1, 0.5 - 0.5 * radar_configs[n].frame_duration_s))
-                          for n in RADAR_NAMES]
-                got_fix = isinstance(one.fix(frames[0], frames[1], imu), PoseFix) or got_fix
-                if getattr(one, "observes_ahead", False):  # the live path: one frame observed ahead, then the pair
-                    one.fix_observed(frames[0], frames[1], imu, one.observe("H", frames[0]), None)
-        except (ValueError, TypeError, AttributeError) as exc:  # a configuration the simulator does not model
-            self.log.info("warm-up: no simulated pair for these chirps (%s); noise frames only", exc)
-        rng = np.random.default_rng(0)
-        frames = []
-        for n in RADAR_NAMES:
-            cfg = radar_configs[n]
-            codes = rng.integers(2000, 2100, (cfg.chirps_per_frame, 2, 2, cfg.samples_per_chirp), dtype=np.uint16)
-            frames.append(RadarFrame(frame_number=0, timestamp_s=1.0, codes=codes))
-        try:
-            self.localizer.fix(frames[0], frames[1], ImuLog(np.array([0.9, 1.1]), np.zeros((2, 3))))
-        except ValueError:
-            pass
-        seconds = time.perf_counter() - t0
-        if not got_fix:
-            self.log.info("warm-up: the simulated pair gave no pose; the first real pair may be slow")
-        return {"seconds": seconds, "fix": got_fix}
+        """Localize before streaming (:func:`mifly.field.warm_up.warm_up`): a simulated pair, then noise frames;
+        ``{"seconds": s, "fix": bool}``."""
+        return warm_up(self.localizer, radar_configs, self.log)
 
     # --- run ---
     def _enter_rt_priority(self):
-        """The calling thread to SCHED_FIFO at ``config.rt_priority`` (0: nothing); returns what to restore, or
-        None. A refusal (no permission, not Linux) is logged once and the loop runs on at the normal priority."""
-        prio = self.config.rt_priority
+        """The calling thread to SCHED_FIFO at ``config.rt_priority`` (0: nothing), the input threads one below
+        (:func:`mifly.field.rt_priority.enter_rt_priority`); returns what to restore, or None. A refusal (no
+        permission, not Linux) is logged once and the loop runs on at the normal priority."""
         self.rt_priority_granted = 0
-        if not prio:
-            return None
-        import os
-
-        try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (AttributeError, OSError) as exc:
-            self.log.warning("real-time priority %d refused (%s): the loop runs at the normal priority", prio,
-                             getattr(exc, "strerror", None) or exc)
-            self._event("priority", f"real-time priority {prio} refused: normal priority")
-            return None
-        # The threads that feed the loop (each radar's reader, the MAVLink receiver) one below it: they hold the
-        # interpreter lock the loop needs in short bursts, and a normal process must not preempt them mid-burst.
-        feeders, failed = [], []
-        ids = [getattr(d, "stream_native_id", None) for d in self.radars.values()]
-        ids.append(getattr(getattr(self.link, "_worker", None), "native_id", None))
-        for tid in ids:
-            if not isinstance(tid, int):
-                continue
-            try:
-                was = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
-                feeders.append((tid, was))
-            except OSError as exc:  # ended meanwhile, or refused: it runs on at its own priority, said below
-                failed.append(f"thread {tid}: {getattr(exc, 'strerror', None) or exc}")
-        self.rt_priority_granted = prio
-        self._event("priority", f"pipeline thread at real-time FIFO priority {prio}, {len(feeders)} input "
-                                f"thread(s) at {max(1, prio - 1)}"
-                                + (f" ({len(failed)} not raised: {'; '.join(failed)})" if failed else ""))
-        return [(0, old)] + feeders
+        restore, self.rt_priority_granted = enter_rt_priority(self.config.rt_priority, self.radars, self.link,
+                                                              self.log, self._event)
+        return restore
 
     def _leave_rt_priority(self, restore) -> None:
-        if restore is None:
-            return
-        import os
-
-        for tid, (policy, param) in restore:
-            try:
-                os.sched_setscheduler(tid, policy, param)
-            except ProcessLookupError:
-                continue  # an input thread that ended meanwhile: nothing left to restore
-            except OSError as exc:
-                self.log.warning("could not restore thread %d's scheduling policy: %s", tid, exc)
+        leave_rt_priority(restore, self.log)
 
     def stop(self) -> None:
         self._stop.set()
@@ -957,8 +583,8 @@ class LivePipeline:
                         break
                 if self._ekf is not None and items:  # queue what arrived, then apply it in time order
                     for name, sf in items:
-                        self._ekf_item(name, sf)
-                    self._ekf_emit(self._ekf.drain())
+                        self._ekf_out.item(name, sf)
+                    self._ekf_out.emit(self._ekf.drain())
                     items = []
                 for name, sf in items:
                     for ev in self._handle_frame(name, sf):
@@ -982,7 +608,7 @@ class LivePipeline:
                     self._observe_one_ahead()
                 now = self.clock()
                 if self._ekf is not None:
-                    self._ekf_emit(self._ekf.tick(now))
+                    self._ekf_out.emit(self._ekf.tick(now))
                 self._check_silence(now)
                 self._check_link()
                 if on_status is not None and now - last_status >= status_period_s:
@@ -1010,22 +636,9 @@ class LivePipeline:
                           ekf=None if self._ekf is None else self._ekf.health(), gc=heap.stats())
 
 
-@dataclass(frozen=True)
-class _FilterPose:
-    """What :meth:`LivePipeline._send` reads of a pose: the live filter's, as a fix."""
-
-    t_s: float
-    position_m: np.ndarray
-    R_df_a: np.ndarray
-    covariance_m2: np.ndarray
-
-
 def _quat_from_euler_ned(roll_rad: float, pitch_rad: float, yaw_rad: float) -> tuple:
-    """MAVLink ATTITUDE's Euler angles (body FRD → NED, yaw–pitch–roll, rad) as a Hamilton quaternion (w, x, y, z)."""
+    """MAVLink ATTITUDE's Euler angles (body FRD → NED, yaw–pitch–roll, rad) as a Hamilton quaternion (w, x, y, z)
+    (:func:`mifly.field.mavlink.trust.quat_from_euler_wxyz`); angles not all finite are refused (ValueError)."""
     if not all(math.isfinite(v) for v in (roll_rad, pitch_rad, yaw_rad)):
         raise ValueError("ATTITUDE angles must be finite")
-    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
+    return quat_from_euler_wxyz(roll_rad, pitch_rad, yaw_rad)

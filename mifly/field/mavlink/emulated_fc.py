@@ -45,7 +45,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from mifly.core import rot3
 from mifly.core.validate import check_range
-from mifly.field.mavlink.fc_frames import _matrix_from_quat
+from mifly.field.mavlink.fc_frames import _matrix_from_quat, _quat_from_matrix
 from mifly.field.mavlink.odometry import _aero_euler
 from mifly.field.mavlink.receiving import handle_each
 from mifly.field.mavlink.trust import quat_from_euler_wxyz
@@ -94,26 +94,6 @@ def _small_rotvec(R: np.ndarray) -> np.ndarray:
     if v is None:
         raise ValueError("a rotation of π/2 or more between two samples 2 ms apart")
     return np.array(v)
-
-
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    """Hamilton (w, x, y, z), w ≥ 0, of a rotation matrix (Shepperd's method: the largest of the four first; plain
-    numpy, since this runs at the attitude rate beside the pipeline)."""
-    t = np.trace(R)
-    d = np.array([t, R[0, 0], R[1, 1], R[2, 2]])
-    k = int(np.argmax(d))
-    if k == 0:
-        w = 0.5 * np.sqrt(1.0 + t)
-        q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
-    else:
-        i, j, m = k - 1, k % 3, (k + 1) % 3
-        v = np.zeros(3)
-        v[i] = 0.5 * np.sqrt(max(1.0 + 2 * R[i, i] - t, 0.0))
-        v[j] = (R[j, i] + R[i, j]) / (4 * v[i])
-        v[m] = (R[m, i] + R[i, m]) / (4 * v[i])
-        q = np.array([(R[m, j] - R[j, m]) / (4 * v[i]), *v])
-    q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
 
 
 def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
@@ -467,7 +447,7 @@ class EmulatedFlightController:
                                                          *[float(v) for v in rate]))
             self._counts["attitude_sent"] += 1
             return
-        q = _quat_wxyz(R_meas)
+        q = _quat_from_matrix(R_meas)
         self._send(mavlink2.MAVLink_attitude_quaternion_message(
             t_ms & 0xFFFFFFFF, float(q[0]), float(q[1]), float(q[2]), float(q[3]), *[float(v) for v in rate],
             [0, 0, 0, 0]))
