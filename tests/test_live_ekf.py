@@ -175,17 +175,34 @@ def test_a_refused_frame_is_a_nofix_saying_so():
 
 
 # ---------------------------------------------------------------------------------------------- end to end
+#: what the live view's filter hook was given in ``live_run``: (t_s, position_m, R_df_a, sent) per pose
+VIEW_FILTER_POSES: list = []
+
+
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory):
     """One short rehearsal with --method ekf (HIGHRES_IMU implied at 200 Hz) and a 1 s pull of the H radar,
     recorded: (its JSON, the recording's path)."""
+    from unittest import mock
+
+    import mifly.field.live_view as lv
+
     rec = tmp_path_factory.mktemp("live_ekf") / "flight.mcap"
     out = io.StringIO()
-    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exc:
+    seen = []
+
+    class Counted(lv.FoxgloveView):  # the live view's filter hook, as the pipeline calls it
+        def on_filter_pose(self, t_s, position_m, R_df_a, sent):
+            seen.append((t_s, np.array(position_m), np.array(R_df_a), sent))
+            super().on_filter_pose(t_s, position_m, R_df_a, sent)
+
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exc, \
+            mock.patch.object(lv, "FoxgloveView", Counted):
         from mifly.cli.main import main
         main(["rehearse", "--seconds", "4", "--seed", "2", "--method", "ekf", "--unplug-at", "1.5", "--outage-s", "1",
-              "--record", str(rec), "--json"])
+              "--record", str(rec), "--foxglove", "0", "--json"])
     assert exc.value.code in (0, 12)  # 12: a loaded host fell behind (counted)
+    VIEW_FILTER_POSES[:] = seen
     return json.loads(out.getvalue()), str(rec)
 
 
@@ -193,7 +210,7 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
     s, rec = live_run
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority",
-                      "imu", "ekf", "gc"}
+                      "imu", "ekf", "gc", "live_view"}  # live_view: the run streams to a Foxglove view
     assert s["imu"]["requested_hz"] == 200.0 and s["imu"]["received"] > 0
     e = s["ekf"]
     assert {"test_ratio", "accepted", "rejected", "initializations", "filter_resets", "consistency", "frames",
@@ -208,6 +225,16 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
     assert s["velocity"]["sent"] == s["sent"]                      # each with the filter's velocity
     assert s["errors"]["3d"]["p50"] < 0.03
     assert e["cpu_us"]["per_imu_sample"]["n"] == e["imu_samples"]
+
+
+def test_the_live_view_gets_every_filter_pose_sent(live_run):
+    s, _ = live_run
+    seen = VIEW_FILTER_POSES
+    assert sum(1 for *_, sent in seen if sent) == s["ekf"]["fallback"]["sent"]["filter"] > 0
+    t = np.array([x[0] for x in seen])
+    assert np.all(np.diff(t) >= 0)
+    for _, p, R, _sent in seen:
+        assert p.shape == (3,) and -5.0 < p[1] < 0.0 and np.allclose(R @ R.T, np.eye(3), atol=1e-9)
 
 
 def test_the_other_radar_carries_the_poses_through_a_pull(live_run):

@@ -349,3 +349,38 @@ def test_the_layout_file_names_only_channels_the_view_advertises():
     assert {lv.POSE_TOPIC, lv.STATUS_TOPIC, spectrum_topic("H"), lv.ERROR_TOPIC} <= used == advertised
     panels = {k.split("!")[0] for k in layout["configById"]}
     assert {"3D", "Plot", "RawMessages"} <= panels
+
+
+def test_filter_poses_on_their_topic_with_the_body_transform_following_them(simulated_pair):
+    """``--method ekf``'s hook: /filter/pose, /tf from the filter's pose from then on (a single-shot outcome no longer
+    moves the body), and /pose/error with source "filter"."""
+    from mifly.field.records import fix_record, frame_ref
+
+    sp = simulated_pair
+    fix = sp["fix"]
+    topics = [lv.FILTER_TOPIC, lv.TF_TOPIC, lv.ERROR_TOPIC, lv.POSE_TOPIC]
+    R = np.asarray(fix.R_df_a, dtype=float)
+    p_filter = np.asarray(fix.position_m, dtype=float) + [0.01, -0.02, 0.005]
+    with FoxgloveView(0) as view, ViewClient("127.0.0.1", view.port, timeout_s=TIMEOUT_S) as client:
+        client.subscribe(topics)
+        for t in topics:
+            assert view.wait_subscribed(t, TIMEOUT_S)
+        view.on_start({"calibration": sp["scenario"].true_calibration, "chirp": sp["chirp"], "f_mod_hz": sp["f_mod"],
+                       "site": None, "localizer_config": sp["localizer"].config})
+        view.set_truth(lambda t: sp["trajectory"].pose(t))
+        view.on_filter_pose(fix.t_s, p_filter, R, True)
+        refs = {n: frame_ref(2, 2, sp["flight"].frames[n][2].timestamp_s, None) for n in "HV"}
+        view.on_outcome(fix, fix_record(fix, frames=refs, sent=False))  # the fallback's fix: /pose only
+        got: dict = {}  # one worker publishes in order: filter pose, /tf, error; then /pose, error (no /tf)
+        while not ({lv.FILTER_TOPIC, lv.TF_TOPIC, lv.POSE_TOPIC} <= set(got) and len(got.get(lv.ERROR_TOPIC, [])) == 2):
+            topic, ns, payload = client.next_message(TIMEOUT_S)
+            got.setdefault(topic, []).append((ns, payload))
+    pose = decode_pose_in_frame(got[lv.FILTER_TOPIC][0][1])
+    assert [pose["position"][k] for k in "xyz"] == [float(v) for v in p_filter] and pose["frame_id"] == "anchor"
+    bodies = [t for _, m in got[lv.TF_TOPIC] for t in decode_frame_transforms(m) if t["child"] == "body"]
+    assert len(bodies) == 1 and [bodies[0]["translation"][k] for k in "xyz"] == [float(v) for v in p_filter]
+    errs = sorted((json.loads(m) for _, m in got[lv.ERROR_TOPIC]), key=lambda e: e["source"])
+    p_true, _ = sp["trajectory"].pose(fix.t_s)
+    assert [e["source"] for e in errs] == ["filter", "single"]
+    assert errs[0]["error_m"] == pytest.approx(float(np.linalg.norm(p_filter - p_true))) and errs[0]["sent"] is True
+    assert errs[1]["sent"] is False

@@ -95,6 +95,8 @@ class FilterOutput:
             return
         p.fixes += 1
         if not choice.out:  # held: single-shot fixes go out instead (the fallback)
+            for fn in p._on_filter_pose_obs:
+                p._observe(fn, pose.t_s, pose.position_m, pose.R_df_a, False)
             p._rec("write_ekf_pose", pose_record(pose, not_sent_reason=choice.reason))
             return
         if pose.reset:
@@ -124,6 +126,8 @@ class FilterOutput:
                 d = Decision(False, str(getattr(res, "reason", "send failed")), d.reset_counter)
         p.last_pose = {"t_s": pose.t_s, "position_m": [float(v) for v in pose.position_m],
                        "rpy_deg": [math.degrees(float(v)) for v in attitude_sample(pose.R_df_a)], "sent": sent}
+        for fn in p._on_filter_pose_obs:  # the live view: the filter's pose, sent or not
+            p._observe(fn, pose.t_s, pose.position_m, pose.R_df_a, sent)
         p._rec("write_ekf_pose", pose_record(pose, sent=sent, reset_counter=d.reset_counter if sent else None,
                                              t_sent_s=t_sent, not_sent_reason=None if sent else d.reason,
                                              output="filter", switch=choice.switch))

@@ -52,7 +52,7 @@ from mifly.core.fix import NoFix, PoseFix, RadarObservation
 from mifly.core.frames import RADAR_NAMES, matrix_to_quat
 
 __all__ = ["FoxgloveView", "LiveViewError", "ViewClient", "anchor_spectrum", "detections_of", "check_port",
-           "POSE_TOPIC", "TF_TOPIC", "STATUS_TOPIC", "TRUTH_TOPIC", "SETPOINT_TOPIC", "ERROR_TOPIC",
+           "POSE_TOPIC", "TF_TOPIC", "STATUS_TOPIC", "TRUTH_TOPIC", "SETPOINT_TOPIC", "ERROR_TOPIC", "FILTER_TOPIC",
            "spectrum_topic", "detection_topic", "BODY_FRAME_ID", "radar_frame_id"]
 
 log = logging.getLogger("mifly.field.live_view")
@@ -63,6 +63,7 @@ STATUS_TOPIC = "/status"
 TRUTH_TOPIC = "/truth/pose"
 SETPOINT_TOPIC = "/setpoint/pose"
 ERROR_TOPIC = "/pose/error"
+FILTER_TOPIC = "/filter/pose"
 BODY_FRAME_ID = "body"
 
 
@@ -115,7 +116,8 @@ ERROR_SCHEMA = {
     "title": "mifly.live.PoseError", "type": "object",
     "description": "A fix against the truth at its instant (anchor frame, m)",
     "properties": {"timestamp": _TIME, "t_s": {"type": "number"}, "error_m": {"type": "number"},
-                   "error_xyz_m": _NUMS, "sent": {"type": "boolean"}},
+                   "error_xyz_m": _NUMS, "sent": {"type": "boolean"},
+                   "source": {"type": "string", "enum": ["single", "filter"]}},
 }
 
 
@@ -179,27 +181,6 @@ def _hann32(n: int) -> np.ndarray:
     if n not in _HANN:
         _HANN[n] = np.hanning(n).astype(np.float32)
     return _HANN[n]
-
-
-def _quat_wxyz(R) -> np.ndarray:
-    """A rotation matrix as a Hamilton quaternion (w, x, y, z), w ≥ 0 (:func:`mifly.core.frames.matrix_to_quat`
-    without its checks, for a matrix that is already a rotation)."""
-    R = np.asarray(R, dtype=float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
-    else:
-        i = int(np.argmax([R[0, 0], R[1, 1], R[2, 2]]))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
-        q = np.empty(4)
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
 
 
 def _finite(v):
@@ -321,6 +302,8 @@ class FoxgloveView:
         self.spectrum_period_s = 1.0 / float(spectrum_hz)
         self.pair_period_s = 1.0 / float(pair_hz)
         self._last_pair = -math.inf
+        self._last_filter = -math.inf
+        self._tf_from_filter = False  # set by the first filter pose: /tf then follows the filter's poses
         self.status_period_s = float(status_period_s)
         self.truth = truth
         self.published = self.dropped = self.decimated = self.errors = 0
@@ -341,6 +324,7 @@ class FoxgloveView:
             TF_TOPIC: FrameTransformsChannel(TF_TOPIC, context=self._ctx),
             TRUTH_TOPIC: PoseInFrameChannel(TRUTH_TOPIC, context=self._ctx),
             SETPOINT_TOPIC: PoseInFrameChannel(SETPOINT_TOPIC, context=self._ctx),
+            FILTER_TOPIC: PoseInFrameChannel(FILTER_TOPIC, context=self._ctx),
             STATUS_TOPIC: foxglove.Channel(STATUS_TOPIC, schema=STATUS_SCHEMA, context=self._ctx),
             ERROR_TOPIC: foxglove.Channel(ERROR_TOPIC, schema=ERROR_SCHEMA, context=self._ctx),
         }
@@ -462,6 +446,22 @@ class FoxgloveView:
         self._last_pair = now
         self._put(("outcome", outcome, record))
 
+    def on_filter_pose(self, t_s: float, position_m, R_df_a, sent: bool) -> None:
+        """One of the live filter's poses (``--method ekf``; :class:`mifly.field.filter_output.FilterOutput`), sent
+        or held: on ``/filter/pose``, with ``/tf`` following it from then on (the single-shot fixes of the fallback
+        stay on ``/pose``) and the truth and ``/pose/error`` (``source`` "filter") where a truth is known; at most
+        ``pair_hz`` a second."""
+        if not any(self._subs.values()):
+            return
+        now = self.clock()
+        if 0.0 <= now - self._last_filter < self.pair_period_s:
+            self.decimated += 1
+            return
+        self._last_filter = now
+        self._tf_from_filter = True
+        self._put(("filter_pose", float(t_s), np.array(position_m, dtype=float), np.array(R_df_a, dtype=float),
+                   bool(sent)))
+
     def on_status(self, status: dict) -> None:
         """The pipeline's status, at most every ``status_period_s``."""
         now = self.clock()
@@ -580,19 +580,9 @@ class FoxgloveView:
             p, q = np.asarray(outcome.position_m, dtype=float), np.asarray(outcome.quat_wxyz, dtype=float)
             if self._subs.get(POSE_TOPIC):
                 self._log(POSE_TOPIC, self._pose_msg(t, p, q, None))
-            if self._subs.get(TF_TOPIC):
+            if self._subs.get(TF_TOPIC) and not self._tf_from_filter:
                 self._log(TF_TOPIC, self._transforms(t, p, q))
-            truth = self.truth
-            if truth is not None:
-                p_true, R_true = truth(t)
-                p_true = np.asarray(p_true, dtype=float)
-                if self._subs.get(TRUTH_TOPIC):
-                    self._log(TRUTH_TOPIC, self._pose_msg(t, p_true, _quat_wxyz(R_true), None))
-                if self._subs.get(ERROR_TOPIC):
-                    e = p - p_true
-                    self._log(ERROR_TOPIC, {"timestamp": self._time(t), "t_s": t,
-                                            "error_m": float(np.linalg.norm(e)), "error_xyz_m": _jsonable(e),
-                                            "sent": bool(record.get("sent"))})
+            self._truth_and_error(t, p, bool(record.get("sent")), "single")
         for n, d in detections_of(outcome).items():
             if not self._subs.get(detection_topic(n)):
                 continue
@@ -601,6 +591,28 @@ class FoxgloveView:
                                            "reason": d["reason"], "range_m": first.get("range_m"),
                                            "angle_deg": first.get("angle_deg"), "snr_db": first.get("snr_db"),
                                            "detections": d["detections"]})
+
+    def _do_filter_pose(self, t_s: float, p, R, sent: bool) -> None:
+        q = matrix_to_quat(R)
+        if self._subs.get(FILTER_TOPIC):
+            self._log(FILTER_TOPIC, self._pose_msg(t_s, p, q, None))
+        if self._subs.get(TF_TOPIC):
+            self._log(TF_TOPIC, self._transforms(t_s, p, q))
+        self._truth_and_error(t_s, p, sent, "filter")
+
+    def _truth_and_error(self, t: float, p, sent: bool, source: str) -> None:
+        """The truth at ``t`` on ``/truth/pose`` and ``p`` against it on ``/pose/error``, where a truth is known."""
+        truth = self.truth
+        if truth is None:
+            return
+        p_true, R_true = truth(t)
+        p_true = np.asarray(p_true, dtype=float)
+        if self._subs.get(TRUTH_TOPIC):
+            self._log(TRUTH_TOPIC, self._pose_msg(t, p_true, matrix_to_quat(np.asarray(R_true, dtype=float)), None))
+        if self._subs.get(ERROR_TOPIC):
+            e = p - p_true
+            self._log(ERROR_TOPIC, {"timestamp": self._time(t), "t_s": t, "error_m": float(np.linalg.norm(e)),
+                                    "error_xyz_m": _jsonable(e), "sent": sent, "source": source})
 
     def _do_spectrum(self, radar: str, frame) -> None:
         cfg = self._chirp.get(radar)

@@ -109,6 +109,7 @@ class LivePipeline:
         self.log = logger or log
         self._on_frame_obs = [o.on_frame for o in observers if hasattr(o, "on_frame")]
         self._on_outcome_obs = [o.on_outcome for o in observers if hasattr(o, "on_outcome")]
+        self._on_filter_pose_obs = [o.on_filter_pose for o in observers if hasattr(o, "on_filter_pose")]
         c = self.config
         self.pairing = PairingCore(c.max_pair_dt_s)
         self.attitude = AttitudeHistory(max_gap_s=c.attitude_max_gap_s, history_s=c.attitude_history_s,
