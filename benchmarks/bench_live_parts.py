@@ -1,7 +1,8 @@
 """CPU cost of the live loop's small per-pair and per-message steps, one at a time (µs per call, best of
 ``--repeats`` runs of ``--calls`` calls each; process CPU time, BLAS on one thread):
 
-* ``odometry_message`` — one ODOMETRY with position, attitude, covariance and velocity;
+* ``odometry_message`` — one ODOMETRY with position, attitude, covariance and velocity (the fast path the live loop
+  takes) beside the general path on the same inputs (``odometry_message_general``, the code before the fast path);
 * ``velocity_update`` — :class:`mifly.field.velocity.VelocityTrack` adding a fix and fitting its window;
 * ``attitude_message`` — one ATTITUDE_QUATERNION into R_df^a, its roll/pitch/yaw and its body rates (the scalar
   path the pipeline takes) beside the batch functions on one sample (``attitude_message_batch``);
@@ -77,7 +78,19 @@ def main() -> None:
             k[0] += 1
         return fn
 
+    import mifly.field.mavlink.odometry as odometry
+
+    def odometry_general():
+        fast = odometry._odometry_fast
+        odometry._odometry_fast = lambda *a, **k: None
+        try:
+            return _cost_us(lambda: odometry_message(123456, p, R, C, velocity_m_s=v, velocity_cov_m2_s2=Cv,
+                                                     reset_counter=1), args.calls, args.repeats)
+        finally:
+            odometry._odometry_fast = fast
+
     out = {
+        "odometry_message_general": odometry_general(),
         "odometry_message": _cost_us(lambda: odometry_message(123456, p, R, C, velocity_m_s=v, velocity_cov_m2_s2=Cv,
                                                               reset_counter=1), args.calls, args.repeats),
         "velocity_update": _cost_us(velocity, args.calls, args.repeats),

@@ -136,3 +136,74 @@ def test_bad_input_names_the_parameter():
         odometry_message(1, P, R, C, reset_counter=-1)
     with pytest.raises(ValueError, match="quality"):
         odometry_message(1, P, R, C, quality=101)
+
+
+def _general(*args, **kwargs):
+    """odometry_message with its fast path off (the general numpy path)."""
+    import mifly.field.mavlink.odometry as od
+
+    fast = od._odometry_fast
+    od._odometry_fast = lambda *a, **k: None
+    try:
+        return odometry_message(*args, **kwargs)
+    finally:
+        od._odometry_fast = fast
+
+
+def _fields_bits(msg):
+    import struct
+
+    def b(v):
+        if isinstance(v, float):
+            return struct.pack("<d", v)
+        if isinstance(v, list):
+            return tuple(b(x) for x in v)
+        return v
+    return {k: b(v) for k, v in msg.to_dict().items()}
+
+
+def test_odometry_fast_path_is_the_general_path_bit_for_bit():
+    """The live loop's fast path (float64 arrays on Python floats): every field's double and the bytes equal the
+    general path's, over random attitudes, covariances (some at a quality step, some diagonal), velocities and the
+    cases it hands over (exact zeros, unknown covariance, a non-rotation, a given quality)."""
+    import mifly.field.mavlink.odometry as od
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    taken = 0
+    for k in range(400):
+        Rk = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+        if k % 40 == 0:
+            Rk = np.eye(3)
+        p = rng.normal(size=3) * 3
+        if k % 23 == 0:
+            p[2] = -0.0
+        A = rng.normal(size=(3, 3)) * 10 ** rng.uniform(-3, 0.5)
+        Ck = A @ A.T
+        if k % 7 == 0:
+            Ck = np.diag(rng.uniform(0, 1e-3, 3))
+        if k % 5 == 0:  # σ at a half-step of the quality
+            lam = (0.01 * 10 ** ((100 - int(rng.integers(2, 99)) - 0.5) / 50)) ** 2
+            Ck = Ck * (lam / np.linalg.eigvalsh(Ck)[-1])
+        kw = dict(velocity_m_s=rng.normal(size=3), velocity_cov_m2_s2=np.eye(3) * 1e-3) if k % 3 else {}
+        if k % 11 == 0:
+            kw["quality"] = int(rng.integers(-1, 101))
+        cov = None if k % 17 == 0 else Ck
+        args = (1000 + k, p, Rk, cov)
+        taken += od._odometry_fast(1000 + k, p, Rk, cov, kw.get("velocity_m_s"), kw.get("velocity_cov_m2_s2"), k,
+                                   kw.get("quality"), ESTIMATOR_TYPE) is not None
+        a, b = _general(*args, reset_counter=k, **kw), odometry_message(*args, reset_counter=k, **kw)
+        assert _fields_bits(a) == _fields_bits(b)
+        assert encode(a, seq=k) == encode(b, seq=k)
+    assert taken > 300
+
+
+def test_quality_closed_form_is_lapacks_or_hands_over():
+    from mifly.field.mavlink.fc_frames import _quality_from_floats, quality_from_covariance
+
+    rng = np.random.default_rng(3)
+    for k in range(2000):
+        A = rng.normal(size=(3, 3)) * 10 ** rng.uniform(-4, 1)
+        Ck = A @ A.T if k % 4 else np.diag(rng.uniform(-1e-4, 1e-2, 3))
+        q = _quality_from_floats(Ck[0, 0], Ck[0, 1], Ck[0, 2], Ck[1, 1], Ck[1, 2], Ck[2, 2])
+        assert q is None or q == quality_from_covariance(Ck)

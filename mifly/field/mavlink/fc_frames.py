@@ -57,9 +57,13 @@ def _quat_from_matrix(R: np.ndarray) -> np.ndarray:
     """(w, x, y, z), w ≥ 0, of one rotation matrix (Shepperd's method; ~µs, no scipy), or batches via scipy."""
     if R.ndim != 2:
         return matrix_to_quat(R)
-    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
-    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
-    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    return _quat_from_floats(float(R[0, 0]), float(R[0, 1]), float(R[0, 2]), float(R[1, 0]), float(R[1, 1]),
+                             float(R[1, 2]), float(R[2, 0]), float(R[2, 1]), float(R[2, 2]))
+
+
+def _quat_from_floats(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float, m20: float,
+                      m21: float, m22: float) -> np.ndarray:
+    """:func:`_quat_from_matrix` of one matrix given as its 9 entries (row-major Python floats)."""
     tr = m00 + m11 + m22
     if tr >= max(m00, m11, m22):
         s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
@@ -266,6 +270,36 @@ def covariance_6x6_from_21(c21) -> np.ndarray:
     return c[COVARIANCE_21_INDEX]
 
 
+def _quality_of_eigenvalue(lam: float) -> int:
+    """:func:`quality_from_covariance` of a largest eigenvalue ``lam`` (m²)."""
+    sigma = math.sqrt(max(lam, 0.0))
+    if sigma <= QUALITY_BEST_SIGMA_M:
+        return 100
+    return int(min(max(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1), 100))
+
+
+def _quality_from_floats(a00: float, a01: float, a02: float, a11: float, a12: float, a22: float) -> int | None:
+    """:func:`quality_from_covariance` of the finite symmetric matrix with these upper-triangle entries, from the
+    closed-form largest eigenvalue (no LAPACK call), or None when that eigenvalue is too near a step of the quality
+    (then ask :func:`quality_from_covariance`). The closed form is within far less than ``e`` (below) of LAPACK's
+    eigenvalue and the quality is monotone in it, so an equal quality at both ends of ``λ ± e`` is LAPACK's."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    q = (a00 + a11 + a22) / 3.0
+    if p1 == 0.0:
+        lam, p = max(a00, a11, a22), 0.0
+    else:
+        d0, d1, d2 = a00 - q, a11 - q, a22 - q
+        p = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+        if not p > 0.0:
+            return None
+        b00, b11, b22, b01, b02, b12 = d0 / p, d1 / p, d2 / p, a01 / p, a02 / p, a12 / p
+        r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+        lam = q + 2.0 * p * math.cos(math.acos(min(max(r, -1.0), 1.0)) / 3.0)
+    e = 1e-7 * (abs(q) + p + abs(a00) + abs(a11) + abs(a22)) + 1e-300
+    lo, hi = _quality_of_eigenvalue(lam + e), _quality_of_eigenvalue(lam - e)
+    return lo if lo == hi else None
+
+
 def quality_from_covariance(position_cov_m2) -> int:
     """ODOMETRY ``quality`` (%) from the position covariance (any frame: it uses the worst-axis σ).
 
@@ -279,7 +313,4 @@ def quality_from_covariance(position_cov_m2) -> int:
         raise ValueError(f"position_cov_m2 must have shape (3, 3), got {c.shape}")
     if not np.all(np.isfinite(c)):
         return 0
-    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0))
-    if sigma <= QUALITY_BEST_SIGMA_M:
-        return 100
-    return int(min(max(round(100.0 - 50.0 * math.log10(sigma / QUALITY_BEST_SIGMA_M)), 1), 100))
+    return _quality_of_eigenvalue(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]))

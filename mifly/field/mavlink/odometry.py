@@ -11,8 +11,9 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from mifly.field.mavlink.fc_frames import (_TRIU, FRD_FROM_RFU, anchor_to_local_frd, ned_from_anchor, ned_from_local_frd,
-                                  pose_covariance_21, quality_from_covariance, quat_local_frd_from_body_frd)
+from mifly.field.mavlink.fc_frames import (_TRIU, FRD_FROM_RFU, _quality_from_floats, _quat_from_floats,
+                                           anchor_to_local_frd, ned_from_anchor, ned_from_local_frd,
+                                           pose_covariance_21, quality_from_covariance, quat_local_frd_from_body_frd)
 from mifly.core.validate import as_finite_array
 
 __all__ = ["odometry_message", "vision_position_estimate_message", "encode", "decode", "euler_frd",
@@ -84,6 +85,11 @@ def odometry_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *
         quality: 0–100 or None (from the position covariance, :func:`quality_from_covariance`).
     """
     t = _time_usec(time_usec)
+    if rotation_cov_rad2 is None and cross_cov is None and angular_velocity_rad_s is None:
+        msg = _odometry_fast(t, position_m, R_df_a, position_cov_m2, velocity_m_s, velocity_cov_m2_s2, reset_counter,
+                             quality, estimator_type)
+        if msg is not None:
+            return msg
     R = _attitude(R_df_a)
     p = anchor_to_local_frd(as_finite_array(position_m, "position_m", shape=(3,)))
     q = quat_local_frd_from_body_frd(R)
@@ -120,6 +126,86 @@ def odometry_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *
         rollspeed=float(w[0]), pitchspeed=float(w[1]), yawspeed=float(w[2]),
         pose_covariance=[float(x) for x in pose_cov], velocity_covariance=[float(x) for x in vel_cov],
         reset_counter=_reset_counter(reset_counter), estimator_type=int(estimator_type), quality=int(quality))
+
+
+_NAN = math.nan
+_NAN21 = (_NAN,) * 21
+_F64 = np.dtype(np.float64)
+
+
+def _float_array(a, shape) -> bool:
+    return type(a) is np.ndarray and a.dtype == _F64 and a.shape == shape
+
+
+def _odometry_fast(t: int, position_m, R_df_a, position_cov_m2, velocity_m_s, velocity_cov_m2_s2, reset_counter,
+                   quality, estimator_type):
+    """:func:`odometry_message` for the live loop's usual inputs (float64 arrays, position and velocity only) on
+    Python floats — the same numbers and message, bit for bit — or None for anything else (a check that would fail,
+    an exact zero whose sign the matrix products decide, another input type): then the general path, which also
+    raises the errors."""
+    if not (_float_array(R_df_a, (3, 3)) and _float_array(position_m, (3,))
+            and (position_cov_m2 is None or _float_array(position_cov_m2, (3, 3)))):
+        return None
+    if type(reset_counter) is not int or reset_counter < 0 or type(estimator_type) is not int:
+        return None
+    if quality is not None and (type(quality) is not int or not -1 <= quality <= 100):
+        return None
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = Rl = R_df_a.ravel().tolist()
+    p0, p1, p2 = pl = position_m.tolist()
+    if not math.isfinite(sum(Rl) + sum(pl)) or 0.0 in Rl or 0.0 in pl:
+        return None
+    # _rotations' test (|RᵀR − I| ≤ 1e-6, det > 0), well inside its limit (else the general path decides)
+    dev = max(abs(r00 * r00 + r10 * r10 + r20 * r20 - 1.0), abs(r01 * r01 + r11 * r11 + r21 * r21 - 1.0),
+              abs(r02 * r02 + r12 * r12 + r22 * r22 - 1.0), abs(r00 * r01 + r10 * r11 + r20 * r21),
+              abs(r00 * r02 + r10 * r12 + r20 * r22), abs(r01 * r02 + r11 * r12 + r21 * r22))
+    det = r00 * (r11 * r22 - r12 * r21) - r01 * (r10 * r22 - r12 * r20) + r02 * (r10 * r21 - r11 * r20)
+    if not (dev <= 1e-7 and det > 0):
+        return None
+    # FRD_FROM_RFU · R · FRD_FROM_RFU and FRD_FROM_RFU · p: the permutation and signs they are (no zero entries)
+    q = _quat_from_floats(r11, r10, -r12, r01, r00, -r02, -r21, -r20, r22).tolist()
+    if position_cov_m2 is None:
+        pose_cov = _NAN21
+        qual = 0
+    else:
+        cl = position_cov_m2.ravel().tolist()
+        if not math.isfinite(sum(cl)):
+            return None
+        c00, c01, c02, c10, c11, c12, c20, c21, c22 = cl
+        # _cov's checks and symmetrization, then _frd (permutation, signs, +0.0), on floats
+        if max(abs(c01 - c10), abs(c02 - c20), abs(c12 - c21)) > 1e-9 * max(max(abs(v) for v in cl), 1e-12) \
+                or min(c00, c11, c22) < 0:
+            return None
+        s01, s02, s12 = 0.5 * (c01 + c10), 0.5 * (c02 + c20), 0.5 * (c12 + c21)
+        s00, s11, s22 = 0.5 * (c00 + c00), 0.5 * (c11 + c11), 0.5 * (c22 + c22)
+        pose_cov = (s11 + 0.0, s01 + 0.0, -s12 + 0.0, _NAN, _NAN, _NAN, s00 + 0.0, -s02 + 0.0, _NAN, _NAN, _NAN,
+                    s22 + 0.0) + _NAN21[:9]
+        qual = None if quality is not None else _quality_from_floats(s00, s01, s02, s11, s12, s22)
+        if qual is None and quality is None:
+            qual = quality_from_covariance(position_cov_m2)
+    if quality is not None:
+        qual = quality
+    if velocity_m_s is None:
+        if velocity_cov_m2_s2 is not None:
+            return None
+        vx = vy = vz = _NAN
+        vel_cov = _NAN21
+    else:
+        if not (_float_array(velocity_m_s, (3,)) and np.isfinite(velocity_m_s).all()):
+            return None
+        F_body = FRD_FROM_RFU @ R_df_a.T  # anchor-frame vector → BODY_FRD (numpy: its rounding, as before)
+        vx, vy, vz = (F_body @ velocity_m_s).tolist()
+        if velocity_cov_m2_s2 is None:
+            vel_cov = _NAN21
+        else:
+            if not (_float_array(velocity_cov_m2_s2, (3, 3)) and np.isfinite(velocity_cov_m2_s2).all()):
+                return None
+            b00, b01, b02, _b10, b11, b12, _b20, _b21, b22 = (F_body @ velocity_cov_m2_s2 @ F_body.T).ravel().tolist()
+            vel_cov = (b00, b01, b02, _NAN, _NAN, _NAN, b11, b12, _NAN, _NAN, _NAN, b22) + _NAN21[:9]
+    return mavlink2.MAVLink_odometry_message(
+        time_usec=t, frame_id=mavlink2.MAV_FRAME_LOCAL_FRD, child_frame_id=mavlink2.MAV_FRAME_BODY_FRD,
+        x=p1, y=p0, z=-p2, q=q, vx=vx, vy=vy, vz=vz, rollspeed=_NAN, pitchspeed=_NAN, yawspeed=_NAN,
+        pose_covariance=list(pose_cov), velocity_covariance=list(vel_cov), reset_counter=reset_counter % 256,
+        estimator_type=estimator_type, quality=qual)
 
 
 def vision_position_estimate_message(time_usec: int, position_m, R_df_a, position_cov_m2=None, *,
