@@ -12,12 +12,18 @@ from mifly.field.rehearsal import SITE_SAMPLES_PER_CHIRP, site_flight_for
 from tests.test_cli_radar import assert_one_line_error, run
 
 
+#: the site localizer's settings the rehearsal flies with (more permissive than the defaults, so the flight's
+#: figures hold): the run reports them, the recording keeps them, `localize` rebuilds the poses with them
+SITE_OPTIONS = ["--site-consistency-p", "0.9999", "--site-confirm-within-s", "1", "--site-evidence-memory-s", "20"]
+SITE_SETTINGS = {"consistency_p": 0.9999, "confirm_within_s": 1.0, "evidence_memory_s": 20.0}
+
+
 @pytest.fixture(scope="module")
 def site_run(tmp_path_factory):
     rec = tmp_path_factory.mktemp("site") / "pads.mcap"
     proc = subprocess.run([sys.executable, "-c", "from mifly.cli.main import main; main()", "rehearse", "--site",
                            "docking_pads", "--seconds", "5", "--frame-interval-ms", "200", "--record", str(rec),
-                           "--json"], capture_output=True, text=True, timeout=180)
+                           "--json"] + SITE_OPTIONS, capture_output=True, text=True, timeout=180)
     return proc, rec
 
 
@@ -31,6 +37,12 @@ def test_a_site_rehearsal_hands_off_between_anchors_in_the_site_frame(site_run):
     assert len(anchors) >= 2 and sum(sets.values()) == out["fixes"]  # the flight passed from one pad to the next
     # the flight controller's truth is the site frame's: a pose in another frame would be metres off
     assert out["errors"]["3d"]["p50"] < 0.05
+    from mifly.core.site_settings import SiteSettings
+    from mifly.flight_recording import FlightRecordingReader
+
+    expected = dict(SiteSettings().to_json(), **SITE_SETTINGS)
+    assert out["site"]["settings"] == expected and out["site"]["confirm_within_derived"] is False
+    assert FlightRecordingReader(str(rec)).metadata()["site_localizer"] == expected
 
 
 def test_localize_on_the_site_recording_rebuilds_the_live_poses(site_run, capsys):
@@ -39,6 +51,9 @@ def test_localize_on_the_site_recording_rebuilds_the_live_poses(site_run, capsys
     assert code == 0, err
     d = json.loads(out)
     live_fixes = json.loads(proc.stdout)["fixes"]
+    # the settings the flight recorded, not the defaults (the poses below are the live ones only so)
+    assert d["site"]["settings_from"] == "recording" and d["site"]["overridden"] == []
+    assert d["site"]["settings"] == json.loads(proc.stdout)["site"]["settings"]
     if "live" not in d:  # only when the live run made a different number of fixes
         assert d["fixes"] == live_fixes
         return

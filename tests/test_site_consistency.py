@@ -146,3 +146,45 @@ def test_take_over_window_is_the_closest_anchors_distance_over_the_track_speed()
     assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(2, 5.0), track_speed_m_s=4.0).confirm_within_s == 1.25
     assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(1)).confirm_within_s == 5.0  # memory_s
     assert SiteLocalizer({"H": R256, "V": R256}, corridor_site(2, 3.0), confirm_within_s=0.4).confirm_within_s == 0.4
+
+
+
+def test_fixes_scattering_beyond_their_covariance_flag_no_correct_anchor_but_confirm_none():
+    """At the edge of its cone an anchor's fixes scatter beyond their covariance: a dozen of them, 25 cm off on
+    average but ±40 cm about that (σ stated 5 cm), do not flag a correct anchor inconsistent with the site (the
+    mean's covariance scaled by the scatter) nor confirm it (as stated, they disagree); the same 25 cm offset with the
+    scatter the fixes state is flagged."""
+    from types import SimpleNamespace
+
+    class _Fixed:
+        def __init__(self, offsets, sigma):
+            self.offsets, self.sigma, self.k = offsets, sigma, 0
+
+        def fix(self, t, _v, _imu):
+            rel = np.array([-1.5, -2.0, 0.0]) + self.offsets[self.k % len(self.offsets)]
+            self.k += 1
+            o = SimpleNamespace(detection_ratio=1.6)
+            return PoseFix(t_s=t, position_m=rel, R_df_a=np.eye(3), rpy_rad=np.zeros(3),
+                           quat_wxyz=np.array([1.0, 0, 0, 0]), anchor_in_body_m=-rel,
+                           covariance_m2=np.eye(3) * self.sigma ** 2, snr_db={"H": 20.0, "V": 20.0},
+                           observations={"H": o, "V": o})
+
+    class _Clear(_Fixed):
+        def fix(self, t, _v, _imu):
+            o = SimpleNamespace(detection_ratio=9.0)
+            rel = np.array([1.5, -2.0, 0.0])
+            return PoseFix(t_s=t, position_m=rel, R_df_a=np.eye(3), rpy_rad=np.zeros(3),
+                           quat_wxyz=np.array([1.0, 0, 0, 0]), anchor_in_body_m=-rel,
+                           covariance_m2=np.eye(3) * 0.01 ** 2, snr_db={"H": 20.0, "V": 20.0},
+                           observations={"H": o, "V": o})
+
+    rng = np.random.default_rng(5)
+    wild = [np.array([0.25, 0.0, 0.0]) + rng.normal(0.0, 0.4, 3) for _ in range(12)]
+    wild = [w - np.mean(wild, axis=0) + [0.25, 0.0, 0.0] for w in wild]  # mean offset exactly 25 cm along the wall
+    for offsets, sigma, flagged in ((wild, 0.05, False), ([np.array([0.25, 0.0, 0.0])], 0.05, True)):
+        loc = SiteLocalizer({"H": R256, "V": R256}, corridor_site(2, 3.0), scatter_window_s=0.0)
+        loc.localizers = {"A0": _Clear(None, None), "A1": _Fixed(offsets, sigma)}
+        out = [loc.fix(0.08 * k, None, None) for k in range(12)]
+        assert all(isinstance(f, SiteFix) and f.anchors == ("A0",) for f in out)
+        assert ("A1" in loc.inconsistent) is flagged and "A0" not in loc.inconsistent
+        assert "A1" not in loc.confirmed

@@ -20,27 +20,34 @@ import json
 import click
 
 from mifly.cli.errors import CliError
+from mifly.cli.run import site_localizer_options
 
 EXIT_RECORDING = 9
 EXIT_NO_IMU = 15
 
 
-def localize_file(path: str, calibration=None):
+def localize_file(path: str, calibration=None, site_overrides: dict | None = None):
     """``(records, reader)``: every fix / NoFix record of the recording at ``path``, localized with the settings it
-    was recorded with (``calibration`` overrides the recorded one)."""
+    was recorded with (``calibration`` overrides the recorded one, ``site_overrides`` the recorded site localizer's
+    settings: :func:`open_recording`)."""
     from mifly.flight_recording import RecordingError
     from mifly.field.replay import localize_recording
 
-    reader, _chirp, _calibration, localizer, _site = open_recording(path, calibration)
+    reader, _chirp, _calibration, localizer, _site = open_recording(path, calibration, site_overrides)
     try:
         return localize_recording(reader, localizer), reader
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
 
 
-def open_recording(path: str, calibration=None):
+def open_recording(path: str, calibration=None, site_overrides: dict | None = None):
     """``(reader, chirp_configs, calibration, localizer, site_or_None)`` of the recording at ``path``, with the
-    settings it was recorded with (``calibration`` overrides the recorded one); CliError (exit 9) when unusable."""
+    settings it was recorded with (``calibration`` overrides the recorded one); CliError (exit 9) when unusable.
+
+    A site recording's localizer has the site localizer's settings the flight recorded (settings ``site_localizer``;
+    a recording made before they were recorded flew with the defaults), each field of ``site_overrides``
+    ({SiteSettings field: value}, None values ignored) replacing the recorded one. ``site_overrides`` with a value on
+    a recording without a site: CliError exit 2."""
     from mifly.core.calibration_record import Calibration
     from mifly.flight_recording import FlightRecordingReader, RecordingError
     from mifly.core.localizer import Localizer, LocalizerConfig
@@ -83,10 +90,51 @@ def open_recording(path: str, calibration=None):
             site = site_from_document(md["site"], f"{path}: the site recorded with the flight")
         except SiteError as exc:
             raise CliError(str(exc), EXIT_RECORDING) from None
-        localizer = SiteLocalizer(chirp, site, calibration, lcfg)
+        localizer = SiteLocalizer.with_settings(chirp, site, calibration, lcfg,
+                                                recorded_site_settings(md, path, site_overrides))
     else:
+        given = sorted(k for k, v in (site_overrides or {}).items() if v is not None)
+        if given:
+            from mifly.cli.run import SITE_OPTION_NAMES
+
+            raise CliError(f"{SITE_OPTION_NAMES[given[0]]}: {path} was flown with one anchor, not a site: the site "
+                           "localizer's settings do not apply", 2)
         localizer = Localizer(chirp, {k: float(v) for k, v in md["f_mod_hz"].items()}, calibration, lcfg)
     return reader, chirp, calibration, localizer, site
+
+
+def recorded_site_settings(md: dict, path: str, overrides: dict | None = None):
+    """The :class:`~mifly.core.site_settings.SiteSettings` a site recording flew with (its settings
+    ``site_localizer``; the defaults when it has none: it was made before they were recorded, with the defaults),
+    the fields of ``overrides`` that are not None replacing the recorded ones. CliError exit 9 when the recorded
+    ones are malformed."""
+    from mifly.core.site_settings import SiteSettings
+
+    try:
+        settings = SiteSettings.from_json(md.get("site_localizer"), f"{path}: the site localizer's recorded settings")
+    except (TypeError, ValueError) as exc:
+        raise CliError(str(exc).splitlines()[0], EXIT_RECORDING) from None
+    return settings.with_(**(overrides or {}))
+
+
+def site_summary(reader, path: str, records: list, overrides: dict) -> dict | None:
+    """What ``--json`` says of a site recording's localization (None for one anchor): ``fixes_by_anchors`` (fixes
+    per anchor set, as the live summary counts them), ``settings`` and ``confirm_within_derived``
+    (:func:`mifly.cli.run.site_settings_json`), ``settings_from`` ("recording": the settings the flight recorded;
+    "defaults": a recording made before they were recorded, which flew with the defaults) and ``overridden`` (the
+    options given); ``line``: the same in words."""
+    from mifly.cli.run import SITE_OPTION_NAMES, site_settings_json, site_settings_line
+    from mifly.core.site import site_from_document
+
+    md = reader.metadata()
+    if not isinstance(md.get("site"), dict):
+        return None
+    site = site_from_document(md["site"], path)  # read once already by open_recording
+    settings = recorded_site_settings(md, path, overrides)
+    sets = collections.Counter("+".join(r["anchors"]) for r in records if r["status"] == "fix" and r.get("anchors"))
+    return {"fixes_by_anchors": dict(sorted(sets.items())), **site_settings_json(settings, site),
+            "settings_from": "recording" if md.get("site_localizer") is not None else "defaults",
+            "overridden": [SITE_OPTION_NAMES[k] for k in overrides], "line": site_settings_line(settings, site)}
 
 
 def load_imu_noise(path: str | None):
@@ -269,7 +317,8 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
 def compare_with_live(records: list[dict], live_records: list[dict]) -> dict | None:
     """How the offline ``records`` differ from the live run's recorded fix/NoFix records, or None if the live run
     recorded none. ``{"fixes", "nofix", "pairs", "skipped_fixed", "unrecorded_fixed", "lost_fixes", "differs"}``:
-    the live counts; pairs the live run skipped as late (or lost from a full backlog) that fix here; pairs with no live
+    the live counts; pairs the live run skipped as late (or lost from a full backlog) or refused as stale (their frames
+    delivered late) that fix here; pairs with no live
     record that fix here; pairs that fixed live but not here."""
     if not live_records:
         return None
@@ -290,7 +339,7 @@ def compare_with_live(records: list[dict], live_records: list[dict]) -> dict | N
         lr = live.get(k)
         if lr is None:
             unrecorded += 1
-        elif lr.get("status") != "fix" and str(lr.get("reason") or "").startswith("skipped"):
+        elif lr.get("status") != "fix" and str(lr.get("reason") or "").startswith(("skipped", "stale")):
             skipped += 1
     live_fixes = sum(1 for r in live_records if r.get("status") == "fix")
     lost = sum(1 for k, r in live.items() if r.get("status") == "fix" and k not in offline_fixed)
@@ -322,8 +371,10 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
               help="Calibration file (default: the one recorded with the flight).")
 @click.option("--json", "as_json", is_flag=True,
               help='Print {"pairs", "fixes", "nofix": {reason: count}, "poses": CSV path or null} on stdout, plus '
-                   '"live" when the live run made a different number of fixes and "recording" when the file is '
-                   'damaged or cut. --method ekf: {"method", "smoothed", "imu_samples", "observations", "accepted", '
+                   '"live" when the live run made a different number of fixes, "recording" when the file is '
+                   'damaged or cut and, on a site recording, "site": {"fixes_by_anchors", "settings", '
+                   '"confirm_within_derived", "settings_from": recording | defaults, "overridden"}. --method ekf: '
+                   '{"method", "smoothed", "imu_samples", "observations", "accepted", '
                    '"initializations", "rows", "valid", "imu_noise": {"source": imu-noise-file | calibration-file | '
                    'recording | default, "file", gyro_noise_density, accel_noise_density, gyro_bias_walk, '
                    'accel_bias_walk}, "consistency": {"rows": {consistent | overconfident | underconfident | unknown: '
@@ -344,7 +395,9 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
               help="--method ekf: poses written per second (Hz; at most the IMU rate). On a recording made live "
                    "with --method ekf (without --smooth) the live filter's recorded steps are replayed instead: a "
                    "pose per radar frame, the live poses bit for bit, and the JSON adds \"live_filter\".")
-def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz):
+@site_localizer_options(recorded=True)
+def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz,
+             **site_options):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit).
 
     A recording damaged in the middle is localized from every intact chunk, then reported on stderr (what was
@@ -354,7 +407,7 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
     import os
 
     from mifly.cli.outputs import check_output, output_path, refuse_inputs
-    from mifly.cli.run import load_calibration_file
+    from mifly.cli.run import SITE_OPTION_NAMES, load_calibration_file, site_settings_given
     from mifly.field.records import reason_key
     from mifly.flight_recording import RecordingError
     from mifly.flight_recording.inspect import inspect_recording
@@ -369,8 +422,12 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
     if imu_noise_file is not None and method == "single":
         raise click.UsageError("--imu-noise sets the filter's IMU: use it with --method ekf")
     method = method or ("ekf" if smooth or imu_noise_file else "single")
+    overrides = site_settings_given(site_options)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     if method == "ekf":
+        if overrides:  # the filter knows one anchor: a site's settings have nothing to set
+            raise click.UsageError(f"{SITE_OPTION_NAMES[next(iter(overrides))]} sets the site localizer: use it "
+                                   "with --method single")
         config, _ = load_imu_noise(imu_noise_file)
         rows, summary = ekf_localize(recording, calibration, config, smooth, rate_hz, imu_noise_file=imu_noise_file,
                                      calibration_file=calibration_file)
@@ -399,7 +456,8 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
                        "simulator's IMU; run `mifly calibrate imu` on a still recording (hw_docs/fusion.md §3.2)",
                        err=True)
         return
-    records, reader = localize_file(recording, calibration)
+    records, reader = localize_file(recording, calibration, overrides)
+    site_out = site_summary(reader, recording, records, overrides)
     try:
         report = inspect_recording(recording)
         # (the single-shot fixes a --method ekf run sent in its fallback are not the single-shot method's run)
@@ -414,6 +472,8 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
             write_poses_csv(path, records)
     out = {"pairs": pairs, "fixes": fixes, "nofix": dict(sorted(nofix.items())),
            "poses": os.path.abspath(output) if output else None}
+    if site_out is not None:
+        out["site"] = {k: v for k, v in site_out.items() if k != "line"}
     if live is not None and live["differs"]:
         out["live"] = live
     if report.corrupt or not report.complete:
@@ -425,6 +485,9 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
         click.echo(f"{fixes} fixes from {pairs} pairs ({len(records)} poses" + (f" → {output})" if output else ")"))
         for k, v in nofix.most_common():
             click.echo(f"  no fix ×{v}: {k}")
+        if site_out is not None:
+            click.echo(f"  {site_out['line']} ({site_out['settings_from']}"
+                       + (f"; {', '.join(site_out['overridden'])} given" if site_out["overridden"] else "") + ")")
     if report.corrupt:  # a failure is one line: the live comparison and the cut are in the JSON then
         raise CliError(f"{recording}: {report.damage_text()}", EXIT_RECORDING)
     if not report.complete:

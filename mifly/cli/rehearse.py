@@ -17,7 +17,7 @@ from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
 from mifly.cli.demo import SITE_SCENARIOS
-from mifly.cli.run import imu_line, live_view_option
+from mifly.cli.run import imu_line, live_view_option, site_localizer_options
 
 EXIT_INTERRUPTED = 130
 
@@ -49,7 +49,8 @@ EXIT_INTERRUPTED = 130
 @click.option("--site", "site_name", type=click.Choice(SITE_SCENARIOS), default=None,
               help="Fly through a simulated site of several anchors instead (hw_docs/site.md §6): poses in the "
                    "site frame over every anchor, as `mifly run --site`; the boards at 256 samples per chirp; the "
-                   "summary adds \"site\": {\"fixes_by_anchors\"}. Not with --method ekf or --unplug-at.")
+                   "summary adds \"site\": {\"fixes_by_anchors\", \"settings\", \"confirm_within_derived\"} "
+                   "(the --site-* options: the site localizer's settings). Not with --method ekf or --unplug-at.")
 @click.option("--autopilot", type=click.Choice(["px4", "ardupilot"]), default="px4", show_default=True,
               help="What the emulated flight controller's heartbeat says it is (the pose message follows it).")
 @click.option("--fc-process/--fc-in-process", "fc_process", default=True, show_default=True,
@@ -68,26 +69,29 @@ EXIT_INTERRUPTED = 130
                    '{"requested_hz", "received", '
                    '"interval_result", "fc_sent"} (HIGHRES_IMU messages received, the MAV_RESULT of the interval '
                    'request or null, messages the emulated flight controller sent).')
+@site_localizer_options
 @link_security_options(target=False)
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
              imu_hz, method, site_name, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key,
-             foxglove, verbose):
+             foxglove, verbose, **site_options):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
     only signed ones.
     """
     from mifly.field import rehearsal
+    from mifly.field.session import site_settings_for_sessions
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
-                               cli_notice, pipeline_config_for, session_errors)
+                               cli_notice, pipeline_config_for, session_errors, site_settings_for, site_settings_json)
 
     if site_name is not None and method == "ekf":
         raise click.UsageError("--site and --method ekf: the filter knows one anchor (use --method single)")
     if site_name is not None and unplug_at is not None:
         raise click.UsageError("--site and --unplug-at: a board that powers up again is back at its power-on chirp "
                                "(64 samples), which the site's frequencies are not planned for")
+    site_settings = site_settings_for(site_options, site_name is not None, "--site NAME")
     if frame_interval_ms is None:
         frame_interval_ms = 100.0 if site_name is not None else 25.0
     signing_key, _ = link_security(mavlink_key)
@@ -102,7 +106,9 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         cli_notice(f"--method ekf: asking for HIGHRES_IMU at {imu_hz:g} Hz (--imu-hz not given)")
     configure_logging(verbose)
     stop = threading.Event()
-    with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors():
+    # (the rehearsal starts the session itself: the site localizer's settings reach it through the context)
+    with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors(), \
+            site_settings_for_sessions(site_settings):
         try:
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
@@ -116,12 +122,20 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()
+    site_obj = None
+    if site_name is not None:  # the settings beside the anchor sets the summary counted (none: no fix)
+        site_obj = rehearsal.site_flight_for(site_name, seed, seconds)[4]
+        out["site"] = {**out.get("site", {"fixes_by_anchors": {}}), **site_settings_json(site_settings, site_obj)}
     if view is not None:
         out["live_view"] = view.stats()
     if as_json:
         click.echo(json.dumps(out))
     else:
         _print_summary(out, result)
+        if site_obj is not None:
+            from mifly.cli.run import site_settings_line
+
+            click.echo(site_settings_line(site_settings, site_obj))
     if display.interrupted_by is not None:  # the flight was cut short: hw_docs/cli.md §1
         click.echo("mifly: interrupted", err=True)
         raise click.exceptions.Exit(EXIT_INTERRUPTED)

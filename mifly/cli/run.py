@@ -104,6 +104,100 @@ def anchor_options(command):
     return command
 
 
+#: SiteSettings field → the option of ``run``, ``rehearse`` and ``localize`` that sets it (hw_docs/site.md §5).
+SITE_OPTION_NAMES = {"consistency_p": "--site-consistency-p", "fuse_min_margin": "--site-fuse-margin",
+                     "confirm_within_s": "--site-confirm-within-s", "bias_allowance_m": "--site-bias-allowance-m",
+                     "evidence_memory_s": "--site-evidence-memory-s", "track_speed_m_s": "--site-max-speed-m-s"}
+_SITE_OPTION_HELP = {
+    "consistency_p": "confidence of the test that the anchors' fixes of one pair agree (and of the track test): "
+                     "higher rejects fewer fixes",
+    "fuse_min_margin": "a fix detected below this many times its threshold (the edge of its anchor's cone) is not "
+                       "fused while another anchor is detected at or above it (an anchor already fused stays above "
+                       "3/4 of it)",
+    "confirm_within_s": "an anchor not yet confirmed may take over alone from a pose at most this old, s; the "
+                        "default is derived from the site: the closest two anchors' distance over "
+                        "--site-max-speed-m-s, at most the track's 5 s",
+    "bias_allowance_m": "the mean offset two anchors seen together may show without a fault (multipath, the cones' "
+                        "edges), on top of their survey σ, m: a survey error below about 4.6× it is never flagged",
+    "evidence_memory_s": "two anchors' accumulated disagreement is forgotten over this long, s",
+    "track_speed_m_s": "the fastest the drone flies, m/s: a pose farther from the last one than this times its age "
+                       "is refused as a jump",
+}
+
+
+def site_localizer_options(command=None, *, recorded: bool = False):
+    """The site localizer's options (:data:`SITE_OPTION_NAMES`; parameters ``site_<field>``, read by
+    :func:`site_settings_given`) — ``run`` and ``rehearse`` (default: the localizer's), ``localize`` with
+    ``recorded`` (default: what the recording says the flight used)."""
+    from mifly.core.site_settings import CONSISTENCY_P, LIMITS, SiteSettings
+
+    d = SiteSettings()
+
+    def decorate(cmd):
+        for name in reversed(list(SITE_OPTION_NAMES)):
+            if recorded:
+                default = "the recording's"
+            elif name == "confirm_within_s":
+                default = "derived from the site"
+            else:
+                default = f"{getattr(d, name):g}"
+            where = "On a site recording" if recorded else "With --site"
+            help_text = f"{where}: {_SITE_OPTION_HELP[name]} [default: {default}]."
+            if name == "consistency_p":
+                kind = click.Choice([f"{p:g}" for p in CONSISTENCY_P])
+            else:
+                lo, hi, lo_open, _ = LIMITS[name]
+                if name == "confirm_within_s":
+                    hi = d.memory_s  # a take-over needs the track, held for memory_s
+                kind = FiniteFloat(lo, hi, lo_open=lo_open)
+            cmd = click.option(SITE_OPTION_NAMES[name], f"site_{name}", type=kind, default=None,
+                               help=help_text)(cmd)
+        return cmd
+    return decorate if command is None else decorate(command)
+
+
+def site_settings_given(options: dict) -> dict:
+    """``{SiteSettings field: value}`` of the site localizer's options given (the ``site_<field>`` parameters of
+    :func:`site_localizer_options`; those not given are left out)."""
+    out = {}
+    for name in SITE_OPTION_NAMES:
+        v = options.get(f"site_{name}")
+        if v is not None:
+            out[name] = float(v)
+    return out
+
+
+def site_settings_for(options: dict, site_given: bool, site_option: str = "--site"):
+    """The :class:`~mifly.core.site_settings.SiteSettings` of ``run``/``rehearse``: the defaults with the options
+    given; None without a site. A site option without a site is a usage error naming it."""
+    from mifly.core.site_settings import SiteSettings
+
+    given = site_settings_given(options)
+    if not site_given:
+        if given:
+            first = next(iter(given))
+            raise click.UsageError(f"{SITE_OPTION_NAMES[first]} sets the site localizer: it needs {site_option}")
+        return None
+    return SiteSettings().with_(**given)
+
+
+def site_settings_json(settings, site) -> dict:
+    """The site localizer's settings for a ``--json`` summary: every field, ``confirm_within_s`` the window used
+    (``confirm_within_derived``: true when derived from the site)."""
+    out = settings.to_json()
+    out["confirm_within_s"] = round(settings.confirm_within_for(site), 6)
+    return {"settings": out, "confirm_within_derived": settings.confirm_within_s is None}
+
+
+def site_settings_line(settings, site) -> str:
+    """The site localizer's settings in one line of a text summary."""
+    window = settings.confirm_within_for(site)
+    return (f"site localizer: consistency p {settings.consistency_p:g}, fuse margin {settings.fuse_min_margin:g}×, "
+            f"take-over within {window:.2f} s" + (" (from the site)" if settings.confirm_within_s is None else "")
+            + f", bias allowance {settings.bias_allowance_m * 100:g} cm, evidence memory "
+            f"{settings.evidence_memory_s:g} s, max speed {settings.track_speed_m_s:g} m/s")
+
+
 def resolve_heading(heading_deg: float | None, calibration) -> tuple[float, str]:
     """The anchor heading and where it came from (the option wins over the calibration file)."""
     if heading_deg is not None:
@@ -471,12 +565,14 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
               help="Send SET_GPS_GLOBAL_ORIGIN (degrees, degrees, metres above sea level) once the autopilot is "
                    "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
                    "is set (hw_docs/flight-controller.md §3).")
+@site_localizer_options
 @link_security_options
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
         anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, timesync_window_s, imu_hz,
-        method, rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose):
+        method, rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose,
+        **site_options):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
     The status panel (stderr) shows each radar's frame rate, drops and SNR, the fix rate and NoFix reasons, the
@@ -486,6 +582,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
     if method == "ekf" and site_file is not None:
         raise click.UsageError("--method ekf knows one anchor: not with --site (use --method single)")
     origin = parse_origin(origin)
+    site_settings = site_settings_for(site_options, site_file is not None)
     site = None
     if site_file is not None:
         if anchor_file is not None or anchor_h_hz is not None or anchor_v_hz is not None:
@@ -529,6 +626,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
                             imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority),
                             on_notice=cli_notice, **({"method": method} if method != "single" else {}),
+                            **({"site_settings": site_settings} if site is not None else {}),
                             **({} if timesync_window_s == 30.0 else {"link_kwargs": {
                                 "link_timeout_s": 0.5, "timesync": _timesync(timesync_window_s)}}))
     from mifly.field.session import trust_json
@@ -539,6 +637,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
         out["origin"] = trust.get("origin")
     if imu_hz:
         out["imu"] = trust.get("imu")
+    if site is not None:  # the settings beside the anchor sets the summary counted (none: no fix)
+        out["site"] = {**out.get("site", {"fixes_by_anchors": {}}), **site_settings_json(site_settings, site)}
     out["ekf2_ev_delay_ms"] = ev_delay_ms(out, mavlink_url)
     suggestion = ev_delay_line(out["ekf2_ev_delay_ms"])
     if view is not None:
@@ -552,6 +652,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                    f"p99 {_fmt(lat['p99'], '.2f')} ms" + (f" → {out['record']}" if out["record"] else ""))
         for line in trust_lines(trust):
             click.echo(line)
+        if site is not None:
+            click.echo(site_settings_line(site_settings, site))
         if suggestion is not None:
             click.echo(suggestion)
         line = priority_line(out.get("priority"))

@@ -183,8 +183,15 @@ def survey_pairs(path: str, opened=None):
     from mifly.field.replay import localize_recording
     from mifly.flight_recording import RecordingError
 
+    from mifly.core.site_settings import SiteSettings
+
     reader, site, chirp, calibration, lcfg = _open_site_recording(path) if opened is None else opened
-    cap = _Capture(SiteLocalizer(chirp, site, calibration, lcfg))
+    try:  # the site localizer's settings the flight recorded (its single-anchor fixes do not depend on them)
+        settings = SiteSettings.from_json(reader.metadata().get("site_localizer"),
+                                          f"{path}: the site localizer's recorded settings")
+    except (TypeError, ValueError) as exc:
+        raise CliError(str(exc).splitlines()[0], EXIT_RECORDING) from None
+    cap = _Capture(SiteLocalizer.with_settings(chirp, site, calibration, lcfg, settings))
     try:
         localize_recording(reader, cap)
     except RecordingError as exc:

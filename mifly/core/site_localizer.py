@@ -38,6 +38,10 @@ test cannot see a 30 cm survey error where two anchors overlap at the edges of t
 uncertain there). Every two anchors seen together therefore accumulate their fixes' difference (information
 weighted, forgotten over ``evidence_memory_s``); its mean is tested against its covariance plus both anchors' survey
 σ and ``bias_allowance_m`` (what multipath and the fixes at the cones' edges leave that does not average out).
+Near the edge of a cone a fix's errors outgrow its covariance, and a dozen such pairs can pass for a survey error of
+a correct site: the mean's covariance is scaled by how much the differences scatter about their mean beyond what
+they state (their residual χ² per degree of freedom, when above 1) before an anchor is found inconsistent, and
+taken as stated before one is found consistent (and confirmed) — neither verdict on the benefit of the doubt.
 Beyond the 0.9999 quantile, after ``evidence_min_pairs`` pairs, one of the two is *inconsistent with the site*: the
 one also inconsistent with another anchor, or else the one whose partner agrees with a confirmed third, or else the
 one farther from the track over those pairs. It is left out of every pose from then on and named (``rejected``, or a
@@ -74,12 +78,15 @@ from mifly.core.imu import ImuLog
 from mifly.core.localizer import Localizer
 from mifly.core.localizer_config import LocalizerConfig
 from mifly.core.site import Site
+from mifly.core.site_settings import SiteSettings
 from radar_hal.frame import RadarFrame
 
 __all__ = ["SiteFix", "SiteLocalizer", "fuse_site_fixes", "CHI2_3"]
 
 #: χ²(3) quantiles: P(d² ≤ q) for 3 degrees of freedom.
 CHI2_3 = {0.99: 11.345, 0.999: 16.266, 0.9999: 21.108}
+#: An anchor fused in the last pose stays in the set while detected at this share of ``fuse_min_margin`` (hysteresis).
+KEEP_MARGIN_SHARE = 0.75
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,24 +226,32 @@ class _PairEvidence:
     n: float = 0.0
     track: np.ndarray = field(default_factory=lambda: np.zeros(2))  # Σ d² from the track of the first, second
     t_s: float | None = None
+    q: float = 0.0  # Σ dᵀ W d (the differences' scatter about their mean, with info and b)
 
     def add(self, t_s: float, d: np.ndarray, cov: np.ndarray, memory_s: float, track_d2: tuple | None) -> None:
         if self.t_s is not None:
             k = float(np.exp(-max(0.0, t_s - self.t_s) / memory_s))
             self.info, self.b, self.n, self.track = k * self.info, k * self.b, k * self.n, k * self.track
+            self.q *= k
         self.t_s = t_s
         w = np.linalg.inv(cov)
         self.info = self.info + w
         self.b = self.b + w @ d
+        self.q += float(d @ w @ d)
         self.n += 1.0
         if track_d2 is not None:
             self.track = self.track + np.minimum(np.asarray(track_d2, dtype=float), 1e6)
 
-    def offset(self, systematic: np.ndarray) -> tuple[np.ndarray, float]:
-        """The mean difference (first − second) and its χ² against its covariance plus ``systematic``."""
+    def offset(self, systematic: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """The mean difference (first − second), its χ² against its covariance plus ``systematic``, and the same
+        with the covariance scaled by how much the differences scatter about the mean beyond what they state (their
+        residual χ² per degree of freedom, when above 1: edge-of-cone fixes whose errors outgrow their covariance)."""
         cov = np.linalg.inv(self.info)
         mean = cov @ self.b
-        return mean, float(mean @ np.linalg.solve(cov + systematic, mean))
+        x2 = float(mean @ np.linalg.solve(cov + systematic, mean))
+        dof = 3.0 * (self.n - 1.0)
+        scale = max(1.0, (self.q - float(self.b @ mean)) / dof) if dof >= 3.0 else 1.0
+        return mean, x2, x2 if scale == 1.0 else float(mean @ np.linalg.solve(scale * cov + systematic, mean))
 
 
 class SiteLocalizer:
@@ -268,37 +283,21 @@ class SiteLocalizer:
                  fuse_min_margin: float = 2.0):
         if not isinstance(site, Site):
             raise ValueError(f"site must be a mifly.core.site.Site, got {type(site).__name__}")
-        if consistency_p not in CHI2_3:
-            raise ValueError(f"consistency_p must be one of {sorted(CHI2_3)}, got {consistency_p!r}")
-        if not (isinstance(memory_s, (int, float)) and 0.0 <= memory_s < 10.0):
-            raise ValueError(f"memory_s must be within [0, 10) s, got {memory_s!r}")
+        #: the parameters as given (confirm_within_s None: derived from the site) — what a recording keeps
+        self.settings = SiteSettings(consistency_p=consistency_p, memory_s=memory_s, track_speed_m_s=track_speed_m_s,
+                                     scatter_window_s=scatter_window_s, evidence_memory_s=evidence_memory_s,
+                                     bias_allowance_m=bias_allowance_m, evidence_min_pairs=evidence_min_pairs,
+                                     confirm_within_s=confirm_within_s, fuse_min_margin=fuse_min_margin).validate()
         self.site = site
-        if not (isinstance(track_speed_m_s, (int, float)) and 0.0 < track_speed_m_s < 100.0):
-            raise ValueError(f"track_speed_m_s must be within (0, 100) m/s, got {track_speed_m_s!r}")
-        for name, v, lo, hi in (("scatter_window_s", scatter_window_s, 0.0, 10.0),
-                                ("evidence_memory_s", evidence_memory_s, 1.0, 3600.0),
-                                ("bias_allowance_m", bias_allowance_m, 0.0, 1.0),
-                                ("fuse_min_margin", fuse_min_margin, 1.0, 100.0),
-                                ("confirm_within_s", 0.0 if confirm_within_s is None else confirm_within_s, 0.0,
-                                 10.0)):
-            if not (isinstance(v, (int, float)) and lo <= v <= hi):
-                raise ValueError(f"{name} must be within [{lo:g}, {hi:g}], got {v!r}")
-        if not (isinstance(evidence_min_pairs, int) and 1 <= evidence_min_pairs <= 1000):
-            raise ValueError(f"evidence_min_pairs must be an integer within [1, 1000], got {evidence_min_pairs!r}")
         self.consistency_p, self.memory_s = consistency_p, float(memory_s)
         self.track_speed_m_s = float(track_speed_m_s)
         self.scatter_window_s = float(scatter_window_s)
         self.evidence_memory_s, self.bias_allowance_m = float(evidence_memory_s), float(bias_allowance_m)
         self.evidence_min_pairs = int(evidence_min_pairs)
         self.fuse_min_margin = float(fuse_min_margin)
-        if confirm_within_s is None:
-            # a wrong frequency puts the drone where another anchor's fix would: as far off as two anchors are
-            # apart; a take-over refutes it while the track's reach is shorter than the closest two
-            pos = [a.position_m for a in site.anchors]
-            closest = min((float(np.linalg.norm(p - q)) for i, p in enumerate(pos) for q in pos[i + 1:]),
-                          default=np.inf)
-            confirm_within_s = min(self.memory_s, closest / self.track_speed_m_s)
-        self.confirm_within_s = float(confirm_within_s)
+        # a wrong frequency puts the drone where another anchor's fix would: as far off as two anchors are apart; a
+        # take-over refutes it while the track's reach is shorter than the closest two (SiteSettings)
+        self.confirm_within_s = self.settings.confirm_within_for(site)
         self.localizers = {a.id: Localizer(radar_configs, {"H": a.f_h_hz, "V": a.f_v_hz}, calibration, config)
                            for a in site.anchors}
         self._previous: tuple | None = None  # (t_s, position, covariance) of the last fused pose
@@ -315,6 +314,13 @@ class SiteLocalizer:
         #: {anchor id: its localizer's own PoseFix or NoFix} of the last pair: the position relative to the anchor,
         #: site axes, without the survey's σ (what mifly.core.site_survey solves from)
         self.last_singles: dict = {}
+
+    @classmethod
+    def with_settings(cls, radar_configs: dict, site: Site, calibration: Calibration | None = None,
+                      config: LocalizerConfig | None = None, settings: SiteSettings | None = None) -> "SiteLocalizer":
+        """The localizer with the parameters of ``settings`` (a :class:`~mifly.core.site_settings.SiteSettings`;
+        None: the defaults)."""
+        return cls(radar_configs, site, calibration, config, **(settings or SiteSettings()).kwargs())
 
     @property
     def config(self) -> LocalizerConfig:
@@ -352,9 +358,11 @@ class SiteLocalizer:
             if ev.n < self.evidence_min_pairs:
                 continue
             sj, sk = (np.asarray(self.site.anchor(x).sigma_position_m, dtype=float) ** 2 for x in (j, k))
-            mean, x2 = ev.offset(np.diag(sj + sk) + self.bias_allowance_m ** 2 * np.eye(3))
-            if x2 > CHI2_3[0.9999]:
-                bad.append((j, k, mean, x2, ev))
+            # inconsistent: even with the covariance the differences' own scatter shows; consistent (confirming):
+            # at the covariance they state — neither verdict is given on the benefit of the doubt
+            mean, x2, x2_scattered = ev.offset(np.diag(sj + sk) + self.bias_allowance_m ** 2 * np.eye(3))
+            if x2_scattered > CHI2_3[0.9999]:
+                bad.append((j, k, mean, x2_scattered, ev))
             elif x2 <= CHI2_3[0.99]:
                 good.update(((j, k), (k, j)))
                 for a, b in ((j, k), (k, j)):
@@ -413,6 +421,10 @@ class SiteLocalizer:
         if self._previous is not None and 0.0 < t_fix - self._previous[0] <= self.memory_s:
             # the drone may have flown up to track_speed_m_s·Δt since: a hard radius around the last pose
             prev = (self._previous[1], self._previous[2], self.track_speed_m_s * (t_fix - self._previous[0]))
+        margin = {}  # the smaller of H's and V's detection statistic over its threshold; NaN (the baseline): not judged
+        for k in site_fixes:
+            r = [float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V")]
+            margin[k] = float("nan") if any(np.isnan(r)) else min(r)
         self._weigh_evidence(float(t_fix), {k: (site_fixes[k][0], (parts[k], site_fixes[k][1]))
                                             for k in site_fixes}, prev)
         left_out = {k: self.inconsistent[k] for k in site_fixes if k in self.inconsistent}
@@ -441,12 +453,9 @@ class SiteLocalizer:
                                    f"({n:.0f} of {self.evidence_min_pairs} pairs)")
         # a fix detected barely above the threshold (the edge of its anchor's cone) has heavier tails than its
         # covariance: it is not fused with one detected clearly
-        margin = {}  # the smaller of H's and V's detection statistic over its threshold; NaN (the baseline): not judged
-        for k in site_fixes:
-            r = [float(getattr(singles[k].observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V")]
-            margin[k] = float("nan") if any(np.isnan(r)) else min(r)
         # hysteresis: an anchor fused in the last pose stays while above ¾ of the margin (no flicker at the edge)
-        need = {k: self.fuse_min_margin * (0.75 if k in self._last_used else 1.0) for k in site_fixes}
+        need = {k: self.fuse_min_margin * (KEEP_MARGIN_SHARE if k in self._last_used else 1.0)
+                for k in site_fixes}
         if any(margin[k] >= self.fuse_min_margin for k in site_fixes if k not in left_out):
             for k in site_fixes:
                 if k not in left_out and margin[k] < need[k]:

@@ -10,6 +10,8 @@ optionally, callbacks for the status (``on_status(dict)``, e.g. the CLI's displa
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import logging
 import os
@@ -19,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, ContextManager
 
 __all__ = ["BoardAccess", "SessionError", "open_radars", "run_field", "REFUSED_EVENTS_PER_CAUSE", "signing_note",
-           "trust_json"]
+           "trust_json", "site_settings_for_sessions"]
 
 #: refused MAVLink messages recorded as events, per cause (the rest are counted in the end event).
 REFUSED_EVENTS_PER_CAUSE = 20
@@ -118,6 +120,24 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
     return configs
 
 
+#: The site localizer's settings of the sessions started within :func:`site_settings_for_sessions` that are not given
+#: ``site_settings`` themselves.
+_SITE_SETTINGS: contextvars.ContextVar = contextvars.ContextVar("mifly_site_settings", default=None)
+
+
+@contextlib.contextmanager
+def site_settings_for_sessions(settings):
+    """Within this block, a :func:`run_field` over a site that is not given ``site_settings`` uses ``settings`` (a
+    :class:`~mifly.core.site_settings.SiteSettings`, or None for the defaults): for a caller whose session is started
+    by code that does not pass them on (``mifly rehearse``: :func:`mifly.field.rehearsal.rehearse` builds the
+    session's arguments itself)."""
+    token = _SITE_SETTINGS.set(settings)
+    try:
+        yield
+    finally:
+        _SITE_SETTINGS.reset(token)
+
+
 #: A warm-up (the estimator's compile or cache load) longer than this, s, is a compile: the person is told.
 COMPILE_NOTICE_AFTER_S = 3.0
 
@@ -147,7 +167,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
               origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0,
-              on_notice=None, method: str = "single"):
+              on_notice=None, method: str = "single", site_settings=None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -178,7 +198,12 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     pose per radar frame from the flight controller's HIGHRES_IMU (ask for it with ``imu_rate_hz``), its attitude and
     every frame; the filter's IMU noise is the calibration's ``imu_noise`` (else the simulator's IMU, logged). The
     recording then also holds the filter's steps and poses (``/ekf/steps``, ``/ekf/pose``) and its settings
-    (``ekf``), and the summary its health (``ekf``)."""
+    (``ekf``), and the summary its health (``ekf``).
+
+    ``site_settings`` (with ``site``): the site localizer's parameters, a
+    :class:`~mifly.core.site_settings.SiteSettings` (None: those of an enclosing :func:`site_settings_for_sessions`,
+    else the defaults); the recording keeps them (settings ``site_localizer``), so ``mifly localize`` rebuilds the
+    same poses."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
@@ -212,7 +237,11 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 for n in sorted(chirp):  # the site's frequencies against the chirp the boards really run
                     check_site_frequencies(site, chirp[n], max_range_m=lcfg.max_range_m,
                                            where=f"site (radar {n}'s chirp)")
-                localizer = SiteLocalizer(chirp, site, calibration, lcfg)
+                from mifly.core.site_settings import SiteSettings
+
+                if site_settings is None:
+                    site_settings = _SITE_SETTINGS.get() or SiteSettings()
+                localizer = SiteLocalizer.with_settings(chirp, site, calibration, lcfg, site_settings)
             else:
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
         except ValueError as exc:
@@ -245,6 +274,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 from mifly.core.site import site_document
 
                 settings["site"] = site_document(site)
+                settings["site_localizer"] = localizer.settings.to_json()
             try:
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
                                                metadata={"host": os.uname().nodename, **(metadata or {})},
