@@ -9,6 +9,8 @@ searched); each anchor's own single-anchor fix of the same pair (``SiteFix.per_a
 
     .venv/bin/python benchmarks/bench_site.py --acceptance [--stride 4] [--seed 1] [--worlds nominal room]
         [--cache DIR]
+    .venv/bin/python benchmarks/bench_site.py --handoffs --stride 4 --seeds 1 2 3 4 5 6 7 8 [--worlds nominal room]
+        [--cache DIR]
     .venv/bin/python benchmarks/bench_site.py [--anchors 3] [--spacing-m 3] [--standoff-m 2] [--stride 2]
         [--seed 1] [--faults] [--survey] [--room]
     .venv/bin/python benchmarks/bench_site.py --cone [--standoff-m 2.5]
@@ -21,7 +23,9 @@ room (each anchor's own clutter and multipath): poses along the corridor; 3D p50
 anchor flown alone (the same flight with the other anchors switched off, localized by the single-anchor
 ``Localizer``: the same frames, phases and noise); the gain where two anchors are in view; the handoff steps; a
 swapped frequency and a moved anchor; and every single-anchor fix's NEES against its stated and its honest
-covariance, per angle off boresight. ``--cache DIR`` keeps the simulated flights for the next run.
+covariance, per angle off boresight. ``--cache DIR`` keeps the simulated flights for the next run. ``--handoffs``
+measures the handoff step over several seeds and splits it into the step had the anchor set stayed and what the
+set change itself moved (:func:`handoff_decomposition`).
 ``--faults`` also runs the same flight with a site file whose middle anchor has another anchor's frequencies, and
 with the middle anchor 30 cm from where the site file says. ``--room`` runs the nominal flight again with each
 anchor's own clutter, its own multipath (the floor and the facing wall), and both (the simulated sites' room,
@@ -198,6 +202,155 @@ def summarize(rows, ids):
     return out
 
 
+def _fuse(fixes):
+    """The information mean and covariance of ``[(position, covariance)]`` (as ``fuse_site_fixes`` fuses a set)."""
+    infos = [np.linalg.inv(c) for _, c in fixes]
+    cov = np.linalg.inv(np.sum(infos, axis=0))
+    return cov @ np.sum([i @ p for i, (p, _) in zip(infos, fixes)], axis=0), cov
+
+
+def handoff_decomposition(rows):
+    """Every handoff of :func:`run`'s ``rows`` (consecutive poses, < 0.2 s apart, whose anchor sets differ), its step
+    (as :func:`summarize` measures it: the change of the error vector, against the local p50) split in two, from
+    the per-anchor fixes of the later pair (``SiteFix.per_anchor``, with the site localizer's covariances):
+
+    * ``stayed``: the step had the anchor set stayed as it was (the earlier pose's anchors fused in the later pair)
+      — the pair-to-pair noise the handoff happens to fall on;
+    * ``set_change``: how far changing the set moved the pose in the later pair (new set − old set), and its d²
+      against the covariance the change has with independent errors (the smaller set's minus the larger's): χ²(3)
+      when the anchors' fixes are unbiased and honestly weighted, larger when the set change adds an offset
+      (an inter-anchor bias, an anchor let in with a biased fix).
+
+    Returns ``{"handoffs": [{"x_m", "from", "to", "step", "stayed", "set_change", "set_change_d2"}] (ratios to the
+    local p50; None where an anchor of the larger set has no fix), "same_set": [step ratios between poses from one
+    anchor set]}``."""
+    from mifly.core.fix import NoFix
+
+    posed = [r for r in rows if r["err"] is not None]
+    out, same = [], []
+    for a, b in zip(posed, posed[1:]):
+        if b["t"] - a["t"] >= 0.2:
+            continue
+        local = float(np.median([r["err"] for r in posed if abs(r["t"] - b["t"]) <= 0.5]))
+        ea = a["fix"].position_m - a["truth"]
+        step = float(np.linalg.norm(b["fix"].position_m - b["truth"] - ea)) / local
+        if set(a["anchors"]) == set(b["anchors"]):
+            same.append(step)
+            continue
+        per = b["fix"].per_anchor
+        old, new = set(a["anchors"]), set(b["anchors"])
+        entry = {"x_m": round(float(b["x"]), 2), "from": "+".join(a["anchors"]), "to": "+".join(b["anchors"]),
+                 "step": round(step, 3), "stayed": None, "set_change": None, "set_change_d2": None}
+        if all(not isinstance(per[k], NoFix) for k in old | new):
+            p_old, c_old = _fuse([(per[k].position_m, per[k].covariance_m2) for k in sorted(old)])
+            p_new, c_new = _fuse([(per[k].position_m, per[k].covariance_m2) for k in sorted(new)])
+            d = p_new - p_old
+            entry["stayed"] = round(float(np.linalg.norm(p_old - b["truth"] - ea)) / local, 3)
+            entry["set_change"] = round(float(np.linalg.norm(d)) / local, 3)
+            if old < new or new < old:  # nested sets: the change's covariance is the smaller's minus the larger's
+                c = (c_old - c_new) if old < new else (c_new - c_old)
+                entry["set_change_d2"] = round(float(d @ np.linalg.solve(c, d)), 3)
+        out.append(entry)
+    return {"handoffs": out, "same_set": same}
+
+
+def nees_by_margin(rows, bins=(1.5, 2.0, 3.0, 5.0, 10.0, np.inf)):
+    """Every single-anchor fix of ``rows`` binned by its detection margin (the smaller of H's and V's statistic over
+    its threshold, as the site localizer judges "barely detected"): its NEES against the site localizer's covariance
+    (``SiteFix.per_anchor``: with the scatter excess and the survey σ). ``{upper bound: [NEES]}``."""
+    from mifly.core.fix import NoFix
+
+    out = {b: [] for b in bins}
+    for r in rows:
+        for k, p in (getattr(r["fix"], "per_anchor", None) or {}).items():
+            if isinstance(p, NoFix):
+                continue
+            m = min(float(getattr(p.observations.get(n), "detection_ratio", np.nan)) for n in ("H", "V"))
+            if np.isnan(m):
+                continue
+            e = np.asarray(p.position_m) - r["truth"]
+            out[next(b for b in bins if m < b)].append(float(e @ np.linalg.solve(p.covariance_m2, e)))
+    return out
+
+
+def handoffs(args):
+    """``--handoffs``: the handoff step of the corridor over ``--seeds`` and ``--worlds`` — per run the largest step
+    against the local p50 (the acceptance figure), the step had the set stayed and what the set change moved, and
+    pooled: how often a step exceeds ×3 at a handoff, had the set stayed, and between poses of one anchor set; the
+    set change's d² against χ²(3) (:func:`handoff_decomposition`)."""
+    from mifly.core.dsp.spectra import chi2_ppf
+    from mifly.sim.site_flight import corridor_site
+    from mifly.sim.site_scenarios import anchor_clutter, anchor_multipath
+
+    site = corridor_site(args.anchors, args.spacing_m)
+    result = {"anchors": args.anchors, "spacing_m": args.spacing_m, "standoff_m": args.standoff_m,
+              "stride": args.stride, "seeds": args.seeds, "runs": {}, "pooled": {}}
+    for name in args.worlds:
+        pooled, same, nees = [], [], {}
+        for seed in args.seeds:
+            a = copy.copy(args)
+            a.seed = seed
+            kw = {} if name == "nominal" else {"clutter": anchor_clutter(site, seed),
+                                               "multipath": anchor_multipath(site)}
+            rows = run(site, site, a, name, kw)
+            for b, v in nees_by_margin(rows).items():
+                nees.setdefault(b, []).extend(v)
+            dec = handoff_decomposition(rows)
+            flagged = sorted({k for r in rows for k, why in r["rejected"].items()
+                              if "inconsistent with the site" in why})
+            h = dec["handoffs"]
+            worst = max(h, key=lambda e: e["step"])
+            s = np.array(dec["same_set"])
+            run_out = {"handoffs": len(h), "worst": worst, "over_3": sum(e["step"] > 3 for e in h),
+                       "flagged_inconsistent": flagged, "largest_error_m": round(max(r["err"] or 0.0 for r in rows), 4),
+                       "same_set": {"steps": int(s.size), "over_3": int(np.sum(s > 3)),
+                                    "p99": round(float(np.percentile(s, 99)), 2), "largest": round(float(s.max()), 2)}}
+            result["runs"][f"{name} {seed}"] = run_out
+            print(f"{name} seed {seed}: {len(h)} handoffs, largest step ×{worst['step']:.2f} the local p50 "
+                  f"({worst['from']} → {worst['to']} at x {worst['x_m']:.2f} m; had the set stayed "
+                  + ("—" if worst["stayed"] is None else f"×{worst['stayed']:.2f}") + ", the set change moved it "
+                  + ("—" if worst["set_change"] is None else f"×{worst['set_change']:.2f}") + "); same anchors: "
+                  f"{run_out['same_set']['over_3']} of {s.size} steps over ×3, p99 ×{run_out['same_set']['p99']:.2f}; "
+                  f"largest pose error {run_out['largest_error_m'] * 100:.1f} cm; anchors flagged inconsistent with "
+                  f"the (correct) site: {', '.join(flagged) or 'none'}", flush=True)
+            pooled += h
+            same += dec["same_set"]
+        steps = np.array([e["step"] for e in pooled])
+        stayed = np.array([e["stayed"] for e in pooled if e["stayed"] is not None])
+        change = np.array([e["set_change"] for e in pooled if e["set_change"] is not None])
+        d2 = np.array([e["set_change_d2"] for e in pooled if e["set_change_d2"] is not None])
+        s = np.array(same)
+        runs_over = sum(result["runs"][f"{name} {seed}"]["worst"]["step"] >= 3 for seed in args.seeds)
+        p = {"runs": len(args.seeds), "runs_over_3": int(runs_over), "handoffs": int(steps.size),
+             "step_p50": round(float(np.median(steps)), 2), "step_p90": round(float(np.percentile(steps, 90)), 2),
+             "steps_over_3": int(np.sum(steps > 3)),
+             "stayed": {"n": int(stayed.size), "p50": round(float(np.median(stayed)), 2),
+                        "over_3": int(np.sum(stayed > 3))},
+             "set_change": {"n": int(change.size), "p50": round(float(np.median(change)), 2),
+                            "p90": round(float(np.percentile(change, 90)), 2), "largest": round(float(change.max()), 2)},
+             "set_change_d2": {"n": int(d2.size), "p50": round(float(np.median(d2)), 2),
+                               "p90": round(float(np.percentile(d2, 90)), 2),
+                               "over_chi2_3_0.99": int(np.sum(d2 > chi2_ppf(0.99, 3))),
+                               "chi2_3": {"p50": round(chi2_ppf(0.5, 3), 2), "p90": round(chi2_ppf(0.9, 3), 2)}},
+             "same_set": {"steps": int(s.size), "p50": round(float(np.median(s)), 2),
+                          "over_3_share": round(float(np.mean(s > 3)), 4)}}
+        p["nees_by_margin"] = {("below %g" % b if np.isfinite(b) else "above 10"): {
+            "fixes": len(v), "p50": round(float(np.median(v)), 2) if v else None,
+            "p90": round(float(np.percentile(v, 90)), 1) if v else None} for b, v in sorted(nees.items())}
+        result["pooled"][name] = p
+        print(f"{name}, {len(args.seeds)} seeds: largest handoff step ≥ ×3 in {runs_over} runs; {steps.size} handoffs: "
+              f"step p50 ×{p['step_p50']:.2f}, p90 ×{p['step_p90']:.2f}, {p['steps_over_3']} over ×3; had the set "
+              f"stayed: p50 ×{p['stayed']['p50']:.2f}, {p['stayed']['over_3']} over ×3; the set change moved the pose "
+              f"p50 ×{p['set_change']['p50']:.2f}, p90 ×{p['set_change']['p90']:.2f}, its d² p50 "
+              f"{p['set_change_d2']['p50']:.2f}, p90 {p['set_change_d2']['p90']:.2f} (χ²(3): 2.37, 6.25), "
+              f"{p['set_change_d2']['over_chi2_3_0.99']} of {d2.size} beyond χ²(3)'s 0.99 quantile; same anchors: "
+              f"p50 ×{p['same_set']['p50']:.2f}, {p['same_set']['over_3_share']:.1%} of {s.size} steps over ×3",
+              flush=True)
+        print("  single-anchor fixes' NEES (χ²(3): p50 2.37, p90 6.25) by detection margin: " + "; ".join(
+            f"{k} {v['fixes']} fixes p50 {v['p50']} p90 {v['p90']}" for k, v in p["nees_by_margin"].items()))
+    print(json.dumps(result, indent=1))
+
+
 def coverage_map(rows, ids, bin_m=0.5):
     lo = np.floor(min(r["x"] for r in rows) / bin_m) * bin_m
     lines = ["x (m)   seen  poses  " + " ".join(f"{k:>5}" for k in ids)]
@@ -235,6 +388,10 @@ def main() -> None:
     ap.add_argument("--worlds", nargs="+", choices=("nominal", "room"), default=("nominal", "room"),
                     help="with --acceptance: the worlds to fly (room: each anchor's own clutter and multipath)")
     ap.add_argument("--cache", metavar="DIR", help="keep the simulated flights in DIR and reuse them")
+    ap.add_argument("--handoffs", action="store_true",
+                    help="only: the handoff step over --seeds and --worlds, split into the step had the anchor set "
+                         "stayed and what the set change moved")
+    ap.add_argument("--seeds", type=int, nargs="+", default=(1, 2, 3), help="with --handoffs: the seeds to fly")
     ap.add_argument("--coverage", action="store_true",
                     help="only: how many anchors each point in front of the wall sees (the planner's visibility "
                          "model), for --anchors and --spacing-m")
@@ -243,6 +400,10 @@ def main() -> None:
     args = ap.parse_args()
     if args.acceptance:
         acceptance(args)
+        return
+    if args.handoffs:
+        args.seeds = list(args.seeds)
+        handoffs(args)
         return
     if args.coverage:
         from mifly.sim.site_flight import corridor_site
@@ -628,7 +789,10 @@ def _fault_counts(rows, bad_ids):
         e = [r["err"] for r in fused]
         out[name] = {"pairs": len(seen), "fused": len(fused), "rejected": len(rejected), "refused": len(refused),
                      "fused_err_p50_m": round(float(np.median(e)), 3) if e else None}
-    return {"faulty": out}
+    # the first time a faulty anchor was named inconsistent with the site, in the localizer's words
+    named = next((f"{k}: {why}" for r in rows for k, why in r["rejected"].items()
+                  if k in bad_ids and "inconsistent with the site" in why), None)
+    return {"faulty": out, "first_named": named}
 
 
 if __name__ == "__main__":
