@@ -8,7 +8,13 @@
   path the pipeline takes) beside the batch functions on one sample (``attitude_message_batch``);
 * ``attitude_add_window`` — one sample into :class:`mifly.field.attitude.AttitudeHistory` (200 Hz, 2 s held)
   and the window for a fix instant bracketed by it;
-* ``attitude_add_propagated`` — the same with the fix instant past the newest sample (propagated).
+* ``attitude_add_propagated`` — the same with the fix instant past the newest sample (propagated);
+* ``imu_log_trusted`` / ``imu_log_checked`` — the window's ImuLog (20 samples) without / with ``__post_init__``'s
+  checks (the window checks only the attitudes' finiteness, ``imu_log_trusted`` includes that);
+* ``attitude_floats`` — the fix's three attitudes on Python floats (the interval search on the list) beside
+  ``attitude_floats_numpy_search`` (the numpy search it replaced, the same slerp);
+* ``blas_heap_contexts`` — ``dsp.single_thread_blas()`` and ``dsp.heap_headroom()`` entered and left (once per
+  fix) beside ``blas_heap_contexts_generator`` (the ``contextlib`` generators they were, same bodies).
 
     .venv/bin/python benchmarks/bench_live_parts.py [--calls 3000] [--repeats 5]
 """
@@ -89,6 +95,63 @@ def main() -> None:
         finally:
             odometry._odometry_fast = fast
 
+    import contextlib
+
+    from mifly.core import dsp
+    from mifly.core.attitude_motion import _slerp_floats, attitude_floats
+    from mifly.core.dsp import kernels
+    from mifly.core.imu import ImuLog
+
+    ti = np.arange(20) * 0.01
+    rpyi = np.column_stack([0.01 * np.sin(ti), 0.02 * np.cos(ti), 0.3 + 0.1 * ti])
+    imu = ImuLog(ti, rpyi)
+    tq = [0.0915, 0.0815, 0.1015]
+
+    def imu_trusted():
+        rpy = rpyi.copy()
+        return ImuLog._trusted(ti.copy(), rpy) if np.isfinite(rpy).all() else None
+
+    def floats_numpy_search():
+        t_ = np.array(tq, dtype=float)
+        return _slerp_floats(imu, t_, np.clip(np.searchsorted(ti, t_, side="right") - 1, 0, ti.shape[0] - 2))
+
+    @contextlib.contextmanager
+    def blas_generator():  # single_thread_blas as it was (a generator)
+        saved = []
+        for get, put in kernels._openblas_thread_controls(False):
+            n_ = get()
+            if n_ > 1:
+                put(1)
+                saved.append((put, n_))
+        try:
+            yield
+        finally:
+            for put, n_ in saved:
+                put(n_)
+
+    @contextlib.contextmanager
+    def heap_generator(pad_bytes=kernels.HEAP_HEADROOM_BYTES):  # heap_headroom as it was
+        fn = kernels._glibc_mallopt()
+        with kernels._heap_lock:
+            if fn and kernels._heap["depth"] == 0:
+                fn(kernels._M_TOP_PAD, int(pad_bytes))
+            kernels._heap["depth"] += 1
+        try:
+            yield
+        finally:
+            with kernels._heap_lock:
+                kernels._heap["depth"] -= 1
+                if fn and kernels._heap["depth"] == 0:
+                    fn(kernels._M_TOP_PAD, kernels._GLIBC_TOP_PAD_DEFAULT)
+
+    def contexts():
+        with dsp.single_thread_blas(), dsp.heap_headroom():
+            pass
+
+    def contexts_generator():
+        with blas_generator(), heap_generator():
+            pass
+
     out = {
         "odometry_message_general": odometry_general(),
         "odometry_message": _cost_us(lambda: odometry_message(123456, p, R, C, velocity_m_s=v, velocity_cov_m2_s2=Cv,
@@ -100,6 +163,12 @@ def main() -> None:
                                                     body_frd_to_body(np.array(w))), args.calls, args.repeats),
         "attitude_add_window": _cost_us(add_window(-0.012), args.calls, args.repeats),
         "attitude_add_propagated": _cost_us(add_window(0.004), args.calls, args.repeats),
+        "imu_log_checked": _cost_us(lambda: ImuLog(ti.copy(), rpyi.copy()), args.calls, args.repeats),
+        "imu_log_trusted": _cost_us(imu_trusted, args.calls, args.repeats),
+        "attitude_floats_numpy_search": _cost_us(floats_numpy_search, args.calls, args.repeats),
+        "attitude_floats": _cost_us(lambda: attitude_floats(imu, tq), args.calls, args.repeats),
+        "blas_heap_contexts_generator": _cost_us(contexts_generator, args.calls, args.repeats),
+        "blas_heap_contexts": _cost_us(contexts, args.calls, args.repeats),
         "unit": "µs per call (CPU time, best of the repeats)",
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }

@@ -8,6 +8,8 @@ batches on numpy.
 """
 from __future__ import annotations
 
+import bisect
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -51,20 +53,33 @@ def attitude_floats(imu: ImuLog, t_imu_s: list):
     9-tuples, or None where an interval turns by more than 90° or the log has one sample (then call
     :func:`attitude_at`)."""
     ts = imu.t_s
-    if ts.shape[0] < 2 or len(t_imu_s) > SCALAR_PATH_MAX:
+    n = ts.shape[0]
+    if n < 2 or len(t_imu_s) > SCALAR_PATH_MAX:
         return None
-    t = np.array(t_imu_s, dtype=float)
-    i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
-    return _slerp_floats(imu, t, i)
+    tl = [float(x) for x in t_imu_s]
+    if not all(x == x for x in tl):  # a NaN: numpy's search order for it (the general steps)
+        t = np.array(tl)
+        return _slerp_floats(imu, t, np.clip(np.searchsorted(ts, t, side="right") - 1, 0, n - 2))
+    tsl = ts.tolist()
+    # searchsorted(side="right") − 1, clipped to the intervals, on the list (the same comparisons)
+    il = [min(max(bisect.bisect_right(tsl, x) - 1, 0), n - 2) for x in tl]
+    rpy = imu.rpy_rad
+    return _slerp_float_lists(tl, [tsl[k] for k in il], [tsl[k + 1] for k in il], [rpy[k].tolist() for k in il],
+                              [rpy[k + 1].tolist() for k in il])
 
 
 def _slerp_floats(imu: ImuLog, t: np.ndarray, i: np.ndarray):
     """The slerp of :func:`attitude_at` at times ``t (K,)`` in intervals ``i (K,)`` on Python floats
     (:mod:`mifly.core.rot3`): K row-major 9-tuples, or None when an interval turns by more than 90°."""
-    out = []
     ts = imu.t_s
-    for tk, t_lo, t_hi, r0, r1 in zip(t.tolist(), ts[i].tolist(), ts[i + 1].tolist(),
-                                      imu.rpy_rad[i].tolist(), imu.rpy_rad[i + 1].tolist()):
+    return _slerp_float_lists(t.tolist(), ts[i].tolist(), ts[i + 1].tolist(), imu.rpy_rad[i].tolist(),
+                              imu.rpy_rad[i + 1].tolist())
+
+
+def _slerp_float_lists(t: list, t_lo: list, t_hi: list, rpy_lo: list, rpy_hi: list):
+    """:func:`_slerp_floats` on lists: the times, their intervals' ends and the attitudes there (roll, pitch, yaw)."""
+    out = []
+    for tk, t_lo, t_hi, r0, r1 in zip(t, t_lo, t_hi, rpy_lo, rpy_hi):
         alpha = (tk - t_lo) / (t_hi - t_lo) if t_hi > t_lo else 0.0
         R0 = rot3.euler(*r0)
         rel = rot3.rotvec(rot3.mul(rot3.transpose(R0), rot3.euler(*r1)))

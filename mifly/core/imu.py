@@ -31,6 +31,16 @@ class ImuLog:
         object.__setattr__(self, "t_s", t)
         object.__setattr__(self, "rpy_rad", rpy)
 
+    @classmethod
+    def _trusted(cls, t_s: np.ndarray, rpy_rad: np.ndarray) -> "ImuLog":
+        """An ImuLog of arrays already known to pass ``__post_init__``'s checks (float64, ``(N,)`` finite strictly
+        increasing with N ≥ 2, ``(N, 3)`` finite) — the live loop's attitude window, built from a buffer that holds
+        only such samples — without checking them again."""
+        log = object.__new__(cls)
+        object.__setattr__(log, "t_s", t_s)
+        object.__setattr__(log, "rpy_rad", rpy_rad)
+        return log
+
     def covers(self, t_s) -> np.ndarray:
         """Boolean mask: which query times lie within the logged interval."""
         t = np.asarray(t_s, dtype=float)

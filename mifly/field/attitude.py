@@ -225,7 +225,11 @@ class AttitudeHistory:
                     return NoFix(t_query_s, "attitude gap: an isolated sample at the fix time", None)
             rpy = self._rpyb[base + start:base + end + 1].copy()
             seq0, seq1 = int(self._seqb[base + start]), int(self._seqb[base + end])
-        return AttitudeWindow(ImuLog(t[start:end + 1].copy(), rpy), seq0, seq1)
+        t_win = t[start:end + 1].copy()
+        # the held times are finite and strictly increasing (add refuses others) and the window has two or more:
+        # only the attitudes are left to check (a non-finite one gets ImuLog's own error, as before)
+        imu = ImuLog._trusted(t_win, rpy) if np.isfinite(rpy).all() else ImuLog(t_win, rpy)
+        return AttitudeWindow(imu, seq0, seq1)
 
     def _propagated(self, t: np.ndarray, t_query_s: float) -> AttitudeWindow | NoFix:
         """The window for a fix instant past the newest sample (``self._cond`` held): the gap-free run ending at

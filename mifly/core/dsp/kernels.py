@@ -6,7 +6,6 @@ and :func:`bmm` is the batched matrix product over leading axes. No signal proce
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 import sys
@@ -54,25 +53,38 @@ def _openblas_thread_control():
     return controls[0] if controls else False
 
 
-@contextlib.contextmanager
 def single_thread_blas(rescan: bool = False):
     """Run the block with every loaded OpenBLAS limited to one thread (restored afterwards); a no-op without one.
 
     The estimator makes many small batched products, and the calibration solve small dense SVDs; a threaded BLAS on
     a busy machine makes them 10–100× slower than single-threaded (measured), which is also what "one core"
     throughput means. Process-global while active. ``rescan``: see :func:`_openblas_thread_controls`.
+    (A context manager class, not a generator: it is entered once per live fix.)
     """
-    saved = []
-    for get, put in _openblas_thread_controls(rescan):
-        n = get()
-        if n > 1:
-            put(1)
-            saved.append((put, n))
-    try:
-        yield
-    finally:
-        for put, n in saved:
+    return _SingleThreadBlas(rescan)
+
+
+class _SingleThreadBlas:
+    __slots__ = ("_rescan", "_saved")
+
+    def __init__(self, rescan: bool):
+        self._rescan = rescan
+        self._saved = ()
+
+    def __enter__(self):
+        saved = []
+        for get, put in _openblas_thread_controls(self._rescan):
+            n = get()
+            if n > 1:
+                put(1)
+                saved.append((put, n))
+        self._saved = saved
+        return None
+
+    def __exit__(self, *exc) -> bool:
+        for put, n in self._saved:
             put(n)
+        return False
 
 
 _M_TOP_PAD = -2  # glibc mallopt parameter
@@ -102,7 +114,6 @@ def _glibc_mallopt():
     return _heap["mallopt"]
 
 
-@contextlib.contextmanager
 def heap_headroom(pad_bytes: int = HEAP_HEADROOM_BYTES):
     """Run the block with glibc keeping ``pad_bytes`` of freed heap instead of returning it to the OS at once
     (``mallopt(M_TOP_PAD)``; restored to glibc's default when the outermost block ends); a no-op elsewhere.
@@ -111,19 +122,33 @@ def heap_headroom(pad_bytes: int = HEAP_HEADROOM_BYTES):
     after nearly every one and grown again for the next, and each regrowth page-faults the memory in afresh: about
     a quarter of ``Localizer.run``'s time on a 32-frame batch went to that (`benchmarks/bench_localizer.py` runs
     the batch with and without it). Process-global while active, like :func:`single_thread_blas`.
+    (A context manager class, not a generator: it is entered once per live fix.)
     """
-    fn = _glibc_mallopt()
-    with _heap_lock:
-        if fn and _heap["depth"] == 0:
-            fn(_M_TOP_PAD, int(pad_bytes))
-        _heap["depth"] += 1
-    try:
-        yield
-    finally:
+    return _HeapHeadroom(pad_bytes)
+
+
+class _HeapHeadroom:
+    __slots__ = ("_pad", "_fn")
+
+    def __init__(self, pad_bytes: int):
+        self._pad = pad_bytes
+        self._fn = None
+
+    def __enter__(self):
+        fn = self._fn = _glibc_mallopt()
+        with _heap_lock:
+            if fn and _heap["depth"] == 0:
+                fn(_M_TOP_PAD, int(self._pad))
+            _heap["depth"] += 1
+        return None
+
+    def __exit__(self, *exc) -> bool:
+        fn = self._fn
         with _heap_lock:
             _heap["depth"] -= 1
             if fn and _heap["depth"] == 0:
                 fn(_M_TOP_PAD, _GLIBC_TOP_PAD_DEFAULT)
+        return False
 
 
 def bmm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
