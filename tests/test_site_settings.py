@@ -131,13 +131,3 @@ def test_a_site_setting_without_a_site_is_refused(tmp_path, capsys):
     code, out, err = run(["rehearse", "--seconds", "2", "--site-max-speed-m-s", "3"], capsys)
     assert_one_line_error(code, out, err, "--site-max-speed-m-s sets the site localizer: it needs --site NAME",
                           expected_code=2)
-
-
-def test_sessions_within_the_block_get_its_settings():
-    from mifly.field.session import _SITE_SETTINGS, site_settings_for_sessions
-
-    s = SiteSettings(fuse_min_margin=3.0)
-    assert _SITE_SETTINGS.get() is None
-    with site_settings_for_sessions(s):
-        assert _SITE_SETTINGS.get() == s
-    assert _SITE_SETTINGS.get() is None

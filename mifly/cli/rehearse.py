@@ -82,7 +82,6 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     only signed ones.
     """
     from mifly.field import rehearsal
-    from mifly.field.session import site_settings_for_sessions
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
                                cli_notice, pipeline_config_for, session_errors, site_settings_for, site_settings_json)
 
@@ -106,9 +105,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
         cli_notice(f"--method ekf: asking for HIGHRES_IMU at {imu_hz:g} Hz (--imu-hz not given)")
     configure_logging(verbose)
     stop = threading.Event()
-    # (the rehearsal starts the session itself: the site localizer's settings reach it through the context)
-    with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors(), \
-            site_settings_for_sessions(site_settings):
+    with live_view(foxglove) as view, live_session(stop, title="mifly rehearse") as display, session_errors():
         try:
             result = rehearsal.rehearse(seconds, seed=seed, unplug_at=unplug_at, attitude_gap_at=attitude_gap_at,
                                         link_drop_at=link_drop_at, outage_s=outage_s, record=record,
@@ -118,7 +115,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         fc_process=fc_process, observers=[view] if view else (),
                                         stop=stop, board_access=cli_board_access(),
                                         pipeline_config=pipeline_config_for(rt_priority),
-                                        on_notice=cli_notice, method=method, site=site_name)
+                                        on_notice=cli_notice, method=method, site=site_name,
+                                        site_settings=site_settings)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

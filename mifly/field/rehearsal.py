@@ -371,7 +371,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              pipeline_config: PipelineConfig | None = None, signing_key: bytes | None = None,
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
-             on_notice=None, method: str = "single", site: str | None = None) -> RehearsalResult:
+             on_notice=None, method: str = "single", site: str | None = None,
+             site_settings=None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -392,7 +393,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     scenario's name (module docstring): poses in its site frame over every anchor, the boards at 256 samples per
     chirp, ``frame_interval_s`` None → :data:`SITE_FRAME_INTERVAL_S`; not with ``unplug_at`` (a board that powers up
     again is back at its power-on chirp, which the site's frequencies are not planned for) nor ``method`` "ekf"
-    (the filter knows one anchor)."""
+    (the filter knows one anchor). ``site_settings``: with ``site``, the site localizer's parameters
+    (:class:`~mifly.core.site_settings.SiteSettings`; None: the defaults), passed to the session and recorded."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -506,7 +508,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         summary = run_field(ports=ports, mavlink_url=fc.url_for_companion,
                             f_mod_hz=None if site_obj is not None else {"H": scenario.anchor.f_h_hz,
                                                                         "V": scenario.anchor.f_v_hz},
-                            site=site_obj,
+                            site=site_obj, site_settings=site_settings,
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
                             seconds=seconds, board_access=board_access, frame_interval_s=interval,

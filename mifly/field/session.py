@@ -10,8 +10,6 @@ optionally, callbacks for the status (``on_status(dict)``, e.g. the CLI's displa
 """
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import json
 import logging
 import os
@@ -21,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, ContextManager
 
 __all__ = ["BoardAccess", "SessionError", "open_radars", "run_field", "REFUSED_EVENTS_PER_CAUSE", "signing_note",
-           "trust_json", "site_settings_for_sessions"]
+           "trust_json"]
 
 #: refused MAVLink messages recorded as events, per cause (the rest are counted in the end event).
 REFUSED_EVENTS_PER_CAUSE = 20
@@ -120,24 +118,6 @@ def open_radars(ports: dict, access: BoardAccess, radars: dict, *, radar_kwargs:
     return configs
 
 
-#: The site localizer's settings of the sessions started within :func:`site_settings_for_sessions` that are not given
-#: ``site_settings`` themselves.
-_SITE_SETTINGS: contextvars.ContextVar = contextvars.ContextVar("mifly_site_settings", default=None)
-
-
-@contextlib.contextmanager
-def site_settings_for_sessions(settings):
-    """Within this block, a :func:`run_field` over a site that is not given ``site_settings`` uses ``settings`` (a
-    :class:`~mifly.core.site_settings.SiteSettings`, or None for the defaults): for a caller whose session is started
-    by code that does not pass them on (``mifly rehearse``: :func:`mifly.field.rehearsal.rehearse` builds the
-    session's arguments itself)."""
-    token = _SITE_SETTINGS.set(settings)
-    try:
-        yield
-    finally:
-        _SITE_SETTINGS.reset(token)
-
-
 #: A warm-up (the estimator's compile or cache load) longer than this, s, is a compile: the person is told.
 COMPILE_NOTICE_AFTER_S = 3.0
 
@@ -201,8 +181,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     (``ekf``), and the summary its health (``ekf``).
 
     ``site_settings`` (with ``site``): the site localizer's parameters, a
-    :class:`~mifly.core.site_settings.SiteSettings` (None: those of an enclosing :func:`site_settings_for_sessions`,
-    else the defaults); the recording keeps them (settings ``site_localizer``), so ``mifly localize`` rebuilds the
+    :class:`~mifly.core.site_settings.SiteSettings` (None: the defaults); the recording keeps them (settings ``site_localizer``), so ``mifly localize`` rebuilds the
     same poses."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
@@ -240,7 +219,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 from mifly.core.site_settings import SiteSettings
 
                 if site_settings is None:
-                    site_settings = _SITE_SETTINGS.get() or SiteSettings()
+                    site_settings = SiteSettings()
                 localizer = SiteLocalizer.with_settings(chirp, site, calibration, lcfg, site_settings)
             else:
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)
