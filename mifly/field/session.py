@@ -181,8 +181,8 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     (``ekf``), and the summary its health (``ekf``).
 
     ``site_settings`` (with ``site``): the site localizer's parameters, a
-    :class:`~mifly.core.site_settings.SiteSettings` (None: the defaults); the recording keeps them (settings ``site_localizer``), so ``mifly localize`` rebuilds the
-    same poses."""
+    :class:`~mifly.core.site_settings.SiteSettings` (None: the defaults); the recording keeps them (settings
+    ``site_localizer``), so ``mifly localize`` rebuilds the same poses."""
     from mifly.core.localizer import Localizer, LocalizerConfig
     from mifly.field.mavlink.link import FlightControllerLink, LinkError
     from mifly.field.pipeline import LivePipeline
