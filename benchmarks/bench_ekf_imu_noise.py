@@ -4,6 +4,7 @@ filter and smoother on the simulator's flights at 0.5–2 m/s, including a high-
 
     .venv/bin/python benchmarks/bench_ekf_imu_noise.py [--scales 3 10] [--seconds 6] [--seed 0] [--flights NAME ...]
                                                       [--variant "LABEL; NAME=VALUE; ..."] [--json FILE]
+                                                      [--attitude-bias-sigma-deg S --draws N]
 
 The IMU: the simulator's gyro/accelerometer (``mifly.sim.imu.InertialModel``, 400 Hz) with its white-noise densities
 and bias random walks multiplied by each of ``--scales``. The filter: ``FilterConfig()`` with its four IMU noise
@@ -19,6 +20,14 @@ radars at 50 Hz, V frames 10 ms after the H frames, the flight controller's atti
 * high elevation: 1 m/s centred 2.2 m out and 1.25 m above the anchor (the anchor 30° below the radars' boresight,
   off the beam: post-FFT SNR ≈ 8 dB, Doppler σ ≈ 5 cm/s);
 * far, low SNR: 1 m/s centred 4 m out, 29 dB at 1 m (post-FFT SNR ≈ 5 dB, Doppler σ ≈ 9 cm/s).
+
+The flight controller's attitude: the simulator's (``mifly.sim.scenario.ImuModel``), whose constant bias is the same
+in every flight (0.3°, −0.25°, 0.35°). The filter carries that bias as a state it can barely observe in front of one
+anchor, so across the line of sight and in height one flight's NEES compares that one bias with the filter's prior.
+``--attitude-bias-sigma-deg S --draws N`` flies each flight N times instead (seeds ``--seed`` … ``--seed`` + N − 1),
+each with its own bias drawn from a normal distribution of σ ``S`` per axis, and adds each flight's NEES pooled over
+the draws (the mean of the draws' NEES and its range): the test of a covariance whose prior is right when ``S`` is the
+filter's ``attitude_bias_sigma_rad`` (0.5° by default), and of a prior that is wrong when it is not.
 
 Scored per flight, from 0.5 s after the first frame to the last (IMU clock): single-shot over its fixes (3D error,
 p50), filter and smoother over the same valid IMU-rate rows (p50, its ratio to the single-shot p50 — goals ≤ 0.7 and
@@ -46,6 +55,7 @@ from mifly.core.ekf.smoother import smooth_track
 from mifly.core.fix import PoseFix, RadarObservation
 from mifly.offline.smoothing import track_rows
 from mifly.sim import Scenario, realistic_calibration, simulate_flight
+from mifly.sim.scenario import ImuModel
 from mifly.sim.anchor import AnchorModulation
 from mifly.sim.imu import simulate_inertial
 
@@ -61,10 +71,14 @@ GAP_S = 0.010
 GOALS = {"filter_ratio": 0.7, "smoother_ratio": 0.5, "nees": (2.0, 4.0), "availability": 0.99}
 
 
-def make_flight(speed: float, center, snr_db_at_1m: float, seconds: float, seed: int, model):
-    """bench_ekf.make_flight's flight with its Lissajous figure moved to ``center``."""
+def make_flight(speed: float, center, snr_db_at_1m: float, seconds: float, seed: int, model,
+                attitude_bias_rad=None):
+    """bench_ekf.make_flight's flight with its Lissajous figure moved to ``center``; ``attitude_bias_rad`` (3,): the
+    flight controller's attitude bias (None: the simulator's default)."""
     cal = realistic_calibration(seed)
+    imu = ImuModel() if attitude_bias_rad is None else ImuModel(bias_rad=tuple(float(b) for b in attitude_bias_rad))
     scenario = Scenario(anchor=AnchorModulation(clock_error_ppm=20.0), true_calibration=cal, snr_db_at_1m=snr_db_at_1m,
+                        imu=imu,
                         frame_period_s={"H": FRAME_PERIOD_S, "V": FRAME_PERIOD_S},
                         frame_phase_s={"H": 0.002, "V": 0.002 + GAP_S}, clock_drift_ppm={"H": 0.0, "V": 0.0},
                         seed=seed)
@@ -163,8 +177,16 @@ def main(argv=None) -> int:
                     metavar="NAME", help="a subset of: " + ", ".join(repr(f[0]) for f in FLIGHTS))
     ap.add_argument("--variant", action="append", default=[], metavar="'LABEL; NAME=VALUE; ...'",
                     help="also run the filter with these FilterConfig fields changed (on top of the matched IMU)")
+    ap.add_argument("--attitude-bias-sigma-deg", type=float, default=None, metavar="S",
+                    help="draw the flight controller's attitude bias per flight, σ S per axis (module docstring)")
+    ap.add_argument("--draws", type=int, default=1, metavar="N",
+                    help="with --attitude-bias-sigma-deg: flights per flight name (seeds --seed … --seed + N − 1)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
+    if args.draws < 1 or (args.draws > 1 and args.attitude_bias_sigma_deg is None):
+        ap.error("--draws N (N ≥ 1) draws the attitude bias: give --attitude-bias-sigma-deg S with it")
+    if args.attitude_bias_sigma_deg is not None and not 0.0 <= args.attitude_bias_sigma_deg <= 10.0:
+        ap.error("--attitude-bias-sigma-deg must be within [0, 10]")
     variants = [("matched", {})] + [parse_variant(v, ap) for v in args.variant]
     for label, options in variants:
         if not isinstance(options.get("matched", True), bool):
@@ -190,10 +212,14 @@ def main(argv=None) -> int:
     print(units, flush=True)
     for scale in args.scales:
         model = scaled_imu(scale)
-        for name, speed, center, snr in FLIGHTS:
+        for (name, speed, center, snr), draw in [(f, d) for f in FLIGHTS for d in range(args.draws)]:
             if name not in args.flights:
                 continue
-            flight, inertial = make_flight(speed, center, snr, args.seconds, args.seed, model)
+            seed = args.seed + draw
+            bias = None
+            if args.attitude_bias_sigma_deg is not None:
+                bias = np.deg2rad(args.attitude_bias_sigma_deg) * np.random.default_rng([seed, 7]).standard_normal(3)
+            flight, inertial = make_flight(speed, center, snr, args.seconds, seed, model, bias)
             loc = localizer_for(flight)
             fh, fv = flight.frames["H"], flight.frames["V"]
             outcomes = [loc.fix(fh[k], fv[k], flight.imu) for k in range(min(len(fh), len(fv)))]
@@ -212,11 +238,13 @@ def main(argv=None) -> int:
                 sh = r["verdict_share"]
                 rn = "/".join(f"{r['row_nis'][n]:.2f}" for n in ("range", "sin", "doppler"))
                 row = {"flight": name, "imu_scale": scale, "config": label, "options": options, "single_shot": ss,
+                       "seed": seed, "attitude_bias_deg": None if bias is None else np.rad2deg(bias).round(4).tolist(),
                        **{k: v for k, v in r.items() if k != "worst_verdict"},
                        "worst_verdict": None if r["worst_verdict"] is None else r["worst_verdict"].reason,
                        "filter_ratio": ek["p50_m"] / ss["p50_m"], "smoother_ratio": sk["p50_m"] / ss["p50_m"]}
                 results.append(row)
-                print(f"{name:<13} {scale:4g} {label:<10} | {100 * ss['p50_m']:6.2f} | {100 * ek['p50_m']:5.2f} "
+                shown = name if args.draws == 1 else f"{name} #{draw}"
+                print(f"{shown:<13} {scale:4g} {label:<10} | {100 * ss['p50_m']:6.2f} | {100 * ek['p50_m']:5.2f} "
                       f"{row['filter_ratio']:5.2f} {ek['nees_mean']:5.2f} | {100 * sk['p50_m']:6.2f} "
                       f"{row['smoother_ratio']:5.2f} {sk['nees_mean']:5.2f} | {100 * r['availability']:5.1f} "
                       f"{100 * r['availability_with_fallback']:5.1f} | "
@@ -230,6 +258,18 @@ def main(argv=None) -> int:
           "filter's rows; gate acc = radar observations accepted; dopX = Doppler rows dropped alone; init = "
           "(re-)initializations; row y²/S = each row's mean normalised innovation (1 when its noise model is right); "
           "cons. = the consumer's poses (filter, single-shot where overconfident) and the single-shot share")
+    if args.draws > 1:
+        print(f"NEES pooled over {args.draws} draws of the attitude bias (σ {args.attitude_bias_sigma_deg:g}° per axis): "
+              "mean (range of the draws); goal 2–4")
+        for label, _ in variants:
+            for scale in args.scales:
+                for name in [f[0] for f in FLIGHTS if f[0] in args.flights]:
+                    rs = [r for r in results if r["config"] == label and r["imu_scale"] == scale and r["flight"] == name]
+                    for what in ("ekf", "smoothed"):
+                        v = np.array([r[what]["nees_mean"] for r in rs])
+                        print(f"  [{label}] {name:<13} ×{scale:g} {what:<8} NEES {v.mean():5.2f} "
+                              f"({v.min():.2f}–{v.max():.2f})"
+                              + ("" if GOALS["nees"][0] <= v.mean() <= GOALS["nees"][1] else "  ✘"))
     for label, _ in variants:
         rows = [r for r in results if r["config"] == label]
         if not rows:
