@@ -40,8 +40,13 @@ def test_rehearse_record_localize_identical(tmp_path, capsys):
     s = json.loads(out)
     assert (code == 12) == (late_pairs(s) > 0), (code, s)
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
-                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority", "gc"}
+                      "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority", "gc",
+                      "cpus"}
     assert set(s["errors"]["3d"]) == {"p10", "p50", "p90"} and set(s["latency_ms"]) == {"p50", "p99"}
+    # the emulators on CPUs of their own where this machine has two or more (rehearse --split-cpus, the default)
+    import os
+    allowed = sorted(os.sched_getaffinity(0))
+    assert s["cpus"] == (None if len(allowed) < 2 else {"pipeline": allowed[:1], "emulators": allowed[1:]})
     # the default real-time priority is asked for; granted where the OS allows it (root, CAP_SYS_NICE), else 0
     assert s["priority"]["asked"] == 20 and s["priority"]["granted"] in (0, 20)
     assert set(s["stages_ms"]) == {"pairing", "wait", "attitude", "fix", "send", "total", "from_ready",

@@ -245,7 +245,7 @@ def test_rehearse_imu_hz_records_highres_imu(imu_recording):
     # the shape without --imu-hz, plus "imu"
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority",
-                      "imu", "gc"}
+                      "imu", "gc", "cpus"}
     imu = s["imu"]
     assert set(imu) == {"requested_hz", "received", "interval_result", "fc_sent"}
     assert imu["requested_hz"] == 200.0 and imu["interval_result"] == mavlink2.MAV_RESULT_ACCEPTED

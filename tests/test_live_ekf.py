@@ -210,7 +210,7 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
     s, rec = live_run
     assert set(s) == {"seconds", "pairs", "fixes", "sent", "stale_sent", "resets", "errors", "latency_ms", "record",
                       "stages_ms", "attitude", "behind", "nofix", "mavlink", "velocity", "output", "priority",
-                      "imu", "ekf", "gc", "live_view"}  # live_view: the run streams to a Foxglove view
+                      "imu", "ekf", "gc", "cpus", "live_view"}  # live_view: the run streams to a Foxglove view
     assert s["imu"]["requested_hz"] == 200.0 and s["imu"]["received"] > 0
     e = s["ekf"]
     assert {"test_ratio", "accepted", "rejected", "initializations", "filter_resets", "consistency", "frames",

@@ -1,6 +1,7 @@
 """The live loop's per-pair shortcuts give what the general steps give (seeded, cheap)."""
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from mifly.core import dsp
 from mifly.core.attitude_motion import _slerp_floats, attitude_floats
@@ -46,3 +47,20 @@ def test_blas_and_heap_contexts_nest_and_restore_on_error():
                 assert kernels._heap["depth"] == depth + 2
             raise RuntimeError("x")
     assert kernels._heap["depth"] == depth
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0.0, 0.1, allow_nan=False), max_size=300),
+       st.sampled_from([0.0, 10.0, 50.0, 90.0, 99.0, 100.0]))
+def test_the_status_percentiles_are_numpys(values, q):
+    from mifly.field.records import percentile_ms, percentiles_ms_fast
+
+    assert percentiles_ms_fast(values, (q,)) == {f"p{q:g}": percentile_ms(values, q)}
+
+
+def test_emulator_cpus_split_from_the_allowed_set():
+    from mifly.field.rehearsal import split_emulator_cpus
+
+    assert split_emulator_cpus({3}) is None
+    assert split_emulator_cpus({2, 0, 1}) == {"pipeline": [0], "emulators": [1, 2]}
+    assert split_emulator_cpus({5, 7}) == {"pipeline": [5], "emulators": [7]}

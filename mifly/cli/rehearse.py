@@ -56,6 +56,11 @@ EXIT_INTERRUPTED = 130
 @click.option("--fc-process/--fc-in-process", "fc_process", default=True, show_default=True,
               help="Run the emulated flight controller in its own process, as a real one is its own hardware "
                    "(--fc-in-process: as threads of this one, sharing the pipeline's interpreter: slower).")
+@click.option("--split-cpus/--shared-cpus", "split_cpus", default=True, show_default=True,
+              help="Keep the pipeline on one CPU and put the emulated boards and flight controller on the others "
+                   "(where this process may run on two or more), as real boards and a real autopilot are hardware "
+                   "of their own; --shared-cpus: every process anywhere (hw_docs/field.md §7). The summary's "
+                   "\"cpus\" says which were used.")
 @click.option("--rt-priority", "rt_priority", type=click.IntRange(0, 99), default=20, show_default=True,
               help="Run the pipeline thread at this real-time (SCHED_FIFO) priority while streaming, its input threads one below, so no other process on the computer delays a fix (0 = normal priority). Needs root, CAP_SYS_NICE or an rtprio limit; refused, the loop runs at the normal priority and says so (hw_docs/field.md §7).")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write the flight recording here.")
@@ -65,7 +70,7 @@ EXIT_INTERRUPTED = 130
                    '"p50", "p90"}}, "latency_ms": {"p50", "p99"}, "record", "stages_ms": {stage: {"p50", "p99"}}, '
                    '"attitude": {"rate_hz", "samples", "propagated_fixes"}, "behind", "nofix", "mavlink", "velocity": '
                    '{"sent"}, "output": {"message", "autopilot", "autopilot_name", "min_interval_s", "why", '
-                   '"rate_limited"}, "priority": {"asked", "granted"}} (errors in m); with --imu-hz also "imu": '
+                   '"rate_limited"}, "priority": {"asked", "granted"}, "cpus": {"pipeline", "emulators"} or null} (errors in m); with --imu-hz also "imu": '
                    '{"requested_hz", "received", '
                    '"interval_result", "fc_sent"} (HIGHRES_IMU messages received, the MAV_RESULT of the interval '
                    'request or null, messages the emulated flight controller sent).')
@@ -74,8 +79,8 @@ EXIT_INTERRUPTED = 130
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
-             imu_hz, method, site_name, autopilot, fc_process, rt_priority, record, overwrite, as_json, mavlink_key,
-             foxglove, verbose, **site_options):
+             imu_hz, method, site_name, autopilot, fc_process, split_cpus, rt_priority, record, overwrite, as_json,
+             mavlink_key, foxglove, verbose, **site_options):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -116,7 +121,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         stop=stop, board_access=cli_board_access(),
                                         pipeline_config=pipeline_config_for(rt_priority),
                                         on_notice=cli_notice, method=method, site=site_name,
-                                        site_settings=site_settings)
+                                        site_settings=site_settings, split_cpus=split_cpus)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

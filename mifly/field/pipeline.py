@@ -54,7 +54,7 @@ from mifly.field.mavlink.trust import quat_from_euler_wxyz
 from mifly.field.pairing import Pair, PairingCore
 from mifly.field.pipeline_config import PipelineConfig
 from mifly.field.quiet_heap import QuietHeap
-from mifly.field.records import fix_record, frame_ref, percentile_ms, reason_key
+from mifly.field.records import fix_record, frame_ref, percentiles_ms_fast, reason_key
 from mifly.field.rt_priority import enter_rt_priority, leave_rt_priority
 from mifly.field.run_summary import STAGES, RadarStatus, RunSummary, stages_ms
 from mifly.field.send_gate import Decision, DeliveryLag, SendGate, StaleCheck
@@ -535,13 +535,13 @@ class LivePipeline:
         return {"radars": radars, "pairs": self.pairs, "fixes": self.fixes, "sent": self.sent,
                 "nofix": dict(self.nofix.most_common(5)), "last_pose": self.last_pose,
                 "link": {"up": bool(getattr(state, "up", False)), "reason": str(getattr(state, "reason", ""))},
-                "latency_ms": {"p50": percentile_ms(recent, 50), "p99": percentile_ms(recent, 99)},
+                "latency_ms": percentiles_ms_fast(recent),
                 "resets": self.gate.resets, "reset_counter": self.gate.reset_counter,
                 "heading_deg": self.heading_deg, "heading_source": self.heading_source,
                 "attitude_hz": att_hz, "attitude_propagated": self.attitude_propagated, "behind": self.behind,
                 "velocity_sent": self.velocity_sent, "output": self._output.why if self._output else None,
                 "rate_limited": self.rate_limited, "observed_ahead": self.observed_ahead,
-                "stages_ms": stages_ms({k: v[-200:] for k, v in self.stages_s.items()}),
+                "stages_ms": {k: percentiles_ms_fast(self.stages_s.get(k, [])[-200:]) for k in STAGES},
                 **({"ekf": self._ekf.health(recent=2000)} if self._ekf is not None else {})}
 
     def run(self, seconds: float | None = None, *, stop: threading.Event | None = None,
@@ -612,7 +612,9 @@ class LivePipeline:
                     self._ekf_out.emit(self._ekf.tick(now))
                 self._check_silence(now)
                 self._check_link()
-                if on_status is not None and now - last_status >= status_period_s:
+                # the status when due — while a frame or a pair waits, not before it (up to a period late)
+                if on_status is not None and now - last_status >= status_period_s and (
+                        (not backlog and self._q.empty()) or now - last_status >= 2.0 * status_period_s):
                     last_status = now
                     on_status(self.status())
         finally:

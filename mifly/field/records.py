@@ -5,6 +5,7 @@ a percentile in ms). Pure functions.
 """
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -82,6 +83,30 @@ def percentile_ms(values_s, q: float) -> float | None:
     if len(values_s) == 0:
         return None
     return round(float(np.percentile(np.asarray(values_s, dtype=float), q)) * 1e3, 3)
+
+
+def percentiles_ms_fast(values_s, qs=(50.0, 99.0)) -> dict:
+    """``{"p50": ms, "p99": ms}`` (one key per ``qs``) as :func:`percentile_ms` gives them, without numpy's per-call
+    cost (~25 µs a call), for the live status of a few hundred values: one sort, then numpy's linear interpolation
+    between the order statistics written out (its virtual index and its two-sided interpolation, so the values are
+    the same); None values when there are none."""
+    n = len(values_s)
+    out = {}
+    a = sorted(values_s) if n else []
+    for q in qs:
+        key = f"p{q:g}"
+        if n == 0:
+            out[key] = None
+            continue
+        f = q / 100.0
+        v = n * f + (1.0 - f) - 1.0  # numpy's virtual index for the linear method
+        lo = min(max(int(math.floor(v)), 0), n - 1)
+        hi = min(lo + 1, n - 1)
+        t = v - math.floor(v)
+        x0, x1 = float(a[lo]), float(a[hi])
+        d = x1 - x0
+        out[key] = round((x1 - d * (1.0 - t) if t >= 0.5 else x0 + d * t) * 1e3, 3)
+    return out
 
 
 def late_pairs(summary: dict) -> int:

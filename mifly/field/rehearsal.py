@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -50,6 +51,7 @@ class RehearsalResult:
     outages: dict = field(default_factory=dict)
     mavlink: dict = field(default_factory=dict)  # the link's trust status at the end (never the key)
     imu: dict | None = None  # with imu_rate_hz: the HIGHRES_IMU stream (session.imu_report + the FC's "fc_sent")
+    cpus: dict | None = None  # with split_cpus: {"pipeline": [cpu], "emulators": [cpus]} (None: not split)
 
     def errors_3d_m(self) -> np.ndarray:
         return np.array([r.position_error_m for r in self.received], dtype=float)
@@ -74,7 +76,7 @@ class RehearsalResult:
                                "p99": percentile_ms(self.summary.latency_s, 99)},
                 "record": self.record, "stages_ms": s["stages_ms"], "attitude": s["attitude"], "behind": s["behind"],
                 "nofix": s["nofix"], "mavlink": trust_json(self.mavlink, self.fc_stats), "velocity": s["velocity"],
-                "output": s["output"], "priority": s["priority"], **extra,
+                "output": s["output"], "priority": s["priority"], "cpus": self.cpus, **extra,
                 **({"ekf": s["ekf"]} if "ekf" in s else {}), **({"gc": s["gc"]} if "gc" in s else {}),
                 **({"site": s["site"]} if "site" in s else {})}
 
@@ -362,6 +364,24 @@ class FcProcess(_Child):
         self.close("stop")
 
 
+def split_emulator_cpus(allowed=None) -> dict | None:
+    """``{"pipeline": [c0], "emulators": [c1, …]}`` from the CPUs this process may run on (``allowed``, default
+    ``os.sched_getaffinity(0)``): the lowest for the pipeline, the rest for the emulated devices; None with fewer
+    than two (nothing to split) or where affinity is not supported.
+
+    Why: the emulated boards synthesize every frame (the simulator's full model), the heaviest work of a rehearsal.
+    On the pipeline's CPU they are preempted by its real-time thread, but they still evict its caches between pairs;
+    on a CPU of their own they leave it the pipeline's (``mifly rehearse --json``'s ``latency_ms``: hw_docs/field.md
+    §7 measures both)."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0) if allowed is None else allowed)
+    except (AttributeError, OSError):  # not Linux
+        return None
+    if len(cpus) < 2:
+        return None
+    return {"pipeline": cpus[:1], "emulators": cpus[1:]}
+
+
 def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = None,
              attitude_gap_at: float | None = None, link_drop_at: float | None = None, outage_s: float = 1.0,
              record: str | None = None, frame_interval_s: float | None = 0.025, on_status=None,
@@ -372,7 +392,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
              on_notice=None, method: str = "single", site: str | None = None,
-             site_settings=None) -> RehearsalResult:
+             site_settings=None, split_cpus: bool = False) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -394,7 +414,11 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     chirp, ``frame_interval_s`` None → :data:`SITE_FRAME_INTERVAL_S`; not with ``unplug_at`` (a board that powers up
     again is back at its power-on chirp, which the site's frequencies are not planned for) nor ``method`` "ekf"
     (the filter knows one anchor). ``site_settings``: with ``site``, the site localizer's parameters
-    (:class:`~mifly.core.site_settings.SiteSettings`; None: the defaults), passed to the session and recorded."""
+    (:class:`~mifly.core.site_settings.SiteSettings`; None: the defaults), passed to the session and recorded.
+    ``split_cpus``: where the process may run on two CPUs or more and neither ``board_cpus`` nor ``fc_cpus`` is
+    given, the pipeline's threads keep the first of them and the emulated boards and flight controller get the
+    others (:func:`split_emulator_cpus`), as real boards and a real autopilot run on hardware of their own; the
+    calling thread's affinity is restored at the end. The result's ``cpus`` says what was used."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -450,13 +474,22 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         imu_noise = {k: getattr(InertialModel(), k) for k in IMU_NOISE_NAMES}
     calibration = Calibration(radars=true_cal.radars, imu_time_offset_s=0.0, heading_deg=heading_deg,
                               imu_noise=imu_noise)
+    cpus = None
+    if split_cpus and board_cpus is None and fc_cpus is None:
+        cpus = split_emulator_cpus()
+        if cpus is not None:
+            board_cpus = fc_cpus = set(cpus["emulators"])
     t0 = time.monotonic()  # flight time 0 (the trajectory is defined for earlier times too)
     boards = {}
     fc = None
     timers: list[threading.Timer] = []
     done = stop or threading.Event()
     trust: dict = {}
+    affinity_before = None
     try:
+        if cpus is not None:  # this thread's (and so the pipeline's threads') CPU; the emulators get the others
+            affinity_before = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, set(cpus["pipeline"]))
         for i, name in enumerate(("H", "V")):
             boards[name] = BoardProcess(name, seed, seconds, t0, cpus=board_cpus, site=site)
         for b in boards.values():
@@ -530,7 +563,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
         fc_stats = fc.stats()
         imu = None if not imu_rate_hz else {**trust.pop("imu", {}), "fc_sent": fc_stats.get("highres_imu_sent", 0)}
         result = RehearsalResult(summary=summary, received=received, faults=faults, t0_s=t0, fc_stats=fc_stats,
-                                 seconds=seconds, record=record, mavlink=trust, imu=imu)
+                                 seconds=seconds, record=record, mavlink=trust, imu=imu, cpus=cpus)
         base = started.get("base", 0.0)
         horizon = PipelineConfig().attitude_horizon_s
         result.outages = {k: outage_report(received, t0, base + v, outage_s,
@@ -538,6 +571,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                           for k, v in faults.items()}
         return result
     finally:
+        if affinity_before is not None:
+            os.sched_setaffinity(0, affinity_before)
         for tm in timers:
             tm.cancel()
         if fc is not None:
