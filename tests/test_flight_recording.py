@@ -68,13 +68,13 @@ def _codes(seed, cfg):
                                                 dtype=np.uint16)
 
 
-def _write(path, n=5):
+def _write(path, n=5, **kw):
     cfg = ChirpConfig()
     settings = {"calibration": {"imu_time_offset_s": 0.0}, "f_mod_hz": {"H": 40000.0, "V": 66000.0},
                 "heading_deg": 30.0, "heading_source": "--anchor-heading-deg", "command": ["mifly", "run"]}
     clock = iter(np.arange(0, 1000, 0.001) + 100.0)
     w = FlightRecordingWriter(path, radars={"H": radar_config_from_chirp(cfg), "V": radar_config_from_chirp(cfg)},
-                              settings=settings, monotonic_s=lambda: next(clock), wall_clock_ns=lambda: 10 ** 18)
+                              settings=settings, monotonic_s=lambda: next(clock), wall_clock_ns=lambda: 10 ** 18, **kw)
     payloads = []
     for k in range(n):
         for i, r in enumerate("HV"):
@@ -124,6 +124,41 @@ def test_round_trip(tmp_path):
     assert r.events()[0]["kind"] == "link-lost"
     s = r.summary()
     assert s["complete"] and not s["truncated"] and s["topics"]["/pose"] == 5
+
+
+def test_the_io_thread_writes_the_same_bytes(tmp_path):
+    """``io_thread``: every system call in the writer's I/O thread — the file is byte for byte the one written in
+    the caller's thread, and fsync requests (the periodic thread's) change nothing in it."""
+    files = []
+    for io_thread, fsync in ((False, None), (True, None), (True, 0.001)):
+        path = tmp_path / f"f_{io_thread}_{fsync}.mcap"
+        w, _ = _write(path, io_thread=io_thread, fsync_interval_s=fsync)
+        w.close(stats={"H": {"frames": 5}})
+        files.append(path.read_bytes())
+    assert files[0] == files[1] == files[2]
+    with pytest.raises(ValueError, match="io_thread"):
+        _write(tmp_path / "g.mcap", io_thread=True, fsync_interval_s=0)
+
+
+def test_a_failing_disk_is_raised_by_the_next_write(tmp_path):
+    from radar_hal.recording.mcap_io import ChunkedMcapWriter
+
+    w = ChunkedMcapWriter(tmp_path / "d.mcap", profile="p", library="l", background=True)
+    ch = w.json_channel("/t", w.register_json_schemas({"s": {"title": "s", "type": "object"}})["s"])
+
+    def full(data):
+        raise OSError(28, "No space left on device")
+
+    w._file.write = full
+    with w.appending():
+        w.append(ch, 1, b"{}", 0)  # queued; the I/O thread meets the full disk
+    w._io_thread.join(5.0)
+    assert not w._io_thread.is_alive()
+    with pytest.raises(OSError, match="No space left"), w.appending():
+        w.append(ch, 2, b"{}", 1)
+    with pytest.raises(OSError, match="No space left"):
+        w.close(lambda: None)
+    assert w._file.closed
 
 
 def test_pose_channels_validate_against_foxglove_schemas(tmp_path):

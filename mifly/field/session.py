@@ -255,9 +255,10 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 settings["site"] = site_document(site)
                 settings["site_localizer"] = localizer.settings.to_json()
             try:
+                # io_thread: the disk's stalls (an fsync commit holds up every write) stay off the live loop
                 writer = FlightRecordingWriter(record, radars=configs, settings=settings,
                                                metadata={"host": os.uname().nodename, **(metadata or {})},
-                                               **({"ekf": True} if stage is not None else {}))
+                                               io_thread=True, **({"ekf": True} if stage is not None else {}))
             except OSError as exc:
                 raise SessionError(f"cannot write {record}: {exc.strerror or exc}", "recording") from None
         pipeline = LivePipeline(radars, localizer, heading_deg=heading_deg, heading_source=heading_source,

@@ -65,7 +65,11 @@ def _plain(obj):
 class FlightRecordingWriter:
     """Append-only flight recording (format version 2). Thread-safe; every ``write_*`` is durable when it returns
     (handed to the OS; ``fsync`` at most every ``fsync_interval_s``, by a background thread when the interval is
-    positive, so that a slow disk never delays a writer — the pipeline's latency stays off the disk).
+    positive). With ``io_thread`` every system call on the file (write, flush, fsync) runs in the writer's own I/O
+    thread instead (:class:`radar_hal.recording.mcap_io.ChunkedMcapWriter` ``background``), so that the disk never
+    delays the thread that writes — the live loop: on ext4 a write waits while an fsync of the same file commits,
+    whichever thread fsyncs; ``write_*`` then returns once the message is built and queued, and the OS has it as soon
+    as the disk allows.
 
     Args:
         path: file to create (replaced if it exists).
@@ -78,13 +82,17 @@ class FlightRecordingWriter:
         wall_clock_ns, monotonic_s: clocks mapping host monotonic seconds to MCAP log times (UTC ns).
         ekf: also the live IMU-radar filter's channels ``/ekf/steps`` and ``/ekf/pose`` (``write_ekf_steps``,
             ``write_ekf_pose``).
+        io_thread: the file's system calls in an I/O thread of the writer (above); not with ``fsync_interval_s`` 0.
     """
 
     def __init__(self, path: str | os.PathLike, *, radars: dict[str, dict], settings: dict,
                  metadata: dict | None = None, fsync_interval_s: float | None = 1.0,
                  wall_clock_ns: Callable[[], int] = time.time_ns, monotonic_s: Callable[[], float] = time.monotonic,
-                 ekf: bool = False):
+                 ekf: bool = False, io_thread: bool = False):
         check_writer_args(radars, fsync_interval_s)
+        if io_thread and fsync_interval_s == 0:
+            raise ValueError("io_thread: fsync_interval_s 0 (durable after every message) needs the writer's own "
+                             "thread; give a positive interval or None")
         if not isinstance(settings, dict):
             raise ValueError(f"settings must be a dict, got {type(settings).__name__}")
         settings = self._settings_doc(settings)
@@ -98,7 +106,8 @@ class FlightRecordingWriter:
         self.frames_written: dict[str, int] = {n: 0 for n in radars}
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
-        self._mcap = ChunkedMcapWriter(self.path, profile=PROFILE, library=f"{FORMAT_NAME}/{FLIGHT_FORMAT_VERSION}")
+        self._mcap = ChunkedMcapWriter(self.path, profile=PROFILE, library=f"{FORMAT_NAME}/{FLIGHT_FORMAT_VERSION}",
+                                       background=io_thread)
         ids = self._mcap.register_json_schemas({
             "info": INFO_SCHEMA, "config": CONFIG_SCHEMA, "frame": FLIGHT_FRAME_SCHEMA, "end": END_SCHEMA,
             "settings": SETTINGS_SCHEMA, "mavlink": MAVLINK_SCHEMA, "attitude": ATTITUDE_SCHEMA, "fix": FIX_SCHEMA,

@@ -8,6 +8,7 @@ to the next intact chunk and tells a cut file from a closed one. hw_docs/recordi
 """
 from __future__ import annotations
 
+import collections
 import io
 import json
 import os
@@ -37,23 +38,116 @@ def json_bytes(obj: Any, what: str) -> bytes:
 
 
 # --- writer ---------------------------------------------------------------------------------------------------------
+class _QueuedStream:
+    """The byte stream the MCAP writer writes to in background mode: each ``write`` is queued for the I/O thread
+    (never a system call in the caller's thread); ``tell`` counts the bytes written so far, as a file would."""
+
+    def __init__(self, put: Callable[[bytes], None]):
+        self._put = put
+        self._pos = 0
+
+    def write(self, data) -> int:
+        b = bytes(data)
+        self._pos += len(b)
+        self._put(b)
+        return len(b)
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        pass
+
+
 class ChunkedMcapWriter:
     """An MCAP file created at ``path`` (replaced if it exists) whose every message is its own CRC-checked chunk.
 
     Schemas are JSON schemas (``jsonschema``), channels carry ``json`` messages. Thread-safe when every
     ``append`` runs inside ``with appending():`` (which also refuses a closed file).
+
+    ``background`` False: ``append`` hands each message to the OS before it returns, ``fsync`` runs in the calling
+    thread. True: the file's system calls (write, flush, fsync) all run in one I/O thread of this writer, in order —
+    ``append`` builds the chunk and queues its bytes, ``fsync`` queues a request — so that a caller with a deadline
+    (the live loop) never waits on the disk: on a journaling filesystem a write waits while an fsync of the same file
+    commits (tens of ms on a slow disk), even from another thread. The bytes reach the OS within the time the disk
+    takes; a failure of the disk is raised (OSError) by the next ``append``, ``fsync`` or ``close``; ``close`` writes
+    what is queued, the summary and footer, and fsyncs. ``pending_bytes`` says how much is queued.
     """
 
-    def __init__(self, path: str | os.PathLike, *, profile: str, library: str):
+    #: Background mode: queued bytes beyond this make ``append`` wait for the disk (memory stays bounded).
+    MAX_PENDING_BYTES = 64 * 1024 * 1024
+
+    def __init__(self, path: str | os.PathLike, *, profile: str, library: str, background: bool = False):
         self.path = os.fspath(path)
         self._file = open(self.path, "wb")
         self._lock = threading.Lock()
         self._closed = False
+        self._background = bool(background)
+        self._io_error: OSError | None = None
+        stream = self._file
+        if self._background:
+            self._pending: collections.deque = collections.deque()
+            self.pending_bytes = 0
+            self._cond = threading.Condition()
+            self._io_stop = False
+            stream = _QueuedStream(self._queue)
+            self._io_thread = threading.Thread(target=self._io_loop, name="mifly-recording-io", daemon=True)
+            self._io_thread.start()
         # chunk_size 0: every message closes its own chunk, so the file never holds a half-written open chunk.
-        self._mcap = Writer(self._file, chunk_size=0, compression=CompressionType.NONE, index_types=IndexType.ALL,
+        self._mcap = Writer(stream, chunk_size=0, compression=CompressionType.NONE, index_types=IndexType.ALL,
                             use_chunking=True, enable_crcs=True)
         self._mcap.start(profile=profile, library=library)
 
+    # --- background I/O ---
+    def _queue(self, item) -> None:
+        """Queue bytes (or the fsync request ``None``) for the I/O thread; waits while too much is queued."""
+        with self._cond:
+            while self.pending_bytes > self.MAX_PENDING_BYTES and self._io_error is None:
+                self._cond.wait(0.1)
+            self._pending.append(item)
+            if item is not None:
+                self.pending_bytes += len(item)
+            self._cond.notify_all()
+
+    def _io_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._io_stop:
+                    self._cond.wait()
+                if not self._pending and self._io_stop:
+                    return
+                batch = list(self._pending)
+                self._pending.clear()
+            try:
+                data = [b for b in batch if b is not None]
+                if data:
+                    self._file.write(b"".join(data))
+                    self._file.flush()
+                if any(b is None for b in batch):
+                    os.fsync(self._file.fileno())
+            except (OSError, ValueError) as exc:  # the disk failed (full, removed): said by the next call
+                with self._cond:
+                    self._io_error = exc if isinstance(exc, OSError) else OSError(str(exc))
+                    self._pending.clear()
+                    self.pending_bytes = 0
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self.pending_bytes -= sum(len(b) for b in data)
+                self._cond.notify_all()
+
+    def _raise_io_error(self) -> None:
+        if self._io_error is not None:
+            raise OSError(f"writing {self.path} failed: {self._io_error}")
+
+    def _drain(self) -> None:
+        """Background mode: wait until the I/O thread has written everything queued and stop it."""
+        with self._cond:
+            self._io_stop = True
+            self._cond.notify_all()
+        self._io_thread.join()
+
+    # --- the writer ---
     def register_json_schemas(self, schemas: dict[str, dict]) -> dict[str, int]:
         """Register each JSON schema (named by its ``title``), in order; key → schema id."""
         return {key: self._mcap.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
@@ -66,12 +160,23 @@ class ChunkedMcapWriter:
         return self._mcap.register_channel(topic, "json", schema_id, metadata)
 
     def append(self, channel_id: int, log_time_ns: int, data: bytes, sequence: int) -> None:
-        """One message (its own chunk; log time = publish time), handed to the OS before returning."""
+        """One message (its own chunk; log time = publish time), handed to the OS before returning (background:
+        queued for the I/O thread)."""
+        if self._background:
+            self._raise_io_error()
         self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns, sequence & 0xFFFFFFFF)
-        self._file.flush()
+        if not self._background:
+            self._file.flush()
 
     def fsync(self) -> None:
-        """Make what was appended durable (OSError or ValueError once the file is closed)."""
+        """Make what was appended durable (OSError or ValueError once the file is closed); background: request
+        it of the I/O thread, after what is queued, without waiting."""
+        if self._background:
+            if self._closed:
+                raise ValueError("recording is closed")
+            self._raise_io_error()
+            self._queue(None)
+            return
         os.fsync(self._file.fileno())
 
     @contextmanager
@@ -84,7 +189,8 @@ class ChunkedMcapWriter:
 
     def close(self, write_last: Callable[[], None]) -> None:
         """Under the lock: ``write_last()`` (it appends the end message), then the MCAP summary and footer, flush,
-        fsync; the file is closed whatever fails. Idempotent (a second call does nothing)."""
+        fsync; the file is closed whatever fails. Idempotent (a second call does nothing). Background: what is
+        queued is written first; a disk failure meanwhile is raised (OSError) after the file is closed."""
         with self._lock:
             if self._closed:
                 return
@@ -92,9 +198,14 @@ class ChunkedMcapWriter:
             try:
                 write_last()
                 self._mcap.finish()
+                if self._background:
+                    self._drain()
+                    self._raise_io_error()
                 self._file.flush()
                 os.fsync(self._file.fileno())
             finally:
+                if self._background and self._io_thread.is_alive():
+                    self._drain()
                 self._file.close()
 
 
