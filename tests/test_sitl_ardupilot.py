@@ -136,6 +136,9 @@ def test_process_command_line(tmp_path):
     two = ap.ArduPilotProcess(str(exe), {}, instance=2)
     assert two.gcs_url == "tcp:127.0.0.1:5780" and two.companion_url == "tcp:127.0.0.1:5782"
     assert not proc.alive()
+    for p in (proc, two):  # their working directories (the parameter file) go
+        p.discard()
+        assert not os.path.exists(p.workdir)
     with pytest.raises(ValueError):
         ap.ArduPilotProcess(str(exe), {}, (-35.0, 149.0, 584.0, float("nan")))
 
@@ -200,6 +203,7 @@ def test_sitl_truth_at_the_home_heading():
         if links is not None:
             links.close()
         proc.stop()
+        proc.discard()
 
 
 @needs_build
