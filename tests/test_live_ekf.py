@@ -200,7 +200,7 @@ def live_run(tmp_path_factory):
             mock.patch.object(lv, "FoxgloveView", Counted):
         from mifly.cli.main import main
         main(["rehearse", "--seconds", "4", "--seed", "2", "--method", "ekf", "--unplug-at", "1.5", "--outage-s", "1",
-              "--record", str(rec), "--foxglove", "0", "--json"])
+              "--record", str(rec), "--foxglove", "0", "--filter-param", "reinit_after_rejections=12", "--json"])
     assert exc.value.code in (0, 12)  # 12: a loaded host fell behind (counted)
     VIEW_FILTER_POSES[:] = seen
     return json.loads(out.getvalue()), str(rec)
@@ -225,6 +225,48 @@ def test_rehearse_ekf_sends_a_pose_per_radar_frame_with_its_health(live_run):
     assert s["velocity"]["sent"] == s["sent"]                      # each with the filter's velocity
     assert s["errors"]["3d"]["p50"] < 0.03
     assert e["cpu_us"]["per_imu_sample"]["n"] == e["imu_samples"]
+
+
+def test_filter_params_are_flown_recorded_and_overridable_offline(live_run, capsys):
+    from mifly.flight_recording import FlightRecordingReader
+
+    _, rec = live_run
+    md = FlightRecordingReader(rec).metadata()
+    assert md["ekf"]["filter"]["reinit_after_rejections"] == 12  # rehearse --filter-param, as flown
+    assert md["ekf"]["imu_noise_source"] == "calibration"  # no IMU noise field among them
+    code, out, err = run(["localize", rec, "--filter-param", "gyro_noise_density=0.002", "--json"], capsys)
+    assert code in (None, 0), err
+    s = json.loads(out)
+    assert s["method"] == "ekf" and s["filter_overrides"] == {"gyro_noise_density": 0.002}
+    assert s["imu_noise"]["source"] == "filter-param" and s["imu_noise"]["gyro_noise_density"] == 0.002
+    assert s["live_filter"]["differing"] > 0  # a what-if replay: not the live poses any more
+
+
+def test_filter_params_are_parsed_by_the_field_s_type_and_checked():
+    import click
+
+    from mifly.cli.run import parse_filter_params
+
+    assert parse_filter_params(["measurement_variance_scale=2", "attitude_sigma_rad=0.005,0.005,0.01",
+                                "use_radial_velocity=false", "consistency_window=50", "attitude_axes=yaw",
+                                "measurement_variance_scale=3"]) == {
+        "measurement_variance_scale": 3.0, "attitude_sigma_rad": (0.005, 0.005, 0.01), "use_radial_velocity": False,
+        "consistency_window": 50, "attitude_axes": "yaw"}
+    for bad, needle in (("nope=1", "NAME must be one of"), ("x", "NAME=VALUE"),
+                        ("measurement_variance_scale=abc", "takes a number"),
+                        ("use_radial_velocity=2", "true or false"),
+                        ("attitude_sigma_rad=1,2", "attitude_sigma_rad"),
+                        ("measurement_variance_scale=-1", "measurement_variance_scale")):
+        with pytest.raises(click.BadParameter, match=needle):
+            parse_filter_params([bad])
+
+
+def test_filter_params_without_the_filter_are_a_usage_error(capsys):
+    for argv in (["rehearse", "--seconds", "2", "--filter-param", "measurement_variance_scale=2"],
+                 ["localize", "/nonexistent.mcap", "--method", "single", "--filter-param",
+                  "measurement_variance_scale=2"]):
+        code, out, err = run(argv, capsys)
+        assert code == 2 and err.count("\n") == 1 and "--filter-param sets the IMU-radar filter" in err
 
 
 def test_the_live_view_gets_every_filter_pose_sent(live_run):

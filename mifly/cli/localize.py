@@ -20,7 +20,7 @@ import json
 import click
 
 from mifly.cli.errors import CliError
-from mifly.cli.run import site_localizer_options
+from mifly.cli.run import filter_param_option, site_localizer_options
 
 EXIT_RECORDING = 9
 EXIT_NO_IMU = 15
@@ -188,11 +188,13 @@ def imu_noise_setting(config, noise_file: str | None, calibration, calibration_f
 
 
 def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *, imu_noise_file: str | None = None,
-                 calibration_file: str | None = None) -> tuple[list[dict], dict]:
+                 calibration_file: str | None = None, filter_overrides: dict | None = None) -> tuple[list[dict], dict]:
     """``(rows, summary)``: method "ekf" (and, with ``smooth``, the RTS smoother) over the recording at ``path`` —
     poses CSV rows at ``rate_hz`` (:func:`mifly.offline.smoothing.track_rows`) and counts for the summary, whose
     ``imu_noise`` says which IMU noise the filter used (:func:`imu_noise_setting`; ``config`` is the one of
-    ``imu_noise_file`` when that is given)."""
+    ``imu_noise_file`` when that is given). ``filter_overrides`` (``--filter-param``): FilterConfig fields set last,
+    over all of that and over a live recording's settings; the summary then says them (``filter_overrides``)."""
+    from mifly.core.ekf import IMU_NOISE_FIELDS
     from mifly.core.fix import RadarObservation
     from mifly.flight_recording import RecordingError
     from mifly.offline.smoothing import (NoInertialData, consistency_summary, ekf_tracks, inertial_from_recording,
@@ -205,8 +207,13 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
         except RecordingError as exc:
             raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
         if live_steps:  # made live with --method ekf: its steps replayed, the same poses bit for bit
-            return live_filter_localize(path, reader, chirp, localizer, config, imu_noise_file)
+            rows, summary = live_filter_localize(path, reader, chirp, localizer, config, imu_noise_file,
+                                                 filter_overrides)
+            return rows, _said_overrides(summary, filter_overrides)
     config, imu_noise = imu_noise_setting(config, imu_noise_file, calibration, calibration_file, path)
+    config = _overridden(config, filter_overrides)
+    if filter_overrides and set(filter_overrides) & set(IMU_NOISE_FIELDS):
+        imu_noise.update({"source": "filter-param", "file": None, **{k: getattr(config, k) for k in IMU_NOISE_FIELDS}})
     if site is not None:
         raise CliError(f"{path}: --method ekf: a site recording (several anchors) is not supported, the filter "
                        "knows one anchor; use --method single", 2)
@@ -245,10 +252,29 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
                "rows": len(rows), "valid": sum(1 for r in rows if r["status"] == "fix"), "imu_noise": imu_noise}
     summary["consistency"] = {**consistency_summary(track),
                               "fallback_rows": sum(1 for r in rows if r.get("method") == "single")}
-    return rows, summary
+    return rows, _said_overrides(summary, filter_overrides)
 
 
-def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_noise_file: str | None):
+def _overridden(config, overrides: dict | None):
+    """``config`` with ``--filter-param``'s fields set (already checked by the option; CliError exit 2 if not)."""
+    if not overrides:
+        return config
+    from dataclasses import replace
+
+    try:
+        return replace(config, **overrides)
+    except (TypeError, ValueError) as exc:
+        raise CliError(f"--filter-param: {str(exc).splitlines()[0]}", 2) from None
+
+
+def _said_overrides(summary: dict, overrides: dict | None) -> dict:
+    if overrides:
+        summary["filter_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in overrides.items()}
+    return summary
+
+
+def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_noise_file: str | None,
+                         filter_overrides: dict | None = None):
     """``(rows, summary)`` of a recording made live with ``--method ekf``: the live filter's recorded steps replayed
     (:func:`mifly.offline.smoothing.replay_live_filter`) with its recorded settings — a pose per radar frame, the live
     poses bit for bit unless ``--imu-noise`` (``config``) or ``--calibration`` changes the filter. The summary has
@@ -273,6 +299,10 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
         settings = replace(settings, filter=replace(settings.filter, **{k: getattr(config, k)
                                                                          for k in IMU_NOISE_FIELDS}))
         source, where = "imu-noise-file", imu_noise_file
+    if filter_overrides:  # a what-if replay: no longer the live poses bit for bit (the comparison says so)
+        settings = replace(settings, filter=_overridden(settings.filter, filter_overrides))
+        if set(filter_overrides) & set(IMU_NOISE_FIELDS):
+            source, where = "filter-param", None
     try:
         outputs, live, rule = replay_live_filter(reader, localizer, chirp, settings,
                                                  fix=fallback_fixer(reader, localizer))
@@ -395,9 +425,10 @@ def _live_warning(fixes: int, live: dict, calibration_given: bool) -> str:
               help="--method ekf: poses written per second (Hz; at most the IMU rate). On a recording made live "
                    "with --method ekf (without --smooth) the live filter's recorded steps are replayed instead: a "
                    "pose per radar frame, the live poses bit for bit, and the JSON adds \"live_filter\".")
+@filter_param_option
 @site_localizer_options(recorded=True)
 def localize(recording, output, overwrite, calibration_file, as_json, method, smooth, imu_noise_file, rate_hz,
-             **site_options):
+             filter_params, **site_options):
     """Localize a flight recording offline (same pairing and attitude as live: the same fixes, bit for bit).
 
     A recording damaged in the middle is localized from every intact chunk, then reported on stderr (what was
@@ -421,7 +452,9 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
         raise click.UsageError("--smooth smooths the filter: use it with --method ekf (or alone)")
     if imu_noise_file is not None and method == "single":
         raise click.UsageError("--imu-noise sets the filter's IMU: use it with --method ekf")
-    method = method or ("ekf" if smooth or imu_noise_file else "single")
+    if filter_params and method == "single":
+        raise click.UsageError("--filter-param sets the IMU-radar filter: use it with --method ekf")
+    method = method or ("ekf" if smooth or imu_noise_file or filter_params else "single")
     overrides = site_settings_given(site_options)
     calibration = load_calibration_file(calibration_file) if calibration_file else None
     if method == "ekf":
@@ -430,7 +463,7 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
                                    "with --method single")
         config, _ = load_imu_noise(imu_noise_file)
         rows, summary = ekf_localize(recording, calibration, config, smooth, rate_hz, imu_noise_file=imu_noise_file,
-                                     calibration_file=calibration_file)
+                                     calibration_file=calibration_file, filter_overrides=filter_params)
         if target is not None:
             with output_path(target) as path:
                 write_poses_csv(path, rows)
@@ -442,7 +475,7 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
         else:
             said = {"imu-noise-file": f"--imu-noise {noise['file']}", "calibration-file":
                     f"the calibration {noise['file']}", "recording": "the calibration recorded with the flight",
-                    "default": "the simulator's defaults"}[noise["source"]]
+                    "default": "the simulator's defaults", "filter-param": "--filter-param"}[noise["source"]]
             click.echo(f"{'smoothed ' if smooth else ''}ekf: {summary['valid']} valid poses of {summary['rows']} at "
                        f"{rate_hz:g} Hz from {summary['imu_samples']} IMU samples and {summary['observations']} "
                        f"radar observations ({summary['accepted']} accepted); IMU noise from {said}"

@@ -17,7 +17,7 @@ from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
 from mifly.cli.demo import SITE_SCENARIOS
-from mifly.cli.run import imu_line, live_view_option, site_localizer_options
+from mifly.cli.run import filter_param_option, imu_line, live_view_option, site_localizer_options
 
 EXIT_INTERRUPTED = 130
 
@@ -74,13 +74,14 @@ EXIT_INTERRUPTED = 130
                    '{"requested_hz", "received", '
                    '"interval_result", "fc_sent"} (HIGHRES_IMU messages received, the MAV_RESULT of the interval '
                    'request or null, messages the emulated flight controller sent).')
+@filter_param_option
 @site_localizer_options
 @link_security_options(target=False)
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, frame_interval_ms, attitude_hz,
              imu_hz, method, site_name, autopilot, fc_process, split_cpus, rt_priority, record, overwrite, as_json,
-             mavlink_key, foxglove, verbose, **site_options):
+             filter_params, mavlink_key, foxglove, verbose, **site_options):
     """Field deployment without hardware: both radar emulators and a flight controller, one simulated flight.
 
     With --mavlink-key the emulated flight controller holds the same key: both ends sign every message and accept
@@ -90,6 +91,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
     from mifly.cli.run import (cli_board_access, configure_logging, fell_behind, live_session, live_view,
                                cli_notice, pipeline_config_for, session_errors, site_settings_for, site_settings_json)
 
+    if filter_params and method != "ekf":
+        raise click.UsageError("--filter-param sets the IMU-radar filter: use it with --method ekf")
     if site_name is not None and method == "ekf":
         raise click.UsageError("--site and --method ekf: the filter knows one anchor (use --method single)")
     if site_name is not None and unplug_at is not None:
@@ -121,7 +124,8 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         stop=stop, board_access=cli_board_access(),
                                         pipeline_config=pipeline_config_for(rt_priority),
                                         on_notice=cli_notice, method=method, site=site_name,
-                                        site_settings=site_settings, split_cpus=split_cpus)
+                                        site_settings=site_settings, split_cpus=split_cpus,
+                                        filter_overrides=filter_params)
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

@@ -395,6 +395,60 @@ class LiveViewAddress(click.ParamType):
         return host, int(port)
 
 
+def parse_filter_params(values) -> dict:
+    """``--filter-param NAME=VALUE`` options → ``{FilterConfig field: value}`` (a later one replaces an earlier):
+    VALUE as the field's type — a number, ``true``/``false``, a word, or comma-separated numbers for a per-axis field —
+    checked by :class:`~mifly.core.ekf.FilterConfig` itself. click.BadParameter naming the option otherwise."""
+    import dataclasses
+
+    from mifly.core.ekf import FilterConfig
+
+    base = FilterConfig()
+    names = {f.name for f in dataclasses.fields(FilterConfig)}
+    out: dict = {}
+    for text in values:
+        name, sep, raw = str(text).partition("=")
+        name, raw = name.strip(), raw.strip()
+        if not sep or name not in names:
+            raise click.BadParameter(f"{text!r}: NAME must be one of the filter's settings ({', '.join(sorted(names))})"
+                                     if sep else f"{text!r}: must be NAME=VALUE", param_hint="'--filter-param'")
+        default = getattr(base, name)
+        try:
+            if isinstance(default, bool):
+                if raw.lower() not in ("true", "false"):
+                    raise ValueError
+                value = raw.lower() == "true"
+            elif isinstance(default, tuple):
+                value = tuple(float(v) for v in raw.split(","))
+            elif isinstance(default, int):
+                value = int(raw, 10)
+            elif isinstance(default, str):
+                value = raw
+            else:
+                value = float(raw)
+        except ValueError:
+            kind = ("true or false" if isinstance(default, bool) else "comma-separated numbers"
+                    if isinstance(default, tuple) else "a number")
+            raise click.BadParameter(f"{text!r}: {name} takes {kind}", param_hint="'--filter-param'") from None
+        out[name] = value
+    try:
+        dataclasses.replace(base, **out)
+    except (TypeError, ValueError) as exc:
+        raise click.BadParameter(str(exc).splitlines()[0], param_hint="'--filter-param'") from None
+    return out
+
+
+def filter_param_option(command):
+    """The ``--filter-param NAME=VALUE`` option of ``run``/``rehearse``/``localize`` (parameter ``filter_params``,
+    a dict: :func:`parse_filter_params`)."""
+    return click.option("--filter-param", "filter_params", multiple=True, metavar="NAME=VALUE",
+                        callback=lambda ctx, param, v: parse_filter_params(v),
+                        help="With --method ekf: set one of the filter's settings (a FilterConfig field, "
+                             "hw_docs/fusion.md §3), e.g. measurement_variance_scale=2 or "
+                             "attitude_sigma_rad=0.005,0.005,0.01; repeatable. Over the IMU noise of the calibration; "
+                             "the recording keeps the settings flown.")(command)
+
+
 def live_view_option(command):
     """The ``--foxglove [HOST:]PORT`` option of a live command (parameter ``foxglove``; :func:`live_view`)."""
     return click.option("--foxglove", type=LiveViewAddress(), default=None, metavar="[HOST:]PORT",
@@ -565,13 +619,14 @@ def nothing_sent(out: dict, trust: dict, mavlink_url: str) -> None:
               help="Send SET_GPS_GLOBAL_ORIGIN (degrees, degrees, metres above sea level) once the autopilot is "
                    "known, until it reports the origin back: without GNSS, ArduPilot's yaw is magnetic until an origin "
                    "is set (hw_docs/flight-controller.md §3).")
+@filter_param_option
 @site_localizer_options
 @link_security_options
 @live_view_option
 @click.option("-v", "--verbose", count=True, help="Log pipeline, driver and link events on stderr.")
 def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, site_file, calibration_file,
         anchor_heading_deg, record, seconds, as_json, message, frame_interval_ms, overwrite, timesync_window_s, imu_hz,
-        method, rt_priority, origin, mavlink_key, target_system, target_component, foxglove, verbose,
+        method, rt_priority, origin, filter_params, mavlink_key, target_system, target_component, foxglove, verbose,
         **site_options):
     """Localize live from two radars and send ODOMETRY to the flight controller; record the flight.
 
@@ -579,6 +634,8 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
     last pose, the MAVLink link and the latency (later frame of a pair arrived → its ODOMETRY bytes written).
     """
     refuse_one_port_twice(radar_h, radar_v)
+    if filter_params and method != "ekf":
+        raise click.UsageError("--filter-param sets the IMU-radar filter: use it with --method ekf")
     if method == "ekf" and site_file is not None:
         raise click.UsageError("--method ekf knows one anchor: not with --site (use --method single)")
     origin = parse_origin(origin)
@@ -626,6 +683,7 @@ def run(radar_h, radar_v, mavlink_url, anchor_h_hz, anchor_v_hz, anchor_file, si
                             link_report=trust, origin=origin, site=site, observers=[view] if view else (),
                             imu_rate_hz=imu_hz, pipeline_config=pipeline_config_for(rt_priority),
                             on_notice=cli_notice, **({"method": method} if method != "single" else {}),
+                            **({"filter_overrides": filter_params} if filter_params else {}),
                             **({"site_settings": site_settings} if site is not None else {}),
                             **({} if timesync_window_s == 30.0 else {"link_kwargs": {
                                 "link_timeout_s": 0.5, "timesync": _timesync(timesync_window_s)}}))

@@ -392,7 +392,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
              on_notice=None, method: str = "single", site: str | None = None,
-             site_settings=None, split_cpus: bool = False) -> RehearsalResult:
+             site_settings=None, split_cpus: bool = False, filter_overrides: dict | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -418,7 +418,9 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     ``split_cpus``: where the process may run on two CPUs or more and neither ``board_cpus`` nor ``fc_cpus`` is
     given, the pipeline's threads keep the first of them and the emulated boards and flight controller get the
     others (:func:`split_emulator_cpus`), as real boards and a real autopilot run on hardware of their own; the
-    calling thread's affinity is restored at the end. The result's ``cpus`` says what was used."""
+    calling thread's affinity is restored at the end. The result's ``cpus`` says what was used.
+    ``filter_overrides``: with ``method`` "ekf", FilterConfig fields set over the IMU noise (``rehearse
+    --filter-param``; :func:`~mifly.field.session.run_field`)."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -558,6 +560,7 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                                                     **({"imu_rate_hz": imu_rate_hz} if imu_rate_hz else {})}},
                             signing_key=signing_key, link_id=link_id, link_report=trust, observers=observers,
                             imu_rate_hz=imu_rate_hz, on_notice=on_notice,
+                            **({"filter_overrides": filter_overrides} if filter_overrides else {}),
                             **({"method": method} if method != "single" else {}))
         received = fc.received()
         fc_stats = fc.stats()

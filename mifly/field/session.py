@@ -147,7 +147,7 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
               wait_link_s: float = 5.0, metadata: dict | None = None, signing_key: bytes | None = None,
               link_id: int = 0, target: tuple | None = None, link_report: dict | None = None,
               origin: tuple | None = None, site=None, observers=(), imu_rate_hz: float = 0.0,
-              on_notice=None, method: str = "single", site_settings=None):
+              on_notice=None, method: str = "single", site_settings=None, filter_overrides: dict | None = None):
     """Open both radars and the flight-controller link, run :class:`mifly.field.pipeline.LivePipeline`, close
     everything; returns the :class:`RunSummary`. ``on_ready(pipeline)`` is called once streaming starts (rehearse
     uses it). Before streaming, waits up to ``wait_link_s`` for the flight controller's heartbeat and clock mapping
@@ -178,7 +178,9 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
     pose per radar frame from the flight controller's HIGHRES_IMU (ask for it with ``imu_rate_hz``), its attitude and
     every frame; the filter's IMU noise is the calibration's ``imu_noise`` (else the simulator's IMU, logged). The
     recording then also holds the filter's steps and poses (``/ekf/steps``, ``/ekf/pose``) and its settings
-    (``ekf``), and the summary its health (``ekf``).
+    (``ekf``), and the summary its health (``ekf``). ``filter_overrides``: FilterConfig fields set over the
+    calibration's IMU noise (``run --filter-param``; the IMU noise source then "filter-param" if any IMU noise field
+    is among them).
 
     ``site_settings`` (with ``site``): the site localizer's parameters, a
     :class:`~mifly.core.site_settings.SiteSettings` (None: the defaults); the recording keeps them (settings
@@ -233,6 +235,17 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
             from mifly.field.live_filter import LiveFilterSettings, LiveFilterStage, filter_config_for
 
             fcfg, noise_source = filter_config_for(localizer.calibration)
+            if filter_overrides:  # run --filter-param: over the calibration's IMU noise; the recording keeps them
+                from dataclasses import replace as _replace
+
+                from mifly.core.ekf import IMU_NOISE_FIELDS
+
+                try:
+                    fcfg = _replace(fcfg, **filter_overrides)
+                except (TypeError, ValueError) as exc:
+                    raise SessionError(f"--filter-param: {str(exc).splitlines()[0]}", "settings") from None
+                if set(filter_overrides) & set(IMU_NOISE_FIELDS):
+                    noise_source = "filter-param"
             if noise_source == "default":  # a person must see this without -v
                 (on_notice or (logger or logging.getLogger("mifly.run")).warning)(
                     "--method ekf: no imu_noise in the calibration: the filter assumes the simulator's IMU (run "

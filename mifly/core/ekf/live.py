@@ -103,7 +103,8 @@ class LiveFilterSettings:
             sent (the send gate's limit is 0.2 s).
         live: the output rules (:class:`~mifly.core.ekf.live.LiveFilterConfig`).
         filter: the filter's :class:`~mifly.core.ekf.FilterConfig` (its IMU noise from the calibration).
-        imu_noise_source: "calibration" (the calibration's ``imu_noise``) or "default" (the simulator's IMU).
+        imu_noise_source: "calibration" (the calibration's ``imu_noise``), "filter-param" (set on the command line)
+            or "default" (the simulator's IMU).
         fallback: when single-shot fixes go out instead of the filter's poses
             (:class:`~mifly.core.ekf.fallback.FallbackConfig`); a recording made before the fallback existed reads
             as ``enabled=False``.
