@@ -11,6 +11,9 @@
 * ``attitude_add_propagated`` — the same with the fix instant past the newest sample (propagated);
 * ``imu_log_trusted`` / ``imu_log_checked`` — the window's ImuLog (20 samples) without / with ``__post_init__``'s
   checks (the window checks only the attitudes' finiteness, ``imu_log_trusted`` includes that);
+* ``status_percentiles`` — the live status's p50 and p99 of every timed stage and of the latency (the last 200
+  values each, :func:`mifly.field.records.percentiles_ms_fast`) beside ``status_percentiles_numpy`` (two
+  ``np.percentile`` calls each, as the status was built before);
 * ``attitude_floats`` — the fix's three attitudes on Python floats (the interval search on the list) beside
   ``attitude_floats_numpy_search`` (the numpy search it replaced, the same slerp);
 * ``blas_heap_contexts`` — ``dsp.single_thread_blas()`` and ``dsp.heap_headroom()`` entered and left (once per
@@ -148,6 +151,18 @@ def main() -> None:
         with dsp.single_thread_blas(), dsp.heap_headroom():
             pass
 
+    from mifly.field.records import percentile_ms, percentiles_ms_fast
+    from mifly.field.run_summary import STAGES
+
+    rng = np.random.default_rng(3)
+    recent = {k: list(rng.exponential(0.001, 200)) for k in ("latency",) + tuple(STAGES)}
+
+    def status_percentiles_numpy():  # the live status's p50/p99 of each stage and the latency, as it was
+        return {k: (percentile_ms(v, 50), percentile_ms(v, 99)) for k, v in recent.items()}
+
+    def status_percentiles():
+        return {k: percentiles_ms_fast(v) for k, v in recent.items()}
+
     def contexts_generator():
         with blas_generator(), heap_generator():
             pass
@@ -169,6 +184,8 @@ def main() -> None:
         "attitude_floats": _cost_us(lambda: attitude_floats(imu, tq), args.calls, args.repeats),
         "blas_heap_contexts_generator": _cost_us(contexts_generator, args.calls, args.repeats),
         "blas_heap_contexts": _cost_us(contexts, args.calls, args.repeats),
+        "status_percentiles_numpy": _cost_us(status_percentiles_numpy, args.calls // 10 or 1, args.repeats),
+        "status_percentiles": _cost_us(status_percentiles, args.calls // 10 or 1, args.repeats),
         "unit": "µs per call (CPU time, best of the repeats)",
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }

@@ -116,9 +116,13 @@ def main() -> None:
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    cpus = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cpus[0]})
-    board_cpus = {cpus[1]} if len(cpus) > 1 else None
+    from mifly.field.rehearsal import split_emulator_cpus
+
+    split = split_emulator_cpus()  # as `mifly rehearse --split-cpus`: the pipeline on one CPU, the emulators on the rest
+    board_cpus = None
+    if split is not None:
+        os.sched_setaffinity(0, set(split["pipeline"]))
+        board_cpus = set(split["emulators"])
 
     if args.cpu:
         print(json.dumps(cpu_per_pair(min(args.seconds, 3.0), args.seed), indent=1))

@@ -140,6 +140,31 @@ def test_the_io_thread_writes_the_same_bytes(tmp_path):
         _write(tmp_path / "g.mcap", io_thread=True, fsync_interval_s=0)
 
 
+def test_the_io_thread_fsyncs_periodically_itself(tmp_path, monkeypatch):
+    """The opening fsync is asked for once; a second one comes only from the I/O thread's own period, after the
+    messages written since."""
+    import threading
+
+    import radar_hal.recording.mcap_io as mcap_io
+
+    calls = []
+    twice = threading.Event()
+    real = mcap_io.os.fsync
+
+    def counting(fd):
+        if threading.current_thread().name == "mifly-recording-io":
+            calls.append(fd)
+            if len(calls) >= 2:
+                twice.set()
+        return real(fd)
+
+    monkeypatch.setattr(mcap_io.os, "fsync", counting)
+    w, _ = _write(tmp_path / "f.mcap", io_thread=True, fsync_interval_s=0.01)
+    assert w._fsync_thread is None  # no second thread: the I/O thread does it
+    assert twice.wait(5.0)
+    w.close()
+
+
 def test_a_failing_disk_is_raised_by_the_next_write(tmp_path):
     from radar_hal.recording.mcap_io import ChunkedMcapWriter
 

@@ -211,8 +211,8 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
                                                  filter_overrides)
             return rows, _said_overrides(summary, filter_overrides)
     config, imu_noise = imu_noise_setting(config, imu_noise_file, calibration, calibration_file, path)
-    config = _overridden(config, filter_overrides)
-    if filter_overrides and set(filter_overrides) & set(IMU_NOISE_FIELDS):
+    config, noise_set = _overridden(config, filter_overrides)
+    if noise_set:
         imu_noise.update({"source": "filter-param", "file": None, **{k: getattr(config, k) for k in IMU_NOISE_FIELDS}})
     if site is not None:
         raise CliError(f"{path}: --method ekf: a site recording (several anchors) is not supported, the filter "
@@ -256,13 +256,12 @@ def ekf_localize(path: str, calibration, config, smooth: bool, rate_hz: float, *
 
 
 def _overridden(config, overrides: dict | None):
-    """``config`` with ``--filter-param``'s fields set (already checked by the option; CliError exit 2 if not)."""
-    if not overrides:
-        return config
-    from dataclasses import replace
+    """:func:`mifly.core.ekf.with_overrides` (``--filter-param``, already checked by the option), CliError exit 2
+    for a value it refuses."""
+    from mifly.core.ekf import with_overrides
 
     try:
-        return replace(config, **overrides)
+        return with_overrides(config, overrides)
     except (TypeError, ValueError) as exc:
         raise CliError(f"--filter-param: {str(exc).splitlines()[0]}", 2) from None
 
@@ -300,8 +299,9 @@ def live_filter_localize(path: str, reader, chirp: dict, localizer, config, imu_
                                                                          for k in IMU_NOISE_FIELDS}))
         source, where = "imu-noise-file", imu_noise_file
     if filter_overrides:  # a what-if replay: no longer the live poses bit for bit (the comparison says so)
-        settings = replace(settings, filter=_overridden(settings.filter, filter_overrides))
-        if set(filter_overrides) & set(IMU_NOISE_FIELDS):
+        fcfg, noise_set = _overridden(settings.filter, filter_overrides)
+        settings = replace(settings, filter=fcfg)
+        if noise_set:
             source, where = "filter-param", None
     try:
         outputs, live, rule = replay_live_filter(reader, localizer, chirp, settings,

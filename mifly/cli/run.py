@@ -401,7 +401,7 @@ def parse_filter_params(values) -> dict:
     checked by :class:`~mifly.core.ekf.FilterConfig` itself. click.BadParameter naming the option otherwise."""
     import dataclasses
 
-    from mifly.core.ekf import FilterConfig
+    from mifly.core.ekf import FilterConfig, with_overrides
 
     base = FilterConfig()
     names = {f.name for f in dataclasses.fields(FilterConfig)}
@@ -432,7 +432,7 @@ def parse_filter_params(values) -> dict:
             raise click.BadParameter(f"{text!r}: {name} takes {kind}", param_hint="'--filter-param'") from None
         out[name] = value
     try:
-        dataclasses.replace(base, **out)
+        with_overrides(base, out)
     except (TypeError, ValueError) as exc:
         raise click.BadParameter(str(exc).splitlines()[0], param_hint="'--filter-param'") from None
     return out

@@ -370,9 +370,8 @@ def split_emulator_cpus(allowed=None) -> dict | None:
     than two (nothing to split) or where affinity is not supported.
 
     Why: the emulated boards synthesize every frame (the simulator's full model), the heaviest work of a rehearsal.
-    On the pipeline's CPU they are preempted by its real-time thread, but they still evict its caches between pairs;
-    on a CPU of their own they leave it the pipeline's (``mifly rehearse --json``'s ``latency_ms``: hw_docs/field.md
-    §7 measures both)."""
+    On the pipeline's CPU they are preempted by its real-time thread, yet the loop's latency was higher there than
+    with them on a CPU of their own (``mifly rehearse --json``'s ``latency_ms``: hw_docs/field.md §7 measures both)."""
     try:
         cpus = sorted(os.sched_getaffinity(0) if allowed is None else allowed)
     except (AttributeError, OSError):  # not Linux

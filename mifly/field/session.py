@@ -236,16 +236,13 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
 
             fcfg, noise_source = filter_config_for(localizer.calibration)
             if filter_overrides:  # run --filter-param: over the calibration's IMU noise; the recording keeps them
-                from dataclasses import replace as _replace
-
-                from mifly.core.ekf import IMU_NOISE_FIELDS
+                from mifly.core.ekf import with_overrides
 
                 try:
-                    fcfg = _replace(fcfg, **filter_overrides)
+                    fcfg, noise_set = with_overrides(fcfg, filter_overrides)
                 except (TypeError, ValueError) as exc:
                     raise SessionError(f"--filter-param: {str(exc).splitlines()[0]}", "settings") from None
-                if set(filter_overrides) & set(IMU_NOISE_FIELDS):
-                    noise_source = "filter-param"
+                noise_source = "filter-param" if noise_set else noise_source
             if noise_source == "default":  # a person must see this without -v
                 (on_notice or (logger or logging.getLogger("mifly.run")).warning)(
                     "--method ekf: no imu_noise in the calibration: the filter assumes the simulator's IMU (run "

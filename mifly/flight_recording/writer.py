@@ -65,8 +65,8 @@ def _plain(obj):
 class FlightRecordingWriter:
     """Append-only flight recording (format version 2). Thread-safe; every ``write_*`` is durable when it returns
     (handed to the OS; ``fsync`` at most every ``fsync_interval_s``, by a background thread when the interval is
-    positive). With ``io_thread`` every system call on the file (write, flush, fsync) runs in the writer's own I/O
-    thread instead (:class:`radar_hal.recording.mcap_io.ChunkedMcapWriter` ``background``), so that the disk never
+    positive). With ``io_thread`` every system call on the file (write, flush, the periodic fsync) runs in the
+    writer's own I/O thread instead (:class:`radar_hal.recording.mcap_io.ChunkedMcapWriter` ``background``), so that the disk never
     delays the thread that writes — the live loop: on ext4 a write waits while an fsync of the same file commits,
     whichever thread fsyncs; ``write_*`` then returns once the message is built and queued, and the OS has it as soon
     as the disk allows.
@@ -106,8 +106,9 @@ class FlightRecordingWriter:
         self.frames_written: dict[str, int] = {n: 0 for n in radars}
         self._seq: dict[int, int] = {}
         self.counts: dict[str, int] = {}
+        # io_thread: its I/O thread also does the periodic fsync (no second thread that only asks for one)
         self._mcap = ChunkedMcapWriter(self.path, profile=PROFILE, library=f"{FORMAT_NAME}/{FLIGHT_FORMAT_VERSION}",
-                                       background=io_thread)
+                                       background=io_thread, fsync_interval_s=fsync_interval_s if io_thread else None)
         ids = self._mcap.register_json_schemas({
             "info": INFO_SCHEMA, "config": CONFIG_SCHEMA, "frame": FLIGHT_FRAME_SCHEMA, "end": END_SCHEMA,
             "settings": SETTINGS_SCHEMA, "mavlink": MAVLINK_SCHEMA, "attitude": ATTITUDE_SCHEMA, "fix": FIX_SCHEMA,
@@ -134,7 +135,7 @@ class FlightRecordingWriter:
         self._mcap.fsync()
         self._fsync_stop = threading.Event()
         self._fsync_thread = None
-        if fsync_interval_s:
+        if fsync_interval_s and not io_thread:
             self._fsync_thread = threading.Thread(target=self._fsync_loop, name="mifly-recording-fsync", daemon=True)
             self._fsync_thread.start()
 

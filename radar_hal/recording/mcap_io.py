@@ -14,6 +14,7 @@ import json
 import os
 import struct
 import threading
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterator
@@ -72,12 +73,15 @@ class ChunkedMcapWriter:
     commits (tens of ms on a slow disk), even from another thread. The bytes reach the OS within the time the disk
     takes; a failure of the disk is raised (OSError) by the next ``append``, ``fsync`` or ``close``; ``close`` writes
     what is queued, the summary and footer, and fsyncs. ``pending_bytes`` says how much is queued.
+    ``fsync_interval_s`` (background only): the I/O thread also fsyncs the file this often while anything was
+    written since the last fsync (None: only when asked, and at ``close``).
     """
 
     #: Background mode: queued bytes beyond this make ``append`` wait for the disk (memory stays bounded).
     MAX_PENDING_BYTES = 64 * 1024 * 1024
 
-    def __init__(self, path: str | os.PathLike, *, profile: str, library: str, background: bool = False):
+    def __init__(self, path: str | os.PathLike, *, profile: str, library: str, background: bool = False,
+                 fsync_interval_s: float | None = None):
         self.path = os.fspath(path)
         self._file = open(self.path, "wb")
         self._lock = threading.Lock()
@@ -90,6 +94,7 @@ class ChunkedMcapWriter:
             self.pending_bytes = 0
             self._cond = threading.Condition()
             self._io_stop = False
+            self._fsync_every_s = fsync_interval_s
             stream = _QueuedStream(self._queue)
             self._io_thread = threading.Thread(target=self._io_loop, name="mifly-recording-io", daemon=True)
             self._io_thread.start()
@@ -110,10 +115,16 @@ class ChunkedMcapWriter:
             self._cond.notify_all()
 
     def _io_loop(self) -> None:
+        every = self._fsync_every_s
+        next_fsync = time.monotonic() + every if every else None
+        unsynced = False
         while True:
             with self._cond:
                 while not self._pending and not self._io_stop:
-                    self._cond.wait()
+                    wait = None if next_fsync is None or not unsynced else next_fsync - time.monotonic()
+                    if wait is not None and wait <= 0:
+                        break  # the periodic fsync is due
+                    self._cond.wait(wait)
                 if not self._pending and self._io_stop:
                     return
                 batch = list(self._pending)
@@ -123,8 +134,13 @@ class ChunkedMcapWriter:
                 if data:
                     self._file.write(b"".join(data))
                     self._file.flush()
-                if any(b is None for b in batch):
+                    unsynced = True
+                due = next_fsync is not None and unsynced and time.monotonic() >= next_fsync
+                if due or any(b is None for b in batch):
                     os.fsync(self._file.fileno())
+                    unsynced = False
+                    if next_fsync is not None:
+                        next_fsync = time.monotonic() + every
             except (OSError, ValueError) as exc:  # the disk failed (full, removed): said by the next call
                 with self._cond:
                     self._io_error = exc if isinstance(exc, OSError) else OSError(str(exc))

@@ -37,7 +37,7 @@ in, :class:`FilterState`, :class:`UpdateResult`, :class:`FilterTrack` out), :mod
 :mod:`~mifly.core.ekf.consistency` (the consistency monitor, NIS and NEES), :mod:`~mifly.core.ekf.doppler` (the
 Doppler row's variance) and :mod:`~mifly.core.ekf.smoother` (the RTS smoother).
 """
-from mifly.core.ekf.config import IMU_NOISE_FIELDS, METHOD, FilterConfig, imu_noise_config
+from mifly.core.ekf.config import IMU_NOISE_FIELDS, METHOD, FilterConfig, imu_noise_config, with_overrides
 from mifly.core.ekf.consistency import (CONSISTENCY_STATES, ConsistencyMonitor, ConsistencyVerdict,
                                         consistency_verdict, nees, nees_verdict)
 from mifly.core.ekf.doppler import doppler_velocity_crb, doppler_velocity_variance, with_doppler_variance
@@ -47,5 +47,5 @@ from mifly.core.ekf.state import GRAVITY_M_S2, STATE_DIM, FilterState, FilterTra
 
 __all__ = ["ImuRadarFilter", "FilterConfig", "FilterState", "FilterTrack", "InertialSamples", "UpdateResult",
            "GRAVITY_M_S2", "STATE_DIM", "radar_measurement", "yaw_measurement", "METHOD",
-           "IMU_NOISE_FIELDS", "imu_noise_config", "doppler_velocity_variance", "doppler_velocity_crb", "with_doppler_variance",
+           "IMU_NOISE_FIELDS", "imu_noise_config", "with_overrides", "doppler_velocity_variance", "doppler_velocity_crb", "with_doppler_variance",
            "CONSISTENCY_STATES", "ConsistencyMonitor", "ConsistencyVerdict", "consistency_verdict", "nees", "nees_verdict"]

@@ -10,7 +10,7 @@ import numpy as np
 
 from mifly.core.validate import as_finite_array, check_range
 
-__all__ = ["FilterConfig", "METHOD", "IMU_NOISE_FIELDS", "imu_noise_config"]
+__all__ = ["FilterConfig", "METHOD", "IMU_NOISE_FIELDS", "imu_noise_config", "with_overrides"]
 
 #: The method's name (beside the single-shot localizer's "mifly" and "baseline").
 METHOD = "ekf"
@@ -176,3 +176,12 @@ def imu_noise_config(doc, base: FilterConfig | None = None, where: str = "imu no
     if "source" in block and not isinstance(block["source"], str):
         raise ValueError(f"{where}: imu.source: must be text, got {block['source']!r}")
     return replace(base, **values)
+
+
+def with_overrides(config: FilterConfig, overrides: dict | None) -> tuple[FilterConfig, bool]:
+    """``(config with the fields of overrides set, whether one of them is an IMU noise field)`` — the
+    ``--filter-param`` settings of ``run``/``rehearse``/``localize``; ValueError (FilterConfig's, naming the
+    field) for a value it refuses, TypeError for a name that is not a field."""
+    if not overrides:
+        return config, False
+    return replace(config, **overrides), bool(set(overrides) & set(IMU_NOISE_FIELDS))
