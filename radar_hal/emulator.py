@@ -73,6 +73,9 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
         link_latency_s: fixed delay of every message through the link, s.
         link_jitter_s: extra delay of each message, uniform in [0, link_jitter_s), s (seeded).
         seed: seeds the built-in frame source, the temperature drift and the link jitter.
+        prepare_depth: how many of the next frames ``prepare_next_frame`` keeps synthesized ahead (1 … 64). More
+            than one lets an emulator that shares its CPU absorb a burst of other work there; only for a frame
+            source that may be asked for a frame before its acquisition has happened (a scripted flight).
     """
 
     def __init__(self, frame_source: FrameSource | None = None, *, clock: Callable[[], float] = time.monotonic,
@@ -84,7 +87,7 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
                  boot_adc_rate_hz: int = POWER_ON_ADC_RATE_HZ, targets: tuple[Target, ...] = (), doppler_build: bool = False,
                  description: str = DESCRIPTION, seed: int = 0, readout_s: float = 0.0,
                  clock_drift_ppm: float = 0.0, link_bytes_per_s: float | None = None, link_latency_s: float = 0.0,
-                 link_jitter_s: float = 0.0):
+                 link_jitter_s: float = 0.0, prepare_depth: int = 1):
         try:
             self.version = tuple(int(x) for x in firmware.split("."))
             if len(self.version) != 3:
@@ -128,6 +131,9 @@ class Position2GoEmulator(EndpointHandlers, FrameTimeline):
                                              or not isinstance(link_bytes_per_s, (int, float))
                                              or not (math.isfinite(link_bytes_per_s) and link_bytes_per_s > 0)):
             raise ValueError(f"link_bytes_per_s must be a positive number or None, got {link_bytes_per_s!r}")
+        if isinstance(prepare_depth, bool) or not isinstance(prepare_depth, int) or not 1 <= prepare_depth <= 64:
+            raise ValueError(f"prepare_depth must be an integer within 1…64, got {prepare_depth!r}")
+        self.prepare_depth = prepare_depth
         self.readout_s, self.clock_drift_ppm = float(readout_s), float(clock_drift_ppm)
         self.link_bytes_per_s, self.link_latency_s = link_bytes_per_s, float(link_latency_s)
         self.link_jitter_s = float(link_jitter_s)

@@ -56,7 +56,8 @@ class DeviceState:
     algo_cal: dict = field(default_factory=dict)
     dsp: DspSettings = field(default_factory=DspSettings)
     last_codes: np.ndarray | None = None
-    prepared: tuple | None = None  # (key, codes, frame payload) synthesized ahead by prepare_next_frame
+    # (key, codes, frame payload) of frames synthesized ahead by prepare_next_frame, in frame order
+    prepared: list = field(default_factory=list)
 
 
 class EndpointHandlers:

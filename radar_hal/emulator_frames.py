@@ -12,7 +12,8 @@ next frame and sends exactly that one (last sent + 1) even if this emulator wake
 bytes are queued (the firmware busy-waits). The emulator's own lateness in sending a frame also delays the host's
 next request; that request is judged at the time it would have come from a board without that delay (``_lag_s``),
 so the emulator's scheduling never overwrites a frame a real board would have delivered. ``prepare_next_frame()``
-synthesizes the next frame ahead of its ready time, so that synthesis time does not delay it.
+synthesizes the next frames (up to ``prepare_depth`` of them) ahead of their ready times, so that synthesis time
+does not delay them, and a burst of work elsewhere on the emulator's CPU is absorbed by the frames already made.
 """
 from __future__ import annotations
 
@@ -141,18 +142,24 @@ class FrameTimeline:
         self._send_frame(ep, s.last_sent, self._ready_time(s.last_sent))
 
     def prepare_next_frame(self) -> bool:
-        """Synthesize the next automatic-trigger frame (the one after the last sent) ahead of its ready time, so
-        that it goes out the moment it is ready. Call when idle; the frame source gets exactly the arguments it
-        would get at send time, and a configuration change, restart or power cycle discards the prepared frame.
-        Returns whether a frame was synthesized."""
+        """Synthesize one automatic-trigger frame ahead of its ready time, so that it goes out the moment it is
+        ready: the first of the next ``prepare_depth`` frames (after the last sent) not yet prepared. Call when
+        idle (one frame per call, so the caller stays responsive); the frame source gets exactly the arguments it
+        would get at send time, in frame order, and a configuration change, restart or power cycle discards what
+        was prepared. Returns whether a frame was synthesized."""
         s = self.s
         if not self.triggered or self._link:  # not while the link is delivering: that would delay it
             return False
-        index = s.last_sent + 1
-        key = self._frame_key(index & 0xFFFF, self._ready_time(index))
-        if s.prepared is not None and s.prepared[0] == key:
+        first, held = s.last_sent + 1, 0
+        while held < min(len(s.prepared), self.prepare_depth):
+            if s.prepared[held][0] != self._frame_key((first + held) & 0xFFFF, self._ready_time(first + held)):
+                break
+            held += 1
+        del s.prepared[held:]  # anything after a mismatch was made for another time line (a change, a restart)
+        if held >= self.prepare_depth:
             return False
-        s.prepared = (key, *self._synthesize(key))
+        key = self._frame_key((first + held) & 0xFFFF, self._ready_time(first + held))
+        s.prepared.append((key, *self._synthesize(key)))
         return True
 
     def _frame_key(self, number: int, t_ready: float) -> tuple:
@@ -174,8 +181,13 @@ class FrameTimeline:
         number = s.frame_counter if index is None else index & 0xFFFF
         s.frame_counter = number
         key = self._frame_key(number, t_ready)
-        prepared, s.prepared = s.prepared, None
-        codes, payload = prepared[1:] if prepared is not None and prepared[0] == key else self._synthesize(key)
+        hit = next((i for i, p in enumerate(s.prepared) if p[0] == key), None)
+        if hit is None:
+            s.prepared.clear()  # frames prepared for another time line (a change, a restart) are stale
+            codes, payload = self._synthesize(key)
+        else:
+            codes, payload = s.prepared[hit][1:]
+            del s.prepared[:hit + 1]  # this frame and any skipped before it
         s.last_codes = codes
         self._last_sent_s = self.clock()
         self._send_since_s = t_ready

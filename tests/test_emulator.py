@@ -427,6 +427,60 @@ def test_prepared_frames_are_the_frames_sent_without_preparation():
     assert prepared == plain and prepared_calls == plain_calls
 
 
+def test_frames_prepared_several_ahead_are_the_frames_sent_without_preparation():
+    """prepare_depth 3: up to three frames made ahead, one per call, in frame order; the host gets the same
+    frames, the source sees the same calls in the same order; frames the host skipped and a configuration change
+    discard what was made for them."""
+    def source(c, n, t):
+        return np.full((c.chirps_per_frame, 2, 2, c.samples_per_chirp), (n * 7 + int(t * 1e4)) % 4096, np.uint16)
+
+    def run(depth, prepare):
+        emu, clock, t0 = triggered_10ms(frame_source=source, prepare_depth=depth)
+        calls = []
+        emu.frame_source = lambda c, n, t: calls.append((n, round(t - t0, 6))) or source(c, n, t)
+        payloads = []
+        for k in range(5):
+            if prepare:
+                made = 0
+                while emu.prepare_next_frame():
+                    made += 1
+                assert made == (depth if k == 0 else 1)  # the lead refills one frame per frame sent
+                assert len(emu.s.prepared) == depth
+            clock.t = t0 + 0.010 * (k + 1)
+            out = send(emu, 1, Rbas.get_frame_data(True))
+            payloads.append(next(m.payload for m in out if m.payload[0] == 0x00 and len(m.payload) > 18))
+        return emu, clock, t0, payloads, calls
+
+    _, _, _, plain, plain_calls = run(1, False)
+    emu, clock, t0, ahead, ahead_calls = run(3, True)
+    assert ahead == plain
+    assert ahead_calls[:5] == plain_calls and [n for n, _ in ahead_calls] == list(range(len(ahead_calls)))
+    # the host comes 45 ms late: frames 5…7 were overwritten; 8 is synthesized afresh, the prepared ones dropped
+    while emu.prepare_next_frame():
+        pass
+    assert [p[0][4] for p in emu.s.prepared] == [5, 6, 7]
+    clock.t += 0.045
+    out = send(emu, 1, Rbas.get_frame_data(True))
+    assert frame_numbers(out) == [8] and emu.s.prepared == [] and emu.frames_overwritten == 3
+    # a configuration change: what was prepared for the old chirp is never sent
+    while emu.prepare_next_frame():
+        pass
+    send(emu, 1, Rbas.set_automatic_trigger(0))
+    send(emu, 1, FrameFormat(64, 2, 3).encode())
+    send(emu, 1, Rbas.set_automatic_trigger(10_000))
+    assert emu.prepare_next_frame() and len(emu.s.prepared) == 1  # stale entries gone, the new run's first frame
+    clock.t += 0.0101
+    hdr, codes = decode_frame_message(next(m.payload for m in send(emu, 1, Rbas.get_frame_data(True))
+                                           if m.payload[0] == 0x00 and len(m.payload) > 18))
+    assert codes.shape == (2, 2, 2, 64) and hdr.frame_number == 0
+
+
+@pytest.mark.parametrize("depth", [0, 65, 2.0, True])
+def test_prepare_depth_is_checked(depth):
+    with pytest.raises(ValueError, match="prepare_depth"):
+        Position2GoEmulator(prepare_depth=depth)
+
+
 def test_rejected_trigger_interval_stops_a_running_trigger():
     """The vendor firmware stops the timer (manual mode) before it checks the interval: a rejected interval leaves
     the board stopped, so the next configuration is not BUSY."""

@@ -35,6 +35,10 @@ from mifly.field.pipeline import PipelineConfig
 __all__ = ["RehearsalResult", "rehearse", "REHEARSAL_HEADING_DEG", "outage_report"]
 
 REHEARSAL_HEADING_DEG = 35.0
+#: Frames each emulated board keeps synthesized ahead (``Position2GoEmulator(prepare_depth=…)``): the rehearsal's
+#: flight is scripted, so a frame can be made before its acquisition, and two boards that share a CPU then absorb a
+#: burst of work there (44 ms of frames at the 11 ms interval) instead of falling behind their own schedule.
+BOARD_PREPARE_DEPTH = 4
 
 
 @dataclass
@@ -175,7 +179,8 @@ def board_main(argv=None) -> None:
         # flight's clock (the trajectory is defined before t0 as well, so no clamping: the FC uses the same truth)
         return synth(config, frame_number, t_ready_s - config.frame_duration_s - t0)
 
-    emu = Position2GoEmulator(source, clock=time.monotonic, seed=seed * 2 + ("H", "V").index(name))
+    emu = Position2GoEmulator(source, clock=time.monotonic, seed=seed * 2 + ("H", "V").index(name),
+                              prepare_depth=BOARD_PREPARE_DEPTH)
     if site:  # configured for the site, as a set-frame-format leaves a board (radar_hal.config)
         from radar_hal.config import frame_format_adc_rate_hz
 
