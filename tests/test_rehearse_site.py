@@ -54,6 +54,10 @@ def test_localize_on_the_site_recording_rebuilds_the_live_poses(site_run, capsys
     # the settings the flight recorded, not the defaults (the poses below are the live ones only so)
     assert d["site"]["settings_from"] == "recording" and d["site"]["overridden"] == []
     assert d["site"]["settings"] == json.loads(proc.stdout)["site"]["settings"]
+    from mifly.flight_recording import FlightRecordingReader
+
+    command = FlightRecordingReader(str(rec)).metadata()["command"]  # the command flown, its site options too
+    assert command[:2] == ["mifly", "rehearse"] and " ".join(SITE_OPTIONS) in " ".join(command)
     if "live" not in d:  # only when the live run made a different number of fixes
         assert d["fixes"] == live_fixes
         return

@@ -41,6 +41,8 @@ def test_settings_round_trip_and_the_localizer_keeps_what_it_was_given():
                                           ("evidence_memory_s", float("nan")), ("track_speed_m_s", 0.0),
                                           ("evidence_min_pairs", 2.5), ("memory_s", 10.0)])
 def test_a_bad_setting_is_refused_by_name(field, value):
+    with pytest.raises(ValueError, match="confirm_within_s must be at most memory_s"):
+        SiteSettings(memory_s=1.0, confirm_within_s=1.5).validate()
     with pytest.raises(ValueError, match=field):
         SiteSettings(**{field: value}).validate()
     with pytest.raises(ValueError, match=f"rec: {field}"):
@@ -81,6 +83,17 @@ def test_localize_builds_the_recorded_settings_and_the_options_override_them(tmp
     assert site["settings_from"] == "recording" and site["overridden"] == ["--site-bias-allowance-m"]
     assert site["settings"] == dict(recorded, bias_allowance_m=0.08) and not site["confirm_within_derived"]
     assert site["fixes_by_anchors"] == {}
+    # the three settings with options of their own since: set over the recorded ones, an integer kept an integer
+    code, out, err = run(["localize", rec, "--json", "--site-memory-s", "3", "--site-scatter-window-s", "0",
+                          "--site-evidence-min-pairs", "9"], capsys)
+    assert code == 0, err
+    site = json.loads(out)["site"]
+    assert site["overridden"] == ["--site-memory-s", "--site-scatter-window-s", "--site-evidence-min-pairs"]
+    assert site["settings"] == dict(recorded, memory_s=3.0, scatter_window_s=0.0, evidence_min_pairs=9)
+    # the recorded take-over window (0.8 s) above a shorter track memory: refused, naming both options
+    code, out, err = run(["localize", rec, "--site-memory-s", "0.5"], capsys)
+    assert_one_line_error(code, out, err, "Invalid value for '--site-confirm-within-s': 0.8 s is above the track's "
+                                          "memory (0.5 s, --site-memory-s)", expected_code=2)
     # a recording made before the settings were recorded flew with the defaults
     old = _site_recording(tmp_path / "old.mcap")
     code, out, err = run(["localize", old, "--json"], capsys)
@@ -109,6 +122,12 @@ def test_localize_refuses_site_options_that_cannot_apply(tmp_path, capsys):
     (["--site-bias-allowance-m", "nan"], "Invalid value for '--site-bias-allowance-m'"),
     (["--site-evidence-memory-s", "0.5"], "Invalid value for '--site-evidence-memory-s'"),
     (["--site-max-speed-m-s", "0"], "Invalid value for '--site-max-speed-m-s'"),
+    (["--site-memory-s", "10"], "Invalid value for '--site-memory-s'"),
+    (["--site-scatter-window-s", "-1"], "Invalid value for '--site-scatter-window-s'"),
+    (["--site-evidence-min-pairs", "0"], "Invalid value for '--site-evidence-min-pairs'"),
+    (["--site-evidence-min-pairs", "2.5"], "Invalid value for '--site-evidence-min-pairs'"),
+    (["--site-memory-s", "2", "--site-confirm-within-s", "3"],
+     "Invalid value for '--site-confirm-within-s': 3 s is above the track's memory (2 s, --site-memory-s)"),
 ])
 def test_run_and_rehearse_refuse_a_bad_site_setting_in_one_line(tmp_path, capsys, argv, why):
     import yaml

@@ -114,7 +114,9 @@ def recorded_site_settings(md: dict, path: str, overrides: dict | None = None):
         settings = SiteSettings.from_json(md.get("site_localizer"), f"{path}: the site localizer's recorded settings")
     except (TypeError, ValueError) as exc:
         raise CliError(str(exc).splitlines()[0], EXIT_RECORDING) from None
-    return settings.with_(**(overrides or {}))
+    from mifly.cli.run import site_settings_with
+
+    return site_settings_with(settings, overrides or {})
 
 
 def site_summary(reader, path: str, records: list, overrides: dict) -> dict | None:

@@ -17,7 +17,7 @@ from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
 from mifly.cli.params import SEED, FiniteFloat
 from mifly.cli.demo import SITE_SCENARIOS
-from mifly.cli.run import filter_param_option, imu_line, live_view_option, site_localizer_options
+from mifly.cli.run import command_line, filter_param_option, imu_line, live_view_option, site_localizer_options
 
 EXIT_INTERRUPTED = 130
 
@@ -125,7 +125,7 @@ def rehearse(seconds, seed, unplug_at, attitude_gap_at, link_drop_at, outage_s, 
                                         pipeline_config=pipeline_config_for(rt_priority),
                                         on_notice=cli_notice, method=method, site=site_name,
                                         site_settings=site_settings, split_cpus=split_cpus,
-                                        filter_overrides=filter_params)
+                                        filter_overrides=filter_params, command=command_line())
         except RuntimeError as exc:
             raise CliError(f"rehearsal failed: {exc}", 1) from None
     out = result.to_json()

@@ -21,7 +21,7 @@ import click
 
 from mifly.cli.errors import CliError
 from mifly.cli.mavlink import link_security, link_security_options, trust_lines
-from mifly.cli.params import FRAME_INTERVAL_MS, FiniteFloat
+from mifly.cli.params import FRAME_INTERVAL_MS, BoundedInt, FiniteFloat
 from mifly.field.session import BoardAccess, SessionError, run_field
 
 EXIT_MAVLINK = 10
@@ -107,7 +107,9 @@ def anchor_options(command):
 #: SiteSettings field → the option of ``run``, ``rehearse`` and ``localize`` that sets it (hw_docs/site.md §5).
 SITE_OPTION_NAMES = {"consistency_p": "--site-consistency-p", "fuse_min_margin": "--site-fuse-margin",
                      "confirm_within_s": "--site-confirm-within-s", "bias_allowance_m": "--site-bias-allowance-m",
-                     "evidence_memory_s": "--site-evidence-memory-s", "track_speed_m_s": "--site-max-speed-m-s"}
+                     "evidence_memory_s": "--site-evidence-memory-s", "track_speed_m_s": "--site-max-speed-m-s",
+                     "memory_s": "--site-memory-s", "scatter_window_s": "--site-scatter-window-s",
+                     "evidence_min_pairs": "--site-evidence-min-pairs"}
 _SITE_OPTION_HELP = {
     "consistency_p": "confidence of the test that the anchors' fixes of one pair agree (and of the track test): "
                      "higher rejects fewer fixes",
@@ -116,12 +118,19 @@ _SITE_OPTION_HELP = {
                        "3/4 of it)",
     "confirm_within_s": "an anchor not yet confirmed may take over alone from a pose at most this old, s; the "
                         "default is derived from the site: the closest two anchors' distance over "
-                        "--site-max-speed-m-s, at most the track's 5 s",
+                        "--site-max-speed-m-s, at most the track's memory (--site-memory-s); a given one is at "
+                        "most that memory too",
     "bias_allowance_m": "the mean offset two anchors seen together may show without a fault (multipath, the cones' "
                         "edges), on top of their survey σ, m: a survey error below about 4.6× it is never flagged",
     "evidence_memory_s": "two anchors' accumulated disagreement is forgotten over this long, s",
     "track_speed_m_s": "the fastest the drone flies, m/s: a pose farther from the last one than this times its age "
                        "is refused as a jump",
+    "memory_s": "how long the track (the last fused pose) is held, s: after it, a pose is taken without the "
+                "track's test",
+    "scatter_window_s": "each anchor's fixes over this long show the scatter its stated covariance leaves out, "
+                        "which the fusion then adds (0: not used), s",
+    "evidence_min_pairs": "pairs two anchors must be seen together before they are judged consistent with each "
+                          "other or not",
 }
 
 
@@ -145,11 +154,11 @@ def site_localizer_options(command=None, *, recorded: bool = False):
             help_text = f"{where}: {_SITE_OPTION_HELP[name]} [default: {default}]."
             if name == "consistency_p":
                 kind = click.Choice([f"{p:g}" for p in CONSISTENCY_P])
+            elif name == "evidence_min_pairs":
+                kind = BoundedInt(*LIMITS[name][:2])
             else:
-                lo, hi, lo_open, _ = LIMITS[name]
-                if name == "confirm_within_s":
-                    hi = d.memory_s  # a take-over needs the track, held for memory_s
-                kind = FiniteFloat(lo, hi, lo_open=lo_open)
+                lo, hi, lo_open, hi_open = LIMITS[name]
+                kind = FiniteFloat(lo, hi, lo_open=lo_open, hi_open=hi_open)
             cmd = click.option(SITE_OPTION_NAMES[name], f"site_{name}", type=kind, default=None,
                                help=help_text)(cmd)
         return cmd
@@ -163,8 +172,24 @@ def site_settings_given(options: dict) -> dict:
     for name in SITE_OPTION_NAMES:
         v = options.get(f"site_{name}")
         if v is not None:
-            out[name] = float(v)
+            out[name] = int(v) if name == "evidence_min_pairs" else float(v)
     return out
+
+
+def site_settings_with(settings, given: dict):
+    """``settings`` with the options ``given`` (:func:`site_settings_given`) set; the one check of the fields
+    against each other (a take-over window above the track's memory) as a usage error naming the option."""
+    given = {k: v for k, v in given.items() if v is not None}
+    try:
+        return settings.with_(**given)
+    except ValueError as exc:
+        if "confirm_within_s" in str(exc) and "memory_s" in str(exc):
+            memory = given.get("memory_s", settings.memory_s)
+            raise click.UsageError(f"Invalid value for '{SITE_OPTION_NAMES['confirm_within_s']}': "
+                                   f"{given.get('confirm_within_s', settings.confirm_within_s):g} s is above the "
+                                   f"track's memory ({memory:g} s, {SITE_OPTION_NAMES['memory_s']}): a take-over "
+                                   "needs the track") from None
+        raise
 
 
 def site_settings_for(options: dict, site_given: bool, site_option: str = "--site"):
@@ -178,7 +203,7 @@ def site_settings_for(options: dict, site_given: bool, site_option: str = "--sit
             first = next(iter(given))
             raise click.UsageError(f"{SITE_OPTION_NAMES[first]} sets the site localizer: it needs {site_option}")
         return None
-    return SiteSettings().with_(**given)
+    return site_settings_with(SiteSettings(), given)
 
 
 def site_settings_json(settings, site) -> dict:

@@ -5,7 +5,8 @@ its defaults and limits without importing the localizer.
 
 Every field is a keyword of ``SiteLocalizer``; :meth:`SiteSettings.validate` is the one check of their values (the
 localizer's own). ``confirm_within_s`` None means "derived from the site": the closest two anchors' distance over
-``track_speed_m_s``, at most ``memory_s`` (:meth:`SiteSettings.confirm_within_for`).
+``track_speed_m_s``, at most ``memory_s`` (:meth:`SiteSettings.confirm_within_for`); a given one is at most
+``memory_s`` too.
 """
 from __future__ import annotations
 
@@ -58,7 +59,8 @@ class SiteSettings:
     fuse_min_margin: float = 2.0
 
     def validate(self) -> "SiteSettings":
-        """Raise ValueError naming the first field out of its range (:data:`LIMITS`); returns self."""
+        """Raise ValueError naming the first field out of its range (:data:`LIMITS`), or ``confirm_within_s`` above
+        ``memory_s``; returns self."""
         if self.consistency_p not in CONSISTENCY_P:
             raise ValueError(f"consistency_p must be one of {list(CONSISTENCY_P)}, got {self.consistency_p!r}")
         for name, (lo, hi, lo_open, hi_open) in LIMITS.items():
@@ -73,6 +75,9 @@ class SiteSettings:
                   and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi))
             if not ok:
                 raise ValueError(f"{name} must be within {_range_text(lo, hi, lo_open, hi_open)}, got {v!r}")
+        if self.confirm_within_s is not None and self.confirm_within_s > self.memory_s:
+            raise ValueError(f"confirm_within_s must be at most memory_s ({self.memory_s:g} s: a take-over needs the "
+                             f"track, which is held that long), got {self.confirm_within_s!r}")
         return self
 
     def confirm_within_for(self, site) -> float:

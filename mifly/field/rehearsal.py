@@ -396,7 +396,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
              link_id: int = 0, on_fc_started=None, fc_autopilot: str = "px4", fc_process: bool = False,
              fc_cpus: set | None = None, observers=(), imu_rate_hz: float = 0.0,
              on_notice=None, method: str = "single", site: str | None = None,
-             site_settings=None, split_cpus: bool = False, filter_overrides: dict | None = None) -> RehearsalResult:
+             site_settings=None, split_cpus: bool = False, filter_overrides: dict | None = None,
+             command: list | None = None) -> RehearsalResult:
     """Fly one simulated flight through the live pipeline (see module docstring). ``board_access``: the
     :class:`mifly.field.session.BoardAccess` the session opens the emulated boards with; ``on_status``: called with
     the pipeline's status (e.g. a display). ``attitude_rate_hz``: what the link requests and the most the emulated
@@ -424,7 +425,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
     others (:func:`split_emulator_cpus`), as real boards and a real autopilot run on hardware of their own; the
     calling thread's affinity is restored at the end. The result's ``cpus`` says what was used.
     ``filter_overrides``: with ``method`` "ekf", FilterConfig fields set over the IMU noise (``rehearse
-    --filter-param``; :func:`~mifly.field.session.run_field`)."""
+    --filter-param``; :func:`~mifly.field.session.run_field`). ``command``: the command line the recording keeps
+    (``mifly rehearse``'s own, every option given); None: one rebuilt from these arguments."""
     from mifly.core.calibration_record import Calibration
     from mifly.field.mavlink.emulated_fc import EmulatedFlightController
     from mifly.field.session import run_field
@@ -551,7 +553,8 @@ def rehearse(seconds: float = 20.0, *, seed: int = 0, unplug_at: float | None = 
                             calibration=calibration, heading_deg=heading_deg, heading_source="rehearsal",
                             calibration_source="simulator (true calibration)", record=record,
                             seconds=seconds, board_access=board_access, frame_interval_s=interval,
-                            command=["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)]
+                            command=list(command) if command is not None else
+                            ["mifly", "rehearse", "--seconds", f"{seconds:g}", "--seed", str(seed)]
                             + (["--site", site] if site else [])
                             + (["--imu-hz", f"{imu_rate_hz:g}"] if imu_rate_hz else [])
                             + (["--method", "ekf"] if method == "ekf" else []),
