@@ -59,6 +59,15 @@ def _jit(fn):
     return _numba.njit(cache=True, nogil=True)(fn)
 
 
+def _jit_reduce(fn):
+    """:func:`_jit` with the float sums allowed to be reassociated (and multiply-adds fused), so that the
+    reductions of the inner loops vectorize: for the few loops that are sums of products, where only the order of
+    the rounding changes (``fastmath`` without the no-NaN / no-inf assumptions)."""
+    if _numba is None:
+        return fn
+    return _numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})(fn)
+
+
 def supports(n_samples: int, pad: int) -> bool:
     """Whether the compiled estimator handles ``n_samples`` per chirp at ``pad``-times zero padding (both FFT
     lengths powers of two, N ≥ 8)."""
@@ -132,7 +141,8 @@ def _quantile(a, q):
 
 
 # --------------------------------------------------------------------------------------------------------------
-# FFT: radix-2 decimation in time on split (re, im) float32 arrays laid out (L, rows), the rows innermost
+# FFT: radix-2 decimation in time on float32 arrays laid out (L, 2·rows): each row the transforms' real parts, then
+# their imaginary parts (the transforms innermost, so the butterflies vectorize across them)
 
 
 def _fft_tables(L: int):
@@ -144,62 +154,98 @@ def _fft_tables(L: int):
 
 
 @_jit
-def _fft_inplace(re, im, twr, twi):
-    """In-place FFT along axis 0 of ``re, im (L, rows)`` whose rows were loaded in bit-reversed order."""
-    L = re.shape[0]
-    R = re.shape[1]
-    h = 1
+def _fft_inplace(z, twr, twi, h0):
+    """In-place FFT along axis 0 of ``z (L, 2R)`` (each row: R real parts then R imaginary parts, the R
+    transforms side by side) whose rows were loaded in bit-reversed order, from butterfly span ``h0`` on (1; 2
+    when the loader already did the first stage)."""
+    L = z.shape[0]
+    R = z.shape[1] // 2
+    h = h0
     while h < L:
         step = L // (2 * h)
         for s in range(0, L, 2 * h):
             for k in range(h):
                 wr = twr[k * step]
                 wi = twi[k * step]
-                i0 = s + k
-                i1 = i0 + h
+                a = z[s + k]
+                b = z[s + k + h]
                 for q in range(R):
-                    br = re[i1, q] * wr - im[i1, q] * wi
-                    bi = re[i1, q] * wi + im[i1, q] * wr
-                    ar = re[i0, q]
-                    ai = im[i0, q]
-                    re[i0, q] = ar + br
-                    im[i0, q] = ai + bi
-                    re[i1, q] = ar - br
-                    im[i1, q] = ai - bi
+                    br = b[q] * wr - b[R + q] * wi
+                    bi = b[q] * wi + b[R + q] * wr
+                    ar = a[q]
+                    ai = a[R + q]
+                    a[q] = ar + br
+                    a[R + q] = ai + bi
+                    b[q] = ar - br
+                    b[R + q] = ai - bi
         h *= 2
 
 
 @_jit
-def _fft_rows(x, rev, twr, twi, re, im):
-    """FFT of length ``L = len(rev)`` of each row of complex ``x (rows, n ≤ L)`` (zero-padded) into
-    ``re, im (L, rows)`` float32."""
-    R, n = x.shape
+def _fft_cols(xT, rev, twr, twi, z):
+    """FFT of length ``L = len(rev)`` of each of the R transforms held by ``xT (n ≤ L, 2R)`` float32 (row n:
+    sample n of the R real parts, then of the R imaginary parts; zero-padded) into ``z (L, 2R)`` float32, same
+    layout. With at most half the length in data, the first butterfly stage pairs each sample with a zero: the
+    loader writes its outputs (the sample twice), exactly what the stage would compute."""
+    n = xT.shape[0]
     L = rev.shape[0]
+    R2 = z.shape[1]
+    if L >= 2 and 2 * n <= L:
+        for i in range(0, L, 2):
+            j = rev[i]  # rev[i + 1] = j + L/2 ≥ n: a zero
+            if j < n:
+                for q in range(R2):
+                    v = xT[j, q]
+                    z[i, q] = v
+                    z[i + 1, q] = v
+            else:
+                for q in range(R2):
+                    z[i, q] = 0.0
+                    z[i + 1, q] = 0.0
+        _fft_inplace(z, twr, twi, 2)
+        return
     for i in range(L):
         j = rev[i]
         if j < n:
-            for q in range(R):
-                v = x[q, j]
-                re[i, q] = v.real
-                im[i, q] = v.imag
+            for q in range(R2):
+                z[i, q] = xT[j, q]
         else:
-            for q in range(R):
-                re[i, q] = 0.0
-                im[i, q] = 0.0
-    _fft_inplace(re, im, twr, twi)
+            for q in range(R2):
+                z[i, q] = 0.0
+    _fft_inplace(z, twr, twi, 1)
 
 
 @_jit
-def _power_rows(x, rev, twr, twi, re, im, out):
-    """``Σ_rows |FFT_L(x_row)|²`` → ``out (L,)`` float64 (the rows' squares in float32, summed in float64, as
-    :func:`mifly.core.dsp.spectra.block_power_sum`)."""
-    _fft_rows(x, rev, twr, twi, re, im)
-    L, R = re.shape
-    for i in range(L):
+def _fft_rows(x, rev, twr, twi, z):
+    """FFT of length ``L = len(rev)`` of each row of complex ``x (R, n ≤ L)`` (zero-padded) into ``z (L, 2R)``
+    float32 (:func:`_fft_inplace`'s layout)."""
+    R, n = x.shape
+    xT = np.empty((n, 2 * R), np.float32)
+    for q in range(R):
+        for j in range(n):
+            v = x[q, j]
+            xT[j, q] = v.real
+            xT[j, R + q] = v.imag
+    _fft_cols(xT, rev, twr, twi, z)
+
+
+@_jit_reduce
+def _row_power(z, out):
+    """``out[i] = Σ |z[i]|²`` over the row ``z[i] (2R)`` (R real parts, R imaginary parts), float32 squares summed
+    in float64 (as :func:`mifly.core.dsp.spectra.block_power_sum`)."""
+    for i in range(z.shape[0]):
         s = 0.0
-        for q in range(R):
-            s += re[i, q] * re[i, q] + im[i, q] * im[i, q]
+        for q in range(z.shape[1]):
+            s += z[i, q] * z[i, q]
         out[i] = s
+
+
+@_jit
+def _power_cols(xT, rev, twr, twi, z, out):
+    """``Σ_rows |FFT_L|²`` of the transforms held by ``xT (n ≤ L, 2R)`` (:func:`_fft_cols`) → ``out (L,)``
+    float64."""
+    _fft_cols(xT, rev, twr, twi, z)
+    _row_power(z, out)
 
 
 def power_spectrum(x: np.ndarray, L: int) -> np.ndarray:
@@ -210,10 +256,10 @@ def power_spectrum(x: np.ndarray, L: int) -> np.ndarray:
     if x.ndim != 2 or not 1 <= x.shape[1] <= L or L < 1 or L & (L - 1):
         raise ValueError(f"x must be (Q, n ≤ L) with L a power of two, got shape {x.shape} and L = {L}")
     rev, twr, twi = _fft_tables(L)
-    re = np.empty((L, x.shape[0]), np.float32)
-    im = np.empty((L, x.shape[0]), np.float32)
+    xT = np.ascontiguousarray(np.concatenate([x.real, x.imag]).T, dtype=np.float32)  # (n, 2Q)
+    z = np.empty((L, 2 * x.shape[0]), np.float32)
     out = np.empty(L)
-    _power_rows(x, rev, twr, twi, re, im, out)
+    _power_cols(xT, rev, twr, twi, z, out)
     return out
 
 
@@ -221,20 +267,86 @@ def power_spectrum(x: np.ndarray, L: int) -> np.ndarray:
 # the joint fit of tones (tones._joint_fit) for one frame
 
 
+@_jit_reduce
+def _trend_project(Mt, trT):
+    """``Mt (W, 2N)`` float32 rows (re then im) minus their projection on the trend basis ``trT (T, N)``, in
+    place (the coefficients summed in float64; reassociated so the sums vectorize)."""
+    W = Mt.shape[0]
+    N = Mt.shape[1] // 2
+    T = trT.shape[0]
+    for w in range(W):
+        for t in range(T):
+            cr = 0.0
+            ci = 0.0
+            for n in range(N):
+                cr += trT[t, n] * Mt[w, n]
+                ci += trT[t, n] * Mt[w, N + n]
+            for n in range(N):
+                Mt[w, n] -= trT[t, n] * cr
+                Mt[w, N + n] -= trT[t, n] * ci
+
+
+@_jit
+def _solve_inplace(A, B):
+    """Solve ``A X = B`` for ``A (n, n)``, ``B (n, m)`` float64 by Gaussian elimination with partial pivoting
+    (LAPACK getrf's choice of pivots): ``X`` into ``B``, ``A`` overwritten. The small systems of the fit (n ≤ 14),
+    without LAPACK's per-call copies and workspace queries; singular → LinAlgError, as ``np.linalg.inv``."""
+    n = A.shape[0]
+    m = B.shape[1]
+    for k in range(n):
+        p = k
+        pv = abs(A[k, k])
+        for i in range(k + 1, n):
+            v = abs(A[i, k])
+            if v > pv:
+                pv = v
+                p = i
+        if pv == 0.0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        if p != k:
+            for j in range(k, n):
+                A[k, j], A[p, j] = A[p, j], A[k, j]
+            for j in range(m):
+                B[k, j], B[p, j] = B[p, j], B[k, j]
+        piv = A[k, k]
+        for i in range(k + 1, n):
+            f = A[i, k] / piv
+            if f != 0.0:
+                for j in range(k + 1, n):
+                    A[i, j] -= f * A[k, j]
+                for j in range(m):
+                    B[i, j] -= f * B[k, j]
+    for k in range(n - 1, -1, -1):
+        d = A[k, k]
+        for j in range(m):
+            B[k, j] /= d
+        for i in range(k):
+            f = A[i, k]
+            if f != 0.0:
+                for j in range(m):
+                    B[i, j] -= f * B[k, j]
+
+
 @_jit
 def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mode, groups, res_out):
     """:func:`mifly.core.dsp.tones._joint_fit` for one frame, on split real/imaginary arrays.
 
     ``Xs (2N, 2Q)`` float32 the detrended data transposed as ``[[re, im], [im, −re]]`` (one real product gives
-    ``x · conj(columns)``), ``xs_split (2Q, N)`` float32 the data the residual is taken from (rows: re then im;
-    Hann-windowed for ``mode`` 1, plain for 2), tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative
+    ``x · conj(columns)``), ``xs_split`` float32 the data the residual is taken from: for ``mode`` 1 Hann-windowed
+    and transposed, ``(N, 2Q)`` (row n: the blocks' real parts, then their imaginary parts), for 2 plain,
+    ``(2Q, N)`` (rows: re then im), tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative
     columns of the first ``nd`` tones, ``trT (T, N)`` the trend basis transposed, ``g (N,)`` ``2π n_c / N``,
-    ``hann (N,)`` float32. ``mode`` 0: no residual; 1: the Hann-windowed residual, 2: the plain one, into
+    ``hann (N,)`` float32. ``mode`` 0: no residual; 1: the Hann-windowed residual into ``res_out (N, 2Q)``
+    float32 (the layout of ``xs_split`` and of the FFT, :func:`_fft_cols`); 2: the plain one into
     ``res_out (2Q, N)`` float32.
 
     Returns ``(Mt (C + nd, 2N) float32, amp (C, 2Q) float64, dk (C,), dk_groups (2, groups))``: the trend-projected
     columns as rows (re then im), the amplitudes (re then im per tone), the joint step (zeros when ``groups`` > 0)
-    and the per-group steps of the first two tones (zeros unless ``groups`` > 0)."""
+    and the per-group steps of the first two tones (zeros unless ``groups`` > 0).
+
+    The two large products (Gram matrix, data products) and the residual go through BLAS; the small float64
+    systems (C ≤ 14 unknowns) are solved and multiplied by loops (:func:`_solve_inplace`): at these sizes BLAS and
+    LAPACK calls cost more in their own overhead than in arithmetic."""
     N2, Q2 = Xs.shape
     N = N2 // 2
     Q = Q2 // 2
@@ -257,25 +369,51 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
         for n in range(N):
             Mt[C + d, n] = -g[n] * Mt[d, N + n]
             Mt[C + d, N + n] = g[n] * Mt[d, n]
-    for w in range(W):  # the trend projection, on re and im alike
-        for t in range(T):
-            cr = 0.0
-            ci = 0.0
-            for n in range(N):
-                cr += trT[t, n] * Mt[w, n]
-                ci += trT[t, n] * Mt[w, N + n]
-            for n in range(N):
-                Mt[w, n] -= trT[t, n] * cr
-                Mt[w, N + n] -= trT[t, n] * ci
-    gram = np.dot(Mt, Mt.T).astype(np.float64)  # Re([A D]ᴴ[A D]) (real: tones.py)
-    XA = np.dot(Mt, Xs).astype(np.float64)  # (W, 2Q): x · conj(columns), re then im
-    G = gram[:C, :C].copy()
-    for c in range(C):
-        G[c, c] += 1e-9 * N
-    Ginv = np.linalg.inv(G)
-    amp = np.dot(Ginv, XA[:C].copy())  # (C, 2Q)
-    if mode:
-        # residual = data − ampᵀ · columns (Hann-windowed for mode 1), as one real product
+    if T:
+        _trend_project(Mt, trT)  # on re and im alike
+    gram32 = np.dot(Mt, Mt.T)  # Re([A D]ᴴ[A D]) (real: tones.py)
+    XA32 = np.dot(Mt, Xs)  # (W, 2Q): x · conj(columns), re then im
+    # the amplitudes G⁻¹ Aᴴx and (for the joint step) G⁻¹ AᴴD from one elimination: right-hand sides side by side
+    n_rhs = 2 * Q + (nd if groups == 0 else 0)
+    G = np.empty((C, C))
+    rhs = np.empty((C, n_rhs))
+    for i in range(C):
+        for j in range(C):
+            G[i, j] = gram32[i, j]
+        G[i, i] += 1e-9 * N
+        for q in range(2 * Q):
+            rhs[i, q] = XA32[i, q]
+        if groups == 0:
+            for d in range(nd):
+                rhs[i, 2 * Q + d] = gram32[i, C + d]
+    _solve_inplace(G, rhs)
+    amp = np.empty((C, 2 * Q))
+    for i in range(C):
+        for q in range(2 * Q):
+            amp[i, q] = rhs[i, q]
+    if mode == 1:
+        # the Hann-windowed residual, transposed (the FFT's layout): data − columnsᵀ · amp as one real product
+        RhT = np.empty((N, 2 * C), np.float32)
+        for n in range(N):
+            h = hann[n]
+            for c in range(C):
+                RhT[n, c] = Mt[c, n] * h
+                RhT[n, C + c] = Mt[c, N + n] * h
+        LT = np.empty((2 * C, 2 * Q), np.float32)
+        for c in range(C):
+            for q in range(Q):
+                ar = np.float32(amp[c, q])
+                ai = np.float32(amp[c, Q + q])
+                LT[c, q] = ar
+                LT[C + c, q] = -ai
+                LT[c, Q + q] = ai
+                LT[C + c, Q + q] = ar
+        fitT = np.dot(RhT, LT)  # (N, 2Q)
+        for n in range(N):
+            for q in range(2 * Q):
+                res_out[n, q] = xs_split[n, q] - fitT[n, q]
+    elif mode == 2:
+        # the plain residual = data − ampᵀ · columns, as one real product
         L = np.empty((2 * Q, 2 * C), np.float32)
         for q in range(Q):
             for c in range(C):
@@ -288,27 +426,32 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
         Rh = np.empty((2 * C, N), np.float32)
         for c in range(C):
             for n in range(N):
-                h = hann[n] if mode == 1 else np.float32(1.0)
-                Rh[c, n] = Mt[c, n] * h
-                Rh[C + c, n] = Mt[c, N + n] * h
+                Rh[c, n] = Mt[c, n]
+                Rh[C + c, n] = Mt[c, N + n]
         fit = np.dot(L, Rh)
         for q in range(2 * Q):
             for n in range(N):
                 res_out[q, n] = xs_split[q, n] - fit[q, n]
     # gradient of the residual power: DHR = Dᴴx − DᴴA·amp; gq = Re(DHR · conj(amp))
-    DHR = XA[C:] - np.dot(gram[C:, :C].copy(), amp)  # (nd, 2Q)
     gq = np.empty((nd, Q))
+    DHR = np.empty(2 * Q)
     for d in range(nd):
+        for q in range(2 * Q):
+            DHR[q] = XA32[C + d, q]
+        for c in range(C):
+            f = np.float64(gram32[C + d, c])
+            for q in range(2 * Q):
+                DHR[q] -= f * amp[c, q]
         for q in range(Q):
-            gq[d, q] = DHR[d, q] * amp[d, q] + DHR[d, Q + q] * amp[d, Q + q]
+            gq[d, q] = DHR[q] * amp[d, q] + DHR[Q + q] * amp[d, Q + q]
     dk = np.zeros(C)
     dkg = np.zeros((2, max(groups, 1)))
     if groups > 0:
         per = Q // groups
         for d in range(nd):
-            aa = gram[d, d]
-            ad = gram[d, C + d]
-            dd = gram[C + d, C + d]
+            aa = np.float64(gram32[d, d])
+            ad = np.float64(gram32[d, C + d])
+            dd = np.float64(gram32[C + d, C + d])
             own = dd - ad * ad / max(aa, 1e-300)
             for gi in range(groups):
                 a2 = 0.0
@@ -321,25 +464,37 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
                 step = -gg / h2 if h2 > 0 else 0.0
                 dkg[d, gi] = min(max(step, -max_step), max_step)
         return Mt, amp, dk, dkg
-    g_half = np.zeros(C)
-    for c in range(C):
-        for q in range(Q):
-            g_half[c] += gq[c, q]
-    DA = gram[C:, :C].copy()
-    GAD = np.dot(Ginv, gram[:C, C:].copy())
-    DPD = gram[C:, C:] - np.dot(DA, GAD)
-    H = DPD * np.dot(amp, amp.T)  # Kaufman's curvature ⊙ Re(amp ampᴴ)
+    # Kaufman's curvature H = (DᴴD − DᴴA G⁻¹ AᴴD) ⊙ Re(amp ampᴴ), the products accumulated row by row
+    AA = np.zeros((C, C))
+    for q in range(2 * Q):
+        for i in range(C):
+            ai = amp[i, q]
+            for j in range(C):
+                AA[i, j] += ai * amp[j, q]
+    H = np.empty((C, C))
+    for i in range(C):
+        for j in range(C):
+            H[i, j] = gram32[C + i, C + j]
+    for i in range(C):
+        for c in range(C):
+            f = np.float64(gram32[C + i, c])
+            for j in range(C):
+                H[i, j] -= f * rhs[c, 2 * Q + j]
+    for i in range(C):
+        for j in range(C):
+            H[i, j] *= AA[i, j]
     dmax = H[0, 0]
     for i in range(1, C):
         dmax = max(dmax, H[i, i])
     for i in range(C):
         H[i, i] += (1.0 - col_mask[i]) + (1e-12 * dmax + 1e-300)
-    Hinv = np.linalg.inv(H)
+    gh = np.zeros((C, 1))
+    for c in range(C):
+        for q in range(Q):
+            gh[c, 0] += gq[c, q]
+    _solve_inplace(H, gh)
     for i in range(C):
-        s = 0.0
-        for j in range(C):
-            s += Hinv[i, j] * g_half[j]
-        dk[i] = min(max(s, -max_step), max_step) * col_mask[i]
+        dk[i] = min(max(gh[i, 0], -max_step), max_step) * col_mask[i]
     return Mt, amp, dk, dkg
 
 
@@ -347,11 +502,26 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
 # one frame through the whole estimator
 
 
+@_jit_reduce
+def _detrend_rows(xs, trT):
+    """Rows ``xs (R, N)`` float32 minus their projection on the trend basis ``trT (T, N)`` (orthonormal), one
+    basis vector after the other, in place; the coefficients summed in float64 (reassociated: vectorized)."""
+    R, N = xs.shape
+    for r in range(R):
+        for t in range(trT.shape[0]):
+            c = 0.0
+            for n in range(N):
+                c += xs[r, n] * trT[t, n]
+            for n in range(N):
+                xs[r, n] = xs[r, n] - c * trT[t, n]
+
+
 @_jit
-def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trT, g, hann,
+def _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trT, g, hann,
                 max_step, wresid, need_resid):
     """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place; the windowed residual of
-    its first step into ``wresid (2Q, N)`` when ``need_resid`` (a next CLEAN round will look at it)."""
+    its first step into ``wresid (N, 2Q)`` (:func:`_joint_fit`'s mode 1, from the windowed data ``xwT (N, 2Q)``)
+    when ``need_resid`` (a next CLEAN round will look at it)."""
     N = Xs.shape[0] // 2
     # Only the valid tones are columns: an invalid slot's column would be masked to zero, and a zero column adds
     # exact zeros to every product, nothing to the amplitudes and no step (tones._joint_fit's col_mask), so leaving
@@ -370,7 +540,7 @@ def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, ne
     mask = np.ones(C)
     for i in range(newton_steps):
         mode = 1 if (i == 0 and need_resid) else 0
-        _, _, dk, _ = _joint_fit(Xs, xw_split, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
+        _, _, dk, _ = _joint_fit(Xs, xwT, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
         k_all = k_all + dk
     for s in range(2):
         kappa[s] = min(max(k_all[s], kappa0[s] - 0.5), kappa0[s] + 0.5)
@@ -387,30 +557,6 @@ def _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, nk, ne
 
 
 @_jit
-def _power_rows_split(xs, rev, twr, twi, re, im, out):
-    """:func:`_power_rows` of rows given split, ``xs (2Q, n)`` float32 (re rows then im rows)."""
-    R = xs.shape[0] // 2
-    n = xs.shape[1]
-    L = rev.shape[0]
-    for i in range(L):
-        j = rev[i]
-        if j < n:
-            for q in range(R):
-                re[i, q] = xs[q, j]
-                im[i, q] = xs[R + q, j]
-        else:
-            for q in range(R):
-                re[i, q] = 0.0
-                im[i, q] = 0.0
-    _fft_inplace(re, im, twr, twi)
-    for i in range(L):
-        s = 0.0
-        for q in range(R):
-            s += re[i, q] * re[i, q] + im[i, q] * im[i, q]
-        out[i] = s
-
-
-@_jit
 def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, interferer_min_db, exclusion_bins,
            relax_iters, newton_steps, trend, trend_zone_bins, max_step, steering, hann, gfac, g_floor, g_signif,
            g_median, revL, twrL, twiL, revN, twrN, twiN,
@@ -423,44 +569,34 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     L = N * pad
     T = trend.shape[1]
     # ---- detrended data (complex64), Hann-windowed copy zero-padded, its spectrum
-    xs = np.empty((Q, N), np.complex64)
-    for q in range(Q):
-        for n in range(N):
-            xs[q, n] = x[q, n]
-    if T:
-        for q in range(Q):
-            for t in range(T):
-                cr = 0.0
-                ci = 0.0
-                for n in range(N):
-                    cr += xs[q, n].real * trend[n, t]
-                    ci += xs[q, n].imag * trend[n, t]
-                for n in range(N):
-                    xs[q, n] = complex(xs[q, n].real - cr * trend[n, t], xs[q, n].imag - ci * trend[n, t])
-    xw = np.empty((Q, N), np.complex64)
-    for q in range(Q):
-        for n in range(N):
-            xw[q, n] = xs[q, n] * hann[n]
-    # the split forms the fits use: Xs = [[re, im], [im, −re]] transposed, the windowed and plain rows (re; im)
     trT = trend.T.copy()
-    Xs = np.empty((2 * N, 2 * Q), np.float32)
-    xw_split = np.empty((2 * Q, N), np.float32)
+    # the detrended data in complex64's precision, split: xs_split (2Q, N) rows re then im
     xs_split = np.empty((2 * Q, N), np.float32)
     for q in range(Q):
         for n in range(N):
-            v = xs[q, n]
-            Xs[n, q] = v.real
-            Xs[n, Q + q] = v.imag
-            Xs[N + n, q] = v.imag
-            Xs[N + n, Q + q] = -v.real
+            v = np.complex64(x[q, n])
             xs_split[q, n] = v.real
             xs_split[Q + q, n] = v.imag
-            xw_split[q, n] = xw[q, n].real
-            xw_split[Q + q, n] = xw[q, n].imag
-    reL = np.empty((L, Q), np.float32)
-    imL = np.empty((L, Q), np.float32)
+    if T:
+        _detrend_rows(xs_split, trT)
+    # the split forms the fits use: Xs = [[re, im], [im, −re]] transposed; the Hann-windowed data transposed
+    # (N, 2Q), the FFT's layout
+    Xs = np.empty((2 * N, 2 * Q), np.float32)
+    xwT = np.empty((N, 2 * Q), np.float32)
+    for n in range(N):
+        h = hann[n]
+        for q in range(Q):
+            vr = xs_split[q, n]
+            vi = xs_split[Q + q, n]
+            Xs[n, q] = vr
+            Xs[n, Q + q] = vi
+            Xs[N + n, q] = vi
+            Xs[N + n, Q + q] = -vr
+            xwT[n, q] = vr * h
+            xwT[n, Q + q] = vi * h
+    zL = np.empty((L, 2 * Q), np.float32)
     S = np.empty(L)
-    _power_rows(xw, revL, twrL, twiL, reL, imL, S)
+    _power_cols(xwT, revL, twrL, twiL, zL, S)
 
     # ---- (1) joint detection over the beat window, (2) each sideband's own peak
     g0 = int(math.ceil(kb_lo * pad))
@@ -500,7 +636,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     kappa_int = np.zeros(max(K, 1))
     kappa_det = np.zeros(max(K, 1))
     valid = np.zeros(max(K, 1), np.bool_)
-    wresid = np.zeros((2 * Q, N), np.float32)
+    wresid = np.zeros((N, 2 * Q), np.float32)
     used = 0
     if K:
         floor = _quantile(S, 0.1) / g_floor
@@ -526,7 +662,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
         for r in range(rounds):
             if r:
                 Sr = np.empty(L)
-                _power_rows_split(wresid, revL, twrL, twiL, reL, imL, Sr)
+                _power_cols(wresid, revL, twrL, twiL, zL, Sr)
                 near[:] = False
                 for j in range(r * per_round):
                     if valid[j]:
@@ -571,10 +707,10 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             if r and not any_found:
                 break
             used = (r + 1) * per_round
-            _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+            _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
                         max_step, wresid, r < rounds - 1)
     for _ in range(relax_iters + (0 if K else 2)):
-        _relax_pass(Xs, xw_split, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+        _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
                     max_step, wresid, False)
 
     # ---- the final fit: amplitudes, residual and each sideband's step on each RX alone
@@ -616,15 +752,10 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
         for g in range(n_rx):
             o_kappa_rx[s, g] = kappa[s] + dk_rx[s, g]
     o_nint[0] = n_valid
-    reN = np.empty((N, Q), np.float32)
-    imN = np.empty((N, Q), np.float32)
-    _fft_rows(resid, revN, twrN, twiN, reN, imN)  # Fr, (N, Q) split
+    zN = np.empty((N, 2 * Q), np.float32)
+    _fft_rows(resid, revN, twrN, twiN, zN)  # Fr, (N, 2Q) split
     Pr = np.empty(N)
-    for n in range(N):
-        s_ = 0.0
-        for q in range(Q):
-            s_ += reN[n, q] * reN[n, q] + imN[n, q] * imN[n, q]
-        Pr[n] = s_
+    _row_power(zN, Pr)
     noise = _quantile(Pr, 0.5) / (g_median * Q)
     o_noise[0] = noise
     # detection statistic on the data with the interferers and trend removed
@@ -679,9 +810,20 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     for s in range(2):
         for n in range(N):
             Ac[s, n] = A[s, n]
-    reC = np.empty((N, 2), np.float32)
-    imC = np.empty((N, 2), np.float32)
-    _fft_rows(Ac, revN, twrN, twiN, reC, imC)
+    zC = np.empty((N, 4), np.float32)
+    _fft_rows(Ac, revN, twrN, twiN, zC)
+    _own_spectra(zN, zC, amp, a2, Pr, resid, A, kappa, o_own_bins, o_own_peak)
+
+
+@_jit_reduce
+def _own_spectra(zN, zC, amp, a2, Pr, resid, A, kappa, o_own_bins, o_own_peak):
+    """Each sideband's own spectrum (residual + that sideband) → ``o_own_bins (2, N)`` and its power at the
+    refined sideband → ``o_own_peak (2,)``, by linearity from the residual's FFT ``zN (N, 2Q)`` (:func:`_fft_cols`
+    layout), its bin powers ``Pr (N,)``, the sidebands' columns ``A (2, N)`` complex64 and their FFT ``zC (N, 4)``,
+    the amplitudes ``amp (C, Q)`` complex128 with ``a2 (2,)`` ``Σ_q |amp|²``, the residual ``resid (Q, N)``
+    complex64 and ``kappa (2,)`` bins (sideband._pair_outputs)."""
+    N = zN.shape[0]
+    Q = zN.shape[1] // 2
     half_n = 0.5 * (N - 1)
     for s in range(2):
         for n in range(N):
@@ -690,10 +832,10 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             for q in range(Q):
                 a = amp[s, q]
                 # conj(a) · Fr
-                cr += a.real * reN[n, q] + a.imag * imN[n, q]
-                ci += a.real * imN[n, q] - a.imag * reN[n, q]
-            fr = reC[n, s]
-            fi = imC[n, s]
+                cr += a.real * zN[n, q] + a.imag * zN[n, Q + q]
+                ci += a.real * zN[n, Q + q] - a.imag * zN[n, q]
+            fr = zC[n, s]
+            fi = zC[n, 2 + s]
             v = Pr[n] + (fr * fr + fi * fi) * a2[s] + 2.0 * (fr * cr + fi * ci)
             o_own_bins[s, n] = max(v, 0.0)
         th = -2.0 * math.pi / N * kappa[s]
