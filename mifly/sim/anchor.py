@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
 from mifly.core.validate import check_range
 
-__all__ = ["AnchorModulation", "fourier_coefficients", "modulation_waveform", "CHANNELS"]
+__all__ = ["AnchorModulation", "fourier_coefficients", "modulation_waveform", "modulation_waveforms", "CHANNELS"]
 
 #: The anchor's antenna sets, each switched at its own frequency.
 CHANNELS = ("H", "V")
@@ -91,6 +92,50 @@ def fourier_coefficients(duty: float, max_harmonic: int) -> tuple[np.ndarray, np
     return n, c
 
 
+def fractional_cycles(x) -> np.ndarray:
+    """``np.mod(x, 1.0)`` for a float array, the same values bit for bit, several times faster: for ``x ≥ 0``,
+    ``x − floor(x)`` is exact and equals ``fmod(x, 1)``, which is numpy's float remainder there (+0 for whole
+    numbers); negative elements take np.mod itself."""
+    x = np.asarray(x, dtype=float)
+    f = x - np.floor(x)
+    neg = x < 0
+    if neg.any():
+        f[neg] = np.mod(x[neg], 1.0)
+    return f
+
+
+@lru_cache(maxsize=64)
+def _coefficients(duty: float, max_harmonic: int) -> np.ndarray:
+    """:func:`fourier_coefficients`' ``c_n`` (read-only), computed once per (duty, max_harmonic)."""
+    c = fourier_coefficients(duty, max_harmonic)[1]
+    c.flags.writeable = False
+    return c
+
+
+def modulation_waveforms(t_s: np.ndarray, f_hz, duty, t0_s, max_harmonic: int) -> np.ndarray:
+    """:func:`modulation_waveform` (without ``coefficient_gain``) of K square waves at once: ``f_hz``, ``duty``,
+    ``t0_s`` sequences of K → ``(K,) + t_s.shape``. Element by element the same operations as K separate calls (the
+    same bits), with the per-call overhead once; K separate calls where the batch would reach numpy's temporary
+    elision size (``2^18`` bytes, which turns ``c * conj(e_n)`` into ``conj(e_n) * c``: not bit-equal for complex)."""
+    t = np.asarray(t_s, dtype=float)
+    K = len(f_hz)
+    if K * t.size * 16 >= 256 * 1024:
+        return np.stack([modulation_waveform(t, f, d, t0, max_harmonic) for f, d, t0 in zip(f_hz, duty, t0_s)])
+    col = (K,) + (1,) * t.ndim
+    c = np.stack([_coefficients(float(d), max_harmonic) for d in duty]).reshape((K, 2 * max_harmonic + 1) + col[1:])
+    f = np.asarray(f_hz, dtype=float).reshape(col)
+    t0 = np.asarray(t0_s, dtype=float).reshape(col)
+    frac = fractional_cycles((t[None] - t0) * f)
+    e1 = np.exp(2j * np.pi * frac)
+    m = np.empty(e1.shape, dtype=complex)
+    m[...] = c[:, max_harmonic]
+    e_n = np.ones_like(e1)
+    for order in range(1, max_harmonic + 1):
+        e_n = e_n * e1
+        m += c[:, max_harmonic + order] * e_n + c[:, max_harmonic - order] * np.conj(e_n)
+    return m
+
+
 def modulation_waveform(t_s: np.ndarray, f_hz: float, duty: float, t0_s: float, max_harmonic: int,
                         coefficient_gain: np.ndarray | None = None) -> np.ndarray:
     """Band-limited ``m(t)`` (complex, same shape as ``t_s``) on the absolute time axis ``t_s`` (s).
@@ -107,7 +152,7 @@ def modulation_waveform(t_s: np.ndarray, f_hz: float, duty: float, t0_s: float, 
         c = c * g  # (..., 2M+1)
         c = np.moveaxis(c, -1, 0)  # (2M+1, ...): c[i] broadcasts against t_s
     # Reduce the phase argument to one period first: keeps precision for long flights.
-    frac = np.mod((np.asarray(t_s, dtype=float) - t0_s) * f_hz, 1.0)
+    frac = fractional_cycles((np.asarray(t_s, dtype=float) - t0_s) * f_hz)
     e1 = np.exp(2j * np.pi * frac)
     m = np.full(e1.shape, c[max_harmonic], dtype=complex)
     e_n = np.ones_like(e1)

@@ -8,7 +8,8 @@ import math
 
 import numpy as np
 
-__all__ = ["pattern_power_gain", "polarization_coupling", "sideband_amplitude_codes", "ANCHOR_POLARIZATION",
+__all__ = ["pattern_power_gain", "polarization_coupling", "polarization_couplings", "sideband_amplitude_codes",
+           "ANCHOR_POLARIZATION",
            "ANCHOR_BORESIGHT", "BACKLOBE_POWER"]
 
 #: Polarization (E-field) of the anchor's antenna sets in the anchor frame (hw_docs/frames.md §2).
@@ -45,6 +46,23 @@ def polarization_coupling(los_unit, e_radar, p_antenna, isolation_db: float) -> 
         return w / np.where(n > 1e-12, n, 1.0)
 
     c = np.sum(perp(e_radar) * perp(p_antenna), axis=-1) ** 2
+    f = 10.0 ** (-isolation_db / 20.0)
+    return np.sqrt(c ** 2 + f ** 2) / math.sqrt(1.0 + f ** 2)
+
+
+def polarization_couplings(los_unit, e_radar, p_antennas, isolation_db: float) -> np.ndarray:
+    """:func:`polarization_coupling` for K anchor antennas ``p_antennas`` (K, 3) at once → ``(K,) + los.shape[:-1]``;
+    ``los_unit`` and ``e_radar`` (..., 3) of the same shape. Element by element the same operations as K calls (the
+    same bits), the radar's projection computed once."""
+    u = np.asarray(los_unit, dtype=float)
+    p = np.asarray(p_antennas, dtype=float).reshape((-1,) + (1,) * (u.ndim - 1) + (3,))
+
+    def perp(v):
+        w = v - np.add.reduce(v * u, axis=-1, keepdims=True) * u
+        n = np.sqrt(np.add.reduce(w * w, axis=-1, keepdims=True))
+        return w / np.where(n > 1e-12, n, 1.0)
+
+    c = np.add.reduce(perp(np.asarray(e_radar, dtype=float)) * perp(p), axis=-1) ** 2
     f = 10.0 ** (-isolation_db / 20.0)
     return np.sqrt(c ** 2 + f ** 2) / math.sqrt(1.0 + f ** 2)
 

@@ -16,13 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mifly.core.frames import RADAR_NAMES
-from mifly.sim.anchor import CHANNELS, AnchorModulation, modulation_waveform
+from mifly.sim.anchor import CHANNELS, AnchorModulation, fractional_cycles, modulation_waveform, modulation_waveforms
 from mifly.sim.ifchain import residual_phase_noise_std_rad
 from mifly.sim.interference import burst_samples, crossing_bursts
-from mifly.sim.link import (ANCHOR_POLARIZATION, pattern_power_gain, polarization_coupling,
+from mifly.sim.link import (ANCHOR_POLARIZATION, pattern_power_gain, polarization_couplings,
                             sideband_amplitude_codes)
-from mifly.sim.scenario import Scenario
 from mifly.sim.trajectory import Trajectory
+from mifly.sim.scenario import Scenario
 from mifly.core.validate import as_finite_array, check_range
 from radar_hal.config import SPEED_OF_LIGHT_M_S as C_M_S, ChirpConfig
 
@@ -60,7 +60,13 @@ def fmcw_if(config: ChirpConfig, t_fast_s: np.ndarray, tau_s: np.ndarray) -> np.
     """Unit de-chirped tone ``exp(j2π(f0 τ + k t τ − kτ²/2))`` for delays ``tau_s`` (..., N) at fast times (N,)."""
     k = config.slope_hz_per_s
     cycles = tau_s * (config.f_lower_hz + k * t_fast_s - 0.5 * k * tau_s)
-    return np.exp(2j * np.pi * np.mod(cycles, 1.0))
+    return np.exp(2j * np.pi * fractional_cycles(cycles))
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of a real array by the same operations (``sqrt`` of the reduced squares, bit
+    for bit) without its dispatch, which costs more than the arithmetic on the simulator's small arrays."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1))
 
 
 def two_way_delay_s(tx_pos_m: np.ndarray, point_m: np.ndarray, rx_pos_m: np.ndarray,
@@ -92,18 +98,98 @@ def synthesize_if(config: ChirpConfig, t_fast_s: np.ndarray, tx_pos_m: np.ndarra
         raise ValueError(f"iq_sign must be +1 or -1, got {iq_sign!r}")
     if phase_noise_linewidth_hz and rng is None:
         raise ValueError("rng must be given when phase_noise_linewidth_hz > 0")
-    out = np.zeros(rx_pos_m.shape[:-1], dtype=complex)
-    for s in scatterers:
-        rx_point = None if s.rx_position_m is None else np.asarray(s.rx_position_m, dtype=float)
-        tau = two_way_delay_s(tx_pos_m, np.asarray(s.position_m, dtype=float), rx_pos_m, rx_point) + s.extra_delay_s
-        tone = fmcw_if(config, t_fast_s, tau)
-        if phase_noise_linewidth_hz:
-            tone = tone * np.exp(1j * residual_phase_noise_std_rad(phase_noise_linewidth_hz, tau)
-                                 * rng.standard_normal(tau.shape))
-        out += s.gain * tone
+    return _synthesize(config, t_fast_s, _components(tx_pos_m), _components(rx_pos_m), scatterers,
+                       rx_phase_offset_rad, iq_sign, phase_noise_linewidth_hz, rng)
+
+
+def _synthesize(config, t_fast_s, tx_xyz, rx_xyz, scatterers, rx_phase_offset_rad, iq_sign, phase_noise_linewidth_hz,
+                rng) -> np.ndarray:
+    """:func:`synthesize_if` with the positions as coordinate arrays tx (3, C, N), rx (3, R, C, N)."""
+    out = np.zeros(rx_xyz.shape[1:], dtype=complex)
+    _add_echoes(out, config, t_fast_s, tx_xyz, rx_xyz, scatterers, phase_noise_linewidth_hz, rng)
     if out.shape[0] >= 2 and rx_phase_offset_rad:
         out[0] *= np.exp(1j * rx_phase_offset_rad)
     return out if iq_sign == 1 else np.conj(out)
+
+
+#: Largest array a batch of scatterers in synthesize_if makes, bytes. Below glibc's default mmap threshold (128 KiB),
+#: so its temporaries come from the heap instead of fresh pages each (page faults cost more than the arithmetic), and
+#: below numpy's temporary elision (≥ 256 KiB: ``a * temporary`` is computed as ``temporary *= a``, and a complex
+#: product with its operands swapped can differ in the last bit), so a batch's products are the unbatched ones.
+HEAP_BYTES = 128 * 1024
+
+
+def _components(points_m) -> np.ndarray:
+    """(..., 3) points → (3, ...) contiguous coordinate arrays (x, y, z)."""
+    return np.ascontiguousarray(np.moveaxis(np.asarray(points_m, dtype=float), -1, 0))
+
+
+def _add_echoes(out: np.ndarray, config: ChirpConfig, t_fast_s, tx_xyz: np.ndarray, rx_xyz: np.ndarray, scatterers,
+                phase_noise_linewidth_hz: float, rng) -> None:
+    """``out (R, C, N) += Σ gain · tone`` of :func:`synthesize_if` (positions as coordinate arrays: tx (3, C, N),
+    rx (3, R, C, N)).
+
+    A batch of scatterers per array operation, element by element the same operations as two_way_delay_s and
+    fmcw_if for one scatterer at a time (hence the same bits): ``|a − p|`` as ``sqrt((dx² + dy²) + dz²)``, the order
+    of np.linalg.norm's reduction, and only commuted real products and sums otherwise; the echoes summed in the
+    scatterers' order. A batch's arrays stay below HEAP_BYTES; a scatterer alone at or above it is computed by the
+    very expressions of fmcw_if and synthesize_if before (numpy's temporary elision included)."""
+    scatterers = list(scatterers)
+    if not scatterers:
+        return
+    k = config.slope_hz_per_s
+    beat = config.f_lower_hz + k * np.asarray(t_fast_s, dtype=float)  # f0 + k t of fmcw_if
+    half_k = 0.5 * k
+    tx_pt = (1,) * (tx_xyz.ndim - 1)
+    rx_pt = (1,) * (rx_xyz.ndim - 1)
+    n = max(1, out.size)
+    for lo, hi in _chunks(len(scatterers), (HEAP_BYTES // 8 - 1) // n):  # real arrays below HEAP_BYTES
+        batch = scatterers[lo:hi]
+        b = len(batch)
+        p = np.array([np.asarray(s.position_m, dtype=float) for s in batch]).T
+        q = np.array([np.asarray(s.position_m if s.rx_position_m is None else s.rx_position_m, dtype=float)
+                      for s in batch]).T
+        d_tx = _distances(tx_xyz, p.reshape((3, b) + tx_pt))  # (b, C, N)
+        tau = _distances(rx_xyz, q.reshape((3, b) + rx_pt))  # (b, R, C, N)
+        tau += d_tx[:, None]
+        tau /= C_M_S
+        tau += np.array([s.extra_delay_s for s in batch], dtype=float).reshape((b,) + (1,) * out.ndim)
+        cycles = tau * half_k
+        np.subtract(beat, cycles, out=cycles)
+        cycles *= tau  # tau · (f0 + k t − k τ / 2)
+        frac = fractional_cycles(cycles)
+        per = (HEAP_BYTES // 16 - 1) // n  # complex arrays below HEAP_BYTES
+        for clo, chi in _chunks(b, per):
+            if per >= 1:
+                tone = np.exp(2j * np.pi * frac[clo:chi])
+            else:  # a scatterer's own tone reaches HEAP_BYTES: fmcw_if's expression itself
+                tone = np.exp(2j * np.pi * fractional_cycles(tau[clo:chi] * (beat - half_k * tau[clo:chi])))
+            if phase_noise_linewidth_hz:
+                # One draw of b × tau.shape is the stream of b draws of tau.shape, one per scatterer in order.
+                t = tau[clo:chi]
+                tone = tone * np.exp(1j * residual_phase_noise_std_rad(phase_noise_linewidth_hz, t)
+                                     * rng.standard_normal(t.shape))
+            for i, s in enumerate(batch[clo:chi]):
+                out += s.gain * tone[i]
+
+
+def _chunks(n: int, size: int):
+    """``(lo, hi)`` ranges of ``size`` (at least 1) covering ``0 … n``."""
+    size = max(1, size)
+    return [(lo, min(n, lo + size)) for lo in range(0, n, size)]
+
+
+def _distances(a_xyz: np.ndarray, p_xyz: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(a − p, axis=-1)`` from coordinate arrays: ``sqrt((dx² + dy²) + dz²)``, the same bits."""
+    d = a_xyz[0][None] - p_xyz[0]
+    d *= d
+    e = a_xyz[1][None] - p_xyz[1]
+    e *= e
+    d += e
+    np.subtract(a_xyz[2][None], p_xyz[2], out=e)
+    e *= e
+    d += e
+    return np.sqrt(d, out=d)
 
 
 def adc_quantize(iq: np.ndarray, dc_offset_codes=0.0, *, gain_imbalance: float = 0.0,
@@ -153,6 +239,8 @@ class FrameSynthesizer:
         self._reference_n = scenario.radar.samples_per_chirp
         self.anchor = scenario.anchor
         self._other_starts = None
+        self._per_config = {}  # (config, scenario) → _ConfigConstants
+        self._clutter_cache = None  # (scenario.clutter, positions (K, 3), amplitudes (K, 1))
 
     def set_anchor(self, anchor: AnchorModulation) -> None:
         """Use a new anchor modulation from now on (e.g. the frequencies the anchor emulator reports)."""
@@ -189,14 +277,21 @@ class FrameSynthesizer:
         if not isinstance(config, ChirpConfig):
             raise ValueError("config must be a ChirpConfig")
         sc, cal = self.scenario, self._cal
-        t_fast, t_abs = sample_times_s(config, t_s)
-        pos, R_df_a = self.trajectory.pose(t_abs)  # (C, N, 3), (C, N, 3, 3)
-        R_a_r = R_df_a @ cal.R_body_from_radar
-        origin = pos + R_df_a @ cal.lever_arm_m
+        cc = self._constants(config)
+        t_fast = cc.t_fast
+        t_abs = (t_s + cc.chirp_offsets)[:, None] + t_fast  # as sample_times_s
+        if isinstance(self.trajectory, Trajectory):
+            pos, R_df_a = self.trajectory._pose_of_finite(t_abs)  # (C, N, 3), (C, N, 3, 3)
+        else:
+            pos, R_df_a = self.trajectory.pose(t_abs)
+        self._frame_pose = (pos, R_df_a)
+        # Both products as one matrix product over all samples' rows: each row is the same dot products as in the
+        # stacked (C, N) products (checked bit for bit by tests/test_sim_speed_identity.py).
+        R_a_r = (R_df_a.reshape(-1, 3) @ cal.R_body_from_radar).reshape(R_df_a.shape)
+        origin = pos + (R_df_a.reshape(-1, 3) @ cal.lever_arm_m).reshape(pos.shape)
         x_r = R_a_r[..., :, 0]
-        d = config.rx_spacing_m
-        rx_x = np.array([-d / 2, d / 2])[: config.num_rx]
-        rx_pos = origin[None] + rx_x[:, None, None, None] * x_r[None]
+        origin_xyz = _components(origin)
+        rx_xyz = origin_xyz[:, None] + cc.rx_x[:, None, None] * _components(x_r)[:, None]  # (3, R, C, N)
 
         scatterers = self._anchor_scatterers(config, t_abs, origin, R_a_r)
         if not sc.noise_free:
@@ -205,28 +300,47 @@ class FrameSynthesizer:
         pn_rng = None
         if chain.phase_noise_linewidth_hz and not sc.noise_free:
             pn_rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key, 0x9A5E])
-        x = synthesize_if(config, t_fast, origin, rx_pos, scatterers,
-                          rx_phase_offset_rad=cal.rx_phase_offset_rad, iq_sign=sc.iq_sign,
-                          phase_noise_linewidth_hz=chain.phase_noise_linewidth_hz if pn_rng else 0.0, rng=pn_rng)
+        x = _synthesize(config, t_fast, origin_xyz, rx_xyz, scatterers, cal.rx_phase_offset_rad, sc.iq_sign,
+                        chain.phase_noise_linewidth_hz if pn_rng else 0.0, pn_rng)
         if not sc.noise_free:
-            a_leak = sideband_amplitude_codes(sc.leakage_db, sc.noise_rms_codes, self._reference_n)
-            tau_leak = np.full(config.samples_per_chirp, 2.0 * sc.leakage_range_m / C_M_S)
-            if chain.filters:
-                a_leak = a_leak * chain.response(config.slope_hz_per_s * tau_leak[0])
-            leak = a_leak * np.exp(1j * self._leak_phase_rad[: config.num_rx])[:, None, None] \
-                * fmcw_if(config, t_fast, tau_leak)
-            x += leak if sc.iq_sign == 1 else np.conj(leak)
+            x += cc.leak(self, config)
             if sc.interference is not None and self._other_starts is not None and self._other_starts.size:
+                rx_pos = np.moveaxis(rx_xyz, 0, -1)  # (R, C, N, 3)
                 y = self._interference(config, t_abs, origin, R_a_r, rx_pos, noise_key)
                 x += y if sc.iq_sign == 1 else np.conj(y)
             rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key])
             w = rng.standard_normal((2,) + x.shape)
-            x += (sc.noise_rms_codes / np.sqrt(2.0)) * (w[0] + 1j * w[1])
+            # = x += σ/√2 · (w[0] + j w[1]): the real scalar times each part, as the complex product computes it
+            s = sc.noise_rms_codes / np.sqrt(2.0)
+            w *= s
+            x.real += w[0]
+            x.imag += w[1]
             dc = sc.dc_offset_codes[self.radar][: config.num_rx]
             imb = dict(gain_imbalance=sc.iq_gain_imbalance, phase_imbalance_rad=sc.iq_phase_imbalance_rad)
         else:
             dc, imb = 0.0, {}
         return x, dc, imb
+
+    def _constants(self, config: ChirpConfig) -> "_ConfigConstants":
+        key = (config, self.scenario)
+        cc = self._per_config.get(key)
+        if cc is None:
+            if len(self._per_config) > 32:
+                self._per_config.clear()
+            cc = self._per_config[key] = _ConfigConstants(config)
+        return cc
+
+    def _leak(self, config: ChirpConfig) -> np.ndarray:
+        """The TX→RX leakage tone (R, C, N) in the iq_sign domain: the same every frame of a configuration."""
+        sc, chain = self.scenario, self.scenario.if_chain
+        t_fast = self._constants(config).t_fast
+        a_leak = sideband_amplitude_codes(sc.leakage_db, sc.noise_rms_codes, self._reference_n)
+        tau_leak = np.full(config.samples_per_chirp, 2.0 * sc.leakage_range_m / C_M_S)
+        if chain.filters:
+            a_leak = a_leak * chain.response(config.slope_hz_per_s * tau_leak[0])
+        leak = a_leak * np.exp(1j * self._leak_phase_rad[: config.num_rx])[:, None, None] \
+            * fmcw_if(config, t_fast, tau_leak)
+        return leak if sc.iq_sign == 1 else np.conj(leak)
 
     def _unmodulated_amplitude(self) -> float:
         """Echo amplitude of the anchor before switching, codes at 1 m on both boresights (the sideband
@@ -250,17 +364,18 @@ class FrameSynthesizer:
         sc, cal, anchor = self.scenario, self._cal, self.anchor
         mid = config.samples_per_chirp // 2
         o = origin[:, mid]  # (C, 3) radar position at each chirp's middle sample
-        r = np.linalg.norm(o, axis=-1)
+        r = _norm(o)
         u = -o / r[:, None]  # line of sight radar → anchor
         y_r = R_a_r[:, mid, :, 1]
-        g_radar = pattern_power_gain(np.sum(u * y_r, axis=-1), sc.radar_beamwidth_deg)
+        g_radar = pattern_power_gain(np.add.reduce(u * y_r, axis=-1), sc.radar_beamwidth_deg)
         g_anchor = pattern_power_gain(u[:, 1], sc.anchor_beamwidth_deg)  # cos to the anchor boresight −y_a
         a_ref = self._unmodulated_amplitude()
         occ = 10.0 ** (-2.0 * sc.occlusion_db / 20.0)
         # The switch acts on the echo at the anchor, i.e. half-way through the geometric + internal delay.
-        t_at_anchor = t_abs - (np.linalg.norm(origin, axis=-1) + cal.range_bias_m) / C_M_S
-        pol = {ch: polarization_coupling(u, R_a_r[:, mid, :, 0], ANCHOR_POLARIZATION[ch], sc.cross_pol_isolation_db)
-               for ch in CHANNELS if anchor.enabled(ch)}
+        t_at_anchor = t_abs - (_norm(origin) + cal.range_bias_m) / C_M_S
+        channels = [ch for ch in CHANNELS if anchor.enabled(ch)]
+        pol = dict(zip(channels, polarization_couplings(
+            u, R_a_r[:, mid, :, 0], [ANCHOR_POLARIZATION[ch] for ch in channels], sc.cross_pol_isolation_db)))
         bias_delay = 2.0 * cal.range_bias_m / C_M_S
         anchor_pos = np.zeros(3)
         # Paths: (TX leg to, RX leg from, amplitude factor per chirp (C,), two-way delay per chirp (C,)).
@@ -268,13 +383,13 @@ class FrameSynthesizer:
         for plane in sc.multipath:
             img = plane.mirror(anchor_pos)
             v = img - o
-            r_img = np.linalg.norm(v, axis=-1)
+            r_img = _norm(v)
             u_img = v / r_img[:, None]
             # The anchor sees a reflected leg arriving from the radar's image: direction image-radar → anchor.
             o_img = plane.mirror(o)
             w = anchor_pos - o_img
-            u_anchor_img = w / np.linalg.norm(w, axis=-1)[:, None]
-            gr_img = pattern_power_gain(np.sum(u_img * y_r, axis=-1), sc.radar_beamwidth_deg)
+            u_anchor_img = w / _norm(w)[:, None]
+            gr_img = pattern_power_gain(np.add.reduce(u_img * y_r, axis=-1), sc.radar_beamwidth_deg)
             ga_img = pattern_power_gain(u_anchor_img[:, 1], sc.anchor_beamwidth_deg)
             one = np.sqrt(g_radar * g_anchor) / r  # amplitude of a direct one-way leg
             one_img = np.sqrt(gr_img * ga_img) / r_img  # … of a reflected one
@@ -283,11 +398,21 @@ class FrameSynthesizer:
                       (img, anchor_pos, a_ref * occ * gamma * one_img * one, (r_img + r) / C_M_S + bias_delay),
                       (img, None, a_ref * occ * gamma ** 2 * one_img * one_img, 2.0 * r_img / C_M_S + bias_delay)]
         out = []
+        shared = None
+        if not sc.if_chain.filters and channels:
+            # Without IF filters every path's switching is the same m(t) per channel: computed once per frame.
+            shared = dict(zip(channels, modulation_waveforms(
+                t_at_anchor, [anchor.actual_hz(ch) for ch in channels], [anchor.duty(ch) for ch in channels],
+                [self.anchor_t0_s(ch) for ch in channels], anchor.max_harmonic)))
         for tx_point, rx_point, amp, tau in paths:
             gain = np.zeros(t_abs.shape, dtype=complex)
             for ch, p in pol.items():
-                m = modulation_waveform(t_at_anchor, anchor.actual_hz(ch), anchor.duty(ch), self.anchor_t0_s(ch),
-                                        anchor.max_harmonic, self._harmonic_gains(config, tau, ch))
+                if shared is not None:
+                    m = shared[ch]
+                else:
+                    m = modulation_waveform(t_at_anchor, anchor.actual_hz(ch), anchor.duty(ch),
+                                            self.anchor_t0_s(ch), anchor.max_harmonic,
+                                            self._harmonic_gains(config, tau, ch))
                 gain += (amp * p)[:, None] * m
             # Range bias = anchor internal delay: measured range = true + bias (frames.md §7).
             out.append(Scatterer(tx_point, gain, extra_delay_s=bias_delay, rx_position_m=rx_point))
@@ -295,20 +420,26 @@ class FrameSynthesizer:
 
     def _clutter_scatterers(self, config: ChirpConfig, origin: np.ndarray, R_a_r: np.ndarray) -> list[Scatterer]:
         sc = self.scenario
+        if not sc.clutter:
+            return []
         mid = origin.shape[1] // 2
         o = origin[:, mid]
         y_r = R_a_r[:, mid, :, 1]
-        out = []
-        for refl in sc.clutter:
-            q = np.asarray(refl.position_m)
-            v = q - o
-            r = np.linalg.norm(v, axis=-1)
-            g = pattern_power_gain(np.sum(v * y_r, axis=-1) / r, sc.radar_beamwidth_deg)
-            a = sideband_amplitude_codes(refl.snr_db_at_1m, sc.noise_rms_codes, self._reference_n) * g / (r * r)
-            if sc.if_chain.filters:
-                a = a * sc.if_chain.response(config.slope_hz_per_s * 2.0 * r / C_M_S)
-            out.append(Scatterer(q, a[:, None]))
-        return out
+        cache = self._clutter_cache
+        if cache is None or cache[0] is not sc.clutter:
+            q_all = np.array([np.asarray(refl.position_m) for refl in sc.clutter])  # (K, 3)
+            a_1m = np.array([sideband_amplitude_codes(refl.snr_db_at_1m, sc.noise_rms_codes, self._reference_n)
+                             for refl in sc.clutter])[:, None]
+            cache = self._clutter_cache = (sc.clutter, q_all, a_1m)
+        _, q_all, a_1m = cache
+        # All reflectors at once, element by element the same operations as one at a time.
+        v = q_all[:, None, :] - o  # (K, C, 3)
+        r = _norm(v)
+        g = pattern_power_gain(np.add.reduce(v * y_r, axis=-1) / r, sc.radar_beamwidth_deg)
+        a = a_1m * g / (r * r)
+        if sc.if_chain.filters:
+            a = a * sc.if_chain.response(config.slope_hz_per_s * 2.0 * r / C_M_S)
+        return [Scatterer(np.asarray(refl.position_m), a[i][:, None]) for i, refl in enumerate(sc.clutter)]
 
     def _interference(self, config: ChirpConfig, t_abs: np.ndarray, origin: np.ndarray, R_a_r: np.ndarray,
                       rx_pos: np.ndarray, noise_key: int) -> np.ndarray:
@@ -318,8 +449,11 @@ class FrameSynthesizer:
         ocfg = sc.config_for(other)
         ocal = sc.true_calibration.radars[other]
         mid = config.samples_per_chirp // 2
-        _, R_df_a = self.trajectory.pose(t_abs[:, mid])  # (C, 3, 3)
-        pos = self.trajectory.position(t_abs[:, mid])
+        if isinstance(self.trajectory, Trajectory):  # the frame's own pose at the middle samples (same values)
+            pos, R_df_a = (a[:, mid] for a in self._frame_pose)
+        else:
+            _, R_df_a = self.trajectory.pose(t_abs[:, mid])  # (C, 3, 3)
+            pos = self.trajectory.position(t_abs[:, mid])
         o_self, o_other = origin[:, mid], pos + R_df_a @ ocal.lever_arm_m
         R_other = R_df_a @ ocal.R_body_from_radar
         rng = np.random.default_rng([int(sc.seed), self._radar_index, noise_key, 0x1F7])
@@ -372,6 +506,26 @@ class FrameSynthesizer:
                     a = a * m_sum
                 y[:, c, :] += a * np.exp(-1j * (phase[:, c] - phase[0, c]))[:, None] * unit[None, :]
         return y
+
+
+class _ConfigConstants:
+    """What a synthesizer computes once per chirp configuration (and scenario): the fast-time grid, the chirps'
+    start offsets, the RX positions along the radar's x axis, and the leakage tone."""
+
+    def __init__(self, config: ChirpConfig):
+        self.t_fast = np.arange(config.samples_per_chirp) / config.fs_hz
+        self.chirp_offsets = np.arange(config.chirps_per_frame) * config.chirp_period_s
+        d = config.rx_spacing_m
+        self.rx_x = np.array([-d / 2, d / 2])[: config.num_rx]
+        self._leak = None
+        for a in (self.t_fast, self.chirp_offsets, self.rx_x):
+            a.flags.writeable = False
+
+    def leak(self, synth: FrameSynthesizer, config: ChirpConfig) -> np.ndarray:
+        if self._leak is None:
+            self._leak = synth._leak(config)
+            self._leak.flags.writeable = False
+        return self._leak
 
 
 def _cross_polarization(u_in, e_tx, u_out, e_rx, p_antenna, isolation_db: float) -> float:

@@ -136,6 +136,13 @@ class Trajectory:
         rpy = self.rpy(t_s)
         return self.position(t_s), euler_to_matrix(rpy[..., 0], rpy[..., 1], rpy[..., 2])
 
+    def _pose_of_finite(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pose` for a float array ``t`` the caller knows to be finite (the frame synthesizer's sample
+        times): the same operations, without checking ``t`` twice more."""
+        rpy = self.rpy_center_rad + _sinusoids(self._rpy_terms, t, False)
+        pos = self.center_m + self.linear_velocity_m_s * t[..., None] + _sinusoids(self._pos_terms, t, False)
+        return pos, euler_to_matrix(rpy[..., 0], rpy[..., 1], rpy[..., 2])
+
 
 def trajectory_static(position_m, rpy_rad=(0.0, 0.0, 0.0), duration_s: float = 1.0,
                       name: str = "static") -> Trajectory:
