@@ -121,10 +121,20 @@ def test_both_radars_out_poses_stop_at_the_bound_and_resume_with_a_reset(world):
 
 def test_an_observation_behind_the_filter_time_gets_its_pose_at_the_next_sample(world):
     # every observation 60 ms late: the IMU runs ahead of them (horizon), each is applied behind the filter time
-    poses, _, obs, _ = drive(world, delay_obs_s=0.06)
+    poses, _, obs, live = drive(world, delay_obs_s=0.06)
     valid = [p for p in poses if p.valid]
     t = np.array([p.t_s for p in valid])
     assert np.all(np.diff(t) > 0) and len([p for p in poses if p.source in ("H", "V")]) == len(obs)
+    # one more, behind the filter time: applied, its pose waits for the next sample — and is counted as waiting
+    # (the end of a run may come first: its frame then never gets a pose, and the summary says so)
+    assert live.health()["frames_waiting"] == 0
+    last = obs[-1]
+    live.observation((last.radar, len(obs)), last, float(last.t_s), drain=False)
+    assert live.expire(float(last.t_s)) == [] and live.health()["frames_waiting"] == 1
+    t_end = live.oldest_waiting() + 0.03  # the IMU samples already queued, then one more, all at the horizon
+    more = live.imu(t_end, np.zeros(3), np.array([0.0, 0.0, 9.81]), drain=False) + live.expire(t_end)
+    assert [p.frame for p in more if p.source in ("H", "V")] == [(last.radar, len(obs))]
+    assert live.health()["frames_waiting"] == 0
 
 
 def test_bad_input_names_the_parameter(world):

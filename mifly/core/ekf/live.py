@@ -345,6 +345,9 @@ class LiveFilter:
             frame, res = self._deferred.pop(0)
             if self.filter.initialized:
                 out.append(self._pose(frame[0], frame, res))
+            else:  # this sample reset the filter (an IMU gap): the frame still gets its outcome, with the reason
+                out.append(self._invalid(t, frame[0], frame, res, "filter reset by an IMU gap before this frame's "
+                                                                  "pose"))
         if self._was_init and not self.filter.initialized:
             self.stats.filter_resets += 1
             self._need_reset = "filter reset (IMU gap)"
@@ -456,7 +459,8 @@ class LiveFilter:
         """The filter's health for a status or summary: ``test_ratio`` p50/p99 (each radar update's NIS over its
         gate: above 1 = rejected), ``accepted``, ``rejected`` (gated), ``doppler_rejected``, ``initializations``,
         ``filter_resets`` (IMU gaps), ``consistency`` (state, mean NIS per dof, reason), counts of poses;
-        ``frames_waiting``: radar frames queued for an IMU sample past them (at the end of a run: never applied)."""
+        ``frames_waiting``: radar frames queued for an IMU sample past them, or applied and waiting for the next
+        sample for their pose (at the end of a run: never posed)."""
         s = self.stats
         r = np.asarray(s.test_ratios, dtype=float)
         v = self.filter.consistency()
@@ -467,7 +471,7 @@ class LiveFilter:
                 "observations": s.observations, "no_detection": s.no_detection, "expiries": s.expiries,
                 "poses": s.poses, "valid": s.valid, "coast": s.coast, "above_bound": s.above_bound,
                 "imu_stalled": s.imu_stalled, "stale": s.stale,
-                "frames_waiting": sum(1 for item in self._queue if item[3] == "obs"),
+                "frames_waiting": sum(1 for item in self._queue if item[3] == "obs") + len(self._deferred),
                 "consistency": {"state": v.state,
                                 "mean_nis_per_dof": None if not math.isfinite(v.mean_per_dof)
                                 else round(float(v.mean_per_dof), 4),
