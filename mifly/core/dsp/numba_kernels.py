@@ -111,8 +111,20 @@ def _fmod_np(a, b):
 
 
 @_jit
+def _mod_pow2(a, n):
+    """``np.mod(a, n)`` for ``n`` a power of two, bit for bit :func:`_fmod_np`'s: ``a − n·trunc(a / n)`` is exact
+    then (dividing and multiplying by a power of two is, and the difference is representable, as fmod's result
+    always is), without the call into libm's fmod."""
+    m = a - n * np.trunc(a / n)
+    if m != 0.0 and ((n < 0.0) != (m < 0.0)):
+        m += n
+    return m
+
+
+@_jit
 def _circ_dist(a, b, n):
-    return abs(_fmod_np(a - b + 0.5 * n, n) - 0.5 * n)
+    """Circular distance of ``a`` and ``b`` on a circle of ``n`` (a power of two: the samples per chirp)."""
+    return abs(_mod_pow2(a - b + 0.5 * n, n) - 0.5 * n)
 
 
 @_jit
@@ -126,18 +138,53 @@ def _interp_peak(S, idx, pad, N):
     off = 0.5 * (la - lc) / den if den < 0 else 0.0
     off = min(max(off, -0.5), 0.5)
     k = (idx + off) / pad
-    return _fmod_np(k + 0.5 * N, N) - 0.5 * N
+    return _mod_pow2(k + 0.5 * N, N) - 0.5 * N
+
+
+@_jit
+def _select(a, k):
+    """The ``k``-th smallest element (0-based) of the 1-D float array ``a``, by quickselect (``a`` reordered: on
+    return everything after position ``k`` is ≥ it)."""
+    lo = 0
+    hi = a.shape[0] - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return a[k]
 
 
 @_jit
 def _quantile(a, q):
-    """``np.quantile(a, q)`` (linear interpolation) of a 1-D array."""
-    s = np.sort(a)
+    """``np.quantile(a, q)`` (linear interpolation) of a 1-D array, from its two order statistics by selection
+    (the same values as sorting)."""
+    s = a.copy()
     n = s.shape[0]
     pos = q * (n - 1)
     lo = int(math.floor(pos))
     hi = min(lo + 1, n - 1)
-    return s[lo] + (pos - lo) * (s[hi] - s[lo])
+    v_lo = _select(s, lo)
+    v_hi = v_lo
+    if hi > lo:
+        v_hi = s[hi]
+        for i in range(hi + 1, n):
+            v_hi = min(v_hi, s[i])
+    return v_lo + (pos - lo) * (v_hi - v_lo)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -286,6 +333,20 @@ def _trend_project(Mt, trT):
                 Mt[w, N + n] -= trT[t, n] * ci
 
 
+@_jit_reduce
+def _gram(Mt, out):
+    """``out = Mt · Mtᵀ`` for ``Mt (W, K)`` float32, summed in float32 as BLAS does (reassociated: vectorized;
+    quicker than sgemm's packing at W ≤ 28)."""
+    W, K = Mt.shape
+    for i in range(W):
+        for j in range(i + 1):
+            acc = np.float32(0.0)
+            for k in range(K):
+                acc += Mt[i, k] * Mt[j, k]
+            out[i, j] = acc
+            out[j, i] = acc
+
+
 @_jit
 def _solve_inplace(A, B):
     """Solve ``A X = B`` for ``A (n, n)``, ``B (n, m)`` float64 by Gaussian elimination with partial pivoting
@@ -371,7 +432,8 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
             Mt[C + d, N + n] = g[n] * Mt[d, n]
     if T:
         _trend_project(Mt, trT)  # on re and im alike
-    gram32 = np.dot(Mt, Mt.T)  # Re([A D]ᴴ[A D]) (real: tones.py)
+    gram32 = np.empty((W, W), np.float32)
+    _gram(Mt, gram32)  # Re([A D]ᴴ[A D]) (real: tones.py)
     XA32 = np.dot(Mt, Xs)  # (W, 2Q): x · conj(columns), re then im
     # the amplitudes G⁻¹ Aᴴx and (for the joint step) G⁻¹ AᴴD from one elimination: right-hand sides side by side
     n_rhs = 2 * Q + (nd if groups == 0 else 0)
@@ -628,7 +690,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             if S[c] > S[best]:
                 best = c
         k0 = _interp_peak(S, best, pad, N)
-        kappa0[s] = pred + (_fmod_np(k0 - pred + 0.5 * N, N) - 0.5 * N)
+        kappa0[s] = pred + (_mod_pow2(k0 - pred + 0.5 * N, N) - 0.5 * N)
 
     # ---- (3)+(4) CLEAN rounds, each followed by a relaxation pass
     K = per_round * rounds
@@ -812,46 +874,62 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             Ac[s, n] = A[s, n]
     zC = np.empty((N, 4), np.float32)
     _fft_rows(Ac, revN, twrN, twiN, zC)
-    _own_spectra(zN, zC, amp, a2, Pr, resid, A, kappa, o_own_bins, o_own_peak)
+    _own_spectra(zN, zC, amp_s, a2, Pr, res_split, Mt, kappa, o_own_bins, o_own_peak)
 
 
 @_jit_reduce
-def _own_spectra(zN, zC, amp, a2, Pr, resid, A, kappa, o_own_bins, o_own_peak):
+def _own_spectra(zN, zC, amp_s, a2, Pr, res_split, Mt, kappa, o_own_bins, o_own_peak):
     """Each sideband's own spectrum (residual + that sideband) → ``o_own_bins (2, N)`` and its power at the
     refined sideband → ``o_own_peak (2,)``, by linearity from the residual's FFT ``zN (N, 2Q)`` (:func:`_fft_cols`
-    layout), its bin powers ``Pr (N,)``, the sidebands' columns ``A (2, N)`` complex64 and their FFT ``zC (N, 4)``,
-    the amplitudes ``amp (C, Q)`` complex128 with ``a2 (2,)`` ``Σ_q |amp|²``, the residual ``resid (Q, N)``
-    complex64 and ``kappa (2,)`` bins (sideband._pair_outputs)."""
+    layout), its bin powers ``Pr (N,)``, the sidebands' columns (rows 0, 1 of ``Mt (·, 2N)`` float32: re then im)
+    and their FFT ``zC (N, 4)``, the amplitudes ``amp_s (C, 2Q)`` float64 (re then im) with ``a2 (2,)``
+    ``Σ_q |amp|²``, the residual ``res_split (2Q, N)`` float32 (rows re then im) and ``kappa (2,)`` bins
+    (sideband._pair_outputs). Split real arithmetic, the sums reassociated: they vectorize."""
     N = zN.shape[0]
     Q = zN.shape[1] // 2
     half_n = 0.5 * (N - 1)
+    er = np.empty(N, np.float32)
+    ei = np.empty(N, np.float32)
     for s in range(2):
         for n in range(N):
             cr = 0.0
             ci = 0.0
             for q in range(Q):
-                a = amp[s, q]
+                ar = amp_s[s, q]
+                ai = amp_s[s, Q + q]
                 # conj(a) · Fr
-                cr += a.real * zN[n, q] + a.imag * zN[n, Q + q]
-                ci += a.real * zN[n, Q + q] - a.imag * zN[n, q]
+                cr += ar * zN[n, q] + ai * zN[n, Q + q]
+                ci += ar * zN[n, Q + q] - ai * zN[n, q]
             fr = zC[n, s]
             fi = zC[n, 2 + s]
             v = Pr[n] + (fr * fr + fi * fi) * a2[s] + 2.0 * (fr * cr + fi * ci)
             o_own_bins[s, n] = max(v, 0.0)
+        # the residual and the sideband's column at the refined κ: exp(−j 2π κ n_c / N) in complex64
         th = -2.0 * math.pi / N * kappa[s]
-        E = np.empty(N, np.complex64)
-        ae = 0.0 + 0.0j
+        aer = 0.0
+        aei = 0.0
         for n in range(N):
             ph = th * (n - half_n)
-            E[n] = complex(math.cos(ph), math.sin(ph))
-            ae += A[s, n] * E[n]
+            er[n] = math.cos(ph)
+            ei[n] = math.sin(ph)
+            mr = Mt[s, n]
+            mi = Mt[s, N + n]
+            aer += mr * er[n] - mi * ei[n]
+            aei += mr * ei[n] + mi * er[n]
         pk = 0.0
         for q in range(Q):
-            xe = 0.0 + 0.0j
+            xr = 0.0
+            xi = 0.0
             for n in range(N):
-                xe += resid[q, n] * E[n]
-            v = xe + amp[s, q] * ae
-            pk += v.real * v.real + v.imag * v.imag
+                rr = res_split[q, n]
+                ri = res_split[Q + q, n]
+                xr += rr * er[n] - ri * ei[n]
+                xi += rr * ei[n] + ri * er[n]
+            ar = amp_s[s, q]
+            ai = amp_s[s, Q + q]
+            vr = xr + (ar * aer - ai * aei)
+            vi = xi + (ar * aei + ai * aer)
+            pk += vr * vr + vi * vi
         o_own_peak[s] = pk
 
 
