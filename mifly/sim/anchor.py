@@ -92,14 +92,15 @@ def fourier_coefficients(duty: float, max_harmonic: int) -> tuple[np.ndarray, np
     return n, c
 
 
-def fractional_cycles(x) -> np.ndarray:
-    """``np.mod(x, 1.0)`` for a float array, the same values bit for bit, several times faster: for ``x ≥ 0``,
-    ``x − floor(x)`` is exact and equals ``fmod(x, 1)``, which is numpy's float remainder there (+0 for whole
-    numbers); negative elements take np.mod itself."""
+def fractional_cycles(x, out: np.ndarray | None = None) -> np.ndarray:
+    """``np.mod(x, 1.0)`` for a float array (into ``out``, not ``x`` itself, if given), the same values bit for bit,
+    several times faster: for ``x ≥ 0``, ``x − floor(x)`` is exact and equals ``fmod(x, 1)``, which is numpy's float
+    remainder there (+0 for whole numbers); negative elements take np.mod itself."""
     x = np.asarray(x, dtype=float)
-    f = x - np.floor(x)
-    neg = x < 0
-    if neg.any():
+    f = np.floor(x, out=out)
+    np.subtract(x, f, out=f)
+    if x.size and x.min() < 0:
+        neg = x < 0
         f[neg] = np.mod(x[neg], 1.0)
     return f
 

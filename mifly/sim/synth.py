@@ -11,6 +11,7 @@ geometry (stop-and-hop per sample: the ns-scale motion during one echo's flight 
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,11 +113,31 @@ def _synthesize(config, t_fast_s, tx_xyz, rx_xyz, scatterers, rx_phase_offset_ra
     return out if iq_sign == 1 else np.conj(out)
 
 
-#: Largest array a batch of scatterers in synthesize_if makes, bytes. Below glibc's default mmap threshold (128 KiB),
-#: so its temporaries come from the heap instead of fresh pages each (page faults cost more than the arithmetic), and
-#: below numpy's temporary elision (≥ 256 KiB: ``a * temporary`` is computed as ``temporary *= a``, and a complex
-#: product with its operands swapped can differ in the last bit), so a batch's products are the unbatched ones.
-HEAP_BYTES = 128 * 1024
+#: numpy evaluates ``a * temporary`` in place as ``temporary *= a`` when the temporary has at least this many bytes
+#: ("temporary elision"), and a complex product with its operands swapped can differ in the last bit: the tones of a
+#: batch stay below it where an expression could elide (a scatterer alone at or above it is computed by the very
+#: expressions of fmcw_if and synthesize_if before, elided like them).
+ELIDE_BYTES = 256 * 1024
+#: Scatterers per batch of synthesize_if's array operations.
+MAX_BATCH = 16
+
+_scratch = threading.local()
+
+
+def _buffer(name: str, shape: tuple, dtype=float) -> np.ndarray:
+    """A work array of this thread, kept from call to call: the batches' arrays (~100 KiB) are not allocated and
+    freed every frame — glibc returns such blocks to the system and each new one costs page faults, more than the
+    arithmetic on it."""
+    cache = getattr(_scratch, "arrays", None)
+    if cache is None:
+        cache = _scratch.arrays = {}
+    key = (name, shape, dtype)
+    a = cache.get(key)
+    if a is None:
+        if len(cache) > 64:
+            cache.clear()
+        a = cache[key] = np.empty(shape, dtype=dtype)
+    return a
 
 
 def _components(points_m) -> np.ndarray:
@@ -132,8 +153,9 @@ def _add_echoes(out: np.ndarray, config: ChirpConfig, t_fast_s, tx_xyz: np.ndarr
     A batch of scatterers per array operation, element by element the same operations as two_way_delay_s and
     fmcw_if for one scatterer at a time (hence the same bits): ``|a − p|`` as ``sqrt((dx² + dy²) + dz²)``, the order
     of np.linalg.norm's reduction, and only commuted real products and sums otherwise; the echoes summed in the
-    scatterers' order. A batch's arrays stay below HEAP_BYTES; a scatterer alone at or above it is computed by the
-    very expressions of fmcw_if and synthesize_if before (numpy's temporary elision included)."""
+    scatterers' order. The batch's arrays are this thread's work arrays (_buffer); tones that go through an
+    expression stay below ELIDE_BYTES, and a scatterer's tone alone at or above it is computed by the very
+    expressions of fmcw_if and synthesize_if before (numpy's temporary elision included)."""
     scatterers = list(scatterers)
     if not scatterers:
         return
@@ -143,34 +165,43 @@ def _add_echoes(out: np.ndarray, config: ChirpConfig, t_fast_s, tx_xyz: np.ndarr
     tx_pt = (1,) * (tx_xyz.ndim - 1)
     rx_pt = (1,) * (rx_xyz.ndim - 1)
     n = max(1, out.size)
-    for lo, hi in _chunks(len(scatterers), (HEAP_BYTES // 8 - 1) // n):  # real arrays below HEAP_BYTES
+    per_elide = (ELIDE_BYTES // 16 - 1) // n  # tones per chunk below numpy's elision size
+    gained = _buffer("gained", out.shape, complex)
+    for lo, hi in _chunks(len(scatterers), MAX_BATCH):
         batch = scatterers[lo:hi]
         b = len(batch)
         p = np.array([np.asarray(s.position_m, dtype=float) for s in batch]).T
         q = np.array([np.asarray(s.position_m if s.rx_position_m is None else s.rx_position_m, dtype=float)
                       for s in batch]).T
-        d_tx = _distances(tx_xyz, p.reshape((3, b) + tx_pt))  # (b, C, N)
-        tau = _distances(rx_xyz, q.reshape((3, b) + rx_pt))  # (b, R, C, N)
+        tx_shape = (b,) + tx_xyz.shape[1:]
+        shape = (b,) + out.shape
+        d_tx = _distances(tx_xyz, p.reshape((3, b) + tx_pt), _buffer("d_tx", tx_shape), _buffer("tx2", tx_shape))
+        tau = _distances(rx_xyz, q.reshape((3, b) + rx_pt), _buffer("tau", shape), _buffer("tmp", shape))
         tau += d_tx[:, None]
         tau /= C_M_S
         tau += np.array([s.extra_delay_s for s in batch], dtype=float).reshape((b,) + (1,) * out.ndim)
-        cycles = tau * half_k
+        cycles = np.multiply(tau, half_k, out=_buffer("cycles", shape))
         np.subtract(beat, cycles, out=cycles)
         cycles *= tau  # tau · (f0 + k t − k τ / 2)
-        frac = fractional_cycles(cycles)
-        per = (HEAP_BYTES // 16 - 1) // n  # complex arrays below HEAP_BYTES
-        for clo, chi in _chunks(b, per):
-            if per >= 1:
-                tone = np.exp(2j * np.pi * frac[clo:chi])
-            else:  # a scatterer's own tone reaches HEAP_BYTES: fmcw_if's expression itself
-                tone = np.exp(2j * np.pi * fractional_cycles(tau[clo:chi] * (beat - half_k * tau[clo:chi])))
+        frac = fractional_cycles(cycles, out=_buffer("tmp", shape))
+        if per_elide < 1:  # one scatterer's tone at numpy's elision size: fmcw_if's and synthesize_if's expressions
+            for i, s in enumerate(batch):
+                tone = np.exp(2j * np.pi * frac[i])
+                if phase_noise_linewidth_hz:
+                    tone = tone * np.exp(1j * residual_phase_noise_std_rad(phase_noise_linewidth_hz, tau[i])
+                                         * rng.standard_normal(tau[i].shape))
+                out += s.gain * tone
+            continue
+        for clo, chi in _chunks(b, per_elide if phase_noise_linewidth_hz else b):
+            tone = np.multiply(2j * np.pi, frac[clo:chi], out=_buffer("tone", (chi - clo,) + out.shape, complex))
+            np.exp(tone, out=tone)
             if phase_noise_linewidth_hz:
                 # One draw of b × tau.shape is the stream of b draws of tau.shape, one per scatterer in order.
                 t = tau[clo:chi]
                 tone = tone * np.exp(1j * residual_phase_noise_std_rad(phase_noise_linewidth_hz, t)
                                      * rng.standard_normal(t.shape))
             for i, s in enumerate(batch[clo:chi]):
-                out += s.gain * tone[i]
+                out += np.multiply(s.gain, tone[i], out=gained)  # gain · tone, as before
 
 
 def _chunks(n: int, size: int):
@@ -179,17 +210,16 @@ def _chunks(n: int, size: int):
     return [(lo, min(n, lo + size)) for lo in range(0, n, size)]
 
 
-def _distances(a_xyz: np.ndarray, p_xyz: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(a − p, axis=-1)`` from coordinate arrays: ``sqrt((dx² + dy²) + dz²)``, the same bits."""
-    d = a_xyz[0][None] - p_xyz[0]
-    d *= d
-    e = a_xyz[1][None] - p_xyz[1]
-    e *= e
-    d += e
-    np.subtract(a_xyz[2][None], p_xyz[2], out=e)
-    e *= e
-    d += e
-    return np.sqrt(d, out=d)
+def _distances(a_xyz: np.ndarray, p_xyz: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(a − p, axis=-1)`` from coordinate arrays, into ``out``: ``sqrt((dx² + dy²) + dz²)``, the
+    same bits."""
+    np.subtract(a_xyz[0][None], p_xyz[0], out=out)
+    out *= out
+    for j in (1, 2):
+        np.subtract(a_xyz[j][None], p_xyz[j], out=tmp)
+        tmp *= tmp
+        out += tmp
+    return np.sqrt(out, out=out)
 
 
 def adc_quantize(iq: np.ndarray, dc_offset_codes=0.0, *, gain_imbalance: float = 0.0,

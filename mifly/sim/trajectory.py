@@ -35,6 +35,25 @@ def _flatten(amp: np.ndarray, freq: np.ndarray, phase: np.ndarray):
     return 2 * np.pi * freq[k], phase[k, ax], place
 
 
+def _distinct_terms(*term_sets):
+    """``(omega (U,), phase (U,), columns…)``: the distinct (ω, φ) pairs (bit for bit) of flattened term sets, and per
+    set the columns of those pairs that make its terms in order. A generated flight's tilt follows its
+    acceleration, so most of the attitude's sinusoids are the position's own: :meth:`Trajectory._pose_of_finite`
+    evaluates each once, ``sin(t·ω + φ)`` the very same value either way."""
+    index, omega, phase, columns = {}, [], [], []
+    for o, p, _ in term_sets:
+        cols = []
+        for w, f in zip(o, p):
+            key = (np.float64(w).tobytes(), np.float64(f).tobytes())
+            if key not in index:
+                index[key] = len(omega)
+                omega.append(w)
+                phase.append(f)
+            cols.append(index[key])
+        columns.append(np.array(cols, dtype=np.intp))
+    return (np.array(omega, dtype=float), np.array(phase, dtype=float), *columns)
+
+
 def _sinusoids(terms, t: np.ndarray, derivative) -> np.ndarray:
     """Σ of the flattened terms at times t (...) → (..., 3); ``derivative`` 0/False, 1/True or 2 (time order)."""
     omega, phase, place = terms
@@ -89,6 +108,7 @@ class Trajectory:
             set_(f"{prefix}_freq_hz", freq)
             set_(f"{prefix}_phase_rad", phase)
             set_(f"_{prefix}_terms", _flatten(amp, freq, phase))
+        set_("_pose_terms", _distinct_terms(self._pos_terms, self._rpy_terms))
 
     def position(self, t_s) -> np.ndarray:
         """Drone reference point in the anchor frame at ``t_s`` (any shape), shape ``t.shape + (3,)``, m."""
@@ -139,8 +159,10 @@ class Trajectory:
     def _pose_of_finite(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`pose` for a float array ``t`` the caller knows to be finite (the frame synthesizer's sample
         times): the same operations, without checking ``t`` twice more."""
-        rpy = self.rpy_center_rad + _sinusoids(self._rpy_terms, t, False)
-        pos = self.center_m + self.linear_velocity_m_s * t[..., None] + _sinusoids(self._pos_terms, t, False)
+        omega, phase, pos_cols, rpy_cols = self._pose_terms
+        sines = np.sin(t[..., None] * omega + phase)  # each distinct sinusoid once
+        rpy = self.rpy_center_rad + sines[..., rpy_cols] @ self._rpy_terms[2]
+        pos = self.center_m + self.linear_velocity_m_s * t[..., None] + sines[..., pos_cols] @ self._pos_terms[2]
         return pos, euler_to_matrix(rpy[..., 0], rpy[..., 1], rpy[..., 2])
 
 
