@@ -131,9 +131,16 @@ def modulation_waveforms(t_s: np.ndarray, f_hz, duty, t0_s, max_harmonic: int) -
     m = np.empty(e1.shape, dtype=complex)
     m[...] = c[:, max_harmonic]
     e_n = np.ones_like(e1)
+    # c_n e_n and c_−n conj(e_n) as one product per order: c_−n conj(e) = conj(conj(c_−n) e) bit for bit (the
+    # complex product of conjugates is the conjugate of the product: the same real products, negated exactly).
+    pair = np.empty((2,) + e1.shape, dtype=complex)
+    coef = np.stack([c[:, max_harmonic + 1:], np.conj(c[:, max_harmonic - 1::-1])])  # (2, K, M, 1…): c_n, conj(c_−n)
     for order in range(1, max_harmonic + 1):
-        e_n = e_n * e1
-        m += c[:, max_harmonic + order] * e_n + c[:, max_harmonic - order] * np.conj(e_n)
+        np.multiply(e_n, e1, out=e_n)  # e_n = e_n · e1
+        np.multiply(coef[:, :, order - 1], e_n, out=pair)
+        np.conjugate(pair[1], out=pair[1])
+        pair[0] += pair[1]
+        m += pair[0]
     return m
 
 

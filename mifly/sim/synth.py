@@ -234,9 +234,16 @@ def adc_quantize(iq: np.ndarray, dc_offset_codes=0.0, *, gain_imbalance: float =
     i = x.real
     q = (1.0 + gain_imbalance) * (x.imag * np.cos(phase_imbalance_rad) + x.real * np.sin(phase_imbalance_rad))
     mid = float(2 ** (bits - 1))
-    iq_codes = np.stack([i + dc[:, 0, None, None], q + dc[:, 1, None, None]], axis=2) + mid  # (R, C, 2, N)
-    codes = np.clip(np.rint(iq_codes), 0, 2 ** bits - 1).astype(np.uint16)
-    return np.ascontiguousarray(np.transpose(codes, (1, 0, 2, 3)))
+    # (i + dc_I) + mid and (q + dc_Q) + mid, rounded and clipped, written straight in wire order (C, R, 2, N).
+    R, C, N = x.shape
+    iq_codes = np.empty((C, R, 2, N))
+    by_rx = iq_codes.transpose(1, 0, 2, 3)  # (R, C, 2, N) view
+    np.add(i, dc[:, 0, None, None], out=by_rx[:, :, 0])
+    np.add(q, dc[:, 1, None, None], out=by_rx[:, :, 1])
+    iq_codes += mid
+    np.rint(iq_codes, out=iq_codes)
+    np.clip(iq_codes, 0, 2 ** bits - 1, out=iq_codes)
+    return iq_codes.astype(np.uint16)
 
 
 class FrameSynthesizer:
