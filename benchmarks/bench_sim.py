@@ -1,5 +1,6 @@
-"""Simulator throughput: frames/s of FrameSynthesizer at the default chirp config (one core), and the demo's
-wall time. Run: .venv/bin/python benchmarks/bench_sim.py
+"""Simulator throughput: ms/frame of FrameSynthesizer in the rehearsal's configuration (what each emulated board
+synthesizes in real time every 11 ms), frames/s at the default chirp config (one core), and the demo's wall time.
+Run: .venv/bin/python benchmarks/bench_sim.py
 """
 import os
 
@@ -21,7 +22,32 @@ def frames_per_s(scenario: Scenario, n: int = 400) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def rehearsal_ms_per_frame(n: int = 300, repeats: int = 7) -> tuple[float, float]:
+    """``(best, median)`` ms/frame over ``repeats`` runs of ``n`` frames: the default rehearsal flight
+    (``flight_for(0, 20.0)``), radar H, the board emulator's default chirp config, a frame every 11 ms."""
+    from mifly.field.rehearsal import flight_for
+    from radar_hal.emulator import Position2GoEmulator
+
+    scenario, trajectory, _ = flight_for(0, 20.0)
+    synth = FrameSynthesizer(scenario, trajectory, radar="H")
+    cfg = Position2GoEmulator(lambda *a: None, clock=time.monotonic).chirp_config()
+    for k in range(20):  # warm-up
+        synth(cfg, k, 0.011 * k)
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(n):
+            synth(cfg, k, 0.011 * k)
+        runs.append((time.perf_counter() - t0) / n * 1e3)
+    runs.sort()
+    return runs[0], runs[len(runs) // 2]
+
+
 def main():
+    best, med = rehearsal_ms_per_frame()
+    print("FrameSynthesizer, rehearsal flight (flight_for(0, 20 s), radar H, emulator chirp config), 1 thread:")
+    print(f"  {best:.3f} ms/frame best of 7 x 300 frames (median {med:.3f}); {1e3 / best:.0f} frames/s; "
+          f"{best / 11.0:.0%} of the 11 ms frame interval")
     full = frames_per_s(Scenario())
     ideal = frames_per_s(Scenario(noise_free=True))
     print("FrameSynthesizer, default config (16 chirps x 64 samples x 2 RX), 1 thread:")
