@@ -5,6 +5,7 @@ All functions are pure and vectorized. Amplitudes are in ADC codes (the complex 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -23,10 +24,14 @@ BACKLOBE_POWER = 1e-3
 def pattern_power_gain(cos_off_boresight, beamwidth_deg: float) -> np.ndarray:
     """One-way power gain, 1 on boresight: ``max(cos θ, 0)^q`` with q set by the half-power beamwidth, floored at
     ``BACKLOBE_POWER``. ``cos_off_boresight`` any shape."""
-    half = math.radians(beamwidth_deg) / 2.0
-    q = math.log(0.5) / math.log(math.cos(half))
     c = np.clip(np.asarray(cos_off_boresight, dtype=float), 0.0, 1.0)
-    return np.maximum(c ** q, BACKLOBE_POWER)
+    return np.maximum(c ** _pattern_exponent(beamwidth_deg), BACKLOBE_POWER)
+
+
+@lru_cache(maxsize=16)
+def _pattern_exponent(beamwidth_deg: float) -> float:
+    half = math.radians(beamwidth_deg) / 2.0
+    return math.log(0.5) / math.log(math.cos(half))
 
 
 def polarization_coupling(los_unit, e_radar, p_antenna, isolation_db: float) -> np.ndarray:

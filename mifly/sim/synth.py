@@ -65,9 +65,13 @@ def fmcw_if(config: ChirpConfig, t_fast_s: np.ndarray, tau_s: np.ndarray) -> np.
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(x, axis=-1)`` of a real array by the same operations (``sqrt`` of the reduced squares, bit
-    for bit) without its dispatch, which costs more than the arithmetic on the simulator's small arrays."""
-    return np.sqrt(np.add.reduce(x * x, axis=-1))
+    """``np.linalg.norm(x, axis=-1)`` of a real (..., 3) array, bit for bit: ``sqrt((x² + y²) + z²)``, the order of
+    its reduction, without its dispatch and the slow reduction along a length-3 axis."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    s = a * a
+    s += b * b
+    s += c * c
+    return np.sqrt(s, out=s)
 
 
 def two_way_delay_s(tx_pos_m: np.ndarray, point_m: np.ndarray, rx_pos_m: np.ndarray,
