@@ -21,6 +21,7 @@ with :mod:`mifly.core.attitude_motion`).
 """
 from __future__ import annotations
 
+import bisect
 import logging
 import os
 
@@ -213,24 +214,30 @@ def _resolve_kernels(config: LocalizerConfig, radar_configs: dict) -> tuple:
 
 def _pair_closest(th: np.ndarray, tv: np.ndarray, max_dt_s: float) -> list:
     """For sorted H times, the index of the closest not-yet-used sorted V time (−1 if none left), greedily in
-    H time order. A V frame is used up only by a pair within ``max_dt_s``."""
-    used = np.zeros(tv.shape[0], dtype=bool)
+    H time order. A V frame is used up only by a pair within ``max_dt_s``. (On Python floats and lists: the same
+    comparisons as numpy's float64 ones, without its per-element call overhead.)"""
+    tvl = tv.tolist()
+    n = len(tvl)
+    used = [False] * n
     out = []
-    for t in th:
-        j = int(np.searchsorted(tv, t))
+    for t in th.tolist():
+        j = bisect.bisect_left(tvl, t)  # np.searchsorted(tv, t) (side "left")
         left = j - 1
         while left >= 0 and used[left]:
             left -= 1
         right = j
-        while right < tv.shape[0] and used[right]:
+        while right < n and used[right]:
             right += 1
-        cands = [k for k in (left, right) if 0 <= k < tv.shape[0]]
-        if not cands:
+        if left < 0 and right >= n:
             out.append(-1)
             continue
-        best = min(cands, key=lambda k: abs(tv[k] - t))
-        if abs(tv[best] - t) <= max_dt_s:
+        if left < 0:
+            best = right
+        elif right >= n:
+            best = left
+        else:  # the first of the two on a tie, as min() picks it
+            best = right if abs(tvl[right] - t) < abs(tvl[left] - t) else left
+        if abs(tvl[best] - t) <= max_dt_s:
             used[best] = True
         out.append(best)
     return out
-

@@ -75,10 +75,11 @@ class FrameObserver:
                     continue
                 # observation time: the stamp minus this radar's calibrated latency (hw_docs/localizer.md §6)
                 t = np.array([frames[i].timestamp_s for i in live], dtype=float) - lat
+                xl = x[~dead] if dead.any() else x  # (no copy of the cube when every frame is live)
                 if self.config.method == "mifly":
-                    res = self._observe_ours(name, x[~dead], t)
+                    res = self._observe_ours(name, xl, t)
                 else:
-                    res = self._observe_baseline(name, x[~dead], t)
+                    res = self._observe_baseline(name, xl, t)
                 for i, r in zip(live, res):
                     out[i] = r
         return out

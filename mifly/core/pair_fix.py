@@ -288,7 +288,12 @@ def _slope_floats(t: list, p: list) -> list:
     return [sum(tc[i] * (p[i][k] - pm[k]) for i in range(n)) / den for k in range(3)]
 
 
+_add = np.add.reduce
+
+
 def _slope(t: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Least-squares slope of ``p (n, 3)`` against ``t (n,)``."""
-    tc = t - t.mean()
-    return (tc[:, None] * (p - p.mean(axis=0))).sum(axis=0) / max(float(tc @ tc), 1e-12)
+    """Least-squares slope of ``p (n, 3)`` against ``t (n,)`` (float64). The means as ``ndarray.mean`` computes
+    them (``np.add.reduce`` divided by the count), without its per-call overhead: the same numbers bit for bit."""
+    n = t.shape[0]
+    tc = t - _add(t) / n
+    return _add(tc[:, None] * (p - _add(p, axis=0) / n), axis=0) / max(float(tc @ tc), 1e-12)

@@ -125,5 +125,5 @@ def check_frame(st: RadarSetup, frame, where: str) -> None:
     if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not math.isfinite(t):
         raise ValueError(f"{where}.timestamp_s must be a finite number, got {t!r}")
     codes = frame.codes
-    if codes.size and (codes.min() < 0 or codes.max() > ADC_MAX_CODE):
+    if codes.size and ((codes.dtype.kind != "u" and codes.min() < 0) or codes.max() > ADC_MAX_CODE):
         raise ValueError(f"{where}.codes must be 12-bit ADC codes 0…{ADC_MAX_CODE}")

@@ -416,16 +416,23 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
     T = trT.shape[0]
     half = 0.5 * (N - 1)
     Mt = np.empty((W, 2 * N), np.float32)
+    # exp(jθ n_c) by running products from exp(−jθ (N−1)/2) (double precision: ~N ulp, far below complex64's);
+    # the C recurrences advanced side by side (independent chains: they overlap in the pipeline)
+    wr = np.empty(C)
+    wi = np.empty(C)
+    zr = np.empty(C)
+    zi = np.empty(C)
     for c in range(C):
-        # exp(jθ n_c) by running products from exp(−jθ (N−1)/2) (double precision: ~N ulp, far below complex64's)
         th = 2.0 * math.pi / N * kappa_all[c]
         m = col_mask[c]
-        wr, wi = math.cos(th), math.sin(th)
-        zr, zi = m * math.cos(th * half), -m * math.sin(th * half)
-        for n in range(N):
-            Mt[c, n] = zr
-            Mt[c, N + n] = zi
-            zr, zi = zr * wr - zi * wi, zr * wi + zi * wr
+        wr[c], wi[c] = math.cos(th), math.sin(th)
+        zr[c], zi[c] = m * math.cos(th * half), -m * math.sin(th * half)
+    for n in range(N):
+        for c in range(C):
+            a, b = zr[c], zi[c]
+            Mt[c, n] = a
+            Mt[c, N + n] = b
+            zr[c], zi[c] = a * wr[c] - b * wi[c], a * wi[c] + b * wr[c]
     for d in range(nd):  # d/dκ: times j g_n
         for n in range(N):
             Mt[C + d, n] = -g[n] * Mt[d, N + n]
@@ -737,9 +744,11 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             allowed = allowed0 if r == 0 else allowed1
             for i in range(L):
                 v = Sr[i]
-                ok = v > Sr[(i - 1) % L] and v >= Sr[(i + 1) % L] and allowed[i] and v > threshold
-                if r and near[i]:
-                    ok = False
+                left = Sr[i - 1] if i > 0 else Sr[L - 1]  # circular neighbours
+                right = Sr[i + 1] if i + 1 < L else Sr[0]
+                ok = (v > left) & (v >= right) & allowed[i] & (v > threshold)
+                if r:
+                    ok = ok & (not near[i])
                 score[i] = v if ok else -1.0
             # the round's per_round largest scores, strongest first
             for j in range(per_round):
@@ -951,36 +960,56 @@ def _frames(x, km, steer_idx, steerings, kb_lo, kb_hi, tol_bins, pad, n_rx, K_ma
 @_jit
 def _prepare(codes, iq_sign, out, b):
     """Frame ``codes (chirps, rx, 2, samples)`` (I, Q ADC codes) → ``out[b] (rx, chirps, samples)`` complex, each
-    chirp's mean removed, conjugated for ``iq_sign`` −1; returns whether every chirp was constant (a dead frame)."""
+    chirp's mean removed, conjugated for ``iq_sign`` −1; returns whether every chirp was constant (a dead frame).
+    The sums are integer (exact, as the float sums of integer codes are) and the loops branch-free."""
     M, R, _, N = codes.shape
-    dead = True
+    live = False
+    sgn = -1.0 if iq_sign == -1 else 1.0
     for m in range(M):
         for r in range(R):
-            si = 0.0
-            sq = 0.0
+            si = 0
+            sq = 0
             for n in range(N):
                 si += codes[m, r, 0, n]
                 sq += codes[m, r, 1, n]
             mi = si / N
             mq = sq / N
+            nz = False
             for n in range(N):
                 vi = codes[m, r, 0, n] - mi
                 vq = codes[m, r, 1, n] - mq
-                if vi != 0.0 or vq != 0.0:
-                    dead = False
-                out[b, r, m, n] = complex(vi, vq if iq_sign != -1 else -vq)
-    return dead
+                nz |= (vi != 0.0) | (vq != 0.0)
+                out[b, r, m, n] = complex(vi, sgn * vq)
+            live |= nz
+    return not live
+
+
+@_jit
+def _prepare_all(codes, iq_sign, out, dead):
+    """:func:`_prepare` of every frame of ``codes (B, chirps, rx, 2, samples)`` into ``out (B, rx, chirps,
+    samples)``, whether each is dead into ``dead (B,)``."""
+    for b in range(codes.shape[0]):
+        dead[b] = _prepare(codes[b], iq_sign, out, b)
+
+
+#: The code types the compiled preparation is specialised for (:func:`warm_up` compiles each); others are
+#: widened to int64 first (the codes are integers: exact).
+CODE_DTYPES = (np.dtype(np.uint16), np.dtype(np.int16), np.dtype(np.int32), np.dtype(np.int64))
 
 
 def prepare_frames(codes: list, iq_sign: int):
     """:func:`mifly.core.dsp.spectra.prepare_cube` of frames' ``codes (chirps, rx, 2, samples)`` (all of one
     shape) straight from the ADC codes: ``(x (B, rx, chirps, samples) complex128, dead (B,) bool)`` — ``dead``
     where a frame's every chirp is constant (``prepare_cube``'s all-zero test). The codes are integers, so the
-    means and differences are exact and the cube is ``prepare_cube``'s bit for bit."""
+    means and differences are exact and the cube is ``prepare_cube``'s bit for bit. One compiled call for the
+    batch (the codes stacked: mixed integer types widen, exactly)."""
     M, R, _, N = codes[0].shape
+    stacked = np.stack(codes)
+    if stacked.dtype not in CODE_DTYPES:
+        stacked = stacked.astype(np.int64)
     out = np.empty((len(codes), R, M, N), np.complex128)
-    dead = np.array([_prepare(np.ascontiguousarray(c), int(iq_sign), out, b) for b, c in enumerate(codes)],
-                    dtype=bool)
+    dead = np.empty(len(codes), dtype=np.bool_)
+    _prepare_all(stacked, int(iq_sign), out, dead)
     return out, dead
 
 
@@ -989,8 +1018,9 @@ def prepare_pair(codes_h: np.ndarray, codes_v: np.ndarray, iq_sign: int):
     True when either frame is."""
     M, R, _, N = codes_h.shape
     out = np.empty((2, R, M, N), np.complex128)
-    dead_h = _prepare(np.ascontiguousarray(codes_h), int(iq_sign), out, 0)
-    dead_v = _prepare(np.ascontiguousarray(codes_v), int(iq_sign), out, 1)
+    ch, cv = (np.ascontiguousarray(c if c.dtype in CODE_DTYPES else c.astype(np.int64)) for c in (codes_h, codes_v))
+    dead_h = _prepare(ch, int(iq_sign), out, 0)
+    dead_v = _prepare(cv, int(iq_sign), out, 1)
     return out, bool(dead_h or dead_v)
 
 
@@ -1188,7 +1218,8 @@ def warm_up() -> float:
     steering = np.exp(-2j * np.pi / N * nc[:, None, None] * kap[None]).astype(np.complex64)
     sp = sideband_pair(x, np.array([3.0]), 0.5, 2.0, 2, 0.5, pad, 4, 3.0, 2.0, 0, 1, 2, 2, 2.0, 0.3, steering)
     record_numbers(sp, np.ones((1, len(RECORD_CONSTANTS))), 0.5, 2.0, 0.5, 1.5, True, 3e8)
-    for dtype in (np.uint16, np.int16, np.int32, np.int64):  # the code types a RadarFrame may carry
+    for dtype in CODE_DTYPES:  # the code types a RadarFrame may carry (others are widened to int64)
         prepare_pair(np.zeros((2, 2, 2, N), dtype), np.zeros((2, 2, 2, N), dtype), 1)
+        prepare_frames([np.zeros((2, 2, 2, N), dtype)], 1)
     power_spectrum(x[0], N * pad)
     return time.perf_counter() - t0
