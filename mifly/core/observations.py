@@ -294,16 +294,39 @@ class FrameObserver:
                     lambda b: f"{rng[b]:.3f} m, window {c.min_range_m:g}–{c.max_range_m:g} m")]
         checks += list(extra_checks)
         det = np.full(t.shape, np.nan) if detection_statistic is None else detection_statistic
+        B = t.shape[0]
         out = []
-        for b in range(t.shape[0]):
-            failed = next(((why, detail) for bad, why, detail in checks if bad[b]), None)
-            if failed is not None:
-                out.append(NoFix.of(float(t[b]), names[b], failed[0], failed[1](b)))
+        if B < 8:  # a pair or a few frames: per frame (the batch form's fixed cost is more than it saves)
+            for b in range(B):
+                failed = next(((why, detail) for bad, why, detail in checks if bad[b]), None)
+                if failed is not None:
+                    out.append(NoFix.of(float(t[b]), names[b], failed[0], failed[1](b)))
+                    continue
+                out.append(RadarObservation(
+                    radar=names[b], t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
+                    angle_rad=float(np.arcsin(s[b])), snr_db=float(snr[b]), snr_post_fft_db=float(snr_post[b]),
+                    f_mod_measured_hz=float(f_mod_meas[b]), range_rx_m=np.array(rng_rx[b], dtype=float),
+                    radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]),
+                    var_sin=float(var_sin[b]), detection_ratio=float(det[b])))
+            return out
+        # a batch: the first failing check of every frame at once (in the checks' order), then one record per
+        # frame from Python floats (tolist: the same values as float() of each element; np.arcsin elementwise the
+        # same as of each element, its argument zeroed only where "no physical angle" fails)
+        bad = np.zeros((len(checks), B), dtype=bool)
+        for i, chk in enumerate(checks):
+            bad[i] = chk[0]
+        first = np.where(bad.any(axis=0), bad.argmax(axis=0), -1).tolist()
+        angle = np.arcsin(np.where(np.abs(s) > 1.0, 0.0, s))
+        cols = [np.asarray(v, dtype=float).tolist() for v in (t, rng, s, angle, snr, snr_post, f_mod_meas, velocity,
+                                                               var_range, var_sin, det)]
+        rx = np.array(rng_rx, dtype=float)
+        for b, (tb, rb, sb, ab, snb, spb, fb, vb, vrb, vsb, db) in enumerate(zip(*cols)):
+            k = first[b]
+            if k >= 0:
+                out.append(NoFix.of(tb, names[b], checks[k][1], checks[k][2](b)))
                 continue
             out.append(RadarObservation(
-                radar=names[b], t_s=float(t[b]), range_m=float(rng[b]), sin_angle=float(s[b]),
-                angle_rad=float(np.arcsin(s[b])), snr_db=float(snr[b]), snr_post_fft_db=float(snr_post[b]),
-                f_mod_measured_hz=float(f_mod_meas[b]), range_rx_m=np.array(rng_rx[b], dtype=float),
-                radial_velocity_m_s=float(velocity[b]), var_range_m2=float(var_range[b]), var_sin=float(var_sin[b]),
-                detection_ratio=float(det[b])))
+                radar=names[b], t_s=tb, range_m=rb, sin_angle=sb, angle_rad=ab, snr_db=snb, snr_post_fft_db=spb,
+                f_mod_measured_hz=fb, range_rx_m=rx[b].copy(), radial_velocity_m_s=vb, var_range_m2=vrb,
+                var_sin=vsb, detection_ratio=db))
         return out
