@@ -220,17 +220,19 @@ class PairFixer:
         else:
             rpy = np.stack(matrix_to_euler(R), axis=-1)
             quat = matrix_to_quat(R)
-        for n, k in enumerate(good):
-            if inconsistent[n]:
-                out[k] = NoFix.of(float(t_fix[n]), "pair", "anchor direction inconsistent",
+        # per fix from Python scalars (tolist: the same values as indexing each element)
+        for n, (k, t_n, bad_n, cov_n) in enumerate(zip(good, t_fix.tolist(), inconsistent.tolist(),
+                                                        covered.tolist())):
+            if bad_n:
+                out[k] = NoFix.of(t_n, "pair", "anchor direction inconsistent",
                                   f"s_H² + s_V² exceeds 1 by {excess[n]:.3f} (noise σ {sig[n]:.3f})")
-            elif not covered[n]:
-                out[k] = NoFix.of(float(t_fix[n]), "pair", "IMU log does not cover the fix time",
+            elif not cov_n:
+                out[k] = NoFix.of(t_n, "pair", "IMU log does not cover the fix time",
                                   f"IMU log [{imu.t_s[0]:.4f}, {imu.t_s[-1]:.4f}] s, fix time {t_imu[n]:.4f} s "
                                   "(fix time + imu_time_offset_s)")
             else:
                 oh, ov = obs[n]
-                out[k] = PoseFix(t_s=float(t_fix[n]), position_m=pos[n].copy(), R_df_a=R[n].copy(),
+                out[k] = PoseFix(t_s=t_n, position_m=pos[n].copy(), R_df_a=R[n].copy(),
                                  rpy_rad=rpy[n].copy(), quat_wxyz=quat[n].copy(), anchor_in_body_m=p_df[n].copy(),
                                  covariance_m2=cov_a[n].copy(), snr_db={"H": oh.snr_db, "V": ov.snr_db},
                                  observations={"H": oh, "V": ov}, method=c.method)

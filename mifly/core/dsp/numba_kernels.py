@@ -6,11 +6,21 @@ hw_docs/localizer.md §8.4).
 
 Why: one frame pair at a time the numpy path is about 1500 Python and numpy calls a fix (cProfile) on arrays of a
 few thousand elements, and their per-call overhead is most of its cost. Compiled, the same steps run as loops over
-each frame's own arrays (the large products through BLAS, the FFTs by a radix-2 kernel on split real/imaginary
-rows), in the same precision as the reference: complex64 / float32 for the products on the data, float64 for the
-small systems. The numbers agree with the reference to rounding (the FFTs, products and exponentials round
-differently); ``tests/test_fast_fix.py`` holds every fix to the numpy path within 0.1 mm and 0.01° and the NoFix
-decisions identical, and each kernel to its numpy counterpart.
+each frame's own arrays, in the same precision as the reference: complex64 / float32 for the products on the data,
+float64 for the small systems. Most of a frame's time is its joint fits (a relaxation pass per CLEAN round and
+the final fit), then the detection scan's product and the FFTs. The fits' two large products (data products,
+CLEAN residual) and the scan go through BLAS; everything small is loops — the Gram matrix, and the float64 systems
+(≤ 14 unknowns) by one elimination (:func:`_solve_inplace`) instead of LAPACK's inverse, whose per-call copies
+and workspace cost more than the arithmetic at these sizes. The FFTs are a radix-2 kernel on one float32 array
+``(L, 2·rows)`` (each row the transforms' real parts, then their imaginary parts: the butterflies vectorize
+across the transforms); data come to it transposed (the CLEAN residual is produced in that layout), and with at
+most half the length in data its loader does the first butterfly stage. The few loops that are sums of products
+(detrend, trend projection, Gram matrix, spectrum powers, each sideband's own spectrum) are compiled with
+reassociation allowed (:func:`_jit_reduce`: ``fastmath`` ``reassoc``/``contract`` only, no NaN / inf
+assumptions) so they vectorize; only the order of their rounding changes. The numbers agree with the reference to
+rounding (the FFTs, products, sums and exponentials round differently); ``tests/test_fast_fix.py`` holds every
+fix to the numpy path within 0.1 mm and 0.01° and the NoFix decisions identical, and each kernel to its numpy
+counterpart.
 
 numba is optional: :data:`AVAILABLE` is False when it cannot be imported (then :data:`STATUS` says why and the
 localizer runs the numpy path). The kernels are compiled with ``cache=True`` (the machine code is kept on disk
@@ -20,7 +30,7 @@ two (:func:`supports`); other configurations take the numpy path.
 
 Array shapes (B frames, Q = R·M blocks of N samples, L = N·pad): see :func:`sideband_pair`.
 
-This file is longer than the project's ~600-line guide (≈ 950 lines) because it is the compiled counterpart of
+This file is longer than the project's ~600-line guide (≈ 1250 lines) because it is the compiled counterpart of
 three numpy modules at once (``sideband``, ``tones``, and the numbers of ``observations``' records) and numba
 compiles and caches per module: one file keeps the kernels that call one another in one compile and one cache
 entry set, beside the wrappers that hold their numpy references' signatures.
@@ -812,10 +822,6 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     for c in range(C):
         for q in range(Q):
             amp[c, q] = complex(amp_s[c, q], amp_s[c, Q + q])
-    resid = np.empty((Q, N), np.complex64)
-    for q in range(Q):
-        for n in range(N):
-            resid[q, n] = complex(res_split[q, n], res_split[Q + q, n])
 
     # ---- outputs (sideband._pair_outputs)
     for s in range(2):
@@ -823,8 +829,12 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
         for g in range(n_rx):
             o_kappa_rx[s, g] = kappa[s] + dk_rx[s, g]
     o_nint[0] = n_valid
+    rT = np.empty((N, 2 * Q), np.float32)  # the residual transposed, the FFT's layout
+    for q in range(2 * Q):
+        for n in range(N):
+            rT[n, q] = res_split[q, n]
     zN = np.empty((N, 2 * Q), np.float32)
-    _fft_rows(resid, revN, twrN, twiN, zN)  # Fr, (N, 2Q) split
+    _fft_cols(rT, revN, twrN, twiN, zN)  # Fr, (N, 2Q) split
     Pr = np.empty(N)
     _row_power(zN, Pr)
     noise = _quantile(Pr, 0.5) / (g_median * Q)
@@ -834,16 +844,17 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
     rsq = 0.0
     for q in range(Q):
         for n in range(N):
-            v = resid[q, n]
-            rsq += v.real * v.real + v.imag * v.imag
+            vr = res_split[q, n]
+            vi = res_split[Q + q, n]
+            rsq += vr * vr + vi * vi
     noise_scan = N * rsq / (Q * (N - n_cols))
     o_noise_scan[0] = noise_scan
-    y = resid.copy()
+    y = np.empty((Q, N), np.complex64)  # the residual plus the sidebands
     for q in range(Q):
         a0 = np.complex64(amp[0, q])
         a1 = np.complex64(amp[1, q])
         for n in range(N):
-            y[q, n] += A[0, n] * a0 + A[1, n] * a1
+            y[q, n] = np.complex64(complex(res_split[q, n], res_split[Q + q, n])) + (A[0, n] * a0 + A[1, n] * a1)
     Y = np.dot(y, steering)  # (Q, 2G)
     G2 = steering.shape[1]
     G = G2 // 2
@@ -917,10 +928,13 @@ def _own_spectra(zN, zC, amp_s, a2, Pr, res_split, Mt, kappa, o_own_bins, o_own_
         th = -2.0 * math.pi / N * kappa[s]
         aer = 0.0
         aei = 0.0
+        # exp(jθ n_c) by running products from exp(−jθ (N−1)/2), in double precision (as the columns)
+        wr, wi = math.cos(th), math.sin(th)
+        zr, zi = math.cos(th * half_n), -math.sin(th * half_n)
         for n in range(N):
-            ph = th * (n - half_n)
-            er[n] = math.cos(ph)
-            ei[n] = math.sin(ph)
+            er[n] = zr
+            ei[n] = zi
+            zr, zi = zr * wr - zi * wi, zr * wi + zi * wr
             mr = Mt[s, n]
             mi = Mt[s, N + n]
             aer += mr * er[n] - mi * ei[n]
