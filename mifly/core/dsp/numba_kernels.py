@@ -399,11 +399,11 @@ def _solve_inplace(A, B):
 
 
 @_jit
-def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mode, groups, res_out):
+def _joint_fit(XsT, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mode, groups, res_out):
     """:func:`mifly.core.dsp.tones._joint_fit` for one frame, on split real/imaginary arrays.
 
-    ``Xs (2N, 2Q)`` float32 the detrended data transposed as ``[[re, im], [im, −re]]`` (one real product gives
-    ``x · conj(columns)``), ``xs_split`` float32 the data the residual is taken from: for ``mode`` 1 Hann-windowed
+    ``XsT (2Q, 2N)`` float32 the detrended data as ``[[re, im], [im, −re]]`` (rows: the blocks' real parts,
+    then their imaginary parts; one real product gives ``x · conj(columns)``), ``xs_split`` float32 the data the residual is taken from: for ``mode`` 1 Hann-windowed
     and transposed, ``(N, 2Q)`` (row n: the blocks' real parts, then their imaginary parts), for 2 plain,
     ``(2Q, N)`` (rows: re then im), tones ``kappa_all (C,)`` bins with ``col_mask (C,)``, derivative
     columns of the first ``nd`` tones, ``trT (T, N)`` the trend basis transposed, ``g (N,)`` ``2π n_c / N``,
@@ -418,7 +418,7 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
     The two large products (Gram matrix, data products) and the residual go through BLAS; the small float64
     systems (C ≤ 14 unknowns) are solved and multiplied by loops (:func:`_solve_inplace`): at these sizes BLAS and
     LAPACK calls cost more in their own overhead than in arithmetic."""
-    N2, Q2 = Xs.shape
+    Q2, N2 = XsT.shape
     N = N2 // 2
     Q = Q2 // 2
     C = kappa_all.shape[0]
@@ -451,7 +451,7 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
         _trend_project(Mt, trT)  # on re and im alike
     gram32 = np.empty((W, W), np.float32)
     _gram(Mt, gram32)  # Re([A D]ᴴ[A D]) (real: tones.py)
-    XA32 = np.dot(Mt, Xs)  # (W, 2Q): x · conj(columns), re then im
+    XAT = np.dot(XsT, Mt.T)  # (2Q, W): x · conj(columns), re then im (this orientation: sgemm's quicker one)
     # the amplitudes G⁻¹ Aᴴx and (for the joint step) G⁻¹ AᴴD from one elimination: right-hand sides side by side
     n_rhs = 2 * Q + (nd if groups == 0 else 0)
     G = np.empty((C, C))
@@ -461,7 +461,7 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
             G[i, j] = gram32[i, j]
         G[i, i] += 1e-9 * N
         for q in range(2 * Q):
-            rhs[i, q] = XA32[i, q]
+            rhs[i, q] = XAT[q, i]
         if groups == 0:
             for d in range(nd):
                 rhs[i, 2 * Q + d] = gram32[i, C + d]
@@ -516,7 +516,7 @@ def _joint_fit(Xs, xs_split, kappa_all, col_mask, nd, trT, g, hann, max_step, mo
     DHR = np.empty(2 * Q)
     for d in range(nd):
         for q in range(2 * Q):
-            DHR[q] = XA32[C + d, q]
+            DHR[q] = XAT[q, C + d]
         for c in range(C):
             f = np.float64(gram32[C + d, c])
             for q in range(2 * Q):
@@ -596,12 +596,12 @@ def _detrend_rows(xs, trT):
 
 
 @_jit
-def _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trT, g, hann,
+def _relax_pass(XsT, xwT, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_steps, trT, g, hann,
                 max_step, wresid, need_resid):
     """:meth:`mifly.core.dsp.sideband._FitState.relax_pass` for one frame, in place; the windowed residual of
     its first step into ``wresid (N, 2Q)`` (:func:`_joint_fit`'s mode 1, from the windowed data ``xwT (N, 2Q)``)
     when ``need_resid`` (a next CLEAN round will look at it)."""
-    N = Xs.shape[0] // 2
+    N = XsT.shape[1] // 2
     # Only the valid tones are columns: an invalid slot's column would be masked to zero, and a zero column adds
     # exact zeros to every product, nothing to the amplitudes and no step (tones._joint_fit's col_mask), so leaving
     # it out gives the same fit for less work (5–8 of the 12 slots are valid in a typical frame).
@@ -619,7 +619,7 @@ def _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, nk, newton_
     mask = np.ones(C)
     for i in range(newton_steps):
         mode = 1 if (i == 0 and need_resid) else 0
-        _, _, dk, _ = _joint_fit(Xs, xwT, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
+        _, _, dk, _ = _joint_fit(XsT, xwT, k_all, mask, C, trT, g, hann, max_step, mode, 0, wresid)
         k_all = k_all + dk
     for s in range(2):
         kappa[s] = min(max(k_all[s], kappa0[s] - 0.5), kappa0[s] + 0.5)
@@ -658,21 +658,22 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             xs_split[Q + q, n] = v.imag
     if T:
         _detrend_rows(xs_split, trT)
-    # the split forms the fits use: Xs = [[re, im], [im, −re]] transposed; the Hann-windowed data transposed
-    # (N, 2Q), the FFT's layout
-    Xs = np.empty((2 * N, 2 * Q), np.float32)
+    # the split forms the fits use: XsT = [[re, im], [im, −re]] (rows from xs_split's); the Hann-windowed data
+    # transposed (N, 2Q), the FFT's layout
+    XsT = np.empty((2 * Q, 2 * N), np.float32)
+    for q in range(Q):
+        for n in range(N):
+            vr = xs_split[q, n]
+            vi = xs_split[Q + q, n]
+            XsT[q, n] = vr
+            XsT[q, N + n] = vi
+            XsT[Q + q, n] = vi
+            XsT[Q + q, N + n] = -vr
     xwT = np.empty((N, 2 * Q), np.float32)
     for n in range(N):
         h = hann[n]
-        for q in range(Q):
-            vr = xs_split[q, n]
-            vi = xs_split[Q + q, n]
-            Xs[n, q] = vr
-            Xs[n, Q + q] = vi
-            Xs[N + n, q] = vi
-            Xs[N + n, Q + q] = -vr
-            xwT[n, q] = vr * h
-            xwT[n, Q + q] = vi * h
+        for q in range(2 * Q):
+            xwT[n, q] = xs_split[q, n] * h
     zL = np.empty((L, 2 * Q), np.float32)
     S = np.empty(L)
     _power_cols(xwT, revL, twrL, twiL, zL, S)
@@ -788,10 +789,10 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             if r and not any_found:
                 break
             used = (r + 1) * per_round
-            _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+            _relax_pass(XsT, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
                         max_step, wresid, r < rounds - 1)
     for _ in range(relax_iters + (0 if K else 2)):
-        _relax_pass(Xs, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
+        _relax_pass(XsT, xwT, kappa, kappa0, kappa_int, kappa_det, valid, used, newton_steps, trT, gfac, hann,
                     max_step, wresid, False)
 
     # ---- the final fit: amplitudes, residual and each sideband's step on each RX alone
@@ -813,7 +814,7 @@ def _frame(x, km, kb_lo, kb_hi, tol_bins, pad, n_rx, K_max, rounds, per_round, i
             i += 1
     mask = np.ones(C)
     res_split = np.empty((2 * Q, N), np.float32)
-    Mt, amp_s, _, dk_rx = _joint_fit(Xs, xs_split, k_all, mask, 2, trT, gfac, hann, max_step, 2, n_rx, res_split)
+    Mt, amp_s, _, dk_rx = _joint_fit(XsT, xs_split, k_all, mask, 2, trT, gfac, hann, max_step, 2, n_rx, res_split)
     A = np.empty((2, N), np.complex64)  # the sidebands' (trend-projected) columns
     for s in range(2):
         for n in range(N):
