@@ -181,3 +181,15 @@ if __name__ == "__main__":
     if sys.argv[1:2] != ["--write"]:
         sys.exit("usage: tests/test_sim_speed_identity.py --write   (with the reference simulator on PYTHONPATH)")
     write_fixture()
+
+
+def test_a_trajectory_with_motion_of_its_own_is_synthesized_from_it():
+    """The synthesizer's fast pose evaluates the generated sinusoids; a subclass that moves otherwise (a bench's
+    tripod, a sampled flight) must get its own pose: the bench calibration's stations are such motions."""
+    from calibration.bench import PROCEDURE, station_motion
+
+    motion = station_motion(PROCEDURE[0], (0.0, 1.5, 0.0))
+    t = np.linspace(0.0, motion.duration_s, 64).reshape(4, 16)
+    fast, slow = motion._pose_of_finite(t), motion.pose(t)
+    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+    assert np.ptp(slow[1][..., 0, 0]) > 0.01  # it really turns (the base class's terms would hold it still)

@@ -158,7 +158,11 @@ class Trajectory:
 
     def _pose_of_finite(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`pose` for a float array ``t`` the caller knows to be finite (the frame synthesizer's sample
-        times): the same operations, without checking ``t`` twice more."""
+        times): the same operations, without checking ``t`` twice more. A subclass with motion of its own (a
+        bench's tripod, a sampled flight: ``pose``, ``position`` or ``rpy`` overridden) gets its own ``pose``."""
+        cls = type(self)
+        if cls.pose is not Trajectory.pose or cls.position is not Trajectory.position or cls.rpy is not Trajectory.rpy:
+            return self.pose(t)
         omega, phase, pos_cols, rpy_cols = self._pose_terms
         sines = np.sin(t[..., None] * omega + phase)  # each distinct sinusoid once
         rpy = self.rpy_center_rad + sines[..., rpy_cols] @ self._rpy_terms[2]
