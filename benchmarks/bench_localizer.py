@@ -7,7 +7,8 @@ harmonics, cross-pol, free-running radars). Measures
 * batch: ``Localizer.run`` over a whole flight → fixes per second;
 * one fix at a time: ``Localizer.fix`` per pair → fixes per second and latency percentiles;
 
-and prints the accuracy of the same fixes for context. BLAS threads are pinned to one (set before numpy loads).
+and prints the accuracy of the same fixes for context, and where the compiled batch spends its time (one more
+``run`` with the estimator kernel and the batch path's other parts timed inside: µs per pair). BLAS threads are pinned to one (set before numpy loads).
 "mifly" is ours with ``kernels="numpy"`` (the reference implementation), "mifly-numba" the same estimator
 compiled (``kernels="numba"``, :mod:`mifly.core.dsp.numba_kernels`; compiled or loaded from numba's cache by
 ``Localizer.warm_up`` before timing); without numba its row is the numpy path again and its status line says so.
@@ -91,28 +92,51 @@ def main() -> None:
                 no_headroom.append(clock() - t0)
             finally:
                 kernels._heap["mallopt"] = mallopt
-    # where the compiled batch spends its time: one more batch run with the kernel's entry point timed
-    kernel_share = None
+    # where the compiled batch spends its time: one more batch run with the kernel's entry point and the batch
+    # path's other parts timed (each inside the next: the estimator kernel within sideband_pair, that within
+    # observe_batch)
+    kernel_share, parts = None, {}
     if locs["mifly-numba"].kernels == "numba":
         from mifly.core.dsp import numba_kernels
+        from mifly.core.observations import FrameObserver
+        from mifly.core.pair_fix import PairFixer
 
-        inner, spent = numba_kernels._frames, [0.0]
+        timed_parts = {"kernel": (numba_kernels, "_frames"), "prepare": (numba_kernels, "prepare_frames"),
+                       "sideband_pair": (numba_kernels, "sideband_pair"),
+                       "records": (FrameObserver, "_ours_records"), "observe": (FrameObserver, "observe_batch"),
+                       "fix_pairs": (PairFixer, "fix_pairs")}
+        spent = {k: 0.0 for k in timed_parts}
+        saved = {k: getattr(o, a) for k, (o, a) in timed_parts.items()}
 
-        def timed(*a):
-            t = clock()
-            try:
-                return inner(*a)
-            finally:
-                spent[0] += clock() - t
+        def timing(key, fn):
+            def timed(*a, **kw):
+                t = clock()
+                try:
+                    return fn(*a, **kw)
+                finally:
+                    spent[key] += clock() - t
+            return timed
 
-        numba_kernels._frames = timed
+        for k, (o, a) in timed_parts.items():
+            setattr(o, a, timing(k, saved[k]))
         try:
             t0 = clock()
             locs["mifly-numba"].run(fh, fv, flight.imu)
             total = clock() - t0
         finally:
-            numba_kernels._frames = inner
-        kernel_share = spent[0] / total
+            for k, (o, a) in timed_parts.items():
+                setattr(o, a, saved[k])
+        kernel_share = spent["kernel"] / total
+        n_pairs = len(fh)
+        parts = {"estimator kernel": spent["kernel"],
+                 "sideband_pair's wrapper": spent["sideband_pair"] - spent["kernel"],
+                 "codes to cube (prepare_frames)": spent["prepare"],
+                 "observation records (numbers, checks)": spent["records"],
+                 "the rest of observe_batch": spent["observe"] - spent["sideband_pair"] - spent["prepare"]
+                 - spent["records"],
+                 "pose fixes (fix_pairs)": spent["fix_pairs"],
+                 "run's checks, pairing, the rest": total - spent["observe"] - spent["fix_pairs"]}
+        parts = {k: 1e6 * v / n_pairs for k, v in parts.items()}
     runs = max(1, args.single_repeats)
     lat = {m: np.zeros((runs, len(pairs))) for m in locs}
     for k in range(runs):
@@ -153,6 +177,7 @@ def main() -> None:
         print(f"mifly-numba batch: the compiled estimator kernel (every frame's fits, spectra and scan) takes "
               f"{100 * kernel_share:.0f} % of the batch time (one more run, timed inside); with nothing else to do "
               f"the batch would reach {n['batch_fps'] / kernel_share:.0f} pairs/s")
+        print("mifly-numba batch, per pair (that run): " + ", ".join(f"{k} {v:.0f} us" for k, v in parts.items()))
     if no_headroom:
         print(f"ours' batch without the heap headroom (glibc's default top pad): {len(outs['mifly']) / min(no_headroom):.0f} "
               f"fixes/s, x{min(no_headroom) / min(batch['mifly']):.2f} the time with it")
