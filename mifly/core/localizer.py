@@ -215,29 +215,47 @@ def _resolve_kernels(config: LocalizerConfig, radar_configs: dict) -> tuple:
 def _pair_closest(th: np.ndarray, tv: np.ndarray, max_dt_s: float) -> list:
     """For sorted H times, the index of the closest not-yet-used sorted V time (−1 if none left), greedily in
     H time order. A V frame is used up only by a pair within ``max_dt_s``. (On Python floats and lists: the same
-    comparisons as numpy's float64 ones, without its per-element call overhead.)"""
+    comparisons as numpy's float64 ones; the nearest unused V frame on either side found through skip pointers
+    over the used ones, with path compression, instead of stepping over each.)"""
     tvl = tv.tolist()
     n = len(tvl)
-    used = [False] * n
+    # left[k]: a V index ≤ k to look at next for "the largest unused index ≤ k" (−1: none); right[k] likewise for
+    # "the smallest unused index ≥ k" (n: none). Unused k points at itself.
+    left = list(range(n))
+    right = list(range(n + 1))
+
+    def unused_left(k):
+        root = k
+        while root >= 0 and left[root] != root:
+            root = left[root]
+        while k >= 0 and left[k] != k:  # path compression
+            left[k], k = root, left[k]
+        return root
+
+    def unused_right(k):
+        root = k
+        while root < n and right[root] != root:
+            root = right[root]
+        while k < n and right[k] != k:
+            right[k], k = root, right[k]
+        return root
+
     out = []
     for t in th.tolist():
         j = bisect.bisect_left(tvl, t)  # np.searchsorted(tv, t) (side "left")
-        left = j - 1
-        while left >= 0 and used[left]:
-            left -= 1
-        right = j
-        while right < n and used[right]:
-            right += 1
-        if left < 0 and right >= n:
+        lo = unused_left(j - 1)
+        hi = unused_right(j)
+        if lo < 0 and hi >= n:
             out.append(-1)
             continue
-        if left < 0:
-            best = right
-        elif right >= n:
-            best = left
+        if lo < 0:
+            best = hi
+        elif hi >= n:
+            best = lo
         else:  # the first of the two on a tie, as min() picks it
-            best = right if abs(tvl[right] - t) < abs(tvl[left] - t) else left
+            best = hi if abs(tvl[hi] - t) < abs(tvl[lo] - t) else lo
         if abs(tvl[best] - t) <= max_dt_s:
-            used[best] = True
+            left[best] = best - 1  # used
+            right[best] = best + 1
         out.append(best)
     return out
