@@ -36,6 +36,7 @@ def _fly(pattern: str, seconds: float, heading_deg: float, tmp_path, **kw):
         settings = SitlSettings(px4_build=None, seconds=seconds, pattern=pattern, anchor_heading_deg=heading_deg,
                                 gcs_url=f"udpin:127.0.0.1:{gcs}", truth_url=f"udpin:127.0.0.1:{truth}",
                                 companion_url=fake.companion_url, yaw_settle_s=0.3, settle_s=1.0,
+                                yaw_settle_window_s=1.0,
                                 calibration_file=str(cal), **{"frame_interval_s": FRAME_INTERVAL_S, **kw})
         lines = []
         result = sitl(settings, log=lines.append)
@@ -49,6 +50,9 @@ def test_square_closed_on_our_poses_goes_the_right_way(tmp_path):
     r = result.report
     assert r["placement"]["heading_true_deg"] == pytest.approx(0.0, abs=0.5)  # the fake's anchor faces north
     assert np.allclose(r["placement"]["anchor_ned_m"], [2.0, 0.0, -1.0], atol=0.02)
+    # the fake's heading holds: settled once a window of it is seen (not at the first look, not at the limit)
+    ys = r["placement"]["yaw_settle"]
+    assert ys["settled"] and 1.0 <= ys["seconds"] < 10.0 and abs(ys["moved_deg"]) < 0.2
     assert r["ev"]["first_fusion_s"] is not None and r["ev"]["first_fusion_s"] < 5.0
     assert r["ev"]["share"] > 0.8
     assert r["legs"]["legs"] >= 4 and r["legs"]["wrong_way"] == 0

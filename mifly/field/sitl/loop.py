@@ -60,7 +60,11 @@ class SitlSettings:
         record: flight recording path (None: a temporary file, removed at the end).
         seed: the simulated radars' and anchor's seed.
         settle_s: hold at the start point before the pattern begins, s.
-        yaw_settle_s: wait after PX4 answers before its heading is compared with the truth, s.
+        yaw_settle_s: wait at least this long after PX4 answers before its heading is compared with the truth, s.
+        yaw_settle_window_s, yaw_settled_deg, yaw_settle_max_s: then until PX4's heading offset from the truth has
+            changed by less than ``yaw_settled_deg`` over the last ``yaw_settle_window_s``, at most
+            ``yaw_settle_max_s`` in all (PX4's EKF2 was measured still turning 2.5° between 8 and 30 s after
+            start-up, with the declination set for an anchor at 210°; hw_docs/sitl.md §3).
         calibration_file: the drone's calibration file ``mifly run`` is given (required; ``mifly sitl`` writes the
             simulated drone's true calibration, as ``mifly rehearse`` gives its localizer).
         run_foxglove: ``[HOST:]PORT`` for ``mifly run --foxglove`` (its live view), or None.
@@ -83,6 +87,9 @@ class SitlSettings:
     seed: int = 0
     settle_s: float = 5.0
     yaw_settle_s: float = 8.0
+    yaw_settle_window_s: float = 5.0
+    yaw_settled_deg: float = 0.2
+    yaw_settle_max_s: float = 60.0
     attitude_rate_hz: float = 200.0
     truth_rate_hz: float = 100.0
     plot: str | None = None
@@ -113,6 +120,10 @@ class SitlSettings:
         if self.unplug_at_s is not None:
             check_range(self.unplug_at_s, "unplug_at_s", 0.0, self.seconds - OUTAGE_S)
         check_range(self.frame_interval_s, "frame_interval_s", 0.011, 1.0)
+        check_range(self.yaw_settle_s, "yaw_settle_s", 0.0, 600.0)
+        check_range(self.yaw_settle_window_s, "yaw_settle_window_s", 0.0, 60.0)
+        check_range(self.yaw_settled_deg, "yaw_settled_deg", 0.0, 10.0)
+        check_range(self.yaw_settle_max_s, "yaw_settle_max_s", self.yaw_settle_s, 3600.0)
         if not self.calibration_file or not os.path.isfile(self.calibration_file):
             raise ValueError(f"calibration_file must be an existing calibration file, got {self.calibration_file!r}")
         if self.autopilot not in ("px4", "ardupilot"):
@@ -300,11 +311,33 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
                 links.set_message_interval(msg_id, hz)
         links.wait_for(lambda: rec.latest_ned() is not None, 20.0, "the ground truth")
         # --- where the anchor goes: PX4's yaw against the true yaw, once its estimator has settled ----------------
-        say(f"waiting {settings.yaw_settle_s:g} s for the autopilot's heading estimate to settle")
+        say(f"waiting for the autopilot's heading estimate to settle (at least {settings.yaw_settle_s:g} s, then "
+            f"until its offset from the truth moves less than {settings.yaw_settled_deg:g}° in "
+            f"{settings.yaw_settle_window_s:g} s, at most {settings.yaw_settle_max_s:g} s)")
+        t_settle0 = time.monotonic()
         stop.wait(settings.yaw_settle_s)
-        att = links.wait_for(lambda: _px4_attitude(links), 10.0, "PX4's attitude (ATTITUDE_QUATERNION)")
-        truth_now = rec.latest_ned()
-        offset = _wrap_deg(_yaw_deg(att) - _yaw_deg(truth_now[2]))
+        offsets: list = []  # (host s, PX4 yaw − true yaw, unwrapped about the first)
+        while True:
+            att = links.wait_for(lambda: _px4_attitude(links), 10.0, "PX4's attitude (ATTITUDE_QUATERNION)")
+            truth_now = rec.latest_ned()
+            offset = _wrap_deg(_yaw_deg(att) - _yaw_deg(truth_now[2]))
+            now = time.monotonic()
+            if offsets:
+                offset = offsets[0][1] + _wrap_deg(offset - offsets[0][1])
+            offsets.append((now, offset))
+            recent = [o for t, o in offsets if t >= now - settings.yaw_settle_window_s]
+            settled = (now - offsets[0][0] >= settings.yaw_settle_window_s
+                       and max(recent) - min(recent) < settings.yaw_settled_deg)
+            if settled or stop.is_set() or now - t_settle0 >= settings.yaw_settle_max_s:
+                break
+            stop.wait(0.5)
+        offset = _wrap_deg(offset)
+        yaw_settle = {"seconds": round(time.monotonic() - t_settle0, 2), "settled": bool(settled),
+                      "moved_deg": round(offsets[-1][1] - offsets[0][1], 3)}
+        if not settled:
+            say(f"the autopilot's heading estimate did not settle within {settings.yaw_settle_max_s:g} s (it moved "
+                f"{max(recent) - min(recent):.2f}° in the last {settings.yaw_settle_window_s:g} s): placing the "
+                "anchor with the latest")
         h_true = _wrap_deg(D - offset)
         facing = _wrap_deg(h_true - _yaw_deg(truth_now[2]))
         if abs(facing) > 20.0:
@@ -316,7 +349,8 @@ def sitl(settings: SitlSettings, *, stop: threading.Event | None = None, observe
         p_anchor = np.asarray(truth_now[1]) - ned_from_anchor_deg(h_true) @ ground_a
         placement = AnchorPlacement(p_anchor, h_true)
         flight["placement"] = {"anchor_ned_m": [round(float(v), 4) for v in p_anchor],
-                               "heading_true_deg": round(h_true, 3), "px4_yaw_offset_deg": round(offset, 3)}
+                               "heading_true_deg": round(h_true, 3), "px4_yaw_offset_deg": round(offset, 3),
+                               "yaw_settle": yaw_settle}
         say(f"anchor placed: true heading {h_true:.1f}° (the autopilot's yaw is {offset:+.1f}° from the truth), "
             f"at NED {np.round(p_anchor, 3).tolist()}")
         # --- the boards, fed with the truth from now on ---------------------------------------------------------
