@@ -30,12 +30,18 @@ def localize_file(path: str, calibration=None, site_overrides: dict | None = Non
     """``(records, reader)``: every fix / NoFix record of the recording at ``path``, localized with the settings it
     was recorded with (``calibration`` overrides the recorded one, ``site_overrides`` the recorded site localizer's
     settings: :func:`open_recording`)."""
+    records, reader, _localizer, _site = _localize_opened(path, calibration, site_overrides)
+    return records, reader
+
+
+def _localize_opened(path: str, calibration=None, site_overrides: dict | None = None):
+    """:func:`localize_file` and what it opened: ``(records, reader, localizer, site_or_None)``."""
     from mifly.flight_recording import RecordingError
     from mifly.field.replay import localize_recording
 
-    reader, _chirp, _calibration, localizer, _site = open_recording(path, calibration, site_overrides)
+    reader, _chirp, _calibration, localizer, site = open_recording(path, calibration, site_overrides)
     try:
-        return localize_recording(reader, localizer), reader
+        return localize_recording(reader, localizer), reader, localizer, site
     except RecordingError as exc:
         raise CliError(f"cannot read recording: {exc}", EXIT_RECORDING) from None
 
@@ -119,20 +125,19 @@ def recorded_site_settings(md: dict, path: str, overrides: dict | None = None):
     return site_settings_with(settings, overrides or {})
 
 
-def site_summary(reader, path: str, records: list, overrides: dict) -> dict | None:
-    """What ``--json`` says of a site recording's localization (None for one anchor): ``fixes_by_anchors`` (fixes
-    per anchor set, as the live summary counts them), ``settings`` and ``confirm_within_derived``
-    (:func:`mifly.cli.run.site_settings_json`), ``settings_from`` ("recording": the settings the flight recorded;
-    "defaults": a recording made before they were recorded, which flew with the defaults) and ``overridden`` (the
-    options given); ``line``: the same in words."""
+def site_summary(reader, site, localizer, records: list, overrides: dict) -> dict | None:
+    """What ``--json`` says of a site recording's localization (None for one anchor: ``site`` None), from what
+    :func:`open_recording` opened (the site and the site localizer, built with the settings used):
+    ``fixes_by_anchors`` (fixes per anchor set, as the live summary counts them), ``settings`` and
+    ``confirm_within_derived`` (:func:`mifly.cli.run.site_settings_json`), ``settings_from`` ("recording": the
+    settings the flight recorded; "defaults": a recording made before they were recorded, which flew with the
+    defaults) and ``overridden`` (the options given); ``line``: the same in words."""
     from mifly.cli.run import SITE_OPTION_NAMES, site_settings_json, site_settings_line
-    from mifly.core.site import site_from_document
 
-    md = reader.metadata()
-    if not isinstance(md.get("site"), dict):
+    if site is None:
         return None
-    site = site_from_document(md["site"], path)  # read once already by open_recording
-    settings = recorded_site_settings(md, path, overrides)
+    md = reader.metadata()
+    settings = localizer.settings
     sets = collections.Counter("+".join(r["anchors"]) for r in records if r["status"] == "fix" and r.get("anchors"))
     return {"fixes_by_anchors": dict(sorted(sets.items())), **site_settings_json(settings, site),
             "settings_from": "recording" if md.get("site_localizer") is not None else "defaults",
@@ -491,8 +496,8 @@ def localize(recording, output, overwrite, calibration_file, as_json, method, sm
                        "simulator's IMU; run `mifly calibrate imu` on a still recording (hw_docs/fusion.md §3.2)",
                        err=True)
         return
-    records, reader = localize_file(recording, calibration, overrides)
-    site_out = site_summary(reader, recording, records, overrides)
+    records, reader, localizer, site = _localize_opened(recording, calibration, overrides)
+    site_out = site_summary(reader, site, localizer, records, overrides)
     try:
         report = inspect_recording(recording)
         # (the single-shot fixes a --method ekf run sent in its fallback are not the single-shot method's run)

@@ -180,16 +180,13 @@ def site_settings_with(settings, given: dict):
     """``settings`` with the options ``given`` (:func:`site_settings_given`) set; the one check of the fields
     against each other (a take-over window above the track's memory) as a usage error naming the option."""
     given = {k: v for k, v in given.items() if v is not None}
-    try:
-        return settings.with_(**given)
-    except ValueError as exc:
-        if "confirm_within_s" in str(exc) and "memory_s" in str(exc):
-            memory = given.get("memory_s", settings.memory_s)
-            raise click.UsageError(f"Invalid value for '{SITE_OPTION_NAMES['confirm_within_s']}': "
-                                   f"{given.get('confirm_within_s', settings.confirm_within_s):g} s is above the "
-                                   f"track's memory ({memory:g} s, {SITE_OPTION_NAMES['memory_s']}): a take-over "
-                                   "needs the track") from None
-        raise
+    confirm = given.get("confirm_within_s", settings.confirm_within_s)
+    memory = given.get("memory_s", settings.memory_s)
+    if confirm is not None and confirm > memory:  # (SiteSettings.validate's own check, said with the options)
+        raise click.UsageError(f"Invalid value for '{SITE_OPTION_NAMES['confirm_within_s']}': {confirm:g} s is above "
+                               f"the track's memory ({memory:g} s, {SITE_OPTION_NAMES['memory_s']}): a take-over "
+                               "needs the track")
+    return settings.with_(**given)
 
 
 def site_settings_for(options: dict, site_given: bool, site_option: str = "--site"):
@@ -220,7 +217,9 @@ def site_settings_line(settings, site) -> str:
     return (f"site localizer: consistency p {settings.consistency_p:g}, fuse margin {settings.fuse_min_margin:g}×, "
             f"take-over within {window:.2f} s" + (" (from the site)" if settings.confirm_within_s is None else "")
             + f", bias allowance {settings.bias_allowance_m * 100:g} cm, evidence memory "
-            f"{settings.evidence_memory_s:g} s, max speed {settings.track_speed_m_s:g} m/s")
+            f"{settings.evidence_memory_s:g} s after {settings.evidence_min_pairs} pairs, max speed "
+            f"{settings.track_speed_m_s:g} m/s, track memory {settings.memory_s:g} s, scatter window "
+            f"{settings.scatter_window_s:g} s")
 
 
 def resolve_heading(heading_deg: float | None, calibration) -> tuple[float, str]:

@@ -26,8 +26,8 @@ LIMITS = {"memory_s": (0.0, 10.0, False, True), "track_speed_m_s": (0.0, 100.0, 
           "confirm_within_s": (0.0, 10.0, False, False), "evidence_min_pairs": (1, 1000, False, False)}
 
 
-def _range_text(lo, hi, lo_open, hi_open, unit=""):
-    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}{unit}"
+def _range_text(lo, hi, lo_open, hi_open):
+    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,9 @@ __all__ = ["RehearsalResult", "rehearse", "REHEARSAL_HEADING_DEG", "outage_repor
 
 REHEARSAL_HEADING_DEG = 35.0
 #: Frames each emulated board keeps synthesized ahead (``Position2GoEmulator(prepare_depth=…)``): the rehearsal's
-#: flight is scripted, so a frame can be made before its acquisition, and two boards that share a CPU then absorb a
-#: burst of work there (44 ms of frames at the 11 ms interval) instead of falling behind their own schedule.
+#: flight is scripted, so a frame can be made before its acquisition — a margin (44 ms of frames at the 11 ms
+#: interval) for two boards that share a CPU against a burst of work there; with today's synthesis it was not seen to
+#: matter (hw_docs/field.md §7).
 BOARD_PREPARE_DEPTH = 4
 
 

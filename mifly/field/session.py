@@ -218,10 +218,6 @@ def run_field(*, ports: dict, mavlink_url: str, f_mod_hz: dict, calibration, hea
                 for n in sorted(chirp):  # the site's frequencies against the chirp the boards really run
                     check_site_frequencies(site, chirp[n], max_range_m=lcfg.max_range_m,
                                            where=f"site (radar {n}'s chirp)")
-                from mifly.core.site_settings import SiteSettings
-
-                if site_settings is None:
-                    site_settings = SiteSettings()
                 localizer = SiteLocalizer.with_settings(chirp, site, calibration, lcfg, site_settings)
             else:
                 localizer = Localizer(chirp, f_mod_hz, calibration, lcfg)

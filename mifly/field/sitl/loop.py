@@ -63,8 +63,8 @@ class SitlSettings:
         yaw_settle_s: wait at least this long after PX4 answers before its heading is compared with the truth, s.
         yaw_settle_window_s, yaw_settled_deg, yaw_settle_max_s: then until PX4's heading offset from the truth has
             changed by less than ``yaw_settled_deg`` over the last ``yaw_settle_window_s``, at most
-            ``yaw_settle_max_s`` in all (PX4's EKF2 was measured still turning 2.5° between 8 and 30 s after
-            start-up, with the declination set for an anchor at 210°; hw_docs/sitl.md §3).
+            ``yaw_settle_max_s`` in all (after the first 8 s PX4's heading was seen to move on by 0.65° before it
+            settled, with the declination set for an anchor at 210°; hw_docs/sitl.md §3).
         calibration_file: the drone's calibration file ``mifly run`` is given (required; ``mifly sitl`` writes the
             simulated drone's true calibration, as ``mifly rehearse`` gives its localizer).
         run_foxglove: ``[HOST:]PORT`` for ``mifly run --foxglove`` (its live view), or None.
